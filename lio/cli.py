@@ -1,0 +1,146 @@
+"""The ``lio`` command line (DESIGN section 5): thin wrappers over the library.
+
+Heavy modules are imported inside each command so that ``lio --help`` stays fast.
+Bad input raises :class:`~lio.errors.LioError`; :func:`main` prints it as one line on
+stderr and exits with status 2. Any other exception is a bug and keeps its traceback.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from enum import Enum
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from lio.errors import LioError
+
+app = typer.Typer(
+    name="lio",
+    help="Learned inertial odometry: IONext velocity + covariance, fused by an error-state EKF and a gtsam "
+    "smoother. Data is converted once into canonical HDF5 sequences (one file per recording, plus splits.json).",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+
+class Format(str, Enum):
+    ronin = "ronin"
+    ridi = "ridi"
+    oxiod = "oxiod"
+    tlio = "tlio"
+    rnin = "rnin"
+    imunet = "imunet"
+    euroc = "euroc"
+    pyshoe = "pyshoe"
+
+
+class ImuGrade(str, Enum):
+    phone = "phone"
+    consumer = "consumer"
+    ideal = "ideal"
+
+
+@app.command()
+def convert(
+    fmt: Format = typer.Argument(..., metavar="FORMAT", help="Source data set layout."),
+    src: Path = typer.Argument(..., help="The data set's root folder (or one sequence's folder/file)."),
+    out_dir: Path = typer.Argument(..., help="New folder for the canonical .h5 files and splits.json."),
+    imu_rate_hz: float = typer.Option(200.0, "--rate", help="Uniform IMU rate to resample to [Hz]."),
+    seed: int = typer.Option(0, help="Seed of the 8:1:1 split used where the data set has no official lists."),
+) -> None:
+    """Convert a public data set into canonical sequences.
+
+    Formats: ronin (data.hdf5 + info.json), ridi and imunet (processed/data.csv), oxiod (imuK.csv +
+    viK.csv), tlio (imu0_resampled.npy), rnin (SenseINS.csv), euroc (ASL mav0/ layout), pyshoe (.mat with
+    Vicon positions). The IMU is resampled to a uniform rate, frames/units/quaternion order are turned into
+    lio's conventions, and the output folder appears only when everything succeeded.
+    """
+    from lio.data.converters import convert as run
+
+    out = run(fmt.value, src, out_dir, imu_rate_hz=imu_rate_hz, seed=seed)
+    n = len(list(out.glob("*.h5")))
+    typer.echo(f"wrote {n} sequences and splits.json to {out}")
+
+
+@app.command()
+def simulate(
+    out_dir: Path = typer.Argument(..., help="New folder for the simulated .h5 sequences and splits.json."),
+    sequences: int = typer.Option(10, "--sequences", "-n", min=1, help="Number of sequences."),
+    duration: float = typer.Option(120.0, "--duration", min=2.0, help="Duration of each sequence [s]."),
+    seed: int = typer.Option(0, help="Master seed; the output is deterministic per seed."),
+    imu: ImuGrade = typer.Option(ImuGrade.phone, "--imu", help="IMU error model grade."),
+    imu_rate_hz: float = typer.Option(200.0, "--rate", help="IMU rate [Hz]."),
+) -> None:
+    """Simulate pedestrians carrying a phone, with exact ground truth.
+
+    Walking with speed-dependent cadence, bounce, sway, stops, turns and stairs; the device is handheld,
+    in a pocket or in a bag; the IMU has white noise, bias instability and turn-on bias. The split is 8:1:1.
+    """
+    from lio.data.simulator import simulate_dataset
+
+    out = simulate_dataset(out_dir, n_sequences=sequences, duration_s=duration, seed=seed, imu_grade=imu.value,
+                           imu_rate_hz=imu_rate_hz)
+    typer.echo(f"wrote {sequences} simulated sequences and splits.json to {out}")
+
+
+@app.command()
+def metrics(
+    est: Path = typer.Argument(..., metavar="EST.tum", help="Estimated trajectory, TUM format (t x y z qx qy qz qw)."),
+    reference: Path = typer.Argument(..., metavar="REFERENCE.h5", help="Canonical sequence with ground truth."),
+    rte_window: float = typer.Option(60.0, "--rte-window", help="RTE window D [s]."),
+    grid: float = typer.Option(1.0, "--length-grid", help="Time grid spacing for path lengths (ALE) [s]."),
+    two_d: bool = typer.Option(False, "--2d", help="Horizontal (x, y) errors only."),
+    ronin: bool = typer.Option(False, "--ronin", help="RoNIN-compatible per-component RMSE (Euclidean/sqrt(dims))."),
+) -> None:
+    """Score any trajectory against a sequence's ground truth: prints ATE, RTE, ALE and length as JSON.
+
+    No alignment beyond the shared start pose: the estimate is shifted so that it starts at the ground-truth
+    position at its first timestamp, as the paper's protocol integrates from the true start.
+    """
+    from lio.data.sequence import read_sequence
+    from lio.metrics import MetricOptions, score_trajectory
+    from lio.trajectory import read_tum
+
+    traj = read_tum(est)
+    seq = read_sequence(reference)
+    if seq.gt is None:
+        raise LioError("has no ground truth to score against", path=reference, field="gt")
+    opts = MetricOptions(rte_window_s=rte_window, length_grid_s=grid, dims=2 if two_d else 3, ronin=ronin)
+    result = score_trajectory(traj.t_s, traj.p_w_m, seq.gt.t_s, seq.gt.p_w_m, opts)
+    typer.echo(json.dumps(result, indent=2))
+
+
+@app.command()
+def demo(
+    out: Path = typer.Option(Path("lio_demo"), "--out", help="Output folder (replaced if it holds an earlier demo)."),
+    seed: int = typer.Option(0, help="Seed of the simulated data set."),
+) -> None:
+    """Run the embedded default end to end, no downloads: simulate, convert round trip, score.
+
+    The estimators (network, EKF, smoother) join the demo as they land; today it simulates a small data set,
+    round-trips it through the canonical format, cuts learning windows and scores the ground truth and a
+    dead-reckoning baseline with ATE / RTE / ALE.
+    """
+    from lio.demo import run_demo
+
+    run_demo(out, seed=seed)
+
+
+def main(argv: Optional[list[str]] = None) -> None:
+    """Console entry point: one line on stderr and exit 2 for bad input."""
+    try:
+        app(args=argv, prog_name="lio")
+    except LioError as exc:
+        print(f"lio: error: {exc}", file=sys.stderr)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        print("lio: interrupted", file=sys.stderr)
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()

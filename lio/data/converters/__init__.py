@@ -1,0 +1,112 @@
+"""Converters from public data set layouts to canonical sequences.
+
+Each format is a module in this package exposing:
+
+* ``DESCRIPTION: str`` — one line for ``lio convert --help``;
+* ``discover(src: Path) -> list[tuple[str, Path]]`` — the sequences under ``src``
+  as (canonical name, path of that sequence's files); raises ``LioError`` if none;
+* ``load(name: str, path: Path, imu_rate_hz: float) -> Sequence`` — one sequence in
+  canonical form (body frame, SI units, ``q_xyzw``, uniform IMU);
+* ``official_splits(src: Path, names: list[str]) -> dict[str, list[str]] | None`` — the
+  data set's own lists where they exist, else ``None`` (then a seeded 8:1:1 split).
+
+:func:`convert` drives any of them and writes the folder atomically.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from types import ModuleType
+
+from lio.data.sequence import write_sequence
+from lio.data.splits import random_split, write_splits
+from lio.errors import LioError
+
+#: format name -> module (imported lazily).
+FORMATS: dict[str, str] = {
+    "ronin": "lio.data.converters.ronin",
+    "ridi": "lio.data.converters.ridi",
+    "oxiod": "lio.data.converters.oxiod",
+    "tlio": "lio.data.converters.tlio",
+    "rnin": "lio.data.converters.rnin",
+    "imunet": "lio.data.converters.imunet",
+    "euroc": "lio.data.converters.euroc",
+    "pyshoe": "lio.data.converters.pyshoe",
+}
+
+
+def get_converter(fmt: str) -> ModuleType:
+    """The converter module of format ``fmt``; :class:`LioError` for an unknown name."""
+    if fmt not in FORMATS:
+        raise LioError(f"unknown format {fmt!r}; choose one of: {', '.join(FORMATS)}")
+    return importlib.import_module(FORMATS[fmt])
+
+
+def check_new_output_dir(out_dir: Path) -> None:
+    """An output folder must not exist yet (an empty one is accepted)."""
+    if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):
+        raise LioError("output folder already exists and is not empty; choose a new one", path=out_dir)
+
+
+def write_dataset(out_dir: str | Path, sequences, *, splits_fn, total: int | None = None, progress: bool = True,
+                  desc: str = "writing") -> Path:
+    """Write an iterable of sequences and ``splits.json`` into ``out_dir``, atomically.
+
+    Files go to a hidden sibling folder first, which is renamed to ``out_dir`` only when
+    everything succeeded; on any error or interrupt it is removed, so no half-written
+    data set is ever left behind. ``splits_fn(names) -> (splits, method)``.
+    """
+    from tqdm import tqdm
+
+    out_dir = Path(out_dir)
+    check_new_output_dir(out_dir)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.partial-", dir=out_dir.parent))
+    try:
+        names: list[str] = []
+        for seq in tqdm(sequences, total=total, desc=desc, unit="seq", disable=not progress):
+            if seq.name in names:
+                raise LioError(f"two sequences map to the same name {seq.name!r}", path=out_dir)
+            write_sequence(seq, tmp / f"{seq.name}.h5")
+            names.append(seq.name)
+        if not names:
+            raise LioError("no sequences were written", path=out_dir)
+        splits, method = splits_fn(names)
+        write_splits(tmp, splits, method)
+        if out_dir.exists():
+            out_dir.rmdir()
+        os.replace(tmp, out_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out_dir
+
+
+def convert(fmt: str, src: str | Path, out_dir: str | Path, *, imu_rate_hz: float = 200.0, seed: int = 0,
+            progress: bool = True) -> Path:
+    """Convert the data set at ``src`` (format ``fmt``) into canonical files in ``out_dir``."""
+    mod = get_converter(fmt)
+    src = Path(src)
+    if not src.exists():
+        raise LioError("no such file or folder", path=src)
+    check_new_output_dir(Path(out_dir))
+    items = mod.discover(src)
+    if not items:
+        raise LioError(f"no {fmt} sequences found", path=src)
+
+    def sequences():
+        for name, path in items:
+            yield mod.load(name, path, imu_rate_hz)
+
+    def splits_fn(names):
+        official = mod.official_splits(src, names)
+        if official is not None:
+            return official, f"official lists of the {fmt} data set"
+        return random_split(names, seed=seed), f"random 8:1:1, seed {seed}"
+
+    return write_dataset(out_dir, sequences(), splits_fn=splits_fn, total=len(items), progress=progress,
+                         desc=f"convert {fmt}")

@@ -1,0 +1,108 @@
+"""Shared pieces of the converters: robust table reading and canonical assembly."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from lio.data.resample import resample_imu, resample_orientation
+from lio.data.sequence import GroundTruth, ImuData, Sequence, check_time
+from lio.errors import LioError
+from lio.geometry import normalize_quat_xyzw
+
+
+def require_file(path: Path) -> Path:
+    if not path.is_file():
+        raise LioError("missing file", path=path)
+    return path
+
+
+def read_numeric_csv(path: Path, *, min_cols: int, exact_cols: int | None = None, skip_header: bool | None = None,
+                     delimiter: str = ",") -> np.ndarray:
+    """Read a numeric CSV into a float64 (rows, cols) array.
+
+    Header lines (a first line that does not parse as numbers, or lines starting with
+    ``#``) are skipped. Wrong column counts, ragged or truncated rows, non-numeric cells
+    and NaN/Inf raise :class:`LioError` naming the file and the row.
+    """
+    require_file(path)
+    rows: list[list[float]] = []
+    ncols = None
+    with open(path, "r", errors="replace") as fh:
+        for lineno, line in enumerate(fh, start=1):
+            s = line.strip()
+            if not s or s.startswith("#"):
+                continue
+            parts = [p.strip() for p in (s.split(delimiter) if delimiter else s.split())]
+            try:
+                vals = [float(p) for p in parts]
+            except ValueError:
+                if not rows and (skip_header is None or skip_header):
+                    continue  # a header row
+                raise LioError(f"row {lineno} is not numeric: {s[:60]!r}", path=path) from None
+            if ncols is None:
+                ncols = len(vals)
+                if ncols < min_cols or (exact_cols is not None and ncols != exact_cols):
+                    want = exact_cols if exact_cols is not None else f"at least {min_cols}"
+                    raise LioError(f"row {lineno} has {ncols} columns, expected {want}", path=path)
+            elif len(vals) != ncols:
+                raise LioError(f"row {lineno} has {len(vals)} columns, expected {ncols} (truncated file?)", path=path)
+            if not all(np.isfinite(vals)):
+                raise LioError(f"row {lineno} holds NaN or Inf", path=path)
+            rows.append(vals)
+    if not rows:
+        raise LioError("no data rows", path=path)
+    return np.asarray(rows, dtype=np.float64)
+
+
+def build_sequence(
+    name: str,
+    *,
+    source: str,
+    imu_rate_hz: float,
+    t_imu_s: np.ndarray,
+    gyro_rad_s: np.ndarray,
+    acc_m_s2: np.ndarray,
+    gt_t_s: np.ndarray | None = None,
+    gt_p_w_m: np.ndarray | None = None,
+    gt_q_wb_xyzw: np.ndarray | None = None,
+    gt_v_w_m_s: np.ndarray | None = None,
+    device_t_s: np.ndarray | None = None,
+    device_q_wb_xyzw: np.ndarray | None = None,
+    notes: str = "",
+    attrs: dict | None = None,
+    path: Path | None = None,
+) -> Sequence:
+    """Resample the IMU to ``imu_rate_hz`` and assemble a validated-shape :class:`Sequence`.
+
+    Ground truth keeps its own timestamps (cropped to the IMU span); the device
+    orientation is slerped onto the IMU grid. Quaternions must already be ``xyzw``.
+    """
+    p = None if path is None else str(path)
+    t, gyro, acc, info = resample_imu(t_imu_s, gyro_rad_s, acc_m_s2, imu_rate_hz, path=p)
+    all_attrs = {"original_rate_hz": info["original_rate_hz"], "imu_gaps_s": info["imu_gaps_s"]}
+    all_attrs.update(attrs or {})
+    gt = None
+    if gt_t_s is not None:
+        gt_t = check_time(np.asarray(gt_t_s, dtype=float), "ground-truth timestamps", p)
+        keep = (gt_t >= t[0] - 1e-9) & (gt_t <= t[-1] + 1e-9)
+        if keep.sum() < 2:
+            raise LioError("ground truth does not overlap the IMU time span", path=p)
+        q = normalize_quat_xyzw(np.asarray(gt_q_wb_xyzw)[keep], where="ground-truth orientation")
+        v = None if gt_v_w_m_s is None else np.asarray(gt_v_w_m_s, dtype=float)[keep]
+        gt = GroundTruth(gt_t[keep], np.asarray(gt_p_w_m, dtype=float)[keep], q, v)
+    dev = None
+    if device_q_wb_xyzw is not None:
+        dt = t if device_t_s is None else check_time(np.asarray(device_t_s, dtype=float), "device timestamps", p)
+        dev = resample_orientation(t, dt, device_q_wb_xyzw, where="device orientation")
+    return Sequence(
+        name=name,
+        imu=ImuData(t, gyro, acc),
+        imu_rate_hz=float(imu_rate_hz),
+        gt=gt,
+        device_q_wb_xyzw=dev,
+        source=source,
+        notes=notes,
+        attrs=all_attrs,
+    )

@@ -1,0 +1,287 @@
+"""The canonical sequence: one HDF5 file per recording (DESIGN section 4).
+
+Layout (all float64, SI units, body-frame IMU, world frame z up)::
+
+    imu/t (N,)  imu/gyro (N,3) [rad/s]  imu/acc (N,3) [m/s^2, specific force]
+    gt/t (M,)   gt/p (M,3) [m]  gt/q_xyzw (M,4) [R_wb]  gt/v (M,3) [m/s, optional]
+    device/q_xyzw (N,4)   orientation from the device's own estimator (optional)
+    attrs: name, source, format_version, imu_rate_hz, notes, plus free extras
+
+Every converter writes this and everything else reads only this. Validation runs on
+both read and write and raises :class:`~lio.errors.LioError` naming file and field.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lio.errors import LioError
+
+FORMAT_VERSION = 1
+"""Version of the on-disk layout; bump on any incompatible change."""
+
+#: Above this (rad/s) a gyroscope almost certainly reports deg/s (2000 deg/s = 34.9 rad/s).
+MAX_PLAUSIBLE_GYRO_RAD_S = 35.0
+#: Median specific-force norm must lie in this band (m/s^2): ~1 means "g units".
+ACC_NORM_BAND_M_S2 = (4.0, 16.0)
+#: Relative jitter allowed in ``imu/t`` spacing around ``1 / imu_rate_hz``.
+UNIFORM_TOL = 1e-3
+
+
+@dataclass(frozen=True)
+class ImuData:
+    """Body-frame IMU samples on a uniform time grid."""
+
+    t_s: np.ndarray  # (N,)
+    gyro_rad_s: np.ndarray  # (N, 3)
+    acc_m_s2: np.ndarray  # (N, 3) specific force
+
+    def __len__(self) -> int:
+        return int(self.t_s.shape[0])
+
+
+@dataclass(frozen=True)
+class GroundTruth:
+    """Ground-truth pose of the body (IMU) frame in the world frame."""
+
+    t_s: np.ndarray  # (M,)
+    p_w_m: np.ndarray  # (M, 3)
+    q_wb_xyzw: np.ndarray  # (M, 4)
+    v_w_m_s: np.ndarray | None = None  # (M, 3)
+
+    def __len__(self) -> int:
+        return int(self.t_s.shape[0])
+
+
+@dataclass(frozen=True)
+class Sequence:
+    """One recording in the canonical form (see module docstring)."""
+
+    name: str
+    imu: ImuData
+    imu_rate_hz: float
+    gt: GroundTruth | None = None
+    device_q_wb_xyzw: np.ndarray | None = None  # (N, 4), on imu.t_s
+    source: str = ""
+    notes: str = ""
+    attrs: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.imu.t_s[-1] - self.imu.t_s[0])
+
+    def replace(self, **changes: Any) -> "Sequence":
+        return replace(self, **changes)
+
+
+def _check_array(arr: np.ndarray, shape_tail: tuple[int, ...], where: str, path: str | None) -> np.ndarray:
+    arr = np.asarray(arr)
+    if arr.dtype.kind not in "fiu":
+        raise LioError(f"expected numbers, got dtype {arr.dtype}", path=path, field=where)
+    arr = arr.astype(np.float64, copy=False)
+    if arr.ndim != 1 + len(shape_tail) or tuple(arr.shape[1:]) != shape_tail:
+        want = "(N" + "".join(f", {d}" for d in shape_tail) + ")"
+        raise LioError(f"shape {arr.shape}, expected {want}", path=path, field=where)
+    if arr.shape[0] == 0:
+        raise LioError("is empty", path=path, field=where)
+    if not np.all(np.isfinite(arr)):
+        bad = np.argwhere(~np.isfinite(arr))[0]
+        raise LioError(f"non-finite value at row {int(bad[0])}", path=path, field=where)
+    return arr
+
+
+def check_time(t_s: np.ndarray, where: str, path: str | None = None) -> np.ndarray:
+    """Finite, 1-D and strictly increasing (no duplicates) timestamps in seconds."""
+    t = _check_array(t_s, (), where, path)
+    d = np.diff(t)
+    if np.any(d <= 0):
+        i = int(np.argmax(d <= 0))
+        kind = "duplicate" if d[i] == 0 else "non-monotonic"
+        raise LioError(f"{kind} timestamp at row {i + 1} ({t[i]:.9g} -> {t[i + 1]:.9g})", path=path, field=where)
+    return t
+
+
+def check_quaternions(q_xyzw: np.ndarray, where: str, path: str | None = None, tol: float = 1e-3) -> np.ndarray:
+    """(N, 4) finite unit quaternions (|q| within ``tol`` of 1)."""
+    q = _check_array(q_xyzw, (4,), where, path)
+    n = np.linalg.norm(q, axis=1)
+    bad = np.abs(n - 1.0) > tol
+    if np.any(bad):
+        i = int(np.argmax(bad))
+        raise LioError(f"quaternion at row {i} has norm {n[i]:.6g}, not unit", path=path, field=where)
+    return q
+
+
+def validate(seq: Sequence, path: str | Path | None = None) -> Sequence:
+    """Check shapes, finiteness, time order, uniform IMU rate and unit sanity.
+
+    Returns the sequence with every array as float64. Raises :class:`LioError`.
+    """
+    p = None if path is None else str(path)
+    if not seq.name:
+        raise LioError("sequence name is empty", path=p, field="name")
+    rate = float(seq.imu_rate_hz)
+    if not np.isfinite(rate) or rate <= 0:
+        raise LioError(f"imu_rate_hz must be positive, got {seq.imu_rate_hz}", path=p, field="imu_rate_hz")
+    t = check_time(seq.imu.t_s, "imu/t", p)
+    if t.shape[0] < 2:
+        raise LioError("needs at least 2 IMU samples", path=p, field="imu/t")
+    dt = np.diff(t)
+    if np.max(np.abs(dt * rate - 1.0)) > UNIFORM_TOL:
+        i = int(np.argmax(np.abs(dt * rate - 1.0)))
+        raise LioError(
+            f"not uniform at {rate:g} Hz: step {dt[i]:.6g} s at row {i + 1} (resample first)", path=p, field="imu/t"
+        )
+    gyro = _check_array(seq.imu.gyro_rad_s, (3,), "imu/gyro", p)
+    acc = _check_array(seq.imu.acc_m_s2, (3,), "imu/acc", p)
+    for name, arr in (("imu/gyro", gyro), ("imu/acc", acc)):
+        if arr.shape[0] != t.shape[0]:
+            raise LioError(f"{arr.shape[0]} rows but imu/t has {t.shape[0]}", path=p, field=name)
+    gmax = float(np.percentile(np.linalg.norm(gyro, axis=1), 99.5))
+    if gmax > MAX_PLAUSIBLE_GYRO_RAD_S:
+        raise LioError(f"angular rate {gmax:.1f} rad/s is implausible: are the units deg/s?", path=p, field="imu/gyro")
+    acc_norm = float(np.median(np.linalg.norm(acc, axis=1)))
+    lo, hi = ACC_NORM_BAND_M_S2
+    if not lo <= acc_norm <= hi:
+        hint = " (looks like units of g)" if 0.5 < acc_norm < 1.5 else ""
+        raise LioError(
+            f"median specific-force norm {acc_norm:.3g} m/s^2 is far from g{hint}", path=p, field="imu/acc"
+        )
+    imu = ImuData(t, gyro, acc)
+    dev = None
+    if seq.device_q_wb_xyzw is not None:
+        dev = check_quaternions(seq.device_q_wb_xyzw, "device/q_xyzw", p)
+        if dev.shape[0] != t.shape[0]:
+            raise LioError(f"{dev.shape[0]} rows but imu/t has {t.shape[0]}", path=p, field="device/q_xyzw")
+    gt = None
+    if seq.gt is not None:
+        gt_t = check_time(seq.gt.t_s, "gt/t", p)
+        gp = _check_array(seq.gt.p_w_m, (3,), "gt/p", p)
+        gq = check_quaternions(seq.gt.q_wb_xyzw, "gt/q_xyzw", p)
+        gv = None if seq.gt.v_w_m_s is None else _check_array(seq.gt.v_w_m_s, (3,), "gt/v", p)
+        for name, arr in (("gt/p", gp), ("gt/q_xyzw", gq), ("gt/v", gv)):
+            if arr is not None and arr.shape[0] != gt_t.shape[0]:
+                raise LioError(f"{arr.shape[0]} rows but gt/t has {gt_t.shape[0]}", path=p, field=name)
+        if gt_t[-1] < t[0] or gt_t[0] > t[-1]:
+            raise LioError("ground truth does not overlap the IMU time span", path=p, field="gt/t")
+        gt = GroundTruth(gt_t, gp, gq, gv)
+    return replace(seq, imu=imu, imu_rate_hz=rate, gt=gt, device_q_wb_xyzw=dev)
+
+
+def _attr_value(value: Any) -> Any:
+    if isinstance(value, (str, int, float, bool, np.integer, np.floating)):
+        return value
+    return json.dumps(value)
+
+
+def write_sequence(seq: Sequence, path: str | Path) -> Path:
+    """Validate and write ``seq`` to ``path`` atomically (temp file + rename)."""
+    import h5py
+
+    path = Path(path)
+    seq = validate(seq, path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        with h5py.File(tmp, "w") as f:
+            f.attrs["name"] = seq.name
+            f.attrs["source"] = seq.source
+            f.attrs["format_version"] = FORMAT_VERSION
+            f.attrs["imu_rate_hz"] = float(seq.imu_rate_hz)
+            f.attrs["notes"] = seq.notes
+            for key, value in seq.attrs.items():
+                f.attrs[key] = _attr_value(value)
+            g = f.create_group("imu")
+            g.attrs["imu_rate_hz"] = float(seq.imu_rate_hz)
+            g.create_dataset("t", data=seq.imu.t_s)
+            g.create_dataset("gyro", data=seq.imu.gyro_rad_s)
+            g.create_dataset("acc", data=seq.imu.acc_m_s2)
+            if seq.gt is not None:
+                g = f.create_group("gt")
+                g.create_dataset("t", data=seq.gt.t_s)
+                g.create_dataset("p", data=seq.gt.p_w_m)
+                g.create_dataset("q_xyzw", data=seq.gt.q_wb_xyzw)
+                if seq.gt.v_w_m_s is not None:
+                    g.create_dataset("v", data=seq.gt.v_w_m_s)
+            if seq.device_q_wb_xyzw is not None:
+                f.create_group("device").create_dataset("q_xyzw", data=seq.device_q_wb_xyzw)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+_RESERVED_ATTRS = {"name", "source", "format_version", "imu_rate_hz", "notes"}
+
+
+def read_sequence(path: str | Path) -> Sequence:
+    """Read and validate a canonical sequence file; :class:`LioError` on any problem."""
+    import h5py
+
+    path = Path(path)
+    if not path.is_file():
+        raise LioError("no such file", path=path)
+    try:
+        f = h5py.File(path, "r")
+    except OSError as exc:
+        raise LioError(f"not a readable HDF5 file ({exc.__class__.__name__})", path=path) from None
+    try:
+        with f:
+            version = f.attrs.get("format_version")
+            if version is None:
+                raise LioError("missing attribute; not a lio sequence", path=path, field="format_version")
+            if int(version) > FORMAT_VERSION:
+                raise LioError(
+                    f"version {int(version)} is newer than this lio reads ({FORMAT_VERSION})",
+                    path=path,
+                    field="format_version",
+                )
+
+            def get(key: str, required: bool = True) -> np.ndarray | None:
+                if key not in f:
+                    if required:
+                        raise LioError("missing dataset", path=path, field=key)
+                    return None
+                try:
+                    return np.asarray(f[key][()])
+                except (OSError, KeyError, TypeError) as exc:
+                    raise LioError(f"unreadable ({exc})", path=path, field=key) from None
+
+            def text(key: str) -> str:
+                v = f.attrs.get(key, "")
+                return v.decode() if isinstance(v, bytes) else str(v)
+
+            imu = ImuData(get("imu/t"), get("imu/gyro"), get("imu/acc"))
+            gt = None
+            if "gt" in f:
+                gt = GroundTruth(get("gt/t"), get("gt/p"), get("gt/q_xyzw"), get("gt/v", required=False))
+            rate = f.attrs.get("imu_rate_hz")
+            if rate is None:
+                raise LioError("missing attribute", path=path, field="imu_rate_hz")
+            attrs = {}
+            for k, v in f.attrs.items():
+                if k in _RESERVED_ATTRS:
+                    continue
+                attrs[k] = v.decode() if isinstance(v, bytes) else (v.item() if isinstance(v, np.generic) else v)
+            seq = Sequence(
+                name=text("name") or path.stem,
+                imu=imu,
+                imu_rate_hz=float(rate),
+                gt=gt,
+                device_q_wb_xyzw=get("device/q_xyzw", required=False),
+                source=text("source"),
+                notes=text("notes"),
+                attrs=attrs,
+            )
+    except OSError as exc:
+        raise LioError(f"corrupt HDF5 file ({exc})", path=path) from None
+    return validate(seq, path)

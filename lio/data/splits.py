@@ -1,0 +1,63 @@
+"""``splits.json``: ``{"train": [...], "val": [...], "test": [...]}`` (+ ``"method"``)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from lio.errors import LioError
+
+SPLIT_NAMES = ("train", "val", "test")
+
+
+def random_split(names: list[str], seed: int = 0, ratios: tuple[int, int, int] = (8, 1, 1)) -> dict[str, list[str]]:
+    """Seeded random ``train:val:test`` split (the paper's 8:1:1 by default).
+
+    With at least 3 sequences every split gets at least one; order within a split is sorted.
+    """
+    names = sorted(names)
+    n = len(names)
+    perm = np.random.default_rng(seed).permutation(n)
+    total = sum(ratios)
+    n_val = int(round(n * ratios[1] / total))
+    n_test = int(round(n * ratios[2] / total))
+    if n >= 3:
+        n_val, n_test = max(n_val, 1), max(n_test, 1)
+    n_train = n - n_val - n_test
+    picked = [names[i] for i in perm]
+    return {
+        "train": sorted(picked[:n_train]),
+        "val": sorted(picked[n_train : n_train + n_val]),
+        "test": sorted(picked[n_train + n_val :]),
+    }
+
+
+def write_splits(out_dir: Path, splits: dict[str, list[str]], method: str) -> Path:
+    """Write ``splits.json`` recording how the lists were made (``method``)."""
+    doc = {k: list(splits.get(k, [])) for k in SPLIT_NAMES}
+    doc["method"] = method
+    path = Path(out_dir) / "splits.json"
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(doc, indent=2) + "\n")
+    tmp.replace(path)
+    return path
+
+
+def read_splits(data_dir: str | Path) -> dict[str, list[str]]:
+    """Read ``splits.json`` of a data set folder; :class:`LioError` if absent or malformed."""
+    path = Path(data_dir) / "splits.json"
+    if not path.is_file():
+        raise LioError("no splits.json in the data set folder", path=path)
+    try:
+        doc = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise LioError(f"not valid JSON ({exc.msg}, line {exc.lineno})", path=path) from None
+    out = {}
+    for k in SPLIT_NAMES:
+        v = doc.get(k, [])
+        if not isinstance(v, list) or not all(isinstance(s, str) for s in v):
+            raise LioError("must be a list of sequence names", path=path, field=k)
+        out[k] = v
+    return out

@@ -1,0 +1,150 @@
+"""SO(3) and frame helpers: the project's one geometry module.
+
+Conventions (DESIGN section 3): ``R_wb`` maps body vectors to the world frame (z up,
+gravity ``[0, 0, -g]``); quaternions are scalar-last ``q_xyzw`` (scipy's order).
+Yaw is the ZYX-Euler heading ``psi = atan2(R[1, 0], R[0, 0])``, so ``R = Rz(psi) Ry Rx``.
+Rotations are delegated to :class:`scipy.spatial.transform.Rotation`; what lives here
+is what scipy does not name: skew matrices, Jacobians, yaw removal and interpolation.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from lio.errors import LioError
+
+__all__ = [
+    "Rotation",
+    "skew",
+    "so3_exp",
+    "so3_log",
+    "right_jacobian",
+    "quat_wxyz_to_xyzw",
+    "quat_xyzw_to_wxyz",
+    "normalize_quat_xyzw",
+    "yaw_rad",
+    "rot_z",
+    "remove_yaw",
+    "interpolate_rotations",
+    "interpolate_positions",
+    "gravity_w",
+]
+
+
+def gravity_w(g_m_s2: float = 9.81) -> np.ndarray:
+    """World gravity vector ``[0, 0, -g]`` in m/s^2."""
+    return np.array([0.0, 0.0, -float(g_m_s2)])
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """``[v]x`` such that ``skew(a) @ b == cross(a, b)``; works on (..., 3)."""
+    v = np.asarray(v, dtype=float)
+    out = np.zeros(v.shape[:-1] + (3, 3))
+    out[..., 0, 1] = -v[..., 2]
+    out[..., 0, 2] = v[..., 1]
+    out[..., 1, 0] = v[..., 2]
+    out[..., 1, 2] = -v[..., 0]
+    out[..., 2, 0] = -v[..., 1]
+    out[..., 2, 1] = v[..., 0]
+    return out
+
+
+def so3_exp(phi: np.ndarray) -> np.ndarray:
+    """``Exp: R^3 -> SO(3)``, rotation vector (..., 3) to matrix (..., 3, 3)."""
+    phi = np.asarray(phi, dtype=float)
+    return Rotation.from_rotvec(phi.reshape(-1, 3)).as_matrix().reshape(phi.shape[:-1] + (3, 3))
+
+
+def so3_log(R: np.ndarray) -> np.ndarray:
+    """``Log: SO(3) -> R^3``, matrix (..., 3, 3) to rotation vector (..., 3)."""
+    R = np.asarray(R, dtype=float)
+    return Rotation.from_matrix(R.reshape(-1, 3, 3)).as_rotvec().reshape(R.shape[:-2] + (3,))
+
+
+def right_jacobian(phi: np.ndarray) -> np.ndarray:
+    """Right Jacobian of SO(3): ``Exp(phi + d) ~= Exp(phi) Exp(Jr(phi) d)``.
+
+    ``Jr = I - (1 - cos a)/a^2 [phi]x + (a - sin a)/a^3 [phi]x^2`` with ``a = |phi|``
+    (series expansion below 1e-6 rad). Works on (..., 3).
+    """
+    phi = np.asarray(phi, dtype=float)
+    a = np.linalg.norm(phi, axis=-1)[..., None, None]
+    K = skew(phi)
+    small = a < 1e-6
+    a_safe = np.where(small, 1.0, a)
+    c1 = np.where(small, 0.5 - a**2 / 24.0, (1.0 - np.cos(a_safe)) / a_safe**2)
+    c2 = np.where(small, 1.0 / 6.0 - a**2 / 120.0, (a_safe - np.sin(a_safe)) / a_safe**3)
+    return np.eye(3) - c1 * K + c2 * (K @ K)
+
+
+def quat_wxyz_to_xyzw(q_wxyz: np.ndarray) -> np.ndarray:
+    """Reorder scalar-first quaternions (..., 4) to the project's scalar-last order."""
+    q = np.asarray(q_wxyz, dtype=float)
+    return np.concatenate([q[..., 1:4], q[..., :1]], axis=-1)
+
+
+def quat_xyzw_to_wxyz(q_xyzw: np.ndarray) -> np.ndarray:
+    """Reorder scalar-last quaternions (..., 4) to scalar-first (evo, gtsam, Eigen)."""
+    q = np.asarray(q_xyzw, dtype=float)
+    return np.concatenate([q[..., 3:4], q[..., :3]], axis=-1)
+
+
+def normalize_quat_xyzw(q_xyzw: np.ndarray, *, where: str = "quaternion", tol: float = 0.1) -> np.ndarray:
+    """Normalise (N, 4) quaternions and make their sign continuous (q and -q agree).
+
+    Raises :class:`LioError` if any norm deviates from 1 by more than ``tol`` (a column
+    mix-up, not rounding) or is not finite.
+    """
+    q = np.asarray(q_xyzw, dtype=float).reshape(-1, 4)
+    n = np.linalg.norm(q, axis=1)
+    if not np.all(np.isfinite(n)):
+        raise LioError("quaternion is not finite", field=where)
+    bad = np.abs(n - 1.0) > tol
+    if np.any(bad):
+        i = int(np.argmax(bad))
+        raise LioError(f"quaternion norm {n[i]:.4g} at row {i} is far from 1", field=where)
+    q = q / n[:, None]
+    flips = np.sign(np.sum(q[1:] * q[:-1], axis=1))
+    flips[flips == 0] = 1.0
+    sign = np.concatenate([[1.0], np.cumprod(flips)])
+    return q * sign[:, None]
+
+
+def yaw_rad(R_wb: np.ndarray) -> np.ndarray:
+    """ZYX heading ``psi = atan2(R[1,0], R[0,0])`` of (..., 3, 3) rotations."""
+    R_wb = np.asarray(R_wb, dtype=float)
+    return np.arctan2(R_wb[..., 1, 0], R_wb[..., 0, 0])
+
+
+def rot_z(yaw: np.ndarray | float) -> np.ndarray:
+    """``Rz(psi)`` for (...,) angles in radians, shape (..., 3, 3)."""
+    yaw = np.asarray(yaw, dtype=float)
+    c, s = np.cos(yaw), np.sin(yaw)
+    out = np.zeros(yaw.shape + (3, 3))
+    out[..., 0, 0] = c
+    out[..., 0, 1] = -s
+    out[..., 1, 0] = s
+    out[..., 1, 1] = c
+    out[..., 2, 2] = 1.0
+    return out
+
+
+def remove_yaw(R_wb: np.ndarray) -> np.ndarray:
+    """``Rz(psi)^T R``: the roll/pitch-only part of (..., 3, 3) rotations."""
+    R_wb = np.asarray(R_wb, dtype=float)
+    return np.swapaxes(rot_z(yaw_rad(R_wb)), -1, -2) @ R_wb
+
+
+def interpolate_rotations(t_query_s: np.ndarray, t_s: np.ndarray, q_xyzw: np.ndarray) -> Rotation:
+    """Slerp orientations ``q_xyzw`` (M, 4) at times ``t_s`` to ``t_query_s`` (clamped to the ends)."""
+    t_s = np.asarray(t_s, dtype=float)
+    tq = np.clip(np.asarray(t_query_s, dtype=float), t_s[0], t_s[-1])
+    return Slerp(t_s, Rotation.from_quat(q_xyzw))(tq)
+
+
+def interpolate_positions(t_query_s: np.ndarray, t_s: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Linear interpolation of (M, D) samples at ``t_s`` to ``t_query_s`` (clamped to the ends)."""
+    p = np.asarray(p, dtype=float)
+    tq = np.asarray(t_query_s, dtype=float)
+    return np.stack([np.interp(tq, t_s, p[:, k]) for k in range(p.shape[1])], axis=1)
