@@ -1,0 +1,318 @@
+"""Learning windows: 1 s IMU windows in the local gravity-aligned frame, with targets.
+
+For a window of ``W`` samples starting at IMU sample ``k`` (DESIGN section 3)::
+
+    x_w(t)   = R_wb(t) x_b(t)                  each sample rotated into the world
+    x_n(t)   = Rz(psi_k)^T x_w(t)              yaw of the window's first sample removed
+    v_target = Rz(psi_k)^T (p(t_{k+W}) - p(t_k)) / (W / rate)     mean velocity, 3-D
+
+``R_wb`` comes from ground truth (slerped onto the IMU grid) or the device's own
+orientation estimate. Channels are ``[gyro xyz, acc xyz]`` (rad/s, m/s^2, gravity kept:
+``acc_z ~ +9.81`` at rest). Preprocessed world-frame arrays are cached as ``.npy`` files
+and memory-mapped, so a 60-hour data set never has to fit in RAM; each worker process
+opens its own maps lazily.
+
+Training augmentations (TLIO's, in its order): a constant bias per window
+(gyro U(+-0.05) rad/s, acc U(+-0.2) m/s^2), a gravity-direction tilt by U(0, 5 deg) about a
+random horizontal axis (input only), and a yaw rotation U(-pi, pi) of input AND target.
+Random numbers derive from ``(seed, epoch, index)``, so a resumed run sees the same data.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from lio.data.sequence import FORMAT_VERSION, Sequence, read_sequence
+from lio.data.splits import read_splits
+from lio.errors import LioError
+from lio.geometry import Rotation, interpolate_positions, interpolate_rotations, rot_z, yaw_rad
+
+ORIENTATION_SOURCES = ("gt", "device")
+
+
+@dataclass(frozen=True)
+class WindowConfig:
+    """How sequences are cut: window length, stride and the orientation source."""
+
+    window_s: float = 1.0
+    stride_samples: int = 10
+    orientation_source: str = "gt"
+    random_shift: bool = False  # train: shift each start by U{0..stride-1} samples (TLIO's jitter)
+
+    def __post_init__(self) -> None:
+        if self.orientation_source not in ORIENTATION_SOURCES:
+            raise LioError(f"must be one of {ORIENTATION_SOURCES}, got {self.orientation_source!r}",
+                           field="orientation_source")
+        if self.window_s <= 0 or self.stride_samples < 1:
+            raise LioError("window_s must be > 0 and stride_samples >= 1", field="windows")
+
+
+@dataclass(frozen=True)
+class Augmentation:
+    """TLIO's training augmentations; ``Augmentation.none()`` disables all."""
+
+    yaw: bool = True
+    gyro_bias_rad_s: float = 0.05
+    acc_bias_m_s2: float = 0.2
+    gravity_tilt_deg: float = 5.0
+
+    @staticmethod
+    def none() -> "Augmentation":
+        return Augmentation(yaw=False, gyro_bias_rad_s=0.0, acc_bias_m_s2=0.0, gravity_tilt_deg=0.0)
+
+
+def world_frame_arrays(seq: Sequence, orientation_source: str = "gt") -> dict[str, np.ndarray]:
+    """Per-IMU-sample arrays a window needs: ``imu_w`` (N, 6) float32 = [R_wb gyro, R_wb acc],
+    ``yaw`` (N,) of R_wb, ``p_w`` (N, 3) ground-truth position (NaN outside the ground truth),
+    ``valid`` (N,) bool where orientation (and position) are known."""
+    t = seq.imu.t_s
+    if orientation_source == "gt":
+        if seq.gt is None:
+            raise LioError("has no ground truth for orientation_source 'gt'", path=seq.name, field="gt")
+        rot = interpolate_rotations(t, seq.gt.t_s, seq.gt.q_wb_xyzw)
+        valid = (t >= seq.gt.t_s[0] - 1e-9) & (t <= seq.gt.t_s[-1] + 1e-9)
+    else:
+        if seq.device_q_wb_xyzw is None:
+            raise LioError("has no device orientation for orientation_source 'device'", path=seq.name,
+                           field="device/q_xyzw")
+        rot = Rotation.from_quat(seq.device_q_wb_xyzw)
+        valid = np.ones(t.shape[0], dtype=bool)
+    R = rot.as_matrix()
+    imu_w = np.concatenate([rot.apply(seq.imu.gyro_rad_s), rot.apply(seq.imu.acc_m_s2)], axis=1)
+    if seq.gt is not None:
+        p = interpolate_positions(t, seq.gt.t_s, seq.gt.p_w_m)
+        in_gt = (t >= seq.gt.t_s[0] - 1e-9) & (t <= seq.gt.t_s[-1] + 1e-9)
+        p[~in_gt] = np.nan
+    else:
+        p = np.full((t.shape[0], 3), np.nan)
+    return {"imu_w": imu_w.astype(np.float32), "yaw": yaw_rad(R), "p_w": p, "valid": valid}
+
+
+def _default_cache_dir(data_dir: Path) -> Path:
+    cand = data_dir / ".lio_cache"
+    try:
+        cand.mkdir(exist_ok=True)
+        if os.access(cand, os.W_OK):
+            return cand
+    except OSError:
+        pass
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "lio" / "windows"
+
+
+def _cache_key(path: Path, orientation_source: str) -> str:
+    st = path.stat()
+    ident = f"{path.resolve()}|{st.st_size}|{st.st_mtime_ns}|{orientation_source}|v{FORMAT_VERSION}|windows1"
+    return f"{path.stem}-{hashlib.sha1(ident.encode()).hexdigest()[:12]}"
+
+
+def _save_npy_atomic(path: Path, arr: np.ndarray) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            np.save(fh, arr)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+class WindowDataset:
+    """Map-style dataset of IMU windows over canonical sequences (numpy; torch-DataLoader ready).
+
+    ``ds[i]`` gives one window as a dict; ``ds.__getitems__(indices)`` a whole batch as a dict
+    of stacked arrays (vectorised; torch's DataLoader calls it when present):
+
+    * ``imu``: (6, W) / (B, 6, W) float32, network frame, channels [gyro xyz, acc xyz]
+    * ``v_mean``: (3,) / (B, 3) float32, mean velocity target in the network frame [m/s]
+    * ``seq``: sequence index, ``start``: first IMU sample index, ``yaw0``: psi_k [rad]
+    """
+
+    def __init__(
+        self,
+        files: list[str | Path],
+        config: WindowConfig = WindowConfig(),
+        augment: Augmentation | None = None,
+        *,
+        cache_dir: str | Path | None = None,
+        seed: int = 0,
+        require_targets: bool = True,
+    ) -> None:
+        if not files:
+            raise LioError("no sequences given to the window dataset")
+        self.config = config
+        self.augment = augment
+        self.seed = int(seed)
+        self.epoch = 0
+        self.files = [Path(f) for f in files]
+        self.names: list[str] = []
+        self.imu_rate_hz: float | None = None
+        cache = Path(cache_dir) if cache_dir is not None else _default_cache_dir(self.files[0].parent)
+        cache.mkdir(parents=True, exist_ok=True)
+        self._arrays_paths: list[dict[str, Path]] = []
+        self._start_ok: list[np.ndarray] = []
+        starts: list[np.ndarray] = []
+        seq_ids: list[np.ndarray] = []
+        for i, f in enumerate(self.files):
+            paths, meta = self._prepare(f, cache)
+            if self.imu_rate_hz is None:
+                self.imu_rate_hz = meta["imu_rate_hz"]
+            elif abs(meta["imu_rate_hz"] - self.imu_rate_hz) > 1e-6:
+                raise LioError(f"IMU rate {meta['imu_rate_hz']} Hz differs from {self.imu_rate_hz} Hz of the others",
+                               path=f, field="imu_rate_hz")
+            self.names.append(meta["name"])
+            self._arrays_paths.append(paths)
+            mask = self._start_mask(paths, require_targets)
+            self._start_ok.append(mask)
+            s = np.nonzero(mask)[0]
+            s = s[s % config.stride_samples == 0] if config.stride_samples > 1 else s
+            starts.append(s.astype(np.int64))
+            seq_ids.append(np.full(s.shape[0], i, dtype=np.int32))
+        self.window_samples = int(round(config.window_s * self.imu_rate_hz))
+        self.starts = np.concatenate(starts)
+        self.seq_index = np.concatenate(seq_ids)
+        if self.starts.size == 0:
+            raise LioError(f"no complete {config.window_s:g} s windows in {len(files)} sequence(s)")
+        self._maps: list[dict[str, np.ndarray]] | None = None
+
+    @classmethod
+    def from_split(cls, data_dir: str | Path, split: str, config: WindowConfig = WindowConfig(),
+                   augment: Augmentation | None = None, **kwargs) -> "WindowDataset":
+        """Windows over the sequences that ``splits.json`` lists under ``split``."""
+        data_dir = Path(data_dir)
+        if not data_dir.is_dir():
+            raise LioError("data folder does not exist", path=data_dir)
+        names = read_splits(data_dir).get(split)
+        if not names:
+            raise LioError(f"split {split!r} is empty", path=data_dir / "splits.json")
+        files = []
+        for n in names:
+            f = data_dir / f"{n}.h5"
+            if not f.is_file():
+                raise LioError(f"splits.json lists {n!r} but {f.name} is missing", path=data_dir)
+            files.append(f)
+        return cls(files, config, augment, **kwargs)
+
+    # -- preprocessing and cache -------------------------------------------------------------
+    def _prepare(self, f: Path, cache: Path) -> tuple[dict[str, Path], dict]:
+        key = _cache_key(f, self.config.orientation_source)
+        paths = {k: cache / f"{key}.{k}.npy" for k in ("imu_w", "yaw", "p_w", "ok")}
+        meta_path = cache / f"{key}.json"
+        if meta_path.is_file() and all(p.is_file() for p in paths.values()):
+            return paths, json.loads(meta_path.read_text())
+        seq = read_sequence(f)
+        arrs = world_frame_arrays(seq, self.config.orientation_source)
+        arrs["ok"] = arrs.pop("valid")
+        for k, p in paths.items():
+            _save_npy_atomic(p, arrs[k])
+        meta = {"name": seq.name, "imu_rate_hz": seq.imu_rate_hz, "n": len(seq.imu), "has_gt": seq.gt is not None}
+        tmp = meta_path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(meta))
+        tmp.replace(meta_path)
+        return paths, meta
+
+    def _start_mask(self, paths: dict[str, Path], require_targets: bool) -> np.ndarray:
+        """``mask[k]``: a window may start at sample k (samples k..k+W usable; k+W for the target)."""
+        W = int(round(self.config.window_s * self.imu_rate_hz))
+        usable = np.load(paths["ok"])
+        if require_targets:
+            usable = usable & np.all(np.isfinite(np.load(paths["p_w"], mmap_mode="r")), axis=1)
+        n = usable.shape[0]
+        mask = np.zeros(n, dtype=bool)
+        if n >= W + 1:
+            bad = np.concatenate([[0], np.cumsum(~usable)])
+            k = np.arange(0, n - W)
+            mask[k] = bad[k + W + 1] - bad[k] == 0
+        return mask
+
+    def _open(self) -> list[dict[str, np.ndarray]]:
+        if self._maps is None:
+            self._maps = [{k: np.load(p, mmap_mode="r") for k, p in paths.items()} for paths in self._arrays_paths]
+        return self._maps
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_maps"] = None  # each worker process maps the files itself
+        return state
+
+    # -- access ---------------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return int(self.starts.shape[0])
+
+    def set_epoch(self, epoch: int) -> None:
+        """Select the augmentation random stream of an epoch (call before each epoch)."""
+        self.epoch = int(epoch)
+
+    def __getitem__(self, i: int) -> dict[str, np.ndarray]:
+        batch = self.__getitems__([int(i)])
+        return {k: v[0] for k, v in batch.items()}
+
+    def __getitems__(self, indices) -> dict[str, np.ndarray]:
+        idx = np.asarray(indices, dtype=np.int64)
+        if idx.size and (idx.min() < -len(self) or idx.max() >= len(self)):
+            raise IndexError("window index out of range")
+        idx = idx % len(self)
+        maps = self._open()
+        W = self.window_samples
+        B = idx.shape[0]
+        rngs = [np.random.default_rng([self.seed, self.epoch, int(j)]) for j in idx] if (
+            self.augment is not None or self.config.random_shift) else None
+        starts = self.starts[idx].copy()
+        seqs = self.seq_index[idx]
+        if self.config.random_shift and self.config.stride_samples > 1:
+            shifted = starts + np.array([r.integers(0, self.config.stride_samples) for r in rngs])
+            for s in np.unique(seqs):
+                sel = np.nonzero(seqs == s)[0]
+                mask = self._start_ok[s]
+                cand = np.minimum(shifted[sel], mask.shape[0] - 1)
+                starts[sel] = np.where(mask[cand], cand, starts[sel])
+        imu_w = np.empty((B, W, 6), dtype=np.float32)
+        yaw0 = np.empty(B)
+        dp = np.empty((B, 3))
+        for s in np.unique(seqs):
+            m = maps[s]
+            sel = np.nonzero(seqs == s)[0]
+            st = starts[sel]
+            imu_w[sel] = m["imu_w"][st[:, None] + np.arange(W)]
+            yaw0[sel] = m["yaw"][st]
+            dp[sel] = m["p_w"][st + W] - m["p_w"][st]
+        Rt = np.swapaxes(rot_z(yaw0), 1, 2).astype(np.float32)  # Rz(psi_k)^T, (B, 3, 3)
+        gyro = np.einsum("bij,btj->bti", Rt, imu_w[:, :, :3])
+        acc = np.einsum("bij,btj->bti", Rt, imu_w[:, :, 3:])
+        v = np.einsum("bij,bj->bi", Rt.astype(np.float64), dp) * (self.imu_rate_hz / W)
+        if self.augment is not None:
+            gyro, acc, v = self._augment(gyro, acc, v, rngs)
+        imu = np.concatenate([gyro, acc], axis=2).transpose(0, 2, 1)
+        return {
+            "imu": np.ascontiguousarray(imu, dtype=np.float32),
+            "v_mean": v.astype(np.float32),
+            "seq": seqs.astype(np.int64),
+            "start": starts,
+            "yaw0": yaw0,
+        }
+
+    def _augment(self, gyro, acc, v, rngs):
+        a = self.augment
+        B = gyro.shape[0]
+        u = np.array([r.random(9) for r in rngs])  # per window: 3 gyro bias, 3 acc bias, tilt axis, tilt angle, yaw
+        gyro = gyro + (a.gyro_bias_rad_s * (2 * u[:, 0:3] - 1))[:, None, :].astype(np.float32)
+        acc = acc + (a.acc_bias_m_s2 * (2 * u[:, 3:6] - 1))[:, None, :].astype(np.float32)
+        if a.gravity_tilt_deg > 0:
+            phi = 2 * np.pi * u[:, 6]
+            ang = np.deg2rad(a.gravity_tilt_deg) * u[:, 7]
+            axis = np.stack([np.cos(phi), np.sin(phi), np.zeros(B)], axis=1)
+            Rg = Rotation.from_rotvec(axis * ang[:, None]).as_matrix().astype(np.float32)
+            gyro = np.einsum("bij,btj->bti", Rg, gyro)
+            acc = np.einsum("bij,btj->bti", Rg, acc)
+        if a.yaw:
+            Ry = rot_z(np.pi * (2 * u[:, 8] - 1))
+            gyro = np.einsum("bij,btj->bti", Ry.astype(np.float32), gyro)
+            acc = np.einsum("bij,btj->bti", Ry.astype(np.float32), acc)
+            v = np.einsum("bij,bj->bi", Ry, v)
+        return gyro, acc, v

@@ -1,0 +1,54 @@
+"""Shared fixtures: small analytic sequences with exactly known truth."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from lio.data.sequence import GroundTruth, ImuData, Sequence
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED_DATA = REPO.parent / "shared" / "data"
+
+
+def analytic_sequence(
+    name: str = "analytic",
+    duration_s: float = 10.0,
+    rate_hz: float = 200.0,
+    yaw_rate_rad_s: float = 0.3,
+    v0_w: tuple[float, float, float] = (1.0, 0.5, 0.0),
+    a_w: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    yaw0_rad: float = 0.2,
+    tilt_rad: float = 0.0,
+    g: float = 9.81,
+) -> Sequence:
+    """A body spinning about world z at a constant rate (optionally with a constant tilt)
+    while its position follows p(t) = v0 t + a t^2 / 2. IMU and truth are exact."""
+    t = np.arange(int(round(duration_s * rate_hz)) + 1) / rate_hz
+    yaw = yaw0_rad + yaw_rate_rad_s * t
+    R_tilt = Rotation.from_rotvec([tilt_rad, 0.0, 0.0])
+    R_wb = Rotation.from_euler("z", yaw[:, None]) * R_tilt
+    v0, a = np.asarray(v0_w), np.asarray(a_w)
+    p = v0 * t[:, None] + 0.5 * a * t[:, None] ** 2
+    v = v0 + a * t[:, None]
+    f_w = a - np.array([0.0, 0.0, -g])
+    acc_b = R_wb.inv().apply(np.tile(f_w, (len(t), 1)))
+    omega_b = R_tilt.inv().apply(np.array([0.0, 0.0, yaw_rate_rad_s]))
+    gyro_b = np.broadcast_to(omega_b, p.shape).copy()
+    q = R_wb.as_quat()
+    return Sequence(
+        name=name,
+        imu=ImuData(t, gyro_b, acc_b),
+        imu_rate_hz=rate_hz,
+        gt=GroundTruth(t.copy(), p, q, v),
+        device_q_wb_xyzw=q.copy(),
+        source="analytic test fixture",
+    )
+
+
+@pytest.fixture
+def make_sequence():
+    return analytic_sequence
