@@ -1,0 +1,226 @@
+"""Trajectory metrics as the IONext paper defines them (DESIGN section 6): the project's one metrics module.
+
+All positions are world-frame ``p_w_m`` (N, 3) in metres; with ``dims=2`` only the horizontal
+components ``x, y`` enter (positions, displacements and path lengths alike).
+
+- ATE  = sqrt(mean_k ||e_k||^2),  e_k = p_est(t_k) - p_gt(t_k)
+- RTE  = sqrt(mean_k ||(p_est(t_k + D) - p_est(t_k)) - (p_gt(t_k + D) - p_gt(t_k))||^2)
+  over every ground-truth sample t_k with t_k + D inside the span (positions at t_k + D by
+  linear interpolation); a sequence shorter than D scores its end-to-end drift x D / duration
+  (RoNIN's rule).
+- ALE  = |L_est - L_gt|, both path lengths on the same time grid (default 1 s).
+- Over a set: m_bar = sum_i m_i / sum_j L_j (plain ratios; tables print x 100).
+
+``ronin=True`` gives RoNIN's per-component RMSE (the Euclidean RMSE / sqrt(dims)) for ATE and
+RTE. With identity rotations ATE equals evo's APE (no alignment, translation part) and RTE evo's
+RPE translation part with ``all_pairs`` and a delta of D in frames on uniform data.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from lio.data.sequence import check_time
+from lio.errors import LioError
+from lio.geometry import interpolate_positions
+
+__all__ = [
+    "MetricOptions",
+    "ate_m",
+    "rte_m",
+    "path_length_m",
+    "ale_m",
+    "score_trajectory",
+    "length_normalised",
+    "TIME_TOL_S",
+    "MIN_OVERLAP_FRACTION",
+]
+
+#: Timestamps this close count as equal (TUM files carry %.9f seconds; GT may carry more digits).
+TIME_TOL_S = 1e-6
+#: The estimate must cover at least this fraction of the ground-truth time span.
+MIN_OVERLAP_FRACTION = 0.5
+
+
+@dataclass(frozen=True)
+class MetricOptions:
+    """Settings shared by all metrics.
+
+    ``rte_window_s`` D [s]; ``length_grid_s`` path-length grid spacing [s]; ``dims`` 3, or 2 for
+    horizontal (x, y) only; ``ronin`` divides ATE and RTE by sqrt(dims) (per-component RMSE).
+    """
+
+    rte_window_s: float = 60.0
+    length_grid_s: float = 1.0
+    dims: int = 3
+    ronin: bool = False
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.rte_window_s) and self.rte_window_s > 0):
+            raise LioError(f"must be a positive number of seconds, got {self.rte_window_s}", field="rte_window_s")
+        if not (np.isfinite(self.length_grid_s) and self.length_grid_s > 0):
+            raise LioError(f"must be a positive number of seconds, got {self.length_grid_s}", field="length_grid_s")
+        if self.dims not in (2, 3):
+            raise LioError(f"must be 2 or 3, got {self.dims}", field="dims")
+
+
+def _positions(p: np.ndarray, dims: int, where: str, n: int | None = None) -> np.ndarray:
+    p = np.asarray(p, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] < dims or (n is not None and p.shape[0] != n):
+        want = f"({'N' if n is None else n}, >={dims})"
+        raise LioError(f"shape {p.shape}, expected {want}", field=where)
+    if p.shape[0] == 0:
+        raise LioError("is empty", field=where)
+    if not np.all(np.isfinite(p[:, :dims])):
+        i = int(np.argwhere(~np.isfinite(p[:, :dims]))[0, 0])
+        raise LioError(f"non-finite position at row {i}", field=where)
+    return p[:, :dims]
+
+
+def _rmse(e: np.ndarray, opts: MetricOptions) -> float:
+    """sqrt(mean ||e_k||^2) over rows of (K, dims) errors; / sqrt(dims) in RoNIN mode."""
+    r = float(np.sqrt(np.einsum("ij,ij->", e, e) / e.shape[0]))
+    return r / np.sqrt(opts.dims) if opts.ronin else r
+
+
+def ate_m(p_est: np.ndarray, p_gt: np.ndarray, opts: MetricOptions = MetricOptions()) -> float:
+    """Absolute trajectory error: RMSE of ``||p_est_k - p_gt_k||`` over already-associated samples."""
+    gt = _positions(p_gt, opts.dims, "p_gt")
+    est = _positions(p_est, opts.dims, "p_est", gt.shape[0])
+    return _rmse(est - gt, opts)
+
+
+def rte_m(t: np.ndarray, p_est: np.ndarray, p_gt: np.ndarray, opts: MetricOptions = MetricOptions()) -> float:
+    """Relative trajectory error over a window D = ``opts.rte_window_s`` on associated samples at ``t``.
+
+    RMSE over every start ``t_k`` with ``t_k + D <= t_end`` of
+    ``||(p_est(t_k + D) - p_est(t_k)) - (p_gt(t_k + D) - p_gt(t_k))||`` (``p(t_k + D)`` by linear
+    interpolation). If the span is shorter than D: ``||drift_end-to-end|| * D / duration``.
+    """
+    t = check_time(t, "t")
+    if t.shape[0] < 2:
+        raise LioError("needs at least 2 samples", field="t")
+    gt = _positions(p_gt, opts.dims, "p_gt", t.shape[0])
+    est = _positions(p_est, opts.dims, "p_est", t.shape[0])
+    e = est - gt  # error at each sample; RTE differences it over D
+    D = float(opts.rte_window_s)
+    duration = float(t[-1] - t[0])
+    n_starts = int(np.searchsorted(t, t[-1] - D + TIME_TOL_S, side="right"))  # t_k + D <= t_end
+    if n_starts == 0:
+        return _rmse((e[-1:] - e[:1]) * (D / duration), opts)
+    e_end = interpolate_positions(t[:n_starts] + D, t, e)
+    return _rmse(e_end - e[:n_starts], opts)
+
+
+def _length_grid(t: np.ndarray, grid_s: float) -> np.ndarray:
+    """``t0, t0 + grid, ...`` strictly before ``t_end``, then ``t_end``."""
+    t0, t1 = float(t[0]), float(t[-1])
+    n = int(np.floor((t1 - t0) / grid_s + 1e-9))
+    g = t0 + grid_s * np.arange(n + 1)
+    g = g[g < t1 - TIME_TOL_S]
+    return np.append(g, t1)
+
+
+def path_length_m(t: np.ndarray, p: np.ndarray, grid_s: float = 1.0, *, dims: int = 3) -> float:
+    """Path length ``sum ||p(g_{i+1}) - p(g_i)||`` on the grid ``g = t0, t0 + grid_s, ..., t_end``.
+
+    Positions on the grid by linear interpolation; only the first ``dims`` components count.
+    The coarse grid keeps sensor noise and gait bobbing from inflating the length.
+    """
+    t = check_time(t, "t")
+    p = _positions(p, dims, "p", t.shape[0])
+    if not (np.isfinite(grid_s) and grid_s > 0):
+        raise LioError(f"must be a positive number of seconds, got {grid_s}", field="grid_s")
+    if t.shape[0] < 2:
+        return 0.0
+    pg = interpolate_positions(_length_grid(t, float(grid_s)), t, p)
+    return float(np.sum(np.linalg.norm(np.diff(pg, axis=0), axis=1)))
+
+
+def ale_m(t: np.ndarray, p_est: np.ndarray, p_gt: np.ndarray, opts: MetricOptions = MetricOptions()) -> float:
+    """Absolute length error ``|L_est - L_gt|``, both on the same ``opts.length_grid_s`` grid over ``t``."""
+    l_est = path_length_m(t, p_est, opts.length_grid_s, dims=opts.dims)
+    l_gt = path_length_m(t, p_gt, opts.length_grid_s, dims=opts.dims)
+    return abs(l_est - l_gt)
+
+
+def score_trajectory(
+    t_est: np.ndarray,
+    p_est: np.ndarray,
+    t_gt: np.ndarray,
+    p_gt: np.ndarray,
+    opts: MetricOptions = MetricOptions(),
+) -> dict[str, float]:
+    """Score an estimate against ground truth: ``{"ate_m", "rte_m", "ale_m", "length_m", "duration_s"}``.
+
+    Association: ground-truth samples outside the estimate's time span (``TIME_TOL_S`` slack) are
+    dropped and the estimate is linearly interpolated onto the remaining ground-truth timestamps.
+    The overlap must hold >= 2 samples and cover >= 50 % of the ground-truth span (else
+    :class:`LioError`).
+
+    No alignment beyond the shared start pose: the estimate is translated so that its position at
+    the first shared timestamp equals the ground truth's there (no rotation, no scale, no Umeyama),
+    as the paper's protocol integrates from the true start. ``length_m`` is the ground truth's path
+    length over the shared span on the length grid (horizontal with ``dims=2``), ``duration_s``
+    that span.
+    """
+    t_est = check_time(t_est, "t_est")
+    t_gt = check_time(t_gt, "t_gt")
+    p_est = _positions(p_est, opts.dims, "p_est", t_est.shape[0])
+    p_gt = _positions(p_gt, opts.dims, "p_gt", t_gt.shape[0])
+    i0 = int(np.searchsorted(t_gt, t_est[0] - TIME_TOL_S, side="left"))
+    i1 = int(np.searchsorted(t_gt, t_est[-1] + TIME_TOL_S, side="right"))
+    n_in = max(i1 - i0, 0)
+    if n_in < 2:
+        raise LioError(
+            f"estimate [{t_est[0]:.3f}, {t_est[-1]:.3f}] s overlaps only {n_in} ground-truth samples "
+            f"of [{t_gt[0]:.3f}, {t_gt[-1]:.3f}] s",
+            field="t_est",
+        )
+    t = t_gt[i0:i1]
+    gt_span = float(t_gt[-1] - t_gt[0])
+    if t[-1] - t[0] < MIN_OVERLAP_FRACTION * gt_span:
+        raise LioError(
+            f"estimate covers {t[-1] - t[0]:.3f} s of the {gt_span:.3f} s ground truth "
+            f"(< {MIN_OVERLAP_FRACTION:.0%})",
+            field="t_est",
+        )
+    gt = p_gt[i0:i1]
+    same_times = t.shape == t_est.shape and np.array_equal(t, t_est)
+    est = p_est if same_times else interpolate_positions(t, t_est, p_est)
+    est = est + (gt[0] - est[0])  # the shared start: translation only
+    return {
+        "ate_m": ate_m(est, gt, opts),
+        "rte_m": rte_m(t, est, gt, opts),
+        "ale_m": ale_m(t, est, gt, opts),
+        "length_m": path_length_m(t, gt, opts.length_grid_s, dims=opts.dims),
+        "duration_s": float(t[-1] - t[0]),
+    }
+
+
+def length_normalised(
+    per_sequence: list[dict], keys: tuple[str, ...] = ("ate_m", "rte_m", "ale_m")
+) -> dict[str, float | int]:
+    """Length-normalise metrics over a set: ``m_bar = sum_i m_i / sum_j L_j`` (a plain ratio).
+
+    Each entry needs ``length_m`` and every key; ``"ate_m"`` becomes ``"ate_norm"`` etc. Adds
+    ``"total_length_m"`` and ``"sequences"``. This is the length-weighted mean of ``m_i / L_i``.
+    """
+    if not per_sequence:
+        raise LioError("no sequences to normalise", field="per_sequence")
+    for i, s in enumerate(per_sequence):
+        for k in ("length_m", *keys):
+            if k not in s:
+                raise LioError(f"entry {i} has no {k!r}", field="per_sequence")
+    total = float(sum(float(s["length_m"]) for s in per_sequence))
+    if not (np.isfinite(total) and total > 0):
+        raise LioError(f"total path length is {total:g} m; cannot normalise", field="length_m")
+    out: dict[str, float | int] = {}
+    for k in keys:
+        name = (k[:-2] if k.endswith("_m") else k) + "_norm"
+        out[name] = float(sum(float(s[k]) for s in per_sequence)) / total
+    out["total_length_m"] = total
+    out["sequences"] = len(per_sequence)
+    return out
