@@ -90,7 +90,8 @@ def quat_xyzw_to_wxyz(q_xyzw: np.ndarray) -> np.ndarray:
     return np.concatenate([q[..., 3:4], q[..., :3]], axis=-1)
 
 
-def normalize_quat_xyzw(q_xyzw: np.ndarray, *, where: str = "quaternion", tol: float = 0.1) -> np.ndarray:
+def normalize_quat_xyzw(q_xyzw: np.ndarray, *, where: str = "quaternion", tol: float = 0.1,
+                        path: str | None = None) -> np.ndarray:
     """Normalise (N, 4) quaternions and make their sign continuous (q and -q agree).
 
     Raises :class:`LioError` if any norm deviates from 1 by more than ``tol`` (a column
@@ -99,11 +100,11 @@ def normalize_quat_xyzw(q_xyzw: np.ndarray, *, where: str = "quaternion", tol: f
     q = np.asarray(q_xyzw, dtype=float).reshape(-1, 4)
     n = np.linalg.norm(q, axis=1)
     if not np.all(np.isfinite(n)):
-        raise LioError("quaternion is not finite", field=where)
+        raise LioError("quaternion is not finite", path=path, field=where)
     bad = np.abs(n - 1.0) > tol
     if np.any(bad):
         i = int(np.argmax(bad))
-        raise LioError(f"quaternion norm {n[i]:.4g} at row {i} is far from 1", field=where)
+        raise LioError(f"quaternion norm {n[i]:.4g} at row {i} is far from 1", path=path, field=where)
     q = q / n[:, None]
     flips = np.sign(np.sum(q[1:] * q[:-1], axis=1))
     flips[flips == 0] = 1.0

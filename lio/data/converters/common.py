@@ -89,13 +89,13 @@ def build_sequence(
         keep = (gt_t >= t[0] - 1e-9) & (gt_t <= t[-1] + 1e-9)
         if keep.sum() < 2:
             raise LioError("ground truth does not overlap the IMU time span", path=p)
-        q = normalize_quat_xyzw(np.asarray(gt_q_wb_xyzw)[keep], where="ground-truth orientation")
+        q = normalize_quat_xyzw(np.asarray(gt_q_wb_xyzw)[keep], where="ground-truth orientation", path=p)
         v = None if gt_v_w_m_s is None else np.asarray(gt_v_w_m_s, dtype=float)[keep]
         gt = GroundTruth(gt_t[keep], np.asarray(gt_p_w_m, dtype=float)[keep], q, v)
     dev = None
     if device_q_wb_xyzw is not None:
         dt = t if device_t_s is None else check_time(np.asarray(device_t_s, dtype=float), "device timestamps", p)
-        dev = resample_orientation(t, dt, device_q_wb_xyzw, where="device orientation")
+        dev = resample_orientation(t, dt, device_q_wb_xyzw, where="device orientation", path=p)
     return Sequence(
         name=name,
         imu=ImuData(t, gyro, acc),
