@@ -95,6 +95,22 @@ def world_frame_arrays(seq: Sequence, orientation_source: str = "gt") -> dict[st
     return {"imu_w": imu_w.astype(np.float32), "yaw": yaw_rad(R), "p_w": p, "valid": valid}
 
 
+def _uniforms(seed: int, epoch: int, index: np.ndarray, n: int) -> np.ndarray:
+    """Counter-based U[0, 1) numbers, (len(index), n): a pure function of (seed, epoch, index, slot).
+
+    SplitMix64 finaliser over a counter, vectorised; the same window gets the same numbers
+    whether it is fetched alone or in any batch, in any worker.
+    """
+    with np.errstate(over="ignore"):
+        base = np.uint64((seed * 0x9E3779B1 + epoch * 0x85EBCA77) & 0xFFFFFFFFFFFFFFFF)
+        z = base + np.asarray(index, dtype=np.uint64)[:, None] * np.uint64(64) + np.arange(n, dtype=np.uint64)
+        z = z * np.uint64(0x9E3779B97F4A7C15)
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        z = z ^ (z >> np.uint64(31))
+    return (z >> np.uint64(11)).astype(np.float64) / float(1 << 53)
+
+
 def _default_cache_dir(data_dir: Path) -> Path:
     cand = data_dir / ".lio_cache"
     try:
@@ -261,12 +277,11 @@ class WindowDataset:
         maps = self._open()
         W = self.window_samples
         B = idx.shape[0]
-        rngs = [np.random.default_rng([self.seed, self.epoch, int(j)]) for j in idx] if (
-            self.augment is not None or self.config.random_shift) else None
+        u = _uniforms(self.seed, self.epoch, idx, 10)  # slot 0: shift; 1-9: augmentations
         starts = self.starts[idx].copy()
         seqs = self.seq_index[idx]
         if self.config.random_shift and self.config.stride_samples > 1:
-            shifted = starts + np.array([r.integers(0, self.config.stride_samples) for r in rngs])
+            shifted = starts + np.floor(u[:, 0] * self.config.stride_samples).astype(np.int64)
             for s in np.unique(seqs):
                 sel = np.nonzero(seqs == s)[0]
                 mask = self._start_ok[s]
@@ -282,12 +297,20 @@ class WindowDataset:
             imu_w[sel] = m["imu_w"][st[:, None] + np.arange(W)]
             yaw0[sel] = m["yaw"][st]
             dp[sel] = m["p_w"][st + W] - m["p_w"][st]
-        Rt = np.swapaxes(rot_z(yaw0), 1, 2).astype(np.float32)  # Rz(psi_k)^T, (B, 3, 3)
-        gyro = np.einsum("bij,btj->bti", Rt, imu_w[:, :, :3])
-        acc = np.einsum("bij,btj->bti", Rt, imu_w[:, :, 3:])
-        v = np.einsum("bij,bj->bi", Rt.astype(np.float64), dp) * (self.imu_rate_hz / W)
+        Rt = np.swapaxes(rot_z(yaw0), 1, 2)  # Rz(psi_k)^T, (B, 3, 3)
+        v = np.einsum("bij,bj->bi", Rt, dp) * (self.imu_rate_hz / W)
+        b_gyro = b_acc = None
         if self.augment is not None:
-            gyro, acc, v = self._augment(gyro, acc, v, rngs)
+            # x_aug = R_yaw R_tilt (Rz^T x_w + b): one rotation per window, applied once
+            M, b_gyro, b_acc, R_yaw = self._augmentation(u[:, 1:])
+            Rt = M @ Rt
+            v = np.einsum("bij,bj->bi", R_yaw, v)
+        Mt = np.swapaxes(Rt, 1, 2).astype(np.float32)
+        gyro = imu_w[:, :, :3] @ Mt
+        acc = imu_w[:, :, 3:] @ Mt
+        if b_gyro is not None:
+            gyro += b_gyro[:, None, :]
+            acc += b_acc[:, None, :]
         imu = np.concatenate([gyro, acc], axis=2).transpose(0, 2, 1)
         return {
             "imu": np.ascontiguousarray(imu, dtype=np.float32),
@@ -297,22 +320,22 @@ class WindowDataset:
             "yaw0": yaw0,
         }
 
-    def _augment(self, gyro, acc, v, rngs):
+    def _augmentation(self, u: np.ndarray):
+        """TLIO's augmentations from (B, 9) uniforms (3 gyro bias, 3 acc bias, tilt axis, tilt
+        angle, yaw): returns ``M = R_yaw R_tilt`` (B,3,3), the biases as they appear after
+        ``M`` (float32, (B,3) each) and ``R_yaw`` (for the target)."""
         a = self.augment
-        B = gyro.shape[0]
-        u = np.array([r.random(9) for r in rngs])  # per window: 3 gyro bias, 3 acc bias, tilt axis, tilt angle, yaw
-        gyro = gyro + (a.gyro_bias_rad_s * (2 * u[:, 0:3] - 1))[:, None, :].astype(np.float32)
-        acc = acc + (a.acc_bias_m_s2 * (2 * u[:, 3:6] - 1))[:, None, :].astype(np.float32)
+        B = u.shape[0]
+        b_gyro = a.gyro_bias_rad_s * (2 * u[:, 0:3] - 1)
+        b_acc = a.acc_bias_m_s2 * (2 * u[:, 3:6] - 1)
+        R_tilt = np.broadcast_to(np.eye(3), (B, 3, 3))
         if a.gravity_tilt_deg > 0:
             phi = 2 * np.pi * u[:, 6]
             ang = np.deg2rad(a.gravity_tilt_deg) * u[:, 7]
             axis = np.stack([np.cos(phi), np.sin(phi), np.zeros(B)], axis=1)
-            Rg = Rotation.from_rotvec(axis * ang[:, None]).as_matrix().astype(np.float32)
-            gyro = np.einsum("bij,btj->bti", Rg, gyro)
-            acc = np.einsum("bij,btj->bti", Rg, acc)
-        if a.yaw:
-            Ry = rot_z(np.pi * (2 * u[:, 8] - 1))
-            gyro = np.einsum("bij,btj->bti", Ry.astype(np.float32), gyro)
-            acc = np.einsum("bij,btj->bti", Ry.astype(np.float32), acc)
-            v = np.einsum("bij,bj->bi", Ry, v)
-        return gyro, acc, v
+            R_tilt = Rotation.from_rotvec(axis * ang[:, None]).as_matrix()
+        R_yaw = rot_z(np.pi * (2 * u[:, 8] - 1)) if a.yaw else np.broadcast_to(np.eye(3), (B, 3, 3))
+        M = R_yaw @ R_tilt
+        b_gyro = np.einsum("bij,bj->bi", M, b_gyro).astype(np.float32)
+        b_acc = np.einsum("bij,bj->bi", M, b_acc).astype(np.float32)
+        return M, b_gyro, b_acc, R_yaw
