@@ -1,0 +1,31 @@
+"""IMU noise and bias random-walk densities for propagation (continuous-time, SI units).
+
+Discretisation over a step ``dt``: white noise variance ``sigma^2 / dt`` on the rate/specific
+force (so ``sigma^2 dt`` on the integrated angle/velocity increment), bias random-walk
+variance ``eta^2 dt`` — densities, not TLIO's per-sample variances.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class ImuNoise:
+    """Continuous-time noise densities of a 6-axis IMU."""
+
+    gyro_noise_density_rad_s_sqrthz: float
+    acc_noise_density_m_s2_sqrthz: float
+    gyro_bias_rw_rad_s2_sqrthz: float
+    acc_bias_rw_m_s3_sqrthz: float
+
+
+IMU_NOISE_PRESETS: dict[str, ImuNoise] = {
+    # Smartphone MEMS (BMI160 / ICM-42688 class), densities of lio's "phone" simulator grade
+    # with a x1.5-2 margin for unmodelled errors (scale, misalignment, vibration).
+    "phone": ImuNoise(2.0e-4, 2.5e-3, 1.0e-5, 2.0e-4),
+    # Consumer MEMS (MPU-9250 class), matching the simulator's "consumer" grade with margin.
+    "consumer": ImuNoise(4.0e-4, 5.0e-3, 4.0e-5, 6.0e-4),
+    # EuRoC MAV's ADIS16448, from the data set's Kalibr sensor.yaml (imu0).
+    "euroc_adis16448": ImuNoise(1.6968e-4, 2.0e-3, 1.9393e-5, 3.0e-3),
+}

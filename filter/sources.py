@@ -1,0 +1,68 @@
+"""Measurement sources: what the filter and smoother see of a network.
+
+A source maps update requests to 1 s mean-velocity measurements in the local gravity-aligned
+frame of the request's start (DESIGN section 3): ``z ~ Rz(psi_i)^T (p(t_j) - p(t_i)) / (t_j - t_i)``
+with covariance ``cov`` (3x3). Requests are batched, so an open-loop run can ask for every
+measurement at once and a closed-loop run for one at a time::
+
+    z (B, 3), cov (B, 3, 3) = source(t_i_s (B,), t_j_s (B,), imu_n (B, 6, W) float32 | None)
+
+``imu_n`` holds the windows the filter built from its own orientation (network frame,
+channels [gyro xyz, acc xyz]); sources with ``needs_imu = False`` ignore it, and callers may
+pass ``None`` to them. The network source (IONext in the loop) lives with the pipeline, so
+that ``filter`` never imports ``network``.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+
+from lio.errors import LioError
+from lio.geometry import interpolate_positions, interpolate_rotations, rot_z, yaw_rad
+
+
+class MeasurementSource(Protocol):
+    needs_imu: bool
+
+    def __call__(self, t_i_s: np.ndarray, t_j_s: np.ndarray, imu_n: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        ...
+
+
+class OracleSource:
+    """Ground-truth mean velocity plus white noise of ``sigma_m_s`` per axis (no network).
+
+    ``z = Rz(psi_i)^T (p(t_j) - p(t_i)) / (t_j - t_i) + n``, ``n ~ N(0, sigma^2 I)`` independent per
+    request, with ``psi_i`` the true yaw at ``t_i``; reported ``cov = sigma^2 I``. A generator
+    seeded by ``seed`` makes runs repeatable. Used for tests, tuning and ``lio filter --oracle``.
+    """
+
+    needs_imu = False
+
+    def __init__(self, t_gt_s: np.ndarray, p_gt_w_m: np.ndarray, q_gt_wb_xyzw: np.ndarray, sigma_m_s: float,
+                 seed: int = 0) -> None:
+        if not sigma_m_s > 0:
+            raise LioError(f"oracle sigma must be > 0 m/s, got {sigma_m_s}", field="sigma_m_s")
+        self.t_gt_s = np.asarray(t_gt_s, dtype=float)
+        self.p_gt_w_m = np.asarray(p_gt_w_m, dtype=float)
+        self.q_gt_wb_xyzw = np.asarray(q_gt_wb_xyzw, dtype=float)
+        self.sigma_m_s = float(sigma_m_s)
+        self.rng = np.random.default_rng(seed)
+
+    def mean_velocity(self, t_i_s: np.ndarray, t_j_s: np.ndarray) -> np.ndarray:
+        """Noise-free ``Rz(psi_i)^T (p(t_j) - p(t_i)) / (t_j - t_i)``, (B, 3)."""
+        t_i, t_j = np.atleast_1d(t_i_s).astype(float), np.atleast_1d(t_j_s).astype(float)
+        lo, hi = self.t_gt_s[0] - 1e-9, self.t_gt_s[-1] + 1e-9
+        if np.any(t_i < lo) or np.any(t_j > hi):
+            raise LioError("oracle request outside the ground-truth time span", field="t_i_s")
+        dp = interpolate_positions(t_j, self.t_gt_s, self.p_gt_w_m) - interpolate_positions(t_i, self.t_gt_s,
+                                                                                            self.p_gt_w_m)
+        psi = yaw_rad(interpolate_rotations(t_i, self.t_gt_s, self.q_gt_wb_xyzw).as_matrix())
+        return np.einsum("bji,bj->bi", rot_z(psi), dp) / (t_j - t_i)[:, None]
+
+    def __call__(self, t_i_s, t_j_s, imu_n=None):
+        v = self.mean_velocity(t_i_s, t_j_s)
+        z = v + self.rng.normal(0.0, self.sigma_m_s, size=v.shape)
+        cov = np.broadcast_to(self.sigma_m_s**2 * np.eye(3), (v.shape[0], 3, 3)).copy()
+        return z, cov
