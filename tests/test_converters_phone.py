@@ -518,7 +518,7 @@ def test_oxiod_ios_units_sign_and_vicon(tmp_path):
     assert seq.attrs["original_rate_hz"] == pytest.approx(100.0, rel=1e-3)
     assert "ns" in seq.attrs["gt_time"]
     # gt/q is the Vicon marker body: the truth times the (unknown to lio) extrinsic
-    x_est = Rotation.from_quat(json.loads(seq.attrs["oxiod_extrinsic_phone_to_marker_xyzw"]))
+    x_est = Rotation.from_quat(seq.attrs["oxiod_extrinsic_phone_to_marker_xyzw"])
     assert angle_deg(x_est, OX_X)[()] < 0.2  # the recorded estimate recovers it
     check_canonical(seq, OX_T0, gt_fix=OX_X.inv())
     assert seq.attrs["oxiod_extrinsic_residual_deg"] < 0.2

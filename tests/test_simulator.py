@@ -237,7 +237,7 @@ def test_at_rest_the_imu_reads_gravity_and_the_bias():
     gyro = seq.imu.gyro_rad_s[rest]
     assert np.linalg.norm(gyro.mean(axis=0)) < 0.02
     # the mean at rest is the true bias (attrs) up to white noise
-    b0 = np.array(json.loads(json.dumps(seq.attrs["true_gyro_bias_rad_s_start"])))
+    b0 = np.array(seq.attrs["true_gyro_bias_rad_s_start"])
     n_sigma = IMU_GRADES["phone"].gyro_noise_density_rad_s_sqrthz * np.sqrt(seq.imu_rate_hz / rest.sum())
     assert np.all(np.abs(gyro.mean(axis=0) - b0) < 5 * n_sigma + 1e-5)
     # noise-free: exactly still
@@ -407,7 +407,7 @@ def test_simulate_dataset_writes_files_and_splits(tmp_path):
     assert seq.gt is not None and seq.gt.v_w_m_s is not None and seq.device_q_wb_xyzw is not None
     assert seq.attrs["seed"] == sequence_seed(4, 1)
     assert seq.attrs["imu_grade"] == "phone"
-    assert len(json.loads(seq.attrs["true_acc_bias_m_s2_end"])) == 3
+    assert len(seq.attrs["true_acc_bias_m_s2_end"]) == 3
     # one file on its own is reproducible from its stored seed
     again = simulate_sequence("sim_001", 8.0, seq.attrs["seed"])
     assert np.allclose(again.imu.gyro_rad_s, seq.imu.gyro_rad_s)

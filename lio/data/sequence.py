@@ -29,7 +29,7 @@ FORMAT_VERSION = 1
 
 #: Above this (rad/s) a gyroscope almost certainly reports deg/s (2000 deg/s = 34.9 rad/s).
 MAX_PLAUSIBLE_GYRO_RAD_S = 35.0
-#: Median specific-force norm must lie in this band (m/s^2): ~1 means "g units".
+#: Specific-force norm at the quietest samples must lie in this band (m/s^2): ~1 means "g units".
 ACC_NORM_BAND_M_S2 = (4.0, 16.0)
 #: Relative jitter allowed in ``imu/t`` spacing around ``1 / imu_rate_hz``.
 UNIFORM_TOL = 1e-3
@@ -147,12 +147,17 @@ def validate(seq: Sequence, path: str | Path | None = None) -> Sequence:
     gmax = float(np.percentile(np.linalg.norm(gyro, axis=1), 99.5))
     if gmax > MAX_PLAUSIBLE_GYRO_RAD_S:
         raise LioError(f"angular rate {gmax:.1f} rad/s is implausible: are the units deg/s?", path=p, field="imu/gyro")
-    acc_norm = float(np.median(np.linalg.norm(acc, axis=1)))
+    # at rest the specific-force norm is g: judge it on the quietest 10 % of samples (smallest
+    # angular rate), so that running or a shaking device does not look like wrong units
+    quiet = np.argsort(np.linalg.norm(gyro, axis=1))[: max(1, t.shape[0] // 10)]
+    acc_norm = float(np.linalg.norm(np.median(acc[quiet], axis=0)))
     lo, hi = ACC_NORM_BAND_M_S2
     if not lo <= acc_norm <= hi:
         hint = " (looks like units of g)" if 0.5 < acc_norm < 1.5 else ""
         raise LioError(
-            f"median specific-force norm {acc_norm:.3g} m/s^2 is far from g{hint}", path=p, field="imu/acc"
+            f"specific-force norm {acc_norm:.3g} m/s^2 at the quietest samples is far from g{hint}",
+            path=p,
+            field="imu/acc",
         )
     imu = ImuData(t, gyro, acc)
     dev = None
@@ -220,6 +225,20 @@ def write_sequence(seq: Sequence, path: str | Path) -> Path:
     return path
 
 
+def _read_attr(v: Any) -> Any:
+    """Attributes as written by :func:`_attr_value`: lists and dicts come back from their JSON."""
+    if isinstance(v, bytes):
+        v = v.decode()
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, str) and v[:1] in "[{":
+        try:
+            return json.loads(v)
+        except json.JSONDecodeError:
+            return v
+    return v
+
+
 _RESERVED_ATTRS = {"name", "source", "format_version", "imu_rate_hz", "notes"}
 
 
@@ -271,7 +290,7 @@ def read_sequence(path: str | Path) -> Sequence:
             for k, v in f.attrs.items():
                 if k in _RESERVED_ATTRS:
                     continue
-                attrs[k] = v.decode() if isinstance(v, bytes) else (v.item() if isinstance(v, np.generic) else v)
+                attrs[k] = _read_attr(v)
             seq = Sequence(
                 name=text("name") or path.stem,
                 imu=imu,

@@ -71,7 +71,12 @@ def write_dataset(out_dir: str | Path, sequences, *, splits_fn, total: int | Non
         for seq in tqdm(sequences, total=total, desc=desc, unit="seq", disable=not progress):
             if seq.name in names:
                 raise LioError(f"two sequences map to the same name {seq.name!r}", path=out_dir)
-            write_sequence(seq, tmp / f"{seq.name}.h5")
+            try:
+                write_sequence(seq, tmp / f"{seq.name}.h5")
+            except LioError as exc:  # name the sequence, not the hidden temporary file
+                msg = str(exc).split(": ", 1)[-1] if exc.path else str(exc)
+                where = f"{seq.name} ({seq.source})" if seq.source else seq.name
+                raise LioError(msg, path=where) from None
             names.append(seq.name)
         if not names:
             raise LioError("no sequences were written", path=out_dir)

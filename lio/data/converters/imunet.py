@@ -64,7 +64,7 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
     path = Path(path)
     csv = path / "processed" / "data.csv"
     dev = device_of(path.name)
-    common = dict(source=f"IMUNet {path}")
+    common = dict(source=f"imunet:{path}")
     tango = dict(gt_rotation=None, notes="IMUNet: Tango phone, Tango VIO pose (RIDI method).",
                  attrs={"imunet_device": dev or "unknown", "gt_convention": "tango: ori is R_wb"})
     arcore = dict(gt_rotation=arcore_to_body,

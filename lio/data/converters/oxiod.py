@@ -351,7 +351,7 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
         notes += f" {imu['swapped']} adjacent swapped IMU rows were put back in time order."
     seq = build_sequence(
         name,
-        source=f"OxIOD {imu_path}",
+        source=f"oxiod:{imu_path}",
         imu_rate_hz=imu_rate_hz,
         t_imu_s=imu["t"],
         gyro_rad_s=imu["gyro"],

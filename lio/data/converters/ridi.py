@@ -213,7 +213,7 @@ def discover(src: Path) -> list[tuple[str, Path]]:
 
 def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
     csv = Path(path) / "processed" / "data.csv"
-    return load_ridi_csv(name, csv, imu_rate_hz, source=f"RIDI {path}",
+    return load_ridi_csv(name, csv, imu_rate_hz, source=f"ridi:{path}",
                          notes="RIDI: Tango phone; IMU interpolated to Tango pose times by the data set.")
 
 

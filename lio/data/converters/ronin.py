@@ -246,7 +246,7 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
 
     seq = build_sequence(
         name,
-        source=f"RoNIN {path}",
+        source=f"ronin:{path}",
         imu_rate_hz=imu_rate_hz,
         t_imu_s=t[sf:],
         gyro_rad_s=gyro[sf:],
