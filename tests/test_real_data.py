@@ -210,3 +210,17 @@ def test_pyshoe_all_trials(tmp_path):
     rel = np.array([s.attrs["yaw_fit_rel_rms"] for s in seqs if s.attrs["yaw_fit_reliable"]])
     assert np.median(rel) < 0.06  # measured 0.039 on the 39 trials that validate today
     assert sum(not s.attrs["yaw_fit_reliable"] for s in seqs) <= 1  # 2018-02-09-11-16-53 barely moves
+
+
+def test_gravity_aligned_windows_on_real_data(pyshoe_out, euroc_out):
+    """The learning windows themselves (network frame): mean specific force ~ +g on z."""
+    from lio.data.windows import WindowDataset
+
+    # PyShoe's orientation is estimated (Madgwick): a ~2 deg pitch error leaves ~0.33 m/s^2 along the foot's
+    # heading, which cancels in the world frame (walking back and forth) but not in the heading frame
+    for out, tol_xy in ((pyshoe_out, 0.5), (euroc_out, 0.3)):
+        ds = WindowDataset(sorted(out.glob("*.h5")), cache_dir=out.parent / "cache")
+        b = ds.__getitems__(np.arange(0, len(ds), 5))
+        acc_mean = b["imu"][:, 3:, :].mean(axis=(0, 2))
+        assert abs(acc_mean[2] - G) < 0.2 and np.hypot(acc_mean[0], acc_mean[1]) < tol_xy, (out, acc_mean)
+        assert np.all(np.isfinite(b["v_mean"]))
