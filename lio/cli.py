@@ -115,6 +115,40 @@ def metrics(
 
 
 @app.command()
+def train(
+    config: Path = typer.Argument(..., metavar="CONFIG.yaml", help="Training configuration (see configs/ionext.yaml)."),
+    data: Optional[Path] = typer.Option(None, "--data", help="Canonical data set folder; overrides data.dir."),
+    out: Path = typer.Option(Path("runs/run"), "--out", help="Run folder: checkpoints/, metrics.csv, config.yaml."),
+    max_epochs: Optional[int] = typer.Option(None, "--max-epochs", help="Overrides optim.max_epochs."),
+    resume: bool = typer.Option(False, "--resume", help="Continue exactly where the run in --out stopped."),
+) -> None:
+    """Train a registered model (IONext by default) on 1 s windows: MSE warm-up, then Gaussian NLL.
+
+    Adam lr 1e-4, batch 512, ReduceLROnPlateau, stop when lr < 1e-6 (the paper's recipe), with
+    checkpoints every N steps so that a killed run resumes with --resume where it stopped.
+    """
+    from network.train import load_train_config, train as run_training
+
+    cfg = load_train_config(config, data=data, max_epochs=max_epochs)
+    summary = run_training(cfg, out, resume=resume)
+    typer.echo(json.dumps(summary, indent=2))
+
+
+@app.command()
+def models(as_json: bool = typer.Option(False, "--json", help="Machine-readable output.")) -> None:
+    """List the model registry: names, parameters and MACs per 1 s window (200 samples)."""
+    from network.registry import list_models
+
+    infos = list_models()
+    if as_json:
+        typer.echo(json.dumps([info.as_dict() for info in infos], indent=2))
+        return
+    typer.echo(f"{'name':<24}{'parameters':>14}{'MACs/window':>16}  description")
+    for i in infos:
+        typer.echo(f"{i.name:<24}{i.parameters:>14,}{i.macs_per_window:>16,}  {i.description}")
+
+
+@app.command()
 def demo(
     out: Path = typer.Option(Path("lio_demo"), "--out", help="Output folder (replaced if it holds an earlier demo)."),
     seed: int = typer.Option(0, help="Seed of the simulated data set."),

@@ -12,6 +12,29 @@ from lio.errors import LioError
 from lio.geometry import normalize_quat_xyzw
 
 
+#: The mean world-frame specific force of a recording must have z in this band [m/s^2] ...
+GRAVITY_Z_BAND = (7.5, 12.0)
+#: ... and a horizontal part below this [m/s^2]; otherwise the orientation is not R_wb of the IMU.
+GRAVITY_XY_MAX = 2.5
+
+
+def check_world_gravity(f_w_mean: np.ndarray, *, path: Path, field: str, what: str) -> np.ndarray:
+    """:class:`LioError` unless the mean world-frame specific force ``f_w_mean`` points up at about g.
+
+    Catches a wrong quaternion order, shifted columns or a pose of another body than the IMU;
+    ``what`` says how ``f_w_mean`` was obtained (for the message).
+    """
+    f_w = np.asarray(f_w_mean, dtype=float)
+    if not (GRAVITY_Z_BAND[0] <= f_w[2] <= GRAVITY_Z_BAND[1]) or np.hypot(f_w[0], f_w[1]) > GRAVITY_XY_MAX:
+        raise LioError(
+            f"{what} averages {np.round(f_w, 2).tolist()} m/s^2, expected about [0, 0, +9.8]: "
+            "wrong quaternion order or columns, or not the IMU's pose?",
+            path=path,
+            field=field,
+        )
+    return f_w
+
+
 def require_file(path: Path) -> Path:
     if not path.is_file():
         raise LioError("missing file", path=path)

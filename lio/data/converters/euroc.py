@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lio.data.converters.common import build_sequence, read_numeric_csv, require_file
+from lio.data.converters.common import build_sequence, check_world_gravity, read_numeric_csv, require_file
 from lio.data.sequence import Sequence, check_time
 from lio.errors import LioError
 from lio.geometry import interpolate_rotations, normalize_quat_xyzw, quat_wxyz_to_xyzw
@@ -46,10 +46,6 @@ DESCRIPTION = "EuRoC MAV / ASL layout: <SEQ>/mav0/imu0 + state_groundtruth_estim
 IMU_REL = Path("mav0") / "imu0" / "data.csv"
 GT_REL = Path("mav0") / "state_groundtruth_estimate0" / "data.csv"
 GT_COLS = (8, 17)
-#: Mean world-frame specific force must have z within this band [m/s^2] ...
-GRAVITY_Z_BAND = (7.5, 12.0)
-#: ... and a horizontal part below this [m/s^2].
-GRAVITY_XY_MAX = 2.5
 #: At least this much IMU data must overlap the ground truth [s].
 MIN_OVERLAP_S = 1.0
 SUSPECT_ORIENTATION = {"V1_01_easy": "original ground-truth orientation of V1_01_easy is suspected to be off "
@@ -80,17 +76,9 @@ def discover(src: Path) -> list[tuple[str, Path]]:
 
 
 def _gravity_check(t_imu, acc, t_gt, q_xyzw, path: Path) -> np.ndarray:
-    """Mean of ``R_wb(t) acc(t)`` over the IMU; :class:`LioError` unless it points up at about g."""
-    r = interpolate_rotations(t_imu, t_gt, q_xyzw)
-    f_w = np.mean(r.apply(acc), axis=0)
-    if not (GRAVITY_Z_BAND[0] <= f_w[2] <= GRAVITY_Z_BAND[1]) or np.hypot(f_w[0], f_w[1]) > GRAVITY_XY_MAX:
-        raise LioError(
-            f"accelerometer rotated by the ground-truth orientation averages {np.round(f_w, 2).tolist()} m/s^2, "
-            "expected about [0, 0, +9.8]: wrong quaternion order or not the IMU's pose?",
-            path=path,
-            field="q_RS",
-        )
-    return f_w
+    """Mean of ``R_wb(t) acc(t)`` over the IMU, checked to point up at about g."""
+    f_w = np.mean(interpolate_rotations(t_imu, t_gt, q_xyzw).apply(acc), axis=0)
+    return check_world_gravity(f_w, path=path, field="q_RS", what="accelerometer rotated by the ground-truth orientation")
 
 
 def derive_velocity(t_s: np.ndarray, p_m: np.ndarray) -> np.ndarray:

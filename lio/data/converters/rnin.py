@@ -46,7 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lio.data.converters.common import build_sequence, require_file
+from lio.data.converters.common import build_sequence, check_world_gravity, require_file
 from lio.data.sequence import Sequence, check_time
 from lio.errors import LioError
 from lio.geometry import Rotation, normalize_quat_xyzw, quat_wxyz_to_xyzw
@@ -55,8 +55,6 @@ DESCRIPTION = "RNIN-VIO SenseINS: data_{train,val,test}/<k>/SenseINS.csv (non-un
 
 CSV_NAME = "SenseINS.csv"
 SPLIT_DIRS = {"train": "data_train", "val": "data_val", "test": "data_test"}
-GRAVITY_Z_BAND = (7.5, 12.0)
-GRAVITY_XY_MAX = 2.5
 #: (unit, factor to seconds, median-step band in that unit) for a 100 Hz - 1 kHz IMU.
 TIME_UNITS = (("s", 1.0, (1e-4, 2e-2)), ("ms", 1e-3, (0.1, 20.0)), ("us", 1e-6, (100.0, 2e4)),
               ("ns", 1e-9, (1e5, 2e7)))
@@ -261,14 +259,8 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
         q = normalize_quat_xyzw(quat_wxyz_to_xyzw(q_wxyz), where=field)
     except LioError as exc:
         raise LioError(str(exc), path=csv) from None
-    f_w = np.mean(Rotation.from_quat(q).apply(acc), axis=0)
-    if not (GRAVITY_Z_BAND[0] <= f_w[2] <= GRAVITY_Z_BAND[1]) or np.hypot(f_w[0], f_w[1]) > GRAVITY_XY_MAX:
-        raise LioError(
-            f"accelerometer rotated by {field} averages {np.round(f_w, 2).tolist()} m/s^2, expected about "
-            "[0, 0, +9.8]: wrong quaternion columns or frame?",
-            path=csv,
-            field=field,
-        )
+    f_w = check_world_gravity(np.mean(Rotation.from_quat(q).apply(acc), axis=0), path=csv, field=field,
+                              what=f"accelerometer rotated by {field}")
     attrs["mean_world_specific_force_m_s2"] = np.round(f_w, 4).tolist()
     return build_sequence(
         name,

@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lio.data.converters.common import build_sequence
+from lio.data.converters.common import build_sequence, check_world_gravity
 from lio.data.sequence import Sequence, check_time
 from lio.errors import LioError
 from lio.geometry import Rotation, normalize_quat_xyzw
@@ -55,10 +55,6 @@ _FIELDS = (
     (14, 17, "vel_World"),
 )
 LIST_FILES = {"train": "train_list.txt", "val": "val_list.txt", "test": "test_list.txt"}
-#: Mean world-frame specific force must have z within this band [m/s^2] ...
-GRAVITY_Z_BAND = (7.5, 12.0)
-#: ... and a horizontal part below this [m/s^2].
-GRAVITY_XY_MAX = 2.5
 
 
 def discover(src: Path) -> list[tuple[str, Path]]:
@@ -160,14 +156,8 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
         q = normalize_quat_xyzw(q_raw, where="qxyzw_World_Device")
     except LioError as exc:
         raise LioError(str(exc), path=npy) from None
-    f_w = np.mean(acc_w, axis=0)
-    if not (GRAVITY_Z_BAND[0] <= f_w[2] <= GRAVITY_Z_BAND[1]) or np.hypot(f_w[0], f_w[1]) > GRAVITY_XY_MAX:
-        raise LioError(
-            f"mean world-frame specific force is {np.round(f_w, 2).tolist()} m/s^2, expected about [0, 0, +9.8]: "
-            "not a z-up gravity-aligned world (or shifted columns)",
-            path=npy,
-            field="acc_compensated_rotated_in_World",
-        )
+    f_w = check_world_gravity(np.mean(acc_w, axis=0), path=npy, field="acc_compensated_rotated_in_World",
+                              what="world-frame specific force (is the world z-up?)")
     R_wd = Rotation.from_quat(q)
     gyro_b = R_wd.inv().apply(gyro_w)
     acc_b = R_wd.inv().apply(acc_w)

@@ -1,0 +1,223 @@
+"""Model registry, torchvision style: one name -> (builder, default config, description).
+
+    build_model("ionext")                          # the paper's IONext
+    build_model("ionext", cov="full", fused=False) # overrides are config fields
+    list_models()                                  # [ModelInfo(name, parameters, macs, ...)]
+
+Every registered model maps ``(B, 6, T)`` IMU windows to the shared head's dict
+(``network.heads``), so one training / loss / filter interface serves all of them.
+
+Overrides are the fields of the model's frozen config dataclass; lists are accepted for
+tuple fields (YAML). Unknown model names and unknown override keys raise
+:class:`lio.errors.LioError` naming the offending key.
+
+MACs ("per 1 s window") are counted with ``torch.utils.flop_counter.FlopCounterMode`` on a
+batch of one window of ``config.window`` samples, eval mode, MACs = FLOPs / 2. It counts
+convolutions (grouped / depthwise included) and matrix products (linear, mm, bmm,
+baddbmm); element-wise work - BN, activations, softmax, pooling, residual adds, the
+dynamic-kernel assembly - is not counted, as usual for CNN MAC figures. IONext is counted
+on its reference path (``fused=False``: every depthwise branch at its own kernel size), i.e.
+the architecture's MACs, not the fast path's (which pads kernels to 17 taps).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from functools import lru_cache
+from typing import Any, Callable
+
+import torch
+from torch import nn
+
+from lio.errors import LioError
+from network.ionext import IONext, IONextConfig
+from network.resnet_tlio import ResNetTLIO, ResNetTLIOConfig
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    name: str
+    description: str
+    parameters: int
+    macs_per_window: int
+    """Multiply-accumulates for one window of ``window`` samples (see module docstring)."""
+    window: int
+    config: dict[str, Any] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+@dataclass(frozen=True)
+class _Entry:
+    name: str
+    builder: Callable[[Any], nn.Module]
+    default_config: Any
+    description: str
+
+
+_REGISTRY: dict[str, _Entry] = {}
+
+
+def register_model(
+    name: str,
+    builder: Callable[[Any], nn.Module],
+    default_config: Any,
+    description: str = "",
+    *,
+    overwrite: bool = False,
+) -> None:
+    """Register ``builder(config) -> nn.Module`` under ``name``; ``default_config`` is a
+    (frozen) dataclass instance whose fields are the valid overrides."""
+    if not dataclasses.is_dataclass(default_config) or isinstance(default_config, type):
+        raise LioError(f"default config of {name!r} must be a dataclass instance", field="default_config")
+    if name in _REGISTRY and not overwrite:
+        raise LioError(f"model {name!r} is already registered", field="name")
+    _REGISTRY[name] = _Entry(name, builder, default_config, description)
+    _info.cache_clear()
+
+
+def _entry(name: str) -> _Entry:
+    if name not in _REGISTRY:
+        raise LioError(f"unknown model {name!r}; registered: {sorted(_REGISTRY)}", field="model")
+    return _REGISTRY[name]
+
+
+def _coerce(name: str, key: str, value: Any, default: Any) -> Any:
+    if isinstance(default, tuple):
+        if not isinstance(value, (list, tuple)):
+            raise LioError(f"model {name!r}: expected a list, got {value!r}", field=key)
+        return tuple(value)
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise LioError(f"model {name!r}: expected true/false, got {value!r}", field=key)
+        return value
+    if isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise LioError(f"model {name!r}: expected an integer, got {value!r}", field=key)
+        return value
+    if isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise LioError(f"model {name!r}: expected a number, got {value!r}", field=key)
+        return float(value)
+    if isinstance(default, str) and not isinstance(value, str):
+        raise LioError(f"model {name!r}: expected a string, got {value!r}", field=key)
+    return value
+
+
+def get_config(name: str, **overrides: Any) -> Any:
+    """The default config of ``name`` with ``overrides`` applied (validated)."""
+    entry = _entry(name)
+    cfg = entry.default_config
+    fields = {f.name for f in dataclasses.fields(cfg)}
+    changes = {}
+    for key, value in overrides.items():
+        if key not in fields:
+            raise LioError(f"unknown option {key!r} for model {name!r}; valid options: {sorted(fields)}", field=key)
+        changes[key] = _coerce(name, key, value, getattr(cfg, key))
+    return dataclasses.replace(cfg, **changes)
+
+
+def build_model(name: str, **overrides: Any) -> nn.Module:
+    """Build the registered model ``name`` (train mode, fresh weights) with config overrides."""
+    return _entry(name).builder(get_config(name, **overrides))
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
+def count_macs(model: nn.Module, window: int, in_channels: int = 6) -> int:
+    """MACs of one forward pass on one ``(1, in_channels, window)`` window (FLOPs / 2)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    was_training = model.training
+    threads = torch.get_num_threads()
+    model.eval()
+    try:
+        torch.set_num_threads(1)  # batch 1: threads only add wake-up latency on a busy machine
+        x = torch.zeros(1, in_channels, window)
+        with torch.inference_mode(), FlopCounterMode(display=False) as counter:
+            model(x)
+    finally:
+        torch.set_num_threads(threads)
+        model.train(was_training)
+    return int(counter.get_total_flops() // 2)
+
+
+@lru_cache(maxsize=None)
+def _info(name: str) -> ModelInfo:
+    entry = _entry(name)
+    cfg = entry.default_config
+    model = entry.builder(cfg)
+    if isinstance(model, IONext):
+        model.set_fused(False)  # count the architecture, see the module docstring
+    window = int(getattr(cfg, "window", 200))
+    return ModelInfo(
+        name=name,
+        description=entry.description,
+        parameters=count_parameters(model),
+        macs_per_window=count_macs(model, window, int(getattr(cfg, "in_channels", 6))),
+        window=window,
+        config=dataclasses.asdict(cfg),
+    )
+
+
+def model_info(name: str) -> ModelInfo:
+    """Parameters, MACs and default config of one registered model (cached)."""
+    return _info(name)
+
+
+def model_names() -> list[str]:
+    return sorted(_REGISTRY)
+
+
+def list_models() -> list[ModelInfo]:
+    """Every registered model with its parameter count and MACs per window (cached; the first
+    call builds each model once, ~1 s in all)."""
+    return [_info(n) for n in model_names()]
+
+
+def _register_builtin() -> None:
+    base = IONextConfig()
+    register_model("ionext", IONext, base, "IONext (arXiv 2507.17089): ADE blocks = ADM + AGU, [2,2,6,2] x [96..768]")
+    register_model(
+        "ionext_no_agu",
+        IONext,
+        base.replace(agu="ffn"),
+        "IONext ablation: AGU replaced by a pointwise Conv1d(C, C, 1) FFN",
+    )
+    register_model(
+        "ionext_no_adm",
+        IONext,
+        base.replace(adm="single"),
+        "IONext ablation: ADM replaced by one depthwise conv per wing (k = 3, 5), no dynamic weights",
+    )
+    register_model(
+        "ionext_no_adm_no_agu",
+        IONext,
+        base.replace(adm="single", agu="ffn"),
+        "IONext ablation: both ADM and AGU replaced",
+    )
+    register_model(
+        "resnet_tlio",
+        ResNetTLIO,
+        ResNetTLIOConfig(),
+        "TLIO ResNet1D (k7 s2 stem, BasicBlocks [2,2,2,2] 64-512, FcBlock) on the shared head",
+    )
+
+
+_register_builtin()
+
+__all__ = [
+    "ModelInfo",
+    "register_model",
+    "build_model",
+    "get_config",
+    "list_models",
+    "model_info",
+    "model_names",
+    "count_parameters",
+    "count_macs",
+]

@@ -1,0 +1,183 @@
+"""TLIO's ResNet1D backbone (CathIAS/TLIO ``src/network/model_resnet.py``) on the shared head.
+
+Input ``(B, 6, T)`` (T = ``window``, 200 by default), output the
+:class:`network.heads.VelocityHead` dict, like IONext, so both train with the same loss.
+
+Backbone, as TLIO::
+
+    stem    Conv1d(6, 64, k=7, s=2, p=3, no bias) -> BN -> ReLU -> MaxPool(k=3, s=2, p=1)
+    groups  BasicBlock1D x [2, 2, 2, 2], planes 64-128-256-512, strides 1, 2, 2, 2
+            (conv3 -> BN -> ReLU -> conv3 -> BN, + identity or 1x1-conv-BN shortcut, ReLU)
+    FcBlock Conv1d(512, 128, 1, no bias) -> BN -> flatten 128 * T' (T' = 7 at T = 200)
+            -> Linear 512 -> ReLU -> Dropout 0.5 -> Linear 512 -> ReLU -> Dropout 0.5
+
+TLIO ends in TWO such FcBlocks, each with a final Linear(512, 3): one for the mean, one for
+log sigma (5,424,646 parameters). Here ONE FcBlock (without its last layer) feeds the shared
+head, whose two Linear(512, 3) layers play the two ``fc3`` s: 4,636,934 parameters with the
+diagonal head. Initialisation as TLIO's ``_initialize``: Kaiming-normal (fan_out, ReLU)
+convolutions, BN weight 1 / bias 0, Linear N(0, 0.01) weights and zero biases (the head
+included, as TLIO's ``fc3``).
+
+The flattening FC block ties the network to one window length: ``window`` must match T.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Dict, List
+
+import torch
+from torch import Tensor, nn
+
+from lio.errors import LioError
+from network.heads import LOG_VAR_MAX, LOG_VAR_MIN, VelocityHead, check_head_options
+
+
+@dataclass(frozen=True)
+class ResNetTLIOConfig:
+    """TLIO ResNet1D hyper-parameters (defaults = TLIO) plus the shared head's options."""
+
+    in_channels: int = 6
+    window: int = 200
+    """Input samples T; fixes the flattened FC input size (128 * T')."""
+    depths: tuple[int, ...] = (2, 2, 2, 2)
+    widths: tuple[int, ...] = (64, 128, 256, 512)
+    fc_channels: int = 128
+    fc_dim: int = 512
+    dropout: float = 0.5
+    cov: str = "diag"
+    log_var_min: float = LOG_VAR_MIN
+    log_var_max: float = LOG_VAR_MAX
+
+    def __post_init__(self) -> None:
+        for name in ("in_channels", "window", "fc_channels", "fc_dim"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                raise LioError(f"must be a positive integer, got {v!r}", field=name)
+        if len(self.widths) == 0 or len(self.widths) != len(self.depths):
+            raise LioError(
+                f"widths {self.widths} and depths {self.depths} need the same non-zero length", field="widths"
+            )
+        if any(d < 1 for d in self.depths) or any(c < 1 for c in self.widths):
+            raise LioError(f"depths and widths must be positive, got {self.depths} / {self.widths}", field="depths")
+        if not 0.0 <= self.dropout < 1.0:
+            raise LioError(f"must be in [0, 1), got {self.dropout}", field="dropout")
+        check_head_options(self.cov, self.log_var_min, self.log_var_max)
+        if self.window < 8:
+            raise LioError(f"window too short for the stem, got {self.window}", field="window")
+
+    def replace(self, **changes) -> "ResNetTLIOConfig":
+        return dataclasses.replace(self, **changes)
+
+    def output_length(self) -> int:
+        """T' after the stem, the max-pool and the strided groups (7 for T = 200)."""
+        t = (self.window + 2 * 3 - 7) // 2 + 1  # stem conv
+        t = (t + 2 * 1 - 3) // 2 + 1  # max-pool
+        for _ in range(1, len(self.widths)):  # first group has stride 1
+            t = (t + 2 * 1 - 3) // 2 + 1
+        return t
+
+
+def _conv3(c_in: int, c_out: int, stride: int = 1) -> nn.Conv1d:
+    return nn.Conv1d(c_in, c_out, 3, stride=stride, padding=1, bias=False)
+
+
+class BasicBlock1D(nn.Module):
+    def __init__(self, c_in: int, c_out: int, stride: int = 1) -> None:
+        super().__init__()
+        self.conv1 = _conv3(c_in, c_out, stride)
+        self.bn1 = nn.BatchNorm1d(c_out)
+        self.conv2 = _conv3(c_out, c_out)
+        self.bn2 = nn.BatchNorm1d(c_out)
+        self.relu = nn.ReLU(inplace=True)
+        if stride != 1 or c_in != c_out:
+            self.downsample: nn.Module = nn.Sequential(
+                nn.Conv1d(c_in, c_out, 1, stride=stride, bias=False), nn.BatchNorm1d(c_out)
+            )
+        else:
+            self.downsample = nn.Identity()
+
+    def forward(self, x: Tensor) -> Tensor:
+        out = self.relu(self.bn1(self.conv1(x)))
+        out = self.bn2(self.conv2(out))
+        return self.relu(out + self.downsample(x))
+
+
+class FcBlock(nn.Module):
+    """TLIO's FcBlock without its last Linear: (B, C, T') -> (B, fc_dim)."""
+
+    def __init__(self, c_in: int, t_in: int, prep_channels: int, fc_dim: int, dropout: float) -> None:
+        super().__init__()
+        self.prep1 = nn.Conv1d(c_in, prep_channels, 1, bias=False)
+        self.bn1 = nn.BatchNorm1d(prep_channels)
+        self.fc1 = nn.Linear(prep_channels * t_in, fc_dim)
+        self.fc2 = nn.Linear(fc_dim, fc_dim)
+        self.relu = nn.ReLU(inplace=True)
+        self.dropout = nn.Dropout(dropout)
+
+    def forward(self, x: Tensor) -> Tensor:
+        x = self.bn1(self.prep1(x))
+        x = self.dropout(self.relu(self.fc1(x.flatten(1))))
+        return self.dropout(self.relu(self.fc2(x)))
+
+
+class ResNetTLIO(nn.Module):
+    """TLIO ResNet1D + one FcBlock + the shared velocity head."""
+
+    def __init__(self, config: ResNetTLIOConfig | None = None) -> None:
+        super().__init__()
+        cfg = config if config is not None else ResNetTLIOConfig()
+        self.config = cfg
+        w = cfg.widths
+        self.input_block = nn.Sequential(
+            nn.Conv1d(cfg.in_channels, w[0], 7, stride=2, padding=3, bias=False),
+            nn.BatchNorm1d(w[0]),
+            nn.ReLU(inplace=True),
+            nn.MaxPool1d(3, stride=2, padding=1),
+        )
+        groups: List[nn.Module] = []
+        c_in = w[0]
+        for i, (c, d) in enumerate(zip(w, cfg.depths)):
+            blocks = [BasicBlock1D(c_in, c, 1 if i == 0 else 2)] + [BasicBlock1D(c, c) for _ in range(d - 1)]
+            groups.append(nn.Sequential(*blocks))
+            c_in = c
+        self.residual_groups = nn.Sequential(*groups)
+        self.fc = FcBlock(w[-1], cfg.output_length(), cfg.fc_channels, cfg.fc_dim, cfg.dropout)
+        self.head = VelocityHead(cfg.fc_dim, cfg.cov, cfg.log_var_min, cfg.log_var_max)
+        self.feature_dim = cfg.fc_dim
+        self._initialize()
+
+    @torch.no_grad()
+    def _initialize(self) -> None:
+        for m in self.modules():
+            if isinstance(m, nn.Conv1d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+            elif isinstance(m, nn.BatchNorm1d):
+                nn.init.constant_(m.weight, 1.0)
+                nn.init.constant_(m.bias, 0.0)
+            elif isinstance(m, nn.Linear):
+                nn.init.normal_(m.weight, 0.0, 0.01)
+                nn.init.constant_(m.bias, 0.0)
+
+    @torch.jit.unused
+    def _check_input(self, x: Tensor) -> None:
+        cfg = self.config
+        if x.dim() != 3 or x.shape[1] != cfg.in_channels or x.shape[2] != cfg.window:
+            raise LioError(
+                f"resnet_tlio expects (B, {cfg.in_channels}, {cfg.window}) windows (its FC block fixes the window "
+                f"length), got {tuple(x.shape)}",
+                field="input",
+            )
+
+    def features(self, x: Tensor) -> Tensor:
+        return self.fc(self.residual_groups(self.input_block(x)))
+
+    def forward(self, x: Tensor) -> Dict[str, Tensor]:
+        if not torch.jit.is_scripting() and not torch.jit.is_tracing():
+            self._check_input(x)
+        return self.head(self.features(x))
+
+
+def build_resnet_tlio(config: ResNetTLIOConfig | None = None) -> ResNetTLIO:
+    return ResNetTLIO(config)

@@ -1,0 +1,238 @@
+"""Training IONext (or any registered model) with Lightning: the paper's recipe, TLIO's loss schedule.
+
+``lio train CONFIG.yaml`` loads a :class:`TrainConfig` (sections ``model``, ``data``, ``optim``,
+``trainer``), trains, and writes into the run folder::
+
+    config.yaml              the resolved configuration
+    checkpoints/best.ckpt    lowest validation loss (NLL once the NLL phase started, else MSE)
+    checkpoints/last.ckpt    every ``optim.checkpoint_every_n_steps`` steps and at the end (resume point)
+    logs/version_K/metrics.csv  CSVLogger output per session (losses, val ATE of integrated windows, lr)
+
+Recipe (IONext v2 section IV-A, TLIO): Adam (lr 1e-4), batch 512, at most 100 epochs,
+ReduceLROnPlateau(0.1, patience 10) on the validation loss, stop when lr < 1e-6; MSE on the mean
+velocity until ``optim.nll_start_epoch``, then Gaussian NLL; gradient-norm clipping; seeded.
+Scaling out is Lightning's: ``trainer.devices``, ``trainer.num_nodes``, ``trainer.strategy`` (DDP).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Optional, Union
+
+import lightning as L
+import numpy as np
+import torch
+
+from lio.config import from_dict, load_yaml, to_dict
+from lio.errors import LioError
+from lio.metrics import MetricOptions, ate_m
+from network.data import DataConfig, WindowDataModule
+from network.losses import loss_for_epoch, mse_loss, nll_loss
+from network.registry import build_model, get_config
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    name: str = "ionext"
+    options: dict = field(default_factory=dict)  # overrides of the model's default config
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    batch_size: int = 512
+    lr: float = 1e-4
+    weight_decay: float = 0.0
+    max_epochs: int = 100
+    nll_start_epoch: int = 10  # TLIO: MSE warm-up for 10 epochs, then Gaussian NLL
+    plateau_factor: float = 0.1
+    plateau_patience: int = 10
+    min_lr: float = 1e-6  # the paper stops when lr falls below this
+    grad_clip_norm: Optional[float] = 1.0
+    seed: int = 0
+    checkpoint_every_n_steps: int = 100
+    limit_train_batches: Optional[int] = None  # for quick experiments; None = whole epoch
+    limit_val_batches: Optional[int] = None
+
+
+@dataclass(frozen=True)
+class TrainerConfig:
+    accelerator: str = "auto"
+    devices: Union[int, str] = 1
+    num_nodes: int = 1
+    strategy: str = "auto"
+    precision: str = "32-true"
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    model: ModelConfig = field(default_factory=ModelConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    trainer: TrainerConfig = field(default_factory=TrainerConfig)
+
+    @property
+    def monitor(self) -> str:
+        return "val_nll" if self.optim.nll_start_epoch < self.optim.max_epochs else "val_mse"
+
+
+def load_train_config(path: str | Path, *, data: Path | None = None, max_epochs: int | None = None) -> TrainConfig:
+    """Load a training YAML; ``data``/``max_epochs`` override the file (the CLI's flags)."""
+    cfg = from_dict(TrainConfig, load_yaml(path), path=path)
+    if data is not None:
+        cfg = replace(cfg, data=replace(cfg.data, dir=Path(data)))
+    if max_epochs is not None:
+        if max_epochs < 1:
+            raise LioError(f"must be >= 1, got {max_epochs}", field="--max-epochs")
+        cfg = replace(cfg, optim=replace(cfg.optim, max_epochs=int(max_epochs)))
+    try:  # fail before any data is touched: the model name and its options
+        get_config(cfg.model.name, **cfg.model.options)
+    except LioError as exc:
+        raise LioError(f"model: {exc}", path=path) from None
+    return cfg
+
+
+class VelocityModule(L.LightningModule):
+    """A registered model trained on (window -> mean velocity [+ covariance]) pairs."""
+
+    def __init__(self, config: dict[str, Any]) -> None:
+        super().__init__()
+        self.save_hyperparameters({"config": config})
+        self.cfg: TrainConfig = from_dict(TrainConfig, config)
+        self.model = build_model(self.cfg.model.name, **self.cfg.model.options)
+        self._val_rows: list[dict[str, np.ndarray]] = []
+
+    def forward(self, imu: torch.Tensor) -> dict[str, torch.Tensor]:
+        return self.model(imu)
+
+    def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
+        out = self.model(batch["imu"])
+        loss = loss_for_epoch(out, batch["v_mean"], self.current_epoch, self.cfg.optim.nll_start_epoch)
+        self.log("train_loss", loss, prog_bar=True, on_step=True, on_epoch=True, batch_size=batch["imu"].shape[0])
+        return loss
+
+    def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
+        out = self.model(batch["imu"])
+        n = batch["imu"].shape[0]
+        # every rank validates the whole val split (see WindowDataModule), so values agree across ranks
+        self.log("val_mse", mse_loss(out, batch["v_mean"]), prog_bar=True, batch_size=n, sync_dist=True)
+        self.log("val_nll", nll_loss(out, batch["v_mean"]), prog_bar=True, batch_size=n, sync_dist=True)
+        self._val_rows.append({k: batch[k].cpu().numpy() for k in ("seq", "start", "yaw0", "v_mean")}
+                              | {"v_pred": out["v_mean"].detach().cpu().numpy()})
+
+    def on_validation_epoch_end(self) -> None:
+        """Val ATE of integrated windows: per val sequence, integrate predicted vs true mean velocities
+        (rotated back to the world by each window's yaw) over the window stride; length-weighted mean."""
+        if not self._val_rows:
+            return
+        rows = {k: np.concatenate([r[k] for r in self._val_rows]) for k in self._val_rows[0]}
+        self._val_rows.clear()
+        dm: WindowDataModule = self.trainer.datamodule
+        dt = dm.config.val_stride_samples / dm.val_ds.imu_rate_hz
+        ates, lengths = [], []
+        for s in np.unique(rows["seq"]):
+            sel = np.nonzero(rows["seq"] == s)[0]
+            sel = sel[np.argsort(rows["start"][sel])]
+            c, si = np.cos(rows["yaw0"][sel]), np.sin(rows["yaw0"][sel])
+
+            def to_world(v):
+                return np.stack([c * v[:, 0] - si * v[:, 1], si * v[:, 0] + c * v[:, 1], v[:, 2]], axis=1)
+
+            p_est = np.cumsum(to_world(rows["v_pred"][sel]) * dt, axis=0)
+            p_true = np.cumsum(to_world(rows["v_mean"][sel]) * dt, axis=0)
+            ates.append(ate_m(p_est, p_true, MetricOptions()))
+            lengths.append(float(np.sum(np.linalg.norm(np.diff(p_true, axis=0), axis=1))))
+        w = np.asarray(lengths) / max(sum(lengths), 1e-9)
+        self.log("val_ate_m", float(np.dot(w, ates)), prog_bar=True, sync_dist=True)
+
+    def configure_optimizers(self):
+        o = self.cfg.optim
+        opt = torch.optim.Adam(self.model.parameters(), lr=o.lr, weight_decay=o.weight_decay)
+        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="min", factor=o.plateau_factor,
+                                                           patience=o.plateau_patience)
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "monitor": self.cfg.monitor,
+                                                   "interval": "epoch"}}
+
+
+class StopBelowLr(L.Callback):
+    """End training when every parameter group's learning rate is below ``min_lr`` (the paper's rule)."""
+
+    def __init__(self, min_lr: float) -> None:
+        self.min_lr = float(min_lr)
+
+    def on_train_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        lrs = [g["lr"] for opt in trainer.optimizers for g in opt.param_groups]
+        if lrs and max(lrs) < self.min_lr:
+            trainer.should_stop = True
+
+
+def prepare_run_dir(out: Path, resume: bool) -> Path | None:
+    """A new run needs an empty folder; ``--resume`` needs ``checkpoints/last.ckpt`` in it."""
+    last = out / "checkpoints" / "last.ckpt"
+    if resume:
+        if not last.is_file():
+            raise LioError("nothing to resume: no checkpoints/last.ckpt", path=out)
+        return last
+    if out.exists() and any(out.iterdir()):
+        raise LioError("run folder exists and is not empty; use --resume or choose another --out", path=out)
+    return None
+
+
+def train(cfg: TrainConfig, out: str | Path, *, resume: bool = False, progress: bool = True,
+          callbacks: list[L.Callback] | None = None, log_every_n_steps: int = 10) -> dict[str, Any]:
+    """Train ``cfg`` into run folder ``out``; returns a summary (steps, epochs, best checkpoint, val metrics)."""
+    from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
+    from lightning.pytorch.loggers import CSVLogger
+
+    from lightning.pytorch.utilities import rank_zero_only
+
+    out = Path(out)
+    leader = rank_zero_only.rank == 0  # DDP children re-run the command: only rank 0 checks and writes
+    ckpt_path = prepare_run_dir(out, resume) if leader else (out / "checkpoints" / "last.ckpt" if resume else None)
+    out.mkdir(parents=True, exist_ok=True)
+    datamodule = WindowDataModule(cfg.data, cfg.optim.batch_size, seed=cfg.optim.seed)
+    L.seed_everything(cfg.optim.seed, workers=True, verbose=False)
+    module = VelocityModule(to_dict(cfg))
+    if leader and not resume:
+        import yaml
+
+        tmp = out / ".config.yaml.tmp"
+        tmp.write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
+        tmp.replace(out / "config.yaml")
+    ckpt_dir = out / "checkpoints"
+    best = ModelCheckpoint(dirpath=ckpt_dir, filename="best", monitor=cfg.monitor, mode="min", save_top_k=1,
+                           enable_version_counter=False)
+    last = ModelCheckpoint(dirpath=ckpt_dir, filename="last", every_n_train_steps=cfg.optim.checkpoint_every_n_steps,
+                           save_top_k=1, enable_version_counter=False)
+    last_epoch = ModelCheckpoint(dirpath=ckpt_dir, filename="last", save_on_train_epoch_end=True, save_top_k=1,
+                                 enable_version_counter=False)
+    o, t = cfg.optim, cfg.trainer
+    trainer = L.Trainer(
+        default_root_dir=out,
+        max_epochs=o.max_epochs,
+        accelerator=t.accelerator,
+        devices=t.devices,
+        num_nodes=t.num_nodes,
+        strategy=t.strategy,
+        precision=t.precision,
+        gradient_clip_val=o.grad_clip_norm,
+        limit_train_batches=o.limit_train_batches,
+        limit_val_batches=o.limit_val_batches,
+        logger=CSVLogger(out, name="logs"),  # logs/version_K/metrics.csv, one per (resumed) session
+        callbacks=[best, last, last_epoch, LearningRateMonitor("epoch"), StopBelowLr(o.min_lr), *(callbacks or [])],
+        enable_progress_bar=progress,
+        enable_model_summary=False,
+        use_distributed_sampler=False,
+        log_every_n_steps=log_every_n_steps,
+        num_sanity_val_steps=0,
+    )
+    trainer.fit(module, datamodule=datamodule, ckpt_path=str(ckpt_path) if ckpt_path else None)
+    metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if torch.is_tensor(v) and v.numel() == 1}
+    return {
+        "global_step": int(trainer.global_step),
+        "epochs": int(trainer.current_epoch),
+        "best_checkpoint": str(ckpt_dir / "best.ckpt") if (ckpt_dir / "best.ckpt").exists() else None,
+        "last_checkpoint": str(ckpt_dir / "last.ckpt"),
+        "metrics": {k: v for k, v in metrics.items() if math.isfinite(v)},
+    }

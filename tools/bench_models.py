@@ -1,0 +1,161 @@
+#!/usr/bin/env python
+"""Benchmark the registered networks side by side: parameters, MACs, latency, training speed.
+
+Prints one JSON object. For each model (default: ionext and resnet_tlio): parameters, MACs
+per 1 s window (the registry's count), eager inference latency (``torch.inference_mode``,
+eval mode) at batch 1 and at ``--large-batch``, and training throughput (forward + backward +
+Adam on random data, train mode). For IONext, the fast path (``fused=True``) against the
+three-branch reference (``fused=False``, same weights) at both batch sizes and for training,
+and, with ``--script``, the TorchScript (script + freeze) batch-1 latency.
+
+All timings are medians over ``--repeats`` passes, and every comparison is measured
+interleaved in the same run (the machine is shared: compare ratios, not absolute numbers
+across runs).
+
+    python tools/bench_models.py                       # ~1 min on an idle 2-core machine
+    python tools/bench_models.py --threads 1 --train-batch 128 --repeats 50
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+from typing import Callable
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from network.registry import build_model, model_info  # noqa: E402
+
+
+def _interleaved(fns: dict[str, Callable[[], object]], repeats: int, warmup: int = 2) -> dict[str, float]:
+    """Median seconds per call of each fn, measured round-robin."""
+    for fn in fns.values():
+        for _ in range(warmup):
+            fn()
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t0)
+    return {k: statistics.median(v) for k, v in times.items()}
+
+
+def _infer(model: torch.nn.Module, x: torch.Tensor) -> Callable[[], object]:
+    def run():
+        with torch.inference_mode():
+            return model(x)
+
+    return run
+
+
+def _train_step(model: torch.nn.Module, x: torch.Tensor, y: torch.Tensor) -> Callable[[], object]:
+    opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+
+    def run():
+        opt.zero_grad(set_to_none=True)
+        loss = (model(x)["v_mean"] - y).pow(2).mean()
+        loss.backward()
+        opt.step()
+        return loss
+
+    return run
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--models", default="ionext,resnet_tlio", help="comma-separated registry names")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--window", type=int, default=200)
+    ap.add_argument("--large-batch", type=int, default=512)
+    ap.add_argument("--repeats", type=int, default=30, help="timed passes at batch 1")
+    ap.add_argument("--large-repeats", type=int, default=5, help="timed passes at the large batch")
+    ap.add_argument("--train-batch", type=int, default=64)
+    ap.add_argument("--train-steps", type=int, default=5, help="timed training steps (after 2 warm-up)")
+    ap.add_argument("--no-reference", action="store_true", help="skip IONext's three-branch reference path")
+    ap.add_argument("--script", action="store_true", help="also time IONext as TorchScript (script + freeze)")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    names = [n.strip() for n in args.models.split(",") if n.strip()]
+    x1 = torch.randn(1, 6, args.window)
+    xl = torch.randn(args.large_batch, 6, args.window)
+    xt = torch.randn(args.train_batch, 6, args.window)
+    yt = torch.randn(args.train_batch, 3)
+
+    result: dict = {
+        "torch": torch.__version__,
+        "threads": args.threads,
+        "window": args.window,
+        "large_batch": args.large_batch,
+        "train_batch": args.train_batch,
+        "models": {},
+    }
+    t_start = time.perf_counter()
+
+    models = {n: build_model(n, window=args.window).eval() for n in names}
+    variants: dict[str, torch.nn.Module] = dict(models)
+    compare_ref = "ionext" in models and not args.no_reference
+    if compare_ref:
+        ref = build_model("ionext", window=args.window, fused=False).eval()
+        ref.load_state_dict(models["ionext"].state_dict())
+        variants["ionext[reference]"] = ref
+
+    lat1 = _interleaved({k: _infer(m, x1) for k, m in variants.items()}, args.repeats)
+    latl = _interleaved({k: _infer(m, xl) for k, m in variants.items()}, args.large_repeats, warmup=1)
+    for m in variants.values():
+        m.train()
+    train = _interleaved({k: _train_step(m, xt, yt) for k, m in variants.items()}, args.train_steps)
+    for m in variants.values():
+        m.eval()
+
+    for n in names:
+        info = model_info(n)
+        result["models"][n] = {
+            "parameters": info.parameters,
+            "macs_per_window": info.macs_per_window,
+            "latency_ms": {"batch_1": 1e3 * lat1[n], f"batch_{args.large_batch}": 1e3 * latl[n]},
+            "inference_windows_per_s": {
+                "batch_1": 1 / lat1[n],
+                f"batch_{args.large_batch}": args.large_batch / latl[n],
+            },
+            "train_step_s": train[n],
+            "train_windows_per_s": args.train_batch / train[n],
+        }
+    if compare_ref:
+        r = "ionext[reference]"
+        result["ionext_fused_vs_reference"] = {
+            "batch_1": {
+                "fused_ms": 1e3 * lat1["ionext"],
+                "reference_ms": 1e3 * lat1[r],
+                "speedup": lat1[r] / lat1["ionext"],
+            },
+            f"batch_{args.large_batch}": {
+                "fused_ms": 1e3 * latl["ionext"],
+                "reference_ms": 1e3 * latl[r],
+                "speedup": latl[r] / latl["ionext"],
+            },
+            "train_step": {"fused_s": train["ionext"], "reference_s": train[r], "speedup": train[r] / train["ionext"]},
+        }
+    if args.script and "ionext" in models:
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            scripted = torch.jit.freeze(torch.jit.script(models["ionext"]))
+        lat = _interleaved({"eager": _infer(models["ionext"], x1), "script": _infer(scripted, x1)}, args.repeats)
+        result["ionext_torchscript_batch_1_ms"] = {"eager": 1e3 * lat["eager"], "script_frozen": 1e3 * lat["script"]}
+    result["bench_seconds"] = time.perf_counter() - t_start
+    print(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()
