@@ -135,6 +135,22 @@ def train(
 
 
 @app.command()
+def export(
+    checkpoint: Path = typer.Argument(..., metavar="CKPT", help="Training checkpoint (runs/<run>/checkpoints/best.ckpt)."),
+    out: Path = typer.Argument(..., help="Output file: .pt (TorchScript) or .onnx."),
+) -> None:
+    """Export a trained model with its config embedded: imu (B, 6, W) -> (v_mean, cov).
+
+    The TorchScript file loads with torch alone (torch.jit.load, metadata in the extra file lio.json);
+    .onnx traces the three-branch form with a dynamic batch axis (needs the onnx package).
+    """
+    from network.export import export_onnx, export_torchscript
+
+    path = export_onnx(checkpoint, out) if out.suffix == ".onnx" else export_torchscript(checkpoint, out)
+    typer.echo(f"wrote {path}")
+
+
+@app.command()
 def models(as_json: bool = typer.Option(False, "--json", help="Machine-readable output.")) -> None:
     """List the model registry: names, parameters and MACs per 1 s window (200 samples)."""
     from network.registry import list_models

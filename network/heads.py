@@ -111,4 +111,6 @@ def covariance(out: Dict[str, Tensor]) -> Tensor:
         return chol @ chol.transpose(-1, -2)
     if "log_var" not in out:
         raise LioError("head output has neither 'chol' nor 'log_var'", field="out")
-    return torch.diag_embed(torch.exp(out["log_var"]))
+    var = torch.exp(out["log_var"])
+    eye = torch.eye(3, dtype=var.dtype, device=var.device)
+    return var.unsqueeze(-1) * eye  # diag(var), written so that ONNX can export it

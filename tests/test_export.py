@@ -1,0 +1,82 @@
+"""Export: the TorchScript file alone reproduces the trained model's outputs."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from lio.errors import LioError
+from network.export import VelocityNet, export_onnx, export_torchscript, load_checkpoint_model, load_torchscript
+from network.train import VelocityModule, TrainConfig
+from lio.config import to_dict, from_dict
+
+
+@pytest.fixture
+def ckpt(tmp_path):
+    """A checkpoint as Lightning writes it, of a tiny IONext with random (trained-like) weights."""
+    import lightning as L
+
+    cfg = from_dict(TrainConfig, {"model": {"name": "ionext", "options": {"widths": [8, 16, 32, 64],
+                                                                             "depths": [1, 1, 1, 1]}}})
+    module = VelocityModule(to_dict(cfg))
+    torch.manual_seed(0)
+    for p in module.parameters():
+        p.data.normal_(0, 0.1)
+    for m in module.modules():
+        if isinstance(m, torch.nn.BatchNorm1d):
+            m.running_mean.normal_(0, 0.5)
+            m.running_var.uniform_(0.5, 2.0)
+    trainer = L.Trainer(accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False)
+    trainer.strategy.connect(module)
+    path = tmp_path / "model.ckpt"
+    trainer.save_checkpoint(path)
+    return path
+
+
+def test_torchscript_export_matches_and_loads_without_lio(ckpt, tmp_path):
+    model, _ = load_checkpoint_model(ckpt)
+    x = torch.randn(5, 6, 200)
+    with torch.no_grad():
+        v_ref, cov_ref = VelocityNet(model)(x)
+    out = export_torchscript(ckpt, tmp_path / "net.pt")
+    net, meta = load_torchscript(out)
+    with torch.no_grad():
+        v, cov = net(x)
+        v1, _ = net(x[:1])  # any batch size
+    torch.testing.assert_close(v, v_ref, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(cov, cov_ref, rtol=1e-5, atol=1e-7)
+    torch.testing.assert_close(v1, v_ref[:1], rtol=1e-5, atol=1e-6)
+    assert meta["model"]["name"] == "ionext" and meta["window_samples"] == 200 and meta["normalisation"] == "none"
+    # a fresh interpreter with only torch reproduces the outputs
+    torch.save(x, tmp_path / "x.pt")
+    code = (f"import torch, json; e={{'lio.json': ''}}; n=torch.jit.load(r'{out}', _extra_files=e); "
+            f"v, c = n(torch.load(r'{tmp_path / 'x.pt'}')); print(json.dumps(v.tolist()))")
+    r = subprocess.run([sys.executable, "-I", "-c", code], capture_output=True, text=True, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    torch.testing.assert_close(torch.tensor(json.loads(r.stdout)), v_ref, rtol=1e-5, atol=1e-6)
+
+
+def test_onnx_export_where_available(ckpt, tmp_path):
+    pytest.importorskip("onnx")
+    out = export_onnx(ckpt, tmp_path / "net.onnx")
+    import onnx
+
+    m = onnx.load(out)
+    assert any(p.key == "lio.json" for p in m.metadata_props)
+
+
+def test_bad_checkpoints(tmp_path):
+    with pytest.raises(LioError, match="no such checkpoint"):
+        load_checkpoint_model(tmp_path / "nope.ckpt")
+    junk = tmp_path / "junk.ckpt"
+    junk.write_bytes(b"garbage")
+    with pytest.raises(LioError, match="not a readable checkpoint"):
+        load_checkpoint_model(junk)
+    other = tmp_path / "other.ckpt"
+    torch.save({"state_dict": {}}, other)
+    with pytest.raises(LioError, match="not a lio training checkpoint"):
+        load_checkpoint_model(other)
