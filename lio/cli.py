@@ -131,7 +131,8 @@ def train(
 
     cfg = load_train_config(config, data=data, max_epochs=max_epochs)
     summary = run_training(cfg, out, resume=resume)
-    typer.echo(json.dumps(summary, indent=2))
+    if summary.pop("global_rank") == 0:  # DDP: every process returns; one reports
+        typer.echo(json.dumps(summary, indent=2))
 
 
 @app.command()

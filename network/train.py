@@ -109,6 +109,9 @@ class VelocityModule(L.LightningModule):
     def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
         out = self.model(batch["imu"])
         loss = loss_for_epoch(out, batch["v_mean"], self.current_epoch, self.cfg.optim.nll_start_epoch)
+        # during the MSE warm-up the covariance outputs get no gradient; a zero-weighted term keeps them
+        # in the graph so that DDP does not stop on "parameters not used in producing the loss"
+        loss = loss + 0.0 * sum(v.sum() for k, v in out.items() if k != "v_mean")
         self.log("train_loss", loss, prog_bar=True, on_step=True, on_epoch=True, batch_size=batch["imu"].shape[0])
         return loss
 
@@ -230,6 +233,7 @@ def train(cfg: TrainConfig, out: str | Path, *, resume: bool = False, progress: 
     trainer.fit(module, datamodule=datamodule, ckpt_path=str(ckpt_path) if ckpt_path else None)
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if torch.is_tensor(v) and v.numel() == 1}
     return {
+        "global_rank": int(trainer.global_rank),
         "global_step": int(trainer.global_step),
         "epochs": int(trainer.current_epoch),
         "best_checkpoint": str(ckpt_dir / "best.ckpt") if (ckpt_dir / "best.ckpt").exists() else None,

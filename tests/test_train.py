@@ -118,3 +118,20 @@ def test_validation_loss_goes_down(tmp_path):
     rows = [r for r in csv.DictReader(open(tmp_path / "run" / "logs" / "version_0" / "metrics.csv")) if r.get("val_mse")]
     val = [float(r["val_mse"]) for r in rows]
     assert len(val) == 4 and min(val[1:]) < 0.8 * val[0], val
+
+
+@pytest.mark.slow
+def test_ddp_with_two_cpu_processes(tmp_path, sim_data):
+    """Lightning's DDP across two CPU processes: each rank takes half of every epoch's batches."""
+    import json
+    import subprocess
+    import sys
+
+    doc = {**TINY, "trainer": {"accelerator": "cpu", "devices": 2, "strategy": "ddp"}}
+    f = tmp_path / "ddp.yaml"
+    f.write_text(yaml.safe_dump(doc))
+    r = subprocess.run([sys.executable, "-m", "lio.cli", "train", str(f), "--data", str(sim_data),
+                        "--out", str(tmp_path / "run")], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    summary = json.loads(r.stdout[r.stdout.index("{"):])
+    assert summary["global_step"] == 2 * 6 and (tmp_path / "run" / "checkpoints" / "last.ckpt").is_file()
