@@ -1,0 +1,448 @@
+"""The gtsam factor-graph smoother: Jacobians, conventions, accuracy on simulated walks, robustness."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+gtsam = pytest.importorskip("gtsam")
+
+from filter.smoother import (  # noqa: E402
+    SmootherConfig,
+    network_error_and_jacobians,
+    network_factor,
+    run_smoother,
+    static_level_rotation,
+)
+from filter.noise import ImuNoise  # noqa: E402
+from filter.sources import OracleSource  # noqa: E402
+from lio.data.imu_model import IMU_GRADES  # noqa: E402
+from lio.data.sequence import ImuData  # noqa: E402
+from lio.data.simulator import simulate_sequence_with_truth  # noqa: E402
+from lio.errors import LioError  # noqa: E402
+from lio.geometry import Rotation, interpolate_positions, interpolate_rotations, rot_z, yaw_rad  # noqa: E402
+from lio.metrics import score_trajectory  # noqa: E402
+from lio.trajectory import integrate_velocity  # noqa: E402
+
+SIGMA = 0.1  # oracle noise, m/s
+
+
+# ------------------------------------------------------------------ fixtures (shared, module scope)
+
+@pytest.fixture(scope="module")
+def walk():
+    """60 s phone-grade pedestrian (seed 3), with its truth."""
+    return simulate_sequence_with_truth("walk", 60.0, 3, "phone")
+
+
+def _oracle(seq, sigma=SIGMA, seed=0):
+    return OracleSource(seq.gt.t_s, seq.gt.p_w_m, seq.gt.q_wb_xyzw, sigma, seed=seed)
+
+
+@pytest.fixture(scope="module")
+def batch_result(walk):
+    seq, _ = walk
+    return run_smoother(seq, _oracle(seq), SmootherConfig(marginals=True), mode="batch")
+
+
+@pytest.fixture(scope="module")
+def fixed_lag_result(walk):
+    seq, _ = walk
+    return run_smoother(seq, _oracle(seq), SmootherConfig(), mode="fixed_lag")
+
+
+def _ate(res, seq):
+    return score_trajectory(res.t_s, res.p_w_m, seq.gt.t_s, seq.gt.p_w_m)["ate_m"]
+
+
+def _oracle_only_ate(seq, sigma=SIGMA, seed=0):
+    """The network-only protocol: integrate 1 s mean velocities (true yaw) every 1 s."""
+    src = _oracle(seq, sigma, seed)
+    t_i = np.arange(0.0, seq.duration_s - 1.0 + 1e-9, 1.0)
+    z, _ = src(t_i, t_i + 1.0)
+    psi = yaw_rad(interpolate_rotations(t_i, seq.gt.t_s, seq.gt.q_wb_xyzw).as_matrix())
+    v_w = np.einsum("bij,bj->bi", rot_z(psi), z)
+    tr = integrate_velocity(t_i + 1.0, v_w, seq.gt.p_w_m[0], t0_s=0.0, scheme="hold")
+    return score_trajectory(tr.t_s, tr.p_w_m, seq.gt.t_s, seq.gt.p_w_m)["ate_m"]
+
+
+# ------------------------------------------------------------------ conventions and Jacobians
+
+def _random_pose(rng):
+    R = Rotation.from_rotvec(rng.normal(size=3)).as_matrix()
+    return gtsam.Pose3(gtsam.Rot3(R), rng.normal(size=3) * 3.0)
+
+
+def test_pose3_retract_convention():
+    """gtsam's Pose3 retract: R <- R Exp(dtheta), t <- t + R dt (first order), tangent [rot, trans]."""
+    rng = np.random.default_rng(0)
+    P = _random_pose(rng)
+    R, t = P.rotation().matrix(), P.translation()
+    d = rng.normal(size=6) * 1e-4
+    Q = P.retract(d)
+    np.testing.assert_allclose(Q.rotation().matrix(), R @ Rotation.from_rotvec(d[:3]).as_matrix(), atol=1e-12)
+    np.testing.assert_allclose(Q.translation(), t + R @ d[3:], atol=1e-7)  # second-order terms only
+    np.testing.assert_allclose(P.localCoordinates(Q), d, atol=1e-10)
+    # a pure rotation perturbation leaves the translation alone
+    np.testing.assert_allclose(P.retract(np.r_[d[:3], 0, 0, 0]).translation(), t, atol=1e-14)
+
+
+def _numerical_jacobians(Pi, Pj, z, T, eps=1e-6):
+    def err(a, b):
+        return network_error_and_jacobians(a.rotation().matrix(), a.translation(), b.rotation().matrix(),
+                                           b.translation(), z, T, want_jacobians=False)[0]
+
+    J_i, J_j = np.zeros((3, 6)), np.zeros((3, 6))
+    for c in range(6):
+        d = np.zeros(6)
+        d[c] = eps
+        J_i[:, c] = (err(Pi.retract(d), Pj) - err(Pi.retract(-d), Pj)) / (2 * eps)
+        J_j[:, c] = (err(Pi, Pj.retract(d)) - err(Pi, Pj.retract(-d))) / (2 * eps)
+    return J_i, J_j
+
+
+def test_network_jacobians_match_numerical_differentiation():
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        Pi, Pj = _random_pose(rng), _random_pose(rng)
+        z, T = rng.normal(size=3), float(rng.uniform(0.5, 1.5))
+        err, J_i, J_j = network_error_and_jacobians(Pi.rotation().matrix(), Pi.translation(),
+                                                    Pj.rotation().matrix(), Pj.translation(), z, T)
+        psi = yaw_rad(Pi.rotation().matrix())
+        np.testing.assert_allclose(err, rot_z(psi).T @ (Pj.translation() - Pi.translation()) / T - z, atol=1e-12)
+        N_i, N_j = _numerical_jacobians(Pi, Pj, z, T)
+        np.testing.assert_allclose(J_i, N_i, atol=1e-6)
+        np.testing.assert_allclose(J_j, N_j, atol=1e-6)
+        assert np.all(J_j[:, :3] == 0)  # h does not depend on R_j
+
+
+def test_custom_factor_linearizes_with_the_analytic_jacobians():
+    """Through gtsam: the CustomFactor's whitened Jacobian equals L^-1 J for a full covariance."""
+    rng = np.random.default_rng(2)
+    Pi, Pj = _random_pose(rng), _random_pose(rng)
+    z, T = rng.normal(size=3), 1.0
+    A = rng.normal(size=(3, 3))
+    cov = A @ A.T + 0.1 * np.eye(3)
+    f = network_factor(1, 2, z, T, gtsam.noiseModel.Gaussian.Covariance(cov))
+    v = gtsam.Values()
+    v.insert(1, Pi)
+    v.insert(2, Pj)
+    jf = f.linearize(v)
+    Aw, bw = jf.jacobian()
+    N_i, N_j = _numerical_jacobians(Pi, Pj, z, T)
+    err = network_error_and_jacobians(Pi.rotation().matrix(), Pi.translation(), Pj.rotation().matrix(),
+                                      Pj.translation(), z, T, want_jacobians=False)[0]
+    W = np.linalg.inv(np.linalg.cholesky(cov))  # whitening: any square root gives the same A^T A
+    np.testing.assert_allclose(Aw.T @ Aw, np.hstack([N_i, N_j]).T @ W.T @ W @ np.hstack([N_i, N_j]), atol=1e-5)
+    np.testing.assert_allclose(f.error(v), 0.5 * err @ np.linalg.solve(cov, err), rtol=1e-10)
+    np.testing.assert_allclose(bw @ bw, err @ np.linalg.solve(cov, err), rtol=1e-8)
+
+
+def test_yaw_singularity_gives_finite_jacobians():
+    R = Rotation.from_euler("y", -np.pi / 2).as_matrix()  # body x axis points straight up
+    err, J_i, J_j = network_error_and_jacobians(R, np.zeros(3), np.eye(3), np.ones(3), np.zeros(3), 1.0)
+    assert np.all(np.isfinite(err)) and np.all(np.isfinite(J_i)) and np.all(np.isfinite(J_j))
+
+
+def test_static_levelling_recovers_roll_pitch():
+    R = Rotation.from_euler("ZYX", [1.2, 0.3, -0.4]).as_matrix()
+    f_b = R.T @ np.array([0.0, 0.0, 9.81])
+    R0 = static_level_rotation(np.tile(f_b, (10, 1)))
+    np.testing.assert_allclose(R0[2], R[2], atol=1e-12)  # same body-frame gravity direction
+    assert abs(yaw_rad(R0)) < 1e-12
+
+
+def test_config_validation():
+    with pytest.raises(LioError, match="keyframe_dt_s"):
+        SmootherConfig(keyframe_dt_s=0.5)
+    with pytest.raises(LioError, match="multiple"):
+        SmootherConfig(keyframe_dt_s=0.15)
+    with pytest.raises(LioError, match="lag_s"):
+        SmootherConfig(lag_s=1.0)
+    with pytest.raises(LioError, match="imu_noise"):
+        SmootherConfig(imu_noise="nope")
+    assert SmootherConfig(keyframe_dt_s=0.05, meas_rate_hz=20).meas_stride_keyframes == 1
+    assert SmootherConfig(meas_rate_hz=5).meas_stride_keyframes == 2
+
+
+# ------------------------------------------------------------------ accuracy on a simulated walk
+
+def test_batch_is_accurate_and_beats_oracle_only(walk, batch_result):
+    seq, _ = walk
+    r = batch_result
+    assert r.status == "ok", r.status
+    assert r.counters["net_factors"] == r.counters["meas_requested"] > 500
+    assert r.counters["keyframes"] == 601 and r.t_s[1] - r.t_s[0] == pytest.approx(0.1)
+    ate = _ate(r, seq)
+    ate_oracle = _oracle_only_ate(seq)
+    # measured: smoother 0.44 m, oracle-only 1.26 m on this 74 m, 60 s walk
+    assert ate < 0.7
+    assert ate < 0.6 * ate_oracle
+    assert r.final_error < 1e-3 * r.initial_error
+    np.testing.assert_allclose(np.linalg.norm(r.q_wb_xyzw, axis=1), 1.0, atol=1e-9)
+
+
+def test_batch_marginals(batch_result):
+    r = batch_result
+    q = np.isfinite(r.yaw_sigma_rad)
+    assert q.sum() == len(range(0, r.t_s.shape[0], 10))
+    assert r.yaw_sigma_rad[0] == pytest.approx(SmootherConfig().prior_rot_sigma_rad, rel=0.05)
+    assert np.all(np.diff(r.yaw_sigma_rad[q]) > -1e-6)  # yaw uncertainty only grows
+    assert r.p_sigma_m[0].max() < 0.02 and 0.1 < r.p_sigma_m[q][-1].max() < 3.0
+
+
+def test_fixed_lag_is_close_to_batch(walk, batch_result, fixed_lag_result):
+    seq, _ = walk
+    r = fixed_lag_result
+    assert r.status == "ok", r.status
+    ate_b, ate_f = _ate(batch_result, seq), _ate(r, seq)
+    ate_lag = score_trajectory(r.t_s, r.p_lagged_w_m, seq.gt.t_s, seq.gt.p_w_m)["ate_m"]
+    assert ate_f < 1.3 * ate_b + 0.05
+    assert ate_lag < 1.3 * ate_b + 0.05
+    gap = np.sqrt(np.mean(np.sum((r.p_lagged_w_m - batch_result.p_w_m) ** 2, axis=1)))
+    assert gap < 0.3  # RMS distance between the lagged and the batch trajectories
+
+
+def test_ideal_imu_reproduces_truth():
+    """Noise-free IMU, a tight IMU noise model (1/10 of the phone preset) and a 1 mm/s oracle."""
+    seq, _ = simulate_sequence_with_truth("ideal", 30.0, 4, "ideal")
+    cfg = SmootherConfig(imu_noise=ImuNoise(2e-5, 2.5e-4, 1e-6, 2e-5))
+    r = run_smoother(seq, _oracle(seq, sigma=1e-3), cfg, mode="batch")
+    assert r.status == "ok"
+    assert _ate(r, seq) < 0.02  # measured 4 mm over a 33 m walk
+    R_gt = interpolate_rotations(r.t_s, seq.gt.t_s, seq.gt.q_wb_xyzw)
+    ang = (Rotation.from_quat(r.q_wb_xyzw) * R_gt.inv()).magnitude()
+    assert np.degrees(ang.max()) < 0.1  # measured 0.017 deg
+    v_gt = interpolate_positions(r.t_s, seq.gt.t_s, seq.gt.v_w_m_s)
+    assert np.sqrt(np.mean(np.sum((r.v_w_m_s - v_gt) ** 2, axis=1))) < 0.02
+    assert np.abs(r.b_g).max() < 1e-4 and np.abs(r.b_a).max() < 0.01
+
+
+def test_biases_move_toward_the_true_ones():
+    model = dataclasses.replace(IMU_GRADES["phone"], gyro_scale_error_sigma=0.0, acc_scale_error_sigma=0.0,
+                                gyro_turn_on_bias_sigma_rad_s=0.01, acc_turn_on_bias_sigma_m_s2=0.2)
+    seq, truth = simulate_sequence_with_truth("bias", 60.0, 5, model)
+    cfg = SmootherConfig(gyro_bias_from_rest=False, prior_gyro_bias_sigma_rad_s=0.05, prior_acc_bias_sigma_m_s2=0.5)
+    r = run_smoother(seq, _oracle(seq), cfg, mode="batch")
+    assert r.status == "ok"
+    k = np.searchsorted(seq.imu.t_s, r.t_s)
+    bg, ba = truth.errors.gyro_bias_rad_s[k], truth.errors.acc_bias_m_s2[k]
+    # start from zero; measured: gyro 0.0126 -> 0.0006 rad/s, acc 0.42 -> 0.006 m/s^2 (60 s)
+    assert np.median(np.linalg.norm(r.b_g - bg, axis=1)) < 0.2 * np.linalg.norm(bg[0])
+    assert np.median(np.linalg.norm(r.b_a - ba, axis=1)) < 0.2 * np.linalg.norm(ba[0])
+
+
+def test_static_init_gets_roll_pitch_right(walk):
+    seq, _ = walk
+    r = run_smoother(seq, _oracle(seq), SmootherConfig(), mode="batch", init="static")
+    assert r.status == "ok" and r.counters["initial_rest_detected"] == 1
+    R_gt = interpolate_rotations(r.t_s, seq.gt.t_s, seq.gt.q_wb_xyzw).as_matrix()
+    R = Rotation.from_quat(r.q_wb_xyzw).as_matrix()
+    tilt = np.degrees(np.arccos(np.clip(np.sum(R_gt[:, 2, :] * R[:, 2, :], axis=1), -1, 1)))
+    assert tilt.max() < 0.5  # measured 0.14 deg
+    assert abs(yaw_rad(R[0])) < 0.05 and np.allclose(r.p_w_m[0], 0.0, atol=0.05)
+    # up to the unknown start yaw the trajectory matches
+    dpsi = yaw_rad(R_gt[0]) - yaw_rad(R[0])
+    p_gt = interpolate_positions(r.t_s, seq.gt.t_s, seq.gt.p_w_m)
+    p = r.p_w_m @ rot_z(dpsi).T + p_gt[0]
+    assert np.sqrt(np.mean(np.sum((p - p_gt) ** 2, axis=1))) < 0.7
+
+
+def test_static_init_without_ground_truth(walk):
+    seq, _ = walk
+    no_gt = seq.replace(gt=None)
+    r = run_smoother(no_gt, _oracle(seq), SmootherConfig(), mode="batch", init="static")
+    assert r.status == "ok"
+    with pytest.raises(LioError, match="ground truth"):
+        run_smoother(no_gt, _oracle(seq), SmootherConfig(), init="gt")
+
+
+# ------------------------------------------------------------------ network-frame windows
+
+def test_windows_for_imu_sources_are_in_the_network_frame():
+    seq, _ = simulate_sequence_with_truth("win", 20.0, 3, "ideal")
+    oracle = _oracle(seq, sigma=0.05)
+    seen = []
+
+    class Recorder:
+        needs_imu = True
+
+        def __call__(self, t_i, t_j, imu_n):
+            seen.append((np.array(t_i), np.array(imu_n)))
+            return oracle(t_i, t_j)
+
+    r = run_smoother(seq, Recorder(), SmootherConfig(window_refine_passes=1), mode="batch")
+    assert r.status == "ok" and len(seen) == 2  # first pass + one refinement
+    t_i, imu = seen[0]
+    assert imu.dtype == np.float32 and imu.shape == (t_i.shape[0], 6, 200)
+    t = seq.imu.t_s
+    R = interpolate_rotations(t, seq.gt.t_s, seq.gt.q_wb_xyzw).as_matrix()
+    k = np.searchsorted(t, t_i - 1e-9)
+    idx = k[:, None] + np.arange(200)
+    RzT = np.swapaxes(rot_z(yaw_rad(R[k])), -1, -2)
+    ref_g = np.einsum("bij,bwjk,bwk->biw", RzT, R[idx], seq.imu.gyro_rad_s[idx])
+    ref_a = np.einsum("bij,bwjk,bwk->biw", RzT, R[idx], seq.imu.acc_m_s2[idx])
+    np.testing.assert_allclose(imu[:, :3], ref_g, atol=1e-4)  # gyro-integrated = true orientation (ideal IMU)
+    np.testing.assert_allclose(imu[:, 3:], ref_a, atol=2e-3)
+    np.testing.assert_allclose(imu[:, 5].mean(), 9.81, atol=0.05)  # gravity kept on network z
+    np.testing.assert_allclose(seen[1][1][:, 3:], ref_a, atol=0.1)  # refined from the solution
+
+
+# ------------------------------------------------------------------ robustness
+
+class _NanSource:
+    needs_imu = False
+
+    def __init__(self, inner, every=7):
+        self.inner, self.every = inner, every
+
+    def __call__(self, t_i, t_j, imu_n=None):
+        z, cov = self.inner(t_i, t_j)
+        z[:: self.every] = np.nan
+        cov[3] = np.zeros((3, 3))  # not positive definite
+        cov[5, 0, 0] = np.inf
+        return z, cov
+
+
+def test_nan_measurements_are_skipped(walk):
+    seq, _ = walk
+    short = _trim(seq, 25.0)
+    r = run_smoother(short, _NanSource(_oracle(seq)), SmootherConfig(), mode="batch")
+    assert r.status == "ok"
+    c = r.counters
+    n = c["meas_requested"]
+    assert c["meas_nonfinite"] == len(range(0, n, 7)) + 1 and c["meas_bad_cov"] == 1
+    assert c["meas_used"] == c["net_factors"] == n - c["meas_nonfinite"] - 1
+    assert np.all(np.isfinite(r.p_w_m)) and _ate(r, short) < 0.6
+
+
+class _Broken:
+    needs_imu = False
+
+    def __call__(self, t_i, t_j, imu_n=None):
+        raise RuntimeError("network exploded")
+
+
+class _WrongShape:
+    needs_imu = True
+
+    def __call__(self, t_i, t_j, imu_n=None):
+        return np.zeros((len(t_i), 2)), np.zeros((len(t_i), 3, 3))
+
+
+@pytest.mark.parametrize("mode", ["batch", "fixed_lag"])
+def test_broken_source_gives_a_status_not_a_crash(walk, mode):
+    seq, _ = walk
+    short = _trim(seq, 12.0)
+    for src, word in ((_Broken(), "network exploded"), (_WrongShape(), "expected")):
+        r = run_smoother(short, src, SmootherConfig(), mode=mode)
+        assert r.status.startswith("source_error") and word in r.status
+        assert r.counters["net_factors"] == 0
+        assert r.p_w_m.shape == (r.t_s.shape[0], 3)
+
+
+def test_optimizer_failure_is_a_status(walk, monkeypatch):
+    import filter.smoother as smoother_mod
+
+    seq, _ = walk
+    short = _trim(seq, 12.0)
+
+    def boom(*args, **kwargs):
+        raise RuntimeError("Indeterminant linear system detected while working near variable 7")
+
+    monkeypatch.setattr(smoother_mod, "_levenberg_marquardt", boom)
+    r = run_smoother(short, _oracle(seq), SmootherConfig(), mode="batch")
+    assert r.status.startswith("optimizer_failed") and "Indeterminant" in r.status
+    assert np.all(np.isfinite(r.p_w_m))  # the initial guess is returned
+
+    class BoomSmoother:
+        def __init__(self, *args):
+            self.n = 0
+
+        def update(self, *args):
+            self.n += 1
+            if self.n == 30:
+                raise RuntimeError("Indeterminant linear system")
+
+        def calculateEstimatePose3(self, key):
+            return gtsam.Pose3()
+
+        def calculateEstimateVector(self, key):
+            return np.zeros(3)
+
+        def calculateEstimateConstantBias(self, key):
+            return gtsam.imuBias.ConstantBias()
+
+    monkeypatch.setattr(gtsam, "IncrementalFixedLagSmoother", BoomSmoother)
+    r = run_smoother(short, _oracle(seq), SmootherConfig(), mode="fixed_lag")
+    assert r.status.startswith("optimizer_failed: at keyframe 29")
+    assert np.all(np.isfinite(r.p_w_m[:29])) and np.all(np.isnan(r.p_w_m[29:]))
+
+
+def test_imu_gaps_and_bad_samples(walk):
+    seq, _ = walk
+    s = _trim(seq, 30.0)
+    t = s.imu.t_s
+    keep = ~(((t > 15.0) & (t < 15.15)) | ((t > 22.0) & (t < 22.6)))
+    g, a = s.imu.gyro_rad_s.copy(), s.imu.acc_m_s2.copy()
+    g[1200:1203] = np.nan
+    a[1300] = np.inf
+    gappy = s.replace(imu=ImuData(t[keep], g[keep], a[keep]))
+    r = run_smoother(gappy, _oracle(seq), SmootherConfig(), mode="batch")
+    c = r.counters
+    assert r.status == "ok", r.status
+    # the 3 NaN samples make a 20 ms gap (inflated), the lone inf sample a 10 ms step (integrated as is)
+    assert c["imu_bad_samples"] == 4 and c["imu_gaps_inflated"] == 2 and c["imu_gaps_broken"] == 1
+    assert c["meas_skipped_gap"] > 0 and len(r.warnings) == 2
+    assert np.all(np.isfinite(r.p_w_m)) and _ate(r, s) < 1.0
+
+
+def test_robust_kernels_run(walk):
+    seq, _ = walk
+    short = _trim(seq, 20.0)
+    ates = {}
+    for kern in ("none", "huber", "cauchy"):
+        r = run_smoother(short, _oracle(seq), SmootherConfig(robust_kernel=kern), mode="batch")
+        assert r.status == "ok"
+        ates[kern] = _ate(r, short)
+    assert max(ates.values()) < 2 * min(ates.values()) + 0.1
+
+
+def test_bad_inputs_raise_lio_error(walk):
+    seq, _ = walk
+    with pytest.raises(LioError, match="mode"):
+        run_smoother(seq, _oracle(seq), mode="online")
+    with pytest.raises(LioError, match="init"):
+        run_smoother(seq, _oracle(seq), init="magic")
+    with pytest.raises(LioError, match="shorter"):
+        run_smoother(_trim(seq, 0.8), _oracle(seq))
+
+
+def _trim(seq, duration_s):
+    n = int(round(duration_s * seq.imu_rate_hz)) + 1
+    gt = seq.gt
+    m = int(np.searchsorted(gt.t_s, seq.imu.t_s[n - 1] + 1e-9))
+    return seq.replace(imu=ImuData(seq.imu.t_s[:n], seq.imu.gyro_rad_s[:n], seq.imu.acc_m_s2[:n]),
+                       gt=dataclasses.replace(gt, t_s=gt.t_s[:m], p_w_m=gt.p_w_m[:m], q_wb_xyzw=gt.q_wb_xyzw[:m],
+                                              v_w_m_s=None if gt.v_w_m_s is None else gt.v_w_m_s[:m]))
+
+
+# ------------------------------------------------------------------ slow
+
+@pytest.mark.slow
+def test_fixed_lag_static_init_and_long_walk():
+    seq, _ = simulate_sequence_with_truth("long", 180.0, 8, "phone")
+    b = run_smoother(seq, _oracle(seq), SmootherConfig(), mode="batch")
+    f = run_smoother(seq, _oracle(seq), SmootherConfig(), mode="fixed_lag")
+    assert b.status == "ok" and f.status == "ok"
+    ate_b, ate_f, ate_o = _ate(b, seq), _ate(f, seq), _oracle_only_ate(seq)
+    assert ate_b < 0.7 * ate_o
+    assert ate_f < 1.3 * ate_b + 0.1
+    s = run_smoother(seq, _oracle(seq), SmootherConfig(), mode="fixed_lag", init="static")
+    assert s.status == "ok"
+    R_gt = interpolate_rotations(s.t_s, seq.gt.t_s, seq.gt.q_wb_xyzw).as_matrix()
+    R = Rotation.from_quat(s.q_wb_xyzw).as_matrix()
+    tilt = np.degrees(np.arccos(np.clip(np.sum(R_gt[:, 2, :] * R[:, 2, :], axis=1), -1, 1)))
+    assert np.sqrt(np.mean(tilt ** 2)) < 0.5
