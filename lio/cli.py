@@ -165,6 +165,74 @@ def models(as_json: bool = typer.Option(False, "--json", help="Machine-readable 
         typer.echo(f"{i.name:<24}{i.parameters:>14,}{i.macs_per_window:>16,}  {i.description}")
 
 
+@app.command(name="filter")
+def filter_cmd(
+    seq_file: Path = typer.Argument(..., metavar="SEQ.h5", help="A canonical sequence."),
+    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Trained model: .ckpt or exported .pt."),
+    oracle: Optional[float] = typer.Option(None, "--oracle", metavar="SIGMA",
+                                           help="No network: ground-truth mean velocity + white noise of SIGMA m/s."),
+    methods: Optional[str] = typer.Option(None, "--methods",
+                                          help="Comma list of network, ekf, smoother, smoother_fixed_lag "
+                                               "[default: network,ekf,smoother; ekf,smoother with --oracle]."),
+    out: Optional[Path] = typer.Option(None, "--out", help="New output folder [default: lio_filter_<name>]."),
+    init: str = typer.Option("gt", "--init", help="Filter start: gt (first ground-truth pose), static (levelling "
+                                                  "at rest, yaw 0) or device (levelling, yaw from device/q_xyzw)."),
+    config: Optional[Path] = typer.Option(None, "--config", help="YAML with ekf: / smoother: settings."),
+    seed: int = typer.Option(0, help="Seed of the oracle's noise."),
+) -> None:
+    """Run the estimators on one sequence: <method>.tum, metrics.json, trajectory.png.
+
+    The network-only estimator integrates the network's window velocities (the IONext paper's protocol);
+    the EKF propagates the IMU at its rate and uses the network's velocity + covariance as updates; the
+    smoother puts the same measurements in a gtsam graph. Without ground truth there are no metrics.
+    """
+    import shutil
+    import tempfile
+
+    from lio.data.sequence import read_sequence
+    from lio.pipeline import load_filter_settings, load_velocity_net, plot_trajectories, run_methods, score_runs
+    from lio.trajectory import write_tum
+
+    if init not in ("gt", "static", "device"):
+        raise LioError(f"must be gt, static or device, got {init!r}", field="--init")
+    seq = read_sequence(seq_file)
+    if (checkpoint is None) == (oracle is None):
+        raise LioError("give exactly one of --checkpoint CKPT or --oracle SIGMA")
+    chosen = [m.strip() for m in (methods or ("ekf,smoother" if oracle is not None else "network,ekf,smoother"))
+              .split(",") if m.strip()]
+    if init == "gt" and seq.gt is None:
+        raise LioError("has no ground truth; use --init static (or device) to start the filter without it",
+                       path=seq_file)
+    out = out or Path(f"lio_filter_{seq.name}")
+    if out.exists() and any(out.iterdir()):
+        raise LioError("output folder exists and is not empty", path=out)
+    settings = load_filter_settings(config, oracle=oracle is not None)
+    net = load_velocity_net(checkpoint) if checkpoint is not None else None
+    typer.echo(f"{seq.name}: {seq.duration_s:.1f} s at {seq.imu_rate_hz:g} Hz; methods {', '.join(chosen)}", err=True)
+    runs = run_methods(seq_file, seq, chosen, net=net, oracle_sigma_m_s=oracle, settings=settings, init=init,
+                       seed=seed, log=lambda m: typer.echo(m, err=True))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    try:
+        for name, run in runs.items():
+            write_tum(work / f"{name}.tum", run.trajectory)
+        plot_trajectories(work / "trajectory.png", seq, runs)
+        if seq.gt is not None:
+            result = score_runs(seq, runs)
+            (work / "metrics.json").write_text(json.dumps(result, indent=2) + "\n")
+        if out.exists():
+            out.rmdir()
+        work.replace(out)
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+    if seq.gt is None:
+        typer.echo(f"no ground truth in {seq_file}: trajectories written, no metrics", err=True)
+    else:
+        typer.echo(json.dumps(result, indent=2))
+    typer.echo(f"outputs in {out}/", err=True)
+
+
 @app.command()
 def demo(
     out: Path = typer.Option(Path("lio_demo"), "--out", help="Output folder (replaced if it holds an earlier demo)."),

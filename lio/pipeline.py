@@ -136,3 +136,149 @@ def network_only(seq_file: Path, seq: Sequence, net: LoadedNet, *, orientation_s
     p0 = np.array([np.interp(t_c[0], seq.gt.t_s, seq.gt.p_w_m[:, k]) for k in range(3)])
     traj = integrate_velocity(t_c, v_w, p0)
     return NetworkOnlyResult(traj, t_c, v_w, cov_w, v_true)
+
+
+# ------------------------------------------------------------------------------------------------
+# One sequence through the chosen estimators: lio filter
+
+METHODS = ("network", "ekf", "smoother", "smoother_fixed_lag")
+
+
+@dataclass(frozen=True)
+class FilterSettings:
+    """``lio filter --config``: the estimators' settings (YAML sections ``ekf`` and ``smoother``)."""
+
+    ekf: Any = None  # filter.ekf.EkfConfig
+    smoother: Any = None  # filter.smoother.SmootherConfig
+    network_orientation_source: str = "gt"  # windows of the network-only estimator: "gt" or "device"
+
+
+def load_filter_settings(path: Path | None, *, oracle: bool) -> FilterSettings:
+    """Defaults, or a YAML file with optional ``ekf:``/``smoother:`` mappings of config fields.
+
+    With the oracle (independent white noise per measurement) the measurement covariance is used
+    as reported (``meas_cov_scale = 1``) unless the file says otherwise; with a network the EKF keeps
+    TLIO's x10 for overlapping, correlated windows.
+    """
+    from dataclasses import replace as dc_replace
+
+    from filter.ekf import EkfConfig
+    from filter.smoother import SmootherConfig
+    from lio.config import from_dict, load_yaml
+
+    doc = load_yaml(path) if path is not None else {}
+    unknown = set(doc) - {"ekf", "smoother", "network_orientation_source"}
+    if unknown:
+        raise LioError(f"unknown key (known: ekf, smoother, network_orientation_source)", path=path,
+                       field=sorted(unknown)[0])
+    ekf = from_dict(EkfConfig, doc.get("ekf") or {}, where="ekf", path=path)
+    smoother = from_dict(SmootherConfig, doc.get("smoother") or {}, where="smoother", path=path)
+    if oracle and "meas_cov_scale" not in (doc.get("ekf") or {}):
+        ekf = dc_replace(ekf, meas_cov_scale=1.0)
+    src = doc.get("network_orientation_source", "gt")
+    if src not in ("gt", "device"):
+        raise LioError(f"must be 'gt' or 'device', got {src!r}", path=path, field="network_orientation_source")
+    return FilterSettings(ekf, smoother, src)
+
+
+@dataclass
+class MethodRun:
+    """One estimator's output on a sequence."""
+
+    name: str
+    trajectory: Trajectory
+    status: str
+    wall_s: float
+    extra: Any = None  # the estimator's own result object (EkfResult, SmootherResult, NetworkOnlyResult)
+
+
+def run_methods(seq_file: Path, seq: Sequence, methods: list[str], *, net: LoadedNet | None = None,
+                oracle_sigma_m_s: float | None = None, settings: FilterSettings | None = None,
+                init: str = "gt", seed: int = 0, log=print) -> dict[str, MethodRun]:
+    """Run ``methods`` on one sequence with a network (``net``) or the oracle (``oracle_sigma_m_s``)."""
+    import time
+
+    from filter.ekf import run_ekf
+    from filter.smoother import run_smoother
+    from filter.sources import OracleSource
+
+    bad = [m for m in methods if m not in METHODS]
+    if bad:
+        raise LioError(f"unknown method {bad[0]!r}; choose from {', '.join(METHODS)}", field="--methods")
+    if (net is None) == (oracle_sigma_m_s is None):
+        raise LioError("give exactly one of --checkpoint or --oracle", field="source")
+    if oracle_sigma_m_s is not None:
+        if seq.gt is None:
+            raise LioError("the oracle needs ground truth; this sequence has none", path=seq_file, field="gt")
+        if "network" in methods:
+            raise LioError("'network' needs a --checkpoint (the oracle is not a network)", field="--methods")
+    settings = settings or load_filter_settings(None, oracle=oracle_sigma_m_s is not None)
+
+    def source():
+        if net is not None:
+            return NetworkSource(net)
+        return OracleSource(seq.gt.t_s, seq.gt.p_w_m, seq.gt.q_wb_xyzw, oracle_sigma_m_s, seed=seed)
+
+    runs: dict[str, MethodRun] = {}
+    for m in methods:
+        log(f"  {m} ...")
+        t0 = time.perf_counter()
+        if m == "network":
+            r = network_only(seq_file, seq, net, orientation_source=settings.network_orientation_source)
+            runs[m] = MethodRun(m, r.trajectory, "ok", time.perf_counter() - t0, r)
+        elif m == "ekf":
+            r = run_ekf(seq, source(), settings.ekf, init=init)
+            runs[m] = MethodRun(m, Trajectory(r.t_s, r.p_w_m, r.q_wb_xyzw), r.status, time.perf_counter() - t0, r)
+        else:
+            mode = "fixed_lag" if m == "smoother_fixed_lag" else "batch"
+            r = run_smoother(seq, source(), settings.smoother, mode=mode, init=init)
+            runs[m] = MethodRun(m, r.trajectory(), r.status, time.perf_counter() - t0, r)
+    return runs
+
+
+def score_runs(seq: Sequence, runs: dict[str, MethodRun]) -> dict[str, Any]:
+    """``metrics.json`` of DESIGN section 5 (ATE / RTE / ALE per method)."""
+    from lio.metrics import score_trajectory
+
+    out: dict[str, Any] = {"sequence": seq.name}
+    methods = {}
+    length = duration = None
+    for name, run in runs.items():
+        m = score_trajectory(run.trajectory.t_s, run.trajectory.p_w_m, seq.gt.t_s, seq.gt.p_w_m)
+        length = m["length_m"] if length is None else max(length, m["length_m"])
+        duration = m["duration_s"] if duration is None else max(duration, m["duration_s"])
+        methods[name] = {"ate_m": m["ate_m"], "rte_m": m["rte_m"], "ale_m": m["ale_m"], "status": run.status,
+                         "wall_s": round(run.wall_s, 3)}
+    out["length_m"] = length
+    out["duration_s"] = duration
+    out["methods"] = methods
+    return out
+
+
+def plot_trajectories(path: Path, seq: Sequence, runs: dict[str, MethodRun]) -> Path:
+    """``trajectory.png``: top view and height over time, ground truth and every method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax, az) = plt.subplots(1, 2, figsize=(12, 5), gridspec_kw={"width_ratios": [1.2, 1]})
+    if seq.gt is not None:
+        ax.plot(seq.gt.p_w_m[:, 0], seq.gt.p_w_m[:, 1], "k-", lw=1.8, label="ground truth")
+        az.plot(seq.gt.t_s - seq.imu.t_s[0], seq.gt.p_w_m[:, 2], "k-", lw=1.8, label="ground truth")
+    for name, run in runs.items():
+        p = run.trajectory.p_w_m
+        ax.plot(p[:, 0], p[:, 1], "-", lw=1.1, label=name)
+        az.plot(run.trajectory.t_s - seq.imu.t_s[0], p[:, 2], "-", lw=1.1, label=name)
+    ax.set(xlabel="x [m]", ylabel="y [m]", title=f"{seq.name}: top view")
+    ax.axis("equal")
+    az.set(xlabel="t [s]", ylabel="z [m]", title="height")
+    for a in (ax, az):
+        a.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="best")
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    tmp.replace(path)
+    return path
