@@ -1,0 +1,94 @@
+"""lio filter end to end: oracle and network sources, outputs as DESIGN section 5 specifies."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from lio.cli import main
+from lio.config import from_dict, to_dict
+from lio.data.sequence import read_sequence, write_sequence
+from lio.data.simulator import simulate_sequence
+
+
+@pytest.fixture(scope="module")
+def seq_file(tmp_path_factory):
+    d = tmp_path_factory.mktemp("seq")
+    return write_sequence(simulate_sequence("walk", 40.0, seed=2), d / "walk.h5")
+
+
+@pytest.fixture(scope="module")
+def tiny_ckpt(tmp_path_factory):
+    import lightning as L
+
+    from network.train import TrainConfig, VelocityModule
+
+    cfg = from_dict(TrainConfig, {"model": {"name": "ionext", "options": {"widths": [8, 16, 32, 64],
+                                                                             "depths": [1, 1, 1, 1]}}})
+    module = VelocityModule(to_dict(cfg))
+    trainer = L.Trainer(accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False)
+    trainer.strategy.connect(module)
+    path = tmp_path_factory.mktemp("ckpt") / "tiny.ckpt"
+    trainer.save_checkpoint(path)
+    return path
+
+
+def _main(args):
+    with pytest.raises(SystemExit) as e:
+        main(args)
+    return e.value.code
+
+
+def test_oracle_writes_tum_metrics_and_plot(tmp_path, seq_file, capsys):
+    out = tmp_path / "out"
+    assert _main(["filter", str(seq_file), "--oracle", "0.1", "--out", str(out)]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["sequence"] == "walk" and set(m["methods"]) == {"ekf", "smoother"}
+    assert m["length_m"] > 20 and m["duration_s"] > 30
+    for name, v in m["methods"].items():
+        assert {"ate_m", "rte_m", "ale_m"} <= set(v) and v["status"] == "ok"
+        assert v["ate_m"] < 0.1 * m["length_m"], (name, v)
+    from evo.tools import file_interface
+
+    traj = file_interface.read_tum_trajectory_file(str(out / "ekf.tum"))
+    assert traj.num_poses > 100
+    assert (out / "trajectory.png").stat().st_size > 10_000
+    # the same output folder is refused the second time
+    assert _main(["filter", str(seq_file), "--oracle", "0.1", "--out", str(out)]) == 2
+
+
+def test_network_source_end_to_end(tmp_path, seq_file, tiny_ckpt):
+    out = tmp_path / "net"
+    assert _main(["filter", str(seq_file), "--checkpoint", str(tiny_ckpt), "--out", str(out),
+                  "--methods", "network,ekf"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert set(m["methods"]) == {"network", "ekf"}
+    assert (out / "network.tum").is_file() and (out / "ekf.tum").is_file()
+
+
+def test_bad_input(tmp_path, seq_file, tiny_ckpt, capsys):
+    assert _main(["filter", str(tmp_path / "missing.h5"), "--oracle", "0.1"]) == 2
+    assert _main(["filter", str(seq_file)]) == 2  # neither source
+    assert _main(["filter", str(seq_file), "--oracle", "0.1", "--methods", "network"]) == 2
+    assert _main(["filter", str(seq_file), "--oracle", "0.1", "--methods", "magic"]) == 2
+    bad = tmp_path / "corrupt.h5"
+    bad.write_bytes(seq_file.read_bytes()[:5000])
+    assert _main(["filter", str(bad), "--oracle", "0.1"]) == 2
+    junk = tmp_path / "junk.ckpt"
+    torch.save({"state_dict": {}}, junk)
+    assert _main(["filter", str(seq_file), "--checkpoint", str(junk)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("lio: error:") and "junk.ckpt" in err[-1]
+
+
+def test_sequence_without_ground_truth(tmp_path, seq_file, tiny_ckpt, capsys):
+    seq = read_sequence(seq_file)
+    no_gt = write_sequence(seq.replace(gt=None), tmp_path / "nogt.h5")
+    assert _main(["filter", str(no_gt), "--checkpoint", str(tiny_ckpt), "--methods", "ekf"]) == 2  # init gt
+    out = tmp_path / "o"
+    assert _main(["filter", str(no_gt), "--checkpoint", str(tiny_ckpt), "--methods", "ekf", "--init", "static",
+                  "--out", str(out)]) == 0
+    assert (out / "ekf.tum").is_file() and not (out / "metrics.json").exists()
+    assert "no metrics" in capsys.readouterr().err
