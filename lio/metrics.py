@@ -146,6 +146,48 @@ def ale_m(t: np.ndarray, p_est: np.ndarray, p_gt: np.ndarray, opts: MetricOption
     return abs(l_est - l_gt)
 
 
+def associate(
+    t_est: np.ndarray,
+    p_est: np.ndarray,
+    t_gt: np.ndarray,
+    p_gt: np.ndarray,
+    opts: MetricOptions = MetricOptions(),
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pair an estimate with ground truth: ``(t, p_est, p_gt)`` on the shared ground-truth timestamps.
+
+    Ground-truth samples outside the estimate's time span (``TIME_TOL_S`` slack) are dropped and the
+    estimate is linearly interpolated onto the rest; the overlap must hold >= 2 samples and cover
+    >= 50 % of the ground-truth span (else :class:`LioError`). No alignment beyond the shared start
+    pose: the estimate is translated so that its first shared position equals the ground truth's
+    (no rotation, no scale, no Umeyama), as the paper's protocol integrates from the true start.
+    Positions keep only ``opts.dims`` components.
+    """
+    t_est = check_time(t_est, "t_est")
+    t_gt = check_time(t_gt, "t_gt")
+    p_est = _positions(p_est, opts.dims, "p_est", t_est.shape[0])
+    p_gt = _positions(p_gt, opts.dims, "p_gt", t_gt.shape[0])
+    inside = (t_gt >= t_est[0] - TIME_TOL_S) & (t_gt <= t_est[-1] + TIME_TOL_S)
+    n_in = int(np.count_nonzero(inside))
+    if n_in < 2:
+        raise LioError(
+            f"estimate [{t_est[0]:.3f}, {t_est[-1]:.3f}] s overlaps only {n_in} ground-truth samples "
+            f"of [{t_gt[0]:.3f}, {t_gt[-1]:.3f}] s",
+            field="t_est",
+        )
+    t = t_gt[inside]
+    gt_span = float(t_gt[-1] - t_gt[0])
+    if t[-1] - t[0] < MIN_OVERLAP_FRACTION * gt_span:
+        raise LioError(
+            f"estimate covers {t[-1] - t[0]:.3f} s of the {gt_span:.3f} s ground truth "
+            f"(< {MIN_OVERLAP_FRACTION:.0%})",
+            field="t_est",
+        )
+    gt = p_gt[inside]
+    same_times = t.shape == t_est.shape and np.array_equal(t, t_est)
+    est = p_est if same_times else interpolate_positions(t, t_est, p_est)
+    return t, est + (gt[0] - est[0]), gt
+
+
 def score_trajectory(
     t_est: np.ndarray,
     p_est: np.ndarray,
@@ -155,42 +197,11 @@ def score_trajectory(
 ) -> dict[str, float]:
     """Score an estimate against ground truth: ``{"ate_m", "rte_m", "ale_m", "length_m", "duration_s"}``.
 
-    Association: ground-truth samples outside the estimate's time span (``TIME_TOL_S`` slack) are
-    dropped and the estimate is linearly interpolated onto the remaining ground-truth timestamps.
-    The overlap must hold >= 2 samples and cover >= 50 % of the ground-truth span (else
-    :class:`LioError`).
-
-    No alignment beyond the shared start pose: the estimate is translated so that its position at
-    the first shared timestamp equals the ground truth's there (no rotation, no scale, no Umeyama),
-    as the paper's protocol integrates from the true start. ``length_m`` is the ground truth's path
+    Association and the shared start as :func:`associate`. ``length_m`` is the ground truth's path
     length over the shared span on the length grid (horizontal with ``dims=2``), ``duration_s``
     that span.
     """
-    t_est = check_time(t_est, "t_est")
-    t_gt = check_time(t_gt, "t_gt")
-    p_est = _positions(p_est, opts.dims, "p_est", t_est.shape[0])
-    p_gt = _positions(p_gt, opts.dims, "p_gt", t_gt.shape[0])
-    i0 = int(np.searchsorted(t_gt, t_est[0] - TIME_TOL_S, side="left"))
-    i1 = int(np.searchsorted(t_gt, t_est[-1] + TIME_TOL_S, side="right"))
-    n_in = max(i1 - i0, 0)
-    if n_in < 2:
-        raise LioError(
-            f"estimate [{t_est[0]:.3f}, {t_est[-1]:.3f}] s overlaps only {n_in} ground-truth samples "
-            f"of [{t_gt[0]:.3f}, {t_gt[-1]:.3f}] s",
-            field="t_est",
-        )
-    t = t_gt[i0:i1]
-    gt_span = float(t_gt[-1] - t_gt[0])
-    if t[-1] - t[0] < MIN_OVERLAP_FRACTION * gt_span:
-        raise LioError(
-            f"estimate covers {t[-1] - t[0]:.3f} s of the {gt_span:.3f} s ground truth "
-            f"(< {MIN_OVERLAP_FRACTION:.0%})",
-            field="t_est",
-        )
-    gt = p_gt[i0:i1]
-    same_times = t.shape == t_est.shape and np.array_equal(t, t_est)
-    est = p_est if same_times else interpolate_positions(t, t_est, p_est)
-    est = est + (gt[0] - est[0])  # the shared start: translation only
+    t, est, gt = associate(t_est, p_est, t_gt, p_gt, opts)
     return {
         "ate_m": ate_m(est, gt, opts),
         "rte_m": rte_m(t, est, gt, opts),
@@ -198,6 +209,31 @@ def score_trajectory(
         "length_m": path_length_m(t, gt, opts.length_grid_s, dims=opts.dims),
         "duration_s": float(t[-1] - t[0]),
     }
+
+
+def error_samples(
+    t_est: np.ndarray,
+    p_est: np.ndarray,
+    t_gt: np.ndarray,
+    p_gt: np.ndarray,
+    opts: MetricOptions = MetricOptions(),
+) -> dict[str, np.ndarray]:
+    """The per-sample errors behind ATE and RTE, for CDF plots (the paper's Fig. 4 a-b).
+
+    ``"ate"``: ``||p_est(t_k) - p_gt(t_k)||`` at every shared ground-truth sample; ``"rte"``: the
+    D-window displacement error at every start ``t_k`` (RoNIN's scaled end-to-end drift when the
+    span is shorter than D). Both in metres, /sqrt(dims) in RoNIN mode.
+    """
+    t, est, gt = associate(t_est, p_est, t_gt, p_gt, opts)
+    e = est - gt
+    scale = 1.0 / np.sqrt(opts.dims) if opts.ronin else 1.0
+    D = float(opts.rte_window_s)
+    n_starts = int(np.searchsorted(t, t[-1] - D + TIME_TOL_S, side="right"))
+    if n_starts == 0:
+        rel = (e[-1:] - e[:1]) * (D / float(t[-1] - t[0]))
+    else:
+        rel = interpolate_positions(t[:n_starts] + D, t, e) - e[:n_starts]
+    return {"ate": np.linalg.norm(e, axis=1) * scale, "rte": np.linalg.norm(rel, axis=1) * scale}
 
 
 def length_normalised(

@@ -363,3 +363,19 @@ def test_lio_metrics_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
     bad.write_text("0 0 0 0 0 0 0 1\n1 0 0 0 0 0 1\n")
     code, _, err = _run_cli(["metrics", str(bad), str(ref)], capsys)
     assert code == 2 and str(bad) in err and "line 2" in err
+
+
+def test_error_samples_are_the_samples_behind_ate_and_rte():
+    from lio.metrics import MetricOptions, error_samples, score_trajectory
+
+    rng = np.random.default_rng(7)
+    t = np.arange(0, 150, 0.05)
+    gt = np.cumsum(rng.normal(0, 0.05, (t.size, 3)), axis=0)
+    est = gt + np.cumsum(rng.normal(0, 0.01, (t.size, 3)), axis=0)
+    m = score_trajectory(t, est, t, gt)
+    e = error_samples(t, est, t, gt)
+    assert e["ate"].shape == t.shape
+    np.testing.assert_allclose(np.sqrt(np.mean(e["ate"] ** 2)), m["ate_m"], rtol=1e-12)
+    np.testing.assert_allclose(np.sqrt(np.mean(e["rte"] ** 2)), m["rte_m"], rtol=1e-12)
+    short = error_samples(t[:200], est[:200], t[:200], gt[:200], MetricOptions())
+    assert short["rte"].shape == (1,)
