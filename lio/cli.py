@@ -234,6 +234,33 @@ def filter_cmd(
 
 
 @app.command()
+def evaluate(
+    data_dir: Path = typer.Argument(..., metavar="DATA_DIR", help="Canonical data set folder with splits.json."),
+    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Trained model: .ckpt or exported .pt."),
+    oracle: Optional[float] = typer.Option(None, "--oracle", metavar="SIGMA", help="Oracle source instead of a net."),
+    split: str = typer.Option("test", "--split", help="Which list of splits.json."),
+    methods: Optional[str] = typer.Option(None, "--methods", help="Comma list [default: network,ekf,smoother; "
+                                                                  "ekf,smoother with --oracle]."),
+    out: Path = typer.Option(Path("lio_evaluate"), "--out", help="New output folder."),
+    workers: int = typer.Option(2, "--workers", min=1, help="Parallel worker processes (one sequence each)."),
+    init: str = typer.Option("gt", "--init", help="Filter start: gt, static or device."),
+    config: Optional[Path] = typer.Option(None, "--config", help="YAML with ekf: / smoother: settings."),
+    seed: int = typer.Option(0, help="Seed of the oracle's noise (sequence i uses seed + i)."),
+) -> None:
+    """Evaluate a split: summary.json, summary.md (the paper's table, x100) and CDF plots of ATE and RTE."""
+    from lio.evaluation import evaluate as run_eval
+
+    if (checkpoint is None) == (oracle is None):
+        raise LioError("give exactly one of --checkpoint CKPT or --oracle SIGMA")
+    chosen = [m.strip() for m in (methods or ("ekf,smoother" if oracle is not None else "network,ekf,smoother"))
+              .split(",") if m.strip()]
+    summary = run_eval(data_dir, out, split=split, methods=chosen, checkpoint=checkpoint, oracle_sigma_m_s=oracle,
+                       workers=workers, init=init, config=config, seed=seed)
+    typer.echo((out / "summary.md").read_text())
+    typer.echo(f"outputs in {out}/: summary.json, summary.md, cdf_ate.png, cdf_rte.png, sequences/", err=True)
+
+
+@app.command()
 def demo(
     out: Path = typer.Option(Path("lio_demo"), "--out", help="Output folder (replaced if it holds an earlier demo)."),
     seed: int = typer.Option(0, help="Seed of the simulated data set."),

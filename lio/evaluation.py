@@ -1,0 +1,162 @@
+"""``lio evaluate``: every sequence of a split through the estimators, length-normalised.
+
+Per sequence (in parallel worker processes): run the methods (:func:`lio.pipeline.run_methods`),
+write ``<out>/<sequence>/<method>.tum`` and score ATE / RTE / ALE. Over the split:
+``summary.json`` (``m_bar = sum_i m_i / sum_j L_j`` per method, plain ratios), ``summary.md`` (the
+paper's table layout, x100, plus per-sequence rows) and the CDFs of the per-point ATE and
+per-window RTE errors per method (the paper's Fig. 4 a-b) as ``cdf_ate.png`` / ``cdf_rte.png``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lio.errors import LioError
+
+_NET_CACHE: dict[str, Any] = {}
+
+
+def _evaluate_one(job: dict[str, Any]) -> dict[str, Any]:
+    """Worker: one sequence -> metrics, per-sample errors, TUM files in ``job["out"]``."""
+    from lio.data.sequence import read_sequence
+    from lio.metrics import error_samples
+    from lio.pipeline import load_filter_settings, load_velocity_net, run_methods, score_runs
+    from lio.trajectory import write_tum
+
+    if job["threads"]:
+        import torch
+
+        torch.set_num_threads(job["threads"])
+    seq_file = Path(job["seq_file"])
+    seq = read_sequence(seq_file)
+    if seq.gt is None:
+        raise LioError("has no ground truth to evaluate against", path=seq_file, field="gt")
+    net = None
+    if job["checkpoint"] is not None:
+        net = _NET_CACHE.get(job["checkpoint"])
+        if net is None:
+            net = _NET_CACHE[job["checkpoint"]] = load_velocity_net(job["checkpoint"])
+    settings = load_filter_settings(Path(job["config"]) if job["config"] else None, oracle=net is None)
+    runs = run_methods(seq_file, seq, job["methods"], net=net, oracle_sigma_m_s=job["oracle"], settings=settings,
+                       init=job["init"], seed=job["seed"], log=lambda m: None)
+    seq_out = Path(job["out"]) / seq.name
+    seq_out.mkdir(parents=True, exist_ok=True)
+    errors = {}
+    for name, run in runs.items():
+        write_tum(seq_out / f"{name}.tum", run.trajectory)
+        errors[name] = error_samples(run.trajectory.t_s, run.trajectory.p_w_m, seq.gt.t_s, seq.gt.p_w_m)
+    return {"metrics": score_runs(seq, runs), "errors": errors}
+
+
+def _table(summary: dict[str, Any], per_sequence: list[dict[str, Any]], methods: list[str]) -> str:
+    lines = [f"Length-normalised errors over {summary['sequences']} sequences, {summary['total_length_m']:.1f} m "
+             "(m per 100 m: x100)", "", "| method | ATE | RTE | ALE |", "|---|---|---|---|"]
+    for m in methods:
+        v = summary["methods"][m]
+        lines.append(f"| {m} | {100 * v['ate_norm']:.2f} | {100 * v['rte_norm']:.2f} | {100 * v['ale_norm']:.2f} |")
+    lines += ["", "Per sequence (metres):", "",
+              "| sequence | length [m] | " + " | ".join(f"{m} ATE / RTE / ALE" for m in methods) + " |",
+              "|---|---|" + "---|" * len(methods)]
+    for s in per_sequence:
+        cells = [f"{s['methods'][m]['ate_m']:.2f} / {s['methods'][m]['rte_m']:.2f} / {s['methods'][m]['ale_m']:.2f}"
+                 for m in methods]
+        lines.append(f"| {s['sequence']} | {s['length_m']:.1f} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _cdf_plot(path: Path, errors: dict[str, list[np.ndarray]], what: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 4.2))
+    for name, parts in errors.items():
+        e = np.sort(np.concatenate(parts))
+        ax.plot(e, np.arange(1, e.size + 1) / e.size, lw=1.5, label=name)
+    ax.set(xlabel=f"{what} [m]", ylabel="cumulative probability", title=f"CDF of {what}", ylim=(0, 1.01))
+    ax.set_xlim(left=0)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def evaluate(data_dir: str | Path, out: str | Path, *, split: str = "test", methods: list[str],
+             checkpoint: str | Path | None = None, oracle_sigma_m_s: float | None = None, workers: int = 1,
+             init: str = "gt", config: str | Path | None = None, seed: int = 0, progress: bool = True) -> dict:
+    """Evaluate every sequence of ``split``; writes ``out`` atomically and returns ``summary.json``'s content."""
+    from tqdm import tqdm
+
+    from lio.data.splits import read_splits
+    from lio.metrics import length_normalised
+
+    data_dir, out = Path(data_dir), Path(out)
+    if not data_dir.is_dir():
+        raise LioError("data folder does not exist", path=data_dir)
+    names = read_splits(data_dir).get(split) or []
+    if not names:
+        raise LioError(f"split {split!r} is empty", path=data_dir / "splits.json")
+    files = [data_dir / f"{n}.h5" for n in names]
+    missing = [f for f in files if not f.is_file()]
+    if missing:
+        raise LioError(f"splits.json lists {missing[0].stem!r} but the file is missing", path=data_dir)
+    if out.exists() and any(out.iterdir()):
+        raise LioError("output folder exists and is not empty", path=out)
+    if checkpoint is not None:  # fail on a bad checkpoint before spawning workers
+        from lio.pipeline import load_velocity_net
+
+        load_velocity_net(checkpoint)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    workers = max(1, min(int(workers), len(files)))
+    jobs = [{"seq_file": str(f), "checkpoint": None if checkpoint is None else str(checkpoint),
+             "oracle": oracle_sigma_m_s, "methods": list(methods), "init": init, "seed": seed + i,
+             "config": None if config is None else str(config), "out": str(work / "sequences"),
+             "threads": 1 if workers > 1 else 0} for i, f in enumerate(files)]
+    try:
+        results: list[dict[str, Any]] = []
+        bar = tqdm(total=len(jobs), desc=f"evaluate {split}", unit="seq", disable=not progress)
+        if workers == 1:
+            for job in jobs:
+                results.append(_evaluate_one(job))
+                bar.update()
+        else:
+            import multiprocessing as mp
+
+            with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+                futures = [pool.submit(_evaluate_one, job) for job in jobs]
+                for fut in as_completed(futures):
+                    results.append(fut.result())
+                    bar.update()
+        bar.close()
+        results.sort(key=lambda r: r["metrics"]["sequence"])
+        per_seq = [r["metrics"] for r in results]
+        summary: dict[str, Any] = {"sequences": len(per_seq), "split": split,
+                                   "total_length_m": float(sum(s["length_m"] for s in per_seq)), "methods": {}}
+        for m in methods:
+            rows = [{"length_m": s["length_m"], **{k: s["methods"][m][k] for k in ("ate_m", "rte_m", "ale_m")}}
+                    for s in per_seq]
+            norm = length_normalised(rows)
+            summary["methods"][m] = {k: norm[k] for k in ("ate_norm", "rte_norm", "ale_norm")}
+        summary["per_sequence"] = per_seq
+        (work / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        (work / "summary.md").write_text(_table(summary, per_seq, list(methods)))
+        for what, key in (("ATE", "ate"), ("RTE", "rte")):
+            _cdf_plot(work / f"cdf_{key}.png", {m: [r["errors"][m][key] for r in results] for m in methods}, what)
+        if out.exists():
+            out.rmdir()
+        os.replace(work, out)
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+    return summary
