@@ -1,0 +1,498 @@
+"""Strapdown propagation of the nominal state and the error-state transition, by preintegration.
+
+Nominal state: ``R_wb`` (body -> world), ``v_w``, ``p_w``, gyro bias ``b_g``, accelerometer bias
+``b_a``; gravity ``g_w = [0, 0, -g]``. The IMU samples are instantaneous rate / specific force on a
+uniform grid of step ``dt``.
+
+Discretisation (one step ``k -> k+1``, ``w = gyro - b_g``, ``a = acc - b_a``)
+-----------------------------------------------------------------------------
+* Rotation: ``R_{k+1} = R_k Exp(phi_k)`` with the rotation vector
+
+      phi_k = int_k^{k+1} w dt + dt^2 / 12 * w_k x w_{k+1}
+
+  The integral is the exact integral of the cubic through the four samples ``k-1 .. k+2``,
+  ``dt (-w_{k-1} + 13 w_k + 13 w_{k+1} - w_{k+2}) / 24`` (trapezoid ``dt (w_k + w_{k+1}) / 2`` at the
+  ends of the data and next to gaps); the second term is the classic two-sample coning correction.
+  Both matter: on the simulator's pocket walk (thigh swing, 2–4 rad/s) over 60 s, noise-free,
+  Euler gives 1.45 m, trapezoid-in-omega 3.3 m (!), trapezoid + coning 1.6 m, cubic without coning
+  1.6 m, cubic + coning **1.5 mm** (handheld 1.5 mm, bag 0.2 mm; attitude < 5e-5 deg). The
+  trapezoid's per-step error ``-dt^3 w'' / 12`` is rectified by the periodic swing (it does not
+  telescope in the world frame), hence the cubic. The scheme needs one sample of look-ahead,
+  which an offline filter has.
+* Velocity / position: trapezoid in the rotated specific force ``A_k = R_k a_k`` (second order)::
+
+      v_{k+1} = v_k + g dt + dt (A_k + A_{k+1}) / 2
+      p_{k+1} = p_k + v_k dt + g dt^2 / 2 + dt^2 (2 A_k + A_{k+1}) / 6
+
+Error state and noise
+---------------------
+Error state ``[dtheta, dv, dp, db_g, db_a]`` (15), rotation error global / left:
+``R = Exp(dtheta) R_hat``; the rest additive. Noise is continuous-time white noise of the
+:class:`~filter.noise.ImuNoise` densities, discretised per step as ``sigma^2 dt`` on the integrated
+increments (rotation: ``R_{k+1} Jr(phi_k)``; velocity ``R_k``, position ``dt / 2 R_k`` for the same
+velocity increment, as TLIO's ``G``) and ``eta^2 dt`` on the biases (random walk).
+
+Preintegration (Forster et al., on-manifold preintegration)
+-----------------------------------------------------------
+Between two clone times (``s`` samples, 50 ms at 20 Hz) the IMU is preintegrated *once*, batched over
+many intervals at a bias linearisation point ``b_bar``: the deltas ``dR, dv, dp`` (in the frame of the
+interval start, gravity excluded), the 15x15 error transition ``Phi`` of the relative problem and the
+noise covariance ``Sigma`` it accumulates, both expressed with a left rotation error in the start
+frame. The bias Jacobians are blocks of ``Phi`` (``dR`` right-Jacobian ``J_R = dR^T Phi[θ, b_g]``,
+``J_v = Phi[v, b]``, ``J_p = Phi[p, b]``), so the nominal state at the interval end for the current bias
+``b`` is first-order corrected::
+
+    R_j = R_i dR Exp(J_R (b_g - b_bar_g))
+    v_j = v_i + g T + R_i (dv + J_vg db_g + J_va db_a)
+    p_j = p_i + v_i T + g T^2 / 2 + R_i (dp + J_pg db_g + J_pa db_a)
+
+and the global error transition and noise over the interval are ``F = T Phi T^T``, ``Q = T Sigma T^T``
+with ``T = diag(R_i, R_i, R_i, I, I)`` — one covariance step per interval instead of ``s``. Because
+``Phi`` is the product of the per-step Jacobians of the *same* discrete map, this equals per-sample
+propagation up to the bias linearisation (second order in ``b - b_bar``); see ``tests/test_ekf.py``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from filter.noise import ImuNoise
+from lio.geometry import gravity_w, right_jacobian, skew, so3_exp
+
+__all__ = [
+    "gyro_step_integrals",
+    "step_rotvecs",
+    "cumulative_rotations",
+    "propagate_nominal",
+    "propagate_per_sample",
+    "Preintegrated",
+    "preintegrate",
+    "predict_interval",
+    "interval_transition",
+    "small_exp",
+    "invariant_transition",
+    "InvariantStep",
+    "additive_to_invariant",
+]
+
+_I3 = np.eye(3)
+
+
+def gyro_step_integrals(gyro: np.ndarray, dt: float, cubic_ok: np.ndarray | None = None) -> np.ndarray:
+    """``int w dt`` over each of the ``N-1`` steps of raw samples ``gyro`` (N, 3).
+
+    Cubic (4-point) where samples ``k-1 .. k+2`` exist and ``cubic_ok[k]`` (default all True), else
+    trapezoidal. A constant bias passes through exactly: ``int (w - b) = int w - b dt``.
+    """
+    gyro = np.asarray(gyro, dtype=float)
+    out = 0.5 * dt * (gyro[:-1] + gyro[1:])
+    if gyro.shape[0] >= 4:
+        cub = dt * (-gyro[:-3] + 13.0 * gyro[1:-2] + 13.0 * gyro[2:-1] - gyro[3:]) / 24.0
+        if cubic_ok is None:
+            out[1:-1] = cub
+        else:
+            ok = np.asarray(cubic_ok, dtype=bool)[1:-1]
+            out[1:-1][ok] = cub[ok]
+    return out
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of (L, 3) arrays (``np.cross`` has a large per-call overhead)."""
+    out = np.empty_like(a)
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
+
+
+def step_rotvecs(omega_int: np.ndarray, gyro: np.ndarray, dt: float, b_g: np.ndarray,
+                 jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+    """Rotation vectors ``phi_k`` (L, 3) of the L steps and ``D_k = -d phi_k / d b_g`` (L, 3, 3)
+    (``None`` unless ``jacobian``).
+
+    ``omega_int`` (L, 3) are :func:`gyro_step_integrals` of the raw samples, ``gyro`` (L+1, 3) the raw
+    samples at the step ends, ``b_g`` (3,) or (L, 3) the bias to remove.
+    """
+    b = np.asarray(b_g, dtype=float)
+    w0 = gyro[:-1] - b
+    w1 = gyro[1:] - b
+    phi = omega_int - b * dt + (dt * dt / 12.0) * _cross(w0, w1)
+    D = dt * _I3 - (dt * dt / 12.0) * skew(w1 - w0) if jacobian else None
+    return phi, D
+
+
+def cumulative_rotations(dR: np.ndarray) -> np.ndarray:
+    """Prefix products ``[I, dR_0, dR_0 dR_1, ...]`` (L+1, 3, 3) of (L, 3, 3) rotations, vectorised.
+
+    Two-level scan: prefix products inside blocks of ``b ~ sqrt(L)`` rotations (``b`` batched
+    matmuls over all blocks), then across the block totals (a log-depth Hillis-Steele scan), then
+    one batched product; no per-sample Python loop.
+    """
+    L = dR.shape[0]
+    out = np.empty((L + 1, 3, 3))
+    out[0] = _I3
+    if L == 0:
+        return out
+    b = max(1, int(math.ceil(math.sqrt(L))))
+    nb = -(-L // b)
+    pad = nb * b - L
+    X = dR if pad == 0 else np.concatenate([dR, np.broadcast_to(_I3, (pad, 3, 3))])
+    X = X.reshape(nb, b, 3, 3)
+    inner = np.empty((nb, b, 3, 3))
+    inner[:, 0] = X[:, 0]
+    for q in range(1, b):
+        inner[:, q] = inner[:, q - 1] @ X[:, q]
+    tot = np.empty((nb + 1, 3, 3))  # exclusive prefix of the block totals
+    tot[0] = _I3
+    tot[1:] = inner[:, -1]
+    s = 1
+    while s <= nb:
+        tot[s:] = np.matmul(tot[:-s], tot[s:])
+        s *= 2
+    out[1:] = (tot[:-1, None] @ inner).reshape(nb * b, 3, 3)[:L]
+    return out
+
+
+def small_exp(phi: np.ndarray) -> np.ndarray:
+    """``Exp(phi)`` of one small rotation vector (3,): the Rodrigues series
+    ``I + (1 - a^2/6) K + (1/2 - a^2/24) K^2`` below 1e-2 rad (error < ``a^5 / 120`` = 1e-12), else
+    :func:`lio.geometry.so3_exp`. Used for the tiny bias corrections in the hot loop, where scipy's
+    per-call overhead would dominate."""
+    x, y, z = (float(c) for c in phi)
+    a2 = x * x + y * y + z * z
+    if a2 >= 1e-4:
+        return so3_exp(np.asarray(phi, dtype=float))
+    K = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    return _I3 + (1.0 - a2 / 6.0) * K + (0.5 - a2 / 24.0) * (K @ K)
+
+
+def propagate_nominal(R0: np.ndarray, v0: np.ndarray, p0: np.ndarray, gyro: np.ndarray, acc: np.ndarray,
+                      dt: float, b_g=np.zeros(3), b_a=np.zeros(3), g_m_s2: float = 9.81,
+                      omega_int: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Nominal strapdown over all samples (vectorised): returns ``R`` (N, 3, 3), ``v`` (N, 3), ``p`` (N, 3)
+    at the sample times, starting from ``(R0, v0, p0)`` at sample 0. ``omega_int`` defaults to
+    :func:`gyro_step_integrals` of ``gyro``. Biases are (3,) or per step (N-1, 3)."""
+    gyro = np.asarray(gyro, dtype=float)
+    acc = np.asarray(acc, dtype=float)
+    if omega_int is None:
+        omega_int = gyro_step_integrals(gyro, dt)
+    phi, _ = step_rotvecs(omega_int, gyro, dt, b_g)
+    R = np.asarray(R0, dtype=float) @ cumulative_rotations(so3_exp(phi))
+    b_a = np.asarray(b_a, dtype=float)
+    b_a_s = np.concatenate([b_a, b_a[-1:]]) if b_a.ndim == 2 else b_a
+    A = np.einsum("nij,nj->ni", R, acc - b_a_s)
+    g = gravity_w(g_m_s2)
+    dv = 0.5 * dt * (A[:-1] + A[1:]) + g * dt
+    v = np.empty_like(A)
+    v[0] = v0
+    v[1:] = np.asarray(v0, dtype=float) + np.cumsum(dv, axis=0)
+    dp = v[:-1] * dt + (dt * dt / 6.0) * (2.0 * A[:-1] + A[1:]) + 0.5 * g * dt * dt
+    p = np.empty_like(A)
+    p[0] = p0
+    p[1:] = np.asarray(p0, dtype=float) + np.cumsum(dp, axis=0)
+    return R, v, p
+
+
+def _nav_blocks(Rk, Rk1, ak, ak1, Jr, D, dt):
+    """Per-step error transition of the navigation error ``x = [dtheta, dv, dp]``:
+    ``x+ = A_xx x + A_xb [db_g, db_a]``, returns ``A_xx`` (..., 9, 9), ``A_xb`` (..., 9, 6).
+
+    ``Rk -> Rk1`` are the rotations at the step ends (world-from-body, or relative to an interval
+    start), ``ak, ak1`` the bias-corrected specific forces, ``Jr = Jr(phi_k)``, ``D = -d phi / d b_g``.
+    """
+    shape = Rk.shape[:-2]
+    Ak = np.einsum("...ij,...j->...i", Rk, ak)
+    Ak1 = np.einsum("...ij,...j->...i", Rk1, ak1)
+    Axx = np.zeros(shape + (9, 9))
+    Axx[..., range(9), range(9)] = 1.0
+    Axx[..., 3:6, 0:3] = -skew(0.5 * dt * (Ak + Ak1))
+    Axx[..., 6:9, 0:3] = -skew((dt * dt / 6.0) * (2.0 * Ak + Ak1))
+    Axx[..., 6:9, 3:6] = dt * _I3
+    RJD = Rk1 @ (Jr @ D)
+    RaxJD = skew(Ak1) @ RJD  # = R_{k+1} [a_{k+1}]x Jr D
+    Axb = np.empty(shape + (9, 6))
+    Axb[..., 0:3, 0:3] = -RJD
+    Axb[..., 0:3, 3:6] = 0.0
+    Axb[..., 3:6, 0:3] = 0.5 * dt * RaxJD
+    Axb[..., 3:6, 3:6] = -0.5 * dt * (Rk + Rk1)
+    Axb[..., 6:9, 0:3] = (dt * dt / 6.0) * RaxJD
+    Axb[..., 6:9, 3:6] = -(dt * dt / 6.0) * (2.0 * Rk + Rk1)
+    return Axx, Axb
+
+
+def _nav_noise(Rk1, Jr, dt, noise: ImuNoise):
+    """Per-step discrete noise covariance of ``[dtheta, dv, dp]`` (..., 9, 9): ``sigma_g^2 dt I`` on the
+    rotation (the exact input matrix ``R_{k+1} Jr(phi_k)`` has ``G G^T = I + O(|phi_k|^2)``, 1e-4 here),
+    ``sigma_a^2 dt`` on velocity and ``dt / 2`` of it on position."""
+    shape = Rk1.shape[:-2]
+    Q = np.zeros(shape + (9, 9))
+    sa2 = noise.acc_noise_density_m_s2_sqrthz ** 2 * dt
+    d = np.arange(3)
+    Q[..., d, d] = noise.gyro_noise_density_rad_s_sqrthz ** 2 * dt
+    Q[..., 3 + d, 3 + d] = sa2
+    Q[..., 3 + d, 6 + d] = 0.5 * dt * sa2
+    Q[..., 6 + d, 3 + d] = 0.5 * dt * sa2
+    Q[..., 6 + d, 6 + d] = 0.25 * dt * dt * sa2
+    return Q
+
+
+def _bias_noise_diag(noise: ImuNoise, T: float) -> np.ndarray:
+    return np.repeat([noise.gyro_bias_rw_rad_s2_sqrthz ** 2 * T, noise.acc_bias_rw_m_s3_sqrthz ** 2 * T], 3)
+
+
+def _step_transition(Rk, Rk1, ak, ak1, Jr, D, dt, noise: ImuNoise):
+    """Full per-step 15x15 ``F`` and ``Q`` (one sample; used by the per-sample reference)."""
+    Axx, Axb = _nav_blocks(Rk, Rk1, ak, ak1, Jr, D, dt)
+    F = np.eye(15)
+    F[0:9, 0:9] = Axx
+    F[0:9, 9:15] = Axb
+    Q = np.zeros((15, 15))
+    Q[0:9, 0:9] = _nav_noise(Rk1, Jr, dt, noise)
+    Q[range(9, 15), range(9, 15)] = _bias_noise_diag(noise, dt)
+    return F, Q
+
+
+def propagate_per_sample(R0, v0, p0, b_g, b_a, P0, gyro, acc, dt, noise: ImuNoise, g_m_s2: float = 9.81,
+                         omega_int: np.ndarray | None = None):
+    """Reference propagation of the nominal state and the 15x15 covariance, one ``F P F^T + Q`` step
+    per sample (a Python loop; for tests). Returns ``(R, v, p, P)`` at the last sample."""
+    gyro = np.asarray(gyro, dtype=float)
+    acc = np.asarray(acc, dtype=float)
+    if omega_int is None:
+        omega_int = gyro_step_integrals(gyro, dt)
+    phi, D = step_rotvecs(omega_int, gyro, dt, b_g)
+    dR = so3_exp(phi)
+    Jr = right_jacobian(phi)
+    g = gravity_w(g_m_s2)
+    R, v, p = np.array(R0, float), np.array(v0, float), np.array(p0, float)
+    P = np.array(P0, float)
+    for k in range(phi.shape[0]):
+        a0, a1 = acc[k] - b_a, acc[k + 1] - b_a
+        R1 = R @ dR[k]
+        F, Q = _step_transition(R, R1, a0, a1, Jr[k], D[k], dt, noise)
+        A0, A1 = R @ a0, R1 @ a1
+        p = p + v * dt + (dt * dt / 6.0) * (2.0 * A0 + A1) + 0.5 * g * dt * dt
+        v = v + 0.5 * dt * (A0 + A1) + g * dt
+        R = R1
+        P = F @ P @ F.T + Q
+    return R, v, p, P
+
+
+@dataclass
+class Preintegrated:
+    """IMU preintegrated over ``M`` consecutive intervals of ``s`` steps at bias ``(b_g_lin, b_a_lin)``.
+
+    Everything is relative to the frame of each interval's start (gravity excluded): ``dR`` (M, 3, 3),
+    ``dv`` / ``dp`` (M, 3), ``Phi`` / ``Sigma`` (M, 15, 15) (see the module docstring), ``J_R`` (M, 3, 3)
+    the right bias Jacobian of ``dR``, ``T_s`` (M,) the interval duration; ``dR_samples`` (M, s+1, 3, 3)
+    the rotation of every sample relative to its interval start.
+    """
+
+    dR: np.ndarray
+    dv: np.ndarray
+    dp: np.ndarray
+    Phi: np.ndarray
+    Sigma: np.ndarray
+    J_R: np.ndarray
+    J_vp: np.ndarray  # (M, 6, 6): rows (dv, dp), cols (b_g, b_a)
+    dvp: np.ndarray  # (M, 2, 3): dv and dp stacked
+    T_s: np.ndarray
+    b_g_lin: np.ndarray
+    b_a_lin: np.ndarray
+    dR_samples: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.dR.shape[0])
+
+
+def preintegrate(gyro: np.ndarray, acc: np.ndarray, omega_int: np.ndarray, dt: float, steps: int,
+                 b_g: np.ndarray, b_a: np.ndarray, noise: ImuNoise) -> Preintegrated:
+    """Preintegrate ``M = L / steps`` consecutive intervals, batched.
+
+    ``gyro``, ``acc`` (L+1, 3): raw samples, interval ``m`` spanning samples ``m*steps .. (m+1)*steps``;
+    ``omega_int`` (L, 3): :func:`gyro_step_integrals` of the raw gyro for these L steps.
+    The only loop is the prefix product of the ``steps`` sub-step rotations (batched over intervals).
+    Everything else is in closed form: ``Phi``'s navigation block is
+    ``[[I, 0, 0], [-[dv]x, I, 0], [-[dp]x, T I, I]]`` (a left rotation error at the start rotates
+    every later increment); its bias columns (the Jacobians) are ``sum_q Phi_q A_q`` over the
+    per-step bias inputs ``A_q``, with ``Phi_q`` the transition from sub-step ``q`` to the end, which
+    has the same form; the navigation noise ``sum_q Phi_q Q_q Phi_q^T`` reduces to sums of the
+    remaining increments because ``Q_q`` is isotropic (see :func:`_nav_noise`). The bias random walk
+    is added over the whole interval (its effect on the navigation states inside 50 ms is ~1e-6
+    relative). Identical, to rounding, to the product of the per-step transitions.
+    """
+    L = omega_int.shape[0]
+    if L % steps or gyro.shape[0] != L + 1 or acc.shape[0] != L + 1:
+        raise ValueError("preintegrate: need L+1 samples with L a multiple of steps")
+    M = L // steps
+    b_g = np.asarray(b_g, dtype=float).copy()
+    b_a = np.asarray(b_a, dtype=float).copy()
+    phi, D = step_rotvecs(omega_int, gyro, dt, b_g)
+    dR_step = so3_exp(phi).reshape(M, steps, 3, 3)
+    Jr = right_jacobian(phi).reshape(M, steps, 3, 3)
+    D = D.reshape(M, steps, 3, 3)
+    Rs = np.empty((M, steps + 1, 3, 3))
+    Rs[:, 0] = _I3
+    for q in range(steps):
+        Rs[:, q + 1] = Rs[:, q] @ dR_step[:, q]
+    a = (acc - b_a)
+    a_s = np.concatenate([a[:-1].reshape(M, steps, 3), a[steps::steps, None]], axis=1)  # (M, s+1, 3)
+    # Nominal deltas (vectorised): rotated specific force at every sample of every interval.
+    Af = np.einsum("msij,msj->msi", Rs, a_s)
+    inc = 0.5 * dt * (Af[:, :-1] + Af[:, 1:])
+    dv_cum = np.concatenate([np.zeros((M, 1, 3)), np.cumsum(inc, axis=1)], axis=1)  # (M, s+1, 3)
+    dp_inc = dv_cum[:, :-1] * dt + (dt * dt / 6.0) * (2.0 * Af[:, :-1] + Af[:, 1:])
+    dp_cum = np.concatenate([np.zeros((M, 1, 3)), np.cumsum(dp_inc, axis=1)], axis=1)
+    dv, dp = dv_cum[:, -1], dp_cum[:, -1]
+    # Transition from the end of step q to the interval end (left errors, start frame):
+    # [[I, 0, 0], [-[V_q]x, I, 0], [-[P_q]x, tau_q I, I]], V_q, P_q the remaining velocity / position
+    # increments due to the specific force, tau_q the remaining time.
+    tau = (steps - 1 - np.arange(steps)) * dt  # (s,)
+    V = dv[:, None] - dv_cum[:, 1:]  # (M, s, 3)
+    Pq = dp[:, None] - dp_cum[:, 1:] - dv_cum[:, 1:] * tau[:, None]
+    # Bias Jacobians: Jb = sum_q Phi_q A_xb,q, with A_xb's dtheta rows a (bg only) and dv / dp rows b / c.
+    RJD = Rs[:, 1:] @ (Jr @ D)  # (M, s, 3, 3)
+    RaxJD = skew(Af[:, 1:]) @ RJD
+    a_th = -RJD
+    Jb = np.zeros((M, 9, 6))
+    Jb[:, 0:3, 0:3] = a_th.sum(axis=1)
+    Jb[:, 3:6, 0:3] = (0.5 * dt * RaxJD - skew(V) @ a_th).sum(axis=1)
+    Rsum = Rs[:, :-1] + Rs[:, 1:]
+    Jb[:, 3:6, 3:6] = -0.5 * dt * Rsum.sum(axis=1)
+    Jb[:, 6:9, 0:3] = ((dt * dt / 6.0) * RaxJD + tau[:, None, None] * (0.5 * dt * RaxJD)
+                       - skew(Pq) @ a_th).sum(axis=1)
+    Jb[:, 6:9, 3:6] = -((dt * dt / 6.0) * (2.0 * Rs[:, :-1] + Rs[:, 1:])
+                        + tau[:, None, None] * (0.5 * dt) * Rsum).sum(axis=1)
+    # Navigation noise: sum_q Phi_q Q_q Phi_q^T in closed form (isotropic Q_q, see _nav_noise):
+    # [a]x [b]x^T = (a.b) I - b a^T.
+    sg2 = noise.gyro_noise_density_rad_s_sqrthz ** 2 * dt
+    sa2 = noise.acc_noise_density_m_s2_sqrthz ** 2 * dt
+    I3 = _I3
+    VV = np.einsum("msi,msj->mij", V, V)
+    PP = np.einsum("msi,msj->mij", Pq, Pq)
+    PV = np.einsum("msi,msj->mij", Pq, V)
+    vv, pp, vp = np.einsum("msi,msi->m", V, V), np.einsum("msi,msi->m", Pq, Pq), np.einsum("msi,msi->m", V, Pq)
+    Sxx = np.zeros((M, 9, 9))
+    Sxx[:, 0:3, 0:3] = (sg2 * steps) * I3
+    Sxx[:, 3:6, 0:3] = -sg2 * skew(V.sum(axis=1))
+    Sxx[:, 6:9, 0:3] = -sg2 * skew(Pq.sum(axis=1))
+    Sxx[:, 0:3, 3:6] = np.swapaxes(Sxx[:, 3:6, 0:3], 1, 2)
+    Sxx[:, 0:3, 6:9] = np.swapaxes(Sxx[:, 6:9, 0:3], 1, 2)
+    Sxx[:, 3:6, 3:6] = sg2 * (vv[:, None, None] * I3 - VV) + (sa2 * steps) * I3
+    cvp = sa2 * float(np.sum(0.5 * dt + tau))
+    Sxx[:, 3:6, 6:9] = sg2 * (vp[:, None, None] * I3 - PV) + cvp * I3
+    Sxx[:, 6:9, 3:6] = np.swapaxes(Sxx[:, 3:6, 6:9], 1, 2)
+    cpp = sa2 * float(np.sum(0.25 * dt * dt + tau * dt + tau * tau))
+    Sxx[:, 6:9, 6:9] = sg2 * (pp[:, None, None] * I3 - PP) + cpp * I3
+    T = steps * dt
+    Phi = np.zeros((M, 15, 15))
+    Phi[:, range(15), range(15)] = 1.0
+    Phi[:, 3:6, 0:3] = -skew(dv)
+    Phi[:, 6:9, 0:3] = -skew(dp)
+    Phi[:, 6:9, 3:6] = T * _I3
+    Phi[:, 0:9, 9:15] = Jb
+    Sigma = np.zeros((M, 15, 15))
+    Sigma[:, 0:9, 0:9] = Sxx
+    Sigma[:, range(9, 15), range(9, 15)] = _bias_noise_diag(noise, T)
+    dR = Rs[:, -1]
+    J_R = np.swapaxes(dR, -1, -2) @ Jb[:, 0:3, 0:3]
+    return Preintegrated(dR=dR, dv=dv, dp=dp, Phi=Phi, Sigma=Sigma, J_R=J_R, J_vp=Jb[:, 3:9].copy(),
+                         dvp=np.stack((dv, dp), axis=1),
+                         T_s=np.full(M, T), b_g_lin=b_g, b_a_lin=b_a, dR_samples=Rs)
+
+
+def predict_interval(R, v, p, b_g, b_a, pre: Preintegrated, m: int, g_w: np.ndarray):
+    """Nominal state at the end of interval ``m`` from ``(R, v, p)`` at its start, first-order
+    bias-corrected to the current ``(b_g, b_a)`` (see the module docstring)."""
+    dbg = b_g - pre.b_g_lin
+    J = pre.J_vp[m]
+    corr = J[:, 0:3] @ dbg + J[:, 3:6] @ (b_a - pre.b_a_lin)
+    T = pre.T_s[m]
+    Rj = R @ (pre.dR[m] @ small_exp(pre.J_R[m] @ dbg))
+    vT = v * T
+    vj = v + g_w * T + R @ (pre.dv[m] + corr[:3])
+    pj = p + vT + (0.5 * T) * (g_w * T) + R @ (pre.dp[m] + corr[3:])
+    return Rj, vj, pj
+
+
+def interval_transition(pre: Preintegrated, m: int, R_i: np.ndarray, T15: np.ndarray | None = None):
+    """Global error transition ``F`` and noise ``Q`` (15x15) of interval ``m`` started at ``R_i``."""
+    if T15 is None:
+        T15 = np.eye(15)
+    T15[0:3, 0:3] = R_i
+    T15[3:6, 3:6] = R_i
+    T15[6:9, 6:9] = R_i
+    Tt = T15.T
+    return T15 @ pre.Phi[m] @ Tt, T15 @ pre.Sigma[m] @ Tt
+
+
+class InvariantStep:
+    """Buffers for :meth:`transition`, which gives ``F`` and ``Q`` (15x15) of one preintegrated interval
+    in the *right-invariant* error coordinates of the EKF.
+
+    The EKF's error state is ``[dtheta, xi_v, xi_p, db_g, db_a]`` with ``R = Exp(dtheta) R_hat`` and
+    ``xi_v = dv + [v_hat]x dtheta``, ``xi_p = dp + [p_hat]x dtheta`` (first order of
+    ``X X_hat^-1`` on SE_2(3)). In these coordinates the navigation block of the transition does not
+    depend on the state::
+
+        F_nav = [[I, 0, 0], [T [g]x, I, 0], [T^2/2 [g]x, T I, I]]
+
+    (a global yaw rotation or translation stays the same error vector whatever the estimate, so the
+    linearised filter cannot gain spurious information along these unobservable directions); only
+    the bias columns do: ``F_bias = T_j F_add_bias`` with ``T_j`` the additive -> invariant map at the
+    predicted ``(v_j, p_j)``. ``Q = (T_j T_R) Sigma (T_j T_R)^T``, ``T_R = diag(R_i, R_i, R_i, I, I)``.
+    """
+
+    def __init__(self, T: float, g_w: np.ndarray):
+        F0 = np.eye(15)
+        gx = skew(np.asarray(g_w, dtype=float))
+        F0[3:6, 0:3] = T * gx
+        F0[6:9, 0:3] = (0.5 * T * T) * gx
+        F0[6:9, 3:6] = T * _I3
+        self.F0 = F0
+        self.gT = np.asarray(g_w, dtype=float) * T
+        self.gT2 = 0.5 * T * self.gT
+        self.M = np.eye(15)
+        self.Ab = np.empty((9, 6))
+
+    def transition(self, pre: Preintegrated, m: int, R_i: np.ndarray, v_j: np.ndarray, p_j: np.ndarray):
+        S2 = skew(np.stack((v_j, p_j)))  # [v_j]x, [p_j]x
+        Ab = (R_i @ pre.Phi[m, 0:9, 9:15].reshape(3, 3, 6)).reshape(9, 6)  # T_R F_add bias columns
+        Ab[3:9] += (S2 @ Ab[0:3]).reshape(6, 6)
+        F = self.F0.copy()
+        F[0:9, 9:15] = Ab
+        M = self.M
+        M[0:3, 0:3] = R_i
+        M[3:6, 3:6] = R_i
+        M[6:9, 6:9] = R_i
+        M[3:9, 0:3] = (S2 @ R_i).reshape(6, 3)
+        return F, M @ pre.Sigma[m] @ M.T
+
+    def step(self, pre: Preintegrated, m: int, R, v, p, b_g, b_a):
+        """:func:`predict_interval` followed by :meth:`transition`: ``(R_j, v_j, p_j, F, Q)``."""
+        dbg = b_g - pre.b_g_lin
+        corr = pre.J_vp[m] @ np.concatenate((dbg, b_a - pre.b_a_lin))
+        T = float(pre.T_s[m])
+        Rj = R @ (pre.dR[m] @ small_exp(pre.J_R[m] @ dbg))
+        RD = (pre.dvp[m] + corr.reshape(2, 3)) @ R.T  # rows: R (dv + ...), R (dp + ...)
+        vj = v + self.gT + RD[0]
+        pj = p + v * T + self.gT2 + RD[1]
+        F, Q = self.transition(pre, m, R, vj, pj)
+        return Rj, vj, pj, F, Q
+
+
+def invariant_transition(pre: Preintegrated, m: int, R_i: np.ndarray, v_j: np.ndarray, p_j: np.ndarray,
+                         g_w: np.ndarray):
+    """``F``, ``Q`` of interval ``m`` in invariant error coordinates (see :class:`InvariantStep`)."""
+    return InvariantStep(float(pre.T_s[m]), g_w).transition(pre, m, R_i, v_j, p_j)
+
+
+def additive_to_invariant(v: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """15x15 map ``T`` from additive errors ``[dtheta, dv, dp, db]`` to ``[dtheta, xi_v, xi_p, db]``."""
+    T = np.eye(15)
+    T[3:6, 0:3] = skew(v)
+    T[6:9, 0:3] = skew(p)
+    return T

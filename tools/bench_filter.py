@@ -1,0 +1,158 @@
+#!/usr/bin/env python
+"""Benchmark the EKF: speed as a multiple of real time on a simulated sequence (default 10 min,
+phone-grade IMU at 200 Hz, updates at 20 Hz). Prints one JSON object.
+
+Modes (medians over ``--repeats`` runs; wall clock and process CPU time, since the machine may be
+shared: ``load_avg_1min`` and ``calibration_us_per_tiny_numpy_op`` (0.3 us on an idle 2-core
+development VM) are reported alongside; the filter is bound by numpy's per-call overhead, so its
+speed scales with the latter):
+
+* ``propagation_only``   no source: strapdown preintegration + covariance + clones (speed check
+  off: dead reckoning with a phone IMU reaches 50 m/s within a minute)
+* ``open_loop_oracle``   oracle measurements requested in one batch before the run
+* ``closed_loop_oracle`` closed loop, one source call per update, ``needs_imu = False``. The stock
+  :class:`filter.sources.OracleSource` re-interpolates (slerp) the whole ground truth on every call
+  (``oracle_source_ms_per_call``, measured separately), which would dominate; this mode therefore
+  uses a subclass that looks the same values up on the IMU grid (identical numbers and noise).
+* ``closed_loop_imu_windows`` closed loop with a source that needs the 6x200 network-frame windows
+  (built from the filter state every update) and answers instantly from precomputed oracle values:
+  the difference to ``closed_loop_oracle`` is the window-building cost (``window_build_us``).
+
+    python tools/bench_filter.py [--duration 600] [--repeats 3] [--seed 0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import time
+
+import numpy as np
+
+
+def _timed(fn, repeats: int):
+    walls, cpus, out = [], [], None
+    for _ in range(repeats):
+        w0, c0 = time.perf_counter(), time.process_time()
+        out = fn()
+        cpus.append(time.process_time() - c0)
+        walls.append(time.perf_counter() - w0)
+    return statistics.median(walls), statistics.median(cpus), out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--duration", type=float, default=600.0, help="simulated sequence length [s]")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--grade", default="phone")
+    ap.add_argument("--sigma", type=float, default=0.1, help="oracle noise [m/s]")
+    args = ap.parse_args()
+
+    from filter.ekf import EkfConfig, run_ekf
+    from filter.sources import OracleSource
+    from lio.data.simulator import simulate_sequence
+    from lio.geometry import Rotation, rot_z, yaw_rad
+
+    seq = simulate_sequence("bench", args.duration, args.seed, args.grade)
+    gt = seq.gt
+    rate = seq.imu_rate_hz
+    n_imu = len(seq.imu.t_s)
+
+    class GridOracle(OracleSource):
+        """OracleSource with the ground truth looked up on the IMU grid (requests lie on it)."""
+
+        def __init__(self, *a, **k):
+            super().__init__(*a, **k)
+            self._yaw = yaw_rad(Rotation.from_quat(gt.q_wb_xyzw).as_matrix())
+
+        def mean_velocity(self, t_i_s, t_j_s):
+            ti, tj = np.atleast_1d(t_i_s), np.atleast_1d(t_j_s)
+            ki, kj = np.rint(ti * rate).astype(int), np.rint(tj * rate).astype(int)
+            dp = self.p_gt_w_m[kj] - self.p_gt_w_m[ki]
+            return np.einsum("bji,bj->bi", rot_z(self._yaw[ki]), dp) / (tj - ti)[:, None]
+
+    cfg = EkfConfig(meas_cov_scale=1.0)
+    n_win = int(round(cfg.window_s * rate))
+    stride = int(round(rate / cfg.update_rate_hz))
+    pre = GridOracle(gt.t_s, gt.p_w_m, gt.q_wb_xyzw, args.sigma, seed=1)
+    t_req = seq.imu.t_s[: n_imu - n_win: stride]
+    Z, C = pre(t_req, t_req + cfg.window_s)
+
+    class InstantWindowSource:
+        """Needs IMU windows; answers instantly with precomputed oracle values."""
+
+        needs_imu = True
+
+        def __init__(self):
+            self.calls = 0
+
+        def __call__(self, t_i, t_j, imu_n):
+            assert imu_n is not None and imu_n.shape == (len(t_i), 6, n_win)
+            self.calls += 1
+            k = np.rint(np.asarray(t_i) * rate / stride).astype(int)
+            return Z[k], C[k]
+
+    results: dict = {}
+
+    def record(name, fn, n_updates_key=True):
+        wall, cpu, res = _timed(fn, args.repeats)
+        span = float(res.t_s[-1] - res.t_s[0])
+        entry = {
+            "status": res.status,
+            "wall_s": round(wall, 4),
+            "cpu_s": round(cpu, 4),
+            "realtime_factor": round(span / wall, 1),
+            "realtime_factor_cpu": round(span / cpu, 1),
+            "us_per_imu_sample": round(wall / n_imu * 1e6, 2),
+            "updates": int(res.counters["updates"]),
+            "accepted": int(res.counters["accepted"]),
+        }
+        if res.counters["updates"]:
+            e = res.p_w_m[-1] - gt.p_w_m[int(round(res.t_s[-1] * rate))]
+            entry["final_position_error_m"] = round(float(np.linalg.norm(e)), 3)
+        results[name] = entry
+        return wall
+
+    # pure dead reckoning of a phone IMU exceeds any speed check within a minute: disable it here
+    record("propagation_only", lambda: run_ekf(seq, None, EkfConfig(max_speed_m_s=1e9)))
+    record("open_loop_oracle", lambda: run_ekf(
+        seq, OracleSource(gt.t_s, gt.p_w_m, gt.q_wb_xyzw, args.sigma, seed=1), EkfConfig(meas_cov_scale=1.0,
+                                                                                         loop="open")))
+    w_c = record("closed_loop_oracle", lambda: run_ekf(seq, GridOracle(gt.t_s, gt.p_w_m, gt.q_wb_xyzw, args.sigma,
+                                                                       seed=1), cfg))
+    w_d = record("closed_loop_imu_windows", lambda: run_ekf(seq, InstantWindowSource(), cfg))
+    n_upd = results["closed_loop_imu_windows"]["updates"]
+    results["window_build_us"] = round(max(w_d - w_c, 0.0) / max(n_upd, 1) * 1e6, 1)
+
+    stock = OracleSource(gt.t_s, gt.p_w_m, gt.q_wb_xyzw, args.sigma, seed=1)
+    k = 20
+    t0 = time.perf_counter()
+    for t in t_req[:k]:
+        stock(np.array([t]), np.array([t + cfg.window_s]))
+    results["oracle_source_ms_per_call"] = round((time.perf_counter() - t0) / k * 1e3, 2)
+
+    # machine-speed calibration: the cost of one tiny numpy operation (the filter is overhead-bound)
+    a = np.ones(3)
+    c0 = time.process_time()
+    for _ in range(200000):
+        a + a
+    calib = (time.process_time() - c0) / 200000 * 1e6
+
+    out = {
+        "sequence": {"duration_s": args.duration, "imu_rate_hz": rate, "imu_samples": n_imu, "seed": args.seed,
+                     "grade": args.grade, "update_rate_hz": cfg.update_rate_hz},
+        "repeats": args.repeats,
+        "load_avg_1min": round(os.getloadavg()[0], 2),
+        "cpu_count": os.cpu_count(),
+        "calibration_us_per_tiny_numpy_op": round(calib, 3),
+        "goal_realtime_factor": 200,
+        **results,
+    }
+    print(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()
