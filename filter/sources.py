@@ -39,6 +39,7 @@ class OracleSource:
     """
 
     needs_imu = False
+    END_TOLERANCE_S = 0.1
 
     def __init__(self, t_gt_s: np.ndarray, p_gt_w_m: np.ndarray, q_gt_wb_xyzw: np.ndarray, sigma_m_s: float,
                  seed: int = 0) -> None:
@@ -53,7 +54,9 @@ class OracleSource:
     def mean_velocity(self, t_i_s: np.ndarray, t_j_s: np.ndarray) -> np.ndarray:
         """Noise-free ``Rz(psi_i)^T (p(t_j) - p(t_i)) / (t_j - t_i)``, (B, 3)."""
         t_i, t_j = np.atleast_1d(t_i_s).astype(float), np.atleast_1d(t_j_s).astype(float)
-        lo, hi = self.t_gt_s[0] - 1e-9, self.t_gt_s[-1] + 1e-9
+        # ground truth at a lower rate than the IMU may end a fraction of its period early: allow
+        # (and clamp) requests within END_TOLERANCE_S of the span
+        lo, hi = self.t_gt_s[0] - self.END_TOLERANCE_S, self.t_gt_s[-1] + self.END_TOLERANCE_S
         if np.any(t_i < lo) or np.any(t_j > hi):
             raise LioError("oracle request outside the ground-truth time span", field="t_i_s")
         dp = interpolate_positions(t_j, self.t_gt_s, self.p_gt_w_m) - interpolate_positions(t_i, self.t_gt_s,

@@ -24,6 +24,8 @@ from lio.errors import LioError
 from lio.geometry import rot_z
 from lio.trajectory import Trajectory, integrate_velocity
 
+#: Batches up to this size run on one torch thread (latency-bound closed-loop calls).
+SMALL_BATCH = 32
 #: ``imu (B, 6, W) float32 -> (v_mean (B, 3), cov (B, 3, 3))`` in the network frame.
 VelocityFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 
@@ -65,11 +67,20 @@ def load_velocity_net(path: str | Path, *, batch_size: int = 512, threads: int |
         if imu.ndim != 3 or imu.shape[1] != 6:
             raise LioError(f"network input must be (B, 6, W), got {imu.shape}", field="imu")
         vs, covs = [], []
-        with torch.inference_mode():
-            for i in range(0, imu.shape[0], batch_size):
-                v, c = net(torch.from_numpy(imu[i : i + batch_size]))
-                vs.append(v.numpy().astype(np.float64))
-                covs.append(c.numpy().astype(np.float64))
+        # a few windows are latency-bound: one thread avoids intra-op overhead (and collapses less on a
+        # busy machine: measured 8.6 ms vs 58 ms for a tiny IONext at batch 1 under load)
+        threads = torch.get_num_threads()
+        if imu.shape[0] <= SMALL_BATCH and threads != 1:
+            torch.set_num_threads(1)
+        try:
+            with torch.inference_mode():
+                for i in range(0, imu.shape[0], batch_size):
+                    v, c = net(torch.from_numpy(imu[i : i + batch_size]))
+                    vs.append(v.numpy().astype(np.float64))
+                    covs.append(c.numpy().astype(np.float64))
+        finally:
+            if torch.get_num_threads() != threads:
+                torch.set_num_threads(threads)
         if not vs:
             return np.zeros((0, 3)), np.zeros((0, 3, 3))
         return np.concatenate(vs), np.concatenate(covs)
