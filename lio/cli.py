@@ -179,8 +179,10 @@ def filter_cmd(
                                                   "at rest, yaw 0) or device (levelling, yaw from device/q_xyzw)."),
     config: Optional[Path] = typer.Option(None, "--config", help="YAML with ekf: / smoother: settings."),
     seed: int = typer.Option(0, help="Seed of the oracle's noise."),
+    rerun: bool = typer.Option(False, "--rerun", help="Also write recording.rrd (IMU, trajectories, filter "
+                                                      "diagnostics) for the Rerun viewer."),
 ) -> None:
-    """Run the estimators on one sequence: <method>.tum, metrics.json, trajectory.png.
+    """Run the estimators on one sequence: <method>.tum, metrics.json, trajectory.png (+ recording.rrd).
 
     The network-only estimator integrates the network's window velocities (the IONext paper's protocol);
     the EKF propagates the IMU at its rate and uses the network's velocity + covariance as updates; the
@@ -217,6 +219,10 @@ def filter_cmd(
         for name, run in runs.items():
             write_tum(work / f"{name}.tum", run.trajectory)
         plot_trajectories(work / "trajectory.png", seq, runs)
+        if rerun:
+            from lio.viz_rerun import write_recording
+
+            write_recording(work / "recording.rrd", seq, runs)
         if seq.gt is not None:
             result = score_runs(seq, runs)
             (work / "metrics.json").write_text(json.dumps(result, indent=2) + "\n")

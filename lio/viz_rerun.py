@@ -1,0 +1,250 @@
+"""A Rerun recording (``.rrd``) of one sequence and the estimators run on it (``lio filter --rerun``).
+
+Everything lies on one timeline, ``time`` (a duration: seconds since the sequence's first IMU
+sample). Time series are bulk logged with ``send_columns`` at their full rate -- no downsampling:
+a 10-minute sequence at 200 Hz (120k IMU rows, 120k ground-truth poses) writes in about a second.
+Series are styled by static ``SeriesLines`` / ``SeriesPoints`` naming each column.
+
+Entity paths (``<m>`` is the method's name in ``runs``, e.g. ``ekf``, ``smoother``, ``network``):
+
+==================================  =====================================================================
+``world``                           static view coordinates, right-handed, z up
+``world/gt``                        static ``LineStrips3D``: the whole ground-truth path
+``world/gt/pose``                   ``Transform3D`` over time (translation + orientation), with static axes
+``world/<m>``, ``world/<m>/pose``   each method's trajectory, likewise
+``imu/gyro``, ``imu/acc``           IMU samples, x/y/z [rad/s], [m/s^2]
+``network/velocity/{x,y,z}``        network-only run: mean window velocity, mean -/+ 1 sigma, true [m/s]
+``<m>/sigma/position``              EKF (and smoother where marginals exist): 1-sigma position x/y/z [m]
+``<m>/sigma/yaw``                   1-sigma yaw [deg]
+``<m>/bias/gyro``, ``<m>/bias/acc`` estimated biases x/y/z [rad/s], [m/s^2]
+``ekf/innovation``                  innovation z - h x/y/z [m/s] (network frame) of every attempted update
+``ekf/innovation_sigma``            +sqrt(diag S) x/y/z [m/s]
+``ekf/nis``                         NIS and the chi-square 95 % bound for 3 degrees of freedom (7.81)
+``ekf/gating/accepted``             1 = update applied, 0 = gated or skipped (points)
+``ekf/gating/log``                  ``TextLog`` line per update that was not applied, with its reason
+``summary``                         static ``TextDocument``: each method's status and run time
+==================================  =====================================================================
+
+The file is written atomically: to a temporary file in the destination folder, flushed and
+disconnected, then renamed over ``path``.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from lio.errors import LioError
+
+if TYPE_CHECKING:  # pragma: no cover
+    from lio.data.sequence import Sequence
+    from lio.pipeline import MethodRun
+
+#: chi-square 95 % quantile, 3 degrees of freedom (``scipy.stats.chi2.ppf(0.95, 3)``).
+CHI2_3DOF_95 = 7.814727903251178
+
+_XYZ = ["x", "y", "z"]
+_GT_COLOR = (230, 230, 230)
+_METHOD_COLORS = {
+    "network": (31, 119, 180),
+    "ekf": (255, 127, 14),
+    "smoother": (44, 160, 44),
+    "smoother_fixed_lag": (214, 39, 40),
+}
+_OTHER_COLORS = [(148, 103, 189), (140, 86, 75), (227, 119, 194), (188, 189, 34), (23, 190, 207)]
+
+# ``UPDATE_OUTCOMES`` of filter.ekf, repeated so that this module does not import the filter.
+_OUTCOMES = ("accepted", "gated", "nonfinite", "gap", "pitch", "bad_cov")
+
+
+def _color(name: str, i: int) -> tuple[int, int, int]:
+    return _METHOD_COLORS.get(name, _OTHER_COLORS[i % len(_OTHER_COLORS)])
+
+
+class _Writer:
+    """Thin helpers over one ``RecordingStream`` and the sequence's time origin."""
+
+    def __init__(self, rr: Any, rec: Any, t0_s: float) -> None:
+        self.rr, self.rec, self.t0 = rr, rec, t0_s
+
+    def _time(self, t_s: np.ndarray):
+        return [self.rr.TimeColumn("time", duration=np.asarray(t_s, dtype=np.float64) - self.t0)]
+
+    def scalars(self, path: str, t_s: np.ndarray, y: np.ndarray, names: list[str], *, colors=None,
+                points: bool = False) -> None:
+        """Columns of ``y`` (N,) or (N, C) as named series; rows with a non-finite value are dropped."""
+        rr = self.rr
+        t = np.asarray(t_s, dtype=np.float64).reshape(-1)
+        y = np.asarray(y, dtype=np.float64).reshape(t.shape[0], -1)
+        keep = np.isfinite(t) & np.all(np.isfinite(y), axis=1)
+        if not keep.all():
+            t, y = t[keep], y[keep]
+        style = rr.SeriesPoints(names=names, colors=colors, marker_sizes=[2.0] * len(names)) if points \
+            else rr.SeriesLines(names=names, colors=colors)
+        self.rec.log(path, style, static=True)
+        if t.shape[0]:
+            self.rec.send_columns(path, indexes=self._time(t), columns=rr.Scalars.columns(scalars=y))
+
+    def trajectory(self, name: str, t_s: np.ndarray, p_w_m: np.ndarray, q_xyzw: np.ndarray | None,
+                   color: tuple[int, int, int]) -> None:
+        """``world/<name>`` static path + ``world/<name>/pose`` moving transform with axes."""
+        rr = self.rr
+        t = np.asarray(t_s, dtype=np.float64)
+        p = np.asarray(p_w_m, dtype=np.float64)
+        keep = np.isfinite(t) & np.all(np.isfinite(p), axis=1)
+        q = None
+        if q_xyzw is not None:
+            q = np.asarray(q_xyzw, dtype=np.float64)
+            keep &= np.all(np.isfinite(q), axis=1)
+        t, p = t[keep], p[keep]
+        if q is not None:
+            q = q[keep]
+        base = f"world/{name}"
+        self.rec.log(base, rr.LineStrips3D([p.astype(np.float32)], colors=[color], radii=[0.03],
+                                           labels=[name]), static=True)
+        if not t.shape[0]:
+            return
+        self.rec.log(f"{base}/pose", rr.TransformAxes3D(0.5), static=True)
+        self.rec.log(f"{base}/pose/body", rr.Points3D([[0.0, 0.0, 0.0]], colors=[color], radii=[0.12],
+                                                      labels=[name]), static=True)
+        cols = rr.Transform3D.columns(translation=p, quaternion=q) if q is not None \
+            else rr.Transform3D.columns(translation=p)
+        self.rec.send_columns(f"{base}/pose", indexes=self._time(t), columns=cols)
+
+
+def _log_network(w: _Writer, name: str, r: Any) -> None:
+    """``NetworkOnlyResult``: per-window mean velocity with its 1-sigma band and the true velocity."""
+    t = np.asarray(r.t_center_s, dtype=np.float64)
+    v = np.asarray(r.v_w_m_s, dtype=np.float64)
+    sig = np.sqrt(np.clip(np.diagonal(np.asarray(r.cov_w, dtype=np.float64), axis1=1, axis2=2), 0.0, None))
+    v_true = None if r.v_true_w_m_s is None else np.asarray(r.v_true_w_m_s, dtype=np.float64)
+    c = _color(name, 0)
+    band = tuple(int(0.55 * x + 0.45 * 255) for x in c)
+    for k, ax in enumerate(_XYZ):
+        cols = [v[:, k], v[:, k] - sig[:, k], v[:, k] + sig[:, k]]
+        names = [f"v_{ax} mean", f"v_{ax} -1 sigma", f"v_{ax} +1 sigma"]
+        colors = [c, band, band]
+        if v_true is not None:
+            cols.append(v_true[:, k])
+            names.append(f"v_{ax} true")
+            colors.append(_GT_COLOR)
+        w.scalars(f"{name}/velocity/{ax}", t, np.column_stack(cols), names, colors=colors)
+
+
+def _log_states(w: _Writer, name: str, t: np.ndarray, b_g, b_a, sigma_p, sigma_yaw) -> None:
+    """Biases and marginal sigmas shared by the EKF and the smoother (skips what is missing)."""
+    if b_g is not None:
+        w.scalars(f"{name}/bias/gyro", t, b_g, [f"b_g {a} [rad/s]" for a in _XYZ])
+    if b_a is not None:
+        w.scalars(f"{name}/bias/acc", t, b_a, [f"b_a {a} [m/s^2]" for a in _XYZ])
+    if sigma_p is not None:
+        sp = np.asarray(sigma_p, dtype=np.float64)
+        if sp.ndim == 3:  # a (K, 3, 3) covariance instead of sigmas
+            sp = np.sqrt(np.clip(np.diagonal(sp, axis1=1, axis2=2), 0.0, None))
+        if np.isfinite(sp).any():
+            w.scalars(f"{name}/sigma/position", t, sp, [f"sigma p_{a} [m]" for a in _XYZ])
+    if sigma_yaw is not None:
+        sy = np.asarray(sigma_yaw, dtype=np.float64)
+        if np.isfinite(sy).any():
+            w.scalars(f"{name}/sigma/yaw", t, np.degrees(sy), ["sigma yaw [deg]"])
+
+
+def _log_ekf(w: _Writer, name: str, r: Any) -> None:
+    """``EkfResult``: states, sigmas, innovations, NIS against its 95 % bound, gating decisions."""
+    rr = w.rr
+    _log_states(w, name, r.t_s, r.b_g_rad_s, r.b_a_m_s2, r.sigma_p_m, r.sigma_yaw_rad)
+    u = r.updates
+    t_u = np.asarray(u.t_s, dtype=np.float64)
+    if not t_u.shape[0]:
+        return
+    w.scalars(f"{name}/innovation", t_u, u.innovation, [f"r_{a} [m/s]" for a in _XYZ])
+    s_diag = np.sqrt(np.clip(np.diagonal(np.asarray(u.S, dtype=np.float64), axis1=1, axis2=2), 0.0, None))
+    w.scalars(f"{name}/innovation_sigma", t_u, s_diag, [f"sqrt(S_{a}{a}) [m/s]" for a in _XYZ])
+    nis = np.asarray(u.nis, dtype=np.float64)
+    w.scalars(f"{name}/nis", t_u, np.column_stack([nis, np.full_like(nis, CHI2_3DOF_95)]),
+              ["NIS", "chi2(3) 95 %"], colors=[_color(name, 0), (200, 30, 30)])
+    accepted = np.asarray(u.accepted, dtype=bool)
+    w.scalars(f"{name}/gating/accepted", t_u, accepted.astype(np.float64), ["accepted"], points=True)
+    rejected = np.flatnonzero(~accepted)
+    if rejected.size:
+        outcome = np.asarray(u.outcome, dtype=np.int64)[rejected]
+        text = [f"update {i}: {_OUTCOMES[o] if 0 <= o < len(_OUTCOMES) else o}"
+                + (f", NIS {nis[i]:.1f}" if np.isfinite(nis[i]) else "")
+                for i, o in zip(rejected.tolist(), outcome.tolist())]
+        w.rec.send_columns(f"{name}/gating/log", indexes=w._time(t_u[rejected]),
+                           columns=rr.TextLog.columns(text=text, level=["WARN"] * len(text)))
+
+
+def _log_smoother(w: _Writer, name: str, r: Any) -> None:
+    """``SmootherResult``: biases and, where the marginals were computed, sigmas."""
+    _log_states(w, name, r.t_s, r.b_g, r.b_a, getattr(r, "p_sigma_m", None), getattr(r, "yaw_sigma_rad", None))
+
+
+def _kind(extra: Any) -> str | None:
+    """What an estimator's result object is, by its fields (keeps this module free of filter imports)."""
+    if extra is None:
+        return None
+    if hasattr(extra, "t_center_s") and hasattr(extra, "cov_w"):
+        return "network"
+    if hasattr(extra, "updates") and hasattr(extra, "sigma_p_m"):
+        return "ekf"
+    if hasattr(extra, "b_g") and hasattr(extra, "b_a") and hasattr(extra, "t_s"):
+        return "smoother"
+    return None
+
+
+def write_recording(path: str | Path, seq: Sequence, runs: dict[str, MethodRun], *, app_id: str = "lio") -> Path:
+    """Write ``seq`` (IMU, ground truth) and ``runs`` (trajectories, diagnostics) to ``path`` (``.rrd``).
+
+    See the module docstring for the entity paths. All series are at their full rate (bulk
+    ``send_columns``; no downsampling). Returns ``path``. The file appears only when complete.
+    """
+    try:
+        import rerun as rr
+    except ImportError as exc:  # pragma: no cover - rerun-sdk is a dependency
+        raise LioError("needs the rerun-sdk package (pip install rerun-sdk)", field="--rerun") from exc
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.partial.rrd")
+    t0 = float(seq.imu.t_s[0])
+    rec = rr.RecordingStream(app_id)
+    ok = False
+    try:
+        rec.save(tmp)
+        rec.send_recording_name(seq.name)
+        w = _Writer(rr, rec, t0)
+        rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+
+        w.scalars("imu/gyro", seq.imu.t_s, seq.imu.gyro_rad_s, [f"gyro {a} [rad/s]" for a in _XYZ])
+        w.scalars("imu/acc", seq.imu.t_s, seq.imu.acc_m_s2, [f"acc {a} [m/s^2]" for a in _XYZ])
+
+        if seq.gt is not None:
+            w.trajectory("gt", seq.gt.t_s, seq.gt.p_w_m, seq.gt.q_wb_xyzw, _GT_COLOR)
+
+        lines = [f"# {seq.name}", "", f"{seq.duration_s:.1f} s at {seq.imu_rate_hz:g} Hz, "
+                 f"{seq.imu.t_s.shape[0]} IMU samples", "", "| method | status | wall [s] |", "|---|---|---|"]
+        for i, (name, run) in enumerate(runs.items()):
+            lines.append(f"| {name} | {run.status} | {run.wall_s:.2f} |")
+            tr = run.trajectory
+            w.trajectory(name, tr.t_s, tr.p_w_m, tr.q_wb_xyzw, _color(name, i))
+            kind = _kind(run.extra)
+            if kind == "network":
+                _log_network(w, name, run.extra)
+            elif kind == "ekf":
+                _log_ekf(w, name, run.extra)
+            elif kind == "smoother":
+                _log_smoother(w, name, run.extra)
+        rec.log("summary", rr.TextDocument("\n".join(lines), media_type=rr.MediaType.MARKDOWN), static=True)
+        rec.flush()
+        ok = True
+    finally:
+        rec.disconnect()  # flushes and closes the file sink
+        if ok:
+            os.replace(tmp, path)
+        else:
+            tmp.unlink(missing_ok=True)
+    return path
