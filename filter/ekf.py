@@ -4,12 +4,28 @@ State and covariance
 --------------------
 Nominal state ``R_wb, v_w, p_w, b_g, b_a`` plus pose clones ``(R_c, p_c)`` taken every
 ``1 / update_rate_hz`` (20 Hz: every 10 samples at 200 Hz; clone times lie *on* IMU samples, so no
-partial step is needed). Error state ``[dtheta, dv, dp, db_g, db_a]`` (15, rotation error global /
-left: ``R = Exp(dtheta) R_hat``) followed by ``(dtheta_c, dp_c)`` per clone. The clones live in a ring
-of ``N = window_s * update_rate_hz + 1`` (21) slots, so the covariance is a fixed 141x141 array: adding
-clone ``j`` to slot ``j mod N`` overwrites clone ``j - N``, which *is* its marginalisation (dropping a
-Gaussian's rows and columns changes nothing else). Clone ``i = j - 20`` is used by the update at clone
-``j`` and then never again, so this is TLIO's "marginalise clones up to i" with no copying.
+partial step is needed). Rotation error global / left, ``R = Exp(dtheta) R_hat``, as TLIO. The
+velocity and position errors are kept in *right-invariant* coordinates (SE_2(3), Barrau & Bonnabel)::
+
+    xi_v = dv + [v_hat]x dtheta,   xi_p = dp + [p_hat]x dtheta   (clones: xi_pc = dp_c + [p_c]x dtheta_c)
+
+i.e. error state ``[dtheta, xi_v, xi_p, db_g, db_a]`` (15) + ``(dtheta_c, xi_pc)`` per clone. This is a
+linear, state-dependent change of coordinates of TLIO's additive ``[dtheta, dv, dp]``; it matters
+because global yaw and translation are unobservable from velocity measurements: in additive
+coordinates their direction depends on the estimate, so every update (which moves the estimate)
+lets the linearised filter "learn" yaw it cannot know. Measured on the simulator with an exactly
+matched IMU model and the oracle (20 runs x 60 s): additive errors gave average NEES position 7.7
+(3 expected), yaw 2.4 (1), velocity 5.2 (3); the same filter in invariant coordinates is consistent
+(120 runs: position 3.26, yaw 0.91; see ``tests/test_ekf.py``). In these coordinates the navigation
+block of the transition is state-independent and the measurement Jacobian annihilates the global
+yaw direction at any linearisation point (tested). Everything reported (``EkfResult`` covariances,
+``InitialState.P``) is in ordinary additive errors; the conversion is exact to first order.
+
+The clones live in a ring of ``N = window_s * update_rate_hz + 1`` (21) slots, so the covariance is
+a fixed 141x141 array: adding clone ``j`` to slot ``j mod N`` overwrites clone ``j - N``, which *is*
+its marginalisation (dropping a Gaussian's rows and columns changes nothing else). Clone
+``i = j - 20`` is used by the update at clone ``j`` and never again: TLIO's "marginalise clones up to
+i", without copying.
 
 Propagation: the IMU between consecutive clones is preintegrated (batched over ``chunk_intervals``
 intervals at a bias linearisation point; see :mod:`filter.strapdown`), and the covariance takes ONE
@@ -26,29 +42,35 @@ Between clone ``i`` (``T = window_s`` before) and the newest clone ``j``::
     dh/d dtheta_i = Rz^T [p_j - p_i]x e_z (d psi / d dtheta) / T,
     d psi / d dtheta = [cos psi tan theta, sin psi tan theta, 1]   (TLIO's H_psi, global perturbation)
 
-with ``psi, theta`` the ZYX yaw and pitch of ``R_i``. ``R = meas_cov_scale * cov`` of the source
-(TLIO uses 10 because its 95 %-overlapping network measurements are correlated; for the oracle,
-whose noise is independent per request, 1 is the consistent value). Updates are skipped when
-``|cos theta_i| < min_cos_pitch`` (yaw ill-defined), when the source returns a non-finite value or
-covariance, or when the window touches an IMU gap; each is counted. Chi-square gating at
+with ``psi, theta`` the ZYX yaw and pitch of ``R_i`` (:func:`measurement_model`; the filter uses the
+same Jacobian mapped to its coordinates, ``dp = xi_p - [p_hat]x dtheta``, which adds a
+``dtheta_j`` block). ``R = meas_cov_scale * cov`` of the source (TLIO uses 10 because its
+95 %-overlapping network measurements are correlated; for the oracle, whose noise is independent
+per request, 1 is the consistent value). Updates are skipped when ``|cos theta_i| < min_cos_pitch``
+(yaw ill-defined), when the source returns a non-finite value or a covariance that is not positive
+definite, or when the window touches an IMU gap; each is counted. Chi-square gating at
 ``gate_chi2`` (3 dof, 99 %: 11.345) starts ``gate_start_delay_s`` after initialisation; when nothing
 has passed for ``gate_recovery_after_s`` gating is off for ``gate_recovery_duration_s`` (TLIO).
 
-The update is the Joseph form ``(I - KH) P (I - KH)^T + K R K^T``, evaluated in O(n^2) because ``KH``
-has rank 3: ``P+ = P - K U^T - U K^T + K S K^T`` with ``U = P H^T``. Error injection: ``R <- Exp(dtheta) R``
-for the evolving rotation and every clone, additive elsewhere. The reset Jacobian of the rotation
-errors, ``I - [dtheta_hat / 2]x``, is taken as identity (first order; its effect is
-``O(|dtheta_hat| sigma_theta)``, below 1e-3 relative for the corrections seen here).
+The update is the Joseph form ``(I - KH) P (I - KH)^T + K R K^T``, evaluated in O(n^2) in its
+expanded form ``P - K U^T - U K^T + K S K^T`` (``U = P H^T``; algebraically identical because ``KH``
+has rank 3; checked against filterpy). Error injection: ``X <- Exp(xi) X_hat`` on SE_2(3) to first
+order (``R <- Exp(dtheta) R``, ``v <- Exp(dtheta) v + xi_v``, ``p`` likewise, clones likewise). The
+reset Jacobian, ``I - ad(xi_hat) / 2``, is taken as identity (first order; its effect is
+``O(|xi_hat| sigma)``, well below 1e-3 relative for the corrections seen here).
 
 Network input (closed loop, TLIO section 2.8)
 ---------------------------------------------
 For ``source.needs_imu`` the 200 samples ``t_i .. t_j - dt`` are put in the network frame from the
-filter's own state: ``R0 = Rz(psi_i)^T R_i``, ``Delta R_k`` integrated from the gyro minus the current
-``b_g`` with the same cubic + coning scheme as propagation (prefix products by a vectorised scan),
-``x_k <- R0 Delta R_k (x_k - b)``. Unlike TLIO, the current bias estimates are also subtracted from the
-samples themselves (``window_subtract_bias``), so the network sees bias-corrected IMU as it would
-from a calibrated device. Open loop (``loop="open"``): windows from a given orientation (ground truth
-or the device's), raw samples as in training, and all source calls batched before the filter runs.
+filter's own state: ``R0 = Rz(psi_i)^T R_i``, ``Delta R_k`` the rotation from clone ``i`` integrated
+from the gyro minus the current ``b_g``, ``x_k <- R0 Delta R_k (x_k - b)``. Vectorised: the filter's
+own preintegrated interval rotations (kept for the last 20 intervals) are bias-corrected to the
+current ``b_g`` and chained (:func:`window_from_intervals`, 85 us); :func:`build_closed_loop_window`
+integrates the 200 samples from scratch with the same scheme (the reference; they agree to
+``|b_g - b_lin| * 50 ms``). Unlike TLIO, the current bias estimates are also subtracted from the
+samples (``window_subtract_bias``): the network then sees bias-corrected IMU, as from a calibrated
+device. Open loop (``loop="open"``): windows from a given orientation (ground truth or the
+device's), raw samples as in training, and all source calls batched before the filter runs.
 
 Robustness
 ----------
@@ -67,9 +89,11 @@ Output
 ------
 One row per clone (``update_rate_hz``, 20 Hz), the posterior after that clone's update, plus one row
 per update attempt (see :class:`EkfResult`). Initialisation: ``"gt"`` (first ground-truth pose and
-velocity; the evaluation default), ``"static"`` (accelerometer levelling over the detected initial rest,
-zero velocity, gyro bias from the rest mean, yaw 0), ``"device"`` (as static, yaw — and without a rest,
-attitude — from the device's orientation), or an explicit :class:`InitialState`.
+velocity; the evaluation default), ``"static"`` (accelerometer levelling over the detected initial
+rest, zero velocity, gyro bias from the rest mean, yaw 0, with the levelling error's correlation
+with the accelerometer bias in the prior), ``"device"`` (as static, yaw — and without a rest,
+attitude — from the device's orientation), or an explicit :class:`InitialState`. Without a detected
+rest, ``static`` levels on the first ``static_window_s`` with ``no_rest_sigma_*`` priors.
 """
 
 from __future__ import annotations
@@ -90,9 +114,7 @@ from filter.strapdown import (
     cumulative_rotations,
     gyro_step_integrals,
     InvariantStep,
-    predict_interval,
     preintegrate,
-    small_exp,
     step_rotvecs,
 )
 from lio.data.sequence import Sequence
@@ -685,7 +707,8 @@ def _init_static(seq: Sequence, imu: _Imu, cfg: EkfConfig, use_device: bool) -> 
 # Open-loop windows
 
 
-def _open_loop_windows(seq: Sequence, imu: _Imu, cfg: EkfConfig, k_starts: np.ndarray, W: int) -> np.ndarray:
+def _open_loop_world(seq: Sequence, imu: _Imu, cfg: EkfConfig) -> tuple[np.ndarray, np.ndarray]:
+    """World-frame samples ``[R gyro, R acc]`` (N, 6) and yaw (N,) from the open-loop orientation."""
     if cfg.open_loop_orientation == "gt":
         if seq.gt is None:
             raise LioError("open loop with orientation 'gt' needs ground truth", path=seq.name, field="gt")
@@ -697,13 +720,16 @@ def _open_loop_windows(seq: Sequence, imu: _Imu, cfg: EkfConfig, k_starts: np.nd
         rot = interpolate_rotations(imu.t, imu.t[imu.grid_index], np.asarray(seq.device_q_wb_xyzw, float))
     R = rot.as_matrix()
     xw = np.concatenate([np.einsum("nij,nj->ni", R, imu.gyro), np.einsum("nij,nj->ni", R, imu.acc)], axis=1)
-    yaw = yaw_rad(R)
-    view = np.lib.stride_tricks.sliding_window_view(xw, W, axis=0)  # (N-W+1, 6, W)
-    win = view[k_starts]
+    return xw, yaw_rad(R)
+
+
+def _open_loop_windows(xw: np.ndarray, yaw: np.ndarray, k_starts: np.ndarray, W: int) -> np.ndarray:
+    """Network-frame windows (B, 6, W) float32 starting at samples ``k_starts``."""
+    win = np.lib.stride_tricks.sliding_window_view(xw, W, axis=0)[k_starts]  # (B, 6, W)
     RzT = rot_z(-yaw[k_starts])
     out = np.empty(win.shape, dtype=np.float32)
-    out[:, 0:3] = np.einsum("bij,bjw->biw", RzT, win[:, 0:3])
-    out[:, 3:6] = np.einsum("bij,bjw->biw", RzT, win[:, 3:6])
+    out[:, 0:3] = RzT @ win[:, 0:3]
+    out[:, 3:6] = RzT @ win[:, 3:6]
     return out
 
 
@@ -841,10 +867,11 @@ def _run_ekf(seq: Sequence, source: MeasurementSource | None, config: EkfConfig,
         open_Z = np.full((n_int + 1, 3), np.nan)
         open_C = np.full((n_int + 1, 3, 3), np.nan)
         jv = js[valid]
+        world = _open_loop_world(seq, imu, cfg) if needs_imu else None
         for b0 in range(0, jv.shape[0], cfg.source_batch):
             jb = jv[b0:b0 + cfg.source_batch]
             kb = k_int[jb - nw]
-            imu_n = _open_loop_windows(seq, imu, cfg, kb, W) if needs_imu else None
+            imu_n = _open_loop_windows(world[0], world[1], kb, W) if needs_imu else None
             z, cov = source(imu.t[kb], imu.t[kb + W], imu_n)
             n_src_calls += 1
             z, cov = _check_source_output(z, cov, jb.shape[0])

@@ -29,8 +29,9 @@ Error state and noise
 Error state ``[dtheta, dv, dp, db_g, db_a]`` (15), rotation error global / left:
 ``R = Exp(dtheta) R_hat``; the rest additive. Noise is continuous-time white noise of the
 :class:`~filter.noise.ImuNoise` densities, discretised per step as ``sigma^2 dt`` on the integrated
-increments (rotation: ``R_{k+1} Jr(phi_k)``; velocity ``R_k``, position ``dt / 2 R_k`` for the same
-velocity increment, as TLIO's ``G``) and ``eta^2 dt`` on the biases (random walk).
+increments (rotation: isotropic ``sigma_g^2 dt I``, the exact ``R_{k+1} Jr(phi_k)`` input matrix has
+``G G^T = I + O(|phi|^2)``; velocity ``sigma_a^2 dt I``, position ``dt / 2`` of the same velocity
+increment, as TLIO's ``G``) and ``eta^2 dt`` on the biases (random walk).
 
 Preintegration (Forster et al., on-manifold preintegration)
 -----------------------------------------------------------
@@ -46,10 +47,13 @@ frame. The bias Jacobians are blocks of ``Phi`` (``dR`` right-Jacobian ``J_R = d
     v_j = v_i + g T + R_i (dv + J_vg db_g + J_va db_a)
     p_j = p_i + v_i T + g T^2 / 2 + R_i (dp + J_pg db_g + J_pa db_a)
 
-and the global error transition and noise over the interval are ``F = T Phi T^T``, ``Q = T Sigma T^T``
-with ``T = diag(R_i, R_i, R_i, I, I)`` — one covariance step per interval instead of ``s``. Because
-``Phi`` is the product of the per-step Jacobians of the *same* discrete map, this equals per-sample
-propagation up to the bias linearisation (second order in ``b - b_bar``); see ``tests/test_ekf.py``.
+and the global (additive) error transition and noise over the interval are ``F = T Phi T^T``,
+``Q = T Sigma T^T`` with ``T = diag(R_i, R_i, R_i, I, I)`` (:func:`interval_transition`) — one covariance
+step per interval instead of ``s``. Because ``Phi`` is the product of the per-step Jacobians of the
+*same* discrete map, this equals per-sample propagation up to the bias linearisation (second order
+in ``b - b_bar``) and the in-interval effect of the bias random walk (1e-8 relative); see
+``tests/test_ekf.py``. The EKF uses the same quantities in right-invariant coordinates
+(:class:`InvariantStep`).
 """
 
 from __future__ import annotations

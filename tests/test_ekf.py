@@ -22,16 +22,19 @@ from filter.ekf import (
     InitialState,
     build_closed_loop_window,
     detect_rest,
+    invariant_jacobian,
     joseph_update,
     level_rotation,
     measurement_model,
     run_ekf,
+    window_from_intervals,
 )
 from filter.noise import IMU_NOISE_PRESETS
 from filter.sources import OracleSource
 from filter.strapdown import (
     InvariantStep,
     gyro_step_integrals,
+    interval_transition,
     predict_interval,
     preintegrate,
     propagate_nominal,
@@ -39,10 +42,10 @@ from filter.strapdown import (
 )
 from lio.config import from_dict
 from lio.data.imu_model import IMU_GRADES
-from lio.data.sequence import GroundTruth, ImuData, Sequence
+from lio.data.sequence import GroundTruth, ImuData
 from lio.data.simulator import simulate_sequence_with_truth
 from lio.errors import LioError
-from lio.geometry import gravity_w, right_jacobian, rot_z, skew, so3_exp, so3_log, yaw_rad
+from lio.geometry import gravity_w, right_jacobian, rot_z, so3_exp, so3_log, yaw_rad
 
 G = 9.81
 DT = 1.0 / 200.0
@@ -184,9 +187,7 @@ def test_interval_covariance_equals_per_sample_propagation():
     g = gravity_w(G)
     R, v, p, P = R0, v0, p0, P0
     for m in range(len(pre)):
-        T = np.eye(15)
-        T[0:3, 0:3] = T[3:6, 3:6] = T[6:9, 6:9] = R
-        F, Q = T @ pre.Phi[m] @ T.T, T @ pre.Sigma[m] @ T.T
+        F, Q = interval_transition(pre, m, R)
         R, v, p = predict_interval(R, v, p, bg, ba, pre, m, g)
         P = F @ P @ F.T + Q
     Rr, vr, pr, Pr = propagate_per_sample(R0, v0, p0, bg, ba, P0, gy, ac, DT, PHONE, omega_int=oi)
@@ -329,6 +330,16 @@ def test_measurement_jacobian_matches_finite_differences(pitch_deg):
         if invariant:  # a global yaw rotation is unobservable, whatever the estimate
             u = np.r_[0, 0, 1, 0, 0, 0, 0, 0, 1, 0, 0, 0]
             assert np.abs(H @ u).max() < 1e-12
+
+
+def test_invariant_jacobian_helper():
+    rng = np.random.default_rng(1)
+    for _ in range(3):
+        R_i = so3_exp(rng.normal(size=3))
+        p_i, p_j = rng.normal(size=3) * 10, rng.normal(size=3) * 10
+        _, H9, _ = measurement_model(R_i, p_i, p_j, 1.0)
+        _, H12, _ = measurement_model(R_i, p_i, p_j, 1.0, invariant=True)
+        np.testing.assert_allclose(invariant_jacobian(H9, p_i, p_j), H12, atol=1e-12)
 
 
 def test_joseph_update_matches_filterpy():
@@ -484,6 +495,17 @@ def test_device_init_takes_yaw_from_device_orientation():
     assert yaw_rad(res.R_wb[0]) == pytest.approx(yaw_rad(R_dev), abs=1e-9)
 
 
+def test_gt_init_velocity_from_finite_differences():
+    seq, _ = _sim(3, 15.0, "phone")
+    k = int(seq.attrs["initial_rest_s"] * 200) + 1000  # start while walking
+    sub = _slice_seq(seq, k, len(seq.imu.t_s))
+    no_v = sub.replace(gt=GroundTruth(sub.gt.t_s, sub.gt.p_w_m, sub.gt.q_wb_xyzw, None))
+    res = run_ekf(no_v, None, EkfConfig(), progress=True)
+    assert res.init["velocity_from"] == "finite differences of gt/p"
+    np.testing.assert_allclose(res.v_w_m_s[0], sub.gt.v_w_m_s[0], atol=0.02)
+    assert res.t_s[0] == pytest.approx(sub.imu.t_s[0])
+
+
 def test_static_init_without_rest_falls_back():
     seq, _ = _sim(3, 20.0, "phone")
     k = int(seq.attrs["initial_rest_s"] * 200) + 200  # start while walking
@@ -539,6 +561,29 @@ def test_closed_loop_window_from_true_state_equals_ground_truth_window():
     assert w[5].mean() == pytest.approx(G, abs=0.5)  # gravity kept
 
 
+def test_fast_window_path_matches_the_integrator():
+    """The filter's window from its preintegrated intervals (bias-corrected to the current b_g) vs a
+    fresh integration of the 200 samples: equal to |b_g - b_lin| x 50 ms of rotation."""
+    seq, _ = _sim(0, 10.0, "phone")
+    g, a = seq.imu.gyro_rad_s, seq.imu.acc_m_s2
+    oi = gyro_step_integrals(g, DT)
+    k = 600
+    b_lin = np.array([1e-3, -2e-3, 1e-3])
+    b_g, b_a = b_lin + [5e-4, -3e-4, 2e-4], np.array([0.02, 0.01, -0.03])
+    pre = preintegrate(g[k:k + 201], a[k:k + 201], oi[k:k + 200], DT, 10, b_lin, b_a, PHONE)
+    R_i = so3_exp(np.array([0.3, -0.2, 1.0]))
+    exact = build_closed_loop_window(g[k:k + 200], a[k:k + 200], oi[k:k + 199], DT, R_i, b_g, b_a)
+    fast = window_from_intervals(g[k:k + 200], a[k:k + 200], R_i, b_g, b_a, pre.dR, pre.J_R, pre.dR_samples[:, :10],
+                                 np.tile(b_lin, (20, 1)))
+    dev = np.linalg.norm(b_g - b_lin) * 0.05  # rad
+    assert np.abs(fast[3:6] - exact[3:6]).max() < 2 * dev * 12.0  # accel ~ g + dynamics
+    assert np.abs(fast[0:3] - exact[0:3]).max() < 2 * dev * 5.0
+    same = window_from_intervals(g[k:k + 200], a[k:k + 200], R_i, b_lin, b_a, pre.dR, pre.J_R, pre.dR_samples[:, :10],
+                                 np.tile(b_lin, (20, 1)))
+    ref = build_closed_loop_window(g[k:k + 200], a[k:k + 200], oi[k:k + 199], DT, R_i, b_lin, b_a)
+    np.testing.assert_allclose(same, ref, atol=1e-5)  # at the linearisation point: float32 rounding only
+
+
 def test_closed_loop_windows_use_filter_state_and_subtract_bias():
     seq, _ = _sim(1, 12.0, "phone")
     rec = _WindowRecorder(_GridOracle(seq))
@@ -570,6 +615,11 @@ def test_open_loop_batches_all_source_calls():
     wins = np.concatenate(rec.windows)
     k0 = int(round(rec.t_i[0][0] * 200))
     np.testing.assert_allclose(wins[0], _gt_window(seq, k0), atol=1e-4)  # from ground-truth orientation
+    rec_d = _WindowRecorder(_oracle(seq))
+    assert run_ekf(seq, rec_d, replace(cfg, open_loop_orientation="device")).ok
+    # the device orientation (game-rotation-vector-like) differs from the truth by ~0.3 deg tilt + yaw drift
+    d = np.concatenate(rec_d.windows)[0] - wins[0]
+    assert 1e-4 < np.abs(d[3:6]).max() < 0.2
 
 
 def test_closed_and_open_loop_agree_for_the_oracle():

@@ -114,7 +114,7 @@ def main() -> None:
             e = res.p_w_m[-1] - gt.p_w_m[int(round(res.t_s[-1] * rate))]
             entry["final_position_error_m"] = round(float(np.linalg.norm(e)), 3)
         results[name] = entry
-        return wall
+        return cpu
 
     # pure dead reckoning of a phone IMU exceeds any speed check within a minute: disable it here
     record("propagation_only", lambda: run_ekf(seq, None, EkfConfig(max_speed_m_s=1e9)))
@@ -125,7 +125,7 @@ def main() -> None:
                                                                        seed=1), cfg))
     w_d = record("closed_loop_imu_windows", lambda: run_ekf(seq, InstantWindowSource(), cfg))
     n_upd = results["closed_loop_imu_windows"]["updates"]
-    results["window_build_us"] = round(max(w_d - w_c, 0.0) / max(n_upd, 1) * 1e6, 1)
+    results["window_build_us"] = round((w_d - w_c) / max(n_upd, 1) * 1e6, 1)  # from CPU times
 
     stock = OracleSource(gt.t_s, gt.p_w_m, gt.q_wb_xyzw, args.sigma, seed=1)
     k = 20
