@@ -749,55 +749,6 @@ def _check_source_output(z, cov, B: int) -> tuple[np.ndarray, np.ndarray]:
 # thread, 145 ms with two threads on a busy 2-core box). The run is therefore single-threaded.
 
 
-class _BlasOneThread:
-    """Limit BLAS to one thread inside the block: threadpoolctl when installed, else numpy's bundled
-    OpenBLAS through ctypes (Linux), else nothing."""
-
-    _SYMBOLS = (("scipy_openblas_get_num_threads64_", "scipy_openblas_set_num_threads64_"),
-                ("scipy_openblas_get_num_threads", "scipy_openblas_set_num_threads"),
-                ("openblas_get_num_threads64_", "openblas_set_num_threads64_"),
-                ("openblas_get_num_threads", "openblas_set_num_threads"))
-
-    def __enter__(self):
-        self._ctx = None
-        self._restore = []
-        try:
-            from threadpoolctl import threadpool_limits
-
-            self._ctx = threadpool_limits(limits=1, user_api="blas")
-            self._ctx.__enter__()
-            return self
-        except Exception:
-            self._ctx = None
-        try:
-            import ctypes
-
-            with open("/proc/self/maps") as fh:
-                libs = {ln.split()[-1] for ln in fh if "openblas" in ln.lower() and ".so" in ln}
-            for path in sorted(libs):
-                lib = ctypes.CDLL(path)
-                for get, set_ in self._SYMBOLS:
-                    if hasattr(lib, get) and hasattr(lib, set_):
-                        old = int(getattr(lib, get)())
-                        getattr(lib, set_)(1)
-                        self._restore.append((getattr(lib, set_), old))
-                        break
-        except Exception:  # pragma: no cover - best effort only
-            pass
-        return self
-
-    def __exit__(self, *exc):
-        if self._ctx is not None:
-            self._ctx.__exit__(*exc)
-        for set_, old in self._restore:
-            set_(old)
-        return False
-
-
-# ----------------------------------------------------------------------------------------------
-# The filter
-
-
 def run_ekf(seq: Sequence, source: MeasurementSource | None, config: EkfConfig = EkfConfig(),
             init: str | InitialState = "gt", progress: bool = False) -> EkfResult:
     """Run the EKF over ``seq`` with measurements from ``source`` (``None``: propagation only).
@@ -805,7 +756,11 @@ def run_ekf(seq: Sequence, source: MeasurementSource | None, config: EkfConfig =
     ``init``: ``"gt"``, ``"static"``, ``"device"`` or an :class:`InitialState` (its ``t_s`` is rounded to
     the IMU grid). See the module docstring for everything else.
     """
-    with _BlasOneThread():
+    from threadpoolctl import threadpool_limits
+
+    # the covariance algebra is on small matrices: multithreaded BLAS only adds overhead
+    # (a 141x141 Cholesky took 145 ms instead of 0.3 ms with OpenBLAS threads on a busy machine)
+    with threadpool_limits(limits=1, user_api="blas"):
         return _run_ekf(seq, source, config, init, progress)
 
 

@@ -18,9 +18,10 @@ from __future__ import annotations
 from typing import Protocol
 
 import numpy as np
+from scipy.spatial.transform import Slerp
 
 from lio.errors import LioError
-from lio.geometry import interpolate_positions, interpolate_rotations, rot_z, yaw_rad
+from lio.geometry import Rotation, interpolate_positions, rot_z, yaw_rad
 
 
 class MeasurementSource(Protocol):
@@ -50,6 +51,7 @@ class OracleSource:
         self.q_gt_wb_xyzw = np.asarray(q_gt_wb_xyzw, dtype=float)
         self.sigma_m_s = float(sigma_m_s)
         self.rng = np.random.default_rng(seed)
+        self._slerp = Slerp(self.t_gt_s, Rotation.from_quat(self.q_gt_wb_xyzw))  # built once: calls are many
 
     def mean_velocity(self, t_i_s: np.ndarray, t_j_s: np.ndarray) -> np.ndarray:
         """Noise-free ``Rz(psi_i)^T (p(t_j) - p(t_i)) / (t_j - t_i)``, (B, 3)."""
@@ -61,7 +63,7 @@ class OracleSource:
             raise LioError("oracle request outside the ground-truth time span", field="t_i_s")
         dp = interpolate_positions(t_j, self.t_gt_s, self.p_gt_w_m) - interpolate_positions(t_i, self.t_gt_s,
                                                                                             self.p_gt_w_m)
-        psi = yaw_rad(interpolate_rotations(t_i, self.t_gt_s, self.q_gt_wb_xyzw).as_matrix())
+        psi = yaw_rad(self._slerp(np.clip(t_i, self.t_gt_s[0], self.t_gt_s[-1])).as_matrix())
         return np.einsum("bji,bj->bi", rot_z(psi), dp) / (t_j - t_i)[:, None]
 
     def __call__(self, t_i_s, t_j_s, imu_n=None):

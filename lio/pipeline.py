@@ -168,8 +168,9 @@ def load_filter_settings(path: Path | None, *, oracle: bool) -> FilterSettings:
     """Defaults, or a YAML file with optional ``ekf:``/``smoother:`` mappings of config fields.
 
     With the oracle (independent white noise per measurement) the measurement covariance is used
-    as reported (``meas_cov_scale = 1``) unless the file says otherwise; with a network the EKF keeps
-    TLIO's x10 for overlapping, correlated windows.
+    as reported (``meas_cov_scale = 1``) and the EKF runs open loop (all oracle calls batched; the
+    oracle ignores the windows) unless the file says otherwise; with a network the EKF keeps TLIO's
+    x10 for overlapping, correlated windows and builds each window from its own state (closed loop).
     """
     from dataclasses import replace as dc_replace
 
@@ -186,6 +187,9 @@ def load_filter_settings(path: Path | None, *, oracle: bool) -> FilterSettings:
     smoother = from_dict(SmootherConfig, doc.get("smoother") or {}, where="smoother", path=path)
     if oracle and "meas_cov_scale" not in (doc.get("ekf") or {}):
         ekf = dc_replace(ekf, meas_cov_scale=1.0)
+    if oracle and "loop" not in (doc.get("ekf") or {}):
+        # the oracle ignores the windows: batching its calls up front gives the same estimate, faster
+        ekf = dc_replace(ekf, loop="open")
     src = doc.get("network_orientation_source", "gt")
     if src not in ("gt", "device"):
         raise LioError(f"must be 'gt' or 'device', got {src!r}", path=path, field="network_orientation_source")
