@@ -49,6 +49,10 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--grade", default="phone")
     ap.add_argument("--sigma", type=float, default=0.1, help="oracle noise [m/s]")
+    ap.add_argument("--network", default="ionext", help="closed loop with this registered model in the loop "
+                    "(random weights: speed only) or a checkpoint/exported file; 'none' to skip")
+    ap.add_argument("--network-duration", type=float, default=120.0,
+                    help="length of the (separate) simulated sequence for the network-in-the-loop run [s]")
     args = ap.parse_args()
 
     from filter.ekf import EkfConfig, run_ekf
@@ -126,6 +130,40 @@ def main() -> None:
     w_d = record("closed_loop_imu_windows", lambda: run_ekf(seq, InstantWindowSource(), cfg))
     n_upd = results["closed_loop_imu_windows"]["updates"]
     results["window_build_us"] = round((w_d - w_c) / max(n_upd, 1) * 1e6, 1)  # from CPU times
+
+    if args.network != "none":
+        # closed loop with the network in the loop: one window per update, built from the filter's state
+        from pathlib import Path as _Path
+
+        from lio.pipeline import LoadedNet, NetworkSource, load_velocity_net
+
+        if _Path(args.network).is_file():
+            net = load_velocity_net(args.network)
+        else:
+            import torch
+
+            from network.export import VelocityNet
+            from network.registry import build_model
+
+            model = VelocityNet(build_model(args.network)).eval()
+
+            def predict(imu):
+                with torch.inference_mode():
+                    v, c = model(torch.from_numpy(np.ascontiguousarray(imu, dtype=np.float32)))
+                return v.double().numpy(), c.double().numpy()
+
+            torch.set_num_threads(1)
+            net = LoadedNet(predict, {"window_samples": n_win, "imu_rate_hz": rate}, _Path(args.network))
+        seq_n = simulate_sequence("bench_net", args.network_duration, seed=args.seed + 1, imu_grade=args.grade)
+        span = seq_n.duration_s
+        source = NetworkSource(net)
+        t0 = time.perf_counter()
+        res_n = run_ekf(seq_n, source, cfg)
+        wall = time.perf_counter() - t0
+        results[f"closed_loop_{_Path(args.network).stem}"] = {
+            "status": res_n.status, "sequence_s": round(span, 1), "wall_s": round(wall, 3),
+            "realtime_factor": round(span / wall, 1), "network_calls": source.calls,
+            "ms_per_update": round(wall / max(source.calls, 1) * 1e3, 2)}
 
     stock = OracleSource(gt.t_s, gt.p_w_m, gt.q_wb_xyzw, args.sigma, seed=1)
     k = 20
