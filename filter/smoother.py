@@ -13,8 +13,9 @@ The graph (DESIGN section 8)::
 ``[0, 0, -g]``); the :class:`~filter.noise.ImuNoise` densities go in as continuous-time
 covariances (``N_g^2 I``, ``N_a^2 I``; bias random walk ``K^2 I``), integration covariance
 ``integration_sigma^2 I``. Between two IMU samples the *midpoint* of the two samples is held
-over the step (second-order for the rate). The bias the preintegration is linearised about is
-the initial bias estimate (``B(0)``'s prior mean); CombinedImuFactor corrects to first order.
+over the step (second-order for the rate). The bias each interval's preintegration is linearised
+about is its bias in the initial values (batch: from the chunked initialisation below; fixed-lag:
+the current estimate of the previous keyframe); CombinedImuFactor corrects to first order.
 
 **Network factor.** ``psi_i = atan2(R_i[1,0], R_i[0,0])`` (:func:`lio.geometry.yaw_rad`), ``T`` the
 actual ``t_j - t_i``. It is a :class:`gtsam.CustomFactor` with analytic Jacobians in gtsam's
@@ -38,13 +39,24 @@ bias estimate) or the sequence's device orientation (``"device"``), then the yaw
 removed (DESIGN section 3). The gyro-only tilt drifts on long sequences; ``window_refine_passes``
 (batch mode) rebuilds the windows from the smoother's own orientation and solves again.
 
-**Initial values** (batch). Orientation from the same gyro integration; velocity from the
-measurements, ``v_w(c) = Rz(psi_i) z`` placed at the window centre ``c = (t_i + t_j) / 2`` and
-interpolated (clamped) to the keyframes; positions from trapezoidal integration of those
-velocities; biases from the prior mean. Pure IMU prediction would drift by metres per minute
-with phone-grade sensors, while this initial guess is already within the network's own
-drift, so LM starts in the basin. The fixed-lag mode is causal: it predicts each new keyframe
-from the current estimate of the previous one with the preintegrated IMU (``pim.predict``).
+**Initial values** (batch). Unless the gyro was calibrated at rest (then the single-pass guess
+below is kept: its attitude drift, bias-prior sigma x duration, is under ``init_max_drift_rad``;
+counter ``init_chunked``), solved chunk by chunk (``init_chunk_s``, 3 s; see
+:func:`_chunked_initial_values`): each chunk starts from the solved state at its first keyframe,
+takes its orientation from gyro integration with the *estimated* gyro bias, its velocity from the
+measurements (``v_w(c) = Rz(psi_i) z`` placed at the window centre ``c = (t_i + t_j) / 2`` and
+interpolated, clamped, to the keyframes) and its positions from trapezoidal integration of those;
+a few LM iterations on the chunk's factors, anchored by the priors (first chunk) or the previous
+chunk's joint marginal on ``X, V, B``, then fix it. The full batch LM starts from the stitched
+result. Pure IMU prediction would drift by metres per minute with phone-grade sensors; the
+measurement velocities keep the guess within the network's own drift. ``init_chunk_s = 0`` gives
+the former single-pass guess (gyro integration over the whole sequence with the initial bias
+estimate, biases at the prior mean): fine after a rest-calibrated start, but on EuRoC (in flight
+from the first sample, no rest, ADIS16448 gyro bias ~0.08 rad/s) that orientation was off by
+radians within a minute and LM stopped at 50 iterations 12 m off on MH_03_medium. On MH_03 and
+V1_01 the chunked start reaches the same optimum (cost to 1e-5) as a start from ground truth.
+The fixed-lag mode is causal: it predicts each new keyframe from the current estimate of the
+previous one with the preintegrated IMU (``pim.predict``).
 
 **Priors.** ``init="gt"`` (evaluation default): pose at the first keyframe from ground truth
 (interpolated), isotropic sigmas ``prior_rot_sigma_rad`` / ``prior_pos_sigma_m``, velocity from
@@ -76,7 +88,9 @@ of 6 s). Fixed-lag: ``IncrementalFixedLagSmoother`` over iSAM2 with QR factorisa
 ``IndeterminantLinearSystem`` on these stiff IMU chains after 10-30 s of data).
 
 **Cost** (``tools/bench_smoother.py``, 2 shared CPU cores): batch ~80-150x real time (10 min: 6000
-keyframes, 18000 variables, ~12000 factors, 5 LM iterations in ~7 s), fixed-lag ~8-12x real time
+keyframes, 18000 variables, ~12000 factors, 5 LM iterations in ~7 s) with the single-pass guess;
+the chunked initialisation costs about as much again as the final LM or more (EuRoC MH_03_medium,
+132 s: 2.7 s of 3.7 s; V1_01_easy, 144 s: 2.7 s of 8.3 s), fixed-lag ~8-12x real time (EuRoC 10-13 s)
 (about 10 ms per keyframe update, independent of the sequence length). Marginals
 (``marginals=True``) factor the full information matrix once (``gtsam.Marginals``, ~0.1-0.3 s per
 minute of data) and query every ``marginals_every``-th keyframe; in fixed-lag mode they are the
@@ -182,6 +196,15 @@ class SmootherConfig:
     window_refine_passes: int = 0
     """Batch, ``needs_imu`` sources: rebuild the windows from the solution and re-solve this often."""
     source_batch: int = 2048
+    init_chunk_s: float = 3.0
+    """Batch initial values are solved chunk by chunk over this many seconds (0: never); see
+    :func:`_chunked_initial_values`."""
+    init_max_drift_rad: float = 0.1
+    """... unless the single-pass guess is trusted: its attitude drift, the gyro-bias prior sigma x the
+    sequence duration, is below this (a rest-calibrated gyro). 0: always chunked."""
+    init_chunk_iterations: int = 4
+    """LM iterations per initialisation chunk (4 and 10 reached the same batch optimum on EuRoC and
+    PyShoe; 4 is ~30 % faster overall)."""
 
     def __post_init__(self) -> None:
         def bad(msg: str, name: str):
@@ -227,6 +250,14 @@ class SmootherConfig:
                 bad(f"must be >= 0, got {getattr(self, name)}", name)
         if self.absolute_error_tol < 0:
             bad("must be >= 0", "absolute_error_tol")
+        min_chunk = self.window_s + self.keyframe_dt_s - 1e-9
+        if not (math.isfinite(self.init_chunk_s) and (self.init_chunk_s == 0 or self.init_chunk_s >= min_chunk)):
+            bad(f"must be 0 (off) or >= window_s + one keyframe ({self.window_s + self.keyframe_dt_s:g} s), "
+                f"got {self.init_chunk_s}", "init_chunk_s")
+        if not (math.isfinite(self.init_max_drift_rad) and self.init_max_drift_rad >= 0):
+            bad(f"must be >= 0, got {self.init_max_drift_rad}", "init_max_drift_rad")
+        if int(self.init_chunk_iterations) < 1:
+            bad(f"must be >= 1, got {self.init_chunk_iterations}", "init_chunk_iterations")
 
     @property
     def noise(self) -> ImuNoise:
@@ -674,13 +705,14 @@ class _GraphBuilder:
         p.setBiasAccCovariance(np.eye(3) * n.acc_bias_rw_m_s3_sqrthz ** 2)
         return p
 
-    def pim(self, k: int):
-        """Preintegrated measurements over keyframe interval k -> k+1 (None if the chain is broken)."""
+    def pim(self, k: int, bias=None):
+        """Preintegrated measurements over keyframe interval k -> k+1 (None if the chain is broken),
+        linearised about ``bias`` (a ``ConstantBias``; default the initial estimate ``bias_hat``)."""
         kind = self.prep.interval_kind[k]
         if kind == 2:
             return None
         pim = self.gtsam.PreintegratedCombinedMeasurements(self.params_gap if kind == 1 else self.params,
-                                                           self.bias_hat)
+                                                           self.bias_hat if bias is None else bias)
         a, b = self.prep.kf[k], self.prep.kf[k + 1]
         acc, gyro, dt = self.acc_mid, self.gyro_mid, self.dt
         for n in range(a, b):
@@ -745,6 +777,110 @@ def _initial_states(prep: _Prepared, meas: _Measurements, R_samples: np.ndarray)
     p_kf = prep.p0 + np.concatenate([np.zeros((1, 3)),
                                      np.cumsum(0.5 * (v_kf[1:] + v_kf[:-1]) * np.diff(t_kf)[:, None], axis=0)])
     return R_kf, v_kf, p_kf
+
+
+def _guess_segment(prep: _Prepared, meas: _Measurements, R: np.ndarray, v: np.ndarray, p: np.ndarray,
+                   bg: np.ndarray, ba: np.ndarray, k0: int, k1: int) -> None:
+    """Fill keyframes ``k0 + 1 .. k1`` in place from the (solved) state at ``k0``: orientation by gyro
+    integration with ``bg[k0]``, velocity from the measurements (rotated with those yaws), positions
+    by trapezoidal integration, biases held."""
+    kf, t = prep.kf, prep.t
+    a, b = kf[k0], kf[k1]
+    P = Rotation.from_quat(_prefix_products(_gyro_increments(t[a:b + 1], prep.gyro[a:b + 1], bg[k0])))
+    R_s = (Rotation.from_matrix(R[k0]) * P).as_matrix()
+    R[k0 + 1:k1 + 1] = R_s[kf[k0 + 1:k1 + 1] - a]
+    t_kf = t[kf]
+    sel = (meas.i <= k1) & (meas.j >= k0)
+    if np.any(sel):
+        psi = yaw_rad(R[meas.i[sel]])
+        v_c = np.einsum("bij,bj->bi", rot_z(psi), meas.z[sel])
+        t_c = 0.5 * (t_kf[meas.i[sel]] + t_kf[meas.j[sel]])
+        order = np.argsort(t_c, kind="stable")
+        t_c, v_c = t_c[order], v_c[order]
+        keep = np.concatenate([[True], np.diff(t_c) > 0])
+        tq = t_kf[k0 + 1:k1 + 1]
+        v[k0 + 1:k1 + 1] = np.stack([np.interp(tq, t_c[keep], v_c[keep, d]) for d in range(3)], axis=1)
+    else:
+        v[k0 + 1:k1 + 1] = v[k0]
+    vv = v[k0:k1 + 1]
+    p[k0 + 1:k1 + 1] = p[k0] + np.cumsum(0.5 * (vv[1:] + vv[:-1]) * np.diff(t_kf[k0:k1 + 1])[:, None], axis=0)
+    bg[k0 + 1:k1 + 1] = bg[k0]
+    ba[k0 + 1:k1 + 1] = ba[k0]
+
+
+def _chunked_initial_values(gb: "_GraphBuilder", prep: _Prepared, cfg: SmootherConfig, meas: _Measurements):
+    """Batch initial values solved chunk by chunk, ``(R, v, p, b_g, b_a)`` per keyframe.
+
+    Chunk ``[k0, k1]`` (``init_chunk_s``) starts from the solved state at ``k0``: orientation by gyro
+    integration with the *estimated* gyro bias, velocity from the measurements, positions integrated
+    (:func:`_guess_segment`); then LM (``init_chunk_iterations``) on the chunk's IMU factors, its
+    network factors (both ends inside the chunk) and, at ``k0``, the priors (first chunk) or the
+    joint Gaussian marginal of ``X, V, B(k0)`` from the previous chunk (a sliding-window filter;
+    measurements straddling a chunk boundary are left out of the initialisation only).
+
+    Why: integrating the gyroscope over the whole sequence with the initial bias estimate (what
+    ``init_chunk_s = 0`` does) is only good with a rest-calibrated gyro. EuRoC starts in flight
+    (no rest: bias prior mean 0) and its ADIS16448 has ~0.08 rad/s of bias: the guess was off by
+    radians in attitude after a minute, the initial cost 2.8e9 and LM stopped after 50 iterations
+    at a 12 m ATE on MH_03_medium. Solved chunks re-seed the attitude and carry the bias forward.
+    """
+    import gtsam
+
+    X, V, B = gb.X, gb.V, gb.B
+    K = prep.kf.shape[0]
+    R = np.zeros((K, 3, 3))
+    v = np.zeros((K, 3))
+    p = np.zeros((K, 3))
+    bg = np.zeros((K, 3))
+    ba = np.zeros((K, 3))
+    R[0], v[0], p[0], bg[0] = prep.R0, prep.v0, prep.p0, prep.bias_g0
+    L = max(1, int(round(cfg.init_chunk_s / cfg.keyframe_dt_s)))
+    sub = dataclasses.replace(cfg, max_iterations=int(cfg.init_chunk_iterations))
+    anchor = None
+    k0 = 0
+    while k0 < K - 1:
+        k1 = min(K - 1, k0 + L)
+        if K - 1 - k1 < L // 2:
+            k1 = K - 1  # no short last chunk
+        _guess_segment(prep, meas, R, v, p, bg, ba, k0, k1)
+        graph = gtsam.NonlinearFactorGraph()
+        for f in gb.prior_factors() if anchor is None else anchor:
+            graph.add(f)
+        b0 = gtsam.imuBias.ConstantBias(ba[k0], bg[k0])
+        for k in range(k0, k1):
+            for f in gb.imu_factors(k, gb.pim(k, b0)):
+                graph.add(f)
+        for m in np.nonzero((meas.i >= k0) & (meas.j <= k1))[0]:
+            graph.add(gb.net_factor(meas, int(m)))
+        values = gtsam.Values()
+        for k in range(k0, k1 + 1):
+            values.insert(X(k), gtsam.Pose3(gtsam.Rot3(R[k]), p[k]))
+            values.insert(V(k), v[k])
+            values.insert(B(k), gtsam.imuBias.ConstantBias(ba[k], bg[k]))
+        key_dims = ([(X(k), 6) for k in range(k0, k1 + 1)] + [(V(k), 3) for k in range(k0, k1 + 1)]
+                    + [(B(k), 6) for k in range(k0, k1 + 1)])
+        result = _levenberg_marquardt(graph, values, key_dims, sub)[0]
+        for k in range(k0, k1 + 1):
+            P = result.atPose3(X(k))
+            R[k], p[k] = P.rotation().matrix(), P.translation()
+            v[k] = result.atVector(V(k))
+            b = result.atConstantBias(B(k))
+            bg[k], ba[k] = b.gyroscope(), b.accelerometer()
+        if k1 < K - 1:
+            # marginal on X, V, B(k1): eliminate the rest (QR: Cholesky fails on these stiff chains)
+            elim = gtsam.Ordering()
+            for k in range(k0, k1):
+                for key in (X(k), V(k), B(k)):
+                    elim.push_back(key)
+            _, marginal = graph.linearize(result).eliminatePartialSequential(elim, gtsam.EliminateQR)
+            lin = gtsam.Values()
+            lin.insert(X(k1), result.atPose3(X(k1)))
+            lin.insert(V(k1), result.atVector(V(k1)))
+            lin.insert(B(k1), result.atConstantBias(B(k1)))
+            anchor = [gtsam.LinearContainerFactor(marginal.at(n), lin) for n in range(marginal.size())
+                      if marginal.at(n) is not None]
+        k0 = k1
+    return R, v, p, bg, ba
 
 
 def _sigmas_from_cov(R: np.ndarray, cov6: np.ndarray) -> tuple[np.ndarray, float]:
@@ -896,24 +1032,45 @@ def _run_batch(prep: _Prepared, cfg: SmootherConfig, meas: _Measurements, R_samp
     graph = gtsam.NonlinearFactorGraph()
     for f in gb.prior_factors():
         graph.add(f)
+    warnings: list[str] = []
+    timings = dict(timings)
+    counters = dict(counters)
+    t_init = time.perf_counter()
+    R_kf = None
+    drift = prep.bias_g0_sigma * float(prep.t[-1] - prep.t[0])
+    counters["init_chunked"] = int(cfg.init_chunk_s > 0 and drift >= cfg.init_max_drift_rad)
+    if counters["init_chunked"]:
+        try:
+            R_kf, v_kf, p_kf, bg_kf, ba_kf = _chunked_initial_values(gb, prep, cfg, meas)
+            if not all(np.all(np.isfinite(x)) for x in (R_kf, v_kf, p_kf, bg_kf, ba_kf)):
+                raise RuntimeError("non-finite chunk solution")
+        except Exception as exc:  # noqa: BLE001 - fall back to the integrated guess
+            R_kf = None
+            warnings.append(f"chunked initialisation failed ({exc.__class__.__name__}); "
+                            "initial values from gyro integration")
+    if R_kf is None:
+        R_kf, v_kf, p_kf = _initial_states(prep, meas, R_samples)
+        bg_kf = np.tile(prep.bias_g0, (K, 1))
+        ba_kf = np.zeros((K, 3))
+    timings["init_s"] = time.perf_counter() - t_init
+    # preintegrate each interval about its initial bias estimate, not the prior mean (EuRoC: 0.08 rad/s
+    # from a zero prior); the first-order correction had coped (same optimum on MH_03), this is margin
     for k in _progress(range(K - 1), progress, K - 1, "imu factors"):
-        for f in gb.imu_factors(k, gb.pim(k)):
+        pim = gb.pim(k, gtsam.imuBias.ConstantBias(ba_kf[k], bg_kf[k]))
+        for f in gb.imu_factors(k, pim):
             graph.add(f)
     for m in range(meas.z.shape[0]):
         graph.add(gb.net_factor(meas, m))
-    R_kf, v_kf, p_kf = _initial_states(prep, meas, R_samples)
     values = gtsam.Values()
     for k in range(K):
         values.insert(X(k), gtsam.Pose3(gtsam.Rot3(R_kf[k]), p_kf[k]))
         values.insert(V(k), v_kf[k])
-        values.insert(B(k), gb.bias_hat)
-    counters = dict(counters)
+        values.insert(B(k), gtsam.imuBias.ConstantBias(ba_kf[k], bg_kf[k]))
     counters["imu_factors"] = int(np.sum(prep.interval_kind != 2))
     counters["net_factors"] = int(meas.z.shape[0])
     counters["factors"] = int(graph.size())
     counters["variables"] = int(values.size())
-    timings = dict(timings)
-    timings["build_s"] = time.perf_counter() - t0
+    timings["build_s"] = time.perf_counter() - t0 - timings["init_s"]
 
     t1 = time.perf_counter()
     key_dims = [(X(k), 6) for k in range(K)] + [(V(k), 3) for k in range(K)] + [(B(k), 6) for k in range(K)]
@@ -955,7 +1112,8 @@ def _run_batch(prep: _Prepared, cfg: SmootherConfig, meas: _Measurements, R_samp
             status = f"{status}; marginals_failed: {exc.__class__.__name__}"
         timings["marginals_s"] = time.perf_counter() - t2
     return SmootherResult("batch", init, prep.t[prep.kf].copy(), out["p"], out["v"], out["q"], out["bg"], out["ba"],
-                          status, counters, final_error, initial_error, iterations, timings, p_sig, yaw_sig)
+                          status, counters, final_error, initial_error, iterations, timings, p_sig, yaw_sig,
+                          warnings=warnings)
 
 
 def _run_fixed_lag(prep: _Prepared, cfg: SmootherConfig, meas: _Measurements, counters: dict[str, int],
@@ -1011,7 +1169,7 @@ def _run_fixed_lag(prep: _Prepared, cfg: SmootherConfig, meas: _Measurements, co
                 for f in gb.prior_factors():
                     factors.add(f)
             else:
-                pim = gb.pim(k - 1)
+                pim = gb.pim(k - 1, bias)  # linearised about the current bias estimate
                 for f in gb.imu_factors(k - 1, pim):
                     factors.add(f)
                 if pim is not None:

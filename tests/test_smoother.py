@@ -163,6 +163,13 @@ def test_config_validation():
         SmootherConfig(lag_s=1.0)
     with pytest.raises(LioError, match="imu_noise"):
         SmootherConfig(imu_noise="nope")
+    with pytest.raises(LioError, match="init_chunk_s"):
+        SmootherConfig(init_chunk_s=0.5)
+    with pytest.raises(LioError, match="init_chunk_iterations"):
+        SmootherConfig(init_chunk_iterations=0)
+    with pytest.raises(LioError, match="init_max_drift_rad"):
+        SmootherConfig(init_max_drift_rad=-1.0)
+    assert SmootherConfig(init_chunk_s=0.0).init_chunk_s == 0.0  # 0 = single-pass initial guess
     assert SmootherConfig(keyframe_dt_s=0.05, meas_rate_hz=20).meas_stride_keyframes == 1
     assert SmootherConfig(meas_rate_hz=5).meas_stride_keyframes == 2
 
@@ -232,6 +239,60 @@ def test_biases_move_toward_the_true_ones():
     # start from zero; measured: gyro 0.0126 -> 0.0006 rad/s, acc 0.42 -> 0.006 m/s^2 (60 s)
     assert np.median(np.linalg.norm(r.b_g - bg, axis=1)) < 0.2 * np.linalg.norm(bg[0])
     assert np.median(np.linalg.norm(r.b_a - ba, axis=1)) < 0.2 * np.linalg.norm(ba[0])
+
+
+def _crop_start(seq, t0_s):
+    """Drop the first ``t0_s`` seconds (the initial rest): the sequence starts in motion."""
+    i = int(np.searchsorted(seq.imu.t_s, seq.imu.t_s[0] + t0_s))
+    gt = seq.gt
+    m = int(np.searchsorted(gt.t_s, seq.imu.t_s[i] - 1e-9))
+    return seq.replace(imu=ImuData(seq.imu.t_s[i:], seq.imu.gyro_rad_s[i:], seq.imu.acc_m_s2[i:]),
+                       gt=dataclasses.replace(gt, t_s=gt.t_s[m:], p_w_m=gt.p_w_m[m:], q_wb_xyzw=gt.q_wb_xyzw[m:],
+                                              v_w_m_s=None if gt.v_w_m_s is None else gt.v_w_m_s[m:]))
+
+
+def test_start_in_motion_with_a_large_gyro_bias_needs_the_chunked_initialisation():
+    """The EuRoC failure in miniature: no initial rest (so the gyro-bias prior is 0 +- 0.01 rad/s)
+    and a 0.07 rad/s turn-on bias. The single-pass guess integrates the gyro over the whole
+    sequence with a zero bias (attitude radians off by the end) and LM stops at max_iterations;
+    solving chunk by chunk re-seeds the attitude with the estimated bias."""
+    model = dataclasses.replace(IMU_GRADES["phone"], gyro_turn_on_bias_sigma_rad_s=0.05)
+    seq, truth = simulate_sequence_with_truth("bias", 40.0, 6, model)
+    seq = _crop_start(seq, 5.0)
+    assert np.linalg.norm(truth.errors.gyro_bias_rad_s[0]) > 0.06
+    old = run_smoother(seq, _oracle(seq), SmootherConfig(init_chunk_s=0.0), mode="batch")
+    new = run_smoother(seq, _oracle(seq), SmootherConfig(), mode="batch")
+    assert new.counters["initial_rest_detected"] == 0 and new.counters["init_chunked"] == 1
+    assert old.counters["init_chunked"] == 0
+    # measured: single pass max_iterations, ATE 3.2 m; chunked ok after 4 iterations, 0.18 m
+    assert old.status == "max_iterations" and _ate(old, seq) > 1.0
+    assert new.status == "ok" and _ate(new, seq) < 0.35
+    assert new.final_error < old.final_error
+
+
+def test_chunked_initialisation_reaches_the_single_pass_optimum(walk, batch_result):
+    """Where the single-pass guess works (rest-calibrated gyro), forcing chunks changes nothing."""
+    seq, _ = walk
+    assert batch_result.counters["init_chunked"] == 0  # 2.4 s rest: drift 0.01 rad < 0.1 rad
+    r = run_smoother(seq, _oracle(seq), SmootherConfig(init_max_drift_rad=0.0), mode="batch")
+    assert r.status == "ok" and r.counters["init_chunked"] == 1
+    assert r.final_error == pytest.approx(batch_result.final_error, rel=1e-4)
+    assert np.max(np.linalg.norm(r.p_w_m - batch_result.p_w_m, axis=1)) < 0.01
+
+
+def test_chunked_initialisation_failure_falls_back(walk, monkeypatch):
+    import filter.smoother as smoother_mod
+
+    seq, _ = walk
+    short = _trim(seq, 12.0)
+
+    def boom(*args, **kwargs):
+        raise RuntimeError("Indeterminant linear system")
+
+    monkeypatch.setattr(smoother_mod, "_chunked_initial_values", boom)
+    r = run_smoother(short, _oracle(seq), SmootherConfig(init_max_drift_rad=0.0), mode="batch")
+    assert r.status == "ok"
+    assert any("chunked initialisation failed" in w for w in r.warnings)
 
 
 def test_static_init_gets_roll_pitch_right(walk):
