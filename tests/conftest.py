@@ -19,6 +19,22 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
 
     torch.set_num_threads(1)
 SHARED_DATA = REPO.parent / "shared" / "data"
+EUROC_DIR = SHARED_DATA / "euroc"
+PYSHOE_DIR = SHARED_DATA / "pyshoe_vicon"
+
+
+def need_real_data(path: Path) -> None:
+    """Skip (with the reason) when the shared recordings are not on this machine."""
+    if not path.is_dir():
+        pytest.skip(f"real data not available at {path} (see shared/data/README.md)")
+
+
+def link_sources(folder: Path, sources: list[Path]) -> Path:
+    """A new ``folder`` of symlinks to ``sources``: converters read the shared data without a copy."""
+    folder.mkdir(parents=True)
+    for s in sources:
+        (folder / s.name).symlink_to(s.resolve())
+    return folder
 
 
 def analytic_sequence(

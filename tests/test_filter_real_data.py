@@ -45,6 +45,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import EUROC_DIR, PYSHOE_DIR, link_sources, need_real_data
+
 gtsam = pytest.importorskip("gtsam")
 
 from filter.ekf import EkfConfig, run_ekf  # noqa: E402
@@ -54,9 +56,8 @@ from lio.data.converters import convert  # noqa: E402
 from lio.data.sequence import read_sequence  # noqa: E402
 from lio.metrics import score_trajectory  # noqa: E402
 
-DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
-EUROC = DATA / "euroc"
-PYSHOE = DATA / "pyshoe_vicon"
+EUROC = EUROC_DIR
+PYSHOE = PYSHOE_DIR
 SIGMA = 0.1  # oracle noise, m/s per axis
 SEED = 0
 
@@ -92,30 +93,18 @@ class PairedOracle(OracleSource):
         return v + self.table[slot], cov
 
 
-def _need(path: Path) -> None:
-    if not path.is_dir():
-        pytest.skip(f"real data not available at {path} (see shared/data/README.md)")
-
-
-def _linked(tmp: Path, sources: list[Path]) -> Path:
-    tmp.mkdir(parents=True)
-    for s in sources:
-        (tmp / s.name).symlink_to(s.resolve())
-    return tmp
-
-
 @pytest.fixture(scope="module")
 def euroc_out(tmp_path_factory):
-    _need(EUROC)
+    need_real_data(EUROC)
     base = tmp_path_factory.mktemp("euroc_filter")
-    return convert("euroc", _linked(base / "src", [EUROC / n for n in EUROC_SEQS]), base / "out", progress=False)
+    return convert("euroc", link_sources(base / "src", [EUROC / n for n in EUROC_SEQS]), base / "out", progress=False)
 
 
 @pytest.fixture(scope="module")
 def pyshoe_out(tmp_path_factory):
-    _need(PYSHOE)
+    need_real_data(PYSHOE)
     base = tmp_path_factory.mktemp("pyshoe_filter")
-    src = _linked(base / "src", [PYSHOE / f"{n}.mat" for n in PYSHOE_TRIALS])
+    src = link_sources(base / "src", [PYSHOE / f"{n}.mat" for n in PYSHOE_TRIALS])
     return convert("pyshoe", src, base / "out", progress=False)
 
 

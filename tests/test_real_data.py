@@ -15,14 +15,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import EUROC_DIR, PYSHOE_DIR, link_sources, need_real_data
+
 from lio.data.converters import convert
 from lio.data.sequence import read_sequence
 from lio.errors import LioError
 from lio.geometry import interpolate_positions, interpolate_rotations
 
-DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
-PYSHOE = DATA / "pyshoe_vicon"
-EUROC = DATA / "euroc"
+PYSHOE = PYSHOE_DIR
+EUROC = EUROC_DIR
 G = 9.81
 
 #: two walking trials with sensor z down, one (2018-02-22) with sensor z up
@@ -30,31 +31,19 @@ PYSHOE_TRIALS = ("2017-11-22-11-22-03", "2017-11-22-11-35-59", "2018-02-22-10-08
 EUROC_SEQS = ("MH_03_medium", "V2_01_easy")
 
 
-def _need(path: Path) -> None:
-    if not path.is_dir():
-        pytest.skip(f"real data not available at {path} (see shared/data/README.md)")
-
-
-def _linked(tmp: Path, sources: list[Path]) -> Path:
-    tmp.mkdir(parents=True)
-    for s in sources:
-        (tmp / s.name).symlink_to(s.resolve())
-    return tmp
-
-
 @pytest.fixture(scope="module")
 def pyshoe_out(tmp_path_factory):
-    _need(PYSHOE)
+    need_real_data(PYSHOE)
     base = tmp_path_factory.mktemp("pyshoe_real")
-    src = _linked(base / "src", [PYSHOE / f"{n}.mat" for n in PYSHOE_TRIALS])
+    src = link_sources(base / "src", [PYSHOE / f"{n}.mat" for n in PYSHOE_TRIALS])
     return convert("pyshoe", src, base / "out", progress=False)
 
 
 @pytest.fixture(scope="module")
 def euroc_out(tmp_path_factory):
-    _need(EUROC)
+    need_real_data(EUROC)
     base = tmp_path_factory.mktemp("euroc_real")
-    src = _linked(base / "src", [EUROC / n for n in EUROC_SEQS])
+    src = link_sources(base / "src", [EUROC / n for n in EUROC_SEQS])
     return convert("euroc", src, base / "out", progress=False)
 
 
@@ -192,7 +181,7 @@ def test_ground_truth_scores_zero_against_itself(pyshoe_out, euroc_out):
 
 @pytest.mark.slow
 def test_euroc_all_sequences(tmp_path):
-    _need(EUROC)
+    need_real_data(EUROC)
     out = convert("euroc", EUROC, tmp_path / "out", progress=False)
     names = sorted(p.stem for p in out.glob("*.h5"))
     assert names == sorted(p.name for p in EUROC.iterdir() if (p / "mav0").is_dir())
@@ -203,7 +192,7 @@ def test_euroc_all_sequences(tmp_path):
 
 @pytest.mark.slow
 def test_pyshoe_all_trials(tmp_path):
-    _need(PYSHOE)
+    need_real_data(PYSHOE)
     out = convert("pyshoe", PYSHOE, tmp_path / "out", progress=False)
     seqs = [read_sequence(p) for p in sorted(out.glob("*.h5"))]
     assert len(seqs) == len(list(PYSHOE.glob("*.mat")))
