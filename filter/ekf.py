@@ -1006,7 +1006,6 @@ def _run_ekf(seq: Sequence, source: MeasurementSource | None, config: EkfConfig,
         if use_updates and j >= nw:
             i = j - nw
             si, sj = i % NS, j % NS
-            bi, bj = 15 + 6 * si, 15 + 6 * sj
             ki = kj - W
             ti = float(tgrid[ki])
             U_t[nu], U_ti[nu] = tj, ti

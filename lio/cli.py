@@ -188,10 +188,8 @@ def filter_cmd(
     the EKF propagates the IMU at its rate and uses the network's velocity + covariance as updates; the
     smoother puts the same measurements in a gtsam graph. Without ground truth there are no metrics.
     """
-    import shutil
-    import tempfile
-
     from lio.data.sequence import read_sequence
+    from lio.outputs import atomic_output_dir, check_new_output_dir
     from lio.pipeline import load_filter_settings, load_velocity_net, plot_trajectories, run_methods, score_runs
     from lio.trajectory import write_tum
 
@@ -206,16 +204,13 @@ def filter_cmd(
         raise LioError("has no ground truth; use --init static (or device) to start the filter without it",
                        path=seq_file)
     out = out or Path(f"lio_filter_{seq.name}")
-    if out.exists() and any(out.iterdir()):
-        raise LioError("output folder exists and is not empty", path=out)
+    check_new_output_dir(out)
     settings = load_filter_settings(config, oracle=oracle is not None)
     net = load_velocity_net(checkpoint) if checkpoint is not None else None
     typer.echo(f"{seq.name}: {seq.duration_s:.1f} s at {seq.imu_rate_hz:g} Hz; methods {', '.join(chosen)}", err=True)
     runs = run_methods(seq_file, seq, chosen, net=net, oracle_sigma_m_s=oracle, settings=settings, init=init,
                        seed=seed, log=lambda m: typer.echo(m, err=True))
-    out.parent.mkdir(parents=True, exist_ok=True)
-    work = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
-    try:
+    with atomic_output_dir(out) as work:
         for name, run in runs.items():
             write_tum(work / f"{name}.tum", run.trajectory)
         plot_trajectories(work / "trajectory.png", seq, runs)
@@ -226,12 +221,6 @@ def filter_cmd(
         if seq.gt is not None:
             result = score_runs(seq, runs)
             (work / "metrics.json").write_text(json.dumps(result, indent=2) + "\n")
-        if out.exists():
-            out.rmdir()
-        work.replace(out)
-    except BaseException:
-        shutil.rmtree(work, ignore_errors=True)
-        raise
     if seq.gt is None:
         typer.echo(f"no ground truth in {seq_file}: trajectories written, no metrics", err=True)
     else:
@@ -260,8 +249,8 @@ def evaluate(
         raise LioError("give exactly one of --checkpoint CKPT or --oracle SIGMA")
     chosen = [m.strip() for m in (methods or ("ekf,smoother" if oracle is not None else "network,ekf,smoother"))
               .split(",") if m.strip()]
-    summary = run_eval(data_dir, out, split=split, methods=chosen, checkpoint=checkpoint, oracle_sigma_m_s=oracle,
-                       workers=workers, init=init, config=config, seed=seed)
+    run_eval(data_dir, out, split=split, methods=chosen, checkpoint=checkpoint, oracle_sigma_m_s=oracle,
+             workers=workers, init=init, config=config, seed=seed)
     typer.echo((out / "summary.md").read_text())
     typer.echo(f"outputs in {out}/: summary.json, summary.md, cdf_ate.png, cdf_rte.png, sequences/", err=True)
 

@@ -15,25 +15,22 @@ Stages that exist today (the learned estimators join as they land):
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
 from lio.errors import LioError
+from lio.outputs import atomic_output_dir
 
 MARKER = ".lio-demo"
 ORACLE_SIGMA_M_S = 0.1
 
 
-def _prepare_out(out: Path) -> Path:
+def _check_out(out: Path) -> None:
+    """The demo replaces its own earlier output, never a folder it did not write."""
     if out.exists() and any(out.iterdir()) and not (out / MARKER).exists():
         raise LioError("exists and is not an earlier demo output; choose another --out", path=out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    return Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
 
 
 def oracle_trajectory(seq, windows, seq_index: int, sigma_m_s: float, rng: np.random.Generator):
@@ -87,8 +84,8 @@ def run_demo(out: str | Path, seed: int = 0, n_sequences: int = 10, duration_s: 
     from lio.trajectory import Trajectory, write_tum
 
     out = Path(out)
-    work = _prepare_out(out)
-    try:
+    _check_out(out)
+    with atomic_output_dir(out, replace_existing=True) as work:
         t_start = time.perf_counter()
         log(f"[1/4] simulating {n_sequences} pedestrian sequences of {duration_s:g} s (seed {seed})")
         data = simulate_dataset(work / "data", n_sequences=n_sequences, duration_s=duration_s, seed=seed)
@@ -152,12 +149,6 @@ def run_demo(out: str | Path, seed: int = 0, n_sequences: int = 10, duration_s: 
         (work / "summary.md").write_text("\n".join(lines) + "\n")
         _plot(work / "trajectory.png", plots[:3])
         (work / MARKER).write_text("lio demo output\n")
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(work, out)
-    except BaseException:
-        shutil.rmtree(work, ignore_errors=True)
-        raise
     worst = max(r["imu_max_abs_diff"] for r in roundtrip.values())
     log("")
     log("\n".join(lines))

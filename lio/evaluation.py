@@ -10,9 +10,6 @@ per-window RTE errors per method (the paper's Fig. 4 a-b) as ``cdf_ate.png`` / `
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import tempfile
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
@@ -20,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from lio.errors import LioError
+from lio.outputs import atomic_output_dir, check_new_output_dir
 
 _NET_CACHE: dict[str, Any] = {}
 
@@ -110,20 +108,17 @@ def evaluate(data_dir: str | Path, out: str | Path, *, split: str = "test", meth
     missing = [f for f in files if not f.is_file()]
     if missing:
         raise LioError(f"splits.json lists {missing[0].stem!r} but the file is missing", path=data_dir)
-    if out.exists() and any(out.iterdir()):
-        raise LioError("output folder exists and is not empty", path=out)
+    check_new_output_dir(out)
     if checkpoint is not None:  # fail on a bad checkpoint before spawning workers
         from lio.pipeline import load_velocity_net
 
         load_velocity_net(checkpoint)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    work = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
     workers = max(1, min(int(workers), len(files)))
-    jobs = [{"seq_file": str(f), "checkpoint": None if checkpoint is None else str(checkpoint),
-             "oracle": oracle_sigma_m_s, "methods": list(methods), "init": init, "seed": seed + i,
-             "config": None if config is None else str(config), "out": str(work / "sequences"),
-             "threads": 1 if workers > 1 else 0} for i, f in enumerate(files)]
-    try:
+    with atomic_output_dir(out) as work:
+        jobs = [{"seq_file": str(f), "checkpoint": None if checkpoint is None else str(checkpoint),
+                 "oracle": oracle_sigma_m_s, "methods": list(methods), "init": init, "seed": seed + i,
+                 "config": None if config is None else str(config), "out": str(work / "sequences"),
+                 "threads": 1 if workers > 1 else 0} for i, f in enumerate(files)]
         results: list[dict[str, Any]] = []
         bar = tqdm(total=len(jobs), desc=f"evaluate {split}", unit="seq", disable=not progress)
         if workers == 1:
@@ -153,10 +148,4 @@ def evaluate(data_dir: str | Path, out: str | Path, *, split: str = "test", meth
         (work / "summary.md").write_text(_table(summary, per_seq, list(methods)))
         for what, key in (("ATE", "ate"), ("RTE", "rte")):
             _cdf_plot(work / f"cdf_{key}.png", {m: [r["errors"][m][key] for r in results] for m in methods}, what)
-        if out.exists():
-            out.rmdir()
-        os.replace(work, out)
-    except BaseException:
-        shutil.rmtree(work, ignore_errors=True)
-        raise
     return summary

@@ -181,7 +181,7 @@ def load_filter_settings(path: Path | None, *, oracle: bool) -> FilterSettings:
     doc = load_yaml(path) if path is not None else {}
     unknown = set(doc) - {"ekf", "smoother", "network_orientation_source"}
     if unknown:
-        raise LioError(f"unknown key (known: ekf, smoother, network_orientation_source)", path=path,
+        raise LioError("unknown key (known: ekf, smoother, network_orientation_source)", path=path,
                        field=sorted(unknown)[0])
     ekf = from_dict(EkfConfig, doc.get("ekf") or {}, where="ekf", path=path)
     smoother = from_dict(SmootherConfig, doc.get("smoother") or {}, where="smoother", path=path)

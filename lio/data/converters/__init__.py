@@ -16,15 +16,13 @@ Each format is a module in this package exposing:
 from __future__ import annotations
 
 import importlib
-import os
-import shutil
-import tempfile
 from pathlib import Path
 from types import ModuleType
 
 from lio.data.sequence import write_sequence
 from lio.data.splits import random_split, write_splits
 from lio.errors import LioError
+from lio.outputs import atomic_output_dir, check_new_output_dir
 
 #: format name -> module (imported lazily).
 FORMATS: dict[str, str] = {
@@ -46,12 +44,6 @@ def get_converter(fmt: str) -> ModuleType:
     return importlib.import_module(FORMATS[fmt])
 
 
-def check_new_output_dir(out_dir: Path) -> None:
-    """An output folder must not exist yet (an empty one is accepted)."""
-    if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):
-        raise LioError("output folder already exists and is not empty; choose a new one", path=out_dir)
-
-
 def write_dataset(out_dir: str | Path, sequences, *, splits_fn, total: int | None = None, progress: bool = True,
                   desc: str = "writing") -> Path:
     """Write an iterable of sequences and ``splits.json`` into ``out_dir``, atomically.
@@ -63,10 +55,7 @@ def write_dataset(out_dir: str | Path, sequences, *, splits_fn, total: int | Non
     from tqdm import tqdm
 
     out_dir = Path(out_dir)
-    check_new_output_dir(out_dir)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.partial-", dir=out_dir.parent))
-    try:
+    with atomic_output_dir(out_dir) as tmp:
         names: list[str] = []
         for seq in tqdm(sequences, total=total, desc=desc, unit="seq", disable=not progress):
             if seq.name in names:
@@ -82,12 +71,6 @@ def write_dataset(out_dir: str | Path, sequences, *, splits_fn, total: int | Non
             raise LioError("no sequences were written", path=out_dir)
         splits, method = splits_fn(names)
         write_splits(tmp, splits, method)
-        if out_dir.exists():
-            out_dir.rmdir()
-        os.replace(tmp, out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out_dir
 
 
