@@ -32,6 +32,17 @@ def safe_name(text: str) -> str:
     return s or "sequence"
 
 
+def names_for_folders(src: Path, folders: list[Path]) -> list[tuple[str, Path]]:
+    """``(name, folder)`` per sequence folder: the folder name, or on a clash its path below ``src``."""
+    alt = {}
+    for f in folders:
+        try:
+            alt[f] = "__".join(f.relative_to(src).parts) or f.name
+        except ValueError:
+            alt[f] = f.name
+    return unique_names([(safe_name(f.name), f) for f in folders], alt=alt)
+
+
 def unique_names(items: list[tuple[str, Path]], *, alt: dict[Path, str] | None = None) -> list[tuple[str, Path]]:
     """Make names unique: a clashing name is replaced by its ``alt`` (e.g. a path-derived name),
     and if that still clashes, numbered. Order is kept."""

@@ -36,7 +36,7 @@ from lio.data.converters._phone import (
     official_from_lists,
     read_list,
     safe_name,
-    unique_names,
+    names_for_folders,
     unit_quaternions,
     with_gravity_check,
 )
@@ -176,14 +176,7 @@ def find_sequences(src: Path, *, what: str) -> list[tuple[str, Path]]:
         folders = sorted({p.parent.parent for p in src.rglob("processed/data.csv")})
     if not folders:
         raise LioError(f"no {what} sequences (<seq>/processed/data.csv) found", path=src)
-    items = [(safe_name(f.name), f) for f in folders]
-    alt = {}
-    for f in folders:
-        try:
-            alt[f] = "__".join(f.relative_to(src).parts) or f.name
-        except ValueError:
-            alt[f] = f.name
-    return unique_names(items, alt=alt)
+    return names_for_folders(src, folders)
 
 
 def list_dirs(src: Path, folders: list[Path]) -> list[Path]:

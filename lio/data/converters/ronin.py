@@ -41,7 +41,7 @@ from lio.data.converters._phone import (
     read_list,
     rot_wxyz,
     safe_name,
-    unique_names,
+    names_for_folders,
     unit_quaternions,
     with_gravity_check,
 )
@@ -74,13 +74,7 @@ def discover(src: Path) -> list[tuple[str, Path]]:
         folders = sorted({p.parent for p in src.rglob("data.hdf5")} | {p.parent for p in src.rglob("info.json")})
     if not folders:
         raise LioError("no RoNIN sequences (<seq>/data.hdf5 + info.json) found", path=src)
-    alt = {}
-    for f in folders:
-        try:
-            alt[f] = "__".join(f.relative_to(src).parts) or f.name
-        except ValueError:
-            alt[f] = f.name
-    return unique_names([(safe_name(f.name), f) for f in folders], alt=alt)
+    return names_for_folders(src, folders)
 
 
 # --------------------------------------------------------------------------- reading
