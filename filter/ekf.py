@@ -69,7 +69,13 @@ current ``b_g`` and chained (:func:`window_from_intervals`, 85 us); :func:`build
 integrates the 200 samples from scratch with the same scheme (the reference; they agree to
 ``|b_g - b_lin| * 50 ms``). Unlike TLIO, the current bias estimates are also subtracted from the
 samples (``window_subtract_bias``): the network then sees bias-corrected IMU, as from a calibrated
-device. Open loop (``loop="open"``): windows from a given orientation (ground truth or the
+device. Batching (``closed_loop_batch``, default 20): a network call costs about the same for 1
+and for 10 windows on a CPU, and the window of update ``j`` only needs clone ``i = j - 20``, which
+exists 1 s before ``j`` is due; so when update ``j`` is due, the windows of updates ``j .. j + 19``
+are built at once (:func:`build_closed_loop_windows`, each from its clone ``i`` as estimated now
+and the current biases) and evaluated in one call. Still causal (window ``j`` uses IMU up to
+``t_j`` and estimates from before ``t_j``); the only difference to one call per update is that
+clone ``i`` and the biases miss the corrections of up to 19 later updates. Open loop (``loop="open"``): windows from a given orientation (ground truth or the
 device's), raw samples as in training, and all source calls batched before the filter runs.
 
 Robustness
@@ -115,6 +121,7 @@ from filter.strapdown import (
     gyro_step_integrals,
     InvariantStep,
     preintegrate,
+    small_exps,
     step_rotvecs,
 )
 from lio.data.sequence import Sequence
@@ -144,6 +151,7 @@ __all__ = [
     "level_rotation",
     "build_closed_loop_window",
     "window_from_intervals",
+    "build_closed_loop_windows",
     "CHI2_3DOF_99",
 ]
 
@@ -190,6 +198,11 @@ class EkfConfig:
     """Closed loop: subtract the current bias estimates from the window samples (TLIO does not)."""
     source_batch: int = 1024
     """Open loop: windows per source call."""
+    closed_loop_batch: int = 20
+    """Closed loop with a window-needing source: the windows of this many consecutive updates are
+    built together when the first is due (each from its own clone ``i`` and the bias estimates of
+    that moment) and sent in one source call; 1 = one call per update, each window from the state
+    at its own update (TLIO). At most ``window_s * update_rate_hz + 1`` (clone ``i`` must exist)."""
     # --- gating
     gating: bool = True
     gate_chi2: float = CHI2_3DOF_99
@@ -236,6 +249,8 @@ class EkfConfig:
         if self.imu_noise not in IMU_NOISE_PRESETS:
             raise LioError(f"unknown preset {self.imu_noise!r}; choose one of: {', '.join(IMU_NOISE_PRESETS)}",
                            field="imu_noise")
+        if self.closed_loop_batch < 1:
+            raise LioError(f"closed_loop_batch must be >= 1, got {self.closed_loop_batch}", field="closed_loop_batch")
         positive = ("imu_noise_scale", "gravity_m_s2", "update_rate_hz", "window_s", "meas_cov_scale",
                     "static_window_s", "max_speed_m_s", "gate_chi2", "diverge_nis", "psd_check_interval_s")
         for name in positive:
@@ -526,6 +541,35 @@ def window_from_intervals(gyro: np.ndarray, acc: np.ndarray, R_i: np.ndarray, b_
     out[0:3] = Y[:, :, 0].T
     out[3:6] = Y[:, :, 1].T
     return out
+
+
+def build_closed_loop_windows(gyro: np.ndarray, acc: np.ndarray, omega_int: np.ndarray, dt: float,
+                              k_starts: np.ndarray, W: int, R_i: np.ndarray, b_g: np.ndarray, b_a: np.ndarray,
+                              subtract_bias: bool = True) -> np.ndarray:
+    """:func:`build_closed_loop_window` for B windows at once, (B, 6, W) float32.
+
+    Window ``b`` covers samples ``k_starts[b] .. k_starts[b] + W - 1`` of the whole-sequence arrays
+    ``gyro``, ``acc`` (N, 3), ``omega_int`` (N-1, 3), and starts from its clone's ``R_i[b]``. The
+    rotations are integrated once over the union span: ``C_k`` from the span start, and the
+    rotation of sample ``k`` from window start ``a`` is ``C_a^T C_k``, so
+    ``x_k <- Rz(psi_i)^T R_i C_a^T (C_k (x_k - b))`` (same numbers as the single-window integrator).
+    """
+    k_starts = np.asarray(k_starts, dtype=np.int64)
+    a0, a1 = int(k_starts.min()), int(k_starts.max()) + W
+    g, x_a = gyro[a0:a1], acc[a0:a1]
+    phi, _ = step_rotvecs(omega_int[a0:a1 - 1], g, dt, b_g, jacobian=False)
+    C = cumulative_rotations(so3_exp(phi))  # (L, 3, 3)
+    X = np.stack([g, x_a], axis=2)  # (L, 3, 2)
+    if subtract_bias:
+        X = X - np.stack([b_g, b_a], axis=1)
+    Y = C @ X  # (L, 3, 2)
+    off = k_starts - a0
+    R_i = np.asarray(R_i, dtype=float).reshape(-1, 3, 3)
+    R0 = rot_z(-yaw_rad(R_i)) @ R_i  # (B, 3, 3)
+    M = R0 @ np.swapaxes(C[off], 1, 2)  # (B, 3, 3)
+    Yw = np.lib.stride_tricks.sliding_window_view(Y, W, axis=0)[off]  # (B, 3, 2, W)
+    out = np.einsum("bij,bjcw->bciw", M, Yw).reshape(-1, 6, W)  # c: gyro then acc
+    return out.astype(np.float32)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -940,7 +984,12 @@ def _run_ekf(seq: Sequence, source: MeasurementSource | None, config: EkfConfig,
     rg_dRs = np.broadcast_to(np.eye(3), (NS, s, 3, 3)).copy()
     rg_bl = np.zeros((NS, 3))
     ring_order = (np.arange(NS)[:, None] - nw + np.arange(nw)) % NS  # [j % NS] -> slots of intervals i..j-1
-    keep_ring = use_updates and needs_imu and cfg.loop == "closed"
+    n_batch = min(cfg.closed_loop_batch, NS) if needs_imu else 1
+    if cfg.closed_loop_batch > NS:
+        raise LioError(f"closed_loop_batch {cfg.closed_loop_batch} exceeds window_s x update_rate_hz + 1 = {NS}",
+                       field="closed_loop_batch")
+    bq_j0, bq_z, bq_c = -1, np.zeros((0, 3)), np.zeros((0, 3, 3))
+    keep_ring = use_updates and needs_imu and cfg.loop == "closed" and n_batch == 1
     tgrid = imu.t
     gyro_a, acc_a, oint = imu.gyro, imu.acc, imu.omega_int
     eye_n = np.eye(n)
@@ -1020,16 +1069,31 @@ def _run_ekf(seq: Sequence, source: MeasurementSource | None, config: EkfConfig,
                     if open_Z is not None:
                         z, cov = open_Z[j], open_C[j]
                     else:
-                        imu_n = None
-                        if needs_imu:
-                            o = ring_order[j % NS]
-                            imu_n = window_from_intervals(gyro_a[ki:kj], acc_a[ki:kj], cl_R[si], bg, ba, rg_dR[o],
-                                                          rg_JR[o], rg_dRs[o], rg_bl[o],
-                                                          cfg.window_subtract_bias)[None]
-                        zz, cc = source(np.array([ti]), np.array([tj]), imu_n)
-                        n_src_calls += 1
-                        zz, cc = _check_source_output(zz, cc, 1)
-                        z, cov = zz[0], cc[0]
+                        if n_batch > 1:
+                            if not bq_j0 <= j < bq_j0 + bq_z.shape[0]:
+                                # windows of updates j .. j + n_batch - 1 from their clones i (all exist
+                                # now) and the current biases; windows touching a gap are zeroed (never used)
+                                jj = np.arange(j, min(j + n_batch, n_int + 1))
+                                ka = k_int[jj] - W
+                                wins = build_closed_loop_windows(gyro_a, acc_a, oint, dt, ka, W, cl_R[(jj - nw) % NS],
+                                                                 bg, ba, cfg.window_subtract_bias)
+                                wins[(gc[ka + W + 1] - gc[ka]) > 0] = 0.0
+                                zz, cc = source(tgrid[ka], tgrid[ka + W], wins)
+                                n_src_calls += 1
+                                bq_z, bq_c = _check_source_output(zz, cc, jj.shape[0])
+                                bq_j0 = j
+                            z, cov = bq_z[j - bq_j0], bq_c[j - bq_j0]
+                        else:
+                            imu_n = None
+                            if needs_imu:
+                                o = ring_order[j % NS]
+                                imu_n = window_from_intervals(gyro_a[ki:kj], acc_a[ki:kj], cl_R[si], bg, ba,
+                                                              rg_dR[o], rg_JR[o], rg_dRs[o], rg_bl[o],
+                                                              cfg.window_subtract_bias)[None]
+                            zz, cc = source(np.array([ti]), np.array([tj]), imu_n)
+                            n_src_calls += 1
+                            zz, cc = _check_source_output(zz, cc, 1)
+                            z, cov = zz[0], cc[0]
                     U_z[nu] = z
                     if not (math.isfinite(float(z.sum())) and math.isfinite(float(cov.sum()))):
                         outcome = _NONFINITE
@@ -1074,7 +1138,7 @@ def _run_ekf(seq: Sequence, source: MeasurementSource | None, config: EkfConfig,
                                 th[0] = dx[0:3]
                                 dxc = dx[15:].reshape(NS, 6)
                                 th[1:] = dxc[:, 0:3]
-                                E = so3_exp(th)
+                                E = small_exps(th)
                                 E0 = E[0]
                                 R = E0 @ R
                                 v = E0 @ v + dx[3:6]

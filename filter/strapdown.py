@@ -173,6 +173,18 @@ def small_exp(phi: np.ndarray) -> np.ndarray:
     return _I3 + (1.0 - a2 / 6.0) * K + (0.5 - a2 / 24.0) * (K @ K)
 
 
+def small_exps(phi: np.ndarray) -> np.ndarray:
+    """``Exp`` of a batch of rotation vectors (B, 3) -> (B, 3, 3): :func:`small_exp`'s series for all
+    when every angle is below 1e-2 rad (the filter's error injection), else
+    :func:`lio.geometry.so3_exp`."""
+    phi = np.asarray(phi, dtype=float)
+    a2 = np.einsum("bi,bi->b", phi, phi)
+    if a2.max(initial=0.0) >= 1e-4:
+        return so3_exp(phi)
+    K = skew(phi)
+    return _I3 + (1.0 - a2 / 6.0)[:, None, None] * K + (0.5 - a2 / 24.0)[:, None, None] * (K @ K)
+
+
 def propagate_nominal(R0: np.ndarray, v0: np.ndarray, p0: np.ndarray, gyro: np.ndarray, acc: np.ndarray,
                       dt: float, b_g=np.zeros(3), b_a=np.zeros(3), g_m_s2: float = 9.81,
                       omega_int: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

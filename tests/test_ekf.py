@@ -21,6 +21,7 @@ from filter.ekf import (
     EkfConfig,
     InitialState,
     build_closed_loop_window,
+    build_closed_loop_windows,
     detect_rest,
     invariant_jacobian,
     joseph_update,
@@ -39,6 +40,8 @@ from filter.strapdown import (
     preintegrate,
     propagate_nominal,
     propagate_per_sample,
+    small_exp,
+    small_exps,
 )
 from lio.config import from_dict
 from lio.data.imu_model import IMU_GRADES
@@ -106,6 +109,15 @@ def _perturbed_init(seq, cfg, rng) -> InitialState:
 
 # ---------------------------------------------------------------------------------------------
 # Strapdown: analytic cases
+
+
+def test_small_rotation_series_equal_scipy():
+    rng = np.random.default_rng(0)
+    phi = rng.normal(size=(22, 3)) * 3e-3  # every angle below 1e-2 rad: the series
+    np.testing.assert_allclose(small_exps(phi), Rotation.from_rotvec(phi).as_matrix(), atol=1e-13)
+    np.testing.assert_allclose(small_exp(phi[0]), Rotation.from_rotvec(phi[0]).as_matrix(), atol=1e-13)
+    big = np.vstack([phi, [0.5, -1.0, 2.0]])  # one large angle: the exact map for all
+    np.testing.assert_allclose(small_exps(big), Rotation.from_rotvec(big).as_matrix(), atol=1e-13)
 
 
 def test_constant_rotation_is_exact():
@@ -587,7 +599,7 @@ def test_fast_window_path_matches_the_integrator():
 def test_closed_loop_windows_use_filter_state_and_subtract_bias():
     seq, _ = _sim(1, 12.0, "phone")
     rec = _WindowRecorder(_GridOracle(seq))
-    res = run_ekf(seq, rec, replace(ORACLE_CFG, loop="closed"))
+    res = run_ekf(seq, rec, replace(ORACLE_CFG, loop="closed", closed_loop_batch=1))
     assert res.ok and len(rec.windows) == res.counters["source_calls"] == res.counters["updates"]
     # the last window, built from the filter's clone i and biases, is close to the ground-truth one
     k = int(round(rec.t_i[-1][0] * 200))
@@ -596,12 +608,50 @@ def test_closed_loop_windows_use_filter_state_and_subtract_bias():
     assert np.abs(rec.windows[-1][0, 0:3] - gtw[0:3]).max() < 0.03  # gyro: bias ~3e-3 + attitude error
     # TLIO's variant (samples not bias-corrected) differs by exactly the rotated bias estimates
     rec2 = _WindowRecorder(_GridOracle(seq))
-    res2 = run_ekf(seq, rec2, replace(ORACLE_CFG, loop="closed", window_subtract_bias=False))
+    res2 = run_ekf(seq, rec2, replace(ORACLE_CFG, loop="closed", window_subtract_bias=False, closed_loop_batch=1))
     np.testing.assert_allclose(res2.p_w_m, res.p_w_m)  # the oracle ignores the windows
     d = (rec2.windows[-1][0] - rec.windows[-1][0]).astype(float)
     b_g, b_a = res.b_g_rad_s[-2], res.b_a_m_s2[-2]  # the estimates when the last window was built
     np.testing.assert_allclose(np.linalg.norm(d[0:3], axis=0), np.linalg.norm(b_g), rtol=1e-3, atol=1e-6)
     np.testing.assert_allclose(np.linalg.norm(d[3:6], axis=0), np.linalg.norm(b_a), rtol=1e-3, atol=1e-5)
+
+
+def test_batched_window_builder_equals_the_single_window_integrator():
+    seq, _ = _sim(0, 10.0, "phone")
+    g, a = seq.imu.gyro_rad_s, seq.imu.acc_m_s2
+    oi = gyro_step_integrals(g, DT)
+    k_starts = np.array([600, 610, 620, 790])
+    R_i = so3_exp(np.array([[0.3, -0.2, 1.0], [0.1, 0.0, -2.0], [-0.2, 0.1, 0.5], [0.0, 0.3, 3.0]]))
+    b_g, b_a = np.array([1e-3, -2e-3, 5e-4]), np.array([0.02, 0.01, -0.03])
+    wins = build_closed_loop_windows(g, a, oi, DT, k_starts, 200, R_i, b_g, b_a)
+    assert wins.shape == (4, 6, 200) and wins.dtype == np.float32
+    for b, k in enumerate(k_starts):
+        ref = build_closed_loop_window(g[k:k + 200], a[k:k + 200], oi[k:k + 199], DT, R_i[b], b_g, b_a)
+        np.testing.assert_allclose(wins[b], ref, atol=2e-5)
+
+
+def test_closed_loop_batching_matches_one_call_per_update():
+    """20 windows per call (each from its clone i, biases as of the first update of the batch) vs one
+    call per update: same requests, windows equal up to the corrections a batch does not see."""
+    seq, _ = _sim(1, 12.0, "phone")
+    one, batch = _WindowRecorder(_GridOracle(seq)), _WindowRecorder(_GridOracle(seq))
+    r1 = run_ekf(seq, one, replace(ORACLE_CFG, loop="closed", closed_loop_batch=1))
+    r20 = run_ekf(seq, batch, replace(ORACLE_CFG, loop="closed"))
+    n_upd = r20.counters["updates"]
+    assert r1.ok and r20.ok and n_upd == r1.counters["updates"]
+    assert r20.counters["source_calls"] == math.ceil(n_upd / 20)
+    np.testing.assert_allclose(r20.p_w_m, r1.p_w_m, atol=1e-9)  # the oracle ignores the windows: same draws
+    w1, w20 = np.concatenate(one.windows), np.concatenate(batch.windows)
+    np.testing.assert_allclose(np.concatenate(batch.t_i), np.concatenate(one.t_i))
+    assert w20.shape == w1.shape
+    d = np.abs(w20 - w1).max(axis=2)  # (updates, 6)
+    # tilt corrections within 1 s, g x ~0.5 deg while the filter converges (measured 0.145 m/s^2) ...
+    assert d[:, 3:6].max() < 0.25 and d[:, 0:3].max() < 0.01
+    # ... and small once it has (windows starting after 8 s: measured <= 0.017 m/s^2)
+    late = np.concatenate(batch.t_i) > 8.0
+    assert late.sum() >= 60 and d[late, 3:6].max() < 0.035
+    with pytest.raises(LioError, match="closed_loop_batch"):
+        run_ekf(seq, one, replace(ORACLE_CFG, loop="closed", closed_loop_batch=22))
 
 
 def test_open_loop_batches_all_source_calls():

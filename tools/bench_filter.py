@@ -14,6 +14,8 @@ speed scales with the latter):
   :class:`filter.sources.OracleSource` re-interpolates (slerp) the whole ground truth on every call
   (``oracle_source_ms_per_call``, measured separately), which would dominate; this mode therefore
   uses a subclass that looks the same values up on the IMU grid (identical numbers and noise).
+* ``closed_loop_<network>`` closed loop with the network in the loop (``closed_loop_batch`` windows
+  per call, default 20), and ``..._unbatched`` with one call per update (TLIO), side by side
 * ``closed_loop_imu_windows`` closed loop with a source that needs the 6x200 network-frame windows
   (built from the filter state every update) and answers instantly from precomputed oracle values:
   the difference to ``closed_loop_oracle`` is the window-building cost (``window_build_us``).
@@ -51,8 +53,11 @@ def main() -> None:
     ap.add_argument("--sigma", type=float, default=0.1, help="oracle noise [m/s]")
     ap.add_argument("--network", default="ionext", help="closed loop with this registered model in the loop "
                     "(random weights: speed only) or a checkpoint/exported file; 'none' to skip")
-    ap.add_argument("--network-duration", type=float, default=120.0,
+    ap.add_argument("--network-duration", type=float, default=600.0,
                     help="length of the (separate) simulated sequence for the network-in-the-loop run [s]")
+    ap.add_argument("--unbatched-duration", type=float, default=60.0,
+                    help="also run the network in the loop with one call per update (closed_loop_batch=1) "
+                    "on this long a sequence [s], for the batching speed-up; 0 to skip")
     args = ap.parse_args()
 
     from filter.ekf import EkfConfig, run_ekf
@@ -132,7 +137,7 @@ def main() -> None:
     results["window_build_us"] = round((w_d - w_c) / max(n_upd, 1) * 1e6, 1)  # from CPU times
 
     if args.network != "none":
-        # closed loop with the network in the loop: one window per update, built from the filter's state
+        # closed loop with the network in the loop: windows built from the filter's state
         from pathlib import Path as _Path
 
         from lio.pipeline import LoadedNet, NetworkSource, load_velocity_net
@@ -154,16 +159,26 @@ def main() -> None:
 
             torch.set_num_threads(1)
             net = LoadedNet(predict, {"window_samples": n_win, "imu_rate_hz": rate}, _Path(args.network))
-        seq_n = simulate_sequence("bench_net", args.network_duration, seed=args.seed + 1, imu_grade=args.grade)
-        span = seq_n.duration_s
-        source = NetworkSource(net)
-        t0 = time.perf_counter()
-        res_n = run_ekf(seq_n, source, cfg)
-        wall = time.perf_counter() - t0
-        results[f"closed_loop_{_Path(args.network).stem}"] = {
-            "status": res_n.status, "sequence_s": round(span, 1), "wall_s": round(wall, 3),
-            "realtime_factor": round(span / wall, 1), "network_calls": source.calls,
-            "ms_per_update": round(wall / max(source.calls, 1) * 1e3, 2)}
+        from dataclasses import replace as _replace
+
+        def net_run(duration, batch):
+            seq_n = simulate_sequence("bench_net", duration, seed=args.seed + 1, imu_grade=args.grade)
+            source = NetworkSource(net)
+            t0 = time.perf_counter()
+            res_n = run_ekf(seq_n, source, _replace(cfg, closed_loop_batch=batch))
+            wall = time.perf_counter() - t0
+            n_u = int(res_n.counters["updates"])
+            return {"status": res_n.status, "sequence_s": round(seq_n.duration_s, 1), "closed_loop_batch": batch,
+                    "wall_s": round(wall, 3), "realtime_factor": round(seq_n.duration_s / wall, 1),
+                    "network_calls": source.calls, "updates": n_u, "ms_per_update": round(wall / max(n_u, 1) * 1e3, 2)}
+
+        name = _Path(args.network).stem
+        results[f"closed_loop_{name}"] = net_run(args.network_duration, cfg.closed_loop_batch)
+        if args.unbatched_duration > 0:  # TLIO's one call per update, for the ratio (same machine, same run)
+            results[f"closed_loop_{name}_unbatched"] = net_run(args.unbatched_duration, 1)
+            results["network_batching_speedup"] = round(results[f"closed_loop_{name}"]["realtime_factor"]
+                                                        / results[f"closed_loop_{name}_unbatched"]["realtime_factor"],
+                                                        2)
 
     stock = OracleSource(gt.t_s, gt.p_w_m, gt.q_wb_xyzw, args.sigma, seed=1)
     k = 20
@@ -186,7 +201,7 @@ def main() -> None:
         "load_avg_1min": round(os.getloadavg()[0], 2),
         "cpu_count": os.cpu_count(),
         "calibration_us_per_tiny_numpy_op": round(calib, 3),
-        "goal_realtime_factor": 200,
+        "goal_realtime_factor": {"without_network": 200, "with_network": 20},
         **results,
     }
     print(json.dumps(out, indent=2))
