@@ -202,7 +202,7 @@ class EkfConfig:
     """Closed loop with a window-needing source: the windows of this many consecutive updates are
     built together when the first is due (each from its own clone ``i`` and the bias estimates of
     that moment) and sent in one source call; 1 = one call per update, each window from the state
-    at its own update (TLIO). At most ``window_s * update_rate_hz + 1`` (clone ``i`` must exist)."""
+    at its own update (TLIO). Capped at ``window_s * update_rate_hz + 1`` (clone ``i`` must exist)."""
     # --- gating
     gating: bool = True
     gate_chi2: float = CHI2_3DOF_99
@@ -984,10 +984,7 @@ def _run_ekf(seq: Sequence, source: MeasurementSource | None, config: EkfConfig,
     rg_dRs = np.broadcast_to(np.eye(3), (NS, s, 3, 3)).copy()
     rg_bl = np.zeros((NS, 3))
     ring_order = (np.arange(NS)[:, None] - nw + np.arange(nw)) % NS  # [j % NS] -> slots of intervals i..j-1
-    n_batch = min(cfg.closed_loop_batch, NS) if needs_imu else 1
-    if cfg.closed_loop_batch > NS:
-        raise LioError(f"closed_loop_batch {cfg.closed_loop_batch} exceeds window_s x update_rate_hz + 1 = {NS}",
-                       field="closed_loop_batch")
+    n_batch = min(cfg.closed_loop_batch, NS) if needs_imu else 1  # clone i must exist when the batch is built
     bq_j0, bq_z, bq_c = -1, np.zeros((0, 3)), np.zeros((0, 3, 3))
     keep_ring = use_updates and needs_imu and cfg.loop == "closed" and n_batch == 1
     tgrid = imu.t

@@ -24,6 +24,7 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    rich_markup_mode=None,  # plain help: rich markup would swallow "[s]", "[default: ...]" in help texts
 )
 
 
@@ -46,9 +47,10 @@ class ImuGrade(str, Enum):
 
 @app.command()
 def convert(
-    fmt: Format = typer.Argument(..., metavar="FORMAT", help="Source data set layout."),
-    src: Path = typer.Argument(..., help="The data set's root folder (or one sequence's folder/file)."),
-    out_dir: Path = typer.Argument(..., help="New folder for the canonical .h5 files and splits.json."),
+    fmt: Format = typer.Argument(..., metavar="FORMAT", help="Source data set layout (see above)."),
+    src: Path = typer.Argument(..., metavar="SRC", help="The data set's root folder (or one sequence's folder/file)."),
+    out_dir: Path = typer.Argument(..., metavar="OUT_DIR",
+                                   help="New folder: one canonical <sequence>.h5 per recording + splits.json."),
     imu_rate_hz: float = typer.Option(200.0, "--rate", help="Uniform IMU rate to resample to [Hz]."),
     seed: int = typer.Option(0, help="Seed of the 8:1:1 split used where the data set has no official lists."),
 ) -> None:
@@ -68,11 +70,12 @@ def convert(
 
 @app.command()
 def simulate(
-    out_dir: Path = typer.Argument(..., help="New folder for the simulated .h5 sequences and splits.json."),
+    out_dir: Path = typer.Argument(..., metavar="OUT_DIR",
+                                   help="New folder: sim_000.h5, sim_001.h5, ... and splits.json."),
     sequences: int = typer.Option(10, "--sequences", "-n", min=1, help="Number of sequences."),
     duration: float = typer.Option(120.0, "--duration", min=2.0, help="Duration of each sequence [s]."),
     seed: int = typer.Option(0, help="Master seed; the output is deterministic per seed."),
-    imu: ImuGrade = typer.Option(ImuGrade.phone, "--imu", help="IMU error model grade."),
+    imu: ImuGrade = typer.Option(ImuGrade.phone, "--imu", help="IMU error model grade (ideal: no errors)."),
     imu_rate_hz: float = typer.Option(200.0, "--rate", help="IMU rate [Hz]."),
 ) -> None:
     """Simulate pedestrians carrying a phone, with exact ground truth.
@@ -96,10 +99,12 @@ def metrics(
     two_d: bool = typer.Option(False, "--2d", help="Horizontal (x, y) errors only."),
     ronin: bool = typer.Option(False, "--ronin", help="RoNIN-compatible per-component RMSE (Euclidean/sqrt(dims))."),
 ) -> None:
-    """Score any trajectory against a sequence's ground truth: prints ATE, RTE, ALE and length as JSON.
+    """Score a trajectory against a sequence's ground truth; prints JSON to stdout.
 
-    No alignment beyond the shared start pose: the estimate is shifted so that it starts at the ground-truth
-    position at its first timestamp, as the paper's protocol integrates from the true start.
+    Keys (metres, seconds): ate_m (RMSE of the position error), rte_m (RMSE of the D-second displacement
+    error), ale_m (|path length difference|), length_m and duration_s of the ground truth over the shared
+    span. No alignment beyond the shared start: the estimate is shifted to the ground-truth position at its
+    first timestamp.
     """
     from lio.data.sequence import read_sequence
     from lio.metrics import MetricOptions, score_trajectory
@@ -117,15 +122,19 @@ def metrics(
 @app.command()
 def train(
     config: Path = typer.Argument(..., metavar="CONFIG.yaml", help="Training configuration (see configs/ionext.yaml)."),
-    data: Optional[Path] = typer.Option(None, "--data", help="Canonical data set folder; overrides data.dir."),
-    out: Path = typer.Option(Path("runs/run"), "--out", help="Run folder: checkpoints/, metrics.csv, config.yaml."),
+    data: Optional[Path] = typer.Option(None, "--data", help="Canonical data set folder with splits.json (train and "
+                                                             "val lists); overrides data.dir."),
+    out: Path = typer.Option(Path("runs/run"), "--out",
+                             help="Run folder, new or empty: config.yaml, checkpoints/best.ckpt and last.ckpt, "
+                                  "logs/version_K/metrics.csv."),
     max_epochs: Optional[int] = typer.Option(None, "--max-epochs", help="Overrides optim.max_epochs."),
     resume: bool = typer.Option(False, "--resume", help="Continue exactly where the run in --out stopped."),
 ) -> None:
-    """Train a registered model (IONext by default) on 1 s windows: MSE warm-up, then Gaussian NLL.
+    """Train a registered model (lio models) on 1 s windows: MSE warm-up, then Gaussian NLL.
 
     Adam lr 1e-4, batch 512, ReduceLROnPlateau, stop when lr < 1e-6 (the paper's recipe), with
-    checkpoints every N steps so that a killed run resumes with --resume where it stopped.
+    checkpoints every N steps so that a killed run resumes with --resume where it stopped. Prints a JSON
+    summary (steps, epochs, checkpoints, validation metrics); use checkpoints/best.ckpt with lio filter.
     """
     from network.train import load_train_config, train as run_training
 
@@ -137,23 +146,33 @@ def train(
 
 @app.command()
 def export(
-    checkpoint: Path = typer.Argument(..., metavar="CKPT", help="Training checkpoint (runs/<run>/checkpoints/best.ckpt)."),
-    out: Path = typer.Argument(..., help="Output file: .pt (TorchScript) or .onnx."),
+    checkpoint: Path = typer.Argument(..., metavar="CKPT",
+                                      help="Training checkpoint (runs/<run>/checkpoints/best.ckpt)."),
+    out: Path = typer.Argument(..., metavar="OUT.pt|OUT.onnx", help="Output file: .pt (TorchScript) or .onnx "
+                                                                    "(replaced if it exists)."),
 ) -> None:
     """Export a trained model with its config embedded: imu (B, 6, W) -> (v_mean, cov).
 
-    The TorchScript file loads with torch alone (torch.jit.load, metadata in the extra file lio.json);
-    .onnx traces the three-branch form with a dynamic batch axis (needs the onnx package).
+    The TorchScript file loads with torch alone (torch.jit.load, metadata in the extra file lio.json) and
+    is accepted by lio filter/evaluate --checkpoint; .onnx traces the three-branch form with a dynamic batch
+    axis (needs the onnx package).
     """
     from network.export import export_onnx, export_torchscript
 
+    if out.suffix not in (".pt", ".onnx"):
+        raise LioError("output must end in .pt (TorchScript) or .onnx", path=out)
+    if out.is_dir():
+        raise LioError("is a folder; give the output file's name", path=out)
     path = export_onnx(checkpoint, out) if out.suffix == ".onnx" else export_torchscript(checkpoint, out)
     typer.echo(f"wrote {path}")
 
 
 @app.command()
 def models(as_json: bool = typer.Option(False, "--json", help="Machine-readable output.")) -> None:
-    """List the model registry: names, parameters and MACs per 1 s window (200 samples)."""
+    """List the model registry: names, parameters and MACs per 1 s window (200 samples).
+
+    The names go into a training config's model.name (configs/<name>.yaml).
+    """
     from network.registry import list_models
 
     infos = list_models()
@@ -167,46 +186,63 @@ def models(as_json: bool = typer.Option(False, "--json", help="Machine-readable 
 
 @app.command(name="filter")
 def filter_cmd(
-    seq_file: Path = typer.Argument(..., metavar="SEQ.h5", help="A canonical sequence."),
-    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Trained model: .ckpt or exported .pt."),
+    seq_file: Path = typer.Argument(..., metavar="SEQ.h5", help="A canonical sequence (from lio convert or simulate)."),
+    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", metavar="CKPT",
+                                              help="Trained model: a .ckpt from lio train or a .pt from lio export."),
     oracle: Optional[float] = typer.Option(None, "--oracle", metavar="SIGMA",
                                            help="No network: ground-truth mean velocity + white noise of SIGMA m/s."),
     methods: Optional[str] = typer.Option(None, "--methods",
                                           help="Comma list of network, ekf, smoother, smoother_fixed_lag "
-                                               "[default: network,ekf,smoother; ekf,smoother with --oracle]."),
+                                               "[default: network,ekf,smoother; ekf,smoother with --oracle or "
+                                               "without ground truth]."),
     out: Optional[Path] = typer.Option(None, "--out", help="New output folder [default: lio_filter_<name>]."),
     init: str = typer.Option("gt", "--init", help="Filter start: gt (first ground-truth pose), static (levelling "
-                                                  "at rest, yaw 0) or device (levelling, yaw from device/q_xyzw)."),
-    config: Optional[Path] = typer.Option(None, "--config", help="YAML with ekf: / smoother: settings."),
+                                                  "at rest, yaw 0) or device (levelling, yaw from device/q_xyzw; "
+                                                  "EKF only)."),
+    config: Optional[Path] = typer.Option(None, "--config",
+                                          help="YAML with ekf: / smoother: mappings of filter.ekf.EkfConfig / "
+                                               "filter.smoother.SmootherConfig fields."),
     seed: int = typer.Option(0, help="Seed of the oracle's noise."),
     rerun: bool = typer.Option(False, "--rerun", help="Also write recording.rrd (IMU, trajectories, filter "
                                                       "diagnostics) for the Rerun viewer."),
 ) -> None:
     """Run the estimators on one sequence: <method>.tum, metrics.json, trajectory.png (+ recording.rrd).
 
-    The network-only estimator integrates the network's window velocities (the IONext paper's protocol);
-    the EKF propagates the IMU at its rate and uses the network's velocity + covariance as updates; the
-    smoother puts the same measurements in a gtsam graph. Without ground truth there are no metrics.
+    Give --checkpoint or --oracle. network integrates the network's window velocities (the IONext paper's
+    protocol); ekf propagates the IMU and uses the network's velocity + covariance as updates; smoother puts
+    the same measurements in a gtsam graph. Without ground truth (use --init static) the trajectories are
+    written but there are no metrics. metrics.json (also printed) holds ate_m, rte_m, ale_m per method.
     """
     from lio.data.sequence import read_sequence
     from lio.outputs import atomic_output_dir, check_new_output_dir
-    from lio.pipeline import load_filter_settings, load_velocity_net, plot_trajectories, run_methods, score_runs
+    from lio.pipeline import (check_net_fits, check_run_args, load_filter_settings, load_velocity_net,
+                              plot_trajectories, run_methods, score_runs)
     from lio.trajectory import write_tum
 
-    if init not in ("gt", "static", "device"):
-        raise LioError(f"must be gt, static or device, got {init!r}", field="--init")
-    seq = read_sequence(seq_file)
     if (checkpoint is None) == (oracle is None):
         raise LioError("give exactly one of --checkpoint CKPT or --oracle SIGMA")
-    chosen = [m.strip() for m in (methods or ("ekf,smoother" if oracle is not None else "network,ekf,smoother"))
-              .split(",") if m.strip()]
+    if oracle is not None and not oracle > 0:
+        raise LioError(f"must be > 0 m/s, got {oracle:g}", field="--oracle")
+    seq = read_sequence(seq_file)
+    default = "ekf,smoother" if oracle is not None or seq.gt is None else "network,ekf,smoother"
+    chosen = [m.strip() for m in (methods or default).split(",") if m.strip()]
+    check_run_args(chosen, oracle=oracle is not None, init=init)
+    if oracle is not None and seq.gt is None:
+        raise LioError("has no ground truth, which the oracle is made from; use --checkpoint", path=seq_file)
     if init == "gt" and seq.gt is None:
         raise LioError("has no ground truth; use --init static (or device) to start the filter without it",
                        path=seq_file)
+    if "network" in chosen and seq.gt is None:
+        raise LioError("has no ground truth, which the network-only estimator starts from; drop network from "
+                       "--methods", path=seq_file)
+    if init == "device" and seq.device_q_wb_xyzw is None:
+        raise LioError("has no device orientation (device/q_xyzw) for --init device", path=seq_file)
     out = out or Path(f"lio_filter_{seq.name}")
     check_new_output_dir(out)
     settings = load_filter_settings(config, oracle=oracle is not None)
     net = load_velocity_net(checkpoint) if checkpoint is not None else None
+    if net is not None:
+        check_net_fits(net, seq, seq_file, settings, chosen)
     typer.echo(f"{seq.name}: {seq.duration_s:.1f} s at {seq.imu_rate_hz:g} Hz; methods {', '.join(chosen)}", err=True)
     runs = run_methods(seq_file, seq, chosen, net=net, oracle_sigma_m_s=oracle, settings=settings, init=init,
                        seed=seed, log=lambda m: typer.echo(m, err=True))
@@ -230,23 +266,36 @@ def filter_cmd(
 
 @app.command()
 def evaluate(
-    data_dir: Path = typer.Argument(..., metavar="DATA_DIR", help="Canonical data set folder with splits.json."),
-    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Trained model: .ckpt or exported .pt."),
-    oracle: Optional[float] = typer.Option(None, "--oracle", metavar="SIGMA", help="Oracle source instead of a net."),
-    split: str = typer.Option("test", "--split", help="Which list of splits.json."),
-    methods: Optional[str] = typer.Option(None, "--methods", help="Comma list [default: network,ekf,smoother; "
+    data_dir: Path = typer.Argument(..., metavar="DATA_DIR", help="Canonical data set folder with splits.json; "
+                                                                  "every sequence of the split needs ground truth."),
+    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", metavar="CKPT",
+                                              help="Trained model: a .ckpt from lio train or a .pt from lio export."),
+    oracle: Optional[float] = typer.Option(None, "--oracle", metavar="SIGMA",
+                                           help="No network: ground-truth mean velocity + white noise of SIGMA m/s."),
+    split: str = typer.Option("test", "--split", help="Which list of splits.json (train, val or test)."),
+    methods: Optional[str] = typer.Option(None, "--methods", help="Comma list of network, ekf, smoother, "
+                                                                  "smoother_fixed_lag [default: network,ekf,smoother; "
                                                                   "ekf,smoother with --oracle]."),
     out: Path = typer.Option(Path("lio_evaluate"), "--out", help="New output folder."),
     workers: int = typer.Option(2, "--workers", min=1, help="Parallel worker processes (one sequence each)."),
-    init: str = typer.Option("gt", "--init", help="Filter start: gt, static or device."),
-    config: Optional[Path] = typer.Option(None, "--config", help="YAML with ekf: / smoother: settings."),
+    init: str = typer.Option("gt", "--init", help="Filter start: gt, static or device (see lio filter --help)."),
+    config: Optional[Path] = typer.Option(None, "--config",
+                                          help="YAML with ekf: / smoother: mappings of filter.ekf.EkfConfig / "
+                                               "filter.smoother.SmootherConfig fields."),
     seed: int = typer.Option(0, help="Seed of the oracle's noise (sequence i uses seed + i)."),
 ) -> None:
-    """Evaluate a split: summary.json, summary.md (the paper's table, x100) and CDF plots of ATE and RTE."""
+    """Evaluate every sequence of a split with the chosen estimators.
+
+    Writes summary.json (length-normalised ATE/RTE/ALE as plain ratios, plus per-sequence metres),
+    summary.md (the paper's table, x100, also printed), cdf_ate.png, cdf_rte.png and
+    sequences/<name>/<method>.tum. Give --checkpoint or --oracle.
+    """
     from lio.evaluation import evaluate as run_eval
 
     if (checkpoint is None) == (oracle is None):
         raise LioError("give exactly one of --checkpoint CKPT or --oracle SIGMA")
+    if oracle is not None and not oracle > 0:
+        raise LioError(f"must be > 0 m/s, got {oracle:g}", field="--oracle")
     chosen = [m.strip() for m in (methods or ("ekf,smoother" if oracle is not None else "network,ekf,smoother"))
               .split(",") if m.strip()]
     run_eval(data_dir, out, split=split, methods=chosen, checkpoint=checkpoint, oracle_sigma_m_s=oracle,
@@ -256,19 +305,45 @@ def evaluate(
 
 
 @app.command()
+def ablate(
+    config: Path = typer.Argument(..., metavar="CONFIG.yaml", help="Experiment file (see configs/ablation.yaml)."),
+    out: Path = typer.Option(Path("lio_ablate"), "--out", help="New output folder."),
+) -> None:
+    """Run an experiment's comparisons: every model variant x data set x estimator, in one table.
+
+    The experiment file names data sets, methods (network, ekf, smoother, ...) and model variants
+    (e.g. IONext, without AGU, without ADM, baselines): each variant takes a given checkpoint or is
+    trained on the data set's train split (reused from runs_dir when an identical run exists), then
+    evaluated as lio evaluate does. Writes ablation.json (length-normalised ATE/RTE/ALE, plain ratios),
+    ablation.md (x100 table), radar_<dataset>.png and, with 3+ data sets, radar_ate/rte/ale.png
+    (axes = data sets, the IONext paper's Fig. 6), and each evaluation under evaluate/.
+    """
+    from lio.ablation import run_ablation
+
+    run_ablation(config, out, log=lambda m: typer.echo(m, err=True))
+    typer.echo((out / "ablation.md").read_text())
+    typer.echo(f"outputs in {out}/: ablation.json, ablation.md, radar_*.png, evaluate/", err=True)
+
+
+@app.command()
 def demo(
     out: Path = typer.Option(Path("lio_demo"), "--out", help="Output folder (replaced if it holds an earlier demo)."),
-    seed: int = typer.Option(0, help="Seed of the simulated data set."),
+    seed: int = typer.Option(0, help="Seed of the simulated data set (and of training)."),
+    sequences: int = typer.Option(60, "--sequences", min=3, help="Simulated walks (split 8:1:1 train/val/test)."),
+    duration: float = typer.Option(30.0, "--duration", min=5.0, help="Length of each walk [s]."),
+    epochs: Optional[int] = typer.Option(None, "--epochs", min=1, help="Training epochs [default: configs/demo.yaml's]."),
+    workers: int = typer.Option(2, "--workers", min=1, help="Parallel evaluation workers."),
 ) -> None:
-    """Run the embedded default end to end, no downloads: simulate, convert round trip, score.
+    """The embedded default, end to end, no downloads (about 5-10 minutes on 2 CPU cores).
 
-    The estimators (network, EKF, smoother) join the demo as they land; today it simulates a small data set,
-    round-trips it through the canonical format, cuts learning windows and scores the ground truth and a
-    dead-reckoning baseline with ATE / RTE / ALE.
+    Simulates a small pedestrian data set, trains a small IONext (velocity + covariance), runs the
+    network alone, the EKF with the network in the loop and the gtsam smoother on the test split,
+    and writes summary.md (ATE / RTE / ALE per 100 m), CDF plots, trajectory.png and a rerun
+    recording (open with: rerun OUT/recording.rrd).
     """
     from lio.demo import run_demo
 
-    run_demo(out, seed=seed)
+    run_demo(out, seed=seed, n_sequences=sequences, duration_s=duration, max_epochs=epochs, workers=workers)
 
 
 def main(argv: Optional[list[str]] = None) -> None:

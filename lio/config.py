@@ -126,10 +126,14 @@ def load_yaml(path: str | Path) -> dict:
     import yaml
 
     path = Path(path)
+    if path.is_dir():
+        raise LioError("is a folder, not a YAML config file", path=path)
     if not path.is_file():
         raise LioError("no such config file", path=path)
     try:
         data = yaml.safe_load(path.read_text())
+    except UnicodeDecodeError:
+        raise LioError("not a text file; expected a YAML config", path=path) from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         line = f" at line {mark.line + 1}" if mark is not None else ""

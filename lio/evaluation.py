@@ -109,10 +109,20 @@ def evaluate(data_dir: str | Path, out: str | Path, *, split: str = "test", meth
     if missing:
         raise LioError(f"splits.json lists {missing[0].stem!r} but the file is missing", path=data_dir)
     check_new_output_dir(out)
-    if checkpoint is not None:  # fail on a bad checkpoint before spawning workers
-        from lio.pipeline import load_velocity_net
+    # fail on bad arguments, a bad checkpoint or a sequence that cannot be scored before spawning workers
+    from lio.data.sequence import read_header
+    from lio.pipeline import check_run_args, load_filter_settings, load_velocity_net
 
-        load_velocity_net(checkpoint)
+    check_run_args(list(methods), oracle=checkpoint is None, init=init)
+    load_filter_settings(None if config is None else Path(config), oracle=checkpoint is None)
+    net = load_velocity_net(checkpoint) if checkpoint is not None else None
+    for f in files:
+        head = read_header(f)
+        if not head["has_gt"]:
+            raise LioError("has no ground truth to evaluate against", path=f, field="gt")
+        if net is not None and abs(head["imu_rate_hz"] - net.imu_rate_hz) > 1e-6:
+            raise LioError(f"IMU rate {head['imu_rate_hz']:g} Hz differs from the {net.imu_rate_hz:g} Hz network "
+                           f"{net.path} was trained on (convert with --rate)", path=f, field="imu_rate_hz")
     workers = max(1, min(int(workers), len(files)))
     with atomic_output_dir(out) as work:
         jobs = [{"seq_file": str(f), "checkpoint": None if checkpoint is None else str(checkpoint),
@@ -120,20 +130,20 @@ def evaluate(data_dir: str | Path, out: str | Path, *, split: str = "test", meth
                  "config": None if config is None else str(config), "out": str(work / "sequences"),
                  "threads": 1 if workers > 1 else 0} for i, f in enumerate(files)]
         results: list[dict[str, Any]] = []
-        bar = tqdm(total=len(jobs), desc=f"evaluate {split}", unit="seq", disable=not progress)
-        if workers == 1:
-            for job in jobs:
-                results.append(_evaluate_one(job))
-                bar.update()
-        else:
-            import multiprocessing as mp
-
-            with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
-                futures = [pool.submit(_evaluate_one, job) for job in jobs]
-                for fut in as_completed(futures):
-                    results.append(fut.result())
+        # the context closes the bar on an error too, so that the error message starts its own line
+        with tqdm(total=len(jobs), desc=f"evaluate {split}", unit="seq", disable=not progress) as bar:
+            if workers == 1:
+                for job in jobs:
+                    results.append(_evaluate_one(job))
                     bar.update()
-        bar.close()
+            else:
+                import multiprocessing as mp
+
+                with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+                    futures = [pool.submit(_evaluate_one, job) for job in jobs]
+                    for fut in as_completed(futures):
+                        results.append(fut.result())
+                        bar.update()
         results.sort(key=lambda r: r["metrics"]["sequence"])
         per_seq = [r["metrics"] for r in results]
         summary: dict[str, Any] = {"sequences": len(per_seq), "split": split,

@@ -88,6 +88,36 @@ def load_velocity_net(path: str | Path, *, batch_size: int = 512, threads: int |
     return LoadedNet(predict, meta, path)
 
 
+def check_net_fits(net: LoadedNet, seq: Sequence, seq_file: str | Path, settings: "FilterSettings | None" = None,
+                   methods: list[str] | tuple[str, ...] = ()) -> None:
+    """:class:`LioError` unless the network was trained at the sequence's IMU rate and, for the EKF and
+    the smoother, on windows as long as their measurement interval ``window_s``."""
+    if abs(seq.imu_rate_hz - net.imu_rate_hz) > 1e-6:
+        raise LioError(f"IMU rate {seq.imu_rate_hz:g} Hz differs from the {net.imu_rate_hz:g} Hz network {net.path} "
+                       "was trained on (convert with --rate)", path=seq_file, field="imu_rate_hz")
+    window_s = net.window_samples / net.imu_rate_hz
+    for m, cfg in (("ekf", getattr(settings, "ekf", None)), ("smoother", getattr(settings, "smoother", None))):
+        if cfg is not None and any(x.startswith(m) for x in methods) and abs(cfg.window_s - window_s) > 1e-6:
+            raise LioError(f"the network's windows are {window_s:g} s but {m}.window_s is {cfg.window_s:g} s",
+                           path=net.path, field="window_s")
+
+
+def check_run_args(methods: list[str], *, oracle: bool, init: str) -> None:
+    """The estimator choice of ``lio filter`` / ``lio evaluate``, checked before any work."""
+    bad = [m for m in methods if m not in METHODS]
+    if bad:
+        raise LioError(f"unknown method {bad[0]!r}; choose from {', '.join(METHODS)}", field="--methods")
+    if not methods:
+        raise LioError(f"no method given; choose from {', '.join(METHODS)}", field="--methods")
+    if oracle and "network" in methods:
+        raise LioError("'network' needs a --checkpoint (the oracle is not a network)", field="--methods")
+    if init not in ("gt", "static", "device"):
+        raise LioError(f"must be gt, static or device, got {init!r}", field="--init")
+    if init == "device" and any(m.startswith("smoother") for m in methods):
+        raise LioError("the smoother starts from gt or static only; drop it from --methods or use another --init",
+                       field="--init device")
+
+
 class NetworkSource:
     """The filter's measurement source backed by a trained network (closed loop: the filter
     builds each window from its own orientation and hands it over)."""
@@ -126,12 +156,10 @@ def network_only(seq_file: Path, seq: Sequence, net: LoadedNet, *, orientation_s
 
     from lio.data.windows import WindowConfig, WindowDataset
 
-    if abs(seq.imu_rate_hz - net.imu_rate_hz) > 1e-6:
-        raise LioError(f"sequence IMU rate {seq.imu_rate_hz:g} Hz differs from the network's {net.imu_rate_hz:g} Hz "
-                       "(convert with --rate)", path=seq.name, field="imu_rate_hz")
+    check_net_fits(net, seq, seq_file)
     if seq.gt is None:
         raise LioError("network-only integration starts from the ground-truth position; this sequence has none",
-                       path=seq.name, field="gt")
+                       path=seq_file, field="gt")
     window_s = net.window_samples / net.imu_rate_hz
     with tempfile.TemporaryDirectory() as tmp:
         ds = WindowDataset([seq_file], WindowConfig(window_s=window_s, stride_samples=stride_samples,
@@ -217,17 +245,20 @@ def run_methods(seq_file: Path, seq: Sequence, methods: list[str], *, net: Loade
     from filter.smoother import run_smoother
     from filter.sources import OracleSource
 
-    bad = [m for m in methods if m not in METHODS]
-    if bad:
-        raise LioError(f"unknown method {bad[0]!r}; choose from {', '.join(METHODS)}", field="--methods")
     if (net is None) == (oracle_sigma_m_s is None):
         raise LioError("give exactly one of --checkpoint or --oracle", field="source")
-    if oracle_sigma_m_s is not None:
-        if seq.gt is None:
-            raise LioError("the oracle needs ground truth; this sequence has none", path=seq_file, field="gt")
-        if "network" in methods:
-            raise LioError("'network' needs a --checkpoint (the oracle is not a network)", field="--methods")
+    check_run_args(methods, oracle=oracle_sigma_m_s is not None, init=init)
+    if oracle_sigma_m_s is not None and seq.gt is None:
+        raise LioError("the oracle needs ground truth; this sequence has none", path=seq_file, field="gt")
+    if "network" in methods and seq.gt is None:
+        raise LioError("network-only integration starts from the ground-truth position; this sequence has none "
+                       "(drop network from --methods)", path=seq_file, field="gt")
+    if init == "device" and seq.device_q_wb_xyzw is None:
+        raise LioError("--init device needs the device's orientation; this sequence has none", path=seq_file,
+                       field="device/q_xyzw")
     settings = settings or load_filter_settings(None, oracle=oracle_sigma_m_s is not None)
+    if net is not None:
+        check_net_fits(net, seq, seq_file, settings, methods)
 
     def source():
         if net is not None:

@@ -98,6 +98,8 @@ def read_tum(path: str | Path) -> Trajectory:
     import warnings
 
     path = Path(path)
+    if path.is_dir():
+        raise LioError("is a folder; give a TUM trajectory file (t x y z qx qy qz qw)", path=path)
     if not path.is_file():
         raise LioError("no such file", path=path)
     try:

@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -43,38 +44,66 @@ class VelocityNet(nn.Module):
 
 
 def load_checkpoint_model(ckpt: str | Path) -> tuple[nn.Module, dict[str, Any]]:
-    """The model of a training checkpoint (``checkpoints/*.ckpt``) in eval mode, and its config dict."""
+    """The model of a training checkpoint (``checkpoints/*.ckpt``) in eval mode, and its config dict.
+
+    Where the checkpoint recorded the data it was trained on (IMU rate, window samples), the config
+    carries it as ``cfg["trained_on"]``.
+    """
     from network.registry import build_model
 
     ckpt = Path(ckpt)
+    if ckpt.is_dir():
+        raise LioError("is a folder, not a checkpoint file (give runs/<run>/checkpoints/best.ckpt)", path=ckpt)
     if not ckpt.is_file():
         raise LioError("no such checkpoint", path=ckpt)
+    if ckpt.suffix == ".onnx":
+        raise LioError("is an ONNX export, not a training checkpoint (give the .ckpt it was exported from)", path=ckpt)
     try:
-        state = torch.load(ckpt, map_location="cpu", weights_only=False)
+        with warnings.catch_warnings():  # a TorchScript file: reported below, without torch's warning
+            warnings.filterwarnings("ignore", message=".*looks like a TorchScript archive")
+            state = torch.load(ckpt, map_location="cpu", weights_only=False)
     except Exception as exc:  # torch raises many types for a corrupt file
         raise LioError(f"not a readable checkpoint ({exc.__class__.__name__})", path=ckpt) from None
-    cfg = (state.get("hyper_parameters") or {}).get("config")
-    if not isinstance(cfg, dict) or "model" not in cfg or "state_dict" not in state:
+    if isinstance(state, torch.jit.ScriptModule):
+        raise LioError("is an exported TorchScript model, not a training checkpoint "
+                       "(give runs/<run>/checkpoints/*.ckpt)", path=ckpt)
+    hp = state.get("hyper_parameters") if isinstance(state, dict) else None
+    cfg = hp.get("config") if isinstance(hp, dict) else None
+    mcfg = cfg.get("model") if isinstance(cfg, dict) else None
+    if (not isinstance(mcfg, dict) or not isinstance(mcfg.get("name"), str)
+            or not isinstance(mcfg.get("options", {}), dict) or not isinstance(state.get("state_dict"), dict)):
         raise LioError("not a lio training checkpoint (no model config inside)", path=ckpt)
-    model = build_model(cfg["model"]["name"], **cfg["model"].get("options", {}))
+    try:
+        model = build_model(mcfg["name"], **mcfg.get("options", {}))
+    except LioError as exc:
+        raise LioError(str(exc), path=ckpt) from None
     weights = {k[len("model."):]: v for k, v in state["state_dict"].items() if k.startswith("model.")}
     try:
         model.load_state_dict(weights)
     except RuntimeError as exc:
-        raise LioError(f"weights do not fit model {cfg['model']['name']!r}: {str(exc).splitlines()[0]}",
-                       path=ckpt) from None
+        lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+        detail = lines[1] if len(lines) > 1 else lines[0] if lines else exc.__class__.__name__
+        detail = detail if len(detail) <= 160 else detail[:157] + "..."
+        raise LioError(f"weights do not fit model {mcfg['name']!r}: {detail}", path=ckpt) from None
+    trained_on = state.get("lio_data")
+    if isinstance(trained_on, dict):
+        cfg = {**cfg, "trained_on": dict(trained_on)}
     return model.eval(), cfg
 
 
 def metadata(cfg: dict[str, Any], model: nn.Module) -> dict[str, Any]:
     data = cfg.get("data", {})
-    window = int(getattr(getattr(model, "config", None), "window", 200))
+    window_s = float(data.get("window_s", 1.0))
+    trained_on = cfg.get("trained_on") or {}
+    # the data's rate as recorded at training; older checkpoints: the model's nominal window over T
+    window = int(trained_on.get("window_samples") or getattr(getattr(model, "config", None), "window", 200))
+    rate = float(trained_on.get("imu_rate_hz") or window / window_s)
     return {
         "export_format": EXPORT_FORMAT,
         "model": cfg["model"],
         "window_samples": window,
-        "window_s": float(data.get("window_s", 1.0)),
-        "imu_rate_hz": window / float(data.get("window_s", 1.0)),
+        "window_s": window_s,
+        "imu_rate_hz": rate,
         "input": "imu (B, 6, W) float32: [gyro xyz rad/s, acc xyz m/s^2 (specific force, gravity kept)], "
                  "each sample rotated to the world by its R_wb, then yaw of the first sample removed",
         "output": "v_mean (B, 3) m/s in the same frame: (p(t0+T) - p(t0)) / T; cov (B, 3, 3) (m/s)^2",
@@ -107,16 +136,27 @@ def export_torchscript(ckpt: str | Path, out: str | Path) -> Path:
 def load_torchscript(path: str | Path) -> tuple[torch.jit.ScriptModule, dict[str, Any]]:
     """Load an exported file: the module and its ``lio.json`` metadata."""
     path = Path(path)
+    if path.is_dir():
+        raise LioError("is a folder, not an exported model file", path=path)
     if not path.is_file():
         raise LioError("no such exported model", path=path)
+    if path.suffix == ".onnx":
+        raise LioError("is an ONNX export (for other runtimes); lio runs a .ckpt or a TorchScript .pt", path=path)
     extra = {"lio.json": ""}
     try:
         net = torch.jit.load(str(path), map_location="cpu", _extra_files=extra)
     except Exception as exc:
-        raise LioError(f"not a TorchScript file ({exc.__class__.__name__})", path=path) from None
+        raise LioError(f"not a TorchScript file from 'lio export' (a training checkpoint must end in .ckpt) "
+                       f"({exc.__class__.__name__})", path=path) from None
     if not extra["lio.json"]:
         raise LioError("no lio.json metadata inside; not exported by lio", path=path)
-    return net, json.loads(extra["lio.json"])
+    try:
+        meta = json.loads(extra["lio.json"])
+    except ValueError:
+        meta = None
+    if not isinstance(meta, dict):
+        raise LioError("lio.json metadata inside is not a JSON object", path=path)
+    return net, meta
 
 
 def export_onnx(ckpt: str | Path, out: str | Path) -> Path:

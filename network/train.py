@@ -63,6 +63,14 @@ class TrainerConfig:
     num_nodes: int = 1
     strategy: str = "auto"
     precision: str = "32-true"
+    threads: Optional[int] = None
+    """torch intra-op CPU threads per process (None: torch's default, one per core). 1 is the robust
+    choice on a shared machine: a tiny IONext epoch took 16 s with 2 threads and 21 s with 1 on an
+    idle 2-core box, but 112 s with 2 threads while another process was busy."""
+
+    def __post_init__(self) -> None:
+        if self.threads is not None and (not isinstance(self.threads, int) or self.threads < 1):
+            raise LioError(f"must be a positive integer or null, got {self.threads!r}", field="threads")
 
 
 @dataclass(frozen=True)
@@ -149,6 +157,15 @@ class VelocityModule(L.LightningModule):
         w = np.asarray(lengths) / max(sum(lengths), 1e-9)
         self.log("val_ate_m", float(np.dot(w, ates)), prog_bar=True, sync_dist=True)
 
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Record what the windows were cut from (the export metadata and ``lio filter`` check it)."""
+        try:
+            ds = getattr(self.trainer.datamodule, "train_ds", None)
+        except RuntimeError:  # not attached to a Trainer
+            ds = None
+        if ds is not None:
+            checkpoint["lio_data"] = {"imu_rate_hz": float(ds.imu_rate_hz), "window_samples": int(ds.window_samples)}
+
     def configure_optimizers(self):
         o = self.cfg.optim
         opt = torch.optim.Adam(self.model.parameters(), lr=o.lr, weight_decay=o.weight_decay)
@@ -176,6 +193,12 @@ def prepare_run_dir(out: Path, resume: bool) -> Path | None:
     if resume:
         if not last.is_file():
             raise LioError("nothing to resume: no checkpoints/last.ckpt", path=out)
+        try:
+            state = torch.load(last, map_location="cpu", weights_only=False, mmap=True)
+        except Exception as exc:  # a truncated or foreign file: torch raises many types
+            raise LioError(f"cannot resume: not a readable checkpoint ({exc.__class__.__name__})", path=last) from None
+        if not isinstance(state, dict) or "state_dict" not in state or "loops" not in state:
+            raise LioError("cannot resume: not a Lightning training checkpoint", path=last)
         return last
     if out.exists() and any(out.iterdir()):
         raise LioError("run folder exists and is not empty; use --resume or choose another --out", path=out)
@@ -185,16 +208,35 @@ def prepare_run_dir(out: Path, resume: bool) -> Path | None:
 def train(cfg: TrainConfig, out: str | Path, *, resume: bool = False, progress: bool = True,
           callbacks: list[L.Callback] | None = None, log_every_n_steps: int = 10) -> dict[str, Any]:
     """Train ``cfg`` into run folder ``out``; returns a summary (steps, epochs, best checkpoint, val metrics)."""
-    from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
-    from lightning.pytorch.loggers import CSVLogger
-
     from lightning.pytorch.utilities import rank_zero_only
 
     out = Path(out)
     leader = rank_zero_only.rank == 0  # DDP children re-run the command: only rank 0 checks and writes
     ckpt_path = prepare_run_dir(out, resume) if leader else (out / "checkpoints" / "last.ckpt" if resume else None)
-    out.mkdir(parents=True, exist_ok=True)
     datamodule = WindowDataModule(cfg.data, cfg.optim.batch_size, seed=cfg.optim.seed)
+    datamodule.setup("fit")  # reads and checks every train/val sequence before the run folder appears
+    existed = out.exists()  # new or empty (prepare_run_dir) unless resuming
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        return _fit(cfg, out, datamodule, resume=resume, ckpt_path=ckpt_path, leader=leader, progress=progress,
+                    callbacks=callbacks, log_every_n_steps=log_every_n_steps)
+    except LioError:
+        if leader and not resume and not (out / "checkpoints" / "last.ckpt").exists():
+            import shutil
+
+            shutil.rmtree(out, ignore_errors=True)  # bad input before the first checkpoint: leave nothing
+            if existed:
+                out.mkdir()
+        raise
+
+
+def _fit(cfg: TrainConfig, out: Path, datamodule: WindowDataModule, *, resume: bool, ckpt_path: Path | None,
+         leader: bool, progress: bool, callbacks: list[L.Callback] | None, log_every_n_steps: int) -> dict[str, Any]:
+    from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
+    from lightning.pytorch.loggers import CSVLogger
+
+    if cfg.trainer.threads is not None:
+        torch.set_num_threads(int(cfg.trainer.threads))
     L.seed_everything(cfg.optim.seed, workers=True, verbose=False)
     module = VelocityModule(to_dict(cfg))
     if leader and not resume:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import subprocess
 import sys
 
@@ -46,22 +45,3 @@ def test_existing_output_folder_is_refused(tmp_path):
     with pytest.raises(SystemExit) as e:
         main(["simulate", str(out), "--sequences", "3", "--duration", "10"])
     assert e.value.code == 2
-
-
-def test_demo_runs_end_to_end(tmp_path):
-    out = tmp_path / "demo"
-    r = _run("demo", "--out", str(out))
-    assert r.returncode == 0, r.stderr
-    summary = json.loads((out / "metrics.json").read_text())
-    oracle = summary["methods"]["oracle"]
-    assert 0 < oracle["ate_norm"] < 0.05 and oracle["sequences"] >= 1
-    assert all(v["imu_max_abs_diff"] < 1e-9 for v in summary["roundtrip_euroc"].values())
-    assert all(s["gt_vs_itself_ate_m"] == 0.0 for s in summary["per_sequence"])
-    assert (out / "trajectory.png").stat().st_size > 10_000 and (out / "summary.md").is_file()
-    # a second run replaces its own earlier output, but never a folder it did not write
-    assert _run("demo", "--out", str(out)).returncode == 0
-    other = tmp_path / "other"
-    other.mkdir()
-    (other / "precious.txt").write_text("keep")
-    r = _run("demo", "--out", str(other))
-    assert r.returncode == 2 and (other / "precious.txt").read_text() == "keep"

@@ -650,8 +650,11 @@ def test_closed_loop_batching_matches_one_call_per_update():
     # ... and small once it has (windows starting after 8 s: measured <= 0.017 m/s^2)
     late = np.concatenate(batch.t_i) > 8.0
     assert late.sum() >= 60 and d[late, 3:6].max() < 0.035
+    # capped at the 21 clones that exist: a larger request gives the same calls
+    r99 = run_ekf(seq, _WindowRecorder(_GridOracle(seq)), replace(ORACLE_CFG, loop="closed", closed_loop_batch=99))
+    assert r99.counters["source_calls"] == math.ceil(n_upd / 21)
     with pytest.raises(LioError, match="closed_loop_batch"):
-        run_ekf(seq, one, replace(ORACLE_CFG, loop="closed", closed_loop_batch=22))
+        EkfConfig(closed_loop_batch=0)
 
 
 def test_open_loop_batches_all_source_calls():

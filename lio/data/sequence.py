@@ -242,28 +242,71 @@ def _read_attr(v: Any) -> Any:
 _RESERVED_ATTRS = {"name", "source", "format_version", "imu_rate_hz", "notes"}
 
 
-def read_sequence(path: str | Path) -> Sequence:
-    """Read and validate a canonical sequence file; :class:`LioError` on any problem."""
+def _open_h5(path: Path):
+    """``h5py.File(path)`` read-only, or :class:`LioError` for a missing, folder or non-HDF5 path."""
     import h5py
 
-    path = Path(path)
+    if path.is_dir():
+        raise LioError("is a folder; give one sequence .h5 file", path=path)
     if not path.is_file():
         raise LioError("no such file", path=path)
     try:
-        f = h5py.File(path, "r")
+        return h5py.File(path, "r")
     except OSError as exc:
         raise LioError(f"not a readable HDF5 file ({exc.__class__.__name__})", path=path) from None
+
+
+def _check_version(f, path: Path) -> None:
+    version = f.attrs.get("format_version")
+    if version is None:
+        raise LioError("missing attribute; not a lio sequence", path=path, field="format_version")
+    try:
+        v = int(version)
+    except (TypeError, ValueError):
+        raise LioError(f"must be an integer, got {_read_attr(version)!r}", path=path, field="format_version") from None
+    if v > FORMAT_VERSION:
+        raise LioError(f"version {v} is newer than this lio reads ({FORMAT_VERSION})", path=path,
+                       field="format_version")
+
+
+def _rate_attr(f, path: Path) -> float:
+    rate = f.attrs.get("imu_rate_hz")
+    if rate is None:
+        raise LioError("missing attribute", path=path, field="imu_rate_hz")
+    try:
+        return float(rate)
+    except (TypeError, ValueError):
+        raise LioError(f"must be a number [Hz], got {_read_attr(rate)!r}", path=path, field="imu_rate_hz") from None
+
+
+def read_header(path: str | Path) -> dict[str, Any]:
+    """A sequence file's name, IMU rate and which groups it holds, without reading the arrays.
+
+    ``{"name", "imu_rate_hz", "has_gt", "has_device"}``; :class:`LioError` as :func:`read_sequence`
+    for a file that is missing, not HDF5 or not a lio sequence (the arrays are checked on a full read).
+    """
+    path = Path(path)
+    f = _open_h5(path)
     try:
         with f:
-            version = f.attrs.get("format_version")
-            if version is None:
-                raise LioError("missing attribute; not a lio sequence", path=path, field="format_version")
-            if int(version) > FORMAT_VERSION:
-                raise LioError(
-                    f"version {int(version)} is newer than this lio reads ({FORMAT_VERSION})",
-                    path=path,
-                    field="format_version",
-                )
+            _check_version(f, path)
+            if "imu" not in f:
+                raise LioError("missing group; not a lio sequence", path=path, field="imu")
+            name = f.attrs.get("name", "")
+            name = name.decode() if isinstance(name, bytes) else str(name)
+            return {"name": name or path.stem, "imu_rate_hz": _rate_attr(f, path), "has_gt": "gt" in f,
+                    "has_device": "device" in f}
+    except OSError as exc:
+        raise LioError(f"corrupt HDF5 file ({exc})", path=path) from None
+
+
+def read_sequence(path: str | Path) -> Sequence:
+    """Read and validate a canonical sequence file; :class:`LioError` on any problem."""
+    path = Path(path)
+    f = _open_h5(path)
+    try:
+        with f:
+            _check_version(f, path)
 
             def get(key: str, required: bool = True) -> np.ndarray | None:
                 if key not in f:
@@ -283,9 +326,7 @@ def read_sequence(path: str | Path) -> Sequence:
             gt = None
             if "gt" in f:
                 gt = GroundTruth(get("gt/t"), get("gt/p"), get("gt/q_xyzw"), get("gt/v", required=False))
-            rate = f.attrs.get("imu_rate_hz")
-            if rate is None:
-                raise LioError("missing attribute", path=path, field="imu_rate_hz")
+            rate = _rate_attr(f, path)
             attrs = {}
             for k, v in f.attrs.items():
                 if k in _RESERVED_ATTRS:
@@ -294,7 +335,7 @@ def read_sequence(path: str | Path) -> Sequence:
             seq = Sequence(
                 name=text("name") or path.stem,
                 imu=imu,
-                imu_rate_hz=float(rate),
+                imu_rate_hz=rate,
                 gt=gt,
                 device_q_wb_xyzw=get("device/q_xyzw", required=False),
                 source=text("source"),

@@ -223,7 +223,11 @@ class WindowDataset:
         if meta_path.is_file() and all(p.is_file() for p in paths.values()):
             return paths, json.loads(meta_path.read_text())
         seq = read_sequence(f)
-        arrs = world_frame_arrays(seq, self.config.orientation_source)
+        src = self.config.orientation_source
+        if (seq.gt if src == "gt" else seq.device_q_wb_xyzw) is None:
+            what = "ground truth" if src == "gt" else "device orientation (device/q_xyzw)"
+            raise LioError(f"has no {what} for orientation_source {src!r}", path=f)
+        arrs = world_frame_arrays(seq, src)
         arrs["ok"] = arrs.pop("valid")
         for k, p in paths.items():
             _save_npy_atomic(p, arrs[k])

@@ -1,0 +1,444 @@
+"""``lio ablate``: the comparisons an experiment file names, in one table and radar plots.
+
+Every (model, data set) pair gets a checkpoint, given or trained (in this process, one device) on
+that data set's train/val splits, and is evaluated on the data set's ``split`` with every method by
+:func:`lio.evaluation.evaluate` (scores are that command's: ``m_bar = sum_i m_i / sum_j L_j``).
+
+The experiment file (all keys optional but ``datasets`` and ``models``; relative paths resolve
+against the file's folder; an unknown key is an error naming the key and the file)::
+
+    datasets:                    # canonical data folders with splits.json
+      - {name: sim, dir: data/sim, split: test}
+    methods: [network, ekf, smoother]     # any of lio.pipeline.METHODS
+    models:
+      - name: ionext             # a given checkpoint: one path, or {data-set name: path}
+        checkpoint: runs/ionext/checkpoints/best.ckpt
+      - name: ionext_no_agu      # trained on each data set where no checkpoint is given
+        train: ionext.yaml       #   a `lio train` config; data.dir becomes the data set
+        model: ionext_no_agu     #   registry name [default: the train config's model.name]
+        options: {}              #   merged over the train config's model.options
+        max_epochs: 20           #   [default: the train config's optim.max_epochs]
+    workers: 2                   # evaluation worker processes
+    init: gt                     # filter start: gt, static or device
+    filter_config: null          # YAML with ekf: / smoother: sections (as lio filter --config)
+    runs_dir: null               # keep trained runs here; a run whose config.yaml matches is reused
+                                 #   (finished) or resumed (killed); null: inside the output folder,
+                                 #   so lost when the ablation fails
+
+Outputs in the new folder ``--out``: ``ablation.json`` (per data set: ``sequences``,
+``total_length_m`` and, per model and method, ``ate_norm``, ``rte_norm``, ``ale_norm`` as plain
+ratios), ``ablation.md`` (rows model x method, columns ATE/RTE/ALE x100 per data set, best in
+bold), ``radar_<dataset>.png`` (axes ATE, RTE, ALE; one polygon per model x method), with three or
+more data sets also ``radar_ate.png``, ``radar_rte.png``, ``radar_ale.png`` (axes = data sets, the
+IONext paper's Fig. 6), ``evaluate/<dataset>/<model>/`` (each ``lio evaluate`` output) and, without
+``runs_dir``, ``runs/<model>__<dataset>/`` (the trained runs). Radar axes are each scaled by their
+largest value (labelled), so a smaller polygon is better on every axis.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import sys
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Callable, Literal, Optional
+
+import numpy as np
+
+from lio.config import from_dict, load_yaml, to_dict
+from lio.errors import LioError
+from lio.outputs import atomic_output_dir, check_new_output_dir
+
+METRICS = ("ate_norm", "rte_norm", "ale_norm")
+_LABEL = {"ate_norm": "ATE", "rte_norm": "RTE", "ale_norm": "ALE"}
+_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
+#: Marks a finished run in a run folder (written by ablate after training returned).
+TRAIN_SUMMARY = "train_summary.json"
+
+
+@dataclass(frozen=True)
+class DatasetSpec:
+    """One canonical data folder and the split that is evaluated."""
+
+    name: str
+    dir: Path
+    split: str = "test"
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """A model variant: given checkpoint(s), a training recipe for the data sets without one, or both."""
+
+    name: str
+    checkpoint: Any = None  # one path for every data set, or {data-set name: path}
+    train: Optional[Path] = None  # lio train YAML
+    model: Optional[str] = None  # registry name; default: the train YAML's model.name
+    options: dict[str, Any] = field(default_factory=dict)  # merged over the train YAML's model.options
+    max_epochs: Optional[int] = None
+
+
+@dataclass(frozen=True)
+class AblationConfig:
+    """An experiment: data sets x model variants x estimators."""
+
+    datasets: tuple[DatasetSpec, ...] = ()
+    models: tuple[ModelSpec, ...] = ()
+    methods: tuple[str, ...] = ("network", "ekf", "smoother")
+    workers: int = 2
+    init: Literal["gt", "static", "device"] = "gt"
+    filter_config: Optional[Path] = None
+    runs_dir: Optional[Path] = None
+
+
+@dataclass
+class _Job:
+    """One (model, data set) pair: where its checkpoint comes from."""
+
+    model: ModelSpec
+    dataset: DatasetSpec
+    checkpoint: Optional[Path] = None  # given
+    train_cfg: Any = None  # network.train.TrainConfig when it is trained
+    run_dir: Optional[Path] = None  # persistent run folder (runs_dir) or None: inside the output
+    run_state: str = "new"  # "new", "resume" or "done" (only a run_dir can hold an earlier run)
+
+
+def load_ablation_config(path: str | Path) -> AblationConfig:
+    """Read and type-check an experiment YAML; relative paths resolve against its folder."""
+    path = Path(path)
+    cfg = from_dict(AblationConfig, load_yaml(path), path=path)
+    base = path.resolve().parent
+
+    def res(p: Path | None) -> Path | None:
+        if p is None:
+            return None
+        return Path(os.path.normpath(base / Path(p).expanduser()))
+
+    models = []
+    for i, m in enumerate(cfg.models):
+        ckpt, where = m.checkpoint, f"models[{i}].checkpoint"
+        if isinstance(ckpt, dict):
+            for k, v in ckpt.items():
+                if not isinstance(v, str):
+                    raise LioError(f"expected a path, got {v!r}", path=path, field=f"{where}.{k}")
+            ckpt = {str(k): res(v) for k, v in ckpt.items()}
+        elif ckpt is None or isinstance(ckpt, str):
+            ckpt = res(ckpt)
+        else:
+            raise LioError(f"expected a path or a mapping data-set name -> path, got {ckpt!r}", path=path,
+                           field=where)
+        models.append(replace(m, checkpoint=ckpt, train=res(m.train)))
+    return replace(cfg, datasets=tuple(replace(d, dir=res(d.dir)) for d in cfg.datasets), models=tuple(models),
+                   filter_config=res(cfg.filter_config), runs_dir=res(cfg.runs_dir))
+
+
+def _yaml_roundtrip(obj: Any) -> Any:
+    import yaml
+
+    return yaml.safe_load(yaml.safe_dump(obj, sort_keys=False))
+
+
+def find_run_dir(runs_dir: Path, name: str, cfg: Any) -> tuple[Path, str]:
+    """The run folder for training ``cfg`` under ``runs_dir``: one whose ``config.yaml`` equals it
+    (``"done"`` if finished, ``"resume"`` if it has ``checkpoints/last.ckpt``, else ``"new"``) or the
+    first free ``<name>``, ``<name>-2``, ... (``"new"``)."""
+    import yaml
+
+    want = _yaml_roundtrip(to_dict(cfg))
+    k = 1
+    while True:
+        d = runs_dir / (name if k == 1 else f"{name}-{k}")
+        if not d.exists() or (d.is_dir() and not any(d.iterdir())):
+            return d, "new"
+        try:
+            have = yaml.safe_load((d / "config.yaml").read_text())
+        except (OSError, yaml.YAMLError):
+            have = None
+        if have == want:
+            if (d / TRAIN_SUMMARY).is_file() and (d / "checkpoints" / "best.ckpt").is_file():
+                return d, "done"
+            return d, "resume" if (d / "checkpoints" / "last.ckpt").is_file() else "new"
+        k += 1
+
+
+def _message(exc: LioError) -> str:
+    """The message of a registry error without its ``field:`` prefix (re-raised under the experiment's key)."""
+    text = str(exc)
+    return text.removeprefix(f"{exc.field}: ") if exc.path is None and exc.field else text
+
+
+def _train_config(spec: ModelSpec, ds: DatasetSpec, where: str, path: Path) -> Any:
+    """``network.train.TrainConfig`` of ``spec``'s train YAML on data set ``ds``, overrides applied."""
+    from network.registry import get_config
+    from network.train import ModelConfig, load_train_config
+
+    cfg = load_train_config(spec.train, data=ds.dir.resolve())
+    model = ModelConfig(name=spec.model or cfg.model.name, options={**cfg.model.options, **spec.options})
+    try:
+        get_config(model.name, **model.options)
+    except LioError as exc:
+        raise LioError(_message(exc), path=path, field=where) from None
+    optim = cfg.optim if spec.max_epochs is None else replace(cfg.optim, max_epochs=spec.max_epochs)
+    t = cfg.trainer
+    if t.devices == "auto":
+        t = replace(t, devices=1)
+    if str(t.devices) != "1" or t.num_nodes != 1:
+        raise LioError("ablate trains in one process: set trainer.devices: 1 and num_nodes: 1 (train multi-device "
+                       "runs with lio train and give the checkpoint)", path=spec.train, field="trainer")
+    return replace(cfg, model=model, optim=optim, trainer=t)
+
+
+def plan_ablation(cfg: AblationConfig, path: Path) -> list[_Job]:
+    """Validate the experiment (files, names, methods, models) and list its jobs; no heavy work."""
+    from lio.data.sequence import read_header
+    from lio.data.splits import read_splits
+    from lio.pipeline import check_run_args, load_filter_settings, load_velocity_net
+    from network.registry import get_config
+
+    def fail(msg: str, where: str) -> None:
+        raise LioError(msg, path=path, field=where)
+
+    if not cfg.datasets:
+        fail("name at least one data set", "datasets")
+    if not cfg.models:
+        fail("name at least one model", "models")
+    try:
+        check_run_args(list(cfg.methods), oracle=False, init=cfg.init)
+    except LioError as exc:
+        fail(_message(exc), "methods")
+    if len(set(cfg.methods)) != len(cfg.methods):
+        fail("a method is listed twice", "methods")
+    if cfg.workers < 1:
+        fail(f"must be >= 1, got {cfg.workers}", "workers")
+    for kind, items in (("datasets", cfg.datasets), ("models", cfg.models)):
+        seen: set[str] = set()
+        for i, it in enumerate(items):
+            if not _NAME.fullmatch(it.name):
+                fail(f"{it.name!r} is not a usable name (letters, digits, _ . -)", f"{kind}[{i}].name")
+            if it.name in seen:
+                fail(f"duplicate name {it.name!r}", f"{kind}[{i}].name")
+            seen.add(it.name)
+    ds_names = [d.name for d in cfg.datasets]
+    given = [_given_checkpoints(m, ds_names) for m in cfg.models]
+    rates: dict[str, set[float]] = {d: set() for d in ds_names}
+    for i, d in enumerate(cfg.datasets):
+        if not d.dir.is_dir():
+            fail(f"data folder {d.dir} does not exist", f"datasets[{i}].dir")
+        splits = read_splits(d.dir)
+        trained_here = any(m.train is not None and d.name not in g for m, g in zip(cfg.models, given))
+        for s in dict.fromkeys([d.split, *(("train", "val") if trained_here else ())]):
+            names = splits.get(s) or []
+            if not names:
+                fail(f"split {s!r} of {d.dir} is empty", f"datasets[{i}]")
+            missing = [n for n in names if not (d.dir / f"{n}.h5").is_file()]
+            if missing:
+                fail(f"splits.json of {d.dir} lists {missing[0]!r} but the file is missing", f"datasets[{i}]")
+        for n in splits[d.split]:
+            head = read_header(d.dir / f"{n}.h5")
+            if not head["has_gt"]:
+                fail(f"{n}.h5 has no ground truth to evaluate against", f"datasets[{i}]")
+            rates[d.name].add(head["imu_rate_hz"])
+    if cfg.filter_config is not None:
+        if not cfg.filter_config.is_file():
+            fail(f"no such filter config: {cfg.filter_config}", "filter_config")
+        load_filter_settings(cfg.filter_config, oracle=False)
+
+    nets: dict[Path, Any] = {}
+    jobs = []
+    for i, (m, ckpts) in enumerate(zip(cfg.models, given)):
+        where = f"models[{i}]"
+        if m.model is not None:
+            try:
+                get_config(m.model)
+            except LioError as exc:
+                fail(_message(exc), f"{where}.model")
+        if m.max_epochs is not None and m.max_epochs < 1:
+            fail(f"must be >= 1, got {m.max_epochs}", f"{where}.max_epochs")
+        if m.train is not None and not m.train.is_file():
+            fail(f"no such training config: {m.train}", f"{where}.train")
+        if m.train is None and (m.options or m.max_epochs is not None):
+            fail("options and max_epochs need train: (a training config)", where)
+        for k in ckpts:
+            if k not in ds_names:
+                fail(f"no data set named {k!r}; data sets: {', '.join(ds_names)}", f"{where}.checkpoint")
+        for d in cfg.datasets:
+            ckpt = ckpts.get(d.name)
+            if ckpt is not None:
+                if ckpt not in nets:
+                    if not ckpt.is_file():
+                        fail(f"no such checkpoint: {ckpt}", f"{where}.checkpoint")
+                    nets[ckpt] = load_velocity_net(ckpt)
+                held = str(nets[ckpt].meta.get("model", {}).get("name"))
+                if m.model is not None and held != m.model:
+                    fail(f"checkpoint {ckpt} holds model {held!r}, not {m.model!r}", f"{where}.model")
+                bad = [r for r in rates[d.name] if abs(r - nets[ckpt].imu_rate_hz) > 1e-6]
+                if bad:
+                    fail(f"data set {d.name!r} has IMU rate {bad[0]:g} Hz, checkpoint {ckpt} was trained at "
+                         f"{nets[ckpt].imu_rate_hz:g} Hz", f"{where}.checkpoint")
+                jobs.append(_Job(m, d, checkpoint=ckpt))
+            elif m.train is not None:
+                tc = _train_config(m, d, where, path)
+                job = _Job(m, d, train_cfg=tc)
+                if cfg.runs_dir is not None:
+                    job.run_dir, job.run_state = find_run_dir(cfg.runs_dir, f"{m.name}__{d.name}", tc)
+                jobs.append(job)
+            else:
+                fail(f"no checkpoint for data set {d.name!r} and no train: config to make one", where)
+    return jobs
+
+
+def _given_checkpoints(m: ModelSpec, ds_names: list[str]) -> dict[str, Path]:
+    """Data-set name -> the checkpoint ``m`` names for it (a single path serves every data set)."""
+    if isinstance(m.checkpoint, dict):
+        return dict(m.checkpoint)
+    return {} if m.checkpoint is None else {d: m.checkpoint for d in ds_names}
+
+
+def _train(job: _Job, run_dir: Path, state: str, progress: bool) -> Path:
+    """Train (or resume, or reuse) ``job``'s run in ``run_dir``; returns the checkpoint to evaluate."""
+    from network.train import train
+
+    if state == "new" and run_dir.exists() and any(run_dir.iterdir()):
+        shutil.rmtree(run_dir)  # this config's run, killed before its first checkpoint: nothing to keep
+    if state != "done":
+        summary = train(job.train_cfg, run_dir, resume=state == "resume", progress=progress)
+        tmp = run_dir / f".{TRAIN_SUMMARY}.tmp"
+        tmp.write_text(json.dumps(summary, indent=2) + "\n")
+        tmp.replace(run_dir / TRAIN_SUMMARY)
+    best = run_dir / "checkpoints" / "best.ckpt"
+    return best if best.is_file() else run_dir / "checkpoints" / "last.ckpt"
+
+
+def run_ablation(config: str | Path, out: str | Path, *, progress: bool = True,
+                 log: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Run the experiment ``config`` into the new folder ``out``; returns ``ablation.json``'s content."""
+    from lio.evaluation import evaluate
+
+    log = log or (lambda msg: print(msg, file=sys.stderr))
+    config, out = Path(config), Path(out)
+    cfg = load_ablation_config(config)
+    check_new_output_dir(out)
+    jobs = plan_ablation(cfg, config)
+    methods = list(cfg.methods)
+    for j in jobs:
+        how = (f"checkpoint {j.checkpoint}" if j.checkpoint is not None else
+               f"train {j.train_cfg.model.name} ({j.run_state}{', ' + str(j.run_dir) if j.run_dir else ''})")
+        log(f"plan: {j.model.name} on {j.dataset.name}: {how}")
+    result: dict[str, Any] = {"config": str(config.resolve()), "methods": methods,
+                              "models": [m.name for m in cfg.models], "datasets": {}}
+    with atomic_output_dir(out) as work:
+        def shown(p: Path) -> str:
+            p = Path(p)
+            return str(p.relative_to(work)) if p.is_relative_to(work) else str(p)
+
+        for n, j in enumerate(jobs, 1):
+            tag = f"[{n}/{len(jobs)}] {j.model.name} on {j.dataset.name}"
+            ckpt = j.checkpoint
+            if ckpt is None:
+                run_dir = j.run_dir or work / "runs" / f"{j.model.name}__{j.dataset.name}"
+                verb = {"new": "training", "resume": "resuming", "done": "reusing"}[j.run_state]
+                log(f"{tag}: {verb} {j.train_cfg.model.name} in {shown(run_dir)}")
+                ckpt = _train(j, run_dir, j.run_state, progress)
+            ev_dir = work / "evaluate" / j.dataset.name / j.model.name
+            log(f"{tag}: evaluating {', '.join(methods)} on split {j.dataset.split!r}")
+            s = evaluate(j.dataset.dir, ev_dir, split=j.dataset.split, methods=methods, checkpoint=ckpt,
+                         workers=cfg.workers, init=cfg.init, config=cfg.filter_config, progress=progress)
+            entry = result["datasets"].setdefault(j.dataset.name, {
+                "dir": str(j.dataset.dir), "split": j.dataset.split, "sequences": s["sequences"],
+                "total_length_m": s["total_length_m"], "models": {}})
+            entry["models"][j.model.name] = {
+                "checkpoint": shown(ckpt), "summary": shown(ev_dir / "summary.json"),
+                "total_length_m": s["total_length_m"],
+                "methods": {m: {k: s["methods"][m][k] for k in METRICS} for m in methods}}
+        (work / "ablation.json").write_text(json.dumps(result, indent=2) + "\n")
+        (work / "ablation.md").write_text(ablation_table(result))
+        write_radar_plots(work, result)
+    return result
+
+
+def _cells(result: dict[str, Any]) -> tuple[list[tuple[str, str]], list[tuple[str, str]], dict]:
+    rows = [(m, k) for m in result["models"] for k in result["methods"]]
+    cols = [(d, k) for d in result["datasets"] for k in METRICS]
+    val = {(r, c): float(result["datasets"][c[0]]["models"][r[0]]["methods"][r[1]][c[1]]) for r in rows for c in cols}
+    return rows, cols, val
+
+
+def ablation_table(result: dict[str, Any]) -> str:
+    """``ablation.md``: rows model x method, columns ATE / RTE / ALE x100 per data set, best in bold."""
+    rows, cols, val = _cells(result)
+    lines = ["Length-normalised errors x100 (m per 100 m of ground-truth path); best per column in bold", ""]
+    for d, e in result["datasets"].items():
+        lines.append(f"- {d}: split {e['split']}, {e['sequences']} sequences, {e['total_length_m']:.1f} m ({e['dir']})")
+    lines += ["", "| model | method | " + " | ".join(f"{d} {_LABEL[k]}" for d, k in cols) + " |",
+              "|---|---|" + "---:|" * len(cols)]
+    best = {c: min((val[r, c] for r in rows if np.isfinite(val[r, c])), default=None) for c in cols}
+    for r in rows:
+        cells = []
+        for c in cols:
+            v = val[r, c]
+            s = f"{100 * v:.2f}"
+            cells.append(f"**{s}**" if best[c] is not None and v == best[c] and len(rows) > 1 else s)
+        lines.append(f"| {r[0]} | {r[1]} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _radar(path: Path, axes: list[str], series: dict[tuple[str, str], list[float]], title: str) -> Path:
+    """One radar chart: an axis per entry of ``axes`` (scaled by its largest value), a polygon per series
+    (colour = model, line style = method); written atomically."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    v = np.array(list(series.values()), dtype=float) * 100.0  # (S, A), x100
+    finite = np.where(np.isfinite(v), v, np.nan)
+    top = np.nanmax(finite, axis=0) if np.isfinite(finite).any() else np.ones(v.shape[1])
+    top = np.where(np.isfinite(top) & (top > 0), top, 1.0)
+    scaled = np.where(np.isfinite(v), v, top) / top  # a non-finite value is drawn at the axis maximum
+    angles = np.linspace(0.0, 2 * np.pi, len(axes), endpoint=False)
+    closed = np.append(angles, angles[:1])
+    models = list(dict.fromkeys(k[0] for k in series))
+    methods = list(dict.fromkeys(k[1] for k in series))
+    colours = plt.get_cmap("tab10" if len(models) <= 10 else "tab20")
+    styles = ["-", "--", ":", "-."]
+    fig = plt.figure(figsize=(6.4, 6.0))
+    ax = fig.add_subplot(projection="polar")
+    ax.set_theta_offset(np.pi / 2)  # first axis up, clockwise
+    ax.set_theta_direction(-1)
+    for (model, method), row in zip(series, scaled):
+        c = colours(models.index(model) % colours.N)
+        ls = styles[methods.index(method) % len(styles)]
+        ax.plot(closed, np.append(row, row[:1]), ls, color=c, lw=1.6, label=f"{model} / {method}")
+        ax.fill(closed, np.append(row, row[:1]), color=c, alpha=0.06)
+    ax.set_xticks(angles)
+    ax.set_xticklabels([f"{a}\n(max {t:.2f})" for a, t in zip(axes, top)], fontsize=9)
+    ax.set_ylim(0, 1.05)
+    ax.set_yticks([0.25, 0.5, 0.75, 1.0])
+    ax.set_yticklabels([])
+    ax.set_title(title, fontsize=10, pad=18)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    tmp.replace(path)
+    return path
+
+
+def write_radar_plots(folder: Path, result: dict[str, Any]) -> list[Path]:
+    """``radar_<dataset>.png`` per data set and, with >= 3 data sets, ``radar_{ate,rte,ale}.png``."""
+    rows, cols, val = _cells(result)
+    datasets = list(result["datasets"])
+    paths = []
+    for d in datasets:
+        series = {r: [val[r, (d, k)] for k in METRICS] for r in rows}
+        paths.append(_radar(folder / f"radar_{d}.png", [_LABEL[k] for k in METRICS], series,
+                            f"{d}: length-normalised errors x100 (axis-scaled; smaller is better)"))
+    if len(datasets) >= 3:
+        for k in METRICS:
+            series = {r: [val[r, (d, k)] for d in datasets] for r in rows}
+            paths.append(_radar(folder / f"radar_{_LABEL[k].lower()}.png", datasets, series,
+                                f"{_LABEL[k]} x100 per data set (axis-scaled; smaller is better)"))
+    return paths

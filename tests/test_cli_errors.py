@@ -1,0 +1,275 @@
+"""Bad input through the real CLI entry: one ``lio: error:`` line naming the file, exit 2, no traceback,
+no output left behind (DESIGN section 5)."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from lio.cli import main
+from lio.data.sequence import read_sequence, write_sequence
+from lio.data.simulator import simulate_sequence
+from lio.trajectory import Trajectory, write_tum
+
+TINY = {
+    "model": {"name": "ionext", "options": {"widths": [8, 16, 32, 64], "depths": [1, 1, 1, 1], "fused": False}},
+    "data": {"num_workers": 0, "stride_samples": 20, "val_stride_samples": 20},
+    "optim": {"batch_size": 16, "max_epochs": 1, "nll_start_epoch": 1, "checkpoint_every_n_steps": 2,
+              "limit_train_batches": 2, "limit_val_batches": 1},
+    "trainer": {"accelerator": "cpu"},
+}
+
+
+def _run(args: list[str]) -> int:
+    with pytest.raises(SystemExit) as e:
+        main([str(a) for a in args])
+    return e.value.code
+
+
+def _one_error_line(capsys, args: list, names: list[str], *, gone: Path | None = None) -> str:
+    """Run ``args``: non-zero exit, exactly one ``lio: error:`` line naming every entry of ``names``."""
+    capsys.readouterr()
+    code = _run(args)
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert "Traceback" not in err, err
+    lines = [ln for ln in err.splitlines() if ln.startswith("lio: error:")]
+    assert len(lines) == 1, err
+    for name in names:
+        assert name in lines[0], lines[0]
+    if gone is not None:
+        assert not gone.exists(), f"{gone} was left behind"
+        assert not list(gone.parent.glob(f".{gone.name}*")), "a partial output was left behind"
+    return lines[0]
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory):
+    """A tiny simulated data set, a tiny checkpoint trained through ``lio train``, and bad files."""
+    d = tmp_path_factory.mktemp("clierr")
+    assert _run(["simulate", d / "sim", "--sequences", "3", "--duration", "15"]) == 0
+    cfg = d / "tiny.yaml"
+    cfg.write_text(yaml.safe_dump(TINY))
+    assert _run(["train", cfg, "--data", d / "sim", "--out", d / "run"]) == 0
+    seq_file = d / "sim" / "sim_001.h5"
+    seq = read_sequence(seq_file)
+    e = {"d": d, "sim": d / "sim", "seq": seq_file, "cfg": cfg, "ckpt": d / "run" / "checkpoints" / "best.ckpt",
+         "est": write_tum(d / "est.tum", Trajectory(seq.gt.t_s, seq.gt.p_w_m, seq.gt.q_wb_xyzw))}
+    raw = seq_file.read_bytes()
+
+    # checkpoints of other kinds
+    torch.save(torch.nn.Linear(3, 2).state_dict(), d / "state_dict.ckpt")
+    (d / "text.ckpt").write_text("not a checkpoint\n")
+    torch.jit.save(torch.jit.script(torch.nn.Linear(3, 2)), d / "unrelated.pt")
+    shutil.copy(d / "unrelated.pt", d / "torchscript.ckpt")
+    import lightning as L
+
+    class Other(L.LightningModule):
+        def __init__(self, width: int = 3) -> None:
+            super().__init__()
+            self.save_hyperparameters()
+            self.layer = torch.nn.Linear(width, 2)
+
+    trainer = L.Trainer(accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False)
+    trainer.strategy.connect(Other())
+    trainer.save_checkpoint(d / "lightning_other.ckpt")
+    try:
+        import onnx
+        from onnx import TensorProto, helper
+
+        x = helper.make_tensor_value_info("x", TensorProto.FLOAT, [1])
+        graph = helper.make_graph([helper.make_node("Identity", ["x"], ["y"])], "g", [x],
+                                  [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1])])
+        onnx.save(helper.make_model(graph), d / "model.onnx")
+    except ImportError:
+        (d / "model.onnx").write_bytes(b"\x08\x07\x12\x04onnx")
+    (d / "folder.ckpt").mkdir()
+
+    # sequences
+    write_sequence(seq.replace(gt=None), d / "nogt.h5")
+    write_sequence(simulate_sequence("r100", 12.0, seed=1, imu_rate_hz=100.0), d / "rate100.h5")
+    (d / "truncated.h5").write_bytes(raw[: len(raw) // 2])
+    (d / "random.h5").write_bytes(np.random.default_rng(0).bytes(20_000))
+    with h5py.File(d / "no_imu.h5", "w") as f:
+        f.attrs["format_version"] = 1
+        f.attrs["imu_rate_hz"] = 200.0
+    shutil.copy(seq_file, d / "wrong_shape.h5")
+    with h5py.File(d / "wrong_shape.h5", "a") as f:
+        gyro = f["imu/gyro"][()]
+        del f["imu/gyro"]
+        f["imu/gyro"] = gyro[:, :2]
+    shutil.copy(seq_file, d / "text_rate.h5")
+    with h5py.File(d / "text_rate.h5", "a") as f:
+        f.attrs["imu_rate_hz"] = "fast"
+
+    # data sets: without ground truth, with a corrupt file, at another rate
+    for name, fix in (("nogt_data", lambda s, f: write_sequence(s.replace(gt=None), f)),
+                      ("corrupt_data", None), ("r100_data", None)):
+        (d / name).mkdir()
+        shutil.copy(d / "sim" / "splits.json", d / name / "splits.json")
+        for f in sorted((d / "sim").glob("*.h5")):
+            if fix is not None:
+                fix(read_sequence(f), d / name / f.name)
+            elif name == "corrupt_data":
+                (d / name / f.name).write_bytes(f.read_bytes()[:4000] if f.name == "sim_001.h5" else f.read_bytes())
+            else:
+                write_sequence(simulate_sequence(f.stem, 12.0, seed=3, imu_rate_hz=100.0), d / name / f.name)
+    (d / "existing").mkdir()
+    (d / "existing" / "keep.txt").write_text("keep")
+    return e
+
+
+# ------------------------------------------------------------------------------------------------ filter
+
+@pytest.mark.parametrize("name", ["missing.ckpt", "folder.ckpt", "state_dict.ckpt", "lightning_other.ckpt",
+                                  "text.ckpt", "unrelated.pt", "torchscript.ckpt", "model.onnx", "missing.pt"])
+def test_filter_checkpoint_of_another_kind(env, capsys, name):
+    out = env["d"] / "o_filter"
+    _one_error_line(capsys, ["filter", env["seq"], "--checkpoint", env["d"] / name, "--methods", "network,ekf",
+                             "--out", out], [name], gone=out)
+
+
+@pytest.mark.parametrize("name,why", [("missing.h5", "no such file"), ("sim", "is a folder"),
+                                      ("truncated.h5", "not a readable HDF5"), ("random.h5", "not a readable HDF5"),
+                                      ("no_imu.h5", "imu/t"), ("wrong_shape.h5", "imu/gyro: shape"),
+                                      ("text_rate.h5", "imu_rate_hz")])
+def test_filter_bad_sequence(env, capsys, name, why):
+    out = env["d"] / "o_filter"
+    line = _one_error_line(capsys, ["filter", env["d"] / name, "--oracle", "0.1", "--out", out], [name], gone=out)
+    assert why in line
+
+
+def test_filter_rate_differs_from_checkpoint(env, capsys):
+    out = env["d"] / "o_filter"
+    line = _one_error_line(capsys, ["filter", env["d"] / "rate100.h5", "--checkpoint", env["ckpt"], "--methods",
+                                    "ekf", "--out", out], ["rate100.h5", "best.ckpt"], gone=out)
+    assert "100 Hz" in line and "200 Hz" in line
+
+
+def test_filter_without_ground_truth(env, capsys):
+    nogt = env["d"] / "nogt.h5"
+    out = env["d"] / "o_nogt"
+    _one_error_line(capsys, ["filter", nogt, "--checkpoint", env["ckpt"], "--out", out], ["nogt.h5", "--init static"],
+                    gone=out)
+    _one_error_line(capsys, ["filter", nogt, "--checkpoint", env["ckpt"], "--init", "static", "--methods",
+                             "ekf,network", "--out", out], ["nogt.h5", "network"], gone=out)
+    _one_error_line(capsys, ["filter", nogt, "--oracle", "0.1", "--init", "static", "--out", out], ["nogt.h5"],
+                    gone=out)
+    assert _run(["filter", nogt, "--checkpoint", env["ckpt"], "--init", "static", "--methods", "ekf",
+                 "--out", out]) == 0
+    assert (out / "ekf.tum").is_file() and not (out / "metrics.json").exists()
+    assert "no metrics" in capsys.readouterr().err
+
+
+def test_filter_existing_output_and_bad_options(env, capsys):
+    existing = env["d"] / "existing"
+    _one_error_line(capsys, ["filter", env["seq"], "--oracle", "0.1", "--out", existing], ["existing"])
+    assert (existing / "keep.txt").read_text() == "keep"
+    out = env["d"] / "o_filter"
+    _one_error_line(capsys, ["filter", env["seq"], "--oracle", "0.1", "--config", env["seq"], "--out", out],
+                    ["sim_001.h5", "YAML"], gone=out)
+    _one_error_line(capsys, ["filter", env["seq"], "--oracle", "0.1", "--init", "device", "--out", out],
+                    ["--init device"], gone=out)
+    _one_error_line(capsys, ["filter", env["seq"], "--oracle", "-1", "--out", out], ["--oracle"], gone=out)
+
+
+# ------------------------------------------------------------------------------------------------ evaluate
+
+@pytest.mark.parametrize("data,names", [("missing_dir", ["missing_dir"]), ("tiny.yaml", ["tiny.yaml"]),
+                                        ("nogt_data", ["sim_001.h5", "ground truth"]),
+                                        ("corrupt_data", ["sim_001.h5", "HDF5"])])
+def test_evaluate_bad_data(env, capsys, data, names):
+    out = env["d"] / "o_eval"
+    _one_error_line(capsys, ["evaluate", env["d"] / data, "--oracle", "0.1", "--workers", "1", "--out", out], names,
+                    gone=out)
+
+
+@pytest.mark.parametrize("name", ["state_dict.ckpt", "unrelated.pt", "model.onnx"])
+def test_evaluate_bad_checkpoint(env, capsys, name):
+    out = env["d"] / "o_eval"
+    _one_error_line(capsys, ["evaluate", env["sim"], "--checkpoint", env["d"] / name, "--out", out], [name], gone=out)
+
+
+def test_evaluate_rate_and_output(env, capsys):
+    out = env["d"] / "o_eval"
+    _one_error_line(capsys, ["evaluate", env["d"] / "r100_data", "--checkpoint", env["ckpt"], "--out", out],
+                    ["sim_001.h5", "100 Hz"], gone=out)
+    _one_error_line(capsys, ["evaluate", env["sim"], "--oracle", "0.1", "--init", "sideways", "--out", out],
+                    ["--init"], gone=out)
+    _one_error_line(capsys, ["evaluate", env["sim"], "--oracle", "0.1", "--out", env["d"] / "existing"],
+                    ["existing"])
+
+
+# ------------------------------------------------------------------------------------------------ metrics
+
+def test_metrics_bad_input(env, capsys):
+    est = env["est"]
+    _one_error_line(capsys, ["metrics", env["d"] / "missing.tum", env["seq"]], ["missing.tum"])
+    _one_error_line(capsys, ["metrics", env["sim"], env["seq"]], ["sim", "folder"])
+    _one_error_line(capsys, ["metrics", env["cfg"], env["seq"]], ["tiny.yaml", "columns"])
+    for bad in ("missing.h5", "truncated.h5", "random.h5", "no_imu.h5", "wrong_shape.h5", "text_rate.h5"):
+        _one_error_line(capsys, ["metrics", est, env["d"] / bad], [bad])
+    _one_error_line(capsys, ["metrics", est, env["d"] / "nogt.h5"], ["nogt.h5", "ground truth"])
+
+
+# ------------------------------------------------------------------------------------------------ export
+
+@pytest.mark.parametrize("name,why", [("missing.ckpt", "no such"), ("state_dict.ckpt", "not a lio"),
+                                      ("lightning_other.ckpt", "not a lio"), ("text.ckpt", "not a readable"),
+                                      ("unrelated.pt", "TorchScript"), ("model.onnx", "ONNX")])
+def test_export_bad_checkpoint(env, capsys, name, why):
+    out = env["d"] / "o_export.pt"
+    line = _one_error_line(capsys, ["export", env["d"] / name, out], [name], gone=out)
+    assert why in line
+
+
+def test_export_bad_output(env, capsys):
+    _one_error_line(capsys, ["export", env["ckpt"], env["d"] / "model.txt"], ["model.txt", ".pt"],
+                    gone=env["d"] / "model.txt")
+    (env["d"] / "folder.pt").mkdir(exist_ok=True)
+    _one_error_line(capsys, ["export", env["ckpt"], env["d"] / "folder.pt"], ["folder.pt", "folder"])
+
+
+# ------------------------------------------------------------------------------------------------ train
+
+def test_train_bad_input(env, capsys):
+    d, out = env["d"], env["d"] / "o_run"
+    _one_error_line(capsys, ["train", d / "missing.yaml", "--data", env["sim"], "--out", out], ["missing.yaml"],
+                    gone=out)
+    _one_error_line(capsys, ["train", env["seq"], "--data", env["sim"], "--out", out], ["sim_001.h5", "YAML"],
+                    gone=out)
+    _one_error_line(capsys, ["train", env["cfg"], "--data", d / "missing_dir", "--out", out], ["missing_dir"],
+                    gone=out)
+    _one_error_line(capsys, ["train", env["cfg"], "--data", d / "nogt_data", "--out", out],
+                    ["nogt_data", "ground truth"], gone=out)
+    _one_error_line(capsys, ["train", env["cfg"], "--data", env["sim"], "--out", d / "existing"], ["existing"])
+
+
+def test_train_resume_from_a_corrupt_checkpoint(env, capsys):
+    run = env["d"] / "broken_run"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "checkpoints" / "last.ckpt").write_bytes(env["ckpt"].read_bytes()[:1000])
+    _one_error_line(capsys, ["train", env["cfg"], "--data", env["sim"], "--out", run, "--resume"], ["last.ckpt"])
+
+
+def test_checkpoint_records_its_data_rate(env):
+    state = torch.load(env["ckpt"], map_location="cpu", weights_only=False)
+    assert state["lio_data"] == {"imu_rate_hz": 200.0, "window_samples": 200}
+
+
+# ------------------------------------------------------------------------------------------------ a real process
+
+def test_subprocess_corrupt_sequence(env):
+    r = subprocess.run([sys.executable, "-m", "lio.cli", "metrics", str(env["est"]),
+                        str(env["d"] / "truncated.h5")], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert r.stderr.strip().splitlines() == [r.stderr.strip()] and r.stderr.startswith("lio: error: ")
+    assert "truncated.h5" in r.stderr
