@@ -334,7 +334,7 @@ def demo(
     epochs: Optional[int] = typer.Option(None, "--epochs", min=1, help="Training epochs [default: configs/demo.yaml's]."),
     workers: int = typer.Option(2, "--workers", min=1, help="Parallel evaluation workers."),
 ) -> None:
-    """The embedded default, end to end, no downloads (about 5-10 minutes on 2 CPU cores).
+    """The embedded default, end to end, no downloads (2-3 minutes on 2 idle CPU cores).
 
     Simulates a small pedestrian data set, trains a small IONext (velocity + covariance), runs the
     network alone, the EKF with the network in the loop and the gtsam smoother on the test split,
