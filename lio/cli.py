@@ -328,7 +328,7 @@ def ablate(
 @app.command()
 def demo(
     out: Path = typer.Option(Path("lio_demo"), "--out", help="Output folder (replaced if it holds an earlier demo)."),
-    seed: int = typer.Option(0, help="Seed of the simulated data set (and of training)."),
+    seed: int = typer.Option(0, help="Seed of the simulated data set (training uses configs/demo.yaml's seed)."),
     sequences: int = typer.Option(60, "--sequences", min=3, help="Simulated walks (split 8:1:1 train/val/test)."),
     duration: float = typer.Option(30.0, "--duration", min=5.0, help="Length of each walk [s]."),
     epochs: Optional[int] = typer.Option(None, "--epochs", min=1, help="Training epochs [default: configs/demo.yaml's]."),

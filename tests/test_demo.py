@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -32,6 +34,11 @@ def _check_outputs(out):
     for png in ("trajectory.png", "evaluate/cdf_ate.png", "evaluate/cdf_rte.png"):
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", png
     assert (out / "recording.rrd").stat().st_size > 100_000
+    rerun_cli = Path(sys.executable).parent / "rerun"
+    if rerun_cli.exists():  # the viewer's own check, headless
+        env = dict(os.environ, RERUN_TELEMETRY_ENABLED="false")
+        assert subprocess.run([str(rerun_cli), "rrd", "verify", str(out / "recording.rrd")], capture_output=True,
+                              env=env, timeout=120).returncode == 0
     assert "| network |" in (out / "summary.md").read_text()
     return demo, summary
 
