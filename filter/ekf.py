@@ -99,7 +99,8 @@ velocity; the evaluation default), ``"static"`` (accelerometer levelling over th
 rest, zero velocity, gyro bias from the rest mean, yaw 0, with the levelling error's correlation
 with the accelerometer bias in the prior), ``"device"`` (as static, yaw — and without a rest,
 attitude — from the device's orientation), or an explicit :class:`InitialState`. Without a detected
-rest, ``static`` levels on the first ``static_window_s`` with ``no_rest_sigma_*`` priors.
+rest (:func:`filter.rest.initial_rest_samples`), ``static`` levels on the first ``static_min_s`` with
+``no_rest_sigma_*`` priors.
 """
 
 from __future__ import annotations
@@ -113,6 +114,7 @@ from typing import Any, Literal
 import numpy as np
 
 from filter.noise import IMU_NOISE_PRESETS, ImuNoise
+from filter.rest import RestDetection, initial_rest_samples, level_rotation
 from filter.sources import MeasurementSource
 from filter.strapdown import (
     Preintegrated,
@@ -147,8 +149,6 @@ __all__ = [
     "run_ekf",
     "measurement_model",
     "joseph_update",
-    "detect_rest",
-    "level_rotation",
     "build_closed_loop_window",
     "window_from_intervals",
     "build_closed_loop_windows",
@@ -221,11 +221,13 @@ class EkfConfig:
     init_sigma_ba_m_s2: float = 0.1
     """Prior on the accelerometer bias (phone: a few mg to 10 mg)."""
     # --- static / device initialisation
-    static_window_s: float = 0.5
-    static_max_s: float = 10.0
-    static_min_s: float = 1.0
-    static_gyro_std_max_rad_s: float = 0.02
-    static_acc_std_max_m_s2: float = 0.1
+    static_window_s: float = RestDetection.block_s
+    static_max_s: float = RestDetection.max_s
+    static_min_s: float = RestDetection.min_s
+    static_gyro_std_max_rad_s: float = RestDetection.gyro_std_max_rad_s
+    static_acc_std_max_m_s2: float = RestDetection.acc_std_max_m_s2
+    """Initial-rest detection: ``block_s``, ``max_s``, ``min_s`` and the first block's std thresholds
+    of :class:`filter.rest.RestDetection`. Without a rest, ``static`` levels on the first ``static_min_s``."""
     static_sigma_v_m_s: float = 0.01
     static_bias_from_rest: bool = True
     """Initialise b_g with the mean gyro over the rest (earth rate, 7e-5 rad/s, is ignored)."""
@@ -252,7 +254,8 @@ class EkfConfig:
         if self.closed_loop_batch < 1:
             raise LioError(f"closed_loop_batch must be >= 1, got {self.closed_loop_batch}", field="closed_loop_batch")
         positive = ("imu_noise_scale", "gravity_m_s2", "update_rate_hz", "window_s", "meas_cov_scale",
-                    "static_window_s", "max_speed_m_s", "gate_chi2", "diverge_nis", "psd_check_interval_s")
+                    "static_window_s", "static_max_s", "static_min_s", "static_gyro_std_max_rad_s",
+                    "static_acc_std_max_m_s2", "max_speed_m_s", "gate_chi2", "diverge_nis", "psd_check_interval_s")
         for name in positive:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -268,6 +271,12 @@ class EkfConfig:
         for name in ("init_b_g_rad_s", "init_b_a_m_s2"):
             if len(getattr(self, name)) != 3:
                 raise LioError("needs 3 values", field=name)
+
+    @property
+    def rest_detection(self) -> RestDetection:
+        return RestDetection(block_s=self.static_window_s, max_s=self.static_max_s, min_s=self.static_min_s,
+                             gyro_std_max_rad_s=self.static_gyro_std_max_rad_s,
+                             acc_std_max_m_s2=self.static_acc_std_max_m_s2, gravity_m_s2=self.gravity_m_s2)
 
     @property
     def noise(self) -> ImuNoise:
@@ -464,37 +473,6 @@ def _pd3(R: np.ndarray) -> bool:
     m2 = a * d - b * b
     det = a * (d * f - e * e) - b * (b * f - e * c) + c * (b * e - d * c)
     return a > 0.0 and m2 > 0.0 and det > 0.0
-
-
-def detect_rest(gyro: np.ndarray, acc: np.ndarray, rate_hz: float, cfg: EkfConfig) -> int:
-    """Number of samples of the initial rest (0 if shorter than ``static_min_s``).
-
-    Consecutive ``static_window_s`` blocks from the start whose per-axis gyro and accelerometer
-    standard deviations are below the thresholds (and |mean acc| within 1 m/s^2 of g, |mean gyro|
-    < 0.1 rad/s); the last such block is dropped as a margin against the onset of motion.
-    """
-    w = max(2, int(round(cfg.static_window_s * rate_hz)))
-    nb = min(gyro.shape[0], int(round(cfg.static_max_s * rate_hz))) // w
-    if nb < 1:
-        return 0
-    G = gyro[: nb * w].reshape(nb, w, 3)
-    A = acc[: nb * w].reshape(nb, w, 3)
-    with np.errstate(invalid="ignore"):
-        ok = ((G.std(axis=1).max(axis=1) < cfg.static_gyro_std_max_rad_s)
-              & (A.std(axis=1).max(axis=1) < cfg.static_acc_std_max_m_s2)
-              & (np.abs(np.linalg.norm(A.mean(axis=1), axis=1) - cfg.gravity_m_s2) < 1.0)
-              & (np.linalg.norm(G.mean(axis=1), axis=1) < 0.1))
-    n_ok = nb if ok.all() else int(np.argmin(ok))
-    n = max(n_ok - 1, 0) * w if n_ok < nb else n_ok * w
-    return n if n >= cfg.static_min_s * rate_hz else 0
-
-
-def level_rotation(acc_mean_b: np.ndarray, yaw: float = 0.0) -> np.ndarray:
-    """``R_wb = Rz(yaw) Ry(pitch) Rx(roll)`` whose body-frame up ``R^T e_z`` is along ``acc_mean_b``."""
-    ax, ay, az = np.asarray(acc_mean_b, dtype=float)
-    roll = math.atan2(ay, az)
-    pitch = math.atan2(-ax, math.hypot(ay, az))
-    return Rotation.from_euler("ZYX", [yaw, pitch, roll]).as_matrix()
 
 
 def build_closed_loop_window(gyro: np.ndarray, acc: np.ndarray, omega_int: np.ndarray, dt: float,
@@ -704,7 +682,8 @@ def _init_gt(seq: Sequence, imu: _Imu, cfg: EkfConfig) -> tuple[int, InitialStat
 
 def _init_static(seq: Sequence, imu: _Imu, cfg: EkfConfig, use_device: bool) -> tuple[int, InitialState]:
     g = cfg.gravity_m_s2
-    n_rest = detect_rest(imu.gyro, imu.acc, imu.rate, cfg)
+    m = int(np.argmax(imu.gap)) if imu.gap.any() else imu.t.shape[0]  # a rest ends at the first gap
+    n_rest = initial_rest_samples(imu.t[:m], imu.gyro[:m], imu.acc[:m], cfg.rest_detection)
     if use_device and seq.device_q_wb_xyzw is None:
         raise LioError("init 'device' needs device/q_xyzw", path=seq.name, field="device/q_xyzw")
     R_dev = None
@@ -739,7 +718,7 @@ def _init_static(seq: Sequence, imu: _Imu, cfg: EkfConfig, use_device: bool) -> 
         if R_dev is not None:
             R = R_dev
         else:
-            w = max(2, int(round(cfg.static_window_s * imu.rate)))
+            w = max(2, int(round(cfg.static_min_s * imu.rate)))
             R = level_rotation(imu.acc[:w].mean(axis=0) - b_a, yaw)
         P = _p0(cfg, cfg.no_rest_sigma_tilt_rad, cfg.init_sigma_yaw_rad, cfg.no_rest_sigma_v_m_s, cfg.init_sigma_p_m,
                 cfg.init_sigma_bg_rad_s, cfg.init_sigma_ba_m_s2)

@@ -65,7 +65,7 @@ ground truth at all: roll/pitch from the mean accelerometer over the initial res
 must be still for at least ``static_init_s``), yaw 0, position 0, velocity 0; tilt sigma
 ``static_tilt_sigma_rad`` and a loose yaw sigma ``static_yaw_sigma_rad`` (world-frame axes,
 rotated into the body tangent: ``R^T diag(s^2) R``). The initial rest is detected from the data
-(:func:`_initial_rest_end`, up to ``max_rest_s``). The bias prior is zero-mean (sigmas
+(:func:`filter.rest.initial_rest_samples`, up to ``max_rest_s``). The bias prior is zero-mean (sigmas
 ``prior_gyro_bias_sigma_rad_s``, ``prior_acc_bias_sigma_m_s2``), except that with
 ``gyro_bias_from_rest`` the mean gyro over a detected rest of duration D is the gyro bias' prior
 mean with sigma ``rest_gyro_bias_sigma_factor * N_g / sqrt(D)``. This matters: the gyro bias
@@ -109,6 +109,7 @@ from typing import Literal
 import numpy as np
 
 from filter.noise import IMU_NOISE_PRESETS, ImuNoise
+from filter.rest import RestDetection, initial_rest_samples, level_rotation
 from filter.sources import MeasurementSource
 from lio.data.sequence import Sequence
 from lio.errors import LioError
@@ -126,7 +127,6 @@ __all__ = [
     "run_smoother",
     "network_factor",
     "network_error_and_jacobians",
-    "static_level_rotation",
 ]
 
 _YAW_EPS = 1e-9
@@ -158,8 +158,9 @@ class SmootherConfig:
     prior_vel_sigma_m_s: float = 0.1
     prior_gyro_bias_sigma_rad_s: float = 0.01
     prior_acc_bias_sigma_m_s2: float = 0.1
-    static_init_s: float = 1.0
-    """Initial rest used for levelling (``init="static"``) and the gyro-bias prior."""
+    static_init_s: float = RestDetection.min_s
+    """Shortest initial rest used for levelling (``init="static"``; without one, the first
+    ``static_init_s`` are levelled) and the gyro-bias prior."""
     static_tilt_sigma_rad: float = 0.02
     static_yaw_sigma_rad: float = 0.1
     """Loose yaw prior of the static init. Yaw is unobservable, so the prior only fixes the gauge
@@ -170,8 +171,9 @@ class SmootherConfig:
     """Over a detected initial rest (>= ``static_init_s``), the mean gyro is the gyro-bias prior mean."""
     rest_gyro_bias_sigma_factor: float = 2.0
     """... with sigma = factor x N_g / sqrt(rest duration) (N_g the preset's gyro noise density)."""
-    max_rest_s: float = 10.0
-    """The initial rest is searched for up to this long."""
+    max_rest_s: float = RestDetection.max_s
+    """The initial rest is searched for up to this long (other parameters: the
+    :class:`filter.rest.RestDetection` defaults)."""
     lag_s: float = 5.0
     """Fixed-lag window; must exceed ``window_s`` + 2 keyframes."""
     max_iterations: int = 50
@@ -258,6 +260,10 @@ class SmootherConfig:
             bad(f"must be >= 0, got {self.init_max_drift_rad}", "init_max_drift_rad")
         if int(self.init_chunk_iterations) < 1:
             bad(f"must be >= 1, got {self.init_chunk_iterations}", "init_chunk_iterations")
+
+    @property
+    def rest_detection(self) -> RestDetection:
+        return RestDetection(max_s=self.max_rest_s, min_s=self.static_init_s, gravity_m_s2=self.gravity_m_s2)
 
     @property
     def noise(self) -> ImuNoise:
@@ -405,15 +411,6 @@ def _gyro_increments(t: np.ndarray, gyro: np.ndarray, bias: np.ndarray) -> np.nd
     return Rotation.from_rotvec(w * dt).as_quat()
 
 
-def static_level_rotation(acc_b: np.ndarray) -> np.ndarray:
-    """``R_wb`` with yaw 0 whose roll/pitch make the mean specific force ``acc_b`` (.., 3) point up."""
-    f = np.mean(np.asarray(acc_b, dtype=float).reshape(-1, 3), axis=0)
-    u = f / np.linalg.norm(f)
-    roll = math.atan2(u[1], u[2])
-    pitch = math.atan2(-u[0], math.hypot(u[1], u[2]))
-    return Rotation.from_euler("ZYX", [0.0, pitch, roll]).as_matrix()
-
-
 def _world_to_body_rot_cov(R: np.ndarray, sig_world: np.ndarray) -> np.ndarray:
     """Covariance of the body-frame tangent for world-frame rotation sigmas: ``R^T diag(s^2) R``."""
     return R.T @ np.diag(np.asarray(sig_world, dtype=float) ** 2) @ R
@@ -480,11 +477,11 @@ def _prepare(seq: Sequence, cfg: SmootherConfig, init: str) -> _Prepared:
         warnings.append(f"IMU gaps: {counters['imu_gaps_inflated']} inflated, {counters['imu_gaps_broken']} "
                         f"broke the IMU chain (longest {gap_s.max():.3f} s)")
 
-    # initial rest (for levelling and the gyro bias prior): leading still blocks of 0.2 s
-    rest_end = _initial_rest_end(t, gyro, acc, cfg)
-    rest_dur = float(rest_end - t[0])
-    at_rest = rest_dur >= cfg.static_init_s - 1e-9
-    rest = t <= (rest_end if at_rest else t[0] + cfg.static_init_s)
+    # initial rest (for levelling and the gyro bias prior)
+    n_rest = initial_rest_samples(t, gyro, acc, cfg.rest_detection)
+    rest_dur = n_rest / rate
+    at_rest = n_rest > 0
+    rest = slice(0, n_rest) if at_rest else t <= t[0] + cfg.static_init_s
     g_rest, a_rest = gyro[rest], acc[rest]
     counters["initial_rest_detected"] = int(at_rest)
     counters["initial_rest_ms"] = int(round(1000 * rest_dur)) if at_rest else 0
@@ -523,7 +520,7 @@ def _prepare(seq: Sequence, cfg: SmootherConfig, init: str) -> _Prepared:
         if not at_rest:
             warnings.append(f"static init: the first {cfg.static_init_s:g} s do not look like rest; "
                             "levelling may be off")
-        R0 = static_level_rotation(a_rest)
+        R0 = level_rotation(a_rest.mean(axis=0))
         p0 = np.zeros(3)
         v0 = np.zeros(3)
         pose_cov = np.zeros((6, 6))
@@ -535,47 +532,6 @@ def _prepare(seq: Sequence, cfg: SmootherConfig, init: str) -> _Prepared:
         raise LioError(f"must be 'gt' or 'static', got {init!r}", field="init")
     return _Prepared(t, gyro, acc, rate, kf, kind, gap_s, R0, p0, v0, bias_g0, bias_g0_sigma, pose_cov, vel_sigma,
                      counters, warnings)
-
-
-def _initial_rest_end(t: np.ndarray, gyro: np.ndarray, acc: np.ndarray, cfg: SmootherConfig) -> float:
-    """End time of the leading still stretch, at most ``max_rest_s``; ``t[0]`` if there is none.
-
-    The first 0.2 s block sets the reference (must look like rest: |gyro| < 0.05 rad/s, per-axis
-    std < 0.02 rad/s and < 0.2 m/s^2, |acc| within 0.5 m/s^2 of g) and the noise level (its sample
-    std, floored at 1e-4 rad/s and 1e-3 m/s^2). Later blocks extend the rest while their means stay
-    within 5 standard errors (+ a 1e-4 rad/s / 2e-3 m/s^2 floor) of the running rest mean and their
-    stds within twice the reference. The last still block is dropped as a margin against a slow
-    onset of motion.
-    """
-    block = 0.2
-    t_end = min(t[-1], t[0] + cfg.max_rest_s)
-    n_blocks = int((t_end - t[0]) / block + 1e-9)
-    edges = np.searchsorted(t, t[0] + block * np.arange(n_blocks + 1))
-    if n_blocks < 1 or edges[1] - edges[0] < 5:
-        return float(t[0])
-    g0, a0 = gyro[edges[0]:edges[1]], acc[edges[0]:edges[1]]
-    sg = max(float(g0.std(axis=0).max()), 1e-4)
-    sa = max(float(a0.std(axis=0).max()), 1e-3)
-    if not (np.linalg.norm(g0.mean(axis=0)) < 0.05 and sg < 0.02 and sa < 0.2
-            and abs(np.linalg.norm(a0.mean(axis=0)) - cfg.gravity_m_s2) < 0.5):
-        return float(t[0])
-    g_sum, a_sum, n_sum = g0.sum(axis=0), a0.sum(axis=0), g0.shape[0]
-    last = 0
-    for b in range(1, n_blocks):
-        g, a = gyro[edges[b]:edges[b + 1]], acc[edges[b]:edges[b + 1]]
-        n = g.shape[0]
-        if n < 5:
-            break
-        se = math.sqrt(1.0 / n + 1.0 / n_sum)
-        still = (np.all(np.abs(g.mean(axis=0) - g_sum / n_sum) < 5 * sg * se + 1e-4)
-                 and np.all(np.abs(a.mean(axis=0) - a_sum / n_sum) < 5 * sa * se + 2e-3)
-                 and np.all(g.std(axis=0) < 2 * sg + 1e-4) and np.all(a.std(axis=0) < 2 * sa + 1e-3))
-        if not still:
-            break
-        g_sum, a_sum, n_sum, last = g_sum + g.sum(axis=0), a_sum + a.sum(axis=0), n_sum + n, b
-    # the last accepted block is dropped (margin); block 0 alone counts as 0.2 s
-    end_block = max(last, 1)
-    return float(t[min(edges[end_block], t.shape[0] - 1)])
 
 
 def _sample_orientations(prep: _Prepared, R_kf: np.ndarray | None = None,

@@ -22,15 +22,14 @@ from filter.ekf import (
     InitialState,
     build_closed_loop_window,
     build_closed_loop_windows,
-    detect_rest,
     invariant_jacobian,
     joseph_update,
-    level_rotation,
     measurement_model,
     run_ekf,
     window_from_intervals,
 )
 from filter.noise import IMU_NOISE_PRESETS
+from filter.rest import initial_rest_samples
 from filter.sources import OracleSource
 from filter.strapdown import (
     InvariantStep,
@@ -471,7 +470,7 @@ def test_rest_detection_and_static_levelling():
     for seed in (0, 4, 7):
         seq, truth = _sim(seed, 20.0, "phone")
         cfg = EkfConfig()
-        n = detect_rest(seq.imu.gyro_rad_s, seq.imu.acc_m_s2, 200.0, cfg)
+        n = initial_rest_samples(seq.imu.t_s, seq.imu.gyro_rad_s, seq.imu.acc_m_s2, cfg.rest_detection)
         assert 1.0 * 200 <= n <= seq.attrs["initial_rest_s"] * 200
         res = run_ekf(seq, _oracle(seq), replace(ORACLE_CFG, loop="open"), init="static")
         assert res.ok and res.init["rest_detected"]
@@ -490,13 +489,6 @@ def test_rest_detection_and_static_levelling():
         p_al = (rot_z(psi0) @ res.p_w_m.T).T + seq.gt.p_w_m[0]
         _, _, pt, _ = _truth_at(seq, res.t_s)
         assert np.linalg.norm(p_al - pt, axis=1).max() < 0.5
-
-
-def test_level_rotation_points_body_up_along_the_accelerometer():
-    a = np.array([1.5, -2.0, 9.0])
-    R = level_rotation(a, yaw=0.8)
-    np.testing.assert_allclose(R.T @ [0, 0, 1], a / np.linalg.norm(a), atol=1e-12)
-    assert yaw_rad(R) == pytest.approx(0.8)
 
 
 def test_device_init_takes_yaw_from_device_orientation():

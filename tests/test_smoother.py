@@ -14,7 +14,6 @@ from filter.smoother import (  # noqa: E402
     network_error_and_jacobians,
     network_factor,
     run_smoother,
-    static_level_rotation,
 )
 from filter.noise import ImuNoise  # noqa: E402
 from filter.sources import OracleSource  # noqa: E402
@@ -144,14 +143,6 @@ def test_yaw_singularity_gives_finite_jacobians():
     R = Rotation.from_euler("y", -np.pi / 2).as_matrix()  # body x axis points straight up
     err, J_i, J_j = network_error_and_jacobians(R, np.zeros(3), np.eye(3), np.ones(3), np.zeros(3), 1.0)
     assert np.all(np.isfinite(err)) and np.all(np.isfinite(J_i)) and np.all(np.isfinite(J_j))
-
-
-def test_static_levelling_recovers_roll_pitch():
-    R = Rotation.from_euler("ZYX", [1.2, 0.3, -0.4]).as_matrix()
-    f_b = R.T @ np.array([0.0, 0.0, 9.81])
-    R0 = static_level_rotation(np.tile(f_b, (10, 1)))
-    np.testing.assert_allclose(R0[2], R[2], atol=1e-12)  # same body-frame gravity direction
-    assert abs(yaw_rad(R0)) < 1e-12
 
 
 def test_config_validation():
