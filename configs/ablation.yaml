@@ -7,7 +7,7 @@ datasets:                     # canonical data folders with splits.json; `split`
   - {name: sim, dir: ../data/sim, split: test}
   # - {name: ronin, dir: ../data/ronin, split: test}   # three or more data sets add radar_ate/rte/ale.png
   # - {name: ridi, dir: ../data/ridi, split: test}
-methods: [network, ekf, smoother]   # any of network, ekf, smoother, smoother_fixed_lag
+methods: [network, ekf, smoother]   # any of network, network_rts, ekf, smoother, smoother_fixed_lag
 models:                       # one row block per variant; names label the table and the plots
   - name: ionext
     train: ionext.yaml        # a `lio train` config; data.dir becomes each data set
@@ -25,5 +25,5 @@ models:                       # one row block per variant; names label the table
     # max_epochs: 20          # overrides optim.max_epochs
 workers: 2                    # evaluation worker processes (one sequence each)
 init: gt                      # filter start: gt, static or device
-filter_config: null           # optional YAML with ekf: / smoother: sections (as lio filter --config)
+filter_config: null           # optional YAML with ekf: / smoother: / velocity_rts: sections (lio filter --config)
 runs_dir: ../runs/ablation_runs   # trained runs are kept here; an identical run is reused (or resumed)

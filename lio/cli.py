@@ -192,16 +192,18 @@ def filter_cmd(
     oracle: Optional[float] = typer.Option(None, "--oracle", metavar="SIGMA",
                                            help="No network: ground-truth mean velocity + white noise of SIGMA m/s."),
     methods: Optional[str] = typer.Option(None, "--methods",
-                                          help="Comma list of network, ekf, smoother, smoother_fixed_lag "
-                                               "[default: network,ekf,smoother; ekf,smoother with --oracle or "
+                                          help="Comma list of network, network_rts, ekf, smoother, "
+                                               "smoother_fixed_lag [default: network,ekf,smoother; "
+                                               "ekf,smoother with --oracle or "
                                                "without ground truth]."),
     out: Optional[Path] = typer.Option(None, "--out", help="New output folder [default: lio_filter_<name>]."),
     init: str = typer.Option("gt", "--init", help="Filter start: gt (first ground-truth pose), static (levelling "
                                                   "at rest, yaw 0) or device (levelling, yaw from device/q_xyzw; "
                                                   "EKF only)."),
     config: Optional[Path] = typer.Option(None, "--config",
-                                          help="YAML with ekf: / smoother: mappings of filter.ekf.EkfConfig / "
-                                               "filter.smoother.SmootherConfig fields."),
+                                          help="YAML with ekf: / smoother: / velocity_rts: mappings of "
+                                               "filter.ekf.EkfConfig / filter.smoother.SmootherConfig / "
+                                               "filter.velocity_rts.VelocityRtsConfig fields."),
     seed: int = typer.Option(0, help="Seed of the oracle's noise."),
     rerun: bool = typer.Option(False, "--rerun", help="Also write recording.rrd (IMU, trajectories, filter "
                                                       "diagnostics) for the Rerun viewer."),
@@ -210,8 +212,9 @@ def filter_cmd(
 
     Give --checkpoint or --oracle. network integrates the network's window velocities (the IONext paper's
     protocol); ekf propagates the IMU and uses the network's velocity + covariance as updates; smoother puts
-    the same measurements in a gtsam graph. Without ground truth (use --init static) the trajectories are
-    written but there are no metrics. metrics.json (also printed) holds ate_m, rte_m, ale_m per method.
+    the same measurements in a gtsam graph; network_rts smooths the network's window velocities with a
+    velocity Kalman filter + RTS smoother (no IMU). Without ground truth (use --init static) the trajectories
+    are written but there are no metrics. metrics.json (also printed) holds ate_m, rte_m, ale_m per method.
     """
     from lio.data.sequence import read_sequence
     from lio.outputs import atomic_output_dir, check_new_output_dir
@@ -232,9 +235,10 @@ def filter_cmd(
     if init == "gt" and seq.gt is None:
         raise LioError("has no ground truth; use --init static (or device) to start the filter without it",
                        path=seq_file)
-    if "network" in chosen and seq.gt is None:
-        raise LioError("has no ground truth, which the network-only estimator starts from; drop network from "
-                       "--methods", path=seq_file)
+    for m in ("network", "network_rts"):
+        if m in chosen and seq.gt is None:
+            raise LioError(f"has no ground truth, which the {m} estimator starts from; drop {m} from --methods",
+                           path=seq_file)
     if init == "device" and seq.device_q_wb_xyzw is None:
         raise LioError("has no device orientation (device/q_xyzw) for --init device", path=seq_file)
     out = out or Path(f"lio_filter_{seq.name}")
@@ -273,15 +277,16 @@ def evaluate(
     oracle: Optional[float] = typer.Option(None, "--oracle", metavar="SIGMA",
                                            help="No network: ground-truth mean velocity + white noise of SIGMA m/s."),
     split: str = typer.Option("test", "--split", help="Which list of splits.json (train, val or test)."),
-    methods: Optional[str] = typer.Option(None, "--methods", help="Comma list of network, ekf, smoother, "
-                                                                  "smoother_fixed_lag [default: network,ekf,smoother; "
-                                                                  "ekf,smoother with --oracle]."),
+    methods: Optional[str] = typer.Option(None, "--methods", help="Comma list of network, network_rts, ekf, "
+                                                                  "smoother, smoother_fixed_lag [default: "
+                                                                  "network,ekf,smoother; ekf,smoother with --oracle]."),
     out: Path = typer.Option(Path("lio_evaluate"), "--out", help="New output folder."),
     workers: int = typer.Option(2, "--workers", min=1, help="Parallel worker processes (one sequence each)."),
     init: str = typer.Option("gt", "--init", help="Filter start: gt, static or device (see lio filter --help)."),
     config: Optional[Path] = typer.Option(None, "--config",
-                                          help="YAML with ekf: / smoother: mappings of filter.ekf.EkfConfig / "
-                                               "filter.smoother.SmootherConfig fields."),
+                                          help="YAML with ekf: / smoother: / velocity_rts: mappings of "
+                                               "filter.ekf.EkfConfig / filter.smoother.SmootherConfig / "
+                                               "filter.velocity_rts.VelocityRtsConfig fields."),
     seed: int = typer.Option(0, help="Seed of the oracle's noise (sequence i uses seed + i)."),
 ) -> None:
     """Evaluate every sequence of a split with the chosen estimators.

@@ -9,6 +9,10 @@ Network-only (the IONext paper's protocol): cut the sequence into 1 s windows ev
 window's mean velocity in its local gravity-aligned frame, rotate it back to the world with the
 window's first-sample yaw, stamp it at the window centre and integrate (trapezoid) from the
 ground-truth position at the first centre.
+
+Network + RTS (``network_rts``, the IMU-free fusion baseline): the same world-frame window
+velocities and covariances through a constant-velocity Kalman filter and RTS smoother
+(:mod:`filter.velocity_rts`), from the same start position.
 """
 
 from __future__ import annotations
@@ -109,8 +113,9 @@ def check_run_args(methods: list[str], *, oracle: bool, init: str) -> None:
         raise LioError(f"unknown method {bad[0]!r}; choose from {', '.join(METHODS)}", field="--methods")
     if not methods:
         raise LioError(f"no method given; choose from {', '.join(METHODS)}", field="--methods")
-    if oracle and "network" in methods:
-        raise LioError("'network' needs a --checkpoint (the oracle is not a network)", field="--methods")
+    for m in NETWORK_METHODS:
+        if oracle and m in methods:
+            raise LioError(f"{m!r} needs a --checkpoint (the oracle is not a network)", field="--methods")
     if init not in ("gt", "static", "device"):
         raise LioError(f"must be gt, static or device, got {init!r}", field="--init")
     if init == "device" and any(m.startswith("smoother") for m in methods):
@@ -180,20 +185,23 @@ def network_only(seq_file: Path, seq: Sequence, net: LoadedNet, *, orientation_s
 # ------------------------------------------------------------------------------------------------
 # One sequence through the chosen estimators: lio filter
 
-METHODS = ("network", "ekf", "smoother", "smoother_fixed_lag")
+METHODS = ("network", "network_rts", "ekf", "smoother", "smoother_fixed_lag")
+#: Methods built on the network-only window predictions: they need a network and ground truth (start position).
+NETWORK_METHODS = ("network", "network_rts")
 
 
 @dataclass(frozen=True)
 class FilterSettings:
-    """``lio filter --config``: the estimators' settings (YAML sections ``ekf`` and ``smoother``)."""
+    """``lio filter --config``: the estimators' settings (YAML sections ``ekf``, ``smoother``, ``velocity_rts``)."""
 
     ekf: Any = None  # filter.ekf.EkfConfig
     smoother: Any = None  # filter.smoother.SmootherConfig
-    network_orientation_source: str = "gt"  # windows of the network-only estimator: "gt" or "device"
+    network_orientation_source: str = "gt"  # windows of the network-only estimators: "gt" or "device"
+    velocity_rts: Any = None  # filter.velocity_rts.VelocityRtsConfig (network_rts)
 
 
 def load_filter_settings(path: Path | None, *, oracle: bool) -> FilterSettings:
-    """Defaults, or a YAML file with optional ``ekf:``/``smoother:`` mappings of config fields.
+    """Defaults, or a YAML file with optional ``ekf:``/``smoother:``/``velocity_rts:`` mappings of config fields.
 
     With the oracle (independent white noise per measurement) the measurement covariance is used
     as reported (``meas_cov_scale = 1``) and the EKF runs open loop (all oracle calls batched; the
@@ -204,15 +212,17 @@ def load_filter_settings(path: Path | None, *, oracle: bool) -> FilterSettings:
 
     from filter.ekf import EkfConfig
     from filter.smoother import SmootherConfig
+    from filter.velocity_rts import VelocityRtsConfig
     from lio.config import from_dict, load_yaml
 
     doc = load_yaml(path) if path is not None else {}
-    unknown = set(doc) - {"ekf", "smoother", "network_orientation_source"}
+    unknown = set(doc) - {"ekf", "smoother", "velocity_rts", "network_orientation_source"}
     if unknown:
-        raise LioError("unknown key (known: ekf, smoother, network_orientation_source)", path=path,
+        raise LioError("unknown key (known: ekf, smoother, velocity_rts, network_orientation_source)", path=path,
                        field=sorted(unknown)[0])
     ekf = from_dict(EkfConfig, doc.get("ekf") or {}, where="ekf", path=path)
     smoother = from_dict(SmootherConfig, doc.get("smoother") or {}, where="smoother", path=path)
+    velocity_rts = from_dict(VelocityRtsConfig, doc.get("velocity_rts") or {}, where="velocity_rts", path=path)
     if oracle and "meas_cov_scale" not in (doc.get("ekf") or {}):
         ekf = dc_replace(ekf, meas_cov_scale=1.0)
     if oracle and "loop" not in (doc.get("ekf") or {}):
@@ -221,7 +231,7 @@ def load_filter_settings(path: Path | None, *, oracle: bool) -> FilterSettings:
     src = doc.get("network_orientation_source", "gt")
     if src not in ("gt", "device"):
         raise LioError(f"must be 'gt' or 'device', got {src!r}", path=path, field="network_orientation_source")
-    return FilterSettings(ekf, smoother, src)
+    return FilterSettings(ekf, smoother, src, velocity_rts)
 
 
 @dataclass
@@ -232,27 +242,33 @@ class MethodRun:
     trajectory: Trajectory
     status: str
     wall_s: float
-    extra: Any = None  # the estimator's own result object (EkfResult, SmootherResult, NetworkOnlyResult)
+    extra: Any = None  # the estimator's own result (EkfResult, SmootherResult, NetworkOnlyResult, VelocityRtsResult)
 
 
 def run_methods(seq_file: Path, seq: Sequence, methods: list[str], *, net: LoadedNet | None = None,
                 oracle_sigma_m_s: float | None = None, settings: FilterSettings | None = None,
                 init: str = "gt", seed: int = 0, log=print) -> dict[str, MethodRun]:
-    """Run ``methods`` on one sequence with a network (``net``) or the oracle (``oracle_sigma_m_s``)."""
+    """Run ``methods`` on one sequence with a network (``net``) or the oracle (``oracle_sigma_m_s``).
+
+    ``network`` and ``network_rts`` share one set of window predictions (made once); the wall time
+    of each includes the predictions'.
+    """
     import time
 
     from filter.ekf import run_ekf
     from filter.smoother import run_smoother
     from filter.sources import OracleSource
+    from filter.velocity_rts import run_velocity_rts
 
     if (net is None) == (oracle_sigma_m_s is None):
         raise LioError("give exactly one of --checkpoint or --oracle", field="source")
     check_run_args(methods, oracle=oracle_sigma_m_s is not None, init=init)
     if oracle_sigma_m_s is not None and seq.gt is None:
         raise LioError("the oracle needs ground truth; this sequence has none", path=seq_file, field="gt")
-    if "network" in methods and seq.gt is None:
-        raise LioError("network-only integration starts from the ground-truth position; this sequence has none "
-                       "(drop network from --methods)", path=seq_file, field="gt")
+    for m in NETWORK_METHODS:
+        if m in methods and seq.gt is None:
+            raise LioError(f"{m} starts from the ground-truth position; this sequence has none "
+                           f"(drop {m} from --methods)", path=seq_file, field="gt")
     if init == "device" and seq.device_q_wb_xyzw is None:
         raise LioError("--init device needs the device's orientation; this sequence has none", path=seq_file,
                        field="device/q_xyzw")
@@ -265,13 +281,28 @@ def run_methods(seq_file: Path, seq: Sequence, methods: list[str], *, net: Loade
             return NetworkSource(net)
         return OracleSource(seq.gt.t_s, seq.gt.p_w_m, seq.gt.q_wb_xyzw, oracle_sigma_m_s, seed=seed)
 
+    net_only: list = []  # [(NetworkOnlyResult, wall_s)] once predicted
+
+    def predictions() -> tuple[NetworkOnlyResult, float]:
+        if not net_only:
+            t = time.perf_counter()
+            r = network_only(seq_file, seq, net, orientation_source=settings.network_orientation_source)
+            net_only.append((r, time.perf_counter() - t))
+        return net_only[0]
+
     runs: dict[str, MethodRun] = {}
     for m in methods:
         log(f"  {m} ...")
         t0 = time.perf_counter()
         if m == "network":
-            r = network_only(seq_file, seq, net, orientation_source=settings.network_orientation_source)
-            runs[m] = MethodRun(m, r.trajectory, "ok", time.perf_counter() - t0, r)
+            r, wall_s = predictions()
+            runs[m] = MethodRun(m, r.trajectory, "ok", wall_s, r)
+        elif m == "network_rts":
+            r_net, wall_s = predictions()
+            t1 = time.perf_counter()
+            r = run_velocity_rts(r_net.t_center_s, r_net.v_w_m_s, r_net.cov_w, r_net.trajectory.p_w_m[0],
+                                 settings.velocity_rts)
+            runs[m] = MethodRun(m, r.trajectory(), "ok", wall_s + time.perf_counter() - t1, r)
         elif m == "ekf":
             r = run_ekf(seq, source(), settings.ekf, init=init)
             runs[m] = MethodRun(m, Trajectory(r.t_s, r.p_w_m, r.q_wb_xyzw), r.status, time.perf_counter() - t0, r)

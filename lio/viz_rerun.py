@@ -14,7 +14,9 @@ Entity paths (``<m>`` is the method's name in ``runs``, e.g. ``ekf``, ``smoother
 ``world/<m>``, ``world/<m>/pose``   each method's trajectory, likewise
 ``imu/gyro``, ``imu/acc``           IMU samples, x/y/z [rad/s], [m/s^2]
 ``network/velocity/{x,y,z}``        network-only run: mean window velocity, mean -/+ 1 sigma, true [m/s]
-``<m>/sigma/position``              EKF (and smoother where marginals exist): 1-sigma position x/y/z [m]
+``network_rts/velocity/{x,y,z}``    velocity Kalman filter + RTS: smoothed velocity, -/+ 1 sigma, measured [m/s]
+``network_rts/nis``                 its filter's NIS and the chi-square 95 % bound (3 degrees of freedom)
+``<m>/sigma/position``              EKF, network_rts (and smoother where marginals exist): 1-sigma position [m]
 ``<m>/sigma/yaw``                   1-sigma yaw [deg]
 ``<m>/bias/gyro``, ``<m>/bias/acc`` estimated biases x/y/z [rad/s], [m/s^2]
 ``ekf/innovation``                  innovation z - h x/y/z [m/s] (network frame) of every attempted update
@@ -53,6 +55,7 @@ _METHOD_COLORS = {
     "ekf": (255, 127, 14),
     "smoother": (44, 160, 44),
     "smoother_fixed_lag": (214, 39, 40),
+    "network_rts": (23, 190, 207),
 }
 _OTHER_COLORS = [(148, 103, 189), (140, 86, 75), (227, 119, 194), (188, 189, 34), (23, 190, 207)]
 
@@ -183,10 +186,31 @@ def _log_smoother(w: _Writer, name: str, r: Any) -> None:
     _log_states(w, name, r.t_s, r.b_g, r.b_a, getattr(r, "p_sigma_m", None), getattr(r, "yaw_sigma_rad", None))
 
 
+def _log_velocity_rts(w: _Writer, name: str, r: Any) -> None:
+    """``VelocityRtsResult``: smoothed velocity with its 1-sigma band and the measurements, position sigma, NIS."""
+    t = np.asarray(r.t_s, dtype=np.float64)
+    v = np.asarray(r.v_smooth_w_m_s, dtype=np.float64)
+    sig = np.asarray(r.sigma_v_smooth_m_s, dtype=np.float64)
+    z = np.asarray(r.z_w_m_s, dtype=np.float64)
+    c = _color(name, 0)
+    band = tuple(int(0.55 * x + 0.45 * 255) for x in c)
+    for k, ax in enumerate(_XYZ):
+        w.scalars(f"{name}/velocity/{ax}", t, np.column_stack([v[:, k], v[:, k] - sig[:, k], v[:, k] + sig[:, k],
+                                                               z[:, k]]),
+                  [f"v_{ax} smoothed", f"v_{ax} -1 sigma", f"v_{ax} +1 sigma", f"v_{ax} measured"],
+                  colors=[c, band, band, (127, 127, 127)])
+    _log_states(w, name, t, None, None, r.sigma_p_smooth_m, None)
+    nis = np.asarray(r.nis, dtype=np.float64)
+    w.scalars(f"{name}/nis", t, np.column_stack([nis, np.full_like(nis, CHI2_3DOF_95)]), ["NIS", "chi2(3) 95 %"],
+              colors=[c, (200, 30, 30)])
+
+
 def _kind(extra: Any) -> str | None:
     """What an estimator's result object is, by its fields (keeps this module free of filter imports)."""
     if extra is None:
         return None
+    if hasattr(extra, "x_smooth") and hasattr(extra, "P_smooth") and hasattr(extra, "z_w_m_s"):
+        return "velocity_rts"
     if hasattr(extra, "t_center_s") and hasattr(extra, "cov_w"):
         return "network"
     if hasattr(extra, "updates") and hasattr(extra, "sigma_p_m"):
@@ -238,6 +262,8 @@ def write_recording(path: str | Path, seq: Sequence, runs: dict[str, MethodRun],
                 _log_ekf(w, name, run.extra)
             elif kind == "smoother":
                 _log_smoother(w, name, run.extra)
+            elif kind == "velocity_rts":
+                _log_velocity_rts(w, name, run.extra)
         rec.log("summary", rr.TextDocument("\n".join(lines), media_type=rr.MediaType.MARKDOWN), static=True)
         rec.flush()
         ok = True
