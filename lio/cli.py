@@ -342,8 +342,8 @@ def demo(
     """The embedded default, end to end, no downloads (2-3 minutes on 2 idle CPU cores).
 
     Simulates a small pedestrian data set, trains a small IONext (velocity + covariance), runs the
-    network alone, the EKF with the network in the loop and the gtsam smoother on the test split,
-    and writes summary.md (ATE / RTE / ALE per 100 m), CDF plots, trajectory.png and a rerun
+    network alone, its IMU-free KF + RTS smoothing, the EKF with the network in the loop and the
+    gtsam smoother (batch and fixed-lag) on the test split, and writes summary.md (ATE / RTE / ALE per 100 m), CDF plots, trajectory.png and a rerun
     recording (open with: rerun OUT/recording.rrd).
     """
     from lio.demo import run_demo

@@ -3,8 +3,9 @@
 1. simulate a small pedestrian data set with exact truth (``data/``, seeded 8:1:1 split);
 2. train a small IONext on its training split with Lightning (``model/``; recipe
    ``configs/demo.yaml``: MSE warm-up, then Gaussian NLL for the covariance);
-3. evaluate the test split with every estimator — the raw network (the paper's protocol), the EKF
-   with the network in the loop and the batch gtsam smoother — in parallel workers
+3. evaluate the test split with every estimator — the raw network (the paper's protocol), the
+   IMU-free KF + RTS smoother on its velocities, the EKF with the network in the loop, the batch
+   gtsam smoother and its fixed-lag variant — in parallel workers
    (``evaluate/``: ``summary.json``, ``summary.md``, CDF plots, per-sequence TUM files);
 4. the first test sequence once more for the pictures: ``trajectory.png``, ``metrics.json`` and
    the rerun timeline ``recording.rrd``;
@@ -26,8 +27,9 @@ from lio.outputs import atomic_output_dir
 MARKER = ".lio-demo"
 #: The demo's training recipe (configuration is data).
 DEMO_TRAIN_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "demo.yaml"
-METHODS = ["network", "ekf", "smoother"]
-FUSED = ("ekf", "smoother")
+METHODS = ["network", "network_rts", "ekf", "smoother", "smoother_fixed_lag"]
+#: The estimators that fuse the network with the IMU (``network_rts`` smooths the network alone).
+FUSED = ("ekf", "smoother", "smoother_fixed_lag")
 
 
 def _check_out(out: Path) -> None:

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from lio.cli import main
+from lio.demo import FUSED, METHODS
 
 
 def _run(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
@@ -21,7 +22,7 @@ def _run(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
 def _check_outputs(out):
     demo = json.loads((out / "demo.json").read_text())
     summary = json.loads((out / "evaluate" / "summary.json").read_text())
-    assert set(summary["methods"]) == {"network", "ekf", "smoother"}
+    assert set(summary["methods"]) == set(METHODS)
     assert demo["test"] == summary["methods"]  # the demo reports exactly what lio evaluate measured
     for m, v in summary["methods"].items():
         assert all(np.isfinite(v[k]) and v[k] > 0 for k in ("ate_norm", "rte_norm", "ale_norm")), m
@@ -30,7 +31,7 @@ def _check_outputs(out):
         for m in summary["methods"]:
             assert (out / "evaluate" / "sequences" / s["sequence"] / f"{m}.tum").is_file()
     metrics = json.loads((out / "metrics.json").read_text())
-    assert set(metrics["methods"]) == {"network", "ekf", "smoother"}
+    assert set(metrics["methods"]) == set(METHODS)
     for png in ("trajectory.png", "evaluate/cdf_ate.png", "evaluate/cdf_rte.png"):
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", png
     assert (out / "recording.rrd").stat().st_size > 100_000
@@ -78,5 +79,5 @@ def test_default_demo_fused_beats_network(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     demo, summary = _check_outputs(out)
     assert demo["fused_beats_network_ate"]
-    best = min(summary["methods"][m]["ate_norm"] for m in ("ekf", "smoother"))
+    best = min(summary["methods"][m]["ate_norm"] for m in FUSED)
     assert best < summary["methods"]["network"]["ate_norm"]
