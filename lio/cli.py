@@ -352,15 +352,29 @@ def demo(
 
 
 def main(argv: Optional[list[str]] = None) -> None:
-    """Console entry point: one line on stderr and exit 2 for bad input."""
+    """Console entry point: one line on stderr and exit 2 for bad input (including command-line
+    usage errors: a missing argument, an unknown option, a value of the wrong type)."""
+    from typer._click.exceptions import ClickException, NoArgsIsHelpError, UsageError  # typer vendors click
+
     try:
-        app(args=argv, prog_name="lio")
+        rc = app(args=argv, prog_name="lio", standalone_mode=False)
+    except NoArgsIsHelpError as exc:  # a bare `lio` or `lio CMD`: its help, as click would
+        print(exc.ctx.get_help() if exc.ctx is not None else exc.format_message())
+        sys.exit(0 if exc.ctx is not None and exc.ctx.parent is None else 2)
+    except UsageError as exc:
+        cmd = exc.ctx.command_path if exc.ctx is not None else "lio"
+        print(f"lio: error: {exc.format_message()} (see: {cmd} --help)", file=sys.stderr)
+        sys.exit(2)
+    except ClickException as exc:
+        print(f"lio: error: {exc.format_message()}", file=sys.stderr)
+        sys.exit(exc.exit_code)
     except LioError as exc:
         print(f"lio: error: {exc}", file=sys.stderr)
         sys.exit(2)
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, typer.Abort):
         print("lio: interrupted", file=sys.stderr)
         sys.exit(130)
+    sys.exit(rc if isinstance(rc, int) else 0)
 
 
 if __name__ == "__main__":

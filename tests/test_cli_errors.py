@@ -273,3 +273,25 @@ def test_subprocess_corrupt_sequence(env):
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert r.stderr.strip().splitlines() == [r.stderr.strip()] and r.stderr.startswith("lio: error: ")
     assert "truncated.h5" in r.stderr
+
+
+@pytest.mark.parametrize("args,what", [
+    (["filter"], "Missing argument"),
+    (["filter", "x.h5", "--bogus"], "No such option"),
+    (["simulate", "out", "--sequences", "abc"], "--sequences"),
+    (["demo", "--sequences", "1"], "--sequences"),
+    (["nosuchcommand"], "No such command"),
+])
+def test_usage_errors_are_one_line(capsys, args, what):
+    """Command-line usage errors (click's) also end in one `lio: error:` line and exit 2."""
+    with pytest.raises(SystemExit) as e:
+        main(args)
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("lio: error: ") and what in err[0] and "--help" in err[0], err
+
+
+def test_bare_command_prints_help(capsys):
+    with pytest.raises(SystemExit) as e:
+        main([])
+    assert e.value.code == 0 and "Usage: lio" in capsys.readouterr().out
