@@ -871,13 +871,13 @@ def _run_ekf(seq: Sequence, source: MeasurementSource | None, config: EkfConfig,
     slot_cols = 15 + 6 * np.arange(NS)[:, None] + np.arange(6)
     pair_cols = np.concatenate([np.repeat(slot_cols[:, None], NS, 1), np.repeat(slot_cols[None], NS, 0)], axis=2)
 
+    clone_sel = np.array([0, 1, 2, 6, 7, 8])  # dtheta, xi_p of the evolving state
+
     def add_clone(slot: int) -> None:
         # rows, then columns: the block [b:b+6, b:b+6] ends up as P[sel, sel] (sel = dtheta, dp)
         b = 15 + 6 * slot
-        P[b:b + 3, :] = P[0:3, :]
-        P[b + 3:b + 6, :] = P[6:9, :]
-        P[:, b:b + 3] = P[:, 0:3]
-        P[:, b + 3:b + 6] = P[:, 6:9]
+        P[b:b + 6, :] = P[clone_sel, :]
+        P[:, b:b + 6] = P[:, clone_sel]
         cl_R[slot] = R
         cl_p[slot] = p
 

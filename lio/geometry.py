@@ -37,17 +37,17 @@ def gravity_w(g_m_s2: float = 9.81) -> np.ndarray:
     return np.array([0.0, 0.0, -float(g_m_s2)])
 
 
+_SKEW_GENERATORS = np.zeros((3, 9))
+_SKEW_GENERATORS[[2, 1, 2, 0, 1, 0], [1, 2, 3, 5, 6, 7]] = [-1.0, 1.0, 1.0, -1.0, -1.0, 1.0]
+
+
 def skew(v: np.ndarray) -> np.ndarray:
-    """``[v]x`` such that ``skew(a) @ b == cross(a, b)``; works on (..., 3)."""
+    """``[v]x`` such that ``skew(a) @ b == cross(a, b)``; works on (..., 3).
+
+    ``[v]x = sum_i v_i G_i`` as one product with the so(3) generators (exact: entries are 0 or
+    +-v_i; a single call, which matters in the filter's per-interval loop)."""
     v = np.asarray(v, dtype=float)
-    out = np.zeros(v.shape[:-1] + (3, 3))
-    out[..., 0, 1] = -v[..., 2]
-    out[..., 0, 2] = v[..., 1]
-    out[..., 1, 0] = v[..., 2]
-    out[..., 1, 2] = -v[..., 0]
-    out[..., 2, 0] = -v[..., 1]
-    out[..., 2, 1] = v[..., 0]
-    return out
+    return (v @ _SKEW_GENERATORS).reshape(v.shape[:-1] + (3, 3))
 
 
 def so3_exp(phi: np.ndarray) -> np.ndarray:
