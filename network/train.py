@@ -187,8 +187,9 @@ class StopBelowLr(L.Callback):
             trainer.should_stop = True
 
 
-def prepare_run_dir(out: Path, resume: bool) -> Path | None:
-    """A new run needs an empty folder; ``--resume`` needs ``checkpoints/last.ckpt`` in it."""
+def prepare_run_dir(out: Path, resume: bool, model: dict | None = None) -> Path | None:
+    """A new run needs an empty folder; ``--resume`` needs ``checkpoints/last.ckpt`` in it, of the
+    same ``model`` section (name and options) when one is given."""
     last = out / "checkpoints" / "last.ckpt"
     if resume:
         if not last.is_file():
@@ -199,6 +200,12 @@ def prepare_run_dir(out: Path, resume: bool) -> Path | None:
             raise LioError(f"cannot resume: not a readable checkpoint ({exc.__class__.__name__})", path=last) from None
         if not isinstance(state, dict) or "state_dict" not in state or "loops" not in state:
             raise LioError("cannot resume: not a Lightning training checkpoint", path=last)
+        hp = state.get("hyper_parameters")
+        saved = hp.get("config", {}).get("model") if isinstance(hp, dict) else None
+        if model is not None and isinstance(saved, dict) and saved != model:
+            raise LioError(f"cannot resume: the run trains model {saved.get('name')!r} with options "
+                           f"{saved.get('options')}, the config asks for {model.get('name')!r} with options "
+                           f"{model.get('options')}", path=last)
         return last
     if out.exists() and any(out.iterdir()):
         raise LioError("run folder exists and is not empty; use --resume or choose another --out", path=out)
@@ -212,7 +219,7 @@ def train(cfg: TrainConfig, out: str | Path, *, resume: bool = False, progress: 
 
     out = Path(out)
     leader = rank_zero_only.rank == 0  # DDP children re-run the command: only rank 0 checks and writes
-    ckpt_path = prepare_run_dir(out, resume) if leader else (out / "checkpoints" / "last.ckpt" if resume else None)
+    ckpt_path = prepare_run_dir(out, resume, to_dict(cfg)["model"]) if leader else (out / "checkpoints" / "last.ckpt" if resume else None)
     datamodule = WindowDataModule(cfg.data, cfg.optim.batch_size, seed=cfg.optim.seed)
     datamodule.setup("fit")  # reads and checks every train/val sequence before the run folder appears
     existed = out.exists()  # new or empty (prepare_run_dir) unless resuming

@@ -295,3 +295,18 @@ def test_bare_command_prints_help(capsys):
     with pytest.raises(SystemExit) as e:
         main([])
     assert e.value.code == 0 and "Usage: lio" in capsys.readouterr().out
+
+
+def test_train_resume_with_another_model_is_refused(env, capsys, tmp_path):
+    """A run folder of one model resumed with a config for another: one line, the run untouched."""
+    run = tmp_path / "run_other"
+    shutil.copytree(env["d"] / "run", run)
+    doc = yaml.safe_load(Path(env["cfg"]).read_text())
+    doc["model"] = {"name": "resnet_tlio", "options": {}}
+    other = tmp_path / "other.yaml"
+    other.write_text(yaml.safe_dump(doc))
+    before = sorted(p.name for p in (run / "checkpoints").iterdir())
+    line = _one_error_line(capsys, ["train", other, "--data", env["sim"], "--out", run, "--resume"],
+                           ["last.ckpt", "resnet_tlio", "cannot resume"])
+    assert "ionext" in line
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == before
