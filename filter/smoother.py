@@ -62,7 +62,9 @@ previous one with the preintegrated IMU (``pim.predict``).
 (interpolated), isotropic sigmas ``prior_rot_sigma_rad`` / ``prior_pos_sigma_m``, velocity from
 ``gt.v`` (or differentiated positions) with ``prior_vel_sigma_m_s``. ``init="static"``: no
 ground truth at all: roll/pitch from the mean accelerometer over the initial rest (the device
-must be still for at least ``static_init_s``), yaw 0, position 0, velocity 0; tilt sigma
+must be still for at least ``static_init_s``), yaw 0, position 0, velocity 0 (``init="device"``: as
+static, but yaw from the device's own orientation at the first keyframe, and without a rest its
+whole attitude); tilt sigma
 ``static_tilt_sigma_rad`` and a loose yaw sigma ``static_yaw_sigma_rad`` (world-frame axes,
 rotated into the body tangent: ``R^T diag(s^2) R``). The initial rest is detected from the data
 (:func:`filter.rest.initial_rest_samples`, up to ``max_rest_s``). The bias prior is zero-mean (sigmas
@@ -516,11 +518,20 @@ def _prepare(seq: Sequence, cfg: SmootherConfig, init: str) -> _Prepared:
         pose_cov[:3, :3] = np.eye(3) * cfg.prior_rot_sigma_rad ** 2
         pose_cov[3:, 3:] = np.eye(3) * cfg.prior_pos_sigma_m ** 2  # isotropic: frame-independent
         vel_sigma = cfg.prior_vel_sigma_m_s
-    elif init == "static":
-        if not at_rest:
+    elif init in ("static", "device"):
+        yaw0, R_dev = 0.0, None
+        if init == "device":
+            if seq.device_q_wb_xyzw is None:
+                raise LioError("init='device' needs the device's orientation (device/q_xyzw); use init='static'",
+                               path=seq.name, field="device/q_xyzw")
+            k_dev = int(np.clip(np.searchsorted(seq.imu.t_s, t0), 0, seq.imu.t_s.shape[0] - 1))
+            R_dev = Rotation.from_quat(seq.device_q_wb_xyzw[k_dev]).as_matrix()
+            yaw0 = yaw_rad(R_dev)
+        if not at_rest and R_dev is None:
             warnings.append(f"static init: the first {cfg.static_init_s:g} s do not look like rest; "
                             "levelling may be off")
-        R0 = level_rotation(a_rest.mean(axis=0))
+        # levelled at rest (yaw 0, or the device's yaw); without a rest the device's attitude
+        R0 = level_rotation(a_rest.mean(axis=0), yaw=yaw0) if at_rest or R_dev is None else R_dev
         p0 = np.zeros(3)
         v0 = np.zeros(3)
         pose_cov = np.zeros((6, 6))
@@ -529,7 +540,7 @@ def _prepare(seq: Sequence, cfg: SmootherConfig, init: str) -> _Prepared:
         pose_cov[3:, 3:] = np.eye(3) * cfg.prior_pos_sigma_m ** 2
         vel_sigma = cfg.static_vel_sigma_m_s
     else:
-        raise LioError(f"must be 'gt' or 'static', got {init!r}", field="init")
+        raise LioError(f"must be 'gt', 'static' or 'device', got {init!r}", field="init")
     return _Prepared(t, gyro, acc, rate, kf, kind, gap_s, R0, p0, v0, bias_g0, bias_g0_sigma, pose_cov, vel_sigma,
                      counters, warnings)
 
@@ -872,7 +883,8 @@ def run_smoother(seq: Sequence, source: MeasurementSource, config: SmootherConfi
 
     ``mode``: ``"batch"`` (Levenberg-Marquardt over the whole sequence) or ``"fixed_lag"``
     (``IncrementalFixedLagSmoother``, causal per-keyframe output). ``init``: ``"gt"`` (first
-    ground-truth pose) or ``"static"`` (accelerometer levelling at rest, no ground truth).
+    ground-truth pose), ``"static"`` (accelerometer levelling at rest, no ground truth) or
+    ``"device"`` (as static, yaw from the device's orientation).
     Raises :class:`LioError` for bad input (no ground truth for ``init="gt"``, a sequence shorter
     than one window, an unknown mode); numerical and source failures are reported in ``status``.
     """

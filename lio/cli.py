@@ -198,8 +198,7 @@ def filter_cmd(
                                                "without ground truth]."),
     out: Optional[Path] = typer.Option(None, "--out", help="New output folder [default: lio_filter_<name>]."),
     init: str = typer.Option("gt", "--init", help="Filter start: gt (first ground-truth pose), static (levelling "
-                                                  "at rest, yaw 0) or device (levelling, yaw from device/q_xyzw; "
-                                                  "EKF only)."),
+                                                  "at rest, yaw 0) or device (levelling, yaw from device/q_xyzw)."),
     config: Optional[Path] = typer.Option(None, "--config",
                                           help="YAML with ekf: / smoother: / velocity_rts: mappings of "
                                                "filter.ekf.EkfConfig / filter.smoother.SmootherConfig / "

@@ -118,9 +118,6 @@ def check_run_args(methods: list[str], *, oracle: bool, init: str) -> None:
             raise LioError(f"{m!r} needs a --checkpoint (the oracle is not a network)", field="--methods")
     if init not in ("gt", "static", "device"):
         raise LioError(f"must be gt, static or device, got {init!r}", field="--init")
-    if init == "device" and any(m.startswith("smoother") for m in methods):
-        raise LioError("the smoother starts from gt or static only; drop it from --methods or use another --init",
-                       field="--init device")
 
 
 class NetworkSource:

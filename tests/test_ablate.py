@@ -185,7 +185,6 @@ def _tiny(folder: Path) -> Path:
     ({"datasets": [{"name": "sim", "dir": "nodata"}]}, "does not exist"),
     ({"datasets": [{"name": "sim", "dir": "data", "split": "nosuch"}]}, "split 'nosuch'"),
     ({"filter_config": "nofilter.yaml"}, "no such filter config"),
-    ({"init": "device"}, "the smoother starts from gt or static only"),
     ({"datasets": [{"name": "sim", "dir": "data"}, {"name": "slow", "dir": "data100"}]}, "IMU rate 100 Hz"),
 ])
 def test_bad_experiments_fail_before_any_work(exp_dir, tmp_path, monkeypatch, change, needle, capsys):

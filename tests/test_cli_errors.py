@@ -176,8 +176,9 @@ def test_filter_existing_output_and_bad_options(env, capsys):
     out = env["d"] / "o_filter"
     _one_error_line(capsys, ["filter", env["seq"], "--oracle", "0.1", "--config", env["seq"], "--out", out],
                     ["sim_001.h5", "YAML"], gone=out)
-    _one_error_line(capsys, ["filter", env["seq"], "--oracle", "0.1", "--init", "device", "--out", out],
-                    ["--init device"], gone=out)
+    no_dev = write_sequence(read_sequence(env["seq"]).replace(device_q_wb_xyzw=None), env["d"] / "no_device.h5")
+    _one_error_line(capsys, ["filter", no_dev, "--oracle", "0.1", "--init", "device", "--out", out],
+                    ["no_device.h5", "device"], gone=out)
     _one_error_line(capsys, ["filter", env["seq"], "--oracle", "-1", "--out", out], ["--oracle"], gone=out)
 
 

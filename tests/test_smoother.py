@@ -302,6 +302,26 @@ def test_static_init_gets_roll_pitch_right(walk):
     assert np.sqrt(np.mean(np.sum((p - p_gt) ** 2, axis=1))) < 0.7
 
 
+def test_device_init_takes_the_device_yaw(walk):
+    """init='device': levelled at rest like 'static', yaw from the device's orientation (which the
+    simulator makes ~0.3 deg tilt + ~1 deg/min yaw drift off the truth): the start pose is the
+    truth's up to that error, so the trajectory lines up without any yaw alignment."""
+    seq, _ = walk
+    r = run_smoother(seq.replace(gt=None), _oracle(seq), SmootherConfig(), mode="batch", init="device")
+    assert r.status == "ok"
+    k0 = int(np.searchsorted(seq.imu.t_s, r.t_s[0]))
+    R_dev0 = Rotation.from_quat(seq.device_q_wb_xyzw[k0]).as_matrix()
+    R0 = Rotation.from_quat(r.q_wb_xyzw[0]).as_matrix()
+    assert abs(np.angle(np.exp(1j * (yaw_rad(R0) - yaw_rad(R_dev0))))) < 0.01  # the yaw prior held
+    p_gt = interpolate_positions(r.t_s, seq.gt.t_s, seq.gt.p_w_m)
+    p = r.p_w_m + p_gt[0]  # the device init starts at 0: shift only, no rotation
+    ate_device = np.sqrt(np.mean(np.sum((p - p_gt) ** 2, axis=1)))
+    assert ate_device < 1.0  # measured 0.43 m (static init, yaw 0, unaligned: 46 m)
+    no_dev = seq.replace(device_q_wb_xyzw=None)
+    with pytest.raises(LioError, match="device"):
+        run_smoother(no_dev, _oracle(seq), SmootherConfig(), init="device")
+
+
 def test_static_init_without_ground_truth(walk):
     seq, _ = walk
     no_gt = seq.replace(gt=None)
