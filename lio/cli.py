@@ -217,8 +217,7 @@ def filter_cmd(
     """
     from lio.data.sequence import read_sequence
     from lio.outputs import atomic_output_dir, check_new_output_dir
-    from lio.pipeline import (check_net_fits, check_run_args, load_filter_settings, load_velocity_net,
-                              plot_trajectories, run_methods, score_runs)
+    from lio.pipeline import load_filter_settings, load_velocity_net, plot_trajectories, run_methods, score_runs
     from lio.trajectory import write_tum
 
     if (checkpoint is None) == (oracle is None):
@@ -228,24 +227,10 @@ def filter_cmd(
     seq = read_sequence(seq_file)
     default = "ekf,smoother" if oracle is not None or seq.gt is None else "network,ekf,smoother"
     chosen = [m.strip() for m in (methods or default).split(",") if m.strip()]
-    check_run_args(chosen, oracle=oracle is not None, init=init)
-    if oracle is not None and seq.gt is None:
-        raise LioError("has no ground truth, which the oracle is made from; use --checkpoint", path=seq_file)
-    if init == "gt" and seq.gt is None:
-        raise LioError("has no ground truth; use --init static (or device) to start the filter without it",
-                       path=seq_file)
-    for m in ("network", "network_rts"):
-        if m in chosen and seq.gt is None:
-            raise LioError(f"has no ground truth, which the {m} estimator starts from; drop {m} from --methods",
-                           path=seq_file)
-    if init == "device" and seq.device_q_wb_xyzw is None:
-        raise LioError("has no device orientation (device/q_xyzw) for --init device", path=seq_file)
     out = out or Path(f"lio_filter_{seq.name}")
     check_new_output_dir(out)
     settings = load_filter_settings(config, oracle=oracle is not None)
     net = load_velocity_net(checkpoint) if checkpoint is not None else None
-    if net is not None:
-        check_net_fits(net, seq, seq_file, settings, chosen)
     typer.echo(f"{seq.name}: {seq.duration_s:.1f} s at {seq.imu_rate_hz:g} Hz; methods {', '.join(chosen)}", err=True)
     runs = run_methods(seq_file, seq, chosen, net=net, oracle_sigma_m_s=oracle, settings=settings, init=init,
                        seed=seed, log=lambda m: typer.echo(m, err=True))

@@ -120,6 +120,25 @@ def check_run_args(methods: list[str], *, oracle: bool, init: str) -> None:
         raise LioError(f"must be gt, static or device, got {init!r}", field="--init")
 
 
+def check_sequence(seq: Sequence, seq_file: str | Path, methods: list[str] | tuple[str, ...], *, oracle: bool,
+                   init: str) -> None:
+    """What the chosen estimators need of this sequence (ground truth, device orientation), checked
+    before any work."""
+    if oracle and seq.gt is None:
+        raise LioError("has no ground truth, which the oracle is made from; use --checkpoint", path=seq_file,
+                       field="gt")
+    if init == "gt" and seq.gt is None:
+        raise LioError("has no ground truth; use --init static (or device) to start the filter without it",
+                       path=seq_file, field="gt")
+    for m in NETWORK_METHODS:
+        if m in methods and seq.gt is None:
+            raise LioError(f"has no ground truth: {m} starts from the ground-truth position; drop {m} from --methods",
+                           path=seq_file, field="gt")
+    if init == "device" and seq.device_q_wb_xyzw is None:
+        raise LioError("has no device orientation (device/q_xyzw) for --init device", path=seq_file,
+                       field="device/q_xyzw")
+
+
 class NetworkSource:
     """The filter's measurement source backed by a trained network (closed loop: the filter
     builds each window from its own orientation and hands it over)."""
@@ -260,15 +279,7 @@ def run_methods(seq_file: Path, seq: Sequence, methods: list[str], *, net: Loade
     if (net is None) == (oracle_sigma_m_s is None):
         raise LioError("give exactly one of --checkpoint or --oracle", field="source")
     check_run_args(methods, oracle=oracle_sigma_m_s is not None, init=init)
-    if oracle_sigma_m_s is not None and seq.gt is None:
-        raise LioError("the oracle needs ground truth; this sequence has none", path=seq_file, field="gt")
-    for m in NETWORK_METHODS:
-        if m in methods and seq.gt is None:
-            raise LioError(f"{m} starts from the ground-truth position; this sequence has none "
-                           f"(drop {m} from --methods)", path=seq_file, field="gt")
-    if init == "device" and seq.device_q_wb_xyzw is None:
-        raise LioError("--init device needs the device's orientation; this sequence has none", path=seq_file,
-                       field="device/q_xyzw")
+    check_sequence(seq, seq_file, methods, oracle=oracle_sigma_m_s is not None, init=init)
     settings = settings or load_filter_settings(None, oracle=oracle_sigma_m_s is not None)
     if net is not None:
         check_net_fits(net, seq, seq_file, settings, methods)
