@@ -481,19 +481,11 @@ def build_closed_loop_window(gyro: np.ndarray, acc: np.ndarray, omega_int: np.nd
     """Network-frame window (6, W) float32 from the filter state (TLIO section 2.8, vectorised).
 
     ``gyro``, ``acc`` (W, 3): the raw samples ``t_i .. t_j - dt``; ``omega_int`` (W-1, 3) their step
-    integrals. ``x_k <- Rz(psi_i)^T R_i Delta R_k (x_k - b)``, ``Delta R_k`` from the gyro minus ``b_g``.
+    integrals. ``x_k <- Rz(psi_i)^T R_i Delta R_k (x_k - b)``, ``Delta R_k`` from the gyro minus ``b_g``
+    (:func:`build_closed_loop_windows` with one window).
     """
-    phi, _ = step_rotvecs(omega_int, gyro, dt, b_g, jacobian=False)
-    R0 = rot_z(-yaw_rad(R_i)) @ R_i
-    Rk = R0 @ cumulative_rotations(so3_exp(phi))  # (W, 3, 3)
-    X = np.stack([gyro, acc], axis=2)  # (W, 3, 2)
-    if subtract_bias:
-        X = X - np.stack([b_g, b_a], axis=1)
-    Y = Rk @ X  # (W, 3, 2)
-    out = np.empty((6, gyro.shape[0]), dtype=np.float32)
-    out[0:3] = Y[:, :, 0].T
-    out[3:6] = Y[:, :, 1].T
-    return out
+    return build_closed_loop_windows(gyro, acc, omega_int, dt, np.zeros(1, dtype=np.int64), gyro.shape[0],
+                                     np.asarray(R_i)[None], b_g, b_a, subtract_bias)[0]
 
 
 def window_from_intervals(gyro: np.ndarray, acc: np.ndarray, R_i: np.ndarray, b_g: np.ndarray, b_a: np.ndarray,
