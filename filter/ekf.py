@@ -114,7 +114,7 @@ from typing import Any, Literal
 import numpy as np
 
 from filter.noise import IMU_NOISE_PRESETS, ImuNoise
-from filter.rest import RestDetection, initial_rest_samples, level_rotation
+from filter.rest import RestDetection, initial_attitude, initial_rest_samples
 from filter.sources import MeasurementSource
 from filter.strapdown import (
     Preintegrated,
@@ -681,7 +681,6 @@ def _init_static(seq: Sequence, imu: _Imu, cfg: EkfConfig, use_device: bool) -> 
     R_dev = None
     if use_device:
         R_dev = Rotation.from_quat(np.asarray(seq.device_q_wb_xyzw, float)[0]).as_matrix()
-    yaw = float(yaw_rad(R_dev)) if R_dev is not None else 0.0
     b_a = np.array(cfg.init_b_a_m_s2, float)
     b_g = np.array(cfg.init_b_g_rad_s, float)
     noise = cfg.noise
@@ -690,7 +689,7 @@ def _init_static(seq: Sequence, imu: _Imu, cfg: EkfConfig, use_device: bool) -> 
     Sba = np.eye(3) * cfg.init_sigma_ba_m_s2 ** 2
     if n_rest > 0:
         a_mean = imu.acc[:n_rest].mean(axis=0)
-        R = level_rotation(a_mean - b_a, yaw)
+        R = initial_attitude(a_mean - b_a, at_rest=True, R_device_wb=R_dev)
         T = n_rest * imu.dt
         sig_bg = cfg.init_sigma_bg_rad_s
         if cfg.static_bias_from_rest:
@@ -707,11 +706,8 @@ def _init_static(seq: Sequence, imu: _Imu, cfg: EkfConfig, use_device: bool) -> 
         rp = Rotation.from_matrix(R).as_euler("ZYX")
         info.update(roll_rad=float(rp[2]), pitch_rad=float(rp[1]))
     else:
-        if R_dev is not None:
-            R = R_dev
-        else:
-            w = max(2, int(round(cfg.static_min_s * imu.rate)))
-            R = level_rotation(imu.acc[:w].mean(axis=0) - b_a, yaw)
+        w = max(2, int(round(cfg.static_min_s * imu.rate)))
+        R = initial_attitude(imu.acc[:w].mean(axis=0) - b_a, at_rest=False, R_device_wb=R_dev)
         P = _p0(cfg, cfg.no_rest_sigma_tilt_rad, cfg.init_sigma_yaw_rad, cfg.no_rest_sigma_v_m_s, cfg.init_sigma_p_m,
                 cfg.init_sigma_bg_rad_s, cfg.init_sigma_ba_m_s2)
     st = InitialState(float(imu.t[0]), R, np.zeros(3), np.zeros(3), b_g, b_a, P, info)

@@ -2,7 +2,8 @@
 
 :func:`initial_rest_samples` finds how long the device is still at the start of a recording (its
 mean gyro then initialises the gyro bias, its mean accelerometer the roll and pitch);
-:func:`level_rotation` turns a mean specific force into ``R_wb``.
+:func:`level_rotation` turns a mean specific force into ``R_wb``, :func:`initial_attitude` adds the
+device's yaw (or attitude) where one is given.
 """
 
 from __future__ import annotations
@@ -14,8 +15,9 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from lio.errors import LioError
+from lio.geometry import yaw_rad
 
-__all__ = ["RestDetection", "initial_rest_samples", "level_rotation"]
+__all__ = ["RestDetection", "initial_rest_samples", "level_rotation", "initial_attitude"]
 
 
 @dataclass(frozen=True)
@@ -108,3 +110,14 @@ def level_rotation(acc_mean_b: np.ndarray, yaw: float = 0.0) -> np.ndarray:
     roll = math.atan2(ay, az)
     pitch = math.atan2(-ax, math.hypot(ay, az))
     return Rotation.from_euler("ZYX", [yaw, pitch, roll]).as_matrix()
+
+
+def initial_attitude(acc_mean_b: np.ndarray, *, at_rest: bool, R_device_wb: np.ndarray | None = None) -> np.ndarray:
+    """``R_wb`` to start from without ground truth (the EKF's and the smoother's static/device init).
+
+    Levelled on ``acc_mean_b`` (:func:`level_rotation`) with the device's yaw when ``R_device_wb``
+    is given, else yaw 0; without a rest (``at_rest`` False) the device's whole attitude when given.
+    """
+    if R_device_wb is not None and not at_rest:
+        return np.array(R_device_wb, dtype=float)
+    return level_rotation(acc_mean_b, float(yaw_rad(R_device_wb)) if R_device_wb is not None else 0.0)

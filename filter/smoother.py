@@ -111,7 +111,7 @@ from typing import Literal
 import numpy as np
 
 from filter.noise import IMU_NOISE_PRESETS, ImuNoise
-from filter.rest import RestDetection, initial_rest_samples, level_rotation
+from filter.rest import RestDetection, initial_attitude, initial_rest_samples
 from filter.sources import MeasurementSource
 from lio.data.sequence import Sequence
 from lio.errors import LioError
@@ -519,19 +519,17 @@ def _prepare(seq: Sequence, cfg: SmootherConfig, init: str) -> _Prepared:
         pose_cov[3:, 3:] = np.eye(3) * cfg.prior_pos_sigma_m ** 2  # isotropic: frame-independent
         vel_sigma = cfg.prior_vel_sigma_m_s
     elif init in ("static", "device"):
-        yaw0, R_dev = 0.0, None
+        R_dev = None
         if init == "device":
             if seq.device_q_wb_xyzw is None:
                 raise LioError("init='device' needs the device's orientation (device/q_xyzw); use init='static'",
                                path=seq.name, field="device/q_xyzw")
             k_dev = int(np.clip(np.searchsorted(seq.imu.t_s, t0), 0, seq.imu.t_s.shape[0] - 1))
             R_dev = Rotation.from_quat(seq.device_q_wb_xyzw[k_dev]).as_matrix()
-            yaw0 = yaw_rad(R_dev)
         if not at_rest and R_dev is None:
             warnings.append(f"static init: the first {cfg.static_init_s:g} s do not look like rest; "
                             "levelling may be off")
-        # levelled at rest (yaw 0, or the device's yaw); without a rest the device's attitude
-        R0 = level_rotation(a_rest.mean(axis=0), yaw=yaw0) if at_rest or R_dev is None else R_dev
+        R0 = initial_attitude(a_rest.mean(axis=0), at_rest=at_rest, R_device_wb=R_dev)
         p0 = np.zeros(3)
         v0 = np.zeros(3)
         pose_cov = np.zeros((6, 6))

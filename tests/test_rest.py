@@ -9,7 +9,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from filter.ekf import EkfConfig
-from filter.rest import RestDetection, initial_rest_samples, level_rotation
+from filter.rest import RestDetection, initial_attitude, initial_rest_samples, level_rotation
 from filter.smoother import SmootherConfig
 from lio.data.simulator import simulate_sequence_with_truth
 from lio.errors import LioError
@@ -96,3 +96,13 @@ def test_level_rotation_points_body_up_along_the_mean_specific_force():
     R0 = level_rotation(R_true.T @ [0.0, 0.0, 9.81])
     np.testing.assert_allclose(R0[2], R_true[2], atol=1e-12)  # same body-frame gravity direction
     assert abs(yaw_rad(R0)) < 1e-12
+
+
+def test_initial_attitude_levels_with_the_device_yaw_or_takes_its_attitude():
+    a = np.array([0.3, -0.5, 9.7])
+    R_dev = Rotation.from_euler("ZYX", [1.2, 0.05, -0.03]).as_matrix()
+    R = initial_attitude(a, at_rest=True, R_device_wb=R_dev)
+    np.testing.assert_allclose(R.T @ np.array([0.0, 0.0, 1.0]), a / np.linalg.norm(a), atol=1e-12)  # levelled
+    assert Rotation.from_matrix(R).as_euler("ZYX")[0] == pytest.approx(1.2, abs=1e-12)  # the device's yaw
+    np.testing.assert_allclose(initial_attitude(a, at_rest=False, R_device_wb=R_dev), R_dev)  # no rest: device
+    np.testing.assert_allclose(initial_attitude(a, at_rest=False), level_rotation(a))  # no device: yaw 0
