@@ -338,7 +338,12 @@ def demo(
 def main(argv: Optional[list[str]] = None) -> None:
     """Console entry point: one line on stderr and exit 2 for bad input (including command-line
     usage errors: a missing argument, an unknown option, a value of the wrong type)."""
-    from typer._click.exceptions import ClickException, NoArgsIsHelpError, UsageError  # typer vendors click
+    try:  # recent typer vendors click; older ones (pyproject allows typer >= 0.12) depend on it
+        from typer._click import exceptions as click_exceptions
+    except ImportError:  # pragma: no cover
+        from click import exceptions as click_exceptions
+    ClickException, UsageError = click_exceptions.ClickException, click_exceptions.UsageError
+    NoArgsIsHelpError = getattr(click_exceptions, "NoArgsIsHelpError", ())  # () catches nothing (click < 8.2)
 
     try:
         rc = app(args=argv, prog_name="lio", standalone_mode=False)
