@@ -38,13 +38,6 @@ def _check_out(out: Path) -> None:
         raise LioError("exists and is not an earlier demo output; choose another --out", path=out)
 
 
-def _table(summary: dict[str, Any]) -> list[str]:
-    lines = ["| method | ATE x100 | RTE x100 | ALE x100 |", "|---|---|---|---|"]
-    for m, v in summary["methods"].items():
-        lines.append(f"| {m} | {100 * v['ate_norm']:.2f} | {100 * v['rte_norm']:.2f} | {100 * v['ale_norm']:.2f} |")
-    return lines
-
-
 def run_demo(out: str | Path, *, seed: int = 0, n_sequences: int = 60, duration_s: float = 30.0,
              max_epochs: int | None = None, limit_train_batches: int | None = None, workers: int = 2,
              log=print) -> dict[str, Any]:
@@ -56,7 +49,7 @@ def run_demo(out: str | Path, *, seed: int = 0, n_sequences: int = 60, duration_
     from lio.data.sequence import read_sequence
     from lio.data.simulator import simulate_dataset
     from lio.data.splits import read_splits
-    from lio.evaluation import evaluate
+    from lio.evaluation import evaluate, method_table
     from lio.pipeline import load_filter_settings, load_velocity_net, plot_trajectories, run_methods, score_runs
     from lio.viz_rerun import write_recording
     from network.train import load_train_config, train
@@ -124,7 +117,7 @@ def run_demo(out: str | Path, *, seed: int = 0, n_sequences: int = 60, duration_
         (work / "demo.json").write_text(json.dumps(result, indent=2) + "\n")
         lines = [f"lio demo: {len(splits['test'])} simulated test walks, {summary['total_length_m']:.0f} m; small IONext "
                  f"trained {trained['epochs']} epochs on {len(splits['train'])} walks. Length-normalised errors "
-                 "(m per 100 m):", "", *_table(summary), ""]
+                 "(m per 100 m):", "", *method_table(summary["methods"], " x100"), ""]
         (work / "summary.md").write_text("\n".join(lines))
         (work / MARKER).write_text("lio demo output\n")
 

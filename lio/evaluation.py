@@ -54,12 +54,18 @@ def _evaluate_one(job: dict[str, Any]) -> dict[str, Any]:
     return {"metrics": score_runs(seq, runs), "errors": errors}
 
 
+def method_table(methods: dict[str, dict[str, float]], label_suffix: str = "") -> list[str]:
+    """Markdown rows ``| method | ATE | RTE | ALE |`` of length-normalised errors x100 (``summary.json``'s
+    ``methods``), in the order given."""
+    lines = [f"| method | ATE{label_suffix} | RTE{label_suffix} | ALE{label_suffix} |", "|---|---|---|---|"]
+    for m, v in methods.items():
+        lines.append(f"| {m} | {100 * v['ate_norm']:.2f} | {100 * v['rte_norm']:.2f} | {100 * v['ale_norm']:.2f} |")
+    return lines
+
+
 def _table(summary: dict[str, Any], per_sequence: list[dict[str, Any]], methods: list[str]) -> str:
     lines = [f"Length-normalised errors over {summary['sequences']} sequences, {summary['total_length_m']:.1f} m "
-             "(m per 100 m: x100)", "", "| method | ATE | RTE | ALE |", "|---|---|---|---|"]
-    for m in methods:
-        v = summary["methods"][m]
-        lines.append(f"| {m} | {100 * v['ate_norm']:.2f} | {100 * v['rte_norm']:.2f} | {100 * v['ale_norm']:.2f} |")
+             "(m per 100 m: x100)", "", *method_table({m: summary["methods"][m] for m in methods})]
     lines += ["", "Per sequence (metres):", "",
               "| sequence | length [m] | " + " | ".join(f"{m} ATE / RTE / ALE" for m in methods) + " |",
               "|---|---|" + "---|" * len(methods)]
