@@ -37,6 +37,25 @@ def link_sources(folder: Path, sources: list[Path]) -> Path:
     return folder
 
 
+def save_tiny_checkpoint(path: Path, randomise=None) -> Path:
+    """A Lightning checkpoint of an untrained tiny IONext (widths 8-64), as ``lio train`` writes one;
+    ``randomise(module)`` may set its weights first."""
+    import lightning as L
+
+    from lio.config import from_dict, to_dict
+    from network.train import TrainConfig, VelocityModule
+
+    cfg = from_dict(TrainConfig, {"model": {"name": "ionext", "options": {"widths": [8, 16, 32, 64],
+                                                                             "depths": [1, 1, 1, 1]}}})
+    module = VelocityModule(to_dict(cfg))
+    if randomise is not None:
+        randomise(module)
+    trainer = L.Trainer(accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False)
+    trainer.strategy.connect(module)
+    trainer.save_checkpoint(path)
+    return path
+
+
 def analytic_sequence(
     name: str = "analytic",
     duration_s: float = 10.0,

@@ -9,32 +9,25 @@ import sys
 import pytest
 import torch
 
+from conftest import save_tiny_checkpoint
 from lio.errors import LioError
 from network.export import VelocityNet, export_onnx, export_torchscript, load_checkpoint_model, load_torchscript
-from network.train import VelocityModule, TrainConfig
-from lio.config import to_dict, from_dict
 
 
 @pytest.fixture
 def ckpt(tmp_path):
     """A checkpoint as Lightning writes it, of a tiny IONext with random (trained-like) weights."""
-    import lightning as L
 
-    cfg = from_dict(TrainConfig, {"model": {"name": "ionext", "options": {"widths": [8, 16, 32, 64],
-                                                                             "depths": [1, 1, 1, 1]}}})
-    module = VelocityModule(to_dict(cfg))
-    torch.manual_seed(0)
-    for p in module.parameters():
-        p.data.normal_(0, 0.1)
-    for m in module.modules():
-        if isinstance(m, torch.nn.BatchNorm1d):
-            m.running_mean.normal_(0, 0.5)
-            m.running_var.uniform_(0.5, 2.0)
-    trainer = L.Trainer(accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False)
-    trainer.strategy.connect(module)
-    path = tmp_path / "model.ckpt"
-    trainer.save_checkpoint(path)
-    return path
+    def randomise(module):
+        torch.manual_seed(0)
+        for p in module.parameters():
+            p.data.normal_(0, 0.1)
+        for m in module.modules():
+            if isinstance(m, torch.nn.BatchNorm1d):
+                m.running_mean.normal_(0, 0.5)
+                m.running_var.uniform_(0.5, 2.0)
+
+    return save_tiny_checkpoint(tmp_path / "model.ckpt", randomise)
 
 
 def test_torchscript_export_matches_and_loads_without_lio(ckpt, tmp_path):

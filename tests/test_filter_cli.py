@@ -7,8 +7,8 @@ import json
 import pytest
 import torch
 
+from conftest import save_tiny_checkpoint
 from lio.cli import main
-from lio.config import from_dict, to_dict
 from lio.data.sequence import read_sequence, write_sequence
 from lio.data.simulator import simulate_sequence
 
@@ -21,18 +21,7 @@ def seq_file(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def tiny_ckpt(tmp_path_factory):
-    import lightning as L
-
-    from network.train import TrainConfig, VelocityModule
-
-    cfg = from_dict(TrainConfig, {"model": {"name": "ionext", "options": {"widths": [8, 16, 32, 64],
-                                                                             "depths": [1, 1, 1, 1]}}})
-    module = VelocityModule(to_dict(cfg))
-    trainer = L.Trainer(accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False)
-    trainer.strategy.connect(module)
-    path = tmp_path_factory.mktemp("ckpt") / "tiny.ckpt"
-    trainer.save_checkpoint(path)
-    return path
+    return save_tiny_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny.ckpt")
 
 
 def _main(args):

@@ -286,20 +286,10 @@ def seq_file(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def tiny_ckpt(tmp_path_factory):
-    """An untrained tiny IONext checkpoint, as tests/test_filter_cli.py makes it."""
-    import lightning as L
+    """An untrained tiny IONext checkpoint."""
+    from conftest import save_tiny_checkpoint
 
-    from lio.config import to_dict
-    from network.train import TrainConfig, VelocityModule
-
-    cfg = from_dict(TrainConfig, {"model": {"name": "ionext", "options": {"widths": [8, 16, 32, 64],
-                                                                             "depths": [1, 1, 1, 1]}}})
-    module = VelocityModule(to_dict(cfg))
-    trainer = L.Trainer(accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False)
-    trainer.strategy.connect(module)
-    path = tmp_path_factory.mktemp("ckpt") / "tiny.ckpt"
-    trainer.save_checkpoint(path)
-    return path
+    return save_tiny_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny.ckpt")
 
 
 def test_run_methods_network_and_network_rts_share_one_prediction(seq_file, tiny_ckpt):
