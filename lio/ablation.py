@@ -193,7 +193,7 @@ def _train_config(spec: ModelSpec, ds: DatasetSpec, where: str, path: Path) -> A
 def plan_ablation(cfg: AblationConfig, path: Path) -> list[_Job]:
     """Validate the experiment (files, names, methods, models) and list its jobs; no heavy work."""
     from lio.data.sequence import read_header
-    from lio.data.splits import read_splits
+    from lio.data.splits import split_files
     from lio.pipeline import check_run_args, load_filter_settings, load_velocity_net
     from network.registry import get_config
 
@@ -226,20 +226,18 @@ def plan_ablation(cfg: AblationConfig, path: Path) -> list[_Job]:
     for i, d in enumerate(cfg.datasets):
         if not d.dir.is_dir():
             fail(f"data folder {d.dir} does not exist", f"datasets[{i}].dir")
-        splits = read_splits(d.dir)
         trained_here = any(m.train is not None and d.name not in g for m, g in zip(cfg.models, given))
         for s in dict.fromkeys([d.split, *(("train", "val") if trained_here else ())]):
-            names = splits.get(s) or []
-            if not names:
-                fail(f"split {s!r} of {d.dir} is empty", f"datasets[{i}]")
-            missing = [n for n in names if not (d.dir / f"{n}.h5").is_file()]
-            if missing:
-                fail(f"splits.json of {d.dir} lists {missing[0]!r} but the file is missing", f"datasets[{i}]")
-        for n in splits[d.split]:
-            head = read_header(d.dir / f"{n}.h5")
-            if not head["has_gt"]:
-                fail(f"{n}.h5 has no ground truth to evaluate against", f"datasets[{i}]")
-            rates[d.name].add(head["imu_rate_hz"])
+            try:
+                files = split_files(d.dir, s)
+            except LioError as exc:
+                fail(str(exc), f"datasets[{i}]")
+            if s == d.split:
+                for f in files:
+                    head = read_header(f)
+                    if not head["has_gt"]:
+                        fail(f"{f.name} has no ground truth to evaluate against", f"datasets[{i}]")
+                    rates[d.name].add(head["imu_rate_hz"])
     if cfg.filter_config is not None:
         if not cfg.filter_config.is_file():
             fail(f"no such filter config: {cfg.filter_config}", "filter_config")

@@ -101,23 +101,15 @@ def evaluate(data_dir: str | Path, out: str | Path, *, split: str = "test", meth
     """Evaluate every sequence of ``split``; writes ``out`` atomically and returns ``summary.json``'s content."""
     from tqdm import tqdm
 
-    from lio.data.splits import read_splits
+    from lio.data.splits import split_files
     from lio.metrics import length_normalised
 
     data_dir, out = Path(data_dir), Path(out)
-    if not data_dir.is_dir():
-        raise LioError("data folder does not exist", path=data_dir)
-    names = read_splits(data_dir).get(split) or []
-    if not names:
-        raise LioError(f"split {split!r} is empty", path=data_dir / "splits.json")
-    files = [data_dir / f"{n}.h5" for n in names]
-    missing = [f for f in files if not f.is_file()]
-    if missing:
-        raise LioError(f"splits.json lists {missing[0].stem!r} but the file is missing", path=data_dir)
+    files = split_files(data_dir, split)
     check_new_output_dir(out)
     # fail on bad arguments, a bad checkpoint or a sequence that cannot be scored before spawning workers
     from lio.data.sequence import read_header
-    from lio.pipeline import check_run_args, load_filter_settings, load_velocity_net
+    from lio.pipeline import check_imu_rate, check_run_args, load_filter_settings, load_velocity_net
 
     check_run_args(list(methods), oracle=checkpoint is None, init=init)
     load_filter_settings(None if config is None else Path(config), oracle=checkpoint is None)
@@ -126,9 +118,8 @@ def evaluate(data_dir: str | Path, out: str | Path, *, split: str = "test", meth
         head = read_header(f)
         if not head["has_gt"]:
             raise LioError("has no ground truth to evaluate against", path=f, field="gt")
-        if net is not None and abs(head["imu_rate_hz"] - net.imu_rate_hz) > 1e-6:
-            raise LioError(f"IMU rate {head['imu_rate_hz']:g} Hz differs from the {net.imu_rate_hz:g} Hz network "
-                           f"{net.path} was trained on (convert with --rate)", path=f, field="imu_rate_hz")
+        if net is not None:
+            check_imu_rate(net, head["imu_rate_hz"], f)
     workers = max(1, min(int(workers), len(files)))
     with atomic_output_dir(out) as work:
         jobs = [{"seq_file": str(f), "checkpoint": None if checkpoint is None else str(checkpoint),

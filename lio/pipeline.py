@@ -92,13 +92,18 @@ def load_velocity_net(path: str | Path, *, batch_size: int = 512, threads: int |
     return LoadedNet(predict, meta, path)
 
 
+def check_imu_rate(net: LoadedNet, imu_rate_hz: float, where: str | Path) -> None:
+    """:class:`LioError` unless the network was trained at ``imu_rate_hz`` (of the sequence ``where``)."""
+    if abs(imu_rate_hz - net.imu_rate_hz) > 1e-6:
+        raise LioError(f"IMU rate {imu_rate_hz:g} Hz differs from the {net.imu_rate_hz:g} Hz network {net.path} "
+                       "was trained on (convert with --rate)", path=where, field="imu_rate_hz")
+
+
 def check_net_fits(net: LoadedNet, seq: Sequence, seq_file: str | Path, settings: "FilterSettings | None" = None,
                    methods: list[str] | tuple[str, ...] = ()) -> None:
     """:class:`LioError` unless the network was trained at the sequence's IMU rate and, for the EKF and
     the smoother, on windows as long as their measurement interval ``window_s``."""
-    if abs(seq.imu_rate_hz - net.imu_rate_hz) > 1e-6:
-        raise LioError(f"IMU rate {seq.imu_rate_hz:g} Hz differs from the {net.imu_rate_hz:g} Hz network {net.path} "
-                       "was trained on (convert with --rate)", path=seq_file, field="imu_rate_hz")
+    check_imu_rate(net, seq.imu_rate_hz, seq_file)
     window_s = net.window_samples / net.imu_rate_hz
     for m, cfg in (("ekf", getattr(settings, "ekf", None)), ("smoother", getattr(settings, "smoother", None))):
         if cfg is not None and any(x.startswith(m) for x in methods) and abs(cfg.window_s - window_s) > 1e-6:

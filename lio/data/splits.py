@@ -61,3 +61,19 @@ def read_splits(data_dir: str | Path) -> dict[str, list[str]]:
             raise LioError("must be a list of sequence names", path=path, field=k)
         out[k] = v
     return out
+
+
+def split_files(data_dir: str | Path, split: str) -> list[Path]:
+    """The ``.h5`` files that ``splits.json`` of ``data_dir`` lists under ``split``; :class:`LioError`
+    if the folder or a listed file is missing or the split is empty."""
+    data_dir = Path(data_dir)
+    if not data_dir.is_dir():
+        raise LioError("data folder does not exist", path=data_dir)
+    names = read_splits(data_dir).get(split)
+    if not names:
+        raise LioError(f"split {split!r} is empty", path=data_dir / "splits.json")
+    files = [data_dir / f"{n}.h5" for n in names]
+    for n, f in zip(names, files):
+        if not f.is_file():
+            raise LioError(f"splits.json lists {n!r} but {f.name} is missing", path=data_dir)
+    return files

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from lio.data.sequence import FORMAT_VERSION, Sequence, read_sequence
-from lio.data.splits import read_splits
+from lio.data.splits import split_files
 from lio.errors import LioError
 from lio.geometry import Rotation, interpolate_positions, interpolate_rotations, rot_z, yaw_rad
 
@@ -201,19 +201,7 @@ class WindowDataset:
     def from_split(cls, data_dir: str | Path, split: str, config: WindowConfig = WindowConfig(),
                    augment: Augmentation | None = None, **kwargs) -> "WindowDataset":
         """Windows over the sequences that ``splits.json`` lists under ``split``."""
-        data_dir = Path(data_dir)
-        if not data_dir.is_dir():
-            raise LioError("data folder does not exist", path=data_dir)
-        names = read_splits(data_dir).get(split)
-        if not names:
-            raise LioError(f"split {split!r} is empty", path=data_dir / "splits.json")
-        files = []
-        for n in names:
-            f = data_dir / f"{n}.h5"
-            if not f.is_file():
-                raise LioError(f"splits.json lists {n!r} but {f.name} is missing", path=data_dir)
-            files.append(f)
-        return cls(files, config, augment, **kwargs)
+        return cls(split_files(data_dir, split), config, augment, **kwargs)
 
     # -- preprocessing and cache -------------------------------------------------------------
     def _prepare(self, f: Path, cache: Path) -> tuple[dict[str, Path], dict]:
