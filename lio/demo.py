@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -39,12 +38,11 @@ def _check_out(out: Path) -> None:
 
 
 def run_demo(out: str | Path, *, seed: int = 0, n_sequences: int = 60, duration_s: float = 30.0,
-             max_epochs: int | None = None, limit_train_batches: int | None = None, workers: int = 2,
+             max_epochs: int | None = None, workers: int = 2,
              log=print) -> dict[str, Any]:
     """Run the demo into ``out`` (atomically: a partial folder is renamed at the end); returns ``demo.json``.
 
-    ``max_epochs`` / ``limit_train_batches`` shrink the training (tests); the defaults are
-    ``configs/demo.yaml``'s.
+    ``max_epochs`` shortens the training (tests); the default is ``configs/demo.yaml``'s.
     """
     from lio.data.sequence import read_sequence
     from lio.data.simulator import simulate_dataset
@@ -71,9 +69,6 @@ def run_demo(out: str | Path, *, seed: int = 0, n_sequences: int = 60, duration_
 
         t0 = time.perf_counter()
         cfg = load_train_config(DEMO_TRAIN_CONFIG, data=data, max_epochs=max_epochs)
-        if limit_train_batches is not None:
-            cfg = replace(cfg, optim=replace(cfg.optim, limit_train_batches=limit_train_batches,
-                                             limit_val_batches=limit_train_batches))
         log(f"[2/5] training a small IONext ({cfg.model.options.get('widths')}) on {len(splits['train'])} "
             f"sequences for {cfg.optim.max_epochs} epochs (MSE, then NLL from epoch {cfg.optim.nll_start_epoch})")
         trained = train(cfg, work / "model", progress=True)
