@@ -256,6 +256,11 @@ def _open_h5(path: Path):
         raise LioError(f"not a readable HDF5 file ({exc.__class__.__name__})", path=path) from None
 
 
+def _text_attr(f, key: str) -> str:
+    v = f.attrs.get(key, "")
+    return v.decode() if isinstance(v, bytes) else str(v)
+
+
 def _check_version(f, path: Path) -> None:
     version = f.attrs.get("format_version")
     if version is None:
@@ -292,9 +297,7 @@ def read_header(path: str | Path) -> dict[str, Any]:
             _check_version(f, path)
             if "imu" not in f:
                 raise LioError("missing group; not a lio sequence", path=path, field="imu")
-            name = f.attrs.get("name", "")
-            name = name.decode() if isinstance(name, bytes) else str(name)
-            return {"name": name or path.stem, "imu_rate_hz": _rate_attr(f, path), "has_gt": "gt" in f,
+            return {"name": _text_attr(f, "name") or path.stem, "imu_rate_hz": _rate_attr(f, path), "has_gt": "gt" in f,
                     "has_device": "device" in f}
     except OSError as exc:
         raise LioError(f"corrupt HDF5 file ({exc})", path=path) from None
@@ -318,10 +321,6 @@ def read_sequence(path: str | Path) -> Sequence:
                 except (OSError, KeyError, TypeError) as exc:
                     raise LioError(f"unreadable ({exc})", path=path, field=key) from None
 
-            def text(key: str) -> str:
-                v = f.attrs.get(key, "")
-                return v.decode() if isinstance(v, bytes) else str(v)
-
             imu = ImuData(get("imu/t"), get("imu/gyro"), get("imu/acc"))
             gt = None
             if "gt" in f:
@@ -333,13 +332,13 @@ def read_sequence(path: str | Path) -> Sequence:
                     continue
                 attrs[k] = _read_attr(v)
             seq = Sequence(
-                name=text("name") or path.stem,
+                name=_text_attr(f, "name") or path.stem,
                 imu=imu,
                 imu_rate_hz=rate,
                 gt=gt,
                 device_q_wb_xyzw=get("device/q_xyzw", required=False),
-                source=text("source"),
-                notes=text("notes"),
+                source=_text_attr(f, "source"),
+                notes=_text_attr(f, "notes"),
                 attrs=attrs,
             )
     except OSError as exc:
