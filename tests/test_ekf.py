@@ -609,6 +609,9 @@ def test_closed_loop_windows_use_filter_state_and_subtract_bias():
 
 
 def test_batched_window_builder_equals_the_single_window_integrator():
+    """Each window of a batch (offsets into one union span) equals the same window built alone; the
+    integrator itself is checked against ground truth by
+    test_closed_loop_window_from_true_state_equals_ground_truth_window."""
     seq, _ = _sim(0, 10.0, "phone")
     g, a = seq.imu.gyro_rad_s, seq.imu.acc_m_s2
     oi = gyro_step_integrals(g, DT)
