@@ -1,6 +1,6 @@
 """Learning windows: 1 s IMU windows in the local gravity-aligned frame, with targets.
 
-For a window of ``W`` samples starting at IMU sample ``k`` (DESIGN section 3)::
+For a window of ``W`` samples starting at IMU sample ``k`` (docs/architecture.md, section Network frame)::
 
     x_w(t)   = R_wb(t) x_b(t)                  each sample rotated into the world
     x_n(t)   = Rz(psi_k)^T x_w(t)              yaw of the window's first sample removed
@@ -68,31 +68,68 @@ class Augmentation:
         return Augmentation(yaw=False, gyro_bias_rad_s=0.0, acc_bias_m_s2=0.0, gravity_tilt_deg=0.0)
 
 
+def orientations_at(seq: Sequence, t_s: np.ndarray, orientation_source: str = "gt") -> Rotation:
+    """``R_wb`` at times ``t_s`` from the ground truth (slerp) or the device's own estimate (slerp
+    between its samples, which are on the IMU time stamps)."""
+    if orientation_source == "gt":
+        if seq.gt is None:
+            raise LioError("has no ground truth for orientation_source 'gt'", path=seq.name, field="gt")
+        return interpolate_rotations(t_s, seq.gt.t_s, seq.gt.q_wb_xyzw)
+    if orientation_source != "device":
+        raise LioError(f"must be one of {ORIENTATION_SOURCES}, got {orientation_source!r}", field="orientation_source")
+    if seq.device_q_wb_xyzw is None:
+        raise LioError("has no device orientation for orientation_source 'device'", path=seq.name,
+                       field="device/q_xyzw")
+    if t_s.shape == seq.imu.t_s.shape and np.array_equal(t_s, seq.imu.t_s):
+        return Rotation.from_quat(seq.device_q_wb_xyzw)
+    return interpolate_rotations(t_s, seq.imu.t_s, seq.device_q_wb_xyzw)
+
+
+def world_frame_imu(R_wb: np.ndarray | Rotation, gyro_b: np.ndarray, acc_b: np.ndarray) -> np.ndarray:
+    """``[R_wb gyro, R_wb acc]`` (N, 6) float32: every sample rotated into the world with its own
+    orientation (the first step of the network frame)."""
+    rot = R_wb if isinstance(R_wb, Rotation) else Rotation.from_matrix(R_wb)
+    return np.concatenate([rot.apply(gyro_b), rot.apply(acc_b)], axis=1).astype(np.float32)
+
+
+def rotate_windows(x_w: np.ndarray, R_nw: np.ndarray) -> np.ndarray:
+    """Network-frame windows (B, 6, W) float32 from world-frame window samples ``x_w`` (B, W, 6):
+    ``x_n = R_nw x_w`` per window, ``R_nw`` (B, 3, 3) (``Rz(psi_0)^T``, times an augmentation)."""
+    Mt = np.swapaxes(np.asarray(R_nw), 1, 2).astype(np.float32)
+    x_w = np.asarray(x_w, dtype=np.float32)
+    out = np.concatenate([x_w[:, :, :3] @ Mt, x_w[:, :, 3:] @ Mt], axis=2)
+    return np.ascontiguousarray(out.transpose(0, 2, 1))
+
+
+def network_frame_windows(imu_w: np.ndarray, yaw_rad_w: np.ndarray, k_starts: np.ndarray, W: int) -> np.ndarray:
+    """THE network-frame window builder: (B, 6, W) float32 over samples ``k .. k + W - 1`` of the world-frame
+    samples ``imu_w`` (N, 6) (:func:`world_frame_imu`), the yaw ``psi_k`` (of ``yaw_rad_w`` (N,)) of each
+    window's first sample removed: ``x_n = Rz(psi_k)^T x_w``. Training (:class:`WindowDataset`) and
+    every estimator's open-loop input go through :func:`rotate_windows`; the EKF's closed loop has a
+    tested fast path of the same formula."""
+    k_starts = np.asarray(k_starts, dtype=np.int64)
+    x_w = imu_w[k_starts[:, None] + np.arange(W)]
+    return rotate_windows(x_w, rot_z(-np.asarray(yaw_rad_w)[k_starts]))
+
+
 def world_frame_arrays(seq: Sequence, orientation_source: str = "gt") -> dict[str, np.ndarray]:
     """Per-IMU-sample arrays a window needs: ``imu_w`` (N, 6) float32 = [R_wb gyro, R_wb acc],
     ``yaw`` (N,) of R_wb, ``p_w`` (N, 3) ground-truth position (NaN outside the ground truth),
     ``valid`` (N,) bool where orientation (and position) are known."""
     t = seq.imu.t_s
+    rot = orientations_at(seq, t, orientation_source)
     if orientation_source == "gt":
-        if seq.gt is None:
-            raise LioError("has no ground truth for orientation_source 'gt'", path=seq.name, field="gt")
-        rot = interpolate_rotations(t, seq.gt.t_s, seq.gt.q_wb_xyzw)
         valid = (t >= seq.gt.t_s[0] - 1e-9) & (t <= seq.gt.t_s[-1] + 1e-9)
     else:
-        if seq.device_q_wb_xyzw is None:
-            raise LioError("has no device orientation for orientation_source 'device'", path=seq.name,
-                           field="device/q_xyzw")
-        rot = Rotation.from_quat(seq.device_q_wb_xyzw)
         valid = np.ones(t.shape[0], dtype=bool)
-    R = rot.as_matrix()
-    imu_w = np.concatenate([rot.apply(seq.imu.gyro_rad_s), rot.apply(seq.imu.acc_m_s2)], axis=1)
+    imu_w = world_frame_imu(rot, seq.imu.gyro_rad_s, seq.imu.acc_m_s2)
     if seq.gt is not None:
         p = interpolate_positions(t, seq.gt.t_s, seq.gt.p_w_m)
         in_gt = (t >= seq.gt.t_s[0] - 1e-9) & (t <= seq.gt.t_s[-1] + 1e-9)
         p[~in_gt] = np.nan
     else:
         p = np.full((t.shape[0], 3), np.nan)
-    return {"imu_w": imu_w.astype(np.float32), "yaw": yaw_rad(R), "p_w": p, "valid": valid}
+    return {"imu_w": imu_w, "yaw": yaw_rad(rot.as_matrix()), "p_w": p, "valid": valid}
 
 
 def _uniforms(seed: int, epoch: int, index: np.ndarray, n: int) -> np.ndarray:
@@ -297,15 +334,12 @@ class WindowDataset:
             M, b_gyro, b_acc, R_yaw = self._augmentation(u[:, 1:])
             Rt = M @ Rt
             v = np.einsum("bij,bj->bi", R_yaw, v)
-        Mt = np.swapaxes(Rt, 1, 2).astype(np.float32)
-        gyro = imu_w[:, :, :3] @ Mt
-        acc = imu_w[:, :, 3:] @ Mt
+        imu = rotate_windows(imu_w, Rt)
         if b_gyro is not None:
-            gyro += b_gyro[:, None, :]
-            acc += b_acc[:, None, :]
-        imu = np.concatenate([gyro, acc], axis=2).transpose(0, 2, 1)
+            imu[:, 0:3] += b_gyro[:, :, None]
+            imu[:, 3:6] += b_acc[:, :, None]
         return {
-            "imu": np.ascontiguousarray(imu, dtype=np.float32),
+            "imu": imu,
             "v_mean": v.astype(np.float32),
             "seq": seqs.astype(np.int64),
             "start": starts,

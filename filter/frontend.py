@@ -1,0 +1,345 @@
+"""The inertial front end shared by the EKF and the smoother: one IMU stream, one initial state.
+
+IMU stream (:func:`prepare_imu`)
+--------------------------------
+The recording is put on its rate grid ``t_k = t_0 + k / imu_rate_hz``. A grid sample is *bad* when it
+is missing from the time stamps, non-finite, or inside one of the canonical ``imu_gaps_s`` intervals
+(written by converters that resampled across a gap). Runs of at most ``max_interp_samples`` bad
+samples are linearly interpolated (counted); longer runs, and bad runs at either end, are *gaps*: no
+estimator integrates invented IMU across them (the EKF bridges them with a constant-velocity model,
+the smoother with an inflated IMU factor or a broken chain). The step integrals of the gyro
+(:func:`filter.strapdown.gyro_step_integrals`: the cubic rule, trapezoid next to gaps) are computed
+once here; every attitude integration in lio uses them.
+
+Initial state (:func:`initial_state`)
+-------------------------------------
+``gt``: the first ground-truth pose at the first grid sample inside the ground truth, velocity from
+``gt/v`` or a central difference of ``gt/p`` over +-50 ms; ``static``: accelerometer levelling over the
+detected initial rest (:mod:`filter.rest`), zero velocity, the gyro bias from the rest mean, yaw 0, and
+the levelling error's correlation with the accelerometer bias in the prior; ``device``: as static with
+the device's yaw (and, without a rest, its whole attitude). The result is one :class:`InitialState`:
+the nominal state and its 15x15 covariance in additive errors ``[dtheta, dv, dp, db_g, db_a]``
+(rotation error global: ``R = Exp(dtheta) R_hat``). The EKF starts from it; the smoother turns it into
+its prior factors.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from filter.noise import IMU_NOISE_PRESETS, ImuNoise
+from filter.rest import RestDetection, initial_attitude, initial_rest_samples
+from filter.strapdown import gyro_step_integrals
+from lio.data.sequence import Sequence
+from lio.errors import LioError
+from lio.geometry import Rotation, interpolate_positions, interpolate_rotations
+
+__all__ = ["ImuConfig", "InitConfig", "ImuStream", "InitialState", "INIT_METHODS", "prepare_imu",
+           "initial_state", "parse_imu_gaps"]
+
+_DEG = math.pi / 180.0
+INIT_METHODS = ("gt", "static", "device")
+
+
+@dataclass(frozen=True)
+class ImuConfig:
+    """The sensor as both estimators see it (YAML section ``imu`` of ``ekf`` and ``smoother``)."""
+
+    noise: str | ImuNoise = "phone"
+    """Preset of :data:`filter.noise.IMU_NOISE_PRESETS`, or explicit densities."""
+    noise_scale: float = 1.0
+    """Multiplies the four densities."""
+    gravity_m_s2: float = 9.81
+    max_interp_samples: int = 4
+    """Runs of at most this many bad samples are interpolated; longer runs are gaps."""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.noise, ImuNoise):
+            for k, v in vars(self.noise).items():
+                if not (math.isfinite(v) and v > 0):
+                    raise LioError(f"{k} must be finite and > 0, got {v}", field="imu.noise")
+        elif self.noise not in IMU_NOISE_PRESETS:
+            raise LioError(f"unknown preset {self.noise!r}; choose one of: {', '.join(IMU_NOISE_PRESETS)}",
+                           field="imu.noise")
+        for name in ("noise_scale", "gravity_m_s2"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise LioError(f"must be a positive number, got {v!r}", field=f"imu.{name}")
+        if int(self.max_interp_samples) < 0:
+            raise LioError(f"must be >= 0, got {self.max_interp_samples}", field="imu.max_interp_samples")
+
+    @property
+    def densities(self) -> ImuNoise:
+        """The noise densities, scaled by ``noise_scale``."""
+        n = self.noise if isinstance(self.noise, ImuNoise) else IMU_NOISE_PRESETS[self.noise]
+        s = float(self.noise_scale)
+        return ImuNoise(n.gyro_noise_density_rad_s_sqrthz * s, n.acc_noise_density_m_s2_sqrthz * s,
+                        n.gyro_bias_rw_rad_s2_sqrthz * s, n.acc_bias_rw_m_s3_sqrthz * s)
+
+
+@dataclass(frozen=True)
+class InitConfig:
+    """Initial state and its prior (YAML section ``init`` of ``ekf`` and ``smoother``). SI units."""
+
+    b_g_rad_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    b_a_m_s2: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    sigma_roll_pitch_rad: float = 1.0 * _DEG
+    sigma_yaw_rad: float = 0.1 * _DEG
+    sigma_v_m_s: float = 0.1
+    sigma_p_m: float = 1e-3
+    sigma_b_g_rad_s: float = 5e-3
+    """Prior on the gyro bias (phone turn-on bias after OS calibration: a few 0.1 deg/s)."""
+    sigma_b_a_m_s2: float = 0.1
+    """Prior on the accelerometer bias (phone: a few mg to 10 mg)."""
+    rest_block_s: float = RestDetection.block_s
+    rest_max_s: float = RestDetection.max_s
+    rest_min_s: float = RestDetection.min_s
+    rest_gyro_std_max_rad_s: float = RestDetection.gyro_std_max_rad_s
+    rest_acc_std_max_m_s2: float = RestDetection.acc_std_max_m_s2
+    """Initial-rest detection (:class:`filter.rest.RestDetection`). Without a rest, ``static`` levels on
+    the first ``rest_min_s``."""
+    static_sigma_v_m_s: float = 0.01
+    bias_from_rest: bool = True
+    """Initialise b_g with the mean gyro over the rest (earth rate, 7e-5 rad/s, is ignored)."""
+    no_rest_sigma_v_m_s: float = 1.0
+    no_rest_sigma_tilt_rad: float = 5.0 * _DEG
+
+    def __post_init__(self) -> None:
+        for name in ("b_g_rad_s", "b_a_m_s2"):
+            if len(getattr(self, name)) != 3:
+                raise LioError("needs 3 values", field=f"init.{name}")
+        for name in ("sigma_roll_pitch_rad", "sigma_yaw_rad", "sigma_v_m_s", "sigma_p_m", "sigma_b_g_rad_s",
+                     "sigma_b_a_m_s2", "rest_block_s", "rest_max_s", "rest_min_s", "rest_gyro_std_max_rad_s",
+                     "rest_acc_std_max_m_s2", "static_sigma_v_m_s", "no_rest_sigma_v_m_s",
+                     "no_rest_sigma_tilt_rad"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise LioError(f"must be a positive number, got {v!r}", field=f"init.{name}")
+
+    def rest_detection(self, gravity_m_s2: float) -> RestDetection:
+        return RestDetection(block_s=self.rest_block_s, max_s=self.rest_max_s, min_s=self.rest_min_s,
+                             gyro_std_max_rad_s=self.rest_gyro_std_max_rad_s,
+                             acc_std_max_m_s2=self.rest_acc_std_max_m_s2, gravity_m_s2=gravity_m_s2)
+
+
+@dataclass
+class ImuStream:
+    """The IMU on its rate grid (see the module docstring)."""
+
+    t_s: np.ndarray  # (N,) grid times
+    gyro_rad_s: np.ndarray  # (N, 3), bad samples interpolated
+    acc_m_s2: np.ndarray  # (N, 3)
+    omega_int: np.ndarray  # (N-1, 3) gyro step integrals
+    gap: np.ndarray  # (N,) bool: sample inside a gap (not usable)
+    gap_cum: np.ndarray  # (N+1,) prefix count of gap samples
+    grid_index: np.ndarray  # (len(seq.imu.t_s),) grid index of every given sample
+    imu_rate_hz: float
+    counters: dict[str, int]
+
+    @property
+    def dt_s(self) -> float:
+        return 1.0 / self.imu_rate_hz
+
+    def __len__(self) -> int:
+        return int(self.t_s.shape[0])
+
+    def gap_samples(self, k0: np.ndarray | int, k1: np.ndarray | int) -> np.ndarray:
+        """Number of gap samples in ``k0 .. k1`` inclusive (vectorised)."""
+        return self.gap_cum[np.asarray(k1) + 1] - self.gap_cum[np.asarray(k0)]
+
+
+def parse_imu_gaps(attrs: dict | None) -> list[tuple[float, float]]:
+    """The canonical ``imu_gaps_s`` attribute as ``[(t_start_s, t_end_s), ...]`` (malformed items dropped)."""
+    g = attrs.get("imu_gaps_s") if attrs else None
+    if g is None:
+        return []
+    if isinstance(g, (str, bytes)):
+        try:
+            g = json.loads(g)
+        except ValueError:
+            return []
+    out = []
+    for item in g:
+        try:
+            out.append((float(item[0]), float(item[1])))
+        except (TypeError, ValueError, IndexError):
+            continue
+    return out
+
+
+def _to_grid(seq: Sequence) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
+    """Grid times, gyro and acc on the grid (NaN where no sample), and each sample's grid index."""
+    rate = float(seq.imu_rate_hz)
+    if not (math.isfinite(rate) and rate > 0):
+        raise LioError(f"imu_rate_hz must be positive, got {seq.imu_rate_hz}", path=seq.name, field="imu_rate_hz")
+    t = np.asarray(seq.imu.t_s, dtype=float)
+    if t.ndim != 1 or t.shape[0] < 2 or not np.all(np.isfinite(t)):
+        raise LioError("needs at least 2 finite timestamps", path=seq.name, field="imu/t")
+    idx = np.rint((t - t[0]) * rate).astype(np.int64)
+    if np.any(np.diff(idx) <= 0):
+        i = int(np.argmax(np.diff(idx) <= 0))
+        raise LioError(f"timestamps not increasing on the {rate:g} Hz grid at row {i + 1}", path=seq.name,
+                       field="imu/t")
+    n = int(idx[-1]) + 1
+    gyro = np.full((n, 3), np.nan)
+    acc = np.full((n, 3), np.nan)
+    gyro[idx] = np.asarray(seq.imu.gyro_rad_s, dtype=float)
+    acc[idx] = np.asarray(seq.imu.acc_m_s2, dtype=float)
+    return t[0] + np.arange(n) / rate, gyro, acc, idx, rate
+
+
+def _split_bad_runs(bad: np.ndarray, max_interp: int) -> tuple[np.ndarray, int, int]:
+    """Gap mask from the bad-sample mask: interior runs of <= ``max_interp`` samples are not gaps.
+    Returns ``(gap, n_interpolated, n_gaps)``."""
+    n = bad.shape[0]
+    gap = np.zeros(n, dtype=bool)
+    n_interp = n_gaps = 0
+    d = np.diff(np.concatenate([[0], bad.astype(np.int8), [0]]))
+    for s0, e0 in zip(np.nonzero(d == 1)[0], np.nonzero(d == -1)[0]):
+        if e0 - s0 <= max_interp and s0 > 0 and e0 < n:
+            n_interp += int(e0 - s0)
+        else:
+            gap[s0:e0] = True
+            n_gaps += 1
+    return gap, n_interp, n_gaps
+
+
+def prepare_imu(seq: Sequence, cfg: ImuConfig = ImuConfig()) -> ImuStream:
+    """The sequence's IMU on its rate grid with bad samples interpolated or marked as gaps."""
+    tg, gyro, acc, idx, rate = _to_grid(seq)
+    n = tg.shape[0]
+    given_bad = ~(np.isfinite(gyro[idx]).all(axis=1) & np.isfinite(acc[idx]).all(axis=1))
+    bad = ~(np.isfinite(gyro).all(axis=1) & np.isfinite(acc).all(axis=1))
+    n_flagged = 0
+    for a, b in parse_imu_gaps(seq.attrs):
+        inside = (tg > a + 1e-9) & (tg < b - 1e-9)
+        n_flagged += int(np.count_nonzero(inside & ~bad))
+        bad |= inside
+    good = ~bad
+    if np.count_nonzero(good) < 2:
+        raise LioError("fewer than 2 finite IMU samples", path=seq.name, field="imu")
+    gap, n_interp, n_gaps = _split_bad_runs(bad, int(cfg.max_interp_samples))
+    if bad.any():
+        gi, bi = np.nonzero(good)[0], np.nonzero(bad)[0]
+        for arr in (gyro, acc):
+            for c in range(3):
+                arr[bi, c] = np.interp(bi, gi, arr[gi, c])
+    cubic_ok = None
+    if gap.any():  # a step may use the cubic only if samples k-1 .. k+2 are all outside gaps
+        gpad = np.concatenate([[True], gap, [True, True]])
+        cubic_ok = ~(gpad[0:n - 1] | gpad[1:n] | gpad[2:n + 1] | gpad[3:n + 2])
+    counters = {"imu_samples": n, "imu_nonfinite": int(np.count_nonzero(given_bad)),
+                "imu_missing": n - idx.shape[0], "imu_flagged_gap": n_flagged, "imu_interpolated": n_interp,
+                "imu_gap_samples": int(np.count_nonzero(gap)), "imu_gaps": n_gaps}
+    return ImuStream(tg, gyro, acc, gyro_step_integrals(gyro, 1.0 / rate, cubic_ok), gap,
+                     np.concatenate([[0], np.cumsum(gap)]), idx, rate, counters)
+
+
+@dataclass
+class InitialState:
+    """Nominal state at grid sample ``k0`` (time ``t_s``) and its 15x15 covariance in additive errors
+    ``[dtheta, dv, dp, db_g, db_a]`` (``R = Exp(dtheta) R_hat``, world axes)."""
+
+    t_s: float
+    R_wb: np.ndarray
+    v_w_m_s: np.ndarray
+    p_w_m: np.ndarray
+    b_g_rad_s: np.ndarray
+    b_a_m_s2: np.ndarray
+    P: np.ndarray
+    info: dict[str, Any] = field(default_factory=dict)
+    k0: int = 0
+
+
+def _prior(sig_rp: float, sig_yaw: float, sig_v: float, sig_p: float, sig_bg: float, sig_ba: float) -> np.ndarray:
+    return np.diag(np.repeat([sig_rp, sig_rp, sig_yaw, sig_v, sig_p, sig_bg, sig_ba], [1, 1, 1, 3, 3, 3, 3]) ** 2)
+
+
+def _gt_velocity(gt, t0: float) -> tuple[np.ndarray, str]:
+    """World velocity at ``t0``: ``gt/v`` interpolated, else the central difference of ``gt/p`` over +-50 ms."""
+    if gt.v_w_m_s is not None:
+        return interpolate_positions(np.array([t0]), gt.t_s, gt.v_w_m_s)[0], "gt/v"
+    ta, tb = max(t0 - 0.05, float(gt.t_s[0])), min(t0 + 0.05, float(gt.t_s[-1]))
+    if tb <= ta:
+        return np.zeros(3), "zero (one ground-truth sample)"
+    pa, pb = interpolate_positions(np.array([ta, tb]), gt.t_s, gt.p_w_m)
+    return (pb - pa) / (tb - ta), "central difference of gt/p over +-50 ms"
+
+
+def _init_gt(seq: Sequence, imu: ImuStream, cfg: InitConfig) -> InitialState:
+    if seq.gt is None:
+        raise LioError("init 'gt' needs ground truth", path=seq.name, field="gt")
+    gt = seq.gt
+    k0 = int(np.searchsorted(imu.t_s, gt.t_s[0] - 1e-9))
+    if k0 >= len(imu) - 1 or imu.t_s[k0] > gt.t_s[-1] + 1e-9:
+        raise LioError("ground truth does not cover the IMU", path=seq.name, field="gt/t")
+    t0 = float(imu.t_s[k0])
+    R = interpolate_rotations(np.array([t0]), gt.t_s, gt.q_wb_xyzw).as_matrix()[0]
+    p = interpolate_positions(np.array([t0]), gt.t_s, gt.p_w_m)[0]
+    v, vsrc = _gt_velocity(gt, t0)
+    P = _prior(cfg.sigma_roll_pitch_rad, cfg.sigma_yaw_rad, cfg.sigma_v_m_s, cfg.sigma_p_m, cfg.sigma_b_g_rad_s,
+               cfg.sigma_b_a_m_s2)
+    return InitialState(t0, R, v, p, np.array(cfg.b_g_rad_s, float), np.array(cfg.b_a_m_s2, float), P,
+                        {"method": "gt", "velocity_from": vsrc}, k0)
+
+
+def _device_attitude(seq: Sequence, imu: ImuStream) -> np.ndarray:
+    if seq.device_q_wb_xyzw is None:
+        raise LioError("init 'device' needs device/q_xyzw", path=seq.name, field="device/q_xyzw")
+    return Rotation.from_quat(np.asarray(seq.device_q_wb_xyzw, float)[0]).as_matrix()
+
+
+def _init_static(seq: Sequence, imu: ImuStream, cfg: InitConfig, imu_cfg: ImuConfig, use_device: bool) -> InitialState:
+    g, noise, dt = imu_cfg.gravity_m_s2, imu_cfg.densities, imu.dt_s
+    m = int(np.argmax(imu.gap)) if imu.gap.any() else len(imu)  # a rest ends at the first gap
+    n_rest = initial_rest_samples(imu.t_s[:m], imu.gyro_rad_s[:m], imu.acc_m_s2[:m], cfg.rest_detection(g))
+    R_dev = _device_attitude(seq, imu) if use_device else None
+    b_a, b_g = np.array(cfg.b_a_m_s2, float), np.array(cfg.b_g_rad_s, float)
+    info: dict[str, Any] = {"method": "device" if use_device else "static", "rest_s": n_rest * dt,
+                            "rest_detected": n_rest > 0}
+    if n_rest == 0:
+        w = max(2, int(round(cfg.rest_min_s * imu.imu_rate_hz)))
+        R = initial_attitude(imu.acc_m_s2[:w].mean(axis=0) - b_a, at_rest=False, R_device_wb=R_dev)
+        P = _prior(cfg.no_rest_sigma_tilt_rad, cfg.sigma_yaw_rad, cfg.no_rest_sigma_v_m_s, cfg.sigma_p_m,
+                   cfg.sigma_b_g_rad_s, cfg.sigma_b_a_m_s2)
+        return InitialState(float(imu.t_s[0]), R, np.zeros(3), np.zeros(3), b_g, b_a, P, info, 0)
+    R = initial_attitude(imu.acc_m_s2[:n_rest].mean(axis=0) - b_a, at_rest=True, R_device_wb=R_dev)
+    T = n_rest * dt
+    sig_bg = cfg.sigma_b_g_rad_s
+    if cfg.bias_from_rest:
+        b_g = imu.gyro_rad_s[:n_rest].mean(axis=0)
+        sig_bg = math.sqrt(noise.gyro_noise_density_rad_s_sqrthz ** 2 / T + (1e-4) ** 2)
+    P = _prior(noise.acc_noise_density_m_s2_sqrthz / math.sqrt(T) / g, cfg.sigma_yaw_rad, cfg.static_sigma_v_m_s,
+               cfg.sigma_p_m, sig_bg, cfg.sigma_b_a_m_s2)
+    # the levelling error is driven by the accelerometer bias: dtheta = (1/g) e_z x (R db_a)
+    Mx = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]]) @ R / g
+    Sba = np.eye(3) * cfg.sigma_b_a_m_s2 ** 2
+    P[0:3, 0:3] += Mx @ Sba @ Mx.T
+    P[0:3, 12:15] = Mx @ Sba
+    P[12:15, 0:3] = (Mx @ Sba).T
+    rp = Rotation.from_matrix(R).as_euler("ZYX")
+    info.update(roll_rad=float(rp[2]), pitch_rad=float(rp[1]))
+    return InitialState(float(imu.t_s[0]), R, np.zeros(3), np.zeros(3), b_g, b_a, P, info, 0)
+
+
+def initial_state(seq: Sequence, imu: ImuStream, method: str | InitialState, cfg: InitConfig = InitConfig(),
+                  imu_cfg: ImuConfig = ImuConfig()) -> InitialState:
+    """The initial state by ``method`` (``"gt"``, ``"static"``, ``"device"``) or a given
+    :class:`InitialState` (its time rounded onto the grid); ``info["t_s"]`` records the start time."""
+    if isinstance(method, InitialState):
+        k0 = int(np.clip(np.rint((method.t_s - imu.t_s[0]) * imu.imu_rate_hz), 0, len(imu) - 2))
+        st = InitialState(float(imu.t_s[k0]), method.R_wb, method.v_w_m_s, method.p_w_m, method.b_g_rad_s,
+                          method.b_a_m_s2, method.P, {"method": "given", **method.info}, k0)
+    elif method == "gt":
+        st = _init_gt(seq, imu, cfg)
+    elif method in ("static", "device"):
+        st = _init_static(seq, imu, cfg, imu_cfg, method == "device")
+    else:
+        raise LioError(f"unknown init {method!r}; choose gt, static or device", field="init")
+    st.info["t_s"] = float(imu.t_s[st.k0])
+    return st
