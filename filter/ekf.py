@@ -1,186 +1,158 @@
 """TLIO-style error-state EKF with stochastic cloning, fed by a 1 s mean-velocity measurement source.
 
-State and covariance
---------------------
-Nominal state ``R_wb, v_w, p_w, b_g, b_a`` plus pose clones ``(R_c, p_c)`` taken every
-``1 / update_rate_hz`` (20 Hz: every 10 samples at 200 Hz; clone times lie *on* IMU samples, so no
-partial step is needed). Rotation error global / left, ``R = Exp(dtheta) R_hat``, as TLIO. The
-velocity and position errors are kept in *right-invariant* coordinates (SE_2(3), Barrau & Bonnabel)::
+The filter (:class:`ErrorStateEkf`) holds the nominal state ``R_wb, v_w, p_w, b_g, b_a``, a ring of
+pose clones and the error covariance; each step is one short method with its equations:
+:meth:`~ErrorStateEkf.propagate` (one preintegrated IMU interval), :meth:`~ErrorStateEkf.clone`,
+:meth:`~ErrorStateEkf.update` (any measurement ``r = z - h(x)``, Jacobian ``H`` on a few error
+columns, Joseph form, chi-square gate) and :meth:`~ErrorStateEkf.inject`. :func:`run_ekf` drives it over
+a sequence: the IMU front end (:mod:`filter.frontend`), chunked preintegration (:class:`_Propagator`),
+the network measurement schedule (:class:`_OpenLoopMeasurements`, :class:`_ClosedLoopMeasurements`),
+gating (:class:`Gate`), divergence monitoring (:class:`DivergenceMonitor`) and the logs (:class:`_Log`).
+
+Error coordinates (docs/architecture.md, section Error state)
+------------------------------------------------------------
+Rotation error global / left, ``R = Exp(dtheta) R_hat`` (TLIO's); velocity and position errors in
+*right-invariant* coordinates (SE_2(3), Barrau & Bonnabel)::
 
     xi_v = dv + [v_hat]x dtheta,   xi_p = dp + [p_hat]x dtheta   (clones: xi_pc = dp_c + [p_c]x dtheta_c)
 
-i.e. error state ``[dtheta, xi_v, xi_p, db_g, db_a]`` (15) + ``(dtheta_c, xi_pc)`` per clone. This is a
-linear, state-dependent change of coordinates of TLIO's additive ``[dtheta, dv, dp]``; it matters
-because global yaw and translation are unobservable from velocity measurements: in additive
-coordinates their direction depends on the estimate, so every update (which moves the estimate)
-lets the linearised filter "learn" yaw it cannot know. Measured on the simulator with an exactly
-matched IMU model and the oracle (20 runs x 60 s): additive errors gave average NEES position 7.7
-(3 expected), yaw 2.4 (1), velocity 5.2 (3); the same filter in invariant coordinates is consistent
-(120 runs: position 3.26, yaw 0.91; see ``tests/test_ekf.py``). In these coordinates the navigation
-block of the transition is state-independent and the measurement Jacobian annihilates the global
-yaw direction at any linearisation point (tested). Everything reported (``EkfResult`` covariances,
-``InitialState.P``) is in ordinary additive errors; the conversion is exact to first order.
+i.e. ``[dtheta, xi_v, xi_p, db_g, db_a]`` (15) + ``(dtheta_c, xi_pc)`` per clone. Global yaw and
+translation are unobservable from velocity measurements; in additive coordinates their direction
+depends on the estimate, so every update lets the linearised filter "learn" yaw it cannot know (on the
+simulator with a matched IMU model and the oracle, 20 runs x 60 s: NEES position 7.7 for 3 expected,
+yaw 2.4 for 1); in invariant coordinates the navigation block of the transition is state-independent,
+the measurement Jacobian annihilates the global yaw direction and the filter is consistent
+(``tests/test_ekf.py``). Everything reported (``EkfResult`` covariances, ``InitialState.P``) is in
+ordinary additive errors; the conversion is exact to first order.
 
-The clones live in a ring of ``N = window_s * update_rate_hz + 1`` (21) slots, so the covariance is
-a fixed 141x141 array: adding clone ``j`` to slot ``j mod N`` overwrites clone ``j - N``, which *is*
-its marginalisation (dropping a Gaussian's rows and columns changes nothing else). Clone
-``i = j - 20`` is used by the update at clone ``j`` and never again: TLIO's "marginalise clones up to
-i", without copying.
+Clones live in a ring of ``N = window_s * update_rate_hz + 1`` (21) slots, so the covariance is a
+fixed 141x141 array: cloning into slot ``j mod N`` overwrites clone ``j - N``, which *is* its
+marginalisation. Clone ``i = j - 20`` is used by the update at clone ``j`` and never again.
 
-Propagation: the IMU between consecutive clones is preintegrated (batched over ``chunk_intervals``
-intervals at a bias linearisation point; see :mod:`filter.strapdown`), and the covariance takes ONE
-step per interval with TLIO's block structure: ``P_ee <- F P_ee F^T + Q``, ``P_ec <- F P_ec``, clone
-block unchanged. The chunk is re-preintegrated when the bias estimate has moved more than
-``relin_bg_rad_s`` / ``relin_ba_m_s2`` from its linearisation point.
-
-Measurement (DESIGN section 8)
-------------------------------
-Between clone ``i`` (``T = window_s`` before) and the newest clone ``j``::
+Measurement (docs/architecture.md, section Measurement model)
+------------------------------------------------------------
+Between clone ``i`` (``T = window_s`` before) and the newest clone ``j`` (:func:`measurement_model`)::
 
     h = Rz(psi_i)^T (p_j - p_i) / T                (a mean VELOCITY; TLIO's displacement / T)
-    dh/d dp_i = -Rz^T / T,   dh/d dp_j = +Rz^T / T
-    dh/d dtheta_i = Rz^T [p_j - p_i]x e_z (d psi / d dtheta) / T,
-    d psi / d dtheta = [cos psi tan theta, sin psi tan theta, 1]   (TLIO's H_psi, global perturbation)
 
-with ``psi, theta`` the ZYX yaw and pitch of ``R_i`` (:func:`measurement_model`; the filter uses the
-same Jacobian mapped to its coordinates, ``dp = xi_p - [p_hat]x dtheta``, which adds a
-``dtheta_j`` block). ``R = meas_cov_scale * cov`` of the source (TLIO uses 10 because its
-95 %-overlapping network measurements are correlated; for the oracle, whose noise is independent
-per request, 1 is the consistent value). Updates are skipped when ``|cos theta_i| < min_cos_pitch``
-(yaw ill-defined), when the source returns a non-finite value or a covariance that is not positive
-definite, or when the window touches an IMU gap; each is counted. Chi-square gating at
-``gate_chi2`` (3 dof, 99 %: 11.345) starts ``gate_start_delay_s`` after initialisation; when nothing
-has passed for ``gate_recovery_after_s`` gating is off for ``gate_recovery_duration_s`` (TLIO).
-
-The update is the Joseph form ``(I - KH) P (I - KH)^T + K R K^T``, evaluated in O(n^2) in its
-expanded form ``P - K U^T - U K^T + K S K^T`` (``U = P H^T``; algebraically identical because ``KH``
-has rank 3; checked against filterpy). Error injection: ``X <- Exp(xi) X_hat`` on SE_2(3) to first
-order (``R <- Exp(dtheta) R``, ``v <- Exp(dtheta) v + xi_v``, ``p`` likewise, clones likewise). The
-reset Jacobian, ``I - ad(xi_hat) / 2``, is taken as identity (first order; its effect is
-``O(|xi_hat| sigma)``, well below 1e-3 relative for the corrections seen here).
+``R = meas_cov_scale * cov`` of the source (TLIO uses 10 for its 95 %-overlapping, correlated network
+windows; 1 is consistent for the oracle, whose noise is independent per request). An update is skipped
+(and counted) when ``|cos theta_i| < min_cos_pitch`` (yaw ill-defined), when the source returns a
+non-finite value or a covariance that is not positive definite, or when the window touches an IMU gap.
 
 Network input (closed loop, TLIO section 2.8)
 ---------------------------------------------
-For ``source.needs_imu`` the 200 samples ``t_i .. t_j - dt`` are put in the network frame from the
-filter's own state: ``R0 = Rz(psi_i)^T R_i``, ``Delta R_k`` the rotation from clone ``i`` integrated
-from the gyro minus the current ``b_g``, ``x_k <- R0 Delta R_k (x_k - b)``. Vectorised: the filter's
-own preintegrated interval rotations (kept for the last 20 intervals) are bias-corrected to the
-current ``b_g`` and chained (:func:`window_from_intervals`, 85 us); :func:`build_closed_loop_window`
-integrates the 200 samples from scratch with the same scheme (the reference; they agree to
-``|b_g - b_lin| * 50 ms``). Unlike TLIO, the current bias estimates are also subtracted from the
-samples (``window_subtract_bias``): the network then sees bias-corrected IMU, as from a calibrated
-device. Batching (``closed_loop_batch``, default 20): a network call costs about the same for 1
-and for 10 windows on a CPU, and the window of update ``j`` only needs clone ``i = j - 20``, which
-exists 1 s before ``j`` is due; so when update ``j`` is due, the windows of updates ``j .. j + 19``
-are built at once (:func:`build_closed_loop_windows`, each from its clone ``i`` as estimated now
-and the current biases) and evaluated in one call. Still causal (window ``j`` uses IMU up to
-``t_j`` and estimates from before ``t_j``); the only difference to one call per update is that
-clone ``i`` and the biases miss the corrections of up to 19 later updates. Open loop (``loop="open"``): windows from a given orientation (ground truth or the
-device's), raw samples as in training, and all source calls batched before the filter runs.
+The 200 samples ``t_i .. t_j - dt`` are put in the network frame from the filter's own state:
+``x_k <- Rz(psi_i)^T R_i Delta R_k (x_k - b)``, ``Delta R_k`` integrated from clone ``i`` with the gyro
+minus the current ``b_g`` (:func:`build_closed_loop_windows`, the tested fast path of
+:func:`lio.data.windows.network_frame_windows`). Unlike TLIO, the current bias estimates are also
+subtracted (``window_subtract_bias``). Batching (``closed_loop_batch``, default 20): the window of
+update ``j`` only needs clone ``i = j - 20``, which exists 1 s before ``j`` is due, so when ``j`` is
+due the windows of updates ``j .. j + 19`` are built at once (each from its clone ``i`` as estimated
+now and the current biases) and sent in one call: still causal. Open loop (``loop="open"``): windows
+from a given orientation (ground truth or the device's), raw samples as in training, all source calls
+batched before the filter runs.
 
 Robustness
 ----------
-The IMU is put on its rate grid first. Non-finite samples, samples missing from the time stamps
-(``t`` jumps) and samples inside the canonical ``imu_gaps_s`` intervals are *bad*; runs of at most
-``max_interp_samples`` bad samples are linearly interpolated (counted), longer runs are *gaps*: an
-interval touching a gap is propagated with a constant-velocity, constant-attitude model and inflated
-noise (``gap_gyro_noise_rad_s_sqrthz``, ``gap_acc_noise_m_s2_sqrthz``: honest growth of attitude,
-velocity and position uncertainty, never integration of invented IMU), updates whose window touches
-it are skipped, and after a gap longer than ``max_gap_s`` the velocity is re-initialised to zero with
-``gap_reset_sigma_v_m_s``. Divergence (non-finite or non-PSD covariance, ``|v| > max_speed_m_s``, NIS
-above ``diverge_nis`` for ``diverge_nis_streak`` updates in a row) stops the filter with
-``status = "diverged at t=... s: reason"`` and returns what was estimated so far.
+The front end marks gaps (:mod:`filter.frontend`). An interval touching a gap is bridged with a
+constant-velocity, constant-attitude model and inflated noise (:meth:`ErrorStateEkf.propagate_blind`),
+updates whose window touches it are skipped, and after a gap longer than ``max_gap_s`` the velocity is
+re-initialised to zero with ``gap_reset_sigma_v_m_s``. Divergence (non-finite or non-PSD covariance,
+``|v| > max_speed_m_s``, NIS above ``diverge_nis`` for ``diverge_nis_streak`` updates in a row) stops
+the filter with ``status = "diverged at t=... s: reason"`` and returns what was estimated so far.
 
-Output
-------
-One row per clone (``update_rate_hz``, 20 Hz), the posterior after that clone's update, plus one row
-per update attempt (see :class:`EkfResult`). Initialisation: ``"gt"`` (first ground-truth pose and
-velocity; the evaluation default), ``"static"`` (accelerometer levelling over the detected initial
-rest, zero velocity, gyro bias from the rest mean, yaw 0, with the levelling error's correlation
-with the accelerometer bias in the prior), ``"device"`` (as static, yaw — and without a rest,
-attitude — from the device's orientation), or an explicit :class:`InitialState`. Without a detected
-rest (:func:`filter.rest.initial_rest_samples`), ``static`` levels on the first ``static_min_s`` with
-``no_rest_sigma_*`` priors.
+Output: one row per clone (``update_rate_hz``), the posterior after that clone's update, plus one row
+per update attempt (:class:`EkfResult`).
 """
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import dataclass, field
+from enum import IntEnum
 from typing import Any, Literal
 
 import numpy as np
 
-from filter.noise import IMU_NOISE_PRESETS, ImuNoise
-from filter.rest import RestDetection, initial_attitude, initial_rest_samples
+from filter.frontend import ImuConfig, ImuStream, InitConfig, InitialState, initial_state, prepare_imu
+from filter.noise import ImuNoise
+from filter.rest import RestDetection
 from filter.sources import MeasurementSource
 from filter.strapdown import (
+    InvariantStep,
     Preintegrated,
     additive_to_invariant,
     cumulative_rotations,
-    gyro_step_integrals,
-    InvariantStep,
     preintegrate,
     small_exps,
     step_rotvecs,
 )
 from lio.data.sequence import Sequence
+from lio.data.windows import network_frame_windows, orientations_at, world_frame_imu
 from lio.errors import LioError
-from lio.geometry import (
-    Rotation,
-    gravity_w,
-    interpolate_positions,
-    interpolate_rotations,
-    normalize_quat_xyzw,
-    rot_z,
-    skew,
-    so3_exp,
-    yaw_rad,
-)
+from lio.geometry import Rotation, gravity_w, normalize_quat_xyzw, rot_z, skew, so3_exp, yaw_rad
 
 __all__ = [
     "EkfConfig",
     "InitialState",
+    "ErrorStateEkf",
+    "Outcome",
+    "UpdateOutcome",
+    "Gate",
+    "DivergenceMonitor",
     "UpdateLog",
     "EkfResult",
     "UPDATE_OUTCOMES",
     "run_ekf",
     "measurement_model",
-    "joseph_update",
+    "invariant_jacobian",
     "build_closed_loop_window",
-    "window_from_intervals",
     "build_closed_loop_windows",
     "CHI2_3DOF_99",
 ]
 
 CHI2_3DOF_99 = 11.345
-_DEG = math.pi / 180.0
 
-#: Codes of :attr:`UpdateLog.outcome`.
-UPDATE_OUTCOMES = ("accepted", "gated", "nonfinite", "gap", "pitch", "bad_cov")
-_ACC, _GATED, _NONFINITE, _GAP, _PITCH, _BADCOV = range(6)
+
+class Outcome(IntEnum):
+    """What became of one update attempt (:attr:`UpdateLog.outcome`)."""
+
+    ACCEPTED = 0
+    GATED = 1
+    NONFINITE = 2
+    GAP = 3
+    PITCH = 4
+    BAD_COV = 5
+
+
+#: Names of :class:`Outcome`, by code.
+UPDATE_OUTCOMES = tuple(o.name.lower() for o in Outcome)
+_COUNTER_OF = {Outcome.ACCEPTED: "accepted", Outcome.GATED: "gated", Outcome.NONFINITE: "skipped_nonfinite",
+               Outcome.GAP: "skipped_gap", Outcome.PITCH: "skipped_pitch", Outcome.BAD_COV: "skipped_bad_cov"}
+
+
+def _positive(cfg: Any, names: tuple[str, ...]) -> None:
+    for name in names:
+        v = getattr(cfg, name)
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            raise LioError(f"must be a positive number, got {v!r}", field=name)
 
 
 @dataclass(frozen=True)
 class EkfConfig:
-    """Settings of the EKF (loadable from YAML with :func:`lio.config.from_dict`). SI units."""
+    """Settings of the EKF (YAML section ``ekf``; sections ``imu`` and ``init`` shared with the smoother)."""
 
-    # --- IMU model and propagation
-    imu_noise: str = "phone"
-    """Preset of :data:`filter.noise.IMU_NOISE_PRESETS` (densities, continuous time)."""
-    imu_noise_scale: float = 1.0
-    """Multiplies the four preset densities."""
-    gravity_m_s2: float = 9.81
+    imu: ImuConfig = field(default_factory=ImuConfig)
+    init: InitConfig = field(default_factory=InitConfig)
+    # --- propagation
     chunk_intervals: int = 100
     """Intervals preintegrated per batch (100 = 5 s at 20 Hz)."""
     relin_bg_rad_s: float = 5e-3
     relin_ba_m_s2: float = 0.05
-    """Re-preintegrate when the bias estimate moved this far from the linearisation point. The
-    nominal state is bias-corrected to first order (error ~ (db T)^2, 6e-8 rad at 5e-3 rad/s); what
-    these bound is the bias at which F and Q are evaluated (0.05 m/s^2 shifts F's velocity-attitude
-    coupling by 0.5 %)."""
+    """Re-preintegrate when the bias estimate moved this far from the linearisation point (the nominal
+    state is bias-corrected to first order; these bound the bias at which F and Q are evaluated)."""
     # --- clones and measurements
     update_rate_hz: float = 20.0
     """Clone (and update) rate; must divide the IMU rate."""
@@ -199,45 +171,20 @@ class EkfConfig:
     source_batch: int = 1024
     """Open loop: windows per source call."""
     closed_loop_batch: int = 20
-    """Closed loop with a window-needing source: the windows of this many consecutive updates are
-    built together when the first is due (each from its own clone ``i`` and the bias estimates of
-    that moment) and sent in one source call; 1 = one call per update, each window from the state
-    at its own update (TLIO). Capped at ``window_s * update_rate_hz + 1`` (clone ``i`` must exist)."""
-    # --- gating
+    """Closed loop with a window-needing source: the windows of this many consecutive updates are built
+    together when the first is due and sent in one call; 1 = one call per update (TLIO). Capped at
+    ``window_s * update_rate_hz + 1`` (clone ``i`` must exist)."""
+    # --- gating (TLIO's)
     gating: bool = True
     gate_chi2: float = CHI2_3DOF_99
     gate_start_delay_s: float = 10.0
     gate_recovery_after_s: float = 0.5
     gate_recovery_duration_s: float = 1.0
-    # --- initial state (ground-truth init) and priors
-    init_b_g_rad_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    init_b_a_m_s2: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    init_sigma_roll_pitch_rad: float = 1.0 * _DEG
-    init_sigma_yaw_rad: float = 0.1 * _DEG
-    init_sigma_v_m_s: float = 0.1
-    init_sigma_p_m: float = 1e-3
-    init_sigma_bg_rad_s: float = 5e-3
-    """Prior on the gyro bias (phone turn-on bias after OS calibration: a few 0.1 deg/s)."""
-    init_sigma_ba_m_s2: float = 0.1
-    """Prior on the accelerometer bias (phone: a few mg to 10 mg)."""
-    # --- static / device initialisation
-    static_window_s: float = RestDetection.block_s
-    static_max_s: float = RestDetection.max_s
-    static_min_s: float = RestDetection.min_s
-    static_gyro_std_max_rad_s: float = RestDetection.gyro_std_max_rad_s
-    static_acc_std_max_m_s2: float = RestDetection.acc_std_max_m_s2
-    """Initial-rest detection: ``block_s``, ``max_s``, ``min_s`` and the first block's std thresholds
-    of :class:`filter.rest.RestDetection`. Without a rest, ``static`` levels on the first ``static_min_s``."""
-    static_sigma_v_m_s: float = 0.01
-    static_bias_from_rest: bool = True
-    """Initialise b_g with the mean gyro over the rest (earth rate, 7e-5 rad/s, is ignored)."""
-    no_rest_sigma_v_m_s: float = 1.0
-    no_rest_sigma_tilt_rad: float = 5.0 * _DEG
-    # --- robustness
-    max_interp_samples: int = 4
+    # --- gaps and divergence
     gap_gyro_noise_rad_s_sqrthz: float = 0.3
     gap_acc_noise_m_s2_sqrthz: float = 1.0
     max_gap_s: float = 10.0
+    """Longest gap bridged by the constant-velocity model; after a longer one the velocity is reset."""
     gap_reset_sigma_v_m_s: float = 2.0
     max_speed_m_s: float = 50.0
     diverge_nis: float = 1000.0
@@ -248,18 +195,10 @@ class EkfConfig:
     """Also keep the 15x15 evolving covariance at every clone (diagnostics; 1.8 kB per row)."""
 
     def __post_init__(self) -> None:
-        if self.imu_noise not in IMU_NOISE_PRESETS:
-            raise LioError(f"unknown preset {self.imu_noise!r}; choose one of: {', '.join(IMU_NOISE_PRESETS)}",
-                           field="imu_noise")
         if self.closed_loop_batch < 1:
             raise LioError(f"closed_loop_batch must be >= 1, got {self.closed_loop_batch}", field="closed_loop_batch")
-        positive = ("imu_noise_scale", "gravity_m_s2", "update_rate_hz", "window_s", "meas_cov_scale",
-                    "static_window_s", "static_max_s", "static_min_s", "static_gyro_std_max_rad_s",
-                    "static_acc_std_max_m_s2", "max_speed_m_s", "gate_chi2", "diverge_nis", "psd_check_interval_s")
-        for name in positive:
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise LioError(f"must be a positive number, got {v!r}", field=name)
+        _positive(self, ("update_rate_hz", "window_s", "meas_cov_scale", "max_speed_m_s", "gate_chi2",
+                         "diverge_nis", "psd_check_interval_s"))
         for name in ("chunk_intervals", "source_batch", "diverge_nis_streak"):
             if int(getattr(self, name)) < 1:
                 raise LioError(f"must be >= 1, got {getattr(self, name)!r}", field=name)
@@ -268,41 +207,19 @@ class EkfConfig:
         if self.open_loop_orientation not in ("gt", "device"):
             raise LioError(f"must be 'gt' or 'device', got {self.open_loop_orientation!r}",
                            field="open_loop_orientation")
-        for name in ("init_b_g_rad_s", "init_b_a_m_s2"):
-            if len(getattr(self, name)) != 3:
-                raise LioError("needs 3 values", field=name)
 
     @property
     def rest_detection(self) -> RestDetection:
-        return RestDetection(block_s=self.static_window_s, max_s=self.static_max_s, min_s=self.static_min_s,
-                             gyro_std_max_rad_s=self.static_gyro_std_max_rad_s,
-                             acc_std_max_m_s2=self.static_acc_std_max_m_s2, gravity_m_s2=self.gravity_m_s2)
+        return self.init.rest_detection(self.imu.gravity_m_s2)
 
     @property
     def noise(self) -> ImuNoise:
-        n = IMU_NOISE_PRESETS[self.imu_noise]
-        s = float(self.imu_noise_scale)
-        return ImuNoise(n.gyro_noise_density_rad_s_sqrthz * s, n.acc_noise_density_m_s2_sqrthz * s,
-                        n.gyro_bias_rw_rad_s2_sqrthz * s, n.acc_bias_rw_m_s3_sqrthz * s)
-
-
-@dataclass
-class InitialState:
-    """Filter state and 15x15 covariance (error order dtheta, dv, dp, db_g, db_a) at ``t_s``."""
-
-    t_s: float
-    R_wb: np.ndarray
-    v_w_m_s: np.ndarray
-    p_w_m: np.ndarray
-    b_g_rad_s: np.ndarray
-    b_a_m_s2: np.ndarray
-    P: np.ndarray
-    info: dict[str, Any] = field(default_factory=dict)
+        return self.imu.densities
 
 
 @dataclass
 class UpdateLog:
-    """One row per update attempt (accepted, gated or skipped; see :data:`UPDATE_OUTCOMES`)."""
+    """One row per update attempt (accepted, gated or skipped; see :class:`Outcome`)."""
 
     t_s: np.ndarray  # (U,) time of clone j
     t_i_s: np.ndarray  # (U,) time of clone i
@@ -313,12 +230,12 @@ class UpdateLog:
     R: np.ndarray  # (U, 3, 3) measurement covariance used (scaled)
     nis: np.ndarray  # (U,) r^T S^-1 r (NaN when skipped before it was computed)
     accepted: np.ndarray  # (U,) bool
-    outcome: np.ndarray  # (U,) int8 index into UPDATE_OUTCOMES
+    outcome: np.ndarray  # (U,) int8 :class:`Outcome` code
 
 
 @dataclass
 class EkfResult:
-    """Filter output: per-clone state (20 Hz), per-update log, status and counters."""
+    """Filter output: per-clone state (``update_rate_hz``), per-update log, status and counters."""
 
     t_s: np.ndarray
     p_w_m: np.ndarray
@@ -358,7 +275,7 @@ class EkfResult:
 
 
 # ----------------------------------------------------------------------------------------------
-# Pure building blocks (tested on their own)
+# The measurement model and small linear algebra
 
 
 def measurement_model(R_i: np.ndarray, p_i: np.ndarray, p_j: np.ndarray, T: float, invariant: bool = False):
@@ -413,58 +330,15 @@ def invariant_jacobian(H: np.ndarray, p_i: np.ndarray, p_j: np.ndarray) -> np.nd
     return out
 
 
-def _inv_sym3(S: np.ndarray) -> tuple[np.ndarray, float]:
-    """Inverse and determinant of a symmetric 3x3 matrix by cofactors (scalar arithmetic)."""
+def _inv_sym3(S: np.ndarray) -> np.ndarray:
+    """Inverse of a symmetric 3x3 matrix by cofactors (scalar arithmetic)."""
     (a, b, c), (_, e, f), (_, _, i) = S.tolist()
     A, B, C = e * i - f * f, c * f - b * i, b * f - c * e
     det = a * A + b * B + c * C
     if not det > 0.0:
         raise np.linalg.LinAlgError("innovation covariance not positive definite")
     E, F, I_ = a * i - c * c, b * c - a * f, a * e - b * b
-    return np.array([[A, B, C], [B, E, F], [C, F, I_]]) / det, det
-
-
-def _innovation(P: np.ndarray, cols: np.ndarray, H: np.ndarray, R: np.ndarray, r: np.ndarray):
-    """``U = P H^T``, ``S = H P H^T + R`` (symmetrised), ``S^-1`` and the NIS ``r^T S^-1 r``
-    (``P`` symmetric: its rows ``cols`` are gathered, cheaper than columns)."""
-    HP = H @ P[cols]
-    S = HP[:, cols] @ H.T + R
-    S = 0.5 * (S + S.T)
-    if S.shape == (3, 3):
-        Sinv, _ = _inv_sym3(S)
-    else:
-        Sinv = np.linalg.inv(S)
-    return HP.T, S, Sinv, float(r @ Sinv @ r)
-
-
-def _joseph_apply(P: np.ndarray, U: np.ndarray, S: np.ndarray, Sinv: np.ndarray, r: np.ndarray,
-                  work: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """In place: ``P <- (I - KH) P (I - KH)^T + K R K^T = P - K U^T - U K^T + K S K^T`` (exact algebra,
-    as ``KH`` has rank k), ``K = U S^-1``. Returns ``(dx, K)``."""
-    n, k = U.shape
-    if work is None:
-        work = np.empty((2, n, 3 * k))
-    K = U @ Sinv
-    Lw, Rw = work[0], work[1]
-    Lw[:, 0:k] = K
-    Lw[:, k:2 * k] = U
-    Lw[:, 2 * k:3 * k] = -(K @ S)
-    Rw[:, 0:k] = U
-    Rw[:, k:2 * k] = K
-    Rw[:, 2 * k:3 * k] = K
-    P -= Lw @ Rw.T
-    return K @ r, K
-
-
-def joseph_update(P: np.ndarray, cols: np.ndarray, H: np.ndarray, R: np.ndarray, r: np.ndarray):
-    """Kalman update for a measurement whose Jacobian is ``H`` (k, len(cols)) on the columns ``cols``
-    and residual ``r = z - h(x)``: Joseph form ``(I - KH) P (I - KH)^T + K R K^T``, evaluated in
-    O(n^2 k). Returns ``(dx, P_new, K, S, nis)``; ``P`` is not modified."""
-    U, S, Sinv, nis = _innovation(P, cols, H, R, r)
-    P_new = np.array(P, dtype=float)
-    dx, K = _joseph_apply(P_new, U, S, Sinv, r)
-    P_new = 0.5 * (P_new + P_new.T)
-    return dx, P_new, K, S, nis
+    return np.array([[A, B, C], [B, E, F], [C, F, I_]]) / det
 
 
 def _pd3(R: np.ndarray) -> bool:
@@ -473,6 +347,11 @@ def _pd3(R: np.ndarray) -> bool:
     m2 = a * d - b * b
     det = a * (d * f - e * e) - b * (b * f - e * c) + c * (b * e - d * c)
     return a > 0.0 and m2 > 0.0 and det > 0.0
+
+
+
+# ----------------------------------------------------------------------------------------------
+# Closed-loop network windows
 
 
 def build_closed_loop_window(gyro: np.ndarray, acc: np.ndarray, omega_int: np.ndarray, dt: float,
@@ -486,31 +365,6 @@ def build_closed_loop_window(gyro: np.ndarray, acc: np.ndarray, omega_int: np.nd
     """
     return build_closed_loop_windows(gyro, acc, omega_int, dt, np.zeros(1, dtype=np.int64), gyro.shape[0],
                                      np.asarray(R_i)[None], b_g, b_a, subtract_bias)[0]
-
-
-def window_from_intervals(gyro: np.ndarray, acc: np.ndarray, R_i: np.ndarray, b_g: np.ndarray, b_a: np.ndarray,
-                          dR: np.ndarray, J_R: np.ndarray, dR_samples: np.ndarray, b_lin: np.ndarray,
-                          subtract_bias: bool = True) -> np.ndarray:
-    """:func:`build_closed_loop_window` from the filter's preintegrated intervals (the fast path).
-
-    ``dR``, ``J_R`` (n, 3, 3): the n intervals' rotation deltas and bias Jacobians, preintegrated at
-    ``b_lin`` (n, 3); ``dR_samples`` (n, s, 3, 3): every sample's rotation from its interval start.
-    The intervals are bias-corrected to the current ``b_g`` (``dR Exp(J_R (b_g - b_lin))``, as in
-    propagation) and chained from ``R_i``; the samples inside an interval are not (error below
-    ``|b_g - b_lin| * interval``, 5e-5 rad at 1e-3 rad/s).
-    """
-    d = so3_exp((J_R @ (b_g - b_lin)[:, :, None])[:, :, 0])
-    starts = cumulative_rotations(dR @ d)[:-1]  # (n, 3, 3) rotation of each interval start from R_i
-    R0 = rot_z(-yaw_rad(R_i)) @ R_i
-    Rk = ((R0 @ starts)[:, None] @ dR_samples).reshape(-1, 3, 3)
-    X = np.stack([gyro, acc], axis=2)
-    if subtract_bias:
-        X = X - np.stack([b_g, b_a], axis=1)
-    Y = Rk @ X
-    out = np.empty((6, gyro.shape[0]), dtype=np.float32)
-    out[0:3] = Y[:, :, 0].T
-    out[3:6] = Y[:, :, 1].T
-    return out
 
 
 def build_closed_loop_windows(gyro: np.ndarray, acc: np.ndarray, omega_int: np.ndarray, dt: float,
@@ -543,205 +397,279 @@ def build_closed_loop_windows(gyro: np.ndarray, acc: np.ndarray, omega_int: np.n
 
 
 # ----------------------------------------------------------------------------------------------
-# Input preparation
+# The filter
 
 
 @dataclass
-class _Imu:
-    t: np.ndarray  # (N,) grid times
-    gyro: np.ndarray
-    acc: np.ndarray
-    omega_int: np.ndarray  # (N-1, 3)
-    gap: np.ndarray  # (N,) bool: sample inside a gap (not usable)
-    gap_cum: np.ndarray  # (N+1,) prefix count of gap samples
-    grid_index: np.ndarray  # (len(seq.imu.t_s),) grid index of every given sample
-    dt: float
-    rate: float
-    counters: dict[str, int]
+class UpdateOutcome:
+    """Result of :meth:`ErrorStateEkf.update`: the outcome, the NIS ``r^T S^-1 r``, ``S`` and, when
+    accepted, the gain ``K`` and the injected correction ``dx``."""
+
+    outcome: Outcome
+    nis: float = math.nan
+    S: np.ndarray | None = None
+    K: np.ndarray | None = None
+    dx: np.ndarray | None = None
 
 
-def _parse_gaps(attrs: dict) -> list[tuple[float, float]]:
-    g = attrs.get("imu_gaps_s") if attrs else None
-    if g is None:
-        return []
-    if isinstance(g, (str, bytes)):
+class ErrorStateEkf:
+    """Error-state EKF over ``R_wb, v_w, p_w, b_g, b_a`` and ``n_slots`` pose clones.
+
+    ``P`` is ``(15 + 6 n_slots)`` square in the invariant coordinates of the module docstring; slot ``c``
+    holds ``(dtheta_c, xi_pc)`` at columns ``15 + 6 c .. 15 + 6 c + 5``.
+    """
+
+    def __init__(self, x0: InitialState, n_slots: int, interval_s: float, g_w: np.ndarray) -> None:
+        self.R = np.array(x0.R_wb, float)
+        self.v = np.array(x0.v_w_m_s, float)
+        self.p = np.array(x0.p_w_m, float)
+        self.b_g = np.array(x0.b_g_rad_s, float)
+        self.b_a = np.array(x0.b_a_m_s2, float)
+        self.n = 15 + 6 * n_slots
+        self.P = np.zeros((self.n, self.n))
+        T0 = additive_to_invariant(self.v, self.p)
+        self.P[:15, :15] = T0 @ np.asarray(x0.P, float) @ T0.T  # the prior is given in additive errors
+        self.clone_R = np.zeros((n_slots, 3, 3))
+        self.clone_p = np.zeros((n_slots, 3))
+        self.slot_cols = 15 + 6 * np.arange(n_slots)[:, None] + np.arange(6)
+        self.interval_s = float(interval_s)
+        self._step = InvariantStep(interval_s, g_w)
+        self._work = np.empty((2, self.n, 9))
+        self._theta = np.empty((n_slots + 1, 3))
+
+    def propagate(self, pre: Preintegrated, m: int) -> None:
+        """Interval ``m`` of ``pre`` (bias-corrected to first order, :class:`filter.strapdown.InvariantStep`)::
+
+            R_j = R dR Exp(J_R db_g),  v_j = v + g T + R (dv + J_v db),  p_j = p + v T + g T^2/2 + R (dp + J_p db)
+            P_ee <- F P_ee F^T + Q,    P_ec <- F P_ec   (clone block unchanged)
+        """
+        self.R, self.v, self.p, F, Q = self._step.step(pre, m, self.R, self.v, self.p, self.b_g, self.b_a)
+        self._propagate_cov(F, Q)
+
+    def propagate_blind(self, F_add: np.ndarray, Q_add: np.ndarray) -> None:
+        """One interval without IMU (a gap): ``p <- p + v T`` (R, v held), additive ``F_add``, ``Q_add``
+        mapped to the invariant coordinates at the new state (``F`` has no attitude coupling)."""
+        self.p = self.p + self.v * self.interval_s
+        Tj = additive_to_invariant(self.v, self.p)
+        self._propagate_cov(F_add, Tj @ Q_add @ Tj.T)
+
+    def _propagate_cov(self, F: np.ndarray, Q: np.ndarray) -> None:
+        P = self.P
+        P[:15, :15] = F @ P[:15, :15] @ F.T + Q
+        P[:15, 15:] = F @ P[:15, 15:]
+        P[15:, :15] = P[:15, 15:].T
+
+    def clone(self, slot: int) -> None:
+        """Stochastic cloning of the pose into ``slot``: ``x_c = (R, p)``, ``P_c* = P_x*`` for the
+        ``(dtheta, xi_p)`` rows (overwriting the slot marginalises its previous clone)."""
+        b = 15 + 6 * slot
+        sel = _CLONE_SEL
+        self.P[b:b + 6, :] = self.P[sel, :]
+        self.P[:, b:b + 6] = self.P[:, sel]
+        self.clone_R[slot] = self.R
+        self.clone_p[slot] = self.p
+
+    def reset_velocity(self, sigma_v_m_s: float) -> None:
+        """``v <- 0`` with a fresh uncorrelated prior (with ``v_hat = 0``, ``xi_v = dv``)."""
+        self.v = np.zeros(3)
+        self.P[3:6, :] = 0.0
+        self.P[:, 3:6] = 0.0
+        self.P[3:6, 3:6] = np.eye(3) * sigma_v_m_s ** 2
+
+    def innovation(self, H: np.ndarray, cols: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``U = P H^T`` (n, k) and ``S = H P H^T + R`` (symmetrised) for ``H`` on the error columns ``cols``
+        (``P`` symmetric: its rows are gathered, cheaper than columns)."""
+        HP = H @ self.P[cols]
+        S = HP[:, cols] @ H.T + R
+        return HP.T, 0.5 * (S + S.T)
+
+    def update(self, r: np.ndarray, H: np.ndarray, cols: np.ndarray, R: np.ndarray,
+               gate_chi2: float | None = None) -> UpdateOutcome:
+        """Measurement update with residual ``r = z - h(x)`` (k,), ``H`` (k, len(cols)), ``R`` (k, k)::
+
+            S = H P H^T + R,  nis = r^T S^-1 r,  gated when nis > gate_chi2
+            K = P H^T S^-1,   P <- (I - KH) P (I - KH)^T + K R K^T = P - K U^T - U K^T + K S K^T
+            x <- x [+] K r    (:meth:`inject`)
+
+        The Joseph form is evaluated in its expanded O(n^2 k) form (exact algebra, ``KH`` has rank k).
+        ``BAD_COV`` when ``S`` is not positive definite.
+        """
+        U, S = self.innovation(H, cols, R)
         try:
-            g = json.loads(g)
-        except ValueError:
-            return []
-    out = []
-    for item in g:
-        try:
-            a, b = float(item[0]), float(item[1])
-        except (TypeError, ValueError, IndexError):
-            continue
-        out.append((a, b))
-    return out
+            Sinv = _inv_sym3(S) if S.shape == (3, 3) else np.linalg.inv(S)
+        except np.linalg.LinAlgError:
+            return UpdateOutcome(Outcome.BAD_COV)
+        nis = float(r @ Sinv @ r)
+        if not (nis >= 0.0 and math.isfinite(nis)):
+            return UpdateOutcome(Outcome.BAD_COV)
+        if gate_chi2 is not None and nis > gate_chi2:
+            return UpdateOutcome(Outcome.GATED, nis, S)
+        K = U @ Sinv
+        k = K.shape[1]
+        Lw, Rw = (self._work[0, :, :3 * k], self._work[1, :, :3 * k]) if k <= 3 else np.empty((2, self.n, 3 * k))
+        Lw[:, 0:k], Lw[:, k:2 * k], Lw[:, 2 * k:] = K, U, -(K @ S)
+        Rw[:, 0:k], Rw[:, k:2 * k], Rw[:, 2 * k:] = U, K, K
+        self.P -= Lw @ Rw.T
+        dx = K @ r
+        self.inject(dx)
+        return UpdateOutcome(Outcome.ACCEPTED, nis, S, K, dx)
+
+    def inject(self, dx: np.ndarray) -> None:
+        """``X <- Exp(xi) X_hat`` on SE_2(3) to first order (reset Jacobian = I)::
+
+            R <- Exp(dtheta) R,  v <- Exp(dtheta) v + xi_v,  p <- Exp(dtheta) p + xi_p,  b += db
+            clones: R_c <- Exp(dtheta_c) R_c,  p_c <- Exp(dtheta_c) p_c + xi_pc
+        """
+        th = self._theta
+        th[0] = dx[0:3]
+        dxc = dx[15:].reshape(-1, 6)
+        th[1:] = dxc[:, 0:3]
+        E = small_exps(th)
+        self.R = E[0] @ self.R
+        self.v = E[0] @ self.v + dx[3:6]
+        self.p = E[0] @ self.p + dx[6:9]
+        self.b_g = self.b_g + dx[9:12]
+        self.b_a = self.b_a + dx[12:15]
+        self.clone_R[:] = E[1:] @ self.clone_R
+        self.clone_p[:] = (E[1:] @ self.clone_p[:, :, None])[:, :, 0] + dxc[:, 3:6]
+
+    def additive_covariance(self) -> np.ndarray:
+        """The evolving state's 15x15 covariance in additive errors ``[dtheta, dv, dp, db_g, db_a]``."""
+        Tinv = additive_to_invariant(-self.v, -self.p)
+        return Tinv @ self.P[:15, :15] @ Tinv.T
 
 
-def _prepare_imu(seq: Sequence, cfg: EkfConfig) -> _Imu:
-    rate = float(seq.imu_rate_hz)
-    if not (math.isfinite(rate) and rate > 0):
-        raise LioError(f"imu_rate_hz must be positive, got {seq.imu_rate_hz}", path=seq.name, field="imu_rate_hz")
-    dt = 1.0 / rate
-    t = np.asarray(seq.imu.t_s, dtype=float)
-    if t.ndim != 1 or t.shape[0] < 2 or not np.all(np.isfinite(t)):
-        raise LioError("needs at least 2 finite timestamps", path=seq.name, field="imu/t")
-    idx = np.rint((t - t[0]) * rate).astype(np.int64)
-    if np.any(np.diff(idx) <= 0):
-        i = int(np.argmax(np.diff(idx) <= 0))
-        raise LioError(f"timestamps not increasing on the {rate:g} Hz grid at row {i + 1}", path=seq.name,
-                       field="imu/t")
-    n = int(idx[-1]) + 1
-    gyro = np.full((n, 3), np.nan)
-    acc = np.full((n, 3), np.nan)
-    gyro[idx] = np.asarray(seq.imu.gyro_rad_s, dtype=float)
-    acc[idx] = np.asarray(seq.imu.acc_m_s2, dtype=float)
-    tg = t[0] + np.arange(n) * dt
-    given_bad = ~(np.isfinite(gyro[idx]).all(axis=1) & np.isfinite(acc[idx]).all(axis=1))
-    bad = ~(np.isfinite(gyro).all(axis=1) & np.isfinite(acc).all(axis=1))
-    n_flagged = 0
-    for a, b in _parse_gaps(seq.attrs):
-        inside = (tg > a + 1e-9) & (tg < b - 1e-9)
-        n_flagged += int(np.count_nonzero(inside & ~bad))
-        bad |= inside
-    counters = {"imu_samples": n, "imu_nonfinite": int(np.count_nonzero(given_bad)),
-                "imu_missing": n - t.shape[0], "imu_flagged_gap": n_flagged, "imu_interpolated": 0,
-                "imu_gap_samples": 0, "imu_gaps": 0}
-    good = ~bad
-    if np.count_nonzero(good) < 2:
-        raise LioError("fewer than 2 finite IMU samples", path=seq.name, field="imu")
-    gap = np.zeros(n, dtype=bool)
-    if bad.any():
-        # Runs of bad samples: short interior runs are interpolated, the others are gaps.
-        d = np.diff(np.concatenate([[0], bad.astype(np.int8), [0]]))
-        starts, ends = np.nonzero(d == 1)[0], np.nonzero(d == -1)[0]
-        for s0, e0 in zip(starts, ends):
-            if e0 - s0 <= cfg.max_interp_samples and s0 > 0 and e0 < n:
-                counters["imu_interpolated"] += int(e0 - s0)
-            else:
-                gap[s0:e0] = True
-                counters["imu_gaps"] += 1
-        counters["imu_gap_samples"] = int(np.count_nonzero(gap))
-        gi = np.nonzero(good)[0]
-        bi = np.nonzero(bad)[0]
-        for arr in (gyro, acc):
-            for c in range(3):
-                arr[bi, c] = np.interp(bi, gi, arr[gi, c])
-    cubic_ok = None
-    if gap.any():
-        # a step may use the cubic only if samples k-1 .. k+2 are all outside gaps
-        gpad = np.concatenate([[True], gap, [True, True]])
-        cubic_ok = ~(gpad[0:n - 1] | gpad[1:n] | gpad[2:n + 1] | gpad[3:n + 2])
-    omega_int = gyro_step_integrals(gyro, dt, cubic_ok)
-    gap_cum = np.concatenate([[0], np.cumsum(gap)])
-    return _Imu(tg, gyro, acc, omega_int, gap, gap_cum, idx, dt, rate, counters)
+_CLONE_SEL = np.array([0, 1, 2, 6, 7, 8])  # dtheta, xi_p of the evolving state
 
 
 # ----------------------------------------------------------------------------------------------
-# Initialisation
+# The parts around the filter: gating, divergence, propagation chunks, measurements, logs
 
 
-def _p0(cfg: EkfConfig, sig_rp: float, sig_yaw: float, sig_v: float, sig_p: float, sig_bg: float,
-        sig_ba: float) -> np.ndarray:
-    return np.diag(np.array([sig_rp, sig_rp, sig_yaw, sig_v, sig_v, sig_v, sig_p, sig_p, sig_p,
-                             sig_bg, sig_bg, sig_bg, sig_ba, sig_ba, sig_ba], dtype=float) ** 2)
+class Gate:
+    """TLIO's chi-square gating: off for ``start_delay_s``; when nothing passed for ``recovery_after_s``
+    the gate opens for ``recovery_duration_s`` (so a filter that lost track can recover)."""
+
+    def __init__(self, cfg: EkfConfig, t_start_s: float, t_first_update_s: float) -> None:
+        self.enabled, self.chi2 = cfg.gating, cfg.gate_chi2
+        self.after_s, self.duration_s = cfg.gate_recovery_after_s, cfg.gate_recovery_duration_s
+        self.gate_from = t_start_s + cfg.gate_start_delay_s
+        self.t_last_pass = max(self.gate_from, t_first_update_s)  # recovery counts from the first possible update
+        self.recovery_until = -math.inf
+        self.recoveries = 0
+
+    def threshold(self, t_s: float) -> float | None:
+        """The chi-square bound applied at ``t_s``, ``None`` when not gating."""
+        if not self.enabled or t_s < self.gate_from or t_s < self.recovery_until:
+            return None
+        if t_s - self.t_last_pass > self.after_s:
+            self.recovery_until = t_s + self.duration_s
+            self.recoveries += 1
+            return None
+        return self.chi2
+
+    def passed(self, t_s: float) -> None:
+        self.t_last_pass = t_s
 
 
-def _init_gt(seq: Sequence, imu: _Imu, cfg: EkfConfig) -> tuple[int, InitialState]:
-    if seq.gt is None:
-        raise LioError("init 'gt' needs ground truth", path=seq.name, field="gt")
-    gt = seq.gt
-    k0 = int(np.searchsorted(imu.t, gt.t_s[0] - 1e-9))
-    if k0 >= imu.t.shape[0] - 1:
-        raise LioError("ground truth starts after the IMU ends", path=seq.name, field="gt/t")
-    t0 = imu.t[k0]
-    R = interpolate_rotations(np.array([t0]), gt.t_s, gt.q_wb_xyzw).as_matrix()[0]
-    p = interpolate_positions(np.array([t0]), gt.t_s, gt.p_w_m)[0]
-    if gt.v_w_m_s is not None:
-        v = interpolate_positions(np.array([t0]), gt.t_s, gt.v_w_m_s)[0]
-        vsrc = "gt/v"
-    else:
-        vel = np.gradient(gt.p_w_m, gt.t_s, axis=0) if gt.t_s.shape[0] > 1 else np.zeros((1, 3))
-        v = interpolate_positions(np.array([t0]), gt.t_s, vel)[0]
-        vsrc = "finite differences of gt/p"
-    P = _p0(cfg, cfg.init_sigma_roll_pitch_rad, cfg.init_sigma_yaw_rad, cfg.init_sigma_v_m_s, cfg.init_sigma_p_m,
-            cfg.init_sigma_bg_rad_s, cfg.init_sigma_ba_m_s2)
-    st = InitialState(float(t0), R, v, p, np.array(cfg.init_b_g_rad_s, float), np.array(cfg.init_b_a_m_s2, float), P,
-                      {"method": "gt", "velocity_from": vsrc})
-    return k0, st
+class DivergenceMonitor:
+    """Stops the filter when it has diverged: a non-finite state or covariance, a negative variance,
+    ``|v| > max_speed_m_s``, a covariance that is not PSD (checked every ``psd_check_interval_s``), or an
+    NIS above ``diverge_nis`` for ``diverge_nis_streak`` updates in a row."""
+
+    def __init__(self, cfg: EkfConfig) -> None:
+        self.vmax2 = cfg.max_speed_m_s ** 2
+        self.max_speed = cfg.max_speed_m_s
+        self.nis_max, self.streak_max = cfg.diverge_nis, cfg.diverge_nis_streak
+        self.psd_every = max(1, int(round(cfg.psd_check_interval_s * cfg.update_rate_hz)))
+        self.streak = 0
+
+    def after_update(self, nis: float) -> str | None:
+        self.streak = self.streak + 1 if nis > self.nis_max else 0
+        if self.streak >= self.streak_max:
+            return f"NIS above {self.nis_max:g} for {self.streak} updates in a row"
+        return None
+
+    def after_interval(self, ekf: ErrorStateEkf, j: int) -> str | None:
+        d = np.diagonal(ekf.P)[:15]
+        vv, dmin = float(ekf.v @ ekf.v), float(d.min())
+        if not math.isfinite(vv + float(ekf.p.sum()) + dmin + float(d.max())):
+            return "state or covariance not finite"
+        if dmin < 0.0:
+            return "covariance has a negative variance"
+        if vv > self.vmax2:
+            return f"|v| = {math.sqrt(vv):.3g} m/s exceeds {self.max_speed:g} m/s"
+        if j % self.psd_every == 0:
+            return self._psd(ekf.P)
+        return None
+
+    @staticmethod
+    def _psd(P: np.ndarray) -> str | None:
+        P += P.T  # re-symmetrise against round-off, then the PSD check
+        P *= 0.5
+        if not math.isfinite(float(P.sum())):
+            return "covariance not finite"
+        n = P.shape[0]
+        try:
+            np.linalg.cholesky(P + (1e-9 * float(np.trace(P)) / n + 1e-30) * np.eye(n))
+        except np.linalg.LinAlgError:
+            return "covariance not positive semi-definite"
+        return None
 
 
-def _init_static(seq: Sequence, imu: _Imu, cfg: EkfConfig, use_device: bool) -> tuple[int, InitialState]:
-    g = cfg.gravity_m_s2
-    m = int(np.argmax(imu.gap)) if imu.gap.any() else imu.t.shape[0]  # a rest ends at the first gap
-    n_rest = initial_rest_samples(imu.t[:m], imu.gyro[:m], imu.acc[:m], cfg.rest_detection)
-    if use_device and seq.device_q_wb_xyzw is None:
-        raise LioError("init 'device' needs device/q_xyzw", path=seq.name, field="device/q_xyzw")
-    R_dev = None
-    if use_device:
-        R_dev = Rotation.from_quat(np.asarray(seq.device_q_wb_xyzw, float)[0]).as_matrix()
-    b_a = np.array(cfg.init_b_a_m_s2, float)
-    b_g = np.array(cfg.init_b_g_rad_s, float)
+class _Propagator:
+    """IMU preintegrated in chunks of ``chunk_intervals`` intervals at a bias linearisation point,
+    re-preintegrated when the bias estimate moved more than ``relin_*`` from it (checked 4 times a second
+    after an update)."""
+
+    def __init__(self, imu: ImuStream, k0: int, steps: int, n_int: int, cfg: EkfConfig) -> None:
+        self.imu, self.k0, self.steps, self.n_int = imu, k0, steps, n_int
+        self.chunk, self.noise = cfg.chunk_intervals, cfg.noise
+        self.relin_g, self.relin_a = cfg.relin_bg_rad_s, cfg.relin_ba_m_s2
+        self.relin_every = max(1, int(round(cfg.update_rate_hz / 4)))
+        self.pre: Preintegrated | None = None
+        self.c0 = self.c1 = 0
+        self.check_relin = False
+        self.relinearisations = 0
+
+    def interval(self, m: int, ekf: ErrorStateEkf) -> tuple[Preintegrated, int]:
+        """The preintegrated chunk holding interval ``m`` and ``m``'s index in it."""
+        if m >= self.c1 or (self.check_relin and m % self.relin_every == 0 and self._drifted(ekf)):
+            if m < self.c1:
+                self.relinearisations += 1
+            self.c0, self.c1 = m, min(self.n_int, m + self.chunk)
+            ka, kb = self.k0 + self.c0 * self.steps, self.k0 + self.c1 * self.steps
+            imu = self.imu
+            self.pre = preintegrate(imu.gyro_rad_s[ka:kb + 1], imu.acc_m_s2[ka:kb + 1], imu.omega_int[ka:kb],
+                                    imu.dt_s, self.steps, ekf.b_g, ekf.b_a, self.noise)
+            u_, _, vt_ = np.linalg.svd(ekf.R)  # keep R orthonormal against round-off
+            ekf.R = u_ @ vt_
+        if m % self.relin_every == 0:
+            self.check_relin = False
+        return self.pre, m - self.c0
+
+    def _drifted(self, ekf: ErrorStateEkf) -> bool:
+        pre = self.pre
+        return bool(np.abs(ekf.b_g - pre.b_g_lin).max() > self.relin_g
+                    or np.abs(ekf.b_a - pre.b_a_lin).max() > self.relin_a)
+
+
+def _gap_model(cfg: EkfConfig, T: float) -> tuple[np.ndarray, np.ndarray]:
+    """Additive ``F``, ``Q`` of one interval without IMU: constant velocity and attitude, white attitude
+    and acceleration noise of the ``gap_*`` densities, the biases' random walk."""
+    F = np.eye(15)
+    F[6:9, 3:6] = T * np.eye(3)
+    Q = np.zeros((15, 15))
+    qg2, qa2 = cfg.gap_gyro_noise_rad_s_sqrthz ** 2, cfg.gap_acc_noise_m_s2_sqrthz ** 2
     noise = cfg.noise
-    info: dict[str, Any] = {"method": "device" if use_device else "static", "rest_s": n_rest * imu.dt,
-                            "rest_detected": n_rest > 0}
-    Sba = np.eye(3) * cfg.init_sigma_ba_m_s2 ** 2
-    if n_rest > 0:
-        a_mean = imu.acc[:n_rest].mean(axis=0)
-        R = initial_attitude(a_mean - b_a, at_rest=True, R_device_wb=R_dev)
-        T = n_rest * imu.dt
-        sig_bg = cfg.init_sigma_bg_rad_s
-        if cfg.static_bias_from_rest:
-            b_g = imu.gyro[:n_rest].mean(axis=0)
-            sig_bg = math.sqrt(noise.gyro_noise_density_rad_s_sqrthz ** 2 / T + (1e-4) ** 2)
-        # Levelling error is driven by the accelerometer bias: dtheta = (1/g) e_z x (R db_a).
-        ez = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
-        Mx = ez @ R / g
-        P = _p0(cfg, noise.acc_noise_density_m_s2_sqrthz / math.sqrt(T) / g, cfg.init_sigma_yaw_rad,
-                cfg.static_sigma_v_m_s, cfg.init_sigma_p_m, sig_bg, cfg.init_sigma_ba_m_s2)
-        P[0:3, 0:3] += Mx @ Sba @ Mx.T
-        P[0:3, 12:15] = Mx @ Sba
-        P[12:15, 0:3] = (Mx @ Sba).T
-        rp = Rotation.from_matrix(R).as_euler("ZYX")
-        info.update(roll_rad=float(rp[2]), pitch_rad=float(rp[1]))
-    else:
-        w = max(2, int(round(cfg.static_min_s * imu.rate)))
-        R = initial_attitude(imu.acc[:w].mean(axis=0) - b_a, at_rest=False, R_device_wb=R_dev)
-        P = _p0(cfg, cfg.no_rest_sigma_tilt_rad, cfg.init_sigma_yaw_rad, cfg.no_rest_sigma_v_m_s, cfg.init_sigma_p_m,
-                cfg.init_sigma_bg_rad_s, cfg.init_sigma_ba_m_s2)
-    st = InitialState(float(imu.t[0]), R, np.zeros(3), np.zeros(3), b_g, b_a, P, info)
-    return 0, st
-
-
-# ----------------------------------------------------------------------------------------------
-# Open-loop windows
-
-
-def _open_loop_world(seq: Sequence, imu: _Imu, cfg: EkfConfig) -> tuple[np.ndarray, np.ndarray]:
-    """World-frame samples ``[R gyro, R acc]`` (N, 6) and yaw (N,) from the open-loop orientation."""
-    if cfg.open_loop_orientation == "gt":
-        if seq.gt is None:
-            raise LioError("open loop with orientation 'gt' needs ground truth", path=seq.name, field="gt")
-        rot = interpolate_rotations(imu.t, seq.gt.t_s, seq.gt.q_wb_xyzw)
-    else:
-        if seq.device_q_wb_xyzw is None:
-            raise LioError("open loop with orientation 'device' needs device/q_xyzw", path=seq.name,
-                           field="device/q_xyzw")
-        rot = interpolate_rotations(imu.t, imu.t[imu.grid_index], np.asarray(seq.device_q_wb_xyzw, float))
-    R = rot.as_matrix()
-    xw = np.concatenate([np.einsum("nij,nj->ni", R, imu.gyro), np.einsum("nij,nj->ni", R, imu.acc)], axis=1)
-    return xw, yaw_rad(R)
-
-
-def _open_loop_windows(xw: np.ndarray, yaw: np.ndarray, k_starts: np.ndarray, W: int) -> np.ndarray:
-    """Network-frame windows (B, 6, W) float32 starting at samples ``k_starts``."""
-    win = np.lib.stride_tricks.sliding_window_view(xw, W, axis=0)[k_starts]  # (B, 6, W)
-    RzT = rot_z(-yaw[k_starts])
-    out = np.empty(win.shape, dtype=np.float32)
-    out[:, 0:3] = RzT @ win[:, 0:3]
-    out[:, 3:6] = RzT @ win[:, 3:6]
-    return out
+    for d in range(3):
+        Q[d, d] = qg2 * T
+        Q[3 + d, 3 + d] = qa2 * T
+        Q[3 + d, 6 + d] = Q[6 + d, 3 + d] = qa2 * T ** 2 / 2
+        Q[6 + d, 6 + d] = qa2 * T ** 3 / 3
+        Q[9 + d, 9 + d] = noise.gyro_bias_rw_rad_s2_sqrthz ** 2 * T
+        Q[12 + d, 12 + d] = noise.acc_bias_rw_m_s3_sqrthz ** 2 * T
+    return F, Q
 
 
 def _check_source_output(z, cov, B: int) -> tuple[np.ndarray, np.ndarray]:
@@ -754,10 +682,163 @@ def _check_source_output(z, cov, B: int) -> tuple[np.ndarray, np.ndarray]:
     return z, cov
 
 
+@dataclass
+class _Grid:
+    """Clone ``j`` of a run sits at IMU sample ``k_int[j]``; a measurement spans ``W`` samples = ``nw``
+    clone intervals; the ring has ``nw + 1`` slots."""
+
+    k_int: np.ndarray
+    W: int
+    nw: int
+
+    @property
+    def n_slots(self) -> int:
+        return self.nw + 1
+
+
+class _OpenLoopMeasurements:
+    """All measurements requested before the filter runs (windows from a given orientation)."""
+
+    def __init__(self, seq: Sequence, imu: ImuStream, grid: _Grid, source: MeasurementSource, cfg: EkfConfig) -> None:
+        n_int = grid.k_int.shape[0] - 1
+        js = np.arange(grid.nw, n_int + 1)
+        ki = grid.k_int[js - grid.nw]
+        jv = js[imu.gap_samples(ki, ki + grid.W) == 0]
+        self.z = np.full((n_int + 1, 3), np.nan)
+        self.cov = np.full((n_int + 1, 3, 3), np.nan)
+        self.calls = 0
+        needs_imu = bool(getattr(source, "needs_imu", False))
+        if needs_imu and jv.size:
+            rot = orientations_at(seq, imu.t_s, cfg.open_loop_orientation)
+            imu_w = world_frame_imu(rot, imu.gyro_rad_s, imu.acc_m_s2)
+            yaw = yaw_rad(rot.as_matrix())
+        for b0 in range(0, jv.shape[0], cfg.source_batch):
+            jb = jv[b0:b0 + cfg.source_batch]
+            kb = grid.k_int[jb - grid.nw]
+            wins = network_frame_windows(imu_w, yaw, kb, grid.W) if needs_imu else None
+            z, cov = _check_source_output(*source(imu.t_s[kb], imu.t_s[kb + grid.W], wins), jb.shape[0])
+            self.calls += 1
+            self.z[jb], self.cov[jb] = z, cov
+
+    def __call__(self, j: int, ekf: ErrorStateEkf) -> tuple[np.ndarray, np.ndarray]:
+        return self.z[j], self.cov[j]
+
+
+class _ClosedLoopMeasurements:
+    """Measurements requested as the filter runs; windows from the filter's own clones and biases,
+    ``batch`` consecutive updates per source call (see the module docstring)."""
+
+    def __init__(self, imu: ImuStream, grid: _Grid, source: MeasurementSource, cfg: EkfConfig) -> None:
+        self.imu, self.grid, self.source = imu, grid, source
+        self.needs_imu = bool(getattr(source, "needs_imu", False))
+        self.batch = min(cfg.closed_loop_batch, grid.n_slots) if self.needs_imu else 1
+        self.subtract_bias = cfg.window_subtract_bias
+        self.j0, self.z, self.cov = -1, np.zeros((0, 3)), np.zeros((0, 3, 3))
+        self.calls = 0
+
+    def __call__(self, j: int, ekf: ErrorStateEkf) -> tuple[np.ndarray, np.ndarray]:
+        if not self.j0 <= j < self.j0 + self.z.shape[0]:
+            self._request(j, ekf)
+        return self.z[j - self.j0], self.cov[j - self.j0]
+
+    def _request(self, j: int, ekf: ErrorStateEkf) -> None:
+        g, imu = self.grid, self.imu
+        jj = np.arange(j, min(j + self.batch, g.k_int.shape[0]))
+        ka = g.k_int[jj] - g.W
+        wins = None
+        if self.needs_imu:  # each window from its clone i (all exist now) and the current biases
+            wins = build_closed_loop_windows(imu.gyro_rad_s, imu.acc_m_s2, imu.omega_int, imu.dt_s, ka, g.W,
+                                             ekf.clone_R[(jj - g.nw) % g.n_slots], ekf.b_g, ekf.b_a,
+                                             self.subtract_bias)
+            wins[imu.gap_samples(ka, ka + g.W) > 0] = 0.0  # windows touching a gap are never used
+        self.z, self.cov = _check_source_output(*self.source(imu.t_s[ka], imu.t_s[ka + g.W], wins), jj.shape[0])
+        self.calls += 1
+        self.j0 = j
+
+
+class _Log:
+    """Per-clone states and per-update rows, turned into an :class:`EkfResult` at the end."""
+
+    def __init__(self, n_rows: int, n_updates: int, full_cov: bool) -> None:
+        self.t, self.R = np.empty(n_rows), np.empty((n_rows, 3, 3))
+        self.p, self.v = np.empty((n_rows, 3)), np.empty((n_rows, 3))
+        self.bg, self.ba = np.empty((n_rows, 3)), np.empty((n_rows, 3))
+        self.d, self.nav = np.empty((n_rows, 15)), np.empty((n_rows, 9, 9))
+        self.full = np.empty((n_rows, 15, 15)) if full_cov else None
+        self.rows = 0
+        self.u_t, self.u_ti = np.empty(n_updates), np.empty(n_updates)
+        self.u_z, self.u_h = np.full((n_updates, 3), np.nan), np.full((n_updates, 3), np.nan)
+        self.u_S, self.u_R = np.full((n_updates, 3, 3), np.nan), np.full((n_updates, 3, 3), np.nan)
+        self.u_nis = np.full(n_updates, np.nan)
+        self.u_out = np.zeros(n_updates, dtype=np.int8)
+        self.updates = 0
+
+    def state(self, t_s: float, ekf: ErrorStateEkf) -> None:
+        k = self.rows
+        self.t[k], self.R[k], self.p[k], self.v[k] = t_s, ekf.R, ekf.p, ekf.v
+        self.bg[k], self.ba[k] = ekf.b_g, ekf.b_a
+        self.d[k] = np.diagonal(ekf.P)[:15]
+        self.nav[k] = ekf.P[0:9, 0:9]
+        if self.full is not None:
+            self.full[k] = ekf.P[:15, :15]
+        self.rows += 1
+
+    def new_update(self, t_j_s: float, t_i_s: float) -> int:
+        u = self.updates
+        self.u_t[u], self.u_ti[u] = t_j_s, t_i_s
+        self.updates += 1
+        return u
+
+    def update_log(self) -> UpdateLog:
+        u = self.updates
+        out = self.u_out[:u].copy()
+        return UpdateLog(t_s=self.u_t[:u].copy(), t_i_s=self.u_ti[:u].copy(), z=self.u_z[:u].copy(),
+                         h=self.u_h[:u].copy(), innovation=self.u_z[:u] - self.u_h[:u], S=self.u_S[:u].copy(),
+                         R=self.u_R[:u].copy(), nis=self.u_nis[:u].copy(), accepted=out == Outcome.ACCEPTED,
+                         outcome=out)
+
+    def covariances(self) -> dict[str, np.ndarray]:
+        """Additive (physical) covariances of the logged rows: ``dv = xi_v - [v]x dtheta``,
+        ``dp = xi_p - [p]x dtheta``; the yaw variance ``h_psi^T C_theta h_psi`` (TLIO's ``H_psi``)."""
+        K = self.rows
+        Tinv = np.zeros((K, 9, 9))
+        Tinv[:, range(9), range(9)] = 1.0
+        Tinv[:, 3:6, 0:3] = -skew(self.v[:K])
+        Tinv[:, 6:9, 0:3] = -skew(self.p[:K])
+        Cnav = Tinv @ self.nav[:K] @ np.swapaxes(Tinv, 1, 2)
+        Ct = Cnav[:, 0:3, 0:3]
+        Rl = self.R[:K]
+        psi = np.arctan2(Rl[:, 1, 0], Rl[:, 0, 0])
+        tan_t = -Rl[:, 2, 0] / np.maximum(np.hypot(Rl[:, 0, 0], Rl[:, 1, 0]), 1e-12)
+        hpsi = np.stack([np.cos(psi) * tan_t, np.sin(psi) * tan_t, np.ones(K)], axis=1)
+        full = None
+        if self.full is not None:
+            T15 = np.broadcast_to(np.eye(15), (K, 15, 15)).copy()
+            T15[:, 0:9, 0:9] = Tinv
+            full = T15 @ self.full[:K] @ np.swapaxes(T15, 1, 2)
+        d = self.d[:K].copy()
+        d[:, 0:9] = np.einsum("kii->ki", Cnav)
+        return {"nav": Cnav, "var_yaw": np.einsum("ki,kij,kj->k", hpsi, Ct, hpsi), "full": full, "diag": d}
+
+    def result(self, status: str, counters: dict[str, int], init_info: dict, cfg: EkfConfig,
+               wall_s: float) -> EkfResult:
+        K = self.rows
+        c = self.covariances()
+        sq = np.sqrt(np.maximum(c["diag"], 0.0))
+        Cnav = c["nav"]
+        return EkfResult(
+            t_s=self.t[:K].copy(), p_w_m=self.p[:K].copy(), v_w_m_s=self.v[:K].copy(),
+            q_wb_xyzw=normalize_quat_xyzw(Rotation.from_matrix(self.R[:K]).as_quat()),
+            b_g_rad_s=self.bg[:K].copy(), b_a_m_s2=self.ba[:K].copy(),
+            sigma_p_m=sq[:, 6:9], sigma_yaw_rad=np.sqrt(np.maximum(c["var_yaw"], 0.0)), sigma_v_m_s=sq[:, 3:6],
+            sigma_theta_rad=sq[:, 0:3], sigma_b_g_rad_s=sq[:, 9:12], sigma_b_a_m_s2=sq[:, 12:15],
+            cov_p_m2=Cnav[:, 6:9, 6:9].copy(), cov_theta_rad2=Cnav[:, 0:3, 0:3].copy(),
+            cov_v_m2_s2=Cnav[:, 3:6, 3:6].copy(), cov15=c["full"], updates=self.update_log(), status=status,
+            counters=counters, init=init_info, config=cfg, wall_s=wall_s)
+
+
 # ----------------------------------------------------------------------------------------------
-# BLAS threads: the filter's matrices are small (<= 141x141); multithreaded OpenBLAS on them is
-# slower even on an idle machine and collapses on a loaded one (a 141x141 Cholesky: 0.3 ms on one
-# thread, 145 ms with two threads on a busy 2-core box). The run is therefore single-threaded.
+# The driver
 
 
 def run_ekf(seq: Sequence, source: MeasurementSource | None, config: EkfConfig = EkfConfig(),
@@ -765,426 +846,159 @@ def run_ekf(seq: Sequence, source: MeasurementSource | None, config: EkfConfig =
     """Run the EKF over ``seq`` with measurements from ``source`` (``None``: propagation only).
 
     ``init``: ``"gt"``, ``"static"``, ``"device"`` or an :class:`InitialState` (its ``t_s`` is rounded to
-    the IMU grid). See the module docstring for everything else.
+    the IMU grid). The covariance algebra is on small matrices (<= 141x141): multithreaded BLAS only
+    adds overhead there (a 141x141 Cholesky: 0.3 ms on one thread, 145 ms with two on a busy 2-core
+    machine), so the run is single-threaded.
     """
     from threadpoolctl import threadpool_limits
 
-    # the covariance algebra is on small matrices: multithreaded BLAS only adds overhead
-    # (a 141x141 Cholesky took 145 ms instead of 0.3 ms with OpenBLAS threads on a busy machine)
     with threadpool_limits(limits=1, user_api="blas"):
-        return _run_ekf(seq, source, config, init, progress)
+        return _Driver(seq, source, config, init, progress).run()
 
 
-def _run_ekf(seq: Sequence, source: MeasurementSource | None, config: EkfConfig, init: str | InitialState,
-             progress: bool) -> EkfResult:
-    wall0 = time.perf_counter()
-    cfg = config
-    imu = _prepare_imu(seq, cfg)
-    counters = dict(imu.counters)
-    dt = imu.dt
-    s_f = imu.rate / cfg.update_rate_hz
+def _clone_grid(imu: ImuStream, k0: int, cfg: EkfConfig) -> tuple[int, _Grid]:
+    """Samples per clone interval and the clone grid from ``k0``; the rates must divide."""
+    s_f = imu.imu_rate_hz / cfg.update_rate_hz
     s = int(round(s_f))
     if s < 1 or abs(s_f - s) > 1e-6:
-        raise LioError(f"update rate {cfg.update_rate_hz:g} Hz must divide the IMU rate {imu.rate:g} Hz",
+        raise LioError(f"update rate {cfg.update_rate_hz:g} Hz must divide the IMU rate {imu.imu_rate_hz:g} Hz",
                        field="update_rate_hz")
-    W_f = cfg.window_s * imu.rate
+    W_f = cfg.window_s * imu.imu_rate_hz
     W = int(round(W_f))
     if abs(W_f - W) > 1e-6 or W % s:
         raise LioError(f"window {cfg.window_s:g} s must be a whole number of clone intervals", field="window_s")
-    nw = W // s  # clone intervals per measurement (20)
-    NS = nw + 1  # clone slots (21)
-    n = 15 + 6 * NS
-
-    if isinstance(init, InitialState):
-        k0 = int(np.clip(np.rint((init.t_s - imu.t[0]) * imu.rate), 0, imu.t.shape[0] - 2))
-        st = init
-        init_info = {"method": "given", **init.info}
-    elif init == "gt":
-        k0, st = _init_gt(seq, imu, cfg)
-        init_info = dict(st.info)
-    elif init in ("static", "device"):
-        k0, st = _init_static(seq, imu, cfg, init == "device")
-        init_info = dict(st.info)
-    else:
-        raise LioError(f"unknown init {init!r}; choose gt, static or device", field="init")
-    init_info["t_s"] = float(imu.t[k0])
-
-    n_int = (imu.t.shape[0] - 1 - k0) // s
+    n_int = (len(imu) - 1 - k0) // s
     if n_int < 1:
-        raise LioError("sequence shorter than one clone interval after initialisation", path=seq.name)
-    # Interval gap flags and window validity from the gap prefix counts.
-    k_int = k0 + s * np.arange(n_int + 1)
-    gc = imu.gap_cum
-    interval_gap = (gc[k_int[1:] + 1] - gc[k_int[:-1]]) > 0
+        raise LioError("sequence shorter than one clone interval after initialisation")
+    return s, _Grid(k0 + s * np.arange(n_int + 1), W, W // s)
 
-    noise = cfg.noise
-    g_w = gravity_w(cfg.gravity_m_s2)
-    T_int = s * dt
 
-    # --- measurements up front for open loop
-    use_updates = source is not None and n_int >= nw
-    open_Z = open_C = None
-    needs_imu = bool(getattr(source, "needs_imu", False)) if source is not None else False
-    n_src_calls = 0
-    if use_updates and cfg.loop == "open":
-        js = np.arange(nw, n_int + 1)
-        ki = k_int[js - nw]
-        valid = (gc[ki + W + 1] - gc[ki]) == 0
-        open_Z = np.full((n_int + 1, 3), np.nan)
-        open_C = np.full((n_int + 1, 3, 3), np.nan)
-        jv = js[valid]
-        world = _open_loop_world(seq, imu, cfg) if needs_imu else None
-        for b0 in range(0, jv.shape[0], cfg.source_batch):
-            jb = jv[b0:b0 + cfg.source_batch]
-            kb = k_int[jb - nw]
-            imu_n = _open_loop_windows(world[0], world[1], kb, W) if needs_imu else None
-            z, cov = source(imu.t[kb], imu.t[kb + W], imu_n)
-            n_src_calls += 1
-            z, cov = _check_source_output(z, cov, jb.shape[0])
-            open_Z[jb], open_C[jb] = z, cov
+class _Driver:
+    """One run of :class:`ErrorStateEkf` over a sequence: propagate, clone, update, log, check."""
 
-    # --- state
-    R = np.array(st.R_wb, float)
-    v = np.array(st.v_w_m_s, float)
-    p = np.array(st.p_w_m, float)
-    bg = np.array(st.b_g_rad_s, float)
-    ba = np.array(st.b_a_m_s2, float)
-    P = np.zeros((n, n))
-    T0 = additive_to_invariant(v, p)
-    P[:15, :15] = T0 @ np.asarray(st.P, float) @ T0.T  # the prior is given in additive errors
-    cl_R = np.zeros((NS, 3, 3))
-    cl_p = np.zeros((NS, 3))
-    work = np.empty((2, n, 9))  # Joseph buffers (3 blocks of k = 3 columns)
-    th = np.empty((NS + 1, 3))
-    slot_cols = 15 + 6 * np.arange(NS)[:, None] + np.arange(6)
-    pair_cols = np.concatenate([np.repeat(slot_cols[:, None], NS, 1), np.repeat(slot_cols[None], NS, 0)], axis=2)
+    def __init__(self, seq: Sequence, source: MeasurementSource | None, cfg: EkfConfig, init: str | InitialState,
+                 progress: bool) -> None:
+        self.wall0 = time.perf_counter()
+        self.seq, self.cfg, self.progress = seq, cfg, progress
+        self.imu = imu = prepare_imu(seq, cfg.imu)
+        self.x0 = initial_state(seq, imu, init, cfg.init, cfg.imu)
+        self.steps, self.grid = _clone_grid(imu, self.x0.k0, cfg)
+        g = self.grid
+        self.n_int = g.k_int.shape[0] - 1
+        self.interval_gap = imu.gap_samples(g.k_int[:-1], g.k_int[1:]) > 0
+        T_int = self.steps * imu.dt_s
+        self.ekf = ErrorStateEkf(self.x0, g.n_slots, T_int, gravity_w(cfg.imu.gravity_m_s2))
+        self.gap_F, self.gap_Q = _gap_model(cfg, T_int)
+        self.prop = _Propagator(imu, self.x0.k0, self.steps, self.n_int, cfg)
+        self.use_updates = source is not None and self.n_int >= g.nw
+        self.meas: Any = None
+        if self.use_updates:
+            self.meas = (_OpenLoopMeasurements(seq, imu, g, source, cfg) if cfg.loop == "open"
+                         else _ClosedLoopMeasurements(imu, g, source, cfg))
+        self.log = _Log(self.n_int + 1, max(self.n_int + 1 - g.nw, 0) if self.use_updates else 0, cfg.log_full_cov)
+        t_start = float(imu.t_s[self.x0.k0])
+        self.gate = Gate(cfg, t_start, t_start + g.W * imu.dt_s)
+        self.monitor = DivergenceMonitor(cfg)
+        cols = self.ekf.slot_cols
+        NS = g.n_slots
+        self.pair_cols = np.concatenate([np.repeat(cols[:, None], NS, 1), np.repeat(cols[None], NS, 0)], axis=2)
+        self.cnt = dict.fromkeys(("updates", *_COUNTER_OF.values(), "gap_intervals", "velocity_resets"), 0)
+        self.gap_run_s = 0.0
 
-    clone_sel = np.array([0, 1, 2, 6, 7, 8])  # dtheta, xi_p of the evolving state
-
-    def add_clone(slot: int) -> None:
-        # rows, then columns: the block [b:b+6, b:b+6] ends up as P[sel, sel] (sel = dtheta, dp)
-        b = 15 + 6 * slot
-        P[b:b + 6, :] = P[clone_sel, :]
-        P[:, b:b + 6] = P[:, clone_sel]
-        cl_R[slot] = R
-        cl_p[slot] = p
-
-    add_clone(0)
-
-    # --- logs
-    K_log = n_int + 1
-    L_t = np.empty(K_log)
-    L_R = np.empty((K_log, 3, 3))
-    L_p = np.empty((K_log, 3))
-    L_v = np.empty((K_log, 3))
-    L_bg = np.empty((K_log, 3))
-    L_ba = np.empty((K_log, 3))
-    L_d = np.empty((K_log, 15))
-    L_nav = np.empty((K_log, 9, 9))
-    L_full = np.empty((K_log, 15, 15)) if cfg.log_full_cov else None
-    U_max = max(n_int + 1 - nw, 0) if use_updates else 0
-    U_t = np.empty(U_max)
-    U_ti = np.empty(U_max)
-    U_z = np.full((U_max, 3), np.nan)
-    U_h = np.full((U_max, 3), np.nan)
-    U_S = np.full((U_max, 3, 3), np.nan)
-    U_R = np.full((U_max, 3, 3), np.nan)
-    U_nis = np.full(U_max, np.nan)
-    U_out = np.zeros(U_max, dtype=np.int8)
-    nu = 0
-    Pdiag = np.einsum("ii->i", P)  # a view
-
-    def log(idx: int, t: float) -> None:
-        L_t[idx] = t
-        L_R[idx] = R
-        L_p[idx] = p
-        L_v[idx] = v
-        L_bg[idx] = bg
-        L_ba[idx] = ba
-        L_d[idx] = Pdiag[:15]
-        L_nav[idx] = P[0:9, 0:9]
-        if L_full is not None:
-            L_full[idx] = P[:15, :15]
-
-    log(0, imu.t[k0])
-    nlog = 1
-
-    # --- constants of the gap model
-    F_gap = np.eye(15)
-    F_gap[6:9, 3:6] = T_int * np.eye(3)
-    Q_gap = np.zeros((15, 15))
-    qg2, qa2 = cfg.gap_gyro_noise_rad_s_sqrthz ** 2, cfg.gap_acc_noise_m_s2_sqrthz ** 2
-    for d in range(3):
-        Q_gap[d, d] = qg2 * T_int
-        Q_gap[3 + d, 3 + d] = qa2 * T_int
-        Q_gap[3 + d, 6 + d] = Q_gap[6 + d, 3 + d] = qa2 * T_int ** 2 / 2
-        Q_gap[6 + d, 6 + d] = qa2 * T_int ** 3 / 3
-        Q_gap[9 + d, 9 + d] = noise.gyro_bias_rw_rad_s2_sqrthz ** 2 * T_int
-        Q_gap[12 + d, 12 + d] = noise.acc_bias_rw_m_s3_sqrthz ** 2 * T_int
-
-    cnt = {k: 0 for k in ("updates", "accepted", "gated", "skipped_nonfinite", "skipped_gap", "skipped_pitch",
-                          "skipped_bad_cov", "gate_recoveries", "relinearisations", "gap_intervals",
-                          "velocity_resets", "source_calls")}
-    out_keys = ("accepted", "gated", "skipped_nonfinite", "skipped_gap", "skipped_pitch", "skipped_bad_cov")
-    status = "ok"
-    t_start = float(imu.t[k0])
-    gate_from = t_start + cfg.gate_start_delay_s
-    t_last_pass = max(gate_from, t_start + W * dt)  # recovery counts from the first possible update
-    recovery_until = -math.inf
-    nis_streak = 0
-    psd_every = max(1, int(round(cfg.psd_check_interval_s * cfg.update_rate_hz)))
-    vmax2 = cfg.max_speed_m_s ** 2
-    min_var = cfg.min_meas_sigma_m_s ** 2
-    relin_g, relin_a = cfg.relin_bg_rad_s, cfg.relin_ba_m_s2
-    relin_every = max(1, int(round(cfg.update_rate_hz / 4)))  # check the bias drift 4 times a second
-    gating, gate_chi2, div_nis = cfg.gating, cfg.gate_chi2, cfg.diverge_nis
-    scale = cfg.meas_cov_scale
-    pre: Preintegrated | None = None
-    c0 = c1 = 0
-    check_relin = False
-    gap_run = 0.0
-    Tw = W * dt
-    inv_step = InvariantStep(T_int, g_w)
-    # ring of the last NS intervals' preintegrated rotations, for the closed-loop network windows
-    rg_dR = np.broadcast_to(np.eye(3), (NS, 3, 3)).copy()
-    rg_JR = np.zeros((NS, 3, 3))
-    rg_dRs = np.broadcast_to(np.eye(3), (NS, s, 3, 3)).copy()
-    rg_bl = np.zeros((NS, 3))
-    ring_order = (np.arange(NS)[:, None] - nw + np.arange(nw)) % NS  # [j % NS] -> slots of intervals i..j-1
-    n_batch = min(cfg.closed_loop_batch, NS) if needs_imu else 1  # clone i must exist when the batch is built
-    bq_j0, bq_z, bq_c = -1, np.zeros((0, 3)), np.zeros((0, 3, 3))
-    keep_ring = use_updates and needs_imu and cfg.loop == "closed" and n_batch == 1
-    tgrid = imu.t
-    gyro_a, acc_a, oint = imu.gyro, imu.acc, imu.omega_int
-    eye_n = np.eye(n)
-
-    bar = None
-    if progress:
-        try:
+    def run(self) -> EkfResult:
+        ekf, log, imu, g = self.ekf, self.log, self.imu, self.grid
+        ekf.clone(0)
+        log.state(float(imu.t_s[self.x0.k0]), ekf)
+        status = "ok"
+        bar = None
+        if self.progress:
             from tqdm import tqdm
 
-            bar = tqdm(total=n_int, desc=f"ekf {seq.name}", unit="int", mininterval=0.5)
-        except ImportError:  # pragma: no cover
-            bar = None
+            bar = tqdm(total=self.n_int, desc=f"ekf {self.seq.name}", unit="int", mininterval=0.5)
+        for m in range(self.n_int):
+            self._propagate(m)
+            j = m + 1
+            ekf.clone(j % g.n_slots)
+            t_j = float(imu.t_s[g.k_int[j]])
+            why = self._update(j, t_j) if self.use_updates and j >= g.nw else None
+            log.state(t_j, ekf)
+            why = why or self.monitor.after_interval(ekf, j)
+            if bar is not None and m % 200 == 0:
+                bar.update(min(200, self.n_int - m))
+            if why:
+                status = f"diverged at t={t_j:.2f} s: {why}"
+                break
+        if bar is not None:
+            bar.close()
+        return log.result(status, self._counters(), {**self.x0.info}, self.cfg, time.perf_counter() - self.wall0)
 
-    def diverged(t: float, why: str) -> str:
-        return f"diverged at t={t:.2f} s: {why}"
+    def _counters(self) -> dict[str, int]:
+        out = dict(self.imu.counters)
+        out.update(self.cnt)
+        out["gate_recoveries"] = self.gate.recoveries
+        out["relinearisations"] = self.prop.relinearisations
+        out["source_calls"] = self.meas.calls if self.meas is not None else 0
+        return out
 
-    for m in range(n_int):
-        kk = k0 + m * s
-        # ---------------- propagation over one clone interval
-        if interval_gap[m]:
-            cnt["gap_intervals"] += 1
-            gap_run += T_int
-            p = p + v * T_int
-            Tj = additive_to_invariant(v, p)
-            F, Q = F_gap, Tj @ Q_gap @ Tj.T
-        else:
-            if gap_run > 0.0:
-                if gap_run > cfg.max_gap_s:
-                    v = np.zeros(3)  # with v_hat = 0, xi_v = dv: its rows can be reset directly
-                    P[3:6, :] = 0.0
-                    P[:, 3:6] = 0.0
-                    P[3:6, 3:6] = np.eye(3) * cfg.gap_reset_sigma_v_m_s ** 2
-                    cnt["velocity_resets"] += 1
-                gap_run = 0.0
-            if m >= c1 or (check_relin and m % relin_every == 0
-                           and (np.abs(bg - pre.b_g_lin).max() > relin_g or np.abs(ba - pre.b_a_lin).max() > relin_a)):
-                if m < c1:
-                    cnt["relinearisations"] += 1
-                c0, c1 = m, min(n_int, m + cfg.chunk_intervals)
-                ka, kb = k0 + c0 * s, k0 + c1 * s
-                pre = preintegrate(gyro_a[ka:kb + 1], acc_a[ka:kb + 1], oint[ka:kb], dt, s, bg, ba, noise)
-                u_, _, vt_ = np.linalg.svd(R)  # keep R orthonormal against round-off
-                R = u_ @ vt_
-            if m % relin_every == 0:
-                check_relin = False
-            c = m - c0
-            R, v, p, F, Q = inv_step.step(pre, c, R, v, p, bg, ba)
-            if keep_ring:
-                sl = m % NS
-                rg_dR[sl] = pre.dR[c]
-                rg_JR[sl] = pre.J_R[c]
-                rg_dRs[sl] = pre.dR_samples[c, :s]
-                rg_bl[sl] = pre.b_g_lin
-        P[:15, :15] = F @ P[:15, :15] @ F.T + Q
-        P[:15, 15:] = F @ P[:15, 15:]
-        P[15:, :15] = P[:15, 15:].T
-        j = m + 1
-        kj = kk + s
-        tj = float(tgrid[kj])
-        add_clone(j % NS)
+    def _propagate(self, m: int) -> None:
+        """Interval ``m``: IMU propagation, or the blind model across a gap (velocity reset after a long one)."""
+        ekf = self.ekf
+        if self.interval_gap[m]:
+            self.cnt["gap_intervals"] += 1
+            self.gap_run_s += ekf.interval_s
+            ekf.propagate_blind(self.gap_F, self.gap_Q)
+            return
+        if self.gap_run_s > self.cfg.max_gap_s:
+            ekf.reset_velocity(self.cfg.gap_reset_sigma_v_m_s)
+            self.cnt["velocity_resets"] += 1
+        self.gap_run_s = 0.0
+        pre, c = self.prop.interval(m, ekf)
+        ekf.propagate(pre, c)
 
-        # ---------------- update between clone i (T ago) and clone j
-        if use_updates and j >= nw:
-            i = j - nw
-            si, sj = i % NS, j % NS
-            ki = kj - W
-            ti = float(tgrid[ki])
-            U_t[nu], U_ti[nu] = tj, ti
-            if gc[kj + 1] - gc[ki] > 0:
-                outcome = _GAP
-            else:
-                hx, Hs, cpitch = measurement_model(cl_R[si], cl_p[si], cl_p[sj], Tw, invariant=True)
-                U_h[nu] = hx
-                if cpitch < cfg.min_cos_pitch:
-                    outcome = _PITCH
-                else:
-                    if open_Z is not None:
-                        z, cov = open_Z[j], open_C[j]
-                    else:
-                        if n_batch > 1:
-                            if not bq_j0 <= j < bq_j0 + bq_z.shape[0]:
-                                # windows of updates j .. j + n_batch - 1 from their clones i (all exist
-                                # now) and the current biases; windows touching a gap are zeroed (never used)
-                                jj = np.arange(j, min(j + n_batch, n_int + 1))
-                                ka = k_int[jj] - W
-                                wins = build_closed_loop_windows(gyro_a, acc_a, oint, dt, ka, W, cl_R[(jj - nw) % NS],
-                                                                 bg, ba, cfg.window_subtract_bias)
-                                wins[(gc[ka + W + 1] - gc[ka]) > 0] = 0.0
-                                zz, cc = source(tgrid[ka], tgrid[ka + W], wins)
-                                n_src_calls += 1
-                                bq_z, bq_c = _check_source_output(zz, cc, jj.shape[0])
-                                bq_j0 = j
-                            z, cov = bq_z[j - bq_j0], bq_c[j - bq_j0]
-                        else:
-                            imu_n = None
-                            if needs_imu:
-                                o = ring_order[j % NS]
-                                imu_n = window_from_intervals(gyro_a[ki:kj], acc_a[ki:kj], cl_R[si], bg, ba,
-                                                              rg_dR[o], rg_JR[o], rg_dRs[o], rg_bl[o],
-                                                              cfg.window_subtract_bias)[None]
-                            zz, cc = source(np.array([ti]), np.array([tj]), imu_n)
-                            n_src_calls += 1
-                            zz, cc = _check_source_output(zz, cc, 1)
-                            z, cov = zz[0], cc[0]
-                    U_z[nu] = z
-                    if not (math.isfinite(float(z.sum())) and math.isfinite(float(cov.sum()))):
-                        outcome = _NONFINITE
-                    else:
-                        Rm = (0.5 * scale) * (cov + cov.T)
-                        dg = np.diagonal(Rm)
-                        if dg.min() < min_var:
-                            Rm = Rm + np.diag(np.maximum(min_var - dg, 0.0))
-                        U_R[nu] = Rm
-                        cols = pair_cols[si, sj]
-                        r = z - hx
-                        nis = math.nan
-                        if _pd3(Rm):
-                            try:
-                                U, S, Sinv, nis = _innovation(P, cols, Hs, Rm, r)
-                            except np.linalg.LinAlgError:
-                                nis = math.nan
-                        if not (nis >= 0.0 and math.isfinite(nis)):
-                            outcome = _BADCOV
-                        else:
-                            U_S[nu], U_nis[nu] = S, nis
-                            gate = False
-                            if gating and tj >= gate_from:
-                                if tj < recovery_until:
-                                    gate = False
-                                elif tj - t_last_pass > cfg.gate_recovery_after_s:
-                                    recovery_until = tj + cfg.gate_recovery_duration_s
-                                    cnt["gate_recoveries"] += 1
-                                else:
-                                    gate = True
-                            nis_streak = nis_streak + 1 if nis > div_nis else 0
-                            if gate and nis > gate_chi2:
-                                outcome = _GATED
-                            else:
-                                outcome = _ACC
-                                t_last_pass = tj
-                                dx, _ = _joseph_apply(P, U, S, Sinv, r, work)
-                                # error injection (reset Jacobian = identity, first order)
-                                # X <- Exp(xi) X_hat on SE_2(3), first order in xi (Jl = I; the
-                                # dropped term [dtheta]x xi / 2 is second order): R <- Exp(dth) R,
-                                # v <- Exp(dth) v + xi_v, p <- Exp(dth) p + xi_p; clones likewise.
-                                th[0] = dx[0:3]
-                                dxc = dx[15:].reshape(NS, 6)
-                                th[1:] = dxc[:, 0:3]
-                                E = small_exps(th)
-                                E0 = E[0]
-                                R = E0 @ R
-                                v = E0 @ v + dx[3:6]
-                                p = E0 @ p + dx[6:9]
-                                bg = bg + dx[9:12]
-                                ba = ba + dx[12:15]
-                                E = E[1:]
-                                cl_R[:] = E @ cl_R
-                                cl_p[:] = (E @ cl_p[:, :, None])[:, :, 0] + dxc[:, 3:6]
-                                check_relin = True
-            U_out[nu] = outcome
-            cnt["updates"] += 1
-            cnt[out_keys[outcome]] += 1
-            nu += 1
-            if nis_streak >= cfg.diverge_nis_streak:
-                status = diverged(tj, f"NIS above {div_nis:g} for {nis_streak} updates in a row")
+    def _update(self, j: int, t_j: float) -> str | None:
+        """The 1 s velocity update between clone ``i = j - nw`` and clone ``j``; returns a divergence reason."""
+        g, ekf, log, cfg = self.grid, self.ekf, self.log, self.cfg
+        si, sj = (j - g.nw) % g.n_slots, j % g.n_slots
+        kj = int(g.k_int[j])
+        u = log.new_update(t_j, float(self.imu.t_s[kj - g.W]))
+        out, why = self._velocity_update(u, j, si, sj, kj)
+        log.u_out[u] = out
+        self.cnt["updates"] += 1
+        self.cnt[_COUNTER_OF[out]] += 1
+        if out == Outcome.ACCEPTED:
+            self.gate.passed(t_j)
+            self.prop.check_relin = True
+        return why
 
-        log(nlog, tj)
-        nlog += 1
-        # ---------------- divergence checks (cheap every interval, full PSD periodically)
-        if status == "ok":
-            dgl = L_d[nlog - 1]
-            vv = float(v @ v)
-            dmin = float(dgl.min())
-            if not math.isfinite(vv + float(p.sum()) + dmin + float(dgl.max())):
-                status = diverged(tj, "state or covariance not finite")
-            elif dmin < 0.0:
-                status = diverged(tj, "covariance has a negative variance")
-            elif vv > vmax2:
-                status = diverged(tj, f"|v| = {math.sqrt(vv):.3g} m/s exceeds {cfg.max_speed_m_s:g} m/s")
-            elif j % psd_every == 0:
-                P += P.T  # re-symmetrise against round-off, then the PSD check
-                P *= 0.5
-                if not math.isfinite(float(P.sum())):
-                    status = diverged(tj, "covariance not finite")
-                else:
-                    eps = 1e-9 * float(np.trace(P)) / n + 1e-30
-                    try:
-                        np.linalg.cholesky(P + eps * eye_n)
-                    except np.linalg.LinAlgError:
-                        status = diverged(tj, "covariance not positive semi-definite")
-        if bar is not None and m % 200 == 0:
-            bar.update(min(200, n_int - m))
-        if status != "ok":
-            break
-    if bar is not None:
-        bar.close()
-    counters.update(cnt)
-    counters["source_calls"] = n_src_calls
+    def _velocity_update(self, u: int, j: int, si: int, sj: int, kj: int) -> tuple[Outcome, str | None]:
+        g, ekf, log, cfg = self.grid, self.ekf, self.log, self.cfg
+        if self.imu.gap_samples(kj - g.W, kj) > 0:
+            return Outcome.GAP, None
+        h, H, cos_pitch = measurement_model(ekf.clone_R[si], ekf.clone_p[si], ekf.clone_p[sj],
+                                            g.W * self.imu.dt_s, invariant=True)
+        log.u_h[u] = h
+        if cos_pitch < cfg.min_cos_pitch:
+            return Outcome.PITCH, None
+        z, cov = self.meas(j, ekf)
+        log.u_z[u] = z
+        if not (math.isfinite(float(z.sum())) and math.isfinite(float(cov.sum()))):
+            return Outcome.NONFINITE, None
+        R = _measurement_cov(cov, cfg.meas_cov_scale, cfg.min_meas_sigma_m_s)
+        log.u_R[u] = R
+        if not _pd3(R):
+            return Outcome.BAD_COV, None
+        res = ekf.update(z - h, H, self.pair_cols[si, sj], R, self.gate.threshold(log.u_t[u]))
+        if res.outcome == Outcome.BAD_COV:
+            return res.outcome, None
+        log.u_S[u], log.u_nis[u] = res.S, res.nis
+        return res.outcome, self.monitor.after_update(res.nis)
 
-    K = nlog
-    Rl = L_R[:K]
-    q = normalize_quat_xyzw(Rotation.from_matrix(Rl).as_quat())
-    # back to additive (physical) covariances: dv = xi_v - [v]x dtheta, dp = xi_p - [p]x dtheta
-    Tinv = np.zeros((K, 9, 9))
-    Tinv[:, range(9), range(9)] = 1.0
-    Tinv[:, 3:6, 0:3] = -skew(L_v[:K])
-    Tinv[:, 6:9, 0:3] = -skew(L_p[:K])
-    Cnav = Tinv @ L_nav[:K] @ np.swapaxes(Tinv, 1, 2)
-    Ct = Cnav[:, 0:3, 0:3]
-    psi = np.arctan2(Rl[:, 1, 0], Rl[:, 0, 0])
-    cp = np.maximum(np.hypot(Rl[:, 0, 0], Rl[:, 1, 0]), 1e-12)
-    tan_t = -Rl[:, 2, 0] / cp
-    hpsi = np.stack([np.cos(psi) * tan_t, np.sin(psi) * tan_t, np.ones(K)], axis=1)
-    var_yaw = np.einsum("ki,kij,kj->k", hpsi, Ct, hpsi)
-    full = None
-    if L_full is not None:
-        T15 = np.broadcast_to(np.eye(15), (K, 15, 15)).copy()
-        T15[:, 0:9, 0:9] = Tinv
-        full = T15 @ L_full[:K] @ np.swapaxes(T15, 1, 2)
-    d = L_d[:K].copy()
-    d[:, 0:9] = np.einsum("kii->ki", Cnav)
-    upd = UpdateLog(t_s=U_t[:nu].copy(), t_i_s=U_ti[:nu].copy(), z=U_z[:nu].copy(), h=U_h[:nu].copy(),
-                    innovation=U_z[:nu] - U_h[:nu], S=U_S[:nu].copy(), R=U_R[:nu].copy(), nis=U_nis[:nu].copy(),
-                    accepted=U_out[:nu] == _ACC, outcome=U_out[:nu].copy())
-    sq = np.sqrt(np.maximum(d, 0.0))
-    return EkfResult(
-        t_s=L_t[:K].copy(), p_w_m=L_p[:K].copy(), v_w_m_s=L_v[:K].copy(), q_wb_xyzw=q,
-        b_g_rad_s=L_bg[:K].copy(), b_a_m_s2=L_ba[:K].copy(),
-        sigma_p_m=sq[:, 6:9], sigma_yaw_rad=np.sqrt(np.maximum(var_yaw, 0.0)), sigma_v_m_s=sq[:, 3:6],
-        sigma_theta_rad=sq[:, 0:3], sigma_b_g_rad_s=sq[:, 9:12], sigma_b_a_m_s2=sq[:, 12:15],
-        cov_p_m2=Cnav[:, 6:9, 6:9].copy(), cov_theta_rad2=Ct.copy(), cov_v_m2_s2=Cnav[:, 3:6, 3:6].copy(),
-        cov15=full, updates=upd, status=status, counters=counters,
-        init=init_info, config=cfg, wall_s=time.perf_counter() - wall0,
-    )
+
+def _measurement_cov(cov: np.ndarray, scale: float, min_sigma: float) -> np.ndarray:
+    """``R = scale * sym(cov)`` with each variance floored at ``min_sigma^2``."""
+    R = (0.5 * scale) * (cov + cov.T)
+    d = np.diagonal(R)
+    min_var = min_sigma ** 2
+    if d.min() < min_var:
+        R = R + np.diag(np.maximum(min_var - d, 0.0))
+    return R

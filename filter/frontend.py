@@ -14,7 +14,7 @@ once here; every attitude integration in lio uses them.
 Initial state (:func:`initial_state`)
 -------------------------------------
 ``gt``: the first ground-truth pose at the first grid sample inside the ground truth, velocity from
-``gt/v`` or a central difference of ``gt/p`` over +-50 ms; ``static``: accelerometer levelling over the
+``gt/v`` or the slope of a quadratic fitted to ``gt/p`` over +-50 ms; ``static``: accelerometer levelling over the
 detected initial rest (:mod:`filter.rest`), zero velocity, the gyro bias from the rest mean, yaw 0, and
 the levelling error's correlation with the accelerometer bias in the prior; ``device``: as static with
 the device's yaw (and, without a rest, its whole attitude). The result is one :class:`InitialState`:
@@ -260,15 +260,20 @@ def _prior(sig_rp: float, sig_yaw: float, sig_v: float, sig_p: float, sig_bg: fl
     return np.diag(np.repeat([sig_rp, sig_rp, sig_yaw, sig_v, sig_p, sig_bg, sig_ba], [1, 1, 1, 3, 3, 3, 3]) ** 2)
 
 
-def _gt_velocity(gt, t0: float) -> tuple[np.ndarray, str]:
-    """World velocity at ``t0``: ``gt/v`` interpolated, else the central difference of ``gt/p`` over +-50 ms."""
+def _gt_velocity(gt, t0: float, half_width_s: float = 0.05) -> tuple[np.ndarray, str]:
+    """World velocity at ``t0``: ``gt/v`` interpolated, else the slope at ``t0`` of a quadratic fitted to
+    ``gt/p`` within ``t0 +- half_width_s`` (one-sided at the ends; robust to motion-capture noise)."""
     if gt.v_w_m_s is not None:
         return interpolate_positions(np.array([t0]), gt.t_s, gt.v_w_m_s)[0], "gt/v"
-    ta, tb = max(t0 - 0.05, float(gt.t_s[0])), min(t0 + 0.05, float(gt.t_s[-1]))
-    if tb <= ta:
+    sel = np.abs(gt.t_s - t0) <= half_width_s + 1e-9
+    if np.count_nonzero(sel) < 3:
+        sel = np.argsort(np.abs(gt.t_s - t0))[:3]
+    tau = gt.t_s[sel] - t0
+    if tau.shape[0] < 2 or np.ptp(tau) <= 0:
         return np.zeros(3), "zero (one ground-truth sample)"
-    pa, pb = interpolate_positions(np.array([ta, tb]), gt.t_s, gt.p_w_m)
-    return (pb - pa) / (tb - ta), "central difference of gt/p over +-50 ms"
+    A = np.stack([np.ones_like(tau), tau, tau ** 2], axis=1)[:, :min(3, tau.shape[0])]
+    coef = np.linalg.lstsq(A, gt.p_w_m[sel], rcond=None)[0]
+    return coef[1], "finite differences of gt/p"
 
 
 def _init_gt(seq: Sequence, imu: ImuStream, cfg: InitConfig) -> InitialState:

@@ -74,10 +74,8 @@ __all__ = [
     "propagate_per_sample",
     "Preintegrated",
     "preintegrate",
-    "predict_interval",
     "interval_transition",
     "small_exp",
-    "invariant_transition",
     "InvariantStep",
     "additive_to_invariant",
 ]
@@ -420,20 +418,6 @@ def preintegrate(gyro: np.ndarray, acc: np.ndarray, omega_int: np.ndarray, dt: f
                          T_s=np.full(M, T), b_g_lin=b_g, b_a_lin=b_a, dR_samples=Rs)
 
 
-def predict_interval(R, v, p, b_g, b_a, pre: Preintegrated, m: int, g_w: np.ndarray):
-    """Nominal state at the end of interval ``m`` from ``(R, v, p)`` at its start, first-order
-    bias-corrected to the current ``(b_g, b_a)`` (see the module docstring)."""
-    dbg = b_g - pre.b_g_lin
-    J = pre.J_vp[m]
-    corr = J[:, 0:3] @ dbg + J[:, 3:6] @ (b_a - pre.b_a_lin)
-    T = pre.T_s[m]
-    Rj = R @ (pre.dR[m] @ small_exp(pre.J_R[m] @ dbg))
-    vT = v * T
-    vj = v + g_w * T + R @ (pre.dv[m] + corr[:3])
-    pj = p + vT + (0.5 * T) * (g_w * T) + R @ (pre.dp[m] + corr[3:])
-    return Rj, vj, pj
-
-
 def interval_transition(pre: Preintegrated, m: int, R_i: np.ndarray, T15: np.ndarray | None = None):
     """Global error transition ``F`` and noise ``Q`` (15x15) of interval ``m`` started at ``R_i``."""
     if T15 is None:
@@ -488,7 +472,8 @@ class InvariantStep:
         return F, M @ pre.Sigma[m] @ M.T
 
     def step(self, pre: Preintegrated, m: int, R, v, p, b_g, b_a):
-        """:func:`predict_interval` followed by :meth:`transition`: ``(R_j, v_j, p_j, F, Q)``."""
+        """Nominal state at the end of interval ``m`` from ``(R, v, p)`` at its start, first-order
+        bias-corrected to ``(b_g, b_a)`` (module docstring), then :meth:`transition`: ``(R_j, v_j, p_j, F, Q)``."""
         dbg = b_g - pre.b_g_lin
         corr = pre.J_vp[m] @ np.concatenate((dbg, b_a - pre.b_a_lin))
         T = float(pre.T_s[m])
@@ -498,12 +483,6 @@ class InvariantStep:
         pj = p + v * T + self.gT2 + RD[1]
         F, Q = self.transition(pre, m, R, vj, pj)
         return Rj, vj, pj, F, Q
-
-
-def invariant_transition(pre: Preintegrated, m: int, R_i: np.ndarray, v_j: np.ndarray, p_j: np.ndarray,
-                         g_w: np.ndarray):
-    """``F``, ``Q`` of interval ``m`` in invariant error coordinates (see :class:`InvariantStep`)."""
-    return InvariantStep(float(pre.T_s[m]), g_w).transition(pre, m, R_i, v_j, p_j)
 
 
 def additive_to_invariant(v: np.ndarray, p: np.ndarray) -> np.ndarray:

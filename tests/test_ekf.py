@@ -23,11 +23,12 @@ from filter.ekf import (
     build_closed_loop_window,
     build_closed_loop_windows,
     invariant_jacobian,
-    joseph_update,
+    ErrorStateEkf,
+    Outcome,
     measurement_model,
     run_ekf,
-    window_from_intervals,
 )
+from filter.frontend import ImuConfig, InitConfig
 from filter.noise import IMU_NOISE_PRESETS
 from filter.rest import initial_rest_samples
 from filter.sources import OracleSource
@@ -35,7 +36,6 @@ from filter.strapdown import (
     InvariantStep,
     gyro_step_integrals,
     interval_transition,
-    predict_interval,
     preintegrate,
     propagate_nominal,
     propagate_per_sample,
@@ -55,7 +55,7 @@ PHONE = IMU_NOISE_PRESETS["phone"]
 #: The simulator's phone grade without its scale-factor errors (which the 15-state filter does not model).
 PHONE_NO_SCALE = replace(IMU_GRADES["phone"], gyro_scale_error_sigma=0.0, acc_scale_error_sigma=0.0)
 #: Filter priors matching the simulator's phone turn-on biases (3.5e-3 rad/s, 0.049 m/s^2).
-ORACLE_CFG = EkfConfig(meas_cov_scale=1.0, loop="open", init_sigma_bg_rad_s=3.5e-3, init_sigma_ba_m_s2=0.049)
+ORACLE_CFG = EkfConfig(meas_cov_scale=1.0, loop="open", init=InitConfig(sigma_b_g_rad_s=3.5e-3, sigma_b_a_m_s2=0.049))
 
 
 def _sim_uncached(seed: int, duration: float, grade: str):
@@ -93,8 +93,8 @@ def _truth_at(seq, t):
 
 
 def _p0(cfg: EkfConfig) -> np.ndarray:
-    s = np.r_[[cfg.init_sigma_roll_pitch_rad] * 2, cfg.init_sigma_yaw_rad, [cfg.init_sigma_v_m_s] * 3,
-              [cfg.init_sigma_p_m] * 3, [cfg.init_sigma_bg_rad_s] * 3, [cfg.init_sigma_ba_m_s2] * 3]
+    s = np.r_[[cfg.init.sigma_roll_pitch_rad] * 2, cfg.init.sigma_yaw_rad, [cfg.init.sigma_v_m_s] * 3,
+              [cfg.init.sigma_p_m] * 3, [cfg.init.sigma_b_g_rad_s] * 3, [cfg.init.sigma_b_a_m_s2] * 3]
     return np.diag(s ** 2)
 
 
@@ -177,6 +177,11 @@ def test_noise_free_imu_follows_truth_without_updates(seed):
 # Covariance and transition
 
 
+def _predict(R, v, p, bg, ba, pre, m, g_w):
+    """The filter's nominal propagation of one interval (InvariantStep.step, the real path)."""
+    return InvariantStep(float(pre.T_s[m]), g_w).step(pre, m, R, v, p, bg, ba)[:3]
+
+
 def _interval_data(seed=0, k0=800, M=6):
     seq, _ = _sim(seed, 10.0, "phone")
     gy, ac = seq.imu.gyro_rad_s, seq.imu.acc_m_s2
@@ -199,7 +204,7 @@ def test_interval_covariance_equals_per_sample_propagation():
     R, v, p, P = R0, v0, p0, P0
     for m in range(len(pre)):
         F, Q = interval_transition(pre, m, R)
-        R, v, p = predict_interval(R, v, p, bg, ba, pre, m, g)
+        R, v, p = _predict(R, v, p, bg, ba, pre, m, g)
         P = F @ P @ F.T + Q
     Rr, vr, pr, Pr = propagate_per_sample(R0, v0, p0, bg, ba, P0, gy, ac, DT, PHONE, omega_int=oi)
     assert np.abs(so3_log(R.T @ Rr)).max() < 1e-12 and np.abs(p - pr).max() < 1e-12
@@ -274,7 +279,7 @@ def test_transition_matches_finite_differences(coords):
         T[0:3, 0:3] = T[3:6, 3:6] = T[6:9, 6:9] = R0
         F = T @ pre.Phi[0] @ T.T
     else:
-        _, vj, pj = predict_interval(R0, v0, p0, bg, ba, pre, 0, g)
+        _, vj, pj = _predict(R0, v0, p0, bg, ba, pre, 0, g)
         F, _ = InvariantStep(10 * DT, g).transition(pre, 0, R0, vj, pj)
     assert np.abs(F - J).max() < 1e-7
 
@@ -288,7 +293,7 @@ def test_bias_first_order_correction():
     bg2, ba2 = bg + [2e-3, 1e-3, -1e-3], ba + 0.03
     R, v, p = R0, v0, p0
     for m in range(len(pre)):
-        R, v, p = predict_interval(R, v, p, bg2, ba2, pre, m, gravity_w(G))
+        R, v, p = _predict(R, v, p, bg2, ba2, pre, m, gravity_w(G))
     Rr, vr, pr, _ = propagate_per_sample(R0, v0, p0, bg2, ba2, np.eye(15), gy, ac, DT, PHONE, omega_int=oi)
     assert np.abs(so3_log(R @ Rr.T)).max() < 1e-8
     assert np.abs(v - vr).max() < 5e-6 and np.abs(p - pr).max() < 5e-7
@@ -354,8 +359,9 @@ def test_invariant_jacobian_helper():
 
 
 def test_joseph_update_matches_filterpy():
-    """filterpy's KalmanFilter.update (Joseph form) as an independent reference for one update:
-    same P, H, R and residual give the same K, dx and P+ (z and Hx kept (k, 1), filterpy's shapes)."""
+    """filterpy's KalmanFilter.update (Joseph form) as an independent reference for one update of
+    ErrorStateEkf.update: same P, H, R and residual give the same K, dx and P+ (z and Hx kept (k, 1),
+    filterpy's shapes)."""
     from filterpy.kalman import KalmanFilter
 
     rng = np.random.default_rng(3)
@@ -366,7 +372,12 @@ def test_joseph_update_matches_filterpy():
     Hs = rng.normal(size=(k, cols.size))
     R = np.diag([0.01, 0.02, 0.015])
     r = rng.normal(size=k) * 0.3
-    dx, P_new, K, S, nis = joseph_update(P, cols, Hs, R, r)
+    x0 = InitialState(0.0, np.eye(3), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), np.eye(15))
+    ekf = ErrorStateEkf(x0, n_slots=2, interval_s=0.05, g_w=gravity_w(G))
+    ekf.P = P.copy()
+    res = ekf.update(r, Hs, cols, R)
+    assert res.outcome == Outcome.ACCEPTED
+    dx, P_new, K, S, nis = res.dx, ekf.P, res.K, res.S, res.nis
     H = np.zeros((k, n))
     H[:, cols] = Hs
     kf = KalmanFilter(dim_x=n, dim_z=k)
@@ -380,6 +391,25 @@ def test_joseph_update_matches_filterpy():
     np.testing.assert_allclose(P_new, kf.P, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(S, kf.S, rtol=1e-12)
     assert nis == pytest.approx((kf.y.T @ kf.SI @ kf.y).item())
+
+
+def test_update_gates_and_injects():
+    """A residual beyond the chi-square bound is gated (state and P untouched); an accepted one moves
+    the nominal state by exactly K r, through inject (clones included)."""
+    x0 = InitialState(0.0, np.eye(3), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), np.eye(15) * 0.01)
+    ekf = ErrorStateEkf(x0, n_slots=2, interval_s=0.05, g_w=gravity_w(G))
+    ekf.clone(0)
+    cols = np.array([3, 4, 5])  # a direct velocity measurement (a zero-velocity update)
+    P_before = ekf.P.copy()
+    out = ekf.update(np.array([5.0, 0.0, 0.0]), np.eye(3), cols, np.eye(3) * 1e-4, gate_chi2=CHI2_3DOF_99)
+    assert out.outcome == Outcome.GATED and out.nis > CHI2_3DOF_99 and out.dx is None
+    np.testing.assert_array_equal(ekf.P, P_before)
+    np.testing.assert_array_equal(ekf.v, np.zeros(3))
+    out = ekf.update(np.array([0.1, -0.2, 0.05]), np.eye(3), cols, np.eye(3) * 0.01, gate_chi2=CHI2_3DOF_99)
+    assert out.outcome == Outcome.ACCEPTED
+    np.testing.assert_allclose(ekf.v, out.dx[3:6])
+    np.testing.assert_allclose(ekf.v, [0.05, -0.1, 0.025])  # equal prior and measurement variances
+    np.testing.assert_allclose(ekf.P[3:6, 3:6], np.eye(3) * 0.005)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -565,27 +595,33 @@ def test_closed_loop_window_from_true_state_equals_ground_truth_window():
     assert w[5].mean() == pytest.approx(G, abs=0.5)  # gravity kept
 
 
-def test_fast_window_path_matches_the_integrator():
-    """The filter's window from its preintegrated intervals (bias-corrected to the current b_g) vs a
-    fresh integration of the 200 samples: equal to |b_g - b_lin| x 50 ms of rotation."""
-    seq, _ = _sim(0, 10.0, "phone")
-    g, a = seq.imu.gyro_rad_s, seq.imu.acc_m_s2
-    oi = gyro_step_integrals(g, DT)
+def test_training_window_equals_inference_windows_of_the_same_span():
+    """The one network-frame builder: the training loader's window (no augmentation), the EKF's
+    open-loop window (ground-truth orientation) and the closed-loop fast path from the true state all
+    equal an independent einsum of the formula over the same 200 samples."""
+    from lio.data.sequence import write_sequence
+    from lio.data.windows import (Augmentation, WindowConfig, WindowDataset, network_frame_windows,
+                                  orientations_at, world_frame_imu)
+
+    seq, _ = _sim(0, 10.0, "ideal")
     k = 600
-    b_lin = np.array([1e-3, -2e-3, 1e-3])
-    b_g, b_a = b_lin + [5e-4, -3e-4, 2e-4], np.array([0.02, 0.01, -0.03])
-    pre = preintegrate(g[k:k + 201], a[k:k + 201], oi[k:k + 200], DT, 10, b_lin, b_a, PHONE)
-    R_i = so3_exp(np.array([0.3, -0.2, 1.0]))
-    exact = build_closed_loop_window(g[k:k + 200], a[k:k + 200], oi[k:k + 199], DT, R_i, b_g, b_a)
-    fast = window_from_intervals(g[k:k + 200], a[k:k + 200], R_i, b_g, b_a, pre.dR, pre.J_R, pre.dR_samples[:, :10],
-                                 np.tile(b_lin, (20, 1)))
-    dev = np.linalg.norm(b_g - b_lin) * 0.05  # rad
-    assert np.abs(fast[3:6] - exact[3:6]).max() < 2 * dev * 12.0  # accel ~ g + dynamics
-    assert np.abs(fast[0:3] - exact[0:3]).max() < 2 * dev * 5.0
-    same = window_from_intervals(g[k:k + 200], a[k:k + 200], R_i, b_lin, b_a, pre.dR, pre.J_R, pre.dR_samples[:, :10],
-                                 np.tile(b_lin, (20, 1)))
-    ref = build_closed_loop_window(g[k:k + 200], a[k:k + 200], oi[k:k + 199], DT, R_i, b_lin, b_a)
-    np.testing.assert_allclose(same, ref, atol=1e-5)  # at the linearisation point: float32 rounding only
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory() as tmp:
+        f = write_sequence(seq, Path(tmp) / "s.h5")
+        ds = WindowDataset([f], WindowConfig(stride_samples=10), Augmentation.none(), cache_dir=Path(tmp) / "c")
+        train = ds[int(np.nonzero(ds.starts == k)[0][0])]["imu"]
+    rot = orientations_at(seq, seq.imu.t_s, "gt")
+    infer = network_frame_windows(world_frame_imu(rot, seq.imu.gyro_rad_s, seq.imu.acc_m_s2),
+                                  yaw_rad(rot.as_matrix()), np.array([k]), 200)[0]
+    np.testing.assert_array_equal(train, infer)
+    np.testing.assert_allclose(infer, _gt_window(seq, k), atol=2e-5)  # float32
+    oi = gyro_step_integrals(seq.imu.gyro_rad_s, DT)
+    R_i = Rotation.from_quat(seq.gt.q_wb_xyzw[k]).as_matrix()
+    fast = build_closed_loop_windows(seq.imu.gyro_rad_s, seq.imu.acc_m_s2, oi, DT, np.array([k]), 200, R_i,
+                                     np.zeros(3), np.zeros(3))[0]
+    np.testing.assert_allclose(fast, infer, atol=2e-5)  # gyro integration error of the ideal IMU
 
 
 def test_closed_loop_windows_use_filter_state_and_subtract_bias():
@@ -800,12 +836,12 @@ def test_source_with_wrong_shapes_is_a_clear_error():
 
 
 def test_config_from_dict_and_validation():
-    cfg = from_dict(EkfConfig, {"imu_noise": "consumer", "meas_cov_scale": 1, "loop": "open",
-                                "init_b_g_rad_s": [0.0, 0.001, 0.0]})
-    assert cfg.meas_cov_scale == 1.0 and cfg.init_b_g_rad_s == (0.0, 0.001, 0.0)
+    cfg = from_dict(EkfConfig, {"imu": {"noise": "consumer"}, "meas_cov_scale": 1, "loop": "open",
+                                "init": {"b_g_rad_s": [0.0, 0.001, 0.0]}})
+    assert cfg.meas_cov_scale == 1.0 and cfg.init.b_g_rad_s == (0.0, 0.001, 0.0)
     assert cfg.noise == IMU_NOISE_PRESETS["consumer"]
-    with pytest.raises(LioError, match="imu_noise"):
-        EkfConfig(imu_noise="nope")
+    with pytest.raises(LioError, match="imu.noise"):
+        EkfConfig(imu=ImuConfig(noise="nope"))
     with pytest.raises(LioError, match="loop"):
         from_dict(EkfConfig, {"loop": "sideways"})
     with pytest.raises(LioError, match="update_rate_hz"):

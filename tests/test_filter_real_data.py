@@ -50,6 +50,7 @@ from conftest import EUROC_DIR, PYSHOE_DIR, link_sources, need_real_data
 gtsam = pytest.importorskip("gtsam")
 
 from filter.ekf import EkfConfig, run_ekf  # noqa: E402
+from filter.frontend import ImuConfig  # noqa: E402
 from filter.smoother import SmootherConfig, run_smoother  # noqa: E402
 from filter.sources import OracleSource  # noqa: E402
 from lio.data.converters import convert  # noqa: E402
@@ -127,7 +128,7 @@ def _ate(t, p, seq) -> float:
 
 
 def _ekf(seq, dataset):
-    r = run_ekf(seq, PairedOracle(seq), EkfConfig(imu_noise=PRESET[dataset], meas_cov_scale=1.0, update_rate_hz=10.0))
+    r = run_ekf(seq, PairedOracle(seq), EkfConfig(imu=ImuConfig(noise=PRESET[dataset]), meas_cov_scale=1.0, update_rate_hz=10.0))
     return r, _ate(r.t_s, r.p_w_m, seq)
 
 
@@ -201,7 +202,7 @@ def test_euroc_regression_reported_command_and_its_root_cause(sequences, euroc_o
     f = euroc_out / f"{name}.h5"
     seq = sequences("euroc", name)
     st = load_filter_settings(None, oracle=True)
-    st = replace(st, ekf=replace(st.ekf, imu_noise="euroc_adis16448"),
+    st = replace(st, ekf=replace(st.ekf, imu=ImuConfig(noise="euroc_adis16448")),
                  smoother=replace(st.smoother, imu_noise="euroc_adis16448"))
     scores = score_runs(seq, run_methods(f, seq, ["ekf", "smoother"], oracle_sigma_m_s=SIGMA, settings=st,
                                          log=lambda *a: None))["methods"]
