@@ -1,7 +1,7 @@
 """Measurement sources: what the filter and smoother see of a network.
 
 A source maps update requests to 1 s mean-velocity measurements in the local gravity-aligned
-frame of the request's start (DESIGN section 3): ``z ~ Rz(psi_i)^T (p(t_j) - p(t_i)) / (t_j - t_i)``
+frame of the request's start (docs/architecture.md, section Network frame): ``z ~ Rz(psi_i)^T (p(t_j) - p(t_i)) / (t_j - t_i)``
 with covariance ``cov`` (3x3). Requests are batched, so an open-loop run can ask for every
 measurement at once and a closed-loop run for one at a time::
 
