@@ -594,7 +594,3 @@ class IONext(nn.Module):
         if not torch.jit.is_scripting() and not torch.jit.is_tracing():
             self._check_input(x)
         return self.head(self.features(x))
-
-
-def build_ionext(config: IONextConfig | None = None) -> IONext:
-    return IONext(config)

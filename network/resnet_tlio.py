@@ -177,7 +177,3 @@ class ResNetTLIO(nn.Module):
         if not torch.jit.is_scripting() and not torch.jit.is_tracing():
             self._check_input(x)
         return self.head(self.features(x))
-
-
-def build_resnet_tlio(config: ResNetTLIOConfig | None = None) -> ResNetTLIO:
-    return ResNetTLIO(config)
