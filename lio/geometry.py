@@ -90,8 +90,9 @@ def quat_xyzw_to_wxyz(q_xyzw: np.ndarray) -> np.ndarray:
     return np.concatenate([q[..., 3:4], q[..., :3]], axis=-1)
 
 
-def normalize_quat_xyzw(q_xyzw: np.ndarray, *, where: str = "quaternion", tol: float = 0.1,
-                        path: str | None = None) -> np.ndarray:
+def normalize_quat_xyzw(
+    q_xyzw: np.ndarray, *, where: str = "quaternion", tol: float = 0.1, path: str | None = None
+) -> np.ndarray:
     """Normalise (N, 4) quaternions and make their sign continuous (q and -q agree).
 
     Raises :class:`LioError` if any norm deviates from 1 by more than ``tol`` (a column

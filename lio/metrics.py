@@ -178,8 +178,7 @@ def associate(
     gt_span = float(t_gt[-1] - t_gt[0])
     if t[-1] - t[0] < MIN_OVERLAP_FRACTION * gt_span:
         raise LioError(
-            f"estimate covers {t[-1] - t[0]:.3f} s of the {gt_span:.3f} s ground truth "
-            f"(< {MIN_OVERLAP_FRACTION:.0%})",
+            f"estimate covers {t[-1] - t[0]:.3f} s of the {gt_span:.3f} s ground truth (< {MIN_OVERLAP_FRACTION:.0%})",
             field="t_est",
         )
     gt = p_gt[inside]

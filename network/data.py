@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Optional
+from typing import Any, Literal
 
 import lightning as L
 import numpy as np
@@ -26,7 +26,7 @@ from lio.errors import LioError
 class DataConfig:
     """Where the windows come from and how they are cut (``data:`` in a training YAML)."""
 
-    dir: Optional[Path] = None  # canonical data set folder with splits.json
+    dir: Path | None = None  # canonical data set folder with splits.json
     orientation_source: Literal["gt", "device"] = "gt"
     window_s: float = 1.0
     stride_samples: int = 10
@@ -34,7 +34,7 @@ class DataConfig:
     random_shift: bool = True
     augment: Augmentation = field(default_factory=Augmentation)
     num_workers: int = 2
-    cache_dir: Optional[Path] = None
+    cache_dir: Path | None = None
 
 
 def collate_windows(batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
@@ -45,8 +45,17 @@ def collate_windows(batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
 class EpochBatchSampler(Sampler[list[int]]):
     """Batches of a seeded per-epoch permutation; rank ``r`` of ``w`` takes ``perm[r::w]``."""
 
-    def __init__(self, dataset: WindowDataset, batch_size: int, *, seed: int, shuffle: bool, drop_last: bool,
-                 rank: int = 0, world_size: int = 1) -> None:
+    def __init__(
+        self,
+        dataset: WindowDataset,
+        batch_size: int,
+        *,
+        seed: int,
+        shuffle: bool,
+        drop_last: bool,
+        rank: int = 0,
+        world_size: int = 1,
+    ) -> None:
         self.dataset = dataset
         self.n = len(dataset)
         self.batch_size = int(batch_size)
@@ -116,21 +125,40 @@ class WindowDataModule(L.LightningDataModule):
         c = self.config
         if self.train_ds is None:
             self.train_ds = WindowDataset.from_split(
-                c.dir, "train", WindowConfig(c.window_s, c.stride_samples, c.orientation_source, c.random_shift),
-                c.augment, cache_dir=c.cache_dir, seed=self.seed)
+                c.dir,
+                "train",
+                WindowConfig(c.window_s, c.stride_samples, c.orientation_source, c.random_shift),
+                c.augment,
+                cache_dir=c.cache_dir,
+                seed=self.seed,
+            )
             self.val_ds = WindowDataset.from_split(
-                c.dir, "val", WindowConfig(c.window_s, c.val_stride_samples, c.orientation_source, False), None,
-                cache_dir=c.cache_dir, seed=self.seed)
+                c.dir,
+                "val",
+                WindowConfig(c.window_s, c.val_stride_samples, c.orientation_source, False),
+                None,
+                cache_dir=c.cache_dir,
+                seed=self.seed,
+            )
 
     def _loader(self, ds: WindowDataset, *, train: bool) -> ResumableLoader:
         rank, world = (self.trainer.global_rank, self.trainer.world_size) if (train and self.trainer) else (0, 1)
-        sampler = EpochBatchSampler(ds, self.batch_size, seed=self.seed, shuffle=train, drop_last=train,
-                                    rank=rank, world_size=world)
+        sampler = EpochBatchSampler(
+            ds, self.batch_size, seed=self.seed, shuffle=train, drop_last=train, rank=rank, world_size=world
+        )
         if train and len(sampler) == 0:
-            raise LioError(f"{len(ds)} training windows make no full batch of {self.batch_size}",
-                           path=self.config.dir, field="optim.batch_size")
-        return ResumableLoader(ds, batch_sampler=sampler, collate_fn=collate_windows,
-                               num_workers=self.config.num_workers, persistent_workers=False)
+            raise LioError(
+                f"{len(ds)} training windows make no full batch of {self.batch_size}",
+                path=self.config.dir,
+                field="optim.batch_size",
+            )
+        return ResumableLoader(
+            ds,
+            batch_sampler=sampler,
+            collate_fn=collate_windows,
+            num_workers=self.config.num_workers,
+            persistent_workers=False,
+        )
 
     def train_dataloader(self) -> ResumableLoader:
         return self._loader(self.train_ds, train=True)
@@ -138,5 +166,6 @@ class WindowDataModule(L.LightningDataModule):
     def val_dataloader(self) -> DataLoader:
         # every rank validates the whole (small) val split, so the integrated-window ATE sees whole sequences
         sampler = EpochBatchSampler(self.val_ds, self.batch_size, seed=0, shuffle=False, drop_last=False)
-        return DataLoader(self.val_ds, batch_sampler=sampler, collate_fn=collate_windows,
-                          num_workers=self.config.num_workers)
+        return DataLoader(
+            self.val_ds, batch_sampler=sampler, collate_fn=collate_windows, num_workers=self.config.num_workers
+        )

@@ -65,19 +65,25 @@ def load_checkpoint_model(ckpt: str | Path) -> tuple[nn.Module, dict[str, Any]]:
     except Exception as exc:  # torch raises many types for a corrupt file
         raise LioError(f"not a readable checkpoint ({exc.__class__.__name__})", path=ckpt) from None
     if isinstance(state, torch.jit.ScriptModule):
-        raise LioError("is an exported TorchScript model, not a training checkpoint "
-                       "(give runs/<run>/checkpoints/*.ckpt)", path=ckpt)
+        raise LioError(
+            "is an exported TorchScript model, not a training checkpoint (give runs/<run>/checkpoints/*.ckpt)",
+            path=ckpt,
+        )
     hp = state.get("hyper_parameters") if isinstance(state, dict) else None
     cfg = hp.get("config") if isinstance(hp, dict) else None
     mcfg = cfg.get("model") if isinstance(cfg, dict) else None
-    if (not isinstance(mcfg, dict) or not isinstance(mcfg.get("name"), str)
-            or not isinstance(mcfg.get("options", {}), dict) or not isinstance(state.get("state_dict"), dict)):
+    if (
+        not isinstance(mcfg, dict)
+        or not isinstance(mcfg.get("name"), str)
+        or not isinstance(mcfg.get("options", {}), dict)
+        or not isinstance(state.get("state_dict"), dict)
+    ):
         raise LioError("not a lio training checkpoint (no model config inside)", path=ckpt)
     try:
         model = build_model(mcfg["name"], **mcfg.get("options", {}))
     except LioError as exc:
         raise LioError(str(exc), path=ckpt) from None
-    weights = {k[len("model."):]: v for k, v in state["state_dict"].items() if k.startswith("model.")}
+    weights = {k[len("model.") :]: v for k, v in state["state_dict"].items() if k.startswith("model.")}
     try:
         model.load_state_dict(weights)
     except RuntimeError as exc:
@@ -105,7 +111,7 @@ def metadata(cfg: dict[str, Any], model: nn.Module) -> dict[str, Any]:
         "window_s": window_s,
         "imu_rate_hz": rate,
         "input": "imu (B, 6, W) float32: [gyro xyz rad/s, acc xyz m/s^2 (specific force, gravity kept)], "
-                 "each sample rotated to the world by its R_wb, then yaw of the first sample removed",
+        "each sample rotated to the world by its R_wb, then yaw of the first sample removed",
         "output": "v_mean (B, 3) m/s in the same frame: (p(t0+T) - p(t0)) / T; cov (B, 3, 3) (m/s)^2",
         "normalisation": "none",
         "orientation_source": data.get("orientation_source", "gt"),
@@ -146,8 +152,11 @@ def load_torchscript(path: str | Path) -> tuple[torch.jit.ScriptModule, dict[str
     try:
         net = torch.jit.load(str(path), map_location="cpu", _extra_files=extra)
     except Exception as exc:
-        raise LioError(f"not a TorchScript file from 'lio export' (a training checkpoint must end in .ckpt) "
-                       f"({exc.__class__.__name__})", path=path) from None
+        raise LioError(
+            f"not a TorchScript file from 'lio export' (a training checkpoint must end in .ckpt) "
+            f"({exc.__class__.__name__})",
+            path=path,
+        ) from None
     if not extra["lio.json"]:
         raise LioError("no lio.json metadata inside; not exported by lio", path=path)
     try:
@@ -184,9 +193,15 @@ def export_onnx(ckpt: str | Path, out: str | Path) -> Path:
     meta = json.dumps(metadata(cfg, model))
 
     def write(tmp: str) -> None:
-        torch.onnx.export(net, (example,), tmp, input_names=["imu"], output_names=["v_mean", "cov"],
-                          dynamic_axes={"imu": {0: "batch"}, "v_mean": {0: "batch"}, "cov": {0: "batch"}},
-                          dynamo=False)
+        torch.onnx.export(
+            net,
+            (example,),
+            tmp,
+            input_names=["imu"],
+            output_names=["v_mean", "cov"],
+            dynamic_axes={"imu": {0: "batch"}, "v_mean": {0: "batch"}, "cov": {0: "batch"}},
+            dynamo=False,
+        )
         m = onnx.load(tmp)
         entry = m.metadata_props.add()
         entry.key, entry.value = "lio.json", meta

@@ -32,7 +32,6 @@ training schedule can freeze / detach one of them.
 from __future__ import annotations
 
 import math
-from typing import Dict
 
 import torch
 from torch import Tensor, nn
@@ -80,7 +79,7 @@ class VelocityHead(nn.Module):
         self.mean = nn.Linear(in_features, OUT_DIM)
         self.cov = nn.Linear(in_features, 6 if self.full else OUT_DIM)
 
-    def forward(self, feat: Tensor) -> Dict[str, Tensor]:
+    def forward(self, feat: Tensor) -> dict[str, Tensor]:
         v_mean = self.mean(feat)
         raw = self.cov(feat)
         if self.full:
@@ -103,7 +102,7 @@ class VelocityHead(nn.Module):
         )
 
 
-def covariance(out: Dict[str, Tensor]) -> Tensor:
+def covariance(out: dict[str, Tensor]) -> Tensor:
     """The ``(B, 3, 3)`` covariance [(m/s)^2] of a head output: ``L L^T`` with ``"chol"``, else
     ``diag(exp(log_var))``."""
     if "chol" in out:

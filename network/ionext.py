@@ -78,7 +78,6 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Dict, List, Optional
 
 import torch
 import torch.nn.functional as F
@@ -156,7 +155,7 @@ class IONextConfig:
             raise bad("ffn_ratio", f"must be 0 or give at least one hidden channel, got {self.ffn_ratio}")
         check_head_options(self.cov, self.log_var_min, self.log_var_max)
 
-    def replace(self, **changes) -> "IONextConfig":
+    def replace(self, **changes) -> IONextConfig:
         return dataclasses.replace(self, **changes)
 
 
@@ -164,7 +163,7 @@ class IONextConfig:
 # helpers for the time-major fast path: x is (T, B, C) contiguous
 
 
-def _dw_conv_raw(x: Tensor, weight: Tensor, bias: Optional[Tensor], pad: int) -> Tensor:
+def _dw_conv_raw(x: Tensor, weight: Tensor, bias: Tensor | None, pad: int) -> Tensor:
     """Depthwise conv over time of a (T, N) time-major tensor, one kernel per column.
 
     ``weight`` (N, K), ``bias`` (N,) or None; cross-correlation with zero padding ``pad`` on
@@ -247,7 +246,7 @@ def _rows(x: Tensor) -> Tensor:
     return x.reshape(-1, x.shape[-1])
 
 
-def _strided_conv_tbc(x: Tensor, weight: Tensor, bias: Optional[Tensor]) -> Tensor:
+def _strided_conv_tbc(x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
     """A Conv1d with kernel == stride (no padding; ``weight`` (C_out, C, k)) of a (T, B, C)
     tensor as reshape + GEMM; trailing samples that do not fill a kernel are dropped, as
     Conv1d does."""
@@ -286,12 +285,12 @@ class ADM(nn.Module):
             kernels = [[1, k, 3 * k + 2] for k in cfg.wing_kernels]
         else:
             kernels = [[k] for k in cfg.wing_kernels]
-        self.kernels: List[List[int]] = kernels
+        self.kernels: list[list[int]] = kernels
         self.n_branches = len(kernels[0])
         self.k_max = max(max(ks) for ks in kernels)
         nb = self.n_branches
 
-        offsets: List[List[int]] = []
+        offsets: list[list[int]] = []
         total = 0
         for ks in kernels:
             row = []
@@ -365,7 +364,7 @@ class ADM(nn.Module):
     def forward_ref(self, x: Tensor) -> Tensor:
         """Reference, (B, C, T): the paper's equations with one depthwise conv per branch."""
         h = self.h
-        wings: List[Tensor] = []
+        wings: list[Tensor] = []
         for j in range(self.n_wings):
             xj = x[:, j * h : (j + 1) * h]
             w = torch.ones(1)
@@ -511,7 +510,7 @@ class Downsample(nn.Module):
 class Stage(nn.Module):
     """[Downsample from the previous width +] ``depth`` ADE blocks."""
 
-    def __init__(self, c_in: Optional[int], channels: int, depth: int, cfg: IONextConfig) -> None:
+    def __init__(self, c_in: int | None, channels: int, depth: int, cfg: IONextConfig) -> None:
         super().__init__()
         self.downsample = Downsample(c_in, channels, cfg.downsample_norm) if c_in is not None else None
         self.blocks = nn.ModuleList([ADEBlock(channels, cfg) for _ in range(depth)])
@@ -559,7 +558,7 @@ class IONext(nn.Module):
         if x.shape[-1] < min_t:
             raise LioError(f"IONext needs windows of at least {min_t} samples, got {x.shape[-1]}", field="input")
 
-    def set_fused(self, fused: bool) -> "IONext":
+    def set_fused(self, fused: bool) -> IONext:
         """Switch between the fast path and the reference (same parameters, same outputs);
         ``self.config.fused`` keeps the value the model was built with."""
         self.fused = bool(fused)
@@ -590,7 +589,7 @@ class IONext(nn.Module):
             return self.features_fast(x)
         return self.features_ref(x)
 
-    def forward(self, x: Tensor) -> Dict[str, Tensor]:
+    def forward(self, x: Tensor) -> dict[str, Tensor]:
         if not torch.jit.is_scripting() and not torch.jit.is_tracing():
             self._check_input(x)
         return self.head(self.features(x))

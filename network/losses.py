@@ -24,8 +24,6 @@ mean loss weighted by the current (frozen) 1/sigma^2.
 
 from __future__ import annotations
 
-from typing import Dict, Optional
-
 import torch
 from torch import Tensor
 
@@ -41,7 +39,7 @@ def _check(pred: Tensor, target: Tensor) -> None:
         )
 
 
-def mse_loss(out: Dict[str, Tensor], target: Tensor) -> Tensor:
+def mse_loss(out: dict[str, Tensor], target: Tensor) -> Tensor:
     """Mean squared error of ``out["v_mean"]`` against ``target`` (B, 3), mean over batch and axes."""
     v = out["v_mean"]
     _check(v, target)
@@ -70,7 +68,7 @@ def gaussian_nll_full(v_mean: Tensor, chol: Tensor, target: Tensor) -> Tensor:
     return (0.5 * (maha + log_det) / d).mean()
 
 
-def nll_loss(out: Dict[str, Tensor], target: Tensor) -> Tensor:
+def nll_loss(out: dict[str, Tensor], target: Tensor) -> Tensor:
     """The Gaussian NLL matching the head: full if ``out`` has ``"chol"``, else diagonal."""
     if "chol" in out:
         return gaussian_nll_full(out["v_mean"], out["chol"], target)
@@ -78,10 +76,10 @@ def nll_loss(out: Dict[str, Tensor], target: Tensor) -> Tensor:
 
 
 def loss_for_epoch(
-    out: Dict[str, Tensor],
+    out: dict[str, Tensor],
     target: Tensor,
     epoch: int,
-    switch_epoch: Optional[int] = 10,
+    switch_epoch: int | None = 10,
     warmup: str = "mse",
 ) -> Tensor:
     """TLIO's schedule: the warm-up loss for ``epoch < switch_epoch`` (0-based epochs), the

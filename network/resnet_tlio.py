@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Dict, List
 
 import torch
 from torch import Tensor, nn
@@ -67,7 +66,7 @@ class ResNetTLIOConfig:
         if self.window < 8:
             raise LioError(f"window too short for the stem, got {self.window}", field="window")
 
-    def replace(self, **changes) -> "ResNetTLIOConfig":
+    def replace(self, **changes) -> ResNetTLIOConfig:
         return dataclasses.replace(self, **changes)
 
     def output_length(self) -> int:
@@ -136,9 +135,9 @@ class ResNetTLIO(nn.Module):
             nn.ReLU(inplace=True),
             nn.MaxPool1d(3, stride=2, padding=1),
         )
-        groups: List[nn.Module] = []
+        groups: list[nn.Module] = []
         c_in = w[0]
-        for i, (c, d) in enumerate(zip(w, cfg.depths)):
+        for i, (c, d) in enumerate(zip(w, cfg.depths, strict=True)):
             blocks = [BasicBlock1D(c_in, c, 1 if i == 0 else 2)] + [BasicBlock1D(c, c) for _ in range(d - 1)]
             groups.append(nn.Sequential(*blocks))
             c_in = c
@@ -173,7 +172,7 @@ class ResNetTLIO(nn.Module):
     def features(self, x: Tensor) -> Tensor:
         return self.fc(self.residual_groups(self.input_block(x)))
 
-    def forward(self, x: Tensor) -> Dict[str, Tensor]:
+    def forward(self, x: Tensor) -> dict[str, Tensor]:
         if not torch.jit.is_scripting() and not torch.jit.is_tracing():
             self._check_input(x)
         return self.head(self.features(x))

@@ -27,6 +27,7 @@ import torch
 
 from lio.config import from_dict, load_yaml, to_dict
 from lio.errors import LioError
+from lio.geometry import rot_z
 from lio.metrics import MetricOptions, ate_m
 from network.data import DataConfig, WindowDataModule
 from network.losses import loss_for_epoch, mse_loss, nll_loss
@@ -129,8 +130,10 @@ class VelocityModule(L.LightningModule):
         # every rank validates the whole val split (see WindowDataModule), so values agree across ranks
         self.log("val_mse", mse_loss(out, batch["v_mean"]), prog_bar=True, batch_size=n, sync_dist=True)
         self.log("val_nll", nll_loss(out, batch["v_mean"]), prog_bar=True, batch_size=n, sync_dist=True)
-        self._val_rows.append({k: batch[k].cpu().numpy() for k in ("seq", "start", "yaw0", "v_mean")}
-                              | {"v_pred": out["v_mean"].detach().cpu().numpy()})
+        self._val_rows.append(
+            {k: batch[k].cpu().numpy() for k in ("seq", "start", "yaw0", "v_mean")}
+            | {"v_pred": out["v_mean"].detach().cpu().numpy()}
+        )
 
     def on_validation_epoch_end(self) -> None:
         """Val ATE of integrated windows: per val sequence, integrate predicted vs true mean velocities
@@ -145,13 +148,9 @@ class VelocityModule(L.LightningModule):
         for s in np.unique(rows["seq"]):
             sel = np.nonzero(rows["seq"] == s)[0]
             sel = sel[np.argsort(rows["start"][sel])]
-            c, si = np.cos(rows["yaw0"][sel]), np.sin(rows["yaw0"][sel])
-
-            def to_world(v):
-                return np.stack([c * v[:, 0] - si * v[:, 1], si * v[:, 0] + c * v[:, 1], v[:, 2]], axis=1)
-
-            p_est = np.cumsum(to_world(rows["v_pred"][sel]) * dt, axis=0)
-            p_true = np.cumsum(to_world(rows["v_mean"][sel]) * dt, axis=0)
+            R_wn = rot_z(rows["yaw0"][sel])  # network frame -> world, (n, 3, 3)
+            p_est = np.cumsum(np.einsum("nij,nj->ni", R_wn, rows["v_pred"][sel]) * dt, axis=0)
+            p_true = np.cumsum(np.einsum("nij,nj->ni", R_wn, rows["v_mean"][sel]) * dt, axis=0)
             ates.append(ate_m(p_est, p_true, MetricOptions()))
             lengths.append(float(np.sum(np.linalg.norm(np.diff(p_true, axis=0), axis=1))))
         w = np.asarray(lengths) / max(sum(lengths), 1e-9)
@@ -169,10 +168,13 @@ class VelocityModule(L.LightningModule):
     def configure_optimizers(self):
         o = self.cfg.optim
         opt = torch.optim.Adam(self.model.parameters(), lr=o.lr, weight_decay=o.weight_decay)
-        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="min", factor=o.plateau_factor,
-                                                           patience=o.plateau_patience)
-        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "monitor": self.cfg.monitor,
-                                                   "interval": "epoch"}}
+        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(
+            opt, mode="min", factor=o.plateau_factor, patience=o.plateau_patience
+        )
+        return {
+            "optimizer": opt,
+            "lr_scheduler": {"scheduler": sched, "monitor": self.cfg.monitor, "interval": "epoch"},
+        }
 
 
 class StopBelowLr(L.Callback):
@@ -203,30 +205,52 @@ def prepare_run_dir(out: Path, resume: bool, model: dict | None = None) -> Path 
         hp = state.get("hyper_parameters")
         saved = hp.get("config", {}).get("model") if isinstance(hp, dict) else None
         if model is not None and isinstance(saved, dict) and saved != model:
-            raise LioError(f"cannot resume: the run trains model {saved.get('name')!r} with options "
-                           f"{saved.get('options')}, the config asks for {model.get('name')!r} with options "
-                           f"{model.get('options')}", path=last)
+            raise LioError(
+                f"cannot resume: the run trains model {saved.get('name')!r} with options "
+                f"{saved.get('options')}, the config asks for {model.get('name')!r} with options "
+                f"{model.get('options')}",
+                path=last,
+            )
         return last
     if out.exists() and any(out.iterdir()):
         raise LioError("run folder exists and is not empty; use --resume or choose another --out", path=out)
     return None
 
 
-def train(cfg: TrainConfig, out: str | Path, *, resume: bool = False, progress: bool = True,
-          callbacks: list[L.Callback] | None = None, log_every_n_steps: int = 10) -> dict[str, Any]:
+def train(
+    cfg: TrainConfig,
+    out: str | Path,
+    *,
+    resume: bool = False,
+    progress: bool = True,
+    callbacks: list[L.Callback] | None = None,
+    log_every_n_steps: int = 10,
+) -> dict[str, Any]:
     """Train ``cfg`` into run folder ``out``; returns a summary (steps, epochs, best checkpoint, val metrics)."""
     from lightning.pytorch.utilities import rank_zero_only
 
     out = Path(out)
     leader = rank_zero_only.rank == 0  # DDP children re-run the command: only rank 0 checks and writes
-    ckpt_path = prepare_run_dir(out, resume, to_dict(cfg)["model"]) if leader else (out / "checkpoints" / "last.ckpt" if resume else None)
+    if leader:
+        ckpt_path = prepare_run_dir(out, resume, to_dict(cfg)["model"])
+    else:
+        ckpt_path = out / "checkpoints" / "last.ckpt" if resume else None
     datamodule = WindowDataModule(cfg.data, cfg.optim.batch_size, seed=cfg.optim.seed)
     datamodule.setup("fit")  # reads and checks every train/val sequence before the run folder appears
     existed = out.exists()  # new or empty (prepare_run_dir) unless resuming
     out.mkdir(parents=True, exist_ok=True)
     try:
-        return _fit(cfg, out, datamodule, resume=resume, ckpt_path=ckpt_path, leader=leader, progress=progress,
-                    callbacks=callbacks, log_every_n_steps=log_every_n_steps)
+        return _fit(
+            cfg,
+            out,
+            datamodule,
+            resume=resume,
+            ckpt_path=ckpt_path,
+            leader=leader,
+            progress=progress,
+            callbacks=callbacks,
+            log_every_n_steps=log_every_n_steps,
+        )
     except LioError:
         if leader and not resume and not (out / "checkpoints" / "last.ckpt").exists():
             import shutil
@@ -237,8 +261,18 @@ def train(cfg: TrainConfig, out: str | Path, *, resume: bool = False, progress: 
         raise
 
 
-def _fit(cfg: TrainConfig, out: Path, datamodule: WindowDataModule, *, resume: bool, ckpt_path: Path | None,
-         leader: bool, progress: bool, callbacks: list[L.Callback] | None, log_every_n_steps: int) -> dict[str, Any]:
+def _fit(
+    cfg: TrainConfig,
+    out: Path,
+    datamodule: WindowDataModule,
+    *,
+    resume: bool,
+    ckpt_path: Path | None,
+    leader: bool,
+    progress: bool,
+    callbacks: list[L.Callback] | None,
+    log_every_n_steps: int,
+) -> dict[str, Any]:
     from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
     from lightning.pytorch.loggers import CSVLogger
 
@@ -253,12 +287,19 @@ def _fit(cfg: TrainConfig, out: Path, datamodule: WindowDataModule, *, resume: b
         tmp.write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
         tmp.replace(out / "config.yaml")
     ckpt_dir = out / "checkpoints"
-    best = ModelCheckpoint(dirpath=ckpt_dir, filename="best", monitor=cfg.monitor, mode="min", save_top_k=1,
-                           enable_version_counter=False)
-    last = ModelCheckpoint(dirpath=ckpt_dir, filename="last", every_n_train_steps=cfg.optim.checkpoint_every_n_steps,
-                           save_top_k=1, enable_version_counter=False)
-    last_epoch = ModelCheckpoint(dirpath=ckpt_dir, filename="last", save_on_train_epoch_end=True, save_top_k=1,
-                                 enable_version_counter=False)
+    best = ModelCheckpoint(
+        dirpath=ckpt_dir, filename="best", monitor=cfg.monitor, mode="min", save_top_k=1, enable_version_counter=False
+    )
+    last = ModelCheckpoint(
+        dirpath=ckpt_dir,
+        filename="last",
+        every_n_train_steps=cfg.optim.checkpoint_every_n_steps,
+        save_top_k=1,
+        enable_version_counter=False,
+    )
+    last_epoch = ModelCheckpoint(
+        dirpath=ckpt_dir, filename="last", save_on_train_epoch_end=True, save_top_k=1, enable_version_counter=False
+    )
     o, t = cfg.optim, cfg.trainer
     trainer = L.Trainer(
         default_root_dir=out,

@@ -51,13 +51,25 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--grade", default="phone")
     ap.add_argument("--sigma", type=float, default=0.1, help="oracle noise [m/s]")
-    ap.add_argument("--network", default="ionext", help="closed loop with this registered model in the loop "
-                    "(random weights: speed only) or a checkpoint/exported file; 'none' to skip")
-    ap.add_argument("--network-duration", type=float, default=600.0,
-                    help="length of the (separate) simulated sequence for the network-in-the-loop run [s]")
-    ap.add_argument("--unbatched-duration", type=float, default=60.0,
-                    help="also run the network in the loop with one call per update (closed_loop_batch=1) "
-                    "on this long a sequence [s], for the batching speed-up; 0 to skip")
+    ap.add_argument(
+        "--network",
+        default="ionext",
+        help="closed loop with this registered model in the loop "
+        "(random weights: speed only) or a checkpoint/exported file; 'none' to skip",
+    )
+    ap.add_argument(
+        "--network-duration",
+        type=float,
+        default=600.0,
+        help="length of the (separate) simulated sequence for the network-in-the-loop run [s]",
+    )
+    ap.add_argument(
+        "--unbatched-duration",
+        type=float,
+        default=60.0,
+        help="also run the network in the loop with one call per update (closed_loop_batch=1) "
+        "on this long a sequence [s], for the batching speed-up; 0 to skip",
+    )
     args = ap.parse_args()
 
     from filter.ekf import EkfConfig, run_ekf
@@ -87,7 +99,7 @@ def main() -> None:
     n_win = int(round(cfg.window_s * rate))
     stride = int(round(rate / cfg.update_rate_hz))
     pre = GridOracle(gt.t_s, gt.p_w_m, gt.q_wb_xyzw, args.sigma, seed=1)
-    t_req = seq.imu.t_s[: n_imu - n_win: stride]
+    t_req = seq.imu.t_s[: n_imu - n_win : stride]
     Z, C = pre(t_req, t_req + cfg.window_s)
 
     class InstantWindowSource:
@@ -127,11 +139,17 @@ def main() -> None:
 
     # pure dead reckoning of a phone IMU exceeds any speed check within a minute: disable it here
     record("propagation_only", lambda: run_ekf(seq, None, EkfConfig(max_speed_m_s=1e9)))
-    record("open_loop_oracle", lambda: run_ekf(
-        seq, OracleSource(gt.t_s, gt.p_w_m, gt.q_wb_xyzw, args.sigma, seed=1), EkfConfig(meas_cov_scale=1.0,
-                                                                                         loop="open")))
-    w_c = record("closed_loop_oracle", lambda: run_ekf(seq, GridOracle(gt.t_s, gt.p_w_m, gt.q_wb_xyzw, args.sigma,
-                                                                       seed=1), cfg))
+    record(
+        "open_loop_oracle",
+        lambda: run_ekf(
+            seq,
+            OracleSource(gt.t_s, gt.p_w_m, gt.q_wb_xyzw, args.sigma, seed=1),
+            EkfConfig(meas_cov_scale=1.0, loop="open"),
+        ),
+    )
+    w_c = record(
+        "closed_loop_oracle", lambda: run_ekf(seq, GridOracle(gt.t_s, gt.p_w_m, gt.q_wb_xyzw, args.sigma, seed=1), cfg)
+    )
     w_d = record("closed_loop_imu_windows", lambda: run_ekf(seq, InstantWindowSource(), cfg))
     n_upd = results["closed_loop_imu_windows"]["updates"]
     results["window_build_us"] = round((w_d - w_c) / max(n_upd, 1) * 1e6, 1)  # from CPU times
@@ -168,17 +186,26 @@ def main() -> None:
             res_n = run_ekf(seq_n, source, _replace(cfg, closed_loop_batch=batch))
             wall = time.perf_counter() - t0
             n_u = int(res_n.counters["updates"])
-            return {"status": res_n.status, "sequence_s": round(seq_n.duration_s, 1), "closed_loop_batch": batch,
-                    "wall_s": round(wall, 3), "realtime_factor": round(seq_n.duration_s / wall, 1),
-                    "network_calls": source.calls, "updates": n_u, "ms_per_update": round(wall / max(n_u, 1) * 1e3, 2)}
+            return {
+                "status": res_n.status,
+                "sequence_s": round(seq_n.duration_s, 1),
+                "closed_loop_batch": batch,
+                "wall_s": round(wall, 3),
+                "realtime_factor": round(seq_n.duration_s / wall, 1),
+                "network_calls": source.calls,
+                "updates": n_u,
+                "ms_per_update": round(wall / max(n_u, 1) * 1e3, 2),
+            }
 
         name = _Path(args.network).stem
         results[f"closed_loop_{name}"] = net_run(args.network_duration, cfg.closed_loop_batch)
         if args.unbatched_duration > 0:  # TLIO's one call per update, for the ratio (same machine, same run)
             results[f"closed_loop_{name}_unbatched"] = net_run(args.unbatched_duration, 1)
-            results["network_batching_speedup"] = round(results[f"closed_loop_{name}"]["realtime_factor"]
-                                                        / results[f"closed_loop_{name}_unbatched"]["realtime_factor"],
-                                                        2)
+            results["network_batching_speedup"] = round(
+                results[f"closed_loop_{name}"]["realtime_factor"]
+                / results[f"closed_loop_{name}_unbatched"]["realtime_factor"],
+                2,
+            )
 
     stock = OracleSource(gt.t_s, gt.p_w_m, gt.q_wb_xyzw, args.sigma, seed=1)
     k = 20
@@ -195,8 +222,14 @@ def main() -> None:
     calib = (time.process_time() - c0) / 200000 * 1e6
 
     out = {
-        "sequence": {"duration_s": args.duration, "imu_rate_hz": rate, "imu_samples": n_imu, "seed": args.seed,
-                     "grade": args.grade, "update_rate_hz": cfg.update_rate_hz},
+        "sequence": {
+            "duration_s": args.duration,
+            "imu_rate_hz": rate,
+            "imu_samples": n_imu,
+            "seed": args.seed,
+            "grade": args.grade,
+            "update_rate_hz": cfg.update_rate_hz,
+        },
         "repeats": args.repeats,
         "load_avg_1min": round(os.getloadavg()[0], 2),
         "cpu_count": os.cpu_count(),

@@ -79,9 +79,14 @@ def main() -> None:
         import torch
         from torch.utils.data import DataLoader
 
-        dl = DataLoader(aug, batch_size=args.batch, shuffle=True, num_workers=args.workers,
-                        collate_fn=lambda b: {k: torch.from_numpy(np.asarray(v)) for k, v in b.items()},
-                        persistent_workers=args.workers > 0)
+        dl = DataLoader(
+            aug,
+            batch_size=args.batch,
+            shuffle=True,
+            num_workers=args.workers,
+            collate_fn=lambda b: {k: torch.from_numpy(np.asarray(v)) for k, v in b.items()},
+            persistent_workers=args.workers > 0,
+        )
 
         def loader():
             for i, _ in enumerate(dl):
@@ -89,8 +94,7 @@ def main() -> None:
                     break
 
         loader()  # warm the workers
-        res[f"windows_per_s_dataloader_{args.workers}_workers_augmented"] = round(
-            _throughput(loader, n, args.repeats))
+        res[f"windows_per_s_dataloader_{args.workers}_workers_augmented"] = round(_throughput(loader, n, args.repeats))
     except ImportError:
         pass
     print(json.dumps(res, indent=2))

@@ -28,11 +28,13 @@ def export_euroc(seq: Sequence, seq_dir: str | Path) -> Path:
     imu_dir = seq_dir / "mav0" / "imu0"
     imu_dir.mkdir(parents=True)
     rows = np.column_stack([seq.imu.gyro_rad_s, seq.imu.acc_m_s2])
-    header = ("#timestamp [ns],w_RS_S_x [rad s^-1],w_RS_S_y [rad s^-1],w_RS_S_z [rad s^-1],"
-              "a_RS_S_x [m s^-2],a_RS_S_y [m s^-2],a_RS_S_z [m s^-2]")
+    header = (
+        "#timestamp [ns],w_RS_S_x [rad s^-1],w_RS_S_y [rad s^-1],w_RS_S_z [rad s^-1],"
+        "a_RS_S_x [m s^-2],a_RS_S_y [m s^-2],a_RS_S_z [m s^-2]"
+    )
     with open(imu_dir / "data.csv", "w") as fh:
         fh.write(header + "\n")
-        for t, r in zip(_ns(seq.imu.t_s), rows):
+        for t, r in zip(_ns(seq.imu.t_s), rows, strict=True):
             fh.write(f"{t}," + ",".join(f"{x:.17g}" for x in r) + "\n")
     if seq.gt is not None:
         gt_dir = seq_dir / "mav0" / "state_groundtruth_estimate0"
@@ -40,6 +42,6 @@ def export_euroc(seq: Sequence, seq_dir: str | Path) -> Path:
         q = quat_xyzw_to_wxyz(seq.gt.q_wb_xyzw)
         with open(gt_dir / "data.csv", "w") as fh:
             fh.write("#timestamp [ns],p_RS_R_x [m],p_RS_R_y [m],p_RS_R_z [m],q_RS_w [],q_RS_x [],q_RS_y [],q_RS_z []\n")
-            for t, p, qq in zip(_ns(seq.gt.t_s), seq.gt.p_w_m, q):
+            for t, p, qq in zip(_ns(seq.gt.t_s), seq.gt.p_w_m, q, strict=True):
                 fh.write(f"{t}," + ",".join(f"{x:.17g}" for x in np.concatenate([p, qq])) + "\n")
     return seq_dir

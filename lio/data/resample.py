@@ -68,8 +68,9 @@ def resample_imu(
     return t_grid, gyro_u, acc_u, info
 
 
-def resample_orientation(t_query_s: np.ndarray, t_s: np.ndarray, q_xyzw: np.ndarray, *, where: str,
-                         path: str | None = None) -> np.ndarray:
+def resample_orientation(
+    t_query_s: np.ndarray, t_s: np.ndarray, q_xyzw: np.ndarray, *, where: str, path: str | None = None
+) -> np.ndarray:
     """Slerp (M, 4) orientations onto ``t_query_s``; returns (len(t_query_s), 4) ``q_xyzw``."""
     q = normalize_quat_xyzw(q_xyzw, where=where, path=path)
     return interpolate_rotations(t_query_s, t_s, q).as_quat()

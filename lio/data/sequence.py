@@ -77,7 +77,7 @@ class Sequence:
     def duration_s(self) -> float:
         return float(self.imu.t_s[-1] - self.imu.t_s[0])
 
-    def replace(self, **changes: Any) -> "Sequence":
+    def replace(self, **changes: Any) -> Sequence:
         return replace(self, **changes)
 
 
@@ -270,8 +270,9 @@ def _check_version(f, path: Path) -> None:
     except (TypeError, ValueError):
         raise LioError(f"must be an integer, got {_read_attr(version)!r}", path=path, field="format_version") from None
     if v > FORMAT_VERSION:
-        raise LioError(f"version {v} is newer than this lio reads ({FORMAT_VERSION})", path=path,
-                       field="format_version")
+        raise LioError(
+            f"version {v} is newer than this lio reads ({FORMAT_VERSION})", path=path, field="format_version"
+        )
 
 
 def _rate_attr(f, path: Path) -> float:
@@ -297,8 +298,12 @@ def read_header(path: str | Path) -> dict[str, Any]:
             _check_version(f, path)
             if "imu" not in f:
                 raise LioError("missing group; not a lio sequence", path=path, field="imu")
-            return {"name": _text_attr(f, "name") or path.stem, "imu_rate_hz": _rate_attr(f, path), "has_gt": "gt" in f,
-                    "has_device": "device" in f}
+            return {
+                "name": _text_attr(f, "name") or path.stem,
+                "imu_rate_hz": _rate_attr(f, path),
+                "has_gt": "gt" in f,
+                "has_device": "device" in f,
+            }
     except OSError as exc:
         raise LioError(f"corrupt HDF5 file ({exc})", path=path) from None
 

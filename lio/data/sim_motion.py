@@ -94,8 +94,15 @@ class Segment:
     curvature_rad_m: float  # heading change per metre walked
 
     def as_list(self) -> list:
-        return [self.kind, round(self.t0_s, 3), round(self.t1_s, 3), round(self.speed_m_s, 4),
-                round(self.cadence_hz, 4), round(self.grade, 4), round(self.curvature_rad_m, 5)]
+        return [
+            self.kind,
+            round(self.t0_s, 3),
+            round(self.t1_s, 3),
+            round(self.speed_m_s, 4),
+            round(self.cadence_hz, 4),
+            round(self.grade, 4),
+            round(self.curvature_rad_m, 5),
+        ]
 
 
 @dataclass(frozen=True)
@@ -257,9 +264,11 @@ def _placement_params(rng: np.random.Generator, kind: str) -> dict:
     jitter = Rotation.from_rotvec(rng.normal(0.0, 1.0, 3) * np.array([5, 5, 8]) * _DEG)
     if kind == "handheld":
         # Texting pose: device y (top) forward, z (screen) up, tilted towards the face.
-        mount = (Rotation.from_euler("z", -90 + rng.normal(0, 8), degrees=True)
-                 * Rotation.from_euler("x", rng.uniform(20, 50), degrees=True)
-                 * Rotation.from_euler("y", rng.normal(0, 5), degrees=True))
+        mount = (
+            Rotation.from_euler("z", -90 + rng.normal(0, 8), degrees=True)
+            * Rotation.from_euler("x", rng.uniform(20, 50), degrees=True)
+            * Rotation.from_euler("y", rng.normal(0, 5), degrees=True)
+        )
         pivot = np.array([rng.uniform(0.2, 0.35), side * rng.uniform(0.05, 0.2), rng.uniform(0.25, 0.4)])
         arm = np.array([0.08, 0.0, 0.0])
         amp = np.array([rng.uniform(0.7, 2), rng.uniform(0.7, 2), rng.uniform(1, 2.5)]) * _DEG
@@ -267,9 +276,12 @@ def _placement_params(rng: np.random.Generator, kind: str) -> dict:
         slow_std, slow_corr = np.array([3.0, 6.0, 8.0]) * _DEG, 12.0
     elif kind == "pocket":
         # Front trouser pocket: device upright or upside down, any facing; the thigh swings.
-        mount = (Rotation.from_euler("z", rng.uniform(0, 360), degrees=True)
-                 * Rotation.from_euler("x", 90, degrees=True)
-                 * Rotation.from_euler("z", 180.0 * float(rng.random() < 0.5), degrees=True) * jitter)
+        mount = (
+            Rotation.from_euler("z", rng.uniform(0, 360), degrees=True)
+            * Rotation.from_euler("x", 90, degrees=True)
+            * Rotation.from_euler("z", 180.0 * float(rng.random() < 0.5), degrees=True)
+            * jitter
+        )
         pivot = np.array([0.0, side * 0.1, -0.05])
         arm = np.array([rng.uniform(0.0, 0.05), 0.0, -rng.uniform(0.22, 0.32)])
         amp = np.array([rng.uniform(2, 4), rng.uniform(15, 25), rng.uniform(3, 6)]) * _DEG
@@ -304,8 +316,15 @@ class MotionTruth:
     and specific force at any times inside the padded span (see module docstring).
     """
 
-    def __init__(self, t_grid: np.ndarray, y_grid: np.ndarray, mount0: np.ndarray,
-                 switches: list[tuple[float, float, np.ndarray]], g_m_s2: float, plan: WalkPlan):
+    def __init__(
+        self,
+        t_grid: np.ndarray,
+        y_grid: np.ndarray,
+        mount0: np.ndarray,
+        switches: list[tuple[float, float, np.ndarray]],
+        g_m_s2: float,
+        plan: WalkPlan,
+    ):
         self.spline = make_interp_spline(t_grid, y_grid, k=5)
         self.d1 = self.spline.derivative(1)
         self.d2 = self.spline.derivative(2)
@@ -338,12 +357,12 @@ class MotionTruth:
         R = Rz @ Q
         acc_w = y2[:, :3]
         f_b = np.einsum("nji,nj->ni", R, acc_w - gravity_w(self.g_m_s2))
-        return {"p": y0[:, :3], "v": y1[:, :3], "a": acc_w, "R": R, "omega_b": omega, "f_b": f_b,
-                "heading": psi}
+        return {"p": y0[:, :3], "v": y1[:, :3], "a": acc_w, "R": R, "omega_b": omega, "f_b": f_b, "heading": psi}
 
 
-def build_motion(plan: WalkPlan, rng: np.random.Generator, g_m_s2: float = 9.81,
-                 grid_hz: float = GRID_HZ) -> tuple[MotionTruth, dict[str, np.ndarray]]:
+def build_motion(
+    plan: WalkPlan, rng: np.random.Generator, g_m_s2: float = 9.81, grid_hz: float = GRID_HZ
+) -> tuple[MotionTruth, dict[str, np.ndarray]]:
     """Sample the plan on the internal grid and fit the truth splines.
 
     Returns the :class:`MotionTruth` and a few grid signals (``t``, ``speed``, ``cadence``,
@@ -378,8 +397,9 @@ def build_motion(plan: WalkPlan, rng: np.random.Generator, g_m_s2: float = 9.81,
     com = np.empty((n, 3))
     com[:, 0] = cumulative_trapezoid(v_fwd * c, t, initial=0.0) - sway * s
     com[:, 1] = cumulative_trapezoid(v_fwd * s, t, initial=0.0) + sway * c
-    com[:, 2] = (cumulative_trapezoid(grade * speed, t, initial=0.0)
-                 + bounce * (np.cos(phase) + 0.1 * np.cos(2 * phase + th[2])))
+    com[:, 2] = cumulative_trapezoid(grade * speed, t, initial=0.0) + bounce * (
+        np.cos(phase) + 0.1 * np.cos(2 * phase + th[2])
+    )
 
     # Device placements: walking-frame lever arm r(t) and rotation vector phi_w(t), blended
     # across placement changes with the same smooth steps that drive the mounting chain.
@@ -393,10 +413,13 @@ def build_motion(plan: WalkPlan, rng: np.random.Generator, g_m_s2: float = 9.81,
         weights[k + 1] += sk
     r_dev = np.zeros((n, 3))
     phi_w = np.zeros((n, 3))
-    for w, prm in zip(weights, params):
+    for w, prm in zip(weights, params, strict=True):
         harm, ph, amp = prm["harmonic"], prm["phase"], prm["amp_rad"]
-        swing = gait[:, None] * amp * (np.sin(harm * phase[:, None] + ph)
-                                       + prm["second"] * np.sin(2 * harm * phase[:, None] + 2 * ph))
+        swing = (
+            gait[:, None]
+            * amp
+            * (np.sin(harm * phase[:, None] + ph) + prm["second"] * np.sin(2 * harm * phase[:, None] + 2 * ph))
+        )
         slow = alive[:, None] * _smooth_noise(rng, t, prm["slow_corr_s"], prm["slow_std_rad"], 3)
         arm = Rotation.from_rotvec(swing).apply(prm["arm"])
         r_dev += w[:, None] * (prm["pivot"] + arm)

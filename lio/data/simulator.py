@@ -108,8 +108,9 @@ def _vec(x: np.ndarray) -> list[float]:
     return [float(v) for v in np.asarray(x).ravel()]
 
 
-def simulate_sequence_with_truth(name: str, duration_s: float, seed: int, imu_grade: str | ImuErrorModel = "phone",
-                                 imu_rate_hz: float = 200.0) -> tuple[Sequence, SimTruth]:
+def simulate_sequence_with_truth(
+    name: str, duration_s: float, seed: int, imu_grade: str | ImuErrorModel = "phone", imu_rate_hz: float = 200.0
+) -> tuple[Sequence, SimTruth]:
     """Like :func:`simulate_sequence`, also returning the full :class:`SimTruth`."""
     _check_args(duration_s, seed, imu_rate_hz)
     model = get_imu_grade(imu_grade)
@@ -131,8 +132,16 @@ def simulate_sequence_with_truth(name: str, duration_s: float, seed: int, imu_gr
     q_dev = normalize_quat_xyzw((Rotation.from_rotvec(dev_err) * R_true).as_quat())
 
     seg_kinds = [s.kind for s in plan.segments]
-    time_in = {k: float(sum(min(s.t1_s, duration_s) - max(s.t0_s, 0.0) for s in plan.segments
-                            if s.kind == k and s.t1_s > 0 and s.t0_s < duration_s)) for k in set(seg_kinds)}
+    time_in = {
+        k: float(
+            sum(
+                min(s.t1_s, duration_s) - max(s.t0_s, 0.0)
+                for s in plan.segments
+                if s.kind == k and s.t1_s > 0 and s.t0_s < duration_s
+            )
+        )
+        for k in set(seg_kinds)
+    }
     path_len = float(np.sum(np.linalg.norm(np.diff(st["p"], axis=0), axis=1)))
     changes = [[round(c.t0_s, 3), round(c.duration_s, 3), c.from_placement, c.to_placement] for c in plan.changes]
     attrs = {
@@ -163,11 +172,13 @@ def simulate_sequence_with_truth(name: str, duration_s: float, seed: int, imu_gr
         "n_turns": len(plan.turns),
         "path_length_m": round(path_len, 3),
         "device_orientation": "truth x smooth tilt error (~0.3 deg) x drifting yaw error (~1 deg/min), "
-                              "world frame, zero at t=0 (game-rotation-vector-like)",
+        "world frame, zero at t=0 (game-rotation-vector-like)",
     }
-    notes = (f"simulated pedestrian, {duration_s:g} s, {plan.initial_placement}"
-             + "".join(f" -> {c.to_placement}" for c in plan.changes)
-             + f", {grade_name} IMU at {imu_rate_hz:g} Hz, {path_len:.0f} m walked, seed {int(seed)}")
+    notes = (
+        f"simulated pedestrian, {duration_s:g} s, {plan.initial_placement}"
+        + "".join(f" -> {c.to_placement}" for c in plan.changes)
+        + f", {grade_name} IMU at {imu_rate_hz:g} Hz, {path_len:.0f} m walked, seed {int(seed)}"
+    )
     seq = Sequence(
         name=name,
         imu=ImuData(t, gyro, acc),
@@ -182,15 +193,22 @@ def simulate_sequence_with_truth(name: str, duration_s: float, seed: int, imu_gr
     return seq, truth
 
 
-def simulate_sequence(name: str, duration_s: float, seed: int, imu_grade: str | ImuErrorModel = "phone",
-                      imu_rate_hz: float = 200.0) -> Sequence:
+def simulate_sequence(
+    name: str, duration_s: float, seed: int, imu_grade: str | ImuErrorModel = "phone", imu_rate_hz: float = 200.0
+) -> Sequence:
     """One simulated pedestrian sequence with exact ground truth (see the module docstring)."""
     return simulate_sequence_with_truth(name, duration_s, seed, imu_grade, imu_rate_hz)[0]
 
 
-def simulate_dataset(out_dir: str | Path, n_sequences: int, duration_s: float, seed: int,
-                     imu_grade: str | ImuErrorModel = "phone", imu_rate_hz: float = 200.0,
-                     progress: bool = True) -> Path:
+def simulate_dataset(
+    out_dir: str | Path,
+    n_sequences: int,
+    duration_s: float,
+    seed: int,
+    imu_grade: str | ImuErrorModel = "phone",
+    imu_rate_hz: float = 200.0,
+    progress: bool = True,
+) -> Path:
     """Write ``sim_000.h5 ...`` and a seeded 8:1:1 ``splits.json`` into the new folder ``out_dir``.
 
     The folder appears only when everything succeeded (:func:`lio.data.converters.write_dataset`);

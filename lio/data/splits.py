@@ -73,7 +73,7 @@ def split_files(data_dir: str | Path, split: str) -> list[Path]:
     if not names:
         raise LioError(f"split {split!r} is empty", path=data_dir / "splits.json")
     files = [data_dir / f"{n}.h5" for n in names]
-    for n, f in zip(names, files):
+    for n, f in zip(names, files, strict=True):
         if not f.is_file():
             raise LioError(f"splits.json lists {n!r} but {f.name} is missing", path=data_dir)
     return files

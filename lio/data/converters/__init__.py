@@ -44,8 +44,9 @@ def get_converter(fmt: str) -> ModuleType:
     return importlib.import_module(FORMATS[fmt])
 
 
-def write_dataset(out_dir: str | Path, sequences, *, splits_fn, total: int | None = None, progress: bool = True,
-                  desc: str = "writing") -> Path:
+def write_dataset(
+    out_dir: str | Path, sequences, *, splits_fn, total: int | None = None, progress: bool = True, desc: str = "writing"
+) -> Path:
     """Write an iterable of sequences and ``splits.json`` into ``out_dir``, atomically.
 
     Files go to a hidden sibling folder first, which is renamed to ``out_dir`` only when
@@ -74,8 +75,9 @@ def write_dataset(out_dir: str | Path, sequences, *, splits_fn, total: int | Non
     return out_dir
 
 
-def convert(fmt: str, src: str | Path, out_dir: str | Path, *, imu_rate_hz: float = 200.0, seed: int = 0,
-            progress: bool = True) -> Path:
+def convert(
+    fmt: str, src: str | Path, out_dir: str | Path, *, imu_rate_hz: float = 200.0, seed: int = 0, progress: bool = True
+) -> Path:
     """Convert the data set at ``src`` (format ``fmt``) into canonical files in ``out_dir``."""
     mod = get_converter(fmt)
     src = Path(src)
@@ -96,5 +98,6 @@ def convert(fmt: str, src: str | Path, out_dir: str | Path, *, imu_rate_hz: floa
             return official, f"official lists of the {fmt} data set"
         return random_split(names, seed=seed), f"random 8:1:1, seed {seed}"
 
-    return write_dataset(out_dir, sequences(), splits_fn=splits_fn, total=len(items), progress=progress,
-                         desc=f"convert {fmt}")
+    return write_dataset(
+        out_dir, sequences(), splits_fn=splits_fn, total=len(items), progress=progress, desc=f"convert {fmt}"
+    )

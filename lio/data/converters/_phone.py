@@ -75,7 +75,9 @@ def unit_quaternions(q: np.ndarray, *, path: Path | str, field: str, tol: float 
     if np.any(bad):
         i = int(np.argmax(bad))
         raise LioError(
-            f"quaternion norm {n[i]:.4g} at row {i} is not 1: wrong columns or wxyz/xyzw mix-up?", path=path, field=field
+            f"quaternion norm {n[i]:.4g} at row {i} is not 1: wrong columns or wxyz/xyzw mix-up?",
+            path=path,
+            field=field,
         )
     return q / n[:, None]
 

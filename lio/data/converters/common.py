@@ -11,7 +11,6 @@ from lio.data.sequence import GroundTruth, ImuData, Sequence, check_time
 from lio.errors import LioError
 from lio.geometry import normalize_quat_xyzw
 
-
 #: The mean world-frame specific force of a recording must have z in this band [m/s^2] ...
 GRAVITY_Z_BAND = (7.5, 12.0)
 #: ... and a horizontal part below this [m/s^2]; otherwise the orientation is not R_wb of the IMU.
@@ -41,8 +40,9 @@ def require_file(path: Path) -> Path:
     return path
 
 
-def read_numeric_csv(path: Path, *, min_cols: int, exact_cols: int | None = None, skip_header: bool | None = None,
-                     delimiter: str = ",") -> np.ndarray:
+def read_numeric_csv(
+    path: Path, *, min_cols: int, exact_cols: int | None = None, skip_header: bool | None = None, delimiter: str = ","
+) -> np.ndarray:
     """Read a numeric CSV into a float64 (rows, cols) array.
 
     Header lines (a first line that does not parse as numbers, or lines starting with
@@ -52,7 +52,7 @@ def read_numeric_csv(path: Path, *, min_cols: int, exact_cols: int | None = None
     require_file(path)
     rows: list[list[float]] = []
     ncols = None
-    with open(path, "r", errors="replace") as fh:
+    with open(path, errors="replace") as fh:
         for lineno, line in enumerate(fh, start=1):
             s = line.strip()
             if not s or s.startswith("#"):

@@ -48,8 +48,10 @@ GT_REL = Path("mav0") / "state_groundtruth_estimate0" / "data.csv"
 GT_COLS = (8, 17)
 #: At least this much IMU data must overlap the ground truth [s].
 MIN_OVERLAP_S = 1.0
-SUSPECT_ORIENTATION = {"V1_01_easy": "original ground-truth orientation of V1_01_easy is suspected to be off "
-                       "(AirIO uses a recalibrated one); treat orientation-based results on it with care"}
+SUSPECT_ORIENTATION = {
+    "V1_01_easy": "original ground-truth orientation of V1_01_easy is suspected to be off "
+    "(AirIO uses a recalibrated one); treat orientation-based results on it with care"
+}
 
 
 def _seq_root(p: Path) -> Path | None:
@@ -78,7 +80,8 @@ def discover(src: Path) -> list[tuple[str, Path]]:
 def _gravity_check(t_imu, acc, t_gt, q_xyzw, path: Path) -> np.ndarray:
     """Mean of ``R_wb(t) acc(t)`` over the IMU, checked to point up at about g."""
     f_w = np.mean(interpolate_rotations(t_imu, t_gt, q_xyzw).apply(acc), axis=0)
-    return check_world_gravity(f_w, path=path, field="q_RS", what="accelerometer rotated by the ground-truth orientation")
+    what = "accelerometer rotated by the ground-truth orientation"
+    return check_world_gravity(f_w, path=path, field="q_RS", what=what)
 
 
 def derive_velocity(t_s: np.ndarray, p_m: np.ndarray) -> np.ndarray:

@@ -65,13 +65,17 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
     csv = path / "processed" / "data.csv"
     dev = device_of(path.name)
     common = dict(source=f"imunet:{path}")
-    tango = dict(gt_rotation=None, notes="IMUNet: Tango phone, Tango VIO pose (RIDI method).",
-                 attrs={"imunet_device": dev or "unknown", "gt_convention": "tango: ori is R_wb"})
-    arcore = dict(gt_rotation=arcore_to_body,
-                  notes="IMUNet: ARCore phone; gt orientation = Rx(90) * ori * Rz(90) (y-up camera pose -> "
-                        "z-up Android body), position as published (already z-up).",
-                  attrs={"imunet_device": dev or "unknown",
-                         "gt_convention": "arcore: R_wb = Rx(+90deg) * ori * Rz(+90deg)"})
+    tango = dict(
+        gt_rotation=None,
+        notes="IMUNet: Tango phone, Tango VIO pose (RIDI method).",
+        attrs={"imunet_device": dev or "unknown", "gt_convention": "tango: ori is R_wb"},
+    )
+    arcore = dict(
+        gt_rotation=arcore_to_body,
+        notes="IMUNet: ARCore phone; gt orientation = Rx(90) * ori * Rz(90) (y-up camera pose -> "
+        "z-up Android body), position as published (already z-up).",
+        attrs={"imunet_device": dev or "unknown", "gt_convention": "arcore: R_wb = Rx(+90deg) * ori * Rz(+90deg)"},
+    )
     if dev in TANGO_DEVICES:
         return ridi.load_ridi_csv(name, csv, imu_rate_hz, **common, **tango)
     if dev in ARCORE_DEVICES:
@@ -82,8 +86,11 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
         except LioError as exc:
             if exc.field != "orientation":
                 raise
-    raise LioError(f"unknown device {dev!r} and neither the Tango nor the ARCore pose convention passes the "
-                   "gravity check", path=csv, field="orientation")
+    raise LioError(
+        f"unknown device {dev!r} and neither the Tango nor the ARCore pose convention passes the gravity check",
+        path=csv,
+        field="orientation",
+    )
 
 
 def official_splits(src: Path, names: list[str]) -> dict[str, list[str]] | None:

@@ -100,7 +100,8 @@ MIN_EXTRINSIC_CONTRAST = 0.01
 #: exported in scientific notation (1e4 s resolution) and the IMU times rounded to whole
 #: seconds, so the two cannot be synchronised.
 KNOWN_BROKEN: dict[tuple[str, str, int], str] = {
-    ("handbag", "data2", 3): "timestamps destroyed in the release (vi3.csv in 1.5E+18 notation, imu3.csv whole seconds)",
+    ("handbag", "data2", 3): "timestamps destroyed in the release (vi3.csv in 1.5E+18 notation, imu3.csv whole "
+    "seconds)",
     ("multi users", "user5", 5): "timestamps destroyed in the release (vi5.csv in 1.5E+18 notation, imu5.csv whole s)",
 }
 
@@ -188,8 +189,14 @@ def _read_ios(path: Path, table: np.ndarray) -> dict:
     r_dev = Rotation.from_euler("ZXY", np.stack([yaw, pitch, roll], axis=1))  # Rz(yaw) Rx(pitch) Ry(roll)
     gyro = table[:, 4:7]
     f = -(table[:, 7:10] + table[:, 10:13]) * G_IOS
-    return {"t": t, "gyro": gyro, "acc": f, "q_dev": r_dev.as_quat(), "swapped": swapped,
-            "layout": "iOS CoreMotion, 16 columns"}
+    return {
+        "t": t,
+        "gyro": gyro,
+        "acc": f,
+        "q_dev": r_dev.as_quat(),
+        "swapped": swapped,
+        "layout": "iOS CoreMotion, 16 columns",
+    }
 
 
 def _read_android(path: Path, table: np.ndarray) -> dict:
@@ -211,8 +218,14 @@ def _read_android(path: Path, table: np.ndarray) -> dict:
         raise LioError("accelerometer and gyroscope times do not overlap", path=path, field="time (column 1)")
     ta, acc = ta[keep], acc[keep]
     gyro_i = np.stack([np.interp(ta, tg, gyro[:, k]) for k in range(3)], axis=1)
-    return {"t": ta, "gyro": gyro_i, "acc": acc, "q_dev": None, "swapped": 0,
-            "layout": "Android long table (time ms, type, x, y, z); gyro interpolated to accelerometer times"}
+    return {
+        "t": ta,
+        "gyro": gyro_i,
+        "acc": acc,
+        "q_dev": None,
+        "swapped": 0,
+        "layout": "Android long table (time ms, type, x, y, z); gyro interpolated to accelerometer times",
+    }
 
 
 def _read_imu(path: Path) -> dict:
@@ -235,7 +248,7 @@ def _vicon_path(imu_path: Path) -> Path:
         p = imu_path.parent / f"{stem}{k}.csv"
         if p.is_file():
             return p
-    raise LioError("missing file (the Vicon ground truth of " + imu_path.name + ")", path=imu_path.parent / f"vi{k}.csv")
+    raise LioError(f"missing file (the Vicon ground truth of {imu_path.name})", path=imu_path.parent / f"vi{k}.csv")
 
 
 def _vicon_times(v_raw: np.ndarray, t_imu: np.ndarray, n_imu_rows: int, n_vi_rows: int, path: Path):
@@ -261,8 +274,9 @@ def _vicon_times(v_raw: np.ndarray, t_imu: np.ndarray, n_imu_rows: int, n_vi_row
 # --------------------------------------------------------------------------- extrinsic estimate
 
 
-def estimate_extrinsic(t_imu: np.ndarray, q_dev_xyzw: np.ndarray, gt_t: np.ndarray, q_gt_xyzw: np.ndarray,
-                       max_samples: int = 4000) -> dict | None:
+def estimate_extrinsic(
+    t_imu: np.ndarray, q_dev_xyzw: np.ndarray, gt_t: np.ndarray, q_gt_xyzw: np.ndarray, max_samples: int = 4000
+) -> dict | None:
     """Fit ``R_dev(t) X = Rz(psi) R_marker(t)`` in least squares (clocks taken as equal).
 
     ``R_dev`` is the iOS attitude (z-up world, arbitrary yaw), ``R_marker`` the Vicon marker
@@ -339,14 +353,16 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
         "gt_time": how,
         "gt_dropout_rows": int(dropout.sum()),
         "quaternion_order_read": "xyzw (Vicon rotation columns)",
-        "gt_orientation_source": "Vicon marker body; phone<->marker extrinsic unknown (~180 deg about z), "
-                                 "not applied",
+        "gt_orientation_source": "Vicon marker body; phone<->marker extrinsic unknown (~180 deg about z), not applied",
         "gt_position_source": "Vicon marker-body origin (lever arm to the IMU unknown)",
         "device_orientation_source": "iOS CoreMotion attitude Rz(yaw) Rx(pitch) Ry(roll), z up, arbitrary yaw"
-        if imu["q_dev"] is not None else "none (Android file)",
+        if imu["q_dev"] is not None
+        else "none (Android file)",
     }
-    notes = ("OxIOD: gt orientation is the Vicon marker body, not the IMU (extrinsic unknown, ~180 deg about z); "
-             "Vicon and phone clocks assumed equal.")
+    notes = (
+        "OxIOD: gt orientation is the Vicon marker body, not the IMU (extrinsic unknown, ~180 deg about z); "
+        "Vicon and phone clocks assumed equal."
+    )
     if imu["swapped"]:
         notes += f" {imu['swapped']} adjacent swapped IMU rows were put back in time order."
     seq = build_sequence(
@@ -374,16 +390,20 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
     if seq.device_q_wb_xyzw is not None and seq.gt is not None:
         est = estimate_extrinsic(seq.imu.t_s, seq.device_q_wb_xyzw, seq.gt.t_s, seq.gt.q_wb_xyzw)
         if est is not None and not est["observable"]:
-            extra["oxiod_extrinsic_note"] = (f"not estimated: the motion does not make it observable (score "
-                                             f"contrast {est['contrast']:.3g} < {MIN_EXTRINSIC_CONTRAST})")
+            extra["oxiod_extrinsic_note"] = (
+                f"not estimated: the motion does not make it observable (score "
+                f"contrast {est['contrast']:.3g} < {MIN_EXTRINSIC_CONTRAST})"
+            )
         elif est is not None:
-            extra.update({
-                "oxiod_extrinsic_phone_to_marker_xyzw": [round(float(v), 9) for v in est["x_xyzw"]],
-                "oxiod_world_yaw_offset_rad": round(est["psi_rad"], 9),
-                "oxiod_extrinsic_residual_deg": round(est["residual_deg"], 4),
-                "oxiod_extrinsic_note": "estimate, NOT applied: R_wb(phone) = R(gt/q) * X^-1 with "
-                                        "X = oxiod_extrinsic_phone_to_marker_xyzw; device/q = Rz(yaw offset) R_wb",
-            })
+            extra.update(
+                {
+                    "oxiod_extrinsic_phone_to_marker_xyzw": [round(float(v), 9) for v in est["x_xyzw"]],
+                    "oxiod_world_yaw_offset_rad": round(est["psi_rad"], 9),
+                    "oxiod_extrinsic_residual_deg": round(est["residual_deg"], 4),
+                    "oxiod_extrinsic_note": "estimate, NOT applied: R_wb(phone) = R(gt/q) * X^-1 with "
+                    "X = oxiod_extrinsic_phone_to_marker_xyzw; device/q = Rz(yaw offset) R_wb",
+                }
+            )
     return seq.replace(attrs={**seq.attrs, **extra})
 
 

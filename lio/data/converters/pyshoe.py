@@ -107,8 +107,9 @@ def _loadmat(path: Path) -> dict:
     try:
         return scipy.io.loadmat(str(path))
     except Exception as exc:  # scipy raises ValueError/OSError/TypeError/zlib errors/... on bad files
-        raise LioError(f"not a readable MATLAB file (truncated or corrupt?): {exc.__class__.__name__}: {exc}",
-                       path=path) from None
+        raise LioError(
+            f"not a readable MATLAB file (truncated or corrupt?): {exc.__class__.__name__}: {exc}", path=path
+        ) from None
 
 
 def _numeric(m: dict, key: str, path: Path, *, required: bool = True) -> np.ndarray | None:
@@ -151,7 +152,7 @@ def _string(m: dict, key: str) -> str | None:
 def runs(mask: np.ndarray) -> list[tuple[int, int]]:
     """Half-open index ranges ``[start, stop)`` where ``mask`` is true."""
     d = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
-    return list(zip(np.nonzero(d == 1)[0].tolist(), np.nonzero(d == -1)[0].tolist()))
+    return list(zip(np.nonzero(d == 1)[0].tolist(), np.nonzero(d == -1)[0].tolist(), strict=True))
 
 
 def rest_periods(t: np.ndarray, zv: np.ndarray, merge_gap_s: float = ZV_MERGE_GAP_S) -> list[tuple[int, int]]:
@@ -186,8 +187,9 @@ def level_quaternion_xyzw(acc_mean: np.ndarray) -> np.ndarray:
     return Rotation.from_euler("ZYX", [0.0, pitch, roll]).as_quat()
 
 
-def estimate_orientation(t: np.ndarray, acc: np.ndarray, gyro: np.ndarray, zv: np.ndarray, q0_xyzw: np.ndarray,
-                         gain: float = MADGWICK_GAIN) -> Rotation:
+def estimate_orientation(
+    t: np.ndarray, acc: np.ndarray, gyro: np.ndarray, zv: np.ndarray, q0_xyzw: np.ndarray, gain: float = MADGWICK_GAIN
+) -> Rotation:
     """``ahrs`` Madgwick (IMU), accelerometer used only at zero-velocity samples; returns ``R_wb``."""
     from ahrs.filters import Madgwick
 
@@ -205,14 +207,15 @@ def estimate_orientation(t: np.ndarray, acc: np.ndarray, gyro: np.ndarray, zv: n
     return Rotation.from_quat(np.concatenate([Q[:, 1:], Q[:, :1]], axis=1))
 
 
-def zupt_strides(t: np.ndarray, R_wb: Rotation, acc: np.ndarray, zv: np.ndarray, p_ref: np.ndarray,
-                 g_m_s2: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def zupt_strides(
+    t: np.ndarray, R_wb: Rotation, acc: np.ndarray, zv: np.ndarray, p_ref: np.ndarray, g_m_s2: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per swing between rest periods: horizontal ZUPT displacement in the estimator frame,
     the reference displacement over the same interval, and the swing's mid time."""
     a_w = R_wb.apply(acc) - np.array([0.0, 0.0, g_m_s2])
     rests = rest_periods(t, zv)
     d_est, d_ref, t_mid = [], [], []
-    for (_, e1), (s2, _) in zip(rests[:-1], rests[1:]):
+    for (_, e1), (s2, _) in zip(rests[:-1], rests[1:], strict=True):
         a, b = e1 - 1, s2  # last rest sample before, first rest sample after the swing
         if not SWING_S[0] <= t[b] - t[a] <= SWING_S[1]:
             continue
@@ -245,8 +248,13 @@ def yaw_fit_report(d_est: np.ndarray, d_ref: np.ndarray, t_mid: np.ndarray) -> d
     rms = float(np.sqrt(np.mean(np.sum(res**2, axis=1))))
     length = float(np.sqrt(np.mean(np.sum(d_ref**2, axis=1))))
     long = np.linalg.norm(d_ref, axis=1) > LONG_STRIDE_M
-    out = {"psi": psi, "yaw_fit_strides": int(d_est.shape[0]), "yaw_fit_long_strides": int(long.sum()),
-           "yaw_fit_rms_m": round(rms, 4), "yaw_fit_rel_rms": round(rms / length, 4) if length > 0 else None}
+    out = {
+        "psi": psi,
+        "yaw_fit_strides": int(d_est.shape[0]),
+        "yaw_fit_long_strides": int(long.sum()),
+        "yaw_fit_rms_m": round(rms, 4),
+        "yaw_fit_rel_rms": round(rms / length, 4) if length > 0 else None,
+    }
     if long.any():
         c, s = np.cos(psi), np.sin(psi)
         de = d_est[long] @ np.array([[c, -s], [s, c]]).T
@@ -257,7 +265,8 @@ def yaw_fit_report(d_est: np.ndarray, d_ref: np.ndarray, t_mid: np.ndarray) -> d
             slope = np.polyfit(t_mid[long] - t_mid[long].mean(), ang, 1)[0]
             out["yaw_fit_drift_deg_per_s"] = round(float(np.degrees(slope)), 4)
     out["yaw_fit_reliable"] = bool(
-        long.sum() >= MIN_LONG_STRIDES and out["yaw_fit_rel_rms"] is not None
+        long.sum() >= MIN_LONG_STRIDES
+        and out["yaw_fit_rel_rms"] is not None
         and out["yaw_fit_rel_rms"] < MAX_REL_RESIDUAL
     )
     return out
@@ -275,8 +284,9 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
     t = check_time(_vector(m, "ts", n, path), "ts", str(path))
     gt = _numeric(m, "gt", path)
     if gt.ndim != 2 or gt.shape[1] != 3 or gt.shape[0] != n:
-        raise LioError(f"shape {gt.shape}, expected ({n}, 3) Vicon positions on the imu timestamps",
-                       path=path, field="gt")
+        raise LioError(
+            f"shape {gt.shape}, expected ({n}, 3) Vicon positions on the imu timestamps", path=path, field="gt"
+        )
     acc_s, gyro_s = imu[:, :3], imu[:, 3:]
 
     # zero-velocity labels
@@ -335,7 +345,7 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
     }
     err = _numeric(m, "trial_error", path, required=False)
     if err is not None and err.size == len(DETECTORS):
-        attrs["pyshoe_trial_error_m"] = dict(zip(DETECTORS, np.round(err.ravel(), 4).tolist()))
+        attrs["pyshoe_trial_error_m"] = dict(zip(DETECTORS, np.round(err.ravel(), 4).tolist(), strict=True))
     if best is not None:
         attrs["pyshoe_best_detector"] = best
     be = _numeric(m, "best_error", path, required=False)

@@ -33,10 +33,10 @@ import numpy as np
 
 from lio.data.converters._phone import (
     check_rate,
+    names_for_folders,
     official_from_lists,
     read_list,
     safe_name,
-    names_for_folders,
     unit_quaternions,
     with_gravity_check,
 )
@@ -71,7 +71,7 @@ def read_header_csv(path: Path, required: tuple[str, ...] = REQUIRED_COLUMNS) ->
     """
     require_file(path)
     try:
-        with open(path, "r", errors="replace") as fh:
+        with open(path, errors="replace") as fh:
             first = fh.readline()
     except OSError as exc:
         raise LioError(f"cannot read ({exc.strerror})", path=path) from None
@@ -125,10 +125,12 @@ def load_ridi_csv(
     gyro = _stack(cols, ("gyro_x", "gyro_y", "gyro_z"))
     acc = _stack(cols, ("acce_x", "acce_y", "acce_z"))
     pos = _stack(cols, ("pos_x", "pos_y", "pos_z"))
-    q_ori = unit_quaternions(quat_wxyz_to_xyzw(_stack(cols, ("ori_w", "ori_x", "ori_y", "ori_z"))),
-                             path=csv, field="ori_w/x/y/z")
-    q_rv = unit_quaternions(quat_wxyz_to_xyzw(_stack(cols, ("rv_w", "rv_x", "rv_y", "rv_z"))),
-                            path=csv, field="rv_w/x/y/z")
+    q_ori = unit_quaternions(
+        quat_wxyz_to_xyzw(_stack(cols, ("ori_w", "ori_x", "ori_y", "ori_z"))), path=csv, field="ori_w/x/y/z"
+    )
+    q_rv = unit_quaternions(
+        quat_wxyz_to_xyzw(_stack(cols, ("rv_w", "rv_x", "rv_y", "rv_z"))), path=csv, field="rv_w/x/y/z"
+    )
     r_gt = Rotation.from_quat(q_ori)
     if gt_rotation is not None:
         r_gt = gt_rotation(r_gt)
@@ -206,8 +208,13 @@ def discover(src: Path) -> list[tuple[str, Path]]:
 
 def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
     csv = Path(path) / "processed" / "data.csv"
-    return load_ridi_csv(name, csv, imu_rate_hz, source=f"ridi:{path}",
-                         notes="RIDI: Tango phone; IMU interpolated to Tango pose times by the data set.")
+    return load_ridi_csv(
+        name,
+        csv,
+        imu_rate_hz,
+        source=f"ridi:{path}",
+        notes="RIDI: Tango phone; IMU interpolated to Tango pose times by the data set.",
+    )
 
 
 def official_splits(src: Path, names: list[str]) -> dict[str, list[str]] | None:

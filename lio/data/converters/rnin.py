@@ -56,8 +56,7 @@ DESCRIPTION = "RNIN-VIO SenseINS: data_{train,val,test}/<k>/SenseINS.csv (non-un
 CSV_NAME = "SenseINS.csv"
 SPLIT_DIRS = {"train": "data_train", "val": "data_val", "test": "data_test"}
 #: (unit, factor to seconds, median-step band in that unit) for a 100 Hz - 1 kHz IMU.
-TIME_UNITS = (("s", 1.0, (1e-4, 2e-2)), ("ms", 1e-3, (0.1, 20.0)), ("us", 1e-6, (100.0, 2e4)),
-              ("ns", 1e-9, (1e5, 2e7)))
+TIME_UNITS = (("s", 1.0, (1e-4, 2e-2)), ("ms", 1e-3, (0.1, 20.0)), ("us", 1e-6, (100.0, 2e4)), ("ns", 1e-9, (1e5, 2e7)))
 
 _AXES = ("x", "y", "z")
 #: canonical key -> accepted spellings (normalised header names), first match wins.
@@ -125,7 +124,7 @@ def read_senseins(csv: Path) -> dict[str, np.ndarray]:
     require_file(csv)
     header_line, header_no, ncommas, data_lines = None, 0, 0, []
     try:
-        with open(csv, "r", errors="replace") as fh:
+        with open(csv, errors="replace") as fh:
             for lineno, ln in enumerate(fh, start=1):  # pass 1: header and row shapes, streamed
                 if not ln.strip():
                     continue
@@ -133,8 +132,10 @@ def read_senseins(csv: Path) -> dict[str, np.ndarray]:
                     header_line, header_no, ncommas = ln, lineno, ln.count(",")
                     continue
                 if ln.count(",") != ncommas:
-                    raise LioError(f"row {lineno} has {ln.count(',') + 1} cells, header has {ncommas + 1} "
-                                   "(truncated file?)", path=csv)
+                    raise LioError(
+                        f"row {lineno} has {ln.count(',') + 1} cells, header has {ncommas + 1} (truncated file?)",
+                        path=csv,
+                    )
                 data_lines.append(lineno)
     except OSError as exc:
         raise LioError(f"unreadable ({exc.__class__.__name__})", path=csv) from None
@@ -161,8 +162,9 @@ def read_senseins(csv: Path) -> dict[str, np.ndarray]:
         raise LioError(f"only {len(data_lines)} data rows", path=csv)
     cols = sorted(set(index.values()))
     try:  # pass 2: the used columns only, in C
-        table = np.loadtxt(csv, delimiter=",", skiprows=header_no, usecols=cols, dtype=np.float64, ndmin=2,
-                           comments=None)
+        table = np.loadtxt(
+            csv, delimiter=",", skiprows=header_no, usecols=cols, dtype=np.float64, ndmin=2, comments=None
+        )
     except ValueError:
         _locate_bad_cell(csv, header, cols, header_no)
         raise LioError("unparsable numbers", path=csv) from None
@@ -180,7 +182,7 @@ def read_senseins(csv: Path) -> dict[str, np.ndarray]:
 
 def _locate_bad_cell(csv: Path, header: list[str], cols: list[int], header_no: int) -> None:
     """Slow path after a parse failure: raise :class:`LioError` naming the first bad row and column."""
-    with open(csv, "r", errors="replace") as fh:
+    with open(csv, errors="replace") as fh:
         for lineno, ln in enumerate(fh, start=1):
             if lineno <= header_no or not ln.strip():
                 continue
@@ -210,8 +212,9 @@ def _time_unit(t_raw: np.ndarray, csv: Path) -> tuple[str, float]:
     for unit, factor, (lo, hi) in TIME_UNITS:
         if lo <= med <= hi:
             return unit, factor
-    raise LioError(f"median time step {med:.6g} fits no time unit (s/ms/us/ns) of a 100 Hz-1 kHz IMU",
-                   path=csv, field="times")
+    raise LioError(
+        f"median time step {med:.6g} fits no time unit (s/ms/us/ns) of a 100 Hz-1 kHz IMU", path=csv, field="times"
+    )
 
 
 def _usable_gt(cols: dict[str, np.ndarray]) -> tuple[bool, str]:
@@ -233,8 +236,13 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
     unit, factor = _time_unit(cols["time"], csv)
     t = check_time(cols["time"] * factor, "times", str(csv))
     gyro, acc = _stack(cols, GYRO), _stack(cols, ACCE)
-    attrs: dict = {"dataset": "rnin", "time_unit_read": unit, "quaternion_order_read": "wxyz (gt_q_w.., vio_q_w..)",
-                   "imu_frame": "phone body frame, as recorded", "world_frame": "gravity-aligned z-up (BVIO / VICON)"}
+    attrs: dict = {
+        "dataset": "rnin",
+        "time_unit_read": unit,
+        "quaternion_order_read": "wxyz (gt_q_w.., vio_q_w..)",
+        "imu_frame": "phone body frame, as recorded",
+        "world_frame": "gravity-aligned z-up (BVIO / VICON)",
+    }
     bg, ba = _stack(cols, BG), _stack(cols, BA)
     removed = []
     if bg is not None:
@@ -259,8 +267,12 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
         q = normalize_quat_xyzw(quat_wxyz_to_xyzw(q_wxyz), where=field)
     except LioError as exc:
         raise LioError(str(exc), path=csv) from None
-    f_w = check_world_gravity(np.mean(Rotation.from_quat(q).apply(acc), axis=0), path=csv, field=field,
-                              what=f"accelerometer rotated by {field}")
+    f_w = check_world_gravity(
+        np.mean(Rotation.from_quat(q).apply(acc), axis=0),
+        path=csv,
+        field=field,
+        what=f"accelerometer rotated by {field}",
+    )
     attrs["mean_world_specific_force_m_s2"] = np.round(f_w, 4).tolist()
     return build_sequence(
         name,

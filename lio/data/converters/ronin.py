@@ -37,11 +37,11 @@ import numpy as np
 
 from lio.data.converters._phone import (
     check_rate,
+    names_for_folders,
     official_from_lists,
     read_list,
     rot_wxyz,
     safe_name,
-    names_for_folders,
     unit_quaternions,
     with_gravity_check,
 )
@@ -118,8 +118,9 @@ def _dataset(f, key: str, path: Path, tail: tuple[int, ...], required: bool = Tr
     except LioError:
         raise
     except (OSError, KeyError, ValueError, TypeError, RuntimeError) as exc:
-        raise LioError(f"unreadable (truncated or corrupt file?): {exc.__class__.__name__}", path=path,
-                       field=key) from None
+        raise LioError(
+            f"unreadable (truncated or corrupt file?): {exc.__class__.__name__}", path=path, field=key
+        ) from None
     if arr.dtype.kind not in "fiu":
         raise LioError(f"expected numbers, got dtype {arr.dtype}", path=path, field=key)
     arr = arr.astype(np.float64)
@@ -182,8 +183,10 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
             group = "pose" if key.startswith("tango") else "synced"
             raise LioError(f"{arr.shape[0]} rows but synced/time has {n}", path=h5, field=f"{group}/{key}")
 
-    attrs: dict = {"time_unit_read": "s", "quaternion_order_read": "wxyz (synced/game_rv, pose/tango_ori, "
-                   "info.start_calibration)"}
+    attrs: dict = {
+        "time_unit_read": "s",
+        "quaternion_order_read": "wxyz (synced/game_rv, pose/tango_ori, info.start_calibration)",
+    }
     bias_g = _info_vec(info, "imu_init_gyro_bias", 3, info_path)
     if d["gyro_uncalib"] is not None and bias_g is not None:
         gyro = d["gyro_uncalib"] - bias_g
@@ -211,8 +214,9 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
 
     sf = info.get("start_frame", 0)
     if isinstance(sf, bool) or not isinstance(sf, (int, float)) or sf != int(sf) or not 0 <= int(sf) < n - 1:
-        raise LioError(f"must be an integer frame index in [0, {n - 1}), got {sf!r}", path=info_path,
-                       field="start_frame")
+        raise LioError(
+            f"must be an integer frame index in [0, {n - 1}), got {sf!r}", path=info_path, field="start_frame"
+        )
     sf = int(sf)
     attrs["start_frame"] = sf
 
@@ -227,11 +231,13 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
         rotor = Rotation.from_quat(q_tango0[0]) * rot_wxyz(calib) * r_grv[0].inv()
         r_gt = rotor * r_grv
         gt_kw = dict(gt_t_s=t[sf:], gt_p_w_m=d["tango_pos"][sf:], gt_q_wb_xyzw=r_gt[sf:].as_quat())
-        attrs.update({
-            "gt_position_source": "pose/tango_pos: the chest-mounted Tango, not the phone",
-            "gt_orientation_source": "phone game_rv aligned to the Tango world at frame 0: "
-                                     "tango_ori[0] * start_calibration * game_rv[0]^-1 * game_rv(t)",
-        })
+        attrs.update(
+            {
+                "gt_position_source": "pose/tango_pos: the chest-mounted Tango, not the phone",
+                "gt_orientation_source": "phone game_rv aligned to the Tango world at frame 0: "
+                "tango_ori[0] * start_calibration * game_rv[0]^-1 * game_rv(t)",
+            }
+        )
     else:
         attrs["gt_position_source"] = "none (unannotated sequence)"
     attrs["device_orientation_source"] = "synced/game_rv as recorded (own arbitrary-yaw world)"
@@ -248,7 +254,7 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
         device_t_s=t[sf:],
         device_q_wb_xyzw=q_grv[sf:],
         notes="RoNIN: position is the chest Tango; orientation is the phone's game rotation vector aligned to "
-              "the Tango world at the first frame (RoNIN's loader).",
+        "the Tango world at the first frame (RoNIN's loader).",
         attrs=attrs,
         path=h5,
         **gt_kw,

@@ -98,8 +98,9 @@ def _quaternion_order(desc: dict | None, path: Path) -> str:
     try:
         width = sum(int(c.split("(")[1].split(")")[0]) for c in cols)
     except (IndexError, ValueError):
-        raise LioError(f"entries must look like 'name(width)', got {cols}", path=p,
-                       field="columns_name(width)") from None
+        raise LioError(
+            f"entries must look like 'name(width)', got {cols}", path=p, field="columns_name(width)"
+        ) from None
     if width != NCOLS:
         raise LioError(f"columns add up to {width}, expected {NCOLS}", path=p, field="columns_name(width)")
     quat = [c for c in cols if c.lower().startswith("q")]
@@ -156,8 +157,12 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
         q = normalize_quat_xyzw(q_raw, where="qxyzw_World_Device")
     except LioError as exc:
         raise LioError(str(exc), path=npy) from None
-    f_w = check_world_gravity(np.mean(acc_w, axis=0), path=npy, field="acc_compensated_rotated_in_World",
-                              what="world-frame specific force (is the world z-up?)")
+    f_w = check_world_gravity(
+        np.mean(acc_w, axis=0),
+        path=npy,
+        field="acc_compensated_rotated_in_World",
+        what="world-frame specific force (is the world z-up?)",
+    )
     R_wd = Rotation.from_quat(q)
     gyro_b = R_wd.inv().apply(gyro_w)
     acc_b = R_wd.inv().apply(acc_w)
