@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import lightning as L
 import numpy as np
@@ -91,18 +91,21 @@ class ResumableLoader(DataLoader):
         super().__init__(*args, **kwargs)
         self._delivered = 0
 
+    def _epoch_sampler(self) -> EpochBatchSampler:
+        return cast(EpochBatchSampler, self.batch_sampler)
+
     def __iter__(self):
-        sampler: EpochBatchSampler = self.batch_sampler  # type: ignore[assignment]
+        sampler = self._epoch_sampler()
         self._delivered = sampler.skip_batches
         for batch in super().__iter__():
             self._delivered += 1
             yield batch
 
     def state_dict(self) -> dict[str, int]:
-        return {"epoch": self.batch_sampler.epoch, "batches_delivered": self._delivered}
+        return {"epoch": self._epoch_sampler().epoch, "batches_delivered": self._delivered}
 
     def load_state_dict(self, state: dict[str, int]) -> None:
-        sampler: EpochBatchSampler = self.batch_sampler  # type: ignore[assignment]
+        sampler = self._epoch_sampler()
         sampler.set_epoch(int(state["epoch"]))
         done = int(state["batches_delivered"])
         sampler.skip_batches = done if done < len(sampler) else 0
@@ -118,6 +121,7 @@ class WindowDataModule(L.LightningDataModule):
         if not Path(config.dir).is_dir():
             raise LioError("data folder does not exist", path=config.dir, field="data.dir")
         self.config, self.batch_size, self.seed = config, int(batch_size), int(seed)
+        self.data_dir = Path(config.dir)
         self.train_ds: WindowDataset | None = None
         self.val_ds: WindowDataset | None = None
 
@@ -125,7 +129,7 @@ class WindowDataModule(L.LightningDataModule):
         c = self.config
         if self.train_ds is None:
             self.train_ds = WindowDataset.from_split(
-                c.dir,
+                self.data_dir,
                 "train",
                 WindowConfig(c.window_s, c.stride_samples, c.orientation_source, c.random_shift),
                 c.augment,
@@ -133,7 +137,7 @@ class WindowDataModule(L.LightningDataModule):
                 seed=self.seed,
             )
             self.val_ds = WindowDataset.from_split(
-                c.dir,
+                self.data_dir,
                 "val",
                 WindowConfig(c.window_s, c.val_stride_samples, c.orientation_source, False),
                 None,
@@ -160,12 +164,21 @@ class WindowDataModule(L.LightningDataModule):
             persistent_workers=False,
         )
 
+    def datasets(self) -> tuple[WindowDataset, WindowDataset]:
+        """The train and val datasets (after :meth:`setup`)."""
+        assert self.train_ds is not None and self.val_ds is not None, "setup() first"
+        return self.train_ds, self.val_ds
+
     def train_dataloader(self) -> ResumableLoader:
-        return self._loader(self.train_ds, train=True)
+        return self._loader(self.datasets()[0], train=True)
 
     def val_dataloader(self) -> DataLoader:
         # every rank validates the whole (small) val split, so the integrated-window ATE sees whole sequences
-        sampler = EpochBatchSampler(self.val_ds, self.batch_size, seed=0, shuffle=False, drop_last=False)
+        val_ds = self.datasets()[1]
+        sampler = EpochBatchSampler(val_ds, self.batch_size, seed=0, shuffle=False, drop_last=False)
         return DataLoader(
-            self.val_ds, batch_sampler=sampler, collate_fn=collate_windows, num_workers=self.config.num_workers
+            val_ds,  # type: ignore[arg-type]  # map-style by duck typing: lio/data does not import torch
+            batch_sampler=sampler,
+            collate_fn=collate_windows,  # type: ignore[arg-type]  # batched __getitems__ hands it a dict
+            num_workers=self.config.num_workers,
         )

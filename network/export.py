@@ -70,8 +70,9 @@ def load_checkpoint_model(ckpt: str | Path) -> tuple[nn.Module, dict[str, Any]]:
             path=ckpt,
         )
     hp = state.get("hyper_parameters") if isinstance(state, dict) else None
-    cfg = hp.get("config") if isinstance(hp, dict) else None
-    mcfg = cfg.get("model") if isinstance(cfg, dict) else None
+    raw_cfg = hp.get("config") if isinstance(hp, dict) else None
+    cfg: dict[str, Any] = raw_cfg if isinstance(raw_cfg, dict) else {}
+    mcfg = cfg.get("model")
     if (
         not isinstance(mcfg, dict)
         or not isinstance(mcfg.get("name"), str)
@@ -100,9 +101,10 @@ def load_checkpoint_model(ckpt: str | Path) -> tuple[nn.Module, dict[str, Any]]:
 def metadata(cfg: dict[str, Any], model: nn.Module) -> dict[str, Any]:
     data = cfg.get("data", {})
     window_s = float(data.get("window_s", 1.0))
-    trained_on = cfg.get("trained_on") or {}
+    trained_on: dict[str, Any] = cfg.get("trained_on") or {}
     # the data's rate as recorded at training; older checkpoints: the model's nominal window over T
-    window = int(trained_on.get("window_samples") or getattr(getattr(model, "config", None), "window", 200))
+    nominal_window: int = getattr(getattr(model, "config", None), "window", 200)
+    window = int(trained_on.get("window_samples") or nominal_window)
     rate = float(trained_on.get("imu_rate_hz") or window / window_s)
     return {
         "export_format": EXPORT_FORMAT,

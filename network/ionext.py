@@ -189,14 +189,14 @@ class _DynDWConvFn(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:  # type: ignore[override]
+    def forward(ctx, x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
         pad = weight.shape[-1] // 2
         ctx.save_for_backward(x, weight)
         return _dw_conv_raw(x, weight, bias, pad)
 
     @staticmethod
     @torch.autograd.function.once_differentiable
-    def backward(ctx, grad: Tensor):  # type: ignore[override]
+    def backward(ctx, grad: Tensor):
         x, weight = ctx.saved_tensors
         pad = weight.shape[-1] // 2
         grad = grad.contiguous()
@@ -310,12 +310,11 @@ class ADM(nn.Module):
                 base = offsets[j][i] + torch.arange(h)[:, None] * k + torch.arange(k)[None, :]
                 index[j * h : (j + 1) * h, i, left : left + k] = base
         self.register_buffer("tap_index", index, persistent=False)
+        self.w1_weight: nn.Parameter | None = None
+        self.w1_bias: nn.Parameter | None = None
         if self.dynamic:
             self.w1_weight = nn.Parameter(torch.empty(n_w, nb * h, h))
             self.w1_bias = nn.Parameter(torch.empty(n_w, nb * h))
-        else:
-            self.w1_weight = None
-            self.w1_bias = None
         self.w2 = nn.Linear(channels, channels)
         self.reset_parameters()
 
@@ -342,7 +341,7 @@ class ADM(nn.Module):
 
     def kernel_bank(self) -> Tensor:
         """All kernels, zero-padded (centred) to k_max: (C, n_branches, k_max)."""
-        flat = F.pad(self.dw_weight, (0, 1)).index_select(0, self.tap_index.reshape(-1))
+        flat = F.pad(self.dw_weight, (0, 1)).index_select(0, self.tap_index.reshape(-1))  # type: ignore[operator]
         return flat.reshape(self.channels, self.n_branches, self.k_max)
 
     def _softmax(self, logits: Tensor) -> Tensor:
@@ -519,14 +518,14 @@ class Stage(nn.Module):
         if self.downsample is not None:
             x = self.downsample.forward_ref(x)
         for blk in self.blocks:
-            x = blk.forward_ref(x)
+            x = blk.forward_ref(x)  # type: ignore[operator]
         return x
 
     def forward_fast(self, x: Tensor) -> Tensor:
         if self.downsample is not None:
             x = self.downsample.forward_fast(x)
         for blk in self.blocks:
-            x = blk.forward_fast(x)
+            x = blk.forward_fast(x)  # type: ignore[operator]
         return x
 
 
@@ -567,7 +566,7 @@ class IONext(nn.Module):
     def features_ref(self, x: Tensor) -> Tensor:
         x = self.stem_norm(self.stem(x))
         for stage in self.stages:
-            x = stage.forward_ref(x)
+            x = stage.forward_ref(x)  # type: ignore[operator]
         return self.head_norm(x).mean(-1)
 
     def features_fast(self, x: Tensor) -> Tensor:
@@ -579,7 +578,7 @@ class IONext(nn.Module):
         x = F.linear(patches, self.stem.weight.reshape(self.stem.out_channels, c_in * k), self.stem.bias)
         x = self.stem_norm(_rows(x)).reshape(x.shape)
         for stage in self.stages:
-            x = stage.forward_fast(x)
+            x = stage.forward_fast(x)  # type: ignore[operator]
         x = self.head_norm(_rows(x)).reshape(x.shape)
         return x.mean(0)
 

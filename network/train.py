@@ -142,8 +142,10 @@ class VelocityModule(L.LightningModule):
             return
         rows = {k: np.concatenate([r[k] for r in self._val_rows]) for k in self._val_rows[0]}
         self._val_rows.clear()
-        dm: WindowDataModule = self.trainer.datamodule
-        dt = dm.config.val_stride_samples / dm.val_ds.imu_rate_hz
+        dm: WindowDataModule = self.trainer.datamodule  # type: ignore[attr-defined]
+        rate_hz = dm.datasets()[1].imu_rate_hz
+        assert rate_hz is not None  # set by the dataset's first sequence
+        dt = dm.config.val_stride_samples / rate_hz
         ates, lengths = [], []
         for s in np.unique(rows["seq"]):
             sel = np.nonzero(rows["seq"] == s)[0]
@@ -159,7 +161,7 @@ class VelocityModule(L.LightningModule):
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         """Record what the windows were cut from (the export metadata and ``lio filter`` check it)."""
         try:
-            ds = getattr(self.trainer.datamodule, "train_ds", None)
+            ds = getattr(self.trainer.datamodule, "train_ds", None)  # type: ignore[attr-defined]
         except RuntimeError:  # not attached to a Trainer
             ds = None
         if ds is not None:
@@ -230,7 +232,7 @@ def train(
     from lightning.pytorch.utilities import rank_zero_only
 
     out = Path(out)
-    leader = rank_zero_only.rank == 0  # DDP children re-run the command: only rank 0 checks and writes
+    leader = rank_zero_only.rank == 0  # type: ignore[attr-defined]  # DDP children re-run the command: only rank 0 checks and writes
     if leader:
         ckpt_path = prepare_run_dir(out, resume, to_dict(cfg)["model"])
     else:
@@ -308,7 +310,7 @@ def _fit(
         devices=t.devices,
         num_nodes=t.num_nodes,
         strategy=t.strategy,
-        precision=t.precision,
+        precision=t.precision,  # type: ignore[arg-type]  # a str that Lightning checks
         gradient_clip_val=o.grad_clip_norm,
         limit_train_batches=o.limit_train_batches,
         limit_val_batches=o.limit_val_batches,

@@ -171,9 +171,9 @@ def validate(seq: Sequence, path: str | Path | None = None) -> Sequence:
         gp = _check_array(seq.gt.p_w_m, (3,), "gt/p", p)
         gq = check_quaternions(seq.gt.q_wb_xyzw, "gt/q_xyzw", p)
         gv = None if seq.gt.v_w_m_s is None else _check_array(seq.gt.v_w_m_s, (3,), "gt/v", p)
-        for name, arr in (("gt/p", gp), ("gt/q_xyzw", gq), ("gt/v", gv)):
-            if arr is not None and arr.shape[0] != gt_t.shape[0]:
-                raise LioError(f"{arr.shape[0]} rows but gt/t has {gt_t.shape[0]}", path=p, field=name)
+        for name, col in (("gt/p", gp), ("gt/q_xyzw", gq), ("gt/v", gv)):
+            if col is not None and col.shape[0] != gt_t.shape[0]:
+                raise LioError(f"{col.shape[0]} rows but gt/t has {gt_t.shape[0]}", path=p, field=name)
         if gt_t[-1] < t[0] or gt_t[0] > t[-1]:
             raise LioError("ground truth does not overlap the IMU time span", path=p, field="gt/t")
         gt = GroundTruth(gt_t, gp, gq, gv)
@@ -316,20 +316,21 @@ def read_sequence(path: str | Path) -> Sequence:
         with f:
             _check_version(f, path)
 
-            def get(key: str, required: bool = True) -> np.ndarray | None:
+            def get(key: str) -> np.ndarray:
                 if key not in f:
-                    if required:
-                        raise LioError("missing dataset", path=path, field=key)
-                    return None
+                    raise LioError("missing dataset", path=path, field=key)
                 try:
                     return np.asarray(f[key][()])
                 except (OSError, KeyError, TypeError) as exc:
                     raise LioError(f"unreadable ({exc})", path=path, field=key) from None
 
+            def get_opt(key: str) -> np.ndarray | None:
+                return get(key) if key in f else None
+
             imu = ImuData(get("imu/t"), get("imu/gyro"), get("imu/acc"))
             gt = None
             if "gt" in f:
-                gt = GroundTruth(get("gt/t"), get("gt/p"), get("gt/q_xyzw"), get("gt/v", required=False))
+                gt = GroundTruth(get("gt/t"), get("gt/p"), get("gt/q_xyzw"), get_opt("gt/v"))
             rate = _rate_attr(f, path)
             attrs = {}
             for k, v in f.attrs.items():
@@ -341,7 +342,7 @@ def read_sequence(path: str | Path) -> Sequence:
                 imu=imu,
                 imu_rate_hz=rate,
                 gt=gt,
-                device_q_wb_xyzw=get("device/q_xyzw", required=False),
+                device_q_wb_xyzw=get_opt("device/q_xyzw"),
                 source=_text_attr(f, "source"),
                 notes=_text_attr(f, "notes"),
                 attrs=attrs,

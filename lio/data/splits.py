@@ -36,7 +36,7 @@ def random_split(names: list[str], seed: int = 0, ratios: tuple[int, int, int] =
 
 def write_splits(out_dir: Path, splits: dict[str, list[str]], method: str) -> Path:
     """Write ``splits.json`` recording how the lists were made (``method``)."""
-    doc = {k: list(splits.get(k, [])) for k in SPLIT_NAMES}
+    doc: dict[str, list[str] | str] = {k: list(splits.get(k, [])) for k in SPLIT_NAMES}
     doc["method"] = method
     path = Path(out_dir) / "splits.json"
     tmp = path.with_suffix(".json.tmp")

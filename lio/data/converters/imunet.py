@@ -26,6 +26,7 @@ list are converted but left out of all three splits.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 from lio.data.converters import ridi
 from lio.data.converters._phone import official_from_lists, read_list, safe_name
@@ -64,13 +65,13 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
     path = Path(path)
     csv = path / "processed" / "data.csv"
     dev = device_of(path.name)
-    common = dict(source=f"imunet:{path}")
-    tango = dict(
+    common: dict[str, Any] = dict(source=f"imunet:{path}")
+    tango: dict[str, Any] = dict(
         gt_rotation=None,
         notes="IMUNet: Tango phone, Tango VIO pose (RIDI method).",
         attrs={"imunet_device": dev or "unknown", "gt_convention": "tango: ori is R_wb"},
     )
-    arcore = dict(
+    arcore: dict[str, Any] = dict(
         gt_rotation=arcore_to_body,
         notes="IMUNet: ARCore phone; gt orientation = Rx(90) * ori * Rz(90) (y-up camera pose -> "
         "z-up Android body), position as published (already z-up).",

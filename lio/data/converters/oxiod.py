@@ -70,6 +70,7 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -243,7 +244,10 @@ def _read_imu(path: Path) -> dict:
 
 
 def _vicon_path(imu_path: Path) -> Path:
-    k = _IMU_RE.match(imu_path.name).group(1)
+    match = _IMU_RE.match(imu_path.name)
+    if match is None:
+        raise LioError("not an OxIOD IMU file name (imuK.csv)", path=imu_path)
+    k = match.group(1)
     for stem in ("vi", "hand"):
         p = imu_path.parent / f"{stem}{k}.csv"
         if p.is_file():
@@ -382,7 +386,7 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
         path=imu_path,
     )
     # The marker orientation is not the IMU's, so the gravity self-check is recorded, not enforced.
-    extra = {}
+    extra: dict[str, Any] = {}
     tilt = gravity_tilt_deg(seq)
     if tilt is not None:
         extra["gravity_check_deg"] = round(tilt, 3)

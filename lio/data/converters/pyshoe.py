@@ -58,6 +58,7 @@ No official splits (seeded 8:1:1).
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal, overload
 
 import numpy as np
 
@@ -112,6 +113,10 @@ def _loadmat(path: Path) -> dict:
         ) from None
 
 
+@overload
+def _numeric(m: dict, key: str, path: Path, *, required: Literal[True] = True) -> np.ndarray: ...
+@overload
+def _numeric(m: dict, key: str, path: Path, *, required: bool) -> np.ndarray | None: ...
 def _numeric(m: dict, key: str, path: Path, *, required: bool = True) -> np.ndarray | None:
     if key not in m:
         if required:
@@ -127,6 +132,10 @@ def _numeric(m: dict, key: str, path: Path, *, required: bool = True) -> np.ndar
     return arr
 
 
+@overload
+def _vector(m: dict, key: str, n: int | None, path: Path, *, required: Literal[True] = True) -> np.ndarray: ...
+@overload
+def _vector(m: dict, key: str, n: int | None, path: Path, *, required: bool) -> np.ndarray | None: ...
 def _vector(m: dict, key: str, n: int | None, path: Path, *, required: bool = True) -> np.ndarray | None:
     arr = _numeric(m, key, path, required=required)
     if arr is None:

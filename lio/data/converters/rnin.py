@@ -200,10 +200,13 @@ def _is_float(s: str) -> bool:
         return False
 
 
-def _stack(cols: dict[str, np.ndarray], keys: list[str]) -> np.ndarray | None:
-    if not all(k in cols for k in keys):
-        return None
+def _stack(cols: dict[str, np.ndarray], keys: list[str]) -> np.ndarray:
     return np.stack([cols[k] for k in keys], axis=1)
+
+
+def _stack_opt(cols: dict[str, np.ndarray], keys: list[str]) -> np.ndarray | None:
+    """:func:`_stack`, or None when a column is absent."""
+    return _stack(cols, keys) if all(k in cols for k in keys) else None
 
 
 def _time_unit(t_raw: np.ndarray, csv: Path) -> tuple[str, float]:
@@ -218,8 +221,8 @@ def _time_unit(t_raw: np.ndarray, csv: Path) -> tuple[str, float]:
 
 
 def _usable_gt(cols: dict[str, np.ndarray]) -> tuple[bool, str]:
-    q = _stack(cols, GT_Q)
-    if q is None or _stack(cols, GT_P) is None:
+    q = _stack_opt(cols, GT_Q)
+    if q is None or _stack_opt(cols, GT_P) is None:
         return False, "gt_* columns absent"
     if np.ptp(cols["gt_q_w"]) == 0.0:
         return False, "gt_q_w is constant (no ground truth recorded)"
@@ -243,7 +246,7 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
         "imu_frame": "phone body frame, as recorded",
         "world_frame": "gravity-aligned z-up (BVIO / VICON)",
     }
-    bg, ba = _stack(cols, BG), _stack(cols, BA)
+    bg, ba = _stack_opt(cols, BG), _stack_opt(cols, BA)
     removed = []
     if bg is not None:
         gyro = gyro - bg[-1]
@@ -259,9 +262,9 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
         p, q_wxyz, v, field = _stack(cols, GT_P), _stack(cols, GT_Q), None, "gt_q"
         attrs["gt_source"] = "gt (gt_p_*, gt_q_*: VICON or other external reference)"
     else:
-        if _stack(cols, VIO_P) is None or _stack(cols, VIO_Q) is None:
+        if _stack_opt(cols, VIO_P) is None or _stack_opt(cols, VIO_Q) is None:
             raise LioError(f"ground truth unusable ({why}) and no vio_p_*/vio_q_* columns", path=csv)
-        p, q_wxyz, v, field = _stack(cols, VIO_P), _stack(cols, VIO_Q), _stack(cols, VIO_V), "vio_q"
+        p, q_wxyz, v, field = _stack(cols, VIO_P), _stack(cols, VIO_Q), _stack_opt(cols, VIO_V), "vio_q"
         attrs["gt_source"] = f"vio (BVIO pose; {why})"
     try:
         q = normalize_quat_xyzw(quat_wxyz_to_xyzw(q_wxyz), where=field)

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Literal, overload
 
 import numpy as np
 
@@ -93,6 +94,10 @@ def _read_info(path: Path) -> dict:
     return info
 
 
+@overload
+def _info_vec(info: dict, key: str, n: int, path: Path, required: Literal[True]) -> np.ndarray: ...
+@overload
+def _info_vec(info: dict, key: str, n: int, path: Path, required: bool = False) -> np.ndarray | None: ...
 def _info_vec(info: dict, key: str, n: int, path: Path, required: bool = False) -> np.ndarray | None:
     if key not in info or info[key] is None:
         if required:
@@ -107,6 +112,10 @@ def _info_vec(info: dict, key: str, n: int, path: Path, required: bool = False) 
     return v
 
 
+@overload
+def _dataset(f, key: str, path: Path, tail: tuple[int, ...], required: Literal[True] = True) -> np.ndarray: ...
+@overload
+def _dataset(f, key: str, path: Path, tail: tuple[int, ...], required: bool) -> np.ndarray | None: ...
 def _dataset(f, key: str, path: Path, tail: tuple[int, ...], required: bool = True) -> np.ndarray | None:
     """One HDF5 dataset as float64 with shape (N, *tail); LioError naming file and key."""
     try:
@@ -133,7 +142,9 @@ def _dataset(f, key: str, path: Path, tail: tuple[int, ...], required: bool = Tr
     return arr
 
 
-def _read_h5(h5: Path, need_pose: bool) -> dict[str, np.ndarray | None]:
+def _read_h5(h5: Path, need_pose: bool) -> dict[str, np.ndarray]:
+    """The datasets of ``data.hdf5`` by short name; the optional ones (gyro, gyro_uncalib, the pose)
+    only when present."""
     import h5py
 
     require_file(h5)
@@ -145,11 +156,13 @@ def _read_h5(h5: Path, need_pose: bool) -> dict[str, np.ndarray | None]:
         with f:
             out = {
                 "time": _dataset(f, "synced/time", h5, ()),
-                "gyro_uncalib": _dataset(f, "synced/gyro_uncalib", h5, (3,), required=False),
-                "gyro": _dataset(f, "synced/gyro", h5, (3,), required=False),
                 "acce": _dataset(f, "synced/acce", h5, (3,)),
                 "game_rv": _dataset(f, "synced/game_rv", h5, (4,)),
             }
+            for key in ("gyro_uncalib", "gyro"):
+                arr = _dataset(f, f"synced/{key}", h5, (3,), required=False)
+                if arr is not None:
+                    out[key] = arr
             try:
                 has_pose = "pose" in f
             except (OSError, RuntimeError) as exc:
@@ -188,13 +201,13 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
         "quaternion_order_read": "wxyz (synced/game_rv, pose/tango_ori, info.start_calibration)",
     }
     bias_g = _info_vec(info, "imu_init_gyro_bias", 3, info_path)
-    if d["gyro_uncalib"] is not None and bias_g is not None:
+    if "gyro_uncalib" in d and bias_g is not None:
         gyro = d["gyro_uncalib"] - bias_g
         attrs["gyro_source"] = "synced/gyro_uncalib - info.imu_init_gyro_bias"
-    elif d["gyro"] is not None:
+    elif "gyro" in d:
         gyro = d["gyro"]
         attrs["gyro_source"] = "synced/gyro (Android-calibrated; uncalibrated gyro or init bias absent)"
-    elif d["gyro_uncalib"] is not None:
+    elif "gyro_uncalib" in d:
         gyro = d["gyro_uncalib"]
         attrs["gyro_source"] = "synced/gyro_uncalib (no bias in info.json, none removed)"
     else:
@@ -223,7 +236,7 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
     q_grv = unit_quaternions(quat_wxyz_to_xyzw(d["game_rv"]), path=h5, field="synced/game_rv")
     r_grv = Rotation.from_quat(q_grv)
     gt_kw: dict = {}
-    if d.get("tango_pos") is not None:
+    if "tango_pos" in d:
         calib = _info_vec(info, "start_calibration", 4, info_path, required=True)
         unit_quaternions(calib[None, :], path=info_path, field="start_calibration")
         q_tango0 = unit_quaternions(quat_wxyz_to_xyzw(d["tango_ori"][:1]), path=h5, field="pose/tango_ori")
