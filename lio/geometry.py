@@ -1,6 +1,6 @@
 """SO(3) and frame helpers: the project's one geometry module.
 
-Conventions (DESIGN section 3): ``R_wb`` maps body vectors to the world frame (z up,
+Conventions (docs/architecture.md, section Frames and units): ``R_wb`` maps body vectors to the world frame (z up,
 gravity ``[0, 0, -g]``); quaternions are scalar-last ``q_xyzw`` (scipy's order).
 Yaw is the ZYX-Euler heading ``psi = atan2(R[1, 0], R[0, 0])``, so ``R = Rz(psi) Ry Rx``.
 Rotations are delegated to :class:`scipy.spatial.transform.Rotation`; what lives here

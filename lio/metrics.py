@@ -1,4 +1,5 @@
-"""Trajectory metrics as the IONext paper defines them (DESIGN section 6): the project's one metrics module.
+"""Trajectory metrics as the IONext paper defines them: the project's one metrics module
+(docs/architecture.md, section Metrics).
 
 All positions are world-frame ``p_w_m`` (N, 3) in metres; with ``dims=2`` only the horizontal
 components ``x, y`` enter (positions, displacements and path lengths alike).

@@ -1,7 +1,7 @@
 """Export a trained model as one self-contained file: TorchScript (and ONNX where it traces).
 
 The exported module maps ``imu (B, 6, W)`` float32 windows in the network frame (channels
-[gyro xyz, acc xyz], DESIGN section 3) to ``(v_mean (B, 3) [m/s], cov (B, 3, 3) [(m/s)^2])``.
+[gyro xyz, acc xyz], docs/architecture.md, section Network frame) to ``(v_mean (B, 3) [m/s], cov (B, 3, 3) [(m/s)^2])``.
 Everything a consumer needs rides along as ``lio.json`` inside the file (TorchScript extra
 file / ONNX metadata): model name and config, window length and IMU rate, the frame and
 channel conventions and the input normalisation (none: the stem's BatchNorm sees raw SI

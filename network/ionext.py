@@ -5,7 +5,7 @@ gravity-aligned frame, T = 200 (1 s at 200 Hz). Output: the shared
 :class:`network.heads.VelocityHead` dict (``v_mean`` (B, 3) [m/s], ``log_var`` (B, 3),
 ``chol`` with ``cov="full"``).
 
-Architecture (paper section III + ``shared/reference/models-datasets-metrics.md`` section 1)::
+Architecture (paper section III)::
 
     stem     Conv1d(6, 96, k=4, s=4) [+ BN]                        200 -> 50
     stage i  depths [2, 2, 6, 2] ADE blocks at widths [96, 192, 384, 768]

@@ -1,5 +1,5 @@
 """Bad input through the real CLI entry: one ``lio: error:`` line naming the file, exit 2, no traceback,
-no output left behind (DESIGN section 5)."""
+no output left behind (docs/architecture.md, section Errors)."""
 
 from __future__ import annotations
 

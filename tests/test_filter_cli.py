@@ -1,4 +1,5 @@
-"""lio filter end to end: oracle and network sources, outputs as DESIGN section 5 specifies."""
+"""lio filter end to end: oracle and network sources, outputs as docs/architecture.md, section Command line
+specifies."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The canonical sequence: one HDF5 file per recording (DESIGN section 4).
+"""The canonical sequence: one HDF5 file per recording (docs/architecture.md, section Canonical sequence).
 
 Layout (all float64, SI units, body-frame IMU, world frame z up)::
 

@@ -11,7 +11,7 @@ first. The device is the second-to-last token of the folder name (some folders a
   y-up world. We use ``R_wb = Rx(+90 deg) * ori * Rz(+90 deg)``: the same y-up -> z-up world
   rotation the position got, and the constant camera -> Android-sensor rotation. This is the
   convention the third-party IPB IMUNet card established from gravity and hand-eye checks
-  (not an official calibration); the reference note confirms ``ori`` is y-up camera frame.
+  (not an official calibration); the gravity check below confirms it per sequence.
 * another device name: whichever of the two conventions passes the gravity check.
 
 Every sequence is gravity-checked (``gravity_check_deg``): the mean of ``R_wb @ acc`` must

@@ -1,8 +1,8 @@
 """OxIOD: ``<scene>/<session>/raw/imuK.csv`` + ``viK.csv`` (Chen et al., 2018).
 
-There is no official loader; the layout follows the data set's ReadMe as summarised in the
-reference note and the third-party IPB OxIOD card (and agrees with IMUNet's reader, which
-takes rotation rate from columns 4-6 and user acceleration from 10-12). Files have no header.
+There is no official loader; the layout follows the data set's ReadMe and the third-party IPB
+OxIOD card (and agrees with IMUNet's reader, which takes rotation rate from columns 4-6 and user
+acceleration from 10-12). Files have no header.
 
 ``imuK.csv``, iPhone / CoreMotion, 16 columns (the only iPhone layout documented):
 

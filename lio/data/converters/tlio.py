@@ -1,6 +1,6 @@
 """TLIO (CathIAS/TLIO "golden" release): ``<id>/imu0_resampled.npy``.
 
-Source layout (``shared/reference/tlio-filter.md`` section 3)::
+Source layout (the CathIAS/TLIO release)::
 
     <root>/train_list.txt  val_list.txt  test_list.txt      official lists (sequence ids)
     <root>/<id>/imu0_resampled.npy                           float64 (N, 17), 200 Hz
