@@ -19,6 +19,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
+from torch.utils.data import DataLoader
 
 
 def _throughput(fn, n_windows: int, repeats: int) -> float:
@@ -75,28 +77,22 @@ def main() -> None:
         "windows_per_s_per_item": round(_throughput(per_item, 2 * args.batch, args.repeats)),
     }
     res["speedup_batched_vs_item"] = round(res["windows_per_s_batched"] / res["windows_per_s_per_item"], 1)
-    try:
-        import torch
-        from torch.utils.data import DataLoader
+    dl = DataLoader(
+        aug,
+        batch_size=args.batch,
+        shuffle=True,
+        num_workers=args.workers,
+        collate_fn=lambda b: {k: torch.from_numpy(np.asarray(v)) for k, v in b.items()},
+        persistent_workers=args.workers > 0,
+    )
 
-        dl = DataLoader(
-            aug,
-            batch_size=args.batch,
-            shuffle=True,
-            num_workers=args.workers,
-            collate_fn=lambda b: {k: torch.from_numpy(np.asarray(v)) for k, v in b.items()},
-            persistent_workers=args.workers > 0,
-        )
+    def loader():
+        for i, _ in enumerate(dl):
+            if i + 1 >= args.batches:
+                break
 
-        def loader():
-            for i, _ in enumerate(dl):
-                if i + 1 >= args.batches:
-                    break
-
-        loader()  # warm the workers
-        res[f"windows_per_s_dataloader_{args.workers}_workers_augmented"] = round(_throughput(loader, n, args.repeats))
-    except ImportError:
-        pass
+    loader()  # warm the workers
+    res[f"windows_per_s_dataloader_{args.workers}_workers_augmented"] = round(_throughput(loader, n, args.repeats))
     print(json.dumps(res, indent=2))
     if tmp is not None:
         tmp.cleanup()
