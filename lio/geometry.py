@@ -1,6 +1,6 @@
 """SO(3) and frame helpers: the project's one geometry module.
 
-Conventions (DESIGN section 3): ``R_wb`` maps body vectors to the world frame (z up,
+Conventions (docs/architecture.md, section Frames and units): ``R_wb`` maps body vectors to the world frame (z up,
 gravity ``[0, 0, -g]``); quaternions are scalar-last ``q_xyzw`` (scipy's order).
 Yaw is the ZYX-Euler heading ``psi = atan2(R[1, 0], R[0, 0])``, so ``R = Rz(psi) Ry Rx``.
 Rotations are delegated to :class:`scipy.spatial.transform.Rotation`; what lives here
@@ -90,8 +90,9 @@ def quat_xyzw_to_wxyz(q_xyzw: np.ndarray) -> np.ndarray:
     return np.concatenate([q[..., 3:4], q[..., :3]], axis=-1)
 
 
-def normalize_quat_xyzw(q_xyzw: np.ndarray, *, where: str = "quaternion", tol: float = 0.1,
-                        path: str | None = None) -> np.ndarray:
+def normalize_quat_xyzw(
+    q_xyzw: np.ndarray, *, where: str = "quaternion", tol: float = 0.1, path: str | None = None
+) -> np.ndarray:
     """Normalise (N, 4) quaternions and make their sign continuous (q and -q agree).
 
     Raises :class:`LioError` if any norm deviates from 1 by more than ``tol`` (a column

@@ -1,4 +1,5 @@
-"""Trajectory metrics as the IONext paper defines them (DESIGN section 6): the project's one metrics module.
+"""Trajectory metrics as the IONext paper defines them: the project's one metrics module
+(docs/architecture.md, section Metrics).
 
 All positions are world-frame ``p_w_m`` (N, 3) in metres; with ``dims=2`` only the horizontal
 components ``x, y`` enter (positions, displacements and path lengths alike).
@@ -178,8 +179,7 @@ def associate(
     gt_span = float(t_gt[-1] - t_gt[0])
     if t[-1] - t[0] < MIN_OVERLAP_FRACTION * gt_span:
         raise LioError(
-            f"estimate covers {t[-1] - t[0]:.3f} s of the {gt_span:.3f} s ground truth "
-            f"(< {MIN_OVERLAP_FRACTION:.0%})",
+            f"estimate covers {t[-1] - t[0]:.3f} s of the {gt_span:.3f} s ground truth (< {MIN_OVERLAP_FRACTION:.0%})",
             field="t_est",
         )
     gt = p_gt[inside]

@@ -5,7 +5,7 @@ gravity-aligned frame, T = 200 (1 s at 200 Hz). Output: the shared
 :class:`network.heads.VelocityHead` dict (``v_mean`` (B, 3) [m/s], ``log_var`` (B, 3),
 ``chol`` with ``cov="full"``).
 
-Architecture (paper section III + ``shared/reference/models-datasets-metrics.md`` section 1)::
+Architecture (paper section III)::
 
     stem     Conv1d(6, 96, k=4, s=4) [+ BN]                        200 -> 50
     stage i  depths [2, 2, 6, 2] ADE blocks at widths [96, 192, 384, 768]
@@ -78,7 +78,6 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Dict, List, Optional
 
 import torch
 import torch.nn.functional as F
@@ -156,7 +155,7 @@ class IONextConfig:
             raise bad("ffn_ratio", f"must be 0 or give at least one hidden channel, got {self.ffn_ratio}")
         check_head_options(self.cov, self.log_var_min, self.log_var_max)
 
-    def replace(self, **changes) -> "IONextConfig":
+    def replace(self, **changes) -> IONextConfig:
         return dataclasses.replace(self, **changes)
 
 
@@ -164,7 +163,7 @@ class IONextConfig:
 # helpers for the time-major fast path: x is (T, B, C) contiguous
 
 
-def _dw_conv_raw(x: Tensor, weight: Tensor, bias: Optional[Tensor], pad: int) -> Tensor:
+def _dw_conv_raw(x: Tensor, weight: Tensor, bias: Tensor | None, pad: int) -> Tensor:
     """Depthwise conv over time of a (T, N) time-major tensor, one kernel per column.
 
     ``weight`` (N, K), ``bias`` (N,) or None; cross-correlation with zero padding ``pad`` on
@@ -190,14 +189,14 @@ class _DynDWConvFn(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:  # type: ignore[override]
+    def forward(ctx, x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
         pad = weight.shape[-1] // 2
         ctx.save_for_backward(x, weight)
         return _dw_conv_raw(x, weight, bias, pad)
 
     @staticmethod
     @torch.autograd.function.once_differentiable
-    def backward(ctx, grad: Tensor):  # type: ignore[override]
+    def backward(ctx, grad: Tensor):
         x, weight = ctx.saved_tensors
         pad = weight.shape[-1] // 2
         grad = grad.contiguous()
@@ -247,7 +246,7 @@ def _rows(x: Tensor) -> Tensor:
     return x.reshape(-1, x.shape[-1])
 
 
-def _strided_conv_tbc(x: Tensor, weight: Tensor, bias: Optional[Tensor]) -> Tensor:
+def _strided_conv_tbc(x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
     """A Conv1d with kernel == stride (no padding; ``weight`` (C_out, C, k)) of a (T, B, C)
     tensor as reshape + GEMM; trailing samples that do not fill a kernel are dropped, as
     Conv1d does."""
@@ -286,12 +285,12 @@ class ADM(nn.Module):
             kernels = [[1, k, 3 * k + 2] for k in cfg.wing_kernels]
         else:
             kernels = [[k] for k in cfg.wing_kernels]
-        self.kernels: List[List[int]] = kernels
+        self.kernels: list[list[int]] = kernels
         self.n_branches = len(kernels[0])
         self.k_max = max(max(ks) for ks in kernels)
         nb = self.n_branches
 
-        offsets: List[List[int]] = []
+        offsets: list[list[int]] = []
         total = 0
         for ks in kernels:
             row = []
@@ -311,12 +310,11 @@ class ADM(nn.Module):
                 base = offsets[j][i] + torch.arange(h)[:, None] * k + torch.arange(k)[None, :]
                 index[j * h : (j + 1) * h, i, left : left + k] = base
         self.register_buffer("tap_index", index, persistent=False)
+        self.w1_weight: nn.Parameter | None = None
+        self.w1_bias: nn.Parameter | None = None
         if self.dynamic:
             self.w1_weight = nn.Parameter(torch.empty(n_w, nb * h, h))
             self.w1_bias = nn.Parameter(torch.empty(n_w, nb * h))
-        else:
-            self.w1_weight = None
-            self.w1_bias = None
         self.w2 = nn.Linear(channels, channels)
         self.reset_parameters()
 
@@ -343,7 +341,7 @@ class ADM(nn.Module):
 
     def kernel_bank(self) -> Tensor:
         """All kernels, zero-padded (centred) to k_max: (C, n_branches, k_max)."""
-        flat = F.pad(self.dw_weight, (0, 1)).index_select(0, self.tap_index.reshape(-1))
+        flat = F.pad(self.dw_weight, (0, 1)).index_select(0, self.tap_index.reshape(-1))  # type: ignore[operator]
         return flat.reshape(self.channels, self.n_branches, self.k_max)
 
     def _softmax(self, logits: Tensor) -> Tensor:
@@ -365,7 +363,7 @@ class ADM(nn.Module):
     def forward_ref(self, x: Tensor) -> Tensor:
         """Reference, (B, C, T): the paper's equations with one depthwise conv per branch."""
         h = self.h
-        wings: List[Tensor] = []
+        wings: list[Tensor] = []
         for j in range(self.n_wings):
             xj = x[:, j * h : (j + 1) * h]
             w = torch.ones(1)
@@ -511,7 +509,7 @@ class Downsample(nn.Module):
 class Stage(nn.Module):
     """[Downsample from the previous width +] ``depth`` ADE blocks."""
 
-    def __init__(self, c_in: Optional[int], channels: int, depth: int, cfg: IONextConfig) -> None:
+    def __init__(self, c_in: int | None, channels: int, depth: int, cfg: IONextConfig) -> None:
         super().__init__()
         self.downsample = Downsample(c_in, channels, cfg.downsample_norm) if c_in is not None else None
         self.blocks = nn.ModuleList([ADEBlock(channels, cfg) for _ in range(depth)])
@@ -520,14 +518,14 @@ class Stage(nn.Module):
         if self.downsample is not None:
             x = self.downsample.forward_ref(x)
         for blk in self.blocks:
-            x = blk.forward_ref(x)
+            x = blk.forward_ref(x)  # type: ignore[operator]
         return x
 
     def forward_fast(self, x: Tensor) -> Tensor:
         if self.downsample is not None:
             x = self.downsample.forward_fast(x)
         for blk in self.blocks:
-            x = blk.forward_fast(x)
+            x = blk.forward_fast(x)  # type: ignore[operator]
         return x
 
 
@@ -559,7 +557,7 @@ class IONext(nn.Module):
         if x.shape[-1] < min_t:
             raise LioError(f"IONext needs windows of at least {min_t} samples, got {x.shape[-1]}", field="input")
 
-    def set_fused(self, fused: bool) -> "IONext":
+    def set_fused(self, fused: bool) -> IONext:
         """Switch between the fast path and the reference (same parameters, same outputs);
         ``self.config.fused`` keeps the value the model was built with."""
         self.fused = bool(fused)
@@ -568,7 +566,7 @@ class IONext(nn.Module):
     def features_ref(self, x: Tensor) -> Tensor:
         x = self.stem_norm(self.stem(x))
         for stage in self.stages:
-            x = stage.forward_ref(x)
+            x = stage.forward_ref(x)  # type: ignore[operator]
         return self.head_norm(x).mean(-1)
 
     def features_fast(self, x: Tensor) -> Tensor:
@@ -580,7 +578,7 @@ class IONext(nn.Module):
         x = F.linear(patches, self.stem.weight.reshape(self.stem.out_channels, c_in * k), self.stem.bias)
         x = self.stem_norm(_rows(x)).reshape(x.shape)
         for stage in self.stages:
-            x = stage.forward_fast(x)
+            x = stage.forward_fast(x)  # type: ignore[operator]
         x = self.head_norm(_rows(x)).reshape(x.shape)
         return x.mean(0)
 
@@ -590,11 +588,7 @@ class IONext(nn.Module):
             return self.features_fast(x)
         return self.features_ref(x)
 
-    def forward(self, x: Tensor) -> Dict[str, Tensor]:
+    def forward(self, x: Tensor) -> dict[str, Tensor]:
         if not torch.jit.is_scripting() and not torch.jit.is_tracing():
             self._check_input(x)
         return self.head(self.features(x))
-
-
-def build_ionext(config: IONextConfig | None = None) -> IONext:
-    return IONext(config)

@@ -1,4 +1,4 @@
-"""The canonical sequence: one HDF5 file per recording (DESIGN section 4).
+"""The canonical sequence: one HDF5 file per recording (docs/architecture.md, section Canonical sequence).
 
 Layout (all float64, SI units, body-frame IMU, world frame z up)::
 
@@ -77,7 +77,7 @@ class Sequence:
     def duration_s(self) -> float:
         return float(self.imu.t_s[-1] - self.imu.t_s[0])
 
-    def replace(self, **changes: Any) -> "Sequence":
+    def replace(self, **changes: Any) -> Sequence:
         return replace(self, **changes)
 
 
@@ -171,9 +171,9 @@ def validate(seq: Sequence, path: str | Path | None = None) -> Sequence:
         gp = _check_array(seq.gt.p_w_m, (3,), "gt/p", p)
         gq = check_quaternions(seq.gt.q_wb_xyzw, "gt/q_xyzw", p)
         gv = None if seq.gt.v_w_m_s is None else _check_array(seq.gt.v_w_m_s, (3,), "gt/v", p)
-        for name, arr in (("gt/p", gp), ("gt/q_xyzw", gq), ("gt/v", gv)):
-            if arr is not None and arr.shape[0] != gt_t.shape[0]:
-                raise LioError(f"{arr.shape[0]} rows but gt/t has {gt_t.shape[0]}", path=p, field=name)
+        for name, col in (("gt/p", gp), ("gt/q_xyzw", gq), ("gt/v", gv)):
+            if col is not None and col.shape[0] != gt_t.shape[0]:
+                raise LioError(f"{col.shape[0]} rows but gt/t has {gt_t.shape[0]}", path=p, field=name)
         if gt_t[-1] < t[0] or gt_t[0] > t[-1]:
             raise LioError("ground truth does not overlap the IMU time span", path=p, field="gt/t")
         gt = GroundTruth(gt_t, gp, gq, gv)
@@ -270,8 +270,9 @@ def _check_version(f, path: Path) -> None:
     except (TypeError, ValueError):
         raise LioError(f"must be an integer, got {_read_attr(version)!r}", path=path, field="format_version") from None
     if v > FORMAT_VERSION:
-        raise LioError(f"version {v} is newer than this lio reads ({FORMAT_VERSION})", path=path,
-                       field="format_version")
+        raise LioError(
+            f"version {v} is newer than this lio reads ({FORMAT_VERSION})", path=path, field="format_version"
+        )
 
 
 def _rate_attr(f, path: Path) -> float:
@@ -297,8 +298,12 @@ def read_header(path: str | Path) -> dict[str, Any]:
             _check_version(f, path)
             if "imu" not in f:
                 raise LioError("missing group; not a lio sequence", path=path, field="imu")
-            return {"name": _text_attr(f, "name") or path.stem, "imu_rate_hz": _rate_attr(f, path), "has_gt": "gt" in f,
-                    "has_device": "device" in f}
+            return {
+                "name": _text_attr(f, "name") or path.stem,
+                "imu_rate_hz": _rate_attr(f, path),
+                "has_gt": "gt" in f,
+                "has_device": "device" in f,
+            }
     except OSError as exc:
         raise LioError(f"corrupt HDF5 file ({exc})", path=path) from None
 
@@ -311,20 +316,21 @@ def read_sequence(path: str | Path) -> Sequence:
         with f:
             _check_version(f, path)
 
-            def get(key: str, required: bool = True) -> np.ndarray | None:
+            def get(key: str) -> np.ndarray:
                 if key not in f:
-                    if required:
-                        raise LioError("missing dataset", path=path, field=key)
-                    return None
+                    raise LioError("missing dataset", path=path, field=key)
                 try:
                     return np.asarray(f[key][()])
                 except (OSError, KeyError, TypeError) as exc:
                     raise LioError(f"unreadable ({exc})", path=path, field=key) from None
 
+            def get_opt(key: str) -> np.ndarray | None:
+                return get(key) if key in f else None
+
             imu = ImuData(get("imu/t"), get("imu/gyro"), get("imu/acc"))
             gt = None
             if "gt" in f:
-                gt = GroundTruth(get("gt/t"), get("gt/p"), get("gt/q_xyzw"), get("gt/v", required=False))
+                gt = GroundTruth(get("gt/t"), get("gt/p"), get("gt/q_xyzw"), get_opt("gt/v"))
             rate = _rate_attr(f, path)
             attrs = {}
             for k, v in f.attrs.items():
@@ -336,7 +342,7 @@ def read_sequence(path: str | Path) -> Sequence:
                 imu=imu,
                 imu_rate_hz=rate,
                 gt=gt,
-                device_q_wb_xyzw=get("device/q_xyzw", required=False),
+                device_q_wb_xyzw=get_opt("device/q_xyzw"),
                 source=_text_attr(f, "source"),
                 notes=_text_attr(f, "notes"),
                 attrs=attrs,

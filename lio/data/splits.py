@@ -36,7 +36,7 @@ def random_split(names: list[str], seed: int = 0, ratios: tuple[int, int, int] =
 
 def write_splits(out_dir: Path, splits: dict[str, list[str]], method: str) -> Path:
     """Write ``splits.json`` recording how the lists were made (``method``)."""
-    doc = {k: list(splits.get(k, [])) for k in SPLIT_NAMES}
+    doc: dict[str, list[str] | str] = {k: list(splits.get(k, [])) for k in SPLIT_NAMES}
     doc["method"] = method
     path = Path(out_dir) / "splits.json"
     tmp = path.with_suffix(".json.tmp")
@@ -73,7 +73,7 @@ def split_files(data_dir: str | Path, split: str) -> list[Path]:
     if not names:
         raise LioError(f"split {split!r} is empty", path=data_dir / "splits.json")
     files = [data_dir / f"{n}.h5" for n in names]
-    for n, f in zip(names, files):
+    for n, f in zip(names, files, strict=True):
         if not f.is_file():
             raise LioError(f"splits.json lists {n!r} but {f.name} is missing", path=data_dir)
     return files

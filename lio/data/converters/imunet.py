@@ -11,7 +11,7 @@ first. The device is the second-to-last token of the folder name (some folders a
   y-up world. We use ``R_wb = Rx(+90 deg) * ori * Rz(+90 deg)``: the same y-up -> z-up world
   rotation the position got, and the constant camera -> Android-sensor rotation. This is the
   convention the third-party IPB IMUNet card established from gravity and hand-eye checks
-  (not an official calibration); the reference note confirms ``ori`` is y-up camera frame.
+  (not an official calibration); the gravity check below confirms it per sequence.
 * another device name: whichever of the two conventions passes the gravity check.
 
 Every sequence is gravity-checked (``gravity_check_deg``): the mean of ``R_wb @ acc`` must
@@ -26,6 +26,7 @@ list are converted but left out of all three splits.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 from lio.data.converters import ridi
 from lio.data.converters._phone import official_from_lists, read_list, safe_name
@@ -64,14 +65,18 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
     path = Path(path)
     csv = path / "processed" / "data.csv"
     dev = device_of(path.name)
-    common = dict(source=f"imunet:{path}")
-    tango = dict(gt_rotation=None, notes="IMUNet: Tango phone, Tango VIO pose (RIDI method).",
-                 attrs={"imunet_device": dev or "unknown", "gt_convention": "tango: ori is R_wb"})
-    arcore = dict(gt_rotation=arcore_to_body,
-                  notes="IMUNet: ARCore phone; gt orientation = Rx(90) * ori * Rz(90) (y-up camera pose -> "
-                        "z-up Android body), position as published (already z-up).",
-                  attrs={"imunet_device": dev or "unknown",
-                         "gt_convention": "arcore: R_wb = Rx(+90deg) * ori * Rz(+90deg)"})
+    common: dict[str, Any] = dict(source=f"imunet:{path}")
+    tango: dict[str, Any] = dict(
+        gt_rotation=None,
+        notes="IMUNet: Tango phone, Tango VIO pose (RIDI method).",
+        attrs={"imunet_device": dev or "unknown", "gt_convention": "tango: ori is R_wb"},
+    )
+    arcore: dict[str, Any] = dict(
+        gt_rotation=arcore_to_body,
+        notes="IMUNet: ARCore phone; gt orientation = Rx(90) * ori * Rz(90) (y-up camera pose -> "
+        "z-up Android body), position as published (already z-up).",
+        attrs={"imunet_device": dev or "unknown", "gt_convention": "arcore: R_wb = Rx(+90deg) * ori * Rz(+90deg)"},
+    )
     if dev in TANGO_DEVICES:
         return ridi.load_ridi_csv(name, csv, imu_rate_hz, **common, **tango)
     if dev in ARCORE_DEVICES:
@@ -82,8 +87,11 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
         except LioError as exc:
             if exc.field != "orientation":
                 raise
-    raise LioError(f"unknown device {dev!r} and neither the Tango nor the ARCore pose convention passes the "
-                   "gravity check", path=csv, field="orientation")
+    raise LioError(
+        f"unknown device {dev!r} and neither the Tango nor the ARCore pose convention passes the gravity check",
+        path=csv,
+        field="orientation",
+    )
 
 
 def official_splits(src: Path, names: list[str]) -> dict[str, list[str]] | None:

@@ -32,16 +32,17 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Literal, overload
 
 import numpy as np
 
 from lio.data.converters._phone import (
     check_rate,
+    names_for_folders,
     official_from_lists,
     read_list,
     rot_wxyz,
     safe_name,
-    names_for_folders,
     unit_quaternions,
     with_gravity_check,
 )
@@ -93,6 +94,10 @@ def _read_info(path: Path) -> dict:
     return info
 
 
+@overload
+def _info_vec(info: dict, key: str, n: int, path: Path, required: Literal[True]) -> np.ndarray: ...
+@overload
+def _info_vec(info: dict, key: str, n: int, path: Path, required: bool = False) -> np.ndarray | None: ...
 def _info_vec(info: dict, key: str, n: int, path: Path, required: bool = False) -> np.ndarray | None:
     if key not in info or info[key] is None:
         if required:
@@ -107,6 +112,10 @@ def _info_vec(info: dict, key: str, n: int, path: Path, required: bool = False) 
     return v
 
 
+@overload
+def _dataset(f, key: str, path: Path, tail: tuple[int, ...], required: Literal[True] = True) -> np.ndarray: ...
+@overload
+def _dataset(f, key: str, path: Path, tail: tuple[int, ...], required: bool) -> np.ndarray | None: ...
 def _dataset(f, key: str, path: Path, tail: tuple[int, ...], required: bool = True) -> np.ndarray | None:
     """One HDF5 dataset as float64 with shape (N, *tail); LioError naming file and key."""
     try:
@@ -118,8 +127,9 @@ def _dataset(f, key: str, path: Path, tail: tuple[int, ...], required: bool = Tr
     except LioError:
         raise
     except (OSError, KeyError, ValueError, TypeError, RuntimeError) as exc:
-        raise LioError(f"unreadable (truncated or corrupt file?): {exc.__class__.__name__}", path=path,
-                       field=key) from None
+        raise LioError(
+            f"unreadable (truncated or corrupt file?): {exc.__class__.__name__}", path=path, field=key
+        ) from None
     if arr.dtype.kind not in "fiu":
         raise LioError(f"expected numbers, got dtype {arr.dtype}", path=path, field=key)
     arr = arr.astype(np.float64)
@@ -132,7 +142,9 @@ def _dataset(f, key: str, path: Path, tail: tuple[int, ...], required: bool = Tr
     return arr
 
 
-def _read_h5(h5: Path, need_pose: bool) -> dict[str, np.ndarray | None]:
+def _read_h5(h5: Path, need_pose: bool) -> dict[str, np.ndarray]:
+    """The datasets of ``data.hdf5`` by short name; the optional ones (gyro, gyro_uncalib, the pose)
+    only when present."""
     import h5py
 
     require_file(h5)
@@ -144,11 +156,13 @@ def _read_h5(h5: Path, need_pose: bool) -> dict[str, np.ndarray | None]:
         with f:
             out = {
                 "time": _dataset(f, "synced/time", h5, ()),
-                "gyro_uncalib": _dataset(f, "synced/gyro_uncalib", h5, (3,), required=False),
-                "gyro": _dataset(f, "synced/gyro", h5, (3,), required=False),
                 "acce": _dataset(f, "synced/acce", h5, (3,)),
                 "game_rv": _dataset(f, "synced/game_rv", h5, (4,)),
             }
+            for key in ("gyro_uncalib", "gyro"):
+                arr = _dataset(f, f"synced/{key}", h5, (3,), required=False)
+                if arr is not None:
+                    out[key] = arr
             try:
                 has_pose = "pose" in f
             except (OSError, RuntimeError) as exc:
@@ -182,16 +196,18 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
             group = "pose" if key.startswith("tango") else "synced"
             raise LioError(f"{arr.shape[0]} rows but synced/time has {n}", path=h5, field=f"{group}/{key}")
 
-    attrs: dict = {"time_unit_read": "s", "quaternion_order_read": "wxyz (synced/game_rv, pose/tango_ori, "
-                   "info.start_calibration)"}
+    attrs: dict = {
+        "time_unit_read": "s",
+        "quaternion_order_read": "wxyz (synced/game_rv, pose/tango_ori, info.start_calibration)",
+    }
     bias_g = _info_vec(info, "imu_init_gyro_bias", 3, info_path)
-    if d["gyro_uncalib"] is not None and bias_g is not None:
+    if "gyro_uncalib" in d and bias_g is not None:
         gyro = d["gyro_uncalib"] - bias_g
         attrs["gyro_source"] = "synced/gyro_uncalib - info.imu_init_gyro_bias"
-    elif d["gyro"] is not None:
+    elif "gyro" in d:
         gyro = d["gyro"]
         attrs["gyro_source"] = "synced/gyro (Android-calibrated; uncalibrated gyro or init bias absent)"
-    elif d["gyro_uncalib"] is not None:
+    elif "gyro_uncalib" in d:
         gyro = d["gyro_uncalib"]
         attrs["gyro_source"] = "synced/gyro_uncalib (no bias in info.json, none removed)"
     else:
@@ -211,15 +227,16 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
 
     sf = info.get("start_frame", 0)
     if isinstance(sf, bool) or not isinstance(sf, (int, float)) or sf != int(sf) or not 0 <= int(sf) < n - 1:
-        raise LioError(f"must be an integer frame index in [0, {n - 1}), got {sf!r}", path=info_path,
-                       field="start_frame")
+        raise LioError(
+            f"must be an integer frame index in [0, {n - 1}), got {sf!r}", path=info_path, field="start_frame"
+        )
     sf = int(sf)
     attrs["start_frame"] = sf
 
     q_grv = unit_quaternions(quat_wxyz_to_xyzw(d["game_rv"]), path=h5, field="synced/game_rv")
     r_grv = Rotation.from_quat(q_grv)
     gt_kw: dict = {}
-    if d.get("tango_pos") is not None:
+    if "tango_pos" in d:
         calib = _info_vec(info, "start_calibration", 4, info_path, required=True)
         unit_quaternions(calib[None, :], path=info_path, field="start_calibration")
         q_tango0 = unit_quaternions(quat_wxyz_to_xyzw(d["tango_ori"][:1]), path=h5, field="pose/tango_ori")
@@ -227,11 +244,13 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
         rotor = Rotation.from_quat(q_tango0[0]) * rot_wxyz(calib) * r_grv[0].inv()
         r_gt = rotor * r_grv
         gt_kw = dict(gt_t_s=t[sf:], gt_p_w_m=d["tango_pos"][sf:], gt_q_wb_xyzw=r_gt[sf:].as_quat())
-        attrs.update({
-            "gt_position_source": "pose/tango_pos: the chest-mounted Tango, not the phone",
-            "gt_orientation_source": "phone game_rv aligned to the Tango world at frame 0: "
-                                     "tango_ori[0] * start_calibration * game_rv[0]^-1 * game_rv(t)",
-        })
+        attrs.update(
+            {
+                "gt_position_source": "pose/tango_pos: the chest-mounted Tango, not the phone",
+                "gt_orientation_source": "phone game_rv aligned to the Tango world at frame 0: "
+                "tango_ori[0] * start_calibration * game_rv[0]^-1 * game_rv(t)",
+            }
+        )
     else:
         attrs["gt_position_source"] = "none (unannotated sequence)"
     attrs["device_orientation_source"] = "synced/game_rv as recorded (own arbitrary-yaw world)"
@@ -248,7 +267,7 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
         device_t_s=t[sf:],
         device_q_wb_xyzw=q_grv[sf:],
         notes="RoNIN: position is the chest Tango; orientation is the phone's game rotation vector aligned to "
-              "the Tango world at the first frame (RoNIN's loader).",
+        "the Tango world at the first frame (RoNIN's loader).",
         attrs=attrs,
         path=h5,
         **gt_kw,
