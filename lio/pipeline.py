@@ -17,7 +17,7 @@ velocities and covariances through a constant-velocity Kalman filter and RTS smo
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
@@ -25,7 +25,9 @@ import numpy as np
 
 from lio.data.sequence import Sequence
 from lio.errors import LioError
+from lio.estimators import ESTIMATORS, RunContext
 from lio.geometry import rot_z
+from lio.results import EstimatorResult
 from lio.trajectory import Trajectory, integrate_velocity
 
 #: Batches up to this size run on one torch thread (latency-bound closed-loop calls).
@@ -105,9 +107,11 @@ def check_net_fits(net: LoadedNet, seq: Sequence, seq_file: str | Path, settings
     the smoother, on windows as long as their measurement interval ``window_s``."""
     check_imu_rate(net, seq.imu_rate_hz, seq_file)
     window_s = net.window_samples / net.imu_rate_hz
-    for m, cfg in (("ekf", getattr(settings, "ekf", None)), ("smoother", getattr(settings, "smoother", None))):
-        if cfg is not None and any(x.startswith(m) for x in methods) and abs(cfg.window_s - window_s) > 1e-6:
-            raise LioError(f"the network's windows are {window_s:g} s but {m}.window_s is {cfg.window_s:g} s",
+    for m in dict.fromkeys(methods):
+        section = getattr(ESTIMATORS.get(m), "settings_section", None)
+        cfg = getattr(settings, section, None) if section else None
+        if cfg is not None and abs(cfg.window_s - window_s) > 1e-6:
+            raise LioError(f"the network's windows are {window_s:g} s but {section}.window_s is {cfg.window_s:g} s",
                            path=net.path, field="window_s")
 
 
@@ -170,6 +174,7 @@ class NetworkOnlyResult:
     v_w_m_s: np.ndarray  # (K, 3) predicted mean velocity, world frame
     cov_w: np.ndarray  # (K, 3, 3) its covariance, world frame
     v_true_w_m_s: np.ndarray | None  # (K, 3) true window mean velocity where ground truth exists
+    counters: dict[str, int] = field(default_factory=dict)  # windows predicted / used / skipped
 
 
 def network_only(seq_file: Path, seq: Sequence, net: LoadedNet, *, orientation_source: str = "gt",
@@ -200,15 +205,15 @@ def network_only(seq_file: Path, seq: Sequence, net: LoadedNet, *, orientation_s
     t_c = seq.imu.t_s[b["start"]] + 0.5 * window_s
     p0 = np.array([np.interp(t_c[0], seq.gt.t_s, seq.gt.p_w_m[:, k]) for k in range(3)])
     traj = integrate_velocity(t_c, v_w, p0)
-    return NetworkOnlyResult(traj, t_c, v_w, cov_w, v_true)
+    return NetworkOnlyResult(traj, t_c, v_w, cov_w, v_true, {"windows": int(t_c.shape[0])})
 
 
 # ------------------------------------------------------------------------------------------------
 # One sequence through the chosen estimators: lio filter
 
-METHODS = ("network", "network_rts", "ekf", "smoother", "smoother_fixed_lag")
+METHODS = tuple(ESTIMATORS)
 #: Methods built on the network-only window predictions: they need a network and ground truth (start position).
-NETWORK_METHODS = ("network", "network_rts")
+NETWORK_METHODS = tuple(m for m, e in ESTIMATORS.items() if e.needs_network)
 
 
 @dataclass(frozen=True)
@@ -255,32 +260,15 @@ def load_filter_settings(path: Path | None, *, oracle: bool) -> FilterSettings:
     return FilterSettings(ekf, smoother, src, velocity_rts)
 
 
-@dataclass
-class MethodRun:
-    """One estimator's output on a sequence."""
-
-    name: str
-    trajectory: Trajectory
-    status: str
-    wall_s: float
-    extra: Any = None  # the estimator's own result (EkfResult, SmootherResult, NetworkOnlyResult, VelocityRtsResult)
-
-
 def run_methods(seq_file: Path, seq: Sequence, methods: list[str], *, net: LoadedNet | None = None,
                 oracle_sigma_m_s: float | None = None, settings: FilterSettings | None = None,
-                init: str = "gt", seed: int = 0, log=print) -> dict[str, MethodRun]:
-    """Run ``methods`` on one sequence with a network (``net``) or the oracle (``oracle_sigma_m_s``).
+                init: str = "gt", seed: int = 0, log=print) -> dict[str, EstimatorResult]:
+    """Run ``methods`` (names in :data:`lio.estimators.ESTIMATORS`) on one sequence with a network
+    (``net``) or the oracle (``oracle_sigma_m_s``).
 
     ``network`` and ``network_rts`` share one set of window predictions (made once); the wall time
     of each includes the predictions'.
     """
-    import time
-
-    from filter.ekf import run_ekf
-    from filter.smoother import run_smoother
-    from filter.sources import OracleSource
-    from filter.velocity_rts import run_velocity_rts
-
     if (net is None) == (oracle_sigma_m_s is None):
         raise LioError("give exactly one of --checkpoint or --oracle", field="source")
     check_run_args(methods, oracle=oracle_sigma_m_s is not None, init=init)
@@ -288,45 +276,15 @@ def run_methods(seq_file: Path, seq: Sequence, methods: list[str], *, net: Loade
     settings = settings or load_filter_settings(None, oracle=oracle_sigma_m_s is not None)
     if net is not None:
         check_net_fits(net, seq, seq_file, settings, methods)
-
-    def source():
-        if net is not None:
-            return NetworkSource(net)
-        return OracleSource(seq.gt.t_s, seq.gt.p_w_m, seq.gt.q_wb_xyzw, oracle_sigma_m_s, seed=seed)
-
-    net_only: list = []  # [(NetworkOnlyResult, wall_s)] once predicted
-
-    def predictions() -> tuple[NetworkOnlyResult, float]:
-        if not net_only:
-            t = time.perf_counter()
-            r = network_only(seq_file, seq, net, orientation_source=settings.network_orientation_source)
-            net_only.append((r, time.perf_counter() - t))
-        return net_only[0]
-
-    runs: dict[str, MethodRun] = {}
+    ctx = RunContext(Path(seq_file), seq, settings, net=net, oracle_sigma_m_s=oracle_sigma_m_s, init=init, seed=seed)
+    runs: dict[str, EstimatorResult] = {}
     for m in methods:
         log(f"  {m} ...")
-        t0 = time.perf_counter()
-        if m == "network":
-            r, wall_s = predictions()
-            runs[m] = MethodRun(m, r.trajectory, "ok", wall_s, r)
-        elif m == "network_rts":
-            r_net, wall_s = predictions()
-            t1 = time.perf_counter()
-            r = run_velocity_rts(r_net.t_center_s, r_net.v_w_m_s, r_net.cov_w, r_net.trajectory.p_w_m[0],
-                                 settings.velocity_rts)
-            runs[m] = MethodRun(m, r.trajectory(), "ok", wall_s + time.perf_counter() - t1, r)
-        elif m == "ekf":
-            r = run_ekf(seq, source(), settings.ekf, init=init)
-            runs[m] = MethodRun(m, Trajectory(r.t_s, r.p_w_m, r.q_wb_xyzw), r.status, time.perf_counter() - t0, r)
-        else:
-            mode = "fixed_lag" if m == "smoother_fixed_lag" else "batch"
-            r = run_smoother(seq, source(), settings.smoother, mode=mode, init=init)
-            runs[m] = MethodRun(m, r.trajectory(), r.status, time.perf_counter() - t0, r)
+        runs[m] = ESTIMATORS[m].run(ctx)
     return runs
 
 
-def score_runs(seq: Sequence, runs: dict[str, MethodRun]) -> dict[str, Any]:
+def score_runs(seq: Sequence, runs: dict[str, EstimatorResult]) -> dict[str, Any]:
     """``metrics.json`` of DESIGN section 5 (ATE / RTE / ALE per method)."""
     from lio.metrics import score_trajectory
 
@@ -337,7 +295,7 @@ def score_runs(seq: Sequence, runs: dict[str, MethodRun]) -> dict[str, Any]:
         m = score_trajectory(run.trajectory.t_s, run.trajectory.p_w_m, seq.gt.t_s, seq.gt.p_w_m)
         length = m["length_m"] if length is None else max(length, m["length_m"])
         duration = m["duration_s"] if duration is None else max(duration, m["duration_s"])
-        methods[name] = {"ate_m": m["ate_m"], "rte_m": m["rte_m"], "ale_m": m["ale_m"], "status": run.status,
+        methods[name] = {"ate_m": m["ate_m"], "rte_m": m["rte_m"], "ale_m": m["ale_m"], "status": str(run.status),
                          "wall_s": round(run.wall_s, 3)}
     out["length_m"] = length
     out["duration_s"] = duration
@@ -345,7 +303,7 @@ def score_runs(seq: Sequence, runs: dict[str, MethodRun]) -> dict[str, Any]:
     return out
 
 
-def plot_trajectories(path: Path, seq: Sequence, runs: dict[str, MethodRun]) -> Path:
+def plot_trajectories(path: Path, seq: Sequence, runs: dict[str, EstimatorResult]) -> Path:
     """``trajectory.png``: top view and height over time, ground truth and every method."""
     import matplotlib
 

@@ -43,7 +43,7 @@ from lio.errors import LioError
 
 if TYPE_CHECKING:  # pragma: no cover
     from lio.data.sequence import Sequence
-    from lio.pipeline import MethodRun
+    from lio.results import EstimatorResult
 
 #: chi-square 95 % quantile, 3 degrees of freedom (``scipy.stats.chi2.ppf(0.95, 3)``).
 CHI2_3DOF_95 = 7.814727903251178
@@ -59,8 +59,6 @@ _METHOD_COLORS = {
 }
 _OTHER_COLORS = [(148, 103, 189), (140, 86, 75), (227, 119, 194), (188, 189, 34), (23, 190, 207)]
 
-# ``UPDATE_OUTCOMES`` of filter.ekf, repeated so that this module does not import the filter.
-_OUTCOMES = ("accepted", "gated", "nonfinite", "gap", "pitch", "bad_cov")
 
 
 def _color(name: str, i: int) -> tuple[int, int, int]:
@@ -157,6 +155,8 @@ def _log_states(w: _Writer, name: str, t: np.ndarray, b_g, b_a, sigma_p, sigma_y
 
 def _log_ekf(w: _Writer, name: str, r: Any) -> None:
     """``EkfResult``: states, sigmas, innovations, NIS against its 95 % bound, gating decisions."""
+    from filter.ekf import UPDATE_OUTCOMES
+
     rr = w.rr
     _log_states(w, name, r.t_s, r.b_g_rad_s, r.b_a_m_s2, r.sigma_p_m, r.sigma_yaw_rad)
     u = r.updates
@@ -174,7 +174,7 @@ def _log_ekf(w: _Writer, name: str, r: Any) -> None:
     rejected = np.flatnonzero(~accepted)
     if rejected.size:
         outcome = np.asarray(u.outcome, dtype=np.int64)[rejected]
-        text = [f"update {i}: {_OUTCOMES[o] if 0 <= o < len(_OUTCOMES) else o}"
+        text = [f"update {i}: {UPDATE_OUTCOMES[o] if 0 <= o < len(UPDATE_OUTCOMES) else o}"
                 + (f", NIS {nis[i]:.1f}" if np.isfinite(nis[i]) else "")
                 for i, o in zip(rejected.tolist(), outcome.tolist())]
         w.rec.send_columns(f"{name}/gating/log", indexes=w._time(t_u[rejected]),
@@ -183,7 +183,7 @@ def _log_ekf(w: _Writer, name: str, r: Any) -> None:
 
 def _log_smoother(w: _Writer, name: str, r: Any) -> None:
     """``SmootherResult``: biases and, where the marginals were computed, sigmas."""
-    _log_states(w, name, r.t_s, r.b_g, r.b_a, getattr(r, "p_sigma_m", None), getattr(r, "yaw_sigma_rad", None))
+    _log_states(w, name, r.t_s, r.b_g, r.b_a, r.p_sigma_m, r.yaw_sigma_rad)
 
 
 def _log_velocity_rts(w: _Writer, name: str, r: Any) -> None:
@@ -205,22 +205,24 @@ def _log_velocity_rts(w: _Writer, name: str, r: Any) -> None:
               colors=[c, (200, 30, 30)])
 
 
-def _kind(extra: Any) -> str | None:
-    """What an estimator's result object is, by its fields (keeps this module free of filter imports)."""
-    if extra is None:
-        return None
-    if hasattr(extra, "x_smooth") and hasattr(extra, "P_smooth") and hasattr(extra, "z_w_m_s"):
-        return "velocity_rts"
-    if hasattr(extra, "t_center_s") and hasattr(extra, "cov_w"):
-        return "network"
-    if hasattr(extra, "updates") and hasattr(extra, "sigma_p_m"):
-        return "ekf"
-    if hasattr(extra, "b_g") and hasattr(extra, "b_a") and hasattr(extra, "t_s"):
-        return "smoother"
-    return None
+def _loggers() -> dict[type, tuple[str, Any]]:
+    """Diagnostics type -> (kind, logging function)."""
+    from filter.ekf import EkfResult
+    from filter.smoother import SmootherResult
+    from filter.velocity_rts import VelocityRtsResult
+    from lio.pipeline import NetworkOnlyResult
+
+    return {NetworkOnlyResult: ("network", _log_network), EkfResult: ("ekf", _log_ekf),
+            SmootherResult: ("smoother", _log_smoother), VelocityRtsResult: ("velocity_rts", _log_velocity_rts)}
 
 
-def write_recording(path: str | Path, seq: Sequence, runs: dict[str, MethodRun], *, app_id: str = "lio") -> Path:
+def _kind(diagnostics: Any) -> str | None:
+    """What an estimator's diagnostics are (by type), ``None`` for none or an unknown type."""
+    entry = _loggers().get(type(diagnostics))
+    return None if entry is None else entry[0]
+
+
+def write_recording(path: str | Path, seq: Sequence, runs: dict[str, EstimatorResult], *, app_id: str = "lio") -> Path:
     """Write ``seq`` (IMU, ground truth) and ``runs`` (trajectories, diagnostics) to ``path`` (``.rrd``).
 
     See the module docstring for the entity paths. All series are at their full rate (bulk
@@ -251,19 +253,14 @@ def write_recording(path: str | Path, seq: Sequence, runs: dict[str, MethodRun],
 
         lines = [f"# {seq.name}", "", f"{seq.duration_s:.1f} s at {seq.imu_rate_hz:g} Hz, "
                  f"{seq.imu.t_s.shape[0]} IMU samples", "", "| method | status | wall [s] |", "|---|---|---|"]
+        loggers = _loggers()
         for i, (name, run) in enumerate(runs.items()):
             lines.append(f"| {name} | {run.status} | {run.wall_s:.2f} |")
             tr = run.trajectory
             w.trajectory(name, tr.t_s, tr.p_w_m, tr.q_wb_xyzw, _color(name, i))
-            kind = _kind(run.extra)
-            if kind == "network":
-                _log_network(w, name, run.extra)
-            elif kind == "ekf":
-                _log_ekf(w, name, run.extra)
-            elif kind == "smoother":
-                _log_smoother(w, name, run.extra)
-            elif kind == "velocity_rts":
-                _log_velocity_rts(w, name, run.extra)
+            entry = loggers.get(type(run.diagnostics))
+            if entry is not None:
+                entry[1](w, name, run.diagnostics)
         rec.log("summary", rr.TextDocument("\n".join(lines), media_type=rr.MediaType.MARKDOWN), static=True)
         rec.flush()
         ok = True

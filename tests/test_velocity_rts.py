@@ -314,7 +314,7 @@ def test_run_methods_network_and_network_rts_share_one_prediction(seq_file, tiny
         runs = run_methods(seq_file, seq, order, net=counted, settings=settings, log=lambda m: None)
         assert list(runs) == order
         assert len(calls) == 1, calls  # one batched prediction serves both
-        net_r, rts = runs["network"].extra, runs["network_rts"].extra
+        net_r, rts = runs["network"].diagnostics, runs["network_rts"].diagnostics
         assert isinstance(rts, VelocityRtsResult) and _kind(rts) == "velocity_rts" and _kind(net_r) == "network"
         np.testing.assert_array_equal(rts.t_s, net_r.t_center_s)
         np.testing.assert_array_equal(rts.z_w_m_s, net_r.v_w_m_s)
@@ -328,8 +328,8 @@ def test_run_methods_network_and_network_rts_share_one_prediction(seq_file, tiny
     # the velocity_rts settings reach the filter
     settings2 = replace(settings, velocity_rts=VelocityRtsConfig(accel_noise_m_s2_sqrthz=2.0, meas_cov_scale=1.0))
     runs2 = run_methods(seq_file, seq, ["network_rts"], net=counted, settings=settings2, log=lambda m: None)
-    assert runs2["network_rts"].extra.config.accel_noise_m_s2_sqrthz == 2.0
-    np.testing.assert_allclose(runs2["network_rts"].extra.R_w, net_r.cov_w, atol=1e-6)
+    assert runs2["network_rts"].diagnostics.config.accel_noise_m_s2_sqrthz == 2.0
+    np.testing.assert_allclose(runs2["network_rts"].diagnostics.R_w, net_r.cov_w, atol=1e-6)
 
 
 def test_network_rts_through_lio_filter_writes_tum_metrics_and_recording(tmp_path, seq_file, tiny_ckpt):

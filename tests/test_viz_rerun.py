@@ -17,7 +17,8 @@ from rerun.chunk import RrdReader  # noqa: E402
 from lio.cli import main  # noqa: E402
 from lio.data.sequence import write_sequence  # noqa: E402
 from lio.data.simulator import simulate_sequence  # noqa: E402
-from lio.pipeline import MethodRun, NetworkOnlyResult, run_methods  # noqa: E402
+from lio.pipeline import NetworkOnlyResult, run_methods  # noqa: E402
+from lio.results import EstimatorResult  # noqa: E402
 from lio.trajectory import Trajectory  # noqa: E402
 from lio.viz_rerun import CHI2_3DOF_95, write_recording  # noqa: E402
 
@@ -68,7 +69,7 @@ def test_recording_verifies_and_holds_every_entity(sim):
     assert [p.name for p in rrd.parent.iterdir()] == ["recording.rrd"]  # no temp file left behind
     assert _verify(rrd) == 0
     rows, batches, static = _read(rrd)
-    n_imu, ekf = seq.imu.t_s.shape[0], runs["ekf"].extra
+    n_imu, ekf = seq.imu.t_s.shape[0], runs["ekf"].diagnostics
     # full-rate IMU, bulk logged on the "time" timeline
     assert rows["/imu/gyro"] == n_imu and rows["/imu/acc"] == n_imu
     assert static["/imu/gyro"]["SeriesLines:names"] == [["gyro x [rad/s]", "gyro y [rad/s]", "gyro z [rad/s]"]]
@@ -97,7 +98,7 @@ def test_recording_verifies_and_holds_every_entity(sim):
     acc = np.array(_column(batches["/ekf/gating/accepted"], "Scalars:scalars").tolist()).ravel()
     assert set(acc) <= {0.0, 1.0} and acc.sum() == ekf.updates.accepted.sum()
     # smoother: biases (no marginals by default)
-    assert rows["/smoother/bias/gyro"] == runs["smoother"].extra.t_s.shape[0]
+    assert rows["/smoother/bias/gyro"] == runs["smoother"].diagnostics.t_s.shape[0]
     assert "/smoother/sigma/position" not in rows
     assert "TextDocument:text" in static["/summary"]
 
@@ -113,13 +114,13 @@ def test_truncated_recording_fails_verify(sim, tmp_path):
 def test_gating_log_smoother_sigmas_and_network(sim, tmp_path):
     """Diagnostics the short oracle run does not produce: rejected updates, marginals, the network."""
     seq, _, runs, _ = sim
-    ekf = runs["ekf"].extra
+    ekf = runs["ekf"].diagnostics
     acc = ekf.updates.accepted.copy()
     outcome = ekf.updates.outcome.copy()
     acc[[3, 10, 11]] = False
     outcome[[3, 10, 11]] = 1  # gated
     ekf2 = replace(ekf, updates=replace(ekf.updates, accepted=acc, outcome=outcome))
-    sm = runs["smoother"].extra
+    sm = runs["smoother"].diagnostics
     k = sm.t_s.shape[0]
     p_sig = np.full((k, 3), np.nan)
     p_sig[::10] = 0.1
@@ -130,9 +131,9 @@ def test_gating_log_smoother_sigmas_and_network(sim, tmp_path):
     cov = np.tile(np.diag([0.01, 0.04, 0.09]), (t_c.shape[0], 1, 1))
     net = NetworkOnlyResult(Trajectory(t_c, np.cumsum(v_true, axis=0) * 0.05), t_c, v_true + 0.05, cov, v_true)
     new_runs = {
-        "network": MethodRun("network", net.trajectory, "ok", 0.1, net),
-        "ekf": replace(runs["ekf"], extra=ekf2),
-        "smoother": replace(runs["smoother"], extra=sm2),
+        "network": EstimatorResult("network", net.trajectory, "ok", 0.1, net),
+        "ekf": replace(runs["ekf"], diagnostics=ekf2),
+        "smoother": replace(runs["smoother"], diagnostics=sm2),
     }
     rrd = write_recording(tmp_path / "more.rrd", seq, new_runs, app_id="lio-test")
     assert _verify(rrd) == 0
@@ -156,7 +157,7 @@ def test_failed_write_leaves_previous_file_and_no_temp(sim, tmp_path):
     seq, _, runs, _ = sim
     path = tmp_path / "keep.rrd"
     path.write_bytes(b"previous")
-    bad = {"ekf": runs["ekf"], "broken": MethodRun("broken", None, "ok", 0.0)}  # no trajectory: raises
+    bad = {"ekf": runs["ekf"], "broken": EstimatorResult("broken", None, "ok", 0.0)}  # no trajectory: raises
     with pytest.raises(AttributeError):
         write_recording(path, seq, bad)
     assert path.read_bytes() == b"previous"

@@ -1,0 +1,135 @@
+"""The estimator registry: name -> estimator, each turning a :class:`RunContext` into an
+:class:`~lio.results.EstimatorResult`.
+
+==========================  ===============================================================================
+``network``                 the network's window velocities integrated from the ground-truth start
+``network_rts``             the same velocities through a constant-velocity KF + RTS smoother (no IMU)
+``ekf``                     the error-state EKF: IMU propagation, the network's velocity as updates
+``smoother``                the gtsam smoother, batch
+``smoother_fixed_lag``      the gtsam smoother, fixed-lag
+==========================  ===============================================================================
+
+``network`` and ``network_rts`` share one set of window predictions per context (made once);
+the wall time of each includes the predictions'.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from lio.results import OK, EstimatorResult
+from lio.trajectory import Trajectory
+
+if TYPE_CHECKING:  # pragma: no cover
+    from lio.data.sequence import Sequence
+    from lio.pipeline import FilterSettings, LoadedNet, NetworkOnlyResult
+
+
+@dataclass
+class RunContext:
+    """What the estimators of one sequence share: the sequence, the measurement source, the settings."""
+
+    seq_file: Path
+    seq: "Sequence"
+    settings: "FilterSettings"
+    net: "LoadedNet | None" = None
+    oracle_sigma_m_s: float | None = None
+    init: str = "gt"
+    seed: int = 0
+    _predictions: list = field(default_factory=list, repr=False)  # [(NetworkOnlyResult, wall_s)] once made
+
+    def source(self) -> Any:
+        """A fresh measurement source: the network (closed loop) or the ground-truth oracle."""
+        from filter.sources import OracleSource
+        from lio.pipeline import NetworkSource
+
+        if self.net is not None:
+            return NetworkSource(self.net)
+        gt = self.seq.gt
+        return OracleSource(gt.t_s, gt.p_w_m, gt.q_wb_xyzw, self.oracle_sigma_m_s, seed=self.seed)
+
+    def predictions(self) -> "tuple[NetworkOnlyResult, float]":
+        """The network-only window predictions and the seconds they took (made on the first call)."""
+        from lio.pipeline import network_only
+
+        if not self._predictions:
+            t = time.perf_counter()
+            r = network_only(self.seq_file, self.seq, self.net,
+                             orientation_source=self.settings.network_orientation_source)
+            self._predictions.append((r, time.perf_counter() - t))
+        return self._predictions[0]
+
+
+@dataclass(frozen=True)
+class NetworkEstimator:
+    """``network``: the IONext paper's protocol (:func:`lio.pipeline.network_only`)."""
+
+    name: str = "network"
+    needs_network = True  # window predictions of a network, integrated from the ground-truth start
+    settings_section = None  # no measurement interval to match the network's windows
+
+    def run(self, ctx: RunContext) -> EstimatorResult:
+        r, wall_s = ctx.predictions()
+        return EstimatorResult(self.name, r.trajectory, OK, wall_s, r, dict(r.counters))
+
+
+@dataclass(frozen=True)
+class NetworkRtsEstimator:
+    """``network_rts``: the network's window velocities through :func:`filter.velocity_rts.run_velocity_rts`."""
+
+    name: str = "network_rts"
+    needs_network = True
+    settings_section = None
+
+    def run(self, ctx: RunContext) -> EstimatorResult:
+        from filter.velocity_rts import run_velocity_rts
+
+        r_net, wall_s = ctx.predictions()
+        t1 = time.perf_counter()
+        r = run_velocity_rts(r_net.t_center_s, r_net.v_w_m_s, r_net.cov_w, r_net.trajectory.p_w_m[0],
+                             ctx.settings.velocity_rts)
+        return EstimatorResult(self.name, r.trajectory(), OK, wall_s + time.perf_counter() - t1, r,
+                               dict(r_net.counters))
+
+
+@dataclass(frozen=True)
+class EkfEstimator:
+    """``ekf``: :func:`filter.ekf.run_ekf` with the context's source."""
+
+    name: str = "ekf"
+    needs_network = False
+    settings_section = "ekf"  # its window_s must be the network's window length
+
+    def run(self, ctx: RunContext) -> EstimatorResult:
+        from filter.ekf import run_ekf
+
+        t0 = time.perf_counter()
+        r = run_ekf(ctx.seq, ctx.source(), ctx.settings.ekf, init=ctx.init)
+        return EstimatorResult(self.name, Trajectory(r.t_s, r.p_w_m, r.q_wb_xyzw), r.status,
+                               time.perf_counter() - t0, r, dict(r.counters))
+
+
+@dataclass(frozen=True)
+class SmootherEstimator:
+    """``smoother`` / ``smoother_fixed_lag``: :func:`filter.smoother.run_smoother` in ``mode``."""
+
+    name: str = "smoother"
+    mode: str = "batch"
+    needs_network = False
+    settings_section = "smoother"
+
+    def run(self, ctx: RunContext) -> EstimatorResult:
+        from filter.smoother import run_smoother
+
+        t0 = time.perf_counter()
+        r = run_smoother(ctx.seq, ctx.source(), ctx.settings.smoother, mode=self.mode, init=ctx.init)
+        return EstimatorResult(self.name, r.trajectory(), r.status, time.perf_counter() - t0, r, dict(r.counters))
+
+
+#: The registry, in the order tables and plots list the methods.
+ESTIMATORS: dict[str, Any] = {e.name: e for e in (
+    NetworkEstimator(), NetworkRtsEstimator(), EkfEstimator(), SmootherEstimator(),
+    SmootherEstimator("smoother_fixed_lag", "fixed_lag"))}

@@ -1,0 +1,70 @@
+"""Typed results (lio.results) and the estimator registry (lio.estimators)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lio.results import EstimatorResult, RunStatus, Status
+from lio.trajectory import Trajectory
+
+
+@pytest.mark.parametrize("text, status, detail, usable", [
+    ("ok", Status.OK, "", True),
+    ("max_iterations", Status.MAX_ITERATIONS, "", True),
+    ("ok; marginals_failed: RuntimeError", Status.OK, "marginals_failed: RuntimeError", True),
+    ("diverged at t=12.30 s: NIS above 50 for 5 updates in a row", Status.DIVERGED,
+     "at t=12.30 s: NIS above 50 for 5 updates in a row", False),
+    ("optimizer_failed: IndeterminantLinearSystemException: near x42", Status.OPTIMIZER_FAILED,
+     "IndeterminantLinearSystemException: near x42", False),
+    ("source_error: ValueError: bad shape", Status.SOURCE_ERROR, "ValueError: bad shape", False),
+    ("something new", Status.FAILED, "something new", False),
+])
+def test_status_text_round_trips(text, status, detail, usable):
+    s = RunStatus.from_text(text)
+    assert (s.status, s.detail, s.usable) == (status, detail, usable)
+    assert str(s) == text
+
+
+def test_estimator_result_takes_text_status_and_serialises():
+    traj = Trajectory(np.arange(3.0), np.zeros((3, 3)))
+    r = EstimatorResult("ekf", traj, "diverged at t=1.00 s: |v| too large", 0.12345, counters={"meas_used": 4})
+    assert r.status.status is Status.DIVERGED and not r.status.usable
+    assert r.to_json() == {"name": "ekf", "status": "diverged at t=1.00 s: |v| too large", "usable": False,
+                           "wall_s": 0.123, "poses": 3, "counters": {"meas_used": 4}}
+
+
+def test_methods_are_the_registry():
+    from lio.estimators import ESTIMATORS
+    from lio.pipeline import METHODS, NETWORK_METHODS
+
+    assert METHODS == ("network", "network_rts", "ekf", "smoother", "smoother_fixed_lag") == tuple(ESTIMATORS)
+    assert NETWORK_METHODS == ("network", "network_rts")
+    assert all(ESTIMATORS[m].name == m for m in METHODS)
+
+
+def test_run_methods_dispatches_through_the_registry(tmp_path, monkeypatch):
+    """An estimator added to the registry runs through run_methods with no other change."""
+    from dataclasses import dataclass
+
+    from lio import estimators
+    from lio.data.sequence import write_sequence
+    from lio.data.simulator import simulate_sequence
+    from lio.pipeline import run_methods, score_runs
+
+    @dataclass(frozen=True)
+    class Truth:
+        name: str = "truth"
+        needs_network = False
+        settings_section = None
+
+        def run(self, ctx):
+            gt = ctx.seq.gt
+            return EstimatorResult(self.name, Trajectory(gt.t_s, gt.p_w_m, gt.q_wb_xyzw), "ok", 0.0)
+
+    monkeypatch.setitem(estimators.ESTIMATORS, "truth", Truth())
+    monkeypatch.setattr("lio.pipeline.METHODS", tuple(estimators.ESTIMATORS))
+    seq = simulate_sequence("s", 10.0, seed=3)
+    f = write_sequence(seq, tmp_path / "s.h5")
+    runs = run_methods(f, seq, ["truth"], oracle_sigma_m_s=0.1, log=lambda m: None)
+    assert score_runs(seq, runs)["methods"]["truth"]["ate_m"] == pytest.approx(0.0, abs=1e-9)
