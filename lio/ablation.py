@@ -50,7 +50,8 @@ import numpy as np
 
 from lio.config import from_dict, load_yaml, to_dict
 from lio.errors import LioError
-from lio.outputs import atomic_output_dir, check_new_output_dir
+from lio.outputs import atomic_output_dir, atomic_write_json, check_new_output_dir
+from lio.plots import radar_chart
 
 METRICS = ("ate_norm", "rte_norm", "ale_norm")
 _LABEL = {"ate_norm": "ATE", "rte_norm": "RTE", "ale_norm": "ALE"}
@@ -302,9 +303,7 @@ def _train(job: _Job, run_dir: Path, state: str, progress: bool) -> Path:
         shutil.rmtree(run_dir)  # this config's run, killed before its first checkpoint: nothing to keep
     if state != "done":
         summary = train(job.train_cfg, run_dir, resume=state == "resume", progress=progress)
-        tmp = run_dir / f".{TRAIN_SUMMARY}.tmp"
-        tmp.write_text(json.dumps(summary, indent=2) + "\n")
-        tmp.replace(run_dir / TRAIN_SUMMARY)
+        atomic_write_json(run_dir / TRAIN_SUMMARY, summary)
     best = run_dir / "checkpoints" / "best.ckpt"
     return best if best.is_file() else run_dir / "checkpoints" / "last.ckpt"
 
@@ -382,49 +381,6 @@ def ablation_table(result: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _radar(path: Path, axes: list[str], series: dict[tuple[str, str], list[float]], title: str) -> Path:
-    """One radar chart: an axis per entry of ``axes`` (scaled by its largest value), a polygon per series
-    (colour = model, line style = method); written atomically."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    v = np.array(list(series.values()), dtype=float) * 100.0  # (S, A), x100
-    finite = np.where(np.isfinite(v), v, np.nan)
-    top = np.nanmax(finite, axis=0) if np.isfinite(finite).any() else np.ones(v.shape[1])
-    top = np.where(np.isfinite(top) & (top > 0), top, 1.0)
-    scaled = np.where(np.isfinite(v), v, top) / top  # a non-finite value is drawn at the axis maximum
-    angles = np.linspace(0.0, 2 * np.pi, len(axes), endpoint=False)
-    closed = np.append(angles, angles[:1])
-    models = list(dict.fromkeys(k[0] for k in series))
-    methods = list(dict.fromkeys(k[1] for k in series))
-    colours = plt.get_cmap("tab10" if len(models) <= 10 else "tab20")
-    styles = ["-", "--", ":", "-."]
-    fig = plt.figure(figsize=(6.4, 6.0))
-    ax = fig.add_subplot(projection="polar")
-    ax.set_theta_offset(np.pi / 2)  # first axis up, clockwise
-    ax.set_theta_direction(-1)
-    for (model, method), row in zip(series, scaled):
-        c = colours(models.index(model) % colours.N)
-        ls = styles[methods.index(method) % len(styles)]
-        ax.plot(closed, np.append(row, row[:1]), ls, color=c, lw=1.6, label=f"{model} / {method}")
-        ax.fill(closed, np.append(row, row[:1]), color=c, alpha=0.06)
-    ax.set_xticks(angles)
-    ax.set_xticklabels([f"{a}\n(max {t:.2f})" for a, t in zip(axes, top)], fontsize=9)
-    ax.set_ylim(0, 1.05)
-    ax.set_yticks([0.25, 0.5, 0.75, 1.0])
-    ax.set_yticklabels([])
-    ax.set_title(title, fontsize=10, pad=18)
-    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
-    fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    tmp.replace(path)
-    return path
-
-
 def write_radar_plots(folder: Path, result: dict[str, Any]) -> list[Path]:
     """``radar_<dataset>.png`` per data set and, with >= 3 data sets, ``radar_{ate,rte,ale}.png``."""
     rows, cols, val = _cells(result)
@@ -432,11 +388,11 @@ def write_radar_plots(folder: Path, result: dict[str, Any]) -> list[Path]:
     paths = []
     for d in datasets:
         series = {r: [val[r, (d, k)] for k in METRICS] for r in rows}
-        paths.append(_radar(folder / f"radar_{d}.png", [_LABEL[k] for k in METRICS], series,
+        paths.append(radar_chart(folder / f"radar_{d}.png", [_LABEL[k] for k in METRICS], series,
                             f"{d}: length-normalised errors x100 (axis-scaled; smaller is better)"))
     if len(datasets) >= 3:
         for k in METRICS:
             series = {r: [val[r, (d, k)] for d in datasets] for r in rows}
-            paths.append(_radar(folder / f"radar_{_LABEL[k].lower()}.png", datasets, series,
+            paths.append(radar_chart(folder / f"radar_{_LABEL[k].lower()}.png", datasets, series,
                                 f"{_LABEL[k]} x100 per data set (axis-scaled; smaller is better)"))
     return paths

@@ -215,41 +215,16 @@ def filter_cmd(
     velocity Kalman filter + RTS smoother (no IMU). Without ground truth (use --init static) the trajectories
     are written but there are no metrics. metrics.json (also printed) holds ate_m, rte_m, ale_m per method.
     """
-    from lio.data.sequence import read_sequence
-    from lio.outputs import atomic_output_dir, check_new_output_dir
-    from lio.pipeline import load_filter_settings, load_velocity_net, plot_trajectories, run_methods, score_runs
-    from lio.trajectory import write_tum
+    from lio.pipeline import filter_sequence
 
-    if (checkpoint is None) == (oracle is None):
-        raise LioError("give exactly one of --checkpoint CKPT or --oracle SIGMA")
-    if oracle is not None and not oracle > 0:
-        raise LioError(f"must be > 0 m/s, got {oracle:g}", field="--oracle")
-    seq = read_sequence(seq_file)
-    default = "ekf,smoother" if oracle is not None or seq.gt is None else "network,ekf,smoother"
-    chosen = [m.strip() for m in (methods or default).split(",") if m.strip()]
-    out = out or Path(f"lio_filter_{seq.name}")
-    check_new_output_dir(out)
-    settings = load_filter_settings(config, oracle=oracle is not None)
-    net = load_velocity_net(checkpoint) if checkpoint is not None else None
-    typer.echo(f"{seq.name}: {seq.duration_s:.1f} s at {seq.imu_rate_hz:g} Hz; methods {', '.join(chosen)}", err=True)
-    runs = run_methods(seq_file, seq, chosen, net=net, oracle_sigma_m_s=oracle, settings=settings, init=init,
-                       seed=seed, log=lambda m: typer.echo(m, err=True))
-    with atomic_output_dir(out) as work:
-        for name, run in runs.items():
-            write_tum(work / f"{name}.tum", run.trajectory)
-        plot_trajectories(work / "trajectory.png", seq, runs)
-        if rerun:
-            from lio.viz_rerun import write_recording
-
-            write_recording(work / "recording.rrd", seq, runs)
-        if seq.gt is not None:
-            result = score_runs(seq, runs)
-            (work / "metrics.json").write_text(json.dumps(result, indent=2) + "\n")
-    if seq.gt is None:
+    chosen = [m.strip() for m in methods.split(",") if m.strip()] if methods else None
+    report = filter_sequence(seq_file, out, checkpoint=checkpoint, oracle_sigma_m_s=oracle, methods=chosen, init=init,
+                             config=config, seed=seed, rerun=rerun, log=lambda m: typer.echo(m, err=True))
+    if report.metrics is None:
         typer.echo(f"no ground truth in {seq_file}: trajectories written, no metrics", err=True)
     else:
-        typer.echo(json.dumps(result, indent=2))
-    typer.echo(f"outputs in {out}/", err=True)
+        typer.echo(json.dumps(report.metrics, indent=2))
+    typer.echo(f"outputs in {report.out}/", err=True)
 
 
 @app.command()

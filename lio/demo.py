@@ -48,8 +48,7 @@ def run_demo(out: str | Path, *, seed: int = 0, n_sequences: int = 60, duration_
     from lio.data.simulator import simulate_dataset
     from lio.data.splits import read_splits
     from lio.evaluation import evaluate, method_table
-    from lio.pipeline import load_filter_settings, load_velocity_net, plot_trajectories, run_methods, score_runs
-    from lio.viz_rerun import write_recording
+    from lio.pipeline import load_filter_settings, load_velocity_net, run_methods, write_sequence_outputs
     from network.train import load_train_config, train
 
     out = Path(out)
@@ -88,9 +87,7 @@ def run_demo(out: str | Path, *, seed: int = 0, n_sequences: int = 60, duration_
         net = load_velocity_net(ckpt)
         runs = run_methods(seq_file, seq, METHODS, net=net, settings=load_filter_settings(None, oracle=False),
                            log=lambda m: None)
-        (work / "metrics.json").write_text(json.dumps(score_runs(seq, runs), indent=2) + "\n")
-        plot_trajectories(work / "trajectory.png", seq, runs)
-        write_recording(work / "recording.rrd", seq, runs, app_id="lio_demo")
+        write_sequence_outputs(work, seq, runs, tum=False, rerun=True, app_id="lio_demo")
         timings["showcase_s"] = time.perf_counter() - t0
 
         net_ate = summary["methods"]["network"]["ate_norm"]

@@ -14,10 +14,10 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 
 from lio.errors import LioError
 from lio.outputs import atomic_output_dir, check_new_output_dir
+from lio.plots import cdf_plot
 
 _NET_CACHE: dict[str, Any] = {}
 
@@ -74,25 +74,6 @@ def _table(summary: dict[str, Any], per_sequence: list[dict[str, Any]], methods:
                  for m in methods]
         lines.append(f"| {s['sequence']} | {s['length_m']:.1f} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
-
-
-def _cdf_plot(path: Path, errors: dict[str, list[np.ndarray]], what: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(5.5, 4.2))
-    for name, parts in errors.items():
-        e = np.sort(np.concatenate(parts))
-        ax.plot(e, np.arange(1, e.size + 1) / e.size, lw=1.5, label=name)
-    ax.set(xlabel=f"{what} [m]", ylabel="cumulative probability", title=f"CDF of {what}", ylim=(0, 1.01))
-    ax.set_xlim(left=0)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def evaluate(data_dir: str | Path, out: str | Path, *, split: str = "test", methods: list[str],
@@ -154,5 +135,5 @@ def evaluate(data_dir: str | Path, out: str | Path, *, split: str = "test", meth
         (work / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
         (work / "summary.md").write_text(_table(summary, per_seq, list(methods)))
         for what, key in (("ATE", "ate"), ("RTE", "rte")):
-            _cdf_plot(work / f"cdf_{key}.png", {m: [r["errors"][m][key] for r in results] for m in methods}, what)
+            cdf_plot(work / f"cdf_{key}.png", {m: [r["errors"][m][key] for r in results] for m in methods}, what)
     return summary

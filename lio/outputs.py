@@ -1,4 +1,8 @@
-"""Output folders that appear whole or not at all.
+"""Output files and folders that appear whole or not at all.
+
+A file is written to a hidden temporary sibling ``.<name>.<pid>.<random>.tmp<suffix>`` and
+``os.replace``-d onto its name when complete (:func:`atomic_path`, :func:`atomic_write`); on any
+error the temporary file is removed and an earlier file of that name is left as it was.
 
 Every command that writes a folder (``convert``, ``simulate``, ``filter``, ``evaluate``, ``demo``)
 fills a hidden sibling ``.<name>.partial-XXXX`` and renames it to the target only when all
@@ -7,14 +11,50 @@ succeeded; on any error or interrupt the partial folder is removed.
 
 from __future__ import annotations
 
+import json
 import os
+import secrets
 import shutil
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator
+from typing import IO, Any, Iterator
 
 from lio.errors import LioError
+
+
+@contextmanager
+def atomic_path(path: str | Path) -> Iterator[Path]:
+    """Yield a temporary path next to ``path`` (same suffix, for writers that pick the format by it);
+    rename it onto ``path`` when the block ends normally, remove it otherwise. The parent is created."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp{path.suffix}")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+@contextmanager
+def atomic_write(path: str | Path, mode: str = "w") -> Iterator[IO[Any]]:
+    """``open(path, mode)`` that writes through :func:`atomic_path`: the file appears only when complete."""
+    with atomic_path(path) as tmp, open(tmp, mode) as fh:
+        yield fh
+
+
+def atomic_write_text(path: str | Path, text: str) -> Path:
+    """Write ``text`` to ``path`` atomically."""
+    with atomic_write(path) as fh:
+        fh.write(text)
+    return Path(path)
+
+
+def atomic_write_json(path: str | Path, obj: Any) -> Path:
+    """Write ``obj`` as indented JSON (with a final newline) to ``path`` atomically."""
+    return atomic_write_text(path, json.dumps(obj, indent=2) + "\n")
 
 
 def check_new_output_dir(out_dir: str | Path) -> None:

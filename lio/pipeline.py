@@ -303,30 +303,77 @@ def score_runs(seq: Sequence, runs: dict[str, EstimatorResult]) -> dict[str, Any
     return out
 
 
-def plot_trajectories(path: Path, seq: Sequence, runs: dict[str, EstimatorResult]) -> Path:
-    """``trajectory.png``: top view and height over time, ground truth and every method."""
-    import matplotlib
+# ------------------------------------------------------------------------------------------------
+# lio filter: one sequence in, a folder of outputs out
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
-    fig, (ax, az) = plt.subplots(1, 2, figsize=(12, 5), gridspec_kw={"width_ratios": [1.2, 1]})
-    if seq.gt is not None:
-        ax.plot(seq.gt.p_w_m[:, 0], seq.gt.p_w_m[:, 1], "k-", lw=1.8, label="ground truth")
-        az.plot(seq.gt.t_s - seq.imu.t_s[0], seq.gt.p_w_m[:, 2], "k-", lw=1.8, label="ground truth")
-    for name, run in runs.items():
-        p = run.trajectory.p_w_m
-        ax.plot(p[:, 0], p[:, 1], "-", lw=1.1, label=name)
-        az.plot(run.trajectory.t_s - seq.imu.t_s[0], p[:, 2], "-", lw=1.1, label=name)
-    ax.set(xlabel="x [m]", ylabel="y [m]", title=f"{seq.name}: top view")
-    ax.axis("equal")
-    az.set(xlabel="t [s]", ylabel="z [m]", title="height")
-    for a in (ax, az):
-        a.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="best")
-    fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(path)
-    return path
+def default_methods(*, oracle: bool, has_gt: bool) -> list[str]:
+    """``lio filter``'s methods when none are given: the network needs a checkpoint and ground truth."""
+    return ["ekf", "smoother"] if oracle or not has_gt else ["network", "ekf", "smoother"]
+
+
+def write_sequence_outputs(folder: Path, seq: Sequence, runs: dict[str, EstimatorResult], *, tum: bool = True,
+                           rerun: bool = False, app_id: str = "lio") -> dict[str, Any] | None:
+    """Into ``folder``: ``<method>.tum`` (``tum``), ``trajectory.png``, ``recording.rrd`` (``rerun``) and,
+    with ground truth, ``metrics.json``; returns ``metrics.json``'s content (``None`` without ground truth)."""
+    from lio.outputs import atomic_write_json
+    from lio.plots import plot_trajectories
+    from lio.trajectory import write_tum
+
+    if tum:
+        for name, run in runs.items():
+            write_tum(folder / f"{name}.tum", run.trajectory)
+    plot_trajectories(folder / "trajectory.png", seq, {name: run.trajectory for name, run in runs.items()})
+    if rerun:
+        from lio.viz_rerun import write_recording
+
+        write_recording(folder / "recording.rrd", seq, runs, app_id=app_id)
+    if seq.gt is None:
+        return None
+    metrics = score_runs(seq, runs)
+    atomic_write_json(folder / "metrics.json", metrics)
+    return metrics
+
+
+@dataclass
+class FilterReport:
+    """What ``lio filter`` did: the estimators' results and ``metrics.json`` (``None`` without ground truth)."""
+
+    sequence: str
+    out: Path
+    runs: dict[str, EstimatorResult]
+    metrics: dict[str, Any] | None
+
+    def to_json(self) -> dict[str, Any]:
+        return {"sequence": self.sequence, "out": str(self.out), "metrics": self.metrics,
+                "estimators": {name: run.to_json() for name, run in self.runs.items()}}
+
+
+def filter_sequence(seq_file: str | Path, out: str | Path | None = None, *, checkpoint: str | Path | None = None,
+                    oracle_sigma_m_s: float | None = None, methods: list[str] | None = None, init: str = "gt",
+                    config: str | Path | None = None, seed: int = 0, rerun: bool = False,
+                    log=print) -> FilterReport:
+    """``lio filter``: run ``methods`` (default :func:`default_methods`) on one sequence with a network
+    (``checkpoint``) or the oracle and write :func:`write_sequence_outputs` into the new folder ``out``
+    (default ``lio_filter_<name>``) atomically."""
+    from lio.data.sequence import read_sequence
+    from lio.outputs import atomic_output_dir, check_new_output_dir
+
+    if (checkpoint is None) == (oracle_sigma_m_s is None):
+        raise LioError("give exactly one of --checkpoint CKPT or --oracle SIGMA")
+    if oracle_sigma_m_s is not None and not oracle_sigma_m_s > 0:
+        raise LioError(f"must be > 0 m/s, got {oracle_sigma_m_s:g}", field="--oracle")
+    seq_file = Path(seq_file)
+    seq = read_sequence(seq_file)
+    if methods is None:
+        methods = default_methods(oracle=oracle_sigma_m_s is not None, has_gt=seq.gt is not None)
+    out = Path(out) if out is not None else Path(f"lio_filter_{seq.name}")
+    check_new_output_dir(out)
+    settings = load_filter_settings(None if config is None else Path(config), oracle=oracle_sigma_m_s is not None)
+    net = load_velocity_net(checkpoint) if checkpoint is not None else None
+    log(f"{seq.name}: {seq.duration_s:.1f} s at {seq.imu_rate_hz:g} Hz; methods {', '.join(methods)}")
+    runs = run_methods(seq_file, seq, methods, net=net, oracle_sigma_m_s=oracle_sigma_m_s, settings=settings,
+                       init=init, seed=seed, log=log)
+    with atomic_output_dir(out) as work:
+        metrics = write_sequence_outputs(work, seq, runs, rerun=rerun)
+    return FilterReport(seq.name, out, runs, metrics)

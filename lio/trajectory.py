@@ -13,8 +13,6 @@ whitespace-separated, ``#`` comments and blank lines allowed, timestamps strictl
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,6 +20,7 @@ import numpy as np
 
 from lio.data.sequence import check_time
 from lio.errors import LioError
+from lio.outputs import atomic_write
 
 __all__ = ["Trajectory", "read_tum", "write_tum", "integrate_velocity", "TUM_COLUMNS"]
 
@@ -131,7 +130,7 @@ def read_tum(path: str | Path) -> Trajectory:
 
 
 def write_tum(path: str | Path, traj: Trajectory) -> Path:
-    """Write ``traj`` as TUM text atomically (temp file in the same folder + ``os.replace``).
+    """Write ``traj`` as TUM text atomically (:func:`lio.outputs.atomic_write`).
 
     Time is written with ``%.9f`` (ns), positions and quaternions with ``%.9f`` (nm, 1e-9).
     """
@@ -141,15 +140,8 @@ def write_tum(path: str | Path, traj: Trajectory) -> Path:
     if not np.all(np.isfinite(block)):
         i = int(np.argwhere(~np.isfinite(block))[0, 0])
         raise LioError(f"non-finite pose at row {i}", path=path, field="trajectory")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            np.savetxt(fh, block, fmt="%.9f", header=" ".join(TUM_COLUMNS), comments="# ")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_write(path) as fh:
+        np.savetxt(fh, block, fmt="%.9f", header=" ".join(TUM_COLUMNS), comments="# ")
     return path
 
 

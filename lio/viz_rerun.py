@@ -27,19 +27,19 @@ Entity paths (``<m>`` is the method's name in ``runs``, e.g. ``ekf``, ``smoother
 ``summary``                         static ``TextDocument``: each method's status and run time
 ==================================  =====================================================================
 
-The file is written atomically: to a temporary file in the destination folder, flushed and
-disconnected, then renamed over ``path``.
+The file is written atomically (:func:`lio.outputs.atomic_path`): to a temporary file in the
+destination folder, flushed and disconnected, then renamed over ``path``.
 """
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from lio.errors import LioError
+from lio.outputs import atomic_path
 
 if TYPE_CHECKING:  # pragma: no cover
     from lio.data.sequence import Sequence
@@ -234,40 +234,34 @@ def write_recording(path: str | Path, seq: Sequence, runs: dict[str, EstimatorRe
         raise LioError("needs the rerun-sdk package (pip install rerun-sdk)", field="--rerun") from exc
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.partial.rrd")
-    t0 = float(seq.imu.t_s[0])
     rec = rr.RecordingStream(app_id)
-    ok = False
-    try:
-        rec.save(tmp)
-        rec.send_recording_name(seq.name)
-        w = _Writer(rr, rec, t0)
-        rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-
-        w.scalars("imu/gyro", seq.imu.t_s, seq.imu.gyro_rad_s, [f"gyro {a} [rad/s]" for a in _XYZ])
-        w.scalars("imu/acc", seq.imu.t_s, seq.imu.acc_m_s2, [f"acc {a} [m/s^2]" for a in _XYZ])
-
-        if seq.gt is not None:
-            w.trajectory("gt", seq.gt.t_s, seq.gt.p_w_m, seq.gt.q_wb_xyzw, _GT_COLOR)
-
-        lines = [f"# {seq.name}", "", f"{seq.duration_s:.1f} s at {seq.imu_rate_hz:g} Hz, "
-                 f"{seq.imu.t_s.shape[0]} IMU samples", "", "| method | status | wall [s] |", "|---|---|---|"]
-        loggers = _loggers()
-        for i, (name, run) in enumerate(runs.items()):
-            lines.append(f"| {name} | {run.status} | {run.wall_s:.2f} |")
-            tr = run.trajectory
-            w.trajectory(name, tr.t_s, tr.p_w_m, tr.q_wb_xyzw, _color(name, i))
-            entry = loggers.get(type(run.diagnostics))
-            if entry is not None:
-                entry[1](w, name, run.diagnostics)
-        rec.log("summary", rr.TextDocument("\n".join(lines), media_type=rr.MediaType.MARKDOWN), static=True)
-        rec.flush()
-        ok = True
-    finally:
-        rec.disconnect()  # flushes and closes the file sink
-        if ok:
-            os.replace(tmp, path)
-        else:
-            tmp.unlink(missing_ok=True)
+    with atomic_path(path) as tmp:
+        try:
+            rec.save(tmp)
+            _log_recording(rr, rec, seq, runs)
+            rec.flush()
+        finally:
+            rec.disconnect()  # flushes and closes the file sink
     return path
+
+
+def _log_recording(rr: Any, rec: Any, seq: Sequence, runs: dict[str, EstimatorResult]) -> None:
+    """Everything of the module docstring's table into ``rec``."""
+    rec.send_recording_name(seq.name)
+    w = _Writer(rr, rec, float(seq.imu.t_s[0]))
+    rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    w.scalars("imu/gyro", seq.imu.t_s, seq.imu.gyro_rad_s, [f"gyro {a} [rad/s]" for a in _XYZ])
+    w.scalars("imu/acc", seq.imu.t_s, seq.imu.acc_m_s2, [f"acc {a} [m/s^2]" for a in _XYZ])
+    if seq.gt is not None:
+        w.trajectory("gt", seq.gt.t_s, seq.gt.p_w_m, seq.gt.q_wb_xyzw, _GT_COLOR)
+    lines = [f"# {seq.name}", "", f"{seq.duration_s:.1f} s at {seq.imu_rate_hz:g} Hz, "
+             f"{seq.imu.t_s.shape[0]} IMU samples", "", "| method | status | wall [s] |", "|---|---|---|"]
+    loggers = _loggers()
+    for i, (name, run) in enumerate(runs.items()):
+        lines.append(f"| {name} | {run.status} | {run.wall_s:.2f} |")
+        tr = run.trajectory
+        w.trajectory(name, tr.t_s, tr.p_w_m, tr.q_wb_xyzw, _color(name, i))
+        entry = loggers.get(type(run.diagnostics))
+        if entry is not None:
+            entry[1](w, name, run.diagnostics)
+    rec.log("summary", rr.TextDocument("\n".join(lines), media_type=rr.MediaType.MARKDOWN), static=True)

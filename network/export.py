@@ -16,8 +16,6 @@ units). Loading needs only torch — no lio, no training code::
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import warnings
 from pathlib import Path
 from typing import Any
@@ -26,6 +24,7 @@ import torch
 from torch import Tensor, nn
 
 from lio.errors import LioError
+from lio.outputs import atomic_path
 from network.heads import covariance
 
 EXPORT_FORMAT = 1
@@ -113,15 +112,8 @@ def metadata(cfg: dict[str, Any], model: nn.Module) -> dict[str, Any]:
 
 
 def _atomic(path: Path, write) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return path
 
 

@@ -28,6 +28,7 @@ import torch
 from lio.config import from_dict, load_yaml, to_dict
 from lio.errors import LioError
 from lio.metrics import MetricOptions, ate_m
+from lio.outputs import atomic_write_text
 from network.data import DataConfig, WindowDataModule
 from network.losses import loss_for_epoch, mse_loss, nll_loss
 from network.registry import build_model, get_config
@@ -249,9 +250,7 @@ def _fit(cfg: TrainConfig, out: Path, datamodule: WindowDataModule, *, resume: b
     if leader and not resume:
         import yaml
 
-        tmp = out / ".config.yaml.tmp"
-        tmp.write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
-        tmp.replace(out / "config.yaml")
+        atomic_write_text(out / "config.yaml", yaml.safe_dump(to_dict(cfg), sort_keys=False))
     ckpt_dir = out / "checkpoints"
     best = ModelCheckpoint(dirpath=ckpt_dir, filename="best", monitor=cfg.monitor, mode="min", save_top_k=1,
                            enable_version_counter=False)

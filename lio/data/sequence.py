@@ -14,8 +14,6 @@ both read and write and raises :class:`~lio.errors.LioError` naming file and fie
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -23,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from lio.errors import LioError
+from lio.outputs import atomic_path
 
 FORMAT_VERSION = 1
 """Version of the on-disk layout; bump on any incompatible change."""
@@ -192,10 +191,7 @@ def write_sequence(seq: Sequence, path: str | Path) -> Path:
 
     path = Path(path)
     seq = validate(seq, path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         with h5py.File(tmp, "w") as f:
             f.attrs["name"] = seq.name
             f.attrs["source"] = seq.source
@@ -218,10 +214,6 @@ def write_sequence(seq: Sequence, path: str | Path) -> Path:
                     g.create_dataset("v", data=seq.gt.v_w_m_s)
             if seq.device_q_wb_xyzw is not None:
                 f.create_group("device").create_dataset("q_xyzw", data=seq.device_q_wb_xyzw)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return path
 
 

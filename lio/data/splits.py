@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from lio.errors import LioError
+from lio.outputs import atomic_write_json
 
 SPLIT_NAMES = ("train", "val", "test")
 
@@ -39,10 +40,7 @@ def write_splits(out_dir: Path, splits: dict[str, list[str]], method: str) -> Pa
     doc = {k: list(splits.get(k, [])) for k in SPLIT_NAMES}
     doc["method"] = method
     path = Path(out_dir) / "splits.json"
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(doc, indent=2) + "\n")
-    tmp.replace(path)
-    return path
+    return atomic_write_json(path, doc)
 
 
 def read_splits(data_dir: str | Path) -> dict[str, list[str]]:

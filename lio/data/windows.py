@@ -23,7 +23,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,6 +32,7 @@ from lio.data.sequence import FORMAT_VERSION, Sequence, read_sequence
 from lio.data.splits import split_files
 from lio.errors import LioError
 from lio.geometry import Rotation, interpolate_positions, interpolate_rotations, rot_z, yaw_rad
+from lio.outputs import atomic_write, atomic_write_text
 
 ORIENTATION_SOURCES = ("gt", "device")
 
@@ -129,14 +129,8 @@ def _cache_key(path: Path, orientation_source: str) -> str:
 
 
 def _save_npy_atomic(path: Path, arr: np.ndarray) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.save(fh, arr)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_write(path, "wb") as fh:
+        np.save(fh, arr)
 
 
 class WindowDataset:
@@ -220,9 +214,7 @@ class WindowDataset:
         for k, p in paths.items():
             _save_npy_atomic(p, arrs[k])
         meta = {"name": seq.name, "imu_rate_hz": seq.imu_rate_hz, "n": len(seq.imu), "has_gt": seq.gt is not None}
-        tmp = meta_path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(meta))
-        tmp.replace(meta_path)
+        atomic_write_text(meta_path, json.dumps(meta))
         return paths, meta
 
     def _start_mask(self, paths: dict[str, Path], require_targets: bool) -> np.ndarray:

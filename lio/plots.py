@@ -1,0 +1,107 @@
+"""The figures of ``lio filter``, ``lio evaluate`` and ``lio ablate`` (matplotlib, headless).
+
+Each function draws data that a computation module returned and writes one PNG atomically
+(:func:`lio.outputs.atomic_path`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from lio.outputs import atomic_path
+
+if TYPE_CHECKING:  # pragma: no cover
+    from lio.data.sequence import Sequence
+    from lio.trajectory import Trajectory
+
+
+def _pyplot() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig: Any, path: Path, **kwargs: Any) -> Path:
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, **kwargs)
+    _pyplot().close(fig)
+    return path
+
+
+def plot_trajectories(path: Path, seq: Sequence, trajectories: dict[str, Trajectory]) -> Path:
+    """``trajectory.png``: top view and height over time, ground truth and every estimate."""
+    plt = _pyplot()
+    fig, (ax, az) = plt.subplots(1, 2, figsize=(12, 5), gridspec_kw={"width_ratios": [1.2, 1]})
+    if seq.gt is not None:
+        ax.plot(seq.gt.p_w_m[:, 0], seq.gt.p_w_m[:, 1], "k-", lw=1.8, label="ground truth")
+        az.plot(seq.gt.t_s - seq.imu.t_s[0], seq.gt.p_w_m[:, 2], "k-", lw=1.8, label="ground truth")
+    for name, traj in trajectories.items():
+        p = traj.p_w_m
+        ax.plot(p[:, 0], p[:, 1], "-", lw=1.1, label=name)
+        az.plot(traj.t_s - seq.imu.t_s[0], p[:, 2], "-", lw=1.1, label=name)
+    ax.set(xlabel="x [m]", ylabel="y [m]", title=f"{seq.name}: top view")
+    ax.axis("equal")
+    az.set(xlabel="t [s]", ylabel="z [m]", title="height")
+    for a in (ax, az):
+        a.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="best")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def cdf_plot(path: Path, errors: dict[str, list[np.ndarray]], what: str) -> Path:
+    """Empirical CDF of per-sample errors [m] per method (the IONext paper's Fig. 4 a-b); ``errors``:
+    method -> the per-sequence error arrays, pooled."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(5.5, 4.2))
+    for name, parts in errors.items():
+        e = np.sort(np.concatenate(parts))
+        ax.plot(e, np.arange(1, e.size + 1) / e.size, lw=1.5, label=name)
+    ax.set(xlabel=f"{what} [m]", ylabel="cumulative probability", title=f"CDF of {what}", ylim=(0, 1.01))
+    ax.set_xlim(left=0)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def radar_chart(path: Path, axes: list[str], series: dict[tuple[str, str], list[float]], title: str) -> Path:
+    """One radar chart: an axis per entry of ``axes`` (x100, scaled by its largest value), a polygon per
+    ``(model, method)`` series (colour = model, line style = method)."""
+    plt = _pyplot()
+    v = np.array(list(series.values()), dtype=float) * 100.0  # (S, A), x100
+    finite = np.where(np.isfinite(v), v, np.nan)
+    top = np.nanmax(finite, axis=0) if np.isfinite(finite).any() else np.ones(v.shape[1])
+    top = np.where(np.isfinite(top) & (top > 0), top, 1.0)
+    scaled = np.where(np.isfinite(v), v, top) / top  # a non-finite value is drawn at the axis maximum
+    angles = np.linspace(0.0, 2 * np.pi, len(axes), endpoint=False)
+    closed = np.append(angles, angles[:1])
+    models = list(dict.fromkeys(k[0] for k in series))
+    methods = list(dict.fromkeys(k[1] for k in series))
+    colours = plt.get_cmap("tab10" if len(models) <= 10 else "tab20")
+    styles = ["-", "--", ":", "-."]
+    fig = plt.figure(figsize=(6.4, 6.0))
+    ax = fig.add_subplot(projection="polar")
+    ax.set_theta_offset(np.pi / 2)  # first axis up, clockwise
+    ax.set_theta_direction(-1)
+    for (model, method), row in zip(series, scaled):
+        c = colours(models.index(model) % colours.N)
+        ls = styles[methods.index(method) % len(styles)]
+        ax.plot(closed, np.append(row, row[:1]), ls, color=c, lw=1.6, label=f"{model} / {method}")
+        ax.fill(closed, np.append(row, row[:1]), color=c, alpha=0.06)
+    ax.set_xticks(angles)
+    ax.set_xticklabels([f"{a}\n(max {t:.2f})" for a, t in zip(axes, top)], fontsize=9)
+    ax.set_ylim(0, 1.05)
+    ax.set_yticks([0.25, 0.5, 0.75, 1.0])
+    ax.set_yticklabels([])
+    ax.set_title(title, fontsize=10, pad=18)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
+    fig.tight_layout()
+    return _save(fig, path, bbox_inches="tight")
