@@ -37,7 +37,6 @@ largest value (labelled), so a smaller polygon is better on every axis.
 
 from __future__ import annotations
 
-import json
 import os
 import re
 import shutil
@@ -50,8 +49,9 @@ import numpy as np
 
 from lio.config import from_dict, load_yaml, to_dict
 from lio.errors import LioError
-from lio.outputs import atomic_output_dir, atomic_write_json, check_new_output_dir
+from lio.outputs import atomic_output_dir, atomic_write_json, atomic_write_text, check_new_output_dir
 from lio.plots import radar_chart
+from lio.results import NormalisedErrors
 
 METRICS = ("ate_norm", "rte_norm", "ale_norm")
 _LABEL = {"ate_norm": "ATE", "rte_norm": "RTE", "ale_norm": "ALE"}
@@ -308,9 +308,52 @@ def _train(job: _Job, run_dir: Path, state: str, progress: bool) -> Path:
     return best if best.is_file() else run_dir / "checkpoints" / "last.ckpt"
 
 
+@dataclass
+class ModelResult:
+    """One model on one data set: where its checkpoint and evaluation are, and the scores."""
+
+    checkpoint: str  # relative to the output folder where it lies inside it
+    summary: str  # its lio evaluate summary.json, likewise
+    total_length_m: float
+    methods: dict[str, NormalisedErrors]
+
+    def to_json(self) -> dict[str, Any]:
+        return {"checkpoint": self.checkpoint, "summary": self.summary, "total_length_m": self.total_length_m,
+                "methods": {m: e.to_json() for m, e in self.methods.items()}}
+
+
+@dataclass
+class DatasetResult:
+    """One data set of the experiment and every model's scores on its ``split``."""
+
+    dir: str
+    split: str
+    sequences: int
+    total_length_m: float
+    models: dict[str, ModelResult] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"dir": self.dir, "split": self.split, "sequences": self.sequences,
+                "total_length_m": self.total_length_m, "models": {m: r.to_json() for m, r in self.models.items()}}
+
+
+@dataclass
+class AblationReport:
+    """``lio ablate``'s result; ``to_json()`` is ``ablation.json``."""
+
+    config: str
+    methods: list[str]
+    models: list[str]
+    datasets: dict[str, DatasetResult] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"config": self.config, "methods": self.methods, "models": self.models,
+                "datasets": {d: r.to_json() for d, r in self.datasets.items()}}
+
+
 def run_ablation(config: str | Path, out: str | Path, *, progress: bool = True,
-                 log: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """Run the experiment ``config`` into the new folder ``out``; returns ``ablation.json``'s content."""
+                 log: Callable[[str], None] | None = None) -> AblationReport:
+    """Run the experiment ``config`` into the new folder ``out``; ``ablation.json`` is the report's ``to_json()``."""
     from lio.evaluation import evaluate
 
     log = log or (lambda msg: print(msg, file=sys.stderr))
@@ -323,8 +366,7 @@ def run_ablation(config: str | Path, out: str | Path, *, progress: bool = True,
         how = (f"checkpoint {j.checkpoint}" if j.checkpoint is not None else
                f"train {j.train_cfg.model.name} ({j.run_state}{', ' + str(j.run_dir) if j.run_dir else ''})")
         log(f"plan: {j.model.name} on {j.dataset.name}: {how}")
-    result: dict[str, Any] = {"config": str(config.resolve()), "methods": methods,
-                              "models": [m.name for m in cfg.models], "datasets": {}}
+    report = AblationReport(str(config.resolve()), methods, [m.name for m in cfg.models])
     with atomic_output_dir(out) as work:
         def shown(p: Path) -> str:
             p = Path(p)
@@ -340,19 +382,17 @@ def run_ablation(config: str | Path, out: str | Path, *, progress: bool = True,
                 ckpt = _train(j, run_dir, j.run_state, progress)
             ev_dir = work / "evaluate" / j.dataset.name / j.model.name
             log(f"{tag}: evaluating {', '.join(methods)} on split {j.dataset.split!r}")
-            s = evaluate(j.dataset.dir, ev_dir, split=j.dataset.split, methods=methods, checkpoint=ckpt,
-                         workers=cfg.workers, init=cfg.init, config=cfg.filter_config, progress=progress)
-            entry = result["datasets"].setdefault(j.dataset.name, {
-                "dir": str(j.dataset.dir), "split": j.dataset.split, "sequences": s["sequences"],
-                "total_length_m": s["total_length_m"], "models": {}})
-            entry["models"][j.model.name] = {
-                "checkpoint": shown(ckpt), "summary": shown(ev_dir / "summary.json"),
-                "total_length_m": s["total_length_m"],
-                "methods": {m: {k: s["methods"][m][k] for k in METRICS} for m in methods}}
-        (work / "ablation.json").write_text(json.dumps(result, indent=2) + "\n")
-        (work / "ablation.md").write_text(ablation_table(result))
+            ev = evaluate(j.dataset.dir, ev_dir, split=j.dataset.split, methods=methods, checkpoint=ckpt,
+                          workers=cfg.workers, init=cfg.init, config=cfg.filter_config, progress=progress)
+            entry = report.datasets.setdefault(j.dataset.name, DatasetResult(
+                str(j.dataset.dir), j.dataset.split, ev.sequences, ev.total_length_m))
+            entry.models[j.model.name] = ModelResult(shown(ckpt), shown(ev_dir / "summary.json"), ev.total_length_m,
+                                                     {m: ev.methods[m] for m in methods})
+        result = report.to_json()
+        atomic_write_json(work / "ablation.json", result)
+        atomic_write_text(work / "ablation.md", ablation_table(result))
         write_radar_plots(work, result)
-    return result
+    return report
 
 
 def _cells(result: dict[str, Any]) -> tuple[list[tuple[str, str]], list[tuple[str, str]], dict]:

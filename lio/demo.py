@@ -15,20 +15,51 @@
 
 from __future__ import annotations
 
-import json
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from lio.errors import LioError
-from lio.outputs import atomic_output_dir
+from lio.estimators import ESTIMATORS
+from lio.outputs import atomic_output_dir, atomic_write_json, atomic_write_text
+from lio.results import NormalisedErrors
 
 MARKER = ".lio-demo"
 #: The demo's training recipe (configuration is data).
 DEMO_TRAIN_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "demo.yaml"
-METHODS = ["network", "network_rts", "ekf", "smoother", "smoother_fixed_lag"]
+METHODS = list(ESTIMATORS)
 #: The estimators that fuse the network with the IMU (``network_rts`` smooths the network alone).
 FUSED = ("ekf", "smoother", "smoother_fixed_lag")
+
+
+@dataclass
+class DemoReport:
+    """What the demo measured; ``to_json()`` is ``demo.json``, :meth:`summary_md` its ``summary.md``."""
+
+    sequences: dict[str, int]  # train / val / test walks
+    duration_s: float
+    seed: int
+    model: dict[str, Any]  # name, options, checkpoint (relative), epochs, global_step, val metrics
+    test: dict[str, NormalisedErrors]  # lio evaluate's scores on the test split
+    total_length_m: float
+    fused_beats_network_ate: bool
+    best_fused: str
+    timings_s: dict[str, float]
+
+    def to_json(self) -> dict[str, Any]:
+        return {"sequences": self.sequences, "duration_s": self.duration_s, "seed": self.seed, "model": self.model,
+                "test": {m: e.to_json() for m, e in self.test.items()}, "total_length_m": self.total_length_m,
+                "fused_beats_network_ate": self.fused_beats_network_ate, "best_fused": self.best_fused,
+                "timings_s": self.timings_s}
+
+    def summary_md(self) -> str:
+        from lio.evaluation import method_table
+
+        lines = [f"lio demo: {self.sequences['test']} simulated test walks, {self.total_length_m:.0f} m; small IONext "
+                 f"trained {self.model['epochs']} epochs on {self.sequences['train']} walks. Length-normalised errors "
+                 "(m per 100 m):", "", *method_table(self.to_json()["test"], " x100"), ""]
+        return "\n".join(lines)
 
 
 def _check_out(out: Path) -> None:
@@ -39,15 +70,16 @@ def _check_out(out: Path) -> None:
 
 def run_demo(out: str | Path, *, seed: int = 0, n_sequences: int = 60, duration_s: float = 30.0,
              max_epochs: int | None = None, workers: int = 2,
-             log=print) -> dict[str, Any]:
-    """Run the demo into ``out`` (atomically: a partial folder is renamed at the end); returns ``demo.json``.
+             log=print) -> DemoReport:
+    """Run the demo into ``out`` (atomically: a partial folder is renamed at the end); ``demo.json`` is the
+    report's ``to_json()``.
 
     ``max_epochs`` shortens the training (tests); the default is ``configs/demo.yaml``'s.
     """
     from lio.data.sequence import read_sequence
     from lio.data.simulator import simulate_dataset
     from lio.data.splits import read_splits
-    from lio.evaluation import evaluate, method_table
+    from lio.evaluation import evaluate
     from lio.pipeline import load_filter_settings, load_velocity_net, run_methods, write_sequence_outputs
     from network.train import load_train_config, train
 
@@ -76,7 +108,7 @@ def run_demo(out: str | Path, *, seed: int = 0, n_sequences: int = 60, duration_
 
         t0 = time.perf_counter()
         log(f"[3/5] evaluating the test split ({len(splits['test'])} sequences): {', '.join(METHODS)}")
-        summary = evaluate(data, work / "evaluate", split="test", methods=METHODS, checkpoint=ckpt, workers=workers)
+        ev = evaluate(data, work / "evaluate", split="test", methods=METHODS, checkpoint=ckpt, workers=workers)
         timings["evaluate_s"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
@@ -90,39 +122,35 @@ def run_demo(out: str | Path, *, seed: int = 0, n_sequences: int = 60, duration_
         write_sequence_outputs(work, seq, runs, tum=False, rerun=True, app_id="lio_demo")
         timings["showcase_s"] = time.perf_counter() - t0
 
-        net_ate = summary["methods"]["network"]["ate_norm"]
-        best_fused = min(FUSED, key=lambda m: summary["methods"][m]["ate_norm"])
+        best_fused = min(FUSED, key=lambda m: ev.methods[m].ate_norm)
         timings["total_s"] = time.perf_counter() - t_start
-        result = {
-            "sequences": {"train": len(splits["train"]), "val": len(splits["val"]), "test": len(splits["test"])},
-            "duration_s": duration_s,
-            "seed": seed,
-            "model": {"name": cfg.model.name, "options": dict(cfg.model.options), "checkpoint": str(ckpt.relative_to(work)),
-                      "epochs": trained["epochs"], "global_step": trained["global_step"],
-                      "val": {k: v for k, v in trained["metrics"].items() if k.startswith("val_")}},
-            "test": summary["methods"],
-            "total_length_m": summary["total_length_m"],
-            "fused_beats_network_ate": bool(summary["methods"][best_fused]["ate_norm"] < net_ate),
-            "best_fused": best_fused,
-            "timings_s": {k: round(v, 1) for k, v in timings.items()},
-        }
-        (work / "demo.json").write_text(json.dumps(result, indent=2) + "\n")
-        lines = [f"lio demo: {len(splits['test'])} simulated test walks, {summary['total_length_m']:.0f} m; small IONext "
-                 f"trained {trained['epochs']} epochs on {len(splits['train'])} walks. Length-normalised errors "
-                 "(m per 100 m):", "", *method_table(summary["methods"], " x100"), ""]
-        (work / "summary.md").write_text("\n".join(lines))
-        (work / MARKER).write_text("lio demo output\n")
+        report = DemoReport(
+            sequences={"train": len(splits["train"]), "val": len(splits["val"]), "test": len(splits["test"])},
+            duration_s=duration_s, seed=seed,
+            model={"name": cfg.model.name, "options": dict(cfg.model.options), "checkpoint": str(ckpt.relative_to(work)),
+                   "epochs": trained["epochs"], "global_step": trained["global_step"],
+                   "val": {k: v for k, v in trained["metrics"].items() if k.startswith("val_")}},
+            test=ev.methods, total_length_m=ev.total_length_m,
+            fused_beats_network_ate=bool(ev.methods[best_fused].ate_norm < ev.methods["network"].ate_norm),
+            best_fused=best_fused, timings_s={k: round(v, 1) for k, v in timings.items()})
+        atomic_write_json(work / "demo.json", report.to_json())
+        atomic_write_text(work / "summary.md", report.summary_md())
+        atomic_write_text(work / MARKER, "lio demo output\n")
+    _log_outcome(report, out, name, timings, log)
+    return report
 
-    verdict = "beats" if result["fused_beats_network_ate"] else "does NOT beat"
+
+def _log_outcome(report: DemoReport, out: Path, name: str, timings: dict[str, float], log) -> None:
+    """The closing lines: the table, the verdict, the time taken and where the outputs are."""
+    best, net = report.test[report.best_fused].ate_norm, report.test["network"].ate_norm
+    verdict = "beats" if report.fused_beats_network_ate else "does NOT beat"
     log("")
-    log("\n".join(lines))
-    log(f"fused ({best_fused}) {verdict} the network alone on ATE: "
-        f"{100 * summary['methods'][best_fused]['ate_norm']:.2f} vs {100 * net_ate:.2f} per 100 m")
+    log(report.summary_md())
+    log(f"fused ({report.best_fused}) {verdict} the network alone on ATE: {100 * best:.2f} vs {100 * net:.2f} per 100 m")
     log(f"done in {timings['total_s']:.0f} s (train {timings['train_s']:.0f} s). Outputs in {out}/:")
     log("  summary.md, demo.json          the table above, timings")
     log(f"  trajectory.png, metrics.json   {name}: ground truth and every estimator")
     log(f"  recording.rrd                  timeline of {name}: open with  rerun {out / 'recording.rrd'}")
     log("  evaluate/                      summary.json, summary.md, cdf_ate.png, cdf_rte.png, sequences/*/*.tum")
-    log(f"  model/                         the trained run (lio filter SEQ.h5 --checkpoint {out / result['model']['checkpoint']})")
+    log(f"  model/                         the trained run (lio filter SEQ.h5 --checkpoint {out / report.model['checkpoint']})")
     log("  data/                          the simulated data set (canonical .h5 + splits.json)")
-    return result

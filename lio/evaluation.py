@@ -9,15 +9,16 @@ per-window RTE errors per method (the paper's Fig. 4 a-b) as ``cdf_ate.png`` / `
 
 from __future__ import annotations
 
-import json
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 
 from lio.errors import LioError
-from lio.outputs import atomic_output_dir, check_new_output_dir
+from lio.outputs import atomic_output_dir, atomic_write_json, atomic_write_text, check_new_output_dir
 from lio.plots import cdf_plot
+from lio.results import NormalisedErrors
 
 _NET_CACHE: dict[str, Any] = {}
 
@@ -76,14 +77,46 @@ def _table(summary: dict[str, Any], per_sequence: list[dict[str, Any]], methods:
     return "\n".join(lines) + "\n"
 
 
+@dataclass
+class EvaluationReport:
+    """``lio evaluate``'s result: per method the length-normalised errors, per sequence ``metrics.json``."""
+
+    split: str
+    total_length_m: float
+    methods: dict[str, NormalisedErrors]
+    per_sequence: list[dict[str, Any]]  # each sequence's metrics.json (lio.pipeline.score_runs)
+
+    @property
+    def sequences(self) -> int:
+        return len(self.per_sequence)
+
+    def to_json(self) -> dict[str, Any]:
+        """``summary.json``."""
+        return {"sequences": self.sequences, "split": self.split, "total_length_m": self.total_length_m,
+                "methods": {m: e.to_json() for m, e in self.methods.items()}, "per_sequence": self.per_sequence}
+
+
+def summarise(split: str, per_sequence: list[dict[str, Any]], methods: list[str]) -> EvaluationReport:
+    """Length-normalise the per-sequence errors of every method (:func:`lio.metrics.length_normalised`)."""
+    from lio.metrics import length_normalised
+
+    scores = {}
+    for m in methods:
+        rows = [{"length_m": s["length_m"], **{k: s["methods"][m][k] for k in ("ate_m", "rte_m", "ale_m")}}
+                for s in per_sequence]
+        scores[m] = NormalisedErrors.from_dict(length_normalised(rows))
+    return EvaluationReport(split, float(sum(s["length_m"] for s in per_sequence)), scores, per_sequence)
+
+
 def evaluate(data_dir: str | Path, out: str | Path, *, split: str = "test", methods: list[str],
              checkpoint: str | Path | None = None, oracle_sigma_m_s: float | None = None, workers: int = 1,
-             init: str = "gt", config: str | Path | None = None, seed: int = 0, progress: bool = True) -> dict:
-    """Evaluate every sequence of ``split``; writes ``out`` atomically and returns ``summary.json``'s content."""
+             init: str = "gt", config: str | Path | None = None, seed: int = 0,
+             progress: bool = True) -> EvaluationReport:
+    """Evaluate every sequence of ``split``; writes ``out`` atomically (``summary.json`` is the report's
+    ``to_json()``)."""
     from tqdm import tqdm
 
     from lio.data.splits import split_files
-    from lio.metrics import length_normalised
 
     data_dir, out = Path(data_dir), Path(out)
     files = split_files(data_dir, split)
@@ -123,17 +156,10 @@ def evaluate(data_dir: str | Path, out: str | Path, *, split: str = "test", meth
                         results.append(fut.result())
                         bar.update()
         results.sort(key=lambda r: r["metrics"]["sequence"])
-        per_seq = [r["metrics"] for r in results]
-        summary: dict[str, Any] = {"sequences": len(per_seq), "split": split,
-                                   "total_length_m": float(sum(s["length_m"] for s in per_seq)), "methods": {}}
-        for m in methods:
-            rows = [{"length_m": s["length_m"], **{k: s["methods"][m][k] for k in ("ate_m", "rte_m", "ale_m")}}
-                    for s in per_seq]
-            norm = length_normalised(rows)
-            summary["methods"][m] = {k: norm[k] for k in ("ate_norm", "rte_norm", "ale_norm")}
-        summary["per_sequence"] = per_seq
-        (work / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-        (work / "summary.md").write_text(_table(summary, per_seq, list(methods)))
+        report = summarise(split, [r["metrics"] for r in results], list(methods))
+        summary = report.to_json()
+        atomic_write_json(work / "summary.json", summary)
+        atomic_write_text(work / "summary.md", _table(summary, report.per_sequence, list(methods)))
         for what, key in (("ATE", "ate"), ("RTE", "rte")):
             cdf_plot(work / f"cdf_{key}.png", {m: [r["errors"][m][key] for r in results] for m in methods}, what)
-    return summary
+    return report

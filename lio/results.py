@@ -92,3 +92,19 @@ class EstimatorResult:
         return {"name": self.name, "status": str(self.status), "usable": self.status.usable,
                 "wall_s": round(self.wall_s, 3), "poses": len(self.trajectory),
                 "counters": {k: int(v) for k, v in self.counters.items()}}
+
+
+@dataclass(frozen=True)
+class NormalisedErrors:
+    """One method's errors over a split, length-normalised (``m_bar = sum_i m_i / sum_j L_j``, plain ratios)."""
+
+    ate_norm: float
+    rte_norm: float
+    ale_norm: float
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "NormalisedErrors":
+        return cls(float(d["ate_norm"]), float(d["rte_norm"]), float(d["ale_norm"]))
+
+    def to_json(self) -> dict[str, float]:
+        return {"ate_norm": self.ate_norm, "rte_norm": self.rte_norm, "ale_norm": self.ale_norm}

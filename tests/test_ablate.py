@@ -151,7 +151,7 @@ def test_an_identical_run_in_runs_dir_is_reused(ablated, exp_dir, monkeypatch):
 
     monkeypatch.setattr(network.train, "train", no_training)
     lines: list[str] = []
-    r = run_ablation(exp_dir / "exp.yaml", exp_dir / "out2", progress=False, log=lines.append)
+    r = run_ablation(exp_dir / "exp.yaml", exp_dir / "out2", progress=False, log=lines.append).to_json()
     first = json.loads((ablated[0] / "ablation.json").read_text())
     assert r["datasets"]["sim"]["models"] == first["datasets"]["sim"]["models"]
     assert any("reusing ionext_no_agu" in ln for ln in lines), lines

@@ -49,3 +49,14 @@ def test_evaluate_bad_input(tmp_path, data):
             main(args + ["--out", str(tmp_path / "o")])
         assert e.value.code == 2, args
     assert not (tmp_path / "o").exists()
+
+
+def test_evaluate_returns_the_report_summary_json_is_written_from(tmp_path, data):
+    from lio.evaluation import EvaluationReport, evaluate
+
+    out = tmp_path / "ev"
+    report = evaluate(data, out, split="val", methods=["ekf"], oracle_sigma_m_s=0.1, progress=False)
+    assert isinstance(report, EvaluationReport)
+    assert report.to_json() == json.loads((out / "summary.json").read_text())
+    assert report.sequences == len(json.loads((data / "splits.json").read_text())["val"])
+    assert 0 < report.methods["ekf"].ate_norm < 0.05
