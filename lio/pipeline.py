@@ -174,7 +174,21 @@ class NetworkOnlyResult:
     v_w_m_s: np.ndarray  # (K, 3) predicted mean velocity, world frame
     cov_w: np.ndarray  # (K, 3, 3) its covariance, world frame
     v_true_w_m_s: np.ndarray | None  # (K, 3) true window mean velocity where ground truth exists
-    counters: dict[str, int] = field(default_factory=dict)  # windows predicted / used / skipped
+    counters: dict[str, int] = field(default_factory=dict)  # usable_measurements' counts of the windows
+
+
+def usable_measurements(v: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, dict[str, int]]:
+    """Which velocity measurements ``v`` (K, 3) with covariances ``cov`` (K, 3, 3) an estimator may use:
+    finite, with a positive-definite symmetric part (smallest eigenvalue > 1e-12 x the largest, the
+    smoother's test). Returns the (K,) mask and the counters ``meas_requested``, ``meas_used``,
+    ``meas_nonfinite``, ``meas_bad_cov`` (the smoother's names)."""
+    v, cov = np.asarray(v, dtype=np.float64), np.asarray(cov, dtype=np.float64)
+    finite = np.all(np.isfinite(v), axis=1) & np.all(np.isfinite(cov), axis=(1, 2))
+    sym = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+    eig = np.linalg.eigvalsh(np.where(finite[:, None, None], sym, np.eye(3))) if len(v) else np.zeros((0, 3))
+    keep = finite & (eig[:, 0] > 1e-12 * np.maximum(eig[:, -1], 1e-300))
+    return keep, {"meas_requested": int(len(v)), "meas_used": int(keep.sum()), "meas_nonfinite": int((~finite).sum()),
+                  "meas_bad_cov": int((finite & ~keep).sum())}
 
 
 def network_only(seq_file: Path, seq: Sequence, net: LoadedNet, *, orientation_source: str = "gt",
@@ -182,6 +196,8 @@ def network_only(seq_file: Path, seq: Sequence, net: LoadedNet, *, orientation_s
     """The paper's protocol: integrate the network's window mean velocities (see module docstring).
 
     ``seq`` is the sequence read from ``seq_file`` (windows are cut from the file, memory-mapped).
+    A window whose prediction is unusable (:func:`usable_measurements`) is skipped and counted; the
+    integration bridges it (trapezoid between its neighbours) and the result holds the used windows only.
     """
     import tempfile
 
@@ -198,14 +214,19 @@ def network_only(seq_file: Path, seq: Sequence, net: LoadedNet, *, orientation_s
                            cache_dir=cache_dir or Path(tmp) / "cache")
         b = ds.__getitems__(np.arange(len(ds)))
     v_n, cov_n = net.predict(b["imu"])
-    Rz = rot_z(b["yaw0"])
-    v_w = np.einsum("bij,bj->bi", Rz, v_n)
-    cov_w = Rz @ cov_n @ np.swapaxes(Rz, 1, 2)
-    v_true = np.einsum("bij,bj->bi", Rz, b["v_mean"].astype(np.float64))
-    t_c = seq.imu.t_s[b["start"]] + 0.5 * window_s
+    keep, counters = usable_measurements(v_n, cov_n)
+    if counters["meas_used"] < 2:
+        raise LioError(f"the network gave {counters['meas_used']} usable window predictions of "
+                       f"{counters['meas_requested']} (the others are non-finite or have a covariance that is not "
+                       f"positive definite); network-only integration needs 2", path=net.path, field="network")
+    Rz = rot_z(b["yaw0"][keep])
+    v_w = np.einsum("bij,bj->bi", Rz, v_n[keep])
+    cov_w = Rz @ cov_n[keep] @ np.swapaxes(Rz, 1, 2)
+    v_true = np.einsum("bij,bj->bi", Rz, b["v_mean"][keep].astype(np.float64))
+    t_c = seq.imu.t_s[b["start"][keep]] + 0.5 * window_s
     p0 = np.array([np.interp(t_c[0], seq.gt.t_s, seq.gt.p_w_m[:, k]) for k in range(3)])
     traj = integrate_velocity(t_c, v_w, p0)
-    return NetworkOnlyResult(traj, t_c, v_w, cov_w, v_true, {"windows": int(t_c.shape[0])})
+    return NetworkOnlyResult(traj, t_c, v_w, cov_w, v_true, counters)
 
 
 # ------------------------------------------------------------------------------------------------
