@@ -1,4 +1,4 @@
-"""The ``lio`` command line (DESIGN section 5): thin wrappers over the library.
+"""The ``lio`` command line: thin wrappers over the library (parse arguments, call, print).
 
 Heavy modules are imported inside each command so that ``lio --help`` stays fast.
 Bad input raises :class:`~lio.errors.LioError`; :func:`main` prints it as one line on

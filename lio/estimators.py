@@ -20,7 +20,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from lio.results import OK, EstimatorResult
+from lio.errors import LioError
+from lio.results import OK, EstimatorResult, RunStatus
 from lio.trajectory import Trajectory
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -49,12 +50,16 @@ class RunContext:
         if self.net is not None:
             return NetworkSource(self.net)
         gt = self.seq.gt
+        if gt is None or self.oracle_sigma_m_s is None:
+            raise LioError("the oracle needs ground truth and a sigma", path=self.seq_file, field="gt")
         return OracleSource(gt.t_s, gt.p_w_m, gt.q_wb_xyzw, self.oracle_sigma_m_s, seed=self.seed)
 
     def predictions(self) -> "tuple[NetworkOnlyResult, float]":
         """The network-only window predictions and the seconds they took (made on the first call)."""
         from lio.pipeline import network_only
 
+        if self.net is None:
+            raise LioError("the network-only estimators need a --checkpoint", field="--methods")
         if not self._predictions:
             t = time.perf_counter()
             r = network_only(self.seq_file, self.seq, self.net,
@@ -108,7 +113,7 @@ class EkfEstimator:
 
         t0 = time.perf_counter()
         r = run_ekf(ctx.seq, ctx.source(), ctx.settings.ekf, init=ctx.init)
-        return EstimatorResult(self.name, Trajectory(r.t_s, r.p_w_m, r.q_wb_xyzw), r.status,
+        return EstimatorResult(self.name, Trajectory(r.t_s, r.p_w_m, r.q_wb_xyzw), RunStatus.from_text(r.status),
                                time.perf_counter() - t0, r, dict(r.counters))
 
 
@@ -126,7 +131,8 @@ class SmootherEstimator:
 
         t0 = time.perf_counter()
         r = run_smoother(ctx.seq, ctx.source(), ctx.settings.smoother, mode=self.mode, init=ctx.init)
-        return EstimatorResult(self.name, r.trajectory(), r.status, time.perf_counter() - t0, r, dict(r.counters))
+        return EstimatorResult(self.name, r.trajectory(), RunStatus.from_text(r.status), time.perf_counter() - t0, r,
+                               dict(r.counters))
 
 
 #: The registry, in the order tables and plots list the methods.

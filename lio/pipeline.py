@@ -306,7 +306,7 @@ def run_methods(seq_file: Path, seq: Sequence, methods: list[str], *, net: Loade
 
 
 def score_runs(seq: Sequence, runs: dict[str, EstimatorResult]) -> dict[str, Any]:
-    """``metrics.json`` of DESIGN section 5 (ATE / RTE / ALE per method)."""
+    """``metrics.json``: ATE / RTE / ALE [m], status and wall time per method, the path length and duration."""
     from lio.metrics import score_trajectory
 
     out: dict[str, Any] = {"sequence": seq.name}

@@ -43,7 +43,7 @@ class RunStatus:
     detail: str = ""
 
     @classmethod
-    def from_text(cls, text: str) -> "RunStatus":
+    def from_text(cls, text: str) -> RunStatus:
         """Parse an estimator's status text; ``str()`` of the result gives ``text`` back."""
         for status, sep in _SEP.items():
             if text == status.value:
@@ -71,7 +71,8 @@ class EstimatorResult:
 
     ``diagnostics`` is the estimator's own result (``EkfResult``, ``SmootherResult``,
     ``NetworkOnlyResult``, ``VelocityRtsResult``); ``counters`` its event counts (measurements used,
-    skipped as non-finite or with a bad covariance, ...). ``status`` may be given as text.
+    skipped as non-finite or with a bad covariance, ...). A ``status`` given as text or a bare
+    :class:`Status` is converted to a :class:`RunStatus`.
     """
 
     name: str
@@ -103,7 +104,7 @@ class NormalisedErrors:
     ale_norm: float
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "NormalisedErrors":
+    def from_dict(cls, d: dict[str, Any]) -> NormalisedErrors:
         return cls(float(d["ate_norm"]), float(d["rte_norm"]), float(d["ale_norm"]))
 
     def to_json(self) -> dict[str, float]:

@@ -1,6 +1,6 @@
 """Timed trajectories: the TUM text format and velocity integration.
 
-A :class:`Trajectory` is the pose of the body frame in the world frame (DESIGN section 3):
+A :class:`Trajectory` is the pose of the body frame in the world frame:
 ``p_w_m`` (N, 3) in metres and ``q_wb_xyzw`` (N, 4) scalar-last, identity where an estimator
 knows no orientation. On disk it is the TUM format that evo and SLAM tools exchange, one
 pose per row::
