@@ -17,7 +17,7 @@ velocities and covariances through a constant-velocity Kalman filter and RTS smo
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
@@ -25,7 +25,9 @@ import numpy as np
 
 from lio.data.sequence import Sequence
 from lio.errors import LioError
+from lio.estimators import ESTIMATORS, RunContext
 from lio.geometry import rot_z
+from lio.results import EstimatorResult
 from lio.trajectory import Trajectory, integrate_velocity
 
 #: Batches up to this size run on one torch thread (latency-bound closed-loop calls).
@@ -105,9 +107,11 @@ def check_net_fits(net: LoadedNet, seq: Sequence, seq_file: str | Path, settings
     the smoother, on windows as long as their measurement interval ``window_s``."""
     check_imu_rate(net, seq.imu_rate_hz, seq_file)
     window_s = net.window_samples / net.imu_rate_hz
-    for m, cfg in (("ekf", getattr(settings, "ekf", None)), ("smoother", getattr(settings, "smoother", None))):
-        if cfg is not None and any(x.startswith(m) for x in methods) and abs(cfg.window_s - window_s) > 1e-6:
-            raise LioError(f"the network's windows are {window_s:g} s but {m}.window_s is {cfg.window_s:g} s",
+    for m in dict.fromkeys(methods):
+        section = getattr(ESTIMATORS.get(m), "settings_section", None)
+        cfg = getattr(settings, section, None) if section else None
+        if cfg is not None and abs(cfg.window_s - window_s) > 1e-6:
+            raise LioError(f"the network's windows are {window_s:g} s but {section}.window_s is {cfg.window_s:g} s",
                            path=net.path, field="window_s")
 
 
@@ -170,6 +174,21 @@ class NetworkOnlyResult:
     v_w_m_s: np.ndarray  # (K, 3) predicted mean velocity, world frame
     cov_w: np.ndarray  # (K, 3, 3) its covariance, world frame
     v_true_w_m_s: np.ndarray | None  # (K, 3) true window mean velocity where ground truth exists
+    counters: dict[str, int] = field(default_factory=dict)  # usable_measurements' counts of the windows
+
+
+def usable_measurements(v: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, dict[str, int]]:
+    """Which velocity measurements ``v`` (K, 3) with covariances ``cov`` (K, 3, 3) an estimator may use:
+    finite, with a positive-definite symmetric part (smallest eigenvalue > 1e-12 x the largest, the
+    smoother's test). Returns the (K,) mask and the counters ``meas_requested``, ``meas_used``,
+    ``meas_nonfinite``, ``meas_bad_cov`` (the smoother's names)."""
+    v, cov = np.asarray(v, dtype=np.float64), np.asarray(cov, dtype=np.float64)
+    finite = np.all(np.isfinite(v), axis=1) & np.all(np.isfinite(cov), axis=(1, 2))
+    sym = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+    eig = np.linalg.eigvalsh(np.where(finite[:, None, None], sym, np.eye(3))) if len(v) else np.zeros((0, 3))
+    keep = finite & (eig[:, 0] > 1e-12 * np.maximum(eig[:, -1], 1e-300))
+    return keep, {"meas_requested": int(len(v)), "meas_used": int(keep.sum()), "meas_nonfinite": int((~finite).sum()),
+                  "meas_bad_cov": int((finite & ~keep).sum())}
 
 
 def network_only(seq_file: Path, seq: Sequence, net: LoadedNet, *, orientation_source: str = "gt",
@@ -177,6 +196,8 @@ def network_only(seq_file: Path, seq: Sequence, net: LoadedNet, *, orientation_s
     """The paper's protocol: integrate the network's window mean velocities (see module docstring).
 
     ``seq`` is the sequence read from ``seq_file`` (windows are cut from the file, memory-mapped).
+    A window whose prediction is unusable (:func:`usable_measurements`) is skipped and counted; the
+    integration bridges it (trapezoid between its neighbours) and the result holds the used windows only.
     """
     import tempfile
 
@@ -193,22 +214,27 @@ def network_only(seq_file: Path, seq: Sequence, net: LoadedNet, *, orientation_s
                            cache_dir=cache_dir or Path(tmp) / "cache")
         b = ds.__getitems__(np.arange(len(ds)))
     v_n, cov_n = net.predict(b["imu"])
-    Rz = rot_z(b["yaw0"])
-    v_w = np.einsum("bij,bj->bi", Rz, v_n)
-    cov_w = Rz @ cov_n @ np.swapaxes(Rz, 1, 2)
-    v_true = np.einsum("bij,bj->bi", Rz, b["v_mean"].astype(np.float64))
-    t_c = seq.imu.t_s[b["start"]] + 0.5 * window_s
+    keep, counters = usable_measurements(v_n, cov_n)
+    if counters["meas_used"] < 2:
+        raise LioError(f"the network gave {counters['meas_used']} usable window predictions of "
+                       f"{counters['meas_requested']} (the others are non-finite or have a covariance that is not "
+                       f"positive definite); network-only integration needs 2", path=net.path, field="network")
+    Rz = rot_z(b["yaw0"][keep])
+    v_w = np.einsum("bij,bj->bi", Rz, v_n[keep])
+    cov_w = Rz @ cov_n[keep] @ np.swapaxes(Rz, 1, 2)
+    v_true = np.einsum("bij,bj->bi", Rz, b["v_mean"][keep].astype(np.float64))
+    t_c = seq.imu.t_s[b["start"][keep]] + 0.5 * window_s
     p0 = np.array([np.interp(t_c[0], seq.gt.t_s, seq.gt.p_w_m[:, k]) for k in range(3)])
     traj = integrate_velocity(t_c, v_w, p0)
-    return NetworkOnlyResult(traj, t_c, v_w, cov_w, v_true)
+    return NetworkOnlyResult(traj, t_c, v_w, cov_w, v_true, counters)
 
 
 # ------------------------------------------------------------------------------------------------
 # One sequence through the chosen estimators: lio filter
 
-METHODS = ("network", "network_rts", "ekf", "smoother", "smoother_fixed_lag")
+METHODS = tuple(ESTIMATORS)
 #: Methods built on the network-only window predictions: they need a network and ground truth (start position).
-NETWORK_METHODS = ("network", "network_rts")
+NETWORK_METHODS = tuple(m for m, e in ESTIMATORS.items() if e.needs_network)
 
 
 @dataclass(frozen=True)
@@ -255,32 +281,15 @@ def load_filter_settings(path: Path | None, *, oracle: bool) -> FilterSettings:
     return FilterSettings(ekf, smoother, src, velocity_rts)
 
 
-@dataclass
-class MethodRun:
-    """One estimator's output on a sequence."""
-
-    name: str
-    trajectory: Trajectory
-    status: str
-    wall_s: float
-    extra: Any = None  # the estimator's own result (EkfResult, SmootherResult, NetworkOnlyResult, VelocityRtsResult)
-
-
 def run_methods(seq_file: Path, seq: Sequence, methods: list[str], *, net: LoadedNet | None = None,
                 oracle_sigma_m_s: float | None = None, settings: FilterSettings | None = None,
-                init: str = "gt", seed: int = 0, log=print) -> dict[str, MethodRun]:
-    """Run ``methods`` on one sequence with a network (``net``) or the oracle (``oracle_sigma_m_s``).
+                init: str = "gt", seed: int = 0, log=print) -> dict[str, EstimatorResult]:
+    """Run ``methods`` (names in :data:`lio.estimators.ESTIMATORS`) on one sequence with a network
+    (``net``) or the oracle (``oracle_sigma_m_s``).
 
     ``network`` and ``network_rts`` share one set of window predictions (made once); the wall time
     of each includes the predictions'.
     """
-    import time
-
-    from filter.ekf import run_ekf
-    from filter.smoother import run_smoother
-    from filter.sources import OracleSource
-    from filter.velocity_rts import run_velocity_rts
-
     if (net is None) == (oracle_sigma_m_s is None):
         raise LioError("give exactly one of --checkpoint or --oracle", field="source")
     check_run_args(methods, oracle=oracle_sigma_m_s is not None, init=init)
@@ -288,46 +297,16 @@ def run_methods(seq_file: Path, seq: Sequence, methods: list[str], *, net: Loade
     settings = settings or load_filter_settings(None, oracle=oracle_sigma_m_s is not None)
     if net is not None:
         check_net_fits(net, seq, seq_file, settings, methods)
-
-    def source():
-        if net is not None:
-            return NetworkSource(net)
-        return OracleSource(seq.gt.t_s, seq.gt.p_w_m, seq.gt.q_wb_xyzw, oracle_sigma_m_s, seed=seed)
-
-    net_only: list = []  # [(NetworkOnlyResult, wall_s)] once predicted
-
-    def predictions() -> tuple[NetworkOnlyResult, float]:
-        if not net_only:
-            t = time.perf_counter()
-            r = network_only(seq_file, seq, net, orientation_source=settings.network_orientation_source)
-            net_only.append((r, time.perf_counter() - t))
-        return net_only[0]
-
-    runs: dict[str, MethodRun] = {}
+    ctx = RunContext(Path(seq_file), seq, settings, net=net, oracle_sigma_m_s=oracle_sigma_m_s, init=init, seed=seed)
+    runs: dict[str, EstimatorResult] = {}
     for m in methods:
         log(f"  {m} ...")
-        t0 = time.perf_counter()
-        if m == "network":
-            r, wall_s = predictions()
-            runs[m] = MethodRun(m, r.trajectory, "ok", wall_s, r)
-        elif m == "network_rts":
-            r_net, wall_s = predictions()
-            t1 = time.perf_counter()
-            r = run_velocity_rts(r_net.t_center_s, r_net.v_w_m_s, r_net.cov_w, r_net.trajectory.p_w_m[0],
-                                 settings.velocity_rts)
-            runs[m] = MethodRun(m, r.trajectory(), "ok", wall_s + time.perf_counter() - t1, r)
-        elif m == "ekf":
-            r = run_ekf(seq, source(), settings.ekf, init=init)
-            runs[m] = MethodRun(m, Trajectory(r.t_s, r.p_w_m, r.q_wb_xyzw), r.status, time.perf_counter() - t0, r)
-        else:
-            mode = "fixed_lag" if m == "smoother_fixed_lag" else "batch"
-            r = run_smoother(seq, source(), settings.smoother, mode=mode, init=init)
-            runs[m] = MethodRun(m, r.trajectory(), r.status, time.perf_counter() - t0, r)
+        runs[m] = ESTIMATORS[m].run(ctx)
     return runs
 
 
-def score_runs(seq: Sequence, runs: dict[str, MethodRun]) -> dict[str, Any]:
-    """``metrics.json`` of DESIGN section 5 (ATE / RTE / ALE per method)."""
+def score_runs(seq: Sequence, runs: dict[str, EstimatorResult]) -> dict[str, Any]:
+    """``metrics.json``: ATE / RTE / ALE [m], status and wall time per method, the path length and duration."""
     from lio.metrics import score_trajectory
 
     out: dict[str, Any] = {"sequence": seq.name}
@@ -337,7 +316,7 @@ def score_runs(seq: Sequence, runs: dict[str, MethodRun]) -> dict[str, Any]:
         m = score_trajectory(run.trajectory.t_s, run.trajectory.p_w_m, seq.gt.t_s, seq.gt.p_w_m)
         length = m["length_m"] if length is None else max(length, m["length_m"])
         duration = m["duration_s"] if duration is None else max(duration, m["duration_s"])
-        methods[name] = {"ate_m": m["ate_m"], "rte_m": m["rte_m"], "ale_m": m["ale_m"], "status": run.status,
+        methods[name] = {"ate_m": m["ate_m"], "rte_m": m["rte_m"], "ale_m": m["ale_m"], "status": str(run.status),
                          "wall_s": round(run.wall_s, 3)}
     out["length_m"] = length
     out["duration_s"] = duration
@@ -345,30 +324,77 @@ def score_runs(seq: Sequence, runs: dict[str, MethodRun]) -> dict[str, Any]:
     return out
 
 
-def plot_trajectories(path: Path, seq: Sequence, runs: dict[str, MethodRun]) -> Path:
-    """``trajectory.png``: top view and height over time, ground truth and every method."""
-    import matplotlib
+# ------------------------------------------------------------------------------------------------
+# lio filter: one sequence in, a folder of outputs out
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
-    fig, (ax, az) = plt.subplots(1, 2, figsize=(12, 5), gridspec_kw={"width_ratios": [1.2, 1]})
-    if seq.gt is not None:
-        ax.plot(seq.gt.p_w_m[:, 0], seq.gt.p_w_m[:, 1], "k-", lw=1.8, label="ground truth")
-        az.plot(seq.gt.t_s - seq.imu.t_s[0], seq.gt.p_w_m[:, 2], "k-", lw=1.8, label="ground truth")
-    for name, run in runs.items():
-        p = run.trajectory.p_w_m
-        ax.plot(p[:, 0], p[:, 1], "-", lw=1.1, label=name)
-        az.plot(run.trajectory.t_s - seq.imu.t_s[0], p[:, 2], "-", lw=1.1, label=name)
-    ax.set(xlabel="x [m]", ylabel="y [m]", title=f"{seq.name}: top view")
-    ax.axis("equal")
-    az.set(xlabel="t [s]", ylabel="z [m]", title="height")
-    for a in (ax, az):
-        a.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="best")
-    fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(path)
-    return path
+def default_methods(*, oracle: bool, has_gt: bool) -> list[str]:
+    """``lio filter``'s methods when none are given: the network needs a checkpoint and ground truth."""
+    return ["ekf", "smoother"] if oracle or not has_gt else ["network", "ekf", "smoother"]
+
+
+def write_sequence_outputs(folder: Path, seq: Sequence, runs: dict[str, EstimatorResult], *, tum: bool = True,
+                           rerun: bool = False, app_id: str = "lio") -> dict[str, Any] | None:
+    """Into ``folder``: ``<method>.tum`` (``tum``), ``trajectory.png``, ``recording.rrd`` (``rerun``) and,
+    with ground truth, ``metrics.json``; returns ``metrics.json``'s content (``None`` without ground truth)."""
+    from lio.outputs import atomic_write_json
+    from lio.plots import plot_trajectories
+    from lio.trajectory import write_tum
+
+    if tum:
+        for name, run in runs.items():
+            write_tum(folder / f"{name}.tum", run.trajectory)
+    plot_trajectories(folder / "trajectory.png", seq, {name: run.trajectory for name, run in runs.items()})
+    if rerun:
+        from lio.viz_rerun import write_recording
+
+        write_recording(folder / "recording.rrd", seq, runs, app_id=app_id)
+    if seq.gt is None:
+        return None
+    metrics = score_runs(seq, runs)
+    atomic_write_json(folder / "metrics.json", metrics)
+    return metrics
+
+
+@dataclass
+class FilterReport:
+    """What ``lio filter`` did: the estimators' results and ``metrics.json`` (``None`` without ground truth)."""
+
+    sequence: str
+    out: Path
+    runs: dict[str, EstimatorResult]
+    metrics: dict[str, Any] | None
+
+    def to_json(self) -> dict[str, Any]:
+        return {"sequence": self.sequence, "out": str(self.out), "metrics": self.metrics,
+                "estimators": {name: run.to_json() for name, run in self.runs.items()}}
+
+
+def filter_sequence(seq_file: str | Path, out: str | Path | None = None, *, checkpoint: str | Path | None = None,
+                    oracle_sigma_m_s: float | None = None, methods: list[str] | None = None, init: str = "gt",
+                    config: str | Path | None = None, seed: int = 0, rerun: bool = False,
+                    log=print) -> FilterReport:
+    """``lio filter``: run ``methods`` (default :func:`default_methods`) on one sequence with a network
+    (``checkpoint``) or the oracle and write :func:`write_sequence_outputs` into the new folder ``out``
+    (default ``lio_filter_<name>``) atomically."""
+    from lio.data.sequence import read_sequence
+    from lio.outputs import atomic_output_dir, check_new_output_dir
+
+    if (checkpoint is None) == (oracle_sigma_m_s is None):
+        raise LioError("give exactly one of --checkpoint CKPT or --oracle SIGMA")
+    if oracle_sigma_m_s is not None and not oracle_sigma_m_s > 0:
+        raise LioError(f"must be > 0 m/s, got {oracle_sigma_m_s:g}", field="--oracle")
+    seq_file = Path(seq_file)
+    seq = read_sequence(seq_file)
+    if methods is None:
+        methods = default_methods(oracle=oracle_sigma_m_s is not None, has_gt=seq.gt is not None)
+    out = Path(out) if out is not None else Path(f"lio_filter_{seq.name}")
+    check_new_output_dir(out)
+    settings = load_filter_settings(None if config is None else Path(config), oracle=oracle_sigma_m_s is not None)
+    net = load_velocity_net(checkpoint) if checkpoint is not None else None
+    log(f"{seq.name}: {seq.duration_s:.1f} s at {seq.imu_rate_hz:g} Hz; methods {', '.join(methods)}")
+    runs = run_methods(seq_file, seq, methods, net=net, oracle_sigma_m_s=oracle_sigma_m_s, settings=settings,
+                       init=init, seed=seed, log=log)
+    with atomic_output_dir(out) as work:
+        metrics = write_sequence_outputs(work, seq, runs, rerun=rerun)
+    return FilterReport(seq.name, out, runs, metrics)
