@@ -9,8 +9,8 @@ a sequence: the IMU front end (:mod:`filter.frontend`), chunked preintegration (
 the network measurement schedule (:class:`_OpenLoopMeasurements`, :class:`_ClosedLoopMeasurements`),
 gating (:class:`Gate`), divergence monitoring (:class:`DivergenceMonitor`) and the logs (:class:`_Log`).
 
-Error coordinates (docs/architecture.md, section Error state)
-------------------------------------------------------------
+Error coordinates (docs/architecture.md, section Error-state coordinates)
+-----------------------------------------------------------------------
 Rotation error global / left, ``R = Exp(dtheta) R_hat`` (TLIO's); velocity and position errors in
 *right-invariant* coordinates (SE_2(3), Barrau & Bonnabel)::
 
