@@ -7,17 +7,17 @@ variance ``eta^2 dt`` — densities, not TLIO's per-sample variances.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from lio.config import PositiveFloat, lio_config
 
 
-@dataclass(frozen=True)
+@lio_config
 class ImuNoise:
     """Continuous-time noise densities of a 6-axis IMU."""
 
-    gyro_noise_density_rad_s_sqrthz: float
-    acc_noise_density_m_s2_sqrthz: float
-    gyro_bias_rw_rad_s2_sqrthz: float
-    acc_bias_rw_m_s3_sqrthz: float
+    gyro_noise_density_rad_s_sqrthz: PositiveFloat
+    acc_noise_density_m_s2_sqrthz: PositiveFloat
+    gyro_bias_rw_rad_s2_sqrthz: PositiveFloat
+    acc_bias_rw_m_s3_sqrthz: PositiveFloat
 
 
 IMU_NOISE_PRESETS: dict[str, ImuNoise] = {

@@ -9,43 +9,35 @@ device's yaw (or attitude) where one is given.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from lio.errors import LioError
+from lio.config import PositiveFloat, lio_config
 from lio.geometry import yaw_rad
 
 __all__ = ["RestDetection", "initial_rest_samples", "level_rotation", "initial_attitude"]
 
 
-@dataclass(frozen=True)
+@lio_config
 class RestDetection:
     """Parameters of :func:`initial_rest_samples` (SI units)."""
 
-    block_s: float = 0.2
+    block_s: PositiveFloat = 0.2
     """Block length; the detected rest is a whole number of blocks."""
-    max_s: float = 10.0
+    max_s: PositiveFloat = 10.0
     """The rest is searched for up to this long."""
-    min_s: float = 1.0
+    min_s: PositiveFloat = 1.0
     """Shorter rests count as none."""
-    gyro_std_max_rad_s: float = 0.02
-    acc_std_max_m_s2: float = 0.1
-    gyro_mean_max_rad_s: float = 0.1
+    gyro_std_max_rad_s: PositiveFloat = 0.02
+    acc_std_max_m_s2: PositiveFloat = 0.1
+    gyro_mean_max_rad_s: PositiveFloat = 0.1
     """|mean gyro| of the first block (a turn-on bias of a few deg/s is still rest)."""
-    acc_norm_tol_m_s2: float = 1.0
+    acc_norm_tol_m_s2: PositiveFloat = 1.0
     """| |mean acc| - g | of the first block (turn-on bias and scale error of the accelerometer)."""
-    n_se: float = 5.0
+    n_se: PositiveFloat = 5.0
     """Later blocks' means must stay within this many standard errors of the running rest mean."""
-    gravity_m_s2: float = 9.81
-
-    def __post_init__(self) -> None:
-        for name in ("block_s", "max_s", "min_s", "gyro_std_max_rad_s", "acc_std_max_m_s2",
-                     "gyro_mean_max_rad_s", "acc_norm_tol_m_s2", "n_se", "gravity_m_s2"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise LioError(f"must be a finite number > 0, got {v!r}", field=name)
+    gravity_m_s2: PositiveFloat = 9.81
 
 
 def initial_rest_samples(t: np.ndarray, gyro: np.ndarray, acc: np.ndarray,

@@ -52,39 +52,29 @@ with independent measurements (the tests, an oracle) use 1.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from lio.config import NonNegativeFloat, PositiveFloat, lio_config
 from lio.errors import LioError
 from lio.trajectory import Trajectory
 
 __all__ = ["VelocityRtsConfig", "VelocityRtsResult", "run_velocity_rts", "transition", "process_noise"]
 
 
-@dataclass(frozen=True)
+@lio_config
 class VelocityRtsConfig:
     """Settings of the velocity Kalman filter + RTS smoother (YAML section ``velocity_rts:``). SI units."""
 
-    accel_noise_m_s2_sqrthz: float = 0.3
+    accel_noise_m_s2_sqrthz: PositiveFloat = 0.3
     """q: white-acceleration density per axis [m/s^2/sqrt(Hz)] (walking; see the module docstring)."""
-    meas_cov_scale: float = 10.0
+    meas_cov_scale: PositiveFloat = 10.0
     """R = scale x the network's world-frame covariance (10: overlapping windows, as the EKF)."""
-    min_meas_sigma_m_s: float = 1e-3
+    min_meas_sigma_m_s: NonNegativeFloat = 1e-3
     """Floor on the per-axis measurement sigma (after scaling), as the EKF's."""
-    init_sigma_p_m: float = 1e-3
+    init_sigma_p_m: NonNegativeFloat = 1e-3
     """1-sigma of the start position (given, e.g. ground truth)."""
-
-    def __post_init__(self) -> None:
-        for name in ("accel_noise_m_s2_sqrthz", "meas_cov_scale"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise LioError(f"must be a positive number, got {v!r}", field=name)
-        for name in ("min_meas_sigma_m_s", "init_sigma_p_m"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-                raise LioError(f"must be a number >= 0, got {v!r}", field=name)
 
 
 @dataclass(frozen=True)

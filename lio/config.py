@@ -1,118 +1,255 @@
-"""Configuration is data: YAML files validated into typed, frozen dataclasses.
+"""Configuration is data: YAML mappings validated into typed, frozen dataclasses (pydantic).
 
-:func:`from_dict` walks a dataclass's fields recursively (nested dataclasses, ``list``/
-``tuple`` of items, ``Optional``, ``Literal``, ``bool``/``int``/``float``/``str``/``Path``)
-and raises :class:`~lio.errors.LioError` naming the offending key path and the file for an
-unknown key, a wrong type or a value outside a ``Literal``'s choices.
+A config class is declared with :func:`lio_config` and states its rules on the fields::
+
+    @lio_config
+    class WindowConfig:
+        window_s: PositiveFloat = 1.0
+        orientation_source: Literal["gt", "device"] = "gt"
+        b_g_rad_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+Rules, the same for YAML (:func:`from_dict`) and for direct construction: an unknown key is an
+error; ``int``, ``bool`` and ``str`` take only their own type (``3.0``, ``"3"``, ``1`` or
+``yes`` are refused), ``float`` takes ints too; floats must be finite; lists are accepted for tuple
+fields and strings for ``Path`` fields; nested config classes take mappings. Every violation
+raises one :class:`~lio.errors.LioError` naming the key path (``optim.batch_size``,
+``datasets[0].split``) and the file. Cross-field rules live in ``__post_init__`` and raise
+:class:`~lio.errors.LioError` themselves.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
+import functools
 import types
 import typing
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Annotated, Any, TypeVar
+
+import pydantic
+from pydantic import ConfigDict, Field, TypeAdapter, ValidationError
 
 from lio.errors import LioError
 
 T = TypeVar("T")
 
+PositiveFloat = Annotated[float, Field(gt=0)]
+NonNegativeFloat = Annotated[float, Field(ge=0)]
+PositiveInt = Annotated[int, Field(ge=1)]
+NonNegativeInt = Annotated[int, Field(ge=0)]
+Probability = Annotated[float, Field(ge=0, le=1)]
+Vector3 = tuple[float, float, float]
 
-def _fail(msg: str, where: str, path: str | None):
-    raise LioError(msg, path=path, field=where or None)
+_CONFIG = ConfigDict(extra="forbid", allow_inf_nan=False)
+_STRICT_SCALARS = ("int", "bool", "str", "float")
 
 
-def _convert(tp: Any, value: Any, where: str, path: str | None) -> Any:
-    origin = typing.get_origin(tp)
-    args = typing.get_args(tp)
-    if tp is Any:
-        return value
-    if origin in (typing.Union, types.UnionType):
-        if value is None and type(None) in args:
-            return None
-        errors = []
-        for a in args:
-            if a is type(None):
-                continue
-            try:
-                return _convert(a, value, where, path)
-            except LioError as exc:
-                errors.append(str(exc))
-        _fail(f"{value!r} does not match {tp}", where, path)
-    if origin is typing.Literal:
-        if value not in args:
-            _fail(f"must be one of {list(args)}, got {value!r}", where, path)
-        return value
-    if dataclasses.is_dataclass(tp):
-        return from_dict(tp, value, where=where, path=path)
-    if origin in (list, tuple):
-        if not isinstance(value, (list, tuple)):
-            _fail(f"expected a list, got {type(value).__name__}", where, path)
-        if origin is tuple and args and args[-1] is not Ellipsis:
-            if len(value) != len(args):
-                _fail(f"expected {len(args)} items, got {len(value)}", where, path)
-            return tuple(_convert(a, v, f"{where}[{i}]", path) for i, (a, v) in enumerate(zip(args, value)))
-        item = args[0] if args else Any
-        out = [_convert(item, v, f"{where}[{i}]", path) for i, v in enumerate(value)]
-        return tuple(out) if origin is tuple else out
-    if origin is dict:
-        if not isinstance(value, dict):
-            _fail(f"expected a mapping, got {type(value).__name__}", where, path)
-        return dict(value)
-    if tp is bool:
-        if not isinstance(value, bool):
-            _fail(f"expected true/false, got {value!r}", where, path)
-        return value
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            _fail(f"expected an integer, got {value!r}", where, path)
-        return value
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            _fail(f"expected a number, got {value!r}", where, path)
-        return float(value)
-    if tp is str:
-        if not isinstance(value, str):
-            _fail(f"expected a string, got {value!r}", where, path)
-        return value
-    if tp is Path:
-        if not isinstance(value, (str, Path)):
-            _fail(f"expected a path, got {value!r}", where, path)
-        return Path(value)
-    return value
+def _yaml_rules(schema: Any) -> None:
+    """Make a pydantic core schema follow the rules above, in place: strict scalars (lax
+    pydantic would turn ``"3"`` or ``3.0`` into 3 and ``"yes"`` into True), unknown keys refused."""
+    if isinstance(schema, dict):
+        kind = schema.get("type")
+        if kind in _STRICT_SCALARS:
+            schema["strict"] = True
+        elif kind == "dataclass-args":
+            schema["extra_behavior"] = "forbid"
+        for key, value in schema.items():
+            if key not in ("metadata", "serialization", "default"):
+                _yaml_rules(value)
+    elif isinstance(schema, list):
+        for item in schema:
+            _yaml_rules(item)
+
+
+def _core_schema_hook(cls: type, source: Any, handler: Any) -> Any:
+    schema = handler(source)
+    _yaml_rules(schema)
+    return schema
+
+
+class _PlainDataclassRules:
+    """``Annotated`` marker applying the rules to a plain ``dataclasses.dataclass`` (its own fields;
+    nested plain dataclasses keep pydantic's defaults: declare them with :func:`lio_config`)."""
+
+    def __get_pydantic_core_schema__(self, source: Any, handler: Any) -> Any:
+        schema = copy.deepcopy(handler.resolve_ref_schema(handler(source)))
+        _yaml_rules(schema)
+        return schema
+
+
+@typing.dataclass_transform(frozen_default=True, field_specifiers=(dataclasses.field, Field))
+def lio_config(cls: type[T]) -> type[T]:
+    """Declare a frozen config dataclass validated by pydantic with the module's rules; a bad
+    value at construction raises :class:`LioError` naming the field."""
+    cls.__get_pydantic_core_schema__ = classmethod(_core_schema_hook)  # type: ignore[attr-defined]
+    out = pydantic.dataclasses.dataclass(cls, frozen=True, config=_CONFIG)
+    init = out.__init__
+
+    @functools.wraps(init)
+    def __init__(self: Any, *args: Any, **kwargs: Any) -> None:
+        try:
+            init(self, *args, **kwargs)
+        except ValidationError as exc:
+            raise _lio_error(out, exc, "", None) from None
+
+    out.__init__ = __init__  # type: ignore[method-assign]
+    return out
+
+
+def is_lio_config(cls: Any) -> bool:
+    return isinstance(cls, type) and cls.__dict__.get("__get_pydantic_core_schema__") is not None and \
+        pydantic.dataclasses.is_pydantic_dataclass(cls)
+
+
+@functools.lru_cache(maxsize=None)
+def _adapter(cls: type) -> TypeAdapter:
+    if is_lio_config(cls):
+        return TypeAdapter(cls)
+    if not dataclasses.is_dataclass(cls):
+        raise TypeError(f"{cls!r} is not a dataclass")
+    return TypeAdapter(Annotated[cls, _PlainDataclassRules()])
 
 
 def from_dict(cls: type[T], data: Any, *, where: str = "", path: str | Path | None = None) -> T:
-    """Build dataclass ``cls`` from a mapping; unknown keys and wrong types are errors."""
+    """Validate mapping ``data`` (``None``: all defaults) into config class ``cls``.
+
+    ``where`` prefixes the key path in errors (the YAML section), ``path`` names the file."""
     p = None if path is None else str(path)
-    if data is None:
-        data = {}
-    if not isinstance(data, dict):
-        _fail(f"expected a mapping, got {type(data).__name__}", where, p)
-    hints = typing.get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
-    for key in data:
-        if key not in fields:
-            name = f"{where}.{key}" if where else str(key)
-            _fail(f"unknown key (known: {', '.join(fields)})", name, p)
-    kwargs = {}
-    for name, value in data.items():
-        sub = f"{where}.{name}" if where else name
-        kwargs[name] = _convert(hints[name], value, sub, p)
     try:
-        return cls(**kwargs)
-    except TypeError as exc:
-        _fail(str(exc), where, p)
-    except LioError as exc:
+        return _adapter(cls).validate_python({} if data is None else data)
+    except ValidationError as exc:
+        raise _lio_error(cls, exc, where, p) from None
+    except LioError as exc:  # a cross-field rule in __post_init__
         if exc.path is None and p is not None:
             raise LioError(str(exc), path=p) from None
         raise
 
 
+# ------------------------------------------------------------------------------------------------
+# pydantic's ValidationError -> one LioError
+
+
+def _strip(tp: Any) -> Any:
+    """``tp`` without ``Annotated`` and ``Optional`` wrappers."""
+    while True:
+        if typing.get_origin(tp) is Annotated:
+            tp = typing.get_args(tp)[0]
+            continue
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if typing.get_origin(tp) in (typing.Union, types.UnionType) and len(args) == 1:
+            tp = args[0]
+            continue
+        return tp
+
+
+def _is_union(tp: Any) -> bool:
+    return typing.get_origin(tp) in (typing.Union, types.UnionType)
+
+
+def _init_fields(cls: type) -> list[str]:
+    return [f.name for f in dataclasses.fields(cls) if f.init]
+
+
+def _locate(cls: type, loc: tuple) -> tuple[str, Any, Any, bool]:
+    """Dotted key path of pydantic's ``loc``, the type there, the dataclass holding it, and whether
+    the error is one member of a union failing (pydantic adds the member's tag to ``loc``)."""
+    key, tp, owner, union_member = "", cls, cls, False
+    for item in loc:
+        tp = _strip(tp)
+        union_member = False
+        if isinstance(item, int):
+            key += f"[{item}]"
+            args = typing.get_args(tp)
+            fixed = typing.get_origin(tp) is tuple and args and args[-1] is not Ellipsis
+            tp = (args[item] if item < len(args) else Any) if fixed else (args[0] if args else Any)
+        elif _is_union(tp):  # a tag naming the member that failed, not a key
+            members = [a for a in typing.get_args(tp) if a is not type(None)]
+            tp = next((m for m in members if getattr(_strip(m), "__name__", None) == item), Any)
+            union_member = True
+        else:
+            key += f".{item}" if key else str(item)
+            if dataclasses.is_dataclass(tp):
+                owner, tp = tp, _field_types(tp).get(item, Any)
+            else:
+                tp = Any
+    return key, tp, owner, union_member
+
+
+def _field_types(cls: type) -> dict[str, Any]:
+    try:
+        return typing.get_type_hints(cls, include_extras=True)
+    except Exception:  # a class whose annotations do not resolve here (defined in a function)
+        fields = getattr(cls, "__pydantic_fields__", {})
+        return {name: info.annotation for name, info in fields.items()}
+
+
+def _type_name(tp: Any) -> str:
+    tp = _strip(tp)
+    if _is_union(tp):
+        return " | ".join(_type_name(a) for a in typing.get_args(tp))
+    return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
+
+
+_MESSAGES = {
+    "int_type": "expected an integer", "int_parsing": "expected an integer", "int_from_float": "expected an integer",
+    "float_type": "expected a number", "float_parsing": "expected a number",
+    "bool_type": "expected true/false", "bool_parsing": "expected true/false",
+    "string_type": "expected a string", "path_type": "expected a path",
+    "tuple_type": "expected a list", "list_type": "expected a list", "dict_type": "expected a mapping",
+    "dataclass_type": "expected a mapping", "finite_number": "must be a finite number",
+}
+_BOUNDS = {"greater_than": ("gt", ">"), "greater_than_equal": ("ge", ">="), "less_than": ("lt", "<"),
+           "less_than_equal": ("le", "<=")}
+
+
+def _message(err: dict, tp: Any, owner: type) -> str:
+    kind, value = err["type"], err.get("input")
+    got = f", got {value!r}"
+    if kind in ("extra_forbidden", "unexpected_keyword_argument"):
+        return f"unknown key (known: {', '.join(_init_fields(owner))})"
+    if kind in ("missing", "missing_argument"):
+        return "required key is missing"
+    if kind == "literal_error":
+        return f"must be one of {list(typing.get_args(_strip(tp)))}{got}"
+    if kind in _BOUNDS:
+        name, op = _BOUNDS[kind]
+        return f"must be {op} {err['ctx'][name]}{got}"
+    if kind in ("too_short", "too_long"):
+        n = len(typing.get_args(_strip(tp)))
+        return f"expected {n} items, got {len(value)}" if isinstance(value, (list, tuple)) else err["msg"]
+    if kind in ("dataclass_type", "dict_type"):
+        return f"{_MESSAGES[kind]}, got {type(value).__name__}"
+    if kind in _MESSAGES:
+        return _MESSAGES[kind] + got
+    return err["msg"][:1].lower() + err["msg"][1:] + got
+
+
+def _lio_error(cls: type, exc: ValidationError, where: str, path: str | None) -> LioError:
+    """The first error of ``exc`` as a :class:`LioError` naming ``where``-prefixed key path and file."""
+    errors = exc.errors(include_url=False)
+    err = errors[0]
+    loc = tuple(err["loc"])
+    if err["type"] == "missing" and len(loc) and isinstance(loc[-1], int):
+        loc = loc[:-1]  # a fixed-length tuple one item short
+        err = {**err, "type": "too_short"}
+    key, tp, owner, union_member = _locate(cls, loc)
+    if union_member:  # every member of a union failed: name the union, not its first member
+        key, tp, owner, _ = _locate(cls, loc[:-1])
+        msg = f"expected {_type_name(tp)}, got {err.get('input')!r}"
+    else:
+        msg = _message(err, tp, owner)
+    field = ".".join(k for k in (where, key) if k).replace(".[", "[") or None
+    return LioError(msg, path=path, field=field)
+
+
+# ------------------------------------------------------------------------------------------------
+# files and plain data
+
+
 def to_dict(obj: Any) -> Any:
     """Plain YAML/JSON-ready form of a (nested) config dataclass."""
-    if dataclasses.is_dataclass(obj):
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
         return {f.name: to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
     if isinstance(obj, (list, tuple)):
         return [to_dict(v) for v in obj]
@@ -145,16 +282,7 @@ def load_yaml(path: str | Path) -> dict:
     return data
 
 
-def load_config(cls: type[T], path: str | Path, overrides: dict | None = None) -> T:
-    """Load YAML ``path`` into dataclass ``cls``; ``overrides`` (nested dict) win over the file."""
-    data = load_yaml(path)
-    if overrides:
-        data = _merge(data, overrides)
-    return from_dict(cls, data, path=path)
-
-
-def _merge(base: dict, over: dict) -> dict:
-    out = dict(base)
-    for k, v in over.items():
-        out[k] = _merge(out.get(k) or {}, v) if isinstance(v, dict) else v
-    return out
+__all__ = [
+    "lio_config", "is_lio_config", "from_dict", "to_dict", "load_yaml",
+    "PositiveFloat", "NonNegativeFloat", "PositiveInt", "NonNegativeInt", "Probability", "Vector3",
+]

@@ -9,31 +9,32 @@ it would have seen next (window augmentation is a pure function of seed, epoch a
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import field
 from pathlib import Path
-from typing import Any, Literal, Optional
+from typing import Any, Optional
 
 import lightning as L
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, Sampler
 
-from lio.data.windows import Augmentation, WindowConfig, WindowDataset
+from lio.config import NonNegativeInt, PositiveFloat, PositiveInt, lio_config
+from lio.data.windows import Augmentation, OrientationSource, WindowConfig, WindowDataset
 from lio.errors import LioError
 
 
-@dataclass(frozen=True)
+@lio_config
 class DataConfig:
     """Where the windows come from and how they are cut (``data:`` in a training YAML)."""
 
     dir: Optional[Path] = None  # canonical data set folder with splits.json
-    orientation_source: Literal["gt", "device"] = "gt"
-    window_s: float = 1.0
-    stride_samples: int = 10
-    val_stride_samples: int = 10
+    orientation_source: OrientationSource = "gt"
+    window_s: PositiveFloat = 1.0
+    stride_samples: PositiveInt = 10
+    val_stride_samples: PositiveInt = 10
     random_shift: bool = True
     augment: Augmentation = field(default_factory=Augmentation)
-    num_workers: int = 2
+    num_workers: NonNegativeInt = 2
     cache_dir: Optional[Path] = None
 
 

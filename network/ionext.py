@@ -77,44 +77,45 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass
-from typing import Dict, List, Optional
+from typing import Dict, List, Literal, Optional, get_args
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from lio.config import NonNegativeFloat, NonNegativeInt, PositiveInt, lio_config
 from lio.errors import LioError
 from network.heads import LOG_VAR_MAX, LOG_VAR_MIN, VelocityHead, check_head_options
 
-ADM_MODES = ("dynamic", "single")
-AGU_MODES = ("gate", "ffn")
-SOFTMAX_AXES = ("branch", "channel")
+AdmMode = Literal["dynamic", "single"]
+AguMode = Literal["gate", "ffn"]
+SoftmaxAxis = Literal["branch", "channel"]
+ADM_MODES, AGU_MODES, SOFTMAX_AXES = get_args(AdmMode), get_args(AguMode), get_args(SoftmaxAxis)
 
 
-@dataclass(frozen=True)
+@lio_config
 class IONextConfig:
     """Every IONext hyper-parameter; the defaults are the paper's network (see module doc)."""
 
-    in_channels: int = 6
+    in_channels: PositiveInt = 6
     """Input channels: gyro xyz, acc xyz."""
-    window: int = 200
+    window: PositiveInt = 200
     """Samples per window; only used to report MACs (the network pools over any T >= 32)."""
-    stem_kernel: int = 4
+    stem_kernel: PositiveInt = 4
     """Stem Conv1d kernel = stride (non-overlapping patches)."""
-    widths: tuple[int, ...] = (96, 192, 384, 768)
-    depths: tuple[int, ...] = (2, 2, 6, 2)
-    wing_kernels: tuple[int, ...] = (3, 5)
+    widths: tuple[PositiveInt, ...] = (96, 192, 384, 768)
+    depths: tuple[NonNegativeInt, ...] = (2, 2, 6, 2)
+    wing_kernels: tuple[PositiveInt, ...] = (3, 5)
     """k per ADM wing (odd); wing j's branches have kernels (1, k_j, 3 k_j + 2)."""
-    adm: str = "dynamic"
+    adm: AdmMode = "dynamic"
     """"dynamic" (the paper) | "single" (one depthwise conv of kernel k_j per wing)."""
-    softmax_axis: str = "branch"
+    softmax_axis: SoftmaxAxis = "branch"
     """"branch" (per channel over its 3 branches) | "channel" (over all 3h entries of a wing)."""
-    agu: str = "gate"
+    agu: AguMode = "gate"
     """"gate" (the paper's AGU) | "ffn" (a pointwise FFN, see ``ffn_ratio``)."""
-    agu_kernel: int = 3
+    agu_kernel: PositiveInt = 3
     """AGU depthwise kernel (odd)."""
-    ffn_ratio: float = 0.0
+    ffn_ratio: NonNegativeFloat = 0.0
     """agu="ffn" only: 0 -> Conv1d(C, C, 1); r > 0 -> Conv1d(C, rC, 1), GELU, Conv1d(rC, C, 1)."""
     stem_norm: bool = True
     downsample_norm: bool = True
@@ -131,28 +132,17 @@ class IONextConfig:
         def bad(field: str, msg: str) -> LioError:
             return LioError(msg, field=field)
 
-        for name in ("in_channels", "window", "stem_kernel", "agu_kernel"):
-            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
-                raise bad(name, f"must be a positive integer, got {getattr(self, name)!r}")
         if len(self.widths) == 0 or len(self.widths) != len(self.depths):
             raise bad("widths", f"widths {self.widths} and depths {self.depths} need the same non-zero length")
         n_w = len(self.wing_kernels)
-        if n_w == 0 or any(k < 1 or k % 2 == 0 for k in self.wing_kernels):
+        if n_w == 0 or any(k % 2 == 0 for k in self.wing_kernels):
             raise bad("wing_kernels", f"need one or more odd kernel sizes, got {self.wing_kernels}")
         for c in self.widths:
-            if c < 1 or c % n_w:
+            if c % n_w:
                 raise bad("widths", f"width {c} must be a positive multiple of the {n_w} ADM wings")
-        if any(d < 0 for d in self.depths):
-            raise bad("depths", f"depths must be >= 0, got {self.depths}")
         if self.agu_kernel % 2 == 0:
             raise bad("agu_kernel", f"must be odd ('same' padding), got {self.agu_kernel}")
-        if self.adm not in ADM_MODES:
-            raise bad("adm", f"unknown ADM variant {self.adm!r}; expected one of {list(ADM_MODES)}")
-        if self.agu not in AGU_MODES:
-            raise bad("agu", f"unknown AGU variant {self.agu!r}; expected one of {list(AGU_MODES)}")
-        if self.softmax_axis not in SOFTMAX_AXES:
-            raise bad("softmax_axis", f"unknown softmax axis {self.softmax_axis!r}; expected {list(SOFTMAX_AXES)}")
-        if not (self.ffn_ratio >= 0) or (self.ffn_ratio > 0 and int(round(self.ffn_ratio * min(self.widths))) < 1):
+        if self.ffn_ratio > 0 and int(round(self.ffn_ratio * min(self.widths))) < 1:
             raise bad("ffn_ratio", f"must be 0 or give at least one hidden channel, got {self.ffn_ratio}")
         check_head_options(self.cov, self.log_var_min, self.log_var_max)
 

@@ -7,9 +7,9 @@
 Every registered model maps ``(B, 6, T)`` IMU windows to the shared head's dict
 (``network.heads``), so one training / loss / filter interface serves all of them.
 
-Overrides are the fields of the model's frozen config dataclass; lists are accepted for
-tuple fields (YAML). Unknown model names and unknown override keys raise
-:class:`lio.errors.LioError` naming the offending key.
+Overrides are the fields of the model's frozen config class, validated like any config
+(:mod:`lio.config`; lists are accepted for tuple fields). Unknown model names and bad options
+raise :class:`lio.errors.LioError` naming the model and the key.
 
 MACs ("per 1 s window") are counted with ``torch.utils.flop_counter.FlopCounterMode`` on a
 batch of one window of ``config.window`` samples, eval mode, MACs = FLOPs / 2. It counts
@@ -30,6 +30,7 @@ from typing import Any, Callable
 import torch
 from torch import nn
 
+from lio.config import from_dict
 from lio.errors import LioError
 from network.ionext import IONext, IONextConfig
 from network.resnet_tlio import ResNetTLIO, ResNetTLIOConfig
@@ -84,39 +85,15 @@ def _entry(name: str) -> _Entry:
     return _REGISTRY[name]
 
 
-def _coerce(name: str, key: str, value: Any, default: Any) -> Any:
-    if isinstance(default, tuple):
-        if not isinstance(value, (list, tuple)):
-            raise LioError(f"model {name!r}: expected a list, got {value!r}", field=key)
-        return tuple(value)
-    if isinstance(default, bool):
-        if not isinstance(value, bool):
-            raise LioError(f"model {name!r}: expected true/false, got {value!r}", field=key)
-        return value
-    if isinstance(default, int):
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise LioError(f"model {name!r}: expected an integer, got {value!r}", field=key)
-        return value
-    if isinstance(default, float):
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise LioError(f"model {name!r}: expected a number, got {value!r}", field=key)
-        return float(value)
-    if isinstance(default, str) and not isinstance(value, str):
-        raise LioError(f"model {name!r}: expected a string, got {value!r}", field=key)
-    return value
-
-
 def get_config(name: str, **overrides: Any) -> Any:
-    """The default config of ``name`` with ``overrides`` applied (validated)."""
-    entry = _entry(name)
-    cfg = entry.default_config
-    fields = {f.name for f in dataclasses.fields(cfg)}
-    changes = {}
-    for key, value in overrides.items():
-        if key not in fields:
-            raise LioError(f"unknown option {key!r} for model {name!r}; valid options: {sorted(fields)}", field=key)
-        changes[key] = _coerce(name, key, value, getattr(cfg, key))
-    return dataclasses.replace(cfg, **changes)
+    """The default config of ``name`` with ``overrides`` applied, validated by :func:`lio.config.from_dict`
+    (lists are accepted for tuple fields)."""
+    cfg = _entry(name).default_config
+    fields = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg) if f.init}
+    try:
+        return from_dict(type(cfg), {**fields, **overrides})
+    except LioError as exc:
+        raise LioError(f"model {name!r}: {exc}") from None
 
 
 def build_model(name: str, **overrides: Any) -> nn.Module:

@@ -24,48 +24,40 @@ The flattening FC block ties the network to one window length: ``window`` must m
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
-from typing import Dict, List
+from typing import Annotated, Dict, List
 
 import torch
 from torch import Tensor, nn
 
+from pydantic import Field
+
+from lio.config import PositiveInt, lio_config
 from lio.errors import LioError
 from network.heads import LOG_VAR_MAX, LOG_VAR_MIN, VelocityHead, check_head_options
 
 
-@dataclass(frozen=True)
+@lio_config
 class ResNetTLIOConfig:
     """TLIO ResNet1D hyper-parameters (defaults = TLIO) plus the shared head's options."""
 
-    in_channels: int = 6
-    window: int = 200
-    """Input samples T; fixes the flattened FC input size (128 * T')."""
-    depths: tuple[int, ...] = (2, 2, 2, 2)
-    widths: tuple[int, ...] = (64, 128, 256, 512)
-    fc_channels: int = 128
-    fc_dim: int = 512
-    dropout: float = 0.5
+    in_channels: PositiveInt = 6
+    window: Annotated[int, Field(ge=8)] = 200
+    """Input samples T (at least 8 for the stem); fixes the flattened FC input size (128 * T')."""
+    depths: tuple[PositiveInt, ...] = (2, 2, 2, 2)
+    widths: tuple[PositiveInt, ...] = (64, 128, 256, 512)
+    fc_channels: PositiveInt = 128
+    fc_dim: PositiveInt = 512
+    dropout: Annotated[float, Field(ge=0, lt=1)] = 0.5
     cov: str = "diag"
     log_var_min: float = LOG_VAR_MIN
     log_var_max: float = LOG_VAR_MAX
 
     def __post_init__(self) -> None:
-        for name in ("in_channels", "window", "fc_channels", "fc_dim"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or v < 1:
-                raise LioError(f"must be a positive integer, got {v!r}", field=name)
         if len(self.widths) == 0 or len(self.widths) != len(self.depths):
             raise LioError(
                 f"widths {self.widths} and depths {self.depths} need the same non-zero length", field="widths"
             )
-        if any(d < 1 for d in self.depths) or any(c < 1 for c in self.widths):
-            raise LioError(f"depths and widths must be positive, got {self.depths} / {self.widths}", field="depths")
-        if not 0.0 <= self.dropout < 1.0:
-            raise LioError(f"must be in [0, 1), got {self.dropout}", field="dropout")
         check_head_options(self.cov, self.log_var_min, self.log_var_max)
-        if self.window < 8:
-            raise LioError(f"window too short for the stem, got {self.window}", field="window")
 
     def replace(self, **changes) -> "ResNetTLIOConfig":
         return dataclasses.replace(self, **changes)

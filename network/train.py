@@ -17,15 +17,17 @@ Scaling out is Lightning's: ``trainer.devices``, ``trainer.num_nodes``, ``traine
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import field, replace
 from pathlib import Path
-from typing import Any, Optional, Union
+from typing import Annotated, Any, Optional, Union
 
 import lightning as L
 import numpy as np
 import torch
+from pydantic import Field
 
-from lio.config import from_dict, load_yaml, to_dict
+from lio.config import (NonNegativeFloat, NonNegativeInt, PositiveFloat, PositiveInt, from_dict, lio_config,
+                        load_yaml, to_dict)
 from lio.errors import LioError
 from lio.metrics import MetricOptions, ate_m
 from network.data import DataConfig, WindowDataModule
@@ -33,47 +35,43 @@ from network.losses import loss_for_epoch, mse_loss, nll_loss
 from network.registry import build_model, get_config
 
 
-@dataclass(frozen=True)
+@lio_config
 class ModelConfig:
     name: str = "ionext"
-    options: dict = field(default_factory=dict)  # overrides of the model's default config
+    options: dict[str, Any] = field(default_factory=dict)  # overrides of the model's default config
 
 
-@dataclass(frozen=True)
+@lio_config
 class OptimConfig:
-    batch_size: int = 512
-    lr: float = 1e-4
-    weight_decay: float = 0.0
-    max_epochs: int = 100
-    nll_start_epoch: int = 10  # TLIO: MSE warm-up for 10 epochs, then Gaussian NLL
-    plateau_factor: float = 0.1
-    plateau_patience: int = 10
-    min_lr: float = 1e-6  # the paper stops when lr falls below this
-    grad_clip_norm: Optional[float] = 1.0
-    seed: int = 0
-    checkpoint_every_n_steps: int = 100
-    limit_train_batches: Optional[int] = None  # for quick experiments; None = whole epoch
-    limit_val_batches: Optional[int] = None
+    batch_size: PositiveInt = 512
+    lr: PositiveFloat = 1e-4
+    weight_decay: NonNegativeFloat = 0.0
+    max_epochs: PositiveInt = 100
+    nll_start_epoch: NonNegativeInt = 10  # TLIO: MSE warm-up for 10 epochs, then Gaussian NLL
+    plateau_factor: Annotated[float, Field(gt=0, lt=1)] = 0.1
+    plateau_patience: NonNegativeInt = 10
+    min_lr: NonNegativeFloat = 1e-6  # the paper stops when lr falls below this
+    grad_clip_norm: Optional[PositiveFloat] = 1.0
+    seed: NonNegativeInt = 0
+    checkpoint_every_n_steps: PositiveInt = 100
+    limit_train_batches: Optional[PositiveInt] = None  # for quick experiments; None = whole epoch
+    limit_val_batches: Optional[PositiveInt] = None
 
 
-@dataclass(frozen=True)
+@lio_config
 class TrainerConfig:
     accelerator: str = "auto"
-    devices: Union[int, str] = 1
-    num_nodes: int = 1
+    devices: Union[int, str] = 1  # Lightning: a count, -1 (all) or "auto"
+    num_nodes: PositiveInt = 1
     strategy: str = "auto"
     precision: str = "32-true"
-    threads: Optional[int] = None
+    threads: Optional[PositiveInt] = None
     """torch intra-op CPU threads per process (None: torch's default, one per core). 1 is the robust
     choice on a shared machine: a tiny IONext epoch took 16 s with 2 threads and 21 s with 1 on an
     idle 2-core box, but 112 s with 2 threads while another process was busy."""
 
-    def __post_init__(self) -> None:
-        if self.threads is not None and (not isinstance(self.threads, int) or self.threads < 1):
-            raise LioError(f"must be a positive integer or null, got {self.threads!r}", field="threads")
 
-
-@dataclass(frozen=True)
+@lio_config
 class TrainConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
     data: DataConfig = field(default_factory=DataConfig)

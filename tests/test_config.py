@@ -2,23 +2,23 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import field
 from pathlib import Path
 from typing import Literal, Optional
 
 import pytest
 
-from lio.config import load_config, to_dict
+from lio.config import from_dict, lio_config, load_yaml, to_dict
 from lio.errors import LioError
 
 
-@dataclass(frozen=True)
+@lio_config
 class Inner:
     lr: float = 1e-4
     kind: Literal["a", "b"] = "a"
 
 
-@dataclass(frozen=True)
+@lio_config
 class Outer:
     name: str = "x"
     epochs: int = 3
@@ -30,7 +30,8 @@ class Outer:
 def test_load_nested_with_overrides(tmp_path):
     f = tmp_path / "c.yaml"
     f.write_text("name: run\nwidths: [4, 8]\ninner:\n  lr: 1\n  kind: b\n")
-    cfg = load_config(Outer, f, overrides={"epochs": 7, "inner": {"kind": "a"}})
+    data = load_yaml(f)
+    cfg = from_dict(Outer, {**data, "epochs": 7, "inner": {**data["inner"], "kind": "a"}}, path=f)
     assert cfg == Outer(name="run", epochs=7, widths=(4, 8), inner=Inner(lr=1.0, kind="a"))
     assert to_dict(cfg)["inner"] == {"lr": 1.0, "kind": "a"}
 
@@ -51,10 +52,10 @@ def test_errors_name_key_and_file(tmp_path, text, needle):
     f = tmp_path / "bad.yaml"
     f.write_text(text)
     with pytest.raises(LioError) as err:
-        load_config(Outer, f)
+        from_dict(Outer, load_yaml(f), path=f)
     assert needle in str(err.value) and str(f) in str(err.value)
 
 
 def test_missing_file(tmp_path):
     with pytest.raises(LioError, match="no such config file"):
-        load_config(Outer, tmp_path / "nope.yaml")
+        load_yaml(tmp_path / "nope.yaml")

@@ -24,44 +24,39 @@ import hashlib
 import json
 import os
 import tempfile
-from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal, get_args
 
 import numpy as np
 
+from lio.config import NonNegativeFloat, PositiveFloat, PositiveInt, lio_config
 from lio.data.sequence import FORMAT_VERSION, Sequence, read_sequence
 from lio.data.splits import split_files
 from lio.errors import LioError
 from lio.geometry import Rotation, interpolate_positions, interpolate_rotations, rot_z, yaw_rad
 
-ORIENTATION_SOURCES = ("gt", "device")
+OrientationSource = Literal["gt", "device"]
+ORIENTATION_SOURCES = get_args(OrientationSource)
 
 
-@dataclass(frozen=True)
+@lio_config
 class WindowConfig:
     """How sequences are cut: window length, stride and the orientation source."""
 
-    window_s: float = 1.0
-    stride_samples: int = 10
-    orientation_source: str = "gt"
+    window_s: PositiveFloat = 1.0
+    stride_samples: PositiveInt = 10
+    orientation_source: OrientationSource = "gt"
     random_shift: bool = False  # train: shift each start by U{0..stride-1} samples (TLIO's jitter)
 
-    def __post_init__(self) -> None:
-        if self.orientation_source not in ORIENTATION_SOURCES:
-            raise LioError(f"must be one of {ORIENTATION_SOURCES}, got {self.orientation_source!r}",
-                           field="orientation_source")
-        if self.window_s <= 0 or self.stride_samples < 1:
-            raise LioError("window_s must be > 0 and stride_samples >= 1", field="windows")
 
-
-@dataclass(frozen=True)
+@lio_config
 class Augmentation:
-    """TLIO's training augmentations; ``Augmentation.none()`` disables all."""
+    """TLIO's training augmentations (half-widths of the uniform draws); ``Augmentation.none()`` disables all."""
 
     yaw: bool = True
-    gyro_bias_rad_s: float = 0.05
-    acc_bias_m_s2: float = 0.2
-    gravity_tilt_deg: float = 5.0
+    gyro_bias_rad_s: NonNegativeFloat = 0.05
+    acc_bias_m_s2: NonNegativeFloat = 0.2
+    gravity_tilt_deg: NonNegativeFloat = 5.0
 
     @staticmethod
     def none() -> "Augmentation":
