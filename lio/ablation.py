@@ -48,7 +48,7 @@ from typing import Any, Callable, Literal, Optional
 
 import numpy as np
 
-from lio.config import from_dict, load_yaml, to_dict
+from lio.config import PositiveInt, from_dict, lio_config, load_yaml, to_dict
 from lio.errors import LioError
 from lio.outputs import atomic_output_dir, check_new_output_dir
 
@@ -59,7 +59,7 @@ _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
 TRAIN_SUMMARY = "train_summary.json"
 
 
-@dataclass(frozen=True)
+@lio_config
 class DatasetSpec:
     """One canonical data folder and the split that is evaluated."""
 
@@ -68,7 +68,7 @@ class DatasetSpec:
     split: str = "test"
 
 
-@dataclass(frozen=True)
+@lio_config
 class ModelSpec:
     """A model variant: given checkpoint(s), a training recipe for the data sets without one, or both."""
 
@@ -77,17 +77,17 @@ class ModelSpec:
     train: Optional[Path] = None  # lio train YAML
     model: Optional[str] = None  # registry name; default: the train YAML's model.name
     options: dict[str, Any] = field(default_factory=dict)  # merged over the train YAML's model.options
-    max_epochs: Optional[int] = None
+    max_epochs: Optional[PositiveInt] = None
 
 
-@dataclass(frozen=True)
+@lio_config
 class AblationConfig:
     """An experiment: data sets x model variants x estimators."""
 
     datasets: tuple[DatasetSpec, ...] = ()
     models: tuple[ModelSpec, ...] = ()
     methods: tuple[str, ...] = ("network", "ekf", "smoother")
-    workers: int = 2
+    workers: PositiveInt = 2
     init: Literal["gt", "static", "device"] = "gt"
     filter_config: Optional[Path] = None
     runs_dir: Optional[Path] = None

@@ -227,14 +227,16 @@ def _message(err: dict, tp: Any, owner: type) -> str:
 
 def _lio_error(cls: type, exc: ValidationError, where: str, path: str | None) -> LioError:
     """The first error of ``exc`` as a :class:`LioError` naming ``where``-prefixed key path and file."""
-    errors = exc.errors(include_url=False)
-    err = errors[0]
-    loc = tuple(err["loc"])
-    if err["type"] == "missing" and len(loc) and isinstance(loc[-1], int):
-        loc = loc[:-1]  # a fixed-length tuple one item short
-        err = {**err, "type": "too_short"}
-    key, tp, owner, union_member = _locate(cls, loc)
-    if union_member:  # every member of a union failed: name the union, not its first member
+    located = []
+    for err in exc.errors(include_url=False):
+        loc = tuple(err["loc"])
+        if err["type"] == "missing" and loc and isinstance(loc[-1], int):
+            loc, err = loc[:-1], {**err, "type": "too_short"}  # a fixed-length tuple one item short
+        located.append((err, loc, *_locate(cls, loc)))
+    # a union whose members all failed shows one error per member: prefer an error inside a member
+    # (a nested config's bad key) to the union's "expected A | B"
+    err, loc, key, tp, owner, union_member = next((e for e in located if not e[-1]), located[0])
+    if union_member:
         key, tp, owner, _ = _locate(cls, loc[:-1])
         msg = f"expected {_type_name(tp)}, got {err.get('input')!r}"
     else:

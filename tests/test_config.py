@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-from dataclasses import field
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal, Optional
+from typing import Literal, Optional, Union
 
 import pytest
 
-from lio.config import from_dict, lio_config, load_yaml, to_dict
+from lio.config import PositiveFloat, PositiveInt, Vector3, from_dict, lio_config, load_yaml, to_dict
 from lio.errors import LioError
 
 
@@ -59,3 +59,95 @@ def test_errors_name_key_and_file(tmp_path, text, needle):
 def test_missing_file(tmp_path):
     with pytest.raises(LioError, match="no such config file"):
         load_yaml(tmp_path / "nope.yaml")
+
+
+# ------------------------------------------------------------------------------------------------
+# the rules of lio_config classes: YAML scalars are taken as written, bounds on the fields
+
+
+@lio_config
+class Rules:
+    n: PositiveInt = 1
+    x: PositiveFloat = 1.0
+    flag: bool = False
+    v: Vector3 = (0.0, 0.0, 0.0)
+    mode: Union[int, str] = 1
+    items: tuple[Inner, ...] = ()
+
+
+@pytest.mark.parametrize(
+    "doc, needle",
+    [
+        ({"n": 3.0}, "n: expected an integer, got 3.0"),
+        ({"n": "3"}, "n: expected an integer, got '3'"),
+        ({"n": True}, "n: expected an integer, got True"),
+        ({"n": 0}, "n: must be >= 1, got 0"),
+        ({"x": "1.5"}, "x: expected a number"),
+        ({"x": True}, "x: expected a number"),
+        ({"x": float("nan")}, "x: must be a finite number"),
+        ({"x": float("inf")}, "x: must be a finite number"),
+        ({"x": -1}, "x: must be > 0"),
+        ({"flag": 1}, "flag: expected true/false"),
+        ({"flag": "yes"}, "flag: expected true/false"),
+        ({"v": [1, 2]}, "v: expected 3 items, got 2"),
+        ({"v": [1, 2, 3, 4]}, "v: expected 3 items, got 4"),
+        ({"mode": 1.5}, "mode: expected int | str, got 1.5"),
+        ({"items": [{"lr": 1}, {"lrr": 2}]}, "items[1].lrr: unknown key (known: lr, kind)"),
+        ({"items": {"lr": 1}}, "items: expected a list"),
+        ({"items": [3]}, "items[0]: expected a mapping, got int"),
+    ],
+)
+def test_rules_refuse_with_the_key_path(doc, needle):
+    with pytest.raises(LioError) as err:
+        from_dict(Rules, doc, where="sec", path="f.yaml")
+    assert str(err.value).startswith("f.yaml: sec.") and needle in str(err.value)
+
+
+def test_rules_accept_yaml_forms():
+    cfg = from_dict(Rules, {"n": 2, "x": 3, "v": [1, 2, 3], "mode": "auto", "items": [{"lr": 2}]})
+    assert cfg == Rules(n=2, x=3.0, v=(1.0, 2.0, 3.0), mode="auto", items=(Inner(lr=2.0),))
+    assert isinstance(cfg.x, float) and isinstance(cfg.v, tuple) and isinstance(cfg.items[0], Inner)
+    assert from_dict(Outer, {"data": "a/b"}).data == Path("a/b")
+    assert from_dict(Rules, None) == Rules()
+
+
+def test_construction_and_replace_validate_and_stay_frozen():
+    import dataclasses
+    import pickle
+
+    with pytest.raises(LioError, match="^n: must be >= 1, got 0$"):
+        Rules(n=0)
+    with pytest.raises(LioError, match="^nn: unknown key"):
+        Rules(nn=1)
+    with pytest.raises(LioError, match="^v: expected 3 items"):
+        Rules(v=(1.0, 2.0))
+    cfg = Rules()
+    assert dataclasses.replace(cfg, n=5).n == 5
+    with pytest.raises(LioError, match="x: must be > 0"):
+        dataclasses.replace(cfg, x=0.0)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.n = 2
+    assert pickle.loads(pickle.dumps(Outer(inner=Inner(lr=2.0)))) == Outer(inner=Inner(lr=2.0))
+
+
+def test_plain_dataclasses_follow_the_same_rules():
+    @dataclass(frozen=True)
+    class Plain:
+        n: int = 1
+        v: tuple[float, float] = (0.0, 0.0)
+
+    assert from_dict(Plain, {"n": 2, "v": [1, 2]}) == Plain(n=2, v=(1.0, 2.0))
+    with pytest.raises(LioError, match="n: expected an integer"):
+        from_dict(Plain, {"n": 2.0})
+    with pytest.raises(LioError, match=r"m: unknown key \(known: n, v\)"):
+        from_dict(Plain, {"m": 2})
+
+
+def test_model_options_use_the_same_layer():
+    from network.registry import get_config
+
+    assert get_config("ionext", widths=[8, 16, 32, 64], depths=[1, 1, 1, 1]).widths == (8, 16, 32, 64)
+    with pytest.raises(LioError, match=r"model 'ionext': stem_kernel: expected an integer, got 4.0"):
+        get_config("ionext", stem_kernel=4.0)
+    with pytest.raises(LioError, match=r"model 'resnet_tlio': widthz: unknown key \(known: in_channels"):
+        get_config("resnet_tlio", widthz=[1])

@@ -31,6 +31,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from lio.config import NonNegativeFloat, PositiveFloat, lio_config
 from lio.errors import LioError
 
 __all__ = [
@@ -56,41 +57,34 @@ _UG = 9.80665e-6  # micro-g -> m/s^2
 _MG = 9.80665e-3  # milli-g -> m/s^2
 
 
-@dataclass(frozen=True)
+@lio_config
 class ImuErrorModel:
     """Documented IMU error densities, SI units; see the module docstring for the equations."""
 
-    gyro_noise_density_rad_s_sqrthz: float = 0.0
+    gyro_noise_density_rad_s_sqrthz: NonNegativeFloat = 0.0
     """White rate noise N_g [rad/s/sqrt(Hz)] (ARW; deg/sqrt(h) = 60 x deg/s/sqrt(Hz))."""
-    acc_noise_density_m_s2_sqrthz: float = 0.0
+    acc_noise_density_m_s2_sqrthz: NonNegativeFloat = 0.0
     """White acceleration noise N_a [m/s^2/sqrt(Hz)] (VRW)."""
-    gyro_bias_instability_rad_s: float = 0.0
+    gyro_bias_instability_rad_s: NonNegativeFloat = 0.0
     """Gyro Allan-deviation floor B_g [rad/s], realised as a Gauss-Markov process."""
-    acc_bias_instability_m_s2: float = 0.0
+    acc_bias_instability_m_s2: NonNegativeFloat = 0.0
     """Accelerometer Allan-deviation floor B_a [m/s^2], realised as a Gauss-Markov process."""
-    gyro_bias_random_walk_rad_s2_sqrthz: float = 0.0
+    gyro_bias_random_walk_rad_s2_sqrthz: NonNegativeFloat = 0.0
     """Gyro rate random walk K_g [rad/s^2/sqrt(Hz)] (= rad/s/sqrt(s))."""
-    acc_bias_random_walk_m_s3_sqrthz: float = 0.0
+    acc_bias_random_walk_m_s3_sqrthz: NonNegativeFloat = 0.0
     """Accelerometer bias random walk K_a [m/s^3/sqrt(Hz)] (= m/s^2/sqrt(s))."""
-    gyro_turn_on_bias_sigma_rad_s: float = 0.0
+    gyro_turn_on_bias_sigma_rad_s: NonNegativeFloat = 0.0
     """Per-axis standard deviation of the constant run-to-run gyro bias [rad/s]."""
-    acc_turn_on_bias_sigma_m_s2: float = 0.0
+    acc_turn_on_bias_sigma_m_s2: NonNegativeFloat = 0.0
     """Per-axis standard deviation of the constant run-to-run accelerometer bias [m/s^2]."""
-    gyro_scale_error_sigma: float = 0.0
+    gyro_scale_error_sigma: NonNegativeFloat = 0.0
     """Per-axis standard deviation of the gyro scale-factor error (0.01 = 1 %)."""
-    acc_scale_error_sigma: float = 0.0
+    acc_scale_error_sigma: NonNegativeFloat = 0.0
     """Per-axis standard deviation of the accelerometer scale-factor error."""
-    gyro_bias_correlation_time_s: float = 100.0
+    gyro_bias_correlation_time_s: PositiveFloat = 100.0
     """Correlation time T_g of the gyro Gauss-Markov bias [s]."""
-    acc_bias_correlation_time_s: float = 100.0
+    acc_bias_correlation_time_s: PositiveFloat = 100.0
     """Correlation time T_a of the accelerometer Gauss-Markov bias [s]."""
-
-    def __post_init__(self) -> None:
-        for k, v in asdict(self).items():
-            if not np.isfinite(v) or v < 0:
-                raise LioError(f"must be finite and >= 0, got {v}", field=k)
-        if self.gyro_bias_correlation_time_s <= 0 or self.acc_bias_correlation_time_s <= 0:
-            raise LioError("bias correlation times must be positive", field="bias_correlation_time_s")
 
     @property
     def gyro_bias_gm_sigma_rad_s(self) -> float:
