@@ -14,7 +14,10 @@ error; ``int``, ``bool`` and ``str`` take only their own type (``3.0``, ``"3"``,
 fields and strings for ``Path`` fields; nested config classes take mappings. Every violation
 raises one :class:`~lio.errors.LioError` naming the key path (``optim.batch_size``,
 ``datasets[0].split``) and the file. Cross-field rules live in ``__post_init__`` and raise
-:class:`~lio.errors.LioError` themselves.
+:class:`~lio.errors.LioError` naming their field; from YAML it is reported under the config's key
+path (``trainer.threads``).
+
+A plain ``dataclasses.dataclass`` given to :func:`from_dict` gets the same rules on its own fields.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from typing import Annotated, Any, TypeVar
 
 import pydantic
 from pydantic import ConfigDict, Field, TypeAdapter, ValidationError
+from pydantic_core import PydanticCustomError
 
 from lio.errors import LioError
 
@@ -78,11 +82,27 @@ class _PlainDataclassRules:
         return schema
 
 
+def _located_post_init(post_init: Any) -> Any:
+    """``__post_init__`` whose :class:`LioError` becomes a pydantic error, so that pydantic locates
+    it in a nested config (``trainer.threads``); :func:`_lio_error` turns it back."""
+
+    @functools.wraps(post_init)
+    def __post_init__(self: Any, *args: Any) -> None:
+        try:
+            post_init(self, *args)
+        except LioError as exc:
+            raise PydanticCustomError("lio_error", "{message}", {"message": str(exc), "error": exc}) from None
+
+    return __post_init__
+
+
 @typing.dataclass_transform(frozen_default=True, field_specifiers=(dataclasses.field, Field))
 def lio_config(cls: type[T]) -> type[T]:
     """Declare a frozen config dataclass validated by pydantic with the module's rules; a bad
     value at construction raises :class:`LioError` naming the field."""
     cls.__get_pydantic_core_schema__ = classmethod(_core_schema_hook)  # type: ignore[attr-defined]
+    if "__post_init__" in cls.__dict__:
+        cls.__post_init__ = _located_post_init(cls.__dict__["__post_init__"])  # type: ignore[attr-defined]
     out = pydantic.dataclasses.dataclass(cls, frozen=True, config=_CONFIG)
     init = out.__init__
 
@@ -98,8 +118,9 @@ def lio_config(cls: type[T]) -> type[T]:
 
 
 def is_lio_config(cls: Any) -> bool:
-    return isinstance(cls, type) and cls.__dict__.get("__get_pydantic_core_schema__") is not None and \
-        pydantic.dataclasses.is_pydantic_dataclass(cls)
+    """Whether ``cls`` was declared with :func:`lio_config`."""
+    hook = getattr(cls, "__dict__", {}).get("__get_pydantic_core_schema__")
+    return pydantic.dataclasses.is_pydantic_dataclass(cls) and getattr(hook, "__func__", None) is _core_schema_hook
 
 
 @functools.lru_cache(maxsize=None)
@@ -236,7 +257,13 @@ def _lio_error(cls: type, exc: ValidationError, where: str, path: str | None) ->
     # a union whose members all failed shows one error per member: prefer an error inside a member
     # (a nested config's bad key) to the union's "expected A | B"
     err, loc, key, tp, owner, union_member = next((e for e in located if not e[-1]), located[0])
-    if union_member:
+    if err["type"] == "lio_error":  # a cross-field rule of the config at ``key``
+        inner = err["ctx"]["error"]
+        if inner.path is not None:
+            return inner
+        key = ".".join(k for k in (key, inner.field) if k)
+        msg = str(inner).removeprefix(f"{inner.field}: ") if inner.field else str(inner)
+    elif union_member:
         key, tp, owner, _ = _locate(cls, loc[:-1])
         msg = f"expected {_type_name(tp)}, got {err.get('input')!r}"
     else:

@@ -151,3 +151,27 @@ def test_model_options_use_the_same_layer():
         get_config("ionext", stem_kernel=4.0)
     with pytest.raises(LioError, match=r"model 'resnet_tlio': widthz: unknown key \(known: in_channels"):
         get_config("resnet_tlio", widthz=[1])
+
+
+@lio_config
+class Span:
+    lo: float = 0.0
+    hi: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not self.lo < self.hi:
+            raise LioError(f"must exceed lo = {self.lo}, got {self.hi}", field="hi")
+
+
+@lio_config
+class Spans:
+    spans: tuple[Span, ...] = ()
+
+
+def test_cross_field_rules_name_the_nested_key():
+    with pytest.raises(LioError) as err:
+        from_dict(Spans, {"spans": [{}, {"lo": 2}]}, where="sec", path="f.yaml")
+    assert str(err.value) == "f.yaml: sec.spans[1].hi: must exceed lo = 2.0, got 1.0"
+    with pytest.raises(LioError) as err:
+        Span(lo=2)
+    assert str(err.value) == "hi: must exceed lo = 2.0, got 1.0"
