@@ -95,7 +95,7 @@ def load_train_config(path: str | Path, *, data: Path | None = None, max_epochs:
     try:  # fail before any data is touched: the model name and its options
         get_config(cfg.model.name, **cfg.model.options)
     except LioError as exc:
-        raise LioError(f"model: {exc}", path=path) from None
+        raise LioError(str(exc), path=path) from None
     return cfg
 
 
