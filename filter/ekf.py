@@ -89,6 +89,7 @@ from filter.strapdown import (
     small_exps,
     step_rotvecs,
 )
+from lio.config import NonNegativeFloat, PositiveFloat, PositiveInt, Probability, lio_config
 from lio.data.sequence import Sequence
 from lio.data.windows import network_frame_windows, orientations_at, world_frame_imu
 from lio.errors import LioError
@@ -133,80 +134,59 @@ _COUNTER_OF = {Outcome.ACCEPTED: "accepted", Outcome.GATED: "gated", Outcome.NON
                Outcome.GAP: "skipped_gap", Outcome.PITCH: "skipped_pitch", Outcome.BAD_COV: "skipped_bad_cov"}
 
 
-def _positive(cfg: Any, names: tuple[str, ...]) -> None:
-    for name in names:
-        v = getattr(cfg, name)
-        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-            raise LioError(f"must be a positive number, got {v!r}", field=name)
-
-
-@dataclass(frozen=True)
+@lio_config
 class EkfConfig:
     """Settings of the EKF (YAML section ``ekf``; sections ``imu`` and ``init`` shared with the smoother)."""
 
     imu: ImuConfig = field(default_factory=ImuConfig)
     init: InitConfig = field(default_factory=InitConfig)
     # --- propagation
-    chunk_intervals: int = 100
+    chunk_intervals: PositiveInt = 100
     """Intervals preintegrated per batch (100 = 5 s at 20 Hz)."""
-    relin_bg_rad_s: float = 5e-3
-    relin_ba_m_s2: float = 0.05
+    relin_bg_rad_s: PositiveFloat = 5e-3
+    relin_ba_m_s2: PositiveFloat = 0.05
     """Re-preintegrate when the bias estimate moved this far from the linearisation point (the nominal
     state is bias-corrected to first order; these bound the bias at which F and Q are evaluated)."""
     # --- clones and measurements
-    update_rate_hz: float = 20.0
+    update_rate_hz: PositiveFloat = 20.0
     """Clone (and update) rate; must divide the IMU rate."""
-    window_s: float = 1.0
+    window_s: PositiveFloat = 1.0
     """T: time between the two clones of a measurement = network window length."""
-    meas_cov_scale: float = 10.0
+    meas_cov_scale: PositiveFloat = 10.0
     """R = scale x source covariance. TLIO's 10 for overlapping network windows; 1 for the oracle."""
-    min_meas_sigma_m_s: float = 1e-3
+    min_meas_sigma_m_s: NonNegativeFloat = 1e-3
     """Floor on the per-axis measurement sigma (after scaling)."""
-    min_cos_pitch: float = 0.05
+    min_cos_pitch: Probability = 0.05
     """Skip the update when |cos(pitch_i)| is below this (|pitch| > 87 deg: yaw ill-defined)."""
     loop: Literal["closed", "open"] = "closed"
     open_loop_orientation: Literal["gt", "device"] = "gt"
     window_subtract_bias: bool = True
     """Closed loop: subtract the current bias estimates from the window samples (TLIO does not)."""
-    source_batch: int = 1024
+    source_batch: PositiveInt = 1024
     """Open loop: windows per source call."""
-    closed_loop_batch: int = 20
+    closed_loop_batch: PositiveInt = 20
     """Closed loop with a window-needing source: the windows of this many consecutive updates are built
     together when the first is due and sent in one call; 1 = one call per update (TLIO). Capped at
     ``window_s * update_rate_hz + 1`` (clone ``i`` must exist)."""
     # --- gating (TLIO's)
     gating: bool = True
-    gate_chi2: float = CHI2_3DOF_99
-    gate_start_delay_s: float = 10.0
-    gate_recovery_after_s: float = 0.5
-    gate_recovery_duration_s: float = 1.0
+    gate_chi2: PositiveFloat = CHI2_3DOF_99
+    gate_start_delay_s: NonNegativeFloat = 10.0
+    gate_recovery_after_s: NonNegativeFloat = 0.5
+    gate_recovery_duration_s: NonNegativeFloat = 1.0
     # --- gaps and divergence
-    gap_gyro_noise_rad_s_sqrthz: float = 0.3
-    gap_acc_noise_m_s2_sqrthz: float = 1.0
-    max_gap_s: float = 10.0
+    gap_gyro_noise_rad_s_sqrthz: PositiveFloat = 0.3
+    gap_acc_noise_m_s2_sqrthz: PositiveFloat = 1.0
+    max_gap_s: NonNegativeFloat = 10.0
     """Longest gap bridged by the constant-velocity model; after a longer one the velocity is reset."""
-    gap_reset_sigma_v_m_s: float = 2.0
-    max_speed_m_s: float = 50.0
-    diverge_nis: float = 1000.0
-    diverge_nis_streak: int = 60
-    psd_check_interval_s: float = 5.0
+    gap_reset_sigma_v_m_s: PositiveFloat = 2.0
+    max_speed_m_s: PositiveFloat = 50.0
+    diverge_nis: PositiveFloat = 1000.0
+    diverge_nis_streak: PositiveInt = 60
+    psd_check_interval_s: PositiveFloat = 5.0
     """Period of the full positive-semi-definiteness check (a Cholesky of the whole covariance)."""
     log_full_cov: bool = False
     """Also keep the 15x15 evolving covariance at every clone (diagnostics; 1.8 kB per row)."""
-
-    def __post_init__(self) -> None:
-        if self.closed_loop_batch < 1:
-            raise LioError(f"closed_loop_batch must be >= 1, got {self.closed_loop_batch}", field="closed_loop_batch")
-        _positive(self, ("update_rate_hz", "window_s", "meas_cov_scale", "max_speed_m_s", "gate_chi2",
-                         "diverge_nis", "psd_check_interval_s"))
-        for name in ("chunk_intervals", "source_batch", "diverge_nis_streak"):
-            if int(getattr(self, name)) < 1:
-                raise LioError(f"must be >= 1, got {getattr(self, name)!r}", field=name)
-        if self.loop not in ("closed", "open"):
-            raise LioError(f"must be 'closed' or 'open', got {self.loop!r}", field="loop")
-        if self.open_loop_orientation not in ("gt", "device"):
-            raise LioError(f"must be 'gt' or 'device', got {self.open_loop_orientation!r}",
-                           field="open_loop_orientation")
 
     @property
     def rest_detection(self) -> RestDetection:

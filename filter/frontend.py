@@ -35,6 +35,7 @@ import numpy as np
 from filter.noise import IMU_NOISE_PRESETS, ImuNoise
 from filter.rest import RestDetection, initial_attitude, initial_rest_samples
 from filter.strapdown import gyro_step_integrals
+from lio.config import NonNegativeInt, PositiveFloat, Vector3, lio_config
 from lio.data.sequence import Sequence
 from lio.errors import LioError
 from lio.geometry import Rotation, interpolate_positions, interpolate_rotations
@@ -46,32 +47,22 @@ _DEG = math.pi / 180.0
 INIT_METHODS = ("gt", "static", "device")
 
 
-@dataclass(frozen=True)
+@lio_config
 class ImuConfig:
     """The sensor as both estimators see it (YAML section ``imu`` of ``ekf`` and ``smoother``)."""
 
     noise: str | ImuNoise = "phone"
     """Preset of :data:`filter.noise.IMU_NOISE_PRESETS`, or explicit densities."""
-    noise_scale: float = 1.0
+    noise_scale: PositiveFloat = 1.0
     """Multiplies the four densities."""
-    gravity_m_s2: float = 9.81
-    max_interp_samples: int = 4
+    gravity_m_s2: PositiveFloat = 9.81
+    max_interp_samples: NonNegativeInt = 4
     """Runs of at most this many bad samples are interpolated; longer runs are gaps."""
 
     def __post_init__(self) -> None:
-        if isinstance(self.noise, ImuNoise):
-            for k, v in vars(self.noise).items():
-                if not (math.isfinite(v) and v > 0):
-                    raise LioError(f"{k} must be finite and > 0, got {v}", field="imu.noise")
-        elif self.noise not in IMU_NOISE_PRESETS:
+        if isinstance(self.noise, str) and self.noise not in IMU_NOISE_PRESETS:
             raise LioError(f"unknown preset {self.noise!r}; choose one of: {', '.join(IMU_NOISE_PRESETS)}",
                            field="imu.noise")
-        for name in ("noise_scale", "gravity_m_s2"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise LioError(f"must be a positive number, got {v!r}", field=f"imu.{name}")
-        if int(self.max_interp_samples) < 0:
-            raise LioError(f"must be >= 0, got {self.max_interp_samples}", field="imu.max_interp_samples")
 
     @property
     def densities(self) -> ImuNoise:
@@ -82,44 +73,32 @@ class ImuConfig:
                         n.gyro_bias_rw_rad_s2_sqrthz * s, n.acc_bias_rw_m_s3_sqrthz * s)
 
 
-@dataclass(frozen=True)
+@lio_config
 class InitConfig:
     """Initial state and its prior (YAML section ``init`` of ``ekf`` and ``smoother``). SI units."""
 
-    b_g_rad_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    b_a_m_s2: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    sigma_roll_pitch_rad: float = 1.0 * _DEG
-    sigma_yaw_rad: float = 0.1 * _DEG
-    sigma_v_m_s: float = 0.1
-    sigma_p_m: float = 1e-3
-    sigma_b_g_rad_s: float = 5e-3
+    b_g_rad_s: Vector3 = (0.0, 0.0, 0.0)
+    b_a_m_s2: Vector3 = (0.0, 0.0, 0.0)
+    sigma_roll_pitch_rad: PositiveFloat = 1.0 * _DEG
+    sigma_yaw_rad: PositiveFloat = 0.1 * _DEG
+    sigma_v_m_s: PositiveFloat = 0.1
+    sigma_p_m: PositiveFloat = 1e-3
+    sigma_b_g_rad_s: PositiveFloat = 5e-3
     """Prior on the gyro bias (phone turn-on bias after OS calibration: a few 0.1 deg/s)."""
-    sigma_b_a_m_s2: float = 0.1
+    sigma_b_a_m_s2: PositiveFloat = 0.1
     """Prior on the accelerometer bias (phone: a few mg to 10 mg)."""
-    rest_block_s: float = RestDetection.block_s
-    rest_max_s: float = RestDetection.max_s
-    rest_min_s: float = RestDetection.min_s
-    rest_gyro_std_max_rad_s: float = RestDetection.gyro_std_max_rad_s
-    rest_acc_std_max_m_s2: float = RestDetection.acc_std_max_m_s2
+    rest_block_s: PositiveFloat = RestDetection.block_s
+    rest_max_s: PositiveFloat = RestDetection.max_s
+    rest_min_s: PositiveFloat = RestDetection.min_s
+    rest_gyro_std_max_rad_s: PositiveFloat = RestDetection.gyro_std_max_rad_s
+    rest_acc_std_max_m_s2: PositiveFloat = RestDetection.acc_std_max_m_s2
     """Initial-rest detection (:class:`filter.rest.RestDetection`). Without a rest, ``static`` levels on
     the first ``rest_min_s``."""
-    static_sigma_v_m_s: float = 0.01
+    static_sigma_v_m_s: PositiveFloat = 0.01
     bias_from_rest: bool = True
     """Initialise b_g with the mean gyro over the rest (earth rate, 7e-5 rad/s, is ignored)."""
-    no_rest_sigma_v_m_s: float = 1.0
-    no_rest_sigma_tilt_rad: float = 5.0 * _DEG
-
-    def __post_init__(self) -> None:
-        for name in ("b_g_rad_s", "b_a_m_s2"):
-            if len(getattr(self, name)) != 3:
-                raise LioError("needs 3 values", field=f"init.{name}")
-        for name in ("sigma_roll_pitch_rad", "sigma_yaw_rad", "sigma_v_m_s", "sigma_p_m", "sigma_b_g_rad_s",
-                     "sigma_b_a_m_s2", "rest_block_s", "rest_max_s", "rest_min_s", "rest_gyro_std_max_rad_s",
-                     "rest_acc_std_max_m_s2", "static_sigma_v_m_s", "no_rest_sigma_v_m_s",
-                     "no_rest_sigma_tilt_rad"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise LioError(f"must be a positive number, got {v!r}", field=f"init.{name}")
+    no_rest_sigma_v_m_s: PositiveFloat = 1.0
+    no_rest_sigma_tilt_rad: PositiveFloat = 5.0 * _DEG
 
     def rest_detection(self, gravity_m_s2: float) -> RestDetection:
         return RestDetection(block_s=self.rest_block_s, max_s=self.rest_max_s, min_s=self.rest_min_s,
