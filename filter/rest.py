@@ -40,8 +40,7 @@ class RestDetection:
     gravity_m_s2: PositiveFloat = 9.81
 
 
-def initial_rest_samples(t: np.ndarray, gyro: np.ndarray, acc: np.ndarray,
-                         p: RestDetection = RestDetection()) -> int:
+def initial_rest_samples(t: np.ndarray, gyro: np.ndarray, acc: np.ndarray, p: RestDetection = RestDetection()) -> int:
     """Number of leading samples at rest; 0 when the rest is shorter than ``p.min_s``.
 
     ``t`` (N,) increasing, ``gyro`` / ``acc`` (N, 3). The first ``block_s`` block must look still
@@ -65,24 +64,30 @@ def initial_rest_samples(t: np.ndarray, gyro: np.ndarray, acc: np.ndarray,
     edges = np.searchsorted(t, t[0] + p.block_s * np.arange(n_blocks + 1) - 1e-6)  # 1e-6: float round-off
     if edges[1] - edges[0] < 5:
         return 0
-    g0, a0 = gyro[edges[0]:edges[1]], acc[edges[0]:edges[1]]
+    g0, a0 = gyro[edges[0] : edges[1]], acc[edges[0] : edges[1]]
     sg, sa = float(g0.std(axis=0).max()), float(a0.std(axis=0).max())
-    if not (sg < p.gyro_std_max_rad_s and sa < p.acc_std_max_m_s2
-            and np.linalg.norm(g0.mean(axis=0)) < p.gyro_mean_max_rad_s
-            and abs(np.linalg.norm(a0.mean(axis=0)) - p.gravity_m_s2) < p.acc_norm_tol_m_s2):
+    if not (
+        sg < p.gyro_std_max_rad_s
+        and sa < p.acc_std_max_m_s2
+        and np.linalg.norm(g0.mean(axis=0)) < p.gyro_mean_max_rad_s
+        and abs(np.linalg.norm(a0.mean(axis=0)) - p.gravity_m_s2) < p.acc_norm_tol_m_s2
+    ):
         return 0  # also when anything is NaN
     sg, sa = max(sg, 1e-4), max(sa, 1e-3)
     g_sum, a_sum, n_sum = g0.sum(axis=0), a0.sum(axis=0), g0.shape[0]
     last = 0
     for b in range(1, n_blocks):
-        g, a = gyro[edges[b]:edges[b + 1]], acc[edges[b]:edges[b + 1]]
+        g, a = gyro[edges[b] : edges[b + 1]], acc[edges[b] : edges[b + 1]]
         n = g.shape[0]
         if n < 5:
             break
         se = math.sqrt(1.0 / n + 1.0 / n_sum)
-        still = (np.all(np.abs(g.mean(axis=0) - g_sum / n_sum) < p.n_se * sg * se + 1e-4)
-                 and np.all(np.abs(a.mean(axis=0) - a_sum / n_sum) < p.n_se * sa * se + 2e-3)
-                 and np.all(g.std(axis=0) < 2 * sg + 1e-4) and np.all(a.std(axis=0) < 2 * sa + 1e-3))
+        still = (
+            np.all(np.abs(g.mean(axis=0) - g_sum / n_sum) < p.n_se * sg * se + 1e-4)
+            and np.all(np.abs(a.mean(axis=0) - a_sum / n_sum) < p.n_se * sa * se + 2e-3)
+            and np.all(g.std(axis=0) < 2 * sg + 1e-4)
+            and np.all(a.std(axis=0) < 2 * sa + 1e-3)
+        )
         if not still:
             break
         g_sum, a_sum, n_sum, last = g_sum + g.sum(axis=0), a_sum + a.sum(axis=0), n_sum + n, b

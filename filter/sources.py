@@ -1,7 +1,10 @@
 """Measurement sources: what the filter and smoother see of a network.
 
 A source maps update requests to 1 s mean-velocity measurements in the local gravity-aligned
-frame of the request's start (docs/architecture.md, section Network frame): ``z ~ Rz(psi_i)^T (p(t_j) - p(t_i)) / (t_j - t_i)``
+frame of the request's start (docs/architecture.md, section Network frame)::
+
+    z ~ Rz(psi_i)^T (p(t_j) - p(t_i)) / (t_j - t_i)
+
 with covariance ``cov`` (3x3). Requests are batched, so an open-loop run can ask for every
 measurement at once and a closed-loop run for one at a time::
 
@@ -27,8 +30,9 @@ from lio.geometry import Rotation, interpolate_positions, rot_z, yaw_rad
 class MeasurementSource(Protocol):
     needs_imu: bool
 
-    def __call__(self, t_i_s: np.ndarray, t_j_s: np.ndarray, imu_n: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-        ...
+    def __call__(
+        self, t_i_s: np.ndarray, t_j_s: np.ndarray, imu_n: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray]: ...
 
 
 class OracleSource:
@@ -42,8 +46,9 @@ class OracleSource:
     needs_imu = False
     END_TOLERANCE_S = 0.1
 
-    def __init__(self, t_gt_s: np.ndarray, p_gt_w_m: np.ndarray, q_gt_wb_xyzw: np.ndarray, sigma_m_s: float,
-                 seed: int = 0) -> None:
+    def __init__(
+        self, t_gt_s: np.ndarray, p_gt_w_m: np.ndarray, q_gt_wb_xyzw: np.ndarray, sigma_m_s: float, seed: int = 0
+    ) -> None:
         if not sigma_m_s > 0:
             raise LioError(f"oracle sigma must be > 0 m/s, got {sigma_m_s}", field="sigma_m_s")
         self.t_gt_s = np.asarray(t_gt_s, dtype=float)
@@ -61,8 +66,9 @@ class OracleSource:
         lo, hi = self.t_gt_s[0] - self.END_TOLERANCE_S, self.t_gt_s[-1] + self.END_TOLERANCE_S
         if np.any(t_i < lo) or np.any(t_j > hi):
             raise LioError("oracle request outside the ground-truth time span", field="t_i_s")
-        dp = interpolate_positions(t_j, self.t_gt_s, self.p_gt_w_m) - interpolate_positions(t_i, self.t_gt_s,
-                                                                                            self.p_gt_w_m)
+        dp = interpolate_positions(t_j, self.t_gt_s, self.p_gt_w_m) - interpolate_positions(
+            t_i, self.t_gt_s, self.p_gt_w_m
+        )
         psi = yaw_rad(self._slerp(np.clip(t_i, self.t_gt_s[0], self.t_gt_s[-1])).as_matrix())
         return np.einsum("bji,bj->bi", rot_z(psi), dp) / (t_j - t_i)[:, None]
 

@@ -175,8 +175,9 @@ def _measurement_cov(cov_w: np.ndarray, cfg: VelocityRtsConfig) -> np.ndarray:
         bad = ev[:, 0] < -1e-12 * np.maximum(1.0, ev[:, -1]) if what == "semi-definite" else ev[:, 0] <= 0
         if np.any(bad):
             i = int(np.argmax(bad))
-            raise LioError(f"measurement covariance {i} is not positive {what} (eigenvalue {ev[i, 0]:.3g})",
-                           field="cov_w")
+            raise LioError(
+                f"measurement covariance {i} is not positive {what} (eigenvalue {ev[i, 0]:.3g})", field="cov_w"
+            )
 
     check(R, "semi-definite")
     floor = cfg.min_meas_sigma_m_s**2
@@ -186,8 +187,9 @@ def _measurement_cov(cov_w: np.ndarray, cfg: VelocityRtsConfig) -> np.ndarray:
     return R
 
 
-def run_velocity_rts(t_s: np.ndarray, v_w_m_s: np.ndarray, cov_w: np.ndarray, p0_w_m: np.ndarray,
-                     config: VelocityRtsConfig | None = None) -> VelocityRtsResult:
+def run_velocity_rts(
+    t_s: np.ndarray, v_w_m_s: np.ndarray, cov_w: np.ndarray, p0_w_m: np.ndarray, config: VelocityRtsConfig | None = None
+) -> VelocityRtsResult:
     """Filter and RTS-smooth world-frame velocity measurements (see the module docstring).
 
     ``t_s`` (K,) strictly increasing measurement times, ``v_w_m_s`` (K, 3) measured velocities,

@@ -41,9 +41,10 @@ import os
 import re
 import shutil
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Callable, Literal, Optional
+from typing import Any, Literal
 
 import numpy as np
 
@@ -75,10 +76,10 @@ class ModelSpec:
 
     name: str
     checkpoint: Any = None  # one path for every data set, or {data-set name: path}
-    train: Optional[Path] = None  # lio train YAML
-    model: Optional[str] = None  # registry name; default: the train YAML's model.name
+    train: Path | None = None  # lio train YAML
+    model: str | None = None  # registry name; default: the train YAML's model.name
     options: dict[str, Any] = field(default_factory=dict)  # merged over the train YAML's model.options
-    max_epochs: Optional[PositiveInt] = None
+    max_epochs: PositiveInt | None = None
 
 
 @lio_config
@@ -90,8 +91,8 @@ class AblationConfig:
     methods: tuple[str, ...] = ("network", "ekf", "smoother")
     workers: PositiveInt = 2
     init: Literal["gt", "static", "device"] = "gt"
-    filter_config: Optional[Path] = None
-    runs_dir: Optional[Path] = None
+    filter_config: Path | None = None
+    runs_dir: Path | None = None
 
 
 @dataclass
@@ -100,9 +101,9 @@ class _Job:
 
     model: ModelSpec
     dataset: DatasetSpec
-    checkpoint: Optional[Path] = None  # given
+    checkpoint: Path | None = None  # given
     train_cfg: Any = None  # network.train.TrainConfig when it is trained
-    run_dir: Optional[Path] = None  # persistent run folder (runs_dir) or None: inside the output
+    run_dir: Path | None = None  # persistent run folder (runs_dir) or None: inside the output
     run_state: str = "new"  # "new", "resume" or "done" (only a run_dir can hold an earlier run)
 
 
@@ -128,11 +129,15 @@ def load_ablation_config(path: str | Path) -> AblationConfig:
         elif ckpt is None or isinstance(ckpt, str):
             ckpt = res(ckpt)
         else:
-            raise LioError(f"expected a path or a mapping data-set name -> path, got {ckpt!r}", path=path,
-                           field=where)
+            raise LioError(f"expected a path or a mapping data-set name -> path, got {ckpt!r}", path=path, field=where)
         models.append(replace(m, checkpoint=ckpt, train=res(m.train)))
-    return replace(cfg, datasets=tuple(replace(d, dir=res(d.dir)) for d in cfg.datasets), models=tuple(models),
-                   filter_config=res(cfg.filter_config), runs_dir=res(cfg.runs_dir))
+    return replace(
+        cfg,
+        datasets=tuple(replace(d, dir=res(d.dir)) for d in cfg.datasets),
+        models=tuple(models),
+        filter_config=res(cfg.filter_config),
+        runs_dir=res(cfg.runs_dir),
+    )
 
 
 def _yaml_roundtrip(obj: Any) -> Any:
@@ -186,8 +191,12 @@ def _train_config(spec: ModelSpec, ds: DatasetSpec, where: str, path: Path) -> A
     if t.devices == "auto":
         t = replace(t, devices=1)
     if str(t.devices) != "1" or t.num_nodes != 1:
-        raise LioError("ablate trains in one process: set trainer.devices: 1 and num_nodes: 1 (train multi-device "
-                       "runs with lio train and give the checkpoint)", path=spec.train, field="trainer")
+        raise LioError(
+            "ablate trains in one process: set trainer.devices: 1 and num_nodes: 1 (train multi-device "
+            "runs with lio train and give the checkpoint)",
+            path=spec.train,
+            field="trainer",
+        )
     return replace(cfg, model=model, optim=optim, trainer=t)
 
 
@@ -227,7 +236,7 @@ def plan_ablation(cfg: AblationConfig, path: Path) -> list[_Job]:
     for i, d in enumerate(cfg.datasets):
         if not d.dir.is_dir():
             fail(f"data folder {d.dir} does not exist", f"datasets[{i}].dir")
-        trained_here = any(m.train is not None and d.name not in g for m, g in zip(cfg.models, given))
+        trained_here = any(m.train is not None and d.name not in g for m, g in zip(cfg.models, given, strict=True))
         for s in dict.fromkeys([d.split, *(("train", "val") if trained_here else ())]):
             try:
                 files = split_files(d.dir, s)
@@ -246,7 +255,7 @@ def plan_ablation(cfg: AblationConfig, path: Path) -> list[_Job]:
 
     nets: dict[Path, Any] = {}
     jobs = []
-    for i, (m, ckpts) in enumerate(zip(cfg.models, given)):
+    for i, (m, ckpts) in enumerate(zip(cfg.models, given, strict=True)):
         where = f"models[{i}]"
         if m.model is not None:
             try:
@@ -274,8 +283,11 @@ def plan_ablation(cfg: AblationConfig, path: Path) -> list[_Job]:
                     fail(f"checkpoint {ckpt} holds model {held!r}, not {m.model!r}", f"{where}.model")
                 bad = [r for r in rates[d.name] if abs(r - nets[ckpt].imu_rate_hz) > 1e-6]
                 if bad:
-                    fail(f"data set {d.name!r} has IMU rate {bad[0]:g} Hz, checkpoint {ckpt} was trained at "
-                         f"{nets[ckpt].imu_rate_hz:g} Hz", f"{where}.checkpoint")
+                    fail(
+                        f"data set {d.name!r} has IMU rate {bad[0]:g} Hz, checkpoint {ckpt} was trained at "
+                        f"{nets[ckpt].imu_rate_hz:g} Hz",
+                        f"{where}.checkpoint",
+                    )
                 jobs.append(_Job(m, d, checkpoint=ckpt))
             elif m.train is not None:
                 tc = _train_config(m, d, where, path)
@@ -292,7 +304,7 @@ def _given_checkpoints(m: ModelSpec, ds_names: list[str]) -> dict[str, Path]:
     """Data-set name -> the checkpoint ``m`` names for it (a single path serves every data set)."""
     if isinstance(m.checkpoint, dict):
         return dict(m.checkpoint)
-    return {} if m.checkpoint is None else {d: m.checkpoint for d in ds_names}
+    return {} if m.checkpoint is None else dict.fromkeys(ds_names, m.checkpoint)
 
 
 def _train(job: _Job, run_dir: Path, state: str, progress: bool) -> Path:
@@ -318,8 +330,12 @@ class ModelResult:
     methods: dict[str, NormalisedErrors]
 
     def to_json(self) -> dict[str, Any]:
-        return {"checkpoint": self.checkpoint, "summary": self.summary, "total_length_m": self.total_length_m,
-                "methods": {m: e.to_json() for m, e in self.methods.items()}}
+        return {
+            "checkpoint": self.checkpoint,
+            "summary": self.summary,
+            "total_length_m": self.total_length_m,
+            "methods": {m: e.to_json() for m, e in self.methods.items()},
+        }
 
 
 @dataclass
@@ -333,8 +349,13 @@ class DatasetResult:
     models: dict[str, ModelResult] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
-        return {"dir": self.dir, "split": self.split, "sequences": self.sequences,
-                "total_length_m": self.total_length_m, "models": {m: r.to_json() for m, r in self.models.items()}}
+        return {
+            "dir": self.dir,
+            "split": self.split,
+            "sequences": self.sequences,
+            "total_length_m": self.total_length_m,
+            "models": {m: r.to_json() for m, r in self.models.items()},
+        }
 
 
 @dataclass
@@ -347,12 +368,17 @@ class AblationReport:
     datasets: dict[str, DatasetResult] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
-        return {"config": self.config, "methods": self.methods, "models": self.models,
-                "datasets": {d: r.to_json() for d, r in self.datasets.items()}}
+        return {
+            "config": self.config,
+            "methods": self.methods,
+            "models": self.models,
+            "datasets": {d: r.to_json() for d, r in self.datasets.items()},
+        }
 
 
-def run_ablation(config: str | Path, out: str | Path, *, progress: bool = True,
-                 log: Callable[[str], None] | None = None) -> AblationReport:
+def run_ablation(
+    config: str | Path, out: str | Path, *, progress: bool = True, log: Callable[[str], None] | None = None
+) -> AblationReport:
     """Run the experiment ``config`` into the new folder ``out``; ``ablation.json`` is the report's ``to_json()``."""
     from lio.evaluation import evaluate
 
@@ -363,11 +389,15 @@ def run_ablation(config: str | Path, out: str | Path, *, progress: bool = True,
     jobs = plan_ablation(cfg, config)
     methods = list(cfg.methods)
     for j in jobs:
-        how = (f"checkpoint {j.checkpoint}" if j.checkpoint is not None else
-               f"train {j.train_cfg.model.name} ({j.run_state}{', ' + str(j.run_dir) if j.run_dir else ''})")
+        how = (
+            f"checkpoint {j.checkpoint}"
+            if j.checkpoint is not None
+            else f"train {j.train_cfg.model.name} ({j.run_state}{', ' + str(j.run_dir) if j.run_dir else ''})"
+        )
         log(f"plan: {j.model.name} on {j.dataset.name}: {how}")
     report = AblationReport(str(config.resolve()), methods, [m.name for m in cfg.models])
     with atomic_output_dir(out) as work:
+
         def shown(p: Path) -> str:
             p = Path(p)
             return str(p.relative_to(work)) if p.is_relative_to(work) else str(p)
@@ -382,12 +412,23 @@ def run_ablation(config: str | Path, out: str | Path, *, progress: bool = True,
                 ckpt = _train(j, run_dir, j.run_state, progress)
             ev_dir = work / "evaluate" / j.dataset.name / j.model.name
             log(f"{tag}: evaluating {', '.join(methods)} on split {j.dataset.split!r}")
-            ev = evaluate(j.dataset.dir, ev_dir, split=j.dataset.split, methods=methods, checkpoint=ckpt,
-                          workers=cfg.workers, init=cfg.init, config=cfg.filter_config, progress=progress)
-            entry = report.datasets.setdefault(j.dataset.name, DatasetResult(
-                str(j.dataset.dir), j.dataset.split, ev.sequences, ev.total_length_m))
-            entry.models[j.model.name] = ModelResult(shown(ckpt), shown(ev_dir / "summary.json"), ev.total_length_m,
-                                                     {m: ev.methods[m] for m in methods})
+            ev = evaluate(
+                j.dataset.dir,
+                ev_dir,
+                split=j.dataset.split,
+                methods=methods,
+                checkpoint=ckpt,
+                workers=cfg.workers,
+                init=cfg.init,
+                config=cfg.filter_config,
+                progress=progress,
+            )
+            entry = report.datasets.setdefault(
+                j.dataset.name, DatasetResult(str(j.dataset.dir), j.dataset.split, ev.sequences, ev.total_length_m)
+            )
+            entry.models[j.model.name] = ModelResult(
+                shown(ckpt), shown(ev_dir / "summary.json"), ev.total_length_m, {m: ev.methods[m] for m in methods}
+            )
         result = report.to_json()
         atomic_write_json(work / "ablation.json", result)
         atomic_write_text(work / "ablation.md", ablation_table(result))
@@ -408,8 +449,11 @@ def ablation_table(result: dict[str, Any]) -> str:
     lines = ["Length-normalised errors x100 (m per 100 m of ground-truth path); best per column in bold", ""]
     for d, e in result["datasets"].items():
         lines.append(f"- {d}: split {e['split']}, {e['sequences']} sequences, {e['total_length_m']:.1f} m ({e['dir']})")
-    lines += ["", "| model | method | " + " | ".join(f"{d} {_LABEL[k]}" for d, k in cols) + " |",
-              "|---|---|" + "---:|" * len(cols)]
+    lines += [
+        "",
+        "| model | method | " + " | ".join(f"{d} {_LABEL[k]}" for d, k in cols) + " |",
+        "|---|---|" + "---:|" * len(cols),
+    ]
     best = {c: min((val[r, c] for r in rows if np.isfinite(val[r, c])), default=None) for c in cols}
     for r in rows:
         cells = []
@@ -428,11 +472,23 @@ def write_radar_plots(folder: Path, result: dict[str, Any]) -> list[Path]:
     paths = []
     for d in datasets:
         series = {r: [val[r, (d, k)] for k in METRICS] for r in rows}
-        paths.append(radar_chart(folder / f"radar_{d}.png", [_LABEL[k] for k in METRICS], series,
-                            f"{d}: length-normalised errors x100 (axis-scaled; smaller is better)"))
+        paths.append(
+            radar_chart(
+                folder / f"radar_{d}.png",
+                [_LABEL[k] for k in METRICS],
+                series,
+                f"{d}: length-normalised errors x100 (axis-scaled; smaller is better)",
+            )
+        )
     if len(datasets) >= 3:
         for k in METRICS:
             series = {r: [val[r, (d, k)] for d in datasets] for r in rows}
-            paths.append(radar_chart(folder / f"radar_{_LABEL[k].lower()}.png", datasets, series,
-                                f"{_LABEL[k]} x100 per data set (axis-scaled; smaller is better)"))
+            paths.append(
+                radar_chart(
+                    folder / f"radar_{_LABEL[k].lower()}.png",
+                    datasets,
+                    series,
+                    f"{_LABEL[k]} x100 per data set (axis-scaled; smaller is better)",
+                )
+            )
     return paths

@@ -11,7 +11,6 @@ import json
 import sys
 from enum import Enum
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -49,8 +48,9 @@ class ImuGrade(str, Enum):
 def convert(
     fmt: Format = typer.Argument(..., metavar="FORMAT", help="Source data set layout (see above)."),
     src: Path = typer.Argument(..., metavar="SRC", help="The data set's root folder (or one sequence's folder/file)."),
-    out_dir: Path = typer.Argument(..., metavar="OUT_DIR",
-                                   help="New folder: one canonical <sequence>.h5 per recording + splits.json."),
+    out_dir: Path = typer.Argument(
+        ..., metavar="OUT_DIR", help="New folder: one canonical <sequence>.h5 per recording + splits.json."
+    ),
     imu_rate_hz: float = typer.Option(200.0, "--rate", help="Uniform IMU rate to resample to [Hz]."),
     seed: int = typer.Option(0, help="Seed of the 8:1:1 split used where the data set has no official lists."),
 ) -> None:
@@ -70,8 +70,9 @@ def convert(
 
 @app.command()
 def simulate(
-    out_dir: Path = typer.Argument(..., metavar="OUT_DIR",
-                                   help="New folder: sim_000.h5, sim_001.h5, ... and splits.json."),
+    out_dir: Path = typer.Argument(
+        ..., metavar="OUT_DIR", help="New folder: sim_000.h5, sim_001.h5, ... and splits.json."
+    ),
     sequences: int = typer.Option(10, "--sequences", "-n", min=1, help="Number of sequences."),
     duration: float = typer.Option(120.0, "--duration", min=2.0, help="Duration of each sequence [s]."),
     seed: int = typer.Option(0, help="Master seed; the output is deterministic per seed."),
@@ -85,8 +86,9 @@ def simulate(
     """
     from lio.data.simulator import simulate_dataset
 
-    out = simulate_dataset(out_dir, n_sequences=sequences, duration_s=duration, seed=seed, imu_grade=imu.value,
-                           imu_rate_hz=imu_rate_hz)
+    out = simulate_dataset(
+        out_dir, n_sequences=sequences, duration_s=duration, seed=seed, imu_grade=imu.value, imu_rate_hz=imu_rate_hz
+    )
     typer.echo(f"wrote {sequences} simulated sequences and splits.json to {out}")
 
 
@@ -122,12 +124,15 @@ def metrics(
 @app.command()
 def train(
     config: Path = typer.Argument(..., metavar="CONFIG.yaml", help="Training configuration (see configs/ionext.yaml)."),
-    data: Optional[Path] = typer.Option(None, "--data", help="Canonical data set folder with splits.json (train and "
-                                                             "val lists); overrides data.dir."),
-    out: Path = typer.Option(Path("runs/run"), "--out",
-                             help="Run folder, new or empty: config.yaml, checkpoints/best.ckpt and last.ckpt, "
-                                  "logs/version_K/metrics.csv."),
-    max_epochs: Optional[int] = typer.Option(None, "--max-epochs", help="Overrides optim.max_epochs."),
+    data: Path | None = typer.Option(
+        None, "--data", help="Canonical data set folder with splits.json (train and val lists); overrides data.dir."
+    ),
+    out: Path = typer.Option(
+        Path("runs/run"),
+        "--out",
+        help="Run folder, new or empty: config.yaml, checkpoints/best.ckpt and last.ckpt, logs/version_K/metrics.csv.",
+    ),
+    max_epochs: int | None = typer.Option(None, "--max-epochs", help="Overrides optim.max_epochs."),
     resume: bool = typer.Option(False, "--resume", help="Continue exactly where the run in --out stopped."),
 ) -> None:
     """Train a registered model (lio models) on 1 s windows: MSE warm-up, then Gaussian NLL.
@@ -136,7 +141,8 @@ def train(
     checkpoints every N steps so that a killed run resumes with --resume where it stopped. Prints a JSON
     summary (steps, epochs, checkpoints, validation metrics); use checkpoints/best.ckpt with lio filter.
     """
-    from network.train import load_train_config, train as run_training
+    from network.train import load_train_config
+    from network.train import train as run_training
 
     cfg = load_train_config(config, data=data, max_epochs=max_epochs)
     summary = run_training(cfg, out, resume=resume)
@@ -146,10 +152,12 @@ def train(
 
 @app.command()
 def export(
-    checkpoint: Path = typer.Argument(..., metavar="CKPT",
-                                      help="Training checkpoint (runs/<run>/checkpoints/best.ckpt)."),
-    out: Path = typer.Argument(..., metavar="OUT.pt|OUT.onnx", help="Output file: .pt (TorchScript) or .onnx "
-                                                                    "(replaced if it exists)."),
+    checkpoint: Path = typer.Argument(
+        ..., metavar="CKPT", help="Training checkpoint (runs/<run>/checkpoints/best.ckpt)."
+    ),
+    out: Path = typer.Argument(
+        ..., metavar="OUT.pt|OUT.onnx", help="Output file: .pt (TorchScript) or .onnx (replaced if it exists)."
+    ),
 ) -> None:
     """Export a trained model with its config embedded: imu (B, 6, W) -> (v_mean, cov).
 
@@ -187,25 +195,38 @@ def models(as_json: bool = typer.Option(False, "--json", help="Machine-readable 
 @app.command(name="filter")
 def filter_cmd(
     seq_file: Path = typer.Argument(..., metavar="SEQ.h5", help="A canonical sequence (from lio convert or simulate)."),
-    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", metavar="CKPT",
-                                              help="Trained model: a .ckpt from lio train or a .pt from lio export."),
-    oracle: Optional[float] = typer.Option(None, "--oracle", metavar="SIGMA",
-                                           help="No network: ground-truth mean velocity + white noise of SIGMA m/s."),
-    methods: Optional[str] = typer.Option(None, "--methods",
-                                          help="Comma list of network, network_rts, ekf, smoother, "
-                                               "smoother_fixed_lag [default: network,ekf,smoother; "
-                                               "ekf,smoother with --oracle or "
-                                               "without ground truth]."),
-    out: Optional[Path] = typer.Option(None, "--out", help="New output folder [default: lio_filter_<name>]."),
-    init: str = typer.Option("gt", "--init", help="Filter start: gt (first ground-truth pose), static (levelling "
-                                                  "at rest, yaw 0) or device (levelling, yaw from device/q_xyzw)."),
-    config: Optional[Path] = typer.Option(None, "--config",
-                                          help="YAML with ekf: / smoother: / velocity_rts: mappings of "
-                                               "filter.ekf.EkfConfig / filter.smoother.SmootherConfig / "
-                                               "filter.velocity_rts.VelocityRtsConfig fields."),
+    checkpoint: Path | None = typer.Option(
+        None, "--checkpoint", metavar="CKPT", help="Trained model: a .ckpt from lio train or a .pt from lio export."
+    ),
+    oracle: float | None = typer.Option(
+        None, "--oracle", metavar="SIGMA", help="No network: ground-truth mean velocity + white noise of SIGMA m/s."
+    ),
+    methods: str | None = typer.Option(
+        None,
+        "--methods",
+        help="Comma list of network, network_rts, ekf, smoother, "
+        "smoother_fixed_lag [default: network,ekf,smoother; "
+        "ekf,smoother with --oracle or "
+        "without ground truth].",
+    ),
+    out: Path | None = typer.Option(None, "--out", help="New output folder [default: lio_filter_<name>]."),
+    init: str = typer.Option(
+        "gt",
+        "--init",
+        help="Filter start: gt (first ground-truth pose), static (levelling "
+        "at rest, yaw 0) or device (levelling, yaw from device/q_xyzw).",
+    ),
+    config: Path | None = typer.Option(
+        None,
+        "--config",
+        help="YAML with ekf: / smoother: / velocity_rts: mappings of "
+        "filter.ekf.EkfConfig / filter.smoother.SmootherConfig / "
+        "filter.velocity_rts.VelocityRtsConfig fields.",
+    ),
     seed: int = typer.Option(0, help="Seed of the oracle's noise."),
-    rerun: bool = typer.Option(False, "--rerun", help="Also write recording.rrd (IMU, trajectories, filter "
-                                                      "diagnostics) for the Rerun viewer."),
+    rerun: bool = typer.Option(
+        False, "--rerun", help="Also write recording.rrd (IMU, trajectories, filter diagnostics) for the Rerun viewer."
+    ),
 ) -> None:
     """Run the estimators on one sequence: <method>.tum, metrics.json, trajectory.png (+ recording.rrd).
 
@@ -218,8 +239,18 @@ def filter_cmd(
     from lio.pipeline import filter_sequence
 
     chosen = [m.strip() for m in methods.split(",") if m.strip()] if methods else None
-    report = filter_sequence(seq_file, out, checkpoint=checkpoint, oracle_sigma_m_s=oracle, methods=chosen, init=init,
-                             config=config, seed=seed, rerun=rerun, log=lambda m: typer.echo(m, err=True))
+    report = filter_sequence(
+        seq_file,
+        out,
+        checkpoint=checkpoint,
+        oracle_sigma_m_s=oracle,
+        methods=chosen,
+        init=init,
+        config=config,
+        seed=seed,
+        rerun=rerun,
+        log=lambda m: typer.echo(m, err=True),
+    )
     if report.metrics is None:
         typer.echo(f"no ground truth in {seq_file}: trajectories written, no metrics", err=True)
     else:
@@ -229,23 +260,35 @@ def filter_cmd(
 
 @app.command()
 def evaluate(
-    data_dir: Path = typer.Argument(..., metavar="DATA_DIR", help="Canonical data set folder with splits.json; "
-                                                                  "every sequence of the split needs ground truth."),
-    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", metavar="CKPT",
-                                              help="Trained model: a .ckpt from lio train or a .pt from lio export."),
-    oracle: Optional[float] = typer.Option(None, "--oracle", metavar="SIGMA",
-                                           help="No network: ground-truth mean velocity + white noise of SIGMA m/s."),
+    data_dir: Path = typer.Argument(
+        ...,
+        metavar="DATA_DIR",
+        help="Canonical data set folder with splits.json; every sequence of the split needs ground truth.",
+    ),
+    checkpoint: Path | None = typer.Option(
+        None, "--checkpoint", metavar="CKPT", help="Trained model: a .ckpt from lio train or a .pt from lio export."
+    ),
+    oracle: float | None = typer.Option(
+        None, "--oracle", metavar="SIGMA", help="No network: ground-truth mean velocity + white noise of SIGMA m/s."
+    ),
     split: str = typer.Option("test", "--split", help="Which list of splits.json (train, val or test)."),
-    methods: Optional[str] = typer.Option(None, "--methods", help="Comma list of network, network_rts, ekf, "
-                                                                  "smoother, smoother_fixed_lag [default: "
-                                                                  "network,ekf,smoother; ekf,smoother with --oracle]."),
+    methods: str | None = typer.Option(
+        None,
+        "--methods",
+        help="Comma list of network, network_rts, ekf, "
+        "smoother, smoother_fixed_lag [default: "
+        "network,ekf,smoother; ekf,smoother with --oracle].",
+    ),
     out: Path = typer.Option(Path("lio_evaluate"), "--out", help="New output folder."),
     workers: int = typer.Option(2, "--workers", min=1, help="Parallel worker processes (one sequence each)."),
     init: str = typer.Option("gt", "--init", help="Filter start: gt, static or device (see lio filter --help)."),
-    config: Optional[Path] = typer.Option(None, "--config",
-                                          help="YAML with ekf: / smoother: / velocity_rts: mappings of "
-                                               "filter.ekf.EkfConfig / filter.smoother.SmootherConfig / "
-                                               "filter.velocity_rts.VelocityRtsConfig fields."),
+    config: Path | None = typer.Option(
+        None,
+        "--config",
+        help="YAML with ekf: / smoother: / velocity_rts: mappings of "
+        "filter.ekf.EkfConfig / filter.smoother.SmootherConfig / "
+        "filter.velocity_rts.VelocityRtsConfig fields.",
+    ),
     seed: int = typer.Option(0, help="Seed of the oracle's noise (sequence i uses seed + i)."),
 ) -> None:
     """Evaluate every sequence of a split with the chosen estimators.
@@ -260,10 +303,23 @@ def evaluate(
         raise LioError("give exactly one of --checkpoint CKPT or --oracle SIGMA")
     if oracle is not None and not oracle > 0:
         raise LioError(f"must be > 0 m/s, got {oracle:g}", field="--oracle")
-    chosen = [m.strip() for m in (methods or ("ekf,smoother" if oracle is not None else "network,ekf,smoother"))
-              .split(",") if m.strip()]
-    run_eval(data_dir, out, split=split, methods=chosen, checkpoint=checkpoint, oracle_sigma_m_s=oracle,
-             workers=workers, init=init, config=config, seed=seed)
+    chosen = [
+        m.strip()
+        for m in (methods or ("ekf,smoother" if oracle is not None else "network,ekf,smoother")).split(",")
+        if m.strip()
+    ]
+    run_eval(
+        data_dir,
+        out,
+        split=split,
+        methods=chosen,
+        checkpoint=checkpoint,
+        oracle_sigma_m_s=oracle,
+        workers=workers,
+        init=init,
+        config=config,
+        seed=seed,
+    )
     typer.echo((out / "summary.md").read_text())
     typer.echo(f"outputs in {out}/: summary.json, summary.md, cdf_ate.png, cdf_rte.png, sequences/", err=True)
 
@@ -295,22 +351,22 @@ def demo(
     seed: int = typer.Option(0, help="Seed of the simulated data set (training uses configs/demo.yaml's seed)."),
     sequences: int = typer.Option(60, "--sequences", min=3, help="Simulated walks (split 8:1:1 train/val/test)."),
     duration: float = typer.Option(30.0, "--duration", min=5.0, help="Length of each walk [s]."),
-    epochs: Optional[int] = typer.Option(None, "--epochs", min=1, help="Training epochs [default: configs/demo.yaml's]."),
+    epochs: int | None = typer.Option(None, "--epochs", min=1, help="Training epochs [default: configs/demo.yaml's]."),
     workers: int = typer.Option(2, "--workers", min=1, help="Parallel evaluation workers."),
 ) -> None:
     """The embedded default, end to end, no downloads (2-3 minutes on 2 idle CPU cores).
 
     Simulates a small pedestrian data set, trains a small IONext (velocity + covariance), runs the
     network alone, its IMU-free KF + RTS smoothing, the EKF with the network in the loop and the
-    gtsam smoother (batch and fixed-lag) on the test split, and writes summary.md (ATE / RTE / ALE per 100 m), CDF plots, trajectory.png and a rerun
-    recording (open with: rerun OUT/recording.rrd).
+    gtsam smoother (batch and fixed-lag) on the test split, and writes summary.md (ATE / RTE / ALE
+    per 100 m), CDF plots, trajectory.png and a rerun recording (open with: rerun OUT/recording.rrd).
     """
     from lio.demo import run_demo
 
     run_demo(out, seed=seed, n_sequences=sequences, duration_s=duration, max_epochs=epochs, workers=workers)
 
 
-def main(argv: Optional[list[str]] = None) -> None:
+def main(argv: list[str] | None = None) -> None:
     """Console entry point: one line on stderr and exit 2 for bad input (including command-line
     usage errors: a missing argument, an unknown option, a value of the wrong type)."""
     try:  # recent typer vendors click; older ones (pyproject allows typer >= 0.12) depend on it

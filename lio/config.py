@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Annotated, Any, TypeVar
 
 import pydantic
+import typing_extensions
 from pydantic import ConfigDict, Field, TypeAdapter, ValidationError
 from pydantic_core import PydanticCustomError
 
@@ -96,7 +97,7 @@ def _located_post_init(post_init: Any) -> Any:
     return __post_init__
 
 
-@typing.dataclass_transform(frozen_default=True, field_specifiers=(dataclasses.field, Field))
+@typing_extensions.dataclass_transform(frozen_default=True, field_specifiers=(dataclasses.field, Field))
 def lio_config(cls: type[T]) -> type[T]:
     """Declare a frozen config dataclass validated by pydantic with the module's rules; a bad
     value at construction raises :class:`LioError` naming the field."""
@@ -123,7 +124,7 @@ def is_lio_config(cls: Any) -> bool:
     return pydantic.dataclasses.is_pydantic_dataclass(cls) and getattr(hook, "__func__", None) is _core_schema_hook
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _adapter(cls: type) -> TypeAdapter:
     if is_lio_config(cls):
         return TypeAdapter(cls)
@@ -213,15 +214,27 @@ def _type_name(tp: Any) -> str:
 
 
 _MESSAGES = {
-    "int_type": "expected an integer", "int_parsing": "expected an integer", "int_from_float": "expected an integer",
-    "float_type": "expected a number", "float_parsing": "expected a number",
-    "bool_type": "expected true/false", "bool_parsing": "expected true/false",
-    "string_type": "expected a string", "path_type": "expected a path",
-    "tuple_type": "expected a list", "list_type": "expected a list", "dict_type": "expected a mapping",
-    "dataclass_type": "expected a mapping", "finite_number": "must be a finite number",
+    "int_type": "expected an integer",
+    "int_parsing": "expected an integer",
+    "int_from_float": "expected an integer",
+    "float_type": "expected a number",
+    "float_parsing": "expected a number",
+    "bool_type": "expected true/false",
+    "bool_parsing": "expected true/false",
+    "string_type": "expected a string",
+    "path_type": "expected a path",
+    "tuple_type": "expected a list",
+    "list_type": "expected a list",
+    "dict_type": "expected a mapping",
+    "dataclass_type": "expected a mapping",
+    "finite_number": "must be a finite number",
 }
-_BOUNDS = {"greater_than": ("gt", ">"), "greater_than_equal": ("ge", ">="), "less_than": ("lt", "<"),
-           "less_than_equal": ("le", "<=")}
+_BOUNDS = {
+    "greater_than": ("gt", ">"),
+    "greater_than_equal": ("ge", ">="),
+    "less_than": ("lt", "<"),
+    "less_than_equal": ("le", "<="),
+}
 
 
 def _message(err: dict, tp: Any, owner: type) -> str:
@@ -312,6 +325,15 @@ def load_yaml(path: str | Path) -> dict:
 
 
 __all__ = [
-    "lio_config", "is_lio_config", "from_dict", "to_dict", "load_yaml",
-    "PositiveFloat", "NonNegativeFloat", "PositiveInt", "NonNegativeInt", "Probability", "Vector3",
+    "lio_config",
+    "is_lio_config",
+    "from_dict",
+    "to_dict",
+    "load_yaml",
+    "PositiveFloat",
+    "NonNegativeFloat",
+    "PositiveInt",
+    "NonNegativeInt",
+    "Probability",
+    "Vector3",
 ]

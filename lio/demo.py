@@ -48,17 +48,29 @@ class DemoReport:
     timings_s: dict[str, float]
 
     def to_json(self) -> dict[str, Any]:
-        return {"sequences": self.sequences, "duration_s": self.duration_s, "seed": self.seed, "model": self.model,
-                "test": {m: e.to_json() for m, e in self.test.items()}, "total_length_m": self.total_length_m,
-                "fused_beats_network_ate": self.fused_beats_network_ate, "best_fused": self.best_fused,
-                "timings_s": self.timings_s}
+        return {
+            "sequences": self.sequences,
+            "duration_s": self.duration_s,
+            "seed": self.seed,
+            "model": self.model,
+            "test": {m: e.to_json() for m, e in self.test.items()},
+            "total_length_m": self.total_length_m,
+            "fused_beats_network_ate": self.fused_beats_network_ate,
+            "best_fused": self.best_fused,
+            "timings_s": self.timings_s,
+        }
 
     def summary_md(self) -> str:
         from lio.evaluation import method_table
 
-        lines = [f"lio demo: {self.sequences['test']} simulated test walks, {self.total_length_m:.0f} m; small IONext "
-                 f"trained {self.model['epochs']} epochs on {self.sequences['train']} walks. Length-normalised errors "
-                 "(m per 100 m):", "", *method_table(self.to_json()["test"], " x100"), ""]
+        lines = [
+            f"lio demo: {self.sequences['test']} simulated test walks, {self.total_length_m:.0f} m; small IONext "
+            f"trained {self.model['epochs']} epochs on {self.sequences['train']} walks. Length-normalised errors "
+            "(m per 100 m):",
+            "",
+            *method_table(self.to_json()["test"], " x100"),
+            "",
+        ]
         return "\n".join(lines)
 
 
@@ -68,9 +80,16 @@ def _check_out(out: Path) -> None:
         raise LioError("exists and is not an earlier demo output; choose another --out", path=out)
 
 
-def run_demo(out: str | Path, *, seed: int = 0, n_sequences: int = 60, duration_s: float = 30.0,
-             max_epochs: int | None = None, workers: int = 2,
-             log=print) -> DemoReport:
+def run_demo(
+    out: str | Path,
+    *,
+    seed: int = 0,
+    n_sequences: int = 60,
+    duration_s: float = 30.0,
+    max_epochs: int | None = None,
+    workers: int = 2,
+    log=print,
+) -> DemoReport:
     """Run the demo into ``out`` (atomically: a partial folder is renamed at the end); ``demo.json`` is the
     report's ``to_json()``.
 
@@ -100,8 +119,10 @@ def run_demo(out: str | Path, *, seed: int = 0, n_sequences: int = 60, duration_
 
         t0 = time.perf_counter()
         cfg = load_train_config(DEMO_TRAIN_CONFIG, data=data, max_epochs=max_epochs)
-        log(f"[2/5] training a small IONext ({cfg.model.options.get('widths')}) on {len(splits['train'])} "
-            f"sequences for {cfg.optim.max_epochs} epochs (MSE, then NLL from epoch {cfg.optim.nll_start_epoch})")
+        log(
+            f"[2/5] training a small IONext ({cfg.model.options.get('widths')}) on {len(splits['train'])} "
+            f"sequences for {cfg.optim.max_epochs} epochs (MSE, then NLL from epoch {cfg.optim.nll_start_epoch})"
+        )
         trained = train(cfg, work / "model", progress=True)
         ckpt = Path(trained["best_checkpoint"] or trained["last_checkpoint"])
         timings["train_s"] = time.perf_counter() - t0
@@ -117,8 +138,9 @@ def run_demo(out: str | Path, *, seed: int = 0, n_sequences: int = 60, duration_
         seq_file = data / f"{name}.h5"
         seq = read_sequence(seq_file)
         net = load_velocity_net(ckpt)
-        runs = run_methods(seq_file, seq, METHODS, net=net, settings=load_filter_settings(None, oracle=False),
-                           log=lambda m: None)
+        runs = run_methods(
+            seq_file, seq, METHODS, net=net, settings=load_filter_settings(None, oracle=False), log=lambda m: None
+        )
         write_sequence_outputs(work, seq, runs, tum=False, rerun=True, app_id="lio_demo")
         timings["showcase_s"] = time.perf_counter() - t0
 
@@ -126,13 +148,22 @@ def run_demo(out: str | Path, *, seed: int = 0, n_sequences: int = 60, duration_
         timings["total_s"] = time.perf_counter() - t_start
         report = DemoReport(
             sequences={"train": len(splits["train"]), "val": len(splits["val"]), "test": len(splits["test"])},
-            duration_s=duration_s, seed=seed,
-            model={"name": cfg.model.name, "options": dict(cfg.model.options), "checkpoint": str(ckpt.relative_to(work)),
-                   "epochs": trained["epochs"], "global_step": trained["global_step"],
-                   "val": {k: v for k, v in trained["metrics"].items() if k.startswith("val_")}},
-            test=ev.methods, total_length_m=ev.total_length_m,
+            duration_s=duration_s,
+            seed=seed,
+            model={
+                "name": cfg.model.name,
+                "options": dict(cfg.model.options),
+                "checkpoint": str(ckpt.relative_to(work)),
+                "epochs": trained["epochs"],
+                "global_step": trained["global_step"],
+                "val": {k: v for k, v in trained["metrics"].items() if k.startswith("val_")},
+            },
+            test=ev.methods,
+            total_length_m=ev.total_length_m,
             fused_beats_network_ate=bool(ev.methods[best_fused].ate_norm < ev.methods["network"].ate_norm),
-            best_fused=best_fused, timings_s={k: round(v, 1) for k, v in timings.items()})
+            best_fused=best_fused,
+            timings_s={k: round(v, 1) for k, v in timings.items()},
+        )
         atomic_write_json(work / "demo.json", report.to_json())
         atomic_write_text(work / "summary.md", report.summary_md())
         atomic_write_text(work / MARKER, "lio demo output\n")
@@ -146,11 +177,16 @@ def _log_outcome(report: DemoReport, out: Path, name: str, timings: dict[str, fl
     verdict = "beats" if report.fused_beats_network_ate else "does NOT beat"
     log("")
     log(report.summary_md())
-    log(f"fused ({report.best_fused}) {verdict} the network alone on ATE: {100 * best:.2f} vs {100 * net:.2f} per 100 m")
+    log(
+        f"fused ({report.best_fused}) {verdict} the network alone on ATE: {100 * best:.2f} vs {100 * net:.2f} per 100 m"
+    )
     log(f"done in {timings['total_s']:.0f} s (train {timings['train_s']:.0f} s). Outputs in {out}/:")
     log("  summary.md, demo.json          the table above, timings")
     log(f"  trajectory.png, metrics.json   {name}: ground truth and every estimator")
     log(f"  recording.rrd                  timeline of {name}: open with  rerun {out / 'recording.rrd'}")
     log("  evaluate/                      summary.json, summary.md, cdf_ate.png, cdf_rte.png, sequences/*/*.tum")
-    log(f"  model/                         the trained run (lio filter SEQ.h5 --checkpoint {out / report.model['checkpoint']})")
+    log(
+        "  model/                         the trained run "
+        f"(lio filter SEQ.h5 --checkpoint {out / report.model['checkpoint']})"
+    )
     log("  data/                          the simulated data set (canonical .h5 + splits.json)")

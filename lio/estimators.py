@@ -34,9 +34,9 @@ class RunContext:
     """What the estimators of one sequence share: the sequence, the measurement source, the settings."""
 
     seq_file: Path
-    seq: "Sequence"
-    settings: "FilterSettings"
-    net: "LoadedNet | None" = None
+    seq: Sequence
+    settings: FilterSettings
+    net: LoadedNet | None = None
     oracle_sigma_m_s: float | None = None
     init: str = "gt"
     seed: int = 0
@@ -54,7 +54,7 @@ class RunContext:
             raise LioError("the oracle needs ground truth and a sigma", path=self.seq_file, field="gt")
         return OracleSource(gt.t_s, gt.p_w_m, gt.q_wb_xyzw, self.oracle_sigma_m_s, seed=self.seed)
 
-    def predictions(self) -> "tuple[NetworkOnlyResult, float]":
+    def predictions(self) -> tuple[NetworkOnlyResult, float]:
         """The network-only window predictions and the seconds they took (made on the first call)."""
         from lio.pipeline import network_only
 
@@ -62,8 +62,9 @@ class RunContext:
             raise LioError("the network-only estimators need a --checkpoint", field="--methods")
         if not self._predictions:
             t = time.perf_counter()
-            r = network_only(self.seq_file, self.seq, self.net,
-                             orientation_source=self.settings.network_orientation_source)
+            r = network_only(
+                self.seq_file, self.seq, self.net, orientation_source=self.settings.network_orientation_source
+            )
             self._predictions.append((r, time.perf_counter() - t))
         return self._predictions[0]
 
@@ -94,10 +95,12 @@ class NetworkRtsEstimator:
 
         r_net, wall_s = ctx.predictions()
         t1 = time.perf_counter()
-        r = run_velocity_rts(r_net.t_center_s, r_net.v_w_m_s, r_net.cov_w, r_net.trajectory.p_w_m[0],
-                             ctx.settings.velocity_rts)
-        return EstimatorResult(self.name, r.trajectory(), OK, wall_s + time.perf_counter() - t1, r,
-                               dict(r_net.counters))
+        r = run_velocity_rts(
+            r_net.t_center_s, r_net.v_w_m_s, r_net.cov_w, r_net.trajectory.p_w_m[0], ctx.settings.velocity_rts
+        )
+        return EstimatorResult(
+            self.name, r.trajectory(), OK, wall_s + time.perf_counter() - t1, r, dict(r_net.counters)
+        )
 
 
 @dataclass(frozen=True)
@@ -113,8 +116,14 @@ class EkfEstimator:
 
         t0 = time.perf_counter()
         r = run_ekf(ctx.seq, ctx.source(), ctx.settings.ekf, init=ctx.init)
-        return EstimatorResult(self.name, Trajectory(r.t_s, r.p_w_m, r.q_wb_xyzw), RunStatus.from_text(r.status),
-                               time.perf_counter() - t0, r, dict(r.counters))
+        return EstimatorResult(
+            self.name,
+            Trajectory(r.t_s, r.p_w_m, r.q_wb_xyzw),
+            RunStatus.from_text(r.status),
+            time.perf_counter() - t0,
+            r,
+            dict(r.counters),
+        )
 
 
 @dataclass(frozen=True)
@@ -131,11 +140,19 @@ class SmootherEstimator:
 
         t0 = time.perf_counter()
         r = run_smoother(ctx.seq, ctx.source(), ctx.settings.smoother, mode=self.mode, init=ctx.init)
-        return EstimatorResult(self.name, r.trajectory(), RunStatus.from_text(r.status), time.perf_counter() - t0, r,
-                               dict(r.counters))
+        return EstimatorResult(
+            self.name, r.trajectory(), RunStatus.from_text(r.status), time.perf_counter() - t0, r, dict(r.counters)
+        )
 
 
 #: The registry, in the order tables and plots list the methods.
-ESTIMATORS: dict[str, Any] = {e.name: e for e in (
-    NetworkEstimator(), NetworkRtsEstimator(), EkfEstimator(), SmootherEstimator(),
-    SmootherEstimator("smoother_fixed_lag", "fixed_lag"))}
+ESTIMATORS: dict[str, Any] = {
+    e.name: e
+    for e in (
+        NetworkEstimator(),
+        NetworkRtsEstimator(),
+        EkfEstimator(),
+        SmootherEstimator(),
+        SmootherEstimator("smoother_fixed_lag", "fixed_lag"),
+    )
+}

@@ -14,7 +14,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-
 from lio.errors import LioError
 from lio.outputs import atomic_output_dir, atomic_write_json, atomic_write_text, check_new_output_dir
 from lio.plots import cdf_plot
@@ -44,8 +43,17 @@ def _evaluate_one(job: dict[str, Any]) -> dict[str, Any]:
         if net is None:
             net = _NET_CACHE[job["checkpoint"]] = load_velocity_net(job["checkpoint"])
     settings = load_filter_settings(Path(job["config"]) if job["config"] else None, oracle=net is None)
-    runs = run_methods(seq_file, seq, job["methods"], net=net, oracle_sigma_m_s=job["oracle"], settings=settings,
-                       init=job["init"], seed=job["seed"], log=lambda m: None)
+    runs = run_methods(
+        seq_file,
+        seq,
+        job["methods"],
+        net=net,
+        oracle_sigma_m_s=job["oracle"],
+        settings=settings,
+        init=job["init"],
+        seed=job["seed"],
+        log=lambda m: None,
+    )
     seq_out = Path(job["out"]) / seq.name
     seq_out.mkdir(parents=True, exist_ok=True)
     errors = {}
@@ -65,14 +73,24 @@ def method_table(methods: dict[str, dict[str, float]], label_suffix: str = "") -
 
 
 def _table(summary: dict[str, Any], per_sequence: list[dict[str, Any]], methods: list[str]) -> str:
-    lines = [f"Length-normalised errors over {summary['sequences']} sequences, {summary['total_length_m']:.1f} m "
-             "(m per 100 m: x100)", "", *method_table({m: summary["methods"][m] for m in methods})]
-    lines += ["", "Per sequence (metres):", "",
-              "| sequence | length [m] | " + " | ".join(f"{m} ATE / RTE / ALE" for m in methods) + " |",
-              "|---|---|" + "---|" * len(methods)]
+    lines = [
+        f"Length-normalised errors over {summary['sequences']} sequences, {summary['total_length_m']:.1f} m "
+        "(m per 100 m: x100)",
+        "",
+        *method_table({m: summary["methods"][m] for m in methods}),
+    ]
+    lines += [
+        "",
+        "Per sequence (metres):",
+        "",
+        "| sequence | length [m] | " + " | ".join(f"{m} ATE / RTE / ALE" for m in methods) + " |",
+        "|---|---|" + "---|" * len(methods),
+    ]
     for s in per_sequence:
-        cells = [f"{s['methods'][m]['ate_m']:.2f} / {s['methods'][m]['rte_m']:.2f} / {s['methods'][m]['ale_m']:.2f}"
-                 for m in methods]
+        cells = [
+            f"{s['methods'][m]['ate_m']:.2f} / {s['methods'][m]['rte_m']:.2f} / {s['methods'][m]['ale_m']:.2f}"
+            for m in methods
+        ]
         lines.append(f"| {s['sequence']} | {s['length_m']:.1f} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -92,8 +110,13 @@ class EvaluationReport:
 
     def to_json(self) -> dict[str, Any]:
         """``summary.json``."""
-        return {"sequences": self.sequences, "split": self.split, "total_length_m": self.total_length_m,
-                "methods": {m: e.to_json() for m, e in self.methods.items()}, "per_sequence": self.per_sequence}
+        return {
+            "sequences": self.sequences,
+            "split": self.split,
+            "total_length_m": self.total_length_m,
+            "methods": {m: e.to_json() for m, e in self.methods.items()},
+            "per_sequence": self.per_sequence,
+        }
 
 
 def summarise(split: str, per_sequence: list[dict[str, Any]], methods: list[str]) -> EvaluationReport:
@@ -102,16 +125,28 @@ def summarise(split: str, per_sequence: list[dict[str, Any]], methods: list[str]
 
     scores = {}
     for m in methods:
-        rows = [{"length_m": s["length_m"], **{k: s["methods"][m][k] for k in ("ate_m", "rte_m", "ale_m")}}
-                for s in per_sequence]
+        rows = [
+            {"length_m": s["length_m"], **{k: s["methods"][m][k] for k in ("ate_m", "rte_m", "ale_m")}}
+            for s in per_sequence
+        ]
         scores[m] = NormalisedErrors.from_dict(length_normalised(rows))
     return EvaluationReport(split, float(sum(s["length_m"] for s in per_sequence)), scores, per_sequence)
 
 
-def evaluate(data_dir: str | Path, out: str | Path, *, split: str = "test", methods: list[str],
-             checkpoint: str | Path | None = None, oracle_sigma_m_s: float | None = None, workers: int = 1,
-             init: str = "gt", config: str | Path | None = None, seed: int = 0,
-             progress: bool = True) -> EvaluationReport:
+def evaluate(
+    data_dir: str | Path,
+    out: str | Path,
+    *,
+    split: str = "test",
+    methods: list[str],
+    checkpoint: str | Path | None = None,
+    oracle_sigma_m_s: float | None = None,
+    workers: int = 1,
+    init: str = "gt",
+    config: str | Path | None = None,
+    seed: int = 0,
+    progress: bool = True,
+) -> EvaluationReport:
     """Evaluate every sequence of ``split``; writes ``out`` atomically (``summary.json`` is the report's
     ``to_json()``)."""
     from tqdm import tqdm
@@ -136,10 +171,20 @@ def evaluate(data_dir: str | Path, out: str | Path, *, split: str = "test", meth
             check_imu_rate(net, head["imu_rate_hz"], f)
     workers = max(1, min(int(workers), len(files)))
     with atomic_output_dir(out) as work:
-        jobs = [{"seq_file": str(f), "checkpoint": None if checkpoint is None else str(checkpoint),
-                 "oracle": oracle_sigma_m_s, "methods": list(methods), "init": init, "seed": seed + i,
-                 "config": None if config is None else str(config), "out": str(work / "sequences"),
-                 "threads": 1 if workers > 1 else 0} for i, f in enumerate(files)]
+        jobs = [
+            {
+                "seq_file": str(f),
+                "checkpoint": None if checkpoint is None else str(checkpoint),
+                "oracle": oracle_sigma_m_s,
+                "methods": list(methods),
+                "init": init,
+                "seed": seed + i,
+                "config": None if config is None else str(config),
+                "out": str(work / "sequences"),
+                "threads": 1 if workers > 1 else 0,
+            }
+            for i, f in enumerate(files)
+        ]
         results: list[dict[str, Any]] = []
         # the context closes the bar on an error too, so that the error message starts its own line
         with tqdm(total=len(jobs), desc=f"evaluate {split}", unit="seq", disable=not progress) as bar:

@@ -91,13 +91,13 @@ def radar_chart(path: Path, axes: list[str], series: dict[tuple[str, str], list[
     ax = fig.add_subplot(projection="polar")
     ax.set_theta_offset(np.pi / 2)  # first axis up, clockwise
     ax.set_theta_direction(-1)
-    for (model, method), row in zip(series, scaled):
+    for (model, method), row in zip(series, scaled, strict=True):
         c = colours(models.index(model) % colours.N)
         ls = styles[methods.index(method) % len(styles)]
         ax.plot(closed, np.append(row, row[:1]), ls, color=c, lw=1.6, label=f"{model} / {method}")
         ax.fill(closed, np.append(row, row[:1]), color=c, alpha=0.06)
     ax.set_xticks(angles)
-    ax.set_xticklabels([f"{a}\n(max {t:.2f})" for a, t in zip(axes, top)], fontsize=9)
+    ax.set_xticklabels([f"{a}\n(max {t:.2f})" for a, t in zip(axes, top, strict=True)], fontsize=9)
     ax.set_ylim(0, 1.05)
     ax.set_yticks([0.25, 0.5, 0.75, 1.0])
     ax.set_yticklabels([])

@@ -31,8 +31,13 @@ class Status(enum.Enum):
 
 
 #: What separates the leading word from the detail in the status text.
-_SEP = {Status.OK: "; ", Status.MAX_ITERATIONS: "; ", Status.DIVERGED: " ", Status.OPTIMIZER_FAILED: ": ",
-        Status.SOURCE_ERROR: ": "}
+_SEP = {
+    Status.OK: "; ",
+    Status.MAX_ITERATIONS: "; ",
+    Status.DIVERGED: " ",
+    Status.OPTIMIZER_FAILED: ": ",
+    Status.SOURCE_ERROR: ": ",
+}
 
 
 @dataclass(frozen=True)
@@ -49,7 +54,7 @@ class RunStatus:
             if text == status.value:
                 return cls(status)
             if text.startswith(status.value + sep):
-                return cls(status, text[len(status.value) + len(sep):])
+                return cls(status, text[len(status.value) + len(sep) :])
         return cls(Status.FAILED, text)
 
     @property
@@ -90,9 +95,14 @@ class EstimatorResult:
 
     def to_json(self) -> dict[str, Any]:
         """Name, status text, usability, run time, pose count and counters (no arrays)."""
-        return {"name": self.name, "status": str(self.status), "usable": self.status.usable,
-                "wall_s": round(self.wall_s, 3), "poses": len(self.trajectory),
-                "counters": {k: int(v) for k, v in self.counters.items()}}
+        return {
+            "name": self.name,
+            "status": str(self.status),
+            "usable": self.status.usable,
+            "wall_s": round(self.wall_s, 3),
+            "poses": len(self.trajectory),
+            "counters": {k: int(v) for k, v in self.counters.items()},
+        }
 
 
 @dataclass(frozen=True)

@@ -62,16 +62,14 @@ class Trajectory:
 
 def _diagnose_tum(path: Path) -> None:
     """Slow pass over a TUM file that failed the fast parse: raise naming the first bad line."""
-    with open(path, "r", errors="replace") as fh:
+    with open(path, errors="replace") as fh:
         for lineno, line in enumerate(fh, start=1):
             s = line.strip()
             if not s or s.startswith("#"):
                 continue
             parts = s.split()
             if len(parts) != len(TUM_COLUMNS):
-                raise LioError(
-                    f"line {lineno} has {len(parts)} columns, expected 8 (t x y z qx qy qz qw)", path=path
-                )
+                raise LioError(f"line {lineno} has {len(parts)} columns, expected 8 (t x y z qx qy qz qw)", path=path)
             try:
                 vals = [float(v) for v in parts]
             except ValueError:
@@ -83,7 +81,7 @@ def _diagnose_tum(path: Path) -> None:
 
 def _data_line_numbers(path: Path) -> np.ndarray:
     """1-based file line numbers of the data rows (for error messages only)."""
-    with open(path, "r", errors="replace") as fh:
+    with open(path, errors="replace") as fh:
         return np.array([n for n, ln in enumerate(fh, start=1) if ln.strip() and not ln.lstrip().startswith("#")])
 
 
@@ -107,7 +105,7 @@ def read_tum(path: str | Path) -> Trajectory:
             data = np.loadtxt(path, comments="#", ndmin=2, dtype=np.float64)
     except (ValueError, UnicodeDecodeError):
         _diagnose_tum(path)
-        raise AssertionError("unreachable")  # pragma: no cover
+        raise AssertionError("unreachable") from None  # pragma: no cover
     if data.size == 0:
         raise LioError("no data rows (empty trajectory)", path=path)
     if data.shape[1] != len(TUM_COLUMNS) or not np.all(np.isfinite(data)):

@@ -60,7 +60,6 @@ _METHOD_COLORS = {
 _OTHER_COLORS = [(148, 103, 189), (140, 86, 75), (227, 119, 194), (188, 189, 34), (23, 190, 207)]
 
 
-
 def _color(name: str, i: int) -> tuple[int, int, int]:
     return _METHOD_COLORS.get(name, _OTHER_COLORS[i % len(_OTHER_COLORS)])
 
@@ -74,8 +73,9 @@ class _Writer:
     def _time(self, t_s: np.ndarray):
         return [self.rr.TimeColumn("time", duration=np.asarray(t_s, dtype=np.float64) - self.t0)]
 
-    def scalars(self, path: str, t_s: np.ndarray, y: np.ndarray, names: list[str], *, colors=None,
-                points: bool = False) -> None:
+    def scalars(
+        self, path: str, t_s: np.ndarray, y: np.ndarray, names: list[str], *, colors=None, points: bool = False
+    ) -> None:
         """Columns of ``y`` (N,) or (N, C) as named series; rows with a non-finite value are dropped."""
         rr = self.rr
         t = np.asarray(t_s, dtype=np.float64).reshape(-1)
@@ -83,14 +83,18 @@ class _Writer:
         keep = np.isfinite(t) & np.all(np.isfinite(y), axis=1)
         if not keep.all():
             t, y = t[keep], y[keep]
-        style = rr.SeriesPoints(names=names, colors=colors, marker_sizes=[2.0] * len(names)) if points \
+        style = (
+            rr.SeriesPoints(names=names, colors=colors, marker_sizes=[2.0] * len(names))
+            if points
             else rr.SeriesLines(names=names, colors=colors)
+        )
         self.rec.log(path, style, static=True)
         if t.shape[0]:
             self.rec.send_columns(path, indexes=self._time(t), columns=rr.Scalars.columns(scalars=y))
 
-    def trajectory(self, name: str, t_s: np.ndarray, p_w_m: np.ndarray, q_xyzw: np.ndarray | None,
-                   color: tuple[int, int, int]) -> None:
+    def trajectory(
+        self, name: str, t_s: np.ndarray, p_w_m: np.ndarray, q_xyzw: np.ndarray | None, color: tuple[int, int, int]
+    ) -> None:
         """``world/<name>`` static path + ``world/<name>/pose`` moving transform with axes."""
         rr = self.rr
         t = np.asarray(t_s, dtype=np.float64)
@@ -104,15 +108,22 @@ class _Writer:
         if q is not None:
             q = q[keep]
         base = f"world/{name}"
-        self.rec.log(base, rr.LineStrips3D([p.astype(np.float32)], colors=[color], radii=[0.03],
-                                           labels=[name]), static=True)
+        self.rec.log(
+            base, rr.LineStrips3D([p.astype(np.float32)], colors=[color], radii=[0.03], labels=[name]), static=True
+        )
         if not t.shape[0]:
             return
         self.rec.log(f"{base}/pose", rr.TransformAxes3D(0.5), static=True)
-        self.rec.log(f"{base}/pose/body", rr.Points3D([[0.0, 0.0, 0.0]], colors=[color], radii=[0.12],
-                                                      labels=[name]), static=True)
-        cols = rr.Transform3D.columns(translation=p, quaternion=q) if q is not None \
+        self.rec.log(
+            f"{base}/pose/body",
+            rr.Points3D([[0.0, 0.0, 0.0]], colors=[color], radii=[0.12], labels=[name]),
+            static=True,
+        )
+        cols = (
+            rr.Transform3D.columns(translation=p, quaternion=q)
+            if q is not None
             else rr.Transform3D.columns(translation=p)
+        )
         self.rec.send_columns(f"{base}/pose", indexes=self._time(t), columns=cols)
 
 
@@ -167,18 +178,28 @@ def _log_ekf(w: _Writer, name: str, r: Any) -> None:
     s_diag = np.sqrt(np.clip(np.diagonal(np.asarray(u.S, dtype=np.float64), axis1=1, axis2=2), 0.0, None))
     w.scalars(f"{name}/innovation_sigma", t_u, s_diag, [f"sqrt(S_{a}{a}) [m/s]" for a in _XYZ])
     nis = np.asarray(u.nis, dtype=np.float64)
-    w.scalars(f"{name}/nis", t_u, np.column_stack([nis, np.full_like(nis, CHI2_3DOF_95)]),
-              ["NIS", "chi2(3) 95 %"], colors=[_color(name, 0), (200, 30, 30)])
+    w.scalars(
+        f"{name}/nis",
+        t_u,
+        np.column_stack([nis, np.full_like(nis, CHI2_3DOF_95)]),
+        ["NIS", "chi2(3) 95 %"],
+        colors=[_color(name, 0), (200, 30, 30)],
+    )
     accepted = np.asarray(u.accepted, dtype=bool)
     w.scalars(f"{name}/gating/accepted", t_u, accepted.astype(np.float64), ["accepted"], points=True)
     rejected = np.flatnonzero(~accepted)
     if rejected.size:
         outcome = np.asarray(u.outcome, dtype=np.int64)[rejected]
-        text = [f"update {i}: {UPDATE_OUTCOMES[o] if 0 <= o < len(UPDATE_OUTCOMES) else o}"
-                + (f", NIS {nis[i]:.1f}" if np.isfinite(nis[i]) else "")
-                for i, o in zip(rejected.tolist(), outcome.tolist())]
-        w.rec.send_columns(f"{name}/gating/log", indexes=w._time(t_u[rejected]),
-                           columns=rr.TextLog.columns(text=text, level=["WARN"] * len(text)))
+        text = [
+            f"update {i}: {UPDATE_OUTCOMES[o] if 0 <= o < len(UPDATE_OUTCOMES) else o}"
+            + (f", NIS {nis[i]:.1f}" if np.isfinite(nis[i]) else "")
+            for i, o in zip(rejected.tolist(), outcome.tolist(), strict=True)
+        ]
+        w.rec.send_columns(
+            f"{name}/gating/log",
+            indexes=w._time(t_u[rejected]),
+            columns=rr.TextLog.columns(text=text, level=["WARN"] * len(text)),
+        )
 
 
 def _log_smoother(w: _Writer, name: str, r: Any) -> None:
@@ -195,14 +216,22 @@ def _log_velocity_rts(w: _Writer, name: str, r: Any) -> None:
     c = _color(name, 0)
     band = tuple(int(0.55 * x + 0.45 * 255) for x in c)
     for k, ax in enumerate(_XYZ):
-        w.scalars(f"{name}/velocity/{ax}", t, np.column_stack([v[:, k], v[:, k] - sig[:, k], v[:, k] + sig[:, k],
-                                                               z[:, k]]),
-                  [f"v_{ax} smoothed", f"v_{ax} -1 sigma", f"v_{ax} +1 sigma", f"v_{ax} measured"],
-                  colors=[c, band, band, (127, 127, 127)])
+        w.scalars(
+            f"{name}/velocity/{ax}",
+            t,
+            np.column_stack([v[:, k], v[:, k] - sig[:, k], v[:, k] + sig[:, k], z[:, k]]),
+            [f"v_{ax} smoothed", f"v_{ax} -1 sigma", f"v_{ax} +1 sigma", f"v_{ax} measured"],
+            colors=[c, band, band, (127, 127, 127)],
+        )
     _log_states(w, name, t, None, None, r.sigma_p_smooth_m, None)
     nis = np.asarray(r.nis, dtype=np.float64)
-    w.scalars(f"{name}/nis", t, np.column_stack([nis, np.full_like(nis, CHI2_3DOF_95)]), ["NIS", "chi2(3) 95 %"],
-              colors=[c, (200, 30, 30)])
+    w.scalars(
+        f"{name}/nis",
+        t,
+        np.column_stack([nis, np.full_like(nis, CHI2_3DOF_95)]),
+        ["NIS", "chi2(3) 95 %"],
+        colors=[c, (200, 30, 30)],
+    )
 
 
 def _loggers() -> dict[type, tuple[str, Any]]:
@@ -212,8 +241,12 @@ def _loggers() -> dict[type, tuple[str, Any]]:
     from filter.velocity_rts import VelocityRtsResult
     from lio.pipeline import NetworkOnlyResult
 
-    return {NetworkOnlyResult: ("network", _log_network), EkfResult: ("ekf", _log_ekf),
-            SmootherResult: ("smoother", _log_smoother), VelocityRtsResult: ("velocity_rts", _log_velocity_rts)}
+    return {
+        NetworkOnlyResult: ("network", _log_network),
+        EkfResult: ("ekf", _log_ekf),
+        SmootherResult: ("smoother", _log_smoother),
+        VelocityRtsResult: ("velocity_rts", _log_velocity_rts),
+    }
 
 
 def _kind(diagnostics: Any) -> str | None:
@@ -254,8 +287,14 @@ def _log_recording(rr: Any, rec: Any, seq: Sequence, runs: dict[str, EstimatorRe
     w.scalars("imu/acc", seq.imu.t_s, seq.imu.acc_m_s2, [f"acc {a} [m/s^2]" for a in _XYZ])
     if seq.gt is not None:
         w.trajectory("gt", seq.gt.t_s, seq.gt.p_w_m, seq.gt.q_wb_xyzw, _GT_COLOR)
-    lines = [f"# {seq.name}", "", f"{seq.duration_s:.1f} s at {seq.imu_rate_hz:g} Hz, "
-             f"{seq.imu.t_s.shape[0]} IMU samples", "", "| method | status | wall [s] |", "|---|---|---|"]
+    lines = [
+        f"# {seq.name}",
+        "",
+        f"{seq.duration_s:.1f} s at {seq.imu_rate_hz:g} Hz, {seq.imu.t_s.shape[0]} IMU samples",
+        "",
+        "| method | status | wall [s] |",
+        "|---|---|---|",
+    ]
     loggers = _loggers()
     for i, (name, run) in enumerate(runs.items()):
         lines.append(f"| {name} | {run.status} | {run.wall_s:.2f} |")

@@ -23,9 +23,10 @@ the architecture's MACs, not the fast path's (which pads kernels to 17 taps).
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from functools import lru_cache
-from typing import Any, Callable
+from functools import cache
+from typing import Any
 
 import torch
 from torch import nn
@@ -123,7 +124,7 @@ def count_macs(model: nn.Module, window: int, in_channels: int = 6) -> int:
     return int(counter.get_total_flops() // 2)
 
 
-@lru_cache(maxsize=None)
+@cache
 def _info(name: str) -> ModelInfo:
     entry = _entry(name)
     cfg = entry.default_config

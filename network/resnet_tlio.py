@@ -27,9 +27,8 @@ import dataclasses
 from typing import Annotated
 
 import torch
-from torch import Tensor, nn
-
 from pydantic import Field
+from torch import Tensor, nn
 
 from lio.config import PositiveInt, lio_config
 from lio.errors import LioError

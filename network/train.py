@@ -19,15 +19,23 @@ from __future__ import annotations
 import math
 from dataclasses import field, replace
 from pathlib import Path
-from typing import Annotated, Any, Optional, Union
+from typing import Annotated, Any
 
 import lightning as L
 import numpy as np
 import torch
 from pydantic import Field
 
-from lio.config import (NonNegativeFloat, NonNegativeInt, PositiveFloat, PositiveInt, from_dict, lio_config,
-                        load_yaml, to_dict)
+from lio.config import (
+    NonNegativeFloat,
+    NonNegativeInt,
+    PositiveFloat,
+    PositiveInt,
+    from_dict,
+    lio_config,
+    load_yaml,
+    to_dict,
+)
 from lio.errors import LioError
 from lio.geometry import rot_z
 from lio.metrics import MetricOptions, ate_m
@@ -53,21 +61,21 @@ class OptimConfig:
     plateau_factor: Annotated[float, Field(gt=0, lt=1)] = 0.1
     plateau_patience: NonNegativeInt = 10
     min_lr: NonNegativeFloat = 1e-6  # the paper stops when lr falls below this
-    grad_clip_norm: Optional[PositiveFloat] = 1.0
+    grad_clip_norm: PositiveFloat | None = 1.0
     seed: NonNegativeInt = 0
     checkpoint_every_n_steps: PositiveInt = 100
-    limit_train_batches: Optional[PositiveInt] = None  # for quick experiments; None = whole epoch
-    limit_val_batches: Optional[PositiveInt] = None
+    limit_train_batches: PositiveInt | None = None  # for quick experiments; None = whole epoch
+    limit_val_batches: PositiveInt | None = None
 
 
 @lio_config
 class TrainerConfig:
     accelerator: str = "auto"
-    devices: Union[int, str] = 1  # Lightning: a count, -1 (all) or "auto"
+    devices: int | str = 1  # Lightning: a count, -1 (all) or "auto"
     num_nodes: PositiveInt = 1
     strategy: str = "auto"
     precision: str = "32-true"
-    threads: Optional[PositiveInt] = None
+    threads: PositiveInt | None = None
     """torch intra-op CPU threads per process (None: torch's default, one per core). 1 is the robust
     choice on a shared machine: a tiny IONext epoch took 16 s with 2 threads and 21 s with 1 on an
     idle 2-core box, but 112 s with 2 threads while another process was busy."""

@@ -45,8 +45,9 @@ def save_tiny_checkpoint(path: Path, randomise=None) -> Path:
     from lio.config import from_dict, to_dict
     from network.train import TrainConfig, VelocityModule
 
-    cfg = from_dict(TrainConfig, {"model": {"name": "ionext", "options": {"widths": [8, 16, 32, 64],
-                                                                             "depths": [1, 1, 1, 1]}}})
+    cfg = from_dict(
+        TrainConfig, {"model": {"name": "ionext", "options": {"widths": [8, 16, 32, 64], "depths": [1, 1, 1, 1]}}}
+    )
     module = VelocityModule(to_dict(cfg))
     if randomise is not None:
         randomise(module)

@@ -24,8 +24,15 @@ from network.train import load_train_config, train
 TINY = {
     "model": {"name": "ionext", "options": {"widths": [8, 16, 32, 64], "depths": [1, 1, 1, 1], "fused": False}},
     "data": {"num_workers": 0, "stride_samples": 20, "val_stride_samples": 20},
-    "optim": {"batch_size": 16, "lr": 1.0e-3, "max_epochs": 2, "nll_start_epoch": 0, "checkpoint_every_n_steps": 3,
-              "limit_train_batches": 3, "limit_val_batches": 2},
+    "optim": {
+        "batch_size": 16,
+        "lr": 1.0e-3,
+        "max_epochs": 2,
+        "nll_start_epoch": 0,
+        "checkpoint_every_n_steps": 3,
+        "limit_train_batches": 3,
+        "limit_val_batches": 2,
+    },
     "trainer": {"accelerator": "cpu"},
 }
 METHODS = ["network", "ekf", "smoother"]
@@ -58,8 +65,10 @@ def _write_exp(path: Path, **changes) -> Path:
     doc = {
         "datasets": [{"name": "sim", "dir": "data", "split": "test"}],
         "methods": METHODS,
-        "models": [{"name": "given", "checkpoint": "given_run/checkpoints/best.ckpt"},
-                   {"name": "no_agu", "train": "tiny.yaml", "model": "ionext_no_agu", "max_epochs": 1}],
+        "models": [
+            {"name": "given", "checkpoint": "given_run/checkpoints/best.ckpt"},
+            {"name": "no_agu", "train": "tiny.yaml", "model": "ionext_no_agu", "max_epochs": 1},
+        ],
         "workers": 1,
         "runs_dir": "runs",
     }
@@ -86,14 +95,23 @@ def test_numbers_are_the_evaluation_of_each_model(ablated, exp_dir):
     assert entry["sequences"] == len(test) and set(entry["models"]) == {"given", "no_agu"}
     for model in ("given", "no_agu"):
         summary = json.loads((out / "evaluate" / "sim" / model / "summary.json").read_text())
-        assert entry["models"][model]["methods"] == {m: {k: summary["methods"][m][k] for k in
-                                                         ("ate_norm", "rte_norm", "ale_norm")} for m in METHODS}
+        assert entry["models"][model]["methods"] == {
+            m: {k: summary["methods"][m][k] for k in ("ate_norm", "rte_norm", "ale_norm")} for m in METHODS
+        }
         # independent truth: rescore every written trajectory against the sequence's ground truth
         rows = {m: [] for m in METHODS}
         for name in test:
             gt = read_sequence(exp_dir / "data" / f"{name}.h5").gt
-            scores = {m: score_trajectory(*(lambda t: (t.t_s, t.p_w_m))(read_tum(out / "evaluate" / "sim" / model /
-                      "sequences" / name / f"{m}.tum")), gt.t_s, gt.p_w_m) for m in METHODS}
+            scores = {
+                m: score_trajectory(
+                    *(lambda t: (t.t_s, t.p_w_m))(
+                        read_tum(out / "evaluate" / "sim" / model / "sequences" / name / f"{m}.tum")
+                    ),
+                    gt.t_s,
+                    gt.p_w_m,
+                )
+                for m in METHODS
+            }
             length = max(s["length_m"] for s in scores.values())
             for m in METHODS:
                 rows[m].append({"length_m": length, **{k: scores[m][k] for k in ("ate_m", "rte_m", "ale_m")}})
@@ -128,14 +146,41 @@ def test_table_has_every_row_and_the_plot_is_an_image(ablated):
 
 def test_three_data_sets_give_the_papers_radar_layout(tmp_path):
     rng = np.random.default_rng(0)
-    result = {"methods": ["network", "ekf"], "models": ["a", "b"], "datasets": {
-        d: {"dir": d, "split": "test", "sequences": 2, "total_length_m": 100.0, "models": {
-            m: {"methods": {k: {"ate_norm": rng.uniform(0.01, 0.1), "rte_norm": rng.uniform(0.01, 0.1),
-                                "ale_norm": float("nan") if (d, m, k) == ("r", "b", "ekf") else 0.02}
-                            for k in ("network", "ekf")}} for m in ("a", "b")}} for d in ("p", "q", "r")}}
+    result = {
+        "methods": ["network", "ekf"],
+        "models": ["a", "b"],
+        "datasets": {
+            d: {
+                "dir": d,
+                "split": "test",
+                "sequences": 2,
+                "total_length_m": 100.0,
+                "models": {
+                    m: {
+                        "methods": {
+                            k: {
+                                "ate_norm": rng.uniform(0.01, 0.1),
+                                "rte_norm": rng.uniform(0.01, 0.1),
+                                "ale_norm": float("nan") if (d, m, k) == ("r", "b", "ekf") else 0.02,
+                            }
+                            for k in ("network", "ekf")
+                        }
+                    }
+                    for m in ("a", "b")
+                },
+            }
+            for d in ("p", "q", "r")
+        },
+    }
     paths = write_radar_plots(tmp_path, result)
-    assert sorted(p.name for p in paths) == ["radar_ale.png", "radar_ate.png", "radar_p.png", "radar_q.png",
-                                             "radar_r.png", "radar_rte.png"]
+    assert sorted(p.name for p in paths) == [
+        "radar_ale.png",
+        "radar_ate.png",
+        "radar_p.png",
+        "radar_q.png",
+        "radar_r.png",
+        "radar_rte.png",
+    ]
     for p in paths:
         with Image.open(p) as im:
             im.verify()
@@ -169,24 +214,27 @@ def _tiny(folder: Path) -> Path:
     return folder / "tiny.yaml"
 
 
-@pytest.mark.parametrize("change, needle", [
-    ({"modles": []}, "modles: unknown key"),
-    ({"datasets": [{"name": "sim", "dir": "data", "spilt": "test"}]}, "datasets[0].spilt: unknown key"),
-    ({"methods": ["network", "ukf"]}, "unknown method 'ukf'"),
-    ({"methods": ["ekf", "ekf"]}, "listed twice"),
-    ({"models": [{"name": "a", "checkpoint": "missing.ckpt"}]}, "no such checkpoint"),
-    ({"models": [{"name": "a", "checkpoint": 3}]}, "models[0].checkpoint: expected a path or a mapping"),
-    ({"models": [{"name": "a", "train": "tiny.yaml", "model": "nope"}]}, "unknown model 'nope'"),
-    ({"models": [{"name": "a", "train": "tiny.yaml", "options": {"widthz": 1}}]}, "widthz"),
-    ({"models": [{"name": "a", "train": "no_such.yaml"}]}, "no such training config"),
-    ({"models": [{"name": "a"}]}, "no checkpoint for data set 'sim'"),
-    ({"models": [{"name": "a", "checkpoint": {"simm": "given_run/checkpoints/best.ckpt"}}]}, "'simm'"),
-    ({"models": [{"name": "a", "train": "tiny.yaml"}, {"name": "a", "train": "tiny.yaml"}]}, "duplicate name 'a'"),
-    ({"datasets": [{"name": "sim", "dir": "nodata"}]}, "does not exist"),
-    ({"datasets": [{"name": "sim", "dir": "data", "split": "nosuch"}]}, "split 'nosuch'"),
-    ({"filter_config": "nofilter.yaml"}, "no such filter config"),
-    ({"datasets": [{"name": "sim", "dir": "data"}, {"name": "slow", "dir": "data100"}]}, "IMU rate 100 Hz"),
-])
+@pytest.mark.parametrize(
+    "change, needle",
+    [
+        ({"modles": []}, "modles: unknown key"),
+        ({"datasets": [{"name": "sim", "dir": "data", "spilt": "test"}]}, "datasets[0].spilt: unknown key"),
+        ({"methods": ["network", "ukf"]}, "unknown method 'ukf'"),
+        ({"methods": ["ekf", "ekf"]}, "listed twice"),
+        ({"models": [{"name": "a", "checkpoint": "missing.ckpt"}]}, "no such checkpoint"),
+        ({"models": [{"name": "a", "checkpoint": 3}]}, "models[0].checkpoint: expected a path or a mapping"),
+        ({"models": [{"name": "a", "train": "tiny.yaml", "model": "nope"}]}, "unknown model 'nope'"),
+        ({"models": [{"name": "a", "train": "tiny.yaml", "options": {"widthz": 1}}]}, "widthz"),
+        ({"models": [{"name": "a", "train": "no_such.yaml"}]}, "no such training config"),
+        ({"models": [{"name": "a"}]}, "no checkpoint for data set 'sim'"),
+        ({"models": [{"name": "a", "checkpoint": {"simm": "given_run/checkpoints/best.ckpt"}}]}, "'simm'"),
+        ({"models": [{"name": "a", "train": "tiny.yaml"}, {"name": "a", "train": "tiny.yaml"}]}, "duplicate name 'a'"),
+        ({"datasets": [{"name": "sim", "dir": "nodata"}]}, "does not exist"),
+        ({"datasets": [{"name": "sim", "dir": "data", "split": "nosuch"}]}, "split 'nosuch'"),
+        ({"filter_config": "nofilter.yaml"}, "no such filter config"),
+        ({"datasets": [{"name": "sim", "dir": "data"}, {"name": "slow", "dir": "data100"}]}, "IMU rate 100 Hz"),
+    ],
+)
 def test_bad_experiments_fail_before_any_work(exp_dir, tmp_path, monkeypatch, change, needle, capsys):
     import lio.evaluation
     import network.train
@@ -221,8 +269,11 @@ def test_an_error_midway_leaves_no_output(exp_dir, tmp_path, monkeypatch):
 
     monkeypatch.setattr(lio.evaluation, "evaluate", second_fails)
     ckpt = str(exp_dir / "given_run" / "checkpoints" / "best.ckpt")
-    exp = _write_exp(exp_dir / "midway.yaml", methods=["network"],
-                     models=[{"name": "a", "checkpoint": ckpt}, {"name": "b", "checkpoint": ckpt}])
+    exp = _write_exp(
+        exp_dir / "midway.yaml",
+        methods=["network"],
+        models=[{"name": "a", "checkpoint": ckpt}, {"name": "b", "checkpoint": ckpt}],
+    )
     out = tmp_path / "out"
     with pytest.raises(LioError, match="simulated failure"):
         run_ablation(exp, out, progress=False, log=lambda m: None)

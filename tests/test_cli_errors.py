@@ -22,8 +22,14 @@ from lio.trajectory import Trajectory, write_tum
 TINY = {
     "model": {"name": "ionext", "options": {"widths": [8, 16, 32, 64], "depths": [1, 1, 1, 1], "fused": False}},
     "data": {"num_workers": 0, "stride_samples": 20, "val_stride_samples": 20},
-    "optim": {"batch_size": 16, "max_epochs": 1, "nll_start_epoch": 1, "checkpoint_every_n_steps": 2,
-              "limit_train_batches": 2, "limit_val_batches": 1},
+    "optim": {
+        "batch_size": 16,
+        "max_epochs": 1,
+        "nll_start_epoch": 1,
+        "checkpoint_every_n_steps": 2,
+        "limit_train_batches": 2,
+        "limit_val_batches": 1,
+    },
     "trainer": {"accelerator": "cpu"},
 }
 
@@ -61,8 +67,14 @@ def env(tmp_path_factory):
     assert _run(["train", cfg, "--data", d / "sim", "--out", d / "run"]) == 0
     seq_file = d / "sim" / "sim_001.h5"
     seq = read_sequence(seq_file)
-    e = {"d": d, "sim": d / "sim", "seq": seq_file, "cfg": cfg, "ckpt": d / "run" / "checkpoints" / "best.ckpt",
-         "est": write_tum(d / "est.tum", Trajectory(seq.gt.t_s, seq.gt.p_w_m, seq.gt.q_wb_xyzw))}
+    e = {
+        "d": d,
+        "sim": d / "sim",
+        "seq": seq_file,
+        "cfg": cfg,
+        "ckpt": d / "run" / "checkpoints" / "best.ckpt",
+        "est": write_tum(d / "est.tum", Trajectory(seq.gt.t_s, seq.gt.p_w_m, seq.gt.q_wb_xyzw)),
+    }
     raw = seq_file.read_bytes()
 
     # checkpoints of other kinds
@@ -86,8 +98,12 @@ def env(tmp_path_factory):
         from onnx import TensorProto, helper
 
         x = helper.make_tensor_value_info("x", TensorProto.FLOAT, [1])
-        graph = helper.make_graph([helper.make_node("Identity", ["x"], ["y"])], "g", [x],
-                                  [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1])])
+        graph = helper.make_graph(
+            [helper.make_node("Identity", ["x"], ["y"])],
+            "g",
+            [x],
+            [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1])],
+        )
         onnx.save(helper.make_model(graph), d / "model.onnx")
     except ImportError:
         (d / "model.onnx").write_bytes(b"\x08\x07\x12\x04onnx")
@@ -111,8 +127,11 @@ def env(tmp_path_factory):
         f.attrs["imu_rate_hz"] = "fast"
 
     # data sets: without ground truth, with a corrupt file, at another rate
-    for name, fix in (("nogt_data", lambda s, f: write_sequence(s.replace(gt=None), f)),
-                      ("corrupt_data", None), ("r100_data", None)):
+    for name, fix in (
+        ("nogt_data", lambda s, f: write_sequence(s.replace(gt=None), f)),
+        ("corrupt_data", None),
+        ("r100_data", None),
+    ):
         (d / name).mkdir()
         shutil.copy(d / "sim" / "splits.json", d / name / "splits.json")
         for f in sorted((d / "sim").glob("*.h5")):
@@ -129,18 +148,43 @@ def env(tmp_path_factory):
 
 # ------------------------------------------------------------------------------------------------ filter
 
-@pytest.mark.parametrize("name", ["missing.ckpt", "folder.ckpt", "state_dict.ckpt", "lightning_other.ckpt",
-                                  "text.ckpt", "unrelated.pt", "torchscript.ckpt", "model.onnx", "missing.pt"])
+
+@pytest.mark.parametrize(
+    "name",
+    [
+        "missing.ckpt",
+        "folder.ckpt",
+        "state_dict.ckpt",
+        "lightning_other.ckpt",
+        "text.ckpt",
+        "unrelated.pt",
+        "torchscript.ckpt",
+        "model.onnx",
+        "missing.pt",
+    ],
+)
 def test_filter_checkpoint_of_another_kind(env, capsys, name):
     out = env["d"] / "o_filter"
-    _one_error_line(capsys, ["filter", env["seq"], "--checkpoint", env["d"] / name, "--methods", "network,ekf",
-                             "--out", out], [name], gone=out)
+    _one_error_line(
+        capsys,
+        ["filter", env["seq"], "--checkpoint", env["d"] / name, "--methods", "network,ekf", "--out", out],
+        [name],
+        gone=out,
+    )
 
 
-@pytest.mark.parametrize("name,why", [("missing.h5", "no such file"), ("sim", "is a folder"),
-                                      ("truncated.h5", "not a readable HDF5"), ("random.h5", "not a readable HDF5"),
-                                      ("no_imu.h5", "imu/t"), ("wrong_shape.h5", "imu/gyro: shape"),
-                                      ("text_rate.h5", "imu_rate_hz")])
+@pytest.mark.parametrize(
+    "name,why",
+    [
+        ("missing.h5", "no such file"),
+        ("sim", "is a folder"),
+        ("truncated.h5", "not a readable HDF5"),
+        ("random.h5", "not a readable HDF5"),
+        ("no_imu.h5", "imu/t"),
+        ("wrong_shape.h5", "imu/gyro: shape"),
+        ("text_rate.h5", "imu_rate_hz"),
+    ],
+)
 def test_filter_bad_sequence(env, capsys, name, why):
     out = env["d"] / "o_filter"
     line = _one_error_line(capsys, ["filter", env["d"] / name, "--oracle", "0.1", "--out", out], [name], gone=out)
@@ -149,22 +193,33 @@ def test_filter_bad_sequence(env, capsys, name, why):
 
 def test_filter_rate_differs_from_checkpoint(env, capsys):
     out = env["d"] / "o_filter"
-    line = _one_error_line(capsys, ["filter", env["d"] / "rate100.h5", "--checkpoint", env["ckpt"], "--methods",
-                                    "ekf", "--out", out], ["rate100.h5", "best.ckpt"], gone=out)
+    line = _one_error_line(
+        capsys,
+        ["filter", env["d"] / "rate100.h5", "--checkpoint", env["ckpt"], "--methods", "ekf", "--out", out],
+        ["rate100.h5", "best.ckpt"],
+        gone=out,
+    )
     assert "100 Hz" in line and "200 Hz" in line
 
 
 def test_filter_without_ground_truth(env, capsys):
     nogt = env["d"] / "nogt.h5"
     out = env["d"] / "o_nogt"
-    _one_error_line(capsys, ["filter", nogt, "--checkpoint", env["ckpt"], "--out", out], ["nogt.h5", "--init static"],
-                    gone=out)
-    _one_error_line(capsys, ["filter", nogt, "--checkpoint", env["ckpt"], "--init", "static", "--methods",
-                             "ekf,network", "--out", out], ["nogt.h5", "network"], gone=out)
-    _one_error_line(capsys, ["filter", nogt, "--oracle", "0.1", "--init", "static", "--out", out], ["nogt.h5"],
-                    gone=out)
-    assert _run(["filter", nogt, "--checkpoint", env["ckpt"], "--init", "static", "--methods", "ekf",
-                 "--out", out]) == 0
+    _one_error_line(
+        capsys, ["filter", nogt, "--checkpoint", env["ckpt"], "--out", out], ["nogt.h5", "--init static"], gone=out
+    )
+    _one_error_line(
+        capsys,
+        ["filter", nogt, "--checkpoint", env["ckpt"], "--init", "static", "--methods", "ekf,network", "--out", out],
+        ["nogt.h5", "network"],
+        gone=out,
+    )
+    _one_error_line(
+        capsys, ["filter", nogt, "--oracle", "0.1", "--init", "static", "--out", out], ["nogt.h5"], gone=out
+    )
+    assert (
+        _run(["filter", nogt, "--checkpoint", env["ckpt"], "--init", "static", "--methods", "ekf", "--out", out]) == 0
+    )
     assert (out / "ekf.tum").is_file() and not (out / "metrics.json").exists()
     assert "no metrics" in capsys.readouterr().err
 
@@ -174,23 +229,39 @@ def test_filter_existing_output_and_bad_options(env, capsys):
     _one_error_line(capsys, ["filter", env["seq"], "--oracle", "0.1", "--out", existing], ["existing"])
     assert (existing / "keep.txt").read_text() == "keep"
     out = env["d"] / "o_filter"
-    _one_error_line(capsys, ["filter", env["seq"], "--oracle", "0.1", "--config", env["seq"], "--out", out],
-                    ["sim_001.h5", "YAML"], gone=out)
+    _one_error_line(
+        capsys,
+        ["filter", env["seq"], "--oracle", "0.1", "--config", env["seq"], "--out", out],
+        ["sim_001.h5", "YAML"],
+        gone=out,
+    )
     no_dev = write_sequence(read_sequence(env["seq"]).replace(device_q_wb_xyzw=None), env["d"] / "no_device.h5")
-    _one_error_line(capsys, ["filter", no_dev, "--oracle", "0.1", "--init", "device", "--out", out],
-                    ["no_device.h5", "device"], gone=out)
+    _one_error_line(
+        capsys,
+        ["filter", no_dev, "--oracle", "0.1", "--init", "device", "--out", out],
+        ["no_device.h5", "device"],
+        gone=out,
+    )
     _one_error_line(capsys, ["filter", env["seq"], "--oracle", "-1", "--out", out], ["--oracle"], gone=out)
 
 
 # ------------------------------------------------------------------------------------------------ evaluate
 
-@pytest.mark.parametrize("data,names", [("missing_dir", ["missing_dir"]), ("tiny.yaml", ["tiny.yaml"]),
-                                        ("nogt_data", ["sim_001.h5", "ground truth"]),
-                                        ("corrupt_data", ["sim_001.h5", "HDF5"])])
+
+@pytest.mark.parametrize(
+    "data,names",
+    [
+        ("missing_dir", ["missing_dir"]),
+        ("tiny.yaml", ["tiny.yaml"]),
+        ("nogt_data", ["sim_001.h5", "ground truth"]),
+        ("corrupt_data", ["sim_001.h5", "HDF5"]),
+    ],
+)
 def test_evaluate_bad_data(env, capsys, data, names):
     out = env["d"] / "o_eval"
-    _one_error_line(capsys, ["evaluate", env["d"] / data, "--oracle", "0.1", "--workers", "1", "--out", out], names,
-                    gone=out)
+    _one_error_line(
+        capsys, ["evaluate", env["d"] / data, "--oracle", "0.1", "--workers", "1", "--out", out], names, gone=out
+    )
 
 
 @pytest.mark.parametrize("name", ["state_dict.ckpt", "unrelated.pt", "model.onnx"])
@@ -201,15 +272,20 @@ def test_evaluate_bad_checkpoint(env, capsys, name):
 
 def test_evaluate_rate_and_output(env, capsys):
     out = env["d"] / "o_eval"
-    _one_error_line(capsys, ["evaluate", env["d"] / "r100_data", "--checkpoint", env["ckpt"], "--out", out],
-                    ["sim_001.h5", "100 Hz"], gone=out)
-    _one_error_line(capsys, ["evaluate", env["sim"], "--oracle", "0.1", "--init", "sideways", "--out", out],
-                    ["--init"], gone=out)
-    _one_error_line(capsys, ["evaluate", env["sim"], "--oracle", "0.1", "--out", env["d"] / "existing"],
-                    ["existing"])
+    _one_error_line(
+        capsys,
+        ["evaluate", env["d"] / "r100_data", "--checkpoint", env["ckpt"], "--out", out],
+        ["sim_001.h5", "100 Hz"],
+        gone=out,
+    )
+    _one_error_line(
+        capsys, ["evaluate", env["sim"], "--oracle", "0.1", "--init", "sideways", "--out", out], ["--init"], gone=out
+    )
+    _one_error_line(capsys, ["evaluate", env["sim"], "--oracle", "0.1", "--out", env["d"] / "existing"], ["existing"])
 
 
 # ------------------------------------------------------------------------------------------------ metrics
+
 
 def test_metrics_bad_input(env, capsys):
     est = env["est"]
@@ -223,9 +299,18 @@ def test_metrics_bad_input(env, capsys):
 
 # ------------------------------------------------------------------------------------------------ export
 
-@pytest.mark.parametrize("name,why", [("missing.ckpt", "no such"), ("state_dict.ckpt", "not a lio"),
-                                      ("lightning_other.ckpt", "not a lio"), ("text.ckpt", "not a readable"),
-                                      ("unrelated.pt", "TorchScript"), ("model.onnx", "ONNX")])
+
+@pytest.mark.parametrize(
+    "name,why",
+    [
+        ("missing.ckpt", "no such"),
+        ("state_dict.ckpt", "not a lio"),
+        ("lightning_other.ckpt", "not a lio"),
+        ("text.ckpt", "not a readable"),
+        ("unrelated.pt", "TorchScript"),
+        ("model.onnx", "ONNX"),
+    ],
+)
 def test_export_bad_checkpoint(env, capsys, name, why):
     out = env["d"] / "o_export.pt"
     line = _one_error_line(capsys, ["export", env["d"] / name, out], [name], gone=out)
@@ -233,24 +318,26 @@ def test_export_bad_checkpoint(env, capsys, name, why):
 
 
 def test_export_bad_output(env, capsys):
-    _one_error_line(capsys, ["export", env["ckpt"], env["d"] / "model.txt"], ["model.txt", ".pt"],
-                    gone=env["d"] / "model.txt")
+    _one_error_line(
+        capsys, ["export", env["ckpt"], env["d"] / "model.txt"], ["model.txt", ".pt"], gone=env["d"] / "model.txt"
+    )
     (env["d"] / "folder.pt").mkdir(exist_ok=True)
     _one_error_line(capsys, ["export", env["ckpt"], env["d"] / "folder.pt"], ["folder.pt", "folder"])
 
 
 # ------------------------------------------------------------------------------------------------ train
 
+
 def test_train_bad_input(env, capsys):
     d, out = env["d"], env["d"] / "o_run"
-    _one_error_line(capsys, ["train", d / "missing.yaml", "--data", env["sim"], "--out", out], ["missing.yaml"],
-                    gone=out)
-    _one_error_line(capsys, ["train", env["seq"], "--data", env["sim"], "--out", out], ["sim_001.h5", "YAML"],
-                    gone=out)
-    _one_error_line(capsys, ["train", env["cfg"], "--data", d / "missing_dir", "--out", out], ["missing_dir"],
-                    gone=out)
-    _one_error_line(capsys, ["train", env["cfg"], "--data", d / "nogt_data", "--out", out],
-                    ["nogt_data", "ground truth"], gone=out)
+    _one_error_line(
+        capsys, ["train", d / "missing.yaml", "--data", env["sim"], "--out", out], ["missing.yaml"], gone=out
+    )
+    _one_error_line(capsys, ["train", env["seq"], "--data", env["sim"], "--out", out], ["sim_001.h5", "YAML"], gone=out)
+    _one_error_line(capsys, ["train", env["cfg"], "--data", d / "missing_dir", "--out", out], ["missing_dir"], gone=out)
+    _one_error_line(
+        capsys, ["train", env["cfg"], "--data", d / "nogt_data", "--out", out], ["nogt_data", "ground truth"], gone=out
+    )
     _one_error_line(capsys, ["train", env["cfg"], "--data", env["sim"], "--out", d / "existing"], ["existing"])
 
 
@@ -268,21 +355,29 @@ def test_checkpoint_records_its_data_rate(env):
 
 # ------------------------------------------------------------------------------------------------ a real process
 
+
 def test_subprocess_corrupt_sequence(env):
-    r = subprocess.run([sys.executable, "-m", "lio.cli", "metrics", str(env["est"]),
-                        str(env["d"] / "truncated.h5")], capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [sys.executable, "-m", "lio.cli", "metrics", str(env["est"]), str(env["d"] / "truncated.h5")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert r.stderr.strip().splitlines() == [r.stderr.strip()] and r.stderr.startswith("lio: error: ")
     assert "truncated.h5" in r.stderr
 
 
-@pytest.mark.parametrize("args,what", [
-    (["filter"], "Missing argument"),
-    (["filter", "x.h5", "--bogus"], "No such option"),
-    (["simulate", "out", "--sequences", "abc"], "--sequences"),
-    (["demo", "--sequences", "1"], "--sequences"),
-    (["nosuchcommand"], "No such command"),
-])
+@pytest.mark.parametrize(
+    "args,what",
+    [
+        (["filter"], "Missing argument"),
+        (["filter", "x.h5", "--bogus"], "No such option"),
+        (["simulate", "out", "--sequences", "abc"], "--sequences"),
+        (["demo", "--sequences", "1"], "--sequences"),
+        (["nosuchcommand"], "No such command"),
+    ],
+)
 def test_usage_errors_are_one_line(capsys, args, what):
     """Command-line usage errors (click's) also end in one `lio: error:` line and exit 2."""
     with pytest.raises(SystemExit) as e:
@@ -307,7 +402,10 @@ def test_train_resume_with_another_model_is_refused(env, capsys, tmp_path):
     other = tmp_path / "other.yaml"
     other.write_text(yaml.safe_dump(doc))
     before = sorted(p.name for p in (run / "checkpoints").iterdir())
-    line = _one_error_line(capsys, ["train", other, "--data", env["sim"], "--out", run, "--resume"],
-                           ["last.ckpt", "resnet_tlio", "cannot resume"])
+    line = _one_error_line(
+        capsys,
+        ["train", other, "--data", env["sim"], "--out", run, "--resume"],
+        ["last.ckpt", "resnet_tlio", "cannot resume"],
+    )
     assert "ionext" in line
     assert sorted(p.name for p in (run / "checkpoints").iterdir()) == before

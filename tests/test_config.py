@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal, Optional, Union
+from typing import Literal
 
 import pytest
 
@@ -23,7 +23,7 @@ class Outer:
     name: str = "x"
     epochs: int = 3
     widths: tuple[int, ...] = (1, 2)
-    data: Optional[Path] = None
+    data: Path | None = None
     inner: Inner = field(default_factory=Inner)
 
 
@@ -71,7 +71,7 @@ class Rules:
     x: PositiveFloat = 1.0
     flag: bool = False
     v: Vector3 = (0.0, 0.0, 0.0)
-    mode: Union[int, str] = 1
+    mode: int | str = 1
     items: tuple[Inner, ...] = ()
 
 

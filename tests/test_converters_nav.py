@@ -103,8 +103,9 @@ def no_partial(parent: Path):
 # ----------------------------------------------------------------------------- TLIO
 
 
-def write_tlio_seq(folder: Path, t0_s: float, duration_s: float = 4.0, *, order: str = "xyzw",
-                   description: bool = True) -> np.ndarray:
+def write_tlio_seq(
+    folder: Path, t0_s: float, duration_s: float = 4.0, *, order: str = "xyzw", description: bool = True
+) -> np.ndarray:
     folder.mkdir(parents=True)
     rel = np.arange(int(duration_s * RATE) + 1) / RATE
     r, p, v, a, gyro, acc = truth(rel)
@@ -112,11 +113,20 @@ def write_tlio_seq(folder: Path, t0_s: float, duration_s: float = 4.0, *, order:
     arr = np.column_stack([(t0_s + rel) * 1e6, r.apply(gyro), r.apply(acc), q, p, v])
     np.save(folder / "imu0_resampled.npy", arr)
     if description:
-        desc = {"columns_name(width)": ["ts_us(1)", "gyr_compensated_rotated_in_World(3)",
-                                        "acc_compensated_rotated_in_World(3)", f"q{order}_World_Device(4)",
-                                        "pos_World_Device(3)", "vel_World(3)"],
-                "num_rows": int(arr.shape[0]), "approximate_frequency_hz": 200.0,
-                "t_start_us": float(arr[0, 0]), "t_end_us": float(arr[-1, 0])}
+        desc = {
+            "columns_name(width)": [
+                "ts_us(1)",
+                "gyr_compensated_rotated_in_World(3)",
+                "acc_compensated_rotated_in_World(3)",
+                f"q{order}_World_Device(4)",
+                "pos_World_Device(3)",
+                "vel_World(3)",
+            ],
+            "num_rows": int(arr.shape[0]),
+            "approximate_frequency_hz": 200.0,
+            "t_start_us": float(arr[0, 0]),
+            "t_end_us": float(arr[-1, 0]),
+        }
         (folder / "imu0_resampled_description.json").write_text(json.dumps(desc))
     return arr
 
@@ -197,8 +207,9 @@ def nonuniform_times(t0, duration_s, seed):
     return t[t <= t0 + duration_s]
 
 
-def write_senseins(folder: Path, t0: float, *, with_gt: bool, seed: int, time_name: str = "times",
-                   duration_s: float = 4.0) -> None:
+def write_senseins(
+    folder: Path, t0: float, *, with_gt: bool, seed: int, time_name: str = "times", duration_s: float = 4.0
+) -> None:
     folder.mkdir(parents=True)
     t = nonuniform_times(t0, duration_s, seed)
     r, p, v, a, gyro, acc = truth(t - t0)
@@ -305,12 +316,16 @@ def test_rnin_errors(tmp_path):
 # ----------------------------------------------------------------------------- EuRoC
 
 T0_NS = 1403636579758555392
-IMU_HEADER = ("#timestamp [ns],w_RS_S_x [rad s^-1],w_RS_S_y [rad s^-1],w_RS_S_z [rad s^-1],"
-              "a_RS_S_x [m s^-2],a_RS_S_y [m s^-2],a_RS_S_z [m s^-2]")
+IMU_HEADER = (
+    "#timestamp [ns],w_RS_S_x [rad s^-1],w_RS_S_y [rad s^-1],w_RS_S_z [rad s^-1],"
+    "a_RS_S_x [m s^-2],a_RS_S_y [m s^-2],a_RS_S_z [m s^-2]"
+)
 GT8_HEADER = "#timestamp [ns], p_RS_R_x [m], p_RS_R_y [m], p_RS_R_z [m], q_RS_w [], q_RS_x [], q_RS_y [], q_RS_z []"
-GT17_HEADER = GT8_HEADER + (", v_RS_R_x [m s^-1], v_RS_R_y [m s^-1], v_RS_R_z [m s^-1], b_w_RS_S_x [rad s^-1], "
-                            "b_w_RS_S_y [rad s^-1], b_w_RS_S_z [rad s^-1], b_a_RS_S_x [m s^-2], "
-                            "b_a_RS_S_y [m s^-2], b_a_RS_S_z [m s^-2]")
+GT17_HEADER = GT8_HEADER + (
+    ", v_RS_R_x [m s^-1], v_RS_R_y [m s^-1], v_RS_R_z [m s^-1], b_w_RS_S_x [rad s^-1], "
+    "b_w_RS_S_y [rad s^-1], b_w_RS_S_z [rad s^-1], b_a_RS_S_x [m s^-2], "
+    "b_a_RS_S_y [m s^-2], b_a_RS_S_z [m s^-2]"
+)
 
 
 def write_euroc_seq(root: Path, name: str, *, gt_cols: int, duration_s: float = 5.0) -> Path:

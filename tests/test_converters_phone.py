@@ -45,8 +45,11 @@ def motion(rel: np.ndarray):
     rz, rx, ry = (Rotation.from_euler(ax, ang[:, None]) for ax, ang in (("z", a), ("x", b), ("y", c)))
     r = rz * rx * ry
     z = np.zeros_like(rel)
-    gyro_b = (rx * ry).inv().apply(np.stack([z, z, da], 1)) + ry.inv().apply(np.stack([db, z, z], 1)) \
+    gyro_b = (
+        (rx * ry).inv().apply(np.stack([z, z, da], 1))
+        + ry.inv().apply(np.stack([db, z, z], 1))
         + np.stack([z, dc, z], 1)
+    )
     w = 2 * np.pi * FREQ
     p = np.stack([V * rel, z, AMP * np.sin(w * rel)], axis=1)
     a_w = np.stack([z, z, -AMP * w**2 * np.sin(w * rel)], axis=1)
@@ -264,8 +267,17 @@ def ridi_table(*, dur=3.0, rate=202.0, ori_fn=None, seed=0):
     r, p, acc, gyro = motion(rel)
     ori = r if ori_fn is None else ori_fn(r)
     rv = Rotation.from_euler("z", RIDI_RV_YAW) * r
-    cols = {"time": t_ns, "acce": acc, "gyro": gyro, "linacce": np.zeros((n, 3)), "grav": np.zeros((n, 3)),
-            "magnet": rng.normal(size=(n, 3)), "rv": wxyz(rv), "ori": wxyz(ori), "pos": p}
+    cols = {
+        "time": t_ns,
+        "acce": acc,
+        "gyro": gyro,
+        "linacce": np.zeros((n, 3)),
+        "grav": np.zeros((n, 3)),
+        "magnet": rng.normal(size=(n, 3)),
+        "rv": wxyz(rv),
+        "ori": wxyz(ori),
+        "pos": p,
+    }
     return cols, n
 
 
@@ -546,7 +558,12 @@ def test_oxiod_official_lists_and_quirks(tmp_path):
     (root / "handheld" / "Test.txt").write_text("data3/raw/imu1.csv\n")
     out = convert("oxiod", root, tmp_path / "out", progress=False)
     assert [p.stem for p in only_h5(out)] == [
-        "handheld_data1_1", "handheld_data1_2", "handheld_data2_1", "handheld_data3_1", "multi_users_user2_1"]
+        "handheld_data1_1",
+        "handheld_data1_2",
+        "handheld_data2_1",
+        "handheld_data3_1",
+        "multi_users_user2_1",
+    ]
     s = read_splits(out)
     assert s["test"] == ["handheld_data3_1"]
     assert sorted(s["train"] + s["val"]) == ["handheld_data1_1", "handheld_data1_2", "handheld_data2_1"]
@@ -583,7 +600,8 @@ def test_oxiod_android_long_table(tmp_path):
         lines.append(f"{t_ms[i] + 5},2,1.0,2.0,3.0")
     (raw / "imu1.csv").write_text("\n".join(lines) + "\n")
     (raw / "vi1.csv").write_text(
-        "\n".join(f"{r[0]},{r[1]}," + ",".join(repr(float(v)) for v in r[2:]) for r in vrows) + "\n")
+        "\n".join(f"{r[0]},{r[1]}," + ",".join(repr(float(v)) for v in r[2:]) for r in vrows) + "\n"
+    )
     seq = read_sequence(only_h5(convert("oxiod", root, tmp_path / "out", progress=False))[0])
     assert seq.name == "multi_devices_nexus_5_1" and seq.device_q_wb_xyzw is None
     rel = seq.imu.t_s - OX_T0

@@ -38,8 +38,12 @@ def _check_outputs(out):
     rerun_cli = Path(sys.executable).parent / "rerun"
     if rerun_cli.exists():  # the viewer's own check, headless
         env = dict(os.environ, RERUN_TELEMETRY_ENABLED="false")
-        assert subprocess.run([str(rerun_cli), "rrd", "verify", str(out / "recording.rrd")], capture_output=True,
-                              env=env, timeout=120).returncode == 0
+        assert (
+            subprocess.run(
+                [str(rerun_cli), "rrd", "verify", str(out / "recording.rrd")], capture_output=True, env=env, timeout=120
+            ).returncode
+            == 0
+        )
     assert "| network |" in (out / "summary.md").read_text()
     return demo, summary
 
@@ -55,8 +59,18 @@ def test_tiny_demo_end_to_end(tmp_path):
     # the trained checkpoint is a normal lio checkpoint: lio filter takes it
     seq = out / "data" / f"{summary['per_sequence'][0]['sequence']}.h5"
     with pytest.raises(SystemExit) as e:
-        main(["filter", str(seq), "--checkpoint", str(out / demo["model"]["checkpoint"]), "--methods", "network,ekf",
-              "--out", str(tmp_path / "f")])
+        main(
+            [
+                "filter",
+                str(seq),
+                "--checkpoint",
+                str(out / demo["model"]["checkpoint"]),
+                "--methods",
+                "network,ekf",
+                "--out",
+                str(tmp_path / "f"),
+            ]
+        )
     assert e.value.code == 0
     again = json.loads((tmp_path / "f" / "metrics.json").read_text())
     # the network-only estimate is deterministic: the same numbers as in the demo's evaluation

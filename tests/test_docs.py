@@ -25,8 +25,9 @@ def test_every_architecture_citation_names_a_section():
                 cited.setdefault(m.group(1), []).append(str(f.relative_to(ROOT)))
     assert cited, "no citation found: the pattern is wrong"
     # a citation is followed by other text on its line: it must start with a heading and end there
-    missing = {s: files for s, files in cited.items()
-               if not any(re.match(re.escape(h) + r"(?![\w-])", s) for h in headings)}
+    missing = {
+        s: files for s, files in cited.items() if not any(re.match(re.escape(h) + r"(?![\w-])", s) for h in headings)
+    }
     assert not missing, f"sections cited but not in docs/architecture.md: {missing}"
 
 

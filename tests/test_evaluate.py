@@ -21,15 +21,31 @@ def data(tmp_path_factory):
 def test_evaluate_oracle_in_two_workers(tmp_path, data):
     out = tmp_path / "ev"
     with pytest.raises(SystemExit) as e:
-        main(["evaluate", str(data), "--oracle", "0.1", "--methods", "smoother", "--split", "train",
-              "--workers", "2", "--out", str(out)])
+        main(
+            [
+                "evaluate",
+                str(data),
+                "--oracle",
+                "0.1",
+                "--methods",
+                "smoother",
+                "--split",
+                "train",
+                "--workers",
+                "2",
+                "--out",
+                str(out),
+            ]
+        )
     assert e.value.code == 0
     s = json.loads((out / "summary.json").read_text())
     train = json.loads((data / "splits.json").read_text())["train"]
     assert s["sequences"] == len(train) and [p["sequence"] for p in s["per_sequence"]] == sorted(train)
     # the summary is the length normalisation of the per-sequence rows (plain ratios)
-    rows = [{"length_m": p["length_m"], **{k: p["methods"]["smoother"][k] for k in ("ate_m", "rte_m", "ale_m")}}
-            for p in s["per_sequence"]]
+    rows = [
+        {"length_m": p["length_m"], **{k: p["methods"]["smoother"][k] for k in ("ate_m", "rte_m", "ale_m")}}
+        for p in s["per_sequence"]
+    ]
     assert s["methods"]["smoother"]["ate_norm"] == pytest.approx(length_normalised(rows)["ate_norm"])
     assert s["total_length_m"] == pytest.approx(sum(r["length_m"] for r in rows))
     assert 0 < s["methods"]["smoother"]["ate_norm"] < 0.05
@@ -41,10 +57,12 @@ def test_evaluate_oracle_in_two_workers(tmp_path, data):
 
 
 def test_evaluate_bad_input(tmp_path, data):
-    for args in (["evaluate", str(tmp_path / "nope"), "--oracle", "0.1"],
-                 ["evaluate", str(data), "--oracle", "0.1", "--split", "nosuch"],
-                 ["evaluate", str(data)],
-                 ["evaluate", str(data), "--checkpoint", str(tmp_path / "missing.ckpt")]):
+    for args in (
+        ["evaluate", str(tmp_path / "nope"), "--oracle", "0.1"],
+        ["evaluate", str(data), "--oracle", "0.1", "--split", "nosuch"],
+        ["evaluate", str(data)],
+        ["evaluate", str(data), "--checkpoint", str(tmp_path / "missing.ckpt")],
+    ):
         with pytest.raises(SystemExit) as e:
             main(args + ["--out", str(tmp_path / "o")])
         assert e.value.code == 2, args

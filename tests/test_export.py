@@ -8,8 +8,8 @@ import sys
 
 import pytest
 import torch
-
 from conftest import save_tiny_checkpoint
+
 from lio.errors import LioError
 from network.export import VelocityNet, export_onnx, export_torchscript, load_checkpoint_model, load_torchscript
 
@@ -46,8 +46,10 @@ def test_torchscript_export_matches_and_loads_without_lio(ckpt, tmp_path):
     assert meta["model"]["name"] == "ionext" and meta["window_samples"] == 200 and meta["normalisation"] == "none"
     # a fresh interpreter with only torch reproduces the outputs
     torch.save(x, tmp_path / "x.pt")
-    code = (f"import torch, json; e={{'lio.json': ''}}; n=torch.jit.load(r'{out}', _extra_files=e); "
-            f"v, c = n(torch.load(r'{tmp_path / 'x.pt'}')); print(json.dumps(v.tolist()))")
+    code = (
+        f"import torch, json; e={{'lio.json': ''}}; n=torch.jit.load(r'{out}', _extra_files=e); "
+        f"v, c = n(torch.load(r'{tmp_path / 'x.pt'}')); print(json.dumps(v.tolist()))"
+    )
     r = subprocess.run([sys.executable, "-I", "-c", code], capture_output=True, text=True, cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     torch.testing.assert_close(torch.tensor(json.loads(r.stdout)), v_ref, rtol=1e-5, atol=1e-6)

@@ -7,8 +7,8 @@ import json
 
 import pytest
 import torch
-
 from conftest import save_tiny_checkpoint
+
 from lio.cli import main
 from lio.data.sequence import read_sequence, write_sequence
 from lio.data.simulator import simulate_sequence
@@ -51,8 +51,10 @@ def test_oracle_writes_tum_metrics_and_plot(tmp_path, seq_file, capsys):
 
 def test_network_source_end_to_end(tmp_path, seq_file, tiny_ckpt):
     out = tmp_path / "net"
-    assert _main(["filter", str(seq_file), "--checkpoint", str(tiny_ckpt), "--out", str(out),
-                  "--methods", "network,ekf"]) == 0
+    assert (
+        _main(["filter", str(seq_file), "--checkpoint", str(tiny_ckpt), "--out", str(out), "--methods", "network,ekf"])
+        == 0
+    )
     m = json.loads((out / "metrics.json").read_text())
     assert set(m["methods"]) == {"network", "ekf"}
     assert (out / "network.tum").is_file() and (out / "ekf.tum").is_file()
@@ -78,7 +80,22 @@ def test_sequence_without_ground_truth(tmp_path, seq_file, tiny_ckpt, capsys):
     no_gt = write_sequence(seq.replace(gt=None), tmp_path / "nogt.h5")
     assert _main(["filter", str(no_gt), "--checkpoint", str(tiny_ckpt), "--methods", "ekf"]) == 2  # init gt
     out = tmp_path / "o"
-    assert _main(["filter", str(no_gt), "--checkpoint", str(tiny_ckpt), "--methods", "ekf", "--init", "static",
-                  "--out", str(out)]) == 0
+    assert (
+        _main(
+            [
+                "filter",
+                str(no_gt),
+                "--checkpoint",
+                str(tiny_ckpt),
+                "--methods",
+                "ekf",
+                "--init",
+                "static",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     assert (out / "ekf.tum").is_file() and not (out / "metrics.json").exists()
     assert "no metrics" in capsys.readouterr().err

@@ -161,8 +161,13 @@ def test_length_normalisation_on_hand_made_numbers():
     ]
     out = length_normalised(per)
     assert out == pytest.approx(
-        {"ate_norm": 4.0 / 400.0, "rte_norm": 3.0 / 400.0, "ale_norm": 2.0 / 400.0,
-         "total_length_m": 400.0, "sequences": 2}
+        {
+            "ate_norm": 4.0 / 400.0,
+            "rte_norm": 3.0 / 400.0,
+            "ale_norm": 2.0 / 400.0,
+            "total_length_m": 400.0,
+            "sequences": 2,
+        }
     )
     # the length-weighted mean of the per-sequence ratios
     assert out["ate_norm"] == pytest.approx((100 * (1.0 / 100) + 300 * (3.0 / 300)) / 400)
@@ -257,15 +262,20 @@ def test_ate_and_rte_agree_with_evo_ape_and_rpe(seed):
     D = 60.0
     ape_rmse = ape(copy.deepcopy(ref_e), copy.deepcopy(est_e), PoseRelation.translation_part, align=False).stats["rmse"]
     rpe_rmse = rpe(
-        copy.deepcopy(ref_e), copy.deepcopy(est_e), PoseRelation.translation_part,
-        delta=int(D * RATE_HZ), delta_unit=Unit.frames, all_pairs=True,
+        copy.deepcopy(ref_e),
+        copy.deepcopy(est_e),
+        PoseRelation.translation_part,
+        delta=int(D * RATE_HZ),
+        delta_unit=Unit.frames,
+        all_pairs=True,
     ).stats["rmse"]
     assert ate_m(est, gt, MetricOptions()) == pytest.approx(ape_rmse, rel=0, abs=1e-9)
     assert rte_m(t, est, gt, MetricOptions(rte_window_s=D)) == pytest.approx(rpe_rmse, rel=0, abs=1e-9)
     # score_trajectory's start shift = evo's origin alignment when rotations are identity
     shifted = est + [3.0, -1.0, 0.5]
-    ape_origin = ape(copy.deepcopy(ref_e), _evo(t, shifted), PoseRelation.translation_part,
-                     align_origin=True).stats["rmse"]
+    ape_origin = ape(copy.deepcopy(ref_e), _evo(t, shifted), PoseRelation.translation_part, align_origin=True).stats[
+        "rmse"
+    ]
     r = score_trajectory(t, shifted, t, gt, MetricOptions(rte_window_s=D))
     assert r["ate_m"] == pytest.approx(ape_origin, rel=0, abs=1e-9)
     assert r["rte_m"] == pytest.approx(rpe_rmse, rel=0, abs=1e-9)
@@ -331,8 +341,9 @@ def test_lio_metrics_end_to_end(tmp_path, capsys):
     assert result["duration_s"] == pytest.approx(90.0)
     assert result["ate_m"] > 0.01 and result["ale_m"] > 0.01
 
-    code, out, _ = _run_cli(["metrics", str(est), str(ref), "--2d", "--ronin", "--rte-window", "30",
-                             "--length-grid", "0.5"], capsys)
+    code, out, _ = _run_cli(
+        ["metrics", str(est), str(ref), "--2d", "--ronin", "--rte-window", "30", "--length-grid", "0.5"], capsys
+    )
     assert code == 0
     opts = MetricOptions(rte_window_s=30.0, length_grid_s=0.5, dims=2, ronin=True)
     assert json.loads(out) == pytest.approx(score_trajectory(t_est, p_est, t_gt, p_gt, opts), rel=1e-7, abs=1e-8)
@@ -343,8 +354,9 @@ def test_ground_truth_against_itself_scores_zero_via_python_m(tmp_path):
 
     ref, t_gt, p_gt = _reference(tmp_path, duration_s=40.0)
     est = write_tum(tmp_path / "gt.tum", Trajectory(t_gt, p_gt))
-    proc = subprocess.run([sys.executable, "-m", "lio.cli", "metrics", str(est), str(ref)],
-                          capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-m", "lio.cli", "metrics", str(est), str(ref)], capture_output=True, text=True, timeout=60
+    )
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout)
     for k in ("ate_m", "rte_m", "ale_m"):

@@ -12,6 +12,7 @@ from lio.errors import LioError
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory):
     from conftest import save_tiny_checkpoint
+
     from lio.data.sequence import write_sequence
     from lio.data.simulator import simulate_sequence
     from lio.pipeline import load_velocity_net
@@ -45,8 +46,7 @@ def test_network_only_and_network_rts_skip_and_count_bad_windows(setup):
     seq, f, net = setup
     settings = load_filter_settings(None, oracle=False)
     clean = run_methods(f, seq, ["network"], net=net, settings=settings, log=lambda m: None)["network"].diagnostics
-    runs = run_methods(f, seq, ["network", "network_rts"], net=_corrupting(net), settings=settings,
-                       log=lambda m: None)
+    runs = run_methods(f, seq, ["network", "network_rts"], net=_corrupting(net), settings=settings, log=lambda m: None)
     k = clean.t_center_s.shape[0]
     bad = sorted(BAD_V + BAD_COV_NAN + BAD_COV_NEG)
     want = {"meas_requested": k, "meas_used": k - len(bad), "meas_nonfinite": 3, "meas_bad_cov": 2}
@@ -72,7 +72,8 @@ def test_a_network_with_no_usable_output_is_an_error(setup):
     from lio.pipeline import LoadedNet, network_only
 
     seq, f, net = setup
-    nan_net = LoadedNet(lambda imu: (np.full((imu.shape[0], 3), np.nan), np.full((imu.shape[0], 3, 3), np.nan)),
-                        net.meta, net.path)
+    nan_net = LoadedNet(
+        lambda imu: (np.full((imu.shape[0], 3), np.nan), np.full((imu.shape[0], 3, 3), np.nan)), net.meta, net.path
+    )
     with pytest.raises(LioError, match="usable window predictions"):
         network_only(f, seq, nan_net)

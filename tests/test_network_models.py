@@ -12,7 +12,7 @@ import torch
 from lio.errors import LioError
 from network import build_model, get_config, list_models, model_info
 from network.heads import LOG_VAR_MAX, LOG_VAR_MIN, VelocityHead, covariance
-from network.ionext import IONext, IONextConfig, _DynDWConvFn, _dw_conv_raw
+from network.ionext import IONext, IONextConfig, _dw_conv_raw, _DynDWConvFn
 from network.losses import gaussian_nll_diag, gaussian_nll_full, loss_for_epoch, mse_loss, nll_loss
 from network.registry import count_parameters, model_names, register_model
 from network.resnet_tlio import ResNetTLIO, ResNetTLIOConfig
@@ -133,8 +133,8 @@ def test_fused_equals_reference_in_training_gradients_and_bn_statistics():
     loss_r = nll_loss(out_r, torch.zeros(4, 3, dtype=torch.float64))
     g_f = torch.autograd.grad(loss_f, list(fast.parameters()))
     g_r = torch.autograd.grad(loss_r, list(ref.parameters()))
-    assert max((a - b).abs().max().item() for a, b in zip(g_f, g_r)) < 1e-10
-    for a, b in zip(fast.buffers(), ref.buffers()):
+    assert max((a - b).abs().max().item() for a, b in zip(g_f, g_r, strict=True)) < 1e-10
+    for a, b in zip(fast.buffers(), ref.buffers(), strict=True):
         assert torch.allclose(a.double(), b.double(), atol=1e-12)
 
 
@@ -154,7 +154,7 @@ def test_dynamic_depthwise_conv_custom_backward(t, n, k):
     g = torch.randn(t, n, dtype=torch.float64)
     ours = torch.autograd.grad(_DynDWConvFn.apply(x, w, b), (x, w, b), g)
     theirs = torch.autograd.grad(_dw_conv_raw(x, w, b, k // 2), (x, w, b), g)
-    for a, c in zip(ours, theirs):
+    for a, c in zip(ours, theirs, strict=True):
         assert torch.allclose(a, c, atol=1e-12)
 
 

@@ -28,7 +28,7 @@ def test_predicted_variance_tracks_true_error_variance():
     gen = torch.Generator().manual_seed(1)
     model = build_model("ionext", widths=[16, 32, 64, 128], depths=[1, 1, 1, 1], fused=False)
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
-    for step in range(400):
+    for _step in range(400):
         x, y, _ = _batch(gen, 128)
         loss = nll_loss(model(x), y)
         opt.zero_grad()

@@ -9,17 +9,12 @@ Tolerances are set from measurements on these files (numbers in the comments).
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
-
 import numpy as np
 import pytest
-
 from conftest import EUROC_DIR, PYSHOE_DIR, link_sources, need_real_data
 
 from lio.data.converters import convert
 from lio.data.sequence import read_sequence
-from lio.errors import LioError
 from lio.geometry import interpolate_positions, interpolate_rotations
 
 PYSHOE = PYSHOE_DIR

@@ -9,17 +9,28 @@ from lio.results import EstimatorResult, RunStatus, Status
 from lio.trajectory import Trajectory
 
 
-@pytest.mark.parametrize("text, status, detail, usable", [
-    ("ok", Status.OK, "", True),
-    ("max_iterations", Status.MAX_ITERATIONS, "", True),
-    ("ok; marginals_failed: RuntimeError", Status.OK, "marginals_failed: RuntimeError", True),
-    ("diverged at t=12.30 s: NIS above 50 for 5 updates in a row", Status.DIVERGED,
-     "at t=12.30 s: NIS above 50 for 5 updates in a row", False),
-    ("optimizer_failed: IndeterminantLinearSystemException: near x42", Status.OPTIMIZER_FAILED,
-     "IndeterminantLinearSystemException: near x42", False),
-    ("source_error: ValueError: bad shape", Status.SOURCE_ERROR, "ValueError: bad shape", False),
-    ("something new", Status.FAILED, "something new", False),
-])
+@pytest.mark.parametrize(
+    "text, status, detail, usable",
+    [
+        ("ok", Status.OK, "", True),
+        ("max_iterations", Status.MAX_ITERATIONS, "", True),
+        ("ok; marginals_failed: RuntimeError", Status.OK, "marginals_failed: RuntimeError", True),
+        (
+            "diverged at t=12.30 s: NIS above 50 for 5 updates in a row",
+            Status.DIVERGED,
+            "at t=12.30 s: NIS above 50 for 5 updates in a row",
+            False,
+        ),
+        (
+            "optimizer_failed: IndeterminantLinearSystemException: near x42",
+            Status.OPTIMIZER_FAILED,
+            "IndeterminantLinearSystemException: near x42",
+            False,
+        ),
+        ("source_error: ValueError: bad shape", Status.SOURCE_ERROR, "ValueError: bad shape", False),
+        ("something new", Status.FAILED, "something new", False),
+    ],
+)
 def test_status_text_round_trips(text, status, detail, usable):
     s = RunStatus.from_text(text)
     assert (s.status, s.detail, s.usable) == (status, detail, usable)
@@ -30,8 +41,14 @@ def test_estimator_result_takes_text_status_and_serialises():
     traj = Trajectory(np.arange(3.0), np.zeros((3, 3)))
     r = EstimatorResult("ekf", traj, "diverged at t=1.00 s: |v| too large", 0.12345, counters={"meas_used": 4})
     assert r.status.status is Status.DIVERGED and not r.status.usable
-    assert r.to_json() == {"name": "ekf", "status": "diverged at t=1.00 s: |v| too large", "usable": False,
-                           "wall_s": 0.123, "poses": 3, "counters": {"meas_used": 4}}
+    assert r.to_json() == {
+        "name": "ekf",
+        "status": "diverged at t=1.00 s: |v| too large",
+        "usable": False,
+        "wall_s": 0.123,
+        "poses": 3,
+        "counters": {"meas_used": 4},
+    }
 
 
 def test_methods_are_the_registry():

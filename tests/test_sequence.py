@@ -61,8 +61,17 @@ def _broken(seq, what):
 
 @pytest.mark.parametrize(
     "what",
-    ["nan_gyro", "duplicate_t", "reversed_gt_t", "deg_per_s", "g_units", "non_unit_q", "short_acc",
-     "not_uniform", "bad_shape"],
+    [
+        "nan_gyro",
+        "duplicate_t",
+        "reversed_gt_t",
+        "deg_per_s",
+        "g_units",
+        "non_unit_q",
+        "short_acc",
+        "not_uniform",
+        "bad_shape",
+    ],
 )
 def test_write_rejects_bad_data_naming_file_and_field(tmp_path, make_sequence, what):
     bad, field = _broken(make_sequence(), what)

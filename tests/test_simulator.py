@@ -39,21 +39,25 @@ G = 9.81
 def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     x1, y1, z1, w1 = a
     x2, y2, z2, w2 = b
-    return np.array([
-        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-    ])
+    return np.array(
+        [
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+        ]
+    )
 
 
 def _rotmat(q: np.ndarray) -> np.ndarray:
     x, y, z, w = q / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def strapdown_rk4(dt, gyro, acc, q0, v0, p0, gyro_mid=None, acc_mid=None):
@@ -116,8 +120,9 @@ def test_ideal_imu_integrates_to_truth_over_60s(placement):
     seq = simulate_sequence("x", 60.0, seed, imu_grade="ideal")
     gt = seq.gt
     assert np.array_equal(gt.t_s, seq.imu.t_s)
-    Q, P = strapdown_rk4(1.0 / seq.imu_rate_hz, seq.imu.gyro_rad_s, seq.imu.acc_m_s2,
-                         gt.q_wb_xyzw[0], gt.v_w_m_s[0], gt.p_w_m[0])
+    Q, P = strapdown_rk4(
+        1.0 / seq.imu_rate_hz, seq.imu.gyro_rad_s, seq.imu.acc_m_s2, gt.q_wb_xyzw[0], gt.v_w_m_s[0], gt.p_w_m[0]
+    )
     pos_err, rot_err_deg = _errors(seq, Q, P)
     length = seq.attrs["path_length_m"]
     assert length > 30.0
@@ -133,8 +138,16 @@ def test_exact_midpoints_tighten_the_bound():
     t = seq.imu.t_s
     mid = truth.motion.evaluate(0.5 * (t[:-1] + t[1:]))
     gt = seq.gt
-    Q, P = strapdown_rk4(t[1] - t[0], seq.imu.gyro_rad_s, seq.imu.acc_m_s2, gt.q_wb_xyzw[0],
-                         gt.v_w_m_s[0], gt.p_w_m[0], gyro_mid=mid["omega_b"], acc_mid=mid["f_b"])
+    Q, P = strapdown_rk4(
+        t[1] - t[0],
+        seq.imu.gyro_rad_s,
+        seq.imu.acc_m_s2,
+        gt.q_wb_xyzw[0],
+        gt.v_w_m_s[0],
+        gt.p_w_m[0],
+        gyro_mid=mid["omega_b"],
+        acc_mid=mid["f_b"],
+    )
     pos_err, rot_err_deg = _errors(seq, Q, P)
     assert pos_err < 1e-3
     assert rot_err_deg < 1e-5
@@ -172,10 +185,20 @@ def test_allan_deviation_matches_model(grade):
     gyro, acc = apply_imu_errors(np.zeros((n, 3)), f_static, err)
     taus = np.array([0.05, 0.1, 0.3, 1.0, 1.8927 * m.gyro_bias_correlation_time_s])
     for x, N, B, K, T in (
-        (gyro, m.gyro_noise_density_rad_s_sqrthz, m.gyro_bias_instability_rad_s,
-         m.gyro_bias_random_walk_rad_s2_sqrthz, m.gyro_bias_correlation_time_s),
-        (acc, m.acc_noise_density_m_s2_sqrthz, m.acc_bias_instability_m_s2,
-         m.acc_bias_random_walk_m_s3_sqrthz, m.acc_bias_correlation_time_s),
+        (
+            gyro,
+            m.gyro_noise_density_rad_s_sqrthz,
+            m.gyro_bias_instability_rad_s,
+            m.gyro_bias_random_walk_rad_s2_sqrthz,
+            m.gyro_bias_correlation_time_s,
+        ),
+        (
+            acc,
+            m.acc_noise_density_m_s2_sqrthz,
+            m.acc_bias_instability_m_s2,
+            m.acc_bias_random_walk_m_s3_sqrthz,
+            m.acc_bias_correlation_time_s,
+        ),
     ):
         tt, ad = allan_deviation(x, rate, taus)
         assert np.allclose(tt, taus, rtol=1e-3)
@@ -251,8 +274,12 @@ def test_deterministic_per_seed_and_seeds_differ():
     a = simulate_sequence("x", 15.0, 7)
     b = simulate_sequence("x", 15.0, 7)
     c = simulate_sequence("x", 15.0, 8)
-    for x, y in ((a.imu.gyro_rad_s, b.imu.gyro_rad_s), (a.imu.acc_m_s2, b.imu.acc_m_s2),
-                 (a.gt.p_w_m, b.gt.p_w_m), (a.device_q_wb_xyzw, b.device_q_wb_xyzw)):
+    for x, y in (
+        (a.imu.gyro_rad_s, b.imu.gyro_rad_s),
+        (a.imu.acc_m_s2, b.imu.acc_m_s2),
+        (a.gt.p_w_m, b.gt.p_w_m),
+        (a.device_q_wb_xyzw, b.device_q_wb_xyzw),
+    ):
         assert np.array_equal(x, y)
     assert a.attrs == b.attrs
     assert not np.allclose(a.imu.acc_m_s2, c.imu.acc_m_s2)

@@ -16,8 +16,14 @@ def test_oracle_is_mean_velocity_in_local_frame(make_sequence):
     z, cov = src(t_i, t_i + 1.0)
     psi = 0.5 + 0.3 * t_i  # fixture yaw rate 0.3 rad/s
     v_w = np.stack([np.ones(2), 0.2 * (t_i + 0.5), np.zeros(2)], axis=1)
-    expect = np.stack([np.cos(psi) * v_w[:, 0] + np.sin(psi) * v_w[:, 1],
-                       -np.sin(psi) * v_w[:, 0] + np.cos(psi) * v_w[:, 1], np.zeros(2)], axis=1)
+    expect = np.stack(
+        [
+            np.cos(psi) * v_w[:, 0] + np.sin(psi) * v_w[:, 1],
+            -np.sin(psi) * v_w[:, 0] + np.cos(psi) * v_w[:, 1],
+            np.zeros(2),
+        ],
+        axis=1,
+    )
     np.testing.assert_allclose(z, expect, atol=1e-6)
     assert cov.shape == (2, 3, 3)
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
 from pathlib import Path
 
 import lightning as L
@@ -18,8 +17,15 @@ from network.train import TrainConfig, load_train_config, train
 TINY = {
     "model": {"name": "ionext", "options": {"widths": [8, 16, 32, 64], "depths": [1, 1, 1, 1], "fused": False}},
     "data": {"num_workers": 0, "stride_samples": 20, "val_stride_samples": 20},
-    "optim": {"batch_size": 16, "lr": 1.0e-3, "max_epochs": 2, "nll_start_epoch": 1, "checkpoint_every_n_steps": 3,
-              "limit_train_batches": 6, "limit_val_batches": 4},
+    "optim": {
+        "batch_size": 16,
+        "lr": 1.0e-3,
+        "max_epochs": 2,
+        "nll_start_epoch": 1,
+        "checkpoint_every_n_steps": 3,
+        "limit_train_batches": 6,
+        "limit_val_batches": 4,
+    },
     "trainer": {"accelerator": "cpu"},
 }
 
@@ -64,7 +70,9 @@ def test_killed_run_resumes_to_the_same_steps_and_weights(tmp_path, sim_data):
     a, b = _weights(Path(full["last_checkpoint"])), _weights(Path(resumed["last_checkpoint"]))
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-6, msg=k)
-    assert (tmp_path / "full" / "logs" / "version_0" / "metrics.csv").is_file() and (tmp_path / "full" / "config.yaml").is_file()
+    assert (tmp_path / "full" / "logs" / "version_0" / "metrics.csv").is_file() and (
+        tmp_path / "full" / "config.yaml"
+    ).is_file()
     assert Path(full["best_checkpoint"]).is_file()
 
 
@@ -110,12 +118,21 @@ def test_missing_data_folder_is_named(tmp_path):
 def test_validation_loss_goes_down(tmp_path):
     data = tmp_path / "data"
     simulate_dataset(data, n_sequences=10, duration_s=60.0, seed=5, progress=False)
-    cfg = _config(tmp_path, data, max_epochs=4, nll_start_epoch=10, limit_train_batches=None,
-                  limit_val_batches=None, batch_size=64)
+    cfg = _config(
+        tmp_path,
+        data,
+        max_epochs=4,
+        nll_start_epoch=10,
+        limit_train_batches=None,
+        limit_val_batches=None,
+        batch_size=64,
+    )
     train(cfg, tmp_path / "run", progress=False)
     import csv
 
-    rows = [r for r in csv.DictReader(open(tmp_path / "run" / "logs" / "version_0" / "metrics.csv")) if r.get("val_mse")]
+    rows = [
+        r for r in csv.DictReader(open(tmp_path / "run" / "logs" / "version_0" / "metrics.csv")) if r.get("val_mse")
+    ]
     val = [float(r["val_mse"]) for r in rows]
     assert len(val) == 4 and min(val[1:]) < 0.8 * val[0], val
 
@@ -130,8 +147,12 @@ def test_ddp_with_two_cpu_processes(tmp_path, sim_data):
     doc = {**TINY, "trainer": {"accelerator": "cpu", "devices": 2, "strategy": "ddp"}}
     f = tmp_path / "ddp.yaml"
     f.write_text(yaml.safe_dump(doc))
-    r = subprocess.run([sys.executable, "-m", "lio.cli", "train", str(f), "--data", str(sim_data),
-                        "--out", str(tmp_path / "run")], capture_output=True, text=True, timeout=600)
+    r = subprocess.run(
+        [sys.executable, "-m", "lio.cli", "train", str(f), "--data", str(sim_data), "--out", str(tmp_path / "run")],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert r.returncode == 0, r.stderr[-3000:]
-    summary = json.loads(r.stdout[r.stdout.index("{"):])
+    summary = json.loads(r.stdout[r.stdout.index("{") :])
     assert summary["global_step"] == 2 * 6 and (tmp_path / "run" / "checkpoints" / "last.ckpt").is_file()

@@ -115,8 +115,13 @@ def test_steady_state_smoothed_variance_matches_the_scalar_riccati_solution():
     P = P^- r / (P^- + r), and the RTS steady state is P / (1 + C) with C = P / P^-."""
     q, sigma, dt, k_n = 0.3, 0.15, 0.05, 400
     t = np.arange(k_n) * dt
-    r_ = run_velocity_rts(t, np.zeros((k_n, 3)), np.tile(sigma**2 * np.eye(3), (k_n, 1, 1)), np.zeros(3),
-                          VelocityRtsConfig(accel_noise_m_s2_sqrthz=q, meas_cov_scale=1.0))
+    r_ = run_velocity_rts(
+        t,
+        np.zeros((k_n, 3)),
+        np.tile(sigma**2 * np.eye(3), (k_n, 1, 1)),
+        np.zeros(3),
+        VelocityRtsConfig(accel_noise_m_s2_sqrthz=q, meas_cov_scale=1.0),
+    )
     qd, r = q**2 * dt, sigma**2
     p_pred = 0.5 * (qd + np.sqrt(qd**2 + 4 * qd * r))
     p_filt = p_pred * r / (p_pred + r)
@@ -194,15 +199,19 @@ def test_filter_is_consistent_nees_within_chi2_bounds():
         return np.mean((anees >= lo) & (anees <= hi)), anees.mean()
 
     e_f, e_s = x_f - x_true, x_s - x_true
-    for name, nees in (("filtered velocity", _nees(e_f[..., 3:], P_f[..., 3:, 3:])),
-                       ("smoothed velocity", _nees(e_s[..., 3:], P_s[..., 3:, 3:]))):
+    for name, nees in (
+        ("filtered velocity", _nees(e_f[..., 3:], P_f[..., 3:, 3:])),
+        ("smoothed velocity", _nees(e_s[..., 3:], P_s[..., 3:, 3:])),
+    ):
         frac, mean = in_bounds(nees, 3)
         assert frac >= 0.9, (name, frac)
         assert mean == pytest.approx(3.0, rel=0.05), (name, mean)
     # position is the integral of the velocity error: its NEES is strongly correlated from step to step,
     # so only the time average is checked, loosely (a handful of independent samples)
-    for name, nees, dof in (("filtered state", _nees(e_f, P_f), 6),
-                            ("smoothed position", _nees(e_s[..., :3], P_s[..., :3, :3]), 3)):
+    for name, nees, dof in (
+        ("filtered state", _nees(e_f, P_f), 6),
+        ("smoothed position", _nees(e_s[..., :3], P_s[..., :3, :3]), 3),
+    ):
         assert 0.8 * dof < nees.mean() < 1.25 * dof, (name, nees.mean())
     # the innovations are white with covariance S: NIS averages to 3
     nis = np.stack([r.nis[1:] for r in res])
@@ -267,8 +276,10 @@ def test_bad_inputs_are_refused_and_one_measurement_is_fine():
 
 
 def test_filter_package_does_not_import_network_or_the_pipeline():
-    code = ("import sys, filter.velocity_rts; bad = [m for m in sys.modules if m == 'network' or "
-            "m.startswith('network.') or m == 'lio.pipeline' or m == 'torch']; assert not bad, bad")
+    code = (
+        "import sys, filter.velocity_rts; bad = [m for m in sys.modules if m == 'network' or "
+        "m.startswith('network.') or m == 'lio.pipeline' or m == 'torch']; assert not bad, bad"
+    )
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
@@ -340,8 +351,21 @@ def test_network_rts_through_lio_filter_writes_tum_metrics_and_recording(tmp_pat
     cfg.write_text("velocity_rts:\n  accel_noise_m_s2_sqrthz: 0.5\n")
     out = tmp_path / "out"
     with pytest.raises(SystemExit) as e:
-        main(["filter", str(seq_file), "--checkpoint", str(tiny_ckpt), "--methods", "network,network_rts",
-              "--config", str(cfg), "--rerun", "--out", str(out)])
+        main(
+            [
+                "filter",
+                str(seq_file),
+                "--checkpoint",
+                str(tiny_ckpt),
+                "--methods",
+                "network,network_rts",
+                "--config",
+                str(cfg),
+                "--rerun",
+                "--out",
+                str(out),
+            ]
+        )
     assert e.value.code == 0
     m = json.loads((out / "metrics.json").read_text())
     assert set(m["methods"]) == {"network", "network_rts"}
@@ -363,8 +387,20 @@ def test_network_rts_through_lio_filter_writes_tum_metrics_and_recording(tmp_pat
     bad = tmp_path / "bad.yaml"
     bad.write_text("velocity_rts:\n  accel_noise: 0.5\n")
     with pytest.raises(SystemExit) as e:
-        main(["filter", str(seq_file), "--checkpoint", str(tiny_ckpt), "--methods", "network_rts",
-              "--config", str(bad), "--out", str(tmp_path / "o2")])
+        main(
+            [
+                "filter",
+                str(seq_file),
+                "--checkpoint",
+                str(tiny_ckpt),
+                "--methods",
+                "network_rts",
+                "--config",
+                str(bad),
+                "--out",
+                str(tmp_path / "o2"),
+            ]
+        )
     assert e.value.code == 2
 
 
@@ -379,8 +415,15 @@ def test_check_run_args_treats_network_rts_like_network(tmp_path, seq_file, tiny
     seq = read_sequence(seq_file)
     no_gt = write_sequence(seq.replace(gt=None), tmp_path / "nogt.h5")
     with pytest.raises(LioError, match="ground-truth position"):
-        run_methods(no_gt, seq.replace(gt=None), ["network_rts"], net=load_velocity_net(tiny_ckpt),
-                    settings=load_filter_settings(None, oracle=False), init="static", log=lambda m: None)
+        run_methods(
+            no_gt,
+            seq.replace(gt=None),
+            ["network_rts"],
+            net=load_velocity_net(tiny_ckpt),
+            settings=load_filter_settings(None, oracle=False),
+            init="static",
+            log=lambda m: None,
+        )
     cfg = tmp_path / "c.yaml"
     cfg.write_text("velocity_rts:\n  meas_cov_scale: 3\n")
     assert load_filter_settings(cfg, oracle=False).velocity_rts.meas_cov_scale == 3.0

@@ -27,8 +27,9 @@ RERUN_CLI = Path(sys.executable).parent / "rerun"
 
 def _verify(path: Path) -> int:
     env = dict(os.environ, RERUN_TELEMETRY_ENABLED="false")
-    return subprocess.run([str(RERUN_CLI), "rrd", "verify", str(path)], capture_output=True, env=env,
-                          timeout=60).returncode
+    return subprocess.run(
+        [str(RERUN_CLI), "rrd", "verify", str(path)], capture_output=True, env=env, timeout=60
+    ).returncode
 
 
 def _read(path: Path) -> tuple[dict[str, int], dict[str, list], dict[str, dict[str, list]]]:
@@ -40,8 +41,9 @@ def _read(path: Path) -> tuple[dict[str, int], dict[str, list], dict[str, dict[s
         e = c.entity_path
         b = c.to_record_batch()
         if c.is_static:
-            static.setdefault(e, {}).update({n: b.column(n).to_pylist() for n in b.schema.names
-                                             if not n.startswith("rerun.")})
+            static.setdefault(e, {}).update(
+                {n: b.column(n).to_pylist() for n in b.schema.names if not n.startswith("rerun.")}
+            )
         else:
             assert c.timeline_names == ["time"], (e, c.timeline_names)
             rows[e] = rows.get(e, 0) + c.num_rows
@@ -78,8 +80,11 @@ def test_recording_verifies_and_holds_every_entity(sim):
     np.testing.assert_allclose(gyro, seq.imu.gyro_rad_s)
     np.testing.assert_allclose(t, seq.imu.t_s - seq.imu.t_s[0], atol=1e-8)
     # 3-D: static full paths and moving poses
-    for m, n in (("gt", seq.gt.t_s.shape[0]), ("ekf", ekf.t_s.shape[0]),
-                 ("smoother", runs["smoother"].trajectory.t_s.shape[0])):
+    for m, n in (
+        ("gt", seq.gt.t_s.shape[0]),
+        ("ekf", ekf.t_s.shape[0]),
+        ("smoother", runs["smoother"].trajectory.t_s.shape[0]),
+    ):
         assert "LineStrips3D:strips" in static[f"/world/{m}"]
         assert len(static[f"/world/{m}"]["LineStrips3D:strips"][0][0]) == n
         assert rows[f"/world/{m}/pose"] == n
@@ -142,11 +147,12 @@ def test_gating_log_smoother_sigmas_and_network(sim, tmp_path):
     text = [s for row in _column(batches["/ekf/gating/log"], "TextLog:text") for s in row]
     assert len(text) == 3 and all("gated" in s for s in text), text
     assert rows["/smoother/sigma/position"] == rows["/smoother/sigma/yaw"] == int(np.isfinite(p_sig[:, 0]).sum())
-    for ax, var in zip("xyz", (0.01, 0.04, 0.09)):
+    for ax, var in zip("xyz", (0.01, 0.04, 0.09), strict=True):
         e = f"/network/velocity/{ax}"
         assert rows[e] == t_c.shape[0]
-        assert static[e]["SeriesLines:names"] == [[f"v_{ax} mean", f"v_{ax} -1 sigma", f"v_{ax} +1 sigma",
-                                                    f"v_{ax} true"]]
+        assert static[e]["SeriesLines:names"] == [
+            [f"v_{ax} mean", f"v_{ax} -1 sigma", f"v_{ax} +1 sigma", f"v_{ax} true"]
+        ]
         y = np.array(_column(batches[e], "Scalars:scalars").tolist())
         np.testing.assert_allclose(y[:, 2] - y[:, 0], np.sqrt(var))
         np.testing.assert_allclose(y[:, 3], y[:, 0] - 0.05, atol=1e-12)
@@ -172,7 +178,8 @@ def test_lio_filter_rerun_flag(tmp_path):
         main(["filter", str(seq_file), "--oracle", "0.1", "--rerun", "--out", str(out)])
     assert e.value.code == 0
     assert {"recording.rrd", "ekf.tum", "smoother.tum", "metrics.json", "trajectory.png"} <= {
-        p.name for p in out.iterdir()}
+        p.name for p in out.iterdir()
+    }
     assert _verify(out / "recording.rrd") == 0
     rows, _, _ = _read(out / "recording.rrd")
     assert rows["/imu/acc"] == seq.imu.t_s.shape[0] and "/world/smoother/pose" in rows

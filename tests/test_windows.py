@@ -66,8 +66,11 @@ def test_mean_velocity_target_is_displacement_over_T(seq_file, tmp_path):
 def test_yaw_augmentation_rotates_input_and_target_together(seq_file, tmp_path):
     path, _ = seq_file
     plain = WindowDataset([path], cache_dir=tmp_path / "c")
-    aug = WindowDataset([path], augment=Augmentation(yaw=True, gyro_bias_rad_s=0, acc_bias_m_s2=0,
-                                                     gravity_tilt_deg=0), cache_dir=tmp_path / "c")
+    aug = WindowDataset(
+        [path],
+        augment=Augmentation(yaw=True, gyro_bias_rad_s=0, acc_bias_m_s2=0, gravity_tilt_deg=0),
+        cache_dir=tmp_path / "c",
+    )
     a, b = plain.__getitems__(range(20)), aug.__getitems__(range(20))
     for j in range(20):
         # one rotation about z maps (acc, v) of the plain window onto the augmented one
@@ -89,8 +92,9 @@ def test_bias_and_tilt_augmentations_stay_in_tlio_ranges(seq_file, tmp_path):
     assert np.abs(d[:, :3]).max() <= 0.05 and np.abs(d[:, 3:]).max() <= 0.2
     assert np.abs(d[:, :3]).max() > 0.02 and np.abs(d[:, 3:]).max() > 0.1
     np.testing.assert_array_equal(b["v_mean"], plain["v_mean"])
-    tilt = WindowDataset([path], augment=Augmentation(yaw=False, gyro_bias_rad_s=0, acc_bias_m_s2=0),
-                         cache_dir=tmp_path / "c").__getitems__(range(40))
+    tilt = WindowDataset(
+        [path], augment=Augmentation(yaw=False, gyro_bias_rad_s=0, acc_bias_m_s2=0), cache_dir=tmp_path / "c"
+    ).__getitems__(range(40))
     acc = tilt["imu"][:, 3:, 0]
     ang = np.degrees(np.arccos(acc[:, 2] / np.linalg.norm(acc, axis=1)))
     base = np.degrees(np.arccos(plain["imu"][:, 5, 0] / np.linalg.norm(plain["imu"][:, 3:, 0], axis=1)))
@@ -150,7 +154,12 @@ def test_torch_dataloader_batches(seq_file, tmp_path):
 
     path, _ = seq_file
     ds = WindowDataset([path], augment=Augmentation(), cache_dir=tmp_path / "c")
-    dl = DataLoader(ds, batch_size=16, shuffle=True, generator=torch.Generator().manual_seed(0),
-                    collate_fn=lambda b: {k: torch.from_numpy(np.asarray(v)) for k, v in b.items()})
+    dl = DataLoader(
+        ds,
+        batch_size=16,
+        shuffle=True,
+        generator=torch.Generator().manual_seed(0),
+        collate_fn=lambda b: {k: torch.from_numpy(np.asarray(v)) for k, v in b.items()},
+    )
     batch = next(iter(dl))
     assert batch["imu"].shape == (16, 6, 200) and batch["imu"].dtype == torch.float32

@@ -59,7 +59,7 @@ class Augmentation:
     gravity_tilt_deg: NonNegativeFloat = 5.0
 
     @staticmethod
-    def none() -> "Augmentation":
+    def none() -> Augmentation:
         return Augmentation(yaw=False, gyro_bias_rad_s=0.0, acc_bias_m_s2=0.0, gravity_tilt_deg=0.0)
 
 
@@ -73,8 +73,9 @@ def orientations_at(seq: Sequence, t_s: np.ndarray, orientation_source: str = "g
     if orientation_source != "device":
         raise LioError(f"must be one of {ORIENTATION_SOURCES}, got {orientation_source!r}", field="orientation_source")
     if seq.device_q_wb_xyzw is None:
-        raise LioError("has no device orientation for orientation_source 'device'", path=seq.name,
-                       field="device/q_xyzw")
+        raise LioError(
+            "has no device orientation for orientation_source 'device'", path=seq.name, field="device/q_xyzw"
+        )
     if t_s.shape == seq.imu.t_s.shape and np.array_equal(t_s, seq.imu.t_s):
         return Rotation.from_quat(seq.device_q_wb_xyzw)
     return interpolate_rotations(t_s, seq.imu.t_s, seq.device_q_wb_xyzw)
@@ -206,8 +207,11 @@ class WindowDataset:
             if self.imu_rate_hz is None:
                 self.imu_rate_hz = meta["imu_rate_hz"]
             elif abs(meta["imu_rate_hz"] - self.imu_rate_hz) > 1e-6:
-                raise LioError(f"IMU rate {meta['imu_rate_hz']} Hz differs from {self.imu_rate_hz} Hz of the others",
-                               path=f, field="imu_rate_hz")
+                raise LioError(
+                    f"IMU rate {meta['imu_rate_hz']} Hz differs from {self.imu_rate_hz} Hz of the others",
+                    path=f,
+                    field="imu_rate_hz",
+                )
             self.names.append(meta["name"])
             self._arrays_paths.append(paths)
             mask = self._start_mask(paths, require_targets)
@@ -224,8 +228,14 @@ class WindowDataset:
         self._maps: list[dict[str, np.ndarray]] | None = None
 
     @classmethod
-    def from_split(cls, data_dir: str | Path, split: str, config: WindowConfig = WindowConfig(),
-                   augment: Augmentation | None = None, **kwargs) -> "WindowDataset":
+    def from_split(
+        cls,
+        data_dir: str | Path,
+        split: str,
+        config: WindowConfig = WindowConfig(),
+        augment: Augmentation | None = None,
+        **kwargs,
+    ) -> WindowDataset:
         """Windows over the sequences that ``splits.json`` lists under ``split``."""
         return cls(split_files(data_dir, split), config, augment, **kwargs)
 
