@@ -44,7 +44,7 @@ import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, NoReturn
 
 import numpy as np
 
@@ -113,10 +113,11 @@ def load_ablation_config(path: str | Path) -> AblationConfig:
     cfg = from_dict(AblationConfig, load_yaml(path), path=path)
     base = path.resolve().parent
 
-    def res(p: Path | None) -> Path | None:
-        if p is None:
-            return None
+    def res(p: str | Path) -> Path:
         return Path(os.path.normpath(base / Path(p).expanduser()))
+
+    def res_optional(p: str | Path | None) -> Path | None:
+        return None if p is None else res(p)
 
     models = []
     for i, m in enumerate(cfg.models):
@@ -127,16 +128,16 @@ def load_ablation_config(path: str | Path) -> AblationConfig:
                     raise LioError(f"expected a path, got {v!r}", path=path, field=f"{where}.{k}")
             ckpt = {str(k): res(v) for k, v in ckpt.items()}
         elif ckpt is None or isinstance(ckpt, str):
-            ckpt = res(ckpt)
+            ckpt = res_optional(ckpt)
         else:
             raise LioError(f"expected a path or a mapping data-set name -> path, got {ckpt!r}", path=path, field=where)
-        models.append(replace(m, checkpoint=ckpt, train=res(m.train)))
+        models.append(replace(m, checkpoint=ckpt, train=res_optional(m.train)))
     return replace(
         cfg,
         datasets=tuple(replace(d, dir=res(d.dir)) for d in cfg.datasets),
         models=tuple(models),
-        filter_config=res(cfg.filter_config),
-        runs_dir=res(cfg.runs_dir),
+        filter_config=res_optional(cfg.filter_config),
+        runs_dir=res_optional(cfg.runs_dir),
     )
 
 
@@ -180,6 +181,7 @@ def _train_config(spec: ModelSpec, ds: DatasetSpec, where: str, path: Path) -> A
     from network.registry import get_config
     from network.train import ModelConfig, load_train_config
 
+    assert spec.train is not None  # called only for a model with a train config
     cfg = load_train_config(spec.train, data=ds.dir.resolve())
     model = ModelConfig(name=spec.model or cfg.model.name, options={**cfg.model.options, **spec.options})
     try:
@@ -207,7 +209,7 @@ def plan_ablation(cfg: AblationConfig, path: Path) -> list[_Job]:
     from lio.pipeline import check_run_args, load_filter_settings, load_velocity_net
     from network.registry import get_config
 
-    def fail(msg: str, where: str) -> None:
+    def fail(msg: str, where: str) -> NoReturn:
         raise LioError(msg, path=path, field=where)
 
     if not cfg.datasets:
@@ -222,14 +224,14 @@ def plan_ablation(cfg: AblationConfig, path: Path) -> list[_Job]:
         fail("a method is listed twice", "methods")
     if cfg.workers < 1:
         fail(f"must be >= 1, got {cfg.workers}", "workers")
-    for kind, items in (("datasets", cfg.datasets), ("models", cfg.models)):
+    for kind, names in (("datasets", [d.name for d in cfg.datasets]), ("models", [m.name for m in cfg.models])):
         seen: set[str] = set()
-        for i, it in enumerate(items):
-            if not _NAME.fullmatch(it.name):
-                fail(f"{it.name!r} is not a usable name (letters, digits, _ . -)", f"{kind}[{i}].name")
-            if it.name in seen:
-                fail(f"duplicate name {it.name!r}", f"{kind}[{i}].name")
-            seen.add(it.name)
+        for i, name in enumerate(names):
+            if not _NAME.fullmatch(name):
+                fail(f"{name!r} is not a usable name (letters, digits, _ . -)", f"{kind}[{i}].name")
+            if name in seen:
+                fail(f"duplicate name {name!r}", f"{kind}[{i}].name")
+            seen.add(name)
     ds_names = [d.name for d in cfg.datasets]
     given = [_given_checkpoints(m, ds_names) for m in cfg.models]
     rates: dict[str, set[float]] = {d: set() for d in ds_names}

@@ -372,7 +372,7 @@ def main(argv: list[str] | None = None) -> None:
     try:  # recent typer vendors click; older ones (pyproject allows typer >= 0.12) depend on it
         from typer._click import exceptions as click_exceptions
     except ImportError:  # pragma: no cover
-        from click import exceptions as click_exceptions
+        from click import exceptions as click_exceptions  # type: ignore[no-redef]
     ClickException, UsageError = click_exceptions.ClickException, click_exceptions.UsageError
     NoArgsIsHelpError = getattr(click_exceptions, "NoArgsIsHelpError", ())  # () catches nothing (click < 8.2)
 

@@ -27,8 +27,9 @@ import dataclasses
 import functools
 import types
 import typing
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Annotated, Any, TypeVar
+from typing import Annotated, Any, TypeVar, cast
 
 import pydantic
 import typing_extensions
@@ -115,7 +116,7 @@ def lio_config(cls: type[T]) -> type[T]:
             raise _lio_error(out, exc, "", None) from None
 
     out.__init__ = __init__  # type: ignore[method-assign]
-    return out
+    return cast("type[T]", out)  # pydantic types the result as its own PydanticDataclass
 
 
 def is_lio_config(cls: Any) -> bool:
@@ -130,7 +131,8 @@ def _adapter(cls: type) -> TypeAdapter:
         return TypeAdapter(cls)
     if not dataclasses.is_dataclass(cls):
         raise TypeError(f"{cls!r} is not a dataclass")
-    return TypeAdapter(Annotated[cls, _PlainDataclassRules()])
+    # a run-time Annotated of a class variable is not a static type form
+    return TypeAdapter(Annotated[cls, _PlainDataclassRules()])  # type: ignore[arg-type]
 
 
 def from_dict(cls: type[T], data: Any, *, where: str = "", path: str | Path | None = None) -> T:
@@ -139,7 +141,8 @@ def from_dict(cls: type[T], data: Any, *, where: str = "", path: str | Path | No
     ``where`` prefixes the key path in errors (the YAML section), ``path`` names the file."""
     p = None if path is None else str(path)
     try:
-        return _adapter(cls).validate_python({} if data is None else data)
+        # functools.cache types its arguments as Hashable, which mypy does not see type[T] as
+        return _adapter(cls).validate_python({} if data is None else data)  # type: ignore[arg-type]
     except ValidationError as exc:
         raise _lio_error(cls, exc, where, p) from None
     except LioError as exc:  # a cross-field rule in __post_init__
@@ -237,7 +240,7 @@ _BOUNDS = {
 }
 
 
-def _message(err: dict, tp: Any, owner: type) -> str:
+def _message(err: Mapping[str, Any], tp: Any, owner: type) -> str:
     kind, value = err["type"], err.get("input")
     got = f", got {value!r}"
     if kind in ("extra_forbidden", "unexpected_keyword_argument"):

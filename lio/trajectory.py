@@ -134,6 +134,7 @@ def write_tum(path: str | Path, traj: Trajectory) -> Path:
     """
     path = Path(path)
     t = check_time(traj.t_s, "t_s", str(path))
+    assert traj.q_wb_xyzw is not None  # __post_init__ makes a missing orientation the identity
     block = np.column_stack([t, traj.p_w_m, traj.q_wb_xyzw])
     if not np.all(np.isfinite(block)):
         i = int(np.argwhere(~np.isfinite(block))[0, 0])

@@ -20,6 +20,7 @@ Random numbers derive from ``(seed, epoch, index)``, so a resumed run sees the s
 
 from __future__ import annotations
 
+import collections.abc
 import hashlib
 import json
 import os
@@ -115,6 +116,7 @@ def world_frame_arrays(seq: Sequence, orientation_source: str = "gt") -> dict[st
     t = seq.imu.t_s
     rot = orientations_at(seq, t, orientation_source)
     if orientation_source == "gt":
+        assert seq.gt is not None  # orientations_at raised otherwise
         valid = (t >= seq.gt.t_s[0] - 1e-9) & (t <= seq.gt.t_s[-1] + 1e-9)
     else:
         valid = np.ones(t.shape[0], dtype=bool)
@@ -179,7 +181,7 @@ class WindowDataset:
 
     def __init__(
         self,
-        files: list[str | Path],
+        files: collections.abc.Sequence[str | Path],
         config: WindowConfig = WindowConfig(),
         augment: Augmentation | None = None,
         *,
@@ -195,7 +197,7 @@ class WindowDataset:
         self.epoch = 0
         self.files = [Path(f) for f in files]
         self.names: list[str] = []
-        self.imu_rate_hz: float | None = None
+        imu_rate_hz: float | None = None
         cache = Path(cache_dir) if cache_dir is not None else _default_cache_dir(self.files[0].parent)
         cache.mkdir(parents=True, exist_ok=True)
         self._arrays_paths: list[dict[str, Path]] = []
@@ -204,23 +206,25 @@ class WindowDataset:
         seq_ids: list[np.ndarray] = []
         for i, f in enumerate(self.files):
             paths, meta = self._prepare(f, cache)
-            if self.imu_rate_hz is None:
-                self.imu_rate_hz = meta["imu_rate_hz"]
-            elif abs(meta["imu_rate_hz"] - self.imu_rate_hz) > 1e-6:
+            if imu_rate_hz is None:
+                imu_rate_hz = meta["imu_rate_hz"]
+            elif abs(meta["imu_rate_hz"] - imu_rate_hz) > 1e-6:
                 raise LioError(
-                    f"IMU rate {meta['imu_rate_hz']} Hz differs from {self.imu_rate_hz} Hz of the others",
+                    f"IMU rate {meta['imu_rate_hz']} Hz differs from {imu_rate_hz} Hz of the others",
                     path=f,
                     field="imu_rate_hz",
                 )
             self.names.append(meta["name"])
             self._arrays_paths.append(paths)
-            mask = self._start_mask(paths, require_targets)
+            mask = self._start_mask(paths, require_targets, int(round(config.window_s * imu_rate_hz)))
             self._start_ok.append(mask)
             s = np.nonzero(mask)[0]
             s = s[s % config.stride_samples == 0] if config.stride_samples > 1 else s
             starts.append(s.astype(np.int64))
             seq_ids.append(np.full(s.shape[0], i, dtype=np.int32))
-        self.window_samples = int(round(config.window_s * self.imu_rate_hz))
+        assert imu_rate_hz is not None  # files is not empty
+        self.imu_rate_hz: float = imu_rate_hz
+        self.window_samples = int(round(config.window_s * imu_rate_hz))
         self.starts = np.concatenate(starts)
         self.seq_index = np.concatenate(seq_ids)
         if self.starts.size == 0:
@@ -259,9 +263,10 @@ class WindowDataset:
         atomic_write_text(meta_path, json.dumps(meta))
         return paths, meta
 
-    def _start_mask(self, paths: dict[str, Path], require_targets: bool) -> np.ndarray:
-        """``mask[k]``: a window may start at sample k (samples k..k+W usable; k+W for the target)."""
-        W = int(round(self.config.window_s * self.imu_rate_hz))
+    @staticmethod
+    def _start_mask(paths: dict[str, Path], require_targets: bool, W: int) -> np.ndarray:
+        """``mask[k]``: a window of ``W`` samples may start at sample k (samples k..k+W usable; k+W for
+        the target)."""
         usable = np.load(paths["ok"])
         if require_targets:
             usable = usable & np.all(np.isfinite(np.load(paths["p_w"], mmap_mode="r")), axis=1)
@@ -325,14 +330,16 @@ class WindowDataset:
             dp[sel] = m["p_w"][st + W] - m["p_w"][st]
         Rt = np.swapaxes(rot_z(yaw0), 1, 2)  # Rz(psi_k)^T, (B, 3, 3)
         v = np.einsum("bij,bj->bi", Rt, dp) * (self.imu_rate_hz / W)
-        b_gyro = b_acc = None
+        biases = None
         if self.augment is not None:
             # x_aug = R_yaw R_tilt (Rz^T x_w + b): one rotation per window, applied once
-            M, b_gyro, b_acc, R_yaw = self._augmentation(u[:, 1:])
+            M, b_gyro, b_acc, R_yaw = self._augmentation(self.augment, u[:, 1:])
             Rt = M @ Rt
             v = np.einsum("bij,bj->bi", R_yaw, v)
+            biases = (b_gyro, b_acc)
         imu = rotate_windows(imu_w, Rt)
-        if b_gyro is not None:
+        if biases is not None:
+            b_gyro, b_acc = biases
             imu[:, 0:3] += b_gyro[:, :, None]
             imu[:, 3:6] += b_acc[:, :, None]
         return {
@@ -343,11 +350,11 @@ class WindowDataset:
             "yaw0": yaw0,
         }
 
-    def _augmentation(self, u: np.ndarray):
-        """TLIO's augmentations from (B, 9) uniforms (3 gyro bias, 3 acc bias, tilt axis, tilt
+    @staticmethod
+    def _augmentation(a: Augmentation, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """TLIO's augmentations ``a`` from (B, 9) uniforms (3 gyro bias, 3 acc bias, tilt axis, tilt
         angle, yaw): returns ``M = R_yaw R_tilt`` (B,3,3), the biases as they appear after
         ``M`` (float32, (B,3) each) and ``R_yaw`` (for the target)."""
-        a = self.augment
         B = u.shape[0]
         b_gyro = a.gyro_bias_rad_s * (2 * u[:, 0:3] - 1)
         b_acc = a.acc_bias_m_s2 * (2 * u[:, 3:6] - 1)
