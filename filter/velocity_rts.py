@@ -4,7 +4,8 @@ The lightweight fusion baseline of the ablation table (``lio filter --methods ne
 weights the network's per-window mean velocities by their reported covariances and smooths them,
 but never propagates the IMU, so it isolates what the EKF / smoother gain from the inertial model.
 
-State, world frame (DESIGN section 3): ``x = [p (3), v (3)]``. Process: constant velocity driven by
+State, world frame (docs/architecture.md, section Frames and units): ``x = [p (3), v (3)]``.
+Process: constant velocity driven by
 white acceleration of (two-sided, per-axis) density ``q = accel_noise_m_s2_sqrthz`` [m/s^2/sqrt(Hz)],
 ``dp = v dt``, ``dv = a dt``, ``E[a(t) a(s)^T] = q^2 I delta(t - s)``. Exact discretisation over
 ``dt_k = t_k - t_{k-1}`` (3x3 blocks, ``I = I_3``)::
