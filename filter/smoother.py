@@ -1,103 +1,81 @@
 """Factor-graph smoother: preintegrated IMU factors + learned mean-velocity factors in gtsam.
 
-The graph (DESIGN section 8)::
+The graph (docs/architecture.md, section Estimators)::
 
-    keyframes k = 0..K-1 on the IMU time grid, every ``keyframe_dt_s`` (0.05-0.2 s, default 0.1 s)
+    keyframes k = 0..K-1 on the IMU rate grid from the initial state's sample k0, every keyframe_dt_s
     states    X(k) Pose3 (R_wb, p_w), V(k) world velocity, B(k) imuBias.ConstantBias([acc, gyro])
     IMU       CombinedImuFactor(X/V/B(k), X/V/B(k+1)) from PreintegratedCombinedMeasurements
     network   one factor per measurement between keyframes i and j = i + T / keyframe_dt:
               h = Rz(psi_i)^T (p_j - p_i) / T,  residual h - z,  noise meas_cov_scale * cov
-    priors    on X(0), V(0), B(0)
+    priors    on X(0), V(0), B(0) from the initial state
 
-**IMU factors.** ``PreintegrationCombinedParams.MakeSharedU(g)`` (world z up, gravity
-``[0, 0, -g]``); the :class:`~filter.noise.ImuNoise` densities go in as continuous-time
-covariances (``N_g^2 I``, ``N_a^2 I``; bias random walk ``K^2 I``), integration covariance
-``integration_sigma^2 I``. Between two IMU samples the *midpoint* of the two samples is held
-over the step (second-order for the rate). The bias each interval's preintegration is linearised
-about is its bias in the initial values (batch: from the chunked initialisation below; fixed-lag:
-the current estimate of the previous keyframe); CombinedImuFactor corrects to first order.
+**IMU front end** (docs/architecture.md, section IMU front end): :func:`filter.frontend.prepare_imu`
+puts the IMU on its rate grid, interpolates short bad runs and marks gaps (``imu_gaps_s`` included).
+A keyframe interval with a step next to a gap sample is bridged by an IMU factor with the noise
+densities inflated by ``gap_noise_inflation`` (variance) when the gap lasts at most ``max_gap_s``;
+a longer gap breaks the IMU chain there (weak between factors on pose, velocity and bias). Network
+requests over gap samples are not made.
 
-**Network factor.** ``psi_i = atan2(R_i[1,0], R_i[0,0])`` (:func:`lio.geometry.yaw_rad`), ``T`` the
-actual ``t_j - t_i``. It is a :class:`gtsam.CustomFactor` with analytic Jacobians in gtsam's
-Pose3 convention (retract ``R <- R Exp(dtheta)``, ``p <- p + R dp``, tangent ``[dtheta, dp]``, both
-in the body frame; verified numerically in ``tests/test_smoother.py``)::
+**IMU factors.** ``PreintegrationCombinedParams.MakeSharedU(g)`` (world z up, gravity ``[0, 0, -g]``),
+continuous-time covariances ``N_g^2 I``, ``N_a^2 I``, bias random walks ``K^2 I``, integration
+covariance ``integration_sigma^2 I``; each step holds the midpoint of its two samples. Each interval
+is preintegrated about its bias in the initial values (fixed-lag: the current estimate of the
+previous keyframe); CombinedImuFactor corrects to first order.
+
+**Network factor** (docs/architecture.md, section Measurement model). ``psi_i = atan2(R_i[1,0],
+R_i[0,0])`` (:func:`lio.geometry.yaw_rad`), ``T = t_j - t_i``. A :class:`gtsam.CustomFactor` with
+analytic Jacobians in gtsam's Pose3 convention (retract ``R <- R Exp(dtheta)``, ``p <- p + R dp``,
+tangent ``[dtheta, dp]``, both in the body frame; checked numerically in ``tests/test_smoother.py``)::
 
     dh/d(dp_i)     = -Rz^T R_i / T            dh/d(dp_j) = Rz^T R_j / T
     dh/d(dtheta_i) = (dRz^T/dpsi) (p_j - p_i) / T  (x)  dpsi/d(dtheta_i)
     dpsi/d(dtheta) = [0, a R[0,2] - b R[1,2], b R[1,1] - a R[0,1]] / (a^2 + b^2),  a = R[1,0], b = R[0,0]
 
-At ``a^2 + b^2 < 1e-9`` (body x axis vertical: yaw undefined) the yaw row is set to zero. The
-noise is ``noiseModel.Gaussian.Covariance(meas_cov_scale * cov)`` (full 3x3), optionally wrapped in
-a Huber or Cauchy m-estimator (``robust_kernel``, threshold ``robust_k`` in whitened units).
+At ``a^2 + b^2 < 1e-9`` (body x axis vertical: yaw undefined) the yaw row is zero. Noise
+``noiseModel.Gaussian.Covariance(meas_cov_scale * cov)``, optionally inside a Huber or Cauchy
+m-estimator (``robust_kernel``, threshold ``robust_k`` in whitened units).
 
-**Measurements.** One batched source call per ``source_batch`` requests (once for most
-sequences), requests ``(t_i, t_j)`` at keyframe times every ``1 / meas_rate_hz`` s. A source with
-``needs_imu`` gets network-frame windows (B, 6, W) float32, channels [gyro, acc]: W = T * rate
-samples from ``t_i``, each rotated into the world with an **IMU-only gyro integration seeded by
-the initial orientation** (``window_orientation="gyro"``, bias-compensated with the initial gyro
-bias estimate) or the sequence's device orientation (``"device"``), then the yaw at ``t_i``
-removed (DESIGN section 3). The gyro-only tilt drifts on long sequences; ``window_refine_passes``
-(batch mode) rebuilds the windows from the smoother's own orientation and solves again.
+**Priors** (docs/architecture.md, sections Initial state and Error state).
+:func:`filter.frontend.initial_state` gives the state at ``k0`` and its covariance ``P`` over the
+additive errors ``[dtheta_w, dv, dp_w, db_g, db_a]`` (``R = Exp(dtheta_w) R_hat``). gtsam's tangents
+are body-frame, ``dtheta_b = R^T dtheta_w``, ``dp_b = R^T dp_w``, and ConstantBias is ``[db_a, db_g]``;
+with ``M`` that linear map the prior covariance on ``[X(0), V(0), B(0)]`` is ``M P M^T``: three
+prior factors when it is block diagonal, else one joint Gaussian. A detected initial rest of ``D`` s
+sets the gyro-bias prior (every init method): the mean gyro over the rest with ``sigma =
+rest_gyro_bias_sigma_factor x N_g / sqrt(D)`` (the bias along gravity is nearly unobservable from
+yaw-free velocities).
 
-**Initial values** (batch). Unless the gyro was calibrated at rest (then the single-pass guess
-below is kept: its attitude drift, bias-prior sigma x duration, is under ``init_max_drift_rad``;
-counter ``init_chunked``), solved chunk by chunk (``init_chunk_s``, 3 s; see
-:func:`_chunked_initial_values`): each chunk starts from the solved state at its first keyframe,
-takes its orientation from gyro integration with the *estimated* gyro bias, its velocity from the
-measurements (``v_w(c) = Rz(psi_i) z`` placed at the window centre ``c = (t_i + t_j) / 2`` and
-interpolated, clamped, to the keyframes) and its positions from trapezoidal integration of those;
-a few LM iterations on the chunk's factors, anchored by the priors (first chunk) or the previous
-chunk's joint marginal on ``X, V, B``, then fix it. The full batch LM starts from the stitched
-result. Pure IMU prediction would drift by metres per minute with phone-grade sensors; the
-measurement velocities keep the guess within the network's own drift. ``init_chunk_s = 0`` gives
-the former single-pass guess (gyro integration over the whole sequence with the initial bias
-estimate, biases at the prior mean): fine after a rest-calibrated start, but on EuRoC (in flight
-from the first sample, no rest, ADIS16448 gyro bias ~0.08 rad/s) that orientation was off by
-radians within a minute and LM stopped at 50 iterations 12 m off on MH_03_medium. On MH_03 and
-V1_01 the chunked start reaches the same optimum (cost to 1e-5) as a start from ground truth.
-The fixed-lag mode is causal: it predicts each new keyframe from the current estimate of the
-previous one with the preintegrated IMU (``pim.predict``).
+**Attitudes** (initial values and network windows): ``R_{k+1} = R_k Exp(phi_k)``, strapdown's
+cubic rule with the coning term (:func:`filter.strapdown.step_rotvecs` on ``ImuStream.omega_int``),
+bias-compensated with the initial gyro bias (or, per keyframe interval, a solution's).
 
-**Priors.** ``init="gt"`` (evaluation default): pose at the first keyframe from ground truth
-(interpolated), isotropic sigmas ``prior_rot_sigma_rad`` / ``prior_pos_sigma_m``, velocity from
-``gt.v`` (or differentiated positions) with ``prior_vel_sigma_m_s``. ``init="static"``: no
-ground truth at all: roll/pitch from the mean accelerometer over the initial rest (the device
-must be still for at least ``static_init_s``), yaw 0, position 0, velocity 0 (``init="device"``: as
-static, but yaw from the device's own orientation at the first keyframe, and without a rest its
-whole attitude); tilt sigma
-``static_tilt_sigma_rad`` and a loose yaw sigma ``static_yaw_sigma_rad`` (world-frame axes,
-rotated into the body tangent: ``R^T diag(s^2) R``). The initial rest is detected from the data
-(:func:`filter.rest.initial_rest_samples`, up to ``max_rest_s``). The bias prior is zero-mean (sigmas
-``prior_gyro_bias_sigma_rad_s``, ``prior_acc_bias_sigma_m_s2``), except that with
-``gyro_bias_from_rest`` the mean gyro over a detected rest of duration D is the gyro bias' prior
-mean with sigma ``rest_gyro_bias_sigma_factor * N_g / sqrt(D)``. This matters: the gyro bias
-along gravity is nearly unobservable from yaw-free velocity measurements (a heading-rate error
-``b`` mimics an acceleration ``b x v`` that the accelerometer bias absorbs), so without it a
-phone-grade 60 s walk drifted 4 deg in heading (ATE 1.31 m instead of 0.44 m).
+**Measurements.** Requests ``(t_i, t_j)`` at keyframe times every ``1 / meas_rate_hz`` s, one batched
+source call per ``source_batch``. A source with ``needs_imu`` gets network-frame windows (B, 6, W)
+float32 (docs/architecture.md, section Network frame; :func:`lio.data.windows.network_frame_windows`)
+over ``W = T * rate`` samples from ``t_i``, rotated with the gyro-integrated attitudes
+(``window_orientation="gyro"``) or the device's orientation (``"device"``);
+``window_refine_passes`` (batch) rebuilds them from the smoother's own solution and solves again.
 
-**Robustness.** Non-finite IMU samples are dropped; a step longer than ``imu_gap_factor`` nominal
-steps is a gap: up to ``max_imu_gap_s`` it is integrated with the held midpoint and noise
-densities inflated by ``gap_noise_inflation`` (variance), longer gaps break the IMU chain (weak
-between factors on pose, velocity and bias instead of a CombinedImuFactor); network requests
-spanning a gap are not made. Measurements with non-finite ``z`` / ``cov`` or a non-positive-definite
-covariance are skipped and counted. A source that raises or returns wrong shapes and an optimiser
-exception (``IndeterminantLinearSystemException`` ...) give a ``status`` string, never a crash.
+**Initial values** (batch). Chunk by chunk (``init_chunk_s``, :func:`_chunked_initial_values`)
+unless the single-pass guess is trusted (gyro-bias prior sigma x duration below
+``init_max_drift_rad``): a chunk starts from the solved state at its first keyframe; attitudes by
+gyro integration with the estimated bias, velocities ``v_w(c) = Rz(psi_i) z`` at the window centres
+``c = (t_i + t_j) / 2`` interpolated (clamped) to the keyframes, positions by the trapezoid; then
+``init_chunk_iterations`` LM steps anchored by the priors or the previous chunk's joint marginal on
+``X, V, B``. The single-pass guess is the same over the whole sequence with the initial bias.
+Fixed-lag predicts each new keyframe from the estimate of the previous one (``pim.predict``).
 
-**Optimisers.** Batch: Levenberg-Marquardt driven from Python (:func:`_levenberg_marquardt`):
-gtsam's ``LevenbergMarquardtOptimizer`` hands its internal Values to every Python CustomFactor
-callback by copy, which made the cost quadratic (a 10-minute walk took 12 min to optimise instead
-of 6 s). Fixed-lag: ``IncrementalFixedLagSmoother`` over iSAM2 with QR factorisation (Cholesky hit
-``IndeterminantLinearSystem`` on these stiff IMU chains after 10-30 s of data).
+**Optimisers.** Batch: Levenberg-Marquardt driven from Python (:func:`_levenberg_marquardt`; gtsam's
+own optimiser copies its Values into every Python CustomFactor call). Fixed-lag:
+``IncrementalFixedLagSmoother`` over iSAM2 with QR factorisation. Non-finite measurements or
+covariances that are not positive definite are skipped and counted; a failing source or optimiser
+gives a ``status`` string, never a crash.
 
-**Cost** (``tools/bench_smoother.py``, 2 shared CPU cores): batch ~80-150x real time (10 min: 6000
-keyframes, 18000 variables, ~12000 factors, 5 LM iterations in ~7 s) with the single-pass guess;
-the chunked initialisation costs about as much again as the final LM or more (EuRoC MH_03_medium,
-132 s: 2.7 s of 3.7 s; V1_01_easy, 144 s: 2.7 s of 8.3 s), fixed-lag ~8-12x real time (EuRoC 10-13 s)
-(about 10 ms per keyframe update, independent of the sequence length). Marginals
-(``marginals=True``) factor the full information matrix once (``gtsam.Marginals``, ~0.1-0.3 s per
-minute of data) and query every ``marginals_every``-th keyframe; in fixed-lag mode they are the
-causal marginals of the newest keyframe (``marginalCovariance`` per queried step, ~+60 % run time
-at every keyframe).
+**Cost** (``tools/bench_smoother.py``, 2 shared CPU cores): batch ~80-150x real time with the
+single-pass guess, the chunked initialisation about as much again; fixed-lag ~8-12x real time
+(~10 ms per keyframe). Marginals (``marginals=True``) factor the information matrix once
+(``gtsam.Marginals``) and query every ``marginals_every``-th keyframe; in fixed-lag mode they are
+the causal marginals of the newest keyframe (~+60 % run time).
 """
 
 from __future__ import annotations
@@ -110,28 +88,36 @@ from typing import Literal
 
 import numpy as np
 
-from filter.noise import IMU_NOISE_PRESETS, ImuNoise
-from filter.rest import RestDetection, initial_attitude, initial_rest_samples
-from filter.sources import MeasurementSource
-from lio.data.sequence import Sequence
-from lio.errors import LioError
-from lio.geometry import (
-    Rotation,
-    interpolate_positions,
-    interpolate_rotations,
-    rot_z,
-    yaw_rad,
+from filter.frontend import (
+    ImuConfig,
+    ImuStream,
+    InitConfig,
+    InitialState,
+    initial_state,
+    prepare_imu,
 )
+from filter.noise import ImuNoise
+from filter.rest import RestDetection, initial_rest_samples
+from filter.sources import MeasurementSource
+from filter.strapdown import cumulative_rotations, step_rotvecs
+from lio.data.sequence import Sequence
+from lio.data.windows import network_frame_windows, orientations_at, world_frame_imu
+from lio.errors import LioError
+from lio.geometry import Rotation, rot_z, so3_exp, yaw_rad
 
 __all__ = [
     "SmootherConfig",
     "SmootherResult",
-    "run_smoother",
-    "network_factor",
     "network_error_and_jacobians",
+    "network_factor",
+    "run_smoother",
 ]
 
 _YAW_EPS = 1e-9
+
+#: The smoother's prior defaults (the fields not named keep the shared :class:`InitConfig` defaults).
+SMOOTHER_INIT = InitConfig(sigma_roll_pitch_rad=0.01, sigma_yaw_rad=0.01, sigma_p_m=0.01, sigma_b_g_rad_s=0.01,
+                           static_sigma_v_m_s=0.05)
 
 
 @dataclass(frozen=True)
@@ -146,36 +132,16 @@ class SmootherConfig:
     """Network measurement rate; at most ``1 / keyframe_dt_s`` (one per keyframe)."""
     meas_cov_scale: float = 1.0
     """Factor covariance = scale x source covariance (TLIO uses 10 for its overlapping 20 Hz windows)."""
-    imu_noise: str | ImuNoise = "phone"
-    """Key of :data:`filter.noise.IMU_NOISE_PRESETS`, or explicit :class:`~filter.noise.ImuNoise` densities."""
-    gravity_m_s2: float = 9.81
+    imu: ImuConfig = field(default_factory=ImuConfig)
+    """The sensor (noise preset, gravity, interpolation of bad samples); shared with the EKF."""
+    init: InitConfig = field(default_factory=lambda: SMOOTHER_INIT)
+    """Initial state and its prior; shared with the EKF."""
     integration_sigma: float = 1e-4
     """Integration uncertainty of the preintegration (covariance ``sigma^2 I`` = 1e-8)."""
     robust_kernel: Literal["none", "huber", "cauchy"] = "none"
     """M-estimator on the network factor."""
     robust_k: float = 1.345
     """Threshold of the kernel in whitened (sigma) units."""
-    prior_rot_sigma_rad: float = 0.01
-    prior_pos_sigma_m: float = 0.01
-    prior_vel_sigma_m_s: float = 0.1
-    prior_gyro_bias_sigma_rad_s: float = 0.01
-    prior_acc_bias_sigma_m_s2: float = 0.1
-    static_init_s: float = RestDetection.min_s
-    """Shortest initial rest used for levelling (``init="static"``; without one, the first
-    ``static_init_s`` are levelled) and the gyro-bias prior."""
-    static_tilt_sigma_rad: float = 0.02
-    static_yaw_sigma_rad: float = 0.1
-    """Loose yaw prior of the static init. Yaw is unobservable, so the prior only fixes the gauge
-    (the batch optimum is the same for any sigma); at 1 rad iSAM2 (fixed-lag) let the heading of the
-    whole window wander by +-3 deg on a 60 s walk, at 0.1 rad it tracks the batch solution."""
-    static_vel_sigma_m_s: float = 0.05
-    gyro_bias_from_rest: bool = True
-    """Over a detected initial rest (>= ``static_init_s``), the mean gyro is the gyro-bias prior mean."""
-    rest_gyro_bias_sigma_factor: float = 2.0
-    """... with sigma = factor x N_g / sqrt(rest duration) (N_g the preset's gyro noise density)."""
-    max_rest_s: float = RestDetection.max_s
-    """The initial rest is searched for up to this long (other parameters: the
-    :class:`filter.rest.RestDetection` defaults)."""
     lag_s: float = 5.0
     """Fixed-lag window; must exceed ``window_s`` + 2 keyframes."""
     max_iterations: int = 50
@@ -191,11 +157,14 @@ class SmootherConfig:
     marginals: bool = False
     marginals_every: int = 10
     """Query the marginal covariance every N-th keyframe (the others are NaN)."""
-    imu_gap_factor: float = 2.5
-    """A step longer than this many nominal IMU steps is a gap."""
-    max_imu_gap_s: float = 0.2
-    """Gaps up to this are integrated with inflated noise; longer ones break the IMU chain."""
+    rest_gyro_bias_sigma_factor: float = 2.0
+    """Gyro-bias prior over a detected initial rest of D s: sigma = factor x N_g / sqrt(D) (white noise of
+    density N_g averaged over D s, with margin), for every init method. The front end's static prior
+    ``sqrt(N_g^2 / D + (1e-4)^2)`` is not used: with its 1e-4 rad/s floor the ideal-IMU walk drifts to 3 cm."""
+    max_gap_s: float = 0.2
+    """The longest IMU gap bridged by an inflated IMU factor; a longer one breaks the IMU chain."""
     gap_noise_inflation: float = 100.0
+    """Variance factor on the noise densities of an IMU factor that bridges a gap."""
     window_orientation: Literal["gyro", "device"] = "gyro"
     window_refine_passes: int = 0
     """Batch, ``needs_imu`` sources: rebuild the windows from the solution and re-solve this often."""
@@ -207,8 +176,7 @@ class SmootherConfig:
     """... unless the single-pass guess is trusted: its attitude drift, the gyro-bias prior sigma x the
     sequence duration, is below this (a rest-calibrated gyro). 0: always chunked."""
     init_chunk_iterations: int = 4
-    """LM iterations per initialisation chunk (4 and 10 reached the same batch optimum on EuRoC and
-    PyShoe; 4 is ~30 % faster overall)."""
+    """LM iterations per initialisation chunk."""
 
     def __post_init__(self) -> None:
         def bad(msg: str, name: str):
@@ -223,19 +191,13 @@ class SmootherConfig:
             bad(f"window_s {self.window_s} is not a multiple of keyframe_dt_s {self.keyframe_dt_s}", "window_s")
         if not 0 < self.meas_rate_hz <= 1.0 / self.keyframe_dt_s + 1e-9:
             bad(f"must be in (0, 1 / keyframe_dt_s], got {self.meas_rate_hz}", "meas_rate_hz")
-        if isinstance(self.imu_noise, ImuNoise):
-            for k, v in dataclasses.asdict(self.imu_noise).items():
-                if not (math.isfinite(v) and v > 0):
-                    bad(f"{k} must be finite and > 0, got {v}", "imu_noise")
-        elif self.imu_noise not in IMU_NOISE_PRESETS:
-            bad(f"unknown preset {self.imu_noise!r}; choose one of {', '.join(IMU_NOISE_PRESETS)}", "imu_noise")
-        positive = ("meas_cov_scale", "gravity_m_s2", "integration_sigma", "robust_k", "prior_rot_sigma_rad",
-                    "prior_pos_sigma_m", "prior_vel_sigma_m_s", "prior_gyro_bias_sigma_rad_s",
-                    "prior_acc_bias_sigma_m_s2", "static_init_s", "static_tilt_sigma_rad", "static_yaw_sigma_rad",
-                    "static_vel_sigma_m_s", "relative_error_tol", "lambda_initial", "rest_gyro_bias_sigma_factor",
-                    "max_rest_s", "isam_relinearize_threshold",
-                    "imu_gap_factor", "max_imu_gap_s", "gap_noise_inflation")
-        for name in positive:
+        if not isinstance(self.imu, ImuConfig):
+            bad(f"must be an ImuConfig, got {type(self.imu).__name__}", "imu")
+        if not isinstance(self.init, InitConfig):
+            bad(f"must be an InitConfig, got {type(self.init).__name__}", "init")
+        for name in ("meas_cov_scale", "integration_sigma", "robust_k", "relative_error_tol", "lambda_initial",
+                     "isam_relinearize_threshold", "rest_gyro_bias_sigma_factor", "max_gap_s",
+                     "gap_noise_inflation"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 bad(f"must be a finite number > 0, got {v!r}", name)
@@ -246,7 +208,8 @@ class SmootherConfig:
         if not self.lag_s >= self.window_s + 2 * self.keyframe_dt_s - 1e-9:
             bad(f"must be >= window_s + 2 keyframes ({self.window_s + 2 * self.keyframe_dt_s:g} s), "
                 f"got {self.lag_s}", "lag_s")
-        for name in ("max_iterations", "marginals_every", "source_batch", "isam_relinearize_skip"):
+        for name in ("max_iterations", "marginals_every", "source_batch", "isam_relinearize_skip",
+                     "init_chunk_iterations"):
             if int(getattr(self, name)) < 1:
                 bad(f"must be >= 1, got {getattr(self, name)}", name)
         for name in ("fixed_lag_extra_iterations", "window_refine_passes"):
@@ -260,16 +223,15 @@ class SmootherConfig:
                 f"got {self.init_chunk_s}", "init_chunk_s")
         if not (math.isfinite(self.init_max_drift_rad) and self.init_max_drift_rad >= 0):
             bad(f"must be >= 0, got {self.init_max_drift_rad}", "init_max_drift_rad")
-        if int(self.init_chunk_iterations) < 1:
-            bad(f"must be >= 1, got {self.init_chunk_iterations}", "init_chunk_iterations")
 
     @property
     def rest_detection(self) -> RestDetection:
-        return RestDetection(max_s=self.max_rest_s, min_s=self.static_init_s, gravity_m_s2=self.gravity_m_s2)
+        return self.init.rest_detection(self.imu.gravity_m_s2)
 
     @property
     def noise(self) -> ImuNoise:
-        return self.imu_noise if isinstance(self.imu_noise, ImuNoise) else IMU_NOISE_PRESETS[self.imu_noise]
+        """The IMU noise densities (scaled)."""
+        return self.imu.densities
 
     @property
     def window_keyframes(self) -> int:
@@ -293,8 +255,8 @@ class SmootherResult:
     ``initial_error``: gtsam's ``0.5 * sum(whitened residual^2)`` of the whole graph (batch) or of the
     factors left in the final window, marginal factors included (fixed-lag; no initial error).
     ``counters``: keyframes, factors, variables, net/IMU factors, measurements requested / used /
-    non-finite / with a bad covariance / skipped for a gap, IMU samples dropped, gaps inflated /
-    chain breaks, whether an initial rest was found (and its length in ms), QR fallbacks.
+    non-finite / with a bad covariance / skipped for a gap, the IMU front end's counters, bad IMU
+    samples (non-finite or gap-flagged), gaps bridged (``imu_gaps_inflated``) / chain breaks, whether an initial rest was found (and its length in ms), QR fallbacks.
     """
 
     mode: str
@@ -382,195 +344,146 @@ def network_factor(key_i: int, key_j: int, z: np.ndarray, T: float, noise_model)
 
 
 # ----------------------------------------------------------------------------------------------
-# Helpers
+# IMU, keyframes, initial state
 # ----------------------------------------------------------------------------------------------
-
-def _quat_mul(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
-    """Hamilton product of (..., 4) scalar-last quaternions."""
-    x1, y1, z1, w1 = np.moveaxis(q1, -1, 0)
-    x2, y2, z2, w2 = np.moveaxis(q2, -1, 0)
-    return np.stack([w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-                     w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-                     w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2], axis=-1)
-
-
-def _prefix_products(dq: np.ndarray) -> np.ndarray:
-    """``P_n = dq_0 dq_1 ... dq_{n-1}`` for n = 0..N (P_0 = identity), (N + 1, 4), by a log-depth scan."""
-    x = np.asarray(dq, dtype=float).copy()
-    d = 1
-    while d < x.shape[0]:
-        x[d:] = _quat_mul(x[:-d], x[d:])
-        x /= np.linalg.norm(x, axis=1, keepdims=True)
-        d *= 2
-    return np.concatenate([[[0.0, 0.0, 0.0, 1.0]], x])
-
-
-def _gyro_increments(t: np.ndarray, gyro: np.ndarray, bias: np.ndarray) -> np.ndarray:
-    """Quaternions ``Exp((midpoint gyro - bias) dt)`` of each IMU step, (N - 1, 4); bias (3,) or (N - 1, 3)."""
-    dt = np.diff(t)[:, None]
-    w = 0.5 * (gyro[1:] + gyro[:-1]) - bias
-    return Rotation.from_rotvec(w * dt).as_quat()
-
-
-def _world_to_body_rot_cov(R: np.ndarray, sig_world: np.ndarray) -> np.ndarray:
-    """Covariance of the body-frame tangent for world-frame rotation sigmas: ``R^T diag(s^2) R``."""
-    return R.T @ np.diag(np.asarray(sig_world, dtype=float) ** 2) @ R
-
 
 @dataclass
 class _Prepared:
-    t: np.ndarray  # valid IMU samples
-    gyro: np.ndarray
-    acc: np.ndarray
-    rate: float
-    kf: np.ndarray  # keyframe sample indices into t
-    interval_kind: np.ndarray  # per keyframe interval: 0 ok, 1 inflated gap, 2 broken chain
-    interval_gap_s: np.ndarray
-    R0: np.ndarray
-    p0: np.ndarray
-    v0: np.ndarray
-    bias_g0: np.ndarray
-    bias_g0_sigma: float
-    pose_cov: np.ndarray  # 6x6 body tangent [rot, trans]
-    vel_sigma: float
+    imu: ImuStream
+    kf: np.ndarray  # keyframe grid indices
+    interval_kind: np.ndarray  # per keyframe interval: 0 ok, 1 bridged gap (inflated), 2 broken chain
+    interval_gap_s: np.ndarray  # per interval: duration of its steps next to gap samples
+    st: InitialState
     counters: dict[str, int]
     warnings: list[str]
 
+    @property
+    def t_kf(self) -> np.ndarray:
+        return self.imu.t_s[self.kf]
 
-def _prepare(seq: Sequence, cfg: SmootherConfig, init: str) -> _Prepared:
-    t_all = np.asarray(seq.imu.t_s, dtype=float)
-    gyro_all = np.asarray(seq.imu.gyro_rad_s, dtype=float)
-    acc_all = np.asarray(seq.imu.acc_m_s2, dtype=float)
-    rate = float(seq.imu_rate_hz)
-    if not (np.isfinite(rate) and rate > 0):
-        raise LioError(f"imu_rate_hz must be positive, got {rate}", path=seq.name, field="imu_rate_hz")
-    good = np.isfinite(t_all) & np.all(np.isfinite(gyro_all), axis=1) & np.all(np.isfinite(acc_all), axis=1)
-    counters: dict[str, int] = {"imu_bad_samples": int(np.sum(~good))}
-    warnings: list[str] = []
-    t, gyro, acc = t_all[good], gyro_all[good], acc_all[good]
-    if t.shape[0] < 2 or np.any(np.diff(t) <= 0):
-        raise LioError("needs >= 2 finite IMU samples with strictly increasing time", path=seq.name, field="imu/t")
-    if t[-1] - t[0] < cfg.window_s + cfg.keyframe_dt_s:
-        raise LioError(f"sequence of {t[-1] - t[0]:.2f} s is shorter than one network window", path=seq.name,
-                       field="imu/t")
-    # keyframes: first valid sample at or after each target time t0 + k * dt
-    n_kf = int(math.floor((t[-1] - t[0]) / cfg.keyframe_dt_s + 1e-6)) + 1
-    targets = t[0] + np.arange(n_kf) * cfg.keyframe_dt_s
-    kf = np.searchsorted(t, targets - 0.25 / rate, side="left")
-    kf = np.unique(np.clip(kf, 0, t.shape[0] - 1))
-    # intervals
-    nominal = 1.0 / rate
-    steps = np.diff(t)
-    gap_steps = steps > cfg.imu_gap_factor * nominal
-    csum = np.concatenate([[0], np.cumsum(gap_steps)])
+    @property
+    def bias_g0_sigma(self) -> float:
+        """The largest gyro-bias prior sigma."""
+        return float(math.sqrt(np.max(np.diag(self.st.P)[9:12])))
+
+
+def _rest_gyro_bias(imu: ImuStream, st: InitialState, cfg: SmootherConfig) -> InitialState:
+    """The gyro-bias prior over a detected initial rest of ``D`` s (every init method): ``b_g`` = the mean
+    gyro over the rest, ``sigma = rest_gyro_bias_sigma_factor x N_g / sqrt(D)`` in ``[1e-5,
+    init.sigma_b_g_rad_s]``; records the rest in ``info``."""
+    m = int(np.argmax(imu.gap)) if imu.gap.any() else len(imu)  # a rest ends at the first gap
+    n = initial_rest_samples(imu.t_s[:m], imu.gyro_rad_s[:m], imu.acc_m_s2[:m], cfg.rest_detection)
+    info = {**st.info, "rest_s": n * imu.dt_s, "rest_detected": n > 0}
+    if n == 0 or not cfg.init.bias_from_rest:
+        return dataclasses.replace(st, info=info)
+    sigma = cfg.rest_gyro_bias_sigma_factor * cfg.noise.gyro_noise_density_rad_s_sqrthz / math.sqrt(n * imu.dt_s)
+    sigma = min(max(sigma, 1e-5), cfg.init.sigma_b_g_rad_s)
+    P = st.P.copy()
+    P[9:12, :] = 0.0
+    P[:, 9:12] = 0.0
+    P[9:12, 9:12] = np.eye(3) * sigma ** 2
+    return dataclasses.replace(st, b_g_rad_s=imu.gyro_rad_s[:n].mean(axis=0), P=P, info=info)
+
+
+def _keyframes(imu: ImuStream, k0: int, cfg: SmootherConfig) -> np.ndarray:
+    """Grid indices ``k0 + round(k * keyframe_dt_s * rate)`` up to the last sample."""
+    step = cfg.keyframe_dt_s * imu.imu_rate_hz
+    n = int(math.floor((len(imu) - 1 - k0) / step + 1e-6)) + 1
+    return np.unique(k0 + np.rint(np.arange(n) * step).astype(np.int64))
+
+
+def _gap_intervals(imu: ImuStream, kf: np.ndarray, cfg: SmootherConfig) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """Per keyframe interval: kind (0 ok, 1 bridged, 2 broken) and the duration of its steps next to
+    gap samples; and the numbers of bridged and of chain-breaking gaps.
+
+    A gap run of samples ``s .. e-1`` lasts ``(e - s + 1) dt`` (good sample to good sample) and makes
+    the steps ``s-1 .. e-1`` invented; interval k holds the steps ``kf[k] .. kf[k+1] - 1``."""
     kind = np.zeros(kf.shape[0] - 1, dtype=int)
     gap_s = np.zeros(kf.shape[0] - 1)
-    for k in np.nonzero(csum[kf[1:]] - csum[kf[:-1]])[0]:
-        a, b = kf[k], kf[k + 1]
-        g = float(np.max(steps[a:b]))
-        gap_s[k] = g
-        kind[k] = 1 if g <= cfg.max_imu_gap_s else 2
-    counters["imu_gaps_inflated"] = int(np.sum(kind == 1))
-    counters["imu_gaps_broken"] = int(np.sum(kind == 2))
+    d = np.diff(np.concatenate([[0], imu.gap.astype(np.int8), [0]]))
+    n_bridged = n_broken = 0
+    for s, e in zip(np.nonzero(d == 1)[0], np.nonzero(d == -1)[0]):
+        first, last = s - 1, e - 1  # invented steps
+        if last < kf[0] or first >= kf[-1]:
+            continue
+        broken = (e - s + 1) * imu.dt_s > cfg.max_gap_s
+        n_broken += int(broken)
+        n_bridged += int(not broken)
+        k_a = max(0, int(np.searchsorted(kf, first, side="right")) - 1)
+        k_b = min(kf.shape[0] - 2, int(np.searchsorted(kf, last, side="right")) - 1)
+        for k in range(k_a, k_b + 1):
+            steps = min(last, kf[k + 1] - 1) - max(first, kf[k]) + 1
+            gap_s[k] += steps * imu.dt_s
+            kind[k] = max(kind[k], 2 if broken else 1)
+    return kind, gap_s, n_bridged, n_broken
+
+
+def _report(imu: ImuStream, st: InitialState, init: str, n_bridged: int, n_broken: int,
+            gap_s: np.ndarray, cfg: SmootherConfig) -> tuple[dict[str, int], list[str]]:
+    """Counters and warnings of the preparation."""
+    c = imu.counters
+    counters = dict(c)
+    counters["imu_bad_samples"] = c["imu_nonfinite"] + c["imu_flagged_gap"]
+    counters["imu_gaps_inflated"] = n_bridged
+    counters["imu_gaps_broken"] = n_broken
+    counters["initial_rest_detected"] = int(bool(st.info.get("rest_detected", False)))
+    counters["initial_rest_ms"] = int(round(1000 * st.info.get("rest_s", 0.0))) if st.info.get("rest_detected") else 0
+    warnings = []
     if counters["imu_bad_samples"]:
-        warnings.append(f"dropped {counters['imu_bad_samples']} non-finite IMU samples")
-    if counters["imu_gaps_inflated"] or counters["imu_gaps_broken"]:
-        warnings.append(f"IMU gaps: {counters['imu_gaps_inflated']} inflated, {counters['imu_gaps_broken']} "
-                        f"broke the IMU chain (longest {gap_s.max():.3f} s)")
+        warnings.append(f"{c['imu_nonfinite']} non-finite and {c['imu_flagged_gap']} gap-flagged IMU samples "
+                        f"({c['imu_interpolated']} grid samples interpolated, {c['imu_gap_samples']} in gaps)")
+    if n_bridged or n_broken:
+        warnings.append(f"IMU gaps: {n_bridged} bridged with inflated noise, {n_broken} broke the IMU chain "
+                        f"(longest part in one keyframe interval {gap_s.max():.3f} s)")
+    if init == "static" and not st.info.get("rest_detected", True):
+        warnings.append(f"static init: the first {cfg.init.rest_min_s:g} s do not look like rest; "
+                        "levelling may be off")
+    return counters, warnings
 
-    # initial rest (for levelling and the gyro bias prior)
-    n_rest = initial_rest_samples(t, gyro, acc, cfg.rest_detection)
-    rest_dur = n_rest / rate
-    at_rest = n_rest > 0
-    rest = slice(0, n_rest) if at_rest else t <= t[0] + cfg.static_init_s
-    g_rest, a_rest = gyro[rest], acc[rest]
-    counters["initial_rest_detected"] = int(at_rest)
-    counters["initial_rest_ms"] = int(round(1000 * rest_dur)) if at_rest else 0
-    if at_rest and cfg.gyro_bias_from_rest:
-        bias_g0 = g_rest.mean(axis=0)
-        # the mean of white noise of density N over D seconds has sigma N / sqrt(D)
-        bias_g0_sigma = cfg.rest_gyro_bias_sigma_factor * cfg.noise.gyro_noise_density_rad_s_sqrthz / math.sqrt(
-            max(rest_dur, 1e-3))
-        bias_g0_sigma = float(min(max(bias_g0_sigma, 1e-5), cfg.prior_gyro_bias_sigma_rad_s))
-    else:
-        bias_g0 = np.zeros(3)
-        bias_g0_sigma = cfg.prior_gyro_bias_sigma_rad_s
 
-    t0 = t[kf[0]]
-    if init == "gt":
-        gt = seq.gt
-        if gt is None:
-            raise LioError("init='gt' needs ground truth; use init='static'", path=seq.name, field="gt")
-        if not gt.t_s[0] - 1e-6 <= t0 <= gt.t_s[-1] + 1e-6:
-            raise LioError(f"ground truth does not cover the first keyframe t = {t0:.3f} s", path=seq.name,
-                           field="gt/t")
-        R0 = interpolate_rotations(np.array([t0]), gt.t_s, gt.q_wb_xyzw).as_matrix()[0]
-        p0 = interpolate_positions(np.array([t0]), gt.t_s, gt.p_w_m)[0]
-        if gt.v_w_m_s is not None:
-            v0 = interpolate_positions(np.array([t0]), gt.t_s, gt.v_w_m_s)[0]
-        else:
-            h = 0.05
-            ta, tb = max(t0 - h, gt.t_s[0]), min(t0 + h, gt.t_s[-1])
-            pa, pb = interpolate_positions(np.array([ta, tb]), gt.t_s, gt.p_w_m)
-            v0 = (pb - pa) / max(tb - ta, 1e-9)
-        pose_cov = np.zeros((6, 6))
-        pose_cov[:3, :3] = np.eye(3) * cfg.prior_rot_sigma_rad ** 2
-        pose_cov[3:, 3:] = np.eye(3) * cfg.prior_pos_sigma_m ** 2  # isotropic: frame-independent
-        vel_sigma = cfg.prior_vel_sigma_m_s
-    elif init in ("static", "device"):
-        R_dev = None
-        if init == "device":
-            if seq.device_q_wb_xyzw is None:
-                raise LioError("init='device' needs the device's orientation (device/q_xyzw); use init='static'",
-                               path=seq.name, field="device/q_xyzw")
-            k_dev = int(np.clip(np.searchsorted(seq.imu.t_s, t0), 0, seq.imu.t_s.shape[0] - 1))
-            R_dev = Rotation.from_quat(seq.device_q_wb_xyzw[k_dev]).as_matrix()
-        if not at_rest and R_dev is None:
-            warnings.append(f"static init: the first {cfg.static_init_s:g} s do not look like rest; "
-                            "levelling may be off")
-        R0 = initial_attitude(a_rest.mean(axis=0), at_rest=at_rest, R_device_wb=R_dev)
-        p0 = np.zeros(3)
-        v0 = np.zeros(3)
-        pose_cov = np.zeros((6, 6))
-        pose_cov[:3, :3] = _world_to_body_rot_cov(
-            R0, [cfg.static_tilt_sigma_rad, cfg.static_tilt_sigma_rad, cfg.static_yaw_sigma_rad])
-        pose_cov[3:, 3:] = np.eye(3) * cfg.prior_pos_sigma_m ** 2
-        vel_sigma = cfg.static_vel_sigma_m_s
-    else:
-        raise LioError(f"must be 'gt', 'static' or 'device', got {init!r}", field="init")
-    return _Prepared(t, gyro, acc, rate, kf, kind, gap_s, R0, p0, v0, bias_g0, bias_g0_sigma, pose_cov, vel_sigma,
-                     counters, warnings)
+def _prepare(seq: Sequence, cfg: SmootherConfig, init: str) -> _Prepared:
+    """The IMU stream, the initial state, the keyframes and the gap policy per keyframe interval."""
+    imu = prepare_imu(seq, cfg.imu)
+    st = initial_state(seq, imu, init, cfg.init, cfg.imu)
+    st = _rest_gyro_bias(imu, st, cfg)
+    if imu.t_s[-1] - st.t_s < cfg.window_s + cfg.keyframe_dt_s:
+        raise LioError(f"sequence of {imu.t_s[-1] - st.t_s:.2f} s is shorter than one network window",
+                       path=seq.name, field="imu/t")
+    kf = _keyframes(imu, st.k0, cfg)
+    kind, gap_s, n_bridged, n_broken = _gap_intervals(imu, kf, cfg)
+    counters, warnings = _report(imu, st, init, n_bridged, n_broken, gap_s, cfg)
+    return _Prepared(imu, kf, kind, gap_s, st, counters, warnings)
+
+
+def _attitudes(imu: ImuStream, a: int, b: int, R_a: np.ndarray, b_g: np.ndarray) -> np.ndarray:
+    """``R_wb`` (b - a + 1, 3, 3) at grid samples ``a .. b`` from ``R_a`` at ``a``: ``R_{k+1} = R_k Exp(phi_k)``
+    with strapdown's step rotation vectors (cubic rule + coning), gyro bias (3,) or per step (b - a, 3)."""
+    phi, _ = step_rotvecs(imu.omega_int[a:b], imu.gyro_rad_s[a:b + 1], imu.dt_s, b_g, jacobian=False)
+    return np.asarray(R_a) @ cumulative_rotations(so3_exp(phi))
 
 
 def _sample_orientations(prep: _Prepared, R_kf: np.ndarray | None = None,
                          bg_kf: np.ndarray | None = None) -> np.ndarray:
-    """R_wb (N, 3, 3) at every valid IMU sample by gyro integration: from ``prep.R0`` with the initial
-    bias (``R_kf is None``) or restarted at each keyframe's orientation with its gyro bias."""
-    t, gyro = prep.t, prep.gyro
+    """R_wb (N, 3, 3) at every grid sample by gyro integration from the first keyframe: from the
+    initial state with its gyro bias (``R_kf is None``), or restarted at each keyframe's orientation
+    with its gyro bias. Samples before the first keyframe hold its orientation."""
+    imu, kf = prep.imu, prep.kf
+    k0, N = int(kf[0]), len(imu)
+    R = np.empty((N, 3, 3))
     if R_kf is None:
-        P = _prefix_products(_gyro_increments(t, gyro, prep.bias_g0))
-        return (Rotation.from_matrix(prep.R0) * Rotation.from_quat(P)).as_matrix()
-    kf = prep.kf
-    seg = np.clip(np.searchsorted(kf, np.arange(t.shape[0] - 1), side="right") - 1, 0, kf.shape[0] - 1)
-    P = Rotation.from_quat(_prefix_products(_gyro_increments(t, gyro, bg_kf[seg])))
-    seg_n = np.clip(np.searchsorted(kf, np.arange(t.shape[0]), side="right") - 1, 0, kf.shape[0] - 1)
-    start = kf[seg_n]
-    R = Rotation.from_matrix(R_kf[seg_n]) * P[start].inv() * P
-    return R.as_matrix()
+        R[k0:] = _attitudes(imu, k0, N - 1, prep.st.R_wb, prep.st.b_g_rad_s)
+    else:
+        seg = np.clip(np.searchsorted(kf, np.arange(k0, N - 1), side="right") - 1, 0, kf.shape[0] - 1)
+        P = _attitudes(imu, k0, N - 1, np.eye(3), bg_kf[seg])
+        seg_n = np.clip(np.searchsorted(kf, np.arange(k0, N), side="right") - 1, 0, kf.shape[0] - 1)
+        R[k0:] = R_kf[seg_n] @ np.swapaxes(P[kf[seg_n] - k0], 1, 2) @ P
+    R[:k0] = R[k0]
+    return R
 
 
-def _build_windows(prep: _Prepared, R_samples: np.ndarray, starts: np.ndarray, W: int) -> np.ndarray:
-    """Network-frame windows (B, 6, W) float32 from sample indices ``starts``."""
-    idx = starts[:, None] + np.arange(W)[None, :]
-    R = R_samples[idx]  # (B, W, 3, 3)
-    g_w = np.einsum("bwij,bwj->bwi", R, prep.gyro[idx])
-    a_w = np.einsum("bwij,bwj->bwi", R, prep.acc[idx])
-    RzT = np.swapaxes(rot_z(yaw_rad(R_samples[starts])), -1, -2)  # (B, 3, 3)
-    g_n = np.einsum("bij,bwj->biw", RzT, g_w)
-    a_n = np.einsum("bij,bwj->biw", RzT, a_w)
-    return np.concatenate([g_n, a_n], axis=1).astype(np.float32)
-
+# ----------------------------------------------------------------------------------------------
+# Measurements
+# ----------------------------------------------------------------------------------------------
 
 @dataclass
 class _Measurements:
@@ -582,47 +495,33 @@ class _Measurements:
 
 
 def _request_pairs(prep: _Prepared, cfg: SmootherConfig) -> tuple[np.ndarray, np.ndarray, int]:
+    """Keyframe pairs ``(i, i + window)`` every measurement stride whose span holds no gap sample."""
     L = cfg.window_keyframes
     K = prep.kf.shape[0]
     i = np.arange(0, K - L, cfg.meas_stride_keyframes)
     j = i + L
-    t = prep.t
-    span = t[prep.kf[j]] - t[prep.kf[i]]
-    ok = np.abs(span - cfg.window_s) <= 1.5 / prep.rate
-    # windows of W samples must lie on a gap-free stretch: sample count matches the time span
-    W = int(round(cfg.window_s * prep.rate))
-    ok &= (prep.kf[j] - prep.kf[i]) == W
+    a, b = prep.kf[i], prep.kf[j]
+    ok = ((b - a) == int(round(cfg.window_s * prep.imu.imu_rate_hz))) & (prep.imu.gap_samples(a, b) == 0)
     return i[ok], j[ok], int(np.sum(~ok))
 
 
-def _query_source(source: MeasurementSource, prep: _Prepared, cfg: SmootherConfig, i: np.ndarray, j: np.ndarray,
-                  R_samples: np.ndarray | None, seq: Sequence, counters: dict[str, int]) -> tuple[_Measurements, str]:
-    """Ask the source for measurements (batched); returns the usable ones and a status ('' if fine)."""
-    t = prep.t
-    t_i, t_j = t[prep.kf[i]], t[prep.kf[j]]
-    needs_imu = bool(getattr(source, "needs_imu", False))
-    W = int(round(cfg.window_s * prep.rate))
-    zs, covs = [], []
-    empty = _Measurements(np.zeros(0, int), np.zeros(0, int), np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3, 3)))
-    try:
-        for s in range(0, i.shape[0], cfg.source_batch):
-            sl = slice(s, s + cfg.source_batch)
-            imu_n = _build_windows(prep, R_samples, prep.kf[i[sl]], W) if needs_imu else None
-            z, cov = source(t_i[sl], t_j[sl], imu_n)
-            z = np.asarray(z, dtype=float)
-            cov = np.asarray(cov, dtype=float)
-            n = t_i[sl].shape[0]
-            if z.shape != (n, 3) or cov.shape != (n, 3, 3):
-                raise ValueError(f"source returned z {z.shape}, cov {cov.shape}; expected ({n}, 3), ({n}, 3, 3)")
-            zs.append(z)
-            covs.append(cov)
-    except Exception as exc:  # noqa: BLE001 - any source failure becomes a status
-        counters["meas_source_failed"] = int(i.shape[0])
-        return empty, f"source_error: {exc.__class__.__name__}: {exc}"
-    if not zs:
-        return empty, ""
-    z = np.concatenate(zs)
-    cov = np.concatenate(covs) * cfg.meas_cov_scale
+def _window_orientations(prep: _Prepared, cfg: SmootherConfig, seq: Sequence) -> np.ndarray:
+    """R_wb per grid sample for the network windows: gyro-integrated or the device's (slerped)."""
+    if cfg.window_orientation == "device":
+        return orientations_at(seq, prep.imu.t_s, "device").as_matrix()
+    return _sample_orientations(prep)
+
+
+def _check_source_output(z, cov, n: int) -> tuple[np.ndarray, np.ndarray]:
+    z = np.asarray(z, dtype=float)
+    cov = np.asarray(cov, dtype=float)
+    if z.shape != (n, 3) or cov.shape != (n, 3, 3):
+        raise ValueError(f"source returned z {z.shape}, cov {cov.shape}; expected ({n}, 3), ({n}, 3, 3)")
+    return z, cov
+
+
+def _usable(z: np.ndarray, cov: np.ndarray, counters: dict[str, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Mask of finite measurements with a positive-definite covariance, and the symmetrised covariances."""
     finite = np.all(np.isfinite(z), axis=1) & np.all(np.isfinite(cov), axis=(1, 2))
     counters["meas_nonfinite"] = int(np.sum(~finite))
     cov_sym = 0.5 * (cov + np.swapaxes(cov, -1, -2))
@@ -631,38 +530,75 @@ def _query_source(source: MeasurementSource, prep: _Prepared, cfg: SmootherConfi
         eig = np.linalg.eigvalsh(np.where(finite[:, None, None], cov_sym, np.eye(3)))
         pd = finite & (eig[:, 0] > 1e-12 * np.maximum(eig[:, -1], 1e-300))
     counters["meas_bad_cov"] = int(np.sum(finite & ~pd))
-    keep = pd
-    counters["meas_used"] = int(np.sum(keep))
-    T = (t_j - t_i)[keep]
-    return _Measurements(i[keep], j[keep], T, z[keep], cov_sym[keep]), ""
+    counters["meas_used"] = int(np.sum(pd))
+    return pd, cov_sym
+
+
+def _query_source(source: MeasurementSource, prep: _Prepared, cfg: SmootherConfig, i: np.ndarray, j: np.ndarray,
+                  R_samples: np.ndarray | None, counters: dict[str, int]) -> tuple[_Measurements, str]:
+    """Ask the source for measurements (batched); returns the usable ones and a status ('' if fine)."""
+    t_i, t_j = prep.imu.t_s[prep.kf[i]], prep.imu.t_s[prep.kf[j]]
+    W = int(round(cfg.window_s * prep.imu.imu_rate_hz))
+    imu_w = yaw = None
+    if bool(getattr(source, "needs_imu", False)):
+        imu_w = world_frame_imu(R_samples, prep.imu.gyro_rad_s, prep.imu.acc_m_s2)
+        yaw = yaw_rad(R_samples)
+    zs, covs = [], []
+    empty = _Measurements(np.zeros(0, int), np.zeros(0, int), np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3, 3)))
+    try:
+        for s in range(0, i.shape[0], cfg.source_batch):
+            sl = slice(s, s + cfg.source_batch)
+            imu_n = None if imu_w is None else network_frame_windows(imu_w, yaw, prep.kf[i[sl]], W)
+            z, cov = _check_source_output(*source(t_i[sl], t_j[sl], imu_n), t_i[sl].shape[0])
+            zs.append(z)
+            covs.append(cov)
+    except Exception as exc:  # noqa: BLE001 - any source failure becomes a status
+        counters["meas_source_failed"] = int(i.shape[0])
+        return empty, f"source_error: {exc.__class__.__name__}: {exc}"
+    if not zs:
+        return empty, ""
+    z = np.concatenate(zs)
+    keep, cov = _usable(z, np.concatenate(covs) * cfg.meas_cov_scale, counters)
+    return _Measurements(i[keep], j[keep], (t_j - t_i)[keep], z[keep], cov[keep]), ""
 
 
 # ----------------------------------------------------------------------------------------------
 # Graph construction
 # ----------------------------------------------------------------------------------------------
 
+def _prior_covariance(st: InitialState) -> np.ndarray:
+    """``M P M^T`` over gtsam's tangents ``[dtheta_b, dp_b | dv | db_a, db_g]`` (15x15) from the additive
+    ``P`` over ``[dtheta_w, dv, dp_w, db_g, db_a]``: ``dtheta_b = R^T dtheta_w``, ``dp_b = R^T dp_w``."""
+    M = np.zeros((15, 15))
+    M[0:3, 0:3] = st.R_wb.T
+    M[3:6, 6:9] = st.R_wb.T
+    M[6:9, 3:6] = np.eye(3)
+    M[9:12, 12:15] = np.eye(3)
+    M[12:15, 9:12] = np.eye(3)
+    C = M @ st.P @ M.T
+    return 0.5 * (C + C.T)
+
+
 class _GraphBuilder:
     def __init__(self, prep: _Prepared, cfg: SmootherConfig):
         import gtsam
+        from gtsam.symbol_shorthand import B, V, X
 
         self.gtsam = gtsam
         self.prep = prep
         self.cfg = cfg
-        from gtsam.symbol_shorthand import B, V, X
-
         self.X, self.V, self.B = X, V, B
         self.params = self._params(1.0)
         self.params_gap = self._params(cfg.gap_noise_inflation)
-        self.bias_hat = gtsam.imuBias.ConstantBias(np.zeros(3), prep.bias_g0)
-        t = prep.t
-        self.dt = np.diff(t)
-        self.acc_mid = 0.5 * (prep.acc[1:] + prep.acc[:-1])
-        self.gyro_mid = 0.5 * (prep.gyro[1:] + prep.gyro[:-1])
+        self.bias_hat = gtsam.imuBias.ConstantBias(prep.st.b_a_m_s2, prep.st.b_g_rad_s)
+        imu = prep.imu
+        self.acc_mid = 0.5 * (imu.acc_m_s2[1:] + imu.acc_m_s2[:-1])
+        self.gyro_mid = 0.5 * (imu.gyro_rad_s[1:] + imu.gyro_rad_s[:-1])
 
     def _params(self, inflation: float):
         gtsam = self.gtsam
         n = self.cfg.noise
-        p = gtsam.PreintegrationCombinedParams.MakeSharedU(self.cfg.gravity_m_s2)
+        p = gtsam.PreintegrationCombinedParams.MakeSharedU(self.cfg.imu.gravity_m_s2)
         p.setGyroscopeCovariance(np.eye(3) * n.gyro_noise_density_rad_s_sqrthz ** 2 * inflation)
         p.setAccelerometerCovariance(np.eye(3) * n.acc_noise_density_m_s2_sqrthz ** 2 * inflation)
         p.setIntegrationCovariance(np.eye(3) * self.cfg.integration_sigma ** 2)
@@ -679,18 +615,17 @@ class _GraphBuilder:
         pim = self.gtsam.PreintegratedCombinedMeasurements(self.params_gap if kind == 1 else self.params,
                                                            self.bias_hat if bias is None else bias)
         a, b = self.prep.kf[k], self.prep.kf[k + 1]
-        acc, gyro, dt = self.acc_mid, self.gyro_mid, self.dt
+        acc, gyro, dt = self.acc_mid, self.gyro_mid, self.prep.imu.dt_s
         for n in range(a, b):
-            pim.integrateMeasurement(acc[n], gyro[n], dt[n])
+            pim.integrateMeasurement(acc[n], gyro[n], dt)
         return pim
 
     def imu_factors(self, k: int, pim) -> list:
-        """Factors between keyframes k and k+1."""
+        """Factors between keyframes k and k+1; a broken chain gets weak links so the graph stays well posed."""
         gtsam = self.gtsam
         X, V, B = self.X, self.V, self.B
         if pim is not None:
             return [gtsam.CombinedImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k), B(k + 1), pim)]
-        # broken chain: weak random-walk-like links, so the graph stays well posed
         g = float(self.prep.interval_gap_s[k] + self.cfg.keyframe_dt_s)
         n = self.cfg.noise
         pose_sig = np.array([0.5 * g] * 3 + [3.0 * g] * 3)  # rad, m: up to ~30 deg/s, 3 m/s
@@ -704,16 +639,24 @@ class _GraphBuilder:
         ]
 
     def prior_factors(self) -> list:
+        """Priors on X(0), V(0), B(0) from the initial state (see the module docstring)."""
         gtsam = self.gtsam
-        prep, cfg = self.prep, self.cfg
-        X, V, B = self.X, self.V, self.B
-        pose = gtsam.Pose3(gtsam.Rot3(prep.R0), prep.p0)
-        bias_sig = np.array([cfg.prior_acc_bias_sigma_m_s2] * 3 + [prep.bias_g0_sigma] * 3)
-        return [
-            gtsam.PriorFactorPose3(X(0), pose, gtsam.noiseModel.Gaussian.Covariance(prep.pose_cov)),
-            gtsam.PriorFactorVector(V(0), prep.v0, gtsam.noiseModel.Isotropic.Sigma(3, prep.vel_sigma)),
-            gtsam.PriorFactorConstantBias(B(0), self.bias_hat, gtsam.noiseModel.Diagonal.Sigmas(bias_sig)),
-        ]
+        st = self.prep.st
+        X, V, B = self.X(0), self.V(0), self.B(0)
+        pose = gtsam.Pose3(gtsam.Rot3(st.R_wb), st.p_w_m)
+        v0 = np.asarray(st.v_w_m_s, dtype=float)
+        C = _prior_covariance(st)
+        if not (np.any(C[:6, 6:]) or np.any(C[6:9, 9:])):
+            cov = gtsam.noiseModel.Gaussian.Covariance
+            return [gtsam.PriorFactorPose3(X, pose, cov(C[:6, :6])), gtsam.PriorFactorVector(V, v0, cov(C[6:9, 6:9])),
+                    gtsam.PriorFactorConstantBias(B, self.bias_hat, cov(C[9:, 9:]))]
+        A = np.linalg.cholesky(np.linalg.inv(C)).T  # |A d|^2 = d^T C^-1 d
+        jf = gtsam.JacobianFactor(X, A[:, :6], V, A[:, 6:9], B, A[:, 9:], np.zeros(15), gtsam.noiseModel.Unit.Create(15))
+        lin = gtsam.Values()
+        lin.insert(X, pose)
+        lin.insert(V, v0)
+        lin.insert(B, self.bias_hat)
+        return [gtsam.LinearContainerFactor(jf, lin)]
 
     def net_factor(self, meas: _Measurements, m: int):
         gtsam = self.gtsam
@@ -724,81 +667,139 @@ class _GraphBuilder:
             base = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(self.cfg.robust_k), base)
         return network_factor(self.X(int(meas.i[m])), self.X(int(meas.j[m])), meas.z[m], float(meas.T[m]), base)
 
+    def values(self, ks, R, p, v, bg, ba):
+        """gtsam Values of keyframes ``ks`` from per-keyframe arrays."""
+        gtsam = self.gtsam
+        out = gtsam.Values()
+        for k in ks:
+            out.insert(self.X(k), gtsam.Pose3(gtsam.Rot3(R[k]), p[k]))
+            out.insert(self.V(k), v[k])
+            out.insert(self.B(k), gtsam.imuBias.ConstantBias(ba[k], bg[k]))
+        return out
+
+    def key_dims(self, ks) -> list[tuple[int, int]]:
+        return [(self.X(k), 6) for k in ks] + [(self.V(k), 3) for k in ks] + [(self.B(k), 6) for k in ks]
+
+    def read(self, values, ks, out: dict[str, np.ndarray]) -> None:
+        """Keyframes ``ks`` from ``values`` into the arrays ``out`` (keys R or q, p, v, bg, ba)."""
+        for k in ks:
+            P = values.atPose3(self.X(k))
+            R = P.rotation().matrix()
+            if "R" in out:
+                out["R"][k] = R
+            if "q" in out:
+                out["q"][k] = Rotation.from_matrix(R).as_quat()
+            out["p"][k] = P.translation()
+            out["v"][k] = values.atVector(self.V(k))
+            b = values.atConstantBias(self.B(k))
+            out["bg"][k] = b.gyroscope()
+            out["ba"][k] = b.accelerometer()
+
+
+# ----------------------------------------------------------------------------------------------
+# Initial values (batch)
+# ----------------------------------------------------------------------------------------------
+
+def _measured_velocities(t_kf: np.ndarray, R_kf: np.ndarray, meas: _Measurements, sel: np.ndarray,
+                         t_query: np.ndarray) -> np.ndarray:
+    """World velocities ``Rz(psi_i) z`` of the selected measurements, placed at the window centres and
+    interpolated (clamped) to ``t_query``."""
+    psi = yaw_rad(R_kf[meas.i[sel]])
+    v_c = np.einsum("bij,bj->bi", rot_z(psi), meas.z[sel])
+    t_c = 0.5 * (t_kf[meas.i[sel]] + t_kf[meas.j[sel]])
+    order = np.argsort(t_c, kind="stable")
+    t_c, v_c = t_c[order], v_c[order]
+    keep = np.concatenate([[True], np.diff(t_c) > 0])
+    return np.stack([np.interp(t_query, t_c[keep], v_c[keep, d]) for d in range(3)], axis=1)
+
+
+def _trapezoid_positions(p0: np.ndarray, t: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``p(t)`` from ``p0`` by the trapezoid in ``v``, (len(t), 3)."""
+    return p0 + np.concatenate([np.zeros((1, 3)), np.cumsum(0.5 * (v[1:] + v[:-1]) * np.diff(t)[:, None], axis=0)])
+
 
 def _initial_states(prep: _Prepared, meas: _Measurements, R_samples: np.ndarray):
-    """Keyframe initial values: gyro-integrated orientation, measured velocities, integrated positions."""
-    t_kf = prep.t[prep.kf]
+    """Single-pass keyframe initial values ``(R, v, p, b_g, b_a)``: gyro-integrated attitudes, measured
+    velocities, integrated positions, biases at the prior mean."""
+    t_kf, st = prep.t_kf, prep.st
+    K = t_kf.shape[0]
     R_kf = R_samples[prep.kf]
     if meas.z.shape[0] > 0:
-        psi = yaw_rad(R_kf[meas.i])
-        v_c = np.einsum("bij,bj->bi", rot_z(psi), meas.z)
-        t_c = 0.5 * (t_kf[meas.i] + t_kf[meas.j])
-        order = np.argsort(t_c, kind="stable")
-        t_c, v_c = t_c[order], v_c[order]
-        keep = np.concatenate([[True], np.diff(t_c) > 0])
-        v_kf = np.stack([np.interp(t_kf, t_c[keep], v_c[keep, d]) for d in range(3)], axis=1)
+        v_kf = _measured_velocities(t_kf, R_kf, meas, np.ones(meas.z.shape[0], dtype=bool), t_kf)
     else:
-        v_kf = np.tile(prep.v0, (t_kf.shape[0], 1))
-    p_kf = prep.p0 + np.concatenate([np.zeros((1, 3)),
-                                     np.cumsum(0.5 * (v_kf[1:] + v_kf[:-1]) * np.diff(t_kf)[:, None], axis=0)])
-    return R_kf, v_kf, p_kf
+        v_kf = np.tile(st.v_w_m_s, (K, 1))
+    return (R_kf, v_kf, _trapezoid_positions(st.p_w_m, t_kf, v_kf), np.tile(st.b_g_rad_s, (K, 1)),
+            np.tile(st.b_a_m_s2, (K, 1)))
 
 
-def _guess_segment(prep: _Prepared, meas: _Measurements, R: np.ndarray, v: np.ndarray, p: np.ndarray,
-                   bg: np.ndarray, ba: np.ndarray, k0: int, k1: int) -> None:
-    """Fill keyframes ``k0 + 1 .. k1`` in place from the (solved) state at ``k0``: orientation by gyro
-    integration with ``bg[k0]``, velocity from the measurements (rotated with those yaws), positions
-    by trapezoidal integration, biases held."""
-    kf, t = prep.kf, prep.t
-    a, b = kf[k0], kf[k1]
-    P = Rotation.from_quat(_prefix_products(_gyro_increments(t[a:b + 1], prep.gyro[a:b + 1], bg[k0])))
-    R_s = (Rotation.from_matrix(R[k0]) * P).as_matrix()
-    R[k0 + 1:k1 + 1] = R_s[kf[k0 + 1:k1 + 1] - a]
-    t_kf = t[kf]
+def _guess_segment(prep: _Prepared, meas: _Measurements, s: dict[str, np.ndarray], k0: int, k1: int) -> None:
+    """Fill keyframes ``k0 + 1 .. k1`` of ``s`` (R, v, p, bg, ba) in place from the solved state at ``k0``:
+    attitudes by gyro integration with ``bg[k0]``, velocities from the measurements, positions by the
+    trapezoid, biases held."""
+    kf, t_kf = prep.kf, prep.t_kf
+    R_s = _attitudes(prep.imu, int(kf[k0]), int(kf[k1]), s["R"][k0], s["bg"][k0])
+    s["R"][k0 + 1:k1 + 1] = R_s[kf[k0 + 1:k1 + 1] - kf[k0]]
     sel = (meas.i <= k1) & (meas.j >= k0)
     if np.any(sel):
-        psi = yaw_rad(R[meas.i[sel]])
-        v_c = np.einsum("bij,bj->bi", rot_z(psi), meas.z[sel])
-        t_c = 0.5 * (t_kf[meas.i[sel]] + t_kf[meas.j[sel]])
-        order = np.argsort(t_c, kind="stable")
-        t_c, v_c = t_c[order], v_c[order]
-        keep = np.concatenate([[True], np.diff(t_c) > 0])
-        tq = t_kf[k0 + 1:k1 + 1]
-        v[k0 + 1:k1 + 1] = np.stack([np.interp(tq, t_c[keep], v_c[keep, d]) for d in range(3)], axis=1)
+        s["v"][k0 + 1:k1 + 1] = _measured_velocities(t_kf, s["R"], meas, sel, t_kf[k0 + 1:k1 + 1])
     else:
-        v[k0 + 1:k1 + 1] = v[k0]
-    vv = v[k0:k1 + 1]
-    p[k0 + 1:k1 + 1] = p[k0] + np.cumsum(0.5 * (vv[1:] + vv[:-1]) * np.diff(t_kf[k0:k1 + 1])[:, None], axis=0)
-    bg[k0 + 1:k1 + 1] = bg[k0]
-    ba[k0 + 1:k1 + 1] = ba[k0]
+        s["v"][k0 + 1:k1 + 1] = s["v"][k0]
+    s["p"][k0:k1 + 1] = _trapezoid_positions(s["p"][k0], t_kf[k0:k1 + 1], s["v"][k0:k1 + 1])
+    s["bg"][k0 + 1:k1 + 1] = s["bg"][k0]
+    s["ba"][k0 + 1:k1 + 1] = s["ba"][k0]
 
 
-def _chunked_initial_values(gb: "_GraphBuilder", prep: _Prepared, cfg: SmootherConfig, meas: _Measurements):
+def _chunk_marginal(gb: _GraphBuilder, graph, result, k0: int, k1: int) -> list:
+    """The chunk's joint Gaussian marginal on X, V, B(k1) as linear-container factors (QR elimination:
+    Cholesky fails on these stiff chains)."""
+    gtsam = gb.gtsam
+    elim = gtsam.Ordering()
+    for k in range(k0, k1):
+        for key in (gb.X(k), gb.V(k), gb.B(k)):
+            elim.push_back(key)
+    _, marginal = graph.linearize(result).eliminatePartialSequential(elim, gtsam.EliminateQR)
+    lin = gtsam.Values()
+    lin.insert(gb.X(k1), result.atPose3(gb.X(k1)))
+    lin.insert(gb.V(k1), result.atVector(gb.V(k1)))
+    lin.insert(gb.B(k1), result.atConstantBias(gb.B(k1)))
+    return [gtsam.LinearContainerFactor(marginal.at(n), lin) for n in range(marginal.size())
+            if marginal.at(n) is not None]
+
+
+def _solve_chunk(gb: _GraphBuilder, meas: _Measurements, s: dict[str, np.ndarray], k0: int, k1: int,
+                 anchor: list | None, sub: SmootherConfig):
+    """A few LM iterations on chunk ``[k0, k1]``: its IMU factors, the network factors inside it and the
+    priors (``anchor is None``) or the previous chunk's marginal; the solution goes into ``s``."""
+    gtsam = gb.gtsam
+    graph = gtsam.NonlinearFactorGraph()
+    for f in gb.prior_factors() if anchor is None else anchor:
+        graph.add(f)
+    b0 = gtsam.imuBias.ConstantBias(s["ba"][k0], s["bg"][k0])
+    for k in range(k0, k1):
+        for f in gb.imu_factors(k, gb.pim(k, b0)):
+            graph.add(f)
+    for m in np.nonzero((meas.i >= k0) & (meas.j <= k1))[0]:
+        graph.add(gb.net_factor(meas, int(m)))
+    ks = range(k0, k1 + 1)
+    result = _levenberg_marquardt(graph, gb.values(ks, s["R"], s["p"], s["v"], s["bg"], s["ba"]), gb.key_dims(ks),
+                                  sub)[0]
+    gb.read(result, ks, s)
+    return graph, result
+
+
+def _chunked_initial_values(gb: _GraphBuilder, prep: _Prepared, cfg: SmootherConfig, meas: _Measurements):
     """Batch initial values solved chunk by chunk, ``(R, v, p, b_g, b_a)`` per keyframe.
 
-    Chunk ``[k0, k1]`` (``init_chunk_s``) starts from the solved state at ``k0``: orientation by gyro
-    integration with the *estimated* gyro bias, velocity from the measurements, positions integrated
-    (:func:`_guess_segment`); then LM (``init_chunk_iterations``) on the chunk's IMU factors, its
-    network factors (both ends inside the chunk) and, at ``k0``, the priors (first chunk) or the
-    joint Gaussian marginal of ``X, V, B(k0)`` from the previous chunk (a sliding-window filter;
-    measurements straddling a chunk boundary are left out of the initialisation only).
-
-    Why: integrating the gyroscope over the whole sequence with the initial bias estimate (what
-    ``init_chunk_s = 0`` does) is only good with a rest-calibrated gyro. EuRoC starts in flight
-    (no rest: bias prior mean 0) and its ADIS16448 has ~0.08 rad/s of bias: the guess was off by
-    radians in attitude after a minute, the initial cost 2.8e9 and LM stopped after 50 iterations
-    at a 12 m ATE on MH_03_medium. Solved chunks re-seed the attitude and carry the bias forward.
+    Chunk ``[k0, k1]`` (``init_chunk_s``; no short last chunk) starts from the solved state at ``k0``
+    (:func:`_guess_segment`), then :func:`_solve_chunk`; its marginal on ``X, V, B(k1)`` anchors the
+    next chunk (a sliding-window filter; measurements straddling a boundary are left out here only).
     """
-    import gtsam
-
-    X, V, B = gb.X, gb.V, gb.B
     K = prep.kf.shape[0]
-    R = np.zeros((K, 3, 3))
-    v = np.zeros((K, 3))
-    p = np.zeros((K, 3))
-    bg = np.zeros((K, 3))
-    ba = np.zeros((K, 3))
-    R[0], v[0], p[0], bg[0] = prep.R0, prep.v0, prep.p0, prep.bias_g0
+    st = prep.st
+    s = {"R": np.zeros((K, 3, 3)), "v": np.zeros((K, 3)), "p": np.zeros((K, 3)), "bg": np.zeros((K, 3)),
+         "ba": np.zeros((K, 3))}
+    s["R"][0], s["v"][0], s["p"][0], s["bg"][0], s["ba"][0] = (st.R_wb, st.v_w_m_s, st.p_w_m, st.b_g_rad_s,
+                                                               st.b_a_m_s2)
     L = max(1, int(round(cfg.init_chunk_s / cfg.keyframe_dt_s)))
     sub = dataclasses.replace(cfg, max_iterations=int(cfg.init_chunk_iterations))
     anchor = None
@@ -806,131 +807,30 @@ def _chunked_initial_values(gb: "_GraphBuilder", prep: _Prepared, cfg: SmootherC
     while k0 < K - 1:
         k1 = min(K - 1, k0 + L)
         if K - 1 - k1 < L // 2:
-            k1 = K - 1  # no short last chunk
-        _guess_segment(prep, meas, R, v, p, bg, ba, k0, k1)
-        graph = gtsam.NonlinearFactorGraph()
-        for f in gb.prior_factors() if anchor is None else anchor:
-            graph.add(f)
-        b0 = gtsam.imuBias.ConstantBias(ba[k0], bg[k0])
-        for k in range(k0, k1):
-            for f in gb.imu_factors(k, gb.pim(k, b0)):
-                graph.add(f)
-        for m in np.nonzero((meas.i >= k0) & (meas.j <= k1))[0]:
-            graph.add(gb.net_factor(meas, int(m)))
-        values = gtsam.Values()
-        for k in range(k0, k1 + 1):
-            values.insert(X(k), gtsam.Pose3(gtsam.Rot3(R[k]), p[k]))
-            values.insert(V(k), v[k])
-            values.insert(B(k), gtsam.imuBias.ConstantBias(ba[k], bg[k]))
-        key_dims = ([(X(k), 6) for k in range(k0, k1 + 1)] + [(V(k), 3) for k in range(k0, k1 + 1)]
-                    + [(B(k), 6) for k in range(k0, k1 + 1)])
-        result = _levenberg_marquardt(graph, values, key_dims, sub)[0]
-        for k in range(k0, k1 + 1):
-            P = result.atPose3(X(k))
-            R[k], p[k] = P.rotation().matrix(), P.translation()
-            v[k] = result.atVector(V(k))
-            b = result.atConstantBias(B(k))
-            bg[k], ba[k] = b.gyroscope(), b.accelerometer()
+            k1 = K - 1
+        _guess_segment(prep, meas, s, k0, k1)
+        graph, result = _solve_chunk(gb, meas, s, k0, k1, anchor, sub)
         if k1 < K - 1:
-            # marginal on X, V, B(k1): eliminate the rest (QR: Cholesky fails on these stiff chains)
-            elim = gtsam.Ordering()
-            for k in range(k0, k1):
-                for key in (X(k), V(k), B(k)):
-                    elim.push_back(key)
-            _, marginal = graph.linearize(result).eliminatePartialSequential(elim, gtsam.EliminateQR)
-            lin = gtsam.Values()
-            lin.insert(X(k1), result.atPose3(X(k1)))
-            lin.insert(V(k1), result.atVector(V(k1)))
-            lin.insert(B(k1), result.atConstantBias(B(k1)))
-            anchor = [gtsam.LinearContainerFactor(marginal.at(n), lin) for n in range(marginal.size())
-                      if marginal.at(n) is not None]
+            anchor = _chunk_marginal(gb, graph, result, k0, k1)
         k0 = k1
-    return R, v, p, bg, ba
+    return s["R"], s["v"], s["p"], s["bg"], s["ba"]
 
 
-def _sigmas_from_cov(R: np.ndarray, cov6: np.ndarray) -> tuple[np.ndarray, float]:
-    """World-axis position sigmas and yaw sigma from a Pose3 marginal (body tangent [rot, trans])."""
-    P = R @ cov6[3:, 3:] @ R.T
-    a, b = R[1, 0], R[0, 0]
-    r2 = a * a + b * b
-    if r2 > _YAW_EPS:
-        J = np.array([0.0, a * R[0, 2] - b * R[1, 2], b * R[1, 1] - a * R[0, 1]]) / r2
-        yaw_var = float(J @ cov6[:3, :3] @ J)
-    else:
-        yaw_var = float("nan")
-    return np.sqrt(np.maximum(np.diag(P), 0.0)), math.sqrt(max(yaw_var, 0.0))
-
-
-def _progress(iterable, enabled: bool, total: int, desc: str):
-    if not enabled:
-        return iterable
-    try:
-        from tqdm import tqdm
-    except ImportError:  # pragma: no cover
-        return iterable
-    return tqdm(iterable, total=total, desc=desc, leave=False)
-
-
-# ----------------------------------------------------------------------------------------------
-# Entry point
-# ----------------------------------------------------------------------------------------------
-
-def run_smoother(seq: Sequence, source: MeasurementSource, config: SmootherConfig = SmootherConfig(),
-                 mode: str = "batch", init: str = "gt", progress: bool = False) -> SmootherResult:
-    """Smooth ``seq`` with the measurements of ``source``; see the module docstring.
-
-    ``mode``: ``"batch"`` (Levenberg-Marquardt over the whole sequence) or ``"fixed_lag"``
-    (``IncrementalFixedLagSmoother``, causal per-keyframe output). ``init``: ``"gt"`` (first
-    ground-truth pose), ``"static"`` (accelerometer levelling at rest, no ground truth) or
-    ``"device"`` (as static, yaw from the device's orientation).
-    Raises :class:`LioError` for bad input (no ground truth for ``init="gt"``, a sequence shorter
-    than one window, an unknown mode); numerical and source failures are reported in ``status``.
-    """
-    if mode not in ("batch", "fixed_lag"):
-        raise LioError(f"must be 'batch' or 'fixed_lag', got {mode!r}", field="mode")
-    cfg = config
-    t_start = time.perf_counter()
-    prep = _prepare(seq, cfg, init)
-    counters = dict(prep.counters)
-    counters["keyframes"] = int(prep.kf.shape[0])
-    i_req, j_req, n_gap = _request_pairs(prep, cfg)
-    counters["meas_requested"] = int(i_req.shape[0])
-    counters["meas_skipped_gap"] = n_gap
-
-    needs_imu = bool(getattr(source, "needs_imu", False))
-    R_samples = _sample_orientations(prep)
-    R_windows = R_samples
-    if needs_imu and cfg.window_orientation == "device":
-        if seq.device_q_wb_xyzw is None:
-            raise LioError("window_orientation='device' needs device/q_xyzw", path=seq.name, field="device/q_xyzw")
-        good = np.isfinite(seq.imu.t_s) & np.all(np.isfinite(seq.imu.gyro_rad_s), axis=1) & np.all(
-            np.isfinite(seq.imu.acc_m_s2), axis=1)
-        R_windows = Rotation.from_quat(np.asarray(seq.device_q_wb_xyzw)[good]).as_matrix()
-    meas, src_status = _query_source(source, prep, cfg, i_req, j_req, R_windows, seq, counters)
-    timings = {"prepare_s": time.perf_counter() - t_start}
-
-    if mode == "batch":
-        res = _run_batch(prep, cfg, meas, R_samples, counters, timings, progress, init)
-        for _ in range(cfg.window_refine_passes if needs_imu and not src_status else 0):
-            if not res.ok:
-                break
-            R_new = _sample_orientations(prep, Rotation.from_quat(res.q_wb_xyzw).as_matrix(), res.b_g)
-            meas, src_status = _query_source(source, prep, cfg, i_req, j_req, R_new, seq, counters)
-            if src_status:
-                break
-            res = _run_batch(prep, cfg, meas, R_new, counters, timings, progress, init)
-    else:
-        res = _run_fixed_lag(prep, cfg, meas, counters, timings, progress, init)
-    if src_status:
-        res.status = src_status
-    res.warnings = list(prep.warnings) + res.warnings
-    res.timings_s["total_s"] = time.perf_counter() - t_start
-    return res
-
-
-def _empty_arrays(K: int) -> dict[str, np.ndarray]:
-    return {"p": np.full((K, 3), np.nan), "v": np.full((K, 3), np.nan), "q": np.full((K, 4), np.nan),
-            "bg": np.full((K, 3), np.nan), "ba": np.full((K, 3), np.nan)}
+def _initial_values(gb: _GraphBuilder, prep: _Prepared, cfg: SmootherConfig, meas: _Measurements,
+                    R_samples: np.ndarray, counters: dict[str, int], warnings: list[str]):
+    """Batch initial values: chunked unless the single-pass guess is trusted (or the chunks fail)."""
+    drift = prep.bias_g0_sigma * float(prep.imu.t_s[-1] - prep.st.t_s)
+    counters["init_chunked"] = int(cfg.init_chunk_s > 0 and drift >= cfg.init_max_drift_rad)
+    if counters["init_chunked"]:
+        try:
+            vals = _chunked_initial_values(gb, prep, cfg, meas)
+            if not all(np.all(np.isfinite(x)) for x in vals):
+                raise RuntimeError("non-finite chunk solution")
+            return vals
+        except Exception as exc:  # noqa: BLE001 - fall back to the integrated guess
+            warnings.append(f"chunked initialisation failed ({exc.__class__.__name__}); "
+                            "initial values from gyro integration")
+    return _initial_states(prep, meas, R_samples)
 
 
 def _levenberg_marquardt(graph, values, key_dims, cfg: SmootherConfig):
@@ -987,59 +887,38 @@ def _levenberg_marquardt(graph, values, key_dims, cfg: SmootherConfig):
     return values, err, iterations, converged, used_qr
 
 
-def _run_batch(prep: _Prepared, cfg: SmootherConfig, meas: _Measurements, R_samples: np.ndarray,
-               counters: dict[str, int], timings: dict[str, float], progress: bool, init: str) -> SmootherResult:
-    import gtsam
+# ----------------------------------------------------------------------------------------------
+# Batch
+# ----------------------------------------------------------------------------------------------
 
-    t0 = time.perf_counter()
-    gb = _GraphBuilder(prep, cfg)
-    X, V, B = gb.X, gb.V, gb.B
-    K = prep.kf.shape[0]
+def _empty_arrays(K: int) -> dict[str, np.ndarray]:
+    return {"p": np.full((K, 3), np.nan), "v": np.full((K, 3), np.nan), "q": np.full((K, 4), np.nan),
+            "bg": np.full((K, 3), np.nan), "ba": np.full((K, 3), np.nan)}
+
+
+def _first_line(exc: Exception) -> str:
+    s = str(exc).strip()
+    return s.splitlines()[0] if s else ""
+
+
+def _batch_graph(gb: _GraphBuilder, meas: _Measurements, init_vals, progress: bool):
+    """The whole graph; each interval preintegrated about its initial bias estimate."""
+    gtsam = gb.gtsam
+    R_kf, v_kf, p_kf, bg_kf, ba_kf = init_vals
+    K = R_kf.shape[0]
     graph = gtsam.NonlinearFactorGraph()
     for f in gb.prior_factors():
         graph.add(f)
-    warnings: list[str] = []
-    timings = dict(timings)
-    counters = dict(counters)
-    t_init = time.perf_counter()
-    R_kf = None
-    drift = prep.bias_g0_sigma * float(prep.t[-1] - prep.t[0])
-    counters["init_chunked"] = int(cfg.init_chunk_s > 0 and drift >= cfg.init_max_drift_rad)
-    if counters["init_chunked"]:
-        try:
-            R_kf, v_kf, p_kf, bg_kf, ba_kf = _chunked_initial_values(gb, prep, cfg, meas)
-            if not all(np.all(np.isfinite(x)) for x in (R_kf, v_kf, p_kf, bg_kf, ba_kf)):
-                raise RuntimeError("non-finite chunk solution")
-        except Exception as exc:  # noqa: BLE001 - fall back to the integrated guess
-            R_kf = None
-            warnings.append(f"chunked initialisation failed ({exc.__class__.__name__}); "
-                            "initial values from gyro integration")
-    if R_kf is None:
-        R_kf, v_kf, p_kf = _initial_states(prep, meas, R_samples)
-        bg_kf = np.tile(prep.bias_g0, (K, 1))
-        ba_kf = np.zeros((K, 3))
-    timings["init_s"] = time.perf_counter() - t_init
-    # preintegrate each interval about its initial bias estimate, not the prior mean (EuRoC: 0.08 rad/s
-    # from a zero prior); the first-order correction had coped (same optimum on MH_03), this is margin
     for k in _progress(range(K - 1), progress, K - 1, "imu factors"):
-        pim = gb.pim(k, gtsam.imuBias.ConstantBias(ba_kf[k], bg_kf[k]))
-        for f in gb.imu_factors(k, pim):
+        for f in gb.imu_factors(k, gb.pim(k, gtsam.imuBias.ConstantBias(ba_kf[k], bg_kf[k]))):
             graph.add(f)
     for m in range(meas.z.shape[0]):
         graph.add(gb.net_factor(meas, m))
-    values = gtsam.Values()
-    for k in range(K):
-        values.insert(X(k), gtsam.Pose3(gtsam.Rot3(R_kf[k]), p_kf[k]))
-        values.insert(V(k), v_kf[k])
-        values.insert(B(k), gtsam.imuBias.ConstantBias(ba_kf[k], bg_kf[k]))
-    counters["imu_factors"] = int(np.sum(prep.interval_kind != 2))
-    counters["net_factors"] = int(meas.z.shape[0])
-    counters["factors"] = int(graph.size())
-    counters["variables"] = int(values.size())
-    timings["build_s"] = time.perf_counter() - t0 - timings["init_s"]
+    return graph, gb.values(range(K), R_kf, p_kf, v_kf, bg_kf, ba_kf)
 
-    t1 = time.perf_counter()
-    key_dims = [(X(k), 6) for k in range(K)] + [(V(k), 3) for k in range(K)] + [(B(k), 6) for k in range(K)]
+
+def _optimize(graph, values, key_dims, cfg: SmootherConfig, counters: dict[str, int]):
+    """LM with failures as a status: ``(result, final_error, initial_error, iterations, status)``."""
     try:
         initial_error = float(graph.error(values))
     except Exception:  # noqa: BLE001
@@ -1047,140 +926,257 @@ def _run_batch(prep: _Prepared, cfg: SmootherConfig, meas: _Measurements, R_samp
     try:
         result, final_error, iterations, converged, used_qr = _levenberg_marquardt(graph, values, key_dims, cfg)
         counters["lm_qr_fallback"] = int(used_qr)
-        status = "ok" if converged else "max_iterations"
+        return result, final_error, initial_error, iterations, "ok" if converged else "max_iterations"
     except Exception as exc:  # noqa: BLE001 - IndeterminantLinearSystemException etc.
-        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-        status = f"optimizer_failed: {exc.__class__.__name__}: {msg}"
-        result, final_error, iterations = values, initial_error, 0
         counters["lm_qr_fallback"] = 1
-    timings["optimize_s"] = time.perf_counter() - t1
+        status = f"optimizer_failed: {exc.__class__.__name__}: {_first_line(exc)}"
+        return values, initial_error, initial_error, 0, status
 
+
+def _batch_marginals(gb: _GraphBuilder, graph, result, K: int, cfg: SmootherConfig):
+    """Position and yaw sigmas of every ``marginals_every``-th keyframe (NaN elsewhere) and a status suffix."""
+    p_sig, yaw_sig = np.full((K, 3), np.nan), np.full(K, np.nan)
+    try:
+        marg = gb.gtsam.Marginals(graph, result)
+        for k in range(0, K, cfg.marginals_every):
+            R = result.atPose3(gb.X(k)).rotation().matrix()
+            p_sig[k], yaw_sig[k] = _sigmas_from_cov(R, marg.marginalCovariance(gb.X(k)))
+    except Exception as exc:  # noqa: BLE001
+        return p_sig, yaw_sig, f"; marginals_failed: {exc.__class__.__name__}"
+    return p_sig, yaw_sig, ""
+
+
+def _run_batch(prep: _Prepared, cfg: SmootherConfig, meas: _Measurements, R_samples: np.ndarray,
+               counters: dict[str, int], timings: dict[str, float], progress: bool, init: str) -> SmootherResult:
+    t0 = time.perf_counter()
+    gb = _GraphBuilder(prep, cfg)
+    K = prep.kf.shape[0]
+    warnings: list[str] = []
+    timings, counters = dict(timings), dict(counters)
+    init_vals = _initial_values(gb, prep, cfg, meas, R_samples, counters, warnings)
+    timings["init_s"] = time.perf_counter() - t0
+    graph, values = _batch_graph(gb, meas, init_vals, progress)
+    counters["imu_factors"] = int(np.sum(prep.interval_kind != 2))
+    counters["net_factors"] = int(meas.z.shape[0])
+    counters["factors"] = int(graph.size())
+    counters["variables"] = int(values.size())
+    timings["build_s"] = time.perf_counter() - t0 - timings["init_s"]
+    t1 = time.perf_counter()
+    result, final_error, initial_error, iterations, status = _optimize(graph, values, gb.key_dims(range(K)), cfg,
+                                                                      counters)
+    timings["optimize_s"] = time.perf_counter() - t1
     out = _empty_arrays(K)
-    for k in range(K):
-        P = result.atPose3(X(k))
-        out["p"][k] = P.translation()
-        out["q"][k] = Rotation.from_matrix(P.rotation().matrix()).as_quat()
-        out["v"][k] = result.atVector(V(k))
-        b = result.atConstantBias(B(k))
-        out["bg"][k] = b.gyroscope()
-        out["ba"][k] = b.accelerometer()
+    gb.read(result, range(K), out)
     p_sig = yaw_sig = None
     if cfg.marginals and status in ("ok", "max_iterations"):
         t2 = time.perf_counter()
-        p_sig = np.full((K, 3), np.nan)
-        yaw_sig = np.full(K, np.nan)
-        try:
-            marg = gtsam.Marginals(graph, result)
-            for k in list(range(0, K, cfg.marginals_every)):
-                R = result.atPose3(X(k)).rotation().matrix()
-                p_sig[k], yaw_sig[k] = _sigmas_from_cov(R, marg.marginalCovariance(X(k)))
-        except Exception as exc:  # noqa: BLE001
-            status = f"{status}; marginals_failed: {exc.__class__.__name__}"
+        p_sig, yaw_sig, suffix = _batch_marginals(gb, graph, result, K, cfg)
+        status += suffix
         timings["marginals_s"] = time.perf_counter() - t2
-    return SmootherResult("batch", init, prep.t[prep.kf].copy(), out["p"], out["v"], out["q"], out["bg"], out["ba"],
+    return SmootherResult("batch", init, prep.t_kf.copy(), out["p"], out["v"], out["q"], out["bg"], out["ba"],
                           status, counters, final_error, initial_error, iterations, timings, p_sig, yaw_sig,
                           warnings=warnings)
 
 
-def _run_fixed_lag(prep: _Prepared, cfg: SmootherConfig, meas: _Measurements, counters: dict[str, int],
-                   timings: dict[str, float], progress: bool, init: str) -> SmootherResult:
-    import gtsam
+# ----------------------------------------------------------------------------------------------
+# Fixed lag
+# ----------------------------------------------------------------------------------------------
 
-    t0 = time.perf_counter()
-    gb = _GraphBuilder(prep, cfg)
-    X, V, B = gb.X, gb.V, gb.B
-    K = prep.kf.shape[0]
-    t_kf = prep.t[prep.kf]
-    isam = gtsam.ISAM2Params()
-    isam.setRelinearizeThreshold(cfg.isam_relinearize_threshold)
-    isam.relinearizeSkip = int(cfg.isam_relinearize_skip)
-    isam.setFactorization("QR")  # Cholesky hits IndeterminantLinearSystem on these stiff IMU chains
-    smoother = gtsam.IncrementalFixedLagSmoother(float(cfg.lag_s), isam)
-    by_j: dict[int, list[int]] = {}
-    for m in range(meas.z.shape[0]):
-        by_j.setdefault(int(meas.j[m]), []).append(m)
+class _FixedLag:
+    """IncrementalFixedLagSmoother over iSAM2 (QR) fed one keyframe at a time, with its outputs."""
 
-    out = _empty_arrays(K)
-    lag_p = np.full((K, 3), np.nan)
-    lag_q = np.full((K, 4), np.nan)
-    p_sig = np.full((K, 3), np.nan) if cfg.marginals else None
-    yaw_sig = np.full(K, np.nan) if cfg.marginals else None
-    status = "ok"
-    n_factors = 0
-    pose = gtsam.Pose3(gtsam.Rot3(prep.R0), prep.p0)
-    vel = np.array(prep.v0, dtype=float)
-    bias = gb.bias_hat
-    next_lagged = 0
-    total_error = 0.0
+    def __init__(self, gb: _GraphBuilder, meas: _Measurements, cfg: SmootherConfig):
+        gtsam = gb.gtsam
+        self.gb, self.meas, self.cfg = gb, meas, cfg
+        isam = gtsam.ISAM2Params()
+        isam.setRelinearizeThreshold(cfg.isam_relinearize_threshold)
+        isam.relinearizeSkip = int(cfg.isam_relinearize_skip)
+        isam.setFactorization("QR")  # Cholesky hits IndeterminantLinearSystem on these stiff IMU chains
+        self.smoother = gtsam.IncrementalFixedLagSmoother(float(cfg.lag_s), isam)
+        self.by_j: dict[int, list[int]] = {}
+        for m in range(meas.z.shape[0]):
+            self.by_j.setdefault(int(meas.j[m]), []).append(m)
+        self.t_kf = gb.prep.t_kf
+        K = self.t_kf.shape[0]
+        self.out = _empty_arrays(K)
+        self.lag_p, self.lag_q = np.full((K, 3), np.nan), np.full((K, 4), np.nan)
+        self.p_sig = np.full((K, 3), np.nan) if cfg.marginals else None
+        self.yaw_sig = np.full(K, np.nan) if cfg.marginals else None
+        st = gb.prep.st
+        self.pose = gtsam.Pose3(gtsam.Rot3(st.R_wb), st.p_w_m)
+        self.vel = np.array(st.v_w_m_s, dtype=float)
+        self.bias = gb.bias_hat
+        self.n_factors = 0
+        self.next_lagged = 0
 
-    def read_lagged(upto_time: float, final: bool = False):
-        nonlocal next_lagged
-        while next_lagged < K and (final or t_kf[next_lagged] < upto_time + 1e-6):
+    def add(self, k: int) -> None:
+        """Keyframe k: its IMU factor (about the current bias), its measurements, the pim prediction as
+        its initial value; one update; the estimate of k into the outputs."""
+        gb, gtsam = self.gb, self.gb.gtsam
+        factors = gtsam.NonlinearFactorGraph()
+        if k == 0:
+            for f in gb.prior_factors():
+                factors.add(f)
+        else:
+            pim = gb.pim(k - 1, self.bias)
+            for f in gb.imu_factors(k - 1, pim):
+                factors.add(f)
+            if pim is not None:
+                nav = pim.predict(gtsam.NavState(self.pose, self.vel), self.bias)
+                self.pose, self.vel = nav.pose(), np.asarray(nav.velocity())
+        for m in self.by_j.get(k, []):
+            factors.add(gb.net_factor(self.meas, m))
+        values = gtsam.Values()
+        values.insert(gb.X(k), self.pose)
+        values.insert(gb.V(k), self.vel)
+        values.insert(gb.B(k), self.bias)
+        t = float(self.t_kf[k])
+        self.n_factors += int(factors.size())
+        self.smoother.update(factors, values, {gb.X(k): t, gb.V(k): t, gb.B(k): t})
+        for _ in range(self.cfg.fixed_lag_extra_iterations):
+            self.smoother.update()
+        self._store(k)
+
+    def _store(self, k: int) -> None:
+        gb, sm = self.gb, self.smoother
+        self.pose = sm.calculateEstimatePose3(gb.X(k))
+        self.vel = np.asarray(sm.calculateEstimateVector(gb.V(k)))
+        self.bias = sm.calculateEstimateConstantBias(gb.B(k))
+        R = self.pose.rotation().matrix()
+        self.out["p"][k] = self.pose.translation()
+        self.out["q"][k] = Rotation.from_matrix(R).as_quat()
+        self.out["v"][k] = self.vel
+        self.out["bg"][k] = self.bias.gyroscope()
+        self.out["ba"][k] = self.bias.accelerometer()
+        if self.cfg.marginals and k % self.cfg.marginals_every == 0:
+            self.p_sig[k], self.yaw_sig[k] = _sigmas_from_cov(R, sm.marginalCovariance(gb.X(k)))
+
+    def read_lagged(self, upto_time: float | None) -> None:
+        """Each keyframe's estimate just before it leaves the window (``None``: all remaining ones)."""
+        K = self.t_kf.shape[0]
+        while self.next_lagged < K and (upto_time is None or self.t_kf[self.next_lagged] < upto_time + 1e-6):
             try:
-                P = smoother.calculateEstimatePose3(X(next_lagged))
-                lag_p[next_lagged] = P.translation()
-                lag_q[next_lagged] = Rotation.from_matrix(P.rotation().matrix()).as_quat()
+                P = self.smoother.calculateEstimatePose3(self.gb.X(self.next_lagged))
+                self.lag_p[self.next_lagged] = P.translation()
+                self.lag_q[self.next_lagged] = Rotation.from_matrix(P.rotation().matrix()).as_quat()
             except Exception:  # noqa: BLE001 - already marginalised: keep NaN
                 pass
-            next_lagged += 1
-            if final and next_lagged >= K:
-                break
+            self.next_lagged += 1
 
-    k_done = -1
+    def window_error(self) -> float:
+        try:
+            return float(self.smoother.getFactors().error(self.smoother.calculateEstimate()))
+        except Exception:  # noqa: BLE001
+            return float("nan")
+
+
+def _run_fixed_lag(prep: _Prepared, cfg: SmootherConfig, meas: _Measurements, counters: dict[str, int],
+                   timings: dict[str, float], progress: bool, init: str) -> SmootherResult:
+    t0 = time.perf_counter()
+    fl = _FixedLag(_GraphBuilder(prep, cfg), meas, cfg)
+    K = prep.kf.shape[0]
+    status, k_done = "ok", -1
     try:
         for k in _progress(range(K), progress, K, "fixed-lag"):
-            factors = gtsam.NonlinearFactorGraph()
-            values = gtsam.Values()
-            if k == 0:
-                for f in gb.prior_factors():
-                    factors.add(f)
-            else:
-                pim = gb.pim(k - 1, bias)  # linearised about the current bias estimate
-                for f in gb.imu_factors(k - 1, pim):
-                    factors.add(f)
-                if pim is not None:
-                    nav = pim.predict(gtsam.NavState(pose, vel), bias)
-                    pose, vel = nav.pose(), np.asarray(nav.velocity())
-            for m in by_j.get(k, []):
-                factors.add(gb.net_factor(meas, m))
-            values.insert(X(k), pose)
-            values.insert(V(k), vel)
-            values.insert(B(k), bias)
-            stamps = {X(k): float(t_kf[k]), V(k): float(t_kf[k]), B(k): float(t_kf[k])}
-            n_factors += int(factors.size())
-            smoother.update(factors, values, stamps)
-            for _ in range(cfg.fixed_lag_extra_iterations):
-                smoother.update()
-            pose = smoother.calculateEstimatePose3(X(k))
-            vel = np.asarray(smoother.calculateEstimateVector(V(k)))
-            bias = smoother.calculateEstimateConstantBias(B(k))
-            out["p"][k] = pose.translation()
-            out["q"][k] = Rotation.from_matrix(pose.rotation().matrix()).as_quat()
-            out["v"][k] = vel
-            out["bg"][k] = bias.gyroscope()
-            out["ba"][k] = bias.accelerometer()
-            if cfg.marginals and k % cfg.marginals_every == 0:
-                p_sig[k], yaw_sig[k] = _sigmas_from_cov(pose.rotation().matrix(), smoother.marginalCovariance(X(k)))
+            fl.add(k)
             if k + 1 < K:
-                read_lagged(float(t_kf[k + 1]) - cfg.lag_s)
+                fl.read_lagged(float(fl.t_kf[k + 1]) - cfg.lag_s)
             k_done = k
-        read_lagged(0.0, final=True)
-        try:
-            est = smoother.calculateEstimate()
-            total_error = float(smoother.getFactors().error(est))
-        except Exception:  # noqa: BLE001
-            total_error = float("nan")
+        fl.read_lagged(None)
+        total_error = fl.window_error()
     except Exception as exc:  # noqa: BLE001 - IndeterminantLinearSystemException etc.
-        msg = str(exc).strip().splitlines()[0] if str(exc) else ""
-        status = f"optimizer_failed: at keyframe {k_done + 1}: {exc.__class__.__name__}: {msg}"
+        status = f"optimizer_failed: at keyframe {k_done + 1}: {exc.__class__.__name__}: {_first_line(exc)}"
         total_error = float("nan")
     counters = dict(counters)
     counters["imu_factors"] = int(np.sum(prep.interval_kind != 2))
     counters["net_factors"] = int(meas.z.shape[0])
-    counters["factors"] = n_factors
+    counters["factors"] = fl.n_factors
     counters["variables"] = 3 * K
     timings = dict(timings)
     timings["optimize_s"] = time.perf_counter() - t0
-    return SmootherResult("fixed_lag", init, t_kf.copy(), out["p"], out["v"], out["q"], out["bg"], out["ba"], status,
+    o = fl.out
+    return SmootherResult("fixed_lag", init, fl.t_kf.copy(), o["p"], o["v"], o["q"], o["bg"], o["ba"], status,
                           counters, total_error, float("nan"), K * (1 + cfg.fixed_lag_extra_iterations), timings,
-                          p_sig, yaw_sig, lag_p, lag_q)
+                          fl.p_sig, fl.yaw_sig, fl.lag_p, fl.lag_q)
+
+
+def _sigmas_from_cov(R: np.ndarray, cov6: np.ndarray) -> tuple[np.ndarray, float]:
+    """World-axis position sigmas and yaw sigma from a Pose3 marginal (body tangent [rot, trans])."""
+    P = R @ cov6[3:, 3:] @ R.T
+    a, b = R[1, 0], R[0, 0]
+    r2 = a * a + b * b
+    if r2 > _YAW_EPS:
+        J = np.array([0.0, a * R[0, 2] - b * R[1, 2], b * R[1, 1] - a * R[0, 1]]) / r2
+        yaw_var = float(J @ cov6[:3, :3] @ J)
+    else:
+        yaw_var = float("nan")
+    return np.sqrt(np.maximum(np.diag(P), 0.0)), math.sqrt(max(yaw_var, 0.0))
+
+
+def _progress(iterable, enabled: bool, total: int, desc: str):
+    if not enabled:
+        return iterable
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover
+        return iterable
+    return tqdm(iterable, total=total, desc=desc, leave=False)
+
+
+def _progress(iterable, enabled: bool, total: int, desc: str):
+    if not enabled:
+        return iterable
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover
+        return iterable
+    return tqdm(iterable, total=total, desc=desc, leave=False)
+
+
+# ----------------------------------------------------------------------------------------------
+# Entry point
+# ----------------------------------------------------------------------------------------------
+
+def run_smoother(seq: Sequence, source: MeasurementSource, config: SmootherConfig = SmootherConfig(),
+                 mode: str = "batch", init: str = "gt", progress: bool = False) -> SmootherResult:
+    """Smooth ``seq`` with the measurements of ``source``; see the module docstring.
+
+    ``mode``: ``"batch"`` (Levenberg-Marquardt over the whole sequence) or ``"fixed_lag"``
+    (``IncrementalFixedLagSmoother``, causal per-keyframe output). ``init``: ``"gt"`` (first
+    ground-truth pose), ``"static"`` (accelerometer levelling at rest, no ground truth) or
+    ``"device"`` (as static, yaw from the device's orientation).
+    Raises :class:`LioError` for bad input (no ground truth for ``init="gt"``, a sequence shorter
+    than one window, an unknown mode); numerical and source failures are reported in ``status``.
+    """
+    if mode not in ("batch", "fixed_lag"):
+        raise LioError(f"must be 'batch' or 'fixed_lag', got {mode!r}", field="mode")
+    cfg = config
+    t_start = time.perf_counter()
+    prep = _prepare(seq, cfg, init)
+    counters = dict(prep.counters)
+    counters["keyframes"] = int(prep.kf.shape[0])
+    i_req, j_req, n_gap = _request_pairs(prep, cfg)
+    counters["meas_requested"] = int(i_req.shape[0])
+    counters["meas_skipped_gap"] = n_gap
+    needs_imu = bool(getattr(source, "needs_imu", False))
+    R_samples = _sample_orientations(prep)
+    R_windows = _window_orientations(prep, cfg, seq) if needs_imu else None
+    meas, src_status = _query_source(source, prep, cfg, i_req, j_req, R_windows, counters)
+    timings = {"prepare_s": time.perf_counter() - t_start}
+    if mode == "batch":
+        res = _run_batch(prep, cfg, meas, R_samples, counters, timings, progress, init)
+        for _ in range(cfg.window_refine_passes if needs_imu and not src_status else 0):
+            if not res.ok:
+                break
+            R_new = _sample_orientations(prep, Rotation.from_quat(res.q_wb_xyzw).as_matrix(), res.b_g)
+            meas, src_status = _query_source(source, prep, cfg, i_req, j_req, R_new, counters)
+            if src_status:
+                break
+            res = _run_batch(prep, cfg, meas, R_new, counters, timings, progress, init)
+    else:
+        res = _run_fixed_lag(prep, cfg, meas, counters, timings, progress, init)
+    if src_status:
+        res.status = src_status
+    res.warnings = list(prep.warnings) + res.warnings
+    res.timings_s["total_s"] = time.perf_counter() - t_start
+    return res

@@ -50,6 +50,7 @@ from conftest import EUROC_DIR, PYSHOE_DIR, link_sources, need_real_data
 gtsam = pytest.importorskip("gtsam")
 
 from filter.ekf import EkfConfig, run_ekf  # noqa: E402
+from filter.frontend import ImuConfig  # noqa: E402
 from filter.smoother import SmootherConfig, run_smoother  # noqa: E402
 from filter.sources import OracleSource  # noqa: E402
 from lio.data.converters import convert  # noqa: E402
@@ -132,7 +133,7 @@ def _ekf(seq, dataset):
 
 
 def _smoother(seq, dataset, mode):
-    r = run_smoother(seq, PairedOracle(seq), SmootherConfig(imu_noise=PRESET[dataset]), mode=mode)
+    r = run_smoother(seq, PairedOracle(seq), SmootherConfig(imu=ImuConfig(noise=PRESET[dataset])), mode=mode)
     return r, _ate(r.t_s, r.p_w_m, seq)
 
 
@@ -202,7 +203,7 @@ def test_euroc_regression_reported_command_and_its_root_cause(sequences, euroc_o
     seq = sequences("euroc", name)
     st = load_filter_settings(None, oracle=True)
     st = replace(st, ekf=replace(st.ekf, imu_noise="euroc_adis16448"),
-                 smoother=replace(st.smoother, imu_noise="euroc_adis16448"))
+                 smoother=replace(st.smoother, imu=replace(st.smoother.imu, noise="euroc_adis16448")))
     scores = score_runs(seq, run_methods(f, seq, ["ekf", "smoother"], oracle_sigma_m_s=SIGMA, settings=st,
                                          log=lambda *a: None))["methods"]
     assert scores["smoother"]["status"] == "ok", scores

@@ -15,8 +15,10 @@ from filter.smoother import (  # noqa: E402
     network_factor,
     run_smoother,
 )
+from filter.frontend import ImuConfig  # noqa: E402
 from filter.noise import ImuNoise  # noqa: E402
 from filter.sources import OracleSource  # noqa: E402
+from lio.config import from_dict  # noqa: E402
 from lio.data.imu_model import IMU_GRADES  # noqa: E402
 from lio.data.sequence import ImuData  # noqa: E402
 from lio.data.simulator import simulate_sequence_with_truth  # noqa: E402
@@ -152,8 +154,8 @@ def test_config_validation():
         SmootherConfig(keyframe_dt_s=0.15)
     with pytest.raises(LioError, match="lag_s"):
         SmootherConfig(lag_s=1.0)
-    with pytest.raises(LioError, match="imu_noise"):
-        SmootherConfig(imu_noise="nope")
+    with pytest.raises(LioError, match="imu.noise"):
+        from_dict(SmootherConfig, {"imu": {"noise": "nope"}})
     with pytest.raises(LioError, match="init_chunk_s"):
         SmootherConfig(init_chunk_s=0.5)
     with pytest.raises(LioError, match="init_chunk_iterations"):
@@ -186,7 +188,7 @@ def test_batch_marginals(batch_result):
     r = batch_result
     q = np.isfinite(r.yaw_sigma_rad)
     assert q.sum() == len(range(0, r.t_s.shape[0], 10))
-    assert r.yaw_sigma_rad[0] == pytest.approx(SmootherConfig().prior_rot_sigma_rad, rel=0.05)
+    assert r.yaw_sigma_rad[0] == pytest.approx(SmootherConfig().init.sigma_yaw_rad, rel=0.05)
     assert np.all(np.diff(r.yaw_sigma_rad[q]) > -1e-6)  # yaw uncertainty only grows
     assert r.p_sigma_m[0].max() < 0.02 and 0.1 < r.p_sigma_m[q][-1].max() < 3.0
 
@@ -206,7 +208,7 @@ def test_fixed_lag_is_close_to_batch(walk, batch_result, fixed_lag_result):
 def test_ideal_imu_reproduces_truth():
     """Noise-free IMU, a tight IMU noise model (1/10 of the phone preset) and a 1 mm/s oracle."""
     seq, _ = simulate_sequence_with_truth("ideal", 30.0, 4, "ideal")
-    cfg = SmootherConfig(imu_noise=ImuNoise(2e-5, 2.5e-4, 1e-6, 2e-5))
+    cfg = SmootherConfig(imu=ImuConfig(noise=ImuNoise(2e-5, 2.5e-4, 1e-6, 2e-5)))
     r = run_smoother(seq, _oracle(seq, sigma=1e-3), cfg, mode="batch")
     assert r.status == "ok"
     assert _ate(r, seq) < 0.02  # measured 4 mm over a 33 m walk
@@ -222,7 +224,8 @@ def test_biases_move_toward_the_true_ones():
     model = dataclasses.replace(IMU_GRADES["phone"], gyro_scale_error_sigma=0.0, acc_scale_error_sigma=0.0,
                                 gyro_turn_on_bias_sigma_rad_s=0.01, acc_turn_on_bias_sigma_m_s2=0.2)
     seq, truth = simulate_sequence_with_truth("bias", 60.0, 5, model)
-    cfg = SmootherConfig(gyro_bias_from_rest=False, prior_gyro_bias_sigma_rad_s=0.05, prior_acc_bias_sigma_m_s2=0.5)
+    cfg = SmootherConfig(init=dataclasses.replace(SmootherConfig().init, bias_from_rest=False, sigma_b_g_rad_s=0.05,
+                                                  sigma_b_a_m_s2=0.5))
     r = run_smoother(seq, _oracle(seq), cfg, mode="batch")
     assert r.status == "ok"
     k = np.searchsorted(seq.imu.t_s, r.t_s)
@@ -462,10 +465,11 @@ def test_imu_gaps_and_bad_samples(walk):
     g[1200:1203] = np.nan
     a[1300] = np.inf
     gappy = s.replace(imu=ImuData(t[keep], g[keep], a[keep]))
-    r = run_smoother(gappy, _oracle(seq), SmootherConfig(), mode="batch")
+    # runs of up to 2 bad samples are interpolated: the 3 NaN samples make a 20 ms gap (bridged), the
+    # lone inf sample is interpolated; the 150 ms gap is bridged, the 600 ms one breaks the IMU chain
+    r = run_smoother(gappy, _oracle(seq), SmootherConfig(imu=ImuConfig(max_interp_samples=2)), mode="batch")
     c = r.counters
     assert r.status == "ok", r.status
-    # the 3 NaN samples make a 20 ms gap (inflated), the lone inf sample a 10 ms step (integrated as is)
     assert c["imu_bad_samples"] == 4 and c["imu_gaps_inflated"] == 2 and c["imu_gaps_broken"] == 1
     assert c["meas_skipped_gap"] > 0 and len(r.warnings) == 2
     assert np.all(np.isfinite(r.p_w_m)) and _ate(r, s) < 1.0
