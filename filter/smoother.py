@@ -107,6 +107,7 @@ from lio.geometry import Rotation, rot_z, so3_exp, yaw_rad
 
 __all__ = [
     "SmootherConfig",
+    "SmootherInitConfig",
     "SmootherResult",
     "network_error_and_jacobians",
     "network_factor",
@@ -115,9 +116,17 @@ __all__ = [
 
 _YAW_EPS = 1e-9
 
-#: The smoother's prior defaults (the fields not named keep the shared :class:`InitConfig` defaults).
-SMOOTHER_INIT = InitConfig(sigma_roll_pitch_rad=0.01, sigma_yaw_rad=0.01, sigma_p_m=0.01, sigma_b_g_rad_s=0.01,
-                           static_sigma_v_m_s=0.05)
+@dataclass(frozen=True)
+class SmootherInitConfig(InitConfig):
+    """:class:`~filter.frontend.InitConfig` (the same keys) with the smoother's prior defaults. The
+    shared defaults (roll/pitch 1 deg, yaw 0.1 deg, 1 mm, b_g 5e-3 rad/s) move the EuRoC oracle ATEs
+    by 10-60 % (tighter b_g prior against the ADIS16448's 0.08 rad/s bias)."""
+
+    sigma_roll_pitch_rad: float = 0.01
+    sigma_yaw_rad: float = 0.01
+    sigma_p_m: float = 0.01
+    sigma_b_g_rad_s: float = 0.01
+    static_sigma_v_m_s: float = 0.05
 
 
 @dataclass(frozen=True)
@@ -134,8 +143,8 @@ class SmootherConfig:
     """Factor covariance = scale x source covariance (TLIO uses 10 for its overlapping 20 Hz windows)."""
     imu: ImuConfig = field(default_factory=ImuConfig)
     """The sensor (noise preset, gravity, interpolation of bad samples); shared with the EKF."""
-    init: InitConfig = field(default_factory=lambda: SMOOTHER_INIT)
-    """Initial state and its prior; shared with the EKF."""
+    init: SmootherInitConfig = field(default_factory=SmootherInitConfig)
+    """Initial state and its prior: the EKF's section and keys, the smoother's defaults."""
     integration_sigma: float = 1e-4
     """Integration uncertainty of the preintegration (covariance ``sigma^2 I`` = 1e-8)."""
     robust_kernel: Literal["none", "huber", "cauchy"] = "none"

@@ -167,6 +167,39 @@ def test_config_validation():
     assert SmootherConfig(meas_rate_hz=5).meas_stride_keyframes == 2
 
 
+def test_yaml_sections_imu_and_init():
+    """The shared ``imu`` / ``init`` sections (the EKF's keys); a partial ``init`` keeps the smoother's defaults."""
+    cfg = from_dict(SmootherConfig, {"imu": {"noise": "consumer"}, "init": {"sigma_p_m": 0.5}, "max_gap_s": 0.3},
+                    where="smoother")
+    assert cfg.noise == ImuConfig(noise="consumer").densities and cfg.max_gap_s == 0.3
+    assert cfg.init.sigma_p_m == 0.5 and cfg.init.sigma_b_g_rad_s == SmootherConfig().init.sigma_b_g_rad_s
+    with pytest.raises(LioError, match="smoother.init.prior_pos_sigma_m"):
+        from_dict(SmootherConfig, {"init": {"prior_pos_sigma_m": 0.1}}, where="smoother")
+
+
+def test_prior_covariance_is_in_gtsams_body_tangent():
+    """The additive world-frame errors ``R = Exp(dtheta_w) R_hat``, ``p = p_hat + dp_w`` mapped to gtsam's
+    Pose3 tangent (checked with gtsam's own localCoordinates), velocity and ConstantBias ``[acc, gyro]``."""
+    from filter.frontend import InitialState
+    from filter.smoother import _prior_covariance
+
+    rng = np.random.default_rng(3)
+    R = Rotation.from_rotvec(rng.normal(size=3)).as_matrix()
+    p = rng.normal(size=3)
+    pose = gtsam.Pose3(gtsam.Rot3(R), p)
+    A = rng.normal(size=(15, 15))
+    P = A @ A.T
+    C = _prior_covariance(InitialState(0.0, R, np.zeros(3), p, np.zeros(3), np.zeros(3), P))
+    # M: gtsam tangent [dtheta_b, dp_b, dv, db_a, db_g] per additive error [dtheta_w, dv, dp_w, db_g, db_a]
+    M = np.zeros((15, 15))
+    for c in range(15):
+        e = np.zeros(15)
+        e[c] = 1e-6
+        q = gtsam.Pose3(gtsam.Rot3(Rotation.from_rotvec(e[:3]).as_matrix() @ R), p + e[6:9])
+        M[:, c] = np.concatenate([pose.localCoordinates(q), e[3:6], e[12:15], e[9:12]]) / 1e-6
+    np.testing.assert_allclose(C, M @ P @ M.T, rtol=1e-5, atol=1e-5 * np.abs(P).max())
+
+
 # ------------------------------------------------------------------ accuracy on a simulated walk
 
 def test_batch_is_accurate_and_beats_oracle_only(walk, batch_result):
