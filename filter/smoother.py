@@ -265,7 +265,8 @@ class SmootherResult:
     factors left in the final window, marginal factors included (fixed-lag; no initial error).
     ``counters``: keyframes, factors, variables, net/IMU factors, measurements requested / used /
     non-finite / with a bad covariance / skipped for a gap, the IMU front end's counters, bad IMU
-    samples (non-finite or gap-flagged), gaps bridged (``imu_gaps_inflated``) / chain breaks, whether an initial rest was found (and its length in ms), QR fallbacks.
+    samples (non-finite or gap-flagged), gaps bridged (``imu_gaps_inflated``) / chain breaks, whether
+    an initial rest was found (and its length in ms), QR fallbacks.
     """
 
     mode: str
@@ -482,6 +483,7 @@ def _sample_orientations(prep: _Prepared, R_kf: np.ndarray | None = None,
     if R_kf is None:
         R[k0:] = _attitudes(imu, k0, N - 1, prep.st.R_wb, prep.st.b_g_rad_s)
     else:
+        assert bg_kf is not None
         seg = np.clip(np.searchsorted(kf, np.arange(k0, N - 1), side="right") - 1, 0, kf.shape[0] - 1)
         P = _attitudes(imu, k0, N - 1, np.eye(3), bg_kf[seg])
         seg_n = np.clip(np.searchsorted(kf, np.arange(k0, N), side="right") - 1, 0, kf.shape[0] - 1)
@@ -549,7 +551,7 @@ def _query_source(source: MeasurementSource, prep: _Prepared, cfg: SmootherConfi
     t_i, t_j = prep.imu.t_s[prep.kf[i]], prep.imu.t_s[prep.kf[j]]
     W = int(round(cfg.window_s * prep.imu.imu_rate_hz))
     imu_w = yaw = None
-    if bool(getattr(source, "needs_imu", False)):
+    if bool(getattr(source, "needs_imu", False)) and R_samples is not None:
         imu_w = world_frame_imu(R_samples, prep.imu.gyro_rad_s, prep.imu.acc_m_s2)
         yaw = yaw_rad(R_samples)
     zs, covs = [], []
@@ -557,7 +559,7 @@ def _query_source(source: MeasurementSource, prep: _Prepared, cfg: SmootherConfi
     try:
         for s in range(0, i.shape[0], cfg.source_batch):
             sl = slice(s, s + cfg.source_batch)
-            imu_n = None if imu_w is None else network_frame_windows(imu_w, yaw, prep.kf[i[sl]], W)
+            imu_n = None if imu_w is None or yaw is None else network_frame_windows(imu_w, yaw, prep.kf[i[sl]], W)
             z, cov = _check_source_output(*source(t_i[sl], t_j[sl], imu_n), t_i[sl].shape[0])
             zs.append(z)
             covs.append(cov)
@@ -660,7 +662,8 @@ class _GraphBuilder:
             return [gtsam.PriorFactorPose3(X, pose, cov(C[:6, :6])), gtsam.PriorFactorVector(V, v0, cov(C[6:9, 6:9])),
                     gtsam.PriorFactorConstantBias(B, self.bias_hat, cov(C[9:, 9:]))]
         A = np.linalg.cholesky(np.linalg.inv(C)).T  # |A d|^2 = d^T C^-1 d
-        jf = gtsam.JacobianFactor(X, A[:, :6], V, A[:, 6:9], B, A[:, 9:], np.zeros(15), gtsam.noiseModel.Unit.Create(15))
+        jf = gtsam.JacobianFactor(X, A[:, :6], V, A[:, 6:9], B, A[:, 9:], np.zeros(15),
+                                  gtsam.noiseModel.Unit.Create(15))
         lin = gtsam.Values()
         lin.insert(X, pose)
         lin.insert(V, v0)
@@ -1057,7 +1060,7 @@ class _FixedLag:
         self.out["v"][k] = self.vel
         self.out["bg"][k] = self.bias.gyroscope()
         self.out["ba"][k] = self.bias.accelerometer()
-        if self.cfg.marginals and k % self.cfg.marginals_every == 0:
+        if self.p_sig is not None and self.yaw_sig is not None and k % self.cfg.marginals_every == 0:
             self.p_sig[k], self.yaw_sig[k] = _sigmas_from_cov(R, sm.marginalCovariance(gb.X(k)))
 
     def read_lagged(self, upto_time: float | None) -> None:
@@ -1120,16 +1123,6 @@ def _sigmas_from_cov(R: np.ndarray, cov6: np.ndarray) -> tuple[np.ndarray, float
     else:
         yaw_var = float("nan")
     return np.sqrt(np.maximum(np.diag(P), 0.0)), math.sqrt(max(yaw_var, 0.0))
-
-
-def _progress(iterable, enabled: bool, total: int, desc: str):
-    if not enabled:
-        return iterable
-    try:
-        from tqdm import tqdm
-    except ImportError:  # pragma: no cover
-        return iterable
-    return tqdm(iterable, total=total, desc=desc, leave=False)
 
 
 def _progress(iterable, enabled: bool, total: int, desc: str):

@@ -9,14 +9,14 @@ import pytest
 
 gtsam = pytest.importorskip("gtsam")
 
+from filter.frontend import ImuConfig  # noqa: E402
+from filter.noise import ImuNoise  # noqa: E402
 from filter.smoother import (  # noqa: E402
     SmootherConfig,
     network_error_and_jacobians,
     network_factor,
     run_smoother,
 )
-from filter.frontend import ImuConfig  # noqa: E402
-from filter.noise import ImuNoise  # noqa: E402
 from filter.sources import OracleSource  # noqa: E402
 from lio.config import from_dict  # noqa: E402
 from lio.data.imu_model import IMU_GRADES  # noqa: E402
@@ -506,6 +506,19 @@ def test_imu_gaps_and_bad_samples(walk):
     assert c["imu_bad_samples"] == 4 and c["imu_gaps_inflated"] == 2 and c["imu_gaps_broken"] == 1
     assert c["meas_skipped_gap"] > 0 and len(r.warnings) == 2
     assert np.all(np.isfinite(r.p_w_m)) and _ate(r, s) < 1.0
+
+
+def test_flagged_imu_gaps_are_gaps(walk):
+    """Samples inside the canonical ``imu_gaps_s`` (a converter resampled across a dropout) are not
+    integrated as measured: 0.1 s is bridged, 0.5 s breaks the chain, and no request spans them."""
+    seq, _ = walk
+    s = _trim(seq, 30.0)
+    flagged = s.replace(attrs={**s.attrs, "imu_gaps_s": "[[12.0, 12.1], [20.0, 20.5]]"})
+    r = run_smoother(flagged, _oracle(seq), SmootherConfig(), mode="batch")
+    c = r.counters
+    assert r.status == "ok", r.status
+    assert c["imu_flagged_gap"] == 19 + 99 and c["imu_gaps_inflated"] == 1 and c["imu_gaps_broken"] == 1
+    assert c["meas_skipped_gap"] >= 2 * 10 and _ate(r, s) < 1.0
 
 
 def test_robust_kernels_run(walk):
