@@ -18,9 +18,10 @@ requests over gap samples are not made.
 
 **IMU factors.** ``PreintegrationCombinedParams.MakeSharedU(g)`` (world z up, gravity ``[0, 0, -g]``),
 continuous-time covariances ``N_g^2 I``, ``N_a^2 I``, bias random walks ``K^2 I``, integration
-covariance ``integration_sigma^2 I``; each step holds the midpoint of its two samples. Each interval
-is preintegrated about its bias in the initial values (fixed-lag: the current estimate of the
-previous keyframe); CombinedImuFactor corrects to first order.
+covariance ``integration_sigma^2 I``. Each interval is preintegrated about its bias in the initial
+values (fixed-lag: the current estimate of the previous keyframe), CombinedImuFactor corrects to
+first order; the rotation of each step is strapdown's ``phi_k`` about that bias (below), the
+specific force the midpoint of the step's two samples.
 
 **Network factor** (docs/architecture.md, section Measurement model). ``psi_i = atan2(R_i[1,0],
 R_i[0,0])`` (:func:`lio.geometry.yaw_rad`), ``T = t_j - t_i``. A :class:`gtsam.CustomFactor` with
@@ -45,8 +46,8 @@ sets the gyro-bias prior (every init method): the mean gyro over the rest with `
 rest_gyro_bias_sigma_factor x N_g / sqrt(D)`` (the bias along gravity is nearly unobservable from
 yaw-free velocities).
 
-**Attitudes** (initial values and network windows): ``R_{k+1} = R_k Exp(phi_k)``, strapdown's
-cubic rule with the coning term (:func:`filter.strapdown.step_rotvecs` on ``ImuStream.omega_int``),
+**Attitudes** (IMU factors, initial values and network windows): ``R_{k+1} = R_k Exp(phi_k)``,
+strapdown's cubic rule with the coning term (:func:`filter.strapdown.step_rotvecs` on ``ImuStream.omega_int``),
 bias-compensated with the initial gyro bias (or, per keyframe interval, a solution's).
 
 **Measurements.** Requests ``(t_i, t_j)`` at keyframe times every ``1 / meas_rate_hz`` s, one batched
@@ -604,7 +605,6 @@ class _GraphBuilder:
         self.bias_hat = gtsam.imuBias.ConstantBias(prep.st.b_a_m_s2, prep.st.b_g_rad_s)
         imu = prep.imu
         self.acc_mid = 0.5 * (imu.acc_m_s2[1:] + imu.acc_m_s2[:-1])
-        self.gyro_mid = 0.5 * (imu.gyro_rad_s[1:] + imu.gyro_rad_s[:-1])
 
     def _params(self, inflation: float):
         gtsam = self.gtsam
@@ -619,16 +619,21 @@ class _GraphBuilder:
 
     def pim(self, k: int, bias=None):
         """Preintegrated measurements over keyframe interval k -> k+1 (None if the chain is broken),
-        linearised about ``bias`` (a ``ConstantBias``; default the initial estimate ``bias_hat``)."""
+        linearised about ``bias`` (a ``ConstantBias``; default the initial estimate ``bias_hat``). Step n
+        gets the rate ``phi_n / dt + b_g`` (strapdown's rotation vector about ``b_g``: gtsam integrates
+        ``Exp((rate - b_g) dt) = Exp(phi_n)``) and the midpoint specific force."""
         kind = self.prep.interval_kind[k]
         if kind == 2:
             return None
         pim = self.gtsam.PreintegratedCombinedMeasurements(self.params_gap if kind == 1 else self.params,
                                                            self.bias_hat if bias is None else bias)
         a, b = self.prep.kf[k], self.prep.kf[k + 1]
-        acc, gyro, dt = self.acc_mid, self.gyro_mid, self.prep.imu.dt_s
-        for n in range(a, b):
-            pim.integrateMeasurement(acc[n], gyro[n], dt)
+        imu, dt = self.prep.imu, self.prep.imu.dt_s
+        b_g = np.asarray((self.bias_hat if bias is None else bias).gyroscope())
+        phi, _ = step_rotvecs(imu.omega_int[a:b], imu.gyro_rad_s[a:b + 1], dt, b_g, jacobian=False)
+        rate = phi / dt + b_g
+        for n in range(b - a):
+            pim.integrateMeasurement(self.acc_mid[a + n], rate[n], dt)
         return pim
 
     def imu_factors(self, k: int, pim) -> list:

@@ -253,6 +253,24 @@ def test_ideal_imu_reproduces_truth():
     assert np.abs(r.b_g).max() < 1e-4 and np.abs(r.b_a).max() < 0.01
 
 
+def test_imu_factor_rotation_matches_the_truth():
+    """The IMU factors' preintegrated rotation over each keyframe interval (ideal IMU, zero bias)
+    against the simulator's true relative rotation ``R_i^T R_j``: strapdown's cubic rule + coning
+    (measured median 1.7e-8 rad, max 1.9e-6 rad per 0.1 s; the midpoint rule: 4.8e-6, 1.3e-5)."""
+    from filter.smoother import _GraphBuilder, _prepare
+    from lio.geometry import so3_log
+
+    seq, _ = simulate_sequence_with_truth("ideal", 20.0, 4, "ideal")
+    cfg = SmootherConfig()
+    prep = _prepare(seq, cfg, "gt")
+    gb = _GraphBuilder(prep, cfg)
+    R = interpolate_rotations(prep.t_kf, seq.gt.t_s, seq.gt.q_wb_xyzw).as_matrix()
+    zero = gtsam.imuBias.ConstantBias()
+    err = np.array([np.linalg.norm(so3_log(gb.pim(k, zero).deltaRij().matrix().T @ R[k].T @ R[k + 1]))
+                    for k in range(prep.kf.shape[0] - 1)])
+    assert np.median(err) < 1e-7 and err.max() < 1e-5
+
+
 def test_biases_move_toward_the_true_ones():
     model = dataclasses.replace(IMU_GRADES["phone"], gyro_scale_error_sigma=0.0, acc_scale_error_sigma=0.0,
                                 gyro_turn_on_bias_sigma_rad_s=0.01, acc_turn_on_bias_sigma_m_s2=0.2)
