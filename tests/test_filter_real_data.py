@@ -133,7 +133,7 @@ def _ekf(seq, dataset):
 
 
 def _smoother(seq, dataset, mode):
-    r = run_smoother(seq, PairedOracle(seq), SmootherConfig(imu_noise=PRESET[dataset]), mode=mode)
+    r = run_smoother(seq, PairedOracle(seq), SmootherConfig(imu=ImuConfig(noise=PRESET[dataset])), mode=mode)
     return r, _ate(r.t_s, r.p_w_m, seq)
 
 
@@ -202,8 +202,8 @@ def test_euroc_regression_reported_command_and_its_root_cause(sequences, euroc_o
     f = euroc_out / f"{name}.h5"
     seq = sequences("euroc", name)
     st = load_filter_settings(None, oracle=True)
-    st = replace(st, ekf=replace(st.ekf, imu=ImuConfig(noise="euroc_adis16448")),
-                 smoother=replace(st.smoother, imu_noise="euroc_adis16448"))
+    st = replace(st, ekf=replace(st.ekf, imu=replace(st.ekf.imu, noise="euroc_adis16448")),
+                 smoother=replace(st.smoother, imu=replace(st.smoother.imu, noise="euroc_adis16448")))
     scores = score_runs(seq, run_methods(f, seq, ["ekf", "smoother"], oracle_sigma_m_s=SIGMA, settings=st,
                                          log=lambda *a: None))["methods"]
     assert scores["smoother"]["status"] == "ok", scores

@@ -9,14 +9,16 @@ import pytest
 
 gtsam = pytest.importorskip("gtsam")
 
+from filter.frontend import ImuConfig  # noqa: E402
+from filter.noise import ImuNoise  # noqa: E402
 from filter.smoother import (  # noqa: E402
     SmootherConfig,
     network_error_and_jacobians,
     network_factor,
     run_smoother,
 )
-from filter.noise import ImuNoise  # noqa: E402
 from filter.sources import OracleSource  # noqa: E402
+from lio.config import from_dict  # noqa: E402
 from lio.data.imu_model import IMU_GRADES  # noqa: E402
 from lio.data.sequence import ImuData  # noqa: E402
 from lio.data.simulator import simulate_sequence_with_truth  # noqa: E402
@@ -152,8 +154,8 @@ def test_config_validation():
         SmootherConfig(keyframe_dt_s=0.15)
     with pytest.raises(LioError, match="lag_s"):
         SmootherConfig(lag_s=1.0)
-    with pytest.raises(LioError, match="imu_noise"):
-        SmootherConfig(imu_noise="nope")
+    with pytest.raises(LioError, match="imu.noise"):
+        from_dict(SmootherConfig, {"imu": {"noise": "nope"}})
     with pytest.raises(LioError, match="init_chunk_s"):
         SmootherConfig(init_chunk_s=0.5)
     with pytest.raises(LioError, match="init_chunk_iterations"):
@@ -163,6 +165,39 @@ def test_config_validation():
     assert SmootherConfig(init_chunk_s=0.0).init_chunk_s == 0.0  # 0 = single-pass initial guess
     assert SmootherConfig(keyframe_dt_s=0.05, meas_rate_hz=20).meas_stride_keyframes == 1
     assert SmootherConfig(meas_rate_hz=5).meas_stride_keyframes == 2
+
+
+def test_yaml_sections_imu_and_init():
+    """The shared ``imu`` / ``init`` sections (the EKF's keys); a partial ``init`` keeps the smoother's defaults."""
+    cfg = from_dict(SmootherConfig, {"imu": {"noise": "consumer"}, "init": {"sigma_p_m": 0.5}, "max_gap_s": 0.3},
+                    where="smoother")
+    assert cfg.noise == ImuConfig(noise="consumer").densities and cfg.max_gap_s == 0.3
+    assert cfg.init.sigma_p_m == 0.5 and cfg.init.sigma_b_g_rad_s == SmootherConfig().init.sigma_b_g_rad_s
+    with pytest.raises(LioError, match="smoother.init.prior_pos_sigma_m"):
+        from_dict(SmootherConfig, {"init": {"prior_pos_sigma_m": 0.1}}, where="smoother")
+
+
+def test_prior_covariance_is_in_gtsams_body_tangent():
+    """The additive world-frame errors ``R = Exp(dtheta_w) R_hat``, ``p = p_hat + dp_w`` mapped to gtsam's
+    Pose3 tangent (checked with gtsam's own localCoordinates), velocity and ConstantBias ``[acc, gyro]``."""
+    from filter.frontend import InitialState
+    from filter.smoother import _prior_covariance
+
+    rng = np.random.default_rng(3)
+    R = Rotation.from_rotvec(rng.normal(size=3)).as_matrix()
+    p = rng.normal(size=3)
+    pose = gtsam.Pose3(gtsam.Rot3(R), p)
+    A = rng.normal(size=(15, 15))
+    P = A @ A.T
+    C = _prior_covariance(InitialState(0.0, R, np.zeros(3), p, np.zeros(3), np.zeros(3), P))
+    # M: gtsam tangent [dtheta_b, dp_b, dv, db_a, db_g] per additive error [dtheta_w, dv, dp_w, db_g, db_a]
+    M = np.zeros((15, 15))
+    for c in range(15):
+        e = np.zeros(15)
+        e[c] = 1e-6
+        q = gtsam.Pose3(gtsam.Rot3(Rotation.from_rotvec(e[:3]).as_matrix() @ R), p + e[6:9])
+        M[:, c] = np.concatenate([pose.localCoordinates(q), e[3:6], e[12:15], e[9:12]]) / 1e-6
+    np.testing.assert_allclose(C, M @ P @ M.T, rtol=1e-5, atol=1e-5 * np.abs(P).max())
 
 
 # ------------------------------------------------------------------ accuracy on a simulated walk
@@ -186,7 +221,7 @@ def test_batch_marginals(batch_result):
     r = batch_result
     q = np.isfinite(r.yaw_sigma_rad)
     assert q.sum() == len(range(0, r.t_s.shape[0], 10))
-    assert r.yaw_sigma_rad[0] == pytest.approx(SmootherConfig().prior_rot_sigma_rad, rel=0.05)
+    assert r.yaw_sigma_rad[0] == pytest.approx(SmootherConfig().init.sigma_yaw_rad, rel=0.05)
     assert np.all(np.diff(r.yaw_sigma_rad[q]) > -1e-6)  # yaw uncertainty only grows
     assert r.p_sigma_m[0].max() < 0.02 and 0.1 < r.p_sigma_m[q][-1].max() < 3.0
 
@@ -206,7 +241,7 @@ def test_fixed_lag_is_close_to_batch(walk, batch_result, fixed_lag_result):
 def test_ideal_imu_reproduces_truth():
     """Noise-free IMU, a tight IMU noise model (1/10 of the phone preset) and a 1 mm/s oracle."""
     seq, _ = simulate_sequence_with_truth("ideal", 30.0, 4, "ideal")
-    cfg = SmootherConfig(imu_noise=ImuNoise(2e-5, 2.5e-4, 1e-6, 2e-5))
+    cfg = SmootherConfig(imu=ImuConfig(noise=ImuNoise(2e-5, 2.5e-4, 1e-6, 2e-5)))
     r = run_smoother(seq, _oracle(seq, sigma=1e-3), cfg, mode="batch")
     assert r.status == "ok"
     assert _ate(r, seq) < 0.02  # measured 4 mm over a 33 m walk
@@ -218,11 +253,30 @@ def test_ideal_imu_reproduces_truth():
     assert np.abs(r.b_g).max() < 1e-4 and np.abs(r.b_a).max() < 0.01
 
 
+def test_imu_factor_rotation_matches_the_truth():
+    """The IMU factors' preintegrated rotation over each keyframe interval (ideal IMU, zero bias)
+    against the simulator's true relative rotation ``R_i^T R_j``: strapdown's cubic rule + coning
+    (measured median 1.7e-8 rad, max 1.9e-6 rad per 0.1 s; the midpoint rule: 4.8e-6, 1.3e-5)."""
+    from filter.smoother import _GraphBuilder, _prepare
+    from lio.geometry import so3_log
+
+    seq, _ = simulate_sequence_with_truth("ideal", 20.0, 4, "ideal")
+    cfg = SmootherConfig()
+    prep = _prepare(seq, cfg, "gt")
+    gb = _GraphBuilder(prep, cfg)
+    R = interpolate_rotations(prep.t_kf, seq.gt.t_s, seq.gt.q_wb_xyzw).as_matrix()
+    zero = gtsam.imuBias.ConstantBias()
+    err = np.array([np.linalg.norm(so3_log(gb.pim(k, zero).deltaRij().matrix().T @ R[k].T @ R[k + 1]))
+                    for k in range(prep.kf.shape[0] - 1)])
+    assert np.median(err) < 1e-7 and err.max() < 1e-5
+
+
 def test_biases_move_toward_the_true_ones():
     model = dataclasses.replace(IMU_GRADES["phone"], gyro_scale_error_sigma=0.0, acc_scale_error_sigma=0.0,
                                 gyro_turn_on_bias_sigma_rad_s=0.01, acc_turn_on_bias_sigma_m_s2=0.2)
     seq, truth = simulate_sequence_with_truth("bias", 60.0, 5, model)
-    cfg = SmootherConfig(gyro_bias_from_rest=False, prior_gyro_bias_sigma_rad_s=0.05, prior_acc_bias_sigma_m_s2=0.5)
+    cfg = SmootherConfig(init=dataclasses.replace(SmootherConfig().init, bias_from_rest=False, sigma_b_g_rad_s=0.05,
+                                                  sigma_b_a_m_s2=0.5))
     r = run_smoother(seq, _oracle(seq), cfg, mode="batch")
     assert r.status == "ok"
     k = np.searchsorted(seq.imu.t_s, r.t_s)
@@ -462,13 +516,27 @@ def test_imu_gaps_and_bad_samples(walk):
     g[1200:1203] = np.nan
     a[1300] = np.inf
     gappy = s.replace(imu=ImuData(t[keep], g[keep], a[keep]))
-    r = run_smoother(gappy, _oracle(seq), SmootherConfig(), mode="batch")
+    # runs of up to 2 bad samples are interpolated: the 3 NaN samples make a 20 ms gap (bridged), the
+    # lone inf sample is interpolated; the 150 ms gap is bridged, the 600 ms one breaks the IMU chain
+    r = run_smoother(gappy, _oracle(seq), SmootherConfig(imu=ImuConfig(max_interp_samples=2)), mode="batch")
     c = r.counters
     assert r.status == "ok", r.status
-    # the 3 NaN samples make a 20 ms gap (inflated), the lone inf sample a 10 ms step (integrated as is)
     assert c["imu_bad_samples"] == 4 and c["imu_gaps_inflated"] == 2 and c["imu_gaps_broken"] == 1
     assert c["meas_skipped_gap"] > 0 and len(r.warnings) == 2
     assert np.all(np.isfinite(r.p_w_m)) and _ate(r, s) < 1.0
+
+
+def test_flagged_imu_gaps_are_gaps(walk):
+    """Samples inside the canonical ``imu_gaps_s`` (a converter resampled across a dropout) are not
+    integrated as measured: 0.1 s is bridged, 0.5 s breaks the chain, and no request spans them."""
+    seq, _ = walk
+    s = _trim(seq, 30.0)
+    flagged = s.replace(attrs={**s.attrs, "imu_gaps_s": "[[12.0, 12.1], [20.0, 20.5]]"})
+    r = run_smoother(flagged, _oracle(seq), SmootherConfig(), mode="batch")
+    c = r.counters
+    assert r.status == "ok", r.status
+    assert c["imu_flagged_gap"] == 19 + 99 and c["imu_gaps_inflated"] == 1 and c["imu_gaps_broken"] == 1
+    assert c["meas_skipped_gap"] >= 2 * 10 and _ate(r, s) < 1.0
 
 
 def test_robust_kernels_run(walk):
