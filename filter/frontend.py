@@ -40,8 +40,16 @@ from lio.data.sequence import Sequence
 from lio.errors import LioError
 from lio.geometry import Rotation, interpolate_positions, interpolate_rotations
 
-__all__ = ["ImuConfig", "InitConfig", "ImuStream", "InitialState", "INIT_METHODS", "prepare_imu",
-           "initial_state", "parse_imu_gaps"]
+__all__ = [
+    "ImuConfig",
+    "InitConfig",
+    "ImuStream",
+    "InitialState",
+    "INIT_METHODS",
+    "prepare_imu",
+    "initial_state",
+    "parse_imu_gaps",
+]
 
 _DEG = math.pi / 180.0
 INIT_METHODS = ("gt", "static", "device")
@@ -61,16 +69,21 @@ class ImuConfig:
 
     def __post_init__(self) -> None:
         if isinstance(self.noise, str) and self.noise not in IMU_NOISE_PRESETS:
-            raise LioError(f"unknown preset {self.noise!r}; choose one of: {', '.join(IMU_NOISE_PRESETS)}",
-                           field="imu.noise")
+            raise LioError(
+                f"unknown preset {self.noise!r}; choose one of: {', '.join(IMU_NOISE_PRESETS)}", field="imu.noise"
+            )
 
     @property
     def densities(self) -> ImuNoise:
         """The noise densities, scaled by ``noise_scale``."""
         n = self.noise if isinstance(self.noise, ImuNoise) else IMU_NOISE_PRESETS[self.noise]
         s = float(self.noise_scale)
-        return ImuNoise(n.gyro_noise_density_rad_s_sqrthz * s, n.acc_noise_density_m_s2_sqrthz * s,
-                        n.gyro_bias_rw_rad_s2_sqrthz * s, n.acc_bias_rw_m_s3_sqrthz * s)
+        return ImuNoise(
+            n.gyro_noise_density_rad_s_sqrthz * s,
+            n.acc_noise_density_m_s2_sqrthz * s,
+            n.gyro_bias_rw_rad_s2_sqrthz * s,
+            n.acc_bias_rw_m_s3_sqrthz * s,
+        )
 
 
 @lio_config
@@ -101,9 +114,14 @@ class InitConfig:
     no_rest_sigma_tilt_rad: PositiveFloat = 5.0 * _DEG
 
     def rest_detection(self, gravity_m_s2: float) -> RestDetection:
-        return RestDetection(block_s=self.rest_block_s, max_s=self.rest_max_s, min_s=self.rest_min_s,
-                             gyro_std_max_rad_s=self.rest_gyro_std_max_rad_s,
-                             acc_std_max_m_s2=self.rest_acc_std_max_m_s2, gravity_m_s2=gravity_m_s2)
+        return RestDetection(
+            block_s=self.rest_block_s,
+            max_s=self.rest_max_s,
+            min_s=self.rest_min_s,
+            gyro_std_max_rad_s=self.rest_gyro_std_max_rad_s,
+            acc_std_max_m_s2=self.rest_acc_std_max_m_s2,
+            gravity_m_s2=gravity_m_s2,
+        )
 
 
 @dataclass
@@ -162,8 +180,9 @@ def _to_grid(seq: Sequence) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndar
     idx = np.rint((t - t[0]) * rate).astype(np.int64)
     if np.any(np.diff(idx) <= 0):
         i = int(np.argmax(np.diff(idx) <= 0))
-        raise LioError(f"timestamps not increasing on the {rate:g} Hz grid at row {i + 1}", path=seq.name,
-                       field="imu/t")
+        raise LioError(
+            f"timestamps not increasing on the {rate:g} Hz grid at row {i + 1}", path=seq.name, field="imu/t"
+        )
     n = int(idx[-1]) + 1
     gyro = np.full((n, 3), np.nan)
     acc = np.full((n, 3), np.nan)
@@ -179,7 +198,7 @@ def _split_bad_runs(bad: np.ndarray, max_interp: int) -> tuple[np.ndarray, int, 
     gap = np.zeros(n, dtype=bool)
     n_interp = n_gaps = 0
     d = np.diff(np.concatenate([[0], bad.astype(np.int8), [0]]))
-    for s0, e0 in zip(np.nonzero(d == 1)[0], np.nonzero(d == -1)[0]):
+    for s0, e0 in zip(np.nonzero(d == 1)[0], np.nonzero(d == -1)[0], strict=True):
         if e0 - s0 <= max_interp and s0 > 0 and e0 < n:
             n_interp += int(e0 - s0)
         else:
@@ -211,12 +230,27 @@ def prepare_imu(seq: Sequence, cfg: ImuConfig = ImuConfig()) -> ImuStream:
     cubic_ok = None
     if gap.any():  # a step may use the cubic only if samples k-1 .. k+2 are all outside gaps
         gpad = np.concatenate([[True], gap, [True, True]])
-        cubic_ok = ~(gpad[0:n - 1] | gpad[1:n] | gpad[2:n + 1] | gpad[3:n + 2])
-    counters = {"imu_samples": n, "imu_nonfinite": int(np.count_nonzero(given_bad)),
-                "imu_missing": n - idx.shape[0], "imu_flagged_gap": n_flagged, "imu_interpolated": n_interp,
-                "imu_gap_samples": int(np.count_nonzero(gap)), "imu_gaps": n_gaps}
-    return ImuStream(tg, gyro, acc, gyro_step_integrals(gyro, 1.0 / rate, cubic_ok), gap,
-                     np.concatenate([[0], np.cumsum(gap)]), idx, rate, counters)
+        cubic_ok = ~(gpad[0 : n - 1] | gpad[1:n] | gpad[2 : n + 1] | gpad[3 : n + 2])
+    counters = {
+        "imu_samples": n,
+        "imu_nonfinite": int(np.count_nonzero(given_bad)),
+        "imu_missing": n - idx.shape[0],
+        "imu_flagged_gap": n_flagged,
+        "imu_interpolated": n_interp,
+        "imu_gap_samples": int(np.count_nonzero(gap)),
+        "imu_gaps": n_gaps,
+    }
+    return ImuStream(
+        tg,
+        gyro,
+        acc,
+        gyro_step_integrals(gyro, 1.0 / rate, cubic_ok),
+        gap,
+        np.concatenate([[0], np.cumsum(gap)]),
+        idx,
+        rate,
+        counters,
+    )
 
 
 @dataclass
@@ -250,7 +284,7 @@ def _gt_velocity(gt, t0: float, half_width_s: float = 0.05) -> tuple[np.ndarray,
     tau = gt.t_s[sel] - t0
     if tau.shape[0] < 2 or np.ptp(tau) <= 0:
         return np.zeros(3), "zero (one ground-truth sample)"
-    A = np.stack([np.ones_like(tau), tau, tau ** 2], axis=1)[:, :min(3, tau.shape[0])]
+    A = np.stack([np.ones_like(tau), tau, tau**2], axis=1)[:, : min(3, tau.shape[0])]
     coef = np.linalg.lstsq(A, gt.p_w_m[sel], rcond=None)[0]
     return coef[1], "finite differences of gt/p"
 
@@ -266,10 +300,25 @@ def _init_gt(seq: Sequence, imu: ImuStream, cfg: InitConfig) -> InitialState:
     R = interpolate_rotations(np.array([t0]), gt.t_s, gt.q_wb_xyzw).as_matrix()[0]
     p = interpolate_positions(np.array([t0]), gt.t_s, gt.p_w_m)[0]
     v, vsrc = _gt_velocity(gt, t0)
-    P = _prior(cfg.sigma_roll_pitch_rad, cfg.sigma_yaw_rad, cfg.sigma_v_m_s, cfg.sigma_p_m, cfg.sigma_b_g_rad_s,
-               cfg.sigma_b_a_m_s2)
-    return InitialState(t0, R, v, p, np.array(cfg.b_g_rad_s, float), np.array(cfg.b_a_m_s2, float), P,
-                        {"method": "gt", "velocity_from": vsrc}, k0)
+    P = _prior(
+        cfg.sigma_roll_pitch_rad,
+        cfg.sigma_yaw_rad,
+        cfg.sigma_v_m_s,
+        cfg.sigma_p_m,
+        cfg.sigma_b_g_rad_s,
+        cfg.sigma_b_a_m_s2,
+    )
+    return InitialState(
+        t0,
+        R,
+        v,
+        p,
+        np.array(cfg.b_g_rad_s, float),
+        np.array(cfg.b_a_m_s2, float),
+        P,
+        {"method": "gt", "velocity_from": vsrc},
+        k0,
+    )
 
 
 def _device_attitude(seq: Sequence, imu: ImuStream) -> np.ndarray:
@@ -284,25 +333,40 @@ def _init_static(seq: Sequence, imu: ImuStream, cfg: InitConfig, imu_cfg: ImuCon
     n_rest = initial_rest_samples(imu.t_s[:m], imu.gyro_rad_s[:m], imu.acc_m_s2[:m], cfg.rest_detection(g))
     R_dev = _device_attitude(seq, imu) if use_device else None
     b_a, b_g = np.array(cfg.b_a_m_s2, float), np.array(cfg.b_g_rad_s, float)
-    info: dict[str, Any] = {"method": "device" if use_device else "static", "rest_s": n_rest * dt,
-                            "rest_detected": n_rest > 0}
+    info: dict[str, Any] = {
+        "method": "device" if use_device else "static",
+        "rest_s": n_rest * dt,
+        "rest_detected": n_rest > 0,
+    }
     if n_rest == 0:
         w = max(2, int(round(cfg.rest_min_s * imu.imu_rate_hz)))
         R = initial_attitude(imu.acc_m_s2[:w].mean(axis=0) - b_a, at_rest=False, R_device_wb=R_dev)
-        P = _prior(cfg.no_rest_sigma_tilt_rad, cfg.sigma_yaw_rad, cfg.no_rest_sigma_v_m_s, cfg.sigma_p_m,
-                   cfg.sigma_b_g_rad_s, cfg.sigma_b_a_m_s2)
+        P = _prior(
+            cfg.no_rest_sigma_tilt_rad,
+            cfg.sigma_yaw_rad,
+            cfg.no_rest_sigma_v_m_s,
+            cfg.sigma_p_m,
+            cfg.sigma_b_g_rad_s,
+            cfg.sigma_b_a_m_s2,
+        )
         return InitialState(float(imu.t_s[0]), R, np.zeros(3), np.zeros(3), b_g, b_a, P, info, 0)
     R = initial_attitude(imu.acc_m_s2[:n_rest].mean(axis=0) - b_a, at_rest=True, R_device_wb=R_dev)
     T = n_rest * dt
     sig_bg = cfg.sigma_b_g_rad_s
     if cfg.bias_from_rest:
         b_g = imu.gyro_rad_s[:n_rest].mean(axis=0)
-        sig_bg = math.sqrt(noise.gyro_noise_density_rad_s_sqrthz ** 2 / T + (1e-4) ** 2)
-    P = _prior(noise.acc_noise_density_m_s2_sqrthz / math.sqrt(T) / g, cfg.sigma_yaw_rad, cfg.static_sigma_v_m_s,
-               cfg.sigma_p_m, sig_bg, cfg.sigma_b_a_m_s2)
+        sig_bg = math.sqrt(noise.gyro_noise_density_rad_s_sqrthz**2 / T + (1e-4) ** 2)
+    P = _prior(
+        noise.acc_noise_density_m_s2_sqrthz / math.sqrt(T) / g,
+        cfg.sigma_yaw_rad,
+        cfg.static_sigma_v_m_s,
+        cfg.sigma_p_m,
+        sig_bg,
+        cfg.sigma_b_a_m_s2,
+    )
     # the levelling error is driven by the accelerometer bias: dtheta = (1/g) e_z x (R db_a)
     Mx = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]]) @ R / g
-    Sba = np.eye(3) * cfg.sigma_b_a_m_s2 ** 2
+    Sba = np.eye(3) * cfg.sigma_b_a_m_s2**2
     P[0:3, 0:3] += Mx @ Sba @ Mx.T
     P[0:3, 12:15] = Mx @ Sba
     P[12:15, 0:3] = (Mx @ Sba).T
@@ -311,14 +375,28 @@ def _init_static(seq: Sequence, imu: ImuStream, cfg: InitConfig, imu_cfg: ImuCon
     return InitialState(float(imu.t_s[0]), R, np.zeros(3), np.zeros(3), b_g, b_a, P, info, 0)
 
 
-def initial_state(seq: Sequence, imu: ImuStream, method: str | InitialState, cfg: InitConfig = InitConfig(),
-                  imu_cfg: ImuConfig = ImuConfig()) -> InitialState:
+def initial_state(
+    seq: Sequence,
+    imu: ImuStream,
+    method: str | InitialState,
+    cfg: InitConfig = InitConfig(),
+    imu_cfg: ImuConfig = ImuConfig(),
+) -> InitialState:
     """The initial state by ``method`` (``"gt"``, ``"static"``, ``"device"``) or a given
     :class:`InitialState` (its time rounded onto the grid); ``info["t_s"]`` records the start time."""
     if isinstance(method, InitialState):
         k0 = int(np.clip(np.rint((method.t_s - imu.t_s[0]) * imu.imu_rate_hz), 0, len(imu) - 2))
-        st = InitialState(float(imu.t_s[k0]), method.R_wb, method.v_w_m_s, method.p_w_m, method.b_g_rad_s,
-                          method.b_a_m_s2, method.P, {"method": "given", **method.info}, k0)
+        st = InitialState(
+            float(imu.t_s[k0]),
+            method.R_wb,
+            method.v_w_m_s,
+            method.p_w_m,
+            method.b_g_rad_s,
+            method.b_a_m_s2,
+            method.P,
+            {"method": "given", **method.info},
+            k0,
+        )
     elif method == "gt":
         st = _init_gt(seq, imu, cfg)
     elif method in ("static", "device"):

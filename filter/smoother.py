@@ -101,6 +101,7 @@ from filter.noise import ImuNoise
 from filter.rest import RestDetection, initial_rest_samples
 from filter.sources import MeasurementSource
 from filter.strapdown import cumulative_rotations, step_rotvecs
+from lio.config import NonNegativeFloat, NonNegativeInt, PositiveFloat, PositiveInt, lio_config
 from lio.data.sequence import Sequence
 from lio.data.windows import network_frame_windows, orientations_at, world_frame_imu
 from lio.errors import LioError
@@ -117,122 +118,99 @@ __all__ = [
 
 _YAW_EPS = 1e-9
 
-@dataclass(frozen=True)
+
+@lio_config
 class SmootherInitConfig(InitConfig):
     """:class:`~filter.frontend.InitConfig` (the same keys) with the smoother's prior defaults. The
     shared defaults (roll/pitch 1 deg, yaw 0.1 deg, 1 mm, b_g 5e-3 rad/s) move the EuRoC oracle ATEs
     by 10-60 % (tighter b_g prior against the ADIS16448's 0.08 rad/s bias)."""
 
-    sigma_roll_pitch_rad: float = 0.01
-    sigma_yaw_rad: float = 0.01
-    sigma_p_m: float = 0.01
-    sigma_b_g_rad_s: float = 0.01
-    static_sigma_v_m_s: float = 0.05
+    sigma_roll_pitch_rad: PositiveFloat = 0.01
+    sigma_yaw_rad: PositiveFloat = 0.01
+    sigma_p_m: PositiveFloat = 0.01
+    sigma_b_g_rad_s: PositiveFloat = 0.01
+    static_sigma_v_m_s: PositiveFloat = 0.05
 
 
-@dataclass(frozen=True)
+@lio_config
 class SmootherConfig:
     """Settings of the factor-graph smoother (SI units). Defaults suit a phone-grade pedestrian."""
 
-    keyframe_dt_s: float = 0.1
+    keyframe_dt_s: PositiveFloat = 0.1
     """Keyframe spacing on the IMU grid, 0.05-0.2 s; ``window_s`` must be a multiple of it."""
-    window_s: float = 1.0
+    window_s: PositiveFloat = 1.0
     """Network window T: measurements connect keyframes T apart."""
-    meas_rate_hz: float = 10.0
+    meas_rate_hz: PositiveFloat = 10.0
     """Network measurement rate; at most ``1 / keyframe_dt_s`` (one per keyframe)."""
-    meas_cov_scale: float = 1.0
+    meas_cov_scale: PositiveFloat = 1.0
     """Factor covariance = scale x source covariance (TLIO uses 10 for its overlapping 20 Hz windows)."""
     imu: ImuConfig = field(default_factory=ImuConfig)
     """The sensor (noise preset, gravity, interpolation of bad samples); shared with the EKF."""
     init: SmootherInitConfig = field(default_factory=SmootherInitConfig)
     """Initial state and its prior: the EKF's section and keys, the smoother's defaults."""
-    integration_sigma: float = 1e-4
+    integration_sigma: PositiveFloat = 1e-4
     """Integration uncertainty of the preintegration (covariance ``sigma^2 I`` = 1e-8)."""
     robust_kernel: Literal["none", "huber", "cauchy"] = "none"
     """M-estimator on the network factor."""
-    robust_k: float = 1.345
+    robust_k: PositiveFloat = 1.345
     """Threshold of the kernel in whitened (sigma) units."""
-    lag_s: float = 5.0
+    lag_s: PositiveFloat = 5.0
     """Fixed-lag window; must exceed ``window_s`` + 2 keyframes."""
-    max_iterations: int = 50
-    lambda_initial: float = 1e-5
-    relative_error_tol: float = 1e-5
-    absolute_error_tol: float = 1e-5
-    fixed_lag_extra_iterations: int = 0
+    max_iterations: PositiveInt = 50
+    lambda_initial: PositiveFloat = 1e-5
+    relative_error_tol: PositiveFloat = 1e-5
+    absolute_error_tol: NonNegativeFloat = 1e-5
+    fixed_lag_extra_iterations: NonNegativeInt = 0
     """Extra ISAM2 update() calls (relinearisation steps) per keyframe."""
-    isam_relinearize_threshold: float = 0.05
+    isam_relinearize_threshold: PositiveFloat = 0.05
     """iSAM2 relinearises variables whose update exceeds this (rad / m / m/s)."""
-    isam_relinearize_skip: int = 5
+    isam_relinearize_skip: PositiveInt = 5
     """... checked every this many updates (0.01 / 1 gave the same ATE to 0.3 %, ~1.5x slower)."""
     marginals: bool = False
-    marginals_every: int = 10
+    marginals_every: PositiveInt = 10
     """Query the marginal covariance every N-th keyframe (the others are NaN)."""
-    rest_gyro_bias_sigma_factor: float = 2.0
+    rest_gyro_bias_sigma_factor: PositiveFloat = 2.0
     """Gyro-bias prior over a detected initial rest of D s: sigma = factor x N_g / sqrt(D) (white noise of
     density N_g averaged over D s, with margin), for every init method. The front end's static prior
     ``sqrt(N_g^2 / D + (1e-4)^2)`` is not used: with its 1e-4 rad/s floor the ideal-IMU walk drifts to 3 cm."""
-    max_gap_s: float = 0.2
+    max_gap_s: PositiveFloat = 0.2
     """The longest IMU gap bridged by an inflated IMU factor; a longer one breaks the IMU chain."""
-    gap_noise_inflation: float = 100.0
+    gap_noise_inflation: PositiveFloat = 100.0
     """Variance factor on the noise densities of an IMU factor that bridges a gap."""
     window_orientation: Literal["gyro", "device"] = "gyro"
-    window_refine_passes: int = 0
+    window_refine_passes: NonNegativeInt = 0
     """Batch, ``needs_imu`` sources: rebuild the windows from the solution and re-solve this often."""
-    source_batch: int = 2048
-    init_chunk_s: float = 3.0
+    source_batch: PositiveInt = 2048
+    init_chunk_s: NonNegativeFloat = 3.0
     """Batch initial values are solved chunk by chunk over this many seconds (0: never); see
     :func:`_chunked_initial_values`."""
-    init_max_drift_rad: float = 0.1
+    init_max_drift_rad: NonNegativeFloat = 0.1
     """... unless the single-pass guess is trusted: its attitude drift, the gyro-bias prior sigma x the
     sequence duration, is below this (a rest-calibrated gyro). 0: always chunked."""
-    init_chunk_iterations: int = 4
+    init_chunk_iterations: PositiveInt = 4
     """LM iterations per initialisation chunk."""
 
     def __post_init__(self) -> None:
-        def bad(msg: str, name: str):
-            raise LioError(msg, field=name)
-
         if not 0.05 - 1e-9 <= self.keyframe_dt_s <= 0.2 + 1e-9:
-            bad(f"must be in [0.05, 0.2] s, got {self.keyframe_dt_s}", "keyframe_dt_s")
-        if not self.window_s > 0:
-            bad(f"must be > 0, got {self.window_s}", "window_s")
+            raise LioError(f"must be in [0.05, 0.2] s, got {self.keyframe_dt_s}", field="keyframe_dt_s")
         r = self.window_s / self.keyframe_dt_s
         if abs(r - round(r)) > 1e-6 or round(r) < 1:
-            bad(f"window_s {self.window_s} is not a multiple of keyframe_dt_s {self.keyframe_dt_s}", "window_s")
-        if not 0 < self.meas_rate_hz <= 1.0 / self.keyframe_dt_s + 1e-9:
-            bad(f"must be in (0, 1 / keyframe_dt_s], got {self.meas_rate_hz}", "meas_rate_hz")
-        if not isinstance(self.imu, ImuConfig):
-            bad(f"must be an ImuConfig, got {type(self.imu).__name__}", "imu")
-        if not isinstance(self.init, InitConfig):
-            bad(f"must be an InitConfig, got {type(self.init).__name__}", "init")
-        for name in ("meas_cov_scale", "integration_sigma", "robust_k", "relative_error_tol", "lambda_initial",
-                     "isam_relinearize_threshold", "rest_gyro_bias_sigma_factor", "max_gap_s",
-                     "gap_noise_inflation"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                bad(f"must be a finite number > 0, got {v!r}", name)
-        if self.robust_kernel not in ("none", "huber", "cauchy"):
-            bad(f"must be none, huber or cauchy, got {self.robust_kernel!r}", "robust_kernel")
-        if self.window_orientation not in ("gyro", "device"):
-            bad(f"must be gyro or device, got {self.window_orientation!r}", "window_orientation")
+            raise LioError(
+                f"window_s {self.window_s} is not a multiple of keyframe_dt_s {self.keyframe_dt_s}", field="window_s"
+            )
+        if self.meas_rate_hz > 1.0 / self.keyframe_dt_s + 1e-9:
+            raise LioError(f"must be in (0, 1 / keyframe_dt_s], got {self.meas_rate_hz}", field="meas_rate_hz")
         if not self.lag_s >= self.window_s + 2 * self.keyframe_dt_s - 1e-9:
-            bad(f"must be >= window_s + 2 keyframes ({self.window_s + 2 * self.keyframe_dt_s:g} s), "
-                f"got {self.lag_s}", "lag_s")
-        for name in ("max_iterations", "marginals_every", "source_batch", "isam_relinearize_skip",
-                     "init_chunk_iterations"):
-            if int(getattr(self, name)) < 1:
-                bad(f"must be >= 1, got {getattr(self, name)}", name)
-        for name in ("fixed_lag_extra_iterations", "window_refine_passes"):
-            if int(getattr(self, name)) < 0:
-                bad(f"must be >= 0, got {getattr(self, name)}", name)
-        if self.absolute_error_tol < 0:
-            bad("must be >= 0", "absolute_error_tol")
-        min_chunk = self.window_s + self.keyframe_dt_s - 1e-9
-        if not (math.isfinite(self.init_chunk_s) and (self.init_chunk_s == 0 or self.init_chunk_s >= min_chunk)):
-            bad(f"must be 0 (off) or >= window_s + one keyframe ({self.window_s + self.keyframe_dt_s:g} s), "
-                f"got {self.init_chunk_s}", "init_chunk_s")
-        if not (math.isfinite(self.init_max_drift_rad) and self.init_max_drift_rad >= 0):
-            bad(f"must be >= 0, got {self.init_max_drift_rad}", "init_max_drift_rad")
+            raise LioError(
+                f"must be >= window_s + 2 keyframes ({self.window_s + 2 * self.keyframe_dt_s:g} s), got {self.lag_s}",
+                field="lag_s",
+            )
+        if not (self.init_chunk_s == 0 or self.init_chunk_s >= self.window_s + self.keyframe_dt_s - 1e-9):
+            raise LioError(
+                f"must be 0 (off) or >= window_s + one keyframe ({self.window_s + self.keyframe_dt_s:g} s), "
+                f"got {self.init_chunk_s}",
+                field="init_chunk_s",
+            )
 
     @property
     def rest_detection(self) -> RestDetection:
@@ -309,8 +287,16 @@ class SmootherResult:
 # The network factor
 # ----------------------------------------------------------------------------------------------
 
-def network_error_and_jacobians(R_i: np.ndarray, p_i: np.ndarray, R_j: np.ndarray, p_j: np.ndarray,
-                                z: np.ndarray, T: float, want_jacobians: bool = True):
+
+def network_error_and_jacobians(
+    R_i: np.ndarray,
+    p_i: np.ndarray,
+    R_j: np.ndarray,
+    p_j: np.ndarray,
+    z: np.ndarray,
+    T: float,
+    want_jacobians: bool = True,
+):
     """Residual ``Rz(psi_i)^T (p_j - p_i) / T - z`` and its 3x6 Jacobians w.r.t. the Pose3 tangents
     ``[dtheta, dp]`` (body frame, gtsam's retract) of pose i and pose j."""
     a, b = R_i[1, 0], R_i[0, 0]
@@ -343,9 +329,15 @@ def network_factor(key_i: int, key_j: int, z: np.ndarray, T: float, noise_model)
     def error_func(this, values, H):
         Pi = values.atPose3(key_i)
         Pj = values.atPose3(key_j)
-        err, J_i, J_j = network_error_and_jacobians(Pi.rotation().matrix(), Pi.translation(),
-                                                    Pj.rotation().matrix(), Pj.translation(), z, T,
-                                                    want_jacobians=H is not None)
+        err, J_i, J_j = network_error_and_jacobians(
+            Pi.rotation().matrix(),
+            Pi.translation(),
+            Pj.rotation().matrix(),
+            Pj.translation(),
+            z,
+            T,
+            want_jacobians=H is not None,
+        )
         if H is not None:
             H[0] = J_i
             H[1] = J_j
@@ -357,6 +349,7 @@ def network_factor(key_i: int, key_j: int, z: np.ndarray, T: float, noise_model)
 # ----------------------------------------------------------------------------------------------
 # IMU, keyframes, initial state
 # ----------------------------------------------------------------------------------------------
+
 
 @dataclass
 class _Prepared:
@@ -392,7 +385,7 @@ def _rest_gyro_bias(imu: ImuStream, st: InitialState, cfg: SmootherConfig) -> In
     P = st.P.copy()
     P[9:12, :] = 0.0
     P[:, 9:12] = 0.0
-    P[9:12, 9:12] = np.eye(3) * sigma ** 2
+    P[9:12, 9:12] = np.eye(3) * sigma**2
     return dataclasses.replace(st, b_g_rad_s=imu.gyro_rad_s[:n].mean(axis=0), P=P, info=info)
 
 
@@ -413,7 +406,7 @@ def _gap_intervals(imu: ImuStream, kf: np.ndarray, cfg: SmootherConfig) -> tuple
     gap_s = np.zeros(kf.shape[0] - 1)
     d = np.diff(np.concatenate([[0], imu.gap.astype(np.int8), [0]]))
     n_bridged = n_broken = 0
-    for s, e in zip(np.nonzero(d == 1)[0], np.nonzero(d == -1)[0]):
+    for s, e in zip(np.nonzero(d == 1)[0], np.nonzero(d == -1)[0], strict=True):
         first, last = s - 1, e - 1  # invented steps
         if last < kf[0] or first >= kf[-1]:
             continue
@@ -429,8 +422,9 @@ def _gap_intervals(imu: ImuStream, kf: np.ndarray, cfg: SmootherConfig) -> tuple
     return kind, gap_s, n_bridged, n_broken
 
 
-def _report(imu: ImuStream, st: InitialState, init: str, n_bridged: int, n_broken: int,
-            gap_s: np.ndarray, cfg: SmootherConfig) -> tuple[dict[str, int], list[str]]:
+def _report(
+    imu: ImuStream, st: InitialState, init: str, n_bridged: int, n_broken: int, gap_s: np.ndarray, cfg: SmootherConfig
+) -> tuple[dict[str, int], list[str]]:
     """Counters and warnings of the preparation."""
     c = imu.counters
     counters = dict(c)
@@ -441,14 +435,17 @@ def _report(imu: ImuStream, st: InitialState, init: str, n_bridged: int, n_broke
     counters["initial_rest_ms"] = int(round(1000 * st.info.get("rest_s", 0.0))) if st.info.get("rest_detected") else 0
     warnings = []
     if counters["imu_bad_samples"]:
-        warnings.append(f"{c['imu_nonfinite']} non-finite and {c['imu_flagged_gap']} gap-flagged IMU samples "
-                        f"({c['imu_interpolated']} grid samples interpolated, {c['imu_gap_samples']} in gaps)")
+        warnings.append(
+            f"{c['imu_nonfinite']} non-finite and {c['imu_flagged_gap']} gap-flagged IMU samples "
+            f"({c['imu_interpolated']} grid samples interpolated, {c['imu_gap_samples']} in gaps)"
+        )
     if n_bridged or n_broken:
-        warnings.append(f"IMU gaps: {n_bridged} bridged with inflated noise, {n_broken} broke the IMU chain "
-                        f"(longest part in one keyframe interval {gap_s.max():.3f} s)")
+        warnings.append(
+            f"IMU gaps: {n_bridged} bridged with inflated noise, {n_broken} broke the IMU chain "
+            f"(longest part in one keyframe interval {gap_s.max():.3f} s)"
+        )
     if init == "static" and not st.info.get("rest_detected", True):
-        warnings.append(f"static init: the first {cfg.init.rest_min_s:g} s do not look like rest; "
-                        "levelling may be off")
+        warnings.append(f"static init: the first {cfg.init.rest_min_s:g} s do not look like rest; levelling may be off")
     return counters, warnings
 
 
@@ -458,8 +455,9 @@ def _prepare(seq: Sequence, cfg: SmootherConfig, init: str) -> _Prepared:
     st = initial_state(seq, imu, init, cfg.init, cfg.imu)
     st = _rest_gyro_bias(imu, st, cfg)
     if imu.t_s[-1] - st.t_s < cfg.window_s + cfg.keyframe_dt_s:
-        raise LioError(f"sequence of {imu.t_s[-1] - st.t_s:.2f} s is shorter than one network window",
-                       path=seq.name, field="imu/t")
+        raise LioError(
+            f"sequence of {imu.t_s[-1] - st.t_s:.2f} s is shorter than one network window", path=seq.name, field="imu/t"
+        )
     kf = _keyframes(imu, st.k0, cfg)
     kind, gap_s, n_bridged, n_broken = _gap_intervals(imu, kf, cfg)
     counters, warnings = _report(imu, st, init, n_bridged, n_broken, gap_s, cfg)
@@ -469,12 +467,13 @@ def _prepare(seq: Sequence, cfg: SmootherConfig, init: str) -> _Prepared:
 def _attitudes(imu: ImuStream, a: int, b: int, R_a: np.ndarray, b_g: np.ndarray) -> np.ndarray:
     """``R_wb`` (b - a + 1, 3, 3) at grid samples ``a .. b`` from ``R_a`` at ``a``: ``R_{k+1} = R_k Exp(phi_k)``
     with strapdown's step rotation vectors (cubic rule + coning), gyro bias (3,) or per step (b - a, 3)."""
-    phi, _ = step_rotvecs(imu.omega_int[a:b], imu.gyro_rad_s[a:b + 1], imu.dt_s, b_g, jacobian=False)
+    phi, _ = step_rotvecs(imu.omega_int[a:b], imu.gyro_rad_s[a : b + 1], imu.dt_s, b_g, jacobian=False)
     return np.asarray(R_a) @ cumulative_rotations(so3_exp(phi))
 
 
-def _sample_orientations(prep: _Prepared, R_kf: np.ndarray | None = None,
-                         bg_kf: np.ndarray | None = None) -> np.ndarray:
+def _sample_orientations(
+    prep: _Prepared, R_kf: np.ndarray | None = None, bg_kf: np.ndarray | None = None
+) -> np.ndarray:
     """R_wb (N, 3, 3) at every grid sample by gyro integration from the first keyframe: from the
     initial state with its gyro bias (``R_kf is None``), or restarted at each keyframe's orientation
     with its gyro bias. Samples before the first keyframe hold its orientation."""
@@ -496,6 +495,7 @@ def _sample_orientations(prep: _Prepared, R_kf: np.ndarray | None = None,
 # ----------------------------------------------------------------------------------------------
 # Measurements
 # ----------------------------------------------------------------------------------------------
+
 
 @dataclass
 class _Measurements:
@@ -546,8 +546,15 @@ def _usable(z: np.ndarray, cov: np.ndarray, counters: dict[str, int]) -> tuple[n
     return pd, cov_sym
 
 
-def _query_source(source: MeasurementSource, prep: _Prepared, cfg: SmootherConfig, i: np.ndarray, j: np.ndarray,
-                  R_samples: np.ndarray | None, counters: dict[str, int]) -> tuple[_Measurements, str]:
+def _query_source(
+    source: MeasurementSource,
+    prep: _Prepared,
+    cfg: SmootherConfig,
+    i: np.ndarray,
+    j: np.ndarray,
+    R_samples: np.ndarray | None,
+    counters: dict[str, int],
+) -> tuple[_Measurements, str]:
     """Ask the source for measurements (batched); returns the usable ones and a status ('' if fine)."""
     t_i, t_j = prep.imu.t_s[prep.kf[i]], prep.imu.t_s[prep.kf[j]]
     W = int(round(cfg.window_s * prep.imu.imu_rate_hz))
@@ -577,6 +584,7 @@ def _query_source(source: MeasurementSource, prep: _Prepared, cfg: SmootherConfi
 # ----------------------------------------------------------------------------------------------
 # Graph construction
 # ----------------------------------------------------------------------------------------------
+
 
 def _prior_covariance(st: InitialState) -> np.ndarray:
     """``M P M^T`` over gtsam's tangents ``[dtheta_b, dp_b | dv | db_a, db_g]`` (15x15) from the additive
@@ -610,11 +618,11 @@ class _GraphBuilder:
         gtsam = self.gtsam
         n = self.cfg.noise
         p = gtsam.PreintegrationCombinedParams.MakeSharedU(self.cfg.imu.gravity_m_s2)
-        p.setGyroscopeCovariance(np.eye(3) * n.gyro_noise_density_rad_s_sqrthz ** 2 * inflation)
-        p.setAccelerometerCovariance(np.eye(3) * n.acc_noise_density_m_s2_sqrthz ** 2 * inflation)
-        p.setIntegrationCovariance(np.eye(3) * self.cfg.integration_sigma ** 2)
-        p.setBiasOmegaCovariance(np.eye(3) * n.gyro_bias_rw_rad_s2_sqrthz ** 2)
-        p.setBiasAccCovariance(np.eye(3) * n.acc_bias_rw_m_s3_sqrthz ** 2)
+        p.setGyroscopeCovariance(np.eye(3) * n.gyro_noise_density_rad_s_sqrthz**2 * inflation)
+        p.setAccelerometerCovariance(np.eye(3) * n.acc_noise_density_m_s2_sqrthz**2 * inflation)
+        p.setIntegrationCovariance(np.eye(3) * self.cfg.integration_sigma**2)
+        p.setBiasOmegaCovariance(np.eye(3) * n.gyro_bias_rw_rad_s2_sqrthz**2)
+        p.setBiasAccCovariance(np.eye(3) * n.acc_bias_rw_m_s3_sqrthz**2)
         return p
 
     def pim(self, k: int, bias=None):
@@ -625,12 +633,13 @@ class _GraphBuilder:
         kind = self.prep.interval_kind[k]
         if kind == 2:
             return None
-        pim = self.gtsam.PreintegratedCombinedMeasurements(self.params_gap if kind == 1 else self.params,
-                                                           self.bias_hat if bias is None else bias)
+        pim = self.gtsam.PreintegratedCombinedMeasurements(
+            self.params_gap if kind == 1 else self.params, self.bias_hat if bias is None else bias
+        )
         a, b = self.prep.kf[k], self.prep.kf[k + 1]
         imu, dt = self.prep.imu, self.prep.imu.dt_s
         b_g = np.asarray((self.bias_hat if bias is None else bias).gyroscope())
-        phi, _ = step_rotvecs(imu.omega_int[a:b], imu.gyro_rad_s[a:b + 1], dt, b_g, jacobian=False)
+        phi, _ = step_rotvecs(imu.omega_int[a:b], imu.gyro_rad_s[a : b + 1], dt, b_g, jacobian=False)
         rate = phi / dt + b_g
         for n in range(b - a):
             pim.integrateMeasurement(self.acc_mid[a + n], rate[n], dt)
@@ -645,13 +654,18 @@ class _GraphBuilder:
         g = float(self.prep.interval_gap_s[k] + self.cfg.keyframe_dt_s)
         n = self.cfg.noise
         pose_sig = np.array([0.5 * g] * 3 + [3.0 * g] * 3)  # rad, m: up to ~30 deg/s, 3 m/s
-        bias_sig = np.concatenate([np.full(3, n.acc_bias_rw_m_s3_sqrthz * math.sqrt(g)),
-                                   np.full(3, n.gyro_bias_rw_rad_s2_sqrthz * math.sqrt(g))])
+        bias_sig = np.concatenate(
+            [
+                np.full(3, n.acc_bias_rw_m_s3_sqrthz * math.sqrt(g)),
+                np.full(3, n.gyro_bias_rw_rad_s2_sqrthz * math.sqrt(g)),
+            ]
+        )
         return [
             gtsam.BetweenFactorPose3(X(k), X(k + 1), gtsam.Pose3(), gtsam.noiseModel.Diagonal.Sigmas(pose_sig)),
             gtsam.BetweenFactorVector(V(k), V(k + 1), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, 2.0 + 5.0 * g)),
-            gtsam.BetweenFactorConstantBias(B(k), B(k + 1), gtsam.imuBias.ConstantBias(),
-                                            gtsam.noiseModel.Diagonal.Sigmas(bias_sig)),
+            gtsam.BetweenFactorConstantBias(
+                B(k), B(k + 1), gtsam.imuBias.ConstantBias(), gtsam.noiseModel.Diagonal.Sigmas(bias_sig)
+            ),
         ]
 
     def prior_factors(self) -> list:
@@ -664,11 +678,15 @@ class _GraphBuilder:
         C = _prior_covariance(st)
         if not (np.any(C[:6, 6:]) or np.any(C[6:9, 9:])):
             cov = gtsam.noiseModel.Gaussian.Covariance
-            return [gtsam.PriorFactorPose3(X, pose, cov(C[:6, :6])), gtsam.PriorFactorVector(V, v0, cov(C[6:9, 6:9])),
-                    gtsam.PriorFactorConstantBias(B, self.bias_hat, cov(C[9:, 9:]))]
+            return [
+                gtsam.PriorFactorPose3(X, pose, cov(C[:6, :6])),
+                gtsam.PriorFactorVector(V, v0, cov(C[6:9, 6:9])),
+                gtsam.PriorFactorConstantBias(B, self.bias_hat, cov(C[9:, 9:])),
+            ]
         A = np.linalg.cholesky(np.linalg.inv(C)).T  # |A d|^2 = d^T C^-1 d
-        jf = gtsam.JacobianFactor(X, A[:, :6], V, A[:, 6:9], B, A[:, 9:], np.zeros(15),
-                                  gtsam.noiseModel.Unit.Create(15))
+        jf = gtsam.JacobianFactor(
+            X, A[:, :6], V, A[:, 6:9], B, A[:, 9:], np.zeros(15), gtsam.noiseModel.Unit.Create(15)
+        )
         lin = gtsam.Values()
         lin.insert(X, pose)
         lin.insert(V, v0)
@@ -717,8 +735,10 @@ class _GraphBuilder:
 # Initial values (batch)
 # ----------------------------------------------------------------------------------------------
 
-def _measured_velocities(t_kf: np.ndarray, R_kf: np.ndarray, meas: _Measurements, sel: np.ndarray,
-                         t_query: np.ndarray) -> np.ndarray:
+
+def _measured_velocities(
+    t_kf: np.ndarray, R_kf: np.ndarray, meas: _Measurements, sel: np.ndarray, t_query: np.ndarray
+) -> np.ndarray:
     """World velocities ``Rz(psi_i) z`` of the selected measurements, placed at the window centres and
     interpolated (clamped) to ``t_query``."""
     psi = yaw_rad(R_kf[meas.i[sel]])
@@ -745,8 +765,13 @@ def _initial_states(prep: _Prepared, meas: _Measurements, R_samples: np.ndarray)
         v_kf = _measured_velocities(t_kf, R_kf, meas, np.ones(meas.z.shape[0], dtype=bool), t_kf)
     else:
         v_kf = np.tile(st.v_w_m_s, (K, 1))
-    return (R_kf, v_kf, _trapezoid_positions(st.p_w_m, t_kf, v_kf), np.tile(st.b_g_rad_s, (K, 1)),
-            np.tile(st.b_a_m_s2, (K, 1)))
+    return (
+        R_kf,
+        v_kf,
+        _trapezoid_positions(st.p_w_m, t_kf, v_kf),
+        np.tile(st.b_g_rad_s, (K, 1)),
+        np.tile(st.b_a_m_s2, (K, 1)),
+    )
 
 
 def _guess_segment(prep: _Prepared, meas: _Measurements, s: dict[str, np.ndarray], k0: int, k1: int) -> None:
@@ -755,15 +780,15 @@ def _guess_segment(prep: _Prepared, meas: _Measurements, s: dict[str, np.ndarray
     trapezoid, biases held."""
     kf, t_kf = prep.kf, prep.t_kf
     R_s = _attitudes(prep.imu, int(kf[k0]), int(kf[k1]), s["R"][k0], s["bg"][k0])
-    s["R"][k0 + 1:k1 + 1] = R_s[kf[k0 + 1:k1 + 1] - kf[k0]]
+    s["R"][k0 + 1 : k1 + 1] = R_s[kf[k0 + 1 : k1 + 1] - kf[k0]]
     sel = (meas.i <= k1) & (meas.j >= k0)
     if np.any(sel):
-        s["v"][k0 + 1:k1 + 1] = _measured_velocities(t_kf, s["R"], meas, sel, t_kf[k0 + 1:k1 + 1])
+        s["v"][k0 + 1 : k1 + 1] = _measured_velocities(t_kf, s["R"], meas, sel, t_kf[k0 + 1 : k1 + 1])
     else:
-        s["v"][k0 + 1:k1 + 1] = s["v"][k0]
-    s["p"][k0:k1 + 1] = _trapezoid_positions(s["p"][k0], t_kf[k0:k1 + 1], s["v"][k0:k1 + 1])
-    s["bg"][k0 + 1:k1 + 1] = s["bg"][k0]
-    s["ba"][k0 + 1:k1 + 1] = s["ba"][k0]
+        s["v"][k0 + 1 : k1 + 1] = s["v"][k0]
+    s["p"][k0 : k1 + 1] = _trapezoid_positions(s["p"][k0], t_kf[k0 : k1 + 1], s["v"][k0 : k1 + 1])
+    s["bg"][k0 + 1 : k1 + 1] = s["bg"][k0]
+    s["ba"][k0 + 1 : k1 + 1] = s["ba"][k0]
 
 
 def _chunk_marginal(gb: _GraphBuilder, graph, result, k0: int, k1: int) -> list:
@@ -779,12 +804,20 @@ def _chunk_marginal(gb: _GraphBuilder, graph, result, k0: int, k1: int) -> list:
     lin.insert(gb.X(k1), result.atPose3(gb.X(k1)))
     lin.insert(gb.V(k1), result.atVector(gb.V(k1)))
     lin.insert(gb.B(k1), result.atConstantBias(gb.B(k1)))
-    return [gtsam.LinearContainerFactor(marginal.at(n), lin) for n in range(marginal.size())
-            if marginal.at(n) is not None]
+    return [
+        gtsam.LinearContainerFactor(marginal.at(n), lin) for n in range(marginal.size()) if marginal.at(n) is not None
+    ]
 
 
-def _solve_chunk(gb: _GraphBuilder, meas: _Measurements, s: dict[str, np.ndarray], k0: int, k1: int,
-                 anchor: list | None, sub: SmootherConfig):
+def _solve_chunk(
+    gb: _GraphBuilder,
+    meas: _Measurements,
+    s: dict[str, np.ndarray],
+    k0: int,
+    k1: int,
+    anchor: list | None,
+    sub: SmootherConfig,
+):
     """A few LM iterations on chunk ``[k0, k1]``: its IMU factors, the network factors inside it and the
     priors (``anchor is None``) or the previous chunk's marginal; the solution goes into ``s``."""
     gtsam = gb.gtsam
@@ -798,8 +831,9 @@ def _solve_chunk(gb: _GraphBuilder, meas: _Measurements, s: dict[str, np.ndarray
     for m in np.nonzero((meas.i >= k0) & (meas.j <= k1))[0]:
         graph.add(gb.net_factor(meas, int(m)))
     ks = range(k0, k1 + 1)
-    result = _levenberg_marquardt(graph, gb.values(ks, s["R"], s["p"], s["v"], s["bg"], s["ba"]), gb.key_dims(ks),
-                                  sub)[0]
+    result = _levenberg_marquardt(graph, gb.values(ks, s["R"], s["p"], s["v"], s["bg"], s["ba"]), gb.key_dims(ks), sub)[
+        0
+    ]
     gb.read(result, ks, s)
     return graph, result
 
@@ -813,10 +847,14 @@ def _chunked_initial_values(gb: _GraphBuilder, prep: _Prepared, cfg: SmootherCon
     """
     K = prep.kf.shape[0]
     st = prep.st
-    s = {"R": np.zeros((K, 3, 3)), "v": np.zeros((K, 3)), "p": np.zeros((K, 3)), "bg": np.zeros((K, 3)),
-         "ba": np.zeros((K, 3))}
-    s["R"][0], s["v"][0], s["p"][0], s["bg"][0], s["ba"][0] = (st.R_wb, st.v_w_m_s, st.p_w_m, st.b_g_rad_s,
-                                                               st.b_a_m_s2)
+    s = {
+        "R": np.zeros((K, 3, 3)),
+        "v": np.zeros((K, 3)),
+        "p": np.zeros((K, 3)),
+        "bg": np.zeros((K, 3)),
+        "ba": np.zeros((K, 3)),
+    }
+    s["R"][0], s["v"][0], s["p"][0], s["bg"][0], s["ba"][0] = (st.R_wb, st.v_w_m_s, st.p_w_m, st.b_g_rad_s, st.b_a_m_s2)
     L = max(1, int(round(cfg.init_chunk_s / cfg.keyframe_dt_s)))
     sub = dataclasses.replace(cfg, max_iterations=int(cfg.init_chunk_iterations))
     anchor = None
@@ -833,8 +871,15 @@ def _chunked_initial_values(gb: _GraphBuilder, prep: _Prepared, cfg: SmootherCon
     return s["R"], s["v"], s["p"], s["bg"], s["ba"]
 
 
-def _initial_values(gb: _GraphBuilder, prep: _Prepared, cfg: SmootherConfig, meas: _Measurements,
-                    R_samples: np.ndarray, counters: dict[str, int], warnings: list[str]):
+def _initial_values(
+    gb: _GraphBuilder,
+    prep: _Prepared,
+    cfg: SmootherConfig,
+    meas: _Measurements,
+    R_samples: np.ndarray,
+    counters: dict[str, int],
+    warnings: list[str],
+):
     """Batch initial values: chunked unless the single-pass guess is trusted (or the chunks fail)."""
     drift = prep.bias_g0_sigma * float(prep.imu.t_s[-1] - prep.st.t_s)
     counters["init_chunked"] = int(cfg.init_chunk_s > 0 and drift >= cfg.init_max_drift_rad)
@@ -845,8 +890,9 @@ def _initial_values(gb: _GraphBuilder, prep: _Prepared, cfg: SmootherConfig, mea
                 raise RuntimeError("non-finite chunk solution")
             return vals
         except Exception as exc:  # noqa: BLE001 - fall back to the integrated guess
-            warnings.append(f"chunked initialisation failed ({exc.__class__.__name__}); "
-                            "initial values from gyro integration")
+            warnings.append(
+                f"chunked initialisation failed ({exc.__class__.__name__}); initial values from gyro integration"
+            )
     return _initial_states(prep, meas, R_samples)
 
 
@@ -908,9 +954,15 @@ def _levenberg_marquardt(graph, values, key_dims, cfg: SmootherConfig):
 # Batch
 # ----------------------------------------------------------------------------------------------
 
+
 def _empty_arrays(K: int) -> dict[str, np.ndarray]:
-    return {"p": np.full((K, 3), np.nan), "v": np.full((K, 3), np.nan), "q": np.full((K, 4), np.nan),
-            "bg": np.full((K, 3), np.nan), "ba": np.full((K, 3), np.nan)}
+    return {
+        "p": np.full((K, 3), np.nan),
+        "v": np.full((K, 3), np.nan),
+        "q": np.full((K, 4), np.nan),
+        "bg": np.full((K, 3), np.nan),
+        "ba": np.full((K, 3), np.nan),
+    }
 
 
 def _first_line(exc: Exception) -> str:
@@ -963,8 +1015,16 @@ def _batch_marginals(gb: _GraphBuilder, graph, result, K: int, cfg: SmootherConf
     return p_sig, yaw_sig, ""
 
 
-def _run_batch(prep: _Prepared, cfg: SmootherConfig, meas: _Measurements, R_samples: np.ndarray,
-               counters: dict[str, int], timings: dict[str, float], progress: bool, init: str) -> SmootherResult:
+def _run_batch(
+    prep: _Prepared,
+    cfg: SmootherConfig,
+    meas: _Measurements,
+    R_samples: np.ndarray,
+    counters: dict[str, int],
+    timings: dict[str, float],
+    progress: bool,
+    init: str,
+) -> SmootherResult:
     t0 = time.perf_counter()
     gb = _GraphBuilder(prep, cfg)
     K = prep.kf.shape[0]
@@ -979,8 +1039,9 @@ def _run_batch(prep: _Prepared, cfg: SmootherConfig, meas: _Measurements, R_samp
     counters["variables"] = int(values.size())
     timings["build_s"] = time.perf_counter() - t0 - timings["init_s"]
     t1 = time.perf_counter()
-    result, final_error, initial_error, iterations, status = _optimize(graph, values, gb.key_dims(range(K)), cfg,
-                                                                      counters)
+    result, final_error, initial_error, iterations, status = _optimize(
+        graph, values, gb.key_dims(range(K)), cfg, counters
+    )
     timings["optimize_s"] = time.perf_counter() - t1
     out = _empty_arrays(K)
     gb.read(result, range(K), out)
@@ -990,14 +1051,31 @@ def _run_batch(prep: _Prepared, cfg: SmootherConfig, meas: _Measurements, R_samp
         p_sig, yaw_sig, suffix = _batch_marginals(gb, graph, result, K, cfg)
         status += suffix
         timings["marginals_s"] = time.perf_counter() - t2
-    return SmootherResult("batch", init, prep.t_kf.copy(), out["p"], out["v"], out["q"], out["bg"], out["ba"],
-                          status, counters, final_error, initial_error, iterations, timings, p_sig, yaw_sig,
-                          warnings=warnings)
+    return SmootherResult(
+        "batch",
+        init,
+        prep.t_kf.copy(),
+        out["p"],
+        out["v"],
+        out["q"],
+        out["bg"],
+        out["ba"],
+        status,
+        counters,
+        final_error,
+        initial_error,
+        iterations,
+        timings,
+        p_sig,
+        yaw_sig,
+        warnings=warnings,
+    )
 
 
 # ----------------------------------------------------------------------------------------------
 # Fixed lag
 # ----------------------------------------------------------------------------------------------
+
 
 class _FixedLag:
     """IncrementalFixedLagSmoother over iSAM2 (QR) fed one keyframe at a time, with its outputs."""
@@ -1087,8 +1165,15 @@ class _FixedLag:
             return float("nan")
 
 
-def _run_fixed_lag(prep: _Prepared, cfg: SmootherConfig, meas: _Measurements, counters: dict[str, int],
-                   timings: dict[str, float], progress: bool, init: str) -> SmootherResult:
+def _run_fixed_lag(
+    prep: _Prepared,
+    cfg: SmootherConfig,
+    meas: _Measurements,
+    counters: dict[str, int],
+    timings: dict[str, float],
+    progress: bool,
+    init: str,
+) -> SmootherResult:
     t0 = time.perf_counter()
     fl = _FixedLag(_GraphBuilder(prep, cfg), meas, cfg)
     K = prep.kf.shape[0]
@@ -1112,9 +1197,26 @@ def _run_fixed_lag(prep: _Prepared, cfg: SmootherConfig, meas: _Measurements, co
     timings = dict(timings)
     timings["optimize_s"] = time.perf_counter() - t0
     o = fl.out
-    return SmootherResult("fixed_lag", init, fl.t_kf.copy(), o["p"], o["v"], o["q"], o["bg"], o["ba"], status,
-                          counters, total_error, float("nan"), K * (1 + cfg.fixed_lag_extra_iterations), timings,
-                          fl.p_sig, fl.yaw_sig, fl.lag_p, fl.lag_q)
+    return SmootherResult(
+        "fixed_lag",
+        init,
+        fl.t_kf.copy(),
+        o["p"],
+        o["v"],
+        o["q"],
+        o["bg"],
+        o["ba"],
+        status,
+        counters,
+        total_error,
+        float("nan"),
+        K * (1 + cfg.fixed_lag_extra_iterations),
+        timings,
+        fl.p_sig,
+        fl.yaw_sig,
+        fl.lag_p,
+        fl.lag_q,
+    )
 
 
 def _sigmas_from_cov(R: np.ndarray, cov6: np.ndarray) -> tuple[np.ndarray, float]:
@@ -1144,8 +1246,15 @@ def _progress(iterable, enabled: bool, total: int, desc: str):
 # Entry point
 # ----------------------------------------------------------------------------------------------
 
-def run_smoother(seq: Sequence, source: MeasurementSource, config: SmootherConfig = SmootherConfig(),
-                 mode: str = "batch", init: str = "gt", progress: bool = False) -> SmootherResult:
+
+def run_smoother(
+    seq: Sequence,
+    source: MeasurementSource,
+    config: SmootherConfig = SmootherConfig(),
+    mode: str = "batch",
+    init: str = "gt",
+    progress: bool = False,
+) -> SmootherResult:
     """Smooth ``seq`` with the measurements of ``source``; see the module docstring.
 
     ``mode``: ``"batch"`` (Levenberg-Marquardt over the whole sequence) or ``"fixed_lag"``

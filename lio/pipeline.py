@@ -17,13 +17,15 @@ velocities and covariances through a constant-velocity Kalman filter and RTS smo
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, cast
 
 import numpy as np
 
 from lio.data.sequence import Sequence
+from lio.data.windows import OrientationSource
 from lio.errors import LioError
 from lio.estimators import ESTIMATORS, RunContext
 from lio.geometry import rot_z
@@ -62,6 +64,7 @@ def load_velocity_net(path: str | Path, *, batch_size: int = 512, threads: int |
     path = Path(path)
     if threads is not None:
         torch.set_num_threads(threads)
+    net: torch.nn.Module
     if path.suffix == ".ckpt":
         model, cfg = load_checkpoint_model(path)
         net, meta = VelocityNet(model).eval(), metadata(cfg, model)
@@ -97,12 +100,21 @@ def load_velocity_net(path: str | Path, *, batch_size: int = 512, threads: int |
 def check_imu_rate(net: LoadedNet, imu_rate_hz: float, where: str | Path) -> None:
     """:class:`LioError` unless the network was trained at ``imu_rate_hz`` (of the sequence ``where``)."""
     if abs(imu_rate_hz - net.imu_rate_hz) > 1e-6:
-        raise LioError(f"IMU rate {imu_rate_hz:g} Hz differs from the {net.imu_rate_hz:g} Hz network {net.path} "
-                       "was trained on (convert with --rate)", path=where, field="imu_rate_hz")
+        raise LioError(
+            f"IMU rate {imu_rate_hz:g} Hz differs from the {net.imu_rate_hz:g} Hz network {net.path} "
+            "was trained on (convert with --rate)",
+            path=where,
+            field="imu_rate_hz",
+        )
 
 
-def check_net_fits(net: LoadedNet, seq: Sequence, seq_file: str | Path, settings: "FilterSettings | None" = None,
-                   methods: list[str] | tuple[str, ...] = ()) -> None:
+def check_net_fits(
+    net: LoadedNet,
+    seq: Sequence,
+    seq_file: str | Path,
+    settings: FilterSettings | None = None,
+    methods: list[str] | tuple[str, ...] = (),
+) -> None:
     """:class:`LioError` unless the network was trained at the sequence's IMU rate and, for the EKF and
     the smoother, on windows as long as their measurement interval ``window_s``."""
     check_imu_rate(net, seq.imu_rate_hz, seq_file)
@@ -111,8 +123,11 @@ def check_net_fits(net: LoadedNet, seq: Sequence, seq_file: str | Path, settings
         section = getattr(ESTIMATORS.get(m), "settings_section", None)
         cfg = getattr(settings, section, None) if section else None
         if cfg is not None and abs(cfg.window_s - window_s) > 1e-6:
-            raise LioError(f"the network's windows are {window_s:g} s but {section}.window_s is {cfg.window_s:g} s",
-                           path=net.path, field="window_s")
+            raise LioError(
+                f"the network's windows are {window_s:g} s but {section}.window_s is {cfg.window_s:g} s",
+                path=net.path,
+                field="window_s",
+            )
 
 
 def check_run_args(methods: list[str], *, oracle: bool, init: str) -> None:
@@ -129,23 +144,32 @@ def check_run_args(methods: list[str], *, oracle: bool, init: str) -> None:
         raise LioError(f"must be gt, static or device, got {init!r}", field="--init")
 
 
-def check_sequence(seq: Sequence, seq_file: str | Path, methods: list[str] | tuple[str, ...], *, oracle: bool,
-                   init: str) -> None:
+def check_sequence(
+    seq: Sequence, seq_file: str | Path, methods: list[str] | tuple[str, ...], *, oracle: bool, init: str
+) -> None:
     """What the chosen estimators need of this sequence (ground truth, device orientation), checked
     before any work."""
     if oracle and seq.gt is None:
-        raise LioError("has no ground truth, which the oracle is made from; use --checkpoint", path=seq_file,
-                       field="gt")
+        raise LioError(
+            "has no ground truth, which the oracle is made from; use --checkpoint", path=seq_file, field="gt"
+        )
     if init == "gt" and seq.gt is None:
-        raise LioError("has no ground truth; use --init static (or device) to start the filter without it",
-                       path=seq_file, field="gt")
+        raise LioError(
+            "has no ground truth; use --init static (or device) to start the filter without it",
+            path=seq_file,
+            field="gt",
+        )
     for m in NETWORK_METHODS:
         if m in methods and seq.gt is None:
-            raise LioError(f"has no ground truth: {m} starts from the ground-truth position; drop {m} from --methods",
-                           path=seq_file, field="gt")
+            raise LioError(
+                f"has no ground truth: {m} starts from the ground-truth position; drop {m} from --methods",
+                path=seq_file,
+                field="gt",
+            )
     if init == "device" and seq.device_q_wb_xyzw is None:
-        raise LioError("has no device orientation (device/q_xyzw) for --init device", path=seq_file,
-                       field="device/q_xyzw")
+        raise LioError(
+            "has no device orientation (device/q_xyzw) for --init device", path=seq_file, field="device/q_xyzw"
+        )
 
 
 class NetworkSource:
@@ -187,12 +211,23 @@ def usable_measurements(v: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, dic
     sym = 0.5 * (cov + np.swapaxes(cov, 1, 2))
     eig = np.linalg.eigvalsh(np.where(finite[:, None, None], sym, np.eye(3))) if len(v) else np.zeros((0, 3))
     keep = finite & (eig[:, 0] > 1e-12 * np.maximum(eig[:, -1], 1e-300))
-    return keep, {"meas_requested": int(len(v)), "meas_used": int(keep.sum()), "meas_nonfinite": int((~finite).sum()),
-                  "meas_bad_cov": int((finite & ~keep).sum())}
+    return keep, {
+        "meas_requested": int(len(v)),
+        "meas_used": int(keep.sum()),
+        "meas_nonfinite": int((~finite).sum()),
+        "meas_bad_cov": int((finite & ~keep).sum()),
+    }
 
 
-def network_only(seq_file: Path, seq: Sequence, net: LoadedNet, *, orientation_source: str = "gt",
-                 stride_samples: int = 10, cache_dir: Path | None = None) -> NetworkOnlyResult:
+def network_only(
+    seq_file: Path,
+    seq: Sequence,
+    net: LoadedNet,
+    *,
+    orientation_source: OrientationSource = "gt",
+    stride_samples: int = 10,
+    cache_dir: Path | None = None,
+) -> NetworkOnlyResult:
     """The paper's protocol: integrate the network's window mean velocities (see module docstring).
 
     ``seq`` is the sequence read from ``seq_file`` (windows are cut from the file, memory-mapped).
@@ -205,20 +240,29 @@ def network_only(seq_file: Path, seq: Sequence, net: LoadedNet, *, orientation_s
 
     check_net_fits(net, seq, seq_file)
     if seq.gt is None:
-        raise LioError("network-only integration starts from the ground-truth position; this sequence has none",
-                       path=seq_file, field="gt")
+        raise LioError(
+            "network-only integration starts from the ground-truth position; this sequence has none",
+            path=seq_file,
+            field="gt",
+        )
     window_s = net.window_samples / net.imu_rate_hz
     with tempfile.TemporaryDirectory() as tmp:
-        ds = WindowDataset([seq_file], WindowConfig(window_s=window_s, stride_samples=stride_samples,
-                                             orientation_source=orientation_source),
-                           cache_dir=cache_dir or Path(tmp) / "cache")
+        ds = WindowDataset(
+            [seq_file],
+            WindowConfig(window_s=window_s, stride_samples=stride_samples, orientation_source=orientation_source),
+            cache_dir=cache_dir or Path(tmp) / "cache",
+        )
         b = ds.__getitems__(np.arange(len(ds)))
     v_n, cov_n = net.predict(b["imu"])
     keep, counters = usable_measurements(v_n, cov_n)
     if counters["meas_used"] < 2:
-        raise LioError(f"the network gave {counters['meas_used']} usable window predictions of "
-                       f"{counters['meas_requested']} (the others are non-finite or have a covariance that is not "
-                       f"positive definite); network-only integration needs 2", path=net.path, field="network")
+        raise LioError(
+            f"the network gave {counters['meas_used']} usable window predictions of "
+            f"{counters['meas_requested']} (the others are non-finite or have a covariance that is not "
+            f"positive definite); network-only integration needs 2",
+            path=net.path,
+            field="network",
+        )
     Rz = rot_z(b["yaw0"][keep])
     v_w = np.einsum("bij,bj->bi", Rz, v_n[keep])
     cov_w = Rz @ cov_n[keep] @ np.swapaxes(Rz, 1, 2)
@@ -243,7 +287,7 @@ class FilterSettings:
 
     ekf: Any = None  # filter.ekf.EkfConfig
     smoother: Any = None  # filter.smoother.SmootherConfig
-    network_orientation_source: str = "gt"  # windows of the network-only estimators: "gt" or "device"
+    network_orientation_source: OrientationSource = "gt"  # windows of the network-only estimators: "gt" or "device"
     velocity_rts: Any = None  # filter.velocity_rts.VelocityRtsConfig (network_rts)
 
 
@@ -265,8 +309,11 @@ def load_filter_settings(path: Path | None, *, oracle: bool) -> FilterSettings:
     doc = load_yaml(path) if path is not None else {}
     unknown = set(doc) - {"ekf", "smoother", "velocity_rts", "network_orientation_source"}
     if unknown:
-        raise LioError("unknown key (known: ekf, smoother, velocity_rts, network_orientation_source)", path=path,
-                       field=sorted(unknown)[0])
+        raise LioError(
+            "unknown key (known: ekf, smoother, velocity_rts, network_orientation_source)",
+            path=path,
+            field=sorted(unknown)[0],
+        )
     ekf = from_dict(EkfConfig, doc.get("ekf") or {}, where="ekf", path=path)
     smoother = from_dict(SmootherConfig, doc.get("smoother") or {}, where="smoother", path=path)
     velocity_rts = from_dict(VelocityRtsConfig, doc.get("velocity_rts") or {}, where="velocity_rts", path=path)
@@ -278,12 +325,21 @@ def load_filter_settings(path: Path | None, *, oracle: bool) -> FilterSettings:
     src = doc.get("network_orientation_source", "gt")
     if src not in ("gt", "device"):
         raise LioError(f"must be 'gt' or 'device', got {src!r}", path=path, field="network_orientation_source")
-    return FilterSettings(ekf, smoother, src, velocity_rts)
+    return FilterSettings(ekf, smoother, cast(OrientationSource, src), velocity_rts)
 
 
-def run_methods(seq_file: Path, seq: Sequence, methods: list[str], *, net: LoadedNet | None = None,
-                oracle_sigma_m_s: float | None = None, settings: FilterSettings | None = None,
-                init: str = "gt", seed: int = 0, log=print) -> dict[str, EstimatorResult]:
+def run_methods(
+    seq_file: Path,
+    seq: Sequence,
+    methods: list[str],
+    *,
+    net: LoadedNet | None = None,
+    oracle_sigma_m_s: float | None = None,
+    settings: FilterSettings | None = None,
+    init: str = "gt",
+    seed: int = 0,
+    log=print,
+) -> dict[str, EstimatorResult]:
     """Run ``methods`` (names in :data:`lio.estimators.ESTIMATORS`) on one sequence with a network
     (``net``) or the oracle (``oracle_sigma_m_s``).
 
@@ -309,6 +365,8 @@ def score_runs(seq: Sequence, runs: dict[str, EstimatorResult]) -> dict[str, Any
     """``metrics.json``: ATE / RTE / ALE [m], status and wall time per method, the path length and duration."""
     from lio.metrics import score_trajectory
 
+    if seq.gt is None:
+        raise LioError("metrics need ground truth; this sequence has none", path=seq.name, field="gt")
     out: dict[str, Any] = {"sequence": seq.name}
     methods = {}
     length = duration = None
@@ -316,8 +374,13 @@ def score_runs(seq: Sequence, runs: dict[str, EstimatorResult]) -> dict[str, Any
         m = score_trajectory(run.trajectory.t_s, run.trajectory.p_w_m, seq.gt.t_s, seq.gt.p_w_m)
         length = m["length_m"] if length is None else max(length, m["length_m"])
         duration = m["duration_s"] if duration is None else max(duration, m["duration_s"])
-        methods[name] = {"ate_m": m["ate_m"], "rte_m": m["rte_m"], "ale_m": m["ale_m"], "status": str(run.status),
-                         "wall_s": round(run.wall_s, 3)}
+        methods[name] = {
+            "ate_m": m["ate_m"],
+            "rte_m": m["rte_m"],
+            "ale_m": m["ale_m"],
+            "status": str(run.status),
+            "wall_s": round(run.wall_s, 3),
+        }
     out["length_m"] = length
     out["duration_s"] = duration
     out["methods"] = methods
@@ -333,8 +396,15 @@ def default_methods(*, oracle: bool, has_gt: bool) -> list[str]:
     return ["ekf", "smoother"] if oracle or not has_gt else ["network", "ekf", "smoother"]
 
 
-def write_sequence_outputs(folder: Path, seq: Sequence, runs: dict[str, EstimatorResult], *, tum: bool = True,
-                           rerun: bool = False, app_id: str = "lio") -> dict[str, Any] | None:
+def write_sequence_outputs(
+    folder: Path,
+    seq: Sequence,
+    runs: dict[str, EstimatorResult],
+    *,
+    tum: bool = True,
+    rerun: bool = False,
+    app_id: str = "lio",
+) -> dict[str, Any] | None:
     """Into ``folder``: ``<method>.tum`` (``tum``), ``trajectory.png``, ``recording.rrd`` (``rerun``) and,
     with ground truth, ``metrics.json``; returns ``metrics.json``'s content (``None`` without ground truth)."""
     from lio.outputs import atomic_write_json
@@ -366,14 +436,27 @@ class FilterReport:
     metrics: dict[str, Any] | None
 
     def to_json(self) -> dict[str, Any]:
-        return {"sequence": self.sequence, "out": str(self.out), "metrics": self.metrics,
-                "estimators": {name: run.to_json() for name, run in self.runs.items()}}
+        return {
+            "sequence": self.sequence,
+            "out": str(self.out),
+            "metrics": self.metrics,
+            "estimators": {name: run.to_json() for name, run in self.runs.items()},
+        }
 
 
-def filter_sequence(seq_file: str | Path, out: str | Path | None = None, *, checkpoint: str | Path | None = None,
-                    oracle_sigma_m_s: float | None = None, methods: list[str] | None = None, init: str = "gt",
-                    config: str | Path | None = None, seed: int = 0, rerun: bool = False,
-                    log=print) -> FilterReport:
+def filter_sequence(
+    seq_file: str | Path,
+    out: str | Path | None = None,
+    *,
+    checkpoint: str | Path | None = None,
+    oracle_sigma_m_s: float | None = None,
+    methods: list[str] | None = None,
+    init: str = "gt",
+    config: str | Path | None = None,
+    seed: int = 0,
+    rerun: bool = False,
+    log=print,
+) -> FilterReport:
     """``lio filter``: run ``methods`` (default :func:`default_methods`) on one sequence with a network
     (``checkpoint``) or the oracle and write :func:`write_sequence_outputs` into the new folder ``out``
     (default ``lio_filter_<name>``) atomically."""
@@ -393,8 +476,17 @@ def filter_sequence(seq_file: str | Path, out: str | Path | None = None, *, chec
     settings = load_filter_settings(None if config is None else Path(config), oracle=oracle_sigma_m_s is not None)
     net = load_velocity_net(checkpoint) if checkpoint is not None else None
     log(f"{seq.name}: {seq.duration_s:.1f} s at {seq.imu_rate_hz:g} Hz; methods {', '.join(methods)}")
-    runs = run_methods(seq_file, seq, methods, net=net, oracle_sigma_m_s=oracle_sigma_m_s, settings=settings,
-                       init=init, seed=seed, log=log)
+    runs = run_methods(
+        seq_file,
+        seq,
+        methods,
+        net=net,
+        oracle_sigma_m_s=oracle_sigma_m_s,
+        settings=settings,
+        init=init,
+        seed=seed,
+        log=log,
+    )
     with atomic_output_dir(out) as work:
         metrics = write_sequence_outputs(work, seq, runs, rerun=rerun)
     return FilterReport(seq.name, out, runs, metrics)

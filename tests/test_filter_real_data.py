@@ -40,11 +40,9 @@ smoother is worse than the EKF (1.5-1.9 m vs 1.0-1.3 m over 3 seeds).
 from __future__ import annotations
 
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
-
 from conftest import EUROC_DIR, PYSHOE_DIR, link_sources, need_real_data
 
 gtsam = pytest.importorskip("gtsam")
@@ -128,7 +126,9 @@ def _ate(t, p, seq) -> float:
 
 
 def _ekf(seq, dataset):
-    r = run_ekf(seq, PairedOracle(seq), EkfConfig(imu=ImuConfig(noise=PRESET[dataset]), meas_cov_scale=1.0, update_rate_hz=10.0))
+    r = run_ekf(
+        seq, PairedOracle(seq), EkfConfig(imu=ImuConfig(noise=PRESET[dataset]), meas_cov_scale=1.0, update_rate_hz=10.0)
+    )
     return r, _ate(r.t_s, r.p_w_m, seq)
 
 
@@ -202,14 +202,21 @@ def test_euroc_regression_reported_command_and_its_root_cause(sequences, euroc_o
     f = euroc_out / f"{name}.h5"
     seq = sequences("euroc", name)
     st = load_filter_settings(None, oracle=True)
-    st = replace(st, ekf=replace(st.ekf, imu=replace(st.ekf.imu, noise="euroc_adis16448")),
-                 smoother=replace(st.smoother, imu=replace(st.smoother.imu, noise="euroc_adis16448")))
-    scores = score_runs(seq, run_methods(f, seq, ["ekf", "smoother"], oracle_sigma_m_s=SIGMA, settings=st,
-                                         log=lambda *a: None))["methods"]
+    st = replace(
+        st,
+        ekf=replace(st.ekf, imu=replace(st.ekf.imu, noise="euroc_adis16448")),
+        smoother=replace(st.smoother, imu=replace(st.smoother.imu, noise="euroc_adis16448")),
+    )
+    scores = score_runs(
+        seq, run_methods(f, seq, ["ekf", "smoother"], oracle_sigma_m_s=SIGMA, settings=st, log=lambda *a: None)
+    )["methods"]
     assert scores["smoother"]["status"] == "ok", scores
     assert scores["smoother"]["ate_m"] < 1.5, scores
     assert scores["ekf"]["ate_m"] < 1.3, scores
 
-    old = run_smoother(seq, OracleSource(seq.gt.t_s, seq.gt.p_w_m, seq.gt.q_wb_xyzw, SIGMA, seed=SEED),
-                       replace(st.smoother, init_chunk_s=0.0, max_iterations=20))
+    old = run_smoother(
+        seq,
+        OracleSource(seq.gt.t_s, seq.gt.p_w_m, seq.gt.q_wb_xyzw, SIGMA, seed=SEED),
+        replace(st.smoother, init_chunk_s=0.0, max_iterations=20),
+    )
     assert old.status == "max_iterations" and _ate(old.t_s, old.p_w_m, seq) > 5.0

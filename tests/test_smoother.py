@@ -32,6 +32,7 @@ SIGMA = 0.1  # oracle noise, m/s
 
 # ------------------------------------------------------------------ fixtures (shared, module scope)
 
+
 @pytest.fixture(scope="module")
 def walk():
     """60 s phone-grade pedestrian (seed 3), with its truth."""
@@ -71,6 +72,7 @@ def _oracle_only_ate(seq, sigma=SIGMA, seed=0):
 
 # ------------------------------------------------------------------ conventions and Jacobians
 
+
 def _random_pose(rng):
     R = Rotation.from_rotvec(rng.normal(size=3)).as_matrix()
     return gtsam.Pose3(gtsam.Rot3(R), rng.normal(size=3) * 3.0)
@@ -92,8 +94,9 @@ def test_pose3_retract_convention():
 
 def _numerical_jacobians(Pi, Pj, z, T, eps=1e-6):
     def err(a, b):
-        return network_error_and_jacobians(a.rotation().matrix(), a.translation(), b.rotation().matrix(),
-                                           b.translation(), z, T, want_jacobians=False)[0]
+        return network_error_and_jacobians(
+            a.rotation().matrix(), a.translation(), b.rotation().matrix(), b.translation(), z, T, want_jacobians=False
+        )[0]
 
     J_i, J_j = np.zeros((3, 6)), np.zeros((3, 6))
     for c in range(6):
@@ -109,8 +112,9 @@ def test_network_jacobians_match_numerical_differentiation():
     for _ in range(20):
         Pi, Pj = _random_pose(rng), _random_pose(rng)
         z, T = rng.normal(size=3), float(rng.uniform(0.5, 1.5))
-        err, J_i, J_j = network_error_and_jacobians(Pi.rotation().matrix(), Pi.translation(),
-                                                    Pj.rotation().matrix(), Pj.translation(), z, T)
+        err, J_i, J_j = network_error_and_jacobians(
+            Pi.rotation().matrix(), Pi.translation(), Pj.rotation().matrix(), Pj.translation(), z, T
+        )
         psi = yaw_rad(Pi.rotation().matrix())
         np.testing.assert_allclose(err, rot_z(psi).T @ (Pj.translation() - Pi.translation()) / T - z, atol=1e-12)
         N_i, N_j = _numerical_jacobians(Pi, Pj, z, T)
@@ -133,8 +137,9 @@ def test_custom_factor_linearizes_with_the_analytic_jacobians():
     jf = f.linearize(v)
     Aw, bw = jf.jacobian()
     N_i, N_j = _numerical_jacobians(Pi, Pj, z, T)
-    err = network_error_and_jacobians(Pi.rotation().matrix(), Pi.translation(), Pj.rotation().matrix(),
-                                      Pj.translation(), z, T, want_jacobians=False)[0]
+    err = network_error_and_jacobians(
+        Pi.rotation().matrix(), Pi.translation(), Pj.rotation().matrix(), Pj.translation(), z, T, want_jacobians=False
+    )[0]
     W = np.linalg.inv(np.linalg.cholesky(cov))  # whitening: any square root gives the same A^T A
     np.testing.assert_allclose(Aw.T @ Aw, np.hstack([N_i, N_j]).T @ W.T @ W @ np.hstack([N_i, N_j]), atol=1e-5)
     np.testing.assert_allclose(f.error(v), 0.5 * err @ np.linalg.solve(cov, err), rtol=1e-10)
@@ -169,8 +174,9 @@ def test_config_validation():
 
 def test_yaml_sections_imu_and_init():
     """The shared ``imu`` / ``init`` sections (the EKF's keys); a partial ``init`` keeps the smoother's defaults."""
-    cfg = from_dict(SmootherConfig, {"imu": {"noise": "consumer"}, "init": {"sigma_p_m": 0.5}, "max_gap_s": 0.3},
-                    where="smoother")
+    cfg = from_dict(
+        SmootherConfig, {"imu": {"noise": "consumer"}, "init": {"sigma_p_m": 0.5}, "max_gap_s": 0.3}, where="smoother"
+    )
     assert cfg.noise == ImuConfig(noise="consumer").densities and cfg.max_gap_s == 0.3
     assert cfg.init.sigma_p_m == 0.5 and cfg.init.sigma_b_g_rad_s == SmootherConfig().init.sigma_b_g_rad_s
     with pytest.raises(LioError, match="smoother.init.prior_pos_sigma_m"):
@@ -201,6 +207,7 @@ def test_prior_covariance_is_in_gtsams_body_tangent():
 
 
 # ------------------------------------------------------------------ accuracy on a simulated walk
+
 
 def test_batch_is_accurate_and_beats_oracle_only(walk, batch_result):
     seq, _ = walk
@@ -266,17 +273,27 @@ def test_imu_factor_rotation_matches_the_truth():
     gb = _GraphBuilder(prep, cfg)
     R = interpolate_rotations(prep.t_kf, seq.gt.t_s, seq.gt.q_wb_xyzw).as_matrix()
     zero = gtsam.imuBias.ConstantBias()
-    err = np.array([np.linalg.norm(so3_log(gb.pim(k, zero).deltaRij().matrix().T @ R[k].T @ R[k + 1]))
-                    for k in range(prep.kf.shape[0] - 1)])
+    err = np.array(
+        [
+            np.linalg.norm(so3_log(gb.pim(k, zero).deltaRij().matrix().T @ R[k].T @ R[k + 1]))
+            for k in range(prep.kf.shape[0] - 1)
+        ]
+    )
     assert np.median(err) < 1e-7 and err.max() < 1e-5
 
 
 def test_biases_move_toward_the_true_ones():
-    model = dataclasses.replace(IMU_GRADES["phone"], gyro_scale_error_sigma=0.0, acc_scale_error_sigma=0.0,
-                                gyro_turn_on_bias_sigma_rad_s=0.01, acc_turn_on_bias_sigma_m_s2=0.2)
+    model = dataclasses.replace(
+        IMU_GRADES["phone"],
+        gyro_scale_error_sigma=0.0,
+        acc_scale_error_sigma=0.0,
+        gyro_turn_on_bias_sigma_rad_s=0.01,
+        acc_turn_on_bias_sigma_m_s2=0.2,
+    )
     seq, truth = simulate_sequence_with_truth("bias", 60.0, 5, model)
-    cfg = SmootherConfig(init=dataclasses.replace(SmootherConfig().init, bias_from_rest=False, sigma_b_g_rad_s=0.05,
-                                                  sigma_b_a_m_s2=0.5))
+    cfg = SmootherConfig(
+        init=dataclasses.replace(SmootherConfig().init, bias_from_rest=False, sigma_b_g_rad_s=0.05, sigma_b_a_m_s2=0.5)
+    )
     r = run_smoother(seq, _oracle(seq), cfg, mode="batch")
     assert r.status == "ok"
     k = np.searchsorted(seq.imu.t_s, r.t_s)
@@ -291,9 +308,16 @@ def _crop_start(seq, t0_s):
     i = int(np.searchsorted(seq.imu.t_s, seq.imu.t_s[0] + t0_s))
     gt = seq.gt
     m = int(np.searchsorted(gt.t_s, seq.imu.t_s[i] - 1e-9))
-    return seq.replace(imu=ImuData(seq.imu.t_s[i:], seq.imu.gyro_rad_s[i:], seq.imu.acc_m_s2[i:]),
-                       gt=dataclasses.replace(gt, t_s=gt.t_s[m:], p_w_m=gt.p_w_m[m:], q_wb_xyzw=gt.q_wb_xyzw[m:],
-                                              v_w_m_s=None if gt.v_w_m_s is None else gt.v_w_m_s[m:]))
+    return seq.replace(
+        imu=ImuData(seq.imu.t_s[i:], seq.imu.gyro_rad_s[i:], seq.imu.acc_m_s2[i:]),
+        gt=dataclasses.replace(
+            gt,
+            t_s=gt.t_s[m:],
+            p_w_m=gt.p_w_m[m:],
+            q_wb_xyzw=gt.q_wb_xyzw[m:],
+            v_w_m_s=None if gt.v_w_m_s is None else gt.v_w_m_s[m:],
+        ),
+    )
 
 
 def test_start_in_motion_with_a_large_gyro_bias_needs_the_chunked_initialisation():
@@ -387,6 +411,7 @@ def test_static_init_without_ground_truth(walk):
 
 # ------------------------------------------------------------------ network-frame windows
 
+
 def test_windows_for_imu_sources_are_in_the_network_frame():
     seq, _ = simulate_sequence_with_truth("win", 20.0, 3, "ideal")
     oracle = _oracle(seq, sigma=0.05)
@@ -417,6 +442,7 @@ def test_windows_for_imu_sources_are_in_the_network_frame():
 
 
 # ------------------------------------------------------------------ robustness
+
 
 class _NanSource:
     needs_imu = False
@@ -564,12 +590,20 @@ def _trim(seq, duration_s):
     n = int(round(duration_s * seq.imu_rate_hz)) + 1
     gt = seq.gt
     m = int(np.searchsorted(gt.t_s, seq.imu.t_s[n - 1] + 1e-9))
-    return seq.replace(imu=ImuData(seq.imu.t_s[:n], seq.imu.gyro_rad_s[:n], seq.imu.acc_m_s2[:n]),
-                       gt=dataclasses.replace(gt, t_s=gt.t_s[:m], p_w_m=gt.p_w_m[:m], q_wb_xyzw=gt.q_wb_xyzw[:m],
-                                              v_w_m_s=None if gt.v_w_m_s is None else gt.v_w_m_s[:m]))
+    return seq.replace(
+        imu=ImuData(seq.imu.t_s[:n], seq.imu.gyro_rad_s[:n], seq.imu.acc_m_s2[:n]),
+        gt=dataclasses.replace(
+            gt,
+            t_s=gt.t_s[:m],
+            p_w_m=gt.p_w_m[:m],
+            q_wb_xyzw=gt.q_wb_xyzw[:m],
+            v_w_m_s=None if gt.v_w_m_s is None else gt.v_w_m_s[:m],
+        ),
+    )
 
 
 # ------------------------------------------------------------------ slow
+
 
 @pytest.mark.slow
 def test_fixed_lag_static_init_and_long_walk():
@@ -585,4 +619,4 @@ def test_fixed_lag_static_init_and_long_walk():
     R_gt = interpolate_rotations(s.t_s, seq.gt.t_s, seq.gt.q_wb_xyzw).as_matrix()
     R = Rotation.from_quat(s.q_wb_xyzw).as_matrix()
     tilt = np.degrees(np.arccos(np.clip(np.sum(R_gt[:, 2, :] * R[:, 2, :], axis=1), -1, 1)))
-    assert np.sqrt(np.mean(tilt ** 2)) < 0.5
+    assert np.sqrt(np.mean(tilt**2)) < 0.5
