@@ -36,7 +36,7 @@ At ``a^2 + b^2 < 1e-9`` (body x axis vertical: yaw undefined) the yaw row is zer
 ``noiseModel.Gaussian.Covariance(meas_cov_scale * cov)``, optionally inside a Huber or Cauchy
 m-estimator (``robust_kernel``, threshold ``robust_k`` in whitened units).
 
-**Priors** (docs/architecture.md, sections Initial state and Error state).
+**Priors** (docs/architecture.md, sections Initial state and Error-state coordinates).
 :func:`filter.frontend.initial_state` gives the state at ``k0`` and its covariance ``P`` over the
 additive errors ``[dtheta_w, dv, dp_w, db_g, db_a]`` (``R = Exp(dtheta_w) R_hat``). gtsam's tangents
 are body-frame, ``dtheta_b = R^T dtheta_w``, ``dp_b = R^T dp_w``, and ConstantBias is ``[db_a, db_g]``;
