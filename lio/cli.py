@@ -16,6 +16,11 @@ import typer
 
 from lio.errors import LioError
 
+_FILTER_CONFIG_HELP = (
+    "YAML with ekf: / smoother: / velocity_rts: mappings of filter.ekf.EkfConfig / "
+    "filter.smoother.SmootherConfig / filter.velocity_rts.VelocityRtsConfig fields (ekf: and smoother: "
+    "share the sections imu: and init:; see docs/architecture.md)."
+)
 app = typer.Typer(
     name="lio",
     help="Learned inertial odometry: IONext velocity + covariance, fused by an error-state EKF and a gtsam "
@@ -216,13 +221,7 @@ def filter_cmd(
         help="Filter start: gt (first ground-truth pose), static (levelling "
         "at rest, yaw 0) or device (levelling, yaw from device/q_xyzw).",
     ),
-    config: Path | None = typer.Option(
-        None,
-        "--config",
-        help="YAML with ekf: / smoother: / velocity_rts: mappings of "
-        "filter.ekf.EkfConfig / filter.smoother.SmootherConfig / "
-        "filter.velocity_rts.VelocityRtsConfig fields.",
-    ),
+    config: Path | None = typer.Option(None, "--config", help=_FILTER_CONFIG_HELP),
     seed: int = typer.Option(0, help="Seed of the oracle's noise."),
     rerun: bool = typer.Option(
         False, "--rerun", help="Also write recording.rrd (IMU, trajectories, filter diagnostics) for the Rerun viewer."
@@ -282,13 +281,7 @@ def evaluate(
     out: Path = typer.Option(Path("lio_evaluate"), "--out", help="New output folder."),
     workers: int = typer.Option(2, "--workers", min=1, help="Parallel worker processes (one sequence each)."),
     init: str = typer.Option("gt", "--init", help="Filter start: gt, static or device (see lio filter --help)."),
-    config: Path | None = typer.Option(
-        None,
-        "--config",
-        help="YAML with ekf: / smoother: / velocity_rts: mappings of "
-        "filter.ekf.EkfConfig / filter.smoother.SmootherConfig / "
-        "filter.velocity_rts.VelocityRtsConfig fields.",
-    ),
+    config: Path | None = typer.Option(None, "--config", help=_FILTER_CONFIG_HELP),
     seed: int = typer.Option(0, help="Seed of the oracle's noise (sequence i uses seed + i)."),
 ) -> None:
     """Evaluate every sequence of a split with the chosen estimators.
