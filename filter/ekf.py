@@ -75,6 +75,7 @@ from enum import IntEnum
 from typing import Any, Literal
 
 import numpy as np
+from numba import njit
 
 from filter.frontend import ImuConfig, ImuStream, InitConfig, InitialState, initial_state, prepare_imu
 from filter.noise import ImuNoise
@@ -83,10 +84,12 @@ from filter.sources import MeasurementSource
 from filter.strapdown import (
     InvariantStep,
     Preintegrated,
+    _mm3,
+    _mv3,
+    _small_exps,
     additive_to_invariant,
     cumulative_rotations,
     preintegrate,
-    small_exps,
     step_rotvecs,
 )
 from lio.data.sequence import Sequence
@@ -284,15 +287,21 @@ def measurement_model(R_i: np.ndarray, p_i: np.ndarray, p_j: np.ndarray, T: floa
     ``invariant=False``: ``H`` (3, 9) w.r.t. the additive errors ``[dtheta_i, dp_i, dp_j]`` (TLIO's);
     ``invariant=True``: ``H`` (3, 12) w.r.t. the filter's ``[dtheta_i, xi_p_i, dtheta_j, xi_p_j]``
     (``dp = xi_p - [p_hat]x dtheta``, see :func:`invariant_jacobian`). Returns ``(h, H, cos_pitch)``
-    with ``cos_pitch = |cos theta_i| >= 0`` (the yaw Jacobian has ``tan theta_i``). Scalar arithmetic:
-    this runs once per update.
+    with ``cos_pitch = |cos theta_i| >= 0`` (the yaw Jacobian has ``tan theta_i``).
     """
-    r00, r10, r20 = float(R_i[0, 0]), float(R_i[1, 0]), float(R_i[2, 0])
+    return _measurement_model(np.asarray(R_i, dtype=float), np.asarray(p_i, dtype=float),
+                              np.asarray(p_j, dtype=float), float(T), bool(invariant))
+
+
+@njit(cache=True)
+def _measurement_model(R_i, p_i, p_j, T, invariant):
+    """Kernel of :func:`measurement_model` (scalar arithmetic)."""
+    r00, r10, r20 = R_i[0, 0], R_i[1, 0], R_i[2, 0]
     c_p = math.hypot(r00, r10)
     psi = math.atan2(r10, r00)
     c, s = math.cos(psi), math.sin(psi)
-    xi, yi, zi = float(p_i[0]), float(p_i[1]), float(p_i[2])
-    xj, yj, zj = float(p_j[0]), float(p_j[1]), float(p_j[2])
+    xi, yi, zi = p_i[0], p_i[1], p_i[2]
+    xj, yj, zj = p_j[0], p_j[1], p_j[2]
     dx, dy, dz = xj - xi, yj - yi, zj - zi
     iT = 1.0 / T
     tan_t = -r20 / c_p if c_p > 0 else math.inf
@@ -330,24 +339,25 @@ def invariant_jacobian(H: np.ndarray, p_i: np.ndarray, p_j: np.ndarray) -> np.nd
     return out
 
 
-def _inv_sym3(S: np.ndarray) -> np.ndarray:
-    """Inverse of a symmetric 3x3 matrix by cofactors (scalar arithmetic)."""
-    (a, b, c), (_, e, f), (_, _, i) = S.tolist()
+@njit(cache=True)
+def _inv_sym3(S):
+    """``(ok, S^-1)`` of a symmetric 3x3 matrix by cofactors; ``ok`` false unless ``det S > 0``."""
+    a, b, c, e, f, i = S[0, 0], S[0, 1], S[0, 2], S[1, 1], S[1, 2], S[2, 2]
     A, B, C = e * i - f * f, c * f - b * i, b * f - c * e
     det = a * A + b * B + c * C
     if not det > 0.0:
-        raise np.linalg.LinAlgError("innovation covariance not positive definite")
+        return False, np.zeros((3, 3))
     E, F, I_ = a * i - c * c, b * c - a * f, a * e - b * b
-    return np.array([[A, B, C], [B, E, F], [C, F, I_]]) / det
+    return True, np.array([[A, B, C], [B, E, F], [C, F, I_]]) / det
 
 
-def _pd3(R: np.ndarray) -> bool:
+@njit(cache=True)
+def _pd3(R):
     """Sylvester's criterion for a symmetric 3x3 matrix (scalar arithmetic)."""
-    (a, b, c), (_, d, e), (_, _, f) = R.tolist()
+    a, b, c, d, e, f = R[0, 0], R[0, 1], R[0, 2], R[1, 1], R[1, 2], R[2, 2]
     m2 = a * d - b * b
     det = a * (d * f - e * e) - b * (b * f - e * c) + c * (b * e - d * c)
     return a > 0.0 and m2 > 0.0 and det > 0.0
-
 
 
 # ----------------------------------------------------------------------------------------------
@@ -454,18 +464,12 @@ class ErrorStateEkf:
         self._propagate_cov(F_add, Tj @ Q_add @ Tj.T)
 
     def _propagate_cov(self, F: np.ndarray, Q: np.ndarray) -> None:
-        P = self.P
-        P[:15, :15] = F @ P[:15, :15] @ F.T + Q
-        P[:15, 15:] = F @ P[:15, 15:]
-        P[15:, :15] = P[:15, 15:].T
+        _propagate_cov(self.P, F, Q)
 
     def clone(self, slot: int) -> None:
         """Stochastic cloning of the pose into ``slot``: ``x_c = (R, p)``, ``P_c* = P_x*`` for the
         ``(dtheta, xi_p)`` rows (overwriting the slot marginalises its previous clone)."""
-        b = 15 + 6 * slot
-        sel = _CLONE_SEL
-        self.P[b:b + 6, :] = self.P[sel, :]
-        self.P[:, b:b + 6] = self.P[:, sel]
+        _clone_cov(self.P, 15 + 6 * slot)
         self.clone_R[slot] = self.R
         self.clone_p[slot] = self.p
 
@@ -479,9 +483,8 @@ class ErrorStateEkf:
     def innovation(self, H: np.ndarray, cols: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``U = P H^T`` (n, k) and ``S = H P H^T + R`` (symmetrised) for ``H`` on the error columns ``cols``
         (``P`` symmetric: its rows are gathered, cheaper than columns)."""
-        HP = H @ self.P[cols]
-        S = HP[:, cols] @ H.T + R
-        return HP.T, 0.5 * (S + S.T)
+        return _innovation(self.P, np.asarray(H, dtype=float), np.asarray(cols, dtype=np.int64),
+                           np.asarray(R, dtype=float))
 
     def update(self, r: np.ndarray, H: np.ndarray, cols: np.ndarray, R: np.ndarray,
                gate_chi2: float | None = None) -> UpdateOutcome:
@@ -494,25 +497,15 @@ class ErrorStateEkf:
         The Joseph form is evaluated in its expanded O(n^2 k) form (exact algebra, ``KH`` has rank k).
         ``BAD_COV`` when ``S`` is not positive definite.
         """
-        U, S = self.innovation(H, cols, R)
-        try:
-            Sinv = _inv_sym3(S) if S.shape == (3, 3) else np.linalg.inv(S)
-        except np.linalg.LinAlgError:
-            return UpdateOutcome(Outcome.BAD_COV)
-        nis = float(r @ Sinv @ r)
-        if not (nis >= 0.0 and math.isfinite(nis)):
-            return UpdateOutcome(Outcome.BAD_COV)
-        if gate_chi2 is not None and nis > gate_chi2:
+        code, nis, S, K, dx = _update(self.P, np.asarray(r, dtype=float), np.asarray(H, dtype=float),
+                                      np.asarray(cols, dtype=np.int64), np.asarray(R, dtype=float),
+                                      math.inf if gate_chi2 is None else float(gate_chi2))
+        if code == Outcome.ACCEPTED:
+            self.inject(dx)
+            return UpdateOutcome(Outcome.ACCEPTED, nis, S, K, dx)
+        if code == Outcome.GATED:
             return UpdateOutcome(Outcome.GATED, nis, S)
-        K = U @ Sinv
-        k = K.shape[1]
-        Lw, Rw = (self._work[0, :, :3 * k], self._work[1, :, :3 * k]) if k <= 3 else np.empty((2, self.n, 3 * k))
-        Lw[:, 0:k], Lw[:, k:2 * k], Lw[:, 2 * k:] = K, U, -(K @ S)
-        Rw[:, 0:k], Rw[:, k:2 * k], Rw[:, 2 * k:] = U, K, K
-        self.P -= Lw @ Rw.T
-        dx = K @ r
-        self.inject(dx)
-        return UpdateOutcome(Outcome.ACCEPTED, nis, S, K, dx)
+        return UpdateOutcome(Outcome.BAD_COV)
 
     def inject(self, dx: np.ndarray) -> None:
         """``X <- Exp(xi) X_hat`` on SE_2(3) to first order (reset Jacobian = I)::
@@ -520,18 +513,8 @@ class ErrorStateEkf:
             R <- Exp(dtheta) R,  v <- Exp(dtheta) v + xi_v,  p <- Exp(dtheta) p + xi_p,  b += db
             clones: R_c <- Exp(dtheta_c) R_c,  p_c <- Exp(dtheta_c) p_c + xi_pc
         """
-        th = self._theta
-        th[0] = dx[0:3]
-        dxc = dx[15:].reshape(-1, 6)
-        th[1:] = dxc[:, 0:3]
-        E = small_exps(th)
-        self.R = E[0] @ self.R
-        self.v = E[0] @ self.v + dx[3:6]
-        self.p = E[0] @ self.p + dx[6:9]
-        self.b_g = self.b_g + dx[9:12]
-        self.b_a = self.b_a + dx[12:15]
-        self.clone_R[:] = E[1:] @ self.clone_R
-        self.clone_p[:] = (E[1:] @ self.clone_p[:, :, None])[:, :, 0] + dxc[:, 3:6]
+        self.R, self.v, self.p, self.b_g, self.b_a = _inject(np.asarray(dx, dtype=float), self.R, self.v, self.p,
+                                                             self.b_g, self.b_a, self.clone_R, self.clone_p)
 
     def additive_covariance(self) -> np.ndarray:
         """The evolving state's 15x15 covariance in additive errors ``[dtheta, dv, dp, db_g, db_a]``."""
@@ -539,7 +522,105 @@ class ErrorStateEkf:
         return Tinv @ self.P[:15, :15] @ Tinv.T
 
 
-_CLONE_SEL = np.array([0, 1, 2, 6, 7, 8])  # dtheta, xi_p of the evolving state
+# Kernels of the filter's methods (numba; the equations are in the methods' docstrings)
+
+_ACCEPTED, _GATED, _BAD_COV = int(Outcome.ACCEPTED), int(Outcome.GATED), int(Outcome.BAD_COV)
+
+
+@njit(cache=True)
+def _propagate_cov(P, F, Q):
+    """``P_ee <- F P_ee F^T + Q``, ``P_ec <- F P_ec``, ``P_ce = P_ec^T`` (``e``: the 15 evolving states)."""
+    P_ec = F @ np.ascontiguousarray(P[:15, 15:])
+    P[:15, :15] = F @ np.ascontiguousarray(P[:15, :15]) @ F.T + Q
+    P[:15, 15:] = P_ec
+    P[15:, :15] = P_ec.T
+
+
+@njit(cache=True)
+def _clone_cov(P, b):
+    """Rows and columns ``b .. b+5`` <- those of ``(dtheta, xi_p)`` = states ``0..2, 6..8``."""
+    for i in range(3):
+        P[b + i, :] = P[i, :]
+        P[b + 3 + i, :] = P[6 + i, :]
+    for i in range(3):
+        P[:, b + i] = P[:, i]
+        P[:, b + 3 + i] = P[:, 6 + i]
+
+
+@njit(cache=True)
+def _innovation(P, H, cols, R):
+    """``HP = H P[cols]`` (rows of the symmetric ``P``), ``U = HP^T``, ``S = sym(HP[:, cols] H^T + R)``."""
+    m = H.shape[1]
+    P_rows = np.empty((m, P.shape[1]))
+    for c in range(m):
+        P_rows[c] = P[cols[c]]
+    HP = H @ P_rows
+    S = HP[:, cols] @ H.T + R
+    return HP.T.copy(), 0.5 * (S + S.T)
+
+
+@njit(cache=True)
+def _inverse(S):
+    """``(ok, S^-1)``: cofactors for 3x3 (``ok`` iff ``det S > 0``), else LAPACK (``ok`` unless singular)."""
+    if S.shape[0] == 3:
+        return _inv_sym3(S)
+    try:
+        return True, np.ascontiguousarray(np.linalg.inv(S))
+    except Exception:  # noqa: BLE001 (numba catches no narrower class; np.linalg.inv raises LinAlgError)
+        return False, S
+
+
+@njit(cache=True)
+def _update(P, r, H, cols, R, gate_chi2):
+    """Kernel of :meth:`ErrorStateEkf.update` up to the injection: ``(outcome, nis, S, K, dx = K r)``;
+    ``P`` is updated in place when accepted."""
+    U, S = _innovation(P, H, cols, R)
+    ok, Sinv = _inverse(S)
+    no_gain = np.empty((0, 0))
+    if not ok:
+        return _BAD_COV, math.nan, S, no_gain, r
+    nis = r @ (Sinv @ r)
+    if not (nis >= 0.0 and math.isfinite(nis)):
+        return _BAD_COV, math.nan, S, no_gain, r
+    if nis > gate_chi2:
+        return _GATED, nis, S, no_gain, r
+    K = U @ Sinv
+    _joseph_update(P, K, U, S)
+    return _ACCEPTED, nis, S, K, K @ r
+
+
+@njit(cache=True)
+def _joseph_update(P, K, U, S):
+    """``P <- P - K U^T - U K^T + K S K^T = P - (A K^T + K A^T)``, ``A = U - K S / 2`` (``S`` symmetric),
+    entry by entry (keeps ``P`` exactly symmetric)."""
+    A = U - 0.5 * (K @ S)
+    At, Kt = A.T.copy(), K.T.copy()
+    n, k = K.shape
+    for i in range(n):
+        P_i = P[i]
+        for c in range(k):
+            a_ic, k_ic, K_c, A_c = A[i, c], K[i, c], Kt[c], At[c]
+            for j in range(n):
+                P_i[j] -= a_ic * K_c[j] + k_ic * A_c[j]
+
+
+@njit(cache=True)
+def _inject(dx, R, v, p, b_g, b_a, clone_R, clone_p):
+    """Kernel of :meth:`ErrorStateEkf.inject`: new ``(R, v, p, b_g, b_a)``; the clones in place."""
+    n_slots = clone_R.shape[0]
+    theta = np.empty((n_slots + 1, 3))
+    theta[0] = dx[0:3]
+    for c in range(n_slots):
+        theta[c + 1] = dx[15 + 6 * c:18 + 6 * c]
+    E = _small_exps(theta)
+    for c in range(n_slots):
+        b = 18 + 6 * c
+        Rc, pc = clone_R[c].copy(), clone_p[c].copy()
+        for i in range(3):
+            for j in range(3):
+                clone_R[c, i, j] = E[c + 1, i, 0] * Rc[0, j] + E[c + 1, i, 1] * Rc[1, j] + E[c + 1, i, 2] * Rc[2, j]
+            clone_p[c, i] = E[c + 1, i, 0] * pc[0] + E[c + 1, i, 1] * pc[1] + E[c + 1, i, 2] * pc[2] + dx[b + i]
+    return _mm3(E[0], R), _mv3(E[0], v) + dx[3:6], _mv3(E[0], p) + dx[6:9], b_g + dx[9:12], b_a + dx[12:15]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -591,9 +672,8 @@ class DivergenceMonitor:
         return None
 
     def after_interval(self, ekf: ErrorStateEkf, j: int) -> str | None:
-        d = np.diagonal(ekf.P)[:15]
-        vv, dmin = float(ekf.v @ ekf.v), float(d.min())
-        if not math.isfinite(vv + float(ekf.p.sum()) + dmin + float(d.max())):
+        finite, dmin, vv = _health(ekf.P, ekf.v, ekf.p)
+        if not finite:
             return "state or covariance not finite"
         if dmin < 0.0:
             return "covariance has a negative variance"
@@ -615,6 +695,17 @@ class DivergenceMonitor:
         except np.linalg.LinAlgError:
             return "covariance not positive semi-definite"
         return None
+
+
+@njit(cache=True)
+def _health(P, v, p):
+    """``(finite, min variance, |v|^2)`` of the evolving state: ``finite`` over ``v, p`` and ``diag P_ee``."""
+    dmin, total = math.inf, 0.0
+    for i in range(15):
+        dmin = min(dmin, P[i, i])
+        total += P[i, i]
+    vv = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
+    return math.isfinite(total + vv + p[0] + p[1] + p[2]), dmin, vv
 
 
 class _Propagator:
@@ -886,6 +977,10 @@ class _Driver:
         g = self.grid
         self.n_int = g.k_int.shape[0] - 1
         self.interval_gap = imu.gap_samples(g.k_int[:-1], g.k_int[1:]) > 0
+        k_j = g.k_int[g.nw:]
+        self.window_gap = np.zeros(self.n_int + 1, dtype=bool)  # measurement j's window touches a gap
+        self.window_gap[g.nw:] = imu.gap_samples(k_j - g.W, k_j) > 0
+        self.window_s = g.W * imu.dt_s
         T_int = self.steps * imu.dt_s
         self.ekf = ErrorStateEkf(self.x0, g.n_slots, T_int, gravity_w(cfg.imu.gravity_m_s2))
         self.gap_F, self.gap_Q = _gap_model(cfg, T_int)
@@ -971,17 +1066,16 @@ class _Driver:
         return why
 
     def _velocity_update(self, u: int, j: int, si: int, sj: int, kj: int) -> tuple[Outcome, str | None]:
-        g, ekf, log, cfg = self.grid, self.ekf, self.log, self.cfg
-        if self.imu.gap_samples(kj - g.W, kj) > 0:
+        ekf, log, cfg = self.ekf, self.log, self.cfg
+        if self.window_gap[j]:
             return Outcome.GAP, None
-        h, H, cos_pitch = measurement_model(ekf.clone_R[si], ekf.clone_p[si], ekf.clone_p[sj],
-                                            g.W * self.imu.dt_s, invariant=True)
+        h, H, cos_pitch = _measurement_model(ekf.clone_R[si], ekf.clone_p[si], ekf.clone_p[sj], self.window_s, True)
         log.u_h[u] = h
         if cos_pitch < cfg.min_cos_pitch:
             return Outcome.PITCH, None
         z, cov = self.meas(j, ekf)
         log.u_z[u] = z
-        if not (math.isfinite(float(z.sum())) and math.isfinite(float(cov.sum()))):
+        if not _finite(z, cov):
             return Outcome.NONFINITE, None
         R = _measurement_cov(cov, cfg.meas_cov_scale, cfg.min_meas_sigma_m_s)
         log.u_R[u] = R
@@ -994,11 +1088,15 @@ class _Driver:
         return res.outcome, self.monitor.after_update(res.nis)
 
 
-def _measurement_cov(cov: np.ndarray, scale: float, min_sigma: float) -> np.ndarray:
+@njit(cache=True)
+def _measurement_cov(cov, scale, min_sigma):
     """``R = scale * sym(cov)`` with each variance floored at ``min_sigma^2``."""
     R = (0.5 * scale) * (cov + cov.T)
-    d = np.diagonal(R)
-    min_var = min_sigma ** 2
-    if d.min() < min_var:
-        R = R + np.diag(np.maximum(min_var - d, 0.0))
+    for i in range(3):
+        R[i, i] = max(R[i, i], min_sigma * min_sigma)
     return R
+
+
+@njit(cache=True)
+def _finite(z, cov):
+    return math.isfinite(z.sum() + cov.sum())

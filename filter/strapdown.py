@@ -62,6 +62,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from filter.noise import ImuNoise
 from lio.geometry import gravity_w, right_jacobian, skew, so3_exp
@@ -161,26 +162,79 @@ def cumulative_rotations(dR: np.ndarray) -> np.ndarray:
 def small_exp(phi: np.ndarray) -> np.ndarray:
     """``Exp(phi)`` of one small rotation vector (3,): the Rodrigues series
     ``I + (1 - a^2/6) K + (1/2 - a^2/24) K^2`` below 1e-2 rad (error < ``a^5 / 120`` = 1e-12), else
-    :func:`lio.geometry.so3_exp`. Used for the tiny bias corrections in the hot loop, where scipy's
-    per-call overhead would dominate."""
-    x, y, z = (float(c) for c in phi)
-    a2 = x * x + y * y + z * z
-    if a2 >= 1e-4:
-        return so3_exp(np.asarray(phi, dtype=float))
-    K = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-    return _I3 + (1.0 - a2 / 6.0) * K + (0.5 - a2 / 24.0) * (K @ K)
+    the exact Rodrigues formula. Used for the tiny bias corrections in the hot loop."""
+    phi = np.asarray(phi, dtype=float)
+    return _exp(phi, float(phi @ phi) < _SERIES_A2)
 
 
 def small_exps(phi: np.ndarray) -> np.ndarray:
     """``Exp`` of a batch of rotation vectors (B, 3) -> (B, 3, 3): :func:`small_exp`'s series for all
-    when every angle is below 1e-2 rad (the filter's error injection), else
-    :func:`lio.geometry.so3_exp`."""
-    phi = np.asarray(phi, dtype=float)
-    a2 = np.einsum("bi,bi->b", phi, phi)
-    if a2.max(initial=0.0) >= 1e-4:
-        return so3_exp(phi)
-    K = skew(phi)
-    return _I3 + (1.0 - a2 / 6.0)[:, None, None] * K + (0.5 - a2 / 24.0)[:, None, None] * (K @ K)
+    when every angle is below 1e-2 rad (the filter's error injection), else the exact formula for all."""
+    return _small_exps(np.ascontiguousarray(phi, dtype=float).reshape(-1, 3))
+
+
+_SERIES_A2 = 1e-4  # (1e-2 rad)^2: below it the series is exact to 1e-12
+
+
+@njit(cache=True)
+def _mm3(A, B):
+    """``A B`` of 3x3 matrices (explicit loops: no BLAS call for 27 products)."""
+    C = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            C[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
+    return C
+
+
+@njit(cache=True)
+def _mv3(A, x):
+    """``A x`` of a 3x3 matrix and a 3-vector."""
+    return np.array([A[0, 0] * x[0] + A[0, 1] * x[1] + A[0, 2] * x[2],
+                     A[1, 0] * x[0] + A[1, 1] * x[1] + A[1, 2] * x[2],
+                     A[2, 0] * x[0] + A[2, 1] * x[1] + A[2, 2] * x[2]])
+
+
+@njit(cache=True)
+def _skew3(v):
+    """``[v]x`` of one 3-vector."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+@njit(cache=True)
+def _exp(phi, series):
+    """``Exp(phi) = I + c1 K + c2 K^2``, ``K = [phi]x``, ``a = |phi|``: ``c1 = sin a / a``,
+    ``c2 = (1 - cos a) / a^2``, or their series ``1 - a^2/6``, ``1/2 - a^2/24`` when ``series``
+    (``K^2 = phi phi^T - a^2 I``)."""
+    x, y, z = phi[0], phi[1], phi[2]
+    a2 = x * x + y * y + z * z
+    if series:
+        c1, c2 = 1.0 - a2 / 6.0, 0.5 - a2 / 24.0
+    elif a2 > 0.0:
+        a = math.sqrt(a2)
+        c1, c2 = math.sin(a) / a, (1.0 - math.cos(a)) / a2
+    else:
+        c1, c2 = 1.0, 0.5
+    E = np.empty((3, 3))
+    E[0, 0] = 1.0 - c2 * (y * y + z * z)
+    E[1, 1] = 1.0 - c2 * (x * x + z * z)
+    E[2, 2] = 1.0 - c2 * (x * x + y * y)
+    E[0, 1], E[1, 0] = c2 * x * y - c1 * z, c2 * x * y + c1 * z
+    E[0, 2], E[2, 0] = c2 * x * z + c1 * y, c2 * x * z - c1 * y
+    E[1, 2], E[2, 1] = c2 * y * z - c1 * x, c2 * y * z + c1 * x
+    return E
+
+
+@njit(cache=True)
+def _small_exps(phi):
+    """Kernel of :func:`small_exps`: the series for all rows when every ``|phi_b|^2 < 1e-4``."""
+    B = phi.shape[0]
+    a2max = 0.0
+    for b in range(B):
+        a2max = max(a2max, phi[b, 0] ** 2 + phi[b, 1] ** 2 + phi[b, 2] ** 2)
+    out = np.empty((B, 3, 3))
+    for b in range(B):
+        out[b] = _exp(phi[b], a2max < _SERIES_A2)
+    return out
 
 
 def propagate_nominal(R0: np.ndarray, v0: np.ndarray, p0: np.ndarray, gyro: np.ndarray, acc: np.ndarray,
@@ -455,34 +509,59 @@ class InvariantStep:
         self.F0 = F0
         self.gT = np.asarray(g_w, dtype=float) * T
         self.gT2 = 0.5 * T * self.gT
-        self.M = np.eye(15)
-        self.Ab = np.empty((9, 6))
 
     def transition(self, pre: Preintegrated, m: int, R_i: np.ndarray, v_j: np.ndarray, p_j: np.ndarray):
-        S2 = skew(np.stack((v_j, p_j)))  # [v_j]x, [p_j]x
-        Ab = (R_i @ pre.Phi[m, 0:9, 9:15].reshape(3, 3, 6)).reshape(9, 6)  # T_R F_add bias columns
-        Ab[3:9] += (S2 @ Ab[0:3]).reshape(6, 6)
-        F = self.F0.copy()
-        F[0:9, 9:15] = Ab
-        M = self.M
-        M[0:3, 0:3] = R_i
-        M[3:6, 3:6] = R_i
-        M[6:9, 6:9] = R_i
-        M[3:9, 0:3] = (S2 @ R_i).reshape(6, 3)
-        return F, M @ pre.Sigma[m] @ M.T
+        return _invariant_transition(self.F0, pre.Phi[m], pre.Sigma[m], R_i, v_j, p_j)
 
     def step(self, pre: Preintegrated, m: int, R, v, p, b_g, b_a):
         """Nominal state at the end of interval ``m`` from ``(R, v, p)`` at its start, first-order
         bias-corrected to ``(b_g, b_a)`` (module docstring), then :meth:`transition`: ``(R_j, v_j, p_j, F, Q)``."""
-        dbg = b_g - pre.b_g_lin
-        corr = pre.J_vp[m] @ np.concatenate((dbg, b_a - pre.b_a_lin))
-        T = float(pre.T_s[m])
-        Rj = R @ (pre.dR[m] @ small_exp(pre.J_R[m] @ dbg))
-        RD = (pre.dvp[m] + corr.reshape(2, 3)) @ R.T  # rows: R (dv + ...), R (dp + ...)
-        vj = v + self.gT + RD[0]
-        pj = p + v * T + self.gT2 + RD[1]
-        F, Q = self.transition(pre, m, R, vj, pj)
-        return Rj, vj, pj, F, Q
+        return _invariant_step(pre.dR[m], pre.J_R[m], pre.J_vp[m], pre.dvp[m], pre.Phi[m], pre.Sigma[m],
+                               float(pre.T_s[m]), b_g - pre.b_g_lin, b_a - pre.b_a_lin, R, v, p, self.F0,
+                               self.gT, self.gT2)
+
+
+@njit(cache=True)
+def _invariant_transition(F0, Phi, Sigma, R_i, v_j, p_j):
+    """Kernel of :meth:`InvariantStep.transition`: ``F = F0`` with the bias columns
+    ``T_j T_R Phi[:9, 9:]``, ``Q = M Sigma M^T`` with ``M = T_j T_R``::
+
+        T_R = diag(R_i, R_i, R_i, I, I),  T_j = I + ([v_j]x, [p_j]x in the xi_v, xi_p rows of dtheta)
+    """
+    Sv, Sp = _skew3(v_j), _skew3(p_j)
+    Ab = np.empty((9, 6))  # T_R F_add bias columns: R_i on each 3-row block
+    for b in range(3):
+        for i in range(3):
+            for c in range(6):
+                Ab[3 * b + i, c] = R_i[i, 0] * Phi[3 * b, 9 + c] + R_i[i, 1] * Phi[3 * b + 1, 9 + c] \
+                    + R_i[i, 2] * Phi[3 * b + 2, 9 + c]
+    Ab[3:6] += Sv @ Ab[0:3]
+    Ab[6:9] += Sp @ Ab[0:3]
+    F = F0.copy()
+    F[0:9, 9:15] = Ab
+    M = np.eye(15)
+    M[0:3, 0:3] = R_i
+    M[3:6, 3:6] = R_i
+    M[6:9, 6:9] = R_i
+    M[3:6, 0:3] = _mm3(Sv, R_i)
+    M[6:9, 0:3] = _mm3(Sp, R_i)
+    return F, M @ np.ascontiguousarray(Sigma) @ M.T
+
+
+@njit(cache=True)
+def _invariant_step(dR, J_R, J_vp, dvp, Phi, Sigma, T, dbg, dba, R, v, p, F0, gT, gT2):
+    """Kernel of :meth:`InvariantStep.step`, ``db = b - b_lin``::
+
+        R_j = R dR Exp(J_R db_g),  v_j = v + g T + R (dv + J_v db),  p_j = p + v T + g T^2/2 + R (dp + J_p db)
+    """
+    phi = _mv3(J_R, dbg)
+    Rj = _mm3(R, _mm3(dR, _exp(phi, phi @ phi < _SERIES_A2)))
+    db = np.concatenate((dbg, dba))
+    corr = J_vp @ db
+    vj = v + gT + _mv3(R, dvp[0] + corr[0:3])
+    pj = p + v * T + gT2 + _mv3(R, dvp[1] + corr[3:6])
+    F, Q = _invariant_transition(F0, Phi, Sigma, R, vj, pj)
+    return Rj, vj, pj, F, Q
 
 
 def additive_to_invariant(v: np.ndarray, p: np.ndarray) -> np.ndarray:
