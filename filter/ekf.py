@@ -454,7 +454,7 @@ class ErrorStateEkf:
             P_ee <- F P_ee F^T + Q,    P_ec <- F P_ec   (clone block unchanged)
         """
         self.R, self.v, self.p, F, Q = self._step.step(pre, m, self.R, self.v, self.p, self.b_g, self.b_a)
-        self._propagate_cov(F, Q)
+        _propagate_cov(self.P, F, Q)
 
     def propagate_blind(self, F_add: np.ndarray, Q_add: np.ndarray) -> None:
         """One interval without IMU (a gap): ``p <- p + v T`` (R, v held), additive ``F_add``, ``Q_add``

@@ -516,9 +516,8 @@ class InvariantStep:
     def step(self, pre: Preintegrated, m: int, R, v, p, b_g, b_a):
         """Nominal state at the end of interval ``m`` from ``(R, v, p)`` at its start, first-order
         bias-corrected to ``(b_g, b_a)`` (module docstring), then :meth:`transition`: ``(R_j, v_j, p_j, F, Q)``."""
-        return _invariant_step(pre.dR[m], pre.J_R[m], pre.J_vp[m], pre.dvp[m], pre.Phi[m], pre.Sigma[m],
-                               float(pre.T_s[m]), b_g - pre.b_g_lin, b_a - pre.b_a_lin, R, v, p, self.F0,
-                               self.gT, self.gT2)
+        return _invariant_step(pre.dR, pre.J_R, pre.J_vp, pre.dvp, pre.Phi, pre.Sigma, pre.T_s, pre.b_g_lin,
+                               pre.b_a_lin, m, R, v, p, b_g, b_a, self.F0, self.gT, self.gT2)
 
 
 @njit(cache=True)
@@ -549,18 +548,18 @@ def _invariant_transition(F0, Phi, Sigma, R_i, v_j, p_j):
 
 
 @njit(cache=True)
-def _invariant_step(dR, J_R, J_vp, dvp, Phi, Sigma, T, dbg, dba, R, v, p, F0, gT, gT2):
-    """Kernel of :meth:`InvariantStep.step`, ``db = b - b_lin``::
+def _invariant_step(dR, J_R, J_vp, dvp, Phi, Sigma, T_s, b_g_lin, b_a_lin, m, R, v, p, b_g, b_a, F0, gT, gT2):
+    """Kernel of :meth:`InvariantStep.step` on interval ``m`` of the preintegrated arrays, ``db = b - b_lin``::
 
         R_j = R dR Exp(J_R db_g),  v_j = v + g T + R (dv + J_v db),  p_j = p + v T + g T^2/2 + R (dp + J_p db)
     """
-    phi = _mv3(J_R, dbg)
-    Rj = _mm3(R, _mm3(dR, _exp(phi, phi @ phi < _SERIES_A2)))
-    db = np.concatenate((dbg, dba))
-    corr = J_vp @ db
-    vj = v + gT + _mv3(R, dvp[0] + corr[0:3])
-    pj = p + v * T + gT2 + _mv3(R, dvp[1] + corr[3:6])
-    F, Q = _invariant_transition(F0, Phi, Sigma, R, vj, pj)
+    dbg, dba = b_g - b_g_lin, b_a - b_a_lin
+    phi = _mv3(J_R[m], dbg)
+    Rj = _mm3(R, _mm3(dR[m], _exp(phi, phi @ phi < _SERIES_A2)))
+    corr = J_vp[m] @ np.concatenate((dbg, dba))
+    vj = v + gT + _mv3(R, dvp[m, 0] + corr[0:3])
+    pj = p + v * T_s[m] + gT2 + _mv3(R, dvp[m, 1] + corr[3:6])
+    F, Q = _invariant_transition(F0, Phi[m], Sigma[m], R, vj, pj)
     return Rj, vj, pj, F, Q
 
 

@@ -141,7 +141,12 @@ def interpolate_rotations(t_query_s: np.ndarray, t_s: np.ndarray, q_xyzw: np.nda
     """Slerp orientations ``q_xyzw`` (M, 4) at times ``t_s`` to ``t_query_s`` (clamped to the ends)."""
     t_s = np.asarray(t_s, dtype=float)
     tq = np.clip(np.asarray(t_query_s, dtype=float), t_s[0], t_s[-1])
-    return Slerp(t_s, Rotation.from_quat(q_xyzw))(tq)
+    if tq.size == 0:
+        return Slerp(t_s, Rotation.from_quat(q_xyzw))(tq)
+    # only the keyframes around the queries (Slerp's set-up is linear in the keyframes)
+    a = max(int(np.searchsorted(t_s, tq.min())) - 1, 0)
+    b = max(int(np.searchsorted(t_s, tq.max(), side="right")) + 1, a + 2)
+    return Slerp(t_s[a:b], Rotation.from_quat(np.asarray(q_xyzw)[a:b]))(tq)
 
 
 def interpolate_positions(t_query_s: np.ndarray, t_s: np.ndarray, p: np.ndarray) -> np.ndarray:

@@ -1,26 +1,39 @@
 #!/usr/bin/env python
 """Benchmark the EKF: speed as a multiple of real time on a simulated sequence (default 10 min,
-phone-grade IMU at 200 Hz, updates at 20 Hz). Prints one JSON object.
+phone-grade IMU at 200 Hz, updates at 20 Hz). Prints one JSON object. Benchmarks the checkout it is
+run from (the working directory goes first on ``sys.path``).
 
-Modes (medians over ``--repeats`` runs; wall clock and process CPU time, since the machine may be
-shared: ``load_avg_1min`` and ``calibration_us_per_tiny_numpy_op`` (0.3 us on an idle 2-core
-development VM) are reported alongside; the filter is bound by numpy's per-call overhead, so its
-speed scales with the latter):
+Modes (medians over ``--repeats`` runs, after one untimed warm-up run of each mode on a short
+sequence, so that first-call costs such as loading the compiled kernels are not counted; wall clock
+and process CPU time, since the machine may be shared: ``load_avg_1min`` and
+``calibration_us_per_tiny_numpy_op`` (0.3 us on an idle 2-core development VM) are reported
+alongside):
 
 * ``propagation_only``   no source: strapdown preintegration + covariance + clones (speed check
   off: dead reckoning with a phone IMU reaches 50 m/s within a minute)
-* ``open_loop_oracle``   oracle measurements requested in one batch before the run
+* ``open_loop_oracle``   oracle measurements requested in one batch before the run (goal: 1000x)
+
 * ``closed_loop_oracle`` closed loop, one source call per update, ``needs_imu = False``. The stock
   :class:`filter.sources.OracleSource` re-interpolates (slerp) the whole ground truth on every call
   (``oracle_source_ms_per_call``, measured separately), which would dominate; this mode therefore
   uses a subclass that looks the same values up on the IMU grid (identical numbers and noise).
-* ``closed_loop_<network>`` closed loop with the network in the loop (``closed_loop_batch`` windows
-  per call, default 20), and ``..._unbatched`` with one call per update (TLIO), side by side
 * ``closed_loop_imu_windows`` closed loop with a source that needs the 6x200 network-frame windows
-  (built from the filter state every update) and answers instantly from precomputed oracle values:
+  (built from the filter's clones and biases by :func:`filter.ekf.build_closed_loop_windows`,
+  ``closed_loop_batch`` = 20 updates per call) and answers instantly from precomputed oracle values:
   the difference to ``closed_loop_oracle`` is the window-building cost (``window_build_us``).
+* ``closed_loop_<network>`` closed loop with the network in the loop (``closed_loop_batch`` windows
+  per call, default 20), and ``..._unbatched`` with one call per update (TLIO; each window built
+  alone by :func:`filter.ekf.build_closed_loop_windows`), side by side
 
-    python tools/bench_filter.py [--duration 600] [--repeats 3] [--seed 0]
+Measurement sources are constructed before the clock starts (the oracle's slerp over the whole
+ground truth is not the filter's work); their calls are timed.
+
+``--compare-with PATH`` runs the same benchmark (this script, same arguments) in this checkout and
+in the checkout at ``PATH``, as subprocesses with that working directory, alternating the two for
+each of the ``--repeats`` runs so that both see the same machine load, and prints both sets of
+real-time factors and their ratios (this / other) in one JSON object.
+
+    python tools/bench_filter.py [--duration 600] [--repeats 3] [--seed 0] [--compare-with ../baseline]
 """
 
 from __future__ import annotations
@@ -29,19 +42,76 @@ import argparse
 import json
 import os
 import statistics
+import subprocess
+import sys
 import time
 
 import numpy as np
 
+sys.path.insert(0, os.getcwd())  # the checkout under test, not the installed one
 
-def _timed(fn, repeats: int):
+
+def _timed(fn, repeats: int, setup=lambda: None):
+    """Medians of wall and CPU time of ``fn(setup())`` over ``repeats`` (``setup`` untimed)."""
     walls, cpus, out = [], [], None
     for _ in range(repeats):
+        arg = setup()
         w0, c0 = time.perf_counter(), time.process_time()
-        out = fn()
+        out = fn(arg)
         cpus.append(time.process_time() - c0)
         walls.append(time.perf_counter() - w0)
     return statistics.median(walls), statistics.median(cpus), out
+
+
+def _git_head(path: str) -> str:
+    out = subprocess.run(["git", "-C", path, "log", "-1", "--format=%h %s"], capture_output=True, text=True)
+    return out.stdout.strip()[:100]
+
+
+def _compare(args) -> dict:
+    """This benchmark in this checkout and in ``args.compare_with``, one subprocess per repeat and tree,
+    alternating; per mode the medians of wall and CPU time and the real-time factors' ratios."""
+    trees = {"this": os.getcwd(), "other": os.path.abspath(args.compare_with)}
+    argv, skip = [], False
+    for a in sys.argv[1:]:  # same arguments, one repeat per child
+        if skip:
+            skip = False
+        elif a in ("--compare-with", "--repeats"):
+            skip = True
+        elif not a.startswith(("--compare-with=", "--repeats=")):
+            argv.append(a)
+    runs: dict[str, list[dict]] = {name: [] for name in trees}
+    for r in range(args.repeats):
+        for name in (("this", "other") if r % 2 == 0 else ("other", "this")):
+            env = {**os.environ, "PYTHONPATH": trees[name]}
+            proc = subprocess.run([sys.executable, os.path.abspath(__file__), *argv, "--repeats", "1"],
+                                  cwd=trees[name], env=env, capture_output=True, text=True)
+            if proc.returncode != 0:
+                raise SystemExit(f"benchmark failed in {trees[name]}:\n{proc.stderr[-3000:]}")
+            runs[name].append(json.loads(proc.stdout))
+    first = runs["this"][0]
+    modes = [k for k, v in first.items() if isinstance(v, dict) and "wall_s" in v and k in runs["other"][0]]
+    out: dict = {"trees": {n: {"path": p, "head": _git_head(p)} for n, p in trees.items()},
+                 "repeats": args.repeats, "sequence": first["sequence"],
+                 "load_avg_1min": [r["load_avg_1min"] for n in trees for r in runs[n]],
+                 "calibration_us_per_tiny_numpy_op": {n: [r["calibration_us_per_tiny_numpy_op"] for r in runs[n]]
+                                                      for n in trees},
+                 "goal_realtime_factor": first["goal_realtime_factor"], "modes": {}}
+    for m in modes:
+        entry: dict = {}
+        for n in trees:
+            span = runs[n][0][m].get("sequence_s") or first["sequence"]["duration_s"]
+            wall = statistics.median(r[m]["wall_s"] for r in runs[n])
+            cpus = [r[m]["cpu_s"] for r in runs[n] if "cpu_s" in r[m]]
+            entry[n] = {"status": runs[n][0][m]["status"], "wall_s": round(wall, 4),
+                        "realtime_factor": round(span / wall, 1)}
+            if cpus:
+                entry[n]["cpu_s"] = round(statistics.median(cpus), 4)
+                entry[n]["realtime_factor_cpu"] = round(span / statistics.median(cpus), 1)
+        entry["ratio_this_over_other"] = {k: round(entry["this"][k] / entry["other"][k], 2)
+                                          for k in ("realtime_factor", "realtime_factor_cpu") if k in entry["other"]}
+        out["modes"][m] = entry
+    return out
 
 
 def main() -> None:
@@ -58,7 +128,14 @@ def main() -> None:
     ap.add_argument("--unbatched-duration", type=float, default=60.0,
                     help="also run the network in the loop with one call per update (closed_loop_batch=1) "
                     "on this long a sequence [s], for the batching speed-up; 0 to skip")
+    ap.add_argument("--compare-with", metavar="PATH", default=None,
+                    help="also benchmark the checkout at PATH, alternating runs, and report the ratios")
+    ap.add_argument("--warmup-duration", type=float, default=10.0,
+                    help="length of the untimed warm-up sequence run once in each mode [s]; 0 to skip")
     args = ap.parse_args()
+    if args.compare_with:
+        print(json.dumps(_compare(args), indent=2))
+        return
 
     from filter.ekf import EkfConfig, run_ekf
     from filter.sources import OracleSource
@@ -75,7 +152,7 @@ def main() -> None:
 
         def __init__(self, *a, **k):
             super().__init__(*a, **k)
-            self._yaw = yaw_rad(Rotation.from_quat(gt.q_wb_xyzw).as_matrix())
+            self._yaw = yaw_rad(Rotation.from_quat(self.q_gt_wb_xyzw).as_matrix())
 
         def mean_velocity(self, t_i_s, t_j_s):
             ti, tj = np.atleast_1d(t_i_s), np.atleast_1d(t_j_s)
@@ -105,12 +182,17 @@ def main() -> None:
             return Z[k], C[k]
 
     results: dict = {}
+    warm = simulate_sequence("warmup", args.warmup_duration, args.seed, args.grade) if args.warmup_duration else None
 
-    def record(name, fn, n_updates_key=True):
-        wall, cpu, res = _timed(fn, args.repeats)
+    def record(name, fn, source=lambda s: None):
+        """Time ``fn(seq, source(seq))``; the measurement source is built before the clock starts."""
+        if warm is not None:
+            fn(warm, source(warm))
+        wall, cpu, res = _timed(lambda src: fn(seq, src), args.repeats, lambda: source(seq))
         span = float(res.t_s[-1] - res.t_s[0])
         entry = {
             "status": res.status,
+            "sequence_s": round(span, 3),
             "wall_s": round(wall, 4),
             "cpu_s": round(cpu, 4),
             "realtime_factor": round(span / wall, 1),
@@ -126,13 +208,13 @@ def main() -> None:
         return cpu
 
     # pure dead reckoning of a phone IMU exceeds any speed check within a minute: disable it here
-    record("propagation_only", lambda: run_ekf(seq, None, EkfConfig(max_speed_m_s=1e9)))
-    record("open_loop_oracle", lambda: run_ekf(
-        seq, OracleSource(gt.t_s, gt.p_w_m, gt.q_wb_xyzw, args.sigma, seed=1), EkfConfig(meas_cov_scale=1.0,
-                                                                                         loop="open")))
-    w_c = record("closed_loop_oracle", lambda: run_ekf(seq, GridOracle(gt.t_s, gt.p_w_m, gt.q_wb_xyzw, args.sigma,
-                                                                       seed=1), cfg))
-    w_d = record("closed_loop_imu_windows", lambda: run_ekf(seq, InstantWindowSource(), cfg))
+    def oracle(s, cls=OracleSource):
+        return cls(s.gt.t_s, s.gt.p_w_m, s.gt.q_wb_xyzw, args.sigma, seed=1)
+
+    record("propagation_only", lambda s, src: run_ekf(s, None, EkfConfig(max_speed_m_s=1e9)))
+    record("open_loop_oracle", lambda s, src: run_ekf(s, src, EkfConfig(meas_cov_scale=1.0, loop="open")), oracle)
+    w_c = record("closed_loop_oracle", lambda s, src: run_ekf(s, src, cfg), lambda s: oracle(s, GridOracle))
+    w_d = record("closed_loop_imu_windows", lambda s, src: run_ekf(s, src, cfg), lambda s: InstantWindowSource())
     n_upd = results["closed_loop_imu_windows"]["updates"]
     results["window_build_us"] = round((w_d - w_c) / max(n_upd, 1) * 1e6, 1)  # from CPU times
 
@@ -164,14 +246,18 @@ def main() -> None:
         def net_run(duration, batch):
             seq_n = simulate_sequence("bench_net", duration, seed=args.seed + 1, imu_grade=args.grade)
             source = NetworkSource(net)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             res_n = run_ekf(seq_n, source, _replace(cfg, closed_loop_batch=batch))
-            wall = time.perf_counter() - t0
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
             n_u = int(res_n.counters["updates"])
             return {"status": res_n.status, "sequence_s": round(seq_n.duration_s, 1), "closed_loop_batch": batch,
-                    "wall_s": round(wall, 3), "realtime_factor": round(seq_n.duration_s / wall, 1),
+                    "wall_s": round(wall, 3), "cpu_s": round(cpu, 3),
+                    "realtime_factor": round(seq_n.duration_s / wall, 1),
+                    "realtime_factor_cpu": round(seq_n.duration_s / cpu, 1),
                     "network_calls": source.calls, "updates": n_u, "ms_per_update": round(wall / max(n_u, 1) * 1e3, 2)}
 
+        if args.warmup_duration:
+            net_run(max(args.warmup_duration, 2 * cfg.window_s), cfg.closed_loop_batch)
         name = _Path(args.network).stem
         results[f"closed_loop_{name}"] = net_run(args.network_duration, cfg.closed_loop_batch)
         if args.unbatched_duration > 0:  # TLIO's one call per update, for the ratio (same machine, same run)
@@ -201,7 +287,7 @@ def main() -> None:
         "load_avg_1min": round(os.getloadavg()[0], 2),
         "cpu_count": os.cpu_count(),
         "calibration_us_per_tiny_numpy_op": round(calib, 3),
-        "goal_realtime_factor": {"without_network": 200, "with_network": 20},
+        "goal_realtime_factor": {"without_network": 200, "open_loop_oracle": 1000, "with_network": 20},
         **results,
     }
     print(json.dumps(out, indent=2))
