@@ -8,6 +8,8 @@ columns, Joseph form, chi-square gate) and :meth:`~ErrorStateEkf.inject`. :func:
 a sequence: the IMU front end (:mod:`filter.frontend`), chunked preintegration (:class:`_Propagator`),
 the network measurement schedule (:class:`_OpenLoopMeasurements`, :class:`_ClosedLoopMeasurements`),
 gating (:class:`Gate`), divergence monitoring (:class:`DivergenceMonitor`) and the logs (:class:`_Log`).
+The per-interval algebra runs in small numba kernels (``@njit(cache=True)``: compiled once per machine
+and cached next to the module), each called by the method whose equations it implements.
 
 Error coordinates (docs/architecture.md, section Error state)
 ------------------------------------------------------------
@@ -1052,7 +1054,7 @@ class _Driver:
 
     def _update(self, j: int, t_j: float) -> str | None:
         """The 1 s velocity update between clone ``i = j - nw`` and clone ``j``; returns a divergence reason."""
-        g, ekf, log, cfg = self.grid, self.ekf, self.log, self.cfg
+        g, log = self.grid, self.log
         si, sj = (j - g.nw) % g.n_slots, j % g.n_slots
         kj = int(g.k_int[j])
         u = log.new_update(t_j, float(self.imu.t_s[kj - g.W]))

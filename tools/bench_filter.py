@@ -64,7 +64,8 @@ def _timed(fn, repeats: int, setup=lambda: None):
 
 
 def _git_head(path: str) -> str:
-    out = subprocess.run(["git", "-C", path, "log", "-1", "--format=%h %s"], capture_output=True, text=True)
+    out = subprocess.run(["git", "-C", path, "log", "-1", "--format=%h %s"], capture_output=True, text=True,
+                         check=False)
     return out.stdout.strip()[:100]
 
 
@@ -85,7 +86,7 @@ def _compare(args) -> dict:
         for name in (("this", "other") if r % 2 == 0 else ("other", "this")):
             env = {**os.environ, "PYTHONPATH": trees[name]}
             proc = subprocess.run([sys.executable, os.path.abspath(__file__), *argv, "--repeats", "1"],
-                                  cwd=trees[name], env=env, capture_output=True, text=True)
+                                  cwd=trees[name], env=env, capture_output=True, text=True, check=False)
             if proc.returncode != 0:
                 raise SystemExit(f"benchmark failed in {trees[name]}:\n{proc.stderr[-3000:]}")
             runs[name].append(json.loads(proc.stdout))
