@@ -8,6 +8,8 @@ columns, Joseph form, chi-square gate) and :meth:`~ErrorStateEkf.inject`. :func:
 a sequence: the IMU front end (:mod:`filter.frontend`), chunked preintegration (:class:`_Propagator`),
 the network measurement schedule (:class:`_OpenLoopMeasurements`, :class:`_ClosedLoopMeasurements`),
 gating (:class:`Gate`), divergence monitoring (:class:`DivergenceMonitor`) and the logs (:class:`_Log`).
+The per-interval algebra runs in small numba kernels (``@njit(cache=True)``: compiled once per machine
+and cached next to the module), each called by the method whose equations it implements.
 
 Error coordinates (docs/architecture.md, section Error-state coordinates)
 -----------------------------------------------------------------------
@@ -75,6 +77,7 @@ from enum import IntEnum
 from typing import Any, Literal
 
 import numpy as np
+from numba import njit
 
 from filter.frontend import ImuConfig, ImuStream, InitConfig, InitialState, initial_state, prepare_imu
 from filter.noise import ImuNoise
@@ -83,10 +86,12 @@ from filter.sources import MeasurementSource
 from filter.strapdown import (
     InvariantStep,
     Preintegrated,
+    _mm3,
+    _mv3,
+    _small_exps,
     additive_to_invariant,
     cumulative_rotations,
     preintegrate,
-    small_exps,
     step_rotvecs,
 )
 from lio.config import NonNegativeFloat, PositiveFloat, PositiveInt, Probability, lio_config
@@ -130,8 +135,14 @@ class Outcome(IntEnum):
 
 #: Names of :class:`Outcome`, by code.
 UPDATE_OUTCOMES = tuple(o.name.lower() for o in Outcome)
-_COUNTER_OF = {Outcome.ACCEPTED: "accepted", Outcome.GATED: "gated", Outcome.NONFINITE: "skipped_nonfinite",
-               Outcome.GAP: "skipped_gap", Outcome.PITCH: "skipped_pitch", Outcome.BAD_COV: "skipped_bad_cov"}
+_COUNTER_OF = {
+    Outcome.ACCEPTED: "accepted",
+    Outcome.GATED: "gated",
+    Outcome.NONFINITE: "skipped_nonfinite",
+    Outcome.GAP: "skipped_gap",
+    Outcome.PITCH: "skipped_pitch",
+    Outcome.BAD_COV: "skipped_bad_cov",
+}
 
 
 @lio_config
@@ -264,15 +275,26 @@ def measurement_model(R_i: np.ndarray, p_i: np.ndarray, p_j: np.ndarray, T: floa
     ``invariant=False``: ``H`` (3, 9) w.r.t. the additive errors ``[dtheta_i, dp_i, dp_j]`` (TLIO's);
     ``invariant=True``: ``H`` (3, 12) w.r.t. the filter's ``[dtheta_i, xi_p_i, dtheta_j, xi_p_j]``
     (``dp = xi_p - [p_hat]x dtheta``, see :func:`invariant_jacobian`). Returns ``(h, H, cos_pitch)``
-    with ``cos_pitch = |cos theta_i| >= 0`` (the yaw Jacobian has ``tan theta_i``). Scalar arithmetic:
-    this runs once per update.
+    with ``cos_pitch = |cos theta_i| >= 0`` (the yaw Jacobian has ``tan theta_i``).
     """
-    r00, r10, r20 = float(R_i[0, 0]), float(R_i[1, 0]), float(R_i[2, 0])
+    return _measurement_model(
+        np.asarray(R_i, dtype=float),
+        np.asarray(p_i, dtype=float),
+        np.asarray(p_j, dtype=float),
+        float(T),
+        bool(invariant),
+    )
+
+
+@njit(cache=True)
+def _measurement_model(R_i, p_i, p_j, T, invariant):
+    """Kernel of :func:`measurement_model` (scalar arithmetic)."""
+    r00, r10, r20 = R_i[0, 0], R_i[1, 0], R_i[2, 0]
     c_p = math.hypot(r00, r10)
     psi = math.atan2(r10, r00)
     c, s = math.cos(psi), math.sin(psi)
-    xi, yi, zi = float(p_i[0]), float(p_i[1]), float(p_i[2])
-    xj, yj, zj = float(p_j[0]), float(p_j[1]), float(p_j[2])
+    xi, yi, zi = p_i[0], p_i[1], p_i[2]
+    xj, yj, zj = p_j[0], p_j[1], p_j[2]
     dx, dy, dz = xj - xi, yj - yi, zj - zi
     iT = 1.0 / T
     tan_t = -r20 / c_p if c_p > 0 else math.inf
@@ -282,18 +304,49 @@ def measurement_model(R_i: np.ndarray, p_i: np.ndarray, p_j: np.ndarray, T: floa
     ct, st_ = c * iT, s * iT
     h = np.array([h0, h1, dz * iT])
     if not invariant:
-        H = np.array([[d0 * q0, d0 * q1, d0, -ct, -st_, 0.0, ct, st_, 0.0],
-                      [d1 * q0, d1 * q1, d1, st_, -ct, 0.0, -st_, ct, 0.0],
-                      [0.0, 0.0, 0.0, 0.0, 0.0, -iT, 0.0, 0.0, iT]])
+        H = np.array(
+            [
+                [d0 * q0, d0 * q1, d0, -ct, -st_, 0.0, ct, st_, 0.0],
+                [d1 * q0, d1 * q1, d1, st_, -ct, 0.0, -st_, ct, 0.0],
+                [0.0, 0.0, 0.0, 0.0, 0.0, -iT, 0.0, 0.0, iT],
+            ]
+        )
         return h, H, c_p
     # rows g_r of Rz^T / T: g0 = (ct, st, 0), g1 = (-st, ct, 0), g2 = (0, 0, iT); the additive dp_i
     # columns are -g_r, so the dtheta_i columns gain (g_r x p_i), the dtheta_j columns get -(g_r x p_j).
-    H = np.array([
-        [d0 * q0 + st_ * zi, d0 * q1 - ct * zi, d0 + ct * yi - st_ * xi, -ct, -st_, 0.0,
-         -st_ * zj, ct * zj, -(ct * yj - st_ * xj), ct, st_, 0.0],
-        [d1 * q0 + ct * zi, d1 * q1 + st_ * zi, d1 - st_ * yi - ct * xi, st_, -ct, 0.0,
-         -ct * zj, -st_ * zj, st_ * yj + ct * xj, -st_, ct, 0.0],
-        [-iT * yi, iT * xi, 0.0, 0.0, 0.0, -iT, iT * yj, -iT * xj, 0.0, 0.0, 0.0, iT]])
+    H = np.array(
+        [
+            [
+                d0 * q0 + st_ * zi,
+                d0 * q1 - ct * zi,
+                d0 + ct * yi - st_ * xi,
+                -ct,
+                -st_,
+                0.0,
+                -st_ * zj,
+                ct * zj,
+                -(ct * yj - st_ * xj),
+                ct,
+                st_,
+                0.0,
+            ],
+            [
+                d1 * q0 + ct * zi,
+                d1 * q1 + st_ * zi,
+                d1 - st_ * yi - ct * xi,
+                st_,
+                -ct,
+                0.0,
+                -ct * zj,
+                -st_ * zj,
+                st_ * yj + ct * xj,
+                -st_,
+                ct,
+                0.0,
+            ],
+            [-iT * yi, iT * xi, 0.0, 0.0, 0.0, -iT, iT * yj, -iT * xj, 0.0, 0.0, 0.0, iT],
+        ]
+    )
     return h, H, c_p
 
 
@@ -310,46 +363,73 @@ def invariant_jacobian(H: np.ndarray, p_i: np.ndarray, p_j: np.ndarray) -> np.nd
     return out
 
 
-def _inv_sym3(S: np.ndarray) -> np.ndarray:
-    """Inverse of a symmetric 3x3 matrix by cofactors (scalar arithmetic)."""
-    (a, b, c), (_, e, f), (_, _, i) = S.tolist()
+@njit(cache=True)
+def _inv_sym3(S):
+    """``(ok, S^-1)`` of a symmetric 3x3 matrix by cofactors; ``ok`` false unless ``det S > 0``."""
+    a, b, c, e, f, i = S[0, 0], S[0, 1], S[0, 2], S[1, 1], S[1, 2], S[2, 2]
     A, B, C = e * i - f * f, c * f - b * i, b * f - c * e
     det = a * A + b * B + c * C
     if not det > 0.0:
-        raise np.linalg.LinAlgError("innovation covariance not positive definite")
+        return False, np.zeros((3, 3))
     E, F, I_ = a * i - c * c, b * c - a * f, a * e - b * b
-    return np.array([[A, B, C], [B, E, F], [C, F, I_]]) / det
+    return True, np.array([[A, B, C], [B, E, F], [C, F, I_]]) / det
 
 
-def _pd3(R: np.ndarray) -> bool:
+@njit(cache=True)
+def _pd3(R):
     """Sylvester's criterion for a symmetric 3x3 matrix (scalar arithmetic)."""
-    (a, b, c), (_, d, e), (_, _, f) = R.tolist()
+    a, b, c, d, e, f = R[0, 0], R[0, 1], R[0, 2], R[1, 1], R[1, 2], R[2, 2]
     m2 = a * d - b * b
     det = a * (d * f - e * e) - b * (b * f - e * c) + c * (b * e - d * c)
     return a > 0.0 and m2 > 0.0 and det > 0.0
-
 
 
 # ----------------------------------------------------------------------------------------------
 # Closed-loop network windows
 
 
-def build_closed_loop_window(gyro: np.ndarray, acc: np.ndarray, omega_int: np.ndarray, dt: float,
-                             R_i: np.ndarray, b_g: np.ndarray, b_a: np.ndarray,
-                             subtract_bias: bool = True) -> np.ndarray:
+def build_closed_loop_window(
+    gyro: np.ndarray,
+    acc: np.ndarray,
+    omega_int: np.ndarray,
+    dt: float,
+    R_i: np.ndarray,
+    b_g: np.ndarray,
+    b_a: np.ndarray,
+    subtract_bias: bool = True,
+) -> np.ndarray:
     """Network-frame window (6, W) float32 from the filter state (TLIO section 2.8, vectorised).
 
     ``gyro``, ``acc`` (W, 3): the raw samples ``t_i .. t_j - dt``; ``omega_int`` (W-1, 3) their step
     integrals. ``x_k <- Rz(psi_i)^T R_i Delta R_k (x_k - b)``, ``Delta R_k`` from the gyro minus ``b_g``
     (:func:`build_closed_loop_windows` with one window).
     """
-    return build_closed_loop_windows(gyro, acc, omega_int, dt, np.zeros(1, dtype=np.int64), gyro.shape[0],
-                                     np.asarray(R_i)[None], b_g, b_a, subtract_bias)[0]
+    return build_closed_loop_windows(
+        gyro,
+        acc,
+        omega_int,
+        dt,
+        np.zeros(1, dtype=np.int64),
+        gyro.shape[0],
+        np.asarray(R_i)[None],
+        b_g,
+        b_a,
+        subtract_bias,
+    )[0]
 
 
-def build_closed_loop_windows(gyro: np.ndarray, acc: np.ndarray, omega_int: np.ndarray, dt: float,
-                              k_starts: np.ndarray, W: int, R_i: np.ndarray, b_g: np.ndarray, b_a: np.ndarray,
-                              subtract_bias: bool = True) -> np.ndarray:
+def build_closed_loop_windows(
+    gyro: np.ndarray,
+    acc: np.ndarray,
+    omega_int: np.ndarray,
+    dt: float,
+    k_starts: np.ndarray,
+    W: int,
+    R_i: np.ndarray,
+    b_g: np.ndarray,
+    b_a: np.ndarray,
+    subtract_bias: bool = True,
+) -> np.ndarray:
     """:func:`build_closed_loop_window` for B windows at once, (B, 6, W) float32.
 
     Window ``b`` covers samples ``k_starts[b] .. k_starts[b] + W - 1`` of the whole-sequence arrays
@@ -361,7 +441,7 @@ def build_closed_loop_windows(gyro: np.ndarray, acc: np.ndarray, omega_int: np.n
     k_starts = np.asarray(k_starts, dtype=np.int64)
     a0, a1 = int(k_starts.min()), int(k_starts.max()) + W
     g, x_a = gyro[a0:a1], acc[a0:a1]
-    phi, _ = step_rotvecs(omega_int[a0:a1 - 1], g, dt, b_g, jacobian=False)
+    phi, _ = step_rotvecs(omega_int[a0 : a1 - 1], g, dt, b_g, jacobian=False)
     C = cumulative_rotations(so3_exp(phi))  # (L, 3, 3)
     X = np.stack([g, x_a], axis=2)  # (L, 3, 2)
     if subtract_bias:
@@ -420,11 +500,11 @@ class ErrorStateEkf:
     def propagate(self, pre: Preintegrated, m: int) -> None:
         """Interval ``m`` of ``pre`` (bias-corrected to first order, :class:`filter.strapdown.InvariantStep`)::
 
-            R_j = R dR Exp(J_R db_g),  v_j = v + g T + R (dv + J_v db),  p_j = p + v T + g T^2/2 + R (dp + J_p db)
-            P_ee <- F P_ee F^T + Q,    P_ec <- F P_ec   (clone block unchanged)
+        R_j = R dR Exp(J_R db_g),  v_j = v + g T + R (dv + J_v db),  p_j = p + v T + g T^2/2 + R (dp + J_p db)
+        P_ee <- F P_ee F^T + Q,    P_ec <- F P_ec   (clone block unchanged)
         """
         self.R, self.v, self.p, F, Q = self._step.step(pre, m, self.R, self.v, self.p, self.b_g, self.b_a)
-        self._propagate_cov(F, Q)
+        _propagate_cov(self.P, F, Q)
 
     def propagate_blind(self, F_add: np.ndarray, Q_add: np.ndarray) -> None:
         """One interval without IMU (a gap): ``p <- p + v T`` (R, v held), additive ``F_add``, ``Q_add``
@@ -434,18 +514,12 @@ class ErrorStateEkf:
         self._propagate_cov(F_add, Tj @ Q_add @ Tj.T)
 
     def _propagate_cov(self, F: np.ndarray, Q: np.ndarray) -> None:
-        P = self.P
-        P[:15, :15] = F @ P[:15, :15] @ F.T + Q
-        P[:15, 15:] = F @ P[:15, 15:]
-        P[15:, :15] = P[:15, 15:].T
+        _propagate_cov(self.P, F, Q)
 
     def clone(self, slot: int) -> None:
         """Stochastic cloning of the pose into ``slot``: ``x_c = (R, p)``, ``P_c* = P_x*`` for the
         ``(dtheta, xi_p)`` rows (overwriting the slot marginalises its previous clone)."""
-        b = 15 + 6 * slot
-        sel = _CLONE_SEL
-        self.P[b:b + 6, :] = self.P[sel, :]
-        self.P[:, b:b + 6] = self.P[:, sel]
+        _clone_cov(self.P, 15 + 6 * slot)
         self.clone_R[slot] = self.R
         self.clone_p[slot] = self.p
 
@@ -454,17 +528,18 @@ class ErrorStateEkf:
         self.v = np.zeros(3)
         self.P[3:6, :] = 0.0
         self.P[:, 3:6] = 0.0
-        self.P[3:6, 3:6] = np.eye(3) * sigma_v_m_s ** 2
+        self.P[3:6, 3:6] = np.eye(3) * sigma_v_m_s**2
 
     def innovation(self, H: np.ndarray, cols: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``U = P H^T`` (n, k) and ``S = H P H^T + R`` (symmetrised) for ``H`` on the error columns ``cols``
         (``P`` symmetric: its rows are gathered, cheaper than columns)."""
-        HP = H @ self.P[cols]
-        S = HP[:, cols] @ H.T + R
-        return HP.T, 0.5 * (S + S.T)
+        return _innovation(
+            self.P, np.asarray(H, dtype=float), np.asarray(cols, dtype=np.int64), np.asarray(R, dtype=float)
+        )
 
-    def update(self, r: np.ndarray, H: np.ndarray, cols: np.ndarray, R: np.ndarray,
-               gate_chi2: float | None = None) -> UpdateOutcome:
+    def update(
+        self, r: np.ndarray, H: np.ndarray, cols: np.ndarray, R: np.ndarray, gate_chi2: float | None = None
+    ) -> UpdateOutcome:
         """Measurement update with residual ``r = z - h(x)`` (k,), ``H`` (k, len(cols)), ``R`` (k, k)::
 
             S = H P H^T + R,  nis = r^T S^-1 r,  gated when nis > gate_chi2
@@ -474,44 +549,30 @@ class ErrorStateEkf:
         The Joseph form is evaluated in its expanded O(n^2 k) form (exact algebra, ``KH`` has rank k).
         ``BAD_COV`` when ``S`` is not positive definite.
         """
-        U, S = self.innovation(H, cols, R)
-        try:
-            Sinv = _inv_sym3(S) if S.shape == (3, 3) else np.linalg.inv(S)
-        except np.linalg.LinAlgError:
-            return UpdateOutcome(Outcome.BAD_COV)
-        nis = float(r @ Sinv @ r)
-        if not (nis >= 0.0 and math.isfinite(nis)):
-            return UpdateOutcome(Outcome.BAD_COV)
-        if gate_chi2 is not None and nis > gate_chi2:
+        code, nis, S, K, dx = _update(
+            self.P,
+            np.asarray(r, dtype=float),
+            np.asarray(H, dtype=float),
+            np.asarray(cols, dtype=np.int64),
+            np.asarray(R, dtype=float),
+            math.inf if gate_chi2 is None else float(gate_chi2),
+        )
+        if code == Outcome.ACCEPTED:
+            self.inject(dx)
+            return UpdateOutcome(Outcome.ACCEPTED, nis, S, K, dx)
+        if code == Outcome.GATED:
             return UpdateOutcome(Outcome.GATED, nis, S)
-        K = U @ Sinv
-        k = K.shape[1]
-        Lw, Rw = (self._work[0, :, :3 * k], self._work[1, :, :3 * k]) if k <= 3 else np.empty((2, self.n, 3 * k))
-        Lw[:, 0:k], Lw[:, k:2 * k], Lw[:, 2 * k:] = K, U, -(K @ S)
-        Rw[:, 0:k], Rw[:, k:2 * k], Rw[:, 2 * k:] = U, K, K
-        self.P -= Lw @ Rw.T
-        dx = K @ r
-        self.inject(dx)
-        return UpdateOutcome(Outcome.ACCEPTED, nis, S, K, dx)
+        return UpdateOutcome(Outcome.BAD_COV)
 
     def inject(self, dx: np.ndarray) -> None:
         """``X <- Exp(xi) X_hat`` on SE_2(3) to first order (reset Jacobian = I)::
 
-            R <- Exp(dtheta) R,  v <- Exp(dtheta) v + xi_v,  p <- Exp(dtheta) p + xi_p,  b += db
-            clones: R_c <- Exp(dtheta_c) R_c,  p_c <- Exp(dtheta_c) p_c + xi_pc
+        R <- Exp(dtheta) R,  v <- Exp(dtheta) v + xi_v,  p <- Exp(dtheta) p + xi_p,  b += db
+        clones: R_c <- Exp(dtheta_c) R_c,  p_c <- Exp(dtheta_c) p_c + xi_pc
         """
-        th = self._theta
-        th[0] = dx[0:3]
-        dxc = dx[15:].reshape(-1, 6)
-        th[1:] = dxc[:, 0:3]
-        E = small_exps(th)
-        self.R = E[0] @ self.R
-        self.v = E[0] @ self.v + dx[3:6]
-        self.p = E[0] @ self.p + dx[6:9]
-        self.b_g = self.b_g + dx[9:12]
-        self.b_a = self.b_a + dx[12:15]
-        self.clone_R[:] = E[1:] @ self.clone_R
-        self.clone_p[:] = (E[1:] @ self.clone_p[:, :, None])[:, :, 0] + dxc[:, 3:6]
+        self.R, self.v, self.p, self.b_g, self.b_a = _inject(
+            np.asarray(dx, dtype=float), self.R, self.v, self.p, self.b_g, self.b_a, self.clone_R, self.clone_p
+        )
 
     def additive_covariance(self) -> np.ndarray:
         """The evolving state's 15x15 covariance in additive errors ``[dtheta, dv, dp, db_g, db_a]``."""
@@ -519,7 +580,105 @@ class ErrorStateEkf:
         return Tinv @ self.P[:15, :15] @ Tinv.T
 
 
-_CLONE_SEL = np.array([0, 1, 2, 6, 7, 8])  # dtheta, xi_p of the evolving state
+# Kernels of the filter's methods (numba; the equations are in the methods' docstrings)
+
+_ACCEPTED, _GATED, _BAD_COV = int(Outcome.ACCEPTED), int(Outcome.GATED), int(Outcome.BAD_COV)
+
+
+@njit(cache=True)
+def _propagate_cov(P, F, Q):
+    """``P_ee <- F P_ee F^T + Q``, ``P_ec <- F P_ec``, ``P_ce = P_ec^T`` (``e``: the 15 evolving states)."""
+    P_ec = F @ np.ascontiguousarray(P[:15, 15:])
+    P[:15, :15] = F @ np.ascontiguousarray(P[:15, :15]) @ F.T + Q
+    P[:15, 15:] = P_ec
+    P[15:, :15] = P_ec.T
+
+
+@njit(cache=True)
+def _clone_cov(P, b):
+    """Rows and columns ``b .. b+5`` <- those of ``(dtheta, xi_p)`` = states ``0..2, 6..8``."""
+    for i in range(3):
+        P[b + i, :] = P[i, :]
+        P[b + 3 + i, :] = P[6 + i, :]
+    for i in range(3):
+        P[:, b + i] = P[:, i]
+        P[:, b + 3 + i] = P[:, 6 + i]
+
+
+@njit(cache=True)
+def _innovation(P, H, cols, R):
+    """``HP = H P[cols]`` (rows of the symmetric ``P``), ``U = HP^T``, ``S = sym(HP[:, cols] H^T + R)``."""
+    m = H.shape[1]
+    P_rows = np.empty((m, P.shape[1]))
+    for c in range(m):
+        P_rows[c] = P[cols[c]]
+    HP = H @ P_rows
+    S = HP[:, cols] @ H.T + R
+    return HP.T.copy(), 0.5 * (S + S.T)
+
+
+@njit(cache=True)
+def _inverse(S):
+    """``(ok, S^-1)``: cofactors for 3x3 (``ok`` iff ``det S > 0``), else LAPACK (``ok`` unless singular)."""
+    if S.shape[0] == 3:
+        return _inv_sym3(S)
+    try:
+        return True, np.ascontiguousarray(np.linalg.inv(S))
+    except Exception:  # noqa: BLE001 (numba catches no narrower class; np.linalg.inv raises LinAlgError)
+        return False, S
+
+
+@njit(cache=True)
+def _update(P, r, H, cols, R, gate_chi2):
+    """Kernel of :meth:`ErrorStateEkf.update` up to the injection: ``(outcome, nis, S, K, dx = K r)``;
+    ``P`` is updated in place when accepted."""
+    U, S = _innovation(P, H, cols, R)
+    ok, Sinv = _inverse(S)
+    no_gain = np.empty((0, 0))
+    if not ok:
+        return _BAD_COV, math.nan, S, no_gain, r
+    nis = r @ (Sinv @ r)
+    if not (nis >= 0.0 and math.isfinite(nis)):
+        return _BAD_COV, math.nan, S, no_gain, r
+    if nis > gate_chi2:
+        return _GATED, nis, S, no_gain, r
+    K = U @ Sinv
+    _joseph_update(P, K, U, S)
+    return _ACCEPTED, nis, S, K, K @ r
+
+
+@njit(cache=True)
+def _joseph_update(P, K, U, S):
+    """``P <- P - K U^T - U K^T + K S K^T = P - (A K^T + K A^T)``, ``A = U - K S / 2`` (``S`` symmetric),
+    entry by entry (keeps ``P`` exactly symmetric)."""
+    A = U - 0.5 * (K @ S)
+    At, Kt = A.T.copy(), K.T.copy()
+    n, k = K.shape
+    for i in range(n):
+        P_i = P[i]
+        for c in range(k):
+            a_ic, k_ic, K_c, A_c = A[i, c], K[i, c], Kt[c], At[c]
+            for j in range(n):
+                P_i[j] -= a_ic * K_c[j] + k_ic * A_c[j]
+
+
+@njit(cache=True)
+def _inject(dx, R, v, p, b_g, b_a, clone_R, clone_p):
+    """Kernel of :meth:`ErrorStateEkf.inject`: new ``(R, v, p, b_g, b_a)``; the clones in place."""
+    n_slots = clone_R.shape[0]
+    theta = np.empty((n_slots + 1, 3))
+    theta[0] = dx[0:3]
+    for c in range(n_slots):
+        theta[c + 1] = dx[15 + 6 * c : 18 + 6 * c]
+    E = _small_exps(theta)
+    for c in range(n_slots):
+        b = 18 + 6 * c
+        Rc, pc = clone_R[c].copy(), clone_p[c].copy()
+        for i in range(3):
+            for j in range(3):
+                clone_R[c, i, j] = E[c + 1, i, 0] * Rc[0, j] + E[c + 1, i, 1] * Rc[1, j] + E[c + 1, i, 2] * Rc[2, j]
+            clone_p[c, i] = E[c + 1, i, 0] * pc[0] + E[c + 1, i, 1] * pc[1] + E[c + 1, i, 2] * pc[2] + dx[b + i]
+    return _mm3(E[0], R), _mv3(E[0], v) + dx[3:6], _mv3(E[0], p) + dx[6:9], b_g + dx[9:12], b_a + dx[12:15]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -558,7 +717,7 @@ class DivergenceMonitor:
     NIS above ``diverge_nis`` for ``diverge_nis_streak`` updates in a row."""
 
     def __init__(self, cfg: EkfConfig) -> None:
-        self.vmax2 = cfg.max_speed_m_s ** 2
+        self.vmax2 = cfg.max_speed_m_s**2
         self.max_speed = cfg.max_speed_m_s
         self.nis_max, self.streak_max = cfg.diverge_nis, cfg.diverge_nis_streak
         self.psd_every = max(1, int(round(cfg.psd_check_interval_s * cfg.update_rate_hz)))
@@ -571,9 +730,8 @@ class DivergenceMonitor:
         return None
 
     def after_interval(self, ekf: ErrorStateEkf, j: int) -> str | None:
-        d = np.diagonal(ekf.P)[:15]
-        vv, dmin = float(ekf.v @ ekf.v), float(d.min())
-        if not math.isfinite(vv + float(ekf.p.sum()) + dmin + float(d.max())):
+        finite, dmin, vv = _health(ekf.P, ekf.v, ekf.p)
+        if not finite:
             return "state or covariance not finite"
         if dmin < 0.0:
             return "covariance has a negative variance"
@@ -595,6 +753,17 @@ class DivergenceMonitor:
         except np.linalg.LinAlgError:
             return "covariance not positive semi-definite"
         return None
+
+
+@njit(cache=True)
+def _health(P, v, p):
+    """``(finite, min variance, |v|^2)`` of the evolving state: ``finite`` over ``v, p`` and ``diag P_ee``."""
+    dmin, total = math.inf, 0.0
+    for i in range(15):
+        dmin = min(dmin, P[i, i])
+        total += P[i, i]
+    vv = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
+    return math.isfinite(total + vv + p[0] + p[1] + p[2]), dmin, vv
 
 
 class _Propagator:
@@ -620,8 +789,16 @@ class _Propagator:
             self.c0, self.c1 = m, min(self.n_int, m + self.chunk)
             ka, kb = self.k0 + self.c0 * self.steps, self.k0 + self.c1 * self.steps
             imu = self.imu
-            self.pre = preintegrate(imu.gyro_rad_s[ka:kb + 1], imu.acc_m_s2[ka:kb + 1], imu.omega_int[ka:kb],
-                                    imu.dt_s, self.steps, ekf.b_g, ekf.b_a, self.noise)
+            self.pre = preintegrate(
+                imu.gyro_rad_s[ka : kb + 1],
+                imu.acc_m_s2[ka : kb + 1],
+                imu.omega_int[ka:kb],
+                imu.dt_s,
+                self.steps,
+                ekf.b_g,
+                ekf.b_a,
+                self.noise,
+            )
             u_, _, vt_ = np.linalg.svd(ekf.R)  # keep R orthonormal against round-off
             ekf.R = u_ @ vt_
         if m % self.relin_every == 0:
@@ -630,8 +807,9 @@ class _Propagator:
 
     def _drifted(self, ekf: ErrorStateEkf) -> bool:
         pre = self.pre
-        return bool(np.abs(ekf.b_g - pre.b_g_lin).max() > self.relin_g
-                    or np.abs(ekf.b_a - pre.b_a_lin).max() > self.relin_a)
+        return bool(
+            np.abs(ekf.b_g - pre.b_g_lin).max() > self.relin_g or np.abs(ekf.b_a - pre.b_a_lin).max() > self.relin_a
+        )
 
 
 def _gap_model(cfg: EkfConfig, T: float) -> tuple[np.ndarray, np.ndarray]:
@@ -640,15 +818,15 @@ def _gap_model(cfg: EkfConfig, T: float) -> tuple[np.ndarray, np.ndarray]:
     F = np.eye(15)
     F[6:9, 3:6] = T * np.eye(3)
     Q = np.zeros((15, 15))
-    qg2, qa2 = cfg.gap_gyro_noise_rad_s_sqrthz ** 2, cfg.gap_acc_noise_m_s2_sqrthz ** 2
+    qg2, qa2 = cfg.gap_gyro_noise_rad_s_sqrthz**2, cfg.gap_acc_noise_m_s2_sqrthz**2
     noise = cfg.noise
     for d in range(3):
         Q[d, d] = qg2 * T
         Q[3 + d, 3 + d] = qa2 * T
-        Q[3 + d, 6 + d] = Q[6 + d, 3 + d] = qa2 * T ** 2 / 2
-        Q[6 + d, 6 + d] = qa2 * T ** 3 / 3
-        Q[9 + d, 9 + d] = noise.gyro_bias_rw_rad_s2_sqrthz ** 2 * T
-        Q[12 + d, 12 + d] = noise.acc_bias_rw_m_s3_sqrthz ** 2 * T
+        Q[3 + d, 6 + d] = Q[6 + d, 3 + d] = qa2 * T**2 / 2
+        Q[6 + d, 6 + d] = qa2 * T**3 / 3
+        Q[9 + d, 9 + d] = noise.gyro_bias_rw_rad_s2_sqrthz**2 * T
+        Q[12 + d, 12 + d] = noise.acc_bias_rw_m_s3_sqrthz**2 * T
     return F, Q
 
 
@@ -693,7 +871,7 @@ class _OpenLoopMeasurements:
             imu_w = world_frame_imu(rot, imu.gyro_rad_s, imu.acc_m_s2)
             yaw = yaw_rad(rot.as_matrix())
         for b0 in range(0, jv.shape[0], cfg.source_batch):
-            jb = jv[b0:b0 + cfg.source_batch]
+            jb = jv[b0 : b0 + cfg.source_batch]
             kb = grid.k_int[jb - grid.nw]
             wins = network_frame_windows(imu_w, yaw, kb, grid.W) if needs_imu else None
             z, cov = _check_source_output(*source(imu.t_s[kb], imu.t_s[kb + grid.W], wins), jb.shape[0])
@@ -727,9 +905,18 @@ class _ClosedLoopMeasurements:
         ka = g.k_int[jj] - g.W
         wins = None
         if self.needs_imu:  # each window from its clone i (all exist now) and the current biases
-            wins = build_closed_loop_windows(imu.gyro_rad_s, imu.acc_m_s2, imu.omega_int, imu.dt_s, ka, g.W,
-                                             ekf.clone_R[(jj - g.nw) % g.n_slots], ekf.b_g, ekf.b_a,
-                                             self.subtract_bias)
+            wins = build_closed_loop_windows(
+                imu.gyro_rad_s,
+                imu.acc_m_s2,
+                imu.omega_int,
+                imu.dt_s,
+                ka,
+                g.W,
+                ekf.clone_R[(jj - g.nw) % g.n_slots],
+                ekf.b_g,
+                ekf.b_a,
+                self.subtract_bias,
+            )
             wins[imu.gap_samples(ka, ka + g.W) > 0] = 0.0  # windows touching a gap are never used
         self.z, self.cov = _check_source_output(*self.source(imu.t_s[ka], imu.t_s[ka + g.W], wins), jj.shape[0])
         self.calls += 1
@@ -772,10 +959,18 @@ class _Log:
     def update_log(self) -> UpdateLog:
         u = self.updates
         out = self.u_out[:u].copy()
-        return UpdateLog(t_s=self.u_t[:u].copy(), t_i_s=self.u_ti[:u].copy(), z=self.u_z[:u].copy(),
-                         h=self.u_h[:u].copy(), innovation=self.u_z[:u] - self.u_h[:u], S=self.u_S[:u].copy(),
-                         R=self.u_R[:u].copy(), nis=self.u_nis[:u].copy(), accepted=out == Outcome.ACCEPTED,
-                         outcome=out)
+        return UpdateLog(
+            t_s=self.u_t[:u].copy(),
+            t_i_s=self.u_ti[:u].copy(),
+            z=self.u_z[:u].copy(),
+            h=self.u_h[:u].copy(),
+            innovation=self.u_z[:u] - self.u_h[:u],
+            S=self.u_S[:u].copy(),
+            R=self.u_R[:u].copy(),
+            nis=self.u_nis[:u].copy(),
+            accepted=out == Outcome.ACCEPTED,
+            outcome=out,
+        )
 
     def covariances(self) -> dict[str, np.ndarray]:
         """Additive (physical) covariances of the logged rows: ``dv = xi_v - [v]x dtheta``,
@@ -800,29 +995,50 @@ class _Log:
         d[:, 0:9] = np.einsum("kii->ki", Cnav)
         return {"nav": Cnav, "var_yaw": np.einsum("ki,kij,kj->k", hpsi, Ct, hpsi), "full": full, "diag": d}
 
-    def result(self, status: str, counters: dict[str, int], init_info: dict, cfg: EkfConfig,
-               wall_s: float) -> EkfResult:
+    def result(
+        self, status: str, counters: dict[str, int], init_info: dict, cfg: EkfConfig, wall_s: float
+    ) -> EkfResult:
         K = self.rows
         c = self.covariances()
         sq = np.sqrt(np.maximum(c["diag"], 0.0))
         Cnav = c["nav"]
         return EkfResult(
-            t_s=self.t[:K].copy(), p_w_m=self.p[:K].copy(), v_w_m_s=self.v[:K].copy(),
+            t_s=self.t[:K].copy(),
+            p_w_m=self.p[:K].copy(),
+            v_w_m_s=self.v[:K].copy(),
             q_wb_xyzw=normalize_quat_xyzw(Rotation.from_matrix(self.R[:K]).as_quat()),
-            b_g_rad_s=self.bg[:K].copy(), b_a_m_s2=self.ba[:K].copy(),
-            sigma_p_m=sq[:, 6:9], sigma_yaw_rad=np.sqrt(np.maximum(c["var_yaw"], 0.0)), sigma_v_m_s=sq[:, 3:6],
-            sigma_theta_rad=sq[:, 0:3], sigma_b_g_rad_s=sq[:, 9:12], sigma_b_a_m_s2=sq[:, 12:15],
-            cov_p_m2=Cnav[:, 6:9, 6:9].copy(), cov_theta_rad2=Cnav[:, 0:3, 0:3].copy(),
-            cov_v_m2_s2=Cnav[:, 3:6, 3:6].copy(), cov15=c["full"], updates=self.update_log(), status=status,
-            counters=counters, init=init_info, config=cfg, wall_s=wall_s)
+            b_g_rad_s=self.bg[:K].copy(),
+            b_a_m_s2=self.ba[:K].copy(),
+            sigma_p_m=sq[:, 6:9],
+            sigma_yaw_rad=np.sqrt(np.maximum(c["var_yaw"], 0.0)),
+            sigma_v_m_s=sq[:, 3:6],
+            sigma_theta_rad=sq[:, 0:3],
+            sigma_b_g_rad_s=sq[:, 9:12],
+            sigma_b_a_m_s2=sq[:, 12:15],
+            cov_p_m2=Cnav[:, 6:9, 6:9].copy(),
+            cov_theta_rad2=Cnav[:, 0:3, 0:3].copy(),
+            cov_v_m2_s2=Cnav[:, 3:6, 3:6].copy(),
+            cov15=c["full"],
+            updates=self.update_log(),
+            status=status,
+            counters=counters,
+            init=init_info,
+            config=cfg,
+            wall_s=wall_s,
+        )
 
 
 # ----------------------------------------------------------------------------------------------
 # The driver
 
 
-def run_ekf(seq: Sequence, source: MeasurementSource | None, config: EkfConfig = EkfConfig(),
-            init: str | InitialState = "gt", progress: bool = False) -> EkfResult:
+def run_ekf(
+    seq: Sequence,
+    source: MeasurementSource | None,
+    config: EkfConfig = EkfConfig(),
+    init: str | InitialState = "gt",
+    progress: bool = False,
+) -> EkfResult:
     """Run the EKF over ``seq`` with measurements from ``source`` (``None``: propagation only).
 
     ``init``: ``"gt"``, ``"static"``, ``"device"`` or an :class:`InitialState` (its ``t_s`` is rounded to
@@ -841,8 +1057,10 @@ def _clone_grid(imu: ImuStream, k0: int, cfg: EkfConfig) -> tuple[int, _Grid]:
     s_f = imu.imu_rate_hz / cfg.update_rate_hz
     s = int(round(s_f))
     if s < 1 or abs(s_f - s) > 1e-6:
-        raise LioError(f"update rate {cfg.update_rate_hz:g} Hz must divide the IMU rate {imu.imu_rate_hz:g} Hz",
-                       field="update_rate_hz")
+        raise LioError(
+            f"update rate {cfg.update_rate_hz:g} Hz must divide the IMU rate {imu.imu_rate_hz:g} Hz",
+            field="update_rate_hz",
+        )
     W_f = cfg.window_s * imu.imu_rate_hz
     W = int(round(W_f))
     if abs(W_f - W) > 1e-6 or W % s:
@@ -856,8 +1074,9 @@ def _clone_grid(imu: ImuStream, k0: int, cfg: EkfConfig) -> tuple[int, _Grid]:
 class _Driver:
     """One run of :class:`ErrorStateEkf` over a sequence: propagate, clone, update, log, check."""
 
-    def __init__(self, seq: Sequence, source: MeasurementSource | None, cfg: EkfConfig, init: str | InitialState,
-                 progress: bool) -> None:
+    def __init__(
+        self, seq: Sequence, source: MeasurementSource | None, cfg: EkfConfig, init: str | InitialState, progress: bool
+    ) -> None:
         self.wall0 = time.perf_counter()
         self.seq, self.cfg, self.progress = seq, cfg, progress
         self.imu = imu = prepare_imu(seq, cfg.imu)
@@ -866,6 +1085,10 @@ class _Driver:
         g = self.grid
         self.n_int = g.k_int.shape[0] - 1
         self.interval_gap = imu.gap_samples(g.k_int[:-1], g.k_int[1:]) > 0
+        k_j = g.k_int[g.nw :]
+        self.window_gap = np.zeros(self.n_int + 1, dtype=bool)  # measurement j's window touches a gap
+        self.window_gap[g.nw :] = imu.gap_samples(k_j - g.W, k_j) > 0
+        self.window_s = g.W * imu.dt_s
         T_int = self.steps * imu.dt_s
         self.ekf = ErrorStateEkf(self.x0, g.n_slots, T_int, gravity_w(cfg.imu.gravity_m_s2))
         self.gap_F, self.gap_Q = _gap_model(cfg, T_int)
@@ -873,8 +1096,11 @@ class _Driver:
         self.use_updates = source is not None and self.n_int >= g.nw
         self.meas: Any = None
         if self.use_updates:
-            self.meas = (_OpenLoopMeasurements(seq, imu, g, source, cfg) if cfg.loop == "open"
-                         else _ClosedLoopMeasurements(imu, g, source, cfg))
+            self.meas = (
+                _OpenLoopMeasurements(seq, imu, g, source, cfg)
+                if cfg.loop == "open"
+                else _ClosedLoopMeasurements(imu, g, source, cfg)
+            )
         self.log = _Log(self.n_int + 1, max(self.n_int + 1 - g.nw, 0) if self.use_updates else 0, cfg.log_full_cov)
         t_start = float(imu.t_s[self.x0.k0])
         self.gate = Gate(cfg, t_start, t_start + g.W * imu.dt_s)
@@ -937,7 +1163,7 @@ class _Driver:
 
     def _update(self, j: int, t_j: float) -> str | None:
         """The 1 s velocity update between clone ``i = j - nw`` and clone ``j``; returns a divergence reason."""
-        g, ekf, log, cfg = self.grid, self.ekf, self.log, self.cfg
+        g, log = self.grid, self.log
         si, sj = (j - g.nw) % g.n_slots, j % g.n_slots
         kj = int(g.k_int[j])
         u = log.new_update(t_j, float(self.imu.t_s[kj - g.W]))
@@ -951,17 +1177,16 @@ class _Driver:
         return why
 
     def _velocity_update(self, u: int, j: int, si: int, sj: int, kj: int) -> tuple[Outcome, str | None]:
-        g, ekf, log, cfg = self.grid, self.ekf, self.log, self.cfg
-        if self.imu.gap_samples(kj - g.W, kj) > 0:
+        ekf, log, cfg = self.ekf, self.log, self.cfg
+        if self.window_gap[j]:
             return Outcome.GAP, None
-        h, H, cos_pitch = measurement_model(ekf.clone_R[si], ekf.clone_p[si], ekf.clone_p[sj],
-                                            g.W * self.imu.dt_s, invariant=True)
+        h, H, cos_pitch = _measurement_model(ekf.clone_R[si], ekf.clone_p[si], ekf.clone_p[sj], self.window_s, True)
         log.u_h[u] = h
         if cos_pitch < cfg.min_cos_pitch:
             return Outcome.PITCH, None
         z, cov = self.meas(j, ekf)
         log.u_z[u] = z
-        if not (math.isfinite(float(z.sum())) and math.isfinite(float(cov.sum()))):
+        if not _finite(z, cov):
             return Outcome.NONFINITE, None
         R = _measurement_cov(cov, cfg.meas_cov_scale, cfg.min_meas_sigma_m_s)
         log.u_R[u] = R
@@ -974,11 +1199,15 @@ class _Driver:
         return res.outcome, self.monitor.after_update(res.nis)
 
 
-def _measurement_cov(cov: np.ndarray, scale: float, min_sigma: float) -> np.ndarray:
+@njit(cache=True)
+def _measurement_cov(cov, scale, min_sigma):
     """``R = scale * sym(cov)`` with each variance floored at ``min_sigma^2``."""
     R = (0.5 * scale) * (cov + cov.T)
-    d = np.diagonal(R)
-    min_var = min_sigma ** 2
-    if d.min() < min_var:
-        R = R + np.diag(np.maximum(min_var - d, 0.0))
+    for i in range(3):
+        R[i, i] = max(R[i, i], min_sigma * min_sigma)
     return R
+
+
+@njit(cache=True)
+def _finite(z, cov):
+    return math.isfinite(z.sum() + cov.sum())

@@ -62,6 +62,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from filter.noise import ImuNoise
 from lio.geometry import gravity_w, right_jacobian, skew, so3_exp
@@ -110,8 +111,9 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
-def step_rotvecs(omega_int: np.ndarray, gyro: np.ndarray, dt: float, b_g: np.ndarray,
-                 jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+def step_rotvecs(
+    omega_int: np.ndarray, gyro: np.ndarray, dt: float, b_g: np.ndarray, jacobian: bool = True
+) -> tuple[np.ndarray, np.ndarray | None]:
     """Rotation vectors ``phi_k`` (L, 3) of the L steps and ``D_k = -d phi_k / d b_g`` (L, 3, 3)
     (``None`` unless ``jacobian``).
 
@@ -161,31 +163,97 @@ def cumulative_rotations(dR: np.ndarray) -> np.ndarray:
 def small_exp(phi: np.ndarray) -> np.ndarray:
     """``Exp(phi)`` of one small rotation vector (3,): the Rodrigues series
     ``I + (1 - a^2/6) K + (1/2 - a^2/24) K^2`` below 1e-2 rad (error < ``a^5 / 120`` = 1e-12), else
-    :func:`lio.geometry.so3_exp`. Used for the tiny bias corrections in the hot loop, where scipy's
-    per-call overhead would dominate."""
-    x, y, z = (float(c) for c in phi)
-    a2 = x * x + y * y + z * z
-    if a2 >= 1e-4:
-        return so3_exp(np.asarray(phi, dtype=float))
-    K = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-    return _I3 + (1.0 - a2 / 6.0) * K + (0.5 - a2 / 24.0) * (K @ K)
+    the exact Rodrigues formula. Used for the tiny bias corrections in the hot loop."""
+    phi = np.asarray(phi, dtype=float)
+    return _exp(phi, float(phi @ phi) < _SERIES_A2)
 
 
 def small_exps(phi: np.ndarray) -> np.ndarray:
     """``Exp`` of a batch of rotation vectors (B, 3) -> (B, 3, 3): :func:`small_exp`'s series for all
-    when every angle is below 1e-2 rad (the filter's error injection), else
-    :func:`lio.geometry.so3_exp`."""
-    phi = np.asarray(phi, dtype=float)
-    a2 = np.einsum("bi,bi->b", phi, phi)
-    if a2.max(initial=0.0) >= 1e-4:
-        return so3_exp(phi)
-    K = skew(phi)
-    return _I3 + (1.0 - a2 / 6.0)[:, None, None] * K + (0.5 - a2 / 24.0)[:, None, None] * (K @ K)
+    when every angle is below 1e-2 rad (the filter's error injection), else the exact formula for all."""
+    return _small_exps(np.ascontiguousarray(phi, dtype=float).reshape(-1, 3))
 
 
-def propagate_nominal(R0: np.ndarray, v0: np.ndarray, p0: np.ndarray, gyro: np.ndarray, acc: np.ndarray,
-                      dt: float, b_g=np.zeros(3), b_a=np.zeros(3), g_m_s2: float = 9.81,
-                      omega_int: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+_SERIES_A2 = 1e-4  # (1e-2 rad)^2: below it the series is exact to 1e-12
+
+
+@njit(cache=True)
+def _mm3(A, B):
+    """``A B`` of 3x3 matrices (explicit loops: no BLAS call for 27 products)."""
+    C = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            C[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
+    return C
+
+
+@njit(cache=True)
+def _mv3(A, x):
+    """``A x`` of a 3x3 matrix and a 3-vector."""
+    return np.array(
+        [
+            A[0, 0] * x[0] + A[0, 1] * x[1] + A[0, 2] * x[2],
+            A[1, 0] * x[0] + A[1, 1] * x[1] + A[1, 2] * x[2],
+            A[2, 0] * x[0] + A[2, 1] * x[1] + A[2, 2] * x[2],
+        ]
+    )
+
+
+@njit(cache=True)
+def _skew3(v):
+    """``[v]x`` of one 3-vector."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+@njit(cache=True)
+def _exp(phi, series):
+    """``Exp(phi) = I + c1 K + c2 K^2``, ``K = [phi]x``, ``a = |phi|``: ``c1 = sin a / a``,
+    ``c2 = (1 - cos a) / a^2``, or their series ``1 - a^2/6``, ``1/2 - a^2/24`` when ``series``
+    (``K^2 = phi phi^T - a^2 I``)."""
+    x, y, z = phi[0], phi[1], phi[2]
+    a2 = x * x + y * y + z * z
+    if series:
+        c1, c2 = 1.0 - a2 / 6.0, 0.5 - a2 / 24.0
+    elif a2 > 0.0:
+        a = math.sqrt(a2)
+        c1, c2 = math.sin(a) / a, (1.0 - math.cos(a)) / a2
+    else:
+        c1, c2 = 1.0, 0.5
+    E = np.empty((3, 3))
+    E[0, 0] = 1.0 - c2 * (y * y + z * z)
+    E[1, 1] = 1.0 - c2 * (x * x + z * z)
+    E[2, 2] = 1.0 - c2 * (x * x + y * y)
+    E[0, 1], E[1, 0] = c2 * x * y - c1 * z, c2 * x * y + c1 * z
+    E[0, 2], E[2, 0] = c2 * x * z + c1 * y, c2 * x * z - c1 * y
+    E[1, 2], E[2, 1] = c2 * y * z - c1 * x, c2 * y * z + c1 * x
+    return E
+
+
+@njit(cache=True)
+def _small_exps(phi):
+    """Kernel of :func:`small_exps`: the series for all rows when every ``|phi_b|^2 < 1e-4``."""
+    B = phi.shape[0]
+    a2max = 0.0
+    for b in range(B):
+        a2max = max(a2max, phi[b, 0] ** 2 + phi[b, 1] ** 2 + phi[b, 2] ** 2)
+    out = np.empty((B, 3, 3))
+    for b in range(B):
+        out[b] = _exp(phi[b], a2max < _SERIES_A2)
+    return out
+
+
+def propagate_nominal(
+    R0: np.ndarray,
+    v0: np.ndarray,
+    p0: np.ndarray,
+    gyro: np.ndarray,
+    acc: np.ndarray,
+    dt: float,
+    b_g=np.zeros(3),
+    b_a=np.zeros(3),
+    g_m_s2: float = 9.81,
+    omega_int: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Nominal strapdown over all samples (vectorised): returns ``R`` (N, 3, 3), ``v`` (N, 3), ``p`` (N, 3)
     at the sample times, starting from ``(R0, v0, p0)`` at sample 0. ``omega_int`` defaults to
     :func:`gyro_step_integrals` of ``gyro``. Biases are (3,) or per step (N-1, 3)."""
@@ -243,9 +311,9 @@ def _nav_noise(Rk1, Jr, dt, noise: ImuNoise):
     ``sigma_a^2 dt`` on velocity and ``dt / 2`` of it on position."""
     shape = Rk1.shape[:-2]
     Q = np.zeros(shape + (9, 9))
-    sa2 = noise.acc_noise_density_m_s2_sqrthz ** 2 * dt
+    sa2 = noise.acc_noise_density_m_s2_sqrthz**2 * dt
     d = np.arange(3)
-    Q[..., d, d] = noise.gyro_noise_density_rad_s_sqrthz ** 2 * dt
+    Q[..., d, d] = noise.gyro_noise_density_rad_s_sqrthz**2 * dt
     Q[..., 3 + d, 3 + d] = sa2
     Q[..., 3 + d, 6 + d] = 0.5 * dt * sa2
     Q[..., 6 + d, 3 + d] = 0.5 * dt * sa2
@@ -254,7 +322,7 @@ def _nav_noise(Rk1, Jr, dt, noise: ImuNoise):
 
 
 def _bias_noise_diag(noise: ImuNoise, T: float) -> np.ndarray:
-    return np.repeat([noise.gyro_bias_rw_rad_s2_sqrthz ** 2 * T, noise.acc_bias_rw_m_s3_sqrthz ** 2 * T], 3)
+    return np.repeat([noise.gyro_bias_rw_rad_s2_sqrthz**2 * T, noise.acc_bias_rw_m_s3_sqrthz**2 * T], 3)
 
 
 def _step_transition(Rk, Rk1, ak, ak1, Jr, D, dt, noise: ImuNoise):
@@ -269,8 +337,9 @@ def _step_transition(Rk, Rk1, ak, ak1, Jr, D, dt, noise: ImuNoise):
     return F, Q
 
 
-def propagate_per_sample(R0, v0, p0, b_g, b_a, P0, gyro, acc, dt, noise: ImuNoise, g_m_s2: float = 9.81,
-                         omega_int: np.ndarray | None = None):
+def propagate_per_sample(
+    R0, v0, p0, b_g, b_a, P0, gyro, acc, dt, noise: ImuNoise, g_m_s2: float = 9.81, omega_int: np.ndarray | None = None
+):
     """Reference propagation of the nominal state and the 15x15 covariance, one ``F P F^T + Q`` step
     per sample (a Python loop; for tests). Returns ``(R, v, p, P)`` at the last sample."""
     gyro = np.asarray(gyro, dtype=float)
@@ -322,8 +391,16 @@ class Preintegrated:
         return int(self.dR.shape[0])
 
 
-def preintegrate(gyro: np.ndarray, acc: np.ndarray, omega_int: np.ndarray, dt: float, steps: int,
-                 b_g: np.ndarray, b_a: np.ndarray, noise: ImuNoise) -> Preintegrated:
+def preintegrate(
+    gyro: np.ndarray,
+    acc: np.ndarray,
+    omega_int: np.ndarray,
+    dt: float,
+    steps: int,
+    b_g: np.ndarray,
+    b_a: np.ndarray,
+    noise: ImuNoise,
+) -> Preintegrated:
     """Preintegrate ``M = L / steps`` consecutive intervals, batched.
 
     ``gyro``, ``acc`` (L+1, 3): raw samples, interval ``m`` spanning samples ``m*steps .. (m+1)*steps``;
@@ -352,7 +429,7 @@ def preintegrate(gyro: np.ndarray, acc: np.ndarray, omega_int: np.ndarray, dt: f
     Rs[:, 0] = _I3
     for q in range(steps):
         Rs[:, q + 1] = Rs[:, q] @ dR_step[:, q]
-    a = (acc - b_a)
+    a = acc - b_a
     a_s = np.concatenate([a[:-1].reshape(M, steps, 3), a[steps::steps, None]], axis=1)  # (M, s+1, 3)
     # Nominal deltas (vectorised): rotated specific force at every sample of every interval.
     Af = np.einsum("msij,msj->msi", Rs, a_s)
@@ -376,14 +453,14 @@ def preintegrate(gyro: np.ndarray, acc: np.ndarray, omega_int: np.ndarray, dt: f
     Jb[:, 3:6, 0:3] = (0.5 * dt * RaxJD - skew(V) @ a_th).sum(axis=1)
     Rsum = Rs[:, :-1] + Rs[:, 1:]
     Jb[:, 3:6, 3:6] = -0.5 * dt * Rsum.sum(axis=1)
-    Jb[:, 6:9, 0:3] = ((dt * dt / 6.0) * RaxJD + tau[:, None, None] * (0.5 * dt * RaxJD)
-                       - skew(Pq) @ a_th).sum(axis=1)
-    Jb[:, 6:9, 3:6] = -((dt * dt / 6.0) * (2.0 * Rs[:, :-1] + Rs[:, 1:])
-                        + tau[:, None, None] * (0.5 * dt) * Rsum).sum(axis=1)
+    Jb[:, 6:9, 0:3] = ((dt * dt / 6.0) * RaxJD + tau[:, None, None] * (0.5 * dt * RaxJD) - skew(Pq) @ a_th).sum(axis=1)
+    Jb[:, 6:9, 3:6] = -((dt * dt / 6.0) * (2.0 * Rs[:, :-1] + Rs[:, 1:]) + tau[:, None, None] * (0.5 * dt) * Rsum).sum(
+        axis=1
+    )
     # Navigation noise: sum_q Phi_q Q_q Phi_q^T in closed form (isotropic Q_q, see _nav_noise):
     # [a]x [b]x^T = (a.b) I - b a^T.
-    sg2 = noise.gyro_noise_density_rad_s_sqrthz ** 2 * dt
-    sa2 = noise.acc_noise_density_m_s2_sqrthz ** 2 * dt
+    sg2 = noise.gyro_noise_density_rad_s_sqrthz**2 * dt
+    sa2 = noise.acc_noise_density_m_s2_sqrthz**2 * dt
     I3 = _I3
     VV = np.einsum("msi,msj->mij", V, V)
     PP = np.einsum("msi,msj->mij", Pq, Pq)
@@ -413,9 +490,20 @@ def preintegrate(gyro: np.ndarray, acc: np.ndarray, omega_int: np.ndarray, dt: f
     Sigma[:, range(9, 15), range(9, 15)] = _bias_noise_diag(noise, T)
     dR = Rs[:, -1]
     J_R = np.swapaxes(dR, -1, -2) @ Jb[:, 0:3, 0:3]
-    return Preintegrated(dR=dR, dv=dv, dp=dp, Phi=Phi, Sigma=Sigma, J_R=J_R, J_vp=Jb[:, 3:9].copy(),
-                         dvp=np.stack((dv, dp), axis=1),
-                         T_s=np.full(M, T), b_g_lin=b_g, b_a_lin=b_a, dR_samples=Rs)
+    return Preintegrated(
+        dR=dR,
+        dv=dv,
+        dp=dp,
+        Phi=Phi,
+        Sigma=Sigma,
+        J_R=J_R,
+        J_vp=Jb[:, 3:9].copy(),
+        dvp=np.stack((dv, dp), axis=1),
+        T_s=np.full(M, T),
+        b_g_lin=b_g,
+        b_a_lin=b_a,
+        dR_samples=Rs,
+    )
 
 
 def interval_transition(pre: Preintegrated, m: int, R_i: np.ndarray, T15: np.ndarray | None = None):
@@ -455,34 +543,79 @@ class InvariantStep:
         self.F0 = F0
         self.gT = np.asarray(g_w, dtype=float) * T
         self.gT2 = 0.5 * T * self.gT
-        self.M = np.eye(15)
-        self.Ab = np.empty((9, 6))
 
     def transition(self, pre: Preintegrated, m: int, R_i: np.ndarray, v_j: np.ndarray, p_j: np.ndarray):
-        S2 = skew(np.stack((v_j, p_j)))  # [v_j]x, [p_j]x
-        Ab = (R_i @ pre.Phi[m, 0:9, 9:15].reshape(3, 3, 6)).reshape(9, 6)  # T_R F_add bias columns
-        Ab[3:9] += (S2 @ Ab[0:3]).reshape(6, 6)
-        F = self.F0.copy()
-        F[0:9, 9:15] = Ab
-        M = self.M
-        M[0:3, 0:3] = R_i
-        M[3:6, 3:6] = R_i
-        M[6:9, 6:9] = R_i
-        M[3:9, 0:3] = (S2 @ R_i).reshape(6, 3)
-        return F, M @ pre.Sigma[m] @ M.T
+        return _invariant_transition(self.F0, pre.Phi[m], pre.Sigma[m], R_i, v_j, p_j)
 
     def step(self, pre: Preintegrated, m: int, R, v, p, b_g, b_a):
         """Nominal state at the end of interval ``m`` from ``(R, v, p)`` at its start, first-order
         bias-corrected to ``(b_g, b_a)`` (module docstring), then :meth:`transition`: ``(R_j, v_j, p_j, F, Q)``."""
-        dbg = b_g - pre.b_g_lin
-        corr = pre.J_vp[m] @ np.concatenate((dbg, b_a - pre.b_a_lin))
-        T = float(pre.T_s[m])
-        Rj = R @ (pre.dR[m] @ small_exp(pre.J_R[m] @ dbg))
-        RD = (pre.dvp[m] + corr.reshape(2, 3)) @ R.T  # rows: R (dv + ...), R (dp + ...)
-        vj = v + self.gT + RD[0]
-        pj = p + v * T + self.gT2 + RD[1]
-        F, Q = self.transition(pre, m, R, vj, pj)
-        return Rj, vj, pj, F, Q
+        return _invariant_step(
+            pre.dR,
+            pre.J_R,
+            pre.J_vp,
+            pre.dvp,
+            pre.Phi,
+            pre.Sigma,
+            pre.T_s,
+            pre.b_g_lin,
+            pre.b_a_lin,
+            m,
+            R,
+            v,
+            p,
+            b_g,
+            b_a,
+            self.F0,
+            self.gT,
+            self.gT2,
+        )
+
+
+@njit(cache=True)
+def _invariant_transition(F0, Phi, Sigma, R_i, v_j, p_j):
+    """Kernel of :meth:`InvariantStep.transition`: ``F = F0`` with the bias columns
+    ``T_j T_R Phi[:9, 9:]``, ``Q = M Sigma M^T`` with ``M = T_j T_R``::
+
+        T_R = diag(R_i, R_i, R_i, I, I),  T_j = I + ([v_j]x, [p_j]x in the xi_v, xi_p rows of dtheta)
+    """
+    Sv, Sp = _skew3(v_j), _skew3(p_j)
+    Ab = np.empty((9, 6))  # T_R F_add bias columns: R_i on each 3-row block
+    for b in range(3):
+        for i in range(3):
+            for c in range(6):
+                Ab[3 * b + i, c] = (
+                    R_i[i, 0] * Phi[3 * b, 9 + c]
+                    + R_i[i, 1] * Phi[3 * b + 1, 9 + c]
+                    + R_i[i, 2] * Phi[3 * b + 2, 9 + c]
+                )
+    Ab[3:6] += Sv @ Ab[0:3]
+    Ab[6:9] += Sp @ Ab[0:3]
+    F = F0.copy()
+    F[0:9, 9:15] = Ab
+    M = np.eye(15)
+    M[0:3, 0:3] = R_i
+    M[3:6, 3:6] = R_i
+    M[6:9, 6:9] = R_i
+    M[3:6, 0:3] = _mm3(Sv, R_i)
+    M[6:9, 0:3] = _mm3(Sp, R_i)
+    return F, M @ np.ascontiguousarray(Sigma) @ M.T
+
+
+@njit(cache=True)
+def _invariant_step(dR, J_R, J_vp, dvp, Phi, Sigma, T_s, b_g_lin, b_a_lin, m, R, v, p, b_g, b_a, F0, gT, gT2):
+    """Kernel of :meth:`InvariantStep.step` on interval ``m`` of the preintegrated arrays, ``db = b - b_lin``::
+
+    R_j = R dR Exp(J_R db_g),  v_j = v + g T + R (dv + J_v db),  p_j = p + v T + g T^2/2 + R (dp + J_p db)
+    """
+    dbg, dba = b_g - b_g_lin, b_a - b_a_lin
+    phi = _mv3(J_R[m], dbg)
+    Rj = _mm3(R, _mm3(dR[m], _exp(phi, phi @ phi < _SERIES_A2)))
+    corr = J_vp[m] @ np.concatenate((dbg, dba))
+    vj = v + gT + _mv3(R, dvp[m, 0] + corr[0:3])
+    pj = p + v * T_s[m] + gT2 + _mv3(R, dvp[m, 1] + corr[3:6])
+    F, Q = _invariant_transition(F0, Phi[m], Sigma[m], R, vj, pj)
+    return Rj, vj, pj, F, Q
 
 
 def additive_to_invariant(v: np.ndarray, p: np.ndarray) -> np.ndarray:
