@@ -803,10 +803,12 @@ class _Propagator:
             ekf.R = u_ @ vt_
         if m % self.relin_every == 0:
             self.check_relin = False
+        assert self.pre is not None  # set on the first interval
         return self.pre, m - self.c0
 
     def _drifted(self, ekf: ErrorStateEkf) -> bool:
         pre = self.pre
+        assert pre is not None
         return bool(
             np.abs(ekf.b_g - pre.b_g_lin).max() > self.relin_g or np.abs(ekf.b_a - pre.b_a_lin).max() > self.relin_a
         )
@@ -1095,7 +1097,7 @@ class _Driver:
         self.prop = _Propagator(imu, self.x0.k0, self.steps, self.n_int, cfg)
         self.use_updates = source is not None and self.n_int >= g.nw
         self.meas: Any = None
-        if self.use_updates:
+        if source is not None and self.use_updates:
             self.meas = (
                 _OpenLoopMeasurements(seq, imu, g, source, cfg)
                 if cfg.loop == "open"

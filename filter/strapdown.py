@@ -249,8 +249,8 @@ def propagate_nominal(
     gyro: np.ndarray,
     acc: np.ndarray,
     dt: float,
-    b_g=np.zeros(3),
-    b_a=np.zeros(3),
+    b_g: np.ndarray | None = None,
+    b_a: np.ndarray | None = None,
     g_m_s2: float = 9.81,
     omega_int: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -261,9 +261,9 @@ def propagate_nominal(
     acc = np.asarray(acc, dtype=float)
     if omega_int is None:
         omega_int = gyro_step_integrals(gyro, dt)
-    phi, _ = step_rotvecs(omega_int, gyro, dt, b_g)
+    phi, _ = step_rotvecs(omega_int, gyro, dt, np.zeros(3) if b_g is None else b_g)
     R = np.asarray(R0, dtype=float) @ cumulative_rotations(so3_exp(phi))
-    b_a = np.asarray(b_a, dtype=float)
+    b_a = np.zeros(3) if b_a is None else np.asarray(b_a, dtype=float)
     b_a_s = np.concatenate([b_a, b_a[-1:]]) if b_a.ndim == 2 else b_a
     A = np.einsum("nij,nj->ni", R, acc - b_a_s)
     g = gravity_w(g_m_s2)
@@ -347,6 +347,7 @@ def propagate_per_sample(
     if omega_int is None:
         omega_int = gyro_step_integrals(gyro, dt)
     phi, D = step_rotvecs(omega_int, gyro, dt, b_g)
+    assert D is not None  # jacobian=True
     dR = so3_exp(phi)
     Jr = right_jacobian(phi)
     g = gravity_w(g_m_s2)
@@ -422,21 +423,12 @@ def preintegrate(
     b_g = np.asarray(b_g, dtype=float).copy()
     b_a = np.asarray(b_a, dtype=float).copy()
     phi, D = step_rotvecs(omega_int, gyro, dt, b_g)
-    dR_step = so3_exp(phi).reshape(M, steps, 3, 3)
-    Jr = right_jacobian(phi).reshape(M, steps, 3, 3)
-    D = D.reshape(M, steps, 3, 3)
-    Rs = np.empty((M, steps + 1, 3, 3))
-    Rs[:, 0] = _I3
-    for q in range(steps):
-        Rs[:, q + 1] = Rs[:, q] @ dR_step[:, q]
+    assert D is not None  # jacobian=True
+    Rs = _sub_step_rotations(so3_exp(phi).reshape(M, steps, 3, 3))
     a = acc - b_a
     a_s = np.concatenate([a[:-1].reshape(M, steps, 3), a[steps::steps, None]], axis=1)  # (M, s+1, 3)
-    # Nominal deltas (vectorised): rotated specific force at every sample of every interval.
-    Af = np.einsum("msij,msj->msi", Rs, a_s)
-    inc = 0.5 * dt * (Af[:, :-1] + Af[:, 1:])
-    dv_cum = np.concatenate([np.zeros((M, 1, 3)), np.cumsum(inc, axis=1)], axis=1)  # (M, s+1, 3)
-    dp_inc = dv_cum[:, :-1] * dt + (dt * dt / 6.0) * (2.0 * Af[:, :-1] + Af[:, 1:])
-    dp_cum = np.concatenate([np.zeros((M, 1, 3)), np.cumsum(dp_inc, axis=1)], axis=1)
+    Af = np.einsum("msij,msj->msi", Rs, a_s)  # rotated specific force at every sample of every interval
+    dv_cum, dp_cum = _velocity_position_deltas(Af, dt)
     dv, dp = dv_cum[:, -1], dp_cum[:, -1]
     # Transition from the end of step q to the interval end (left errors, start frame):
     # [[I, 0, 0], [-[V_q]x, I, 0], [-[P_q]x, tau_q I, I]], V_q, P_q the remaining velocity / position
@@ -444,8 +436,63 @@ def preintegrate(
     tau = (steps - 1 - np.arange(steps)) * dt  # (s,)
     V = dv[:, None] - dv_cum[:, 1:]  # (M, s, 3)
     Pq = dp[:, None] - dp_cum[:, 1:] - dv_cum[:, 1:] * tau[:, None]
-    # Bias Jacobians: Jb = sum_q Phi_q A_xb,q, with A_xb's dtheta rows a (bg only) and dv / dp rows b / c.
-    RJD = Rs[:, 1:] @ (Jr @ D)  # (M, s, 3, 3)
+    RJD = Rs[:, 1:] @ (right_jacobian(phi).reshape(M, steps, 3, 3) @ D.reshape(M, steps, 3, 3))  # (M, s, 3, 3)
+    Jb = _bias_jacobians(Rs, Af, RJD, V, Pq, tau, dt)
+    T = steps * dt
+    Phi = np.zeros((M, 15, 15))
+    Phi[:, range(15), range(15)] = 1.0
+    Phi[:, 3:6, 0:3] = -skew(dv)
+    Phi[:, 6:9, 0:3] = -skew(dp)
+    Phi[:, 6:9, 3:6] = T * _I3
+    Phi[:, 0:9, 9:15] = Jb
+    Sigma = np.zeros((M, 15, 15))
+    Sigma[:, 0:9, 0:9] = _navigation_noise(V, Pq, tau, dt, steps, noise)
+    Sigma[:, range(9, 15), range(9, 15)] = _bias_noise_diag(noise, T)
+    dR = Rs[:, -1]
+    return Preintegrated(
+        dR=dR,
+        dv=dv,
+        dp=dp,
+        Phi=Phi,
+        Sigma=Sigma,
+        J_R=np.swapaxes(dR, -1, -2) @ Jb[:, 0:3, 0:3],
+        J_vp=Jb[:, 3:9].copy(),
+        dvp=np.stack((dv, dp), axis=1),
+        T_s=np.full(M, T),
+        b_g_lin=b_g,
+        b_a_lin=b_a,
+        dR_samples=Rs,
+    )
+
+
+def _sub_step_rotations(dR_step: np.ndarray) -> np.ndarray:
+    """``Rs[:, q]`` (M, s+1, 3, 3): the rotation of sub-step ``q`` from its interval start,
+    ``Rs[:, q+1] = Rs[:, q] dR_q`` (the one loop of the preintegration, batched over intervals)."""
+    M, steps = dR_step.shape[:2]
+    Rs = np.empty((M, steps + 1, 3, 3))
+    Rs[:, 0] = _I3
+    for q in range(steps):
+        Rs[:, q + 1] = Rs[:, q] @ dR_step[:, q]
+    return Rs
+
+
+def _velocity_position_deltas(Af: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Cumulative ``dv``, ``dp`` (M, s+1, 3) inside each interval from the rotated specific force ``Af``
+    (trapezoid in velocity, ``dt^2 (2 A_k + A_k+1) / 6`` in position; gravity excluded)."""
+    M = Af.shape[0]
+    inc = 0.5 * dt * (Af[:, :-1] + Af[:, 1:])
+    dv_cum = np.concatenate([np.zeros((M, 1, 3)), np.cumsum(inc, axis=1)], axis=1)
+    dp_inc = dv_cum[:, :-1] * dt + (dt * dt / 6.0) * (2.0 * Af[:, :-1] + Af[:, 1:])
+    dp_cum = np.concatenate([np.zeros((M, 1, 3)), np.cumsum(dp_inc, axis=1)], axis=1)
+    return dv_cum, dp_cum
+
+
+def _bias_jacobians(Rs, Af, RJD, V, Pq, tau, dt) -> np.ndarray:
+    """``Jb = sum_q Phi_q A_xb,q`` (M, 9, 6): the navigation deltas' Jacobians w.r.t. ``(b_g, b_a)``,
+    with ``A_xb``'s per-step rows ``-R Jr D`` (attitude, b_g only), ``dt/2 [A]x R Jr D`` and
+    ``-dt (R_k + R_k+1) / 2`` (velocity), their position counterparts, and ``Phi_q`` the transition from
+    sub-step ``q`` to the interval end."""
+    M = Rs.shape[0]
     RaxJD = skew(Af[:, 1:]) @ RJD
     a_th = -RJD
     Jb = np.zeros((M, 9, 6))
@@ -457,8 +504,13 @@ def preintegrate(
     Jb[:, 6:9, 3:6] = -((dt * dt / 6.0) * (2.0 * Rs[:, :-1] + Rs[:, 1:]) + tau[:, None, None] * (0.5 * dt) * Rsum).sum(
         axis=1
     )
-    # Navigation noise: sum_q Phi_q Q_q Phi_q^T in closed form (isotropic Q_q, see _nav_noise):
-    # [a]x [b]x^T = (a.b) I - b a^T.
+    return Jb
+
+
+def _navigation_noise(V, Pq, tau, dt: float, steps: int, noise: ImuNoise) -> np.ndarray:
+    """``sum_q Phi_q Q_q Phi_q^T`` (M, 9, 9) in closed form: ``Q_q`` is isotropic (:func:`_nav_noise`),
+    so with ``[a]x [b]x^T = (a.b) I - b a^T`` it reduces to sums over the remaining increments."""
+    M = V.shape[0]
     sg2 = noise.gyro_noise_density_rad_s_sqrthz**2 * dt
     sa2 = noise.acc_noise_density_m_s2_sqrthz**2 * dt
     I3 = _I3
@@ -478,32 +530,7 @@ def preintegrate(
     Sxx[:, 6:9, 3:6] = np.swapaxes(Sxx[:, 3:6, 6:9], 1, 2)
     cpp = sa2 * float(np.sum(0.25 * dt * dt + tau * dt + tau * tau))
     Sxx[:, 6:9, 6:9] = sg2 * (pp[:, None, None] * I3 - PP) + cpp * I3
-    T = steps * dt
-    Phi = np.zeros((M, 15, 15))
-    Phi[:, range(15), range(15)] = 1.0
-    Phi[:, 3:6, 0:3] = -skew(dv)
-    Phi[:, 6:9, 0:3] = -skew(dp)
-    Phi[:, 6:9, 3:6] = T * _I3
-    Phi[:, 0:9, 9:15] = Jb
-    Sigma = np.zeros((M, 15, 15))
-    Sigma[:, 0:9, 0:9] = Sxx
-    Sigma[:, range(9, 15), range(9, 15)] = _bias_noise_diag(noise, T)
-    dR = Rs[:, -1]
-    J_R = np.swapaxes(dR, -1, -2) @ Jb[:, 0:3, 0:3]
-    return Preintegrated(
-        dR=dR,
-        dv=dv,
-        dp=dp,
-        Phi=Phi,
-        Sigma=Sigma,
-        J_R=J_R,
-        J_vp=Jb[:, 3:9].copy(),
-        dvp=np.stack((dv, dp), axis=1),
-        T_s=np.full(M, T),
-        b_g_lin=b_g,
-        b_a_lin=b_a,
-        dR_samples=Rs,
-    )
+    return Sxx
 
 
 def interval_transition(pre: Preintegrated, m: int, R_i: np.ndarray, T15: np.ndarray | None = None):

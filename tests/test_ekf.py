@@ -19,12 +19,12 @@ from scipy.stats import chi2
 from filter.ekf import (
     CHI2_3DOF_99,
     EkfConfig,
+    ErrorStateEkf,
     InitialState,
+    Outcome,
     build_closed_loop_window,
     build_closed_loop_windows,
     invariant_jacobian,
-    ErrorStateEkf,
-    Outcome,
     measurement_model,
     run_ekf,
 )
@@ -93,9 +93,15 @@ def _truth_at(seq, t):
 
 
 def _p0(cfg: EkfConfig) -> np.ndarray:
-    s = np.r_[[cfg.init.sigma_roll_pitch_rad] * 2, cfg.init.sigma_yaw_rad, [cfg.init.sigma_v_m_s] * 3,
-              [cfg.init.sigma_p_m] * 3, [cfg.init.sigma_b_g_rad_s] * 3, [cfg.init.sigma_b_a_m_s2] * 3]
-    return np.diag(s ** 2)
+    s = np.r_[
+        [cfg.init.sigma_roll_pitch_rad] * 2,
+        cfg.init.sigma_yaw_rad,
+        [cfg.init.sigma_v_m_s] * 3,
+        [cfg.init.sigma_p_m] * 3,
+        [cfg.init.sigma_b_g_rad_s] * 3,
+        [cfg.init.sigma_b_a_m_s2] * 3,
+    ]
+    return np.diag(s**2)
 
 
 def _perturbed_init(seq, cfg, rng) -> InitialState:
@@ -139,7 +145,7 @@ def test_free_fall_while_tumbling():
     t = np.arange(n)[:, None] * DT
     g = gravity_w(G)
     np.testing.assert_allclose(v, v0 + g * t, atol=1e-10)
-    np.testing.assert_allclose(p, p0 + v0 * t + 0.5 * g * t ** 2, atol=1e-9)
+    np.testing.assert_allclose(p, p0 + v0 * t + 0.5 * g * t**2, atol=1e-9)
 
 
 def test_circular_trajectory():
@@ -188,7 +194,7 @@ def _interval_data(seed=0, k0=800, M=6):
     oi = gyro_step_integrals(gy, DT)
     sl = slice(k0, k0 + 10 * M + 1)
     R0 = Rotation.from_quat(seq.gt.q_wb_xyzw[k0]).as_matrix()
-    return gy[sl], ac[sl], oi[k0:k0 + 10 * M], R0, seq.gt.v_w_m_s[k0], seq.gt.p_w_m[k0] + [3.0, -2.0, 0.5]
+    return gy[sl], ac[sl], oi[k0 : k0 + 10 * M], R0, seq.gt.v_w_m_s[k0], seq.gt.p_w_m[k0] + [3.0, -2.0, 0.5]
 
 
 def test_interval_covariance_equals_per_sample_propagation():
@@ -221,9 +227,19 @@ def test_filter_covariance_equals_per_sample_propagation():
     P0 = _p0(cfg)
     n = 40 * 10  # 2 s
     R0 = Rotation.from_quat(seq.gt.q_wb_xyzw[0]).as_matrix()
-    _, _, _, Pr = propagate_per_sample(R0, seq.gt.v_w_m_s[0], seq.gt.p_w_m[0], np.zeros(3), np.zeros(3), P0,
-                                       seq.imu.gyro_rad_s[:n + 1], seq.imu.acc_m_s2[:n + 1], DT, cfg.noise,
-                                       omega_int=gyro_step_integrals(seq.imu.gyro_rad_s, DT)[:n])
+    _, _, _, Pr = propagate_per_sample(
+        R0,
+        seq.gt.v_w_m_s[0],
+        seq.gt.p_w_m[0],
+        np.zeros(3),
+        np.zeros(3),
+        P0,
+        seq.imu.gyro_rad_s[: n + 1],
+        seq.imu.acc_m_s2[: n + 1],
+        DT,
+        cfg.noise,
+        omega_int=gyro_step_integrals(seq.imu.gyro_rad_s, DT)[:n],
+    )
     P = res.cov15[40]
     scale = np.sqrt(np.outer(np.diag(Pr), np.diag(Pr)))
     assert np.abs(P - Pr).max() / scale.max() < 1e-6
@@ -246,8 +262,9 @@ def _err_additive(a, b):
 def _err_invariant(a, b):
     th = so3_log(a[0] @ b[0].T)
     E, Jl = so3_exp(th), right_jacobian(-th)
-    return np.r_[th, np.linalg.solve(Jl, a[1] - E @ b[1]), np.linalg.solve(Jl, a[2] - E @ b[2]), a[3] - b[3],
-                 a[4] - b[4]]
+    return np.r_[
+        th, np.linalg.solve(Jl, a[1] - E @ b[1]), np.linalg.solve(Jl, a[2] - E @ b[2]), a[3] - b[3], a[4] - b[4]
+    ]
 
 
 @pytest.mark.parametrize("coords", ["additive", "invariant"])
@@ -427,7 +444,7 @@ def _nees_runs(seeds, grade, cfg, duration=60.0, sigma=0.1):
         ep = res.p_w_m - pt
         out["p"].append(np.einsum("ki,kij,kj->k", ep, np.linalg.inv(res.cov_p_m2), ep))
         dpsi = np.angle(np.exp(1j * (yaw_rad(res.R_wb) - yaw_rad(Rt))))
-        out["yaw"].append(dpsi ** 2 / res.sigma_yaw_rad ** 2)
+        out["yaw"].append(dpsi**2 / res.sigma_yaw_rad**2)
         eth = Rotation.from_matrix(Rt @ np.swapaxes(res.R_wb, 1, 2)).as_rotvec()[:, :2]
         out["tilt"].append(np.einsum("ki,kij,kj->k", eth, np.linalg.inv(res.cov_theta_rad2[:, :2, :2]), eth))
         bg, ba = truth.errors.gyro_bias_rad_s[k], truth.errors.acc_bias_m_s2[k]
@@ -551,9 +568,11 @@ def test_static_init_without_rest_falls_back():
 
 def _slice_seq(seq, a, b):
     gt = seq.gt
-    return seq.replace(imu=ImuData(seq.imu.t_s[a:b], seq.imu.gyro_rad_s[a:b], seq.imu.acc_m_s2[a:b]),
-                       gt=GroundTruth(gt.t_s[a:b], gt.p_w_m[a:b], gt.q_wb_xyzw[a:b], gt.v_w_m_s[a:b]),
-                       device_q_wb_xyzw=seq.device_q_wb_xyzw[a:b])
+    return seq.replace(
+        imu=ImuData(seq.imu.t_s[a:b], seq.imu.gyro_rad_s[a:b], seq.imu.acc_m_s2[a:b]),
+        gt=GroundTruth(gt.t_s[a:b], gt.p_w_m[a:b], gt.q_wb_xyzw[a:b], gt.v_w_m_s[a:b]),
+        device_q_wb_xyzw=seq.device_q_wb_xyzw[a:b],
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -578,10 +597,14 @@ class _WindowRecorder:
 
 
 def _gt_window(seq, k, W=200):
-    R = Rotation.from_quat(seq.gt.q_wb_xyzw[k:k + W]).as_matrix()
+    R = Rotation.from_quat(seq.gt.q_wb_xyzw[k : k + W]).as_matrix()
     RzT = rot_z(-yaw_rad(R[0]))
-    return np.concatenate([np.einsum("ij,wjk,wk->iw", RzT, R, seq.imu.gyro_rad_s[k:k + W]),
-                           np.einsum("ij,wjk,wk->iw", RzT, R, seq.imu.acc_m_s2[k:k + W])])
+    return np.concatenate(
+        [
+            np.einsum("ij,wjk,wk->iw", RzT, R, seq.imu.gyro_rad_s[k : k + W]),
+            np.einsum("ij,wjk,wk->iw", RzT, R, seq.imu.acc_m_s2[k : k + W]),
+        ]
+    )
 
 
 def test_closed_loop_window_from_true_state_equals_ground_truth_window():
@@ -589,8 +612,15 @@ def test_closed_loop_window_from_true_state_equals_ground_truth_window():
     oi = gyro_step_integrals(seq.imu.gyro_rad_s, DT)
     k = 600
     R_i = Rotation.from_quat(seq.gt.q_wb_xyzw[k]).as_matrix()
-    w = build_closed_loop_window(seq.imu.gyro_rad_s[k:k + 200], seq.imu.acc_m_s2[k:k + 200], oi[k:k + 199], DT, R_i,
-                                 np.zeros(3), np.zeros(3))
+    w = build_closed_loop_window(
+        seq.imu.gyro_rad_s[k : k + 200],
+        seq.imu.acc_m_s2[k : k + 200],
+        oi[k : k + 199],
+        DT,
+        R_i,
+        np.zeros(3),
+        np.zeros(3),
+    )
     np.testing.assert_allclose(w, _gt_window(seq, k), atol=2e-5)  # float32 and integration error
     assert w[5].mean() == pytest.approx(G, abs=0.5)  # gravity kept
 
@@ -600,8 +630,14 @@ def test_training_window_equals_inference_windows_of_the_same_span():
     open-loop window (ground-truth orientation) and the closed-loop fast path from the true state all
     equal an independent einsum of the formula over the same 200 samples."""
     from lio.data.sequence import write_sequence
-    from lio.data.windows import (Augmentation, WindowConfig, WindowDataset, network_frame_windows,
-                                  orientations_at, world_frame_imu)
+    from lio.data.windows import (
+        Augmentation,
+        WindowConfig,
+        WindowDataset,
+        network_frame_windows,
+        orientations_at,
+        world_frame_imu,
+    )
 
     seq, _ = _sim(0, 10.0, "ideal")
     k = 600
@@ -613,14 +649,16 @@ def test_training_window_equals_inference_windows_of_the_same_span():
         ds = WindowDataset([f], WindowConfig(stride_samples=10), Augmentation.none(), cache_dir=Path(tmp) / "c")
         train = ds[int(np.nonzero(ds.starts == k)[0][0])]["imu"]
     rot = orientations_at(seq, seq.imu.t_s, "gt")
-    infer = network_frame_windows(world_frame_imu(rot, seq.imu.gyro_rad_s, seq.imu.acc_m_s2),
-                                  yaw_rad(rot.as_matrix()), np.array([k]), 200)[0]
+    infer = network_frame_windows(
+        world_frame_imu(rot, seq.imu.gyro_rad_s, seq.imu.acc_m_s2), yaw_rad(rot.as_matrix()), np.array([k]), 200
+    )[0]
     np.testing.assert_array_equal(train, infer)
     np.testing.assert_allclose(infer, _gt_window(seq, k), atol=2e-5)  # float32
     oi = gyro_step_integrals(seq.imu.gyro_rad_s, DT)
     R_i = Rotation.from_quat(seq.gt.q_wb_xyzw[k]).as_matrix()
-    fast = build_closed_loop_windows(seq.imu.gyro_rad_s, seq.imu.acc_m_s2, oi, DT, np.array([k]), 200, R_i,
-                                     np.zeros(3), np.zeros(3))[0]
+    fast = build_closed_loop_windows(
+        seq.imu.gyro_rad_s, seq.imu.acc_m_s2, oi, DT, np.array([k]), 200, R_i, np.zeros(3), np.zeros(3)
+    )[0]
     np.testing.assert_allclose(fast, infer, atol=2e-5)  # gyro integration error of the ideal IMU
 
 
@@ -657,7 +695,7 @@ def test_batched_window_builder_equals_the_single_window_integrator():
     wins = build_closed_loop_windows(g, a, oi, DT, k_starts, 200, R_i, b_g, b_a)
     assert wins.shape == (4, 6, 200) and wins.dtype == np.float32
     for b, k in enumerate(k_starts):
-        ref = build_closed_loop_window(g[k:k + 200], a[k:k + 200], oi[k:k + 199], DT, R_i[b], b_g, b_a)
+        ref = build_closed_loop_window(g[k : k + 200], a[k : k + 200], oi[k : k + 199], DT, R_i[b], b_g, b_a)
         np.testing.assert_allclose(wins[b], ref, atol=2e-5)
 
 
@@ -836,8 +874,10 @@ def test_source_with_wrong_shapes_is_a_clear_error():
 
 
 def test_config_from_dict_and_validation():
-    cfg = from_dict(EkfConfig, {"imu": {"noise": "consumer"}, "meas_cov_scale": 1, "loop": "open",
-                                "init": {"b_g_rad_s": [0.0, 0.001, 0.0]}})
+    cfg = from_dict(
+        EkfConfig,
+        {"imu": {"noise": "consumer"}, "meas_cov_scale": 1, "loop": "open", "init": {"b_g_rad_s": [0.0, 0.001, 0.0]}},
+    )
     assert cfg.meas_cov_scale == 1.0 and cfg.init.b_g_rad_s == (0.0, 0.001, 0.0)
     assert cfg.noise == IMU_NOISE_PRESETS["consumer"]
     with pytest.raises(LioError, match="imu.noise"):
