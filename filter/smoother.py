@@ -1235,10 +1235,8 @@ def _sigmas_from_cov(R: np.ndarray, cov6: np.ndarray) -> tuple[np.ndarray, float
 def _progress(iterable, enabled: bool, total: int, desc: str):
     if not enabled:
         return iterable
-    try:
-        from tqdm import tqdm
-    except ImportError:  # pragma: no cover
-        return iterable
+    from tqdm import tqdm
+
     return tqdm(iterable, total=total, desc=desc, leave=False)
 
 

@@ -19,10 +19,11 @@ RPE translation part with ``all_pairs`` and a delta of D in frames on uniform da
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
+from lio.config import PositiveFloat, lio_config
 from lio.data.sequence import check_time
 from lio.errors import LioError
 from lio.geometry import interpolate_positions
@@ -45,7 +46,7 @@ TIME_TOL_S = 1e-6
 MIN_OVERLAP_FRACTION = 0.5
 
 
-@dataclass(frozen=True)
+@lio_config
 class MetricOptions:
     """Settings shared by all metrics.
 
@@ -53,18 +54,10 @@ class MetricOptions:
     horizontal (x, y) only; ``ronin`` divides ATE and RTE by sqrt(dims) (per-component RMSE).
     """
 
-    rte_window_s: float = 60.0
-    length_grid_s: float = 1.0
-    dims: int = 3
+    rte_window_s: PositiveFloat = 60.0
+    length_grid_s: PositiveFloat = 1.0
+    dims: Literal[2, 3] = 3
     ronin: bool = False
-
-    def __post_init__(self) -> None:
-        if not (np.isfinite(self.rte_window_s) and self.rte_window_s > 0):
-            raise LioError(f"must be a positive number of seconds, got {self.rte_window_s}", field="rte_window_s")
-        if not (np.isfinite(self.length_grid_s) and self.length_grid_s > 0):
-            raise LioError(f"must be a positive number of seconds, got {self.length_grid_s}", field="length_grid_s")
-        if self.dims not in (2, 3):
-            raise LioError(f"must be 2 or 3, got {self.dims}", field="dims")
 
 
 def _positions(p: np.ndarray, dims: int, where: str, n: int | None = None) -> np.ndarray:

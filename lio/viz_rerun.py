@@ -38,7 +38,6 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from lio.errors import LioError
 from lio.outputs import atomic_path
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -261,10 +260,7 @@ def write_recording(path: str | Path, seq: Sequence, runs: dict[str, EstimatorRe
     See the module docstring for the entity paths. All series are at their full rate (bulk
     ``send_columns``; no downsampling). Returns ``path``. The file appears only when complete.
     """
-    try:
-        import rerun as rr
-    except ImportError as exc:  # pragma: no cover - rerun-sdk is a dependency
-        raise LioError("needs the rerun-sdk package (pip install rerun-sdk)", field="--rerun") from exc
+    import rerun as rr
 
     path = Path(path)
     rec = rr.RecordingStream(app_id)
