@@ -205,6 +205,7 @@ class EkfConfig:
 
     @property
     def noise(self) -> ImuNoise:
+        """The configured densities without a sequence; a run uses ``prepare_imu(...).noise``."""
         return self.imu.densities
 
 
@@ -773,7 +774,7 @@ class _Propagator:
 
     def __init__(self, imu: ImuStream, k0: int, steps: int, n_int: int, cfg: EkfConfig) -> None:
         self.imu, self.k0, self.steps, self.n_int = imu, k0, steps, n_int
-        self.chunk, self.noise = cfg.chunk_intervals, cfg.noise
+        self.chunk, self.noise = cfg.chunk_intervals, imu.noise
         self.relin_g, self.relin_a = cfg.relin_bg_rad_s, cfg.relin_ba_m_s2
         self.relin_every = max(1, int(round(cfg.update_rate_hz / 4)))
         self.pre: Preintegrated | None = None
@@ -814,14 +815,13 @@ class _Propagator:
         )
 
 
-def _gap_model(cfg: EkfConfig, T: float) -> tuple[np.ndarray, np.ndarray]:
+def _gap_model(cfg: EkfConfig, T: float, noise: ImuNoise) -> tuple[np.ndarray, np.ndarray]:
     """Additive ``F``, ``Q`` of one interval without IMU: constant velocity and attitude, white attitude
     and acceleration noise of the ``gap_*`` densities, the biases' random walk."""
     F = np.eye(15)
     F[6:9, 3:6] = T * np.eye(3)
     Q = np.zeros((15, 15))
     qg2, qa2 = cfg.gap_gyro_noise_rad_s_sqrthz**2, cfg.gap_acc_noise_m_s2_sqrthz**2
-    noise = cfg.noise
     for d in range(3):
         Q[d, d] = qg2 * T
         Q[3 + d, 3 + d] = qa2 * T
@@ -1093,7 +1093,7 @@ class _Driver:
         self.window_s = g.W * imu.dt_s
         T_int = self.steps * imu.dt_s
         self.ekf = ErrorStateEkf(self.x0, g.n_slots, T_int, gravity_w(cfg.imu.gravity_m_s2))
-        self.gap_F, self.gap_Q = _gap_model(cfg, T_int)
+        self.gap_F, self.gap_Q = _gap_model(cfg, T_int, imu.noise)
         self.prop = _Propagator(imu, self.x0.k0, self.steps, self.n_int, cfg)
         self.use_updates = source is not None and self.n_int >= g.nw
         self.meas: Any = None

@@ -32,11 +32,11 @@ from typing import Any
 
 import numpy as np
 
-from filter.noise import IMU_NOISE_PRESETS, ImuNoise
+from filter.noise import AUTO_FALLBACK_PRESET, IMU_NOISE_PRESETS, ImuNoise
 from filter.rest import RestDetection, initial_attitude, initial_rest_samples
 from filter.strapdown import gyro_step_integrals
 from lio.config import NonNegativeInt, PositiveFloat, Vector3, lio_config
-from lio.data.sequence import Sequence
+from lio.data.sequence import IMU_NOISE_KEYS, Sequence, imu_noise_of
 from lio.errors import LioError
 from lio.geometry import Rotation, interpolate_positions, interpolate_rotations
 
@@ -59,8 +59,10 @@ INIT_METHODS = ("gt", "static", "device")
 class ImuConfig:
     """The sensor as both estimators see it (YAML section ``imu`` of ``ekf`` and ``smoother``)."""
 
-    noise: str | ImuNoise = "phone"
-    """Preset of :data:`filter.noise.IMU_NOISE_PRESETS`, or explicit densities."""
+    noise: str | ImuNoise = "auto"
+    """``"auto"``: the sequence's ``imu_noise`` attribute (the sensor's model, written by the converter
+    or the simulator) when it has one, else the :data:`AUTO_FALLBACK_PRESET` preset; or a preset of
+    :data:`filter.noise.IMU_NOISE_PRESETS`; or explicit densities. Resolved by :func:`prepare_imu`."""
     noise_scale: PositiveFloat = 1.0
     """Multiplies the four densities."""
     gravity_m_s2: PositiveFloat = 9.81
@@ -68,22 +70,38 @@ class ImuConfig:
     """Runs of at most this many bad samples are interpolated; longer runs are gaps."""
 
     def __post_init__(self) -> None:
-        if isinstance(self.noise, str) and self.noise not in IMU_NOISE_PRESETS:
+        if isinstance(self.noise, str) and self.noise != "auto" and self.noise not in IMU_NOISE_PRESETS:
             raise LioError(
-                f"unknown preset {self.noise!r}; choose one of: {', '.join(IMU_NOISE_PRESETS)}", field="imu.noise"
+                f"unknown preset {self.noise!r}; choose auto or one of: {', '.join(IMU_NOISE_PRESETS)}",
+                field="imu.noise",
             )
 
     @property
     def densities(self) -> ImuNoise:
-        """The noise densities, scaled by ``noise_scale``."""
-        n = self.noise if isinstance(self.noise, ImuNoise) else IMU_NOISE_PRESETS[self.noise]
+        """The configured densities scaled by ``noise_scale``, without a sequence (``auto``: the fallback
+        preset); the estimators use :attr:`ImuStream.noise` (:meth:`resolve_noise`)."""
+        n = self.noise if isinstance(self.noise, ImuNoise) else IMU_NOISE_PRESETS[_preset_name(self.noise)]
+        return n.scaled(float(self.noise_scale))
+
+    def resolve_noise(self, seq: Sequence) -> tuple[ImuNoise, str]:
+        """The densities for ``seq`` (scaled by ``noise_scale``) and where they came from."""
+        attr = imu_noise_of(seq) if self.noise == "auto" else None
+        if isinstance(self.noise, ImuNoise):
+            n, src = self.noise, "densities in the config"
+        elif attr is not None:
+            n = ImuNoise(**{k: attr[k] for k in IMU_NOISE_KEYS})
+            src = f"sequence attribute imu_noise ({attr['source'] or 'no source given'})"
+        else:
+            name = _preset_name(self.noise)
+            n, src = IMU_NOISE_PRESETS[name], f"preset {name!r}"
+            if self.noise == "auto":
+                src += " (auto: the sequence has no imu_noise attribute)"
         s = float(self.noise_scale)
-        return ImuNoise(
-            n.gyro_noise_density_rad_s_sqrthz * s,
-            n.acc_noise_density_m_s2_sqrthz * s,
-            n.gyro_bias_rw_rad_s2_sqrthz * s,
-            n.acc_bias_rw_m_s3_sqrthz * s,
-        )
+        return n.scaled(s), src if s == 1.0 else f"{src} x noise_scale {s:g}"
+
+
+def _preset_name(noise: str) -> str:
+    return AUTO_FALLBACK_PRESET if noise == "auto" else noise
 
 
 @lio_config
@@ -137,6 +155,8 @@ class ImuStream:
     grid_index: np.ndarray  # (len(seq.imu.t_s),) grid index of every given sample
     imu_rate_hz: float
     counters: dict[str, int]
+    noise: ImuNoise  # the densities the estimators use (ImuConfig.resolve_noise)
+    noise_source: str  # where they came from
 
     @property
     def dt_s(self) -> float:
@@ -208,7 +228,9 @@ def _split_bad_runs(bad: np.ndarray, max_interp: int) -> tuple[np.ndarray, int, 
 
 
 def prepare_imu(seq: Sequence, cfg: ImuConfig = ImuConfig()) -> ImuStream:
-    """The sequence's IMU on its rate grid with bad samples interpolated or marked as gaps."""
+    """The sequence's IMU on its rate grid with bad samples interpolated or marked as gaps, and its
+    noise densities (:meth:`ImuConfig.resolve_noise`)."""
+    noise, noise_source = cfg.resolve_noise(seq)
     tg, gyro, acc, idx, rate = _to_grid(seq)
     n = tg.shape[0]
     given_bad = ~(np.isfinite(gyro[idx]).all(axis=1) & np.isfinite(acc[idx]).all(axis=1))
@@ -239,6 +261,7 @@ def prepare_imu(seq: Sequence, cfg: ImuConfig = ImuConfig()) -> ImuStream:
         "imu_interpolated": n_interp,
         "imu_gap_samples": int(np.count_nonzero(gap)),
         "imu_gaps": n_gaps,
+        "imu_noise_from_sequence": int(noise_source.startswith("sequence attribute")),
     }
     return ImuStream(
         tg,
@@ -250,6 +273,8 @@ def prepare_imu(seq: Sequence, cfg: ImuConfig = ImuConfig()) -> ImuStream:
         idx,
         rate,
         counters,
+        noise,
+        noise_source,
     )
 
 
@@ -328,7 +353,7 @@ def _device_attitude(seq: Sequence, imu: ImuStream) -> np.ndarray:
 
 
 def _init_static(seq: Sequence, imu: ImuStream, cfg: InitConfig, imu_cfg: ImuConfig, use_device: bool) -> InitialState:
-    g, noise, dt = imu_cfg.gravity_m_s2, imu_cfg.densities, imu.dt_s
+    g, noise, dt = imu_cfg.gravity_m_s2, imu.noise, imu.dt_s
     m = int(np.argmax(imu.gap)) if imu.gap.any() else len(imu)  # a rest ends at the first gap
     n_rest = initial_rest_samples(imu.t_s[:m], imu.gyro_rad_s[:m], imu.acc_m_s2[:m], cfg.rest_detection(g))
     R_dev = _device_attitude(seq, imu) if use_device else None
@@ -404,4 +429,5 @@ def initial_state(
     else:
         raise LioError(f"unknown init {method!r}; choose gt, static or device", field="init")
     st.info["t_s"] = float(imu.t_s[st.k0])
+    st.info["imu_noise"] = imu.noise_source
     return st

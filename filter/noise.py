@@ -8,6 +8,7 @@ variance ``eta^2 dt`` — densities, not TLIO's per-sample variances.
 from __future__ import annotations
 
 from lio.config import PositiveFloat, lio_config
+from lio.data.sensors import SENSOR_NOISE
 
 
 @lio_config
@@ -19,6 +20,15 @@ class ImuNoise:
     gyro_bias_rw_rad_s2_sqrthz: PositiveFloat
     acc_bias_rw_m_s3_sqrthz: PositiveFloat
 
+    def scaled(self, s: float) -> ImuNoise:
+        """All four densities times ``s``."""
+        return ImuNoise(
+            self.gyro_noise_density_rad_s_sqrthz * s,
+            self.acc_noise_density_m_s2_sqrthz * s,
+            self.gyro_bias_rw_rad_s2_sqrthz * s,
+            self.acc_bias_rw_m_s3_sqrthz * s,
+        )
+
 
 IMU_NOISE_PRESETS: dict[str, ImuNoise] = {
     # Smartphone MEMS (BMI160 / ICM-42688 class), densities of lio's "phone" simulator grade
@@ -27,5 +37,8 @@ IMU_NOISE_PRESETS: dict[str, ImuNoise] = {
     # Consumer MEMS (MPU-9250 class), matching the simulator's "consumer" grade with margin.
     "consumer": ImuNoise(4.0e-4, 5.0e-3, 4.0e-5, 6.0e-4),
     # EuRoC MAV's ADIS16448, from the data set's Kalibr sensor.yaml (imu0).
-    "euroc_adis16448": ImuNoise(1.6968e-4, 2.0e-3, 1.9393e-5, 3.0e-3),
+    "euroc_adis16448": ImuNoise(*SENSOR_NOISE["ADIS16448"][:4]),
 }
+
+#: ``imu.noise: auto`` on a sequence without an ``imu_noise`` attribute uses this preset.
+AUTO_FALLBACK_PRESET = "phone"

@@ -218,7 +218,7 @@ class SmootherConfig:
 
     @property
     def noise(self) -> ImuNoise:
-        """The IMU noise densities (scaled)."""
+        """The configured densities (scaled) without a sequence; a run uses ``prepare_imu(...).noise``."""
         return self.imu.densities
 
     @property
@@ -380,7 +380,7 @@ def _rest_gyro_bias(imu: ImuStream, st: InitialState, cfg: SmootherConfig) -> In
     info = {**st.info, "rest_s": n * imu.dt_s, "rest_detected": n > 0}
     if n == 0 or not cfg.init.bias_from_rest:
         return dataclasses.replace(st, info=info)
-    sigma = cfg.rest_gyro_bias_sigma_factor * cfg.noise.gyro_noise_density_rad_s_sqrthz / math.sqrt(n * imu.dt_s)
+    sigma = cfg.rest_gyro_bias_sigma_factor * imu.noise.gyro_noise_density_rad_s_sqrthz / math.sqrt(n * imu.dt_s)
     sigma = min(max(sigma, 1e-5), cfg.init.sigma_b_g_rad_s)
     P = st.P.copy()
     P[9:12, :] = 0.0
@@ -616,7 +616,7 @@ class _GraphBuilder:
 
     def _params(self, inflation: float):
         gtsam = self.gtsam
-        n = self.cfg.noise
+        n = self.prep.imu.noise
         p = gtsam.PreintegrationCombinedParams.MakeSharedU(self.cfg.imu.gravity_m_s2)
         p.setGyroscopeCovariance(np.eye(3) * n.gyro_noise_density_rad_s_sqrthz**2 * inflation)
         p.setAccelerometerCovariance(np.eye(3) * n.acc_noise_density_m_s2_sqrthz**2 * inflation)
@@ -652,7 +652,7 @@ class _GraphBuilder:
         if pim is not None:
             return [gtsam.CombinedImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k), B(k + 1), pim)]
         g = float(self.prep.interval_gap_s[k] + self.cfg.keyframe_dt_s)
-        n = self.cfg.noise
+        n = self.prep.imu.noise
         pose_sig = np.array([0.5 * g] * 3 + [3.0 * g] * 3)  # rad, m: up to ~30 deg/s, 3 m/s
         bias_sig = np.concatenate(
             [

@@ -40,6 +40,7 @@ class Format(str, Enum):
     rnin = "rnin"
     imunet = "imunet"
     euroc = "euroc"
+    tumvi = "tumvi"
     pyshoe = "pyshoe"
 
 
@@ -62,8 +63,8 @@ def convert(
     """Convert a public data set into canonical sequences.
 
     Formats: ronin (data.hdf5 + info.json), ridi and imunet (processed/data.csv), oxiod (imuK.csv +
-    viK.csv), tlio (imu0_resampled.npy), rnin (SenseINS.csv), euroc (ASL mav0/ layout), pyshoe (.mat with
-    Vicon positions). The IMU is resampled to a uniform rate, frames/units/quaternion order are turned into
+    viK.csv), tlio (imu0_resampled.npy), rnin (SenseINS.csv), euroc and tumvi (ASL mav0/ layout), pyshoe
+    (.mat with Vicon positions). The IMU is resampled to a uniform rate, frames/units/quaternion order are turned into
     lio's conventions, and the output folder appears only when everything succeeded.
     """
     from lio.data.converters import convert as run

@@ -19,9 +19,10 @@ import numpy as np
 import pytest
 import scipy.io
 
+from filter.noise import IMU_NOISE_PRESETS
 from lio.data.converters import convert
 from lio.data.converters import pyshoe as pyshoe_mod
-from lio.data.sequence import read_sequence
+from lio.data.sequence import IMU_NOISE_KEYS, read_sequence
 from lio.data.splits import read_splits
 from lio.errors import LioError
 from lio.geometry import Rotation, interpolate_rotations, quat_xyzw_to_wxyz
@@ -381,6 +382,25 @@ def test_euroc_17_and_8_columns(tmp_path):
     assert sorted(sum(splits.values(), [])) == ["MH_01_easy", "V1_01_easy"]
 
 
+def test_euroc_and_tumvi_record_their_sensor_noise(tmp_path):
+    """EuRoC's ADIS16448 (Kalibr sensor.yaml) and TUM-VI's BMI160 densities, read by the same ASL reader."""
+    root = tmp_path / "asl"
+    write_euroc_seq(root, "dataset-room1_512", gt_cols=8, duration_s=3.0)
+    published = {
+        "euroc": ((1.6968e-4, 2.0e-3, 1.9393e-5, 3.0e-3), "ADIS16448"),
+        "tumvi": ((1.6e-4, 2.8e-3, 2.2e-5, 8.6e-4), "BMI160"),
+    }
+    for fmt, (densities, sensor) in published.items():
+        out = convert(fmt, root, tmp_path / fmt, progress=False)
+        seq = read_sequence(out / "dataset-room1_512.h5")
+        noise = seq.attrs["imu_noise"]
+        assert [noise[k] for k in IMU_NOISE_KEYS] == pytest.approx(densities, rel=1e-12)
+        assert sensor in noise["source"] and seq.attrs["dataset"] == fmt
+        assert seq.attrs["gt_starts_after_imu_s"] == pytest.approx(0.5, abs=1e-6)
+        check_imu_against_truth(seq, T0_NS * 1e-9, tol_acc=2e-3, tol_gyro=1e-3)
+    assert "few ms after the IMU" in seq.attrs["gt_start_note"]
+
+
 def test_euroc_single_sequence_or_mav0(tmp_path):
     seq = write_euroc_seq(tmp_path / "e", "V2_02_medium", gt_cols=8, duration_s=3.0)
     out = convert("euroc", seq / "mav0", tmp_path / "out", progress=False)
@@ -547,6 +567,21 @@ def test_pyshoe_frames_orientation_and_yaw_fit(tmp_path, labels):
     _, _, gyro_true, acc_true, _ = foot_truth(seq.imu.t_s)
     assert np.median(np.abs(seq.imu.gyro_rad_s - gyro_true)) < 0.01
     assert np.median(np.abs(seq.imu.acc_m_s2 - acc_true)) < 0.05
+
+
+def test_pyshoe_records_vn100_noise_and_foot_mounting(tmp_path):
+    """VN-100 datasheet white noise (0.0035 deg/s/sqrt(Hz), 0.14 mg/sqrt(Hz)); bias random walks: the
+    consumer preset's, said in the source."""
+    write_pyshoe_mat(tmp_path / "t.mat")
+    seq = read_sequence(convert("pyshoe", tmp_path / "t.mat", tmp_path / "out", progress=False) / "t.h5")
+    noise = seq.attrs["imu_noise"]
+    assert noise["gyro_noise_density_rad_s_sqrthz"] == pytest.approx(np.radians(0.0035), rel=1e-9)
+    assert noise["acc_noise_density_m_s2_sqrthz"] == pytest.approx(0.14e-3 * 9.80665, rel=1e-9)
+    consumer = IMU_NOISE_PRESETS["consumer"]
+    assert noise["gyro_bias_rw_rad_s2_sqrthz"] == consumer.gyro_bias_rw_rad_s2_sqrthz
+    assert noise["acc_bias_rw_m_s3_sqrthz"] == consumer.acc_bias_rw_m_s3_sqrthz
+    assert "VN-100" in noise["source"] and "not published" in noise["source"]
+    assert seq.attrs["imu_mounting"] == "foot"
 
 
 def test_pyshoe_errors(tmp_path):

@@ -55,7 +55,12 @@ PHONE = IMU_NOISE_PRESETS["phone"]
 #: The simulator's phone grade without its scale-factor errors (which the 15-state filter does not model).
 PHONE_NO_SCALE = replace(IMU_GRADES["phone"], gyro_scale_error_sigma=0.0, acc_scale_error_sigma=0.0)
 #: Filter priors matching the simulator's phone turn-on biases (3.5e-3 rad/s, 0.049 m/s^2).
-ORACLE_CFG = EkfConfig(meas_cov_scale=1.0, loop="open", init=InitConfig(sigma_b_g_rad_s=3.5e-3, sigma_b_a_m_s2=0.049))
+ORACLE_CFG = EkfConfig(
+    imu=ImuConfig(noise="phone"),
+    meas_cov_scale=1.0,
+    loop="open",
+    init=InitConfig(sigma_b_g_rad_s=3.5e-3, sigma_b_a_m_s2=0.049),
+)
 
 
 def _sim_uncached(seed: int, duration: float, grade: str):
@@ -222,7 +227,7 @@ def test_filter_covariance_equals_per_sample_propagation():
     """The filter as run (invariant coordinates, block structure, clones) against per-sample
     propagation of the additive covariance: equal to within the in-interval bias-noise coupling."""
     seq, _ = _sim(0, 10.0, "phone")
-    cfg = EkfConfig(log_full_cov=True)
+    cfg = EkfConfig(imu=ImuConfig(noise="phone"), log_full_cov=True)
     res = run_ekf(seq, None, cfg)
     P0 = _p0(cfg)
     n = 40 * 10  # 2 s

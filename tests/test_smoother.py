@@ -329,8 +329,9 @@ def test_start_in_motion_with_a_large_gyro_bias_needs_the_chunked_initialisation
     seq, truth = simulate_sequence_with_truth("bias", 40.0, 6, model)
     seq = _crop_start(seq, 5.0)
     assert np.linalg.norm(truth.errors.gyro_bias_rad_s[0]) > 0.06
-    old = run_smoother(seq, _oracle(seq), SmootherConfig(init_chunk_s=0.0), mode="batch")
-    new = run_smoother(seq, _oracle(seq), SmootherConfig(), mode="batch")
+    phone = ImuConfig(noise="phone")  # the scenario of the preset (with the simulator's exact noise both pass)
+    old = run_smoother(seq, _oracle(seq), SmootherConfig(imu=phone, init_chunk_s=0.0), mode="batch")
+    new = run_smoother(seq, _oracle(seq), SmootherConfig(imu=phone), mode="batch")
     assert new.counters["initial_rest_detected"] == 0 and new.counters["init_chunked"] == 1
     assert old.counters["init_chunked"] == 0
     # measured: single pass max_iterations, ATE 3.2 m; chunked ok after 4 iterations, 0.18 m

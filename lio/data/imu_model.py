@@ -99,6 +99,26 @@ class ImuErrorModel:
     def as_dict(self) -> dict[str, float]:
         return {k: float(v) for k, v in asdict(self).items()}
 
+    @property
+    def gyro_bias_rw_equivalent_rad_s2_sqrthz(self) -> float:
+        """One random-walk density for the gyro bias: ``sqrt(K_g^2 + 2 sigma_gm^2 / T_g)``, the
+        Gauss-Markov bias as the random walk it is over times well below its correlation time."""
+        return _rw_equivalent(
+            self.gyro_bias_random_walk_rad_s2_sqrthz, self.gyro_bias_gm_sigma_rad_s, self.gyro_bias_correlation_time_s
+        )
+
+    @property
+    def acc_bias_rw_equivalent_m_s3_sqrthz(self) -> float:
+        """As :attr:`gyro_bias_rw_equivalent_rad_s2_sqrthz`, for the accelerometer bias."""
+        return _rw_equivalent(
+            self.acc_bias_random_walk_m_s3_sqrthz, self.acc_bias_gm_sigma_m_s2, self.acc_bias_correlation_time_s
+        )
+
+
+def _rw_equivalent(k: float, sigma_gm: float, tau_s: float) -> float:
+    """``db = -b / T dt + q dW`` has stationary variance ``q^2 T / 2``: ``q = sigma sqrt(2 / T)``."""
+    return float(np.hypot(k, sigma_gm * np.sqrt(2.0 / tau_s)))
+
 
 IMU_GRADES: dict[str, ImuErrorModel] = {
     # Smartphone-class 6-axis MEMS (Bosch BMI160 / BMI270, TDK ICM-42688-P, ST LSM6DSO),

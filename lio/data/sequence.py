@@ -5,7 +5,8 @@ Layout (all float64, SI units, body-frame IMU, world frame z up)::
     imu/t (N,)  imu/gyro (N,3) [rad/s]  imu/acc (N,3) [m/s^2, specific force]
     gt/t (M,)   gt/p (M,3) [m]  gt/q_xyzw (M,4) [R_wb]  gt/v (M,3) [m/s, optional]
     device/q_xyzw (N,4)   orientation from the device's own estimator (optional)
-    attrs: name, source, format_version, imu_rate_hz, notes, plus free extras
+    attrs: name, source, format_version, imu_rate_hz, notes, plus free extras; optional
+           imu_noise = {the four IMU_NOISE_KEYS densities, "source"} (JSON), checked here
 
 Every converter writes this and everything else reads only this. Validation runs on
 both read and write and raises :class:`~lio.errors.LioError` naming file and field.
@@ -14,6 +15,7 @@ both read and write and raises :class:`~lio.errors.LioError` naming file and fie
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -32,6 +34,16 @@ MAX_PLAUSIBLE_GYRO_RAD_S = 35.0
 ACC_NORM_BAND_M_S2 = (4.0, 16.0)
 #: Relative jitter allowed in ``imu/t`` spacing around ``1 / imu_rate_hz``.
 UNIFORM_TOL = 1e-3
+#: Attribute holding the sensor's noise model, and its four continuous-time densities (SI units): white
+#: rate noise [rad/s/sqrt(Hz)], white specific-force noise [m/s^2/sqrt(Hz)], gyro bias random walk
+#: [rad/s^2/sqrt(Hz)], accelerometer bias random walk [m/s^3/sqrt(Hz)]; plus ``"source"`` (text).
+IMU_NOISE_ATTR = "imu_noise"
+IMU_NOISE_KEYS = (
+    "gyro_noise_density_rad_s_sqrthz",
+    "acc_noise_density_m_s2_sqrthz",
+    "gyro_bias_rw_rad_s2_sqrthz",
+    "acc_bias_rw_m_s3_sqrthz",
+)
 
 
 @dataclass(frozen=True)
@@ -118,8 +130,43 @@ def check_quaternions(q_xyzw: np.ndarray, where: str, path: str | None = None, t
     return q
 
 
+def check_imu_noise(value: Any, path: str | Path | None = None) -> dict[str, Any]:
+    """The ``imu_noise`` attribute (a mapping or its JSON text) as ``{key: float, ..., "source": str}``:
+    exactly the four :data:`IMU_NOISE_KEYS`, each a positive finite number, and a text ``source``."""
+    p = None if path is None else str(path)
+    if isinstance(value, (str, bytes)):
+        try:
+            value = json.loads(value)
+        except ValueError:
+            raise LioError("is not JSON", path=p, field=IMU_NOISE_ATTR) from None
+    if not isinstance(value, dict):
+        raise LioError(f"expected a mapping, got {type(value).__name__}", path=p, field=IMU_NOISE_ATTR)
+    unknown = set(value) - {*IMU_NOISE_KEYS, "source"}
+    if unknown:
+        raise LioError(f"unknown key {sorted(unknown)[0]!r}", path=p, field=IMU_NOISE_ATTR)
+    out: dict[str, Any] = {}
+    for key in IMU_NOISE_KEYS:
+        v = value.get(key)
+        number = isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
+        x = float(v) if number else math.nan  # type: ignore[arg-type]
+        if not (math.isfinite(x) and x > 0):
+            raise LioError(f"must be a positive finite number, got {v!r}", path=p, field=f"{IMU_NOISE_ATTR}.{key}")
+        out[key] = x
+    src = value.get("source", "")
+    if not isinstance(src, str):
+        raise LioError(f"must be text, got {src!r}", path=p, field=f"{IMU_NOISE_ATTR}.source")
+    out["source"] = src
+    return out
+
+
+def imu_noise_of(seq: Sequence) -> dict[str, Any] | None:
+    """The sequence's ``imu_noise`` attribute, checked (:func:`check_imu_noise`), or None without one."""
+    value = seq.attrs.get(IMU_NOISE_ATTR)
+    return None if value is None else check_imu_noise(value, seq.name)
+
+
 def validate(seq: Sequence, path: str | Path | None = None) -> Sequence:
-    """Check shapes, finiteness, time order, uniform IMU rate and unit sanity.
+    """Check shapes, finiteness, time order, uniform IMU rate, unit sanity and the ``imu_noise`` attribute.
 
     Returns the sequence with every array as float64. Raises :class:`LioError`.
     """
@@ -176,7 +223,10 @@ def validate(seq: Sequence, path: str | Path | None = None) -> Sequence:
         if gt_t[-1] < t[0] or gt_t[0] > t[-1]:
             raise LioError("ground truth does not overlap the IMU time span", path=p, field="gt/t")
         gt = GroundTruth(gt_t, gp, gq, gv)
-    return replace(seq, imu=imu, imu_rate_hz=rate, gt=gt, device_q_wb_xyzw=dev)
+    attrs = seq.attrs
+    if IMU_NOISE_ATTR in attrs:
+        attrs = {**attrs, IMU_NOISE_ATTR: check_imu_noise(attrs[IMU_NOISE_ATTR], p)}
+    return replace(seq, imu=imu, imu_rate_hz=rate, gt=gt, device_q_wb_xyzw=dev, attrs=attrs)
 
 
 def _attr_value(value: Any) -> Any:

@@ -14,7 +14,10 @@ The returned :class:`~lio.data.sequence.Sequence` holds
 * ``device_q_wb_xyzw``: a realistic on-device orientation estimate, like Android's game rotation
   vector: the truth times a small smooth tilt error (~0.3 deg) and a slowly drifting yaw error
   (constant drift ~N(0, 1 deg/min) plus a smooth wander of ~0.5 deg), world frame, zero at t = 0;
-* ``attrs``: seed, placement(s), IMU grade and model, the true biases at start and end (and
+* ``attrs``: seed, placement(s), IMU grade and model, ``imu_noise`` (the model's white-noise densities
+  and its bias random walk with the Gauss-Markov bias instability folded in:
+  :attr:`~lio.data.imu_model.ImuErrorModel.gyro_bias_rw_equivalent_rad_s2_sqrthz`; not written when a
+  density is 0, e.g. for the ``ideal`` grade), the true biases at start and end (and
   their turn-on parts and scale errors), the plan's segments, the person's gait parameters.
 
 Determinism: one integer seed fixes everything. Inside, ``SeedSequence(seed)`` spawns separate
@@ -41,7 +44,7 @@ from lio.data.imu_model import (
     get_imu_grade,
     sample_imu_errors,
 )
-from lio.data.sequence import GroundTruth, ImuData, Sequence
+from lio.data.sequence import IMU_NOISE_KEYS, GroundTruth, ImuData, Sequence
 from lio.data.sim_motion import PLACEMENTS, MotionTruth, WalkPlan, build_motion, plan_walk
 from lio.errors import LioError
 from lio.geometry import normalize_quat_xyzw
@@ -53,6 +56,7 @@ __all__ = [
     "PLACEMENTS",
     "SimTruth",
     "allan_deviation",
+    "imu_noise_attr",
     "sequence_seed",
     "simulate_sequence",
     "simulate_sequence_with_truth",
@@ -102,6 +106,24 @@ def _device_orientation_error(rng: np.random.Generator, t: np.ndarray) -> np.nda
     yaw = drift_rate * t + _smooth_noise(rng, t, 30.0, 0.5 * _DEG, 1)[:, 0]
     e = np.concatenate([tilt, yaw[:, None]], axis=1)
     return e - e[0]
+
+
+def imu_noise_attr(model: ImuErrorModel, grade_name: str) -> dict | None:
+    """The canonical ``imu_noise`` attribute of ``model`` (module docstring), None if a density is 0."""
+    densities = (
+        model.gyro_noise_density_rad_s_sqrthz,
+        model.acc_noise_density_m_s2_sqrthz,
+        model.gyro_bias_rw_equivalent_rad_s2_sqrthz,
+        model.acc_bias_rw_equivalent_m_s3_sqrthz,
+    )
+    if min(densities) <= 0.0:
+        return None
+    source = (
+        f"{SIMULATOR_SOURCE}, grade {grade_name}: the exact white-noise densities; bias random walk "
+        "sqrt(K^2 + 2 sigma_gm^2 / T_c) (the Gauss-Markov bias instability as a random walk over its "
+        "correlation time T_c); turn-on biases and scale errors not included"
+    )
+    return {**dict(zip(IMU_NOISE_KEYS, map(float, densities), strict=True)), "source": source}
 
 
 def _vec(x: np.ndarray) -> list[float]:
@@ -174,6 +196,9 @@ def simulate_sequence_with_truth(
         "device_orientation": "truth x smooth tilt error (~0.3 deg) x drifting yaw error (~1 deg/min), "
         "world frame, zero at t=0 (game-rotation-vector-like)",
     }
+    noise = imu_noise_attr(model, grade_name)
+    if noise is not None:
+        attrs["imu_noise"] = noise
     notes = (
         f"simulated pedestrian, {duration_s:g} s, {plan.initial_placement}"
         + "".join(f" -> {c.to_placement}" for c in plan.changes)

@@ -33,6 +33,7 @@ FORMATS: dict[str, str] = {
     "rnin": "lio.data.converters.rnin",
     "imunet": "lio.data.converters.imunet",
     "euroc": "lio.data.converters.euroc",
+    "tumvi": "lio.data.converters.tumvi",
     "pyshoe": "lio.data.converters.pyshoe",
 }
 

@@ -27,16 +27,23 @@ What the converter does:
   recorded in attributes (``gt_gyro_bias_mean_rad_s``, ``gt_acc_bias_mean_m_s2``);
 * V1_01_easy: its original ground-truth orientation is suspected to be off (AirIO uses a
   recalibrated one); the sequence is converted as is and flagged in ``gt_orientation_warning``;
+* sensor noise: the ADIS16448's densities from EuRoC's Kalibr ``sensor.yaml`` in ``imu_noise``
+  (:mod:`lio.data.sensors`);
 * names: the sequence folder (``MH_03_medium``...). No official lists -> seeded 8:1:1 split.
+
+The TUM-VI converter (:mod:`lio.data.converters.tumvi`) reads the same layout with :func:`load_asl`.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from lio.data.converters.common import build_sequence, check_world_gravity, read_numeric_csv, require_file
+from lio.data.sensors import imu_noise_attr
 from lio.data.sequence import Sequence, check_time
 from lio.errors import LioError
 from lio.geometry import interpolate_rotations, normalize_quat_xyzw, quat_wxyz_to_xyzw
@@ -52,6 +59,29 @@ SUSPECT_ORIENTATION = {
     "V1_01_easy": "original ground-truth orientation of V1_01_easy is suspected to be off "
     "(AirIO uses a recalibrated one); treat orientation-based results on it with care"
 }
+
+
+@dataclass(frozen=True)
+class AslDataset:
+    """What differs between data sets in the ASL layout: names, the sensor, extra facts."""
+
+    key: str  # "euroc"
+    title: str  # "EuRoC"
+    sensor: str  # a key of lio.data.sensors.SENSOR_NOISE
+    imu_frame: str
+    world_frame: str
+    suspect_orientation: dict[str, str] = field(default_factory=dict)
+    attrs: dict[str, Any] = field(default_factory=dict)
+
+
+EUROC = AslDataset(
+    "euroc",
+    "EuRoC",
+    "ADIS16448",
+    "EuRoC IMU frame S (ADIS16448), as recorded",
+    "EuRoC ground-truth frame R (z up, gravity-aligned)",
+    SUSPECT_ORIENTATION,
+)
 
 
 def _seq_root(p: Path) -> Path | None:
@@ -73,7 +103,7 @@ def discover(src: Path) -> list[tuple[str, Path]]:
         return [(root.name, root)]
     items = [(d.name, d) for d in sorted(src.iterdir()) if d.is_dir() and (d / "mav0").is_dir()]
     if not items:
-        raise LioError("no EuRoC sequence (<SEQ>/mav0/) found", path=src)
+        raise LioError("no sequence in the ASL layout (<SEQ>/mav0/) found", path=src)
     return items
 
 
@@ -92,6 +122,11 @@ def derive_velocity(t_s: np.ndarray, p_m: np.ndarray) -> np.ndarray:
 
 
 def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
+    return load_asl(name, path, imu_rate_hz, EUROC)
+
+
+def load_asl(name: str, path: Path, imu_rate_hz: float, ds: AslDataset) -> Sequence:
+    """One sequence in the ASL layout (module docstring) of data set ``ds``."""
     path = Path(path)
     imu_csv = require_file(path / IMU_REL)
     gt_csv = require_file(path / GT_REL)
@@ -112,19 +147,23 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
             f"overlap by less than {MIN_OVERLAP_S} s",
             path=gt_csv,
         )
+    t_imu_all0 = t_imu[0]
     t_imu, gyro, acc = t_imu[keep], imu[keep, 1:4], imu[keep, 4:7]
     f_w = _gravity_check(t_imu, acc, t_gt, q, gt_csv)
     p = gt[:, 1:4]
     attrs: dict = {
-        "dataset": "euroc",
+        "dataset": ds.key,
         "time_unit_read": "ns",
         "quaternion_order_read": "wxyz (q_RS_w, q_RS_x, q_RS_y, q_RS_z)",
-        "imu_frame": "EuRoC IMU frame S (ADIS16448), as recorded",
-        "world_frame": "EuRoC ground-truth frame R (z up, gravity-aligned)",
+        "imu_frame": ds.imu_frame,
+        "world_frame": ds.world_frame,
         "gt_columns": int(gt.shape[1]),
         "gt_rate_hz": round(float(1.0 / np.median(np.diff(t_gt))), 3),
         "imu_cropped_to_gt_span": True,
+        "gt_starts_after_imu_s": round(float(t_gt[0] - t_imu_all0), 6),
         "mean_world_specific_force_m_s2": np.round(f_w, 4).tolist(),
+        "imu_noise": imu_noise_attr(ds.sensor),
+        **ds.attrs,
     }
     if gt.shape[1] == 17:
         v = gt[:, 8:11]
@@ -139,11 +178,12 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
     gaps = np.diff(t_gt) > 3.0 * np.median(np.diff(t_gt))
     if np.any(gaps):
         attrs["gt_gaps_s"] = [[float(t_gt[i]), float(t_gt[i + 1])] for i in np.nonzero(gaps)[0]]
-    if name in SUSPECT_ORIENTATION:
-        attrs["gt_orientation_warning"] = SUSPECT_ORIENTATION[name]
+    warning = ds.suspect_orientation.get(name)
+    if warning:
+        attrs["gt_orientation_warning"] = warning
     return build_sequence(
         name,
-        source=f"euroc:{path}",
+        source=f"{ds.key}:{path}",
         imu_rate_hz=imu_rate_hz,
         t_imu_s=t_imu,
         gyro_rad_s=gyro,
@@ -152,8 +192,8 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
         gt_p_w_m=p,
         gt_q_wb_xyzw=q,
         gt_v_w_m_s=v,
-        notes=f"EuRoC {name}; ground truth {gt.shape[1]} columns; IMU cropped to the ground-truth span."
-        + (" " + SUSPECT_ORIENTATION[name] if name in SUSPECT_ORIENTATION else ""),
+        notes=f"{ds.title} {name}; ground truth {gt.shape[1]} columns; IMU cropped to the ground-truth span."
+        + (" " + warning if warning else ""),
         attrs=attrs,
         path=imu_csv,
     )

@@ -50,6 +50,10 @@ There is **no orientation ground truth**. The converter builds one, and says so:
    (2018-02-09-11-16-53, 2 cm of horizontal motion) has no usable strides and is flagged
    unreliable.
 
+Sensor noise (``imu_noise``): the VN-100 datasheet's white-noise densities; its bias random walks
+are not published and lio's ``consumer`` preset's are used (said in ``imu_noise.source``).
+``imu_mounting`` is ``"foot"``.
+
 ``gt/p`` is the Vicon position of the foot marker (not of the IMU: a lever arm of some cm).
 ``gt/q_xyzw`` is **estimated, not measured** (``orientation_source``). Names: the file stem.
 No official splits (seeded 8:1:1).
@@ -63,6 +67,7 @@ from typing import Literal, overload
 import numpy as np
 
 from lio.data.converters.common import build_sequence
+from lio.data.sensors import imu_noise_attr
 from lio.data.sequence import Sequence, check_time
 from lio.errors import LioError
 from lio.geometry import Rotation, rot_z
@@ -351,6 +356,8 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
         **rep,
         "tilt_at_rest_median_deg": round(float(np.median(tilt)), 4),
         "local_gravity_m_s2": round(g_local, 4),
+        "imu_mounting": "foot",
+        "imu_noise": imu_noise_attr("VN-100"),
     }
     err = _numeric(m, "trial_error", path, required=False)
     if err is not None and err.size == len(DETECTORS):
