@@ -340,6 +340,36 @@ def ablate(
 
 
 @app.command()
+def allan(
+    seq_file: Path = typer.Argument(..., metavar="STATIC.h5", help="A canonical sequence recorded at rest."),
+    out: Path | None = typer.Option(None, "--out", help="New output folder [default: lio_allan_<name>]."),
+    plot: bool = typer.Option(True, "--plot/--no-plot", help="Also write allan.png."),
+) -> None:
+    """Allan deviation of a static recording: the sensor's noise model.
+
+    Per axis the overlapping Allan deviation, the white-noise density (slope -1/2 line at tau = 1 s), the
+    bias instability (flat minimum / 0.664) and the rate random walk (slope +1/2 line at tau = 3 s).
+    Writes allan.yaml (the densities as ekf/smoother imu.noise: give it to lio filter --config),
+    allan.json (curves and per-axis fits) and allan.png. Needs at least 90 s at rest.
+    """
+    from lio.allan import allan_fit, write_allan_files
+    from lio.data.sequence import read_sequence
+    from lio.outputs import atomic_output_dir, check_new_output_dir
+    from lio.plots import allan_plot
+
+    seq = read_sequence(seq_file)
+    out = out if out is not None else Path(f"lio_allan_{seq.name}")
+    check_new_output_dir(out)
+    result = allan_fit(seq.imu.t_s, seq.imu.gyro_rad_s, seq.imu.acc_m_s2, seq.imu_rate_hz, name=seq.name)
+    with atomic_output_dir(out) as tmp:
+        write_allan_files(result, tmp)
+        if plot:
+            allan_plot(tmp / "allan.png", result)
+    typer.echo(json.dumps({"imu_noise": result.noise(), **result.bias_instability()}, indent=2))
+    typer.echo(f"outputs in {out}/", err=True)
+
+
+@app.command()
 def demo(
     out: Path = typer.Option(Path("lio_demo"), "--out", help="Output folder (replaced if it holds an earlier demo)."),
     seed: int = typer.Option(0, help="Seed of the simulated data set (training uses configs/demo.yaml's seed)."),

@@ -1,4 +1,4 @@
-"""The figures of ``lio filter``, ``lio evaluate`` and ``lio ablate`` (matplotlib, headless).
+"""The figures of ``lio filter``, ``lio evaluate``, ``lio ablate`` and ``lio allan`` (matplotlib, headless).
 
 Each function draws data that a computation module returned and writes one PNG atomically
 (:func:`lio.outputs.atomic_path`).
@@ -14,6 +14,7 @@ import numpy as np
 from lio.outputs import atomic_path
 
 if TYPE_CHECKING:  # pragma: no cover
+    from lio.allan import AllanResult
     from lio.data.sequence import Sequence
     from lio.trajectory import Trajectory
 
@@ -105,3 +106,29 @@ def radar_chart(path: Path, axes: list[str], series: dict[tuple[str, str], list[
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
     fig.tight_layout()
     return _save(fig, path, bbox_inches="tight")
+
+
+def allan_plot(path: Path, result: AllanResult) -> Path:
+    """``allan.png``: log-log Allan deviation of the six axes (gyro left, accelerometer right) with the
+    fitted lines ``N / sqrt(tau)`` (dashed), ``K sqrt(tau / 3)`` (dotted) and the floor ``0.664 B``."""
+    from lio.allan import AXES, FLICKER_FACTOR
+
+    plt = _pyplot()
+    fig, axs = plt.subplots(1, 2, figsize=(12, 5))
+    tau = result.taus_s
+    colours = ("tab:red", "tab:green", "tab:blue")
+    for i, (name, fit) in enumerate(zip(AXES, result.fits, strict=True)):
+        ax, c = axs[i // 3], colours[i % 3]
+        ax.loglog(tau, result.adev[:, i], "-", color=c, lw=1.6, label=name)
+        ax.loglog(tau, fit.white_noise_density / np.sqrt(tau), "--", color=c, lw=0.9)
+        ax.loglog(tau, fit.random_walk * np.sqrt(tau / 3.0), ":", color=c, lw=1.1)
+        ax.axhline(FLICKER_FACTOR * fit.bias_instability, color=c, lw=0.6, alpha=0.5)
+    for ax, unit in zip(axs, ("rad/s", "m/s$^2$"), strict=True):
+        sensor = result.adev[:, :3] if unit == "rad/s" else result.adev[:, 3:]
+        lo, hi = np.nanmin(sensor) / 3, np.nanmax(sensor) * 3
+        ax.set(xlabel="tau [s]", ylabel=f"Allan deviation [{unit}]", ylim=(lo, hi))
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=8, title="-- N/sqrt(tau)  .. K sqrt(tau/3)", title_fontsize=7)
+    fig.suptitle(f"{result.name}: {result.duration_s / 60:.1f} min at {result.imu_rate_hz:g} Hz")
+    fig.tight_layout()
+    return _save(fig, path)
