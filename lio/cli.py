@@ -40,6 +40,7 @@ class Format(str, Enum):
     rnin = "rnin"
     imunet = "imunet"
     euroc = "euroc"
+    tumvi = "tumvi"
     pyshoe = "pyshoe"
 
 
@@ -62,8 +63,8 @@ def convert(
     """Convert a public data set into canonical sequences.
 
     Formats: ronin (data.hdf5 + info.json), ridi and imunet (processed/data.csv), oxiod (imuK.csv +
-    viK.csv), tlio (imu0_resampled.npy), rnin (SenseINS.csv), euroc (ASL mav0/ layout), pyshoe (.mat with
-    Vicon positions). The IMU is resampled to a uniform rate, frames/units/quaternion order are turned into
+    viK.csv), tlio (imu0_resampled.npy), rnin (SenseINS.csv), euroc and tumvi (ASL mav0/ layout), pyshoe
+    (.mat with Vicon positions). The IMU is resampled to a uniform rate, frames/units/quaternion order are turned into
     lio's conventions, and the output folder appears only when everything succeeded.
     """
     from lio.data.converters import convert as run
@@ -336,6 +337,36 @@ def ablate(
     run_ablation(config, out, log=lambda m: typer.echo(m, err=True))
     typer.echo((out / "ablation.md").read_text())
     typer.echo(f"outputs in {out}/: ablation.json, ablation.md, radar_*.png, evaluate/", err=True)
+
+
+@app.command()
+def allan(
+    seq_file: Path = typer.Argument(..., metavar="STATIC.h5", help="A canonical sequence recorded at rest."),
+    out: Path | None = typer.Option(None, "--out", help="New output folder [default: lio_allan_<name>]."),
+    plot: bool = typer.Option(True, "--plot/--no-plot", help="Also write allan.png."),
+) -> None:
+    """Allan deviation of a static recording: the sensor's noise model.
+
+    Per axis the overlapping Allan deviation, the white-noise density (slope -1/2 line at tau = 1 s), the
+    bias instability (flat minimum / 0.664) and the rate random walk (slope +1/2 line at tau = 3 s).
+    Writes allan.yaml (the densities as ekf/smoother imu.noise: give it to lio filter --config),
+    allan.json (curves and per-axis fits) and allan.png. Needs at least 90 s at rest.
+    """
+    from lio.allan import allan_fit, write_allan_files
+    from lio.data.sequence import read_sequence
+    from lio.outputs import atomic_output_dir, check_new_output_dir
+    from lio.plots import allan_plot
+
+    seq = read_sequence(seq_file)
+    out = out if out is not None else Path(f"lio_allan_{seq.name}")
+    check_new_output_dir(out)
+    result = allan_fit(seq.imu.t_s, seq.imu.gyro_rad_s, seq.imu.acc_m_s2, seq.imu_rate_hz, name=seq.name)
+    with atomic_output_dir(out) as tmp:
+        write_allan_files(result, tmp)
+        if plot:
+            allan_plot(tmp / "allan.png", result)
+    typer.echo(json.dumps({"imu_noise": result.noise(), **result.bias_instability()}, indent=2))
+    typer.echo(f"outputs in {out}/", err=True)
 
 
 @app.command()
