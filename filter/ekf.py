@@ -94,6 +94,7 @@ from filter.strapdown import (
     preintegrate,
     step_rotvecs,
 )
+from filter.zupt import ZuptConfig, detect_stance, zupt_enabled
 from lio.config import NonNegativeFloat, PositiveFloat, PositiveInt, Probability, lio_config
 from lio.data.sequence import Sequence
 from lio.data.windows import network_frame_windows, orientations_at, world_frame_imu
@@ -109,6 +110,7 @@ __all__ = [
     "Gate",
     "DivergenceMonitor",
     "UpdateLog",
+    "ZuptLog",
     "EkfResult",
     "UPDATE_OUTCOMES",
     "run_ekf",
@@ -198,6 +200,9 @@ class EkfConfig:
     """Period of the full positive-semi-definiteness check (a Cholesky of the whole covariance)."""
     log_full_cov: bool = False
     """Also keep the 15x15 evolving covariance at every clone (diagnostics; 1.8 kB per row)."""
+    zupt: ZuptConfig = field(default_factory=ZuptConfig)
+    """Zero-velocity updates at stance clones (:mod:`filter.zupt`; chi-square gated like the velocity
+    updates, with their own gate)."""
 
     @property
     def rest_detection(self) -> RestDetection:
@@ -222,6 +227,21 @@ class UpdateLog:
     nis: np.ndarray  # (U,) r^T S^-1 r (NaN when skipped before it was computed)
     accepted: np.ndarray  # (U,) bool
     outcome: np.ndarray  # (U,) int8 :class:`Outcome` code
+
+
+@dataclass
+class ZuptLog:
+    """One row per zero-velocity update attempt (a clone in stance; docs/architecture.md, section
+    Zero-velocity updates)."""
+
+    t_s: np.ndarray  # (Z,) clone time
+    v_w_m_s: np.ndarray  # (Z, 3) velocity before the update (the innovation is its negative)
+    nis: np.ndarray  # (Z,) NaN when the innovation covariance was not positive definite
+    outcome: np.ndarray  # (Z,) int8 :class:`Outcome` code (ACCEPTED, GATED or BAD_COV)
+
+    @property
+    def accepted(self) -> np.ndarray:
+        return self.outcome == Outcome.ACCEPTED
 
 
 @dataclass
@@ -250,6 +270,7 @@ class EkfResult:
     init: dict[str, Any]
     config: EkfConfig
     wall_s: float
+    zupt: ZuptLog | None = None  # with zero-velocity updates on
 
     @property
     def ok(self) -> bool:
@@ -1112,6 +1133,7 @@ class _Driver:
         self.pair_cols = np.concatenate([np.repeat(cols[:, None], NS, 1), np.repeat(cols[None], NS, 0)], axis=2)
         self.cnt = dict.fromkeys(("updates", *_COUNTER_OF.values(), "gap_intervals", "velocity_resets"), 0)
         self.gap_run_s = 0.0
+        self.zupt = _ZuptUpdates(seq, imu, g, cfg, t_start) if zupt_enabled(seq, cfg.zupt) else None
 
     def run(self) -> EkfResult:
         ekf, log, imu, g = self.ekf, self.log, self.imu, self.grid
@@ -1129,6 +1151,8 @@ class _Driver:
             ekf.clone(j % g.n_slots)
             t_j = float(imu.t_s[g.k_int[j]])
             why = self._update(j, t_j) if self.use_updates and j >= g.nw else None
+            if self.zupt is not None and self.zupt.stance[j]:
+                self.zupt.update(t_j, ekf, self.prop)
             log.state(t_j, ekf)
             why = why or self.monitor.after_interval(ekf, j)
             if bar is not None and m % 200 == 0:
@@ -1138,7 +1162,9 @@ class _Driver:
                 break
         if bar is not None:
             bar.close()
-        return log.result(status, self._counters(), {**self.x0.info}, self.cfg, time.perf_counter() - self.wall0)
+        res = log.result(status, self._counters(), {**self.x0.info}, self.cfg, time.perf_counter() - self.wall0)
+        res.zupt = self.zupt.log() if self.zupt is not None else None
+        return res
 
     def _counters(self) -> dict[str, int]:
         out = dict(self.imu.counters)
@@ -1146,6 +1172,7 @@ class _Driver:
         out["gate_recoveries"] = self.gate.recoveries
         out["relinearisations"] = self.prop.relinearisations
         out["source_calls"] = self.meas.calls if self.meas is not None else 0
+        out.update(self.zupt.counters() if self.zupt is not None else _ZuptUpdates.no_counters())
         return out
 
     def _propagate(self, m: int) -> None:
@@ -1199,6 +1226,64 @@ class _Driver:
             return res.outcome, None
         log.u_S[u], log.u_nis[u] = res.S, res.nis
         return res.outcome, self.monitor.after_update(res.nis)
+
+
+class _ZuptUpdates:
+    """Zero-velocity updates at the clones whose IMU sample is in stance (:func:`filter.zupt.detect_stance`)::
+
+    h = v_w,  r = 0 - v_hat,  dv = xi_v - [v_hat]x dtheta  =>  H = [-[v_hat]x, I] on [dtheta, xi_v]
+    R = meas_sigma^2 I,  chi-square gated (3 dof, ``gate_chi2``, from the start: unlike the network's
+    measurements a ZUPT needs no warm-up, and the first false detections come as the initial rest ends)
+
+    A false detection (a foot or body moving slowly) gives a large NIS and is gated; after
+    ``RECOVER_AFTER`` gated ZUPTs in a row (a stance that the filter's velocity cannot explain any more)
+    the next one is accepted ungated, so a filter whose velocity drifted can recover.
+    """
+
+    _COLS = np.arange(6)
+    RECOVER_AFTER = 5
+
+    def __init__(self, seq: Sequence, imu: ImuStream, grid: _Grid, cfg: EkfConfig, t_start_s: float) -> None:
+        self.stance = detect_stance(imu, cfg.zupt, cfg.imu.gravity_m_s2)[grid.k_int]
+        self.R = np.eye(3) * cfg.zupt.meas_sigma_m_s**2
+        self.chi2 = cfg.gate_chi2 if cfg.gating else None
+        self.gated_run = self.recoveries = 0
+        n = int(np.count_nonzero(self.stance))
+        self.t, self.v = np.empty(n), np.empty((n, 3))
+        self.nis, self.out = np.full(n, np.nan), np.zeros(n, dtype=np.int8)
+        self.rows = 0
+
+    def update(self, t_s: float, ekf: ErrorStateEkf, prop: _Propagator) -> None:
+        u = self.rows
+        self.t[u], self.v[u] = t_s, ekf.v
+        H = np.concatenate([-skew(ekf.v), np.eye(3)], axis=1)
+        gate = self.chi2
+        if gate is not None and self.gated_run >= self.RECOVER_AFTER:
+            gate = None
+            self.recoveries += 1
+        res = ekf.update(-ekf.v, H, self._COLS, self.R, gate)
+        self.nis[u], self.out[u] = res.nis, res.outcome
+        self.gated_run = self.gated_run + 1 if res.outcome == Outcome.GATED else 0
+        if res.outcome == Outcome.ACCEPTED:
+            prop.check_relin = True
+        self.rows += 1
+
+    def log(self) -> ZuptLog:
+        u = self.rows
+        return ZuptLog(self.t[:u].copy(), self.v[:u].copy(), self.nis[:u].copy(), self.out[:u].copy())
+
+    def counters(self) -> dict[str, int]:
+        out = self.out[: self.rows]
+        return {
+            "zupt_updates": int(self.rows),
+            "zupt_accepted": int(np.count_nonzero(out == Outcome.ACCEPTED)),
+            "zupt_gated": int(np.count_nonzero(out == Outcome.GATED)),
+            "zupt_gate_recoveries": self.recoveries,
+        }
+
+    @staticmethod
+    def no_counters() -> dict[str, int]:
+        return dict.fromkeys(("zupt_updates", "zupt_accepted", "zupt_gated", "zupt_gate_recoveries"), 0)
 
 
 @njit(cache=True)

@@ -8,6 +8,8 @@ The graph (docs/architecture.md, section Estimators)::
     network   one factor per measurement between keyframes i and j = i + T / keyframe_dt:
               h = Rz(psi_i)^T (p_j - p_i) / T,  residual h - z,  noise meas_cov_scale * cov
     priors    on X(0), V(0), B(0) from the initial state
+    zero vel. PriorFactorVector(V(k), 0, meas_sigma) at every keyframe whose IMU sample is in stance
+              (:mod:`filter.zupt`; docs/architecture.md, section Zero-velocity updates)
 
 **IMU front end** (docs/architecture.md, section IMU front end): :func:`filter.frontend.prepare_imu`
 puts the IMU on its rate grid, interpolates short bad runs and marks gaps (``imu_gaps_s`` included).
@@ -101,6 +103,7 @@ from filter.noise import ImuNoise
 from filter.rest import RestDetection, initial_rest_samples
 from filter.sources import MeasurementSource
 from filter.strapdown import cumulative_rotations, step_rotvecs
+from filter.zupt import ZuptConfig, detect_stance, zupt_enabled
 from lio.config import NonNegativeFloat, NonNegativeInt, PositiveFloat, PositiveInt, lio_config
 from lio.data.sequence import Sequence
 from lio.data.windows import network_frame_windows, orientations_at, world_frame_imu
@@ -189,6 +192,8 @@ class SmootherConfig:
     sequence duration, is below this (a rest-calibrated gyro). 0: always chunked."""
     init_chunk_iterations: PositiveInt = 4
     """LM iterations per initialisation chunk."""
+    zupt: ZuptConfig = field(default_factory=ZuptConfig)
+    """Zero-velocity factors at stance keyframes (:mod:`filter.zupt`; the EKF's section and keys)."""
 
     def __post_init__(self) -> None:
         if not 0.05 - 1e-9 <= self.keyframe_dt_s <= 0.2 + 1e-9:
@@ -360,6 +365,7 @@ class _Prepared:
     st: InitialState
     counters: dict[str, int]
     warnings: list[str]
+    stance_kf: np.ndarray  # (K,) bool: keyframe in stance (zero-velocity factor)
 
     @property
     def t_kf(self) -> np.ndarray:
@@ -461,7 +467,11 @@ def _prepare(seq: Sequence, cfg: SmootherConfig, init: str) -> _Prepared:
     kf = _keyframes(imu, st.k0, cfg)
     kind, gap_s, n_bridged, n_broken = _gap_intervals(imu, kf, cfg)
     counters, warnings = _report(imu, st, init, n_bridged, n_broken, gap_s, cfg)
-    return _Prepared(imu, kf, kind, gap_s, st, counters, warnings)
+    stance = np.zeros(kf.shape[0], dtype=bool)
+    if zupt_enabled(seq, cfg.zupt):
+        stance = detect_stance(imu, cfg.zupt, cfg.imu.gravity_m_s2)[kf]
+    counters["zupt_factors"] = int(np.count_nonzero(stance))
+    return _Prepared(imu, kf, kind, gap_s, st, counters, warnings, stance)
 
 
 def _attitudes(imu: ImuStream, a: int, b: int, R_a: np.ndarray, b_g: np.ndarray) -> np.ndarray:
@@ -547,7 +557,7 @@ def _usable(z: np.ndarray, cov: np.ndarray, counters: dict[str, int]) -> tuple[n
 
 
 def _query_source(
-    source: MeasurementSource,
+    source: MeasurementSource | None,
     prep: _Prepared,
     cfg: SmootherConfig,
     i: np.ndarray,
@@ -564,6 +574,9 @@ def _query_source(
         yaw = yaw_rad(R_samples)
     zs, covs = [], []
     empty = _Measurements(np.zeros(0, int), np.zeros(0, int), np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3, 3)))
+    if source is None:
+        counters["meas_used"] = 0
+        return empty, ""
     try:
         for s in range(0, i.shape[0], cfg.source_batch):
             sl = slice(s, s + cfg.source_batch)
@@ -692,6 +705,13 @@ class _GraphBuilder:
         lin.insert(V, v0)
         lin.insert(B, self.bias_hat)
         return [gtsam.LinearContainerFactor(jf, lin)]
+
+    def zupt_factors(self, ks) -> list:
+        """Zero-velocity priors ``V(k) = 0`` (sigma ``zupt.meas_sigma_m_s``) on the stance keyframes among ``ks``."""
+        gtsam = self.gtsam
+        noise = gtsam.noiseModel.Isotropic.Sigma(3, self.cfg.zupt.meas_sigma_m_s)
+        stance = self.prep.stance_kf
+        return [gtsam.PriorFactorVector(self.V(int(k)), np.zeros(3), noise) for k in ks if stance[k]]
 
     def net_factor(self, meas: _Measurements, m: int):
         gtsam = self.gtsam
@@ -831,6 +851,8 @@ def _solve_chunk(
     for m in np.nonzero((meas.i >= k0) & (meas.j <= k1))[0]:
         graph.add(gb.net_factor(meas, int(m)))
     ks = range(k0, k1 + 1)
+    for f in gb.zupt_factors(ks if anchor is None else range(k0 + 1, k1 + 1)):
+        graph.add(f)
     result = _levenberg_marquardt(graph, gb.values(ks, s["R"], s["p"], s["v"], s["bg"], s["ba"]), gb.key_dims(ks), sub)[
         0
     ]
@@ -983,6 +1005,8 @@ def _batch_graph(gb: _GraphBuilder, meas: _Measurements, init_vals, progress: bo
             graph.add(f)
     for m in range(meas.z.shape[0]):
         graph.add(gb.net_factor(meas, m))
+    for f in gb.zupt_factors(range(K)):
+        graph.add(f)
     return graph, gb.values(range(K), R_kf, p_kf, v_kf, bg_kf, ba_kf)
 
 
@@ -1121,6 +1145,8 @@ class _FixedLag:
                 self.pose, self.vel = nav.pose(), np.asarray(nav.velocity())
         for m in self.by_j.get(k, []):
             factors.add(gb.net_factor(self.meas, m))
+        for f in gb.zupt_factors([k]):
+            factors.add(f)
         values = gtsam.Values()
         values.insert(gb.X(k), self.pose)
         values.insert(gb.V(k), self.vel)
@@ -1247,13 +1273,14 @@ def _progress(iterable, enabled: bool, total: int, desc: str):
 
 def run_smoother(
     seq: Sequence,
-    source: MeasurementSource,
+    source: MeasurementSource | None,
     config: SmootherConfig = SmootherConfig(),
     mode: str = "batch",
     init: str = "gt",
     progress: bool = False,
 ) -> SmootherResult:
-    """Smooth ``seq`` with the measurements of ``source``; see the module docstring.
+    """Smooth ``seq`` with the measurements of ``source`` (``None``: IMU, priors and zero-velocity factors
+    only); see the module docstring.
 
     ``mode``: ``"batch"`` (Levenberg-Marquardt over the whole sequence) or ``"fixed_lag"``
     (``IncrementalFixedLagSmoother``, causal per-keyframe output). ``init``: ``"gt"`` (first

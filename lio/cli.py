@@ -105,6 +105,9 @@ def metrics(
     grid: float = typer.Option(1.0, "--length-grid", help="Time grid spacing for path lengths (ALE) [s]."),
     two_d: bool = typer.Option(False, "--2d", help="Horizontal (x, y) errors only."),
     ronin: bool = typer.Option(False, "--ronin", help="RoNIN-compatible per-component RMSE (Euclidean/sqrt(dims))."),
+    armse: bool = typer.Option(
+        False, "--armse", help="Also armse_m: PyShoe's yaw-aligned 2-D average RMSE (foot-mounted INS metric)."
+    ),
 ) -> None:
     """Score a trajectory against a sequence's ground truth; prints JSON to stdout.
 
@@ -114,7 +117,7 @@ def metrics(
     first timestamp.
     """
     from lio.data.sequence import read_sequence
-    from lio.metrics import MetricOptions, score_trajectory
+    from lio.metrics import MetricOptions, armse_2d_yaw_aligned, score_trajectory
     from lio.trajectory import read_tum
 
     traj = read_tum(est)
@@ -123,6 +126,8 @@ def metrics(
         raise LioError("has no ground truth to score against", path=reference, field="gt")
     opts = MetricOptions(rte_window_s=rte_window, length_grid_s=grid, dims=2 if two_d else 3, ronin=ronin)
     result = score_trajectory(traj.t_s, traj.p_w_m, seq.gt.t_s, seq.gt.p_w_m, opts)
+    if armse:
+        result["armse_m"] = armse_2d_yaw_aligned(traj.t_s, traj.p_w_m, seq.gt.t_s, seq.gt.p_w_m)
     typer.echo(json.dumps(result, indent=2))
 
 

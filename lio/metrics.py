@@ -12,6 +12,11 @@ components ``x, y`` enter (positions, displacements and path lengths alike).
 - ALE  = |L_est - L_gt|, both path lengths on the same time grid (default 1 s).
 - Over a set: m_bar = sum_i m_i / sum_j L_j (plain ratios; tables print x 100).
 
+- ARMSE (PyShoe's foot-mounted INS metric, :func:`armse_2d_yaw_aligned`): both trajectories start at
+  the origin, the estimate is rotated about z so that its horizontal direction at its first point
+  ``align_distance_m`` from the start matches the ground truth's there, then
+  ``mean_k sqrt((e_x,k^2 + e_y,k^2) / 2)``.
+
 ``ronin=True`` gives RoNIN's per-component RMSE (the Euclidean RMSE / sqrt(dims)) for ATE and
 RTE. With identity rotations ATE equals evo's APE (no alignment, translation part) and RTE evo's
 RPE translation part with ``all_pairs`` and a delta of D in frames on uniform data.
@@ -35,6 +40,7 @@ __all__ = [
     "path_length_m",
     "ale_m",
     "score_trajectory",
+    "armse_2d_yaw_aligned",
     "length_normalised",
     "TIME_TOL_S",
     "MIN_OVERLAP_FRACTION",
@@ -253,3 +259,26 @@ def length_normalised(
     out["total_length_m"] = total
     out["sequences"] = len(per_sequence)
     return out
+
+
+def armse_2d_yaw_aligned(
+    t_est: np.ndarray, p_est: np.ndarray, t_gt: np.ndarray, p_gt: np.ndarray, align_distance_m: float = 0.8
+) -> float:
+    """PyShoe's yaw-aligned 2-D average RMSE [m] (docs/architecture.md, section Metrics).
+
+    The estimate is associated with the ground truth as in :func:`associate`; both start at the
+    origin; ``a`` is the estimate's first sample at least ``align_distance_m`` (horizontally) from the
+    start (its farthest sample if none is); the estimate is rotated about z by the angle from its
+    ``a``-th horizontal position to the ground truth's; ARMSE = ``mean_k sqrt((e_x^2 + e_y^2) / 2)``.
+    """
+    if not (np.isfinite(align_distance_m) and align_distance_m > 0):
+        raise LioError(f"must be a positive distance, got {align_distance_m}", field="align_distance_m")
+    _, est, gt = associate(t_est, p_est, t_gt, p_gt, MetricOptions(dims=2))
+    est, gt = est - est[0], gt - gt[0]
+    r = np.linalg.norm(est, axis=1)
+    far = np.nonzero(r >= align_distance_m)[0]
+    a = int(far[0]) if far.size else int(np.argmax(r))
+    angle = np.arctan2(gt[a, 1], gt[a, 0]) - np.arctan2(est[a, 1], est[a, 0])
+    c, s = np.cos(angle), np.sin(angle)
+    e = est @ np.array([[c, -s], [s, c]]).T - gt
+    return float(np.mean(np.sqrt(0.5 * np.einsum("ij,ij->i", e, e))))

@@ -28,7 +28,7 @@ from filter.ekf import (
     measurement_model,
     run_ekf,
 )
-from filter.frontend import ImuConfig, InitConfig
+from filter.frontend import ImuConfig, InitConfig, prepare_imu
 from filter.noise import IMU_NOISE_PRESETS
 from filter.rest import initial_rest_samples
 from filter.sources import OracleSource
@@ -42,12 +42,14 @@ from filter.strapdown import (
     small_exp,
     small_exps,
 )
+from filter.zupt import ZuptConfig, detect_stance
 from lio.config import from_dict
 from lio.data.imu_model import IMU_GRADES
 from lio.data.sequence import GroundTruth, ImuData
 from lio.data.simulator import simulate_sequence_with_truth
 from lio.errors import LioError
 from lio.geometry import gravity_w, right_jacobian, rot_z, so3_exp, so3_log, yaw_rad
+from lio.metrics import score_trajectory
 
 G = 9.81
 DT = 1.0 / 200.0
@@ -906,3 +908,55 @@ def test_result_arrays_and_update_log():
     assert acc.mean() > 0.95
     assert 2.0 < np.mean(u.nis[acc]) < 4.0  # NIS of 3-dof measurements
     assert res.realtime_factor > 1.0 and res.wall_s > 0
+
+
+# ---------------------------------------------------------------------------------------------
+# Zero-velocity updates (filter/zupt.py; docs/architecture.md, section Zero-velocity updates)
+
+#: The simulator's phone at rest gives a SHOE statistic of 30-160 (default sigmas); walking >= 2e3.
+SIM_ZUPT = ZuptConfig(mode="on", threshold=1.0e3)
+
+
+def test_zupt_holds_the_velocity_at_stops_and_is_logged():
+    """Seed 3, 120 s, two stops: the largest velocity error inside the stops (0.5 s margins) is 0.10 /
+    0.036 / 0.020 m/s with the oracle alone and 3-5 mm/s with ZUPTs; one log row per stance clone."""
+    seq, _ = _sim_uncached(3, 120.0, "phone_no_scale")
+    src = _oracle(seq)
+    on = run_ekf(seq, src, replace(ORACLE_CFG, zupt=SIM_ZUPT))
+    off = run_ekf(seq, _oracle(seq), replace(ORACLE_CFG, zupt=replace(SIM_ZUPT, mode="off")))
+    assert on.ok and off.ok and off.zupt is None and off.counters["zupt_updates"] == 0
+    k = np.rint(on.t_s * seq.imu_rate_hz).astype(int)
+    for _, t0, t1, *_ in (s for s in seq.attrs["segments"] if s[0] == "stand"):
+        sel = (on.t_s > max(t0, 0.0) + 0.5) & (on.t_s < t1 - 0.5)
+        assert np.abs(on.v_w_m_s[sel] - seq.gt.v_w_m_s[k[sel]]).max() < 0.01
+    c, z = on.counters, on.zupt
+    assert z is not None and c["zupt_updates"] == z.t_s.shape[0] > 200
+    assert c["zupt_accepted"] == int(z.accepted.sum()) and c["zupt_accepted"] + c["zupt_gated"] == c["zupt_updates"]
+    stance = detect_stance(prepare_imu(seq), SIM_ZUPT)
+    assert np.all(stance[np.rint(z.t_s * seq.imu_rate_hz).astype(int)])
+
+
+def test_zupt_keeps_the_filter_consistent():
+    """The 20-run NEES test above with ZUPTs at the initial rest and the stops: measured position 2.93,
+    yaw 0.51, tilt 1.53 (without: 2.82 / 0.56 / 1.68). Without gating from the start, the slow
+    motion as the initial rest ends is taken for stance and position NEES reaches 24."""
+    n = 20
+    anees, conv = _nees_runs(range(100, 100 + n), "phone_no_scale", replace(ORACLE_CFG, zupt=SIM_ZUPT))
+    for key, dof in (("p", 3), ("yaw", 1), ("tilt", 2)):
+        lo, hi = _bounds(n, dof)
+        assert lo < anees[key] < hi, (key, anees[key], (lo, hi))
+    assert conv["bg"] < 0.3 and conv["ba"] < 0.2, conv
+
+
+def test_zupt_does_not_cost_accuracy_on_walks_with_stops():
+    """Seeds 0-9, 120 s, oracle 0.1 m/s: ATE with / without ZUPTs, measured median 0.80 / 0.82 m, mean
+    0.91 / 0.84 m (7 of 10 better; seed 3 2.58 vs 1.38 m: the heading, which no ZUPT observes, drifts
+    differently). Bounds: median not worse, mean within 15 %."""
+    ate = {"on": [], "off": []}
+    for seed in range(10):
+        seq, _ = _sim(seed, 120.0, "phone_no_scale")
+        for mode in ate:
+            r = run_ekf(seq, _oracle(seq), replace(ORACLE_CFG, zupt=replace(SIM_ZUPT, mode=mode)))
+            ate[mode].append(score_trajectory(r.t_s, r.p_w_m, seq.gt.t_s, seq.gt.p_w_m)["ate_m"])
+    assert np.median(ate["on"]) <= np.median(ate["off"]), ate
+    assert np.mean(ate["on"]) < 1.15 * np.mean(ate["off"]), ate

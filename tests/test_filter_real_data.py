@@ -220,3 +220,30 @@ def test_euroc_regression_reported_command_and_its_root_cause(sequences, euroc_o
         replace(st.smoother, init_chunk_s=0.0, max_iterations=20),
     )
     assert old.status == "max_iterations" and _ate(old.t_s, old.p_w_m, seq) > 5.0
+
+
+#: PyShoe test trials (seeded 8:1:1 split) that are walks; the other two test trials are faster
+#: (PyShoe's per-trial tuned SHOE thresholds 20-100x higher) and a single threshold misses their stances.
+ZUPT_TRIALS = {"2017-11-22-11-50-42": 0.11, "2017-12-15-17-59-19": 0.085}
+
+
+@pytest.mark.slow
+def test_pure_zupt_ins_on_pyshoe_walks(tmp_path):
+    """The EKF without any velocity source, with zero-velocity updates only (a ZUPT-INS): PyShoe's
+    ARMSE (``lio.metrics.armse_2d_yaw_aligned``) on two test walks. Measured 0.072 / 0.055 m (SHOE
+    threshold 5e4 tuned on the validation trials, IMU noise ``consumer`` x10, the smoother 0.088 /
+    0.040 m) against the files' best published ZUPT-INS 0.034 / 0.033 m (each threshold tuned on the
+    trial's own ground truth). Bounds ~1.5x measured."""
+    need_real_data(PYSHOE)
+    from filter.zupt import ZuptConfig
+    from lio.metrics import armse_2d_yaw_aligned
+
+    src = link_sources(tmp_path / "src", [PYSHOE / f"{n}.mat" for n in ZUPT_TRIALS])
+    out = convert("pyshoe", src, tmp_path / "out", progress=False)
+    cfg = EkfConfig(imu=ImuConfig(noise="consumer", noise_scale=10.0), zupt=ZuptConfig(mode="auto"))
+    for name, bound in ZUPT_TRIALS.items():
+        seq = read_sequence(out / f"{name}.h5")
+        res = run_ekf(seq, None, cfg, init="gt")
+        assert res.ok and res.counters["zupt_accepted"] > 200, (name, res.status, res.counters)
+        armse = armse_2d_yaw_aligned(res.t_s, res.p_w_m, seq.gt.t_s, seq.gt.p_w_m)
+        assert armse < bound, (name, armse)

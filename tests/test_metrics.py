@@ -348,6 +348,15 @@ def test_lio_metrics_end_to_end(tmp_path, capsys):
     opts = MetricOptions(rte_window_s=30.0, length_grid_s=0.5, dims=2, ronin=True)
     assert json.loads(out) == pytest.approx(score_trajectory(t_est, p_est, t_gt, p_gt, opts), rel=1e-7, abs=1e-8)
 
+    code, out, _ = _run_cli(["metrics", str(est), str(ref), "--armse"], capsys)
+    assert code == 0
+    result = json.loads(out)
+    from lio.metrics import armse_2d_yaw_aligned
+
+    assert set(result) == {"ate_m", "rte_m", "ale_m", "length_m", "duration_s", "armse_m"}
+    assert result["armse_m"] == pytest.approx(armse_2d_yaw_aligned(t_est, p_est, t_gt, p_gt), rel=1e-7)
+    assert result["armse_m"] > 0.001
+
 
 def test_ground_truth_against_itself_scores_zero_via_python_m(tmp_path):
     from lio.trajectory import Trajectory, write_tum

@@ -620,3 +620,24 @@ def test_fixed_lag_static_init_and_long_walk():
     R = Rotation.from_quat(s.q_wb_xyzw).as_matrix()
     tilt = np.degrees(np.arccos(np.clip(np.sum(R_gt[:, 2, :] * R[:, 2, :], axis=1), -1, 1)))
     assert np.sqrt(np.mean(tilt**2)) < 0.5
+
+
+def test_zero_velocity_factors_at_stance_keyframes(walk, batch_result):
+    """One prior V(k) = 0 per keyframe whose sample is in stance (the initial rest and the stop at
+    32.6-36.1 s); the velocity inside the stop is then held to a few mm/s."""
+    from filter.frontend import prepare_imu
+    from filter.zupt import ZuptConfig, detect_stance
+
+    seq, _ = walk
+    zupt = ZuptConfig(mode="on", threshold=1.0e3)
+    res = run_smoother(seq, _oracle(seq), SmootherConfig(marginals=True, zupt=zupt), mode="batch")
+    assert res.ok, res.status
+    k = np.rint((res.t_s - seq.imu.t_s[0]) * seq.imu_rate_hz).astype(int)
+    n_stance = int(detect_stance(prepare_imu(seq), zupt)[k].sum())
+    assert res.counters["zupt_factors"] == n_stance > 40
+    assert batch_result.counters["zupt_factors"] == 0
+    assert res.counters["factors"] == batch_result.counters["factors"] + n_stance
+    stop = (res.t_s > 33.1) & (res.t_s < 35.6)
+    assert np.abs(res.v_w_m_s[stop]).max() < 0.01
+    lag = run_smoother(seq, _oracle(seq), SmootherConfig(zupt=zupt), mode="fixed_lag")
+    assert lag.ok and lag.counters["zupt_factors"] == n_stance

@@ -1,0 +1,115 @@
+"""Zero-velocity updates: a stance detector over short IMU windows and the rule that switches it on.
+
+docs/architecture.md, section Zero-velocity updates. A foot-mounted IMU is still for a few tenths of
+a second at every step; an INS that knows when restores its velocity, and with it its position drift,
+to the noise of the detector (Foxlin 2005; Skog et al. 2010, the OpenShoe / PyShoe detectors).
+
+Statistics over a window of ``W`` samples ``k .. k + W - 1`` (body frame, specific force ``a``,
+angular rate ``w``, ``g`` the gravity magnitude, ``a_bar`` the window's mean specific force)::
+
+    SHOE  T = (1/W) sum_k [ |a_k - g a_bar / |a_bar||^2 / sigma_a^2 + |w_k|^2 / sigma_w^2 ]
+    ARED  T = (1/W) sum_k |w_k|^2 / sigma_w^2
+
+A window is still when ``T < threshold`` (gamma); a sample is in stance when any window holding it is
+still (OpenShoe's rule), and never when it is a gap sample or a window holding it touches a gap. With
+``min_stance_samples`` shorter stance runs are dropped. The statistics scale as ``1 / sigma^2``: a
+threshold belongs to its ``sigma_acc_m_s2`` / ``sigma_gyro_rad_s`` (PyShoe tuned its thresholds with
+``sigma_a = 0.00098``, ``sigma_w = 8.73e-5``; with this module's defaults ``0.01`` / ``0.1 deg/s`` the
+same stance needs a threshold some 100-400x smaller).
+
+The EKF (:mod:`filter.ekf`) applies ``h = v_w`` at every stance clone, the smoother
+(:mod:`filter.smoother`) a prior ``V(k) = 0`` at every stance keyframe; both read the section ``zupt:``
+inside ``ekf:`` / ``smoother:`` with the same keys (:class:`ZuptConfig`).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import numpy as np
+
+from filter.frontend import ImuStream
+from lio.config import NonNegativeInt, PositiveFloat, PositiveInt, lio_config
+from lio.data.sequence import Sequence
+
+__all__ = ["ZuptConfig", "zupt_enabled", "stance_statistic", "detect_stance"]
+
+_DEG = math.pi / 180.0
+
+
+@lio_config
+class ZuptConfig:
+    """Zero-velocity detection and its measurement (YAML section ``zupt`` of ``ekf`` and ``smoother``)."""
+
+    mode: Literal["auto", "on", "off"] = "auto"
+    """``auto``: on for foot-mounted IMUs (:func:`zupt_enabled`)."""
+    detector: Literal["shoe", "ared"] = "shoe"
+    window_samples: PositiveInt = 5
+    """W: samples per detector window (PyShoe: 5 at 200 Hz)."""
+    threshold: PositiveFloat = 5.0e4
+    """gamma: a window is still when its statistic is below this (depends on the two sigmas). 5e4: the best
+    of 1e4-1e5 for the EKF on the PyShoe validation trials (imu noise consumer x10)."""
+    sigma_acc_m_s2: PositiveFloat = 0.01
+    sigma_gyro_rad_s: PositiveFloat = 0.1 * _DEG
+    meas_sigma_m_s: PositiveFloat = 0.01
+    """Noise of the zero-velocity measurement, per axis."""
+    min_stance_samples: NonNegativeInt = 0
+    """Stance runs shorter than this are dropped (0: keep all)."""
+
+
+def zupt_enabled(seq: Sequence, cfg: ZuptConfig) -> bool:
+    """Whether zero-velocity updates run on ``seq``: ``on`` / ``off``, or ``auto``: a foot-mounted IMU
+    (attribute ``imu_mounting == "foot"``, or a PyShoe recording)."""
+    if cfg.mode != "auto":
+        return cfg.mode == "on"
+    attrs = seq.attrs or {}
+    return (
+        str(attrs.get("imu_mounting", "")).lower() == "foot"
+        or str(attrs.get("dataset", "")).lower() == "pyshoe"
+        or str(seq.source).lower().startswith("pyshoe")
+    )
+
+
+def stance_statistic(
+    gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, cfg: ZuptConfig, gravity_m_s2: float = 9.81
+) -> np.ndarray:
+    """The detector statistic ``T`` (N - W + 1,) of every window ``k .. k + W - 1`` (module docstring)."""
+    W = int(cfg.window_samples)
+    gw = np.lib.stride_tricks.sliding_window_view(np.asarray(gyro_rad_s, float), W, axis=0)  # (M, 3, W)
+    T = np.einsum("miw,miw->m", gw, gw) / (W * cfg.sigma_gyro_rad_s**2)
+    if cfg.detector == "ared":
+        return T
+    aw = np.lib.stride_tricks.sliding_window_view(np.asarray(acc_m_s2, float), W, axis=0)
+    a_bar = aw.mean(axis=2)
+    u = a_bar / np.maximum(np.linalg.norm(a_bar, axis=1, keepdims=True), 1e-12)
+    d = aw - gravity_m_s2 * u[:, :, None]
+    return T + np.einsum("miw,miw->m", d, d) / (W * cfg.sigma_acc_m_s2**2)
+
+
+def detect_stance(imu: ImuStream, cfg: ZuptConfig, gravity_m_s2: float = 9.81) -> np.ndarray:
+    """(N,) bool: sample in stance (any still window holds it, no window holding it touches a gap)."""
+    n, W = len(imu), int(cfg.window_samples)
+    if n < W:
+        return np.zeros(n, dtype=bool)
+    T = stance_statistic(imu.gyro_rad_s, imu.acc_m_s2, cfg, gravity_m_s2)
+    starts = np.arange(T.shape[0])
+    still = (T < cfg.threshold) & (imu.gap_samples(starts, starts + W - 1) == 0)
+    # sample k is held by the windows starting at k - W + 1 .. k
+    padded = np.concatenate([np.zeros(W - 1, dtype=bool), still, np.zeros(W - 1, dtype=bool)])
+    stance = np.asarray(np.lib.stride_tricks.sliding_window_view(padded, W).any(axis=1))[:n]
+    stance &= ~imu.gap
+    if cfg.min_stance_samples > 1:
+        stance = _drop_short_runs(stance, int(cfg.min_stance_samples))
+    return stance
+
+
+def _drop_short_runs(mask: np.ndarray, min_len: int) -> np.ndarray:
+    """``mask`` with its true runs shorter than ``min_len`` cleared."""
+    d = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
+    starts, stops = np.nonzero(d == 1)[0], np.nonzero(d == -1)[0]
+    lengths = stops - starts
+    keep = np.zeros(mask.shape[0] + 1, dtype=np.int64)
+    np.add.at(keep, starts[lengths >= min_len], 1)
+    np.add.at(keep, stops[lengths >= min_len], -1)
+    return np.cumsum(keep)[:-1] > 0
