@@ -51,6 +51,7 @@ from filter.ekf import EkfConfig, run_ekf  # noqa: E402
 from filter.frontend import ImuConfig  # noqa: E402
 from filter.smoother import SmootherConfig, run_smoother  # noqa: E402
 from filter.sources import OracleSource  # noqa: E402
+from filter.zupt import ZuptConfig  # noqa: E402
 from lio.data.converters import convert  # noqa: E402
 from lio.data.sequence import read_sequence  # noqa: E402
 from lio.metrics import score_trajectory  # noqa: E402
@@ -72,6 +73,8 @@ BOUNDS = {
     "2017-11-22-11-35-59": (0.47, 0.36, 0.24),
 }
 CASES = [("euroc", n) for n in EUROC_SEQS] + [("pyshoe", n) for n in PYSHOE_TRIALS]
+#: The oracle-fusion bounds above are for the oracle alone (the PyShoe trials would get ZUPTs by ``auto``).
+NO_ZUPT = ZuptConfig(mode="off")
 
 
 class PairedOracle(OracleSource):
@@ -127,13 +130,17 @@ def _ate(t, p, seq) -> float:
 
 def _ekf(seq, dataset):
     r = run_ekf(
-        seq, PairedOracle(seq), EkfConfig(imu=ImuConfig(noise=PRESET[dataset]), meas_cov_scale=1.0, update_rate_hz=10.0)
+        seq,
+        PairedOracle(seq),
+        EkfConfig(imu=ImuConfig(noise=PRESET[dataset]), meas_cov_scale=1.0, update_rate_hz=10.0, zupt=NO_ZUPT),
     )
     return r, _ate(r.t_s, r.p_w_m, seq)
 
 
 def _smoother(seq, dataset, mode):
-    r = run_smoother(seq, PairedOracle(seq), SmootherConfig(imu=ImuConfig(noise=PRESET[dataset])), mode=mode)
+    r = run_smoother(
+        seq, PairedOracle(seq), SmootherConfig(imu=ImuConfig(noise=PRESET[dataset]), zupt=NO_ZUPT), mode=mode
+    )
     return r, _ate(r.t_s, r.p_w_m, seq)
 
 
@@ -235,7 +242,6 @@ def test_pure_zupt_ins_on_pyshoe_walks(tmp_path):
     0.040 m) against the files' best published ZUPT-INS 0.034 / 0.033 m (each threshold tuned on the
     trial's own ground truth). Bounds ~1.5x measured."""
     need_real_data(PYSHOE)
-    from filter.zupt import ZuptConfig
     from lio.metrics import armse_2d_yaw_aligned
 
     src = link_sources(tmp_path / "src", [PYSHOE / f"{n}.mat" for n in ZUPT_TRIALS])
