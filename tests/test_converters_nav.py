@@ -570,17 +570,17 @@ def test_pyshoe_frames_orientation_and_yaw_fit(tmp_path, labels):
 
 
 def test_pyshoe_records_vn100_noise_and_foot_mounting(tmp_path):
-    """VN-100 datasheet white noise (0.0035 deg/s/sqrt(Hz), 0.14 mg/sqrt(Hz)); bias random walks: the
-    consumer preset's, said in the source."""
+    """The PyShoe INS's process noise (0.5 deg/s, 0.5 m/s^2 per 200 Hz sample) as white-noise densities;
+    bias random walks: the consumer preset's, said in the source."""
     write_pyshoe_mat(tmp_path / "t.mat")
     seq = read_sequence(convert("pyshoe", tmp_path / "t.mat", tmp_path / "out", progress=False) / "t.h5")
     noise = seq.attrs["imu_noise"]
-    assert noise["gyro_noise_density_rad_s_sqrthz"] == pytest.approx(np.radians(0.0035), rel=1e-9)
-    assert noise["acc_noise_density_m_s2_sqrthz"] == pytest.approx(0.14e-3 * 9.80665, rel=1e-9)
+    assert noise["gyro_noise_density_rad_s_sqrthz"] == pytest.approx(np.radians(0.5) / np.sqrt(200.0), rel=1e-9)
+    assert noise["acc_noise_density_m_s2_sqrthz"] == pytest.approx(0.5 / np.sqrt(200.0), rel=1e-9)
     consumer = IMU_NOISE_PRESETS["consumer"]
     assert noise["gyro_bias_rw_rad_s2_sqrthz"] == consumer.gyro_bias_rw_rad_s2_sqrthz
     assert noise["acc_bias_rw_m_s3_sqrthz"] == consumer.acc_bias_rw_m_s3_sqrthz
-    assert "VN-100" in noise["source"] and "not published" in noise["source"]
+    assert "VN-100" in noise["source"] and "PyShoe" in noise["source"] and "consumer" in noise["source"]
     assert seq.attrs["imu_mounting"] == "foot"
 
 

@@ -34,6 +34,18 @@ SENSOR_NOISE: dict[str, tuple[float, float, float, float, str]] = {
         "VN-100, VectorNav datasheet (white noise); bias random walks not published: "
         "lio's 'consumer' preset (4e-5 rad/s^2/sqrt(Hz), 6e-4 m/s^3/sqrt(Hz))",
     ),
+    # The PyShoe data set's own zero-velocity-aided INS runs on these files with per-sample process
+    # noise 0.5 deg/s (gyro) and 0.5 m/s^2 (acc) at 200 Hz: densities 10x (gyro) and 26x (acc) the
+    # datasheet's, which cover the shocks of a foot-mounted sensor. With the oracle (0.1 m/s) on 6
+    # PyShoe trials the EKF's ATE with these is 0.13-1.6 m against 0.13-2.3 m with the datasheet x10.
+    "VN-100 foot-mounted (PyShoe)": (
+        0.5 * _DEG / math.sqrt(200.0),
+        0.5 / math.sqrt(200.0),
+        *VN100_BIAS_RW_FALLBACK,
+        "VN-100 on a foot: the PyShoe INS's process noise (0.5 deg/s, 0.5 m/s^2 per 200 Hz sample; the "
+        "datasheet's white noise is 6.1e-5 rad/s/sqrt(Hz), 1.37e-3 m/s^2/sqrt(Hz)); bias random walks: "
+        "lio's 'consumer' preset",
+    ),
 }
 
 

@@ -50,8 +50,10 @@ There is **no orientation ground truth**. The converter builds one, and says so:
    (2018-02-09-11-16-53, 2 cm of horizontal motion) has no usable strides and is flagged
    unreliable.
 
-Sensor noise (``imu_noise``): the VN-100 datasheet's white-noise densities; its bias random walks
-are not published and lio's ``consumer`` preset's are used (said in ``imu_noise.source``).
+Sensor noise (``imu_noise``): the process noise of the data set's own zero-velocity-aided INS
+(0.5 deg/s, 0.5 m/s^2 per 200 Hz sample: 10x and 26x the VN-100 datasheet's white noise, which a
+foot's shocks exceed); the bias random walks are not published and lio's ``consumer`` preset's are
+used (said in ``imu_noise.source``).
 ``imu_mounting`` is ``"foot"``.
 
 ``gt/p`` is the Vicon position of the foot marker (not of the IMU: a lever arm of some cm).
@@ -357,7 +359,7 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
         "tilt_at_rest_median_deg": round(float(np.median(tilt)), 4),
         "local_gravity_m_s2": round(g_local, 4),
         "imu_mounting": "foot",
-        "imu_noise": imu_noise_attr("VN-100"),
+        "imu_noise": imu_noise_attr("VN-100 foot-mounted (PyShoe)"),
     }
     err = _numeric(m, "trial_error", path, required=False)
     if err is not None and err.size == len(DETECTORS):
