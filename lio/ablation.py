@@ -330,6 +330,7 @@ class ModelResult:
     summary: str  # its lio evaluate summary.json, likewise
     total_length_m: float
     methods: dict[str, NormalisedErrors]
+    orientation: dict[str, str] = field(default_factory=dict)  # method -> gt / device / filter
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -337,6 +338,7 @@ class ModelResult:
             "summary": self.summary,
             "total_length_m": self.total_length_m,
             "methods": {m: e.to_json() for m, e in self.methods.items()},
+            "orientation": self.orientation,
         }
 
 
@@ -429,7 +431,11 @@ def run_ablation(
                 j.dataset.name, DatasetResult(str(j.dataset.dir), j.dataset.split, ev.sequences, ev.total_length_m)
             )
             entry.models[j.model.name] = ModelResult(
-                shown(ckpt), shown(ev_dir / "summary.json"), ev.total_length_m, {m: ev.methods[m] for m in methods}
+                shown(ckpt),
+                shown(ev_dir / "summary.json"),
+                ev.total_length_m,
+                {m: ev.methods[m] for m in methods},
+                {m: ev.orientation[m] for m in methods},
             )
         result = report.to_json()
         atomic_write_json(work / "ablation.json", result)
@@ -464,7 +470,18 @@ def ablation_table(result: dict[str, Any]) -> str:
             s = f"{100 * v:.2f}"
             cells.append(f"**{s}**" if best[c] is not None and v == best[c] and len(rows) > 1 else s)
         lines.append(f"| {r[0]} | {r[1]} | " + " | ".join(cells) + " |")
+    labels = ", ".join(f"{k}: {_orientation(result, k)}" for k in result["methods"])
+    lines += [
+        "",
+        f"Orientation of each method's network windows, every model (gt / device: given; filter: its own): {labels}",
+    ]
     return "\n".join(lines) + "\n"
+
+
+def _orientation(result: dict[str, Any], method: str) -> str:
+    """The orientation source of ``method``'s network windows (one ``filter_config`` serves every evaluation)."""
+    labels = {r.get("orientation", {}).get(method) for d in result["datasets"].values() for r in d["models"].values()}
+    return " / ".join(sorted(x for x in labels if x)) or "-"
 
 
 def write_radar_plots(folder: Path, result: dict[str, Any]) -> list[Path]:

@@ -318,6 +318,40 @@ def evaluate(
 
 
 @app.command()
+def calibrate(
+    data_dir: Path = typer.Argument(
+        ..., metavar="DATA_DIR", help="Canonical data set folder with splits.json; the split needs ground truth."
+    ),
+    checkpoint: Path = typer.Option(
+        ..., "--checkpoint", metavar="CKPT", help="Trained model: a .ckpt from lio train or a .pt from lio export."
+    ),
+    split: str = typer.Option("val", "--split", help="Which list of splits.json to fit on (train, val or test)."),
+    out: Path | None = typer.Option(
+        None, "--out", metavar="FILE.yaml", help="Write the network_calibration: section here (replaced if it exists)."
+    ),
+) -> None:
+    """Fit the network's covariance calibration on a split: a per-axis variance scale and a sigma floor.
+
+    Predicts the split's 1 s windows (ground-truth orientation, the paper's protocol), fits the per-axis
+    scale s_k = mean(e_k^2 / sigma_k^2) (the Gaussian maximum likelihood) and, where it lowers the NLL, a
+    sigma floor, and prints the NLL and the % of errors inside 1/2/3 sigma before and after (a Gaussian:
+    68.3 / 95.4 / 99.7; 3d: the Mahalanobis distance against the chi-square(3) quantiles). --out writes a
+    YAML with the network_calibration: section, to merge into (or pass as) the --config of lio filter /
+    evaluate; every network estimator then uses the calibrated covariance.
+    """
+    from lio.evaluation import calibrate as run_calibration
+    from lio.evaluation import calibration_table
+
+    fit = run_calibration(data_dir, checkpoint, split=split, out=out)
+    cal = fit.calibration
+    typer.echo(f"cov_scale {[round(s, 4) for s in cal.cov_scale]}, sigma_floor_m_s {cal.sigma_floor_m_s:.4g}")
+    for what, diag in (("before", fit.before), ("after", fit.after)):
+        typer.echo(f"\n{what}: " + "\n".join(calibration_table(diag.to_json())))
+    if out is not None:
+        typer.echo(f"wrote {out}", err=True)
+
+
+@app.command()
 def ablate(
     config: Path = typer.Argument(..., metavar="CONFIG.yaml", help="Experiment file (see configs/ablation.yaml)."),
     out: Path = typer.Option(Path("lio_ablate"), "--out", help="New output folder."),

@@ -46,6 +46,7 @@ class DemoReport:
     fused_beats_network_ate: bool
     best_fused: str
     timings_s: dict[str, float]
+    orientation: dict[str, str]  # method -> orientation source of its network windows (gt / filter)
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -58,6 +59,7 @@ class DemoReport:
             "fused_beats_network_ate": self.fused_beats_network_ate,
             "best_fused": self.best_fused,
             "timings_s": self.timings_s,
+            "orientation": self.orientation,
         }
 
     def summary_md(self) -> str:
@@ -68,7 +70,7 @@ class DemoReport:
             f"trained {self.model['epochs']} epochs on {self.sequences['train']} walks. Length-normalised errors "
             "(m per 100 m):",
             "",
-            *method_table(self.to_json()["test"], " x100"),
+            *method_table(self.to_json()["test"], self.orientation, " x100"),
             "",
         ]
         return "\n".join(lines)
@@ -163,6 +165,7 @@ def run_demo(
             fused_beats_network_ate=bool(ev.methods[best_fused].ate_norm < ev.methods["network"].ate_norm),
             best_fused=best_fused,
             timings_s={k: round(v, 1) for k, v in timings.items()},
+            orientation=ev.orientation,
         )
         atomic_write_json(work / "demo.json", report.to_json())
         atomic_write_text(work / "summary.md", report.summary_md())

@@ -42,6 +42,11 @@ class RunContext:
     seed: int = 0
     _predictions: list = field(default_factory=list, repr=False)  # [(NetworkOnlyResult, wall_s)] once made
 
+    def __post_init__(self) -> None:
+        # the one place where network outputs become measurements: every estimator sees the calibrated covariance
+        if self.net is not None:
+            self.net = self.net.calibrated(self.settings.network_calibration)
+
     def source(self) -> Any:
         """A fresh measurement source: the network (closed loop) or the ground-truth oracle."""
         from filter.sources import OracleSource
@@ -76,6 +81,7 @@ class NetworkEstimator:
     name: str = "network"
     needs_network = True  # window predictions of a network, integrated from the ground-truth start
     settings_section = None  # no measurement interval to match the network's windows
+    uses_filter_orientation = False  # its windows are cut with network_orientation_source (gt or device)
 
     def run(self, ctx: RunContext) -> EstimatorResult:
         r, wall_s = ctx.predictions()
@@ -89,6 +95,7 @@ class NetworkRtsEstimator:
     name: str = "network_rts"
     needs_network = True
     settings_section = None
+    uses_filter_orientation = False
 
     def run(self, ctx: RunContext) -> EstimatorResult:
         from filter.velocity_rts import run_velocity_rts
@@ -110,6 +117,7 @@ class EkfEstimator:
     name: str = "ekf"
     needs_network = False
     settings_section = "ekf"  # its window_s must be the network's window length
+    uses_filter_orientation = True  # closed loop: windows from its own attitude
 
     def run(self, ctx: RunContext) -> EstimatorResult:
         from filter.ekf import run_ekf
@@ -134,6 +142,7 @@ class SmootherEstimator:
     mode: str = "batch"
     needs_network = False
     settings_section = "smoother"
+    uses_filter_orientation = True
 
     def run(self, ctx: RunContext) -> EstimatorResult:
         from filter.smoother import run_smoother
@@ -156,3 +165,11 @@ ESTIMATORS: dict[str, Any] = {
         SmootherEstimator("smoother_fixed_lag", "fixed_lag"),
     )
 }
+
+
+def orientation_of(method: str, settings: FilterSettings) -> str:
+    """Where ``method``'s network windows take their orientation: ``gt`` or ``device`` (the network-only
+    estimators, ``settings.network_orientation_source``) or ``filter`` (its own estimate)."""
+    if ESTIMATORS[method].uses_filter_orientation:
+        return "filter"
+    return str(settings.network_orientation_source)

@@ -5,14 +5,23 @@ write ``<out>/<sequence>/<method>.tum`` and score ATE / RTE / ALE. Over the spli
 ``summary.json`` (``m_bar = sum_i m_i / sum_j L_j`` per method, plain ratios), ``summary.md`` (the
 paper's table layout, x100, plus per-sequence rows) and the CDFs of the per-point ATE and
 per-window RTE errors per method (the paper's Fig. 4 a-b) as ``cdf_ate.png`` / ``cdf_rte.png``.
+Every row names the orientation source of its network windows (``orientation``: ``gt`` / ``device``
+for the network-only estimators, ``filter`` for the EKF and the smoother). With a network,
+``summary.json`` holds the calibration diagnostics of its window predictions over the split
+(``network_calibration``: NLL, 1/2/3-sigma fractions; :mod:`lio.calibration`) and, per EKF run and
+pooled, its NIS and NEES (``consistency``).
+
+``lio calibrate`` (:func:`calibrate`) fits the network's calibration on a split.
 """
 
 from __future__ import annotations
 
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from lio.errors import LioError
 from lio.outputs import atomic_output_dir, atomic_write_json, atomic_write_text, check_new_output_dir
@@ -60,15 +69,114 @@ def _evaluate_one(job: dict[str, Any]) -> dict[str, Any]:
     for name, run in runs.items():
         write_tum(seq_out / f"{name}.tum", run.trajectory)
         errors[name] = error_samples(run.trajectory.t_s, run.trajectory.p_w_m, seq.gt.t_s, seq.gt.p_w_m)
-    return {"metrics": score_runs(seq, runs), "errors": errors}
+    metrics = score_runs(seq, runs)
+    consistency = {n: ekf_consistency(r.diagnostics, seq) for n, r in runs.items() if hasattr(r.diagnostics, "updates")}
+    if consistency:
+        metrics["consistency"] = consistency
+    out: dict[str, Any] = {"metrics": metrics, "errors": errors}
+    if net is not None:
+        out["net_errors"] = _network_errors(seq_file, seq, net, settings, runs)
+    return out
 
 
-def method_table(methods: dict[str, dict[str, float]], label_suffix: str = "") -> list[str]:
-    """Markdown rows ``| method | ATE | RTE | ALE |`` of length-normalised errors x100 (``summary.json``'s
-    ``methods``), in the order given."""
-    lines = [f"| method | ATE{label_suffix} | RTE{label_suffix} | ALE{label_suffix} |", "|---|---|---|---|"]
+def _network_errors(seq_file: Path, seq: Any, net: Any, settings: Any, runs: dict[str, Any]) -> tuple:
+    """The network-frame errors and covariances of the network's windows (as the estimators used them)."""
+    from lio.pipeline import NetworkOnlyResult, network_only
+
+    r = runs["network"].diagnostics if "network" in runs else None
+    if not isinstance(r, NetworkOnlyResult):
+        src = settings.network_orientation_source
+        r = network_only(seq_file, seq, net.calibrated(settings.network_calibration), orientation_source=src)
+    return r.errors_n()
+
+
+def ekf_consistency(r: Any, seq: Any) -> dict[str, Any]:
+    """An EKF run's (``filter.ekf.EkfResult``) mean NIS of accepted updates with its 95 % band, and the mean
+    NEES of position (3 dof; the estimate shifted to the ground truth at its first time, as the metrics do)
+    and of yaw (1 dof) against the ground truth."""
+    from lio.calibration import nees_mean, nis_summary
+    from lio.geometry import interpolate_positions, interpolate_rotations, yaw_rad
+
+    out = nis_summary(r.updates.nis, r.updates.accepted)
+    gt = seq.gt
+    inside = (r.t_s >= gt.t_s[0]) & (r.t_s <= gt.t_s[-1])
+    t = r.t_s[inside]
+    if len(t) == 0:
+        return {**out, "nees_pos_mean": None, "nees_yaw_mean": None, "nees_samples": 0}
+    p_gt = interpolate_positions(t, gt.t_s, gt.p_w_m)
+    e_p = r.p_w_m[inside] - r.p_w_m[inside][0] - (p_gt - p_gt[0])
+    yaw_gt = yaw_rad(interpolate_rotations(t, gt.t_s, gt.q_wb_xyzw).as_matrix())
+    e_yaw = np.angle(np.exp(1j * (yaw_rad(r.R_wb[inside]) - yaw_gt)))
+    var_yaw = r.sigma_yaw_rad[inside] ** 2
+    out["nees_pos_mean"] = _finite_or_none(nees_mean(e_p, r.cov_p_m2[inside]))
+    out["nees_yaw_mean"] = _finite_or_none(nees_mean(e_yaw[:, None], var_yaw[:, None, None]))
+    out["nees_samples"] = int(len(t))
+    return out
+
+
+def _finite_or_none(x: float) -> float | None:
+    return float(x) if np.isfinite(x) else None
+
+
+def pooled_consistency(per_sequence: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per EKF method over the split: the mean NIS of all accepted updates with the 95 % band for their count,
+    and the sample-weighted mean NEES."""
+    from lio.calibration import nis_pooled
+
+    out: dict[str, Any] = {}
+    for n in dict.fromkeys(n for s in per_sequence for n in s.get("consistency", {})):
+        rows = [s["consistency"][n] for s in per_sequence if n in s.get("consistency", {})]
+        nis_sum = sum(r["nis_mean"] * r["nis_count"] for r in rows if r["nis_count"])
+        out[n] = nis_pooled(nis_sum, sum(r["nis_count"] for r in rows))
+        for key in ("nees_pos_mean", "nees_yaw_mean"):
+            w = [(r[key], r["nees_samples"]) for r in rows if r.get(key) is not None]
+            n_w = sum(k for _, k in w)
+            out[n][key] = float(sum(v * k for v, k in w) / n_w) if n_w else None
+    return out
+
+
+def method_table(
+    methods: dict[str, dict[str, float]], orientation: dict[str, str], label_suffix: str = ""
+) -> list[str]:
+    """Markdown rows ``| method | orientation | ATE | RTE | ALE |`` of length-normalised errors x100
+    (``summary.json``'s ``methods``), in the order given; ``orientation`` names each method's orientation
+    source (:func:`lio.estimators.orientation_of`)."""
+    lines = [
+        f"| method | orientation | ATE{label_suffix} | RTE{label_suffix} | ALE{label_suffix} |",
+        "|---|---|---|---|---|",
+    ]
     for m, v in methods.items():
-        lines.append(f"| {m} | {100 * v['ate_norm']:.2f} | {100 * v['rte_norm']:.2f} | {100 * v['ale_norm']:.2f} |")
+        lines.append(
+            f"| {m} | {orientation[m]} | {100 * v['ate_norm']:.2f} | {100 * v['rte_norm']:.2f} | "
+            f"{100 * v['ale_norm']:.2f} |"
+        )
+    return lines
+
+
+def calibration_table(diag: dict[str, Any]) -> list[str]:
+    """Markdown rows of a :meth:`lio.calibration.CalibrationDiagnostics.to_json`: NLL and the % of errors
+    inside 1/2/3 sigma per axis and in 3-D (chi-square(3) quantiles), with the Gaussian's expectation."""
+    w = diag["within_1_2_3_sigma"]
+    lines = [f"NLL per dimension {diag['nll']:.3f} over {diag['windows']} windows", ""]
+    lines += ["| errors inside | 1 sigma | 2 sigma | 3 sigma |", "|---|---|---|---|"]
+    for k in ("x", "y", "z", "3d", "expected"):
+        lines.append(f"| {k} | " + " | ".join(f"{100 * f:.1f} %" for f in w[k]) + " |")
+    return lines
+
+
+def _consistency_lines(consistency: dict[str, Any]) -> list[str]:
+    lines = ["| method | mean NIS (3 dof) | 95 % band | updates | mean NEES position (3) | mean NEES yaw (1) |"]
+    lines.append("|---|---|---|---|---|---|")
+
+    def f(x: float | None) -> str:
+        return "-" if x is None else f"{x:.2f}"
+
+    for m, c in consistency.items():
+        band = "-" if c["nis_band95"] is None else f"{c['nis_band95'][0]:.2f} - {c['nis_band95'][1]:.2f}"
+        lines.append(
+            f"| {m} | {f(c['nis_mean'])} | {band} | {c['nis_count']} | {f(c['nees_pos_mean'])} | "
+            f"{f(c['nees_yaw_mean'])} |"
+        )
     return lines
 
 
@@ -77,8 +185,16 @@ def _table(summary: dict[str, Any], per_sequence: list[dict[str, Any]], methods:
         f"Length-normalised errors over {summary['sequences']} sequences, {summary['total_length_m']:.1f} m "
         "(m per 100 m: x100)",
         "",
-        *method_table({m: summary["methods"][m] for m in methods}),
+        *method_table({m: summary["methods"][m] for m in methods}, summary["orientation"]),
     ]
+    if summary.get("network_calibration"):
+        cal = summary["network_calibration"]
+        lines += ["", f"Network calibration on this split (orientation {cal['orientation']}; applied: "]
+        lines[-1] += f"cov_scale {cal['applied']['cov_scale']}, sigma_floor_m_s {cal['applied']['sigma_floor_m_s']}):"
+        lines += ["", *calibration_table(cal)]
+    if summary.get("consistency"):
+        lines += ["", "Filter consistency (accepted updates; NEES against the ground truth):", ""]
+        lines += _consistency_lines(summary["consistency"])
     lines += [
         "",
         "Per sequence (metres):",
@@ -102,7 +218,10 @@ class EvaluationReport:
     split: str
     total_length_m: float
     methods: dict[str, NormalisedErrors]
-    per_sequence: list[dict[str, Any]]  # each sequence's metrics.json (lio.pipeline.score_runs)
+    per_sequence: list[dict[str, Any]]  # each sequence's metrics.json (lio.pipeline.score_runs) + consistency
+    orientation: dict[str, str] = field(default_factory=dict)  # method -> gt / device / filter
+    network_calibration: dict[str, Any] | None = None  # applied calibration + its diagnostics on the split
+    consistency: dict[str, Any] = field(default_factory=dict)  # EKF method -> pooled NIS / NEES
 
     @property
     def sequences(self) -> int:
@@ -115,12 +234,18 @@ class EvaluationReport:
             "split": self.split,
             "total_length_m": self.total_length_m,
             "methods": {m: e.to_json() for m, e in self.methods.items()},
+            "orientation": self.orientation,
+            "network_calibration": self.network_calibration,
+            "consistency": self.consistency,
             "per_sequence": self.per_sequence,
         }
 
 
-def summarise(split: str, per_sequence: list[dict[str, Any]], methods: list[str]) -> EvaluationReport:
-    """Length-normalise the per-sequence errors of every method (:func:`lio.metrics.length_normalised`)."""
+def summarise(
+    split: str, per_sequence: list[dict[str, Any]], methods: list[str], orientation: dict[str, str] | None = None
+) -> EvaluationReport:
+    """Length-normalise the per-sequence errors of every method (:func:`lio.metrics.length_normalised`) and
+    pool the EKF consistency (:func:`pooled_consistency`)."""
     from lio.metrics import length_normalised
 
     scores = {}
@@ -130,7 +255,10 @@ def summarise(split: str, per_sequence: list[dict[str, Any]], methods: list[str]
             for s in per_sequence
         ]
         scores[m] = NormalisedErrors.from_dict(length_normalised(rows))
-    return EvaluationReport(split, float(sum(s["length_m"] for s in per_sequence)), scores, per_sequence)
+    total = float(sum(s["length_m"] for s in per_sequence))
+    return EvaluationReport(
+        split, total, scores, per_sequence, dict(orientation or {}), None, pooled_consistency(per_sequence)
+    )
 
 
 def evaluate(
@@ -158,10 +286,11 @@ def evaluate(
     check_new_output_dir(out)
     # fail on bad arguments, a bad checkpoint or a sequence that cannot be scored before spawning workers
     from lio.data.sequence import read_header
+    from lio.estimators import orientation_of
     from lio.pipeline import check_imu_rate, check_run_args, load_filter_settings, load_velocity_net
 
     check_run_args(list(methods), oracle=checkpoint is None, init=init)
-    load_filter_settings(None if config is None else Path(config), oracle=checkpoint is None)
+    settings = load_filter_settings(None if config is None else Path(config), oracle=checkpoint is None)
     net = load_velocity_net(checkpoint) if checkpoint is not None else None
     for f in files:
         head = read_header(f)
@@ -201,10 +330,76 @@ def evaluate(
                         results.append(fut.result())
                         bar.update()
         results.sort(key=lambda r: r["metrics"]["sequence"])
-        report = summarise(split, [r["metrics"] for r in results], list(methods))
+        orientation = {m: orientation_of(m, settings) for m in methods}
+        report = summarise(split, [r["metrics"] for r in results], list(methods), orientation)
+        if net is not None:
+            report.network_calibration = _calibration_summary(results, settings)
         summary = report.to_json()
         atomic_write_json(work / "summary.json", summary)
         atomic_write_text(work / "summary.md", _table(summary, report.per_sequence, list(methods)))
         for what, key in (("ATE", "ate"), ("RTE", "rte")):
             cdf_plot(work / f"cdf_{key}.png", {m: [r["errors"][m][key] for r in results] for m in methods}, what)
     return report
+
+
+def _calibration_summary(results: list[dict[str, Any]], settings: Any) -> dict[str, Any]:
+    """``summary.json``'s ``network_calibration``: the applied calibration and the diagnostics of the
+    network's windows (network frame, as the estimators used them) pooled over the split."""
+    from lio.calibration import diagnose
+
+    err = np.concatenate([r["net_errors"][0] for r in results])
+    cov = np.concatenate([r["net_errors"][1] for r in results])
+    cal = settings.network_calibration
+    return {
+        "orientation": str(settings.network_orientation_source),
+        "applied": {"cov_scale": list(cal.cov_scale), "sigma_floor_m_s": cal.sigma_floor_m_s},
+        **diagnose(err, cov).to_json(),
+    }
+
+
+# ------------------------------------------------------------------------------------------------
+# lio calibrate
+
+
+def calibrate(
+    data_dir: str | Path,
+    checkpoint: str | Path,
+    *,
+    split: str = "val",
+    out: str | Path | None = None,
+    progress: bool = True,
+) -> Any:
+    """``lio calibrate``: fit the network's covariance calibration (:func:`lio.calibration.fit_calibration`)
+    on the windows of ``split`` (the paper's protocol: ground-truth orientation, stride 10) and write it
+    to ``out`` as a ``network_calibration:`` section of a ``--config`` YAML; returns the fit."""
+    from tqdm import tqdm
+
+    from lio.calibration import fit_calibration
+    from lio.data.sequence import read_sequence
+    from lio.data.splits import split_files
+    from lio.pipeline import load_velocity_net, network_only
+
+    files = split_files(data_dir, split)
+    net = load_velocity_net(checkpoint)
+    errs, covs = [], []
+    for f in tqdm(files, desc=f"calibrate {split}", unit="seq", disable=not progress):
+        seq = read_sequence(f)
+        e, c = network_only(f, seq, net, orientation_source="gt").errors_n()
+        errs.append(e)
+        covs.append(c)
+    fit = fit_calibration(np.concatenate(errs), np.concatenate(covs))
+    if out is not None:
+        write_calibration_yaml(out, fit, f"{checkpoint} on split {split!r} of {data_dir}")
+    return fit
+
+
+def write_calibration_yaml(path: str | Path, fit: Any, what: str) -> Path:
+    """``path``: the ``network_calibration:`` section (mergeable into a ``--config`` file), NLL in a comment."""
+    import yaml
+
+    body = yaml.safe_dump({"network_calibration": fit.to_json()["network_calibration"]}, sort_keys=False)
+    head = (
+        f"# lio calibrate: {what}\n"
+        f"# NLL per dimension {fit.before.nll:.4f} -> {fit.after.nll:.4f} over {fit.before.windows} windows\n"
+    )
+    return atomic_write_text(path, head + body)

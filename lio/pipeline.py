@@ -18,12 +18,13 @@ velocities and covariances through a constant-velocity Kalman filter and RTS smo
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, cast
 
 import numpy as np
 
+from lio.calibration import NetworkCalibration
 from lio.data.sequence import Sequence
 from lio.data.windows import OrientationSource
 from lio.errors import LioError
@@ -45,6 +46,20 @@ class LoadedNet:
     predict: VelocityFn
     meta: dict[str, Any]
     path: Path
+    calibration: NetworkCalibration | None = None  # applied by predict (see calibrated)
+    raw_predict: VelocityFn | None = None  # predict without the calibration
+
+    def calibrated(self, cal: NetworkCalibration) -> LoadedNet:
+        """This network with its covariances calibrated by ``cal`` (replacing an earlier calibration)."""
+        raw = self.raw_predict or self.predict
+        if cal.identity:
+            return replace(self, predict=raw, calibration=None, raw_predict=None)
+
+        def predict(imu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            v, cov = raw(imu)
+            return v, cal.apply(cov)
+
+        return replace(self, predict=predict, calibration=cal, raw_predict=raw)
 
     @property
     def window_samples(self) -> int:
@@ -199,6 +214,15 @@ class NetworkOnlyResult:
     cov_w: np.ndarray  # (K, 3, 3) its covariance, world frame
     v_true_w_m_s: np.ndarray | None  # (K, 3) true window mean velocity where ground truth exists
     counters: dict[str, int] = field(default_factory=dict)  # usable_measurements' counts of the windows
+    v_n_m_s: np.ndarray | None = None  # (K, 3) the predictions in each window's network frame
+    cov_n: np.ndarray | None = None  # (K, 3, 3) their covariances, network frame
+    v_true_n_m_s: np.ndarray | None = None  # (K, 3) the learning targets, network frame
+
+    def errors_n(self) -> tuple[np.ndarray, np.ndarray]:
+        """Network-frame errors ``v - v_true`` (K, 3) and covariances (K, 3, 3) of the used windows."""
+        if self.v_n_m_s is None or self.cov_n is None or self.v_true_n_m_s is None:
+            raise LioError("these network predictions carry no network-frame targets", field="v_true_n_m_s")
+        return self.v_n_m_s - self.v_true_n_m_s, self.cov_n
 
 
 def usable_measurements(v: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, dict[str, int]]:
@@ -264,13 +288,14 @@ def network_only(
             field="network",
         )
     Rz = rot_z(b["yaw0"][keep])
-    v_w = np.einsum("bij,bj->bi", Rz, v_n[keep])
-    cov_w = Rz @ cov_n[keep] @ np.swapaxes(Rz, 1, 2)
-    v_true = np.einsum("bij,bj->bi", Rz, b["v_mean"][keep].astype(np.float64))
+    v_n, cov_n, v_true_n = v_n[keep], cov_n[keep], b["v_mean"][keep].astype(np.float64)
+    v_w = np.einsum("bij,bj->bi", Rz, v_n)
+    cov_w = Rz @ cov_n @ np.swapaxes(Rz, 1, 2)
+    v_true = np.einsum("bij,bj->bi", Rz, v_true_n)
     t_c = seq.imu.t_s[b["start"][keep]] + 0.5 * window_s
     p0 = np.array([np.interp(t_c[0], seq.gt.t_s, seq.gt.p_w_m[:, k]) for k in range(3)])
     traj = integrate_velocity(t_c, v_w, p0)
-    return NetworkOnlyResult(traj, t_c, v_w, cov_w, v_true, counters)
+    return NetworkOnlyResult(traj, t_c, v_w, cov_w, v_true, counters, v_n, cov_n, v_true_n)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -281,18 +306,26 @@ METHODS = tuple(ESTIMATORS)
 NETWORK_METHODS = tuple(m for m, e in ESTIMATORS.items() if e.needs_network)
 
 
+#: The top-level keys of the ``--config`` YAML.
+SETTINGS_KEYS = ("ekf", "smoother", "velocity_rts", "network_orientation_source", "network_calibration")
+
+
 @dataclass(frozen=True)
 class FilterSettings:
-    """``lio filter --config``: the estimators' settings (YAML sections ``ekf``, ``smoother``, ``velocity_rts``)."""
+    """``lio filter --config``: the estimators' settings (YAML sections ``ekf``, ``smoother``, ``velocity_rts``,
+    ``network_calibration``; the key ``network_orientation_source``)."""
 
     ekf: Any = None  # filter.ekf.EkfConfig
     smoother: Any = None  # filter.smoother.SmootherConfig
     network_orientation_source: OrientationSource = "gt"  # windows of the network-only estimators: "gt" or "device"
     velocity_rts: Any = None  # filter.velocity_rts.VelocityRtsConfig (network_rts)
+    network_calibration: NetworkCalibration = field(default_factory=NetworkCalibration)  # every network estimator
 
 
 def load_filter_settings(path: Path | None, *, oracle: bool) -> FilterSettings:
-    """Defaults, or a YAML file with optional ``ekf:``/``smoother:``/``velocity_rts:`` mappings of config fields.
+    """Defaults, or a YAML file with optional ``ekf:``/``smoother:``/``velocity_rts:`` mappings of config fields,
+    ``network_calibration:`` (:class:`lio.calibration.NetworkCalibration`, as ``lio calibrate`` writes it) and
+    ``network_orientation_source``.
 
     With the oracle (independent white noise per measurement) the measurement covariance is used
     as reported (``meas_cov_scale = 1``) and the EKF runs open loop (all oracle calls batched; the
@@ -307,16 +340,15 @@ def load_filter_settings(path: Path | None, *, oracle: bool) -> FilterSettings:
     from lio.config import from_dict, load_yaml
 
     doc = load_yaml(path) if path is not None else {}
-    unknown = set(doc) - {"ekf", "smoother", "velocity_rts", "network_orientation_source"}
+    unknown = set(doc) - set(SETTINGS_KEYS)
     if unknown:
-        raise LioError(
-            "unknown key (known: ekf, smoother, velocity_rts, network_orientation_source)",
-            path=path,
-            field=sorted(unknown)[0],
-        )
+        raise LioError(f"unknown key (known: {', '.join(SETTINGS_KEYS)})", path=path, field=sorted(unknown)[0])
     ekf = from_dict(EkfConfig, doc.get("ekf") or {}, where="ekf", path=path)
     smoother = from_dict(SmootherConfig, doc.get("smoother") or {}, where="smoother", path=path)
     velocity_rts = from_dict(VelocityRtsConfig, doc.get("velocity_rts") or {}, where="velocity_rts", path=path)
+    calibration = from_dict(
+        NetworkCalibration, doc.get("network_calibration") or {}, where="network_calibration", path=path
+    )
     if oracle and "meas_cov_scale" not in (doc.get("ekf") or {}):
         ekf = dc_replace(ekf, meas_cov_scale=1.0)
     if oracle and "loop" not in (doc.get("ekf") or {}):
@@ -325,7 +357,7 @@ def load_filter_settings(path: Path | None, *, oracle: bool) -> FilterSettings:
     src = doc.get("network_orientation_source", "gt")
     if src not in ("gt", "device"):
         raise LioError(f"must be 'gt' or 'device', got {src!r}", path=path, field="network_orientation_source")
-    return FilterSettings(ekf, smoother, cast(OrientationSource, src), velocity_rts)
+    return FilterSettings(ekf, smoother, cast(OrientationSource, src), velocity_rts, calibration)
 
 
 def run_methods(

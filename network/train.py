@@ -4,7 +4,9 @@
 ``trainer``), trains, and writes into the run folder::
 
     config.yaml              the resolved configuration
-    checkpoints/best.ckpt    lowest validation loss (NLL once the NLL phase started, else MSE)
+    checkpoints/best.ckpt    lowest validation NLL after the closed-form per-axis variance scale
+                             (``val_nll_cal``; ``optim.best_checkpoint: nll`` for the raw NLL), or MSE
+                             without an NLL phase
     checkpoints/last.ckpt    every ``optim.checkpoint_every_n_steps`` steps and at the end (resume point)
     logs/version_K/metrics.csv  CSVLogger output per session (losses, val ATE of integrated windows, lr)
 
@@ -19,13 +21,14 @@ from __future__ import annotations
 import math
 from dataclasses import field, replace
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import lightning as L
 import numpy as np
 import torch
 from pydantic import Field
 
+from lio.calibration import calibrate_cov, closed_form_scale, gaussian_nll
 from lio.config import (
     NonNegativeFloat,
     NonNegativeInt,
@@ -41,6 +44,7 @@ from lio.geometry import rot_z
 from lio.metrics import MetricOptions, ate_m
 from lio.outputs import atomic_write_text
 from network.data import DataConfig, WindowDataModule
+from network.heads import covariance
 from network.losses import loss_for_epoch, mse_loss, nll_loss
 from network.registry import build_model, get_config
 
@@ -66,6 +70,10 @@ class OptimConfig:
     checkpoint_every_n_steps: PositiveInt = 100
     limit_train_batches: PositiveInt | None = None  # for quick experiments; None = whole epoch
     limit_val_batches: PositiveInt | None = None
+    best_checkpoint: Literal["nll_calibrated", "nll"] = "nll_calibrated"
+    """What ``best.ckpt`` minimises in a run with an NLL phase: the validation NLL after the per-axis
+    variance scale fitted on the validation windows themselves (``lio calibrate``'s closed form; the
+    network is used calibrated), or the raw NLL, which prefers over-confident epochs on small data."""
 
 
 @lio_config
@@ -90,7 +98,15 @@ class TrainConfig:
 
     @property
     def monitor(self) -> str:
+        """The learning-rate scheduler's metric."""
         return "val_nll" if self.optim.nll_start_epoch < self.optim.max_epochs else "val_mse"
+
+    @property
+    def checkpoint_monitor(self) -> str:
+        """``best.ckpt``'s metric (see ``OptimConfig.best_checkpoint``)."""
+        if self.monitor == "val_nll" and self.optim.best_checkpoint == "nll_calibrated":
+            return "val_nll_cal"
+        return self.monitor
 
 
 def load_train_config(path: str | Path, *, data: Path | None = None, max_epochs: int | None = None) -> TrainConfig:
@@ -139,16 +155,24 @@ class VelocityModule(L.LightningModule):
         self.log("val_nll", nll_loss(out, batch["v_mean"]), prog_bar=True, batch_size=n, sync_dist=True)
         self._val_rows.append(
             {k: batch[k].cpu().numpy() for k in ("seq", "start", "yaw0", "v_mean")}
-            | {"v_pred": out["v_mean"].detach().cpu().numpy()}
+            | {
+                "v_pred": out["v_mean"].detach().cpu().numpy(),
+                "cov": covariance(out).detach().cpu().numpy().astype(np.float64),
+            }
         )
 
     def on_validation_epoch_end(self) -> None:
-        """Val ATE of integrated windows: per val sequence, integrate predicted vs true mean velocities
-        (rotated back to the world by each window's yaw) over the window stride; length-weighted mean."""
+        """``val_nll_cal``: the NLL after the closed-form per-axis variance scale of these windows
+        (:mod:`lio.calibration`). Val ATE of integrated windows: per val sequence, integrate predicted vs
+        true mean velocities (rotated back to the world by each window's yaw) over the window stride;
+        length-weighted mean."""
         if not self._val_rows:
             return
         rows = {k: np.concatenate([r[k] for r in self._val_rows]) for k in self._val_rows[0]}
         self._val_rows.clear()
+        err = rows["v_pred"].astype(np.float64) - rows["v_mean"]
+        cal_cov = calibrate_cov(rows["cov"], closed_form_scale(err, rows["cov"]))
+        self.log("val_nll_cal", gaussian_nll(err, cal_cov), prog_bar=True, sync_dist=True)
         dm: WindowDataModule = self.trainer.datamodule  # type: ignore[attr-defined]
         rate_hz = dm.datasets()[1].imu_rate_hz
         assert rate_hz is not None  # set by the dataset's first sequence
@@ -295,7 +319,12 @@ def _fit(
         atomic_write_text(out / "config.yaml", yaml.safe_dump(to_dict(cfg), sort_keys=False))
     ckpt_dir = out / "checkpoints"
     best = ModelCheckpoint(
-        dirpath=ckpt_dir, filename="best", monitor=cfg.monitor, mode="min", save_top_k=1, enable_version_counter=False
+        dirpath=ckpt_dir,
+        filename="best",
+        monitor=cfg.checkpoint_monitor,
+        mode="min",
+        save_top_k=1,
+        enable_version_counter=False,
     )
     last = ModelCheckpoint(
         dirpath=ckpt_dir,
