@@ -242,3 +242,22 @@ def test_evaluate_summary_has_calibration_consistency_and_orientation(tmp_path, 
     assert set(per_seq) >= {"nis_mean", "nis_count", "nis_band95", "nees_pos_mean", "nees_yaw_mean"}
     md = (out / "summary.md").read_text()
     assert "| network | device |" in md and "| ekf | filter |" in md and "3d" in md and "mean NIS" in md
+
+
+def test_tables_name_the_orientation_source_of_every_method():
+    from lio.ablation import ablation_table
+    from lio.evaluation import method_table
+
+    errors = {"ate_norm": 0.05, "rte_norm": 0.2, "ale_norm": 0.03}
+    rows = method_table({"network": errors, "ekf": errors}, {"network": "device", "ekf": "filter"})
+    assert rows[0].startswith("| method | orientation |")
+    assert rows[2].startswith("| network | device | 5.00 |") and rows[3].startswith("| ekf | filter | 5.00 |")
+    model = {"methods": {"network": errors, "ekf": errors}, "orientation": {"network": "gt", "ekf": "filter"}}
+    result = {
+        "methods": ["network", "ekf"],
+        "models": ["m"],
+        "datasets": {
+            "sim": {"split": "test", "sequences": 1, "total_length_m": 10.0, "dir": "d", "models": {"m": model}}
+        },
+    }
+    assert "network: gt, ekf: filter" in ablation_table(result)
