@@ -189,8 +189,10 @@ def _table(summary: dict[str, Any], per_sequence: list[dict[str, Any]], methods:
     ]
     if summary.get("network_calibration"):
         cal = summary["network_calibration"]
-        lines += ["", f"Network calibration on this split (orientation {cal['orientation']}; applied: "]
-        lines[-1] += f"cov_scale {cal['applied']['cov_scale']}, sigma_floor_m_s {cal['applied']['sigma_floor_m_s']}):"
+        scale = ", ".join(f"{x:.3g}" for x in cal["applied"]["cov_scale"])
+        floor = cal["applied"]["sigma_floor_m_s"]
+        lines += ["", f"Network calibration on this split (windows with {cal['orientation']} orientation; applied: "]
+        lines[-1] += f"cov_scale [{scale}], sigma_floor_m_s {floor:.3g}):"
         lines += ["", *calibration_table(cal)]
     if summary.get("consistency"):
         lines += ["", "Filter consistency (accepted updates; NEES against the ground truth):", ""]
