@@ -177,14 +177,6 @@ def fit_calibration(
     return CalibrationFit(cal, diagnose(err, cov), diagnose(err, cal.apply(cov)))
 
 
-def calibrated_nll_diag(err: np.ndarray, var: np.ndarray) -> float:
-    """The NLL per dimension of errors ``err`` (N, 3) under diagonal variances ``var`` (N, 3) after the
-    closed-form scale: ``mean_k 0.5 (1 + log s_k + mean_n log var_nk)``."""
-    err, var = np.asarray(err, dtype=np.float64), np.asarray(var, dtype=np.float64)
-    s = np.mean(err**2 / var, axis=0)
-    return float(np.mean(0.5 * (1.0 + np.log(s) + np.mean(np.log(var), axis=0))))
-
-
 # ------------------------------------------------------------------------------------------------
 # Filter consistency
 
