@@ -318,6 +318,93 @@ def evaluate(
 
 
 @app.command()
+def tune(
+    data_dir: Path = typer.Argument(
+        ...,
+        metavar="DATA_DIR",
+        help="Canonical data set folder with splits.json; the split's sequences need ground truth.",
+    ),
+    checkpoint: Path | None = typer.Option(
+        None, "--checkpoint", metavar="CKPT", help="Trained model: a .ckpt from lio train or a .pt from lio export."
+    ),
+    oracle: float | None = typer.Option(
+        None, "--oracle", metavar="SIGMA", help="No network: ground-truth mean velocity + white noise of SIGMA m/s."
+    ),
+    split: str = typer.Option(
+        "val", "--split", help="The split the trials are scored on (train or val; see --allow-test)."
+    ),
+    trials: int = typer.Option(
+        30, "--trials", min=1, help="Complete trials the study holds when done (a rerun adds more)."
+    ),
+    methods: str = typer.Option("ekf", "--methods", help="Comma list of the estimators tuned and scored together."),
+    objective: str = typer.Option(
+        "ate", "--objective", help="ate: length-normalised ATE; ate+rte: ATE + RTE (mean over the methods)."
+    ),
+    space: Path | None = typer.Option(
+        None,
+        "--space",
+        help="Search space YAML (method -> list of {path, kind, low, high | choices}); replaces the lists of the "
+        "methods it names in configs/tune/default.yaml.",
+    ),
+    config: Path | None = typer.Option(None, "--config", help="Base config (" + _FILTER_CONFIG_HELP + ")"),
+    out: Path = typer.Option(Path("lio_tune"), "--out", help="Output folder: new, or an earlier run of this study."),
+    workers: int = typer.Option(2, "--workers", min=1, help="Parallel worker processes (one sequence each)."),
+    init: str = typer.Option("gt", "--init", help="Filter start: gt, static or device (see lio filter --help)."),
+    seed: int = typer.Option(0, help="Seed of the sampler and of the oracle's noise (sequence i uses seed + i)."),
+    storage: str | None = typer.Option(
+        None,
+        "--storage",
+        metavar="URL",
+        help="Shared optuna RDB storage (e.g. postgresql://host/db) for one study run from several machines "
+        "[default: sqlite in OUT/study.db].",
+    ),
+    study_name: str | None = typer.Option(None, "--study-name", help="Study name in the storage [default: lio_tune]."),
+    allow_test: bool = typer.Option(False, "--allow-test", help="Allow --split test (its score is then no test)."),
+) -> None:
+    """Search the estimators' settings (optuna, TPE) that minimise the normalised ATE on one split.
+
+    Each trial sets values at the dotted config paths of the search space (default: configs/tune/default.yaml;
+    e.g. ekf.imu.noise_scale, ekf.meas_cov_scale, ekf.update_rate_hz, ekf.gate_chi2, smoother.imu.noise_scale;
+    any config field can be added by its path), runs the methods on every sequence of the split in parallel
+    and scores sum(ATE) / sum(length); a diverged or failed run costs an error as long as its path. Trial 0
+    is the base config. Writes OUT/tuned.yaml (the base config plus the best values: lio filter / evaluate
+    --config tuned.yaml), tuning.json (every trial, the best, the baseline) and tuning.png. Rerunning the same
+    command continues the study in OUT up to --trials. Tune on val, then report lio evaluate on test.
+    """
+    from lio.tuning import tune as run_tune
+
+    chosen = [m.strip() for m in methods.split(",") if m.strip()]
+    report = run_tune(
+        data_dir,
+        out,
+        methods=chosen,
+        checkpoint=checkpoint,
+        oracle_sigma_m_s=oracle,
+        split=split,
+        trials=trials,
+        objective=objective,
+        space=space,
+        config=config,
+        workers=workers,
+        init=init,
+        seed=seed,
+        storage=storage,
+        study_name=study_name,
+        allow_test=allow_test,
+        log=lambda m: typer.echo(m, err=True),
+    )
+    best, base = report.best, report.summary["baseline"]
+    typer.echo(
+        f"best: trial {best['number']} of {report.summary['complete_trials']}, {objective} = {best['value']:.6g}"
+    )
+    if base is not None:
+        typer.echo(f"base config (trial {base['number']}): {objective} = {base['value']:.6g}")
+    for path, value in best["params"].items():
+        typer.echo(f"  {path}: {value:.6g}" if isinstance(value, float) else f"  {path}: {value}")
+    typer.echo(f"outputs in {report.out}/: tuned.yaml, tuning.json, tuning.png", err=True)
+
+
+@app.command()
 def ablate(
     config: Path = typer.Argument(..., metavar="CONFIG.yaml", help="Experiment file (see configs/ablation.yaml)."),
     out: Path = typer.Option(Path("lio_ablate"), "--out", help="New output folder."),

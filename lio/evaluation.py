@@ -9,6 +9,7 @@ per-window RTE errors per method (the paper's Fig. 4 a-b) as ``cdf_ate.png`` / `
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +21,54 @@ from lio.plots import cdf_plot
 from lio.results import NormalisedErrors
 
 _NET_CACHE: dict[str, Any] = {}
+
+
+def _one_thread_per_worker() -> None:
+    """Worker initialiser: one OpenMP / BLAS / torch thread (the worker processes are the parallelism)."""
+    import os
+
+    from threadpoolctl import threadpool_limits
+
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ[var] = "1"  # for libraries loaded later (torch reads it at import)
+    threadpool_limits(limits=1)
+
+
+class WorkerPool:
+    """``fn(job)`` over jobs, in this process (``workers == 1``) or in ``workers`` spawned processes with
+    one thread each, kept for every :meth:`map` until the context ends (``lio evaluate``, ``lio tune``)."""
+
+    def __init__(self, workers: int) -> None:
+        self.workers = max(1, int(workers))
+        self._pool: ProcessPoolExecutor | None = None
+
+    def __enter__(self) -> WorkerPool:
+        if self.workers > 1:
+            import multiprocessing as mp
+
+            self._pool = ProcessPoolExecutor(
+                max_workers=self.workers, mp_context=mp.get_context("spawn"), initializer=_one_thread_per_worker
+            )
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(cancel_futures=True)
+            self._pool = None
+
+    def map(self, fn: Callable[[dict[str, Any]], Any], jobs: list[dict[str, Any]]) -> Iterator[Any]:
+        """The results in completion order; the first error is raised (the jobs not started are dropped)."""
+        if self._pool is None:
+            for job in jobs:
+                yield fn(job)
+            return
+        futures = [self._pool.submit(fn, job) for job in jobs]
+        try:
+            for fut in as_completed(futures):
+                yield fut.result()
+        finally:
+            for fut in futures:
+                fut.cancel()
 
 
 def _evaluate_one(job: dict[str, Any]) -> dict[str, Any]:
@@ -187,19 +236,13 @@ def evaluate(
         ]
         results: list[dict[str, Any]] = []
         # the context closes the bar on an error too, so that the error message starts its own line
-        with tqdm(total=len(jobs), desc=f"evaluate {split}", unit="seq", disable=not progress) as bar:
-            if workers == 1:
-                for job in jobs:
-                    results.append(_evaluate_one(job))
-                    bar.update()
-            else:
-                import multiprocessing as mp
-
-                with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
-                    futures = [pool.submit(_evaluate_one, job) for job in jobs]
-                    for fut in as_completed(futures):
-                        results.append(fut.result())
-                        bar.update()
+        with (
+            tqdm(total=len(jobs), desc=f"evaluate {split}", unit="seq", disable=not progress) as bar,
+            WorkerPool(workers) as pool,
+        ):
+            for result in pool.map(_evaluate_one, jobs):
+                results.append(result)
+                bar.update()
         results.sort(key=lambda r: r["metrics"]["sequence"])
         report = summarise(split, [r["metrics"] for r in results], list(methods))
         summary = report.to_json()

@@ -6,6 +6,7 @@ Each function draws data that a computation module returned and writes one PNG a
 
 from __future__ import annotations
 
+from collections.abc import Collection
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -105,3 +106,50 @@ def radar_chart(path: Path, axes: list[str], series: dict[tuple[str, str], list[
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
     fig.tight_layout()
     return _save(fig, path, bbox_inches="tight")
+
+
+def tuning_plot(
+    path: Path,
+    numbers: list[int],
+    values: list[float],
+    params: dict[str, list[Any]],
+    *,
+    log_scale: Collection[str] = (),
+    title: str = "",
+) -> Path:
+    """``tuning.png`` of ``lio tune``: the objective per trial with the running best, then a panel per
+    parameter (its value against the objective; log axes for ``log_scale`` parameters)."""
+    plt = _pyplot()
+    n = 1 + len(params)
+    cols = min(3, n)
+    rows = -(-n // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.6 * cols, 3.6 * rows), squeeze=False)
+    v = np.asarray(values, dtype=float)
+    wide = v.size and np.nanmin(v) > 0 and np.nanmax(v) / np.nanmin(v) > 20  # penalties: log objective axis
+    ax = axes[0, 0]
+    ax.plot(numbers, v, "o", ms=4, alpha=0.7, label="trial")
+    ax.step(numbers, np.minimum.accumulate(v) if v.size else v, where="post", color="k", lw=1.4, label="best so far")
+    ax.set(xlabel="trial", ylabel="objective", title="objective per trial", yscale="log" if wide else "linear")
+    ax.legend(fontsize=8)
+    for k, (name, xs) in enumerate(params.items(), start=1):
+        ax = axes[k // cols, k % cols]
+        pos: list[Any] = list(xs)
+        if all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in xs):
+            ax.set_xscale("log" if name in log_scale else "linear")
+        else:  # categorical labels
+            labels = sorted({str(x) for x in xs})
+            pos = [labels.index(str(x)) for x in xs]
+            ax.set_xticks(range(len(labels)), labels)
+        ax.plot(pos, v, "o", ms=4, alpha=0.7)
+        if v.size:
+            best = int(np.nanargmin(v))
+            ax.plot([pos[best]], [v[best]], "r*", ms=11)
+        ax.set(xlabel=name, ylabel="objective", yscale="log" if wide else "linear")
+    for k in range(n, rows * cols):
+        axes[k // cols, k % cols].axis("off")
+    for a in axes.flat:
+        a.grid(alpha=0.3)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return _save(fig, path)

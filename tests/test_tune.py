@@ -1,0 +1,127 @@
+"""lio tune: the search space as data, seeded and resumable studies, tuned.yaml, atomic outputs."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+
+from lio.cli import main
+from lio.data.simulator import simulate_dataset
+from lio.errors import LioError
+from lio.pipeline import load_filter_settings
+from lio.tuning import PENALTY_RATIO, settings_value, tune
+
+SIGMA = 0.2
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    d = tmp_path_factory.mktemp("tune") / "data"
+    simulate_dataset(d, n_sequences=6, duration_s=20.0, seed=3, progress=False)
+    return d
+
+
+def _tune(data, out, trials, **kw):
+    args = dict(methods=["ekf"], oracle_sigma_m_s=SIGMA, split="train", workers=1, progress=False, log=lambda m: None)
+    return tune(data, out, trials=trials, **{**args, **kw})
+
+
+@pytest.fixture(scope="module")
+def tuned(data, tmp_path_factory):
+    out = tmp_path_factory.mktemp("tuned") / "out"
+    return _tune(data, out, trials=5)
+
+
+def test_tuned_yaml_is_the_best_trial_and_beats_the_default_config(tuned, data, tmp_path):
+    from lio.evaluation import evaluate
+
+    s = json.loads((tuned.out / "tuning.json").read_text())
+    done = [t for t in s["trials"] if t["state"] == "complete"]
+    assert len(done) == 5 and s["best"] == min(done, key=lambda t: t["value"])
+    assert {t["number"] for t in done} == set(range(5))
+    settings = load_filter_settings(tuned.out / "tuned.yaml", oracle=True)
+    assert set(s["best"]["params"]) == {
+        "ekf.imu.noise_scale",
+        "ekf.meas_cov_scale",
+        "ekf.update_rate_hz",
+        "ekf.gate_chi2",
+    }
+    for path, value in s["best"]["params"].items():
+        assert settings_value(settings, path) == value
+    # trial 0 is the default config, scored as lio evaluate scores it on the same split
+    default = evaluate(data, tmp_path / "ev", split="train", methods=["ekf"], oracle_sigma_m_s=SIGMA, progress=False)
+    assert s["baseline"]["number"] == 0
+    assert s["baseline"]["value"] == pytest.approx(default.methods["ekf"].ate_norm, rel=1e-9)
+    assert s["best"]["value"] <= default.methods["ekf"].ate_norm
+    assert s["failed_runs"] == 0 and s["split"] == "train" and s["oracle_sigma_m_s"] == SIGMA
+    assert (tuned.out / "tuning.png").stat().st_size > 5000
+
+
+def test_rerun_continues_the_study_and_other_problems_are_refused(tuned, data, tmp_path):
+    out = tmp_path / "out"
+    shutil.copytree(tuned.out, out)
+    first = json.loads((out / "tuning.json").read_text())["trials"]
+    more = _tune(data, out, trials=7)
+    trials = more.summary["trials"]
+    assert len(trials) == 7 and trials[:5] == first
+    assert len({json.dumps(t["params"], sort_keys=True) for t in trials}) == 7  # no trial repeated on resume
+    before = (out / "tuning.json").read_text()
+    for kw in ({"methods": ["smoother"]}, {"oracle_sigma_m_s": 0.3}, {"split": "val"}):
+        with pytest.raises(LioError, match="another"):
+            _tune(data, out, trials=8, **kw)
+    assert (out / "tuning.json").read_text() == before
+
+
+def test_a_bad_space_path_fails_before_any_trial(data, tmp_path, capsys):
+    space = tmp_path / "space.yaml"
+    space.write_text("ekf:\n  - {path: ekf.imu.noise_scalx, kind: log_float, low: 0.1, high: 10.0}\n")
+    args = [
+        "tune",
+        str(data),
+        "--oracle",
+        "0.2",
+        "--split",
+        "train",
+        "--space",
+        str(space),
+        "--out",
+        str(tmp_path / "o"),
+    ]
+    with pytest.raises(SystemExit) as e:
+        main(args)
+    err = capsys.readouterr().err.strip()
+    assert e.value.code == 2 and "ekf.imu.noise_scalx" in err and "\n" not in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_the_test_split_is_refused_unless_allowed(data, tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["tune", str(data), "--oracle", "0.2", "--split", "test", "--out", str(tmp_path / "o")])
+    assert e.value.code == 2 and "meaningless" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+    report = _tune(data, tmp_path / "o", trials=1, split="test", allow_test=True)
+    assert report.summary["split"] == "test" and report.best["baseline"]
+
+
+def test_a_failed_run_is_a_counted_penalty(data, tmp_path):
+    space = tmp_path / "space.yaml"  # 7 Hz does not divide the 200 Hz IMU: every EKF run fails
+    space.write_text("ekf:\n  - {path: ekf.update_rate_hz, kind: categorical, choices: [7]}\n")
+    report = _tune(data, tmp_path / "o", trials=1, space=space)
+    train = json.loads((data / "splits.json").read_text())["train"]
+    assert report.best["value"] == pytest.approx(PENALTY_RATIO)
+    assert report.summary["failed_runs"] == len(train) and report.summary["baseline"] is None
+    assert "update rate 7 Hz must divide" in report.best["failures"][0]
+
+
+def test_a_failure_leaves_nothing(data, tmp_path, monkeypatch):
+    import lio.tuning
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("a bug")
+
+    monkeypatch.setattr(lio.tuning, "trial_scores", broken)
+    with pytest.raises(RuntimeError):
+        _tune(data, tmp_path / "o", trials=2)
+    assert list(tmp_path.iterdir()) == []
