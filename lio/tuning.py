@@ -309,9 +309,10 @@ def _open_study(storage: str, name: str, identity: dict[str, Any], seed: int, *,
         study.set_user_attr("lio_tune", identity)
     elif known != identity:
         key = next(k for k in sorted(set(known) | set(identity)) if known.get(k) != identity.get(k))
+        was, now = (repr(v)[:60] for v in (known.get(key), identity.get(key)))
         raise LioError(
-            f"the study {name!r} was made for another {key} ({known.get(key)!r}, now {identity.get(key)!r}); "
-            "choose a new --out (or --study-name)",
+            f"the study {name!r} was made with a different {key} ({was}, now {now}); choose a new --out "
+            "(or --study-name)",
             field="--out",
         )
     offset = len(study.trials) + (os.getpid() if shared else 0)
@@ -320,7 +321,12 @@ def _open_study(storage: str, name: str, identity: dict[str, Any], seed: int, *,
 
 
 def _enqueue_baseline(study: Any, space: list[Parameter], base_settings: Any, log: Any) -> None:
-    """Trial 0 of a new study: the base config's own values (when all lie inside the space)."""
+    """The base config's own values as the next trial (trial 0 of a new study), unless the study has it
+    (done, running or waiting) or a value lies outside the space."""
+    from optuna.trial import TrialState
+
+    if any(t.user_attrs.get("baseline") and t.state != TrialState.FAIL for t in study.get_trials(deepcopy=False)):
+        return
     values = {p.path: settings_value(base_settings, p.path) for p in space}
     outside = [k for k, p in zip(values, space, strict=True) if not p.contains(values[k])]
     if outside:
@@ -426,7 +432,7 @@ def _check_folder(out: Path, identity: dict[str, Any], study_name: str, *, share
     if old.get("study_name") != study_name or known != identity:
         key = next((k for k in sorted(set(known) | set(identity)) if known.get(k) != identity.get(k)), "study_name")
         raise LioError(
-            f"holds a tuning of another {key}; choose a new --out (or rerun the command that made it)", path=out
+            f"holds a tuning with a different {key}; choose a new --out (or rerun the command that made it)", path=out
         )
     return True
 
@@ -587,8 +593,7 @@ def _run_study(pb: _Problem, work: Path, storage: str | None, trials: int, progr
     seed, name = pb.meta["seed"], pb.meta["study_name"]
     url = storage or f"sqlite:///{(work / STUDY_FILE).resolve()}"
     study = _open_study(url, name, pb.identity, seed, shared=storage is not None)
-    if not study.trials:
-        _enqueue_baseline(study, pb.params, pb.base_settings, log)
+    _enqueue_baseline(study, pb.params, pb.base_settings, log)
     with tempfile.TemporaryDirectory() as tmp:
         with WorkerPool(pb.workers) as pool:
             runner = _trial_runner(pool, pb.jobs, pb.base, Path(tmp), pb.methods, pb.objective)

@@ -69,7 +69,7 @@ def test_rerun_continues_the_study_and_other_problems_are_refused(tuned, data, t
     assert len({json.dumps(t["params"], sort_keys=True) for t in trials}) == 7  # no trial repeated on resume
     before = (out / "tuning.json").read_text()
     for kw in ({"methods": ["smoother"]}, {"oracle_sigma_m_s": 0.3}, {"split": "val"}):
-        with pytest.raises(LioError, match="another"):
+        with pytest.raises(LioError, match="different"):
             _tune(data, out, trials=8, **kw)
     assert (out / "tuning.json").read_text() == before
 
@@ -125,3 +125,41 @@ def test_a_failure_leaves_nothing(data, tmp_path, monkeypatch):
     with pytest.raises(RuntimeError):
         _tune(data, tmp_path / "o", trials=2)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_shared_storage_holds_one_study_for_several_output_folders(data, tmp_path):
+    url = f"sqlite:///{tmp_path / 'shared.db'}"
+    a = _tune(data, tmp_path / "a", trials=2, storage=url, study_name="walk")
+    b = _tune(data, tmp_path / "b", trials=3, storage=url, study_name="walk")
+    assert len(a.summary["trials"]) == 2 and b.summary["trials"][:2] == a.summary["trials"]
+    assert len(b.summary["trials"]) == 3 and not (tmp_path / "b" / "study.db").exists()
+    with pytest.raises(LioError, match="different methods"):
+        _tune(data, tmp_path / "c", trials=3, storage=url, study_name="walk", methods=["smoother"])
+    assert not (tmp_path / "c").exists()
+
+
+def test_help_explains(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["tune", "--help"])
+    out = capsys.readouterr().out
+    assert e.value.code == 0 and "tuned.yaml" in out and "--storage" in out and "--allow-test" in out
+
+
+def test_an_interrupt_keeps_the_completed_trials_and_a_rerun_continues(data, tmp_path, monkeypatch):
+    import lio.tuning
+
+    real, calls = lio.tuning.trial_scores, []
+
+    def interrupted_in_the_third(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(lio.tuning, "trial_scores", interrupted_in_the_third)
+    with pytest.raises(KeyboardInterrupt):
+        _tune(data, tmp_path / "o", trials=3)
+    kept = json.loads((tmp_path / "o" / "tuning.json").read_text())
+    assert kept["complete_trials"] == 2 and [t["state"] for t in kept["trials"]] == ["complete", "complete", "fail"]
+    report = _tune(data, tmp_path / "o", trials=3)
+    assert report.summary["complete_trials"] == 3 and report.summary["trials"][:2] == kept["trials"][:2]
