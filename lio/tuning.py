@@ -471,7 +471,7 @@ def _write_outputs(work: Path, summary: dict[str, Any], base: dict[str, Any], sp
     header = (
         f"# lio tune: trial {best['number']} of {summary['complete_trials']}, objective {summary['objective']} = "
         f"{best['value']:.6g} on split {summary['split']} of {summary['data_dir']}\n"
-        "# use with: lio filter / evaluate --config tuned.yaml (ablate: a data set's config)\n"
+        "# use with: lio filter / evaluate --config tuned.yaml, or as filter_config: of lio ablate\n"
     )
     write_config(work / "tuned.yaml", tuned, header)
     atomic_write_json(work / "tuning.json", summary)

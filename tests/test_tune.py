@@ -163,3 +163,19 @@ def test_an_interrupt_keeps_the_completed_trials_and_a_rerun_continues(data, tmp
     assert kept["complete_trials"] == 2 and [t["state"] for t in kept["trials"]] == ["complete", "complete", "fail"]
     report = _tune(data, tmp_path / "o", trials=3)
     assert report.summary["complete_trials"] == 3 and report.summary["trials"][:2] == kept["trials"][:2]
+
+
+def test_trial_scores_normalise_by_length_and_penalise_failed_runs():
+    from lio.tuning import trial_scores
+
+    rows = [
+        {"sequence": "a", "length_m": 100.0, "methods": {"ekf": {"ate_m": 1.0, "rte_m": 2.0}}, "failed": {}},
+        {"sequence": "b", "length_m": 300.0, "methods": {"ekf": {"ate_m": 5.0, "rte_m": 6.0}}, "failed": {}},
+    ]
+    value, per = trial_scores(rows, ["ekf"], "ate")
+    assert value == pytest.approx(6.0 / 400.0) and per["ekf"]["failed_runs"] == 0
+    value, per = trial_scores(rows, ["ekf"], "ate+rte")
+    assert value == pytest.approx(6.0 / 400.0 + 8.0 / 400.0)
+    rows[1] = {"sequence": "b", "length_m": 300.0, "methods": {}, "failed": {"ekf": "diverged at t=3.00 s"}}
+    value, per = trial_scores(rows, ["ekf"], "ate")
+    assert value == pytest.approx((1.0 + PENALTY_RATIO * 300.0) / 400.0) and per["ekf"]["failed_runs"] == 1
