@@ -5,8 +5,8 @@
    ``configs/demo.yaml``: MSE warm-up, then Gaussian NLL for the covariance);
 3. evaluate the test split with every estimator — the raw network (the paper's protocol), the
    IMU-free KF + RTS smoother on its velocities, the EKF with the network in the loop, the batch
-   gtsam smoother and its fixed-lag variant — in parallel workers
-   (``evaluate/``: ``summary.json``, ``summary.md``, CDF plots, per-sequence TUM files);
+   gtsam smoother and its fixed-lag variant — in parallel workers, with the filter settings of
+   ``configs/demo_filter.yaml`` (``evaluate/``: ``summary.json``, ``summary.md``, CDF plots, per-sequence TUM files);
 4. the first test sequence once more for the pictures: ``trajectory.png``, ``metrics.json`` and
    the rerun timeline ``recording.rrd``;
 5. ``summary.md`` / ``demo.json`` at the top: the table (x100, length-normalised), whether the
@@ -28,6 +28,8 @@ from lio.results import NormalisedErrors
 MARKER = ".lio-demo"
 #: The demo's training recipe (configuration is data).
 DEMO_TRAIN_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "demo.yaml"
+#: The demo's filter settings (tuned with ``lio tune`` on simulated walks the demo never tests on).
+DEMO_FILTER_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "demo_filter.yaml"
 METHODS = list(ESTIMATORS)
 #: The estimators that fuse the network with the IMU (``network_rts`` smooths the network alone).
 FUSED = ("ekf", "smoother", "smoother_fixed_lag")
@@ -108,8 +110,10 @@ def run_demo(
     _check_out(out)
     if n_sequences < 3:
         raise LioError(f"needs at least 3 sequences (train, val, test), got {n_sequences}", field="--sequences")
-    if not DEMO_TRAIN_CONFIG.is_file():
-        raise LioError("the demo's training recipe is missing (a broken installation?)", path=DEMO_TRAIN_CONFIG)
+    for f in (DEMO_TRAIN_CONFIG, DEMO_FILTER_CONFIG):
+        if not f.is_file():
+            raise LioError("the demo's configuration is missing (a broken installation?)", path=f)
+    settings = load_filter_settings(DEMO_FILTER_CONFIG, oracle=False)
     timings: dict[str, float] = {}
     t_start = time.perf_counter()
     with atomic_output_dir(out, replace_existing=True) as work:
@@ -131,7 +135,15 @@ def run_demo(
 
         t0 = time.perf_counter()
         log(f"[3/5] evaluating the test split ({len(splits['test'])} sequences): {', '.join(METHODS)}")
-        ev = evaluate(data, work / "evaluate", split="test", methods=METHODS, checkpoint=ckpt, workers=workers)
+        ev = evaluate(
+            data,
+            work / "evaluate",
+            split="test",
+            methods=METHODS,
+            checkpoint=ckpt,
+            workers=workers,
+            config=DEMO_FILTER_CONFIG,
+        )
         timings["evaluate_s"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
@@ -140,9 +152,7 @@ def run_demo(
         seq_file = data / f"{name}.h5"
         seq = read_sequence(seq_file)
         net = load_velocity_net(ckpt)
-        runs = run_methods(
-            seq_file, seq, METHODS, net=net, settings=load_filter_settings(None, oracle=False), log=lambda m: None
-        )
+        runs = run_methods(seq_file, seq, METHODS, net=net, settings=settings, log=lambda m: None)
         write_sequence_outputs(work, seq, runs, tum=False, rerun=True, app_id="lio_demo")
         timings["showcase_s"] = time.perf_counter() - t0
 
