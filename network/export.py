@@ -42,6 +42,17 @@ class VelocityNet(nn.Module):
         return out["v_mean"], covariance(out)
 
 
+def _is_torchscript(path: Path) -> bool:
+    """A TorchScript archive: a zip file with the serialized ``code/`` of a module."""
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(path) as z:
+            return any("/code/" in n or n.startswith("code/") for n in z.namelist())
+    except (OSError, zipfile.BadZipFile):
+        return False
+
+
 def load_checkpoint_model(ckpt: str | Path) -> tuple[nn.Module, dict[str, Any]]:
     """The model of a training checkpoint (``checkpoints/*.ckpt``) in eval mode, and its config dict.
 
@@ -60,9 +71,18 @@ def load_checkpoint_model(ckpt: str | Path) -> tuple[nn.Module, dict[str, Any]]:
     try:
         with warnings.catch_warnings():  # a TorchScript file: reported below, without torch's warning
             warnings.filterwarnings("ignore", message=".*looks like a TorchScript archive")
-            state = torch.load(ckpt, map_location="cpu", weights_only=False)
+            # weights_only: tensors and plain containers only; a pickled object that would run code on
+            # load (or anything but a checkpoint) is refused before it is built
+            state = torch.load(ckpt, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises many types for a corrupt file
-        raise LioError(f"not a readable checkpoint ({exc.__class__.__name__})", path=ckpt) from None
+        if _is_torchscript(ckpt):
+            raise LioError(
+                "is an exported TorchScript model, not a training checkpoint (give runs/<run>/checkpoints/*.ckpt)",
+                path=ckpt,
+            ) from None
+        raise LioError(
+            f"not a readable checkpoint or not a lio checkpoint ({exc.__class__.__name__})", path=ckpt
+        ) from None
     if isinstance(state, torch.jit.ScriptModule):
         raise LioError(
             "is an exported TorchScript model, not a training checkpoint (give runs/<run>/checkpoints/*.ckpt)",

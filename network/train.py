@@ -230,7 +230,7 @@ def prepare_run_dir(out: Path, resume: bool, model: dict | None = None) -> Path 
         if not last.is_file():
             raise LioError("nothing to resume: no checkpoints/last.ckpt", path=out)
         try:
-            state = torch.load(last, map_location="cpu", weights_only=False, mmap=True)
+            state = torch.load(last, map_location="cpu", weights_only=True, mmap=True)  # no code on load
         except Exception as exc:  # a truncated or foreign file: torch raises many types
             raise LioError(f"cannot resume: not a readable checkpoint ({exc.__class__.__name__})", path=last) from None
         if not isinstance(state, dict) or "state_dict" not in state or "loops" not in state:
@@ -356,7 +356,7 @@ def _fit(
         log_every_n_steps=log_every_n_steps,
         num_sanity_val_steps=0,
     )
-    trainer.fit(module, datamodule=datamodule, ckpt_path=str(ckpt_path) if ckpt_path else None)
+    trainer.fit(module, datamodule=datamodule, ckpt_path=str(ckpt_path) if ckpt_path else None, weights_only=True)
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if torch.is_tensor(v) and v.numel() == 1}
     return {
         "global_rank": int(trainer.global_rank),

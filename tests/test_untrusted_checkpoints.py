@@ -1,0 +1,68 @@
+"""A checkpoint is data, never code: a pickled object whose ``__reduce__`` would run a command on load,
+alone or as one extra key of a real checkpoint, is refused with one line before anything runs."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+import torch
+
+from lio.cli import main
+from lio.data.sequence import write_sequence
+from lio.data.simulator import simulate_sequence
+from tests.conftest import save_tiny_checkpoint
+
+
+class _Payload:
+    """Unpickling this calls ``os.system``: it would create ``marker``."""
+
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+def _lio(args: list) -> int:
+    with pytest.raises(SystemExit) as e:
+        main([str(a) for a in args])
+    return int(e.value.code)
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    d = tmp_path_factory.mktemp("untrusted")
+    marker = d / "pwned"
+    alone = d / "alone.ckpt"
+    torch.save({"state_dict": {}, "payload": _Payload(marker)}, alone)
+    real = save_tiny_checkpoint(d / "real.ckpt")
+    state = torch.load(real, map_location="cpu", weights_only=True)
+    state["extra"] = _Payload(marker)
+    spiked = d / "spiked.ckpt"
+    torch.save(state, spiked)
+    seq = write_sequence(simulate_sequence("s", 12.0, seed=1), d / "s.h5")
+    return {"d": d, "marker": marker, "alone": alone, "spiked": spiked, "seq": seq}
+
+
+@pytest.mark.parametrize("which", ["alone", "spiked"])
+def test_filter_and_export_refuse_code_in_a_checkpoint(files, capsys, which):
+    ckpt = files[which]
+    assert _lio(["filter", files["seq"], "--checkpoint", ckpt, "--methods", "network", "--out", files["d"] / "o"]) == 2
+    assert _lio(["export", ckpt, files["d"] / "m.pt"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err and all(line.startswith("lio: error:") and ckpt.name in line for line in err), err
+    assert not files["marker"].exists(), "the payload ran"
+    assert not (files["d"] / "o").exists() and not (files["d"] / "m.pt").exists()
+
+
+def test_resume_refuses_code_in_last_ckpt(files, capsys):
+    from network.train import prepare_run_dir
+
+    run = files["d"] / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "checkpoints" / "last.ckpt").write_bytes(files["spiked"].read_bytes())
+    with pytest.raises(Exception, match="not a readable checkpoint"):
+        prepare_run_dir(run, resume=True)
+    assert not files["marker"].exists(), "the payload ran"
