@@ -343,8 +343,17 @@ def evaluate(
     check_run_args(list(methods), oracle=checkpoint is None, init=init)
     settings = load_filter_settings(None if config is None else Path(config), oracle=checkpoint is None)
     net = load_velocity_net(checkpoint) if checkpoint is not None else None
+    names: dict[str, Path] = {}
     for f in files:
         head = read_header(f)
+        if head["name"] in names:
+            raise LioError(
+                f"two sequences named {head['name']!r} ({names[head['name']].name} and {f.name}): "
+                "their outputs would overwrite each other",
+                path=f,
+                field="name",
+            )
+        names[head["name"]] = f
         if not head["has_gt"]:
             raise LioError("has no ground truth to evaluate against", path=f, field="gt")
         if net is not None:

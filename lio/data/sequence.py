@@ -165,14 +165,24 @@ def imu_noise_of(seq: Sequence) -> dict[str, Any] | None:
     return None if value is None else check_imu_noise(value, seq.name)
 
 
+def check_name(name: str, path: str | Path | None = None) -> str:
+    """A sequence name is a plain file name (outputs are written under it): not empty, not ``.`` or
+    ``..``, no path separator or NUL, at most 200 characters."""
+    p = None if path is None else str(path)
+    if not name:
+        raise LioError("sequence name is empty", path=p, field="name")
+    if name in (".", "..") or any(c in name for c in "/\\\0") or len(name) > 200 or name != name.strip():
+        raise LioError(f"sequence name {name[:60]!r} is not a plain file name", path=p, field="name")
+    return name
+
+
 def validate(seq: Sequence, path: str | Path | None = None) -> Sequence:
     """Check shapes, finiteness, time order, uniform IMU rate, unit sanity and the ``imu_noise`` attribute.
 
     Returns the sequence with every array as float64. Raises :class:`LioError`.
     """
     p = None if path is None else str(path)
-    if not seq.name:
-        raise LioError("sequence name is empty", path=p, field="name")
+    check_name(seq.name, p)
     rate = float(seq.imu_rate_hz)
     if not np.isfinite(rate) or rate <= 0:
         raise LioError(f"imu_rate_hz must be positive, got {seq.imu_rate_hz}", path=p, field="imu_rate_hz")
@@ -341,7 +351,7 @@ def read_header(path: str | Path) -> dict[str, Any]:
             if "imu" not in f:
                 raise LioError("missing group; not a lio sequence", path=path, field="imu")
             return {
-                "name": _text_attr(f, "name") or path.stem,
+                "name": check_name(_text_attr(f, "name") or path.stem, path),
                 "imu_rate_hz": _rate_attr(f, path),
                 "has_gt": "gt" in f,
                 "has_device": "device" in f,

@@ -1,5 +1,6 @@
-"""A checkpoint is data, never code: a pickled object whose ``__reduce__`` would run a command on load,
-alone or as one extra key of a real checkpoint, is refused with one line before anything runs."""
+"""Untrusted inputs. A checkpoint is data, never code: a pickled object whose ``__reduce__`` would run
+a command on load, alone or as one extra key of a real checkpoint, is refused with one line before
+anything runs. A sequence's ``name`` is used as a file name: a path there is refused."""
 
 from __future__ import annotations
 
@@ -66,3 +67,37 @@ def test_resume_refuses_code_in_last_ckpt(files, capsys):
     with pytest.raises(Exception, match="not a readable checkpoint"):
         prepare_run_dir(run, resume=True)
     assert not files["marker"].exists(), "the payload ran"
+
+
+# ------------------------------------------------------------------------------------------------
+# A sequence's name attribute is used as a file name: it must be one
+
+
+@pytest.mark.parametrize("name", ["../escape", "/tmp/abs", "a/b", "..", " padded"])
+def test_sequence_name_that_is_a_path_is_refused(tmp_path, capsys, name):
+    import h5py
+
+    f = write_sequence(simulate_sequence("ok", 12.0, seed=1), tmp_path / "s.h5")
+    with h5py.File(f, "r+") as h:
+        h.attrs["name"] = name
+    out = tmp_path / "o"
+    assert _lio(["filter", f, "--oracle", "0.1", "--methods", "ekf", "--out", out]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not a plain file name" in err[0], err
+    assert not out.exists()
+
+
+def test_evaluate_refuses_two_sequences_with_one_name(tmp_path, capsys):
+    import json
+    import shutil
+
+    d = tmp_path / "data"
+    d.mkdir()
+    write_sequence(simulate_sequence("same", 12.0, seed=1), d / "a.h5")
+    shutil.copy(d / "a.h5", d / "b.h5")
+    (d / "splits.json").write_text(json.dumps({"train": [], "val": [], "test": ["a", "b"], "method": "given"}))
+    out = tmp_path / "ev"
+    assert _lio(["evaluate", d, "--oracle", "0.1", "--methods", "ekf", "--out", out]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "two sequences named 'same'" in err[0], err
+    assert not out.exists()
