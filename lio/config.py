@@ -303,8 +303,32 @@ def to_dict(obj: Any) -> Any:
     return obj
 
 
+@functools.cache
+def _yaml_loader() -> type:
+    """PyYAML's safe loader with YAML 1.2's floats: ``3e-4`` and ``1E5`` are numbers (YAML 1.1, PyYAML's
+    default, reads an exponent without a dot as a string)."""
+    import re
+
+    import yaml
+
+    class Loader(yaml.SafeLoader):
+        pass
+
+    pattern = re.compile(
+        r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+        |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
+        |\.[0-9_]+(?:[eE][-+]?[0-9]+)?
+        |[-+]?\.(?:inf|Inf|INF)
+        |\.(?:nan|NaN|NAN))$""",
+        re.X,
+    )
+    Loader.add_implicit_resolver("tag:yaml.org,2002:float", pattern, list("-+0123456789."))
+    return Loader
+
+
 def load_yaml(path: str | Path) -> dict:
-    """Read a YAML mapping; :class:`LioError` for a missing file or a syntax error."""
+    """Read a YAML mapping (YAML 1.2 floats: ``3e-4`` is a number); :class:`LioError` for a missing file
+    or a syntax error."""
     import yaml
 
     path = Path(path)
@@ -313,7 +337,7 @@ def load_yaml(path: str | Path) -> dict:
     if not path.is_file():
         raise LioError("no such config file", path=path)
     try:
-        data = yaml.safe_load(path.read_text())
+        data = yaml.load(path.read_text(), Loader=_yaml_loader())  # a yaml.SafeLoader subclass
     except UnicodeDecodeError:
         raise LioError("not a text file; expected a YAML config", path=path) from None
     except yaml.YAMLError as exc:

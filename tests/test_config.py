@@ -175,3 +175,17 @@ def test_cross_field_rules_name_the_nested_key():
     with pytest.raises(LioError) as err:
         Span(lo=2)
     assert str(err.value) == "hi: must exceed lo = 2.0, got 1.0"
+
+
+def test_yaml_exponent_floats_are_numbers(tmp_path):
+    """YAML 1.1 (PyYAML's default) reads ``3e-4`` as a string; lio's configs read it as YAML 1.2 does."""
+    f = tmp_path / "c.yaml"
+    f.write_text('optim:\n  lr: 3e-4\n  weight_decay: 1E-5\nn: 10\nq: "3e-4"\nbig: 2.0e+3\nneg: -5e2\n')
+    data = load_yaml(f)
+    assert data["optim"] == {"lr": 3e-4, "weight_decay": 1e-5}
+    assert data["n"] == 10 and isinstance(data["n"], int)
+    assert data["q"] == "3e-4" and data["big"] == 2000.0 and data["neg"] == -500.0
+    from network.train import TrainConfig
+
+    cfg = from_dict(TrainConfig, {"optim": data["optim"]}, path=f)
+    assert cfg.optim.lr == 3e-4
