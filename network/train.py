@@ -78,11 +78,13 @@ class OptimConfig:
 
 @lio_config
 class TrainerConfig:
-    accelerator: str = "auto"
+    accelerator: Literal["auto", "cpu", "gpu", "cuda", "mps", "tpu"] = "auto"
     devices: int | str = 1  # Lightning: a count, -1 (all) or "auto"
     num_nodes: PositiveInt = 1
     strategy: str = "auto"
-    precision: str = "32-true"
+    precision: Literal[
+        "64-true", "64", "32-true", "32", "16-mixed", "16", "bf16-mixed", "bf16", "16-true", "bf16-true"
+    ] = "32-true"
     threads: PositiveInt | None = None
     """torch intra-op CPU threads per process (None: torch's default, one per core). 1 is the robust
     choice on a shared machine: a tiny IONext epoch took 16 s with 2 threads and 21 s with 1 on an
@@ -344,7 +346,7 @@ def _fit(
         devices=t.devices,
         num_nodes=t.num_nodes,
         strategy=t.strategy,
-        precision=t.precision,  # type: ignore[arg-type]  # a str that Lightning checks
+        precision=t.precision,
         gradient_clip_val=o.grad_clip_norm,
         limit_train_batches=o.limit_train_batches,
         limit_val_batches=o.limit_val_batches,

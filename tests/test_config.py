@@ -189,3 +189,32 @@ def test_yaml_exponent_floats_are_numbers(tmp_path):
 
     cfg = from_dict(TrainConfig, {"optim": data["optim"]}, path=f)
     assert cfg.optim.lr == 3e-4
+
+
+@pytest.mark.parametrize(
+    "section,key,value",
+    [
+        ("optim", "batch_size", 0),
+        ("optim", "batch_size", -4),
+        ("optim", "lr", -1.0),
+        ("optim", "lr", float("nan")),
+        ("optim", "weight_decay", -1.0),
+        ("optim", "plateau_factor", 1.0),
+        ("optim", "max_epochs", -1),
+        ("optim", "max_epochs", 0),
+        ("data", "num_workers", -1),
+        ("trainer", "precision", "bad"),
+        ("trainer", "accelerator", "quantum"),
+    ],
+)
+def test_training_values_are_range_checked(tmp_path, section, key, value):
+    """Every training value out of its range is one LioError naming the key and the file (not a
+    traceback from inside Lightning after the run folder was made)."""
+    import yaml
+
+    from network.train import load_train_config
+
+    f = tmp_path / "t.yaml"
+    f.write_text(yaml.safe_dump({"model": {"name": "ionext"}, section: {key: value}}))
+    with pytest.raises(LioError, match=rf"t\.yaml: {section}\.{key}"):
+        load_train_config(f)
