@@ -16,6 +16,7 @@ pooled, its NIS and NEES (``consistency``).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
@@ -184,9 +185,7 @@ def pooled_consistency(per_sequence: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def method_table(
-    methods: dict[str, dict[str, float]], orientation: dict[str, str], label_suffix: str = ""
-) -> list[str]:
+def method_table(methods: dict[str, dict[str, Any]], orientation: dict[str, str], label_suffix: str = "") -> list[str]:
     """Markdown rows ``| method | orientation | ATE | RTE | ALE |`` of length-normalised errors x100
     (``summary.json``'s ``methods``), in the order given; ``orientation`` names each method's orientation
     source (:func:`lio.estimators.orientation_of`)."""
@@ -199,6 +198,12 @@ def method_table(
             f"| {m} | {orientation[m]} | {100 * v['ate_norm']:.2f} | {100 * v['rte_norm']:.2f} | "
             f"{100 * v['ale_norm']:.2f} |"
         )
+    failed: dict[str, list[str]] = {m: list(v["failed"]) for m, v in methods.items() if v.get("failed")}
+    if failed:
+        lines += [
+            "",
+            "failed runs, not in the averages: " + "; ".join(f"{m}: {', '.join(f)}" for m, f in failed.items()),
+        ]
     return lines
 
 
@@ -298,14 +303,17 @@ def summarise(
     """Length-normalise the per-sequence errors of every method (:func:`lio.metrics.length_normalised`) and
     pool the EKF consistency (:func:`pooled_consistency`)."""
     from lio.metrics import length_normalised
+    from lio.results import RunStatus
 
     scores = {}
     for m in methods:
+        usable = [s for s in per_sequence if RunStatus.from_text(str(s["methods"][m]["status"])).usable]
+        failed = tuple(str(s["sequence"]) for s in per_sequence if s not in usable)
         rows = [
-            {"length_m": s["length_m"], **{k: s["methods"][m][k] for k in ("ate_m", "rte_m", "ale_m")}}
-            for s in per_sequence
+            {"length_m": s["length_m"], **{k: s["methods"][m][k] for k in ("ate_m", "rte_m", "ale_m")}} for s in usable
         ]
-        scores[m] = NormalisedErrors.from_dict(length_normalised(rows))
+        norm = length_normalised(rows) if rows else dict.fromkeys(("ate_norm", "rte_norm", "ale_norm"), math.nan)
+        scores[m] = NormalisedErrors.from_dict({**norm, "failed": failed})
     total = float(sum(s["length_m"] for s in per_sequence))
     return EvaluationReport(
         split, total, scores, per_sequence, dict(orientation or {}), None, pooled_consistency(per_sequence)

@@ -107,15 +107,22 @@ class EstimatorResult:
 
 @dataclass(frozen=True)
 class NormalisedErrors:
-    """One method's errors over a split, length-normalised (``m_bar = sum_i m_i / sum_j L_j``, plain ratios)."""
+    """One method's errors over a split, length-normalised (``m_bar = sum_i m_i / sum_j L_j``, plain ratios)
+    over the sequences where it ran to a usable end; ``failed`` names the others (excluded: one diverged
+    run must not dominate, or hide in, an average). NaN when every run failed."""
 
     ate_norm: float
     rte_norm: float
     ale_norm: float
+    failed: tuple[str, ...] = ()
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> NormalisedErrors:
-        return cls(float(d["ate_norm"]), float(d["rte_norm"]), float(d["ale_norm"]))
+        return cls(float(d["ate_norm"]), float(d["rte_norm"]), float(d["ale_norm"]), tuple(d.get("failed", ())))
 
-    def to_json(self) -> dict[str, float]:
-        return {"ate_norm": self.ate_norm, "rte_norm": self.rte_norm, "ale_norm": self.ale_norm}
+    def to_json(self) -> dict[str, Any]:
+        """The three ratios, and ``failed`` when a run failed."""
+        out: dict[str, Any] = {"ate_norm": self.ate_norm, "rte_norm": self.rte_norm, "ale_norm": self.ale_norm}
+        if self.failed:
+            out["failed"] = list(self.failed)
+        return out

@@ -78,3 +78,28 @@ def test_evaluate_returns_the_report_summary_json_is_written_from(tmp_path, data
     assert report.to_json() == json.loads((out / "summary.json").read_text())
     assert report.sequences == len(json.loads((data / "splits.json").read_text())["val"])
     assert 0 < report.methods["ekf"].ate_norm < 0.05
+
+
+def test_failed_runs_are_listed_and_not_averaged():
+    """A diverged run (ATE 2.7e9 m) is named in ``failed`` and left out of the method's averages, which
+    are those of its usable runs; the markdown table says so under the rows."""
+    from lio.evaluation import method_table, summarise
+
+    def row(name, length, ekf_ate, ekf_status):
+        ok = {"ate_m": 1.0, "rte_m": 2.0, "ale_m": 0.5, "status": "ok"}
+        ekf = {"ate_m": ekf_ate, "rte_m": ekf_ate, "ale_m": ekf_ate, "status": ekf_status}
+        return {"sequence": name, "length_m": length, "methods": {"network": ok, "ekf": ekf}}
+
+    per = [
+        row("a", 100.0, 2.0, "ok"),
+        row("b", 50.0, 2.7e9, "diverged at t=3.00 s: |v| = 1e+05 m/s"),
+        row("c", 100.0, 4.0, "max_iterations"),
+    ]
+    rep = summarise("test", per, ["network", "ekf"])
+    assert rep.methods["ekf"].failed == ("b",) and rep.methods["network"].failed == ()
+    assert rep.methods["ekf"].ate_norm == pytest.approx((2.0 + 4.0) / 200.0)
+    assert rep.methods["network"].ate_norm == pytest.approx(3.0 / 250.0)
+    js = rep.to_json()["methods"]
+    assert js["ekf"]["failed"] == ["b"] and "failed" not in js["network"]
+    md = "\n".join(method_table(js, {"network": "gt", "ekf": "filter"}))
+    assert "failed runs, not in the averages: ekf: b" in md and "2700000" not in md
