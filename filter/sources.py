@@ -49,8 +49,8 @@ class OracleSource:
     def __init__(
         self, t_gt_s: np.ndarray, p_gt_w_m: np.ndarray, q_gt_wb_xyzw: np.ndarray, sigma_m_s: float, seed: int = 0
     ) -> None:
-        if not sigma_m_s > 0:
-            raise LioError(f"oracle sigma must be > 0 m/s, got {sigma_m_s}", field="sigma_m_s")
+        if not (np.isfinite(sigma_m_s) and sigma_m_s > 0):
+            raise LioError(f"oracle sigma must be a finite number > 0 m/s, got {sigma_m_s}", field="--oracle")
         self.t_gt_s = np.asarray(t_gt_s, dtype=float)
         self.p_gt_w_m = np.asarray(p_gt_w_m, dtype=float)
         self.q_gt_wb_xyzw = np.asarray(q_gt_wb_xyzw, dtype=float)

@@ -297,11 +297,9 @@ def evaluate(
     sequences/<name>/<method>.tum. Give --checkpoint or --oracle.
     """
     from lio.evaluation import evaluate as run_eval
+    from lio.pipeline import check_source_args
 
-    if (checkpoint is None) == (oracle is None):
-        raise LioError("give exactly one of --checkpoint CKPT or --oracle SIGMA")
-    if oracle is not None and not oracle > 0:
-        raise LioError(f"must be > 0 m/s, got {oracle:g}", field="--oracle")
+    check_source_args(checkpoint, oracle)
     chosen = [
         m.strip()
         for m in (methods or ("ekf,smoother" if oracle is not None else "network,ekf,smoother")).split(",")

@@ -58,6 +58,13 @@ def atomic_write_json(path: str | Path, obj: Any) -> Path:
     return atomic_write_text(path, json.dumps(obj, indent=2) + "\n")
 
 
+def _umask() -> int:
+    """The process umask (read by setting it, then restoring it)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def check_new_output_dir(out_dir: str | Path) -> None:
     """An output folder must not exist yet (an empty one is accepted)."""
     out_dir = Path(out_dir)
@@ -81,6 +88,7 @@ def atomic_output_dir(out_dir: str | Path, *, replace_existing: bool = False) ->
         yield work
         if out_dir.exists():
             shutil.rmtree(out_dir) if replace_existing else out_dir.rmdir()
+        work.chmod(0o777 & ~_umask())  # mkdtemp makes it 0700: the result follows the umask like any folder
         os.replace(work, out_dir)
     except BaseException:
         shutil.rmtree(work, ignore_errors=True)

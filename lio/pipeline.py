@@ -17,6 +17,7 @@ velocities and covariances through a constant-velocity Kalman filter and RTS smo
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -143,6 +144,14 @@ def check_net_fits(
                 path=net.path,
                 field="window_s",
             )
+
+
+def check_source_args(checkpoint: object | None, oracle_sigma_m_s: float | None) -> None:
+    """Exactly one of a network checkpoint and the oracle, whose sigma is a finite number > 0 m/s."""
+    if (checkpoint is None) == (oracle_sigma_m_s is None):
+        raise LioError("give exactly one of --checkpoint CKPT or --oracle SIGMA")
+    if oracle_sigma_m_s is not None and not (math.isfinite(oracle_sigma_m_s) and oracle_sigma_m_s > 0):
+        raise LioError(f"must be a finite number > 0 m/s, got {oracle_sigma_m_s:g}", field="--oracle")
 
 
 def check_run_args(methods: list[str], *, oracle: bool, init: str) -> None:
@@ -495,10 +504,7 @@ def filter_sequence(
     from lio.data.sequence import read_sequence
     from lio.outputs import atomic_output_dir, check_new_output_dir
 
-    if (checkpoint is None) == (oracle_sigma_m_s is None):
-        raise LioError("give exactly one of --checkpoint CKPT or --oracle SIGMA")
-    if oracle_sigma_m_s is not None and not oracle_sigma_m_s > 0:
-        raise LioError(f"must be > 0 m/s, got {oracle_sigma_m_s:g}", field="--oracle")
+    check_source_args(checkpoint, oracle_sigma_m_s)
     seq_file = Path(seq_file)
     seq = read_sequence(seq_file)
     if methods is None:

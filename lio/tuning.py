@@ -489,13 +489,10 @@ def _write_outputs(work: Path, summary: dict[str, Any], base: dict[str, Any], sp
 
 def _check_args(methods: list[str], kw: dict[str, Any]) -> None:
     """The arguments of :func:`tune` that need no file."""
-    from lio.pipeline import check_run_args
+    from lio.pipeline import check_run_args, check_source_args
 
     checkpoint, sigma = kw["checkpoint"], kw["oracle_sigma_m_s"]
-    if (checkpoint is None) == (sigma is None):
-        raise LioError("give exactly one of --checkpoint CKPT or --oracle SIGMA")
-    if sigma is not None and not sigma > 0:
-        raise LioError(f"must be > 0 m/s, got {sigma:g}", field="--oracle")
+    check_source_args(checkpoint, sigma)
     if kw["split"] == "test" and not kw["allow_test"]:
         raise LioError(
             "tuning on the test split makes its score meaningless (the settings are fitted to it); tune on val "

@@ -101,3 +101,26 @@ def test_evaluate_refuses_two_sequences_with_one_name(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "two sequences named 'same'" in err[0], err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("sigma", ["inf", "nan", "0", "-0.1"])
+def test_oracle_sigma_must_be_finite_and_positive(tmp_path, capsys, sigma):
+    f = write_sequence(simulate_sequence("s", 12.0, seed=1), tmp_path / "s.h5")
+    out = tmp_path / "o"
+    assert _lio(["filter", f, f"--oracle={sigma}", "--methods", "ekf", "--out", out]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("lio: error:") and "oracle" in err[0], err
+    assert not out.exists()
+
+
+def test_output_folders_follow_the_umask(tmp_path):
+    """A converted data set or an evaluation is readable by colleagues when the umask says so."""
+    from lio.outputs import atomic_output_dir
+
+    old = os.umask(0o022)
+    try:
+        with atomic_output_dir(tmp_path / "out") as work:
+            (work / "a.txt").write_text("x")
+    finally:
+        os.umask(old)
+    assert ((tmp_path / "out").stat().st_mode & 0o777) == 0o755
