@@ -44,6 +44,7 @@ __all__ = [
     "ImuConfig",
     "InitConfig",
     "ImuStream",
+    "mask_runs",
     "InitialState",
     "INIT_METHODS",
     "prepare_imu",
@@ -211,14 +212,19 @@ def _to_grid(seq: Sequence) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndar
     return t[0] + np.arange(n) / rate, gyro, acc, idx, rate
 
 
+def mask_runs(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Start and end (exclusive) indices of the runs of ``True`` in a boolean ``mask``."""
+    d = np.diff(np.concatenate([[0], np.asarray(mask).astype(np.int8), [0]]))
+    return np.nonzero(d == 1)[0], np.nonzero(d == -1)[0]
+
+
 def _split_bad_runs(bad: np.ndarray, max_interp: int) -> tuple[np.ndarray, int, int]:
     """Gap mask from the bad-sample mask: interior runs of <= ``max_interp`` samples are not gaps.
     Returns ``(gap, n_interpolated, n_gaps)``."""
     n = bad.shape[0]
     gap = np.zeros(n, dtype=bool)
     n_interp = n_gaps = 0
-    d = np.diff(np.concatenate([[0], bad.astype(np.int8), [0]]))
-    for s0, e0 in zip(np.nonzero(d == 1)[0], np.nonzero(d == -1)[0], strict=True):
+    for s0, e0 in zip(*mask_runs(bad), strict=True):
         if e0 - s0 <= max_interp and s0 > 0 and e0 < n:
             n_interp += int(e0 - s0)
         else:

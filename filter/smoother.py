@@ -97,6 +97,7 @@ from filter.frontend import (
     InitConfig,
     InitialState,
     initial_state,
+    mask_runs,
     prepare_imu,
 )
 from filter.noise import ImuNoise
@@ -410,9 +411,8 @@ def _gap_intervals(imu: ImuStream, kf: np.ndarray, cfg: SmootherConfig) -> tuple
     the steps ``s-1 .. e-1`` invented; interval k holds the steps ``kf[k] .. kf[k+1] - 1``."""
     kind = np.zeros(kf.shape[0] - 1, dtype=int)
     gap_s = np.zeros(kf.shape[0] - 1)
-    d = np.diff(np.concatenate([[0], imu.gap.astype(np.int8), [0]]))
     n_bridged = n_broken = 0
-    for s, e in zip(np.nonzero(d == 1)[0], np.nonzero(d == -1)[0], strict=True):
+    for s, e in zip(*mask_runs(imu.gap), strict=True):
         first, last = s - 1, e - 1  # invented steps
         if last < kf[0] or first >= kf[-1]:
             continue

@@ -33,6 +33,18 @@ from lio.results import NormalisedErrors
 _NET_CACHE: dict[str, Any] = {}
 
 
+def worker_net(checkpoint: str | None, threads: int | None = None) -> Any:
+    """The worker process's network for ``checkpoint`` (``None``: the oracle), loaded once: a worker
+    serves many sequences (``lio evaluate``) and many trials (``lio tune``)."""
+    if checkpoint is None:
+        return None
+    from lio.pipeline import load_velocity_net
+
+    if checkpoint not in _NET_CACHE:
+        _NET_CACHE[checkpoint] = load_velocity_net(checkpoint, threads=threads)
+    return _NET_CACHE[checkpoint]
+
+
 def _one_thread_per_worker() -> None:
     """Worker initialiser: one OpenMP / BLAS / torch thread (the worker processes are the parallelism)."""
     import os
@@ -85,7 +97,7 @@ def _evaluate_one(job: dict[str, Any]) -> dict[str, Any]:
     """Worker: one sequence -> metrics, per-sample errors, TUM files in ``job["out"]``."""
     from lio.data.sequence import read_sequence
     from lio.metrics import error_samples
-    from lio.pipeline import load_filter_settings, load_velocity_net, run_methods, score_runs
+    from lio.pipeline import load_filter_settings, run_methods, score_runs
     from lio.trajectory import write_tum
 
     if job["threads"]:
@@ -96,11 +108,7 @@ def _evaluate_one(job: dict[str, Any]) -> dict[str, Any]:
     seq = read_sequence(seq_file)
     if seq.gt is None:
         raise LioError("has no ground truth to evaluate against", path=seq_file, field="gt")
-    net = None
-    if job["checkpoint"] is not None:
-        net = _NET_CACHE.get(job["checkpoint"])
-        if net is None:
-            net = _NET_CACHE[job["checkpoint"]] = load_velocity_net(job["checkpoint"])
+    net = worker_net(job["checkpoint"])
     settings = load_filter_settings(Path(job["config"]) if job["config"] else None, oracle=net is None)
     runs = run_methods(
         seq_file,

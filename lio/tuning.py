@@ -189,7 +189,6 @@ def check_space(space: list[Parameter], base: dict[str, Any], *, oracle: bool, t
 
 
 _SEQ_CACHE: dict[str, Any] = {}
-_NET_CACHE: dict[str, Any] = {}
 
 
 def _run_one(job: dict[str, Any], seq: Any, net: Any, settings: Any, method: str) -> tuple[Any, str | None]:
@@ -217,17 +216,14 @@ def _score_sequence(job: dict[str, Any]) -> dict[str, Any]:
     """Worker: the trial's config (``job["config"]``) on one sequence -> ``{"sequence", "length_m",
     "methods": {m: {"ate_m", "rte_m"}}, "failed": {m: why}}``."""
     from lio.data.sequence import read_sequence
+    from lio.evaluation import worker_net
     from lio.metrics import path_length_m
-    from lio.pipeline import load_filter_settings, load_velocity_net, score_runs
+    from lio.pipeline import load_filter_settings, score_runs
 
     seq = _SEQ_CACHE.get(job["seq_file"])
     if seq is None:
         seq = _SEQ_CACHE[job["seq_file"]] = read_sequence(job["seq_file"])
-    net = None
-    if job["checkpoint"] is not None:
-        net = _NET_CACHE.get(job["checkpoint"])
-        if net is None:
-            net = _NET_CACHE[job["checkpoint"]] = load_velocity_net(job["checkpoint"], threads=job["threads"])
+    net = worker_net(job["checkpoint"], threads=job["threads"])
     settings = load_filter_settings(Path(job["config"]), oracle=net is None)
     runs, failed = {}, {}
     for m in job["methods"]:
