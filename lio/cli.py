@@ -11,6 +11,7 @@ import json
 import sys
 from enum import Enum
 from pathlib import Path
+from typing import Any
 
 import typer
 
@@ -514,9 +515,58 @@ def demo(
     run_demo(out, seed=seed, n_sequences=sequences, duration_s=duration, max_epochs=epochs, workers=workers)
 
 
+class _Signals:
+    """While installed, SIGTERM raises :class:`KeyboardInterrupt` as Ctrl-C does, so that every ``with``
+    block's cleanup (partial output folders, worker processes) runs; further SIGINT / SIGTERM are
+    ignored while it does."""
+
+    def __init__(self) -> None:
+        self.received: int | None = None
+        self._previous: dict[int, Any] = {}
+
+    def __enter__(self) -> _Signals:
+        import signal
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        import signal
+
+        for sig, handler in self._previous.items():
+            if handler is not None:  # None: installed outside Python, cannot be put back
+                signal.signal(sig, handler)
+
+    def _handle(self, signum: int, frame: object) -> None:
+        import signal
+
+        if self.received is None:
+            self.received = signum
+            for sig in self._previous:
+                signal.signal(sig, signal.SIG_IGN)
+            raise KeyboardInterrupt
+
+    def exit_code(self) -> int:
+        """128 + the signal's number: 130 for Ctrl-C, 143 for SIGTERM."""
+        import signal
+
+        return 128 + int(self.received if self.received is not None else signal.SIGINT)
+
+
+def _os_error_line(exc: OSError) -> str:
+    """``path: reason`` of an operating-system error (no space, no permission, not a folder...)."""
+    where = ": ".join(str(f) for f in (exc.filename, exc.filename2) if f is not None)
+    return f"{where}: {exc.strerror}" if where and exc.strerror else str(exc)
+
+
 def main(argv: list[str] | None = None) -> None:
     """Console entry point: one line on stderr and exit 2 for bad input (including command-line
-    usage errors: a missing argument, an unknown option, a value of the wrong type)."""
+    usage errors: a missing argument, an unknown option, a value of the wrong type) and for the
+    operating system's refusals (a file that cannot be read or written, a full disk, no memory);
+    ``lio: interrupted`` and exit 130 on Ctrl-C, ``lio: terminated`` and exit 143 on SIGTERM."""
     try:  # recent typer vendors click; older ones (pyproject allows typer >= 0.12) depend on it
         from typer._click import exceptions as click_exceptions
     except ImportError:  # pragma: no cover
@@ -524,8 +574,10 @@ def main(argv: list[str] | None = None) -> None:
     ClickException, UsageError = click_exceptions.ClickException, click_exceptions.UsageError
     NoArgsIsHelpError = getattr(click_exceptions, "NoArgsIsHelpError", ())  # () catches nothing (click < 8.2)
 
+    signals = _Signals()
     try:
-        rc = app(args=argv, prog_name="lio", standalone_mode=False)
+        with signals:
+            rc = app(args=argv, prog_name="lio", standalone_mode=False)
     except NoArgsIsHelpError as exc:  # a bare `lio` or `lio CMD`: its help, as click would
         print(exc.ctx.get_help() if exc.ctx is not None else exc.format_message())
         sys.exit(0 if exc.ctx is not None and exc.ctx.parent is None else 2)
@@ -539,9 +591,18 @@ def main(argv: list[str] | None = None) -> None:
     except LioError as exc:
         print(f"lio: error: {exc}", file=sys.stderr)
         sys.exit(2)
+    except OSError as exc:
+        print(f"lio: error: {_os_error_line(exc)}", file=sys.stderr)
+        sys.exit(2)
+    except MemoryError:
+        print("lio: error: out of memory", file=sys.stderr)
+        sys.exit(2)
     except (KeyboardInterrupt, typer.Abort):
-        print("lio: interrupted", file=sys.stderr)
-        sys.exit(130)
+        rc = 130
+    if signals.received is not None or rc == 130:  # typer returns 130 for a KeyboardInterrupt
+        code = signals.exit_code()
+        print("lio: terminated" if code == 143 else "lio: interrupted", file=sys.stderr)
+        sys.exit(code)
     sys.exit(rc if isinstance(rc, int) else 0)
 
 

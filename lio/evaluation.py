@@ -19,6 +19,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -45,49 +46,113 @@ def worker_net(checkpoint: str | None, threads: int | None = None) -> Any:
     return _NET_CACHE[checkpoint]
 
 
-def _one_thread_per_worker() -> None:
-    """Worker initialiser: one OpenMP / BLAS / torch thread (the worker processes are the parallelism)."""
+def _worker_init(parent_pid: int) -> None:
+    """Worker initialiser: one OpenMP / BLAS / torch thread (the worker processes are the parallelism);
+    Ctrl-C is the parent's to handle (it kills the workers); exit when the parent is gone."""
     import os
+    import signal
+    import threading
+    import time
 
     from threadpoolctl import threadpool_limits
 
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if hasattr(signal, "pthread_sigmask"):
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})  # blocked by the parent at the spawn
+
+    def watch_parent() -> None:  # a killed parent (SIGKILL) leaves no one to stop this process
+        while os.getppid() == parent_pid:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch_parent, name="lio-watch-parent", daemon=True).start()
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ[var] = "1"  # for libraries loaded later (torch reads it at import)
     threadpool_limits(limits=1)
 
 
+@contextmanager
+def _sigint_blocked() -> Iterator[None]:
+    """SIGINT held back in this thread while it spawns workers (they inherit the mask, so a Ctrl-C during
+    their start-up cannot kill them before :func:`_worker_init` ignores it); delivered afterwards."""
+    import signal
+
+    if not hasattr(signal, "pthread_sigmask"):  # pragma: no cover - not POSIX
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
 class WorkerPool:
     """``fn(job)`` over jobs, in this process (``workers == 1``) or in ``workers`` spawned processes with
-    one thread each, kept for every :meth:`map` until the context ends (``lio evaluate``, ``lio tune``)."""
+    one thread each, kept for every :meth:`map` until the context ends (``lio evaluate``, ``lio tune``).
+
+    An error or an interrupt (Ctrl-C, or SIGTERM turned into one) in :meth:`map` or in the context kills
+    the workers at once (SIGKILL: they hold nothing to clean up) and drops the queued jobs; workers
+    ignore Ctrl-C and exit by themselves when the parent process dies.
+    """
 
     def __init__(self, workers: int) -> None:
         self.workers = max(1, int(workers))
         self._pool: ProcessPoolExecutor | None = None
 
     def __enter__(self) -> WorkerPool:
-        if self.workers > 1:
-            import multiprocessing as mp
-
-            self._pool = ProcessPoolExecutor(
-                max_workers=self.workers, mp_context=mp.get_context("spawn"), initializer=_one_thread_per_worker
-            )
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(cancel_futures=True)
-            self._pool = None
+    def __exit__(self, exc_type: object, *exc: object) -> None:
+        self._close(kill=exc_type is not None)
+
+    def _executor(self) -> ProcessPoolExecutor:
+        if self._pool is None:
+            import multiprocessing as mp
+            import os
+
+            self._pool = ProcessPoolExecutor(
+                max_workers=self.workers,
+                mp_context=mp.get_context("spawn"),
+                initializer=_worker_init,
+                initargs=(os.getpid(),),
+            )
+        return self._pool
+
+    def _close(self, *, kill: bool) -> None:
+        """Shut the workers down: after their running jobs, or (``kill``) at once."""
+        pool, self._pool = self._pool, None
+        if pool is None:
+            return
+        if kill:
+            procs = list((getattr(pool, "_processes", None) or {}).values())
+            for proc in procs:
+                proc.kill()
+            for proc in procs:
+                proc.join(timeout=10)
+        pool.shutdown(wait=True, cancel_futures=True)
 
     def map(self, fn: Callable[[dict[str, Any]], Any], jobs: list[dict[str, Any]]) -> Iterator[Any]:
-        """The results in completion order; the first error is raised (the jobs not started are dropped)."""
-        if self._pool is None:
+        """The results in completion order; the first error is raised (the other jobs are dropped)."""
+        if self.workers == 1:
             for job in jobs:
                 yield fn(job)
             return
-        futures = [self._pool.submit(fn, job) for job in jobs]
+        from concurrent.futures.process import BrokenProcessPool
+
+        futures = []
         try:
+            pool = self._executor()
+            with _sigint_blocked():
+                futures = [pool.submit(fn, job) for job in jobs]
             for fut in as_completed(futures):
                 yield fut.result()
+        except BrokenProcessPool:
+            self._close(kill=True)
+            raise LioError("a worker process died (out of memory? try fewer --workers)") from None
+        except BaseException:
+            self._close(kill=True)
+            raise
         finally:
             for fut in futures:
                 fut.cancel()

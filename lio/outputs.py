@@ -5,17 +5,21 @@ A file is written to a hidden temporary sibling ``.<name>.<pid>.<random>.tmp<suf
 error the temporary file is removed and an earlier file of that name is left as it was.
 
 Every command that writes a folder (``convert``, ``simulate``, ``filter``, ``evaluate``, ``demo``)
-fills a hidden sibling ``.<name>.partial-XXXX`` and renames it to the target only when all
-succeeded; on any error or interrupt the partial folder is removed.
+fills a hidden sibling ``.<name>.partial-<pid>-<random>`` and renames it to the target only when all
+succeeded; on any error or interrupt (the CLI turns SIGTERM into one) the partial folder is removed.
+The writer holds an exclusive ``flock`` on the partial folder while it works: a partial folder whose
+lock is free and whose pid is dead was left by a killed run and is removed by the next run writing
+into that parent; one whose lock is held means another run is writing that output now (refused).
 """
 
 from __future__ import annotations
 
+import errno
 import json
 import os
+import re
 import secrets
 import shutil
-import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -58,23 +62,135 @@ def atomic_write_json(path: str | Path, obj: Any) -> Path:
     return atomic_write_text(path, json.dumps(obj, indent=2) + "\n")
 
 
-def _umask() -> int:
-    """The process umask (read by setting it, then restoring it)."""
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
+#: ``.<name>.partial-<pid>-<random>``: the partial folder of a run writing ``<name>``.
+_PARTIAL = re.compile(r"^\.(?P<name>.+)\.partial-(?P<pid>\d+)-[0-9a-f]+$")
+
+
+def _pid_alive(pid: int) -> bool:
+    """Whether process ``pid`` exists on this machine (another user's counts)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _lock(folder: Path) -> int | None:
+    """An fd holding an exclusive non-blocking ``flock`` on ``folder``; ``None`` if another process
+    holds it (or locks are unsupported: then every partial folder counts as in use)."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        return None
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        return None
+    return fd
+
+
+def _partials(parent: Path) -> Iterator[tuple[Path, str, int]]:
+    """``(folder, target name, pid)`` of the partial folders in ``parent``."""
+    try:
+        entries = list(parent.iterdir())
+    except OSError:
+        return
+    for p in entries:
+        m = _PARTIAL.match(p.name)
+        if m is not None and p.is_dir() and not p.is_symlink():
+            yield p, m["name"], int(m["pid"])
+
+
+def remove_stale_partials(parent: str | Path) -> list[Path]:
+    """Remove the partial folders in ``parent`` left by killed runs (lock free, pid dead); returns them."""
+    removed = []
+    for p, _, pid in _partials(Path(parent)):
+        if _pid_alive(pid):
+            continue
+        fd = _lock(p)
+        if fd is None:
+            continue
+        try:
+            shutil.rmtree(p, ignore_errors=True)
+        finally:
+            os.close(fd)
+        removed.append(p)
+    return removed
+
+
+def _check_not_busy(out_dir: Path) -> None:
+    """:class:`LioError` if another run is writing ``out_dir`` now (its partial folder is locked)."""
+    for p, name, pid in _partials(out_dir.parent):
+        if name != out_dir.name:
+            continue
+        fd = _lock(p)
+        if fd is not None:
+            os.close(fd)
+            continue
+        raise LioError(f"another lio process (pid {pid}) is writing this folder now; choose another one", path=out_dir)
+
+
+def _check_parent(out_dir: Path) -> None:
+    """The nearest existing ancestor of ``out_dir`` must be a folder we may write into."""
+    for anc in out_dir.absolute().parents:
+        if anc.exists() or anc.is_symlink():
+            if not anc.is_dir():
+                raise LioError(f"cannot create the output folder: {anc} is a file, not a folder", path=out_dir)
+            if not os.access(anc, os.W_OK | os.X_OK):
+                raise LioError(f"cannot create the output folder: no permission to write into {anc}", path=out_dir)
+            return
 
 
 def check_new_output_dir(out_dir: str | Path) -> None:
-    """An output folder must not exist yet (an empty one is accepted)."""
+    """An output folder must not exist yet (an empty one is accepted), must be creatable, and no other
+    run may be writing it."""
     out_dir = Path(out_dir)
     if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):
         raise LioError("output folder already exists and is not empty; choose a new one", path=out_dir)
+    _check_parent(out_dir)
+    _check_not_busy(out_dir)
+
+
+def _make_partial(out_dir: Path) -> tuple[Path, int | None]:
+    """Create and lock the partial folder of ``out_dir`` (stale ones of killed runs removed first)."""
+    try:
+        out_dir.parent.mkdir(parents=True, exist_ok=True)
+        remove_stale_partials(out_dir.parent)
+        work = out_dir.with_name(f".{out_dir.name}.partial-{os.getpid()}-{secrets.token_hex(4)}")
+        work.mkdir()  # follows the umask, so the renamed result does too
+    except OSError as exc:
+        raise LioError(f"cannot create the output folder ({exc.strerror or exc})", path=out_dir) from None
+    return work, _lock(work)
+
+
+def _move_into_place(work: Path, out_dir: Path, replace_existing: bool) -> None:
+    """Rename the finished partial folder ``work`` onto ``out_dir``."""
+    appeared = "appeared while this run was writing it (another run?); this run's output is discarded"
+    if out_dir.exists() or out_dir.is_symlink():
+        if replace_existing:
+            shutil.rmtree(out_dir)
+        elif out_dir.is_dir() and not out_dir.is_symlink() and not any(out_dir.iterdir()):
+            out_dir.rmdir()
+        else:
+            raise LioError(appeared, path=out_dir)
+    try:
+        os.replace(work, out_dir)
+    except OSError as exc:
+        if exc.errno in (errno.ENOTEMPTY, errno.EEXIST):
+            raise LioError(appeared, path=out_dir) from None
+        raise LioError(f"could not move the finished output into place ({exc.strerror})", path=out_dir) from None
 
 
 @contextmanager
 def atomic_output_dir(out_dir: str | Path, *, replace_existing: bool = False) -> Iterator[Path]:
-    """Yield a hidden partial folder next to ``out_dir``; rename it to ``out_dir`` on success.
+    """Yield a hidden, locked partial folder next to ``out_dir``; rename it to ``out_dir`` on success.
 
     ``replace_existing``: an existing ``out_dir`` is deleted at the rename (the caller decided it
     may be: the demo replaces its own earlier output); otherwise it must be new or empty.
@@ -82,14 +198,29 @@ def atomic_output_dir(out_dir: str | Path, *, replace_existing: bool = False) ->
     out_dir = Path(out_dir)
     if not replace_existing:
         check_new_output_dir(out_dir)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    work = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.partial-", dir=out_dir.parent))
+    else:
+        _check_parent(out_dir)
+        _check_not_busy(out_dir)
+    work, fd = _make_partial(out_dir)
     try:
         yield work
-        if out_dir.exists():
-            shutil.rmtree(out_dir) if replace_existing else out_dir.rmdir()
-        work.chmod(0o777 & ~_umask())  # mkdtemp makes it 0700: the result follows the umask like any folder
-        os.replace(work, out_dir)
+        _move_into_place(work, out_dir, replace_existing)
     except BaseException:
         shutil.rmtree(work, ignore_errors=True)
         raise
+    finally:
+        if fd is not None:
+            os.close(fd)
+
+
+def check_free_space(folder: str | Path, nbytes: float, what: str) -> None:
+    """:class:`LioError` if the file system of ``folder`` has less than ``nbytes`` free for ``what``."""
+    try:
+        free = shutil.disk_usage(folder).free
+    except OSError:
+        return
+    if free < nbytes:
+        raise LioError(
+            f"not enough free space for {what}: about {nbytes / 1e6:.0f} MB needed, {free / 1e6:.0f} MB free",
+            path=folder,
+        )
