@@ -516,13 +516,16 @@ def demo(
 
 
 class _Signals:
-    """While installed, SIGTERM raises :class:`KeyboardInterrupt` as Ctrl-C does, so that every ``with``
-    block's cleanup (partial output folders, worker processes) runs; further SIGINT / SIGTERM are
-    ignored while it does."""
+    """While installed, SIGINT and SIGTERM raise one :class:`KeyboardInterrupt`, so that every ``with``
+    block's cleanup (partial output folders, worker processes) runs; signals after it are ignored while
+    it does. An interrupt raised inside a callback that cannot pass it on (a weakref's, a ``__del__``:
+    Python reports it as unraisable) is delivered again, in ordinary code."""
 
     def __init__(self) -> None:
         self.received: int | None = None
+        self._armed = True
         self._previous: dict[int, Any] = {}
+        self._previous_hook: Any = None
 
     def __enter__(self) -> _Signals:
         import signal
@@ -531,6 +534,7 @@ class _Signals:
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 self._previous[sig] = signal.signal(sig, self._handle)
+            self._previous_hook, sys.unraisablehook = sys.unraisablehook, self._unraisable
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -539,15 +543,27 @@ class _Signals:
         for sig, handler in self._previous.items():
             if handler is not None:  # None: installed outside Python, cannot be put back
                 signal.signal(sig, handler)
+        if self._previous_hook is not None:
+            sys.unraisablehook = self._previous_hook
+        if self.received is not None:
+            _clear_unhandled_interrupt()
 
     def _handle(self, signum: int, frame: object) -> None:
-        import signal
-
         if self.received is None:
             self.received = signum
-            for sig in self._previous:
-                signal.signal(sig, signal.SIG_IGN)
+        if self._armed:
+            self._armed = False
             raise KeyboardInterrupt
+
+    def _unraisable(self, unraisable: Any) -> None:
+        if isinstance(unraisable.exc_value, KeyboardInterrupt) and self.received is not None:
+            import os
+            import threading
+
+            self._armed = True
+            threading.Timer(0.01, os.kill, (os.getpid(), self.received)).start()
+            return
+        self._previous_hook(unraisable)
 
     def exit_code(self) -> int:
         """128 + the signal's number: 130 for Ctrl-C, 143 for SIGTERM."""
@@ -556,10 +572,16 @@ class _Signals:
         return 128 + int(self.received if self.received is not None else signal.SIGINT)
 
 
-def _os_error_line(exc: OSError) -> str:
-    """``path: reason`` of an operating-system error (no space, no permission, not a folder...)."""
-    where = ": ".join(str(f) for f in (exc.filename, exc.filename2) if f is not None)
-    return f"{where}: {exc.strerror}" if where and exc.strerror else str(exc)
+def _clear_unhandled_interrupt() -> None:
+    """A KeyboardInterrupt that passed through code run by ``PyRun_String`` (extension modules do) leaves
+    CPython's "unhandled KeyboardInterrupt" flag set, and CPython then ends the process by SIGINT instead
+    of with our exit status; running any string through that API clears the flag."""
+    import ctypes
+
+    try:
+        ctypes.pythonapi.PyRun_SimpleStringFlags(b"pass", None)
+    except (AttributeError, OSError):  # pragma: no cover - not CPython
+        pass
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -592,7 +614,9 @@ def main(argv: list[str] | None = None) -> None:
         print(f"lio: error: {exc}", file=sys.stderr)
         sys.exit(2)
     except OSError as exc:
-        print(f"lio: error: {_os_error_line(exc)}", file=sys.stderr)
+        from lio.outputs import os_error_text
+
+        print(f"lio: error: {os_error_text(exc)}", file=sys.stderr)
         sys.exit(2)
     except MemoryError:
         print("lio: error: out of memory", file=sys.stderr)

@@ -166,7 +166,7 @@ def _make_partial(out_dir: Path) -> tuple[Path, int | None]:
         work = out_dir.with_name(f".{out_dir.name}.partial-{os.getpid()}-{secrets.token_hex(4)}")
         work.mkdir()  # follows the umask, so the renamed result does too
     except OSError as exc:
-        raise LioError(f"cannot create the output folder ({exc.strerror or exc})", path=out_dir) from None
+        raise LioError(f"cannot create the output folder ({os_error_text(exc)})", path=out_dir) from None
     return work, _lock(work)
 
 
@@ -224,3 +224,10 @@ def check_free_space(folder: str | Path, nbytes: float, what: str) -> None:
             f"not enough free space for {what}: about {nbytes / 1e6:.0f} MB needed, {free / 1e6:.0f} MB free",
             path=folder,
         )
+
+
+def os_error_text(exc: OSError) -> str:
+    """``path: reason`` of an operating-system error (no space, no permission, not a folder ...)."""
+    reason = exc.strerror or (os.strerror(exc.errno) if exc.errno else str(exc))
+    where = ": ".join(str(f) for f in (exc.filename, exc.filename2) if f is not None)
+    return f"{where}: {reason}" if where else reason

@@ -224,6 +224,8 @@ def validate(seq: Sequence, path: str | Path | None = None) -> Sequence:
     gt = None
     if seq.gt is not None:
         gt_t = check_time(seq.gt.t_s, "gt/t", p)
+        if gt_t.shape[0] < 2:
+            raise LioError("needs at least 2 ground-truth samples", path=p, field="gt/t")
         gp = _check_array(seq.gt.p_w_m, (3,), "gt/p", p)
         gq = check_quaternions(seq.gt.q_wb_xyzw, "gt/q_xyzw", p)
         gv = None if seq.gt.v_w_m_s is None else _check_array(seq.gt.v_w_m_s, (3,), "gt/v", p)

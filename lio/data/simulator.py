@@ -88,11 +88,40 @@ def sequence_seed(seed: int, index: int) -> int:
     return int(state >> np.uint64(1))
 
 
+#: Longest sequence simulated [s] (a day); longer ones are refused before any work.
+MAX_DURATION_S = 24 * 3600.0
+#: Peak memory of one simulated sequence (measured, with margin): per second of walk (the motion's
+#: internal grid) and per IMU sample [bytes].
+_BYTES_PER_S, _BYTES_PER_SAMPLE = 3.2e5, 520.0
+
+
+def _available_memory_bytes() -> float | None:
+    """``MemAvailable`` of /proc/meminfo (Linux), else ``None`` (unknown)."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return float(line.split()[1]) * 1024.0
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
 def _check_args(duration_s: float, seed: int, imu_rate_hz: float) -> None:
     if not np.isfinite(imu_rate_hz) or imu_rate_hz <= 0:
         raise LioError(f"must be positive, got {imu_rate_hz}", field="imu_rate_hz")
     if not np.isfinite(duration_s) or duration_s * imu_rate_hz < 2:
         raise LioError(f"must be finite and span at least 2 IMU samples, got {duration_s}", field="duration_s")
+    if duration_s > MAX_DURATION_S:
+        raise LioError(f"at most {MAX_DURATION_S:g} s (24 h) per sequence, got {duration_s:g}", field="duration_s")
+    need = _BYTES_PER_S * duration_s + _BYTES_PER_SAMPLE * duration_s * imu_rate_hz
+    free = _available_memory_bytes()
+    if free is not None and need > free:
+        raise LioError(
+            f"{duration_s:g} s at {imu_rate_hz:g} Hz needs about {need / 1e9:.1f} GB of memory, "
+            f"{free / 1e9:.1f} GB available: simulate shorter sequences",
+            field="duration_s",
+        )
     if int(seed) < 0:
         raise LioError(f"must be >= 0, got {seed}", field="seed")
 

@@ -19,10 +19,12 @@ import importlib
 from pathlib import Path
 from types import ModuleType
 
-from lio.data.sequence import write_sequence
+import numpy as np
+
+from lio.data.sequence import Sequence, write_sequence
 from lio.data.splits import random_split, write_splits
 from lio.errors import LioError
-from lio.outputs import atomic_output_dir, check_new_output_dir
+from lio.outputs import atomic_output_dir, check_free_space, check_new_output_dir, os_error_text
 
 #: format name -> module (imported lazily).
 FORMATS: dict[str, str] = {
@@ -62,18 +64,29 @@ def write_dataset(
         for seq in tqdm(sequences, total=total, desc=desc, unit="seq", disable=not progress):
             if seq.name in names:
                 raise LioError(f"two sequences map to the same name {seq.name!r}", path=out_dir)
+            check_free_space(tmp, 1.1 * _nbytes(seq) + 1e6, f"{seq.name}.h5")
             try:
                 write_sequence(seq, tmp / f"{seq.name}.h5")
             except LioError as exc:  # name the sequence, not the hidden temporary file
                 msg = str(exc).split(": ", 1)[-1] if exc.path else str(exc)
                 where = f"{seq.name} ({seq.source})" if seq.source else seq.name
                 raise LioError(msg, path=where) from None
+            except OSError as exc:  # a full disk, a write error
+                raise LioError(f"cannot write {seq.name}.h5: {os_error_text(exc)}", path=out_dir) from None
             names.append(seq.name)
         if not names:
             raise LioError("no sequences were written", path=out_dir)
         splits, method = splits_fn(names)
         write_splits(tmp, splits, method)
     return out_dir
+
+
+def _nbytes(seq: Sequence) -> int:
+    """Bytes of a sequence's arrays (about its ``.h5`` size)."""
+    arrays = [seq.imu.t_s, seq.imu.gyro_rad_s, seq.imu.acc_m_s2, seq.device_q_wb_xyzw]
+    if seq.gt is not None:
+        arrays += [seq.gt.t_s, seq.gt.p_w_m, seq.gt.q_wb_xyzw, seq.gt.v_w_m_s]
+    return sum(int(np.asarray(a).nbytes) for a in arrays if a is not None)
 
 
 def convert(
