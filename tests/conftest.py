@@ -57,6 +57,19 @@ def save_tiny_checkpoint(path: Path, randomise=None) -> Path:
     return path
 
 
+def write_euroc_at_rest(root: Path, names: list[str], duration_s: float = 3.0) -> Path:
+    """EuRoC-layout recordings (``<name>/mav0/imu0`` and 8-column ground truth, both 200 Hz) of a device
+    at rest, gravity on +z, identity orientation: the converter's smallest valid input."""
+    ns = 1_403_636_579_758_555_392 + np.arange(int(duration_s * 200) + 1) * 5_000_000
+    imu = "#timestamp\n" + "".join(f"{t},0,0,0,0,0,9.81\n" for t in ns)
+    gt = "#timestamp\n" + "".join(f"{t},0,0,0,1,0,0,0\n" for t in ns)
+    for name in names:
+        for sub, text in (("imu0", imu), ("state_groundtruth_estimate0", gt)):
+            (root / name / "mav0" / sub).mkdir(parents=True)
+            (root / name / "mav0" / sub / "data.csv").write_text(text)
+    return root
+
+
 def analytic_sequence(
     name: str = "analytic",
     duration_s: float = 10.0,

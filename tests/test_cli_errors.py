@@ -3,9 +3,13 @@ no output left behind (docs/architecture.md, section Errors)."""
 
 from __future__ import annotations
 
+import errno
+import json
+import os
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import h5py
@@ -13,6 +17,7 @@ import numpy as np
 import pytest
 import torch
 import yaml
+from conftest import write_euroc_at_rest
 
 from lio.cli import main
 from lio.data.sequence import read_sequence, write_sequence
@@ -409,3 +414,169 @@ def test_train_resume_with_another_model_is_refused(env, capsys, tmp_path):
     )
     assert "ionext" in line
     assert sorted(p.name for p in (run / "checkpoints").iterdir()) == before
+
+
+# ------------------------------------------------------------------------------------------------ the system refuses
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    """A 3-walk simulated data set, a EuRoC-layout one (A, B) and a sequence whose ground truth is one sample."""
+    d = tmp_path_factory.mktemp("oserr")
+    assert _run(["simulate", d / "sim", "--sequences", "3", "--duration", "15"]) == 0
+    write_euroc_at_rest(d / "euroc", ["A", "B"])
+    one = d / "one_gt_sample.h5"
+    shutil.copy(d / "sim" / "sim_000.h5", one)
+    with h5py.File(one, "a") as f:
+        for key in list(f["gt"].keys()):
+            first = f["gt"][key][:1]
+            del f["gt"][key]
+            f["gt"][key] = first
+    one_data = d / "one_gt_data"
+    one_data.mkdir()
+    shutil.copy(d / "sim" / "splits.json", one_data)
+    for name in ("sim_000.h5", "sim_001.h5", "sim_002.h5"):
+        shutil.copy(one if name == "sim_000.h5" else d / "sim" / name, one_data / name)
+    (d / "afile").write_text("a file, not a folder\n")
+    return d
+
+
+def test_unreadable_csv_in_a_euroc_data_set(small, capsys, tmp_path):
+    root = write_euroc_at_rest(tmp_path / "euroc", ["A", "B"])
+    csv = root / "B" / "mav0" / "imu0" / "data.csv"
+    csv.chmod(0)
+    try:
+        if os.access(csv, os.R_OK):
+            pytest.skip("running as root: chmod 000 leaves the file readable")
+        out = tmp_path / "out"
+        _one_error_line(capsys, ["convert", "euroc", root, out], ["data.csv", "Permission denied"], gone=out)
+    finally:
+        csv.chmod(0o644)
+
+
+def test_a_csv_the_system_refuses_to_read(small, capsys, tmp_path, monkeypatch):
+    """The same refusal for any user (root included): open() of one CSV raises PermissionError."""
+    import builtins
+
+    csv = small / "euroc" / "B" / "mav0" / "imu0" / "data.csv"
+    real_open = builtins.open
+
+    def refusing_open(file, *args, **kwargs):
+        if isinstance(file, (str, Path)) and Path(file) == csv:
+            raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(file))
+        return real_open(file, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "open", refusing_open)
+    out = tmp_path / "out"
+    _one_error_line(capsys, ["convert", "euroc", small / "euroc", out], [str(csv), "Permission denied"], gone=out)
+
+
+def test_output_folder_under_a_file(small, capsys):
+    under = small / "afile" / "out"
+    for args in (
+        ["simulate", under, "--sequences", "1", "--duration", "5"],
+        ["convert", "euroc", small / "euroc", under],
+        ["evaluate", small / "sim", "--oracle", "0.1", "--split", "train", "--workers", "1", "--out", under],
+        ["filter", small / "sim" / "sim_000.h5", "--oracle", "0.1", "--out", under],
+    ):
+        line = _one_error_line(capsys, args, ["afile", "is a file, not a folder"])
+        assert str(under) in line, line
+    assert (small / "afile").read_text() == "a file, not a folder\n"
+
+
+def test_output_folder_that_cannot_be_written(small, capsys, tmp_path, monkeypatch):
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o555)
+    try:
+        if not os.access(locked, os.W_OK):  # not root: the real refusal
+            _one_error_line(capsys, ["simulate", locked / "out", "-n", "1", "--duration", "5"], ["no permission"])
+    finally:
+        locked.chmod(0o755)
+
+    def refused(self, *args, **kwargs):
+        raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(self))
+
+    monkeypatch.setattr(Path, "mkdir", refused)  # as a read-only or foreign file system would
+    out = tmp_path / "new" / "out"
+    args = ["simulate", out, "-n", "1", "--duration", "5"]
+    line = _one_error_line(capsys, args, ["cannot create", "Permission denied"])
+    assert str(out) in line
+    assert not (tmp_path / "new").exists()
+
+
+@pytest.mark.parametrize("rate", ["nan", "inf", "-inf"])
+def test_convert_rate_must_be_a_finite_number(small, capsys, tmp_path, rate):
+    out = tmp_path / "out"
+    _one_error_line(capsys, ["convert", "euroc", small / "euroc", out, "--rate", rate], ["--rate"], gone=out)
+
+
+def test_ground_truth_with_one_sample(small, capsys, tmp_path):
+    one, out = small / "one_gt_sample.h5", tmp_path / "out"
+    why = ["one_gt_sample.h5", "gt/t", "2 ground-truth samples"]
+    _one_error_line(capsys, ["filter", one, "--oracle", "0.1", "--out", out], why, gone=out)
+    seq = read_sequence(small / "sim" / "sim_000.h5")
+    est = write_tum(tmp_path / "est.tum", Trajectory(seq.gt.t_s, seq.gt.p_w_m, seq.gt.q_wb_xyzw))
+    _one_error_line(capsys, ["metrics", est, one], why)
+    data = small / "one_gt_data"
+    for split in ("train", "val", "test"):
+        if "sim_000" in json.loads((data / "splits.json").read_text())[split]:
+            break
+    args = ["evaluate", data, "--oracle", "0.1", "--split", split, "--workers", "1", "--out", out]
+    _one_error_line(capsys, args, ["sim_000.h5", "2 ground-truth samples"], gone=out)
+
+
+def test_the_loser_of_two_evaluates_writing_one_folder(small, capsys, tmp_path, monkeypatch):
+    """Another run finished the same --out while this one worked: one line, that run's folder untouched."""
+    import lio.evaluation
+
+    out = tmp_path / "out"
+    real_plot = lio.evaluation.cdf_plot
+
+    def plot_then_the_other_run_finishes(*args, **kwargs):
+        real_plot(*args, **kwargs)
+        out.mkdir(exist_ok=True)
+        (out / "summary.md").write_text("the other run's\n")
+
+    monkeypatch.setattr(lio.evaluation, "cdf_plot", plot_then_the_other_run_finishes)
+    args = ["evaluate", small / "sim", "--oracle", "0.1", "--split", "train", "--workers", "1", "--out", out]
+    _one_error_line(capsys, args, [str(out), "appeared while this run was writing it"])
+    assert [p.name for p in out.iterdir()] == ["summary.md"] and (out / "summary.md").read_text() == "the other run's\n"
+    assert not [p for p in tmp_path.iterdir() if ".partial-" in p.name]
+
+
+def test_huge_simulate_duration_is_refused_up_front(capsys, tmp_path, monkeypatch):
+    import lio.data.simulator
+
+    out = tmp_path / "out"
+    t0 = time.monotonic()
+    _one_error_line(capsys, ["simulate", out, "-n", "1", "--duration", "1e9"], ["duration", "24 h"], gone=out)
+    monkeypatch.setattr(lio.data.simulator, "_available_memory_bytes", lambda: 2e9)
+    line = _one_error_line(capsys, ["simulate", out, "-n", "1", "--duration", "20000"], ["duration"], gone=out)
+    assert "GB of memory" in line and "2.0 GB available" in line
+    assert time.monotonic() - t0 < 10.0
+
+
+def test_full_disk_during_convert(small, capsys, tmp_path, monkeypatch):
+    """ENOSPC while writing the second sequence: one line naming it, the partial folder removed; a disk
+    already too full is refused before writing."""
+    import lio.data.converters as converters
+
+    written = []
+
+    def disk_fills_up(seq, path):
+        if written:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+        written.append(path)
+        return write_sequence(seq, path)
+
+    out = tmp_path / "out"
+    with monkeypatch.context() as m:
+        m.setattr(converters, "write_sequence", disk_fills_up)
+        args = ["convert", "euroc", small / "euroc", out]
+        _one_error_line(capsys, args, ["B.h5", "No space left on device"], gone=out)
+    assert len(written) == 1 and not written[0].exists()
+
+    usage = shutil.disk_usage(tmp_path)
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage._replace(free=50_000))
+    _one_error_line(capsys, ["convert", "euroc", small / "euroc", out], ["not enough free space", "A.h5"], gone=out)

@@ -11,8 +11,8 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
+from conftest import write_euroc_at_rest
 
 from lio.data.simulator import simulate_dataset
 from lio.errors import LioError
@@ -112,6 +112,24 @@ def test_signal_stops_evaluate_and_its_workers(sim, tmp_path, sig, code, line):
     _wait_for(lambda: not any(_alive(k) for k in kids), 5, "the workers to exit")
 
 
+def test_sigint_stops_tune_and_its_workers(sim, tmp_path):
+    out, log = tmp_path / "tune", tmp_path / "err.txt"
+    args = ["tune", sim, "--oracle", "0.1", "--workers", "2", "--split", "train", "--trials", "5", "--out", out]
+    proc = _start(args, log)
+    _wait_for(lambda: len(_workers(proc.pid)) >= 2 or proc.poll() is not None, 60, "workers")
+    assert proc.poll() is None, log.read_text()
+    time.sleep(1.0)
+    kids = _children(proc.pid)
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGINT)
+    rc = proc.wait(timeout=20)
+    err = log.read_text()
+    assert rc == 130 and time.monotonic() - t0 < 5.0, err
+    assert err.rstrip().splitlines()[-1] == "lio: interrupted" and "Traceback" not in err, err
+    assert _partials(tmp_path) == []
+    _wait_for(lambda: not any(_alive(k) for k in kids), 5, "the workers to exit")
+
+
 def test_sigkill_leaves_no_workers_and_the_next_run_cleans_up(sim, tmp_path):
     out, log = tmp_path / "ev", tmp_path / "err.txt"
     proc, kids = _start_evaluate(sim, out, log)
@@ -138,7 +156,7 @@ def test_sigkill_leaves_no_workers_and_the_next_run_cleans_up(sim, tmp_path):
 
 @pytest.mark.parametrize("sig,code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_signal_during_simulate_and_convert_removes_the_partial_folder(tmp_path, sig, code):
-    euroc = _euroc(tmp_path / "euroc", 20, 60.0)
+    euroc = write_euroc_at_rest(tmp_path / "euroc", [f"S_{i:02d}" for i in range(20)], 60.0)
     runs = {
         tmp_path / "s": ["simulate", tmp_path / "s", "--sequences", "60", "--duration", "60"],
         tmp_path / "c": ["convert", "euroc", euroc, tmp_path / "c"],
@@ -154,19 +172,6 @@ def test_signal_during_simulate_and_convert_removes_the_partial_folder(tmp_path,
         err = log.read_text()
         assert rc == code and "Traceback" not in err, err
         assert _partials(tmp_path) == [] and not out.exists(), args[0]
-
-
-def _euroc(root: Path, n: int, duration_s: float) -> Path:
-    """``n`` EuRoC-layout recordings at rest (IMU 200 Hz, 8-column ground truth at 200 Hz)."""
-    ns = 1_403_636_579_758_555_392 + np.arange(int(duration_s * 200) + 1) * 5_000_000
-    imu = "#timestamp\n" + "".join(f"{t},0,0,0,0,0,9.81\n" for t in ns)
-    gt = "#timestamp\n" + "".join(f"{t},0,0,0,1,0,0,0\n" for t in ns)
-    for i in range(n):
-        mav = root / f"S_{i:02d}" / "mav0"
-        for sub, text in (("imu0", imu), ("state_groundtruth_estimate0", gt)):
-            (mav / sub).mkdir(parents=True)
-            (mav / sub / "data.csv").write_text(text)
-    return root
 
 
 # ------------------------------------------------------------------------------------------------ in-process
