@@ -19,8 +19,6 @@ import importlib
 from pathlib import Path
 from types import ModuleType
 
-import numpy as np
-
 from lio.data.sequence import Sequence, write_sequence
 from lio.data.splits import random_split, write_splits
 from lio.errors import LioError
@@ -45,6 +43,14 @@ def get_converter(fmt: str) -> ModuleType:
     if fmt not in FORMATS:
         raise LioError(f"unknown format {fmt!r}; choose one of: {', '.join(FORMATS)}")
     return importlib.import_module(FORMATS[fmt])
+
+
+def _nbytes(seq: Sequence) -> int:
+    """Bytes of a sequence's arrays (about its ``.h5`` size)."""
+    arrays = [seq.imu.t_s, seq.imu.gyro_rad_s, seq.imu.acc_m_s2, seq.device_q_wb_xyzw]
+    if seq.gt is not None:
+        arrays += [seq.gt.t_s, seq.gt.p_w_m, seq.gt.q_wb_xyzw, seq.gt.v_w_m_s]
+    return sum(int(a.nbytes) for a in arrays if a is not None)
 
 
 def write_dataset(
@@ -79,14 +85,6 @@ def write_dataset(
         splits, method = splits_fn(names)
         write_splits(tmp, splits, method)
     return out_dir
-
-
-def _nbytes(seq: Sequence) -> int:
-    """Bytes of a sequence's arrays (about its ``.h5`` size)."""
-    arrays = [seq.imu.t_s, seq.imu.gyro_rad_s, seq.imu.acc_m_s2, seq.device_q_wb_xyzw]
-    if seq.gt is not None:
-        arrays += [seq.gt.t_s, seq.gt.p_w_m, seq.gt.q_wb_xyzw, seq.gt.v_w_m_s]
-    return sum(int(np.asarray(a).nbytes) for a in arrays if a is not None)
 
 
 def convert(
