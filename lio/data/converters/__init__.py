@@ -19,7 +19,7 @@ import importlib
 from pathlib import Path
 from types import ModuleType
 
-from lio.data.sequence import Sequence, write_sequence
+from lio.data.sequence import write_sequence
 from lio.data.splits import random_split, write_splits
 from lio.errors import LioError
 from lio.outputs import atomic_output_dir, check_free_space, check_new_output_dir, os_error_text
@@ -45,7 +45,7 @@ def get_converter(fmt: str) -> ModuleType:
     return importlib.import_module(FORMATS[fmt])
 
 
-def _nbytes(seq: Sequence) -> int:
+def _nbytes(seq) -> int:
     """Bytes of a sequence's arrays (about its ``.h5`` size)."""
     arrays = [seq.imu.t_s, seq.imu.gyro_rad_s, seq.imu.acc_m_s2, seq.device_q_wb_xyzw]
     if seq.gt is not None:
