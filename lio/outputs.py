@@ -77,23 +77,33 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
-def _lock(folder: Path) -> int | None:
-    """An fd holding an exclusive non-blocking ``flock`` on ``folder``; ``None`` if another process
-    holds it (or locks are unsupported: then every partial folder counts as in use)."""
+def _lock(folder: Path) -> tuple[int | None, bool]:
+    """Try an exclusive non-blocking ``flock`` on ``folder``: ``(fd holding it or None, whether another
+    process holds it)``; ``(None, False)`` where the file system has no locks."""
     try:
         import fcntl
     except ImportError:  # pragma: no cover - not POSIX
-        return None
+        return None, False
     try:
         fd = os.open(folder, os.O_RDONLY)
     except OSError:
-        return None
+        return None, False
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
+    except OSError as exc:
         os.close(fd)
-        return None
-    return fd
+        return None, exc.errno in (errno.EAGAIN, errno.EWOULDBLOCK, errno.EACCES)
+    return fd, False
+
+
+def _in_use(folder: Path, pid: int) -> bool:
+    """Whether the run that made the partial ``folder`` is writing it: it holds the folder's lock (where
+    the file system has no locks: its pid lives)."""
+    fd, held = _lock(folder)
+    if fd is not None:
+        os.close(fd)
+        return False
+    return held or _pid_alive(pid)
 
 
 def _partials(parent: Path) -> Iterator[tuple[Path, str, int]]:
@@ -109,32 +119,22 @@ def _partials(parent: Path) -> Iterator[tuple[Path, str, int]]:
 
 
 def remove_stale_partials(parent: str | Path) -> list[Path]:
-    """Remove the partial folders in ``parent`` left by killed runs (lock free, pid dead); returns them."""
+    """Remove the partial folders in ``parent`` left by killed runs (pid dead, lock free); returns them."""
     removed = []
     for p, _, pid in _partials(Path(parent)):
-        if _pid_alive(pid):
-            continue
-        fd = _lock(p)
-        if fd is None:
-            continue
-        try:
+        if not _pid_alive(pid) and not _in_use(p, pid):
             shutil.rmtree(p, ignore_errors=True)
-        finally:
-            os.close(fd)
-        removed.append(p)
+            removed.append(p)
     return removed
 
 
 def _check_not_busy(out_dir: Path) -> None:
-    """:class:`LioError` if another run is writing ``out_dir`` now (its partial folder is locked)."""
+    """:class:`LioError` if another run is writing ``out_dir`` now (it holds its partial folder's lock)."""
     for p, name, pid in _partials(out_dir.parent):
-        if name != out_dir.name:
-            continue
-        fd = _lock(p)
-        if fd is not None:
-            os.close(fd)
-            continue
-        raise LioError(f"another lio process (pid {pid}) is writing this folder now; choose another one", path=out_dir)
+        if name == out_dir.name and _in_use(p, pid):
+            raise LioError(
+                f"another lio process (pid {pid}) is writing this folder now; choose another one", path=out_dir
+            )
 
 
 def _check_parent(out_dir: Path) -> None:
@@ -167,7 +167,7 @@ def _make_partial(out_dir: Path) -> tuple[Path, int | None]:
         work.mkdir()  # follows the umask, so the renamed result does too
     except OSError as exc:
         raise LioError(f"cannot create the output folder ({os_error_text(exc)})", path=out_dir) from None
-    return work, _lock(work)
+    return work, _lock(work)[0]
 
 
 def _move_into_place(work: Path, out_dir: Path, replace_existing: bool) -> None:

@@ -236,3 +236,21 @@ def test_an_interrupt_swallowed_by_a_callback_is_delivered_again():
         time.sleep(5.0)
     assert signals.exit_code() == 143
     assert signal.getsignal(signal.SIGTERM) is before
+
+
+def test_without_file_locks_the_pid_decides(tmp_path, monkeypatch):
+    """On a file system without flock, a partial folder is in use while its pid lives."""
+    import lio.outputs
+
+    monkeypatch.setattr(lio.outputs, "_lock", lambda folder: (None, False))
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    stale = tmp_path / f".out.partial-{int(dead.stdout)}-0123abcd"
+    live = tmp_path / f".busy.partial-{os.getpid()}-0123abcd"
+    stale.mkdir()
+    live.mkdir()
+    with pytest.raises(LioError, match=f"pid {os.getpid()}"):
+        with atomic_output_dir(tmp_path / "busy"):
+            pass
+    with atomic_output_dir(tmp_path / "out") as work:
+        (work / "a.txt").write_text("a")
+    assert not stale.exists() and live.exists() and (tmp_path / "out" / "a.txt").exists()
