@@ -623,6 +623,9 @@ def main(argv: list[str] | None = None) -> None:
         sys.exit(2)
     except (KeyboardInterrupt, typer.Abort):
         rc = 130
+    except SystemExit:  # Lightning ends an interrupted fit with sys.exit(1)
+        if signals.received is None:
+            raise
     if signals.received is not None or rc == 130:  # typer returns 130 for a KeyboardInterrupt
         code = signals.exit_code()
         print("lio: terminated" if code == 143 else "lio: interrupted", file=sys.stderr)
