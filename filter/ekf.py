@@ -820,6 +820,7 @@ class _Propagator:
                 ekf.b_g,
                 ekf.b_a,
                 self.noise,
+                None if imu.gyro_var_extra_rad2 is None else imu.gyro_var_extra_rad2[ka:kb],
             )
             u_, _, vt_ = np.linalg.svd(ekf.R)  # keep R orthonormal against round-off
             ekf.R = u_ @ vt_

@@ -11,6 +11,11 @@ the smoother with an inflated IMU factor or a broken chain). The step integrals 
 (:func:`filter.strapdown.gyro_step_integrals`: the cubic rule, trapezoid next to gaps) are computed
 once here; every attitude integration in lio uses them.
 
+A gyro whose range is exceeded reads its full-scale value while the true rate is higher (a foot's
+swing: 500 deg/s and more). :func:`gyro_saturation` finds those samples (``imu.gyro_range_rad_s``, or
+``auto``: plateaus at an axis' maximum) and the estimators widen the attitude noise of every step that
+touches one by ``saturation_sigma_rad_s`` (a rate error of that size: variance ``sigma^2 dt^2``).
+
 Initial state (:func:`initial_state`)
 -------------------------------------
 ``gt``: the first ground-truth pose at the first grid sample inside the ground truth, velocity from
@@ -28,7 +33,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -45,6 +50,7 @@ __all__ = [
     "InitConfig",
     "ImuStream",
     "mask_runs",
+    "gyro_saturation",
     "InitialState",
     "INIT_METHODS",
     "prepare_imu",
@@ -69,6 +75,11 @@ class ImuConfig:
     gravity_m_s2: PositiveFloat = 9.81
     max_interp_samples: NonNegativeInt = 4
     """Runs of at most this many bad samples are interpolated; longer runs are gaps."""
+    gyro_range_rad_s: Literal["auto", "none"] | PositiveFloat = "auto"
+    """The gyro's full-scale range: a sample with an axis at or above 99.5 % of it is saturated.
+    ``auto``: detected (:func:`gyro_saturation`); ``none``: never saturated."""
+    saturation_sigma_rad_s: PositiveFloat = 5.0
+    """Rate uncertainty of a saturated sample (the true rate exceeds the reading by an unknown amount)."""
 
     def __post_init__(self) -> None:
         if isinstance(self.noise, str) and self.noise != "auto" and self.noise not in IMU_NOISE_PRESETS:
@@ -158,6 +169,7 @@ class ImuStream:
     counters: dict[str, int]
     noise: ImuNoise  # the densities the estimators use (ImuConfig.resolve_noise)
     noise_source: str  # where they came from
+    gyro_var_extra_rad2: np.ndarray | None = None  # (N-1,) added attitude variance per step (saturation)
 
     @property
     def dt_s(self) -> float:
@@ -233,6 +245,44 @@ def _split_bad_runs(bad: np.ndarray, max_interp: int) -> tuple[np.ndarray, int, 
     return gap, n_interp, n_gaps
 
 
+#: The smallest full-scale range of MEMS gyros (+-125 deg/s): lower plateaus are not clipping.
+MIN_GYRO_RANGE_RAD_S = 125.0 * _DEG
+
+
+def gyro_saturation(gyro_rad_s: np.ndarray, range_rad_s: str | float) -> tuple[np.ndarray, np.ndarray]:
+    """Saturated samples (N,) of ``gyro_rad_s`` (N, 3) and the per-axis clip level (3,), ``inf`` on an
+    axis found unclipped.
+
+    ``auto``: an axis is clipped when its maximum magnitude ``m`` is held to within 1.5 % for at least 4
+    samples, entered and left steeply (the samples two before and two after average below 96 % of
+    ``m``), at least 3 times, and ``m`` is at least :data:`MIN_GYRO_RANGE_RAD_S` (a constant-rate turn is
+    a plateau too); its level is ``0.985 m``. A smooth peak enters and leaves its top 1.5 %
+    gradually (97-98 % two samples out at 200 Hz). A given range clips every axis at 99.5 % of it."""
+    g = np.abs(np.asarray(gyro_rad_s, dtype=float))
+    level = np.full(3, np.inf)
+    n = g.shape[0]
+    if range_rad_s == "auto" and n:
+        for c in range(3):
+            m = float(np.nanmax(g[:, c]))
+            s0, e0 = mask_runs(g[:, c] >= 0.985 * m)
+            ok = (e0 - s0 >= 4) & (s0 >= 2) & (e0 + 1 < n)
+            s0, e0 = s0[ok], e0[ok]
+            steep = 0.5 * (g[s0 - 2, c] + g[e0 + 1, c]) < 0.96 * m
+            if m >= MIN_GYRO_RANGE_RAD_S and np.count_nonzero(steep) >= 3:
+                level[c] = 0.985 * m
+    elif range_rad_s != "none" and not isinstance(range_rad_s, str):
+        level[:] = 0.995 * float(range_rad_s)
+    return np.any(g >= level, axis=1), level
+
+
+def _saturation_variance(sat: np.ndarray, cfg: ImuConfig, dt_s: float) -> np.ndarray | None:
+    """Per-step attitude variance (N-1,): ``(sigma dt)^2`` for a step with a saturated end sample."""
+    if not sat.any():
+        return None
+    step = sat[:-1] | sat[1:]
+    return np.where(step, (cfg.saturation_sigma_rad_s * dt_s) ** 2, 0.0)
+
+
 def prepare_imu(seq: Sequence, cfg: ImuConfig = ImuConfig()) -> ImuStream:
     """The sequence's IMU on its rate grid with bad samples interpolated or marked as gaps, and its
     noise densities (:meth:`ImuConfig.resolve_noise`)."""
@@ -259,8 +309,10 @@ def prepare_imu(seq: Sequence, cfg: ImuConfig = ImuConfig()) -> ImuStream:
     if gap.any():  # a step may use the cubic only if samples k-1 .. k+2 are all outside gaps
         gpad = np.concatenate([[True], gap, [True, True]])
         cubic_ok = ~(gpad[0 : n - 1] | gpad[1:n] | gpad[2 : n + 1] | gpad[3 : n + 2])
+    saturated, _ = gyro_saturation(gyro, cfg.gyro_range_rad_s)
     counters = {
         "imu_samples": n,
+        "imu_gyro_saturated": int(np.count_nonzero(saturated)),
         "imu_nonfinite": int(np.count_nonzero(given_bad)),
         "imu_missing": n - idx.shape[0],
         "imu_flagged_gap": n_flagged,
@@ -281,6 +333,7 @@ def prepare_imu(seq: Sequence, cfg: ImuConfig = ImuConfig()) -> ImuStream:
         counters,
         noise,
         noise_source,
+        _saturation_variance(saturated, cfg, 1.0 / rate),
     )
 
 

@@ -627,11 +627,13 @@ class _GraphBuilder:
         imu = prep.imu
         self.acc_mid = 0.5 * (imu.acc_m_s2[1:] + imu.acc_m_s2[:-1])
 
-    def _params(self, inflation: float):
+    def _params(self, inflation: float, gyro_extra_rad2_s: float = 0.0):
+        """IMU parameters; ``gyro_extra_rad2_s`` is added to the gyro's density squared (saturation)."""
         gtsam = self.gtsam
         n = self.prep.imu.noise
         p = gtsam.PreintegrationCombinedParams.MakeSharedU(self.cfg.imu.gravity_m_s2)
-        p.setGyroscopeCovariance(np.eye(3) * n.gyro_noise_density_rad_s_sqrthz**2 * inflation)
+        q_g = n.gyro_noise_density_rad_s_sqrthz**2 * inflation + gyro_extra_rad2_s
+        p.setGyroscopeCovariance(np.eye(3) * q_g)
         p.setAccelerometerCovariance(np.eye(3) * n.acc_noise_density_m_s2_sqrthz**2 * inflation)
         p.setIntegrationCovariance(np.eye(3) * self.cfg.integration_sigma**2)
         p.setBiasOmegaCovariance(np.eye(3) * n.gyro_bias_rw_rad_s2_sqrthz**2)
@@ -642,15 +644,18 @@ class _GraphBuilder:
         """Preintegrated measurements over keyframe interval k -> k+1 (None if the chain is broken),
         linearised about ``bias`` (a ``ConstantBias``; default the initial estimate ``bias_hat``). Step n
         gets the rate ``phi_n / dt + b_g`` (strapdown's rotation vector about ``b_g``: gtsam integrates
-        ``Exp((rate - b_g) dt) = Exp(phi_n)``) and the midpoint specific force."""
+        ``Exp((rate - b_g) dt) = Exp(phi_n)``) and the midpoint specific force. An interval with
+        saturated gyro samples spreads their added attitude variance over its length."""
         kind = self.prep.interval_kind[k]
         if kind == 2:
             return None
-        pim = self.gtsam.PreintegratedCombinedMeasurements(
-            self.params_gap if kind == 1 else self.params, self.bias_hat if bias is None else bias
-        )
         a, b = self.prep.kf[k], self.prep.kf[k + 1]
         imu, dt = self.prep.imu, self.prep.imu.dt_s
+        params = self.params_gap if kind == 1 else self.params
+        extra = 0.0 if imu.gyro_var_extra_rad2 is None else float(imu.gyro_var_extra_rad2[a:b].sum())
+        if extra > 0.0:
+            params = self._params(self.cfg.gap_noise_inflation if kind == 1 else 1.0, extra / ((b - a) * dt))
+        pim = self.gtsam.PreintegratedCombinedMeasurements(params, self.bias_hat if bias is None else bias)
         b_g = np.asarray((self.bias_hat if bias is None else bias).gyroscope())
         phi, _ = step_rotvecs(imu.omega_int[a:b], imu.gyro_rad_s[a : b + 1], dt, b_g, jacobian=False)
         rate = phi / dt + b_g

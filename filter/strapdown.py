@@ -338,7 +338,19 @@ def _step_transition(Rk, Rk1, ak, ak1, Jr, D, dt, noise: ImuNoise):
 
 
 def propagate_per_sample(
-    R0, v0, p0, b_g, b_a, P0, gyro, acc, dt, noise: ImuNoise, g_m_s2: float = 9.81, omega_int: np.ndarray | None = None
+    R0,
+    v0,
+    p0,
+    b_g,
+    b_a,
+    P0,
+    gyro,
+    acc,
+    dt,
+    noise: ImuNoise,
+    g_m_s2: float = 9.81,
+    omega_int: np.ndarray | None = None,
+    gyro_var_extra_rad2: np.ndarray | None = None,
 ):
     """Reference propagation of the nominal state and the 15x15 covariance, one ``F P F^T + Q`` step
     per sample (a Python loop; for tests). Returns ``(R, v, p, P)`` at the last sample."""
@@ -357,6 +369,8 @@ def propagate_per_sample(
         a0, a1 = acc[k] - b_a, acc[k + 1] - b_a
         R1 = R @ dR[k]
         F, Q = _step_transition(R, R1, a0, a1, Jr[k], D[k], dt, noise)
+        if gyro_var_extra_rad2 is not None:
+            Q[0:3, 0:3] += gyro_var_extra_rad2[k] * np.eye(3)
         A0, A1 = R @ a0, R1 @ a1
         p = p + v * dt + (dt * dt / 6.0) * (2.0 * A0 + A1) + 0.5 * g * dt * dt
         v = v + 0.5 * dt * (A0 + A1) + g * dt
@@ -401,6 +415,7 @@ def preintegrate(
     b_g: np.ndarray,
     b_a: np.ndarray,
     noise: ImuNoise,
+    gyro_var_extra_rad2: np.ndarray | None = None,
 ) -> Preintegrated:
     """Preintegrate ``M = L / steps`` consecutive intervals, batched.
 
@@ -415,6 +430,8 @@ def preintegrate(
     remaining increments because ``Q_q`` is isotropic (see :func:`_nav_noise`). The bias random walk
     is added over the whole interval (its effect on the navigation states inside 50 ms is ~1e-6
     relative). Identical, to rounding, to the product of the per-step transitions.
+    ``gyro_var_extra_rad2`` (L,): an attitude variance added to step ``q``'s ``sigma_g^2 dt`` (a
+    saturated gyro: :func:`filter.frontend.gyro_saturation_variance`).
     """
     L = omega_int.shape[0]
     if L % steps or gyro.shape[0] != L + 1 or acc.shape[0] != L + 1:
@@ -446,7 +463,10 @@ def preintegrate(
     Phi[:, 6:9, 3:6] = T * _I3
     Phi[:, 0:9, 9:15] = Jb
     Sigma = np.zeros((M, 15, 15))
-    Sigma[:, 0:9, 0:9] = _navigation_noise(V, Pq, tau, dt, steps, noise)
+    sg2 = np.full((M, steps), noise.gyro_noise_density_rad_s_sqrthz**2 * dt)
+    if gyro_var_extra_rad2 is not None:
+        sg2 += np.asarray(gyro_var_extra_rad2, dtype=float).reshape(M, steps)
+    Sigma[:, 0:9, 0:9] = _navigation_noise(V, Pq, tau, dt, steps, noise, sg2)
     Sigma[:, range(9, 15), range(9, 15)] = _bias_noise_diag(noise, T)
     dR = Rs[:, -1]
     return Preintegrated(
@@ -507,29 +527,30 @@ def _bias_jacobians(Rs, Af, RJD, V, Pq, tau, dt) -> np.ndarray:
     return Jb
 
 
-def _navigation_noise(V, Pq, tau, dt: float, steps: int, noise: ImuNoise) -> np.ndarray:
-    """``sum_q Phi_q Q_q Phi_q^T`` (M, 9, 9) in closed form: ``Q_q`` is isotropic (:func:`_nav_noise`),
-    so with ``[a]x [b]x^T = (a.b) I - b a^T`` it reduces to sums over the remaining increments."""
+def _navigation_noise(V, Pq, tau, dt: float, steps: int, noise: ImuNoise, sg2: np.ndarray) -> np.ndarray:
+    """``sum_q Phi_q Q_q Phi_q^T`` (M, 9, 9) in closed form: ``Q_q`` is isotropic (:func:`_nav_noise`;
+    attitude variance ``sg2[m, q]`` per step), so with ``[a]x [b]x^T = (a.b) I - b a^T`` it reduces to
+    weighted sums over the remaining increments."""
     M = V.shape[0]
-    sg2 = noise.gyro_noise_density_rad_s_sqrthz**2 * dt
     sa2 = noise.acc_noise_density_m_s2_sqrthz**2 * dt
     I3 = _I3
-    VV = np.einsum("msi,msj->mij", V, V)
-    PP = np.einsum("msi,msj->mij", Pq, Pq)
-    PV = np.einsum("msi,msj->mij", Pq, V)
-    vv, pp, vp = np.einsum("msi,msi->m", V, V), np.einsum("msi,msi->m", Pq, Pq), np.einsum("msi,msi->m", V, Pq)
+    wV, wP = sg2[:, :, None] * V, sg2[:, :, None] * Pq
+    VV = np.einsum("msi,msj->mij", wV, V)
+    PP = np.einsum("msi,msj->mij", wP, Pq)
+    PV = np.einsum("msi,msj->mij", wP, V)
+    vv, pp, vp = np.einsum("msi,msi->m", wV, V), np.einsum("msi,msi->m", wP, Pq), np.einsum("msi,msi->m", wV, Pq)
     Sxx = np.zeros((M, 9, 9))
-    Sxx[:, 0:3, 0:3] = (sg2 * steps) * I3
-    Sxx[:, 3:6, 0:3] = -sg2 * skew(V.sum(axis=1))
-    Sxx[:, 6:9, 0:3] = -sg2 * skew(Pq.sum(axis=1))
+    Sxx[:, 0:3, 0:3] = sg2.sum(axis=1)[:, None, None] * I3
+    Sxx[:, 3:6, 0:3] = -skew(wV.sum(axis=1))
+    Sxx[:, 6:9, 0:3] = -skew(wP.sum(axis=1))
     Sxx[:, 0:3, 3:6] = np.swapaxes(Sxx[:, 3:6, 0:3], 1, 2)
     Sxx[:, 0:3, 6:9] = np.swapaxes(Sxx[:, 6:9, 0:3], 1, 2)
-    Sxx[:, 3:6, 3:6] = sg2 * (vv[:, None, None] * I3 - VV) + (sa2 * steps) * I3
+    Sxx[:, 3:6, 3:6] = vv[:, None, None] * I3 - VV + (sa2 * steps) * I3
     cvp = sa2 * float(np.sum(0.5 * dt + tau))
-    Sxx[:, 3:6, 6:9] = sg2 * (vp[:, None, None] * I3 - PV) + cvp * I3
+    Sxx[:, 3:6, 6:9] = vp[:, None, None] * I3 - PV + cvp * I3
     Sxx[:, 6:9, 3:6] = np.swapaxes(Sxx[:, 3:6, 6:9], 1, 2)
     cpp = sa2 * float(np.sum(0.25 * dt * dt + tau * dt + tau * tau))
-    Sxx[:, 6:9, 6:9] = sg2 * (pp[:, None, None] * I3 - PP) + cpp * I3
+    Sxx[:, 6:9, 6:9] = pp[:, None, None] * I3 - PP + cpp * I3
     return Sxx
 
 

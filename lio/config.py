@@ -305,14 +305,23 @@ def to_dict(obj: Any) -> Any:
 
 @functools.cache
 def _yaml_loader() -> type:
-    """PyYAML's safe loader with YAML 1.2's floats: ``3e-4`` and ``1E5`` are numbers (YAML 1.1, PyYAML's
-    default, reads an exponent without a dot as a string)."""
+    """PyYAML's safe loader with YAML 1.2's floats and booleans: ``3e-4`` and ``1E5`` are numbers (YAML 1.1,
+    PyYAML's default, reads an exponent without a dot as a string), and only ``true`` / ``false`` are
+    booleans (YAML 1.1 also reads ``on``, ``off``, ``yes``, ``no``: ``zupt: {mode: off}`` is the string)."""
     import re
 
     import yaml
 
     class Loader(yaml.SafeLoader):
         pass
+
+    Loader.yaml_implicit_resolvers = {
+        k: [(tag, rx) for tag, rx in v if tag != "tag:yaml.org,2002:bool"]
+        for k, v in yaml.SafeLoader.yaml_implicit_resolvers.items()
+    }
+    Loader.add_implicit_resolver(
+        "tag:yaml.org,2002:bool", re.compile(r"^(?:true|True|TRUE|false|False|FALSE)$"), list("tTfF")
+    )
 
     pattern = re.compile(
         r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?

@@ -191,6 +191,20 @@ def test_yaml_exponent_floats_are_numbers(tmp_path):
     assert cfg.optim.lr == 3e-4
 
 
+def test_yaml_booleans_are_true_and_false_only(tmp_path):
+    """YAML 1.1 reads ``off`` / ``on`` / ``yes`` / ``no`` as booleans; lio reads them as YAML 1.2 does:
+    ``zupt: {mode: off}`` selects the mode ``off``."""
+    f = tmp_path / "c.yaml"
+    f.write_text("ekf:\n  zupt:\n    mode: off\n  gating: false\na: on\nb: yes\nc: True\nd: 'no'\n")
+    data = load_yaml(f)
+    assert data["ekf"] == {"zupt": {"mode": "off"}, "gating": False}
+    assert data["a"] == "on" and data["b"] == "yes" and data["c"] is True and data["d"] == "no"
+    from filter.ekf import EkfConfig
+
+    cfg = from_dict(EkfConfig, data["ekf"], path=f)
+    assert cfg.zupt.mode == "off" and cfg.gating is False
+
+
 @pytest.mark.parametrize(
     "section,key,value",
     [

@@ -225,6 +225,25 @@ def test_interval_covariance_equals_per_sample_propagation():
     assert np.abs(P - Pr).max() < 1e-6 * np.sqrt(np.outer(np.diag(Pr), np.diag(Pr))).max()
 
 
+def test_saturation_variance_equals_per_sample_propagation():
+    """Per-step added attitude variance (saturated samples) in the closed form == per-sample steps."""
+    gy, ac, oi, R0, v0, p0 = _interval_data(seed=1)
+    bg, ba = np.array([1e-3, -2e-3, 5e-4]), np.array([0.02, -0.03, 0.01])
+    extra = np.zeros(oi.shape[0])
+    extra[[3, 4, 5, 17, 33, 34, 59]] = (5.0 * DT) ** 2
+    P0 = np.diag([1e-4] * 3 + [1e-2] * 3 + [1e-3] * 3 + [1e-6] * 3 + [1e-3] * 3)
+    pre = preintegrate(gy, ac, oi, DT, 10, bg, ba, PHONE, extra)
+    R, P = R0, P0
+    for m in range(len(pre)):
+        F, Q = interval_transition(pre, m, R)
+        R = R @ pre.dR[m]
+        P = F @ P @ F.T + Q
+    Pr = propagate_per_sample(R0, v0, p0, bg, ba, P0, gy, ac, DT, PHONE, omega_int=oi, gyro_var_extra_rad2=extra)[3]
+    P_plain = propagate_per_sample(R0, v0, p0, bg, ba, P0, gy, ac, DT, PHONE, omega_int=oi)[3]
+    assert np.abs(P - Pr).max() < 1e-6 * np.abs(Pr).max()
+    assert np.trace(Pr[0:3, 0:3]) > 2.0 * np.trace(P_plain[0:3, 0:3])  # the extra variance is not negligible
+
+
 def test_filter_covariance_equals_per_sample_propagation():
     """The filter as run (invariant coordinates, block structure, clones) against per-sample
     propagation of the additive covariance: equal to within the in-interval bias-noise coupling."""

@@ -253,3 +253,36 @@ def test_pure_zupt_ins_on_pyshoe_walks(tmp_path):
         assert res.ok and res.counters["zupt_accepted"] > 200, (name, res.status, res.counters)
         armse = armse_2d_yaw_aligned(res.t_s, res.p_w_m, seq.gt.t_s, seq.gt.p_w_m)
         assert armse < bound, (name, armse)
+
+
+#: The PyShoe trials whose gyro saturates (about 9.1 rad/s on the pitch axis during fast swings):
+#: every trial that ``gyro_saturation(..., "auto")`` flags.
+SATURATED = (
+    "2017-11-22-11-22-03",
+    "2017-11-22-11-35-59",
+    "2017-11-22-11-44-47",
+    "2017-11-27-11-13-41",
+    "2017-11-27-11-18-11",
+    "2017-12-15-17-59-19",
+    "2017-12-15-18-00-40",
+    "2017-12-15-18-02-28",
+)
+
+
+@pytest.mark.slow
+def test_pyshoe_saturated_gyro_widened_noise_lowers_the_oracle_ate(tmp_path):
+    """EKF, oracle 0.1 m/s, zero-velocity updates on, the trials' own noise model: the attitude noise
+    widened at saturated samples (``gyro_range_rad_s: auto``) against ignoring the clipping. Measured
+    mean ATE 0.322 m against 0.421 m (6 of 8 trials better; 11-35-59 and 18-00-40 worse)."""
+    need_real_data(PYSHOE)
+    src = link_sources(tmp_path / "src", [PYSHOE / f"{n}.mat" for n in SATURATED])
+    out = convert("pyshoe", src, tmp_path / "h5", progress=False)
+    ate = {"auto": [], "none": []}
+    for name in SATURATED:
+        seq = read_sequence(out / f"{name}.h5")
+        for mode in ate:
+            src = OracleSource(seq.gt.t_s, seq.gt.p_w_m, seq.gt.q_wb_xyzw, SIGMA, seed=0)
+            r = run_ekf(seq, src, EkfConfig(imu=ImuConfig(gyro_range_rad_s=mode), meas_cov_scale=1.0))
+            assert r.counters["imu_gyro_saturated"] > 0 if mode == "auto" else r.counters["imu_gyro_saturated"] == 0
+            ate[mode].append(_ate(r.t_s, r.p_w_m, seq))
+    assert np.mean(ate["auto"]) < 0.9 * np.mean(ate["none"]), ate
