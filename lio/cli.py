@@ -215,7 +215,7 @@ def filter_cmd(
     methods: str | None = typer.Option(
         None,
         "--methods",
-        help="Comma list of network, network_rts, ekf, smoother, "
+        help="Comma list of network, network_rts, ekf, network_ekf_att, smoother, "
         "smoother_fixed_lag [default: network,ekf,smoother; "
         "ekf,smoother with --oracle or "
         "without ground truth].",
@@ -280,7 +280,7 @@ def evaluate(
     methods: str | None = typer.Option(
         None,
         "--methods",
-        help="Comma list of network, network_rts, ekf, "
+        help="Comma list of network, network_rts, ekf, network_ekf_att, "
         "smoother, smoother_fixed_lag [default: "
         "network,ekf,smoother; ekf,smoother with --oracle].",
     ),

@@ -5,12 +5,13 @@
 ``network``                 the network's window velocities integrated from the ground-truth start
 ``network_rts``             the same velocities through a constant-velocity KF + RTS smoother (no IMU)
 ``ekf``                     the error-state EKF: IMU propagation, the network's velocity as updates
+``network_ekf_att``         ``network`` with the windows cut on the EKF's own attitude (no ground-truth orientation)
 ``smoother``                the gtsam smoother, batch
 ``smoother_fixed_lag``      the gtsam smoother, fixed-lag
 ==========================  ===============================================================================
 
 ``network`` and ``network_rts`` share one set of window predictions per context (made once);
-the wall time of each includes the predictions'.
+the wall time of each includes the predictions'. ``ekf`` and ``network_ekf_att`` share one EKF run.
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ class RunContext:
     init: str = "gt"
     seed: int = 0
     _predictions: list = field(default_factory=list, repr=False)  # [(NetworkOnlyResult, wall_s)] once made
+    _ekf: list = field(default_factory=list, repr=False)  # [(EkfResult, wall_s)] once run
 
     def __post_init__(self) -> None:
         # the one place where network outputs become measurements: every estimator sees the calibrated covariance
@@ -72,6 +74,16 @@ class RunContext:
             )
             self._predictions.append((r, time.perf_counter() - t))
         return self._predictions[0]
+
+    def ekf_run(self) -> tuple[Any, float]:
+        """The EKF's result on this context (run on the first call) and the seconds it took."""
+        from filter.ekf import run_ekf
+
+        if not self._ekf:
+            t = time.perf_counter()
+            r = run_ekf(self.seq, self.source(), self.settings.ekf, init=self.init)
+            self._ekf.append((r, time.perf_counter() - t))
+        return self._ekf[0]
 
 
 @dataclass(frozen=True)
@@ -120,18 +132,32 @@ class EkfEstimator:
     uses_filter_orientation = True  # closed loop: windows from its own attitude
 
     def run(self, ctx: RunContext) -> EstimatorResult:
-        from filter.ekf import run_ekf
+        r, wall_s = ctx.ekf_run()
+        traj = Trajectory(r.t_s, r.p_w_m, r.q_wb_xyzw)
+        return EstimatorResult(self.name, traj, RunStatus.from_text(r.status), wall_s, r, dict(r.counters))
 
+
+@dataclass(frozen=True)
+class NetworkOnEkfAttitudeEstimator:
+    """``network_ekf_att``: the network-only protocol without ground-truth orientation: windows cut on
+    the EKF's attitude (:func:`lio.pipeline.network_only_on_attitude`), integrated from the
+    ground-truth start. The fair baseline for the fused estimates, which see no ground truth either;
+    its status is the EKF's (a diverged attitude makes the windows meaningless)."""
+
+    name: str = "network_ekf_att"
+    needs_network = True
+    settings_section = "ekf"  # the EKF's window_s must be the network's window length
+    uses_filter_orientation = True
+
+    def run(self, ctx: RunContext) -> EstimatorResult:
+        from lio.pipeline import network_only_on_attitude
+
+        ekf, ekf_s = ctx.ekf_run()
+        assert ctx.net is not None  # needs_network
         t0 = time.perf_counter()
-        r = run_ekf(ctx.seq, ctx.source(), ctx.settings.ekf, init=ctx.init)
-        return EstimatorResult(
-            self.name,
-            Trajectory(r.t_s, r.p_w_m, r.q_wb_xyzw),
-            RunStatus.from_text(r.status),
-            time.perf_counter() - t0,
-            r,
-            dict(r.counters),
-        )
+        r = network_only_on_attitude(ctx.seq, ctx.net, ekf.t_s, ekf.q_wb_xyzw)
+        wall_s = ekf_s + time.perf_counter() - t0
+        return EstimatorResult(self.name, r.trajectory, RunStatus.from_text(ekf.status), wall_s, r, dict(r.counters))
 
 
 @dataclass(frozen=True)
@@ -161,6 +187,7 @@ ESTIMATORS: dict[str, Any] = {
         NetworkEstimator(),
         NetworkRtsEstimator(),
         EkfEstimator(),
+        NetworkOnEkfAttitudeEstimator(),
         SmootherEstimator(),
         SmootherEstimator("smoother_fixed_lag", "fixed_lag"),
     )

@@ -286,7 +286,44 @@ def network_only(
             cache_dir=cache_dir or Path(tmp) / "cache",
         )
         b = ds.__getitems__(np.arange(len(ds)))
-    v_n, cov_n = net.predict(b["imu"])
+    t_c = seq.imu.t_s[b["start"]] + 0.5 * window_s
+    return _integrate_predictions(seq, net, b["imu"], b["yaw0"], t_c, b["v_mean"].astype(np.float64))
+
+
+def network_only_on_attitude(
+    seq: Sequence, net: LoadedNet, t_att_s: np.ndarray, q_wb_xyzw: np.ndarray, *, stride_samples: int = 10
+) -> NetworkOnlyResult:
+    """:func:`network_only` with the windows cut on a given attitude ``q_wb_xyzw`` (M, 4) at ``t_att_s``
+    (an estimator's own, e.g. the EKF's at its clones), slerped to the IMU samples; windows outside
+    ``t_att_s`` are not used. No ground-truth orientation enters; the start position is the
+    ground truth's, as for ``network``. ``v_true_*`` are left out (they need the ground-truth frame)."""
+    from lio.data.windows import network_frame_windows, world_frame_imu
+    from lio.geometry import interpolate_rotations, yaw_rad
+
+    check_net_fits(net, seq, seq_file=Path(seq.name))
+    t = np.asarray(seq.imu.t_s, dtype=float)
+    W = int(net.window_samples)
+    inside = np.nonzero((t >= t_att_s[0] - 1e-9) & (t <= t_att_s[-1] + 1e-9))[0]
+    if inside.size < W + 1:
+        raise LioError("the attitude covers less than one network window", path=seq.name, field="attitude")
+    k0, k1 = int(inside[0]), int(inside[-1])
+    rot = interpolate_rotations(t[k0 : k1 + 1], t_att_s, q_wb_xyzw)
+    imu_w = world_frame_imu(rot, seq.imu.gyro_rad_s[k0 : k1 + 1], seq.imu.acc_m_s2[k0 : k1 + 1])
+    yaw = yaw_rad(rot.as_matrix())
+    starts = np.arange(0, k1 - k0 + 2 - W, int(stride_samples))
+    x = network_frame_windows(imu_w, yaw, starts, W)
+    t_c = t[k0 + starts] + 0.5 * W / net.imu_rate_hz
+    return _integrate_predictions(seq, net, x, yaw[starts], t_c, None)
+
+
+def _integrate_predictions(
+    seq: Sequence, net: LoadedNet, x_n: np.ndarray, yaw0: np.ndarray, t_c: np.ndarray, v_true_n: np.ndarray | None
+) -> NetworkOnlyResult:
+    """Predict the windows ``x_n`` (B, 6, W), rotate the usable predictions to the world with each
+    window's first-sample yaw ``yaw0`` and integrate them (stamped at the centres ``t_c``) from the
+    ground-truth position at the first centre."""
+    assert seq.gt is not None
+    v_n, cov_n = net.predict(x_n)
     keep, counters = usable_measurements(v_n, cov_n)
     if counters["meas_used"] < 2:
         raise LioError(
@@ -296,15 +333,17 @@ def network_only(
             path=net.path,
             field="network",
         )
-    Rz = rot_z(b["yaw0"][keep])
-    v_n, cov_n, v_true_n = v_n[keep], cov_n[keep], b["v_mean"][keep].astype(np.float64)
+    Rz = rot_z(np.asarray(yaw0)[keep])
+    v_n, cov_n, t_c = v_n[keep], cov_n[keep], np.asarray(t_c)[keep]
     v_w = np.einsum("bij,bj->bi", Rz, v_n)
     cov_w = Rz @ cov_n @ np.swapaxes(Rz, 1, 2)
-    v_true = np.einsum("bij,bj->bi", Rz, v_true_n)
-    t_c = seq.imu.t_s[b["start"][keep]] + 0.5 * window_s
+    v_true = v_true_w = None
+    if v_true_n is not None:
+        v_true = v_true_n[keep]
+        v_true_w = np.einsum("bij,bj->bi", Rz, v_true)
     p0 = np.array([np.interp(t_c[0], seq.gt.t_s, seq.gt.p_w_m[:, k]) for k in range(3)])
     traj = integrate_velocity(t_c, v_w, p0)
-    return NetworkOnlyResult(traj, t_c, v_w, cov_w, v_true, counters, v_n, cov_n, v_true_n)
+    return NetworkOnlyResult(traj, t_c, v_w, cov_w, v_true_w, counters, v_n, cov_n, v_true)
 
 
 # ------------------------------------------------------------------------------------------------

@@ -55,6 +55,7 @@ _METHOD_COLORS = {
     "smoother": (44, 160, 44),
     "smoother_fixed_lag": (214, 39, 40),
     "network_rts": (23, 190, 207),
+    "network_ekf_att": (148, 103, 189),
 }
 _OTHER_COLORS = [(148, 103, 189), (140, 86, 75), (227, 119, 194), (188, 189, 34), (23, 190, 207)]
 

@@ -77,3 +77,30 @@ def test_a_network_with_no_usable_output_is_an_error(setup):
     )
     with pytest.raises(LioError, match="usable window predictions"):
         network_only(f, seq, nan_net)
+
+
+def test_network_on_a_given_attitude_equals_the_paper_protocol_on_the_same_attitude(setup):
+    """``network_only_on_attitude`` fed the ground-truth attitude gives ``network``'s windows, predictions
+    and trajectory (one window builder); ``network_ekf_att`` runs on the EKF's attitude, shares the EKF
+    run with ``ekf`` and reports its orientation as the filter's."""
+    from lio.estimators import orientation_of
+    from lio.pipeline import load_filter_settings, network_only, network_only_on_attitude, run_methods
+
+    seq, f, net = setup
+    ref = network_only(f, seq, net)
+    r = network_only_on_attitude(seq, net, seq.gt.t_s, seq.gt.q_wb_xyzw)
+    np.testing.assert_allclose(r.t_center_s, ref.t_center_s, atol=1e-9)
+    np.testing.assert_allclose(r.v_w_m_s, ref.v_w_m_s, atol=1e-5)
+    np.testing.assert_allclose(r.trajectory.p_w_m, ref.trajectory.p_w_m, atol=1e-4)
+    settings = load_filter_settings(None, oracle=False)
+    runs = run_methods(f, seq, ["ekf", "network_ekf_att"], net=net, settings=settings, log=lambda m: None)
+    att = runs["network_ekf_att"]
+    assert att.status.usable and np.all(np.isfinite(att.trajectory.p_w_m))
+    assert att.wall_s >= runs["ekf"].wall_s  # the EKF's run, once, plus the windows
+    assert orientation_of("network_ekf_att", settings) == "filter"
+    # a different attitude gives different windows: a 10 deg yaw offset rotates the trajectory
+    from scipy.spatial.transform import Rotation
+
+    q_off = (Rotation.from_euler("z", 10, degrees=True) * Rotation.from_quat(seq.gt.q_wb_xyzw)).as_quat()
+    off = network_only_on_attitude(seq, net, seq.gt.t_s, q_off)
+    assert not np.allclose(off.trajectory.p_w_m, ref.trajectory.p_w_m, atol=1e-3)
