@@ -44,6 +44,13 @@ class Format(str, Enum):
     pyshoe = "pyshoe"
 
 
+class Align(str, Enum):
+    none = "none"
+    posyaw = "posyaw"
+    se3 = "se3"
+    sim3 = "sim3"
+
+
 class ImuGrade(str, Enum):
     phone = "phone"
     consumer = "consumer"
@@ -109,13 +116,19 @@ def metrics(
     armse: bool = typer.Option(
         False, "--armse", help="Also armse_m: PyShoe's yaw-aligned 2-D average RMSE (foot-mounted INS metric)."
     ),
+    align: Align = typer.Option(
+        Align.none,
+        "--align",
+        help="Align the estimate to the ground truth before scoring: none (the paper's protocol: only the shared "
+        "start), posyaw (yaw about gravity + translation, as ov_eval), se3 (Umeyama rigid), sim3 (with scale).",
+    ),
 ) -> None:
     """Score a trajectory against a sequence's ground truth; prints JSON to stdout.
 
     Keys (metres, seconds): ate_m (RMSE of the position error), rte_m (RMSE of the D-second displacement
     error), ale_m (|path length difference|), length_m and duration_s of the ground truth over the shared
-    span. No alignment beyond the shared start: the estimate is shifted to the ground-truth position at its
-    first timestamp.
+    span. The estimate is shifted to the ground-truth position at its first timestamp, then aligned
+    by --align (fitted on all shared samples; ATE changes, ALE only with sim3's scale, RTE with the rotation).
     """
     from lio.data.sequence import read_sequence
     from lio.metrics import MetricOptions, armse_2d_yaw_aligned, score_trajectory
@@ -125,7 +138,9 @@ def metrics(
     seq = read_sequence(reference)
     if seq.gt is None:
         raise LioError("has no ground truth to score against", path=reference, field="gt")
-    opts = MetricOptions(rte_window_s=rte_window, length_grid_s=grid, dims=2 if two_d else 3, ronin=ronin)
+    opts = MetricOptions(
+        rte_window_s=rte_window, length_grid_s=grid, dims=2 if two_d else 3, ronin=ronin, align=align.value
+    )
     result = score_trajectory(traj.t_s, traj.p_w_m, seq.gt.t_s, seq.gt.p_w_m, opts)
     if armse:
         result["armse_m"] = armse_2d_yaw_aligned(traj.t_s, traj.p_w_m, seq.gt.t_s, seq.gt.p_w_m)

@@ -1,9 +1,11 @@
 """``lio evaluate``: every sequence of a split through the estimators, length-normalised.
 
 Per sequence (in parallel worker processes): run the methods (:func:`lio.pipeline.run_methods`),
-write ``<out>/<sequence>/<method>.tum`` and score ATE / RTE / ALE. Over the split:
-``summary.json`` (``m_bar = sum_i m_i / sum_j L_j`` per method, plain ratios), ``summary.md`` (the
-paper's table layout, x100, plus per-sequence rows) and the CDFs of the per-point ATE and
+write ``<out>/<sequence>/<method>.tum`` and score ATE / RTE / ALE unaligned (the paper's protocol) and
+the ATE after a yaw + translation alignment (``ate_posyaw_m``, :mod:`lio.metrics`, as ov_eval's
+``posyaw``). Over the split: ``summary.json`` (``m_bar = sum_i m_i / sum_j L_j`` per method, plain
+ratios; ``ate_posyaw_norm`` beside ``ate_norm``), ``summary.md`` (the paper's table layout, x100, a
+posyaw ATE column, plus per-sequence rows in metres) and the CDFs of the per-point ATE and
 per-window RTE errors per method (the paper's Fig. 4 a-b) as ``cdf_ate.png`` / ``cdf_rte.png``.
 Every row names the orientation source of its network windows (``orientation``: ``gt`` / ``device``
 for the network-only estimators, ``filter`` for the EKF and the smoother). With a network,
@@ -96,7 +98,7 @@ class WorkerPool:
 def _evaluate_one(job: dict[str, Any]) -> dict[str, Any]:
     """Worker: one sequence -> metrics, per-sample errors, TUM files in ``job["out"]``."""
     from lio.data.sequence import read_sequence
-    from lio.metrics import error_samples
+    from lio.metrics import MetricOptions, error_samples, score_trajectory
     from lio.pipeline import load_filter_settings, run_methods, score_runs
     from lio.trajectory import write_tum
 
@@ -128,6 +130,10 @@ def _evaluate_one(job: dict[str, Any]) -> dict[str, Any]:
         write_tum(seq_out / f"{name}.tum", run.trajectory)
         errors[name] = error_samples(run.trajectory.t_s, run.trajectory.p_w_m, seq.gt.t_s, seq.gt.p_w_m)
     metrics = score_runs(seq, runs)
+    posyaw = MetricOptions(align="posyaw")
+    for name, run in runs.items():
+        m = score_trajectory(run.trajectory.t_s, run.trajectory.p_w_m, seq.gt.t_s, seq.gt.p_w_m, posyaw)
+        metrics["methods"][name]["ate_posyaw_m"] = m["ate_m"]
     consistency = {n: ekf_consistency(r.diagnostics, seq) for n, r in runs.items() if hasattr(r.diagnostics, "updates")}
     if consistency:
         metrics["consistency"] = consistency
@@ -195,16 +201,16 @@ def pooled_consistency(per_sequence: list[dict[str, Any]]) -> dict[str, Any]:
 
 def method_table(methods: dict[str, dict[str, Any]], orientation: dict[str, str], label_suffix: str = "") -> list[str]:
     """Markdown rows ``| method | orientation | ATE | RTE | ALE |`` of length-normalised errors x100
-    (``summary.json``'s ``methods``), in the order given; ``orientation`` names each method's orientation
-    source (:func:`lio.estimators.orientation_of`)."""
-    lines = [
-        f"| method | orientation | ATE{label_suffix} | RTE{label_suffix} | ALE{label_suffix} |",
-        "|---|---|---|---|---|",
-    ]
+    (``summary.json``'s ``methods``), in the order given, and ``ATE posyaw`` when every method has
+    ``ate_posyaw_norm``; ``orientation`` names each method's orientation source
+    (:func:`lio.estimators.orientation_of`)."""
+    posyaw = bool(methods) and all("ate_posyaw_norm" in v for v in methods.values())
+    head = f"| method | orientation | ATE{label_suffix} | RTE{label_suffix} | ALE{label_suffix} |"
+    lines = [head + (f" ATE posyaw{label_suffix} |" if posyaw else ""), "|---|---|---|---|---|" + "---|" * posyaw]
     for m, v in methods.items():
         lines.append(
             f"| {m} | {orientation[m]} | {100 * v['ate_norm']:.2f} | {100 * v['rte_norm']:.2f} | "
-            f"{100 * v['ale_norm']:.2f} |"
+            f"{100 * v['ale_norm']:.2f} |" + (f" {100 * v['ate_posyaw_norm']:.2f} |" if posyaw else "")
         )
     failed: dict[str, list[str]] = {m: list(v["failed"]) for m, v in methods.items() if v.get("failed")}
     if failed:
@@ -259,18 +265,20 @@ def _table(summary: dict[str, Any], per_sequence: list[dict[str, Any]], methods:
     if summary.get("consistency"):
         lines += ["", "Filter consistency (accepted updates; NEES against the ground truth):", ""]
         lines += _consistency_lines(summary["consistency"])
+    keys = ["ate_m", "rte_m", "ale_m"]
+    what = "ATE / RTE / ALE"
+    if all("ate_posyaw_m" in s["methods"][m] for s in per_sequence for m in methods):
+        keys.append("ate_posyaw_m")
+        what += " / ATE posyaw"
     lines += [
         "",
         "Per sequence (metres):",
         "",
-        "| sequence | length [m] | " + " | ".join(f"{m} ATE / RTE / ALE" for m in methods) + " |",
+        "| sequence | length [m] | " + " | ".join(f"{m} {what}" for m in methods) + " |",
         "|---|---|" + "---|" * len(methods),
     ]
     for s in per_sequence:
-        cells = [
-            f"{s['methods'][m]['ate_m']:.2f} / {s['methods'][m]['rte_m']:.2f} / {s['methods'][m]['ale_m']:.2f}"
-            for m in methods
-        ]
+        cells = [" / ".join(f"{s['methods'][m][k]:.2f}" for k in keys) for m in methods]
         lines.append(f"| {s['sequence']} | {s['length_m']:.1f} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -286,6 +294,7 @@ class EvaluationReport:
     orientation: dict[str, str] = field(default_factory=dict)  # method -> gt / device / filter
     network_calibration: dict[str, Any] | None = None  # applied calibration + its diagnostics on the split
     consistency: dict[str, Any] = field(default_factory=dict)  # EKF method -> pooled NIS / NEES
+    ate_posyaw_norm: dict[str, float] = field(default_factory=dict)  # method -> length-normalised posyaw ATE
 
     @property
     def sequences(self) -> int:
@@ -297,23 +306,26 @@ class EvaluationReport:
             "sequences": self.sequences,
             "split": self.split,
             "total_length_m": self.total_length_m,
-            "methods": {m: e.to_json() for m, e in self.methods.items()},
+            "methods": {m: {**e.to_json(), **self._posyaw(m)} for m, e in self.methods.items()},
             "orientation": self.orientation,
             "network_calibration": self.network_calibration,
             "consistency": self.consistency,
             "per_sequence": self.per_sequence,
         }
 
+    def _posyaw(self, method: str) -> dict[str, float]:
+        return {"ate_posyaw_norm": self.ate_posyaw_norm[method]} if method in self.ate_posyaw_norm else {}
+
 
 def summarise(
     split: str, per_sequence: list[dict[str, Any]], methods: list[str], orientation: dict[str, str] | None = None
 ) -> EvaluationReport:
-    """Length-normalise the per-sequence errors of every method (:func:`lio.metrics.length_normalised`) and
-    pool the EKF consistency (:func:`pooled_consistency`)."""
+    """Length-normalise the per-sequence errors of every method (:func:`lio.metrics.length_normalised`),
+    ``ate_posyaw_m`` too where every row has it, and pool the EKF consistency (:func:`pooled_consistency`)."""
     from lio.metrics import length_normalised
     from lio.results import RunStatus
 
-    scores = {}
+    scores, posyaw = {}, {}
     for m in methods:
         usable = [s for s in per_sequence if RunStatus.from_text(str(s["methods"][m]["status"])).usable]
         failed = tuple(str(s["sequence"]) for s in per_sequence if s not in usable)
@@ -322,9 +334,12 @@ def summarise(
         ]
         norm = length_normalised(rows) if rows else dict.fromkeys(("ate_norm", "rte_norm", "ale_norm"), math.nan)
         scores[m] = NormalisedErrors.from_dict({**norm, "failed": failed})
+        if all("ate_posyaw_m" in s["methods"][m] for s in per_sequence):
+            rows = [{"length_m": s["length_m"], "ate_posyaw_m": s["methods"][m]["ate_posyaw_m"]} for s in usable]
+            posyaw[m] = length_normalised(rows, ("ate_posyaw_m",))["ate_posyaw_norm"] if rows else math.nan
     total = float(sum(s["length_m"] for s in per_sequence))
     return EvaluationReport(
-        split, total, scores, per_sequence, dict(orientation or {}), None, pooled_consistency(per_sequence)
+        split, total, scores, per_sequence, dict(orientation or {}), None, pooled_consistency(per_sequence), posyaw
     )
 
 

@@ -4,7 +4,8 @@ Conventions (docs/architecture.md, section Frames and units): ``R_wb`` maps body
 gravity ``[0, 0, -g]``); quaternions are scalar-last ``q_xyzw`` (scipy's order).
 Yaw is the ZYX-Euler heading ``psi = atan2(R[1, 0], R[0, 0])``, so ``R = Rz(psi) Ry Rx``.
 Rotations are delegated to :class:`scipy.spatial.transform.Rotation`; what lives here
-is what scipy does not name: skew matrices, Jacobians, yaw removal and interpolation.
+is what scipy does not name: skew matrices, Jacobians, yaw removal, interpolation and the
+least-squares alignment of two point sets (Umeyama's Sim(n) / SE(n), and yaw + translation).
 """
 
 from __future__ import annotations
@@ -29,6 +30,8 @@ __all__ = [
     "interpolate_rotations",
     "interpolate_positions",
     "gravity_w",
+    "umeyama_alignment",
+    "posyaw_alignment",
 ]
 
 
@@ -155,3 +158,48 @@ def interpolate_positions(t_query_s: np.ndarray, t_s: np.ndarray, p: np.ndarray)
     p = np.asarray(p, dtype=float)
     tq = np.asarray(t_query_s, dtype=float)
     return np.stack([np.interp(tq, t_s, p[:, k]) for k in range(p.shape[1])], axis=1)
+
+
+def _point_pairs(p_src: np.ndarray, p_dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    src, dst = np.asarray(p_src, dtype=float), np.asarray(p_dst, dtype=float)
+    if src.ndim != 2 or src.shape != dst.shape or src.shape[0] == 0 or src.shape[1] not in (2, 3):
+        raise LioError(f"point sets of shapes {src.shape} and {dst.shape}, expected two equal (N, 2|3)", field="p")
+    return src, dst
+
+
+def umeyama_alignment(
+    p_src: np.ndarray, p_dst: np.ndarray, *, with_scale: bool = False
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """``(R, t, s)`` minimising ``sum_k ||p_dst_k - (s R p_src_k + t)||^2`` over rotations R (Umeyama 1991).
+
+    ``Sigma = 1/N sum (dst_k - mu_dst)(src_k - mu_src)^T = U D V^T``, ``S = diag(1, .., det(U) det(V))``,
+    ``R = U S V^T``, ``s = tr(D S) / sigma_src^2`` (1 without scale), ``t = mu_dst - s R mu_src``.
+    Points (N, 2) or (N, 3); a degenerate spread (rank < dims - 1) raises :class:`LioError`.
+    """
+    src, dst = _point_pairs(p_src, p_dst)
+    mu_src, mu_dst = src.mean(axis=0), dst.mean(axis=0)
+    a, b = src - mu_src, dst - mu_dst
+    U, D, Vt = np.linalg.svd(b.T @ a / src.shape[0])
+    if np.count_nonzero(D > np.finfo(float).eps) < src.shape[1] - 1:
+        raise LioError("the points do not span a line; the alignment is not unique", field="p")
+    S = np.ones(src.shape[1])
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0.0:
+        S[-1] = -1.0
+    R = (U * S) @ Vt
+    scale = float(np.sum(D * S) / np.mean(np.einsum("ij,ij->i", a, a))) if with_scale else 1.0
+    return R, mu_dst - scale * R @ mu_src, scale
+
+
+def posyaw_alignment(p_src: np.ndarray, p_dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(R, t)`` with ``R = Rz(psi)`` minimising ``sum_k ||p_dst_k - (R p_src_k + t)||^2`` (4-DoF).
+
+    Closed form (Zhang & Scaramuzza 2018; OpenVINS' ov_eval ``posyaw``): with ``a, b`` the centred
+    ``p_src, p_dst``, ``psi = atan2(sum a_x b_y - a_y b_x, sum a_x b_x + a_y b_y)`` and
+    ``t = mu_dst - R mu_src``. Points (N, 3), or (N, 2) for the plane (then R is 2 x 2).
+    """
+    src, dst = _point_pairs(p_src, p_dst)
+    mu_src, mu_dst = src.mean(axis=0), dst.mean(axis=0)
+    a, b = src - mu_src, dst - mu_dst
+    psi = np.arctan2(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]), np.sum(a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1]))
+    R = rot_z(psi)[: src.shape[1], : src.shape[1]]
+    return R, mu_dst - R @ mu_src

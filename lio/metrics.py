@@ -17,6 +17,19 @@ components ``x, y`` enter (positions, displacements and path lengths alike).
   ``align_distance_m`` from the start matches the ground truth's there, then
   ``mean_k sqrt((e_x,k^2 + e_y,k^2) / 2)``.
 
+Alignment (``align``), fitted on all associated positions (``dims`` components) and applied to the
+estimate before ATE, RTE and ALE, as evo and OpenVINS' ov_eval do:
+
+- ``none``: the paper's protocol, only the shared start position (the default);
+- ``posyaw``: yaw about gravity + translation (4-DoF: what inertial odometry cannot observe),
+  :func:`lio.geometry.posyaw_alignment`;
+- ``se3``: rotation + translation (Umeyama), ``sim3``: with scale, :func:`lio.geometry.umeyama_alignment`.
+
+ATE changes with every alignment. ALE is invariant to a rigid alignment (a rotated, shifted path
+has the same length) and scales by s under ``sim3``. RTE is invariant to the translation but not to
+the rotation: it compares world-frame displacements, ``||R d_est - d_gt||`` (evo's RPE compares
+relative poses and is invariant to both).
+
 ``ronin=True`` gives RoNIN's per-component RMSE (the Euclidean RMSE / sqrt(dims)) for ATE and
 RTE. With identity rotations ATE equals evo's APE (no alignment, translation part) and RTE evo's
 RPE translation part with ``all_pairs`` and a delta of D in frames on uniform data.
@@ -31,10 +44,13 @@ import numpy as np
 from lio.config import PositiveFloat, lio_config
 from lio.data.sequence import check_time
 from lio.errors import LioError
-from lio.geometry import interpolate_positions
+from lio.geometry import interpolate_positions, posyaw_alignment, umeyama_alignment
 
 __all__ = [
     "MetricOptions",
+    "ALIGNMENTS",
+    "Alignment",
+    "align_estimate",
     "ate_m",
     "rte_m",
     "path_length_m",
@@ -50,6 +66,9 @@ __all__ = [
 TIME_TOL_S = 1e-6
 #: The estimate must cover at least this fraction of the ground-truth time span.
 MIN_OVERLAP_FRACTION = 0.5
+#: How the estimate is aligned to the ground truth before scoring (module docstring).
+Alignment = Literal["none", "posyaw", "se3", "sim3"]
+ALIGNMENTS: tuple[str, ...] = ("none", "posyaw", "se3", "sim3")
 
 
 @lio_config
@@ -57,13 +76,15 @@ class MetricOptions:
     """Settings shared by all metrics.
 
     ``rte_window_s`` D [s]; ``length_grid_s`` path-length grid spacing [s]; ``dims`` 3, or 2 for
-    horizontal (x, y) only; ``ronin`` divides ATE and RTE by sqrt(dims) (per-component RMSE).
+    horizontal (x, y) only; ``ronin`` divides ATE and RTE by sqrt(dims) (per-component RMSE);
+    ``align`` none / posyaw / se3 / sim3 (module docstring).
     """
 
     rte_window_s: PositiveFloat = 60.0
     length_grid_s: PositiveFloat = 1.0
     dims: Literal[2, 3] = 3
     ronin: bool = False
+    align: Alignment = "none"
 
 
 def _positions(p: np.ndarray, dims: int, where: str, n: int | None = None) -> np.ndarray:
@@ -187,6 +208,21 @@ def associate(
     return t, est + (gt[0] - est[0]), gt
 
 
+def align_estimate(p_est: np.ndarray, p_gt: np.ndarray, align: str) -> np.ndarray:
+    """The associated estimate (N, dims) mapped onto the ground truth by ``align`` (module docstring):
+    ``s R p_est + t`` with the least-squares ``R, t`` (and ``s`` for sim3); ``none`` returns it as is."""
+    if align == "none":
+        return p_est
+    if align == "posyaw":
+        R, t = posyaw_alignment(p_est, p_gt)
+        scale = 1.0
+    elif align in ("se3", "sim3"):
+        R, t, scale = umeyama_alignment(p_est, p_gt, with_scale=align == "sim3")
+    else:
+        raise LioError(f"unknown alignment {align!r}; expected one of {', '.join(ALIGNMENTS)}", field="align")
+    return scale * p_est @ R.T + t
+
+
 def score_trajectory(
     t_est: np.ndarray,
     p_est: np.ndarray,
@@ -196,11 +232,12 @@ def score_trajectory(
 ) -> dict[str, float]:
     """Score an estimate against ground truth: ``{"ate_m", "rte_m", "ale_m", "length_m", "duration_s"}``.
 
-    Association and the shared start as :func:`associate`. ``length_m`` is the ground truth's path
-    length over the shared span on the length grid (horizontal with ``dims=2``), ``duration_s``
-    that span.
+    Association and the shared start as :func:`associate`, then ``opts.align`` (:func:`align_estimate`).
+    ``length_m`` is the ground truth's path length over the shared span on the length grid
+    (horizontal with ``dims=2``), ``duration_s`` that span.
     """
     t, est, gt = associate(t_est, p_est, t_gt, p_gt, opts)
+    est = align_estimate(est, gt, opts.align)
     return {
         "ate_m": ate_m(est, gt, opts),
         "rte_m": rte_m(t, est, gt, opts),
@@ -221,9 +258,10 @@ def error_samples(
 
     ``"ate"``: ``||p_est(t_k) - p_gt(t_k)||`` at every shared ground-truth sample; ``"rte"``: the
     D-window displacement error at every start ``t_k`` (RoNIN's scaled end-to-end drift when the
-    span is shorter than D). Both in metres, /sqrt(dims) in RoNIN mode.
+    span is shorter than D). Both in metres, /sqrt(dims) in RoNIN mode; after ``opts.align``.
     """
     t, est, gt = associate(t_est, p_est, t_gt, p_gt, opts)
+    est = align_estimate(est, gt, opts.align)
     e = est - gt
     scale = 1.0 / np.sqrt(opts.dims) if opts.ronin else 1.0
     D = float(opts.rte_window_s)

@@ -400,3 +400,136 @@ def test_error_samples_are_the_samples_behind_ate_and_rte():
     np.testing.assert_allclose(np.sqrt(np.mean(e["rte"] ** 2)), m["rte_m"], rtol=1e-12)
     short = error_samples(t[:200], est[:200], t[:200], gt[:200], MetricOptions())
     assert short["rte"].shape == (1,)
+
+
+# ---------------------------------------------------------------- alignment (none / posyaw / se3 / sim3)
+
+
+def _rotated_walks(seed: int = 3):
+    """An estimate that is the ground truth scaled by 1.03, rotated (yaw 0.4, pitch 0.03, roll -0.02 rad),
+    shifted and noisy: every alignment has something to remove."""
+    from scipy.spatial.transform import Rotation
+
+    t, est, gt = _random_walks(n=2000, seed=seed)
+    R = Rotation.from_euler("ZYX", [0.4, 0.03, -0.02]).as_matrix()
+    return t, 1.03 * est @ R.T + [5.0, -2.0, 1.0], gt
+
+
+@pytest.mark.parametrize("align", ["se3", "sim3"])
+def test_se3_and_sim3_ate_agree_with_evo_aligned_ape(align):
+    from evo.core.metrics import PoseRelation
+    from evo.main_ape import ape
+
+    t, est, gt = _rotated_walks()
+    scale = align == "sim3"
+    rmse = ape(_evo(t, gt), _evo(t, est), PoseRelation.translation_part, align=True, correct_scale=scale).stats["rmse"]
+    r = score_trajectory(t, est, t, gt, MetricOptions(align=align))
+    assert r["ate_m"] == pytest.approx(rmse, rel=0, abs=1e-9)
+    assert r["ate_m"] < 0.5 * score_trajectory(t, est, t, gt)["ate_m"]
+
+
+def test_umeyama_matches_evo_in_the_plane_and_in_3d():
+    from evo.core.geometry import umeyama_alignment as evo_umeyama
+
+    from lio.geometry import umeyama_alignment
+
+    _, est, gt = _rotated_walks(seed=5)
+    for dims in (2, 3):
+        for with_scale in (False, True):
+            R, tr, s = umeyama_alignment(est[:, :dims], gt[:, :dims], with_scale=with_scale)
+            R_e, t_e, s_e = evo_umeyama(est[:, :dims].T, gt[:, :dims].T, with_scale)
+            np.testing.assert_allclose(R, R_e, atol=1e-12)
+            np.testing.assert_allclose(tr, t_e, atol=1e-9)
+            assert s == pytest.approx(s_e, rel=1e-12)
+
+
+def test_posyaw_recovers_a_known_yaw_and_shift_exactly_and_leaves_pitch():
+    from scipy.spatial.transform import Rotation
+
+    from lio.geometry import posyaw_alignment, rot_z
+
+    t, _, gt = _random_walks(n=2000, seed=4)
+    psi, shift = 2.5, np.array([10.0, -4.0, 0.7])  # beyond pi/2: the full atan2 range
+    est = gt @ rot_z(psi).T + shift
+    R, tr = posyaw_alignment(est, gt)
+    np.testing.assert_allclose(R, rot_z(-psi), atol=1e-12)
+    np.testing.assert_allclose(tr, -rot_z(-psi) @ shift, atol=1e-9)
+    yawed = score_trajectory(t, est, t, gt, MetricOptions(align="posyaw"))
+    assert yawed["ate_m"] == pytest.approx(0.0, abs=1e-9) and yawed["rte_m"] == pytest.approx(0.0, abs=1e-9)
+    assert score_trajectory(t, est, t, gt)["ate_m"] > 1.0  # unaligned: the yaw error stays
+    # a pitch error is observable for inertial odometry: posyaw keeps it, se3 removes it
+    pitched = gt @ Rotation.from_euler("y", 0.05).as_matrix().T + shift
+    ate_posyaw = score_trajectory(t, pitched, t, gt, MetricOptions(align="posyaw"))["ate_m"]
+    ate_se3 = score_trajectory(t, pitched, t, gt, MetricOptions(align="se3"))["ate_m"]
+    assert ate_posyaw > 0.02 and ate_se3 == pytest.approx(0.0, abs=1e-9)
+    # in the plane (dims=2) posyaw is the 2-D rigid fit
+    two_d = score_trajectory(t, est, t, gt, MetricOptions(align="posyaw", dims=2))
+    assert two_d["ate_m"] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_ale_is_invariant_to_rigid_alignment_and_rte_to_translation_only():
+    """ALE: a rotated, shifted path has the same length; sim3 scales it. RTE compares world-frame
+    displacements: the rotation changes it (a pure translation does not: the start shift removes it)."""
+    from lio.geometry import umeyama_alignment
+
+    t, est, gt = _rotated_walks(seed=6)
+    r = {a: score_trajectory(t, est, t, gt, MetricOptions(align=a)) for a in ("none", "posyaw", "se3", "sim3")}
+    for a in ("posyaw", "se3"):
+        assert r[a]["ale_m"] == pytest.approx(r["none"]["ale_m"], rel=1e-9)
+    _, _, s = umeyama_alignment(est, gt, with_scale=True)
+    l_est = path_length_m(t, est)
+    assert r["sim3"]["ale_m"] == pytest.approx(abs(s * l_est - path_length_m(t, gt)), rel=1e-9)
+    assert r["se3"]["rte_m"] < 0.5 * r["none"]["rte_m"]  # the rotation changes RTE
+    for a in r:
+        assert r[a]["length_m"] == r["none"]["length_m"] and r[a]["duration_s"] == r["none"]["duration_s"]
+    shifted = score_trajectory(t, est + [100.0, 50.0, -3.0], t, gt, MetricOptions(align="se3"))
+    assert shifted == pytest.approx(r["se3"], rel=1e-9)
+
+
+def test_error_samples_follow_the_alignment():
+    from lio.metrics import error_samples
+
+    t, est, gt = _rotated_walks(seed=7)
+    for a in ("posyaw", "sim3"):
+        m = score_trajectory(t, est, t, gt, MetricOptions(align=a))
+        e = error_samples(t, est, t, gt, MetricOptions(align=a))
+        np.testing.assert_allclose(np.sqrt(np.mean(e["ate"] ** 2)), m["ate_m"], rtol=1e-12)
+        np.testing.assert_allclose(np.sqrt(np.mean(e["rte"] ** 2)), m["rte_m"], rtol=1e-12)
+
+
+def test_bad_alignment_raises_lio_error():
+    from lio.metrics import align_estimate
+
+    with pytest.raises(LioError):
+        MetricOptions(align="umeyama")
+    with pytest.raises(LioError, match="unknown alignment"):
+        align_estimate(np.zeros((3, 3)), np.zeros((3, 3)), "umeyama")
+    t = np.arange(10.0)
+    still = np.zeros((10, 3))
+    with pytest.raises(LioError, match="do not span a line"):
+        score_trajectory(t, still, t, np.outer(t, [1.0, 0.0, 0.0]), MetricOptions(align="sim3"))
+
+
+def test_lio_metrics_align_option(tmp_path, capsys):
+    from lio.cli import Align
+    from lio.metrics import ALIGNMENTS
+    from lio.trajectory import Trajectory, write_tum
+
+    assert tuple(a.value for a in Align) == ALIGNMENTS
+    ref, t_gt, p_gt = _reference(tmp_path)
+    t_est = np.arange(0, 90 * 20 + 1) / 20.0
+    p_est = np.stack([np.interp(t_est, t_gt, p_gt[:, k]) for k in range(3)], axis=1)
+    from lio.geometry import rot_z
+
+    p_est = 1.02 * p_est @ rot_z(0.3).T
+    est = write_tum(tmp_path / "est.tum", Trajectory(t_est, p_est))
+    ates = {}
+    for a in ALIGNMENTS:
+        code, out, err = _run_cli(["metrics", str(est), str(ref), "--align", a], capsys)
+        assert code == 0, err
+        expected = score_trajectory(t_est, p_est, t_gt, p_gt, MetricOptions(align=a))
+        assert json.loads(out) == pytest.approx(expected, rel=1e-7, abs=1e-8)
+        ates[a] = expected["ate_m"]
+    assert ates["none"] > ates["posyaw"] > ates["sim3"] and ates["se3"] <= ates["posyaw"] + 1e-12
+    code, _, err = _run_cli(["metrics", str(est), str(ref), "--align", "umeyama"], capsys)
+    assert code == 2 and "--align" in err
