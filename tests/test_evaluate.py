@@ -103,3 +103,51 @@ def test_failed_runs_are_listed_and_not_averaged():
     assert js["ekf"]["failed"] == ["b"] and "failed" not in js["network"]
     md = "\n".join(method_table(js, {"network": "gt", "ekf": "filter"}))
     assert "failed runs, not in the averages: ekf: b" in md and "2700000" not in md
+
+
+def test_evaluate_reports_posyaw_ate_beside_the_unaligned_columns(tmp_path, data):
+    """Per sequence ``ate_posyaw_m`` = lio metrics --align posyaw on the written trajectory (never above the
+    unaligned ATE: the start shift is one of the yaw + translation fits); per method its length
+    normalisation; summary.md has the column. The existing keys stay."""
+    from lio.data.sequence import read_sequence
+    from lio.data.splits import split_files
+    from lio.evaluation import evaluate
+    from lio.metrics import MetricOptions, score_trajectory
+    from lio.trajectory import read_tum
+
+    out = tmp_path / "ev"
+    report = evaluate(data, out, split="val", methods=["ekf"], oracle_sigma_m_s=0.1, progress=False)
+    s = json.loads((out / "summary.json").read_text())
+    assert set(s["methods"]["ekf"]) == {"ate_norm", "rte_norm", "ale_norm", "ate_posyaw_norm"}
+    files = {read_sequence(f).name: f for f in split_files(data, "val")}
+    for p in s["per_sequence"]:
+        m = p["methods"]["ekf"]
+        seq = read_sequence(files[p["sequence"]])
+        traj = read_tum(out / "sequences" / p["sequence"] / "ekf.tum")
+        expected = score_trajectory(traj.t_s, traj.p_w_m, seq.gt.t_s, seq.gt.p_w_m, MetricOptions(align="posyaw"))
+        assert m["ate_posyaw_m"] == pytest.approx(expected["ate_m"], rel=1e-6)
+        assert 0 < m["ate_posyaw_m"] <= m["ate_m"] + 1e-9
+    rows = [{"length_m": p["length_m"], "ate_posyaw_m": p["methods"]["ekf"]["ate_posyaw_m"]} for p in s["per_sequence"]]
+    assert s["methods"]["ekf"]["ate_posyaw_norm"] == pytest.approx(
+        length_normalised(rows, ("ate_posyaw_m",))["ate_posyaw_norm"]
+    )
+    assert report.ate_posyaw_norm["ekf"] == s["methods"]["ekf"]["ate_posyaw_norm"]
+    md = (out / "summary.md").read_text()
+    assert "| ATE posyaw |" in md and f"| {100 * s['methods']['ekf']['ate_posyaw_norm']:.2f} |" in md
+    assert "ekf ATE / RTE / ALE / ATE posyaw" in md
+
+
+def test_summary_posyaw_leaves_failed_runs_out_and_tables_without_it_are_unchanged():
+    from lio.evaluation import method_table, summarise
+
+    def row(name, length, ate, status, posyaw=True):
+        m = {"ate_m": ate, "rte_m": ate, "ale_m": ate, "status": status}
+        return {"sequence": name, "length_m": length, "methods": {"ekf": {**m, "ate_posyaw_m": ate / 2} if posyaw else m}}
+
+    rep = summarise("test", [row("a", 100.0, 2.0, "ok"), row("b", 50.0, 1e9, "diverged at t=1 s")], ["ekf"])
+    assert rep.ate_posyaw_norm["ekf"] == pytest.approx(1.0 / 100.0)
+    assert rep.to_json()["methods"]["ekf"]["ate_posyaw_norm"] == pytest.approx(0.01)
+    old = summarise("test", [row("a", 100.0, 2.0, "ok", posyaw=False)], ["ekf"])
+    assert old.ate_posyaw_norm == {} and "ate_posyaw_norm" not in old.to_json()["methods"]["ekf"]
+    md = method_table(old.to_json()["methods"], {"ekf": "filter"})
+    assert md[0] == "| method | orientation | ATE | RTE | ALE |" and md[2] == "| ekf | filter | 2.00 | 2.00 | 2.00 |"
