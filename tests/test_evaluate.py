@@ -142,7 +142,9 @@ def test_summary_posyaw_leaves_failed_runs_out_and_tables_without_it_are_unchang
 
     def row(name, length, ate, status, posyaw=True):
         m = {"ate_m": ate, "rte_m": ate, "ale_m": ate, "status": status}
-        return {"sequence": name, "length_m": length, "methods": {"ekf": {**m, "ate_posyaw_m": ate / 2} if posyaw else m}}
+        if posyaw:
+            m["ate_posyaw_m"] = ate / 2
+        return {"sequence": name, "length_m": length, "methods": {"ekf": m}}
 
     rep = summarise("test", [row("a", 100.0, 2.0, "ok"), row("b", 50.0, 1e9, "diverged at t=1 s")], ["ekf"])
     assert rep.ate_posyaw_norm["ekf"] == pytest.approx(1.0 / 100.0)
