@@ -329,7 +329,17 @@ GT17_HEADER = GT8_HEADER + (
 )
 
 
-def write_euroc_seq(root: Path, name: str, *, gt_cols: int, duration_s: float = 5.0) -> Path:
+def write_euroc_seq(
+    root: Path,
+    name: str,
+    *,
+    gt_cols: int,
+    duration_s: float = 5.0,
+    gt_rate_hz: float | None = None,
+    gt_span_s: tuple[float, float] | None = None,
+) -> Path:
+    """An ASL sequence of the known motion; by default the ground truth (200 Hz with 17 columns, 20 Hz with
+    8) runs from 0.5 s after the IMU to 0.25 s before its end, else at ``gt_rate_hz`` over ``gt_span_s``."""
     seq = root / name
     (seq / "mav0" / "imu0").mkdir(parents=True)
     (seq / "mav0" / "state_groundtruth_estimate0").mkdir(parents=True)
@@ -340,10 +350,13 @@ def write_euroc_seq(root: Path, name: str, *, gt_cols: int, duration_s: float = 
         fh.write(IMU_HEADER + "\n")
         for i in range(len(k)):
             fh.write(f"{ns[i]}," + ",".join(f"{x:.15g}" for x in (*gyro[i], *acc[i])) + "\n")
-    # ground truth starts 0.5 s after the IMU and ends 0.25 s before it
-    gt_rate = 200 if gt_cols == 17 else 20
-    kg = np.arange(int(0.5 * gt_rate), int((duration_s - 0.25) * gt_rate) + 1)
-    tg = kg / gt_rate
+    if gt_span_s is None:  # ground truth starts 0.5 s after the IMU and ends 0.25 s before it
+        gt_rate = 200 if gt_cols == 17 else 20
+        kg = np.arange(int(0.5 * gt_rate), int((duration_s - 0.25) * gt_rate) + 1)
+        tg = kg / gt_rate
+    else:
+        tg = np.arange(gt_span_s[0], gt_span_s[1] + 1e-9, 1.0 / float(gt_rate_hz or 120.0))
+        kg = np.arange(tg.size)
     r, p, v, *_ = truth(tg)
     q = quat_xyzw_to_wxyz(r.as_quat())
     with open(seq / "mav0" / "state_groundtruth_estimate0" / "data.csv", "w") as fh:
@@ -399,6 +412,33 @@ def test_euroc_and_tumvi_record_their_sensor_noise(tmp_path):
         assert seq.attrs["gt_starts_after_imu_s"] == pytest.approx(0.5, abs=1e-6)
         check_imu_against_truth(seq, T0_NS * 1e-9, tol_acc=2e-3, tol_gyro=1e-3)
     assert "few ms after the IMU" in seq.attrs["gt_start_note"]
+
+
+@pytest.mark.parametrize("fmt", ["tumvi", "euroc"])
+def test_imu_trimmed_to_mocap_starting_8_ms_late_and_every_estimator_runs(tmp_path, fmt):
+    """TUM-VI's case: 120 Hz mocap from 8 ms after the 5 s of IMU to 4.9913 s. The IMU is trimmed to the
+    mocap's span (first kept sample at 10 ms, last at 4.990 s), the notes say how much was cut, the
+    ground truth covers every IMU sample, and the EKF and the smoother both run from the first one."""
+    from lio.pipeline import run_methods
+
+    write_euroc_seq(tmp_path / "src", "dataset-room9_512", gt_cols=8, gt_rate_hz=120.0, gt_span_s=(0.008, 4.997))
+    out = convert(fmt, tmp_path / "src", tmp_path / "out", progress=False)
+    seq = read_sequence(out / "dataset-room9_512.h5")
+    t0 = T0_NS * 1e-9
+    assert seq.imu.t_s[0] - t0 == pytest.approx(0.010, abs=1e-6)
+    assert 4.985 - 1e-6 <= seq.imu.t_s[-1] - t0 <= 4.990 + 1e-6  # the resampled grid may end a sample early
+    assert seq.gt.t_s[0] - t0 == pytest.approx(0.008, abs=1e-6)  # the first mocap sample is kept
+    assert seq.gt.t_s[0] <= seq.imu.t_s[0] and seq.gt.t_s[-1] >= seq.imu.t_s[-1]
+    assert seq.attrs["imu_trimmed_s"] == pytest.approx([0.010, 0.010], abs=1e-6)
+    assert seq.attrs["gt_starts_after_imu_s"] == pytest.approx(0.008, abs=1e-6)
+    assert "IMU trimmed to the ground-truth span: 0.010 s cut at the start, 0.010 s at the end" in seq.notes
+    check_imu_against_truth(seq, t0, tol_acc=2e-3, tol_gyro=1e-3)
+    check_gt_against_truth(seq, t0, tol_deg=1e-4, tol_p=1e-6)
+    h5 = out / "dataset-room9_512.h5"
+    runs = run_methods(h5, seq, ["ekf", "smoother"], oracle_sigma_m_s=0.05, log=lambda m: None)
+    for name, run in runs.items():
+        assert run.status.usable, (name, run.status)
+        assert run.trajectory.t_s[0] == pytest.approx(seq.imu.t_s[0], abs=1e-9), name
 
 
 def test_euroc_single_sequence_or_mav0(tmp_path):

@@ -34,6 +34,26 @@ def check_world_gravity(f_w_mean: np.ndarray, *, path: Path, field: str, what: s
     return f_w
 
 
+def trim_to_span(t_s: np.ndarray, t_ref_s: np.ndarray, tol_s: float = 1e-9) -> tuple[np.ndarray, float, float]:
+    """``(keep, cut_start_s, cut_end_s)``: the samples of ``t_s`` inside ``[t_ref[0], t_ref[-1]]`` (``tol_s``
+    slack) and the seconds dropped at each end (first kept - first sample, last sample - last kept).
+    Used to trim the IMU to the ground truth's span, so that every IMU sample has truth."""
+    keep = (t_s >= t_ref_s[0] - tol_s) & (t_s <= t_ref_s[-1] + tol_s)
+    if not keep.any():
+        return keep, float(t_s[-1] - t_s[0]), 0.0
+    kept = t_s[keep]
+    return keep, float(kept[0] - t_s[0]), float(t_s[-1] - kept[-1])
+
+
+def covering_slice(t_s: np.ndarray, t_start_s: float, t_end_s: float, tol_s: float = 1e-9) -> slice:
+    """The samples of ``t_s`` (increasing) that cover ``[t_start, t_end]``: those inside, plus the last one
+    before ``t_start`` and the first one after ``t_end`` where they exist (so that interpolating
+    ``t_s`` onto the span never clamps)."""
+    i0 = max(int(np.searchsorted(t_s, t_start_s + tol_s, side="right")) - 1, 0)
+    i1 = min(int(np.searchsorted(t_s, t_end_s - tol_s, side="left")), t_s.shape[0] - 1)
+    return slice(i0, max(i1, i0) + 1)
+
+
 def require_file(path: Path) -> Path:
     if not path.is_file():
         raise LioError("missing file", path=path)
@@ -99,8 +119,9 @@ def build_sequence(
 ) -> Sequence:
     """Resample the IMU to ``imu_rate_hz`` and assemble a validated-shape :class:`Sequence`.
 
-    Ground truth keeps its own timestamps (cropped to the IMU span); the device
-    orientation is slerped onto the IMU grid. Quaternions must already be ``xyzw``.
+    Ground truth keeps its own timestamps, cropped to the samples that cover the IMU span
+    (:func:`covering_slice`: one sample beyond each end where there is one); the device orientation is
+    slerped onto the IMU grid. Quaternions must already be ``xyzw``.
     """
     p = None if path is None else str(path)
     t, gyro, acc, info = resample_imu(t_imu_s, gyro_rad_s, acc_m_s2, imu_rate_hz, path=p)
@@ -109,9 +130,9 @@ def build_sequence(
     gt = None
     if gt_t_s is not None:
         gt_t = check_time(np.asarray(gt_t_s, dtype=float), "ground-truth timestamps", p)
-        keep = (gt_t >= t[0] - 1e-9) & (gt_t <= t[-1] + 1e-9)
-        if keep.sum() < 2:
+        if np.count_nonzero((gt_t >= t[0] - 1e-9) & (gt_t <= t[-1] + 1e-9)) < 2:
             raise LioError("ground truth does not overlap the IMU time span", path=p)
+        keep = covering_slice(gt_t, float(t[0]), float(t[-1]))
         q = normalize_quat_xyzw(np.asarray(gt_q_wb_xyzw)[keep], where="ground-truth orientation", path=p)
         v = None if gt_v_w_m_s is None else np.asarray(gt_v_w_m_s, dtype=float)[keep]
         gt = GroundTruth(gt_t[keep], np.asarray(gt_p_w_m, dtype=float)[keep], q, v)

@@ -16,8 +16,10 @@ What the converter does:
   already z-up and gravity-aligned (checked per sequence: the accelerometer rotated by the
   ground-truth orientation averages about +9.8 m/s^2 on z, else an error);
 * quaternion order: the file is scalar-first ``w, x, y, z`` -> stored ``x, y, z, w``;
-* the IMU is cropped to the ground-truth time span (samples before the first / after the last
-  pose have no truth);
+* the IMU is trimmed to the ground-truth time span (samples before the first / after the last
+  pose have no truth; the seconds cut at each end are in the notes and ``imu_trimmed_s``), and the
+  ground truth keeps the samples that cover the resampled IMU, so every estimator can start at the
+  first IMU sample;
 * velocity: taken from the 17-column file; with the 8-column file it is derived from the
   positions by second-order finite differences on the (possibly non-uniform) pose timestamps
   (``numpy.gradient``: central three-point formula inside, one-sided at the ends). At 20 Hz
@@ -42,7 +44,13 @@ from typing import Any
 
 import numpy as np
 
-from lio.data.converters.common import build_sequence, check_world_gravity, read_numeric_csv, require_file
+from lio.data.converters.common import (
+    build_sequence,
+    check_world_gravity,
+    read_numeric_csv,
+    require_file,
+    trim_to_span,
+)
 from lio.data.sensors import imu_noise_attr
 from lio.data.sequence import Sequence, check_time
 from lio.errors import LioError
@@ -140,7 +148,7 @@ def load_asl(name: str, path: Path, imu_rate_hz: float, ds: AslDataset) -> Seque
         q = normalize_quat_xyzw(quat_wxyz_to_xyzw(gt[:, 4:8]), where="q_RS_wxyz")
     except LioError as exc:
         raise LioError(str(exc), path=gt_csv) from None
-    keep = (t_imu >= t_gt[0] - 1e-9) & (t_imu <= t_gt[-1] + 1e-9)
+    keep, cut_start_s, cut_end_s = trim_to_span(t_imu, t_gt)
     if keep.sum() < 2 or t_imu[keep][-1] - t_imu[keep][0] < MIN_OVERLAP_S:
         raise LioError(
             f"IMU [{t_imu[0]:.3f}, {t_imu[-1]:.3f}] s and ground truth [{t_gt[0]:.3f}, {t_gt[-1]:.3f}] s "
@@ -160,6 +168,7 @@ def load_asl(name: str, path: Path, imu_rate_hz: float, ds: AslDataset) -> Seque
         "gt_columns": int(gt.shape[1]),
         "gt_rate_hz": round(float(1.0 / np.median(np.diff(t_gt))), 3),
         "imu_cropped_to_gt_span": True,
+        "imu_trimmed_s": [round(cut_start_s, 6), round(cut_end_s, 6)],
         "gt_starts_after_imu_s": round(float(t_gt[0] - t_imu_all0), 6),
         "mean_world_specific_force_m_s2": np.round(f_w, 4).tolist(),
         "imu_noise": imu_noise_attr(ds.sensor),
@@ -192,8 +201,8 @@ def load_asl(name: str, path: Path, imu_rate_hz: float, ds: AslDataset) -> Seque
         gt_p_w_m=p,
         gt_q_wb_xyzw=q,
         gt_v_w_m_s=v,
-        notes=f"{ds.title} {name}; ground truth {gt.shape[1]} columns; IMU cropped to the ground-truth span."
-        + (" " + warning if warning else ""),
+        notes=f"{ds.title} {name}; ground truth {gt.shape[1]} columns; IMU trimmed to the ground-truth span: "
+        f"{cut_start_s:.3f} s cut at the start, {cut_end_s:.3f} s at the end." + (" " + warning if warning else ""),
         attrs=attrs,
         path=imu_csv,
     )

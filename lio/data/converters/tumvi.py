@@ -7,9 +7,11 @@ Source layout: ``dataset-<name>/mav0/imu0/data.csv`` (Bosch BMI160, ~200 Hz, EuR
 check, velocity by finite differences.
 
 The motion capture starts a few milliseconds after the IMU (recorded in ``gt_starts_after_imu_s``):
-the IMU is cropped to the ground-truth span. Its jitter of a few millimetres inflates a path length
-measured on the raw samples. Sensor noise: the BMI160's densities of the TUM-VI calibration in
-``imu_noise``. Names: the sequence folder (``dataset-room1_512``); no official lists (seeded 8:1:1).
+the IMU is trimmed to the ground-truth span (the seconds cut at each end in the notes and
+``imu_trimmed_s``), so every estimator, the smoother included, starts on covered IMU samples. Its
+jitter of a few millimetres inflates a path length measured on the raw samples. Sensor noise: the
+BMI160's densities of the TUM-VI calibration in ``imu_noise``. Names: the sequence folder
+(``dataset-room1_512``); no official lists (seeded 8:1:1).
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ TUMVI = AslDataset(
     "TUM-VI motion-capture frame (z up, gravity-aligned)",
     attrs={
         "gt_start_note": "the TUM-VI motion capture starts a few ms after the IMU; "
-        "the IMU is cropped to the ground-truth span (crop further as needed)"
+        "the IMU is trimmed to the ground-truth span (crop further as needed)"
     },
 )
 
