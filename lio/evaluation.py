@@ -4,7 +4,7 @@ Per sequence (in parallel worker processes): run the methods (:func:`lio.pipelin
 write ``<out>/<sequence>/<method>.tum`` and score ATE / RTE / ALE unaligned (the paper's protocol) and
 the ATE after a yaw + translation alignment (``ate_posyaw_m``, :mod:`lio.metrics`, as ov_eval's
 ``posyaw``). Over the split: ``summary.json`` (``m_bar = sum_i m_i / sum_j L_j`` per method, plain
-ratios; ``ate_posyaw_norm`` beside ``ate_norm``), ``summary.md`` (the paper's table layout, x100, a
+ratios; ``ate_posyaw_norm`` per method beside ``methods``), ``summary.md`` (the paper's table layout, x100, a
 posyaw ATE column, plus per-sequence rows in metres) and the CDFs of the per-point ATE and
 per-window RTE errors per method (the paper's Fig. 4 a-b) as ``cdf_ate.png`` / ``cdf_rte.png``.
 Every row names the orientation source of its network windows (``orientation``: ``gt`` / ``device``
@@ -249,11 +249,13 @@ def _consistency_lines(consistency: dict[str, Any]) -> list[str]:
 
 
 def _table(summary: dict[str, Any], per_sequence: list[dict[str, Any]], methods: list[str]) -> str:
+    posyaw = summary.get("ate_posyaw_norm", {})
+    rows = {m: {**summary["methods"][m], **({"ate_posyaw_norm": posyaw[m]} if m in posyaw else {})} for m in methods}
     lines = [
         f"Length-normalised errors over {summary['sequences']} sequences, {summary['total_length_m']:.1f} m "
         "(m per 100 m: x100)",
         "",
-        *method_table({m: summary["methods"][m] for m in methods}, summary["orientation"]),
+        *method_table(rows, summary["orientation"]),
     ]
     if summary.get("network_calibration"):
         cal = summary["network_calibration"]
@@ -306,15 +308,13 @@ class EvaluationReport:
             "sequences": self.sequences,
             "split": self.split,
             "total_length_m": self.total_length_m,
-            "methods": {m: {**e.to_json(), **self._posyaw(m)} for m, e in self.methods.items()},
+            "methods": {m: e.to_json() for m, e in self.methods.items()},
             "orientation": self.orientation,
             "network_calibration": self.network_calibration,
             "consistency": self.consistency,
+            "ate_posyaw_norm": self.ate_posyaw_norm,
             "per_sequence": self.per_sequence,
         }
-
-    def _posyaw(self, method: str) -> dict[str, float]:
-        return {"ate_posyaw_norm": self.ate_posyaw_norm[method]} if method in self.ate_posyaw_norm else {}
 
 
 def summarise(
@@ -329,14 +329,14 @@ def summarise(
     for m in methods:
         usable = [s for s in per_sequence if RunStatus.from_text(str(s["methods"][m]["status"])).usable]
         failed = tuple(str(s["sequence"]) for s in per_sequence if s not in usable)
-        rows = [
-            {"length_m": s["length_m"], **{k: s["methods"][m][k] for k in ("ate_m", "rte_m", "ale_m")}} for s in usable
-        ]
-        norm = length_normalised(rows) if rows else dict.fromkeys(("ate_norm", "rte_norm", "ale_norm"), math.nan)
-        scores[m] = NormalisedErrors.from_dict({**norm, "failed": failed})
+        keys: tuple[str, ...] = ("ate_m", "rte_m", "ale_m")
         if all("ate_posyaw_m" in s["methods"][m] for s in per_sequence):
-            rows = [{"length_m": s["length_m"], "ate_posyaw_m": s["methods"][m]["ate_posyaw_m"]} for s in usable]
-            posyaw[m] = length_normalised(rows, ("ate_posyaw_m",))["ate_posyaw_norm"] if rows else math.nan
+            keys += ("ate_posyaw_m",)
+        rows = [{"length_m": s["length_m"], **{k: s["methods"][m][k] for k in keys}} for s in usable]
+        norm = length_normalised(rows, keys) if rows else dict.fromkeys((k[:-2] + "_norm" for k in keys), math.nan)
+        scores[m] = NormalisedErrors.from_dict({**norm, "failed": failed})
+        if "ate_posyaw_norm" in norm:
+            posyaw[m] = norm["ate_posyaw_norm"]
     total = float(sum(s["length_m"] for s in per_sequence))
     return EvaluationReport(
         split, total, scores, per_sequence, dict(orientation or {}), None, pooled_consistency(per_sequence), posyaw

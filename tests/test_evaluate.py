@@ -118,7 +118,7 @@ def test_evaluate_reports_posyaw_ate_beside_the_unaligned_columns(tmp_path, data
     out = tmp_path / "ev"
     report = evaluate(data, out, split="val", methods=["ekf"], oracle_sigma_m_s=0.1, progress=False)
     s = json.loads((out / "summary.json").read_text())
-    assert set(s["methods"]["ekf"]) == {"ate_norm", "rte_norm", "ale_norm", "ate_posyaw_norm"}
+    assert set(s["methods"]["ekf"]) == {"ate_norm", "rte_norm", "ale_norm"}  # as before
     files = {read_sequence(f).name: f for f in split_files(data, "val")}
     for p in s["per_sequence"]:
         m = p["methods"]["ekf"]
@@ -128,12 +128,10 @@ def test_evaluate_reports_posyaw_ate_beside_the_unaligned_columns(tmp_path, data
         assert m["ate_posyaw_m"] == pytest.approx(expected["ate_m"], rel=1e-6)
         assert 0 < m["ate_posyaw_m"] <= m["ate_m"] + 1e-9
     rows = [{"length_m": p["length_m"], "ate_posyaw_m": p["methods"]["ekf"]["ate_posyaw_m"]} for p in s["per_sequence"]]
-    assert s["methods"]["ekf"]["ate_posyaw_norm"] == pytest.approx(
-        length_normalised(rows, ("ate_posyaw_m",))["ate_posyaw_norm"]
-    )
-    assert report.ate_posyaw_norm["ekf"] == s["methods"]["ekf"]["ate_posyaw_norm"]
+    assert s["ate_posyaw_norm"]["ekf"] == pytest.approx(length_normalised(rows, ("ate_posyaw_m",))["ate_posyaw_norm"])
+    assert report.ate_posyaw_norm == s["ate_posyaw_norm"]
     md = (out / "summary.md").read_text()
-    assert "| ATE posyaw |" in md and f"| {100 * s['methods']['ekf']['ate_posyaw_norm']:.2f} |" in md
+    assert "| ATE posyaw |" in md and f"| {100 * s['ate_posyaw_norm']['ekf']:.2f} |" in md
     assert "ekf ATE / RTE / ALE / ATE posyaw" in md
 
 
@@ -148,8 +146,8 @@ def test_summary_posyaw_leaves_failed_runs_out_and_tables_without_it_are_unchang
 
     rep = summarise("test", [row("a", 100.0, 2.0, "ok"), row("b", 50.0, 1e9, "diverged at t=1 s")], ["ekf"])
     assert rep.ate_posyaw_norm["ekf"] == pytest.approx(1.0 / 100.0)
-    assert rep.to_json()["methods"]["ekf"]["ate_posyaw_norm"] == pytest.approx(0.01)
+    assert rep.to_json()["ate_posyaw_norm"] == {"ekf": pytest.approx(0.01)}
     old = summarise("test", [row("a", 100.0, 2.0, "ok", posyaw=False)], ["ekf"])
-    assert old.ate_posyaw_norm == {} and "ate_posyaw_norm" not in old.to_json()["methods"]["ekf"]
+    assert old.ate_posyaw_norm == {} and old.to_json()["ate_posyaw_norm"] == {}
     md = method_table(old.to_json()["methods"], {"ekf": "filter"})
     assert md[0] == "| method | orientation | ATE | RTE | ALE |" and md[2] == "| ekf | filter | 2.00 | 2.00 | 2.00 |"
