@@ -1,12 +1,13 @@
 """``lio evaluate``: every sequence of a split through the estimators, length-normalised.
 
 Per sequence (in parallel worker processes): run the methods (:func:`lio.pipeline.run_methods`),
-write ``<out>/<sequence>/<method>.tum`` and score ATE / RTE / ALE unaligned (the paper's protocol) and
-the ATE after a yaw + translation alignment (``ate_posyaw_m``, :mod:`lio.metrics`, as ov_eval's
+write ``<out>/<sequence>/<method>.tum`` and score ATE / RTE / ALE unaligned (the paper's protocol)
+and the ATE after a yaw + translation alignment (``ate_posyaw_m``, :mod:`lio.metrics`, as ov_eval's
 ``posyaw``). Over the split: ``summary.json`` (``m_bar = sum_i m_i / sum_j L_j`` per method, plain
-ratios; ``ate_posyaw_norm`` per method beside ``methods``), ``summary.md`` (the paper's table layout, x100, a
-posyaw ATE column, plus per-sequence rows in metres) and the CDFs of the per-point ATE and
-per-window RTE errors per method (the paper's Fig. 4 a-b) as ``cdf_ate.png`` / ``cdf_rte.png``.
+ratios; the posyaw ATE's in ``ate_posyaw_norm``, beside ``methods``), ``summary.md`` (the paper's
+table layout, x100, with an ``ATE posyaw`` column, plus per-sequence rows in metres) and the CDFs
+of the per-point ATE and per-window RTE errors per method (the paper's Fig. 4 a-b) as
+``cdf_ate.png`` / ``cdf_rte.png``.
 Every row names the orientation source of its network windows (``orientation``: ``gt`` / ``device``
 for the network-only estimators, ``filter`` for the EKF and the smoother). With a network,
 ``summary.json`` holds the calibration diagnostics of its window predictions over the split

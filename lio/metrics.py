@@ -37,7 +37,7 @@ RPE translation part with ``all_pairs`` and a delta of D in frames on uniform da
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 
@@ -68,7 +68,7 @@ TIME_TOL_S = 1e-6
 MIN_OVERLAP_FRACTION = 0.5
 #: How the estimate is aligned to the ground truth before scoring (module docstring).
 Alignment = Literal["none", "posyaw", "se3", "sim3"]
-ALIGNMENTS: tuple[str, ...] = ("none", "posyaw", "se3", "sim3")
+ALIGNMENTS: tuple[str, ...] = get_args(Alignment)
 
 
 @lio_config
