@@ -80,6 +80,7 @@ import numpy as np
 from numba import njit
 
 from filter.frontend import ImuConfig, ImuStream, InitConfig, InitialState, initial_state, prepare_imu
+from filter.health import HealthConfig, residual_divergence, tilt_divergence, whitened_chi2
 from filter.noise import ImuNoise
 from filter.rest import RestDetection
 from filter.sources import MeasurementSource
@@ -203,6 +204,9 @@ class EkfConfig:
     zupt: ZuptConfig = field(default_factory=ZuptConfig)
     """Zero-velocity updates at stance clones (:mod:`filter.zupt`; chi-square gated like the velocity
     updates, with their own gate)."""
+    health: HealthConfig = field(default_factory=HealthConfig)
+    """Plausibility checks of the finished run (:mod:`filter.health`): a failed one makes the status
+    ``diverged at t=...: ...``."""
 
     @property
     def rest_detection(self) -> RestDetection:
@@ -1165,7 +1169,19 @@ class _Driver:
             bar.close()
         res = log.result(status, self._counters(), {**self.x0.info}, self.cfg, time.perf_counter() - self.wall0)
         res.zupt = self.zupt.log() if self.zupt is not None else None
+        if status == "ok":
+            why = self._implausible(res)
+            res.status = f"diverged {why}" if why else status
         return res
+
+    def _implausible(self, res: EkfResult) -> str | None:
+        """:mod:`filter.health`'s checks of the finished run (tilt at rest-like samples, the network's
+        whitened innovations ``r^T R^-1 r`` of every attempted update)."""
+        cfg, imu, u = self.cfg, self.imu, res.updates
+        tried = (u.outcome == Outcome.ACCEPTED) | (u.outcome == Outcome.GATED)
+        return tilt_divergence(
+            res.t_s, res.q_wb_xyzw, imu.t_s, imu.gyro_rad_s, imu.acc_m_s2, cfg.health, cfg.imu.gravity_m_s2
+        ) or residual_divergence(u.t_s[tried], whitened_chi2(u.innovation[tried], u.R[tried]), cfg.health)
 
     def _counters(self) -> dict[str, int]:
         out = dict(self.imu.counters)

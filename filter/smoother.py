@@ -100,6 +100,7 @@ from filter.frontend import (
     mask_runs,
     prepare_imu,
 )
+from filter.health import HealthConfig, residual_divergence, tilt_divergence, whitened_chi2
 from filter.noise import ImuNoise
 from filter.rest import RestDetection, initial_rest_samples
 from filter.sources import MeasurementSource
@@ -195,6 +196,8 @@ class SmootherConfig:
     """LM iterations per initialisation chunk."""
     zupt: ZuptConfig = field(default_factory=ZuptConfig)
     """Zero-velocity factors at stance keyframes (:mod:`filter.zupt`; the EKF's section and keys)."""
+    health: HealthConfig = field(default_factory=HealthConfig)
+    """Plausibility checks of the solution (:mod:`filter.health`; the EKF's section and keys)."""
 
     def __post_init__(self) -> None:
         if not 0.05 - 1e-9 <= self.keyframe_dt_s <= 0.2 + 1e-9:
@@ -1250,6 +1253,25 @@ def _run_fixed_lag(
     )
 
 
+def _implausible(res: SmootherResult, prep: _Prepared, meas: _Measurements, cfg: SmootherConfig) -> str | None:
+    """:mod:`filter.health`'s checks of the solution: tilt at rest-like samples, and the network factors'
+    residuals ``Rz(psi_i)^T (p_j - p_i) / T - z`` whitened by their (scaled) covariance."""
+    imu = prep.imu
+    why = tilt_divergence(
+        res.t_s, res.q_wb_xyzw, imu.t_s, imu.gyro_rad_s, imu.acc_m_s2, cfg.health, cfg.imu.gravity_m_s2
+    )
+    if why or meas.z.shape[0] == 0:
+        return why
+    R_kf = Rotation.from_quat(res.q_wb_xyzw).as_matrix()
+    r = np.stack(
+        [
+            network_error_and_jacobians(R_kf[i], res.p_w_m[i], R_kf[j], res.p_w_m[j], z, T, want_jacobians=False)[0]
+            for i, j, z, T in zip(meas.i, meas.j, meas.z, meas.T, strict=True)
+        ]
+    )
+    return residual_divergence(res.t_s[meas.j], whitened_chi2(r, meas.cov), cfg.health)
+
+
 def _sigmas_from_cov(R: np.ndarray, cov6: np.ndarray) -> tuple[np.ndarray, float]:
     """World-axis position sigmas and yaw sigma from a Pose3 marginal (body tangent [rot, trans])."""
     P = R @ cov6[3:, 3:] @ R.T
@@ -1323,6 +1345,9 @@ def run_smoother(
         res = _run_fixed_lag(prep, cfg, meas, counters, timings, progress, init)
     if src_status:
         res.status = src_status
+    elif res.ok:
+        why = _implausible(res, prep, meas, cfg)
+        res.status = f"diverged {why}" if why else res.status
     res.warnings = list(prep.warnings) + res.warnings
     res.timings_s["total_s"] = time.perf_counter() - t_start
     return res
