@@ -8,6 +8,9 @@ Layout (all float64, SI units, body-frame IMU, world frame z up)::
     attrs: name, source, format_version, imu_rate_hz, notes, plus free extras; optional
            imu_noise = {the four IMU_NOISE_KEYS densities, "source"} (JSON), checked here
 
+Every dataset is written chunked with HDF5's Fletcher-32 checksum, so a file whose array bytes were
+damaged is refused on read; files written without checksums still read.
+
 Every converter writes this and everything else reads only this. Validation runs on
 both read and write and raises :class:`~lio.errors.LioError` naming file and field.
 """
@@ -34,6 +37,8 @@ MAX_PLAUSIBLE_GYRO_RAD_S = 35.0
 ACC_NORM_BAND_M_S2 = (4.0, 16.0)
 #: Relative jitter allowed in ``imu/t`` spacing around ``1 / imu_rate_hz``.
 UNIFORM_TOL = 1e-3
+#: Rows per HDF5 chunk; each chunk carries its own Fletcher-32 checksum.
+H5_CHUNK_ROWS = 16384
 #: Attribute holding the sensor's noise model, and its four continuous-time densities (SI units): white
 #: rate noise [rad/s/sqrt(Hz)], white specific-force noise [m/s^2/sqrt(Hz)], gyro bias random walk
 #: [rad/s^2/sqrt(Hz)], accelerometer bias random walk [m/s^3/sqrt(Hz)]; plus ``"source"`` (text).
@@ -173,7 +178,15 @@ def check_name(name: str, path: str | Path | None = None) -> str:
         raise LioError("sequence name is empty", path=p, field="name")
     if name in (".", "..") or any(c in name for c in "/\\\0") or len(name) > 200 or name != name.strip():
         raise LioError(f"sequence name {name[:60]!r} is not a plain file name", path=p, field="name")
+    if _storable_text(name) != name:
+        raise LioError(f"sequence name {name[:60]!r} is not valid UTF-8 text", path=p, field="name")
     return name
+
+
+def _storable_text(text: str) -> str:
+    """``text`` as HDF5 can store it: characters UTF-8 cannot encode (lone surrogates, e.g. a file
+    name's undecodable bytes) and NUL written as backslash escapes."""
+    return text.encode("utf-8", "backslashreplace").decode("utf-8").replace("\0", "\\x00")
 
 
 def validate(seq: Sequence, path: str | Path | None = None) -> Sequence:
@@ -240,9 +253,18 @@ def validate(seq: Sequence, path: str | Path | None = None) -> Sequence:
 
 
 def _attr_value(value: Any) -> Any:
-    if isinstance(value, (str, int, float, bool, np.integer, np.floating)):
+    if isinstance(value, str):
+        return _storable_text(value)
+    if isinstance(value, (int, float, bool, np.integer, np.floating)):
         return value
-    return json.dumps(value)
+    return _storable_text(json.dumps(value))
+
+
+def _dataset(group, name: str, data: np.ndarray) -> None:
+    """A dataset in row chunks (up to ``H5_CHUNK_ROWS``), each with a Fletcher-32 checksum: damaged
+    bytes fail the read."""
+    chunks = (min(int(data.shape[0]), H5_CHUNK_ROWS), *data.shape[1:])
+    group.create_dataset(name, data=data, chunks=chunks, fletcher32=True)
 
 
 def write_sequence(seq: Sequence, path: str | Path) -> Path:
@@ -254,26 +276,26 @@ def write_sequence(seq: Sequence, path: str | Path) -> Path:
     with atomic_path(path) as tmp:
         with h5py.File(tmp, "w") as f:
             f.attrs["name"] = seq.name
-            f.attrs["source"] = seq.source
+            f.attrs["source"] = _storable_text(seq.source)
             f.attrs["format_version"] = FORMAT_VERSION
             f.attrs["imu_rate_hz"] = float(seq.imu_rate_hz)
-            f.attrs["notes"] = seq.notes
+            f.attrs["notes"] = _storable_text(seq.notes)
             for key, value in seq.attrs.items():
                 f.attrs[key] = _attr_value(value)
             g = f.create_group("imu")
             g.attrs["imu_rate_hz"] = float(seq.imu_rate_hz)
-            g.create_dataset("t", data=seq.imu.t_s)
-            g.create_dataset("gyro", data=seq.imu.gyro_rad_s)
-            g.create_dataset("acc", data=seq.imu.acc_m_s2)
+            _dataset(g, "t", seq.imu.t_s)
+            _dataset(g, "gyro", seq.imu.gyro_rad_s)
+            _dataset(g, "acc", seq.imu.acc_m_s2)
             if seq.gt is not None:
                 g = f.create_group("gt")
-                g.create_dataset("t", data=seq.gt.t_s)
-                g.create_dataset("p", data=seq.gt.p_w_m)
-                g.create_dataset("q_xyzw", data=seq.gt.q_wb_xyzw)
+                _dataset(g, "t", seq.gt.t_s)
+                _dataset(g, "p", seq.gt.p_w_m)
+                _dataset(g, "q_xyzw", seq.gt.q_wb_xyzw)
                 if seq.gt.v_w_m_s is not None:
-                    g.create_dataset("v", data=seq.gt.v_w_m_s)
+                    _dataset(g, "v", seq.gt.v_w_m_s)
             if seq.device_q_wb_xyzw is not None:
-                f.create_group("device").create_dataset("q_xyzw", data=seq.device_q_wb_xyzw)
+                _dataset(f.create_group("device"), "q_xyzw", seq.device_q_wb_xyzw)
     return path
 
 
@@ -373,7 +395,11 @@ def read_sequence(path: str | Path) -> Sequence:
                     raise LioError("missing dataset", path=path, field=key)
                 try:
                     return np.asarray(f[key][()])
-                except (OSError, KeyError, TypeError) as exc:
+                except OSError as exc:
+                    damaged = any(w in str(exc).lower() for w in ("checksum", "filter"))
+                    hint = ": the stored data fail their checksum, the file is damaged" if damaged else ""
+                    raise LioError(f"unreadable{hint} ({exc})", path=path, field=key) from None
+                except (KeyError, TypeError) as exc:
                     raise LioError(f"unreadable ({exc})", path=path, field=key) from None
 
             def get_opt(key: str) -> np.ndarray | None:
