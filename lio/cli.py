@@ -59,6 +59,9 @@ def convert(
     ),
     imu_rate_hz: float = typer.Option(200.0, "--rate", help="Uniform IMU rate to resample to [Hz]."),
     seed: int = typer.Option(0, help="Seed of the 8:1:1 split used where the data set has no official lists."),
+    max_gap: float = typer.Option(
+        5.0, "--max-gap", help="Refuse a recording with a raw IMU gap longer than this [s] (inf: fill every gap)."
+    ),
 ) -> None:
     """Convert a public data set into canonical sequences.
 
@@ -69,7 +72,7 @@ def convert(
     """
     from lio.data.converters import convert as run
 
-    out = run(fmt.value, src, out_dir, imu_rate_hz=imu_rate_hz, seed=seed)
+    out = run(fmt.value, src, out_dir, imu_rate_hz=imu_rate_hz, seed=seed, max_gap_s=max_gap)
     n = len(list(out.glob("*.h5")))
     typer.echo(f"wrote {n} sequences and splits.json to {out}")
 

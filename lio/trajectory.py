@@ -90,7 +90,8 @@ def read_tum(path: str | Path) -> Trajectory:
 
     Quaternions are normalised (a norm off by more than ``QUAT_NORM_TOL`` is an error).
     Raises :class:`LioError` naming the file and line on a missing or empty file, a wrong
-    column count, a non-numeric cell, NaN/Inf, or timestamps that do not strictly increase.
+    column count, a non-numeric cell, NaN/Inf, a file cut inside its last line, or timestamps
+    that do not strictly increase.
     """
     import warnings
 
@@ -110,6 +111,9 @@ def read_tum(path: str | Path) -> Trajectory:
         raise LioError("no data rows (empty trajectory)", path=path)
     if data.shape[1] != len(TUM_COLUMNS) or not np.all(np.isfinite(data)):
         _diagnose_tum(path)
+    from lio.data.converters.common import check_not_cut
+
+    check_not_cut(path, delimiter=None)
     t = data[:, 0]
     d = np.diff(t)
     if np.any(d <= 0):

@@ -10,11 +10,31 @@ from lio.geometry import interpolate_rotations, normalize_quat_xyzw
 
 #: A step longer than this many nominal periods is recorded as a gap.
 GAP_FACTOR = 5.0
+#: Gaps at least this long [s] that the resampler fills by interpolation are reported (warning, notes) ...
+WARN_GAP_S = 1.0
+#: ... and ``lio convert`` refuses a recording with a longer one unless ``--max-gap`` allows it [s].
+MAX_GAP_S = 5.0
 
 
 def estimate_rate_hz(t_s: np.ndarray) -> float:
     """Median sampling rate of a timestamp vector."""
     return float(1.0 / np.median(np.diff(t_s)))
+
+
+def check_rate_hz(imu_rate_hz: float, field: str = "imu_rate_hz") -> float:
+    """The target IMU rate as a float; :class:`LioError` unless it is a finite number > 0 [Hz]."""
+    try:
+        rate = float(imu_rate_hz)
+    except (TypeError, ValueError):
+        raise LioError(f"must be a number [Hz], got {imu_rate_hz!r}", field=field) from None
+    if not (np.isfinite(rate) and rate > 0):
+        raise LioError(f"the IMU rate must be a finite number > 0 Hz, got {rate:g}", field=field)
+    return rate
+
+
+def long_gaps(gaps: list[tuple[float, float]], min_s: float = WARN_GAP_S) -> list[tuple[float, float]]:
+    """The gaps ``(t_before, t_after)`` of :func:`find_gaps` lasting at least ``min_s`` seconds."""
+    return [(a, b) for a, b in gaps if b - a >= min_s]
 
 
 def find_gaps(t_s: np.ndarray, nominal_rate_hz: float) -> list[tuple[float, float]]:
@@ -41,6 +61,7 @@ def resample_imu(
     (anti-aliasing); then linear interpolation. Returns ``(t, gyro, acc, info)`` with
     ``info`` = ``{"original_rate_hz", "imu_gaps_s"}`` for the file's attributes.
     """
+    check_rate_hz(imu_rate_hz)
     t = check_time(np.asarray(t_s, dtype=float), "imu timestamps", path)
     gyro = np.asarray(gyro_rad_s, dtype=float)
     acc = np.asarray(acc_m_s2, dtype=float)

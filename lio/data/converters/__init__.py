@@ -10,7 +10,12 @@ Each format is a module in this package exposing:
 * ``official_splits(src: Path, names: list[str]) -> dict[str, list[str]] | None`` — the
   data set's own lists where they exist, else ``None`` (then a seeded 8:1:1 split).
 
-:func:`convert` drives any of them and writes the folder atomically.
+:func:`convert` drives any of them and writes the folder atomically. The resampler fills raw IMU
+gaps by linear interpolation; a gap of ``WARN_GAP_S`` (1 s) or more is a warning on stderr and a
+sentence in the sequence's ``notes``, and a gap longer than ``max_gap_s`` (``--max-gap``, default
+``MAX_GAP_S`` = 5 s) refuses the conversion, naming the sequence and the gap: seconds of invented
+IMU would corrupt training and filtering silently. Split such a recording at the gap, or raise
+``--max-gap`` (``inf`` accepts every gap) to keep it whole.
 """
 
 from __future__ import annotations
@@ -19,7 +24,8 @@ import importlib
 from pathlib import Path
 from types import ModuleType
 
-from lio.data.sequence import write_sequence
+from lio.data.resample import MAX_GAP_S, check_rate_hz
+from lio.data.sequence import Sequence, write_sequence
 from lio.data.splits import random_split, write_splits
 from lio.errors import LioError
 from lio.outputs import atomic_output_dir, check_new_output_dir
@@ -76,11 +82,36 @@ def write_dataset(
     return out_dir
 
 
+def check_gaps(seq: Sequence, max_gap_s: float) -> Sequence:
+    """``seq`` unless one of its raw IMU gaps (``imu_gaps_s``) is longer than ``max_gap_s``: then
+    :class:`LioError` naming the sequence, the gap and the ``--max-gap`` option."""
+    too_long = [(float(a), float(b)) for a, b in seq.attrs.get("imu_gaps_s", []) if b - a > max_gap_s]
+    if too_long:
+        a, b = max(too_long, key=lambda g: g[1] - g[0])
+        raise LioError(
+            f"IMU gap of {b - a:.3g} s at t = {a:.3f} s is longer than --max-gap {max_gap_s:g} s; "
+            "split the recording there, or raise --max-gap to fill it by interpolation",
+            path=f"{seq.name} ({seq.source})" if seq.source else seq.name,
+        )
+    return seq
+
+
 def convert(
-    fmt: str, src: str | Path, out_dir: str | Path, *, imu_rate_hz: float = 200.0, seed: int = 0, progress: bool = True
+    fmt: str,
+    src: str | Path,
+    out_dir: str | Path,
+    *,
+    imu_rate_hz: float = 200.0,
+    seed: int = 0,
+    progress: bool = True,
+    max_gap_s: float = MAX_GAP_S,
 ) -> Path:
-    """Convert the data set at ``src`` (format ``fmt``) into canonical files in ``out_dir``."""
+    """Convert the data set at ``src`` (format ``fmt``) into canonical files in ``out_dir``; a raw
+    IMU gap longer than ``max_gap_s`` refuses it (module docstring)."""
     mod = get_converter(fmt)
+    imu_rate_hz = check_rate_hz(imu_rate_hz, field="--rate")
+    if not max_gap_s > 0:  # inf allowed: accept every gap
+        raise LioError(f"must be a number of seconds > 0, got {max_gap_s:g}", field="--max-gap")
     src = Path(src)
     if not src.exists():
         raise LioError("no such file or folder", path=src)
@@ -91,7 +122,7 @@ def convert(
 
     def sequences():
         for name, path in items:
-            yield mod.load(name, path, imu_rate_hz)
+            yield check_gaps(mod.load(name, path, imu_rate_hz), max_gap_s)
 
     def splits_fn(names):
         official = mod.official_splits(src, names)

@@ -6,9 +6,9 @@ from pathlib import Path
 
 import numpy as np
 
-from lio.data.resample import resample_imu, resample_orientation
+from lio.data.resample import WARN_GAP_S, long_gaps, resample_imu, resample_orientation
 from lio.data.sequence import GroundTruth, ImuData, Sequence, check_time
-from lio.errors import LioError
+from lio.errors import LioError, warn
 from lio.geometry import normalize_quat_xyzw
 
 #: The mean world-frame specific force of a recording must have z in this band [m/s^2] ...
@@ -40,14 +40,59 @@ def require_file(path: Path) -> Path:
     return path
 
 
+#: Bytes at the end of a file that :func:`check_not_cut` inspects.
+TAIL_BYTES = 1 << 16
+
+
+def _cells(line: str, delimiter: str | None) -> list[str]:
+    s = line.strip()
+    return [c.strip() for c in (s.split(delimiter) if delimiter else s.split())]
+
+
+def check_not_cut(path: Path, delimiter: str | None = ",") -> None:
+    """:class:`LioError` naming the line when a text table ends inside a number.
+
+    A file cut by an interrupted copy or download ends without a newline, inside its last line; a
+    cut inside the last column leaves a row with the right number of cells but a shortened number.
+    So: when the last line is not newline-terminated and its last cell is shorter than the median
+    last cell of the complete rows before it (same cell count, from the last ``TAIL_BYTES``), the
+    file is refused. A complete file without a final newline passes (its last cell is as long as
+    the others); a short unterminated line is fixed by appending a newline.
+    """
+    try:
+        with open(path, "rb") as fh:
+            size = fh.seek(0, 2)
+            fh.seek(max(0, size - TAIL_BYTES))
+            tail = fh.read().decode(errors="replace")
+    except OSError:
+        return  # the parser reports an unreadable file
+    if not tail or tail.endswith(("\n", "\r")):
+        return
+    lines = tail.splitlines()[1 if size > TAIL_BYTES else 0 :]  # the first may be a partial line
+    last = _cells(lines[-1], delimiter) if lines else []
+    if not last or last[0].startswith("#"):
+        return
+    before = [_cells(ln, delimiter) for ln in lines[:-1]]
+    widths = [len(c[-1]) for c in before if len(c) == len(last)]
+    width = float(np.median(widths)) if len(widths) >= 3 else 0.0
+    if len(last[-1]) < width:
+        with open(path, "rb") as fh:
+            lineno = 1 + sum(block.count(b"\n") for block in iter(lambda: fh.read(1 << 20), b""))
+        raise LioError(
+            f"line {lineno} ends inside a number ({last[-1]!r} without a newline; the column's values have "
+            f"~{width:.0f} characters): truncated file? (if the line is complete, end it with a newline)",
+            path=path,
+        )
+
+
 def read_numeric_csv(
     path: Path, *, min_cols: int, exact_cols: int | None = None, skip_header: bool | None = None, delimiter: str = ","
 ) -> np.ndarray:
     """Read a numeric CSV into a float64 (rows, cols) array.
 
     Header lines (a first line that does not parse as numbers, or lines starting with
-    ``#``) are skipped. Wrong column counts, ragged or truncated rows, non-numeric cells
-    and NaN/Inf raise :class:`LioError` naming the file and the row.
+    ``#``) are skipped. Wrong column counts, ragged or truncated rows (:func:`check_not_cut`),
+    non-numeric cells and NaN/Inf raise :class:`LioError` naming the file and the row.
     """
     require_file(path)
     rows: list[list[float]] = []
@@ -76,7 +121,18 @@ def read_numeric_csv(
             rows.append(vals)
     if not rows:
         raise LioError("no data rows", path=path)
+    check_not_cut(path, delimiter or None)
     return np.asarray(rows, dtype=np.float64)
+
+
+def describe_long_gaps(gaps: list[tuple[float, float]]) -> str:
+    """One sentence on the gaps of ``WARN_GAP_S`` or more (longest first), or "" when there are none."""
+    long = sorted(long_gaps(gaps, WARN_GAP_S), key=lambda g: g[0] - g[1])
+    if not long:
+        return ""
+    a, b = long[0]
+    more = f" and {len(long) - 1} more of >= {WARN_GAP_S:g} s" if len(long) > 1 else ""
+    return f"IMU gap of {b - a:.3g} s at t = {a:.3f} s{more} filled by linear interpolation."
 
 
 def build_sequence(
@@ -101,9 +157,16 @@ def build_sequence(
 
     Ground truth keeps its own timestamps (cropped to the IMU span); the device
     orientation is slerped onto the IMU grid. Quaternions must already be ``xyzw``.
+    Every raw IMU gap is recorded in ``imu_gaps_s``; gaps of ``WARN_GAP_S`` or more, which the
+    resampler fills by linear interpolation, are also stated in ``notes`` and issued as a
+    :class:`~lio.errors.LioWarning` (``lio convert`` refuses those above ``--max-gap``).
     """
     p = None if path is None else str(path)
     t, gyro, acc, info = resample_imu(t_imu_s, gyro_rad_s, acc_m_s2, imu_rate_hz, path=p)
+    gap_note = describe_long_gaps(info["imu_gaps_s"])
+    if gap_note:
+        warn(gap_note, path=p or name)
+        notes = f"{notes} {gap_note}".strip()
     all_attrs = {"original_rate_hz": info["original_rate_hz"], "imu_gaps_s": info["imu_gaps_s"]}
     all_attrs.update(attrs or {})
     gt = None

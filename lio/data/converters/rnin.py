@@ -46,7 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lio.data.converters.common import build_sequence, check_world_gravity, require_file
+from lio.data.converters.common import build_sequence, check_not_cut, check_world_gravity, require_file
 from lio.data.sequence import Sequence, check_time
 from lio.errors import LioError
 from lio.geometry import Rotation, normalize_quat_xyzw, quat_wxyz_to_xyzw
@@ -160,6 +160,7 @@ def read_senseins(csv: Path) -> dict[str, np.ndarray]:
         raise LioError(f"no complete pose: need gt_p_*+gt_q_* or vio_p_*+vio_q_*; missing {want}", path=csv)
     if len(data_lines) < 2:
         raise LioError(f"only {len(data_lines)} data rows", path=csv)
+    check_not_cut(csv)
     cols = sorted(set(index.values()))
     try:  # pass 2: the used columns only, in C
         table = np.loadtxt(
