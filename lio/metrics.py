@@ -44,12 +44,18 @@ __all__ = [
     "length_normalised",
     "TIME_TOL_S",
     "MIN_OVERLAP_FRACTION",
+    "MIN_MATCHED_POSES",
 ]
 
 #: Timestamps this close count as equal (TUM files carry %.9f seconds; GT may carry more digits).
 TIME_TOL_S = 1e-6
-#: The estimate must cover at least this fraction of the ground-truth time span.
+#: The estimate must cover at least this fraction of the ground-truth time span, and at least this
+#: fraction of the estimate's own span must lie inside the ground truth's ...
 MIN_OVERLAP_FRACTION = 0.5
+#: ... with at least this many estimated poses inside the ground-truth span.
+MIN_MATCHED_POSES = 10
+#: Time units a foreign file may carry instead of seconds (for the hint when nothing overlaps).
+_TIME_UNITS = (("ns", 1e9), ("us", 1e6), ("ms", 1e3))
 
 
 @lio_config
@@ -146,6 +152,37 @@ def ale_m(t: np.ndarray, p_est: np.ndarray, p_gt: np.ndarray, opts: MetricOption
     return abs(l_est - l_gt)
 
 
+def _overlap_fraction(t_est: np.ndarray, t_gt: np.ndarray) -> float:
+    """Fraction of the estimate's span ``[t_est[0], t_est[-1]]`` inside the ground truth's span."""
+    overlap = min(t_est[-1], t_gt[-1]) - max(t_est[0], t_gt[0])
+    span = t_est[-1] - t_est[0]
+    return float(np.clip(overlap / span, 0.0, 1.0)) if span > 0 else float(t_gt[0] <= t_est[0] <= t_gt[-1])
+
+
+def check_time_overlap(t_est: np.ndarray, t_gt: np.ndarray) -> None:
+    """:class:`LioError` unless >= ``MIN_MATCHED_POSES`` estimated poses and >= ``MIN_OVERLAP_FRACTION``
+    of the estimate's span lie inside the ground-truth span; names a time unit (ns, us, ms) under
+    which the estimate would fit, e.g. a TUM file written with nanosecond stamps."""
+    n_in = int(np.count_nonzero((t_est >= t_gt[0] - TIME_TOL_S) & (t_est <= t_gt[-1] + TIME_TOL_S)))
+    frac = _overlap_fraction(t_est, t_gt)
+    if n_in >= MIN_MATCHED_POSES and frac >= MIN_OVERLAP_FRACTION:
+        return
+    raise LioError(
+        f"only {n_in} of {t_est.shape[0]} estimated poses lie inside the ground truth's time span "
+        f"[{t_gt[0]:.3f}, {t_gt[-1]:.3f}] s and {frac:.0%} of the estimate's span [{t_est[0]:.6g}, {t_est[-1]:.6g}] "
+        f"overlaps it (need >= {MIN_MATCHED_POSES} poses and >= {MIN_OVERLAP_FRACTION:.0%}){_unit_hint(t_est, t_gt)}",
+        field="t_est",
+    )
+
+
+def _unit_hint(t_est: np.ndarray, t_gt: np.ndarray) -> str:
+    """ "; ... look like ns ..." when most estimated times divided by 1e9 (1e6, 1e3) fall inside the ground truth."""
+    for unit, scale in _TIME_UNITS:
+        if np.mean((t_est / scale >= t_gt[0] - 1.0) & (t_est / scale <= t_gt[-1] + 1.0)) >= MIN_OVERLAP_FRACTION:
+            return f"; the estimate's timestamps look like {unit} (divided by {scale:g} they fit): write seconds"
+    return ""
+
+
 def associate(
     t_est: np.ndarray,
     p_est: np.ndarray,
@@ -157,7 +194,8 @@ def associate(
 
     Ground-truth samples outside the estimate's time span (``TIME_TOL_S`` slack) are dropped and the
     estimate is linearly interpolated onto the rest; the overlap must hold >= 2 samples and cover
-    >= 50 % of the ground-truth span (else :class:`LioError`). No alignment beyond the shared start
+    >= 50 % of the ground-truth span, and the estimate must overlap it as :func:`check_time_overlap`
+    asks (else :class:`LioError`). No alignment beyond the shared start
     pose: the estimate is translated so that its first shared position equals the ground truth's
     (no rotation, no scale, no Umeyama), as the paper's protocol integrates from the true start.
     Positions keep only ``opts.dims`` components.
@@ -171,7 +209,7 @@ def associate(
     if n_in < 2:
         raise LioError(
             f"estimate [{t_est[0]:.3f}, {t_est[-1]:.3f}] s overlaps only {n_in} ground-truth samples "
-            f"of [{t_gt[0]:.3f}, {t_gt[-1]:.3f}] s",
+            f"of [{t_gt[0]:.3f}, {t_gt[-1]:.3f}] s{_unit_hint(t_est, t_gt)}",
             field="t_est",
         )
     t = t_gt[inside]
@@ -181,6 +219,7 @@ def associate(
             f"estimate covers {t[-1] - t[0]:.3f} s of the {gt_span:.3f} s ground truth (< {MIN_OVERLAP_FRACTION:.0%})",
             field="t_est",
         )
+    check_time_overlap(t_est, t_gt)
     gt = p_gt[inside]
     same_times = t.shape == t_est.shape and np.array_equal(t, t_est)
     est = p_est if same_times else interpolate_positions(t, t_est, p_est)
