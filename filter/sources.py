@@ -65,7 +65,12 @@ class OracleSource:
         # (and clamp) requests within END_TOLERANCE_S of the span
         lo, hi = self.t_gt_s[0] - self.END_TOLERANCE_S, self.t_gt_s[-1] + self.END_TOLERANCE_S
         if np.any(t_i < lo) or np.any(t_j > hi):
-            raise LioError("oracle request outside the ground-truth time span", field="t_i_s")
+            bad = np.concatenate([t_i[t_i < lo], t_j[t_j > hi]])[0]
+            raise LioError(
+                f"needs ground truth over every velocity window, but t = {bad:.3f} s is outside the ground-truth "
+                f"time span [{self.t_gt_s[0]:.3f}, {self.t_gt_s[-1]:.3f}] s; use --checkpoint on this sequence",
+                field="--oracle",
+            )
         dp = interpolate_positions(t_j, self.t_gt_s, self.p_gt_w_m) - interpolate_positions(
             t_i, self.t_gt_s, self.p_gt_w_m
         )

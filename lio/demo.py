@@ -26,6 +26,8 @@ from lio.outputs import atomic_output_dir, atomic_write_json, atomic_write_text
 from lio.results import NormalisedErrors
 
 MARKER = ".lio-demo"
+#: The window cache lio.data.windows keeps in a data folder (regenerable: not a user's file).
+CACHE_DIR = ".lio_cache"
 #: The demo's training recipe (configuration is data).
 DEMO_TRAIN_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "demo.yaml"
 #: The demo's filter settings (tuned with ``lio tune`` on simulated walks the demo never tests on).
@@ -79,9 +81,52 @@ class DemoReport:
 
 
 def _check_out(out: Path) -> None:
-    """The demo replaces its own earlier output, never a folder it did not write."""
-    if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not (out / MARKER).exists())):
+    """The demo replaces its own earlier output, never a folder it did not write nor a file a user
+    added to one: ``MARKER`` lists the files the demo wrote, and any other file refuses the run."""
+    if not out.exists() or (out.is_dir() and not any(out.iterdir())):
+        return
+    if not out.is_dir() or not (out / MARKER).is_file():
         raise LioError("exists and is not an earlier demo output; choose another --out", path=out)
+    lines = (out / MARKER).read_text(errors="replace").splitlines()
+    written = set(lines[1:])
+    if not written:
+        raise LioError(
+            "was written by an older lio demo that kept no file list; delete it or choose another --out", path=out
+        )
+    files = (f.relative_to(out) for f in out.rglob("*") if not f.is_dir())
+    added = sorted(str(f) for f in files if f.name != MARKER and CACHE_DIR not in f.parts)
+    added = [f for f in added if f not in written]
+    if added:
+        more = f" and {len(added) - 1} more" if len(added) > 1 else ""
+        raise LioError(
+            f"holds {added[0]!r}{more}, which the demo did not write; move it away or choose another --out", path=out
+        )
+
+
+def _record_final_paths(work: Path, out: Path) -> None:
+    """``model/config.yaml`` names the data set by the path it will have after the partial folder
+    ``work`` is renamed to ``out`` (not the partial folder, which is gone by then)."""
+    import yaml
+
+    path = work / "model" / "config.yaml"
+    final, root = str(out.resolve()), work.resolve()
+
+    def moved(v: Any) -> Any:
+        if isinstance(v, dict):
+            return {k: moved(x) for k, x in v.items()}
+        if isinstance(v, list):
+            return [moved(x) for x in v]
+        if isinstance(v, str) and v and Path(v).resolve().is_relative_to(root):
+            return str(Path(final) / Path(v).resolve().relative_to(root))
+        return v
+
+    atomic_write_text(path, yaml.safe_dump(moved(yaml.safe_load(path.read_text())), sort_keys=False))
+
+
+def _write_marker(work: Path) -> None:
+    """``MARKER``: a title line, then every file the demo wrote (relative to the output folder)."""
+    files = sorted(str(f.relative_to(work)) for f in work.rglob("*") if not f.is_dir())
+    atomic_write_text(work / MARKER, "\n".join(["lio demo output; files it wrote:", *files]) + "\n")
 
 
 def run_demo(
@@ -179,7 +224,8 @@ def run_demo(
         )
         atomic_write_json(work / "demo.json", report.to_json())
         atomic_write_text(work / "summary.md", report.summary_md())
-        atomic_write_text(work / MARKER, "lio demo output\n")
+        _record_final_paths(work, out)
+        _write_marker(work)
     _log_outcome(report, out, name, timings, log)
     return report
 

@@ -398,7 +398,11 @@ def run_methods(
     runs: dict[str, EstimatorResult] = {}
     for m in methods:
         log(f"  {m} ...")
-        runs[m] = ESTIMATORS[m].run(ctx)
+        try:
+            runs[m] = ESTIMATORS[m].run(ctx)
+        except LioError as exc:  # name the method that could not run
+            text = str(exc).removeprefix(f"{exc.path}: ") if exc.path else str(exc)
+            raise LioError(f"{m}: {text}", path=exc.path or seq_file) from None
     return runs
 
 

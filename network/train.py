@@ -18,7 +18,9 @@ Scaling out is Lightning's: ``trainer.devices``, ``trainer.num_nodes``, ``traine
 
 from __future__ import annotations
 
+import contextlib
 import math
+import sys
 from dataclasses import field, replace
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -358,7 +360,8 @@ def _fit(
         log_every_n_steps=log_every_n_steps,
         num_sanity_val_steps=0,
     )
-    trainer.fit(module, datamodule=datamodule, ckpt_path=str(ckpt_path) if ckpt_path else None, weights_only=True)
+    with contextlib.redirect_stdout(sys.stderr):  # the progress bar is not the caller's stdout (lio train's JSON)
+        trainer.fit(module, datamodule=datamodule, ckpt_path=str(ckpt_path) if ckpt_path else None, weights_only=True)
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if torch.is_tensor(v) and v.numel() == 1}
     return {
         "global_rank": int(trainer.global_rank),

@@ -63,8 +63,10 @@ def read_splits(data_dir: str | Path) -> dict[str, list[str]]:
 
 def split_files(data_dir: str | Path, split: str) -> list[Path]:
     """The ``.h5`` files that ``splits.json`` of ``data_dir`` lists under ``split``; :class:`LioError`
-    if the folder or a listed file is missing or the split is empty."""
+    if the split is not one of ``SPLIT_NAMES``, the folder or a listed file is missing or the split is empty."""
     data_dir = Path(data_dir)
+    if split not in SPLIT_NAMES:
+        raise LioError(f"unknown split {split!r}; choose one of {', '.join(SPLIT_NAMES)}", field="--split")
     if not data_dir.is_dir():
         raise LioError("data folder does not exist", path=data_dir)
     names = read_splits(data_dir).get(split)
