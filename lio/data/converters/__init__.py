@@ -8,7 +8,9 @@ Each format is a module in this package exposing:
 * ``load(name: str, path: Path, imu_rate_hz: float) -> Sequence`` — one sequence in
   canonical form (body frame, SI units, ``q_xyzw``, uniform IMU);
 * ``official_splits(src: Path, names: list[str]) -> dict[str, list[str]] | None`` — the
-  data set's own lists where they exist, else ``None`` (then a seeded 8:1:1 split).
+  data set's own lists where they exist, else ``None`` (then a seeded 8:1:1 split);
+* optionally ``OPTIONS: tuple[str, ...]`` — keyword options (``lio convert``'s format options,
+  e.g. ``imu_topic``) that its ``discover`` and ``load`` take as ``**options``.
 
 :func:`convert` drives any of them and writes the folder atomically.
 """
@@ -35,6 +37,8 @@ FORMATS: dict[str, str] = {
     "euroc": "lio.data.converters.euroc",
     "tumvi": "lio.data.converters.tumvi",
     "pyshoe": "lio.data.converters.pyshoe",
+    "csv": "lio.data.converters.csv",
+    "rosbag": "lio.data.converters.rosbag",
 }
 
 
@@ -76,22 +80,41 @@ def write_dataset(
     return out_dir
 
 
+def format_options(mod: ModuleType, fmt: str, options: dict | None) -> dict:
+    """The options given (``None`` values dropped) that format ``fmt`` takes; :class:`LioError` for another."""
+    given = {k: v for k, v in (options or {}).items() if v is not None}
+    unknown = sorted(set(given) - set(getattr(mod, "OPTIONS", ())))
+    if unknown:
+        flag = "--" + unknown[0].replace("_", "-")
+        raise LioError(f"{flag} does not apply to format {fmt!r}", field=flag)
+    return given
+
+
 def convert(
-    fmt: str, src: str | Path, out_dir: str | Path, *, imu_rate_hz: float = 200.0, seed: int = 0, progress: bool = True
+    fmt: str,
+    src: str | Path,
+    out_dir: str | Path,
+    *,
+    imu_rate_hz: float = 200.0,
+    seed: int = 0,
+    progress: bool = True,
+    options: dict | None = None,
 ) -> Path:
-    """Convert the data set at ``src`` (format ``fmt``) into canonical files in ``out_dir``."""
+    """Convert the data set at ``src`` (format ``fmt``) into canonical files in ``out_dir``;
+    ``options``: the format's own keyword options (its ``OPTIONS``)."""
     mod = get_converter(fmt)
+    opts = format_options(mod, fmt, options)
     src = Path(src)
     if not src.exists():
         raise LioError("no such file or folder", path=src)
     check_new_output_dir(Path(out_dir))
-    items = mod.discover(src)
+    items = mod.discover(src, **opts)
     if not items:
         raise LioError(f"no {fmt} sequences found", path=src)
 
     def sequences():
         for name, path in items:
-            yield mod.load(name, path, imu_rate_hz)
+            yield mod.load(name, path, imu_rate_hz, **opts)
 
     def splits_fn(names):
         official = mod.official_splits(src, names)

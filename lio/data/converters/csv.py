@@ -1,0 +1,417 @@
+"""A user's own recording in CSV: ``lio convert csv FILE|DIR OUT_DIR`` with a column mapping or a preset.
+
+The mapping (a YAML given as ``--config``, or the command's options; an option overrides the YAML):
+
+* ``time_col``, ``time_unit`` (``s``, ``ms``, ``us``, ``ns``; integer ns/us/ms are read exactly);
+* ``acc_cols`` (three names, x y z), ``acc_unit`` (``m/s2`` or ``g`` = 9.80665 m/s^2), ``acc_sign``
+  (``-1`` where the logger writes minus the specific force, as iOS Core Motion does): the accelerometer
+  must include gravity (specific force, +9.8 m/s^2 up at rest);
+* ``gyro_cols``, ``gyro_unit`` (``rad/s`` or ``deg/s``);
+* ``axes``: the body axes in the sensor's, e.g. ``x,-y,-z`` (body x = sensor x, body y = -sensor y,
+  ...): a rotation, applied to both streams (a mirroring map is refused: no IMU is left-handed);
+* optional ground truth ``gt_p_cols`` [m] and ``gt_q_cols`` (named in x, y, z, w order) of the sensor's
+  pose in a z-up world (checked: it must rotate the mean specific force to +z);
+* with a folder, the streams may sit in different files: each is looked up by its columns (or named by
+  ``acc_file``, ``gyro_file``, ``gt_file``) and keeps that file's time column; ``delimiter`` is sniffed
+  from the header (``,``, ``;`` or tab; with ``;`` or tab a decimal comma is read too). In one file, rows
+  where a stream's cells are all empty belong to another stream.
+
+Separate accelerometer and gyroscope streams (different, jittery rates) are joined on the denser stream's
+timestamps (the other is interpolated linearly within their common span), then resampled to the
+uniform rate by :func:`lio.data.resample.resample_imu`. Presets (``--preset``) for common phone loggers
+are in :mod:`lio.data.converters.csv_presets`; with a preset only ``axes`` and ``acc_sign`` apply.
+"""
+
+from __future__ import annotations
+
+import csv as stdcsv
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from lio.config import from_dict, lio_config, load_yaml
+from lio.data.converters._phone import check_rate, safe_name, unit_quaternions, with_gravity_check
+from lio.data.converters.common import build_sequence, require_file
+from lio.data.resample import estimate_rate_hz, find_gaps
+from lio.data.sequence import Sequence, check_time
+from lio.errors import LioError
+from lio.geometry import Rotation
+
+DESCRIPTION = "a recording in CSV: a column mapping (--config or options) or --preset phyphox|sensorlogger|getsensordata"
+
+OPTIONS = (
+    "preset",
+    "config",
+    "time_col",
+    "time_unit",
+    "acc_cols",
+    "acc_unit",
+    "acc_sign",
+    "gyro_cols",
+    "gyro_unit",
+    "axes",
+    "gt_p_cols",
+    "gt_q_cols",
+)
+
+G0_M_S2 = 9.80665
+TIME_SCALE = {"s": 1, "ms": 10**3, "us": 10**6, "ns": 10**9}  # ticks per second
+ACC_SCALE = {"m/s2": 1.0, "g": G0_M_S2}
+GYRO_SCALE = {"rad/s": 1.0, "deg/s": np.pi / 180.0}
+#: The two IMU streams must overlap by at least this much [s].
+MIN_OVERLAP_S = 1.0
+_PRESET_KEYS = ("preset", "axes", "acc_sign", "delimiter")
+
+
+@lio_config
+class CsvMapping:
+    """Where the IMU (and optional ground truth) is in a CSV recording (module docstring)."""
+
+    preset: Literal["phyphox", "sensorlogger", "getsensordata"] | None = None
+    time_col: str | None = None
+    time_unit: Literal["s", "ms", "us", "ns"] = "s"
+    acc_cols: tuple[str, str, str] | None = None
+    acc_unit: Literal["m/s2", "g"] = "m/s2"
+    acc_sign: Literal[1, -1] = 1
+    acc_file: str | None = None
+    gyro_cols: tuple[str, str, str] | None = None
+    gyro_unit: Literal["rad/s", "deg/s"] = "rad/s"
+    gyro_file: str | None = None
+    axes: str = "x,y,z"
+    gt_p_cols: tuple[str, str, str] | None = None
+    gt_q_cols: tuple[str, str, str, str] | None = None
+    gt_file: str | None = None
+    delimiter: Literal[",", ";", "\t"] | None = None
+
+    def __post_init__(self) -> None:
+        axes_matrix(self.axes)
+        if self.preset is not None:
+            for f in type(self).__dataclass_fields__:  # type: ignore[attr-defined]
+                default = type(self).__dataclass_fields__[f].default  # type: ignore[attr-defined]
+                if f not in _PRESET_KEYS and getattr(self, f) != default:
+                    raise LioError(f"does not apply with preset {self.preset!r} (it knows its columns)", field=f)
+            return
+        for f in ("time_col", "acc_cols", "gyro_cols"):
+            if getattr(self, f) is None:
+                raise LioError("missing: give it in the --config YAML, as an option, or choose a --preset", field=f)
+        if (self.gt_p_cols is None) != (self.gt_q_cols is None):
+            raise LioError("ground truth needs both gt_p_cols and gt_q_cols", field="gt_p_cols")
+
+
+def axes_matrix(axes: str) -> np.ndarray:
+    """``M`` with ``v_body = M @ v_sensor`` from ``"x,-y,-z"``-style text; a proper rotation (det +1)."""
+    parts = [p.strip() for p in str(axes).split(",")]
+    m = np.zeros((3, 3))
+    used: set[str] = set()
+    for row, tok in enumerate(parts if len(parts) == 3 else []):
+        sign, name = (-1.0, tok[1:]) if tok.startswith("-") else (1.0, tok.lstrip("+"))
+        if name not in ("x", "y", "z") or name in used:
+            break
+        used.add(name)
+        m[row, "xyz".index(name)] = sign
+    if len(used) != 3:
+        raise LioError(f"{axes!r}: expected three of x, y, z, each once, with optional signs (e.g. x,-y,-z)", field="axes")
+    if np.linalg.det(m) < 0:
+        raise LioError(
+            f"{axes!r} mirrors the frame (determinant -1): a right-handed IMU's axes map by a rotation "
+            "(flip two signs, or swap two axes and flip one)",
+            field="axes",
+        )
+    return m
+
+
+def mapping_from(options: dict[str, Any]) -> CsvMapping:
+    """The mapping from ``--config`` (a YAML of :class:`CsvMapping` keys) overridden by the other options;
+    comma-separated text is accepted for the column lists."""
+    opts = dict(options)
+    config = opts.pop("config", None)
+    data: dict[str, Any] = load_yaml(config) if config is not None else {}
+    for key, value in opts.items():
+        if key.endswith("_cols") and isinstance(value, str):
+            value = tuple(c.strip() for c in value.split(","))
+        data[key] = value
+    return from_dict(CsvMapping, data, path=config)
+
+
+# --------------------------------------------------------------------------- tables
+
+
+@dataclass
+class Table:
+    """A CSV file's cells: column names (``"0"``, ``"1"``... without a header row), rows of text, line numbers."""
+
+    path: Path
+    names: list[str]
+    rows: list[list[str]]
+    lines: list[int]
+    decimal_comma: bool = False
+
+    def index(self, name: str, what: str) -> int:
+        if name not in self.names:
+            shown = ", ".join(repr(n) for n in self.names[:10]) + (", ..." if len(self.names) > 10 else "")
+            raise LioError(f"no column {name!r} ({what}); the file has: {shown}", path=self.path, field=name)
+        return self.names.index(name)
+
+
+def _is_number(cell: str) -> bool:
+    try:
+        float(cell.replace(",", "."))
+    except ValueError:
+        return False
+    return True
+
+
+def sniff_delimiter(line: str) -> str:
+    """The most frequent of ``,``, ``;`` and tab in a header line (``,`` if none)."""
+    counts = {d: line.count(d) for d in (",", ";", "\t")}
+    best = max(counts, key=lambda d: counts[d])
+    return best if counts[best] else ","
+
+
+def read_table(path: Path, delimiter: str | None = None) -> Table:
+    """All cells of a CSV (quoted names, BOM, blank and ``#`` comment lines handled; a first line that
+    is not all numbers is the header, even when it starts with ``#``)."""
+    require_file(path)
+    try:
+        text = path.read_text(encoding="utf-8-sig", errors="replace")
+    except OSError as exc:
+        raise LioError(f"cannot read ({exc.strerror})", path=path) from None
+    numbered = [(i, s) for i, s in enumerate(text.splitlines(), start=1) if s.strip()]
+    numbered = [(i, s) for k, (i, s) in enumerate(numbered) if k == 0 or not s.lstrip().startswith("#")]
+    if not numbered:
+        raise LioError("empty file", path=path)
+    delim = delimiter or sniff_delimiter(numbered[0][1])
+    parsed = [[c.strip() for c in row] for row in stdcsv.reader([s for _, s in numbered], delimiter=delim)]
+    lines = [i for i, _ in numbered]
+    if all(_is_number(c) for c in parsed[0] if c):
+        names = [str(k) for k in range(len(parsed[0]))]
+    else:
+        names, parsed, lines = parsed[0], parsed[1:], lines[1:]
+    if not parsed:
+        raise LioError("no data rows below the header", path=path)
+    return Table(path, names, parsed, lines, decimal_comma=delim != ",")
+
+
+def _to_seconds(cells: list[str], unit: str) -> np.ndarray:
+    """Timestamps in ``unit`` to seconds; integer ticks are converted exactly (no float rounding of ns)."""
+    scale = TIME_SCALE[unit]
+    try:
+        ticks = np.array([int(c) for c in cells], dtype=np.int64)
+    except (ValueError, OverflowError):
+        return np.array([float(c) for c in cells]) / scale
+    return (ticks // scale) + (ticks % scale) / scale
+
+
+def read_columns(
+    table: Table, time_col: str, cols: tuple[str, ...], *, what: str, time_unit: str = "s"
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(t_s, values (N, len(cols)))`` of one stream; rows whose cells of this stream are all empty are
+    another stream's. An empty or non-numeric cell raises :class:`LioError` naming file, line and column."""
+    idx = [table.index(c, f"{what} column") for c in (time_col, *cols)]
+    names = (time_col, *cols)
+    t_cells: list[str] = []
+    vals: list[list[float]] = []
+    for row, line in zip(table.rows, table.lines, strict=True):
+        cells = [row[i] if i < len(row) else "" for i in idx]
+        if not any(cells):
+            continue
+        for c, name in zip(cells, names, strict=True):
+            if not c:
+                raise LioError(f"line {line}: empty cell, expected a number ({what})", path=table.path, field=name)
+        try:
+            if table.decimal_comma:
+                cells = [c.replace(",", ".") for c in cells]
+            vals.append([float(c) for c in cells[1:]])
+        except ValueError:
+            bad = next(n for c, n in zip(cells[1:], cols, strict=True) if not _is_number(c))
+            raise LioError(f"line {line}: not a number, expected {what}", path=table.path, field=bad) from None
+        t_cells.append(cells[0])
+    if not vals:
+        raise LioError(f"no {what} samples", path=table.path, field=cols[0])
+    try:
+        t = _to_seconds(t_cells, time_unit)
+    except ValueError:
+        raise LioError(f"not a number, expected time in {time_unit}", path=table.path, field=time_col) from None
+    out = np.asarray(vals, dtype=np.float64)
+    if not (np.all(np.isfinite(out)) and np.all(np.isfinite(t))):
+        raise LioError(f"holds NaN or Inf ({what})", path=table.path, field=cols[0])
+    return t, out
+
+
+class Tables:
+    """The CSV files of a recording (one file, or a folder's ``*.csv``), read once each on demand."""
+
+    def __init__(self, src: Path, delimiter: str | None = None):
+        self.src = Path(src)
+        self.files = [self.src] if self.src.is_file() else sorted(self.src.glob("*.csv"))
+        if not self.files:
+            raise LioError("no .csv files in the folder", path=self.src)
+        self.delimiter = delimiter
+        self._cache: dict[Path, Table] = {}
+
+    def table(self, path: Path) -> Table:
+        if path not in self._cache:
+            self._cache[path] = read_table(path, self.delimiter)
+        return self._cache[path]
+
+    def find(self, cols: tuple[str, ...], *, what: str, file: str | None = None) -> Table:
+        """The one file holding all of ``cols`` (or the named ``file``)."""
+        if file is not None:
+            path = self.src / file if self.src.is_dir() else self.src.with_name(file)
+            return self.table(require_file(path))
+        have = [p for p in self.files if set(cols) <= set(self.table(p).names)]
+        if len(have) == 1:
+            return self.table(have[0])
+        if len(self.files) == 1:
+            missing = next(c for c in cols if c not in self.table(self.files[0]).names)
+            self.table(self.files[0]).index(missing, f"{what} column")
+        if not have:
+            raise LioError(f"no file has all {what} columns {list(cols)}", path=self.src, field=cols[0])
+        names = ", ".join(p.name for p in have)
+        raise LioError(f"{what} columns {list(cols)} are in several files ({names}): name one", path=self.src)
+
+
+# --------------------------------------------------------------------------- assembly
+
+
+@dataclass
+class RawRecording:
+    """IMU streams in the sensor frame, SI units (s, m/s^2 specific force, rad/s), before joining."""
+
+    t_acc_s: np.ndarray
+    acc_m_s2: np.ndarray
+    t_gyro_s: np.ndarray
+    gyro_rad_s: np.ndarray
+    acc_path: Path
+    gyro_path: Path
+    gt: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # t_s, p_w_m, q_ws_xyzw
+    gt_path: Path | None = None
+    attrs: dict[str, Any] = field(default_factory=dict)
+    notes: str = ""
+
+
+def read_mapped(src: Path, m: CsvMapping) -> RawRecording:
+    """The streams a column mapping points at (module docstring)."""
+    assert m.time_col is not None and m.acc_cols is not None and m.gyro_cols is not None
+    tables = Tables(src, m.delimiter)
+    ta = tables.find((m.time_col, *m.acc_cols), what="accelerometer", file=m.acc_file)
+    t_acc, acc = read_columns(ta, m.time_col, m.acc_cols, what="accelerometer", time_unit=m.time_unit)
+    tg = tables.find((m.time_col, *m.gyro_cols), what="gyroscope", file=m.gyro_file)
+    t_gyro, gyro = read_columns(tg, m.time_col, m.gyro_cols, what="gyroscope", time_unit=m.time_unit)
+    gt = gt_path = None
+    if m.gt_p_cols is not None and m.gt_q_cols is not None:
+        tt = tables.find((m.time_col, *m.gt_p_cols, *m.gt_q_cols), what="ground-truth", file=m.gt_file)
+        cols = (*m.gt_p_cols, *m.gt_q_cols)
+        t_gt, pq = read_columns(tt, m.time_col, cols, what="ground-truth", time_unit=m.time_unit)
+        q = unit_quaternions(pq[:, 3:7], path=tt.path, field=",".join(m.gt_q_cols))
+        gt, gt_path = (t_gt, pq[:, :3], q), tt.path
+    attrs = {
+        "time_unit_read": m.time_unit,
+        "acc_unit_read": m.acc_unit,
+        "gyro_unit_read": m.gyro_unit,
+        "columns_read": {"time": m.time_col, "acc": list(m.acc_cols), "gyro": list(m.gyro_cols)},
+    }
+    return RawRecording(
+        t_acc,
+        acc * ACC_SCALE[m.acc_unit],
+        t_gyro,
+        gyro * GYRO_SCALE[m.gyro_unit],
+        ta.path,
+        tg.path,
+        gt,
+        gt_path,
+        attrs,
+    )
+
+
+def join_streams(raw: RawRecording) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+    """``(t, gyro, acc, attrs)`` on one timeline: shared timestamps as they are, else the denser stream's
+    timestamps within the common span with the other stream interpolated linearly onto them."""
+    t_a = check_time(raw.t_acc_s, "accelerometer timestamps", str(raw.acc_path))
+    t_g = check_time(raw.t_gyro_s, "gyroscope timestamps", str(raw.gyro_path))
+    if t_a.shape == t_g.shape and np.array_equal(t_a, t_g):
+        return t_a, raw.gyro_rad_s, raw.acc_m_s2, {"imu_streams": "one timeline"}
+    rate_a, rate_g = estimate_rate_hz(t_a), estimate_rate_hz(t_g)
+    lo, hi = max(t_a[0], t_g[0]), min(t_a[-1], t_g[-1])
+    if hi - lo < MIN_OVERLAP_S:
+        raise LioError(
+            f"accelerometer [{t_a[0]:.3f}, {t_a[-1]:.3f}] s and gyroscope [{t_g[0]:.3f}, {t_g[-1]:.3f}] s "
+            f"overlap by less than {MIN_OVERLAP_S} s",
+            path=raw.gyro_path,
+        )
+    acc_leads = rate_a >= rate_g
+    t_m, t_o = (t_a, t_g) if acc_leads else (t_g, t_a)
+    v_m, v_o = (raw.acc_m_s2, raw.gyro_rad_s) if acc_leads else (raw.gyro_rad_s, raw.acc_m_s2)
+    keep = (t_m >= lo) & (t_m <= hi)
+    t = t_m[keep]
+    other = np.stack([np.interp(t, t_o, v_o[:, k]) for k in range(3)], axis=1)
+    acc, gyro = (v_m[keep], other) if acc_leads else (other, v_m[keep])
+    other_name = "gyroscope" if acc_leads else "accelerometer"
+    attrs = {
+        "imu_streams": f"joined on the {'accelerometer' if acc_leads else 'gyroscope'} timestamps, "
+        f"{other_name} interpolated linearly",
+        "acc_rate_hz": round(rate_a, 3),
+        "gyro_rate_hz": round(rate_g, 3),
+        f"{'gyro' if acc_leads else 'acc'}_gaps_s": find_gaps(t_o, rate_g if acc_leads else rate_a),
+    }
+    return t, gyro, acc, attrs
+
+
+def assemble(name: str, raw: RawRecording, m: CsvMapping, imu_rate_hz: float, *, source: str) -> Sequence:
+    """Apply ``acc_sign`` and ``axes``, join the streams, resample; check the ground truth against gravity."""
+    rot = axes_matrix(m.axes)
+    for t, path, what in ((raw.t_acc_s, raw.acc_path, "accelerometer"), (raw.t_gyro_s, raw.gyro_path, "gyroscope")):
+        check_rate(t, path=path, field=f"{what} time", unit=str(raw.attrs.get("time_unit_read", "s")))
+    raw.acc_m_s2 = m.acc_sign * raw.acc_m_s2 @ rot.T
+    raw.gyro_rad_s = raw.gyro_rad_s @ rot.T
+    t, gyro, acc, join_attrs = join_streams(raw)
+    attrs = {**raw.attrs, **join_attrs, "axes": m.axes, "acc_sign": m.acc_sign}
+    gt_kw: dict[str, Any] = {}
+    if raw.gt is not None:
+        t_gt, p, q_ws = raw.gt
+        q_wb = (Rotation.from_quat(q_ws) * Rotation.from_matrix(rot.T)).as_quat()
+        gt_kw = {"gt_t_s": t_gt, "gt_p_w_m": p, "gt_q_wb_xyzw": q_wb}
+    seq = build_sequence(
+        name,
+        source=source,
+        imu_rate_hz=imu_rate_hz,
+        t_imu_s=t,
+        gyro_rad_s=gyro,
+        acc_m_s2=acc,
+        notes=raw.notes or f"CSV recording {name}",
+        attrs=attrs,
+        path=raw.acc_path,
+        **gt_kw,
+    )
+    return seq if raw.gt is None else with_gravity_check(seq, path=raw.gt_path or raw.acc_path)
+
+
+# --------------------------------------------------------------------------- converter interface
+
+
+def discover(src: Path, **options: Any) -> list[tuple[str, Path]]:
+    """A file or folder is one recording under a column mapping; a preset finds its own recordings."""
+    m = mapping_from(options)
+    if m.preset is not None:
+        from lio.data.converters.csv_presets import PRESETS
+
+        return PRESETS[m.preset].discover(Path(src))
+    src = Path(src)
+    return [(safe_name(src.stem if src.is_file() else src.name), src)]
+
+
+def load(name: str, path: Path, imu_rate_hz: float, **options: Any) -> Sequence:
+    m = mapping_from(options)
+    if m.preset is not None:
+        from lio.data.converters.csv_presets import PRESETS
+
+        raw = PRESETS[m.preset].read(Path(path), m)
+        return assemble(name, raw, m, imu_rate_hz, source=f"csv:{m.preset}:{path}")
+    return assemble(name, read_mapped(Path(path), m), m, imu_rate_hz, source=f"csv:{path}")
+
+
+def official_splits(src: Path, names: list[str]) -> dict[str, list[str]] | None:
+    """A user's recordings have no official lists: None (the driver makes a seeded 8:1:1 split)."""
+    return None
