@@ -42,6 +42,14 @@ class Format(str, Enum):
     euroc = "euroc"
     tumvi = "tumvi"
     pyshoe = "pyshoe"
+    csv = "csv"
+    rosbag = "rosbag"
+
+
+class CsvPreset(str, Enum):
+    phyphox = "phyphox"
+    sensorlogger = "sensorlogger"
+    getsensordata = "getsensordata"
 
 
 class ImuGrade(str, Enum):
@@ -53,23 +61,73 @@ class ImuGrade(str, Enum):
 @app.command()
 def convert(
     fmt: Format = typer.Argument(..., metavar="FORMAT", help="Source data set layout (see above)."),
-    src: Path = typer.Argument(..., metavar="SRC", help="The data set's root folder (or one sequence's folder/file)."),
+    src: Path = typer.Argument(
+        ...,
+        metavar="SRC",
+        help="The data set's root folder (or one sequence's folder/file; csv: FILE|DIR; rosbag: BAG).",
+    ),
     out_dir: Path = typer.Argument(
         ..., metavar="OUT_DIR", help="New folder: one canonical <sequence>.h5 per recording + splits.json."
     ),
     imu_rate_hz: float = typer.Option(200.0, "--rate", help="Uniform IMU rate to resample to [Hz]."),
     seed: int = typer.Option(0, help="Seed of the 8:1:1 split used where the data set has no official lists."),
+    imu_topic: str | None = typer.Option(
+        None, "--imu-topic", help="rosbag: the sensor_msgs/Imu topic (without: list them)."
+    ),
+    gt_topic: str | None = typer.Option(
+        None,
+        "--gt-topic",
+        help="rosbag: ground truth, PoseStamped, PoseWithCovarianceStamped, TransformStamped or Odometry.",
+    ),
+    preset: CsvPreset | None = typer.Option(None, "--preset", help="csv: a phone logger's export (see below)."),
+    config: Path | None = typer.Option(
+        None, "--config", help="csv: YAML column mapping (the keys of the options below)."
+    ),
+    time_col: str | None = typer.Option(None, "--time-col", help="csv: the time column's name."),
+    time_unit: str | None = typer.Option(None, "--time-unit", help="csv: s, ms, us or ns [default: s]."),
+    acc_cols: str | None = typer.Option(
+        None, "--acc-cols", help="csv: accelerometer x,y,z column names (gravity included)."
+    ),
+    acc_unit: str | None = typer.Option(None, "--acc-unit", help="csv: m/s2 or g [default: m/s2]."),
+    acc_sign: int | None = typer.Option(
+        None, "--acc-sign", help="csv: -1 where the file holds minus the specific force."
+    ),
+    gyro_cols: str | None = typer.Option(None, "--gyro-cols", help="csv: gyroscope x,y,z column names."),
+    gyro_unit: str | None = typer.Option(None, "--gyro-unit", help="csv: rad/s or deg/s [default: rad/s]."),
+    axes: str | None = typer.Option(None, "--axes", help="csv: body axes in sensor axes, a rotation, e.g. x,-y,-z."),
+    gt_p_cols: str | None = typer.Option(None, "--gt-p-cols", help="csv: ground-truth position x,y,z columns [m]."),
+    gt_q_cols: str | None = typer.Option(
+        None, "--gt-q-cols", help="csv: ground-truth quaternion columns, x,y,z,w order."
+    ),
 ) -> None:
-    """Convert a public data set into canonical sequences.
+    """Convert a public data set, or your own recording, into canonical sequences.
 
     Formats: ronin (data.hdf5 + info.json), ridi and imunet (processed/data.csv), oxiod (imuK.csv +
     viK.csv), tlio (imu0_resampled.npy), rnin (SenseINS.csv), euroc and tumvi (ASL mav0/ layout), pyshoe
-    (.mat with Vicon positions). The IMU is resampled to a uniform rate, frames/units/quaternion order are turned into
-    lio's conventions, and the output folder appears only when everything succeeded.
+    (.mat with Vicon positions); csv (a column mapping, or --preset phyphox | sensorlogger | getsensordata;
+    separate accelerometer and gyroscope files are joined), rosbag (ROS 1 .bag, ROS 2 .db3/.mcap). The IMU is
+    resampled to a uniform rate, frames/units/quaternion order are turned into lio's conventions, and the
+    output folder appears only when everything succeeded.
     """
     from lio.data.converters import convert as run
 
-    out = run(fmt.value, src, out_dir, imu_rate_hz=imu_rate_hz, seed=seed)
+    options = {
+        "imu_topic": imu_topic,
+        "gt_topic": gt_topic,
+        "preset": None if preset is None else preset.value,
+        "config": config,
+        "time_col": time_col,
+        "time_unit": time_unit,
+        "acc_cols": acc_cols,
+        "acc_unit": acc_unit,
+        "acc_sign": acc_sign,
+        "gyro_cols": gyro_cols,
+        "gyro_unit": gyro_unit,
+        "axes": axes,
+        "gt_p_cols": gt_p_cols,
+        "gt_q_cols": gt_q_cols,
+    }
+    out = run(fmt.value, src, out_dir, imu_rate_hz=imu_rate_hz, seed=seed, options=options)
     n = len(list(out.glob("*.h5")))
     typer.echo(f"wrote {n} sequences and splits.json to {out}")
 

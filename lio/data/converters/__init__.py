@@ -86,7 +86,7 @@ def format_options(mod: ModuleType, fmt: str, options: dict | None) -> dict:
     unknown = sorted(set(given) - set(getattr(mod, "OPTIONS", ())))
     if unknown:
         flag = "--" + unknown[0].replace("_", "-")
-        raise LioError(f"{flag} does not apply to format {fmt!r}", field=flag)
+        raise LioError(f"does not apply to format {fmt!r}", field=flag)
     return given
 
 

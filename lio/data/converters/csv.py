@@ -39,7 +39,9 @@ from lio.data.sequence import Sequence, check_time
 from lio.errors import LioError
 from lio.geometry import Rotation
 
-DESCRIPTION = "a recording in CSV: a column mapping (--config or options) or --preset phyphox|sensorlogger|getsensordata"
+DESCRIPTION = (
+    "a recording in CSV: a column mapping (--config or options) or --preset phyphox|sensorlogger|getsensordata"
+)
 
 OPTIONS = (
     "preset",
@@ -112,7 +114,9 @@ def axes_matrix(axes: str) -> np.ndarray:
         used.add(name)
         m[row, "xyz".index(name)] = sign
     if len(used) != 3:
-        raise LioError(f"{axes!r}: expected three of x, y, z, each once, with optional signs (e.g. x,-y,-z)", field="axes")
+        raise LioError(
+            f"{axes!r}: expected three of x, y, z, each once, with optional signs (e.g. x,-y,-z)", field="axes"
+        )
     if np.linalg.det(m) < 0:
         raise LioError(
             f"{axes!r} mirrors the frame (determinant -1): a right-handed IMU's axes map by a rotation "
@@ -151,7 +155,7 @@ class Table:
     def index(self, name: str, what: str) -> int:
         if name not in self.names:
             shown = ", ".join(repr(n) for n in self.names[:10]) + (", ..." if len(self.names) > 10 else "")
-            raise LioError(f"no column {name!r} ({what}); the file has: {shown}", path=self.path, field=name)
+            raise LioError(f"no such column ({what}); the file has: {shown}", path=self.path, field=name)
         return self.names.index(name)
 
 
@@ -215,7 +219,7 @@ def read_columns(
     vals: list[list[float]] = []
     for row, line in zip(table.rows, table.lines, strict=True):
         cells = [row[i] if i < len(row) else "" for i in idx]
-        if not any(cells):
+        if not any(cells[1:]):
             continue
         for c, name in zip(cells, names, strict=True):
             if not c:
@@ -288,6 +292,7 @@ class RawRecording:
     gyro_path: Path
     gt: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # t_s, p_w_m, q_ws_xyzw
     gt_path: Path | None = None
+    gt_field: str = "orientation"
     attrs: dict[str, Any] = field(default_factory=dict)
     notes: str = ""
 
@@ -301,12 +306,13 @@ def read_mapped(src: Path, m: CsvMapping) -> RawRecording:
     tg = tables.find((m.time_col, *m.gyro_cols), what="gyroscope", file=m.gyro_file)
     t_gyro, gyro = read_columns(tg, m.time_col, m.gyro_cols, what="gyroscope", time_unit=m.time_unit)
     gt = gt_path = None
+    gt_field = "orientation"
     if m.gt_p_cols is not None and m.gt_q_cols is not None:
         tt = tables.find((m.time_col, *m.gt_p_cols, *m.gt_q_cols), what="ground-truth", file=m.gt_file)
         cols = (*m.gt_p_cols, *m.gt_q_cols)
         t_gt, pq = read_columns(tt, m.time_col, cols, what="ground-truth", time_unit=m.time_unit)
         q = unit_quaternions(pq[:, 3:7], path=tt.path, field=",".join(m.gt_q_cols))
-        gt, gt_path = (t_gt, pq[:, :3], q), tt.path
+        gt, gt_path, gt_field = (t_gt, pq[:, :3], q), tt.path, ",".join(m.gt_q_cols)
     attrs = {
         "time_unit_read": m.time_unit,
         "acc_unit_read": m.acc_unit,
@@ -322,6 +328,7 @@ def read_mapped(src: Path, m: CsvMapping) -> RawRecording:
         tg.path,
         gt,
         gt_path,
+        gt_field,
         attrs,
     )
 
@@ -385,7 +392,13 @@ def assemble(name: str, raw: RawRecording, m: CsvMapping, imu_rate_hz: float, *,
         path=raw.acc_path,
         **gt_kw,
     )
-    return seq if raw.gt is None else with_gravity_check(seq, path=raw.gt_path or raw.acc_path)
+    if raw.gt is None:
+        return seq
+    try:
+        return with_gravity_check(seq, path=raw.gt_path or raw.acc_path)
+    except LioError as exc:
+        msg = str(exc).split("orientation: ", 1)[-1]
+        raise LioError(msg, path=raw.gt_path, field=raw.gt_field) from None
 
 
 # --------------------------------------------------------------------------- converter interface

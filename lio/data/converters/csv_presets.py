@@ -124,7 +124,9 @@ def _sensorlogger_read(src: Path, m: CsvMapping) -> RawRecording:
         table = read_table(meta)
         if "platform" in table.names and table.rows:
             attrs["platform"] = table.rows[0][table.names.index("platform")]
-    return RawRecording(t_acc, acc, t_gyro, gyro, acc_path, gyro_path, attrs=attrs, notes=f"Sensor Logger {folder.name}")
+    return RawRecording(
+        t_acc, acc, t_gyro, gyro, acc_path, gyro_path, attrs=attrs, notes=f"Sensor Logger {folder.name}"
+    )
 
 
 # --------------------------------------------------------------------------- GetSensorData
@@ -135,7 +137,7 @@ GSD_FIELDS = 7  # TAG;AppTimestamp;SensorTimestamp;x;y;z;Accuracy
 def _is_gsd_log(path: Path) -> bool:
     try:
         with open(path, errors="replace") as fh:
-            return any(line.startswith(("ACCE;", "GYRO;")) for _, line in zip(range(5000), fh))
+            return any(line.startswith(("ACCE;", "GYRO;")) for _, line in zip(range(5000), fh, strict=False))
     except OSError:
         return False
 
@@ -164,7 +166,9 @@ def _getsensordata_read(src: Path, m: CsvMapping) -> RawRecording:
             try:
                 vals = [float(p) for p in parts[2:6]]
             except ValueError:
-                raise LioError(f"line {lineno}: not a number in {line.strip()[:60]!r}", path=src, field=tag[:4]) from None
+                raise LioError(
+                    f"line {lineno}: not a number in {line.strip()[:60]!r}", path=src, field=tag[:4]
+                ) from None
             streams[tag[:4]][0].append(vals[0])
             streams[tag[:4]][1].append(vals[1:])
     for tag in streams:

@@ -63,7 +63,7 @@ def discover(src: Path, imu_topic: str | None = None, gt_topic: str | None = Non
         with _open(bags[0]) as reader:
             imu = [f"{t} ({n} messages)" for t, (ty, n) in _topics(reader).items() if ty == IMU_TYPE]
         listed = "; ".join(imu) if imu else "none (no sensor_msgs/Imu topic)"
-        raise LioError(f"choose --imu-topic; IMU topics in the bag: {listed}", path=bags[0], field="--imu-topic")
+        raise LioError(f"choose --imu-topic; IMU topics in the bag: {listed}", path=bags[0])
     return unique_names([(safe_name(p.stem if p.is_file() else p.name), p) for p in bags])
 
 
@@ -181,7 +181,9 @@ def _device_orientation(imu: dict[str, Any]) -> tuple[np.ndarray | None, str]:
     return q / n[:, None], "sensor_msgs/Imu orientation"
 
 
-def load(name: str, path: Path, imu_rate_hz: float, imu_topic: str | None = None, gt_topic: str | None = None) -> Sequence:
+def load(
+    name: str, path: Path, imu_rate_hz: float, imu_topic: str | None = None, gt_topic: str | None = None
+) -> Sequence:
     path = Path(path)
     if imu_topic is None:
         raise LioError("choose --imu-topic", path=path, field="--imu-topic")
