@@ -79,7 +79,12 @@ def convert(
         "--gt-topic",
         help="rosbag: ground truth, PoseStamped, PoseWithCovarianceStamped, TransformStamped or Odometry.",
     ),
-    preset: CsvPreset | None = typer.Option(None, "--preset", help="csv: a phone logger's export (see below)."),
+    preset: CsvPreset | None = typer.Option(
+        None,
+        "--preset",
+        help="csv: a phone logger's export: phyphox (Acceleration with g + Gyroscope), sensorlogger (Sensor "
+        "Logger folders), getsensordata (GetSensorData/IPIN .txt logs).",
+    ),
     config: Path | None = typer.Option(
         None, "--config", help="csv: YAML column mapping (the keys of the options below)."
     ),
