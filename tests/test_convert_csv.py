@@ -83,11 +83,14 @@ def test_yaml_mapping_units_time_and_axes(tmp_path, sim):
     cfg.write_text(
         "time_col: stamp\ntime_unit: ms\nacc_cols: [ax, ay, az]\nacc_unit: g\ngyro_cols: [wx, wy, wz]\n"
         f"gyro_unit: deg/s\naxes: '{axes}'\ngt_p_cols: [px, py, pz]\ngt_q_cols: [qx, qy, qz, qw]\n"
+        "device_q_cols: [qx, qy, qz, qw]\n"
     )
     (seq,) = converted(tmp_path, path, config=cfg)
     assert_same_imu(seq, sim)
     rel = Rotation.from_quat(seq.gt.q_wb_xyzw).inv() * Rotation.from_quat(sim.gt.q_wb_xyzw)
     assert rel.magnitude().max() < 1e-9  # the sensor's pose turned into the body's
+    rel = Rotation.from_quat(seq.device_q_wb_xyzw).inv() * Rotation.from_quat(sim.gt.q_wb_xyzw)
+    assert rel.magnitude().max() < 1e-9 and "as R_wb" in seq.attrs["device_orientation"]
     # an option overrides the YAML: reading the time as s is caught as an implausible rate
     with pytest.raises(LioError, match="wrong time unit"):
         converted(tmp_path, path, "o2", config=cfg, time_unit="s")
@@ -192,6 +195,11 @@ def sensorlogger_dir(root: Path, seq, *, ios: bool = False):
                 fh.write(f"{ns[i]},{elapsed[i]:.9f},{v[i, 2]:.17g},{v[i, 1]:.17g},{v[i, 0]:.17g}\n")
 
     write("Gyroscope.csv", seq.imu.gyro_rad_s)
+    q = seq.gt.q_wb_xyzw if not ios else Rotation.from_quat(seq.gt.q_wb_xyzw).inv().as_quat()  # either direction
+    with open(root / "Orientation.csv", "w") as fh:
+        fh.write("time,seconds_elapsed,qz,qy,qx,qw,roll,pitch,yaw\n")
+        for i in range(len(ns)):
+            fh.write(f"{ns[i]},{elapsed[i]:.9f},{q[i, 2]:.17g},{q[i, 1]:.17g},{q[i, 0]:.17g},{q[i, 3]:.17g},0,0,0\n")
     if ios:
         from lio.geometry import interpolate_rotations
 
@@ -220,6 +228,9 @@ def test_sensorlogger_round_trip(tmp_path, sim, ios):
         assert np.allclose(seq.imu.acc_m_s2, sim.imu.acc_m_s2, atol=1e-4)
         assert seq.attrs["platform"] == ("ios" if ios else "android")
         assert ("Gravity.csv" in seq.attrs["acc_source"]) == ios
+        rel = Rotation.from_quat(seq.device_q_wb_xyzw).inv() * Rotation.from_quat(sim.gt.q_wb_xyzw)
+        assert rel.magnitude().max() < 1e-4
+        assert ("inverted" in seq.attrs["device_orientation"]) == ios
 
 
 def test_sensorlogger_acc_sign_for_unstandardised_ios(tmp_path, sim):
@@ -236,6 +247,9 @@ def test_sensorlogger_without_gravity_is_refused(tmp_path, sim):
         converted(tmp_path, src, preset="sensorlogger")
 
 
+YAW_RATE = 0.3  # rad/s, of the AHRS orientation in the GetSensorData logs
+
+
 def gsd_log(path: Path, rng, *, dur: float = 8.0, t0: float = 5000.0):
     """A GetSensorData log: % header, ACCE ~ 200 Hz and GYRO ~ 100 Hz jittery, other sensors' lines."""
     t_acc, t_gyro = jittery_times(200.0, t0, dur, rng), jittery_times(100.0, t0 + 0.02, dur - 0.05, rng)
@@ -246,7 +260,10 @@ def gsd_log(path: Path, rng, *, dur: float = 8.0, t0: float = 5000.0):
     lines = [line("ACCE", t, f) for t, f in zip(t_acc, signal(t_acc)[1], strict=True)]
     lines += [line("GYRO", t, w) for t, w in zip(t_gyro, signal(t_gyro)[0], strict=True)]
     lines += [(t, f"MAGN;{t - t0:.3f};{t:.6f};10.0;-20.0;30.0;3") for t in t_gyro[::5]]
-    lines += [(t0 + 1, "POSI;1.000;1;40.31;-3.48;0;0"), (t0 + 2, "AHRS;2.0;5002.0;1.0;2.0;3.0;0.1;0.2;0.3;3")]
+    t_ahrs = jittery_times(50.0, t0, dur, rng)
+    q = Rotation.from_euler("z", YAW_RATE * (t_ahrs - t0)[:, None]).as_quat()  # rotation vector: x, y, z with w >= 0
+    lines += [line("AHRS", t, np.concatenate([[1.0, 2.0, 3.0], v[:3]])) for t, v in zip(t_ahrs, q, strict=True)]
+    lines += [(t0 + 1, "POSI;1.000;1;40.31;-3.48;0;0")]
     header = "% LogFile created by the 'GetSensorData' App for Android.\n% Phone used for this logfile:\n"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(header + "\n".join(s for _, s in sorted(lines)) + "\n")
@@ -266,6 +283,8 @@ def test_getsensordata_round_trip(tmp_path):
         assert np.abs(seq.imu.gyro_rad_s - w)[inner].max() < 3e-3  # 1e-8 rounding in the file, 100 Hz interp
         assert np.abs(seq.imu.acc_m_s2 - f)[inner].max() < 3e-3
         assert seq.attrs["time_column_read"] == "SensorTimestamp"
+        yaw = Rotation.from_euler("z", YAW_RATE * (seq.imu.t_s - 5000.0)[:, None])
+        assert (Rotation.from_quat(seq.device_q_wb_xyzw).inv() * yaw).magnitude()[inner].max() < 1e-3
 
 
 # --------------------------------------------------------------------------- bad input

@@ -146,6 +146,15 @@ def official_from_lists(names: list[str], train: list[str] | None, val: list[str
     return {"train": tr, "val": va, "test": te}
 
 
+def specific_force_tilt_deg(r_wb: Rotation, acc_b: np.ndarray) -> float | None:
+    """Angle between +z and the mean of ``R_wb @ acc_b`` [deg] (None for a zero mean)."""
+    f_w = r_wb.apply(acc_b).mean(axis=0)
+    n = float(np.linalg.norm(f_w))
+    if n == 0:
+        return None
+    return float(np.degrees(np.arccos(np.clip(f_w[2] / n, -1.0, 1.0))))
+
+
 def gravity_tilt_deg(seq: Sequence) -> float | None:
     """Angle between +z and the mean of ``R_wb(gt) @ acc`` over the sequence [deg] (None without gt)."""
     if seq.gt is None:
@@ -155,11 +164,30 @@ def gravity_tilt_deg(seq: Sequence) -> float | None:
     if inside.sum() < 2:
         return None
     rot = interpolate_rotations(t[inside], seq.gt.t_s, seq.gt.q_wb_xyzw)
-    f_w = rot.apply(seq.imu.acc_m_s2[inside]).mean(axis=0)
-    n = float(np.linalg.norm(f_w))
-    if n == 0:
-        return None
-    return float(np.degrees(np.arccos(np.clip(f_w[2] / n, -1.0, 1.0))))
+    return specific_force_tilt_deg(rot, seq.imu.acc_m_s2[inside])
+
+
+def device_orientation(
+    t_s: np.ndarray, acc_b: np.ndarray, t_q_s: np.ndarray, q_xyzw: np.ndarray, *, what: str
+) -> tuple[np.ndarray | None, np.ndarray | None, str]:
+    """A logger's orientation as ``(t, q_wb_xyzw, note)`` for ``device/q_xyzw``: ``q`` or its inverse
+    (loggers differ in direction), whichever rotates the mean specific force to within
+    :data:`MAX_GRAVITY_TILT_DEG` of +z; ``(None, None, why)`` when neither does (not a z-up world)."""
+    q = np.asarray(q_xyzw, dtype=float)
+    n = np.linalg.norm(q, axis=1)
+    if q.shape[0] < 2 or np.any(np.abs(n - 1.0) > 0.1):
+        return None, None, f"{what}: left out (not unit quaternions)"
+    r = Rotation.from_quat(q / n[:, None])
+    inside = (t_s >= t_q_s[0]) & (t_s <= t_q_s[-1])
+    if inside.sum() < 2:
+        return None, None, f"{what}: left out (does not overlap the IMU)"
+    tilts = []
+    for rot, direction in ((r, "as R_wb"), (r.inv(), "inverted to R_wb")):
+        tilt = specific_force_tilt_deg(interpolate_rotations(t_s[inside], t_q_s, rot.as_quat()), acc_b[inside])
+        if tilt is not None and tilt <= MAX_GRAVITY_TILT_DEG:
+            return t_q_s, rot.as_quat(), f"{what} ({direction}; mean specific force {tilt:.1f} deg from +z)"
+        tilts.append(tilt)
+    return None, None, f"{what}: left out (rotates the mean specific force {tilts[0]:.0f} deg from +z: not z-up)"
 
 
 def with_gravity_check(seq: Sequence, *, path: Path | str, max_deg: float = MAX_GRAVITY_TILT_DEG) -> Sequence:

@@ -10,7 +10,9 @@ The mapping (a YAML given as ``--config``, or the command's options; an option o
 * ``axes``: the body axes in the sensor's, e.g. ``x,-y,-z`` (body x = sensor x, body y = -sensor y,
   ...): a rotation, applied to both streams (a mirroring map is refused: no IMU is left-handed);
 * optional ground truth ``gt_p_cols`` [m] and ``gt_q_cols`` (named in x, y, z, w order) of the sensor's
-  pose in a z-up world (checked: it must rotate the mean specific force to +z);
+  pose in a z-up world (checked: it must rotate the mean specific force to +z); optional
+  ``device_q_cols``: the logger's own orientation estimate, kept as ``device/q_xyzw`` when it (or its
+  inverse) is z-up;
 * with a folder, the streams may sit in different files: each is looked up by its columns (or named by
   ``acc_file``, ``gyro_file``, ``gt_file``) and keeps that file's time column; ``delimiter`` is sniffed
   from the header (``,``, ``;`` or tab; with ``;`` or tab a decimal comma is read too). In one file, rows
@@ -25,6 +27,7 @@ are in :mod:`lio.data.converters.csv_presets`; with a preset only ``axes`` and `
 from __future__ import annotations
 
 import csv as stdcsv
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -32,7 +35,13 @@ from typing import Any, Literal
 import numpy as np
 
 from lio.config import from_dict, lio_config, load_yaml
-from lio.data.converters._phone import check_rate, safe_name, unit_quaternions, with_gravity_check
+from lio.data.converters._phone import (
+    check_rate,
+    device_orientation,
+    safe_name,
+    unit_quaternions,
+    with_gravity_check,
+)
 from lio.data.converters.common import build_sequence, require_file
 from lio.data.resample import estimate_rate_hz, find_gaps
 from lio.data.sequence import Sequence, check_time
@@ -85,15 +94,16 @@ class CsvMapping:
     gt_p_cols: tuple[str, str, str] | None = None
     gt_q_cols: tuple[str, str, str, str] | None = None
     gt_file: str | None = None
+    device_q_cols: tuple[str, str, str, str] | None = None
+    device_file: str | None = None
     delimiter: Literal[",", ";", "\t"] | None = None
 
     def __post_init__(self) -> None:
         axes_matrix(self.axes)
         if self.preset is not None:
-            for f in type(self).__dataclass_fields__:  # type: ignore[attr-defined]
-                default = type(self).__dataclass_fields__[f].default  # type: ignore[attr-defined]
-                if f not in _PRESET_KEYS and getattr(self, f) != default:
-                    raise LioError(f"does not apply with preset {self.preset!r} (it knows its columns)", field=f)
+            for f in dataclasses.fields(self):
+                if f.name not in _PRESET_KEYS and getattr(self, f.name) != f.default:
+                    raise LioError(f"does not apply with preset {self.preset!r} (it knows its columns)", field=f.name)
             return
         for f in ("time_col", "acc_cols", "gyro_cols"):
             if getattr(self, f) is None:
@@ -293,6 +303,8 @@ class RawRecording:
     gt: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # t_s, p_w_m, q_ws_xyzw
     gt_path: Path | None = None
     gt_field: str = "orientation"
+    device: tuple[np.ndarray, np.ndarray] | None = None  # t_s, q_ws_xyzw of the logger's own estimate
+    device_what: str = "logger orientation"
     attrs: dict[str, Any] = field(default_factory=dict)
     notes: str = ""
 
@@ -313,6 +325,10 @@ def read_mapped(src: Path, m: CsvMapping) -> RawRecording:
         t_gt, pq = read_columns(tt, m.time_col, cols, what="ground-truth", time_unit=m.time_unit)
         q = unit_quaternions(pq[:, 3:7], path=tt.path, field=",".join(m.gt_q_cols))
         gt, gt_path, gt_field = (t_gt, pq[:, :3], q), tt.path, ",".join(m.gt_q_cols)
+    device = None
+    if m.device_q_cols is not None:
+        td = tables.find((m.time_col, *m.device_q_cols), what="device orientation", file=m.device_file)
+        device = read_columns(td, m.time_col, m.device_q_cols, what="device orientation", time_unit=m.time_unit)
     attrs = {
         "time_unit_read": m.time_unit,
         "acc_unit_read": m.acc_unit,
@@ -329,7 +345,8 @@ def read_mapped(src: Path, m: CsvMapping) -> RawRecording:
         gt,
         gt_path,
         gt_field,
-        attrs,
+        device,
+        attrs=attrs,
     )
 
 
@@ -375,11 +392,18 @@ def assemble(name: str, raw: RawRecording, m: CsvMapping, imu_rate_hz: float, *,
     raw.gyro_rad_s = raw.gyro_rad_s @ rot.T
     t, gyro, acc, join_attrs = join_streams(raw)
     attrs = {**raw.attrs, **join_attrs, "axes": m.axes, "acc_sign": m.acc_sign}
+    r_sb = Rotation.from_matrix(rot.T)  # R_wb = R_ws R_sb
     gt_kw: dict[str, Any] = {}
     if raw.gt is not None:
         t_gt, p, q_ws = raw.gt
-        q_wb = (Rotation.from_quat(q_ws) * Rotation.from_matrix(rot.T)).as_quat()
-        gt_kw = {"gt_t_s": t_gt, "gt_p_w_m": p, "gt_q_wb_xyzw": q_wb}
+        gt_kw = {"gt_t_s": t_gt, "gt_p_w_m": p, "gt_q_wb_xyzw": (Rotation.from_quat(q_ws) * r_sb).as_quat()}
+    if raw.device is not None:
+        t_dev = check_time(raw.device[0], "device orientation timestamps", str(raw.acc_path))
+        dev_t, q_ws, attrs["device_orientation"] = device_orientation(
+            t, acc @ rot, t_dev, raw.device[1], what=raw.device_what
+        )
+        if q_ws is not None:
+            gt_kw.update({"device_t_s": dev_t, "device_q_wb_xyzw": (Rotation.from_quat(q_ws) * r_sb).as_quat()})
     seq = build_sequence(
         name,
         source=source,

@@ -15,7 +15,8 @@ body frame unchanged (``axes`` can rotate it).
   recording with ``Gyroscope.csv`` and ``TotalAcceleration.csv`` (Android: raw accelerometer, gravity
   included) or ``Accelerometer.csv`` + ``Gravity.csv`` (acceleration *without* gravity plus the gravity
   vector; iOS logs only these two), each with columns ``time`` (UNIX ns, the clock shared by all
-  sensors), ``seconds_elapsed``, ``z``, ``y``, ``x`` in m/s^2 and rad/s. iOS values follow Android's
+  sensors), ``seconds_elapsed``, ``z``, ``y``, ``x`` in m/s^2 and rad/s; ``Orientation.csv``'s ``qx, qy,
+  qz, qw`` (a z-up, x-north world) becomes ``device/q_xyzw``. iOS values follow Android's
   signs only with the app's "Standardise Units & Frames" setting on; without it iOS acceleration and
   gravity are negated (``acc_sign: -1``). ``Metadata.csv``'s ``platform`` is recorded. SRC: a recording
   folder, or a folder of them.
@@ -23,7 +24,9 @@ body frame unchanged (``axes`` can rotate it).
   competitions): one ``.txt`` per recording, ``%`` comment lines, then ``;``-separated lines
   ``ACCE;AppTimestamp(s);SensorTimestamp(s);Acc_X(m/s^2);Acc_Y(m/s^2);Acc_Z(m/s^2);Accuracy`` and
   ``GYRO;...;Gyr_X(rad/s);...`` among other sensors' lines (skipped). The sensor timestamp (Android's
-  event clock, shared by both sensors) is used. SRC: a log file, or a folder of them.
+  event clock, shared by both sensors) is used. ``AHRS;...;PitchX;RollY;YawZ;Quat(2);Quat(3);Quat(4);...``
+  (Android's rotation vector: the x, y, z of the device's unit quaternion in an east-north-up world)
+  becomes ``device/q_xyzw``. SRC: a log file, or a folder of them.
 """
 
 from __future__ import annotations
@@ -119,19 +122,26 @@ def _sensorlogger_read(src: Path, m: CsvMapping) -> RawRecording:
             "removed) together with Gravity.csv",
             path=folder,
         )
+    device = None
+    if (folder / "Orientation.csv").is_file():
+        table = read_table(folder / "Orientation.csv", m.delimiter)
+        device = read_columns(table, SL_TIME, ("qx", "qy", "qz", "qw"), what="Orientation", time_unit="ns")
     meta = folder / "Metadata.csv"
     if meta.is_file():
         table = read_table(meta)
         if "platform" in table.names and table.rows:
             attrs["platform"] = table.rows[0][table.names.index("platform")]
+    what = "Sensor Logger Orientation.csv"
+    notes = f"Sensor Logger {folder.name}"
     return RawRecording(
-        t_acc, acc, t_gyro, gyro, acc_path, gyro_path, attrs=attrs, notes=f"Sensor Logger {folder.name}"
+        t_acc, acc, t_gyro, gyro, acc_path, gyro_path, device=device, device_what=what, attrs=attrs, notes=notes
     )
 
 
 # --------------------------------------------------------------------------- GetSensorData
 
 GSD_FIELDS = 7  # TAG;AppTimestamp;SensorTimestamp;x;y;z;Accuracy
+GSD_AHRS_FIELDS = 10  # AHRS;AppTimestamp;SensorTimestamp;Pitch;Roll;Yaw;Quat(2);Quat(3);Quat(4);Accuracy
 
 
 def _is_gsd_log(path: Path) -> bool:
@@ -154,29 +164,36 @@ def _getsensordata_discover(src: Path) -> list[tuple[str, Path]]:
 def _getsensordata_read(src: Path, m: CsvMapping) -> RawRecording:
     """``ACCE`` and ``GYRO`` lines at their SensorTimestamp [s]; other lines skipped."""
     require_file(src)
-    streams: dict[str, tuple[list[float], list[list[float]]]] = {"ACCE": ([], []), "GYRO": ([], [])}
+    streams: dict[str, tuple[list[float], list[list[float]]]] = {"ACCE": ([], []), "GYRO": ([], []), "AHRS": ([], [])}
     with open(src, errors="replace") as fh:
         for lineno, line in enumerate(fh, start=1):
             tag = line[:5]
-            if tag not in ("ACCE;", "GYRO;"):
+            if tag not in ("ACCE;", "GYRO;", "AHRS;"):
                 continue
             parts = line.strip().split(";")
-            if len(parts) < GSD_FIELDS - 1:
-                raise LioError(f"line {lineno}: {len(parts)} fields, expected {GSD_FIELDS}", path=src, field=tag[:4])
+            n_fields = GSD_AHRS_FIELDS if tag == "AHRS;" else GSD_FIELDS
+            if len(parts) < n_fields - 1:
+                raise LioError(f"line {lineno}: {len(parts)} fields, expected {n_fields}", path=src, field=tag[:4])
             try:
-                vals = [float(p) for p in parts[2:6]]
+                vals = [float(p) for p in (parts[2:3] + parts[6:9] if tag == "AHRS;" else parts[2:6])]
             except ValueError:
                 raise LioError(
                     f"line {lineno}: not a number in {line.strip()[:60]!r}", path=src, field=tag[:4]
                 ) from None
             streams[tag[:4]][0].append(vals[0])
             streams[tag[:4]][1].append(vals[1:])
-    for tag in streams:
+    for tag in ("ACCE", "GYRO"):
         if not streams[tag][0]:
             raise LioError(f"no {tag} lines", path=src, field=tag)
     (t_acc, acc), (t_gyro, gyro) = ((np.asarray(a), np.asarray(b)) for a, b in (streams["ACCE"], streams["GYRO"]))
+    device = None
+    if len(streams["AHRS"][0]) >= 2:  # Android's rotation vector: x, y, z of a unit quaternion, w >= 0
+        xyz = np.asarray(streams["AHRS"][1])
+        w = np.sqrt(np.clip(1.0 - np.sum(xyz**2, axis=1), 0.0, None))
+        device = (np.asarray(streams["AHRS"][0]), np.column_stack([xyz, w]))
     attrs = {"logger": "GetSensorData", "time_unit_read": "s", "time_column_read": "SensorTimestamp"}
-    return RawRecording(t_acc, acc, t_gyro, gyro, src, src, attrs=attrs, notes=f"GetSensorData log {src.name}")
+    what, notes = "GetSensorData AHRS rotation vector", f"GetSensorData log {src.name}"
+    return RawRecording(t_acc, acc, t_gyro, gyro, src, src, device=device, device_what=what, attrs=attrs, notes=notes)
 
 
 PRESETS: dict[str, Preset] = {

@@ -7,8 +7,8 @@ a folder of such bags gives one sequence each (the same topics in all).
   force, gravity included per REP 145] in the message's ``frame_id``, which is the body frame; time is
   ``header.stamp`` (``sec + nanosec 1e-9``), or the bag's receive time where every stamp is zero
   (recorded in ``imu_time_source``). Its ``orientation`` becomes ``device/q_xyzw`` unless
-  ``orientation_covariance[0] == -1`` (REP: no estimate), or it does not rotate the mean specific force
-  to within 30 deg of +z (not a z-up world; then left out, with the reason in ``device_orientation``).
+  ``orientation_covariance[0] == -1`` (REP: no estimate), or neither it nor its inverse rotates the mean
+  specific force to within 30 deg of +z (not a z-up world); ``device_orientation`` says which.
 * ground truth (optional): ``geometry_msgs/PoseStamped``, ``PoseWithCovarianceStamped``,
   ``TransformStamped`` (the pose of ``child_frame_id`` in ``header.frame_id``) or ``nav_msgs/Odometry``
   (pose, and ``twist.linear`` in ``child_frame_id`` rotated into the world as ``gt/v``); quaternions are
@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from lio.data.converters._phone import MAX_GRAVITY_TILT_DEG, safe_name, unique_names, with_gravity_check
+from lio.data.converters._phone import device_orientation, safe_name, unique_names, with_gravity_check
 from lio.data.converters.common import build_sequence
 from lio.data.sequence import Sequence
 from lio.errors import LioError
@@ -166,21 +166,6 @@ def read_gt(reader, path: Path, topic: str) -> dict[str, Any]:
     return {"t": np.asarray(t), "p": np.asarray(p), "q": qa, "v": v, "type": kind, "frames": frames}
 
 
-def _device_orientation(imu: dict[str, Any]) -> tuple[np.ndarray | None, str]:
-    """The IMU message's orientation where it is an estimate of ``R_wb`` in a z-up world."""
-    q = imu["q"]
-    if q is None:
-        return None, "none (orientation_covariance[0] == -1)"
-    n = np.linalg.norm(q, axis=1)
-    if np.any(np.abs(n - 1.0) > 0.1):
-        return None, "left out: not unit quaternions"
-    f_w = Rotation.from_quat(q / n[:, None]).apply(imu["acc"]).mean(axis=0)
-    tilt = float(np.degrees(np.arccos(np.clip(f_w[2] / max(np.linalg.norm(f_w), 1e-12), -1.0, 1.0))))
-    if tilt > MAX_GRAVITY_TILT_DEG:
-        return None, f"left out: it rotates the mean specific force {tilt:.0f} deg away from +z"
-    return q / n[:, None], "sensor_msgs/Imu orientation"
-
-
 def load(
     name: str, path: Path, imu_rate_hz: float, imu_topic: str | None = None, gt_topic: str | None = None
 ) -> Sequence:
@@ -190,7 +175,10 @@ def load(
     with _open(path) as reader:
         imu = read_imu(reader, path, imu_topic)
         gt = read_gt(reader, path, gt_topic) if gt_topic is not None else None
-    dev_q, dev_note = _device_orientation(imu)
+    dev_t, dev_q, dev_note = None, None, "none (orientation_covariance[0] == -1)"
+    if imu["q"] is not None:
+        what = "sensor_msgs/Imu orientation"
+        dev_t, dev_q, dev_note = device_orientation(imu["t"], imu["acc"], imu["t"], imu["q"], what=what)
     attrs: dict[str, Any] = {
         "imu_topic": imu_topic,
         "imu_frame_id": imu["frame"],
@@ -208,7 +196,7 @@ def load(
         t_imu_s=imu["t"],
         gyro_rad_s=imu["gyro"],
         acc_m_s2=imu["acc"],
-        device_t_s=imu["t"] if dev_q is not None else None,
+        device_t_s=dev_t,
         device_q_wb_xyzw=dev_q,
         notes=f"ROS bag {path.name}: {imu_topic}" + (f", ground truth {gt_topic}" if gt_topic else ""),
         attrs=attrs,
