@@ -340,3 +340,40 @@ def test_mapping_errors_name_the_key(tmp_path):
     assert not math.isnan(axes_matrix("-x,-y,z")[0, 0])
     with pytest.raises(LioError, match="axes"):
         axes_matrix("x,x,z")
+
+
+def zip_folder(folder: Path, zip_path: Path, *, top: bool) -> Path:
+    import zipfile
+
+    with zipfile.ZipFile(zip_path, "w") as zf:
+        for f in sorted(folder.rglob("*")):
+            if f.is_file():
+                zf.write(f, (Path(folder.name) if top else Path()) / f.relative_to(folder))
+    return zip_path
+
+
+def test_zipped_exports(tmp_path, sim):
+    """Sensor Logger zips (with a top folder) beside an unzipped recording; a flat phyphox zip."""
+    import shutil
+
+    root = tmp_path / "exports"
+    sensorlogger_dir(root / "walk_a", sim)
+    sensorlogger_dir(tmp_path / "walk_b", sim)
+    zip_folder(tmp_path / "walk_b", root / "walk_b.zip", top=True)
+    seqs = converted(tmp_path, root, preset="sensorlogger")
+    assert [s.name for s in seqs] == ["walk_a", "walk_b"]
+    assert np.allclose(seqs[1].imu.acc_m_s2, sim.imu.acc_m_s2, atol=1e-4)
+    src = phyphox_dir(tmp_path / "phy", sim)
+    zipped = zip_folder(src, tmp_path / "phy.zip", top=False)
+    shutil.rmtree(src)  # read from the zip alone
+    (seq,) = converted(tmp_path, zipped, "o2", preset="phyphox")
+    assert_same_imu(seq, sim)
+    assert seq.name == "phy"
+    # errors name the zip, not the temporary folder; a damaged zip is one error
+    phyphox_dir(tmp_path / "lin", sim, linear=True)
+    with pytest.raises(LioError, match=r"lin\.zip/Accelerometer\.csv"):
+        converted(tmp_path, zip_folder(tmp_path / "lin", tmp_path / "lin.zip", top=False), "o3", preset="phyphox")
+    bad = tmp_path / "bad.zip"
+    bad.write_bytes(b"PK\x03\x04 not really a zip")
+    with pytest.raises(LioError, match="not a readable zip"):
+        converted(tmp_path, bad, "o4", preset="phyphox")

@@ -28,6 +28,10 @@ from __future__ import annotations
 
 import csv as stdcsv
 import dataclasses
+import tempfile
+import zipfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -71,6 +75,8 @@ G0_M_S2 = 9.80665
 TIME_SCALE = {"s": 1, "ms": 10**3, "us": 10**6, "ns": 10**9}  # ticks per second
 ACC_SCALE = {"m/s2": 1.0, "g": G0_M_S2}
 GYRO_SCALE = {"rad/s": 1.0, "deg/s": np.pi / 180.0}
+#: A ``.zip`` export may expand to at most this many bytes.
+MAX_ZIP_BYTES = 16 * 2**30
 #: The two IMU streams must overlap by at least this much [s].
 MIN_OVERLAP_S = 1.0
 _PRESET_KEYS = ("preset", "axes", "acc_sign", "delimiter")
@@ -105,9 +111,9 @@ class CsvMapping:
                 if f.name not in _PRESET_KEYS and getattr(self, f.name) != f.default:
                     raise LioError(f"does not apply with preset {self.preset!r} (it knows its columns)", field=f.name)
             return
-        for f in ("time_col", "acc_cols", "gyro_cols"):
-            if getattr(self, f) is None:
-                raise LioError("missing: give it in the --config YAML, as an option, or choose a --preset", field=f)
+        for key in ("time_col", "acc_cols", "gyro_cols"):
+            if getattr(self, key) is None:
+                raise LioError("missing: give it in the --config YAML, as an option, or choose a --preset", field=key)
         if (self.gt_p_cols is None) != (self.gt_q_cols is None):
             raise LioError("ground truth needs both gt_p_cols and gt_q_cols", field="gt_p_cols")
 
@@ -399,11 +405,11 @@ def assemble(name: str, raw: RawRecording, m: CsvMapping, imu_rate_hz: float, *,
         gt_kw = {"gt_t_s": t_gt, "gt_p_w_m": p, "gt_q_wb_xyzw": (Rotation.from_quat(q_ws) * r_sb).as_quat()}
     if raw.device is not None:
         t_dev = check_time(raw.device[0], "device orientation timestamps", str(raw.acc_path))
-        dev_t, q_ws, attrs["device_orientation"] = device_orientation(
+        dev_t, q_dev, attrs["device_orientation"] = device_orientation(
             t, acc @ rot, t_dev, raw.device[1], what=raw.device_what
         )
-        if q_ws is not None:
-            gt_kw.update({"device_t_s": dev_t, "device_q_wb_xyzw": (Rotation.from_quat(q_ws) * r_sb).as_quat()})
+        if q_dev is not None:
+            gt_kw.update({"device_t_s": dev_t, "device_q_wb_xyzw": (Rotation.from_quat(q_dev) * r_sb).as_quat()})
     seq = build_sequence(
         name,
         source=source,
@@ -428,8 +434,23 @@ def assemble(name: str, raw: RawRecording, m: CsvMapping, imu_rate_hz: float, *,
 # --------------------------------------------------------------------------- converter interface
 
 
+@contextmanager
+def unzipped(path: Path) -> Iterator[Path]:
+    """A ``.zip`` export extracted into a temporary folder (its one top folder, if that is all it holds)."""
+    try:
+        with zipfile.ZipFile(path) as zf:
+            if sum(i.file_size for i in zf.infolist()) > MAX_ZIP_BYTES:
+                raise LioError(f"expands to more than {MAX_ZIP_BYTES / 2**30:.0f} GiB", path=path)
+            with tempfile.TemporaryDirectory(prefix="lio-unzip-") as tmp:
+                zf.extractall(tmp)  # member names are made safe (no absolute paths, no "..")
+                entries = [p for p in Path(tmp).iterdir() if not p.name.startswith(("__MACOSX", "."))]
+                yield entries[0] if len(entries) == 1 and entries[0].is_dir() else Path(tmp)
+    except (zipfile.BadZipFile, OSError) as exc:
+        raise LioError(f"not a readable zip file ({exc})", path=path) from None
+
+
 def discover(src: Path, **options: Any) -> list[tuple[str, Path]]:
-    """A file or folder is one recording under a column mapping; a preset finds its own recordings."""
+    """A file, folder or ``.zip`` is one recording under a column mapping; a preset finds its own recordings."""
     m = mapping_from(options)
     if m.preset is not None:
         from lio.data.converters.csv_presets import PRESETS
@@ -439,14 +460,25 @@ def discover(src: Path, **options: Any) -> list[tuple[str, Path]]:
     return [(safe_name(src.stem if src.is_file() else src.name), src)]
 
 
-def load(name: str, path: Path, imu_rate_hz: float, **options: Any) -> Sequence:
-    m = mapping_from(options)
+def _load(name: str, path: Path, imu_rate_hz: float, m: CsvMapping, source: str) -> Sequence:
     if m.preset is not None:
         from lio.data.converters.csv_presets import PRESETS
 
-        raw = PRESETS[m.preset].read(Path(path), m)
-        return assemble(name, raw, m, imu_rate_hz, source=f"csv:{m.preset}:{path}")
-    return assemble(name, read_mapped(Path(path), m), m, imu_rate_hz, source=f"csv:{path}")
+        return assemble(name, PRESETS[m.preset].read(path, m), m, imu_rate_hz, source=source)
+    return assemble(name, read_mapped(path, m), m, imu_rate_hz, source=source)
+
+
+def load(name: str, path: Path, imu_rate_hz: float, **options: Any) -> Sequence:
+    m = mapping_from(options)
+    path = Path(path)
+    source = f"csv:{m.preset}:{path}" if m.preset else f"csv:{path}"
+    if path.suffix.lower() != ".zip":
+        return _load(name, path, imu_rate_hz, m, source)
+    with unzipped(path) as folder:
+        try:
+            return _load(name, folder, imu_rate_hz, m, source)
+        except LioError as exc:  # name the zip, not the temporary folder
+            raise LioError(str(exc).replace(str(folder), str(path))) from None
 
 
 def official_splits(src: Path, names: list[str]) -> dict[str, list[str]] | None:

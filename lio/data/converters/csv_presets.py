@@ -9,17 +9,17 @@ body frame unchanged (``axes`` can rotate it).
   (the raw accelerometer, gravity included), ``"Gyroscope x (rad/s)"``... from *Gyroscope*. The
   experiment *Acceleration (without g)* writes ``"Linear Acceleration x (m/s^2)"``: gravity removed, which
   an inertial filter cannot use, so it is refused with a hint. phyphox gives iOS data the Android sign
-  convention. Export options with ``;`` or tab and a decimal comma are read too. SRC: the unzipped
-  folder, or a single CSV holding both sensors.
-* ``sensorlogger`` (Sensor Logger app by Kelvin Choi; "Zipped CSV" export, unzipped): one folder per
-  recording with ``Gyroscope.csv`` and ``TotalAcceleration.csv`` (Android: raw accelerometer, gravity
-  included) or ``Accelerometer.csv`` + ``Gravity.csv`` (acceleration *without* gravity plus the gravity
-  vector; iOS logs only these two), each with columns ``time`` (UNIX ns, the clock shared by all
-  sensors), ``seconds_elapsed``, ``z``, ``y``, ``x`` in m/s^2 and rad/s; ``Orientation.csv``'s ``qx, qy,
-  qz, qw`` (a z-up, x-north world) becomes ``device/q_xyzw``. iOS values follow Android's
-  signs only with the app's "Standardise Units & Frames" setting on; without it iOS acceleration and
-  gravity are negated (``acc_sign: -1``). ``Metadata.csv``'s ``platform`` is recorded. SRC: a recording
-  folder, or a folder of them.
+  convention. Export options with ``;`` or tab and a decimal comma are read too. SRC: the ``.zip``, the
+  unzipped folder, or a single CSV holding both sensors.
+* ``sensorlogger`` (Sensor Logger app by Kelvin Choi; its "Zipped CSV" export, zipped or not): per
+  recording a folder (or ``.zip``) with ``Gyroscope.csv`` and ``TotalAcceleration.csv`` (Android: raw
+  accelerometer, gravity included) or ``Accelerometer.csv`` + ``Gravity.csv`` (acceleration *without*
+  gravity plus the gravity vector; iOS logs only these two), each with columns ``time`` (UNIX ns, the
+  clock shared by all sensors), ``seconds_elapsed``, ``z``, ``y``, ``x`` in m/s^2 and rad/s;
+  ``Orientation.csv``'s ``qx, qy, qz, qw`` (a z-up, x-north world) becomes ``device/q_xyzw``. iOS values
+  follow Android's signs only with the app's "Standardise Units & Frames" setting on; without it iOS
+  acceleration and gravity are negated (``acc_sign: -1``). ``Metadata.csv``'s ``platform`` is recorded.
+  SRC: a recording folder or zip, or a folder of them.
 * ``getsensordata`` (GetSensorData, LOPSI / CAR-CSIC; the logs of the IPIN indoor-positioning
   competitions): one ``.txt`` per recording, ``%`` comment lines, then ``;``-separated lines
   ``ACCE;AppTimestamp(s);SensorTimestamp(s);Acc_X(m/s^2);Acc_Y(m/s^2);Acc_Z(m/s^2);Accuracy`` and
@@ -88,12 +88,17 @@ SL_TIME, SL_XYZ = "time", ("x", "y", "z")
 
 
 def _sensorlogger_discover(src: Path) -> list[tuple[str, Path]]:
+    if src.suffix.lower() == ".zip":
+        return [(safe_name(src.stem), src)]
     if src.is_file():
         src = src.parent
-    folders = [src] if (src / "Gyroscope.csv").is_file() else sorted(p.parent for p in src.rglob("Gyroscope.csv"))
-    if not folders:
-        raise LioError("no Sensor Logger recording (a folder with Gyroscope.csv) found", path=src)
-    return names_for_folders(src, folders)
+    if (src / "Gyroscope.csv").is_file():
+        return names_for_folders(src, [src])
+    folders = sorted(p.parent for p in src.rglob("Gyroscope.csv"))
+    zips = sorted(src.rglob("*.zip"))
+    if not folders and not zips:
+        raise LioError("no Sensor Logger recording (a folder with Gyroscope.csv, or its .zip) found", path=src)
+    return unique_names(names_for_folders(src, folders) + [(safe_name(z.stem), z) for z in zips])
 
 
 def _sl_stream(folder: Path, name: str, m: CsvMapping) -> tuple[np.ndarray, np.ndarray, Path]:
