@@ -190,6 +190,22 @@ def sniff_delimiter(line: str) -> str:
     return best if counts[best] else ","
 
 
+def _parse_header(first: list[str]) -> list[str] | None:
+    """Column names of a first row, or None when it is all numbers (no header)."""
+    return None if all(_is_number(c) for c in first if c) else first
+
+
+def read_names(path: Path, delimiter: str | None = None) -> list[str]:
+    """A CSV's column names from its first line only (``"0"``, ``"1"``... without a header); [] if unreadable."""
+    try:
+        with open(path, encoding="utf-8-sig", errors="replace") as fh:
+            line = next((s for s in fh if s.strip()), "")
+    except OSError:
+        return []
+    row = [c.strip() for c in next(stdcsv.reader([line], delimiter=delimiter or sniff_delimiter(line)), [])]
+    return _parse_header(row) or [str(k) for k in range(len(row))]
+
+
 def read_table(path: Path, delimiter: str | None = None) -> Table:
     """All cells of a CSV (quoted names, BOM, blank and ``#`` comment lines handled; a first line that
     is not all numbers is the header, even when it starts with ``#``)."""
@@ -203,25 +219,39 @@ def read_table(path: Path, delimiter: str | None = None) -> Table:
     if not numbered:
         raise LioError("empty file", path=path)
     delim = delimiter or sniff_delimiter(numbered[0][1])
-    parsed = [[c.strip() for c in row] for row in stdcsv.reader([s for _, s in numbered], delimiter=delim)]
+    parsed = list(stdcsv.reader([s for _, s in numbered], delimiter=delim))  # cells stripped per column later
     lines = [i for i, _ in numbered]
-    if all(_is_number(c) for c in parsed[0] if c):
+    names = _parse_header([c.strip() for c in parsed[0]])
+    if names is None:
         names = [str(k) for k in range(len(parsed[0]))]
     else:
-        names, parsed, lines = parsed[0], parsed[1:], lines[1:]
+        parsed, lines = parsed[1:], lines[1:]
     if not parsed:
         raise LioError("no data rows below the header", path=path)
     return Table(path, names, parsed, lines, decimal_comma=delim != ",")
 
 
-def _to_seconds(cells: list[str], unit: str) -> np.ndarray:
+def _to_seconds(cells: np.ndarray, unit: str) -> np.ndarray:
     """Timestamps in ``unit`` to seconds; integer ticks are converted exactly (no float rounding of ns)."""
     scale = TIME_SCALE[unit]
     try:
-        ticks = np.array([int(c) for c in cells], dtype=np.int64)
+        ticks = cells.astype(np.int64)
     except (ValueError, OverflowError):
-        return np.array([float(c) for c in cells]) / scale
+        return cells.astype(np.float64) / scale
     return (ticks // scale) + (ticks % scale) / scale
+
+
+def _numbers(table: Table, cells: np.ndarray, rows: np.ndarray, name: str, what: str, unit: str = "") -> np.ndarray:
+    """Text cells as float64 (or seconds, given a time ``unit``); :class:`LioError` naming the first bad line."""
+    if table.decimal_comma:
+        cells = np.char.replace(cells, ",", ".")
+    try:
+        return _to_seconds(cells, unit) if unit else cells.astype(np.float64)
+    except ValueError:
+        k = next(k for k, c in enumerate(cells) if not _is_number(c))
+        line = table.lines[rows[k]]
+        msg = f"line {line}: {cells[k][:20]!r} is not a number, expected {what}"
+        raise LioError(msg, path=table.path, field=name) from None
 
 
 def read_columns(
@@ -229,39 +259,27 @@ def read_columns(
 ) -> tuple[np.ndarray, np.ndarray]:
     """``(t_s, values (N, len(cols)))`` of one stream; rows whose cells of this stream are all empty are
     another stream's. An empty or non-numeric cell raises :class:`LioError` naming file, line and column."""
-    idx = [table.index(c, f"{what} column") for c in (time_col, *cols)]
     names = (time_col, *cols)
-    t_cells: list[str] = []
-    vals: list[list[float]] = []
-    for row, line in zip(table.rows, table.lines, strict=True):
-        cells = [row[i] if i < len(row) else "" for i in idx]
-        if not any(cells[1:]):
-            continue
-        for c, name in zip(cells, names, strict=True):
-            if not c:
-                raise LioError(f"line {line}: empty cell, expected a number ({what})", path=table.path, field=name)
-        try:
-            if table.decimal_comma:
-                cells = [c.replace(",", ".") for c in cells]
-            vals.append([float(c) for c in cells[1:]])
-        except ValueError:
-            bad = next(n for c, n in zip(cells[1:], cols, strict=True) if not _is_number(c))
-            raise LioError(f"line {line}: not a number, expected {what}", path=table.path, field=bad) from None
-        t_cells.append(cells[0])
-    if not vals:
+    idx = [table.index(c, f"{what} column") for c in names]
+    cells = [np.char.strip(np.array([r[i] if i < len(r) else "" for r in table.rows], dtype=str)) for i in idx]
+    present = np.stack([c != "" for c in cells], axis=1)
+    rows = np.nonzero(present[:, 1:].any(axis=1))[0]  # this stream's rows
+    if rows.size == 0:
         raise LioError(f"no {what} samples", path=table.path, field=cols[0])
-    try:
-        t = _to_seconds(t_cells, time_unit)
-    except ValueError:
-        raise LioError(f"not a number, expected time in {time_unit}", path=table.path, field=time_col) from None
-    out = np.asarray(vals, dtype=np.float64)
+    gaps = ~present[rows]
+    if gaps.any():
+        k, j = np.argwhere(gaps)[0]
+        line = table.lines[rows[k]]
+        raise LioError(f"line {line}: empty cell, expected a number ({what})", path=table.path, field=names[j])
+    t = _numbers(table, cells[0][rows], rows, time_col, f"time in {time_unit}", time_unit)
+    out = np.stack([_numbers(table, c[rows], rows, n, what) for c, n in zip(cells[1:], cols, strict=True)], axis=1)
     if not (np.all(np.isfinite(out)) and np.all(np.isfinite(t))):
         raise LioError(f"holds NaN or Inf ({what})", path=table.path, field=cols[0])
     return t, out
 
 
 class Tables:
-    """The CSV files of a recording (one file, or a folder's ``*.csv``), read once each on demand."""
+    """The CSV files of a recording (one file, or a folder's ``*.csv``), each read once when needed."""
 
     def __init__(self, src: Path, delimiter: str | None = None):
         self.src = Path(src)
@@ -270,6 +288,9 @@ class Tables:
             raise LioError("no .csv files in the folder", path=self.src)
         self.delimiter = delimiter
         self._cache: dict[Path, Table] = {}
+
+    def names(self, path: Path) -> list[str]:
+        return self._cache[path].names if path in self._cache else read_names(path, self.delimiter)
 
     def table(self, path: Path) -> Table:
         if path not in self._cache:
@@ -281,12 +302,12 @@ class Tables:
         if file is not None:
             path = self.src / file if self.src.is_dir() else self.src.with_name(file)
             return self.table(require_file(path))
-        have = [p for p in self.files if set(cols) <= set(self.table(p).names)]
+        have = [p for p in self.files if set(cols) <= set(self.names(p))]
         if len(have) == 1:
             return self.table(have[0])
         if len(self.files) == 1:
-            missing = next(c for c in cols if c not in self.table(self.files[0]).names)
-            self.table(self.files[0]).index(missing, f"{what} column")
+            table = self.table(self.files[0])
+            table.index(next(c for c in cols if c not in table.names), f"{what} column")
         if not have:
             raise LioError(f"no file has all {what} columns {list(cols)}", path=self.src, field=cols[0])
         names = ", ".join(p.name for p in have)

@@ -67,7 +67,7 @@ def _phyphox_read(src: Path, m: CsvMapping) -> RawRecording:
         ta = tables.find((PHYPHOX_TIME, *PHYPHOX_ACC), what="phyphox 'Acceleration with g'")
     except LioError:
         for p in tables.files:
-            if PHYPHOX_LINEAR_ACC[0] in tables.table(p).names and PHYPHOX_ACC[0] not in tables.table(p).names:
+            if PHYPHOX_LINEAR_ACC[0] in tables.names(p) and PHYPHOX_ACC[0] not in tables.names(p):
                 raise LioError(
                     "acceleration without g (phyphox 'Acceleration (without g)'): inertial odometry needs the "
                     "raw accelerometer; record with phyphox 'Acceleration with g'",
@@ -135,7 +135,7 @@ def _sensorlogger_read(src: Path, m: CsvMapping) -> RawRecording:
     if meta.is_file():
         table = read_table(meta)
         if "platform" in table.names and table.rows:
-            attrs["platform"] = table.rows[0][table.names.index("platform")]
+            attrs["platform"] = table.rows[0][table.names.index("platform")].strip()
     what = "Sensor Logger Orientation.csv"
     notes = f"Sensor Logger {folder.name}"
     return RawRecording(
