@@ -190,7 +190,9 @@ def device_orientation(
     return None, None, f"{what}: left out (rotates the mean specific force {tilts[0]:.0f} deg from +z: not z-up)"
 
 
-def with_gravity_check(seq: Sequence, *, path: Path | str, max_deg: float = MAX_GRAVITY_TILT_DEG) -> Sequence:
+def with_gravity_check(
+    seq: Sequence, *, path: Path | str, max_deg: float = MAX_GRAVITY_TILT_DEG, field: str = "orientation"
+) -> Sequence:
     """Record ``gravity_check_deg`` in the attributes; :class:`LioError` when the ground-truth
     orientation does not rotate the specific force to +z (a frame or quaternion-order error)."""
     tilt = gravity_tilt_deg(seq)
@@ -201,7 +203,7 @@ def with_gravity_check(seq: Sequence, *, path: Path | str, max_deg: float = MAX_
             f"ground-truth orientation rotates the mean specific force {tilt:.1f} deg away from +z "
             "(frame or quaternion-order mix-up?)",
             path=path,
-            field="orientation",
+            field=field,
         )
     attrs = dict(seq.attrs)
     attrs["gravity_check_deg"] = round(tilt, 3)

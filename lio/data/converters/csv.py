@@ -415,8 +415,7 @@ def assemble(name: str, raw: RawRecording, m: CsvMapping, imu_rate_hz: float, *,
     rot = axes_matrix(m.axes)
     for t, path, what in ((raw.t_acc_s, raw.acc_path, "accelerometer"), (raw.t_gyro_s, raw.gyro_path, "gyroscope")):
         check_rate(t, path=path, field=f"{what} time", unit=str(raw.attrs.get("time_unit_read", "s")))
-    raw.acc_m_s2 = m.acc_sign * raw.acc_m_s2 @ rot.T
-    raw.gyro_rad_s = raw.gyro_rad_s @ rot.T
+    raw = dataclasses.replace(raw, acc_m_s2=m.acc_sign * raw.acc_m_s2 @ rot.T, gyro_rad_s=raw.gyro_rad_s @ rot.T)
     t, gyro, acc, join_attrs = join_streams(raw)
     attrs = {**raw.attrs, **join_attrs, "axes": m.axes, "acc_sign": m.acc_sign}
     r_sb = Rotation.from_matrix(rot.T)  # R_wb = R_ws R_sb
@@ -443,13 +442,7 @@ def assemble(name: str, raw: RawRecording, m: CsvMapping, imu_rate_hz: float, *,
         path=raw.acc_path,
         **gt_kw,
     )
-    if raw.gt is None:
-        return seq
-    try:
-        return with_gravity_check(seq, path=raw.gt_path or raw.acc_path)
-    except LioError as exc:
-        msg = str(exc).split("orientation: ", 1)[-1]
-        raise LioError(msg, path=raw.gt_path, field=raw.gt_field) from None
+    return seq if raw.gt is None else with_gravity_check(seq, path=raw.gt_path or raw.acc_path, field=raw.gt_field)
 
 
 # --------------------------------------------------------------------------- converter interface
@@ -458,16 +451,16 @@ def assemble(name: str, raw: RawRecording, m: CsvMapping, imu_rate_hz: float, *,
 @contextmanager
 def unzipped(path: Path) -> Iterator[Path]:
     """A ``.zip`` export extracted into a temporary folder (its one top folder, if that is all it holds)."""
-    try:
-        with zipfile.ZipFile(path) as zf:
-            if sum(i.file_size for i in zf.infolist()) > MAX_ZIP_BYTES:
-                raise LioError(f"expands to more than {MAX_ZIP_BYTES / 2**30:.0f} GiB", path=path)
-            with tempfile.TemporaryDirectory(prefix="lio-unzip-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="lio-unzip-") as tmp:
+        try:
+            with zipfile.ZipFile(path) as zf:
+                if sum(i.file_size for i in zf.infolist()) > MAX_ZIP_BYTES:
+                    raise LioError(f"expands to more than {MAX_ZIP_BYTES / 2**30:.0f} GiB", path=path)
                 zf.extractall(tmp)  # member names are made safe (no absolute paths, no "..")
-                entries = [p for p in Path(tmp).iterdir() if not p.name.startswith(("__MACOSX", "."))]
-                yield entries[0] if len(entries) == 1 and entries[0].is_dir() else Path(tmp)
-    except (zipfile.BadZipFile, OSError) as exc:
-        raise LioError(f"not a readable zip file ({exc})", path=path) from None
+        except (zipfile.BadZipFile, OSError) as exc:
+            raise LioError(f"not a readable zip file ({exc})", path=path) from None
+        entries = [p for p in Path(tmp).iterdir() if not p.name.startswith(("__MACOSX", "."))]
+        yield entries[0] if len(entries) == 1 and entries[0].is_dir() else Path(tmp)
 
 
 def discover(src: Path, **options: Any) -> list[tuple[str, Path]]:

@@ -203,7 +203,7 @@ def load(
         path=path,
         **gt_kw,
     )
-    return seq if gt is None else with_gravity_check(seq, path=f"{path} {gt_topic}")
+    return seq if gt is None else with_gravity_check(seq, path=path, field=f"{gt_topic} orientation")
 
 
 def official_splits(src: Path, names: list[str]) -> dict[str, list[str]] | None:
