@@ -4,14 +4,14 @@ All three report the phone's sensor frame in Android's convention (x right, y up
 it; specific force: +9.8 m/s^2 on z lying face up; gyro rad/s, right-handed), which lio reads as the
 body frame unchanged (``axes`` can rotate it).
 
-* ``phyphox`` (RWTH Aachen; its "Export Data" as CSV, a zip of one ``<set>.csv`` per sensor, or one file):
-  ``"Time (s)"`` per file, ``"Acceleration x (m/s^2)"``... from the experiment *Acceleration with g*
-  (the raw accelerometer, gravity included), ``"Gyroscope x (rad/s)"``... from *Gyroscope*. The
-  experiment *Acceleration (without g)* writes ``"Linear Acceleration x (m/s^2)"``: gravity removed, which
-  an inertial filter cannot use, so it is refused with a hint. On iOS phyphox scales Core Motion's
+* ``phyphox`` (RWTH Aachen; its "Export Data" as CSV, a zip of one ``<set>.csv`` per sensor, or one
+  file): ``"Time (s)"`` per file, ``"Acceleration x (m/s^2)"``... from the experiment *Acceleration with
+  g* (the raw accelerometer, gravity included), ``"Gyroscope x (rad/s)"``... from *Gyroscope*. The
+  experiment *Acceleration (without g)* writes ``"Linear Acceleration x (m/s^2)"``: gravity removed,
+  which an inertial filter cannot use, so it is refused with a hint. On iOS phyphox scales Core Motion's
   readings by -9.81 m/s^2 per g, so iOS exports follow Android's signs too (its first iOS versions used
-  +9.81: ``acc_sign: -1`` for those). Export options with ``;`` or tab and a decimal comma are read too. SRC: the ``.zip``, the
-  unzipped folder, or a single CSV holding both sensors.
+  +9.81: ``acc_sign: -1`` for those). Export options with ``;`` or tab and a decimal comma are read too.
+  SRC: the ``.zip``, the unzipped folder, or a single CSV holding both sensors.
 * ``sensorlogger`` (Sensor Logger app by Kelvin Choi; its "Zipped CSV" export, zipped or not): per
   recording a folder (or ``.zip``) with ``Gyroscope.csv`` and ``TotalAcceleration.csv`` (Android: raw
   accelerometer, gravity included) or ``Accelerometer.csv`` + ``Gravity.csv`` (acceleration *without*
