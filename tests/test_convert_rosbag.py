@@ -148,7 +148,8 @@ def test_ground_truth_types_and_imu_orientation(tmp_path, sim, ros, msgtype):
     rel = Rotation.from_quat(seq.device_q_wb_xyzw).inv() * interpolate_rotations(
         sim.imu.t_s, sim.gt.t_s, sim.gt.q_wb_xyzw
     )
-    assert rel.magnitude().max() < 1e-6 and seq.attrs["device_orientation"].startswith("sensor_msgs/Imu orientation (as R_wb")
+    assert rel.magnitude().max() < 1e-6
+    assert seq.attrs["device_orientation"].startswith("sensor_msgs/Imu orientation (as R_wb")
     assert seq.attrs["gt_type"] == msgtype
 
 
