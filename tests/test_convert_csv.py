@@ -377,3 +377,35 @@ def test_zipped_exports(tmp_path, sim):
     bad.write_bytes(b"PK\x03\x04 not really a zip")
     with pytest.raises(LioError, match="not a readable zip"):
         converted(tmp_path, bad, "o4", preset="phyphox")
+
+
+def test_real_euroc_files_through_a_mapping(tmp_path):
+    """EuRoC's own CSVs (``#timestamp [ns]`` header, integer ns) read by a column mapping give the same IMU
+    and ground truth as the ``euroc`` converter, on the same grid points."""
+    from conftest import EUROC_DIR, need_real_data
+
+    need_real_data(EUROC_DIR)
+    mav0 = EUROC_DIR / "V2_01_easy" / "mav0"
+    rec = tmp_path / "V2_01_easy"
+    rec.mkdir()
+    (rec / "imu.csv").symlink_to((mav0 / "imu0" / "data.csv").resolve())
+    (rec / "gt.csv").symlink_to((mav0 / "state_groundtruth_estimate0" / "data.csv").resolve())
+    ax = [f"{k}_RS_S_{a} [{u}]" for k, u in (("w", "rad s^-1"), ("a", "m s^-2")) for a in "xyz"]
+    cfg = tmp_path / "euroc.yaml"
+    cfg.write_text(
+        "time_col: '#timestamp [ns]'\ntime_unit: ns\n"
+        f"gyro_cols: {ax[:3]}\nacc_cols: {ax[3:]}\n"
+        "gt_p_cols: ['p_RS_R_x [m]', 'p_RS_R_y [m]', 'p_RS_R_z [m]']\n"
+        "gt_q_cols: ['q_RS_x []', 'q_RS_y []', 'q_RS_z []', 'q_RS_w []']\n"
+    )
+    (seq,) = converted(tmp_path, rec, config=cfg)
+    ref = read_sequence(next(convert("euroc", mav0.parent, tmp_path / "ref", progress=False).glob("*.h5")))
+    k0 = int(np.argmin(np.abs(seq.imu.t_s - ref.imu.t_s[0])))  # the euroc converter crops to the truth's span
+    assert abs(seq.imu.t_s[k0] - ref.imu.t_s[0]) < 1e-6
+    n = min(len(ref.imu), len(seq.imu) - k0)
+    assert n > 0.95 * len(ref.imu)
+    # measured 2.1e-5 rad/s and 3.5e-4 m/s^2: the two grids differ by one float64 step of UNIX seconds (0.24 us)
+    assert np.abs(seq.imu.gyro_rad_s[k0 : k0 + n] - ref.imu.gyro_rad_s[:n]).max() < 1e-4
+    assert np.abs(seq.imu.acc_m_s2[k0 : k0 + n] - ref.imu.acc_m_s2[:n]).max() < 2e-3
+    assert np.allclose(seq.gt.p_w_m[: len(ref.gt)], ref.gt.p_w_m[: len(seq.gt)], atol=1e-9)
+    assert seq.attrs["gravity_check_deg"] < 5
