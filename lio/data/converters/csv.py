@@ -183,6 +183,12 @@ def _is_number(cell: str) -> bool:
     return True
 
 
+def _is_comment(line: str, first: bool) -> bool:
+    """A ``#`` line is a comment, except a first line with separators: a header such as ``#timestamp [ns],...``."""
+    s = line.lstrip()
+    return s.startswith("#") and not (first and any(d in s for d in (",", ";", "\t")))
+
+
 def sniff_delimiter(line: str) -> str:
     """The most frequent of ``,``, ``;`` and tab in a header line (``,`` if none)."""
     counts = {d: line.count(d) for d in (",", ";", "\t")}
@@ -199,7 +205,7 @@ def read_names(path: Path, delimiter: str | None = None) -> list[str]:
     """A CSV's column names from its first line only (``"0"``, ``"1"``... without a header); [] if unreadable."""
     try:
         with open(path, encoding="utf-8-sig", errors="replace") as fh:
-            line = next((s for s in fh if s.strip()), "")
+            line = next((s for s in fh if s.strip() and not _is_comment(s, True)), "")
     except OSError:
         return []
     row = [c.strip() for c in next(stdcsv.reader([line], delimiter=delimiter or sniff_delimiter(line)), [])]
@@ -207,17 +213,19 @@ def read_names(path: Path, delimiter: str | None = None) -> list[str]:
 
 
 def read_table(path: Path, delimiter: str | None = None) -> Table:
-    """All cells of a CSV (quoted names, BOM, blank and ``#`` comment lines handled; a first line that
-    is not all numbers is the header, even when it starts with ``#``)."""
+    """All cells of a CSV (quoted names, BOM, blank and ``#`` comment lines handled): a first line that is
+    not all numbers is the header (also ``#timestamp [ns],...``)."""
     require_file(path)
     try:
         text = path.read_text(encoding="utf-8-sig", errors="replace")
     except OSError as exc:
         raise LioError(f"cannot read ({exc.strerror})", path=path) from None
     numbered = [(i, s) for i, s in enumerate(text.splitlines(), start=1) if s.strip()]
-    numbered = [(i, s) for k, (i, s) in enumerate(numbered) if k == 0 or not s.lstrip().startswith("#")]
+    while numbered and _is_comment(numbered[0][1], True):
+        numbered.pop(0)
     if not numbered:
         raise LioError("empty file", path=path)
+    numbered = numbered[:1] + [(i, s) for i, s in numbered[1:] if not _is_comment(s, False)]
     delim = delimiter or sniff_delimiter(numbered[0][1])
     parsed = list(stdcsv.reader([s for _, s in numbered], delimiter=delim))  # cells stripped per column later
     lines = [i for i, _ in numbered]
