@@ -409,3 +409,17 @@ def test_real_euroc_files_through_a_mapping(tmp_path):
     assert np.abs(seq.imu.acc_m_s2[k0 : k0 + n] - ref.imu.acc_m_s2[:n]).max() < 2e-3
     assert np.allclose(seq.gt.p_w_m[: len(ref.gt)], ref.gt.p_w_m[: len(seq.gt)], atol=1e-9)
     assert seq.attrs["gravity_check_deg"] < 5
+
+
+def test_headerless_file_by_column_index(tmp_path, sim):
+    """Without a header row the columns are named by their 0-based index; integer us time."""
+    t_us = np.round(sim.imu.t_s * 1e6).astype(np.int64) + 10**12
+    path = tmp_path / "raw.txt.csv"
+    with open(path, "w") as fh:
+        fh.write("# logger v1, no header\n")
+        for i, t in enumerate(t_us):
+            v = [*sim.imu.gyro_rad_s[i], *sim.imu.acc_m_s2[i]]
+            fh.write(f"{t};" + ";".join(f"{x:.17g}".replace(".", ",") for x in v) + "\n")
+    (seq,) = converted(tmp_path, path, time_col="0", time_unit="us", gyro_cols="1,2,3", acc_cols="4,5,6")
+    assert np.allclose(seq.imu.t_s - 1e6, sim.imu.t_s, atol=1e-9)
+    assert np.abs(seq.imu.acc_m_s2 - sim.imu.acc_m_s2).max() < 1e-9

@@ -183,17 +183,25 @@ def _is_number(cell: str) -> bool:
     return True
 
 
-def _is_comment(line: str, first: bool) -> bool:
-    """A ``#`` line is a comment, except a first line with separators: a header such as ``#timestamp [ns],...``."""
-    s = line.lstrip()
-    return s.startswith("#") and not (first and any(d in s for d in (",", ";", "\t")))
+def _table_start(lines: list[str]) -> int:
+    """Index of a table's first line (its header or first row) among non-blank ``lines``: ``#`` lines are
+    comments, except the last one before the rows when it has as many cells as the row below it (a header
+    such as ``#timestamp [ns],...``)."""
+    for k, line in enumerate(lines):
+        if not line.lstrip().startswith("#"):
+            return k
+        below = lines[k + 1] if k + 1 < len(lines) else "#"
+        if not below.lstrip().startswith("#"):
+            d = sniff_delimiter(below)
+            if len(line.split(d)) == len(below.split(d)) > 1:
+                return k
+    return len(lines)
 
 
 def sniff_delimiter(line: str) -> str:
-    """The most frequent of ``,``, ``;`` and tab in a header line (``,`` if none)."""
-    counts = {d: line.count(d) for d in (",", ";", "\t")}
-    best = max(counts, key=lambda d: counts[d])
-    return best if counts[best] else ","
+    """``;`` if the line has one, else tab if it has one, else ``,`` (with ``;`` or tab a comma is a decimal
+    comma, as in phyphox's and spreadsheets' European exports)."""
+    return next((d for d in (";", "\t") if d in line), ",")
 
 
 def _parse_header(first: list[str]) -> list[str] | None:
@@ -203,11 +211,18 @@ def _parse_header(first: list[str]) -> list[str] | None:
 
 def read_names(path: Path, delimiter: str | None = None) -> list[str]:
     """A CSV's column names from its first line only (``"0"``, ``"1"``... without a header); [] if unreadable."""
+    head: list[str] = []
     try:
         with open(path, encoding="utf-8-sig", errors="replace") as fh:
-            line = next((s for s in fh if s.strip() and not _is_comment(s, True)), "")
+            for s in fh:
+                if s.strip():
+                    head.append(s)
+                    if not s.lstrip().startswith("#") or len(head) > 1000:
+                        break
     except OSError:
         return []
+    k = _table_start(head)
+    line = head[k] if k < len(head) else ""
     row = [c.strip() for c in next(stdcsv.reader([line], delimiter=delimiter or sniff_delimiter(line)), [])]
     return _parse_header(row) or [str(k) for k in range(len(row))]
 
@@ -221,11 +236,10 @@ def read_table(path: Path, delimiter: str | None = None) -> Table:
     except OSError as exc:
         raise LioError(f"cannot read ({exc.strerror})", path=path) from None
     numbered = [(i, s) for i, s in enumerate(text.splitlines(), start=1) if s.strip()]
-    while numbered and _is_comment(numbered[0][1], True):
-        numbered.pop(0)
+    numbered = numbered[_table_start([s for _, s in numbered[:1000]]) :]
     if not numbered:
         raise LioError("empty file", path=path)
-    numbered = numbered[:1] + [(i, s) for i, s in numbered[1:] if not _is_comment(s, False)]
+    numbered = numbered[:1] + [(i, s) for i, s in numbered[1:] if not s.lstrip().startswith("#")]
     delim = delimiter or sniff_delimiter(numbered[0][1])
     parsed = list(stdcsv.reader([s for _, s in numbered], delimiter=delim))  # cells stripped per column later
     lines = [i for i, _ in numbered]
