@@ -423,3 +423,14 @@ def test_headerless_file_by_column_index(tmp_path, sim):
     (seq,) = converted(tmp_path, path, time_col="0", time_unit="us", gyro_cols="1,2,3", acc_cols="4,5,6")
     assert np.allclose(seq.imu.t_s - 1e6, sim.imu.t_s, atol=1e-9)
     assert np.abs(seq.imu.acc_m_s2 - sim.imu.acc_m_s2).max() < 1e-9
+
+
+def test_folder_of_recordings(tmp_path, sim):
+    root = tmp_path / "walks"
+    for name in ("a", "b"):
+        (root / name).mkdir(parents=True)
+        export_csv(sim, root / name / "rec.csv")
+    seqs = converted(tmp_path, root, **CSV_MAPPING)
+    assert [s.name for s in seqs] == ["a", "b"]
+    for s in seqs:
+        assert_same_imu(s, sim)

@@ -43,6 +43,7 @@ from lio.data.converters._phone import (
     check_rate,
     device_orientation,
     safe_name,
+    unique_names,
     unit_quaternions,
     with_gravity_check,
 )
@@ -486,13 +487,18 @@ def unzipped(path: Path) -> Iterator[Path]:
 
 
 def discover(src: Path, **options: Any) -> list[tuple[str, Path]]:
-    """A file, folder or ``.zip`` is one recording under a column mapping; a preset finds its own recordings."""
+    """A file, folder or ``.zip`` is one recording under a column mapping (a folder without CSV files: each
+    sub-folder or zip in it is one); a preset finds its own recordings."""
     m = mapping_from(options)
     if m.preset is not None:
         from lio.data.converters.csv_presets import PRESETS
 
         return PRESETS[m.preset].discover(Path(src))
     src = Path(src)
+    if src.is_dir() and not any(src.glob("*.csv")):  # a folder of recordings: sub-folders and zips
+        items = [p for p in sorted(src.iterdir()) if (p.is_dir() and any(p.glob("*.csv"))) or p.suffix == ".zip"]
+        if items:
+            return unique_names([(safe_name(p.stem if p.is_file() else p.name), p) for p in items])
     return [(safe_name(src.stem if src.is_file() else src.name), src)]
 
 

@@ -11,7 +11,8 @@ body frame unchanged (``axes`` can rotate it).
   which an inertial filter cannot use, so it is refused with a hint. On iOS phyphox scales Core Motion's
   readings by -9.81 m/s^2 per g, so iOS exports follow Android's signs too (its first iOS versions used
   +9.81: ``acc_sign: -1`` for those). Export options with ``;`` or tab and a decimal comma are read too.
-  SRC: the ``.zip``, the unzipped folder, or a single CSV holding both sensors.
+  SRC: the ``.zip``, the unzipped folder, or a single CSV holding both sensors; both must come from one
+  experiment (each export's ``Time (s)`` starts at its own experiment's start).
 * ``sensorlogger`` (Sensor Logger app by Kelvin Choi; its "Zipped CSV" export, zipped or not): per
   recording a folder (or ``.zip``) with ``Gyroscope.csv`` and ``TotalAcceleration.csv`` (Android: raw
   accelerometer, gravity included) or ``Accelerometer.csv`` + ``Gravity.csv`` (acceleration *without*
