@@ -25,7 +25,13 @@ from typing import Any
 
 import numpy as np
 
-from lio.data.converters._phone import device_orientation, safe_name, unique_names, with_gravity_check
+from lio.data.converters._phone import (
+    device_orientation,
+    safe_name,
+    unique_names,
+    unit_quaternions,
+    with_gravity_check,
+)
 from lio.data.converters.common import build_sequence
 from lio.data.sequence import Sequence
 from lio.errors import LioError
@@ -49,6 +55,8 @@ def _is_bag(p: Path) -> bool:
 
 
 def discover(src: Path, imu_topic: str | None = None, gt_topic: str | None = None) -> list[tuple[str, Path]]:
+    """A bag (file or ROS 2 folder) or a folder of them, one sequence each; without ``imu_topic`` a
+    :class:`LioError` lists the first bag's IMU topics."""
     src = Path(src)
     if _is_bag(src):
         bags = [src]
@@ -89,7 +97,8 @@ def _topics(reader) -> dict[str, tuple[str, int]]:
 
 
 def _messages(reader, path: Path, topic: str, types: tuple[str, ...], option: str):
-    """``(receive_time_ns, message)`` of ``topic``; :class:`LioError` for a missing topic or another type."""
+    """``(receive_time_ns, msgtype, message)`` of ``topic``; :class:`LioError` for a missing topic, another
+    message type or a message that does not deserialize."""
     topics = _topics(reader)
     if topic not in topics:
         have = ", ".join(f"{t} ({ty})" for t, (ty, _) in topics.items())
@@ -161,7 +170,7 @@ def read_gt(reader, path: Path, topic: str) -> dict[str, Any]:
         q.append(_xyzw(rot))
     if len(t) < 2:
         raise LioError(f"{len(t)} messages, expected a trajectory", path=path, field=topic)
-    qa = np.asarray(q)
+    qa = unit_quaternions(np.asarray(q), path=path, field=f"{topic} orientation")
     v = Rotation.from_quat(qa).apply(np.asarray(v_body)) if v_body else None
     return {"t": np.asarray(t), "p": np.asarray(p), "q": qa, "v": v, "type": kind, "frames": frames}
 
