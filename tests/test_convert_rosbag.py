@@ -232,3 +232,11 @@ def test_folder_of_bags(tmp_path, sim):
     assert [s.name for s in seqs] == ["a", "b"]
     for s in seqs:
         assert_same(s, sim)
+
+
+def test_zero_ground_truth_quaternion_is_an_error(tmp_path, sim):
+    q = sim.gt.q_wb_xyzw.copy()
+    q[10] = 0.0
+    bag = export_rosbag(sim.replace(gt=GroundTruth(sim.gt.t_s, sim.gt.p_w_m, q)), tmp_path / "rec.bag", ros=1)
+    with pytest.raises(LioError, match=r"/ground_truth orientation: quaternion norm 0 at row 10"):
+        converted(tmp_path, bag, imu_topic="/imu", gt_topic="/ground_truth")
