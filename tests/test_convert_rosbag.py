@@ -16,8 +16,6 @@ from lio.data.simulator import simulate_sequence
 from lio.errors import LioError
 from lio.geometry import Rotation, interpolate_rotations
 
-pytest.importorskip("rosbags")
-
 
 @pytest.fixture(scope="module")
 def sim():
