@@ -8,7 +8,9 @@ Each format is a module in this package exposing:
 * ``load(name: str, path: Path, imu_rate_hz: float) -> Sequence`` — one sequence in
   canonical form (body frame, SI units, ``q_xyzw``, uniform IMU);
 * ``official_splits(src: Path, names: list[str]) -> dict[str, list[str]] | None`` — the
-  data set's own lists where they exist, else ``None`` (then a seeded 8:1:1 split).
+  data set's own lists where they exist, else ``None`` (then a seeded 8:1:1 split);
+* optionally ``OPTIONS: tuple[str, ...]`` — keyword options (``lio convert``'s format options,
+  e.g. ``imu_topic``) that its ``discover`` and ``load`` take as ``**options``.
 
 :func:`convert` drives any of them and writes the folder atomically. The resampler fills raw IMU
 gaps by linear interpolation; a gap of ``WARN_GAP_S`` (1 s) or more is a warning on stderr and a
@@ -41,6 +43,8 @@ FORMATS: dict[str, str] = {
     "euroc": "lio.data.converters.euroc",
     "tumvi": "lio.data.converters.tumvi",
     "pyshoe": "lio.data.converters.pyshoe",
+    "csv": "lio.data.converters.csv",
+    "rosbag": "lio.data.converters.rosbag",
 }
 
 
@@ -96,6 +100,16 @@ def check_gaps(seq: Sequence, max_gap_s: float) -> Sequence:
     return seq
 
 
+def format_options(mod: ModuleType, fmt: str, options: dict | None) -> dict:
+    """The options given (``None`` values dropped) that format ``fmt`` takes; :class:`LioError` for another."""
+    given = {k: v for k, v in (options or {}).items() if v is not None}
+    unknown = sorted(set(given) - set(getattr(mod, "OPTIONS", ())))
+    if unknown:
+        flag = "--" + unknown[0].replace("_", "-")
+        raise LioError(f"does not apply to format {fmt!r}", field=flag)
+    return given
+
+
 def convert(
     fmt: str,
     src: str | Path,
@@ -105,10 +119,13 @@ def convert(
     seed: int = 0,
     progress: bool = True,
     max_gap_s: float = MAX_GAP_S,
+    options: dict | None = None,
 ) -> Path:
     """Convert the data set at ``src`` (format ``fmt``) into canonical files in ``out_dir``; a raw
-    IMU gap longer than ``max_gap_s`` refuses it (module docstring)."""
+    IMU gap longer than ``max_gap_s`` refuses it (module docstring); ``options``: the format's own
+    keyword options (its ``OPTIONS``)."""
     mod = get_converter(fmt)
+    opts = format_options(mod, fmt, options)
     imu_rate_hz = check_rate_hz(imu_rate_hz, field="--rate")
     if not max_gap_s > 0:  # inf allowed: accept every gap
         raise LioError(f"must be a number of seconds > 0, got {max_gap_s:g}", field="--max-gap")
@@ -116,13 +133,13 @@ def convert(
     if not src.exists():
         raise LioError("no such file or folder", path=src)
     check_new_output_dir(Path(out_dir))
-    items = mod.discover(src)
+    items = mod.discover(src, **opts)
     if not items:
         raise LioError(f"no {fmt} sequences found", path=src)
 
     def sequences():
         for name, path in items:
-            yield check_gaps(mod.load(name, path, imu_rate_hz), max_gap_s)
+            yield check_gaps(mod.load(name, path, imu_rate_hz, **opts), max_gap_s)
 
     def splits_fn(names):
         official = mod.official_splits(src, names)
