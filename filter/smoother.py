@@ -100,6 +100,7 @@ from filter.frontend import (
     mask_runs,
     prepare_imu,
 )
+from filter.health import HealthConfig, residual_divergence, tilt_divergence, whitened_chi2
 from filter.noise import ImuNoise
 from filter.rest import RestDetection, initial_rest_samples
 from filter.sources import MeasurementSource
@@ -195,6 +196,8 @@ class SmootherConfig:
     """LM iterations per initialisation chunk."""
     zupt: ZuptConfig = field(default_factory=ZuptConfig)
     """Zero-velocity factors at stance keyframes (:mod:`filter.zupt`; the EKF's section and keys)."""
+    health: HealthConfig = field(default_factory=HealthConfig)
+    """Plausibility checks of the solution (:mod:`filter.health`; the EKF's section and keys)."""
 
     def __post_init__(self) -> None:
         if not 0.05 - 1e-9 <= self.keyframe_dt_s <= 0.2 + 1e-9:
@@ -627,11 +630,13 @@ class _GraphBuilder:
         imu = prep.imu
         self.acc_mid = 0.5 * (imu.acc_m_s2[1:] + imu.acc_m_s2[:-1])
 
-    def _params(self, inflation: float):
+    def _params(self, inflation: float, gyro_extra_rad2_s: float = 0.0):
+        """IMU parameters; ``gyro_extra_rad2_s`` is added to the gyro's density squared (saturation)."""
         gtsam = self.gtsam
         n = self.prep.imu.noise
         p = gtsam.PreintegrationCombinedParams.MakeSharedU(self.cfg.imu.gravity_m_s2)
-        p.setGyroscopeCovariance(np.eye(3) * n.gyro_noise_density_rad_s_sqrthz**2 * inflation)
+        q_g = n.gyro_noise_density_rad_s_sqrthz**2 * inflation + gyro_extra_rad2_s
+        p.setGyroscopeCovariance(np.eye(3) * q_g)
         p.setAccelerometerCovariance(np.eye(3) * n.acc_noise_density_m_s2_sqrthz**2 * inflation)
         p.setIntegrationCovariance(np.eye(3) * self.cfg.integration_sigma**2)
         p.setBiasOmegaCovariance(np.eye(3) * n.gyro_bias_rw_rad_s2_sqrthz**2)
@@ -642,15 +647,18 @@ class _GraphBuilder:
         """Preintegrated measurements over keyframe interval k -> k+1 (None if the chain is broken),
         linearised about ``bias`` (a ``ConstantBias``; default the initial estimate ``bias_hat``). Step n
         gets the rate ``phi_n / dt + b_g`` (strapdown's rotation vector about ``b_g``: gtsam integrates
-        ``Exp((rate - b_g) dt) = Exp(phi_n)``) and the midpoint specific force."""
+        ``Exp((rate - b_g) dt) = Exp(phi_n)``) and the midpoint specific force. An interval with
+        saturated gyro samples spreads their added attitude variance over its length."""
         kind = self.prep.interval_kind[k]
         if kind == 2:
             return None
-        pim = self.gtsam.PreintegratedCombinedMeasurements(
-            self.params_gap if kind == 1 else self.params, self.bias_hat if bias is None else bias
-        )
         a, b = self.prep.kf[k], self.prep.kf[k + 1]
         imu, dt = self.prep.imu, self.prep.imu.dt_s
+        params = self.params_gap if kind == 1 else self.params
+        extra = 0.0 if imu.gyro_var_extra_rad2 is None else float(imu.gyro_var_extra_rad2[a:b].sum())
+        if extra > 0.0:
+            params = self._params(self.cfg.gap_noise_inflation if kind == 1 else 1.0, extra / ((b - a) * dt))
+        pim = self.gtsam.PreintegratedCombinedMeasurements(params, self.bias_hat if bias is None else bias)
         b_g = np.asarray((self.bias_hat if bias is None else bias).gyroscope())
         phi, _ = step_rotvecs(imu.omega_int[a:b], imu.gyro_rad_s[a : b + 1], dt, b_g, jacobian=False)
         rate = phi / dt + b_g
@@ -1245,6 +1253,25 @@ def _run_fixed_lag(
     )
 
 
+def _implausible(res: SmootherResult, prep: _Prepared, meas: _Measurements, cfg: SmootherConfig) -> str | None:
+    """:mod:`filter.health`'s checks of the solution: tilt at rest-like samples, and the network factors'
+    residuals ``Rz(psi_i)^T (p_j - p_i) / T - z`` whitened by their (scaled) covariance."""
+    imu = prep.imu
+    why = tilt_divergence(
+        res.t_s, res.q_wb_xyzw, imu.t_s, imu.gyro_rad_s, imu.acc_m_s2, cfg.health, cfg.imu.gravity_m_s2
+    )
+    if why or meas.z.shape[0] == 0:
+        return why
+    R_kf = Rotation.from_quat(res.q_wb_xyzw).as_matrix()
+    r = np.stack(
+        [
+            network_error_and_jacobians(R_kf[i], res.p_w_m[i], R_kf[j], res.p_w_m[j], z, T, want_jacobians=False)[0]
+            for i, j, z, T in zip(meas.i, meas.j, meas.z, meas.T, strict=True)
+        ]
+    )
+    return residual_divergence(res.t_s[meas.j], whitened_chi2(r, meas.cov), cfg.health)
+
+
 def _sigmas_from_cov(R: np.ndarray, cov6: np.ndarray) -> tuple[np.ndarray, float]:
     """World-axis position sigmas and yaw sigma from a Pose3 marginal (body tangent [rot, trans])."""
     P = R @ cov6[3:, 3:] @ R.T
@@ -1318,6 +1345,9 @@ def run_smoother(
         res = _run_fixed_lag(prep, cfg, meas, counters, timings, progress, init)
     if src_status:
         res.status = src_status
+    elif res.ok:
+        why = _implausible(res, prep, meas, cfg)
+        res.status = f"diverged {why}" if why else res.status
     res.warnings = list(prep.warnings) + res.warnings
     res.timings_s["total_s"] = time.perf_counter() - t_start
     return res
