@@ -213,8 +213,9 @@ def atomic_output_dir(out_dir: str | Path, *, replace_existing: bool = False) ->
             os.close(fd)
 
 
-def check_free_space(folder: str | Path, nbytes: float, what: str) -> None:
-    """:class:`LioError` if the file system of ``folder`` has less than ``nbytes`` free for ``what``."""
+def check_free_space(folder: str | Path, nbytes: float, what: str, *, path: str | Path | None = None) -> None:
+    """:class:`LioError` (naming ``path``, default ``folder``) if the file system of ``folder`` has less than
+    ``nbytes`` free for ``what``."""
     try:
         free = shutil.disk_usage(folder).free
     except OSError:
@@ -222,7 +223,7 @@ def check_free_space(folder: str | Path, nbytes: float, what: str) -> None:
     if free < nbytes:
         raise LioError(
             f"not enough free space for {what}: about {nbytes / 1e6:.0f} MB needed, {free / 1e6:.0f} MB free",
-            path=folder,
+            path=folder if path is None else path,
         )
 
 

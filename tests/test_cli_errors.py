@@ -558,25 +558,24 @@ def test_huge_simulate_duration_is_refused_up_front(capsys, tmp_path, monkeypatc
 
 
 def test_full_disk_during_convert(small, capsys, tmp_path, monkeypatch):
-    """ENOSPC while writing the second sequence: one line naming it, the partial folder removed; a disk
-    already too full is refused before writing."""
-    import lio.data.converters as converters
-
+    """ENOSPC while writing the second sequence's file: one line naming it, the partial folder removed; a
+    disk already too full is refused before writing."""
     written = []
+    real_write_bytes = Path.write_bytes
 
-    def disk_fills_up(seq, path):
+    def disk_fills_up(self, data):
         if written:
-            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
-        written.append(path)
-        return write_sequence(seq, path)
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        written.append(self)
+        return real_write_bytes(self, data)
 
     out = tmp_path / "out"
     with monkeypatch.context() as m:
-        m.setattr(converters, "write_sequence", disk_fills_up)
+        m.setattr(Path, "write_bytes", disk_fills_up)  # the one write of each .h5 (lio.data.sequence)
         args = ["convert", "euroc", small / "euroc", out]
-        _one_error_line(capsys, args, ["B.h5", "No space left on device"], gone=out)
-    assert len(written) == 1 and not written[0].exists()
+        _one_error_line(capsys, args, [str(out), "B.h5", "No space left on device"], gone=out)
+    assert len(written) == 1 and written[0].name.startswith(".A.h5.") and not written[0].exists()
 
     usage = shutil.disk_usage(tmp_path)
     monkeypatch.setattr(shutil, "disk_usage", lambda p: usage._replace(free=50_000))
-    _one_error_line(capsys, ["convert", "euroc", small / "euroc", out], ["not enough free space", "A.h5"], gone=out)
+    _one_error_line(capsys, args, [str(out), "not enough free space", "A.h5"], gone=out)

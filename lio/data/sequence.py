@@ -270,34 +270,39 @@ def _dataset(group, name: str, data: np.ndarray) -> None:
 
 
 def write_sequence(seq: Sequence, path: str | Path) -> Path:
-    """Validate and write ``seq`` to ``path`` atomically (temp file + rename)."""
+    """Validate and write ``seq`` to ``path`` atomically (temp file + rename). HDF5 writes into memory and
+    the file is one plain write: a full disk is an ``OSError``, not a crash inside the HDF5 library."""
+    import io
+
     import h5py
 
     path = Path(path)
     seq = validate(seq, path)
+    buf = io.BytesIO()
+    with h5py.File(buf, "w") as f:
+        f.attrs["name"] = seq.name
+        f.attrs["source"] = _storable_text(seq.source)
+        f.attrs["format_version"] = FORMAT_VERSION
+        f.attrs["imu_rate_hz"] = float(seq.imu_rate_hz)
+        f.attrs["notes"] = _storable_text(seq.notes)
+        for key, value in seq.attrs.items():
+            f.attrs[key] = _attr_value(value)
+        g = f.create_group("imu")
+        g.attrs["imu_rate_hz"] = float(seq.imu_rate_hz)
+        _dataset(g, "t", seq.imu.t_s)
+        _dataset(g, "gyro", seq.imu.gyro_rad_s)
+        _dataset(g, "acc", seq.imu.acc_m_s2)
+        if seq.gt is not None:
+            g = f.create_group("gt")
+            _dataset(g, "t", seq.gt.t_s)
+            _dataset(g, "p", seq.gt.p_w_m)
+            _dataset(g, "q_xyzw", seq.gt.q_wb_xyzw)
+            if seq.gt.v_w_m_s is not None:
+                _dataset(g, "v", seq.gt.v_w_m_s)
+        if seq.device_q_wb_xyzw is not None:
+            _dataset(f.create_group("device"), "q_xyzw", seq.device_q_wb_xyzw)
     with atomic_path(path) as tmp:
-        with h5py.File(tmp, "w") as f:
-            f.attrs["name"] = seq.name
-            f.attrs["source"] = _storable_text(seq.source)
-            f.attrs["format_version"] = FORMAT_VERSION
-            f.attrs["imu_rate_hz"] = float(seq.imu_rate_hz)
-            f.attrs["notes"] = _storable_text(seq.notes)
-            for key, value in seq.attrs.items():
-                f.attrs[key] = _attr_value(value)
-            g = f.create_group("imu")
-            g.attrs["imu_rate_hz"] = float(seq.imu_rate_hz)
-            _dataset(g, "t", seq.imu.t_s)
-            _dataset(g, "gyro", seq.imu.gyro_rad_s)
-            _dataset(g, "acc", seq.imu.acc_m_s2)
-            if seq.gt is not None:
-                g = f.create_group("gt")
-                _dataset(g, "t", seq.gt.t_s)
-                _dataset(g, "p", seq.gt.p_w_m)
-                _dataset(g, "q_xyzw", seq.gt.q_wb_xyzw)
-                if seq.gt.v_w_m_s is not None:
-                    _dataset(g, "v", seq.gt.v_w_m_s)
-            if seq.device_q_wb_xyzw is not None:
-                _dataset(f.create_group("device"), "q_xyzw", seq.device_q_wb_xyzw)
+        tmp.write_bytes(buf.getbuffer())
     return path
 
 

@@ -80,7 +80,7 @@ def write_dataset(
         for seq in tqdm(sequences, total=total, desc=desc, unit="seq", disable=not progress):
             if seq.name in names:
                 raise LioError(f"two sequences map to the same name {seq.name!r}", path=out_dir)
-            check_free_space(tmp, 1.1 * _nbytes(seq) + 1e6, f"{seq.name}.h5")
+            check_free_space(tmp, 1.1 * _nbytes(seq) + 1e6, f"{seq.name}.h5", path=out_dir)
             try:
                 write_sequence(seq, tmp / f"{seq.name}.h5")
             except LioError as exc:  # name the sequence, not the hidden temporary file
