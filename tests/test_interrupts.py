@@ -19,7 +19,7 @@ from lio.errors import LioError
 from lio.evaluation import WorkerPool
 from lio.outputs import atomic_output_dir, remove_stale_partials
 
-pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
+pytestmark = pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="POSIX signals, processes seen in /proc")
 
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
