@@ -127,7 +127,7 @@ class WorkerPool:
         pool, self._pool = self._pool, None
         if pool is None:
             return
-        if kill:
+        if kill:  # the executor has no public way to kill its workers (before Python 3.14)
             procs = list((getattr(pool, "_processes", None) or {}).values())
             for proc in procs:
                 proc.kill()
