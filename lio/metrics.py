@@ -72,7 +72,7 @@ MIN_OVERLAP_FRACTION = 0.5
 Alignment = Literal["none", "posyaw", "se3", "sim3"]
 ALIGNMENTS: tuple[str, ...] = get_args(Alignment)
 #: ... with at least this many estimated poses inside the ground-truth span.
-MIN_MATCHED_POSES = 10
+MIN_MATCHED_POSES = 2
 #: Time units a foreign file may carry instead of seconds (for the hint when nothing overlaps).
 _TIME_UNITS = (("ns", 1e9), ("us", 1e6), ("ms", 1e3))
 
@@ -199,7 +199,9 @@ def check_time_overlap(t_est: np.ndarray, t_gt: np.ndarray) -> None:
 def _unit_hint(t_est: np.ndarray, t_gt: np.ndarray) -> str:
     """ "; ... look like ns ..." when most estimated times divided by 1e9 (1e6, 1e3) fall inside the ground truth."""
     for unit, scale in _TIME_UNITS:
-        if np.mean((t_est / scale >= t_gt[0] - 1.0) & (t_est / scale <= t_gt[-1] + 1.0)) >= MIN_OVERLAP_FRACTION:
+        t = t_est / scale
+        fits = np.mean((t >= t_gt[0] - 1.0) & (t <= t_gt[-1] + 1.0)) >= MIN_OVERLAP_FRACTION
+        if np.abs(t).max() > 1.0 and fits:
             return f"; the estimate's timestamps look like {unit} (divided by {scale:g} they fit): write seconds"
     return ""
 

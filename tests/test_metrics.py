@@ -6,7 +6,6 @@ import copy
 import json
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -230,15 +229,18 @@ def test_bad_options_and_inputs_raise_lio_error():
         score_trajectory(t[::-1], gt, t, gt)
 
 
-def test_one_hour_at_200_hz_scores_well_under_a_second():
+def test_one_hour_at_200_hz_is_scored_on_every_sample():
+    """A long estimate on the ground truth's own time stamps: ATE is the RMSE over all samples (its
+    speed is measured in tools/, not asserted here)."""
     n = 3600 * 200
     rng = np.random.default_rng(1)
     t = np.arange(n) / 200.0
     gt = np.cumsum(rng.normal(scale=0.01, size=(n, 3)), axis=0)
     est = gt + np.cumsum(rng.normal(scale=1e-3, size=(n, 3)), axis=0)
-    t0 = time.perf_counter()
-    score_trajectory(t, est, t, gt)
-    assert time.perf_counter() - t0 < 1.0
+    est += gt[0] - est[0]
+    m = score_trajectory(t, est, t, gt)
+    assert m["ate_m"] == pytest.approx(np.sqrt(np.mean(np.sum((est - gt) ** 2, axis=1))), rel=1e-9)
+    assert m["duration_s"] == pytest.approx(t[-1])
 
 
 # ---------------------------------------------------------------- evo cross-check

@@ -55,8 +55,12 @@ def test_methods_are_the_registry():
     from lio.estimators import ESTIMATORS
     from lio.pipeline import METHODS, NETWORK_METHODS
 
-    assert METHODS == ("network", "network_rts", "ekf", "smoother", "smoother_fixed_lag") == tuple(ESTIMATORS)
-    assert NETWORK_METHODS == ("network", "network_rts")
+    assert (
+        METHODS
+        == ("network", "network_rts", "ekf", "network_ekf_att", "smoother", "smoother_fixed_lag")
+        == tuple(ESTIMATORS)
+    )
+    assert NETWORK_METHODS == ("network", "network_rts", "network_ekf_att")
     assert all(ESTIMATORS[m].name == m for m in METHODS)
 
 
