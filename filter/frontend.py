@@ -3,7 +3,8 @@
 IMU stream (:func:`prepare_imu`)
 --------------------------------
 The recording is put on its rate grid ``t_k = t_0 + k / imu_rate_hz``. A grid sample is *bad* when it
-is missing from the time stamps, non-finite, or inside one of the canonical ``imu_gaps_s`` intervals
+is missing from the time stamps, non-finite, beyond any sensor's range (:data:`MAX_GYRO_RAD_S`,
+:data:`MAX_ACC_M_S2`: a corrupt value), or inside one of the canonical ``imu_gaps_s`` intervals
 (written by converters that resampled across a gap). Runs of at most ``max_interp_samples`` bad
 samples are linearly interpolated (counted); longer runs, and bad runs at either end, are *gaps*: no
 estimator integrates invented IMU across them (the EKF bridges them with a constant-velocity model,
@@ -245,6 +246,11 @@ def _split_bad_runs(bad: np.ndarray, max_interp: int) -> tuple[np.ndarray, int, 
     return gap, n_interp, n_gaps
 
 
+#: Readings beyond any inertial sensor's range (MEMS gyros reach +-4000 deg/s = 70 rad/s, accelerometers
+#: for navigation +-32 g; impact sensors more) are corrupt samples: bad, like a non-finite one.
+MAX_GYRO_RAD_S = 200.0
+MAX_ACC_M_S2 = 5000.0
+
 #: The smallest full-scale range of MEMS gyros (+-125 deg/s): lower plateaus are not clipping.
 MIN_GYRO_RANGE_RAD_S = 125.0 * _DEG
 
@@ -291,6 +297,9 @@ def prepare_imu(seq: Sequence, cfg: ImuConfig = ImuConfig()) -> ImuStream:
     n = tg.shape[0]
     given_bad = ~(np.isfinite(gyro[idx]).all(axis=1) & np.isfinite(acc[idx]).all(axis=1))
     bad = ~(np.isfinite(gyro).all(axis=1) & np.isfinite(acc).all(axis=1))
+    with np.errstate(invalid="ignore"):
+        implausible = ~bad & ((np.abs(gyro) > MAX_GYRO_RAD_S).any(axis=1) | (np.abs(acc) > MAX_ACC_M_S2).any(axis=1))
+    bad |= implausible
     n_flagged = 0
     for a, b in parse_imu_gaps(seq.attrs):
         inside = (tg > a + 1e-9) & (tg < b - 1e-9)
@@ -314,6 +323,7 @@ def prepare_imu(seq: Sequence, cfg: ImuConfig = ImuConfig()) -> ImuStream:
         "imu_samples": n,
         "imu_gyro_saturated": int(np.count_nonzero(saturated)),
         "imu_nonfinite": int(np.count_nonzero(given_bad)),
+        "imu_implausible": int(np.count_nonzero(implausible)),
         "imu_missing": n - idx.shape[0],
         "imu_flagged_gap": n_flagged,
         "imu_interpolated": n_interp,

@@ -66,3 +66,30 @@ def test_ekf_with_an_unmodelled_gyro_bias_reports_divergence():
     st = RunStatus.from_text(r.status)
     assert st.status is Status.DIVERGED and "attitude" in st.detail, r.status
     assert r.t_s[-1] > seq.imu.t_s[-1] - 1.0  # the whole run is returned, marked
+
+
+def test_a_corrupt_sample_is_a_bad_sample_not_a_silent_error():
+    """One gyro reading of 1e30 rad/s (issue: it passed validation and the smoother said "ok" at 85x
+    the error) is flagged like a non-finite sample and interpolated: both estimators give the clean
+    run's result."""
+    from filter.smoother import SmootherConfig, run_smoother
+    from filter.sources import OracleSource
+    from lio.metrics import score_trajectory
+
+    seq = simulate_sequence("walk", 30.0, seed=3, imu_grade="consumer")
+    gyro = seq.imu.gyro_rad_s.copy()
+    gyro[2000, 1] = 1e30
+    bad = dataclasses.replace(seq, imu=dataclasses.replace(seq.imu, gyro_rad_s=gyro))
+
+    def src():
+        return OracleSource(seq.gt.t_s, seq.gt.p_w_m, seq.gt.q_wb_xyzw, 0.1, seed=0)
+
+    for run in (
+        lambda s: run_ekf(s, src(), EkfConfig(meas_cov_scale=1.0)),
+        lambda s: run_smoother(s, src(), SmootherConfig()),
+    ):
+        clean, r = run(seq), run(bad)
+        assert r.counters["imu_implausible"] == 1 and clean.counters["imu_implausible"] == 0
+        a_clean = score_trajectory(clean.t_s, clean.p_w_m, seq.gt.t_s, seq.gt.p_w_m)["ate_m"]
+        a_bad = score_trajectory(r.t_s, r.p_w_m, seq.gt.t_s, seq.gt.p_w_m)["ate_m"]
+        assert RunStatus.from_text(r.status).usable and abs(a_bad - a_clean) < 0.05 * a_clean + 0.01
