@@ -26,6 +26,7 @@ from typing import Annotated, Any, Literal
 import lightning as L
 import numpy as np
 import torch
+from lightning.pytorch.callbacks import ModelCheckpoint
 from pydantic import Field
 
 from lio.calibration import calibrate_cov, closed_form_scale, gaussian_nll
@@ -191,14 +192,35 @@ class VelocityModule(L.LightningModule):
         w = np.asarray(lengths) / max(sum(lengths), 1e-9)
         self.log("val_ate_m", float(np.dot(w, ates)), prog_bar=True, sync_dist=True)
 
+    def on_train_epoch_end(self) -> None:
+        """Step ReduceLROnPlateau on this epoch's validation metric, here rather than in Lightning.
+
+        Lightning steps epoch schedulers after the epoch-end checkpoint is written and skips the step
+        in an epoch it resumed into, so a resumed run reduced the lr one epoch late. Stepped here
+        (after the callbacks' hooks, before the checkpoints'), every epoch steps once and the
+        epoch-end ``last.ckpt`` holds the stepped scheduler."""
+        metric = self.trainer.callback_metrics.get(self.cfg.monitor)
+        if metric is None:  # no validation ran (limit_val_batches=0 and the like): nothing to compare
+            return
+        sched = self.lr_schedulers()
+        assert isinstance(sched, torch.optim.lr_scheduler.ReduceLROnPlateau)
+        sched.step(float(metric))
+
+    def lr_scheduler_step(self, scheduler: Any, metric: Any) -> None:
+        """Lightning's scheduler step: done in :meth:`on_train_epoch_end` instead."""
+
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        """Record what the windows were cut from (the export metadata and ``lio filter`` check it)."""
+        """Record what the windows were cut from (the export metadata and ``lio filter`` check it), and
+        flush the loggers so that ``metrics.csv`` holds every row up to a resume point."""
         try:
             ds = getattr(self.trainer.datamodule, "train_ds", None)  # type: ignore[attr-defined]
+            loggers = self.trainer.loggers
         except RuntimeError:  # not attached to a Trainer
-            ds = None
+            ds, loggers = None, []
         if ds is not None:
             checkpoint["lio_data"] = {"imu_rate_hz": float(ds.imu_rate_hz), "window_samples": int(ds.window_samples)}
+        for logger in loggers:
+            logger.save()
 
     def configure_optimizers(self):
         o = self.cfg.optim
@@ -213,15 +235,41 @@ class VelocityModule(L.LightningModule):
 
 
 class StopBelowLr(L.Callback):
-    """End training when every parameter group's learning rate is below ``min_lr`` (the paper's rule)."""
+    """End training when every parameter group's learning rate is below ``min_lr`` (the paper's rule).
+
+    The decision is checkpointed: a run resumed from the checkpoint of the epoch that stopped it
+    stops too."""
 
     def __init__(self, min_lr: float) -> None:
         self.min_lr = float(min_lr)
+        self.stopped = False
+
+    def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if self.stopped:
+            trainer.should_stop = True
 
     def on_train_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         lrs = [g["lr"] for opt in trainer.optimizers for g in opt.param_groups]
         if lrs and max(lrs) < self.min_lr:
-            trainer.should_stop = True
+            trainer.should_stop = self.stopped = True
+
+    def state_dict(self) -> dict[str, bool]:
+        return {"stopped": self.stopped}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.stopped = bool(state_dict.get("stopped", False))
+
+
+class StepCheckpoint(ModelCheckpoint):
+    """``last.ckpt`` every N optimizer steps, except on an epoch's last batch: a checkpoint there
+    precedes the epoch's validation, which Lightning would skip on resume. The epoch-end checkpoint
+    (after validation and the lr step) takes its place."""
+
+    def on_train_batch_end(
+        self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any, batch_idx: int
+    ) -> None:
+        if batch_idx + 1 < trainer.num_training_batches:
+            super().on_train_batch_end(trainer, pl_module, outputs, batch, batch_idx)
 
 
 def prepare_run_dir(out: Path, resume: bool, model: dict | None = None) -> Path | None:
@@ -308,7 +356,7 @@ def _fit(
     callbacks: list[L.Callback] | None,
     log_every_n_steps: int,
 ) -> dict[str, Any]:
-    from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
+    from lightning.pytorch.callbacks import LearningRateMonitor
     from lightning.pytorch.loggers import CSVLogger
 
     if cfg.trainer.threads is not None:
@@ -328,7 +376,7 @@ def _fit(
         save_top_k=1,
         enable_version_counter=False,
     )
-    last = ModelCheckpoint(
+    last = StepCheckpoint(
         dirpath=ckpt_dir,
         filename="last",
         every_n_train_steps=cfg.optim.checkpoint_every_n_steps,
