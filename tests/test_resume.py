@@ -1,0 +1,153 @@
+"""``lio train --resume`` reproduces the uninterrupted run: the final weights (rtol 1e-5) and the
+learning-rate schedule, from any ``last.ckpt`` the run writes and after a real SIGKILL."""
+
+from __future__ import annotations
+
+import csv
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import lightning as L
+import pytest
+import torch
+import yaml
+
+from lio.data.simulator import simulate_dataset
+from network.train import TrainConfig, load_train_config, train
+
+REPO = Path(__file__).resolve().parents[1]
+
+# 11 batches an epoch, a step checkpoint every 4 steps; lr 1e-2 with patience 0 makes the plateau
+# scheduler cut the lr twice in 6 epochs, so a skipped or late scheduler step changes the weights
+TINY = {
+    "model": {"name": "ionext", "options": {"widths": [8, 16, 32, 64], "depths": [1, 1, 1, 1], "fused": False}},
+    "data": {"num_workers": 0, "stride_samples": 20, "val_stride_samples": 20},
+    "optim": {
+        "batch_size": 16,
+        "lr": 1.0e-2,
+        "max_epochs": 6,
+        "nll_start_epoch": 1,
+        "plateau_patience": 0,
+        "checkpoint_every_n_steps": 4,
+    },
+    "trainer": {"accelerator": "cpu", "threads": 1},
+}
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory) -> tuple[Path, TrainConfig, Path]:
+    """A simulated 4 x 10 s data set, the tiny config, and its uninterrupted run."""
+    root = tmp_path_factory.mktemp("resume")
+    simulate_dataset(root / "data", n_sequences=4, duration_s=10.0, seed=3, progress=False)
+    (root / "tiny.yaml").write_text(yaml.safe_dump(TINY))
+    cfg = load_train_config(root / "tiny.yaml", data=root / "data")
+    snaps = root / "snapshots"
+    snaps.mkdir()
+    train(cfg, root / "full", progress=False, callbacks=[_CopyLastCheckpoint(root / "full", snaps)])
+    return root, cfg, root / "full"
+
+
+class _CopyLastCheckpoint(L.Callback):
+    """Copies every new ``last.ckpt`` into ``dest`` (checked at the hooks that follow a save)."""
+
+    def __init__(self, run: Path, dest: Path) -> None:
+        self.path, self.dest, self.seen = run / "checkpoints" / "last.ckpt", dest, None
+
+    def _copy(self, *args) -> None:
+        if self.path.is_file() and (key := (self.path.stat().st_ino, self.path.stat().st_mtime_ns)) != self.seen:
+            self.seen = key
+            shutil.copy(self.path, self.dest / f"{len(list(self.dest.iterdir())):03d}.ckpt")
+
+    on_train_batch_start = on_train_epoch_start = on_train_epoch_end = on_train_end = _copy
+
+
+def _checkpoint(run: Path) -> dict:
+    return torch.load(run / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
+
+
+def _assert_same_weights(a: dict, b: dict) -> None:
+    assert a["global_step"] == b["global_step"] and a["epoch"] == b["epoch"]
+    for k, v in a["state_dict"].items():
+        torch.testing.assert_close(b["state_dict"][k], v, rtol=1e-5, atol=1e-7, msg=k)
+    sa, sb = a["lr_schedulers"][0], b["lr_schedulers"][0]
+    assert (sb["last_epoch"], sb["_last_lr"], sb["num_bad_epochs"]) == (
+        sa["last_epoch"],
+        sa["_last_lr"],
+        sa["num_bad_epochs"],
+    )
+
+
+def _logged(run: Path, column: str, key: str) -> dict[int, float]:
+    """``column`` by ``key`` (step or epoch) over every session's metrics.csv; sessions must agree."""
+    out: dict[int, float] = {}
+    for f in sorted((run / "logs").glob("version_*/metrics.csv")):
+        for row in csv.DictReader(f.open()):
+            if row.get(column):
+                k, v = int(row[key]), float(row[column])
+                assert out.setdefault(k, v) == pytest.approx(v, rel=1e-5), (f, k)
+    return out
+
+
+def _lr_schedule(run: Path) -> dict[int, float]:
+    return _logged(run, "lr-Adam", "step")
+
+
+@pytest.mark.slow
+def test_resume_from_every_last_checkpoint_gives_the_uninterrupted_run(setup, tmp_path):
+    root, cfg, full = setup
+    want = _checkpoint(full)
+    assert sorted(set(_lr_schedule(full).values())) == [1e-4, 1e-3, 1e-2]  # the scheduler did cut twice
+    snaps = sorted((root / "snapshots").iterdir())
+    assert len(snaps) >= 15
+    for snap in snaps:
+        run = tmp_path / snap.stem
+        (run / "checkpoints").mkdir(parents=True)
+        shutil.copy(snap, run / "checkpoints" / "last.ckpt")
+        train(cfg, run, resume=True, progress=False)
+        _assert_same_weights(want, _checkpoint(run))
+
+
+def _start(root: Path, out: Path, *extra: str) -> subprocess.Popen:
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+    cmd = [sys.executable, "-m", "lio.cli", "train", str(root / "tiny.yaml"), "--data", str(root / "data")]
+    return subprocess.Popen(
+        [*cmd, "--out", str(out), *extra], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+
+
+def _kill_once_epoch(proc: subprocess.Popen, run: Path, epoch: int) -> dict:
+    """SIGKILL ``proc`` once its ``last.ckpt`` has reached ``epoch``; return the checkpoint left."""
+    path, deadline = run / "checkpoints" / "last.ckpt", time.monotonic() + 300
+    while time.monotonic() < deadline and proc.poll() is None:
+        try:
+            if path.is_file() and torch.load(path, map_location="cpu", weights_only=True)["epoch"] >= epoch:
+                break
+        except Exception:  # caught between the file's replacement and its last byte: look again
+            pass
+        time.sleep(0.02)
+    assert proc.poll() is None, proc.communicate()[1][-3000:]
+    proc.send_signal(signal.SIGKILL)
+    proc.communicate()
+    assert proc.returncode == -signal.SIGKILL
+    return _checkpoint(run)
+
+
+@pytest.mark.slow
+def test_sigkill_twice_and_resume_gives_the_uninterrupted_run(setup):
+    root, _, full = setup
+    run = root / "killed"
+    first = _kill_once_epoch(_start(root, run), run, epoch=2)
+    second = _kill_once_epoch(_start(root, run, "--resume"), run, epoch=4)
+    assert second["global_step"] > first["global_step"]
+    done = _start(root, run, "--resume")
+    _, err = done.communicate(timeout=300)
+    assert done.returncode == 0, err[-3000:]
+    _assert_same_weights(_checkpoint(full), _checkpoint(run))
+    assert _lr_schedule(run) == _lr_schedule(full)
+    val_full, val_run = _logged(full, "val_nll", "epoch"), _logged(run, "val_nll", "epoch")
+    assert val_run.keys() == val_full.keys() and val_run == pytest.approx(val_full, rel=1e-5)
