@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import lightning as L
@@ -40,16 +41,27 @@ TINY = {
 
 
 @pytest.fixture(scope="module")
-def setup(tmp_path_factory) -> tuple[Path, TrainConfig, Path]:
-    """A simulated 4 x 10 s data set, the tiny config, and its uninterrupted run."""
+def data(tmp_path_factory) -> Path:
+    """A simulated 4 x 10 s data set (two training sequences) and the tiny config beside it."""
     root = tmp_path_factory.mktemp("resume")
     simulate_dataset(root / "data", n_sequences=4, duration_s=10.0, seed=3, progress=False)
     (root / "tiny.yaml").write_text(yaml.safe_dump(TINY))
+    return root
+
+
+def _config(root: Path, **data) -> TrainConfig:
     cfg = load_train_config(root / "tiny.yaml", data=root / "data")
-    snaps = root / "snapshots"
+    return replace(cfg, data=replace(cfg.data, **data))
+
+
+@pytest.fixture(scope="module")
+def setup(data) -> tuple[Path, TrainConfig, Path]:
+    """The uninterrupted run, with a copy of every ``last.ckpt`` it wrote in ``snapshots/``."""
+    cfg = _config(data)
+    snaps = data / "snapshots"
     snaps.mkdir()
-    train(cfg, root / "full", progress=False, callbacks=[_CopyLastCheckpoint(root / "full", snaps)])
-    return root, cfg, root / "full"
+    train(cfg, data / "full", progress=False, callbacks=[_CopyLastCheckpoint(data / "full", snaps)])
+    return data, cfg, data / "full"
 
 
 class _CopyLastCheckpoint(L.Callback):
@@ -151,3 +163,42 @@ def test_sigkill_twice_and_resume_gives_the_uninterrupted_run(setup):
     assert _lr_schedule(run) == _lr_schedule(full)
     val_full, val_run = _logged(full, "val_nll", "epoch"), _logged(run, "val_nll", "epoch")
     assert val_run.keys() == val_full.keys() and val_run == pytest.approx(val_full, rel=1e-5)
+
+
+def _at_epoch_end(ckpt: Path) -> bool:
+    progress = torch.load(ckpt, map_location="cpu", weights_only=True)["loops"]["fit_loop"]["epoch_progress"]
+    return progress["current"]["processed"] == progress["current"]["started"]
+
+
+@pytest.mark.slow
+def test_resume_with_loader_workers(setup, tmp_path):
+    """Loader workers copy the dataset's epoch when they start: resumed at an epoch's end and inside
+    one, a run with a worker gives the weights of the run without."""
+    root, _, full = setup
+    snaps = sorted((root / "snapshots").iterdir())
+    picks = [next(s for s in snaps[3:] if _at_epoch_end(s)), next(s for s in snaps[3:] if not _at_epoch_end(s))]
+    for snap in picks:
+        run = tmp_path / snap.stem
+        (run / "checkpoints").mkdir(parents=True)
+        shutil.copy(snap, run / "checkpoints" / "last.ckpt")
+        train(_config(root, num_workers=1), run, resume=True, progress=False)
+        _assert_same_weights(_checkpoint(full), _checkpoint(run))
+
+
+class _RecordEpochs(L.Callback):
+    def __init__(self) -> None:
+        self.rows: list[tuple[int, int, int, list[int]]] = []
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
+        sampler = trainer.train_dataloader.batch_sampler
+        self.rows.append((trainer.current_epoch, sampler.epoch, sampler.dataset.epoch, batch["start"].tolist()))
+
+
+def test_every_epoch_draws_its_own_permutation_and_augmentation(data, tmp_path):
+    cfg = _config(data)
+    cfg = replace(cfg, optim=replace(cfg.optim, max_epochs=3, limit_train_batches=2, limit_val_batches=1))
+    rec = _RecordEpochs()
+    train(cfg, tmp_path / "run", progress=False, callbacks=[rec])
+    assert [r[:3] for r in rec.rows] == [(e, e, e) for e in range(3) for _ in range(2)]
+    firsts = [r[3] for r in rec.rows[::2]]
+    assert firsts[0] != firsts[1] != firsts[2] != firsts[0]
