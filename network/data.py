@@ -173,7 +173,13 @@ class WindowDataModule(L.LightningDataModule):
             collate_fn=collate_windows,
             num_workers=self.config.num_workers,
             persistent_workers=False,
+            generator=self._loader_generator(),
         )
+
+    def _loader_generator(self) -> torch.Generator:
+        """The loaders' own generator: a DataLoader draws a seed from it each epoch, which from the
+        global stream would shift a resumed model's random numbers (dropout) by one draw."""
+        return torch.Generator().manual_seed(self.seed)
 
     def datasets(self) -> tuple[WindowDataset, WindowDataset]:
         """The train and val datasets (after :meth:`setup`)."""
@@ -192,4 +198,5 @@ class WindowDataModule(L.LightningDataModule):
             batch_sampler=sampler,
             collate_fn=collate_windows,  # type: ignore[arg-type]  # batched __getitems__ hands it a dict
             num_workers=self.config.num_workers,
+            generator=self._loader_generator(),
         )

@@ -27,6 +27,7 @@ import lightning as L
 import numpy as np
 import torch
 from lightning.pytorch.callbacks import ModelCheckpoint
+from lightning.pytorch.plugins.io import TorchCheckpointIO
 from pydantic import Field
 
 from lio.calibration import calibrate_cov, closed_form_scale, gaussian_nll
@@ -43,7 +44,7 @@ from lio.config import (
 from lio.errors import LioError
 from lio.geometry import rot_z
 from lio.metrics import MetricOptions, ate_m
-from lio.outputs import atomic_write_text
+from lio.outputs import atomic_path, atomic_write_text
 from network.data import DataConfig, WindowDataModule
 from network.heads import covariance
 from network.losses import loss_for_epoch, mse_loss, nll_loss
@@ -210,8 +211,12 @@ class VelocityModule(L.LightningModule):
         """Lightning's scheduler step: done in :meth:`on_train_epoch_end` instead."""
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        """Record what the windows were cut from (the export metadata and ``lio filter`` check it), and
-        flush the loggers so that ``metrics.csv`` holds every row up to a resume point."""
+        """Record what the windows were cut from (the export metadata and ``lio filter`` check it) and
+        torch's random state (for models that draw, e.g. dropout), and flush the loggers so that
+        ``metrics.csv`` holds every row up to a resume point."""
+        checkpoint["lio_rng"] = {"torch": torch.get_rng_state()}
+        if torch.cuda.is_available() and torch.cuda.is_initialized():
+            checkpoint["lio_rng"]["cuda"] = torch.cuda.get_rng_state()
         try:
             ds = getattr(self.trainer.datamodule, "train_ds", None)  # type: ignore[attr-defined]
             loggers = self.trainer.loggers
@@ -221,6 +226,14 @@ class VelocityModule(L.LightningModule):
             checkpoint["lio_data"] = {"imu_rate_hz": float(ds.imu_rate_hz), "window_samples": int(ds.window_samples)}
         for logger in loggers:
             logger.save()
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """A resumed run continues torch's random stream where the checkpoint left it."""
+        rng = checkpoint.get("lio_rng", {})
+        if "torch" in rng:
+            torch.set_rng_state(rng["torch"])
+        if "cuda" in rng and torch.cuda.is_available():
+            torch.cuda.set_rng_state(rng["cuda"])
 
     def configure_optimizers(self):
         o = self.cfg.optim
@@ -272,6 +285,18 @@ class StepCheckpoint(ModelCheckpoint):
             super().on_train_batch_end(trainer, pl_module, outputs, batch, batch_idx)
 
 
+class AtomicCheckpointIO(TorchCheckpointIO):
+    """Checkpoints written to a sibling temporary file and renamed when complete: a kill while
+    ``last.ckpt`` is written leaves the previous one (Lightning's own writer stages the file in the
+    system temporary folder and copies it over when that is another file system)."""
+
+    def save_checkpoint(self, checkpoint: dict[str, Any], path: Any, storage_options: Any | None = None) -> None:
+        if storage_options is not None:
+            raise TypeError("storage_options are not supported")
+        with atomic_path(path) as tmp:
+            torch.save(checkpoint, tmp)
+
+
 def prepare_run_dir(out: Path, resume: bool, model: dict | None = None) -> Path | None:
     """A new run needs an empty folder; ``--resume`` needs ``checkpoints/last.ckpt`` in it, of the
     same ``model`` section (name and options) when one is given."""
@@ -294,6 +319,8 @@ def prepare_run_dir(out: Path, resume: bool, model: dict | None = None) -> Path 
                 f"{model.get('options')}",
                 path=last,
             )
+        for stale in last.parent.glob(".*.tmp*"):  # the write a kill interrupted
+            stale.unlink(missing_ok=True)
         return last
     if out.exists() and any(out.iterdir()):
         raise LioError("run folder exists and is not empty; use --resume or choose another --out", path=out)
@@ -400,6 +427,7 @@ def _fit(
         limit_val_batches=o.limit_val_batches,
         logger=CSVLogger(out, name="logs"),  # logs/version_K/metrics.csv, one per (resumed) session
         callbacks=[best, last, last_epoch, LearningRateMonitor("epoch"), StopBelowLr(o.min_lr), *(callbacks or [])],
+        plugins=[AtomicCheckpointIO()],
         enable_progress_bar=progress,
         enable_model_summary=False,
         use_distributed_sampler=False,

@@ -19,7 +19,7 @@ import torch
 import yaml
 
 from lio.data.simulator import simulate_dataset
-from network.train import TrainConfig, load_train_config, train
+from network.train import AtomicCheckpointIO, TrainConfig, load_train_config, prepare_run_dir, train
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -202,3 +202,48 @@ def test_every_epoch_draws_its_own_permutation_and_augmentation(data, tmp_path):
     assert [r[:3] for r in rec.rows] == [(e, e, e) for e in range(3) for _ in range(2)]
     firsts = [r[3] for r in rec.rows[::2]]
     assert firsts[0] != firsts[1] != firsts[2] != firsts[0]
+
+
+def test_a_torn_checkpoint_write_leaves_the_previous_checkpoint(tmp_path, monkeypatch):
+    path = tmp_path / "run" / "checkpoints" / "last.ckpt"
+    AtomicCheckpointIO().save_checkpoint({"state_dict": {}, "loops": {}, "global_step": 1}, path)
+
+    def torn(obj, f) -> None:
+        Path(f).write_bytes(b"PK\x03\x04 cut here")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(torch, "save", torn)
+    with pytest.raises(KeyboardInterrupt):
+        AtomicCheckpointIO().save_checkpoint({"global_step": 2}, path)
+    assert torch.load(path, weights_only=True)["global_step"] == 1
+    assert list(path.parent.iterdir()) == [path]
+    # a SIGKILL leaves the temporary sibling: --resume removes it
+    stale = path.with_name(".last.ckpt.123.abcd1234.tmp.ckpt")
+    stale.write_bytes(b"PK\x03\x04 cut here")
+    assert prepare_run_dir(tmp_path / "run", resume=True) == path and not stale.exists()
+
+
+class _Jitter(L.Callback):
+    """Stands in for a model that draws random numbers while training (dropout): a torch.randn
+    nudge of the weights after every step."""
+
+    def on_train_batch_end(self, trainer, pl_module, *args) -> None:
+        with torch.no_grad():
+            for p in pl_module.parameters():
+                p.add_(1e-3 * torch.randn_like(p))
+
+
+@pytest.mark.slow
+def test_resume_continues_torchs_random_stream(data, tmp_path):
+    cfg = _config(data)
+    cfg = replace(cfg, optim=replace(cfg.optim, max_epochs=2))
+    snaps = tmp_path / "snapshots"
+    snaps.mkdir()
+    train(cfg, tmp_path / "full", progress=False, callbacks=[_Jitter(), _CopyLastCheckpoint(tmp_path / "full", snaps)])
+    mid = [s for s in sorted(snaps.iterdir()) if not _at_epoch_end(s)]
+    for snap in (mid[0], mid[-1]):  # in the first and in the second epoch
+        run = tmp_path / snap.stem
+        (run / "checkpoints").mkdir(parents=True)
+        shutil.copy(snap, run / "checkpoints" / "last.ckpt")
+        train(cfg, run, resume=True, progress=False, callbacks=[_Jitter()])
+        _assert_same_weights(_checkpoint(tmp_path / "full"), _checkpoint(run))
