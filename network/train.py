@@ -7,8 +7,14 @@
     checkpoints/best.ckpt    lowest validation NLL after the closed-form per-axis variance scale
                              (``val_nll_cal``; ``optim.best_checkpoint: nll`` for the raw NLL), or MSE
                              without an NLL phase
-    checkpoints/last.ckpt    every ``optim.checkpoint_every_n_steps`` steps and at the end (resume point)
-    logs/version_K/metrics.csv  CSVLogger output per session (losses, val ATE of integrated windows, lr)
+    checkpoints/last.ckpt    the resume point: every ``optim.checkpoint_every_n_steps`` steps (but not
+                             on an epoch's last batch) and at every epoch's end
+    logs/version_K/metrics.csv  CSVLogger output per session (losses, val ATE of integrated windows, lr),
+                             flushed at every checkpoint
+
+``--resume`` reproduces the uninterrupted run (weights, learning-rate schedule): the checkpoint holds
+the loader's epoch and position, the scheduler (stepped before the epoch-end checkpoint), the stop
+decision and torch's random state, and the windows are a function of (seed, epoch, index).
 
 Recipe (IONext v2 section IV-A, TLIO): Adam (lr 1e-4), batch 512, at most 100 epochs,
 ReduceLROnPlateau(0.1, patience 10) on the validation loss, stop when lr < 1e-6; MSE on the mean
