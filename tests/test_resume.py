@@ -247,3 +247,14 @@ def test_resume_continues_torchs_random_stream(data, tmp_path):
         shutil.copy(snap, run / "checkpoints" / "last.ckpt")
         train(cfg, run, resume=True, progress=False, callbacks=[_Jitter()])
         _assert_same_weights(_checkpoint(tmp_path / "full"), _checkpoint(run))
+
+
+@pytest.mark.slow
+def test_a_run_stopped_by_min_lr_stays_stopped_on_resume(data, tmp_path):
+    """The paper's stop (lr < min_lr) ends the run early; resumed from its last checkpoint, it ends too."""
+    cfg = _config(data)
+    cfg = replace(cfg, optim=replace(cfg.optim, min_lr=0.5 * cfg.optim.lr))
+    first = train(cfg, tmp_path / "run", progress=False)
+    assert first["epochs"] < cfg.optim.max_epochs
+    again = train(cfg, tmp_path / "run", resume=True, progress=False)
+    assert (again["global_step"], again["epochs"]) == (first["global_step"], first["epochs"])
