@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -132,12 +133,12 @@ def _start(root: Path, out: Path, *extra: str) -> subprocess.Popen:
     )
 
 
-def _kill_once_epoch(proc: subprocess.Popen, run: Path, epoch: int) -> dict:
-    """SIGKILL ``proc`` once its ``last.ckpt`` has reached ``epoch``; return the checkpoint left."""
+def _kill_when(proc: subprocess.Popen, run: Path, ready: Callable[[dict], bool]) -> dict:
+    """SIGKILL ``proc`` once its ``last.ckpt`` satisfies ``ready``; return the checkpoint left."""
     path, deadline = run / "checkpoints" / "last.ckpt", time.monotonic() + 300
     while time.monotonic() < deadline and proc.poll() is None:
         try:
-            if path.is_file() and torch.load(path, map_location="cpu", weights_only=True)["epoch"] >= epoch:
+            if path.is_file() and ready(torch.load(path, map_location="cpu", weights_only=True)):
                 break
         except Exception:  # caught between the file's replacement and its last byte: look again
             pass
@@ -149,12 +150,22 @@ def _kill_once_epoch(proc: subprocess.Popen, run: Path, epoch: int) -> dict:
     return _checkpoint(run)
 
 
+def _epoch_done(ckpt: dict) -> bool:
+    """Whether ``ckpt`` was written at an epoch's end (after its validation)."""
+    progress = ckpt["loops"]["fit_loop"]["epoch_progress"]["current"]
+    return progress["processed"] == progress["started"]
+
+
 @pytest.mark.slow
 def test_sigkill_twice_and_resume_gives_the_uninterrupted_run(setup):
     root, _, full = setup
     run = root / "killed"
-    first = _kill_once_epoch(_start(root, run), run, epoch=2)
-    second = _kill_once_epoch(_start(root, run, "--resume"), run, epoch=4)
+    # inside epoch 2 (the first checkpoint there is a step checkpoint), then at the end of epoch 3
+    # (that checkpoint lives for 4 steps; should the poll miss it, inside epoch 5)
+    first = _kill_when(_start(root, run), run, lambda c: c["epoch"] >= 2)
+    second = _kill_when(
+        _start(root, run, "--resume"), run, lambda c: (c["epoch"] >= 3 and _epoch_done(c)) or c["epoch"] >= 5
+    )
     assert second["global_step"] > first["global_step"]
     done = _start(root, run, "--resume")
     _, err = done.communicate(timeout=300)
@@ -166,8 +177,7 @@ def test_sigkill_twice_and_resume_gives_the_uninterrupted_run(setup):
 
 
 def _at_epoch_end(ckpt: Path) -> bool:
-    progress = torch.load(ckpt, map_location="cpu", weights_only=True)["loops"]["fit_loop"]["epoch_progress"]
-    return progress["current"]["processed"] == progress["current"]["started"]
+    return _epoch_done(torch.load(ckpt, map_location="cpu", weights_only=True))
 
 
 @pytest.mark.slow
