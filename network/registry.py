@@ -35,6 +35,10 @@ from lio.config import from_dict
 from lio.errors import LioError
 from network.ionext import IONext, IONextConfig
 from network.resnet_tlio import ResNetTLIO, ResNetTLIOConfig
+from network.ctin import CTIN, CTINConfig  # baselines, part B
+from network.eqnio import EqNIO, EqNIOConfig  # baselines, part B
+from network.imot import IMoT, IMoTConfig  # baselines, part B
+from network.sbiptvt import SBIPTVT, SBIPTVTConfig  # baselines, part B
 
 
 @dataclass(frozen=True)
@@ -183,6 +187,30 @@ def _register_builtin() -> None:
         ResNetTLIO,
         ResNetTLIOConfig(),
         "TLIO ResNet1D (k7 s2 stem, BasicBlocks [2,2,2,2] 64-512, FcBlock) on the shared head",
+    )
+    register_model(  # baselines, part B
+        "eqnio",
+        EqNIO,
+        EqNIOConfig(),
+        "EqNIO: SO(2)-equivariant canonical yaw frame + TLIO ResNet, outputs rotated back (published: not stated)",
+    )
+    register_model(  # baselines, part B
+        "ctin",
+        CTIN,
+        CTINConfig(),
+        "CTIN: CoT spatial encoder + BiLSTM/Transformer temporal decoder, widths inferred (published 0.557 M)",
+    )
+    register_model(  # baselines, part B
+        "imot",
+        IMoT,
+        IMoTConfig(),
+        "iMoT: variate tokens, PSD encoder, motion-particle decoder, widths inferred (published 14.49 M)",
+    )
+    register_model(  # baselines, part B
+        "sbiptvt",
+        SBIPTVT,
+        SBIPTVTConfig(),
+        "SBIPTVT stand-in: patch Transformer encoder, architecture inferred, no public spec (published: unknown)",
     )
 
 
