@@ -8,7 +8,8 @@ about gravity (z) acts on the horizontal parts ``w_xy``, ``a_xy`` and leaves ``w
    temporal convolutions (one weight for the x and y parts, no bias: ``conv(R v) = R conv(v)``),
    scalar convolutions fed with the vector norms, a norm gate ``v * sigmoid(f(scalars))`` and a
    vector layer norm (``v / rms_c |v_c|``); a time mean and a bias-free channel mix give one vector
-   ``u``, and ``phi = atan2(u_y, u_x)`` the canonical yaw (identity when ``u = 0``), so ``phi(R(theta) x) = phi(x) + theta``.
+   ``u``, and ``phi = atan2(u_y, u_x)`` the canonical yaw (identity when ``u = 0``), so
+   ``phi(R(theta) x) = phi(x) + theta``.
 2. The IMU is rotated into that frame, ``x_c = R(phi)^T x``, and fed to the unchanged TLIO
    ResNet1D + shared head (:mod:`network.resnet_tlio`).
 3. Outputs are rotated back: ``v = R(phi) v_c``, ``Sigma = R(phi) Sigma_c R(phi)^T``. With
@@ -77,7 +78,7 @@ def _vector_norm(v: Tensor) -> Tensor:
 class _VectorConv(nn.Conv1d):
     """Bias-free temporal conv over vector channels ``(B, C, 2, T)``, one weight for x and y."""
 
-    def forward(self, v: Tensor) -> Tensor:  # type: ignore[override]
+    def forward(self, v: Tensor) -> Tensor:
         b, c, _, t = v.shape
         out = super().forward(v.transpose(1, 2).reshape(b * 2, c, t))
         return out.reshape(b, 2, -1, out.shape[-1]).transpose(1, 2)

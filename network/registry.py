@@ -33,11 +33,11 @@ from torch import nn
 
 from lio.config import from_dict
 from lio.errors import LioError
-from network.ionext import IONext, IONextConfig
-from network.resnet_tlio import ResNetTLIO, ResNetTLIOConfig
 from network.ctin import CTIN, CTINConfig  # baselines, part B
 from network.eqnio import EqNIO, EqNIOConfig  # baselines, part B
 from network.imot import IMoT, IMoTConfig  # baselines, part B
+from network.ionext import IONext, IONextConfig
+from network.resnet_tlio import ResNetTLIO, ResNetTLIOConfig
 from network.sbiptvt import SBIPTVT, SBIPTVTConfig  # baselines, part B
 
 

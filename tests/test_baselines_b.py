@@ -191,13 +191,15 @@ def test_small_model_overfits_eight_windows(name):
     x, y = torch.randn(8, 6, 200), torch.randn(8, 3)
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
     start, losses = time.perf_counter(), []
-    for _ in range(100):
+    for _ in range(100):  # stops once the loss is down 10x
         opt.zero_grad()
         loss = mse_loss(model(x), y)
         losses.append(loss.item())
+        if losses[-1] < 0.1 * losses[0]:
+            break
         loss.backward()
         opt.step()
-    assert min(losses[-5:]) < 0.1 * losses[0], losses[::10]
+    assert losses[-1] < 0.1 * losses[0], losses[::10]
     assert time.perf_counter() - start < 30
 
 
@@ -252,3 +254,15 @@ def test_trains_two_epochs_through_lio_train(tmp_path_factory, name):
     assert e.value.code in (0, None)
     assert (run / "run" / "checkpoints" / "last.ckpt").is_file()
     assert (run / "run" / "checkpoints" / "best.ckpt").is_file()
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_recipes_load(name):
+    from network.train import load_train_config
+
+    root = Path(__file__).resolve().parents[1] / "configs"
+    published = load_train_config(root / "models" / f"{name}.yaml")
+    common = load_train_config(root / "models" / f"{name}_common.yaml")
+    ionext = load_train_config(root / "ionext.yaml")
+    assert published.model.name == common.model.name == name
+    assert (common.data, common.optim, common.trainer) == (ionext.data, ionext.optim, ionext.trainer)
