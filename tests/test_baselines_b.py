@@ -266,3 +266,29 @@ def test_recipes_load(name):
     ionext = load_train_config(root / "ionext.yaml")
     assert published.model.name == common.model.name == name
     assert (common.data, common.optim, common.trainer) == (ionext.data, ionext.optim, ionext.trainer)
+
+
+def test_ctin_window_velocity_is_the_mean_of_per_step_velocities():
+    model = build_model("ctin", **SMALL["ctin"]).eval()
+    x = torch.randn(3, 6, 200)
+    with torch.no_grad():
+        per_step = model.head.mean(model.step_features(x))  # (B, T, 3): the linear read-out at every step
+        out = model(x)
+    assert torch.allclose(out["v_mean"], per_step.mean(1), atol=1e-5)
+    # not causal (BiLSTM, non-causal encoder): the last sample moves the first step's output
+    x2 = x.clone()
+    x2[:, :, -1] += 1.0
+    with torch.no_grad():
+        assert (model.head.mean(model.step_features(x2))[:, 0] - per_step[:, 0]).abs().max() > 1e-7
+
+
+def test_imot_untrained_output_is_the_scored_particle_mix():
+    model = build_model("imot", **SMALL["imot"]).eval()
+    x = torch.randn(2, 6, 200)
+    particles: list[torch.Tensor] = []
+    handle = model.score.register_forward_hook(lambda m, inp, out: particles.append(inp[0]))
+    with torch.no_grad():
+        v = model(x)["v_mean"]
+    handle.remove()
+    v_p = particles[0]  # (B, 3, P) refined particle velocities per axis
+    assert (v >= v_p.amin(-1) - 1e-6).all() and (v <= v_p.amax(-1) + 1e-6).all()  # a convex mix
