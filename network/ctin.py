@@ -129,11 +129,16 @@ class CTIN(nn.Module):
         self.head = VelocityHead(d, cfg.cov, cfg.log_var_min, cfg.log_var_max)
         self.feature_dim = d
 
-    def step_features(self, x: Tensor) -> Tensor:
-        """``(B, 6, T)`` -> per-step decoder features ``(B, T, d)``."""
+    @torch.jit.unused
+    def _check_input(self, x: Tensor) -> None:
         cfg = self.config
         if x.dim() != 3 or x.shape[1] != cfg.in_channels or x.shape[2] != cfg.window:
             raise LioError(f"ctin expects (B, {cfg.in_channels}, {cfg.window}) windows, got {tuple(x.shape)}")
+
+    def step_features(self, x: Tensor) -> Tensor:
+        """``(B, 6, T)`` -> per-step decoder features ``(B, T, d)``."""
+        if not torch.jit.is_scripting() and not torch.jit.is_tracing():
+            self._check_input(x)
         memory = self.embed_linear(self.embed_conv(x).transpose(1, 2)).transpose(1, 2)
         memory = self.encoder(memory).transpose(1, 2)
         h = self.lstm(x.transpose(1, 2))[0] + self.pos

@@ -36,8 +36,6 @@ from lio.errors import LioError
 from network.heads import LOG_VAR_MAX, LOG_VAR_MIN, check_head_options
 from network.resnet_tlio import ResNetTLIO, ResNetTLIOConfig
 
-_EPS = 1e-6
-
 
 @lio_config
 class EqNIOConfig:
@@ -72,22 +70,26 @@ class EqNIOConfig:
 
 def _vector_norm(v: Tensor) -> Tensor:
     """``(B, C, 2, T)`` -> ``(B, C, T)`` norms, smoothed at 0 (invariant, differentiable)."""
-    return torch.sqrt((v * v).sum(2) + _EPS)
+    return torch.sqrt((v * v).sum(2) + 1e-6)
 
 
-class _VectorConv(nn.Conv1d):
+class _VectorConv(nn.Module):
     """Bias-free temporal conv over vector channels ``(B, C, 2, T)``, one weight for x and y."""
+
+    def __init__(self, c_in: int, c_out: int, kernel: int) -> None:
+        super().__init__()
+        self.conv = nn.Conv1d(c_in, c_out, kernel, padding=kernel // 2, bias=False)
 
     def forward(self, v: Tensor) -> Tensor:
         b, c, _, t = v.shape
-        out = super().forward(v.transpose(1, 2).reshape(b * 2, c, t))
+        out = self.conv(v.transpose(1, 2).reshape(b * 2, c, t))
         return out.reshape(b, 2, -1, out.shape[-1]).transpose(1, 2)
 
 
 class _FrameLayer(nn.Module):
     def __init__(self, c_vec: int, c_sca: int, hidden: int, kernel: int) -> None:
         super().__init__()
-        self.vconv = _VectorConv(c_vec, hidden, kernel, padding=kernel // 2, bias=False)
+        self.vconv = _VectorConv(c_vec, hidden, kernel)
         self.sconv = nn.Conv1d(c_sca, hidden, kernel, padding=kernel // 2)
         self.norm_in = nn.Conv1d(hidden, hidden, 1, bias=False)
         self.bn = nn.BatchNorm1d(hidden)
@@ -97,7 +99,7 @@ class _FrameLayer(nn.Module):
         v = self.vconv(v)
         s = torch.relu(self.bn(self.sconv(s) + self.norm_in(_vector_norm(v))))
         v = v * torch.sigmoid(self.gate(s)).unsqueeze(2)
-        rms = torch.sqrt((v * v).sum(2).mean(1, keepdim=True) + _EPS)  # (B, 1, T): VN layer norm
+        rms = torch.sqrt((v * v).sum(2).mean(1, keepdim=True) + 1e-6)  # (B, 1, T): VN layer norm
         return v / rms.unsqueeze(2), s
 
 
@@ -123,15 +125,15 @@ class FrameNet(nn.Module):
             v, s = layer(v, s)
         u = self.mix(v.mean(-1).transpose(1, 2))[..., 0]  # (B, 2)
         n = torch.sqrt((u * u).sum(-1))
-        ok = n > _EPS  # no horizontal signal (e.g. an all-zero window): identity frame
-        n = n.clamp_min(_EPS)
+        ok = n > 1e-6  # no horizontal signal (e.g. an all-zero window): identity frame
+        n = n.clamp_min(1e-6)
         return torch.where(ok, u[:, 0] / n, torch.ones_like(n)), torch.where(ok, u[:, 1] / n, torch.zeros_like(n))
 
 
-def rotate_xy(x: Tensor, cos: Tensor, sin: Tensor, offsets: tuple[int, ...]) -> Tensor:
+def rotate_xy(x: Tensor, cos: Tensor, sin: Tensor, offsets: list[int]) -> Tensor:
     """Rotate the xy pairs starting at each channel ``offset`` of ``x`` (dim 1) by ``(cos, sin)`` per sample."""
-    shape = (-1,) + (1,) * (x.dim() - 2)
-    c, s = cos.reshape(shape), sin.reshape(shape)
+    view = [-1] + [1] * (x.dim() - 2)
+    c, s = cos.reshape(view), sin.reshape(view)
     parts = list(x.unbind(1))
     for o in offsets:
         px, py = parts[o], parts[o + 1]
@@ -152,11 +154,11 @@ class EqNIO(nn.Module):
 
     def forward(self, x: Tensor) -> dict[str, Tensor]:
         cos, sin = self.frame(x)
-        out_c = self.backbone(rotate_xy(x, cos, -sin, (0, 3)))  # R(phi)^T x
-        v_mean = rotate_xy(out_c["v_mean"], cos, sin, (0,))
-        R = torch.zeros(x.shape[0], 3, 3, dtype=x.dtype, device=x.device)
-        R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = cos, -sin, sin, cos, 1.0
+        out_c = self.backbone(rotate_xy(x, cos, -sin, [0, 3]))  # R(phi)^T x
+        v_mean = rotate_xy(out_c["v_mean"], cos, sin, [0])
         if "chol" in out_c:
+            zero, one = torch.zeros_like(cos), torch.ones_like(cos)
+            R = torch.stack([cos, -sin, zero, sin, cos, zero, zero, zero, one], -1).reshape(-1, 3, 3)
             L = R @ out_c["chol"]  # Sigma = (R L)(R L)^T; re-factor to lower-triangular
             sigma = (L @ L.transpose(-1, -2)).double()
             chol = torch.linalg.cholesky(0.5 * (sigma + sigma.transpose(-1, -2))).to(x.dtype)

@@ -146,7 +146,7 @@ class DecoderLayer(nn.Module):
         t, h = cfg.window, cfg.heads
         self.self_attn = MultiHeadAttention(t, h, dropout=cfg.dropout)
         self.scale = _mlp(t, t, t)
-        self.cross = nn.ModuleList(
+        self.cross_acc, self.cross_gyro = (
             MultiHeadAttention(2 * t, h, d_k=2 * t, d_v=t, d_qk=2 * t, d_val=t, dropout=cfg.dropout) for _ in range(2)
         )
         self.fuse = _mlp(2 * t, t, t)
@@ -158,11 +158,9 @@ class DecoderLayer(nn.Module):
         qk = c + pos
         c_sa = self.norm1(c + self.drop(self.self_attn(qk, qk, c)))
         query = torch.cat([c_sa, self.scale(c) * pos], -1)
-        ctx = [
-            attn(query, torch.cat([tokens[:, s], ape[:, s]], -1), tokens[:, s])
-            for attn, s in zip(self.cross, (slice(0, 9), slice(9, 18)), strict=True)
-        ]
-        c = self.norm2(c_sa + self.drop(self.fuse(torch.cat(ctx, -1))))
+        acc = self.cross_acc(query, torch.cat([tokens[:, :9], ape[:, :9]], -1), tokens[:, :9])
+        gyro = self.cross_gyro(query, torch.cat([tokens[:, 9:], ape[:, 9:]], -1), tokens[:, 9:])
+        c = self.norm2(c_sa + self.drop(self.fuse(torch.cat([acc, gyro], -1))))
         return self.norm3(c + self.drop(self.ffn(c)))
 
 
@@ -186,22 +184,27 @@ class IMoT(nn.Module):
         nn.init.zeros_(self.head.mean.weight)
         nn.init.zeros_(self.head.mean.bias)
         self.feature_dim = t
+        self.window, self.n_particles = t, p
 
     def _particle_code(self, v: Tensor) -> Tensor:
         """``(B, P, 3)`` velocities -> ``(B, P, T)``: MLP of a per-axis sinusoidal code of ``2 pi v``."""
         return self.particle_pos(sinusoid(2 * math.pi * v, self.pe_dim).flatten(-2))
 
+    @torch.jit.unused
+    def _check_input(self, x: Tensor) -> None:
+        if x.dim() != 3 or x.shape[1] != 6 or x.shape[2] != self.window:
+            raise LioError(f"imot expects (B, 6, {self.window}) windows (token width), got {tuple(x.shape)}")
+
     def forward(self, x: Tensor) -> dict[str, Tensor]:
-        cfg = self.config
-        if x.dim() != 3 or x.shape[1] != 6 or x.shape[2] != cfg.window:
-            raise LioError(f"imot expects (B, 6, {cfg.window}) windows (token width), got {tuple(x.shape)}")
+        if not torch.jit.is_scripting() and not torch.jit.is_tracing():
+            self._check_input(x)
         raw = torch.cat([x[:, 3:], x[:, :3]], 1)  # [acc, gyro]
         tokens, ape = raw, raw
         for layer in self.encoder:
             tokens, ape = layer(raw, self.axis_code)
             raw = torch.cat([tokens[:, 0:3], tokens[:, 9:12]], 1)  # progressive: decouple the raw slots again
         v = self.particles.expand(x.shape[0], -1, -1)
-        c = x.new_zeros(x.shape[0], cfg.particles, cfg.window)
+        c = x.new_zeros(x.shape[0], self.n_particles, self.window)
         for layer in self.decoder:
             c = layer(c, self._particle_code(v), tokens, ape)
             v = v + self.refine(c)

@@ -72,10 +72,15 @@ class SBIPTVT(nn.Module):
         self.head = VelocityHead(d, cfg.cov, cfg.log_var_min, cfg.log_var_max)
         self.feature_dim = d
 
-    def forward(self, x: Tensor) -> dict[str, Tensor]:
+    @torch.jit.unused
+    def _check_input(self, x: Tensor) -> None:
         cfg = self.config
         if x.dim() != 3 or x.shape[1] != cfg.in_channels or x.shape[2] != cfg.window:
             raise LioError(f"sbiptvt expects (B, {cfg.in_channels}, {cfg.window}) windows, got {tuple(x.shape)}")
+
+    def forward(self, x: Tensor) -> dict[str, Tensor]:
+        if not torch.jit.is_scripting() and not torch.jit.is_tracing():
+            self._check_input(x)
         h = self.embed(x).transpose(1, 2)
         h = torch.cat([self.cls.expand(x.shape[0], -1, -1), h], 1) + self.pos
         for layer in self.layers:

@@ -118,7 +118,7 @@ def test_eqnio_is_equivariant_about_gravity(dtype, tol):
     theta = torch.tensor([0.3, -1.7, 2.9, math.pi], dtype=dtype)
     with torch.no_grad():
         out = model(x)
-        out_rot = model(rotate_xy(x, theta.cos(), theta.sin(), (0, 3)))
+        out_rot = model(rotate_xy(x, theta.cos(), theta.sin(), [0, 3]))
     R = _rot_z(theta)
     scale = out["v_mean"].abs().max().item() + 1.0
     assert (out_rot["v_mean"] - (R @ out["v_mean"][..., None])[..., 0]).abs().max() < tol * scale
@@ -135,9 +135,9 @@ def test_eqnio_diagonal_head_rotates_the_marginals():
     theta = torch.tensor([0.5, 1.0, -2.0], dtype=torch.float64)
     with torch.no_grad():
         cos, sin = model.frame(x)
-        canon = model.backbone(rotate_xy(x, cos, -sin, (0, 3)))
+        canon = model.backbone(rotate_xy(x, cos, -sin, [0, 3]))
         out = model(x)
-        out_rot = model(rotate_xy(x, theta.cos(), theta.sin(), (0, 3)))
+        out_rot = model(rotate_xy(x, theta.cos(), theta.sin(), [0, 3]))
     R = _rot_z(torch.atan2(sin, cos))
     sigma = R @ torch.diag_embed(canon["log_var"].exp()) @ R.transpose(1, 2)
     assert torch.allclose(out["log_var"].exp(), torch.diagonal(sigma, dim1=1, dim2=2), atol=1e-12)
@@ -292,3 +292,14 @@ def test_imot_untrained_output_is_the_scored_particle_mix():
     handle.remove()
     v_p = particles[0]  # (B, 3, P) refined particle velocities per axis
     assert (v >= v_p.amin(-1) - 1e-6).all() and (v <= v_p.amax(-1) + 1e-6).all()  # a convex mix
+
+
+@pytest.mark.parametrize("name", MODELS)
+@pytest.mark.parametrize("cov", ["diag", "full"])
+def test_torchscript_matches_eager(name, cov):
+    model = build_model(name, cov=cov, **SMALL[name]).eval()
+    scripted = torch.jit.script(model)
+    x = torch.randn(3, 6, 200)
+    with torch.no_grad():
+        ref, out = model(x), scripted(x)
+    assert ref.keys() == out.keys() and all(torch.allclose(ref[k], out[k], atol=1e-5) for k in ref)
