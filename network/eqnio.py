@@ -13,8 +13,9 @@ about gravity (z) acts on the horizontal parts ``w_xy``, ``a_xy`` and leaves ``w
 2. The IMU is rotated into that frame, ``x_c = R(phi)^T x``, and fed to the unchanged TLIO
    ResNet1D + shared head (:mod:`network.resnet_tlio`).
 3. Outputs are rotated back: ``v = R(phi) v_c``, ``Sigma = R(phi) Sigma_c R(phi)^T``. With
-   ``cov="full"`` (EqNIO's ``fullCov`` default) ``chol`` is the Cholesky factor of ``Sigma``; with
-   ``cov="diag"`` only ``log_var = log diag Sigma`` (the marginals) is returned.
+   ``cov="full"`` (EqNIO's ``fullCov`` default) ``chol`` is the Cholesky factor of ``Sigma`` (closed
+   form, :func:`rotated_cholesky`); with ``cov="diag"`` only ``log_var = log diag Sigma`` (the
+   marginals) is returned.
 
 So ``f(R(theta) x) = R(theta) f(x)`` exactly (up to rounding), for any weights. EqNIO's O(2)
 version predicts two vectors and Gram-Schmidt-orthonormalises them to also handle reflections;
@@ -141,6 +142,23 @@ def rotate_xy(x: Tensor, cos: Tensor, sin: Tensor, offsets: list[int]) -> Tensor
     return torch.stack(parts, 1)
 
 
+def rotated_cholesky(L: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
+    """Cholesky factor of ``R L L^T R^T`` for ``R`` the yaw rotation ``(cos, sin)`` and ``L`` ``(B, 3, 3)``
+    lower-triangular with a positive diagonal, in closed form: ``M = R L`` has a zero (0, 2) and (1, 2)
+    entry, so one Givens rotation ``Q`` of columns 0 and 1 zeroing ``M[0, 1]`` makes ``M Q`` lower-triangular
+    with diagonal ``(|M[0, :2]|, l00 l11 / |M[0, :2]|, l22) > 0``, i.e. the Cholesky factor (ONNX-exportable)."""
+    l00, l10, l11 = L[:, 0, 0], L[:, 1, 0], L[:, 1, 1]
+    c, s = cos, sin
+    a0, a1 = c * l00 - s * l10, -s * l11  # M[0, :2]
+    b0, b1 = s * l00 + c * l10, c * l11  # M[1, :2]
+    r = torch.sqrt(a0 * a0 + a1 * a1)
+    qc, qs = a0 / r, a1 / r  # [x0, x1] Q = [x0 qc + x1 qs, -x0 qs + x1 qc]
+    l20, l21, l22 = L[:, 2, 0], L[:, 2, 1], L[:, 2, 2]
+    zero = torch.zeros_like(r)
+    rows = [r, zero, zero, b0 * qc + b1 * qs, -b0 * qs + b1 * qc, zero, l20 * qc + l21 * qs, -l20 * qs + l21 * qc, l22]
+    return torch.stack(rows, -1).reshape(-1, 3, 3)
+
+
 class EqNIO(nn.Module):
     """Equivariant canonical frame -> TLIO ResNet -> outputs rotated back (see module docstring)."""
 
@@ -157,13 +175,8 @@ class EqNIO(nn.Module):
         out_c = self.backbone(rotate_xy(x, cos, -sin, [0, 3]))  # R(phi)^T x
         v_mean = rotate_xy(out_c["v_mean"], cos, sin, [0])
         if "chol" in out_c:
-            zero, one = torch.zeros_like(cos), torch.ones_like(cos)
-            R = torch.stack([cos, -sin, zero, sin, cos, zero, zero, zero, one], -1).reshape(-1, 3, 3)
-            L = R @ out_c["chol"]  # Sigma = (R L)(R L)^T; re-factor to lower-triangular
-            sigma = (L @ L.transpose(-1, -2)).double()
-            chol = torch.linalg.cholesky(0.5 * (sigma + sigma.transpose(-1, -2))).to(x.dtype)
-            log_var = torch.log((chol * chol).sum(-1))
-            return {"v_mean": v_mean, "log_var": log_var, "chol": chol}
+            chol = rotated_cholesky(out_c["chol"], cos, sin)
+            return {"v_mean": v_mean, "log_var": torch.log((chol * chol).sum(-1)), "chol": chol}
         var = torch.exp(out_c["log_var"])  # diag(R diag(var) R^T)
         var_xy = torch.stack([cos**2 * var[:, 0] + sin**2 * var[:, 1], sin**2 * var[:, 0] + cos**2 * var[:, 1]], 1)
         return {"v_mean": v_mean, "log_var": torch.log(torch.cat([var_xy, var[:, 2:]], 1))}

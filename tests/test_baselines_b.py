@@ -303,3 +303,32 @@ def test_torchscript_matches_eager(name, cov):
     with torch.no_grad():
         ref, out = model(x), scripted(x)
     assert ref.keys() == out.keys() and all(torch.allclose(ref[k], out[k], atol=1e-5) for k in ref)
+
+
+def test_rotated_cholesky_is_the_cholesky_factor():
+    from network.eqnio import rotated_cholesky
+
+    g = torch.Generator().manual_seed(1)
+    L = torch.tril(torch.randn(64, 3, 3, generator=g, dtype=torch.float64))
+    L.diagonal(dim1=1, dim2=2).copy_(torch.rand(64, 3, generator=g, dtype=torch.float64) + 1e-3)
+    theta = torch.rand(64, generator=g, dtype=torch.float64) * 2 * math.pi
+    R = _rot_z(theta)
+    sigma = R @ L @ L.transpose(1, 2) @ R.transpose(1, 2)
+    assert torch.allclose(rotated_cholesky(L, theta.cos(), theta.sin()), torch.linalg.cholesky(sigma), atol=1e-10)
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_onnx_export(tmp_path, name):
+    pytest.importorskip("onnx")
+    from network.export import VelocityNet, export_onnx, load_checkpoint_model
+
+    ckpt = _tiny_checkpoint(tmp_path / f"{name}.ckpt", name)
+    out = export_onnx(ckpt, tmp_path / f"{name}.onnx")
+    ort = pytest.importorskip("onnxruntime")
+    x = torch.randn(3, 6, 200)
+    x[:, 5] += 9.81
+    with torch.no_grad():
+        v_ref, cov_ref = VelocityNet(load_checkpoint_model(ckpt)[0]).eval()(x)
+    v, cov = ort.InferenceSession(str(out)).run(None, {"imu": x.numpy()})
+    torch.testing.assert_close(torch.from_numpy(v), v_ref, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(torch.from_numpy(cov), cov_ref, rtol=1e-4, atol=1e-6)
