@@ -71,26 +71,36 @@ class LoadedNet:
         return float(self.meta.get("imu_rate_hz", 200.0))
 
 
-def load_velocity_net(path: str | Path, *, batch_size: int = 512, threads: int | None = None) -> LoadedNet:
-    """Load a training checkpoint (``.ckpt``) or an exported TorchScript file (``.pt``)."""
+#: Inference runtimes of :func:`load_velocity_net`.
+RUNTIMES = ("torch", "onnx")
+
+
+def load_velocity_net(
+    path: str | Path, *, batch_size: int = 512, threads: int | None = None, runtime: str = "torch"
+) -> LoadedNet:
+    """Load a training checkpoint (``.ckpt``), a file from ``lio export`` (``.pt2``, an older TorchScript
+    ``.pt``) or an ONNX export (``.onnx``, always run by onnxruntime). ``runtime="onnx"`` runs a checkpoint
+    on onnxruntime too (exported to ONNX in memory)."""
     import torch
 
-    from network.export import VelocityNet, load_checkpoint_model, load_torchscript, metadata
+    from network.export import VelocityNet, load_checkpoint_model, load_exported, metadata
 
+    if runtime not in RUNTIMES:
+        raise LioError(f"must be torch or onnx, got {runtime!r}", field="--runtime")
     path = Path(path)
     if threads is not None:
         torch.set_num_threads(threads)
-    net: torch.nn.Module
+    if path.suffix == ".onnx" or runtime == "onnx":
+        return _load_onnx_net(path, batch_size=batch_size, threads=threads)
+    net: Callable[..., Any]
     if path.suffix == ".ckpt":
         model, cfg = load_checkpoint_model(path)
         net, meta = VelocityNet(model).eval(), metadata(cfg, model)
     else:
-        net, meta = load_torchscript(path)
+        net, meta = load_exported(path)
 
     def predict(imu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        imu = np.asarray(imu, dtype=np.float32)
-        if imu.ndim != 3 or imu.shape[1] != 6:
-            raise LioError(f"network input must be (B, 6, W), got {imu.shape}", field="imu")
+        imu = _network_input(imu)
         vs, covs = [], []
         # a few windows are latency-bound: one thread avoids intra-op overhead (and collapses less on a
         # busy machine: measured 8.6 ms vs 58 ms for a tiny IONext at batch 1 under load)
@@ -106,9 +116,51 @@ def load_velocity_net(path: str | Path, *, batch_size: int = 512, threads: int |
         finally:
             if torch.get_num_threads() != threads:
                 torch.set_num_threads(threads)
-        if not vs:
-            return np.zeros((0, 3)), np.zeros((0, 3, 3))
-        return np.concatenate(vs), np.concatenate(covs)
+        return _joined(vs, covs)
+
+    return LoadedNet(predict, meta, path)
+
+
+def _network_input(imu: np.ndarray) -> np.ndarray:
+    imu = np.ascontiguousarray(imu, dtype=np.float32)
+    if imu.ndim != 3 or imu.shape[1] != 6:
+        raise LioError(f"network input must be (B, 6, W), got {imu.shape}", field="imu")
+    return imu
+
+
+def _joined(vs: list[np.ndarray], covs: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    if not vs:
+        return np.zeros((0, 3)), np.zeros((0, 3, 3))
+    return np.concatenate(vs).astype(np.float64), np.concatenate(covs).astype(np.float64)
+
+
+def _load_onnx_net(path: Path, *, batch_size: int, threads: int | None) -> LoadedNet:
+    """:func:`load_velocity_net` on onnxruntime: an ``.onnx`` file, or a ``.ckpt`` exported in memory. Batches up
+    to :data:`SMALL_BATCH` run on a one-thread session (latency-bound), larger ones on ``threads``."""
+    import torch
+
+    from network.export import unfused, load_checkpoint_model, metadata, onnx_bytes, onnx_session
+
+    if path.suffix == ".ckpt":
+        model, cfg = load_checkpoint_model(path)
+        meta = metadata(cfg, model)
+        source: Path | bytes = onnx_bytes(unfused(model, cfg), meta)
+    elif path.suffix == ".onnx":
+        source = path
+    else:
+        raise LioError("--runtime onnx runs a training checkpoint (.ckpt) or an ONNX export (.onnx)", path=path)
+    small, meta = onnx_session(source, threads=1, where=path)
+    large, _ = onnx_session(source, threads=threads or torch.get_num_threads(), where=path)
+
+    def predict(imu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        imu = _network_input(imu)
+        session = small if imu.shape[0] <= SMALL_BATCH else large
+        vs, covs = [], []
+        for i in range(0, imu.shape[0], batch_size):
+            v, c = session.run(None, {"imu": imu[i : i + batch_size]})
+            vs.append(v)
+            covs.append(c)
+        return _joined(vs, covs)
 
     return LoadedNet(predict, meta, path)
 

@@ -1,22 +1,25 @@
-"""Export a trained model as one self-contained file: TorchScript (and ONNX where it traces).
+"""Export a trained model as one self-contained file: a ``torch.export`` program (``.pt2``) or ONNX.
 
 The exported module maps ``imu (B, 6, W)`` float32 windows in the network frame (channels
 [gyro xyz, acc xyz], docs/architecture.md, section Network frame) to ``(v_mean (B, 3) [m/s], cov (B, 3, 3) [(m/s)^2])``.
-Everything a consumer needs rides along as ``lio.json`` inside the file (TorchScript extra
-file / ONNX metadata): model name and config, window length and IMU rate, the frame and
+Everything a consumer needs rides along as ``lio.json`` inside the file (an extra file of the
+program / ONNX metadata): model name and config, window length and IMU rate, the frame and
 channel conventions and the input normalisation (none: the stem's BatchNorm sees raw SI
-units). Loading needs only torch — no lio, no training code::
+units). Loading needs only torch (or only onnxruntime) — no lio, no training code::
 
     extra = {"lio.json": ""}
-    net = torch.jit.load("ionext.pt", _extra_files=extra)
+    net = torch.export.load("ionext.pt2", extra_files=extra).module()
     meta = json.loads(extra["lio.json"])
     v_mean, cov = net(imu)
+
+TorchScript files (``.pt``) written by earlier versions still load (:func:`load_exported`).
 """
 
 from __future__ import annotations
 
 import json
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -145,8 +148,56 @@ def _atomic(path: Path, write) -> Path:
     return path
 
 
+def _parse_meta(text: str, path: Path) -> dict[str, Any]:
+    """The ``lio.json`` metadata of an exported file, a JSON object."""
+    if not text:
+        raise LioError("no lio.json metadata inside; not exported by lio", path=path)
+    try:
+        meta = json.loads(text)
+    except ValueError:
+        meta = None
+    if not isinstance(meta, dict):
+        raise LioError("lio.json metadata inside is not a JSON object", path=path)
+    return meta
+
+
+def _check_model_file(path: Path) -> None:
+    if path.is_dir():
+        raise LioError("is a folder, not an exported model file", path=path)
+    if not path.is_file():
+        raise LioError("no such exported model", path=path)
+
+
+def unfused(model: nn.Module, cfg: dict[str, Any]) -> nn.Module:
+    """The three-branch form of a fused IONext, same weights (the fused path fixes the batch size when
+    traced); any other model as it is."""
+    from network.registry import build_model
+
+    if not getattr(getattr(model, "config", None), "fused", False):
+        return model
+    opts = {**cfg["model"].get("options", {}), "fused": False}
+    ref = build_model(cfg["model"]["name"], **opts)
+    ref.load_state_dict(model.state_dict())
+    return ref.eval()
+
+
+def export_program(ckpt: str | Path, out: str | Path) -> Path:
+    """``torch.export`` the checkpoint's model with a dynamic batch axis (1 to 2^20) and its metadata as the
+    extra file ``lio.json``."""
+    model, cfg = load_checkpoint_model(ckpt)
+    meta = metadata(cfg, model)
+    net = VelocityNet(unfused(model, cfg)).eval()
+    example = torch.zeros(2, 6, meta["window_samples"])
+    batch = torch.export.Dim("batch", min=1, max=2**20)
+    with torch.no_grad():
+        program = torch.export.export(net, (example,), dynamic_shapes=({0: batch},))
+    text = json.dumps(meta)
+    return _atomic(Path(out), lambda tmp: torch.export.save(program, tmp, extra_files={"lio.json": text}))
+
+
 def export_torchscript(ckpt: str | Path, out: str | Path) -> Path:
-    """Script the checkpoint's model (any batch size) with its metadata embedded."""
+    """Script the checkpoint's model (any batch size) with its metadata embedded (TorchScript is deprecated
+    in torch: ``lio export`` writes :func:`export_program`; this stays for consumers of older files)."""
     model, cfg = load_checkpoint_model(ckpt)
     scripted = torch.jit.script(VelocityNet(model).eval())
     meta = json.dumps(metadata(cfg, model))
@@ -154,12 +205,9 @@ def export_torchscript(ckpt: str | Path, out: str | Path) -> Path:
 
 
 def load_torchscript(path: str | Path) -> tuple[torch.jit.ScriptModule, dict[str, Any]]:
-    """Load an exported file: the module and its ``lio.json`` metadata."""
+    """Load a TorchScript file from ``lio export`` (earlier versions): the module and its ``lio.json`` metadata."""
     path = Path(path)
-    if path.is_dir():
-        raise LioError("is a folder, not an exported model file", path=path)
-    if not path.is_file():
-        raise LioError("no such exported model", path=path)
+    _check_model_file(path)
     if path.suffix == ".onnx":
         raise LioError("is an ONNX export (for other runtimes); lio runs a .ckpt or a TorchScript .pt", path=path)
     extra = {"lio.json": ""}
@@ -171,15 +219,30 @@ def load_torchscript(path: str | Path) -> tuple[torch.jit.ScriptModule, dict[str
             f"({exc.__class__.__name__})",
             path=path,
         ) from None
-    if not extra["lio.json"]:
-        raise LioError("no lio.json metadata inside; not exported by lio", path=path)
+    return net, _parse_meta(extra["lio.json"], path)
+
+
+def load_exported(path: str | Path) -> tuple[Callable[[Tensor], tuple[Tensor, Tensor]], dict[str, Any]]:
+    """Load a file from ``lio export`` for torch: a ``torch.export`` program (``.pt2``) or an older TorchScript
+    file; the callable module and its ``lio.json`` metadata."""
+    path = Path(path)
+    _check_model_file(path)
+    if path.suffix == ".onnx":
+        raise LioError("is an ONNX export: run it with --runtime onnx", path=path)
+    if _is_torchscript(path):
+        return load_torchscript(path)
+    extra = {"lio.json": ""}
     try:
-        meta = json.loads(extra["lio.json"])
-    except ValueError:
-        meta = None
-    if not isinstance(meta, dict):
-        raise LioError("lio.json metadata inside is not a JSON object", path=path)
-    return net, meta
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            program = torch.export.load(str(path), extra_files=extra)
+    except Exception as exc:
+        raise LioError(
+            f"not a model file from 'lio export' (a training checkpoint must end in .ckpt) ({exc.__class__.__name__})",
+            path=path,
+        ) from None
+    meta = _parse_meta(extra["lio.json"], path)
+    return program.module(), meta
 
 
 def export_onnx(ckpt: str | Path, out: str | Path) -> Path:
@@ -188,37 +251,61 @@ def export_onnx(ckpt: str | Path, out: str | Path) -> Path:
     Needs the ``onnx`` package; the batch axis is dynamic and the metadata is stored as the
     model's ``lio.json`` metadata property.
     """
+    model, cfg = load_checkpoint_model(ckpt)
+    data = onnx_bytes(unfused(model, cfg), metadata(cfg, model))
+    return _atomic(Path(out), lambda tmp: Path(tmp).write_bytes(data))
+
+
+def onnx_bytes(model: nn.Module, meta: dict[str, Any]) -> bytes:
+    """``model`` (in eval mode) as a serialized ONNX model: input ``imu``, outputs ``v_mean`` and ``cov``, a
+    dynamic batch axis, ``meta`` as the metadata property ``lio.json``."""
+    import io
+
     try:
         import onnx
     except ImportError:
         raise LioError("ONNX export needs the 'onnx' package (pip install onnx)") from None
-    from network.registry import build_model
-
-    model, cfg = load_checkpoint_model(ckpt)
-    opts = dict(cfg["model"].get("options", {}))
-    if getattr(getattr(model, "config", None), "fused", False):
-        opts["fused"] = False
-        ref = build_model(cfg["model"]["name"], **opts)
-        ref.load_state_dict(model.state_dict())
-        model = ref.eval()
-    net = VelocityNet(model).eval()
-    window = metadata(cfg, model)["window_samples"]
-    example = torch.zeros(2, 6, window)
-    meta = json.dumps(metadata(cfg, model))
-
-    def write(tmp: str) -> None:
+    buf = io.BytesIO()
+    example = torch.zeros(2, 6, int(meta["window_samples"]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # torch's deprecation notice of the TorchScript-based exporter
         torch.onnx.export(
-            net,
+            VelocityNet(model).eval(),
             (example,),
-            tmp,
+            buf,
             input_names=["imu"],
             output_names=["v_mean", "cov"],
             dynamic_axes={"imu": {0: "batch"}, "v_mean": {0: "batch"}, "cov": {0: "batch"}},
             dynamo=False,
         )
-        m = onnx.load(tmp)
-        entry = m.metadata_props.add()
-        entry.key, entry.value = "lio.json", meta
-        onnx.save(m, tmp)
+    m = onnx.load_from_string(buf.getvalue())
+    entry = m.metadata_props.add()
+    entry.key, entry.value = "lio.json", json.dumps(meta)
+    return m.SerializeToString()
 
-    return _atomic(Path(out), write)
+
+def onnx_session(model: str | Path | bytes, *, threads: int | None = None, where: str | Path = "model"):
+    """An onnxruntime CPU session of an ONNX model (a file or its bytes) and the model's ``lio.json``
+    metadata; ``threads`` intra-op threads (default: onnxruntime's)."""
+    try:
+        import onnxruntime as ort
+    except ImportError:
+        raise LioError("--runtime onnx needs the 'onnxruntime' package (pip install onnxruntime)") from None
+    if not isinstance(model, bytes):
+        where = Path(model)
+        _check_model_file(where)
+        model = where.read_bytes()
+    opts = ort.SessionOptions()
+    opts.log_severity_level = 3
+    if threads is not None:
+        opts.intra_op_num_threads = threads
+        opts.inter_op_num_threads = 1
+    try:
+        session = ort.InferenceSession(model, opts, providers=["CPUExecutionProvider"])
+    except Exception as exc:
+        raise LioError(f"not an ONNX model onnxruntime can run ({exc.__class__.__name__})", path=where) from None
+    meta = _parse_meta(session.get_modelmeta().custom_metadata_map.get("lio.json", ""), Path(where))
+    names = [i.name for i in session.get_inputs()], [o.name for o in session.get_outputs()]
+    if names != (["imu"], ["v_mean", "cov"]):
+        raise LioError(f"not an ONNX export of 'lio export' (inputs/outputs {names})", path=where)
+    return session, meta
