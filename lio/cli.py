@@ -59,6 +59,15 @@ class Align(str, Enum):
     sim3 = "sim3"
 
 
+class Runtime(str, Enum):
+    torch = "torch"
+    onnx = "onnx"
+
+
+_CKPT_HELP = "Trained model: a .ckpt from lio train, or a .pt2 / .onnx from lio export."
+_RUNTIME_HELP = "Network inference: torch, or onnx (ONNX Runtime; an .onnx model always runs on it)."
+
+
 class ImuGrade(str, Enum):
     phone = "phone"
     consumer = "consumer"
@@ -248,22 +257,26 @@ def export(
         ..., metavar="CKPT", help="Training checkpoint (runs/<run>/checkpoints/best.ckpt)."
     ),
     out: Path = typer.Argument(
-        ..., metavar="OUT.pt|OUT.onnx", help="Output file: .pt (TorchScript) or .onnx (replaced if it exists)."
+        ...,
+        metavar="OUT.pt2|OUT.onnx",
+        help="Output file: .pt2 (torch.export program; .pt is taken as .pt2) or .onnx (replaced if it exists).",
     ),
 ) -> None:
-    """Export a trained model with its config embedded: imu (B, 6, W) -> (v_mean, cov).
+    """Export a trained model with its config embedded: imu (B, 6, W) -> (v_mean, cov), any batch size.
 
-    The TorchScript file loads with torch alone (torch.jit.load, metadata in the extra file lio.json) and
-    is accepted by lio filter/evaluate --checkpoint; .onnx traces the three-branch form with a dynamic batch
-    axis (needs the onnx package).
+    .pt2 is a torch.export program: it loads with torch alone (torch.export.load(path, extra_files=...)
+    .module(), metadata in the extra file lio.json). .onnx traces the three-branch form with a dynamic batch
+    axis (metadata property lio.json) for ONNX Runtime and other runtimes. Both are accepted wherever a
+    checkpoint is (lio filter / evaluate / run; .onnx runs on ONNX Runtime), as are TorchScript .pt files of
+    earlier lio versions.
     """
-    from network.export import export_onnx, export_torchscript
+    from network.export import export_onnx, export_program
 
-    if out.suffix not in (".pt", ".onnx"):
-        raise LioError("output must end in .pt (TorchScript) or .onnx", path=out)
+    if out.suffix not in (".pt2", ".pt", ".onnx"):
+        raise LioError("output must end in .pt2 (torch.export) or .onnx", path=out)
     if out.is_dir():
         raise LioError("is a folder; give the output file's name", path=out)
-    path = export_onnx(checkpoint, out) if out.suffix == ".onnx" else export_torchscript(checkpoint, out)
+    path = export_onnx(checkpoint, out) if out.suffix == ".onnx" else export_program(checkpoint, out)
     typer.echo(f"wrote {path}")
 
 
@@ -287,9 +300,7 @@ def models(as_json: bool = typer.Option(False, "--json", help="Machine-readable 
 @app.command(name="filter")
 def filter_cmd(
     seq_file: Path = typer.Argument(..., metavar="SEQ.h5", help="A canonical sequence (from lio convert or simulate)."),
-    checkpoint: Path | None = typer.Option(
-        None, "--checkpoint", metavar="CKPT", help="Trained model: a .ckpt from lio train or a .pt from lio export."
-    ),
+    checkpoint: Path | None = typer.Option(None, "--checkpoint", metavar="CKPT", help=_CKPT_HELP),
     oracle: float | None = typer.Option(
         None, "--oracle", metavar="SIGMA", help="No network: ground-truth mean velocity + white noise of SIGMA m/s."
     ),
@@ -313,6 +324,7 @@ def filter_cmd(
     rerun: bool = typer.Option(
         False, "--rerun", help="Also write recording.rrd (IMU, trajectories, filter diagnostics) for the Rerun viewer."
     ),
+    runtime: Runtime = typer.Option(Runtime.torch, "--runtime", help=_RUNTIME_HELP),
 ) -> None:
     """Run the estimators on one sequence: <method>.tum, metrics.json, trajectory.png (+ recording.rrd).
 
@@ -335,6 +347,7 @@ def filter_cmd(
         config=config,
         seed=seed,
         rerun=rerun,
+        runtime=runtime.value,
         log=lambda m: typer.echo(m, err=True),
     )
     if report.metrics is None:
@@ -351,9 +364,7 @@ def evaluate(
         metavar="DATA_DIR",
         help="Canonical data set folder with splits.json; every sequence of the split needs ground truth.",
     ),
-    checkpoint: Path | None = typer.Option(
-        None, "--checkpoint", metavar="CKPT", help="Trained model: a .ckpt from lio train or a .pt from lio export."
-    ),
+    checkpoint: Path | None = typer.Option(None, "--checkpoint", metavar="CKPT", help=_CKPT_HELP),
     oracle: float | None = typer.Option(
         None, "--oracle", metavar="SIGMA", help="No network: ground-truth mean velocity + white noise of SIGMA m/s."
     ),
@@ -370,6 +381,7 @@ def evaluate(
     init: str = typer.Option("gt", "--init", help="Filter start: gt, static or device (see lio filter --help)."),
     config: Path | None = typer.Option(None, "--config", help=_FILTER_CONFIG_HELP),
     seed: int = typer.Option(0, help="Seed of the oracle's noise (sequence i uses seed + i)."),
+    runtime: Runtime = typer.Option(Runtime.torch, "--runtime", help=_RUNTIME_HELP),
 ) -> None:
     """Evaluate every sequence of a split with the chosen estimators.
 
@@ -397,6 +409,7 @@ def evaluate(
         init=init,
         config=config,
         seed=seed,
+        runtime=runtime.value,
     )
     typer.echo((out / "summary.md").read_text())
     typer.echo(f"outputs in {out}/: summary.json, summary.md, cdf_ate.png, cdf_rte.png, sequences/", err=True)
@@ -407,9 +420,7 @@ def calibrate(
     data_dir: Path = typer.Argument(
         ..., metavar="DATA_DIR", help="Canonical data set folder with splits.json; the split needs ground truth."
     ),
-    checkpoint: Path = typer.Option(
-        ..., "--checkpoint", metavar="CKPT", help="Trained model: a .ckpt from lio train or a .pt from lio export."
-    ),
+    checkpoint: Path = typer.Option(..., "--checkpoint", metavar="CKPT", help=_CKPT_HELP),
     split: str = typer.Option("val", "--split", help="Which list of splits.json to fit on (train, val or test)."),
     out: Path | None = typer.Option(
         None, "--out", metavar="FILE.yaml", help="Write the network_calibration: section here (replaced if it exists)."
@@ -443,9 +454,7 @@ def tune(
         metavar="DATA_DIR",
         help="Canonical data set folder with splits.json; the split's sequences need ground truth.",
     ),
-    checkpoint: Path | None = typer.Option(
-        None, "--checkpoint", metavar="CKPT", help="Trained model: a .ckpt from lio train or a .pt from lio export."
-    ),
+    checkpoint: Path | None = typer.Option(None, "--checkpoint", metavar="CKPT", help=_CKPT_HELP),
     oracle: float | None = typer.Option(
         None, "--oracle", metavar="SIGMA", help="No network: ground-truth mean velocity + white noise of SIGMA m/s."
     ),

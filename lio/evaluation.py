@@ -33,19 +33,19 @@ from lio.outputs import atomic_output_dir, atomic_write_json, atomic_write_text,
 from lio.plots import cdf_plot
 from lio.results import NormalisedErrors
 
-_NET_CACHE: dict[str, Any] = {}
+_NET_CACHE: dict[tuple[str, str], Any] = {}
 
 
-def worker_net(checkpoint: str | None, threads: int | None = None) -> Any:
-    """The worker process's network for ``checkpoint`` (``None``: the oracle), loaded once: a worker
-    serves many sequences (``lio evaluate``) and many trials (``lio tune``)."""
+def worker_net(checkpoint: str | None, threads: int | None = None, runtime: str = "torch") -> Any:
+    """The worker process's network for ``checkpoint`` (``None``: the oracle) on ``runtime``, loaded once: a
+    worker serves many sequences (``lio evaluate``) and many trials (``lio tune``)."""
     if checkpoint is None:
         return None
     from lio.pipeline import load_velocity_net
 
-    if checkpoint not in _NET_CACHE:
-        _NET_CACHE[checkpoint] = load_velocity_net(checkpoint, threads=threads)
-    return _NET_CACHE[checkpoint]
+    if (checkpoint, runtime) not in _NET_CACHE:
+        _NET_CACHE[checkpoint, runtime] = load_velocity_net(checkpoint, threads=threads, runtime=runtime)
+    return _NET_CACHE[checkpoint, runtime]
 
 
 def _one_thread_per_worker() -> None:
@@ -111,7 +111,7 @@ def _evaluate_one(job: dict[str, Any]) -> dict[str, Any]:
     seq = read_sequence(seq_file)
     if seq.gt is None:
         raise LioError("has no ground truth to evaluate against", path=seq_file, field="gt")
-    net = worker_net(job["checkpoint"])
+    net = worker_net(job["checkpoint"], runtime=job.get("runtime", "torch"))
     settings = load_filter_settings(Path(job["config"]) if job["config"] else None, oracle=net is None)
     runs = run_methods(
         seq_file,
@@ -357,9 +357,10 @@ def evaluate(
     config: str | Path | None = None,
     seed: int = 0,
     progress: bool = True,
+    runtime: str = "torch",
 ) -> EvaluationReport:
-    """Evaluate every sequence of ``split``; writes ``out`` atomically (``summary.json`` is the report's
-    ``to_json()``)."""
+    """Evaluate every sequence of ``split`` (the network on ``runtime``: torch or onnx); writes ``out``
+    atomically (``summary.json`` is the report's ``to_json()``)."""
     from tqdm import tqdm
 
     from lio.data.splits import split_files
@@ -374,7 +375,7 @@ def evaluate(
 
     check_run_args(list(methods), oracle=checkpoint is None, init=init)
     settings = load_filter_settings(None if config is None else Path(config), oracle=checkpoint is None)
-    net = load_velocity_net(checkpoint) if checkpoint is not None else None
+    net = load_velocity_net(checkpoint, runtime=runtime) if checkpoint is not None else None
     names: dict[str, Path] = {}
     for f in files:
         head = read_header(f)
@@ -403,6 +404,7 @@ def evaluate(
                 "config": None if config is None else str(config),
                 "out": str(work / "sequences"),
                 "threads": 1 if workers > 1 else 0,
+                "runtime": runtime,
             }
             for i, f in enumerate(files)
         ]

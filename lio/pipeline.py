@@ -139,7 +139,7 @@ def _load_onnx_net(path: Path, *, batch_size: int, threads: int | None) -> Loade
     to :data:`SMALL_BATCH` run on a one-thread session (latency-bound), larger ones on ``threads``."""
     import torch
 
-    from network.export import unfused, load_checkpoint_model, metadata, onnx_bytes, onnx_session
+    from network.export import load_checkpoint_model, metadata, onnx_bytes, onnx_session, unfused
 
     if path.suffix == ".ckpt":
         model, cfg = load_checkpoint_model(path)
@@ -591,11 +591,12 @@ def filter_sequence(
     config: str | Path | None = None,
     seed: int = 0,
     rerun: bool = False,
+    runtime: str = "torch",
     log=print,
 ) -> FilterReport:
     """``lio filter``: run ``methods`` (default :func:`default_methods`) on one sequence with a network
     (``checkpoint``) or the oracle and write :func:`write_sequence_outputs` into the new folder ``out``
-    (default ``lio_filter_<name>``) atomically."""
+    (default ``lio_filter_<name>``) atomically; the network runs on ``runtime`` (torch or onnx)."""
     from lio.data.sequence import read_sequence
     from lio.outputs import atomic_output_dir, check_new_output_dir
 
@@ -607,7 +608,7 @@ def filter_sequence(
     out = Path(out) if out is not None else Path(f"lio_filter_{seq.name}")
     check_new_output_dir(out)
     settings = load_filter_settings(None if config is None else Path(config), oracle=oracle_sigma_m_s is not None)
-    net = load_velocity_net(checkpoint) if checkpoint is not None else None
+    net = load_velocity_net(checkpoint, runtime=runtime) if checkpoint is not None else None
     log(f"{seq.name}: {seq.duration_s:.1f} s at {seq.imu_rate_hz:g} Hz; methods {', '.join(methods)}")
     runs = run_methods(
         seq_file,
