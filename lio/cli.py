@@ -357,6 +357,56 @@ def filter_cmd(
     typer.echo(f"outputs in {report.out}/", err=True)
 
 
+@app.command(name="run")
+def run_cmd(
+    recording: Path = typer.Argument(
+        ..., metavar="RECORDING", help="A raw recording (CSV file or folder, ROS bag, a data set's sequence) or a .h5."
+    ),
+    model: str = typer.Option(
+        ..., "--model", metavar="NAME|CKPT", help="A pretrained model's name, or a .ckpt / .pt2 / .onnx file."
+    ),
+    fmt: Format | None = typer.Option(
+        None,
+        "--format",
+        help="The recording's format [default: from the suffix: .csv/.txt/.zip csv, .bag/.db3/.mcap "
+        "rosbag, .h5 canonical].",
+    ),
+    out: Path | None = typer.Option(None, "--out", help="New output folder [default: lio_run_<name>]."),
+    config: Path | None = typer.Option(
+        None, "--config", help="Filter settings [default: the pretrained model's filter.yaml]. " + _FILTER_CONFIG_HELP
+    ),
+    runtime: Runtime = typer.Option(Runtime.torch, "--runtime", help=_RUNTIME_HELP),
+    preset: CsvPreset | None = typer.Option(None, "--preset", help="csv: a phone logger's export (see lio convert)."),
+    mapping: Path | None = typer.Option(
+        None, "--mapping", metavar="MAPPING.yaml", help="csv: the column mapping (lio convert csv --config)."
+    ),
+    imu_topic: str | None = typer.Option(None, "--imu-topic", help="rosbag: the sensor_msgs/Imu topic."),
+    max_gap: float = typer.Option(5.0, "--max-gap", help="Refuse a raw IMU gap longer than this [s]."),
+) -> None:
+    """From your own recording to a trajectory: convert, start without ground truth, EKF and smoother.
+
+    The recording is converted in memory at the model's IMU rate; the filter starts at rest (levelled, yaw 0;
+    the device's yaw where the recording has the device's orientation) and runs the network in the loop
+    with the model's filter settings. Writes ekf.tum, smoother.tum, trajectory.png, recording.rrd (rerun) and
+    summary.json into a new folder and prints a summary: duration, path length, status, warnings.
+    """
+    from lio.run import run_recording
+
+    options = {"preset": None if preset is None else preset.value, "config": mapping, "imu_topic": imu_topic}
+    report = run_recording(
+        recording,
+        model,
+        out,
+        fmt=None if fmt is None else fmt.value,
+        options=options,
+        config=config,
+        runtime=runtime.value,
+        max_gap_s=max_gap,
+        log=lambda m: typer.echo(m, err=True),
+    )
+    typer.echo("\n".join(report.summary_lines()))
+
+
 @app.command()
 def evaluate(
     data_dir: Path = typer.Argument(
