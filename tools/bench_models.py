@@ -6,7 +6,10 @@ per 1 s window (the registry's count), eager inference latency (``torch.inferenc
 eval mode) at batch 1 and at ``--large-batch``, and training throughput (forward + backward +
 Adam on random data, train mode). For IONext, the fast path (``fused=True``) against the
 three-branch reference (``fused=False``, same weights) at both batch sizes and for training,
-and, with ``--script``, the TorchScript (script + freeze) batch-1 latency.
+and, with ``--script``, the TorchScript (script + freeze) batch-1 latency. ``ionext_runtimes``: the
+full-size IONext's batch-1 latency on one thread, torch eager against the ``torch.export`` program
+(``lio export .pt2``) and ONNX Runtime (``lio export .onnx``; one-thread session), interleaved in the
+same run (goal: at most 4 ms; ``--no-runtimes`` skips it).
 
 All timings are medians over ``--repeats`` passes, and every comparison is measured
 interleaved in the same run (the machine is shared: compare ratios, not absolute numbers
@@ -33,17 +36,19 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from network.registry import build_model, model_info  # noqa: E402
 
 
-def _interleaved(fns: dict[str, Callable[[], object]], repeats: int, warmup: int = 2) -> dict[str, float]:
-    """Median seconds per call of each fn, measured round-robin."""
+def _interleaved(
+    fns: dict[str, Callable[[], object]], repeats: int, warmup: int = 2, clock: Callable[[], float] = time.perf_counter
+) -> dict[str, float]:
+    """Median seconds per call of each fn (on ``clock``: wall by default), measured round-robin."""
     for fn in fns.values():
         for _ in range(warmup):
             fn()
     times: dict[str, list[float]] = {k: [] for k in fns}
     for _ in range(repeats):
         for name, fn in fns.items():
-            t0 = time.perf_counter()
+            t0 = clock()
             fn()
-            times[name].append(time.perf_counter() - t0)
+            times[name].append(clock() - t0)
     return {k: statistics.median(v) for k, v in times.items()}
 
 
@@ -68,6 +73,40 @@ def _train_step(model: torch.nn.Module, x: torch.Tensor, y: torch.Tensor) -> Cal
     return run
 
 
+def _runtimes(model: torch.nn.Module, x1: torch.Tensor, repeats: int) -> dict:
+    """Batch-1 latency [ms] of ``model`` on one thread: torch eager, its ``torch.export`` program and ONNX Runtime."""
+    import numpy as np
+
+    from network.export import VelocityNet, metadata, onnx_bytes, onnx_session, unfused
+
+    torch.set_num_threads(1)
+    cfg = {"model": {"name": "ionext", "options": {}}}
+    net = VelocityNet(model).eval()
+    batch = torch.export.Dim("batch", min=1, max=2**20)
+    with torch.no_grad():
+        program = torch.export.export(net, (torch.zeros(2, *x1.shape[1:]),), dynamic_shapes=({0: batch},)).module()
+    meta = {**metadata(cfg, model), "window_samples": int(x1.shape[-1])}
+    session, _ = onnx_session(onnx_bytes(unfused(model, cfg), meta), threads=1)
+    x_np = x1.numpy()
+    fns = {
+        "torch_eager": _infer(net, x1),
+        "torch_export": _infer(program, x1),
+        "onnxruntime": lambda: session.run(None, {"imu": x_np}),
+    }
+    lat = _interleaved(fns, repeats, warmup=5)
+    cpu = _interleaved(fns, repeats, warmup=1, clock=time.thread_time)  # one thread: less sensitive to load
+    with torch.inference_mode():
+        v_ref = net(x1)[0].numpy()
+    return {
+        "threads": 1,
+        "batch_1_ms": {k: round(1e3 * v, 3) for k, v in lat.items()},
+        "batch_1_cpu_ms": {k: round(1e3 * v, 3) for k, v in cpu.items()},
+        "onnxruntime_speedup_over_torch": round(lat["torch_eager"] / lat["onnxruntime"], 2),
+        "goal_ms": 4.0,
+        "onnxruntime_max_abs_diff_m_s": float(np.abs(session.run(None, {"imu": x_np})[0] - v_ref).max()),
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--models", default="ionext,resnet_tlio", help="comma-separated registry names")
@@ -80,6 +119,7 @@ def main() -> None:
     ap.add_argument("--train-steps", type=int, default=5, help="timed training steps (after 2 warm-up)")
     ap.add_argument("--no-reference", action="store_true", help="skip IONext's three-branch reference path")
     ap.add_argument("--script", action="store_true", help="also time IONext as TorchScript (script + freeze)")
+    ap.add_argument("--no-runtimes", action="store_true", help="skip IONext on torch.export and ONNX Runtime")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
 
@@ -153,6 +193,9 @@ def main() -> None:
             scripted = torch.jit.freeze(torch.jit.script(models["ionext"]))
         lat = _interleaved({"eager": _infer(models["ionext"], x1), "script": _infer(scripted, x1)}, args.repeats)
         result["ionext_torchscript_batch_1_ms"] = {"eager": 1e3 * lat["eager"], "script_frozen": 1e3 * lat["script"]}
+    if not args.no_runtimes and "ionext" in models:
+        result["ionext_runtimes"] = _runtimes(models["ionext"], x1, args.repeats)
+        torch.set_num_threads(args.threads)
     result["bench_seconds"] = time.perf_counter() - t_start
     print(json.dumps(result, indent=2))
 
