@@ -22,8 +22,10 @@ alongside):
   ``closed_loop_batch`` = 20 updates per call) and answers instantly from precomputed oracle values:
   the difference to ``closed_loop_oracle`` is the window-building cost (``window_build_us``).
 * ``closed_loop_<network>`` closed loop with the network in the loop (``closed_loop_batch`` windows
-  per call, default 20), and ``..._unbatched`` with one call per update (TLIO; each window built
-  alone by :func:`filter.ekf.build_closed_loop_windows`), side by side
+  per call, default 20) on torch, ``closed_loop_<network>_onnx`` the same on ONNX Runtime, interleaved
+  (medians over ``--repeats``; ``network_runtimes`` side by side, goal 40x for IONext), and
+  ``..._unbatched`` with one call per update (TLIO; each window built alone by
+  :func:`filter.ekf.build_closed_loop_windows`) against the batched run on the same sequence
 
 Measurement sources are constructed before the clock starts (the oracle's slerp over the whole
 ground truth is not the filter's work); their calls are timed.
@@ -45,6 +47,7 @@ import statistics
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -133,6 +136,114 @@ def _compare(args) -> dict:
     return out
 
 
+def _network_predictors(args, n_win: int, rate: float) -> dict:
+    """``runtime -> LoadedNet`` for ``--network`` (a file, or a registered model with random weights: speed
+    only) on each of ``--runtimes``; ONNX Runtime on a one-thread session, torch on one thread."""
+
+    import torch
+
+    from lio.pipeline import LoadedNet, load_velocity_net
+    from network.export import VelocityNet, metadata, onnx_bytes, onnx_session, unfused
+    from network.registry import build_model
+
+    runtimes = [r.strip() for r in args.runtimes.split(",") if r.strip()]
+    if Path(args.network).is_file():
+        return {rt: load_velocity_net(args.network, runtime=rt) for rt in runtimes}
+    model = build_model(args.network).eval()
+    torch.set_num_threads(1)
+    meta = {"window_samples": n_win, "imu_rate_hz": rate}
+    nets = {}
+    for rt in runtimes:
+        if rt == "torch":
+            net = VelocityNet(model).eval()
+
+            def predict(imu, net=net):
+                with torch.inference_mode():
+                    v, c = net(torch.from_numpy(np.ascontiguousarray(imu, dtype=np.float32)))
+                return v.double().numpy(), c.double().numpy()
+
+        else:
+            cfg = {"model": {"name": args.network, "options": {}}}
+            session, _ = onnx_session(onnx_bytes(unfused(model, cfg), {**metadata(cfg, model), **meta}), threads=1)
+
+            def predict(imu, session=session):
+                v, c = session.run(None, {"imu": np.ascontiguousarray(imu, dtype=np.float32)})
+                return v.astype(np.float64), c.astype(np.float64)
+
+        nets[rt] = LoadedNet(predict, meta, Path(args.network))
+    return nets
+
+
+def _network_modes(args, cfg, n_win: int, rate: float) -> dict:
+    """Closed loop with the network in the loop on each runtime, interleaved over ``--repeats`` (medians), and
+    with one call per update (torch) for the batching speed-up."""
+    from dataclasses import replace
+
+    from filter.ekf import run_ekf
+    from lio.data.simulator import simulate_sequence
+    from lio.pipeline import NetworkSource
+
+    nets = _network_predictors(args, n_win, rate)
+
+    def net_run(seq_n, net, batch):
+        source = NetworkSource(net)
+        t0, c0 = time.perf_counter(), time.process_time()
+        res_n = run_ekf(seq_n, source, replace(cfg, closed_loop_batch=batch))
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        n_u = int(res_n.counters["updates"])
+        return {
+            "status": res_n.status,
+            "sequence_s": round(seq_n.duration_s, 1),
+            "closed_loop_batch": batch,
+            "wall_s": wall,
+            "cpu_s": cpu,
+            "network_calls": source.calls,
+            "updates": n_u,
+        }
+
+    def summary(runs: list[dict]) -> dict:
+        out = dict(runs[0])
+        span = out["sequence_s"]
+        wall, cpu = statistics.median(r["wall_s"] for r in runs), statistics.median(r["cpu_s"] for r in runs)
+        out.update(
+            wall_s=round(wall, 3),
+            cpu_s=round(cpu, 3),
+            realtime_factor=round(span / wall, 1),
+            realtime_factor_cpu=round(span / cpu, 1),
+            ms_per_update=round(wall / max(out["updates"], 1) * 1e3, 2),
+            repeats=len(runs),
+        )
+        return out
+
+    if args.warmup_duration:
+        warm = simulate_sequence("warmup_net", max(args.warmup_duration, 2 * cfg.window_s), seed=args.seed + 1)
+        for net in nets.values():
+            net_run(warm, net, cfg.closed_loop_batch)
+    seq_n = simulate_sequence("bench_net", args.network_duration, seed=args.seed + 1, imu_grade=args.grade)
+    runs: dict[str, list[dict]] = {rt: [] for rt in nets}
+    for r in range(args.repeats):  # interleaved: each runtime sees the same machine load
+        for rt in list(nets) if r % 2 == 0 else list(nets)[::-1]:
+            runs[rt].append(net_run(seq_n, nets[rt], cfg.closed_loop_batch))
+    name = Path(args.network).stem
+    results: dict = {}
+    for rt in nets:
+        results[f"closed_loop_{name}" + ("" if rt == "torch" else f"_{rt}")] = {"runtime": rt, **summary(runs[rt])}
+    if len(nets) > 1:
+        rtf = {rt: results[f"closed_loop_{name}" + ("" if rt == "torch" else f"_{rt}")] for rt in nets}
+        results["network_runtimes"] = {
+            "realtime_factor": {rt: e["realtime_factor"] for rt, e in rtf.items()},
+            "realtime_factor_cpu": {rt: e["realtime_factor_cpu"] for rt, e in rtf.items()},
+            "goal_realtime_factor": 40,
+        }
+    if args.unbatched_duration > 0 and "torch" in nets:  # TLIO's one call per update, for the ratio
+        seq_u = simulate_sequence("bench_net", args.unbatched_duration, seed=args.seed + 1, imu_grade=args.grade)
+        unbatched = summary([net_run(seq_u, nets["torch"], 1)])
+        results[f"closed_loop_{name}_unbatched"] = unbatched
+        batched = summary([net_run(seq_u, nets["torch"], cfg.closed_loop_batch)])
+        results["network_batching_speedup"] = round(batched["realtime_factor"] / unbatched["realtime_factor"], 2)
+    return results
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--duration", type=float, default=600.0, help="simulated sequence length [s]")
@@ -164,6 +275,11 @@ def main() -> None:
         metavar="PATH",
         default=None,
         help="also benchmark the checkout at PATH, alternating runs, and report the ratios",
+    )
+    ap.add_argument(
+        "--runtimes",
+        default="torch,onnx",
+        help="the network in the loop on these runtimes (torch, onnx), interleaved, medians over --repeats",
     )
     ap.add_argument(
         "--warmup-duration",
@@ -258,61 +374,7 @@ def main() -> None:
     results["window_build_us"] = round((w_d - w_c) / max(n_upd, 1) * 1e6, 1)  # from CPU times
 
     if args.network != "none":
-        # closed loop with the network in the loop: windows built from the filter's state
-        from pathlib import Path as _Path
-
-        from lio.pipeline import LoadedNet, NetworkSource, load_velocity_net
-
-        if _Path(args.network).is_file():
-            net = load_velocity_net(args.network)
-        else:
-            import torch
-
-            from network.export import VelocityNet
-            from network.registry import build_model
-
-            model = VelocityNet(build_model(args.network)).eval()
-
-            def predict(imu):
-                with torch.inference_mode():
-                    v, c = model(torch.from_numpy(np.ascontiguousarray(imu, dtype=np.float32)))
-                return v.double().numpy(), c.double().numpy()
-
-            torch.set_num_threads(1)
-            net = LoadedNet(predict, {"window_samples": n_win, "imu_rate_hz": rate}, _Path(args.network))
-        from dataclasses import replace as _replace
-
-        def net_run(duration, batch):
-            seq_n = simulate_sequence("bench_net", duration, seed=args.seed + 1, imu_grade=args.grade)
-            source = NetworkSource(net)
-            t0, c0 = time.perf_counter(), time.process_time()
-            res_n = run_ekf(seq_n, source, _replace(cfg, closed_loop_batch=batch))
-            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-            n_u = int(res_n.counters["updates"])
-            return {
-                "status": res_n.status,
-                "sequence_s": round(seq_n.duration_s, 1),
-                "closed_loop_batch": batch,
-                "wall_s": round(wall, 3),
-                "cpu_s": round(cpu, 3),
-                "realtime_factor": round(seq_n.duration_s / wall, 1),
-                "realtime_factor_cpu": round(seq_n.duration_s / cpu, 1),
-                "network_calls": source.calls,
-                "updates": n_u,
-                "ms_per_update": round(wall / max(n_u, 1) * 1e3, 2),
-            }
-
-        if args.warmup_duration:
-            net_run(max(args.warmup_duration, 2 * cfg.window_s), cfg.closed_loop_batch)
-        name = _Path(args.network).stem
-        results[f"closed_loop_{name}"] = net_run(args.network_duration, cfg.closed_loop_batch)
-        if args.unbatched_duration > 0:  # TLIO's one call per update, for the ratio (same machine, same run)
-            results[f"closed_loop_{name}_unbatched"] = net_run(args.unbatched_duration, 1)
-            results["network_batching_speedup"] = round(
-                results[f"closed_loop_{name}"]["realtime_factor"]
-                / results[f"closed_loop_{name}_unbatched"]["realtime_factor"],
-                2,
-            )
+        results.update(_network_modes(args, cfg, n_win, rate))
 
     stock = OracleSource(gt.t_s, gt.p_w_m, gt.q_wb_xyzw, args.sigma, seed=1)
     k = 20
