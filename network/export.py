@@ -259,26 +259,25 @@ def export_onnx(ckpt: str | Path, out: str | Path) -> Path:
 def onnx_bytes(model: nn.Module, meta: dict[str, Any]) -> bytes:
     """``model`` (in eval mode) as a serialized ONNX model: input ``imu``, outputs ``v_mean`` and ``cov``, a
     dynamic batch axis, ``meta`` as the metadata property ``lio.json``."""
-    import io
+    import tempfile
 
     try:
         import onnx
     except ImportError:
         raise LioError("ONNX export needs the 'onnx' package (pip install onnx)") from None
-    buf = io.BytesIO()
     example = torch.zeros(2, 6, int(meta["window_samples"]))
-    with warnings.catch_warnings():
+    with tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings():
         warnings.simplefilter("ignore")  # torch's deprecation notice of the TorchScript-based exporter
         torch.onnx.export(
             VelocityNet(model).eval(),
             (example,),
-            buf,
+            Path(tmp) / "model.onnx",
             input_names=["imu"],
             output_names=["v_mean", "cov"],
             dynamic_axes={"imu": {0: "batch"}, "v_mean": {0: "batch"}, "cov": {0: "batch"}},
             dynamo=False,
         )
-    m = onnx.load_from_string(buf.getvalue())
+        m = onnx.load(Path(tmp) / "model.onnx")
     entry = m.metadata_props.add()
     entry.key, entry.value = "lio.json", json.dumps(meta)
     return m.SerializeToString()
