@@ -132,18 +132,24 @@ def test_old_torchscript_files_still_load(env):
 
 
 def test_ekf_closed_loop_same_on_both_runtimes(env):
-    """The EKF with the network in the loop: the same trajectory on torch and on ONNX Runtime."""
+    """The EKF with the network in the loop: the same trajectory on torch and on ONNX Runtime (lio filter
+    --runtime onnx)."""
+    from lio.cli import main
     from lio.data.sequence import write_sequence
+    from lio.trajectory import read_tum
 
     seq_file = write_sequence(env["seq"], env["d"] / "walk.h5")
-    settings = load_filter_settings(None, oracle=False)
-    trajs = {}
-    for runtime in ("torch", "onnx"):
-        net = load_velocity_net(env["ckpt"], runtime=runtime)
-        runs = run_methods(seq_file, env["seq"], ["ekf"], net=net, settings=settings, log=lambda m: None)
-        assert runs["ekf"].status.usable and runs["ekf"].counters["source_calls"] > 5, runs["ekf"].counters
-        trajs[runtime] = runs["ekf"].trajectory
-    np.testing.assert_allclose(trajs["onnx"].p_w_m, trajs["torch"].p_w_m, atol=1e-3)
+    net = load_velocity_net(env["ckpt"])
+    runs = run_methods(seq_file, env["seq"], ["ekf"], net=net, settings=load_filter_settings(None, oracle=False))
+    assert runs["ekf"].status.usable and runs["ekf"].counters["source_calls"] > 5, runs["ekf"].counters
+    out = env["d"] / "filter_onnx"
+    args = ["filter", seq_file, "--checkpoint", env["ckpt"], "--methods", "ekf", "--runtime", "onnx", "--out", out]
+    with pytest.raises(SystemExit) as exc:
+        main([str(a) for a in args])
+    assert exc.value.code == 0
+    onnx_traj = read_tum(out / "ekf.tum")
+    np.testing.assert_allclose(onnx_traj.t_s, runs["ekf"].trajectory.t_s, atol=1e-9)
+    np.testing.assert_allclose(onnx_traj.p_w_m, runs["ekf"].trajectory.p_w_m, atol=1e-3)
 
 
 def test_runtime_errors(env, tmp_path):
