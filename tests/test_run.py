@@ -88,8 +88,10 @@ def test_run_bad_csv_fails_with_one_line_and_leaves_nothing(rec, capsys):
     d = rec["d"]
     bad = d / "bad.csv"  # the accelerometer's z column is missing
     bad.write_text("\n".join(",".join(c for c in ln.split(",")[:6]) for ln in rec["csv"].read_text().splitlines()))
+    (d / "junk.bag").write_bytes(b"#ROSBAG V2.0\n" + b"\x00" * 64)  # a cut ROS 1 bag
     cases = [
         ([bad, "--mapping", rec["map"]], ["bad.csv", "acc_z_m_s2"]),
+        ([d / "junk.bag", "--imu-topic", "/imu"], ["junk.bag"]),
         ([d / "missing.csv", "--mapping", rec["map"]], ["missing.csv"]),
         ([rec["csv"]], ["time_col"]),  # no mapping
         ([rec["csv"], "--mapping", rec["map"], "--imu-topic", "/imu"], ["--imu-topic"]),
