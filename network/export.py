@@ -182,11 +182,11 @@ def unfused(model: nn.Module, cfg: dict[str, Any]) -> nn.Module:
 
 
 def export_program(ckpt: str | Path, out: str | Path) -> Path:
-    """``torch.export`` the checkpoint's model with a dynamic batch axis (1 to 2^20) and its metadata as the
-    extra file ``lio.json``."""
+    """``torch.export`` the checkpoint's model (IONext's fused path: export keeps ``groups = B*C`` symbolic)
+    with a dynamic batch axis (1 to 2^20) and its metadata as the extra file ``lio.json``."""
     model, cfg = load_checkpoint_model(ckpt)
     meta = metadata(cfg, model)
-    net = VelocityNet(unfused(model, cfg)).eval()
+    net = VelocityNet(model).eval()
     example = torch.zeros(2, 6, meta["window_samples"])
     batch = torch.export.Dim("batch", min=1, max=2**20)
     with torch.no_grad():
@@ -209,7 +209,7 @@ def load_torchscript(path: str | Path) -> tuple[torch.jit.ScriptModule, dict[str
     path = Path(path)
     _check_model_file(path)
     if path.suffix == ".onnx":
-        raise LioError("is an ONNX export (for other runtimes); lio runs a .ckpt or a TorchScript .pt", path=path)
+        raise LioError("is an ONNX export: run it with --runtime onnx", path=path)
     extra = {"lio.json": ""}
     try:
         net = torch.jit.load(str(path), map_location="cpu", _extra_files=extra)
