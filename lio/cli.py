@@ -21,6 +21,7 @@ _FILTER_CONFIG_HELP = (
     "filter.smoother.SmootherConfig / filter.velocity_rts.VelocityRtsConfig fields (ekf: and smoother: "
     "share the sections imu: and init:; see docs/architecture.md)."
 )
+_CHECKPOINT_HELP = "Trained model: a .ckpt from lio train, or a .pt2 / .onnx from lio export."
 app = typer.Typer(
     name="lio",
     help="Learned inertial odometry: IONext velocity + covariance, fused by an error-state EKF and a gtsam "
@@ -64,7 +65,6 @@ class Runtime(str, Enum):
     onnx = "onnx"
 
 
-_CKPT_HELP = "Trained model: a .ckpt from lio train, or a .pt2 / .onnx from lio export."
 _RUNTIME_HELP = "Network inference: torch, or onnx (ONNX Runtime; an .onnx model always runs on it)."
 
 
@@ -300,7 +300,12 @@ def models(as_json: bool = typer.Option(False, "--json", help="Machine-readable 
 @app.command(name="filter")
 def filter_cmd(
     seq_file: Path = typer.Argument(..., metavar="SEQ.h5", help="A canonical sequence (from lio convert or simulate)."),
-    checkpoint: Path | None = typer.Option(None, "--checkpoint", metavar="CKPT", help=_CKPT_HELP),
+    checkpoint: Path | None = typer.Option(
+        None,
+        "--checkpoint",
+        metavar="CKPT",
+        help=_CHECKPOINT_HELP,
+    ),
     oracle: float | None = typer.Option(
         None, "--oracle", metavar="SIGMA", help="No network: ground-truth mean velocity + white noise of SIGMA m/s."
     ),
@@ -414,7 +419,12 @@ def evaluate(
         metavar="DATA_DIR",
         help="Canonical data set folder with splits.json; every sequence of the split needs ground truth.",
     ),
-    checkpoint: Path | None = typer.Option(None, "--checkpoint", metavar="CKPT", help=_CKPT_HELP),
+    checkpoint: Path | None = typer.Option(
+        None,
+        "--checkpoint",
+        metavar="CKPT",
+        help=_CHECKPOINT_HELP,
+    ),
     oracle: float | None = typer.Option(
         None, "--oracle", metavar="SIGMA", help="No network: ground-truth mean velocity + white noise of SIGMA m/s."
     ),
@@ -470,7 +480,12 @@ def calibrate(
     data_dir: Path = typer.Argument(
         ..., metavar="DATA_DIR", help="Canonical data set folder with splits.json; the split needs ground truth."
     ),
-    checkpoint: Path = typer.Option(..., "--checkpoint", metavar="CKPT", help=_CKPT_HELP),
+    checkpoint: Path = typer.Option(
+        ...,
+        "--checkpoint",
+        metavar="CKPT",
+        help=_CHECKPOINT_HELP,
+    ),
     split: str = typer.Option("val", "--split", help="Which list of splits.json to fit on (train, val or test)."),
     out: Path | None = typer.Option(
         None, "--out", metavar="FILE.yaml", help="Write the network_calibration: section here (replaced if it exists)."
@@ -504,7 +519,12 @@ def tune(
         metavar="DATA_DIR",
         help="Canonical data set folder with splits.json; the split's sequences need ground truth.",
     ),
-    checkpoint: Path | None = typer.Option(None, "--checkpoint", metavar="CKPT", help=_CKPT_HELP),
+    checkpoint: Path | None = typer.Option(
+        None,
+        "--checkpoint",
+        metavar="CKPT",
+        help=_CHECKPOINT_HELP,
+    ),
     oracle: float | None = typer.Option(
         None, "--oracle", metavar="SIGMA", help="No network: ground-truth mean velocity + white noise of SIGMA m/s."
     ),
