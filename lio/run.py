@@ -117,7 +117,12 @@ def load_recording(
             raise LioError("conversion options do not apply to a canonical .h5 sequence", path=path)
         return read_sequence(path)
     mod = get_converter(fmt)
-    opts = format_options(mod, fmt, options)
+    try:
+        opts = format_options(mod, fmt, options)
+    except LioError as exc:  # the csv mapping is lio convert's --config, lio run's --mapping
+        if exc.field == "--config":
+            raise LioError(f"does not apply to format {fmt!r}", field="--mapping") from None
+        raise
     if not max_gap_s > 0:
         raise LioError(f"must be a number of seconds > 0, got {max_gap_s:g}", field="--max-gap")
     items = mod.discover(path, **opts)

@@ -92,6 +92,7 @@ def test_run_bad_csv_fails_with_one_line_and_leaves_nothing(rec, capsys):
     cases = [
         ([bad, "--mapping", rec["map"]], ["bad.csv", "acc_z_m_s2"]),
         ([d / "junk.bag", "--imu-topic", "/imu"], ["junk.bag"]),
+        ([d / "junk.bag", "--mapping", rec["map"]], ["--mapping", "rosbag"]),
         ([d / "missing.csv", "--mapping", rec["map"]], ["missing.csv"]),
         ([rec["csv"]], ["time_col"]),  # no mapping
         ([rec["csv"], "--mapping", rec["map"], "--imu-topic", "/imu"], ["--imu-topic"]),
