@@ -22,6 +22,7 @@ _FILTER_CONFIG_HELP = (
     "filter.smoother.SmootherConfig / filter.velocity_rts.VelocityRtsConfig fields (ekf: and smoother: "
     "share the sections imu: and init:; see docs/architecture.md)."
 )
+_CHECKPOINT_HELP = "Trained model: a .ckpt from lio train, or a .pt2 / .onnx from lio export."
 app = typer.Typer(
     name="lio",
     help="Learned inertial odometry: IONext velocity + covariance, fused by an error-state EKF and a gtsam "
@@ -58,6 +59,14 @@ class Align(str, Enum):
     posyaw = "posyaw"
     se3 = "se3"
     sim3 = "sim3"
+
+
+class Runtime(str, Enum):
+    torch = "torch"
+    onnx = "onnx"
+
+
+_RUNTIME_HELP = "Network inference: torch, or onnx (ONNX Runtime; an .onnx model always runs on it)."
 
 
 class ImuGrade(str, Enum):
@@ -249,22 +258,26 @@ def export(
         ..., metavar="CKPT", help="Training checkpoint (runs/<run>/checkpoints/best.ckpt)."
     ),
     out: Path = typer.Argument(
-        ..., metavar="OUT.pt|OUT.onnx", help="Output file: .pt (TorchScript) or .onnx (replaced if it exists)."
+        ...,
+        metavar="OUT.pt2|OUT.onnx",
+        help="Output file: .pt2 (torch.export program; .pt is taken as .pt2) or .onnx (replaced if it exists).",
     ),
 ) -> None:
-    """Export a trained model with its config embedded: imu (B, 6, W) -> (v_mean, cov).
+    """Export a trained model with its config embedded: imu (B, 6, W) -> (v_mean, cov), any batch size.
 
-    The TorchScript file loads with torch alone (torch.jit.load, metadata in the extra file lio.json) and
-    is accepted by lio filter/evaluate --checkpoint; .onnx traces the three-branch form with a dynamic batch
-    axis (needs the onnx package).
+    .pt2 is a torch.export program: it loads with torch alone (torch.export.load(path, extra_files=...)
+    .module(), metadata in the extra file lio.json). .onnx traces the three-branch form with a dynamic batch
+    axis (metadata property lio.json) for ONNX Runtime and other runtimes. Both are accepted wherever a
+    checkpoint is (lio filter / evaluate / run; .onnx runs on ONNX Runtime), as are TorchScript .pt files of
+    earlier lio versions.
     """
-    from network.export import export_onnx, export_torchscript
+    from network.export import export_onnx, export_program
 
-    if out.suffix not in (".pt", ".onnx"):
-        raise LioError("output must end in .pt (TorchScript) or .onnx", path=out)
+    if out.suffix not in (".pt2", ".pt", ".onnx"):
+        raise LioError("output must end in .pt2 (torch.export) or .onnx", path=out)
     if out.is_dir():
         raise LioError("is a folder; give the output file's name", path=out)
-    path = export_onnx(checkpoint, out) if out.suffix == ".onnx" else export_torchscript(checkpoint, out)
+    path = export_onnx(checkpoint, out) if out.suffix == ".onnx" else export_program(checkpoint, out)
     typer.echo(f"wrote {path}")
 
 
@@ -289,7 +302,10 @@ def models(as_json: bool = typer.Option(False, "--json", help="Machine-readable 
 def filter_cmd(
     seq_file: Path = typer.Argument(..., metavar="SEQ.h5", help="A canonical sequence (from lio convert or simulate)."),
     checkpoint: Path | None = typer.Option(
-        None, "--checkpoint", metavar="CKPT", help="Trained model: a .ckpt from lio train or a .pt from lio export."
+        None,
+        "--checkpoint",
+        metavar="CKPT",
+        help=_CHECKPOINT_HELP,
     ),
     oracle: float | None = typer.Option(
         None, "--oracle", metavar="SIGMA", help="No network: ground-truth mean velocity + white noise of SIGMA m/s."
@@ -314,6 +330,7 @@ def filter_cmd(
     rerun: bool = typer.Option(
         False, "--rerun", help="Also write recording.rrd (IMU, trajectories, filter diagnostics) for the Rerun viewer."
     ),
+    runtime: Runtime = typer.Option(Runtime.torch, "--runtime", help=_RUNTIME_HELP),
 ) -> None:
     """Run the estimators on one sequence: <method>.tum, metrics.json, trajectory.png (+ recording.rrd).
 
@@ -336,6 +353,7 @@ def filter_cmd(
         config=config,
         seed=seed,
         rerun=rerun,
+        runtime=runtime.value,
         log=lambda m: typer.echo(m, err=True),
     )
     if report.metrics is None:
@@ -343,6 +361,56 @@ def filter_cmd(
     else:
         typer.echo(json.dumps(report.metrics, indent=2))
     typer.echo(f"outputs in {report.out}/", err=True)
+
+
+@app.command(name="run")
+def run_cmd(
+    recording: Path = typer.Argument(
+        ..., metavar="RECORDING", help="A raw recording (CSV file or folder, ROS bag, a data set's sequence) or a .h5."
+    ),
+    model: str = typer.Option(
+        ..., "--model", metavar="NAME|CKPT", help="A pretrained model's name, or a .ckpt / .pt2 / .onnx file."
+    ),
+    fmt: Format | None = typer.Option(
+        None,
+        "--format",
+        help="The recording's format [default: from the suffix: .csv/.txt/.zip csv, .bag/.db3/.mcap "
+        "rosbag, .h5 canonical].",
+    ),
+    out: Path | None = typer.Option(None, "--out", help="New output folder [default: lio_run_<name>]."),
+    config: Path | None = typer.Option(
+        None, "--config", help="Filter settings [default: the pretrained model's filter.yaml]. " + _FILTER_CONFIG_HELP
+    ),
+    runtime: Runtime = typer.Option(Runtime.torch, "--runtime", help=_RUNTIME_HELP),
+    preset: CsvPreset | None = typer.Option(None, "--preset", help="csv: a phone logger's export (see lio convert)."),
+    mapping: Path | None = typer.Option(
+        None, "--mapping", metavar="MAPPING.yaml", help="csv: the column mapping (lio convert csv --config)."
+    ),
+    imu_topic: str | None = typer.Option(None, "--imu-topic", help="rosbag: the sensor_msgs/Imu topic."),
+    max_gap: float = typer.Option(5.0, "--max-gap", help="Refuse a raw IMU gap longer than this [s]."),
+) -> None:
+    """From your own recording to a trajectory: convert, start without ground truth, EKF and smoother.
+
+    The recording is converted in memory at the model's IMU rate; the filter starts at rest (levelled, yaw 0;
+    the device's yaw where the recording has the device's orientation) and runs the network in the loop
+    with the model's filter settings. Writes ekf.tum, smoother.tum, trajectory.png, recording.rrd (rerun) and
+    summary.json into a new folder and prints a summary: duration, path length, status, warnings.
+    """
+    from lio.run import run_recording
+
+    options = {"preset": None if preset is None else preset.value, "config": mapping, "imu_topic": imu_topic}
+    report = run_recording(
+        recording,
+        model,
+        out,
+        fmt=None if fmt is None else fmt.value,
+        options=options,
+        config=config,
+        runtime=runtime.value,
+        max_gap_s=max_gap,
+        log=lambda m: typer.echo(m, err=True),
+    )
+    typer.echo("\n".join(report.summary_lines()))
 
 
 @app.command()
@@ -353,7 +421,10 @@ def evaluate(
         help="Canonical data set folder with splits.json; every sequence of the split needs ground truth.",
     ),
     checkpoint: Path | None = typer.Option(
-        None, "--checkpoint", metavar="CKPT", help="Trained model: a .ckpt from lio train or a .pt from lio export."
+        None,
+        "--checkpoint",
+        metavar="CKPT",
+        help=_CHECKPOINT_HELP,
     ),
     oracle: float | None = typer.Option(
         None, "--oracle", metavar="SIGMA", help="No network: ground-truth mean velocity + white noise of SIGMA m/s."
@@ -371,6 +442,7 @@ def evaluate(
     init: str = typer.Option("gt", "--init", help="Filter start: gt, static or device (see lio filter --help)."),
     config: Path | None = typer.Option(None, "--config", help=_FILTER_CONFIG_HELP),
     seed: int = typer.Option(0, help="Seed of the oracle's noise (sequence i uses seed + i)."),
+    runtime: Runtime = typer.Option(Runtime.torch, "--runtime", help=_RUNTIME_HELP),
 ) -> None:
     """Evaluate every sequence of a split with the chosen estimators.
 
@@ -398,6 +470,7 @@ def evaluate(
         init=init,
         config=config,
         seed=seed,
+        runtime=runtime.value,
     )
     typer.echo((out / "summary.md").read_text())
     typer.echo(f"outputs in {out}/: summary.json, summary.md, cdf_ate.png, cdf_rte.png, sequences/", err=True)
@@ -409,7 +482,10 @@ def calibrate(
         ..., metavar="DATA_DIR", help="Canonical data set folder with splits.json; the split needs ground truth."
     ),
     checkpoint: Path = typer.Option(
-        ..., "--checkpoint", metavar="CKPT", help="Trained model: a .ckpt from lio train or a .pt from lio export."
+        ...,
+        "--checkpoint",
+        metavar="CKPT",
+        help=_CHECKPOINT_HELP,
     ),
     split: str = typer.Option("val", "--split", help="Which list of splits.json to fit on (train, val or test)."),
     out: Path | None = typer.Option(
@@ -445,7 +521,10 @@ def tune(
         help="Canonical data set folder with splits.json; the split's sequences need ground truth.",
     ),
     checkpoint: Path | None = typer.Option(
-        None, "--checkpoint", metavar="CKPT", help="Trained model: a .ckpt from lio train or a .pt from lio export."
+        None,
+        "--checkpoint",
+        metavar="CKPT",
+        help=_CHECKPOINT_HELP,
     ),
     oracle: float | None = typer.Option(
         None, "--oracle", metavar="SIGMA", help="No network: ground-truth mean velocity + white noise of SIGMA m/s."
