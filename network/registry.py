@@ -33,8 +33,13 @@ from torch import nn
 
 from lio.config import from_dict
 from lio.errors import LioError
+from network.imunet import IMUNet, IMUNetConfig
 from network.ionext import IONext, IONextConfig
 from network.resnet_tlio import ResNetTLIO, ResNetTLIOConfig
+from network.rnin import RNIN, RNINConfig
+from network.ronin_lstm import RoninLSTM, RoninLSTMConfig
+from network.ronin_resnet import RoninResNetConfig, ronin_resnet
+from network.ronin_tcn import RoninTCN, RoninTCNConfig
 
 
 @dataclass(frozen=True)
@@ -183,6 +188,36 @@ def _register_builtin() -> None:
         ResNetTLIO,
         ResNetTLIOConfig(),
         "TLIO ResNet1D (k7 s2 stem, BasicBlocks [2,2,2,2] 64-512, FcBlock) on the shared head",
+    )
+    register_model(
+        "ronin_resnet",
+        ronin_resnet,
+        RoninResNetConfig(),
+        "RoNIN ResNet1D (= TLIO's backbone + FCOutputModule) on the shared head; published 4.6 M (2-D output)",
+    )
+    register_model(
+        "ronin_lstm",
+        RoninLSTM,
+        RoninLSTMConfig(),
+        "RoNIN LSTM (3 x 100, Linear 10) per frame, frame-mean adapter; RoNIN's own: 205,832 (2-D output)",
+    )
+    register_model(
+        "ronin_tcn",
+        RoninTCN,
+        RoninTCNConfig(),
+        "RoNIN TCN (6 causal blocks 32-36, k3, dilation 2^i, RF 253) per frame, frame-mean adapter",
+    )
+    register_model(
+        "imunet",
+        IMUNet,
+        IMUNetConfig(),
+        "IMUNet (RoNIN stem, depthwise-separable residual stages 64-1024, noise layer), T = 200 only",
+    )
+    register_model(
+        "rnin",
+        RNIN,
+        RNINConfig(),
+        "RNIN-VIO net (ResNet per sub-window, no max-pool, LSTM 256 over 10 sub-windows), step-mean adapter",
     )
 
 
