@@ -61,6 +61,12 @@ class IMUNetConfig:
             raise LioError(
                 f"widths {self.widths} and strides {self.strides} need the same non-zero length", field="widths"
             )
+        if self.widths[0] != self.stem_width or self.strides[0] != 1:
+            raise LioError(
+                f"the first stage keeps the stem's width and length (identity shortcuts): need widths[0] == "
+                f"stem_width {self.stem_width} and strides[0] == 1, got {self.widths[0]}, {self.strides[0]}",
+                field="widths",
+            )
         t_out = self.output_length()
         if t_out < 1 or self.head_channels * t_out != self.in_channels * self.window:
             raise LioError(

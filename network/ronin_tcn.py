@@ -12,15 +12,15 @@ dropout is the per-frame feature; :class:`network.sequence_adapter.SequenceVeloc
 RoNIN's 1x1 output convolution (a per-frame linear layer): the window-mean velocity (the mean of
 the per-frame velocities, exactly) and a covariance from the frame-averaged features. The mean
 runs over all T frames; with T < 253 every frame sees the zero padding before the window start,
-as in RoNIN's training windows. Initialisation as RoNIN: block convolutions N(0, 0.01), the
-velocity layer N(0, 0.01) with N(0, 0.001) bias. Activations: PReLU (RoNIN's "TCN with PReLU
+as in RoNIN's training windows. Initialisation as RoNIN's: weight-normed convolutions from
+PyTorch's default (see :class:`CausalConv1d`), 1x1 residual convolutions N(0, 0.01), the velocity
+layer N(0, 0.01) with N(0, 0.001) bias. Activations: PReLU (RoNIN's "TCN with PReLU
 activations"). Any window length works; ``window`` only sets the length the registry counts MACs at.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Annotated
 
 import torch
@@ -65,18 +65,20 @@ class CausalConv1d(nn.Module):
     """Weight-normed dilated convolution padded on the left only: output t sees inputs <= t.
 
     Weight norm (Salimans & Kingma 2016), as ``torch.nn.utils.weight_norm``: ``w = g v / ||v||``,
-    the norm per output channel, ``g`` initialised to ``||v||`` (written out: the parametrization
-    API does not run under ``inference_mode`` with the registry's FLOP counter)."""
+    the norm per output channel, ``v`` and the bias with ``nn.Conv1d``'s default initialisation and
+    ``g = ||v||``. (RoNIN's ``normal_(0, 0.01)`` on the weight-normed ``conv.weight`` is overwritten
+    from ``g`` and ``v`` at the next forward, so this is the initialisation RoNIN trains from.)
+    Written out because the parametrization API does not run under ``inference_mode`` with the
+    registry's FLOP counter."""
 
     def __init__(self, c_in: int, c_out: int, kernel_size: int, dilation: int) -> None:
         super().__init__()
         self.left_pad = (kernel_size - 1) * dilation
         self.dilation = dilation
-        v = torch.empty(c_out, c_in, kernel_size).normal_(0.0, 0.01)
-        self.weight_v = nn.Parameter(v)
-        self.weight_g = nn.Parameter(v.flatten(1).norm(dim=1).reshape(c_out, 1, 1).clone())
-        bound = 1.0 / math.sqrt(c_in * kernel_size)  # nn.Conv1d's default bias init
-        self.bias = nn.Parameter(torch.empty(c_out).uniform_(-bound, bound))
+        conv = nn.Conv1d(c_in, c_out, kernel_size, dilation=dilation)
+        self.weight_v = nn.Parameter(conv.weight.detach().clone())
+        self.weight_g = nn.Parameter(self.weight_v.detach().flatten(1).norm(dim=1).reshape(c_out, 1, 1))
+        self.bias = nn.Parameter(conv.bias.detach().clone())
 
     def forward(self, x: Tensor) -> Tensor:
         norm = self.weight_v.flatten(1).norm(dim=1).reshape(-1, 1, 1)
