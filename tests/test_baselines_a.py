@@ -220,9 +220,10 @@ def _main(args: list[str]) -> int:
 
 
 @pytest.mark.slow
-def test_each_model_trains_two_epochs_through_lio_train(tmp_path):
+def test_each_model_trains_two_epochs_through_lio_train(tmp_path, capsys):
     data = tmp_path / "sim"
     assert _main(["simulate", str(data), "-n", "4", "--duration", "10", "--seed", "5"]) == 0
+    capsys.readouterr()
     for name in MODELS:
         doc = yaml.safe_load((REPO / "configs" / "models" / f"{name}_common.yaml").read_text())
         doc["model"]["options"] = SMALL[name]
@@ -233,9 +234,10 @@ def test_each_model_trains_two_epochs_through_lio_train(tmp_path):
         cfg.write_text(yaml.safe_dump(doc))
         out = tmp_path / f"run_{name}"
         assert _main(["train", str(cfg), "--data", str(data), "--out", str(out), "--max-epochs", "2"]) == 0, name
+        summary = json.loads(capsys.readouterr().out)
+        assert summary["epochs"] == 2 and summary["global_step"] == 8, (name, summary)
         assert (out / "checkpoints" / "best.ckpt").is_file() and (out / "checkpoints" / "last.ckpt").is_file()
-        last = torch.load(out / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
-        assert last["epoch"] == 2, (name, last["epoch"])
+        assert summary["metrics"].get("val_mse", float("nan")) >= 0, (name, summary["metrics"])
 
 
 def _tiny_checkpoint(path: Path, name: str) -> Path:
