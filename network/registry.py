@@ -14,8 +14,9 @@ raise :class:`lio.errors.LioError` naming the model and the key.
 MACs ("per 1 s window") are counted with ``torch.utils.flop_counter.FlopCounterMode`` on a
 batch of one window of ``config.window`` samples, eval mode, MACs = FLOPs / 2. It counts
 convolutions (grouped / depthwise included) and matrix products (linear, mm, bmm,
-baddbmm); element-wise work - BN, activations, softmax, pooling, residual adds, the
-dynamic-kernel assembly - is not counted, as usual for CNN MAC figures. IONext is counted
+baddbmm, and the gate products ``W_ih x_t``, ``W_hh h_t`` of ``nn.LSTM`` at every step);
+element-wise work - BN, activations, softmax, pooling, residual adds, the dynamic-kernel
+assembly - is not counted, as usual for CNN MAC figures. IONext is counted
 on its reference path (``fused=False``: every depthwise branch at its own kernel size), i.e.
 the architecture's MACs, not the fast path's (which pads kernels to 17 taps).
 """
@@ -23,6 +24,7 @@ the architecture's MACs, not the fast path's (which pads kernels to 17 taps).
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cache
@@ -111,10 +113,25 @@ def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
 
 
+def _rnn_layer_flops(input_shape, w_ih, w_hh, *args, out_shape=None, **kwargs) -> int:
+    """One LSTM layer and direction (``aten.mkldnn_rnn_layer``, what ``nn.LSTM`` runs as on CPU):
+    ``2 B T (rows x cols)`` of ``W_ih`` and ``W_hh``; the gates' element-wise work is not counted."""
+    frames = math.prod(input_shape[:-1])  # B * T, either layout
+    return 2 * frames * (math.prod(w_ih) + math.prod(w_hh))
+
+
+def _register_rnn_flops() -> None:
+    from torch.utils.flop_counter import flop_registry, register_flop_formula
+
+    if torch.ops.aten.mkldnn_rnn_layer not in flop_registry:
+        register_flop_formula(torch.ops.aten.mkldnn_rnn_layer)(_rnn_layer_flops)
+
+
 def count_macs(model: nn.Module, window: int, in_channels: int = 6) -> int:
     """MACs of one forward pass on one ``(1, in_channels, window)`` window (FLOPs / 2)."""
     from torch.utils.flop_counter import FlopCounterMode
 
+    _register_rnn_flops()
     was_training = model.training
     threads = torch.get_num_threads()
     model.eval()

@@ -61,9 +61,7 @@ class RoninLSTM(nn.Module):
         super().__init__()
         cfg = config if config is not None else RoninLSTMConfig()
         self.config = cfg
-        self.lstm = nn.LSTM(
-            cfg.in_channels, cfg.hidden_size, cfg.num_layers, batch_first=True, dropout=cfg.dropout
-        )
+        self.lstm = nn.LSTM(cfg.in_channels, cfg.hidden_size, cfg.num_layers, batch_first=True, dropout=cfg.dropout)
         self.proj = nn.Linear(cfg.hidden_size, cfg.proj_dim)
         self.head = SequenceVelocityHead(cfg.proj_dim, cfg.cov, cfg.log_var_min, cfg.log_var_max)
         self.feature_dim = cfg.proj_dim

@@ -76,6 +76,7 @@ class CausalConv1d(nn.Module):
         self.left_pad = (kernel_size - 1) * dilation
         self.dilation = dilation
         conv = nn.Conv1d(c_in, c_out, kernel_size, dilation=dilation)
+        assert conv.bias is not None
         self.weight_v = nn.Parameter(conv.weight.detach().clone())
         self.weight_g = nn.Parameter(self.weight_v.detach().flatten(1).norm(dim=1).reshape(c_out, 1, 1))
         self.bias = nn.Parameter(conv.bias.detach().clone())

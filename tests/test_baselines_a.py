@@ -33,8 +33,14 @@ SMALL: dict[str, dict] = {
     "ronin_lstm": {"hidden_size": 32, "proj_dim": 32},
     "ronin_tcn": {"channels": [16, 16, 32, 32, 16, 16], "dropout": 0.0},
     "imunet": {"stem_width": 16, "widths": [16, 16, 32, 32, 64, 64]},
-    "rnin": {"widths": [8, 16, 32, 64], "depths": [1, 1, 1, 1], "code_channels": 8, "lstm_size": 64, "fc_dim": 64,
-             "dropout": 0.0},
+    "rnin": {
+        "widths": [8, 16, 32, 64],
+        "depths": [1, 1, 1, 1],
+        "code_channels": 8,
+        "lstm_size": 64,
+        "fc_dim": 64,
+        "dropout": 0.0,
+    },
 }
 
 
@@ -74,8 +80,14 @@ def test_registry_reports_parameters_and_macs(name):
     assert info.macs_per_window > 0 and info.window == 200 and info.description
 
 
+def test_lstm_macs_count_the_gate_products():
+    # 200 frames x (4H (6 + H) + 2 x 4H (H + H)) gate products + 200 x Linear(100, 10) + the head once (2 x 10 x 3)
+    lstm = 200 * (4 * 100 * (6 + 100) + 2 * 4 * 100 * (100 + 100))
+    assert model_info("ronin_lstm").macs_per_window == lstm + 200 * 100 * 10 + 2 * 10 * 3 == 40_680_060
+
+
 def test_parameter_counts_against_the_published_networks():
-    from network import imunet, ronin_resnet, rnin
+    from network import imunet, rnin, ronin_resnet
 
     # RoNIN ResNet1D: 4,634,882 with its Linear(512, 2) (the paper's "4.6 M"); the shared head adds 2,052.
     model = build_model("ronin_resnet")
@@ -178,8 +190,13 @@ def test_input_and_config_errors_are_lio_errors():
 
 
 # (lr, steps): three stacked LSTMs read out through the mean of 200 frames need 200 steps.
-OVERFIT = {"ronin_resnet": (3e-3, 100), "ronin_lstm": (1e-2, 200), "ronin_tcn": (3e-3, 100), "imunet": (3e-3, 100),
-           "rnin": (1e-2, 100)}
+OVERFIT = {
+    "ronin_resnet": (3e-3, 100),
+    "ronin_lstm": (1e-2, 200),
+    "ronin_tcn": (3e-3, 100),
+    "imunet": (3e-3, 100),
+    "rnin": (1e-2, 100),
+}
 
 
 @pytest.mark.parametrize("name", MODELS)
@@ -207,7 +224,7 @@ def test_recipes_load(name):
         model = build_model(name, **cfg.model.options)
         assert count_parameters(model) > 0
         window = int(round(cfg.data.window_s * 200.0))
-        assert getattr(model.config, "window") == window  # the model is built for the recipe's window
+        assert model.config.window == window  # the model is built for the recipe's window
     common = yaml.safe_load((REPO / "configs" / "models" / f"{name}_common.yaml").read_text())
     ionext = yaml.safe_load((REPO / "configs" / "ionext.yaml").read_text())
     assert {**common, "model": ionext["model"]} == ionext

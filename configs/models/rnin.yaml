@@ -8,7 +8,7 @@
 # of 7 (a wider LSTM input than RNIN's). Differences lio cannot avoid: the target is the 1.45 s window-mean
 # velocity of the step-mean adapter (RNIN: each window's displacement, plus 8 x the MSE of their
 # cumulative sum); lio does not subtract gravity or compensate biases in the input (its frame
-# convention, docs/architecture.md). Calibrate the covariance head with `lio calibrate`.
+# convention, docs/architecture.md, section Network frame). Calibrate the covariance head with `lio calibrate`.
 model:
   name: rnin
   options: {window: 290, sub_window: 200, seq_len: 10}
