@@ -3,8 +3,8 @@
 RNIN encodes each of ``seq_len`` consecutive IMU windows with a ResNet and runs an LSTM over the
 window codes; each LSTM step gives one window's displacement and log-sigma (two FcBlocks). In
 lio a model maps ONE ``(B, 6, T)`` window, so the consecutive windows are ``seq_len``
-sub-windows of ``sub_window`` samples inside it, starting at ``round(i (T - sub_window) /
-(seq_len - 1))``, i = 0..seq_len-1 (evenly spaced, first at 0, last ending at T)::
+sub-windows of ``sub_window`` samples inside it, starting at ``i (T - sub_window) / (seq_len - 1)``
+(rounded), i = 0..seq_len-1 (evenly spaced, first at 0, last ending at T)::
 
     per sub-window  Conv1d(6, 64, k=7, s=2, p=3, no bias) -> BN -> ReLU        (no max-pool)
                     BasicBlock1D x [2, 2, 2, 2], 64-128-256-512, strides 1, 2, 2, 2
@@ -84,10 +84,11 @@ class RNINConfig:
 
 
 def sub_window_starts(window: int, sub_window: int, seq_len: int) -> list[int]:
-    """Evenly spaced starts ``round(i (T - W) / (S - 1))``: first at 0, last ending at T."""
+    """Evenly spaced starts ``floor(i (T - W) / (S - 1) + 1/2)``: first at 0, last ending at T."""
     if seq_len == 1:
         return [(window - sub_window) // 2]
-    return [round(i * (window - sub_window) / (seq_len - 1)) for i in range(seq_len)]
+    span, gaps = window - sub_window, seq_len - 1
+    return [(2 * i * span + gaps) // (2 * gaps) for i in range(seq_len)]
 
 
 class RNIN(nn.Module):
@@ -114,14 +115,16 @@ class RNIN(nn.Module):
         self.lstm = nn.LSTM(cfg.code_channels * cfg.code_length(), cfg.lstm_size, cfg.lstm_layers, batch_first=True)
         self.fc = nn.Sequential(
             nn.Linear(cfg.lstm_size, cfg.fc_dim),
-            nn.ReLU(inplace=True),
+            nn.ReLU(),
             nn.Dropout(cfg.dropout),
             nn.Linear(cfg.fc_dim, cfg.fc_dim),
-            nn.ReLU(inplace=True),
+            nn.ReLU(),
             nn.Dropout(cfg.dropout),
         )
         self.head = SequenceVelocityHead(cfg.fc_dim, cfg.cov, cfg.log_var_min, cfg.log_var_max)
         self.feature_dim = cfg.fc_dim
+        self.sub_window = cfg.sub_window
+        self.seq_len = cfg.seq_len
         self._initialize()
 
     @torch.no_grad()
@@ -156,13 +159,12 @@ class RNIN(nn.Module):
 
     def features(self, x: Tensor) -> Tensor:
         """Per-step features ``(B, seq_len, fc_dim)`` of ``(B, C, T)`` windows."""
-        cfg = self.config
         b, c, t = x.shape
-        starts = torch.tensor(sub_window_starts(t, cfg.sub_window, cfg.seq_len), device=x.device)
-        idx = starts[:, None] + torch.arange(cfg.sub_window, device=x.device)  # (S, W)
-        subs = x[:, :, idx].permute(0, 2, 1, 3).reshape(b * cfg.seq_len, c, cfg.sub_window)
+        starts = torch.tensor(sub_window_starts(t, self.sub_window, self.seq_len), device=x.device)
+        idx = starts[:, None] + torch.arange(self.sub_window, device=x.device)  # (S, W)
+        subs = x[:, :, idx].permute(0, 2, 1, 3).reshape(b * self.seq_len, c, self.sub_window)
         code = self.code(self.residual_groups(self.input_block(subs))).flatten(1)
-        out, _ = self.lstm(code.reshape(b, cfg.seq_len, -1))
+        out, _ = self.lstm(code.reshape(b, self.seq_len, -1))
         return self.fc(out)
 
     def forward(self, x: Tensor) -> dict[str, Tensor]:

@@ -78,12 +78,16 @@ class CausalConv1d(nn.Module):
         conv = nn.Conv1d(c_in, c_out, kernel_size, dilation=dilation)
         assert conv.bias is not None
         self.weight_v = nn.Parameter(conv.weight.detach().clone())
-        self.weight_g = nn.Parameter(self.weight_v.detach().flatten(1).norm(dim=1).reshape(c_out, 1, 1))
+        self.weight_g = nn.Parameter(self._norm(self.weight_v.detach()))
         self.bias = nn.Parameter(conv.bias.detach().clone())
 
+    @staticmethod
+    def _norm(v: Tensor) -> Tensor:
+        """``||v||`` per output channel, ``(C_out, 1, 1)``."""
+        return (v * v).sum(dim=(1, 2), keepdim=True).sqrt()
+
     def forward(self, x: Tensor) -> Tensor:
-        norm = self.weight_v.flatten(1).norm(dim=1).reshape(-1, 1, 1)
-        w = self.weight_g * self.weight_v / norm
+        w = self.weight_g * self.weight_v / self._norm(self.weight_v)
         return F.conv1d(F.pad(x, (self.left_pad, 0)), w, self.bias, dilation=self.dilation)
 
 

@@ -17,6 +17,7 @@ the shared head, so the EKF and the smoother take sequence models unchanged.
 
 from __future__ import annotations
 
+import torch
 from torch import Tensor, nn
 
 from lio.errors import LioError
@@ -36,16 +37,18 @@ class SequenceVelocityHead(nn.Module):
         super().__init__()
         self.head = VelocityHead(in_features, cov, log_var_min, log_var_max)
 
-    @staticmethod
-    def _check(feat: Tensor) -> None:
+    @torch.jit.unused
+    def _check(self, feat: Tensor) -> None:
         if feat.dim() != 3 or feat.shape[1] < 1:
             raise LioError(f"sequence features must be (B, S >= 1, F), got {tuple(feat.shape)}", field="features")
 
     def forward(self, feat: Tensor) -> dict[str, Tensor]:
-        self._check(feat)
+        if not torch.jit.is_scripting() and not torch.jit.is_tracing():
+            self._check(feat)
         return self.head(feat.mean(dim=1))
 
     def per_frame(self, feat: Tensor) -> Tensor:
         """Per-frame velocities ``v_s = W f_s + b``, ``(B, S, 3)`` [m/s]; their frame mean is ``v_mean``."""
-        self._check(feat)
+        if not torch.jit.is_scripting() and not torch.jit.is_tracing():
+            self._check(feat)
         return self.head.mean(feat)

@@ -169,6 +169,19 @@ def test_rnin_sub_windows_cover_the_window():
     assert m(torch.randn(2, 6, 290))["v_mean"].shape == (2, 3)
 
 
+@pytest.mark.parametrize("name", MODELS)
+def test_torchscript_export_matches_eager(name):
+    from network.export import VelocityNet
+
+    net = VelocityNet(build_model(name, **SMALL[name], cov="full")).eval()
+    scripted = torch.jit.script(net)  # what `lio export` writes
+    with torch.no_grad():
+        for batch in (1, 3):
+            x = torch.randn(batch, 6, 200)
+            for a, b in zip(scripted(x), net(x), strict=True):
+                torch.testing.assert_close(a, b)
+
+
 def test_input_and_config_errors_are_lio_errors():
     with pytest.raises(LioError, match="noise layer"):
         build_model("imunet", window=300)  # 400 * 4 != 6 * 300 (T = 400 happens to fit: 400 * 6)
