@@ -222,19 +222,19 @@ def _register_builtin() -> None:
         "ronin_tcn",
         RoninTCN,
         RoninTCNConfig(),
-        "RoNIN TCN (6 causal blocks 32-36, k3, dilation 2^i, RF 253) per frame, frame-mean adapter",
+        "RoNIN TCN (6 causal blocks 32-36, k3, dilation 2^i, RF 253), frame-mean adapter; RoNIN's own: 540,488",
     )
     register_model(
         "imunet",
         IMUNet,
         IMUNetConfig(),
-        "IMUNet (RoNIN stem, depthwise-separable residual stages 64-1024, noise layer), T = 200 only",
+        "IMUNet (RoNIN stem, depthwise-separable residual stages 64-1024, noise layer); its own: 3,661,618",
     )
     register_model(
         "rnin",
         RNIN,
         RNINConfig(),
-        "RNIN-VIO net (ResNet per sub-window, no max-pool, LSTM 256 over 10 sub-windows), step-mean adapter",
+        "RNIN-VIO net (ResNet per sub-window, LSTM 256 over 10 sub-windows), step-mean adapter; its own: 5,358,342",
     )
 
 

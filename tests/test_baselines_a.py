@@ -103,9 +103,18 @@ def test_parameter_counts_against_the_published_networks():
         tcn += (c * c_in * k + 2 * c) + (c * c * k + 2 * c) + (c * c_in + c if c != c_in else 0) + 3
         c_in = c
     assert count_parameters(build_model("ronin_tcn")) == tcn + 2 * (36 * 3 + 3)
+    assert tcn + (36 * 2 + 2) == 540_488  # RoNIN's Conv1d(36, 2, 1) output
     assert build_model("ronin_tcn").config.receptive_field() == 253
     # IMUNet: the noise layer is 2 x 1200, the head input 400 * 3 = 1200.
     im = build_model("imunet")
+    n, c_in = 6 * 64 * 7 + 2 * 64, 64  # stem conv + BN
+    for i, c in enumerate([64, 64, 128, 256, 512, 1024]):
+        n += 3 * c_in + 2 * c_in + c_in * c + 2 * c + (c_in * c + 2 * c if i > 0 else 0)  # DSConv(c_in -> c)
+        n += 3 * c + 2 * c + c * c + 2 * c  # DSConv(c -> c)
+        c_in = c
+    n += 1024 * 400 * 2 + 400 + 2 * 400 + 2 * 1200  # Conv1d(1024, 400, 2) + BN + noise layer
+    assert count_parameters(im) == n + 2 * (1200 * 3 + 3)
+    assert imunet.published_parameters(im) == n + 1200 * 2 + 2 == 3_661_618
     assert im.feature_dim == 1200 and im.noise_weight.numel() == 1200
     assert imunet.published_parameters(im) == count_parameters(im) - 2 * (1200 * 3 + 3) + (1200 * 2 + 2)
     # RNIN: LSTM(128 * 7, 256) at RNIN's 100-sample windows (T' = 100 / 16 + 1 = 7), as at lio's 110.

@@ -1,7 +1,7 @@
 # IMUNet on lio's common recipe: configs/ionext.yaml with only the model swapped.
 #   lio train configs/models/imunet_common.yaml --data DATA_DIR --out runs/imunet_common
 model:
-  name: imunet        # see `lio models`
+  name: imunet          # see `lio models`
   options: {}           # overrides of the model's defaults, e.g. {cov: full}
 data:
   dir: null             # canonical data set folder with splits.json (or --data)

@@ -1,7 +1,7 @@
 # RNIN-VIO's network on lio's common recipe: configs/ionext.yaml with only the model swapped.
 #   lio train configs/models/rnin_common.yaml --data DATA_DIR --out runs/rnin_common
 model:
-  name: rnin          # see `lio models`
+  name: rnin            # see `lio models`
   options: {}           # overrides of the model's defaults, e.g. {cov: full}
 data:
   dir: null             # canonical data set folder with splits.json (or --data)

@@ -1,7 +1,7 @@
 # RoNIN ResNet1D on lio's common recipe: configs/ionext.yaml with only the model swapped.
 #   lio train configs/models/ronin_resnet_common.yaml --data DATA_DIR --out runs/ronin_resnet_common
 model:
-  name: ronin_resnet  # see `lio models`
+  name: ronin_resnet    # see `lio models`
   options: {}           # overrides of the model's defaults, e.g. {cov: full}
 data:
   dir: null             # canonical data set folder with splits.json (or --data)

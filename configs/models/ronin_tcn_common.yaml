@@ -1,7 +1,7 @@
 # RoNIN TCN on lio's common recipe: configs/ionext.yaml with only the model swapped.
 #   lio train configs/models/ronin_tcn_common.yaml --data DATA_DIR --out runs/ronin_tcn_common
 model:
-  name: ronin_tcn     # see `lio models`
+  name: ronin_tcn       # see `lio models`
   options: {}           # overrides of the model's defaults, e.g. {cov: full}
 data:
   dir: null             # canonical data set folder with splits.json (or --data)
