@@ -11,6 +11,7 @@ import json
 import sys
 from enum import Enum
 from pathlib import Path
+from typing import Any
 
 import typer
 
@@ -595,9 +596,80 @@ def demo(
     run_demo(out, seed=seed, n_sequences=sequences, duration_s=duration, max_epochs=epochs, workers=workers)
 
 
+class _Signals:
+    """While installed, SIGINT and SIGTERM raise one :class:`KeyboardInterrupt`, so that every ``with``
+    block's cleanup (partial output folders, worker processes) runs; signals after it are ignored while
+    it does. An interrupt raised inside a callback that cannot pass it on (a weakref's, a ``__del__``:
+    Python reports it as unraisable) is delivered again, in ordinary code."""
+
+    def __init__(self) -> None:
+        self.received: int | None = None
+        self._armed = True
+        self._previous: dict[int, Any] = {}
+        self._previous_hook: Any = None
+
+    def __enter__(self) -> _Signals:
+        import signal
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._previous[sig] = signal.signal(sig, self._handle)
+            self._previous_hook, sys.unraisablehook = sys.unraisablehook, self._unraisable
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        import signal
+
+        for sig, handler in self._previous.items():
+            if handler is not None:  # None: installed outside Python, cannot be put back
+                signal.signal(sig, handler)
+        if self._previous_hook is not None:
+            sys.unraisablehook = self._previous_hook
+        if self.received is not None:
+            _clear_unhandled_interrupt()
+
+    def _handle(self, signum: int, frame: object) -> None:
+        if self.received is None:
+            self.received = signum
+        if self._armed:
+            self._armed = False
+            raise KeyboardInterrupt
+
+    def _unraisable(self, unraisable: Any) -> None:
+        if isinstance(unraisable.exc_value, KeyboardInterrupt) and self.received is not None:
+            import os
+            import threading
+
+            self._armed = True
+            threading.Timer(0.01, os.kill, (os.getpid(), self.received)).start()
+            return
+        self._previous_hook(unraisable)
+
+    def exit_code(self) -> int:
+        """128 + the signal's number: 130 for Ctrl-C, 143 for SIGTERM."""
+        import signal
+
+        return 128 + int(self.received if self.received is not None else signal.SIGINT)
+
+
+def _clear_unhandled_interrupt() -> None:
+    """A KeyboardInterrupt that passed through code run by ``PyRun_String`` (extension modules do) leaves
+    CPython's "unhandled KeyboardInterrupt" flag set, and CPython then ends the process by SIGINT instead
+    of with our exit status; running any string through that API clears the flag."""
+    import ctypes
+
+    try:
+        ctypes.pythonapi.PyRun_SimpleStringFlags(b"pass", None)
+    except (AttributeError, OSError):  # pragma: no cover - not CPython
+        pass
+
+
 def main(argv: list[str] | None = None) -> None:
     """Console entry point: one line on stderr and exit 2 for bad input (including command-line
-    usage errors: a missing argument, an unknown option, a value of the wrong type)."""
+    usage errors: a missing argument, an unknown option, a value of the wrong type) and for the
+    operating system's refusals (a file that cannot be read or written, a full disk, no memory);
+    ``lio: interrupted`` and exit 130 on Ctrl-C, ``lio: terminated`` and exit 143 on SIGTERM."""
     try:  # recent typer vendors click; older ones (pyproject allows typer >= 0.12) depend on it
         from typer._click import exceptions as click_exceptions
     except ImportError:  # pragma: no cover
@@ -605,8 +677,10 @@ def main(argv: list[str] | None = None) -> None:
     ClickException, UsageError = click_exceptions.ClickException, click_exceptions.UsageError
     NoArgsIsHelpError = getattr(click_exceptions, "NoArgsIsHelpError", ())  # () catches nothing (click < 8.2)
 
+    signals = _Signals()
     try:
-        rc = app(args=argv, prog_name="lio", standalone_mode=False)
+        with signals:
+            rc = app(args=argv, prog_name="lio", standalone_mode=False)
     except NoArgsIsHelpError as exc:  # a bare `lio` or `lio CMD`: its help, as click would
         print(exc.ctx.get_help() if exc.ctx is not None else exc.format_message())
         sys.exit(0 if exc.ctx is not None and exc.ctx.parent is None else 2)
@@ -620,9 +694,23 @@ def main(argv: list[str] | None = None) -> None:
     except LioError as exc:
         print(f"lio: error: {exc}", file=sys.stderr)
         sys.exit(2)
+    except OSError as exc:
+        from lio.outputs import os_error_text
+
+        print(f"lio: error: {os_error_text(exc)}", file=sys.stderr)
+        sys.exit(2)
+    except MemoryError:
+        print("lio: error: out of memory", file=sys.stderr)
+        sys.exit(2)
     except (KeyboardInterrupt, typer.Abort):
-        print("lio: interrupted", file=sys.stderr)
-        sys.exit(130)
+        rc = 130
+    except SystemExit:  # Lightning ends an interrupted fit with sys.exit(1)
+        if signals.received is None:
+            raise
+    if signals.received is not None or rc == 130:  # typer returns 130 for a KeyboardInterrupt
+        code = signals.exit_code()
+        print("lio: terminated" if code == 143 else "lio: interrupted", file=sys.stderr)
+        sys.exit(code)
     sys.exit(rc if isinstance(rc, int) else 0)
 
 

@@ -35,6 +35,9 @@ from torch import nn
 
 from lio.config import from_dict
 from lio.errors import LioError
+from network.ctin import CTIN, CTINConfig  # baselines, part B
+from network.eqnio import EqNIO, EqNIOConfig  # baselines, part B
+from network.imot import IMoT, IMoTConfig  # baselines, part B
 from network.imunet import IMUNet, IMUNetConfig
 from network.ionext import IONext, IONextConfig
 from network.resnet_tlio import ResNetTLIO, ResNetTLIOConfig
@@ -42,6 +45,7 @@ from network.rnin import RNIN, RNINConfig
 from network.ronin_lstm import RoninLSTM, RoninLSTMConfig
 from network.ronin_resnet import RoninResNetConfig, ronin_resnet
 from network.ronin_tcn import RoninTCN, RoninTCNConfig
+from network.sbiptvt import SBIPTVT, SBIPTVTConfig  # baselines, part B
 
 
 @dataclass(frozen=True)
@@ -235,6 +239,30 @@ def _register_builtin() -> None:
         RNIN,
         RNINConfig(),
         "RNIN-VIO net (ResNet per sub-window, LSTM 256 over 10 sub-windows), step-mean adapter; its own: 5,358,342",
+    )
+    register_model(  # baselines, part B
+        "eqnio",
+        EqNIO,
+        EqNIOConfig(),
+        "EqNIO: SO(2)-equivariant canonical yaw frame + TLIO ResNet, outputs rotated back (published: not stated)",
+    )
+    register_model(  # baselines, part B
+        "ctin",
+        CTIN,
+        CTINConfig(),
+        "CTIN: CoT spatial encoder + BiLSTM/Transformer temporal decoder, widths inferred (published 0.557 M)",
+    )
+    register_model(  # baselines, part B
+        "imot",
+        IMoT,
+        IMoTConfig(),
+        "iMoT: variate tokens, PSD encoder, motion-particle decoder, widths inferred (published 14.49 M)",
+    )
+    register_model(  # baselines, part B
+        "sbiptvt",
+        SBIPTVT,
+        SBIPTVTConfig(),
+        "SBIPTVT stand-in: patch Transformer encoder, architecture inferred, no public spec (published: unknown)",
     )
 
 
