@@ -191,6 +191,23 @@ def test_torchscript_export_matches_eager(name):
                 torch.testing.assert_close(a, b)
 
 
+@pytest.mark.parametrize("name", MODELS)
+def test_onnx_export_matches_eager(tmp_path, name):
+    pytest.importorskip("onnx")
+    ort = pytest.importorskip("onnxruntime")
+    from network.export import VelocityNet, export_onnx, load_checkpoint_model
+
+    ckpt = _tiny_checkpoint(tmp_path / f"{name}.ckpt", name)
+    out = export_onnx(ckpt, tmp_path / f"{name}.onnx")
+    x = torch.randn(3, 6, 200)
+    x[:, 5] += 9.81
+    with torch.no_grad():
+        v_ref, cov_ref = VelocityNet(load_checkpoint_model(ckpt)[0]).eval()(x)
+    v, cov = ort.InferenceSession(str(out)).run(None, {"imu": x.numpy()})
+    torch.testing.assert_close(torch.from_numpy(v), v_ref, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(torch.from_numpy(cov), cov_ref, rtol=1e-4, atol=1e-6)
+
+
 def test_input_and_config_errors_are_lio_errors():
     with pytest.raises(LioError, match="noise layer"):
         build_model("imunet", window=300)  # 400 * 4 != 6 * 300 (T = 400 happens to fit: 400 * 6)
