@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import shutil
 import sys
 from dataclasses import field, replace
 from pathlib import Path
@@ -305,6 +306,24 @@ class AtomicCheckpointIO(TorchCheckpointIO):
             torch.save(checkpoint, tmp)
 
 
+def _make_trainer(L: Any, **kwargs: Any) -> Any:
+    """``L.Trainer(**kwargs)``; a trainer section this machine cannot run (no GPU for ``accelerator: gpu``,
+    too many devices) is one :class:`LioError` naming the section."""
+    try:
+        return L.Trainer(**kwargs)
+    except Exception as exc:  # Lightning's MisconfigurationException and friends
+        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else exc.__class__.__name__
+        raise LioError(
+            f"this machine cannot run it: {msg} (accelerator {kwargs.get('accelerator')!r}, "
+            f"devices {kwargs.get('devices')!r})",
+            field="trainer",
+        ) from None
+
+
+#: What a run that failed before its first checkpoint leaves behind (a rerun may start over in it).
+_FAILED_RUN_RESIDUE = {"config.yaml", "logs", "checkpoints"}
+
+
 def prepare_run_dir(out: Path, resume: bool, model: dict | None = None) -> Path | None:
     """A new run needs an empty folder; ``--resume`` needs ``checkpoints/last.ckpt`` in it, of the
     same ``model`` section (name and options) when one is given."""
@@ -331,6 +350,13 @@ def prepare_run_dir(out: Path, resume: bool, model: dict | None = None) -> Path 
             stale.unlink(missing_ok=True)
         return last
     if out.exists() and any(out.iterdir()):
+        names = {p.name for p in out.iterdir()}
+        ckpts = out / "checkpoints"
+        if names <= _FAILED_RUN_RESIDUE and not (ckpts.is_dir() and any(ckpts.iterdir())):
+            for name in names:  # a run that failed before its first checkpoint: start over
+                p = out / name
+                shutil.rmtree(p) if p.is_dir() else p.unlink()
+            return None
         raise LioError("run folder exists and is not empty; use --resume or choose another --out", path=out)
     return None
 
@@ -422,7 +448,8 @@ def _fit(
         dirpath=ckpt_dir, filename="last", save_on_train_epoch_end=True, save_top_k=1, enable_version_counter=False
     )
     o, t = cfg.optim, cfg.trainer
-    trainer = L.Trainer(
+    trainer = _make_trainer(
+        L,
         default_root_dir=out,
         max_epochs=o.max_epochs,
         accelerator=t.accelerator,

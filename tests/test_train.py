@@ -86,6 +86,22 @@ def test_run_folder_rules(tmp_path, sim_data):
         train(cfg, tmp_path / "empty", resume=True, progress=False)
 
 
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without a GPU")
+def test_a_missing_gpu_is_one_error_and_the_folder_stays_usable(tmp_path, sim_data):
+    """``accelerator: gpu`` on a CPU-only machine: one LioError naming the trainer section (not
+    Lightning's traceback); the run folder it leaves (config.yaml, logs/) does not lock a rerun."""
+    from lio.config import from_dict, to_dict
+
+    cfg = _config(tmp_path, sim_data)
+    gpu = from_dict(TrainConfig, {**to_dict(cfg), "trainer": {"accelerator": "gpu"}})
+    run = tmp_path / "run"
+    with pytest.raises(LioError, match="trainer.*cannot run it"):
+        train(gpu, run, progress=False)
+    assert not (run / "checkpoints" / "last.ckpt").exists()
+    train(cfg, run, progress=False)  # the rerun starts over in the same folder
+    assert (run / "checkpoints" / "last.ckpt").is_file()
+
+
 @pytest.mark.parametrize(
     "doc, needle",
     [
