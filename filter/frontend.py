@@ -20,7 +20,8 @@ touches one by ``saturation_sigma_rad_s`` (a rate error of that size: variance `
 Initial state (:func:`initial_state`)
 -------------------------------------
 ``gt``: the first ground-truth pose at the first grid sample inside the ground truth, velocity from
-``gt/v`` or the slope of a quadratic fitted to ``gt/p`` over +-50 ms; ``static``: accelerometer levelling over the
+``gt/v`` or the slope of a quadratic fitted to ``gt/p`` over +-50 ms, the gyro bias from a rest
+starting there (as ``static``) when there is one; ``static``: accelerometer levelling over the
 detected initial rest (:mod:`filter.rest`), zero velocity, the gyro bias from the rest mean, yaw 0, and
 the levelling error's correlation with the accelerometer bias in the prior; ``device``: as static with
 the device's yaw (and, without a rest, its whole attitude). The result is one :class:`InitialState`:
@@ -383,7 +384,21 @@ def _gt_velocity(gt, t0: float, half_width_s: float = 0.05) -> tuple[np.ndarray,
     return coef[1], "finite differences of gt/p"
 
 
-def _init_gt(seq: Sequence, imu: ImuStream, cfg: InitConfig) -> InitialState:
+def _rest_gyro_bias(imu: ImuStream, k0: int, cfg: InitConfig, imu_cfg: ImuConfig) -> tuple[np.ndarray, float, float]:
+    """The gyro bias from a rest starting at grid sample ``k0`` (mean gyro over it), its sigma
+    ``sqrt(N_g^2 / T + (1e-4)^2)`` and the rest's length T [s] (0: no rest, the configured prior)."""
+    m = k0 + int(np.argmax(imu.gap[k0:])) if imu.gap[k0:].any() else len(imu)  # a rest ends at a gap
+    n = initial_rest_samples(
+        imu.t_s[k0:m], imu.gyro_rad_s[k0:m], imu.acc_m_s2[k0:m], cfg.rest_detection(imu_cfg.gravity_m_s2)
+    )
+    if n == 0 or not cfg.bias_from_rest:
+        return np.array(cfg.b_g_rad_s, float), float(cfg.sigma_b_g_rad_s), 0.0
+    T = n * imu.dt_s
+    sig = math.sqrt(imu.noise.gyro_noise_density_rad_s_sqrthz**2 / T + (1e-4) ** 2)
+    return imu.gyro_rad_s[k0 : k0 + n].mean(axis=0), sig, T
+
+
+def _init_gt(seq: Sequence, imu: ImuStream, cfg: InitConfig, imu_cfg: ImuConfig) -> InitialState:
     if seq.gt is None:
         raise LioError("init 'gt' needs ground truth", path=seq.name, field="gt")
     gt = seq.gt
@@ -394,25 +409,10 @@ def _init_gt(seq: Sequence, imu: ImuStream, cfg: InitConfig) -> InitialState:
     R = interpolate_rotations(np.array([t0]), gt.t_s, gt.q_wb_xyzw).as_matrix()[0]
     p = interpolate_positions(np.array([t0]), gt.t_s, gt.p_w_m)[0]
     v, vsrc = _gt_velocity(gt, t0)
-    P = _prior(
-        cfg.sigma_roll_pitch_rad,
-        cfg.sigma_yaw_rad,
-        cfg.sigma_v_m_s,
-        cfg.sigma_p_m,
-        cfg.sigma_b_g_rad_s,
-        cfg.sigma_b_a_m_s2,
-    )
-    return InitialState(
-        t0,
-        R,
-        v,
-        p,
-        np.array(cfg.b_g_rad_s, float),
-        np.array(cfg.b_a_m_s2, float),
-        P,
-        {"method": "gt", "velocity_from": vsrc},
-        k0,
-    )
+    b_g, sig_bg, rest_s = _rest_gyro_bias(imu, k0, cfg, imu_cfg)
+    P = _prior(cfg.sigma_roll_pitch_rad, cfg.sigma_yaw_rad, cfg.sigma_v_m_s, cfg.sigma_p_m, sig_bg, cfg.sigma_b_a_m_s2)
+    info = {"method": "gt", "velocity_from": vsrc, "rest_s": rest_s, "rest_detected": rest_s > 0}
+    return InitialState(t0, R, v, p, b_g, np.array(cfg.b_a_m_s2, float), P, info, k0)
 
 
 def _device_attitude(seq: Sequence, imu: ImuStream) -> np.ndarray:
@@ -492,7 +492,7 @@ def initial_state(
             k0,
         )
     elif method == "gt":
-        st = _init_gt(seq, imu, cfg)
+        st = _init_gt(seq, imu, cfg, imu_cfg)
     elif method in ("static", "device"):
         st = _init_static(seq, imu, cfg, imu_cfg, method == "device")
     else:

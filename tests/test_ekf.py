@@ -248,7 +248,7 @@ def test_filter_covariance_equals_per_sample_propagation():
     """The filter as run (invariant coordinates, block structure, clones) against per-sample
     propagation of the additive covariance: equal to within the in-interval bias-noise coupling."""
     seq, _ = _sim(0, 10.0, "phone")
-    cfg = EkfConfig(imu=ImuConfig(noise="phone"), log_full_cov=True)
+    cfg = EkfConfig(imu=ImuConfig(noise="phone"), init=InitConfig(bias_from_rest=False), log_full_cov=True)
     res = run_ekf(seq, None, cfg)
     P0 = _p0(cfg)
     n = 40 * 10  # 2 s
@@ -984,3 +984,25 @@ def test_zupt_does_not_cost_accuracy_on_walks_with_stops():
             ate[mode].append(score_trajectory(r.t_s, r.p_w_m, seq.gt.t_s, seq.gt.p_w_m)["ate_m"])
     assert np.median(ate["on"]) <= np.median(ate["off"]), ate
     assert np.mean(ate["on"]) < 1.15 * np.mean(ate["off"]), ate
+
+
+def test_gt_init_takes_the_gyro_bias_from_an_initial_rest():
+    """``init: gt`` on a walk that starts at rest: the gyro bias is the rest's mean gyro (a 3 deg/s
+    turn-on bias the prior alone would not admit), with the rest's sigma; ``bias_from_rest: false``
+    keeps the configured prior."""
+    from dataclasses import replace
+
+    from filter.frontend import initial_state, prepare_imu
+
+    seq, _ = _sim(0, 20.0, "ideal")
+    bias = np.radians([0.5, -1.0, 3.0])
+    biased = replace(seq, imu=replace(seq.imu, gyro_rad_s=seq.imu.gyro_rad_s + bias))
+    cfg = EkfConfig(imu=ImuConfig(noise="phone"))
+    imu = prepare_imu(biased, cfg.imu)
+    st = initial_state(biased, imu, "gt", cfg.init, cfg.imu)
+    assert st.info["rest_detected"] and st.info["rest_s"] > 0.5
+    np.testing.assert_allclose(st.b_g_rad_s, bias, atol=2e-3)
+    assert np.sqrt(st.P[9, 9]) < cfg.init.sigma_b_g_rad_s
+    off = initial_state(biased, imu, "gt", replace(cfg.init, bias_from_rest=False), cfg.imu)
+    np.testing.assert_array_equal(off.b_g_rad_s, np.zeros(3))
+    assert np.sqrt(off.P[9, 9]) == pytest.approx(cfg.init.sigma_b_g_rad_s)

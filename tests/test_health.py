@@ -56,7 +56,9 @@ def test_ekf_with_an_unmodelled_gyro_bias_reports_divergence():
     """Strapdown without updates and a 3 deg/s gyro bias the prior rules out: the attitude tilts away
     and the status says so; the same run without the bias stays "ok"."""
     seq = _walk()
-    cfg = EkfConfig(imu=ImuConfig(noise="consumer"), init=InitConfig(sigma_b_g_rad_s=1e-6), max_speed_m_s=1e4)
+    cfg = EkfConfig(
+        imu=ImuConfig(noise="consumer"), init=InitConfig(sigma_b_g_rad_s=1e-6, bias_from_rest=False), max_speed_m_s=1e4
+    )
     r = run_ekf(seq, None, cfg)
     assert r.status == "ok", r.status
     biased = dataclasses.replace(
