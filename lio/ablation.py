@@ -11,7 +11,8 @@ against the file's folder; an unknown key is an error naming the key and the fil
       - {name: sim, dir: data/sim, split: test}
     methods: [network, ekf, smoother]     # any of lio.pipeline.METHODS
     models:
-      - name: ionext             # a given checkpoint: one path, or {data-set name: path}
+      - name: ionext             # a given checkpoint: one path, or {data-set name: path}; a pretrained
+                                 #   model's name (lio models --pretrained) works as a path
         checkpoint: runs/ionext/checkpoints/best.ckpt
       - name: ionext_no_agu      # trained on each data set where no checkpoint is given
         train: ionext.yaml       #   a `lio train` config; data.dir becomes the data set
@@ -41,6 +42,7 @@ import os
 import re
 import shutil
 import sys
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -119,6 +121,17 @@ def load_ablation_config(path: str | Path) -> AblationConfig:
     def res_optional(p: str | Path | None) -> Path | None:
         return None if p is None else res(p)
 
+    def res_checkpoint(p: str, where: str) -> Path:
+        """A path against the file's folder, or a pretrained model's name (lio models --pretrained)."""
+        from lio.pipeline import is_model_name, resolve_checkpoint
+
+        if not is_model_name(p) or res(p).exists():
+            return res(p)
+        try:
+            return resolve_checkpoint(p)
+        except LioError as exc:
+            raise LioError(_message(exc), path=path, field=where) from None
+
     models = []
     for i, m in enumerate(cfg.models):
         ckpt, where = m.checkpoint, f"models[{i}].checkpoint"
@@ -126,10 +139,10 @@ def load_ablation_config(path: str | Path) -> AblationConfig:
             for k, v in ckpt.items():
                 if not isinstance(v, str):
                     raise LioError(f"expected a path, got {v!r}", path=path, field=f"{where}.{k}")
-            ckpt = {str(k): res(v) for k, v in ckpt.items()}
-        elif ckpt is None or isinstance(ckpt, str):
-            ckpt = res_optional(ckpt)
-        else:
+            ckpt = {str(k): res_checkpoint(v, f"{where}.{k}") for k, v in ckpt.items()}
+        elif isinstance(ckpt, str):
+            ckpt = res_checkpoint(ckpt, where)
+        elif ckpt is not None:
             raise LioError(f"expected a path or a mapping data-set name -> path, got {ckpt!r}", path=path, field=where)
         models.append(replace(m, checkpoint=ckpt, train=res_optional(m.train)))
     return replace(
@@ -309,15 +322,16 @@ def _given_checkpoints(m: ModelSpec, ds_names: list[str]) -> dict[str, Path]:
     return {} if m.checkpoint is None else dict.fromkeys(ds_names, m.checkpoint)
 
 
-def _train(job: _Job, run_dir: Path, state: str, progress: bool) -> Path:
+def train_job(job: _Job, run_dir: Path, state: str, progress: bool) -> Path:
     """Train (or resume, or reuse) ``job``'s run in ``run_dir``; returns the checkpoint to evaluate."""
     from network.train import train
 
     if state == "new" and run_dir.exists() and any(run_dir.iterdir()):
         shutil.rmtree(run_dir)  # this config's run, killed before its first checkpoint: nothing to keep
     if state != "done":
+        t0 = time.perf_counter()
         summary = train(job.train_cfg, run_dir, resume=state == "resume", progress=progress)
-        atomic_write_json(run_dir / TRAIN_SUMMARY, summary)
+        atomic_write_json(run_dir / TRAIN_SUMMARY, {**summary, "wall_s": round(time.perf_counter() - t0, 1)})
     best = run_dir / "checkpoints" / "best.ckpt"
     return best if best.is_file() else run_dir / "checkpoints" / "last.ckpt"
 
@@ -413,7 +427,7 @@ def run_ablation(
                 run_dir = j.run_dir or work / "runs" / f"{j.model.name}__{j.dataset.name}"
                 verb = {"new": "training", "resume": "resuming", "done": "reusing"}[j.run_state]
                 log(f"{tag}: {verb} {j.train_cfg.model.name} in {shown(run_dir)}")
-                ckpt = _train(j, run_dir, j.run_state, progress)
+                ckpt = train_job(j, run_dir, j.run_state, progress)
             ev_dir = work / "evaluate" / j.dataset.name / j.model.name
             log(f"{tag}: evaluating {', '.join(methods)} on split {j.dataset.split!r}")
             ev = evaluate(

@@ -21,6 +21,10 @@ _FILTER_CONFIG_HELP = (
     "filter.smoother.SmootherConfig / filter.velocity_rts.VelocityRtsConfig fields (ekf: and smoother: "
     "share the sections imu: and init:; see docs/architecture.md)."
 )
+_CHECKPOINT_HELP = (
+    "Trained model: a .ckpt from lio train, a .pt from lio export or a pretrained model's name (lio models "
+    "--pretrained; its filter.yaml is then the default --config)."
+)
 app = typer.Typer(
     name="lio",
     help="Learned inertial odometry: IONext velocity + covariance, fused by an error-state EKF and a gtsam "
@@ -176,8 +180,10 @@ def export(
     is accepted by lio filter/evaluate --checkpoint; .onnx traces the three-branch form with a dynamic batch
     axis (needs the onnx package).
     """
+    from lio.pipeline import resolve_checkpoint
     from network.export import export_onnx, export_torchscript
 
+    checkpoint = resolve_checkpoint(checkpoint)
     if out.suffix not in (".pt", ".onnx"):
         raise LioError("output must end in .pt (TorchScript) or .onnx", path=out)
     if out.is_dir():
@@ -187,12 +193,34 @@ def export(
 
 
 @app.command()
-def models(as_json: bool = typer.Option(False, "--json", help="Machine-readable output.")) -> None:
+def models(
+    as_json: bool = typer.Option(False, "--json", help="Machine-readable output."),
+    pretrained: bool = typer.Option(
+        False, "--pretrained", help="List the pretrained models that ship with lio (models/<name>/) instead."
+    ),
+) -> None:
     """List the model registry: names, parameters and MACs per 1 s window (200 samples).
 
-    The names go into a training config's model.name (configs/<name>.yaml).
+    The names go into a training config's model.name (configs/<name>.yaml). With --pretrained: the trained
+    models in models/, whose names work wherever a checkpoint path does (--checkpoint NAME); the filter
+    configuration tuned for each (models/<name>/filter.yaml) is then the default --config.
     """
     from network.registry import list_models
+
+    if pretrained:
+        from lio.pipeline import list_pretrained
+
+        rows = list_pretrained()
+        if as_json:
+            typer.echo(json.dumps(rows, indent=2))
+            return
+        typer.echo(f"{'name':<12}{'model':<14}{'parameters':>12}{'rate':>8}{'window':>8}{'MB':>7}  description")
+        for r in rows:
+            typer.echo(
+                f"{r['name']:<12}{r['model']:<14}{r['parameters']:>12,}{r['imu_rate_hz']:>8g}"
+                f"{r['window_samples']:>8}{r['size_mb']:>7.2f}  {r['card']}"
+            )
+        return
 
     infos = list_models()
     if as_json:
@@ -207,7 +235,10 @@ def models(as_json: bool = typer.Option(False, "--json", help="Machine-readable 
 def filter_cmd(
     seq_file: Path = typer.Argument(..., metavar="SEQ.h5", help="A canonical sequence (from lio convert or simulate)."),
     checkpoint: Path | None = typer.Option(
-        None, "--checkpoint", metavar="CKPT", help="Trained model: a .ckpt from lio train or a .pt from lio export."
+        None,
+        "--checkpoint",
+        metavar="CKPT",
+        help=_CHECKPOINT_HELP,
     ),
     oracle: float | None = typer.Option(
         None, "--oracle", metavar="SIGMA", help="No network: ground-truth mean velocity + white noise of SIGMA m/s."
@@ -271,7 +302,10 @@ def evaluate(
         help="Canonical data set folder with splits.json; every sequence of the split needs ground truth.",
     ),
     checkpoint: Path | None = typer.Option(
-        None, "--checkpoint", metavar="CKPT", help="Trained model: a .ckpt from lio train or a .pt from lio export."
+        None,
+        "--checkpoint",
+        metavar="CKPT",
+        help=_CHECKPOINT_HELP,
     ),
     oracle: float | None = typer.Option(
         None, "--oracle", metavar="SIGMA", help="No network: ground-truth mean velocity + white noise of SIGMA m/s."
@@ -297,9 +331,10 @@ def evaluate(
     sequences/<name>/<method>.tum. Give --checkpoint or --oracle.
     """
     from lio.evaluation import evaluate as run_eval
-    from lio.pipeline import check_source_args
+    from lio.pipeline import check_source_args, resolve_model
 
     check_source_args(checkpoint, oracle)
+    checkpoint, config = resolve_model(checkpoint, config)
     chosen = [
         m.strip()
         for m in (methods or ("ekf,smoother" if oracle is not None else "network,ekf,smoother")).split(",")
@@ -327,7 +362,10 @@ def calibrate(
         ..., metavar="DATA_DIR", help="Canonical data set folder with splits.json; the split needs ground truth."
     ),
     checkpoint: Path = typer.Option(
-        ..., "--checkpoint", metavar="CKPT", help="Trained model: a .ckpt from lio train or a .pt from lio export."
+        ...,
+        "--checkpoint",
+        metavar="CKPT",
+        help=_CHECKPOINT_HELP,
     ),
     split: str = typer.Option("val", "--split", help="Which list of splits.json to fit on (train, val or test)."),
     out: Path | None = typer.Option(
@@ -345,7 +383,9 @@ def calibrate(
     """
     from lio.evaluation import calibrate as run_calibration
     from lio.evaluation import calibration_table
+    from lio.pipeline import resolve_checkpoint
 
+    checkpoint = resolve_checkpoint(checkpoint)
     fit = run_calibration(data_dir, checkpoint, split=split, out=out)
     cal = fit.calibration
     typer.echo(f"cov_scale {[round(s, 4) for s in cal.cov_scale]}, sigma_floor_m_s {cal.sigma_floor_m_s:.4g}")
@@ -363,7 +403,10 @@ def tune(
         help="Canonical data set folder with splits.json; the split's sequences need ground truth.",
     ),
     checkpoint: Path | None = typer.Option(
-        None, "--checkpoint", metavar="CKPT", help="Trained model: a .ckpt from lio train or a .pt from lio export."
+        None,
+        "--checkpoint",
+        metavar="CKPT",
+        help=_CHECKPOINT_HELP,
     ),
     oracle: float | None = typer.Option(
         None, "--oracle", metavar="SIGMA", help="No network: ground-truth mean velocity + white noise of SIGMA m/s."
@@ -409,8 +452,10 @@ def tune(
     --config tuned.yaml), tuning.json (every trial, the best, the baseline) and tuning.png. Rerunning the same
     command continues the study in OUT up to --trials. Tune on val, then report lio evaluate on test.
     """
+    from lio.pipeline import resolve_model
     from lio.tuning import tune as run_tune
 
+    checkpoint, config = resolve_model(checkpoint, config)
     chosen = [m.strip() for m in methods.split(",") if m.strip()]
     report = run_tune(
         data_dir,
@@ -461,6 +506,39 @@ def ablate(
     run_ablation(config, out, log=lambda m: typer.echo(m, err=True))
     typer.echo((out / "ablation.md").read_text())
     typer.echo(f"outputs in {out}/: ablation.json, ablation.md, radar_*.png, evaluate/", err=True)
+
+
+@app.command()
+def benchmark(
+    name: str = typer.Argument(
+        ..., metavar="NAME|FILE", help="A benchmark of configs/benchmarks/ (sim, pyshoe, euroc, tumvi) or its YAML."
+    ),
+    out: Path | None = typer.Option(
+        None, "--out", help="Working folder, kept between runs (data, runs, tuning) [default: lio_benchmark_<name>]."
+    ),
+    budget: str = typer.Option("small", "--budget", help="Training budget: small (2 CPU cores) or full."),
+    data_root: Path | None = typer.Option(
+        None, "--data-root", help="Folder holding the raw data sets [default: the benchmark's source path]."
+    ),
+    publish: bool = typer.Option(
+        False, "--publish", help="Also write docs/results/<name>.md/.json, docs/results/README.md and models/<name>/."
+    ),
+) -> None:
+    """Run a benchmark: prepare its data, train what is missing, tune the filter on val, evaluate on test.
+
+    Every model of the benchmark is trained at the same budget (IONext against resnet_tlio), tuned with
+    lio tune on the val split (or given a fixed filter configuration) and evaluated with lio evaluate on
+    the test split. OUT/benchmark.json and benchmark.md hold the command, git commit, CPU, threads,
+    budget, wall time per stage, date and per model and method the x100 and metre errors.
+    """
+    from lio.benchmark import BUDGETS, benchmark_table, run_benchmark
+
+    if budget not in BUDGETS:
+        raise LioError(f"must be one of {', '.join(BUDGETS)}, got {budget!r}", field="--budget")
+    result = run_benchmark(
+        name, out, budget=budget, data_root=data_root, publish=publish, log=lambda m: typer.echo(m, err=True)
+    )
+    typer.echo(benchmark_table(result))
 
 
 @app.command()

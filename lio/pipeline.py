@@ -71,13 +71,86 @@ class LoadedNet:
         return float(self.meta.get("imu_rate_hz", 200.0))
 
 
+#: Pretrained models that ship with lio: ``models/<name>/`` holds ``model.ckpt``, ``filter.yaml`` (the
+#: filter configuration tuned for it) and ``MODEL_CARD.md``.
+MODELS_DIR = Path(__file__).resolve().parents[1] / "models"
+PRETRAINED_CHECKPOINT = "model.ckpt"
+PRETRAINED_FILTER = "filter.yaml"
+
+
+def pretrained_names(models_dir: Path = MODELS_DIR) -> list[str]:
+    """The names of the pretrained models (folders of ``models_dir`` holding a ``model.ckpt``), sorted."""
+    if not models_dir.is_dir():
+        return []
+    return sorted(d.name for d in models_dir.iterdir() if (d / PRETRAINED_CHECKPOINT).is_file())
+
+
+def is_model_name(checkpoint: str | Path) -> bool:
+    """Whether ``checkpoint`` reads as a pretrained model's name: no folder part, no suffix, no such file."""
+    text = str(checkpoint)
+    return "/" not in text and "\\" not in text and not Path(text).suffix and not Path(text).exists()
+
+
+def resolve_checkpoint(checkpoint: str | Path) -> Path:
+    """A checkpoint path as given, or a pretrained model's name -> ``models/<name>/model.ckpt``."""
+    if not is_model_name(checkpoint):
+        return Path(checkpoint)
+    name = str(checkpoint)
+    if name in pretrained_names():
+        return MODELS_DIR / name / PRETRAINED_CHECKPOINT
+    known = ", ".join(pretrained_names()) or "none"
+    raise LioError(
+        f"no such checkpoint file and no pretrained model named {name!r} (pretrained: {known})", field="--checkpoint"
+    )
+
+
+def resolve_model(checkpoint: str | Path | None, config: str | Path | None) -> tuple[Path | None, Path | None]:
+    """``--checkpoint`` and ``--config`` with a pretrained model's name resolved: its ``model.ckpt`` and,
+    where no ``config`` is given, its ``filter.yaml`` (the configuration tuned for it)."""
+    if checkpoint is None:
+        return None, None if config is None else Path(config)
+    path = resolve_checkpoint(checkpoint)
+    if config is None and is_model_name(checkpoint) and (path.parent / PRETRAINED_FILTER).is_file():
+        return path, path.parent / PRETRAINED_FILTER
+    return path, None if config is None else Path(config)
+
+
+def list_pretrained(models_dir: Path = MODELS_DIR) -> list[dict[str, Any]]:
+    """``lio models --pretrained``: per pretrained model its name, network, parameters, IMU rate, window,
+    orientation source, file size, whether a tuned ``filter.yaml`` travels with it and its card's title."""
+    from network.export import load_checkpoint_model, metadata
+
+    rows = []
+    for name in pretrained_names(models_dir):
+        ckpt = models_dir / name / PRETRAINED_CHECKPOINT
+        model, cfg = load_checkpoint_model(ckpt)
+        meta = metadata(cfg, model)
+        card = models_dir / name / "MODEL_CARD.md"
+        title = card.read_text().splitlines()[0].lstrip("# ").strip() if card.is_file() else ""
+        rows.append(
+            {
+                "name": name,
+                "model": meta["model"]["name"],
+                "parameters": sum(p.numel() for p in model.parameters()),
+                "imu_rate_hz": meta["imu_rate_hz"],
+                "window_samples": meta["window_samples"],
+                "orientation_source": meta["orientation_source"],
+                "size_mb": round(ckpt.stat().st_size / 1e6, 2),
+                "filter_config": (models_dir / name / PRETRAINED_FILTER).is_file(),
+                "card": title,
+            }
+        )
+    return rows
+
+
 def load_velocity_net(path: str | Path, *, batch_size: int = 512, threads: int | None = None) -> LoadedNet:
-    """Load a training checkpoint (``.ckpt``) or an exported TorchScript file (``.pt``)."""
+    """Load a training checkpoint (``.ckpt``), an exported TorchScript file (``.pt``) or a pretrained model
+    by name (:func:`resolve_checkpoint`)."""
     import torch
 
     from network.export import VelocityNet, load_checkpoint_model, load_torchscript, metadata
 
-    path = Path(path)
+    path = resolve_checkpoint(path)
     if threads is not None:
         torch.set_num_threads(threads)
     net: torch.nn.Module
@@ -505,6 +578,7 @@ def filter_sequence(
     from lio.outputs import atomic_output_dir, check_new_output_dir
 
     check_source_args(checkpoint, oracle_sigma_m_s)
+    checkpoint, config = resolve_model(checkpoint, config)
     seq_file = Path(seq_file)
     seq = read_sequence(seq_file)
     if methods is None:

@@ -1,0 +1,22 @@
+# Benchmark `tumvi` (lio benchmark tumvi; schema in lio/benchmark.py; paths relative to the repository root):
+# TUM-VI room sequences, a handheld rig carried by a walking person (BMI160, 200 Hz, mocap truth).
+# Only three rooms are available: one each for train, val and test.
+name: tumvi
+description: TUM-VI rooms 1-3, handheld rig carried by a walking person (mocap ground truth)
+data:
+  convert: {format: tumvi, source: ../shared/data/tumvi}
+  licence: CC BY 4.0 (TUM-VI, Schubert et al., IROS 2018)
+split:
+  train: [dataset-room1_512]
+  val: [dataset-room2_512]
+  test: [dataset-room3_512]
+models:                        # trained from scratch: fine-tuning from the sim model needs initial
+  - {name: ionext, model: ionext}   #   weights in lio train, which it does not take yet
+  - {name: resnet_tlio, model: resnet_tlio}
+budgets:
+  small: {train: configs/demo.yaml, max_epochs: 8}
+  full: {train: configs/ionext.yaml}
+filter: {tune_trials: 12, tune_methods: [ekf], config: null}
+methods: [network, ekf, smoother]
+workers: 2
+pretrained: ionext
