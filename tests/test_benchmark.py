@@ -1,0 +1,144 @@
+"""lio benchmark: the benchmark files' schema, the shipped benchmarks, and a tiny one end to end."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import yaml
+from conftest import REPO
+
+import lio.benchmark as bench
+import lio.pipeline as pipeline
+from lio.benchmark import load_benchmark, run_benchmark
+from lio.cli import main
+from lio.errors import LioError
+
+
+def _main(args):
+    with pytest.raises(SystemExit) as e:
+        main(args)
+    return e.value.code
+
+
+def _tiny(tmp_path, **changes):
+    doc = {
+        "name": "tiny",
+        "description": "tiny simulated benchmark",
+        "data": {"simulate": {"sequences": 5, "duration_s": 12.0, "seed": 3}, "licence": "generated"},
+        "models": [{"name": "ionext", "model": "ionext"}, {"name": "resnet_tlio", "model": "resnet_tlio"}],
+        "budgets": {
+            "small": {
+                "train": str(REPO / "configs" / "demo.yaml"),
+                "max_epochs": 1,
+                "options": {"widths": [8, 16, 16, 16], "depths": [1, 1, 1, 1]},
+            }
+        },
+        "filter": {"tune_trials": 2, "tune_methods": ["ekf"]},
+        "methods": ["network", "ekf"],
+        "workers": 1,
+        "pretrained": "ionext",
+        **changes,
+    }
+    path = tmp_path / "tiny.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    return path
+
+
+@pytest.mark.parametrize("name", ["sim", "pyshoe", "euroc", "tumvi"])
+def test_shipped_benchmarks_load(name):
+    cfg, path = load_benchmark(name)
+    assert cfg.name == name and path == REPO / "configs" / "benchmarks" / f"{name}.yaml"
+    assert set(cfg.budgets) == {"small", "full"}
+    assert {m.model for m in cfg.models} >= {"ionext", "resnet_tlio"}
+    for b in cfg.budgets.values():
+        assert (REPO / b.train).is_file()
+    if cfg.data.convert is not None:
+        assert str(cfg.data.convert.source).startswith("../shared/data/")
+        assert cfg.data.licence
+
+
+def test_euroc_and_tumvi_state_their_split():
+    eu, _ = load_benchmark("euroc")
+    assert eu.split is not None
+    assert len(eu.split.train) + len(eu.split.val) + len(eu.split.test) == 6
+    tv, _ = load_benchmark("tumvi")
+    assert tv.split is not None and (len(tv.split.train), len(tv.split.val), len(tv.split.test)) == (1, 1, 1)
+
+
+def test_unknown_key_names_key_and_file(tmp_path):
+    path = _tiny(tmp_path, epochs=3)
+    with pytest.raises(LioError) as e:
+        load_benchmark(path)
+    assert "epochs" in str(e.value) and str(path) in str(e.value)
+    path = _tiny(tmp_path, filter={"tune_trails": 3})
+    with pytest.raises(LioError) as e:
+        load_benchmark(path)
+    assert "tune_trails" in str(e.value) and str(path) in str(e.value)
+
+
+def test_bad_budget_is_refused(tmp_path):
+    path = _tiny(tmp_path, budgets={"medium": {"train": "configs/demo.yaml"}})
+    with pytest.raises(LioError, match="medium"):
+        load_benchmark(path)
+    with pytest.raises(LioError, match="budget 'full' is not defined"):
+        run_benchmark(_tiny(tmp_path), tmp_path / "out", budget="full", progress=False, log=lambda m: None)
+
+
+def test_cli_bad_budget_and_unknown_name_one_line(capsys):
+    assert _main(["benchmark", "sim", "--budget", "huge"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--budget" in err[0] and "small, full" in err[0]
+    assert _main(["benchmark", "nosuch"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "nosuch" in err[0] and "pyshoe" in err[0] and "sim" in err[0]
+
+
+def test_data_needs_exactly_one_source(tmp_path):
+    path = _tiny(
+        tmp_path,
+        data={"simulate": {"sequences": 3}, "convert": {"format": "pyshoe", "source": "x"}},
+    )
+    with pytest.raises(LioError, match="exactly one of simulate: and convert:"):
+        load_benchmark(path)
+
+
+def test_data_root_replaces_the_source_folder(tmp_path):
+    cfg, _ = load_benchmark("pyshoe")
+    assert bench.data_source(cfg, None) == (REPO.parent / "shared" / "data" / "pyshoe_vicon")
+    assert bench.data_source(cfg, tmp_path) == tmp_path / "pyshoe_vicon"
+
+
+@pytest.mark.slow
+def test_tiny_benchmark_end_to_end(tmp_path, monkeypatch):
+    monkeypatch.setattr(bench, "RESULTS_DIR", tmp_path / "results")
+    monkeypatch.setattr(pipeline, "MODELS_DIR", tmp_path / "models")
+    path = _tiny(tmp_path)
+    res = run_benchmark(path, tmp_path / "out", publish=True, progress=False, log=lambda m: None)
+    assert set(res["models"]) == {"ionext", "resnet_tlio"}
+    for r in res["models"].values():
+        assert set(r["methods"]) == {"network", "ekf"}
+        assert r["methods"]["network"]["orientation"] == "gt" and r["methods"]["ekf"]["orientation"] == "filter"
+        assert r["tuning"]["trials"] == 2 and r["epochs"] == 1 and r["test_sequences"] == 1
+        for e in r["methods"].values():
+            assert e["ate_x100"] > 0 and e["ate_m"] > 0
+    for k in ("data", "train ionext", "tune ionext", "evaluate ionext", "train resnet_tlio", "total"):
+        assert res["wall_s"][k] >= 0
+    for k in ("cpu", "cpu_count", "torch_threads", "git_commit"):
+        assert res["machine"][k]
+    assert res["command"].startswith("lio benchmark ") and res["budget"] == "small" and res["date"]
+    on_disk = json.loads((tmp_path / "results" / "tiny.json").read_text())
+    assert on_disk["models"]["ionext"]["methods"]["ekf"]["ate_x100"] == res["models"]["ionext"]["methods"]["ekf"][
+        "ate_x100"
+    ]
+    assert "| resnet_tlio |" in (tmp_path / "results" / "tiny.md").read_text()
+    assert "[tiny](tiny.md)" in (tmp_path / "results" / "README.md").read_text()
+    assert (tmp_path / "out" / "benchmark.json").is_file()
+    card = (tmp_path / "models" / "tiny" / "MODEL_CARD.md").read_text()
+    for word in ("licence", "split", "budget", "validation", "IMU rate", "window", "orientation source"):
+        assert word in card
+    assert [r["name"] for r in pipeline.list_pretrained(tmp_path / "models")] == ["tiny"]
+    # a rerun reuses the data, the trained runs and the finished tuning studies
+    again = run_benchmark(path, tmp_path / "out", progress=False, log=lambda m: None)
+    assert again["models"]["ionext"]["train_wall_s"] == res["models"]["ionext"]["train_wall_s"]
+    assert again["wall_s"]["train ionext"] < 5
