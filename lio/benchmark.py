@@ -24,8 +24,9 @@ unknown key is an error naming the key and the file)::
 Stages (each timed): data (``lio convert`` / ``lio simulate`` into ``OUT/data``, skipped when present),
 train (every model on the train/val split, through :mod:`lio.ablation`'s run reuse in ``OUT/runs``),
 tune (``lio tune`` on val per model), evaluate (``lio evaluate`` on test per model). ``OUT/benchmark.json``
-and ``.md`` hold the result; ``--publish`` also writes ``docs/results/<name>.json`` / ``.md``, the
-index ``docs/results/README.md`` and ``models/<name>/`` (``model.ckpt``, ``filter.yaml``, ``MODEL_CARD.md``).
+and ``.md`` hold the result; ``--publish`` also writes ``docs/results/<name>.json`` / ``.md`` (``<name>-full``
+for the full budget), the index ``docs/results/README.md`` and, at the small budget, ``models/<name>/``
+(``model.ckpt``, ``filter.yaml``, ``MODEL_CARD.md``).
 """
 
 from __future__ import annotations
@@ -286,10 +287,24 @@ def machine_info() -> dict[str, Any]:
         "cpu": cpu,
         "cpu_count": os.cpu_count(),
         "torch_threads": torch.get_num_threads(),
+        "matmul_gflops": matmul_gflops(),
         "python": platform.python_version(),
         "torch": torch.__version__,
         "git_commit": commit + ("-dirty" if dirty else ""),
     }
+
+
+def matmul_gflops(n: int = 1024, repeats: int = 10) -> float:
+    """GFLOP/s of an ``n x n`` float32 matrix product (``2 n^3`` flops) at torch's thread count, best of ``repeats``."""
+    import torch
+
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    best = float("inf")
+    for _ in range(repeats + 1):
+        t0 = time.perf_counter()
+        torch.mm(a, b)
+        best = min(best, time.perf_counter() - t0)
+    return round(2 * n**3 / best / 1e9, 2)
 
 
 def _metres(summary: dict[str, Any], method: str) -> dict[str, float]:
@@ -306,12 +321,19 @@ def _metres(summary: dict[str, Any], method: str) -> dict[str, float]:
     return {k: float(np.mean([r[k] for r in rows])) if rows else float("nan") for k in ("ate_m", "rte_m", "ale_m")}
 
 
+def _real_time_factor(summary: dict[str, Any], method: str) -> float:
+    """Sequence time over wall time of ``method`` (its own run in an evaluation worker) over the split."""
+    wall = sum(float(s["methods"][method]["wall_s"]) for s in summary["per_sequence"])
+    return sum(float(s["duration_s"]) for s in summary["per_sequence"]) / wall if wall > 0 else float("nan")
+
+
 def _model_result(summary: dict[str, Any], methods: tuple[str, ...]) -> dict[str, Any]:
-    """Per method: x100 normalised errors, mean metres, orientation source and failed runs."""
+    """Per method: x100 normalised errors, mean metres, orientation source, real-time factor and failed runs."""
     out = {}
     for m in methods:
         e = summary["methods"][m]
         out[m] = {
+            "real_time_factor": _real_time_factor(summary, m),
             "ate_x100": 100 * e["ate_norm"],
             "rte_x100": 100 * e["rte_norm"],
             "ale_x100": 100 * e["ale_norm"],
@@ -346,7 +368,7 @@ def run_benchmark(
     out = Path(out) if out is not None else Path(f"lio_benchmark_{cfg.name}")
     data_root = None if data_root is None else Path(data_root)
     out.mkdir(parents=True, exist_ok=True)
-    started, machine = datetime.datetime.now(datetime.UTC), machine_info()
+    started, machine = datetime.datetime.now(datetime.timezone.utc), machine_info()
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     log(f"{cfg.name}: data into {out / 'data'} ({prepare_data(cfg, out / 'data', data_root, path)})")
@@ -452,6 +474,7 @@ def _run_model(
         "filter_config": None if config is None else str(config),
         "epochs": train.get("epochs"),
         "train_wall_s": train.get("wall_s"),
+        "train_windows_per_s": _throughput(train, job.train_cfg.optim.batch_size),
         "global_step": train.get("global_step"),
         "val": train.get("metrics", {}),
         "tuning": tuned,
@@ -459,6 +482,12 @@ def _run_model(
         "test_length_m": summary["total_length_m"],
         "methods": _model_result(summary, cfg.methods),
     }
+
+
+def _throughput(train: dict[str, Any], batch_size: int) -> float | None:
+    """Training windows per second (steps x batch over the training's wall time; validation included)."""
+    wall = train.get("wall_s")
+    return round(train["global_step"] * batch_size / wall, 1) if wall else None
 
 
 def _parameters(ckpt: Path) -> int:
@@ -527,6 +556,7 @@ def benchmark_table(result: dict[str, Any]) -> str:
         "m: mean over the test sequences. Orientation: where the network's windows take their orientation "
         "(gt: ground truth, the IONext paper's protocol; filter: the estimator's own).",
     ]
+    lines += ["", *speed_rows(result)]
     failed = [
         f"{n} {meth}: {', '.join(e['failed'])}"
         for n, r in result["models"].items()
@@ -536,6 +566,31 @@ def benchmark_table(result: dict[str, Any]) -> str:
     if failed:
         lines += ["", "Failed runs, not in the averages: " + "; ".join(failed)]
     return "\n".join(lines) + "\n"
+
+
+def speed_rows(result: dict[str, Any]) -> list[str]:
+    """The speed table of one benchmark: training throughput and each method's real-time factor."""
+    m = result["machine"]
+    flops = m.get("matmul_gflops")
+    note = m.get("matmul_note", "measured in the same run")
+    lines = [
+        f"Speed on {m['cpu']} ({m['cpu_count']} CPUs; 1024x1024 fp32 matmul "
+        f"{'-' if flops is None else f'{flops:g}'} GFLOP/s at {m['torch_threads']} threads, {note}). "
+        "Real-time factor: sequence time / wall time of one run (one evaluation worker each).",
+        "",
+        "| model | train windows/s | train wall s | "
+        + " | ".join(f"{k} x real time" for k in result["methods"])
+        + " |",
+        "|---|---:|---:|" + "---:|" * len(result["methods"]),
+    ]
+    for name, r in result["models"].items():
+        rtf = [r["methods"][k].get("real_time_factor") for k in result["methods"]]
+        lines.append(
+            f"| {name} | {r.get('train_windows_per_s') or '-'} | {r.get('train_wall_s') or '-'} | "
+            + " | ".join("-" if v is None else f"{v:.1f}" for v in rtf)
+            + " |"
+        )
+    return lines
 
 
 def slim_checkpoint(src: str | Path, dst: str | Path) -> Path:
@@ -573,7 +628,7 @@ def model_card(name: str, facts: dict[str, Any]) -> str:
         f"- split ({facts['split_method']}): train {len(split['train'])}, val {len(split['val'])}: "
         f"{', '.join(split['val'])}; test {len(split['test'])}: {', '.join(split['test'])}",
         f"- budget: {facts['budget']}",
-        f"- validation (best checkpoint, val split): {facts['val']}",
+        f"- validation (val split, last epoch of training; best.ckpt is the lowest val_nll_cal): {facts['val']}",
         f"- IMU rate {facts['imu_rate_hz']:g} Hz, window {facts['window_samples']} samples "
         f"({facts['window_samples'] / facts['imu_rate_hz']:g} s)",
         f"- orientation source of the training windows: {facts['orientation_source']}",
@@ -611,13 +666,14 @@ def write_pretrained(
 
 def _publish(cfg: BenchmarkConfig, result: dict[str, Any], out: Path, budget: str, log: Any) -> None:
     """``docs/results/<name>.json`` / ``.md``, the index ``README.md`` and ``models/<name>/``."""
+    stem = cfg.name if budget == "small" else f"{cfg.name}-{budget}"
     RESULTS_DIR.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(RESULTS_DIR / f"{cfg.name}.json", result)
-    atomic_write_text(RESULTS_DIR / f"{cfg.name}.md", benchmark_table(result))
+    atomic_write_json(RESULTS_DIR / f"{stem}.json", result)
+    atomic_write_text(RESULTS_DIR / f"{stem}.md", benchmark_table(result))
     atomic_write_text(RESULTS_DIR / "README.md", results_index(RESULTS_DIR))
-    log(f"wrote {RESULTS_DIR / cfg.name}.json, .md and README.md")
-    if cfg.pretrained is None:
-        return
+    log(f"wrote {RESULTS_DIR / stem}.json, .md and README.md")
+    if cfg.pretrained is None or budget != "small":
+        return  # the shipped model is the small budget's (a full IONext is 42 MB, over MAX_MODEL_BYTES)
     r = result["models"][cfg.pretrained]
     ckpt = Path(r["checkpoint"])
     facts = _card_facts(cfg, result, r, budget)
@@ -686,8 +742,12 @@ def results_index(results_dir: Path) -> str:
         for name, r in res["models"].items():
             for meth, e in r["methods"].items():
                 lines.append(
-                    f"| [{res['benchmark']}]({f.stem}.md) | {res['budget']} | {name} | {meth} | {e['orientation']} | "
+                    f"| [{f.stem}]({f.stem}.md) | {res['budget']} | {name} | {meth} | {e['orientation']} | "
                     f"{e['ate_x100']:.2f} | {e['rte_x100']:.2f} | {e['ale_x100']:.2f} | {e['ate_m']:.3f} | "
                     f"{e['rte_m']:.3f} | {e['ale_m']:.3f} | `{res['command']}` |"
                 )
-    return "\n".join(lines) + "\n"
+    lines += ["", "## Speed", ""]
+    for f in sorted(results_dir.glob("*.json")):
+        res = json.loads(f.read_text())
+        lines += [f"### {f.stem} (`{res['command']}`)", "", *speed_rows(res), ""]
+    return "\n".join(lines).rstrip() + "\n"
