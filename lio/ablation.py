@@ -322,15 +322,16 @@ def _given_checkpoints(m: ModelSpec, ds_names: list[str]) -> dict[str, Path]:
     return {} if m.checkpoint is None else dict.fromkeys(ds_names, m.checkpoint)
 
 
-def train_job(job: _Job, run_dir: Path, state: str, progress: bool) -> Path:
-    """Train (or resume, or reuse) ``job``'s run in ``run_dir``; returns the checkpoint to evaluate."""
+def train_job(job: _Job, run_dir: Path, state: str, progress: bool, callbacks: list[Any] | None = None) -> Path:
+    """Train (or resume, or reuse) ``job``'s run in ``run_dir`` (Lightning ``callbacks`` added); returns the
+    checkpoint to evaluate."""
     from network.train import train
 
     if state == "new" and run_dir.exists() and any(run_dir.iterdir()):
         shutil.rmtree(run_dir)  # this config's run, killed before its first checkpoint: nothing to keep
     if state != "done":
         t0 = time.perf_counter()
-        summary = train(job.train_cfg, run_dir, resume=state == "resume", progress=progress)
+        summary = train(job.train_cfg, run_dir, resume=state == "resume", progress=progress, callbacks=callbacks)
         atomic_write_json(run_dir / TRAIN_SUMMARY, {**summary, "wall_s": round(time.perf_counter() - t0, 1)})
     best = run_dir / "checkpoints" / "best.ckpt"
     return best if best.is_file() else run_dir / "checkpoints" / "last.ckpt"

@@ -12,7 +12,7 @@ unknown key is an error naming the key and the file)::
     split: null                          # null: the converter's / simulator's seeded split, or
                                          #   {train: [...], val: [...], test: [...]} (sequence names)
     models:                              # every model at the same budget (recipe, epochs)
-      - {name: ionext, model: ionext}
+      - {name: ionext, model: ionext}    #   init_from: NAME|CKPT fine-tunes a (pretrained) model
       - {name: resnet_tlio, model: resnet_tlio}
     budgets:
       small: {train: configs/demo.yaml, max_epochs: 8}
@@ -111,6 +111,7 @@ class BenchModel:
     name: str
     model: str
     options: dict[str, Any] = field(default_factory=dict)  # merged over the budget's options
+    init_from: str | None = None  # fine-tune: start from a pretrained model's name or a checkpoint path
 
 
 @lio_config
@@ -418,7 +419,9 @@ def _run_model(
     name = job.model.name
     t0 = time.perf_counter()
     log(f"{name}: {'reusing' if job.run_state == 'done' else 'training'} {job.train_cfg.model.name} in {job.run_dir}")
-    ckpt = train_job(job, job.run_dir, job.run_state, progress)
+    spec = next(m for m in cfg.models if m.name == name)
+    callbacks = None if spec.init_from is None else [_init_weights(_init_checkpoint(spec.init_from))]
+    ckpt = train_job(job, job.run_dir, job.run_state, progress, callbacks=callbacks)
     _stage(timings, f"train {name}", t0)
     config = None if cfg.filter.config is None else _repo_path(cfg.filter.config)
     tuned: dict[str, Any] | None = None
@@ -469,6 +472,7 @@ def _run_model(
     return {
         "model": job.train_cfg.model.name,
         "options": dict(job.train_cfg.model.options),
+        "init_from": spec.init_from,
         "parameters": _parameters(ckpt),
         "checkpoint": str(ckpt),
         "filter_config": None if config is None else str(config),
@@ -482,6 +486,31 @@ def _run_model(
         "test_length_m": summary["total_length_m"],
         "methods": _model_result(summary, cfg.methods),
     }
+
+
+def _init_checkpoint(init_from: str) -> Path:
+    """A pretrained model's name -> its checkpoint; else a path relative to the repository root."""
+    from lio.pipeline import is_model_name, resolve_checkpoint
+
+    return resolve_checkpoint(init_from) if is_model_name(init_from) else _repo_path(Path(init_from))
+
+
+def _init_weights(ckpt: Path) -> Any:
+    """A Lightning callback that starts a new (not resumed) run from the weights of ``ckpt`` (same model)."""
+    import lightning as L
+
+    from network.export import load_checkpoint_model
+
+    class InitWeights(L.Callback):
+        def on_fit_start(self, trainer: Any, pl_module: Any) -> None:
+            if trainer.ckpt_path is None:
+                model, _ = load_checkpoint_model(ckpt)
+                try:
+                    pl_module.model.load_state_dict(model.state_dict())
+                except RuntimeError:
+                    raise LioError("weights do not fit the model trained here", path=ckpt, field="init_from") from None
+
+    return InitWeights()
 
 
 def _throughput(train: dict[str, Any], batch_size: int) -> float | None:

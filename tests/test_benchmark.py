@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
+import torch
 import yaml
 from conftest import REPO
 
@@ -128,9 +129,10 @@ def test_tiny_benchmark_end_to_end(tmp_path, monkeypatch):
         assert res["machine"][k]
     assert res["command"].startswith("lio benchmark ") and res["budget"] == "small" and res["date"]
     on_disk = json.loads((tmp_path / "results" / "tiny.json").read_text())
-    assert on_disk["models"]["ionext"]["methods"]["ekf"]["ate_x100"] == res["models"]["ionext"]["methods"]["ekf"][
-        "ate_x100"
-    ]
+    assert (
+        on_disk["models"]["ionext"]["methods"]["ekf"]["ate_x100"]
+        == res["models"]["ionext"]["methods"]["ekf"]["ate_x100"]
+    )
     assert "| resnet_tlio |" in (tmp_path / "results" / "tiny.md").read_text()
     assert "[tiny](tiny.md)" in (tmp_path / "results" / "README.md").read_text()
     assert (tmp_path / "out" / "benchmark.json").is_file()
@@ -142,3 +144,34 @@ def test_tiny_benchmark_end_to_end(tmp_path, monkeypatch):
     again = run_benchmark(path, tmp_path / "out", progress=False, log=lambda m: None)
     assert again["models"]["ionext"]["train_wall_s"] == res["models"]["ionext"]["train_wall_s"]
     assert again["wall_s"]["train ionext"] < 5
+
+
+def _module(widths):
+    from lio.config import from_dict, to_dict
+    from network.train import TrainConfig, VelocityModule
+
+    options = {"widths": widths, "depths": [1, 1, 1, 1]}
+    return VelocityModule(to_dict(from_dict(TrainConfig, {"model": {"name": "ionext", "options": options}})))
+
+
+def _same(a, b):
+    return all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values(), strict=True))
+
+
+def test_init_from_starts_a_new_run_from_the_given_weights(tmp_path):
+    from types import SimpleNamespace
+
+    from conftest import save_tiny_checkpoint
+
+    from network.export import load_checkpoint_model
+
+    ckpt = save_tiny_checkpoint(tmp_path / "init.ckpt", randomise=lambda m: [p.data.normal_() for p in m.parameters()])
+    want, _ = load_checkpoint_model(ckpt)
+    module = _module([8, 16, 32, 64])
+    cb = bench._init_weights(ckpt)
+    cb.on_fit_start(SimpleNamespace(ckpt_path="resumed.ckpt"), module)  # a resumed run keeps its own weights
+    assert not _same(module.model, want)
+    cb.on_fit_start(SimpleNamespace(ckpt_path=None), module)
+    assert _same(module.model, want)
+    with pytest.raises(LioError, match="do not fit"):
+        cb.on_fit_start(SimpleNamespace(ckpt_path=None), _module([8, 16, 16, 16]))

@@ -72,7 +72,9 @@ def test_unknown_name_lists_the_pretrained_models(tmp_path):
 
 def test_lio_filter_with_a_pretrained_name(tmp_path, seq_file, capsys):
     out = tmp_path / "out"
-    assert _main(["filter", str(seq_file), "--checkpoint", "pyshoe", "--methods", "network,ekf", "--out", str(out)]) == 0
+    assert (
+        _main(["filter", str(seq_file), "--checkpoint", "pyshoe", "--methods", "network,ekf", "--out", str(out)]) == 0
+    )
     m = json.loads((out / "metrics.json").read_text())
     assert set(m["methods"]) == {"network", "ekf"}
     assert all(v["ate_m"] >= 0 for v in m["methods"].values())

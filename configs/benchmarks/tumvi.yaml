@@ -10,8 +10,9 @@ split:
   train: [dataset-room1_512]
   val: [dataset-room2_512]
   test: [dataset-room3_512]
-models:                        # trained from scratch: fine-tuning from the sim model needs initial
-  - {name: ionext, model: ionext}   #   weights in lio train, which it does not take yet
+models:                        # IONext pretrained on the simulator (models/sim), fine-tuned on room 1;
+  - {name: ionext, model: ionext, init_from: sim}   # the same from scratch, and the TLIO ResNet
+  - {name: ionext_scratch, model: ionext}           # from scratch, all at the same budget
   - {name: resnet_tlio, model: resnet_tlio}
 budgets:
   small: {train: configs/demo.yaml, max_epochs: 8}
