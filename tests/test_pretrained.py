@@ -85,7 +85,7 @@ def test_unknown_name_is_one_line_in_the_cli(tmp_path, seq_file):
         [sys.executable, "-m", "lio.cli", "filter", str(seq_file), "--checkpoint", "nosuchmodel"],
         capture_output=True,
         text=True,
-        cwd=tmp_path,
+        cwd=REPO,
     )
     lines = r.stderr.strip().splitlines()
     assert r.returncode == 2 and len(lines) == 1
