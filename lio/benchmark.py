@@ -729,7 +729,8 @@ def _card_facts(cfg: BenchmarkConfig, result: dict[str, Any], r: dict[str, Any],
         )
     b = cfg.budgets[budget]
     return {
-        "title": f"{r['model']} trained on {cfg.description or cfg.name} (benchmark {cfg.name}, {budget} budget)",
+        "title": f"{r['model']} {'trained' if not r.get('init_from') else 'fine-tuned from ' + r['init_from']} on "
+        f"{cfg.description or cfg.name} (benchmark {cfg.name}, {budget} budget)",
         "model": r["model"],
         "options": r["options"],
         "parameters": r["parameters"],
@@ -737,7 +738,9 @@ def _card_facts(cfg: BenchmarkConfig, result: dict[str, Any], r: dict[str, Any],
         "licence": cfg.data.licence or "see the data set",
         "split": d["split"],
         "split_method": d["split_method"],
-        "budget": f"{budget}: {b.train}, {r['epochs']} epochs ({r['global_step']} steps), "
+        "budget": f"{budget}: {b.train}, {r['epochs']} epochs ({r['global_step']} steps)"
+        + (f" starting from the weights of {r['init_from']}" if r.get("init_from") else "")
+        + ", "
         f"{r['train_wall_s']} s of training on {result['machine']['cpu']} ({result['machine']['cpu_count']} CPUs); "
         f"`{result['command']}`",
         "val": ", ".join(f"{k} {v:.4g}" for k, v in r["val"].items() if k.startswith("val_")),
