@@ -474,8 +474,8 @@ def _run_model(
         "options": dict(job.train_cfg.model.options),
         "init_from": spec.init_from,
         "parameters": _parameters(ckpt),
-        "checkpoint": str(ckpt),
-        "filter_config": None if config is None else str(config),
+        "checkpoint": _shown(ckpt, out),
+        "filter_config": None if config is None else _shown(config, out),
         "epochs": train.get("epochs"),
         "train_wall_s": train.get("wall_s"),
         "train_windows_per_s": _throughput(train, job.train_cfg.optim.batch_size),
@@ -486,6 +486,13 @@ def _run_model(
         "test_length_m": summary["total_length_m"],
         "methods": _model_result(summary, cfg.methods),
     }
+
+
+def _shown(p: Path, out: Path) -> str:
+    """``p`` relative to the working folder ``out`` where it lies inside it (the published JSON names no
+    machine's paths), else as it is."""
+    p, out = Path(p).resolve(), Path(out).resolve()
+    return str(p.relative_to(out)) if p.is_relative_to(out) else str(p)
 
 
 def _init_checkpoint(init_from: str) -> Path:
@@ -623,14 +630,17 @@ def speed_rows(result: dict[str, Any]) -> list[str]:
 
 
 def slim_checkpoint(src: str | Path, dst: str | Path) -> Path:
-    """A training checkpoint without its optimizer and loop state (weights, config, data rate and
-    window, epoch, step), in fp16 where fp32 would exceed :data:`MAX_MODEL_BYTES`; loads with
+    """A training checkpoint without its optimizer and loop state (weights, config without the data
+    folder, data rate and window, epoch, step), in fp16 where fp32 would exceed :data:`MAX_MODEL_BYTES`; loads with
     ``weights_only=True`` as any lio checkpoint does."""
     import torch
 
     state = torch.load(src, map_location="cpu", weights_only=True)
     keep = ("state_dict", "hyper_parameters", "lio_data", "epoch", "global_step", "pytorch-lightning_version")
     slim = {k: state[k] for k in keep if k in state}
+    config = slim.get("hyper_parameters", {}).get("config", {})
+    if isinstance(config.get("data"), dict):
+        config["data"] = {**config["data"], "dir": None}  # the training machine's folder: the card names the data
     dst = Path(dst)
     dst.parent.mkdir(parents=True, exist_ok=True)
     torch.save(slim, dst)
@@ -704,18 +714,20 @@ def _publish(cfg: BenchmarkConfig, result: dict[str, Any], out: Path, budget: st
     if cfg.pretrained is None or budget != "small":
         return  # the shipped model is the small budget's (a full IONext is 42 MB, over MAX_MODEL_BYTES)
     r = result["models"][cfg.pretrained]
-    ckpt = Path(r["checkpoint"])
-    facts = _card_facts(cfg, result, r, budget)
+    ckpt = out / r["checkpoint"]
+    facts = _card_facts(cfg, result, r, budget, ckpt)
     folder = write_pretrained(
-        cfg.name, ckpt, None if r["filter_config"] is None else Path(r["filter_config"]), model_card(cfg.name, facts)
+        cfg.name, ckpt, None if r["filter_config"] is None else out / r["filter_config"], model_card(cfg.name, facts)
     )
     log(f"wrote {folder}/")
 
 
-def _card_facts(cfg: BenchmarkConfig, result: dict[str, Any], r: dict[str, Any], budget: str) -> dict[str, Any]:
+def _card_facts(
+    cfg: BenchmarkConfig, result: dict[str, Any], r: dict[str, Any], budget: str, ckpt: Path
+) -> dict[str, Any]:
     from lio.pipeline import load_velocity_net
 
-    net = load_velocity_net(r["checkpoint"])
+    net = load_velocity_net(ckpt)
     d = result["data"]
     src = f"lio simulate ({d.get('sequences')} x {d.get('duration_s')} s, seed {d.get('seed')}, imu {d.get('imu')})"
     if d["kind"] == "convert":
