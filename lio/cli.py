@@ -11,6 +11,7 @@ import json
 import sys
 from enum import Enum
 from pathlib import Path
+from typing import Any
 
 import typer
 
@@ -22,8 +23,8 @@ _FILTER_CONFIG_HELP = (
     "share the sections imu: and init:; see docs/architecture.md)."
 )
 _CHECKPOINT_HELP = (
-    "Trained model: a .ckpt from lio train, a .pt from lio export or a pretrained model's name (lio models "
-    "--pretrained; its filter.yaml is then the default --config)."
+    "Trained model: a .ckpt from lio train, a .pt2 / .onnx from lio export, or a pretrained model's name "
+    "(lio models --pretrained; its filter.yaml is then the default --config)."
 )
 app = typer.Typer(
     name="lio",
@@ -46,6 +47,29 @@ class Format(str, Enum):
     euroc = "euroc"
     tumvi = "tumvi"
     pyshoe = "pyshoe"
+    csv = "csv"
+    rosbag = "rosbag"
+
+
+class CsvPreset(str, Enum):
+    phyphox = "phyphox"
+    sensorlogger = "sensorlogger"
+    getsensordata = "getsensordata"
+
+
+class Align(str, Enum):
+    none = "none"
+    posyaw = "posyaw"
+    se3 = "se3"
+    sim3 = "sim3"
+
+
+class Runtime(str, Enum):
+    torch = "torch"
+    onnx = "onnx"
+
+
+_RUNTIME_HELP = "Network inference: torch, or onnx (ONNX Runtime; an .onnx model always runs on it)."
 
 
 class ImuGrade(str, Enum):
@@ -57,23 +81,81 @@ class ImuGrade(str, Enum):
 @app.command()
 def convert(
     fmt: Format = typer.Argument(..., metavar="FORMAT", help="Source data set layout (see above)."),
-    src: Path = typer.Argument(..., metavar="SRC", help="The data set's root folder (or one sequence's folder/file)."),
+    src: Path = typer.Argument(
+        ...,
+        metavar="SRC",
+        help="The data set's root folder (or one sequence's folder/file; csv: FILE|DIR; rosbag: BAG).",
+    ),
     out_dir: Path = typer.Argument(
         ..., metavar="OUT_DIR", help="New folder: one canonical <sequence>.h5 per recording + splits.json."
     ),
     imu_rate_hz: float = typer.Option(200.0, "--rate", help="Uniform IMU rate to resample to [Hz]."),
     seed: int = typer.Option(0, help="Seed of the 8:1:1 split used where the data set has no official lists."),
+    max_gap: float = typer.Option(
+        5.0, "--max-gap", help="Refuse a recording with a raw IMU gap longer than this [s] (inf: fill every gap)."
+    ),
+    imu_topic: str | None = typer.Option(
+        None, "--imu-topic", help="rosbag: the sensor_msgs/Imu topic (without: list them)."
+    ),
+    gt_topic: str | None = typer.Option(
+        None,
+        "--gt-topic",
+        help="rosbag: ground truth, PoseStamped, PoseWithCovarianceStamped, TransformStamped or Odometry.",
+    ),
+    preset: CsvPreset | None = typer.Option(
+        None,
+        "--preset",
+        help="csv: a phone logger's export: phyphox (Acceleration with g + Gyroscope), sensorlogger (Sensor "
+        "Logger folders), getsensordata (GetSensorData/IPIN .txt logs).",
+    ),
+    config: Path | None = typer.Option(
+        None, "--config", help="csv: YAML column mapping (the keys of the options below)."
+    ),
+    time_col: str | None = typer.Option(None, "--time-col", help="csv: the time column's name."),
+    time_unit: str | None = typer.Option(None, "--time-unit", help="csv: s, ms, us or ns [default: s]."),
+    acc_cols: str | None = typer.Option(
+        None, "--acc-cols", help="csv: accelerometer x,y,z column names (gravity included)."
+    ),
+    acc_unit: str | None = typer.Option(None, "--acc-unit", help="csv: m/s2 or g [default: m/s2]."),
+    acc_sign: int | None = typer.Option(
+        None, "--acc-sign", help="csv: -1 where the file holds minus the specific force."
+    ),
+    gyro_cols: str | None = typer.Option(None, "--gyro-cols", help="csv: gyroscope x,y,z column names."),
+    gyro_unit: str | None = typer.Option(None, "--gyro-unit", help="csv: rad/s or deg/s [default: rad/s]."),
+    axes: str | None = typer.Option(None, "--axes", help="csv: body axes in sensor axes, a rotation, e.g. x,-y,-z."),
+    gt_p_cols: str | None = typer.Option(None, "--gt-p-cols", help="csv: ground-truth position x,y,z columns [m]."),
+    gt_q_cols: str | None = typer.Option(
+        None, "--gt-q-cols", help="csv: ground-truth quaternion columns, x,y,z,w order."
+    ),
 ) -> None:
-    """Convert a public data set into canonical sequences.
+    """Convert a public data set, or your own recording, into canonical sequences.
 
     Formats: ronin (data.hdf5 + info.json), ridi and imunet (processed/data.csv), oxiod (imuK.csv +
     viK.csv), tlio (imu0_resampled.npy), rnin (SenseINS.csv), euroc and tumvi (ASL mav0/ layout), pyshoe
-    (.mat with Vicon positions). The IMU is resampled to a uniform rate, frames/units/quaternion order are turned into
-    lio's conventions, and the output folder appears only when everything succeeded.
+    (.mat with Vicon positions); csv (a column mapping, or --preset phyphox | sensorlogger | getsensordata;
+    separate accelerometer and gyroscope files are joined), rosbag (ROS 1 .bag, ROS 2 .db3/.mcap). The IMU is
+    resampled to a uniform rate, frames/units/quaternion order are turned into lio's conventions, and the
+    output folder appears only when everything succeeded.
     """
     from lio.data.converters import convert as run
 
-    out = run(fmt.value, src, out_dir, imu_rate_hz=imu_rate_hz, seed=seed)
+    options = {
+        "imu_topic": imu_topic,
+        "gt_topic": gt_topic,
+        "preset": None if preset is None else preset.value,
+        "config": config,
+        "time_col": time_col,
+        "time_unit": time_unit,
+        "acc_cols": acc_cols,
+        "acc_unit": acc_unit,
+        "acc_sign": acc_sign,
+        "gyro_cols": gyro_cols,
+        "gyro_unit": gyro_unit,
+        "axes": axes,
+        "gt_p_cols": gt_p_cols,
+        "gt_q_cols": gt_q_cols,
+    }
+    out = run(fmt.value, src, out_dir, imu_rate_hz=imu_rate_hz, seed=seed, max_gap_s=max_gap, options=options)
     n = len(list(out.glob("*.h5")))
     typer.echo(f"wrote {n} sequences and splits.json to {out}")
 
@@ -113,13 +195,19 @@ def metrics(
     armse: bool = typer.Option(
         False, "--armse", help="Also armse_m: PyShoe's yaw-aligned 2-D average RMSE (foot-mounted INS metric)."
     ),
+    align: Align = typer.Option(
+        Align.none,
+        "--align",
+        help="Align the estimate to the ground truth before scoring: none (the paper's protocol: only the shared "
+        "start), posyaw (yaw about gravity + translation, as ov_eval), se3 (Umeyama rigid), sim3 (with scale).",
+    ),
 ) -> None:
     """Score a trajectory against a sequence's ground truth; prints JSON to stdout.
 
     Keys (metres, seconds): ate_m (RMSE of the position error), rte_m (RMSE of the D-second displacement
     error), ale_m (|path length difference|), length_m and duration_s of the ground truth over the shared
-    span. No alignment beyond the shared start: the estimate is shifted to the ground-truth position at its
-    first timestamp.
+    span. The estimate is shifted to the ground-truth position at its first timestamp, then aligned
+    by --align (fitted on all shared samples; ATE changes, ALE only with sim3's scale, RTE with the rotation).
     """
     from lio.data.sequence import read_sequence
     from lio.metrics import MetricOptions, armse_2d_yaw_aligned, score_trajectory
@@ -129,7 +217,9 @@ def metrics(
     seq = read_sequence(reference)
     if seq.gt is None:
         raise LioError("has no ground truth to score against", path=reference, field="gt")
-    opts = MetricOptions(rte_window_s=rte_window, length_grid_s=grid, dims=2 if two_d else 3, ronin=ronin)
+    opts = MetricOptions(
+        rte_window_s=rte_window, length_grid_s=grid, dims=2 if two_d else 3, ronin=ronin, align=align.value
+    )
     result = score_trajectory(traj.t_s, traj.p_w_m, seq.gt.t_s, seq.gt.p_w_m, opts)
     if armse:
         result["armse_m"] = armse_2d_yaw_aligned(traj.t_s, traj.p_w_m, seq.gt.t_s, seq.gt.p_w_m)
@@ -171,24 +261,28 @@ def export(
         ..., metavar="CKPT", help="Training checkpoint (runs/<run>/checkpoints/best.ckpt)."
     ),
     out: Path = typer.Argument(
-        ..., metavar="OUT.pt|OUT.onnx", help="Output file: .pt (TorchScript) or .onnx (replaced if it exists)."
+        ...,
+        metavar="OUT.pt2|OUT.onnx",
+        help="Output file: .pt2 (torch.export program; .pt is taken as .pt2) or .onnx (replaced if it exists).",
     ),
 ) -> None:
-    """Export a trained model with its config embedded: imu (B, 6, W) -> (v_mean, cov).
+    """Export a trained model with its config embedded: imu (B, 6, W) -> (v_mean, cov), any batch size.
 
-    The TorchScript file loads with torch alone (torch.jit.load, metadata in the extra file lio.json) and
-    is accepted by lio filter/evaluate --checkpoint; .onnx traces the three-branch form with a dynamic batch
-    axis (needs the onnx package).
+    .pt2 is a torch.export program: it loads with torch alone (torch.export.load(path, extra_files=...)
+    .module(), metadata in the extra file lio.json). .onnx traces the three-branch form with a dynamic batch
+    axis (metadata property lio.json) for ONNX Runtime and other runtimes. Both are accepted wherever a
+    checkpoint is (lio filter / evaluate / run; .onnx runs on ONNX Runtime), as are TorchScript .pt files of
+    earlier lio versions.
     """
     from lio.pipeline import resolve_checkpoint
-    from network.export import export_onnx, export_torchscript
+    from network.export import export_onnx, export_program
 
     checkpoint = resolve_checkpoint(checkpoint)
-    if out.suffix not in (".pt", ".onnx"):
-        raise LioError("output must end in .pt (TorchScript) or .onnx", path=out)
+    if out.suffix not in (".pt2", ".pt", ".onnx"):
+        raise LioError("output must end in .pt2 (torch.export) or .onnx", path=out)
     if out.is_dir():
         raise LioError("is a folder; give the output file's name", path=out)
-    path = export_onnx(checkpoint, out) if out.suffix == ".onnx" else export_torchscript(checkpoint, out)
+    path = export_onnx(checkpoint, out) if out.suffix == ".onnx" else export_program(checkpoint, out)
     typer.echo(f"wrote {path}")
 
 
@@ -246,7 +340,7 @@ def filter_cmd(
     methods: str | None = typer.Option(
         None,
         "--methods",
-        help="Comma list of network, network_rts, ekf, smoother, "
+        help="Comma list of network, network_rts, ekf, network_ekf_att, smoother, "
         "smoother_fixed_lag [default: network,ekf,smoother; "
         "ekf,smoother with --oracle or "
         "without ground truth].",
@@ -263,6 +357,7 @@ def filter_cmd(
     rerun: bool = typer.Option(
         False, "--rerun", help="Also write recording.rrd (IMU, trajectories, filter diagnostics) for the Rerun viewer."
     ),
+    runtime: Runtime = typer.Option(Runtime.torch, "--runtime", help=_RUNTIME_HELP),
 ) -> None:
     """Run the estimators on one sequence: <method>.tum, metrics.json, trajectory.png (+ recording.rrd).
 
@@ -285,6 +380,7 @@ def filter_cmd(
         config=config,
         seed=seed,
         rerun=rerun,
+        runtime=runtime.value,
         log=lambda m: typer.echo(m, err=True),
     )
     if report.metrics is None:
@@ -292,6 +388,56 @@ def filter_cmd(
     else:
         typer.echo(json.dumps(report.metrics, indent=2))
     typer.echo(f"outputs in {report.out}/", err=True)
+
+
+@app.command(name="run")
+def run_cmd(
+    recording: Path = typer.Argument(
+        ..., metavar="RECORDING", help="A raw recording (CSV file or folder, ROS bag, a data set's sequence) or a .h5."
+    ),
+    model: str = typer.Option(
+        ..., "--model", metavar="NAME|CKPT", help="A pretrained model's name, or a .ckpt / .pt2 / .onnx file."
+    ),
+    fmt: Format | None = typer.Option(
+        None,
+        "--format",
+        help="The recording's format [default: from the suffix: .csv/.txt/.zip csv, .bag/.db3/.mcap "
+        "rosbag, .h5 canonical].",
+    ),
+    out: Path | None = typer.Option(None, "--out", help="New output folder [default: lio_run_<name>]."),
+    config: Path | None = typer.Option(
+        None, "--config", help="Filter settings [default: the pretrained model's filter.yaml]. " + _FILTER_CONFIG_HELP
+    ),
+    runtime: Runtime = typer.Option(Runtime.torch, "--runtime", help=_RUNTIME_HELP),
+    preset: CsvPreset | None = typer.Option(None, "--preset", help="csv: a phone logger's export (see lio convert)."),
+    mapping: Path | None = typer.Option(
+        None, "--mapping", metavar="MAPPING.yaml", help="csv: the column mapping (lio convert csv --config)."
+    ),
+    imu_topic: str | None = typer.Option(None, "--imu-topic", help="rosbag: the sensor_msgs/Imu topic."),
+    max_gap: float = typer.Option(5.0, "--max-gap", help="Refuse a raw IMU gap longer than this [s]."),
+) -> None:
+    """From your own recording to a trajectory: convert, start without ground truth, EKF and smoother.
+
+    The recording is converted in memory at the model's IMU rate; the filter starts at rest (levelled, yaw 0;
+    the device's yaw where the recording has the device's orientation) and runs the network in the loop
+    with the model's filter settings. Writes ekf.tum, smoother.tum, trajectory.png, recording.rrd (rerun) and
+    summary.json into a new folder and prints a summary: duration, path length, status, warnings.
+    """
+    from lio.run import run_recording
+
+    options = {"preset": None if preset is None else preset.value, "config": mapping, "imu_topic": imu_topic}
+    report = run_recording(
+        recording,
+        model,
+        out,
+        fmt=None if fmt is None else fmt.value,
+        options=options,
+        config=config,
+        runtime=runtime.value,
+        max_gap_s=max_gap,
+        log=lambda m: typer.echo(m, err=True),
+    )
+    typer.echo("\n".join(report.summary_lines()))
 
 
 @app.command()
@@ -314,7 +460,7 @@ def evaluate(
     methods: str | None = typer.Option(
         None,
         "--methods",
-        help="Comma list of network, network_rts, ekf, "
+        help="Comma list of network, network_rts, ekf, network_ekf_att, "
         "smoother, smoother_fixed_lag [default: "
         "network,ekf,smoother; ekf,smoother with --oracle].",
     ),
@@ -323,6 +469,7 @@ def evaluate(
     init: str = typer.Option("gt", "--init", help="Filter start: gt, static or device (see lio filter --help)."),
     config: Path | None = typer.Option(None, "--config", help=_FILTER_CONFIG_HELP),
     seed: int = typer.Option(0, help="Seed of the oracle's noise (sequence i uses seed + i)."),
+    runtime: Runtime = typer.Option(Runtime.torch, "--runtime", help=_RUNTIME_HELP),
 ) -> None:
     """Evaluate every sequence of a split with the chosen estimators.
 
@@ -351,6 +498,7 @@ def evaluate(
         init=init,
         config=config,
         seed=seed,
+        runtime=runtime.value,
     )
     typer.echo((out / "summary.md").read_text())
     typer.echo(f"outputs in {out}/: summary.json, summary.md, cdf_ate.png, cdf_rte.png, sequences/", err=True)
@@ -592,9 +740,80 @@ def demo(
     run_demo(out, seed=seed, n_sequences=sequences, duration_s=duration, max_epochs=epochs, workers=workers)
 
 
+class _Signals:
+    """While installed, SIGINT and SIGTERM raise one :class:`KeyboardInterrupt`, so that every ``with``
+    block's cleanup (partial output folders, worker processes) runs; signals after it are ignored while
+    it does. An interrupt raised inside a callback that cannot pass it on (a weakref's, a ``__del__``:
+    Python reports it as unraisable) is delivered again, in ordinary code."""
+
+    def __init__(self) -> None:
+        self.received: int | None = None
+        self._armed = True
+        self._previous: dict[int, Any] = {}
+        self._previous_hook: Any = None
+
+    def __enter__(self) -> _Signals:
+        import signal
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._previous[sig] = signal.signal(sig, self._handle)
+            self._previous_hook, sys.unraisablehook = sys.unraisablehook, self._unraisable
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        import signal
+
+        for sig, handler in self._previous.items():
+            if handler is not None:  # None: installed outside Python, cannot be put back
+                signal.signal(sig, handler)
+        if self._previous_hook is not None:
+            sys.unraisablehook = self._previous_hook
+        if self.received is not None:
+            _clear_unhandled_interrupt()
+
+    def _handle(self, signum: int, frame: object) -> None:
+        if self.received is None:
+            self.received = signum
+        if self._armed:
+            self._armed = False
+            raise KeyboardInterrupt
+
+    def _unraisable(self, unraisable: Any) -> None:
+        if isinstance(unraisable.exc_value, KeyboardInterrupt) and self.received is not None:
+            import os
+            import threading
+
+            self._armed = True
+            threading.Timer(0.01, os.kill, (os.getpid(), self.received)).start()
+            return
+        self._previous_hook(unraisable)
+
+    def exit_code(self) -> int:
+        """128 + the signal's number: 130 for Ctrl-C, 143 for SIGTERM."""
+        import signal
+
+        return 128 + int(self.received if self.received is not None else signal.SIGINT)
+
+
+def _clear_unhandled_interrupt() -> None:
+    """A KeyboardInterrupt that passed through code run by ``PyRun_String`` (extension modules do) leaves
+    CPython's "unhandled KeyboardInterrupt" flag set, and CPython then ends the process by SIGINT instead
+    of with our exit status; running any string through that API clears the flag."""
+    import ctypes
+
+    try:
+        ctypes.pythonapi.PyRun_SimpleStringFlags(b"pass", None)
+    except (AttributeError, OSError):  # pragma: no cover - not CPython
+        pass
+
+
 def main(argv: list[str] | None = None) -> None:
     """Console entry point: one line on stderr and exit 2 for bad input (including command-line
-    usage errors: a missing argument, an unknown option, a value of the wrong type)."""
+    usage errors: a missing argument, an unknown option, a value of the wrong type) and for the
+    operating system's refusals (a file that cannot be read or written, a full disk, no memory);
+    ``lio: interrupted`` and exit 130 on Ctrl-C, ``lio: terminated`` and exit 143 on SIGTERM."""
     try:  # recent typer vendors click; older ones (pyproject allows typer >= 0.12) depend on it
         from typer._click import exceptions as click_exceptions
     except ImportError:  # pragma: no cover
@@ -602,8 +821,10 @@ def main(argv: list[str] | None = None) -> None:
     ClickException, UsageError = click_exceptions.ClickException, click_exceptions.UsageError
     NoArgsIsHelpError = getattr(click_exceptions, "NoArgsIsHelpError", ())  # () catches nothing (click < 8.2)
 
+    signals = _Signals()
     try:
-        rc = app(args=argv, prog_name="lio", standalone_mode=False)
+        with signals:
+            rc = app(args=argv, prog_name="lio", standalone_mode=False)
     except NoArgsIsHelpError as exc:  # a bare `lio` or `lio CMD`: its help, as click would
         print(exc.ctx.get_help() if exc.ctx is not None else exc.format_message())
         sys.exit(0 if exc.ctx is not None and exc.ctx.parent is None else 2)
@@ -617,9 +838,23 @@ def main(argv: list[str] | None = None) -> None:
     except LioError as exc:
         print(f"lio: error: {exc}", file=sys.stderr)
         sys.exit(2)
+    except OSError as exc:
+        from lio.outputs import os_error_text
+
+        print(f"lio: error: {os_error_text(exc)}", file=sys.stderr)
+        sys.exit(2)
+    except MemoryError:
+        print("lio: error: out of memory", file=sys.stderr)
+        sys.exit(2)
     except (KeyboardInterrupt, typer.Abort):
-        print("lio: interrupted", file=sys.stderr)
-        sys.exit(130)
+        rc = 130
+    except SystemExit:  # Lightning ends an interrupted fit with sys.exit(1)
+        if signals.received is None:
+            raise
+    if signals.received is not None or rc == 130:  # typer returns 130 for a KeyboardInterrupt
+        code = signals.exit_code()
+        print("lio: terminated" if code == 143 else "lio: interrupted", file=sys.stderr)
+        sys.exit(code)
     sys.exit(rc if isinstance(rc, int) else 0)
 
 

@@ -1,10 +1,13 @@
 """``lio evaluate``: every sequence of a split through the estimators, length-normalised.
 
 Per sequence (in parallel worker processes): run the methods (:func:`lio.pipeline.run_methods`),
-write ``<out>/<sequence>/<method>.tum`` and score ATE / RTE / ALE. Over the split:
-``summary.json`` (``m_bar = sum_i m_i / sum_j L_j`` per method, plain ratios), ``summary.md`` (the
-paper's table layout, x100, plus per-sequence rows) and the CDFs of the per-point ATE and
-per-window RTE errors per method (the paper's Fig. 4 a-b) as ``cdf_ate.png`` / ``cdf_rte.png``.
+write ``<out>/<sequence>/<method>.tum`` and score ATE / RTE / ALE unaligned (the paper's protocol)
+and the ATE after a yaw + translation alignment (``ate_posyaw_m``, :mod:`lio.metrics`, as ov_eval's
+``posyaw``). Over the split: ``summary.json`` (``m_bar = sum_i m_i / sum_j L_j`` per method, plain
+ratios; the posyaw ATE's in ``ate_posyaw_norm``, beside ``methods``), ``summary.md`` (the paper's
+table layout, x100, with an ``ATE posyaw`` column, plus per-sequence rows in metres) and the CDFs
+of the per-point ATE and per-window RTE errors per method (the paper's Fig. 4 a-b) as
+``cdf_ate.png`` / ``cdf_rte.png``.
 Every row names the orientation source of its network windows (``orientation``: ``gt`` / ``device``
 for the network-only estimators, ``filter`` for the EKF and the smoother). With a network,
 ``summary.json`` holds the calibration diagnostics of its window predictions over the split
@@ -19,6 +22,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,64 +34,128 @@ from lio.outputs import atomic_output_dir, atomic_write_json, atomic_write_text,
 from lio.plots import cdf_plot
 from lio.results import NormalisedErrors
 
-_NET_CACHE: dict[str, Any] = {}
+_NET_CACHE: dict[tuple[str, str], Any] = {}
 
 
-def worker_net(checkpoint: str | None, threads: int | None = None) -> Any:
-    """The worker process's network for ``checkpoint`` (``None``: the oracle), loaded once: a worker
-    serves many sequences (``lio evaluate``) and many trials (``lio tune``)."""
+def worker_net(checkpoint: str | None, threads: int | None = None, runtime: str = "torch") -> Any:
+    """The worker process's network for ``checkpoint`` (``None``: the oracle) on ``runtime``, loaded once: a
+    worker serves many sequences (``lio evaluate``) and many trials (``lio tune``)."""
     if checkpoint is None:
         return None
     from lio.pipeline import load_velocity_net
 
-    if checkpoint not in _NET_CACHE:
-        _NET_CACHE[checkpoint] = load_velocity_net(checkpoint, threads=threads)
-    return _NET_CACHE[checkpoint]
+    if (checkpoint, runtime) not in _NET_CACHE:
+        _NET_CACHE[checkpoint, runtime] = load_velocity_net(checkpoint, threads=threads, runtime=runtime)
+    return _NET_CACHE[checkpoint, runtime]
 
 
-def _one_thread_per_worker() -> None:
-    """Worker initialiser: one OpenMP / BLAS / torch thread (the worker processes are the parallelism)."""
+def _worker_init(parent_pid: int) -> None:
+    """Worker initialiser: one OpenMP / BLAS / torch thread (the worker processes are the parallelism);
+    Ctrl-C is the parent's to handle (it kills the workers); exit when the parent is gone."""
     import os
+    import signal
+    import threading
+    import time
 
     from threadpoolctl import threadpool_limits
 
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if hasattr(signal, "pthread_sigmask"):
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})  # blocked by the parent at the spawn
+
+    def watch_parent() -> None:  # a killed parent (SIGKILL) leaves no one to stop this process
+        while os.getppid() == parent_pid:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch_parent, name="lio-watch-parent", daemon=True).start()
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ[var] = "1"  # for libraries loaded later (torch reads it at import)
     threadpool_limits(limits=1)
 
 
+@contextmanager
+def _sigint_blocked() -> Iterator[None]:
+    """SIGINT held back in this thread while it spawns workers (they inherit the mask, so a Ctrl-C during
+    their start-up cannot kill them before :func:`_worker_init` ignores it); delivered afterwards."""
+    import signal
+
+    if not hasattr(signal, "pthread_sigmask"):  # pragma: no cover - not POSIX
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
 class WorkerPool:
     """``fn(job)`` over jobs, in this process (``workers == 1``) or in ``workers`` spawned processes with
-    one thread each, kept for every :meth:`map` until the context ends (``lio evaluate``, ``lio tune``)."""
+    one thread each, kept for every :meth:`map` until the context ends (``lio evaluate``, ``lio tune``).
+
+    An error or an interrupt (Ctrl-C, or SIGTERM turned into one) in :meth:`map` or in the context kills
+    the workers at once (SIGKILL: they hold nothing to clean up) and drops the queued jobs; workers
+    ignore Ctrl-C and exit by themselves when the parent process dies.
+    """
 
     def __init__(self, workers: int) -> None:
         self.workers = max(1, int(workers))
         self._pool: ProcessPoolExecutor | None = None
 
     def __enter__(self) -> WorkerPool:
-        if self.workers > 1:
-            import multiprocessing as mp
-
-            self._pool = ProcessPoolExecutor(
-                max_workers=self.workers, mp_context=mp.get_context("spawn"), initializer=_one_thread_per_worker
-            )
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(cancel_futures=True)
-            self._pool = None
+    def __exit__(self, exc_type: object, *exc: object) -> None:
+        self._close(kill=exc_type is not None)
+
+    def _executor(self) -> ProcessPoolExecutor:
+        if self._pool is None:
+            import multiprocessing as mp
+            import os
+
+            self._pool = ProcessPoolExecutor(
+                max_workers=self.workers,
+                mp_context=mp.get_context("spawn"),
+                initializer=_worker_init,
+                initargs=(os.getpid(),),
+            )
+        return self._pool
+
+    def _close(self, *, kill: bool) -> None:
+        """Shut the workers down: after their running jobs, or (``kill``) at once."""
+        pool, self._pool = self._pool, None
+        if pool is None:
+            return
+        if kill:  # the executor has no public way to kill its workers (before Python 3.14)
+            procs = list((getattr(pool, "_processes", None) or {}).values())
+            for proc in procs:
+                proc.kill()
+            for proc in procs:
+                proc.join(timeout=10)
+        pool.shutdown(wait=True, cancel_futures=True)
 
     def map(self, fn: Callable[[dict[str, Any]], Any], jobs: list[dict[str, Any]]) -> Iterator[Any]:
-        """The results in completion order; the first error is raised (the jobs not started are dropped)."""
-        if self._pool is None:
+        """The results in completion order; the first error is raised (the other jobs are dropped)."""
+        if self.workers == 1:
             for job in jobs:
                 yield fn(job)
             return
-        futures = [self._pool.submit(fn, job) for job in jobs]
+        from concurrent.futures.process import BrokenProcessPool
+
+        futures = []
         try:
+            pool = self._executor()
+            with _sigint_blocked():
+                futures = [pool.submit(fn, job) for job in jobs]
             for fut in as_completed(futures):
                 yield fut.result()
+        except BrokenProcessPool:
+            self._close(kill=True)
+            raise LioError("a worker process died (out of memory? try fewer --workers)") from None
+        except BaseException:
+            self._close(kill=True)
+            raise
         finally:
             for fut in futures:
                 fut.cancel()
@@ -96,7 +164,7 @@ class WorkerPool:
 def _evaluate_one(job: dict[str, Any]) -> dict[str, Any]:
     """Worker: one sequence -> metrics, per-sample errors, TUM files in ``job["out"]``."""
     from lio.data.sequence import read_sequence
-    from lio.metrics import error_samples
+    from lio.metrics import MetricOptions, error_samples, score_trajectory
     from lio.pipeline import load_filter_settings, run_methods, score_runs
     from lio.trajectory import write_tum
 
@@ -108,7 +176,7 @@ def _evaluate_one(job: dict[str, Any]) -> dict[str, Any]:
     seq = read_sequence(seq_file)
     if seq.gt is None:
         raise LioError("has no ground truth to evaluate against", path=seq_file, field="gt")
-    net = worker_net(job["checkpoint"])
+    net = worker_net(job["checkpoint"], runtime=job.get("runtime", "torch"))
     settings = load_filter_settings(Path(job["config"]) if job["config"] else None, oracle=net is None)
     runs = run_methods(
         seq_file,
@@ -128,6 +196,10 @@ def _evaluate_one(job: dict[str, Any]) -> dict[str, Any]:
         write_tum(seq_out / f"{name}.tum", run.trajectory)
         errors[name] = error_samples(run.trajectory.t_s, run.trajectory.p_w_m, seq.gt.t_s, seq.gt.p_w_m)
     metrics = score_runs(seq, runs)
+    posyaw = MetricOptions(align="posyaw")
+    for name, run in runs.items():
+        m = score_trajectory(run.trajectory.t_s, run.trajectory.p_w_m, seq.gt.t_s, seq.gt.p_w_m, posyaw)
+        metrics["methods"][name]["ate_posyaw_m"] = m["ate_m"]
     consistency = {n: ekf_consistency(r.diagnostics, seq) for n, r in runs.items() if hasattr(r.diagnostics, "updates")}
     if consistency:
         metrics["consistency"] = consistency
@@ -195,16 +267,16 @@ def pooled_consistency(per_sequence: list[dict[str, Any]]) -> dict[str, Any]:
 
 def method_table(methods: dict[str, dict[str, Any]], orientation: dict[str, str], label_suffix: str = "") -> list[str]:
     """Markdown rows ``| method | orientation | ATE | RTE | ALE |`` of length-normalised errors x100
-    (``summary.json``'s ``methods``), in the order given; ``orientation`` names each method's orientation
-    source (:func:`lio.estimators.orientation_of`)."""
-    lines = [
-        f"| method | orientation | ATE{label_suffix} | RTE{label_suffix} | ALE{label_suffix} |",
-        "|---|---|---|---|---|",
-    ]
+    (``summary.json``'s ``methods``), in the order given, and ``ATE posyaw`` when every method has
+    ``ate_posyaw_norm``; ``orientation`` names each method's orientation source
+    (:func:`lio.estimators.orientation_of`)."""
+    posyaw = bool(methods) and all("ate_posyaw_norm" in v for v in methods.values())
+    head = f"| method | orientation | ATE{label_suffix} | RTE{label_suffix} | ALE{label_suffix} |"
+    lines = [head + (f" ATE posyaw{label_suffix} |" if posyaw else ""), "|---|---|---|---|---|" + "---|" * posyaw]
     for m, v in methods.items():
         lines.append(
             f"| {m} | {orientation[m]} | {100 * v['ate_norm']:.2f} | {100 * v['rte_norm']:.2f} | "
-            f"{100 * v['ale_norm']:.2f} |"
+            f"{100 * v['ale_norm']:.2f} |" + (f" {100 * v['ate_posyaw_norm']:.2f} |" if posyaw else "")
         )
     failed: dict[str, list[str]] = {m: list(v["failed"]) for m, v in methods.items() if v.get("failed")}
     if failed:
@@ -243,11 +315,13 @@ def _consistency_lines(consistency: dict[str, Any]) -> list[str]:
 
 
 def _table(summary: dict[str, Any], per_sequence: list[dict[str, Any]], methods: list[str]) -> str:
+    posyaw = summary.get("ate_posyaw_norm", {})
+    rows = {m: {**summary["methods"][m], **({"ate_posyaw_norm": posyaw[m]} if m in posyaw else {})} for m in methods}
     lines = [
         f"Length-normalised errors over {summary['sequences']} sequences, {summary['total_length_m']:.1f} m "
         "(m per 100 m: x100)",
         "",
-        *method_table({m: summary["methods"][m] for m in methods}, summary["orientation"]),
+        *method_table(rows, summary["orientation"]),
     ]
     if summary.get("network_calibration"):
         cal = summary["network_calibration"]
@@ -259,18 +333,20 @@ def _table(summary: dict[str, Any], per_sequence: list[dict[str, Any]], methods:
     if summary.get("consistency"):
         lines += ["", "Filter consistency (accepted updates; NEES against the ground truth):", ""]
         lines += _consistency_lines(summary["consistency"])
+    keys = ["ate_m", "rte_m", "ale_m"]
+    what = "ATE / RTE / ALE"
+    if all("ate_posyaw_m" in s["methods"][m] for s in per_sequence for m in methods):
+        keys.append("ate_posyaw_m")
+        what += " / ATE posyaw"
     lines += [
         "",
         "Per sequence (metres):",
         "",
-        "| sequence | length [m] | " + " | ".join(f"{m} ATE / RTE / ALE" for m in methods) + " |",
+        "| sequence | length [m] | " + " | ".join(f"{m} {what}" for m in methods) + " |",
         "|---|---|" + "---|" * len(methods),
     ]
     for s in per_sequence:
-        cells = [
-            f"{s['methods'][m]['ate_m']:.2f} / {s['methods'][m]['rte_m']:.2f} / {s['methods'][m]['ale_m']:.2f}"
-            for m in methods
-        ]
+        cells = [" / ".join(f"{s['methods'][m][k]:.2f}" for k in keys) for m in methods]
         lines.append(f"| {s['sequence']} | {s['length_m']:.1f} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -286,6 +362,7 @@ class EvaluationReport:
     orientation: dict[str, str] = field(default_factory=dict)  # method -> gt / device / filter
     network_calibration: dict[str, Any] | None = None  # applied calibration + its diagnostics on the split
     consistency: dict[str, Any] = field(default_factory=dict)  # EKF method -> pooled NIS / NEES
+    ate_posyaw_norm: dict[str, float] = field(default_factory=dict)  # method -> length-normalised posyaw ATE
 
     @property
     def sequences(self) -> int:
@@ -301,6 +378,7 @@ class EvaluationReport:
             "orientation": self.orientation,
             "network_calibration": self.network_calibration,
             "consistency": self.consistency,
+            "ate_posyaw_norm": self.ate_posyaw_norm,
             "per_sequence": self.per_sequence,
         }
 
@@ -308,23 +386,26 @@ class EvaluationReport:
 def summarise(
     split: str, per_sequence: list[dict[str, Any]], methods: list[str], orientation: dict[str, str] | None = None
 ) -> EvaluationReport:
-    """Length-normalise the per-sequence errors of every method (:func:`lio.metrics.length_normalised`) and
-    pool the EKF consistency (:func:`pooled_consistency`)."""
+    """Length-normalise the per-sequence errors of every method (:func:`lio.metrics.length_normalised`),
+    ``ate_posyaw_m`` too where every row has it, and pool the EKF consistency (:func:`pooled_consistency`)."""
     from lio.metrics import length_normalised
     from lio.results import RunStatus
 
-    scores = {}
+    scores, posyaw = {}, {}
     for m in methods:
         usable = [s for s in per_sequence if RunStatus.from_text(str(s["methods"][m]["status"])).usable]
         failed = tuple(str(s["sequence"]) for s in per_sequence if s not in usable)
-        rows = [
-            {"length_m": s["length_m"], **{k: s["methods"][m][k] for k in ("ate_m", "rte_m", "ale_m")}} for s in usable
-        ]
-        norm = length_normalised(rows) if rows else dict.fromkeys(("ate_norm", "rte_norm", "ale_norm"), math.nan)
+        keys: tuple[str, ...] = ("ate_m", "rte_m", "ale_m")
+        if all("ate_posyaw_m" in s["methods"][m] for s in per_sequence):
+            keys += ("ate_posyaw_m",)
+        rows = [{"length_m": s["length_m"], **{k: s["methods"][m][k] for k in keys}} for s in usable]
+        norm = length_normalised(rows, keys) if rows else dict.fromkeys((k[:-2] + "_norm" for k in keys), math.nan)
         scores[m] = NormalisedErrors.from_dict({**norm, "failed": failed})
+        if "ate_posyaw_norm" in norm:
+            posyaw[m] = norm["ate_posyaw_norm"]
     total = float(sum(s["length_m"] for s in per_sequence))
     return EvaluationReport(
-        split, total, scores, per_sequence, dict(orientation or {}), None, pooled_consistency(per_sequence)
+        split, total, scores, per_sequence, dict(orientation or {}), None, pooled_consistency(per_sequence), posyaw
     )
 
 
@@ -341,9 +422,10 @@ def evaluate(
     config: str | Path | None = None,
     seed: int = 0,
     progress: bool = True,
+    runtime: str = "torch",
 ) -> EvaluationReport:
-    """Evaluate every sequence of ``split``; writes ``out`` atomically (``summary.json`` is the report's
-    ``to_json()``)."""
+    """Evaluate every sequence of ``split`` (the network on ``runtime``: torch or onnx); writes ``out``
+    atomically (``summary.json`` is the report's ``to_json()``)."""
     from tqdm import tqdm
 
     from lio.data.splits import split_files
@@ -358,7 +440,7 @@ def evaluate(
 
     check_run_args(list(methods), oracle=checkpoint is None, init=init)
     settings = load_filter_settings(None if config is None else Path(config), oracle=checkpoint is None)
-    net = load_velocity_net(checkpoint) if checkpoint is not None else None
+    net = load_velocity_net(checkpoint, runtime=runtime) if checkpoint is not None else None
     names: dict[str, Path] = {}
     for f in files:
         head = read_header(f)
@@ -387,6 +469,7 @@ def evaluate(
                 "config": None if config is None else str(config),
                 "out": str(work / "sequences"),
                 "threads": 1 if workers > 1 else 0,
+                "runtime": runtime,
             }
             for i, f in enumerate(files)
         ]

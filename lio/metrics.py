@@ -17,6 +17,19 @@ components ``x, y`` enter (positions, displacements and path lengths alike).
   ``align_distance_m`` from the start matches the ground truth's there, then
   ``mean_k sqrt((e_x,k^2 + e_y,k^2) / 2)``.
 
+Alignment (``align``), fitted on all associated positions (``dims`` components) and applied to the
+estimate before ATE, RTE and ALE, as evo and OpenVINS' ov_eval do:
+
+- ``none``: the paper's protocol, only the shared start position (the default);
+- ``posyaw``: yaw about gravity + translation (4-DoF: what inertial odometry cannot observe),
+  :func:`lio.geometry.posyaw_alignment`;
+- ``se3``: rotation + translation (Umeyama), ``sim3``: with scale, :func:`lio.geometry.umeyama_alignment`.
+
+ATE changes with every alignment. ALE is invariant to a rigid alignment (a rotated, shifted path
+has the same length) and scales by s under ``sim3``. RTE is invariant to the translation but not to
+the rotation: it compares world-frame displacements, ``||R d_est - d_gt||`` (evo's RPE compares
+relative poses and is invariant to both).
+
 ``ronin=True`` gives RoNIN's per-component RMSE (the Euclidean RMSE / sqrt(dims)) for ATE and
 RTE. With identity rotations ATE equals evo's APE (no alignment, translation part) and RTE evo's
 RPE translation part with ``all_pairs`` and a delta of D in frames on uniform data.
@@ -24,17 +37,20 @@ RPE translation part with ``all_pairs`` and a delta of D in frames on uniform da
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 
 from lio.config import PositiveFloat, lio_config
 from lio.data.sequence import check_time
 from lio.errors import LioError
-from lio.geometry import interpolate_positions
+from lio.geometry import interpolate_positions, posyaw_alignment, umeyama_alignment
 
 __all__ = [
     "MetricOptions",
+    "ALIGNMENTS",
+    "Alignment",
+    "align_estimate",
     "ate_m",
     "rte_m",
     "path_length_m",
@@ -44,12 +60,21 @@ __all__ = [
     "length_normalised",
     "TIME_TOL_S",
     "MIN_OVERLAP_FRACTION",
+    "MIN_MATCHED_POSES",
 ]
 
 #: Timestamps this close count as equal (TUM files carry %.9f seconds; GT may carry more digits).
 TIME_TOL_S = 1e-6
-#: The estimate must cover at least this fraction of the ground-truth time span.
+#: The estimate must cover at least this fraction of the ground-truth time span, and at least this
+#: fraction of the estimate's own span must lie inside the ground truth's ...
 MIN_OVERLAP_FRACTION = 0.5
+#: How the estimate is aligned to the ground truth before scoring (module docstring).
+Alignment = Literal["none", "posyaw", "se3", "sim3"]
+ALIGNMENTS: tuple[str, ...] = get_args(Alignment)
+#: ... with at least this many estimated poses inside the ground-truth span.
+MIN_MATCHED_POSES = 2
+#: Time units a foreign file may carry instead of seconds (for the hint when nothing overlaps).
+_TIME_UNITS = (("ns", 1e9), ("us", 1e6), ("ms", 1e3))
 
 
 @lio_config
@@ -57,13 +82,15 @@ class MetricOptions:
     """Settings shared by all metrics.
 
     ``rte_window_s`` D [s]; ``length_grid_s`` path-length grid spacing [s]; ``dims`` 3, or 2 for
-    horizontal (x, y) only; ``ronin`` divides ATE and RTE by sqrt(dims) (per-component RMSE).
+    horizontal (x, y) only; ``ronin`` divides ATE and RTE by sqrt(dims) (per-component RMSE);
+    ``align`` none / posyaw / se3 / sim3 (module docstring).
     """
 
     rte_window_s: PositiveFloat = 60.0
     length_grid_s: PositiveFloat = 1.0
     dims: Literal[2, 3] = 3
     ronin: bool = False
+    align: Alignment = "none"
 
 
 def _positions(p: np.ndarray, dims: int, where: str, n: int | None = None) -> np.ndarray:
@@ -146,6 +173,39 @@ def ale_m(t: np.ndarray, p_est: np.ndarray, p_gt: np.ndarray, opts: MetricOption
     return abs(l_est - l_gt)
 
 
+def _overlap_fraction(t_est: np.ndarray, t_gt: np.ndarray) -> float:
+    """Fraction of the estimate's span ``[t_est[0], t_est[-1]]`` inside the ground truth's span."""
+    overlap = min(t_est[-1], t_gt[-1]) - max(t_est[0], t_gt[0])
+    span = t_est[-1] - t_est[0]
+    return float(np.clip(overlap / span, 0.0, 1.0)) if span > 0 else float(t_gt[0] <= t_est[0] <= t_gt[-1])
+
+
+def check_time_overlap(t_est: np.ndarray, t_gt: np.ndarray) -> None:
+    """:class:`LioError` unless >= ``MIN_MATCHED_POSES`` estimated poses and >= ``MIN_OVERLAP_FRACTION``
+    of the estimate's span lie inside the ground-truth span; names a time unit (ns, us, ms) under
+    which the estimate would fit, e.g. a TUM file written with nanosecond stamps."""
+    n_in = int(np.count_nonzero((t_est >= t_gt[0] - TIME_TOL_S) & (t_est <= t_gt[-1] + TIME_TOL_S)))
+    frac = _overlap_fraction(t_est, t_gt)
+    if n_in >= MIN_MATCHED_POSES and frac >= MIN_OVERLAP_FRACTION:
+        return
+    raise LioError(
+        f"only {n_in} of {t_est.shape[0]} estimated poses lie inside the ground truth's time span "
+        f"[{t_gt[0]:.3f}, {t_gt[-1]:.3f}] s and {frac:.0%} of the estimate's span [{t_est[0]:.6g}, {t_est[-1]:.6g}] "
+        f"overlaps it (need >= {MIN_MATCHED_POSES} poses and >= {MIN_OVERLAP_FRACTION:.0%}){_unit_hint(t_est, t_gt)}",
+        field="t_est",
+    )
+
+
+def _unit_hint(t_est: np.ndarray, t_gt: np.ndarray) -> str:
+    """ "; ... look like ns ..." when most estimated times divided by 1e9 (1e6, 1e3) fall inside the ground truth."""
+    for unit, scale in _TIME_UNITS:
+        t = t_est / scale
+        fits = np.mean((t >= t_gt[0] - 1.0) & (t <= t_gt[-1] + 1.0)) >= MIN_OVERLAP_FRACTION
+        if np.abs(t).max() > 1.0 and fits:
+            return f"; the estimate's timestamps look like {unit} (divided by {scale:g} they fit): write seconds"
+    return ""
+
+
 def associate(
     t_est: np.ndarray,
     p_est: np.ndarray,
@@ -157,7 +217,8 @@ def associate(
 
     Ground-truth samples outside the estimate's time span (``TIME_TOL_S`` slack) are dropped and the
     estimate is linearly interpolated onto the rest; the overlap must hold >= 2 samples and cover
-    >= 50 % of the ground-truth span (else :class:`LioError`). No alignment beyond the shared start
+    >= 50 % of the ground-truth span, and the estimate must overlap it as :func:`check_time_overlap`
+    asks (else :class:`LioError`). No alignment beyond the shared start
     pose: the estimate is translated so that its first shared position equals the ground truth's
     (no rotation, no scale, no Umeyama), as the paper's protocol integrates from the true start.
     Positions keep only ``opts.dims`` components.
@@ -171,7 +232,7 @@ def associate(
     if n_in < 2:
         raise LioError(
             f"estimate [{t_est[0]:.3f}, {t_est[-1]:.3f}] s overlaps only {n_in} ground-truth samples "
-            f"of [{t_gt[0]:.3f}, {t_gt[-1]:.3f}] s",
+            f"of [{t_gt[0]:.3f}, {t_gt[-1]:.3f}] s{_unit_hint(t_est, t_gt)}",
             field="t_est",
         )
     t = t_gt[inside]
@@ -181,10 +242,26 @@ def associate(
             f"estimate covers {t[-1] - t[0]:.3f} s of the {gt_span:.3f} s ground truth (< {MIN_OVERLAP_FRACTION:.0%})",
             field="t_est",
         )
+    check_time_overlap(t_est, t_gt)
     gt = p_gt[inside]
     same_times = t.shape == t_est.shape and np.array_equal(t, t_est)
     est = p_est if same_times else interpolate_positions(t, t_est, p_est)
     return t, est + (gt[0] - est[0]), gt
+
+
+def align_estimate(p_est: np.ndarray, p_gt: np.ndarray, align: str) -> np.ndarray:
+    """The associated estimate (N, dims) mapped onto the ground truth by ``align`` (module docstring):
+    ``s R p_est + t`` with the least-squares ``R, t`` (and ``s`` for sim3); ``none`` returns it as is."""
+    if align == "none":
+        return p_est
+    if align == "posyaw":
+        R, t = posyaw_alignment(p_est, p_gt)
+        scale = 1.0
+    elif align in ("se3", "sim3"):
+        R, t, scale = umeyama_alignment(p_est, p_gt, with_scale=align == "sim3")
+    else:
+        raise LioError(f"unknown alignment {align!r}; expected one of {', '.join(ALIGNMENTS)}", field="align")
+    return scale * p_est @ R.T + t
 
 
 def score_trajectory(
@@ -196,11 +273,12 @@ def score_trajectory(
 ) -> dict[str, float]:
     """Score an estimate against ground truth: ``{"ate_m", "rte_m", "ale_m", "length_m", "duration_s"}``.
 
-    Association and the shared start as :func:`associate`. ``length_m`` is the ground truth's path
-    length over the shared span on the length grid (horizontal with ``dims=2``), ``duration_s``
-    that span.
+    Association and the shared start as :func:`associate`, then ``opts.align`` (:func:`align_estimate`).
+    ``length_m`` is the ground truth's path length over the shared span on the length grid
+    (horizontal with ``dims=2``), ``duration_s`` that span.
     """
     t, est, gt = associate(t_est, p_est, t_gt, p_gt, opts)
+    est = align_estimate(est, gt, opts.align)
     return {
         "ate_m": ate_m(est, gt, opts),
         "rte_m": rte_m(t, est, gt, opts),
@@ -221,9 +299,10 @@ def error_samples(
 
     ``"ate"``: ``||p_est(t_k) - p_gt(t_k)||`` at every shared ground-truth sample; ``"rte"``: the
     D-window displacement error at every start ``t_k`` (RoNIN's scaled end-to-end drift when the
-    span is shorter than D). Both in metres, /sqrt(dims) in RoNIN mode.
+    span is shorter than D). Both in metres, /sqrt(dims) in RoNIN mode; after ``opts.align``.
     """
     t, est, gt = associate(t_est, p_est, t_gt, p_gt, opts)
+    est = align_estimate(est, gt, opts.align)
     e = est - gt
     scale = 1.0 / np.sqrt(opts.dims) if opts.ronin else 1.0
     D = float(opts.rte_window_s)

@@ -143,27 +143,37 @@ def list_pretrained(models_dir: Path = MODELS_DIR) -> list[dict[str, Any]]:
     return rows
 
 
-def load_velocity_net(path: str | Path, *, batch_size: int = 512, threads: int | None = None) -> LoadedNet:
-    """Load a training checkpoint (``.ckpt``), an exported TorchScript file (``.pt``) or a pretrained model
-    by name (:func:`resolve_checkpoint`)."""
+#: Inference runtimes of :func:`load_velocity_net`.
+RUNTIMES = ("torch", "onnx")
+
+
+def load_velocity_net(
+    path: str | Path, *, batch_size: int = 512, threads: int | None = None, runtime: str = "torch"
+) -> LoadedNet:
+    """Load a training checkpoint (``.ckpt``), a file from ``lio export`` (``.pt2``, an older TorchScript
+    ``.pt``) or an ONNX export (``.onnx``, always run by onnxruntime). ``runtime="onnx"`` runs a checkpoint
+    on onnxruntime too (exported to ONNX in memory). A pretrained model's name loads its checkpoint
+    (:func:`resolve_checkpoint`)."""
     import torch
 
-    from network.export import VelocityNet, load_checkpoint_model, load_torchscript, metadata
+    from network.export import VelocityNet, load_checkpoint_model, load_exported, metadata
 
+    if runtime not in RUNTIMES:
+        raise LioError(f"must be torch or onnx, got {runtime!r}", field="--runtime")
     path = resolve_checkpoint(path)
     if threads is not None:
         torch.set_num_threads(threads)
-    net: torch.nn.Module
+    if path.suffix == ".onnx" or runtime == "onnx":
+        return _load_onnx_net(path, batch_size=batch_size, threads=threads)
+    net: Callable[..., Any]
     if path.suffix == ".ckpt":
         model, cfg = load_checkpoint_model(path)
         net, meta = VelocityNet(model).eval(), metadata(cfg, model)
     else:
-        net, meta = load_torchscript(path)
+        net, meta = load_exported(path)
 
     def predict(imu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        imu = np.asarray(imu, dtype=np.float32)
-        if imu.ndim != 3 or imu.shape[1] != 6:
-            raise LioError(f"network input must be (B, 6, W), got {imu.shape}", field="imu")
+        imu = _network_input(imu)
         vs, covs = [], []
         # a few windows are latency-bound: one thread avoids intra-op overhead (and collapses less on a
         # busy machine: measured 8.6 ms vs 58 ms for a tiny IONext at batch 1 under load)
@@ -179,9 +189,51 @@ def load_velocity_net(path: str | Path, *, batch_size: int = 512, threads: int |
         finally:
             if torch.get_num_threads() != threads:
                 torch.set_num_threads(threads)
-        if not vs:
-            return np.zeros((0, 3)), np.zeros((0, 3, 3))
-        return np.concatenate(vs), np.concatenate(covs)
+        return _joined(vs, covs)
+
+    return LoadedNet(predict, meta, path)
+
+
+def _network_input(imu: np.ndarray) -> np.ndarray:
+    imu = np.ascontiguousarray(imu, dtype=np.float32)
+    if imu.ndim != 3 or imu.shape[1] != 6:
+        raise LioError(f"network input must be (B, 6, W), got {imu.shape}", field="imu")
+    return imu
+
+
+def _joined(vs: list[np.ndarray], covs: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    if not vs:
+        return np.zeros((0, 3)), np.zeros((0, 3, 3))
+    return np.concatenate(vs).astype(np.float64), np.concatenate(covs).astype(np.float64)
+
+
+def _load_onnx_net(path: Path, *, batch_size: int, threads: int | None) -> LoadedNet:
+    """:func:`load_velocity_net` on onnxruntime: an ``.onnx`` file, or a ``.ckpt`` exported in memory. Batches up
+    to :data:`SMALL_BATCH` run on a one-thread session (latency-bound), larger ones on ``threads``."""
+    import torch
+
+    from network.export import load_checkpoint_model, metadata, onnx_bytes, onnx_session, unfused
+
+    if path.suffix == ".ckpt":
+        model, cfg = load_checkpoint_model(path)
+        meta = metadata(cfg, model)
+        source: Path | bytes = onnx_bytes(unfused(model, cfg), meta)
+    elif path.suffix == ".onnx":
+        source = path
+    else:
+        raise LioError("--runtime onnx runs a training checkpoint (.ckpt) or an ONNX export (.onnx)", path=path)
+    small, meta = onnx_session(source, threads=1, where=path)
+    large, _ = onnx_session(source, threads=threads or torch.get_num_threads(), where=path)
+
+    def predict(imu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        imu = _network_input(imu)
+        session = small if imu.shape[0] <= SMALL_BATCH else large
+        vs, covs = [], []
+        for i in range(0, imu.shape[0], batch_size):
+            v, c = session.run(None, {"imu": imu[i : i + batch_size]})
+            vs.append(v)
+            covs.append(c)
+        return _joined(vs, covs)
 
     return LoadedNet(predict, meta, path)
 
@@ -359,7 +411,44 @@ def network_only(
             cache_dir=cache_dir or Path(tmp) / "cache",
         )
         b = ds.__getitems__(np.arange(len(ds)))
-    v_n, cov_n = net.predict(b["imu"])
+    t_c = seq.imu.t_s[b["start"]] + 0.5 * window_s
+    return _integrate_predictions(seq, net, b["imu"], b["yaw0"], t_c, b["v_mean"].astype(np.float64))
+
+
+def network_only_on_attitude(
+    seq: Sequence, net: LoadedNet, t_att_s: np.ndarray, q_wb_xyzw: np.ndarray, *, stride_samples: int = 10
+) -> NetworkOnlyResult:
+    """:func:`network_only` with the windows cut on a given attitude ``q_wb_xyzw`` (M, 4) at ``t_att_s``
+    (an estimator's own, e.g. the EKF's at its clones), slerped to the IMU samples; windows outside
+    ``t_att_s`` are not used. No ground-truth orientation enters; the start position is the
+    ground truth's, as for ``network``. ``v_true_*`` are left out (they need the ground-truth frame)."""
+    from lio.data.windows import network_frame_windows, world_frame_imu
+    from lio.geometry import interpolate_rotations, yaw_rad
+
+    check_net_fits(net, seq, seq_file=Path(seq.name))
+    t = np.asarray(seq.imu.t_s, dtype=float)
+    W = int(net.window_samples)
+    inside = np.nonzero((t >= t_att_s[0] - 1e-9) & (t <= t_att_s[-1] + 1e-9))[0]
+    if inside.size < W + 1:
+        raise LioError("the attitude covers less than one network window", path=seq.name, field="attitude")
+    k0, k1 = int(inside[0]), int(inside[-1])
+    rot = interpolate_rotations(t[k0 : k1 + 1], t_att_s, q_wb_xyzw)
+    imu_w = world_frame_imu(rot, seq.imu.gyro_rad_s[k0 : k1 + 1], seq.imu.acc_m_s2[k0 : k1 + 1])
+    yaw = yaw_rad(rot.as_matrix())
+    starts = np.arange(0, k1 - k0 + 2 - W, int(stride_samples))
+    x = network_frame_windows(imu_w, yaw, starts, W)
+    t_c = t[k0 + starts] + 0.5 * W / net.imu_rate_hz
+    return _integrate_predictions(seq, net, x, yaw[starts], t_c, None)
+
+
+def _integrate_predictions(
+    seq: Sequence, net: LoadedNet, x_n: np.ndarray, yaw0: np.ndarray, t_c: np.ndarray, v_true_n: np.ndarray | None
+) -> NetworkOnlyResult:
+    """Predict the windows ``x_n`` (B, 6, W), rotate the usable predictions to the world with each
+    window's first-sample yaw ``yaw0`` and integrate them (stamped at the centres ``t_c``) from the
+    ground-truth position at the first centre."""
+    assert seq.gt is not None
+    v_n, cov_n = net.predict(x_n)
     keep, counters = usable_measurements(v_n, cov_n)
     if counters["meas_used"] < 2:
         raise LioError(
@@ -369,15 +458,17 @@ def network_only(
             path=net.path,
             field="network",
         )
-    Rz = rot_z(b["yaw0"][keep])
-    v_n, cov_n, v_true_n = v_n[keep], cov_n[keep], b["v_mean"][keep].astype(np.float64)
+    Rz = rot_z(np.asarray(yaw0)[keep])
+    v_n, cov_n, t_c = v_n[keep], cov_n[keep], np.asarray(t_c)[keep]
     v_w = np.einsum("bij,bj->bi", Rz, v_n)
     cov_w = Rz @ cov_n @ np.swapaxes(Rz, 1, 2)
-    v_true = np.einsum("bij,bj->bi", Rz, v_true_n)
-    t_c = seq.imu.t_s[b["start"][keep]] + 0.5 * window_s
+    v_true = v_true_w = None
+    if v_true_n is not None:
+        v_true = v_true_n[keep]
+        v_true_w = np.einsum("bij,bj->bi", Rz, v_true)
     p0 = np.array([np.interp(t_c[0], seq.gt.t_s, seq.gt.p_w_m[:, k]) for k in range(3)])
     traj = integrate_velocity(t_c, v_w, p0)
-    return NetworkOnlyResult(traj, t_c, v_w, cov_w, v_true, counters, v_n, cov_n, v_true_n)
+    return NetworkOnlyResult(traj, t_c, v_w, cov_w, v_true_w, counters, v_n, cov_n, v_true)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -471,7 +562,11 @@ def run_methods(
     runs: dict[str, EstimatorResult] = {}
     for m in methods:
         log(f"  {m} ...")
-        runs[m] = ESTIMATORS[m].run(ctx)
+        try:
+            runs[m] = ESTIMATORS[m].run(ctx)
+        except LioError as exc:  # name the method that could not run
+            text = str(exc).removeprefix(f"{exc.path}: ") if exc.path else str(exc)
+            raise LioError(f"{m}: {text}", path=exc.path or seq_file) from None
     return runs
 
 
@@ -569,11 +664,12 @@ def filter_sequence(
     config: str | Path | None = None,
     seed: int = 0,
     rerun: bool = False,
+    runtime: str = "torch",
     log=print,
 ) -> FilterReport:
     """``lio filter``: run ``methods`` (default :func:`default_methods`) on one sequence with a network
     (``checkpoint``) or the oracle and write :func:`write_sequence_outputs` into the new folder ``out``
-    (default ``lio_filter_<name>``) atomically."""
+    (default ``lio_filter_<name>``) atomically; the network runs on ``runtime`` (torch or onnx)."""
     from lio.data.sequence import read_sequence
     from lio.outputs import atomic_output_dir, check_new_output_dir
 
@@ -586,7 +682,7 @@ def filter_sequence(
     out = Path(out) if out is not None else Path(f"lio_filter_{seq.name}")
     check_new_output_dir(out)
     settings = load_filter_settings(None if config is None else Path(config), oracle=oracle_sigma_m_s is not None)
-    net = load_velocity_net(checkpoint) if checkpoint is not None else None
+    net = load_velocity_net(checkpoint, runtime=runtime) if checkpoint is not None else None
     log(f"{seq.name}: {seq.duration_s:.1f} s at {seq.imu_rate_hz:g} Hz; methods {', '.join(methods)}")
     runs = run_methods(
         seq_file,

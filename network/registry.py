@@ -14,8 +14,9 @@ raise :class:`lio.errors.LioError` naming the model and the key.
 MACs ("per 1 s window") are counted with ``torch.utils.flop_counter.FlopCounterMode`` on a
 batch of one window of ``config.window`` samples, eval mode, MACs = FLOPs / 2. It counts
 convolutions (grouped / depthwise included) and matrix products (linear, mm, bmm,
-baddbmm); element-wise work - BN, activations, softmax, pooling, residual adds, the
-dynamic-kernel assembly - is not counted, as usual for CNN MAC figures. IONext is counted
+baddbmm, and the gate products ``W_ih x_t``, ``W_hh h_t`` of ``nn.LSTM`` at every step);
+element-wise work - BN, activations, softmax, pooling, residual adds, the dynamic-kernel
+assembly - is not counted, as usual for CNN MAC figures. IONext is counted
 on its reference path (``fused=False``: every depthwise branch at its own kernel size), i.e.
 the architecture's MACs, not the fast path's (which pads kernels to 17 taps).
 """
@@ -23,6 +24,7 @@ the architecture's MACs, not the fast path's (which pads kernels to 17 taps).
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cache
@@ -33,8 +35,17 @@ from torch import nn
 
 from lio.config import from_dict
 from lio.errors import LioError
+from network.ctin import CTIN, CTINConfig  # baselines, part B
+from network.eqnio import EqNIO, EqNIOConfig  # baselines, part B
+from network.imot import IMoT, IMoTConfig  # baselines, part B
+from network.imunet import IMUNet, IMUNetConfig
 from network.ionext import IONext, IONextConfig
 from network.resnet_tlio import ResNetTLIO, ResNetTLIOConfig
+from network.rnin import RNIN, RNINConfig
+from network.ronin_lstm import RoninLSTM, RoninLSTMConfig
+from network.ronin_resnet import RoninResNetConfig, ronin_resnet
+from network.ronin_tcn import RoninTCN, RoninTCNConfig
+from network.sbiptvt import SBIPTVT, SBIPTVTConfig  # baselines, part B
 
 
 @dataclass(frozen=True)
@@ -106,10 +117,25 @@ def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
 
 
+def _rnn_layer_flops(input_shape, w_ih, w_hh, *args, out_shape=None, **kwargs) -> int:
+    """One LSTM layer and direction (``aten.mkldnn_rnn_layer``, what ``nn.LSTM`` runs as on CPU):
+    ``2 B T (rows x cols)`` of ``W_ih`` and ``W_hh``; the gates' element-wise work is not counted."""
+    frames = math.prod(input_shape[:-1])  # B * T, either layout
+    return 2 * frames * (math.prod(w_ih) + math.prod(w_hh))
+
+
+def _register_rnn_flops() -> None:
+    from torch.utils.flop_counter import flop_registry, register_flop_formula
+
+    if torch.ops.aten.mkldnn_rnn_layer not in flop_registry:
+        register_flop_formula(torch.ops.aten.mkldnn_rnn_layer)(_rnn_layer_flops)
+
+
 def count_macs(model: nn.Module, window: int, in_channels: int = 6) -> int:
     """MACs of one forward pass on one ``(1, in_channels, window)`` window (FLOPs / 2)."""
     from torch.utils.flop_counter import FlopCounterMode
 
+    _register_rnn_flops()
     was_training = model.training
     threads = torch.get_num_threads()
     model.eval()
@@ -183,6 +209,60 @@ def _register_builtin() -> None:
         ResNetTLIO,
         ResNetTLIOConfig(),
         "TLIO ResNet1D (k7 s2 stem, BasicBlocks [2,2,2,2] 64-512, FcBlock) on the shared head",
+    )
+    register_model(
+        "ronin_resnet",
+        ronin_resnet,
+        RoninResNetConfig(),
+        "RoNIN ResNet1D (= TLIO's backbone + FCOutputModule) on the shared head; published 4.6 M (2-D output)",
+    )
+    register_model(
+        "ronin_lstm",
+        RoninLSTM,
+        RoninLSTMConfig(),
+        "RoNIN LSTM (3 x 100, Linear 10) per frame, frame-mean adapter; RoNIN's own: 205,832 (2-D output)",
+    )
+    register_model(
+        "ronin_tcn",
+        RoninTCN,
+        RoninTCNConfig(),
+        "RoNIN TCN (6 causal blocks 32-36, k3, dilation 2^i, RF 253), frame-mean adapter; RoNIN's own: 540,488",
+    )
+    register_model(
+        "imunet",
+        IMUNet,
+        IMUNetConfig(),
+        "IMUNet (RoNIN stem, depthwise-separable residual stages 64-1024, noise layer); its own: 3,661,618",
+    )
+    register_model(
+        "rnin",
+        RNIN,
+        RNINConfig(),
+        "RNIN-VIO net (ResNet per sub-window, LSTM 256 over 10 sub-windows), step-mean adapter; its own: 5,358,342",
+    )
+    register_model(  # baselines, part B
+        "eqnio",
+        EqNIO,
+        EqNIOConfig(),
+        "EqNIO: SO(2)-equivariant canonical yaw frame + TLIO ResNet, outputs rotated back (published: not stated)",
+    )
+    register_model(  # baselines, part B
+        "ctin",
+        CTIN,
+        CTINConfig(),
+        "CTIN: CoT spatial encoder + BiLSTM/Transformer temporal decoder, widths inferred (published 0.557 M)",
+    )
+    register_model(  # baselines, part B
+        "imot",
+        IMoT,
+        IMoTConfig(),
+        "iMoT: variate tokens, PSD encoder, motion-particle decoder, widths inferred (published 14.49 M)",
+    )
+    register_model(  # baselines, part B
+        "sbiptvt",
+        SBIPTVT,
+        SBIPTVTConfig(),
+        "SBIPTVT stand-in: patch Transformer encoder, architecture inferred, no public spec (published: unknown)",
     )
 
 

@@ -7,8 +7,14 @@
     checkpoints/best.ckpt    lowest validation NLL after the closed-form per-axis variance scale
                              (``val_nll_cal``; ``optim.best_checkpoint: nll`` for the raw NLL), or MSE
                              without an NLL phase
-    checkpoints/last.ckpt    every ``optim.checkpoint_every_n_steps`` steps and at the end (resume point)
-    logs/version_K/metrics.csv  CSVLogger output per session (losses, val ATE of integrated windows, lr)
+    checkpoints/last.ckpt    the resume point: every ``optim.checkpoint_every_n_steps`` steps (but not
+                             on an epoch's last batch) and at every epoch's end
+    logs/version_K/metrics.csv  CSVLogger output per session (losses, val ATE of integrated windows, lr),
+                             flushed at every checkpoint
+
+``--resume`` reproduces the uninterrupted run (weights, learning-rate schedule): the checkpoint holds
+the loader's epoch and position, the scheduler (stepped before the epoch-end checkpoint), the stop
+decision and torch's random state, and the windows are a function of (seed, epoch, index).
 
 Recipe (IONext v2 section IV-A, TLIO): Adam (lr 1e-4), batch 512, at most 100 epochs,
 ReduceLROnPlateau(0.1, patience 10) on the validation loss, stop when lr < 1e-6; MSE on the mean
@@ -18,7 +24,10 @@ Scaling out is Lightning's: ``trainer.devices``, ``trainer.num_nodes``, ``traine
 
 from __future__ import annotations
 
+import contextlib
 import math
+import shutil
+import sys
 from dataclasses import field, replace
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -26,6 +35,8 @@ from typing import Annotated, Any, Literal
 import lightning as L
 import numpy as np
 import torch
+from lightning.pytorch.callbacks import ModelCheckpoint
+from lightning.pytorch.plugins.io import TorchCheckpointIO
 from pydantic import Field
 
 from lio.calibration import calibrate_cov, closed_form_scale, gaussian_nll
@@ -42,7 +53,7 @@ from lio.config import (
 from lio.errors import LioError
 from lio.geometry import rot_z
 from lio.metrics import MetricOptions, ate_m
-from lio.outputs import atomic_write_text
+from lio.outputs import atomic_path, atomic_write_text
 from network.data import DataConfig, WindowDataModule
 from network.heads import covariance
 from network.losses import loss_for_epoch, mse_loss, nll_loss
@@ -191,14 +202,47 @@ class VelocityModule(L.LightningModule):
         w = np.asarray(lengths) / max(sum(lengths), 1e-9)
         self.log("val_ate_m", float(np.dot(w, ates)), prog_bar=True, sync_dist=True)
 
+    def on_train_epoch_end(self) -> None:
+        """Step ReduceLROnPlateau on this epoch's validation metric, here rather than in Lightning.
+
+        Lightning steps epoch schedulers after the epoch-end checkpoint is written and skips the step
+        in an epoch it resumed into, so a resumed run reduced the lr one epoch late. Stepped here
+        (after the callbacks' hooks, before the checkpoints'), every epoch steps once and the
+        epoch-end ``last.ckpt`` holds the stepped scheduler."""
+        metric = self.trainer.callback_metrics.get(self.cfg.monitor)
+        if metric is None:  # no validation ran (limit_val_batches=0 and the like): nothing to compare
+            return
+        sched = self.lr_schedulers()
+        assert isinstance(sched, torch.optim.lr_scheduler.ReduceLROnPlateau)
+        sched.step(float(metric))
+
+    def lr_scheduler_step(self, scheduler: Any, metric: Any) -> None:
+        """Lightning's scheduler step: done in :meth:`on_train_epoch_end` instead."""
+
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        """Record what the windows were cut from (the export metadata and ``lio filter`` check it)."""
+        """Record what the windows were cut from (the export metadata and ``lio filter`` check it) and
+        torch's random state (for models that draw, e.g. dropout), and flush the loggers so that
+        ``metrics.csv`` holds every row up to a resume point."""
+        checkpoint["lio_rng"] = {"torch": torch.get_rng_state()}
+        if torch.cuda.is_available() and torch.cuda.is_initialized():
+            checkpoint["lio_rng"]["cuda"] = torch.cuda.get_rng_state()
         try:
             ds = getattr(self.trainer.datamodule, "train_ds", None)  # type: ignore[attr-defined]
+            loggers = self.trainer.loggers
         except RuntimeError:  # not attached to a Trainer
-            ds = None
+            ds, loggers = None, []
         if ds is not None:
             checkpoint["lio_data"] = {"imu_rate_hz": float(ds.imu_rate_hz), "window_samples": int(ds.window_samples)}
+        for logger in loggers:
+            logger.save()
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """A resumed run continues torch's random stream where the checkpoint left it."""
+        rng = checkpoint.get("lio_rng", {})
+        if "torch" in rng:
+            torch.set_rng_state(rng["torch"])
+        if "cuda" in rng and torch.cuda.is_available():
+            torch.cuda.set_rng_state(rng["cuda"])
 
     def configure_optimizers(self):
         o = self.cfg.optim
@@ -213,15 +257,71 @@ class VelocityModule(L.LightningModule):
 
 
 class StopBelowLr(L.Callback):
-    """End training when every parameter group's learning rate is below ``min_lr`` (the paper's rule)."""
+    """End training when every parameter group's learning rate is below ``min_lr`` (the paper's rule).
+
+    The decision is checkpointed: a run resumed from the checkpoint of the epoch that stopped it
+    stops too."""
 
     def __init__(self, min_lr: float) -> None:
         self.min_lr = float(min_lr)
+        self.stopped = False
+
+    def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if self.stopped:
+            trainer.should_stop = True
 
     def on_train_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         lrs = [g["lr"] for opt in trainer.optimizers for g in opt.param_groups]
         if lrs and max(lrs) < self.min_lr:
-            trainer.should_stop = True
+            trainer.should_stop = self.stopped = True
+
+    def state_dict(self) -> dict[str, bool]:
+        return {"stopped": self.stopped}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.stopped = bool(state_dict.get("stopped", False))
+
+
+class StepCheckpoint(ModelCheckpoint):
+    """``last.ckpt`` every N optimizer steps, except on an epoch's last batch: a checkpoint there
+    precedes the epoch's validation, which Lightning would skip on resume. The epoch-end checkpoint
+    (after validation and the lr step) takes its place."""
+
+    def on_train_batch_end(
+        self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any, batch_idx: int
+    ) -> None:
+        if batch_idx + 1 < trainer.num_training_batches:
+            super().on_train_batch_end(trainer, pl_module, outputs, batch, batch_idx)
+
+
+class AtomicCheckpointIO(TorchCheckpointIO):
+    """Checkpoints written to a sibling temporary file and renamed when complete: a kill while
+    ``last.ckpt`` is written leaves the previous one (Lightning's own writer stages the file in the
+    system temporary folder and copies it over when that is another file system)."""
+
+    def save_checkpoint(self, checkpoint: dict[str, Any], path: Any, storage_options: Any | None = None) -> None:
+        if storage_options is not None:
+            raise TypeError("storage_options are not supported")
+        with atomic_path(path) as tmp:
+            torch.save(checkpoint, tmp)
+
+
+def _make_trainer(L: Any, **kwargs: Any) -> Any:
+    """``L.Trainer(**kwargs)``; a trainer section this machine cannot run (no GPU for ``accelerator: gpu``,
+    too many devices) is one :class:`LioError` naming the section."""
+    try:
+        return L.Trainer(**kwargs)
+    except Exception as exc:  # Lightning's MisconfigurationException and friends
+        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else exc.__class__.__name__
+        raise LioError(
+            f"this machine cannot run it: {msg} (accelerator {kwargs.get('accelerator')!r}, "
+            f"devices {kwargs.get('devices')!r})",
+            field="trainer",
+        ) from None
+
+
+#: What a run that failed before its first checkpoint leaves behind (a rerun may start over in it).
+_FAILED_RUN_RESIDUE = {"config.yaml", "logs", "checkpoints"}
 
 
 def prepare_run_dir(out: Path, resume: bool, model: dict | None = None) -> Path | None:
@@ -246,8 +346,17 @@ def prepare_run_dir(out: Path, resume: bool, model: dict | None = None) -> Path 
                 f"{model.get('options')}",
                 path=last,
             )
+        for stale in last.parent.glob(".*.tmp*"):  # the write a kill interrupted
+            stale.unlink(missing_ok=True)
         return last
     if out.exists() and any(out.iterdir()):
+        names = {p.name for p in out.iterdir()}
+        ckpts = out / "checkpoints"
+        if names <= _FAILED_RUN_RESIDUE and not (ckpts.is_dir() and any(ckpts.iterdir())):
+            for name in names:  # a run that failed before its first checkpoint: start over
+                p = out / name
+                shutil.rmtree(p) if p.is_dir() else p.unlink()
+            return None
         raise LioError("run folder exists and is not empty; use --resume or choose another --out", path=out)
     return None
 
@@ -308,7 +417,7 @@ def _fit(
     callbacks: list[L.Callback] | None,
     log_every_n_steps: int,
 ) -> dict[str, Any]:
-    from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
+    from lightning.pytorch.callbacks import LearningRateMonitor
     from lightning.pytorch.loggers import CSVLogger
 
     if cfg.trainer.threads is not None:
@@ -328,7 +437,7 @@ def _fit(
         save_top_k=1,
         enable_version_counter=False,
     )
-    last = ModelCheckpoint(
+    last = StepCheckpoint(
         dirpath=ckpt_dir,
         filename="last",
         every_n_train_steps=cfg.optim.checkpoint_every_n_steps,
@@ -339,7 +448,8 @@ def _fit(
         dirpath=ckpt_dir, filename="last", save_on_train_epoch_end=True, save_top_k=1, enable_version_counter=False
     )
     o, t = cfg.optim, cfg.trainer
-    trainer = L.Trainer(
+    trainer = _make_trainer(
+        L,
         default_root_dir=out,
         max_epochs=o.max_epochs,
         accelerator=t.accelerator,
@@ -352,13 +462,15 @@ def _fit(
         limit_val_batches=o.limit_val_batches,
         logger=CSVLogger(out, name="logs"),  # logs/version_K/metrics.csv, one per (resumed) session
         callbacks=[best, last, last_epoch, LearningRateMonitor("epoch"), StopBelowLr(o.min_lr), *(callbacks or [])],
+        plugins=[AtomicCheckpointIO()],
         enable_progress_bar=progress,
         enable_model_summary=False,
         use_distributed_sampler=False,
         log_every_n_steps=log_every_n_steps,
         num_sanity_val_steps=0,
     )
-    trainer.fit(module, datamodule=datamodule, ckpt_path=str(ckpt_path) if ckpt_path else None, weights_only=True)
+    with contextlib.redirect_stdout(sys.stderr):  # the progress bar is not the caller's stdout (lio train's JSON)
+        trainer.fit(module, datamodule=datamodule, ckpt_path=str(ckpt_path) if ckpt_path else None, weights_only=True)
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if torch.is_tensor(v) and v.numel() == 1}
     return {
         "global_rank": int(trainer.global_rank),

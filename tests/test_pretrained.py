@@ -103,7 +103,7 @@ def test_models_pretrained_lists_them(capsys):
 
 
 def test_export_takes_a_name(tmp_path, capsys):
-    out = tmp_path / "pyshoe.pt"
+    out = tmp_path / "pyshoe.pt2"
     assert _main(["export", "pyshoe", str(out)]) == 0
     net = load_velocity_net(out)
     assert net.meta["model"]["name"] == "ionext"
