@@ -202,7 +202,9 @@ def test_euroc_regression_reported_command_and_its_root_cause(sequences, euroc_o
     smoother was "max_iterations" at 12.2 m. Now "ok" near the EKF (measured 0.98 m vs 0.83 m: the
     EKF's default 20 Hz updates get twice the smoother's 10 Hz oracle draws). With the former
     single-pass initial guess (``init_chunk_s=0``) the failure comes back: that guess integrated the
-    gyro over the whole flight with a zero bias (no rest to calibrate it), radians off in attitude."""
+    gyro over the whole flight with a zero bias (no rest to calibrate it), radians off in attitude:
+    its result, once "max_iterations" at > 5 m, is now reported as diverged by the plausibility checks
+    (filter/health.py: 32-37 deg of tilt against the accelerometer at rest-like samples)."""
     from lio.pipeline import load_filter_settings, run_methods, score_runs
 
     name = "MH_03_medium"
@@ -226,7 +228,8 @@ def test_euroc_regression_reported_command_and_its_root_cause(sequences, euroc_o
         OracleSource(seq.gt.t_s, seq.gt.p_w_m, seq.gt.q_wb_xyzw, SIGMA, seed=SEED),
         replace(st.smoother, init_chunk_s=0.0, max_iterations=20),
     )
-    assert old.status == "max_iterations" and _ate(old.t_s, old.p_w_m, seq) > 5.0
+    assert old.status.startswith("diverged at t=") and "attitude" in old.status, old.status
+    assert _ate(old.t_s, old.p_w_m, seq) > 5.0
 
 
 #: PyShoe test trials (seeded 8:1:1 split) that are walks; the other two test trials are faster
