@@ -193,6 +193,11 @@ class SmootherConfig:
     sequence duration, is below this (a rest-calibrated gyro). 0: always chunked."""
     init_chunk_iterations: PositiveInt = 4
     """LM iterations per initialisation chunk."""
+    batch_chunk_after_s: NonNegativeFloat = 600.0
+    """Batch: a sequence longer than this is solved in chunks, at a cost and memory linear in its length
+    (:func:`_run_chunked`); 0: always one graph."""
+    batch_chunk_s: PositiveFloat = 300.0
+    """... of this length (the last one up to 1.5x)."""
     zupt: ZuptConfig = field(default_factory=ZuptConfig)
     """Zero-velocity factors at stance keyframes (:mod:`filter.zupt`; the EKF's section and keys)."""
 
@@ -217,6 +222,14 @@ class SmootherConfig:
                 f"got {self.init_chunk_s}",
                 field="init_chunk_s",
             )
+
+        for name in ("batch_chunk_s",):
+            if getattr(self, name) < self.window_s + self.keyframe_dt_s - 1e-9:
+                raise LioError(
+                    f"must be >= window_s + one keyframe ({self.window_s + self.keyframe_dt_s:g} s), "
+                    f"got {getattr(self, name)}",
+                    field=name,
+                )
 
     @property
     def rest_detection(self) -> RestDetection:
@@ -838,21 +851,9 @@ def _solve_chunk(
     anchor: list | None,
     sub: SmootherConfig,
 ):
-    """A few LM iterations on chunk ``[k0, k1]``: its IMU factors, the network factors inside it and the
-    priors (``anchor is None``) or the previous chunk's marginal; the solution goes into ``s``."""
-    gtsam = gb.gtsam
-    graph = gtsam.NonlinearFactorGraph()
-    for f in gb.prior_factors() if anchor is None else anchor:
-        graph.add(f)
-    b0 = gtsam.imuBias.ConstantBias(s["ba"][k0], s["bg"][k0])
-    for k in range(k0, k1):
-        for f in gb.imu_factors(k, gb.pim(k, b0)):
-            graph.add(f)
-    for m in np.nonzero((meas.i >= k0) & (meas.j <= k1))[0]:
-        graph.add(gb.net_factor(meas, int(m)))
+    """A few LM iterations on chunk ``[k0, k1]`` (:func:`_segment_graph`); the solution goes into ``s``."""
+    graph = _segment_graph(gb, meas, s, k0, k1, anchor)
     ks = range(k0, k1 + 1)
-    for f in gb.zupt_factors(ks if anchor is None else range(k0 + 1, k1 + 1)):
-        graph.add(f)
     result = _levenberg_marquardt(graph, gb.values(ks, s["R"], s["p"], s["v"], s["bg"], s["ba"]), gb.key_dims(ks), sub)[
         0
     ]
@@ -860,37 +861,62 @@ def _solve_chunk(
     return graph, result
 
 
-def _chunked_initial_values(gb: _GraphBuilder, prep: _Prepared, cfg: SmootherConfig, meas: _Measurements):
+def _chunk_ends(k_start: int, k_end: int, L: int):
+    """Consecutive chunks ``(k0, k1)`` of ``L`` keyframe intervals over ``[k_start, k_end]``; a last
+    chunk shorter than ``L / 2`` is merged into the one before."""
+    k0 = k_start
+    while k0 < k_end:
+        k1 = min(k_end, k0 + L)
+        if k_end - k1 < L // 2:
+            k1 = k_end
+        yield k0, k1
+        k0 = k1
+
+
+def _start_state(prep: _Prepared) -> dict[str, np.ndarray]:
+    """Per-keyframe arrays ``R, v, p, bg, ba`` holding the initial state at keyframe 0 (zeros elsewhere)."""
+    K = prep.kf.shape[0]
+    st = prep.st
+    s = {"R": np.zeros((K, 3, 3)), "v": np.zeros((K, 3)), "p": np.zeros((K, 3)), "bg": np.zeros((K, 3))}
+    s["ba"] = np.zeros((K, 3))
+    s["R"][0], s["v"][0], s["p"][0], s["bg"][0], s["ba"][0] = (st.R_wb, st.v_w_m_s, st.p_w_m, st.b_g_rad_s, st.b_a_m_s2)
+    return s
+
+
+def _chunked_initial_values(
+    gb: _GraphBuilder,
+    prep: _Prepared,
+    cfg: SmootherConfig,
+    meas: _Measurements,
+    s: dict[str, np.ndarray] | None = None,
+    k_start: int = 0,
+    k_end: int | None = None,
+    anchor: list | None = None,
+):
     """Batch initial values solved chunk by chunk, ``(R, v, p, b_g, b_a)`` per keyframe.
 
     Chunk ``[k0, k1]`` (``init_chunk_s``; no short last chunk) starts from the solved state at ``k0``
     (:func:`_guess_segment`), then :func:`_solve_chunk`; its marginal on ``X, V, B(k1)`` anchors the
     next chunk (a sliding-window filter; measurements straddling a boundary are left out here only).
+    Over the whole sequence from the initial state and its priors, or (``s``, a batch chunk) over
+    ``[k_start, k_end]`` from ``s`` at ``k_start`` anchored by ``anchor``.
     """
-    K = prep.kf.shape[0]
-    st = prep.st
-    s = {
-        "R": np.zeros((K, 3, 3)),
-        "v": np.zeros((K, 3)),
-        "p": np.zeros((K, 3)),
-        "bg": np.zeros((K, 3)),
-        "ba": np.zeros((K, 3)),
-    }
-    s["R"][0], s["v"][0], s["p"][0], s["bg"][0], s["ba"][0] = (st.R_wb, st.v_w_m_s, st.p_w_m, st.b_g_rad_s, st.b_a_m_s2)
+    s = _start_state(prep) if s is None else s
+    k_end = prep.kf.shape[0] - 1 if k_end is None else k_end
     L = max(1, int(round(cfg.init_chunk_s / cfg.keyframe_dt_s)))
     sub = dataclasses.replace(cfg, max_iterations=int(cfg.init_chunk_iterations))
-    anchor = None
-    k0 = 0
-    while k0 < K - 1:
-        k1 = min(K - 1, k0 + L)
-        if K - 1 - k1 < L // 2:
-            k1 = K - 1
+    for k0, k1 in _chunk_ends(k_start, k_end, L):
         _guess_segment(prep, meas, s, k0, k1)
         graph, result = _solve_chunk(gb, meas, s, k0, k1, anchor, sub)
-        if k1 < K - 1:
+        if k1 < k_end:
             anchor = _chunk_marginal(gb, graph, result, k0, k1)
-        k0 = k1
     return s["R"], s["v"], s["p"], s["bg"], s["ba"]
+
+
+def _init_needs_chunks(cfg: SmootherConfig, bias_g_sigma: float, duration_s: float) -> bool:
+    """Chunked initial values unless the single-pass guess is trusted: its attitude drift, the
+    gyro-bias sigma x the duration, is below ``init_max_drift_rad``."""
+    return cfg.init_chunk_s > 0 and bias_g_sigma * duration_s >= cfg.init_max_drift_rad
 
 
 def _initial_values(
@@ -903,8 +929,7 @@ def _initial_values(
     warnings: list[str],
 ):
     """Batch initial values: chunked unless the single-pass guess is trusted (or the chunks fail)."""
-    drift = prep.bias_g0_sigma * float(prep.imu.t_s[-1] - prep.st.t_s)
-    counters["init_chunked"] = int(cfg.init_chunk_s > 0 and drift >= cfg.init_max_drift_rad)
+    counters["init_chunked"] = int(_init_needs_chunks(cfg, prep.bias_g0_sigma, float(prep.imu.t_s[-1] - prep.st.t_s)))
     if counters["init_chunked"]:
         try:
             vals = _chunked_initial_values(gb, prep, cfg, meas)
@@ -992,22 +1017,30 @@ def _first_line(exc: Exception) -> str:
     return s.splitlines()[0] if s else ""
 
 
-def _batch_graph(gb: _GraphBuilder, meas: _Measurements, init_vals, progress: bool):
-    """The whole graph; each interval preintegrated about its initial bias estimate."""
+def _segment_graph(
+    gb: _GraphBuilder,
+    meas: _Measurements,
+    s: dict[str, np.ndarray],
+    k0: int,
+    k1: int,
+    anchor: list | None,
+    progress: bool = False,
+):
+    """Factors on keyframes ``k0 .. k1``: the priors (``anchor is None``) or ``anchor``, the IMU factors
+    preintegrated about the biases in ``s``, the network factors inside, the zero-velocity factors (from
+    ``k0 + 1`` with an anchor: ``k0``'s belongs to the chunk before)."""
     gtsam = gb.gtsam
-    R_kf, v_kf, p_kf, bg_kf, ba_kf = init_vals
-    K = R_kf.shape[0]
     graph = gtsam.NonlinearFactorGraph()
-    for f in gb.prior_factors():
+    for f in gb.prior_factors() if anchor is None else anchor:
         graph.add(f)
-    for k in _progress(range(K - 1), progress, K - 1, "imu factors"):
-        for f in gb.imu_factors(k, gb.pim(k, gtsam.imuBias.ConstantBias(ba_kf[k], bg_kf[k]))):
+    for k in _progress(range(k0, k1), progress, k1 - k0, "imu factors"):
+        for f in gb.imu_factors(k, gb.pim(k, gtsam.imuBias.ConstantBias(s["ba"][k], s["bg"][k]))):
             graph.add(f)
-    for m in range(meas.z.shape[0]):
-        graph.add(gb.net_factor(meas, m))
-    for f in gb.zupt_factors(range(K)):
+    for m in np.nonzero((meas.i >= k0) & (meas.j <= k1))[0]:
+        graph.add(gb.net_factor(meas, int(m)))
+    for f in gb.zupt_factors(range(k0 if anchor is None else k0 + 1, k1 + 1)):
         graph.add(f)
-    return graph, gb.values(range(K), R_kf, p_kf, v_kf, bg_kf, ba_kf)
+    return graph
 
 
 def _optimize(graph, values, key_dims, cfg: SmootherConfig, counters: dict[str, int]):
@@ -1018,7 +1051,7 @@ def _optimize(graph, values, key_dims, cfg: SmootherConfig, counters: dict[str, 
         initial_error = float("nan")
     try:
         result, final_error, iterations, converged, used_qr = _levenberg_marquardt(graph, values, key_dims, cfg)
-        counters["lm_qr_fallback"] = int(used_qr)
+        counters["lm_qr_fallback"] = max(counters.get("lm_qr_fallback", 0), int(used_qr))
         return result, final_error, initial_error, iterations, "ok" if converged else "max_iterations"
     except Exception as exc:  # noqa: BLE001 - IndeterminantLinearSystemException etc.
         counters["lm_qr_fallback"] = 1
@@ -1026,17 +1059,40 @@ def _optimize(graph, values, key_dims, cfg: SmootherConfig, counters: dict[str, 
         return values, initial_error, initial_error, 0, status
 
 
-def _batch_marginals(gb: _GraphBuilder, graph, result, K: int, cfg: SmootherConfig):
-    """Position and yaw sigmas of every ``marginals_every``-th keyframe (NaN elsewhere) and a status suffix."""
-    p_sig, yaw_sig = np.full((K, 3), np.nan), np.full(K, np.nan)
+def _batch_marginals(gb: _GraphBuilder, graph, result, ks, p_sig: np.ndarray, yaw_sig: np.ndarray) -> str:
+    """Position and yaw sigmas of keyframes ``ks`` into ``p_sig`` / ``yaw_sig``; a status suffix on failure."""
     try:
         marg = gb.gtsam.Marginals(graph, result)
-        for k in range(0, K, cfg.marginals_every):
+        for k in ks:
             R = result.atPose3(gb.X(k)).rotation().matrix()
             p_sig[k], yaw_sig[k] = _sigmas_from_cov(R, marg.marginalCovariance(gb.X(k)))
     except Exception as exc:  # noqa: BLE001
-        return p_sig, yaw_sig, f"; marginals_failed: {exc.__class__.__name__}"
-    return p_sig, yaw_sig, ""
+        return f"; marginals_failed: {exc.__class__.__name__}"
+    return ""
+
+
+def _batch_result(prep: _Prepared, init: str, s: dict[str, np.ndarray], fit: dict, p_sig, yaw_sig, warnings):
+    """A batch :class:`SmootherResult` from the per-keyframe arrays ``s`` and the solve's ``fit``."""
+    q = Rotation.from_matrix(s["R"]).as_quat() if "R" in s else s["q"]
+    return SmootherResult(
+        "batch",
+        init,
+        prep.t_kf.copy(),
+        s["p"],
+        s["v"],
+        q,
+        s["bg"],
+        s["ba"],
+        fit["status"],
+        fit["counters"],
+        fit["final_error"],
+        fit["initial_error"],
+        fit["iterations"],
+        fit["timings"],
+        p_sig,
+        yaw_sig,
+        warnings=warnings,
+    )
 
 
 def _run_batch(
@@ -1049,18 +1105,24 @@ def _run_batch(
     progress: bool,
     init: str,
 ) -> SmootherResult:
+    """One graph over the whole sequence, or chunks (:func:`_run_chunked`) past ``batch_chunk_after_s``."""
+    if 0 < cfg.batch_chunk_after_s < float(prep.t_kf[-1] - prep.t_kf[0]):
+        return _run_chunked(prep, cfg, meas, counters, timings, progress, init)
     t0 = time.perf_counter()
     gb = _GraphBuilder(prep, cfg)
     K = prep.kf.shape[0]
     warnings: list[str] = []
     timings, counters = dict(timings), dict(counters)
-    init_vals = _initial_values(gb, prep, cfg, meas, R_samples, counters, warnings)
+    R_kf, v_kf, p_kf, bg_kf, ba_kf = _initial_values(gb, prep, cfg, meas, R_samples, counters, warnings)
     timings["init_s"] = time.perf_counter() - t0
-    graph, values = _batch_graph(gb, meas, init_vals, progress)
+    s0 = {"R": R_kf, "v": v_kf, "p": p_kf, "bg": bg_kf, "ba": ba_kf}
+    graph = _segment_graph(gb, meas, s0, 0, K - 1, None, progress)
+    values = gb.values(range(K), R_kf, p_kf, v_kf, bg_kf, ba_kf)
     counters["imu_factors"] = int(np.sum(prep.interval_kind != 2))
     counters["net_factors"] = int(meas.z.shape[0])
     counters["factors"] = int(graph.size())
     counters["variables"] = int(values.size())
+    counters["batch_chunks"] = 1
     timings["build_s"] = time.perf_counter() - t0 - timings["init_s"]
     t1 = time.perf_counter()
     result, final_error, initial_error, iterations, status = _optimize(
@@ -1072,28 +1134,265 @@ def _run_batch(
     p_sig = yaw_sig = None
     if cfg.marginals and status in ("ok", "max_iterations"):
         t2 = time.perf_counter()
-        p_sig, yaw_sig, suffix = _batch_marginals(gb, graph, result, K, cfg)
-        status += suffix
+        p_sig, yaw_sig = np.full((K, 3), np.nan), np.full(K, np.nan)
+        status += _batch_marginals(gb, graph, result, range(0, K, cfg.marginals_every), p_sig, yaw_sig)
         timings["marginals_s"] = time.perf_counter() - t2
-    return SmootherResult(
-        "batch",
-        init,
-        prep.t_kf.copy(),
-        out["p"],
-        out["v"],
-        out["q"],
-        out["bg"],
-        out["ba"],
-        status,
-        counters,
-        final_error,
-        initial_error,
-        iterations,
-        timings,
-        p_sig,
-        yaw_sig,
-        warnings=warnings,
-    )
+    fit = {"status": status, "counters": counters, "final_error": final_error, "initial_error": initial_error}
+    fit.update(iterations=iterations, timings=timings)
+    return _batch_result(prep, init, out, fit, p_sig, yaw_sig, warnings)
+
+
+# ----------------------------------------------------------------------------------------------
+# Batch in chunks
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Gaussian:
+    """A Gaussian factor ``|A d - r|^2`` on the tangents ``d = [X (rot, pos), V, B]`` of keyframe ``k``
+    about the linearisation point ``lin`` (gtsam Values)."""
+
+    k: int
+    A: np.ndarray
+    r: np.ndarray
+    lin: object
+
+    def factor(self, gb: _GraphBuilder):
+        gtsam = gb.gtsam
+        A, unit = self.A, gtsam.noiseModel.Unit.Create(self.A.shape[0])
+        jf = gtsam.JacobianFactor(gb.X(self.k), A[:, :6], gb.V(self.k), A[:, 6:9], gb.B(self.k), A[:, 9:], self.r, unit)
+        return gtsam.LinearContainerFactor(jf, self.lin)
+
+    def position_free(self) -> _Gaussian:
+        """The position marginalised out: ``(I - P) A``, ``(I - P) r`` with ``P`` the projector on the
+        position columns' range (they become zero)."""
+        U, sv, _ = np.linalg.svd(self.A[:, 3:6], full_matrices=False)
+        Q = U[:, sv > 1e-9 * np.linalg.norm(self.A, 2)]
+        return _Gaussian(self.k, self.A - Q @ (Q.T @ self.A), self.r - Q @ (Q.T @ self.r), self.lin)
+
+    def bias_g_sigma(self) -> float:
+        """The largest gyro-bias sigma without the position (B's tangent is ``[b_a, b_g]``)."""
+        q = np.r_[0:3, 6:15]
+        cov = np.linalg.inv(self.A[:, q].T @ self.A[:, q])
+        return float(math.sqrt(np.max(np.diag(cov)[9:12])))
+
+
+def _marginal_on(gb: _GraphBuilder, graph, result, k: int) -> _Gaussian:
+    """The Gaussian marginal of ``graph`` (linearised at ``result``) on ``X, V, B(k)``: multifrontal
+    Cholesky in a COLAMD order with the kept keys last (QR where Cholesky fails), then one factor
+    ``|R d - r|^2`` with ``R^T R = G``, ``R^T r = g`` from the marginal's information ``(G, g)`` (its
+    null space, e.g. a future's position and yaw, left out): the same Gaussian without its constant
+    error, so that the summed errors of the chunks stay those of their own factors."""
+    gtsam = gb.gtsam
+    kept = (gb.X(k), gb.V(k), gb.B(k))
+    lin_graph = graph.linearize(result)
+    last, order = gtsam.KeyVector(), gtsam.Ordering()
+    for key in kept:
+        last.append(key)
+        order.push_back(key)
+    full = gtsam.Ordering.ColamdConstrainedLastGaussianFactorGraph(lin_graph, last)
+    elim = gtsam.Ordering()
+    for n in range(full.size() - len(kept)):
+        elim.push_back(full.at(n))
+    try:
+        marginal = lin_graph.eliminatePartialMultifrontal(elim)[1]
+    except RuntimeError:
+        marginal = lin_graph.eliminatePartialMultifrontal(elim, gtsam.EliminateQR)[1]
+    G, g = marginal.hessian(order)
+    lam, U = np.linalg.eigh(0.5 * (G + G.T))
+    keep = lam > 1e-12 * max(lam[-1], 1e-300)
+    lin = gtsam.Values()
+    lin.insert(kept[0], result.atPose3(kept[0]))
+    lin.insert(kept[1], result.atVector(kept[1]))
+    lin.insert(kept[2], result.atConstantBias(kept[2]))
+    A = np.sqrt(lam[keep])[:, None] * U[:, keep].T
+    return _Gaussian(k, A, (U[:, keep].T @ g) / np.sqrt(lam[keep]), lin)
+
+
+def _chunk_initial_values(
+    gb, prep, cfg, meas, s, a: int, b: int, prior: list | None, sigma_bg: float, warnings: list[str]
+) -> bool:
+    """Initial values of keyframes ``a + 1 .. b`` from the solved state at ``a`` in ``s``: the single-pass
+    guess (:func:`_guess_segment`) if trusted (``sigma_bg``, of the priors or of ``prior``, over the
+    chunk), else chunked (:func:`_chunked_initial_values`, anchored by ``prior``); ``True`` when chunked."""
+    if _init_needs_chunks(cfg, sigma_bg, float(prep.t_kf[b] - prep.t_kf[a])):
+        start = {name: x[a].copy() for name, x in s.items()}
+        try:
+            _chunked_initial_values(gb, prep, cfg, meas, s, a, b, prior)
+            if all(np.all(np.isfinite(x[a : b + 1])) for x in s.values()):
+                return True
+            raise RuntimeError("non-finite chunk solution")
+        except Exception as exc:  # noqa: BLE001 - fall back to the integrated guess
+            warnings.append(
+                f"chunked initialisation failed ({exc.__class__.__name__}) at {prep.t_kf[a]:.1f} s; "
+                "initial values from gyro integration"
+            )
+            for name, x in s.items():
+                x[a] = start[name]
+    _guess_segment(prep, meas, s, a, b)
+    return False
+
+
+class _ChunkFailed(Exception):
+    pass
+
+
+class _Chunks:
+    """The chunks ``[a, b]`` of a chunked batch (consecutive, sharing their boundary keyframes), their
+    priors from the past (``prior[c]`` on ``a``, position-free) and from the future (``future[c]`` on
+    ``b``), the solution ``s`` and the fit summed over the final solves.
+
+    The chunks' own factors do not change under a translation of all positions, so the position is
+    left out of the priors (it makes Cholesky fail: a weak absolute position under stiff IMU chains)
+    and pinned at ``a`` instead (:meth:`pin`); :meth:`stitch` then joins the chunks' positions. With
+    the only absolute position at keyframe 0, this is the same optimum."""
+
+    def __init__(self, gb: _GraphBuilder, cfg: SmootherConfig, meas: _Measurements, counters: dict[str, int]):
+        self.gb, self.cfg, self.meas, self.counters = gb, cfg, meas, counters
+        K = gb.prep.kf.shape[0]
+        L = max(1, int(round(cfg.batch_chunk_s / cfg.keyframe_dt_s)))
+        self.bounds = list(_chunk_ends(0, K - 1, L))
+        n = len(self.bounds)
+        self.prior: list[_Gaussian | None] = [None] * n
+        self.future: list[_Gaussian | None] = [None] * n
+        self.p_start = np.zeros((n, 3))  # each chunk's own solution at its first keyframe
+        self.s = _start_state(gb.prep)
+        self.status, self.iterations = "ok", 0
+        self.final_error = self.initial_error = 0.0
+
+    def own(self, c: int):
+        """Chunk c's own factors (every factor of the whole graph is in one chunk, but the measurements
+        that straddle a boundary)."""
+        a, b = self.bounds[c]
+        return _segment_graph(self.gb, self.meas, self.s, a, b, None if c == 0 else [])
+
+    def pin(self, k: int):
+        """Holds the position of ``X(k)`` at its value in ``s`` (1 mm), nothing else."""
+        gtsam, gb = self.gb.gtsam, self.gb
+        A = np.hstack([np.zeros((3, 3)), np.eye(3) / 1e-3])
+        lin = gtsam.Values()
+        lin.insert(gb.X(k), gtsam.Pose3(gtsam.Rot3(self.s["R"][k]), self.s["p"][k]))
+        return gtsam.LinearContainerFactor(
+            gtsam.JacobianFactor(gb.X(k), A, np.zeros(3), gtsam.noiseModel.Unit.Create(3)), lin
+        )
+
+    def graph(self, c: int, own, future: bool = True):
+        """Chunk c's own factors with its priors (and the position pin at ``a`` after the first chunk)."""
+        graph = self.gb.gtsam.NonlinearFactorGraph()
+        graph.push_back(own)
+        prior, fut = self.prior[c], self.future[c] if future else None
+        if prior is not None:
+            graph.add(prior.factor(self.gb))
+            graph.add(self.pin(self.bounds[c][0]))
+        if fut is not None:
+            graph.add(fut.factor(self.gb))
+        return graph
+
+    def solve(self, c: int, own, initial: bool):
+        """LM on chunk c (:meth:`graph`); the solution into ``s``. Returns the graph and solution."""
+        graph = self.graph(c, own)
+        a, b = self.bounds[c]
+        ks = range(a, b + 1)
+        s = self.s
+        values = self.gb.values(ks, s["R"], s["p"], s["v"], s["bg"], s["ba"])
+        if initial:
+            self.initial_error += float(own.error(values))
+        result, _, _, iterations, status = _optimize(graph, values, self.gb.key_dims(ks), self.cfg, self.counters)
+        self.iterations += iterations
+        if status not in ("ok", "max_iterations"):
+            raise _ChunkFailed(status)
+        if status == "max_iterations":
+            self.status = status
+        self.gb.read(result, ks, s)
+        self.p_start[c] = s["p"][a]
+        return graph, result
+
+    def stitch(self) -> None:
+        """Shift each chunk's positions (after its first keyframe) to meet the chunk before at its first."""
+        for c in range(1, len(self.bounds)):
+            a, b = self.bounds[c]
+            self.s["p"][a + 1 : b + 1] += self.s["p"][a] - self.p_start[c]
+
+
+def _run_chunked(
+    prep: _Prepared,
+    cfg: SmootherConfig,
+    meas: _Measurements,
+    counters: dict[str, int],
+    timings: dict[str, float],
+    progress: bool,
+    init: str,
+) -> SmootherResult:
+    """Batch over consecutive chunks of ``batch_chunk_s`` (:func:`_chunk_ends`) at a cost and memory
+    linear in the length: a forward pass solves each chunk with the marginal of the ones before on its
+    first keyframe (a filter over chunks), a backward pass re-solves each with the marginal of the ones
+    after on its last keyframe too (exact for a linear-Gaussian graph; here the forward solutions are
+    the linearisation points of the past); :class:`_Chunks`. ``initial_error`` / ``final_error``: the
+    chunks' own factors at the forward initial values / the solution, summed; ``iterations``: of every
+    solve; ``factors``: the chunks' own; marginals: of each chunk's final graph (positions relative to
+    its first keyframe). A failed solve stops (the rest as solved so far or guessed; status
+    ``optimizer_failed: at T s: ...``)."""
+    gb = _GraphBuilder(prep, cfg)
+    K = prep.kf.shape[0]
+    timings, counters, warnings = dict(timings), dict(counters), []
+    ch = _Chunks(gb, cfg, meas, counters)
+    n, s = len(ch.bounds), ch.s
+    p_sig, yaw_sig = (np.full((K, 3), np.nan), np.full(K, np.nan)) if cfg.marginals else (None, None)
+    n_init_chunked = n_factors = 0
+    t0 = time.perf_counter()
+    c = 0
+    try:
+        sigma_bg = prep.bias_g0_sigma
+        for c in _progress(range(n), progress, n, "batch chunks, forward"):
+            a, b = ch.bounds[c]
+            anchor = None if ch.prior[c] is None else [ch.prior[c].factor(gb), ch.pin(a)]
+            n_init_chunked += _chunk_initial_values(gb, prep, cfg, meas, s, a, b, anchor, sigma_bg, warnings)
+            own = ch.own(c)
+            graph, result = ch.solve(c, own, initial=True)
+            n_factors += int(own.size())
+            if c + 1 < n:
+                ch.prior[c + 1] = prior = _marginal_on(gb, graph, result, b).position_free()
+                sigma_bg = prior.bias_g_sigma()
+        for c in _progress(range(n - 1, -1, -1), progress, n, "batch chunks, backward"):
+            a, b = ch.bounds[c]
+            if c < n - 1:
+                own = ch.own(c)
+                graph, result = ch.solve(c, own, initial=False)
+            if c > 0:
+                future = gtsam_graph(gb, own, None if ch.future[c] is None else ch.future[c].factor(gb))
+                ch.future[c - 1] = _marginal_on(gb, future, result, a)  # no position information
+            ch.final_error += float(own.error(result))
+            if p_sig is not None and yaw_sig is not None:
+                ks = range(a + (-a) % cfg.marginals_every, b if b < K - 1 else K, cfg.marginals_every)
+                suffix = _batch_marginals(gb, graph, result, ks, p_sig, yaw_sig)
+                ch.status += suffix if suffix not in ch.status else ""
+        ch.stitch()
+    except (_ChunkFailed, RuntimeError, np.linalg.LinAlgError) as exc:
+        where = f"optimizer_failed: at {prep.t_kf[ch.bounds[c][0]]:.1f} s: "
+        if isinstance(exc, _ChunkFailed):
+            ch.status = str(exc).replace("optimizer_failed: ", where, 1)
+        else:
+            ch.status = f"{where}{exc.__class__.__name__}: {_first_line(exc)}"
+        ch.final_error = float("nan")
+        if not np.all(np.isfinite(s["p"])):
+            first = int(np.argmax(~np.all(np.isfinite(s["p"]), axis=1)))
+            _guess_segment(prep, meas, s, max(first - 1, 0), K - 1)
+    timings["optimize_s"] = time.perf_counter() - t0
+    counters.update(imu_factors=int(np.sum(prep.interval_kind != 2)), net_factors=int(meas.z.shape[0]))
+    counters.update(factors=n_factors, variables=3 * K, batch_chunks=n, init_chunked=int(n_init_chunked > 0))
+    fit = {"status": ch.status, "counters": counters, "final_error": ch.final_error}
+    fit.update(initial_error=ch.initial_error, iterations=ch.iterations, timings=timings)
+    return _batch_result(prep, init, s, fit, p_sig, yaw_sig, warnings)
+
+
+def gtsam_graph(gb: _GraphBuilder, graph, *factors):
+    """``graph`` and the ``factors`` that are not ``None``, as a new graph."""
+    out = gb.gtsam.NonlinearFactorGraph()
+    out.push_back(graph)
+    for f in factors:
+        if f is not None:
+            out.add(f)
+    return out
 
 
 # ----------------------------------------------------------------------------------------------
