@@ -257,9 +257,10 @@ class SmootherResult:
     causal estimate of each keyframe right after it was added. ``p_lagged_w_m`` / ``q_lagged_wb_xyzw``
     (fixed-lag only): each keyframe's estimate just before it left the window (smoothed over
     ``lag_s``). ``p_sigma_m`` (K, 3, world axes) and ``yaw_sigma_rad`` (K,) with ``marginals``,
-    NaN where not queried. ``status`` is ``"ok"``, ``"max_iterations"``, ``"optimizer_failed: ..."``
-    or ``"source_error: ..."`` (then the graph holds no network factors). ``final_error`` /
-    ``initial_error``: gtsam's ``0.5 * sum(whitened residual^2)`` of the whole graph (batch) or of the
+    NaN where not queried (a chunked batch: positions relative to each chunk's first keyframe).
+    ``status`` is ``"ok"``, ``"max_iterations"``, ``"optimizer_failed: ..."`` or ``"source_error:
+    ..."`` (then the graph holds no network factors). ``final_error`` / ``initial_error``: gtsam's
+    ``0.5 * sum(whitened residual^2)`` of the whole graph (batch; chunked: summed over the chunks) or of the
     factors left in the final window, marginal factors included (fixed-lag; no initial error).
     ``counters``: keyframes, factors, variables, net/IMU factors, measurements requested / used /
     non-finite / with a bad covariance / skipped for a gap, the IMU front end's counters, bad IMU
@@ -874,11 +875,11 @@ def _chunk_ends(k_start: int, k_end: int, L: int):
 
 
 def _start_state(prep: _Prepared) -> dict[str, np.ndarray]:
-    """Per-keyframe arrays ``R, v, p, bg, ba`` holding the initial state at keyframe 0 (zeros elsewhere)."""
+    """Per-keyframe arrays ``R, v, p, bg, ba`` holding the initial state at keyframe 0 (NaN elsewhere)."""
     K = prep.kf.shape[0]
     st = prep.st
-    s = {"R": np.zeros((K, 3, 3)), "v": np.zeros((K, 3)), "p": np.zeros((K, 3)), "bg": np.zeros((K, 3))}
-    s["ba"] = np.zeros((K, 3))
+    s = {"R": np.full((K, 3, 3), np.nan), "v": np.full((K, 3), np.nan), "p": np.full((K, 3), np.nan)}
+    s.update(bg=np.full((K, 3), np.nan), ba=np.full((K, 3), np.nan))
     s["R"][0], s["v"][0], s["p"][0], s["bg"][0], s["ba"][0] = (st.R_wb, st.v_w_m_s, st.p_w_m, st.b_g_rad_s, st.b_a_m_s2)
     return s
 
@@ -1025,10 +1026,11 @@ def _segment_graph(
     k1: int,
     anchor: list | None,
     progress: bool = False,
+    net: np.ndarray | None = None,
 ):
     """Factors on keyframes ``k0 .. k1``: the priors (``anchor is None``) or ``anchor``, the IMU factors
-    preintegrated about the biases in ``s``, the network factors inside, the zero-velocity factors (from
-    ``k0 + 1`` with an anchor: ``k0``'s belongs to the chunk before)."""
+    preintegrated about the biases in ``s``, the network factors inside (or those of the mask ``net``),
+    the zero-velocity factors (from ``k0 + 1`` with an anchor: ``k0``'s belongs to the chunk before)."""
     gtsam = gb.gtsam
     graph = gtsam.NonlinearFactorGraph()
     for f in gb.prior_factors() if anchor is None else anchor:
@@ -1036,7 +1038,7 @@ def _segment_graph(
     for k in _progress(range(k0, k1), progress, k1 - k0, "imu factors"):
         for f in gb.imu_factors(k, gb.pim(k, gtsam.imuBias.ConstantBias(s["ba"][k], s["bg"][k]))):
             graph.add(f)
-    for m in np.nonzero((meas.i >= k0) & (meas.j <= k1))[0]:
+    for m in np.nonzero((meas.i >= k0) & (meas.j <= k1) if net is None else net)[0]:
         graph.add(gb.net_factor(meas, int(m)))
     for f in gb.zupt_factors(range(k0 if anchor is None else k0 + 1, k1 + 1)):
         graph.add(f)
@@ -1147,52 +1149,102 @@ def _run_batch(
 # ----------------------------------------------------------------------------------------------
 
 
+def _key_kind(key: int) -> str:
+    """``"x"``, ``"v"`` or ``"b"``: the symbol of a key."""
+    import gtsam
+
+    return chr(gtsam.Symbol(key).chr())
+
+
+def _tangent(lin, values, key: int) -> np.ndarray:
+    """The tangent of ``values`` at ``key`` about ``lin`` (gtsam's ``localCoordinates``)."""
+    kind = _key_kind(key)
+    if kind == "x":
+        return lin.atPose3(key).localCoordinates(values.atPose3(key))
+    if kind == "v":
+        return values.atVector(key) - lin.atVector(key)
+    return values.atConstantBias(key).vector() - lin.atConstantBias(key).vector()
+
+
 @dataclass
 class _Gaussian:
-    """A Gaussian factor ``|A d - r|^2`` on the tangents ``d = [X (rot, pos), V, B]`` of keyframe ``k``
-    about the linearisation point ``lin`` (gtsam Values)."""
+    """A Gaussian factor ``|A d - r|^2`` on the tangents ``d`` of ``keys`` (Pose3 ``[rot, pos]``,
+    velocities, biases ``[b_a, b_g]``) about the linearisation point ``lin`` (gtsam Values)."""
 
-    k: int
+    keys: list[int]
     A: np.ndarray
     r: np.ndarray
     lin: object
 
+    @property
+    def offsets(self) -> np.ndarray:
+        return np.cumsum([0] + [6 if _key_kind(k) != "v" else 3 for k in self.keys])
+
     def factor(self, gb: _GraphBuilder):
-        gtsam = gb.gtsam
-        A, unit = self.A, gtsam.noiseModel.Unit.Create(self.A.shape[0])
-        jf = gtsam.JacobianFactor(gb.X(self.k), A[:, :6], gb.V(self.k), A[:, 6:9], gb.B(self.k), A[:, 9:], self.r, unit)
-        return gtsam.LinearContainerFactor(jf, self.lin)
+        """As a factor: ``A d - r`` with Jacobian ``A`` at ``d = lin.localCoordinates(values)``, as gtsam's
+        ``LinearContainerFactor`` (whose linear factors the Python wrapper builds on at most 3 keys)."""
+        A, r, lin, keys, o = self.A, self.r, self.lin, list(self.keys), self.offsets
+        blocks = [A[:, o[n] : o[n + 1]] for n in range(len(keys))]
+
+        def error_func(this, values, H):
+            if H is not None:
+                for n, block in enumerate(blocks):
+                    H[n] = block
+            return A @ np.concatenate([_tangent(lin, values, key) for key in keys]) - r
+
+        return gb.gtsam.CustomFactor(gb.gtsam.noiseModel.Unit.Create(A.shape[0]), keys, error_func)
+
+    def _project_out(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(I - P) A``, ``(I - P) r`` with ``P`` the projector on ``range(A T)``: the directions ``T``
+        (columns in the tangent) marginalised out."""
+        U, sv, _ = np.linalg.svd(self.A @ T, full_matrices=False)
+        Q = U[:, sv > 1e-9 * np.linalg.norm(self.A, 2)]
+        return self.A - Q @ (Q.T @ self.A), self.r - Q @ (Q.T @ self.r)
 
     def position_free(self) -> _Gaussian:
-        """The position marginalised out: ``(I - P) A``, ``(I - P) r`` with ``P`` the projector on the
-        position columns' range (they become zero)."""
-        U, sv, _ = np.linalg.svd(self.A[:, 3:6], full_matrices=False)
-        Q = U[:, sv > 1e-9 * np.linalg.norm(self.A, 2)]
-        return _Gaussian(self.k, self.A - Q @ (Q.T @ self.A), self.r - Q @ (Q.T @ self.r), self.lin)
+        """The common translation of the poses marginalised out (``R_k^T t`` in each pose's position rows)."""
+        o = self.offsets
+        T = np.zeros((self.A.shape[1], 3))
+        for n, key in enumerate(self.keys):
+            if _key_kind(key) == "x":
+                T[o[n] + 3 : o[n] + 6] = self.lin.atPose3(key).rotation().matrix().T
+        return _Gaussian(self.keys, *self._project_out(T), self.lin)
 
-    def bias_g_sigma(self) -> float:
-        """The largest gyro-bias sigma without the position (B's tangent is ``[b_a, b_g]``)."""
-        q = np.r_[0:3, 6:15]
-        cov = np.linalg.inv(self.A[:, q].T @ self.A[:, q])
-        return float(math.sqrt(np.max(np.diag(cov)[9:12])))
+    def only(self, keys: list[int]) -> _Gaussian:
+        """The marginal on ``keys`` (the others' tangents marginalised out)."""
+        o = self.offsets
+        drop = [n for n, key in enumerate(self.keys) if key not in keys]
+        cols = np.concatenate([np.arange(o[n], o[n + 1]) for n in drop]) if drop else np.zeros(0, dtype=int)
+        T = np.zeros((self.A.shape[1], cols.shape[0]))
+        T[cols, np.arange(cols.shape[0])] = 1.0
+        A, r = self._project_out(T)
+        keep = np.setdiff1d(np.arange(self.A.shape[1]), cols)
+        return _Gaussian([k for k in self.keys if k in keys], A[:, keep], r, self.lin)
+
+    def bias_g_sigma(self, key: int) -> float:
+        """The largest gyro-bias sigma of bias ``key`` (inf where the gyro bias is not determined)."""
+        A = self.only([key]).A
+        lam, U = np.linalg.eigh(A.T @ A)
+        if not lam[0] > 1e-12 * max(lam[-1], 1e-300):
+            return math.inf
+        return float(math.sqrt(np.max(np.diag((U / lam) @ U.T)[3:6])))
 
 
-def _marginal_on(gb: _GraphBuilder, graph, result, k: int) -> _Gaussian:
-    """The Gaussian marginal of ``graph`` (linearised at ``result``) on ``X, V, B(k)``: multifrontal
-    Cholesky in a COLAMD order with the kept keys last (QR where Cholesky fails), then one factor
-    ``|R d - r|^2`` with ``R^T R = G``, ``R^T r = g`` from the marginal's information ``(G, g)`` (its
-    null space, e.g. a future's position and yaw, left out): the same Gaussian without its constant
-    error, so that the summed errors of the chunks stay those of their own factors."""
+def _marginal_on(gb: _GraphBuilder, graph, result, keys: list[int]) -> _Gaussian:
+    """The Gaussian marginal of ``graph`` (linearised at ``result``) on ``keys``: multifrontal Cholesky
+    in a COLAMD order with the kept keys last (QR where Cholesky fails), then one factor ``|R d - r|^2``
+    with ``R^T R = G``, ``R^T r = g`` from the marginal's information ``(G, g)`` (its null space, e.g.
+    a future's position and yaw, left out): the same Gaussian without its constant error, so that the
+    summed errors of the chunks stay those of their own factors."""
     gtsam = gb.gtsam
-    kept = (gb.X(k), gb.V(k), gb.B(k))
     lin_graph = graph.linearize(result)
     last, order = gtsam.KeyVector(), gtsam.Ordering()
-    for key in kept:
+    for key in keys:
         last.append(key)
         order.push_back(key)
     full = gtsam.Ordering.ColamdConstrainedLastGaussianFactorGraph(lin_graph, last)
     elim = gtsam.Ordering()
-    for n in range(full.size() - len(kept)):
+    for n in range(full.size() - len(keys)):
         elim.push_back(full.at(n))
     try:
         marginal = lin_graph.eliminatePartialMultifrontal(elim)[1]
@@ -1202,23 +1254,28 @@ def _marginal_on(gb: _GraphBuilder, graph, result, k: int) -> _Gaussian:
     lam, U = np.linalg.eigh(0.5 * (G + G.T))
     keep = lam > 1e-12 * max(lam[-1], 1e-300)
     lin = gtsam.Values()
-    lin.insert(kept[0], result.atPose3(kept[0]))
-    lin.insert(kept[1], result.atVector(kept[1]))
-    lin.insert(kept[2], result.atConstantBias(kept[2]))
+    for key in keys:
+        kind = _key_kind(key)
+        if kind == "x":
+            lin.insert(key, result.atPose3(key))
+        elif kind == "v":
+            lin.insert(key, result.atVector(key))
+        else:
+            lin.insert(key, result.atConstantBias(key))
     A = np.sqrt(lam[keep])[:, None] * U[:, keep].T
-    return _Gaussian(k, A, (U[:, keep].T @ g) / np.sqrt(lam[keep]), lin)
+    return _Gaussian(list(keys), A, (U[:, keep].T @ g) / np.sqrt(lam[keep]), lin)
 
 
 def _chunk_initial_values(
-    gb, prep, cfg, meas, s, a: int, b: int, prior: list | None, sigma_bg: float, warnings: list[str]
+    gb, prep, cfg, meas, s, a: int, b: int, anchor: list | None, sigma_bg: float, warnings: list[str]
 ) -> bool:
     """Initial values of keyframes ``a + 1 .. b`` from the solved state at ``a`` in ``s``: the single-pass
-    guess (:func:`_guess_segment`) if trusted (``sigma_bg``, of the priors or of ``prior``, over the
-    chunk), else chunked (:func:`_chunked_initial_values`, anchored by ``prior``); ``True`` when chunked."""
+    guess (:func:`_guess_segment`) if trusted (``sigma_bg``, of the priors or of the prior on ``a``, over
+    the chunk), else chunked (:func:`_chunked_initial_values`, anchored by ``anchor``); ``True`` when chunked."""
     if _init_needs_chunks(cfg, sigma_bg, float(prep.t_kf[b] - prep.t_kf[a])):
         start = {name: x[a].copy() for name, x in s.items()}
         try:
-            _chunked_initial_values(gb, prep, cfg, meas, s, a, b, prior)
+            _chunked_initial_values(gb, prep, cfg, meas, s, a, b, anchor)
             if all(np.all(np.isfinite(x[a : b + 1])) for x in s.values()):
                 return True
             raise RuntimeError("non-finite chunk solution")
@@ -1238,33 +1295,45 @@ class _ChunkFailed(Exception):
 
 
 class _Chunks:
-    """The chunks ``[a, b]`` of a chunked batch (consecutive, sharing their boundary keyframes), their
-    priors from the past (``prior[c]`` on ``a``, position-free) and from the future (``future[c]`` on
-    ``b``), the solution ``s`` and the fit summed over the final solves.
+    """The chunks ``[a, b]`` of a chunked batch (consecutive, sharing their boundary keyframes), the
+    solution ``s`` and the fit of the final solves.
 
-    The chunks' own factors do not change under a translation of all positions, so the position is
-    left out of the priors (it makes Cholesky fail: a weak absolute position under stiff IMU chains)
-    and pinned at ``a`` instead (:meth:`pin`); :meth:`stitch` then joins the chunks' positions. With
-    the only absolute position at keyframe 0, this is the same optimum."""
+    A network factor belongs to the chunk of its later keyframe ``j``; one that straddles a boundary
+    ``a`` brings the pose of its ``i < a`` into the chunk (``sep[c]``). Chunk c's prior from the past
+    (``prior[c]``) and the one of chunk c - 1 from the future (``future[c - 1]``) are Gaussians on
+    the separator: those poses and ``X, V, B(a)``. The chunks' own factors do not change under a
+    translation of all positions, so the translation is left out of the priors from the past (a weak
+    absolute position under stiff IMU chains makes Cholesky fail) and the position of ``X(a)`` is
+    pinned instead (:meth:`pin`); :meth:`stitch` joins the chunks' positions. With the only absolute
+    position at keyframe 0, this is the same optimum."""
 
-    def __init__(self, gb: _GraphBuilder, cfg: SmootherConfig, meas: _Measurements, counters: dict[str, int]):
-        self.gb, self.cfg, self.meas, self.counters = gb, cfg, meas, counters
+    def __init__(self, gb: _GraphBuilder, meas: _Measurements, counters: dict[str, int], progress: bool):
+        self.gb, self.cfg, self.meas, self.counters, self.progress = gb, gb.cfg, meas, counters, progress
         K = gb.prep.kf.shape[0]
-        L = max(1, int(round(cfg.batch_chunk_s / cfg.keyframe_dt_s)))
+        L = max(1, int(round(self.cfg.batch_chunk_s / self.cfg.keyframe_dt_s)))
         self.bounds = list(_chunk_ends(0, K - 1, L))
         n = len(self.bounds)
+        self.sep = [np.unique(meas.i[(meas.i < a) & (meas.j > a)]) for a, _ in self.bounds]
         self.prior: list[_Gaussian | None] = [None] * n
         self.future: list[_Gaussian | None] = [None] * n
-        self.p_start = np.zeros((n, 3))  # each chunk's own solution at its first keyframe
+        self.p_start = np.full((n, 3), np.nan)  # each chunk's own solution at its first keyframe
         self.s = _start_state(gb.prep)
-        self.status, self.iterations = "ok", 0
-        self.final_error = self.initial_error = 0.0
+        self.status, self.iterations, self.current = "ok", 0, 0
+        self.initial_error, self.final_errors = 0.0, np.zeros(n)
+        marg = self.cfg.marginals
+        self.p_sig = np.full((K, 3), np.nan) if marg else None
+        self.yaw_sig = np.full(K, np.nan) if marg else None
+
+    def separator(self, c: int) -> list[int]:
+        """The keys of chunk c's separator from the chunk before."""
+        gb, a = self.gb, self.bounds[c][0]
+        return [gb.X(int(i)) for i in self.sep[c]] + [gb.X(a), gb.V(a), gb.B(a)]
 
     def own(self, c: int):
-        """Chunk c's own factors (every factor of the whole graph is in one chunk, but the measurements
-        that straddle a boundary)."""
+        """Chunk c's own factors (each factor of the whole graph is in one chunk)."""
         a, b = self.bounds[c]
-        return _segment_graph(self.gb, self.meas, self.s, a, b, None if c == 0 else [])
+        net = self.meas.j <= b if c == 0 else (self.meas.j > a) & (self.meas.j <= b)
+        return _segment_graph(self.gb, self.meas, self.s, a, b, None if c == 0 else [], net=net)
 
     def pin(self, k: int):
         """Holds the position of ``X(k)`` at its value in ``s`` (1 mm), nothing else."""
@@ -1272,46 +1341,116 @@ class _Chunks:
         A = np.hstack([np.zeros((3, 3)), np.eye(3) / 1e-3])
         lin = gtsam.Values()
         lin.insert(gb.X(k), gtsam.Pose3(gtsam.Rot3(self.s["R"][k]), self.s["p"][k]))
-        return gtsam.LinearContainerFactor(
-            gtsam.JacobianFactor(gb.X(k), A, np.zeros(3), gtsam.noiseModel.Unit.Create(3)), lin
-        )
+        jf = gtsam.JacobianFactor(gb.X(k), A, np.zeros(3), gtsam.noiseModel.Unit.Create(3))
+        return gtsam.LinearContainerFactor(jf, lin)
 
-    def graph(self, c: int, own, future: bool = True):
+    def anchor(self, c: int) -> list | None:
+        """The prior on ``X, V, B(a)`` alone and the pin (for the chunked initial values)."""
+        prior = self.prior[c]
+        if prior is None:
+            return None
+        gb, a = self.gb, self.bounds[c][0]
+        return [prior.only([gb.X(a), gb.V(a), gb.B(a)]).factor(gb), self.pin(a)]
+
+    def graph(self, c: int, own, with_future: bool = True):
         """Chunk c's own factors with its priors (and the position pin at ``a`` after the first chunk)."""
         graph = self.gb.gtsam.NonlinearFactorGraph()
         graph.push_back(own)
-        prior, fut = self.prior[c], self.future[c] if future else None
+        prior, future = self.prior[c], self.future[c] if with_future else None
         if prior is not None:
             graph.add(prior.factor(self.gb))
             graph.add(self.pin(self.bounds[c][0]))
-        if fut is not None:
-            graph.add(fut.factor(self.gb))
+        if future is not None:
+            graph.add(future.factor(self.gb))
         return graph
 
-    def solve(self, c: int, own, initial: bool):
-        """LM on chunk c (:meth:`graph`); the solution into ``s``. Returns the graph and solution."""
+    def solve(self, c: int, initial: bool):
+        """LM on chunk c (:meth:`graph`); the solution into ``s``. Returns its own factors, the graph
+        and the solution."""
+        gb, s, own = self.gb, self.s, self.own(c)
         graph = self.graph(c, own)
         a, b = self.bounds[c]
-        ks = range(a, b + 1)
-        s = self.s
-        values = self.gb.values(ks, s["R"], s["p"], s["v"], s["bg"], s["ba"])
+        ks, sep = range(a, b + 1), [int(i) for i in self.sep[c]]
+        values = gb.values(ks, s["R"], s["p"], s["v"], s["bg"], s["ba"])
+        for i in sep:
+            values.insert(gb.X(i), gb.gtsam.Pose3(gb.gtsam.Rot3(s["R"][i]), s["p"][i]))
         if initial:
             self.initial_error += float(own.error(values))
-        result, _, _, iterations, status = _optimize(graph, values, self.gb.key_dims(ks), self.cfg, self.counters)
+        key_dims = gb.key_dims(ks) + [(gb.X(i), 6) for i in sep]
+        result, _, _, iterations, status = _optimize(graph, values, key_dims, self.cfg, self.counters)
         self.iterations += iterations
         if status not in ("ok", "max_iterations"):
             raise _ChunkFailed(status)
         if status == "max_iterations":
             self.status = status
-        self.gb.read(result, ks, s)
+        gb.read(result, ks, s)
+        for i in sep:
+            P = result.atPose3(gb.X(i))
+            s["R"][i], s["p"][i] = P.rotation().matrix(), P.translation()
         self.p_start[c] = s["p"][a]
-        return graph, result
+        self.final_errors[c] = float(own.error(result))
+        return own, graph, result
+
+    def forward(self, prep: _Prepared, warnings: list[str]) -> tuple[int, int, tuple]:
+        """Solve the chunks in order, each passing its marginal on the next separator on. Returns the
+        number of chunks with chunked initial values, of own factors, and the last chunk's solve."""
+        gb, n = self.gb, len(self.bounds)
+        n_init_chunked = n_factors = 0
+        sigma_bg = prep.bias_g0_sigma
+        for c in _progress(range(n), self.progress, n, "batch chunks, forward"):
+            self.current = c
+            a, b = self.bounds[c]
+            anchor = self.anchor(c)
+            n_init_chunked += _chunk_initial_values(
+                gb, prep, self.cfg, self.meas, self.s, a, b, anchor, sigma_bg, warnings
+            )
+            own, graph, result = self.solve(c, initial=True)
+            n_factors += int(own.size())
+            if c + 1 < n:
+                prior = _marginal_on(gb, graph, result, self.separator(c + 1))
+                sigma_bg = prior.bias_g_sigma(gb.B(b))
+                self.prior[c + 1] = prior.position_free()
+        return n_init_chunked, n_factors, (own, graph, result)
+
+    def backward(self, last: tuple) -> None:
+        """Re-solve the chunks from the last but one to the first, each with the marginal of the chunks
+        after (their own factors, from their final solves), then the last chunk again with a prior from
+        the final solve before it; the marginals; the positions stitched."""
+        gb, n = self.gb, len(self.bounds)
+        after, refreshed = last, None
+        for c in _progress(range(n - 2, -1, -1), self.progress, n - 1, "batch chunks, backward"):
+            self.current = c
+            fut = self.future[c + 1]
+            future = gtsam_graph(gb, after[0], None if fut is None else fut.factor(gb))
+            self.future[c] = _marginal_on(gb, future, after[2], self.separator(c + 1))  # no position information
+            after = self.solve(c, initial=False)
+            self.marginals(c, after[1], after[2])
+            if c == n - 2:
+                past = self.graph(c, after[0], with_future=False)
+                refreshed = _marginal_on(gb, past, after[2], self.separator(c + 1)).position_free()
+        if refreshed is not None:
+            self.current = n - 1
+            self.prior[n - 1] = refreshed
+            last = self.solve(n - 1, initial=False)
+        self.marginals(n - 1, last[1], last[2])
+        self.stitch()
+
+    def marginals(self, c: int, graph, result) -> None:
+        """With ``marginals``: the sigmas of chunk c's queried keyframes from its final graph."""
+        if self.p_sig is None or self.yaw_sig is None:
+            return
+        a, b = self.bounds[c]
+        every, K = self.cfg.marginals_every, self.gb.prep.kf.shape[0]
+        ks = range(a + (-a) % every, b if b < K - 1 else K, every)
+        suffix = _batch_marginals(self.gb, graph, result, ks, self.p_sig, self.yaw_sig)
+        self.status += suffix if suffix not in self.status else ""
 
     def stitch(self) -> None:
         """Shift each chunk's positions (after its first keyframe) to meet the chunk before at its first."""
         for c in range(1, len(self.bounds)):
             a, b = self.bounds[c]
-            self.s["p"][a + 1 : b + 1] += self.s["p"][a] - self.p_start[c]
+            if np.all(np.isfinite(self.p_start[c])):
+                self.s["p"][a + 1 : b + 1] += self.s["p"][a] - self.p_start[c]
 
 
 def _run_chunked(
@@ -1325,64 +1464,41 @@ def _run_chunked(
 ) -> SmootherResult:
     """Batch over consecutive chunks of ``batch_chunk_s`` (:func:`_chunk_ends`) at a cost and memory
     linear in the length: a forward pass solves each chunk with the marginal of the ones before on its
-    first keyframe (a filter over chunks), a backward pass re-solves each with the marginal of the ones
-    after on its last keyframe too (exact for a linear-Gaussian graph; here the forward solutions are
-    the linearisation points of the past); :class:`_Chunks`. ``initial_error`` / ``final_error``: the
-    chunks' own factors at the forward initial values / the solution, summed; ``iterations``: of every
-    solve; ``factors``: the chunks' own; marginals: of each chunk's final graph (positions relative to
-    its first keyframe). A failed solve stops (the rest as solved so far or guessed; status
-    ``optimizer_failed: at T s: ...``)."""
+    separator (a filter over chunks), a backward pass re-solves each with the marginal of the ones
+    after on its last separator too (exact for a linear-Gaussian graph; the past's marginals are
+    linearised at the forward solutions, but the last chunk's, refreshed); :class:`_Chunks`.
+    ``initial_error`` / ``final_error``: the chunks' own factors at the forward initial values / the
+    solution, summed; ``iterations``: of every solve; ``factors``: the chunks' own; marginals: of each
+    chunk's final graph (positions relative to its first keyframe). A failed solve stops (the rest as
+    solved so far or guessed; status ``optimizer_failed: at T s: ...``)."""
     gb = _GraphBuilder(prep, cfg)
     K = prep.kf.shape[0]
     timings, counters, warnings = dict(timings), dict(counters), []
-    ch = _Chunks(gb, cfg, meas, counters)
-    n, s = len(ch.bounds), ch.s
-    p_sig, yaw_sig = (np.full((K, 3), np.nan), np.full(K, np.nan)) if cfg.marginals else (None, None)
-    n_init_chunked = n_factors = 0
+    ch = _Chunks(gb, meas, counters, progress)
+    s, n_init_chunked, n_factors = ch.s, 0, 0
     t0 = time.perf_counter()
-    c = 0
     try:
-        sigma_bg = prep.bias_g0_sigma
-        for c in _progress(range(n), progress, n, "batch chunks, forward"):
-            a, b = ch.bounds[c]
-            anchor = None if ch.prior[c] is None else [ch.prior[c].factor(gb), ch.pin(a)]
-            n_init_chunked += _chunk_initial_values(gb, prep, cfg, meas, s, a, b, anchor, sigma_bg, warnings)
-            own = ch.own(c)
-            graph, result = ch.solve(c, own, initial=True)
-            n_factors += int(own.size())
-            if c + 1 < n:
-                ch.prior[c + 1] = prior = _marginal_on(gb, graph, result, b).position_free()
-                sigma_bg = prior.bias_g_sigma()
-        for c in _progress(range(n - 1, -1, -1), progress, n, "batch chunks, backward"):
-            a, b = ch.bounds[c]
-            if c < n - 1:
-                own = ch.own(c)
-                graph, result = ch.solve(c, own, initial=False)
-            if c > 0:
-                future = gtsam_graph(gb, own, None if ch.future[c] is None else ch.future[c].factor(gb))
-                ch.future[c - 1] = _marginal_on(gb, future, result, a)  # no position information
-            ch.final_error += float(own.error(result))
-            if p_sig is not None and yaw_sig is not None:
-                ks = range(a + (-a) % cfg.marginals_every, b if b < K - 1 else K, cfg.marginals_every)
-                suffix = _batch_marginals(gb, graph, result, ks, p_sig, yaw_sig)
-                ch.status += suffix if suffix not in ch.status else ""
-        ch.stitch()
+        n_init_chunked, n_factors, last = ch.forward(prep, warnings)
+        ch.backward(last)
     except (_ChunkFailed, RuntimeError, np.linalg.LinAlgError) as exc:
-        where = f"optimizer_failed: at {prep.t_kf[ch.bounds[c][0]]:.1f} s: "
+        where = f"optimizer_failed: at {prep.t_kf[ch.bounds[ch.current][0]]:.1f} s: "
         if isinstance(exc, _ChunkFailed):
             ch.status = str(exc).replace("optimizer_failed: ", where, 1)
         else:
             ch.status = f"{where}{exc.__class__.__name__}: {_first_line(exc)}"
-        ch.final_error = float("nan")
+        ch.final_errors[:] = np.nan
+        ch.stitch()
         if not np.all(np.isfinite(s["p"])):
             first = int(np.argmax(~np.all(np.isfinite(s["p"]), axis=1)))
             _guess_segment(prep, meas, s, max(first - 1, 0), K - 1)
     timings["optimize_s"] = time.perf_counter() - t0
     counters.update(imu_factors=int(np.sum(prep.interval_kind != 2)), net_factors=int(meas.z.shape[0]))
-    counters.update(factors=n_factors, variables=3 * K, batch_chunks=n, init_chunked=int(n_init_chunked > 0))
-    fit = {"status": ch.status, "counters": counters, "final_error": ch.final_error}
+    counters.update(
+        factors=n_factors, variables=3 * K, batch_chunks=len(ch.bounds), init_chunked=int(n_init_chunked > 0)
+    )
+    fit = {"status": ch.status, "counters": counters, "final_error": float(np.sum(ch.final_errors))}
     fit.update(initial_error=ch.initial_error, iterations=ch.iterations, timings=timings)
-    return _batch_result(prep, init, s, fit, p_sig, yaw_sig, warnings)
+    return _batch_result(prep, init, s, fit, ch.p_sig, ch.yaw_sig, warnings)
 
 
 def gtsam_graph(gb: _GraphBuilder, graph, *factors):

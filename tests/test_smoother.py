@@ -603,6 +603,67 @@ def _trim(seq, duration_s):
     )
 
 
+# ------------------------------------------------------------------ chunked batch (long sequences)
+
+
+def test_chunk_settings_are_checked(batch_result):
+    with pytest.raises(LioError, match="batch_chunk_s"):
+        SmootherConfig(batch_chunk_s=0.5)
+    with pytest.raises(LioError, match="batch_chunk_after_s"):
+        from_dict(SmootherConfig, {"batch_chunk_after_s": -1.0}, where="smoother")
+    assert SmootherConfig(batch_chunk_after_s=0.0).batch_chunk_after_s == 0.0  # 0 = always one graph
+    assert batch_result.counters["batch_chunks"] == 1  # 60 s < batch_chunk_after_s: the single graph
+
+
+def test_chunked_batch_reaches_the_single_graph_optimum(walk, batch_result):
+    """Three 20-s chunks joined by their marginals (forward and backward) hold every factor of the single
+    graph once and reach its optimum."""
+    seq, _ = walk
+    cfg = SmootherConfig(marginals=True, batch_chunk_after_s=30.0, batch_chunk_s=20.0)
+    r = run_smoother(seq, _oracle(seq), cfg, mode="batch")
+    assert r.status == "ok" and r.mode == "batch" and r.counters["batch_chunks"] == 3
+    assert r.counters["factors"] == batch_result.counters["factors"]
+    assert r.final_error == pytest.approx(batch_result.final_error, rel=1e-4)
+    assert np.max(np.linalg.norm(r.p_w_m - batch_result.p_w_m, axis=1)) < 0.03
+    assert np.max(np.abs(r.v_w_m_s - batch_result.v_w_m_s)) < 0.005
+    assert np.max(np.abs(r.b_g - batch_result.b_g)) < 1e-5
+    assert _ate(r, seq) == pytest.approx(_ate(batch_result, seq), rel=0.02)
+    q = slice(None, None, cfg.marginals_every)
+    assert np.all(np.isfinite(r.p_sigma_m[q])) and np.all(np.isfinite(r.yaw_sigma_rad[q]))
+    np.testing.assert_allclose(r.yaw_sigma_rad[q], batch_result.yaw_sigma_rad[q], rtol=0.01)
+
+
+def test_chunked_batch_failure_is_a_status(walk, monkeypatch):
+    import filter.smoother as smoother_mod
+
+    seq, _ = walk
+    real, calls = smoother_mod._levenberg_marquardt, []
+
+    def second_fails(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise RuntimeError("Indeterminant linear system")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(smoother_mod, "_levenberg_marquardt", second_fails)
+    cfg = SmootherConfig(batch_chunk_after_s=30.0, batch_chunk_s=20.0)
+    r = run_smoother(seq, _oracle(seq), cfg, mode="batch")
+    assert r.status.startswith("optimizer_failed: at 2") and "Indeterminant" in r.status and not r.ok
+    assert np.all(np.isfinite(r.p_w_m))  # the first chunk's solution, then the initial guess
+
+
+def test_chunked_batch_on_a_3_minute_walk_is_the_single_graph():
+    """Three 60-s chunks against the single graph on a 3-minute walk: the same optimum, the ATE within 5 %."""
+    seq, _ = simulate_sequence_with_truth("long", 180.0, 8, "phone")
+    full = run_smoother(seq, _oracle(seq), SmootherConfig(), mode="batch")
+    r = run_smoother(seq, _oracle(seq), SmootherConfig(batch_chunk_after_s=90.0, batch_chunk_s=60.0), mode="batch")
+    assert full.counters["batch_chunks"] == 1 and r.counters["batch_chunks"] == 3
+    assert full.status == "ok" and r.status == "ok"
+    assert r.final_error == pytest.approx(full.final_error, rel=1e-3)
+    assert np.max(np.linalg.norm(r.p_w_m - full.p_w_m, axis=1)) < 0.1
+    assert _ate(r, seq) == pytest.approx(_ate(full, seq), rel=0.05)
+
+
 # ------------------------------------------------------------------ slow
 
 
