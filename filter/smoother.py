@@ -74,8 +74,20 @@ own optimiser copies its Values into every Python CustomFactor call). Fixed-lag:
 covariances that are not positive definite are skipped and counted; a failing source or optimiser
 gives a ``status`` string, never a crash.
 
+**Long sequences** (batch, past ``batch_chunk_after_s``; :func:`_run_chunked`). One graph costs
+more than its length (an LM step's COLAMD + Cholesky solve grows ~K^1.3, and a long guess needs the
+chunked initialisation) and holds every factor in memory. Instead: chunks of ``batch_chunk_s``; a
+network factor belongs to the chunk of its later keyframe. Forward, each chunk is solved with the
+Gaussian marginal of the chunks before on its separator (``X, V, B`` of its first keyframe and the
+poses the straddling measurements start at; the common translation left out and the first position
+pinned, since a weak absolute position under stiff IMU chains defeats Cholesky); backward, each is
+solved again with the marginal of the chunks after too, and the last again with the past's marginal
+at the final solution. For a linear-Gaussian graph this is the single graph's optimum; here the
+summed error matches it to ~1e-5 and the positions to centimetres (``tests/test_smoother.py``).
+
 **Cost** (``tools/bench_smoother.py``, 2 shared CPU cores): batch ~80-150x real time with the
-single-pass guess, the chunked initialisation about as much again; fixed-lag ~8-12x real time
+single-pass guess, the chunked initialisation about as much again; in chunks about twice the
+single graph's cost per minute of a 5-minute sequence, at any length; fixed-lag ~8-12x real time
 (~10 ms per keyframe). Marginals (``marginals=True``) factor the information matrix once
 (``gtsam.Marginals``) and query every ``marginals_every``-th keyframe; in fixed-lag mode they are
 the causal marginals of the newest keyframe (~+60 % run time).
@@ -87,7 +99,7 @@ import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -1174,7 +1186,7 @@ class _Gaussian:
     keys: list[int]
     A: np.ndarray
     r: np.ndarray
-    lin: object
+    lin: Any  # gtsam.Values
 
     @property
     def offsets(self) -> np.ndarray:
@@ -1221,13 +1233,15 @@ class _Gaussian:
         keep = np.setdiff1d(np.arange(self.A.shape[1]), cols)
         return _Gaussian([k for k in self.keys if k in keys], A[:, keep], r, self.lin)
 
-    def bias_g_sigma(self, key: int) -> float:
-        """The largest gyro-bias sigma of bias ``key`` (inf where the gyro bias is not determined)."""
+    def tilt_bias_g_sigma(self, key: int, up_b: np.ndarray) -> float:
+        """The largest sigma of bias ``key``'s gyro part across the body-frame up ``up_b``: the part that
+        tilts a guess (inf where the gyro bias is not determined)."""
         A = self.only([key]).A
         lam, U = np.linalg.eigh(A.T @ A)
         if not lam[0] > 1e-12 * max(lam[-1], 1e-300):
             return math.inf
-        return float(math.sqrt(np.max(np.diag((U / lam) @ U.T)[3:6])))
+        P = np.eye(3) - np.outer(up_b, up_b)
+        return float(math.sqrt(max(np.linalg.eigvalsh(P @ ((U / lam) @ U.T)[3:6, 3:6] @ P)[-1], 0.0)))
 
 
 def _marginal_on(gb: _GraphBuilder, graph, result, keys: list[int]) -> _Gaussian:
@@ -1270,8 +1284,10 @@ def _chunk_initial_values(
     gb, prep, cfg, meas, s, a: int, b: int, anchor: list | None, sigma_bg: float, warnings: list[str]
 ) -> bool:
     """Initial values of keyframes ``a + 1 .. b`` from the solved state at ``a`` in ``s``: the single-pass
-    guess (:func:`_guess_segment`) if trusted (``sigma_bg``, of the priors or of the prior on ``a``, over
-    the chunk), else chunked (:func:`_chunked_initial_values`, anchored by ``anchor``); ``True`` when chunked."""
+    guess (:func:`_guess_segment`) if trusted (``sigma_bg`` over the chunk: the priors' gyro-bias sigma,
+    or the tilting part of the past's, since a yaw drift of the guess also turns the measured velocities
+    it integrates), else chunked (:func:`_chunked_initial_values`, anchored by ``anchor``); ``True`` when
+    chunked."""
     if _init_needs_chunks(cfg, sigma_bg, float(prep.t_kf[b] - prep.t_kf[a])):
         start = {name: x[a].copy() for name, x in s.items()}
         try:
@@ -1306,6 +1322,8 @@ class _Chunks:
     absolute position under stiff IMU chains makes Cholesky fail) and the position of ``X(a)`` is
     pinned instead (:meth:`pin`); :meth:`stitch` joins the chunks' positions. With the only absolute
     position at keyframe 0, this is the same optimum."""
+
+    FORWARD_ITERATIONS = 2
 
     def __init__(self, gb: _GraphBuilder, meas: _Measurements, counters: dict[str, int], progress: bool):
         self.gb, self.cfg, self.meas, self.counters, self.progress = gb, gb.cfg, meas, counters, progress
@@ -1366,7 +1384,8 @@ class _Chunks:
 
     def solve(self, c: int, initial: bool):
         """LM on chunk c (:meth:`graph`); the solution into ``s``. Returns its own factors, the graph
-        and the solution."""
+        and the solution. The forward solves that are solved again (all, with more than one chunk) stop
+        after ``FORWARD_ITERATIONS``: they give linearisation points and starts."""
         gb, s, own = self.gb, self.s, self.own(c)
         graph = self.graph(c, own)
         a, b = self.bounds[c]
@@ -1377,11 +1396,13 @@ class _Chunks:
         if initial:
             self.initial_error += float(own.error(values))
         key_dims = gb.key_dims(ks) + [(gb.X(i), 6) for i in sep]
-        result, _, _, iterations, status = _optimize(graph, values, key_dims, self.cfg, self.counters)
+        again = initial and len(self.bounds) > 1
+        cfg = dataclasses.replace(self.cfg, max_iterations=self.FORWARD_ITERATIONS) if again else self.cfg
+        result, _, _, iterations, status = _optimize(graph, values, key_dims, cfg, self.counters)
         self.iterations += iterations
         if status not in ("ok", "max_iterations"):
             raise _ChunkFailed(status)
-        if status == "max_iterations":
+        if status == "max_iterations" and not again:
             self.status = status
         gb.read(result, ks, s)
         for i in sep:
@@ -1408,7 +1429,7 @@ class _Chunks:
             n_factors += int(own.size())
             if c + 1 < n:
                 prior = _marginal_on(gb, graph, result, self.separator(c + 1))
-                sigma_bg = prior.bias_g_sigma(gb.B(b))
+                sigma_bg = prior.tilt_bias_g_sigma(gb.B(b), self.s["R"][b][2])
                 self.prior[c + 1] = prior.position_free()
         return n_init_chunked, n_factors, (own, graph, result)
 
@@ -1421,7 +1442,7 @@ class _Chunks:
         for c in _progress(range(n - 2, -1, -1), self.progress, n - 1, "batch chunks, backward"):
             self.current = c
             fut = self.future[c + 1]
-            future = gtsam_graph(gb, after[0], None if fut is None else fut.factor(gb))
+            future = _with_factors(gb, after[0], None if fut is None else fut.factor(gb))
             self.future[c] = _marginal_on(gb, future, after[2], self.separator(c + 1))  # no position information
             after = self.solve(c, initial=False)
             self.marginals(c, after[1], after[2])
@@ -1473,7 +1494,8 @@ def _run_chunked(
     solved so far or guessed; status ``optimizer_failed: at T s: ...``)."""
     gb = _GraphBuilder(prep, cfg)
     K = prep.kf.shape[0]
-    timings, counters, warnings = dict(timings), dict(counters), []
+    timings, counters = dict(timings), dict(counters)
+    warnings: list[str] = []
     ch = _Chunks(gb, meas, counters, progress)
     s, n_init_chunked, n_factors = ch.s, 0, 0
     t0 = time.perf_counter()
@@ -1501,7 +1523,7 @@ def _run_chunked(
     return _batch_result(prep, init, s, fit, ch.p_sig, ch.yaw_sig, warnings)
 
 
-def gtsam_graph(gb: _GraphBuilder, graph, *factors):
+def _with_factors(gb: _GraphBuilder, graph, *factors):
     """``graph`` and the ``factors`` that are not ``None``, as a new graph."""
     out = gb.gtsam.NonlinearFactorGraph()
     out.push_back(graph)
