@@ -1323,7 +1323,7 @@ class _Chunks:
     pinned instead (:meth:`pin`); :meth:`stitch` joins the chunks' positions. With the only absolute
     position at keyframe 0, this is the same optimum."""
 
-    FORWARD_ITERATIONS = 2
+    FORWARD_RELATIVE_TOL = 1e-3
 
     def __init__(self, gb: _GraphBuilder, meas: _Measurements, counters: dict[str, int], progress: bool):
         self.gb, self.cfg, self.meas, self.counters, self.progress = gb, gb.cfg, meas, counters, progress
@@ -1384,8 +1384,8 @@ class _Chunks:
 
     def solve(self, c: int, initial: bool):
         """LM on chunk c (:meth:`graph`); the solution into ``s``. Returns its own factors, the graph
-        and the solution. The forward solves that are solved again (all, with more than one chunk) stop
-        after ``FORWARD_ITERATIONS``: they give linearisation points and starts."""
+        and the solution. The forward solves that are solved again (all but the last chunk's) stop at a
+        relative error decrease of ``FORWARD_RELATIVE_TOL``: they give linearisation points and starts."""
         gb, s, own = self.gb, self.s, self.own(c)
         graph = self.graph(c, own)
         a, b = self.bounds[c]
@@ -1396,19 +1396,17 @@ class _Chunks:
         if initial:
             self.initial_error += float(own.error(values))
         key_dims = gb.key_dims(ks) + [(gb.X(i), 6) for i in sep]
-        again = initial and len(self.bounds) > 1
-        cfg = dataclasses.replace(self.cfg, max_iterations=self.FORWARD_ITERATIONS) if again else self.cfg
+        again = initial and c < len(self.bounds) - 1
+        tol = max(self.cfg.relative_error_tol, self.FORWARD_RELATIVE_TOL)
+        cfg = dataclasses.replace(self.cfg, relative_error_tol=tol) if again else self.cfg
         result, _, _, iterations, status = _optimize(graph, values, key_dims, cfg, self.counters)
         self.iterations += iterations
         if status not in ("ok", "max_iterations"):
             raise _ChunkFailed(status)
         if status == "max_iterations" and not again:
             self.status = status
-        gb.read(result, ks, s)
-        for i in sep:
-            P = result.atPose3(gb.X(i))
-            s["R"][i], s["p"][i] = P.rotation().matrix(), P.translation()
-        self.p_start[c] = s["p"][a]
+        gb.read(result, ks if c == 0 else range(a + 1, b + 1), s)  # the separator is the chunk before's
+        self.p_start[c] = result.atPose3(gb.X(a)).translation()
         self.final_errors[c] = float(own.error(result))
         return own, graph, result
 
