@@ -83,11 +83,13 @@ poses the straddling measurements start at; the common translation left out and 
 pinned, since a weak absolute position under stiff IMU chains defeats Cholesky); backward, each is
 solved again with the marginal of the chunks after too, and the last again with the past's marginal
 at the final solution. For a linear-Gaussian graph this is the single graph's optimum; here the
-summed error matches it to ~1e-5 and the positions to centimetres (``tests/test_smoother.py``).
+summed error matches it to ~1e-4 (``tests/test_smoother.py``); positions agree to centimetres on
+minutes, to the flat directions of the cost (metres) over half an hour.
 
 **Cost** (``tools/bench_smoother.py``, 2 shared CPU cores): batch ~80-150x real time with the
-single-pass guess, the chunked initialisation about as much again; in chunks about twice the
-single graph's cost per minute of a 5-minute sequence, at any length; fixed-lag ~8-12x real time
+single-pass guess, the chunked initialisation about as much again; in chunks ~1.3-3.5 s per recorded
+minute on 30-minute and 2-hour walks (0.5 s for one 5-minute graph; more LM steps on the harder
+stretches, each chunk solved twice), memory bounded by a chunk; fixed-lag ~8-12x real time
 (~10 ms per keyframe). Marginals (``marginals=True``) factor the information matrix once
 (``gtsam.Marginals``) and query every ``marginals_every``-th keyframe; in fixed-lag mode they are
 the causal marginals of the newest keyframe (~+60 % run time).
