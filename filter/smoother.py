@@ -74,8 +74,22 @@ own optimiser copies its Values into every Python CustomFactor call). Fixed-lag:
 covariances that are not positive definite are skipped and counted; a failing source or optimiser
 gives a ``status`` string, never a crash.
 
+**Long sequences** (batch, past ``batch_chunk_after_s``; :func:`_run_chunked`). One graph costs
+more than its length (an LM step's COLAMD + Cholesky solve grows ~K^1.3, and a long guess needs the
+chunked initialisation) and holds every factor in memory. Instead: chunks of ``batch_chunk_s``; a
+network factor belongs to the chunk of its later keyframe. Forward, each chunk is solved with the
+Gaussian marginal of the chunks before on its separator (``X, V, B`` of its first keyframe and the
+poses the straddling measurements start at; the common translation left out and the first position
+pinned, since a weak absolute position under stiff IMU chains defeats Cholesky); backward, each is
+solved again with the marginal of the chunks after too, and the last again with the past's marginal
+at the final solution. For a linear-Gaussian graph this is the single graph's optimum; here the
+summed error matches it to ~1e-4 (``tests/test_smoother.py``); positions agree to centimetres on
+minutes, to the flat directions of the cost (metres) over half an hour.
+
 **Cost** (``tools/bench_smoother.py``, 2 shared CPU cores): batch ~80-150x real time with the
-single-pass guess, the chunked initialisation about as much again; fixed-lag ~8-12x real time
+single-pass guess, the chunked initialisation about as much again; in chunks ~1.3-3.5 s per recorded
+minute on 30-minute and 2-hour walks (0.5 s for one 5-minute graph; more LM steps on the harder
+stretches, each chunk solved twice), memory bounded by a chunk; fixed-lag ~8-12x real time
 (~10 ms per keyframe). Marginals (``marginals=True``) factor the information matrix once
 (``gtsam.Marginals``) and query every ``marginals_every``-th keyframe; in fixed-lag mode they are
 the causal marginals of the newest keyframe (~+60 % run time).
@@ -87,7 +101,7 @@ import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -194,6 +208,11 @@ class SmootherConfig:
     sequence duration, is below this (a rest-calibrated gyro). 0: always chunked."""
     init_chunk_iterations: PositiveInt = 4
     """LM iterations per initialisation chunk."""
+    batch_chunk_after_s: NonNegativeFloat = 600.0
+    """Batch: a sequence longer than this is solved in chunks, at a cost and memory linear in its length
+    (:func:`_run_chunked`); 0: always one graph."""
+    batch_chunk_s: PositiveFloat = 300.0
+    """... of this length (the last one up to 1.5x)."""
     zupt: ZuptConfig = field(default_factory=ZuptConfig)
     """Zero-velocity factors at stance keyframes (:mod:`filter.zupt`; the EKF's section and keys)."""
     health: HealthConfig = field(default_factory=HealthConfig)
@@ -221,6 +240,14 @@ class SmootherConfig:
                 field="init_chunk_s",
             )
 
+        for name in ("batch_chunk_s",):
+            if getattr(self, name) < self.window_s + self.keyframe_dt_s - 1e-9:
+                raise LioError(
+                    f"must be >= window_s + one keyframe ({self.window_s + self.keyframe_dt_s:g} s), "
+                    f"got {getattr(self, name)}",
+                    field=name,
+                )
+
     @property
     def rest_detection(self) -> RestDetection:
         return self.init.rest_detection(self.imu.gravity_m_s2)
@@ -247,9 +274,10 @@ class SmootherResult:
     causal estimate of each keyframe right after it was added. ``p_lagged_w_m`` / ``q_lagged_wb_xyzw``
     (fixed-lag only): each keyframe's estimate just before it left the window (smoothed over
     ``lag_s``). ``p_sigma_m`` (K, 3, world axes) and ``yaw_sigma_rad`` (K,) with ``marginals``,
-    NaN where not queried. ``status`` is ``"ok"``, ``"max_iterations"``, ``"optimizer_failed: ..."``
-    or ``"source_error: ..."`` (then the graph holds no network factors). ``final_error`` /
-    ``initial_error``: gtsam's ``0.5 * sum(whitened residual^2)`` of the whole graph (batch) or of the
+    NaN where not queried (a chunked batch: positions relative to each chunk's first keyframe).
+    ``status`` is ``"ok"``, ``"max_iterations"``, ``"optimizer_failed: ..."`` or ``"source_error:
+    ..."`` (then the graph holds no network factors). ``final_error`` / ``initial_error``: gtsam's
+    ``0.5 * sum(whitened residual^2)`` of the whole graph (batch; chunked: summed over the chunks) or of the
     factors left in the final window, marginal factors included (fixed-lag; no initial error).
     ``counters``: keyframes, factors, variables, net/IMU factors, measurements requested / used /
     non-finite / with a bad covariance / skipped for a gap, the IMU front end's counters, bad IMU
@@ -846,21 +874,9 @@ def _solve_chunk(
     anchor: list | None,
     sub: SmootherConfig,
 ):
-    """A few LM iterations on chunk ``[k0, k1]``: its IMU factors, the network factors inside it and the
-    priors (``anchor is None``) or the previous chunk's marginal; the solution goes into ``s``."""
-    gtsam = gb.gtsam
-    graph = gtsam.NonlinearFactorGraph()
-    for f in gb.prior_factors() if anchor is None else anchor:
-        graph.add(f)
-    b0 = gtsam.imuBias.ConstantBias(s["ba"][k0], s["bg"][k0])
-    for k in range(k0, k1):
-        for f in gb.imu_factors(k, gb.pim(k, b0)):
-            graph.add(f)
-    for m in np.nonzero((meas.i >= k0) & (meas.j <= k1))[0]:
-        graph.add(gb.net_factor(meas, int(m)))
+    """A few LM iterations on chunk ``[k0, k1]`` (:func:`_segment_graph`); the solution goes into ``s``."""
+    graph = _segment_graph(gb, meas, s, k0, k1, anchor)
     ks = range(k0, k1 + 1)
-    for f in gb.zupt_factors(ks if anchor is None else range(k0 + 1, k1 + 1)):
-        graph.add(f)
     result = _levenberg_marquardt(graph, gb.values(ks, s["R"], s["p"], s["v"], s["bg"], s["ba"]), gb.key_dims(ks), sub)[
         0
     ]
@@ -868,37 +884,62 @@ def _solve_chunk(
     return graph, result
 
 
-def _chunked_initial_values(gb: _GraphBuilder, prep: _Prepared, cfg: SmootherConfig, meas: _Measurements):
+def _chunk_ends(k_start: int, k_end: int, L: int):
+    """Consecutive chunks ``(k0, k1)`` of ``L`` keyframe intervals over ``[k_start, k_end]``; a last
+    chunk shorter than ``L / 2`` is merged into the one before."""
+    k0 = k_start
+    while k0 < k_end:
+        k1 = min(k_end, k0 + L)
+        if k_end - k1 < L // 2:
+            k1 = k_end
+        yield k0, k1
+        k0 = k1
+
+
+def _start_state(prep: _Prepared) -> dict[str, np.ndarray]:
+    """Per-keyframe arrays ``R, v, p, bg, ba`` holding the initial state at keyframe 0 (NaN elsewhere)."""
+    K = prep.kf.shape[0]
+    st = prep.st
+    s = {"R": np.full((K, 3, 3), np.nan), "v": np.full((K, 3), np.nan), "p": np.full((K, 3), np.nan)}
+    s.update(bg=np.full((K, 3), np.nan), ba=np.full((K, 3), np.nan))
+    s["R"][0], s["v"][0], s["p"][0], s["bg"][0], s["ba"][0] = (st.R_wb, st.v_w_m_s, st.p_w_m, st.b_g_rad_s, st.b_a_m_s2)
+    return s
+
+
+def _chunked_initial_values(
+    gb: _GraphBuilder,
+    prep: _Prepared,
+    cfg: SmootherConfig,
+    meas: _Measurements,
+    s: dict[str, np.ndarray] | None = None,
+    k_start: int = 0,
+    k_end: int | None = None,
+    anchor: list | None = None,
+):
     """Batch initial values solved chunk by chunk, ``(R, v, p, b_g, b_a)`` per keyframe.
 
     Chunk ``[k0, k1]`` (``init_chunk_s``; no short last chunk) starts from the solved state at ``k0``
     (:func:`_guess_segment`), then :func:`_solve_chunk`; its marginal on ``X, V, B(k1)`` anchors the
     next chunk (a sliding-window filter; measurements straddling a boundary are left out here only).
+    Over the whole sequence from the initial state and its priors, or (``s``, a batch chunk) over
+    ``[k_start, k_end]`` from ``s`` at ``k_start`` anchored by ``anchor``.
     """
-    K = prep.kf.shape[0]
-    st = prep.st
-    s = {
-        "R": np.zeros((K, 3, 3)),
-        "v": np.zeros((K, 3)),
-        "p": np.zeros((K, 3)),
-        "bg": np.zeros((K, 3)),
-        "ba": np.zeros((K, 3)),
-    }
-    s["R"][0], s["v"][0], s["p"][0], s["bg"][0], s["ba"][0] = (st.R_wb, st.v_w_m_s, st.p_w_m, st.b_g_rad_s, st.b_a_m_s2)
+    s = _start_state(prep) if s is None else s
+    k_end = prep.kf.shape[0] - 1 if k_end is None else k_end
     L = max(1, int(round(cfg.init_chunk_s / cfg.keyframe_dt_s)))
     sub = dataclasses.replace(cfg, max_iterations=int(cfg.init_chunk_iterations))
-    anchor = None
-    k0 = 0
-    while k0 < K - 1:
-        k1 = min(K - 1, k0 + L)
-        if K - 1 - k1 < L // 2:
-            k1 = K - 1
+    for k0, k1 in _chunk_ends(k_start, k_end, L):
         _guess_segment(prep, meas, s, k0, k1)
         graph, result = _solve_chunk(gb, meas, s, k0, k1, anchor, sub)
-        if k1 < K - 1:
+        if k1 < k_end:
             anchor = _chunk_marginal(gb, graph, result, k0, k1)
-        k0 = k1
     return s["R"], s["v"], s["p"], s["bg"], s["ba"]
+
+
+def _init_needs_chunks(cfg: SmootherConfig, bias_g_sigma: float, duration_s: float) -> bool:
+    """Chunked initial values unless the single-pass guess is trusted: its attitude drift, the
+    gyro-bias sigma x the duration, is below ``init_max_drift_rad``."""
+    return cfg.init_chunk_s > 0 and bias_g_sigma * duration_s >= cfg.init_max_drift_rad
 
 
 def _initial_values(
@@ -911,8 +952,7 @@ def _initial_values(
     warnings: list[str],
 ):
     """Batch initial values: chunked unless the single-pass guess is trusted (or the chunks fail)."""
-    drift = prep.bias_g0_sigma * float(prep.imu.t_s[-1] - prep.st.t_s)
-    counters["init_chunked"] = int(cfg.init_chunk_s > 0 and drift >= cfg.init_max_drift_rad)
+    counters["init_chunked"] = int(_init_needs_chunks(cfg, prep.bias_g0_sigma, float(prep.imu.t_s[-1] - prep.st.t_s)))
     if counters["init_chunked"]:
         try:
             vals = _chunked_initial_values(gb, prep, cfg, meas)
@@ -1000,22 +1040,31 @@ def _first_line(exc: Exception) -> str:
     return s.splitlines()[0] if s else ""
 
 
-def _batch_graph(gb: _GraphBuilder, meas: _Measurements, init_vals, progress: bool):
-    """The whole graph; each interval preintegrated about its initial bias estimate."""
+def _segment_graph(
+    gb: _GraphBuilder,
+    meas: _Measurements,
+    s: dict[str, np.ndarray],
+    k0: int,
+    k1: int,
+    anchor: list | None,
+    progress: bool = False,
+    net: np.ndarray | None = None,
+):
+    """Factors on keyframes ``k0 .. k1``: the priors (``anchor is None``) or ``anchor``, the IMU factors
+    preintegrated about the biases in ``s``, the network factors inside (or those of the mask ``net``),
+    the zero-velocity factors (from ``k0 + 1`` with an anchor: ``k0``'s belongs to the chunk before)."""
     gtsam = gb.gtsam
-    R_kf, v_kf, p_kf, bg_kf, ba_kf = init_vals
-    K = R_kf.shape[0]
     graph = gtsam.NonlinearFactorGraph()
-    for f in gb.prior_factors():
+    for f in gb.prior_factors() if anchor is None else anchor:
         graph.add(f)
-    for k in _progress(range(K - 1), progress, K - 1, "imu factors"):
-        for f in gb.imu_factors(k, gb.pim(k, gtsam.imuBias.ConstantBias(ba_kf[k], bg_kf[k]))):
+    for k in _progress(range(k0, k1), progress, k1 - k0, "imu factors"):
+        for f in gb.imu_factors(k, gb.pim(k, gtsam.imuBias.ConstantBias(s["ba"][k], s["bg"][k]))):
             graph.add(f)
-    for m in range(meas.z.shape[0]):
-        graph.add(gb.net_factor(meas, m))
-    for f in gb.zupt_factors(range(K)):
+    for m in np.nonzero((meas.i >= k0) & (meas.j <= k1) if net is None else net)[0]:
+        graph.add(gb.net_factor(meas, int(m)))
+    for f in gb.zupt_factors(range(k0 if anchor is None else k0 + 1, k1 + 1)):
         graph.add(f)
-    return graph, gb.values(range(K), R_kf, p_kf, v_kf, bg_kf, ba_kf)
+    return graph
 
 
 def _optimize(graph, values, key_dims, cfg: SmootherConfig, counters: dict[str, int]):
@@ -1026,7 +1075,7 @@ def _optimize(graph, values, key_dims, cfg: SmootherConfig, counters: dict[str, 
         initial_error = float("nan")
     try:
         result, final_error, iterations, converged, used_qr = _levenberg_marquardt(graph, values, key_dims, cfg)
-        counters["lm_qr_fallback"] = int(used_qr)
+        counters["lm_qr_fallback"] = max(counters.get("lm_qr_fallback", 0), int(used_qr))
         return result, final_error, initial_error, iterations, "ok" if converged else "max_iterations"
     except Exception as exc:  # noqa: BLE001 - IndeterminantLinearSystemException etc.
         counters["lm_qr_fallback"] = 1
@@ -1034,17 +1083,40 @@ def _optimize(graph, values, key_dims, cfg: SmootherConfig, counters: dict[str, 
         return values, initial_error, initial_error, 0, status
 
 
-def _batch_marginals(gb: _GraphBuilder, graph, result, K: int, cfg: SmootherConfig):
-    """Position and yaw sigmas of every ``marginals_every``-th keyframe (NaN elsewhere) and a status suffix."""
-    p_sig, yaw_sig = np.full((K, 3), np.nan), np.full(K, np.nan)
+def _batch_marginals(gb: _GraphBuilder, graph, result, ks, p_sig: np.ndarray, yaw_sig: np.ndarray) -> str:
+    """Position and yaw sigmas of keyframes ``ks`` into ``p_sig`` / ``yaw_sig``; a status suffix on failure."""
     try:
         marg = gb.gtsam.Marginals(graph, result)
-        for k in range(0, K, cfg.marginals_every):
+        for k in ks:
             R = result.atPose3(gb.X(k)).rotation().matrix()
             p_sig[k], yaw_sig[k] = _sigmas_from_cov(R, marg.marginalCovariance(gb.X(k)))
     except Exception as exc:  # noqa: BLE001
-        return p_sig, yaw_sig, f"; marginals_failed: {exc.__class__.__name__}"
-    return p_sig, yaw_sig, ""
+        return f"; marginals_failed: {exc.__class__.__name__}"
+    return ""
+
+
+def _batch_result(prep: _Prepared, init: str, s: dict[str, np.ndarray], fit: dict, p_sig, yaw_sig, warnings):
+    """A batch :class:`SmootherResult` from the per-keyframe arrays ``s`` and the solve's ``fit``."""
+    q = Rotation.from_matrix(s["R"]).as_quat() if "R" in s else s["q"]
+    return SmootherResult(
+        "batch",
+        init,
+        prep.t_kf.copy(),
+        s["p"],
+        s["v"],
+        q,
+        s["bg"],
+        s["ba"],
+        fit["status"],
+        fit["counters"],
+        fit["final_error"],
+        fit["initial_error"],
+        fit["iterations"],
+        fit["timings"],
+        p_sig,
+        yaw_sig,
+        warnings=warnings,
+    )
 
 
 def _run_batch(
@@ -1057,18 +1129,24 @@ def _run_batch(
     progress: bool,
     init: str,
 ) -> SmootherResult:
+    """One graph over the whole sequence, or chunks (:func:`_run_chunked`) past ``batch_chunk_after_s``."""
+    if 0 < cfg.batch_chunk_after_s < float(prep.t_kf[-1] - prep.t_kf[0]):
+        return _run_chunked(prep, cfg, meas, counters, timings, progress, init)
     t0 = time.perf_counter()
     gb = _GraphBuilder(prep, cfg)
     K = prep.kf.shape[0]
     warnings: list[str] = []
     timings, counters = dict(timings), dict(counters)
-    init_vals = _initial_values(gb, prep, cfg, meas, R_samples, counters, warnings)
+    R_kf, v_kf, p_kf, bg_kf, ba_kf = _initial_values(gb, prep, cfg, meas, R_samples, counters, warnings)
     timings["init_s"] = time.perf_counter() - t0
-    graph, values = _batch_graph(gb, meas, init_vals, progress)
+    s0 = {"R": R_kf, "v": v_kf, "p": p_kf, "bg": bg_kf, "ba": ba_kf}
+    graph = _segment_graph(gb, meas, s0, 0, K - 1, None, progress)
+    values = gb.values(range(K), R_kf, p_kf, v_kf, bg_kf, ba_kf)
     counters["imu_factors"] = int(np.sum(prep.interval_kind != 2))
     counters["net_factors"] = int(meas.z.shape[0])
     counters["factors"] = int(graph.size())
     counters["variables"] = int(values.size())
+    counters["batch_chunks"] = 1
     timings["build_s"] = time.perf_counter() - t0 - timings["init_s"]
     t1 = time.perf_counter()
     result, final_error, initial_error, iterations, status = _optimize(
@@ -1080,28 +1158,387 @@ def _run_batch(
     p_sig = yaw_sig = None
     if cfg.marginals and status in ("ok", "max_iterations"):
         t2 = time.perf_counter()
-        p_sig, yaw_sig, suffix = _batch_marginals(gb, graph, result, K, cfg)
-        status += suffix
+        p_sig, yaw_sig = np.full((K, 3), np.nan), np.full(K, np.nan)
+        status += _batch_marginals(gb, graph, result, range(0, K, cfg.marginals_every), p_sig, yaw_sig)
         timings["marginals_s"] = time.perf_counter() - t2
-    return SmootherResult(
-        "batch",
-        init,
-        prep.t_kf.copy(),
-        out["p"],
-        out["v"],
-        out["q"],
-        out["bg"],
-        out["ba"],
-        status,
-        counters,
-        final_error,
-        initial_error,
-        iterations,
-        timings,
-        p_sig,
-        yaw_sig,
-        warnings=warnings,
+    fit = {"status": status, "counters": counters, "final_error": final_error, "initial_error": initial_error}
+    fit.update(iterations=iterations, timings=timings)
+    return _batch_result(prep, init, out, fit, p_sig, yaw_sig, warnings)
+
+
+# ----------------------------------------------------------------------------------------------
+# Batch in chunks
+# ----------------------------------------------------------------------------------------------
+
+
+def _key_kind(key: int) -> str:
+    """``"x"``, ``"v"`` or ``"b"``: the symbol of a key."""
+    import gtsam
+
+    return chr(gtsam.Symbol(key).chr())
+
+
+def _tangent(lin, values, key: int) -> np.ndarray:
+    """The tangent of ``values`` at ``key`` about ``lin`` (gtsam's ``localCoordinates``)."""
+    kind = _key_kind(key)
+    if kind == "x":
+        return lin.atPose3(key).localCoordinates(values.atPose3(key))
+    if kind == "v":
+        return values.atVector(key) - lin.atVector(key)
+    return values.atConstantBias(key).vector() - lin.atConstantBias(key).vector()
+
+
+@dataclass
+class _Gaussian:
+    """A Gaussian factor ``|A d - r|^2`` on the tangents ``d`` of ``keys`` (Pose3 ``[rot, pos]``,
+    velocities, biases ``[b_a, b_g]``) about the linearisation point ``lin`` (gtsam Values)."""
+
+    keys: list[int]
+    A: np.ndarray
+    r: np.ndarray
+    lin: Any  # gtsam.Values
+
+    @property
+    def offsets(self) -> np.ndarray:
+        return np.cumsum([0] + [6 if _key_kind(k) != "v" else 3 for k in self.keys])
+
+    def factor(self, gb: _GraphBuilder):
+        """As a factor: ``A d - r`` with Jacobian ``A`` at ``d = lin.localCoordinates(values)``, as gtsam's
+        ``LinearContainerFactor`` (whose linear factors the Python wrapper builds on at most 3 keys)."""
+        A, r, lin, keys, o = self.A, self.r, self.lin, list(self.keys), self.offsets
+        blocks = [A[:, o[n] : o[n + 1]] for n in range(len(keys))]
+
+        def error_func(this, values, H):
+            if H is not None:
+                for n, block in enumerate(blocks):
+                    H[n] = block
+            return A @ np.concatenate([_tangent(lin, values, key) for key in keys]) - r
+
+        return gb.gtsam.CustomFactor(gb.gtsam.noiseModel.Unit.Create(A.shape[0]), keys, error_func)
+
+    def _project_out(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(I - P) A``, ``(I - P) r`` with ``P`` the projector on ``range(A T)``: the directions ``T``
+        (columns in the tangent) marginalised out."""
+        U, sv, _ = np.linalg.svd(self.A @ T, full_matrices=False)
+        Q = U[:, sv > 1e-9 * np.linalg.norm(self.A, 2)]
+        return self.A - Q @ (Q.T @ self.A), self.r - Q @ (Q.T @ self.r)
+
+    def position_free(self) -> _Gaussian:
+        """The common translation of the poses marginalised out (``R_k^T t`` in each pose's position rows)."""
+        o = self.offsets
+        T = np.zeros((self.A.shape[1], 3))
+        for n, key in enumerate(self.keys):
+            if _key_kind(key) == "x":
+                T[o[n] + 3 : o[n] + 6] = self.lin.atPose3(key).rotation().matrix().T
+        return _Gaussian(self.keys, *self._project_out(T), self.lin)
+
+    def only(self, keys: list[int]) -> _Gaussian:
+        """The marginal on ``keys`` (the others' tangents marginalised out)."""
+        o = self.offsets
+        drop = [n for n, key in enumerate(self.keys) if key not in keys]
+        cols = np.concatenate([np.arange(o[n], o[n + 1]) for n in drop]) if drop else np.zeros(0, dtype=int)
+        T = np.zeros((self.A.shape[1], cols.shape[0]))
+        T[cols, np.arange(cols.shape[0])] = 1.0
+        A, r = self._project_out(T)
+        keep = np.setdiff1d(np.arange(self.A.shape[1]), cols)
+        return _Gaussian([k for k in self.keys if k in keys], A[:, keep], r, self.lin)
+
+    def tilt_bias_g_sigma(self, key: int, up_b: np.ndarray) -> float:
+        """The largest sigma of bias ``key``'s gyro part across the body-frame up ``up_b``: the part that
+        tilts a guess (inf where the gyro bias is not determined)."""
+        A = self.only([key]).A
+        lam, U = np.linalg.eigh(A.T @ A)
+        if not lam[0] > 1e-12 * max(lam[-1], 1e-300):
+            return math.inf
+        P = np.eye(3) - np.outer(up_b, up_b)
+        return float(math.sqrt(max(np.linalg.eigvalsh(P @ ((U / lam) @ U.T)[3:6, 3:6] @ P)[-1], 0.0)))
+
+
+def _marginal_on(gb: _GraphBuilder, graph, result, keys: list[int]) -> _Gaussian:
+    """The Gaussian marginal of ``graph`` (linearised at ``result``) on ``keys``: multifrontal Cholesky
+    in a COLAMD order with the kept keys last (QR where Cholesky fails), then one factor ``|R d - r|^2``
+    with ``R^T R = G``, ``R^T r = g`` from the marginal's information ``(G, g)`` (its null space, e.g.
+    a future's position and yaw, left out): the same Gaussian without its constant error, so that the
+    summed errors of the chunks stay those of their own factors."""
+    gtsam = gb.gtsam
+    lin_graph = graph.linearize(result)
+    last, order = gtsam.KeyVector(), gtsam.Ordering()
+    for key in keys:
+        last.append(key)
+        order.push_back(key)
+    full = gtsam.Ordering.ColamdConstrainedLastGaussianFactorGraph(lin_graph, last)
+    elim = gtsam.Ordering()
+    for n in range(full.size() - len(keys)):
+        elim.push_back(full.at(n))
+    try:
+        marginal = lin_graph.eliminatePartialMultifrontal(elim)[1]
+    except RuntimeError:
+        marginal = lin_graph.eliminatePartialMultifrontal(elim, gtsam.EliminateQR)[1]
+    G, g = marginal.hessian(order)
+    lam, U = np.linalg.eigh(0.5 * (G + G.T))
+    keep = lam > 1e-12 * max(lam[-1], 1e-300)
+    lin = gtsam.Values()
+    for key in keys:
+        kind = _key_kind(key)
+        if kind == "x":
+            lin.insert(key, result.atPose3(key))
+        elif kind == "v":
+            lin.insert(key, result.atVector(key))
+        else:
+            lin.insert(key, result.atConstantBias(key))
+    A = np.sqrt(lam[keep])[:, None] * U[:, keep].T
+    return _Gaussian(list(keys), A, (U[:, keep].T @ g) / np.sqrt(lam[keep]), lin)
+
+
+def _chunk_initial_values(
+    gb, prep, cfg, meas, s, a: int, b: int, anchor: list | None, sigma_bg: float, warnings: list[str]
+) -> bool:
+    """Initial values of keyframes ``a + 1 .. b`` from the solved state at ``a`` in ``s``: the single-pass
+    guess (:func:`_guess_segment`) if trusted (``sigma_bg`` over the chunk: the priors' gyro-bias sigma,
+    or the tilting part of the past's, since a yaw drift of the guess also turns the measured velocities
+    it integrates), else chunked (:func:`_chunked_initial_values`, anchored by ``anchor``); ``True`` when
+    chunked."""
+    if _init_needs_chunks(cfg, sigma_bg, float(prep.t_kf[b] - prep.t_kf[a])):
+        start = {name: x[a].copy() for name, x in s.items()}
+        try:
+            _chunked_initial_values(gb, prep, cfg, meas, s, a, b, anchor)
+            if all(np.all(np.isfinite(x[a : b + 1])) for x in s.values()):
+                return True
+            raise RuntimeError("non-finite chunk solution")
+        except Exception as exc:  # noqa: BLE001 - fall back to the integrated guess
+            warnings.append(
+                f"chunked initialisation failed ({exc.__class__.__name__}) at {prep.t_kf[a]:.1f} s; "
+                "initial values from gyro integration"
+            )
+            for name, x in s.items():
+                x[a] = start[name]
+    _guess_segment(prep, meas, s, a, b)
+    return False
+
+
+class _ChunkFailed(Exception):
+    pass
+
+
+class _Chunks:
+    """The chunks ``[a, b]`` of a chunked batch (consecutive, sharing their boundary keyframes), the
+    solution ``s`` and the fit of the final solves.
+
+    A network factor belongs to the chunk of its later keyframe ``j``; one that straddles a boundary
+    ``a`` brings the pose of its ``i < a`` into the chunk (``sep[c]``). Chunk c's prior from the past
+    (``prior[c]``) and the one of chunk c - 1 from the future (``future[c - 1]``) are Gaussians on
+    the separator: those poses and ``X, V, B(a)``. The chunks' own factors do not change under a
+    translation of all positions, so the translation is left out of the priors from the past (a weak
+    absolute position under stiff IMU chains makes Cholesky fail) and the position of ``X(a)`` is
+    pinned instead (:meth:`pin`); :meth:`stitch` joins the chunks' positions. With the only absolute
+    position at keyframe 0, this is the same optimum."""
+
+    FORWARD_RELATIVE_TOL = 1e-3
+
+    def __init__(self, gb: _GraphBuilder, meas: _Measurements, counters: dict[str, int], progress: bool):
+        self.gb, self.cfg, self.meas, self.counters, self.progress = gb, gb.cfg, meas, counters, progress
+        K = gb.prep.kf.shape[0]
+        L = max(1, int(round(self.cfg.batch_chunk_s / self.cfg.keyframe_dt_s)))
+        self.bounds = list(_chunk_ends(0, K - 1, L))
+        n = len(self.bounds)
+        self.sep = [np.unique(meas.i[(meas.i < a) & (meas.j > a)]) for a, _ in self.bounds]
+        self.prior: list[_Gaussian | None] = [None] * n
+        self.future: list[_Gaussian | None] = [None] * n
+        self.p_start = np.full((n, 3), np.nan)  # each chunk's own solution at its first keyframe
+        self.s = _start_state(gb.prep)
+        self.status, self.iterations, self.current = "ok", 0, 0
+        self.initial_error, self.final_errors = 0.0, np.zeros(n)
+        marg = self.cfg.marginals
+        self.p_sig = np.full((K, 3), np.nan) if marg else None
+        self.yaw_sig = np.full(K, np.nan) if marg else None
+
+    def separator(self, c: int) -> list[int]:
+        """The keys of chunk c's separator from the chunk before."""
+        gb, a = self.gb, self.bounds[c][0]
+        return [gb.X(int(i)) for i in self.sep[c]] + [gb.X(a), gb.V(a), gb.B(a)]
+
+    def own(self, c: int):
+        """Chunk c's own factors (each factor of the whole graph is in one chunk)."""
+        a, b = self.bounds[c]
+        net = self.meas.j <= b if c == 0 else (self.meas.j > a) & (self.meas.j <= b)
+        return _segment_graph(self.gb, self.meas, self.s, a, b, None if c == 0 else [], net=net)
+
+    def pin(self, k: int):
+        """Holds the position of ``X(k)`` at its value in ``s`` (1 mm), nothing else."""
+        gtsam, gb = self.gb.gtsam, self.gb
+        A = np.hstack([np.zeros((3, 3)), np.eye(3) / 1e-3])
+        lin = gtsam.Values()
+        lin.insert(gb.X(k), gtsam.Pose3(gtsam.Rot3(self.s["R"][k]), self.s["p"][k]))
+        jf = gtsam.JacobianFactor(gb.X(k), A, np.zeros(3), gtsam.noiseModel.Unit.Create(3))
+        return gtsam.LinearContainerFactor(jf, lin)
+
+    def anchor(self, c: int) -> list | None:
+        """The prior on ``X, V, B(a)`` alone and the pin (for the chunked initial values)."""
+        prior = self.prior[c]
+        if prior is None:
+            return None
+        gb, a = self.gb, self.bounds[c][0]
+        return [prior.only([gb.X(a), gb.V(a), gb.B(a)]).factor(gb), self.pin(a)]
+
+    def graph(self, c: int, own, with_future: bool = True):
+        """Chunk c's own factors with its priors (and the position pin at ``a`` after the first chunk)."""
+        graph = self.gb.gtsam.NonlinearFactorGraph()
+        graph.push_back(own)
+        prior, future = self.prior[c], self.future[c] if with_future else None
+        if prior is not None:
+            graph.add(prior.factor(self.gb))
+            graph.add(self.pin(self.bounds[c][0]))
+        if future is not None:
+            graph.add(future.factor(self.gb))
+        return graph
+
+    def solve(self, c: int, initial: bool):
+        """LM on chunk c (:meth:`graph`); the solution into ``s``. Returns its own factors, the graph
+        and the solution. The forward solves that are solved again (all but the last chunk's) stop at a
+        relative error decrease of ``FORWARD_RELATIVE_TOL``: they give linearisation points and starts."""
+        gb, s, own = self.gb, self.s, self.own(c)
+        graph = self.graph(c, own)
+        a, b = self.bounds[c]
+        ks, sep = range(a, b + 1), [int(i) for i in self.sep[c]]
+        values = gb.values(ks, s["R"], s["p"], s["v"], s["bg"], s["ba"])
+        for i in sep:
+            values.insert(gb.X(i), gb.gtsam.Pose3(gb.gtsam.Rot3(s["R"][i]), s["p"][i]))
+        if initial:
+            self.initial_error += float(own.error(values))
+        key_dims = gb.key_dims(ks) + [(gb.X(i), 6) for i in sep]
+        again = initial and c < len(self.bounds) - 1
+        tol = max(self.cfg.relative_error_tol, self.FORWARD_RELATIVE_TOL)
+        cfg = dataclasses.replace(self.cfg, relative_error_tol=tol) if again else self.cfg
+        result, _, _, iterations, status = _optimize(graph, values, key_dims, cfg, self.counters)
+        self.iterations += iterations
+        if status not in ("ok", "max_iterations"):
+            raise _ChunkFailed(status)
+        if status == "max_iterations" and not again:
+            self.status = status
+        gb.read(result, ks if c == 0 else range(a + 1, b + 1), s)  # the separator is the chunk before's
+        self.p_start[c] = result.atPose3(gb.X(a)).translation()
+        self.final_errors[c] = float(own.error(result))
+        return own, graph, result
+
+    def forward(self, prep: _Prepared, warnings: list[str]) -> tuple[int, int, tuple]:
+        """Solve the chunks in order, each passing its marginal on the next separator on. Returns the
+        number of chunks with chunked initial values, of own factors, and the last chunk's solve."""
+        gb, n = self.gb, len(self.bounds)
+        n_init_chunked = n_factors = 0
+        sigma_bg = prep.bias_g0_sigma
+        for c in _progress(range(n), self.progress, n, "batch chunks, forward"):
+            self.current = c
+            a, b = self.bounds[c]
+            anchor = self.anchor(c)
+            n_init_chunked += _chunk_initial_values(
+                gb, prep, self.cfg, self.meas, self.s, a, b, anchor, sigma_bg, warnings
+            )
+            own, graph, result = self.solve(c, initial=True)
+            n_factors += int(own.size())
+            if c + 1 < n:
+                prior = _marginal_on(gb, graph, result, self.separator(c + 1))
+                sigma_bg = prior.tilt_bias_g_sigma(gb.B(b), self.s["R"][b][2])
+                self.prior[c + 1] = prior.position_free()
+        return n_init_chunked, n_factors, (own, graph, result)
+
+    def backward(self, last: tuple) -> None:
+        """Re-solve the chunks from the last but one to the first, each with the marginal of the chunks
+        after (their own factors, from their final solves), then the last chunk again with a prior from
+        the final solve before it; the marginals; the positions stitched."""
+        gb, n = self.gb, len(self.bounds)
+        after, refreshed = last, None
+        for c in _progress(range(n - 2, -1, -1), self.progress, n - 1, "batch chunks, backward"):
+            self.current = c
+            fut = self.future[c + 1]
+            future = _with_factors(gb, after[0], None if fut is None else fut.factor(gb))
+            self.future[c] = _marginal_on(gb, future, after[2], self.separator(c + 1))  # no position information
+            after = self.solve(c, initial=False)
+            self.marginals(c, after[1], after[2])
+            if c == n - 2:
+                past = self.graph(c, after[0], with_future=False)
+                refreshed = _marginal_on(gb, past, after[2], self.separator(c + 1)).position_free()
+        if refreshed is not None:
+            self.current = n - 1
+            self.prior[n - 1] = refreshed
+            last = self.solve(n - 1, initial=False)
+        self.marginals(n - 1, last[1], last[2])
+        self.stitch()
+
+    def marginals(self, c: int, graph, result) -> None:
+        """With ``marginals``: the sigmas of chunk c's queried keyframes from its final graph."""
+        if self.p_sig is None or self.yaw_sig is None:
+            return
+        a, b = self.bounds[c]
+        every, K = self.cfg.marginals_every, self.gb.prep.kf.shape[0]
+        ks = range(a + (-a) % every, b if b < K - 1 else K, every)
+        suffix = _batch_marginals(self.gb, graph, result, ks, self.p_sig, self.yaw_sig)
+        self.status += suffix if suffix not in self.status else ""
+
+    def stitch(self) -> None:
+        """Shift each chunk's positions (after its first keyframe) to meet the chunk before at its first."""
+        for c in range(1, len(self.bounds)):
+            a, b = self.bounds[c]
+            if np.all(np.isfinite(self.p_start[c])):
+                self.s["p"][a + 1 : b + 1] += self.s["p"][a] - self.p_start[c]
+
+
+def _run_chunked(
+    prep: _Prepared,
+    cfg: SmootherConfig,
+    meas: _Measurements,
+    counters: dict[str, int],
+    timings: dict[str, float],
+    progress: bool,
+    init: str,
+) -> SmootherResult:
+    """Batch over consecutive chunks of ``batch_chunk_s`` (:func:`_chunk_ends`) at a cost and memory
+    linear in the length: a forward pass solves each chunk with the marginal of the ones before on its
+    separator (a filter over chunks), a backward pass re-solves each with the marginal of the ones
+    after on its last separator too (exact for a linear-Gaussian graph; the past's marginals are
+    linearised at the forward solutions, but the last chunk's, refreshed); :class:`_Chunks`.
+    ``initial_error`` / ``final_error``: the chunks' own factors at the forward initial values / the
+    solution, summed; ``iterations``: of every solve; ``factors``: the chunks' own; marginals: of each
+    chunk's final graph (positions relative to its first keyframe). A failed solve stops (the rest as
+    solved so far or guessed; status ``optimizer_failed: at T s: ...``)."""
+    gb = _GraphBuilder(prep, cfg)
+    K = prep.kf.shape[0]
+    timings, counters = dict(timings), dict(counters)
+    warnings: list[str] = []
+    ch = _Chunks(gb, meas, counters, progress)
+    s, n_init_chunked, n_factors = ch.s, 0, 0
+    t0 = time.perf_counter()
+    try:
+        n_init_chunked, n_factors, last = ch.forward(prep, warnings)
+        ch.backward(last)
+    except (_ChunkFailed, RuntimeError, np.linalg.LinAlgError) as exc:
+        where = f"optimizer_failed: at {prep.t_kf[ch.bounds[ch.current][0]]:.1f} s: "
+        if isinstance(exc, _ChunkFailed):
+            ch.status = str(exc).replace("optimizer_failed: ", where, 1)
+        else:
+            ch.status = f"{where}{exc.__class__.__name__}: {_first_line(exc)}"
+        ch.final_errors[:] = np.nan
+        ch.stitch()
+        if not np.all(np.isfinite(s["p"])):
+            first = int(np.argmax(~np.all(np.isfinite(s["p"]), axis=1)))
+            _guess_segment(prep, meas, s, max(first - 1, 0), K - 1)
+    timings["optimize_s"] = time.perf_counter() - t0
+    counters.update(imu_factors=int(np.sum(prep.interval_kind != 2)), net_factors=int(meas.z.shape[0]))
+    counters.update(
+        factors=n_factors, variables=3 * K, batch_chunks=len(ch.bounds), init_chunked=int(n_init_chunked > 0)
     )
+    fit = {"status": ch.status, "counters": counters, "final_error": float(np.sum(ch.final_errors))}
+    fit.update(initial_error=ch.initial_error, iterations=ch.iterations, timings=timings)
+    return _batch_result(prep, init, s, fit, ch.p_sig, ch.yaw_sig, warnings)
+
+
+def _with_factors(gb: _GraphBuilder, graph, *factors):
+    """``graph`` and the ``factors`` that are not ``None``, as a new graph."""
+    out = gb.gtsam.NonlinearFactorGraph()
+    out.push_back(graph)
+    for f in factors:
+        if f is not None:
+            out.add(f)
+    return out
 
 
 # ----------------------------------------------------------------------------------------------
