@@ -80,7 +80,7 @@ import numpy as np
 from numba import njit
 
 from filter.frontend import ImuConfig, ImuStream, InitConfig, InitialState, initial_state, prepare_imu
-from filter.health import HealthConfig, residual_divergence, tilt_divergence, whitened_chi2
+from filter.health import HealthConfig, residual_divergence, tilt_divergence
 from filter.noise import ImuNoise
 from filter.rest import RestDetection
 from filter.sources import MeasurementSource
@@ -96,6 +96,7 @@ from filter.strapdown import (
     step_rotvecs,
 )
 from filter.zupt import ZuptConfig, detect_stance, zupt_enabled
+from lio.calibration import mahalanobis_sq
 from lio.config import NonNegativeFloat, PositiveFloat, PositiveInt, Probability, lio_config
 from lio.data.sequence import Sequence
 from lio.data.windows import network_frame_windows, orientations_at, world_frame_imu
@@ -1181,7 +1182,7 @@ class _Driver:
         tried = (u.outcome == Outcome.ACCEPTED) | (u.outcome == Outcome.GATED)
         return tilt_divergence(
             res.t_s, res.q_wb_xyzw, imu.t_s, imu.gyro_rad_s, imu.acc_m_s2, cfg.health, cfg.imu.gravity_m_s2
-        ) or residual_divergence(u.t_s[tried], whitened_chi2(u.innovation[tried], u.R[tried]), cfg.health)
+        ) or residual_divergence(u.t_s[tried], mahalanobis_sq(u.innovation[tried], u.R[tried]), cfg.health)
 
     def _counters(self) -> dict[str, int]:
         out = dict(self.imu.counters)

@@ -384,18 +384,22 @@ def _gt_velocity(gt, t0: float, half_width_s: float = 0.05) -> tuple[np.ndarray,
     return coef[1], "finite differences of gt/p"
 
 
-def _rest_gyro_bias(imu: ImuStream, k0: int, cfg: InitConfig, imu_cfg: ImuConfig) -> tuple[np.ndarray, float, float]:
-    """The gyro bias from a rest starting at grid sample ``k0`` (mean gyro over it), its sigma
-    ``sqrt(N_g^2 / T + (1e-4)^2)`` and the rest's length T [s] (0: no rest, the configured prior)."""
-    m = k0 + int(np.argmax(imu.gap[k0:])) if imu.gap[k0:].any() else len(imu)  # a rest ends at a gap
-    n = initial_rest_samples(
+def _rest_samples(imu: ImuStream, k0: int, cfg: InitConfig, imu_cfg: ImuConfig) -> int:
+    """Length in samples of the rest starting at grid sample ``k0`` (0: none); a rest ends at a gap."""
+    m = k0 + int(np.argmax(imu.gap[k0:])) if imu.gap[k0:].any() else len(imu)
+    return initial_rest_samples(
         imu.t_s[k0:m], imu.gyro_rad_s[k0:m], imu.acc_m_s2[k0:m], cfg.rest_detection(imu_cfg.gravity_m_s2)
     )
+
+
+def _rest_gyro_bias(imu: ImuStream, k0: int, n: int, cfg: InitConfig) -> tuple[np.ndarray, float]:
+    """The gyro bias and its sigma from ``n`` rest samples at ``k0``: the mean gyro over them and
+    ``sqrt(N_g^2 / T + (1e-4)^2)``; the configured prior without a rest or with ``bias_from_rest`` off."""
     if n == 0 or not cfg.bias_from_rest:
-        return np.array(cfg.b_g_rad_s, float), float(cfg.sigma_b_g_rad_s), 0.0
+        return np.array(cfg.b_g_rad_s, float), float(cfg.sigma_b_g_rad_s)
     T = n * imu.dt_s
     sig = math.sqrt(imu.noise.gyro_noise_density_rad_s_sqrthz**2 / T + (1e-4) ** 2)
-    return imu.gyro_rad_s[k0 : k0 + n].mean(axis=0), sig, T
+    return imu.gyro_rad_s[k0 : k0 + n].mean(axis=0), sig
 
 
 def _init_gt(seq: Sequence, imu: ImuStream, cfg: InitConfig, imu_cfg: ImuConfig) -> InitialState:
@@ -409,8 +413,10 @@ def _init_gt(seq: Sequence, imu: ImuStream, cfg: InitConfig, imu_cfg: ImuConfig)
     R = interpolate_rotations(np.array([t0]), gt.t_s, gt.q_wb_xyzw).as_matrix()[0]
     p = interpolate_positions(np.array([t0]), gt.t_s, gt.p_w_m)[0]
     v, vsrc = _gt_velocity(gt, t0)
-    b_g, sig_bg, rest_s = _rest_gyro_bias(imu, k0, cfg, imu_cfg)
+    n_rest = _rest_samples(imu, k0, cfg, imu_cfg)
+    b_g, sig_bg = _rest_gyro_bias(imu, k0, n_rest, cfg)
     P = _prior(cfg.sigma_roll_pitch_rad, cfg.sigma_yaw_rad, cfg.sigma_v_m_s, cfg.sigma_p_m, sig_bg, cfg.sigma_b_a_m_s2)
+    rest_s = n_rest * imu.dt_s if cfg.bias_from_rest else 0.0
     info = {"method": "gt", "velocity_from": vsrc, "rest_s": rest_s, "rest_detected": rest_s > 0}
     return InitialState(t0, R, v, p, b_g, np.array(cfg.b_a_m_s2, float), P, info, k0)
 
@@ -423,8 +429,7 @@ def _device_attitude(seq: Sequence, imu: ImuStream) -> np.ndarray:
 
 def _init_static(seq: Sequence, imu: ImuStream, cfg: InitConfig, imu_cfg: ImuConfig, use_device: bool) -> InitialState:
     g, noise, dt = imu_cfg.gravity_m_s2, imu.noise, imu.dt_s
-    m = int(np.argmax(imu.gap)) if imu.gap.any() else len(imu)  # a rest ends at the first gap
-    n_rest = initial_rest_samples(imu.t_s[:m], imu.gyro_rad_s[:m], imu.acc_m_s2[:m], cfg.rest_detection(g))
+    n_rest = _rest_samples(imu, 0, cfg, imu_cfg)
     R_dev = _device_attitude(seq, imu) if use_device else None
     b_a, b_g = np.array(cfg.b_a_m_s2, float), np.array(cfg.b_g_rad_s, float)
     info: dict[str, Any] = {
@@ -446,10 +451,7 @@ def _init_static(seq: Sequence, imu: ImuStream, cfg: InitConfig, imu_cfg: ImuCon
         return InitialState(float(imu.t_s[0]), R, np.zeros(3), np.zeros(3), b_g, b_a, P, info, 0)
     R = initial_attitude(imu.acc_m_s2[:n_rest].mean(axis=0) - b_a, at_rest=True, R_device_wb=R_dev)
     T = n_rest * dt
-    sig_bg = cfg.sigma_b_g_rad_s
-    if cfg.bias_from_rest:
-        b_g = imu.gyro_rad_s[:n_rest].mean(axis=0)
-        sig_bg = math.sqrt(noise.gyro_noise_density_rad_s_sqrthz**2 / T + (1e-4) ** 2)
+    b_g, sig_bg = _rest_gyro_bias(imu, 0, n_rest, cfg)
     P = _prior(
         noise.acc_noise_density_m_s2_sqrthz / math.sqrt(T) / g,
         cfg.sigma_yaw_rad,

@@ -25,7 +25,7 @@ import numpy as np
 from lio.config import PositiveFloat, PositiveInt, Probability, lio_config
 from lio.geometry import interpolate_rotations
 
-__all__ = ["HealthConfig", "tilt_divergence", "residual_divergence", "whitened_chi2"]
+__all__ = ["HealthConfig", "tilt_divergence", "residual_divergence"]
 
 
 @lio_config
@@ -110,17 +110,6 @@ def tilt_divergence(
                 f"{cfg.tilt_block_s:g} s (bound {cfg.max_tilt_deg:g} deg)"
             )
     return None
-
-
-def whitened_chi2(r: np.ndarray, R: np.ndarray) -> np.ndarray:
-    """``r_m^T R_m^-1 r_m`` (M,) of residuals ``r`` (M, 3) with covariances ``R`` (M, 3, 3); NaN where
-    either is not finite."""
-    r, R = np.asarray(r, dtype=float), np.asarray(R, dtype=float)
-    ok = np.isfinite(r).all(axis=1) & np.isfinite(R).all(axis=(1, 2))
-    out = np.full(r.shape[0], np.nan)
-    if ok.any():
-        out[ok] = np.einsum("mi,mi->m", r[ok], np.linalg.solve(R[ok], r[ok][:, :, None])[:, :, 0])
-    return out
 
 
 def residual_divergence(t_s: np.ndarray, chi2: np.ndarray, cfg: HealthConfig) -> str | None:

@@ -114,12 +114,13 @@ from filter.frontend import (
     mask_runs,
     prepare_imu,
 )
-from filter.health import HealthConfig, residual_divergence, tilt_divergence, whitened_chi2
+from filter.health import HealthConfig, residual_divergence, tilt_divergence
 from filter.noise import ImuNoise
 from filter.rest import RestDetection, initial_rest_samples
 from filter.sources import MeasurementSource
 from filter.strapdown import cumulative_rotations, step_rotvecs
 from filter.zupt import ZuptConfig, detect_stance, zupt_enabled
+from lio.calibration import mahalanobis_sq
 from lio.config import NonNegativeFloat, NonNegativeInt, PositiveFloat, PositiveInt, lio_config
 from lio.data.sequence import Sequence
 from lio.data.windows import network_frame_windows, orientations_at, world_frame_imu
@@ -1706,7 +1707,7 @@ def _implausible(res: SmootherResult, prep: _Prepared, meas: _Measurements, cfg:
             for i, j, z, T in zip(meas.i, meas.j, meas.z, meas.T, strict=True)
         ]
     )
-    return residual_divergence(res.t_s[meas.j], whitened_chi2(r, meas.cov), cfg.health)
+    return residual_divergence(res.t_s[meas.j], mahalanobis_sq(r, meas.cov), cfg.health)
 
 
 def _sigmas_from_cov(R: np.ndarray, cov6: np.ndarray) -> tuple[np.ndarray, float]:

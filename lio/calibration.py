@@ -112,7 +112,7 @@ def diagnose(err: np.ndarray, cov: np.ndarray) -> CalibrationDiagnostics:
     var = np.diagonal(cov, axis1=1, axis2=2)
     z = np.abs(err) / np.sqrt(var)
     axis = tuple(tuple(float(np.mean(z[:, k] < m)) for m in (1, 2, 3)) for k in range(3))
-    maha = np.einsum("ni,ni->n", err, np.linalg.solve(cov, err[:, :, None])[:, :, 0])
+    maha = mahalanobis_sq(err, cov)
     q = chi2.ppf(SIGMA_PROBS, 3)
     ratio = np.mean(err**2 / var, axis=0)
     return CalibrationDiagnostics(
@@ -209,11 +209,21 @@ def nis_pooled(nis_sum: float, count: int, dof: int = 3) -> dict:
     }
 
 
-def nees_mean(err: np.ndarray, cov: np.ndarray) -> float:
-    """Mean over samples of ``e^T P^-1 e`` for errors ``err`` (K, d) and covariances ``cov`` (K, d, d)."""
+def mahalanobis_sq(err: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """``e_k^T P_k^-1 e_k`` (K,) of errors ``err`` (K, d) with covariances ``cov`` (K, d, d); NaN where
+    either is not finite (NIS with the innovation covariance, NEES with the state's)."""
     err, cov = np.asarray(err, dtype=np.float64), np.asarray(cov, dtype=np.float64)
     ok = np.all(np.isfinite(err), axis=1) & np.all(np.isfinite(cov), axis=(1, 2))
-    if not ok.any():
-        return math.nan
-    e, P = err[ok], cov[ok]
-    return float(np.mean(np.einsum("ki,ki->k", e, np.linalg.solve(P, e[:, :, None])[:, :, 0])))
+    out = np.full(err.shape[0], np.nan)
+    if ok.any():
+        e, P = err[ok], cov[ok]
+        out[ok] = np.einsum("ki,ki->k", e, np.linalg.solve(P, e[:, :, None])[:, :, 0])
+    return out
+
+
+def nees_mean(err: np.ndarray, cov: np.ndarray) -> float:
+    """Mean over samples of ``e^T P^-1 e`` (:func:`mahalanobis_sq`) for errors ``err`` (K, d) and
+    covariances ``cov`` (K, d, d); non-finite samples are left out."""
+    m = mahalanobis_sq(err, cov)
+    m = m[np.isfinite(m)]
+    return float(np.mean(m)) if m.size else math.nan

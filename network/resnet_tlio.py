@@ -113,6 +113,32 @@ class FcBlock(nn.Module):
         return self.dropout(self.relu(self.fc2(x)))
 
 
+def residual_groups(widths: tuple[int, ...], depths: tuple[int, ...]) -> nn.Sequential:
+    """TLIO's residual groups from ``widths[0]`` input channels: group ``i`` is ``depths[i]``
+    :class:`BasicBlock1D` of ``widths[i]`` channels, its first block strided 2 (but in group 0)."""
+    groups: list[nn.Module] = []
+    c_in = widths[0]
+    for i, (c, d) in enumerate(zip(widths, depths, strict=True)):
+        blocks = [BasicBlock1D(c_in, c, 1 if i == 0 else 2)] + [BasicBlock1D(c, c) for _ in range(d - 1)]
+        groups.append(nn.Sequential(*blocks))
+        c_in = c
+    return nn.Sequential(*groups)
+
+
+@torch.no_grad()
+def init_resnet_module(m: nn.Module) -> None:
+    """TLIO's initialisation of one module: Kaiming (fan-out) convolutions, unit BatchNorm, N(0, 0.01)
+    linear weights with zero bias; other modules are left as they are."""
+    if isinstance(m, nn.Conv1d):
+        nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+    elif isinstance(m, nn.BatchNorm1d):
+        nn.init.constant_(m.weight, 1.0)
+        nn.init.constant_(m.bias, 0.0)
+    elif isinstance(m, nn.Linear):
+        nn.init.normal_(m.weight, 0.0, 0.01)
+        nn.init.constant_(m.bias, 0.0)
+
+
 class ResNetTLIO(nn.Module):
     """TLIO ResNet1D + one FcBlock + the shared velocity head."""
 
@@ -127,13 +153,7 @@ class ResNetTLIO(nn.Module):
             nn.ReLU(inplace=True),
             nn.MaxPool1d(3, stride=2, padding=1),
         )
-        groups: list[nn.Module] = []
-        c_in = w[0]
-        for i, (c, d) in enumerate(zip(w, cfg.depths, strict=True)):
-            blocks = [BasicBlock1D(c_in, c, 1 if i == 0 else 2)] + [BasicBlock1D(c, c) for _ in range(d - 1)]
-            groups.append(nn.Sequential(*blocks))
-            c_in = c
-        self.residual_groups = nn.Sequential(*groups)
+        self.residual_groups = residual_groups(w, cfg.depths)
         self.fc = FcBlock(w[-1], cfg.output_length(), cfg.fc_channels, cfg.fc_dim, cfg.dropout)
         self.head = VelocityHead(cfg.fc_dim, cfg.cov, cfg.log_var_min, cfg.log_var_max)
         self.feature_dim = cfg.fc_dim
@@ -142,14 +162,7 @@ class ResNetTLIO(nn.Module):
     @torch.no_grad()
     def _initialize(self) -> None:
         for m in self.modules():
-            if isinstance(m, nn.Conv1d):
-                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
-            elif isinstance(m, nn.BatchNorm1d):
-                nn.init.constant_(m.weight, 1.0)
-                nn.init.constant_(m.bias, 0.0)
-            elif isinstance(m, nn.Linear):
-                nn.init.normal_(m.weight, 0.0, 0.01)
-                nn.init.constant_(m.bias, 0.0)
+            init_resnet_module(m)
 
     @torch.jit.unused
     def _check_input(self, x: Tensor) -> None:

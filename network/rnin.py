@@ -35,7 +35,7 @@ from torch import Tensor, nn
 from lio.config import PositiveInt, lio_config
 from lio.errors import LioError
 from network.heads import LOG_VAR_MAX, LOG_VAR_MIN, OUT_DIM, check_head_options
-from network.resnet_tlio import BasicBlock1D
+from network.resnet_tlio import init_resnet_module, residual_groups
 from network.sequence_adapter import SequenceVelocityHead
 
 
@@ -104,13 +104,8 @@ class RNIN(nn.Module):
             nn.BatchNorm1d(w[0]),
             nn.ReLU(inplace=True),
         )
-        groups: list[nn.Module] = []
-        c_in = w[0]
-        for i, (c, d) in enumerate(zip(w, cfg.depths, strict=True)):
-            blocks = [BasicBlock1D(c_in, c, 1 if i == 0 else 2)] + [BasicBlock1D(c, c) for _ in range(d - 1)]
-            groups.append(nn.Sequential(*blocks))
-            c_in = c
-        self.residual_groups = nn.Sequential(*groups)
+        self.residual_groups = residual_groups(w, cfg.depths)
+        c_in = w[-1]
         self.code = nn.Sequential(nn.Conv1d(c_in, cfg.code_channels, 1, bias=False), nn.BatchNorm1d(cfg.code_channels))
         self.lstm = nn.LSTM(cfg.code_channels * cfg.code_length(), cfg.lstm_size, cfg.lstm_layers, batch_first=True)
         self.fc = nn.Sequential(
@@ -130,15 +125,8 @@ class RNIN(nn.Module):
     @torch.no_grad()
     def _initialize(self) -> None:
         for m in self.modules():
-            if isinstance(m, nn.Conv1d):
-                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
-            elif isinstance(m, nn.BatchNorm1d):
-                nn.init.constant_(m.weight, 1.0)
-                nn.init.constant_(m.bias, 0.0)
-            elif isinstance(m, nn.Linear):
-                nn.init.normal_(m.weight, 0.0, 0.01)
-                nn.init.constant_(m.bias, 0.0)
-            elif isinstance(m, nn.LSTM):
+            init_resnet_module(m)
+            if isinstance(m, nn.LSTM):
                 for name, p in m.named_parameters():
                     if name.startswith("weight"):
                         nn.init.orthogonal_(p)
