@@ -44,7 +44,10 @@ def collate_windows(batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
 
 
 class EpochBatchSampler(Sampler[list[int]]):
-    """Batches of a seeded per-epoch permutation; rank ``r`` of ``w`` takes ``perm[r::w]``."""
+    """Batches of a seeded per-epoch permutation; rank ``r`` of ``w`` takes ``perm[r::w]``.
+
+    Lightning calls ``set_epoch`` on ``loader.batch_sampler.sampler`` (see :attr:`sampler`) before
+    each epoch; the dataset's augmentation stream follows the same epoch."""
 
     def __init__(
         self,
@@ -64,6 +67,11 @@ class EpochBatchSampler(Sampler[list[int]]):
         self.rank, self.world_size = int(rank), int(world_size)
         self.epoch = 0
         self.skip_batches = 0
+
+    @property
+    def sampler(self) -> EpochBatchSampler:
+        """This sampler: where Lightning looks for ``set_epoch`` when a loader has a batch sampler."""
+        return self
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
@@ -96,6 +104,8 @@ class ResumableLoader(DataLoader):
         return cast(EpochBatchSampler, self.batch_sampler)
 
     def __iter__(self):
+        # a generator: the DataLoader's iterator (and its workers, which copy the dataset's epoch)
+        # starts at the first batch, after Lightning has set the epoch
         sampler = self._epoch_sampler()
         self._delivered = sampler.skip_batches
         for batch in super().__iter__():

@@ -195,6 +195,25 @@ def test_resume_with_loader_workers(setup, tmp_path):
         _assert_same_weights(_checkpoint(full), _checkpoint(run))
 
 
+class _RecordEpochs(L.Callback):
+    def __init__(self) -> None:
+        self.rows: list[tuple[int, int, int, list[int]]] = []
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
+        sampler = trainer.train_dataloader.batch_sampler
+        self.rows.append((trainer.current_epoch, sampler.epoch, sampler.dataset.epoch, batch["start"].tolist()))
+
+
+def test_every_epoch_draws_its_own_permutation_and_augmentation(data, tmp_path):
+    cfg = _config(data)
+    cfg = replace(cfg, optim=replace(cfg.optim, max_epochs=3, limit_train_batches=2, limit_val_batches=1))
+    rec = _RecordEpochs()
+    train(cfg, tmp_path / "run", progress=False, callbacks=[rec])
+    assert [r[:3] for r in rec.rows] == [(e, e, e) for e in range(3) for _ in range(2)]
+    firsts = [r[3] for r in rec.rows[::2]]
+    assert firsts[0] != firsts[1] != firsts[2] != firsts[0]
+
+
 def test_a_torn_checkpoint_write_leaves_the_previous_checkpoint(tmp_path, monkeypatch):
     path = tmp_path / "run" / "checkpoints" / "last.ckpt"
     AtomicCheckpointIO().save_checkpoint({"state_dict": {}, "loops": {}, "global_step": 1}, path)
