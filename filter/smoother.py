@@ -77,20 +77,23 @@ gives a ``status`` string, never a crash.
 **Long sequences** (batch, past ``batch_chunk_after_s``; :func:`_run_chunked`). One graph costs
 more than its length (an LM step's COLAMD + Cholesky solve grows ~K^1.3, and a long guess needs the
 chunked initialisation) and holds every factor in memory. Instead: chunks of ``batch_chunk_s``; a
-network factor belongs to the chunk of its later keyframe. Forward, each chunk is solved with the
-Gaussian marginal of the chunks before on its separator (``X, V, B`` of its first keyframe and the
-poses the straddling measurements start at; the common translation left out and the first position
-pinned, since a weak absolute position under stiff IMU chains defeats Cholesky); backward, each is
-solved again with the marginal of the chunks after too, and the last again with the past's marginal
-at the final solution. For a linear-Gaussian graph this is the single graph's optimum; here the
-summed error matches it to ~1e-4 (``tests/test_smoother.py``); positions agree to centimetres on
-minutes, to the flat directions of the cost (metres) over half an hour.
+network factor belongs to the chunk of its later keyframe. Each chunk is solved with the Gaussian
+marginal of the chunks before on its separator (``X, V, B`` of its first keyframe and the poses the
+straddling measurements start at; the common translation left out and the first position pinned,
+since a weak absolute position under stiff IMU chains defeats Cholesky). By default
+(``batch_chunk_lookahead_s`` > 0) each chunk is solved once, together with the factors of the next
+``batch_chunk_lookahead_s`` seconds, which are then dropped (they are the next chunk's own); its
+marginal comes from its own factors and prior at that solution. With a lookahead of 0 the pass is
+exact instead: forward as above without lookahead, then backward, each chunk solved again with the
+marginal of the chunks after too, and the last again with the past's marginal at the final solution.
+For a linear-Gaussian graph this is the single graph's optimum; here the summed error matches it to
+~1e-4 (``tests/test_smoother.py``); the lookahead pass to ~1e-3, positions to ~0.1 m on 3 minutes.
 
 **Cost** (``tools/bench_smoother.py``, 2 shared CPU cores): batch ~80-150x real time with the
-single-pass guess, the chunked initialisation about as much again; in chunks ~1.3-3.5 s per recorded
-minute on 30-minute and 2-hour walks (0.5 s for one 5-minute graph; more LM steps on the harder
-stretches, each chunk solved twice), memory bounded by a chunk; fixed-lag ~8-12x real time
-(~10 ms per keyframe). Marginals (``marginals=True``) factor the information matrix once
+single-pass guess, the chunked initialisation about as much again; past ``batch_chunk_after_s`` about
+the 5-minute graph's time per recorded minute with the lookahead (each chunk solved once, 1.2x its
+length), about twice it with the exact forward-backward pass, memory bounded by a chunk; fixed-lag
+~8-12x real time (~10 ms per keyframe). Marginals (``marginals=True``) factor the information matrix once
 (``gtsam.Marginals``) and query every ``marginals_every``-th keyframe; in fixed-lag mode they are
 the causal marginals of the newest keyframe (~+60 % run time).
 """
@@ -214,6 +217,9 @@ class SmootherConfig:
     (:func:`_run_chunked`); 0: always one graph."""
     batch_chunk_s: PositiveFloat = 300.0
     """... of this length (the last one up to 1.5x)."""
+    batch_chunk_lookahead_s: NonNegativeFloat = 30.0
+    """Each chunk is solved once, with the factors of this many seconds after it (then dropped), and
+    passes its marginal on; 0: the exact forward-backward pass (each chunk solved twice)."""
     zupt: ZuptConfig = field(default_factory=ZuptConfig)
     """Zero-velocity factors at stance keyframes (:mod:`filter.zupt`; the EKF's section and keys)."""
     health: HealthConfig = field(default_factory=HealthConfig)
@@ -1246,13 +1252,17 @@ class _Gaussian:
 
     def tilt_bias_g_sigma(self, key: int, up_b: np.ndarray) -> float:
         """The largest sigma of bias ``key``'s gyro part across the body-frame up ``up_b``: the part that
-        tilts a guess (inf where the gyro bias is not determined)."""
+        tilts a guess (pseudo-inverse of the marginal). Directions it leaves undetermined give inf where
+        their tilting gyro part exceeds 0.1: the one of the gyro bias about up (with yaw) mixes a few %
+        of tilt into its eigenvector."""
         A = self.only([key]).A
         lam, U = np.linalg.eigh(A.T @ A)
-        if not lam[0] > 1e-12 * max(lam[-1], 1e-300):
-            return math.inf
+        ok = lam > 1e-12 * max(lam[-1], 1e-300)
         P = np.eye(3) - np.outer(up_b, up_b)
-        return float(math.sqrt(max(np.linalg.eigvalsh(P @ ((U / lam) @ U.T)[3:6, 3:6] @ P)[-1], 0.0)))
+        if np.any(np.linalg.norm(P @ U[3:6, ~ok], axis=0) > 0.1):
+            return math.inf
+        cov_gg = ((U[:, ok] / lam[ok]) @ U[:, ok].T)[3:6, 3:6]
+        return float(math.sqrt(max(np.linalg.eigvalsh(P @ cov_gg @ P)[-1], 0.0)))
 
 
 def _marginal_on(gb: _GraphBuilder, graph, result, keys: list[int]) -> _Gaussian:
@@ -1347,7 +1357,7 @@ class _Chunks:
         self.future: list[_Gaussian | None] = [None] * n
         self.p_start = np.full((n, 3), np.nan)  # each chunk's own solution at its first keyframe
         self.s = _start_state(gb.prep)
-        self.status, self.iterations, self.current = "ok", 0, 0
+        self.status, self.iterations, self.current, self.look_end = "ok", 0, 0, 0
         self.initial_error, self.final_errors = 0.0, np.zeros(n)
         marg = self.cfg.marginals
         self.p_sig = np.full((K, 3), np.nan) if marg else None
@@ -1421,6 +1431,70 @@ class _Chunks:
         self.final_errors[c] = float(own.error(result))
         return own, graph, result
 
+    def ahead(self, c: int) -> tuple[int, np.ndarray]:
+        """The lookahead of chunk c: its last keyframe ``e`` and the mask of the network factors ending
+        in ``(b, e]`` (after the chunk's last keyframe ``b``)."""
+        b, K = self.bounds[c][1], self.gb.prep.kf.shape[0]
+        e = min(K - 1, b + int(round(self.cfg.batch_chunk_lookahead_s / self.cfg.keyframe_dt_s)))
+        return e, (self.meas.j > b) & (self.meas.j <= e)
+
+    def solve_ahead(self, c: int, prep: _Prepared, warnings: list[str], sigma_bg: float) -> tuple[bool, int]:
+        """Chunk c solved once with the factors of its lookahead (:meth:`ahead`); the solution into ``s``
+        (the lookahead's the next chunk's start), its marginal on the next separator from its own
+        factors and priors at that solution (``prior[c + 1]``). Returns (chunked initial values, own
+        factors)."""
+        gb, s, (a, b) = self.gb, self.s, self.bounds[c]
+        chunked = False
+        if c > 0 and self.look_end > a:
+            _guess_segment(prep, self.meas, s, self.look_end, b)
+        else:
+            chunked = _chunk_initial_values(gb, prep, self.cfg, self.meas, s, a, b, self.anchor(c), sigma_bg, warnings)
+        own = self.own(c)
+        past = self.graph(c, own, with_future=False)
+        graph, e = past, b
+        if c + 1 < len(self.bounds):
+            e, net = self.ahead(c)
+            _guess_segment(prep, self.meas, s, b, e)
+            graph = _with_factors(gb, past)
+            graph.push_back(_segment_graph(gb, self.meas, s, b, e, [], net=net))
+        self.look_end = e
+        ks, sep = range(a, e + 1), [int(i) for i in self.sep[c]]
+        values = gb.values(ks, s["R"], s["p"], s["v"], s["bg"], s["ba"])
+        for i in sep:
+            values.insert(gb.X(i), gb.gtsam.Pose3(gb.gtsam.Rot3(s["R"][i]), s["p"][i]))
+        self.initial_error += float(own.error(values))
+        key_dims = gb.key_dims(ks) + [(gb.X(i), 6) for i in sep]
+        result, _, _, iterations, status = _optimize(graph, values, key_dims, self.cfg, self.counters)
+        self.iterations += iterations
+        if status not in ("ok", "max_iterations"):
+            raise _ChunkFailed(status)
+        if status == "max_iterations":
+            self.status = status
+        gb.read(result, ks if c == 0 else range(a + 1, e + 1), s)
+        self.p_start[c] = result.atPose3(gb.X(a)).translation()
+        self.final_errors[c] = float(own.error(result))
+        self.marginals(c, graph, result)
+        if c + 1 < len(self.bounds):
+            self.prior[c + 1] = _marginal_on(gb, past, result, self.separator(c + 1)).position_free()
+        return chunked, int(own.size())
+
+    def lookahead(self, prep: _Prepared, warnings: list[str]) -> tuple[int, int]:
+        """Every chunk in order, each solved once (:meth:`solve_ahead`); the positions stitched.
+        Returns the number of chunks with chunked initial values and of own factors."""
+        n = len(self.bounds)
+        n_init_chunked = n_factors = 0
+        sigma_bg = self.gb.prep.bias_g0_sigma
+        for c in _progress(range(n), self.progress, n, "batch chunks"):
+            self.current = c
+            chunked, size = self.solve_ahead(c, prep, warnings, sigma_bg)
+            n_init_chunked, n_factors = n_init_chunked + chunked, n_factors + size
+            if c + 1 < n:
+                b = self.bounds[c][1]
+                prior = self.prior[c + 1]
+                sigma_bg = prior.tilt_bias_g_sigma(self.gb.B(b), self.s["R"][b][2]) if prior is not None else sigma_bg
+        self.stitch()
+        return n_init_chunked, n_factors
+
     def forward(self, prep: _Prepared, warnings: list[str]) -> tuple[int, int, tuple]:
         """Solve the chunks in order, each passing its marginal on the next separator on. Returns the
         number of chunks with chunked initial values, of own factors, and the last chunk's solve."""
@@ -1461,6 +1535,7 @@ class _Chunks:
         if refreshed is not None:
             self.current = n - 1
             self.prior[n - 1] = refreshed
+            self.shift_to_start(n - 1)  # the chunk before moved its last keyframe
             last = self.solve(n - 1, initial=False)
         self.marginals(n - 1, last[1], last[2])
         self.stitch()
@@ -1475,12 +1550,18 @@ class _Chunks:
         suffix = _batch_marginals(self.gb, graph, result, ks, self.p_sig, self.yaw_sig)
         self.status += suffix if suffix not in self.status else ""
 
+    def shift_to_start(self, c: int) -> None:
+        """Shift chunk c's positions after its first keyframe ``a`` by ``p(a)`` in ``s`` minus its own
+        solution's ``p(a)``: its own factors are translation-free, so this is its solution, joined on."""
+        a, b = self.bounds[c]
+        if np.all(np.isfinite(self.p_start[c])):
+            self.s["p"][a + 1 : b + 1] += self.s["p"][a] - self.p_start[c]
+            self.p_start[c] = self.s["p"][a]
+
     def stitch(self) -> None:
-        """Shift each chunk's positions (after its first keyframe) to meet the chunk before at its first."""
+        """Join each chunk's positions to the chunk before at its first keyframe (:meth:`shift_to_start`)."""
         for c in range(1, len(self.bounds)):
-            a, b = self.bounds[c]
-            if np.all(np.isfinite(self.p_start[c])):
-                self.s["p"][a + 1 : b + 1] += self.s["p"][a] - self.p_start[c]
+            self.shift_to_start(c)
 
 
 def _run_chunked(
@@ -1509,8 +1590,11 @@ def _run_chunked(
     s, n_init_chunked, n_factors = ch.s, 0, 0
     t0 = time.perf_counter()
     try:
-        n_init_chunked, n_factors, last = ch.forward(prep, warnings)
-        ch.backward(last)
+        if cfg.batch_chunk_lookahead_s > 0:
+            n_init_chunked, n_factors = ch.lookahead(prep, warnings)
+        else:
+            n_init_chunked, n_factors, last = ch.forward(prep, warnings)
+            ch.backward(last)
     except (_ChunkFailed, RuntimeError, np.linalg.LinAlgError) as exc:
         where = f"optimizer_failed: at {prep.t_kf[ch.bounds[ch.current][0]]:.1f} s: "
         if isinstance(exc, _ChunkFailed):

@@ -619,7 +619,7 @@ def test_chunked_batch_reaches_the_single_graph_optimum(walk, batch_result):
     """Three 20-s chunks joined by their marginals (forward and backward) hold every factor of the single
     graph once and reach its optimum."""
     seq, _ = walk
-    cfg = SmootherConfig(marginals=True, batch_chunk_after_s=30.0, batch_chunk_s=20.0)
+    cfg = SmootherConfig(marginals=True, batch_chunk_after_s=30.0, batch_chunk_s=20.0, batch_chunk_lookahead_s=0.0)
     r = run_smoother(seq, _oracle(seq), cfg, mode="batch")
     assert r.status == "ok" and r.mode == "batch" and r.counters["batch_chunks"] == 3
     assert r.counters["factors"] == batch_result.counters["factors"]
@@ -652,16 +652,42 @@ def test_chunked_batch_failure_is_a_status(walk, monkeypatch):
     assert np.all(np.isfinite(r.p_w_m))  # the first chunk's solution, then the initial guess
 
 
-def test_chunked_batch_on_a_3_minute_walk_is_the_single_graph():
-    """Three 60-s chunks against the single graph on a 3-minute walk: the same optimum, the ATE within 5 %."""
+@pytest.fixture(scope="module")
+def walk_3_min():
     seq, _ = simulate_sequence_with_truth("long", 180.0, 8, "phone")
-    full = run_smoother(seq, _oracle(seq), SmootherConfig(), mode="batch")
-    r = run_smoother(seq, _oracle(seq), SmootherConfig(batch_chunk_after_s=90.0, batch_chunk_s=60.0), mode="batch")
+    return seq, run_smoother(seq, _oracle(seq), SmootherConfig(), mode="batch")
+
+
+def test_chunked_batch_on_a_3_minute_walk_is_the_single_graph(walk_3_min):
+    """Three 60-s chunks, forward and backward, against the single graph on a 3-minute walk: the same
+    optimum, the ATE within 5 %."""
+    seq, full = walk_3_min
+    cfg = SmootherConfig(batch_chunk_after_s=90.0, batch_chunk_s=60.0, batch_chunk_lookahead_s=0.0)
+    r = run_smoother(seq, _oracle(seq), cfg, mode="batch")
     assert full.counters["batch_chunks"] == 1 and r.counters["batch_chunks"] == 3
     assert full.status == "ok" and r.status == "ok"
     assert r.final_error == pytest.approx(full.final_error, rel=1e-3)
     assert np.max(np.linalg.norm(r.p_w_m - full.p_w_m, axis=1)) < 0.1
     assert _ate(r, seq) == pytest.approx(_ate(full, seq), rel=0.05)
+
+
+def test_chunks_solved_once_with_a_lookahead_stay_near_the_single_graph(walk_3_min):
+    """The default long-sequence path: each 60-s chunk solved once with the next 30 s of factors. Every
+    factor is some chunk's own once; the summed error within 1 % of the single graph's optimum, positions
+    within 15 cm, the ATE within 15 % (measured: 0.998, 9 cm, +10 %); a lookahead reaching the end of the
+    walk is the exact single graph."""
+    seq, full = walk_3_min
+    cfg = SmootherConfig(batch_chunk_after_s=90.0, batch_chunk_s=60.0, batch_chunk_lookahead_s=30.0)
+    r = run_smoother(seq, _oracle(seq), cfg, mode="batch")
+    assert r.status == "ok" and r.counters["batch_chunks"] == 3
+    assert r.counters["factors"] == full.counters["factors"]
+    assert r.final_error == pytest.approx(full.final_error, rel=0.01)
+    assert np.max(np.linalg.norm(r.p_w_m - full.p_w_m, axis=1)) < 0.15
+    assert _ate(r, seq) == pytest.approx(_ate(full, seq), rel=0.15)
+    whole = dataclasses.replace(cfg, batch_chunk_s=90.0, batch_chunk_lookahead_s=120.0)
+    w = run_smoother(seq, _oracle(seq), whole, mode="batch")
+    assert w.counters["batch_chunks"] == 2
+    assert np.max(np.linalg.norm(w.p_w_m - full.p_w_m, axis=1)) < 0.02
 
 
 # ------------------------------------------------------------------ slow
@@ -703,3 +729,25 @@ def test_zero_velocity_factors_at_stance_keyframes(walk, batch_result):
     assert np.abs(res.v_w_m_s[stop]).max() < 0.01
     lag = run_smoother(seq, _oracle(seq), SmootherConfig(zupt=zupt), mode="fixed_lag")
     assert lag.ok and lag.counters["zupt_factors"] == n_stance
+
+
+def test_the_tilt_bias_sigma_ignores_the_undetermined_gyro_bias_about_up():
+    """A bias marginal that leaves the gyro bias about the body's up undetermined (it goes with yaw)
+    still bounds the tilting part; one that leaves a tilting direction undetermined is inf. On a
+    30-minute walk the first kind made the chunked batch re-initialise a chunk (e0 2.7e9, 16 LM steps)."""
+    from filter.smoother import _Gaussian
+
+    key = gtsam.symbol("b", 0)
+    lin = gtsam.Values()
+    lin.insert(key, gtsam.imuBias.ConstantBias())
+    up_b = np.array([0.0, 0.6, 0.8])
+
+    def marginal(null: np.ndarray) -> _Gaussian:
+        null = null / np.linalg.norm(null)
+        U = np.linalg.svd(np.eye(6) - np.outer(null, null))[0][:, :5]  # the 5 determined directions
+        return _Gaussian([key], (U * 1e4).T, np.zeros(5), lin)  # sigma 1e-4 along each
+
+    along_up = np.concatenate([[0.3, -0.2, 0.1], up_b])  # mixes accelerometer bias in, as measured
+    assert marginal(along_up).tilt_bias_g_sigma(key, up_b) == pytest.approx(1e-4, rel=1e-6)
+    tilting = np.concatenate([np.zeros(3), [1.0, 0.0, 0.0]])
+    assert marginal(tilting).tilt_bias_g_sigma(key, up_b) == np.inf

@@ -14,12 +14,14 @@ oracle velocities alone (the network-only protocol, 1 s windows every 1 s, true 
 30 min, 2 h), each in its own process: the median wall time, seconds per recorded minute and its
 ratio to the first duration's, the peak RSS of the process (simulation included) and the RSS after
 simulating, the number of chunks and the ATE. ``--full`` adds the single graph
-(``batch_chunk_after_s: 0``) on every duration that is chunked: its time and ATE next to the chunks'.
+(``batch_chunk_after_s: 0``) on every duration that is chunked: its time and ATE next to the chunks';
+``--exact`` the exact forward-backward chunks (``batch_chunk_lookahead_s: 0``) likewise.
 
     python tools/bench_smoother.py                      # 10 min, both modes, 3 repeats
     python tools/bench_smoother.py --duration 120 --modes batch --repeats 1
     python tools/bench_smoother.py --scale              # 300, 1800, 7200 s, 3 repeats
     python tools/bench_smoother.py --scale --durations 300,900 --repeats 1 --full
+    python tools/bench_smoother.py --scale --durations 300,1800 --repeats 1 --exact --full
 """
 
 from __future__ import annotations
@@ -145,6 +147,17 @@ def _one_duration(args) -> dict:
         "rss_after_simulation_mb": rss_sim,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
+    if args.exact and res.counters["batch_chunks"] > 1:
+        exact_cfg = SmootherConfig(keyframe_dt_s=args.keyframe_dt, batch_chunk_lookahead_s=0.0)
+        ewalls, eres = _timed_runs(seq, exact_cfg, "batch", args.sigma, args.repeats)
+        out["exact"] = {
+            "status": eres.status,
+            "wall_s_median": statistics.median(ewalls),
+            "s_per_recorded_min": statistics.median(ewalls) / (seq.duration_s / 60.0),
+            "final_error": eres.final_error,
+            "ate_m": _ate(eres, seq),
+            "max_position_difference_m": float(np.max(np.linalg.norm(eres.p_w_m - res.p_w_m, axis=1))),
+        }
     if args.full and res.counters["batch_chunks"] > 1:
         full_cfg = SmootherConfig(keyframe_dt_s=args.keyframe_dt, batch_chunk_after_s=0.0)
         fwalls, fres = _timed_runs(seq, full_cfg, "batch", args.sigma, 1)
@@ -167,6 +180,7 @@ def _scale(args) -> dict:
         cmd = [sys.executable, __file__, "--one-duration", "--duration", str(d), "--seed", str(args.seed)]
         cmd += ["--imu-grade", args.imu_grade, "--sigma", str(args.sigma), "--repeats", str(args.repeats)]
         cmd += ["--keyframe-dt", str(args.keyframe_dt)] + (["--full"] if args.full else [])
+        cmd += ["--exact"] if args.exact else []
         done = subprocess.run(cmd, capture_output=True, text=True)
         if done.returncode != 0:
             sys.exit(f"{d:g} s failed:\n{done.stderr}")
@@ -191,6 +205,7 @@ def main() -> None:
     ap.add_argument("--scale", action="store_true", help="batch time per recorded minute over --durations")
     ap.add_argument("--durations", default="300,1800,7200", help="--scale: simulated seconds, comma-separated")
     ap.add_argument("--full", action="store_true", help="--scale: also the single graph where chunked")
+    ap.add_argument("--exact", action="store_true", help="--scale: also the exact forward-backward chunks")
     ap.add_argument("--one-duration", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.one_duration:
