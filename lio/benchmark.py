@@ -15,7 +15,7 @@ unknown key is an error naming the key and the file)::
       - {name: ionext, model: ionext}    #   init_from: NAME|CKPT fine-tunes a (pretrained) model
       - {name: resnet_tlio, model: resnet_tlio}
     budgets:
-      small: {train: configs/demo.yaml, max_epochs: 8}
+      small: {train: configs/small.yaml, max_epochs: 8}
       full: {train: configs/ionext.yaml}
     filter: {tune_trials: 16, tune_methods: [ekf], config: null}   # lio tune on val, or a fixed file
     methods: [network, ekf, smoother]

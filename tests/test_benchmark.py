@@ -30,7 +30,7 @@ def _tiny(tmp_path, **changes):
         "models": [{"name": "ionext", "model": "ionext"}, {"name": "resnet_tlio", "model": "resnet_tlio"}],
         "budgets": {
             "small": {
-                "train": str(REPO / "configs" / "demo.yaml"),
+                "train": str(REPO / "configs" / "small.yaml"),
                 "max_epochs": 1,
                 "options": {"widths": [8, 16, 16, 16], "depths": [1, 1, 1, 1]},
             }

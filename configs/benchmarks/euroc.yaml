@@ -13,7 +13,7 @@ models:
   - {name: ionext, model: ionext}
   - {name: resnet_tlio, model: resnet_tlio}
 budgets:
-  small: {train: configs/demo.yaml, max_epochs: 8}
+  small: {train: configs/small.yaml, max_epochs: 8}
   full: {train: configs/ionext.yaml}
 filter: {tune_trials: 12, tune_methods: [ekf], config: null}
 methods: [network, ekf, smoother]

@@ -10,7 +10,7 @@ models:                        # trained at the same budget: same recipe, widths
   - {name: ionext, model: ionext}
   - {name: resnet_tlio, model: resnet_tlio}
 budgets:
-  small: {train: configs/demo.yaml, max_epochs: 8}    # small IONext (0.33 M parameters), 2 CPU cores
+  small: {train: configs/small.yaml, max_epochs: 8}    # small IONext (0.33 M parameters), 2 CPU cores
   full: {train: configs/ionext.yaml}                  # full IONext (10.6 M parameters)
 filter: {tune_trials: 12, tune_methods: [ekf], config: null}   # lio tune on val per model
 methods: [network, ekf, smoother]

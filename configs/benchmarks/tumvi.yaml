@@ -15,7 +15,7 @@ models:                        # IONext pretrained on the simulator (models/sim)
   - {name: ionext_scratch, model: ionext}           # from scratch, all at the same budget
   - {name: resnet_tlio, model: resnet_tlio}
 budgets:
-  small: {train: configs/demo.yaml, max_epochs: 8}
+  small: {train: configs/small.yaml, max_epochs: 8}
   full: {train: configs/ionext.yaml}
 filter: {tune_trials: 12, tune_methods: [ekf], config: null}
 methods: [network, ekf, smoother]
