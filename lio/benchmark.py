@@ -18,7 +18,7 @@ unknown key is an error naming the key and the file)::
       small: {train: configs/small.yaml, max_epochs: 8}
       full: {train: configs/ionext.yaml}
     filter: {tune_trials: 16, tune_methods: [ekf], config: null}   # lio tune on val, or a fixed file
-    methods: [network, ekf, smoother]
+    methods: [network, network_ekf_att, ekf, smoother]
     pretrained: ionext                   # the model that --publish writes to models/<name>/
 
 Stages (each timed): data (``lio convert`` / ``lio simulate`` into ``OUT/data``, skipped when present),

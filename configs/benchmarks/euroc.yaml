@@ -16,6 +16,6 @@ budgets:
   small: {train: configs/small.yaml, max_epochs: 8}
   full: {train: configs/ionext.yaml}
 filter: {tune_trials: 12, tune_methods: [ekf], config: null}
-methods: [network, ekf, smoother]
+methods: [network, network_ekf_att, ekf, smoother]
 workers: 2
 pretrained: ionext
