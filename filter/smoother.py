@@ -1445,8 +1445,9 @@ class _Chunks:
         factors)."""
         gb, s, (a, b) = self.gb, self.s, self.bounds[c]
         chunked = False
-        if c > 0 and self.look_end > a:
-            _guess_segment(prep, self.meas, s, self.look_end, b)
+        if c > 0 and self.look_end > a:  # the chunk before's lookahead is this chunk's start
+            if self.look_end < b:
+                _guess_segment(prep, self.meas, s, self.look_end, b)
         else:
             chunked = _chunk_initial_values(gb, prep, self.cfg, self.meas, s, a, b, self.anchor(c), sigma_bg, warnings)
         own = self.own(c)

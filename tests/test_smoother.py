@@ -688,6 +688,9 @@ def test_chunks_solved_once_with_a_lookahead_stay_near_the_single_graph(walk_3_m
     w = run_smoother(seq, _oracle(seq), whole, mode="batch")
     assert w.counters["batch_chunks"] == 2
     assert np.max(np.linalg.norm(w.p_w_m - full.p_w_m, axis=1)) < 0.02
+    longer = run_smoother(seq, _oracle(seq), dataclasses.replace(cfg, batch_chunk_lookahead_s=90.0), mode="batch")
+    assert longer.status == "ok" and longer.counters["batch_chunks"] == 3  # a lookahead past the next chunk
+    assert np.max(np.linalg.norm(longer.p_w_m - full.p_w_m, axis=1)) < 0.15
 
 
 # ------------------------------------------------------------------ slow
