@@ -768,6 +768,17 @@ def _card_facts(
     }
 
 
+def _benchmark_results(results_dir: Path) -> list[tuple[Path, dict[str, Any]]]:
+    """The benchmark results among ``results_dir``'s JSON files (others there, e.g. the model speed
+    table of ``tools/bench_models.py``, have no ``budget`` and ``command``)."""
+    out = []
+    for f in sorted(results_dir.glob("*.json")):
+        res = json.loads(f.read_text())
+        if isinstance(res, dict) and {"budget", "command", "models"} <= res.keys():
+            out.append((f, res))
+    return out
+
+
 def results_index(results_dir: Path) -> str:
     """``docs/results/README.md``: every published benchmark in one table, each with its command."""
     lines = [
@@ -781,8 +792,8 @@ def results_index(results_dir: Path) -> str:
         "| ALE m | command |",
         "|---|---|---|---|---|---:|---:|---:|---:|---:|---:|---|",
     ]
-    for f in sorted(results_dir.glob("*.json")):
-        res = json.loads(f.read_text())
+    published = _benchmark_results(results_dir)
+    for f, res in published:
         for name, r in res["models"].items():
             for meth, e in r["methods"].items():
                 lines.append(
@@ -791,7 +802,6 @@ def results_index(results_dir: Path) -> str:
                     f"{e['rte_m']:.3f} | {e['ale_m']:.3f} | `{res['command']}` |"
                 )
     lines += ["", "## Speed", ""]
-    for f in sorted(results_dir.glob("*.json")):
-        res = json.loads(f.read_text())
+    for f, res in published:
         lines += [f"### {f.stem} (`{res['command']}`)", "", *speed_rows(res), ""]
     return "\n".join(lines).rstrip() + "\n"

@@ -115,6 +115,9 @@ def test_tiny_benchmark_end_to_end(tmp_path, monkeypatch):
     monkeypatch.setattr(bench, "RESULTS_DIR", tmp_path / "results")
     monkeypatch.setattr(pipeline, "MODELS_DIR", tmp_path / "models")
     path = _tiny(tmp_path)
+    (tmp_path / "results").mkdir()
+    speed_table = {"models": {"ionext": {"parameters": 1, "latency_ms": {}}}}  # tools/bench_models.py's
+    (tmp_path / "results" / "bench_models.json").write_text(json.dumps(speed_table))
     res = run_benchmark(path, tmp_path / "out", publish=True, progress=False, log=lambda m: None)
     assert set(res["models"]) == {"ionext", "resnet_tlio"}
     for r in res["models"].values():
