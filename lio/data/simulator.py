@@ -159,6 +159,75 @@ def _vec(x: np.ndarray) -> list[float]:
     return [float(v) for v in np.asarray(x).ravel()]
 
 
+def _time_in_kinds_s(plan: WalkPlan, duration_s: float) -> dict[str, float]:
+    """Seconds of ``[0, duration_s]`` the plan spends in each segment kind."""
+    return {
+        k: float(
+            sum(
+                min(s.t1_s, duration_s) - max(s.t0_s, 0.0)
+                for s in plan.segments
+                if s.kind == k and s.t1_s > 0 and s.t0_s < duration_s
+            )
+        )
+        for k in {s.kind for s in plan.segments}
+    }
+
+
+def _true_error_attrs(errors: ImuErrors) -> dict[str, list[float]]:
+    """The true biases (start, end, mean), turn-on biases and scale errors as file attributes."""
+    return {
+        "true_gyro_bias_rad_s_start": _vec(errors.gyro_bias_rad_s[0]),
+        "true_gyro_bias_rad_s_end": _vec(errors.gyro_bias_rad_s[-1]),
+        "true_acc_bias_m_s2_start": _vec(errors.acc_bias_m_s2[0]),
+        "true_acc_bias_m_s2_end": _vec(errors.acc_bias_m_s2[-1]),
+        "true_gyro_bias_rad_s_mean": _vec(errors.gyro_bias_rad_s.mean(axis=0)),
+        "true_acc_bias_m_s2_mean": _vec(errors.acc_bias_m_s2.mean(axis=0)),
+        "true_gyro_turn_on_bias_rad_s": _vec(errors.gyro_turn_on_rad_s),
+        "true_acc_turn_on_bias_m_s2": _vec(errors.acc_turn_on_m_s2),
+        "true_gyro_scale_error": _vec(errors.gyro_scale),
+        "true_acc_scale_error": _vec(errors.acc_scale),
+    }
+
+
+def _sequence_attrs(
+    seed: int,
+    grade_name: str,
+    model: ImuErrorModel,
+    plan: WalkPlan,
+    errors: ImuErrors,
+    duration_s: float,
+    path_len_m: float,
+) -> dict:
+    """The ``attrs`` of a simulated sequence (module docstring)."""
+    time_in = _time_in_kinds_s(plan, duration_s)
+    changes = [[round(c.t0_s, 3), round(c.duration_s, 3), c.from_placement, c.to_placement] for c in plan.changes]
+    attrs = {
+        "seed": int(seed),
+        "simulator": SIMULATOR_SOURCE,
+        "imu_grade": grade_name,
+        "imu_error_model": model.as_dict(),
+        "gravity_m_s2": _G_M_S2,
+        "device_placement": plan.initial_placement,
+        "device_placements": plan.placements,
+        "device_placement_changes": changes,  # [t0, duration, from, to]
+        **_true_error_attrs(errors),
+        "initial_rest_s": round(plan.rest_s, 3),
+        "person": {k: round(v, 5) for k, v in plan.person.items()},
+        "segments": [s.as_list() for s in plan.segments],  # [kind, t0, t1, speed, cadence, grade, curvature]
+        "segment_columns": ["kind", "t0_s", "t1_s", "speed_m_s", "cadence_hz", "grade", "curvature_rad_m"],
+        "time_standing_s": round(time_in.get("stand", 0.0), 3),
+        "time_on_stairs_s": round(time_in.get("stairs", 0.0), 3),
+        "n_turns": len(plan.turns),
+        "path_length_m": round(path_len_m, 3),
+        "device_orientation": "truth x smooth tilt error (~0.3 deg) x drifting yaw error (~1 deg/min), "
+        "world frame, zero at t=0 (game-rotation-vector-like)",
+    }
+    noise = imu_noise_attr(model, grade_name)
+    if noise is not None:
+        attrs["imu_noise"] = noise
+    return attrs
+
+
 def simulate_sequence_with_truth(
     name: str, duration_s: float, seed: int, imu_grade: str | ImuErrorModel = "phone", imu_rate_hz: float = 200.0
 ) -> tuple[Sequence, SimTruth]:
@@ -182,52 +251,8 @@ def simulate_sequence_with_truth(
     dev_err = _device_orientation_error(np.random.default_rng(ss_dev), t)
     q_dev = normalize_quat_xyzw((Rotation.from_rotvec(dev_err) * R_true).as_quat())
 
-    seg_kinds = [s.kind for s in plan.segments]
-    time_in = {
-        k: float(
-            sum(
-                min(s.t1_s, duration_s) - max(s.t0_s, 0.0)
-                for s in plan.segments
-                if s.kind == k and s.t1_s > 0 and s.t0_s < duration_s
-            )
-        )
-        for k in set(seg_kinds)
-    }
     path_len = float(np.sum(np.linalg.norm(np.diff(st["p"], axis=0), axis=1)))
-    changes = [[round(c.t0_s, 3), round(c.duration_s, 3), c.from_placement, c.to_placement] for c in plan.changes]
-    attrs = {
-        "seed": int(seed),
-        "simulator": SIMULATOR_SOURCE,
-        "imu_grade": grade_name,
-        "imu_error_model": model.as_dict(),
-        "gravity_m_s2": _G_M_S2,
-        "device_placement": plan.initial_placement,
-        "device_placements": plan.placements,
-        "device_placement_changes": changes,  # [t0, duration, from, to]
-        "true_gyro_bias_rad_s_start": _vec(errors.gyro_bias_rad_s[0]),
-        "true_gyro_bias_rad_s_end": _vec(errors.gyro_bias_rad_s[-1]),
-        "true_acc_bias_m_s2_start": _vec(errors.acc_bias_m_s2[0]),
-        "true_acc_bias_m_s2_end": _vec(errors.acc_bias_m_s2[-1]),
-        "true_gyro_bias_rad_s_mean": _vec(errors.gyro_bias_rad_s.mean(axis=0)),
-        "true_acc_bias_m_s2_mean": _vec(errors.acc_bias_m_s2.mean(axis=0)),
-        "true_gyro_turn_on_bias_rad_s": _vec(errors.gyro_turn_on_rad_s),
-        "true_acc_turn_on_bias_m_s2": _vec(errors.acc_turn_on_m_s2),
-        "true_gyro_scale_error": _vec(errors.gyro_scale),
-        "true_acc_scale_error": _vec(errors.acc_scale),
-        "initial_rest_s": round(plan.rest_s, 3),
-        "person": {k: round(v, 5) for k, v in plan.person.items()},
-        "segments": [s.as_list() for s in plan.segments],  # [kind, t0, t1, speed, cadence, grade, curvature]
-        "segment_columns": ["kind", "t0_s", "t1_s", "speed_m_s", "cadence_hz", "grade", "curvature_rad_m"],
-        "time_standing_s": round(time_in.get("stand", 0.0), 3),
-        "time_on_stairs_s": round(time_in.get("stairs", 0.0), 3),
-        "n_turns": len(plan.turns),
-        "path_length_m": round(path_len, 3),
-        "device_orientation": "truth x smooth tilt error (~0.3 deg) x drifting yaw error (~1 deg/min), "
-        "world frame, zero at t=0 (game-rotation-vector-like)",
-    }
-    noise = imu_noise_attr(model, grade_name)
-    if noise is not None:
-        attrs["imu_noise"] = noise
+    attrs = _sequence_attrs(seed, grade_name, model, plan, errors, duration_s, path_len)
     notes = (
         f"simulated pedestrian, {duration_s:g} s, {plan.initial_placement}"
         + "".join(f" -> {c.to_placement}" for c in plan.changes)
