@@ -215,95 +215,128 @@ def _train_config(spec: ModelSpec, ds: DatasetSpec, where: str, path: Path) -> A
     return replace(cfg, model=model, optim=optim, trainer=t)
 
 
-def plan_ablation(cfg: AblationConfig, path: Path) -> list[_Job]:
-    """Validate the experiment (files, names, methods, models) and list its jobs; no heavy work."""
-    from lio.data.sequence import read_header
-    from lio.data.splits import split_files
-    from lio.pipeline import check_run_args, load_filter_settings, load_velocity_net
-    from network.registry import get_config
+def _fail(path: Path, msg: str, where: str) -> NoReturn:
+    raise LioError(msg, path=path, field=where)
 
-    def fail(msg: str, where: str) -> NoReturn:
-        raise LioError(msg, path=path, field=where)
+
+def _check_lists(cfg: AblationConfig, path: Path) -> None:
+    """The experiment names data sets, models and methods once each, with usable names."""
+    from lio.pipeline import check_run_args
 
     if not cfg.datasets:
-        fail("name at least one data set", "datasets")
+        _fail(path, "name at least one data set", "datasets")
     if not cfg.models:
-        fail("name at least one model", "models")
+        _fail(path, "name at least one model", "models")
     try:
         check_run_args(list(cfg.methods), oracle=False, init=cfg.init)
     except LioError as exc:
-        fail(_message(exc), "methods")
+        _fail(path, _message(exc), "methods")
     if len(set(cfg.methods)) != len(cfg.methods):
-        fail("a method is listed twice", "methods")
+        _fail(path, "a method is listed twice", "methods")
     if cfg.workers < 1:
-        fail(f"must be >= 1, got {cfg.workers}", "workers")
+        _fail(path, f"must be >= 1, got {cfg.workers}", "workers")
     for kind, names in (("datasets", [d.name for d in cfg.datasets]), ("models", [m.name for m in cfg.models])):
         seen: set[str] = set()
         for i, name in enumerate(names):
             if not _NAME.fullmatch(name):
-                fail(f"{name!r} is not a usable name (letters, digits, _ . -)", f"{kind}[{i}].name")
+                _fail(path, f"{name!r} is not a usable name (letters, digits, _ . -)", f"{kind}[{i}].name")
             if name in seen:
-                fail(f"duplicate name {name!r}", f"{kind}[{i}].name")
+                _fail(path, f"duplicate name {name!r}", f"{kind}[{i}].name")
             seen.add(name)
-    ds_names = [d.name for d in cfg.datasets]
-    given = [_given_checkpoints(m, ds_names) for m in cfg.models]
-    rates: dict[str, set[float]] = {d: set() for d in ds_names}
+
+
+def _dataset_rates(cfg: AblationConfig, given: list[dict[str, Path]], path: Path) -> dict[str, set[float]]:
+    """Data-set name -> the IMU rates [Hz] of its evaluated split; checks the splits used exist and
+    the evaluated files have ground truth."""
+    from lio.data.sequence import read_header
+    from lio.data.splits import split_files
+
+    rates: dict[str, set[float]] = {d.name: set() for d in cfg.datasets}
     for i, d in enumerate(cfg.datasets):
         if not d.dir.is_dir():
-            fail(f"data folder {d.dir} does not exist", f"datasets[{i}].dir")
+            _fail(path, f"data folder {d.dir} does not exist", f"datasets[{i}].dir")
         trained_here = any(m.train is not None and d.name not in g for m, g in zip(cfg.models, given, strict=True))
         for s in dict.fromkeys([d.split, *(("train", "val") if trained_here else ())]):
             try:
                 files = split_files(d.dir, s)
             except LioError as exc:
-                fail(str(exc), f"datasets[{i}]")
+                _fail(path, str(exc), f"datasets[{i}]")
             if s == d.split:
                 for f in files:
                     head = read_header(f)
                     if not head["has_gt"]:
-                        fail(f"{f.name} has no ground truth to evaluate against", f"datasets[{i}]")
+                        _fail(path, f"{f.name} has no ground truth to evaluate against", f"datasets[{i}]")
                     rates[d.name].add(head["imu_rate_hz"])
+    return rates
+
+
+def _check_model_spec(m: ModelSpec, ckpts: dict[str, Path], ds_names: list[str], where: str, path: Path) -> None:
+    """One model entry's own fields: registry name, epochs, training config, checkpoint keys."""
+    from network.registry import get_config
+
+    if m.model is not None:
+        try:
+            get_config(m.model)
+        except LioError as exc:
+            _fail(path, _message(exc), f"{where}.model")
+    if m.max_epochs is not None and m.max_epochs < 1:
+        _fail(path, f"must be >= 1, got {m.max_epochs}", f"{where}.max_epochs")
+    if m.train is not None and not m.train.is_file():
+        _fail(path, f"no such training config: {m.train}", f"{where}.train")
+    if m.train is None and (m.options or m.max_epochs is not None):
+        _fail(path, "options and max_epochs need train: (a training config)", where)
+    for k in ckpts:
+        if k not in ds_names:
+            _fail(path, f"no data set named {k!r}; data sets: {', '.join(ds_names)}", f"{where}.checkpoint")
+
+
+def _checkpoint_job(
+    m: ModelSpec, d: DatasetSpec, ckpt: Path, nets: dict[Path, Any], rates: set[float], where: str, path: Path
+) -> _Job:
+    """The job evaluating a given checkpoint (loaded once into ``nets``): its model and IMU rate must
+    match the entry and the data set's ``rates`` [Hz]."""
+    from lio.pipeline import load_velocity_net
+
+    if ckpt not in nets:
+        if not ckpt.is_file():
+            _fail(path, f"no such checkpoint: {ckpt}", f"{where}.checkpoint")
+        nets[ckpt] = load_velocity_net(ckpt)
+    held = str(nets[ckpt].meta.get("model", {}).get("name"))
+    if m.model is not None and held != m.model:
+        _fail(path, f"checkpoint {ckpt} holds model {held!r}, not {m.model!r}", f"{where}.model")
+    bad = [r for r in rates if abs(r - nets[ckpt].imu_rate_hz) > 1e-6]
+    if bad:
+        _fail(
+            path,
+            f"data set {d.name!r} has IMU rate {bad[0]:g} Hz, checkpoint {ckpt} was trained at "
+            f"{nets[ckpt].imu_rate_hz:g} Hz",
+            f"{where}.checkpoint",
+        )
+    return _Job(m, d, checkpoint=ckpt)
+
+
+def plan_ablation(cfg: AblationConfig, path: Path) -> list[_Job]:
+    """Validate the experiment (files, names, methods, models) and list its jobs; no heavy work."""
+    from lio.pipeline import load_filter_settings
+
+    _check_lists(cfg, path)
+    ds_names = [d.name for d in cfg.datasets]
+    given = [_given_checkpoints(m, ds_names) for m in cfg.models]
+    rates = _dataset_rates(cfg, given, path)
     if cfg.filter_config is not None:
         if not cfg.filter_config.is_file():
-            fail(f"no such filter config: {cfg.filter_config}", "filter_config")
+            _fail(path, f"no such filter config: {cfg.filter_config}", "filter_config")
         load_filter_settings(cfg.filter_config, oracle=False)
 
     nets: dict[Path, Any] = {}
     jobs = []
     for i, (m, ckpts) in enumerate(zip(cfg.models, given, strict=True)):
         where = f"models[{i}]"
-        if m.model is not None:
-            try:
-                get_config(m.model)
-            except LioError as exc:
-                fail(_message(exc), f"{where}.model")
-        if m.max_epochs is not None and m.max_epochs < 1:
-            fail(f"must be >= 1, got {m.max_epochs}", f"{where}.max_epochs")
-        if m.train is not None and not m.train.is_file():
-            fail(f"no such training config: {m.train}", f"{where}.train")
-        if m.train is None and (m.options or m.max_epochs is not None):
-            fail("options and max_epochs need train: (a training config)", where)
-        for k in ckpts:
-            if k not in ds_names:
-                fail(f"no data set named {k!r}; data sets: {', '.join(ds_names)}", f"{where}.checkpoint")
+        _check_model_spec(m, ckpts, ds_names, where, path)
         for d in cfg.datasets:
             ckpt = ckpts.get(d.name)
             if ckpt is not None:
-                if ckpt not in nets:
-                    if not ckpt.is_file():
-                        fail(f"no such checkpoint: {ckpt}", f"{where}.checkpoint")
-                    nets[ckpt] = load_velocity_net(ckpt)
-                held = str(nets[ckpt].meta.get("model", {}).get("name"))
-                if m.model is not None and held != m.model:
-                    fail(f"checkpoint {ckpt} holds model {held!r}, not {m.model!r}", f"{where}.model")
-                bad = [r for r in rates[d.name] if abs(r - nets[ckpt].imu_rate_hz) > 1e-6]
-                if bad:
-                    fail(
-                        f"data set {d.name!r} has IMU rate {bad[0]:g} Hz, checkpoint {ckpt} was trained at "
-                        f"{nets[ckpt].imu_rate_hz:g} Hz",
-                        f"{where}.checkpoint",
-                    )
-                jobs.append(_Job(m, d, checkpoint=ckpt))
+                jobs.append(_checkpoint_job(m, d, ckpt, nets, rates[d.name], where, path))
             elif m.train is not None:
                 tc = _train_config(m, d, where, path)
                 job = _Job(m, d, train_cfg=tc)
@@ -311,7 +344,7 @@ def plan_ablation(cfg: AblationConfig, path: Path) -> list[_Job]:
                     job.run_dir, job.run_state = find_run_dir(cfg.runs_dir, f"{m.name}__{d.name}", tc)
                 jobs.append(job)
             else:
-                fail(f"no checkpoint for data set {d.name!r} and no train: config to make one", where)
+                _fail(path, f"no checkpoint for data set {d.name!r} and no train: config to make one", where)
     return jobs
 
 
