@@ -409,6 +409,44 @@ def summarise(
     )
 
 
+def _check_sequences(files: list[Path], net: Any) -> None:
+    """Every file has ground truth, a name of its own and (with a network ``net``) its IMU rate."""
+    from lio.data.sequence import read_header
+    from lio.pipeline import check_imu_rate
+
+    names: dict[str, Path] = {}
+    for f in files:
+        head = read_header(f)
+        if head["name"] in names:
+            raise LioError(
+                f"two sequences named {head['name']!r} ({names[head['name']].name} and {f.name}): "
+                "their outputs would overwrite each other",
+                path=f,
+                field="name",
+            )
+        names[head["name"]] = f
+        if not head["has_gt"]:
+            raise LioError("has no ground truth to evaluate against", path=f, field="gt")
+        if net is not None:
+            check_imu_rate(net, head["imu_rate_hz"], f)
+
+
+def _run_jobs(jobs: list[dict[str, Any]], workers: int, desc: str, progress: bool) -> list[dict[str, Any]]:
+    """:func:`_evaluate_one` of every job on ``workers`` processes, with a progress bar."""
+    from tqdm import tqdm
+
+    results: list[dict[str, Any]] = []
+    # the context closes the bar on an error too, so that the error message starts its own line
+    with (
+        tqdm(total=len(jobs), desc=desc, unit="seq", disable=not progress) as bar,
+        WorkerPool(workers) as pool,
+    ):
+        for result in pool.map(_evaluate_one, jobs):
+            results.append(result)
+            bar.update()
+    return results
+
+
 def evaluate(
     data_dir: str | Path,
     out: str | Path,
@@ -426,36 +464,19 @@ def evaluate(
 ) -> EvaluationReport:
     """Evaluate every sequence of ``split`` (the network on ``runtime``: torch or onnx); writes ``out``
     atomically (``summary.json`` is the report's ``to_json()``)."""
-    from tqdm import tqdm
-
     from lio.data.splits import split_files
 
     data_dir, out = Path(data_dir), Path(out)
     files = split_files(data_dir, split)
     check_new_output_dir(out)
     # fail on bad arguments, a bad checkpoint or a sequence that cannot be scored before spawning workers
-    from lio.data.sequence import read_header
     from lio.estimators import orientation_of
-    from lio.pipeline import check_imu_rate, check_run_args, load_filter_settings, load_velocity_net
+    from lio.pipeline import check_run_args, load_filter_settings, load_velocity_net
 
     check_run_args(list(methods), oracle=checkpoint is None, init=init)
     settings = load_filter_settings(None if config is None else Path(config), oracle=checkpoint is None)
     net = load_velocity_net(checkpoint, runtime=runtime) if checkpoint is not None else None
-    names: dict[str, Path] = {}
-    for f in files:
-        head = read_header(f)
-        if head["name"] in names:
-            raise LioError(
-                f"two sequences named {head['name']!r} ({names[head['name']].name} and {f.name}): "
-                "their outputs would overwrite each other",
-                path=f,
-                field="name",
-            )
-        names[head["name"]] = f
-        if not head["has_gt"]:
-            raise LioError("has no ground truth to evaluate against", path=f, field="gt")
-        if net is not None:
-            check_imu_rate(net, head["imu_rate_hz"], f)
+    _check_sequences(files, net)
     workers = max(1, min(int(workers), len(files)))
     with atomic_output_dir(out) as work:
         jobs = [
@@ -473,15 +494,7 @@ def evaluate(
             }
             for i, f in enumerate(files)
         ]
-        results: list[dict[str, Any]] = []
-        # the context closes the bar on an error too, so that the error message starts its own line
-        with (
-            tqdm(total=len(jobs), desc=f"evaluate {split}", unit="seq", disable=not progress) as bar,
-            WorkerPool(workers) as pool,
-        ):
-            for result in pool.map(_evaluate_one, jobs):
-                results.append(result)
-                bar.update()
+        results = _run_jobs(jobs, workers, f"evaluate {split}", progress)
         results.sort(key=lambda r: r["metrics"]["sequence"])
         orientation = {m: orientation_of(m, settings) for m in methods}
         report = summarise(split, [r["metrics"] for r in results], list(methods), orientation)
