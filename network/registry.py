@@ -183,87 +183,95 @@ def list_models() -> list[ModelInfo]:
     return [_info(n) for n in model_names()]
 
 
-def _register_builtin() -> None:
-    base = IONextConfig()
-    register_model("ionext", IONext, base, "IONext (arXiv 2507.17089): ADE blocks = ADM + AGU, [2,2,6,2] x [96..768]")
-    register_model(
+_IONEXT_BASE = IONextConfig()
+#: The built-in models: (name, builder, default config, description).
+_BUILTIN_MODELS: tuple[tuple[str, Callable[[Any], nn.Module], Any, str], ...] = (
+    ("ionext", IONext, _IONEXT_BASE, "IONext (arXiv 2507.17089): ADE blocks = ADM + AGU, [2,2,6,2] x [96..768]"),
+    (
         "ionext_no_agu",
         IONext,
-        base.replace(agu="ffn"),
+        _IONEXT_BASE.replace(agu="ffn"),
         "IONext ablation: AGU replaced by a pointwise Conv1d(C, C, 1) FFN",
-    )
-    register_model(
+    ),
+    (
         "ionext_no_adm",
         IONext,
-        base.replace(adm="single"),
+        _IONEXT_BASE.replace(adm="single"),
         "IONext ablation: ADM replaced by one depthwise conv per wing (k = 3, 5), no dynamic weights",
-    )
-    register_model(
+    ),
+    (
         "ionext_no_adm_no_agu",
         IONext,
-        base.replace(adm="single", agu="ffn"),
+        _IONEXT_BASE.replace(adm="single", agu="ffn"),
         "IONext ablation: both ADM and AGU replaced",
-    )
-    register_model(
+    ),
+    (
         "resnet_tlio",
         ResNetTLIO,
         ResNetTLIOConfig(),
         "TLIO ResNet1D (k7 s2 stem, BasicBlocks [2,2,2,2] 64-512, FcBlock) on the shared head",
-    )
-    register_model(
+    ),
+    (
         "ronin_resnet",
         ronin_resnet,
         RoninResNetConfig(),
         "RoNIN ResNet1D (= TLIO's backbone + FCOutputModule) on the shared head; published 4.6 M (2-D output)",
-    )
-    register_model(
+    ),
+    (
         "ronin_lstm",
         RoninLSTM,
         RoninLSTMConfig(),
         "RoNIN LSTM (3 x 100, Linear 10) per frame, frame-mean adapter; RoNIN's own: 205,832 (2-D output)",
-    )
-    register_model(
+    ),
+    (
         "ronin_tcn",
         RoninTCN,
         RoninTCNConfig(),
         "RoNIN TCN (6 causal blocks 32-36, k3, dilation 2^i, RF 253), frame-mean adapter; RoNIN's own: 540,488",
-    )
-    register_model(
+    ),
+    (
         "imunet",
         IMUNet,
         IMUNetConfig(),
         "IMUNet (RoNIN stem, depthwise-separable residual stages 64-1024, noise layer); its own: 3,661,618",
-    )
-    register_model(
+    ),
+    (
         "rnin",
         RNIN,
         RNINConfig(),
         "RNIN-VIO net (ResNet per sub-window, LSTM 256 over 10 sub-windows), step-mean adapter; its own: 5,358,342",
-    )
-    register_model(  # baselines, part B
+    ),
+    # baselines, part B
+    (
         "eqnio",
         EqNIO,
         EqNIOConfig(),
         "EqNIO: SO(2)-equivariant canonical yaw frame + TLIO ResNet, outputs rotated back (published: not stated)",
-    )
-    register_model(  # baselines, part B
+    ),
+    (
         "ctin",
         CTIN,
         CTINConfig(),
         "CTIN: CoT spatial encoder + BiLSTM/Transformer temporal decoder, widths inferred (published 0.557 M)",
-    )
-    register_model(  # baselines, part B
+    ),
+    (
         "imot",
         IMoT,
         IMoTConfig(),
         "iMoT: variate tokens, PSD encoder, motion-particle decoder, widths inferred (published 14.49 M)",
-    )
-    register_model(  # baselines, part B
+    ),
+    (
         "sbiptvt",
         SBIPTVT,
         SBIPTVTConfig(),
         "SBIPTVT stand-in: patch Transformer encoder, architecture inferred, no public spec (published: unknown)",
-    )
+    ),
+)
+
+
+def _register_builtin() -> None:
+    for name, builder, default_config, description in _BUILTIN_MODELS:
+        register_model(name, builder, default_config, description)
 
 
 _register_builtin()
