@@ -288,9 +288,8 @@ def yaw_fit_report(d_est: np.ndarray, d_ref: np.ndarray, t_mid: np.ndarray) -> d
     return out
 
 
-def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
-    path = Path(path)
-    m = _loadmat(path)
+def _read_trial(m: dict, path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``t`` [s], the sensor-frame ``acc_s`` [m/s^2] and ``gyro_s`` [rad/s], Vicon ``gt`` [m], all (N, ...)."""
     imu = _numeric(m, "imu", path)
     if imu.ndim != 2 or imu.shape[1] != 6:
         raise LioError(f"shape {imu.shape}, expected (N, 6): accelerometer then gyroscope", path=path, field="imu")
@@ -303,19 +302,72 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
         raise LioError(
             f"shape {gt.shape}, expected ({n}, 3) Vicon positions on the imu timestamps", path=path, field="gt"
         )
-    acc_s, gyro_s = imu[:, :3], imu[:, 3:]
+    return t, imu[:, :3], imu[:, 3:], gt
 
-    # zero-velocity labels
-    best = _string(m, "best_detector")
+
+def _zero_velocity(
+    m: dict, best: str | None, acc_s: np.ndarray, gyro_s: np.ndarray, path: Path
+) -> tuple[np.ndarray, str]:
+    """Zero-velocity mask (N,) and its source: the file's labels of ``best``, else of the first
+    detector with labels, else :func:`simple_zero_velocity`."""
+    n = acc_s.shape[0]
     order = ([best] if best in DETECTORS else []) + [d for d in DETECTORS if d != best]
-    zv, zv_source = None, None
     for det in order:
         lab = _vector(m, f"zv_{det}_opt", n, path, required=False)
         if lab is not None:
-            zv, zv_source = lab > 0.5, f"zv_{det}_opt (labels in the file)"
-            break
-    if zv is None:
-        zv, zv_source = simple_zero_velocity(acc_s, gyro_s), "simple |gyro|/|acc| detector (no labels in the file)"
+            return lab > 0.5, f"zv_{det}_opt (labels in the file)"
+    return simple_zero_velocity(acc_s, gyro_s), "simple |gyro|/|acc| detector (no labels in the file)"
+
+
+def _tilt_deg(R_wb: Rotation, acc: np.ndarray) -> np.ndarray:
+    """Angle [deg] between the world-frame specific force ``R_wb acc`` and world z, per sample."""
+    f_w = R_wb.apply(acc)
+    return np.degrees(np.arccos(np.clip(f_w[:, 2] / np.linalg.norm(f_w, axis=1), -1.0, 1.0)))
+
+
+def _published_attrs(m: dict, best: str | None, path: Path) -> dict:
+    """PyShoe's own ZUPT-INS errors and best detector, where the file has them."""
+    attrs: dict = {}
+    err = _numeric(m, "trial_error", path, required=False)
+    if err is not None and err.size == len(DETECTORS):
+        attrs["pyshoe_trial_error_m"] = dict(zip(DETECTORS, np.round(err.ravel(), 4).tolist(), strict=True))
+    if best is not None:
+        attrs["pyshoe_best_detector"] = best
+    be = _numeric(m, "best_error", path, required=False)
+    if be is not None and be.size == 1:
+        attrs["pyshoe_best_error_m"] = round(float(be.ravel()[0]), 4)
+    return attrs
+
+
+def _frame_attrs(C: np.ndarray, zv_source: str, psi: float, rep: dict, tilt_deg: np.ndarray, g_local: float) -> dict:
+    """The attributes saying how the frames and the orientation were built (module docstring)."""
+    return {
+        "dataset": "pyshoe",
+        "time_unit_read": "s",
+        "quaternion_order_read": "none in the file; ahrs output w,x,y,z reordered to x,y,z,w",
+        "orientation_source": f"ahrs Madgwick (IMU, gain {MADGWICK_GAIN}, accelerometer at zero-velocity samples) "
+        "+ yaw fit to Vicon (estimated, not measured)",
+        "zero_velocity_source": zv_source,
+        "sensor_to_body": C.tolist(),
+        "vicon_to_world": VICON_TO_WORLD.tolist(),
+        "world_frame": "Vicon room with y negated (the processed Vicon frame is left-handed), z up",
+        "gt_position_source": "Vicon position of the foot marker (not the IMU origin)",
+        "yaw_offset_deg": round(float(np.degrees(psi)), 4),
+        **rep,
+        "tilt_at_rest_median_deg": round(float(np.median(tilt_deg)), 4),
+        "local_gravity_m_s2": round(g_local, 4),
+        "imu_mounting": "foot",
+        "imu_noise": imu_noise_attr("VN-100 foot-mounted (PyShoe)"),
+    }
+
+
+def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
+    path = Path(path)
+    m = _loadmat(path)
+    t, acc_s, gyro_s, gt = _read_trial(m, path)
+    n = t.shape[0]
+    best = _string(m, "best_detector")
+    zv, zv_source = _zero_velocity(m, best, acc_s, gyro_s, path)
     rests = rest_periods(t, zv)
 
     # 1. sensor -> body
@@ -341,34 +393,8 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
     q = R_wb.as_quat()
 
     sel = zv if zv.any() else np.arange(n) < a1
-    f_rest = R_wb[np.nonzero(sel)[0]].apply(acc[sel])
-    tilt = np.degrees(np.arccos(np.clip(f_rest[:, 2] / np.linalg.norm(f_rest, axis=1), -1.0, 1.0)))
-    attrs: dict = {
-        "dataset": "pyshoe",
-        "time_unit_read": "s",
-        "quaternion_order_read": "none in the file; ahrs output w,x,y,z reordered to x,y,z,w",
-        "orientation_source": f"ahrs Madgwick (IMU, gain {MADGWICK_GAIN}, accelerometer at zero-velocity samples) "
-        "+ yaw fit to Vicon (estimated, not measured)",
-        "zero_velocity_source": zv_source,
-        "sensor_to_body": C.tolist(),
-        "vicon_to_world": VICON_TO_WORLD.tolist(),
-        "world_frame": "Vicon room with y negated (the processed Vicon frame is left-handed), z up",
-        "gt_position_source": "Vicon position of the foot marker (not the IMU origin)",
-        "yaw_offset_deg": round(float(np.degrees(psi)), 4),
-        **rep,
-        "tilt_at_rest_median_deg": round(float(np.median(tilt)), 4),
-        "local_gravity_m_s2": round(g_local, 4),
-        "imu_mounting": "foot",
-        "imu_noise": imu_noise_attr("VN-100 foot-mounted (PyShoe)"),
-    }
-    err = _numeric(m, "trial_error", path, required=False)
-    if err is not None and err.size == len(DETECTORS):
-        attrs["pyshoe_trial_error_m"] = dict(zip(DETECTORS, np.round(err.ravel(), 4).tolist(), strict=True))
-    if best is not None:
-        attrs["pyshoe_best_detector"] = best
-    be = _numeric(m, "best_error", path, required=False)
-    if be is not None and be.size == 1:
-        attrs["pyshoe_best_error_m"] = round(float(be.ravel()[0]), 4)
+    tilt = _tilt_deg(R_wb[np.nonzero(sel)[0]], acc[sel])
+    attrs = {**_frame_attrs(C, zv_source, psi, rep, tilt, g_local), **_published_attrs(m, best, path)}
     notes = "PyShoe Vicon trial; gt/q_xyzw and device/q_xyzw are ESTIMATED (Madgwick + yaw fit), not measured."
     if not attrs["yaw_fit_reliable"]:
         notes += " WARNING: too little horizontal motion for a reliable yaw fit; heading may be arbitrary."
