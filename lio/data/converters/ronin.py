@@ -180,39 +180,31 @@ def _read_h5(h5: Path, need_pose: bool) -> dict[str, np.ndarray]:
 # --------------------------------------------------------------------------- loading
 
 
-def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
-    path = Path(path)
-    info_path, h5 = path / "info.json", path / "data.hdf5"
-    info = _read_info(info_path)
-    unannotated = str(info.get("type", "")).lower() == "unannotated"
-    d = _read_h5(h5, need_pose=not unannotated)
-
-    t = d["time"]
-    n = t.shape[0]
-    check_rate(t, path=h5, field="synced/time", unit="seconds")
+def _check_rows(d: dict[str, np.ndarray], h5: Path) -> None:
+    """Every array has one row per ``synced/time`` stamp."""
+    n = d["time"].shape[0]
     for key in ("gyro_uncalib", "gyro", "acce", "game_rv", "tango_pos", "tango_ori"):
         arr = d.get(key)
         if arr is not None and arr.shape[0] != n:
             group = "pose" if key.startswith("tango") else "synced"
             raise LioError(f"{arr.shape[0]} rows but synced/time has {n}", path=h5, field=f"{group}/{key}")
 
-    attrs: dict = {
-        "time_unit_read": "s",
-        "quaternion_order_read": "wxyz (synced/game_rv, pose/tango_ori, info.start_calibration)",
-    }
+
+def _gyro_rad_s(d: dict[str, np.ndarray], info: dict, info_path: Path, h5: Path) -> tuple[np.ndarray, str]:
+    """The gyroscope [rad/s] and its source: uncalibrated minus the initial bias where both exist,
+    else Android's calibrated one, else the uncalibrated one as recorded."""
     bias_g = _info_vec(info, "imu_init_gyro_bias", 3, info_path)
     if "gyro_uncalib" in d and bias_g is not None:
-        gyro = d["gyro_uncalib"] - bias_g
-        attrs["gyro_source"] = "synced/gyro_uncalib - info.imu_init_gyro_bias"
-    elif "gyro" in d:
-        gyro = d["gyro"]
-        attrs["gyro_source"] = "synced/gyro (Android-calibrated; uncalibrated gyro or init bias absent)"
-    elif "gyro_uncalib" in d:
-        gyro = d["gyro_uncalib"]
-        attrs["gyro_source"] = "synced/gyro_uncalib (no bias in info.json, none removed)"
-    else:
-        raise LioError("neither synced/gyro_uncalib nor synced/gyro is present", path=h5, field="synced/gyro")
+        return d["gyro_uncalib"] - bias_g, "synced/gyro_uncalib - info.imu_init_gyro_bias"
+    if "gyro" in d:
+        return d["gyro"], "synced/gyro (Android-calibrated; uncalibrated gyro or init bias absent)"
+    if "gyro_uncalib" in d:
+        return d["gyro_uncalib"], "synced/gyro_uncalib (no bias in info.json, none removed)"
+    raise LioError("neither synced/gyro_uncalib nor synced/gyro is present", path=h5, field="synced/gyro")
 
+
+def _acc_m_s2(d: dict[str, np.ndarray], info: dict, info_path: Path) -> tuple[np.ndarray, str]:
+    """The accelerometer [m/s^2] ``scale * (acce - bias)`` (each where info.json has it) and its source."""
     acc = d["acce"]
     bias_a = _info_vec(info, "imu_acce_bias", 3, info_path)
     scale_a = _info_vec(info, "imu_acce_scale", 3, info_path)
@@ -223,33 +215,59 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
     if scale_a is not None:
         acc = scale_a * acc
         acc_src = f"info.imu_acce_scale * {acc_src}"
-    attrs["acc_source"] = acc_src
+    return acc, acc_src
 
+
+def _start_frame(info: dict, n: int, info_path: Path) -> int:
+    """``info.start_frame``: an integer index in ``[0, n - 1)`` (default 0)."""
     sf = info.get("start_frame", 0)
     if isinstance(sf, bool) or not isinstance(sf, (int, float)) or sf != int(sf) or not 0 <= int(sf) < n - 1:
         raise LioError(
             f"must be an integer frame index in [0, {n - 1}), got {sf!r}", path=info_path, field="start_frame"
         )
-    sf = int(sf)
-    attrs["start_frame"] = sf
+    return int(sf)
+
+
+def _tango_gt_q_wb(d: dict[str, np.ndarray], info: dict, r_grv: Rotation, info_path: Path, h5: Path) -> np.ndarray:
+    """Ground-truth ``q_wb_xyzw`` (N, 4): the phone's game_rv carried into the Tango world,
+    ``R_wb(t) = tango_ori[0] * start_calibration * game_rv[0]^-1 * game_rv(t)`` (RoNIN's init_rotor)."""
+    calib = _info_vec(info, "start_calibration", 4, info_path, required=True)
+    unit_quaternions(calib[None, :], path=info_path, field="start_calibration")
+    q_tango0 = unit_quaternions(quat_wxyz_to_xyzw(d["tango_ori"][:1]), path=h5, field="pose/tango_ori")
+    rotor = Rotation.from_quat(q_tango0[0]) * rot_wxyz(calib) * r_grv[0].inv()
+    return (rotor * r_grv).as_quat()
+
+
+def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
+    path = Path(path)
+    info_path, h5 = path / "info.json", path / "data.hdf5"
+    info = _read_info(info_path)
+    unannotated = str(info.get("type", "")).lower() == "unannotated"
+    d = _read_h5(h5, need_pose=not unannotated)
+
+    t = d["time"]
+    check_rate(t, path=h5, field="synced/time", unit="seconds")
+    _check_rows(d, h5)
+    gyro, gyro_src = _gyro_rad_s(d, info, info_path, h5)
+    acc, acc_src = _acc_m_s2(d, info, info_path)
+    sf = _start_frame(info, t.shape[0], info_path)
+    attrs: dict = {
+        "time_unit_read": "s",
+        "quaternion_order_read": "wxyz (synced/game_rv, pose/tango_ori, info.start_calibration)",
+        "gyro_source": gyro_src,
+        "acc_source": acc_src,
+        "start_frame": sf,
+    }
 
     q_grv = unit_quaternions(quat_wxyz_to_xyzw(d["game_rv"]), path=h5, field="synced/game_rv")
-    r_grv = Rotation.from_quat(q_grv)
     gt_kw: dict = {}
     if "tango_pos" in d:
-        calib = _info_vec(info, "start_calibration", 4, info_path, required=True)
-        unit_quaternions(calib[None, :], path=info_path, field="start_calibration")
-        q_tango0 = unit_quaternions(quat_wxyz_to_xyzw(d["tango_ori"][:1]), path=h5, field="pose/tango_ori")
-        # R_wb(t) = tango_ori[0] * start_calibration * game_rv[0]^-1 * game_rv(t)   (RoNIN's init_rotor)
-        rotor = Rotation.from_quat(q_tango0[0]) * rot_wxyz(calib) * r_grv[0].inv()
-        r_gt = rotor * r_grv
-        gt_kw = dict(gt_t_s=t[sf:], gt_p_w_m=d["tango_pos"][sf:], gt_q_wb_xyzw=r_gt[sf:].as_quat())
-        attrs.update(
-            {
-                "gt_position_source": "pose/tango_pos: the chest-mounted Tango, not the phone",
-                "gt_orientation_source": "phone game_rv aligned to the Tango world at frame 0: "
-                "tango_ori[0] * start_calibration * game_rv[0]^-1 * game_rv(t)",
-            }
+        q_gt = _tango_gt_q_wb(d, info, Rotation.from_quat(q_grv), info_path, h5)
+        gt_kw = dict(gt_t_s=t[sf:], gt_p_w_m=d["tango_pos"][sf:], gt_q_wb_xyzw=q_gt[sf:])
+        attrs["gt_position_source"] = "pose/tango_pos: the chest-mounted Tango, not the phone"
+        attrs["gt_orientation_source"] = (
+            "phone game_rv aligned to the Tango world at frame 0: "
+            "tango_ori[0] * start_calibration * game_rv[0]^-1 * game_rv(t)"
         )
     else:
         attrs["gt_position_source"] = "none (unannotated sequence)"
