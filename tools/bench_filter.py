@@ -244,7 +244,7 @@ def _network_modes(args, cfg, n_win: int, rate: float) -> dict:
     return results
 
 
-def main() -> None:
+def _parse_args() -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--duration", type=float, default=600.0, help="simulated sequence length [s]")
     ap.add_argument("--repeats", type=int, default=3)
@@ -287,55 +287,86 @@ def main() -> None:
         default=10.0,
         help="length of the untimed warm-up sequence run once in each mode [s]; 0 to skip",
     )
-    args = ap.parse_args()
-    if args.compare_with:
-        print(json.dumps(_compare(args), indent=2))
-        return
+    return ap.parse_args()
 
-    from filter.ekf import EkfConfig, run_ekf
+
+def _grid_oracle_class():
+    """:class:`filter.sources.OracleSource` with the ground truth looked up on the IMU grid (requests lie on it)."""
     from filter.sources import OracleSource
-    from lio.data.simulator import simulate_sequence
     from lio.geometry import Rotation, rot_z, yaw_rad
 
-    seq = simulate_sequence("bench", args.duration, args.seed, args.grade)
-    gt = seq.gt
-    rate = seq.imu_rate_hz
-    n_imu = len(seq.imu.t_s)
-
     class GridOracle(OracleSource):
-        """OracleSource with the ground truth looked up on the IMU grid (requests lie on it)."""
-
-        def __init__(self, *a, **k):
+        def __init__(self, *a, imu_rate_hz: float, **k):
             super().__init__(*a, **k)
+            self._rate = imu_rate_hz
             self._yaw = yaw_rad(Rotation.from_quat(self.q_gt_wb_xyzw).as_matrix())
 
         def mean_velocity(self, t_i_s, t_j_s):
             ti, tj = np.atleast_1d(t_i_s), np.atleast_1d(t_j_s)
-            ki, kj = np.rint(ti * rate).astype(int), np.rint(tj * rate).astype(int)
+            ki, kj = np.rint(ti * self._rate).astype(int), np.rint(tj * self._rate).astype(int)
             dp = self.p_gt_w_m[kj] - self.p_gt_w_m[ki]
             return np.einsum("bji,bj->bi", rot_z(self._yaw[ki]), dp) / (tj - ti)[:, None]
 
-    cfg = EkfConfig(meas_cov_scale=1.0)
+    return GridOracle
+
+
+class _InstantWindowSource:
+    """Needs IMU windows; answers instantly with precomputed oracle values ``Z[k], C[k]`` of update ``k``."""
+
+    needs_imu = True
+
+    def __init__(self, Z: np.ndarray, C: np.ndarray, rate: float, stride: int, n_win: int):
+        self.Z, self.C, self.rate, self.stride, self.n_win = Z, C, rate, stride, n_win
+        self.calls = 0
+
+    def __call__(self, t_i, t_j, imu_n):
+        assert imu_n is not None and imu_n.shape == (len(t_i), 6, self.n_win)
+        self.calls += 1
+        k = np.rint(np.asarray(t_i) * self.rate / self.stride).astype(int)
+        return self.Z[k], self.C[k]
+
+
+def _update_times(seq, cfg) -> tuple[np.ndarray, int, int]:
+    """Start times [s] of the update windows on the IMU grid, samples per window, samples between updates."""
+    rate = seq.imu_rate_hz
     n_win = int(round(cfg.window_s * rate))
     stride = int(round(rate / cfg.update_rate_hz))
-    pre = GridOracle(gt.t_s, gt.p_w_m, gt.q_wb_xyzw, args.sigma, seed=1)
-    t_req = seq.imu.t_s[: n_imu - n_win : stride]
+    return seq.imu.t_s[: len(seq.imu.t_s) - n_win : stride], n_win, stride
+
+
+def _mode_entry(seq, res, wall: float, cpu: float) -> dict:
+    """One mode's JSON entry: real-time factors of wall and CPU time, update counts, final position error."""
+    span = float(res.t_s[-1] - res.t_s[0])
+    entry = {
+        "status": res.status,
+        "sequence_s": round(span, 3),
+        "wall_s": round(wall, 4),
+        "cpu_s": round(cpu, 4),
+        "realtime_factor": round(span / wall, 1),
+        "realtime_factor_cpu": round(span / cpu, 1),
+        "us_per_imu_sample": round(wall / len(seq.imu.t_s) * 1e6, 2),
+        "updates": int(res.counters["updates"]),
+        "accepted": int(res.counters["accepted"]),
+    }
+    if res.counters["updates"]:
+        e = res.p_w_m[-1] - seq.gt.p_w_m[int(round(res.t_s[-1] * seq.imu_rate_hz))]
+        entry["final_position_error_m"] = round(float(np.linalg.norm(e)), 3)
+    return entry
+
+
+def _filter_modes(args, seq, cfg) -> dict:
+    """The modes without a network: propagation only, open- and closed-loop oracle, closed loop with IMU
+    windows, and the window-building cost from their CPU times."""
+    from filter.ekf import EkfConfig, run_ekf
+    from filter.sources import OracleSource
+    from lio.data.simulator import simulate_sequence
+
+    rate = seq.imu_rate_hz
+    t_req, n_win, stride = _update_times(seq, cfg)
+    GridOracle = _grid_oracle_class()
+    gt = seq.gt
+    pre = GridOracle(gt.t_s, gt.p_w_m, gt.q_wb_xyzw, args.sigma, seed=1, imu_rate_hz=rate)
     Z, C = pre(t_req, t_req + cfg.window_s)
-
-    class InstantWindowSource:
-        """Needs IMU windows; answers instantly with precomputed oracle values."""
-
-        needs_imu = True
-
-        def __init__(self):
-            self.calls = 0
-
-        def __call__(self, t_i, t_j, imu_n):
-            assert imu_n is not None and imu_n.shape == (len(t_i), 6, n_win)
-            self.calls += 1
-            k = np.rint(np.asarray(t_i) * rate / stride).astype(int)
-            return Z[k], C[k]
-
     results: dict = {}
     warm = simulate_sequence("warmup", args.warmup_duration, args.seed, args.grade) if args.warmup_duration else None
 
@@ -344,57 +375,73 @@ def main() -> None:
         if warm is not None:
             fn(warm, source(warm))
         wall, cpu, res = _timed(lambda src: fn(seq, src), args.repeats, lambda: source(seq))
-        span = float(res.t_s[-1] - res.t_s[0])
-        entry = {
-            "status": res.status,
-            "sequence_s": round(span, 3),
-            "wall_s": round(wall, 4),
-            "cpu_s": round(cpu, 4),
-            "realtime_factor": round(span / wall, 1),
-            "realtime_factor_cpu": round(span / cpu, 1),
-            "us_per_imu_sample": round(wall / n_imu * 1e6, 2),
-            "updates": int(res.counters["updates"]),
-            "accepted": int(res.counters["accepted"]),
-        }
-        if res.counters["updates"]:
-            e = res.p_w_m[-1] - gt.p_w_m[int(round(res.t_s[-1] * rate))]
-            entry["final_position_error_m"] = round(float(np.linalg.norm(e)), 3)
-        results[name] = entry
+        results[name] = _mode_entry(seq, res, wall, cpu)
         return cpu
 
     # pure dead reckoning of a phone IMU exceeds any speed check within a minute: disable it here
-    def oracle(s, cls=OracleSource):
-        return cls(s.gt.t_s, s.gt.p_w_m, s.gt.q_wb_xyzw, args.sigma, seed=1)
+    def oracle(s):
+        return OracleSource(s.gt.t_s, s.gt.p_w_m, s.gt.q_wb_xyzw, args.sigma, seed=1)
+
+    def grid_oracle(s):
+        return GridOracle(s.gt.t_s, s.gt.p_w_m, s.gt.q_wb_xyzw, args.sigma, seed=1, imu_rate_hz=rate)
 
     record("propagation_only", lambda s, src: run_ekf(s, None, EkfConfig(max_speed_m_s=1e9)))
     record("open_loop_oracle", lambda s, src: run_ekf(s, src, EkfConfig(meas_cov_scale=1.0, loop="open")), oracle)
-    w_c = record("closed_loop_oracle", lambda s, src: run_ekf(s, src, cfg), lambda s: oracle(s, GridOracle))
-    w_d = record("closed_loop_imu_windows", lambda s, src: run_ekf(s, src, cfg), lambda s: InstantWindowSource())
+    w_c = record("closed_loop_oracle", lambda s, src: run_ekf(s, src, cfg), grid_oracle)
+
+    def windows(s):
+        return _InstantWindowSource(Z, C, rate, stride, n_win)
+
+    w_d = record("closed_loop_imu_windows", lambda s, src: run_ekf(s, src, cfg), windows)
     n_upd = results["closed_loop_imu_windows"]["updates"]
     results["window_build_us"] = round((w_d - w_c) / max(n_upd, 1) * 1e6, 1)  # from CPU times
+    return results
 
-    if args.network != "none":
-        results.update(_network_modes(args, cfg, n_win, rate))
 
-    stock = OracleSource(gt.t_s, gt.p_w_m, gt.q_wb_xyzw, args.sigma, seed=1)
-    k = 20
+def _oracle_source_ms_per_call(seq, cfg, sigma: float, k: int = 20) -> float:
+    """Milliseconds per call of the stock :class:`filter.sources.OracleSource` (one window per call)."""
+    from filter.sources import OracleSource
+
+    gt = seq.gt
+    t_req = _update_times(seq, cfg)[0]
+    stock = OracleSource(gt.t_s, gt.p_w_m, gt.q_wb_xyzw, sigma, seed=1)
     t0 = time.perf_counter()
     for t in t_req[:k]:
         stock(np.array([t]), np.array([t + cfg.window_s]))
-    results["oracle_source_ms_per_call"] = round((time.perf_counter() - t0) / k * 1e3, 2)
+    return round((time.perf_counter() - t0) / k * 1e3, 2)
 
-    # machine-speed calibration: the cost of one tiny numpy operation (the filter is overhead-bound)
+
+def _tiny_numpy_op_us() -> float:
+    """Machine-speed calibration: CPU microseconds of one tiny numpy operation (the filter is overhead-bound)."""
     a = np.ones(3)
     c0 = time.process_time()
     for _ in range(200000):
         a + a
-    calib = (time.process_time() - c0) / 200000 * 1e6
+    return (time.process_time() - c0) / 200000 * 1e6
 
+
+def main() -> None:
+    args = _parse_args()
+    if args.compare_with:
+        print(json.dumps(_compare(args), indent=2))
+        return
+
+    from filter.ekf import EkfConfig
+    from lio.data.simulator import simulate_sequence
+
+    seq = simulate_sequence("bench", args.duration, args.seed, args.grade)
+    rate = seq.imu_rate_hz
+    cfg = EkfConfig(meas_cov_scale=1.0)
+    results = _filter_modes(args, seq, cfg)
+    if args.network != "none":
+        results.update(_network_modes(args, cfg, int(round(cfg.window_s * rate)), rate))
+    results["oracle_source_ms_per_call"] = _oracle_source_ms_per_call(seq, cfg, args.sigma)
+    calib = _tiny_numpy_op_us()
     out = {
         "sequence": {
             "duration_s": args.duration,
             "imu_rate_hz": rate,
-            "imu_samples": n_imu,
+            "imu_samples": len(seq.imu.t_s),
             "seed": args.seed,
             "grade": args.grade,
             "update_rate_hz": cfg.update_rate_hz,
