@@ -107,7 +107,7 @@ def _runtimes(model: torch.nn.Module, x1: torch.Tensor, repeats: int) -> dict:
     }
 
 
-def main() -> None:
+def _parse_args() -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--models", default="ionext,resnet_tlio", help="comma-separated registry names")
     ap.add_argument("--threads", type=int, default=2)
@@ -121,8 +121,56 @@ def main() -> None:
     ap.add_argument("--script", action="store_true", help="also time IONext as TorchScript (script + freeze)")
     ap.add_argument("--no-runtimes", action="store_true", help="skip IONext on torch.export and ONNX Runtime")
     ap.add_argument("--seed", type=int, default=0)
-    args = ap.parse_args()
+    return ap.parse_args()
 
+
+def _model_entry(name: str, lat1: dict, latl: dict, train: dict, args: argparse.Namespace) -> dict:
+    """One model's size, latency [ms] and throughput [windows/s] at batch 1 and the large batch, and training step."""
+    info = model_info(name)
+    return {
+        "parameters": info.parameters,
+        "macs_per_window": info.macs_per_window,
+        "latency_ms": {"batch_1": 1e3 * lat1[name], f"batch_{args.large_batch}": 1e3 * latl[name]},
+        "inference_windows_per_s": {
+            "batch_1": 1 / lat1[name],
+            f"batch_{args.large_batch}": args.large_batch / latl[name],
+        },
+        "train_step_s": train[name],
+        "train_windows_per_s": args.train_batch / train[name],
+    }
+
+
+def _fused_vs_reference(lat1: dict, latl: dict, train: dict, large_batch: int) -> dict:
+    """IONext's fused path against its three-branch reference: times and speed-ups (reference / fused)."""
+    r = "ionext[reference]"
+    return {
+        "batch_1": {
+            "fused_ms": 1e3 * lat1["ionext"],
+            "reference_ms": 1e3 * lat1[r],
+            "speedup": lat1[r] / lat1["ionext"],
+        },
+        f"batch_{large_batch}": {
+            "fused_ms": 1e3 * latl["ionext"],
+            "reference_ms": 1e3 * latl[r],
+            "speedup": latl[r] / latl["ionext"],
+        },
+        "train_step": {"fused_s": train["ionext"], "reference_s": train[r], "speedup": train[r] / train["ionext"]},
+    }
+
+
+def _torchscript_batch_1_ms(model: torch.nn.Module, x1: torch.Tensor, repeats: int) -> dict:
+    """Batch-1 latency [ms] of ``model`` eager and as frozen TorchScript, interleaved."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        scripted = torch.jit.freeze(torch.jit.script(model))
+    lat = _interleaved({"eager": _infer(model, x1), "script": _infer(scripted, x1)}, repeats)
+    return {"eager": 1e3 * lat["eager"], "script_frozen": 1e3 * lat["script"]}
+
+
+def main() -> None:
+    args = _parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     names = [n.strip() for n in args.models.split(",") if n.strip()]
@@ -158,41 +206,11 @@ def main() -> None:
         m.eval()
 
     for n in names:
-        info = model_info(n)
-        result["models"][n] = {
-            "parameters": info.parameters,
-            "macs_per_window": info.macs_per_window,
-            "latency_ms": {"batch_1": 1e3 * lat1[n], f"batch_{args.large_batch}": 1e3 * latl[n]},
-            "inference_windows_per_s": {
-                "batch_1": 1 / lat1[n],
-                f"batch_{args.large_batch}": args.large_batch / latl[n],
-            },
-            "train_step_s": train[n],
-            "train_windows_per_s": args.train_batch / train[n],
-        }
+        result["models"][n] = _model_entry(n, lat1, latl, train, args)
     if compare_ref:
-        r = "ionext[reference]"
-        result["ionext_fused_vs_reference"] = {
-            "batch_1": {
-                "fused_ms": 1e3 * lat1["ionext"],
-                "reference_ms": 1e3 * lat1[r],
-                "speedup": lat1[r] / lat1["ionext"],
-            },
-            f"batch_{args.large_batch}": {
-                "fused_ms": 1e3 * latl["ionext"],
-                "reference_ms": 1e3 * latl[r],
-                "speedup": latl[r] / latl["ionext"],
-            },
-            "train_step": {"fused_s": train["ionext"], "reference_s": train[r], "speedup": train[r] / train["ionext"]},
-        }
+        result["ionext_fused_vs_reference"] = _fused_vs_reference(lat1, latl, train, args.large_batch)
     if args.script and "ionext" in models:
-        import warnings
-
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            scripted = torch.jit.freeze(torch.jit.script(models["ionext"]))
-        lat = _interleaved({"eager": _infer(models["ionext"], x1), "script": _infer(scripted, x1)}, args.repeats)
-        result["ionext_torchscript_batch_1_ms"] = {"eager": 1e3 * lat["eager"], "script_frozen": 1e3 * lat["script"]}
+        result["ionext_torchscript_batch_1_ms"] = _torchscript_batch_1_ms(models["ionext"], x1, args.repeats)
     if not args.no_runtimes and "ionext" in models:
         result["ionext_runtimes"] = _runtimes(models["ionext"], x1, args.repeats)
         torch.set_num_threads(args.threads)
