@@ -11,11 +11,14 @@ import json
 import sys
 from enum import Enum
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import typer
 
 from lio.errors import LioError
+
+if TYPE_CHECKING:
+    from lio.tuning import TuningReport
 
 _FILTER_CONFIG_HELP = (
     "YAML with ekf: / smoother: / velocity_rts: mappings of filter.ekf.EkfConfig / "
@@ -543,6 +546,19 @@ def calibrate(
         typer.echo(f"wrote {out}", err=True)
 
 
+def _echo_tune_report(report: TuningReport, objective: str) -> None:
+    """Print the study's best trial, the base config's score and the best values."""
+    best, base = report.best, report.summary["baseline"]
+    typer.echo(
+        f"best: trial {best['number']} of {report.summary['complete_trials']}, {objective} = {best['value']:.6g}"
+    )
+    if base is not None:
+        typer.echo(f"base config (trial {base['number']}): {objective} = {base['value']:.6g}")
+    for path, value in best["params"].items():
+        typer.echo(f"  {path}: {value:.6g}" if isinstance(value, float) else f"  {path}: {value}")
+    typer.echo(f"outputs in {report.out}/: tuned.yaml, tuning.json, tuning.png", err=True)
+
+
 @app.command()
 def tune(
     data_dir: Path = typer.Argument(
@@ -550,12 +566,7 @@ def tune(
         metavar="DATA_DIR",
         help="Canonical data set folder with splits.json; the split's sequences need ground truth.",
     ),
-    checkpoint: Path | None = typer.Option(
-        None,
-        "--checkpoint",
-        metavar="CKPT",
-        help=_CHECKPOINT_HELP,
-    ),
+    checkpoint: Path | None = typer.Option(None, "--checkpoint", metavar="CKPT", help=_CHECKPOINT_HELP),
     oracle: float | None = typer.Option(
         None, "--oracle", metavar="SIGMA", help="No network: ground-truth mean velocity + white noise of SIGMA m/s."
     ),
@@ -624,15 +635,7 @@ def tune(
         allow_test=allow_test,
         log=lambda m: typer.echo(m, err=True),
     )
-    best, base = report.best, report.summary["baseline"]
-    typer.echo(
-        f"best: trial {best['number']} of {report.summary['complete_trials']}, {objective} = {best['value']:.6g}"
-    )
-    if base is not None:
-        typer.echo(f"base config (trial {base['number']}): {objective} = {base['value']:.6g}")
-    for path, value in best["params"].items():
-        typer.echo(f"  {path}: {value:.6g}" if isinstance(value, float) else f"  {path}: {value}")
-    typer.echo(f"outputs in {report.out}/: tuned.yaml, tuning.json, tuning.png", err=True)
+    _echo_tune_report(report, objective)
 
 
 @app.command()
