@@ -2,7 +2,7 @@
 # when --checkpoint sim is given without --config). How it was made: models/sim/MODEL_CARD.md
 ekf:
   imu:
-    noise_scale: 0.12360645812844784
-  meas_cov_scale: 0.8412181880004304
-  update_rate_hz: 5
-  gate_chi2: 19.92157479154594
+    noise_scale: 1.0
+  meas_cov_scale: 10.0
+  update_rate_hz: 20
+  gate_chi2: 11.345
