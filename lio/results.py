@@ -18,7 +18,7 @@ class Status(enum.Enum):
     """How an estimator run ended (the value is the status text's leading word)."""
 
     OK = "ok"
-    MAX_ITERATIONS = "max_iterations"  # the optimizer stopped before converging: loosely converged, usable
+    MAX_ITERATIONS = "max_iterations"  # the optimizer stopped before converging: not an estimate to average
     DIVERGED = "diverged"  # the filter stopped; what was estimated before is returned
     OPTIMIZER_FAILED = "optimizer_failed"
     SOURCE_ERROR = "source_error"  # the measurement source raised; no measurements were used
@@ -26,8 +26,10 @@ class Status(enum.Enum):
 
     @property
     def usable(self) -> bool:
-        """Whether the trajectory is an estimate of the whole sequence."""
-        return self in (Status.OK, Status.MAX_ITERATIONS)
+        """Whether the trajectory is an estimate of the whole sequence to score and average: a
+        non-converged optimisation is not (EuRoC V1_01's smoother once stopped at 50 LM steps, 102 m
+        off a 58 m flight, with the network factors fitted to windows cut on a drifted attitude)."""
+        return self is Status.OK
 
 
 #: What separates the leading word from the detail in the status text.

@@ -81,8 +81,9 @@ def test_evaluate_returns_the_report_summary_json_is_written_from(tmp_path, data
 
 
 def test_failed_runs_are_listed_and_not_averaged():
-    """A diverged run (ATE 2.7e9 m) is named in ``failed`` and left out of the method's averages, which
-    are those of its usable runs; the markdown table says so under the rows."""
+    """A diverged run (ATE 2.7e9 m) and a non-converged one (max_iterations) are named in ``failed`` and
+    left out of the method's averages, which are those of its usable runs; the markdown table says so
+    under the rows."""
     from lio.evaluation import method_table, summarise
 
     def row(name, length, ekf_ate, ekf_status):
@@ -96,13 +97,13 @@ def test_failed_runs_are_listed_and_not_averaged():
         row("c", 100.0, 4.0, "max_iterations"),
     ]
     rep = summarise("test", per, ["network", "ekf"])
-    assert rep.methods["ekf"].failed == ("b",) and rep.methods["network"].failed == ()
-    assert rep.methods["ekf"].ate_norm == pytest.approx((2.0 + 4.0) / 200.0)
+    assert rep.methods["ekf"].failed == ("b", "c") and rep.methods["network"].failed == ()
+    assert rep.methods["ekf"].ate_norm == pytest.approx(2.0 / 100.0)
     assert rep.methods["network"].ate_norm == pytest.approx(3.0 / 250.0)
     js = rep.to_json()["methods"]
-    assert js["ekf"]["failed"] == ["b"] and "failed" not in js["network"]
+    assert js["ekf"]["failed"] == ["b", "c"] and "failed" not in js["network"]
     md = "\n".join(method_table(js, {"network": "gt", "ekf": "filter"}))
-    assert "failed runs, not in the averages: ekf: b" in md and "2700000" not in md
+    assert "failed runs, not in the averages: ekf: b, c" in md and "2700000" not in md
 
 
 def test_evaluate_reports_posyaw_ate_beside_the_unaligned_columns(tmp_path, data):

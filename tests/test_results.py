@@ -13,7 +13,7 @@ from lio.trajectory import Trajectory
     "text, status, detail, usable",
     [
         ("ok", Status.OK, "", True),
-        ("max_iterations", Status.MAX_ITERATIONS, "", True),
+        ("max_iterations", Status.MAX_ITERATIONS, "", False),
         ("ok; marginals_failed: RuntimeError", Status.OK, "marginals_failed: RuntimeError", True),
         (
             "diverged at t=12.30 s: NIS above 50 for 5 updates in a row",
