@@ -57,7 +57,9 @@ source call per ``source_batch``. A source with ``needs_imu`` gets network-frame
 float32 (docs/architecture.md, section Network frame; :func:`lio.data.windows.network_frame_windows`)
 over ``W = T * rate`` samples from ``t_i``, rotated with the gyro-integrated attitudes
 (``window_orientation="gyro"``) or the device's orientation (``"device"``);
-``window_refine_passes`` (batch) rebuilds them from the smoother's own solution and solves again.
+``window_refine_passes`` (batch) rebuilds them from the smoother's own solution and solves again;
+``"auto"``: once where the initial values needed the chunked initialisation (no rest calibrated the
+gyro bias, so the gyro-integrated attitude the first windows were cut on drifts: EuRoC MAV flights).
 
 **Initial values** (batch). Chunk by chunk (``init_chunk_s``, :func:`_chunked_initial_values`)
 unless the single-pass guess is trusted (gyro-bias prior sigma x duration below
@@ -201,8 +203,9 @@ class SmootherConfig:
     gap_noise_inflation: PositiveFloat = 100.0
     """Variance factor on the noise densities of an IMU factor that bridges a gap."""
     window_orientation: Literal["gyro", "device"] = "gyro"
-    window_refine_passes: NonNegativeInt = 0
-    """Batch, ``needs_imu`` sources: rebuild the windows from the solution and re-solve this often."""
+    window_refine_passes: Literal["auto"] | NonNegativeInt = "auto"
+    """Batch, ``needs_imu`` sources: rebuild the windows from the solution and re-solve this often;
+    ``"auto"``: once where the initial values were chunked, else never."""
     source_batch: PositiveInt = 2048
     init_chunk_s: NonNegativeFloat = 3.0
     """Batch initial values are solved chunk by chunk over this many seconds (0: never); see
@@ -1808,6 +1811,13 @@ def _sigmas_from_cov(R: np.ndarray, cov6: np.ndarray) -> tuple[np.ndarray, float
     return np.sqrt(np.maximum(np.diag(P), 0.0)), math.sqrt(max(yaw_var, 0.0))
 
 
+def _refine_passes(cfg: SmootherConfig, res: SmootherResult) -> int:
+    """``window_refine_passes``, with ``"auto"`` = 1 where the batch's initial values were chunked."""
+    if cfg.window_refine_passes == "auto":
+        return int(res.counters.get("init_chunked", 0) > 0)
+    return int(cfg.window_refine_passes)
+
+
 def _progress(iterable, enabled: bool, total: int, desc: str):
     if not enabled:
         return iterable
@@ -1856,7 +1866,7 @@ def run_smoother(
     timings = {"prepare_s": time.perf_counter() - t_start}
     if mode == "batch":
         res = _run_batch(prep, cfg, meas, R_samples, counters, timings, progress, init)
-        for _ in range(cfg.window_refine_passes if needs_imu and not src_status else 0):
+        for _ in range(_refine_passes(cfg, res) if needs_imu and not src_status else 0):
             if not res.ok:
                 break
             R_new = _sample_orientations(prep, Rotation.from_quat(res.q_wb_xyzw).as_matrix(), res.b_g)

@@ -13,6 +13,7 @@ from filter.frontend import ImuConfig  # noqa: E402
 from filter.noise import ImuNoise  # noqa: E402
 from filter.smoother import (  # noqa: E402
     SmootherConfig,
+    SmootherResult,
     network_error_and_jacobians,
     network_factor,
     run_smoother,
@@ -411,6 +412,37 @@ def test_static_init_without_ground_truth(walk):
 
 
 # ------------------------------------------------------------------ network-frame windows
+
+
+def test_windows_are_cut_again_on_the_solution_where_the_initial_values_were_chunked():
+    """``window_refine_passes: auto``: where no rest calibrated the gyro (chunked initial values) the
+    first windows were cut on a drifting gyro-integrated attitude, so they are cut again on the
+    solution once (EuRoC val MH_03 with the euroc model: failed -> ATE x100 8.49; sim, PyShoe, TUM-VI
+    val within 2 %); with a rest, never. An integer is a fixed count; anything else is refused."""
+    seq, _ = simulate_sequence_with_truth("win", 20.0, 3, "phone")
+    oracle = _oracle(seq, sigma=0.05)
+
+    def calls(cfg: SmootherConfig) -> tuple[int, SmootherResult]:
+        seen = []
+
+        class Recorder:
+            needs_imu = True
+
+            def __call__(self, t_i, t_j, imu_n):
+                seen.append(1)
+                return oracle(t_i, t_j)
+
+        res = run_smoother(seq, Recorder(), cfg, mode="batch")
+        return len(seen), res
+
+    n, rested = calls(SmootherConfig())
+    assert rested.counters["init_chunked"] == 0 and n == 1
+    n, chunked = calls(SmootherConfig(init_max_drift_rad=0.0))
+    assert chunked.counters["init_chunked"] == 1 and n == 2 and chunked.status == "ok"
+    assert calls(SmootherConfig(window_refine_passes=0, init_max_drift_rad=0.0))[0] == 1
+    assert from_dict(SmootherConfig, {"window_refine_passes": 2}, where="smoother").window_refine_passes == 2
+    with pytest.raises(LioError, match="window_refine_passes"):
+        from_dict(SmootherConfig, {"window_refine_passes": "often"}, where="smoother")
 
 
 def test_windows_for_imu_sources_are_in_the_network_frame():
