@@ -418,7 +418,8 @@ def _run_model(
 
     name = job.model.name
     t0 = time.perf_counter()
-    log(f"{name}: {'reusing' if job.run_state == 'done' else 'training'} {job.train_cfg.model.name} in {job.run_dir}")
+    reused = job.run_state == "done"
+    log(f"{name}: {'reusing' if reused else 'training'} {job.train_cfg.model.name} in {job.run_dir}")
     spec = next(m for m in cfg.models if m.name == name)
     callbacks = None if spec.init_from is None else [_init_weights(_init_checkpoint(spec.init_from))]
     ckpt = train_job(job, job.run_dir, job.run_state, progress, callbacks=callbacks)
@@ -478,6 +479,7 @@ def _run_model(
         "filter_config": None if config is None else _shown(config, out),
         "epochs": train.get("epochs"),
         "train_wall_s": train.get("wall_s"),
+        "train_reused": reused,
         "train_windows_per_s": _throughput(train, job.train_cfg.optim.batch_size),
         "global_step": train.get("global_step"),
         "val": train.get("metrics", {}),
@@ -573,7 +575,7 @@ def benchmark_table(result: dict[str, Any]) -> str:
         "(training: the train config's trainer.threads)",
         f"- data: {src}; split: {d['split_method']} (val: {', '.join(d['split']['val'])}; test: "
         f"{', '.join(d['split']['test'])})",
-        "- wall time [s]: " + ", ".join(f"{k} {v:g}" for k, v in result["wall_s"].items()),
+        "- wall time [s]: " + ", ".join(_wall_entry(result, k, v) for k, v in result["wall_s"].items()),
         "",
         "| model | parameters | epochs | method | orientation | ATE x100 | RTE x100 | ALE x100 | ATE m | RTE m "
         "| ALE m |",
@@ -602,6 +604,15 @@ def benchmark_table(result: dict[str, Any]) -> str:
     if failed:
         lines += ["", "Failed runs, not in the averages: " + "; ".join(failed)]
     return "\n".join(lines) + "\n"
+
+
+def _wall_entry(result: dict[str, Any], stage: str, wall_s: float) -> str:
+    """``"train ionext 0.2 (reused run, trained in 133.3 s)"``: a stage of this run, and where it reused
+    the working folder's trained run, that run's own training time."""
+    model = result["models"].get(stage.removeprefix("train "), {}) if stage.startswith("train ") else {}
+    if model.get("train_reused"):
+        return f"{stage} {wall_s:g} (reused run, trained in {model.get('train_wall_s')} s)"
+    return f"{stage} {wall_s:g}"
 
 
 def speed_rows(result: dict[str, Any]) -> list[str]:

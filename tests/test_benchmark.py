@@ -147,6 +147,9 @@ def test_tiny_benchmark_end_to_end(tmp_path, monkeypatch):
     again = run_benchmark(path, tmp_path / "out", progress=False, log=lambda m: None)
     assert again["models"]["ionext"]["train_wall_s"] == res["models"]["ionext"]["train_wall_s"]
     assert again["wall_s"]["train ionext"] < 5
+    assert not res["models"]["ionext"]["train_reused"] and again["models"]["ionext"]["train_reused"]
+    wall = bench.benchmark_table(again).split("- wall time [s]: ")[1].splitlines()[0]
+    assert f"(reused run, trained in {res['models']['ionext']['train_wall_s']} s)" in wall
 
 
 def _module(widths):
