@@ -1,7 +1,7 @@
 # The small IONext that `lio demo` trains on its simulated data set (a few minutes on 2 CPU cores).
 # Same recipe as configs/ionext.yaml (MSE warm-up, then Gaussian NLL for the covariance), scaled
 # down: widths 24-192 instead of 96-768, one block per stage but two in the third, batch 128,
-# a 10x higher learning rate for the short schedule.
+# a 30x higher learning rate for the short schedule (16 epochs, NLL from epoch 6).
 #   lio train configs/demo.yaml --data lio_demo/data --out runs/demo
 model:
   name: ionext
@@ -14,9 +14,9 @@ data:
   num_workers: 0          # the windows are memory-mapped: loading in the main process is fastest here
 optim:
   batch_size: 128
-  lr: 1.0e-3
-  max_epochs: 8
-  nll_start_epoch: 3
+  lr: 3.0e-3
+  max_epochs: 16
+  nll_start_epoch: 6
   plateau_patience: 3
   checkpoint_every_n_steps: 1000
   seed: 0
