@@ -812,7 +812,16 @@ def results_index(results_dir: Path) -> str:
                     f"{e['ate_x100']:.2f} | {e['rte_x100']:.2f} | {e['ale_x100']:.2f} | {e['ate_m']:.3f} | "
                     f"{e['rte_m']:.3f} | {e['ale_m']:.3f} | `{res['command']}` |"
                 )
-    lines += ["", "## Speed", ""]
+    lines += [
+        "",
+        "## Speed",
+        "",
+        "Per benchmark: training throughput and each estimator's real-time factor, beside the machine's "
+        "large-matmul GFLOP/s. Inference latency (batch 1 and 512) and training "
+        "throughput of every registered model, IONext included: [docs/models.md](../models.md) "
+        "(`python tools/bench_models.py`).",
+        "",
+    ]
     for f, res in published:
         lines += [f"### {f.stem} (`{res['command']}`)", "", *speed_rows(res), ""]
     return "\n".join(lines).rstrip() + "\n"
