@@ -1410,29 +1410,36 @@ class _Chunks:
         """LM on chunk c (:meth:`graph`); the solution into ``s``. Returns its own factors, the graph
         and the solution. The forward solves that are solved again (all but the last chunk's) stop at a
         relative error decrease of ``FORWARD_RELATIVE_TOL``: they give linearisation points and starts."""
-        gb, s, own = self.gb, self.s, self.own(c)
+        own = self.own(c)
         graph = self.graph(c, own)
-        a, b = self.bounds[c]
-        ks, sep = range(a, b + 1), [int(i) for i in self.sep[c]]
+        again = initial and c < len(self.bounds) - 1
+        return own, graph, self.optimize(c, graph, own, self.bounds[c][1], initial, loose=again)
+
+    def optimize(self, c: int, graph, own, e: int, initial: bool, loose: bool):
+        """LM on ``graph`` over keyframes ``a .. e`` of chunk c and its separator poses, started from
+        ``s``; keyframes ``a .. e`` of the solution (after ``a`` but in the first chunk: the separator
+        is the chunk before's) into ``s``, its first position and own error recorded. ``loose``: to
+        ``FORWARD_RELATIVE_TOL``, and a ``max_iterations`` stop is not the run's status."""
+        gb, s, a = self.gb, self.s, self.bounds[c][0]
+        ks, sep = range(a, e + 1), [int(i) for i in self.sep[c]]
         values = gb.values(ks, s["R"], s["p"], s["v"], s["bg"], s["ba"])
         for i in sep:
             values.insert(gb.X(i), gb.gtsam.Pose3(gb.gtsam.Rot3(s["R"][i]), s["p"][i]))
         if initial:
             self.initial_error += float(own.error(values))
         key_dims = gb.key_dims(ks) + [(gb.X(i), 6) for i in sep]
-        again = initial and c < len(self.bounds) - 1
         tol = max(self.cfg.relative_error_tol, self.FORWARD_RELATIVE_TOL)
-        cfg = dataclasses.replace(self.cfg, relative_error_tol=tol) if again else self.cfg
+        cfg = dataclasses.replace(self.cfg, relative_error_tol=tol) if loose else self.cfg
         result, _, _, iterations, status = _optimize(graph, values, key_dims, cfg, self.counters)
         self.iterations += iterations
         if status not in ("ok", "max_iterations"):
             raise _ChunkFailed(status)
-        if status == "max_iterations" and not again:
+        if status == "max_iterations" and not loose:
             self.status = status
-        gb.read(result, ks if c == 0 else range(a + 1, b + 1), s)  # the separator is the chunk before's
+        gb.read(result, ks if c == 0 else range(a + 1, e + 1), s)
         self.p_start[c] = result.atPose3(gb.X(a)).translation()
         self.final_errors[c] = float(own.error(result))
-        return own, graph, result
+        return result
 
     def ahead(self, c: int) -> tuple[int, np.ndarray]:
         """The lookahead of chunk c: its last keyframe ``e`` and the mask of the network factors ending
@@ -1462,21 +1469,7 @@ class _Chunks:
             graph = _with_factors(gb, past)
             graph.push_back(_segment_graph(gb, self.meas, s, b, e, [], net=net))
         self.look_end = e
-        ks, sep = range(a, e + 1), [int(i) for i in self.sep[c]]
-        values = gb.values(ks, s["R"], s["p"], s["v"], s["bg"], s["ba"])
-        for i in sep:
-            values.insert(gb.X(i), gb.gtsam.Pose3(gb.gtsam.Rot3(s["R"][i]), s["p"][i]))
-        self.initial_error += float(own.error(values))
-        key_dims = gb.key_dims(ks) + [(gb.X(i), 6) for i in sep]
-        result, _, _, iterations, status = _optimize(graph, values, key_dims, self.cfg, self.counters)
-        self.iterations += iterations
-        if status not in ("ok", "max_iterations"):
-            raise _ChunkFailed(status)
-        if status == "max_iterations":
-            self.status = status
-        gb.read(result, ks if c == 0 else range(a + 1, e + 1), s)
-        self.p_start[c] = result.atPose3(gb.X(a)).translation()
-        self.final_errors[c] = float(own.error(result))
+        result = self.optimize(c, graph, own, e, initial=True, loose=False)
         self.marginals(c, graph, result)
         if c + 1 < len(self.bounds):
             self.prior[c + 1] = _marginal_on(gb, past, result, self.separator(c + 1)).position_free()
