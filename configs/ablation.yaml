@@ -21,7 +21,7 @@ models:                       # one row block per variant; names label the table
   - name: resnet_tlio
     train: ionext.yaml        # same data, loss and recipe; only the network differs
     model: resnet_tlio
-    options: {}               # merged over the train config's model.options
+    options: {}               # merged over the train config's model.options that this model defines
     # max_epochs: 20          # overrides optim.max_epochs
 workers: 2                    # evaluation worker processes (one sequence each)
 init: gt                      # filter start: gt, static or device

@@ -17,7 +17,7 @@ against the file's folder; an unknown key is an error naming the key and the fil
       - name: ionext_no_agu      # trained on each data set where no checkpoint is given
         train: ionext.yaml       #   a `lio train` config; data.dir becomes the data set
         model: ionext_no_agu     #   registry name [default: the train config's model.name]
-        options: {}              #   merged over the train config's model.options
+        options: {}              #   merged over the train config's model.options the model defines
         max_epochs: 20           #   [default: the train config's optim.max_epochs]
     workers: 2                   # evaluation worker processes
     init: gt                     # filter start: gt, static or device
@@ -38,6 +38,7 @@ largest value (labelled), so a smaller polygon is better on every axis.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import re
 import shutil
@@ -80,7 +81,7 @@ class ModelSpec:
     checkpoint: Any = None  # one path for every data set, or {data-set name: path}
     train: Path | None = None  # lio train YAML
     model: str | None = None  # registry name; default: the train YAML's model.name
-    options: dict[str, Any] = field(default_factory=dict)  # merged over the train YAML's model.options
+    options: dict[str, Any] = field(default_factory=dict)  # merged over the train YAML's model.options it defines
     max_epochs: PositiveInt | None = None
 
 
@@ -189,6 +190,17 @@ def _message(exc: LioError) -> str:
     return text.removeprefix(f"{exc.field}: ") if exc.path is None and exc.field else text
 
 
+def _carried_options(train_model: str, options: dict[str, Any], model: str) -> dict[str, Any]:
+    """The train YAML's ``model.options`` (written for ``train_model``) that ``model`` also defines:
+    a swapped-in model keeps the widths it shares with the recipe's model and drops the rest."""
+    if model == train_model:
+        return dict(options)
+    from network.registry import get_config
+
+    defined = {f.name for f in dataclasses.fields(get_config(model))}
+    return {k: v for k, v in options.items() if k in defined}
+
+
 def _train_config(spec: ModelSpec, ds: DatasetSpec, where: str, path: Path) -> Any:
     """``network.train.TrainConfig`` of ``spec``'s train YAML on data set ``ds``, overrides applied."""
     from network.registry import get_config
@@ -196,7 +208,10 @@ def _train_config(spec: ModelSpec, ds: DatasetSpec, where: str, path: Path) -> A
 
     assert spec.train is not None  # called only for a model with a train config
     cfg = load_train_config(spec.train, data=ds.dir.resolve())
-    model = ModelConfig(name=spec.model or cfg.model.name, options={**cfg.model.options, **spec.options})
+    name = spec.model or cfg.model.name
+    model = ModelConfig(
+        name=name, options={**_carried_options(cfg.model.name, cfg.model.options, name), **spec.options}
+    )
     try:
         get_config(model.name, **model.options)
     except LioError as exc:

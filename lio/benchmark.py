@@ -14,6 +14,7 @@ unknown key is an error naming the key and the file)::
     models:                              # every model at the same budget (recipe, epochs)
       - {name: ionext, model: ionext}    #   init_from: NAME|CKPT fine-tunes a (pretrained) model
       - {name: resnet_tlio, model: resnet_tlio}
+      - {name: ctin, model: ctin, budget_options: {small: {d_model: 32}}}   # options at one budget
     budgets:
       small: {train: configs/small.yaml, max_epochs: 8}
       full: {train: configs/ionext.yaml}
@@ -111,6 +112,7 @@ class BenchModel:
     name: str
     model: str
     options: dict[str, Any] = field(default_factory=dict)  # merged over the budget's options
+    budget_options: dict[str, dict[str, Any]] = field(default_factory=dict)  # {budget: options}, over options
     init_from: str | None = None  # fine-tune: start from a pretrained model's name or a checkpoint path
 
 
@@ -172,6 +174,10 @@ def load_benchmark(name_or_file: str | Path) -> tuple[BenchmarkConfig, Path]:
     if not cfg.models:
         fail("name at least one model", "models")
     names = [m.name for m in cfg.models]
+    for i, m in enumerate(cfg.models):
+        for b in m.budget_options:
+            if b not in cfg.budgets:
+                fail(f"unknown budget {b!r}; budgets: {', '.join(cfg.budgets)}", f"models[{i}].budget_options.{b}")
     if len(set(names)) != len(names):
         fail("a model name is listed twice", "models")
     if cfg.pretrained is not None and cfg.pretrained not in names:
@@ -243,7 +249,7 @@ def _ablation(cfg: BenchmarkConfig, budget: str, data_dir: Path, runs_dir: Path,
             name=m.name,
             train=_repo_path(b.train),
             model=m.model,
-            options={**b.options, **m.options},
+            options={**b.options, **m.options, **m.budget_options.get(budget, {})},
             max_epochs=b.max_epochs,
         )
         for m in cfg.models

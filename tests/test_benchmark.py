@@ -59,6 +59,37 @@ def test_shipped_benchmarks_load(name):
         assert cfg.data.licence
 
 
+@pytest.mark.parametrize("name", ["sim", "pyshoe"])
+def test_every_baseline_has_a_train_config_at_each_budget(name, tmp_path):
+    from lio.ablation import _train_config
+    from network.registry import build_model, count_parameters, get_config
+
+    cfg, path = load_benchmark(name)
+    registered = {"ionext", "resnet_tlio", "ronin_resnet", "ronin_lstm", "ronin_tcn", "imunet"}
+    registered |= {"rnin", "eqnio", "ctin", "imot", "sbiptvt"}
+    assert {m.model for m in cfg.models} == registered
+    for budget in ("small", "full"):
+        exp = bench._ablation(cfg, budget, tmp_path, tmp_path / "runs", path)
+        for spec in exp.models:
+            train_cfg = _train_config(spec, exp.datasets[0], spec.name, path)
+            options = train_cfg.model.options
+            if budget == "full":  # the published sizes: the recipe's defaults
+                assert options == {}, spec.name
+            elif spec.model in ("ionext", "resnet_tlio", "ronin_resnet", "eqnio"):
+                assert options["widths"] == [24, 48, 96, 192], spec.name  # carried from configs/small.yaml
+            get_config(spec.model, **options)
+    small = {s.name: s for s in bench._ablation(cfg, "small", tmp_path, tmp_path / "runs", path).models}
+    ctin = _train_config(small["ctin"], exp.datasets[0], "ctin", path).model
+    assert count_parameters(build_model(ctin.name, **ctin.options)) < count_parameters(build_model("ctin"))
+
+
+def test_budget_options_must_name_a_defined_budget(tmp_path):
+    path = _tiny(tmp_path, models=[{"name": "ionext", "model": "ionext", "budget_options": {"huge": {}}}])
+    with pytest.raises(LioError, match="huge") as e:
+        load_benchmark(path)
+    assert "budget_options" in str(e.value) and str(path) in str(e.value)
+
+
 def test_euroc_and_tumvi_state_their_split():
     eu, _ = load_benchmark("euroc")
     assert eu.split is not None
