@@ -272,7 +272,7 @@ def export(
     """Export a trained model with its config embedded: imu (B, 6, W) -> (v_mean, cov), any batch size.
 
     .pt2 is a torch.export program: it loads with torch alone (torch.export.load(path, extra_files=...)
-    .module(), metadata in the extra file lio.json). .onnx traces the three-branch form with a dynamic batch
+    .module(), metadata in the extra file lio.json). .onnx traces IONext's 2-D form, a dynamic batch
     axis (metadata property lio.json) for ONNX Runtime and other runtimes. Both are accepted wherever a
     checkpoint is (lio filter / evaluate / run; .onnx runs on ONNX Runtime), as are TorchScript .pt files of
     earlier lio versions.

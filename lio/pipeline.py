@@ -212,12 +212,12 @@ def _load_onnx_net(path: Path, *, batch_size: int, threads: int | None) -> Loade
     to :data:`SMALL_BATCH` run on a one-thread session (latency-bound), larger ones on ``threads``."""
     import torch
 
-    from network.export import load_checkpoint_model, metadata, onnx_bytes, onnx_session, unfused
+    from network.export import load_checkpoint_model, metadata, onnx_bytes, onnx_form, onnx_session
 
     if path.suffix == ".ckpt":
         model, cfg = load_checkpoint_model(path)
         meta = metadata(cfg, model)
-        source: Path | bytes = onnx_bytes(unfused(model, cfg), meta)
+        source: Path | bytes = onnx_bytes(onnx_form(model, cfg), meta)
     elif path.suffix == ".onnx":
         source = path
     else:

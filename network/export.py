@@ -168,17 +168,16 @@ def _check_model_file(path: Path) -> None:
         raise LioError("no such exported model", path=path)
 
 
-def unfused(model: nn.Module, cfg: dict[str, Any]) -> nn.Module:
-    """The three-branch form of a fused IONext, same weights (the fused path fixes the batch size when
-    traced); any other model as it is."""
-    from network.registry import build_model
+def onnx_form(model: nn.Module, cfg: dict[str, Any]) -> nn.Module:
+    """The form of ``model`` that the ONNX export traces: IONext's 2-D form (``set_layout_2d``; the fused
+    path would fix the batch size in a trace), on a copy with the same weights; any other model as it is."""
+    import copy
 
-    if not getattr(getattr(model, "config", None), "fused", False):
+    from network.ionext import IONext
+
+    if not isinstance(model, IONext):
         return model
-    opts = {**cfg["model"].get("options", {}), "fused": False}
-    ref = build_model(cfg["model"]["name"], **opts)
-    ref.load_state_dict(model.state_dict())
-    return ref.eval()
+    return copy.deepcopy(model).set_layout_2d().eval()
 
 
 def export_program(ckpt: str | Path, out: str | Path) -> Path:
@@ -246,13 +245,13 @@ def load_exported(path: str | Path) -> tuple[Callable[[Tensor], tuple[Tensor, Te
 
 
 def export_onnx(ckpt: str | Path, out: str | Path) -> Path:
-    """Export to ONNX via tracing the three-branch path (the fused path fixes the batch size).
+    """Export to ONNX by tracing :func:`onnx_form` (IONext's 2-D form).
 
     Needs the ``onnx`` package; the batch axis is dynamic and the metadata is stored as the
     model's ``lio.json`` metadata property.
     """
     model, cfg = load_checkpoint_model(ckpt)
-    data = onnx_bytes(unfused(model, cfg), metadata(cfg, model))
+    data = onnx_bytes(onnx_form(model, cfg), metadata(cfg, model))
     return _atomic(Path(out), lambda tmp: Path(tmp).write_bytes(data))
 
 

@@ -67,6 +67,12 @@ Two implementations share the same parameters (``fused``):
   T = 6) the kernel is cropped to its centre 2T - 1 taps, the only ones that meet a sample.
   Equality with the reference (outputs, gradients, BN statistics) is a test (float64, 1e-10).
 
+A third form, ``set_layout_2d()``, runs every layer on (B, C, 1, T) as a 2-D convolution of height
+1 (per branch one depthwise conv over all channels, the wings' kernels padded to the branch's
+longest): ONNX Runtime lays 4-D convolutions out in its blocked NCHWc format and runs their
+depthwise and pointwise kernels there, which it does not do for 1-D convolutions. ``lio export
+.onnx`` traces this form (equal to the reference: a test).
+
 Export: ``torch.jit.script`` compiles both paths and stays batch-agnostic. ``torch.jit.trace``
 of the fast path bakes ``groups = B*C`` into the graph, so a trace only runs at the batch
 size (and window) it was traced with; trace the reference path (``set_fused(False)``) for
@@ -229,6 +235,18 @@ def _dw_conv_tbc(x: Tensor, weight: Tensor, bias: Tensor, pad: int) -> Tensor:
     else:
         y = _dw_conv_raw(x2, w2, b2, pad)
     return y.reshape(t, b, c)
+
+
+def _norm_2d(norm: nn.Module, x: Tensor) -> Tensor:
+    """A ``BatchNorm1d`` (or ``Identity``) on a (B, C, 1, T) tensor: the same statistics over batch and time."""
+    if not isinstance(norm, nn.BatchNorm1d):
+        return x
+    momentum = 0.0 if norm.momentum is None else norm.momentum
+    if norm.training and norm.num_batches_tracked is not None:  # as BatchNorm1d.forward
+        norm.num_batches_tracked.add_(1)
+        momentum = 1.0 / float(norm.num_batches_tracked) if norm.momentum is None else momentum
+    stats = norm.running_mean, norm.running_var
+    return F.batch_norm(x, *stats, norm.weight, norm.bias, norm.training, momentum, norm.eps)
 
 
 def _rows(x: Tensor) -> Tensor:
@@ -409,6 +427,28 @@ class ADM(nn.Module):
         y = _dw_conv_tbc(x, kernel, bias, k_eff // 2)
         return F.linear(y, self.w2.weight, self.w2.bias)
 
+    def forward_2d(self, x: Tensor) -> Tensor:
+        """2-D form, (B, C, 1, T): per branch i ONE depthwise conv over every channel (each wing's kernel
+        zero-padded, centred, to the longest of branch i), weighted by ``w_i`` and summed; then W2."""
+        b = x.shape[0]
+        bank = self.kernel_bank()  # (C, nb, k_max)
+        w: Tensor | None = None
+        if self.w1_weight is not None and self.w1_bias is not None:
+            pooled = x.mean((2, 3)).reshape(b, self.n_wings, self.h).transpose(0, 1)  # (n_w, B, h)
+            logits = torch.baddbmm(self.w1_bias.unsqueeze(1), pooled, self.w1_weight.transpose(1, 2))
+            w = self._softmax(logits).permute(1, 2, 0, 3).reshape(b, self.n_branches, self.channels, 1, 1)
+        out: Tensor | None = None
+        for i in range(self.n_branches):
+            k = max(ks[i] for ks in self.kernels)
+            lo = (self.k_max - k) // 2
+            kernel = bank[:, i, lo : lo + k].reshape(self.channels, 1, 1, k)
+            bias = None if self.dw_bias is None else self.dw_bias[:, i]
+            y = F.conv2d(x, kernel, bias, 1, (0, k // 2), 1, self.channels)
+            y = y if w is None else y * w[:, i]
+            out = y if out is None else out + y
+        assert out is not None
+        return F.conv2d(out, self.w2.weight[:, :, None, None], self.w2.bias)
+
 
 class AGU(nn.Module):
     """Adaptive Gating Unit: ``sigmoid(W3 [GAP_T(Z); GMP_T(Z)]) * DW_k(Z)``. W3 is stored as
@@ -437,6 +477,11 @@ class AGU(nn.Module):
         assert bias is not None
         return _dw_conv_tbc(z, kernel, gate * bias, self.kernel // 2)
 
+    def forward_2d(self, z: Tensor) -> Tensor:
+        gate = self.gate(z.mean((2, 3)), z.amax((2, 3)))
+        y = F.conv2d(z, self.dw.weight.unsqueeze(2), self.dw.bias, 1, (0, self.kernel // 2), 1, self.channels)
+        return gate[:, :, None, None] * y
+
 
 class FFN(nn.Module):
     """The ablation's replacement for the AGU: Conv1d(C, C, 1) (ratio 0) or
@@ -461,6 +506,12 @@ class FFN(nn.Module):
     def forward_fast(self, z: Tensor) -> Tensor:
         return self._mlp(z)
 
+    def forward_2d(self, z: Tensor) -> Tensor:
+        z = F.conv2d(z, self.fc1.weight[:, :, None, None], self.fc1.bias)
+        if self.fc2 is not None:
+            z = F.conv2d(F.gelu(z), self.fc2.weight[:, :, None, None], self.fc2.bias)
+        return z
+
 
 class ADEBlock(nn.Module):
     """Pre-norm: ``X' = X + ADM(BN(X))``, ``X_out = X' + AGU(BN(X'))``."""
@@ -480,6 +531,10 @@ class ADEBlock(nn.Module):
         x = x + self.adm.forward_fast(self.norm1(_rows(x)).reshape(x.shape))
         return x + self.agu.forward_fast(self.norm2(_rows(x)).reshape(x.shape))
 
+    def forward_2d(self, x: Tensor) -> Tensor:
+        x = x + self.adm.forward_2d(_norm_2d(self.norm1, x))
+        return x + self.agu.forward_2d(_norm_2d(self.norm2, x))
+
 
 class Downsample(nn.Module):
     """[BN +] Conv1d(C_in, C_out, k=2, s=2)."""
@@ -495,6 +550,9 @@ class Downsample(nn.Module):
     def forward_fast(self, x: Tensor) -> Tensor:
         x = self.norm(_rows(x)).reshape(x.shape)
         return _strided_conv_tbc(x, self.conv.weight, self.conv.bias)
+
+    def forward_2d(self, x: Tensor) -> Tensor:
+        return F.conv2d(_norm_2d(self.norm, x), self.conv.weight.unsqueeze(2), self.conv.bias, (1, 2))
 
 
 class Stage(nn.Module):
@@ -519,6 +577,13 @@ class Stage(nn.Module):
             x = blk.forward_fast(x)  # type: ignore[operator]
         return x
 
+    def forward_2d(self, x: Tensor) -> Tensor:
+        if self.downsample is not None:
+            x = self.downsample.forward_2d(x)
+        for blk in self.blocks:
+            x = blk.forward_2d(x)  # type: ignore[operator]
+        return x
+
 
 class IONext(nn.Module):
     """IONext backbone + the shared velocity head. ``forward((B, 6, T)) -> dict``."""
@@ -528,6 +593,7 @@ class IONext(nn.Module):
         cfg = config if config is not None else IONextConfig()
         self.config = cfg
         self.fused = bool(cfg.fused)
+        self.layout_2d = False
         self.stem_kernel = int(cfg.stem_kernel)
         w = cfg.widths
         self.stem = nn.Conv1d(cfg.in_channels, w[0], cfg.stem_kernel, stride=cfg.stem_kernel)
@@ -551,7 +617,12 @@ class IONext(nn.Module):
     def set_fused(self, fused: bool) -> IONext:
         """Switch between the fast path and the reference (same parameters, same outputs);
         ``self.config.fused`` keeps the value the model was built with."""
-        self.fused = bool(fused)
+        self.fused, self.layout_2d = bool(fused), False
+        return self
+
+    def set_layout_2d(self) -> IONext:
+        """Switch to the 2-D form (same parameters, same outputs), the one the ONNX export traces."""
+        self.fused, self.layout_2d = False, True
         return self
 
     def features_ref(self, x: Tensor) -> Tensor:
@@ -573,10 +644,20 @@ class IONext(nn.Module):
         x = self.head_norm(_rows(x)).reshape(x.shape)
         return x.mean(0)
 
+    def features_2d(self, x: Tensor) -> Tensor:
+        k = self.stem_kernel
+        x = F.conv2d(x.unsqueeze(2), self.stem.weight.unsqueeze(2), self.stem.bias, (1, k))
+        x = _norm_2d(self.stem_norm, x)
+        for stage in self.stages:
+            x = stage.forward_2d(x)  # type: ignore[operator]
+        return _norm_2d(self.head_norm, x).mean((2, 3))
+
     def features(self, x: Tensor) -> Tensor:
         """The pooled (B, widths[-1]) feature vector the head sees."""
         if self.fused:
             return self.features_fast(x)
+        if not torch.jit.is_scripting() and self.layout_2d:  # traced for ONNX; TorchScript compiles the others
+            return self.features_2d(x)
         return self.features_ref(x)
 
     def forward(self, x: Tensor) -> dict[str, Tensor]:

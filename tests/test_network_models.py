@@ -114,6 +114,26 @@ def test_fused_equals_three_branch_reference_float64(overrides):
             assert _max_diff(fast, ref) < 1e-10
 
 
+@pytest.mark.parametrize("overrides", FUSED_CONFIGS, ids=_ids)
+def test_2d_form_equals_three_branch_reference_float64(overrides):
+    model = IONext(IONextConfig(**TINY, **overrides)).double().eval()
+    for window, batch in ((200, 3), (200, 1), (33, 2)):
+        x = torch.randn(batch, 6, window, dtype=torch.float64) * 3.0
+        with torch.no_grad():
+            ref = model.set_fused(False)(x)
+            assert _max_diff(model.set_layout_2d()(x), ref) < 1e-10
+    assert model.set_fused(True).layout_2d is False
+
+
+def test_2d_form_equals_reference_in_training_bn_statistics():
+    ref = IONext(IONextConfig(**TINY)).double().train().set_fused(False)
+    two_d = copy.deepcopy(ref).set_layout_2d()
+    x = torch.randn(4, 6, 200, dtype=torch.float64)
+    assert _max_diff(two_d(x), ref(x)) < 1e-10
+    for a, b in zip(two_d.buffers(), ref.buffers(), strict=True):
+        assert torch.allclose(a.double(), b.double(), atol=1e-12)
+
+
 def test_fused_equals_three_branch_reference_full_size_float64():
     model = IONext().double().eval()
     for batch in (1, 3):

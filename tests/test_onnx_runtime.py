@@ -86,14 +86,14 @@ def test_load_velocity_net_on_onnxruntime(env):
 
 
 def test_full_size_ionext_onnx_equals_torch(tmp_path):
-    """The default (full-size, fused) IONext through its unfused ONNX graph."""
-    from network.export import metadata, onnx_bytes, unfused
+    """The default (full-size, fused) IONext through its ONNX graph (the 2-D form)."""
+    from network.export import metadata, onnx_bytes, onnx_form
     from network.registry import build_model
 
     model = build_model("ionext").eval()
     _randomise(model)
     cfg = {"model": {"name": "ionext", "options": {}}}
-    session, meta = onnx_session(onnx_bytes(unfused(model, cfg), metadata(cfg, model)), threads=1)
+    session, meta = onnx_session(onnx_bytes(onnx_form(model, cfg), metadata(cfg, model)), threads=1)
     x = np.random.default_rng(0).normal(0, 1, (2, 6, meta["window_samples"])).astype(np.float32)
     with torch.no_grad():
         v_ref, cov_ref = (t.numpy() for t in VelocityNet(model)(torch.from_numpy(x)))

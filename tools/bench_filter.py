@@ -143,7 +143,7 @@ def _network_predictors(args, n_win: int, rate: float) -> dict:
     import torch
 
     from lio.pipeline import LoadedNet, load_velocity_net
-    from network.export import VelocityNet, metadata, onnx_bytes, onnx_session, unfused
+    from network.export import VelocityNet, metadata, onnx_bytes, onnx_form, onnx_session
     from network.registry import build_model
 
     runtimes = [r.strip() for r in args.runtimes.split(",") if r.strip()]
@@ -164,7 +164,7 @@ def _network_predictors(args, n_win: int, rate: float) -> dict:
 
         else:
             cfg = {"model": {"name": args.network, "options": {}}}
-            session, _ = onnx_session(onnx_bytes(unfused(model, cfg), {**metadata(cfg, model), **meta}), threads=1)
+            session, _ = onnx_session(onnx_bytes(onnx_form(model, cfg), {**metadata(cfg, model), **meta}), threads=1)
 
             def predict(imu, session=session):
                 v, c = session.run(None, {"imu": np.ascontiguousarray(imu, dtype=np.float32)})

@@ -77,7 +77,7 @@ def _runtimes(model: torch.nn.Module, x1: torch.Tensor, repeats: int) -> dict:
     """Batch-1 latency [ms] of ``model`` on one thread: torch eager, its ``torch.export`` program and ONNX Runtime."""
     import numpy as np
 
-    from network.export import VelocityNet, metadata, onnx_bytes, onnx_session, unfused
+    from network.export import VelocityNet, metadata, onnx_bytes, onnx_form, onnx_session
 
     torch.set_num_threads(1)
     cfg = {"model": {"name": "ionext", "options": {}}}
@@ -86,7 +86,7 @@ def _runtimes(model: torch.nn.Module, x1: torch.Tensor, repeats: int) -> dict:
     with torch.no_grad():
         program = torch.export.export(net, (torch.zeros(2, *x1.shape[1:]),), dynamic_shapes=({0: batch},)).module()
     meta = {**metadata(cfg, model), "window_samples": int(x1.shape[-1])}
-    session, _ = onnx_session(onnx_bytes(unfused(model, cfg), meta), threads=1)
+    session, _ = onnx_session(onnx_bytes(onnx_form(model, cfg), meta), threads=1)
     x_np = x1.numpy()
     fns = {
         "torch_eager": _infer(net, x1),
