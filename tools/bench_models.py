@@ -7,9 +7,11 @@ eval mode) at batch 1 and at ``--large-batch``, and training throughput (forward
 Adam on random data, train mode). For IONext, the fast path (``fused=True``) against the
 three-branch reference (``fused=False``, same weights) at both batch sizes and for training,
 and, with ``--script``, the TorchScript (script + freeze) batch-1 latency. ``ionext_runtimes``: the
-full-size IONext's batch-1 latency on one thread, torch eager against the ``torch.export`` program
-(``lio export .pt2``) and ONNX Runtime (``lio export .onnx``; one-thread session), interleaved in the
-same run (goal: at most 4 ms; ``--no-runtimes`` skips it).
+full-size IONext's latency on one thread at batch 1 and at the EKF's closed-loop batch (20), torch eager
+against the ``torch.export`` program (``lio export .pt2``), ONNX Runtime (``lio export .onnx``, the 2-D
+form; one-thread session) and ONNX Runtime on the 1-D three-branch graph, interleaved in the same run
+(goal: at most 4 ms at batch 1), beside the time to read every weight once at the measured one-thread
+memory bandwidth (``--no-runtimes`` skips it).
 
 All timings are medians over ``--repeats`` passes, and every comparison is measured
 interleaved in the same run (the machine is shared: compare ratios, not absolute numbers
@@ -73,8 +75,34 @@ def _train_step(model: torch.nn.Module, x: torch.Tensor, y: torch.Tensor) -> Cal
     return run
 
 
-def _runtimes(model: torch.nn.Module, x1: torch.Tensor, repeats: int) -> dict:
-    """Batch-1 latency [ms] of ``model`` on one thread: torch eager, its ``torch.export`` program and ONNX Runtime."""
+def _weight_read_floor_ms(model: torch.nn.Module) -> dict:
+    """The time one thread needs to read every weight once from memory (the batch-1 floor once the weights
+    exceed the last-level cache): parameter bytes over a measured one-thread read bandwidth (sum of 256 MB)."""
+    import numpy as np
+
+    big = np.ones(2**26, np.float32)
+    seconds = min(_timed_once(big.sum) for _ in range(5))
+    bandwidth = big.nbytes / seconds
+    weight_bytes = sum(p.numel() * p.element_size() for p in model.parameters())
+    return {
+        "weights_mb": round(weight_bytes / 1e6, 1),
+        "read_bandwidth_gb_s": round(bandwidth / 1e9, 2),
+        "floor_ms": round(1e3 * weight_bytes / bandwidth, 2),
+    }
+
+
+def _timed_once(fn: Callable[[], object]) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+def _runtimes(model: torch.nn.Module, x1: torch.Tensor, repeats: int, closed_loop_batch: int = 20) -> dict:
+    """Latency [ms] of ``model`` on one thread at batch 1 and at the EKF's closed-loop batch: torch eager, its
+    ``torch.export`` program, ONNX Runtime on the exported 2-D form and on the 1-D three-branch graph (the
+    export before the 2-D form), interleaved."""
+    import copy
+
     import numpy as np
 
     from network.export import VelocityNet, metadata, onnx_bytes, onnx_form, onnx_session
@@ -87,24 +115,33 @@ def _runtimes(model: torch.nn.Module, x1: torch.Tensor, repeats: int) -> dict:
         program = torch.export.export(net, (torch.zeros(2, *x1.shape[1:]),), dynamic_shapes=({0: batch},)).module()
     meta = {**metadata(cfg, model), "window_samples": int(x1.shape[-1])}
     session, _ = onnx_session(onnx_bytes(onnx_form(model, cfg), meta), threads=1)
-    x_np = x1.numpy()
-    fns = {
-        "torch_eager": _infer(net, x1),
-        "torch_export": _infer(program, x1),
-        "onnxruntime": lambda: session.run(None, {"imu": x_np}),
-    }
-    lat = _interleaved(fns, repeats, warmup=5)
-    cpu = _interleaved(fns, repeats, warmup=1, clock=time.thread_time)  # one thread: less sensitive to load
+    session_1d, _ = onnx_session(onnx_bytes(copy.deepcopy(model).set_fused(False), meta), threads=1)
+    out: dict = {"threads": 1}
+    xb = torch.randn(closed_loop_batch, *x1.shape[1:])
+    for label, x, n in (("batch_1", x1, repeats), (f"batch_{closed_loop_batch}", xb, max(5, repeats // 4))):
+        x_np = x.numpy()
+        fns = {
+            "torch_eager": _infer(net, x),
+            "torch_export": _infer(program, x),
+            "onnxruntime": lambda x_np=x_np: session.run(None, {"imu": x_np}),
+            "onnxruntime_1d_graph": lambda x_np=x_np: session_1d.run(None, {"imu": x_np}),
+        }
+        lat = _interleaved(fns, n, warmup=3)
+        out[f"{label}_ms"] = {k: round(1e3 * v, 3) for k, v in lat.items()}
+        out[f"{label}_onnxruntime_speedup_over_torch"] = round(lat["torch_eager"] / lat["onnxruntime"], 2)
+    cpu = _interleaved(
+        {"torch_eager": _infer(net, x1), "onnxruntime": lambda: session.run(None, {"imu": x1.numpy()})},
+        repeats,
+        warmup=1,
+        clock=time.thread_time,
+    )  # one thread: less sensitive to load
+    out["batch_1_cpu_ms"] = {k: round(1e3 * v, 3) for k, v in cpu.items()}
+    out["goal_ms"] = 4.0
+    out["weight_read"] = _weight_read_floor_ms(model)
     with torch.inference_mode():
         v_ref = net(x1)[0].numpy()
-    return {
-        "threads": 1,
-        "batch_1_ms": {k: round(1e3 * v, 3) for k, v in lat.items()},
-        "batch_1_cpu_ms": {k: round(1e3 * v, 3) for k, v in cpu.items()},
-        "onnxruntime_speedup_over_torch": round(lat["torch_eager"] / lat["onnxruntime"], 2),
-        "goal_ms": 4.0,
-        "onnxruntime_max_abs_diff_m_s": float(np.abs(session.run(None, {"imu": x_np})[0] - v_ref).max()),
-    }
+    out["onnxruntime_max_abs_diff_m_s"] = float(np.abs(session.run(None, {"imu": x1.numpy()})[0] - v_ref).max())
+    return out
 
 
 def _parse_args() -> argparse.Namespace:
