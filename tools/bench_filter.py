@@ -23,7 +23,8 @@ alongside):
   the difference to ``closed_loop_oracle`` is the window-building cost (``window_build_us``).
 * ``closed_loop_<network>`` closed loop with the network in the loop (``closed_loop_batch`` windows
   per call, default 20) on torch, ``closed_loop_<network>_onnx`` the same on ONNX Runtime, interleaved
-  (medians over ``--repeats``; ``network_runtimes`` side by side, goal 40x for IONext), and
+  (medians over ``--repeats``; ``network_runtimes`` side by side, goal 40x for IONext; the network on
+  ``--network-threads`` threads, default 1), and
   ``..._unbatched`` with one call per update (TLIO; each window built alone by
   :func:`filter.ekf.build_closed_loop_windows`) against the batched run on the same sequence
 
@@ -138,7 +139,7 @@ def _compare(args) -> dict:
 
 def _network_predictors(args, n_win: int, rate: float) -> dict:
     """``runtime -> LoadedNet`` for ``--network`` (a file, or a registered model with random weights: speed
-    only) on each of ``--runtimes``; ONNX Runtime on a one-thread session, torch on one thread."""
+    only) on each of ``--runtimes``, on ``--network-threads`` threads (torch, and the ONNX Runtime session)."""
 
     import torch
 
@@ -150,7 +151,7 @@ def _network_predictors(args, n_win: int, rate: float) -> dict:
     if Path(args.network).is_file():
         return {rt: load_velocity_net(args.network, runtime=rt) for rt in runtimes}
     model = build_model(args.network).eval()
-    torch.set_num_threads(1)
+    torch.set_num_threads(args.network_threads)
     meta = {"window_samples": n_win, "imu_rate_hz": rate}
     nets = {}
     for rt in runtimes:
@@ -164,7 +165,9 @@ def _network_predictors(args, n_win: int, rate: float) -> dict:
 
         else:
             cfg = {"model": {"name": args.network, "options": {}}}
-            session, _ = onnx_session(onnx_bytes(onnx_form(model, cfg), {**metadata(cfg, model), **meta}), threads=1)
+            session, _ = onnx_session(
+                onnx_bytes(onnx_form(model, cfg), {**metadata(cfg, model), **meta}), threads=args.network_threads
+            )
 
             def predict(imu, session=session):
                 v, c = session.run(None, {"imu": np.ascontiguousarray(imu, dtype=np.float32)})
@@ -234,6 +237,7 @@ def _network_modes(args, cfg, n_win: int, rate: float) -> dict:
             "realtime_factor": {rt: e["realtime_factor"] for rt, e in rtf.items()},
             "realtime_factor_cpu": {rt: e["realtime_factor_cpu"] for rt, e in rtf.items()},
             "goal_realtime_factor": 40,
+            "network_threads": args.network_threads,
         }
     if args.unbatched_duration > 0 and "torch" in nets:  # TLIO's one call per update, for the ratio
         seq_u = simulate_sequence("bench_net", args.unbatched_duration, seed=args.seed + 1, imu_grade=args.grade)
@@ -280,6 +284,12 @@ def _parse_args() -> argparse.Namespace:
         "--runtimes",
         default="torch,onnx",
         help="the network in the loop on these runtimes (torch, onnx), interleaved, medians over --repeats",
+    )
+    ap.add_argument(
+        "--network-threads",
+        type=int,
+        default=1,
+        help="threads of the network in the loop (torch and the ONNX Runtime session) [default: 1]",
     )
     ap.add_argument(
         "--warmup-duration",
