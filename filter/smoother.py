@@ -976,14 +976,16 @@ def _initial_values(
     return _initial_states(prep, meas, R_samples)
 
 
-def _levenberg_marquardt(graph, values, key_dims, cfg: SmootherConfig):
+def _levenberg_marquardt(graph, values, key_dims, cfg: SmootherConfig, keep_damping: bool = False):
     """Levenberg-Marquardt driven from Python: ``(values, error, iterations, converged, used_qr)``.
 
     gtsam's own ``LevenbergMarquardtOptimizer`` hands its internal Values to every Python
     CustomFactor callback by copy (O(variables) per call), which made a 10-minute batch take
     ~12 min; linearising a Python-owned ``Values`` here avoids that and scales linearly.
     Damping ``lambda I`` on every variable (gtsam's default), lambda x10 on rejection, /10 on
-    success; Cholesky elimination with a QR retry when the damped system is indeterminate.
+    success; ``keep_damping``: not /10 after an iteration that had to raise it (a chunk's weak yaw
+    prior otherwise makes LM alternate between an overshooting and a succeeding damping, two solves
+    per iteration); Cholesky elimination with a QR retry when the damped system is indeterminate.
     Convergence as gtsam's: relative or absolute error decrease below the tolerances.
     """
     import gtsam
@@ -998,7 +1000,7 @@ def _levenberg_marquardt(graph, values, key_dims, cfg: SmootherConfig):
     lam, used_qr, converged, iterations = float(cfg.lambda_initial), False, False, 0
     while iterations < cfg.max_iterations and not converged:
         lin = graph.linearize(values)
-        accepted = False
+        accepted = raised = False
         while lam <= 1e10:
             damped = gtsam.GaussianFactorGraph()
             damped.push_back(lin)
@@ -1012,7 +1014,7 @@ def _levenberg_marquardt(graph, values, key_dims, cfg: SmootherConfig):
                     delta = damped.optimize(ordering, gtsam.EliminateQR)
                     used_qr = True
                 except RuntimeError:
-                    lam *= 10.0
+                    lam, raised = lam * 10.0, True
                     continue
             new_values = values.retract(delta)
             new_err = float(graph.error(new_values))
@@ -1021,9 +1023,9 @@ def _levenberg_marquardt(graph, values, key_dims, cfg: SmootherConfig):
                 values, accepted = new_values, True
                 converged = decrease <= cfg.relative_error_tol * err or decrease <= cfg.absolute_error_tol
                 err = new_err
-                lam = max(lam / 10.0, 1e-10)
+                lam = lam if keep_damping and raised else max(lam / 10.0, 1e-10)
                 break
-            lam *= 10.0
+            lam, raised = lam * 10.0, True
         iterations += 1
         if not accepted:  # no damping gives a decrease: at a minimum (to numerical precision)
             converged = True
@@ -1077,14 +1079,17 @@ def _segment_graph(
     return graph
 
 
-def _optimize(graph, values, key_dims, cfg: SmootherConfig, counters: dict[str, int]):
-    """LM with failures as a status: ``(result, final_error, initial_error, iterations, status)``."""
+def _optimize(graph, values, key_dims, cfg: SmootherConfig, counters: dict[str, int], keep_damping: bool = False):
+    """LM (:func:`_levenberg_marquardt`) with failures as a status: ``(result, final_error, initial_error,
+    iterations, status)``."""
     try:
         initial_error = float(graph.error(values))
     except Exception:  # noqa: BLE001
         initial_error = float("nan")
     try:
-        result, final_error, iterations, converged, used_qr = _levenberg_marquardt(graph, values, key_dims, cfg)
+        result, final_error, iterations, converged, used_qr = _levenberg_marquardt(
+            graph, values, key_dims, cfg, keep_damping
+        )
         counters["lm_qr_fallback"] = max(counters.get("lm_qr_fallback", 0), int(used_qr))
         return result, final_error, initial_error, iterations, "ok" if converged else "max_iterations"
     except Exception as exc:  # noqa: BLE001 - IndeterminantLinearSystemException etc.
@@ -1418,7 +1423,8 @@ class _Chunks:
     def optimize(self, c: int, graph, own, e: int, initial: bool, loose: bool):
         """LM on ``graph`` over keyframes ``a .. e`` of chunk c and its separator poses, started from
         ``s``; keyframes ``a .. e`` of the solution (after ``a`` but in the first chunk: the separator
-        is the chunk before's) into ``s``, its first position and own error recorded. ``loose``: to
+        is the chunk before's) into ``s``, its first position and own error recorded; LM keeps a damping it had
+        to raise (``keep_damping``). ``loose``: to
         ``FORWARD_RELATIVE_TOL``, and a ``max_iterations`` stop is not the run's status."""
         gb, s, a = self.gb, self.s, self.bounds[c][0]
         ks, sep = range(a, e + 1), [int(i) for i in self.sep[c]]
@@ -1430,7 +1436,7 @@ class _Chunks:
         key_dims = gb.key_dims(ks) + [(gb.X(i), 6) for i in sep]
         tol = max(self.cfg.relative_error_tol, self.FORWARD_RELATIVE_TOL)
         cfg = dataclasses.replace(self.cfg, relative_error_tol=tol) if loose else self.cfg
-        result, _, _, iterations, status = _optimize(graph, values, key_dims, cfg, self.counters)
+        result, _, _, iterations, status = _optimize(graph, values, key_dims, cfg, self.counters, keep_damping=True)
         self.iterations += iterations
         if status not in ("ok", "max_iterations"):
             raise _ChunkFailed(status)

@@ -690,6 +690,43 @@ def walk_3_min():
     return seq, run_smoother(seq, _oracle(seq), SmootherConfig(), mode="batch")
 
 
+def _rosenbrock_lm(keep_damping: bool):
+    """LM on Rosenbrock's function as a least-squares problem ``r = [10 (y - x^2), 1 - x]`` from the classic
+    start (-1.2, 1): the solution, the number of LM iterations and of trial steps (error evaluations)."""
+    import gtsam
+
+    from filter.smoother import _levenberg_marquardt
+
+    trials = [0]
+
+    def residual(this, values, H):
+        x, y = values.atVector(0)
+        if H is None:
+            trials[0] += 1
+        else:
+            H[0] = np.array([[-20.0 * x, 10.0], [-1.0, 0.0]])
+        return np.array([10.0 * (y - x * x), 1.0 - x])
+
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(2), [0], residual))
+    values = gtsam.Values()
+    values.insert(0, np.array([-1.2, 1.0]))
+    cfg = SmootherConfig(max_iterations=200, relative_error_tol=1e-12, absolute_error_tol=1e-14)
+    result, _, iterations, converged, _ = _levenberg_marquardt(graph, values, [(0, 2)], cfg, keep_damping)
+    assert converged
+    return result.atVector(0), iterations, trials[0]
+
+
+def test_lm_keeping_a_raised_damping_reaches_the_optimum_in_fewer_trials():
+    """The chunks' LM keeps a damping it had to raise instead of trying a tenth of it again: the same
+    minimum (1, 1) of Rosenbrock's valley, fewer error evaluations (measured: 46 against 54)."""
+    x_plain, _, trials_plain = _rosenbrock_lm(False)
+    x_keep, _, trials_keep = _rosenbrock_lm(True)
+    np.testing.assert_allclose(x_plain, [1.0, 1.0], atol=1e-9)
+    np.testing.assert_allclose(x_keep, [1.0, 1.0], atol=1e-9)
+    assert trials_keep < trials_plain
+
+
 def test_chunked_batch_on_a_3_minute_walk_is_the_single_graph(walk_3_min):
     """Three 60-s chunks, forward and backward, against the single graph on a 3-minute walk: the same
     optimum, the ATE within 5 %."""
