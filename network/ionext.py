@@ -69,9 +69,9 @@ Two implementations share the same parameters (``fused``):
 
 A third form, ``set_layout_2d()``, runs every layer on (B, C, 1, T) as a 2-D convolution of height
 1 (per branch one depthwise conv over all channels, the wings' kernels padded to the branch's
-longest): ONNX Runtime lays 4-D convolutions out in its blocked NCHWc format and runs their
-depthwise and pointwise kernels there, which it does not do for 1-D convolutions. ``lio export
-.onnx`` traces this form (equal to the reference: a test).
+longest; W1 and W3 as 1x1 convs on globally pooled maps): ONNX Runtime lays 4-D convolutions out
+in its blocked NCHWc format and runs their depthwise and pointwise kernels there, which it does not
+do for 1-D convolutions. ``lio export .onnx`` traces this form (equal to the reference: a test).
 
 Export: ``torch.jit.script`` compiles both paths and stays batch-agnostic. ``torch.jit.trace``
 of the fast path bakes ``groups = B*C`` into the graph, so a trace only runs at the batch
@@ -433,10 +433,11 @@ class ADM(nn.Module):
         b = x.shape[0]
         bank = self.kernel_bank()  # (C, nb, k_max)
         w: Tensor | None = None
-        if self.w1_weight is not None and self.w1_bias is not None:
-            pooled = x.mean((2, 3)).reshape(b, self.n_wings, self.h).transpose(0, 1)  # (n_w, B, h)
-            logits = torch.baddbmm(self.w1_bias.unsqueeze(1), pooled, self.w1_weight.transpose(1, 2))
-            w = self._softmax(logits).permute(1, 2, 0, 3).reshape(b, self.n_branches, self.channels, 1, 1)
+        if self.w1_weight is not None and self.w1_bias is not None:  # W1 of both wings: one grouped 1x1 conv
+            w1 = self.w1_weight.reshape(self.n_wings * self.n_branches * self.h, self.h, 1, 1)
+            logits = F.conv2d(F.adaptive_avg_pool2d(x, 1), w1, self.w1_bias.reshape(-1), groups=self.n_wings)
+            w = self._softmax(logits.reshape(b, self.n_wings, self.n_branches * self.h))  # (B, n_w, nb, h)
+            w = w.transpose(1, 2).reshape(b, self.n_branches, self.channels, 1, 1)
         out: Tensor | None = None
         for i in range(self.n_branches):
             k = max(ks[i] for ks in self.kernels)
@@ -478,9 +479,10 @@ class AGU(nn.Module):
         return _dw_conv_tbc(z, kernel, gate * bias, self.kernel // 2)
 
     def forward_2d(self, z: Tensor) -> Tensor:
-        gate = self.gate(z.mean((2, 3)), z.amax((2, 3)))
+        pooled = torch.cat([F.adaptive_avg_pool2d(z, 1), F.adaptive_max_pool2d(z, 1)], 1)  # (B, 2C, 1, 1)
+        gate = torch.sigmoid(F.conv2d(pooled, self.w3.weight[:, :, None, None], self.w3.bias))
         y = F.conv2d(z, self.dw.weight.unsqueeze(2), self.dw.bias, 1, (0, self.kernel // 2), 1, self.channels)
-        return gate[:, :, None, None] * y
+        return gate * y
 
 
 class FFN(nn.Module):
