@@ -19,6 +19,7 @@ unknown key is an error naming the key and the file)::
       small: {train: configs/small.yaml, max_epochs: 8}
       full: {train: configs/ionext.yaml}
     filter: {tune_trials: 16, tune_methods: [ekf], config: null}   # lio tune on val, or a fixed file
+                                         #   tune_each: true: one study per method, in order
     methods: [network, network_ekf_att, ekf, smoother]
     pretrained: ionext                   # the model that --publish writes to models/<name>/
 
@@ -123,6 +124,7 @@ class FilterSpec:
 
     tune_trials: PositiveInt | None = None
     tune_methods: tuple[str, ...] = ("ekf",)
+    tune_each: bool = False  # one study per method, in order, each from the config the one before tuned
     config: Path | None = None
 
 
@@ -420,7 +422,6 @@ def _run_model(
     """Train (or reuse), tune on val and evaluate on test one model; its part of ``benchmark.json``."""
     from lio.ablation import TRAIN_SUMMARY, train_job
     from lio.evaluation import evaluate
-    from lio.tuning import tune
 
     name = job.model.name
     t0 = time.perf_counter()
@@ -434,28 +435,7 @@ def _run_model(
     tuned: dict[str, Any] | None = None
     if cfg.filter.tune_trials is not None:
         t0 = time.perf_counter()
-        log(f"{name}: tuning {', '.join(cfg.filter.tune_methods)} on val ({cfg.filter.tune_trials} trials)")
-        rep = tune(
-            out / "data",
-            out / "tune" / budget / name,
-            methods=list(cfg.filter.tune_methods),
-            checkpoint=ckpt,
-            split="val",
-            trials=cfg.filter.tune_trials,
-            config=config,
-            workers=cfg.workers,
-            init=cfg.init,
-            progress=progress,
-            log=log,
-        )
-        config = out / "tune" / budget / name / "tuned.yaml"
-        base = rep.summary["baseline"]
-        tuned = {
-            "trials": rep.summary["complete_trials"],
-            "val_objective": rep.best["value"],
-            "val_objective_base": None if base is None else base["value"],
-            "params": rep.best["params"],
-        }
+        config, tuned = _tune_model(cfg, out, budget, name, ckpt, config, progress, log)
         _stage(timings, f"tune {name}", t0)
     t0 = time.perf_counter()
     ev_dir = out / "evaluate" / budget / name
@@ -494,6 +474,48 @@ def _run_model(
         "test_length_m": summary["total_length_m"],
         "methods": _model_result(summary, cfg.methods),
     }
+
+
+def _tune_model(
+    cfg: BenchmarkConfig, out: Path, budget: str, name: str, ckpt: Path, config: Path | None, progress: bool, log: Any
+) -> tuple[Path, dict[str, Any]]:
+    """``lio tune`` on val for one model: one study of ``tune_methods``, or (``tune_each``) one per method in
+    order, each from the config the one before tuned. Returns the tuned config and its record."""
+    from lio.tuning import tune
+
+    trials = cfg.filter.tune_trials
+    assert trials is not None
+    methods = list(cfg.filter.tune_methods)
+    studies = [[m] for m in methods] if cfg.filter.tune_each else [methods]
+    per_method: dict[str, Any] = {}
+    for group in studies:
+        folder = out / "tune" / budget / name / ("_".join(group) if cfg.filter.tune_each else "")
+        log(f"{name}: tuning {', '.join(group)} on val ({trials} trials)")
+        rep = tune(
+            out / "data",
+            folder,
+            methods=group,
+            checkpoint=ckpt,
+            split="val",
+            trials=trials,
+            config=config,
+            workers=cfg.workers,
+            init=cfg.init,
+            progress=progress,
+            log=log,
+        )
+        config = folder / "tuned.yaml"
+        base = rep.summary["baseline"]
+        per_method[", ".join(group)] = {
+            "trials": rep.summary["complete_trials"],
+            "val_objective": rep.best["value"],
+            "val_objective_base": None if base is None else base["value"],
+            "params": rep.best["params"],
+        }
+    assert config is not None
+    if not cfg.filter.tune_each:
+        return config, next(iter(per_method.values()))
+    return config, {"per_method": per_method}
 
 
 def _shown(p: Path, out: Path) -> str:
@@ -752,9 +774,11 @@ def _card_facts(
     tuning = r["tuning"]
     filt = "the benchmark's fixed filter configuration"
     if tuning is not None:
-        filt = (
-            f"lio tune on val, {tuning['trials']} trials of {', '.join(cfg.filter.tune_methods)}: "
-            f"val ATE {tuning['val_objective']:.4g} (base config {tuning['val_objective_base']})"
+        studies = tuning.get("per_method") or {", ".join(cfg.filter.tune_methods): tuning}
+        filt = "lio tune on val" + (", one study per method in order" if "per_method" in tuning else "") + ": "
+        filt += "; ".join(
+            f"{t['trials']} trials of {m}, val ATE {t['val_objective']:.4g} (base config {t['val_objective_base']})"
+            for m, t in studies.items()
         )
     b = cfg.budgets[budget]
     return {

@@ -183,6 +183,31 @@ def test_tiny_benchmark_end_to_end(tmp_path, monkeypatch):
     assert f"(reused run, trained in {res['models']['ionext']['train_wall_s']} s)" in wall
 
 
+def test_tune_each_runs_one_study_per_method_in_order(tmp_path):
+    """``tune_each``: the smoother's study starts from the config the EKF's study tuned, and the page says so."""
+    path = _tiny(
+        tmp_path,
+        models=[{"name": "ionext", "model": "ionext"}],
+        filter={"tune_trials": 2, "tune_methods": ["ekf", "smoother"], "tune_each": True},
+        methods=["network", "ekf", "smoother"],
+    )
+    res = run_benchmark(path, tmp_path / "out", progress=False, log=lambda m: None)
+    studies = res["models"]["ionext"]["tuning"]["per_method"]
+    assert list(studies) == ["ekf", "smoother"] and all(t["trials"] == 2 for t in studies.values())
+    tune_dir = tmp_path / "out" / "tune" / "small" / "ionext"
+    ekf_doc = yaml.safe_load((tune_dir / "ekf" / "tuned.yaml").read_text())
+    final = yaml.safe_load((tune_dir / "smoother" / "tuned.yaml").read_text())
+    assert final["ekf"] == ekf_doc["ekf"]  # carried from the first study
+    assert res["models"]["ionext"]["filter_config"].endswith("smoother/tuned.yaml")
+    assert set(res["models"]["ionext"]["methods"]) == {"network", "ekf", "smoother"}
+    cfg, _ = load_benchmark(path)
+    r = res["models"]["ionext"]
+    ckpt = tmp_path / "out" / r["checkpoint"]
+    facts = bench._card_facts(cfg, res, r, "small", ckpt)
+    assert "one study per method in order: 2 trials of ekf, val ATE" in str(facts)
+    assert "; 2 trials of smoother, val ATE" in str(facts)
+
+
 def _module(widths):
     from lio.config import from_dict, to_dict
     from network.train import TrainConfig, VelocityModule
