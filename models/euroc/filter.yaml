@@ -2,7 +2,11 @@
 # when --checkpoint euroc is given without --config). How it was made: models/euroc/MODEL_CARD.md
 ekf:
   imu:
-    noise_scale: 28.47965874444134
-  meas_cov_scale: 1.265754504328919
+    noise_scale: 10.175937030210246
+  meas_cov_scale: 0.7578386991205203
   update_rate_hz: 8
-  gate_chi2: 177.17656743240724
+  gate_chi2: 54.90377296674259
+smoother:
+  imu:
+    noise_scale: 77.80155576901412
+  meas_cov_scale: 1.4135935551752299
