@@ -6,3 +6,7 @@ ekf:
   meas_cov_scale: 21.023308743480115
   update_rate_hz: 50
   gate_chi2: 157.49660458753468
+smoother:
+  imu:
+    noise_scale: 0.15613372459644623
+  meas_cov_scale: 0.2038428131375886
