@@ -1423,9 +1423,9 @@ class _Chunks:
     def optimize(self, c: int, graph, own, e: int, initial: bool, loose: bool):
         """LM on ``graph`` over keyframes ``a .. e`` of chunk c and its separator poses, started from
         ``s``; keyframes ``a .. e`` of the solution (after ``a`` but in the first chunk: the separator
-        is the chunk before's) into ``s``, its first position and own error recorded; LM keeps a damping it had
-        to raise (``keep_damping``). ``loose``: to
-        ``FORWARD_RELATIVE_TOL``, and a ``max_iterations`` stop is not the run's status."""
+        is the chunk before's) into ``s``, its first position and own error recorded; LM keeps a damping
+        it had to raise (``keep_damping``). ``loose``: to ``FORWARD_RELATIVE_TOL``, and a
+        ``max_iterations`` stop is not the run's status."""
         gb, s, a = self.gb, self.s, self.bounds[c][0]
         ks, sep = range(a, e + 1), [int(i) for i in self.sep[c]]
         values = gb.values(ks, s["R"], s["p"], s["v"], s["bg"], s["ba"])

@@ -217,7 +217,7 @@ def _load_onnx_net(path: Path, *, batch_size: int, threads: int | None) -> Loade
     if path.suffix == ".ckpt":
         model, cfg = load_checkpoint_model(path)
         meta = metadata(cfg, model)
-        source: Path | bytes = onnx_bytes(onnx_form(model, cfg), meta)
+        source: Path | bytes = onnx_bytes(onnx_form(model), meta)
     elif path.suffix == ".onnx":
         source = path
     else:

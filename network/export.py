@@ -168,7 +168,7 @@ def _check_model_file(path: Path) -> None:
         raise LioError("no such exported model", path=path)
 
 
-def onnx_form(model: nn.Module, cfg: dict[str, Any]) -> nn.Module:
+def onnx_form(model: nn.Module) -> nn.Module:
     """The form of ``model`` that the ONNX export traces: IONext's 2-D form (``set_layout_2d``; the fused
     path would fix the batch size in a trace), on a copy with the same weights; any other model as it is."""
     import copy
@@ -251,7 +251,7 @@ def export_onnx(ckpt: str | Path, out: str | Path) -> Path:
     model's ``lio.json`` metadata property.
     """
     model, cfg = load_checkpoint_model(ckpt)
-    data = onnx_bytes(onnx_form(model, cfg), metadata(cfg, model))
+    data = onnx_bytes(onnx_form(model), metadata(cfg, model))
     return _atomic(Path(out), lambda tmp: Path(tmp).write_bytes(data))
 
 

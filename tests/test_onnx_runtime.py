@@ -93,7 +93,7 @@ def test_full_size_ionext_onnx_equals_torch(tmp_path):
     model = build_model("ionext").eval()
     _randomise(model)
     cfg = {"model": {"name": "ionext", "options": {}}}
-    session, meta = onnx_session(onnx_bytes(onnx_form(model, cfg), metadata(cfg, model)), threads=1)
+    session, meta = onnx_session(onnx_bytes(onnx_form(model), metadata(cfg, model)), threads=1)
     x = np.random.default_rng(0).normal(0, 1, (2, 6, meta["window_samples"])).astype(np.float32)
     with torch.no_grad():
         v_ref, cov_ref = (t.numpy() for t in VelocityNet(model)(torch.from_numpy(x)))

@@ -166,7 +166,7 @@ def _network_predictors(args, n_win: int, rate: float) -> dict:
         else:
             cfg = {"model": {"name": args.network, "options": {}}}
             session, _ = onnx_session(
-                onnx_bytes(onnx_form(model, cfg), {**metadata(cfg, model), **meta}), threads=args.network_threads
+                onnx_bytes(onnx_form(model), {**metadata(cfg, model), **meta}), threads=args.network_threads
             )
 
             def predict(imu, session=session):

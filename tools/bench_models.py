@@ -114,7 +114,7 @@ def _runtimes(model: torch.nn.Module, x1: torch.Tensor, repeats: int, closed_loo
     with torch.no_grad():
         program = torch.export.export(net, (torch.zeros(2, *x1.shape[1:]),), dynamic_shapes=({0: batch},)).module()
     meta = {**metadata(cfg, model), "window_samples": int(x1.shape[-1])}
-    session, _ = onnx_session(onnx_bytes(onnx_form(model, cfg), meta), threads=1)
+    session, _ = onnx_session(onnx_bytes(onnx_form(model), meta), threads=1)
     session_1d, _ = onnx_session(onnx_bytes(copy.deepcopy(model).set_fused(False), meta), threads=1)
     out: dict = {"threads": 1}
     xb = torch.randn(closed_loop_batch, *x1.shape[1:])
