@@ -183,6 +183,9 @@ class SmootherConfig:
     """Fixed-lag window; must exceed ``window_s`` + 2 keyframes."""
     max_iterations: PositiveInt = 50
     lambda_initial: PositiveFloat = 1e-5
+    lambda_min: PositiveFloat = 1e-5
+    """Lower bound of the LM damping (gtsam's ``lambdaLowerBound``): a success divides lambda by 10 down to
+    this, no further (below it the steps on a long chunk overshoot, and each such try costs a solve)."""
     relative_error_tol: PositiveFloat = 1e-5
     absolute_error_tol: NonNegativeFloat = 1e-5
     fixed_lag_extra_iterations: NonNegativeInt = 0
@@ -983,7 +986,7 @@ def _levenberg_marquardt(graph, values, key_dims, cfg: SmootherConfig, keep_damp
     CustomFactor callback by copy (O(variables) per call), which made a 10-minute batch take
     ~12 min; linearising a Python-owned ``Values`` here avoids that and scales linearly.
     Damping ``lambda I`` on every variable (gtsam's default), lambda x10 on rejection, /10 on
-    success; ``keep_damping``: not /10 after an iteration that had to raise it (a chunk's weak yaw
+    success down to ``cfg.lambda_min``; ``keep_damping``: not /10 after an iteration that had to raise it (a chunk's weak yaw
     prior otherwise makes LM alternate between an overshooting and a succeeding damping, two solves
     per iteration); Cholesky elimination with a QR retry when the damped system is indeterminate.
     Convergence as gtsam's: relative or absolute error decrease below the tolerances.
@@ -997,7 +1000,7 @@ def _levenberg_marquardt(graph, values, key_dims, cfg: SmootherConfig, keep_damp
     err = float(graph.error(values))
     if not np.isfinite(err):
         raise RuntimeError(f"initial error is {err}")
-    lam, used_qr, converged, iterations = float(cfg.lambda_initial), False, False, 0
+    lam, used_qr, converged, iterations = max(cfg.lambda_initial, cfg.lambda_min), False, False, 0
     while iterations < cfg.max_iterations and not converged:
         lin = graph.linearize(values)
         accepted = raised = False
@@ -1023,7 +1026,7 @@ def _levenberg_marquardt(graph, values, key_dims, cfg: SmootherConfig, keep_damp
                 values, accepted = new_values, True
                 converged = decrease <= cfg.relative_error_tol * err or decrease <= cfg.absolute_error_tol
                 err = new_err
-                lam = lam if keep_damping and raised else max(lam / 10.0, 1e-10)
+                lam = lam if keep_damping and raised else max(lam / 10.0, cfg.lambda_min)
                 break
             lam, raised = lam * 10.0, True
         iterations += 1

@@ -727,6 +727,35 @@ def test_lm_keeping_a_raised_damping_reaches_the_optimum_in_fewer_trials():
     assert trials_keep < trials_plain
 
 
+@pytest.mark.parametrize("lambda_min", [1e-10, 1.0])
+def test_lm_damping_stops_at_its_lower_bound(lambda_min):
+    """On the linear residual ``r = x - 1`` (Hessian 1) from x = 3 an LM step with damping lambda moves x
+    to ``1 + lambda / (1 + lambda) (x - 1)``. Starting at lambda = 1 with the /10 per success stopped at
+    ``lambda_min = 1``, each of 3 iterations halves the distance: x = 1 + 2 / 8 exactly; without the bound
+    the dampings 1, 0.1, 0.01 give 1 + 2 (1/2)(1/11)(1/101)."""
+    import gtsam
+
+    from filter.smoother import _levenberg_marquardt
+
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(1), [0], _unit_residual))
+    values = gtsam.Values()
+    values.insert(0, np.array([3.0]))
+    cfg = SmootherConfig(
+        max_iterations=3, lambda_initial=1.0, lambda_min=lambda_min, relative_error_tol=1e-12, absolute_error_tol=1e-30
+    )
+    result, _, iterations, _, _ = _levenberg_marquardt(graph, values, [(0, 1)], cfg)
+    expected = 1.0 + 2.0 / 8.0 if lambda_min == 1.0 else 1.0 + 2.0 * (1 / 2) * (0.1 / 1.1) * (0.01 / 1.01)
+    assert iterations == 3
+    assert result.atVector(0)[0] == pytest.approx(expected, rel=1e-12)
+
+
+def _unit_residual(this, values, H):
+    if H is not None:
+        H[0] = np.ones((1, 1))
+    return values.atVector(0) - 1.0
+
+
 def test_chunked_batch_on_a_3_minute_walk_is_the_single_graph(walk_3_min):
     """Three 60-s chunks, forward and backward, against the single graph on a 3-minute walk: the same
     optimum, the ATE within 5 %."""
