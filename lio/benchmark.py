@@ -19,7 +19,8 @@ unknown key is an error naming the key and the file)::
       small: {train: configs/small.yaml, max_epochs: 8}
       full: {train: configs/ionext.yaml}
     filter: {tune_trials: 16, tune_methods: [ekf], config: null}   # lio tune on val, or a fixed file
-                                         #   tune_each: true: one study per method, in order
+                                         #   tune_each: true: one study per method, in order;
+                                         #   space: FILE: lio tune --space (default configs/tune/default.yaml)
     methods: [network, network_ekf_att, ekf, smoother]
     pretrained: ionext                   # the model that --publish writes to models/<name>/
 
@@ -126,6 +127,7 @@ class FilterSpec:
     tune_methods: tuple[str, ...] = ("ekf",)
     tune_each: bool = False  # one study per method, in order, each from the config the one before tuned
     config: Path | None = None
+    space: Path | None = None  # lio tune --space: a search space in place of configs/tune/default.yaml's lists
 
 
 @lio_config
@@ -499,6 +501,7 @@ def _tune_model(
             split="val",
             trials=trials,
             config=config,
+            space=None if cfg.filter.space is None else _repo_path(cfg.filter.space),
             workers=cfg.workers,
             init=cfg.init,
             progress=progress,

@@ -208,6 +208,19 @@ def test_tune_each_runs_one_study_per_method_in_order(tmp_path):
     assert "; 2 trials of smoother, val ATE" in str(facts)
 
 
+def test_filter_space_is_the_search_space_of_the_studies(tmp_path):
+    """``filter.space``: lio tune searches the given file's parameters (here the no-rest space's gyro-bias prior)."""
+    path = _tiny(
+        tmp_path,
+        models=[{"name": "ionext", "model": "ionext"}],
+        filter={"tune_trials": 1, "tune_methods": ["ekf"], "space": "configs/tune/no_rest.yaml"},
+        methods=["network", "ekf"],
+    )
+    run_benchmark(path, tmp_path / "out", progress=False, log=lambda m: None)
+    study = json.loads((tmp_path / "out" / "tune" / "small" / "ionext" / "tuning.json").read_text())
+    assert "ekf.init.sigma_b_g_rad_s" in {p["path"] for p in study["space"]}
+
+
 def _module(widths):
     from lio.config import from_dict, to_dict
     from network.train import TrainConfig, VelocityModule

@@ -14,10 +14,11 @@ models:                        # IONext pretrained on the simulator (models/sim)
   - {name: ionext, model: ionext, init_from: sim}   # the same from scratch, and the TLIO ResNet
   - {name: ionext_scratch, model: ionext}           # from scratch, all at the same budget
   - {name: resnet_tlio, model: resnet_tlio}
-budgets:
-  small: {train: configs/small.yaml, max_epochs: 8}
+budgets:                       # one 2-min room to train on: 8 epochs are 168 steps; 60 (stopped at lr < 1e-6
+  small: {train: configs/small.yaml, max_epochs: 60}   # after ~30) took val ATE 4.69 -> 2.86 m
   full: {train: configs/ionext.yaml}
-filter: {tune_trials: 12, tune_methods: [ekf, smoother], tune_each: true, config: null}   # lio tune on val per model and method
+filter: {tune_trials: 12, tune_methods: [ekf, smoother], tune_each: true, config: null,   # lio tune on val per model and
+         space: configs/tune/no_rest.yaml}   # method; the rooms start in motion: the gyro-bias prior is tuned too
 methods: [network, network_ekf_att, ekf, smoother]
 workers: 2
 pretrained: ionext
