@@ -986,9 +986,10 @@ def _levenberg_marquardt(graph, values, key_dims, cfg: SmootherConfig, keep_damp
     CustomFactor callback by copy (O(variables) per call), which made a 10-minute batch take
     ~12 min; linearising a Python-owned ``Values`` here avoids that and scales linearly.
     Damping ``lambda I`` on every variable (gtsam's default), lambda x10 on rejection, /10 on
-    success down to ``cfg.lambda_min``; ``keep_damping``: not /10 after an iteration that had to raise it (a chunk's weak yaw
-    prior otherwise makes LM alternate between an overshooting and a succeeding damping, two solves
-    per iteration); Cholesky elimination with a QR retry when the damped system is indeterminate.
+    success down to ``cfg.lambda_min``; ``keep_damping``: not /10 after an iteration that had to
+    raise it (a chunk's weak yaw prior otherwise makes LM alternate between an overshooting and a
+    succeeding damping, two solves per iteration); Cholesky elimination with a QR retry when the
+    damped system is indeterminate.
     Convergence as gtsam's: relative or absolute error decrease below the tolerances.
     """
     import gtsam

@@ -258,6 +258,31 @@ def train(
         typer.echo(json.dumps(summary, indent=2))
 
 
+class Quantize(str, Enum):
+    int8 = "int8"
+
+
+def _calibration_windows(checkpoint: Path, data: Path, split: str, n: int) -> Any:
+    """Up to ``n`` windows of ``split`` of the data folder ``data``, evenly spread over it, cut as the
+    network's inputs (its window length and orientation source) by the one window builder."""
+    import tempfile
+
+    import numpy as np
+
+    from lio.data.windows import WindowConfig, WindowDataset
+    from lio.pipeline import check_imu_rate, load_velocity_net
+
+    net = load_velocity_net(checkpoint)
+    config = WindowConfig(
+        window_s=net.window_samples / net.imu_rate_hz, orientation_source=net.meta.get("orientation_source", "gt")
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        ds = WindowDataset.from_split(data, split, config, cache_dir=tmp, require_targets=False)
+        check_imu_rate(net, ds.imu_rate_hz, data)
+        pick = np.unique(np.linspace(0, len(ds) - 1, min(n, len(ds))).round().astype(np.int64))
+        return ds.__getitems__(pick)["imu"]
+
+
 @app.command()
 def export(
     checkpoint: Path = typer.Argument(
@@ -268,13 +293,27 @@ def export(
         metavar="OUT.pt2|OUT.onnx",
         help="Output file: .pt2 (torch.export program; .pt is taken as .pt2) or .onnx (replaced if it exists).",
     ),
+    quantize: Quantize | None = typer.Option(
+        None,
+        "--quantize",
+        help="int8: static int8 quantization of the .onnx (its pointwise convolutions; see docs/models.md), "
+        "calibrated on --calibration-data.",
+    ),
+    calibration_data: Path | None = typer.Option(
+        None, "--calibration-data", metavar="DATA_DIR", help="--quantize: data set folder to calibrate on."
+    ),
+    split: str = typer.Option("train", "--split", help="--quantize: the list of splits.json to calibrate on."),
+    calibration_windows: int = typer.Option(
+        1024, "--calibration-windows", min=1, help="--quantize: at most this many windows, evenly spread."
+    ),
 ) -> None:
     """Export a trained model with its config embedded: imu (B, 6, W) -> (v_mean, cov), any batch size.
 
     .pt2 is a torch.export program: it loads with torch alone (torch.export.load(path, extra_files=...)
     .module(), metadata in the extra file lio.json). .onnx traces IONext's 2-D form, a dynamic batch
-    axis (metadata property lio.json) for ONNX Runtime and other runtimes. Both are accepted wherever a
-    checkpoint is (lio filter / evaluate / run; .onnx runs on ONNX Runtime), as are TorchScript .pt files of
+    axis (metadata property lio.json) for ONNX Runtime and other runtimes; --quantize int8 makes it an int8
+    (QDQ) graph calibrated on 1 s windows of a data set, which loads like any .onnx. Both are accepted wherever
+    a checkpoint is (lio filter / evaluate / run; .onnx runs on ONNX Runtime), as are TorchScript .pt files of
     earlier lio versions.
     """
     from lio.pipeline import resolve_checkpoint
@@ -285,8 +324,19 @@ def export(
         raise LioError("output must end in .pt2 (torch.export) or .onnx", path=out)
     if out.is_dir():
         raise LioError("is a folder; give the output file's name", path=out)
-    path = export_onnx(checkpoint, out) if out.suffix == ".onnx" else export_program(checkpoint, out)
-    typer.echo(f"wrote {path}")
+    if quantize is None:
+        if calibration_data is not None:
+            raise LioError("calibration data is only read with --quantize int8", field="--calibration-data")
+        path = export_onnx(checkpoint, out) if out.suffix == ".onnx" else export_program(checkpoint, out)
+        typer.echo(f"wrote {path}")
+        return
+    if out.suffix != ".onnx":
+        raise LioError("--quantize int8 writes an ONNX model: the output must end in .onnx", path=out)
+    if calibration_data is None:
+        raise LioError("--quantize int8 needs --calibration-data DATA_DIR (windows to calibrate on)")
+    windows = _calibration_windows(checkpoint, calibration_data, split, calibration_windows)
+    path = export_onnx(checkpoint, out, calibration=windows)
+    typer.echo(f"wrote {path} (int8, calibrated on {len(windows)} windows of {calibration_data} split {split})")
 
 
 @app.command()

@@ -23,6 +23,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -244,15 +245,96 @@ def load_exported(path: str | Path) -> tuple[Callable[[Tensor], tuple[Tensor, Te
     return program.module(), meta
 
 
-def export_onnx(ckpt: str | Path, out: str | Path) -> Path:
-    """Export to ONNX by tracing :func:`onnx_form` (IONext's 2-D form).
+def export_onnx(ckpt: str | Path, out: str | Path, *, calibration: np.ndarray | None = None) -> Path:
+    """Export to ONNX by tracing :func:`onnx_form` (IONext's 2-D form); with ``calibration`` windows
+    (N, 6, W) float32, the int8 graph of :func:`quantize_onnx` calibrated on them.
 
     Needs the ``onnx`` package; the batch axis is dynamic and the metadata is stored as the
     model's ``lio.json`` metadata property.
     """
     model, cfg = load_checkpoint_model(ckpt)
     data = onnx_bytes(onnx_form(model), metadata(cfg, model))
+    if calibration is not None:
+        data = quantize_onnx(data, calibration)
     return _atomic(Path(out), lambda tmp: Path(tmp).write_bytes(data))
+
+
+def quantize_onnx(model: bytes, windows: np.ndarray) -> bytes:
+    """Static int8 quantization (``onnxruntime.quantization``, QDQ format) of an ONNX export (its bytes),
+    calibrated on ``windows`` (N, 6, W) float32 network-frame windows (min-max of every quantized tensor).
+
+    Quantized: the pointwise (1x1, channel-mixing) convolutions, IONext's W1 / W2 / W3 (91 % of the
+    full-size model's weights): int8 weights per output channel, uint8 activations per tensor (int8
+    activations ran 2x slower on onnxruntime's x86 kernels). Kept float32, as quantizing them cost the most
+    accuracy for little time: the stem (one scale for gyro and accelerometer), the downsampling and
+    depthwise convolutions, the normalisations and the head (``v_mean``, ``log_var`` / ``chol``, ``cov``).
+    ``lio.json`` gains ``"quantization"``.
+    """
+    import tempfile
+
+    try:
+        import onnx
+        from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
+        from onnxruntime.quantization.shape_inference import quant_pre_process
+    except ImportError:
+        raise LioError("int8 quantization needs the 'onnx' and 'onnxruntime' packages") from None
+    src = onnx.load_from_string(model)
+    meta = _parse_meta(next((p.value for p in src.metadata_props if p.key == "lio.json"), ""), Path("model"))
+    x = np.ascontiguousarray(windows, dtype=np.float32)
+    shape = (6, int(meta["window_samples"]))
+    if x.ndim != 3 or x.shape[0] < 1 or x.shape[1:] != shape:
+        raise LioError(f"calibration windows must be (N >= 1, {shape[0]}, {shape[1]}), got {x.shape}")
+    if not np.isfinite(x).all():
+        raise LioError("calibration windows hold non-finite values")
+
+    class Windows(CalibrationDataReader):
+        def __init__(self) -> None:
+            self.batches = iter(np.array_split(x, -(-len(x) // 64)))
+
+        def get_next(self) -> dict[str, np.ndarray] | None:
+            batch = next(self.batches, None)
+            return None if batch is None else {"imu": batch}
+
+    with tempfile.TemporaryDirectory() as tmp:
+        raw, pre, out = (Path(tmp) / f"{n}.onnx" for n in ("raw", "pre", "int8"))
+        raw.write_bytes(model)
+        quant_pre_process(raw, pre)  # constant folding and shapes: every conv weight an initializer
+        pointwise = _pointwise_convolutions(onnx.load(pre).graph)
+        if not pointwise or "" in pointwise:
+            raise LioError("the ONNX model has no (named) pointwise convolution to quantize")
+        quantize_static(
+            pre,
+            out,
+            Windows(),
+            quant_format=QuantFormat.QDQ,
+            per_channel=True,
+            activation_type=QuantType.QUInt8,
+            weight_type=QuantType.QInt8,
+            op_types_to_quantize=["Conv"],
+            nodes_to_quantize=pointwise,
+        )
+        q = onnx.load(out)
+    meta["quantization"] = {
+        "weights": "int8 per output channel",
+        "activations": "uint8 per tensor, min-max calibration",
+        "layers": "the pointwise (1x1) convolutions; everything else float32",
+        "quantized_convolutions": len(pointwise),
+        "calibration_windows": int(len(x)),
+    }
+    del q.metadata_props[:]  # the tools' own entries; lio.json as the float32 export has it, plus the above
+    entry = q.metadata_props.add()
+    entry.key, entry.value = "lio.json", json.dumps(meta)
+    return q.SerializeToString()
+
+
+def _pointwise_convolutions(graph: Any) -> list[str]:
+    """Names of the ONNX graph's channel-mixing 1x1 convolutions: weight (C_out, C_in > 1, 1[, 1])."""
+    dims = {t.name: list(t.dims) for t in graph.initializer}
+    return [
+        n.name
+        for n in graph.node
+        if n.op_type == "Conv" and len(w := dims.get(n.input[1], [])) > 2 and w[1] > 1 and set(w[2:]) == {1}
+    ]
 
 
 def onnx_bytes(model: nn.Module, meta: dict[str, Any]) -> bytes:

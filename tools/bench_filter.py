@@ -22,7 +22,8 @@ alongside):
   ``closed_loop_batch`` = 20 updates per call) and answers instantly from precomputed oracle values:
   the difference to ``closed_loop_oracle`` is the window-building cost (``window_build_us``).
 * ``closed_loop_<network>`` closed loop with the network in the loop (``closed_loop_batch`` windows
-  per call, default 20) on torch, ``closed_loop_<network>_onnx`` the same on ONNX Runtime, interleaved
+  per call, default 20) on torch, ``closed_loop_<network>_onnx`` the same on ONNX Runtime and
+  ``closed_loop_<network>_onnx_int8`` on its int8 graph (calibrated on another simulated walk), interleaved
   (medians over ``--repeats``; ``network_runtimes`` side by side, goal 40x for IONext; the network on
   ``--network-threads`` threads, default 1), and
   ``..._unbatched`` with one call per update (TLIO; each window built alone by
@@ -142,13 +143,16 @@ def _network_predictors(args, n_win: int, rate: float) -> dict:
     only) on each of ``--runtimes``, on ``--network-threads`` threads (torch, and the ONNX Runtime session)."""
 
     import torch
+    from bench_models import sim_windows
 
     from lio.pipeline import LoadedNet, load_velocity_net
-    from network.export import VelocityNet, metadata, onnx_bytes, onnx_form, onnx_session
+    from network.export import VelocityNet, metadata, onnx_bytes, onnx_form, onnx_session, quantize_onnx
     from network.registry import build_model
 
     runtimes = [r.strip() for r in args.runtimes.split(",") if r.strip()]
     if Path(args.network).is_file():
+        if "onnx_int8" in runtimes:
+            raise SystemExit("--runtimes onnx_int8 takes a registered model's name (a file: lio export --quantize)")
         return {rt: load_velocity_net(args.network, runtime=rt) for rt in runtimes}
     model = build_model(args.network).eval()
     torch.set_num_threads(args.network_threads)
@@ -165,9 +169,10 @@ def _network_predictors(args, n_win: int, rate: float) -> dict:
 
         else:
             cfg = {"model": {"name": args.network, "options": {}}}
-            session, _ = onnx_session(
-                onnx_bytes(onnx_form(model), {**metadata(cfg, model), **meta}), threads=args.network_threads
-            )
+            graph = onnx_bytes(onnx_form(model), {**metadata(cfg, model), **meta})
+            if rt == "onnx_int8":  # calibrated on another walk than the one the filter runs on
+                graph = quantize_onnx(graph, sim_windows(args.seed + 2, 60.0, n_win))
+            session, _ = onnx_session(graph, threads=args.network_threads)
 
             def predict(imu, session=session):
                 v, c = session.run(None, {"imu": np.ascontiguousarray(imu, dtype=np.float32)})
@@ -282,8 +287,9 @@ def _parse_args() -> argparse.Namespace:
     )
     ap.add_argument(
         "--runtimes",
-        default="torch,onnx",
-        help="the network in the loop on these runtimes (torch, onnx), interleaved, medians over --repeats",
+        default="torch,onnx,onnx_int8",
+        help="the network in the loop on these runtimes (torch, onnx, onnx_int8: lio export --quantize int8 "
+        "calibrated on a simulated walk), interleaved, medians over --repeats",
     )
     ap.add_argument(
         "--network-threads",

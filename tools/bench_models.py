@@ -9,9 +9,11 @@ three-branch reference (``fused=False``, same weights) at both batch sizes and f
 and, with ``--script``, the TorchScript (script + freeze) batch-1 latency. ``ionext_runtimes``: the
 full-size IONext's latency on one thread at batch 1 and at the EKF's closed-loop batch (20), torch eager
 against the ``torch.export`` program (``lio export .pt2``), ONNX Runtime (``lio export .onnx``, the 2-D
-form; one-thread session) and ONNX Runtime on the 1-D three-branch graph, interleaved in the same run
-(goal: at most 4 ms at batch 1), beside the time to read every weight once at the measured one-thread
-memory bandwidth (``--no-runtimes`` skips it).
+form; one-thread session), its int8 graph (``lio export .onnx --quantize int8``, calibrated on windows of a
+simulated walk) and ONNX Runtime on the 1-D three-branch graph, interleaved in the same run (goal: at most
+4 ms at batch 1), beside the time to read every weight once at the measured one-thread memory bandwidth,
+and the int8 graph's ``v_mean`` against torch's on windows of another simulated walk (``--no-runtimes``
+skips it).
 
 All timings are medians over ``--repeats`` passes, and every comparison is measured
 interleaved in the same run (the machine is shared: compare ratios, not absolute numbers
@@ -75,20 +77,28 @@ def _train_step(model: torch.nn.Module, x: torch.Tensor, y: torch.Tensor) -> Cal
     return run
 
 
-def _weight_read_floor_ms(model: torch.nn.Module) -> dict:
+def _weight_read_floor_ms(model: torch.nn.Module, int8_onnx: bytes | None = None) -> dict:
     """The time one thread needs to read every weight once from memory (the batch-1 floor once the weights
-    exceed the last-level cache): parameter bytes over a measured one-thread read bandwidth (sum of 256 MB)."""
+    exceed the last-level cache): parameter bytes over a measured one-thread read bandwidth (sum of 256 MB);
+    with ``int8_onnx``, also the bytes of that graph's weights (its initializers) and their floor."""
     import numpy as np
 
     big = np.ones(2**26, np.float32)
     seconds = min(_timed_once(big.sum) for _ in range(5))
     bandwidth = big.nbytes / seconds
     weight_bytes = sum(p.numel() * p.element_size() for p in model.parameters())
-    return {
+    out = {
         "weights_mb": round(weight_bytes / 1e6, 1),
         "read_bandwidth_gb_s": round(bandwidth / 1e9, 2),
         "floor_ms": round(1e3 * weight_bytes / bandwidth, 2),
     }
+    if int8_onnx is not None:
+        import onnx
+        from onnx import numpy_helper
+
+        int8_bytes = sum(numpy_helper.to_array(t).nbytes for t in onnx.load_from_string(int8_onnx).graph.initializer)
+        out.update(int8_weights_mb=round(int8_bytes / 1e6, 1), int8_floor_ms=round(1e3 * int8_bytes / bandwidth, 2))
+    return out
 
 
 def _timed_once(fn: Callable[[], object]) -> float:
@@ -97,15 +107,30 @@ def _timed_once(fn: Callable[[], object]) -> float:
     return time.perf_counter() - t0
 
 
-def _runtimes(model: torch.nn.Module, x1: torch.Tensor, repeats: int, closed_loop_batch: int = 20) -> dict:
+def sim_windows(seed: int, duration_s: float, window: int, stride: int = 20):
+    """Network-frame windows (B, 6, window) float32 of a simulated walk (``lio.data.simulator``), cut by the
+    project's window builder (``lio.data.windows``) every ``stride`` samples."""
+    import numpy as np
+
+    from lio.data.simulator import simulate_sequence
+    from lio.data.windows import network_frame_windows, world_frame_arrays
+
+    arrays = world_frame_arrays(simulate_sequence("bench", duration_s, seed))
+    starts = np.arange(0, arrays["imu_w"].shape[0] - window, stride)
+    return network_frame_windows(arrays["imu_w"], arrays["yaw"], starts, window)
+
+
+def _runtimes(
+    model: torch.nn.Module, x1: torch.Tensor, repeats: int, closed_loop_batch: int = 20, seed: int = 0
+) -> dict:
     """Latency [ms] of ``model`` on one thread at batch 1 and at the EKF's closed-loop batch: torch eager, its
-    ``torch.export`` program, ONNX Runtime on the exported 2-D form and on the 1-D three-branch graph (the
-    export before the 2-D form), interleaved."""
+    ``torch.export`` program, ONNX Runtime on the exported 2-D form, on its int8 graph (calibrated on a
+    simulated walk) and on the 1-D three-branch graph (the export before the 2-D form), interleaved."""
     import copy
 
     import numpy as np
 
-    from network.export import VelocityNet, metadata, onnx_bytes, onnx_form, onnx_session
+    from network.export import VelocityNet, metadata, onnx_bytes, onnx_form, onnx_session, quantize_onnx
 
     torch.set_num_threads(1)
     cfg = {"model": {"name": "ionext", "options": {}}}
@@ -114,7 +139,10 @@ def _runtimes(model: torch.nn.Module, x1: torch.Tensor, repeats: int, closed_loo
     with torch.no_grad():
         program = torch.export.export(net, (torch.zeros(2, *x1.shape[1:]),), dynamic_shapes=({0: batch},)).module()
     meta = {**metadata(cfg, model), "window_samples": int(x1.shape[-1])}
-    session, _ = onnx_session(onnx_bytes(onnx_form(model), meta), threads=1)
+    fp32 = onnx_bytes(onnx_form(model), meta)
+    session, _ = onnx_session(fp32, threads=1)
+    int8 = quantize_onnx(fp32, sim_windows(seed, 60.0, meta["window_samples"]))
+    session_int8, _ = onnx_session(int8, threads=1)
     session_1d, _ = onnx_session(onnx_bytes(copy.deepcopy(model).set_fused(False), meta), threads=1)
     out: dict = {"threads": 1}
     xb = torch.randn(closed_loop_batch, *x1.shape[1:])
@@ -124,23 +152,38 @@ def _runtimes(model: torch.nn.Module, x1: torch.Tensor, repeats: int, closed_loo
             "torch_eager": _infer(net, x),
             "torch_export": _infer(program, x),
             "onnxruntime": lambda x_np=x_np: session.run(None, {"imu": x_np}),
+            "onnxruntime_int8": lambda x_np=x_np: session_int8.run(None, {"imu": x_np}),
             "onnxruntime_1d_graph": lambda x_np=x_np: session_1d.run(None, {"imu": x_np}),
         }
         lat = _interleaved(fns, n, warmup=3)
         out[f"{label}_ms"] = {k: round(1e3 * v, 3) for k, v in lat.items()}
         out[f"{label}_onnxruntime_speedup_over_torch"] = round(lat["torch_eager"] / lat["onnxruntime"], 2)
+        out[f"{label}_onnxruntime_int8_speedup_over_torch"] = round(lat["torch_eager"] / lat["onnxruntime_int8"], 2)
     cpu = _interleaved(
-        {"torch_eager": _infer(net, x1), "onnxruntime": lambda: session.run(None, {"imu": x1.numpy()})},
+        {
+            "torch_eager": _infer(net, x1),
+            "onnxruntime": lambda: session.run(None, {"imu": x1.numpy()}),
+            "onnxruntime_int8": lambda: session_int8.run(None, {"imu": x1.numpy()}),
+        },
         repeats,
         warmup=1,
         clock=time.thread_time,
     )  # one thread: less sensitive to load
     out["batch_1_cpu_ms"] = {k: round(1e3 * v, 3) for k, v in cpu.items()}
     out["goal_ms"] = 4.0
-    out["weight_read"] = _weight_read_floor_ms(model)
+    out["weight_read"] = _weight_read_floor_ms(model, int8)
     with torch.inference_mode():
         v_ref = net(x1)[0].numpy()
     out["onnxruntime_max_abs_diff_m_s"] = float(np.abs(session.run(None, {"imu": x1.numpy()})[0] - v_ref).max())
+    x_sim = sim_windows(seed + 1, 30.0, meta["window_samples"])  # not the calibration walk
+    with torch.inference_mode():
+        v_sim = net(torch.from_numpy(x_sim))[0].numpy()
+    dv = session_int8.run(None, {"imu": x_sim})[0] - v_sim
+    out["int8_v_mean_vs_torch"] = {
+        "windows": len(x_sim),
+        "max_abs_diff_m_s": float(np.abs(dv).max()),
+        "rel_diff": float(np.linalg.norm(dv) / np.linalg.norm(v_sim)),  # ||v_int8 - v|| / ||v|| over all windows
+    }
     return out
 
 
@@ -249,7 +292,7 @@ def main() -> None:
     if args.script and "ionext" in models:
         result["ionext_torchscript_batch_1_ms"] = _torchscript_batch_1_ms(models["ionext"], x1, args.repeats)
     if not args.no_runtimes and "ionext" in models:
-        result["ionext_runtimes"] = _runtimes(models["ionext"], x1, args.repeats)
+        result["ionext_runtimes"] = _runtimes(models["ionext"], x1, args.repeats, seed=args.seed)
         torch.set_num_threads(args.threads)
     result["bench_seconds"] = time.perf_counter() - t_start
     print(json.dumps(result, indent=2))
