@@ -9,7 +9,6 @@ import sys
 import numpy as np
 import pytest
 import torch
-from conftest import save_tiny_checkpoint
 
 from lio.data.simulator import simulate_sequence
 from lio.data.windows import network_frame_windows, world_frame_imu
@@ -41,9 +40,12 @@ def _randomise(module):
 
 @pytest.fixture(scope="module")
 def env(tmp_path_factory):
-    """A tiny IONext with random (trained-like) weights, its ONNX export, and 1 s windows of a simulated walk."""
+    """The pretrained small IONext (``models/sim``: a random tiny IONext's outputs hardly depend on the
+    window, std 1e-7 m/s, and could not show a difference) and 1 s windows of a simulated walk."""
+    from lio.pipeline import resolve_checkpoint
+
     d = tmp_path_factory.mktemp("ort")
-    ckpt = save_tiny_checkpoint(d / "model.ckpt", _randomise)
+    ckpt = resolve_checkpoint("sim")
     seq = simulate_sequence("walk", 8.0, seed=2)
     rot = Rotation.from_quat(seq.gt.q_wb_xyzw)  # the simulator's IMU and ground truth share the grid
     imu_w = world_frame_imu(rot, seq.imu.gyro_rad_s, seq.imu.acc_m_s2)
@@ -51,6 +53,7 @@ def env(tmp_path_factory):
     model, _ = load_checkpoint_model(ckpt)
     with torch.no_grad():
         v, cov = VelocityNet(model)(torch.from_numpy(windows))
+    assert v.numpy()[:, :2].std(axis=0).min() > 0.05  # horizontal velocities that differ between windows [m/s]
     return {"d": d, "ckpt": ckpt, "seq": seq, "x": windows, "v": v.numpy(), "cov": cov.numpy()}
 
 
