@@ -20,7 +20,8 @@ unknown key is an error naming the key and the file)::
       full: {train: configs/ionext.yaml}
     filter: {tune_trials: 16, tune_methods: [ekf], config: null}   # lio tune on val, or a fixed file
                                          #   tune_each: true: one study per method, in order;
-                                         #   space: FILE: lio tune --space (default configs/tune/default.yaml)
+                                         #   space: FILE: lio tune --space (default configs/tune/default.yaml);
+                                         #   select: one_se: lio tune --select (keep the base within 1 SE)
     methods: [network, network_ekf_att, ekf, smoother]
     pretrained: ionext                   # the model that --publish writes to models/<name>/
 
@@ -128,6 +129,7 @@ class FilterSpec:
     tune_each: bool = False  # one study per method, in order, each from the config the one before tuned
     config: Path | None = None
     space: Path | None = None  # lio tune --space: a search space in place of configs/tune/default.yaml's lists
+    select: Literal["best", "one_se"] = "best"  # lio tune --select: which trial a study's tuned.yaml takes
 
 
 @lio_config
@@ -502,6 +504,7 @@ def _tune_model(
             trials=trials,
             config=config,
             space=None if cfg.filter.space is None else _repo_path(cfg.filter.space),
+            select=cfg.filter.select,
             workers=cfg.workers,
             init=cfg.init,
             progress=progress,
@@ -511,9 +514,10 @@ def _tune_model(
         base = rep.summary["baseline"]
         per_method[", ".join(group)] = {
             "trials": rep.summary["complete_trials"],
-            "val_objective": rep.best["value"],
+            "val_objective": rep.selected["value"],
             "val_objective_base": None if base is None else base["value"],
-            "params": rep.best["params"],
+            "params": rep.selected["params"],
+            "selection": rep.summary["selection"]["why"],
         }
     assert config is not None
     if not cfg.filter.tune_each:

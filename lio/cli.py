@@ -597,14 +597,18 @@ def calibrate(
 
 
 def _echo_tune_report(report: TuningReport, objective: str) -> None:
-    """Print the study's best trial, the base config's score and the best values."""
-    best, base = report.best, report.summary["baseline"]
+    """Print the study's best trial, the base config's score, the selected trial and its values."""
+    best, base, chosen = report.best, report.summary["baseline"], report.selected
     typer.echo(
         f"best: trial {best['number']} of {report.summary['complete_trials']}, {objective} = {best['value']:.6g}"
     )
     if base is not None:
         typer.echo(f"base config (trial {base['number']}): {objective} = {base['value']:.6g}")
-    for path, value in best["params"].items():
+    sel = report.summary["selection"]
+    if sel["rule"] != "best":
+        se = f", difference {sel['difference']:.3g} +- {sel['standard_error']:.3g}" if "standard_error" in sel else ""
+        typer.echo(f"tuned.yaml: trial {chosen['number']} ({sel['why']}{se})")
+    for path, value in chosen["params"].items():
         typer.echo(f"  {path}: {value:.6g}" if isinstance(value, float) else f"  {path}: {value}")
     typer.echo(f"outputs in {report.out}/: tuned.yaml, tuning.json, tuning.png", err=True)
 
@@ -650,6 +654,12 @@ def tune(
     ),
     study_name: str | None = typer.Option(None, "--study-name", help="Study name in the storage [default: lio_tune]."),
     allow_test: bool = typer.Option(False, "--allow-test", help="Allow --split test (its score is then no test)."),
+    select: str = typer.Option(
+        "best",
+        "--select",
+        help="Which trial tuned.yaml takes: best, or one_se (the base config unless the best trial beats it by "
+        "more than one standard error over the split's sequences).",
+    ),
 ) -> None:
     """Search the estimators' settings (optuna, TPE) that minimise the normalised ATE on one split.
 
@@ -657,8 +667,9 @@ def tune(
     e.g. ekf.imu.noise_scale, ekf.meas_cov_scale, ekf.update_rate_hz, ekf.gate_chi2, smoother.imu.noise_scale;
     any config field can be added by its path), runs the methods on every sequence of the split in parallel
     and scores sum(ATE) / sum(length); a diverged or failed run costs an error as long as its path. Trial 0
-    is the base config. Writes OUT/tuned.yaml (the base config plus the best values: lio filter / evaluate
-    --config tuned.yaml), tuning.json (every trial, the best, the baseline) and tuning.png. Rerunning the same
+    is the base config. Writes OUT/tuned.yaml (the base config plus the selected trial's values, see
+    --select: lio filter / evaluate --config tuned.yaml), tuning.json (every trial, the best, the baseline,
+    the selection) and tuning.png. Rerunning the same
     command continues the study in OUT up to --trials. Tune on val, then report lio evaluate on test.
     """
     from lio.pipeline import resolve_model
@@ -683,6 +694,7 @@ def tune(
         storage=storage,
         study_name=study_name,
         allow_test=allow_test,
+        select=select,
         log=lambda m: typer.echo(m, err=True),
     )
     _echo_tune_report(report, objective)

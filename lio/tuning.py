@@ -15,8 +15,10 @@ The search space (:class:`Parameter`, ``configs/tune/default.yaml``) is data; ev
 through ``load_filter_settings`` at both ends of its range before any trial runs. The study (TPE,
 seeded) lives in ``OUT/study.db`` or in a shared RDB (``storage``); rerunning the same command
 continues it up to ``trials`` complete trials, and a study made for other data, methods, space,
-source or base config is refused. Outputs: ``tuned.yaml`` (the base config plus the best values),
-``tuning.json`` (every trial, the best, the baseline), ``tuning.png``.
+source or base config is refused. Outputs: ``tuned.yaml`` (the base config plus the selected trial's
+values: the best, or with ``select="one_se"`` the baseline unless the best beats it by more than one
+standard error over the split's sequences, :func:`select_trial`), ``tuning.json`` (every trial with its
+per-sequence errors, the best, the baseline, the selection), ``tuning.png``.
 """
 
 from __future__ import annotations
@@ -29,6 +31,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
+
+import numpy as np
 
 from lio.config import from_dict, lio_config, load_yaml, to_dict
 from lio.errors import LioError
@@ -268,6 +272,50 @@ def trial_scores(rows: list[dict[str, Any]], methods: list[str], objective: str)
     return float(sum(terms) / len(terms)), per_method
 
 
+def sequence_errors(rows: list[dict[str, Any]], methods: list[str], objective: str) -> list[dict[str, Any]]:
+    """Per sequence its share of the objective: ``error_m`` = the mean over ``methods`` of ``ate_m`` (plus
+    ``rte_m`` for ``ate+rte``), failed runs at :data:`PENALTY_RATIO`; ``sum(error_m) / sum(length_m)`` is
+    :func:`trial_scores`' objective."""
+    out = []
+    for r in rows:
+        terms = []
+        for m in methods:
+            e = r["methods"].get(m) or dict.fromkeys(("ate_m", "rte_m"), PENALTY_RATIO * r["length_m"])
+            terms.append(e["ate_m"] + (e["rte_m"] if objective == "ate+rte" else 0.0))
+        out.append({"sequence": r["sequence"], "length_m": r["length_m"], "error_m": float(sum(terms) / len(terms))})
+    return out
+
+
+SELECTIONS = ("best", "one_se")
+
+
+def select_trial(done: list[dict[str, Any]], rule: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The trial whose values ``tuned.yaml`` takes, and why. ``best``: the lowest objective. ``one_se``:
+    the baseline (the base config) unless the best trial beats it by more than one standard error of
+    the difference, paired over the split's sequences: ``D = sum_i d_i / L``, ``SE = sqrt(n) std(d_i) / L``,
+    ``d_i`` = baseline minus best error on sequence ``i``, ``L`` the split's length (the one-standard-error
+    rule of model selection: a few validation sequences cannot tell a tuned optimum from noise)."""
+    best = min(done, key=lambda t: (t["value"], t["number"]))
+    record: dict[str, Any] = {"rule": rule, "best": best["number"], "selected": best["number"]}
+    base = next((t for t in done if t["baseline"]), None)
+    if rule == "best" or base is None or base is best:
+        record["why"] = "best" if rule == "best" else ("the baseline is the best" if base is best else "no baseline")
+        return best, record
+    a, b = base.get("per_sequence") or [], best.get("per_sequence") or []
+    if len(a) < 2 or [r["sequence"] for r in a] != [r["sequence"] for r in b]:
+        record["why"] = "best: the standard error needs per-sequence errors of at least 2 sequences"
+        return best, record
+    d = np.array([x["error_m"] - y["error_m"] for x, y in zip(a, b, strict=True)])
+    length = sum(r["length_m"] for r in a)
+    diff, se = float(d.sum() / length), float(math.sqrt(len(d)) * d.std(ddof=1) / length)
+    keep = diff <= se
+    record.update(
+        baseline=base["number"], difference=diff, standard_error=se, selected=base["number"] if keep else best["number"]
+    )
+    record["why"] = "the baseline: within one standard error of the best" if keep else "best: beyond one standard error"
+    return (base if keep else best), record
+
+
 # ------------------------------------------------------------------------------------------------
 # the study
 
@@ -283,6 +331,11 @@ class TuningReport:
     @property
     def best(self) -> dict[str, Any]:
         return self.summary["best"]
+
+    @property
+    def selected(self) -> dict[str, Any]:
+        """The trial ``tuned.yaml`` holds (the best, or under ``one_se`` possibly the baseline)."""
+        return self.summary["selected"]
 
 
 def _open_study(storage: str, name: str, identity: dict[str, Any], seed: int, *, shared: bool) -> Any:
@@ -342,6 +395,7 @@ def _trial_json(t: Any) -> dict[str, Any]:
         "failed_runs": t.user_attrs.get("failed_runs"),
         "failures": t.user_attrs.get("failures", []),
         "wall_s": t.user_attrs.get("wall_s"),
+        "per_sequence": t.user_attrs.get("per_sequence"),
     }
 
 
@@ -404,6 +458,7 @@ def _trial_runner(
         failures = [f"{r['sequence']} {m}: {why}" for r in rows for m, why in r["failed"].items()]
         return value, {
             "methods": per_method,
+            "per_sequence": sequence_errors(rows, methods, objective),
             "failed_runs": len(failures),
             "failures": failures[:20],
             "wall_s": round(time.perf_counter() - t0, 3),
@@ -433,14 +488,16 @@ def _check_folder(out: Path, identity: dict[str, Any], study_name: str, *, share
     return True
 
 
-def _summary(study: Any, identity: dict[str, Any], meta: dict[str, Any]) -> dict[str, Any]:
-    """``tuning.json``: the problem, every trial of the study, the best and the baseline trial."""
+def _summary(study: Any, identity: dict[str, Any], meta: dict[str, Any], select: str) -> dict[str, Any]:
+    """``tuning.json``: the problem, every trial of the study, the best, the baseline and the selected trial
+    (:func:`select_trial`)."""
     trials = [_trial_json(t) for t in study.get_trials(deepcopy=False)]
     done = [t for t in trials if t["state"] == "complete"]
     if not done:
         raise LioError("the study has no complete trial", field="--trials")
     best = min(done, key=lambda t: (t["value"], t["number"]))
     baseline = next((t for t in done if t["baseline"]), None)
+    selected, selection = select_trial(done, select)
     timing = {**meta["timing"], "wall_s": round(time.time() - meta["timing"]["started_unix_s"], 3)}
     return {
         **meta,
@@ -451,6 +508,8 @@ def _summary(study: Any, identity: dict[str, Any], meta: dict[str, Any]) -> dict
         "failed_runs": int(sum(t["failed_runs"] or 0 for t in done)),
         "best": best,
         "baseline": baseline,
+        "selected": selected,
+        "selection": selection,
         "trials": trials,
     }
 
@@ -460,13 +519,14 @@ def _write_outputs(work: Path, summary: dict[str, Any], base: dict[str, Any], sp
     from lio.outputs import atomic_write_json
     from lio.plots import tuning_plot
 
-    best = summary["best"]
+    chosen = summary["selected"]
     tuned = base
-    for path, v in best["params"].items():
+    for path, v in chosen["params"].items():
         tuned = set_path(tuned, path, v)
     header = (
-        f"# lio tune: trial {best['number']} of {summary['complete_trials']}, objective {summary['objective']} = "
-        f"{best['value']:.6g} on split {summary['split']} of {summary['data_dir']}\n"
+        f"# lio tune: trial {chosen['number']} of {summary['complete_trials']}, objective {summary['objective']} = "
+        f"{chosen['value']:.6g} on split {summary['split']} of {summary['data_dir']}"
+        f" (selected: {summary['selection']['why']})\n"
         "# use with: lio filter / evaluate --config tuned.yaml, or as filter_config: of lio ablate\n"
     )
     write_config(work / "tuned.yaml", tuned, header)
@@ -578,7 +638,9 @@ def _problem(data_dir: Path, out: Path, methods: list[str], **kw: Any) -> _Probl
     return _Problem(out, methods, kw["objective"], base, params, jobs, identity, meta, min(kw["workers"], len(jobs)))
 
 
-def _run_study(pb: _Problem, work: Path, storage: str | None, trials: int, progress: bool, log: Any) -> tuple:
+def _run_study(
+    pb: _Problem, work: Path, storage: str | None, trials: int, progress: bool, log: Any, select: str = "best"
+) -> tuple:
     """The study in ``work`` (or ``storage``) continued to ``trials``; writes the outputs into ``work``.
     Returns ``(tuning.json, tuned.yaml's document, interrupted)``."""
     from lio.evaluation import WorkerPool
@@ -593,7 +655,7 @@ def _run_study(pb: _Problem, work: Path, storage: str | None, trials: int, progr
             interrupted = _optimise(study, pb.params, runner, trials, progress)
     if interrupted and not study.get_trials(deepcopy=False, states=(_complete(),)):
         raise KeyboardInterrupt
-    summary = _summary(study, pb.identity, pb.meta)
+    summary = _summary(study, pb.identity, pb.meta, select)
     return summary, _write_outputs(work, summary, pb.base, pb.params), interrupted
 
 
@@ -615,6 +677,7 @@ def tune(
     storage: str | None = None,
     study_name: str | None = None,
     allow_test: bool = False,
+    select: str = "best",
     progress: bool = True,
     log: Any = print,
 ) -> TuningReport:
@@ -625,6 +688,8 @@ def tune(
     from lio.outputs import atomic_output_dir
 
     out = Path(out)
+    if select not in SELECTIONS:
+        raise LioError(f"must be one of {', '.join(SELECTIONS)}, got {select!r}", field="--select")
     pb = _problem(
         Path(data_dir),
         out,
@@ -650,7 +715,7 @@ def tune(
     with atomic_output_dir(out, replace_existing=resuming) as work:
         if resuming:
             shutil.copytree(out, work, dirs_exist_ok=True)
-        summary, tuned, interrupted = _run_study(pb, work, storage, trials, progress, log)
+        summary, tuned, interrupted = _run_study(pb, work, storage, trials, progress, log, select)
     if interrupted:
         log(f"interrupted: {summary['complete_trials']} trials kept in {out}; rerun the command to continue")
         raise KeyboardInterrupt

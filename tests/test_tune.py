@@ -179,3 +179,60 @@ def test_trial_scores_normalise_by_length_and_penalise_failed_runs():
     rows[1] = {"sequence": "b", "length_m": 300.0, "methods": {}, "failed": {"ekf": "diverged at t=3.00 s"}}
     value, per = trial_scores(rows, ["ekf"], "ate")
     assert value == pytest.approx((1.0 + PENALTY_RATIO * 300.0) / 400.0) and per["ekf"]["failed_runs"] == 1
+
+
+def test_per_sequence_errors_sum_to_the_objective(tuned):
+    """Every complete trial's per-sequence errors, summed over the split's length, are its objective."""
+    s = json.loads((tuned.out / "tuning.json").read_text())
+    for t in (t for t in s["trials"] if t["state"] == "complete"):
+        rows = t["per_sequence"]
+        assert len(rows) == len(s["sequences"])
+        total = sum(r["error_m"] for r in rows) / sum(r["length_m"] for r in rows)
+        assert total == pytest.approx(t["value"], rel=1e-12)
+    assert s["selection"] == {
+        "rule": "best",
+        "best": s["best"]["number"],
+        "selected": s["best"]["number"],
+        "why": "best",
+    }
+    assert s["selected"] == s["best"]
+
+
+def _trial(number, errors, baseline=False):
+    rows = [{"sequence": f"s{i}", "length_m": 10.0, "error_m": e} for i, e in enumerate(errors)]
+    return {"number": number, "value": sum(errors) / (10.0 * len(errors)), "baseline": baseline, "per_sequence": rows}
+
+
+def test_one_se_keeps_the_base_config_unless_the_best_is_clearly_better():
+    """Paired differences (base - best) [0.5, -0.1, 0.2, 0.2]: D = 0.8 / 40 = 0.02, SE = 2 x std / 40 = 0.0122:
+    D > SE, the best is taken; [0.5, -0.3, 0.1, 0.1]: D = 0.01, SE = 0.0167: the base is kept."""
+    from lio.tuning import select_trial
+
+    base, best = _trial(0, [1.5, 1.0, 1.2, 1.2], baseline=True), _trial(3, [1.0, 1.1, 1.0, 1.0])
+    chosen, why = select_trial([base, best], "one_se")
+    assert chosen is best and why["difference"] == pytest.approx(0.02)
+    assert why["standard_error"] == pytest.approx(2 * 0.2449489742783178 / 40)
+    base = _trial(0, [1.5, 0.8, 1.1, 1.1], baseline=True)
+    chosen, why = select_trial([base, best], "one_se")
+    assert chosen is base and why["selected"] == 0 and why["difference"] < why["standard_error"]
+    assert select_trial([base, best], "best")[0] is best
+    one = [_trial(0, [2.0], baseline=True), _trial(1, [1.0])]  # one sequence: no standard error
+    chosen, why = select_trial(one, "one_se")
+    assert chosen is one[1] and "at least 2 sequences" in why["why"]
+
+
+def test_select_one_se_writes_the_selected_trial(data, tmp_path):
+    """``--select one_se``: tuned.yaml holds the selected trial's values and says why."""
+    from lio.tuning import select_trial
+
+    rep = _tune(data, tmp_path / "o", trials=3, select="one_se")
+    s = json.loads((tmp_path / "o" / "tuning.json").read_text())
+    done = [t for t in s["trials"] if t["state"] == "complete"]
+    want, _ = select_trial(done, "one_se")
+    assert s["selected"]["number"] == want["number"] == s["selection"]["selected"]
+    settings = load_filter_settings(tmp_path / "o" / "tuned.yaml", oracle=True)
+    for path, value in rep.selected["params"].items():
+        assert settings_value(settings, path) == value
+    assert "selected:" in (tmp_path / "o" / "tuned.yaml").read_text().splitlines()[0]
+    with pytest.raises(LioError, match="--select"):
+        _tune(data, tmp_path / "p", trials=1, select="median")
