@@ -8,5 +8,5 @@ ekf:
   gate_chi2: 157.49660458753468
 smoother:
   imu:
-    noise_scale: 0.15613372459644623
-  meas_cov_scale: 0.2038428131375886
+    noise_scale: 1.0
+  meas_cov_scale: 1.0
