@@ -8,6 +8,7 @@
 #   divisor    the divisors of the data's IMU rate in low .. high (update rates)
 # A file given with --space replaces the list of every method it names; the other chosen methods keep
 # these. Any config field can be tuned by naming its path, e.g. ekf.init.sigma_b_g_rad_s.
+# The smoother's robust kernel on the network factor plays the part of the EKF's chi-square gate.
 ekf:
   - {path: ekf.imu.noise_scale, kind: log_float, low: 0.1, high: 100.0}
   - {path: ekf.meas_cov_scale, kind: log_float, low: 0.1, high: 100.0}
@@ -16,9 +17,11 @@ ekf:
 smoother:
   - {path: smoother.imu.noise_scale, kind: log_float, low: 0.1, high: 100.0}
   - {path: smoother.meas_cov_scale, kind: log_float, low: 0.1, high: 100.0}
+  - {path: smoother.robust_kernel, kind: categorical, choices: [none, huber, cauchy]}
 smoother_fixed_lag:
   - {path: smoother.imu.noise_scale, kind: log_float, low: 0.1, high: 100.0}
   - {path: smoother.meas_cov_scale, kind: log_float, low: 0.1, high: 100.0}
+  - {path: smoother.robust_kernel, kind: categorical, choices: [none, huber, cauchy]}
 network_rts:
   - {path: velocity_rts.accel_noise_m_s2_sqrthz, kind: log_float, low: 0.03, high: 3.0}
   - {path: velocity_rts.meas_cov_scale, kind: log_float, low: 0.1, high: 100.0}

@@ -13,4 +13,5 @@ ekf:
 smoother:
   - {path: smoother.imu.noise_scale, kind: log_float, low: 0.1, high: 100.0}
   - {path: smoother.meas_cov_scale, kind: log_float, low: 0.1, high: 100.0}
+  - {path: smoother.robust_kernel, kind: categorical, choices: [none, huber, cauchy]}
   - {path: smoother.init.sigma_b_g_rad_s, kind: log_float, low: 1.0e-5, high: 1.0e-2}
