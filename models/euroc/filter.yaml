@@ -8,5 +8,6 @@ ekf:
   gate_chi2: 54.90377296674259
 smoother:
   imu:
-    noise_scale: 77.80155576901412
-  meas_cov_scale: 1.4135935551752299
+    noise_scale: 86.26905220714896
+  meas_cov_scale: 24.973286104060584
+  robust_kernel: huber
