@@ -251,6 +251,11 @@ def _score_sequence(job: dict[str, Any]) -> dict[str, Any]:
     return {"sequence": seq.name, "length_m": scores["length_m"], "methods": methods, "failed": failed}
 
 
+def _run_errors(row: dict[str, Any], method: str) -> dict[str, float]:
+    """``{"ate_m", "rte_m"}`` of ``method`` on one sequence row; a failed run at :data:`PENALTY_RATIO`."""
+    return row["methods"].get(method) or dict.fromkeys(("ate_m", "rte_m"), PENALTY_RATIO * row["length_m"])
+
+
 def trial_scores(rows: list[dict[str, Any]], methods: list[str], objective: str) -> tuple[float, dict[str, Any]]:
     """The objective and per method ``ate_norm``, ``rte_norm``, ``failed_runs`` of one trial's sequence
     rows (:func:`_score_sequence`), failed runs at :data:`PENALTY_RATIO`."""
@@ -260,8 +265,7 @@ def trial_scores(rows: list[dict[str, Any]], methods: list[str], objective: str)
     for m in methods:
         table = []
         for r in rows:
-            e = r["methods"].get(m) or dict.fromkeys(("ate_m", "rte_m"), PENALTY_RATIO * r["length_m"])
-            table.append({"length_m": r["length_m"], **e})
+            table.append({"length_m": r["length_m"], **_run_errors(r, m)})
         n = length_normalised(table, keys=("ate_m", "rte_m"))
         per_method[m] = {
             "ate_norm": n["ate_norm"],
@@ -280,7 +284,7 @@ def sequence_errors(rows: list[dict[str, Any]], methods: list[str], objective: s
     for r in rows:
         terms = []
         for m in methods:
-            e = r["methods"].get(m) or dict.fromkeys(("ate_m", "rte_m"), PENALTY_RATIO * r["length_m"])
+            e = _run_errors(r, m)
             terms.append(e["ate_m"] + (e["rte_m"] if objective == "ate+rte" else 0.0))
         out.append({"sequence": r["sequence"], "length_m": r["length_m"], "error_m": float(sum(terms) / len(terms))})
     return out

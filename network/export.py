@@ -280,12 +280,7 @@ def quantize_onnx(model: bytes, windows: np.ndarray) -> bytes:
         raise LioError("int8 quantization needs the 'onnx' and 'onnxruntime' packages") from None
     src = onnx.load_from_string(model)
     meta = _parse_meta(next((p.value for p in src.metadata_props if p.key == "lio.json"), ""), Path("model"))
-    x = np.ascontiguousarray(windows, dtype=np.float32)
-    shape = (6, int(meta["window_samples"]))
-    if x.ndim != 3 or x.shape[0] < 1 or x.shape[1:] != shape:
-        raise LioError(f"calibration windows must be (N >= 1, {shape[0]}, {shape[1]}), got {x.shape}")
-    if not np.isfinite(x).all():
-        raise LioError("calibration windows hold non-finite values")
+    x = _calibration_input(windows, int(meta["window_samples"]))
 
     class Windows(CalibrationDataReader):
         def __init__(self) -> None:
@@ -325,6 +320,17 @@ def quantize_onnx(model: bytes, windows: np.ndarray) -> bytes:
     entry = q.metadata_props.add()
     entry.key, entry.value = "lio.json", json.dumps(meta)
     return q.SerializeToString()
+
+
+def _calibration_input(windows: np.ndarray, window_samples: int) -> np.ndarray:
+    """``windows`` as contiguous float32 (N >= 1, 6, W) with finite values, or :class:`LioError`."""
+    x = np.ascontiguousarray(windows, dtype=np.float32)
+    shape = (6, window_samples)
+    if x.ndim != 3 or x.shape[0] < 1 or x.shape[1:] != shape:
+        raise LioError(f"calibration windows must be (N >= 1, {shape[0]}, {shape[1]}), got {x.shape}")
+    if not np.isfinite(x).all():
+        raise LioError("calibration windows hold non-finite values")
+    return x
 
 
 def _pointwise_convolutions(graph: Any) -> list[str]:
