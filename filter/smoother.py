@@ -9,7 +9,9 @@ The graph (docs/architecture.md, section Estimators)::
               h = Rz(psi_i)^T (p_j - p_i) / T,  residual h - z,  noise meas_cov_scale * cov
     priors    on X(0), V(0), B(0) from the initial state
     zero vel. PriorFactorVector(V(k), 0, meas_sigma) at every keyframe whose IMU sample is in stance
-              (:mod:`filter.zupt`; docs/architecture.md, section Zero-velocity updates)
+              (:mod:`filter.zupt`; docs/architecture.md, section Zero-velocity updates), inside a
+              Huber m-estimator by default (``zupt_robust_kernel``): the EKF's chi-square gate on its
+              zero-velocity updates has this as its counterpart, for false stance detections
 
 **IMU front end** (docs/architecture.md, section IMU front end): :func:`filter.frontend.prepare_imu`
 puts the IMU on its rate grid, interpolates short bad runs and marks gaps (``imu_gaps_s`` included).
@@ -179,6 +181,12 @@ class SmootherConfig:
     """M-estimator on the network factor."""
     robust_k: PositiveFloat = 1.345
     """Threshold of the kernel in whitened (sigma) units."""
+    zupt_robust_kernel: Literal["none", "huber", "cauchy"] = "huber"
+    """M-estimator on the zero-velocity factors. A false stance detection (a foot moving slowly) is a
+    many-sigma residual that a Gaussian factor enforces; the EKF gates it. On the PyShoe val trials
+    (IONext, benchmark settings) the summed ATE went 0.832 m (none) -> 0.567 m (huber, k 2)."""
+    zupt_robust_k: PositiveFloat = 2.0
+    """Threshold of the zero-velocity kernel in whitened units (sigma ``zupt.meas_sigma_m_s``)."""
     lag_s: PositiveFloat = 5.0
     """Fixed-lag window; must exceed ``window_s`` + 2 keyframes."""
     max_iterations: PositiveInt = 50
@@ -756,20 +764,25 @@ class _GraphBuilder:
         lin.insert(B, self.bias_hat)
         return [gtsam.LinearContainerFactor(jf, lin)]
 
+    def _robust(self, kernel: str, k: float, base):
+        """``base`` inside a Huber or Cauchy m-estimator of threshold ``k`` (whitened units), or as is."""
+        est = self.gtsam.noiseModel.mEstimator
+        if kernel == "none":
+            return base
+        return self.gtsam.noiseModel.Robust.Create((est.Huber if kernel == "huber" else est.Cauchy).Create(k), base)
+
     def zupt_factors(self, ks) -> list:
-        """Zero-velocity priors ``V(k) = 0`` (sigma ``zupt.meas_sigma_m_s``) on the stance keyframes among ``ks``."""
-        gtsam = self.gtsam
-        noise = gtsam.noiseModel.Isotropic.Sigma(3, self.cfg.zupt.meas_sigma_m_s)
+        """Zero-velocity priors ``V(k) = 0`` (sigma ``zupt.meas_sigma_m_s``, kernel ``zupt_robust_kernel``)
+        on the stance keyframes among ``ks``."""
+        cfg = self.cfg
+        noise = self.gtsam.noiseModel.Isotropic.Sigma(3, cfg.zupt.meas_sigma_m_s)
+        noise = self._robust(cfg.zupt_robust_kernel, cfg.zupt_robust_k, noise)
         stance = self.prep.stance_kf
-        return [gtsam.PriorFactorVector(self.V(int(k)), np.zeros(3), noise) for k in ks if stance[k]]
+        return [self.gtsam.PriorFactorVector(self.V(int(k)), np.zeros(3), noise) for k in ks if stance[k]]
 
     def net_factor(self, meas: _Measurements, m: int):
-        gtsam = self.gtsam
-        base = gtsam.noiseModel.Gaussian.Covariance(meas.cov[m])
-        if self.cfg.robust_kernel == "huber":
-            base = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(self.cfg.robust_k), base)
-        elif self.cfg.robust_kernel == "cauchy":
-            base = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(self.cfg.robust_k), base)
+        base = self.gtsam.noiseModel.Gaussian.Covariance(meas.cov[m])
+        base = self._robust(self.cfg.robust_kernel, self.cfg.robust_k, base)
         return network_factor(self.X(int(meas.i[m])), self.X(int(meas.j[m])), meas.z[m], float(meas.T[m]), base)
 
     def values(self, ks, R, p, v, bg, ba):

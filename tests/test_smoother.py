@@ -832,6 +832,33 @@ def test_zero_velocity_factors_at_stance_keyframes(walk, batch_result):
     assert lag.ok and lag.counters["zupt_factors"] == n_stance
 
 
+def test_a_false_stance_detection_pulls_less_through_the_robust_zupt_kernel(walk, monkeypatch):
+    """Stance injected over 1.5 s of walking (a false detection): Gaussian zero-velocity factors hold
+    the velocity there near zero against the oracle; inside a Huber (default) or Cauchy kernel the
+    oracle's velocity comes through and the position error drops."""
+    import filter.smoother as sm
+    from filter.zupt import ZuptConfig
+
+    seq, _ = walk
+    s = _trim(seq, 30.0)
+    t = s.imu.t_s
+    real = sm.detect_stance
+    monkeypatch.setattr(sm, "detect_stance", lambda imu, cfg, g: real(imu, cfg, g) | ((t > 20.0) & (t < 21.5)))
+    gt_v = np.gradient(s.gt.p_w_m, s.gt.t_s, axis=0)
+    gt_speed = float(np.linalg.norm(gt_v[(s.gt.t_s > 20.2) & (s.gt.t_s < 21.3)], axis=1).mean())
+    assert gt_speed > 0.5
+    speeds, ates = {}, {}
+    for kern in ("none", "huber", "cauchy"):
+        cfg = SmootherConfig(zupt=ZuptConfig(mode="on", threshold=1.0e3), zupt_robust_kernel=kern)
+        r = run_smoother(s, _oracle(seq), cfg, mode="batch")
+        assert r.ok, r.status
+        inside = (r.t_s > 20.2) & (r.t_s < 21.3)
+        speeds[kern], ates[kern] = float(np.linalg.norm(r.v_w_m_s[inside], axis=1).mean()), _ate(r, s)
+    assert speeds["none"] < 0.3 * gt_speed
+    assert min(speeds["huber"], speeds["cauchy"]) > 0.7 * gt_speed
+    assert max(ates["huber"], ates["cauchy"]) < ates["none"]
+
+
 def test_the_tilt_bias_sigma_ignores_the_undetermined_gyro_bias_about_up():
     """A bias marginal that leaves the gyro bias about the body's up undetermined (it goes with yaw)
     still bounds the tilting part; one that leaves a tilting direction undetermined is inf. On a
