@@ -8,5 +8,6 @@ ekf:
   gate_chi2: 157.49660458753468
 smoother:
   imu:
-    noise_scale: 1.0
-  meas_cov_scale: 1.0
+    noise_scale: 0.6218230782016851
+  meas_cov_scale: 21.023308743480115
+  robust_kernel: huber
