@@ -15,7 +15,7 @@ models:
 budgets:
   small: {train: configs/small.yaml, max_epochs: 8}
   full: {train: configs/ionext.yaml}
-filter: {tune_trials: 12, tune_methods: [ekf, smoother], tune_each: true, config: null}   # lio tune on val per model and method
+filter: {tune_trials: 20, tune_methods: [ekf, smoother], tune_each: true, config: null}   # lio tune on val per model and method
 methods: [network, network_ekf_att, ekf, smoother]
 workers: 2
 pretrained: ionext

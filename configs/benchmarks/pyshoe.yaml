@@ -29,7 +29,7 @@ models:                        # trained at the same budget: same data, recipe, 
 budgets:
   small: {train: configs/small.yaml, max_epochs: 8}
   full: {train: configs/ionext.yaml}
-filter: {tune_trials: 12, tune_methods: [ekf, smoother], tune_each: true, config: null,   # lio tune on val per model and
+filter: {tune_trials: 20, tune_methods: [ekf, smoother], tune_each: true, config: null,   # lio tune on val per model and
          select: one_se}   # method; 4 val trials: a trial replaces the base config only beyond one standard error
 methods: [network, network_ekf_att, ekf, smoother]
 workers: 2

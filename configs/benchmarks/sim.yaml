@@ -28,7 +28,7 @@ models:                        # trained at the same budget: same data, recipe, 
 budgets:
   small: {train: configs/small.yaml, max_epochs: 8}    # small IONext (0.33 M parameters), 2 CPU cores
   full: {train: configs/ionext.yaml}                  # full IONext (10.6 M parameters)
-filter: {tune_trials: 12, tune_methods: [ekf, smoother], tune_each: true, config: null}   # lio tune on val per model and method
+filter: {tune_trials: 20, tune_methods: [ekf, smoother], tune_each: true, config: null}   # lio tune on val per model and method
 methods: [network, network_ekf_att, ekf, smoother]
 workers: 2
 pretrained: ionext             # --publish writes it to models/sim/
