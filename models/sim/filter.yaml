@@ -2,11 +2,13 @@
 # when --checkpoint sim is given without --config). How it was made: models/sim/MODEL_CARD.md
 ekf:
   imu:
-    noise_scale: 0.6218230782016851
-  meas_cov_scale: 21.023308743480115
-  update_rate_hz: 50
-  gate_chi2: 157.49660458753468
+    noise_scale: 0.011581841397368817
+  meas_cov_scale: 993.5087688162599
+  update_rate_hz: 25
+  gate_chi2: 26.454998993268937
 smoother:
   imu:
-    noise_scale: 0.3499783268530936
-  meas_cov_scale: 86.46381904687803
+    noise_scale: 0.013525482503260997
+  meas_cov_scale: 255.16944770214533
+  robust_kernel: none
+  meas_rate_hz: 5.0
