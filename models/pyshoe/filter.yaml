@@ -2,12 +2,13 @@
 # when --checkpoint pyshoe is given without --config). How it was made: models/pyshoe/MODEL_CARD.md
 ekf:
   imu:
-    noise_scale: 0.6218230782016851
-  meas_cov_scale: 21.023308743480115
-  update_rate_hz: 50
-  gate_chi2: 157.49660458753468
+    noise_scale: 1.0
+  meas_cov_scale: 10.0
+  update_rate_hz: 20
+  gate_chi2: 11.345
 smoother:
   imu:
-    noise_scale: 0.6218230782016851
-  meas_cov_scale: 21.023308743480115
-  robust_kernel: huber
+    noise_scale: 0.62739276022936
+  meas_cov_scale: 5.599223654063343
+  robust_kernel: none
+  meas_rate_hz: 2.0
