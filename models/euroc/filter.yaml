@@ -2,12 +2,13 @@
 # when --checkpoint euroc is given without --config). How it was made: models/euroc/MODEL_CARD.md
 ekf:
   imu:
-    noise_scale: 10.175937030210246
-  meas_cov_scale: 0.7578386991205203
-  update_rate_hz: 8
-  gate_chi2: 54.90377296674259
+    noise_scale: 21.72960840313278
+  meas_cov_scale: 0.33665994614803596
+  update_rate_hz: 10
+  gate_chi2: 802.7980042218879
 smoother:
   imu:
-    noise_scale: 86.26905220714896
-  meas_cov_scale: 24.973286104060584
+    noise_scale: 120.08362827599854
+  meas_cov_scale: 34.439980549935406
   robust_kernel: huber
+  meas_rate_hz: 5.0
