@@ -183,8 +183,8 @@ class SmootherConfig:
     """Threshold of the kernel in whitened (sigma) units."""
     zupt_robust_kernel: Literal["none", "huber", "cauchy"] = "huber"
     """M-estimator on the zero-velocity factors. A false stance detection (a foot moving slowly) is a
-    many-sigma residual that a Gaussian factor enforces; the EKF gates it. On the PyShoe val trials
-    (IONext, benchmark settings) the summed ATE went 0.832 m (none) -> 0.567 m (huber, k 2)."""
+    many-sigma residual that a Gaussian factor enforces; the EKF gates it. Cauchy is non-convex: on
+    PyShoe it can lock a trial into a wrong minimum."""
     zupt_robust_k: PositiveFloat = 2.0
     """Threshold of the zero-velocity kernel in whitened units (sigma ``zupt.meas_sigma_m_s``)."""
     lag_s: PositiveFloat = 5.0
