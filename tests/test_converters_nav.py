@@ -588,8 +588,13 @@ def test_pyshoe_frames_orientation_and_yaw_fit(tmp_path, labels):
     if labels:
         assert a["zero_velocity_source"].startswith("zv_shoe_opt")
         assert a["pyshoe_trial_error_m"]["vicon"] == 0.4 and a["pyshoe_best_detector"] == "shoe"
+        # the file's labels are kept as the stance target, on the resampled grid (nearest raw sample)
+        _, _, _, _, tau = foot_truth(seq.imu.t_s)
+        agree = seq.stance_labels == (tau == 0.0)
+        assert seq.stance_labels.shape == seq.imu.t_s.shape and agree.mean() > 0.995
     else:
         assert a["zero_velocity_source"].startswith("simple")
+        assert seq.stance_labels is None  # a detector's guess is no label
     # world = Vicon with y negated; gt/p is the true (right-handed) position
     r_true, p_true, gyro_b, acc_b, _ = foot_truth(seq.gt.t_s)
     assert np.abs(seq.gt.p_w_m - p_true).max() < 1e-9

@@ -64,3 +64,13 @@ def test_random_split_is_seeded_8_1_1(tmp_path):
     (tmp_path / "splits.json").write_text("{broken")
     with pytest.raises(LioError, match="not valid JSON"):
         read_splits(tmp_path)
+
+
+def test_labels_take_the_nearest_raw_sample():
+    from lio.data.resample import resample_labels
+
+    t_raw = np.array([0.0, 0.1, 0.2, 0.35])
+    lab = np.array([1, 0, 1, 0], bool)
+    q = np.array([-1.0, 0.0, 0.04, 0.05, 0.06, 0.27, 0.28, 1.0])
+    # 0.05 is a tie between 0.0 and 0.1: the earlier sample
+    np.testing.assert_array_equal(resample_labels(q, t_raw, lab), [1, 1, 1, 1, 0, 1, 0, 0])

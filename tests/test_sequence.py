@@ -113,3 +113,17 @@ def test_read_errors(tmp_path, make_sequence):
         f.create_dataset("x", data=[1, 2])
     with pytest.raises(LioError, match="format_version"):
         read_sequence(other)
+
+
+def test_stance_labels_round_trip_and_are_checked(tmp_path, make_sequence):
+    seq = make_sequence(duration_s=2.0)
+    n = len(seq.imu)
+    lab = (np.arange(n) % 7 < 3).astype(np.uint8)
+    back = read_sequence(write_sequence(seq.replace(stance_labels=lab), tmp_path / "s.h5"))
+    assert back.stance_labels.dtype == bool
+    np.testing.assert_array_equal(back.stance_labels, lab.astype(bool))
+    assert read_sequence(write_sequence(seq, tmp_path / "n.h5")).stance_labels is None
+    for bad, msg in ((lab[:-1], "expected"), (lab * 2, "0 or 1"), (lab.astype(str), "0 / 1")):
+        with pytest.raises(LioError, match=f"imu/stance: .*{msg}"):
+            write_sequence(seq.replace(stance_labels=bad), tmp_path / "bad.h5")
+    assert not (tmp_path / "bad.h5").exists()

@@ -163,3 +163,18 @@ def test_torch_dataloader_batches(seq_file, tmp_path):
     )
     batch = next(iter(dl))
     assert batch["imu"].shape == (16, 6, 200) and batch["imu"].dtype == torch.float32
+
+
+def test_windows_carry_the_stance_labels(tmp_path, make_sequence):
+    seq = make_sequence(duration_s=4.0)
+    lab = (np.arange(len(seq.imu)) // 50) % 2 == 0
+    with_lab = write_sequence(seq.replace(stance_labels=lab), tmp_path / "d" / "a.h5")
+    without = write_sequence(seq.replace(name="b"), tmp_path / "d" / "b.h5")
+    ds = WindowDataset([with_lab, without], cache_dir=tmp_path / "cache")
+    batch = ds.__getitems__(np.arange(len(ds)))
+    W = ds.window_samples
+    assert batch["stance"].shape == (len(ds), W) and batch["stance"].dtype == np.float32
+    for i in range(len(ds)):
+        k = int(batch["start"][i])
+        want = lab[k : k + W].astype(np.float32) if batch["seq"][i] == 0 else np.full(W, -1.0, np.float32)
+        np.testing.assert_array_equal(batch["stance"][i], want)

@@ -95,3 +95,13 @@ def resample_orientation(
     """Slerp (M, 4) orientations onto ``t_query_s``; returns (len(t_query_s), 4) ``q_xyzw``."""
     q = normalize_quat_xyzw(q_xyzw, where=where, path=path)
     return interpolate_rotations(t_query_s, t_s, q).as_quat()
+
+
+def resample_labels(t_query_s: np.ndarray, t_s: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """Boolean labels (M,) on ``t_s`` (M >= 2, increasing) onto ``t_query_s`` by the nearest sample
+    (ties to the earlier one)."""
+    t_s = np.asarray(t_s, dtype=float)
+    t_q = np.asarray(t_query_s, dtype=float)
+    j = np.clip(np.searchsorted(t_s, t_q), 1, t_s.shape[0] - 1)
+    earlier = np.abs(t_q - t_s[j - 1]) <= np.abs(t_s[j] - t_q)
+    return np.asarray(labels, dtype=bool)[np.where(earlier, j - 1, j)]

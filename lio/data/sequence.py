@@ -5,6 +5,7 @@ Layout (all float64, SI units, body-frame IMU, world frame z up)::
     imu/t (N,)  imu/gyro (N,3) [rad/s]  imu/acc (N,3) [m/s^2, specific force]
     gt/t (M,)   gt/p (M,3) [m]  gt/q_xyzw (M,4) [R_wb]  gt/v (M,3) [m/s, optional]
     device/q_xyzw (N,4)   orientation from the device's own estimator (optional)
+    imu/stance (N,) uint8 zero-velocity labels on imu/t, 1 = sensor at rest (optional; a training target)
     attrs: name, source, format_version, imu_rate_hz, notes, plus free extras; optional
            imu_noise = {the four IMU_NOISE_KEYS densities, "source"} (JSON), checked here
 
@@ -85,6 +86,7 @@ class Sequence:
     imu_rate_hz: float
     gt: GroundTruth | None = None
     device_q_wb_xyzw: np.ndarray | None = None  # (N, 4), on imu.t_s
+    stance_labels: np.ndarray | None = None  # (N,) bool on imu.t_s: zero-velocity labels of the recording
     source: str = ""
     notes: str = ""
     attrs: dict[str, Any] = field(default_factory=dict)
@@ -234,6 +236,7 @@ def validate(seq: Sequence, path: str | Path | None = None) -> Sequence:
         dev = check_quaternions(seq.device_q_wb_xyzw, "device/q_xyzw", p)
         if dev.shape[0] != t.shape[0]:
             raise LioError(f"{dev.shape[0]} rows but imu/t has {t.shape[0]}", path=p, field="device/q_xyzw")
+    stance = None if seq.stance_labels is None else check_stance_labels(seq.stance_labels, t.shape[0], p)
     gt = None
     if seq.gt is not None:
         gt_t = check_time(seq.gt.t_s, "gt/t", p)
@@ -251,7 +254,20 @@ def validate(seq: Sequence, path: str | Path | None = None) -> Sequence:
     attrs = seq.attrs
     if IMU_NOISE_ATTR in attrs:
         attrs = {**attrs, IMU_NOISE_ATTR: check_imu_noise(attrs[IMU_NOISE_ATTR], p)}
-    return replace(seq, imu=imu, imu_rate_hz=rate, gt=gt, device_q_wb_xyzw=dev, attrs=attrs)
+    return replace(seq, imu=imu, imu_rate_hz=rate, gt=gt, device_q_wb_xyzw=dev, stance_labels=stance, attrs=attrs)
+
+
+def check_stance_labels(labels: np.ndarray, n: int, path: str | None = None) -> np.ndarray:
+    """(N,) bool from zero-velocity labels given as bool or 0 / 1 numbers, one per IMU sample."""
+    lab = np.asarray(labels)
+    if lab.dtype.kind not in "biuf":
+        raise LioError(f"expected 0 / 1 labels, got dtype {lab.dtype}", path=path, field="imu/stance")
+    if lab.shape != (n,):
+        raise LioError(f"shape {lab.shape}, expected ({n},) like imu/t", path=path, field="imu/stance")
+    if lab.dtype.kind != "b" and not np.all((lab == 0) | (lab == 1)):
+        bad = int(np.argmax((lab != 0) & (lab != 1)))
+        raise LioError(f"labels must be 0 or 1, got {lab[bad]!r} at row {bad}", path=path, field="imu/stance")
+    return lab.astype(bool)
 
 
 def _attr_value(value: Any) -> Any:
@@ -292,6 +308,8 @@ def write_sequence(seq: Sequence, path: str | Path) -> Path:
         _dataset(g, "t", seq.imu.t_s)
         _dataset(g, "gyro", seq.imu.gyro_rad_s)
         _dataset(g, "acc", seq.imu.acc_m_s2)
+        if seq.stance_labels is not None:
+            _dataset(g, "stance", seq.stance_labels.astype(np.uint8))
         if seq.gt is not None:
             g = f.create_group("gt")
             _dataset(g, "t", seq.gt.t_s)
@@ -369,7 +387,7 @@ def _rate_attr(f, path: Path) -> float:
 def read_header(path: str | Path) -> dict[str, Any]:
     """A sequence file's name, IMU rate and which groups it holds, without reading the arrays.
 
-    ``{"name", "imu_rate_hz", "has_gt", "has_device"}``; :class:`LioError` as :func:`read_sequence`
+    ``{"name", "imu_rate_hz", "has_gt", "has_device", "has_stance"}``; :class:`LioError` as :func:`read_sequence`
     for a file that is missing, not HDF5 or not a lio sequence (the arrays are checked on a full read).
     """
     path = Path(path)
@@ -384,6 +402,7 @@ def read_header(path: str | Path) -> dict[str, Any]:
                 "imu_rate_hz": _rate_attr(f, path),
                 "has_gt": "gt" in f,
                 "has_device": "device" in f,
+                "has_stance": "imu/stance" in f,
             }
     except OSError as exc:
         raise LioError(f"corrupt HDF5 file ({exc})", path=path) from None
@@ -428,6 +447,7 @@ def read_sequence(path: str | Path) -> Sequence:
                 imu_rate_hz=rate,
                 gt=gt,
                 device_q_wb_xyzw=get_opt("device/q_xyzw"),
+                stance_labels=get_opt("imu/stance"),
                 source=_text_attr(f, "source"),
                 notes=_text_attr(f, "notes"),
                 attrs=attrs,

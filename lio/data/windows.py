@@ -112,7 +112,8 @@ def network_frame_windows(imu_w: np.ndarray, yaw_rad_w: np.ndarray, k_starts: np
 def world_frame_arrays(seq: Sequence, orientation_source: str = "gt") -> dict[str, np.ndarray]:
     """Per-IMU-sample arrays a window needs: ``imu_w`` (N, 6) float32 = [R_wb gyro, R_wb acc],
     ``yaw`` (N,) of R_wb, ``p_w`` (N, 3) ground-truth position (NaN outside the ground truth),
-    ``valid`` (N,) bool where orientation (and position) are known."""
+    ``valid`` (N,) bool where orientation (and position) are known, ``stance`` (N,) float32 zero-velocity labels
+    (1 at rest, 0 moving, -1 where the recording has none)."""
     t = seq.imu.t_s
     rot = orientations_at(seq, t, orientation_source)
     if orientation_source == "gt":
@@ -127,7 +128,8 @@ def world_frame_arrays(seq: Sequence, orientation_source: str = "gt") -> dict[st
         p[~in_gt] = np.nan
     else:
         p = np.full((t.shape[0], 3), np.nan)
-    return {"imu_w": imu_w, "yaw": yaw_rad(rot.as_matrix()), "p_w": p, "valid": valid}
+    stance = np.full(t.shape[0], -1.0, np.float32) if seq.stance_labels is None else seq.stance_labels.astype(np.float32)
+    return {"imu_w": imu_w, "yaw": yaw_rad(rot.as_matrix()), "p_w": p, "valid": valid, "stance": stance}
 
 
 def _uniforms(seed: int, epoch: int, index: np.ndarray, n: int) -> np.ndarray:
@@ -159,7 +161,7 @@ def _default_cache_dir(data_dir: Path) -> Path:
 
 def _cache_key(path: Path, orientation_source: str) -> str:
     st = path.stat()
-    ident = f"{path.resolve()}|{st.st_size}|{st.st_mtime_ns}|{orientation_source}|v{FORMAT_VERSION}|windows1"
+    ident = f"{path.resolve()}|{st.st_size}|{st.st_mtime_ns}|{orientation_source}|v{FORMAT_VERSION}|windows2"
     return f"{path.stem}-{hashlib.sha1(ident.encode()).hexdigest()[:12]}"
 
 
@@ -176,6 +178,7 @@ class WindowDataset:
 
     * ``imu``: (6, W) / (B, 6, W) float32, network frame, channels [gyro xyz, acc xyz]
     * ``v_mean``: (3,) / (B, 3) float32, mean velocity target in the network frame [m/s]
+    * ``stance``: (W,) / (B, W) float32 zero-velocity label per sample (1 at rest, 0 moving, -1 unknown)
     * ``seq``: sequence index, ``start``: first IMU sample index, ``yaw0``: psi_k [rad]
     """
 
@@ -246,7 +249,7 @@ class WindowDataset:
     # -- preprocessing and cache -------------------------------------------------------------
     def _prepare(self, f: Path, cache: Path) -> tuple[dict[str, Path], dict]:
         key = _cache_key(f, self.config.orientation_source)
-        paths = {k: cache / f"{key}.{k}.npy" for k in ("imu_w", "yaw", "p_w", "ok")}
+        paths = {k: cache / f"{key}.{k}.npy" for k in ("imu_w", "yaw", "p_w", "ok", "stance")}
         meta_path = cache / f"{key}.json"
         if meta_path.is_file() and all(p.is_file() for p in paths.values()):
             return paths, json.loads(meta_path.read_text())
@@ -321,11 +324,13 @@ class WindowDataset:
         imu_w = np.empty((B, W, 6), dtype=np.float32)
         yaw0 = np.empty(B)
         dp = np.empty((B, 3))
+        stance = np.empty((B, W), dtype=np.float32)
         for s in np.unique(seqs):
             m = maps[s]
             sel = np.nonzero(seqs == s)[0]
             st = starts[sel]
             imu_w[sel] = m["imu_w"][st[:, None] + np.arange(W)]
+            stance[sel] = m["stance"][st[:, None] + np.arange(W)]
             yaw0[sel] = m["yaw"][st]
             dp[sel] = m["p_w"][st + W] - m["p_w"][st]
         Rt = np.swapaxes(rot_z(yaw0), 1, 2)  # Rz(psi_k)^T, (B, 3, 3)
@@ -345,6 +350,7 @@ class WindowDataset:
         return {
             "imu": imu,
             "v_mean": v.astype(np.float32),
+            "stance": stance,
             "seq": seqs.astype(np.int64),
             "start": starts,
             "yaw0": yaw0,

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from lio.data.resample import WARN_GAP_S, long_gaps, resample_imu, resample_orientation
-from lio.data.sequence import GroundTruth, ImuData, Sequence, check_time
+from lio.data.resample import WARN_GAP_S, long_gaps, resample_imu, resample_labels, resample_orientation
+from lio.data.sequence import GroundTruth, ImuData, Sequence, check_stance_labels, check_time
 from lio.errors import LioError, warn
 from lio.geometry import normalize_quat_xyzw
 
@@ -169,6 +169,7 @@ def build_sequence(
     gt_v_w_m_s: np.ndarray | None = None,
     device_t_s: np.ndarray | None = None,
     device_q_wb_xyzw: np.ndarray | None = None,
+    stance_labels: np.ndarray | None = None,
     notes: str = "",
     attrs: dict | None = None,
     path: Path | None = None,
@@ -177,7 +178,8 @@ def build_sequence(
 
     Ground truth keeps its own timestamps, cropped to the samples that cover the IMU span
     (:func:`covering_slice`: one sample beyond each end where there is one); the device orientation is
-    slerped onto the IMU grid. Quaternions must already be ``xyzw``.
+    slerped onto the IMU grid, zero-velocity labels (on ``t_imu_s``) taken at the nearest raw sample.
+    Quaternions must already be ``xyzw``.
     Every raw IMU gap is recorded in ``imu_gaps_s``; gaps of ``WARN_GAP_S`` or more, which the
     resampler fills by linear interpolation, are also stated in ``notes`` and issued as a
     :class:`~lio.errors.LioWarning` (``lio convert`` refuses those above ``--max-gap``).
@@ -203,12 +205,17 @@ def build_sequence(
     if device_q_wb_xyzw is not None:
         dt = t if device_t_s is None else check_time(np.asarray(device_t_s, dtype=float), "device timestamps", p)
         dev = resample_orientation(t, dt, device_q_wb_xyzw, where="device orientation", path=p)
+    stance = None
+    if stance_labels is not None:
+        t_raw = np.asarray(t_imu_s, dtype=float)
+        stance = resample_labels(t, t_raw, check_stance_labels(stance_labels, t_raw.shape[0], p))
     return Sequence(
         name=name,
         imu=ImuData(t, gyro, acc),
         imu_rate_hz=float(imu_rate_hz),
         gt=gt,
         device_q_wb_xyzw=dev,
+        stance_labels=stance,
         source=source,
         notes=notes,
         attrs=all_attrs,

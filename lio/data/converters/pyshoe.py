@@ -24,7 +24,8 @@ There is **no orientation ground truth**. The converter builds one, and says so:
    is applied only at zero-velocity samples (during a swing the foot accelerates by several g
    and would tilt the estimate); in between the filter integrates the gyroscope. Zero-velocity
    labels: ``zv_<best_detector>_opt`` if present, else the first of shoe/ared/amvd/mbgtd/vicon,
-   else a simple angular-rate + specific-force detector. No gyroscope bias is removed:
+   else a simple angular-rate + specific-force detector. The file's labels are also written as
+   ``imu/stance`` (the training target of a learned stance detector). No gyroscope bias is removed:
    subtracting the median rate of the first rest period made the yaw fit below worse on the
    42 Vicon trials (median relative stride residual 4.9 % vs 3.9 % without).
 3. **The Vicon frame is mirrored.** Vicon z is up, but (x, y, z) is left-handed with respect to
@@ -307,16 +308,16 @@ def _read_trial(m: dict, path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray
 
 def _zero_velocity(
     m: dict, best: str | None, acc_s: np.ndarray, gyro_s: np.ndarray, path: Path
-) -> tuple[np.ndarray, str]:
-    """Zero-velocity mask (N,) and its source: the file's labels of ``best``, else of the first
-    detector with labels, else :func:`simple_zero_velocity`."""
+) -> tuple[np.ndarray, str, bool]:
+    """Zero-velocity mask (N,), its source and whether it is the file's labels: those of ``best``, else
+    of the first detector with labels, else :func:`simple_zero_velocity`."""
     n = acc_s.shape[0]
     order = ([best] if best in DETECTORS else []) + [d for d in DETECTORS if d != best]
     for det in order:
         lab = _vector(m, f"zv_{det}_opt", n, path, required=False)
         if lab is not None:
-            return lab > 0.5, f"zv_{det}_opt (labels in the file)"
-    return simple_zero_velocity(acc_s, gyro_s), "simple |gyro|/|acc| detector (no labels in the file)"
+            return lab > 0.5, f"zv_{det}_opt (labels in the file)", True
+    return simple_zero_velocity(acc_s, gyro_s), "simple |gyro|/|acc| detector (no labels in the file)", False
 
 
 def _tilt_deg(R_wb: Rotation, acc: np.ndarray) -> np.ndarray:
@@ -367,7 +368,7 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
     t, acc_s, gyro_s, gt = _read_trial(m, path)
     n = t.shape[0]
     best = _string(m, "best_detector")
-    zv, zv_source = _zero_velocity(m, best, acc_s, gyro_s, path)
+    zv, zv_source, zv_labelled = _zero_velocity(m, best, acc_s, gyro_s, path)
     rests = rest_periods(t, zv)
 
     # 1. sensor -> body
@@ -410,6 +411,7 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
         gt_q_wb_xyzw=q,
         device_t_s=t,
         device_q_wb_xyzw=q,
+        stance_labels=zv if zv_labelled else None,
         notes=notes,
         attrs=attrs,
         path=path,
