@@ -128,7 +128,9 @@ def world_frame_arrays(seq: Sequence, orientation_source: str = "gt") -> dict[st
         p[~in_gt] = np.nan
     else:
         p = np.full((t.shape[0], 3), np.nan)
-    stance = np.full(t.shape[0], -1.0, np.float32) if seq.stance_labels is None else seq.stance_labels.astype(np.float32)
+    stance = np.full(t.shape[0], -1.0, np.float32)
+    if seq.stance_labels is not None:
+        stance = seq.stance_labels.astype(np.float32)
     return {"imu_w": imu_w, "yaw": yaw_rad(rot.as_matrix()), "p_w": p, "valid": valid, "stance": stance}
 
 
