@@ -95,7 +95,7 @@ from filter.strapdown import (
     preintegrate,
     step_rotvecs,
 )
-from filter.zupt import ZuptConfig, detect_stance, zupt_enabled
+from filter.zupt import ZuptConfig, stance_mask, zupt_enabled
 from lio.calibration import mahalanobis_sq
 from lio.config import NonNegativeFloat, PositiveFloat, PositiveInt, Probability, lio_config
 from lio.data.sequence import Sequence
@@ -1139,7 +1139,7 @@ class _Driver:
         self.pair_cols = np.concatenate([np.repeat(cols[:, None], NS, 1), np.repeat(cols[None], NS, 0)], axis=2)
         self.cnt = dict.fromkeys(("updates", *_COUNTER_OF.values(), "gap_intervals", "velocity_resets"), 0)
         self.gap_run_s = 0.0
-        self.zupt = _ZuptUpdates(seq, imu, g, cfg, t_start) if zupt_enabled(seq, cfg.zupt) else None
+        self.zupt = _ZuptUpdates(imu, g, cfg, source, self.x0) if zupt_enabled(seq, cfg.zupt) else None
 
     def run(self) -> EkfResult:
         ekf, log, imu, g = self.ekf, self.log, self.imu, self.grid
@@ -1247,7 +1247,7 @@ class _Driver:
 
 
 class _ZuptUpdates:
-    """Zero-velocity updates at the clones whose IMU sample is in stance (:func:`filter.zupt.detect_stance`)::
+    """Zero-velocity updates at the clones whose IMU sample is in stance (:func:`filter.zupt.stance_mask`)::
 
     h = v_w,  r = 0 - v_hat,  dv = xi_v - [v_hat]x dtheta  =>  H = [-[v_hat]x, I] on [dtheta, xi_v]
     R = meas_sigma^2 I,  chi-square gated (3 dof, ``gate_chi2``, from the start: unlike the network's
@@ -1261,8 +1261,8 @@ class _ZuptUpdates:
     _COLS = np.arange(6)
     RECOVER_AFTER = 5
 
-    def __init__(self, seq: Sequence, imu: ImuStream, grid: _Grid, cfg: EkfConfig, t_start_s: float) -> None:
-        self.stance = detect_stance(imu, cfg.zupt, cfg.imu.gravity_m_s2)[grid.k_int]
+    def __init__(self, imu: ImuStream, grid: _Grid, cfg: EkfConfig, source: Any, x0: InitialState) -> None:
+        self.stance = stance_mask(imu, cfg.zupt, cfg.imu.gravity_m_s2, source, x0, grid.W)[grid.k_int]
         self.R = np.eye(3) * cfg.zupt.meas_sigma_m_s**2
         self.chi2 = cfg.gate_chi2 if cfg.gating else None
         self.gated_run = self.recoveries = 0

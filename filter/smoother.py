@@ -125,14 +125,14 @@ from filter.health import HealthConfig, residual_divergence, tilt_divergence
 from filter.noise import ImuNoise
 from filter.rest import RestDetection, initial_rest_samples
 from filter.sources import MeasurementSource
-from filter.strapdown import cumulative_rotations, step_rotvecs
-from filter.zupt import ZuptConfig, detect_stance, zupt_enabled
+from filter.strapdown import gyro_attitudes, step_rotvecs
+from filter.zupt import ZuptConfig, stance_mask, zupt_enabled
 from lio.calibration import mahalanobis_sq
 from lio.config import NonNegativeFloat, NonNegativeInt, PositiveFloat, PositiveInt, lio_config
 from lio.data.sequence import Sequence
 from lio.data.windows import network_frame_windows, orientations_at, world_frame_imu
 from lio.errors import LioError
-from lio.geometry import Rotation, rot_z, so3_exp, yaw_rad
+from lio.geometry import Rotation, rot_z, yaw_rad
 
 __all__ = [
     "SmootherConfig",
@@ -508,7 +508,7 @@ def _report(
     return counters, warnings
 
 
-def _prepare(seq: Sequence, cfg: SmootherConfig, init: str) -> _Prepared:
+def _prepare(seq: Sequence, cfg: SmootherConfig, init: str, source: Any = None) -> _Prepared:
     """The IMU stream, the initial state, the keyframes and the gap policy per keyframe interval."""
     imu = prepare_imu(seq, cfg.imu)
     st = initial_state(seq, imu, init, cfg.init, cfg.imu)
@@ -522,7 +522,8 @@ def _prepare(seq: Sequence, cfg: SmootherConfig, init: str) -> _Prepared:
     counters, warnings = _report(imu, st, init, n_bridged, n_broken, gap_s, cfg)
     stance = np.zeros(kf.shape[0], dtype=bool)
     if zupt_enabled(seq, cfg.zupt):
-        stance = detect_stance(imu, cfg.zupt, cfg.imu.gravity_m_s2)[kf]
+        W = int(round(cfg.window_s / imu.dt_s))
+        stance = stance_mask(imu, cfg.zupt, cfg.imu.gravity_m_s2, source, st, W)[kf]
     counters["zupt_factors"] = int(np.count_nonzero(stance))
     return _Prepared(imu, kf, kind, gap_s, st, counters, warnings, stance)
 
@@ -530,8 +531,7 @@ def _prepare(seq: Sequence, cfg: SmootherConfig, init: str) -> _Prepared:
 def _attitudes(imu: ImuStream, a: int, b: int, R_a: np.ndarray, b_g: np.ndarray) -> np.ndarray:
     """``R_wb`` (b - a + 1, 3, 3) at grid samples ``a .. b`` from ``R_a`` at ``a``: ``R_{k+1} = R_k Exp(phi_k)``
     with strapdown's step rotation vectors (cubic rule + coning), gyro bias (3,) or per step (b - a, 3)."""
-    phi, _ = step_rotvecs(imu.omega_int[a:b], imu.gyro_rad_s[a : b + 1], imu.dt_s, b_g, jacobian=False)
-    return np.asarray(R_a) @ cumulative_rotations(so3_exp(phi))
+    return gyro_attitudes(imu.omega_int[a:b], imu.gyro_rad_s[a : b + 1], imu.dt_s, R_a, b_g)
 
 
 def _sample_orientations(
@@ -1870,7 +1870,7 @@ def run_smoother(
         raise LioError(f"must be 'batch' or 'fixed_lag', got {mode!r}", field="mode")
     cfg = config
     t_start = time.perf_counter()
-    prep = _prepare(seq, cfg, init)
+    prep = _prepare(seq, cfg, init, source)
     counters = dict(prep.counters)
     counters["keyframes"] = int(prep.kf.shape[0])
     i_req, j_req, n_gap = _request_pairs(prep, cfg)

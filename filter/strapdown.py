@@ -128,6 +128,13 @@ def step_rotvecs(
     return phi, D
 
 
+def gyro_attitudes(omega_int: np.ndarray, gyro: np.ndarray, dt: float, R_a: np.ndarray, b_g: np.ndarray) -> np.ndarray:
+    """``R_wb`` (L+1, 3, 3) over L steps from ``R_a``: ``R_{k+1} = R_k Exp(phi_k)``, :func:`step_rotvecs`
+    (cubic rule + coning) of ``omega_int`` (L, 3) and the raw samples ``gyro`` (L+1, 3), bias (3,) or (L, 3)."""
+    phi, _ = step_rotvecs(omega_int, gyro, dt, b_g, jacobian=False)
+    return np.asarray(R_a) @ cumulative_rotations(so3_exp(phi))
+
+
 def cumulative_rotations(dR: np.ndarray) -> np.ndarray:
     """Prefix products ``[I, dR_0, dR_0 dR_1, ...]`` (L+1, 3, 3) of (L, 3, 3) rotations, vectorised.
 

@@ -17,6 +17,14 @@ threshold belongs to its ``sigma_acc_m_s2`` / ``sigma_gyro_rad_s`` (PyShoe tuned
 ``sigma_a = 0.00098``, ``sigma_w = 8.73e-5``; with this module's defaults ``0.01`` / ``0.1 deg/s`` the
 same stance needs a threshold some 100-400x smaller).
 
+The learned detector (``detector: learned``) takes the stance probability of a network with a stance
+head, handed over by the measurement source as ``source.stance`` (network-frame windows ``(B, 6, W)``
+-> probability per sample ``(B, W)``): windows of ``W`` samples every ``W / 2`` from the first state,
+cut in the network frame from the attitude dead-reckoned by the gyro from the initial state (no ground
+truth; the network's training tilts its inputs by up to 5 deg), each sample taken from the window
+whose centre is nearest; a sample is in stance when its probability is at least
+``stance_probability``, with the same gap and run-length rules.
+
 The EKF (:mod:`filter.ekf`) applies ``h = v_w`` at every stance clone, the smoother
 (:mod:`filter.smoother`) a prior ``V(k) = 0`` at every stance keyframe; both read the section ``zupt:``
 inside ``ekf:`` / ``smoother:`` with the same keys (:class:`ZuptConfig`).
@@ -25,15 +33,32 @@ inside ``ekf:`` / ``smoother:`` with the same keys (:class:`ZuptConfig`).
 from __future__ import annotations
 
 import math
-from typing import Literal
+from collections.abc import Callable
+from typing import Annotated, Any, Literal
 
 import numpy as np
+from pydantic import Field
 
 from filter.frontend import ImuStream
+from filter.strapdown import gyro_attitudes
 from lio.config import NonNegativeInt, PositiveFloat, PositiveInt, lio_config
 from lio.data.sequence import Sequence
+from lio.data.windows import network_frame_windows, world_frame_imu
+from lio.errors import LioError
+from lio.geometry import yaw_rad
 
-__all__ = ["ZuptConfig", "zupt_enabled", "stance_statistic", "detect_stance"]
+__all__ = [
+    "ZuptConfig",
+    "StanceFn",
+    "zupt_enabled",
+    "stance_statistic",
+    "detect_stance",
+    "learned_stance_probability",
+    "stance_mask",
+]
+
+StanceFn = Callable[[np.ndarray], np.ndarray]
+"""Network-frame windows (B, 6, W) float32 -> stance probability per sample (B, W)."""
 
 _DEG = math.pi / 180.0
 
@@ -44,7 +69,8 @@ class ZuptConfig:
 
     mode: Literal["auto", "on", "off"] = "auto"
     """``auto``: on for foot-mounted IMUs (:func:`zupt_enabled`)."""
-    detector: Literal["shoe", "ared"] = "shoe"
+    detector: Literal["shoe", "ared", "learned"] = "shoe"
+    """``learned``: the stance head of the network the filter fuses (module docstring)."""
     window_samples: PositiveInt = 5
     """W: samples per detector window (PyShoe: 5 at 200 Hz)."""
     threshold: PositiveFloat = 5.0e4
@@ -56,6 +82,8 @@ class ZuptConfig:
     """Noise of the zero-velocity measurement, per axis."""
     min_stance_samples: NonNegativeInt = 0
     """Stance runs shorter than this are dropped (0: keep all)."""
+    stance_probability: Annotated[float, Field(gt=0.0, lt=1.0)] = 0.5
+    """``learned``: a sample is in stance when the network's probability is at least this."""
 
 
 def zupt_enabled(seq: Sequence, cfg: ZuptConfig) -> bool:
@@ -87,9 +115,17 @@ def stance_statistic(
     return T + np.einsum("miw,miw->m", d, d) / (W * cfg.sigma_acc_m_s2**2)
 
 
-def detect_stance(imu: ImuStream, cfg: ZuptConfig, gravity_m_s2: float = 9.81) -> np.ndarray:
-    """(N,) bool: sample in stance (any still window holds it, no window holding it touches a gap)."""
+def detect_stance(
+    imu: ImuStream, cfg: ZuptConfig, gravity_m_s2: float = 9.81, stance_prob: np.ndarray | None = None
+) -> np.ndarray:
+    """(N,) bool: sample in stance (any still window holds it, no window holding it touches a gap); with
+    ``detector: learned`` where ``stance_prob`` (N,) reaches ``stance_probability`` and not in a gap."""
     n, W = len(imu), int(cfg.window_samples)
+    if cfg.detector == "learned":
+        if stance_prob is None or np.shape(stance_prob) != (n,):
+            raise LioError("the learned detector needs a stance probability per IMU sample", field="zupt.detector")
+        stance = (np.asarray(stance_prob) >= cfg.stance_probability) & ~imu.gap
+        return _drop_short_runs(stance, int(cfg.min_stance_samples)) if cfg.min_stance_samples > 1 else stance
     if n < W:
         return np.zeros(n, dtype=bool)
     T = stance_statistic(imu.gyro_rad_s, imu.acc_m_s2, cfg, gravity_m_s2)
@@ -102,6 +138,46 @@ def detect_stance(imu: ImuStream, cfg: ZuptConfig, gravity_m_s2: float = 9.81) -
     if cfg.min_stance_samples > 1:
         stance = _drop_short_runs(stance, int(cfg.min_stance_samples))
     return stance
+
+
+def learned_stance_probability(
+    imu: ImuStream, k0: int, R0_wb: np.ndarray, b_g_rad_s: np.ndarray, stance_fn: StanceFn, W: int
+) -> np.ndarray:
+    """(N,) stance probability from ``stance_fn`` (module docstring); 0 before ``k0`` and where no window fits."""
+    n = len(imu)
+    prob = np.zeros(n)
+    if n - k0 < W:
+        return prob
+    R = gyro_attitudes(imu.omega_int[k0 : n - 1], imu.gyro_rad_s[k0:], imu.dt_s, R0_wb, b_g_rad_s)
+    imu_w = world_frame_imu(R, imu.gyro_rad_s[k0:], imu.acc_m_s2[k0:])
+    half = max(1, W // 2)
+    starts = np.unique(np.append(np.arange(0, n - k0 - W + 1, half), n - k0 - W))
+    p = np.asarray(stance_fn(network_frame_windows(imu_w, yaw_rad(R), starts, W)), dtype=float)
+    if p.shape != (starts.shape[0], W):
+        raise LioError(f"stance probabilities of shape {p.shape}, expected {(starts.shape[0], W)}", field="stance")
+    k = np.arange(n - k0)
+    centres = starts + 0.5 * (W - 1)
+    i = np.clip(np.searchsorted(centres, k), 1, starts.shape[0] - 1) if starts.shape[0] > 1 else np.zeros_like(k)
+    if starts.shape[0] > 1:
+        i = np.where(np.abs(k - centres[i - 1]) <= np.abs(centres[i] - k), i - 1, i)
+    prob[k0:] = p[i, k - starts[i]]
+    return prob
+
+
+def stance_mask(imu: ImuStream, cfg: ZuptConfig, gravity_m_s2: float, source: Any, x0: Any, W: int) -> np.ndarray:
+    """:func:`detect_stance` for a filter with measurement ``source`` and initial state ``x0``
+    (:class:`filter.frontend.InitialState`); the learned detector asks ``source.stance``."""
+    if cfg.detector != "learned":
+        return detect_stance(imu, cfg, gravity_m_s2)
+    fn = getattr(source, "stance", None)
+    if fn is None:
+        raise LioError(
+            "zupt detector 'learned' needs a network with a stance head (an IONext checkpoint trained with "
+            "stance_head: true); this measurement source has none",
+            field="zupt.detector",
+        )
+    prob = learned_stance_probability(imu, x0.k0, x0.R_wb, x0.b_g_rad_s, fn, W)
+    return detect_stance(imu, cfg, gravity_m_s2, prob)
 
 
 def _drop_short_runs(mask: np.ndarray, min_len: int) -> np.ndarray:

@@ -49,6 +49,7 @@ class LoadedNet:
     path: Path
     calibration: NetworkCalibration | None = None  # applied by predict (see calibrated)
     raw_predict: VelocityFn | None = None  # predict without the calibration
+    stance: Callable[[np.ndarray], np.ndarray] | None = None  # (B, 6, W) -> P(stance) (B, W); a stance head's
 
     def calibrated(self, cal: NetworkCalibration) -> LoadedNet:
         """This network with its covariances calibrated by ``cal`` (replacing an earlier calibration)."""
@@ -166,9 +167,12 @@ def load_velocity_net(
     if path.suffix == ".onnx" or runtime == "onnx":
         return _load_onnx_net(path, batch_size=batch_size, threads=threads)
     net: Callable[..., Any]
+    stance = None
     if path.suffix == ".ckpt":
         model, cfg = load_checkpoint_model(path)
         net, meta = VelocityNet(model).eval(), metadata(cfg, model)
+        if getattr(model, "stance", None) is not None:
+            stance = _stance_probability(model, batch_size)
     else:
         net, meta = load_exported(path)
 
@@ -191,7 +195,26 @@ def load_velocity_net(
                 torch.set_num_threads(threads)
         return _joined(vs, covs)
 
-    return LoadedNet(predict, meta, path)
+    return LoadedNet(predict, meta, path, stance=stance)
+
+
+def _stance_probability(model: Any, batch_size: int) -> Callable[[np.ndarray], np.ndarray]:
+    """Windows (B, 6, W) -> the stance head's probability per sample (B, W): ``sigmoid`` of each logit,
+    repeated over its block of ``W // T'`` samples (a remainder takes the last block's)."""
+    import torch
+
+    def stance(imu: np.ndarray) -> np.ndarray:
+        x = _network_input(imu)
+        parts = []
+        with torch.inference_mode():
+            for i in range(0, x.shape[0], batch_size):
+                parts.append(torch.sigmoid(model(torch.from_numpy(x[i : i + batch_size]))["stance_logit"]).numpy())
+        p = np.concatenate(parts).astype(np.float64)
+        W, blocks = x.shape[-1], p.shape[1]
+        full = np.repeat(p, W // blocks, axis=1)
+        return np.concatenate([full, np.repeat(full[:, -1:], W - full.shape[1], axis=1)], axis=1)
+
+    return stance
 
 
 def _network_input(imu: np.ndarray) -> np.ndarray:
@@ -330,6 +353,7 @@ class NetworkSource:
     def __init__(self, net: LoadedNet) -> None:
         self.net = net
         self.calls = 0
+        self.stance = net.stance  # the learned stance detector's windows -> probabilities (filter.zupt)
 
     def __call__(self, t_i_s, t_j_s, imu_n):
         if imu_n is None:

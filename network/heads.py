@@ -27,6 +27,11 @@ TLIO's ``torch.maximum``.
 
 Mean and covariance come from two separate ``nn.Linear`` layers (``mean``, ``cov``) so a
 training schedule can freeze / detach one of them.
+
+:class:`StanceHead` (optional, IONext's ``stance_head``): per time step of a feature map, the logit of
+the sensor being at rest (zero velocity): ``"stance_logit"`` ``(B, T')``, one per block of
+``W / T'`` input samples; ``sigmoid`` gives the stance probability. A BatchNorm over the channels,
+then one ``nn.Linear(C, 1)``, on channel-last rows ``(N, C)`` so every layout of the backbone shares it.
 """
 
 from __future__ import annotations
@@ -100,6 +105,20 @@ class VelocityHead(nn.Module):
             f"in_features={self.in_features}, cov={self.cov_type!r}, "
             f"log_var=[{self.log_var_min:.3f}, {self.log_var_max:.3f}]"
         )
+
+
+class StanceHead(nn.Module):
+    """Channel-last feature rows ``(N, C)`` -> stance logits ``(N,)`` (see module docstring)."""
+
+    def __init__(self, channels: int) -> None:
+        super().__init__()
+        if channels < 1:
+            raise LioError(f"stance head input size must be positive, got {channels}", field="channels")
+        self.norm = nn.BatchNorm1d(channels)
+        self.logit = nn.Linear(channels, 1)
+
+    def forward(self, rows: Tensor) -> Tensor:
+        return self.logit(self.norm(rows)).squeeze(-1)
 
 
 def covariance(out: dict[str, Tensor]) -> Tensor:

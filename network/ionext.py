@@ -91,7 +91,7 @@ from torch import Tensor, nn
 
 from lio.config import NonNegativeFloat, NonNegativeInt, PositiveInt, lio_config
 from lio.errors import LioError
-from network.heads import LOG_VAR_MAX, LOG_VAR_MIN, VelocityHead, check_head_options
+from network.heads import LOG_VAR_MAX, LOG_VAR_MIN, StanceHead, VelocityHead, check_head_options
 
 AdmMode = Literal["dynamic", "single"]
 AguMode = Literal["gate", "ffn"]
@@ -131,6 +131,9 @@ class IONextConfig:
     fused: bool = True
     """Fast path (True) or the three-branch reference (False); same parameters, same outputs."""
     cov: str = "diag"
+    stance_head: bool = False
+    """Also output ``"stance_logit"`` (B, T / stem_kernel): the zero-velocity logit per stem patch, from the
+    first stage's feature map (:class:`network.heads.StanceHead`; trained on a recording's ``imu/stance``)."""
     log_var_min: float = LOG_VAR_MIN
     log_var_max: float = LOG_VAR_MAX
 
@@ -605,6 +608,7 @@ class IONext(nn.Module):
         )
         self.head_norm = nn.BatchNorm1d(w[-1]) if cfg.head_norm else nn.Identity()
         self.head = VelocityHead(w[-1], cfg.cov, cfg.log_var_min, cfg.log_var_max)
+        self.stance = StanceHead(w[0]) if cfg.stance_head else None
         self.feature_dim = w[-1]
 
     @torch.jit.unused
@@ -627,13 +631,18 @@ class IONext(nn.Module):
         self.fused, self.layout_2d = False, True
         return self
 
-    def features_ref(self, x: Tensor) -> Tensor:
+    def backbone_ref(self, x: Tensor) -> tuple[Tensor, Tensor | None]:
+        """The pooled (B, C) features and, with a stance head, its logits (B, T')."""
         x = self.stem_norm(self.stem(x))
-        for stage in self.stages:
+        stance = None
+        for i, stage in enumerate(self.stages):
             x = stage.forward_ref(x)  # type: ignore[operator]
-        return self.head_norm(x).mean(-1)
+            if i == 0 and self.stance is not None:
+                b, c, t = x.shape
+                stance = self.stance(x.transpose(1, 2).reshape(b * t, c)).reshape(b, t)
+        return self.head_norm(x).mean(-1), stance
 
-    def features_fast(self, x: Tensor) -> Tensor:
+    def backbone_fast(self, x: Tensor) -> tuple[Tensor, Tensor | None]:
         # (B, Cin, T0) -> time-major (T, B, C) once, at the stem.
         b, c_in, t0 = x.shape
         k = self.stem_kernel
@@ -641,28 +650,42 @@ class IONext(nn.Module):
         patches = x[:, :, : t * k].reshape(b, c_in, t, k).permute(2, 0, 1, 3).reshape(t, b, c_in * k)
         x = F.linear(patches, self.stem.weight.reshape(self.stem.out_channels, c_in * k), self.stem.bias)
         x = self.stem_norm(_rows(x)).reshape(x.shape)
-        for stage in self.stages:
+        stance = None
+        for i, stage in enumerate(self.stages):
             x = stage.forward_fast(x)  # type: ignore[operator]
+            if i == 0 and self.stance is not None:
+                stance = self.stance(_rows(x)).reshape(t, b).transpose(0, 1)
         x = self.head_norm(_rows(x)).reshape(x.shape)
-        return x.mean(0)
+        return x.mean(0), stance
 
-    def features_2d(self, x: Tensor) -> Tensor:
+    def backbone_2d(self, x: Tensor) -> tuple[Tensor, Tensor | None]:
         k = self.stem_kernel
         x = F.conv2d(x.unsqueeze(2), self.stem.weight.unsqueeze(2), self.stem.bias, (1, k))
         x = _norm_2d(self.stem_norm, x)
-        for stage in self.stages:
+        stance = None
+        for i, stage in enumerate(self.stages):
             x = stage.forward_2d(x)  # type: ignore[operator]
-        return _norm_2d(self.head_norm, x).mean((2, 3))
+            if i == 0 and self.stance is not None:
+                b, c, _, t = x.shape
+                stance = self.stance(x.permute(0, 2, 3, 1).reshape(b * t, c)).reshape(b, t)
+        return _norm_2d(self.head_norm, x).mean((2, 3)), stance
+
+    def backbone(self, x: Tensor) -> tuple[Tensor, Tensor | None]:
+        if self.fused:
+            return self.backbone_fast(x)
+        if not torch.jit.is_scripting() and self.layout_2d:  # traced for ONNX; TorchScript compiles the others
+            return self.backbone_2d(x)
+        return self.backbone_ref(x)
 
     def features(self, x: Tensor) -> Tensor:
         """The pooled (B, widths[-1]) feature vector the head sees."""
-        if self.fused:
-            return self.features_fast(x)
-        if not torch.jit.is_scripting() and self.layout_2d:  # traced for ONNX; TorchScript compiles the others
-            return self.features_2d(x)
-        return self.features_ref(x)
+        return self.backbone(x)[0]
 
     def forward(self, x: Tensor) -> dict[str, Tensor]:
         if not torch.jit.is_scripting() and not torch.jit.is_tracing():
             self._check_input(x)
-        return self.head(self.features(x))
+        feat, stance = self.backbone(x)
+        out = self.head(feat)
+        if stance is not None:
+            out["stance_logit"] = stance
+        return out

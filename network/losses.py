@@ -20,6 +20,10 @@ all (its ``.grad`` stays ``None``; optimisers skip such parameters), so the mean
 fitted without being down-weighted by a still-random variance. ``warmup="detached_nll"``
 is the alternative some TLIO versions describe: the NLL with ``log_var`` detached, i.e. a
 mean loss weighted by the current (frozen) 1/sigma^2.
+
+:func:`stance_loss` (a model with a stance head): the binary cross-entropy of ``"stance_logit"``
+``(B, T')`` against the per-sample zero-velocity labels ``(B, W)`` averaged over each logit's block of
+``W // T'`` samples (a soft target), over the blocks whose samples all carry a label (``>= 0``).
 """
 
 from __future__ import annotations
@@ -95,3 +99,22 @@ def loss_for_epoch(
     if warmup == "mse":
         return mse_loss(out, target)
     return nll_loss({k: (v if k == "v_mean" else v.detach()) for k, v in out.items()}, target)
+
+
+def stance_targets(stance: Tensor, blocks: int) -> tuple[Tensor, Tensor]:
+    """Per-sample labels ``(B, W)`` (1 rest, 0 moving, -1 unknown) -> the soft target of each of ``blocks``
+    blocks of ``W // blocks`` samples ``(B, blocks)`` and whether all of a block's samples are labelled."""
+    b, w = stance.shape
+    k = w // blocks
+    if k < 1:
+        raise LioError(f"{blocks} stance logits for {w} labels", field="stance_logit")
+    lab = stance[:, : blocks * k].reshape(b, blocks, k)
+    return lab.clamp(min=0.0).mean(-1), (lab >= 0).all(-1)
+
+
+def stance_loss(logit: Tensor, stance: Tensor) -> Tensor | None:
+    """Mean BCE over the labelled blocks (module docstring); None when no block is labelled."""
+    target, known = stance_targets(stance, logit.shape[-1])
+    if not bool(known.any()):
+        return None
+    return torch.nn.functional.binary_cross_entropy_with_logits(logit[known], target[known])

@@ -56,7 +56,7 @@ from lio.metrics import MetricOptions, ate_m
 from lio.outputs import atomic_path, atomic_write_text
 from network.data import DataConfig, WindowDataModule
 from network.heads import covariance
-from network.losses import loss_for_epoch, mse_loss, nll_loss
+from network.losses import loss_for_epoch, mse_loss, nll_loss, stance_loss, stance_targets
 from network.registry import build_model, get_config
 
 
@@ -77,6 +77,9 @@ class OptimConfig:
     plateau_patience: NonNegativeInt = 10
     min_lr: NonNegativeFloat = 1e-6  # the paper stops when lr falls below this
     grad_clip_norm: PositiveFloat | None = 1.0
+    stance_loss_weight: NonNegativeFloat = 1.0
+    """Weight of the stance head's cross-entropy (:func:`network.losses.stance_loss`) in the loss, from the
+    first epoch; only for a model with a stance head and windows with labels."""
     seed: NonNegativeInt = 0
     checkpoint_every_n_steps: PositiveInt = 100
     limit_train_batches: PositiveInt | None = None  # for quick experiments; None = whole epoch
@@ -157,6 +160,11 @@ class VelocityModule(L.LightningModule):
         # during the MSE warm-up the covariance outputs get no gradient; a zero-weighted term keeps them
         # in the graph so that DDP does not stop on "parameters not used in producing the loss"
         loss = loss + 0.0 * sum(v.sum() for k, v in out.items() if k != "v_mean")
+        if "stance_logit" in out:
+            s_loss = stance_loss(out["stance_logit"], batch["stance"])
+            if s_loss is not None:
+                self.log("train_stance_bce", s_loss, on_step=False, on_epoch=True, batch_size=batch["imu"].shape[0])
+                loss = loss + self.cfg.optim.stance_loss_weight * s_loss
         self.log("train_loss", loss, prog_bar=True, on_step=True, on_epoch=True, batch_size=batch["imu"].shape[0])
         return loss
 
@@ -166,6 +174,8 @@ class VelocityModule(L.LightningModule):
         # every rank validates the whole val split (see WindowDataModule), so values agree across ranks
         self.log("val_mse", mse_loss(out, batch["v_mean"]), prog_bar=True, batch_size=n, sync_dist=True)
         self.log("val_nll", nll_loss(out, batch["v_mean"]), prog_bar=True, batch_size=n, sync_dist=True)
+        if "stance_logit" in out:
+            self._log_stance(out["stance_logit"], batch["stance"])
         self._val_rows.append(
             {k: batch[k].cpu().numpy() for k in ("seq", "start", "yaw0", "v_mean")}
             | {
@@ -173,6 +183,17 @@ class VelocityModule(L.LightningModule):
                 "cov": covariance(out).detach().cpu().numpy().astype(np.float64),
             }
         )
+
+    def _log_stance(self, logit: torch.Tensor, stance: torch.Tensor) -> None:
+        """``val_stance_bce`` and ``val_stance_acc`` (blocks classified at probability 0.5) on labelled blocks."""
+        target, known = stance_targets(stance, logit.shape[-1])
+        n = int(known.sum())
+        if n == 0:
+            return
+        bce = torch.nn.functional.binary_cross_entropy_with_logits(logit[known], target[known])
+        acc = ((logit[known] > 0) == (target[known] >= 0.5)).float().mean()
+        self.log("val_stance_bce", bce, batch_size=n, sync_dist=True)
+        self.log("val_stance_acc", acc, batch_size=n, sync_dist=True)
 
     def on_validation_epoch_end(self) -> None:
         """``val_nll_cal``: the NLL after the closed-form per-axis variance scale of these windows

@@ -842,8 +842,8 @@ def test_a_false_stance_detection_pulls_less_through_the_robust_zupt_kernel(walk
     seq, _ = walk
     s = _trim(seq, 30.0)
     t = s.imu.t_s
-    real = sm.detect_stance
-    monkeypatch.setattr(sm, "detect_stance", lambda imu, cfg, g: real(imu, cfg, g) | ((t > 20.0) & (t < 21.5)))
+    real = sm.stance_mask
+    monkeypatch.setattr(sm, "stance_mask", lambda imu, cfg, g, *a: real(imu, cfg, g, *a) | ((t > 20.0) & (t < 21.5)))
     gt_v = np.gradient(s.gt.p_w_m, s.gt.t_s, axis=0)
     gt_speed = float(np.linalg.norm(gt_v[(s.gt.t_s > 20.2) & (s.gt.t_s < 21.3)], axis=1).mean())
     assert gt_speed > 0.5
