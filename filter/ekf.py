@@ -95,7 +95,7 @@ from filter.strapdown import (
     preintegrate,
     step_rotvecs,
 )
-from filter.zupt import ZuptConfig, stance_mask, zupt_enabled
+from filter.zupt import ZuptConfig, label_counts, stance_mask, zupt_enabled
 from lio.calibration import mahalanobis_sq
 from lio.config import NonNegativeFloat, PositiveFloat, PositiveInt, Probability, lio_config
 from lio.data.sequence import Sequence
@@ -1139,7 +1139,7 @@ class _Driver:
         self.pair_cols = np.concatenate([np.repeat(cols[:, None], NS, 1), np.repeat(cols[None], NS, 0)], axis=2)
         self.cnt = dict.fromkeys(("updates", *_COUNTER_OF.values(), "gap_intervals", "velocity_resets"), 0)
         self.gap_run_s = 0.0
-        self.zupt = _ZuptUpdates(imu, g, cfg, source, self.x0) if zupt_enabled(seq, cfg.zupt) else None
+        self.zupt = _ZuptUpdates(seq, imu, g, cfg, source, self.x0) if zupt_enabled(seq, cfg.zupt) else None
 
     def run(self) -> EkfResult:
         ekf, log, imu, g = self.ekf, self.log, self.imu, self.grid
@@ -1261,8 +1261,12 @@ class _ZuptUpdates:
     _COLS = np.arange(6)
     RECOVER_AFTER = 5
 
-    def __init__(self, imu: ImuStream, grid: _Grid, cfg: EkfConfig, source: Any, x0: InitialState) -> None:
-        self.stance = stance_mask(imu, cfg.zupt, cfg.imu.gravity_m_s2, source, x0, grid.W)[grid.k_int]
+    def __init__(
+        self, seq: Sequence, imu: ImuStream, grid: _Grid, cfg: EkfConfig, source: Any, x0: InitialState
+    ) -> None:
+        stance = stance_mask(imu, cfg.zupt, cfg.imu.gravity_m_s2, source, x0, grid.W)
+        self.label_counts = label_counts(stance, seq.stance_labels)
+        self.stance = stance[grid.k_int]
         self.R = np.eye(3) * cfg.zupt.meas_sigma_m_s**2
         self.chi2 = cfg.gate_chi2 if cfg.gating else None
         self.gated_run = self.recoveries = 0
@@ -1297,6 +1301,7 @@ class _ZuptUpdates:
             "zupt_accepted": int(np.count_nonzero(out == Outcome.ACCEPTED)),
             "zupt_gated": int(np.count_nonzero(out == Outcome.GATED)),
             "zupt_gate_recoveries": self.recoveries,
+            **self.label_counts,
         }
 
     @staticmethod

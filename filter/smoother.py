@@ -126,7 +126,7 @@ from filter.noise import ImuNoise
 from filter.rest import RestDetection, initial_rest_samples
 from filter.sources import MeasurementSource
 from filter.strapdown import gyro_attitudes, step_rotvecs
-from filter.zupt import ZuptConfig, stance_mask, zupt_enabled
+from filter.zupt import ZuptConfig, label_counts, stance_mask, zupt_enabled
 from lio.calibration import mahalanobis_sq
 from lio.config import NonNegativeFloat, NonNegativeInt, PositiveFloat, PositiveInt, lio_config
 from lio.data.sequence import Sequence
@@ -523,7 +523,9 @@ def _prepare(seq: Sequence, cfg: SmootherConfig, init: str, source: Any = None) 
     stance = np.zeros(kf.shape[0], dtype=bool)
     if zupt_enabled(seq, cfg.zupt):
         W = int(round(cfg.window_s / imu.dt_s))
-        stance = stance_mask(imu, cfg.zupt, cfg.imu.gravity_m_s2, source, st, W)[kf]
+        full = stance_mask(imu, cfg.zupt, cfg.imu.gravity_m_s2, source, st, W)
+        counters.update(label_counts(full, seq.stance_labels))
+        stance = full[kf]
     counters["zupt_factors"] = int(np.count_nonzero(stance))
     return _Prepared(imu, kf, kind, gap_s, st, counters, warnings, stance)
 

@@ -55,6 +55,7 @@ __all__ = [
     "detect_stance",
     "learned_stance_probability",
     "stance_mask",
+    "label_counts",
 ]
 
 StanceFn = Callable[[np.ndarray], np.ndarray]
@@ -178,6 +179,19 @@ def stance_mask(imu: ImuStream, cfg: ZuptConfig, gravity_m_s2: float, source: An
         )
     prob = learned_stance_probability(imu, x0.k0, x0.R_wb, x0.b_g_rad_s, fn, W)
     return detect_stance(imu, cfg, gravity_m_s2, prob)
+
+
+def label_counts(stance: np.ndarray, labels: np.ndarray | None) -> dict[str, int]:
+    """The detector against a recording's zero-velocity labels (``imu/stance``), per IMU sample:
+    ``stance_samples`` detected, ``stance_label_samples`` labelled at rest, ``stance_label_hits`` both
+    (precision = hits / detected, recall = hits / labelled); empty without labels of the same length."""
+    if labels is None or np.shape(labels) != np.shape(stance):
+        return {}
+    return {
+        "stance_samples": int(np.count_nonzero(stance)),
+        "stance_label_samples": int(np.count_nonzero(labels)),
+        "stance_label_hits": int(np.count_nonzero(stance & labels)),
+    }
 
 
 def _drop_short_runs(mask: np.ndarray, min_len: int) -> np.ndarray:

@@ -30,8 +30,9 @@ training schedule can freeze / detach one of them.
 
 :class:`StanceHead` (optional, IONext's ``stance_head``): per time step of a feature map, the logit of
 the sensor being at rest (zero velocity): ``"stance_logit"`` ``(B, T')``, one per block of
-``W / T'`` input samples; ``sigmoid`` gives the stance probability. A BatchNorm over the channels,
-then one ``nn.Linear(C, 1)``, on channel-last rows ``(N, C)`` so every layout of the backbone shares it.
+``W / T'`` input samples; ``sigmoid`` gives the stance probability. A BatchNorm over the channels, then
+a per-step MLP ``Linear(C, H), GELU, Linear(H, 1)`` (``H = 0``: one ``Linear(C, 1)``), on channel-last
+rows ``(N, C)`` so every layout of the backbone shares it.
 """
 
 from __future__ import annotations
@@ -110,12 +111,16 @@ class VelocityHead(nn.Module):
 class StanceHead(nn.Module):
     """Channel-last feature rows ``(N, C)`` -> stance logits ``(N,)`` (see module docstring)."""
 
-    def __init__(self, channels: int) -> None:
+    def __init__(self, channels: int, hidden: int = 32) -> None:
         super().__init__()
-        if channels < 1:
-            raise LioError(f"stance head input size must be positive, got {channels}", field="channels")
+        if channels < 1 or hidden < 0:
+            raise LioError(f"stance head sizes must be positive, got {channels} and {hidden}", field="channels")
         self.norm = nn.BatchNorm1d(channels)
-        self.logit = nn.Linear(channels, 1)
+        self.logit: nn.Module = (
+            nn.Sequential(nn.Linear(channels, hidden), nn.GELU(), nn.Linear(hidden, 1))
+            if hidden
+            else nn.Linear(channels, 1)
+        )
 
     def forward(self, rows: Tensor) -> Tensor:
         return self.logit(self.norm(rows)).squeeze(-1)

@@ -134,6 +134,8 @@ class IONextConfig:
     stance_head: bool = False
     """Also output ``"stance_logit"`` (B, T / stem_kernel): the zero-velocity logit per stem patch, from the
     first stage's feature map (:class:`network.heads.StanceHead`; trained on a recording's ``imu/stance``)."""
+    stance_hidden: NonNegativeInt = 32
+    """Hidden units of the stance head's per-step MLP (0: one linear layer)."""
     log_var_min: float = LOG_VAR_MIN
     log_var_max: float = LOG_VAR_MAX
 
@@ -608,7 +610,7 @@ class IONext(nn.Module):
         )
         self.head_norm = nn.BatchNorm1d(w[-1]) if cfg.head_norm else nn.Identity()
         self.head = VelocityHead(w[-1], cfg.cov, cfg.log_var_min, cfg.log_var_max)
-        self.stance = StanceHead(w[0]) if cfg.stance_head else None
+        self.stance = StanceHead(w[0], cfg.stance_hidden) if cfg.stance_head else None
         self.feature_dim = w[-1]
 
     @torch.jit.unused

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import functools
+import json
 
 import numpy as np
 import pytest
@@ -40,9 +41,10 @@ def _still(imu_n: np.ndarray) -> np.ndarray:
     return (np.linalg.norm(imu_n[:, 0:3], axis=1) < 0.05).astype(float)
 
 
-def test_stance_logits_agree_in_every_layout_and_only_with_the_head():
+@pytest.mark.parametrize("hidden", [0, 32])
+def test_stance_logits_agree_in_every_layout_and_only_with_the_head(hidden):
     torch.manual_seed(0)
-    m = IONext(TINY).eval()
+    m = IONext(TINY.replace(stance_hidden=hidden)).eval()
     x = torch.randn(3, 6, 200)
     with torch.no_grad():
         fast = m(x)["stance_logit"]
@@ -105,12 +107,20 @@ def test_filters_apply_zero_velocity_where_the_learned_detector_says():
     def source(cls):
         return cls(gt.t_s, gt.p_w_m, gt.q_wb_xyzw, 0.1, seed=0)
 
-    r = run_ekf(seq, source(_StanceOracle), EkfConfig(zupt=zupt, loop="open"), init="gt")
+    # labels: the detector's rule, but none before 10 s; the runs count the detector against them
+    labels = mask & (imu.t_s > 10.0)
+    labelled = seq.replace(stance_labels=labels)
+    want = {"stance_samples": int(mask.sum()), "stance_label_samples": int(labels.sum())}
+    want["stance_label_hits"] = want["stance_label_samples"]
+    r = run_ekf(labelled, source(_StanceOracle), EkfConfig(zupt=zupt, loop="open"), init="gt")
     assert r.status == "ok"
     k_int = np.searchsorted(imu.t_s, r.t_s[1:] - 1e-9)
     assert r.counters["zupt_updates"] == int(mask[k_int].sum()) > 0
-    s = run_smoother(seq, source(_StanceOracle), SmootherConfig(zupt=zupt), mode="batch")
+    assert {k: r.counters[k] for k in want} == want and want["stance_label_samples"] < want["stance_samples"]
+    s = run_smoother(labelled, source(_StanceOracle), SmootherConfig(zupt=zupt), mode="batch")
     assert s.ok and s.counters["zupt_factors"] > 0
+    assert {k: s.counters[k] for k in want} == want
+    assert "stance_samples" not in run_ekf(seq, source(_StanceOracle), EkfConfig(zupt=zupt, loop="open")).counters
     with pytest.raises(LioError, match="needs a network with a stance head"):
         run_ekf(seq, source(OracleSource), EkfConfig(zupt=zupt, loop="open"), init="gt")
     with pytest.raises(LioError, match="stance probability per IMU sample"):
@@ -122,18 +132,19 @@ def test_training_learns_stance_from_labels(tmp_path):
     head's training cross-entropy falls by half and the validation accuracy beats the majority class."""
     data = tmp_path / "data"
     simulate_dataset(data, n_sequences=6, duration_s=60.0, seed=3, progress=False)
-    rest = []
+    rest = {}
     for f in sorted(data.glob("*.h5")):
         seq = read_sequence(f)
         v = np.linalg.norm(np.gradient(seq.gt.p_w_m, seq.gt.t_s, axis=0), axis=1)
         lab = np.interp(seq.imu.t_s, seq.gt.t_s, (v < 0.05).astype(float)) > 0.5
-        rest.append(lab.mean())
+        rest[f.stem] = lab.mean()
         write_sequence(seq.replace(stance_labels=lab), f)
-    assert 0.05 < np.mean(rest) < 0.5
+    val_rest = np.mean([rest[n] for n in json.loads((data / "splits.json").read_text())["val"]])
+    assert 0.05 < np.mean(list(rest.values())) < 0.5 and 0.0 < val_rest < 0.5
     doc = {
         "model": {"name": "ionext", "options": {**TINY_OPTIONS, "stance_head": True}},
         "data": {"num_workers": 0, "stride_samples": 20, "val_stride_samples": 20},
-        "optim": {"batch_size": 64, "lr": 3e-3, "max_epochs": 4, "nll_start_epoch": 10},
+        "optim": {"batch_size": 64, "lr": 3e-3, "max_epochs": 6, "nll_start_epoch": 10},
         "trainer": {"accelerator": "cpu", "threads": 1},
     }
     (tmp_path / "t.yaml").write_text(yaml.safe_dump(doc))
@@ -141,5 +152,5 @@ def test_training_learns_stance_from_labels(tmp_path):
     rows = list(csv.DictReader(open(tmp_path / "run" / "logs" / "version_0" / "metrics.csv")))
     bce = [float(r["train_stance_bce"]) for r in rows if r.get("train_stance_bce")]
     acc = [float(r["val_stance_acc"]) for r in rows if r.get("val_stance_acc")]
-    assert len(bce) == 4 and bce[-1] < 0.5 * bce[0], bce
-    assert acc[-1] > max(np.mean(rest), 1 - np.mean(rest)) + 0.02, (acc, rest)
+    assert len(bce) == 6 and bce[-1] < 0.5 * bce[0], bce
+    assert acc[-1] > 1.0 - val_rest + 0.02, (acc, val_rest)  # beats "always moving" on val
