@@ -15,6 +15,7 @@ unknown key is an error naming the key and the file)::
       - {name: ionext, model: ionext}    #   init_from: NAME|CKPT fine-tunes a (pretrained) model
       - {name: resnet_tlio, model: resnet_tlio}
       - {name: ctin, model: ctin, budget_options: {small: {d_model: 32}}}   # options at one budget
+      # space: FILE: this model's lio tune --space, in place of filter.space
     budgets:
       small: {train: configs/small.yaml, max_epochs: 8}
       full: {train: configs/ionext.yaml}
@@ -117,6 +118,7 @@ class BenchModel:
     options: dict[str, Any] = field(default_factory=dict)  # merged over the budget's options
     budget_options: dict[str, dict[str, Any]] = field(default_factory=dict)  # {budget: options}, over options
     init_from: str | None = None  # fine-tune: start from a pretrained model's name or a checkpoint path
+    space: Path | None = None  # this model's lio tune --space, in place of filter.space (e.g. its own detector)
 
 
 @lio_config
@@ -184,6 +186,8 @@ def load_benchmark(name_or_file: str | Path) -> tuple[BenchmarkConfig, Path]:
         for b in m.budget_options:
             if b not in cfg.budgets:
                 fail(f"unknown budget {b!r}; budgets: {', '.join(cfg.budgets)}", f"models[{i}].budget_options.{b}")
+        if m.space is not None and not _repo_path(m.space).is_file():
+            fail(f"no such search space file {str(m.space)!r}", f"models[{i}].space")
     if len(set(names)) != len(names):
         fail("a model name is listed twice", "models")
     if cfg.pretrained is not None and cfg.pretrained not in names:
@@ -439,7 +443,7 @@ def _run_model(
     tuned: dict[str, Any] | None = None
     if cfg.filter.tune_trials is not None:
         t0 = time.perf_counter()
-        config, tuned = _tune_model(cfg, out, budget, name, ckpt, config, progress, log)
+        config, tuned = _tune_model(cfg, out, budget, name, ckpt, config, progress, log, spec.space)
         _stage(timings, f"tune {name}", t0)
     t0 = time.perf_counter()
     ev_dir = out / "evaluate" / budget / name
@@ -481,11 +485,22 @@ def _run_model(
 
 
 def _tune_model(
-    cfg: BenchmarkConfig, out: Path, budget: str, name: str, ckpt: Path, config: Path | None, progress: bool, log: Any
+    cfg: BenchmarkConfig,
+    out: Path,
+    budget: str,
+    name: str,
+    ckpt: Path,
+    config: Path | None,
+    progress: bool,
+    log: Any,
+    model_space: Path | None = None,
 ) -> tuple[Path, dict[str, Any]]:
     """``lio tune`` on val for one model: one study of ``tune_methods``, or (``tune_each``) one per method in
-    order, each from the config the one before tuned. Returns the tuned config and its record."""
+    order, each from the config the one before tuned, over ``model_space`` or else ``filter.space``. Returns
+    the tuned config and its record."""
     from lio.tuning import tune
+
+    space = model_space if model_space is not None else cfg.filter.space
 
     trials = cfg.filter.tune_trials
     assert trials is not None
@@ -503,7 +518,7 @@ def _tune_model(
             split="val",
             trials=trials,
             config=config,
-            space=None if cfg.filter.space is None else _repo_path(cfg.filter.space),
+            space=None if space is None else _repo_path(space),
             select=cfg.filter.select,
             workers=cfg.workers,
             init=cfg.init,

@@ -115,6 +115,9 @@ def test_bad_budget_is_refused(tmp_path):
         load_benchmark(path)
     with pytest.raises(LioError, match="budget 'full' is not defined"):
         run_benchmark(_tiny(tmp_path), tmp_path / "out", budget="full", progress=False, log=lambda m: None)
+    no_space = _tiny(tmp_path, models=[{"name": "ionext", "model": "ionext", "space": "configs/tune/nope.yaml"}])
+    with pytest.raises(LioError, match=r"models\[0\]\.space: no such search space file"):
+        load_benchmark(no_space)
 
 
 def test_cli_bad_budget_and_unknown_name_one_line(capsys):
@@ -208,12 +211,16 @@ def test_tune_each_runs_one_study_per_method_in_order(tmp_path):
     assert "; 2 trials of smoother, val ATE" in str(facts)
 
 
-def test_filter_space_is_the_search_space_of_the_studies(tmp_path):
-    """``filter.space``: lio tune searches the given file's parameters (here the no-rest space's gyro-bias prior)."""
+@pytest.mark.parametrize("where", ["filter", "model"])
+def test_filter_space_is_the_search_space_of_the_studies(tmp_path, where):
+    """``filter.space`` or a model's ``space``: lio tune searches the given file's parameters (here the no-rest
+    space's gyro-bias prior)."""
+    space = "configs/tune/no_rest.yaml"
+    model = {"name": "ionext", "model": "ionext", **({"space": space} if where == "model" else {})}
     path = _tiny(
         tmp_path,
-        models=[{"name": "ionext", "model": "ionext"}],
-        filter={"tune_trials": 1, "tune_methods": ["ekf"], "space": "configs/tune/no_rest.yaml"},
+        models=[model],
+        filter={"tune_trials": 1, "tune_methods": ["ekf"], **({"space": space} if where == "filter" else {})},
         methods=["network", "ekf"],
     )
     run_benchmark(path, tmp_path / "out", progress=False, log=lambda m: None)

@@ -236,3 +236,18 @@ def test_select_one_se_writes_the_selected_trial(data, tmp_path):
     assert "selected:" in (tmp_path / "o" / "tuned.yaml").read_text().splitlines()[0]
     with pytest.raises(LioError, match="--select"):
         _tune(data, tmp_path / "p", trials=1, select="median")
+
+
+@pytest.mark.parametrize("name", ["default", "no_rest", "stance"])
+def test_shipped_search_spaces_build_valid_configs_at_their_bounds(tmp_path, name):
+    from pathlib import Path
+
+    import yaml
+
+    from lio.tuning import check_space, load_space
+
+    f = Path(__file__).resolve().parents[1] / "configs" / "tune" / f"{name}.yaml"
+    methods = list(yaml.safe_load(f.read_text()))
+    space = load_space(f, methods)
+    assert {p.path.split(".")[0] for p in space} <= {"ekf", "smoother", "velocity_rts"}
+    check_space([p for p in space if p.kind != "divisor"], {}, oracle=False, tmp=tmp_path)
