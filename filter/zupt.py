@@ -173,8 +173,8 @@ def stance_mask(imu: ImuStream, cfg: ZuptConfig, gravity_m_s2: float, source: An
     fn = getattr(source, "stance", None)
     if fn is None:
         raise LioError(
-            "zupt detector 'learned' needs a network with a stance head (an IONext checkpoint trained with "
-            "stance_head: true); this measurement source has none",
+            "zupt detector 'learned' needs a network with a stance head (an IONext .ckpt trained with "
+            "stance_head: true; .onnx / .pt2 exports carry the velocity only); this measurement source has none",
             field="zupt.detector",
         )
     prob = learned_stance_probability(imu, x0.k0, x0.R_wb, x0.b_g_rad_s, fn, W)
