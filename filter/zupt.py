@@ -157,12 +157,16 @@ def learned_stance_probability(
     if p.shape != (starts.shape[0], W):
         raise LioError(f"stance probabilities of shape {p.shape}, expected {(starts.shape[0], W)}", field="stance")
     k = np.arange(n - k0)
-    centres = starts + 0.5 * (W - 1)
-    i = np.clip(np.searchsorted(centres, k), 1, starts.shape[0] - 1) if starts.shape[0] > 1 else np.zeros_like(k)
-    if starts.shape[0] > 1:
-        i = np.where(np.abs(k - centres[i - 1]) <= np.abs(centres[i] - k), i - 1, i)
+    i = _nearest_centre(k, starts + 0.5 * (W - 1))
     prob[k0:] = p[i, k - starts[i]]
     return prob
+
+
+def _nearest_centre(k: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """Per sample ``k``, the index of the nearest of the increasing ``centres`` (ties to the earlier)."""
+    c = np.append(centres, np.inf)
+    right = np.clip(np.searchsorted(centres, k), 1, centres.shape[0])
+    return np.where(np.abs(k - c[right - 1]) <= np.abs(c[right] - k), right - 1, right)
 
 
 def stance_mask(imu: ImuStream, cfg: ZuptConfig, gravity_m_s2: float, source: Any, x0: Any, W: int) -> np.ndarray:
