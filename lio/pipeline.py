@@ -595,7 +595,9 @@ def run_methods(
 
 
 def score_runs(seq: Sequence, runs: dict[str, EstimatorResult]) -> dict[str, Any]:
-    """``metrics.json``: ATE / RTE / ALE [m], status and wall time per method, the path length and duration."""
+    """``metrics.json``: ATE / RTE / ALE [m], status and wall time per method, the path length and duration;
+    for a zero-velocity-aided run on a recording with stance labels its detector's per-sample precision and
+    recall against them (``stance_precision``, ``stance_recall``)."""
     from lio.metrics import score_trajectory
 
     if seq.gt is None:
@@ -614,6 +616,11 @@ def score_runs(seq: Sequence, runs: dict[str, EstimatorResult]) -> dict[str, Any
             "status": str(run.status),
             "wall_s": round(run.wall_s, 3),
         }
+        c = run.counters
+        if "stance_label_samples" in c:  # a stance detector against the recording's labels (filter.zupt)
+            hits = c["stance_label_hits"]
+            methods[name]["stance_precision"] = round(hits / max(c["stance_samples"], 1), 4)
+            methods[name]["stance_recall"] = round(hits / max(c["stance_label_samples"], 1), 4)
     out["length_m"] = length
     out["duration_s"] = duration
     out["methods"] = methods

@@ -121,6 +121,14 @@ def test_filters_apply_zero_velocity_where_the_learned_detector_says():
     assert s.ok and s.counters["zupt_factors"] > 0
     assert {k: s.counters[k] for k in want} == want
     assert "stance_samples" not in run_ekf(seq, source(_StanceOracle), EkfConfig(zupt=zupt, loop="open")).counters
+    from lio.pipeline import score_runs
+    from lio.results import EstimatorResult
+    from lio.trajectory import Trajectory
+
+    run = EstimatorResult("ekf", Trajectory(r.t_s, r.p_w_m, r.q_wb_xyzw), "ok", 0.0, r, r.counters)
+    scored = score_runs(labelled, {"ekf": run})["methods"]["ekf"]
+    assert scored["stance_precision"] == round(want["stance_label_hits"] / want["stance_samples"], 4) < 1.0
+    assert scored["stance_recall"] == 1.0
     with pytest.raises(LioError, match="needs a network with a stance head"):
         run_ekf(seq, source(OracleSource), EkfConfig(zupt=zupt, loop="open"), init="gt")
     with pytest.raises(LioError, match="stance probability per IMU sample"):
