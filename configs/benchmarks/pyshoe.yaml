@@ -12,9 +12,7 @@ models:                        # trained at the same budget: same data, recipe, 
   # configs/small.yaml's widths, which a swapped-in model with the same options (widths, depths)
   # takes too; budget_options shrink the others (the page lists every model's size). The full
   # budget trains every model at its published size.
-  # IONext carries a stance head trained on the files' zero-velocity labels (the learned detector); its
-  # studies choose on val between it and SHOE (configs/tune/stance.yaml).
-  - {name: ionext, model: ionext, options: {stance_head: true}, space: configs/tune/stance.yaml}
+  - {name: ionext, model: ionext}
   - {name: resnet_tlio, model: resnet_tlio}
   - {name: ronin_resnet, model: ronin_resnet}
   - {name: ronin_lstm, model: ronin_lstm, budget_options: {small: {hidden_size: 32, num_layers: 2}}}
