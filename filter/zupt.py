@@ -12,7 +12,9 @@ angular rate ``w``, ``g`` the gravity magnitude, ``a_bar`` the window's mean spe
 
 A window is still when ``T < threshold`` (gamma); a sample is in stance when any window holding it is
 still (OpenShoe's rule), and never when it is a gap sample or a window holding it touches a gap. With
-``min_stance_samples`` shorter stance runs are dropped. The statistics scale as ``1 / sigma^2``: a
+``erode_samples`` each stance run loses that many samples at both ends (the transitions, where a
+foot that starts or stops moving is most often taken for still), then with ``min_stance_samples``
+shorter runs are dropped. The statistics scale as ``1 / sigma^2``: a
 threshold belongs to its ``sigma_acc_m_s2`` / ``sigma_gyro_rad_s`` (PyShoe tuned its thresholds with
 ``sigma_a = 0.00098``, ``sigma_w = 8.73e-5``; with this module's defaults ``0.01`` / ``0.1 deg/s`` the
 same stance needs a threshold some 100-400x smaller).
@@ -83,6 +85,8 @@ class ZuptConfig:
     """Noise of the zero-velocity measurement, per axis."""
     min_stance_samples: NonNegativeInt = 0
     """Stance runs shorter than this are dropped (0: keep all)."""
+    erode_samples: NonNegativeInt = 0
+    """Samples taken off both ends of every stance run, before ``min_stance_samples`` (0: none)."""
     stance_probability: Annotated[float, Field(gt=0.0, lt=1.0)] = 0.5
     """``learned``: a sample is in stance when the network's probability is at least this."""
 
@@ -125,8 +129,7 @@ def detect_stance(
     if cfg.detector == "learned":
         if stance_prob is None or np.shape(stance_prob) != (n,):
             raise LioError("the learned detector needs a stance probability per IMU sample", field="zupt.detector")
-        stance = (np.asarray(stance_prob) >= cfg.stance_probability) & ~imu.gap
-        return _drop_short_runs(stance, int(cfg.min_stance_samples)) if cfg.min_stance_samples > 1 else stance
+        return _clean_runs((np.asarray(stance_prob) >= cfg.stance_probability) & ~imu.gap, cfg)
     if n < W:
         return np.zeros(n, dtype=bool)
     T = stance_statistic(imu.gyro_rad_s, imu.acc_m_s2, cfg, gravity_m_s2)
@@ -135,7 +138,17 @@ def detect_stance(
     # sample k is held by the windows starting at k - W + 1 .. k
     padded = np.concatenate([np.zeros(W - 1, dtype=bool), still, np.zeros(W - 1, dtype=bool)])
     stance = np.asarray(np.lib.stride_tricks.sliding_window_view(padded, W).any(axis=1))[:n]
-    stance &= ~imu.gap
+    return _clean_runs(stance & ~imu.gap, cfg)
+
+
+def _clean_runs(stance: np.ndarray, cfg: ZuptConfig) -> np.ndarray:
+    """``erode_samples`` off both ends of each stance run, then runs shorter than ``min_stance_samples`` dropped."""
+    e = int(cfg.erode_samples)
+    if e > 0:
+        inside = np.concatenate([[0], np.cumsum(stance, dtype=np.int64)])
+        lo = np.maximum(np.arange(stance.shape[0]) - e, 0)
+        hi = np.minimum(np.arange(stance.shape[0]) + e + 1, stance.shape[0])
+        stance = (inside[hi] - inside[lo]) == 2 * e + 1  # every sample within e is in stance
     if cfg.min_stance_samples > 1:
         stance = _drop_short_runs(stance, int(cfg.min_stance_samples))
     return stance

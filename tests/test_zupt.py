@@ -65,6 +65,12 @@ def test_stance_covers_every_still_window_and_never_a_gap():
     np.testing.assert_array_equal(stance, want)
     short = detect_stance(imu, ZuptConfig(threshold=1.0, min_stance_samples=15))
     np.testing.assert_array_equal(short, want & (np.arange(n) < 40))
+    # erosion takes 3 samples off both ends of each run (23-36, 53-56), before the run-length rule
+    k = np.arange(n)
+    eroded = ((k >= 23) & (k < 37)) | ((k >= 53) & (k < 57))
+    np.testing.assert_array_equal(detect_stance(imu, ZuptConfig(threshold=1.0, erode_samples=3)), eroded)
+    both = detect_stance(imu, ZuptConfig(threshold=1.0, erode_samples=3, min_stance_samples=10))
+    np.testing.assert_array_equal(both, eroded & (k < 40))
 
 
 def test_detector_on_simulated_stops():
