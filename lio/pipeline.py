@@ -237,9 +237,12 @@ def _load_onnx_net(path: Path, *, batch_size: int, threads: int | None) -> Loade
 
     from network.export import load_checkpoint_model, metadata, onnx_bytes, onnx_form, onnx_session
 
+    stance = None
     if path.suffix == ".ckpt":
         model, cfg = load_checkpoint_model(path)
         meta = metadata(cfg, model)
+        if getattr(model, "stance", None) is not None:  # the stance head runs on torch (exports carry the velocity)
+            stance = _stance_probability(model, batch_size)
         source: Path | bytes = onnx_bytes(onnx_form(model), meta)
     elif path.suffix == ".onnx":
         source = path
@@ -258,7 +261,7 @@ def _load_onnx_net(path: Path, *, batch_size: int, threads: int | None) -> Loade
             covs.append(c)
         return _joined(vs, covs)
 
-    return LoadedNet(predict, meta, path)
+    return LoadedNet(predict, meta, path, stance=stance)
 
 
 def check_imu_rate(net: LoadedNet, imu_rate_hz: float, where: str | Path) -> None:

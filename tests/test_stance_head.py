@@ -91,6 +91,14 @@ def test_learned_probability_is_stitched_per_sample_from_dead_reckoned_windows()
         assert abs(float(np.mean(windows[:, 5])) - float(np.mean(f_gt))) < 0.05
 
 
+def _windows(data):
+    """A few network-frame windows of the first sequence of ``data``."""
+    from lio.data.windows import WindowDataset
+
+    ds = WindowDataset(sorted(data.glob("*.h5"))[:1], cache_dir=data / "cache")
+    return ds.__getitems__(np.arange(0, len(ds), max(1, len(ds) // 8)))["imu"]
+
+
 class _StanceOracle(OracleSource):
     stance = staticmethod(_still)
 
@@ -162,3 +170,12 @@ def test_training_learns_stance_from_labels(tmp_path):
     acc = [float(r["val_stance_acc"]) for r in rows if r.get("val_stance_acc")]
     assert len(bce) == 6 and bce[-1] < 0.5 * bce[0], bce
     assert acc[-1] > 1.0 - val_rest + 0.02, (acc, val_rest)  # beats "always moving" on val
+    # the checkpoint's stance head on either runtime (the velocity on ONNX Runtime, the stance head on torch)
+    from lio.pipeline import load_velocity_net
+
+    ckpt = tmp_path / "run" / "checkpoints" / "best.ckpt"
+    windows = np.asarray(_windows(data), dtype=np.float32)
+    p_torch = load_velocity_net(ckpt).stance(windows)
+    p_onnx = load_velocity_net(ckpt, runtime="onnx").stance(windows)
+    assert p_torch.shape == (windows.shape[0], 200) and np.all((p_torch >= 0) & (p_torch <= 1))
+    np.testing.assert_allclose(p_onnx, p_torch, atol=1e-5)
