@@ -126,7 +126,7 @@ def load_ablation_config(path: str | Path) -> AblationConfig:
         """A path against the file's folder, or a pretrained model's name (lio models --pretrained)."""
         from lio.pipeline import is_model_name, resolve_checkpoint
 
-        if not is_model_name(p) or res(p).exists():
+        if not is_model_name(p) or res(p).is_file():
             return res(p)
         try:
             return resolve_checkpoint(p)

@@ -87,9 +87,10 @@ def pretrained_names(models_dir: Path = MODELS_DIR) -> list[str]:
 
 
 def is_model_name(checkpoint: str | Path) -> bool:
-    """Whether ``checkpoint`` reads as a pretrained model's name: no folder part, no suffix, no such file."""
+    """Whether ``checkpoint`` reads as a pretrained model's name: no folder part, no suffix, no such file (a
+    folder of that name, e.g. the data converted into ``./pyshoe``, is no checkpoint and does not hide it)."""
     text = str(checkpoint)
-    return "/" not in text and "\\" not in text and not Path(text).suffix and not Path(text).exists()
+    return "/" not in text and "\\" not in text and not Path(text).suffix and not Path(text).is_file()
 
 
 def resolve_checkpoint(checkpoint: str | Path) -> Path:

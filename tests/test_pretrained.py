@@ -53,13 +53,17 @@ def test_pretrained_model_is_small_loadable_and_documented(name):
         assert word in card, word
 
 
-def test_name_resolves_to_checkpoint_and_its_filter_config(tmp_path):
+def test_name_resolves_to_checkpoint_and_its_filter_config(tmp_path, monkeypatch):
     name = NAMES[0]
     assert resolve_model(name, None) == (REPO / "models" / name / "model.ckpt", REPO / "models" / name / "filter.yaml")
     mine = tmp_path / "mine.yaml"
     assert resolve_model(name, mine)[1] == mine  # an explicit --config wins
     ckpt = save_tiny_checkpoint(tmp_path / "tiny.ckpt")
     assert resolve_model(ckpt, None) == (ckpt, None)  # a path: no default config
+    # a folder named like the model (the data converted into ./<name>) does not hide it
+    (tmp_path / name).mkdir()
+    monkeypatch.chdir(tmp_path)
+    assert resolve_model(name, None)[0] == REPO / "models" / name / "model.ckpt"
 
 
 def test_unknown_name_lists_the_pretrained_models(tmp_path):
