@@ -262,19 +262,19 @@ class Quantize(str, Enum):
     int8 = "int8"
 
 
-def _calibration_windows(checkpoint: Path, data: Path, split: str, n: int) -> Any:
-    """Up to ``n`` windows of ``split`` of the data folder ``data``, evenly spread over it, cut as the
-    network's inputs (its window length and orientation source) by the one window builder."""
+def _calibration_windows(checkpoint: Path, meta: dict[str, Any], data: Path, split: str, n: int) -> Any:
+    """Up to ``n`` windows of ``split`` of the data folder ``data``, evenly spread over it, cut as the inputs
+    of the network with export metadata ``meta`` (window length, orientation source) by the one window builder."""
     import tempfile
 
     import numpy as np
 
     from lio.data.windows import WindowConfig, WindowDataset
-    from lio.pipeline import check_imu_rate, load_velocity_net
+    from lio.pipeline import LoadedNet, check_imu_rate
 
-    net = load_velocity_net(checkpoint)
+    net = LoadedNet(lambda imu: (imu, imu), meta, checkpoint)  # metadata only: the rate check reads it
     config = WindowConfig(
-        window_s=net.window_samples / net.imu_rate_hz, orientation_source=net.meta.get("orientation_source", "gt")
+        window_s=net.window_samples / net.imu_rate_hz, orientation_source=meta.get("orientation_source", "gt")
     )
     with tempfile.TemporaryDirectory() as tmp:
         ds = WindowDataset.from_split(data, split, config, cache_dir=tmp, require_targets=False)
@@ -334,9 +334,15 @@ def export(
         raise LioError("--quantize int8 writes an ONNX model: the output must end in .onnx", path=out)
     if calibration_data is None:
         raise LioError("--quantize int8 needs --calibration-data DATA_DIR (windows to calibrate on)")
-    windows = _calibration_windows(checkpoint, calibration_data, split, calibration_windows)
+    cut: list[int] = []
+
+    def windows(meta: dict[str, Any]) -> Any:
+        w = _calibration_windows(checkpoint, meta, calibration_data, split, calibration_windows)
+        cut.append(len(w))
+        return w
+
     path = export_onnx(checkpoint, out, calibration=windows)
-    typer.echo(f"wrote {path} (int8, calibrated on {len(windows)} windows of {calibration_data} split {split})")
+    typer.echo(f"wrote {path} (int8, calibrated on {cut[0]} windows of {calibration_data} split {split})")
 
 
 @app.command()

@@ -245,17 +245,25 @@ def load_exported(path: str | Path) -> tuple[Callable[[Tensor], tuple[Tensor, Te
     return program.module(), meta
 
 
-def export_onnx(ckpt: str | Path, out: str | Path, *, calibration: np.ndarray | None = None) -> Path:
+def export_onnx(
+    ckpt: str | Path,
+    out: str | Path,
+    *,
+    calibration: np.ndarray | Callable[[dict[str, Any]], np.ndarray] | None = None,
+) -> Path:
     """Export to ONNX by tracing :func:`onnx_form` (IONext's 2-D form); with ``calibration`` windows
-    (N, 6, W) float32, the int8 graph of :func:`quantize_onnx` calibrated on them.
+    (N, 6, W) float32, or a function of the model's :func:`metadata` that cuts them (the checkpoint is then
+    read once), the int8 graph of :func:`quantize_onnx` calibrated on them.
 
     Needs the ``onnx`` package; the batch axis is dynamic and the metadata is stored as the
     model's ``lio.json`` metadata property.
     """
     model, cfg = load_checkpoint_model(ckpt)
-    data = onnx_bytes(onnx_form(model), metadata(cfg, model))
-    if calibration is not None:
-        data = quantize_onnx(data, calibration)
+    meta = metadata(cfg, model)
+    windows = calibration(meta) if callable(calibration) else calibration
+    data = onnx_bytes(onnx_form(model), meta)
+    if windows is not None:
+        data = quantize_onnx(data, windows)
     return _atomic(Path(out), lambda tmp: Path(tmp).write_bytes(data))
 
 
