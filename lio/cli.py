@@ -270,15 +270,15 @@ def _calibration_windows(checkpoint: Path, meta: dict[str, Any], data: Path, spl
     import numpy as np
 
     from lio.data.windows import WindowConfig, WindowDataset
-    from lio.pipeline import LoadedNet, check_imu_rate
+    from lio.pipeline import check_trained_rate
 
-    net = LoadedNet(lambda imu: (imu, imu), meta, checkpoint)  # metadata only: the rate check reads it
+    rate_hz = float(meta["imu_rate_hz"])
     config = WindowConfig(
-        window_s=net.window_samples / net.imu_rate_hz, orientation_source=meta.get("orientation_source", "gt")
+        window_s=int(meta["window_samples"]) / rate_hz, orientation_source=meta.get("orientation_source", "gt")
     )
     with tempfile.TemporaryDirectory() as tmp:
         ds = WindowDataset.from_split(data, split, config, cache_dir=tmp, require_targets=False)
-        check_imu_rate(net, ds.imu_rate_hz, data)
+        check_trained_rate(rate_hz, checkpoint, ds.imu_rate_hz, data)
         pick = np.unique(np.linspace(0, len(ds) - 1, min(n, len(ds))).round().astype(np.int64))
         return ds.__getitems__(pick)["imu"]
 

@@ -172,8 +172,7 @@ def load_velocity_net(
     if path.suffix == ".ckpt":
         model, cfg = load_checkpoint_model(path)
         net, meta = VelocityNet(model).eval(), metadata(cfg, model)
-        if getattr(model, "stance", None) is not None:
-            stance = _stance_probability(model, batch_size)
+        stance = _stance_probability(model, batch_size)
     else:
         net, meta = load_exported(path)
 
@@ -199,10 +198,14 @@ def load_velocity_net(
     return LoadedNet(predict, meta, path, stance=stance)
 
 
-def _stance_probability(model: Any, batch_size: int) -> Callable[[np.ndarray], np.ndarray]:
+def _stance_probability(model: Any, batch_size: int) -> Callable[[np.ndarray], np.ndarray] | None:
     """Windows (B, 6, W) -> the stance head's probability per sample (B, W): ``sigmoid`` of each logit,
-    repeated over its block of ``W // T'`` samples (a remainder takes the last block's)."""
+    repeated over its block of ``W // T'`` samples (a remainder takes the last block's); None for a model
+    without a stance head."""
     import torch
+
+    if getattr(model, "stance", None) is None:
+        return None
 
     def stance(imu: np.ndarray) -> np.ndarray:
         x = _network_input(imu)
@@ -242,8 +245,7 @@ def _load_onnx_net(path: Path, *, batch_size: int, threads: int | None) -> Loade
     if path.suffix == ".ckpt":
         model, cfg = load_checkpoint_model(path)
         meta = metadata(cfg, model)
-        if getattr(model, "stance", None) is not None:  # the stance head runs on torch (exports carry the velocity)
-            stance = _stance_probability(model, batch_size)
+        stance = _stance_probability(model, batch_size)  # on torch: exports carry the velocity only
         source: Path | bytes = onnx_bytes(onnx_form(model), meta)
     elif path.suffix == ".onnx":
         source = path
@@ -267,9 +269,14 @@ def _load_onnx_net(path: Path, *, batch_size: int, threads: int | None) -> Loade
 
 def check_imu_rate(net: LoadedNet, imu_rate_hz: float, where: str | Path) -> None:
     """:class:`LioError` unless the network was trained at ``imu_rate_hz`` (of the sequence ``where``)."""
-    if abs(imu_rate_hz - net.imu_rate_hz) > 1e-6:
+    check_trained_rate(net.imu_rate_hz, net.path, imu_rate_hz, where)
+
+
+def check_trained_rate(trained_hz: float, net_path: str | Path, imu_rate_hz: float, where: str | Path) -> None:
+    """:func:`check_imu_rate` from the rate a network (file ``net_path``) was trained at."""
+    if abs(imu_rate_hz - trained_hz) > 1e-6:
         raise LioError(
-            f"IMU rate {imu_rate_hz:g} Hz differs from the {net.imu_rate_hz:g} Hz network {net.path} "
+            f"IMU rate {imu_rate_hz:g} Hz differs from the {trained_hz:g} Hz network {net_path} "
             "was trained on (convert with --rate)",
             path=where,
             field="imu_rate_hz",

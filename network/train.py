@@ -186,11 +186,11 @@ class VelocityModule(L.LightningModule):
 
     def _log_stance(self, logit: torch.Tensor, stance: torch.Tensor) -> None:
         """``val_stance_bce`` and ``val_stance_acc`` (blocks classified at probability 0.5) on labelled blocks."""
+        bce = stance_loss(logit, stance)
+        if bce is None:
+            return
         target, known = stance_targets(stance, logit.shape[-1])
         n = int(known.sum())
-        if n == 0:
-            return
-        bce = torch.nn.functional.binary_cross_entropy_with_logits(logit[known], target[known])
         acc = ((logit[known] > 0) == (target[known] >= 0.5)).float().mean()
         self.log("val_stance_bce", bce, batch_size=n, sync_dist=True)
         self.log("val_stance_acc", acc, batch_size=n, sync_dist=True)
