@@ -18,7 +18,8 @@ Rotation error global / left, ``R = Exp(dtheta) R_hat`` (TLIO's); velocity and p
 
     xi_v = dv + [v_hat]x dtheta,   xi_p = dp + [p_hat]x dtheta   (clones: xi_pc = dp_c + [p_c]x dtheta_c)
 
-i.e. ``[dtheta, xi_v, xi_p, db_g, db_a]`` (15) + ``(dtheta_c, xi_pc)`` per clone. Global yaw and
+i.e. ``[dtheta, xi_v, xi_p, db_g, db_a]`` (15; 21 with the optional scale-factor corrections
+``dk_g, dk_a``, docs/architecture.md, section Scale-factor states) + ``(dtheta_c, xi_pc)`` per clone. Global yaw and
 translation are unobservable from velocity measurements; in additive coordinates their direction
 depends on the estimate, so every update lets the linearised filter "learn" yaw it cannot know (on the
 simulator with a matched IMU model and the oracle, 20 runs x 60 s: NEES position 7.7 for 3 expected,
@@ -202,6 +203,16 @@ class EkfConfig:
     """Period of the full positive-semi-definiteness check (a Cholesky of the whole covariance)."""
     log_full_cov: bool = False
     """Also keep the 15x15 evolving covariance at every clone (diagnostics; 1.8 kB per row)."""
+    # --- optional calibration states
+    scale_states: bool = False
+    """Also estimate per-axis gyro and accelerometer scale-factor corrections ``k_g, k_a`` (21 evolving
+    states): the IMU is read as ``w = (1 + k_g) (gyro - b_g)``, ``a = (1 + k_a) (acc - b_a)``; the
+    corrections are constants with the prior ``N(0, sigma^2)`` below (docs/architecture.md, section
+    Scale-factor states)."""
+    sigma_gyro_scale: PositiveFloat = 0.01
+    sigma_acc_scale: PositiveFloat = 0.01
+    relin_scale: PositiveFloat = 1e-3
+    """Re-preintegrate when a scale correction moved this far from the linearisation point."""
     zupt: ZuptConfig = field(default_factory=ZuptConfig)
     """Zero-velocity updates at stance clones (:mod:`filter.zupt`; chi-square gated like the velocity
     updates, with their own gate)."""
@@ -217,6 +228,13 @@ class EkfConfig:
     def noise(self) -> ImuNoise:
         """The configured densities without a sequence; a run uses ``prepare_imu(...).noise``."""
         return self.imu.densities
+
+    @property
+    def scale_sigma(self) -> np.ndarray | None:
+        """Prior sigmas of ``(k_g, k_a)`` (6,), or ``None`` without scale-factor states."""
+        if not self.scale_states:
+            return None
+        return np.repeat([self.sigma_gyro_scale, self.sigma_acc_scale], 3).astype(float)
 
 
 @dataclass
@@ -277,6 +295,10 @@ class EkfResult:
     config: EkfConfig
     wall_s: float
     zupt: ZuptLog | None = None  # with zero-velocity updates on
+    scale_g: np.ndarray | None = None  # (K, 3) gyro scale correction k_g, with config.scale_states
+    scale_a: np.ndarray | None = None  # (K, 3) accelerometer scale correction k_a
+    sigma_scale_g: np.ndarray | None = None  # (K, 3)
+    sigma_scale_a: np.ndarray | None = None  # (K, 3)
 
     @property
     def ok(self) -> bool:
@@ -456,6 +478,7 @@ def build_closed_loop_windows(
     b_g: np.ndarray,
     b_a: np.ndarray,
     subtract_bias: bool = True,
+    scale: np.ndarray | None = None,
 ) -> np.ndarray:
     """:func:`build_closed_loop_window` for B windows at once, (B, 6, W) float32.
 
@@ -464,15 +487,18 @@ def build_closed_loop_windows(
     rotations are integrated once over the union span: ``C_k`` from the span start, and the
     rotation of sample ``k`` from window start ``a`` is ``C_a^T C_k``, so
     ``x_k <- Rz(psi_i)^T R_i C_a^T (C_k (x_k - b))`` (same numbers as the single-window integrator).
+    With scale-factor states ``scale = (k_g, k_a)`` the rotations integrate ``(1 + k_g) (gyro - b_g)``
+    and, with ``subtract_bias``, the samples are ``(1 + k) (x_k - b)``.
     """
     k_starts = np.asarray(k_starts, dtype=np.int64)
     a0, a1 = int(k_starts.min()), int(k_starts.max()) + W
     g, x_a = gyro[a0:a1], acc[a0:a1]
-    phi, _ = step_rotvecs(omega_int[a0 : a1 - 1], g, dt, b_g, jacobian=False)
+    s_g, s_a = (np.ones(3), np.ones(3)) if scale is None else (1.0 + scale[0:3], 1.0 + scale[3:6])
+    phi, _ = step_rotvecs(omega_int[a0 : a1 - 1] * s_g, g * s_g, dt, b_g * s_g, jacobian=False)
     C = cumulative_rotations(so3_exp(phi))  # (L, 3, 3)
     X = np.stack([g, x_a], axis=2)  # (L, 3, 2)
     if subtract_bias:
-        X = X - np.stack([b_g, b_a], axis=1)
+        X = (X - np.stack([b_g, b_a], axis=1)) * np.stack([s_g, s_a], axis=1)
     Y = C @ X  # (L, 3, 2)
     off = k_starts - a0
     R_i = np.asarray(R_i, dtype=float).reshape(-1, 3, 3)
@@ -500,44 +526,62 @@ class UpdateOutcome:
 
 
 class ErrorStateEkf:
-    """Error-state EKF over ``R_wb, v_w, p_w, b_g, b_a`` and ``n_slots`` pose clones.
+    """Error-state EKF over ``R_wb, v_w, p_w``, the calibration states ``c = (b_g, b_a[, k_g, k_a])`` and
+    ``n_slots`` pose clones.
 
-    ``P`` is ``(15 + 6 n_slots)`` square in the invariant coordinates of the module docstring; slot ``c``
-    holds ``(dtheta_c, xi_pc)`` at columns ``15 + 6 c .. 15 + 6 c + 5``.
+    ``ne`` = 15 evolving error states, 21 with the scale-factor corrections (``scale_sigma``: their prior
+    sigmas, (6,)). ``P`` is ``(ne + 6 n_slots)`` square in the invariant coordinates of the module
+    docstring; slot ``c`` holds ``(dtheta_c, xi_pc)`` at columns ``ne + 6 c .. ne + 6 c + 5``.
     """
 
-    def __init__(self, x0: InitialState, n_slots: int, interval_s: float, g_w: np.ndarray) -> None:
+    def __init__(
+        self, x0: InitialState, n_slots: int, interval_s: float, g_w: np.ndarray, scale_sigma: np.ndarray | None = None
+    ) -> None:
         self.R = np.array(x0.R_wb, float)
         self.v = np.array(x0.v_w_m_s, float)
         self.p = np.array(x0.p_w_m, float)
-        self.b_g = np.array(x0.b_g_rad_s, float)
-        self.b_a = np.array(x0.b_a_m_s2, float)
-        self.n = 15 + 6 * n_slots
+        self.ne = 15 if scale_sigma is None else 21
+        self.c = np.zeros(self.ne - 9)
+        self.c[0:3], self.c[3:6] = x0.b_g_rad_s, x0.b_a_m_s2
+        self.n = self.ne + 6 * n_slots
         self.P = np.zeros((self.n, self.n))
         T0 = additive_to_invariant(self.v, self.p)
         self.P[:15, :15] = T0 @ np.asarray(x0.P, float) @ T0.T  # the prior is given in additive errors
+        if scale_sigma is not None:
+            self.P[15:21, 15:21] = np.diag(np.asarray(scale_sigma, float) ** 2)
         self.clone_R = np.zeros((n_slots, 3, 3))
         self.clone_p = np.zeros((n_slots, 3))
-        self.slot_cols = 15 + 6 * np.arange(n_slots)[:, None] + np.arange(6)
+        self.slot_cols = self.ne + 6 * np.arange(n_slots)[:, None] + np.arange(6)
         self.interval_s = float(interval_s)
-        self._step = InvariantStep(interval_s, g_w)
-        self._work = np.empty((2, self.n, 9))
-        self._theta = np.empty((n_slots + 1, 3))
+        self._step = InvariantStep(interval_s, g_w, self.ne)
+
+    @property
+    def b_g(self) -> np.ndarray:
+        return self.c[0:3]
+
+    @property
+    def b_a(self) -> np.ndarray:
+        return self.c[3:6]
+
+    @property
+    def scale(self) -> np.ndarray | None:
+        """``(k_g, k_a)`` (6,), or ``None`` without scale-factor states."""
+        return self.c[6:12] if self.ne == 21 else None
 
     def propagate(self, pre: Preintegrated, m: int) -> None:
-        """Interval ``m`` of ``pre`` (bias-corrected to first order, :class:`filter.strapdown.InvariantStep`)::
+        """Interval ``m`` of ``pre`` (calibration-corrected to first order, :class:`filter.strapdown.InvariantStep`)::
 
-        R_j = R dR Exp(J_R db_g),  v_j = v + g T + R (dv + J_v db),  p_j = p + v T + g T^2/2 + R (dp + J_p db)
+        R_j = R dR Exp(J_R dc),  v_j = v + g T + R (dv + J_v dc),  p_j = p + v T + g T^2/2 + R (dp + J_p dc)
         P_ee <- F P_ee F^T + Q,    P_ec <- F P_ec   (clone block unchanged)
         """
-        self.R, self.v, self.p, F, Q = self._step.step(pre, m, self.R, self.v, self.p, self.b_g, self.b_a)
+        self.R, self.v, self.p, F, Q = self._step.step_c(pre, m, self.R, self.v, self.p, self.c)
         _propagate_cov(self.P, F, Q)
 
     def propagate_blind(self, F_add: np.ndarray, Q_add: np.ndarray) -> None:
         """One interval without IMU (a gap): ``p <- p + v T`` (R, v held), additive ``F_add``, ``Q_add``
         mapped to the invariant coordinates at the new state (``F`` has no attitude coupling)."""
         self.p = self.p + self.v * self.interval_s
-        Tj = additive_to_invariant(self.v, self.p)
+        Tj = additive_to_invariant(self.v, self.p, self.ne)
         self._propagate_cov(F_add, Tj @ Q_add @ Tj.T)
 
     def _propagate_cov(self, F: np.ndarray, Q: np.ndarray) -> None:
@@ -546,7 +590,7 @@ class ErrorStateEkf:
     def clone(self, slot: int) -> None:
         """Stochastic cloning of the pose into ``slot``: ``x_c = (R, p)``, ``P_c* = P_x*`` for the
         ``(dtheta, xi_p)`` rows (overwriting the slot marginalises its previous clone)."""
-        _clone_cov(self.P, 15 + 6 * slot)
+        _clone_cov(self.P, self.ne + 6 * slot)
         self.clone_R[slot] = self.R
         self.clone_p[slot] = self.p
 
@@ -594,17 +638,17 @@ class ErrorStateEkf:
     def inject(self, dx: np.ndarray) -> None:
         """``X <- Exp(xi) X_hat`` on SE_2(3) to first order (reset Jacobian = I)::
 
-        R <- Exp(dtheta) R,  v <- Exp(dtheta) v + xi_v,  p <- Exp(dtheta) p + xi_p,  b += db
+        R <- Exp(dtheta) R,  v <- Exp(dtheta) v + xi_v,  p <- Exp(dtheta) p + xi_p,  c += dc
         clones: R_c <- Exp(dtheta_c) R_c,  p_c <- Exp(dtheta_c) p_c + xi_pc
         """
-        self.R, self.v, self.p, self.b_g, self.b_a = _inject(
-            np.asarray(dx, dtype=float), self.R, self.v, self.p, self.b_g, self.b_a, self.clone_R, self.clone_p
+        self.R, self.v, self.p, self.c = _inject(
+            np.asarray(dx, dtype=float), self.R, self.v, self.p, self.c, self.clone_R, self.clone_p
         )
 
     def additive_covariance(self) -> np.ndarray:
-        """The evolving state's 15x15 covariance in additive errors ``[dtheta, dv, dp, db_g, db_a]``."""
-        Tinv = additive_to_invariant(-self.v, -self.p)
-        return Tinv @ self.P[:15, :15] @ Tinv.T
+        """The evolving state's ``ne x ne`` covariance in additive errors ``[dtheta, dv, dp, c]``."""
+        Tinv = additive_to_invariant(-self.v, -self.p, self.ne)
+        return Tinv @ self.P[: self.ne, : self.ne] @ Tinv.T
 
 
 # Kernels of the filter's methods (numba; the equations are in the methods' docstrings)
@@ -614,11 +658,12 @@ _ACCEPTED, _GATED, _BAD_COV = int(Outcome.ACCEPTED), int(Outcome.GATED), int(Out
 
 @njit(cache=True)
 def _propagate_cov(P, F, Q):
-    """``P_ee <- F P_ee F^T + Q``, ``P_ec <- F P_ec``, ``P_ce = P_ec^T`` (``e``: the 15 evolving states)."""
-    P_ec = F @ np.ascontiguousarray(P[:15, 15:])
-    P[:15, :15] = F @ np.ascontiguousarray(P[:15, :15]) @ F.T + Q
-    P[:15, 15:] = P_ec
-    P[15:, :15] = P_ec.T
+    """``P_ee <- F P_ee F^T + Q``, ``P_ec <- F P_ec``, ``P_ce = P_ec^T`` (``e``: the evolving states)."""
+    e = F.shape[0]
+    P_ec = F @ np.ascontiguousarray(P[:e, e:])
+    P[:e, :e] = F @ np.ascontiguousarray(P[:e, :e]) @ F.T + Q
+    P[:e, e:] = P_ec
+    P[e:, :e] = P_ec.T
 
 
 @njit(cache=True)
@@ -690,22 +735,23 @@ def _joseph_update(P, K, U, S):
 
 
 @njit(cache=True)
-def _inject(dx, R, v, p, b_g, b_a, clone_R, clone_p):
-    """Kernel of :meth:`ErrorStateEkf.inject`: new ``(R, v, p, b_g, b_a)``; the clones in place."""
+def _inject(dx, R, v, p, cal, clone_R, clone_p):
+    """Kernel of :meth:`ErrorStateEkf.inject`: new ``(R, v, p, c)``; the clones in place."""
     n_slots = clone_R.shape[0]
+    ne = 9 + cal.shape[0]
     theta = np.empty((n_slots + 1, 3))
     theta[0] = dx[0:3]
     for c in range(n_slots):
-        theta[c + 1] = dx[15 + 6 * c : 18 + 6 * c]
+        theta[c + 1] = dx[ne + 6 * c : ne + 3 + 6 * c]
     E = _small_exps(theta)
     for c in range(n_slots):
-        b = 18 + 6 * c
+        b = ne + 3 + 6 * c
         Rc, pc = clone_R[c].copy(), clone_p[c].copy()
         for i in range(3):
             for j in range(3):
                 clone_R[c, i, j] = E[c + 1, i, 0] * Rc[0, j] + E[c + 1, i, 1] * Rc[1, j] + E[c + 1, i, 2] * Rc[2, j]
             clone_p[c, i] = E[c + 1, i, 0] * pc[0] + E[c + 1, i, 1] * pc[1] + E[c + 1, i, 2] * pc[2] + dx[b + i]
-    return _mm3(E[0], R), _mv3(E[0], v) + dx[3:6], _mv3(E[0], p) + dx[6:9], b_g + dx[9:12], b_a + dx[12:15]
+    return _mm3(E[0], R), _mv3(E[0], v) + dx[3:6], _mv3(E[0], p) + dx[6:9], cal + dx[9:ne]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -801,7 +847,7 @@ class _Propagator:
     def __init__(self, imu: ImuStream, k0: int, steps: int, n_int: int, cfg: EkfConfig) -> None:
         self.imu, self.k0, self.steps, self.n_int = imu, k0, steps, n_int
         self.chunk, self.noise = cfg.chunk_intervals, imu.noise
-        self.relin_g, self.relin_a = cfg.relin_bg_rad_s, cfg.relin_ba_m_s2
+        self.relin_g, self.relin_a, self.relin_k = cfg.relin_bg_rad_s, cfg.relin_ba_m_s2, cfg.relin_scale
         self.relin_every = max(1, int(round(cfg.update_rate_hz / 4)))
         self.pre: Preintegrated | None = None
         self.c0 = self.c1 = 0
@@ -826,6 +872,7 @@ class _Propagator:
                 ekf.b_a,
                 self.noise,
                 None if imu.gyro_var_extra_rad2 is None else imu.gyro_var_extra_rad2[ka:kb],
+                ekf.scale,
             )
             u_, _, vt_ = np.linalg.svd(ekf.R)  # keep R orthonormal against round-off
             ekf.R = u_ @ vt_
@@ -837,17 +884,20 @@ class _Propagator:
     def _drifted(self, ekf: ErrorStateEkf) -> bool:
         pre = self.pre
         assert pre is not None
+        k = ekf.scale
         return bool(
-            np.abs(ekf.b_g - pre.b_g_lin).max() > self.relin_g or np.abs(ekf.b_a - pre.b_a_lin).max() > self.relin_a
+            np.abs(ekf.b_g - pre.b_g_lin).max() > self.relin_g
+            or np.abs(ekf.b_a - pre.b_a_lin).max() > self.relin_a
+            or (k is not None and pre.scale_lin is not None and np.abs(k - pre.scale_lin).max() > self.relin_k)
         )
 
 
-def _gap_model(cfg: EkfConfig, T: float, noise: ImuNoise) -> tuple[np.ndarray, np.ndarray]:
-    """Additive ``F``, ``Q`` of one interval without IMU: constant velocity and attitude, white attitude
-    and acceleration noise of the ``gap_*`` densities, the biases' random walk."""
-    F = np.eye(15)
+def _gap_model(cfg: EkfConfig, T: float, noise: ImuNoise, ne: int) -> tuple[np.ndarray, np.ndarray]:
+    """Additive ``F``, ``Q`` (ne x ne) of one interval without IMU: constant velocity and attitude, white
+    attitude and acceleration noise of the ``gap_*`` densities, the biases' random walk (scale held)."""
+    F = np.eye(ne)
     F[6:9, 3:6] = T * np.eye(3)
-    Q = np.zeros((15, 15))
+    Q = np.zeros((ne, ne))
     qg2, qa2 = cfg.gap_gyro_noise_rad_s_sqrthz**2, cfg.gap_acc_noise_m_s2_sqrthz**2
     for d in range(3):
         Q[d, d] = qg2 * T
@@ -945,6 +995,7 @@ class _ClosedLoopMeasurements:
                 ekf.b_g,
                 ekf.b_a,
                 self.subtract_bias,
+                ekf.scale,
             )
             wins[imu.gap_samples(ka, ka + g.W) > 0] = 0.0  # windows touching a gap are never used
         self.z, self.cov = _check_source_output(*self.source(imu.t_s[ka], imu.t_s[ka + g.W], wins), jj.shape[0])
@@ -955,11 +1006,11 @@ class _ClosedLoopMeasurements:
 class _Log:
     """Per-clone states and per-update rows, turned into an :class:`EkfResult` at the end."""
 
-    def __init__(self, n_rows: int, n_updates: int, full_cov: bool) -> None:
+    def __init__(self, n_rows: int, n_updates: int, full_cov: bool, ne: int = 15) -> None:
         self.t, self.R = np.empty(n_rows), np.empty((n_rows, 3, 3))
         self.p, self.v = np.empty((n_rows, 3)), np.empty((n_rows, 3))
-        self.bg, self.ba = np.empty((n_rows, 3)), np.empty((n_rows, 3))
-        self.d, self.nav = np.empty((n_rows, 15)), np.empty((n_rows, 9, 9))
+        self.c = np.empty((n_rows, ne - 9))
+        self.d, self.nav = np.empty((n_rows, ne)), np.empty((n_rows, 9, 9))
         self.full = np.empty((n_rows, 15, 15)) if full_cov else None
         self.rows = 0
         self.u_t, self.u_ti = np.empty(n_updates), np.empty(n_updates)
@@ -972,8 +1023,8 @@ class _Log:
     def state(self, t_s: float, ekf: ErrorStateEkf) -> None:
         k = self.rows
         self.t[k], self.R[k], self.p[k], self.v[k] = t_s, ekf.R, ekf.p, ekf.v
-        self.bg[k], self.ba[k] = ekf.b_g, ekf.b_a
-        self.d[k] = np.diagonal(ekf.P)[:15]
+        self.c[k] = ekf.c
+        self.d[k] = np.diagonal(ekf.P)[: ekf.ne]
         self.nav[k] = ekf.P[0:9, 0:9]
         if self.full is not None:
             self.full[k] = ekf.P[:15, :15]
@@ -1031,13 +1082,15 @@ class _Log:
         c = self.covariances()
         sq = np.sqrt(np.maximum(c["diag"], 0.0))
         Cnav = c["nav"]
+        cal = self.c[:K]
+        scaled = cal.shape[1] == 12
         return EkfResult(
             t_s=self.t[:K].copy(),
             p_w_m=self.p[:K].copy(),
             v_w_m_s=self.v[:K].copy(),
             q_wb_xyzw=normalize_quat_xyzw(Rotation.from_matrix(self.R[:K]).as_quat()),
-            b_g_rad_s=self.bg[:K].copy(),
-            b_a_m_s2=self.ba[:K].copy(),
+            b_g_rad_s=cal[:, 0:3].copy(),
+            b_a_m_s2=cal[:, 3:6].copy(),
             sigma_p_m=sq[:, 6:9],
             sigma_yaw_rad=np.sqrt(np.maximum(c["var_yaw"], 0.0)),
             sigma_v_m_s=sq[:, 3:6],
@@ -1054,6 +1107,10 @@ class _Log:
             init=init_info,
             config=cfg,
             wall_s=wall_s,
+            scale_g=cal[:, 6:9].copy() if scaled else None,
+            scale_a=cal[:, 9:12].copy() if scaled else None,
+            sigma_scale_g=sq[:, 15:18] if scaled else None,
+            sigma_scale_a=sq[:, 18:21] if scaled else None,
         )
 
 
@@ -1119,8 +1176,8 @@ class _Driver:
         self.window_gap[g.nw :] = imu.gap_samples(k_j - g.W, k_j) > 0
         self.window_s = g.W * imu.dt_s
         T_int = self.steps * imu.dt_s
-        self.ekf = ErrorStateEkf(self.x0, g.n_slots, T_int, gravity_w(cfg.imu.gravity_m_s2))
-        self.gap_F, self.gap_Q = _gap_model(cfg, T_int, imu.noise)
+        self.ekf = ErrorStateEkf(self.x0, g.n_slots, T_int, gravity_w(cfg.imu.gravity_m_s2), cfg.scale_sigma)
+        self.gap_F, self.gap_Q = _gap_model(cfg, T_int, imu.noise, self.ekf.ne)
         self.prop = _Propagator(imu, self.x0.k0, self.steps, self.n_int, cfg)
         self.use_updates = source is not None and self.n_int >= g.nw
         self.meas: Any = None
@@ -1130,7 +1187,8 @@ class _Driver:
                 if cfg.loop == "open"
                 else _ClosedLoopMeasurements(imu, g, source, cfg)
             )
-        self.log = _Log(self.n_int + 1, max(self.n_int + 1 - g.nw, 0) if self.use_updates else 0, cfg.log_full_cov)
+        n_updates = max(self.n_int + 1 - g.nw, 0) if self.use_updates else 0
+        self.log = _Log(self.n_int + 1, n_updates, cfg.log_full_cov, self.ekf.ne)
         t_start = float(imu.t_s[self.x0.k0])
         self.gate = Gate(cfg, t_start, t_start + g.W * imu.dt_s)
         self.monitor = DivergenceMonitor(cfg)

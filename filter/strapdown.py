@@ -52,8 +52,10 @@ and the global (additive) error transition and noise over the interval are ``F =
 step per interval instead of ``s``. Because ``Phi`` is the product of the per-step Jacobians of the
 *same* discrete map, this equals per-sample propagation up to the bias linearisation (second order
 in ``b - b_bar``) and the in-interval effect of the bias random walk (1e-8 relative); see
-``tests/test_ekf.py``. The EKF uses the same quantities in right-invariant coordinates
-(:class:`InvariantStep`).
+``tests/test_ekf.py``. With scale-factor corrections ``k`` (``preintegrate(..., scale=k)``) the
+calibration states are ``c = (b_g, b_a, k_g, k_a)``, ``Phi`` is 21x21 and the same first-order
+correction runs in ``c - c_bar`` (docs/architecture.md, section Scale-factor states). The EKF uses
+the same quantities in right-invariant coordinates (:class:`InvariantStep`).
 """
 
 from __future__ import annotations
@@ -391,8 +393,9 @@ class Preintegrated:
     """IMU preintegrated over ``M`` consecutive intervals of ``s`` steps at bias ``(b_g_lin, b_a_lin)``.
 
     Everything is relative to the frame of each interval's start (gravity excluded): ``dR`` (M, 3, 3),
-    ``dv`` / ``dp`` (M, 3), ``Phi`` / ``Sigma`` (M, 15, 15) (see the module docstring), ``J_R`` (M, 3, 3)
-    the right bias Jacobian of ``dR``, ``T_s`` (M,) the interval duration; ``dR_samples`` (M, s+1, 3, 3)
+    ``dv`` / ``dp`` (M, 3), ``Phi`` / ``Sigma`` (M, n, n) (see the module docstring; n = 15, or 21 with
+    scale factors), ``J_R`` (M, 3, n - 9) the right Jacobian of ``dR`` w.r.t. the calibration states
+    ``c = (b_g, b_a[, k_g, k_a])``, ``T_s`` (M,) the interval duration; ``dR_samples`` (M, s+1, 3, 3)
     the rotation of every sample relative to its interval start.
     """
 
@@ -402,15 +405,22 @@ class Preintegrated:
     Phi: np.ndarray
     Sigma: np.ndarray
     J_R: np.ndarray
-    J_vp: np.ndarray  # (M, 6, 6): rows (dv, dp), cols (b_g, b_a)
+    J_vp: np.ndarray  # (M, 6, n - 9): rows (dv, dp), cols c
     dvp: np.ndarray  # (M, 2, 3): dv and dp stacked
     T_s: np.ndarray
     b_g_lin: np.ndarray
     b_a_lin: np.ndarray
     dR_samples: np.ndarray
+    scale_lin: np.ndarray | None = None  # (6,) (k_g, k_a) with scale factors
 
     def __len__(self) -> int:
         return int(self.dR.shape[0])
+
+    @property
+    def c_lin(self) -> np.ndarray:
+        """The calibration linearisation point ``(b_g, b_a[, k_g, k_a])``."""
+        parts = [self.b_g_lin, self.b_a_lin] + ([] if self.scale_lin is None else [self.scale_lin])
+        return np.concatenate(parts)
 
 
 def preintegrate(
@@ -423,6 +433,7 @@ def preintegrate(
     b_a: np.ndarray,
     noise: ImuNoise,
     gyro_var_extra_rad2: np.ndarray | None = None,
+    scale: np.ndarray | None = None,
 ) -> Preintegrated:
     """Preintegrate ``M = L / steps`` consecutive intervals, batched.
 
@@ -439,6 +450,10 @@ def preintegrate(
     relative). Identical, to rounding, to the product of the per-step transitions.
     ``gyro_var_extra_rad2`` (L,): an attitude variance added to step ``q``'s ``sigma_g^2 dt`` (a
     saturated gyro: :func:`filter.frontend.gyro_saturation_variance`).
+    ``scale`` (6,): scale-factor corrections ``k = (k_g, k_a)``, the IMU read as
+    ``w = (1 + k_g) (gyro - b_g)``, ``a = (1 + k_a) (acc - b_a)`` (per axis); ``Phi`` is then 21x21, its
+    columns 15..20 the Jacobians w.r.t. ``k`` (:func:`_scale_inputs`). The calibration states
+    ``c = (b_g, b_a[, k_g, k_a])`` are constant within an interval.
     """
     L = omega_int.shape[0]
     if L % steps or gyro.shape[0] != L + 1 or acc.shape[0] != L + 1:
@@ -446,12 +461,13 @@ def preintegrate(
     M = L // steps
     b_g = np.asarray(b_g, dtype=float).copy()
     b_a = np.asarray(b_a, dtype=float).copy()
-    phi, D = step_rotvecs(omega_int, gyro, dt, b_g)
+    k = None if scale is None else np.asarray(scale, dtype=float).copy()
+    s_g, s_a = (np.ones(3), np.ones(3)) if k is None else (1.0 + k[0:3], 1.0 + k[3:6])
+    phi, D = step_rotvecs(omega_int * s_g, gyro * s_g, dt, b_g * s_g)
     assert D is not None  # jacobian=True
     Rs = _sub_step_rotations(so3_exp(phi).reshape(M, steps, 3, 3))
-    a = acc - b_a
-    a_s = np.concatenate([a[:-1].reshape(M, steps, 3), a[steps::steps, None]], axis=1)  # (M, s+1, 3)
-    Af = np.einsum("msij,msj->msi", Rs, a_s)  # rotated specific force at every sample of every interval
+    a_u = _interval_samples(acc - b_a, M, steps)  # (M, s+1, 3), before the scale correction
+    Af = np.einsum("msij,msj->msi", Rs, a_u * s_a)  # rotated specific force at every sample of every interval
     dv_cum, dp_cum = _velocity_position_deltas(Af, dt)
     dv, dp = dv_cum[:, -1], dp_cum[:, -1]
     # Transition from the end of step q to the interval end (left errors, start frame):
@@ -460,16 +476,21 @@ def preintegrate(
     tau = (steps - 1 - np.arange(steps)) * dt  # (s,)
     V = dv[:, None] - dv_cum[:, 1:]  # (M, s, 3)
     Pq = dp[:, None] - dp_cum[:, 1:] - dv_cum[:, 1:] * tau[:, None]
-    RJD = Rs[:, 1:] @ (right_jacobian(phi).reshape(M, steps, 3, 3) @ D.reshape(M, steps, 3, 3))  # (M, s, 3, 3)
-    Jb = _bias_jacobians(Rs, Af, RJD, V, Pq, tau, dt)
+    Jr = right_jacobian(phi).reshape(M, steps, 3, 3)
+    RJD = Rs[:, 1:] @ (Jr @ D.reshape(M, steps, 3, 3))  # (M, s, 3, 3)
+    Jb = _input_jacobians(Rs, Af, RJD, Rs, V, Pq, tau, dt) * np.concatenate([s_g, s_a])  # d/d b = d/d b' diag(s)
     T = steps * dt
-    Phi = np.zeros((M, 15, 15))
-    Phi[:, range(15), range(15)] = 1.0
+    n = 15 if k is None else 21
+    Phi = np.zeros((M, n, n))
+    Phi[:, range(n), range(n)] = 1.0
     Phi[:, 3:6, 0:3] = -skew(dv)
     Phi[:, 6:9, 0:3] = -skew(dp)
     Phi[:, 6:9, 3:6] = T * _I3
     Phi[:, 0:9, 9:15] = Jb
-    Sigma = np.zeros((M, 15, 15))
+    if k is not None:
+        D_k, Ra_k = _scale_inputs(omega_int, gyro, dt, b_g, s_g, Rs, a_u, M, steps)
+        Phi[:, 0:9, 15:21] = _input_jacobians(Rs, Af, Rs[:, 1:] @ (Jr @ D_k), Ra_k, V, Pq, tau, dt)
+    Sigma = np.zeros((M, n, n))
     sg2 = np.full((M, steps), noise.gyro_noise_density_rad_s_sqrthz**2 * dt)
     if gyro_var_extra_rad2 is not None:
         sg2 += np.asarray(gyro_var_extra_rad2, dtype=float).reshape(M, steps)
@@ -482,14 +503,36 @@ def preintegrate(
         dp=dp,
         Phi=Phi,
         Sigma=Sigma,
-        J_R=np.swapaxes(dR, -1, -2) @ Jb[:, 0:3, 0:3],
-        J_vp=Jb[:, 3:9].copy(),
+        J_R=np.swapaxes(dR, -1, -2) @ Phi[:, 0:3, 9:n],
+        J_vp=Phi[:, 3:9, 9:n].copy(),
         dvp=np.stack((dv, dp), axis=1),
         T_s=np.full(M, T),
         b_g_lin=b_g,
         b_a_lin=b_a,
         dR_samples=Rs,
+        scale_lin=k,
     )
+
+
+def _interval_samples(x: np.ndarray, M: int, steps: int) -> np.ndarray:
+    """(L+1, 3) samples -> (M, s+1, 3): each interval's samples, the boundary sample in both."""
+    return np.concatenate([x[:-1].reshape(M, steps, 3), x[steps::steps, None]], axis=1)
+
+
+def _scale_inputs(omega_int, gyro, dt, b_g, s_g, Rs, a_u, M: int, steps: int):
+    """Per-step inputs of the scale corrections, in the places of the bias inputs of
+    :func:`_input_jacobians`: ``D_k = -d phi_k / d k_g`` (M, s, 3, 3) and ``-R_q diag(a_u,q)`` (M, s+1, 3, 3).
+
+    ``phi_k = (1 + k_g) u_k + dt^2/12 w_k x w_k+1`` with ``u_k = int (gyro - b_g)`` and
+    ``w = (1 + k_g) (gyro - b_g)``, so ``d phi_k / d k_g = diag(u_k) + dt^2/12 ([w_k]x diag(g_k+1) -
+    [w_k+1]x diag(g_k))`` with ``g = gyro - b_g``; ``d a / d k_a = diag(a_u)``, ``a_u = acc - b_a``."""
+    g_u = gyro - b_g
+    w0, w1 = g_u[:-1] * s_g, g_u[1:] * s_g
+    u = omega_int - b_g * dt
+    dphi = np.zeros((u.shape[0], 3, 3))
+    dphi[:, range(3), range(3)] = u
+    dphi += (dt * dt / 12.0) * (skew(w0) * g_u[1:, None, :] - skew(w1) * g_u[:-1, None, :])
+    return -dphi.reshape(M, steps, 3, 3), -Rs * a_u[:, :, None, :]
 
 
 def _sub_step_rotations(dR_step: np.ndarray) -> np.ndarray:
@@ -514,21 +557,22 @@ def _velocity_position_deltas(Af: np.ndarray, dt: float) -> tuple[np.ndarray, np
     return dv_cum, dp_cum
 
 
-def _bias_jacobians(Rs, Af, RJD, V, Pq, tau, dt) -> np.ndarray:
-    """``Jb = sum_q Phi_q A_xb,q`` (M, 9, 6): the navigation deltas' Jacobians w.r.t. ``(b_g, b_a)``,
-    with ``A_xb``'s per-step rows ``-R Jr D`` (attitude, b_g only), ``dt/2 [A]x R Jr D`` and
-    ``-dt (R_k + R_k+1) / 2`` (velocity), their position counterparts, and ``Phi_q`` the transition from
-    sub-step ``q`` to the interval end."""
+def _input_jacobians(Rs, Af, RJD, Ra, V, Pq, tau, dt) -> np.ndarray:
+    """``Jb = sum_q Phi_q A_xb,q`` (M, 9, 6): the navigation deltas' Jacobians w.r.t. a gyro and an
+    accelerometer input entering as the biases do (``phi_k -= D_k db_g``, ``a_q -= db_a``): with
+    ``A_xb``'s per-step rows ``-R Jr D`` (attitude, gyro only), ``dt/2 [A]x R Jr D`` and
+    ``-dt (Ra_k + Ra_k+1) / 2`` (velocity; ``Ra = R`` for the biases), their position counterparts, and
+    ``Phi_q`` the transition from sub-step ``q`` to the interval end."""
     M = Rs.shape[0]
     RaxJD = skew(Af[:, 1:]) @ RJD
     a_th = -RJD
     Jb = np.zeros((M, 9, 6))
     Jb[:, 0:3, 0:3] = a_th.sum(axis=1)
     Jb[:, 3:6, 0:3] = (0.5 * dt * RaxJD - skew(V) @ a_th).sum(axis=1)
-    Rsum = Rs[:, :-1] + Rs[:, 1:]
+    Rsum = Ra[:, :-1] + Ra[:, 1:]
     Jb[:, 3:6, 3:6] = -0.5 * dt * Rsum.sum(axis=1)
     Jb[:, 6:9, 0:3] = ((dt * dt / 6.0) * RaxJD + tau[:, None, None] * (0.5 * dt * RaxJD) - skew(Pq) @ a_th).sum(axis=1)
-    Jb[:, 6:9, 3:6] = -((dt * dt / 6.0) * (2.0 * Rs[:, :-1] + Rs[:, 1:]) + tau[:, None, None] * (0.5 * dt) * Rsum).sum(
+    Jb[:, 6:9, 3:6] = -((dt * dt / 6.0) * (2.0 * Ra[:, :-1] + Ra[:, 1:]) + tau[:, None, None] * (0.5 * dt) * Rsum).sum(
         axis=1
     )
     return Jb
@@ -561,20 +605,18 @@ def _navigation_noise(V, Pq, tau, dt: float, steps: int, noise: ImuNoise, sg2: n
     return Sxx
 
 
-def interval_transition(pre: Preintegrated, m: int, R_i: np.ndarray, T15: np.ndarray | None = None):
-    """Global error transition ``F`` and noise ``Q`` (15x15) of interval ``m`` started at ``R_i``."""
-    if T15 is None:
-        T15 = np.eye(15)
-    T15[0:3, 0:3] = R_i
-    T15[3:6, 3:6] = R_i
-    T15[6:9, 6:9] = R_i
-    Tt = T15.T
-    return T15 @ pre.Phi[m] @ Tt, T15 @ pre.Sigma[m] @ Tt
+def interval_transition(pre: Preintegrated, m: int, R_i: np.ndarray):
+    """Global error transition ``F`` and noise ``Q`` (n x n) of interval ``m`` started at ``R_i``."""
+    T = np.eye(pre.Phi.shape[-1])
+    T[0:3, 0:3] = R_i
+    T[3:6, 3:6] = R_i
+    T[6:9, 6:9] = R_i
+    return T @ pre.Phi[m] @ T.T, T @ pre.Sigma[m] @ T.T
 
 
 class InvariantStep:
-    """Buffers for :meth:`transition`, which gives ``F`` and ``Q`` (15x15) of one preintegrated interval
-    in the *right-invariant* error coordinates of the EKF.
+    """Buffers for :meth:`transition`, which gives ``F`` and ``Q`` (n x n, n = 15 or 21 with scale factors)
+    of one preintegrated interval in the *right-invariant* error coordinates of the EKF.
 
     The EKF's error state is ``[dtheta, xi_v, xi_p, db_g, db_a]`` with ``R = Exp(dtheta) R_hat`` and
     ``xi_v = dv + [v_hat]x dtheta``, ``xi_p = dp + [p_hat]x dtheta`` (first order of
@@ -585,12 +627,12 @@ class InvariantStep:
 
     (a global yaw rotation or translation stays the same error vector whatever the estimate, so the
     linearised filter cannot gain spurious information along these unobservable directions); only
-    the bias columns do: ``F_bias = T_j F_add_bias`` with ``T_j`` the additive -> invariant map at the
-    predicted ``(v_j, p_j)``. ``Q = (T_j T_R) Sigma (T_j T_R)^T``, ``T_R = diag(R_i, R_i, R_i, I, I)``.
+    the calibration columns do: ``F_c = T_j F_add_c`` with ``T_j`` the additive -> invariant map at the
+    predicted ``(v_j, p_j)``. ``Q = (T_j T_R) Sigma (T_j T_R)^T``, ``T_R = diag(R_i, R_i, R_i, I, ...)``.
     """
 
-    def __init__(self, T: float, g_w: np.ndarray):
-        F0 = np.eye(15)
+    def __init__(self, T: float, g_w: np.ndarray, n: int = 15):
+        F0 = np.eye(n)
         gx = skew(np.asarray(g_w, dtype=float))
         F0[3:6, 0:3] = T * gx
         F0[6:9, 0:3] = (0.5 * T * T) * gx
@@ -602,9 +644,18 @@ class InvariantStep:
     def transition(self, pre: Preintegrated, m: int, R_i: np.ndarray, v_j: np.ndarray, p_j: np.ndarray):
         return _invariant_transition(self.F0, pre.Phi[m], pre.Sigma[m], R_i, v_j, p_j)
 
-    def step(self, pre: Preintegrated, m: int, R, v, p, b_g, b_a):
+    def step(self, pre: Preintegrated, m: int, R, v, p, b_g, b_a, scale=None):
         """Nominal state at the end of interval ``m`` from ``(R, v, p)`` at its start, first-order
-        bias-corrected to ``(b_g, b_a)`` (module docstring), then :meth:`transition`: ``(R_j, v_j, p_j, F, Q)``."""
+        corrected to the calibration ``(b_g, b_a[, scale])`` (module docstring), then :meth:`transition`:
+        ``(R_j, v_j, p_j, F, Q)``."""
+        c = np.concatenate([b_g, b_a] + ([] if scale is None else [scale]))
+        return self.step_c(pre, m, R, v, p, c)
+
+    def step_c(self, pre: Preintegrated, m: int, R, v, p, c: np.ndarray):
+        """:meth:`step` with the calibration states stacked, ``c = (b_g, b_a[, k_g, k_a])``."""
+        c_lin = pre.c_lin
+        if c.shape != c_lin.shape:
+            raise ValueError("InvariantStep: calibration states do not match the preintegration's")
         return _invariant_step(
             pre.dR,
             pre.J_R,
@@ -613,14 +664,12 @@ class InvariantStep:
             pre.Phi,
             pre.Sigma,
             pre.T_s,
-            pre.b_g_lin,
-            pre.b_a_lin,
+            c_lin,
             m,
             R,
             v,
             p,
-            b_g,
-            b_a,
+            c,
             self.F0,
             self.gT,
             self.gT2,
@@ -629,16 +678,17 @@ class InvariantStep:
 
 @njit(cache=True)
 def _invariant_transition(F0, Phi, Sigma, R_i, v_j, p_j):
-    """Kernel of :meth:`InvariantStep.transition`: ``F = F0`` with the bias columns
+    """Kernel of :meth:`InvariantStep.transition`: ``F = F0`` with the calibration columns
     ``T_j T_R Phi[:9, 9:]``, ``Q = M Sigma M^T`` with ``M = T_j T_R``::
 
-        T_R = diag(R_i, R_i, R_i, I, I),  T_j = I + ([v_j]x, [p_j]x in the xi_v, xi_p rows of dtheta)
+        T_R = diag(R_i, R_i, R_i, I, ...),  T_j = I + ([v_j]x, [p_j]x in the xi_v, xi_p rows of dtheta)
     """
+    n = F0.shape[0]
     Sv, Sp = _skew3(v_j), _skew3(p_j)
-    Ab = np.empty((9, 6))  # T_R F_add bias columns: R_i on each 3-row block
+    Ab = np.empty((9, n - 9))  # T_R F_add calibration columns: R_i on each 3-row block
     for b in range(3):
         for i in range(3):
-            for c in range(6):
+            for c in range(n - 9):
                 Ab[3 * b + i, c] = (
                     R_i[i, 0] * Phi[3 * b, 9 + c]
                     + R_i[i, 1] * Phi[3 * b + 1, 9 + c]
@@ -647,8 +697,8 @@ def _invariant_transition(F0, Phi, Sigma, R_i, v_j, p_j):
     Ab[3:6] += Sv @ Ab[0:3]
     Ab[6:9] += Sp @ Ab[0:3]
     F = F0.copy()
-    F[0:9, 9:15] = Ab
-    M = np.eye(15)
+    F[0:9, 9:n] = Ab
+    M = np.eye(n)
     M[0:3, 0:3] = R_i
     M[3:6, 3:6] = R_i
     M[6:9, 6:9] = R_i
@@ -658,24 +708,24 @@ def _invariant_transition(F0, Phi, Sigma, R_i, v_j, p_j):
 
 
 @njit(cache=True)
-def _invariant_step(dR, J_R, J_vp, dvp, Phi, Sigma, T_s, b_g_lin, b_a_lin, m, R, v, p, b_g, b_a, F0, gT, gT2):
-    """Kernel of :meth:`InvariantStep.step` on interval ``m`` of the preintegrated arrays, ``db = b - b_lin``::
+def _invariant_step(dR, J_R, J_vp, dvp, Phi, Sigma, T_s, c_lin, m, R, v, p, c, F0, gT, gT2):
+    """Kernel of :meth:`InvariantStep.step` on interval ``m`` of the preintegrated arrays, ``dc = c - c_lin``::
 
-    R_j = R dR Exp(J_R db_g),  v_j = v + g T + R (dv + J_v db),  p_j = p + v T + g T^2/2 + R (dp + J_p db)
+    R_j = R dR Exp(J_R dc),  v_j = v + g T + R (dv + J_v dc),  p_j = p + v T + g T^2/2 + R (dp + J_p dc)
     """
-    dbg, dba = b_g - b_g_lin, b_a - b_a_lin
-    phi = _mv3(J_R[m], dbg)
+    dc = c - c_lin
+    phi = J_R[m] @ dc
     Rj = _mm3(R, _mm3(dR[m], _exp(phi, phi @ phi < _SERIES_A2)))
-    corr = J_vp[m] @ np.concatenate((dbg, dba))
+    corr = J_vp[m] @ dc
     vj = v + gT + _mv3(R, dvp[m, 0] + corr[0:3])
     pj = p + v * T_s[m] + gT2 + _mv3(R, dvp[m, 1] + corr[3:6])
     F, Q = _invariant_transition(F0, Phi[m], Sigma[m], R, vj, pj)
     return Rj, vj, pj, F, Q
 
 
-def additive_to_invariant(v: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """15x15 map ``T`` from additive errors ``[dtheta, dv, dp, db]`` to ``[dtheta, xi_v, xi_p, db]``."""
-    T = np.eye(15)
+def additive_to_invariant(v: np.ndarray, p: np.ndarray, n: int = 15) -> np.ndarray:
+    """n x n map ``T`` from additive errors ``[dtheta, dv, dp, c]`` to ``[dtheta, xi_v, xi_p, c]``."""
+    T = np.eye(n)
     T[3:6, 0:3] = skew(v)
     T[6:9, 0:3] = skew(p)
     return T

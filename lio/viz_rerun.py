@@ -170,6 +170,9 @@ def _log_ekf(w: _Writer, name: str, r: Any) -> None:
 
     rr = w.rr
     _log_states(w, name, r.t_s, r.b_g_rad_s, r.b_a_m_s2, r.sigma_p_m, r.sigma_yaw_rad)
+    for key, k in (("gyro", getattr(r, "scale_g", None)), ("acc", getattr(r, "scale_a", None))):
+        if k is not None:  # ekf.scale_states
+            w.scalars(f"{name}/scale/{key}", r.t_s, 100.0 * np.asarray(k), [f"k {a} [%]" for a in _XYZ])
     u = r.updates
     t_u = np.asarray(u.t_s, dtype=np.float64)
     if not t_u.shape[0]:

@@ -124,7 +124,8 @@ def test_gating_log_smoother_sigmas_and_network(sim, tmp_path):
     outcome = ekf.updates.outcome.copy()
     acc[[3, 10, 11]] = False
     outcome[[3, 10, 11]] = 1  # gated
-    ekf2 = replace(ekf, updates=replace(ekf.updates, accepted=acc, outcome=outcome))
+    k_g = np.tile([0.001, -0.002, 0.003], (ekf.t_s.shape[0], 1))  # as with ekf.scale_states
+    ekf2 = replace(ekf, updates=replace(ekf.updates, accepted=acc, outcome=outcome), scale_g=k_g, scale_a=-k_g)
     sm = runs["smoother"].diagnostics
     k = sm.t_s.shape[0]
     p_sig = np.full((k, 3), np.nan)
@@ -144,6 +145,9 @@ def test_gating_log_smoother_sigmas_and_network(sim, tmp_path):
     assert _verify(rrd) == 0
     rows, batches, static = _read(rrd)
     assert rows["/ekf/gating/log"] == 3
+    assert rows["/ekf/scale/gyro"] == rows["/ekf/scale/acc"] == ekf.t_s.shape[0]
+    np.testing.assert_allclose(np.array(_column(batches["/ekf/scale/gyro"], "Scalars:scalars").tolist()), 100 * k_g)
+    assert "/ekf/scale/gyro" not in _read(sim[3])[0]  # off by default
     text = [s for row in _column(batches["/ekf/gating/log"], "TextLog:text") for s in row]
     assert len(text) == 3 and all("gated" in s for s in text), text
     assert rows["/smoother/sigma/position"] == rows["/smoother/sigma/yaw"] == int(np.isfinite(p_sig[:, 0]).sum())

@@ -12,6 +12,7 @@ alongside):
 * ``propagation_only``   no source: strapdown preintegration + covariance + clones (speed check
   off: dead reckoning with a phone IMU reaches 50 m/s within a minute)
 * ``open_loop_oracle``   oracle measurements requested in one batch before the run (goal: 1000x)
+* ``open_loop_oracle_scale_states`` the same with the scale-factor states (21 evolving states)
 
 * ``closed_loop_oracle`` closed loop, one source call per update, ``needs_imu = False``. The stock
   :class:`filter.sources.OracleSource` re-interpolates (slerp) the whole ground truth on every call
@@ -403,6 +404,8 @@ def _filter_modes(args, seq, cfg) -> dict:
 
     record("propagation_only", lambda s, src: run_ekf(s, None, EkfConfig(max_speed_m_s=1e9)))
     record("open_loop_oracle", lambda s, src: run_ekf(s, src, EkfConfig(meas_cov_scale=1.0, loop="open")), oracle)
+    scaled = EkfConfig(meas_cov_scale=1.0, loop="open", scale_states=True)
+    record("open_loop_oracle_scale_states", lambda s, src: run_ekf(s, src, scaled), oracle)
     w_c = record("closed_loop_oracle", lambda s, src: run_ekf(s, src, cfg), grid_oracle)
 
     def windows(s):

@@ -1,0 +1,11 @@
+# lio tune search space with the EKF's optional scale-factor states as a switch (docs/architecture.md,
+# section Scale-factor states): configs/tune/default.yaml's EKF parameters plus ekf.scale_states, so
+# the study turns them on only where they lower the objective on the tuning split. The other methods
+# keep the default space.
+#   lio tune DATA --checkpoint CKPT --space configs/tune/scale.yaml
+ekf:
+  - {path: ekf.imu.noise_scale, kind: log_float, low: 0.01, high: 1000.0}
+  - {path: ekf.meas_cov_scale, kind: log_float, low: 0.1, high: 1000.0}
+  - {path: ekf.update_rate_hz, kind: divisor, low: 1, high: 50}
+  - {path: ekf.gate_chi2, kind: log_float, low: 3.0, high: 1000.0}
+  - {path: ekf.scale_states, kind: categorical, choices: [false, true]}
