@@ -211,8 +211,9 @@ class EkfConfig:
     Scale-factor states)."""
     sigma_gyro_scale: PositiveFloat = 0.01
     sigma_acc_scale: PositiveFloat = 0.01
-    relin_scale: PositiveFloat = 1e-3
-    """Re-preintegrate when a scale correction moved this far from the linearisation point."""
+    relin_scale: PositiveFloat = 5e-3
+    """Re-preintegrate when a scale correction moved this far from the linearisation point (the
+    first-order correction is off by 5e-7 m/s in velocity over 0.3 s at 5e-3: tests/test_scale_states.py)."""
     zupt: ZuptConfig = field(default_factory=ZuptConfig)
     """Zero-velocity updates at stance clones (:mod:`filter.zupt`; chi-square gated like the velocity
     updates, with their own gate)."""

@@ -61,7 +61,7 @@ the same quantities in right-invariant coordinates (:class:`InvariantStep`).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numba import njit
@@ -412,15 +412,14 @@ class Preintegrated:
     b_a_lin: np.ndarray
     dR_samples: np.ndarray
     scale_lin: np.ndarray | None = None  # (6,) (k_g, k_a) with scale factors
+    c_lin: np.ndarray = field(init=False)  # the calibration linearisation point (b_g, b_a[, k_g, k_a])
+
+    def __post_init__(self) -> None:
+        parts = [self.b_g_lin, self.b_a_lin] + ([] if self.scale_lin is None else [self.scale_lin])
+        self.c_lin = np.concatenate(parts)
 
     def __len__(self) -> int:
         return int(self.dR.shape[0])
-
-    @property
-    def c_lin(self) -> np.ndarray:
-        """The calibration linearisation point ``(b_g, b_a[, k_g, k_a])``."""
-        parts = [self.b_g_lin, self.b_a_lin] + ([] if self.scale_lin is None else [self.scale_lin])
-        return np.concatenate(parts)
 
 
 def preintegrate(
@@ -714,9 +713,13 @@ def _invariant_step(dR, J_R, J_vp, dvp, Phi, Sigma, T_s, c_lin, m, R, v, p, c, F
     R_j = R dR Exp(J_R dc),  v_j = v + g T + R (dv + J_v dc),  p_j = p + v T + g T^2/2 + R (dp + J_p dc)
     """
     dc = c - c_lin
-    phi = J_R[m] @ dc
+    phi, corr = np.zeros(3), np.zeros(6)
+    for q in range(dc.shape[0]):  # J dc as loops: no BLAS call for a 9 x 12 product
+        for i in range(3):
+            phi[i] += J_R[m, i, q] * dc[q]
+        for i in range(6):
+            corr[i] += J_vp[m, i, q] * dc[q]
     Rj = _mm3(R, _mm3(dR[m], _exp(phi, phi @ phi < _SERIES_A2)))
-    corr = J_vp[m] @ dc
     vj = v + gT + _mv3(R, dvp[m, 0] + corr[0:3])
     pj = p + v * T_s[m] + gT2 + _mv3(R, dvp[m, 1] + corr[3:6])
     F, Q = _invariant_transition(F0, Phi[m], Sigma[m], R, vj, pj)

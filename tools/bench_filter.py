@@ -404,8 +404,9 @@ def _filter_modes(args, seq, cfg) -> dict:
 
     record("propagation_only", lambda s, src: run_ekf(s, None, EkfConfig(max_speed_m_s=1e9)))
     record("open_loop_oracle", lambda s, src: run_ekf(s, src, EkfConfig(meas_cov_scale=1.0, loop="open")), oracle)
-    scaled = EkfConfig(meas_cov_scale=1.0, loop="open", scale_states=True)
-    record("open_loop_oracle_scale_states", lambda s, src: run_ekf(s, src, scaled), oracle)
+    if hasattr(EkfConfig(), "scale_states"):  # absent in a --compare-with checkout older than the option
+        scaled = EkfConfig(meas_cov_scale=1.0, loop="open", scale_states=True)
+        record("open_loop_oracle_scale_states", lambda s, src: run_ekf(s, src, scaled), oracle)
     w_c = record("closed_loop_oracle", lambda s, src: run_ekf(s, src, cfg), grid_oracle)
 
     def windows(s):
