@@ -22,7 +22,9 @@ unknown key is an error naming the key and the file)::
     filter: {tune_trials: 16, tune_methods: [ekf], config: null}   # lio tune on val, or a fixed file
                                          #   tune_each: true: one study per method, in order;
                                          #   space: FILE: lio tune --space (default configs/tune/default.yaml);
-                                         #   select: one_se: lio tune --select (keep the base within 1 SE)
+                                         #   select: one_se: lio tune --select (keep the base within 1 SE);
+                                         #   switches: [ekf.scale_states]: boolean options tried flipped
+                                         #   at the tuned settings, each kept when it lowers the val ATE
     methods: [network, network_ekf_att, ekf, smoother]
     pretrained: ionext                   # the model that --publish writes to models/<name>/
 
@@ -132,6 +134,9 @@ class FilterSpec:
     config: Path | None = None
     space: Path | None = None  # lio tune --space: a search space in place of configs/tune/default.yaml's lists
     select: Literal["best", "one_se"] = "best"  # lio tune --select: which trial a study's tuned.yaml takes
+    switches: tuple[str, ...] = ()
+    """Boolean config paths (e.g. ``ekf.scale_states``) tried flipped at the tuned settings after the
+    studies, in order; each flip is kept when it lowers its method's val objective."""
 
 
 @lio_config
@@ -188,6 +193,12 @@ def load_benchmark(name_or_file: str | Path) -> tuple[BenchmarkConfig, Path]:
                 fail(f"unknown budget {b!r}; budgets: {', '.join(cfg.budgets)}", f"models[{i}].budget_options.{b}")
         if m.space is not None and not _repo_path(m.space).is_file():
             fail(f"no such search space file {str(m.space)!r}", f"models[{i}].space")
+    for i, sw in enumerate(cfg.filter.switches):
+        if cfg.filter.tune_trials is None or sw.split(".")[0] not in cfg.filter.tune_methods:
+            fail(
+                f"{sw!r} is not an option of a tuned method ({', '.join(cfg.filter.tune_methods)})",
+                f"filter.switches[{i}]",
+            )
     if len(set(names)) != len(names):
         fail("a model name is listed twice", "models")
     if cfg.pretrained is not None and cfg.pretrained not in names:
@@ -535,9 +546,58 @@ def _tune_model(
             "selection": rep.summary["selection"]["why"],
         }
     assert config is not None
-    if not cfg.filter.tune_each:
+    for path in cfg.filter.switches:
+        config, per_method[path] = _try_switch(
+            cfg, out, out / "tune" / budget / name, ckpt, config, path, progress, log
+        )
+    if not cfg.filter.tune_each and not cfg.filter.switches:
         return config, next(iter(per_method.values()))
     return config, {"per_method": per_method}
+
+
+def _try_switch(
+    cfg: BenchmarkConfig, out: Path, folder: Path, ckpt: Path, config: Path, path: str, progress: bool, log: Any
+) -> tuple[Path, dict[str, Any]]:
+    """The boolean option ``path`` flipped in ``config``: both settings scored on val (each the baseline trial
+    of a one-trial ``lio tune``), the flip kept when its objective is lower. Returns the config and its record."""
+    from lio.pipeline import load_filter_settings
+    from lio.tuning import set_path, settings_value, tune, write_config
+
+    method = path.split(".")[0]
+    current = settings_value(load_filter_settings(config, oracle=False), path)
+    if not isinstance(current, bool):
+        raise LioError(f"{path} is not a boolean option ({current!r})", field="filter.switches")
+    folder.mkdir(parents=True, exist_ok=True)
+    flipped = write_config(folder / f"{path}.yaml", set_path(load_yaml(config), path, not current))
+    space = write_config(
+        folder / f"{path}.space.yaml", {method: [{"path": path, "kind": "categorical", "choices": [False, True]}]}
+    )
+    values = {}
+    for value, base in ((current, config), (not current, flipped)):
+        log(f"{folder.name}: val score with {path} = {str(value).lower()}")
+        rep = tune(
+            out / "data",
+            folder / f"{path}_{str(value).lower()}",
+            methods=[method],
+            checkpoint=ckpt,
+            split="val",
+            trials=1,
+            config=base,
+            space=space,
+            workers=cfg.workers,
+            init=cfg.init,
+            progress=progress,
+            log=log,
+        )
+        values[value] = rep.selected["value"]
+    keep = values[not current] < values[current]
+    return (flipped if keep else config), {
+        "trials": 2,
+        "val_objective": min(values.values()),
+        "val_objective_base": values[current],
+        "params": {path: (not current) if keep else current},
+        "selection": f"{path} flipped: val {values[not current]:.4g} against {values[current]:.4g}",
+    }
 
 
 def _shown(p: Path, out: Path) -> str:

@@ -257,3 +257,38 @@ def test_init_from_starts_a_new_run_from_the_given_weights(tmp_path):
     assert _same(module.model, want)
     with pytest.raises(LioError, match="do not fit"):
         cb.on_fit_start(SimpleNamespace(ckpt_path=None), _module([8, 16, 16, 16]))
+
+
+def test_switches_are_tried_flipped_at_the_tuned_settings(tmp_path):
+    """``filter.switches``: after the study each boolean option is scored on val both ways (lio tune's
+    baseline trials) and the lower val ATE keeps; the record and the model card say which."""
+    path = _tiny(
+        tmp_path,
+        models=[{"name": "ionext", "model": "ionext"}],
+        filter={"tune_trials": 1, "tune_methods": ["ekf"], "switches": ["ekf.scale_states"]},
+        methods=["network", "ekf"],
+    )
+    res = run_benchmark(path, tmp_path / "out", progress=False, log=lambda m: None)
+    tune_dir = tmp_path / "out" / "tune" / "small" / "ionext"
+    scores = {
+        v: json.loads((tune_dir / f"ekf.scale_states_{v}" / "tuning.json").read_text())["selected"]["value"]
+        for v in ("false", "true")
+    }
+    rec = res["models"]["ionext"]["tuning"]["per_method"]["ekf.scale_states"]
+    want = scores["true"] < scores["false"]
+    assert rec["params"] == {"ekf.scale_states": want}
+    assert rec["val_objective_base"] == scores["false"] and rec["val_objective"] == min(scores.values())
+    final = yaml.safe_load((tmp_path / "out" / res["models"]["ionext"]["filter_config"]).read_text())
+    assert final["ekf"].get("scale_states", False) is want
+    cfg, _ = load_benchmark(path)
+    ckpt = tmp_path / "out" / res["models"]["ionext"]["checkpoint"]
+    assert (
+        "2 trials of ekf.scale_states" in bench._card_facts(cfg, res, res["models"]["ionext"], "small", ckpt)["filter"]
+    )
+
+
+def test_a_switch_of_an_untuned_method_is_refused(tmp_path):
+    path = _tiny(tmp_path, filter={"tune_trials": 1, "tune_methods": ["ekf"], "switches": ["smoother.robust"]})
+    with pytest.raises(LioError, match="not an option of a tuned method") as e:
+        load_benchmark(path)
+    assert e.value.field == "filter.switches[0]"

@@ -238,9 +238,7 @@ def test_select_one_se_writes_the_selected_trial(data, tmp_path):
         _tune(data, tmp_path / "p", trials=1, select="median")
 
 
-@pytest.mark.parametrize(
-    "name", ["default", "no_rest", "scale", "no_rest_scale", "stance", "zupt_shoe", "zupt_learned"]
-)
+@pytest.mark.parametrize("name", ["default", "no_rest", "scale", "stance", "zupt_shoe", "zupt_learned"])
 def test_shipped_search_spaces_build_valid_configs_at_their_bounds(tmp_path, name):
     from pathlib import Path
 

@@ -16,7 +16,7 @@ budgets:
   small: {train: configs/small.yaml, max_epochs: 8}
   full: {train: configs/ionext.yaml}
 filter: {tune_trials: 20, tune_methods: [ekf, smoother], tune_each: true, config: null,   # lio tune on val per model and
-         space: configs/tune/scale.yaml}   # method; the EKF's study also decides whether to estimate scale factors
+         switches: [ekf.scale_states]}   # method, then the EKF's scale-factor states tried on at the tuned settings
 methods: [network, network_ekf_att, ekf, smoother]
 workers: 2
 pretrained: ionext

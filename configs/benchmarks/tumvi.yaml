@@ -18,8 +18,8 @@ budgets:                       # one 2-min room to train on: 8 epochs are 168 st
   small: {train: configs/small.yaml, max_epochs: 60}   # after ~30) took val ATE 4.69 -> 2.86 m
   full: {train: configs/ionext.yaml}
 filter: {tune_trials: 20, tune_methods: [ekf, smoother], tune_each: true, config: null,   # lio tune on val per model and
-         space: configs/tune/no_rest_scale.yaml}   # method; the rooms start in motion: the gyro-bias prior is tuned too,
-                                                   # and the EKF's study decides whether to estimate scale factors
+         space: configs/tune/no_rest.yaml,   # method; the rooms start in motion: the gyro-bias prior is tuned too;
+         switches: [ekf.scale_states]}       # then the EKF's scale-factor states tried on at the tuned settings
 methods: [network, network_ekf_att, ekf, smoother]
 workers: 2
 pretrained: ionext
