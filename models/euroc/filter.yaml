@@ -2,11 +2,11 @@
 # when --checkpoint euroc is given without --config). How it was made: models/euroc/MODEL_CARD.md
 ekf:
   imu:
-    noise_scale: 13.623122853029587
-  meas_cov_scale: 0.468648374236153
+    noise_scale: 21.72960840313278
+  meas_cov_scale: 0.33665994614803596
   update_rate_hz: 10
-  gate_chi2: 15.418126640738686
-  scale_states: false
+  gate_chi2: 802.7980042218879
+  scale_states: true
 smoother:
   imu:
     noise_scale: 120.08362827599854

@@ -2,13 +2,12 @@
 # when --checkpoint tumvi is given without --config). How it was made: models/tumvi/MODEL_CARD.md
 ekf:
   imu:
-    noise_scale: 1.0
-  meas_cov_scale: 10.0
-  update_rate_hz: 20
-  gate_chi2: 11.345
+    noise_scale: 0.8328651008646416
+  meas_cov_scale: 1.671196473577091
+  update_rate_hz: 5
+  gate_chi2: 242.20873037980036
   init:
-    sigma_b_g_rad_s: 0.005
-  scale_states: false
+    sigma_b_g_rad_s: 0.007814565736006049
 smoother:
   imu:
     noise_scale: 0.27595393860677003
