@@ -293,6 +293,18 @@ def _err_invariant(a, b):
     ]
 
 
+def _central_jacobian(f, n: int, eps: float = 1e-6) -> np.ndarray:
+    """Columns ``(f(eps e_c) - f(-eps e_c)) / (2 eps)``, ``c < n``, of a function of an error vector."""
+    cols = []
+    for c in range(n):
+        x = np.zeros(n)
+        x[c] = eps
+        plus = f(x)
+        x[c] = -eps
+        cols.append((plus - f(x)) / (2 * eps))
+    return np.stack(cols, axis=1)
+
+
 @pytest.mark.parametrize("coords", ["additive", "invariant"])
 def test_transition_matches_finite_differences(coords):
     """F of one interval against central differences of the full nonlinear propagation (fresh
@@ -308,14 +320,7 @@ def test_transition_matches_finite_differences(coords):
         return Rr, vr, pr, bgx, bax
 
     nominal = prop(np.zeros(15))
-    J = np.zeros((15, 15))
-    eps = 1e-6
-    for c in range(15):
-        x = np.zeros(15)
-        x[c] = eps
-        plus = err(prop(x), nominal)
-        x[c] = -eps
-        J[:, c] = (plus - err(prop(x), nominal)) / (2 * eps)
+    J = _central_jacobian(lambda x: err(prop(x), nominal), 15)
     g = gravity_w(G)
     if coords == "additive":
         T = np.eye(15)

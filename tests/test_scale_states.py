@@ -18,7 +18,7 @@ from filter.ekf import EkfConfig, build_closed_loop_windows, run_ekf
 from filter.strapdown import InvariantStep, gyro_step_integrals, interval_transition, preintegrate, propagate_per_sample
 from lio.config import from_dict
 from lio.geometry import gravity_w, right_jacobian, so3_exp, so3_log
-from tests.test_ekf import DT, ORACLE_CFG, PHONE, G, _bounds, _interval_data, _nees_runs, _sim
+from tests.test_ekf import DT, ORACLE_CFG, PHONE, G, _bounds, _central_jacobian, _interval_data, _nees_runs, _sim
 
 BG, BA = np.array([1e-3, -2e-3, 5e-4]), np.array([0.02, -0.03, 0.01])
 K = np.array([4e-3, -6e-3, 2e-3, 3e-3, -2e-3, 5e-3])  # (k_g, k_a)
@@ -65,14 +65,7 @@ def test_transition_with_scale_matches_finite_differences(invariant):
         return (*_corrected_prop(R, v, p, c[0:3], c[3:6], c[6:12], gy, ac, oi), c)
 
     nominal = prop(np.zeros(21))
-    J = np.zeros((21, 21))
-    eps = 1e-6
-    for col in range(21):
-        x = np.zeros(21)
-        x[col] = eps
-        plus = _err(prop(x), nominal, invariant)
-        x[col] = -eps
-        J[:, col] = (plus - _err(prop(x), nominal, invariant)) / (2 * eps)
+    J = _central_jacobian(lambda x: _err(prop(x), nominal, invariant), 21)
     g = gravity_w(G)
     if invariant:
         _, vj, pj, _, _ = InvariantStep(10 * DT, g, 21).step(pre, 0, R0, v0, p0, BG, BA, K)

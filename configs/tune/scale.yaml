@@ -1,7 +1,9 @@
 # lio tune search space with the EKF's optional scale-factor states as a switch (docs/architecture.md,
 # section Scale-factor states): configs/tune/default.yaml's EKF parameters plus ekf.scale_states, so
-# the study turns them on only where they lower the objective on the tuning split. The other methods
-# keep the default space.
+# the study may turn them on where they lower the objective on the tuning split. TPE need not try both
+# settings near its optimum (on the euroc benchmark's val flight it never tried them on there), so the
+# benchmarks score both at the tuned settings instead (filter.switches in configs/benchmarks/*.yaml).
+# The other methods keep the default space.
 #   lio tune DATA --checkpoint CKPT --space configs/tune/scale.yaml
 ekf:
   - {path: ekf.imu.noise_scale, kind: log_float, low: 0.01, high: 1000.0}
