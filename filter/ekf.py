@@ -92,9 +92,10 @@ from filter.strapdown import (
     _mv3,
     _small_exps,
     additive_to_invariant,
+    corrected_rotvecs,
     cumulative_rotations,
     preintegrate,
-    step_rotvecs,
+    scale_multipliers,
 )
 from filter.zupt import ZuptConfig, label_counts, stance_mask, zupt_enabled
 from lio.calibration import mahalanobis_sq
@@ -494,8 +495,8 @@ def build_closed_loop_windows(
     k_starts = np.asarray(k_starts, dtype=np.int64)
     a0, a1 = int(k_starts.min()), int(k_starts.max()) + W
     g, x_a = gyro[a0:a1], acc[a0:a1]
-    s_g, s_a = (np.ones(3), np.ones(3)) if scale is None else (1.0 + scale[0:3], 1.0 + scale[3:6])
-    phi, _ = step_rotvecs(omega_int[a0 : a1 - 1] * s_g, g * s_g, dt, b_g * s_g, jacobian=False)
+    s_g, s_a = scale_multipliers(scale)
+    phi, _ = corrected_rotvecs(omega_int[a0 : a1 - 1], g, dt, b_g, s_g, jacobian=False)
     C = cumulative_rotations(so3_exp(phi))  # (L, 3, 3)
     X = np.stack([g, x_a], axis=2)  # (L, 3, 2)
     if subtract_bias:

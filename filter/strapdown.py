@@ -72,6 +72,8 @@ from lio.geometry import gravity_w, right_jacobian, skew, so3_exp
 __all__ = [
     "gyro_step_integrals",
     "step_rotvecs",
+    "corrected_rotvecs",
+    "scale_multipliers",
     "cumulative_rotations",
     "propagate_nominal",
     "propagate_per_sample",
@@ -128,6 +130,22 @@ def step_rotvecs(
     phi = omega_int - b * dt + (dt * dt / 12.0) * _cross(w0, w1)
     D = dt * _I3 - (dt * dt / 12.0) * skew(w1 - w0) if jacobian else None
     return phi, D
+
+
+def scale_multipliers(scale: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """``(1 + k_g, 1 + k_a)`` of scale-factor corrections ``scale = (k_g, k_a)`` (6,); ones without."""
+    if scale is None:
+        return np.ones(3), np.ones(3)
+    k = np.asarray(scale, dtype=float)
+    return 1.0 + k[0:3], 1.0 + k[3:6]
+
+
+def corrected_rotvecs(
+    omega_int: np.ndarray, gyro: np.ndarray, dt: float, b_g: np.ndarray, s_g: np.ndarray, jacobian: bool = True
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """:func:`step_rotvecs` of the corrected gyro ``w = s_g (gyro - b_g)`` (``s_g = 1 + k_g``); ``D`` is then
+    the derivative w.r.t. ``s_g b_g``."""
+    return step_rotvecs(omega_int * s_g, gyro * s_g, dt, b_g * s_g, jacobian)
 
 
 def gyro_attitudes(omega_int: np.ndarray, gyro: np.ndarray, dt: float, R_a: np.ndarray, b_g: np.ndarray) -> np.ndarray:
@@ -461,8 +479,8 @@ def preintegrate(
     b_g = np.asarray(b_g, dtype=float).copy()
     b_a = np.asarray(b_a, dtype=float).copy()
     k = None if scale is None else np.asarray(scale, dtype=float).copy()
-    s_g, s_a = (np.ones(3), np.ones(3)) if k is None else (1.0 + k[0:3], 1.0 + k[3:6])
-    phi, D = step_rotvecs(omega_int * s_g, gyro * s_g, dt, b_g * s_g)
+    s_g, s_a = scale_multipliers(k)
+    phi, D = corrected_rotvecs(omega_int, gyro, dt, b_g, s_g)
     assert D is not None  # jacobian=True
     Rs = _sub_step_rotations(so3_exp(phi).reshape(M, steps, 3, 3))
     a_u = _interval_samples(acc - b_a, M, steps)  # (M, s+1, 3), before the scale correction
