@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.lio-installed
 DEMO_OUT ?= lio_demo
 
-.PHONY: install demo test test-slow lint bench clean
+.PHONY: install demo test test-slow lint bench wheel-check clean
 
 # torch is pinned to the CPU wheel first (a bare `torch` would pull a multi-GB CUDA
 # build); the project's own range `torch>=2.3` is then already satisfied.
@@ -32,6 +32,10 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy
+
+# the wheel installed (not editable) in a fresh venv, lio run from an empty folder (CI runs it)
+wheel-check:
+	tools/check_wheel.sh $(PYTHON)
 
 bench: $(STAMP)
 	$(BIN)/python tools/bench_windows.py

@@ -55,6 +55,7 @@ from lio.config import PositiveInt, from_dict, lio_config, load_yaml, to_dict
 from lio.errors import LioError
 from lio.outputs import atomic_output_dir, atomic_write_json, atomic_write_text, check_new_output_dir
 from lio.plots import radar_chart
+from lio.resources import config_file
 from lio.results import NormalisedErrors
 
 METRICS = ("ate_norm", "rte_norm", "ale_norm")
@@ -111,8 +112,9 @@ class _Job:
 
 
 def load_ablation_config(path: str | Path) -> AblationConfig:
-    """Read and type-check an experiment YAML; relative paths resolve against its folder."""
-    path = Path(path)
+    """Read and type-check an experiment YAML (a file or a shipped name); relative paths resolve against its
+    folder, a ``train:`` that is no file there may name a shipped training configuration (``ionext``)."""
+    path = config_file(path)
     cfg = from_dict(AblationConfig, load_yaml(path), path=path)
     base = path.resolve().parent
 
@@ -121,6 +123,12 @@ def load_ablation_config(path: str | Path) -> AblationConfig:
 
     def res_optional(p: str | Path | None) -> Path | None:
         return None if p is None else res(p)
+
+    def res_train(p: str | Path | None) -> Path | None:
+        if p is None:
+            return None
+        shipped = config_file(p)
+        return shipped if not res(p).is_file() and shipped.is_file() else res(p)
 
     def res_checkpoint(p: str, where: str) -> Path:
         """A path against the file's folder, or a pretrained model's name (lio models --pretrained)."""
@@ -145,7 +153,7 @@ def load_ablation_config(path: str | Path) -> AblationConfig:
             ckpt = res_checkpoint(ckpt, where)
         elif ckpt is not None:
             raise LioError(f"expected a path or a mapping data-set name -> path, got {ckpt!r}", path=path, field=where)
-        models.append(replace(m, checkpoint=ckpt, train=res_optional(m.train)))
+        models.append(replace(m, checkpoint=ckpt, train=res_train(m.train)))
     return replace(
         cfg,
         datasets=tuple(replace(d, dir=res(d.dir)) for d in cfg.datasets),

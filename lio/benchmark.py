@@ -1,7 +1,8 @@
 """``lio benchmark``: one named benchmark end to end, from raw data to a published table and model.
 
-A benchmark file (``configs/benchmarks/<name>.yaml``; paths are relative to the repository root; an
-unknown key is an error naming the key and the file)::
+A benchmark file (shipped: ``lio/configs/benchmarks/<name>.yaml``, named ``<name>``; configurations are
+paths or shipped names, the data ``source`` a path relative to the working folder; an unknown key is an
+error naming the key and the file)::
 
     name: pyshoe
     description: foot-mounted IMU walks in a Vicon room
@@ -17,23 +18,24 @@ unknown key is an error naming the key and the file)::
       - {name: ctin, model: ctin, budget_options: {small: {d_model: 32}}}   # options at one budget
       # space: FILE: this model's lio tune --space, in place of filter.space
     budgets:
-      small: {train: configs/small.yaml, max_epochs: 8}
-      full: {train: configs/ionext.yaml}
+      small: {train: small, max_epochs: 8}
+      full: {train: ionext}
     filter: {tune_trials: 16, tune_methods: [ekf], config: null}   # lio tune on val, or a fixed file
                                          #   tune_each: true: one study per method, in order;
-                                         #   space: FILE: lio tune --space (default configs/tune/default.yaml);
+                                         #   space: FILE: lio tune --space (default tune/default);
                                          #   select: one_se: lio tune --select (keep the base within 1 SE);
                                          #   switches: [ekf.scale_states]: boolean options tried flipped
                                          #   at the tuned settings, each kept when it lowers the val ATE
     methods: [network, network_ekf_att, ekf, smoother]
-    pretrained: ionext                   # the model that --publish writes to models/<name>/
+    pretrained: ionext                   # the model written to OUT/pretrained/<name>/ (small budget)
 
 Stages (each timed): data (``lio convert`` / ``lio simulate`` into ``OUT/data``, skipped when present),
 train (every model on the train/val split, through :mod:`lio.ablation`'s run reuse in ``OUT/runs``),
 tune (``lio tune`` on val per model), evaluate (``lio evaluate`` on test per model). ``OUT/benchmark.json``
-and ``.md`` hold the result; ``--publish`` also writes ``docs/results/<name>.json`` / ``.md`` (``<name>-full``
-for the full budget), the index ``docs/results/README.md`` and, at the small budget, ``models/<name>/``
-(``model.ckpt``, ``filter.yaml``, ``MODEL_CARD.md``).
+and ``.md`` hold the result and, at the small budget, ``OUT/pretrained/<name>/`` the model as it would ship
+(``model.ckpt``, ``filter.yaml``, ``MODEL_CARD.md``). The library writes only into ``OUT``; :func:`publish`
+copies a finished benchmark to a results folder and a pretrained folder (``tools/publish_benchmark.py``
+gives it the repository's ``docs/results`` and ``lio/pretrained``).
 """
 
 from __future__ import annotations
@@ -54,10 +56,11 @@ from typing import Any, Literal
 from lio.config import PositiveInt, from_dict, lio_config, load_yaml
 from lio.errors import LioError
 from lio.outputs import atomic_write_json, atomic_write_text
+from lio.resources import config_file, configs_dir
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-BENCHMARKS_DIR = REPO_ROOT / "configs" / "benchmarks"
-RESULTS_DIR = REPO_ROOT / "docs" / "results"
+#: Where the git commit of a run is read (a checkout of lio; an installed wheel has none: "unknown").
+SOURCE_ROOT = Path(__file__).resolve().parents[1]
+BENCHMARKS_DIR = configs_dir() / "benchmarks"
 BUDGETS = ("small", "full")
 #: A pretrained model file that ships in the repository is at most this large.
 MAX_MODEL_BYTES = 5_000_000
@@ -191,7 +194,7 @@ def load_benchmark(name_or_file: str | Path) -> tuple[BenchmarkConfig, Path]:
         for b in m.budget_options:
             if b not in cfg.budgets:
                 fail(f"unknown budget {b!r}; budgets: {', '.join(cfg.budgets)}", f"models[{i}].budget_options.{b}")
-        if m.space is not None and not _repo_path(m.space).is_file():
+        if m.space is not None and not _config_path(m.space).is_file():
             fail(f"no such search space file {str(m.space)!r}", f"models[{i}].space")
     for i, sw in enumerate(cfg.filter.switches):
         if cfg.filter.tune_trials is None or sw.split(".")[0] not in cfg.filter.tune_methods:
@@ -210,8 +213,9 @@ def load_benchmark(name_or_file: str | Path) -> tuple[BenchmarkConfig, Path]:
     return cfg, path
 
 
-def _repo_path(p: Path) -> Path:
-    return p if p.is_absolute() else Path(os.path.normpath(REPO_ROOT / p))
+def _config_path(p: Path) -> Path:
+    """A configuration named in a benchmark file: a path, or a shipped configuration's name (``small``)."""
+    return config_file(p)
 
 
 def data_source(cfg: BenchmarkConfig, data_root: Path | None) -> Path | None:
@@ -220,7 +224,7 @@ def data_source(cfg: BenchmarkConfig, data_root: Path | None) -> Path | None:
     conv = cfg.data.convert
     if conv is None:
         return None
-    return Path(data_root) / conv.source.name if data_root is not None else _repo_path(conv.source)
+    return Path(data_root) / conv.source.name if data_root is not None else Path(os.path.abspath(conv.source))
 
 
 def prepare_data(cfg: BenchmarkConfig, data_dir: Path, data_root: Path | None, path: Path) -> str:
@@ -268,7 +272,7 @@ def _ablation(cfg: BenchmarkConfig, budget: str, data_dir: Path, runs_dir: Path,
     models = tuple(
         ModelSpec(
             name=m.name,
-            train=_repo_path(b.train),
+            train=_config_path(b.train),
             model=m.model,
             options={**b.options, **m.options, **m.budget_options.get(budget, {})},
             max_epochs=b.max_epochs,
@@ -299,11 +303,11 @@ def machine_info() -> dict[str, Any]:
         pass
     try:
         commit = subprocess.run(
-            ["git", "-C", str(REPO_ROOT), "rev-parse", "HEAD"], capture_output=True, text=True, check=True
+            ["git", "-C", str(SOURCE_ROOT), "rev-parse", "HEAD"], capture_output=True, text=True, check=True
         ).stdout.strip()
         dirty = bool(
             subprocess.run(
-                ["git", "-C", str(REPO_ROOT), "status", "--porcelain", "--untracked-files=no"],
+                ["git", "-C", str(SOURCE_ROOT), "status", "--porcelain", "--untracked-files=no"],
                 capture_output=True,
                 text=True,
                 check=True,
@@ -382,7 +386,6 @@ def run_benchmark(
     *,
     budget: str = "small",
     data_root: str | Path | None = None,
-    publish: bool = False,
     progress: bool = True,
     command: str | None = None,
     log: Callable[[str], None] | None = None,
@@ -413,7 +416,7 @@ def run_benchmark(
     result = {
         "benchmark": cfg.name,
         "description": cfg.description,
-        "file": str(path.resolve().relative_to(REPO_ROOT)) if path.resolve().is_relative_to(REPO_ROOT) else str(path),
+        "file": _shown(path, configs_dir()),
         "command": command or _command(str(name_or_file), budget, data_root),
         "budget": budget,
         "date": started.strftime("%Y-%m-%d %H:%M UTC"),
@@ -425,8 +428,8 @@ def run_benchmark(
     }
     atomic_write_json(out / "benchmark.json", result)
     atomic_write_text(out / "benchmark.md", benchmark_table(result))
-    if publish:
-        _publish(cfg, result, out, budget, log)
+    if cfg.pretrained is not None and budget == "small":  # a full IONext (42 MB) is over MAX_MODEL_BYTES
+        _write_pretrained_candidate(cfg, result, out, budget, log)
     return result
 
 
@@ -450,7 +453,7 @@ def _run_model(
     callbacks = None if spec.init_from is None else [_init_weights(_init_checkpoint(spec.init_from))]
     ckpt = train_job(job, job.run_dir, job.run_state, progress, callbacks=callbacks)
     _stage(timings, f"train {name}", t0)
-    config = None if cfg.filter.config is None else _repo_path(cfg.filter.config)
+    config = None if cfg.filter.config is None else _config_path(cfg.filter.config)
     tuned: dict[str, Any] | None = None
     if cfg.filter.tune_trials is not None:
         t0 = time.perf_counter()
@@ -529,7 +532,7 @@ def _tune_model(
             split="val",
             trials=trials,
             config=config,
-            space=None if space is None else _repo_path(space),
+            space=None if space is None else _config_path(space),
             select=cfg.filter.select,
             workers=cfg.workers,
             init=cfg.init,
@@ -608,10 +611,10 @@ def _shown(p: Path, out: Path) -> str:
 
 
 def _init_checkpoint(init_from: str) -> Path:
-    """A pretrained model's name -> its checkpoint; else a path relative to the repository root."""
+    """A pretrained model's name -> its checkpoint; else a path (relative to the working folder)."""
     from lio.pipeline import is_model_name, resolve_checkpoint
 
-    return resolve_checkpoint(init_from) if is_model_name(init_from) else _repo_path(Path(init_from))
+    return resolve_checkpoint(init_from) if is_model_name(init_from) else Path(init_from)
 
 
 def _init_weights(ckpt: Path) -> Any:
@@ -807,7 +810,7 @@ def model_card(name: str, facts: dict[str, Any]) -> str:
 def write_pretrained(
     name: str, checkpoint: Path, filter_config: Path | None, card: str, models_dir: Path | None = None
 ) -> Path:
-    """``models/<name>/``: the slim ``model.ckpt``, ``filter.yaml`` (copied, or the defaults), ``MODEL_CARD.md``."""
+    """``models_dir/<name>/``: the slim ``model.ckpt``, ``filter.yaml`` (copied, or the defaults), ``MODEL_CARD.md``."""
     from lio.pipeline import MODELS_DIR, PRETRAINED_CHECKPOINT, PRETRAINED_FILTER
 
     folder = (models_dir or MODELS_DIR) / name
@@ -817,30 +820,46 @@ def write_pretrained(
         if filter_config is None
         else "".join(ln for ln in filter_config.read_text().splitlines(keepends=True) if not ln.startswith("#"))
     )
-    header = f"# The filter configuration tuned for models/{name} (lio filter / evaluate --config; the default\n"
-    header += f"# when --checkpoint {name} is given without --config). How it was made: models/{name}/MODEL_CARD.md\n"
+    header = f"# The filter configuration tuned for the pretrained model {name} (lio filter / evaluate --config;\n"
+    header += f"# the default when --checkpoint {name} is given without --config). How it was made: its MODEL_CARD.md\n"
     atomic_write_text(folder / PRETRAINED_FILTER, header + body)
     atomic_write_text(folder / "MODEL_CARD.md", card)
     return folder
 
 
-def _publish(cfg: BenchmarkConfig, result: dict[str, Any], out: Path, budget: str, log: Any) -> None:
-    """``docs/results/<name>.json`` / ``.md``, the index ``README.md`` and ``models/<name>/``."""
-    stem = cfg.name if budget == "small" else f"{cfg.name}-{budget}"
-    RESULTS_DIR.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(RESULTS_DIR / f"{stem}.json", result)
-    atomic_write_text(RESULTS_DIR / f"{stem}.md", benchmark_table(result))
-    atomic_write_text(RESULTS_DIR / "README.md", results_index(RESULTS_DIR))
-    log(f"wrote {RESULTS_DIR / stem}.json, .md and README.md")
-    if cfg.pretrained is None or budget != "small":
-        return  # the shipped model is the small budget's (a full IONext is 42 MB, over MAX_MODEL_BYTES)
+def _write_pretrained_candidate(cfg: BenchmarkConfig, result: dict[str, Any], out: Path, budget: str, log: Any) -> None:
+    """``OUT/pretrained/<name>/``: the benchmark's model as it would ship (``tools/publish_benchmark.py``)."""
     r = result["models"][cfg.pretrained]
     ckpt = out / r["checkpoint"]
     facts = _card_facts(cfg, result, r, budget, ckpt)
-    folder = write_pretrained(
-        cfg.name, ckpt, None if r["filter_config"] is None else out / r["filter_config"], model_card(cfg.name, facts)
-    )
+    filter_config = None if r["filter_config"] is None else out / r["filter_config"]
+    folder = write_pretrained(cfg.name, ckpt, filter_config, model_card(cfg.name, facts), out / "pretrained")
     log(f"wrote {folder}/")
+
+
+def publish(out: Path, results_dir: Path, pretrained_dir: Path) -> list[Path]:
+    """Copy the finished benchmark in ``out`` into ``results_dir`` (``<name>[-<budget>].json`` / ``.md`` and
+    the index ``README.md``) and its model (``out/pretrained/<name>/``, small budget) into ``pretrained_dir``.
+    Returns what was written."""
+    res_file = out / "benchmark.json"
+    if not res_file.is_file():
+        raise LioError("no benchmark.json: not a finished lio benchmark folder", path=out)
+    result = json.loads(res_file.read_text())
+    name, budget = result["benchmark"], result["budget"]
+    stem = name if budget == "small" else f"{name}-{budget}"
+    results_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(results_dir / f"{stem}.json", result)
+    atomic_write_text(results_dir / f"{stem}.md", benchmark_table(result))
+    atomic_write_text(results_dir / "README.md", results_index(results_dir))
+    written = [results_dir / f"{stem}.json", results_dir / f"{stem}.md", results_dir / "README.md"]
+    candidate = out / "pretrained" / name
+    if budget == "small" and candidate.is_dir():
+        target = pretrained_dir / name
+        target.mkdir(parents=True, exist_ok=True)
+        for f in sorted(candidate.iterdir()):
+            shutil.copyfile(f, target / f.name)
+        written.append(target)
+    return written
 
 
 def _card_facts(
@@ -907,7 +926,8 @@ def results_index(results_dir: Path) -> str:
     lines = [
         "# Benchmark results",
         "",
-        "Written by `lio benchmark NAME --publish` (configs/benchmarks/NAME.yaml); each row's command "
+        "Written by `python tools/publish_benchmark.py OUT` after `lio benchmark NAME --out OUT` (the shipped "
+        "benchmark configurations: `lio configs benchmarks`); each row's command "
         "reproduces it. x100: length-normalised errors (m per 100 m of ground-truth path); m: mean over "
         "the test sequences.",
         "",

@@ -231,9 +231,16 @@ def metrics(
 
 @app.command()
 def train(
-    config: Path = typer.Argument(..., metavar="CONFIG.yaml", help="Training configuration (see configs/ionext.yaml)."),
+    config: Path = typer.Argument(
+        ...,
+        metavar="CONFIG",
+        help="Training configuration: a YAML file or a shipped name (small, ionext, models/ctin; `lio configs`).",
+    ),
     data: Path | None = typer.Option(
         None, "--data", help="Canonical data set folder with splits.json (train and val lists); overrides data.dir."
+    ),
+    settings: list[str] = typer.Option(
+        [], "--set", metavar="KEY.PATH=VALUE", help="Override one config value (repeatable): --set model.name=ctin."
     ),
     out: Path = typer.Option(
         Path("runs/run"),
@@ -252,7 +259,7 @@ def train(
     from network.train import load_train_config
     from network.train import train as run_training
 
-    cfg = load_train_config(config, data=data, max_epochs=max_epochs)
+    cfg = load_train_config(config, data=data, max_epochs=max_epochs, overrides=settings)
     summary = run_training(cfg, out, resume=resume)
     if summary.pop("global_rank") == 0:  # DDP: every process returns; one reports
         typer.echo(json.dumps(summary, indent=2))
@@ -349,14 +356,14 @@ def export(
 def models(
     as_json: bool = typer.Option(False, "--json", help="Machine-readable output."),
     pretrained: bool = typer.Option(
-        False, "--pretrained", help="List the pretrained models that ship with lio (models/<name>/) instead."
+        False, "--pretrained", help="List the pretrained models that ship with lio (lio/pretrained/<name>/) instead."
     ),
 ) -> None:
     """List the model registry: names, parameters and MACs per 1 s window (200 samples).
 
-    The names go into a training config's model.name (configs/<name>.yaml). With --pretrained: the trained
-    models in models/, whose names work wherever a checkpoint path does (--checkpoint NAME); the filter
-    configuration tuned for each (models/<name>/filter.yaml) is then the default --config.
+    The names go into a training config's model.name (lio train ionext --set model.name=NAME). With
+    --pretrained: the trained models that ship with lio, whose names work wherever a checkpoint path does
+    (--checkpoint NAME); the filter configuration tuned for each (its filter.yaml) is then the default --config.
     """
     from network.registry import list_models
 
@@ -382,6 +389,36 @@ def models(
     typer.echo(f"{'name':<24}{'parameters':>14}{'MACs/window':>16}  description")
     for i in infos:
         typer.echo(f"{i.name:<24}{i.parameters:>14,}{i.macs_per_window:>16,}  {i.description}")
+
+
+@app.command()
+def configs(
+    name: str | None = typer.Argument(
+        None, metavar="[NAME|FOLDER]", help="A shipped configuration to print (small, tune/stance) or a folder to list."
+    ),
+) -> None:
+    """List the configurations that ship with lio, or print one (to copy and edit: lio configs small > my.yaml).
+
+    Wherever lio reads a YAML configuration (lio train CONFIG, --config, --space, a benchmark, an ablation,
+    base: in a YAML), a shipped configuration's name may stand for a file.
+    """
+    from lio.resources import configs_dir, shipped_config, shipped_config_names
+
+    path = None if name is None else shipped_config(name)
+    if path is not None:
+        typer.echo(path.read_text(), nl=False)
+        return
+    folder = "" if name is None else name.strip("/")
+    if not (configs_dir() / folder).is_dir() or ".." in Path(folder).parts:
+        known = ", ".join(n for n in shipped_config_names() if "/" not in n)
+        raise LioError(
+            f"no shipped configuration or folder {name!r} (top level: {known}; folders: benchmarks, models, tune)",
+            field="NAME",
+        )
+    for n in shipped_config_names(folder):
+        lines = (configs_dir() / f"{n}.yaml").read_text().splitlines()
+        title = lines[0].lstrip("# ").strip() if lines and lines[0].startswith("#") else ""
+        typer.echo(f"{n:<24}  {title[:90]}")
 
 
 @app.command(name="filter")
@@ -730,7 +767,9 @@ def ablate(
 @app.command()
 def benchmark(
     name: str = typer.Argument(
-        ..., metavar="NAME|FILE", help="A benchmark of configs/benchmarks/ (sim, pyshoe, euroc, tumvi) or its YAML."
+        ...,
+        metavar="NAME|FILE",
+        help="A shipped benchmark (sim, pyshoe, euroc, tumvi; `lio configs benchmarks`) or a YAML.",
     ),
     out: Path | None = typer.Option(
         None, "--out", help="Working folder, kept between runs (data, runs, tuning) [default: lio_benchmark_<name>]."
@@ -739,24 +778,21 @@ def benchmark(
     data_root: Path | None = typer.Option(
         None, "--data-root", help="Folder holding the raw data sets [default: the benchmark's source path]."
     ),
-    publish: bool = typer.Option(
-        False, "--publish", help="Also write docs/results/<name>.md/.json, docs/results/README.md and models/<name>/."
-    ),
 ) -> None:
     """Run a benchmark: prepare its data, train what is missing, tune the filter on val, evaluate on test.
 
     Every model of the benchmark is trained at the same budget (IONext against resnet_tlio), tuned with
     lio tune on the val split (or given a fixed filter configuration) and evaluated with lio evaluate on
     the test split. OUT/benchmark.json and benchmark.md hold the command, git commit, CPU, threads,
-    budget, wall time per stage, date and per model and method the x100 and metre errors.
+    budget, wall time per stage, date and per model and method the x100 and metre errors; OUT/pretrained/
+    the benchmark's model as it would ship. `python tools/publish_benchmark.py OUT` (in a checkout) copies
+    them into docs/results/ and lio/pretrained/.
     """
     from lio.benchmark import BUDGETS, benchmark_table, run_benchmark
 
     if budget not in BUDGETS:
         raise LioError(f"must be one of {', '.join(BUDGETS)}, got {budget!r}", field="--budget")
-    result = run_benchmark(
-        name, out, budget=budget, data_root=data_root, publish=publish, log=lambda m: typer.echo(m, err=True)
-    )
+    result = run_benchmark(name, out, budget=budget, data_root=data_root, log=lambda m: typer.echo(m, err=True))
     typer.echo(benchmark_table(result))
 
 

@@ -27,7 +27,7 @@ import dataclasses
 import functools
 import types
 import typing
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Annotated, Any, TypeVar, cast
 
@@ -313,7 +313,14 @@ def _yaml_loader() -> type:
     import yaml
 
     class Loader(yaml.SafeLoader):
-        pass
+        def construct_mapping(self, node: Any, deep: bool = False) -> dict:
+            seen: set[Any] = set()
+            for key_node, _ in node.value:
+                key = self.construct_object(key_node, deep=True)
+                if key in seen:
+                    raise yaml.constructor.ConstructorError(None, None, f"duplicate key {key!r}", key_node.start_mark)
+                seen.add(key)
+            return super().construct_mapping(node, deep=deep)
 
     Loader.yaml_implicit_resolvers = {
         k: [(tag, rx) for tag, rx in v if tag != "tag:yaml.org,2002:bool"]
@@ -335,9 +342,9 @@ def _yaml_loader() -> type:
     return Loader
 
 
-def load_yaml(path: str | Path) -> dict:
-    """Read a YAML mapping (YAML 1.2 floats: ``3e-4`` is a number); :class:`LioError` for a missing file
-    or a syntax error."""
+def read_yaml(path: str | Path) -> dict:
+    """Read one YAML mapping file as it is (YAML 1.2 floats: ``3e-4`` is a number); :class:`LioError` for
+    a missing file, a syntax error, a duplicate key or a top level that is not a mapping."""
     import yaml
 
     path = Path(path)
@@ -352,12 +359,72 @@ def load_yaml(path: str | Path) -> dict:
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         line = f" at line {mark.line + 1}" if mark is not None else ""
-        raise LioError(f"invalid YAML{line}", path=path) from None
+        problem = getattr(exc, "problem", "") or ""
+        what = problem if problem.startswith("duplicate key") else "invalid YAML"
+        raise LioError(f"{what}{line}", path=path) from None
     if data is None:
         return {}
     if not isinstance(data, dict):
         raise LioError("top level must be a mapping", path=path)
     return data
+
+
+def merge_overrides(base: dict, overrides: dict) -> dict:
+    """``overrides`` over ``base``: mappings merge key by key, every other value replaces."""
+    out = dict(base)
+    for key, value in overrides.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = merge_overrides(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def load_yaml(path: str | Path, _chain: tuple[Path, ...] = ()) -> dict:
+    """A YAML configuration: a file, or a shipped configuration's name (:func:`lio.resources.config_file`).
+
+    A top-level ``base: REF`` composes: the base (a path relative to this file's folder, or a shipped name)
+    is read first and this file's keys are merged over it (:func:`merge_overrides`)."""
+    from lio.resources import config_file
+
+    path = config_file(path)
+    data = read_yaml(path)
+    ref = data.pop("base", None)
+    if ref is None:
+        return data
+    if not isinstance(ref, str) or not ref:
+        raise LioError("expected the path or the name of a YAML config", path=path, field="base")
+    local = path.parent / ref
+    base_path = config_file(local if local.is_file() else ref)
+    if base_path.resolve() in _chain or base_path.resolve() == path.resolve():
+        raise LioError(f"{ref!r} includes itself", path=path, field="base")
+    if not base_path.is_file():
+        raise LioError(f"no such config file or shipped config {ref!r}", path=path, field="base")
+    return merge_overrides(load_yaml(base_path, (*_chain, path.resolve())), data)
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``--set key.path=value`` -> (``key.path``, the value read as YAML: ``3e-4`` a number, ``[1, 2]`` a list)."""
+    import yaml
+
+    key, sep, value = text.partition("=")
+    if not sep or not key or any(not part.isidentifier() for part in key.split(".")):
+        raise LioError(f"--set expects KEY.PATH=VALUE, got {text!r}", field="--set")
+    try:
+        return key, yaml.load(value, Loader=_yaml_loader())
+    except yaml.YAMLError:
+        raise LioError(f"--set {key}: the value {value!r} is not valid YAML", field="--set") from None
+
+
+def apply_overrides(doc: dict, settings: Sequence[str]) -> dict:
+    """``doc`` with each ``KEY.PATH=VALUE`` of ``settings`` set (:func:`parse_override`), nested mappings created."""
+    for text in settings:
+        key, value = parse_override(text)
+        nested: Any = value
+        for part in reversed(key.split(".")):
+            nested = {part: nested}
+        doc = merge_overrides(doc, nested)
+    return doc
 
 
 __all__ = [
@@ -366,6 +433,10 @@ __all__ = [
     "from_dict",
     "to_dict",
     "load_yaml",
+    "read_yaml",
+    "merge_overrides",
+    "parse_override",
+    "apply_overrides",
     "PositiveFloat",
     "NonNegativeFloat",
     "PositiveInt",

@@ -23,15 +23,16 @@ from typing import Any
 from lio.errors import LioError
 from lio.estimators import ESTIMATORS
 from lio.outputs import atomic_output_dir, atomic_write_json, atomic_write_text
+from lio.resources import configs_dir
 from lio.results import NormalisedErrors
 
 MARKER = ".lio-demo"
 #: The window cache lio.data.windows keeps in a data folder (regenerable: not a user's file).
 CACHE_DIR = ".lio_cache"
 #: The demo's training recipe (configuration is data).
-DEMO_TRAIN_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "demo.yaml"
+DEMO_TRAIN_CONFIG = configs_dir() / "demo.yaml"
 #: The demo's filter settings (tuned with ``lio tune`` on simulated walks the demo never tests on).
-DEMO_FILTER_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "demo_filter.yaml"
+DEMO_FILTER_CONFIG = configs_dir() / "demo_filter.yaml"
 METHODS = list(ESTIMATORS)
 #: The estimators that fuse the network with the IMU (``network_rts`` smooths the network alone).
 FUSED = ("ekf", "smoother", "smoother_fixed_lag")

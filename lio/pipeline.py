@@ -31,6 +31,7 @@ from lio.data.windows import OrientationSource
 from lio.errors import LioError
 from lio.estimators import ESTIMATORS, RunContext
 from lio.geometry import rot_z
+from lio.resources import pretrained_dir
 from lio.results import EstimatorResult
 from lio.trajectory import Trajectory, integrate_velocity
 
@@ -72,9 +73,10 @@ class LoadedNet:
         return float(self.meta.get("imu_rate_hz", 200.0))
 
 
-#: Pretrained models that ship with lio: ``models/<name>/`` holds ``model.ckpt``, ``filter.yaml`` (the
-#: filter configuration tuned for it) and ``MODEL_CARD.md``.
-MODELS_DIR = Path(__file__).resolve().parents[1] / "models"
+#: Pretrained models that ship with lio (package data, :func:`lio.resources.pretrained_dir`):
+#: ``lio/pretrained/<name>/`` holds ``model.ckpt``, ``filter.yaml`` (the filter configuration tuned for it)
+#: and ``MODEL_CARD.md``.
+MODELS_DIR = pretrained_dir()
 PRETRAINED_CHECKPOINT = "model.ckpt"
 PRETRAINED_FILTER = "filter.yaml"
 
@@ -94,7 +96,7 @@ def is_model_name(checkpoint: str | Path) -> bool:
 
 
 def resolve_checkpoint(checkpoint: str | Path) -> Path:
-    """A checkpoint path as given, or a pretrained model's name -> ``models/<name>/model.ckpt``."""
+    """A checkpoint path as given, or a pretrained model's name -> ``lio/pretrained/<name>/model.ckpt``."""
     if not is_model_name(checkpoint):
         return Path(checkpoint)
     name = str(checkpoint)

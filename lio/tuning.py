@@ -36,8 +36,9 @@ import numpy as np
 
 from lio.config import from_dict, lio_config, load_yaml, to_dict
 from lio.errors import LioError
+from lio.resources import configs_dir
 
-DEFAULT_SPACE = Path(__file__).resolve().parents[1] / "configs" / "tune" / "default.yaml"
+DEFAULT_SPACE = configs_dir() / "tune" / "default.yaml"
 #: A failed run's error on its sequence, as a fraction of the sequence's path length.
 PENALTY_RATIO = 1.0
 OBJECTIVES = ("ate", "ate+rte")

@@ -28,6 +28,7 @@ import contextlib
 import math
 import shutil
 import sys
+from collections.abc import Sequence
 from dataclasses import field, replace
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -45,6 +46,7 @@ from lio.config import (
     NonNegativeInt,
     PositiveFloat,
     PositiveInt,
+    apply_overrides,
     from_dict,
     lio_config,
     load_yaml,
@@ -125,9 +127,16 @@ class TrainConfig:
         return self.monitor
 
 
-def load_train_config(path: str | Path, *, data: Path | None = None, max_epochs: int | None = None) -> TrainConfig:
-    """Load a training YAML; ``data``/``max_epochs`` override the file (the CLI's flags)."""
-    cfg = from_dict(TrainConfig, load_yaml(path), path=path)
+def load_train_config(
+    path: str | Path,
+    *,
+    data: Path | None = None,
+    max_epochs: int | None = None,
+    overrides: Sequence[str] = (),
+) -> TrainConfig:
+    """Load a training YAML (a file or a shipped name, ``base:`` composed); ``overrides`` (``KEY.PATH=VALUE``,
+    the CLI's ``--set``), then ``data`` / ``max_epochs`` override the file."""
+    cfg = from_dict(TrainConfig, apply_overrides(load_yaml(path), overrides), path=path)
     if data is not None:
         cfg = replace(cfg, data=replace(cfg.data, dir=Path(data)))
     if max_epochs is not None:

@@ -281,9 +281,10 @@ def test_an_error_midway_leaves_no_output(exp_dir, tmp_path, monkeypatch):
 
 
 def test_example_experiment_loads_and_help():
-    cfg = load_ablation_config(Path(__file__).resolve().parents[1] / "configs" / "ablation.yaml")
+    cfg = load_ablation_config("ablation")  # the shipped example, by name
     assert [m.name for m in cfg.models] == ["ionext", "ionext_no_agu", "ionext_no_adm", "resnet_tlio"]
     assert cfg.models[0].train.is_file() and cfg.methods == ("network", "ekf", "smoother")
+    assert cfg.models[0].train.name == "ionext.yaml"  # train: ionext names the shipped recipe
     with contextlib.redirect_stdout(io.StringIO()) as buf, pytest.raises(SystemExit) as e:
         main(["ablate", "--help"])
     assert e.value.code == 0 and "CONFIG.yaml" in buf.getvalue()

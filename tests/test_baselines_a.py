@@ -16,7 +16,7 @@ import torch
 import yaml
 
 from lio.cli import main
-from lio.config import from_dict, to_dict
+from lio.config import apply_overrides, from_dict, load_yaml, to_dict
 from lio.errors import LioError
 from network import build_model, model_info
 from network.losses import mse_loss
@@ -257,16 +257,16 @@ def test_overfits_a_small_batch(name):
 
 @pytest.mark.parametrize("name", MODELS)
 def test_recipes_load(name):
-    for suffix in ("", "_common"):
-        cfg = load_train_config(REPO / "configs" / "models" / f"{name}{suffix}.yaml", data=REPO)
+    published = load_train_config(f"models/{name}", data=REPO)
+    common = load_train_config("ionext", data=REPO, overrides=[f"model.name={name}"])  # lio's common recipe
+    for cfg in (published, common):
         assert cfg.model.name == name
         model = build_model(name, **cfg.model.options)
         assert count_parameters(model) > 0
         window = int(round(cfg.data.window_s * 200.0))
         assert model.config.window == window  # the model is built for the recipe's window
-    common = yaml.safe_load((REPO / "configs" / "models" / f"{name}_common.yaml").read_text())
-    ionext = yaml.safe_load((REPO / "configs" / "ionext.yaml").read_text())
-    assert {**common, "model": ionext["model"]} == ionext
+    ionext = load_train_config("ionext", data=REPO)
+    assert (common.data, common.optim, common.trainer) == (ionext.data, ionext.optim, ionext.trainer)
 
 
 def _main(args: list[str]) -> int:
@@ -281,7 +281,7 @@ def test_each_model_trains_two_epochs_through_lio_train(tmp_path, capsys):
     assert _main(["simulate", str(data), "-n", "4", "--duration", "10", "--seed", "5"]) == 0
     capsys.readouterr()
     for name in MODELS:
-        doc = yaml.safe_load((REPO / "configs" / "models" / f"{name}_common.yaml").read_text())
+        doc = apply_overrides(load_yaml("ionext"), [f"model.name={name}"])  # lio's common recipe
         doc["model"]["options"] = SMALL[name]
         doc["data"].update(num_workers=0, stride_samples=20, val_stride_samples=20)
         doc["optim"].update(batch_size=16, lr=1e-3, nll_start_epoch=1, limit_train_batches=4, limit_val_batches=2)

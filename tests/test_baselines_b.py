@@ -260,10 +260,9 @@ def test_trains_two_epochs_through_lio_train(tmp_path_factory, name):
 def test_recipes_load(name):
     from network.train import load_train_config
 
-    root = Path(__file__).resolve().parents[1] / "configs"
-    published = load_train_config(root / "models" / f"{name}.yaml")
-    common = load_train_config(root / "models" / f"{name}_common.yaml")
-    ionext = load_train_config(root / "ionext.yaml")
+    published = load_train_config(f"models/{name}")
+    common = load_train_config("ionext", overrides=[f"model.name={name}"])
+    ionext = load_train_config("ionext")
     assert published.model.name == common.model.name == name
     assert (common.data, common.optim, common.trainer) == (ionext.data, ionext.optim, ionext.trainer)
 

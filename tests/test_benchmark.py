@@ -14,6 +14,7 @@ import lio.pipeline as pipeline
 from lio.benchmark import load_benchmark, run_benchmark
 from lio.cli import main
 from lio.errors import LioError
+from lio.resources import pretrained_dir
 
 
 def _main(args):
@@ -30,7 +31,7 @@ def _tiny(tmp_path, **changes):
         "models": [{"name": "ionext", "model": "ionext"}, {"name": "resnet_tlio", "model": "resnet_tlio"}],
         "budgets": {
             "small": {
-                "train": str(REPO / "configs" / "small.yaml"),
+                "train": "small",
                 "max_epochs": 1,
                 "options": {"widths": [8, 16, 16, 16], "depths": [1, 1, 1, 1]},
             }
@@ -49,13 +50,13 @@ def _tiny(tmp_path, **changes):
 @pytest.mark.parametrize("name", ["sim", "pyshoe", "euroc", "tumvi"])
 def test_shipped_benchmarks_load(name):
     cfg, path = load_benchmark(name)
-    assert cfg.name == name and path == REPO / "configs" / "benchmarks" / f"{name}.yaml"
+    assert cfg.name == name and path == REPO / "lio" / "configs" / "benchmarks" / f"{name}.yaml"
     assert set(cfg.budgets) == {"small", "full"}
     assert {m.model for m in cfg.models} >= {"ionext", "resnet_tlio"}
     for b in cfg.budgets.values():
-        assert (REPO / b.train).is_file()
+        assert bench.config_file(b.train).is_file()
     if cfg.data.convert is not None:
-        assert str(cfg.data.convert.source).startswith("../shared/data/")
+        assert str(cfg.data.convert.source).startswith("../shared/data/")  # from the checkout's root
         assert cfg.data.licence
 
 
@@ -76,7 +77,7 @@ def test_every_baseline_has_a_train_config_at_each_budget(name, tmp_path):
             if budget == "full":  # the published sizes: the recipe's defaults
                 assert options == {}, spec.name
             elif spec.model in ("ionext", "resnet_tlio", "ronin_resnet", "eqnio"):
-                assert options["widths"] == [24, 48, 96, 192], spec.name  # carried from configs/small.yaml
+                assert options["widths"] == [24, 48, 96, 192], spec.name  # carried from the shipped small
             get_config(spec.model, **options)
     small = {s.name: s for s in bench._ablation(cfg, "small", tmp_path, tmp_path / "runs", path).models}
     ctin = _train_config(small["ctin"], exp.datasets[0], "ctin", path).model
@@ -110,12 +111,12 @@ def test_unknown_key_names_key_and_file(tmp_path):
 
 
 def test_bad_budget_is_refused(tmp_path):
-    path = _tiny(tmp_path, budgets={"medium": {"train": "configs/demo.yaml"}})
+    path = _tiny(tmp_path, budgets={"medium": {"train": "demo"}})
     with pytest.raises(LioError, match="medium"):
         load_benchmark(path)
     with pytest.raises(LioError, match="budget 'full' is not defined"):
         run_benchmark(_tiny(tmp_path), tmp_path / "out", budget="full", progress=False, log=lambda m: None)
-    no_space = _tiny(tmp_path, models=[{"name": "ionext", "model": "ionext", "space": "configs/tune/nope.yaml"}])
+    no_space = _tiny(tmp_path, models=[{"name": "ionext", "model": "ionext", "space": "tune/nope"}])
     with pytest.raises(LioError, match=r"models\[0\]\.space: no such search space file"):
         load_benchmark(no_space)
 
@@ -138,21 +139,25 @@ def test_data_needs_exactly_one_source(tmp_path):
         load_benchmark(path)
 
 
-def test_data_root_replaces_the_source_folder(tmp_path):
+def test_data_root_replaces_the_source_folder(tmp_path, monkeypatch):
+    monkeypatch.chdir(REPO)  # a relative source is read from the working folder
     cfg, _ = load_benchmark("pyshoe")
     assert bench.data_source(cfg, None) == (REPO.parent / "shared" / "data" / "pyshoe_vicon")
     assert bench.data_source(cfg, tmp_path) == tmp_path / "pyshoe_vicon"
 
 
 @pytest.mark.slow
-def test_tiny_benchmark_end_to_end(tmp_path, monkeypatch):
-    monkeypatch.setattr(bench, "RESULTS_DIR", tmp_path / "results")
-    monkeypatch.setattr(pipeline, "MODELS_DIR", tmp_path / "models")
+def test_tiny_benchmark_end_to_end(tmp_path):
+    before = _checkout_state()
     path = _tiny(tmp_path)
     (tmp_path / "results").mkdir()
     speed_table = {"models": {"ionext": {"parameters": 1, "latency_ms": {}}}}  # tools/bench_models.py's
     (tmp_path / "results" / "bench_models.json").write_text(json.dumps(speed_table))
-    res = run_benchmark(path, tmp_path / "out", publish=True, progress=False, log=lambda m: None)
+    res = run_benchmark(path, tmp_path / "out", progress=False, log=lambda m: None)
+    assert (tmp_path / "out" / "pretrained" / "tiny" / "model.ckpt").is_file()  # the candidate, in OUT only
+    assert _checkout_state() == before
+    written = bench.publish(tmp_path / "out", tmp_path / "results", tmp_path / "models")
+    assert tmp_path / "models" / "tiny" in written
     assert set(res["models"]) == {"ionext", "resnet_tlio"}
     for r in res["models"].values():
         assert set(r["methods"]) == {"network", "ekf"}
@@ -215,7 +220,7 @@ def test_tune_each_runs_one_study_per_method_in_order(tmp_path):
 def test_filter_space_is_the_search_space_of_the_studies(tmp_path, where):
     """``filter.space`` or a model's ``space``: lio tune searches the given file's parameters (here the no-rest
     space's gyro-bias prior)."""
-    space = "configs/tune/no_rest.yaml"
+    space = "tune/no_rest"
     model = {"name": "ionext", "model": "ionext", **({"space": space} if where == "model" else {})}
     path = _tiny(
         tmp_path,
@@ -292,3 +297,15 @@ def test_a_switch_of_an_untuned_method_is_refused(tmp_path):
     with pytest.raises(LioError, match="not an option of a tuned method") as e:
         load_benchmark(path)
     assert e.value.field == "filter.switches[0]"
+
+
+def test_publish_needs_a_finished_benchmark_and_the_library_never_writes_the_checkout(tmp_path):
+    with pytest.raises(LioError, match="no benchmark.json"):
+        bench.publish(tmp_path, tmp_path / "results", tmp_path / "models")
+    assert pretrained_dir() == REPO / "lio" / "pretrained"
+
+
+def _checkout_state():
+    """Every file of the checkout's published results and pretrained models, with its modification time."""
+    files = [*(REPO / "docs" / "results").rglob("*"), *pretrained_dir().rglob("*")]
+    return sorted((str(f), f.stat().st_mtime_ns) for f in files)

@@ -232,3 +232,55 @@ def test_training_values_are_range_checked(tmp_path, section, key, value):
     f.write_text(yaml.safe_dump({"model": {"name": "ionext"}, section: {key: value}}))
     with pytest.raises(LioError, match=rf"t\.yaml: {section}\.{key}"):
         load_train_config(f)
+
+
+def test_base_composes_and_overrides_merge_key_by_key(tmp_path):
+    from lio.config import load_yaml
+
+    (tmp_path / "parent.yaml").write_text("a: {x: 1, y: 2}\nb: [1, 2]\n")
+    (tmp_path / "child.yaml").write_text("base: parent.yaml\na: {y: 3}\nb: [4]\n")
+    assert load_yaml(tmp_path / "child.yaml") == {"a": {"x": 1, "y": 3}, "b": [4]}
+    (tmp_path / "shipped.yaml").write_text("base: small\noptim: {lr: 3e-4}\n")  # a shipped name as the base
+    doc = load_yaml(tmp_path / "shipped.yaml")
+    assert doc["optim"]["lr"] == 3e-4 and doc["optim"]["max_epochs"] == load_yaml("small")["optim"]["max_epochs"]
+    (tmp_path / "loop.yaml").write_text("base: loop.yaml\n")
+    with pytest.raises(LioError, match="includes itself"):
+        load_yaml(tmp_path / "loop.yaml")
+    (tmp_path / "missing.yaml").write_text("base: nowhere\n")
+    with pytest.raises(LioError, match=r"missing.yaml: base: no such config file or shipped config 'nowhere'"):
+        load_yaml(tmp_path / "missing.yaml")
+
+
+def test_set_overrides_read_yaml_values_and_refuse_malformed_ones():
+    from lio.config import apply_overrides
+
+    doc = apply_overrides({"optim": {"lr": 1.0, "seed": 0}}, ["optim.lr=3e-4", "model.options.widths=[8, 16]"])
+    assert doc == {"optim": {"lr": 3e-4, "seed": 0}, "model": {"options": {"widths": [8, 16]}}}
+    for bad in ("optim.lr", "=3", "optim..lr=1", "a=[1,"):
+        with pytest.raises(LioError, match="--set"):
+            apply_overrides({}, [bad])
+
+
+def test_duplicate_keys_are_refused_with_their_line(tmp_path):
+    from lio.config import load_yaml
+
+    f = tmp_path / "dup.yaml"
+    f.write_text("ekf: {a: 1}\nsmoother: {}\nekf: {b: 2}\n")
+    with pytest.raises(LioError, match=r"dup.yaml: duplicate key 'ekf' at line 3"):
+        load_yaml(f)
+
+
+def test_shipped_configs_by_name_and_lio_configs(capsys):
+    from lio.cli import main
+    from lio.resources import config_file, configs_dir, shipped_config_names
+
+    names = shipped_config_names()
+    assert {"small", "ionext", "demo", "tune/default", "benchmarks/euroc", "models/ctin"} <= set(names)
+    assert config_file("tune/stance") == configs_dir() / "tune" / "stance.yaml"
+    assert config_file("../small") == Path("../small")  # no escape from the package's folder
+    with pytest.raises(SystemExit) as e:
+        main(["configs", "small"])
+    assert e.value.code in (0, None) and capsys.readouterr().out == (configs_dir() / "small.yaml").read_text()
+    with pytest.raises(SystemExit) as e:
+        main(["configs", "nope"])
+    assert e.value.code == 2 and "no shipped configuration" in capsys.readouterr().err

@@ -1,4 +1,4 @@
-"""Pretrained models in models/: size, format, model card, and their names wherever a checkpoint path goes."""
+"""Pretrained models in lio/pretrained/: size, format, model card, and their names wherever a checkpoint path goes."""
 
 from __future__ import annotations
 
@@ -39,7 +39,7 @@ def test_the_pyshoe_and_sim_models_ship():
 
 @pytest.mark.parametrize("name", NAMES)
 def test_pretrained_model_is_small_loadable_and_documented(name):
-    folder = REPO / "models" / name
+    folder = REPO / "lio" / "pretrained" / name
     ckpt = folder / "model.ckpt"
     assert ckpt.stat().st_size <= MAX_MODEL_BYTES
     torch.load(ckpt, map_location="cpu", weights_only=True)  # tensors and plain containers only
@@ -55,7 +55,10 @@ def test_pretrained_model_is_small_loadable_and_documented(name):
 
 def test_name_resolves_to_checkpoint_and_its_filter_config(tmp_path, monkeypatch):
     name = NAMES[0]
-    assert resolve_model(name, None) == (REPO / "models" / name / "model.ckpt", REPO / "models" / name / "filter.yaml")
+    assert resolve_model(name, None) == (
+        REPO / "lio" / "pretrained" / name / "model.ckpt",
+        REPO / "lio" / "pretrained" / name / "filter.yaml",
+    )
     mine = tmp_path / "mine.yaml"
     assert resolve_model(name, mine)[1] == mine  # an explicit --config wins
     ckpt = save_tiny_checkpoint(tmp_path / "tiny.ckpt")
@@ -63,7 +66,7 @@ def test_name_resolves_to_checkpoint_and_its_filter_config(tmp_path, monkeypatch
     # a folder named like the model (the data converted into ./<name>) does not hide it
     (tmp_path / name).mkdir()
     monkeypatch.chdir(tmp_path)
-    assert resolve_model(name, None)[0] == REPO / "models" / name / "model.ckpt"
+    assert resolve_model(name, None)[0] == REPO / "lio" / "pretrained" / name / "model.ckpt"
 
 
 def test_unknown_name_lists_the_pretrained_models(tmp_path):

@@ -246,7 +246,7 @@ def test_shipped_search_spaces_build_valid_configs_at_their_bounds(tmp_path, nam
 
     from lio.tuning import check_space, load_space
 
-    f = Path(__file__).resolve().parents[1] / "configs" / "tune" / f"{name}.yaml"
+    f = Path(__file__).resolve().parents[1] / "lio" / "configs" / "tune" / f"{name}.yaml"
     methods = list(yaml.safe_load(f.read_text()))
     space = load_space(f, methods)
     assert {p.path.split(".")[0] for p in space} <= {"ekf", "smoother", "velocity_rts"}
