@@ -1,4 +1,4 @@
-"""Strapdown propagation and the error-state EKF (filter/strapdown.py, filter/ekf.py).
+"""Strapdown propagation and the error-state EKF (filter/strapdown.py, filter/ekf/).
 
 Consistency tests use the oracle source (ground-truth mean velocity + independent white noise) with
 ``meas_cov_scale = 1`` in open loop (the oracle ignores the IMU windows, so open and closed loop see the
