@@ -136,13 +136,13 @@ def test_pyshoe_published_reference_kept(pyshoe_out, trial):
 def test_euroc_gravity_and_derived_velocity(euroc_out, name):
     """z-up world: R_wb acc averages 9.765 / 9.761 on z, 0.08 / 0.14 horizontally.
 
-    The derived velocity (8-column, 20 Hz ground truth) agrees with the IMU: over 1 s windows,
-    the integrated R_wb acc - g matches the change of gt/v to 0.13 / 0.11 m/s RMS once the
-    constant accelerometer bias is removed (V1_01_easy, with its suspect orientation: 0.56).
+    The derived velocity (8-column ground truth at EuRoC's own 200 Hz) agrees with the IMU: over 1 s
+    windows, the integrated R_wb acc - g matches the change of gt/v once the constant accelerometer
+    bias is removed.
     """
     seq = read_sequence(euroc_out / f"{name}.h5")
     assert seq.attrs["gt_columns"] == 8 and "derived" in seq.attrs["gt_velocity_source"]
-    assert abs(seq.attrs["gt_rate_hz"] - 20.0) < 0.1
+    assert abs(seq.attrs["gt_rate_hz"] - 200.0) < 1.0
     _check_gravity(seq, tol_z=0.2, tol_xy=0.2)
     t, _, f_w = _world_specific_force(seq)
     a_w = f_w - np.array([0.0, 0.0, G])
