@@ -35,9 +35,9 @@ from torch import nn
 
 from lio.config import from_dict
 from lio.errors import LioError
-from network.ctin import CTIN, CTINConfig  # baselines, part B
-from network.eqnio import EqNIO, EqNIOConfig  # baselines, part B
-from network.imot import IMoT, IMoTConfig  # baselines, part B
+from network.ctin import CTIN, CTINConfig
+from network.eqnio import EqNIO, EqNIOConfig
+from network.imot import IMoT, IMoTConfig
 from network.imunet import IMUNet, IMUNetConfig
 from network.ionext import IONext, IONextConfig
 from network.resnet_tlio import ResNetTLIO, ResNetTLIOConfig
@@ -45,7 +45,7 @@ from network.rnin import RNIN, RNINConfig
 from network.ronin_lstm import RoninLSTM, RoninLSTMConfig
 from network.ronin_resnet import RoninResNetConfig, ronin_resnet
 from network.ronin_tcn import RoninTCN, RoninTCNConfig
-from network.sbiptvt import SBIPTVT, SBIPTVTConfig  # baselines, part B
+from network.sbiptvt import SBIPTVT, SBIPTVTConfig
 
 
 @dataclass(frozen=True)
@@ -241,7 +241,6 @@ _BUILTIN_MODELS: tuple[tuple[str, Callable[[Any], nn.Module], Any, str], ...] = 
         RNINConfig(),
         "RNIN-VIO net (ResNet per sub-window, LSTM 256 over 10 sub-windows), step-mean adapter; its own: 5,358,342",
     ),
-    # baselines, part B
     (
         "eqnio",
         EqNIO,

@@ -15,7 +15,7 @@ import pytest
 
 from lio.data.converters import convert
 from lio.data.converters.csv import axes_matrix
-from lio.data.export import CSV_MAPPING, export_csv
+from lio.data.exporters import CSV_MAPPING, export_csv
 from lio.data.sequence import ImuData, read_sequence
 from lio.data.simulator import simulate_sequence
 from lio.errors import LioError

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from lio.data.converters import convert
-from lio.data.export import export_rosbag
+from lio.data.exporters import export_rosbag
 from lio.data.sequence import GroundTruth, read_sequence
 from lio.data.simulator import simulate_sequence
 from lio.errors import LioError

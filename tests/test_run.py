@@ -10,7 +10,7 @@ import yaml
 from conftest import save_tiny_checkpoint
 
 from lio.cli import main
-from lio.data.export import CSV_MAPPING, export_csv
+from lio.data.exporters import CSV_MAPPING, export_csv
 from lio.data.simulator import simulate_sequence
 from lio.metrics import path_length_m
 from lio.run import NO_REST

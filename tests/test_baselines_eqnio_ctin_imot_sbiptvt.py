@@ -1,4 +1,4 @@
-"""Baselines part B: EqNIO, CTIN, iMoT, SBIPTVT build, count, overfit, train through ``lio train`` and
+"""Baselines EqNIO, CTIN, iMoT, SBIPTVT build, count, overfit, train through ``lio train`` and
 serve ``lio filter``; EqNIO is SO(2)-equivariant about gravity; the MAC counter sees attention."""
 
 from __future__ import annotations
@@ -69,7 +69,7 @@ def test_full_size_forward_backward(name):
 
 def test_parameters_and_macs_in_the_registry():
     infos = {n: model_info(n) for n in MODELS}
-    # CTIN and iMoT: no code was published; widths inferred (docs/models_b.md), counts below the papers'
+    # CTIN and iMoT: no code was published; widths inferred (docs/models.md), counts below the papers'
     assert 0.40e6 < infos["ctin"].parameters < 0.557e6
     assert 6.5e6 < infos["imot"].parameters < 14.49e6
     # EqNIO = TLIO's ResNet on the shared full-covariance head + the frame network

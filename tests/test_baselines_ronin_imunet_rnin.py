@@ -1,4 +1,4 @@
-"""Baselines of issue 12, part A: RoNIN ResNet1D / LSTM / TCN, IMUNet, RNIN-VIO's network.
+"""Baselines RoNIN ResNet1D / LSTM / TCN, IMUNet, RNIN-VIO's network.
 
 Each builds from the registry, runs forward and backward on ``(B, 6, 200)``, has the parameter
 count of its published network up to the shared head, overfits a small batch, trains through

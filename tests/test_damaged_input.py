@@ -1,7 +1,7 @@
-"""Accepted garbage (issue 14, defect 7) and the smaller honesty items (defect 9): long IMU gaps a
-converter fills are a warning or a refusal, a CSV cut inside its last line is an error naming the
-line, a trajectory that does not overlap the ground truth (nanosecond stamps) is refused, damaged
-HDF5 bytes fail their checksum; errors name the option or method the user chose."""
+"""Damaged or questionable input: long IMU gaps a converter fills are a warning or a refusal, a CSV
+cut inside its last line is an error naming the line, a trajectory that does not overlap the ground
+truth (nanosecond stamps) is refused, damaged HDF5 bytes fail their checksum; errors name the option or
+method the user chose."""
 
 from __future__ import annotations
 
