@@ -188,7 +188,7 @@ def test_prior_covariance_is_in_gtsams_body_tangent():
     """The additive world-frame errors ``R = Exp(dtheta_w) R_hat``, ``p = p_hat + dp_w`` mapped to gtsam's
     Pose3 tangent (checked with gtsam's own localCoordinates), velocity and ConstantBias ``[acc, gyro]``."""
     from filter.frontend import InitialState
-    from filter.smoother import _prior_covariance
+    from filter.smoother.graph import _prior_covariance
 
     rng = np.random.default_rng(3)
     R = Rotation.from_rotvec(rng.normal(size=3)).as_matrix()
@@ -265,7 +265,8 @@ def test_imu_factor_rotation_matches_the_truth():
     """The IMU factors' preintegrated rotation over each keyframe interval (ideal IMU, zero bias)
     against the simulator's true relative rotation ``R_i^T R_j``: strapdown's cubic rule + coning
     (measured median 1.7e-8 rad, max 1.9e-6 rad per 0.1 s; the midpoint rule: 4.8e-6, 1.3e-5)."""
-    from filter.smoother import _GraphBuilder, _prepare
+    from filter.smoother.graph import _GraphBuilder
+    from filter.smoother.prepare import _prepare
     from lio.geometry import so3_log
 
     seq, _ = simulate_sequence_with_truth("ideal", 20.0, 4, "ideal")
@@ -352,7 +353,7 @@ def test_chunked_initialisation_reaches_the_single_pass_optimum(walk, batch_resu
 
 
 def test_chunked_initialisation_failure_falls_back(walk, monkeypatch):
-    import filter.smoother as smoother_mod
+    import filter.smoother.initial as smoother_mod
 
     seq, _ = walk
     short = _trim(seq, 12.0)
@@ -529,7 +530,7 @@ def test_broken_source_gives_a_status_not_a_crash(walk, mode):
 
 
 def test_optimizer_failure_is_a_status(walk, monkeypatch):
-    import filter.smoother as smoother_mod
+    import filter.smoother.lm as smoother_mod
 
     seq, _ = walk
     short = _trim(seq, 12.0)
@@ -666,7 +667,7 @@ def test_chunked_batch_reaches_the_single_graph_optimum(walk, batch_result):
 
 
 def test_chunked_batch_failure_is_a_status(walk, monkeypatch):
-    import filter.smoother as smoother_mod
+    import filter.smoother.lm as smoother_mod
 
     seq, _ = walk
     real, calls = smoother_mod._levenberg_marquardt, []
@@ -695,7 +696,7 @@ def _rosenbrock_lm(keep_damping: bool):
     start (-1.2, 1): the solution, the number of LM iterations and of trial steps (error evaluations)."""
     import gtsam
 
-    from filter.smoother import _levenberg_marquardt
+    from filter.smoother.lm import _levenberg_marquardt
 
     trials = [0]
 
@@ -735,7 +736,7 @@ def test_lm_damping_stops_at_its_lower_bound(lambda_min):
     the dampings 1, 0.1, 0.01 give 1 + 2 (1/2)(1/11)(1/101)."""
     import gtsam
 
-    from filter.smoother import _levenberg_marquardt
+    from filter.smoother.lm import _levenberg_marquardt
 
     graph = gtsam.NonlinearFactorGraph()
     graph.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(1), [0], _unit_residual))
@@ -836,7 +837,7 @@ def test_a_false_stance_detection_pulls_less_through_the_robust_zupt_kernel(walk
     """Stance injected over 1.5 s of walking (a false detection): Gaussian zero-velocity factors hold
     the velocity there near zero against the oracle; inside a Huber (default) or Cauchy kernel the
     oracle's velocity comes through and the position error drops."""
-    import filter.smoother as sm
+    import filter.smoother.prepare as sm
     from filter.zupt import ZuptConfig
 
     seq, _ = walk
@@ -863,7 +864,7 @@ def test_the_tilt_bias_sigma_ignores_the_undetermined_gyro_bias_about_up():
     """A bias marginal that leaves the gyro bias about the body's up undetermined (it goes with yaw)
     still bounds the tilting part; one that leaves a tilting direction undetermined is inf. On a
     30-minute walk the first kind made the chunked batch re-initialise a chunk (e0 2.7e9, 16 LM steps)."""
-    from filter.smoother import _Gaussian
+    from filter.smoother.marginals import _Gaussian
 
     key = gtsam.symbol("b", 0)
     lin = gtsam.Values()

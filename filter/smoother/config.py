@@ -1,0 +1,157 @@
+"""Settings of the factor-graph smoother (SI units): :class:`SmootherConfig` and the smoother's
+defaults of the shared initial-state section, :class:`SmootherInitConfig`."""
+
+from __future__ import annotations
+
+from dataclasses import field
+from typing import Literal
+
+from filter.frontend import ImuConfig, InitConfig
+from filter.health import HealthConfig
+from filter.noise import ImuNoise
+from filter.rest import RestDetection
+from filter.zupt import ZuptConfig
+from lio.config import NonNegativeFloat, NonNegativeInt, PositiveFloat, PositiveInt, lio_config
+from lio.errors import LioError
+
+
+@lio_config
+class SmootherInitConfig(InitConfig):
+    """:class:`~filter.frontend.InitConfig` (the same keys) with the smoother's prior defaults (rad, m,
+    rad/s, m/s): the shared yaw, position and gyro-bias priors (0.1 deg, 1 mm, 5e-3 rad/s) are loosened,
+    so that the solution can reach a large turn-on gyro bias."""
+
+    sigma_roll_pitch_rad: PositiveFloat = 0.01
+    sigma_yaw_rad: PositiveFloat = 0.01
+    sigma_p_m: PositiveFloat = 0.01
+    sigma_b_g_rad_s: PositiveFloat = 0.01
+    static_sigma_v_m_s: PositiveFloat = 0.05
+
+
+@lio_config
+class SmootherConfig:
+    """Settings of the factor-graph smoother (SI units). Defaults suit a phone-grade pedestrian."""
+
+    keyframe_dt_s: PositiveFloat = 0.1
+    """Keyframe spacing on the IMU grid, 0.05-0.2 s; ``window_s`` must be a multiple of it."""
+    window_s: PositiveFloat = 1.0
+    """Network window T: measurements connect keyframes T apart."""
+    meas_rate_hz: PositiveFloat = 10.0
+    """Network measurement rate; at most ``1 / keyframe_dt_s`` (one per keyframe)."""
+    meas_cov_scale: PositiveFloat = 1.0
+    """Factor covariance = scale x source covariance (> 1 discounts the correlation of overlapping windows)."""
+    imu: ImuConfig = field(default_factory=ImuConfig)
+    """The sensor (noise preset, gravity, interpolation of bad samples); shared with the EKF."""
+    init: SmootherInitConfig = field(default_factory=SmootherInitConfig)
+    """Initial state and its prior: the EKF's section and keys, the smoother's defaults."""
+    integration_sigma: PositiveFloat = 1e-4
+    """Integration uncertainty of the preintegration (covariance ``sigma^2 I`` = 1e-8)."""
+    robust_kernel: Literal["none", "huber", "cauchy"] = "none"
+    """M-estimator on the network factor."""
+    robust_k: PositiveFloat = 1.345
+    """Threshold of the kernel in whitened (sigma) units."""
+    zupt_robust_kernel: Literal["none", "huber", "cauchy"] = "huber"
+    """M-estimator on the zero-velocity factors: a false stance detection (a foot moving slowly) is a
+    many-sigma residual that a Gaussian factor enforces (the EKF gates it instead). Cauchy is
+    non-convex and can lock the solution into a wrong minimum."""
+    zupt_robust_k: PositiveFloat = 2.0
+    """Threshold of the zero-velocity kernel in whitened units (sigma ``zupt.meas_sigma_m_s``)."""
+    lag_s: PositiveFloat = 5.0
+    """Fixed-lag window; must exceed ``window_s`` + 2 keyframes."""
+    max_iterations: PositiveInt = 50
+    lambda_initial: PositiveFloat = 1e-5
+    lambda_min: PositiveFloat = 1e-6
+    """Lower bound of the LM damping (gtsam's ``lambdaLowerBound``): a success divides lambda by 10 down to
+    this, no further. Lower, a long chunk's steps overshoot (each try costs a solve); higher, the weakly
+    constrained directions converge slowly."""
+    relative_error_tol: PositiveFloat = 1e-5
+    absolute_error_tol: NonNegativeFloat = 1e-5
+    fixed_lag_extra_iterations: NonNegativeInt = 0
+    """Extra ISAM2 update() calls (relinearisation steps) per keyframe."""
+    isam_relinearize_threshold: PositiveFloat = 0.05
+    """iSAM2 relinearises variables whose update exceeds this (rad / m / m/s)."""
+    isam_relinearize_skip: PositiveInt = 5
+    """... checked every this many updates."""
+    marginals: bool = False
+    marginals_every: PositiveInt = 10
+    """Query the marginal covariance every N-th keyframe (the others are NaN)."""
+    rest_gyro_bias_sigma_factor: PositiveFloat = 2.0
+    """Gyro-bias prior over a detected initial rest of D s: sigma = factor x N_g / sqrt(D) (white noise of
+    density N_g averaged over D s, with margin), for every init method. The front end's static prior
+    ``sqrt(N_g^2 / D + (1e-4)^2)`` is not used: its 1e-4 rad/s floor is loose for a good gyro."""
+    max_gap_s: PositiveFloat = 0.2
+    """The longest IMU gap bridged by an inflated IMU factor; a longer one breaks the IMU chain."""
+    gap_noise_inflation: PositiveFloat = 100.0
+    """Variance factor on the noise densities of an IMU factor that bridges a gap."""
+    window_orientation: Literal["gyro", "device"] = "gyro"
+    window_refine_passes: Literal["auto"] | NonNegativeInt = "auto"
+    """Batch, ``needs_imu`` sources: rebuild the windows from the solution and re-solve this often;
+    ``"auto"``: once where the initial values were chunked, else never."""
+    source_batch: PositiveInt = 2048
+    init_chunk_s: NonNegativeFloat = 3.0
+    """Batch initial values are solved chunk by chunk over this many seconds (0: never); see
+    :func:`filter.smoother.initial._chunked_initial_values`."""
+    init_max_drift_rad: NonNegativeFloat = 0.1
+    """... unless the single-pass guess is trusted: its attitude drift, the gyro-bias prior sigma x the
+    sequence duration, is below this (a rest-calibrated gyro). 0: always chunked."""
+    init_chunk_iterations: PositiveInt = 4
+    """LM iterations per initialisation chunk."""
+    batch_chunk_after_s: NonNegativeFloat = 600.0
+    """Batch: a sequence longer than this is solved in chunks, at a cost and memory linear in its length
+    (:func:`filter.smoother.chunked._run_chunked`); 0: always one graph."""
+    batch_chunk_s: PositiveFloat = 300.0
+    """... of this length (the last one up to 1.5x)."""
+    batch_chunk_lookahead_s: NonNegativeFloat = 30.0
+    """Each chunk is solved once, with the factors of this many seconds after it (then dropped), and
+    passes its marginal on; 0: the exact forward-backward pass (each chunk solved twice)."""
+    zupt: ZuptConfig = field(default_factory=ZuptConfig)
+    """Zero-velocity factors at stance keyframes (:mod:`filter.zupt`; the EKF's section and keys)."""
+    health: HealthConfig = field(default_factory=HealthConfig)
+    """Plausibility checks of the solution (:mod:`filter.health`; the EKF's section and keys)."""
+
+    def __post_init__(self) -> None:
+        if not 0.05 - 1e-9 <= self.keyframe_dt_s <= 0.2 + 1e-9:
+            raise LioError(f"must be in [0.05, 0.2] s, got {self.keyframe_dt_s}", field="keyframe_dt_s")
+        r = self.window_s / self.keyframe_dt_s
+        if abs(r - round(r)) > 1e-6 or round(r) < 1:
+            raise LioError(
+                f"window_s {self.window_s} is not a multiple of keyframe_dt_s {self.keyframe_dt_s}", field="window_s"
+            )
+        if self.meas_rate_hz > 1.0 / self.keyframe_dt_s + 1e-9:
+            raise LioError(f"must be in (0, 1 / keyframe_dt_s], got {self.meas_rate_hz}", field="meas_rate_hz")
+        if not self.lag_s >= self.window_s + 2 * self.keyframe_dt_s - 1e-9:
+            raise LioError(
+                f"must be >= window_s + 2 keyframes ({self.window_s + 2 * self.keyframe_dt_s:g} s), got {self.lag_s}",
+                field="lag_s",
+            )
+        if not (self.init_chunk_s == 0 or self.init_chunk_s >= self.window_s + self.keyframe_dt_s - 1e-9):
+            raise LioError(
+                f"must be 0 (off) or >= window_s + one keyframe ({self.window_s + self.keyframe_dt_s:g} s), "
+                f"got {self.init_chunk_s}",
+                field="init_chunk_s",
+            )
+
+        for name in ("batch_chunk_s",):
+            if getattr(self, name) < self.window_s + self.keyframe_dt_s - 1e-9:
+                raise LioError(
+                    f"must be >= window_s + one keyframe ({self.window_s + self.keyframe_dt_s:g} s), "
+                    f"got {getattr(self, name)}",
+                    field=name,
+                )
+
+    @property
+    def rest_detection(self) -> RestDetection:
+        return self.init.rest_detection(self.imu.gravity_m_s2)
+
+    @property
+    def noise(self) -> ImuNoise:
+        """The configured densities (scaled) without a sequence; a run uses ``prepare_imu(...).noise``."""
+        return self.imu.densities
+
+    @property
+    def window_keyframes(self) -> int:
+        return int(round(self.window_s / self.keyframe_dt_s))
+
+    @property
+    def meas_stride_keyframes(self) -> int:
+        return max(1, int(round(1.0 / (self.meas_rate_hz * self.keyframe_dt_s))))

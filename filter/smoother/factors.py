@@ -1,0 +1,73 @@
+"""The network's mean-velocity factor between two poses, with analytic Jacobians in gtsam's Pose3
+convention (docs/filters_smoother.md, section Network factor)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+_YAW_EPS = 1e-9
+"""Below this ``R[1,0]^2 + R[0,0]^2`` the body x axis is vertical: yaw is undefined, its gradient zero."""
+
+
+def network_error_and_jacobians(
+    R_i: np.ndarray,
+    p_i: np.ndarray,
+    R_j: np.ndarray,
+    p_j: np.ndarray,
+    z: np.ndarray,
+    T: float,
+    want_jacobians: bool = True,
+):
+    """Residual ``Rz(psi_i)^T (p_j - p_i) / T - z`` (m/s; ``psi_i`` the yaw of ``R_i``, positions in the
+    world frame, ``T`` in s) and its 3x6 Jacobians w.r.t. the Pose3 tangents ``[dtheta, dp]`` (body
+    frame, gtsam's retract) of pose i and pose j: ``dh/d(dp_i) = -Rz^T R_i / T``, ``dh/d(dp_j) = Rz^T R_j
+    / T``, ``dh/d(dtheta_i) = (dRz^T/dpsi) (p_j - p_i) / T (x) dpsi/d(dtheta_i)``; ``None`` Jacobians
+    unless ``want_jacobians``."""
+    a, b = R_i[1, 0], R_i[0, 0]
+    r2 = a * a + b * b
+    psi = math.atan2(a, b)
+    c, s = math.cos(psi), math.sin(psi)
+    RzT = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+    dp = p_j - p_i
+    err = RzT @ dp / T - z
+    if not want_jacobians:
+        return err, None, None
+    J_i = np.zeros((3, 6))
+    J_j = np.zeros((3, 6))
+    if r2 > _YAW_EPS:
+        dh_dpsi = np.array([-s * dp[0] + c * dp[1], -c * dp[0] - s * dp[1], 0.0]) / T
+        dpsi = np.array([0.0, a * R_i[0, 2] - b * R_i[1, 2], b * R_i[1, 1] - a * R_i[0, 1]]) / r2
+        J_i[:, :3] = np.outer(dh_dpsi, dpsi)
+    J_i[:, 3:] = -(RzT @ R_i) / T
+    J_j[:, 3:] = (RzT @ R_j) / T
+    return err, J_i, J_j
+
+
+def network_factor(key_i: int, key_j: int, z: np.ndarray, T: float, noise_model):
+    """A :class:`gtsam.CustomFactor` for one mean-velocity measurement ``z`` (m/s) over ``T`` s between
+    poses ``key_i``, ``key_j``, with the analytic Jacobians of :func:`network_error_and_jacobians`."""
+    import gtsam
+
+    z = np.array(z, dtype=float).reshape(3)
+    T = float(T)
+
+    def error_func(this, values, H):
+        Pi = values.atPose3(key_i)
+        Pj = values.atPose3(key_j)
+        err, J_i, J_j = network_error_and_jacobians(
+            Pi.rotation().matrix(),
+            Pi.translation(),
+            Pj.rotation().matrix(),
+            Pj.translation(),
+            z,
+            T,
+            want_jacobians=H is not None,
+        )
+        if H is not None:
+            H[0] = J_i
+            H[1] = J_j
+        return err
+
+    return gtsam.CustomFactor(noise_model, [key_i, key_j], error_func)

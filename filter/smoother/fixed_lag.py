@@ -1,0 +1,166 @@
+"""The fixed-lag smoother: gtsam's ``IncrementalFixedLagSmoother`` over iSAM2, fed one keyframe at a
+time (docs/filters_smoother.md, section Fixed lag)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from filter.smoother.config import SmootherConfig
+from filter.smoother.graph import _GraphBuilder, _progress
+from filter.smoother.lm import _first_line
+from filter.smoother.marginals import _sigmas_from_cov
+from filter.smoother.measurements import _Measurements
+from filter.smoother.prepare import _Prepared
+from filter.smoother.result import SmootherResult, _empty_arrays
+from lio.geometry import Rotation
+
+
+class _FixedLag:
+    """IncrementalFixedLagSmoother over iSAM2 (QR) fed one keyframe at a time, with its outputs."""
+
+    def __init__(self, gb: _GraphBuilder, meas: _Measurements, cfg: SmootherConfig):
+        gtsam = gb.gtsam
+        self.gb, self.meas, self.cfg = gb, meas, cfg
+        isam = gtsam.ISAM2Params()
+        isam.setRelinearizeThreshold(cfg.isam_relinearize_threshold)
+        isam.relinearizeSkip = int(cfg.isam_relinearize_skip)
+        isam.setFactorization("QR")  # Cholesky hits IndeterminantLinearSystem on these stiff IMU chains
+        self.smoother = gtsam.IncrementalFixedLagSmoother(float(cfg.lag_s), isam)
+        self.by_j: dict[int, list[int]] = {}
+        for m in range(meas.z.shape[0]):
+            self.by_j.setdefault(int(meas.j[m]), []).append(m)
+        self.t_kf = gb.prep.t_kf
+        K = self.t_kf.shape[0]
+        self.out = _empty_arrays(K)
+        self.lag_p, self.lag_q = np.full((K, 3), np.nan), np.full((K, 4), np.nan)
+        self.p_sig = np.full((K, 3), np.nan) if cfg.marginals else None
+        self.yaw_sig = np.full(K, np.nan) if cfg.marginals else None
+        st = gb.prep.st
+        self.pose = gtsam.Pose3(gtsam.Rot3(st.R_wb), st.p_w_m)
+        self.vel = np.array(st.v_w_m_s, dtype=float)
+        self.bias = gb.bias_hat
+        self.n_factors = 0
+        self.next_lagged = 0
+
+    def add(self, k: int) -> None:
+        """Keyframe k: its IMU factor (about the current bias), its measurements, the pim prediction as
+        its initial value; one update; the estimate of k into the outputs."""
+        gb, gtsam = self.gb, self.gb.gtsam
+        factors = gtsam.NonlinearFactorGraph()
+        if k == 0:
+            for f in gb.prior_factors():
+                factors.add(f)
+        else:
+            pim = gb.pim(k - 1, self.bias)
+            for f in gb.imu_factors(k - 1, pim):
+                factors.add(f)
+            if pim is not None:
+                nav = pim.predict(gtsam.NavState(self.pose, self.vel), self.bias)
+                self.pose, self.vel = nav.pose(), np.asarray(nav.velocity())
+        for m in self.by_j.get(k, []):
+            factors.add(gb.net_factor(self.meas, m))
+        for f in gb.zupt_factors([k]):
+            factors.add(f)
+        values = gtsam.Values()
+        values.insert(gb.X(k), self.pose)
+        values.insert(gb.V(k), self.vel)
+        values.insert(gb.B(k), self.bias)
+        t = float(self.t_kf[k])
+        self.n_factors += int(factors.size())
+        self.smoother.update(factors, values, {gb.X(k): t, gb.V(k): t, gb.B(k): t})
+        for _ in range(self.cfg.fixed_lag_extra_iterations):
+            self.smoother.update()
+        self._store(k)
+
+    def _store(self, k: int) -> None:
+        """The smoother's estimate of keyframe k: the next prediction's start and its outputs."""
+        gb, sm = self.gb, self.smoother
+        self.pose = sm.calculateEstimatePose3(gb.X(k))
+        self.vel = np.asarray(sm.calculateEstimateVector(gb.V(k)))
+        self.bias = sm.calculateEstimateConstantBias(gb.B(k))
+        R = self.pose.rotation().matrix()
+        self.out["p"][k] = self.pose.translation()
+        self.out["q"][k] = Rotation.from_matrix(R).as_quat()
+        self.out["v"][k] = self.vel
+        self.out["bg"][k] = self.bias.gyroscope()
+        self.out["ba"][k] = self.bias.accelerometer()
+        if self.p_sig is not None and self.yaw_sig is not None and k % self.cfg.marginals_every == 0:
+            self.p_sig[k], self.yaw_sig[k] = _sigmas_from_cov(R, sm.marginalCovariance(gb.X(k)))
+
+    def read_lagged(self, upto_time: float | None) -> None:
+        """Each keyframe's estimate just before it leaves the window (``None``: all remaining ones)."""
+        K = self.t_kf.shape[0]
+        while self.next_lagged < K and (upto_time is None or self.t_kf[self.next_lagged] < upto_time + 1e-6):
+            try:
+                P = self.smoother.calculateEstimatePose3(self.gb.X(self.next_lagged))
+                self.lag_p[self.next_lagged] = P.translation()
+                self.lag_q[self.next_lagged] = Rotation.from_matrix(P.rotation().matrix()).as_quat()
+            except Exception:  # noqa: BLE001 - already marginalised: keep NaN
+                pass
+            self.next_lagged += 1
+
+    def window_error(self) -> float:
+        """gtsam's error of the factors left in the window (NaN where it cannot be evaluated)."""
+        try:
+            return float(self.smoother.getFactors().error(self.smoother.calculateEstimate()))
+        except Exception:  # noqa: BLE001
+            return float("nan")
+
+
+def _run_fixed_lag(
+    prep: _Prepared,
+    cfg: SmootherConfig,
+    meas: _Measurements,
+    counters: dict[str, int],
+    timings: dict[str, float],
+    progress: bool,
+    init: str,
+) -> SmootherResult:
+    """Every keyframe through :class:`_FixedLag`: the causal estimates, each keyframe's last one in the
+    window (``p_lagged_w_m``), the window's final error; a failed update stops the run (status
+    ``optimizer_failed: at keyframe k: ...``, the keyframes after it NaN)."""
+    t0 = time.perf_counter()
+    fl = _FixedLag(_GraphBuilder(prep, cfg), meas, cfg)
+    K = prep.kf.shape[0]
+    status, k_done = "ok", -1
+    try:
+        for k in _progress(range(K), progress, K, "fixed-lag"):
+            fl.add(k)
+            if k + 1 < K:
+                fl.read_lagged(float(fl.t_kf[k + 1]) - cfg.lag_s)
+            k_done = k
+        fl.read_lagged(None)
+        total_error = fl.window_error()
+    except Exception as exc:  # noqa: BLE001 - IndeterminantLinearSystemException etc.
+        status = f"optimizer_failed: at keyframe {k_done + 1}: {exc.__class__.__name__}: {_first_line(exc)}"
+        total_error = float("nan")
+    counters = dict(counters)
+    counters["imu_factors"] = int(np.sum(prep.interval_kind != 2))
+    counters["net_factors"] = int(meas.z.shape[0])
+    counters["factors"] = fl.n_factors
+    counters["variables"] = 3 * K
+    timings = dict(timings)
+    timings["optimize_s"] = time.perf_counter() - t0
+    o = fl.out
+    return SmootherResult(
+        "fixed_lag",
+        init,
+        fl.t_kf.copy(),
+        o["p"],
+        o["v"],
+        o["q"],
+        o["bg"],
+        o["ba"],
+        status,
+        counters,
+        total_error,
+        float("nan"),
+        K * (1 + cfg.fixed_lag_extra_iterations),
+        timings,
+        fl.p_sig,
+        fl.yaw_sig,
+        fl.lag_p,
+        fl.lag_q,
+    )

@@ -1,0 +1,90 @@
+"""Levenberg-Marquardt over a gtsam graph, driven from Python (docs/filters_smoother.md, section
+Levenberg-Marquardt), and its failures as a status string."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from filter.smoother.config import SmootherConfig
+
+
+def _levenberg_marquardt(graph, values, key_dims, cfg: SmootherConfig, keep_damping: bool = False):
+    """Levenberg-Marquardt on ``graph`` from ``values``: ``(values, error, iterations, converged, used_qr)``.
+
+    Minimises gtsam's error ``0.5 sum |whitened residual|^2``; each step solves the linearised graph plus
+    the damping ``lambda I`` on every variable of ``key_dims`` (Cholesky, QR where it is indeterminate).
+    Driven from Python because gtsam's own optimiser copies its Values into every Python CustomFactor
+    call. Lambda x10 on a rejected step, /10 on an accepted one down to ``cfg.lambda_min``
+    (``keep_damping``: not after an iteration that had to raise it); converged as gtsam's, on a relative
+    or absolute error decrease below the tolerances (docs/filters_smoother.md, section
+    Levenberg-Marquardt).
+    """
+    import gtsam
+
+    ordering = gtsam.Ordering.ColamdNonlinearFactorGraph(graph)
+    unit = {d: gtsam.noiseModel.Unit.Create(d) for d in {d for _, d in key_dims}}
+    eye = {d: np.eye(d) for d in unit}
+    zeros = {d: np.zeros(d) for d in unit}
+    err = float(graph.error(values))
+    if not np.isfinite(err):
+        raise RuntimeError(f"initial error is {err}")
+    lam, used_qr, converged, iterations = max(cfg.lambda_initial, cfg.lambda_min), False, False, 0
+    while iterations < cfg.max_iterations and not converged:
+        lin = graph.linearize(values)
+        accepted = raised = False
+        while lam <= 1e10:
+            damped = gtsam.GaussianFactorGraph()
+            damped.push_back(lin)
+            sq = math.sqrt(lam)
+            for key, d in key_dims:
+                damped.add(gtsam.JacobianFactor(key, sq * eye[d], zeros[d], unit[d]))
+            try:
+                delta = damped.optimize(ordering)
+            except RuntimeError:
+                try:
+                    delta = damped.optimize(ordering, gtsam.EliminateQR)
+                    used_qr = True
+                except RuntimeError:
+                    lam, raised = lam * 10.0, True
+                    continue
+            new_values = values.retract(delta)
+            new_err = float(graph.error(new_values))
+            if np.isfinite(new_err) and new_err <= err:
+                decrease = err - new_err
+                values, accepted = new_values, True
+                converged = decrease <= cfg.relative_error_tol * err or decrease <= cfg.absolute_error_tol
+                err = new_err
+                lam = lam if keep_damping and raised else max(lam / 10.0, cfg.lambda_min)
+                break
+            lam, raised = lam * 10.0, True
+        iterations += 1
+        if not accepted:  # no damping gives a decrease: at a minimum (to numerical precision)
+            converged = True
+    return values, err, iterations, converged, used_qr
+
+
+def _optimize(graph, values, key_dims, cfg: SmootherConfig, counters: dict[str, int], keep_damping: bool = False):
+    """LM (:func:`_levenberg_marquardt`) with failures as a status: ``(result, final_error, initial_error,
+    iterations, status)``."""
+    try:
+        initial_error = float(graph.error(values))
+    except Exception:  # noqa: BLE001
+        initial_error = float("nan")
+    try:
+        result, final_error, iterations, converged, used_qr = _levenberg_marquardt(
+            graph, values, key_dims, cfg, keep_damping
+        )
+        counters["lm_qr_fallback"] = max(counters.get("lm_qr_fallback", 0), int(used_qr))
+        return result, final_error, initial_error, iterations, "ok" if converged else "max_iterations"
+    except Exception as exc:  # noqa: BLE001 - IndeterminantLinearSystemException etc.
+        counters["lm_qr_fallback"] = 1
+        status = f"optimizer_failed: {exc.__class__.__name__}: {_first_line(exc)}"
+        return values, initial_error, initial_error, 0, status
+
+
+def _first_line(exc: Exception) -> str:
+    """The first line of the message of ``exc`` (gtsam's messages run over several lines)."""
+    s = str(exc).strip()
+    return s.splitlines()[0] if s else ""

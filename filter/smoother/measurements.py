@@ -1,0 +1,108 @@
+"""The network measurements of a smoother run: the requested keyframe pairs, the windows handed to a
+source that needs the IMU, and the usable answers (docs/filters_smoother.md, section Measurements)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from filter.smoother.config import SmootherConfig
+from filter.smoother.prepare import _Prepared, _sample_orientations
+from filter.sources import MeasurementSource
+from lio.data.sequence import Sequence
+from lio.data.windows import network_frame_windows, orientations_at, world_frame_imu
+from lio.geometry import yaw_rad
+
+
+@dataclass
+class _Measurements:
+    """The usable measurements: keyframe pairs ``(i, j)``, durations ``T`` (s), mean velocities ``z``
+    (m/s, frame of the yaw at ``i``) and their covariances (scaled by ``meas_cov_scale``)."""
+
+    i: np.ndarray  # keyframe index of the window start
+    j: np.ndarray
+    T: np.ndarray
+    z: np.ndarray  # (M, 3)
+    cov: np.ndarray  # (M, 3, 3) already scaled
+
+
+def _request_pairs(prep: _Prepared, cfg: SmootherConfig) -> tuple[np.ndarray, np.ndarray, int]:
+    """Keyframe pairs ``(i, i + window)`` every measurement stride whose span holds no gap sample."""
+    L = cfg.window_keyframes
+    K = prep.kf.shape[0]
+    i = np.arange(0, K - L, cfg.meas_stride_keyframes)
+    j = i + L
+    a, b = prep.kf[i], prep.kf[j]
+    ok = ((b - a) == int(round(cfg.window_s * prep.imu.imu_rate_hz))) & (prep.imu.gap_samples(a, b) == 0)
+    return i[ok], j[ok], int(np.sum(~ok))
+
+
+def _window_orientations(prep: _Prepared, cfg: SmootherConfig, seq: Sequence) -> np.ndarray:
+    """R_wb per grid sample for the network windows: gyro-integrated or the device's (slerped)."""
+    if cfg.window_orientation == "device":
+        return orientations_at(seq, prep.imu.t_s, "device").as_matrix()
+    return _sample_orientations(prep)
+
+
+def _check_source_output(z, cov, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``z`` (n, 3) and ``cov`` (n, 3, 3) as float arrays; ValueError on other shapes."""
+    z = np.asarray(z, dtype=float)
+    cov = np.asarray(cov, dtype=float)
+    if z.shape != (n, 3) or cov.shape != (n, 3, 3):
+        raise ValueError(f"source returned z {z.shape}, cov {cov.shape}; expected ({n}, 3), ({n}, 3, 3)")
+    return z, cov
+
+
+def _usable(z: np.ndarray, cov: np.ndarray, counters: dict[str, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Mask of finite measurements with a positive-definite covariance, and the symmetrised covariances."""
+    finite = np.all(np.isfinite(z), axis=1) & np.all(np.isfinite(cov), axis=(1, 2))
+    counters["meas_nonfinite"] = int(np.sum(~finite))
+    cov_sym = 0.5 * (cov + np.swapaxes(cov, -1, -2))
+    pd = np.zeros(z.shape[0], dtype=bool)
+    if np.any(finite):
+        eig = np.linalg.eigvalsh(np.where(finite[:, None, None], cov_sym, np.eye(3)))
+        pd = finite & (eig[:, 0] > 1e-12 * np.maximum(eig[:, -1], 1e-300))
+    counters["meas_bad_cov"] = int(np.sum(finite & ~pd))
+    counters["meas_used"] = int(np.sum(pd))
+    return pd, cov_sym
+
+
+def _query_source(
+    source: MeasurementSource | None,
+    prep: _Prepared,
+    cfg: SmootherConfig,
+    i: np.ndarray,
+    j: np.ndarray,
+    R_samples: np.ndarray | None,
+    counters: dict[str, int],
+) -> tuple[_Measurements, str]:
+    """Ask the source for the measurements of the pairs ``(i, j)`` (batches of ``source_batch``;
+    network-frame windows cut on ``R_samples`` for a source that needs the IMU); returns the usable ones
+    and a status ('' if fine)."""
+    t_i, t_j = prep.imu.t_s[prep.kf[i]], prep.imu.t_s[prep.kf[j]]
+    W = int(round(cfg.window_s * prep.imu.imu_rate_hz))
+    imu_w = yaw = None
+    if bool(getattr(source, "needs_imu", False)) and R_samples is not None:
+        imu_w = world_frame_imu(R_samples, prep.imu.gyro_rad_s, prep.imu.acc_m_s2)
+        yaw = yaw_rad(R_samples)
+    zs, covs = [], []
+    empty = _Measurements(np.zeros(0, int), np.zeros(0, int), np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3, 3)))
+    if source is None:
+        counters["meas_used"] = 0
+        return empty, ""
+    try:
+        for s in range(0, i.shape[0], cfg.source_batch):
+            sl = slice(s, s + cfg.source_batch)
+            imu_n = None if imu_w is None or yaw is None else network_frame_windows(imu_w, yaw, prep.kf[i[sl]], W)
+            z, cov = _check_source_output(*source(t_i[sl], t_j[sl], imu_n), t_i[sl].shape[0])
+            zs.append(z)
+            covs.append(cov)
+    except Exception as exc:  # noqa: BLE001 - any source failure becomes a status
+        counters["meas_source_failed"] = int(i.shape[0])
+        return empty, f"source_error: {exc.__class__.__name__}: {exc}"
+    if not zs:
+        return empty, ""
+    z = np.concatenate(zs)
+    keep, cov = _usable(z, np.concatenate(covs) * cfg.meas_cov_scale, counters)
+    return _Measurements(i[keep], j[keep], (t_j - t_i)[keep], z[keep], cov[keep]), ""
