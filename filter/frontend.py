@@ -42,6 +42,7 @@ import numpy as np
 from filter.noise import AUTO_FALLBACK_PRESET, IMU_NOISE_PRESETS, ImuNoise
 from filter.rest import RestDetection, initial_attitude, initial_rest_samples
 from filter.strapdown import gyro_step_integrals
+from lio import GRAVITY_M_S2
 from lio.config import NonNegativeInt, PositiveFloat, Vector3, lio_config
 from lio.data.sequence import IMU_NOISE_KEYS, Sequence, imu_noise_of
 from lio.errors import LioError
@@ -74,7 +75,7 @@ class ImuConfig:
     :data:`filter.noise.IMU_NOISE_PRESETS`; or explicit densities. Resolved by :func:`prepare_imu`."""
     noise_scale: PositiveFloat = 1.0
     """Multiplies the four densities."""
-    gravity_m_s2: PositiveFloat = 9.81
+    gravity_m_s2: PositiveFloat = GRAVITY_M_S2
     max_interp_samples: NonNegativeInt = 4
     """Runs of at most this many bad samples are interpolated; longer runs are gaps."""
     gyro_range_rad_s: Literal["auto", "none"] | PositiveFloat = "auto"

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from lio import GRAVITY_M_S2
 from lio.config import PositiveFloat, PositiveInt, Probability, lio_config
 from lio.geometry import interpolate_rotations
 
@@ -53,7 +54,7 @@ def block_tilt_deg(
     gyro_rad_s: np.ndarray,
     acc_m_s2: np.ndarray,
     cfg: HealthConfig,
-    gravity_m_s2: float = 9.81,
+    gravity_m_s2: float = GRAVITY_M_S2,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Start times (B,) and tilt (B,) in degrees of every ``tilt_block_s`` block inside ``t_s``: the
     median angle between ``R_wb a`` and the vertical over the block's low-dynamics samples
@@ -90,7 +91,7 @@ def tilt_divergence(
     gyro_rad_s: np.ndarray,
     acc_m_s2: np.ndarray,
     cfg: HealthConfig,
-    gravity_m_s2: float = 9.81,
+    gravity_m_s2: float = GRAVITY_M_S2,
 ) -> str | None:
     """The detail of a tilt divergence (module docstring) or ``None``."""
     if not cfg.enabled or len(t_s) < 2:

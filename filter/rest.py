@@ -13,6 +13,7 @@ import math
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from lio import GRAVITY_M_S2
 from lio.config import PositiveFloat, lio_config
 from lio.geometry import yaw_rad
 
@@ -37,7 +38,7 @@ class RestDetection:
     """| |mean acc| - g | of the first block (turn-on bias and scale error of the accelerometer)."""
     n_se: PositiveFloat = 5.0
     """Later blocks' means must stay within this many standard errors of the running rest mean."""
-    gravity_m_s2: PositiveFloat = 9.81
+    gravity_m_s2: PositiveFloat = GRAVITY_M_S2
 
 
 def initial_rest_samples(t: np.ndarray, gyro: np.ndarray, acc: np.ndarray, p: RestDetection = RestDetection()) -> int:

@@ -67,6 +67,7 @@ import numpy as np
 from numba import njit
 
 from filter.noise import ImuNoise
+from lio import GRAVITY_M_S2
 from lio.geometry import gravity_w, right_jacobian, skew, so3_exp
 
 __all__ = [
@@ -278,7 +279,7 @@ def propagate_nominal(
     dt: float,
     b_g: np.ndarray | None = None,
     b_a: np.ndarray | None = None,
-    g_m_s2: float = 9.81,
+    g_m_s2: float = GRAVITY_M_S2,
     omega_int: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Nominal strapdown over all samples (vectorised): returns ``R`` (N, 3, 3), ``v`` (N, 3), ``p`` (N, 3)
@@ -375,7 +376,7 @@ def propagate_per_sample(
     acc,
     dt,
     noise: ImuNoise,
-    g_m_s2: float = 9.81,
+    g_m_s2: float = GRAVITY_M_S2,
     omega_int: np.ndarray | None = None,
     gyro_var_extra_rad2: np.ndarray | None = None,
 ):

@@ -43,6 +43,7 @@ from pydantic import Field
 
 from filter.frontend import ImuStream
 from filter.strapdown import gyro_attitudes
+from lio import GRAVITY_M_S2
 from lio.config import NonNegativeInt, PositiveFloat, PositiveInt, lio_config
 from lio.data.sequence import Sequence
 from lio.data.windows import network_frame_windows, world_frame_imu
@@ -105,7 +106,7 @@ def zupt_enabled(seq: Sequence, cfg: ZuptConfig) -> bool:
 
 
 def stance_statistic(
-    gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, cfg: ZuptConfig, gravity_m_s2: float = 9.81
+    gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, cfg: ZuptConfig, gravity_m_s2: float = GRAVITY_M_S2
 ) -> np.ndarray:
     """The detector statistic ``T`` (N - W + 1,) of every window ``k .. k + W - 1`` (module docstring)."""
     W = int(cfg.window_samples)
@@ -121,7 +122,7 @@ def stance_statistic(
 
 
 def detect_stance(
-    imu: ImuStream, cfg: ZuptConfig, gravity_m_s2: float = 9.81, stance_prob: np.ndarray | None = None
+    imu: ImuStream, cfg: ZuptConfig, gravity_m_s2: float = GRAVITY_M_S2, stance_prob: np.ndarray | None = None
 ) -> np.ndarray:
     """(N,) bool: sample in stance (any still window holds it, no window holding it touches a gap); with
     ``detector: learned`` where ``stance_prob`` (N,) reaches ``stance_probability`` and not in a gap."""

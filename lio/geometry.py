@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
+from lio import GRAVITY_M_S2
 from lio.errors import LioError
 
 __all__ = [
@@ -35,7 +36,7 @@ __all__ = [
 ]
 
 
-def gravity_w(g_m_s2: float = 9.81) -> np.ndarray:
+def gravity_w(g_m_s2: float = GRAVITY_M_S2) -> np.ndarray:
     """World gravity vector ``[0, 0, -g]`` in m/s^2."""
     return np.array([0.0, 0.0, -float(g_m_s2)])
 

@@ -11,13 +11,14 @@ from __future__ import annotations
 import math
 from typing import Any
 
+from lio import STANDARD_GRAVITY_M_S2
 from lio.data.sequence import IMU_NOISE_KEYS
 from lio.errors import LioError
 
 __all__ = ["SENSOR_NOISE", "VN100_BIAS_RW_FALLBACK", "imu_noise_attr"]
 
 _DEG = math.pi / 180.0
-_G0 = 9.80665
+_G0 = STANDARD_GRAVITY_M_S2
 
 #: Bias random walks used for the VN-100, whose datasheet publishes none: lio's ``consumer`` preset's
 #: (``filter.noise.IMU_NOISE_PRESETS["consumer"]``), ``(K_g, K_a)``.

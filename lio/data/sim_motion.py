@@ -46,6 +46,7 @@ from scipy.integrate import cumulative_trapezoid
 from scipy.interpolate import CubicSpline, make_interp_spline
 from scipy.spatial.transform import Rotation
 
+from lio import GRAVITY_M_S2
 from lio.geometry import gravity_w, right_jacobian
 
 __all__ = [
@@ -361,7 +362,7 @@ class MotionTruth:
 
 
 def build_motion(
-    plan: WalkPlan, rng: np.random.Generator, g_m_s2: float = 9.81, grid_hz: float = GRID_HZ
+    plan: WalkPlan, rng: np.random.Generator, g_m_s2: float = GRAVITY_M_S2, grid_hz: float = GRID_HZ
 ) -> tuple[MotionTruth, dict[str, np.ndarray]]:
     """Sample the plan on the internal grid and fit the truth splines.
 

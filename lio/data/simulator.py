@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from lio import GRAVITY_M_S2
 from lio.data.imu_model import (
     IMU_GRADES,
     ImuErrorModel,
@@ -64,7 +65,7 @@ __all__ = [
 ]
 
 SIMULATOR_SOURCE = "lio simulator v1"
-_G_M_S2 = 9.81
+_G_M_S2 = GRAVITY_M_S2
 _DEG = np.pi / 180.0
 
 

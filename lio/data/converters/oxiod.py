@@ -74,6 +74,7 @@ from typing import Any
 
 import numpy as np
 
+from lio import STANDARD_GRAVITY_M_S2
 from lio.data.converters._phone import (
     check_rate,
     gravity_tilt_deg,
@@ -90,7 +91,7 @@ from lio.geometry import Rotation, interpolate_rotations
 
 DESCRIPTION = "OxIOD: <scene>/<session>/raw/imuK.csv (iOS CoreMotion, G units) + viK.csv (Vicon, xyzw)"
 
-G_IOS = 9.80665
+G_IOS = STANDARD_GRAVITY_M_S2
 IOS_COLUMNS = 16
 ANDROID_COLUMNS = 5
 VICON_COLUMNS = 9

@@ -69,6 +69,7 @@ from typing import Literal, overload
 
 import numpy as np
 
+from lio import GRAVITY_M_S2
 from lio.data.converters.common import build_sequence
 from lio.data.sensors import imu_noise_attr
 from lio.data.sequence import Sequence, check_time
@@ -383,7 +384,7 @@ def load(name: str, path: Path, imu_rate_hz: float) -> Sequence:
 
     # 3. + 4. right-handed Vicon world and the yaw offset
     p_w = gt @ VICON_TO_WORLD.T
-    g_local = float(np.median(np.linalg.norm(acc[zv], axis=1))) if zv.any() else 9.81
+    g_local = float(np.median(np.linalg.norm(acc[zv], axis=1))) if zv.any() else GRAVITY_M_S2
     d_est, d_ref, t_mid = zupt_strides(t, R_est, acc, zv, p_w, g_local)
     rep = yaw_fit_report(d_est, d_ref, t_mid)
     psi = rep.pop("psi")
