@@ -28,6 +28,9 @@ __all__ = [
     "yaw_rad",
     "rot_z",
     "remove_yaw",
+    "YAW_UNDEFINED_EPS",
+    "yaw_gradient_body",
+    "yaw_gradient_world",
     "interpolate_rotations",
     "interpolate_positions",
     "gravity_w",
@@ -121,6 +124,29 @@ def yaw_rad(R_wb: np.ndarray) -> np.ndarray:
     """ZYX heading ``psi = atan2(R[1,0], R[0,0])`` of (..., 3, 3) rotations."""
     R_wb = np.asarray(R_wb, dtype=float)
     return np.arctan2(R_wb[..., 1, 0], R_wb[..., 0, 0])
+
+
+YAW_UNDEFINED_EPS = 1e-9
+"""Below this ``R[1,0]^2 + R[0,0]^2`` the body x axis is vertical: yaw is undefined (gradient zero)."""
+
+
+def yaw_gradient_body(R_wb: np.ndarray) -> np.ndarray | None:
+    """``d psi / d theta`` for the body-frame perturbation ``R_wb Exp(theta)`` of one rotation, ``psi =
+    atan2(R[1,0], R[0,0])``: ``[0, a R[0,2] - b R[1,2], b R[1,1] - a R[0,1]] / (a^2 + b^2)`` with ``a, b =
+    R[1,0], R[0,0]``; None where yaw is undefined (:data:`YAW_UNDEFINED_EPS`)."""
+    a, b = R_wb[1, 0], R_wb[0, 0]
+    r2 = a * a + b * b
+    if r2 <= YAW_UNDEFINED_EPS:
+        return None
+    return np.array([0.0, a * R_wb[0, 2] - b * R_wb[1, 2], b * R_wb[1, 1] - a * R_wb[0, 1]]) / r2
+
+
+def yaw_gradient_world(R_wb: np.ndarray) -> np.ndarray:
+    """``d psi / d theta`` (K, 3) for the world-frame perturbation ``Exp(theta) R_wb`` of (K, 3, 3)
+    rotations: ``[cos(psi) tan(pitch), sin(psi) tan(pitch), 1]`` (TLIO's ``H_psi``)."""
+    psi = np.arctan2(R_wb[:, 1, 0], R_wb[:, 0, 0])
+    tan_t = -R_wb[:, 2, 0] / np.maximum(np.hypot(R_wb[:, 0, 0], R_wb[:, 1, 0]), 1e-12)
+    return np.stack([np.cos(psi) * tan_t, np.sin(psi) * tan_t, np.ones(len(R_wb))], axis=1)
 
 
 def rot_z(yaw: np.ndarray | float) -> np.ndarray:

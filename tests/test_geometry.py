@@ -78,3 +78,19 @@ def test_slerp_interpolation():
     q = Rotation.from_euler("z", [[0.0], [1.0]]).as_quat()
     mid = interpolate_rotations(np.array([0.25, 2.0]), t, q)
     np.testing.assert_allclose(mid.as_euler("ZYX")[:, 0], [0.25, 1.0], atol=1e-12)
+
+
+def test_yaw_gradients_match_central_differences():
+    from lio.geometry import Rotation, so3_exp, yaw_gradient_body, yaw_gradient_world, yaw_rad
+
+    rng = np.random.default_rng(5)
+    Rs = Rotation.from_euler("zyx", rng.uniform([-3, -1.2, -3], [3, 1.2, 3], size=(20, 3))).as_matrix()
+    h = 1e-6
+    world = yaw_gradient_world(Rs)
+    for R, g_world in zip(Rs, world, strict=True):
+        fd_body = np.array([(yaw_rad(R @ so3_exp(h * e)) - yaw_rad(R @ so3_exp(-h * e))) / (2 * h) for e in np.eye(3)])
+        fd_world = np.array([(yaw_rad(so3_exp(h * e) @ R) - yaw_rad(so3_exp(-h * e) @ R)) / (2 * h) for e in np.eye(3)])
+        np.testing.assert_allclose(yaw_gradient_body(R), fd_body, atol=1e-6)
+        np.testing.assert_allclose(g_world, fd_world, atol=1e-6)
+    pitched = Rotation.from_euler("y", 90, degrees=True).as_matrix()  # body x vertical: yaw undefined
+    assert yaw_gradient_body(pitched) is None

@@ -8,7 +8,7 @@ import numpy as np
 from filter.ekf.config import EkfConfig
 from filter.ekf.result import EkfResult, Outcome, UpdateLog
 from filter.ekf.state import ErrorStateEkf
-from lio.geometry import Rotation, normalize_quat_xyzw, skew
+from lio.geometry import Rotation, normalize_quat_xyzw, skew, yaw_gradient_world
 
 
 class _Log:
@@ -70,10 +70,7 @@ class _Log:
         Tinv[:, 6:9, 0:3] = -skew(self.p[:K])
         Cnav = Tinv @ self.nav[:K] @ np.swapaxes(Tinv, 1, 2)
         Ct = Cnav[:, 0:3, 0:3]
-        Rl = self.R[:K]
-        psi = np.arctan2(Rl[:, 1, 0], Rl[:, 0, 0])
-        tan_t = -Rl[:, 2, 0] / np.maximum(np.hypot(Rl[:, 0, 0], Rl[:, 1, 0]), 1e-12)
-        hpsi = np.stack([np.cos(psi) * tan_t, np.sin(psi) * tan_t, np.ones(K)], axis=1)
+        hpsi = yaw_gradient_world(self.R[:K])
         full = None
         if self.full is not None:
             T15 = np.broadcast_to(np.eye(15), (K, 15, 15)).copy()

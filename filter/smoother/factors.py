@@ -7,8 +7,7 @@ import math
 
 import numpy as np
 
-_YAW_EPS = 1e-9
-"""Below this ``R[1,0]^2 + R[0,0]^2`` the body x axis is vertical: yaw is undefined, its gradient zero."""
+from lio.geometry import yaw_gradient_body
 
 
 def network_error_and_jacobians(
@@ -25,9 +24,7 @@ def network_error_and_jacobians(
     frame, gtsam's retract) of pose i and pose j: ``dh/d(dp_i) = -Rz^T R_i / T``, ``dh/d(dp_j) = Rz^T R_j
     / T``, ``dh/d(dtheta_i) = (dRz^T/dpsi) (p_j - p_i) / T (x) dpsi/d(dtheta_i)``; ``None`` Jacobians
     unless ``want_jacobians``."""
-    a, b = R_i[1, 0], R_i[0, 0]
-    r2 = a * a + b * b
-    psi = math.atan2(a, b)
+    psi = math.atan2(R_i[1, 0], R_i[0, 0])
     c, s = math.cos(psi), math.sin(psi)
     RzT = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
     dp = p_j - p_i
@@ -36,9 +33,9 @@ def network_error_and_jacobians(
         return err, None, None
     J_i = np.zeros((3, 6))
     J_j = np.zeros((3, 6))
-    if r2 > _YAW_EPS:
+    dpsi = yaw_gradient_body(R_i)
+    if dpsi is not None:
         dh_dpsi = np.array([-s * dp[0] + c * dp[1], -c * dp[0] - s * dp[1], 0.0]) / T
-        dpsi = np.array([0.0, a * R_i[0, 2] - b * R_i[1, 2], b * R_i[1, 1] - a * R_i[0, 1]]) / r2
         J_i[:, :3] = np.outer(dh_dpsi, dpsi)
     J_i[:, 3:] = -(RzT @ R_i) / T
     J_j[:, 3:] = (RzT @ R_j) / T

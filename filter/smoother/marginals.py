@@ -10,8 +10,8 @@ from typing import Any
 
 import numpy as np
 
-from filter.smoother.factors import _YAW_EPS
 from filter.smoother.graph import _GraphBuilder
+from lio.geometry import yaw_gradient_body
 
 
 def _sigmas_from_cov(R: np.ndarray, cov6: np.ndarray) -> tuple[np.ndarray, float]:
@@ -20,13 +20,8 @@ def _sigmas_from_cov(R: np.ndarray, cov6: np.ndarray) -> tuple[np.ndarray, float
     yaw gradient of :func:`filter.smoother.factors.network_error_and_jacobians` (NaN where yaw is
     undefined)."""
     P = R @ cov6[3:, 3:] @ R.T
-    a, b = R[1, 0], R[0, 0]
-    r2 = a * a + b * b
-    if r2 > _YAW_EPS:
-        J = np.array([0.0, a * R[0, 2] - b * R[1, 2], b * R[1, 1] - a * R[0, 1]]) / r2
-        yaw_var = float(J @ cov6[:3, :3] @ J)
-    else:
-        yaw_var = float("nan")
+    J = yaw_gradient_body(R)
+    yaw_var = float("nan") if J is None else float(J @ cov6[:3, :3] @ J)
     return np.sqrt(np.maximum(np.diag(P), 0.0)), math.sqrt(max(yaw_var, 0.0))
 
 
