@@ -132,7 +132,7 @@ def load_ablation_config(path: str | Path) -> AblationConfig:
 
     def res_checkpoint(p: str, where: str) -> Path:
         """A path against the file's folder, or a pretrained model's name (lio models --pretrained)."""
-        from lio.pipeline import is_model_name, resolve_checkpoint
+        from lio.zoo import is_model_name, resolve_checkpoint
 
         if not is_model_name(p) or res(p).is_file():
             return res(p)
@@ -318,7 +318,7 @@ def _checkpoint_job(
 ) -> _Job:
     """The job evaluating a given checkpoint (loaded once into ``nets``): its model and IMU rate must
     match the entry and the data set's ``rates`` [Hz]."""
-    from lio.pipeline import load_velocity_net
+    from lio.inference import load_velocity_net
 
     if ckpt not in nets:
         if not ckpt.is_file():
@@ -340,7 +340,7 @@ def _checkpoint_job(
 
 def plan_ablation(cfg: AblationConfig, path: Path) -> list[_Job]:
     """Validate the experiment (files, names, methods, models) and list its jobs; no heavy work."""
-    from lio.pipeline import load_filter_settings
+    from lio.settings import load_filter_settings
 
     _check_lists(cfg, path)
     ds_names = [d.name for d in cfg.datasets]

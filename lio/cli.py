@@ -277,7 +277,7 @@ def _calibration_windows(checkpoint: Path, meta: dict[str, Any], data: Path, spl
     import numpy as np
 
     from lio.data.windows import WindowConfig, WindowDataset
-    from lio.pipeline import check_trained_rate
+    from lio.inference import check_trained_rate
 
     rate_hz = float(meta["imu_rate_hz"])
     config = WindowConfig(
@@ -323,7 +323,7 @@ def export(
     a checkpoint is (lio filter / evaluate / run; .onnx runs on ONNX Runtime), as are TorchScript .pt files of
     earlier lio versions.
     """
-    from lio.pipeline import resolve_checkpoint
+    from lio.zoo import resolve_checkpoint
     from network.export import export_onnx, export_program
 
     checkpoint = resolve_checkpoint(checkpoint)
@@ -368,7 +368,7 @@ def models(
     from network.registry import list_models
 
     if pretrained:
-        from lio.pipeline import list_pretrained
+        from lio.zoo import list_pretrained
 
         rows = list_pretrained()
         if as_json:
@@ -463,20 +463,18 @@ def filter_cmd(
     velocity Kalman filter + RTS smoother (no IMU). Without ground truth (use --init static) the trajectories
     are written but there are no metrics. metrics.json (also printed) holds ate_m, rte_m, ale_m per method.
     """
-    from lio.pipeline import filter_sequence
+    from lio.pipeline import SourceSpec, filter_sequence
 
     chosen = [m.strip() for m in methods.split(",") if m.strip()] if methods else None
     report = filter_sequence(
         seq_file,
         out,
-        checkpoint=checkpoint,
-        oracle_sigma_m_s=oracle,
+        source=SourceSpec(checkpoint, oracle, runtime.value),
         methods=chosen,
         init=init,
         config=config,
         seed=seed,
         rerun=rerun,
-        runtime=runtime.value,
         log=lambda m: typer.echo(m, err=True),
     )
     if report.metrics is None:
@@ -574,13 +572,12 @@ def evaluate(
     sequences/<name>/<method>.tum. Give --checkpoint or --oracle.
     """
     from lio.evaluation import evaluate as run_eval
-    from lio.pipeline import check_source_args, resolve_model
+    from lio.pipeline import SourceSpec
 
-    check_source_args(checkpoint, oracle)
-    checkpoint, config = resolve_model(checkpoint, config)
+    source, config = SourceSpec(checkpoint, oracle, runtime.value).resolved(config)
     chosen = [
         m.strip()
-        for m in (methods or ("ekf,smoother" if oracle is not None else "network,ekf,smoother")).split(",")
+        for m in (methods or ("ekf,smoother" if source.is_oracle else "network,ekf,smoother")).split(",")
         if m.strip()
     ]
     run_eval(
@@ -588,13 +585,13 @@ def evaluate(
         out,
         split=split,
         methods=chosen,
-        checkpoint=checkpoint,
-        oracle_sigma_m_s=oracle,
+        checkpoint=source.checkpoint,
+        oracle_sigma_m_s=source.oracle_sigma_m_s,
         workers=workers,
         init=init,
         config=config,
         seed=seed,
-        runtime=runtime.value,
+        runtime=source.runtime,
     )
     typer.echo((out / "summary.md").read_text())
     typer.echo(f"outputs in {out}/: summary.json, summary.md, cdf_ate.png, cdf_rte.png, sequences/", err=True)
@@ -627,7 +624,7 @@ def calibrate(
     """
     from lio.evaluation import calibrate as run_calibration
     from lio.evaluation import calibration_table
-    from lio.pipeline import resolve_checkpoint
+    from lio.zoo import resolve_checkpoint
 
     checkpoint = resolve_checkpoint(checkpoint)
     fit = run_calibration(data_dir, checkpoint, split=split, out=out)
@@ -715,8 +712,8 @@ def tune(
     the selection) and tuning.png. Rerunning the same
     command continues the study in OUT up to --trials. Tune on val, then report lio evaluate on test.
     """
-    from lio.pipeline import resolve_model
     from lio.tuning import tune as run_tune
+    from lio.zoo import resolve_model
 
     checkpoint, config = resolve_model(checkpoint, config)
     chosen = [m.strip() for m in methods.split(",") if m.strip()]
@@ -788,7 +785,9 @@ def benchmark(
     the benchmark's model as it would ship. `python tools/publish_benchmark.py OUT` (in a checkout) copies
     them into docs/results/ and lio/pretrained/.
     """
-    from lio.benchmark import BUDGETS, benchmark_table, run_benchmark
+    from lio.benchmark import run_benchmark
+    from lio.benchmark_config import BUDGETS
+    from lio.benchmark_report import benchmark_table
 
     if budget not in BUDGETS:
         raise LioError(f"must be one of {', '.join(BUDGETS)}, got {budget!r}", field="--budget")

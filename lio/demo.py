@@ -149,7 +149,9 @@ def run_demo(
     from lio.data.simulator import simulate_dataset
     from lio.data.splits import read_splits
     from lio.evaluation import evaluate
-    from lio.pipeline import load_filter_settings, load_velocity_net, run_methods, write_sequence_outputs
+    from lio.inference import load_velocity_net
+    from lio.pipeline import run_methods, write_sequence_outputs
+    from lio.settings import load_filter_settings
     from network.train import load_train_config, train
 
     out = Path(out)

@@ -27,12 +27,15 @@ from lio.trajectory import Trajectory
 
 if TYPE_CHECKING:  # pragma: no cover
     from lio.data.sequence import Sequence
-    from lio.pipeline import FilterSettings, LoadedNet, NetworkOnlyResult
+    from lio.inference import LoadedNet
+    from lio.network_only import NetworkOnlyResult
+    from lio.settings import FilterSettings
 
 
 @dataclass
 class RunContext:
-    """What the estimators of one sequence share: the sequence, the measurement source, the settings."""
+    """What the estimators of one sequence share: the sequence, the measurement source (a network ``net`` or
+    the oracle's ``oracle_sigma_m_s``, exactly one), the settings."""
 
     seq_file: Path
     seq: Sequence
@@ -52,18 +55,18 @@ class RunContext:
     def source(self) -> Any:
         """A fresh measurement source: the network (closed loop) or the ground-truth oracle."""
         from filter.sources import OracleSource
-        from lio.pipeline import NetworkSource
+        from lio.inference import NetworkSource
 
         if self.net is not None:
             return NetworkSource(self.net)
         gt = self.seq.gt
-        if gt is None or self.oracle_sigma_m_s is None:
-            raise LioError("the oracle needs ground truth and a sigma", path=self.seq_file, field="gt")
+        # lio.pipeline.run_methods: exactly one source; check_sequence: the oracle has ground truth
+        assert gt is not None and self.oracle_sigma_m_s is not None
         return OracleSource(gt.t_s, gt.p_w_m, gt.q_wb_xyzw, self.oracle_sigma_m_s, seed=self.seed)
 
     def predictions(self) -> tuple[NetworkOnlyResult, float]:
         """The network-only window predictions and the seconds they took (made on the first call)."""
-        from lio.pipeline import network_only
+        from lio.network_only import network_only
 
         if self.net is None:
             raise LioError("the network-only estimators need a --checkpoint", field="--methods")
@@ -88,7 +91,7 @@ class RunContext:
 
 @dataclass(frozen=True)
 class NetworkEstimator:
-    """``network``: the IONext paper's protocol (:func:`lio.pipeline.network_only`)."""
+    """``network``: the IONext paper's protocol (:func:`lio.network_only.network_only`)."""
 
     name: str = "network"
     needs_network = True  # window predictions of a network, integrated from the ground-truth start
@@ -140,7 +143,7 @@ class EkfEstimator:
 @dataclass(frozen=True)
 class NetworkOnEkfAttitudeEstimator:
     """``network_ekf_att``: the network-only protocol without ground-truth orientation: windows cut on
-    the EKF's attitude (:func:`lio.pipeline.network_only_on_attitude`), integrated from the
+    the EKF's attitude (:func:`lio.network_only.network_only_on_attitude`), integrated from the
     ground-truth start. The fair baseline for the fused estimates, which see no ground truth either;
     its status is the EKF's (a diverged attitude makes the windows meaningless)."""
 
@@ -150,7 +153,7 @@ class NetworkOnEkfAttitudeEstimator:
     uses_filter_orientation = True
 
     def run(self, ctx: RunContext) -> EstimatorResult:
-        from lio.pipeline import network_only_on_attitude
+        from lio.network_only import network_only_on_attitude
 
         ekf, ekf_s = ctx.ekf_run()
         assert ctx.net is not None  # needs_network

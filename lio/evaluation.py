@@ -42,7 +42,7 @@ def worker_net(checkpoint: str | None, threads: int | None = None, runtime: str 
     worker serves many sequences (``lio evaluate``) and many trials (``lio tune``)."""
     if checkpoint is None:
         return None
-    from lio.pipeline import load_velocity_net
+    from lio.inference import load_velocity_net
 
     if (checkpoint, runtime) not in _NET_CACHE:
         _NET_CACHE[checkpoint, runtime] = load_velocity_net(checkpoint, threads=threads, runtime=runtime)
@@ -165,7 +165,8 @@ def _evaluate_one(job: dict[str, Any]) -> dict[str, Any]:
     """Worker: one sequence -> metrics, per-sample errors, TUM files in ``job["out"]``."""
     from lio.data.sequence import read_sequence
     from lio.metrics import MetricOptions, error_samples, score_trajectory
-    from lio.pipeline import load_filter_settings, run_methods, score_runs
+    from lio.pipeline import run_methods, score_runs
+    from lio.settings import load_filter_settings
     from lio.trajectory import write_tum
 
     if job["threads"]:
@@ -211,7 +212,7 @@ def _evaluate_one(job: dict[str, Any]) -> dict[str, Any]:
 
 def _network_errors(seq_file: Path, seq: Any, net: Any, settings: Any, runs: dict[str, Any]) -> tuple:
     """The network-frame errors and covariances of the network's windows (as the estimators used them)."""
-    from lio.pipeline import NetworkOnlyResult, network_only
+    from lio.network_only import NetworkOnlyResult, network_only
 
     r = runs["network"].diagnostics if "network" in runs else None
     if not isinstance(r, NetworkOnlyResult):
@@ -412,7 +413,7 @@ def summarise(
 def _check_sequences(files: list[Path], net: Any) -> None:
     """Every file has ground truth, a name of its own and (with a network ``net``) its IMU rate."""
     from lio.data.sequence import read_header
-    from lio.pipeline import check_imu_rate
+    from lio.inference import check_imu_rate
 
     names: dict[str, Path] = {}
     for f in files:
@@ -462,8 +463,9 @@ def evaluate(
     progress: bool = True,
     runtime: str = "torch",
 ) -> EvaluationReport:
-    """Evaluate every sequence of ``split`` (the network on ``runtime``: torch or onnx); writes ``out``
-    atomically (``summary.json`` is the report's ``to_json()``)."""
+    """Evaluate every sequence of ``split`` with the network ``checkpoint`` (on ``runtime``: torch or onnx) or
+    the oracle (:class:`lio.pipeline.SourceSpec`); writes ``out`` atomically (``summary.json`` is the report's
+    ``to_json()``)."""
     from lio.data.splits import split_files
 
     data_dir, out = Path(data_dir), Path(out)
@@ -471,26 +473,28 @@ def evaluate(
     check_new_output_dir(out)
     # fail on bad arguments, a bad checkpoint or a sequence that cannot be scored before spawning workers
     from lio.estimators import orientation_of
-    from lio.pipeline import check_run_args, load_filter_settings, load_velocity_net
+    from lio.pipeline import SourceSpec, check_run_args
+    from lio.settings import load_filter_settings
 
-    check_run_args(list(methods), oracle=checkpoint is None, init=init)
-    settings = load_filter_settings(None if config is None else Path(config), oracle=checkpoint is None)
-    net = load_velocity_net(checkpoint, runtime=runtime) if checkpoint is not None else None
+    source = SourceSpec(checkpoint, oracle_sigma_m_s, runtime)
+    check_run_args(list(methods), oracle=source.is_oracle, init=init)
+    settings = load_filter_settings(None if config is None else Path(config), oracle=source.is_oracle)
+    net = source.load_net()
     _check_sequences(files, net)
     workers = max(1, min(int(workers), len(files)))
     with atomic_output_dir(out) as work:
         jobs = [
             {
                 "seq_file": str(f),
-                "checkpoint": None if checkpoint is None else str(checkpoint),
-                "oracle": oracle_sigma_m_s,
+                "checkpoint": None if source.is_oracle else str(source.checkpoint),
+                "oracle": source.oracle_sigma_m_s,
                 "methods": list(methods),
                 "init": init,
                 "seed": seed + i,
                 "config": None if config is None else str(config),
                 "out": str(work / "sequences"),
                 "threads": 1 if workers > 1 else 0,
-                "runtime": runtime,
+                "runtime": source.runtime,
             }
             for i, f in enumerate(files)
         ]
@@ -543,7 +547,8 @@ def calibrate(
     from lio.calibration import fit_calibration
     from lio.data.sequence import read_sequence
     from lio.data.splits import split_files
-    from lio.pipeline import load_velocity_net, network_only
+    from lio.inference import load_velocity_net
+    from lio.network_only import network_only
 
     files = split_files(data_dir, split)
     net = load_velocity_net(checkpoint)

@@ -138,17 +138,12 @@ def load_recording(
 
 def resolve_model(model: str | Path, config: str | Path | None) -> tuple[Path, Path | None]:
     """The checkpoint and filter configuration of ``--model``: a pretrained model's name where
-    :mod:`lio.pipeline` resolves names (its tuned ``filter.yaml`` the default config), else a path."""
-    from lio import pipeline
+    :func:`lio.zoo.resolve_model` resolves (its tuned ``filter.yaml`` the default config), else a path."""
+    from lio.zoo import resolve_model as resolve
 
-    resolve = getattr(pipeline, "resolve_model", None)
-    if resolve is not None:
-        ckpt, cfg = resolve(model, config)
-        return Path(ckpt), None if cfg is None else Path(cfg)
-    path = Path(model)
-    if not path.exists():
-        raise LioError("no such model file (a .ckpt, .pt2 or .onnx)", path=path, field="--model")
-    return path, None if config is None else Path(config)
+    ckpt, cfg = resolve(model, config)
+    assert ckpt is not None  # a model is given
+    return ckpt, cfg
 
 
 def _rest_found(runs: dict[str, EstimatorResult]) -> bool:
@@ -175,8 +170,10 @@ def run_recording(
 ) -> RunReport:
     """``lio run`` (module docstring): ``recording`` through the EKF and the smoother with ``model``, outputs
     in the new folder ``out`` (default ``lio_run_<name>``)."""
+    from lio.inference import load_velocity_net
     from lio.outputs import atomic_output_dir, atomic_write_json, check_new_output_dir
-    from lio.pipeline import load_filter_settings, load_velocity_net, run_methods, write_sequence_outputs
+    from lio.pipeline import run_methods, write_sequence_outputs
+    from lio.settings import load_filter_settings
 
     recording = Path(recording)
     if out is not None:

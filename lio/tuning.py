@@ -1,7 +1,7 @@
 """``lio tune``: a seeded optuna search over the estimators' settings, scored on one split.
 
 A trial is a ``--config`` document: the base config with the trial's values set at the search
-space's dotted paths (``ekf.imu.noise_scale``), validated by :func:`lio.pipeline.load_filter_settings`
+space's dotted paths (``ekf.imu.noise_scale``), validated by :func:`lio.settings.load_filter_settings`
 as ``lio filter --config`` validates it. The trial runs the chosen methods on every sequence of the
 split (:class:`lio.evaluation.WorkerPool`; sequence ``i`` uses the oracle seed ``seed + i``, as
 ``lio evaluate``) and scores, per method, the length-normalised errors
@@ -158,7 +158,7 @@ def set_path(doc: dict[str, Any], path: str, value: Any) -> dict[str, Any]:
 
 
 def settings_value(settings: Any, path: str) -> Any:
-    """The value at the dotted ``path`` of loaded :class:`lio.pipeline.FilterSettings`."""
+    """The value at the dotted ``path`` of loaded :class:`lio.settings.FilterSettings`."""
     node = settings
     for k in path.split("."):
         node = getattr(node, k)
@@ -175,9 +175,9 @@ def write_config(path: Path, doc: dict[str, Any], header: str = "") -> Path:
 
 
 def check_space(space: list[Parameter], base: dict[str, Any], *, oracle: bool, tmp: Path) -> Any:
-    """Every parameter at both ends of its range through :func:`lio.pipeline.load_filter_settings`;
+    """Every parameter at both ends of its range through :func:`lio.settings.load_filter_settings`;
     :class:`LioError` naming the first bad one. Returns the base config's settings."""
-    from lio.pipeline import load_filter_settings
+    from lio.settings import load_filter_settings
 
     for p in space:
         for v in p.values_to_check():
@@ -223,7 +223,8 @@ def _score_sequence(job: dict[str, Any]) -> dict[str, Any]:
     from lio.data.sequence import read_sequence
     from lio.evaluation import worker_net
     from lio.metrics import path_length_m
-    from lio.pipeline import load_filter_settings, score_runs
+    from lio.pipeline import score_runs
+    from lio.settings import load_filter_settings
 
     seq = _SEQ_CACHE.get(job["seq_file"])
     if seq is None:
@@ -550,10 +551,8 @@ def _write_outputs(work: Path, summary: dict[str, Any], base: dict[str, Any], sp
 
 def _check_args(methods: list[str], kw: dict[str, Any]) -> None:
     """The arguments of :func:`tune` that need no file."""
-    from lio.pipeline import check_run_args, check_source_args
+    from lio.pipeline import check_run_args
 
-    checkpoint, sigma = kw["checkpoint"], kw["oracle_sigma_m_s"]
-    check_source_args(checkpoint, sigma)
     if kw["split"] == "test" and not kw["allow_test"]:
         raise LioError(
             "tuning on the test split makes its score meaningless (the settings are fitted to it); tune on val "
@@ -564,13 +563,13 @@ def _check_args(methods: list[str], kw: dict[str, Any]) -> None:
         raise LioError(f"must be >= 1, got {kw['trials']}", field="--trials")
     if kw["objective"] not in OBJECTIVES:
         raise LioError(f"must be one of {', '.join(OBJECTIVES)}, got {kw['objective']!r}", field="--objective")
-    check_run_args(list(methods), oracle=checkpoint is None, init=kw["init"])
+    check_run_args(list(methods), oracle=kw["source"].is_oracle, init=kw["init"])
 
 
 def _split_rate(files: list[Path], net: Any) -> float:
     """The one IMU rate of the split's sequences (each with ground truth, at the network's rate)."""
     from lio.data.sequence import read_header
-    from lio.pipeline import check_imu_rate
+    from lio.inference import check_imu_rate
 
     rates = set()
     for f in files:
@@ -606,37 +605,37 @@ def _problem(data_dir: Path, out: Path, methods: list[str], **kw: Any) -> _Probl
     import json
 
     from lio.data.splits import split_files
-    from lio.pipeline import load_filter_settings, load_velocity_net
+    from lio.settings import load_filter_settings
 
-    checkpoint, oracle_sigma_m_s, config, seed = kw["checkpoint"], kw["oracle_sigma_m_s"], kw["config"], kw["seed"]
+    source, config, seed = kw["source"], kw["config"], kw["seed"]
     _check_args(methods, kw)
     files = split_files(data_dir, kw["split"])
     base = load_yaml(config) if config is not None else {}
-    load_filter_settings(None if config is None else Path(config), oracle=checkpoint is None)
-    net = load_velocity_net(checkpoint) if checkpoint is not None else None
+    load_filter_settings(None if config is None else Path(config), oracle=source.is_oracle)
+    net = source.load_net()
     params = resolve_divisors(load_space(kw["space"], methods), _split_rate(files, net))
     problem = {"split": kw["split"], "methods": methods, "objective": kw["objective"], "init": kw["init"], "seed": seed}
     identity = {
         "data": _fingerprint(files),
         "sequences": [f.stem for f in files],
         **problem,
-        "checkpoint": None if checkpoint is None else _fingerprint([Path(checkpoint)]),
-        "oracle_sigma_m_s": oracle_sigma_m_s,
+        "checkpoint": None if source.is_oracle else _fingerprint([Path(str(source.checkpoint))]),
+        "oracle_sigma_m_s": source.oracle_sigma_m_s,
         "base_config": base,
         "space": [to_dict(p) for p in params],
     }
     meta = {
         "data_dir": str(data_dir),
         **problem,
-        "checkpoint": None if checkpoint is None else str(checkpoint),
-        "oracle_sigma_m_s": oracle_sigma_m_s,
+        "checkpoint": None if source.is_oracle else str(source.checkpoint),
+        "oracle_sigma_m_s": source.oracle_sigma_m_s,
         "config": None if config is None else str(config),
         "study_name": kw["study_name"],
         "storage": STUDY_FILE if kw["storage"] is None else "external (--storage)",
         "space": identity["space"],
         "sequences": identity["sequences"],
     }
-    job = {"checkpoint": meta["checkpoint"], "oracle": oracle_sigma_m_s, "methods": methods, "init": kw["init"]}
+    job = {"checkpoint": meta["checkpoint"], "oracle": source.oracle_sigma_m_s, "methods": methods, "init": kw["init"]}
     threads = 1 if kw["workers"] > 1 else None
     jobs = [{**job, "seq_file": str(f), "seed": seed + i, "threads": threads} for i, f in enumerate(files)]
     identity = json.loads(json.dumps(identity))  # as the study stores it (lists for tuples)
@@ -691,16 +690,17 @@ def tune(
     before any trial runs; ``out`` appears (or is updated) only when all succeeded, or after an interrupt
     with the trials completed so far (rerun to continue)."""
     from lio.outputs import atomic_output_dir
+    from lio.pipeline import SourceSpec
 
     out = Path(out)
     if select not in SELECTIONS:
         raise LioError(f"must be one of {', '.join(SELECTIONS)}, got {select!r}", field="--select")
+    source = SourceSpec(checkpoint, oracle_sigma_m_s)
     pb = _problem(
         Path(data_dir),
         out,
         list(methods),
-        checkpoint=checkpoint,
-        oracle_sigma_m_s=oracle_sigma_m_s,
+        source=source,
         split=split,
         trials=trials,
         objective=objective,
@@ -714,7 +714,7 @@ def tune(
         allow_test=allow_test,
     )
     with tempfile.TemporaryDirectory() as tmp:
-        pb.base_settings = check_space(pb.params, pb.base, oracle=checkpoint is None, tmp=Path(tmp))
+        pb.base_settings = check_space(pb.params, pb.base, oracle=source.is_oracle, tmp=Path(tmp))
     resuming = _check_folder(out, pb.identity, pb.meta["study_name"], shared=storage is not None)
     pb.meta["timing"] = {"started_unix_s": time.time(), "workers": pb.workers}
     with atomic_output_dir(out, replace_existing=resuming) as work:

@@ -242,7 +242,7 @@ def _loggers() -> dict[type, tuple[str, Any]]:
     from filter.ekf import EkfResult
     from filter.smoother import SmootherResult
     from filter.velocity_rts import VelocityRtsResult
-    from lio.pipeline import NetworkOnlyResult
+    from lio.network_only import NetworkOnlyResult
 
     return {
         NetworkOnlyResult: ("network", _log_network),

@@ -14,7 +14,7 @@ import pytest
 from lio.allan import allan_fit
 from lio.data.imu_model import IMU_GRADES, allan_deviation, apply_imu_errors, sample_imu_errors
 from lio.data.sequence import ImuData, Sequence, write_sequence
-from lio.pipeline import load_filter_settings
+from lio.settings import load_filter_settings
 
 pytest.importorskip("allantools")
 

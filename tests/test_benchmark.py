@@ -10,11 +10,13 @@ import yaml
 from conftest import REPO
 
 import lio.benchmark as bench
-import lio.pipeline as pipeline
+import lio.benchmark_config as benchmark_config
+import lio.benchmark_report as benchmark_report
+import lio.zoo as zoo
 from lio.benchmark import load_benchmark, run_benchmark
 from lio.cli import main
 from lio.errors import LioError
-from lio.resources import pretrained_dir
+from lio.resources import config_file, pretrained_dir
 
 
 def _main(args):
@@ -54,7 +56,7 @@ def test_shipped_benchmarks_load(name):
     assert set(cfg.budgets) == {"small", "full"}
     assert {m.model for m in cfg.models} >= {"ionext", "resnet_tlio"}
     for b in cfg.budgets.values():
-        assert bench.config_file(b.train).is_file()
+        assert config_file(b.train).is_file()
     if cfg.data.convert is not None:
         assert str(cfg.data.convert.source).startswith("../shared/data/")  # from the checkout's root
         assert cfg.data.licence
@@ -142,8 +144,8 @@ def test_data_needs_exactly_one_source(tmp_path):
 def test_data_root_replaces_the_source_folder(tmp_path, monkeypatch):
     monkeypatch.chdir(REPO)  # a relative source is read from the working folder
     cfg, _ = load_benchmark("pyshoe")
-    assert bench.data_source(cfg, None) == (REPO.parent / "shared" / "data" / "pyshoe_vicon")
-    assert bench.data_source(cfg, tmp_path) == tmp_path / "pyshoe_vicon"
+    assert benchmark_config.data_source(cfg, None) == (REPO.parent / "shared" / "data" / "pyshoe_vicon")
+    assert benchmark_config.data_source(cfg, tmp_path) == tmp_path / "pyshoe_vicon"
 
 
 @pytest.mark.slow
@@ -156,7 +158,7 @@ def test_tiny_benchmark_end_to_end(tmp_path):
     res = run_benchmark(path, tmp_path / "out", progress=False, log=lambda m: None)
     assert (tmp_path / "out" / "pretrained" / "tiny" / "model.ckpt").is_file()  # the candidate, in OUT only
     assert _checkout_state() == before
-    written = bench.publish(tmp_path / "out", tmp_path / "results", tmp_path / "models")
+    written = benchmark_report.publish(tmp_path / "out", tmp_path / "results", tmp_path / "models")
     assert tmp_path / "models" / "tiny" in written
     assert set(res["models"]) == {"ionext", "resnet_tlio"}
     for r in res["models"].values():
@@ -181,13 +183,13 @@ def test_tiny_benchmark_end_to_end(tmp_path):
     card = (tmp_path / "models" / "tiny" / "MODEL_CARD.md").read_text()
     for word in ("licence", "split", "budget", "validation", "IMU rate", "window", "orientation source"):
         assert word in card
-    assert [r["name"] for r in pipeline.list_pretrained(tmp_path / "models")] == ["tiny"]
+    assert [r["name"] for r in zoo.list_pretrained(tmp_path / "models")] == ["tiny"]
     # a rerun reuses the data, the trained runs and the finished tuning studies
     again = run_benchmark(path, tmp_path / "out", progress=False, log=lambda m: None)
     assert again["models"]["ionext"]["train_wall_s"] == res["models"]["ionext"]["train_wall_s"]
     assert again["wall_s"]["train ionext"] < 5
     assert not res["models"]["ionext"]["train_reused"] and again["models"]["ionext"]["train_reused"]
-    wall = bench.benchmark_table(again).split("- wall time [s]: ")[1].splitlines()[0]
+    wall = benchmark_report.benchmark_table(again).split("- wall time [s]: ")[1].splitlines()[0]
     assert f"(reused run, trained in {res['models']['ionext']['train_wall_s']} s)" in wall
 
 
@@ -211,7 +213,7 @@ def test_tune_each_runs_one_study_per_method_in_order(tmp_path):
     cfg, _ = load_benchmark(path)
     r = res["models"]["ionext"]
     ckpt = tmp_path / "out" / r["checkpoint"]
-    facts = bench._card_facts(cfg, res, r, "small", ckpt)
+    facts = benchmark_report.card_facts(cfg, res, r, "small", ckpt)
     assert "one study per method in order: 2 trials of ekf, val ATE" in str(facts)
     assert "; 2 trials of smoother, val ATE" in str(facts)
 
@@ -288,7 +290,8 @@ def test_switches_are_tried_flipped_at_the_tuned_settings(tmp_path):
     cfg, _ = load_benchmark(path)
     ckpt = tmp_path / "out" / res["models"]["ionext"]["checkpoint"]
     assert (
-        "2 trials of ekf.scale_states" in bench._card_facts(cfg, res, res["models"]["ionext"], "small", ckpt)["filter"]
+        "2 trials of ekf.scale_states"
+        in benchmark_report.card_facts(cfg, res, res["models"]["ionext"], "small", ckpt)["filter"]
     )
 
 
@@ -301,7 +304,7 @@ def test_a_switch_of_an_untuned_method_is_refused(tmp_path):
 
 def test_publish_needs_a_finished_benchmark_and_the_library_never_writes_the_checkout(tmp_path):
     with pytest.raises(LioError, match="no benchmark.json"):
-        bench.publish(tmp_path, tmp_path / "results", tmp_path / "models")
+        benchmark_report.publish(tmp_path, tmp_path / "results", tmp_path / "models")
     assert pretrained_dir() == REPO / "lio" / "pretrained"
 
 

@@ -24,7 +24,8 @@ from lio.cli import main
 from lio.data.sequence import write_sequence
 from lio.data.simulator import simulate_dataset, simulate_sequence
 from lio.errors import LioError
-from lio.pipeline import LoadedNet, load_filter_settings
+from lio.inference import LoadedNet
+from lio.settings import load_filter_settings
 
 
 def _errors(rng, n: int, scale, floor_m_s: float = 0.0):

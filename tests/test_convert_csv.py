@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from lio.data.converters import convert
-from lio.data.converters.csv import axes_matrix
+from lio.data.converters.csv_read import axes_matrix
 from lio.data.exporters import CSV_MAPPING, export_csv
 from lio.data.sequence import ImuData, read_sequence
 from lio.data.simulator import simulate_sequence

@@ -99,3 +99,25 @@ def test_sequence_without_ground_truth(tmp_path, seq_file, tiny_ckpt, capsys):
     )
     assert (out / "ekf.tum").is_file() and not (out / "metrics.json").exists()
     assert "no metrics" in capsys.readouterr().err
+
+
+def test_source_spec_is_exactly_one_source(tmp_path, seq_file, capsys):
+    from lio.errors import LioError
+    from lio.pipeline import SourceSpec
+
+    oracle, net = SourceSpec(oracle_sigma_m_s=0.1), SourceSpec("sim", runtime="onnx")
+    assert oracle.is_oracle and not oracle.needs_network and oracle.load_net() is None
+    assert net.needs_network and not net.is_oracle and net.runtime == "onnx"
+    resolved, config = net.resolved(None)  # a pretrained name: its checkpoint and its tuned filter.yaml
+    assert resolved.checkpoint == config.parent / "model.ckpt" and resolved.runtime == "onnx"
+    for bad in ({}, {"checkpoint": "sim", "oracle_sigma_m_s": 0.1}):
+        with pytest.raises(LioError, match="exactly one of --checkpoint CKPT or --oracle SIGMA"):
+            SourceSpec(**bad)
+    for sigma in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(LioError, match="must be a finite number > 0 m/s"):
+            SourceSpec(oracle_sigma_m_s=sigma)
+    capsys.readouterr()
+    assert _main(["filter", str(seq_file), "--oracle", "0.1", "--checkpoint", "sim", "--out", str(tmp_path / "o")]) == 2
+    assert "exactly one of --checkpoint" in capsys.readouterr().err
+    assert _main(["evaluate", str(tmp_path), "--out", str(tmp_path / "e")]) == 2
+    assert "exactly one of --checkpoint" in capsys.readouterr().err

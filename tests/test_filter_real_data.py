@@ -205,7 +205,8 @@ def test_euroc_regression_reported_command_and_its_root_cause(sequences, euroc_o
     gyro over the whole flight with a zero bias (no rest to calibrate it), radians off in attitude:
     its result, once "max_iterations" at > 5 m, is now reported as diverged by the plausibility checks
     (filter/health.py: 32-37 deg of tilt against the accelerometer at rest-like samples)."""
-    from lio.pipeline import load_filter_settings, run_methods, score_runs
+    from lio.pipeline import run_methods, score_runs
+    from lio.settings import load_filter_settings
 
     name = "MH_03_medium"
     f = euroc_out / f"{name}.h5"

@@ -15,7 +15,7 @@ def setup(tmp_path_factory):
 
     from lio.data.sequence import write_sequence
     from lio.data.simulator import simulate_sequence
-    from lio.pipeline import load_velocity_net
+    from lio.inference import load_velocity_net
 
     d = tmp_path_factory.mktemp("fail")
     seq = simulate_sequence("walk", 20.0, seed=5)
@@ -26,7 +26,7 @@ BAD_V, BAD_COV_NAN, BAD_COV_NEG = [5, 6], [40], [70, 200]
 
 
 def _corrupting(net):
-    from lio.pipeline import LoadedNet
+    from lio.inference import LoadedNet
 
     def predict(imu):
         v, cov = net.predict(imu)
@@ -40,7 +40,9 @@ def _corrupting(net):
 
 
 def test_network_only_and_network_rts_skip_and_count_bad_windows(setup):
-    from lio.pipeline import load_filter_settings, run_methods, score_runs, usable_measurements
+    from lio.network_only import usable_measurements
+    from lio.pipeline import run_methods, score_runs
+    from lio.settings import load_filter_settings
     from lio.trajectory import integrate_velocity
 
     seq, f, net = setup
@@ -69,7 +71,8 @@ def test_network_only_and_network_rts_skip_and_count_bad_windows(setup):
 
 
 def test_a_network_with_no_usable_output_is_an_error(setup):
-    from lio.pipeline import LoadedNet, network_only
+    from lio.inference import LoadedNet
+    from lio.network_only import network_only
 
     seq, f, net = setup
     nan_net = LoadedNet(
@@ -84,7 +87,9 @@ def test_network_on_a_given_attitude_equals_the_paper_protocol_on_the_same_attit
     and trajectory (one window builder); ``network_ekf_att`` runs on the EKF's attitude, shares the EKF
     run with ``ekf`` and reports its orientation as the filter's."""
     from lio.estimators import orientation_of
-    from lio.pipeline import load_filter_settings, network_only, network_only_on_attitude, run_methods
+    from lio.network_only import network_only, network_only_on_attitude
+    from lio.pipeline import run_methods
+    from lio.settings import load_filter_settings
 
     seq, f, net = setup
     ref = network_only(f, seq, net)

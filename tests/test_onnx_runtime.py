@@ -14,7 +14,9 @@ from lio.data.simulator import simulate_sequence
 from lio.data.windows import network_frame_windows, world_frame_imu
 from lio.errors import LioError
 from lio.geometry import Rotation, yaw_rad
-from lio.pipeline import load_filter_settings, load_velocity_net, run_methods
+from lio.inference import load_velocity_net
+from lio.pipeline import run_methods
+from lio.settings import load_filter_settings
 from network.export import (
     VelocityNet,
     export_onnx,
@@ -42,7 +44,7 @@ def _randomise(module):
 def env(tmp_path_factory):
     """The pretrained small IONext (``models/sim``: a random tiny IONext's outputs hardly depend on the
     window, std 1e-7 m/s, and could not show a difference) and 1 s windows of a simulated walk."""
-    from lio.pipeline import resolve_checkpoint
+    from lio.zoo import resolve_checkpoint
 
     d = tmp_path_factory.mktemp("ort")
     ckpt = resolve_checkpoint("sim")

@@ -10,13 +10,15 @@ import pytest
 import torch
 from conftest import REPO, save_tiny_checkpoint
 
-import lio.pipeline as pipeline
-from lio.benchmark import MAX_MODEL_BYTES, slim_checkpoint
+import lio.zoo as zoo
+from lio.benchmark_report import MAX_MODEL_BYTES, slim_checkpoint
 from lio.cli import main
 from lio.data.sequence import write_sequence
 from lio.data.simulator import simulate_sequence
 from lio.errors import LioError
-from lio.pipeline import load_filter_settings, load_velocity_net, pretrained_names, resolve_model
+from lio.inference import load_velocity_net
+from lio.settings import load_filter_settings
+from lio.zoo import pretrained_names, resolve_model
 
 NAMES = pretrained_names()
 CARD_FIELDS = ("data", "licence", "split", "budget", "validation", "IMU rate", "window", "orientation source")
@@ -123,7 +125,7 @@ def test_slim_checkpoint_keeps_the_prediction_and_falls_back_to_fp16(tmp_path, m
     slim = slim_checkpoint(full, tmp_path / "slim.ckpt")
     assert slim.stat().st_size < full.stat().st_size
     assert (load_velocity_net(slim).predict(x)[0] == want).all()
-    monkeypatch.setattr("lio.benchmark.MAX_MODEL_BYTES", int(slim.stat().st_size * 0.8))
+    monkeypatch.setattr("lio.benchmark_report.MAX_MODEL_BYTES", int(slim.stat().st_size * 0.8))
     half = slim_checkpoint(full, tmp_path / "half.ckpt")
     state = torch.load(half, weights_only=True)
     assert all(v.dtype != torch.float32 for v in state["state_dict"].values())
@@ -137,7 +139,7 @@ def test_ablate_checkpoint_takes_a_name(tmp_path):
     path = tmp_path / "ab.yaml"
     path.write_text("datasets: [{name: d, dir: data}]\nmodels: [{name: m, checkpoint: pyshoe}]\n")
     cfg = load_ablation_config(path)
-    assert cfg.models[0].checkpoint == pipeline.MODELS_DIR / "pyshoe" / "model.ckpt"
+    assert cfg.models[0].checkpoint == zoo.MODELS_DIR / "pyshoe" / "model.ckpt"
     path.write_text("datasets: [{name: d, dir: data}]\nmodels: [{name: m, checkpoint: nosuch}]\n")
     with pytest.raises(LioError) as e:
         load_ablation_config(path)

@@ -13,7 +13,8 @@ from lio.cli import main
 from lio.data.simulator import simulate_dataset, simulate_sequence
 from lio.data.windows import network_frame_windows, world_frame_arrays
 from lio.errors import LioError
-from lio.pipeline import load_velocity_net, resolve_checkpoint
+from lio.inference import load_velocity_net
+from lio.zoo import resolve_checkpoint
 from network.export import VelocityNet, export_onnx, load_checkpoint_model, metadata, onnx_session, quantize_onnx
 
 pytest.importorskip("onnxruntime.quantization")

@@ -171,7 +171,7 @@ def test_training_learns_stance_from_labels(tmp_path):
     assert len(bce) == 6 and bce[-1] < 0.5 * bce[0], bce
     assert acc[-1] > 1.0 - val_rest + 0.02, (acc, val_rest)  # beats "always moving" on val
     # the checkpoint's stance head on either runtime (the velocity on ONNX Runtime, the stance head on torch)
-    from lio.pipeline import load_velocity_net
+    from lio.inference import load_velocity_net
 
     ckpt = tmp_path / "run" / "checkpoints" / "best.ckpt"
     windows = np.asarray(_windows(data), dtype=np.float32)

@@ -10,7 +10,7 @@ import pytest
 from lio.cli import main
 from lio.data.simulator import simulate_dataset
 from lio.errors import LioError
-from lio.pipeline import load_filter_settings
+from lio.settings import load_filter_settings
 from lio.tuning import PENALTY_RATIO, settings_value, tune
 
 SIGMA = 0.2

@@ -278,7 +278,8 @@ def test_bad_inputs_are_refused_and_one_measurement_is_fine():
 def test_filter_package_does_not_import_network_or_the_pipeline():
     code = (
         "import sys, filter.velocity_rts; bad = [m for m in sys.modules if m == 'network' or "
-        "m.startswith('network.') or m == 'lio.pipeline' or m == 'torch']; assert not bad, bad"
+        "m.startswith('network.') or m in ('lio.pipeline', 'lio.inference', 'lio.estimators', 'torch')]; "
+        "assert not bad, bad"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
 
@@ -307,7 +308,9 @@ def test_run_methods_network_and_network_rts_share_one_prediction(seq_file, tiny
     from dataclasses import replace
 
     from lio.data.sequence import read_sequence
-    from lio.pipeline import LoadedNet, load_filter_settings, load_velocity_net, run_methods, score_runs
+    from lio.inference import LoadedNet, load_velocity_net
+    from lio.pipeline import run_methods, score_runs
+    from lio.settings import load_filter_settings
     from lio.viz_rerun import _kind
 
     seq = read_sequence(seq_file)
@@ -406,7 +409,9 @@ def test_network_rts_through_lio_filter_writes_tum_metrics_and_recording(tmp_pat
 
 def test_check_run_args_treats_network_rts_like_network(tmp_path, seq_file, tiny_ckpt):
     from lio.data.sequence import read_sequence, write_sequence
-    from lio.pipeline import METHODS, check_run_args, load_filter_settings, load_velocity_net, run_methods
+    from lio.inference import load_velocity_net
+    from lio.pipeline import METHODS, check_run_args, run_methods
+    from lio.settings import load_filter_settings
 
     assert "network_rts" in METHODS
     check_run_args(["network_rts"], oracle=False, init="gt")

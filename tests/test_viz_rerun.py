@@ -17,7 +17,8 @@ from rerun.chunk import RrdReader  # noqa: E402
 from lio.cli import main  # noqa: E402
 from lio.data.sequence import write_sequence  # noqa: E402
 from lio.data.simulator import simulate_sequence  # noqa: E402
-from lio.pipeline import NetworkOnlyResult, run_methods  # noqa: E402
+from lio.network_only import NetworkOnlyResult  # noqa: E402
+from lio.pipeline import run_methods  # noqa: E402
 from lio.results import EstimatorResult  # noqa: E402
 from lio.trajectory import Trajectory  # noqa: E402
 from lio.viz_rerun import CHI2_3DOF_95, write_recording  # noqa: E402

@@ -146,7 +146,7 @@ def _network_predictors(args, n_win: int, rate: float) -> dict:
     import torch
     from bench_models import sim_windows
 
-    from lio.pipeline import LoadedNet, load_velocity_net
+    from lio.inference import LoadedNet, load_velocity_net
     from network.export import VelocityNet, metadata, onnx_bytes, onnx_form, onnx_session, quantize_onnx
     from network.registry import build_model
 
@@ -190,7 +190,7 @@ def _network_modes(args, cfg, n_win: int, rate: float) -> dict:
 
     from filter.ekf import run_ekf
     from lio.data.simulator import simulate_sequence
-    from lio.pipeline import NetworkSource
+    from lio.inference import NetworkSource
 
     nets = _network_predictors(args, n_win, rate)
 

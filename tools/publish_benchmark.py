@@ -4,7 +4,7 @@
     python tools/publish_benchmark.py lio_benchmark_pyshoe
 
 ``lio benchmark`` writes only into its working folder; this tool is the one place that writes results and
-models into the repository (``lio.benchmark.publish``).
+models into the repository (``lio.benchmark_report.publish``).
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--results-dir", type=Path, default=ROOT / "docs" / "results")
     parser.add_argument("--pretrained-dir", type=Path, default=ROOT / "lio" / "pretrained")
     args = parser.parse_args(argv)
-    from lio.benchmark import publish
+    from lio.benchmark_report import publish
     from lio.errors import LioError
 
     try:

@@ -41,7 +41,7 @@ import numpy as np
 
 from lio.data.converters._phone import names_for_folders, safe_name, unique_names
 from lio.data.converters.common import require_file
-from lio.data.converters.csv import CsvMapping, RawRecording, Tables, read_columns, read_table
+from lio.data.converters.csv_read import CsvMapping, RawRecording, Tables, read_columns, read_table
 from lio.errors import LioError
 
 
