@@ -15,7 +15,7 @@ once here; every attitude integration in lio uses them.
 A gyro whose range is exceeded reads its full-scale value while the true rate is higher (a foot's
 swing: 500 deg/s and more). :func:`gyro_saturation` finds those samples (``imu.gyro_range_rad_s``, or
 ``auto``: plateaus at an axis' maximum) and the estimators widen the attitude noise of every step that
-touches one by ``saturation_sigma_rad_s`` (a rate error of that size: variance ``sigma^2 dt^2``).
+touches one by :data:`SATURATION_SIGMA_RAD_S` (a rate error of that size: variance ``sigma^2 dt^2``).
 
 Initial state (:func:`initial_state`)
 -------------------------------------
@@ -35,7 +35,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 
@@ -64,6 +64,17 @@ __all__ = [
 _DEG = math.pi / 180.0
 INIT_METHODS = ("gt", "static", "device")
 
+#: Rate uncertainty [rad/s] of a saturated gyro sample: the true rate exceeds the reading by an unknown
+#: amount (a foot's swing: several rad/s past a 500 deg/s range).
+SATURATION_SIGMA_RAD_S = 5.0
+#: The EKF's velocity sigma [m/s] at a detected initial rest (``static`` / ``device`` init): still to the
+#: detector's noise (the smoother's constant is looser).
+STATIC_SIGMA_V_M_S = 0.01
+#: Velocity sigma [m/s] of ``static`` / ``device`` without a detected rest (v = 0 assumed): a walking speed.
+NO_REST_SIGMA_V_M_S = 1.0
+#: Roll / pitch sigma [rad] without a detected rest: levelled on a moving accelerometer, 5 deg.
+NO_REST_SIGMA_TILT_RAD = 5.0 * _DEG
+
 
 @lio_config
 class ImuConfig:
@@ -81,8 +92,6 @@ class ImuConfig:
     gyro_range_rad_s: Literal["auto", "none"] | PositiveFloat = "auto"
     """The gyro's full-scale range: a sample with an axis at or above 99.5 % of it is saturated.
     ``auto``: detected (:func:`gyro_saturation`); ``none``: never saturated."""
-    saturation_sigma_rad_s: PositiveFloat = 5.0
-    """Rate uncertainty of a saturated sample (the true rate exceeds the reading by an unknown amount)."""
 
     def __post_init__(self) -> None:
         if isinstance(self.noise, str) and self.noise != "auto" and self.noise not in IMU_NOISE_PRESETS:
@@ -133,28 +142,16 @@ class InitConfig:
     """Prior on the gyro bias (phone turn-on bias after OS calibration: a few 0.1 deg/s)."""
     sigma_b_a_m_s2: PositiveFloat = 0.1
     """Prior on the accelerometer bias (phone: a few mg to 10 mg)."""
-    rest_block_s: PositiveFloat = RestDetection.block_s
-    rest_max_s: PositiveFloat = RestDetection.max_s
-    rest_min_s: PositiveFloat = RestDetection.min_s
-    rest_gyro_std_max_rad_s: PositiveFloat = RestDetection.gyro_std_max_rad_s
-    rest_acc_std_max_m_s2: PositiveFloat = RestDetection.acc_std_max_m_s2
-    """Initial-rest detection (:class:`filter.rest.RestDetection`). Without a rest, ``static`` levels on
-    the first ``rest_min_s``."""
-    static_sigma_v_m_s: PositiveFloat = 0.01
     bias_from_rest: bool = True
     """Initialise b_g with the mean gyro over the rest (earth rate, 7e-5 rad/s, is ignored)."""
-    no_rest_sigma_v_m_s: PositiveFloat = 1.0
-    no_rest_sigma_tilt_rad: PositiveFloat = 5.0 * _DEG
+    static_sigma_v_m_s: ClassVar[float] = STATIC_SIGMA_V_M_S
+    """Velocity sigma of ``static`` / ``device`` after a detected rest (not a setting: each estimator's
+    constant)."""
 
     def rest_detection(self, gravity_m_s2: float) -> RestDetection:
-        return RestDetection(
-            block_s=self.rest_block_s,
-            max_s=self.rest_max_s,
-            min_s=self.rest_min_s,
-            gyro_std_max_rad_s=self.rest_gyro_std_max_rad_s,
-            acc_std_max_m_s2=self.rest_acc_std_max_m_s2,
-            gravity_m_s2=gravity_m_s2,
-        )
+        """The initial-rest detection (:class:`filter.rest.RestDetection`, its documented defaults). Without
+        a rest, ``static`` levels on the first ``RestDetection.min_s``."""
+        return RestDetection(gravity_m_s2=gravity_m_s2)
 
 
 @dataclass
@@ -283,12 +280,13 @@ def gyro_saturation(gyro_rad_s: np.ndarray, range_rad_s: str | float) -> tuple[n
     return np.any(g >= level, axis=1), level
 
 
-def _saturation_variance(sat: np.ndarray, cfg: ImuConfig, dt_s: float) -> np.ndarray | None:
-    """Per-step attitude variance (N-1,): ``(sigma dt)^2`` for a step with a saturated end sample."""
+def _saturation_variance(sat: np.ndarray, dt_s: float) -> np.ndarray | None:
+    """Per-step attitude variance (N-1,): ``(SATURATION_SIGMA_RAD_S dt)^2`` for a step with a saturated end
+    sample."""
     if not sat.any():
         return None
     step = sat[:-1] | sat[1:]
-    return np.where(step, (cfg.saturation_sigma_rad_s * dt_s) ** 2, 0.0)
+    return np.where(step, (SATURATION_SIGMA_RAD_S * dt_s) ** 2, 0.0)
 
 
 def prepare_imu(seq: Sequence, cfg: ImuConfig = ImuConfig()) -> ImuStream:
@@ -345,7 +343,7 @@ def prepare_imu(seq: Sequence, cfg: ImuConfig = ImuConfig()) -> ImuStream:
         counters,
         noise,
         noise_source,
-        _saturation_variance(saturated, cfg, 1.0 / rate),
+        _saturation_variance(saturated, 1.0 / rate),
     )
 
 
@@ -439,12 +437,12 @@ def _init_static(seq: Sequence, imu: ImuStream, cfg: InitConfig, imu_cfg: ImuCon
         "rest_detected": n_rest > 0,
     }
     if n_rest == 0:
-        w = max(2, int(round(cfg.rest_min_s * imu.imu_rate_hz)))
+        w = max(2, int(round(RestDetection.min_s * imu.imu_rate_hz)))
         R = initial_attitude(imu.acc_m_s2[:w].mean(axis=0) - b_a, at_rest=False, R_device_wb=R_dev)
         P = _prior(
-            cfg.no_rest_sigma_tilt_rad,
+            NO_REST_SIGMA_TILT_RAD,
             cfg.sigma_yaw_rad,
-            cfg.no_rest_sigma_v_m_s,
+            NO_REST_SIGMA_V_M_S,
             cfg.sigma_p_m,
             cfg.sigma_b_g_rad_s,
             cfg.sigma_b_a_m_s2,

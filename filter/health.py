@@ -5,14 +5,14 @@ visible without ground truth:
 
 * **Tilt.** At low dynamics (``|a|`` near ``g``, small ``|w|``) the specific force is gravity:
   ``R_wb a`` points up. A wrong attitude rotates it away from the vertical. :func:`tilt_divergence`
-  flags ``tilt_blocks`` consecutive blocks of ``tilt_block_s`` whose median angle over their
-  low-dynamics samples exceeds ``max_tilt_deg``. With the true attitude the simulator's walks stay
+  flags :data:`TILT_BLOCKS` consecutive blocks of :data:`TILT_BLOCK_S` whose median angle over their
+  low-dynamics samples exceeds :data:`MAX_TILT_DEG`. With the true attitude the simulator's walks stay
   below 16 deg, EuRoC, TUM-VI and PyShoe below 8 deg (a horizontal acceleration that keeps ``|a|``
   near ``g`` tilts the reading); blocks without rest-like samples (continuous walking with a
   swinging phone) are not judged.
 * **Residuals.** The network's velocity measurements against the estimate, whitened by the
   measurement covariance ``R``: ``chi2_m = r_m^T R_m^-1 r_m`` (3 dof). :func:`residual_divergence`
-  flags a run whose rolling median over ``residual_window_s`` exceeds ``max_residual_chi2``: the
+  flags a run whose rolling median over :data:`RESIDUAL_WINDOW_S` exceeds :data:`MAX_RESIDUAL_CHI2`: the
   estimate has left what the network says for a sustained stretch, far beyond its stated noise.
 
 Each returns ``None`` or the detail of a ``diverged at t=... s: ...`` status.
@@ -23,28 +23,40 @@ from __future__ import annotations
 import numpy as np
 
 from lio import GRAVITY_M_S2
-from lio.config import PositiveFloat, PositiveInt, Probability, lio_config
+from lio.config import lio_config
 from lio.geometry import interpolate_rotations
 
 __all__ = ["HealthConfig", "tilt_divergence", "residual_divergence"]
 
 
+#: Block length [s] of the tilt check: long enough to hold a few rest-like samples of a walk.
+TILT_BLOCK_S = 2.0
+#: A block whose median tilt exceeds this [deg] counts against the attitude (true attitudes stay below
+#: 16 deg on the simulator's walks, 8 deg on EuRoC, TUM-VI and PyShoe).
+MAX_TILT_DEG = 30.0
+#: Consecutive blocks above :data:`MAX_TILT_DEG` that make a tilt divergence (blocks without enough
+#: low-dynamics samples neither count nor break the run): 6 s, not one bad stretch.
+TILT_BLOCKS = 3
+#: A sample is low-dynamics (its specific force taken for gravity) when ``| |a| - g |`` is below this
+#: [m/s^2] ...
+STILL_ACC_M_S2 = 0.5
+#: ... and ``|w|`` below this [rad/s].
+STILL_GYRO_RAD_S = 0.5
+#: A block is judged only when at least this fraction of its samples is low-dynamics.
+STILL_FRACTION = 0.1
+#: Window [s] of the rolling median of the whitened residuals: a sustained stretch, not an outlier burst.
+RESIDUAL_WINDOW_S = 20.0
+#: Bound on that rolling median of ``r^T R^-1 r`` (3 dof: 3 expected for a consistent ``R``).
+MAX_RESIDUAL_CHI2 = 100.0
+
+
 @lio_config
 class HealthConfig:
-    """Post-run plausibility checks (YAML section ``health`` of ``ekf`` and ``smoother``)."""
+    """Post-run plausibility checks (YAML section ``health`` of ``ekf`` and ``smoother``); their bounds
+    are the module's constants."""
 
     enabled: bool = True
-    tilt_block_s: PositiveFloat = 2.0
-    max_tilt_deg: PositiveFloat = 30.0
-    tilt_blocks: PositiveInt = 3
-    """Consecutive blocks above ``max_tilt_deg`` that make a tilt divergence (blocks without enough
-    low-dynamics samples neither count nor break the run)."""
-    still_acc_m_s2: PositiveFloat = 0.5
-    still_gyro_rad_s: PositiveFloat = 0.5
-    still_fraction: Probability = 0.1
-    residual_window_s: PositiveFloat = 20.0
-    max_residual_chi2: PositiveFloat = 100.0
-    """Bound on the rolling median of ``r^T R^-1 r`` (3 dof: 3 expected for a consistent ``R``)."""
+    """``false``: no check (a run that finishes is ``ok``)."""
 
 
 def block_tilt_deg(
@@ -56,28 +68,29 @@ def block_tilt_deg(
     cfg: HealthConfig,
     gravity_m_s2: float = GRAVITY_M_S2,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Start times (B,) and tilt (B,) in degrees of every ``tilt_block_s`` block inside ``t_s``: the
+    """Start times (B,) and tilt (B,) in degrees of every :data:`TILT_BLOCK_S` block inside ``t_s``: the
     median angle between ``R_wb a`` and the vertical over the block's low-dynamics samples
-    (``| |a| - g | < still_acc_m_s2`` and ``|w| < still_gyro_rad_s``; NaN with fewer than
-    ``still_fraction`` of them). The attitude is slerped to the samples."""
+    (``| |a| - g | < STILL_ACC_M_S2`` and ``|w| < STILL_GYRO_RAD_S``; NaN with fewer than
+    :data:`STILL_FRACTION` of them). The attitude is slerped to the samples; ``cfg`` is not read (the
+    checks' switch is applied by the callers)."""
     t_imu_s = np.asarray(t_imu_s, dtype=float)
     inside = np.nonzero((t_imu_s >= t_s[0]) & (t_imu_s <= t_s[-1]))[0]
     if inside.size < 2:
         return np.zeros(0), np.zeros(0)
     rate = (inside.size - 1) / max(t_imu_s[inside[-1]] - t_imu_s[inside[0]], 1e-12)
-    n = max(1, int(round(cfg.tilt_block_s * rate)))
+    n = max(1, int(round(TILT_BLOCK_S * rate)))
     B = inside.size // n
     if B == 0:
         return np.zeros(0), np.zeros(0)
     k = inside[: B * n]
     a = np.asarray(acc_m_s2, dtype=float)[k]
-    still = (np.abs(np.linalg.norm(a, axis=1) - gravity_m_s2) < cfg.still_acc_m_s2) & (
-        np.linalg.norm(np.asarray(gyro_rad_s, dtype=float)[k], axis=1) < cfg.still_gyro_rad_s
+    still = (np.abs(np.linalg.norm(a, axis=1) - gravity_m_s2) < STILL_ACC_M_S2) & (
+        np.linalg.norm(np.asarray(gyro_rad_s, dtype=float)[k], axis=1) < STILL_GYRO_RAD_S
     )
     f_w = interpolate_rotations(t_imu_s[k], t_s, q_wb_xyzw).apply(a)
     ang = np.degrees(np.arccos(np.clip(f_w[:, 2] / np.maximum(np.linalg.norm(f_w, axis=1), 1e-12), -1.0, 1.0)))
     ang = np.where(still, ang, np.nan).reshape(B, n)
-    enough = np.count_nonzero(still.reshape(B, n), axis=1) >= cfg.still_fraction * n
+    enough = np.count_nonzero(still.reshape(B, n), axis=1) >= STILL_FRACTION * n
     tilt = np.full(B, np.nan)
     if enough.any():
         tilt[enough] = np.nanmedian(ang[enough], axis=1)
@@ -101,35 +114,35 @@ def tilt_divergence(
     for b, ang in enumerate(tilt):
         if np.isnan(ang):
             continue
-        run = run + 1 if ang > cfg.max_tilt_deg else 0
+        run = run + 1 if ang > MAX_TILT_DEG else 0
         blocks = [*blocks, b] if run else []
-        if run >= cfg.tilt_blocks:
+        if run >= TILT_BLOCKS:
             worst = tilt[blocks]
             return (
                 f"at t={t0[blocks[0]]:.2f} s: attitude: at rest-like samples the specific force is "
                 f"{worst.min():.0f}-{worst.max():.0f} deg from the estimated vertical in {run} blocks of "
-                f"{cfg.tilt_block_s:g} s (bound {cfg.max_tilt_deg:g} deg)"
+                f"{TILT_BLOCK_S:g} s (bound {MAX_TILT_DEG:g} deg)"
             )
     return None
 
 
 def residual_divergence(t_s: np.ndarray, chi2: np.ndarray, cfg: HealthConfig) -> str | None:
     """The detail of a residual divergence (module docstring) or ``None``: the first window of
-    ``residual_window_s`` (measurements by time ``t_s``) whose median ``chi2`` is above the bound."""
+    :data:`RESIDUAL_WINDOW_S` (measurements by time ``t_s``) whose median ``chi2`` is above the bound."""
     ok = np.isfinite(chi2)
     t, c = np.asarray(t_s, dtype=float)[ok], np.asarray(chi2)[ok]
     if not cfg.enabled or c.size < 5:
         return None
     span = float(t[-1] - t[0])
-    w = min(cfg.residual_window_s, span) if span > 0 else 0.0
+    w = min(RESIDUAL_WINDOW_S, span) if span > 0 else 0.0
     starts = np.arange(t[0], max(t[-1] - w, t[0]) + 1e-9, max(w / 4.0, 1e-3))
     for a in starts:
         sel = (t >= a) & (t <= a + w)
         if np.count_nonzero(sel) >= 5:
             med = float(np.median(c[sel]))
-            if med > cfg.max_residual_chi2:
+            if med > MAX_RESIDUAL_CHI2:
                 return (
                     f"at t={a:.2f} s: the network's velocities: median whitened residual r^T R^-1 r = "
-                    f"{med:.3g} over {w:g} s (bound {cfg.max_residual_chi2:g}, 3 expected)"
+                    f"{med:.3g} over {w:g} s (bound {MAX_RESIDUAL_CHI2:g}, 3 expected)"
                 )
     return None

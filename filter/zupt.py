@@ -15,9 +15,9 @@ still (OpenShoe's rule), and never when it is a gap sample or a window holding i
 ``erode_samples`` each stance run loses that many samples at both ends (the transitions, where a
 foot that starts or stops moving is most often taken for still), then with ``min_stance_samples``
 shorter runs are dropped. The statistics scale as ``1 / sigma^2``: a
-threshold belongs to its ``sigma_acc_m_s2`` / ``sigma_gyro_rad_s`` (PyShoe tuned its thresholds with
-``sigma_a = 0.00098``, ``sigma_w = 8.73e-5``; with this module's defaults ``0.01`` / ``0.1 deg/s`` the
-same stance needs a threshold some 100-400x smaller).
+threshold belongs to its :data:`SIGMA_ACC_M_S2` / :data:`SIGMA_GYRO_RAD_S` (PyShoe tuned its thresholds
+with ``sigma_a = 0.00098``, ``sigma_w = 8.73e-5``; with this module's ``0.01`` / ``0.1 deg/s`` the same
+stance needs a threshold some 100-400x smaller). ``W`` is :data:`WINDOW_SAMPLES`.
 
 The learned detector (``detector: learned``) takes the stance probability of a network with a stance
 head, handed over by the measurement source as ``source.stance`` (network-frame windows ``(B, 6, W)``
@@ -44,7 +44,7 @@ from pydantic import Field
 from filter.frontend import ImuStream
 from filter.strapdown import gyro_attitudes
 from lio import GRAVITY_M_S2
-from lio.config import NonNegativeInt, PositiveFloat, PositiveInt, lio_config
+from lio.config import NonNegativeInt, PositiveFloat, lio_config
 from lio.data.sequence import Sequence
 from lio.data.windows import network_frame_windows, world_frame_imu
 from lio.errors import LioError
@@ -66,6 +66,13 @@ StanceFn = Callable[[np.ndarray], np.ndarray]
 
 _DEG = math.pi / 180.0
 
+#: W: samples per SHOE / ARED window (PyShoe's 5 at 200 Hz: 25 ms, shorter than a foot's stance).
+WINDOW_SAMPLES = 5
+#: The statistic's accelerometer normalisation [m/s^2]; ``threshold`` belongs to it (``T ~ 1 / sigma^2``).
+SIGMA_ACC_M_S2 = 0.01
+#: The statistic's gyro normalisation [rad/s] (0.1 deg/s); ``threshold`` belongs to it.
+SIGMA_GYRO_RAD_S = 0.1 * _DEG
+
 
 @lio_config
 class ZuptConfig:
@@ -75,13 +82,10 @@ class ZuptConfig:
     """``auto``: on for foot-mounted IMUs (:func:`zupt_enabled`)."""
     detector: Literal["shoe", "ared", "learned"] = "shoe"
     """``learned``: the stance head of the network the filter fuses (module docstring)."""
-    window_samples: PositiveInt = 5
-    """W: samples per detector window (PyShoe: 5 at 200 Hz)."""
     threshold: PositiveFloat = 5.0e4
-    """gamma: a window is still when its statistic is below this (depends on the two sigmas). 5e4: the best
-    of 1e4-1e5 for the EKF on the PyShoe validation trials (imu noise consumer x10)."""
-    sigma_acc_m_s2: PositiveFloat = 0.01
-    sigma_gyro_rad_s: PositiveFloat = 0.1 * _DEG
+    """gamma: a window is still when its statistic is below this (depends on the two sigmas
+    :data:`SIGMA_ACC_M_S2`, :data:`SIGMA_GYRO_RAD_S`). 5e4: the best of 1e4-1e5 for the EKF on the PyShoe
+    validation trials (imu noise consumer x10)."""
     meas_sigma_m_s: PositiveFloat = 0.01
     """Noise of the zero-velocity measurement, per axis."""
     min_stance_samples: NonNegativeInt = 0
@@ -109,16 +113,16 @@ def stance_statistic(
     gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, cfg: ZuptConfig, gravity_m_s2: float = GRAVITY_M_S2
 ) -> np.ndarray:
     """The detector statistic ``T`` (N - W + 1,) of every window ``k .. k + W - 1`` (module docstring)."""
-    W = int(cfg.window_samples)
+    W = int(WINDOW_SAMPLES)
     gw = np.lib.stride_tricks.sliding_window_view(np.asarray(gyro_rad_s, float), W, axis=0)  # (M, 3, W)
-    T = np.einsum("miw,miw->m", gw, gw) / (W * cfg.sigma_gyro_rad_s**2)
+    T = np.einsum("miw,miw->m", gw, gw) / (W * SIGMA_GYRO_RAD_S**2)
     if cfg.detector == "ared":
         return T
     aw = np.lib.stride_tricks.sliding_window_view(np.asarray(acc_m_s2, float), W, axis=0)
     a_bar = aw.mean(axis=2)
     u = a_bar / np.maximum(np.linalg.norm(a_bar, axis=1, keepdims=True), 1e-12)
     d = aw - gravity_m_s2 * u[:, :, None]
-    return T + np.einsum("miw,miw->m", d, d) / (W * cfg.sigma_acc_m_s2**2)
+    return T + np.einsum("miw,miw->m", d, d) / (W * SIGMA_ACC_M_S2**2)
 
 
 def detect_stance(
@@ -126,7 +130,7 @@ def detect_stance(
 ) -> np.ndarray:
     """(N,) bool: sample in stance (any still window holds it, no window holding it touches a gap); with
     ``detector: learned`` where ``stance_prob`` (N,) reaches ``stance_probability`` and not in a gap."""
-    n, W = len(imu), int(cfg.window_samples)
+    n, W = len(imu), int(WINDOW_SAMPLES)
     if cfg.detector == "learned":
         if stance_prob is None or np.shape(stance_prob) != (n,):
             raise LioError("the learned detector needs a stance probability per IMU sample", field="zupt.detector")

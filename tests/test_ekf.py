@@ -28,6 +28,7 @@ from filter.ekf import (
     measurement_model,
     run_ekf,
 )
+from filter.ekf import schedule as ekf_schedule
 from filter.frontend import ImuConfig, InitConfig, prepare_imu
 from filter.noise import IMU_NOISE_PRESETS
 from filter.rest import initial_rest_samples
@@ -248,8 +249,8 @@ def test_filter_covariance_equals_per_sample_propagation():
     """The filter as run (invariant coordinates, block structure, clones) against per-sample
     propagation of the additive covariance: equal to within the in-interval bias-noise coupling."""
     seq, _ = _sim(0, 10.0, "phone")
-    cfg = EkfConfig(imu=ImuConfig(noise="phone"), init=InitConfig(bias_from_rest=False), log_full_cov=True)
-    res = run_ekf(seq, None, cfg)
+    cfg = EkfConfig(imu=ImuConfig(noise="phone"), init=InitConfig(bias_from_rest=False))
+    res = run_ekf(seq, None, cfg, log_full_cov=True)
     P0 = _p0(cfg)
     n = 40 * 10  # 2 s
     R0 = Rotation.from_quat(seq.gt.q_wb_xyzw[0]).as_matrix()
@@ -349,7 +350,7 @@ def test_bias_first_order_correction():
 
 def test_covariance_stays_symmetric_psd_with_updates():
     seq, _ = _sim(2, 30.0, "phone")
-    res = run_ekf(seq, _oracle(seq), replace(ORACLE_CFG, log_full_cov=True))
+    res = run_ekf(seq, _oracle(seq), ORACLE_CFG, log_full_cov=True)
     assert res.ok
     C = res.cov15
     assert np.abs(C - np.swapaxes(C, 1, 2)).max() < 1e-12
@@ -693,7 +694,7 @@ def test_training_window_equals_inference_windows_of_the_same_span():
     np.testing.assert_allclose(fast, infer, atol=2e-5)  # gyro integration error of the ideal IMU
 
 
-def test_closed_loop_windows_use_filter_state_and_subtract_bias():
+def test_closed_loop_windows_use_filter_state_and_subtract_bias(monkeypatch):
     seq, _ = _sim(1, 12.0, "phone")
     rec = _WindowRecorder(_GridOracle(seq))
     res = run_ekf(seq, rec, replace(ORACLE_CFG, loop="closed", closed_loop_batch=1))
@@ -705,7 +706,8 @@ def test_closed_loop_windows_use_filter_state_and_subtract_bias():
     assert np.abs(rec.windows[-1][0, 0:3] - gtw[0:3]).max() < 0.03  # gyro: bias ~3e-3 + attitude error
     # TLIO's variant (samples not bias-corrected) differs by exactly the rotated bias estimates
     rec2 = _WindowRecorder(_GridOracle(seq))
-    res2 = run_ekf(seq, rec2, replace(ORACLE_CFG, loop="closed", window_subtract_bias=False, closed_loop_batch=1))
+    monkeypatch.setattr(ekf_schedule, "WINDOW_SUBTRACT_BIAS", False)
+    res2 = run_ekf(seq, rec2, replace(ORACLE_CFG, loop="closed", closed_loop_batch=1))
     np.testing.assert_allclose(res2.p_w_m, res.p_w_m)  # the oracle ignores the windows
     d = (rec2.windows[-1][0] - rec.windows[-1][0]).astype(float)
     b_g, b_a = res.b_g_rad_s[-2], res.b_a_m_s2[-2]  # the estimates when the last window was built
@@ -757,10 +759,11 @@ def test_closed_loop_batching_matches_one_call_per_update():
         EkfConfig(closed_loop_batch=0)
 
 
-def test_open_loop_batches_all_source_calls():
+def test_open_loop_batches_all_source_calls(monkeypatch):
     seq, _ = _sim(1, 12.0, "phone")
     rec = _WindowRecorder(_oracle(seq))
-    cfg = replace(ORACLE_CFG, loop="open", source_batch=100)
+    monkeypatch.setattr(ekf_schedule, "SOURCE_BATCH", 100)
+    cfg = replace(ORACLE_CFG, loop="open")
     res = run_ekf(seq, rec, cfg)
     assert res.ok
     n_upd = res.counters["updates"]

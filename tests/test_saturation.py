@@ -7,6 +7,7 @@ import dataclasses
 
 import numpy as np
 
+from filter import frontend
 from filter.frontend import ImuConfig, gyro_saturation, prepare_imu
 from lio.data.simulator import simulate_sequence_with_truth
 
@@ -38,9 +39,10 @@ def test_auto_detection_finds_the_clipped_axes_only():
     assert not gyro_saturation(clipped.imu.gyro_rad_s, "none")[0].any()
 
 
-def test_front_end_counts_and_widens_only_saturated_steps():
+def test_front_end_counts_and_widens_only_saturated_steps(monkeypatch):
     _, clipped, level = _clipped(6, 60.0, 0.8)
-    cfg = ImuConfig(noise="phone", saturation_sigma_rad_s=4.0)
+    monkeypatch.setattr(frontend, "SATURATION_SIGMA_RAD_S", 4.0)
+    cfg = ImuConfig(noise="phone")
     imu = prepare_imu(clipped, cfg)
     assert imu.counters["imu_gyro_saturated"] > 0 and imu.gyro_var_extra_rad2 is not None
     dt = imu.dt_s

@@ -87,7 +87,7 @@ def test_preintegration_without_scale_is_unchanged_by_a_zero_scale():
 
 
 def test_scale_first_order_correction():
-    """Nominal state with scales 5e-3 (``relin_scale``) away from the linearisation point over 6 intervals:
+    """Nominal state with scales 5e-3 (``RELIN_SCALE``) away from the linearisation point over 6 intervals:
     first-order correction against a fresh integration of the corrected IMU (measured: 5e-7 m/s, 9e-8 m)."""
     gy, ac, oi, R0, v0, p0 = _interval_data()
     pre = preintegrate(gy, ac, oi, DT, 10, BG, BA, PHONE, scale=K)
@@ -124,7 +124,7 @@ def test_scale_states_config_and_result():
     seq, _ = _sim(2, 15.0, "phone")
     from tests.test_ekf import _oracle
 
-    res = run_ekf(seq, _oracle(seq), replace(ORACLE_CFG, scale_states=True, log_full_cov=True))
+    res = run_ekf(seq, _oracle(seq), replace(ORACLE_CFG, scale_states=True), log_full_cov=True)
     assert res.ok and res.scale_g.shape == res.sigma_scale_a.shape == (len(res.t_s), 3)
     assert res.cov15.shape[1:] == (15, 15)
     np.testing.assert_allclose(res.sigma_scale_g[0], 0.01)

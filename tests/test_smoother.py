@@ -18,6 +18,7 @@ from filter.smoother import (  # noqa: E402
     network_factor,
     run_smoother,
 )
+from filter.smoother.config import MARGINALS_EVERY  # noqa: E402
 from filter.sources import OracleSource  # noqa: E402
 from lio.config import from_dict  # noqa: E402
 from lio.data.imu_model import IMU_GRADES  # noqa: E402
@@ -164,10 +165,6 @@ def test_config_validation():
         from_dict(SmootherConfig, {"imu": {"noise": "nope"}})
     with pytest.raises(LioError, match="init_chunk_s"):
         SmootherConfig(init_chunk_s=0.5)
-    with pytest.raises(LioError, match="init_chunk_iterations"):
-        SmootherConfig(init_chunk_iterations=0)
-    with pytest.raises(LioError, match="init_max_drift_rad"):
-        SmootherConfig(init_max_drift_rad=-1.0)
     assert SmootherConfig(init_chunk_s=0.0).init_chunk_s == 0.0  # 0 = single-pass initial guess
     assert SmootherConfig(keyframe_dt_s=0.05, meas_rate_hz=20).meas_stride_keyframes == 1
     assert SmootherConfig(meas_rate_hz=5).meas_stride_keyframes == 2
@@ -342,11 +339,14 @@ def test_start_in_motion_with_a_large_gyro_bias_needs_the_chunked_initialisation
     assert new.final_error < old.final_error
 
 
-def test_chunked_initialisation_reaches_the_single_pass_optimum(walk, batch_result):
+def test_chunked_initialisation_reaches_the_single_pass_optimum(walk, batch_result, monkeypatch):
     """Where the single-pass guess works (rest-calibrated gyro), forcing chunks changes nothing."""
+    import filter.smoother.initial as smoother_initial
+
     seq, _ = walk
     assert batch_result.counters["init_chunked"] == 0  # 2.4 s rest: drift 0.01 rad < 0.1 rad
-    r = run_smoother(seq, _oracle(seq), SmootherConfig(init_max_drift_rad=0.0), mode="batch")
+    monkeypatch.setattr(smoother_initial, "INIT_MAX_DRIFT_RAD", 0.0)  # always chunked
+    r = run_smoother(seq, _oracle(seq), SmootherConfig(), mode="batch")
     assert r.status == "ok" and r.counters["init_chunked"] == 1
     assert r.final_error == pytest.approx(batch_result.final_error, rel=1e-4)
     assert np.max(np.linalg.norm(r.p_w_m - batch_result.p_w_m, axis=1)) < 0.01
@@ -362,7 +362,8 @@ def test_chunked_initialisation_failure_falls_back(walk, monkeypatch):
         raise RuntimeError("Indeterminant linear system")
 
     monkeypatch.setattr(smoother_mod, "_chunked_initial_values", boom)
-    r = run_smoother(short, _oracle(seq), SmootherConfig(init_max_drift_rad=0.0), mode="batch")
+    monkeypatch.setattr(smoother_mod, "INIT_MAX_DRIFT_RAD", 0.0)  # always chunked
+    r = run_smoother(short, _oracle(seq), SmootherConfig(), mode="batch")
     assert r.status == "ok"
     assert any("chunked initialisation failed" in w for w in r.warnings)
 
@@ -415,11 +416,14 @@ def test_static_init_without_ground_truth(walk):
 # ------------------------------------------------------------------ network-frame windows
 
 
-def test_windows_are_cut_again_on_the_solution_where_the_initial_values_were_chunked():
-    """``window_refine_passes: auto``: where no rest calibrated the gyro (chunked initial values) the
+def test_windows_are_cut_again_on_the_solution_where_the_initial_values_were_chunked(monkeypatch):
+    """``WINDOW_REFINE_PASSES = "auto"``: where no rest calibrated the gyro (chunked initial values) the
     first windows were cut on a drifting gyro-integrated attitude, so they are cut again on the
     solution once (EuRoC val MH_03 with the euroc model: failed -> ATE x100 8.49; sim, PyShoe, TUM-VI
-    val within 2 %); with a rest, never. An integer is a fixed count; anything else is refused."""
+    val within 2 %); with a rest, never. An integer is a fixed count."""
+    import filter.smoother.driver as smoother_driver
+    import filter.smoother.initial as smoother_initial
+
     seq, _ = simulate_sequence_with_truth("win", 20.0, 3, "phone")
     oracle = _oracle(seq, sigma=0.05)
 
@@ -438,15 +442,16 @@ def test_windows_are_cut_again_on_the_solution_where_the_initial_values_were_chu
 
     n, rested = calls(SmootherConfig())
     assert rested.counters["init_chunked"] == 0 and n == 1
-    n, chunked = calls(SmootherConfig(init_max_drift_rad=0.0))
+    monkeypatch.setattr(smoother_initial, "INIT_MAX_DRIFT_RAD", 0.0)  # always chunked
+    n, chunked = calls(SmootherConfig())
     assert chunked.counters["init_chunked"] == 1 and n == 2 and chunked.status == "ok"
-    assert calls(SmootherConfig(window_refine_passes=0, init_max_drift_rad=0.0))[0] == 1
-    assert from_dict(SmootherConfig, {"window_refine_passes": 2}, where="smoother").window_refine_passes == 2
-    with pytest.raises(LioError, match="window_refine_passes"):
-        from_dict(SmootherConfig, {"window_refine_passes": "often"}, where="smoother")
+    monkeypatch.setattr(smoother_driver, "WINDOW_REFINE_PASSES", 0)
+    assert calls(SmootherConfig())[0] == 1
 
 
-def test_windows_for_imu_sources_are_in_the_network_frame():
+def test_windows_for_imu_sources_are_in_the_network_frame(monkeypatch):
+    import filter.smoother.driver as smoother_driver
+
     seq, _ = simulate_sequence_with_truth("win", 20.0, 3, "ideal")
     oracle = _oracle(seq, sigma=0.05)
     seen = []
@@ -458,7 +463,8 @@ def test_windows_for_imu_sources_are_in_the_network_frame():
             seen.append((np.array(t_i), np.array(imu_n)))
             return oracle(t_i, t_j)
 
-    r = run_smoother(seq, Recorder(), SmootherConfig(window_refine_passes=1), mode="batch")
+    monkeypatch.setattr(smoother_driver, "WINDOW_REFINE_PASSES", 1)
+    r = run_smoother(seq, Recorder(), SmootherConfig(), mode="batch")
     assert r.status == "ok" and len(seen) == 2  # first pass + one refinement
     t_i, imu = seen[0]
     assert imu.dtype == np.float32 and imu.shape == (t_i.shape[0], 6, 200)
@@ -661,7 +667,7 @@ def test_chunked_batch_reaches_the_single_graph_optimum(walk, batch_result):
     assert np.max(np.abs(r.v_w_m_s - batch_result.v_w_m_s)) < 0.005
     assert np.max(np.abs(r.b_g - batch_result.b_g)) < 1e-5
     assert _ate(r, seq) == pytest.approx(_ate(batch_result, seq), rel=0.02)
-    q = slice(None, None, cfg.marginals_every)
+    q = slice(None, None, MARGINALS_EVERY)
     assert np.all(np.isfinite(r.p_sigma_m[q])) and np.all(np.isfinite(r.yaw_sigma_rad[q]))
     np.testing.assert_allclose(r.yaw_sigma_rad[q], batch_result.yaw_sigma_rad[q], rtol=0.01)
 
@@ -712,8 +718,10 @@ def _rosenbrock_lm(keep_damping: bool):
     graph.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(2), [0], residual))
     values = gtsam.Values()
     values.insert(0, np.array([-1.2, 1.0]))
-    cfg = SmootherConfig(max_iterations=200, relative_error_tol=1e-12, absolute_error_tol=1e-14)
-    result, _, iterations, converged, _ = _levenberg_marquardt(graph, values, [(0, 2)], cfg, keep_damping)
+    cfg = SmootherConfig(max_iterations=200)
+    result, _, iterations, converged, _ = _levenberg_marquardt(
+        graph, values, [(0, 2)], cfg, keep_damping, relative_error_tol=1e-12, absolute_error_tol=1e-14
+    )
     assert converged
     return result.atVector(0), iterations, trials[0]
 
@@ -742,10 +750,17 @@ def test_lm_damping_stops_at_its_lower_bound(lambda_min):
     graph.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(1), [0], _unit_residual))
     values = gtsam.Values()
     values.insert(0, np.array([3.0]))
-    cfg = SmootherConfig(
-        max_iterations=3, lambda_initial=1.0, lambda_min=lambda_min, relative_error_tol=1e-12, absolute_error_tol=1e-30
+    cfg = SmootherConfig(max_iterations=3)
+    result, _, iterations, _, _ = _levenberg_marquardt(
+        graph,
+        values,
+        [(0, 1)],
+        cfg,
+        lambda_initial=1.0,
+        lambda_min=lambda_min,
+        relative_error_tol=1e-12,
+        absolute_error_tol=1e-30,
     )
-    result, _, iterations, _, _ = _levenberg_marquardt(graph, values, [(0, 1)], cfg)
     expected = 1.0 + 2.0 / 8.0 if lambda_min == 1.0 else 1.0 + 2.0 * (1 / 2) * (0.1 / 1.1) * (0.01 / 1.01)
     assert iterations == 3
     assert result.atVector(0)[0] == pytest.approx(expected, rel=1e-12)

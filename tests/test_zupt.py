@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from conftest import PYSHOE_DIR, need_real_data
 
+from filter import zupt
 from filter.frontend import prepare_imu
 from filter.zupt import ZuptConfig, detect_stance, stance_statistic, zupt_enabled
 from lio.data.sequence import ImuData, Sequence
@@ -30,11 +31,14 @@ def _seq(gyro: np.ndarray, acc: np.ndarray, **attrs) -> Sequence:
     return Sequence("s", ImuData(t, gyro, acc), 200.0, attrs=attrs)
 
 
-def test_statistic_is_the_windowed_definition():
+def test_statistic_is_the_windowed_definition(monkeypatch):
     """SHOE and ARED against a per-window loop of their formulas."""
     rng = np.random.default_rng(0)
     gyro, acc = rng.normal(0, 0.05, (40, 3)), rng.normal([0, 0, 9.81], 0.2, (40, 3))
-    cfg = ZuptConfig(window_samples=5, sigma_acc_m_s2=0.02, sigma_gyro_rad_s=0.003)
+    assert zupt.WINDOW_SAMPLES == 5
+    monkeypatch.setattr(zupt, "SIGMA_ACC_M_S2", 0.02)
+    monkeypatch.setattr(zupt, "SIGMA_GYRO_RAD_S", 0.003)
+    cfg = ZuptConfig()
     want_shoe, want_ared = [], []
     for k in range(36):
         a, w = acc[k : k + 5], gyro[k : k + 5]
@@ -44,7 +48,7 @@ def test_statistic_is_the_windowed_definition():
         want_shoe.append((ta + tw) / 5)
         want_ared.append(tw / 5)
     np.testing.assert_allclose(stance_statistic(gyro, acc, cfg), want_shoe, rtol=1e-12)
-    ared = ZuptConfig(detector="ared", window_samples=5, sigma_gyro_rad_s=0.003)
+    ared = ZuptConfig(detector="ared")
     np.testing.assert_allclose(stance_statistic(gyro, acc, ared), want_ared, rtol=1e-12)
 
 
@@ -99,7 +103,7 @@ def test_auto_mode_is_on_for_foot_mounted_imus():
     assert not zupt_enabled(_seq(g, a, imu_mounting="foot"), ZuptConfig(mode="off"))
 
 
-def test_detector_agrees_with_pyshoe_labels():
+def test_detector_agrees_with_pyshoe_labels(monkeypatch):
     """With PyShoe's detector sigmas (0.00098 m/s^2, 8.73e-5 rad/s, g 9.8029) and each file's tuned
     threshold, the sliding-window detector matches the file's ``zv_shoe_opt`` labels (PyShoe uses
     non-overlapping windows) on >= 95 % of the samples (measured 97.4-98.9 %)."""
@@ -113,9 +117,9 @@ def test_detector_agrees_with_pyshoe_labels():
         m = scipy.io.loadmat(str(path))
         labels = m["zv_shoe_opt"].ravel() > 0.5
         imu = prepare_imu(load(name, path, 200.0))
-        cfg = ZuptConfig(
-            sigma_acc_m_s2=0.00098, sigma_gyro_rad_s=8.7266463e-5, threshold=float(np.ravel(m["G_shoe_opt"])[0])
-        )
+        monkeypatch.setattr(zupt, "SIGMA_ACC_M_S2", 0.00098)
+        monkeypatch.setattr(zupt, "SIGMA_GYRO_RAD_S", 8.7266463e-5)
+        cfg = ZuptConfig(threshold=float(np.ravel(m["G_shoe_opt"])[0]))
         stance = detect_stance(imu, cfg, gravity_m_s2=9.8029)
         n = min(stance.shape[0], labels.shape[0])
         assert (stance[:n] == labels[:n]).mean() > 0.95, name

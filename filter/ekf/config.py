@@ -12,7 +12,7 @@ from filter.health import HealthConfig
 from filter.noise import ImuNoise
 from filter.rest import RestDetection
 from filter.zupt import ZuptConfig
-from lio.config import NonNegativeFloat, PositiveFloat, PositiveInt, Probability, lio_config
+from lio.config import NonNegativeFloat, PositiveFloat, PositiveInt, lio_config
 
 #: The 99 % quantile of the chi-square distribution with 3 degrees of freedom (the default gate).
 CHI2_3DOF_99 = 11.345
@@ -24,13 +24,6 @@ class EkfConfig:
 
     imu: ImuConfig = field(default_factory=ImuConfig)
     init: InitConfig = field(default_factory=InitConfig)
-    # --- propagation
-    chunk_intervals: PositiveInt = 100
-    """Intervals preintegrated per batch (100 = 5 s at 20 Hz)."""
-    relin_bg_rad_s: PositiveFloat = 5e-3
-    relin_ba_m_s2: PositiveFloat = 0.05
-    """Re-preintegrate when the bias estimate moved this far from the linearisation point (the nominal
-    state is bias-corrected to first order; these bound the bias at which F and Q are evaluated)."""
     # --- clones and measurements
     update_rate_hz: PositiveFloat = 20.0
     """Clone (and update) rate; must divide the IMU rate."""
@@ -39,16 +32,11 @@ class EkfConfig:
     meas_cov_scale: PositiveFloat = 10.0
     """R = scale x source covariance. TLIO's 10 for overlapping (correlated) network windows; 1 for the
     oracle, whose noise is independent per request."""
-    min_meas_sigma_m_s: NonNegativeFloat = 1e-3
-    """Floor on the per-axis measurement sigma (after scaling)."""
-    min_cos_pitch: Probability = 0.05
-    """Skip the update when |cos(pitch_i)| is below this (|pitch| > 87 deg: yaw ill-defined)."""
     loop: Literal["closed", "open"] = "closed"
+    """``closed``: each update's network window is cut from the filter's own state; ``open``: from
+    ``open_loop_orientation``, all windows up front."""
     open_loop_orientation: Literal["gt", "device"] = "gt"
-    window_subtract_bias: bool = True
-    """Closed loop: subtract the current bias estimates from the window samples (TLIO does not)."""
-    source_batch: PositiveInt = 1024
-    """Open loop: windows per source call."""
+    """Open loop: the orientation the windows are cut with (ground truth or the device's)."""
     closed_loop_batch: PositiveInt = 20
     """Closed loop with a window-needing source: the windows of this many consecutive updates are built
     together when the first is due and sent in one call; 1 = one call per update (TLIO). Capped at
@@ -57,21 +45,10 @@ class EkfConfig:
     gating: bool = True
     gate_chi2: PositiveFloat = CHI2_3DOF_99
     gate_start_delay_s: NonNegativeFloat = 10.0
-    gate_recovery_after_s: NonNegativeFloat = 0.5
-    gate_recovery_duration_s: NonNegativeFloat = 1.0
-    # --- gaps and divergence
-    gap_gyro_noise_rad_s_sqrthz: PositiveFloat = 0.3
-    gap_acc_noise_m_s2_sqrthz: PositiveFloat = 1.0
-    max_gap_s: NonNegativeFloat = 10.0
-    """Longest gap bridged by the constant-velocity model; after a longer one the velocity is reset."""
-    gap_reset_sigma_v_m_s: PositiveFloat = 2.0
+    """No gating for this long after the start (the filter converges on the first updates)."""
+    # --- divergence
     max_speed_m_s: PositiveFloat = 50.0
-    diverge_nis: PositiveFloat = 1000.0
-    diverge_nis_streak: PositiveInt = 60
-    psd_check_interval_s: PositiveFloat = 5.0
-    """Period of the full positive-semi-definiteness check (a Cholesky of the whole covariance)."""
-    log_full_cov: bool = False
-    """Also keep the 15x15 evolving covariance at every clone (diagnostics; 1.8 kB per row)."""
+    """A speed above this stops the run as diverged."""
     # --- optional calibration states
     scale_states: bool = False
     """Also estimate per-axis gyro and accelerometer scale-factor corrections ``k_g, k_a`` (21 evolving
@@ -80,9 +57,6 @@ class EkfConfig:
     Scale-factor states)."""
     sigma_gyro_scale: PositiveFloat = 0.01
     sigma_acc_scale: PositiveFloat = 0.01
-    relin_scale: PositiveFloat = 5e-3
-    """Re-preintegrate when a scale correction moved this far from the linearisation point (the nominal
-    state is scale-corrected to first order)."""
     zupt: ZuptConfig = field(default_factory=ZuptConfig)
     """Zero-velocity updates at stance clones (:mod:`filter.zupt`; chi-square gated like the velocity
     updates, with their own gate)."""

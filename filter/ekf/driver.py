@@ -27,6 +27,17 @@ from lio.calibration import mahalanobis_sq
 from lio.data.sequence import Sequence
 from lio.geometry import gravity_w
 
+#: The longest IMU gap [s] bridged by the constant-velocity model; after a longer one the velocity is
+#: re-initialised (a pedestrian's velocity is unknown after 10 s without IMU).
+MAX_GAP_S = 10.0
+#: Velocity sigma [m/s] after that re-initialisation (v = 0): a walking speed.
+GAP_RESET_SIGMA_V_M_S = 2.0
+#: Skip a velocity update when ``|cos(pitch_i)|`` is below this (``|pitch| > 87 deg``: yaw ill-defined).
+MIN_COS_PITCH = 0.05
+#: Floor [m/s] on the per-axis sigma of a velocity measurement (after scaling): a network's reported
+#: covariance is not trusted below 1 mm/s.
+MIN_MEAS_SIGMA_M_S = 1e-3
+
 
 def run_ekf(
     seq: Sequence,
@@ -34,25 +45,33 @@ def run_ekf(
     config: EkfConfig = EkfConfig(),
     init: str | InitialState = "gt",
     progress: bool = False,
+    log_full_cov: bool = False,
 ) -> EkfResult:
     """Run the EKF over ``seq`` with measurements from ``source`` (``None``: propagation only).
 
     ``init``: ``"gt"``, ``"static"``, ``"device"`` or an :class:`InitialState` (its ``t_s`` is rounded to
     the IMU grid). One row per clone (``update_rate_hz``), the posterior after that clone's updates, and
-    one row per update attempt. The run is single-threaded: on the filter's small matrices multithreaded
-    BLAS only adds overhead.
+    one row per update attempt; ``log_full_cov``: also the 15x15 evolving covariance at every clone
+    (:attr:`EkfResult.cov15`; diagnostics, 1.8 kB per row). The run is single-threaded: on the filter's
+    small matrices multithreaded BLAS only adds overhead.
     """
     from threadpoolctl import threadpool_limits
 
     with threadpool_limits(limits=1, user_api="blas"):
-        return _Driver(seq, source, config, init, progress).run()
+        return _Driver(seq, source, config, init, progress, log_full_cov).run()
 
 
 class _Driver:
     """One run of :class:`ErrorStateEkf` over a sequence: propagate, clone, update, log, check."""
 
     def __init__(
-        self, seq: Sequence, source: MeasurementSource | None, cfg: EkfConfig, init: str | InitialState, progress: bool
+        self,
+        seq: Sequence,
+        source: MeasurementSource | None,
+        cfg: EkfConfig,
+        init: str | InitialState,
+        progress: bool,
+        log_full_cov: bool = False,
     ) -> None:
         self.wall0 = time.perf_counter()
         self.seq, self.cfg, self.progress = seq, cfg, progress
@@ -68,7 +87,7 @@ class _Driver:
         self.window_s = g.W * imu.dt_s
         T_int = self.steps * imu.dt_s
         self.ekf = ErrorStateEkf(self.x0, g.n_slots, T_int, gravity_w(cfg.imu.gravity_m_s2), cfg.scale_sigma)
-        self.gap_F, self.gap_Q = _gap_model(cfg, T_int, imu.noise, self.ekf.ne)
+        self.gap_F, self.gap_Q = _gap_model(T_int, imu.noise, self.ekf.ne)
         self.prop = _Propagator(imu, self.x0.k0, self.steps, self.n_int, cfg)
         self.use_updates = source is not None and self.n_int >= g.nw
         self.meas: Any = None
@@ -79,7 +98,7 @@ class _Driver:
                 else _ClosedLoopMeasurements(imu, g, source, cfg)
             )
         n_updates = max(self.n_int + 1 - g.nw, 0) if self.use_updates else 0
-        self.log = _Log(self.n_int + 1, n_updates, cfg.log_full_cov, self.ekf.ne)
+        self.log = _Log(self.n_int + 1, n_updates, log_full_cov, self.ekf.ne)
         t_start = float(imu.t_s[self.x0.k0])
         self.gate = Gate(cfg, t_start, t_start + g.W * imu.dt_s)
         self.monitor = DivergenceMonitor(cfg)
@@ -150,8 +169,8 @@ class _Driver:
             self.gap_run_s += ekf.interval_s
             ekf.propagate_blind(self.gap_F, self.gap_Q)
             return
-        if self.gap_run_s > self.cfg.max_gap_s:
-            ekf.reset_velocity(self.cfg.gap_reset_sigma_v_m_s)
+        if self.gap_run_s > MAX_GAP_S:
+            ekf.reset_velocity(GAP_RESET_SIGMA_V_M_S)
             self.cnt["velocity_resets"] += 1
         self.gap_run_s = 0.0
         pre, c = self.prop.interval(m, ekf)
@@ -181,13 +200,13 @@ class _Driver:
             return Outcome.GAP, None
         h, H, cos_pitch = _measurement_model(ekf.clone_R[si], ekf.clone_p[si], ekf.clone_p[sj], self.window_s, True)
         log.u_h[u] = h
-        if cos_pitch < cfg.min_cos_pitch:
+        if cos_pitch < MIN_COS_PITCH:
             return Outcome.PITCH, None
         z, cov = self.meas(j, ekf)
         log.u_z[u] = z
         if not _finite(z, cov):
             return Outcome.NONFINITE, None
-        R = _measurement_cov(cov, cfg.meas_cov_scale, cfg.min_meas_sigma_m_s)
+        R = _measurement_cov(cov, cfg.meas_cov_scale, MIN_MEAS_SIGMA_M_S)
         log.u_R[u] = R
         if not _pd3(R):
             return Outcome.BAD_COV, None

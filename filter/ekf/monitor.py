@@ -11,14 +11,29 @@ from numba import njit
 from filter.ekf.config import EkfConfig
 from filter.ekf.state import ErrorStateEkf
 
+#: When no update passed the gate for this long [s], the gate opens (TLIO's recovery: a filter that lost
+#: track must be able to take measurements again) ...
+GATE_RECOVERY_AFTER_S = 0.5
+#: ... for this long [s].
+GATE_RECOVERY_DURATION_S = 1.0
+#: An NIS above this (3 dof: 3 expected) ...
+DIVERGE_NIS = 1000.0
+#: ... for this many updates in a row (3 s at 20 Hz) stops the run as diverged: the filter no longer
+#: explains its measurements.
+DIVERGE_NIS_STREAK = 60
+#: Period [s] of the full positive-semi-definiteness check (a Cholesky of the whole covariance; the cheap
+#: checks run every interval).
+PSD_CHECK_INTERVAL_S = 5.0
+
 
 class Gate:
-    """TLIO's chi-square gating: off for ``start_delay_s``; when nothing passed for ``recovery_after_s``
-    the gate opens for ``recovery_duration_s`` (so a filter that lost track can recover)."""
+    """TLIO's chi-square gating: off for ``gate_start_delay_s``; when nothing passed for
+    :data:`GATE_RECOVERY_AFTER_S` the gate opens for :data:`GATE_RECOVERY_DURATION_S` (so a filter that
+    lost track can recover)."""
 
     def __init__(self, cfg: EkfConfig, t_start_s: float, t_first_update_s: float) -> None:
         self.enabled, self.chi2 = cfg.gating, cfg.gate_chi2
-        self.after_s, self.duration_s = cfg.gate_recovery_after_s, cfg.gate_recovery_duration_s
+        self.after_s, self.duration_s = GATE_RECOVERY_AFTER_S, GATE_RECOVERY_DURATION_S
         self.gate_from = t_start_s + cfg.gate_start_delay_s
         self.t_last_pass = max(self.gate_from, t_first_update_s)  # recovery counts from the first possible update
         self.recovery_until = -math.inf
@@ -40,14 +55,14 @@ class Gate:
 
 class DivergenceMonitor:
     """Stops the filter when it has diverged: a non-finite state or covariance, a negative variance,
-    ``|v| > max_speed_m_s``, a covariance that is not PSD (checked every ``psd_check_interval_s``), or an
-    NIS above ``diverge_nis`` for ``diverge_nis_streak`` updates in a row."""
+    ``|v| > max_speed_m_s``, a covariance that is not PSD (checked every :data:`PSD_CHECK_INTERVAL_S`), or
+    an NIS above :data:`DIVERGE_NIS` for :data:`DIVERGE_NIS_STREAK` updates in a row."""
 
     def __init__(self, cfg: EkfConfig) -> None:
         self.vmax2 = cfg.max_speed_m_s**2
         self.max_speed = cfg.max_speed_m_s
-        self.nis_max, self.streak_max = cfg.diverge_nis, cfg.diverge_nis_streak
-        self.psd_every = max(1, int(round(cfg.psd_check_interval_s * cfg.update_rate_hz)))
+        self.nis_max, self.streak_max = DIVERGE_NIS, DIVERGE_NIS_STREAK
+        self.psd_every = max(1, int(round(PSD_CHECK_INTERVAL_S * cfg.update_rate_hz)))
         self.streak = 0
 
     def after_update(self, nis: float) -> str | None:

@@ -11,16 +11,32 @@ from filter.frontend import ImuStream
 from filter.noise import ImuNoise
 from filter.strapdown import Preintegrated, preintegrate
 
+#: Intervals preintegrated per batch (100 = 5 s at 20 Hz): long enough to amortise a preintegration call,
+#: short enough that a relinearisation redoes little.
+CHUNK_INTERVALS = 100
+#: Re-preintegrate when the gyro-bias estimate moved this far [rad/s] from the linearisation point (the
+#: nominal state is bias-corrected to first order; this bounds the bias error at which F and Q are evaluated).
+RELIN_BG_RAD_S = 5e-3
+#: ... the accelerometer-bias estimate this far [m/s^2].
+RELIN_BA_M_S2 = 0.05
+#: ... a scale-factor correction this far (with ``scale_states``; first-order corrected like the biases).
+RELIN_SCALE = 5e-3
+#: White attitude-rate noise density [rad/s/sqrt(Hz)] across an IMU gap (constant-velocity model): a
+#: pedestrian's turns over a few seconds without gyro.
+GAP_GYRO_NOISE_RAD_S_SQRTHZ = 0.3
+#: White acceleration noise density [m/s^2/sqrt(Hz)] across an IMU gap: walking accelerations.
+GAP_ACC_NOISE_M_S2_SQRTHZ = 1.0
+
 
 class _Propagator:
-    """IMU preintegrated in chunks of ``chunk_intervals`` intervals at a bias linearisation point,
-    re-preintegrated when the bias estimate moved more than ``relin_*`` from it (checked 4 times a second
+    """IMU preintegrated in chunks of :data:`CHUNK_INTERVALS` intervals at a bias linearisation point,
+    re-preintegrated when the bias estimate moved more than ``RELIN_*`` from it (checked 4 times a second
     after an update)."""
 
     def __init__(self, imu: ImuStream, k0: int, steps: int, n_int: int, cfg: EkfConfig) -> None:
         self.imu, self.k0, self.steps, self.n_int = imu, k0, steps, n_int
-        self.chunk, self.noise = cfg.chunk_intervals, imu.noise
-        self.relin_g, self.relin_a, self.relin_k = cfg.relin_bg_rad_s, cfg.relin_ba_m_s2, cfg.relin_scale
+        self.chunk, self.noise = CHUNK_INTERVALS, imu.noise
+        self.relin_g, self.relin_a, self.relin_k = RELIN_BG_RAD_S, RELIN_BA_M_S2, RELIN_SCALE
         self.relin_every = max(1, int(round(cfg.update_rate_hz / 4)))
         self.pre: Preintegrated | None = None
         self.c0 = self.c1 = 0
@@ -65,13 +81,13 @@ class _Propagator:
         )
 
 
-def _gap_model(cfg: EkfConfig, T: float, noise: ImuNoise, ne: int) -> tuple[np.ndarray, np.ndarray]:
+def _gap_model(T: float, noise: ImuNoise, ne: int) -> tuple[np.ndarray, np.ndarray]:
     """Additive ``F``, ``Q`` (ne x ne) of one interval without IMU: constant velocity and attitude, white
-    attitude and acceleration noise of the ``gap_*`` densities, the biases' random walk (scale held)."""
+    attitude and acceleration noise of the ``GAP_*`` densities, the biases' random walk (scale held)."""
     F = np.eye(ne)
     F[6:9, 3:6] = T * np.eye(3)
     Q = np.zeros((ne, ne))
-    qg2, qa2 = cfg.gap_gyro_noise_rad_s_sqrthz**2, cfg.gap_acc_noise_m_s2_sqrthz**2
+    qg2, qa2 = GAP_GYRO_NOISE_RAD_S_SQRTHZ**2, GAP_ACC_NOISE_M_S2_SQRTHZ**2
     for d in range(3):
         Q[d, d] = qg2 * T
         Q[3 + d, 3 + d] = qa2 * T

@@ -85,7 +85,7 @@ class EkfResult:
     cov_p_m2: np.ndarray  # (K, 3, 3)
     cov_theta_rad2: np.ndarray  # (K, 3, 3)
     cov_v_m2_s2: np.ndarray  # (K, 3, 3)
-    cov15: np.ndarray | None  # (K, 15, 15) with config.log_full_cov, else None
+    cov15: np.ndarray | None  # (K, 15, 15) with run_ekf(..., log_full_cov=True), else None
     updates: UpdateLog
     status: str
     counters: dict[str, int]

@@ -18,6 +18,12 @@ from lio.data.windows import network_frame_windows, orientations_at, world_frame
 from lio.errors import LioError
 from lio.geometry import yaw_rad
 
+#: Open loop: windows per source call (one network batch; bounds the memory of the windows in flight).
+SOURCE_BATCH = 1024
+#: Closed loop: subtract the current bias estimates from the window samples, so that the network sees
+#: the IMU as the filter corrects it (TLIO does not: False reproduces TLIO's windows).
+WINDOW_SUBTRACT_BIAS = True
+
 
 @dataclass
 class _Grid:
@@ -53,7 +59,7 @@ def _clone_grid(imu: ImuStream, k0: int, cfg: EkfConfig) -> tuple[int, _Grid]:
 
 
 class _OpenLoopMeasurements:
-    """All measurements requested before the filter runs, ``source_batch`` per call; windows cut as in
+    """All measurements requested before the filter runs, :data:`SOURCE_BATCH` per call; windows cut as in
     training from a given orientation (``open_loop_orientation``: ground truth or the device's)."""
 
     def __init__(self, seq: Sequence, imu: ImuStream, grid: _Grid, source: MeasurementSource, cfg: EkfConfig) -> None:
@@ -69,8 +75,8 @@ class _OpenLoopMeasurements:
             rot = orientations_at(seq, imu.t_s, cfg.open_loop_orientation)
             imu_w = world_frame_imu(rot, imu.gyro_rad_s, imu.acc_m_s2)
             yaw = yaw_rad(rot.as_matrix())
-        for b0 in range(0, jv.shape[0], cfg.source_batch):
-            jb = jv[b0 : b0 + cfg.source_batch]
+        for b0 in range(0, jv.shape[0], SOURCE_BATCH):
+            jb = jv[b0 : b0 + SOURCE_BATCH]
             kb = grid.k_int[jb - grid.nw]
             wins = network_frame_windows(imu_w, yaw, kb, grid.W) if needs_imu else None
             z, cov = _check_source_output(*source(imu.t_s[kb], imu.t_s[kb + grid.W], wins), jb.shape[0])
@@ -91,7 +97,7 @@ class _ClosedLoopMeasurements:
         self.imu, self.grid, self.source = imu, grid, source
         self.needs_imu = bool(getattr(source, "needs_imu", False))
         self.batch = min(cfg.closed_loop_batch, grid.n_slots) if self.needs_imu else 1
-        self.subtract_bias = cfg.window_subtract_bias
+        self.subtract_bias = WINDOW_SUBTRACT_BIAS
         self.j0, self.z, self.cov = -1, np.zeros((0, 3)), np.zeros((0, 3, 3))
         self.calls = 0
 

@@ -7,7 +7,7 @@ import time
 import numpy as np
 
 from filter.smoother.chunked import _run_chunked
-from filter.smoother.config import SmootherConfig
+from filter.smoother.config import MARGINALS_EVERY, SmootherConfig
 from filter.smoother.graph import _GraphBuilder, _segment_graph
 from filter.smoother.initial import _initial_values
 from filter.smoother.lm import _optimize
@@ -57,7 +57,7 @@ def _run_batch(
     if cfg.marginals and status in ("ok", "max_iterations"):
         t2 = time.perf_counter()
         p_sig, yaw_sig = np.full((K, 3), np.nan), np.full(K, np.nan)
-        status += _batch_marginals(gb, graph, result, range(0, K, cfg.marginals_every), p_sig, yaw_sig)
+        status += _batch_marginals(gb, graph, result, range(0, K, MARGINALS_EVERY), p_sig, yaw_sig)
         timings["marginals_s"] = time.perf_counter() - t2
     fit = {"status": status, "counters": counters, "final_error": final_error, "initial_error": initial_error}
     fit.update(iterations=iterations, timings=timings)

@@ -3,12 +3,11 @@ linear in the length (docs/filters_smoother.md, section Chunked batch)."""
 
 from __future__ import annotations
 
-import dataclasses
 import time
 
 import numpy as np
 
-from filter.smoother.config import SmootherConfig
+from filter.smoother.config import MARGINALS_EVERY, SmootherConfig
 from filter.smoother.graph import _GraphBuilder, _progress, _segment_graph, _with_factors
 from filter.smoother.initial import (
     _chunk_ends,
@@ -17,7 +16,7 @@ from filter.smoother.initial import (
     _init_needs_chunks,
     _start_state,
 )
-from filter.smoother.lm import _first_line, _optimize
+from filter.smoother.lm import RELATIVE_ERROR_TOL, _first_line, _optimize
 from filter.smoother.marginals import _batch_marginals, _Gaussian, _marginal_on
 from filter.smoother.measurements import _Measurements
 from filter.smoother.prepare import _Prepared
@@ -175,9 +174,10 @@ class _Chunks:
         if initial:
             self.initial_error += float(own.error(values))
         key_dims = gb.key_dims(ks) + [(gb.X(i), 6) for i in sep]
-        tol = max(self.cfg.relative_error_tol, self.FORWARD_RELATIVE_TOL)
-        cfg = dataclasses.replace(self.cfg, relative_error_tol=tol) if loose else self.cfg
-        result, _, _, iterations, status = _optimize(graph, values, key_dims, cfg, self.counters, keep_damping=True)
+        tol = max(RELATIVE_ERROR_TOL, self.FORWARD_RELATIVE_TOL) if loose else None
+        result, _, _, iterations, status = _optimize(
+            graph, values, key_dims, self.cfg, self.counters, keep_damping=True, relative_error_tol=tol
+        )
         self.iterations += iterations
         if status not in ("ok", "max_iterations"):
             raise _ChunkFailed(status)
@@ -289,7 +289,7 @@ class _Chunks:
         if self.p_sig is None or self.yaw_sig is None:
             return
         a, b = self.bounds[c]
-        every, K = self.cfg.marginals_every, self.gb.prep.kf.shape[0]
+        every, K = MARGINALS_EVERY, self.gb.prep.kf.shape[0]
         ks = range(a + (-a) % every, b if b < K - 1 else K, every)
         suffix = _batch_marginals(self.gb, graph, result, ks, self.p_sig, self.yaw_sig)
         self.status += suffix if suffix not in self.status else ""

@@ -4,15 +4,22 @@ defaults of the shared initial-state section, :class:`SmootherInitConfig`."""
 from __future__ import annotations
 
 from dataclasses import field
-from typing import Literal
+from typing import ClassVar, Literal
 
 from filter.frontend import ImuConfig, InitConfig
 from filter.health import HealthConfig
 from filter.noise import ImuNoise
 from filter.rest import RestDetection
 from filter.zupt import ZuptConfig
-from lio.config import NonNegativeFloat, NonNegativeInt, PositiveFloat, PositiveInt, lio_config
+from lio.config import NonNegativeFloat, PositiveFloat, PositiveInt, lio_config
 from lio.errors import LioError
+
+#: The smoother's velocity sigma [m/s] at a detected initial rest (``static`` / ``device`` init): looser
+#: than the EKF's 0.01, like the smoother's other initial priors (:class:`SmootherInitConfig`).
+SMOOTHER_STATIC_SIGMA_V_M_S = 0.05
+#: With ``marginals``: the marginal covariance is queried at every this-many-th keyframe (1 s at 10 Hz;
+#: each query costs a partial elimination).
+MARGINALS_EVERY = 10
 
 
 @lio_config
@@ -25,7 +32,7 @@ class SmootherInitConfig(InitConfig):
     sigma_yaw_rad: PositiveFloat = 0.01
     sigma_p_m: PositiveFloat = 0.01
     sigma_b_g_rad_s: PositiveFloat = 0.01
-    static_sigma_v_m_s: PositiveFloat = 0.05
+    static_sigma_v_m_s: ClassVar[float] = SMOOTHER_STATIC_SIGMA_V_M_S
 
 
 @lio_config
@@ -44,58 +51,25 @@ class SmootherConfig:
     """The sensor (noise preset, gravity, interpolation of bad samples); shared with the EKF."""
     init: SmootherInitConfig = field(default_factory=SmootherInitConfig)
     """Initial state and its prior: the EKF's section and keys, the smoother's defaults."""
-    integration_sigma: PositiveFloat = 1e-4
-    """Integration uncertainty of the preintegration (covariance ``sigma^2 I`` = 1e-8)."""
     robust_kernel: Literal["none", "huber", "cauchy"] = "none"
-    """M-estimator on the network factor."""
-    robust_k: PositiveFloat = 1.345
-    """Threshold of the kernel in whitened (sigma) units."""
+    """M-estimator on the network factor (threshold :data:`filter.smoother.graph.ROBUST_K`)."""
     zupt_robust_kernel: Literal["none", "huber", "cauchy"] = "huber"
     """M-estimator on the zero-velocity factors: a false stance detection (a foot moving slowly) is a
     many-sigma residual that a Gaussian factor enforces (the EKF gates it instead). Cauchy is
-    non-convex and can lock the solution into a wrong minimum."""
-    zupt_robust_k: PositiveFloat = 2.0
-    """Threshold of the zero-velocity kernel in whitened units (sigma ``zupt.meas_sigma_m_s``)."""
+    non-convex and can lock the solution into a wrong minimum (threshold
+    :data:`filter.smoother.graph.ZUPT_ROBUST_K`)."""
     lag_s: PositiveFloat = 5.0
     """Fixed-lag window; must exceed ``window_s`` + 2 keyframes."""
     max_iterations: PositiveInt = 50
-    lambda_initial: PositiveFloat = 1e-5
-    lambda_min: PositiveFloat = 1e-6
-    """Lower bound of the LM damping (gtsam's ``lambdaLowerBound``): a success divides lambda by 10 down to
-    this, no further. Lower, a long chunk's steps overshoot (each try costs a solve); higher, the weakly
-    constrained directions converge slowly."""
-    relative_error_tol: PositiveFloat = 1e-5
-    absolute_error_tol: NonNegativeFloat = 1e-5
-    fixed_lag_extra_iterations: NonNegativeInt = 0
-    """Extra ISAM2 update() calls (relinearisation steps) per keyframe."""
-    isam_relinearize_threshold: PositiveFloat = 0.05
-    """iSAM2 relinearises variables whose update exceeds this (rad / m / m/s)."""
-    isam_relinearize_skip: PositiveInt = 5
-    """... checked every this many updates."""
+    """Levenberg-Marquardt iterations of the batch solve (per chunk of a chunked batch)."""
     marginals: bool = False
-    marginals_every: PositiveInt = 10
-    """Query the marginal covariance every N-th keyframe (the others are NaN)."""
-    rest_gyro_bias_sigma_factor: PositiveFloat = 2.0
-    """Gyro-bias prior over a detected initial rest of D s: sigma = factor x N_g / sqrt(D) (white noise of
-    density N_g averaged over D s, with margin), for every init method. The front end's static prior
-    ``sqrt(N_g^2 / D + (1e-4)^2)`` is not used: its 1e-4 rad/s floor is loose for a good gyro."""
+    """Also the marginal covariances: position and yaw sigmas of every
+    :data:`MARGINALS_EVERY`-th keyframe (the others NaN)."""
     max_gap_s: PositiveFloat = 0.2
     """The longest IMU gap bridged by an inflated IMU factor; a longer one breaks the IMU chain."""
-    gap_noise_inflation: PositiveFloat = 100.0
-    """Variance factor on the noise densities of an IMU factor that bridges a gap."""
-    window_orientation: Literal["gyro", "device"] = "gyro"
-    window_refine_passes: Literal["auto"] | NonNegativeInt = "auto"
-    """Batch, ``needs_imu`` sources: rebuild the windows from the solution and re-solve this often;
-    ``"auto"``: once where the initial values were chunked, else never."""
-    source_batch: PositiveInt = 2048
     init_chunk_s: NonNegativeFloat = 3.0
-    """Batch initial values are solved chunk by chunk over this many seconds (0: never); see
-    :func:`filter.smoother.initial._chunked_initial_values`."""
-    init_max_drift_rad: NonNegativeFloat = 0.1
-    """... unless the single-pass guess is trusted: its attitude drift, the gyro-bias prior sigma x the
-    sequence duration, is below this (a rest-calibrated gyro). 0: always chunked."""
-    init_chunk_iterations: PositiveInt = 4
-    """LM iterations per initialisation chunk."""
+    """Batch initial values are solved chunk by chunk over this many seconds (0: never, a single-pass
+    guess); see :func:`filter.smoother.initial._chunked_initial_values`."""
     batch_chunk_after_s: NonNegativeFloat = 600.0
     """Batch: a sequence longer than this is solved in chunks, at a cost and memory linear in its length
     (:func:`filter.smoother.chunked._run_chunked`); 0: always one graph."""

@@ -21,6 +21,11 @@ from lio.data.sequence import Sequence
 from lio.errors import LioError
 from lio.geometry import Rotation
 
+#: Batch, ``needs_imu`` sources: rebuild the windows from the solution and re-solve this often; ``"auto"``:
+#: once where the initial values were chunked (no rest calibrated the gyro bias: the attitude the first
+#: windows were cut on drifts), else never.
+WINDOW_REFINE_PASSES: str | int = "auto"
+
 DEFAULT_CONFIG = SmootherConfig()
 """The default settings of :func:`run_smoother` (one shared instance; the config is frozen)."""
 
@@ -81,10 +86,10 @@ def run_smoother(
 
 
 def _refine_passes(cfg: SmootherConfig, res: SmootherResult) -> int:
-    """``window_refine_passes``, with ``"auto"`` = 1 where the batch's initial values were chunked."""
-    if cfg.window_refine_passes == "auto":
+    """:data:`WINDOW_REFINE_PASSES`, with ``"auto"`` = 1 where the batch's initial values were chunked."""
+    if WINDOW_REFINE_PASSES == "auto":
         return int(res.counters.get("init_chunked", 0) > 0)
-    return int(cfg.window_refine_passes)
+    return int(WINDOW_REFINE_PASSES)
 
 
 def _implausible(res: SmootherResult, prep: _Prepared, meas: _Measurements, cfg: SmootherConfig) -> str | None:

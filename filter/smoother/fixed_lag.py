@@ -7,7 +7,7 @@ import time
 
 import numpy as np
 
-from filter.smoother.config import SmootherConfig
+from filter.smoother.config import MARGINALS_EVERY, SmootherConfig
 from filter.smoother.graph import _GraphBuilder, _progress
 from filter.smoother.lm import _first_line
 from filter.smoother.marginals import _sigmas_from_cov
@@ -15,6 +15,14 @@ from filter.smoother.measurements import _Measurements
 from filter.smoother.prepare import _Prepared
 from filter.smoother.result import SmootherResult, _empty_arrays
 from lio.geometry import Rotation
+
+#: iSAM2 relinearises the variables whose update exceeds this (rad / m / m/s; gtsam's default 0.1
+#: halved) ...
+ISAM_RELINEARIZE_THRESHOLD = 0.05
+#: ... checked every this many updates (half a second of keyframes at 10 Hz).
+ISAM_RELINEARIZE_SKIP = 5
+#: Extra iSAM2 ``update()`` calls (relinearisation steps) per keyframe: none, one update per keyframe.
+FIXED_LAG_EXTRA_ITERATIONS = 0
 
 
 class _FixedLag:
@@ -24,8 +32,8 @@ class _FixedLag:
         gtsam = gb.gtsam
         self.gb, self.meas, self.cfg = gb, meas, cfg
         isam = gtsam.ISAM2Params()
-        isam.setRelinearizeThreshold(cfg.isam_relinearize_threshold)
-        isam.relinearizeSkip = int(cfg.isam_relinearize_skip)
+        isam.setRelinearizeThreshold(ISAM_RELINEARIZE_THRESHOLD)
+        isam.relinearizeSkip = int(ISAM_RELINEARIZE_SKIP)
         isam.setFactorization("QR")  # Cholesky hits IndeterminantLinearSystem on these stiff IMU chains
         self.smoother = gtsam.IncrementalFixedLagSmoother(float(cfg.lag_s), isam)
         self.by_j: dict[int, list[int]] = {}
@@ -70,7 +78,7 @@ class _FixedLag:
         t = float(self.t_kf[k])
         self.n_factors += int(factors.size())
         self.smoother.update(factors, values, {gb.X(k): t, gb.V(k): t, gb.B(k): t})
-        for _ in range(self.cfg.fixed_lag_extra_iterations):
+        for _ in range(FIXED_LAG_EXTRA_ITERATIONS):
             self.smoother.update()
         self._store(k)
 
@@ -86,7 +94,7 @@ class _FixedLag:
         self.out["v"][k] = self.vel
         self.out["bg"][k] = self.bias.gyroscope()
         self.out["ba"][k] = self.bias.accelerometer()
-        if self.p_sig is not None and self.yaw_sig is not None and k % self.cfg.marginals_every == 0:
+        if self.p_sig is not None and self.yaw_sig is not None and k % MARGINALS_EVERY == 0:
             self.p_sig[k], self.yaw_sig[k] = _sigmas_from_cov(R, sm.marginalCovariance(gb.X(k)))
 
     def read_lagged(self, upto_time: float | None) -> None:
@@ -157,7 +165,7 @@ def _run_fixed_lag(
         counters,
         total_error,
         float("nan"),
-        K * (1 + cfg.fixed_lag_extra_iterations),
+        K * (1 + FIXED_LAG_EXTRA_ITERATIONS),
         timings,
         fl.p_sig,
         fl.yaw_sig,

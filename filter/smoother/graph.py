@@ -15,6 +15,19 @@ from filter.smoother.prepare import _Prepared
 from filter.strapdown import step_rotvecs
 from lio.geometry import Rotation
 
+#: Integration uncertainty of gtsam's preintegration (covariance ``sigma^2 I`` = 1e-8): the error of
+#: integrating velocity to position, small next to the IMU noise.
+INTEGRATION_SIGMA = 1e-4
+#: Variance factor on the noise densities of an IMU factor that bridges a gap (interpolated samples are
+#: no measurement: the factor keeps the chain, not the motion).
+GAP_NOISE_INFLATION = 100.0
+#: Threshold of the network factor's kernel (``robust_kernel``) in whitened (sigma) units: Huber's 1.345
+#: (95 % efficiency on Gaussian residuals), for the Cauchy kernel too.
+ROBUST_K = 1.345
+#: Threshold of the zero-velocity kernel (``zupt_robust_kernel``) in whitened units (sigma
+#: ``zupt.meas_sigma_m_s``): a true stance stays inside, a false detection's many sigmas pull linearly.
+ZUPT_ROBUST_K = 2.0
+
 
 def _prior_covariance(st: InitialState) -> np.ndarray:
     """``M P M^T`` over gtsam's tangents ``[dtheta_b, dp_b | dv | db_a, db_g]`` (15x15) from the additive
@@ -43,7 +56,7 @@ class _GraphBuilder:
         self.cfg = cfg
         self.X, self.V, self.B = X, V, B
         self.params = self._params(1.0)
-        self.params_gap = self._params(cfg.gap_noise_inflation)
+        self.params_gap = self._params(GAP_NOISE_INFLATION)
         self.bias_hat = gtsam.imuBias.ConstantBias(prep.st.b_a_m_s2, prep.st.b_g_rad_s)
         imu = prep.imu
         self.acc_mid = 0.5 * (imu.acc_m_s2[1:] + imu.acc_m_s2[:-1])
@@ -56,7 +69,7 @@ class _GraphBuilder:
         q_g = n.gyro_noise_density_rad_s_sqrthz**2 * inflation + gyro_extra_rad2_s
         p.setGyroscopeCovariance(np.eye(3) * q_g)
         p.setAccelerometerCovariance(np.eye(3) * n.acc_noise_density_m_s2_sqrthz**2 * inflation)
-        p.setIntegrationCovariance(np.eye(3) * self.cfg.integration_sigma**2)
+        p.setIntegrationCovariance(np.eye(3) * INTEGRATION_SIGMA**2)
         p.setBiasOmegaCovariance(np.eye(3) * n.gyro_bias_rw_rad_s2_sqrthz**2)
         p.setBiasAccCovariance(np.eye(3) * n.acc_bias_rw_m_s3_sqrthz**2)
         return p
@@ -75,7 +88,7 @@ class _GraphBuilder:
         params = self.params_gap if kind == 1 else self.params
         extra = 0.0 if imu.gyro_var_extra_rad2 is None else float(imu.gyro_var_extra_rad2[a:b].sum())
         if extra > 0.0:
-            params = self._params(self.cfg.gap_noise_inflation if kind == 1 else 1.0, extra / ((b - a) * dt))
+            params = self._params(GAP_NOISE_INFLATION if kind == 1 else 1.0, extra / ((b - a) * dt))
         pim = self.gtsam.PreintegratedCombinedMeasurements(params, self.bias_hat if bias is None else bias)
         b_g = np.asarray((self.bias_hat if bias is None else bias).gyroscope())
         phi, _ = step_rotvecs(imu.omega_int[a:b], imu.gyro_rad_s[a : b + 1], dt, b_g, jacobian=False)
@@ -146,14 +159,14 @@ class _GraphBuilder:
         on the stance keyframes among ``ks``."""
         cfg = self.cfg
         noise = self.gtsam.noiseModel.Isotropic.Sigma(3, cfg.zupt.meas_sigma_m_s)
-        noise = self._robust(cfg.zupt_robust_kernel, cfg.zupt_robust_k, noise)
+        noise = self._robust(cfg.zupt_robust_kernel, ZUPT_ROBUST_K, noise)
         stance = self.prep.stance_kf
         return [self.gtsam.PriorFactorVector(self.V(int(k)), np.zeros(3), noise) for k in ks if stance[k]]
 
     def net_factor(self, meas: _Measurements, m: int):
         """The network factor of measurement ``m`` (kernel ``robust_kernel``)."""
         base = self.gtsam.noiseModel.Gaussian.Covariance(meas.cov[m])
-        base = self._robust(self.cfg.robust_kernel, self.cfg.robust_k, base)
+        base = self._robust(self.cfg.robust_kernel, ROBUST_K, base)
         return network_factor(self.X(int(meas.i[m])), self.X(int(meas.j[m])), meas.z[m], float(meas.T[m]), base)
 
     def values(self, ks, R, p, v, bg, ba):

@@ -14,6 +14,12 @@ from filter.smoother.measurements import _Measurements
 from filter.smoother.prepare import _attitudes, _Prepared
 from lio.geometry import rot_z, yaw_rad
 
+#: The single-pass guess is trusted (no chunked initial values) when its attitude drift, the gyro-bias
+#: prior sigma x the sequence duration, is below this [rad] (a rest-calibrated gyro); 0: always chunked.
+INIT_MAX_DRIFT_RAD = 0.1
+#: Levenberg-Marquardt iterations per initialisation chunk: a start for the batch solve, not its optimum.
+INIT_CHUNK_ITERATIONS = 4
+
 
 def _initial_values(
     gb: _GraphBuilder,
@@ -41,8 +47,8 @@ def _initial_values(
 
 def _init_needs_chunks(cfg: SmootherConfig, bias_g_sigma: float, duration_s: float) -> bool:
     """Chunked initial values unless the single-pass guess is trusted: its attitude drift, the
-    gyro-bias sigma x the duration, is below ``init_max_drift_rad``."""
-    return cfg.init_chunk_s > 0 and bias_g_sigma * duration_s >= cfg.init_max_drift_rad
+    gyro-bias sigma x the duration, is below :data:`INIT_MAX_DRIFT_RAD`."""
+    return cfg.init_chunk_s > 0 and bias_g_sigma * duration_s >= INIT_MAX_DRIFT_RAD
 
 
 def _initial_states(prep: _Prepared, meas: _Measurements, R_samples: np.ndarray):
@@ -121,7 +127,7 @@ def _chunked_initial_values(
     s = _start_state(prep) if s is None else s
     k_end = prep.kf.shape[0] - 1 if k_end is None else k_end
     L = max(1, int(round(cfg.init_chunk_s / cfg.keyframe_dt_s)))
-    sub = dataclasses.replace(cfg, max_iterations=int(cfg.init_chunk_iterations))
+    sub = dataclasses.replace(cfg, max_iterations=int(INIT_CHUNK_ITERATIONS))
     for k0, k1 in _chunk_ends(k_start, k_end, L):
         _guess_segment(prep, meas, s, k0, k1)
         graph, result = _solve_chunk(gb, meas, s, k0, k1, anchor, sub)

@@ -9,19 +9,48 @@ import numpy as np
 
 from filter.smoother.config import SmootherConfig
 
+#: The first damping (gtsam's ``lambdaInitial``, whose default it is): small, close to a Gauss-Newton step.
+LAMBDA_INITIAL = 1e-5
+#: Lower bound of the damping (gtsam's ``lambdaLowerBound``): a success divides lambda by 10 down to this,
+#: no further. Lower, a long chunk's steps overshoot (each try costs a solve); higher, the weakly
+#: constrained directions converge slowly.
+LAMBDA_MIN = 1e-6
+#: Converged when an accepted step lowers the error by less than this fraction of it (gtsam's
+#: ``relativeErrorTol``) ...
+RELATIVE_ERROR_TOL = 1e-5
+#: ... or by less than this (gtsam's ``absoluteErrorTol``; the error is ``0.5 sum |whitened residual|^2``).
+ABSOLUTE_ERROR_TOL = 1e-5
 
-def _levenberg_marquardt(graph, values, key_dims, cfg: SmootherConfig, keep_damping: bool = False):
+
+def _levenberg_marquardt(
+    graph,
+    values,
+    key_dims,
+    cfg: SmootherConfig,
+    keep_damping: bool = False,
+    *,
+    relative_error_tol: float | None = None,
+    absolute_error_tol: float | None = None,
+    lambda_initial: float | None = None,
+    lambda_min: float | None = None,
+):
     """Levenberg-Marquardt on ``graph`` from ``values``: ``(values, error, iterations, converged, used_qr)``.
 
     Minimises gtsam's error ``0.5 sum |whitened residual|^2``; each step solves the linearised graph plus
     the damping ``lambda I`` on every variable of ``key_dims`` (Cholesky, QR where it is indeterminate).
     Driven from Python because gtsam's own optimiser copies its Values into every Python CustomFactor
-    call. Lambda x10 on a rejected step, /10 on an accepted one down to ``cfg.lambda_min``
-    (``keep_damping``: not after an iteration that had to raise it); converged as gtsam's, on a relative
-    or absolute error decrease below the tolerances (docs/filters_smoother.md, section
-    Levenberg-Marquardt).
+    call. At most ``cfg.max_iterations``; lambda from :data:`LAMBDA_INITIAL`, x10 on a rejected step, /10
+    on an accepted one down to :data:`LAMBDA_MIN` (``keep_damping``: not after an iteration that had to
+    raise it); converged as gtsam's, on a relative or absolute error decrease below the tolerances
+    (:data:`RELATIVE_ERROR_TOL`, :data:`ABSOLUTE_ERROR_TOL`; docs/filters_smoother.md, section
+    Levenberg-Marquardt). The keywords replace the module's constants (``None``: the constant).
     """
     import gtsam
+
+    rel_tol = RELATIVE_ERROR_TOL if relative_error_tol is None else relative_error_tol
+    abs_tol = ABSOLUTE_ERROR_TOL if absolute_error_tol is None else absolute_error_tol
+    lam_min = LAMBDA_MIN if lambda_min is None else lambda_min
+    lam0 = LAMBDA_INITIAL if lambda_initial is None else lambda_initial
 
     ordering = gtsam.Ordering.ColamdNonlinearFactorGraph(graph)
     unit = {d: gtsam.noiseModel.Unit.Create(d) for d in {d for _, d in key_dims}}
@@ -30,7 +59,7 @@ def _levenberg_marquardt(graph, values, key_dims, cfg: SmootherConfig, keep_damp
     err = float(graph.error(values))
     if not np.isfinite(err):
         raise RuntimeError(f"initial error is {err}")
-    lam, used_qr, converged, iterations = max(cfg.lambda_initial, cfg.lambda_min), False, False, 0
+    lam, used_qr, converged, iterations = max(lam0, lam_min), False, False, 0
     while iterations < cfg.max_iterations and not converged:
         lin = graph.linearize(values)
         accepted = raised = False
@@ -54,9 +83,9 @@ def _levenberg_marquardt(graph, values, key_dims, cfg: SmootherConfig, keep_damp
             if np.isfinite(new_err) and new_err <= err:
                 decrease = err - new_err
                 values, accepted = new_values, True
-                converged = decrease <= cfg.relative_error_tol * err or decrease <= cfg.absolute_error_tol
+                converged = decrease <= rel_tol * err or decrease <= abs_tol
                 err = new_err
-                lam = lam if keep_damping and raised else max(lam / 10.0, cfg.lambda_min)
+                lam = lam if keep_damping and raised else max(lam / 10.0, lam_min)
                 break
             lam, raised = lam * 10.0, True
         iterations += 1
@@ -65,16 +94,24 @@ def _levenberg_marquardt(graph, values, key_dims, cfg: SmootherConfig, keep_damp
     return values, err, iterations, converged, used_qr
 
 
-def _optimize(graph, values, key_dims, cfg: SmootherConfig, counters: dict[str, int], keep_damping: bool = False):
-    """LM (:func:`_levenberg_marquardt`) with failures as a status: ``(result, final_error, initial_error,
-    iterations, status)``."""
+def _optimize(
+    graph,
+    values,
+    key_dims,
+    cfg: SmootherConfig,
+    counters: dict[str, int],
+    keep_damping: bool = False,
+    relative_error_tol: float | None = None,
+):
+    """LM (:func:`_levenberg_marquardt`, ``relative_error_tol`` passed on) with failures as a status:
+    ``(result, final_error, initial_error, iterations, status)``."""
     try:
         initial_error = float(graph.error(values))
     except Exception:  # noqa: BLE001
         initial_error = float("nan")
     try:
         result, final_error, iterations, converged, used_qr = _levenberg_marquardt(
-            graph, values, key_dims, cfg, keep_damping
+            graph, values, key_dims, cfg, keep_damping, relative_error_tol=relative_error_tol
         )
         counters["lm_qr_fallback"] = max(counters.get("lm_qr_fallback", 0), int(used_qr))
         return result, final_error, initial_error, iterations, "ok" if converged else "max_iterations"

@@ -14,6 +14,12 @@ from lio.data.sequence import Sequence
 from lio.data.windows import network_frame_windows, orientations_at, world_frame_imu
 from lio.geometry import yaw_rad
 
+#: The orientation the windows of a source that needs the IMU are cut on: ``gyro`` (integrated from the
+#: initial state, then the solution's: every recording has it) or ``device`` (the recording's own, slerped).
+WINDOW_ORIENTATION = "gyro"
+#: Measurements per source call (one network batch; bounds the memory of the windows in flight).
+SOURCE_BATCH = 2048
+
 
 @dataclass
 class _Measurements:
@@ -40,7 +46,7 @@ def _request_pairs(prep: _Prepared, cfg: SmootherConfig) -> tuple[np.ndarray, np
 
 def _window_orientations(prep: _Prepared, cfg: SmootherConfig, seq: Sequence) -> np.ndarray:
     """R_wb per grid sample for the network windows: gyro-integrated or the device's (slerped)."""
-    if cfg.window_orientation == "device":
+    if WINDOW_ORIENTATION == "device":
         return orientations_at(seq, prep.imu.t_s, "device").as_matrix()
     return _sample_orientations(prep)
 
@@ -77,7 +83,7 @@ def _query_source(
     R_samples: np.ndarray | None,
     counters: dict[str, int],
 ) -> tuple[_Measurements, str]:
-    """Ask the source for the measurements of the pairs ``(i, j)`` (batches of ``source_batch``;
+    """Ask the source for the measurements of the pairs ``(i, j)`` (batches of :data:`SOURCE_BATCH`;
     network-frame windows cut on ``R_samples`` for a source that needs the IMU); returns the usable ones
     and a status ('' if fine)."""
     t_i, t_j = prep.imu.t_s[prep.kf[i]], prep.imu.t_s[prep.kf[j]]
@@ -92,8 +98,8 @@ def _query_source(
         counters["meas_used"] = 0
         return empty, ""
     try:
-        for s in range(0, i.shape[0], cfg.source_batch):
-            sl = slice(s, s + cfg.source_batch)
+        for s in range(0, i.shape[0], SOURCE_BATCH):
+            sl = slice(s, s + SOURCE_BATCH)
             imu_n = None if imu_w is None or yaw is None else network_frame_windows(imu_w, yaw, prep.kf[i[sl]], W)
             z, cov = _check_source_output(*source(t_i[sl], t_j[sl], imu_n), t_i[sl].shape[0])
             zs.append(z)

@@ -12,12 +12,17 @@ from typing import Any
 import numpy as np
 
 from filter.frontend import ImuStream, InitialState, initial_state, mask_runs, prepare_imu
-from filter.rest import initial_rest_samples
+from filter.rest import RestDetection, initial_rest_samples
 from filter.smoother.config import SmootherConfig
 from filter.strapdown import gyro_attitudes
 from filter.zupt import label_counts, stance_mask, zupt_enabled
 from lio.data.sequence import Sequence
 from lio.errors import LioError
+
+#: Gyro-bias prior over a detected initial rest of D s: sigma = this x N_g / sqrt(D) (white noise of
+#: density N_g averaged over D s, with a margin of 2); not the front end's ``sqrt(N_g^2 / D + (1e-4)^2)``,
+#: whose 1e-4 rad/s floor is loose for a good gyro.
+REST_GYRO_BIAS_SIGMA_FACTOR = 2.0
 
 
 @dataclass
@@ -68,14 +73,14 @@ def _prepare(seq: Sequence, cfg: SmootherConfig, init: str, source: Any = None) 
 
 def _rest_gyro_bias(imu: ImuStream, st: InitialState, cfg: SmootherConfig) -> InitialState:
     """The gyro-bias prior over a detected initial rest of ``D`` s (every init method): ``b_g`` = the mean
-    gyro over the rest, ``sigma = rest_gyro_bias_sigma_factor x N_g / sqrt(D)`` in ``[1e-5,
+    gyro over the rest, ``sigma = REST_GYRO_BIAS_SIGMA_FACTOR x N_g / sqrt(D)`` in ``[1e-5,
     init.sigma_b_g_rad_s]``; records the rest in ``info``."""
     m = int(np.argmax(imu.gap)) if imu.gap.any() else len(imu)  # a rest ends at the first gap
     n = initial_rest_samples(imu.t_s[:m], imu.gyro_rad_s[:m], imu.acc_m_s2[:m], cfg.rest_detection)
     info = {**st.info, "rest_s": n * imu.dt_s, "rest_detected": n > 0}
     if n == 0 or not cfg.init.bias_from_rest:
         return dataclasses.replace(st, info=info)
-    sigma = cfg.rest_gyro_bias_sigma_factor * imu.noise.gyro_noise_density_rad_s_sqrthz / math.sqrt(n * imu.dt_s)
+    sigma = REST_GYRO_BIAS_SIGMA_FACTOR * imu.noise.gyro_noise_density_rad_s_sqrthz / math.sqrt(n * imu.dt_s)
     sigma = min(max(sigma, 1e-5), cfg.init.sigma_b_g_rad_s)
     P = st.P.copy()
     P[9:12, :] = 0.0
@@ -139,7 +144,7 @@ def _report(
             f"(longest part in one keyframe interval {gap_s.max():.3f} s)"
         )
     if init == "static" and not st.info.get("rest_detected", True):
-        warnings.append(f"static init: the first {cfg.init.rest_min_s:g} s do not look like rest; levelling may be off")
+        warnings.append(f"static init: the first {RestDetection.min_s:g} s do not look like rest; levelling may be off")
     return counters, warnings
 
 
