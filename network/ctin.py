@@ -26,7 +26,6 @@ about 0.47 M parameters against the paper's 0.557 M (the missing widths are not 
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Annotated
 
 import torch
@@ -36,11 +35,12 @@ from torch import Tensor, nn
 from lio.config import PositiveInt, Probability, lio_config
 from lio.errors import LioError
 from network.attention import DecoderLayer, MultiHeadAttention, causal_mask
+from network.common import Replaceable, check_window
 from network.heads import LOG_VAR_MAX, LOG_VAR_MIN, VelocityHead, check_head_options
 
 
 @lio_config
-class CTINConfig:
+class CTINConfig(Replaceable):
     in_channels: PositiveInt = 6
     window: Annotated[int, Field(ge=2)] = 200
     """Samples per window; fixes the size of the trainable positional embedding."""
@@ -61,9 +61,6 @@ class CTINConfig:
                 f"d_model {self.d_model} must be even and divisible by heads and key_groups", field="d_model"
             )
         check_head_options(self.cov, self.log_var_min, self.log_var_max)
-
-    def replace(self, **changes) -> CTINConfig:
-        return dataclasses.replace(self, **changes)
 
 
 def _conv_bn(c_in: int, c_out: int, k: int = 1, groups: int = 1) -> nn.Sequential:
@@ -131,9 +128,7 @@ class CTIN(nn.Module):
 
     @torch.jit.unused
     def _check_input(self, x: Tensor) -> None:
-        cfg = self.config
-        if x.dim() != 3 or x.shape[1] != cfg.in_channels or x.shape[2] != cfg.window:
-            raise LioError(f"ctin expects (B, {cfg.in_channels}, {cfg.window}) windows, got {tuple(x.shape)}")
+        check_window(x, "ctin", self.config.in_channels, window=self.config.window, field=None)
 
     def step_features(self, x: Tensor) -> Tensor:
         """``(B, 6, T)`` -> per-step decoder features ``(B, T, d)``."""

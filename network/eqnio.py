@@ -34,12 +34,13 @@ from torch import Tensor, nn
 
 from lio.config import PositiveInt, lio_config
 from lio.errors import LioError
+from network.common import Replaceable
 from network.heads import LOG_VAR_MAX, LOG_VAR_MIN, check_head_options
 from network.resnet_tlio import ResNetTLIO, ResNetTLIOConfig
 
 
 @lio_config
-class EqNIOConfig:
+class EqNIOConfig(Replaceable):
     """Frame-network sizes (EqNIO's) plus TLIO's ResNet and the shared head's options."""
 
     in_channels: PositiveInt = 6
@@ -60,9 +61,6 @@ class EqNIOConfig:
         if self.in_channels != 6:
             raise LioError("EqNIO needs the 6 channels gyro xyz, acc xyz", field="in_channels")
         check_head_options(self.cov, self.log_var_min, self.log_var_max)
-
-    def replace(self, **changes) -> EqNIOConfig:
-        return dataclasses.replace(self, **changes)
 
     def backbone(self) -> ResNetTLIOConfig:
         names = {f.name for f in dataclasses.fields(ResNetTLIOConfig)}

@@ -126,6 +126,12 @@ class StanceHead(nn.Module):
         return self.logit(self.norm(rows)).squeeze(-1)
 
 
+def parameters_outside_head(model: nn.Module) -> int:
+    """Parameters of ``model`` outside its shared head (the submodule ``head``)."""
+    n = sum(p.numel() for p in model.parameters())
+    return n - sum(p.numel() for p in model.get_submodule("head").parameters())
+
+
 def covariance(out: dict[str, Tensor]) -> Tensor:
     """The ``(B, 3, 3)`` covariance [(m/s)^2] of a head output: ``L L^T`` with ``"chol"``, else
     ``diag(exp(log_var))``."""

@@ -32,7 +32,6 @@ particle content ``sum_p S_p C_p`` for the covariance and adds a learned correct
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import Annotated
 
@@ -44,11 +43,12 @@ from torch import Tensor, nn
 from lio.config import PositiveInt, Probability, lio_config
 from lio.errors import LioError
 from network.attention import FeedForward, MultiHeadAttention
+from network.common import Replaceable, check_window
 from network.heads import LOG_VAR_MAX, LOG_VAR_MIN, OUT_DIM, VelocityHead, check_head_options
 
 
 @lio_config
-class IMoTConfig:
+class IMoTConfig(Replaceable):
     in_channels: PositiveInt = 6
     window: Annotated[int, Field(ge=12)] = 200
     """Samples per window = the token width."""
@@ -71,9 +71,6 @@ class IMoTConfig:
         if any(k % 2 == 0 for k in self.trend_kernels):
             raise LioError(f"trend kernels must be odd, got {self.trend_kernels}", field="trend_kernels")
         check_head_options(self.cov, self.log_var_min, self.log_var_max)
-
-    def replace(self, **changes) -> IMoTConfig:
-        return dataclasses.replace(self, **changes)
 
 
 def _mlp(d_in: int, d_hidden: int, d_out: int) -> nn.Sequential:
@@ -192,8 +189,7 @@ class IMoT(nn.Module):
 
     @torch.jit.unused
     def _check_input(self, x: Tensor) -> None:
-        if x.dim() != 3 or x.shape[1] != 6 or x.shape[2] != self.window:
-            raise LioError(f"imot expects (B, 6, {self.window}) windows (token width), got {tuple(x.shape)}")
+        check_window(x, "imot", 6, window=self.window, note=" (token width)", field=None)
 
     def forward(self, x: Tensor) -> dict[str, Tensor]:
         if not torch.jit.is_scripting() and not torch.jit.is_tracing():

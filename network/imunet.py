@@ -21,7 +21,6 @@ The ELU output is the feature; the shared head's two ``Linear(1200, 3)`` replace
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Annotated
 
 import torch
@@ -30,18 +29,16 @@ from torch import Tensor, nn
 
 from lio.config import PositiveInt, lio_config
 from lio.errors import LioError
-from network.heads import LOG_VAR_MAX, LOG_VAR_MIN, VelocityHead, check_head_options
+from network.common import Replaceable, check_stages, check_window, conv_length
+from network.heads import LOG_VAR_MAX, LOG_VAR_MIN, VelocityHead, check_head_options, parameters_outside_head
+from network.resnet_tlio import resnet_stem, stem_length
 
 IMUNET_OUTPUTS = 2
 """IMUNet's output: horizontal velocity (vx, vy)."""
 
 
-def _conv_out(t: int, k: int, s: int, p: int) -> int:
-    return (t + 2 * p - k) // s + 1
-
-
 @lio_config
-class IMUNetConfig:
+class IMUNetConfig(Replaceable):
     """IMUNet hyper-parameters (defaults = IMUNet) plus the shared head's options."""
 
     in_channels: PositiveInt = 6
@@ -57,10 +54,7 @@ class IMUNetConfig:
     log_var_max: float = LOG_VAR_MAX
 
     def __post_init__(self) -> None:
-        if len(self.widths) == 0 or len(self.widths) != len(self.strides):
-            raise LioError(
-                f"widths {self.widths} and strides {self.strides} need the same non-zero length", field="widths"
-            )
+        check_stages(self.widths, self.strides, "strides")
         if self.widths[0] != self.stem_width or self.strides[0] != 1:
             raise LioError(
                 f"the first stage keeps the stem's width and length (identity shortcuts): need widths[0] == "
@@ -76,15 +70,12 @@ class IMUNetConfig:
             )
         check_head_options(self.cov, self.log_var_min, self.log_var_max)
 
-    def replace(self, **changes) -> IMUNetConfig:
-        return dataclasses.replace(self, **changes)
-
     def output_length(self) -> int:
         """T' after the stem, the stages and the k = 2 output convolution (3 for T = 200)."""
-        t = _conv_out(_conv_out(self.window, 7, 2, 3), 3, 2, 1)
+        t = stem_length(self.window)
         for s in self.strides:
-            t = _conv_out(t, 3, s, 1)
-        return _conv_out(t, self.head_kernel, 1, 0)
+            t = conv_length(t, 3, s, 1)
+        return conv_length(t, self.head_kernel)
 
 
 class DSConv1d(nn.Module):
@@ -120,12 +111,7 @@ class IMUNet(nn.Module):
         super().__init__()
         cfg = config if config is not None else IMUNetConfig()
         self.config = cfg
-        self.input_block = nn.Sequential(
-            nn.Conv1d(cfg.in_channels, cfg.stem_width, 7, stride=2, padding=3, bias=False),
-            nn.BatchNorm1d(cfg.stem_width),
-            nn.ReLU(),
-            nn.MaxPool1d(3, stride=2, padding=1),
-        )
+        self.input_block = resnet_stem(cfg.in_channels, cfg.stem_width, inplace=False)
         blocks: list[nn.Module] = []
         c_in = cfg.stem_width
         for i, (c, s) in enumerate(zip(cfg.widths, cfg.strides, strict=True)):
@@ -144,13 +130,8 @@ class IMUNet(nn.Module):
 
     @torch.jit.unused
     def _check_input(self, x: Tensor) -> None:
-        cfg = self.config
-        if x.dim() != 3 or x.shape[1] != cfg.in_channels or x.shape[2] != cfg.window:
-            raise LioError(
-                f"imunet expects (B, {cfg.in_channels}, {cfg.window}) windows (its noise layer fixes the window "
-                f"length), got {tuple(x.shape)}",
-                field="input",
-            )
+        cfg, note = self.config, " (its noise layer fixes the window length)"
+        check_window(x, "imunet", cfg.in_channels, window=cfg.window, note=note)
 
     def features(self, x: Tensor) -> Tensor:
         y = self.output_block(self.stages(self.input_block(x))).flatten(1)
@@ -164,6 +145,4 @@ class IMUNet(nn.Module):
 
 def published_parameters(model: IMUNet) -> int:
     """Parameters with IMUNet's single ``Linear(1200, 2)`` output instead of the shared head."""
-    n = sum(p.numel() for p in model.parameters())
-    head = sum(p.numel() for p in model.head.parameters())
-    return n - head + model.feature_dim * IMUNET_OUTPUTS + IMUNET_OUTPUTS
+    return parameters_outside_head(model) + model.feature_dim * IMUNET_OUTPUTS + IMUNET_OUTPUTS

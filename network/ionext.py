@@ -81,7 +81,6 @@ a batch-agnostic graph.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import Literal, get_args
 
@@ -91,6 +90,7 @@ from torch import Tensor, nn
 
 from lio.config import NonNegativeFloat, NonNegativeInt, PositiveInt, lio_config
 from lio.errors import LioError
+from network.common import Replaceable, check_stages
 from network.heads import LOG_VAR_MAX, LOG_VAR_MIN, StanceHead, VelocityHead, check_head_options
 
 AdmMode = Literal["dynamic", "single"]
@@ -100,7 +100,7 @@ ADM_MODES, AGU_MODES, SOFTMAX_AXES = get_args(AdmMode), get_args(AguMode), get_a
 
 
 @lio_config
-class IONextConfig:
+class IONextConfig(Replaceable):
     """Every IONext hyper-parameter; the defaults are the paper's network (see module doc)."""
 
     in_channels: PositiveInt = 6
@@ -143,8 +143,7 @@ class IONextConfig:
         def bad(field: str, msg: str) -> LioError:
             return LioError(msg, field=field)
 
-        if len(self.widths) == 0 or len(self.widths) != len(self.depths):
-            raise bad("widths", f"widths {self.widths} and depths {self.depths} need the same non-zero length")
+        check_stages(self.widths, self.depths)
         n_w = len(self.wing_kernels)
         if n_w == 0 or any(k % 2 == 0 for k in self.wing_kernels):
             raise bad("wing_kernels", f"need one or more odd kernel sizes, got {self.wing_kernels}")
@@ -156,9 +155,6 @@ class IONextConfig:
         if self.ffn_ratio > 0 and int(round(self.ffn_ratio * min(self.widths))) < 1:
             raise bad("ffn_ratio", f"must be 0 or give at least one hidden channel, got {self.ffn_ratio}")
         check_head_options(self.cov, self.log_var_min, self.log_var_max)
-
-    def replace(self, **changes) -> IONextConfig:
-        return dataclasses.replace(self, **changes)
 
 
 # ---------------------------------------------------------------------------------------------

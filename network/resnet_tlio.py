@@ -23,7 +23,6 @@ The flattening FC block ties the network to one window length: ``window`` must m
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Annotated
 
 import torch
@@ -31,12 +30,12 @@ from pydantic import Field
 from torch import Tensor, nn
 
 from lio.config import PositiveInt, lio_config
-from lio.errors import LioError
+from network.common import Replaceable, check_stages, check_window, conv_length
 from network.heads import LOG_VAR_MAX, LOG_VAR_MIN, VelocityHead, check_head_options
 
 
 @lio_config
-class ResNetTLIOConfig:
+class ResNetTLIOConfig(Replaceable):
     """TLIO ResNet1D hyper-parameters (defaults = TLIO) plus the shared head's options."""
 
     in_channels: PositiveInt = 6
@@ -52,22 +51,38 @@ class ResNetTLIOConfig:
     log_var_max: float = LOG_VAR_MAX
 
     def __post_init__(self) -> None:
-        if len(self.widths) == 0 or len(self.widths) != len(self.depths):
-            raise LioError(
-                f"widths {self.widths} and depths {self.depths} need the same non-zero length", field="widths"
-            )
+        check_stages(self.widths, self.depths)
         check_head_options(self.cov, self.log_var_min, self.log_var_max)
-
-    def replace(self, **changes) -> ResNetTLIOConfig:
-        return dataclasses.replace(self, **changes)
 
     def output_length(self) -> int:
         """T' after the stem, the max-pool and the strided groups (7 for T = 200)."""
-        t = (self.window + 2 * 3 - 7) // 2 + 1  # stem conv
-        t = (t + 2 * 1 - 3) // 2 + 1  # max-pool
-        for _ in range(1, len(self.widths)):  # first group has stride 1
-            t = (t + 2 * 1 - 3) // 2 + 1
-        return t
+        return resnet_length(self.window, len(self.widths))
+
+
+def resnet_stem(c_in: int, width: int, *, max_pool: bool = True, inplace: bool = True) -> nn.Sequential:
+    """TLIO's (RoNIN's) stem: Conv1d(k=7, s=2, p=3, no bias) -> BN -> ReLU [-> MaxPool(k=3, s=2, p=1)]."""
+    layers: list[nn.Module] = [
+        nn.Conv1d(c_in, width, 7, stride=2, padding=3, bias=False),
+        nn.BatchNorm1d(width),
+        nn.ReLU(inplace=inplace),
+    ]
+    if max_pool:
+        layers.append(nn.MaxPool1d(3, stride=2, padding=1))
+    return nn.Sequential(*layers)
+
+
+def stem_length(t: int, max_pool: bool = True) -> int:
+    """Samples after :func:`resnet_stem` of ``t`` samples."""
+    t = conv_length(t, 7, 2, 3)
+    return conv_length(t, 3, 2, 1) if max_pool else t
+
+
+def resnet_length(t: int, n_groups: int, max_pool: bool = True) -> int:
+    """Samples after the stem and ``n_groups`` :func:`residual_groups` (all strided 2 but the first)."""
+    t = stem_length(t, max_pool)
+    for _ in range(1, n_groups):
+        t = conv_length(t, 3, 2, 1)
+    return t
 
 
 def _conv3(c_in: int, c_out: int, stride: int = 1) -> nn.Conv1d:
@@ -147,12 +162,7 @@ class ResNetTLIO(nn.Module):
         cfg = config if config is not None else ResNetTLIOConfig()
         self.config = cfg
         w = cfg.widths
-        self.input_block = nn.Sequential(
-            nn.Conv1d(cfg.in_channels, w[0], 7, stride=2, padding=3, bias=False),
-            nn.BatchNorm1d(w[0]),
-            nn.ReLU(inplace=True),
-            nn.MaxPool1d(3, stride=2, padding=1),
-        )
+        self.input_block = resnet_stem(cfg.in_channels, w[0])
         self.residual_groups = residual_groups(w, cfg.depths)
         self.fc = FcBlock(w[-1], cfg.output_length(), cfg.fc_channels, cfg.fc_dim, cfg.dropout)
         self.head = VelocityHead(cfg.fc_dim, cfg.cov, cfg.log_var_min, cfg.log_var_max)
@@ -166,13 +176,8 @@ class ResNetTLIO(nn.Module):
 
     @torch.jit.unused
     def _check_input(self, x: Tensor) -> None:
-        cfg = self.config
-        if x.dim() != 3 or x.shape[1] != cfg.in_channels or x.shape[2] != cfg.window:
-            raise LioError(
-                f"resnet_tlio expects (B, {cfg.in_channels}, {cfg.window}) windows (its FC block fixes the window "
-                f"length), got {tuple(x.shape)}",
-                field="input",
-            )
+        cfg, note = self.config, " (its FC block fixes the window length)"
+        check_window(x, "resnet_tlio", cfg.in_channels, window=cfg.window, note=note)
 
     def features(self, x: Tensor) -> Tensor:
         return self.fc(self.residual_groups(self.input_block(x)))

@@ -25,7 +25,6 @@ Kaiming-normal convolutions, BN 1 / 0, Linear N(0, 0.01), LSTM orthogonal with f
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Annotated
 
 import torch
@@ -34,17 +33,14 @@ from torch import Tensor, nn
 
 from lio.config import PositiveInt, lio_config
 from lio.errors import LioError
-from network.heads import LOG_VAR_MAX, LOG_VAR_MIN, OUT_DIM, check_head_options
-from network.resnet_tlio import init_resnet_module, residual_groups
+from network.common import Replaceable, check_stages, check_window
+from network.heads import LOG_VAR_MAX, LOG_VAR_MIN, OUT_DIM, check_head_options, parameters_outside_head
+from network.resnet_tlio import init_resnet_module, residual_groups, resnet_length, resnet_stem
 from network.sequence_adapter import SequenceVelocityHead
 
 
-def _conv3_out(t: int, stride: int) -> int:
-    return (t + 2 - 3) // stride + 1
-
-
 @lio_config
-class RNINConfig:
+class RNINConfig(Replaceable):
     """RNIN-VIO network hyper-parameters (defaults = RNIN, sub-windows fitted to a 1 s window)."""
 
     in_channels: PositiveInt = 6
@@ -64,23 +60,14 @@ class RNINConfig:
     log_var_max: float = LOG_VAR_MAX
 
     def __post_init__(self) -> None:
-        if len(self.widths) == 0 or len(self.widths) != len(self.depths):
-            raise LioError(
-                f"widths {self.widths} and depths {self.depths} need the same non-zero length", field="widths"
-            )
+        check_stages(self.widths, self.depths)
         if self.sub_window > self.window:
             raise LioError(f"sub_window {self.sub_window} exceeds window {self.window}", field="sub_window")
         check_head_options(self.cov, self.log_var_min, self.log_var_max)
 
-    def replace(self, **changes) -> RNINConfig:
-        return dataclasses.replace(self, **changes)
-
     def code_length(self) -> int:
         """T' of one sub-window after the stem and the strided groups (RNIN: W / 16 + 1)."""
-        t = (self.sub_window + 2 * 3 - 7) // 2 + 1
-        for _ in range(1, len(self.widths)):
-            t = _conv3_out(t, 2)
-        return t
+        return resnet_length(self.sub_window, len(self.widths), max_pool=False)
 
 
 def sub_window_starts(window: int, sub_window: int, seq_len: int) -> list[int]:
@@ -99,11 +86,7 @@ class RNIN(nn.Module):
         cfg = config if config is not None else RNINConfig()
         self.config = cfg
         w = cfg.widths
-        self.input_block = nn.Sequential(
-            nn.Conv1d(cfg.in_channels, w[0], 7, stride=2, padding=3, bias=False),
-            nn.BatchNorm1d(w[0]),
-            nn.ReLU(inplace=True),
-        )
+        self.input_block = resnet_stem(cfg.in_channels, w[0], max_pool=False)
         self.residual_groups = residual_groups(w, cfg.depths)
         c_in = w[-1]
         self.code = nn.Sequential(nn.Conv1d(c_in, cfg.code_channels, 1, bias=False), nn.BatchNorm1d(cfg.code_channels))
@@ -138,12 +121,7 @@ class RNIN(nn.Module):
 
     @torch.jit.unused
     def _check_input(self, x: Tensor) -> None:
-        cfg = self.config
-        if x.dim() != 3 or x.shape[1] != cfg.in_channels or x.shape[2] < cfg.sub_window:
-            raise LioError(
-                f"rnin expects (B, {cfg.in_channels}, T >= {cfg.sub_window}) windows, got {tuple(x.shape)}",
-                field="input",
-            )
+        check_window(x, "rnin", self.config.in_channels, min_length=self.config.sub_window)
 
     def features(self, x: Tensor) -> Tensor:
         """Per-step features ``(B, seq_len, fc_dim)`` of ``(B, C, T)`` windows."""
@@ -164,7 +142,5 @@ class RNIN(nn.Module):
 def published_parameters(model: RNIN) -> int:
     """Parameters of RNIN's own output: two FcBlocks (256-256-3, one for the mean, one for log-sigma)
     instead of one FcBlock trunk and the shared head."""
-    n = sum(p.numel() for p in model.parameters())
-    head = sum(p.numel() for p in model.head.parameters())
     trunk = sum(p.numel() for p in model.fc.parameters())
-    return n - head + trunk + 2 * (model.feature_dim * OUT_DIM + OUT_DIM)
+    return parameters_outside_head(model) + trunk + 2 * (model.feature_dim * OUT_DIM + OUT_DIM)

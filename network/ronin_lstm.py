@@ -17,7 +17,6 @@ Parameters: RoNIN 205,832 (2 outputs); here 205,876 with the diagonal head (the 
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Annotated
 
 import torch
@@ -25,13 +24,13 @@ from pydantic import Field
 from torch import Tensor, nn
 
 from lio.config import PositiveInt, lio_config
-from lio.errors import LioError
+from network.common import Replaceable, check_window
 from network.heads import LOG_VAR_MAX, LOG_VAR_MIN, check_head_options
 from network.sequence_adapter import SequenceVelocityHead
 
 
 @lio_config
-class RoninLSTMConfig:
+class RoninLSTMConfig(Replaceable):
     """RoNIN LSTM hyper-parameters (defaults = RoNIN) plus the shared head's options."""
 
     in_channels: PositiveInt = 6
@@ -50,9 +49,6 @@ class RoninLSTMConfig:
     def __post_init__(self) -> None:
         check_head_options(self.cov, self.log_var_min, self.log_var_max)
 
-    def replace(self, **changes) -> RoninLSTMConfig:
-        return dataclasses.replace(self, **changes)
-
 
 class RoninLSTM(nn.Module):
     """RoNIN's 3-layer LSTM + per-frame projection + the sequence adapter of the shared head."""
@@ -68,10 +64,7 @@ class RoninLSTM(nn.Module):
 
     @torch.jit.unused
     def _check_input(self, x: Tensor) -> None:
-        if x.dim() != 3 or x.shape[1] != self.config.in_channels or x.shape[2] < 1:
-            raise LioError(
-                f"ronin_lstm expects (B, {self.config.in_channels}, T) windows, got {tuple(x.shape)}", field="input"
-            )
+        check_window(x, "ronin_lstm", self.config.in_channels)
 
     def features(self, x: Tensor) -> Tensor:
         """Per-frame features ``(B, T, proj_dim)`` of ``(B, C, T)`` windows."""

@@ -19,6 +19,7 @@ only, vs TLIO's NLL schedule).
 
 from __future__ import annotations
 
+from network.heads import parameters_outside_head
 from network.resnet_tlio import ResNetTLIO, ResNetTLIOConfig
 
 RoninResNetConfig = ResNetTLIOConfig
@@ -36,6 +37,4 @@ def ronin_resnet(config: ResNetTLIOConfig | None = None) -> ResNetTLIO:
 def published_parameters(model: ResNetTLIO) -> int:
     """Parameters of the same network with RoNIN's single ``Linear(fc_dim, 2)`` output instead of
     the shared head (4,634,882 for the defaults)."""
-    n = sum(p.numel() for p in model.parameters())
-    head = sum(p.numel() for p in model.head.parameters())
-    return n - head + model.feature_dim * RONIN_OUTPUTS + RONIN_OUTPUTS
+    return parameters_outside_head(model) + model.feature_dim * RONIN_OUTPUTS + RONIN_OUTPUTS

@@ -20,7 +20,6 @@ activations"). Any window length works; ``window`` only sets the length the regi
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Annotated
 
 import torch
@@ -30,12 +29,13 @@ from torch import Tensor, nn
 
 from lio.config import PositiveInt, lio_config
 from lio.errors import LioError
+from network.common import Replaceable, check_window
 from network.heads import LOG_VAR_MAX, LOG_VAR_MIN, check_head_options
 from network.sequence_adapter import SequenceVelocityHead
 
 
 @lio_config
-class RoninTCNConfig:
+class RoninTCNConfig(Replaceable):
     """RoNIN TCN hyper-parameters (defaults = RoNIN's ``temporal_model_defaults``) plus the head's options."""
 
     in_channels: PositiveInt = 6
@@ -52,9 +52,6 @@ class RoninTCNConfig:
         if len(self.channels) == 0:
             raise LioError("channels must name at least one temporal block", field="channels")
         check_head_options(self.cov, self.log_var_min, self.log_var_max)
-
-    def replace(self, **changes) -> RoninTCNConfig:
-        return dataclasses.replace(self, **changes)
 
     def receptive_field(self) -> int:
         """``1 + 2 (k - 1)(2^L - 1)`` samples (253 for the defaults)."""
@@ -133,10 +130,7 @@ class RoninTCN(nn.Module):
 
     @torch.jit.unused
     def _check_input(self, x: Tensor) -> None:
-        if x.dim() != 3 or x.shape[1] != self.config.in_channels or x.shape[2] < 1:
-            raise LioError(
-                f"ronin_tcn expects (B, {self.config.in_channels}, T) windows, got {tuple(x.shape)}", field="input"
-            )
+        check_window(x, "ronin_tcn", self.config.in_channels)
 
     def features(self, x: Tensor) -> Tensor:
         """Per-frame features ``(B, T, channels[-1])`` of ``(B, C, T)`` windows."""

@@ -15,7 +15,6 @@ Results of this model must not be reported as SBIPTVT's published numbers.
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Annotated
 
 import torch
@@ -25,11 +24,12 @@ from torch import Tensor, nn
 from lio.config import PositiveInt, Probability, lio_config
 from lio.errors import LioError
 from network.attention import EncoderLayer
+from network.common import Replaceable, check_window
 from network.heads import LOG_VAR_MAX, LOG_VAR_MIN, VelocityHead, check_head_options
 
 
 @lio_config
-class SBIPTVTConfig:
+class SBIPTVTConfig(Replaceable):
     in_channels: PositiveInt = 6
     window: Annotated[int, Field(ge=1)] = 200
     patch: PositiveInt = 10
@@ -48,9 +48,6 @@ class SBIPTVTConfig:
         if self.d_model % self.heads:
             raise LioError(f"d_model {self.d_model} must be divisible by heads {self.heads}", field="heads")
         check_head_options(self.cov, self.log_var_min, self.log_var_max)
-
-    def replace(self, **changes) -> SBIPTVTConfig:
-        return dataclasses.replace(self, **changes)
 
 
 class SBIPTVT(nn.Module):
@@ -74,9 +71,7 @@ class SBIPTVT(nn.Module):
 
     @torch.jit.unused
     def _check_input(self, x: Tensor) -> None:
-        cfg = self.config
-        if x.dim() != 3 or x.shape[1] != cfg.in_channels or x.shape[2] != cfg.window:
-            raise LioError(f"sbiptvt expects (B, {cfg.in_channels}, {cfg.window}) windows, got {tuple(x.shape)}")
+        check_window(x, "sbiptvt", self.config.in_channels, window=self.config.window, field=None)
 
     def forward(self, x: Tensor) -> dict[str, Tensor]:
         if not torch.jit.is_scripting() and not torch.jit.is_tracing():

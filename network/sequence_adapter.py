@@ -17,25 +17,22 @@ the shared head, so the EKF and the smoother take sequence models unchanged.
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 from torch import Tensor, nn
 
 from lio.errors import LioError
-from network.heads import LOG_VAR_MAX, LOG_VAR_MIN, VelocityHead
+from network.heads import VelocityHead
 
 
 class SequenceVelocityHead(nn.Module):
     """``(B, S, F)`` per-frame features -> ``{"v_mean", "log_var"[, "chol"]}`` of the frame mean."""
 
-    def __init__(
-        self,
-        in_features: int,
-        cov: str = "diag",
-        log_var_min: float = LOG_VAR_MIN,
-        log_var_max: float = LOG_VAR_MAX,
-    ) -> None:
+    def __init__(self, in_features: int, *head_args: Any, **head_kwargs: Any) -> None:
+        """The arguments are :class:`VelocityHead`'s (``in_features``, ``cov``, ``log_var_min``, ``log_var_max``)."""
         super().__init__()
-        self.head = VelocityHead(in_features, cov, log_var_min, log_var_max)
+        self.head = VelocityHead(in_features, *head_args, **head_kwargs)
 
     @torch.jit.unused
     def _check(self, feat: Tensor) -> None:

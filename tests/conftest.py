@@ -37,17 +37,34 @@ def link_sources(folder: Path, sources: list[Path]) -> Path:
     return folder
 
 
+@pytest.fixture
+def seed_and_one_thread():
+    """Torch seeded with 0 and one intra-op thread (restored after): with another process on the two
+    cores, OpenMP's barrier waits for a descheduled second thread in every tiny op."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    yield
+    torch.set_num_threads(threads)
+
+
 def save_tiny_checkpoint(path: Path, randomise=None) -> Path:
     """A Lightning checkpoint of an untrained tiny IONext (widths 8-64), as ``lio train`` writes one;
     ``randomise(module)`` may set its weights first."""
+    return save_model_checkpoint(path, "ionext", {"widths": [8, 16, 32, 64], "depths": [1, 1, 1, 1]}, randomise)
+
+
+def save_model_checkpoint(path: Path, name: str, options: dict, randomise=None) -> Path:
+    """A Lightning checkpoint of the untrained registered model ``name`` with ``options``, as ``lio train``
+    writes one; ``randomise(module)`` may set its weights first."""
     import lightning as L
 
     from lio.config import from_dict, to_dict
     from network.train import TrainConfig, VelocityModule
 
-    cfg = from_dict(
-        TrainConfig, {"model": {"name": "ionext", "options": {"widths": [8, 16, 32, 64], "depths": [1, 1, 1, 1]}}}
-    )
+    cfg = from_dict(TrainConfig, {"model": {"name": name, "options": options}})
     module = VelocityModule(to_dict(cfg))
     if randomise is not None:
         randomise(module)
@@ -55,6 +72,25 @@ def save_tiny_checkpoint(path: Path, randomise=None) -> Path:
     trainer.strategy.connect(module)
     trainer.save_checkpoint(path)
     return path
+
+
+def assert_onnx_matches_eager(ckpt: Path, out: Path) -> None:
+    """Export checkpoint ``ckpt`` to ONNX at ``out``: ONNX Runtime's velocity and covariance of random
+    windows match the eager model's (skipped without onnx / onnxruntime)."""
+    pytest.importorskip("onnx")
+    ort = pytest.importorskip("onnxruntime")
+    import torch
+
+    from network.export import VelocityNet, export_onnx, load_checkpoint_model
+
+    onnx_file = export_onnx(ckpt, out)
+    x = torch.randn(3, 6, 200)
+    x[:, 5] += 9.81
+    with torch.no_grad():
+        v_ref, cov_ref = VelocityNet(load_checkpoint_model(ckpt)[0]).eval()(x)
+    v, cov = ort.InferenceSession(str(onnx_file)).run(None, {"imu": x.numpy()})
+    torch.testing.assert_close(torch.from_numpy(v), v_ref, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(torch.from_numpy(cov), cov_ref, rtol=1e-4, atol=1e-6)
 
 
 def write_euroc_at_rest(root: Path, names: list[str], duration_s: float = 3.0) -> Path:

@@ -6,11 +6,11 @@ from __future__ import annotations
 import json
 import math
 import time
-from pathlib import Path
 
 import pytest
 import torch
 import yaml
+from conftest import assert_onnx_matches_eager, save_model_checkpoint
 
 from lio.cli import main
 from lio.data.sequence import write_sequence
@@ -38,13 +38,7 @@ NO_DROPOUT = {
 }
 
 
-@pytest.fixture(autouse=True)
-def _seed_and_one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    torch.manual_seed(0)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("seed_and_one_thread")
 
 
 def _rot_z(theta: torch.Tensor) -> torch.Tensor:
@@ -203,19 +197,6 @@ def test_small_model_overfits_eight_windows(name):
     assert time.perf_counter() - start < 30
 
 
-def _tiny_checkpoint(path: Path, name: str) -> Path:
-    import lightning as L
-
-    from lio.config import from_dict, to_dict
-    from network.train import TrainConfig, VelocityModule
-
-    cfg = from_dict(TrainConfig, {"model": {"name": name, "options": SMALL[name]}})
-    trainer = L.Trainer(accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False)
-    trainer.strategy.connect(VelocityModule(to_dict(cfg)))
-    trainer.save_checkpoint(path)
-    return path
-
-
 @pytest.fixture(scope="module")
 def seq_file(tmp_path_factory):
     d = tmp_path_factory.mktemp("seq")
@@ -224,7 +205,7 @@ def seq_file(tmp_path_factory):
 
 @pytest.mark.parametrize("name", MODELS)
 def test_serves_the_ekf_in_lio_filter(tmp_path, seq_file, name):
-    ckpt = _tiny_checkpoint(tmp_path / f"{name}.ckpt", name)
+    ckpt = save_model_checkpoint(tmp_path / f"{name}.ckpt", name, SMALL[name])
     out = tmp_path / "out"
     with pytest.raises(SystemExit) as e:
         main(["filter", str(seq_file), "--checkpoint", str(ckpt), "--out", str(out), "--methods", "network,ekf"])
@@ -319,15 +300,5 @@ def test_rotated_cholesky_is_the_cholesky_factor():
 @pytest.mark.parametrize("name", MODELS)
 def test_onnx_export(tmp_path, name):
     pytest.importorskip("onnx")
-    from network.export import VelocityNet, export_onnx, load_checkpoint_model
-
-    ckpt = _tiny_checkpoint(tmp_path / f"{name}.ckpt", name)
-    out = export_onnx(ckpt, tmp_path / f"{name}.onnx")
-    ort = pytest.importorskip("onnxruntime")
-    x = torch.randn(3, 6, 200)
-    x[:, 5] += 9.81
-    with torch.no_grad():
-        v_ref, cov_ref = VelocityNet(load_checkpoint_model(ckpt)[0]).eval()(x)
-    v, cov = ort.InferenceSession(str(out)).run(None, {"imu": x.numpy()})
-    torch.testing.assert_close(torch.from_numpy(v), v_ref, rtol=1e-4, atol=1e-5)
-    torch.testing.assert_close(torch.from_numpy(cov), cov_ref, rtol=1e-4, atol=1e-6)
+    ckpt = save_model_checkpoint(tmp_path / f"{name}.ckpt", name, SMALL[name])
+    assert_onnx_matches_eager(ckpt, tmp_path / f"{name}.onnx")

@@ -14,9 +14,10 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
+from conftest import assert_onnx_matches_eager, save_model_checkpoint
 
 from lio.cli import main
-from lio.config import apply_overrides, from_dict, load_yaml, to_dict
+from lio.config import apply_overrides, load_yaml
 from lio.errors import LioError
 from network import build_model, model_info
 from network.losses import mse_loss
@@ -44,13 +45,7 @@ SMALL: dict[str, dict] = {
 }
 
 
-@pytest.fixture(autouse=True)
-def _seed_and_one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    torch.manual_seed(0)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("seed_and_one_thread")
 
 
 def _lstm_parameters(n_in: int, hidden: int, layers: int) -> int:
@@ -194,18 +189,8 @@ def test_torchscript_export_matches_eager(name):
 @pytest.mark.parametrize("name", MODELS)
 def test_onnx_export_matches_eager(tmp_path, name):
     pytest.importorskip("onnx")
-    ort = pytest.importorskip("onnxruntime")
-    from network.export import VelocityNet, export_onnx, load_checkpoint_model
-
-    ckpt = _tiny_checkpoint(tmp_path / f"{name}.ckpt", name)
-    out = export_onnx(ckpt, tmp_path / f"{name}.onnx")
-    x = torch.randn(3, 6, 200)
-    x[:, 5] += 9.81
-    with torch.no_grad():
-        v_ref, cov_ref = VelocityNet(load_checkpoint_model(ckpt)[0]).eval()(x)
-    v, cov = ort.InferenceSession(str(out)).run(None, {"imu": x.numpy()})
-    torch.testing.assert_close(torch.from_numpy(v), v_ref, rtol=1e-4, atol=1e-5)
-    torch.testing.assert_close(torch.from_numpy(cov), cov_ref, rtol=1e-4, atol=1e-6)
+    ckpt = save_model_checkpoint(tmp_path / f"{name}.ckpt", name, SMALL[name])
+    assert_onnx_matches_eager(ckpt, tmp_path / f"{name}.onnx")
 
 
 def test_input_and_config_errors_are_lio_errors():
@@ -296,20 +281,6 @@ def test_each_model_trains_two_epochs_through_lio_train(tmp_path, capsys):
         assert summary["metrics"].get("val_mse", float("nan")) >= 0, (name, summary["metrics"])
 
 
-def _tiny_checkpoint(path: Path, name: str) -> Path:
-    """An untrained checkpoint of ``name`` as ``lio train`` writes one (cf. conftest.save_tiny_checkpoint)."""
-    import lightning as L
-
-    from network.train import TrainConfig, VelocityModule
-
-    cfg = from_dict(TrainConfig, {"model": {"name": name, "options": SMALL[name]}})
-    module = VelocityModule(to_dict(cfg))
-    trainer = L.Trainer(accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False)
-    trainer.strategy.connect(module)
-    trainer.save_checkpoint(path)
-    return path
-
-
 @pytest.fixture(scope="module")
 def short_sequence(tmp_path_factory):
     from lio.data.sequence import write_sequence
@@ -320,7 +291,7 @@ def short_sequence(tmp_path_factory):
 
 @pytest.mark.parametrize("name", MODELS)
 def test_each_model_is_the_ekf_measurement_source(tmp_path, short_sequence, name):
-    ckpt = _tiny_checkpoint(tmp_path / f"{name}.ckpt", name)
+    ckpt = save_model_checkpoint(tmp_path / f"{name}.ckpt", name, SMALL[name])
     out = tmp_path / "out"
     args = ["filter", str(short_sequence), "--checkpoint", str(ckpt), "--out", str(out), "--methods", "network,ekf"]
     assert _main(args) == 0

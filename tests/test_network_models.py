@@ -20,15 +20,7 @@ from network.resnet_tlio import ResNetTLIO, ResNetTLIOConfig
 TINY = dict(widths=(16, 32, 64, 128), depths=(1, 1, 1, 1))
 
 
-@pytest.fixture(autouse=True)
-def _seed_and_one_thread():
-    # One intra-op thread: with `pytest -n 2` (or anything else running) on 2 cores, OpenMP's
-    # barrier waits for a descheduled second thread in every tiny op (measured: 60x slower).
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    torch.manual_seed(0)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("seed_and_one_thread")
 
 
 def _max_diff(a: dict, b: dict) -> float:
