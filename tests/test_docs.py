@@ -38,3 +38,18 @@ def test_no_citation_of_documents_outside_the_repository():
             if re.search(r"DESIGN(\.md)? section|shared/reference", f.read_text()):
                 bad.append(str(f.relative_to(ROOT)))
     assert not bad, bad
+
+
+def test_readme_python_example_runs(tmp_path, capsys):
+    """The README's Python API example, on a simulated walk in place of the PyShoe trial it names."""
+    from lio.data.simulator import simulate_dataset
+
+    block = re.search(r"```python\n(.*?)```", (ROOT / "README.md").read_text(), flags=re.S)
+    assert block, "the README has no Python example"
+    seq_file = sorted(simulate_dataset(tmp_path / "sim", n_sequences=3, duration_s=15.0, seed=2).glob("*.h5"))[0]
+    code, n = re.subn(r'read_sequence\("[^"]+"\)', f"read_sequence({str(seq_file)!r})", block.group(1))
+    assert n == 1
+    exec(compile(code, "README.md", "exec"), {})
+    printed = capsys.readouterr().out.splitlines()
+    assert [line.split()[0] for line in printed[:3]] == ["network", "ekf", "smoother"]
+    assert float(printed[-1]) > 0  # the EKF's ATE in metres
