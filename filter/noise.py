@@ -8,7 +8,7 @@ variance ``eta^2 dt`` — densities, not TLIO's per-sample variances.
 from __future__ import annotations
 
 from lio.config import PositiveFloat, lio_config
-from lio.data.sensors import SENSOR_NOISE
+from lio.data.sensors import NOISE_PRESETS, SENSOR_NOISE
 
 
 @lio_config
@@ -31,11 +31,7 @@ class ImuNoise:
 
 
 IMU_NOISE_PRESETS: dict[str, ImuNoise] = {
-    # Smartphone MEMS (BMI160 / ICM-42688 class), densities of lio's "phone" simulator grade
-    # with a x1.5-2 margin for unmodelled errors (scale, misalignment, vibration).
-    "phone": ImuNoise(2.0e-4, 2.5e-3, 1.0e-5, 2.0e-4),
-    # Consumer MEMS (MPU-9250 class), matching the simulator's "consumer" grade with margin.
-    "consumer": ImuNoise(4.0e-4, 5.0e-3, 4.0e-5, 6.0e-4),
+    **{name: ImuNoise(*densities) for name, densities in NOISE_PRESETS.items()},
     # EuRoC MAV's ADIS16448, from the data set's Kalibr sensor.yaml (imu0).
     "euroc_adis16448": ImuNoise(*SENSOR_NOISE["ADIS16448"][:4]),
 }

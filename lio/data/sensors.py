@@ -1,4 +1,5 @@
-"""Published noise models of the IMUs of the supported data sets: the canonical ``imu_noise`` attribute.
+"""IMU noise densities, the one home of their numbers: the published models of the supported data sets' IMUs
+(the canonical ``imu_noise`` attribute) and the generic grades the filters fall back on.
 
 Continuous-time densities in SI units, keyed as :data:`lio.data.sequence.IMU_NOISE_KEYS`: white rate
 noise ``N_g`` [rad/s/sqrt(Hz)], white specific-force noise ``N_a`` [m/s^2/sqrt(Hz)], gyro bias random
@@ -15,14 +16,24 @@ from lio import STANDARD_GRAVITY_M_S2
 from lio.data.sequence import IMU_NOISE_KEYS
 from lio.errors import LioError
 
-__all__ = ["SENSOR_NOISE", "VN100_BIAS_RW_FALLBACK", "imu_noise_attr"]
+__all__ = ["NOISE_PRESETS", "SENSOR_NOISE", "VN100_BIAS_RW_FALLBACK", "imu_noise_attr"]
 
 _DEG = math.pi / 180.0
 _G0 = STANDARD_GRAVITY_M_S2
 
-#: Bias random walks used for the VN-100, whose datasheet publishes none: lio's ``consumer`` preset's
-#: (``filter.noise.IMU_NOISE_PRESETS["consumer"]``), ``(K_g, K_a)``.
-VN100_BIAS_RW_FALLBACK = (4.0e-5, 6.0e-4)
+#: Generic grades ``(N_g, N_a, K_g, K_a)``: the filters' presets ``imu.noise: phone | consumer``
+#: (:data:`filter.noise.IMU_NOISE_PRESETS`) where a recording carries no ``imu_noise``.
+NOISE_PRESETS: dict[str, tuple[float, float, float, float]] = {
+    # Smartphone MEMS (BMI160 / ICM-42688 class), densities of lio's "phone" simulator grade
+    # with a x1.5-2 margin for unmodelled errors (scale, misalignment, vibration).
+    "phone": (2.0e-4, 2.5e-3, 1.0e-5, 2.0e-4),
+    # Consumer MEMS (MPU-9250 class), matching the simulator's "consumer" grade with margin.
+    "consumer": (4.0e-4, 5.0e-3, 4.0e-5, 6.0e-4),
+}
+
+#: Bias random walks used for the VN-100, whose datasheet publishes none: the ``consumer`` preset's
+#: ``(K_g, K_a)``.
+VN100_BIAS_RW_FALLBACK = NOISE_PRESETS["consumer"][2:]
 
 #: sensor -> (N_g, N_a, K_g, K_a, source)
 SENSOR_NOISE: dict[str, tuple[float, float, float, float, str]] = {
@@ -37,8 +48,7 @@ SENSOR_NOISE: dict[str, tuple[float, float, float, float, str]] = {
     ),
     # The PyShoe data set's own zero-velocity-aided INS runs on these files with per-sample process
     # noise 0.5 deg/s (gyro) and 0.5 m/s^2 (acc) at 200 Hz: densities 10x (gyro) and 26x (acc) the
-    # datasheet's, which cover the shocks of a foot-mounted sensor. With the oracle (0.1 m/s) on 6
-    # PyShoe trials the EKF's ATE with these is 0.13-1.6 m against 0.13-2.3 m with the datasheet x10.
+    # datasheet's, which cover the shocks of a foot-mounted sensor.
     "VN-100 foot-mounted (PyShoe)": (
         0.5 * _DEG / math.sqrt(200.0),
         0.5 / math.sqrt(200.0),
