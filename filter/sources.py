@@ -12,8 +12,13 @@ measurement at once and a closed-loop run for one at a time::
 
 ``imu_n`` holds the windows the filter built from its own orientation (network frame,
 channels [gyro xyz, acc xyz]); sources with ``needs_imu = False`` ignore it, and callers may
-pass ``None`` to them. The network source (IONext in the loop) lives with the pipeline, so
-that ``filter`` never imports ``network``.
+pass ``None`` to them. The network source (IONext in the loop) is ``lio.inference.NetworkSource``,
+so that ``filter`` never imports ``network``.
+
+What the estimators do with a source's answer: :func:`check_source_output` (all of them: the types and
+shapes; bad output is a :class:`LioError`), :func:`usable_measurements` (the smoother, the network-only
+estimators: finite, with a positive-definite covariance) and its finiteness test
+:func:`finite_measurements` (the EKF, which tests the covariance after scaling and flooring it).
 """
 
 from __future__ import annotations
@@ -33,6 +38,49 @@ class MeasurementSource(Protocol):
     def __call__(
         self, t_i_s: np.ndarray, t_j_s: np.ndarray, imu_n: np.ndarray | None
     ) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+def check_source_output(out, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """A source's answer ``(z (n, 3), cov (n, 3, 3))`` to ``n`` requests as float arrays; :class:`LioError`
+    on anything else (not a pair, not numeric, other shapes)."""
+    try:
+        z, cov = out
+        z, cov = np.asarray(z, dtype=float), np.asarray(cov, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise LioError(
+            f"measurement source must return a pair of numeric arrays (z, cov), got {type(out).__name__} ({exc})",
+            field="source",
+        ) from exc
+    if z.shape != (n, 3) or cov.shape != (n, 3, 3):
+        raise LioError(
+            f"measurement source returned z of shape {z.shape} and cov of shape {cov.shape}, "
+            f"expected ({n}, 3) and ({n}, 3, 3)",
+            field="source",
+        )
+    return z, cov
+
+
+def finite_measurements(z: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """(B,) mask of the measurements ``z`` (B, 3) whose every entry, and every entry of ``cov`` (B, 3, 3), is finite."""
+    return np.all(np.isfinite(z), axis=1) & np.all(np.isfinite(cov), axis=(1, 2))
+
+
+def usable_measurements(z: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, dict[str, int]]:
+    """Which measurements ``z`` (K, 3) with covariances ``cov`` (K, 3, 3) an estimator may use: finite
+    (:func:`finite_measurements`), with a positive-definite symmetric part ``(cov + cov^T) / 2`` (smallest
+    eigenvalue > 1e-12 x the largest). Returns the (K,) mask and the counters ``meas_requested``,
+    ``meas_used``, ``meas_nonfinite``, ``meas_bad_cov``."""
+    z, cov = np.asarray(z, dtype=np.float64), np.asarray(cov, dtype=np.float64)
+    finite = finite_measurements(z, cov)
+    sym = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+    eig = np.linalg.eigvalsh(np.where(finite[:, None, None], sym, np.eye(3))) if len(z) else np.zeros((0, 3))
+    keep = finite & (eig[:, 0] > 1e-12 * np.maximum(eig[:, -1], 1e-300))
+    return keep, {
+        "meas_requested": int(len(z)),
+        "meas_used": int(keep.sum()),
+        "meas_nonfinite": int((~finite).sum()),
+        "meas_bad_cov": int((finite & ~keep).sum()),
+    }
 
 
 class OracleSource:

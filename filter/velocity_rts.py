@@ -59,6 +59,7 @@ import numpy as np
 
 from lio.config import NonNegativeFloat, PositiveFloat, lio_config
 from lio.errors import LioError
+from lio.status import OK, RunStatus
 from lio.trajectory import Trajectory
 
 __all__ = ["VelocityRtsConfig", "VelocityRtsResult", "run_velocity_rts", "transition", "process_noise"]
@@ -99,6 +100,7 @@ class VelocityRtsResult:
     S: np.ndarray  # (K, 3, 3) innovation covariance
     nis: np.ndarray  # (K,) innovation^T S^-1 innovation
     config: VelocityRtsConfig
+    status: RunStatus  # bad input raises; a run that ends is ok
 
     @property
     def p_smooth_w_m(self) -> np.ndarray:
@@ -239,4 +241,4 @@ def run_velocity_rts(
     else:
         x_s, P_s = x_f.copy(), P_f.copy()
     P_s = 0.5 * (P_s + np.swapaxes(P_s, 1, 2))
-    return VelocityRtsResult(t, z, R, x_f, P_f, x_p, P_p, x_s, P_s, innov, S, nis, cfg)
+    return VelocityRtsResult(t, z, R, x_f, P_f, x_p, P_p, x_s, P_s, innov, S, nis, cfg, OK)

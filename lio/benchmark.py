@@ -152,7 +152,7 @@ def _metres(summary: dict[str, Any], method: str) -> dict[str, float]:
     """Mean ATE / RTE / ALE in metres over the sequences where ``method`` ran to a usable end."""
     import numpy as np
 
-    from lio.results import RunStatus
+    from lio.status import RunStatus
 
     rows = [
         s["methods"][method]

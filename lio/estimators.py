@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from lio.errors import LioError
-from lio.results import OK, EstimatorResult, RunStatus
+from lio.results import EstimatorResult
 from lio.trajectory import Trajectory
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -100,7 +100,7 @@ class NetworkEstimator:
 
     def run(self, ctx: RunContext) -> EstimatorResult:
         r, wall_s = ctx.predictions()
-        return EstimatorResult(self.name, r.trajectory, OK, wall_s, r, dict(r.counters))
+        return EstimatorResult(self.name, r.trajectory, r.status, wall_s, r, dict(r.counters))
 
 
 @dataclass(frozen=True)
@@ -121,7 +121,7 @@ class NetworkRtsEstimator:
             r_net.t_center_s, r_net.v_w_m_s, r_net.cov_w, r_net.trajectory.p_w_m[0], ctx.settings.velocity_rts
         )
         return EstimatorResult(
-            self.name, r.trajectory(), OK, wall_s + time.perf_counter() - t1, r, dict(r_net.counters)
+            self.name, r.trajectory(), r.status, wall_s + time.perf_counter() - t1, r, dict(r_net.counters)
         )
 
 
@@ -137,7 +137,7 @@ class EkfEstimator:
     def run(self, ctx: RunContext) -> EstimatorResult:
         r, wall_s = ctx.ekf_run()
         traj = Trajectory(r.t_s, r.p_w_m, r.q_wb_xyzw)
-        return EstimatorResult(self.name, traj, RunStatus.from_text(r.status), wall_s, r, dict(r.counters))
+        return EstimatorResult(self.name, traj, r.status, wall_s, r, dict(r.counters))
 
 
 @dataclass(frozen=True)
@@ -160,7 +160,7 @@ class NetworkOnEkfAttitudeEstimator:
         t0 = time.perf_counter()
         r = network_only_on_attitude(ctx.seq, ctx.net, ekf.t_s, ekf.q_wb_xyzw)
         wall_s = ekf_s + time.perf_counter() - t0
-        return EstimatorResult(self.name, r.trajectory, RunStatus.from_text(ekf.status), wall_s, r, dict(r.counters))
+        return EstimatorResult(self.name, r.trajectory, ekf.status, wall_s, r, dict(r.counters))
 
 
 @dataclass(frozen=True)
@@ -178,9 +178,7 @@ class SmootherEstimator:
 
         t0 = time.perf_counter()
         r = run_smoother(ctx.seq, ctx.source(), ctx.settings.smoother, mode=self.mode, init=ctx.init)
-        return EstimatorResult(
-            self.name, r.trajectory(), RunStatus.from_text(r.status), time.perf_counter() - t0, r, dict(r.counters)
-        )
+        return EstimatorResult(self.name, r.trajectory(), r.status, time.perf_counter() - t0, r, dict(r.counters))
 
 
 #: The registry, in the order tables and plots list the methods.

@@ -390,7 +390,7 @@ def summarise(
     """Length-normalise the per-sequence errors of every method (:func:`lio.metrics.length_normalised`),
     ``ate_posyaw_m`` too where every row has it, and pool the EKF consistency (:func:`pooled_consistency`)."""
     from lio.metrics import length_normalised
-    from lio.results import RunStatus
+    from lio.status import RunStatus
 
     scores, posyaw = {}, {}
     for m in methods:

@@ -1,7 +1,7 @@
 """The network-only estimators (top floor): the network's window velocities integrated, no IMU propagation.
 
-* :class:`NetworkOnlyResult`: the trajectory and the per-window predictions behind it;
-* :func:`usable_measurements`: which predictions an estimator may use (finite, positive-definite covariance);
+* :class:`NetworkOnlyResult`: the trajectory and the per-window predictions behind it (predictions an
+  estimator may not use, :func:`filter.sources.usable_measurements`, are skipped and counted);
 * :func:`network_only`: the IONext paper's protocol: 1 s windows cut with the ground-truth (or device)
   orientation, each prediction rotated to the world with its window's first-sample yaw, stamped at the
   window centre and integrated from the ground-truth position at the first centre;
@@ -15,11 +15,13 @@ from pathlib import Path
 
 import numpy as np
 
+from filter.sources import usable_measurements
 from lio.data.sequence import Sequence
 from lio.data.windows import OrientationSource
 from lio.errors import LioError
 from lio.geometry import rot_z
 from lio.inference import LoadedNet, check_imu_rate
+from lio.status import OK, RunStatus
 from lio.trajectory import Trajectory, integrate_velocity
 
 
@@ -36,30 +38,13 @@ class NetworkOnlyResult:
     v_n_m_s: np.ndarray | None = None  # (K, 3) the predictions in each window's network frame
     cov_n: np.ndarray | None = None  # (K, 3, 3) their covariances, network frame
     v_true_n_m_s: np.ndarray | None = None  # (K, 3) the learning targets, network frame
+    status: RunStatus = OK  # the integration either ends (ok) or raises
 
     def errors_n(self) -> tuple[np.ndarray, np.ndarray]:
         """Network-frame errors ``v - v_true`` (K, 3) and covariances (K, 3, 3) of the used windows."""
         if self.v_n_m_s is None or self.cov_n is None or self.v_true_n_m_s is None:
             raise LioError("these network predictions carry no network-frame targets", field="v_true_n_m_s")
         return self.v_n_m_s - self.v_true_n_m_s, self.cov_n
-
-
-def usable_measurements(v: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, dict[str, int]]:
-    """Which velocity measurements ``v`` (K, 3) with covariances ``cov`` (K, 3, 3) an estimator may use:
-    finite, with a positive-definite symmetric part (smallest eigenvalue > 1e-12 x the largest, the
-    smoother's test). Returns the (K,) mask and the counters ``meas_requested``, ``meas_used``,
-    ``meas_nonfinite``, ``meas_bad_cov`` (the smoother's names)."""
-    v, cov = np.asarray(v, dtype=np.float64), np.asarray(cov, dtype=np.float64)
-    finite = np.all(np.isfinite(v), axis=1) & np.all(np.isfinite(cov), axis=(1, 2))
-    sym = 0.5 * (cov + np.swapaxes(cov, 1, 2))
-    eig = np.linalg.eigvalsh(np.where(finite[:, None, None], sym, np.eye(3))) if len(v) else np.zeros((0, 3))
-    keep = finite & (eig[:, 0] > 1e-12 * np.maximum(eig[:, -1], 1e-300))
-    return keep, {
-        "meas_requested": int(len(v)),
-        "meas_used": int(keep.sum()),
-        "meas_nonfinite": int((~finite).sum()),
-        "meas_bad_cov": int((finite & ~keep).sum()),
-    }
 
 
 def network_only(
@@ -153,4 +138,4 @@ def _integrate_predictions(
         v_true_w = np.einsum("bij,bj->bi", Rz, v_true)
     p0 = np.array([np.interp(t_c[0], seq.gt.t_s, seq.gt.p_w_m[:, k]) for k in range(3)])
     traj = integrate_velocity(t_c, v_w, p0)
-    return NetworkOnlyResult(traj, t_c, v_w, cov_w, v_true_w, counters, v_n, cov_n, v_true)
+    return NetworkOnlyResult(traj, t_c, v_w, cov_w, v_true_w, counters, v_n, cov_n, v_true, status=OK)

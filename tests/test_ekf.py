@@ -51,6 +51,7 @@ from lio.data.simulator import simulate_sequence_with_truth
 from lio.errors import LioError
 from lio.geometry import gravity_w, right_jacobian, rot_z, so3_exp, so3_log, yaw_rad
 from lio.metrics import score_trajectory
+from lio.status import Status
 
 G = 9.81
 DT = 1.0 / 200.0
@@ -865,14 +866,15 @@ def test_broken_source_triggers_gating_or_divergence_not_an_exception():
     seq, _ = _sim(2, 40.0, "phone")
     # huge wrong velocities from the start: accepted during the start delay -> |v| absurd -> diverged
     res = run_ekf(seq, _Corrupt(_oracle(seq), const=[300.0, 0.0, 0.0]), ORACLE_CFG)
-    assert res.status.startswith("diverged at t=") and "exceeds" in res.status
+    assert res.status.status is Status.DIVERGED and res.status.detail.startswith("at t=")
+    assert "exceeds" in res.status.detail
     assert res.t_s[-1] < 40.0 and res.t_s.shape[0] == res.p_w_m.shape[0]
     # gating from the first update: wrong measurements are rejected; the recovery window lets some in,
     # and the NIS streak or |v| check ends the run with a status, not an exception
     cfg = replace(ORACLE_CFG, gate_start_delay_s=0.0)
     res = run_ekf(seq, _Corrupt(_oracle(seq), const=[8.0, 5.0, 0.0]), cfg)
     assert res.counters["gated"] > 0 and res.counters["gate_recoveries"] > 0
-    assert res.ok or res.status.startswith("diverged at t=")
+    assert res.ok or res.status.status is Status.DIVERGED
     # random garbage of moderate size: everything gated or diverged, never a crash
     rng = np.random.default_rng(0)
 
@@ -884,7 +886,7 @@ def test_broken_source_triggers_gating_or_divergence_not_an_exception():
 
     res = run_ekf(seq, Noisy(), cfg)
     assert res.counters["gated"] > 0
-    assert res.ok or res.status.startswith("diverged at t=")
+    assert res.ok or res.status.status is Status.DIVERGED
     outcomes = res.updates.outcome
     assert np.all(res.updates.accepted == (outcomes == 0))
     assert np.all(res.updates.nis[res.updates.outcome == 1] > CHI2_3DOF_99)

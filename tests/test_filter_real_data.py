@@ -55,6 +55,7 @@ from filter.zupt import ZuptConfig  # noqa: E402
 from lio.data.converters import convert  # noqa: E402
 from lio.data.sequence import read_sequence  # noqa: E402
 from lio.metrics import score_trajectory  # noqa: E402
+from lio.status import OK, Status  # noqa: E402
 
 EUROC = EUROC_DIR
 PYSHOE = PYSHOE_DIR
@@ -155,8 +156,8 @@ def test_ekf_and_batch_smoother_within_bounds_and_smoother_not_worse(sequences, 
     ekf, ate_ekf = _ekf(seq, dataset)
     sm, ate_sm = _smoother(seq, dataset, "batch")
     b_ekf, b_sm, _ = BOUNDS[name]
-    assert ekf.status == "ok", ekf.status
-    assert sm.status == "ok", (sm.status, sm.iterations)
+    assert ekf.status == OK, ekf.status
+    assert sm.status == OK, (sm.status, sm.iterations)
     assert np.all(np.isfinite(sm.p_w_m))
     assert ate_ekf < b_ekf, ate_ekf
     assert ate_sm < b_sm, ate_sm
@@ -175,7 +176,7 @@ def test_pyshoe_fixed_lag_within_bound_and_not_worse_than_ekf(sequences, name):
     seq = sequences("pyshoe", name)
     _, ate_ekf = _ekf(seq, "pyshoe")
     fl, ate_fl = _smoother(seq, "pyshoe", "fixed_lag")
-    assert fl.status == "ok", fl.status
+    assert fl.status == OK, fl.status
     assert ate_fl < BOUNDS[name][2], ate_fl
     assert ate_fl <= ate_ekf, (ate_fl, ate_ekf)
 
@@ -191,7 +192,7 @@ def test_euroc_fixed_lag_within_bound_and_1_6x_ekf(sequences, name):
     seq = sequences("euroc", name)
     _, ate_ekf = _ekf(seq, "euroc")
     fl, ate_fl = _smoother(seq, "euroc", "fixed_lag")
-    assert fl.status == "ok", fl.status
+    assert fl.status == OK, fl.status
     assert ate_fl < BOUNDS[name][2], ate_fl
     assert ate_fl <= 1.6 * ate_ekf, (ate_fl, ate_ekf)
 
@@ -229,7 +230,7 @@ def test_euroc_regression_reported_command_and_its_root_cause(sequences, euroc_o
         OracleSource(seq.gt.t_s, seq.gt.p_w_m, seq.gt.q_wb_xyzw, SIGMA, seed=SEED),
         replace(st.smoother, init_chunk_s=0.0, max_iterations=20),
     )
-    assert old.status.startswith("diverged at t=") and "attitude" in old.status, old.status
+    assert old.status.status is Status.DIVERGED and "attitude" in old.status.detail, old.status
     assert _ate(old.t_s, old.p_w_m, seq) > 5.0
 
 

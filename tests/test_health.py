@@ -12,7 +12,7 @@ from filter.ekf import EkfConfig, run_ekf
 from filter.frontend import ImuConfig, InitConfig
 from filter.health import HealthConfig, block_tilt_deg, residual_divergence, tilt_divergence
 from lio.data.simulator import simulate_sequence
-from lio.results import RunStatus, Status
+from lio.status import OK, Status
 
 CFG = HealthConfig()
 
@@ -60,12 +60,12 @@ def test_ekf_with_an_unmodelled_gyro_bias_reports_divergence():
         imu=ImuConfig(noise="consumer"), init=InitConfig(sigma_b_g_rad_s=1e-6, bias_from_rest=False), max_speed_m_s=1e4
     )
     r = run_ekf(seq, None, cfg)
-    assert r.status == "ok", r.status
+    assert r.status == OK, r.status
     biased = dataclasses.replace(
         seq, imu=dataclasses.replace(seq.imu, gyro_rad_s=seq.imu.gyro_rad_s + np.radians([3.0, 0.0, 0.0]))
     )
     r = run_ekf(biased, None, cfg)
-    st = RunStatus.from_text(r.status)
+    st = r.status
     assert st.status is Status.DIVERGED and "attitude" in st.detail, r.status
     assert r.t_s[-1] > seq.imu.t_s[-1] - 1.0  # the whole run is returned, marked
 
@@ -94,4 +94,4 @@ def test_a_corrupt_sample_is_a_bad_sample_not_a_silent_error():
         assert r.counters["imu_implausible"] == 1 and clean.counters["imu_implausible"] == 0
         a_clean = score_trajectory(clean.t_s, clean.p_w_m, seq.gt.t_s, seq.gt.p_w_m)["ate_m"]
         a_bad = score_trajectory(r.t_s, r.p_w_m, seq.gt.t_s, seq.gt.p_w_m)["ate_m"]
-        assert RunStatus.from_text(r.status).usable and abs(a_bad - a_clean) < 0.05 * a_clean + 0.01
+        assert r.status.usable and abs(a_bad - a_clean) < 0.05 * a_clean + 0.01

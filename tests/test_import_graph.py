@@ -23,6 +23,7 @@ CORE = (
     "lio.outputs",
     "lio.resources",
     "lio.calibration",
+    "lio.status",
 )
 #: Third-party packages the core must not import.
 CORE_FORBIDDEN = ("torch", "lightning", "pytorch_lightning", "gtsam")

@@ -40,7 +40,7 @@ def _corrupting(net):
 
 
 def test_network_only_and_network_rts_skip_and_count_bad_windows(setup):
-    from lio.network_only import usable_measurements
+    from filter.sources import usable_measurements
     from lio.pipeline import run_methods, score_runs
     from lio.settings import load_filter_settings
     from lio.trajectory import integrate_velocity

@@ -1,11 +1,12 @@
-"""Typed results (lio.results) and the estimator registry (lio.estimators)."""
+"""Run statuses (lio.status), typed results (lio.results) and the estimator registry (lio.estimators)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from lio.results import EstimatorResult, RunStatus, Status
+from lio.results import EstimatorResult
+from lio.status import OK, RunStatus, Status
 from lio.trajectory import Trajectory
 
 
@@ -37,10 +38,19 @@ def test_status_text_round_trips(text, status, detail, usable):
     assert str(s) == text
 
 
-def test_estimator_result_takes_text_status_and_serialises():
+def test_status_notes_append_to_the_detail():
+    assert str(OK.with_note("marginals_failed: A").with_note("marginals_failed: B")) == (
+        "ok; marginals_failed: A; marginals_failed: B"
+    )
+    stopped = RunStatus(Status.MAX_ITERATIONS).with_note("marginals_failed: A")
+    assert str(stopped) == "max_iterations; marginals_failed: A" and not stopped.usable
+
+
+def test_estimator_result_serialises_its_status_as_text():
     traj = Trajectory(np.arange(3.0), np.zeros((3, 3)))
-    r = EstimatorResult("ekf", traj, "diverged at t=1.00 s: |v| too large", 0.12345, counters={"meas_used": 4})
-    assert r.status.status is Status.DIVERGED and not r.status.usable
+    status = RunStatus(Status.DIVERGED, "at t=1.00 s: |v| too large")
+    r = EstimatorResult("ekf", traj, status, 0.12345, counters={"meas_used": 4})
+    assert not r.status.usable
     assert r.to_json() == {
         "name": "ekf",
         "status": "diverged at t=1.00 s: |v| too large",
@@ -81,7 +91,7 @@ def test_run_methods_dispatches_through_the_registry(tmp_path, monkeypatch):
 
         def run(self, ctx):
             gt = ctx.seq.gt
-            return EstimatorResult(self.name, Trajectory(gt.t_s, gt.p_w_m, gt.q_wb_xyzw), "ok", 0.0)
+            return EstimatorResult(self.name, Trajectory(gt.t_s, gt.p_w_m, gt.q_wb_xyzw), OK, 0.0)
 
     monkeypatch.setitem(estimators.ESTIMATORS, "truth", Truth())
     monkeypatch.setattr("lio.pipeline.METHODS", tuple(estimators.ESTIMATORS))

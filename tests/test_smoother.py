@@ -27,6 +27,7 @@ from lio.data.simulator import simulate_sequence_with_truth  # noqa: E402
 from lio.errors import LioError  # noqa: E402
 from lio.geometry import Rotation, interpolate_positions, interpolate_rotations, rot_z, yaw_rad  # noqa: E402
 from lio.metrics import score_trajectory  # noqa: E402
+from lio.status import OK, RunStatus, Status  # noqa: E402
 from lio.trajectory import integrate_velocity  # noqa: E402
 
 SIGMA = 0.1  # oracle noise, m/s
@@ -210,7 +211,7 @@ def test_prior_covariance_is_in_gtsams_body_tangent():
 def test_batch_is_accurate_and_beats_oracle_only(walk, batch_result):
     seq, _ = walk
     r = batch_result
-    assert r.status == "ok", r.status
+    assert r.status == OK, r.status
     assert r.counters["net_factors"] == r.counters["meas_requested"] > 500
     assert r.counters["keyframes"] == 601 and r.t_s[1] - r.t_s[0] == pytest.approx(0.1)
     ate = _ate(r, seq)
@@ -234,7 +235,7 @@ def test_batch_marginals(batch_result):
 def test_fixed_lag_is_close_to_batch(walk, batch_result, fixed_lag_result):
     seq, _ = walk
     r = fixed_lag_result
-    assert r.status == "ok", r.status
+    assert r.status == OK, r.status
     ate_b, ate_f = _ate(batch_result, seq), _ate(r, seq)
     ate_lag = score_trajectory(r.t_s, r.p_lagged_w_m, seq.gt.t_s, seq.gt.p_w_m)["ate_m"]
     assert ate_f < 1.3 * ate_b + 0.05
@@ -248,7 +249,7 @@ def test_ideal_imu_reproduces_truth():
     seq, _ = simulate_sequence_with_truth("ideal", 30.0, 4, "ideal")
     cfg = SmootherConfig(imu=ImuConfig(noise=ImuNoise(2e-5, 2.5e-4, 1e-6, 2e-5)))
     r = run_smoother(seq, _oracle(seq, sigma=1e-3), cfg, mode="batch")
-    assert r.status == "ok"
+    assert r.status == OK
     assert _ate(r, seq) < 0.02  # measured 4 mm over a 33 m walk
     R_gt = interpolate_rotations(r.t_s, seq.gt.t_s, seq.gt.q_wb_xyzw)
     ang = (Rotation.from_quat(r.q_wb_xyzw) * R_gt.inv()).magnitude()
@@ -294,7 +295,7 @@ def test_biases_move_toward_the_true_ones():
         init=dataclasses.replace(SmootherConfig().init, bias_from_rest=False, sigma_b_g_rad_s=0.05, sigma_b_a_m_s2=0.5)
     )
     r = run_smoother(seq, _oracle(seq), cfg, mode="batch")
-    assert r.status == "ok"
+    assert r.status == OK
     k = np.searchsorted(seq.imu.t_s, r.t_s)
     bg, ba = truth.errors.gyro_bias_rad_s[k], truth.errors.acc_bias_m_s2[k]
     # start from zero; measured: gyro 0.0126 -> 0.0006 rad/s, acc 0.42 -> 0.006 m/s^2 (60 s)
@@ -334,8 +335,8 @@ def test_start_in_motion_with_a_large_gyro_bias_needs_the_chunked_initialisation
     assert new.counters["initial_rest_detected"] == 0 and new.counters["init_chunked"] == 1
     assert old.counters["init_chunked"] == 0
     # measured: single pass max_iterations, ATE 3.2 m; chunked ok after 4 iterations, 0.18 m
-    assert old.status == "max_iterations" and _ate(old, seq) > 1.0
-    assert new.status == "ok" and _ate(new, seq) < 0.35
+    assert old.status == RunStatus(Status.MAX_ITERATIONS) and _ate(old, seq) > 1.0
+    assert new.status == OK and _ate(new, seq) < 0.35
     assert new.final_error < old.final_error
 
 
@@ -347,7 +348,7 @@ def test_chunked_initialisation_reaches_the_single_pass_optimum(walk, batch_resu
     assert batch_result.counters["init_chunked"] == 0  # 2.4 s rest: drift 0.01 rad < 0.1 rad
     monkeypatch.setattr(smoother_initial, "INIT_MAX_DRIFT_RAD", 0.0)  # always chunked
     r = run_smoother(seq, _oracle(seq), SmootherConfig(), mode="batch")
-    assert r.status == "ok" and r.counters["init_chunked"] == 1
+    assert r.status == OK and r.counters["init_chunked"] == 1
     assert r.final_error == pytest.approx(batch_result.final_error, rel=1e-4)
     assert np.max(np.linalg.norm(r.p_w_m - batch_result.p_w_m, axis=1)) < 0.01
 
@@ -364,14 +365,14 @@ def test_chunked_initialisation_failure_falls_back(walk, monkeypatch):
     monkeypatch.setattr(smoother_mod, "_chunked_initial_values", boom)
     monkeypatch.setattr(smoother_mod, "INIT_MAX_DRIFT_RAD", 0.0)  # always chunked
     r = run_smoother(short, _oracle(seq), SmootherConfig(), mode="batch")
-    assert r.status == "ok"
+    assert r.status == OK
     assert any("chunked initialisation failed" in w for w in r.warnings)
 
 
 def test_static_init_gets_roll_pitch_right(walk):
     seq, _ = walk
     r = run_smoother(seq, _oracle(seq), SmootherConfig(), mode="batch", init="static")
-    assert r.status == "ok" and r.counters["initial_rest_detected"] == 1
+    assert r.status == OK and r.counters["initial_rest_detected"] == 1
     R_gt = interpolate_rotations(r.t_s, seq.gt.t_s, seq.gt.q_wb_xyzw).as_matrix()
     R = Rotation.from_quat(r.q_wb_xyzw).as_matrix()
     tilt = np.degrees(np.arccos(np.clip(np.sum(R_gt[:, 2, :] * R[:, 2, :], axis=1), -1, 1)))
@@ -390,7 +391,7 @@ def test_device_init_takes_the_device_yaw(walk):
     truth's up to that error, so the trajectory lines up without any yaw alignment."""
     seq, _ = walk
     r = run_smoother(seq.replace(gt=None), _oracle(seq), SmootherConfig(), mode="batch", init="device")
-    assert r.status == "ok"
+    assert r.status == OK
     k0 = int(np.searchsorted(seq.imu.t_s, r.t_s[0]))
     R_dev0 = Rotation.from_quat(seq.device_q_wb_xyzw[k0]).as_matrix()
     R0 = Rotation.from_quat(r.q_wb_xyzw[0]).as_matrix()
@@ -408,7 +409,7 @@ def test_static_init_without_ground_truth(walk):
     seq, _ = walk
     no_gt = seq.replace(gt=None)
     r = run_smoother(no_gt, _oracle(seq), SmootherConfig(), mode="batch", init="static")
-    assert r.status == "ok"
+    assert r.status == OK
     with pytest.raises(LioError, match="ground truth"):
         run_smoother(no_gt, _oracle(seq), SmootherConfig(), init="gt")
 
@@ -444,7 +445,7 @@ def test_windows_are_cut_again_on_the_solution_where_the_initial_values_were_chu
     assert rested.counters["init_chunked"] == 0 and n == 1
     monkeypatch.setattr(smoother_initial, "INIT_MAX_DRIFT_RAD", 0.0)  # always chunked
     n, chunked = calls(SmootherConfig())
-    assert chunked.counters["init_chunked"] == 1 and n == 2 and chunked.status == "ok"
+    assert chunked.counters["init_chunked"] == 1 and n == 2 and chunked.status == OK
     monkeypatch.setattr(smoother_driver, "WINDOW_REFINE_PASSES", 0)
     assert calls(SmootherConfig())[0] == 1
 
@@ -465,7 +466,7 @@ def test_windows_for_imu_sources_are_in_the_network_frame(monkeypatch):
 
     monkeypatch.setattr(smoother_driver, "WINDOW_REFINE_PASSES", 1)
     r = run_smoother(seq, Recorder(), SmootherConfig(), mode="batch")
-    assert r.status == "ok" and len(seen) == 2  # first pass + one refinement
+    assert r.status == OK and len(seen) == 2  # first pass + one refinement
     t_i, imu = seen[0]
     assert imu.dtype == np.float32 and imu.shape == (t_i.shape[0], 6, 200)
     t = seq.imu.t_s
@@ -502,7 +503,7 @@ def test_nan_measurements_are_skipped(walk):
     seq, _ = walk
     short = _trim(seq, 25.0)
     r = run_smoother(short, _NanSource(_oracle(seq)), SmootherConfig(), mode="batch")
-    assert r.status == "ok"
+    assert r.status == OK
     c = r.counters
     n = c["meas_requested"]
     assert c["meas_nonfinite"] == len(range(0, n, 7)) + 1 and c["meas_bad_cov"] == 1
@@ -530,7 +531,7 @@ def test_broken_source_gives_a_status_not_a_crash(walk, mode):
     short = _trim(seq, 12.0)
     for src, word in ((_Broken(), "network exploded"), (_WrongShape(), "expected")):
         r = run_smoother(short, src, SmootherConfig(), mode=mode)
-        assert r.status.startswith("source_error") and word in r.status
+        assert r.status.status is Status.SOURCE_ERROR and word in r.status.detail, r.status
         assert r.counters["net_factors"] == 0
         assert r.p_w_m.shape == (r.t_s.shape[0], 3)
 
@@ -546,7 +547,7 @@ def test_optimizer_failure_is_a_status(walk, monkeypatch):
 
     monkeypatch.setattr(smoother_mod, "_levenberg_marquardt", boom)
     r = run_smoother(short, _oracle(seq), SmootherConfig(), mode="batch")
-    assert r.status.startswith("optimizer_failed") and "Indeterminant" in r.status
+    assert r.status.status is Status.OPTIMIZER_FAILED and "Indeterminant" in r.status.detail
     assert np.all(np.isfinite(r.p_w_m))  # the initial guess is returned
 
     class BoomSmoother:
@@ -569,7 +570,7 @@ def test_optimizer_failure_is_a_status(walk, monkeypatch):
 
     monkeypatch.setattr(gtsam, "IncrementalFixedLagSmoother", BoomSmoother)
     r = run_smoother(short, _oracle(seq), SmootherConfig(), mode="fixed_lag")
-    assert r.status.startswith("optimizer_failed: at keyframe 29")
+    assert r.status.status is Status.OPTIMIZER_FAILED and r.status.detail.startswith("at keyframe 29:")
     assert np.all(np.isfinite(r.p_w_m[:29])) and np.all(np.isnan(r.p_w_m[29:]))
 
 
@@ -586,7 +587,7 @@ def test_imu_gaps_and_bad_samples(walk):
     # lone inf sample is interpolated; the 150 ms gap is bridged, the 600 ms one breaks the IMU chain
     r = run_smoother(gappy, _oracle(seq), SmootherConfig(imu=ImuConfig(max_interp_samples=2)), mode="batch")
     c = r.counters
-    assert r.status == "ok", r.status
+    assert r.status == OK, r.status
     assert c["imu_bad_samples"] == 4 and c["imu_gaps_inflated"] == 2 and c["imu_gaps_broken"] == 1
     assert c["meas_skipped_gap"] > 0 and len(r.warnings) == 2
     assert np.all(np.isfinite(r.p_w_m)) and _ate(r, s) < 1.0
@@ -600,7 +601,7 @@ def test_flagged_imu_gaps_are_gaps(walk):
     flagged = s.replace(attrs={**s.attrs, "imu_gaps_s": "[[12.0, 12.1], [20.0, 20.5]]"})
     r = run_smoother(flagged, _oracle(seq), SmootherConfig(), mode="batch")
     c = r.counters
-    assert r.status == "ok", r.status
+    assert r.status == OK, r.status
     assert c["imu_flagged_gap"] == 19 + 99 and c["imu_gaps_inflated"] == 1 and c["imu_gaps_broken"] == 1
     assert c["meas_skipped_gap"] >= 2 * 10 and _ate(r, s) < 1.0
 
@@ -611,7 +612,7 @@ def test_robust_kernels_run(walk):
     ates = {}
     for kern in ("none", "huber", "cauchy"):
         r = run_smoother(short, _oracle(seq), SmootherConfig(robust_kernel=kern), mode="batch")
-        assert r.status == "ok"
+        assert r.status == OK
         ates[kern] = _ate(r, short)
     assert max(ates.values()) < 2 * min(ates.values()) + 0.1
 
@@ -660,7 +661,7 @@ def test_chunked_batch_reaches_the_single_graph_optimum(walk, batch_result):
     seq, _ = walk
     cfg = SmootherConfig(marginals=True, batch_chunk_after_s=30.0, batch_chunk_s=20.0, batch_chunk_lookahead_s=0.0)
     r = run_smoother(seq, _oracle(seq), cfg, mode="batch")
-    assert r.status == "ok" and r.mode == "batch" and r.counters["batch_chunks"] == 3
+    assert r.status == OK and r.mode == "batch" and r.counters["batch_chunks"] == 3
     assert r.counters["factors"] == batch_result.counters["factors"]
     assert r.final_error == pytest.approx(batch_result.final_error, rel=1e-4)
     assert np.max(np.linalg.norm(r.p_w_m - batch_result.p_w_m, axis=1)) < 0.03
@@ -687,7 +688,9 @@ def test_chunked_batch_failure_is_a_status(walk, monkeypatch):
     monkeypatch.setattr(smoother_mod, "_levenberg_marquardt", second_fails)
     cfg = SmootherConfig(batch_chunk_after_s=30.0, batch_chunk_s=20.0)
     r = run_smoother(seq, _oracle(seq), cfg, mode="batch")
-    assert r.status.startswith("optimizer_failed: at 2") and "Indeterminant" in r.status and not r.ok
+    st = r.status
+    assert st.status is Status.OPTIMIZER_FAILED and st.detail.startswith("at 2") and "Indeterminant" in st.detail
+    assert not r.ok
     assert np.all(np.isfinite(r.p_w_m))  # the first chunk's solution, then the initial guess
 
 
@@ -779,7 +782,7 @@ def test_chunked_batch_on_a_3_minute_walk_is_the_single_graph(walk_3_min):
     cfg = SmootherConfig(batch_chunk_after_s=90.0, batch_chunk_s=60.0, batch_chunk_lookahead_s=0.0)
     r = run_smoother(seq, _oracle(seq), cfg, mode="batch")
     assert full.counters["batch_chunks"] == 1 and r.counters["batch_chunks"] == 3
-    assert full.status == "ok" and r.status == "ok"
+    assert full.status == OK and r.status == OK
     assert r.final_error == pytest.approx(full.final_error, rel=1e-3)
     assert np.max(np.linalg.norm(r.p_w_m - full.p_w_m, axis=1)) < 0.1
     assert _ate(r, seq) == pytest.approx(_ate(full, seq), rel=0.05)
@@ -793,7 +796,7 @@ def test_chunks_solved_once_with_a_lookahead_stay_near_the_single_graph(walk_3_m
     seq, full = walk_3_min
     cfg = SmootherConfig(batch_chunk_after_s=90.0, batch_chunk_s=60.0, batch_chunk_lookahead_s=30.0)
     r = run_smoother(seq, _oracle(seq), cfg, mode="batch")
-    assert r.status == "ok" and r.counters["batch_chunks"] == 3
+    assert r.status == OK and r.counters["batch_chunks"] == 3
     assert r.counters["factors"] == full.counters["factors"]
     assert r.final_error == pytest.approx(full.final_error, rel=0.01)
     assert np.max(np.linalg.norm(r.p_w_m - full.p_w_m, axis=1)) < 0.15
@@ -803,7 +806,7 @@ def test_chunks_solved_once_with_a_lookahead_stay_near_the_single_graph(walk_3_m
     assert w.counters["batch_chunks"] == 2
     assert np.max(np.linalg.norm(w.p_w_m - full.p_w_m, axis=1)) < 0.02
     longer = run_smoother(seq, _oracle(seq), dataclasses.replace(cfg, batch_chunk_lookahead_s=90.0), mode="batch")
-    assert longer.status == "ok" and longer.counters["batch_chunks"] == 3  # a lookahead past the next chunk
+    assert longer.status == OK and longer.counters["batch_chunks"] == 3  # a lookahead past the next chunk
     assert np.max(np.linalg.norm(longer.p_w_m - full.p_w_m, axis=1)) < 0.15
 
 
@@ -815,12 +818,12 @@ def test_fixed_lag_static_init_and_long_walk():
     seq, _ = simulate_sequence_with_truth("long", 180.0, 8, "phone")
     b = run_smoother(seq, _oracle(seq), SmootherConfig(), mode="batch")
     f = run_smoother(seq, _oracle(seq), SmootherConfig(), mode="fixed_lag")
-    assert b.status == "ok" and f.status == "ok"
+    assert b.status == OK and f.status == OK
     ate_b, ate_f, ate_o = _ate(b, seq), _ate(f, seq), _oracle_only_ate(seq)
     assert ate_b < 0.7 * ate_o
     assert ate_f < 1.3 * ate_b + 0.1
     s = run_smoother(seq, _oracle(seq), SmootherConfig(), mode="fixed_lag", init="static")
-    assert s.status == "ok"
+    assert s.status == OK
     R_gt = interpolate_rotations(s.t_s, seq.gt.t_s, seq.gt.q_wb_xyzw).as_matrix()
     R = Rotation.from_quat(s.q_wb_xyzw).as_matrix()
     tilt = np.degrees(np.arccos(np.clip(np.sum(R_gt[:, 2, :] * R[:, 2, :], axis=1), -1, 1)))

@@ -21,6 +21,7 @@ from lio.data.simulator import simulate_dataset, simulate_sequence_with_truth
 from lio.data.windows import world_frame_imu
 from lio.errors import LioError
 from lio.geometry import Rotation
+from lio.status import OK
 from network.ionext import IONext, IONextConfig
 from network.losses import stance_loss, stance_targets
 from network.train import load_train_config, train
@@ -121,7 +122,7 @@ def test_filters_apply_zero_velocity_where_the_learned_detector_says():
     want = {"stance_samples": int(mask.sum()), "stance_label_samples": int(labels.sum())}
     want["stance_label_hits"] = want["stance_label_samples"]
     r = run_ekf(labelled, source(_StanceOracle), EkfConfig(zupt=zupt, loop="open"), init="gt")
-    assert r.status == "ok"
+    assert r.status == OK
     k_int = np.searchsorted(imu.t_s, r.t_s[1:] - 1e-9)
     assert r.counters["zupt_updates"] == int(mask[k_int].sum()) > 0
     assert {k: r.counters[k] for k in want} == want and want["stance_label_samples"] < want["stance_samples"]
@@ -133,7 +134,7 @@ def test_filters_apply_zero_velocity_where_the_learned_detector_says():
     from lio.results import EstimatorResult
     from lio.trajectory import Trajectory
 
-    run = EstimatorResult("ekf", Trajectory(r.t_s, r.p_w_m, r.q_wb_xyzw), "ok", 0.0, r, r.counters)
+    run = EstimatorResult("ekf", Trajectory(r.t_s, r.p_w_m, r.q_wb_xyzw), OK, 0.0, r, r.counters)
     scored = score_runs(labelled, {"ekf": run})["methods"]["ekf"]
     assert scored["stance_precision"] == round(want["stance_label_hits"] / want["stance_samples"], 4) < 1.0
     assert scored["stance_recall"] == 1.0

@@ -20,6 +20,7 @@ from lio.data.simulator import simulate_sequence  # noqa: E402
 from lio.network_only import NetworkOnlyResult  # noqa: E402
 from lio.pipeline import run_methods  # noqa: E402
 from lio.results import EstimatorResult  # noqa: E402
+from lio.status import OK  # noqa: E402
 from lio.trajectory import Trajectory  # noqa: E402
 from lio.viz_rerun import CHI2_3DOF_95, write_recording  # noqa: E402
 
@@ -138,7 +139,7 @@ def test_gating_log_smoother_sigmas_and_network(sim, tmp_path):
     cov = np.tile(np.diag([0.01, 0.04, 0.09]), (t_c.shape[0], 1, 1))
     net = NetworkOnlyResult(Trajectory(t_c, np.cumsum(v_true, axis=0) * 0.05), t_c, v_true + 0.05, cov, v_true)
     new_runs = {
-        "network": EstimatorResult("network", net.trajectory, "ok", 0.1, net),
+        "network": EstimatorResult("network", net.trajectory, OK, 0.1, net),
         "ekf": replace(runs["ekf"], diagnostics=ekf2),
         "smoother": replace(runs["smoother"], diagnostics=sm2),
     }
@@ -168,7 +169,7 @@ def test_failed_write_leaves_previous_file_and_no_temp(sim, tmp_path):
     seq, _, runs, _ = sim
     path = tmp_path / "keep.rrd"
     path.write_bytes(b"previous")
-    bad = {"ekf": runs["ekf"], "broken": EstimatorResult("broken", None, "ok", 0.0)}  # no trajectory: raises
+    bad = {"ekf": runs["ekf"], "broken": EstimatorResult("broken", None, OK, 0.0)}  # no trajectory: raises
     with pytest.raises(AttributeError):
         write_recording(path, seq, bad)
     assert path.read_bytes() == b"previous"

@@ -201,7 +201,7 @@ def _network_modes(args, cfg, n_win: int, rate: float) -> dict:
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         n_u = int(res_n.counters["updates"])
         return {
-            "status": res_n.status,
+            "status": str(res_n.status),
             "sequence_s": round(seq_n.duration_s, 1),
             "closed_loop_batch": batch,
             "wall_s": wall,
@@ -355,7 +355,7 @@ def _mode_entry(seq, res, wall: float, cpu: float) -> dict:
     """One mode's JSON entry: real-time factors of wall and CPU time, update counts, final position error."""
     span = float(res.t_s[-1] - res.t_s[0])
     entry = {
-        "status": res.status,
+        "status": str(res.status),
         "sequence_s": round(span, 3),
         "wall_s": round(wall, 4),
         "cpu_s": round(cpu, 4),

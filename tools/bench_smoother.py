@@ -101,7 +101,7 @@ def _modes(args) -> dict:
         walls, res = _timed_runs(seq, cfg, mode, args.sigma, args.repeats)
         wall = statistics.median(walls)
         entry = {
-            "status": res.status,
+            "status": str(res.status),
             "wall_s_median": wall,
             "wall_s_all": walls,
             "x_real_time": seq.duration_s / wall,
@@ -134,7 +134,7 @@ def _one_duration(args) -> dict:
     wall = statistics.median(walls)
     out = {
         "duration_s": seq.duration_s,
-        "status": res.status,
+        "status": str(res.status),
         "batch_chunks": res.counters["batch_chunks"],
         "init_chunked": res.counters["init_chunked"],
         "wall_s_median": wall,
@@ -151,7 +151,7 @@ def _one_duration(args) -> dict:
         exact_cfg = SmootherConfig(keyframe_dt_s=args.keyframe_dt, batch_chunk_lookahead_s=0.0)
         ewalls, eres = _timed_runs(seq, exact_cfg, "batch", args.sigma, args.repeats)
         out["exact"] = {
-            "status": eres.status,
+            "status": str(eres.status),
             "wall_s_median": statistics.median(ewalls),
             "s_per_recorded_min": statistics.median(ewalls) / (seq.duration_s / 60.0),
             "final_error": eres.final_error,
@@ -162,7 +162,7 @@ def _one_duration(args) -> dict:
         full_cfg = SmootherConfig(keyframe_dt_s=args.keyframe_dt, batch_chunk_after_s=0.0)
         fwalls, fres = _timed_runs(seq, full_cfg, "batch", args.sigma, 1)
         out["full"] = {
-            "status": fres.status,
+            "status": str(fres.status),
             "wall_s": fwalls[0],
             "final_error": fres.final_error,
             "ate_m": _ate(fres, seq),

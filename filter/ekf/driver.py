@@ -12,7 +12,7 @@ import numpy as np
 from filter.ekf.config import EkfConfig
 from filter.ekf.kernels import _pd3
 from filter.ekf.log import _Log
-from filter.ekf.measurement import _finite, _measurement_cov, _measurement_model
+from filter.ekf.measurement import _measurement_cov, _measurement_model
 from filter.ekf.monitor import DivergenceMonitor, Gate
 from filter.ekf.propagator import _gap_model, _Propagator
 from filter.ekf.result import _COUNTER_OF, EkfResult, Outcome
@@ -26,6 +26,7 @@ from filter.zupt import zupt_enabled
 from lio.calibration import mahalanobis_sq
 from lio.data.sequence import Sequence
 from lio.geometry import gravity_w
+from lio.status import OK, RunStatus, Status
 
 #: The longest IMU gap [s] bridged by the constant-velocity model; after a longer one the velocity is
 #: re-initialised (a pedestrian's velocity is unknown after 10 s without IMU).
@@ -113,7 +114,7 @@ class _Driver:
         ekf, log, imu, g = self.ekf, self.log, self.imu, self.grid
         ekf.clone(0)
         log.state(float(imu.t_s[self.x0.k0]), ekf)
-        status = "ok"
+        status = OK
         bar = None
         if self.progress:
             from tqdm import tqdm
@@ -132,15 +133,15 @@ class _Driver:
             if bar is not None and m % 200 == 0:
                 bar.update(min(200, self.n_int - m))
             if why:
-                status = f"diverged at t={t_j:.2f} s: {why}"
+                status = RunStatus(Status.DIVERGED, f"at t={t_j:.2f} s: {why}")
                 break
         if bar is not None:
             bar.close()
         res = log.result(status, self._counters(), {**self.x0.info}, self.cfg, time.perf_counter() - self.wall0)
         res.zupt = self.zupt.log() if self.zupt is not None else None
-        if status == "ok":
+        if status.usable:
             why = self._implausible(res)
-            res.status = f"diverged {why}" if why else status
+            res.status = RunStatus(Status.DIVERGED, why) if why else status
         return res
 
     def _implausible(self, res: EkfResult) -> str | None:
@@ -202,9 +203,9 @@ class _Driver:
         log.u_h[u] = h
         if cos_pitch < MIN_COS_PITCH:
             return Outcome.PITCH, None
-        z, cov = self.meas(j, ekf)
+        z, cov, finite = self.meas(j, ekf)
         log.u_z[u] = z
-        if not _finite(z, cov):
+        if not finite:
             return Outcome.NONFINITE, None
         R = _measurement_cov(cov, cfg.meas_cov_scale, MIN_MEAS_SIGMA_M_S)
         log.u_R[u] = R

@@ -9,6 +9,7 @@ from filter.ekf.config import EkfConfig
 from filter.ekf.result import EkfResult, Outcome, UpdateLog
 from filter.ekf.state import ErrorStateEkf
 from lio.geometry import Rotation, normalize_quat_xyzw, skew, yaw_gradient_world
+from lio.status import RunStatus
 
 
 class _Log:
@@ -81,7 +82,7 @@ class _Log:
         return {"nav": Cnav, "var_yaw": np.einsum("ki,kij,kj->k", hpsi, Ct, hpsi), "full": full, "diag": d}
 
     def result(
-        self, status: str, counters: dict[str, int], init_info: dict, cfg: EkfConfig, wall_s: float
+        self, status: RunStatus, counters: dict[str, int], init_info: dict, cfg: EkfConfig, wall_s: float
     ) -> EkfResult:
         K = self.rows
         c = self.covariances()

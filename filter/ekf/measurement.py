@@ -1,6 +1,6 @@
-"""The velocity measurement: its model ``h(x)`` and Jacobian, its covariance, checks of a source's
-output, and the closed-loop network windows built from the filter's state (docs/filters_ekf.md,
-sections Measurement model and Closed-loop network windows)."""
+"""The velocity measurement: its model ``h(x)`` and Jacobian, its covariance, and the closed-loop
+network windows built from the filter's state (docs/filters_ekf.md, sections Measurement model and
+Closed-loop network windows); the checks of a source's output are :mod:`filter.sources`'."""
 
 from __future__ import annotations
 
@@ -10,7 +10,6 @@ import numpy as np
 from numba import njit
 
 from filter.strapdown import corrected_rotvecs, cumulative_rotations, scale_multipliers
-from lio.errors import LioError
 from lio.geometry import rot_z, skew, so3_exp, yaw_rad
 
 
@@ -118,23 +117,6 @@ def _measurement_cov(cov, scale, min_sigma):
     for i in range(3):
         R[i, i] = max(R[i, i], min_sigma * min_sigma)
     return R
-
-
-@njit(cache=True)
-def _finite(z, cov):
-    """Whether every entry of ``z`` and ``cov`` is finite."""
-    return math.isfinite(z.sum() + cov.sum())
-
-
-def _check_source_output(z, cov, B: int) -> tuple[np.ndarray, np.ndarray]:
-    """A source's ``(z (B, 3), cov (B, 3, 3))`` as float arrays; :class:`LioError` on other shapes."""
-    z = np.asarray(z, dtype=float)
-    cov = np.asarray(cov, dtype=float)
-    if z.shape != (B, 3):
-        raise LioError(f"measurement source returned z of shape {z.shape}, expected ({B}, 3)", field="source")
-    if cov.shape != (B, 3, 3):
-        raise LioError(f"measurement source returned cov of shape {cov.shape}, expected ({B}, 3, 3)", field="source")
-    return z, cov
 
 
 def build_closed_loop_window(

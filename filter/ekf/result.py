@@ -10,6 +10,7 @@ import numpy as np
 
 from filter.ekf.config import EkfConfig
 from lio.geometry import Rotation
+from lio.status import RunStatus
 
 
 class Outcome(IntEnum):
@@ -68,7 +69,11 @@ class ZuptLog:
 
 @dataclass
 class EkfResult:
-    """Filter output: per-clone state (``update_rate_hz``), per-update log, status and counters."""
+    """Filter output: per-clone state (``update_rate_hz``), per-update log, status and counters.
+
+    ``status``: ``OK``, or ``DIVERGED`` (the run stopped, or a plausibility check of :mod:`filter.health`
+    failed; the states estimated until then are returned); ``ok`` is its ``usable``.
+    """
 
     t_s: np.ndarray
     p_w_m: np.ndarray
@@ -87,7 +92,7 @@ class EkfResult:
     cov_v_m2_s2: np.ndarray  # (K, 3, 3)
     cov15: np.ndarray | None  # (K, 15, 15) with run_ekf(..., log_full_cov=True), else None
     updates: UpdateLog
-    status: str
+    status: RunStatus
     counters: dict[str, int]
     init: dict[str, Any]
     config: EkfConfig
@@ -100,7 +105,8 @@ class EkfResult:
 
     @property
     def ok(self) -> bool:
-        return self.status == "ok"
+        """Whether the estimate is usable (:attr:`lio.status.RunStatus.usable`: status ``OK``)."""
+        return self.status.usable
 
     @property
     def R_wb(self) -> np.ndarray:

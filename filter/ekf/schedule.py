@@ -1,6 +1,8 @@
 """When the updates happen and where their measurements come from: the clone grid (:class:`_Grid`,
 :func:`_clone_grid`) and the source calls of an open-loop run (all before the filter runs) or a closed-loop
-run (batched as it runs; docs/filters_ekf.md, section Closed-loop network windows)."""
+run (batched as it runs; docs/filters_ekf.md, section Closed-loop network windows). Each answers update ``j``
+with ``(z, cov, finite)``: the source's measurement and whether all of it is finite
+(:func:`filter.sources.finite_measurements`)."""
 
 from __future__ import annotations
 
@@ -9,10 +11,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from filter.ekf.config import EkfConfig
-from filter.ekf.measurement import _check_source_output, build_closed_loop_windows
+from filter.ekf.measurement import build_closed_loop_windows
 from filter.ekf.state import ErrorStateEkf
 from filter.frontend import ImuStream
-from filter.sources import MeasurementSource
+from filter.sources import MeasurementSource, check_source_output, finite_measurements
 from lio.data.sequence import Sequence
 from lio.data.windows import network_frame_windows, orientations_at, world_frame_imu
 from lio.errors import LioError
@@ -70,7 +72,7 @@ class _OpenLoopMeasurements:
         self.z = np.full((n_int + 1, 3), np.nan)
         self.cov = np.full((n_int + 1, 3, 3), np.nan)
         self.calls = 0
-        needs_imu = bool(getattr(source, "needs_imu", False))
+        needs_imu = source.needs_imu
         if needs_imu and jv.size:
             rot = orientations_at(seq, imu.t_s, cfg.open_loop_orientation)
             imu_w = world_frame_imu(rot, imu.gyro_rad_s, imu.acc_m_s2)
@@ -79,12 +81,13 @@ class _OpenLoopMeasurements:
             jb = jv[b0 : b0 + SOURCE_BATCH]
             kb = grid.k_int[jb - grid.nw]
             wins = network_frame_windows(imu_w, yaw, kb, grid.W) if needs_imu else None
-            z, cov = _check_source_output(*source(imu.t_s[kb], imu.t_s[kb + grid.W], wins), jb.shape[0])
+            z, cov = check_source_output(source(imu.t_s[kb], imu.t_s[kb + grid.W], wins), jb.shape[0])
             self.calls += 1
             self.z[jb], self.cov[jb] = z, cov
+        self.finite = finite_measurements(self.z, self.cov)
 
-    def __call__(self, j: int, ekf: ErrorStateEkf) -> tuple[np.ndarray, np.ndarray]:
-        return self.z[j], self.cov[j]
+    def __call__(self, j: int, ekf: ErrorStateEkf) -> tuple[np.ndarray, np.ndarray, bool]:
+        return self.z[j], self.cov[j], bool(self.finite[j])
 
 
 class _ClosedLoopMeasurements:
@@ -95,16 +98,18 @@ class _ClosedLoopMeasurements:
 
     def __init__(self, imu: ImuStream, grid: _Grid, source: MeasurementSource, cfg: EkfConfig) -> None:
         self.imu, self.grid, self.source = imu, grid, source
-        self.needs_imu = bool(getattr(source, "needs_imu", False))
+        self.needs_imu = source.needs_imu
         self.batch = min(cfg.closed_loop_batch, grid.n_slots) if self.needs_imu else 1
         self.subtract_bias = WINDOW_SUBTRACT_BIAS
         self.j0, self.z, self.cov = -1, np.zeros((0, 3)), np.zeros((0, 3, 3))
+        self.finite = np.zeros(0, dtype=bool)
         self.calls = 0
 
-    def __call__(self, j: int, ekf: ErrorStateEkf) -> tuple[np.ndarray, np.ndarray]:
+    def __call__(self, j: int, ekf: ErrorStateEkf) -> tuple[np.ndarray, np.ndarray, bool]:
         if not self.j0 <= j < self.j0 + self.z.shape[0]:
             self._request(j, ekf)
-        return self.z[j - self.j0], self.cov[j - self.j0]
+        b = j - self.j0
+        return self.z[b], self.cov[b], bool(self.finite[b])
 
     def _request(self, j: int, ekf: ErrorStateEkf) -> None:
         g, imu = self.grid, self.imu
@@ -126,6 +131,7 @@ class _ClosedLoopMeasurements:
                 ekf.scale,
             )
             wins[imu.gap_samples(ka, ka + g.W) > 0] = 0.0  # windows touching a gap are never used
-        self.z, self.cov = _check_source_output(*self.source(imu.t_s[ka], imu.t_s[ka + g.W], wins), jj.shape[0])
+        self.z, self.cov = check_source_output(self.source(imu.t_s[ka], imu.t_s[ka + g.W], wins), jj.shape[0])
+        self.finite = finite_measurements(self.z, self.cov)
         self.calls += 1
         self.j0 = j

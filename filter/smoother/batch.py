@@ -10,7 +10,7 @@ from filter.smoother.chunked import _run_chunked
 from filter.smoother.config import MARGINALS_EVERY, SmootherConfig
 from filter.smoother.graph import _GraphBuilder, _segment_graph
 from filter.smoother.initial import _initial_values
-from filter.smoother.lm import _optimize
+from filter.smoother.lm import SOLVED, _optimize
 from filter.smoother.marginals import _batch_marginals
 from filter.smoother.measurements import _Measurements
 from filter.smoother.prepare import _Prepared
@@ -54,10 +54,11 @@ def _run_batch(
     out = _empty_arrays(K)
     gb.read(result, range(K), out)
     p_sig = yaw_sig = None
-    if cfg.marginals and status in ("ok", "max_iterations"):
+    if cfg.marginals and status.status in SOLVED:
         t2 = time.perf_counter()
         p_sig, yaw_sig = np.full((K, 3), np.nan), np.full(K, np.nan)
-        status += _batch_marginals(gb, graph, result, range(0, K, MARGINALS_EVERY), p_sig, yaw_sig)
+        note = _batch_marginals(gb, graph, result, range(0, K, MARGINALS_EVERY), p_sig, yaw_sig)
+        status = status.with_note(note) if note else status
         timings["marginals_s"] = time.perf_counter() - t2
     fit = {"status": status, "counters": counters, "final_error": final_error, "initial_error": initial_error}
     fit.update(iterations=iterations, timings=timings)

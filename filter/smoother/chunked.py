@@ -16,11 +16,12 @@ from filter.smoother.initial import (
     _init_needs_chunks,
     _start_state,
 )
-from filter.smoother.lm import RELATIVE_ERROR_TOL, _first_line, _optimize
+from filter.smoother.lm import RELATIVE_ERROR_TOL, SOLVED, _first_line, _optimize
 from filter.smoother.marginals import _batch_marginals, _Gaussian, _marginal_on
 from filter.smoother.measurements import _Measurements
 from filter.smoother.prepare import _Prepared
 from filter.smoother.result import SmootherResult, _batch_result
+from lio.status import OK, RunStatus, Status
 
 
 def _run_chunked(
@@ -55,11 +56,9 @@ def _run_chunked(
             n_init_chunked, n_factors, last = ch.forward(prep, warnings)
             ch.backward(last)
     except (_ChunkFailed, RuntimeError, np.linalg.LinAlgError) as exc:
-        where = f"optimizer_failed: at {prep.t_kf[ch.bounds[ch.current][0]]:.1f} s: "
-        if isinstance(exc, _ChunkFailed):
-            ch.status = str(exc).replace("optimizer_failed: ", where, 1)
-        else:
-            ch.status = f"{where}{exc.__class__.__name__}: {_first_line(exc)}"
+        where = f"at {prep.t_kf[ch.bounds[ch.current][0]]:.1f} s: "
+        why = exc.status.detail if isinstance(exc, _ChunkFailed) else f"{exc.__class__.__name__}: {_first_line(exc)}"
+        ch.status = RunStatus(Status.OPTIMIZER_FAILED, where + why)
         ch.final_errors[:] = np.nan
         ch.stitch()
         if not np.all(np.isfinite(s["p"])):
@@ -76,7 +75,11 @@ def _run_chunked(
 
 
 class _ChunkFailed(Exception):
-    """A chunk's solve failed; the message is its ``optimizer_failed: ...`` status."""
+    """A chunk's solve failed with ``status`` (``OPTIMIZER_FAILED``)."""
+
+    def __init__(self, status: RunStatus) -> None:
+        super().__init__(str(status))
+        self.status = status
 
 
 class _Chunks:
@@ -105,7 +108,8 @@ class _Chunks:
         self.future: list[_Gaussian | None] = [None] * n
         self.p_start = np.full((n, 3), np.nan)  # each chunk's own solution at its first keyframe
         self.s = _start_state(gb.prep)
-        self.status, self.iterations, self.current, self.look_end = "ok", 0, 0, 0
+        self.status: RunStatus = OK
+        self.iterations, self.current, self.look_end = 0, 0, 0
         self.initial_error, self.final_errors = 0.0, np.zeros(n)
         marg = self.cfg.marginals
         self.p_sig = np.full((K, 3), np.nan) if marg else None
@@ -179,9 +183,9 @@ class _Chunks:
             graph, values, key_dims, self.cfg, self.counters, keep_damping=True, relative_error_tol=tol
         )
         self.iterations += iterations
-        if status not in ("ok", "max_iterations"):
+        if status.status not in SOLVED:
             raise _ChunkFailed(status)
-        if status == "max_iterations" and not loose:
+        if status.status is Status.MAX_ITERATIONS and not loose:
             self.status = status
         gb.read(result, ks if c == 0 else range(a + 1, e + 1), s)
         self.p_start[c] = result.atPose3(gb.X(a)).translation()
@@ -291,8 +295,8 @@ class _Chunks:
         a, b = self.bounds[c]
         every, K = MARGINALS_EVERY, self.gb.prep.kf.shape[0]
         ks = range(a + (-a) % every, b if b < K - 1 else K, every)
-        suffix = _batch_marginals(self.gb, graph, result, ks, self.p_sig, self.yaw_sig)
-        self.status += suffix if suffix not in self.status else ""
+        note = _batch_marginals(self.gb, graph, result, ks, self.p_sig, self.yaw_sig)
+        self.status = self.status.with_note(note) if note and note not in self.status.detail else self.status
 
     def shift_to_start(self, c: int) -> None:
         """Shift chunk c's positions after its first keyframe ``a`` by ``p(a)`` in ``s`` minus its own

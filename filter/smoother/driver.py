@@ -12,6 +12,7 @@ from filter.smoother.batch import _run_batch
 from filter.smoother.config import SmootherConfig
 from filter.smoother.factors import network_error_and_jacobians
 from filter.smoother.fixed_lag import _run_fixed_lag
+from filter.smoother.lm import SOLVED
 from filter.smoother.measurements import _Measurements, _query_source, _request_pairs, _window_orientations
 from filter.smoother.prepare import _prepare, _Prepared, _sample_orientations
 from filter.smoother.result import SmootherResult
@@ -20,6 +21,7 @@ from lio.calibration import mahalanobis_sq
 from lio.data.sequence import Sequence
 from lio.errors import LioError
 from lio.geometry import Rotation
+from lio.status import RunStatus, Status
 
 #: Batch, ``needs_imu`` sources: rebuild the windows from the solution and re-solve this often; ``"auto"``:
 #: once where the initial values were chunked (no rest calibrated the gyro bias: the attitude the first
@@ -58,28 +60,28 @@ def run_smoother(
     i_req, j_req, n_gap = _request_pairs(prep, cfg)
     counters["meas_requested"] = int(i_req.shape[0])
     counters["meas_skipped_gap"] = n_gap
-    needs_imu = bool(getattr(source, "needs_imu", False))
+    needs_imu = source is not None and source.needs_imu
     R_samples = _sample_orientations(prep)
     R_windows = _window_orientations(prep, cfg, seq) if needs_imu else None
     meas, src_status = _query_source(source, prep, cfg, i_req, j_req, R_windows, counters)
     timings = {"prepare_s": time.perf_counter() - t_start}
     if mode == "batch":
         res = _run_batch(prep, cfg, meas, R_samples, counters, timings, progress, init)
-        for _ in range(_refine_passes(cfg, res) if needs_imu and not src_status else 0):
-            if not res.ok:
+        for _ in range(_refine_passes(cfg, res) if needs_imu and src_status is None else 0):
+            if res.status.status not in SOLVED:
                 break
             R_new = _sample_orientations(prep, Rotation.from_quat(res.q_wb_xyzw).as_matrix(), res.b_g)
             meas, src_status = _query_source(source, prep, cfg, i_req, j_req, R_new, counters)
-            if src_status:
+            if src_status is not None:
                 break
             res = _run_batch(prep, cfg, meas, R_new, counters, timings, progress, init)
     else:
         res = _run_fixed_lag(prep, cfg, meas, counters, timings, progress, init)
-    if src_status:
+    if src_status is not None:
         res.status = src_status
-    elif res.ok:
+    elif res.status.status in SOLVED:
         why = _implausible(res, prep, meas, cfg)
-        res.status = f"diverged {why}" if why else res.status
+        res.status = RunStatus(Status.DIVERGED, why) if why else res.status
     res.warnings = list(prep.warnings) + res.warnings
     res.timings_s["total_s"] = time.perf_counter() - t_start
     return res

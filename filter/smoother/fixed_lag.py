@@ -15,6 +15,7 @@ from filter.smoother.measurements import _Measurements
 from filter.smoother.prepare import _Prepared
 from filter.smoother.result import SmootherResult, _empty_arrays
 from lio.geometry import Rotation
+from lio.status import OK, RunStatus, Status
 
 #: iSAM2 relinearises the variables whose update exceeds this (rad / m / m/s; gtsam's default 0.1
 #: halved) ...
@@ -132,7 +133,7 @@ def _run_fixed_lag(
     t0 = time.perf_counter()
     fl = _FixedLag(_GraphBuilder(prep, cfg), meas, cfg)
     K = prep.kf.shape[0]
-    status, k_done = "ok", -1
+    status, k_done = OK, -1
     try:
         for k in _progress(range(K), progress, K, "fixed-lag"):
             fl.add(k)
@@ -142,7 +143,8 @@ def _run_fixed_lag(
         fl.read_lagged(None)
         total_error = fl.window_error()
     except Exception as exc:  # noqa: BLE001 - IndeterminantLinearSystemException etc.
-        status = f"optimizer_failed: at keyframe {k_done + 1}: {exc.__class__.__name__}: {_first_line(exc)}"
+        why = f"at keyframe {k_done + 1}: {exc.__class__.__name__}: {_first_line(exc)}"
+        status = RunStatus(Status.OPTIMIZER_FAILED, why)
         total_error = float("nan")
     counters = dict(counters)
     counters["imu_factors"] = int(np.sum(prep.interval_kind != 2))

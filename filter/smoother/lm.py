@@ -1,5 +1,5 @@
 """Levenberg-Marquardt over a gtsam graph, driven from Python (docs/filters_smoother.md, section
-Levenberg-Marquardt), and its failures as a status string."""
+Levenberg-Marquardt), and its outcome as a :class:`~lio.status.RunStatus`."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ import math
 import numpy as np
 
 from filter.smoother.config import SmootherConfig
+from lio.status import OK, RunStatus, Status
 
 #: The first damping (gtsam's ``lambdaInitial``, whose default it is): small, close to a Gauss-Newton step.
 LAMBDA_INITIAL = 1e-5
@@ -20,6 +21,8 @@ LAMBDA_MIN = 1e-6
 RELATIVE_ERROR_TOL = 1e-5
 #: ... or by less than this (gtsam's ``absoluteErrorTol``; the error is ``0.5 sum |whitened residual|^2``).
 ABSOLUTE_ERROR_TOL = 1e-5
+#: The statuses of an LM run that hold a solution: converged, or stopped at ``max_iterations``.
+SOLVED = frozenset({Status.OK, Status.MAX_ITERATIONS})
 
 
 def _levenberg_marquardt(
@@ -104,7 +107,8 @@ def _optimize(
     relative_error_tol: float | None = None,
 ):
     """LM (:func:`_levenberg_marquardt`, ``relative_error_tol`` passed on) with failures as a status:
-    ``(result, final_error, initial_error, iterations, status)``."""
+    ``(result, final_error, initial_error, iterations, status)``, ``status`` ``OK``, ``MAX_ITERATIONS`` or
+    ``OPTIMIZER_FAILED`` (then ``result`` is ``values``)."""
     try:
         initial_error = float(graph.error(values))
     except Exception:  # noqa: BLE001
@@ -114,10 +118,10 @@ def _optimize(
             graph, values, key_dims, cfg, keep_damping, relative_error_tol=relative_error_tol
         )
         counters["lm_qr_fallback"] = max(counters.get("lm_qr_fallback", 0), int(used_qr))
-        return result, final_error, initial_error, iterations, "ok" if converged else "max_iterations"
+        return result, final_error, initial_error, iterations, OK if converged else RunStatus(Status.MAX_ITERATIONS)
     except Exception as exc:  # noqa: BLE001 - IndeterminantLinearSystemException etc.
         counters["lm_qr_fallback"] = 1
-        status = f"optimizer_failed: {exc.__class__.__name__}: {_first_line(exc)}"
+        status = RunStatus(Status.OPTIMIZER_FAILED, f"{exc.__class__.__name__}: {_first_line(exc)}")
         return values, initial_error, initial_error, 0, status
 
 

@@ -25,16 +25,17 @@ def _sigmas_from_cov(R: np.ndarray, cov6: np.ndarray) -> tuple[np.ndarray, float
     return np.sqrt(np.maximum(np.diag(P), 0.0)), math.sqrt(max(yaw_var, 0.0))
 
 
-def _batch_marginals(gb: _GraphBuilder, graph, result, ks, p_sig: np.ndarray, yaw_sig: np.ndarray) -> str:
-    """Position and yaw sigmas of keyframes ``ks`` into ``p_sig`` / ``yaw_sig``; a status suffix on failure."""
+def _batch_marginals(gb: _GraphBuilder, graph, result, ks, p_sig: np.ndarray, yaw_sig: np.ndarray) -> str | None:
+    """Position and yaw sigmas of keyframes ``ks`` into ``p_sig`` / ``yaw_sig``; on failure a note for
+    the status detail (``marginals_failed: <exception class>``), else ``None``."""
     try:
         marg = gb.gtsam.Marginals(graph, result)
         for k in ks:
             R = result.atPose3(gb.X(k)).rotation().matrix()
             p_sig[k], yaw_sig[k] = _sigmas_from_cov(R, marg.marginalCovariance(gb.X(k)))
     except Exception as exc:  # noqa: BLE001
-        return f"; marginals_failed: {exc.__class__.__name__}"
-    return ""
+        return f"marginals_failed: {exc.__class__.__name__}"
+    return None
 
 
 def _key_kind(key: int) -> str:

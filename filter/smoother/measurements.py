@@ -9,10 +9,11 @@ import numpy as np
 
 from filter.smoother.config import SmootherConfig
 from filter.smoother.prepare import _Prepared, _sample_orientations
-from filter.sources import MeasurementSource
+from filter.sources import MeasurementSource, check_source_output, usable_measurements
 from lio.data.sequence import Sequence
 from lio.data.windows import network_frame_windows, orientations_at, world_frame_imu
 from lio.geometry import yaw_rad
+from lio.status import RunStatus, Status
 
 #: The orientation the windows of a source that needs the IMU are cut on: ``gyro`` (integrated from the
 #: initial state, then the solution's: every recording has it) or ``device`` (the recording's own, slerped).
@@ -51,29 +52,6 @@ def _window_orientations(prep: _Prepared, cfg: SmootherConfig, seq: Sequence) ->
     return _sample_orientations(prep)
 
 
-def _check_source_output(z, cov, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """``z`` (n, 3) and ``cov`` (n, 3, 3) as float arrays; ValueError on other shapes."""
-    z = np.asarray(z, dtype=float)
-    cov = np.asarray(cov, dtype=float)
-    if z.shape != (n, 3) or cov.shape != (n, 3, 3):
-        raise ValueError(f"source returned z {z.shape}, cov {cov.shape}; expected ({n}, 3), ({n}, 3, 3)")
-    return z, cov
-
-
-def _usable(z: np.ndarray, cov: np.ndarray, counters: dict[str, int]) -> tuple[np.ndarray, np.ndarray]:
-    """Mask of finite measurements with a positive-definite covariance, and the symmetrised covariances."""
-    finite = np.all(np.isfinite(z), axis=1) & np.all(np.isfinite(cov), axis=(1, 2))
-    counters["meas_nonfinite"] = int(np.sum(~finite))
-    cov_sym = 0.5 * (cov + np.swapaxes(cov, -1, -2))
-    pd = np.zeros(z.shape[0], dtype=bool)
-    if np.any(finite):
-        eig = np.linalg.eigvalsh(np.where(finite[:, None, None], cov_sym, np.eye(3)))
-        pd = finite & (eig[:, 0] > 1e-12 * np.maximum(eig[:, -1], 1e-300))
-    counters["meas_bad_cov"] = int(np.sum(finite & ~pd))
-    counters["meas_used"] = int(np.sum(pd))
-    return pd, cov_sym
-
-
 def _query_source(
     source: MeasurementSource | None,
     prep: _Prepared,
@@ -82,33 +60,38 @@ def _query_source(
     j: np.ndarray,
     R_samples: np.ndarray | None,
     counters: dict[str, int],
-) -> tuple[_Measurements, str]:
+) -> tuple[_Measurements, RunStatus | None]:
     """Ask the source for the measurements of the pairs ``(i, j)`` (batches of :data:`SOURCE_BATCH`;
     network-frame windows cut on ``R_samples`` for a source that needs the IMU); returns the usable ones
-    and a status ('' if fine)."""
+    (:func:`filter.sources.usable_measurements` of the covariances scaled by ``meas_cov_scale``, which are
+    kept symmetrised) and ``None``, or none and a ``SOURCE_ERROR`` status where the source raised or
+    answered badly."""
     t_i, t_j = prep.imu.t_s[prep.kf[i]], prep.imu.t_s[prep.kf[j]]
     W = int(round(cfg.window_s * prep.imu.imu_rate_hz))
     imu_w = yaw = None
-    if bool(getattr(source, "needs_imu", False)) and R_samples is not None:
+    if source is not None and source.needs_imu and R_samples is not None:
         imu_w = world_frame_imu(R_samples, prep.imu.gyro_rad_s, prep.imu.acc_m_s2)
         yaw = yaw_rad(R_samples)
     zs, covs = [], []
     empty = _Measurements(np.zeros(0, int), np.zeros(0, int), np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3, 3)))
     if source is None:
         counters["meas_used"] = 0
-        return empty, ""
+        return empty, None
     try:
         for s in range(0, i.shape[0], SOURCE_BATCH):
             sl = slice(s, s + SOURCE_BATCH)
             imu_n = None if imu_w is None or yaw is None else network_frame_windows(imu_w, yaw, prep.kf[i[sl]], W)
-            z, cov = _check_source_output(*source(t_i[sl], t_j[sl], imu_n), t_i[sl].shape[0])
+            z, cov = check_source_output(source(t_i[sl], t_j[sl], imu_n), t_i[sl].shape[0])
             zs.append(z)
             covs.append(cov)
     except Exception as exc:  # noqa: BLE001 - any source failure becomes a status
         counters["meas_source_failed"] = int(i.shape[0])
-        return empty, f"source_error: {exc.__class__.__name__}: {exc}"
+        return empty, RunStatus(Status.SOURCE_ERROR, f"{exc.__class__.__name__}: {exc}")
     if not zs:
-        return empty, ""
-    z = np.concatenate(zs)
-    keep, cov = _usable(z, np.concatenate(covs) * cfg.meas_cov_scale, counters)
-    return _Measurements(i[keep], j[keep], (t_j - t_i)[keep], z[keep], cov[keep]), ""
+        return empty, None
+    z, cov = np.concatenate(zs), np.concatenate(covs) * cfg.meas_cov_scale
+    keep, c = usable_measurements(z, cov)
+    for name in ("meas_nonfinite", "meas_bad_cov", "meas_used"):
+        counters[name] = c[name]
+    cov = 0.5 * (cov + np.swapaxes(cov, -1, -2))
+    return _Measurements(i[keep], j[keep], (t_j - t_i)[keep], z[keep], cov[keep]), None

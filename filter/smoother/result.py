@@ -9,6 +9,7 @@ import numpy as np
 
 from lio.errors import LioError
 from lio.geometry import Rotation
+from lio.status import RunStatus
 
 if TYPE_CHECKING:
     from filter.smoother.prepare import _Prepared
@@ -23,10 +24,12 @@ class SmootherResult:
     (fixed-lag only): each keyframe's estimate just before it left the window (smoothed over
     ``lag_s``). ``p_sigma_m`` (K, 3, world axes) and ``yaw_sigma_rad`` (K,) with ``marginals``,
     NaN where not queried (a chunked batch: positions relative to each chunk's first keyframe).
-    ``status`` is ``"ok"``, ``"max_iterations"``, ``"optimizer_failed: ..."`` or ``"source_error:
-    ..."`` (then the graph holds no network factors). ``final_error`` / ``initial_error``: gtsam's
-    ``0.5 * sum(whitened residual^2)`` of the whole graph (batch; chunked: summed over the chunks) or of the
-    factors left in the final window, marginal factors included (fixed-lag; no initial error).
+    ``status``: ``OK`` (detail ``marginals_failed: ...`` where the marginals failed), ``MAX_ITERATIONS``,
+    ``OPTIMIZER_FAILED``, ``SOURCE_ERROR`` (then the graph holds no network factors) or ``DIVERGED`` (a
+    plausibility check of :mod:`filter.health` failed); ``ok`` is its ``usable``. ``final_error`` /
+    ``initial_error``: gtsam's ``0.5 * sum(whitened residual^2)`` of the whole graph (batch; chunked:
+    summed over the chunks) or of the factors left in the final window, marginal factors included
+    (fixed-lag; no initial error).
     ``counters``: keyframes, factors, variables, net/IMU factors, measurements requested / used /
     non-finite / with a bad covariance / skipped for a gap, the IMU front end's counters, bad IMU
     samples (non-finite or gap-flagged), gaps bridged (``imu_gaps_inflated``) / chain breaks, whether
@@ -41,7 +44,7 @@ class SmootherResult:
     q_wb_xyzw: np.ndarray
     b_g: np.ndarray
     b_a: np.ndarray
-    status: str
+    status: RunStatus
     counters: dict[str, int]
     final_error: float
     initial_error: float
@@ -55,7 +58,8 @@ class SmootherResult:
 
     @property
     def ok(self) -> bool:
-        return self.status in ("ok", "max_iterations")
+        """Whether the estimate is usable (:attr:`lio.status.RunStatus.usable`: status ``OK``)."""
+        return self.status.usable
 
     def trajectory(self, lagged: bool = False):
         """The keyframe poses as a :class:`lio.trajectory.Trajectory` (``lagged``: fixed-lag smoothed)."""
