@@ -26,13 +26,12 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import chi2, norm
 
 from lio.config import NonNegativeFloat, PositiveFloat, lio_config
 from lio.errors import LioError
 
 #: Probabilities of the 1/2/3-sigma intervals of a 1-D Gaussian.
-SIGMA_PROBS = tuple(float(2 * norm.cdf(k) - 1) for k in (1, 2, 3))
+SIGMA_PROBS = tuple(math.erf(k / math.sqrt(2.0)) for k in (1, 2, 3))  # 2 Phi(k) - 1
 #: Floors tried by :func:`fit_calibration` [m/s] (0 = none).
 FLOOR_GRID_M_S = (0.0, *np.geomspace(1e-3, 1.0, 31).tolist())
 
@@ -113,6 +112,8 @@ def diagnose(err: np.ndarray, cov: np.ndarray) -> CalibrationDiagnostics:
     z = np.abs(err) / np.sqrt(var)
     axis = tuple(tuple(float(np.mean(z[:, k] < m)) for m in (1, 2, 3)) for k in range(3))
     maha = mahalanobis_sq(err, cov)
+    from scipy.stats import chi2  # imported here: scipy.stats costs a second at start-up
+
     q = chi2.ppf(SIGMA_PROBS, 3)
     ratio = np.mean(err**2 / var, axis=0)
     return CalibrationDiagnostics(
@@ -183,6 +184,8 @@ def fit_calibration(
 
 def nis_band95(n: int, dof: int = 3) -> tuple[float, float]:
     """The 95 % band of the mean of ``n`` independent ``chi2(dof)`` values, ``chi2(dof n) / n``."""
+    from scipy.stats import chi2
+
     if n < 1:
         raise LioError(f"need at least one NIS value, got {n}", field="nis")
     return float(chi2.ppf(0.025, dof * n) / n), float(chi2.ppf(0.975, dof * n) / n)

@@ -1,12 +1,12 @@
 """``lio demo``: the embedded default, end to end, with no downloads.
 
 1. simulate a small pedestrian data set with exact truth (``data/``, seeded 8:1:1 split);
-2. train a small IONext on its training split with Lightning (``model/``; recipe
-   ``configs/demo.yaml``: MSE warm-up, then Gaussian NLL for the covariance);
+2. train a small IONext on its training split with Lightning (``model/``; recipe: the shipped
+   configuration ``demo``, ``lio configs demo``: MSE warm-up, then Gaussian NLL for the covariance);
 3. evaluate the test split with every estimator — the raw network (the paper's protocol), the
    IMU-free KF + RTS smoother on its velocities, the EKF with the network in the loop, the batch
    gtsam smoother and its fixed-lag variant — in parallel workers, with the filter settings of
-   ``configs/demo_filter.yaml`` (``evaluate/``: ``summary.json``, ``summary.md``, CDF plots, per-sequence TUM files);
+   ``demo_filter`` (``evaluate/``: ``summary.json``, ``summary.md``, CDF plots, per-sequence TUM files);
 4. the first test sequence once more for the pictures: ``trajectory.png``, ``metrics.json`` and
    the rerun timeline ``recording.rrd``;
 5. ``summary.md`` / ``demo.json`` at the top: the table (x100, length-normalised), whether the
@@ -16,15 +16,21 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from lio.errors import LioError
 from lio.estimators import ESTIMATORS
 from lio.outputs import atomic_output_dir, atomic_write_json, atomic_write_text
 from lio.resources import configs_dir
 from lio.results import NormalisedErrors
+
+if TYPE_CHECKING:
+    from lio.evaluation import EvaluationReport
+    from lio.settings import FilterSettings
 
 MARKER = ".lio-demo"
 #: The window cache lio.data.windows keeps in a data folder (regenerable: not a user's file).
@@ -143,16 +149,9 @@ def run_demo(
     """Run the demo into ``out`` (atomically: a partial folder is renamed at the end); ``demo.json`` is the
     report's ``to_json()``.
 
-    ``max_epochs`` shortens the training (tests); the default is ``configs/demo.yaml``'s.
+    ``max_epochs`` shortens the training (tests); the default is the ``demo`` configuration's.
     """
-    from lio.data.sequence import read_sequence
-    from lio.data.simulator import simulate_dataset
-    from lio.data.splits import read_splits
-    from lio.evaluation import evaluate
-    from lio.inference import load_velocity_net
-    from lio.pipeline import run_methods, write_sequence_outputs
     from lio.settings import load_filter_settings
-    from network.train import load_train_config, train
 
     out = Path(out)
     _check_out(out)
@@ -165,72 +164,113 @@ def run_demo(
     timings: dict[str, float] = {}
     t_start = time.perf_counter()
     with atomic_output_dir(out, replace_existing=True) as work:
-        t0 = time.perf_counter()
-        log(f"[1/5] simulating {n_sequences} pedestrian walks of {duration_s:g} s (phone-grade IMU, seed {seed})")
-        data = simulate_dataset(work / "data", n_sequences=n_sequences, duration_s=duration_s, seed=seed)
-        splits = read_splits(data)
-        timings["simulate_s"] = time.perf_counter() - t0
-
-        t0 = time.perf_counter()
-        cfg = load_train_config(DEMO_TRAIN_CONFIG, data=data, max_epochs=max_epochs)
-        log(
-            f"[2/5] training a small IONext ({cfg.model.options.get('widths')}) on {len(splits['train'])} "
-            f"sequences for {cfg.optim.max_epochs} epochs (MSE, then NLL from epoch {cfg.optim.nll_start_epoch})"
-        )
-        trained = train(cfg, work / "model", progress=True)
-        ckpt = Path(trained["best_checkpoint"] or trained["last_checkpoint"])
-        timings["train_s"] = time.perf_counter() - t0
-
-        t0 = time.perf_counter()
-        log(f"[3/5] evaluating the test split ({len(splits['test'])} sequences): {', '.join(METHODS)}")
-        ev = evaluate(
-            data,
-            work / "evaluate",
-            split="test",
-            methods=METHODS,
-            checkpoint=ckpt,
-            workers=workers,
-            config=DEMO_FILTER_CONFIG,
-        )
-        timings["evaluate_s"] = time.perf_counter() - t0
-
-        t0 = time.perf_counter()
+        with _stage(timings, "simulate_s"):
+            data, splits = _simulate(work / "data", n_sequences, duration_s, seed, log)
+        with _stage(timings, "train_s"):
+            ckpt, model = _train(work, data, splits, max_epochs, log)
+        with _stage(timings, "evaluate_s"):
+            ev = _evaluate(data, work / "evaluate", splits["test"], ckpt, workers, log)
         name = splits["test"][0]
-        log(f"[4/5] {name}: trajectory plot and rerun recording")
-        seq_file = data / f"{name}.h5"
-        seq = read_sequence(seq_file)
-        net = load_velocity_net(ckpt)
-        runs = run_methods(seq_file, seq, METHODS, net=net, settings=settings, log=lambda m: None)
-        write_sequence_outputs(work, seq, runs, tum=False, rerun=True, app_id="lio_demo")
-        timings["showcase_s"] = time.perf_counter() - t0
-
-        best_fused = min(FUSED, key=lambda m: ev.methods[m].ate_norm)
+        with _stage(timings, "showcase_s"):
+            _showcase(work, data, name, ckpt, settings, log)
         timings["total_s"] = time.perf_counter() - t_start
-        report = DemoReport(
-            sequences={"train": len(splits["train"]), "val": len(splits["val"]), "test": len(splits["test"])},
-            duration_s=duration_s,
-            seed=seed,
-            model={
-                "name": cfg.model.name,
-                "options": dict(cfg.model.options),
-                "checkpoint": str(ckpt.relative_to(work)),
-                "epochs": trained["epochs"],
-                "global_step": trained["global_step"],
-                "val": {k: v for k, v in trained["metrics"].items() if k.startswith("val_")},
-            },
-            test=ev.methods,
-            total_length_m=ev.total_length_m,
-            fused_beats_network_ate=bool(ev.methods[best_fused].ate_norm < ev.methods["network"].ate_norm),
-            best_fused=best_fused,
-            timings_s={k: round(v, 1) for k, v in timings.items()},
-            orientation=ev.orientation,
-        )
+        report = _report(splits, duration_s, seed, model, ev, timings)
         atomic_write_json(work / "demo.json", report.to_json())
         atomic_write_text(work / "summary.md", report.summary_md())
         _record_final_paths(work, out)
         _write_marker(work)
     _log_outcome(report, out, name, timings, log)
     return report
+
+
+@contextmanager
+def _stage(timings: dict[str, float], key: str) -> Iterator[None]:
+    """Time the block into ``timings[key]`` [s]."""
+    t0 = time.perf_counter()
+    yield
+    timings[key] = time.perf_counter() - t0
+
+
+def _simulate(data_dir: Path, n_sequences: int, duration_s: float, seed: int, log) -> tuple[Path, dict[str, list[str]]]:
+    """Stage 1: the simulated data set and its splits."""
+    from lio.data.simulator import simulate_dataset
+    from lio.data.splits import read_splits
+
+    log(f"[1/5] simulating {n_sequences} pedestrian walks of {duration_s:g} s (phone-grade IMU, seed {seed})")
+    data = simulate_dataset(data_dir, n_sequences=n_sequences, duration_s=duration_s, seed=seed)
+    return data, read_splits(data)
+
+
+def _train(
+    work: Path, data: Path, splits: dict[str, list[str]], max_epochs: int | None, log
+) -> tuple[Path, dict[str, Any]]:
+    """Stage 2: train the small IONext into ``work/model``; its checkpoint and the report's ``model``."""
+    from network.train import load_train_config, train
+
+    cfg = load_train_config(DEMO_TRAIN_CONFIG, data=data, max_epochs=max_epochs)
+    log(
+        f"[2/5] training a small IONext ({cfg.model.options.get('widths')}) on {len(splits['train'])} "
+        f"sequences for {cfg.optim.max_epochs} epochs (MSE, then NLL from epoch {cfg.optim.nll_start_epoch})"
+    )
+    trained = train(cfg, work / "model", progress=True)
+    ckpt = Path(trained["best_checkpoint"] or trained["last_checkpoint"])
+    model = {
+        "name": cfg.model.name,
+        "options": dict(cfg.model.options),
+        "checkpoint": str(ckpt.relative_to(work)),
+        "epochs": trained["epochs"],
+        "global_step": trained["global_step"],
+        "val": {k: v for k, v in trained["metrics"].items() if k.startswith("val_")},
+    }
+    return ckpt, model
+
+
+def _evaluate(data: Path, out: Path, test: list[str], ckpt: Path, workers: int, log) -> EvaluationReport:
+    """Stage 3: every estimator on the test split, as ``lio evaluate`` runs them."""
+    from lio.evaluation import evaluate
+
+    log(f"[3/5] evaluating the test split ({len(test)} sequences): {', '.join(METHODS)}")
+    return evaluate(
+        data, out, split="test", methods=METHODS, checkpoint=ckpt, workers=workers, config=DEMO_FILTER_CONFIG
+    )
+
+
+def _showcase(work: Path, data: Path, name: str, ckpt: Path, settings: FilterSettings, log) -> None:
+    """Stage 4: the test sequence ``name`` once more for the pictures (trajectory.png, metrics.json, recording.rrd)."""
+    from lio.data.sequence import read_sequence
+    from lio.inference import load_velocity_net
+    from lio.pipeline import run_methods, write_sequence_outputs
+
+    log(f"[4/5] {name}: trajectory plot and rerun recording")
+    seq_file = data / f"{name}.h5"
+    seq = read_sequence(seq_file)
+    net = load_velocity_net(ckpt)
+    runs = run_methods(seq_file, seq, METHODS, net=net, settings=settings, log=lambda m: None)
+    write_sequence_outputs(work, seq, runs, tum=False, rerun=True, app_id="lio_demo")
+
+
+def _report(
+    splits: dict[str, list[str]],
+    duration_s: float,
+    seed: int,
+    model: dict[str, Any],
+    ev: EvaluationReport,
+    timings: dict[str, float],
+) -> DemoReport:
+    """Stage 5: what the demo measured, with the best fused estimator against the network alone."""
+    best_fused = min(FUSED, key=lambda m: ev.methods[m].ate_norm)
+    return DemoReport(
+        sequences={"train": len(splits["train"]), "val": len(splits["val"]), "test": len(splits["test"])},
+        duration_s=duration_s,
+        seed=seed,
+        model=model,
+        test=ev.methods,
+        total_length_m=ev.total_length_m,
+        fused_beats_network_ate=bool(ev.methods[best_fused].ate_norm < ev.methods["network"].ate_norm),
+        best_fused=best_fused,
+        timings_s={k: round(v, 1) for k, v in timings.items()},
+        orientation=ev.orientation,
+    )
 
 
 def _log_outcome(report: DemoReport, out: Path, name: str, timings: dict[str, float], log) -> None:

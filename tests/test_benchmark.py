@@ -126,7 +126,7 @@ def test_bad_budget_is_refused(tmp_path):
 def test_cli_bad_budget_and_unknown_name_one_line(capsys):
     assert _main(["benchmark", "sim", "--budget", "huge"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "--budget" in err[0] and "small, full" in err[0]
+    assert len(err) == 1 and "--budget" in err[0] and "'small', 'full'" in err[0]
     assert _main(["benchmark", "nosuch"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "nosuch" in err[0] and "pyshoe" in err[0] and "sim" in err[0]

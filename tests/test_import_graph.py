@@ -153,8 +153,8 @@ def _circle_in(comp: set[str], graph: dict[str, set[str]]) -> list[str]:
 
 
 def test_the_graph_sees_the_packages():
-    assert {"lio.cli", "lio.pipeline", "network.export", "filter.sources"} <= set(MODULES)
-    assert "lio.pipeline" in GRAPH["lio.cli"]  # function-level imports count
+    assert {"lio.cli", "lio.cli.filtering", "lio.pipeline", "network.export", "filter.sources"} <= set(MODULES)
+    assert "lio.pipeline" in GRAPH["lio.cli.filtering"]  # function-level imports count
 
 
 def test_no_import_circle():

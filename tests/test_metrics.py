@@ -513,7 +513,7 @@ def test_bad_alignment_raises_lio_error():
 
 
 def test_lio_metrics_align_option(tmp_path, capsys):
-    from lio.cli import Align
+    from lio.cli.choices import Align
     from lio.metrics import ALIGNMENTS
     from lio.trajectory import Trajectory, write_tum
 

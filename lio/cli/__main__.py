@@ -1,0 +1,5 @@
+"""``python -m lio.cli``: the ``lio`` command."""
+
+from lio.cli import main
+
+main()
