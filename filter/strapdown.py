@@ -13,12 +13,10 @@ Discretisation (one step ``k -> k+1``, ``w = gyro - b_g``, ``a = acc - b_a``)
   The integral is the exact integral of the cubic through the four samples ``k-1 .. k+2``,
   ``dt (-w_{k-1} + 13 w_k + 13 w_{k+1} - w_{k+2}) / 24`` (trapezoid ``dt (w_k + w_{k+1}) / 2`` at the
   ends of the data and next to gaps); the second term is the classic two-sample coning correction.
-  Both matter: on the simulator's pocket walk (thigh swing, 2–4 rad/s) over 60 s, noise-free,
-  Euler gives 1.45 m, trapezoid-in-omega 3.3 m (!), trapezoid + coning 1.6 m, cubic without coning
-  1.6 m, cubic + coning **1.5 mm** (handheld 1.5 mm, bag 0.2 mm; attitude < 5e-5 deg). The
-  trapezoid's per-step error ``-dt^3 w'' / 12`` is rectified by the periodic swing (it does not
-  telescope in the world frame), hence the cubic. The scheme needs one sample of look-ahead,
-  which an offline filter has.
+  Both matter for a swinging device (a phone in a pocket turns at 2-4 rad/s): the trapezoid's
+  per-step error ``-dt^3 w'' / 12`` is rectified by the periodic swing (it does not telescope in
+  the world frame), hence the cubic, and without the coning term the attitude drifts as well.
+  The scheme needs one sample of look-ahead, which an offline filter has.
 * Velocity / position: trapezoid in the rotated specific force ``A_k = R_k a_k`` (second order)::
 
       v_{k+1} = v_k + g dt + dt (A_k + A_{k+1}) / 2

@@ -92,8 +92,8 @@ def load_velocity_net(
     def predict(imu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         imu = _network_input(imu)
         vs, covs = [], []
-        # a few windows are latency-bound: one thread avoids intra-op overhead (and collapses less on a
-        # busy machine: measured 8.6 ms vs 58 ms for a tiny IONext at batch 1 under load)
+        # a few windows are latency-bound: one thread avoids intra-op overhead and does not collapse
+        # when another process holds the other core
         threads = torch.get_num_threads()
         if imu.shape[0] <= SMALL_BATCH and threads != 1:
             torch.set_num_threads(1)

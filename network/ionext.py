@@ -57,7 +57,7 @@ Two implementations share the same parameters (``fused``):
   conv with ``groups = B*C``. The AGU gate is folded the same way
   (``xi * (k * z + b) = (xi k) * z + xi b``). The whole backbone runs time-major,
   (T, B, C): the grouped convs then read a canonical channels-last (1, B*C, 1, T) view,
-  which oneDNN's depthwise kernel runs 10-20x faster than the NCHW layout at batch 512;
+  which oneDNN's depthwise kernel runs far faster than the NCHW layout at large batches;
   pointwise convs become plain GEMMs (``F.linear``), the stem (k = s = 4) and the
   downsampling (k = s = 2) convs become reshapes + GEMMs, and BN runs on the (T*B, C) view
   (the same statistics as BatchNorm1d over batch and time). The W1 layers of both wings
