@@ -35,7 +35,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Literal
+from typing import Any, ClassVar, Literal, Protocol
 
 import numpy as np
 
@@ -51,6 +51,7 @@ from lio.geometry import Rotation, interpolate_positions, interpolate_rotations
 __all__ = [
     "ImuConfig",
     "InitConfig",
+    "ImuInitSections",
     "ImuStream",
     "mask_runs",
     "gyro_saturation",
@@ -152,6 +153,29 @@ class InitConfig:
         """The initial-rest detection (:class:`filter.rest.RestDetection`, its documented defaults). Without
         a rest, ``static`` levels on the first ``RestDetection.min_s``."""
         return RestDetection(gravity_m_s2=gravity_m_s2)
+
+
+class _HasImuInit(Protocol):
+    @property
+    def imu(self) -> ImuConfig: ...
+
+    @property
+    def init(self) -> InitConfig: ...
+
+
+class ImuInitSections:
+    """What an estimator's settings derive from their shared sections ``imu`` and ``init`` (a base of
+    :class:`filter.ekf.EkfConfig` and :class:`filter.smoother.SmootherConfig`)."""
+
+    @property
+    def rest_detection(self: _HasImuInit) -> RestDetection:
+        """The initial-rest detection at the configured gravity (:meth:`InitConfig.rest_detection`)."""
+        return self.init.rest_detection(self.imu.gravity_m_s2)
+
+    @property
+    def noise(self: _HasImuInit) -> ImuNoise:
+        """The configured densities (scaled) without a sequence; a run uses ``prepare_imu(...).noise``."""
+        return self.imu.densities
 
 
 @dataclass

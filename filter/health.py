@@ -65,14 +65,12 @@ def block_tilt_deg(
     t_imu_s: np.ndarray,
     gyro_rad_s: np.ndarray,
     acc_m_s2: np.ndarray,
-    cfg: HealthConfig,
     gravity_m_s2: float = GRAVITY_M_S2,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Start times (B,) and tilt (B,) in degrees of every :data:`TILT_BLOCK_S` block inside ``t_s``: the
     median angle between ``R_wb a`` and the vertical over the block's low-dynamics samples
     (``| |a| - g | < STILL_ACC_M_S2`` and ``|w| < STILL_GYRO_RAD_S``; NaN with fewer than
-    :data:`STILL_FRACTION` of them). The attitude is slerped to the samples; ``cfg`` is not read (the
-    checks' switch is applied by the callers)."""
+    :data:`STILL_FRACTION` of them). The attitude is slerped to the samples."""
     t_imu_s = np.asarray(t_imu_s, dtype=float)
     inside = np.nonzero((t_imu_s >= t_s[0]) & (t_imu_s <= t_s[-1]))[0]
     if inside.size < 2:
@@ -109,7 +107,7 @@ def tilt_divergence(
     """The detail of a tilt divergence (module docstring) or ``None``."""
     if not cfg.enabled or len(t_s) < 2:
         return None
-    t0, tilt = block_tilt_deg(t_s, q_wb_xyzw, t_imu_s, gyro_rad_s, acc_m_s2, cfg, gravity_m_s2)
+    t0, tilt = block_tilt_deg(t_s, q_wb_xyzw, t_imu_s, gyro_rad_s, acc_m_s2, gravity_m_s2)
     run, blocks = 0, list[int]()
     for b, ang in enumerate(tilt):
         if np.isnan(ang):

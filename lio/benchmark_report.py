@@ -45,9 +45,7 @@ def benchmark_table(result: dict[str, Any]) -> str:
     for name, r in result["models"].items():
         for meth, e in r["methods"].items():
             lines.append(
-                f"| {name} | {r['parameters']:,} | {r['epochs']} | {meth} | {e['orientation']} | "
-                f"{e['ate_x100']:.2f} | {e['rte_x100']:.2f} | {e['ale_x100']:.2f} | {e['ate_m']:.3f} | "
-                f"{e['rte_m']:.3f} | {e['ale_m']:.3f} |"
+                f"| {name} | {r['parameters']:,} | {r['epochs']} | {meth} | {e['orientation']} | {_error_cells(e)} |"
             )
     lines += [
         "",
@@ -65,6 +63,13 @@ def benchmark_table(result: dict[str, Any]) -> str:
     if failed:
         lines += ["", "Failed runs, not in the averages: " + "; ".join(failed)]
     return "\n".join(lines) + "\n"
+
+
+def _error_cells(e: dict[str, Any]) -> str:
+    """One method's six error cells of a results table: ATE / RTE / ALE x100 (two decimals), then in metres
+    (three)."""
+    x100 = f"{e['ate_x100']:.2f} | {e['rte_x100']:.2f} | {e['ale_x100']:.2f}"
+    return f"{x100} | {e['ate_m']:.3f} | {e['rte_m']:.3f} | {e['ale_m']:.3f}"
 
 
 def _wall_entry(result: dict[str, Any], stage: str, wall_s: float) -> str:
@@ -289,8 +294,7 @@ def results_index(results_dir: Path) -> str:
             for meth, e in r["methods"].items():
                 lines.append(
                     f"| [{f.stem}]({f.stem}.md) | {res['budget']} | {name} | {meth} | {e['orientation']} | "
-                    f"{e['ate_x100']:.2f} | {e['rte_x100']:.2f} | {e['ale_x100']:.2f} | {e['ate_m']:.3f} | "
-                    f"{e['rte_m']:.3f} | {e['ale_m']:.3f} | `{res['command']}` |"
+                    f"{_error_cells(e)} | `{res['command']}` |"
                 )
     lines += [
         "",

@@ -49,6 +49,24 @@ def worker_net(checkpoint: str | None, threads: int | None = None, runtime: str 
     return _NET_CACHE[checkpoint, runtime]
 
 
+def run_job_methods(job: dict[str, Any], seq: Any, methods: list[str], net: Any, settings: Any) -> dict[str, Any]:
+    """``methods`` on the sequence ``seq`` of a worker's ``job`` (its ``seq_file``, ``oracle``, ``init`` and
+    ``seed``) with ``net`` and ``settings``, without progress lines (:func:`lio.pipeline.run_methods`)."""
+    from lio.pipeline import run_methods
+
+    return run_methods(
+        Path(job["seq_file"]),
+        seq,
+        methods,
+        net=net,
+        oracle_sigma_m_s=job["oracle"],
+        settings=settings,
+        init=job["init"],
+        seed=job["seed"],
+        log=lambda m: None,
+    )
+
+
 def _worker_init(parent_pid: int) -> None:
     """Worker initialiser: one OpenMP / BLAS / torch thread (the worker processes are the parallelism);
     Ctrl-C is the parent's to handle (it kills the workers); exit when the parent is gone."""
@@ -165,7 +183,7 @@ def _evaluate_one(job: dict[str, Any]) -> dict[str, Any]:
     """Worker: one sequence -> metrics, per-sample errors, TUM files in ``job["out"]``."""
     from lio.data.sequence import read_sequence
     from lio.metrics import MetricOptions, error_samples, score_trajectory
-    from lio.pipeline import run_methods, score_runs
+    from lio.pipeline import score_runs
     from lio.settings import load_filter_settings
     from lio.trajectory import write_tum
 
@@ -179,17 +197,7 @@ def _evaluate_one(job: dict[str, Any]) -> dict[str, Any]:
         raise LioError("has no ground truth to evaluate against", path=seq_file, field="gt")
     net = worker_net(job["checkpoint"], runtime=job.get("runtime", "torch"))
     settings = load_filter_settings(Path(job["config"]) if job["config"] else None, oracle=net is None)
-    runs = run_methods(
-        seq_file,
-        seq,
-        job["methods"],
-        net=net,
-        oracle_sigma_m_s=job["oracle"],
-        settings=settings,
-        init=job["init"],
-        seed=job["seed"],
-        log=lambda m: None,
-    )
+    runs = run_job_methods(job, seq, job["methods"], net, settings)
     seq_out = Path(job["out"]) / seq.name
     seq_out.mkdir(parents=True, exist_ok=True)
     errors = {}

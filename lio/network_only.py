@@ -5,7 +5,9 @@
 * :func:`network_only`: the IONext paper's protocol: 1 s windows cut with the ground-truth (or device)
   orientation, each prediction rotated to the world with its window's first-sample yaw, stamped at the
   window centre and integrated from the ground-truth position at the first centre;
-* :func:`network_only_on_attitude`: the same with the windows cut on an estimator's own attitude.
+* :func:`network_only_on_attitude`: the same with the windows cut on an estimator's own attitude;
+* :func:`source_only_trajectory`: a measurement source's (the oracle's) 1 s mean velocities, rotated with
+  the ground-truth yaw and summed (``cumsum(v dt)``).
 """
 
 from __future__ import annotations
@@ -15,11 +17,11 @@ from pathlib import Path
 
 import numpy as np
 
-from filter.sources import usable_measurements
+from filter.sources import MeasurementSource, usable_measurements
 from lio.data.sequence import Sequence
 from lio.data.windows import OrientationSource
 from lio.errors import LioError
-from lio.geometry import rot_z
+from lio.geometry import interpolate_rotations, rot_z, yaw_rad
 from lio.inference import LoadedNet, check_imu_rate
 from lio.status import OK, RunStatus
 from lio.trajectory import Trajectory, integrate_velocity
@@ -93,7 +95,6 @@ def network_only_on_attitude(
     ``t_att_s`` are not used. No ground-truth orientation enters; the start position is the
     ground truth's, as for ``network``. ``v_true_*`` are left out (they need the ground-truth frame)."""
     from lio.data.windows import network_frame_windows, world_frame_imu
-    from lio.geometry import interpolate_rotations, yaw_rad
 
     check_imu_rate(net, seq.imu_rate_hz, Path(seq.name))
     t = np.asarray(seq.imu.t_s, dtype=float)
@@ -109,6 +110,20 @@ def network_only_on_attitude(
     x = network_frame_windows(imu_w, yaw, starts, W)
     t_c = t[k0 + starts] + 0.5 * W / net.imu_rate_hz
     return _integrate_predictions(seq, net, x, yaw[starts], t_c, None)
+
+
+def source_only_trajectory(seq: Sequence, source: MeasurementSource) -> Trajectory:
+    """The positions of a source that needs no IMU windows (the oracle) alone: its mean velocities over
+    consecutive 1 s windows from the first IMU sample, rotated to the world with the ground-truth yaw at
+    each window's start and held over the window (``p = p_gt(0) + sum_k v_k dt``)."""
+    if seq.gt is None:
+        raise LioError("source-only integration needs the ground-truth yaw; this sequence has none", field="gt")
+    t0 = float(seq.imu.t_s[0])
+    t_i = t0 + np.arange(0.0, seq.duration_s - 1.0 + 1e-9, 1.0)
+    z, _ = source(t_i, t_i + 1.0, None)
+    psi = yaw_rad(interpolate_rotations(t_i, seq.gt.t_s, seq.gt.q_wb_xyzw).as_matrix())
+    v_w = np.einsum("bij,bj->bi", rot_z(psi), z)
+    return integrate_velocity(t_i + 1.0, v_w, seq.gt.p_w_m[0], t0_s=t0, scheme="hold")
 
 
 def _integrate_predictions(

@@ -198,20 +198,10 @@ _SEQ_CACHE: dict[str, Any] = {}
 
 def _run_one(job: dict[str, Any], seq: Any, net: Any, settings: Any, method: str) -> tuple[Any, str | None]:
     """One method on one sequence: its result, or ``None`` and why it failed."""
-    from lio.pipeline import run_methods
+    from lio.evaluation import run_job_methods
 
     try:
-        run = run_methods(
-            Path(job["seq_file"]),
-            seq,
-            [method],
-            net=net,
-            oracle_sigma_m_s=job["oracle"],
-            settings=settings,
-            init=job["init"],
-            seed=job["seed"],
-            log=lambda m: None,
-        )[method]
+        run = run_job_methods(job, seq, [method], net, settings)[method]
     except Exception as exc:  # a failed run is a penalty of the trial, not the end of the search
         return None, f"{type(exc).__name__}: {exc}".splitlines()[0][:300]
     return (run, None) if run.status.usable else (None, str(run.status)[:300])

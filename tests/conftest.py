@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +39,50 @@ def link_sources(folder: Path, sources: list[Path]) -> Path:
     return folder
 
 
+def convert_linked(fmt: str, sources: list[Path], base: Path) -> Path:
+    """The shared recordings ``sources`` (skipped without their folder, :func:`need_real_data`) linked into
+    ``base / "src"`` (:func:`link_sources`) and converted by ``fmt``'s converter into ``base / "out"``."""
+    from lio.data.converters import convert
+
+    need_real_data(sources[0].parent)
+    return convert(fmt, link_sources(base / "src", sources), base / "out", progress=False)
+
+
+def lio_exit_code(argv: list[str]) -> int:
+    """The exit status of the command line ``lio ARGV`` run in this process."""
+    from lio.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    return exc.value.code
+
+
+def lio_error_line(argv: list[str], capsys) -> str:
+    """``lio ARGV`` run in this process fails with status 2: its last line on stderr, ``lio: error: ...``."""
+    capsys.readouterr()
+    assert lio_exit_code(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("lio: error:")
+    return err[-1]
+
+
+def lio_subprocess(args: list, timeout: float = 600) -> subprocess.CompletedProcess:
+    """``python -m lio.cli ARGS`` in a child process, its output captured as text."""
+    cmd = [sys.executable, "-m", "lio.cli", *map(str, args)]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+
+
+def tiny_train_doc(**optim) -> dict:
+    """A ``lio train`` configuration of a tiny IONext (widths 8-64) on the CPU, batches of 16, with the
+    ``optim`` settings given."""
+    return {
+        "model": {"name": "ionext", "options": {"widths": [8, 16, 32, 64], "depths": [1, 1, 1, 1], "fused": False}},
+        "data": {"num_workers": 0, "stride_samples": 20, "val_stride_samples": 20},
+        "optim": {"batch_size": 16, **optim},
+        "trainer": {"accelerator": "cpu"},
+    }
+
+
 @pytest.fixture
 def seed_and_one_thread():
     """Torch seeded with 0 and one intra-op thread (restored after): with another process on the two
@@ -54,6 +100,20 @@ def save_tiny_checkpoint(path: Path, randomise=None) -> Path:
     """A Lightning checkpoint of an untrained tiny IONext (widths 8-64), as ``lio train`` writes one;
     ``randomise(module)`` may set its weights first."""
     return save_model_checkpoint(path, "ionext", {"widths": [8, 16, 32, 64], "depths": [1, 1, 1, 1]}, randomise)
+
+
+def randomise_weights(module) -> None:
+    """Trained-like weights, seeded: every parameter ``N(0, 0.1^2)``, BatchNorm running means ``N(0, 0.5^2)``
+    and variances ``U(0.5, 2)``."""
+    import torch
+
+    torch.manual_seed(0)
+    for p in module.parameters():
+        p.data.normal_(0, 0.1)
+    for m in module.modules():
+        if isinstance(m, torch.nn.BatchNorm1d):
+            m.running_mean.normal_(0, 0.5)
+            m.running_var.uniform_(0.5, 2.0)
 
 
 def save_model_checkpoint(path: Path, name: str, options: dict, randomise=None) -> Path:

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from conftest import tiny_train_doc
 from PIL import Image
 
 from lio.ablation import ablation_table, find_run_dir, load_ablation_config, run_ablation, write_radar_plots
@@ -21,20 +22,9 @@ from lio.metrics import length_normalised, score_trajectory
 from lio.trajectory import read_tum
 from network.train import load_train_config, train
 
-TINY = {
-    "model": {"name": "ionext", "options": {"widths": [8, 16, 32, 64], "depths": [1, 1, 1, 1], "fused": False}},
-    "data": {"num_workers": 0, "stride_samples": 20, "val_stride_samples": 20},
-    "optim": {
-        "batch_size": 16,
-        "lr": 1.0e-3,
-        "max_epochs": 2,
-        "nll_start_epoch": 0,
-        "checkpoint_every_n_steps": 3,
-        "limit_train_batches": 3,
-        "limit_val_batches": 2,
-    },
-    "trainer": {"accelerator": "cpu"},
-}
+TINY = tiny_train_doc(
+    lr=1.0e-3, max_epochs=2, nll_start_epoch=0, checkpoint_every_n_steps=3, limit_train_batches=3, limit_val_batches=2
+)
 METHODS = ["network", "ekf", "smoother"]
 
 

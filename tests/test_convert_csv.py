@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import lio_error_line
 
 from lio.data.converters import convert
 from lio.data.converters.csv_read import axes_matrix
@@ -290,39 +291,29 @@ def test_getsensordata_round_trip(tmp_path):
 # --------------------------------------------------------------------------- bad input
 
 
-def run_cli(argv: list[str], capsys) -> str:
-    from lio.cli import main
-
-    capsys.readouterr()
-    with pytest.raises(SystemExit) as exc:
-        main(argv)
-    assert exc.value.code == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert err[-1].startswith("lio: error:")
-    return err[-1]
-
-
 def test_bad_csv_one_line_and_nothing_left(tmp_path, capsys, sim):
     src = export_csv(sim, tmp_path / "rec.csv")
     parent = tmp_path / "out"
     parent.mkdir()
     base = ["convert", "csv", str(src), str(parent / "conv"), "--time-col", "t_s"]
     cols = ["--acc-cols", "acc_x_m_s2,acc_y_m_s2,acc_z_m_s2", "--gyro-cols", "gyro_x_rad_s,gyro_y_rad_s,gyro_z_rad_s"]
-    err = run_cli([*base, "--acc-cols", "acc_x,acc_y,acc_z", cols[2], cols[3]], capsys)
+    err = lio_error_line([*base, "--acc-cols", "acc_x,acc_y,acc_z", cols[2], cols[3]], capsys)
     assert "rec.csv" in err and "acc_x" in err and "accelerometer" in err
-    err = run_cli([*base, *cols, "--axes", "x,-y,z"], capsys)
+    err = lio_error_line([*base, *cols, "--axes", "x,-y,z"], capsys)
     assert "mirrors" in err
-    err = run_cli([*base, *cols, "--gt-p-cols", "p_x_m,p_y_m,p_z_m", "--gt-q-cols", "q_w,q_x,q_y,q_z"], capsys)
+    err = lio_error_line([*base, *cols, "--gt-p-cols", "p_x_m,p_y_m,p_z_m", "--gt-q-cols", "q_w,q_x,q_y,q_z"], capsys)
     assert "q_w" in err  # wxyz read as xyzw: caught by the gravity check
-    err = run_cli(["convert", "csv", str(src), str(parent / "conv"), "--preset", "phyphox", "--time-col", "t"], capsys)
+    err = lio_error_line(
+        ["convert", "csv", str(src), str(parent / "conv"), "--preset", "phyphox", "--time-col", "t"], capsys
+    )
     assert "time_col" in err and "preset" in err
-    err = run_cli([*base, *cols, "--imu-topic", "/imu"], capsys)
+    err = lio_error_line([*base, *cols, "--imu-topic", "/imu"], capsys)
     assert "--imu-topic" in err
     lines = src.read_text().splitlines()
     lines[50] = lines[50].replace(lines[50].split(",")[5], "abc", 1)
     bad = tmp_path / "bad.csv"
     bad.write_text("\n".join(lines) + "\n")
-    err = run_cli(["convert", "csv", str(bad), str(parent / "conv"), "--time-col", "t_s", *cols], capsys)
+    err = lio_error_line(["convert", "csv", str(bad), str(parent / "conv"), "--time-col", "t_s", *cols], capsys)
     assert "bad.csv" in err and "line 51" in err and "acc_y_m_s2" in err
     assert list(parent.iterdir()) == []
 

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import lio_error_line
 
 from lio.data.converters import convert
 from lio.data.exporters import export_rosbag
@@ -173,42 +174,30 @@ def test_zero_stamps_use_receive_time(tmp_path, sim):
     assert seq.gt is None and seq.device_q_wb_xyzw is None
 
 
-def run_cli(argv: list[str], capsys) -> str:
-    from lio.cli import main
-
-    capsys.readouterr()
-    with pytest.raises(SystemExit) as exc:
-        main(argv)
-    assert exc.value.code == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert err[-1].startswith("lio: error:")
-    return err[-1]
-
-
 def test_bad_bags_and_topics_one_line_nothing_left(tmp_path, capsys, sim):
     bag = export_rosbag(sim, tmp_path / "rec.bag", ros=1)
     parent = tmp_path / "out"
     parent.mkdir()
     out = str(parent / "conv")
-    err = run_cli(["convert", "rosbag", str(bag), out], capsys)
+    err = lio_error_line(["convert", "rosbag", str(bag), out], capsys)
     assert "--imu-topic" in err and "/imu (2001 messages)" in err
-    err = run_cli(["convert", "rosbag", str(bag), out, "--imu-topic", "/imu0"], capsys)
+    err = lio_error_line(["convert", "rosbag", str(bag), out, "--imu-topic", "/imu0"], capsys)
     assert "/imu0" in err and "/ground_truth (geometry_msgs/msg/PoseStamped)" in err
-    err = run_cli(["convert", "rosbag", str(bag), out, "--imu-topic", "/ground_truth"], capsys)
+    err = lio_error_line(["convert", "rosbag", str(bag), out, "--imu-topic", "/ground_truth"], capsys)
     assert "expected sensor_msgs/msg/Imu" in err
-    err = run_cli(["convert", "rosbag", str(bag), out, "--imu-topic", "/imu", "--gt-topic", "/imu"], capsys)
+    err = lio_error_line(["convert", "rosbag", str(bag), out, "--imu-topic", "/imu", "--gt-topic", "/imu"], capsys)
     assert "--gt-topic" in err and "PoseStamped" in err
-    err = run_cli(["convert", "rosbag", str(bag), out, "--imu-topic", "/imu", "--time-col", "t"], capsys)
+    err = lio_error_line(["convert", "rosbag", str(bag), out, "--imu-topic", "/imu", "--time-col", "t"], capsys)
     assert "--time-col" in err and "rosbag" in err
     junk = tmp_path / "junk.bag"
     junk.write_bytes(b"#ROSBAG V2.0\n" + bytes(range(256)) * 8)
-    err = run_cli(["convert", "rosbag", str(junk), out, "--imu-topic", "/imu"], capsys)
+    err = lio_error_line(["convert", "rosbag", str(junk), out, "--imu-topic", "/imu"], capsys)
     assert "junk.bag" in err and "not a readable ROS bag" in err
     truncated = tmp_path / "cut.bag"
     truncated.write_bytes(bag.read_bytes()[: bag.stat().st_size // 2])
-    err = run_cli(["convert", "rosbag", str(truncated), out, "--imu-topic", "/imu"], capsys)
+    err = lio_error_line(["convert", "rosbag", str(truncated), out, "--imu-topic", "/imu"], capsys)
     assert "cut.bag" in err
-    err = run_cli(["convert", "rosbag", str(tmp_path / "x.txt"), out, "--imu-topic", "/imu"], capsys)
+    err = lio_error_line(["convert", "rosbag", str(tmp_path / "x.txt"), out, "--imu-topic", "/imu"], capsys)
     assert "x.txt" in err
     assert list(parent.iterdir()) == []
 

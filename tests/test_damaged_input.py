@@ -6,8 +6,6 @@ method the user chose."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 import warnings
 from pathlib import Path
 
@@ -15,6 +13,7 @@ import h5py
 import numpy as np
 import pytest
 import yaml
+from conftest import lio_subprocess
 
 from lio.cli import main
 from lio.data.converters import check_gaps, convert
@@ -91,12 +90,8 @@ def test_convert_refuses_a_gap_above_max_gap_and_says_how_to_keep_it(tmp_path, c
     line = _one_error_line(err)
     assert code == 2 and "MH_gap" in line and "IMU gap of 6.5 s" in line and "--max-gap" in line
     assert not (tmp_path / "out").exists()
-    r = subprocess.run(  # a real process: stderr as a user sees it (pytest records warnings in-process)
-        [sys.executable, "-m", "lio.cli", "convert", "euroc", str(src), str(tmp_path / "out"), "--max-gap", "10"],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    # a real process: stderr as a user sees it (pytest records warnings in-process)
+    r = lio_subprocess(["convert", "euroc", src, tmp_path / "out", "--max-gap", "10"], timeout=300)
     warned = [ln for ln in r.stderr.splitlines() if ln.startswith("lio: warning:")]
     assert r.returncode == 0 and len(warned) == 1 and "IMU gap of 6.5 s" in warned[0], r.stderr
     assert "IMU gap of 6.5 s" in read_sequence(tmp_path / "out" / "MH_gap.h5").notes
@@ -254,12 +249,7 @@ def test_train_prints_only_json_on_stdout(tmp_path):
     cfg = tmp_path / "tiny.yaml"
     optim = {**TINY["optim"], "max_epochs": 1, "limit_train_batches": 2, "limit_val_batches": 2}
     cfg.write_text(yaml.safe_dump({**TINY, "optim": optim}))
-    r = subprocess.run(
-        [sys.executable, "-m", "lio.cli", "train", str(cfg), "--data", str(data), "--out", str(tmp_path / "run")],
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
+    r = lio_subprocess(["train", cfg, "--data", data, "--out", tmp_path / "run"])
     assert r.returncode == 0, r.stderr[-3000:]
     summary = json.loads(r.stdout)  # the whole of stdout: no progress bar mixed in
     assert summary["epochs"] == 1 and "it/s" not in r.stdout

@@ -8,7 +8,7 @@ import sys
 
 import pytest
 import torch
-from conftest import save_tiny_checkpoint
+from conftest import randomise_weights, save_tiny_checkpoint
 
 from lio.errors import LioError
 from network.export import VelocityNet, export_onnx, export_torchscript, load_checkpoint_model, load_torchscript
@@ -17,17 +17,7 @@ from network.export import VelocityNet, export_onnx, export_torchscript, load_ch
 @pytest.fixture
 def ckpt(tmp_path):
     """A checkpoint as Lightning writes it, of a tiny IONext with random (trained-like) weights."""
-
-    def randomise(module):
-        torch.manual_seed(0)
-        for p in module.parameters():
-            p.data.normal_(0, 0.1)
-        for m in module.modules():
-            if isinstance(m, torch.nn.BatchNorm1d):
-                m.running_mean.normal_(0, 0.5)
-                m.running_var.uniform_(0.5, 2.0)
-
-    return save_tiny_checkpoint(tmp_path / "model.ckpt", randomise)
+    return save_tiny_checkpoint(tmp_path / "model.ckpt", randomise_weights)
 
 
 def test_torchscript_export_matches_and_loads_without_lio(ckpt, tmp_path):

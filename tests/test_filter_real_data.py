@@ -43,7 +43,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from conftest import EUROC_DIR, PYSHOE_DIR, link_sources, need_real_data
+from conftest import EUROC_DIR, PYSHOE_DIR, convert_linked
 
 gtsam = pytest.importorskip("gtsam")
 
@@ -52,7 +52,6 @@ from filter.frontend import ImuConfig  # noqa: E402
 from filter.smoother import SmootherConfig, run_smoother  # noqa: E402
 from filter.sources import OracleSource  # noqa: E402
 from filter.zupt import ZuptConfig  # noqa: E402
-from lio.data.converters import convert  # noqa: E402
 from lio.data.sequence import read_sequence  # noqa: E402
 from lio.metrics import score_trajectory  # noqa: E402
 from lio.status import OK, Status  # noqa: E402
@@ -98,17 +97,14 @@ class PairedOracle(OracleSource):
 
 @pytest.fixture(scope="module")
 def euroc_out(tmp_path_factory):
-    need_real_data(EUROC)
-    base = tmp_path_factory.mktemp("euroc_filter")
-    return convert("euroc", link_sources(base / "src", [EUROC / n for n in EUROC_SEQS]), base / "out", progress=False)
+    return convert_linked("euroc", [EUROC / n for n in EUROC_SEQS], tmp_path_factory.mktemp("euroc_filter"))
 
 
 @pytest.fixture(scope="module")
 def pyshoe_out(tmp_path_factory):
-    need_real_data(PYSHOE)
-    base = tmp_path_factory.mktemp("pyshoe_filter")
-    src = link_sources(base / "src", [PYSHOE / f"{n}.mat" for n in PYSHOE_TRIALS])
-    return convert("pyshoe", src, base / "out", progress=False)
+    return convert_linked(
+        "pyshoe", [PYSHOE / f"{n}.mat" for n in PYSHOE_TRIALS], tmp_path_factory.mktemp("pyshoe_filter")
+    )
 
 
 @pytest.fixture(scope="module")
@@ -246,11 +242,9 @@ def test_pure_zupt_ins_on_pyshoe_walks(tmp_path):
     threshold 5e4 tuned on the validation trials, IMU noise ``consumer`` x10, the smoother 0.088 /
     0.040 m) against the files' best published ZUPT-INS 0.034 / 0.033 m (each threshold tuned on the
     trial's own ground truth). Bounds ~1.5x measured."""
-    need_real_data(PYSHOE)
     from lio.metrics import armse_2d_yaw_aligned
 
-    src = link_sources(tmp_path / "src", [PYSHOE / f"{n}.mat" for n in ZUPT_TRIALS])
-    out = convert("pyshoe", src, tmp_path / "out", progress=False)
+    out = convert_linked("pyshoe", [PYSHOE / f"{n}.mat" for n in ZUPT_TRIALS], tmp_path)
     cfg = EkfConfig(imu=ImuConfig(noise="consumer", noise_scale=10.0), zupt=ZuptConfig(mode="auto"))
     for name, bound in ZUPT_TRIALS.items():
         seq = read_sequence(out / f"{name}.h5")
@@ -279,9 +273,7 @@ def test_pyshoe_saturated_gyro_widened_noise_lowers_the_oracle_ate(tmp_path):
     """EKF, oracle 0.1 m/s, zero-velocity updates on, the trials' own noise model: the attitude noise
     widened at saturated samples (``gyro_range_rad_s: auto``) against ignoring the clipping. Measured
     mean ATE 0.322 m against 0.421 m (6 of 8 trials better; 11-35-59 and 18-00-40 worse)."""
-    need_real_data(PYSHOE)
-    src = link_sources(tmp_path / "src", [PYSHOE / f"{n}.mat" for n in SATURATED])
-    out = convert("pyshoe", src, tmp_path / "h5", progress=False)
+    out = convert_linked("pyshoe", [PYSHOE / f"{n}.mat" for n in SATURATED], tmp_path)
     ate = {"auto": [], "none": []}
     for name in SATURATED:
         seq = read_sequence(out / f"{name}.h5")

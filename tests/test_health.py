@@ -25,11 +25,11 @@ def _walk():
 def test_tilt_of_the_true_attitude_is_small_and_a_tilted_one_is_flagged():
     seq = _walk()
     gt, imu = seq.gt, seq.imu
-    _, tilt = block_tilt_deg(gt.t_s, gt.q_wb_xyzw, imu.t_s, imu.gyro_rad_s, imu.acc_m_s2, CFG)
+    _, tilt = block_tilt_deg(gt.t_s, gt.q_wb_xyzw, imu.t_s, imu.gyro_rad_s, imu.acc_m_s2)
     assert np.count_nonzero(np.isfinite(tilt)) >= 10 and np.nanmax(tilt) < 10.0
     assert tilt_divergence(gt.t_s, gt.q_wb_xyzw, imu.t_s, imu.gyro_rad_s, imu.acc_m_s2, CFG) is None
     tilted = (Rotation.from_euler("x", 45, degrees=True) * Rotation.from_quat(gt.q_wb_xyzw)).as_quat()
-    _, t45 = block_tilt_deg(gt.t_s, tilted, imu.t_s, imu.gyro_rad_s, imu.acc_m_s2, CFG)
+    _, t45 = block_tilt_deg(gt.t_s, tilted, imu.t_s, imu.gyro_rad_s, imu.acc_m_s2)
     assert np.nanmin(t45) > 35.0
     why = tilt_divergence(gt.t_s, tilted, imu.t_s, imu.gyro_rad_s, imu.acc_m_s2, CFG)
     assert why is not None and why.startswith("at t=") and "attitude" in why

@@ -9,6 +9,7 @@ import sys
 import numpy as np
 import pytest
 import torch
+from conftest import randomise_weights
 
 from lio.data.simulator import simulate_sequence
 from lio.data.windows import network_frame_windows, world_frame_imu
@@ -28,16 +29,6 @@ from network.export import (
 )
 
 RTOL = 1e-4
-
-
-def _randomise(module):
-    torch.manual_seed(0)
-    for p in module.parameters():
-        p.data.normal_(0, 0.1)
-    for m in module.modules():
-        if isinstance(m, torch.nn.BatchNorm1d):
-            m.running_mean.normal_(0, 0.5)
-            m.running_var.uniform_(0.5, 2.0)
 
 
 @pytest.fixture(scope="module")
@@ -96,7 +87,7 @@ def test_full_size_ionext_onnx_equals_torch(tmp_path):
     from network.registry import build_model
 
     model = build_model("ionext").eval()
-    _randomise(model)
+    randomise_weights(model)
     cfg = {"model": {"name": "ionext", "options": {}}}
     session, meta = onnx_session(onnx_bytes(onnx_form(model), metadata(cfg, model)), threads=1)
     x = np.random.default_rng(0).normal(0, 1, (2, 6, meta["window_samples"])).astype(np.float32)

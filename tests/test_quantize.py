@@ -23,7 +23,7 @@ pytest.importorskip("onnxruntime.quantization")
 # it was not calibrated on: measured ||v_int8 - v|| / ||v|| = 0.013, max |dv| = 0.038 m/s, max |d log var| = 0.19
 # (on the sim test split, 3486 windows, after `lio export` calibrated on 1024 train windows: 0.019, 0.093 m/s, 0.30);
 # the bounds leave 2.5-3x of room.
-# (The tiny IONext of conftest.save_tiny_checkpoint, randomised as in test_onnx_runtime.py, gives nearly the same
+# (The tiny IONext of conftest.save_tiny_checkpoint, randomised by conftest.randomise_weights, gives nearly the same
 # v_mean for every window, std 3e-7 m/s, so it could not show a quantization error.)
 REL_V, ABS_V_M_S, LOG_VAR = 0.04, 0.12, 0.5
 

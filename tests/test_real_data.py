@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import EUROC_DIR, PYSHOE_DIR, link_sources, need_real_data
+from conftest import EUROC_DIR, PYSHOE_DIR, convert_linked, need_real_data
 
 from lio.data.converters import convert
 from lio.data.sequence import read_sequence
@@ -28,18 +28,14 @@ EUROC_SEQS = ("MH_03_medium", "V2_01_easy")
 
 @pytest.fixture(scope="module")
 def pyshoe_out(tmp_path_factory):
-    need_real_data(PYSHOE)
-    base = tmp_path_factory.mktemp("pyshoe_real")
-    src = link_sources(base / "src", [PYSHOE / f"{n}.mat" for n in PYSHOE_TRIALS])
-    return convert("pyshoe", src, base / "out", progress=False)
+    return convert_linked(
+        "pyshoe", [PYSHOE / f"{n}.mat" for n in PYSHOE_TRIALS], tmp_path_factory.mktemp("pyshoe_real")
+    )
 
 
 @pytest.fixture(scope="module")
 def euroc_out(tmp_path_factory):
-    need_real_data(EUROC)
-    base = tmp_path_factory.mktemp("euroc_real")
-    src = link_sources(base / "src", [EUROC / n for n in EUROC_SEQS])
-    return convert("euroc", src, base / "out", progress=False)
+    return convert_linked("euroc", [EUROC / n for n in EUROC_SEQS], tmp_path_factory.mktemp("euroc_real"))
 
 
 def _world_specific_force(seq):

@@ -18,6 +18,7 @@ import lightning as L
 import pytest
 import torch
 import yaml
+from conftest import tiny_train_doc
 
 from lio.data.simulator import simulate_dataset
 from network.train import AtomicCheckpointIO, TrainConfig, load_train_config, prepare_run_dir, train
@@ -27,16 +28,7 @@ REPO = Path(__file__).resolve().parents[1]
 # 11 batches an epoch, a step checkpoint every 4 steps; lr 1e-2 with patience 0 makes the plateau
 # scheduler cut the lr twice in 6 epochs, so a skipped or late scheduler step changes the weights
 TINY = {
-    "model": {"name": "ionext", "options": {"widths": [8, 16, 32, 64], "depths": [1, 1, 1, 1], "fused": False}},
-    "data": {"num_workers": 0, "stride_samples": 20, "val_stride_samples": 20},
-    "optim": {
-        "batch_size": 16,
-        "lr": 1.0e-2,
-        "max_epochs": 6,
-        "nll_start_epoch": 1,
-        "plateau_patience": 0,
-        "checkpoint_every_n_steps": 4,
-    },
+    **tiny_train_doc(lr=1.0e-2, max_epochs=6, nll_start_epoch=1, plateau_patience=0, checkpoint_every_n_steps=4),
     "trainer": {"accelerator": "cpu", "threads": 1},
 }
 

@@ -27,8 +27,8 @@ from lio.data.simulator import simulate_sequence_with_truth  # noqa: E402
 from lio.errors import LioError  # noqa: E402
 from lio.geometry import Rotation, interpolate_positions, interpolate_rotations, rot_z, yaw_rad  # noqa: E402
 from lio.metrics import score_trajectory  # noqa: E402
+from lio.network_only import source_only_trajectory  # noqa: E402
 from lio.status import OK, RunStatus, Status  # noqa: E402
-from lio.trajectory import integrate_velocity  # noqa: E402
 
 SIGMA = 0.1  # oracle noise, m/s
 
@@ -64,13 +64,16 @@ def _ate(res, seq):
 
 def _oracle_only_ate(seq, sigma=SIGMA, seed=0):
     """The network-only protocol: integrate 1 s mean velocities (true yaw) every 1 s."""
-    src = _oracle(seq, sigma, seed)
-    t_i = np.arange(0.0, seq.duration_s - 1.0 + 1e-9, 1.0)
-    z, _ = src(t_i, t_i + 1.0)
-    psi = yaw_rad(interpolate_rotations(t_i, seq.gt.t_s, seq.gt.q_wb_xyzw).as_matrix())
-    v_w = np.einsum("bij,bj->bi", rot_z(psi), z)
-    tr = integrate_velocity(t_i + 1.0, v_w, seq.gt.p_w_m[0], t0_s=0.0, scheme="hold")
-    return score_trajectory(tr.t_s, tr.p_w_m, seq.gt.t_s, seq.gt.p_w_m)["ate_m"]
+    return _ate(source_only_trajectory(seq, _oracle(seq, sigma, seed)), seq)
+
+
+def _failing(message: str):
+    """A stand-in for a gtsam step that raises ``RuntimeError(message)`` whatever it is given."""
+
+    def fail(*args, **kwargs):
+        raise RuntimeError(message)
+
+    return fail
 
 
 # ------------------------------------------------------------------ conventions and Jacobians
@@ -359,10 +362,7 @@ def test_chunked_initialisation_failure_falls_back(walk, monkeypatch):
     seq, _ = walk
     short = _trim(seq, 12.0)
 
-    def boom(*args, **kwargs):
-        raise RuntimeError("Indeterminant linear system")
-
-    monkeypatch.setattr(smoother_mod, "_chunked_initial_values", boom)
+    monkeypatch.setattr(smoother_mod, "_chunked_initial_values", _failing("Indeterminant linear system"))
     monkeypatch.setattr(smoother_mod, "INIT_MAX_DRIFT_RAD", 0.0)  # always chunked
     r = run_smoother(short, _oracle(seq), SmootherConfig(), mode="batch")
     assert r.status == OK
@@ -542,10 +542,8 @@ def test_optimizer_failure_is_a_status(walk, monkeypatch):
     seq, _ = walk
     short = _trim(seq, 12.0)
 
-    def boom(*args, **kwargs):
-        raise RuntimeError("Indeterminant linear system detected while working near variable 7")
-
-    monkeypatch.setattr(smoother_mod, "_levenberg_marquardt", boom)
+    failing = _failing("Indeterminant linear system detected while working near variable 7")
+    monkeypatch.setattr(smoother_mod, "_levenberg_marquardt", failing)
     r = run_smoother(short, _oracle(seq), SmootherConfig(), mode="batch")
     assert r.status.status is Status.OPTIMIZER_FAILED and "Indeterminant" in r.status.detail
     assert np.all(np.isfinite(r.p_w_m))  # the initial guess is returned

@@ -8,26 +8,16 @@ import lightning as L
 import pytest
 import torch
 import yaml
+from conftest import lio_subprocess, tiny_train_doc
 
 from lio.cli import main
 from lio.data.simulator import simulate_dataset
 from lio.errors import LioError
 from network.train import TrainConfig, load_train_config, train
 
-TINY = {
-    "model": {"name": "ionext", "options": {"widths": [8, 16, 32, 64], "depths": [1, 1, 1, 1], "fused": False}},
-    "data": {"num_workers": 0, "stride_samples": 20, "val_stride_samples": 20},
-    "optim": {
-        "batch_size": 16,
-        "lr": 1.0e-3,
-        "max_epochs": 2,
-        "nll_start_epoch": 1,
-        "checkpoint_every_n_steps": 3,
-        "limit_train_batches": 6,
-        "limit_val_batches": 4,
-    },
-    "trainer": {"accelerator": "cpu"},
-}
+TINY = tiny_train_doc(
+    lr=1.0e-3, max_epochs=2, nll_start_epoch=1, checkpoint_every_n_steps=3, limit_train_batches=6, limit_val_batches=4
+)
 
 
 @pytest.fixture(scope="module")
@@ -157,18 +147,11 @@ def test_validation_loss_goes_down(tmp_path):
 def test_ddp_with_two_cpu_processes(tmp_path, sim_data):
     """Lightning's DDP across two CPU processes: each rank takes half of every epoch's batches."""
     import json
-    import subprocess
-    import sys
 
     doc = {**TINY, "trainer": {"accelerator": "cpu", "devices": 2, "strategy": "ddp"}}
     f = tmp_path / "ddp.yaml"
     f.write_text(yaml.safe_dump(doc))
-    r = subprocess.run(
-        [sys.executable, "-m", "lio.cli", "train", str(f), "--data", str(sim_data), "--out", str(tmp_path / "run")],
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
+    r = lio_subprocess(["train", f, "--data", sim_data, "--out", tmp_path / "run"])
     assert r.returncode == 0, r.stderr[-3000:]
     summary = json.loads(r.stdout[r.stdout.index("{") :])
     assert summary["global_step"] == 2 * 6 and (tmp_path / "run" / "checkpoints" / "last.ckpt").is_file()

@@ -347,29 +347,18 @@ def test_run_methods_network_and_network_rts_share_one_prediction(seq_file, tiny
 
 
 def test_network_rts_through_lio_filter_writes_tum_metrics_and_recording(tmp_path, seq_file, tiny_ckpt):
-    from lio.cli import main
+    from conftest import lio_exit_code
+
     from lio.trajectory import read_tum
+
+    def lio_filter(methods: str, config, out, *extra: str) -> int:
+        argv = ["filter", str(seq_file), "--checkpoint", str(tiny_ckpt), "--methods", methods, "--config", str(config)]
+        return lio_exit_code([*argv, *extra, "--out", str(out)])
 
     cfg = tmp_path / "filter.yaml"
     cfg.write_text("velocity_rts:\n  accel_noise_m_s2_sqrthz: 0.5\n")
     out = tmp_path / "out"
-    with pytest.raises(SystemExit) as e:
-        main(
-            [
-                "filter",
-                str(seq_file),
-                "--checkpoint",
-                str(tiny_ckpt),
-                "--methods",
-                "network,network_rts",
-                "--config",
-                str(cfg),
-                "--rerun",
-                "--out",
-                str(out),
-            ]
-        )
-    assert e.value.code == 0
+    assert lio_filter("network,network_rts", cfg, out, "--rerun") == 0
     m = json.loads((out / "metrics.json").read_text())
     assert set(m["methods"]) == {"network", "network_rts"}
     for name in ("network", "network_rts"):
@@ -389,22 +378,7 @@ def test_network_rts_through_lio_filter_writes_tum_metrics_and_recording(tmp_pat
 
     bad = tmp_path / "bad.yaml"
     bad.write_text("velocity_rts:\n  accel_noise: 0.5\n")
-    with pytest.raises(SystemExit) as e:
-        main(
-            [
-                "filter",
-                str(seq_file),
-                "--checkpoint",
-                str(tiny_ckpt),
-                "--methods",
-                "network_rts",
-                "--config",
-                str(bad),
-                "--out",
-                str(tmp_path / "o2"),
-            ]
-        )
-    assert e.value.code == 2
+    assert lio_filter("network_rts", bad, tmp_path / "o2") == 2
 
 
 def test_check_run_args_treats_network_rts_like_network(tmp_path, seq_file, tiny_ckpt):

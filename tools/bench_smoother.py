@@ -40,16 +40,10 @@ import numpy as np
 
 def _oracle_only_ate(seq, sigma: float, seed: int) -> float:
     from filter.sources import OracleSource
-    from lio.geometry import interpolate_rotations, rot_z, yaw_rad
     from lio.metrics import score_trajectory
-    from lio.trajectory import integrate_velocity
+    from lio.network_only import source_only_trajectory
 
-    src = OracleSource(seq.gt.t_s, seq.gt.p_w_m, seq.gt.q_wb_xyzw, sigma, seed=seed)
-    t_i = np.arange(0.0, seq.duration_s - 1.0 + 1e-9, 1.0)
-    z, _ = src(t_i, t_i + 1.0)
-    psi = yaw_rad(interpolate_rotations(t_i, seq.gt.t_s, seq.gt.q_wb_xyzw).as_matrix())
-    v_w = np.einsum("bij,bj->bi", rot_z(psi), z)
-    tr = integrate_velocity(t_i + 1.0, v_w, seq.gt.p_w_m[0], t0_s=0.0, scheme="hold")
+    tr = source_only_trajectory(seq, OracleSource(seq.gt.t_s, seq.gt.p_w_m, seq.gt.q_wb_xyzw, sigma, seed=seed))
     return score_trajectory(tr.t_s, tr.p_w_m, seq.gt.t_s, seq.gt.p_w_m)["ate_m"]
 
 

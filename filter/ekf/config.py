@@ -7,10 +7,8 @@ from typing import Literal
 
 import numpy as np
 
-from filter.frontend import ImuConfig, InitConfig
+from filter.frontend import ImuConfig, ImuInitSections, InitConfig
 from filter.health import HealthConfig
-from filter.noise import ImuNoise
-from filter.rest import RestDetection
 from filter.zupt import ZuptConfig
 from lio.config import NonNegativeFloat, PositiveFloat, PositiveInt, lio_config
 
@@ -19,7 +17,7 @@ CHI2_3DOF_99 = 11.345
 
 
 @lio_config
-class EkfConfig:
+class EkfConfig(ImuInitSections):
     """Settings of the EKF (YAML section ``ekf``; sections ``imu`` and ``init`` shared with the smoother)."""
 
     imu: ImuConfig = field(default_factory=ImuConfig)
@@ -63,15 +61,6 @@ class EkfConfig:
     health: HealthConfig = field(default_factory=HealthConfig)
     """Plausibility checks of the finished run (:mod:`filter.health`): a failed one makes the status
     ``diverged at t=...: ...``."""
-
-    @property
-    def rest_detection(self) -> RestDetection:
-        return self.init.rest_detection(self.imu.gravity_m_s2)
-
-    @property
-    def noise(self) -> ImuNoise:
-        """The configured densities without a sequence; a run uses ``prepare_imu(...).noise``."""
-        return self.imu.densities
 
     @property
     def scale_sigma(self) -> np.ndarray | None:

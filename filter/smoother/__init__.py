@@ -6,7 +6,7 @@ docs/filters_smoother.md; where it sits among the estimators: docs/architecture.
 module          concern
 ==============  ==================================================================================
 config          :class:`SmootherConfig`, :class:`SmootherInitConfig`
-result          :class:`SmootherResult`
+result          :class:`SmootherResult`; a solve's inputs, building its result (``_Solve``)
 factors         the network factor: error and Jacobians in gtsam's Pose3 convention
 prepare         IMU stream, initial state and rest gyro-bias prior, keyframes, gaps, stance
 measurements    requested keyframe pairs, network-frame windows, usable source answers

@@ -7,43 +7,30 @@ import time
 import numpy as np
 
 from filter.smoother.chunked import _run_chunked
-from filter.smoother.config import MARGINALS_EVERY, SmootherConfig
+from filter.smoother.config import MARGINALS_EVERY
 from filter.smoother.graph import _GraphBuilder, _segment_graph
 from filter.smoother.initial import _initial_values
 from filter.smoother.lm import SOLVED, _optimize
 from filter.smoother.marginals import _batch_marginals
-from filter.smoother.measurements import _Measurements
-from filter.smoother.prepare import _Prepared
-from filter.smoother.result import SmootherResult, _batch_result, _empty_arrays
+from filter.smoother.result import SmootherResult, _empty_arrays, _Solve
 
 
-def _run_batch(
-    prep: _Prepared,
-    cfg: SmootherConfig,
-    meas: _Measurements,
-    R_samples: np.ndarray,
-    counters: dict[str, int],
-    timings: dict[str, float],
-    progress: bool,
-    init: str,
-) -> SmootherResult:
+def _run_batch(run: _Solve, R_samples: np.ndarray) -> SmootherResult:
     """One graph over the whole sequence, or chunks (:func:`_run_chunked`) past ``batch_chunk_after_s``."""
+    prep, cfg, meas = run.prep, run.cfg, run.meas
     if 0 < cfg.batch_chunk_after_s < float(prep.t_kf[-1] - prep.t_kf[0]):
-        return _run_chunked(prep, cfg, meas, counters, timings, progress, init)
+        return _run_chunked(run)
     t0 = time.perf_counter()
     gb = _GraphBuilder(prep, cfg)
     K = prep.kf.shape[0]
     warnings: list[str] = []
-    timings, counters = dict(timings), dict(counters)
+    timings, counters = dict(run.timings), dict(run.counters)
     R_kf, v_kf, p_kf, bg_kf, ba_kf = _initial_values(gb, prep, cfg, meas, R_samples, counters, warnings)
     timings["init_s"] = time.perf_counter() - t0
     s0 = {"R": R_kf, "v": v_kf, "p": p_kf, "bg": bg_kf, "ba": ba_kf}
-    graph = _segment_graph(gb, meas, s0, 0, K - 1, None, progress)
+    graph = _segment_graph(gb, meas, s0, 0, K - 1, None, run.progress)
     values = gb.values(range(K), R_kf, p_kf, v_kf, bg_kf, ba_kf)
-    counters["imu_factors"] = int(np.sum(prep.interval_kind != 2))
-    counters["net_factors"] = int(meas.z.shape[0])
-    counters["factors"] = int(graph.size())
-    counters["variables"] = int(values.size())
+    counters.update(run.factor_counts(int(graph.size()), int(values.size())))
     counters["batch_chunks"] = 1
     timings["build_s"] = time.perf_counter() - t0 - timings["init_s"]
     t1 = time.perf_counter()
@@ -62,4 +49,4 @@ def _run_batch(
         timings["marginals_s"] = time.perf_counter() - t2
     fit = {"status": status, "counters": counters, "final_error": final_error, "initial_error": initial_error}
     fit.update(iterations=iterations, timings=timings)
-    return _batch_result(prep, init, out, fit, p_sig, yaw_sig, warnings)
+    return run.result("batch", out, fit, p_sig, yaw_sig, warnings)

@@ -7,7 +7,7 @@ import time
 
 import numpy as np
 
-from filter.smoother.config import MARGINALS_EVERY, SmootherConfig
+from filter.smoother.config import MARGINALS_EVERY
 from filter.smoother.graph import _GraphBuilder, _progress, _segment_graph, _with_factors
 from filter.smoother.initial import (
     _chunk_ends,
@@ -20,19 +20,11 @@ from filter.smoother.lm import RELATIVE_ERROR_TOL, SOLVED, _first_line, _optimiz
 from filter.smoother.marginals import _batch_marginals, _Gaussian, _marginal_on
 from filter.smoother.measurements import _Measurements
 from filter.smoother.prepare import _Prepared
-from filter.smoother.result import SmootherResult, _batch_result
+from filter.smoother.result import SmootherResult, _Solve
 from lio.status import OK, RunStatus, Status
 
 
-def _run_chunked(
-    prep: _Prepared,
-    cfg: SmootherConfig,
-    meas: _Measurements,
-    counters: dict[str, int],
-    timings: dict[str, float],
-    progress: bool,
-    init: str,
-) -> SmootherResult:
+def _run_chunked(run: _Solve) -> SmootherResult:
     """Batch over consecutive chunks of ``batch_chunk_s`` at a cost and memory linear in the length
     (:class:`_Chunks`; docs/filters_smoother.md, section Chunked batch): with a lookahead
     (``batch_chunk_lookahead_s`` > 0) each chunk is solved once with the next factors and passes its
@@ -42,15 +34,16 @@ def _run_chunked(
     solution, summed; ``iterations``: of every solve; ``factors``: the chunks' own; marginals: of each
     chunk's final graph (positions relative to its first keyframe). A failed solve stops (the rest as
     solved so far or guessed; status ``optimizer_failed: at T s: ...``)."""
-    gb = _GraphBuilder(prep, cfg)
+    prep, meas = run.prep, run.meas
+    gb = _GraphBuilder(prep, run.cfg)
     K = prep.kf.shape[0]
-    timings, counters = dict(timings), dict(counters)
+    timings, counters = dict(run.timings), dict(run.counters)
     warnings: list[str] = []
-    ch = _Chunks(gb, meas, counters, progress)
+    ch = _Chunks(gb, meas, counters, run.progress)
     s, n_init_chunked, n_factors = ch.s, 0, 0
     t0 = time.perf_counter()
     try:
-        if cfg.batch_chunk_lookahead_s > 0:
+        if run.cfg.batch_chunk_lookahead_s > 0:
             n_init_chunked, n_factors = ch.lookahead(prep, warnings)
         else:
             n_init_chunked, n_factors, last = ch.forward(prep, warnings)
@@ -65,13 +58,11 @@ def _run_chunked(
             first = int(np.argmax(~np.all(np.isfinite(s["p"]), axis=1)))
             _guess_segment(prep, meas, s, max(first - 1, 0), K - 1)
     timings["optimize_s"] = time.perf_counter() - t0
-    counters.update(imu_factors=int(np.sum(prep.interval_kind != 2)), net_factors=int(meas.z.shape[0]))
-    counters.update(
-        factors=n_factors, variables=3 * K, batch_chunks=len(ch.bounds), init_chunked=int(n_init_chunked > 0)
-    )
+    counters.update(run.factor_counts(n_factors, 3 * K))
+    counters.update(batch_chunks=len(ch.bounds), init_chunked=int(n_init_chunked > 0))
     fit = {"status": ch.status, "counters": counters, "final_error": float(np.sum(ch.final_errors))}
     fit.update(initial_error=ch.initial_error, iterations=ch.iterations, timings=timings)
-    return _batch_result(prep, init, s, fit, ch.p_sig, ch.yaw_sig, warnings)
+    return run.result("batch", s, fit, ch.p_sig, ch.yaw_sig, warnings)
 
 
 class _ChunkFailed(Exception):

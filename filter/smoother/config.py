@@ -6,10 +6,8 @@ from __future__ import annotations
 from dataclasses import field
 from typing import ClassVar, Literal
 
-from filter.frontend import ImuConfig, InitConfig
+from filter.frontend import ImuConfig, ImuInitSections, InitConfig
 from filter.health import HealthConfig
-from filter.noise import ImuNoise
-from filter.rest import RestDetection
 from filter.zupt import ZuptConfig
 from lio.config import NonNegativeFloat, PositiveFloat, PositiveInt, lio_config
 from lio.errors import LioError
@@ -36,7 +34,7 @@ class SmootherInitConfig(InitConfig):
 
 
 @lio_config
-class SmootherConfig:
+class SmootherConfig(ImuInitSections):
     """Settings of the factor-graph smoother (SI units). Defaults suit a phone-grade pedestrian."""
 
     keyframe_dt_s: PositiveFloat = 0.1
@@ -112,15 +110,6 @@ class SmootherConfig:
                     f"got {getattr(self, name)}",
                     field=name,
                 )
-
-    @property
-    def rest_detection(self) -> RestDetection:
-        return self.init.rest_detection(self.imu.gravity_m_s2)
-
-    @property
-    def noise(self) -> ImuNoise:
-        """The configured densities (scaled) without a sequence; a run uses ``prepare_imu(...).noise``."""
-        return self.imu.densities
 
     @property
     def window_keyframes(self) -> int:

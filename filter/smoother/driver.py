@@ -3,6 +3,7 @@ refinement passes and the plausibility checks of the solution."""
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -15,7 +16,7 @@ from filter.smoother.fixed_lag import _run_fixed_lag
 from filter.smoother.lm import SOLVED
 from filter.smoother.measurements import _Measurements, _query_source, _request_pairs, _window_orientations
 from filter.smoother.prepare import _prepare, _Prepared, _sample_orientations
-from filter.smoother.result import SmootherResult
+from filter.smoother.result import SmootherResult, _Solve
 from filter.sources import MeasurementSource
 from lio.calibration import mahalanobis_sq
 from lio.data.sequence import Sequence
@@ -64,9 +65,9 @@ def run_smoother(
     R_samples = _sample_orientations(prep)
     R_windows = _window_orientations(prep, cfg, seq) if needs_imu else None
     meas, src_status = _query_source(source, prep, cfg, i_req, j_req, R_windows, counters)
-    timings = {"prepare_s": time.perf_counter() - t_start}
+    run = _Solve(prep, cfg, meas, counters, {"prepare_s": time.perf_counter() - t_start}, progress, init)
     if mode == "batch":
-        res = _run_batch(prep, cfg, meas, R_samples, counters, timings, progress, init)
+        res = _run_batch(run, R_samples)
         for _ in range(_refine_passes(cfg, res) if needs_imu and src_status is None else 0):
             if res.status.status not in SOLVED:
                 break
@@ -74,9 +75,9 @@ def run_smoother(
             meas, src_status = _query_source(source, prep, cfg, i_req, j_req, R_new, counters)
             if src_status is not None:
                 break
-            res = _run_batch(prep, cfg, meas, R_new, counters, timings, progress, init)
+            res = _run_batch(dataclasses.replace(run, meas=meas), R_new)
     else:
-        res = _run_fixed_lag(prep, cfg, meas, counters, timings, progress, init)
+        res = _run_fixed_lag(run)
     if src_status is not None:
         res.status = src_status
     elif res.status.status in SOLVED:

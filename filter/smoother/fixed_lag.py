@@ -12,8 +12,7 @@ from filter.smoother.graph import _GraphBuilder, _progress
 from filter.smoother.lm import _first_line
 from filter.smoother.marginals import _sigmas_from_cov
 from filter.smoother.measurements import _Measurements
-from filter.smoother.prepare import _Prepared
-from filter.smoother.result import SmootherResult, _empty_arrays
+from filter.smoother.result import SmootherResult, _empty_arrays, _Solve
 from lio.geometry import Rotation
 from lio.status import OK, RunStatus, Status
 
@@ -118,24 +117,17 @@ class _FixedLag:
             return float("nan")
 
 
-def _run_fixed_lag(
-    prep: _Prepared,
-    cfg: SmootherConfig,
-    meas: _Measurements,
-    counters: dict[str, int],
-    timings: dict[str, float],
-    progress: bool,
-    init: str,
-) -> SmootherResult:
+def _run_fixed_lag(run: _Solve) -> SmootherResult:
     """Every keyframe through :class:`_FixedLag`: the causal estimates, each keyframe's last one in the
     window (``p_lagged_w_m``), the window's final error; a failed update stops the run (status
     ``optimizer_failed: at keyframe k: ...``, the keyframes after it NaN)."""
     t0 = time.perf_counter()
-    fl = _FixedLag(_GraphBuilder(prep, cfg), meas, cfg)
+    prep, cfg = run.prep, run.cfg
+    fl = _FixedLag(_GraphBuilder(prep, cfg), run.meas, cfg)
     K = prep.kf.shape[0]
     status, k_done = OK, -1
     try:
-        for k in _progress(range(K), progress, K, "fixed-lag"):
+        for k in _progress(range(K), run.progress, K, "fixed-lag"):
             fl.add(k)
             if k + 1 < K:
                 fl.read_lagged(float(fl.t_kf[k + 1]) - cfg.lag_s)
@@ -146,31 +138,10 @@ def _run_fixed_lag(
         why = f"at keyframe {k_done + 1}: {exc.__class__.__name__}: {_first_line(exc)}"
         status = RunStatus(Status.OPTIMIZER_FAILED, why)
         total_error = float("nan")
-    counters = dict(counters)
-    counters["imu_factors"] = int(np.sum(prep.interval_kind != 2))
-    counters["net_factors"] = int(meas.z.shape[0])
-    counters["factors"] = fl.n_factors
-    counters["variables"] = 3 * K
-    timings = dict(timings)
+    counters = dict(run.counters)
+    counters.update(run.factor_counts(fl.n_factors, 3 * K))
+    timings = dict(run.timings)
     timings["optimize_s"] = time.perf_counter() - t0
-    o = fl.out
-    return SmootherResult(
-        "fixed_lag",
-        init,
-        fl.t_kf.copy(),
-        o["p"],
-        o["v"],
-        o["q"],
-        o["bg"],
-        o["ba"],
-        status,
-        counters,
-        total_error,
-        float("nan"),
-        K * (1 + FIXED_LAG_EXTRA_ITERATIONS),
-        timings,
-        fl.p_sig,
-        fl.yaw_sig,
-        fl.lag_p,
-        fl.lag_q,
-    )
+    fit = {"status": status, "counters": counters, "final_error": total_error, "initial_error": float("nan")}
+    fit.update(iterations=K * (1 + FIXED_LAG_EXTRA_ITERATIONS), timings=timings)
+    return run.result("fixed_lag", fl.out, fit, fl.p_sig, fl.yaw_sig, lagged=(fl.lag_p, fl.lag_q))

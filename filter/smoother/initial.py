@@ -119,7 +119,8 @@ def _chunked_initial_values(
     """Batch initial values solved chunk by chunk, ``(R, v, p, b_g, b_a)`` per keyframe.
 
     Chunk ``[k0, k1]`` (``init_chunk_s``; no short last chunk) starts from the solved state at ``k0``
-    (:func:`_guess_segment`), then :func:`_solve_chunk`; its marginal on ``X, V, B(k1)`` anchors the
+    (:func:`_guess_segment`), then :data:`INIT_CHUNK_ITERATIONS` Levenberg-Marquardt iterations on the chunk's
+    graph (:func:`_segment_graph`); the solution goes into ``s``, its marginal on ``X, V, B(k1)`` anchors the
     next chunk (a sliding-window filter; measurements straddling a boundary are left out here only).
     Over the whole sequence from the initial state and its priors, or (``s``, a batch chunk) over
     ``[k_start, k_end]`` from ``s`` at ``k_start`` anchored by ``anchor``.
@@ -130,7 +131,10 @@ def _chunked_initial_values(
     sub = dataclasses.replace(cfg, max_iterations=int(INIT_CHUNK_ITERATIONS))
     for k0, k1 in _chunk_ends(k_start, k_end, L):
         _guess_segment(prep, meas, s, k0, k1)
-        graph, result = _solve_chunk(gb, meas, s, k0, k1, anchor, sub)
+        graph, ks = _segment_graph(gb, meas, s, k0, k1, anchor), range(k0, k1 + 1)
+        values = gb.values(ks, s["R"], s["p"], s["v"], s["bg"], s["ba"])
+        result = _levenberg_marquardt(graph, values, gb.key_dims(ks), sub)[0]
+        gb.read(result, ks, s)
         if k1 < k_end:
             anchor = _chunk_marginal(gb, graph, result, k0, k1)
     return s["R"], s["v"], s["p"], s["bg"], s["ba"]
@@ -156,25 +160,6 @@ def _start_state(prep: _Prepared) -> dict[str, np.ndarray]:
     s.update(bg=np.full((K, 3), np.nan), ba=np.full((K, 3), np.nan))
     s["R"][0], s["v"][0], s["p"][0], s["bg"][0], s["ba"][0] = (st.R_wb, st.v_w_m_s, st.p_w_m, st.b_g_rad_s, st.b_a_m_s2)
     return s
-
-
-def _solve_chunk(
-    gb: _GraphBuilder,
-    meas: _Measurements,
-    s: dict[str, np.ndarray],
-    k0: int,
-    k1: int,
-    anchor: list | None,
-    sub: SmootherConfig,
-):
-    """A few LM iterations on chunk ``[k0, k1]`` (:func:`_segment_graph`); the solution goes into ``s``."""
-    graph = _segment_graph(gb, meas, s, k0, k1, anchor)
-    ks = range(k0, k1 + 1)
-    result = _levenberg_marquardt(graph, gb.values(ks, s["R"], s["p"], s["v"], s["bg"], s["ba"]), gb.key_dims(ks), sub)[
-        0
-    ]
-    gb.read(result, ks, s)
-    return graph, result
 
 
 def _chunk_marginal(gb: _GraphBuilder, graph, result, k0: int, k1: int) -> list:

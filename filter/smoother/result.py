@@ -1,4 +1,5 @@
-"""What a smoother run returns: :class:`SmootherResult` (keyframe states, status, counters, timings)."""
+"""What a smoother run returns: :class:`SmootherResult` (keyframe states, status, counters, timings), and
+what each solve starts from and builds it with (:class:`_Solve`)."""
 
 from __future__ import annotations
 
@@ -12,6 +13,8 @@ from lio.geometry import Rotation
 from lio.status import RunStatus
 
 if TYPE_CHECKING:
+    from filter.smoother.config import SmootherConfig
+    from filter.smoother.measurements import _Measurements
     from filter.smoother.prepare import _Prepared
 
 
@@ -83,25 +86,56 @@ def _empty_arrays(K: int) -> dict[str, np.ndarray]:
     }
 
 
-def _batch_result(prep: _Prepared, init: str, s: dict[str, np.ndarray], fit: dict, p_sig, yaw_sig, warnings):
-    """A batch :class:`SmootherResult` from the per-keyframe arrays ``s`` and the solve's ``fit``."""
-    q = Rotation.from_matrix(s["R"]).as_quat() if "R" in s else s["q"]
-    return SmootherResult(
-        "batch",
-        init,
-        prep.t_kf.copy(),
-        s["p"],
-        s["v"],
-        q,
-        s["bg"],
-        s["ba"],
-        fit["status"],
-        fit["counters"],
-        fit["final_error"],
-        fit["initial_error"],
-        fit["iterations"],
-        fit["timings"],
-        p_sig,
-        yaw_sig,
-        warnings=warnings,
-    )
+@dataclass(frozen=True)
+class _Solve:
+    """What a solve (batch, chunked or fixed-lag) starts from: the prepared sequence, the settings, the
+    usable measurements, the counters and timings so far (a solve adds to copies), whether to show
+    progress and the ``init`` method (recorded in the result)."""
+
+    prep: _Prepared
+    cfg: SmootherConfig
+    meas: _Measurements
+    counters: dict[str, int]
+    timings: dict[str, float]
+    progress: bool
+    init: str
+
+    def factor_counts(self, factors: int, variables: int) -> dict[str, int]:
+        """The solved graph's counters: IMU factors (one per unbroken keyframe interval), network factors,
+        all factors, variables."""
+        imu = int(np.sum(self.prep.interval_kind != 2))
+        return {
+            "imu_factors": imu,
+            "net_factors": int(self.meas.z.shape[0]),
+            "factors": factors,
+            "variables": variables,
+        }
+
+    def result(
+        self, mode: str, s: dict[str, np.ndarray], fit: dict, p_sig, yaw_sig, warnings=None, lagged=(None, None)
+    ) -> SmootherResult:
+        """The :class:`SmootherResult` of ``mode`` from the per-keyframe arrays ``s`` (``R`` or ``q``, ``p``,
+        ``v``, ``bg``, ``ba``), the solve's ``fit`` (status, counters, errors, iterations, timings), the
+        sigmas and (fixed-lag) the lagged positions and attitudes."""
+        q = Rotation.from_matrix(s["R"]).as_quat() if "R" in s else s["q"]
+        return SmootherResult(
+            mode,
+            self.init,
+            self.prep.t_kf.copy(),
+            s["p"],
+            s["v"],
+            q,
+            s["bg"],
+            s["ba"],
+            fit["status"],
+            fit["counters"],
+            fit["final_error"],
+            fit["initial_error"],
+            fit["iterations"],
+            fit["timings"],
+            p_sig,
+            yaw_sig,
+            lagged[0],
+            lagged[1],
+            [] if warnings is None else warnings,
+        )
