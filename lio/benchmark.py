@@ -321,7 +321,8 @@ def _tune_model(
     """``lio tune`` on val for one model: one study of ``tune_methods``, or (``tune_each``) one per method in
     order, each from the config the one before tuned, over ``model_space`` or else ``filter.space``. Returns
     the tuned config and its record."""
-    from lio.tuning import tune
+    from lio.pipeline import SourceSpec
+    from lio.tuning import TuneRequest, run_study
 
     space = model_space if model_space is not None else cfg.filter.space
 
@@ -333,11 +334,10 @@ def _tune_model(
     for group in studies:
         folder = out / "tune" / budget / name / ("_".join(group) if cfg.filter.tune_each else "")
         log(f"{name}: tuning {', '.join(group)} on val ({trials} trials)")
-        rep = tune(
+        request = TuneRequest(
             out / "data",
-            folder,
-            methods=group,
-            checkpoint=ckpt,
+            tuple(group),
+            SourceSpec(ckpt),
             split="val",
             trials=trials,
             config=config,
@@ -345,9 +345,8 @@ def _tune_model(
             select=cfg.filter.select,
             workers=cfg.workers,
             init=cfg.init,
-            progress=progress,
-            log=log,
         )
+        rep = run_study(request, folder, progress=progress, log=log)
         config = folder / "tuned.yaml"
         base = rep.summary["baseline"]
         per_method[", ".join(group)] = {
@@ -372,8 +371,9 @@ def _try_switch(
 ) -> tuple[Path, dict[str, Any]]:
     """The boolean option ``path`` flipped in ``config``: both settings scored on val (each the baseline trial
     of a one-trial ``lio tune``), the flip kept when its objective is lower. Returns the config and its record."""
+    from lio.pipeline import SourceSpec
     from lio.settings import load_filter_settings
-    from lio.tuning import set_path, settings_value, tune, write_config
+    from lio.tuning import TuneRequest, run_study, set_path, settings_value, write_config
 
     method = path.split(".")[0]
     current = settings_value(load_filter_settings(config, oracle=False), path)
@@ -387,20 +387,18 @@ def _try_switch(
     values = {}
     for value, base in ((current, config), (not current, flipped)):
         log(f"{folder.name}: val score with {path} = {str(value).lower()}")
-        rep = tune(
+        request = TuneRequest(
             out / "data",
-            folder / f"{path}_{str(value).lower()}",
-            methods=[method],
-            checkpoint=ckpt,
+            (method,),
+            SourceSpec(ckpt),
             split="val",
             trials=1,
             config=base,
             space=space,
             workers=cfg.workers,
             init=cfg.init,
-            progress=progress,
-            log=log,
         )
+        rep = run_study(request, folder / f"{path}_{str(value).lower()}", progress=progress, log=log)
         values[value] = rep.selected["value"]
     keep = values[not current] < values[current]
     return (flipped if keep else config), {
@@ -430,7 +428,7 @@ def _init_weights(ckpt: Path) -> Any:
     """A Lightning callback that starts a new (not resumed) run from the weights of ``ckpt`` (same model)."""
     import lightning as L
 
-    from network.export import load_checkpoint_model
+    from network.model_files import load_checkpoint_model
 
     class InitWeights(L.Callback):
         def on_fit_start(self, trainer: Any, pl_module: Any) -> None:
@@ -451,7 +449,7 @@ def _throughput(train: dict[str, Any], batch_size: int) -> float | None:
 
 
 def _parameters(ckpt: Path) -> int:
-    from network.export import load_checkpoint_model
+    from network.model_files import load_checkpoint_model
 
     model, _ = load_checkpoint_model(ckpt)
     return int(sum(p.numel() for p in model.parameters()))

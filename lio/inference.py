@@ -71,7 +71,7 @@ def load_velocity_net(
     (:func:`resolve_checkpoint`)."""
     import torch
 
-    from network.export import VelocityNet, load_checkpoint_model, load_exported, metadata
+    from network.model_files import VelocityNet, load_checkpoint_model, load_exported, metadata
 
     if runtime not in RUNTIMES:
         raise LioError(f"must be torch or onnx, got {runtime!r}", field="--runtime")
@@ -152,7 +152,8 @@ def _load_onnx_net(path: Path, *, batch_size: int, threads: int | None) -> Loade
     to :data:`SMALL_BATCH` run on a one-thread session (latency-bound), larger ones on ``threads``."""
     import torch
 
-    from network.export import load_checkpoint_model, metadata, onnx_bytes, onnx_form, onnx_session
+    from network.export import onnx_bytes, onnx_form
+    from network.model_files import load_checkpoint_model, metadata, onnx_session
 
     stance = None
     if path.suffix == ".ckpt":

@@ -30,13 +30,16 @@ import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
 from lio.config import from_dict, lio_config, load_yaml, to_dict
 from lio.errors import LioError
 from lio.resources import configs_dir
+
+if TYPE_CHECKING:
+    from lio.pipeline import SourceSpec
 
 DEFAULT_SPACE = configs_dir() / "tune" / "default.yaml"
 #: A failed run's error on its sequence, as a fraction of the sequence's path length.
@@ -539,21 +542,51 @@ def _write_outputs(work: Path, summary: dict[str, Any], base: dict[str, Any], sp
     return tuned
 
 
-def _check_args(methods: list[str], kw: dict[str, Any]) -> None:
-    """The arguments of :func:`tune` that need no file."""
-    from lio.pipeline import check_run_args
+def _check_select(select: str) -> None:
+    if select not in SELECTIONS:
+        raise LioError(f"must be one of {', '.join(SELECTIONS)}, got {select!r}", field="--select")
 
-    if kw["split"] == "test" and not kw["allow_test"]:
-        raise LioError(
-            "tuning on the test split makes its score meaningless (the settings are fitted to it); tune on val "
-            "and evaluate on test, or give --allow-test",
-            field="--split",
-        )
-    if kw["trials"] < 1:
-        raise LioError(f"must be >= 1, got {kw['trials']}", field="--trials")
-    if kw["objective"] not in OBJECTIVES:
-        raise LioError(f"must be one of {', '.join(OBJECTIVES)}, got {kw['objective']!r}", field="--objective")
-    check_run_args(list(methods), oracle=kw["source"].is_oracle, init=kw["init"])
+
+@dataclass(frozen=True)
+class TuneRequest:
+    """One ``lio tune`` study, asked for: the split of ``data_dir`` it is scored on, the ``methods`` tuned
+    together, the measurement ``source`` (:class:`lio.pipeline.SourceSpec`, checked by its constructor) and
+    the study's settings (see :func:`tune`). The arguments that need no file are checked here, so a bad
+    request fails before any work."""
+
+    data_dir: Path
+    methods: tuple[str, ...]
+    source: SourceSpec
+    split: str = "val"
+    trials: int = 30
+    objective: str = "ate"
+    space: str | Path | None = None
+    config: str | Path | None = None
+    workers: int = 2
+    init: str = "gt"
+    seed: int = 0
+    storage: str | None = None
+    study_name: str = DEFAULT_STUDY_NAME
+    allow_test: bool = False
+    select: str = "best"
+
+    def __post_init__(self) -> None:
+        from lio.pipeline import check_run_args
+
+        object.__setattr__(self, "data_dir", Path(self.data_dir))
+        object.__setattr__(self, "methods", tuple(self.methods))
+        _check_select(self.select)
+        if self.split == "test" and not self.allow_test:
+            raise LioError(
+                "tuning on the test split makes its score meaningless (the settings are fitted to it); tune on val "
+                "and evaluate on test, or give --allow-test",
+                field="--split",
+            )
+        if self.trials < 1:
+            raise LioError(f"must be >= 1, got {self.trials}", field="--trials")
+        if self.objective not in OBJECTIVES:
+            raise LioError(f"must be one of {', '.join(OBJECTIVES)}, got {self.objective!r}", field="--objective")
+        check_run_args(list(self.methods), oracle=self.source.is_oracle, init=self.init)
 
 
 def _split_rate(files: list[Path], net: Any) -> float:
@@ -590,21 +623,20 @@ class _Problem:
     base_settings: Any = None  # the base config loaded (check_space)
 
 
-def _problem(data_dir: Path, out: Path, methods: list[str], **kw: Any) -> _Problem:
-    """Everything :func:`tune` checks before any trial runs, except the space's paths (:func:`check_space`)."""
+def _problem(req: TuneRequest, out: Path) -> _Problem:
+    """Everything :func:`run_study` checks before any trial runs, except the space's paths (:func:`check_space`)."""
     import json
 
     from lio.data.splits import split_files
     from lio.settings import load_filter_settings
 
-    source, config, seed = kw["source"], kw["config"], kw["seed"]
-    _check_args(methods, kw)
-    files = split_files(data_dir, kw["split"])
+    source, config, seed, methods = req.source, req.config, req.seed, list(req.methods)
+    files = split_files(req.data_dir, req.split)
     base = load_yaml(config) if config is not None else {}
     load_filter_settings(None if config is None else Path(config), oracle=source.is_oracle)
     net = source.load_net()
-    params = resolve_divisors(load_space(kw["space"], methods), _split_rate(files, net))
-    problem = {"split": kw["split"], "methods": methods, "objective": kw["objective"], "init": kw["init"], "seed": seed}
+    params = resolve_divisors(load_space(req.space, methods), _split_rate(files, net))
+    problem = {"split": req.split, "methods": methods, "objective": req.objective, "init": req.init, "seed": seed}
     identity = {
         "data": _fingerprint(files),
         "sequences": [f.stem for f in files],
@@ -615,106 +647,87 @@ def _problem(data_dir: Path, out: Path, methods: list[str], **kw: Any) -> _Probl
         "space": [to_dict(p) for p in params],
     }
     meta = {
-        "data_dir": str(data_dir),
+        "data_dir": str(req.data_dir),
         **problem,
         "checkpoint": None if source.is_oracle else str(source.checkpoint),
         "oracle_sigma_m_s": source.oracle_sigma_m_s,
         "config": None if config is None else str(config),
-        "study_name": kw["study_name"],
-        "storage": STUDY_FILE if kw["storage"] is None else "external (--storage)",
+        "study_name": req.study_name,
+        "storage": STUDY_FILE if req.storage is None else "external (--storage)",
         "space": identity["space"],
         "sequences": identity["sequences"],
     }
-    job = {"checkpoint": meta["checkpoint"], "oracle": source.oracle_sigma_m_s, "methods": methods, "init": kw["init"]}
-    threads = 1 if kw["workers"] > 1 else None
+    job = {"checkpoint": meta["checkpoint"], "oracle": source.oracle_sigma_m_s, "methods": methods, "init": req.init}
+    threads = 1 if req.workers > 1 else None
     jobs = [{**job, "seq_file": str(f), "seed": seed + i, "threads": threads} for i, f in enumerate(files)]
     identity = json.loads(json.dumps(identity))  # as the study stores it (lists for tuples)
-    return _Problem(out, methods, kw["objective"], base, params, jobs, identity, meta, min(kw["workers"], len(jobs)))
+    return _Problem(out, methods, req.objective, base, params, jobs, identity, meta, min(req.workers, len(jobs)))
 
 
-def _run_study(
-    pb: _Problem, work: Path, storage: str | None, trials: int, progress: bool, log: Any, select: str = "best"
-) -> tuple:
-    """The study in ``work`` (or ``storage``) continued to ``trials``; writes the outputs into ``work``.
+def _continue_study(pb: _Problem, req: TuneRequest, work: Path, progress: bool, log: Any) -> tuple:
+    """The study in ``work`` (or ``req.storage``) continued to ``req.trials``; writes the outputs into ``work``.
     Returns ``(tuning.json, tuned.yaml's document, interrupted)``."""
     from lio.evaluation import WorkerPool
 
-    seed, name = pb.meta["seed"], pb.meta["study_name"]
-    url = storage or f"sqlite:///{(work / STUDY_FILE).resolve()}"
-    study = _open_study(url, name, pb.identity, seed, shared=storage is not None)
+    url = req.storage or f"sqlite:///{(work / STUDY_FILE).resolve()}"
+    study = _open_study(url, req.study_name, pb.identity, req.seed, shared=req.storage is not None)
     _enqueue_baseline(study, pb.params, pb.base_settings, log)
     with tempfile.TemporaryDirectory() as tmp:
         with WorkerPool(pb.workers) as pool:
             runner = _trial_runner(pool, pb.jobs, pb.base, Path(tmp), pb.methods, pb.objective)
-            interrupted = _optimise(study, pb.params, runner, trials, progress)
+            interrupted = _optimise(study, pb.params, runner, req.trials, progress)
     if interrupted and not study.get_trials(deepcopy=False, states=(_complete(),)):
         raise KeyboardInterrupt
-    summary = _summary(study, pb.identity, pb.meta, select)
+    summary = _summary(study, pb.identity, pb.meta, req.select)
     return summary, _write_outputs(work, summary, pb.base, pb.params), interrupted
+
+
+def run_study(request: TuneRequest, out: str | Path, *, progress: bool = True, log: Any = print) -> TuningReport:
+    """Tune the settings of ``request.methods`` on ``request.split`` (see the module docstring) into the folder
+    ``out``, continuing the study there (or in ``request.storage``) up to ``request.trials`` complete trials.
+    Everything is checked before any trial runs; ``out`` appears (or is updated) only when all succeeded, or
+    after an interrupt with the trials completed so far (rerun to continue)."""
+    from lio.outputs import atomic_output_dir
+
+    out = Path(out)
+    pb = _problem(request, out)
+    with tempfile.TemporaryDirectory() as tmp:
+        pb.base_settings = check_space(pb.params, pb.base, oracle=request.source.is_oracle, tmp=Path(tmp))
+    resuming = _check_folder(out, pb.identity, request.study_name, shared=request.storage is not None)
+    pb.meta["timing"] = {"started_unix_s": time.time(), "workers": pb.workers}
+    with atomic_output_dir(out, replace_existing=resuming) as work:
+        if resuming:
+            shutil.copytree(out, work, dirs_exist_ok=True)
+        summary, tuned, interrupted = _continue_study(pb, request, work, progress, log)
+    if interrupted:
+        log(f"interrupted: {summary['complete_trials']} trials kept in {out}; rerun the command to continue")
+        raise KeyboardInterrupt
+    return TuningReport(out, summary, tuned)
 
 
 def tune(
     data_dir: str | Path,
     out: str | Path,
     *,
-    methods: list[str],
+    methods: list[str] | tuple[str, ...],
     checkpoint: str | Path | None = None,
     oracle_sigma_m_s: float | None = None,
-    split: str = "val",
-    trials: int = 30,
-    objective: str = "ate",
-    space: str | Path | None = None,
-    config: str | Path | None = None,
-    workers: int = 2,
-    init: str = "gt",
-    seed: int = 0,
-    storage: str | None = None,
     study_name: str | None = None,
-    allow_test: bool = False,
-    select: str = "best",
     progress: bool = True,
     log: Any = print,
+    **options: Any,
 ) -> TuningReport:
-    """Tune the settings of ``methods`` on ``split`` (see the module docstring) into the folder ``out``,
-    continuing the study there (or in ``storage``) up to ``trials`` complete trials. Everything is checked
-    before any trial runs; ``out`` appears (or is updated) only when all succeeded, or after an interrupt
-    with the trials completed so far (rerun to continue)."""
-    from lio.outputs import atomic_output_dir
+    """:func:`run_study` of the :class:`TuneRequest` these arguments make (``options``: its other fields,
+    e.g. ``split``, ``trials``, ``config``, ``select``); the source is ``checkpoint`` or the oracle of
+    ``oracle_sigma_m_s``, the study ``study_name`` (default :data:`DEFAULT_STUDY_NAME`)."""
     from lio.pipeline import SourceSpec
 
-    out = Path(out)
-    if select not in SELECTIONS:
-        raise LioError(f"must be one of {', '.join(SELECTIONS)}, got {select!r}", field="--select")
+    _check_select(options.get("select", "best"))  # before the source, as ever
     source = SourceSpec(checkpoint, oracle_sigma_m_s)
-    pb = _problem(
-        Path(data_dir),
-        out,
-        list(methods),
-        source=source,
-        split=split,
-        trials=trials,
-        objective=objective,
-        space=space,
-        config=config,
-        workers=workers,
-        init=init,
-        seed=seed,
-        storage=storage,
-        study_name=study_name or DEFAULT_STUDY_NAME,
-        allow_test=allow_test,
+    request = TuneRequest(
+        Path(data_dir), tuple(methods), source, study_name=study_name or DEFAULT_STUDY_NAME, **options
     )
-    with tempfile.TemporaryDirectory() as tmp:
-        pb.base_settings = check_space(pb.params, pb.base, oracle=source.is_oracle, tmp=Path(tmp))
-    resuming = _check_folder(out, pb.identity, pb.meta["study_name"], shared=storage is not None)
-    pb.meta["timing"] = {"started_unix_s": time.time(), "workers": pb.workers}
-    with atomic_output_dir(out, replace_existing=resuming) as work:
-        if resuming:
-            shutil.copytree(out, work, dirs_exist_ok=True)
-        summary, tuned, interrupted = _run_study(pb, work, storage, trials, progress, log, select)
-    if interrupted:
-        log(f"interrupted: {summary['complete_trials']} trials kept in {out}; rerun the command to continue")
-        raise KeyboardInterrupt
-    return TuningReport(out, summary, tuned)
+    return run_study(request, out, progress=progress, log=log)
 
 
 def _complete() -> Any:

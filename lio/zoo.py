@@ -62,7 +62,7 @@ def resolve_model(checkpoint: str | Path | None, config: str | Path | None) -> t
 def list_pretrained(models_dir: Path = MODELS_DIR) -> list[dict[str, Any]]:
     """``lio models --pretrained``: per pretrained model its name, network, parameters, IMU rate, window,
     orientation source, file size, whether a tuned ``filter.yaml`` travels with it and its card's title."""
-    from network.export import load_checkpoint_model, metadata
+    from network.model_files import load_checkpoint_model, metadata
 
     rows = []
     for name in pretrained_names(models_dir):

@@ -141,7 +141,8 @@ def assert_onnx_matches_eager(ckpt: Path, out: Path) -> None:
     ort = pytest.importorskip("onnxruntime")
     import torch
 
-    from network.export import VelocityNet, export_onnx, load_checkpoint_model
+    from network.export import export_onnx
+    from network.model_files import VelocityNet, load_checkpoint_model
 
     onnx_file = export_onnx(ckpt, out)
     x = torch.randn(3, 6, 200)

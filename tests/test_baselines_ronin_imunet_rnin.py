@@ -175,7 +175,7 @@ def test_rnin_sub_windows_cover_the_window():
 
 @pytest.mark.parametrize("name", MODELS)
 def test_torchscript_export_matches_eager(name):
-    from network.export import VelocityNet
+    from network.model_files import VelocityNet
 
     net = VelocityNet(build_model(name, **SMALL[name], cov="full")).eval()
     scripted = torch.jit.script(net)  # what `lio export` writes

@@ -252,7 +252,7 @@ def test_init_from_starts_a_new_run_from_the_given_weights(tmp_path):
 
     from conftest import save_tiny_checkpoint
 
-    from network.export import load_checkpoint_model
+    from network.model_files import load_checkpoint_model
 
     ckpt = save_tiny_checkpoint(tmp_path / "init.ckpt", randomise=lambda m: [p.data.normal_() for p in m.parameters()])
     want, _ = load_checkpoint_model(ckpt)

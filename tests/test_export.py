@@ -11,7 +11,8 @@ import torch
 from conftest import randomise_weights, save_tiny_checkpoint
 
 from lio.errors import LioError
-from network.export import VelocityNet, export_onnx, export_torchscript, load_checkpoint_model, load_torchscript
+from network.export import export_onnx, export_torchscript
+from network.model_files import VelocityNet, load_checkpoint_model, load_torchscript
 
 
 @pytest.fixture

@@ -18,15 +18,8 @@ from lio.geometry import Rotation, yaw_rad
 from lio.inference import load_velocity_net
 from lio.pipeline import run_methods
 from lio.settings import load_filter_settings
-from network.export import (
-    VelocityNet,
-    export_onnx,
-    export_program,
-    export_torchscript,
-    load_checkpoint_model,
-    load_exported,
-    onnx_session,
-)
+from network.export import export_onnx, export_program, export_torchscript
+from network.model_files import VelocityNet, load_checkpoint_model, load_exported, onnx_session
 
 RTOL = 1e-4
 
@@ -83,7 +76,8 @@ def test_load_velocity_net_on_onnxruntime(env):
 
 def test_full_size_ionext_onnx_equals_torch(tmp_path):
     """The default (full-size, fused) IONext through its ONNX graph (the 2-D form)."""
-    from network.export import metadata, onnx_bytes, onnx_form
+    from network.export import onnx_bytes, onnx_form
+    from network.model_files import metadata
     from network.registry import build_model
 
     model = build_model("ionext").eval()

@@ -15,7 +15,8 @@ from lio.data.windows import network_frame_windows, world_frame_arrays
 from lio.errors import LioError
 from lio.inference import load_velocity_net
 from lio.zoo import resolve_checkpoint
-from network.export import VelocityNet, export_onnx, load_checkpoint_model, metadata, onnx_session, quantize_onnx
+from network.export import export_onnx, quantize_onnx
+from network.model_files import VelocityNet, load_checkpoint_model, metadata, onnx_session
 
 pytest.importorskip("onnxruntime.quantization")
 

@@ -147,7 +147,8 @@ def _network_predictors(args, n_win: int, rate: float) -> dict:
     from bench_models import sim_windows
 
     from lio.inference import LoadedNet, load_velocity_net
-    from network.export import VelocityNet, metadata, onnx_bytes, onnx_form, onnx_session, quantize_onnx
+    from network.export import onnx_bytes, onnx_form, quantize_onnx
+    from network.model_files import VelocityNet, metadata, onnx_session
     from network.registry import build_model
 
     runtimes = [r.strip() for r in args.runtimes.split(",") if r.strip()]

@@ -130,7 +130,8 @@ def _runtimes(
 
     import numpy as np
 
-    from network.export import VelocityNet, metadata, onnx_bytes, onnx_form, onnx_session, quantize_onnx
+    from network.export import onnx_bytes, onnx_form, quantize_onnx
+    from network.model_files import VelocityNet, metadata, onnx_session
 
     torch.set_num_threads(1)
     cfg = {"model": {"name": "ionext", "options": {}}}

@@ -86,16 +86,15 @@ def tune(
     best, the baseline, the selection) and tuning.png. Rerunning the same command continues the study in OUT
     up to --trials. Tune on val, then report lio evaluate on test.
     """
-    from lio.tuning import tune as run_tune
+    from lio.pipeline import SourceSpec
+    from lio.tuning import DEFAULT_STUDY_NAME, TuneRequest, run_study
     from lio.zoo import resolve_model
 
     checkpoint, config = resolve_model(checkpoint, config)
-    report = run_tune(
+    request = TuneRequest(
         data_dir,
-        out,
-        methods=options.comma_list(methods),
-        checkpoint=checkpoint,
-        oracle_sigma_m_s=oracle,
+        tuple(options.comma_list(methods)),
+        SourceSpec(checkpoint, oracle),
         split=split,
         trials=trials,
         objective=objective.value,
@@ -105,11 +104,11 @@ def tune(
         init=init.value,
         seed=seed,
         storage=storage,
-        study_name=study_name,
+        study_name=study_name or DEFAULT_STUDY_NAME,
         allow_test=allow_test,
         select=select.value,
-        log=lambda m: typer.echo(m, err=True),
     )
+    report = run_study(request, out, log=lambda m: typer.echo(m, err=True))
     _echo_tune_report(report, objective.value)
 
 

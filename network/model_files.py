@@ -1,0 +1,219 @@
+"""Read a model file of any kind: a training checkpoint (``checkpoints/*.ckpt``), a ``torch.export`` program
+(``.pt2``) or TorchScript file (``.pt``, earlier versions) from ``lio export``, or an ONNX export (an ONNX
+Runtime session); the ``lio.json`` metadata riding along, and the checks of a file.
+
+Writing these files: :mod:`network.export`.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from lio.errors import LioError
+from network.heads import covariance
+
+EXPORT_FORMAT = 1
+
+
+class VelocityNet(nn.Module):
+    """A registered model plus its head's covariance: ``imu -> (v_mean, cov)``."""
+
+    def __init__(self, model: nn.Module) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, imu: Tensor) -> tuple[Tensor, Tensor]:
+        out = self.model(imu)
+        return out["v_mean"], covariance(out)
+
+
+def _is_torchscript(path: Path) -> bool:
+    """A TorchScript archive: a zip file with the serialized ``code/`` of a module."""
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(path) as z:
+            return any("/code/" in n or n.startswith("code/") for n in z.namelist())
+    except (OSError, zipfile.BadZipFile):
+        return False
+
+
+def load_checkpoint_model(ckpt: str | Path) -> tuple[nn.Module, dict[str, Any]]:
+    """The model of a training checkpoint (``checkpoints/*.ckpt``) in eval mode, and its config dict.
+
+    Where the checkpoint recorded the data it was trained on (IMU rate, window samples), the config
+    carries it as ``cfg["trained_on"]``.
+    """
+    from network.registry import build_model
+
+    ckpt = Path(ckpt)
+    if ckpt.is_dir():
+        raise LioError("is a folder, not a checkpoint file (give runs/<run>/checkpoints/best.ckpt)", path=ckpt)
+    if not ckpt.is_file():
+        raise LioError("no such checkpoint", path=ckpt)
+    if ckpt.suffix == ".onnx":
+        raise LioError("is an ONNX export, not a training checkpoint (give the .ckpt it was exported from)", path=ckpt)
+    try:
+        with warnings.catch_warnings():  # a TorchScript file: reported below, without torch's warning
+            warnings.filterwarnings("ignore", message=".*looks like a TorchScript archive")
+            # weights_only: tensors and plain containers only; a pickled object that would run code on
+            # load (or anything but a checkpoint) is refused before it is built
+            state = torch.load(ckpt, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types for a corrupt file
+        if _is_torchscript(ckpt):
+            raise LioError(
+                "is an exported TorchScript model, not a training checkpoint (give runs/<run>/checkpoints/*.ckpt)",
+                path=ckpt,
+            ) from None
+        raise LioError(
+            f"not a readable checkpoint or not a lio checkpoint ({exc.__class__.__name__})", path=ckpt
+        ) from None
+    if isinstance(state, torch.jit.ScriptModule):
+        raise LioError(
+            "is an exported TorchScript model, not a training checkpoint (give runs/<run>/checkpoints/*.ckpt)",
+            path=ckpt,
+        )
+    hp = state.get("hyper_parameters") if isinstance(state, dict) else None
+    raw_cfg = hp.get("config") if isinstance(hp, dict) else None
+    cfg: dict[str, Any] = raw_cfg if isinstance(raw_cfg, dict) else {}
+    mcfg = cfg.get("model")
+    if (
+        not isinstance(mcfg, dict)
+        or not isinstance(mcfg.get("name"), str)
+        or not isinstance(mcfg.get("options", {}), dict)
+        or not isinstance(state.get("state_dict"), dict)
+    ):
+        raise LioError("not a lio training checkpoint (no model config inside)", path=ckpt)
+    try:
+        model = build_model(mcfg["name"], **mcfg.get("options", {}))
+    except LioError as exc:
+        raise LioError(str(exc), path=ckpt) from None
+    weights = {k[len("model.") :]: v for k, v in state["state_dict"].items() if k.startswith("model.")}
+    try:
+        model.load_state_dict(weights)
+    except RuntimeError as exc:
+        lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+        detail = lines[1] if len(lines) > 1 else lines[0] if lines else exc.__class__.__name__
+        detail = detail if len(detail) <= 160 else detail[:157] + "..."
+        raise LioError(f"weights do not fit model {mcfg['name']!r}: {detail}", path=ckpt) from None
+    trained_on = state.get("lio_data")
+    if isinstance(trained_on, dict):
+        cfg = {**cfg, "trained_on": dict(trained_on)}
+    return model.eval(), cfg
+
+
+def metadata(cfg: dict[str, Any], model: nn.Module) -> dict[str, Any]:
+    data = cfg.get("data", {})
+    window_s = float(data.get("window_s", 1.0))
+    trained_on: dict[str, Any] = cfg.get("trained_on") or {}
+    # the data's rate as recorded at training; older checkpoints: the model's nominal window over T
+    nominal_window: int = getattr(getattr(model, "config", None), "window", 200)
+    window = int(trained_on.get("window_samples") or nominal_window)
+    rate = float(trained_on.get("imu_rate_hz") or window / window_s)
+    return {
+        "export_format": EXPORT_FORMAT,
+        "model": cfg["model"],
+        "window_samples": window,
+        "window_s": window_s,
+        "imu_rate_hz": rate,
+        "input": "imu (B, 6, W) float32: [gyro xyz rad/s, acc xyz m/s^2 (specific force, gravity kept)], "
+        "each sample rotated to the world by its R_wb, then yaw of the first sample removed",
+        "output": "v_mean (B, 3) m/s in the same frame: (p(t0+T) - p(t0)) / T; cov (B, 3, 3) (m/s)^2",
+        "normalisation": "none",
+        "orientation_source": data.get("orientation_source", "gt"),
+    }
+
+
+def _parse_meta(text: str, path: Path) -> dict[str, Any]:
+    """The ``lio.json`` metadata of an exported file, a JSON object."""
+    if not text:
+        raise LioError("no lio.json metadata inside; not exported by lio", path=path)
+    try:
+        meta = json.loads(text)
+    except ValueError:
+        meta = None
+    if not isinstance(meta, dict):
+        raise LioError("lio.json metadata inside is not a JSON object", path=path)
+    return meta
+
+
+def _check_model_file(path: Path) -> None:
+    if path.is_dir():
+        raise LioError("is a folder, not an exported model file", path=path)
+    if not path.is_file():
+        raise LioError("no such exported model", path=path)
+
+
+def load_torchscript(path: str | Path) -> tuple[torch.jit.ScriptModule, dict[str, Any]]:
+    """Load a TorchScript file from ``lio export`` (earlier versions): the module and its ``lio.json`` metadata."""
+    path = Path(path)
+    _check_model_file(path)
+    if path.suffix == ".onnx":
+        raise LioError("is an ONNX export: run it with --runtime onnx", path=path)
+    extra = {"lio.json": ""}
+    try:
+        net = torch.jit.load(str(path), map_location="cpu", _extra_files=extra)
+    except Exception as exc:
+        raise LioError(
+            f"not a TorchScript file from 'lio export' (a training checkpoint must end in .ckpt) "
+            f"({exc.__class__.__name__})",
+            path=path,
+        ) from None
+    return net, _parse_meta(extra["lio.json"], path)
+
+
+def load_exported(path: str | Path) -> tuple[Callable[[Tensor], tuple[Tensor, Tensor]], dict[str, Any]]:
+    """Load a file from ``lio export`` for torch: a ``torch.export`` program (``.pt2``) or an older TorchScript
+    file; the callable module and its ``lio.json`` metadata."""
+    path = Path(path)
+    _check_model_file(path)
+    if path.suffix == ".onnx":
+        raise LioError("is an ONNX export: run it with --runtime onnx", path=path)
+    if _is_torchscript(path):
+        return load_torchscript(path)
+    extra = {"lio.json": ""}
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            program = torch.export.load(str(path), extra_files=extra)
+    except Exception as exc:
+        raise LioError(
+            f"not a model file from 'lio export' (a training checkpoint must end in .ckpt) ({exc.__class__.__name__})",
+            path=path,
+        ) from None
+    meta = _parse_meta(extra["lio.json"], path)
+    return program.module(), meta
+
+
+def onnx_session(model: str | Path | bytes, *, threads: int | None = None, where: str | Path = "model"):
+    """An onnxruntime CPU session of an ONNX model (a file or its bytes) and the model's ``lio.json``
+    metadata; ``threads`` intra-op threads (default: onnxruntime's)."""
+    try:
+        import onnxruntime as ort
+    except ImportError:
+        raise LioError("--runtime onnx needs the 'onnxruntime' package (pip install onnxruntime)") from None
+    if not isinstance(model, bytes):
+        where = Path(model)
+        _check_model_file(where)
+        model = where.read_bytes()
+    opts = ort.SessionOptions()
+    opts.log_severity_level = 3
+    if threads is not None:
+        opts.intra_op_num_threads = threads
+        opts.inter_op_num_threads = 1
+    try:
+        session = ort.InferenceSession(model, opts, providers=["CPUExecutionProvider"])
+    except Exception as exc:
+        raise LioError(f"not an ONNX model onnxruntime can run ({exc.__class__.__name__})", path=where) from None
+    meta = _parse_meta(session.get_modelmeta().custom_metadata_map.get("lio.json", ""), Path(where))
+    names = [i.name for i in session.get_inputs()], [o.name for o in session.get_outputs()]
+    if names != (["imu"], ["v_mean", "cov"]):
+        raise LioError(f"not an ONNX export of 'lio export' (inputs/outputs {names})", path=where)
+    return session, meta
