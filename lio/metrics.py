@@ -182,8 +182,8 @@ def _overlap_fraction(t_est: np.ndarray, t_gt: np.ndarray) -> float:
 
 def check_time_overlap(t_est: np.ndarray, t_gt: np.ndarray) -> None:
     """:class:`LioError` unless >= ``MIN_MATCHED_POSES`` estimated poses and >= ``MIN_OVERLAP_FRACTION``
-    of the estimate's span lie inside the ground-truth span; names a time unit (ns, us, ms) under
-    which the estimate would fit, e.g. a TUM file written with nanosecond stamps."""
+    of the estimate's span lie inside the ground-truth span; tells a time unit mix-up (ns, us, ms: e.g. a
+    TUM file written with nanosecond stamps) from a clock offset (:func:`_time_hint`)."""
     n_in = int(np.count_nonzero((t_est >= t_gt[0] - TIME_TOL_S) & (t_est <= t_gt[-1] + TIME_TOL_S)))
     frac = _overlap_fraction(t_est, t_gt)
     if n_in >= MIN_MATCHED_POSES and frac >= MIN_OVERLAP_FRACTION:
@@ -191,18 +191,38 @@ def check_time_overlap(t_est: np.ndarray, t_gt: np.ndarray) -> None:
     raise LioError(
         f"only {n_in} of {t_est.shape[0]} estimated poses lie inside the ground truth's time span "
         f"[{t_gt[0]:.3f}, {t_gt[-1]:.3f}] s and {frac:.0%} of the estimate's span [{t_est[0]:.6g}, {t_est[-1]:.6g}] "
-        f"overlaps it (need >= {MIN_MATCHED_POSES} poses and >= {MIN_OVERLAP_FRACTION:.0%}){_unit_hint(t_est, t_gt)}",
+        f"overlaps it (need >= {MIN_MATCHED_POSES} poses and >= {MIN_OVERLAP_FRACTION:.0%}){_time_hint(t_est, t_gt)}",
         field="t_est",
     )
 
 
-def _unit_hint(t_est: np.ndarray, t_gt: np.ndarray) -> str:
-    """ "; ... look like ns ..." when most estimated times divided by 1e9 (1e6, 1e3) fall inside the ground truth."""
+#: Span ratios within this factor of 1 (or of 1e3, 1e6, 1e9) count as "the same length" in :func:`_time_hint`.
+SPAN_RATIO_TOL = 2.0
+
+
+def _time_hint(t_est: np.ndarray, t_gt: np.ndarray) -> str:
+    """Why an estimate misses the ground truth's span, told by the spans' lengths: about 1e3, 1e6 or 1e9
+    times the ground truth's = a unit mix-up ("; ... look like ns ..."); about the same length but not
+    overlapping = a clock offset ("; ... offset by about N s ..."); else ""."""
+    span_est, span_gt = float(t_est[-1] - t_est[0]), float(t_gt[-1] - t_gt[0])
+    if not (span_est > 0 and span_gt > 0):
+        return ""
+    ratio = span_est / span_gt
     for unit, scale in _TIME_UNITS:
-        t = t_est / scale
-        fits = np.mean((t >= t_gt[0] - 1.0) & (t <= t_gt[-1] + 1.0)) >= MIN_OVERLAP_FRACTION
-        if np.abs(t).max() > 1.0 and fits:
-            return f"; the estimate's timestamps look like {unit} (divided by {scale:g} they fit): write seconds"
+        if 1 / SPAN_RATIO_TOL <= ratio / scale <= SPAN_RATIO_TOL:
+            t = t_est / scale
+            fits = np.mean((t >= t_gt[0] - 1.0) & (t <= t_gt[-1] + 1.0)) >= MIN_OVERLAP_FRACTION
+            how = "they fit" if fits else "the lengths match"
+            return (
+                f"; the estimate's timestamps look like {unit} (their span, {span_est:.6g}, is {ratio:.3g} times the "
+                f"ground truth's {span_gt:.3f} s; divided by {scale:g} {how}): write seconds"
+            )
+    if 1 / SPAN_RATIO_TOL <= ratio <= SPAN_RATIO_TOL:
+        offset = 0.5 * float((t_est[0] + t_est[-1]) - (t_gt[0] + t_gt[-1]))
+        return (
+            f"; the estimate's times are offset by about {offset:.6g} s from the ground truth's (their spans have "
+            f"about the same length, {span_est:.3f} s and {span_gt:.3f} s): write them on the ground truth's clock"
+        )
     return ""
 
 
@@ -232,7 +252,7 @@ def associate(
     if n_in < 2:
         raise LioError(
             f"estimate [{t_est[0]:.3f}, {t_est[-1]:.3f}] s overlaps only {n_in} ground-truth samples "
-            f"of [{t_gt[0]:.3f}, {t_gt[-1]:.3f}] s{_unit_hint(t_est, t_gt)}",
+            f"of [{t_gt[0]:.3f}, {t_gt[-1]:.3f}] s{_time_hint(t_est, t_gt)}",
             field="t_est",
         )
     t = t_gt[inside]

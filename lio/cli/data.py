@@ -150,9 +150,15 @@ def metrics(
     opts = MetricOptions(
         rte_window_s=rte_window, length_grid_s=grid, dims=2 if two_d else 3, ronin=ronin, align=align.value
     )
-    result = score_trajectory(traj.t_s, traj.p_w_m, seq.gt.t_s, seq.gt.p_w_m, opts)
-    if armse:
-        result["armse_m"] = armse_2d_yaw_aligned(traj.t_s, traj.p_w_m, seq.gt.t_s, seq.gt.p_w_m)
+    try:
+        result = score_trajectory(traj.t_s, traj.p_w_m, seq.gt.t_s, seq.gt.p_w_m, opts)
+        if armse:
+            result["armse_m"] = armse_2d_yaw_aligned(traj.t_s, traj.p_w_m, seq.gt.t_s, seq.gt.p_w_m)
+    except LioError as exc:  # the estimate's times or poses: name the TUM file, not the array
+        if exc.path is not None or exc.field not in ("t_est", "p_est"):
+            raise
+        msg = str(exc).removeprefix(f"{exc.field}: ")
+        raise LioError(msg, path=est, field="t" if exc.field == "t_est" else "x y z") from None
     typer.echo(json.dumps(result, indent=2))
 
 

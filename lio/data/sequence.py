@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import math
+import unicodedata
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -174,7 +175,7 @@ def imu_noise_of(seq: Sequence) -> dict[str, Any] | None:
 
 def check_name(name: str, path: str | Path | None = None) -> str:
     """A sequence name is a plain file name (outputs are written under it): not empty, not ``.`` or
-    ``..``, no path separator or NUL, at most 200 characters."""
+    ``..``, no path separator, NUL or other control character, at most 200 characters."""
     p = None if path is None else str(path)
     if not name:
         raise LioError("sequence name is empty", path=p, field="name")
@@ -182,7 +183,20 @@ def check_name(name: str, path: str | Path | None = None) -> str:
         raise LioError(f"sequence name {name[:60]!r} is not a plain file name", path=p, field="name")
     if _storable_text(name) != name:
         raise LioError(f"sequence name {name[:60]!r} is not valid UTF-8 text", path=p, field="name")
+    bad = next((c for c in name if unicodedata.category(c) in _CONTROL_CATEGORIES), None)
+    if bad is not None:
+        raise LioError(
+            f"sequence name {name[:60]!r} holds a control character (U+{ord(bad):04X}); "
+            "it would break folder names and summary rows",
+            path=p,
+            field="name",
+        )
     return name
+
+
+#: Unicode categories refused in a sequence name: control characters (newline, tab, NUL, ESC, ...)
+#: and the line and paragraph separators; any printable text (accents, CJK, emoji) stays allowed.
+_CONTROL_CATEGORIES = frozenset({"Cc", "Zl", "Zp"})
 
 
 def _storable_text(text: str) -> str:

@@ -27,7 +27,7 @@ from pathlib import Path
 from types import ModuleType
 
 from lio.data.resample import MAX_GAP_S, check_rate_hz
-from lio.data.sequence import Sequence, write_sequence
+from lio.data.sequence import Sequence, check_name, write_sequence
 from lio.data.splits import random_split, write_splits
 from lio.errors import LioError
 from lio.outputs import atomic_output_dir, check_free_space, check_new_output_dir, os_error_text
@@ -147,6 +147,8 @@ def convert(
     items = mod.discover(src, **opts)
     if not items:
         raise LioError(f"no {fmt} sequences found", path=src)
+    for name, path in items:  # a name derived from a folder or file name: refused before any work
+        check_name(name, path)
 
     def sequences():
         for name, path in items:

@@ -200,13 +200,25 @@ def read_table(path: Path, delimiter: str | None = None) -> Table:
     parsed = list(stdcsv.reader([s for _, s in numbered], delimiter=delim))  # cells stripped per column later
     lines = [i for i, _ in numbered]
     names = _parse_header([c.strip() for c in parsed[0]])
+    first = "the first row" if names is None else "the header"
     if names is None:
         names = [str(k) for k in range(len(parsed[0]))]
     else:
         parsed, lines = parsed[1:], lines[1:]
     if not parsed:
         raise LioError("no data rows below the header", path=path)
+    _check_field_counts(path, len(names), parsed, lines, first)
     return Table(path, names, parsed, lines, decimal_comma=delim != ",")
+
+
+def _check_field_counts(path: Path, n: int, rows: list[list[str]], lines: list[int], first: str) -> None:
+    """:class:`LioError` naming the first row whose field count differs from the header's ``n``: a short
+    row would shift its cells into another stream's columns, an extra field would be dropped unread.
+    Empty cells past the last column (a trailing delimiter) carry nothing and are allowed."""
+    for row, line in zip(rows, lines, strict=True):
+        if len(row) == n or (len(row) > n and not any(c.strip() for c in row[n:])):
+            continue
+        raise LioError(f"line {line}: {len(row)} fields, but {first} has {n}", path=path)
 
 
 def _to_seconds(cells: np.ndarray, unit: str) -> np.ndarray:

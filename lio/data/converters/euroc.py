@@ -17,7 +17,8 @@ What the converter does:
   ground-truth orientation averages about +9.8 m/s^2 on z, else an error);
 * quaternion order: the file is scalar-first ``w, x, y, z`` -> stored ``x, y, z, w``;
 * the IMU is trimmed to the ground-truth time span (samples before the first / after the last
-  pose have no truth; the seconds cut at each end are in the notes and ``imu_trimmed_s``), and the
+  pose have no truth; the seconds cut at each end are in the notes and ``imu_trimmed_s``, and more than
+  ``WARN_TRIM_S`` = 5 s cut in all is also a warning naming the sequence and the fraction dropped), and the
   ground truth keeps the samples that cover the resampled IMU, so every estimator can start at the
   first IMU sample;
 * velocity: taken from the 17-column file; with the 8-column file it is derived from the
@@ -53,7 +54,7 @@ from lio.data.converters.common import (
 )
 from lio.data.sensors import imu_noise_attr
 from lio.data.sequence import Sequence, check_time
-from lio.errors import LioError
+from lio.errors import LioError, warn
 from lio.geometry import interpolate_rotations, normalize_quat_xyzw, quat_wxyz_to_xyzw
 
 DESCRIPTION = "EuRoC MAV / ASL layout: <SEQ>/mav0/imu0 + state_groundtruth_estimate0 (17 or 8 columns)"
@@ -63,6 +64,9 @@ GT_REL = Path("mav0") / "state_groundtruth_estimate0" / "data.csv"
 GT_COLS = (8, 17)
 #: At least this much IMU data must overlap the ground truth [s].
 MIN_OVERLAP_S = 1.0
+#: Trimming the IMU to the ground truth's span warns when it drops more than this many seconds in all
+#: (EuRoC's own recordings drop 0.9 to 3.5 s, TUM-VI's room sequences under 0.1 s).
+WARN_TRIM_S = 5.0
 SUSPECT_ORIENTATION = {
     "V1_01_easy": "original ground-truth orientation of V1_01_easy is suspected to be off "
     "(AirIO uses a recalibrated one); treat orientation-based results on it with care"
@@ -122,6 +126,22 @@ def _gravity_check(t_imu, acc, t_gt, q_xyzw, path: Path) -> np.ndarray:
     return check_world_gravity(f_w, path=path, field="q_RS", what=what)
 
 
+def warn_large_trim(name: str, t_imu: np.ndarray, cut_start_s: float, cut_end_s: float, path: Path) -> None:
+    """A :class:`~lio.errors.LioWarning` when the trim to the ground truth's span drops more than
+    ``WARN_TRIM_S`` seconds of the recording ``t_imu`` (all its samples): a ground truth that covers a
+    sliver of it would otherwise leave the IMU's bulk out silently (only ``notes`` would say so)."""
+    dropped = cut_start_s + cut_end_s
+    total = float(t_imu[-1] - t_imu[0])
+    frac = dropped / total if total > 0 else 0.0
+    if dropped > WARN_TRIM_S:
+        warn(
+            f"the ground truth covers {total - dropped:.1f} s of the {total:.1f} s IMU recording: "
+            f"{dropped:.1f} s ({100 * frac:.0f} %) of the IMU dropped ({cut_start_s:.1f} s at the start, "
+            f"{cut_end_s:.1f} s at the end)",
+            path=f"{name} ({path})",
+        )
+
+
 def derive_velocity(t_s: np.ndarray, p_m: np.ndarray) -> np.ndarray:
     """Velocity from positions: second-order finite differences on non-uniform times."""
     if t_s.shape[0] < 3:
@@ -155,6 +175,7 @@ def load_asl(name: str, path: Path, imu_rate_hz: float, ds: AslDataset) -> Seque
             f"overlap by less than {MIN_OVERLAP_S} s",
             path=gt_csv,
         )
+    warn_large_trim(name, t_imu, cut_start_s, cut_end_s, gt_csv)
     t_imu_all0 = t_imu[0]
     t_imu, gyro, acc = t_imu[keep], imu[keep, 1:4], imu[keep, 4:7]
     f_w = _gravity_check(t_imu, acc, t_gt, q, gt_csv)
