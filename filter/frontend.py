@@ -98,7 +98,7 @@ class ImuConfig:
         if isinstance(self.noise, str) and self.noise != "auto" and self.noise not in IMU_NOISE_PRESETS:
             raise LioError(
                 f"unknown preset {self.noise!r}; choose auto or one of: {', '.join(IMU_NOISE_PRESETS)}",
-                field="imu.noise",
+                field="noise",  # relative to the config at its key (``ekf.imu``, ``smoother.imu``)
             )
 
     @property

@@ -11,14 +11,15 @@ from __future__ import annotations
 
 from dataclasses import field
 from pathlib import Path
-from typing import Any, cast
+from typing import Annotated, Any, cast
 
 import lightning as L
 import numpy as np
 import torch
+from pydantic import Field
 from torch.utils.data import DataLoader, Sampler
 
-from lio.config import NonNegativeInt, PositiveFloat, PositiveInt, lio_config
+from lio.config import PositiveInt, lio_config
 from lio.data.windows import Augmentation, OrientationSource, WindowConfig, WindowDataset
 from lio.errors import LioError
 
@@ -29,12 +30,12 @@ class DataConfig:
 
     dir: Path | None = None  # canonical data set folder with splits.json
     orientation_source: OrientationSource = "gt"
-    window_s: PositiveFloat = 1.0
+    window_s: Annotated[float, Field(gt=0, le=3600)] = 1.0
     stride_samples: PositiveInt = 10
     val_stride_samples: PositiveInt = 10
     random_shift: bool = True
     augment: Augmentation = field(default_factory=Augmentation)
-    num_workers: NonNegativeInt = 2
+    num_workers: Annotated[int, Field(ge=0, le=256)] = 2
     cache_dir: Path | None = None
 
 

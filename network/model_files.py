@@ -7,9 +7,14 @@ Writing these files: :mod:`network.export`.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
+import logging
+import os
 import warnings
-from collections.abc import Callable
+import zipfile
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -45,6 +50,113 @@ def _is_torchscript(path: Path) -> bool:
         return False
 
 
+@contextlib.contextmanager
+def _quiet_torch() -> Iterator[None]:
+    """No warning (``Detected pickle protocol ...``) and no logged traceback (``torch.export.load``'s
+    ``Ran into the following error``) from torch while a file is read: lio reports a refusal in one line."""
+    loggers = [logging.getLogger(n) for n in ("torch", "torch.export", "torch._export", "torch.serialization")]
+    levels = [lg.level for lg in loggers]
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            for lg in loggers:
+                lg.setLevel(logging.CRITICAL + 1)
+            yield
+    finally:
+        for lg, level in zip(loggers, levels, strict=True):
+            lg.setLevel(level)
+
+
+@contextlib.contextmanager
+def _weights_only_loads() -> Iterator[None]:
+    """torch's safe mode for every ``torch.load`` inside (``TORCH_FORCE_WEIGHTS_ONLY_LOAD``): even a call
+    that passes ``weights_only=False`` (``torch.export.load`` does, for pickled weights) loads tensors only."""
+    saved = {k: os.environ.get(k) for k in ("TORCH_FORCE_WEIGHTS_ONLY_LOAD", "TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD")}
+    os.environ["TORCH_FORCE_WEIGHTS_ONLY_LOAD"] = "1"
+    os.environ.pop("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD", None)
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+#: Where a ``torch.export`` archive keeps what ``torch.export.load`` would unpickle or run: legacy pickled
+#: state (``data/weights/<model>.pt``), compiled code (AOTInductor's shared libraries) and other back ends.
+_REFUSED_DIRS = ("data/aotinductor/", "data/executorch/", "data/mtia", "xl_model_weights/")
+
+
+def _archive_members(path: Path) -> dict[str, zipfile.ZipInfo]:
+    """The members of a ``torch.export`` archive relative to its one top folder (what torch reads)."""
+    try:
+        with zipfile.ZipFile(path) as z:
+            infos = z.infolist()
+    except (OSError, zipfile.BadZipFile, ValueError):
+        raise LioError("not a model file from 'lio export' (not a zip archive)", path=path) from None
+    if not infos or "/" not in infos[0].filename:
+        raise LioError("not a model file from 'lio export' (no archive folder)", path=path)
+    top = infos[0].filename.split("/", 1)[0] + "/"
+    if any(not i.filename.startswith(top) for i in infos):
+        raise LioError("not a model file from 'lio export' (members outside the archive folder)", path=path)
+    return {i.filename[len(top) :]: i for i in infos}
+
+
+def _payload_config(path: Path, z: zipfile.ZipFile, info: zipfile.ZipInfo) -> dict[str, Any]:
+    if info.file_size > 64 * 2**20:
+        raise LioError(f"{info.filename}: implausibly large ({info.file_size} bytes)", path=path)
+    try:
+        doc = json.loads(z.read(info))
+    except (ValueError, zipfile.BadZipFile, OSError):
+        doc = None
+    config = doc.get("config") if isinstance(doc, dict) else None
+    if not isinstance(config, dict) or not all(isinstance(v, dict) for v in config.values()):
+        raise LioError(f"{info.filename}: not a torch.export payload config", path=path)
+    return config
+
+
+def _check_payloads(path: Path, z: zipfile.ZipFile, rel: str, info: zipfile.ZipInfo) -> None:
+    """A weights / constants config: every payload a raw tensor (``weight_*`` / ``tensor_*``), none pickled."""
+    prefix = "weight_" if rel.startswith("data/weights/") else "tensor_"
+    for fqn, meta in _payload_config(path, z, info).items():
+        if meta.get("use_pickle") is not False:
+            raise LioError(f"refused: {rel} asks to unpickle {fqn!r} (use_pickle), which can run code", path=path)
+        name = meta.get("path_name")
+        if not isinstance(name, str) or not name.startswith(prefix) or "/" in name or ".." in name:
+            raise LioError(f"refused: {rel}: {fqn!r} is not a raw tensor payload ({name!r})", path=path)
+
+
+def _check_sample_inputs(path: Path, z: zipfile.ZipFile, rel: str, info: zipfile.ZipInfo) -> None:
+    """Sample inputs are a pickle torch loads with ``weights_only`` and, failing that, without: they must
+    load as tensors only."""
+    try:
+        with _quiet_torch():
+            torch.load(io.BytesIO(z.read(info)), map_location="cpu", weights_only=True)
+    except Exception:
+        raise LioError(f"refused: {rel} holds pickled objects other than tensors", path=path) from None
+
+
+def check_program_archive(path: Path) -> None:
+    """Refuse, before ``torch.export.load`` opens it, a ``.pt2`` archive with anything torch would unpickle
+    without ``weights_only`` (a payload with ``use_pickle``, a custom / opaque object, legacy pickled state,
+    sample inputs that are not plain tensors) or load as code (AOTInductor): one :class:`LioError`."""
+    members = _archive_members(path)
+    with zipfile.ZipFile(path) as z:
+        for rel, info in members.items():
+            if rel.startswith(_REFUSED_DIRS) or (
+                rel.startswith(("data/weights/", "data/constants/")) and rel.endswith(".pt")
+            ):
+                raise LioError(f"refused: {rel} is pickled state or compiled code, not a lio export", path=path)
+            if rel.startswith(("data/weights/", "data/constants/")) and rel.endswith(".json"):
+                _check_payloads(path, z, rel, info)
+            elif rel.startswith("data/sample_inputs/") or rel.endswith(".pt"):
+                _check_sample_inputs(path, z, rel, info)
+    if "archive_format" not in members or not any(r.startswith("models/") for r in members):
+        raise LioError("not a model file from 'lio export' (no torch.export program inside)", path=path)
+
+
 def load_checkpoint_model(ckpt: str | Path) -> tuple[nn.Module, dict[str, Any]]:
     """The model of a training checkpoint (``checkpoints/*.ckpt``) in eval mode, and its config dict.
 
@@ -61,8 +173,7 @@ def load_checkpoint_model(ckpt: str | Path) -> tuple[nn.Module, dict[str, Any]]:
     if ckpt.suffix == ".onnx":
         raise LioError("is an ONNX export, not a training checkpoint (give the .ckpt it was exported from)", path=ckpt)
     try:
-        with warnings.catch_warnings():  # a TorchScript file: reported below, without torch's warning
-            warnings.filterwarnings("ignore", message=".*looks like a TorchScript archive")
+        with _quiet_torch():  # a TorchScript file or a refused pickle: reported below in one line
             # weights_only: tensors and plain containers only; a pickled object that would run code on
             # load (or anything but a checkpoint) is refused before it is built
             state = torch.load(ckpt, map_location="cpu", weights_only=True)
@@ -178,11 +289,13 @@ def load_exported(path: str | Path) -> tuple[Callable[[Tensor], tuple[Tensor, Te
         raise LioError("is an ONNX export: run it with --runtime onnx", path=path)
     if _is_torchscript(path):
         return load_torchscript(path)
+    check_program_archive(path)
     extra = {"lio.json": ""}
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
+        with _quiet_torch(), _weights_only_loads():
             program = torch.export.load(str(path), extra_files=extra)
+    except LioError:
+        raise
     except Exception as exc:
         raise LioError(
             f"not a model file from 'lio export' (a training checkpoint must end in .ckpt) ({exc.__class__.__name__})",

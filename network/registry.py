@@ -108,9 +108,40 @@ def get_config(name: str, **overrides: Any) -> Any:
         raise LioError(f"model {name!r}: {exc}") from None
 
 
+#: The most parameters a model built from a config may have: far above the paper's IONext (10.6 M), far
+#: below what a typo in a checkpoint or a training config (``widths: [200000, ...]``) would allocate.
+MAX_PARAMETERS = 200_000_000
+
+
+def _check_size(name: str, config: Any, overrides: dict[str, Any]) -> None:
+    """Refuse a config whose model would have over :data:`MAX_PARAMETERS` parameters, counted on the
+    ``meta`` device (shapes only, nothing allocated)."""
+    try:
+        with torch.device("meta"):
+            n = count_parameters(_entry(name).builder(config))
+    except LioError:
+        raise
+    except Exception:  # a builder that computes on its tensors: counted when it is built for real
+        return
+    if n > MAX_PARAMETERS:
+        keys = ", ".join(sorted(overrides)) or "the defaults"
+        raise LioError(
+            f"model {name!r} would have {n:,} parameters, over the limit of {MAX_PARAMETERS:,} (options: {keys})",
+            field="model.options",
+        )
+
+
+def check_model_size(name: str, **overrides: Any) -> None:
+    """Validate ``overrides`` (:func:`get_config`) and the size of the model they build, without building it."""
+    _check_size(name, get_config(name, **overrides), overrides)
+
+
 def build_model(name: str, **overrides: Any) -> nn.Module:
-    """Build the registered model ``name`` (train mode, fresh weights) with config overrides."""
-    return _entry(name).builder(get_config(name, **overrides))
+    """Build the registered model ``name`` (train mode, fresh weights) with config overrides; a config over
+    :data:`MAX_PARAMETERS` parameters is refused before anything is allocated."""
+    config = get_config(name, **overrides)
+    _check_size(name, config, overrides)
+    return _entry(name).builder(config)
 
 
 def count_parameters(model: nn.Module) -> int:
@@ -279,6 +310,7 @@ __all__ = [
     "ModelInfo",
     "register_model",
     "build_model",
+    "check_model_size",
     "get_config",
     "list_models",
     "model_info",

@@ -42,10 +42,6 @@ from pydantic import Field
 
 from lio.calibration import calibrate_cov, closed_form_scale, gaussian_nll
 from lio.config import (
-    NonNegativeFloat,
-    NonNegativeInt,
-    PositiveFloat,
-    PositiveInt,
     apply_overrides,
     from_dict,
     lio_config,
@@ -59,7 +55,7 @@ from lio.outputs import atomic_path, atomic_write_text
 from network.data import DataConfig, WindowDataModule
 from network.heads import covariance
 from network.losses import loss_for_epoch, mse_loss, nll_loss, stance_loss, stance_targets
-from network.registry import build_model, get_config
+from network.registry import build_model, check_model_size
 
 
 @lio_config
@@ -68,24 +64,31 @@ class ModelConfig:
     options: dict[str, Any] = field(default_factory=dict)  # overrides of the model's default config
 
 
+# Bounds a typo cannot cross (every float is also finite: lio.config refuses inf and NaN).
+_LearningRate = Annotated[float, Field(gt=0, le=1)]
+_Count = Annotated[int, Field(ge=1, le=10**9)]
+_Epochs = Annotated[int, Field(ge=0, le=10**6)]
+_Weight = Annotated[float, Field(ge=0, le=1e6)]
+
+
 @lio_config
 class OptimConfig:
-    batch_size: PositiveInt = 512
-    lr: PositiveFloat = 1e-4
-    weight_decay: NonNegativeFloat = 0.0
-    max_epochs: PositiveInt = 100
-    nll_start_epoch: NonNegativeInt = 10  # TLIO: MSE warm-up for 10 epochs, then Gaussian NLL
+    batch_size: Annotated[int, Field(ge=1, le=2**20)] = 512
+    lr: _LearningRate = 1e-4
+    weight_decay: Annotated[float, Field(ge=0, le=1)] = 0.0
+    max_epochs: Annotated[int, Field(ge=1, le=10**6)] = 100
+    nll_start_epoch: _Epochs = 10  # TLIO: MSE warm-up for 10 epochs, then Gaussian NLL
     plateau_factor: Annotated[float, Field(gt=0, lt=1)] = 0.1
-    plateau_patience: NonNegativeInt = 10
-    min_lr: NonNegativeFloat = 1e-6  # the paper stops when lr falls below this
-    grad_clip_norm: PositiveFloat | None = 1.0
-    stance_loss_weight: NonNegativeFloat = 1.0
+    plateau_patience: _Epochs = 10
+    min_lr: Annotated[float, Field(ge=0, le=1)] = 1e-6  # the paper stops when lr falls below this
+    grad_clip_norm: Annotated[float, Field(gt=0, le=1e6)] | None = 1.0
+    stance_loss_weight: _Weight = 1.0
     """Weight of the stance head's cross-entropy (:func:`network.losses.stance_loss`) in the loss, from the
     first epoch; only for a model with a stance head and windows with labels."""
-    seed: NonNegativeInt = 0
-    checkpoint_every_n_steps: PositiveInt = 100
-    limit_train_batches: PositiveInt | None = None  # for quick experiments; None = whole epoch
-    limit_val_batches: PositiveInt | None = None
+    seed: Annotated[int, Field(ge=0, le=2**32 - 1)] = 0  # numpy's seed range
+    checkpoint_every_n_steps: _Count = 100
+    limit_train_batches: _Count | None = None  # for quick experiments; None = whole epoch
+    limit_val_batches: _Count | None = None
     best_checkpoint: Literal["nll_calibrated", "nll"] = "nll_calibrated"
     """What ``best.ckpt`` minimises in a run with an NLL phase: the validation NLL after the per-axis
     variance scale fitted on the validation windows themselves (``lio calibrate``'s closed form; the
@@ -95,13 +98,13 @@ class OptimConfig:
 @lio_config
 class TrainerConfig:
     accelerator: Literal["auto", "cpu", "gpu", "cuda", "mps", "tpu"] = "auto"
-    devices: int | str = 1  # Lightning: a count, -1 (all) or "auto"
-    num_nodes: PositiveInt = 1
+    devices: Annotated[int, Field(ge=-1, le=4096)] | str = 1  # Lightning: a count, -1 (all) or "auto"
+    num_nodes: Annotated[int, Field(ge=1, le=4096)] = 1
     strategy: str = "auto"
     precision: Literal[
         "64-true", "64", "32-true", "32", "16-mixed", "16", "bf16-mixed", "bf16", "16-true", "bf16-true"
     ] = "32-true"
-    threads: PositiveInt | None = None
+    threads: Annotated[int, Field(ge=1, le=4096)] | None = None
     """torch intra-op CPU threads per process (None: torch's default, one per core). 1 is the robust
     choice on a shared machine: a tiny IONext epoch took 16 s with 2 threads and 21 s with 1 on an
     idle 2-core box, but 112 s with 2 threads while another process was busy."""
@@ -143,11 +146,48 @@ def load_train_config(
         if max_epochs < 1:
             raise LioError(f"must be >= 1, got {max_epochs}", field="--max-epochs")
         cfg = replace(cfg, optim=replace(cfg.optim, max_epochs=int(max_epochs)))
-    try:  # fail before any data is touched: the model name and its options
-        get_config(cfg.model.name, **cfg.model.options)
+    try:  # fail before any data is touched: the model name, its options and its size, the machine
+        check_model_size(cfg.model.name, **cfg.model.options)
+        check_machine(cfg.trainer)
     except LioError as exc:
         raise LioError(str(exc), path=path) from None
     return cfg
+
+
+def _device_count(devices: int | str) -> int | None:
+    """How many devices ``trainer.devices`` asks for (None: ``auto`` or all, ``-1``)."""
+    if isinstance(devices, int):
+        return None if devices == -1 else devices
+    text = devices.strip()
+    if text in ("auto", "-1"):
+        return None
+    parts = [p.strip() for p in text.strip("[]").split(",") if p.strip()]
+    if text.isdigit():
+        return int(text)
+    if parts and all(p.isdigit() for p in parts):
+        return len(parts)  # device indices
+    raise LioError(f"expected a count, -1, 'auto' or device indices '0,1', got {devices!r}", field="trainer.devices")
+
+
+def check_machine(t: TrainerConfig) -> None:
+    """Refuse a trainer section this machine cannot run: a GPU accelerator without a GPU, more CPU
+    processes than cores, more GPUs than there are, threads over the cores."""
+    import os
+
+    cores = os.cpu_count() or 1
+    n = _device_count(t.devices)
+    if n == 0:
+        raise LioError("must be at least 1 (or -1 / auto)", field="trainer.devices")
+    gpus = torch.cuda.device_count() if torch.cuda.is_available() else 0
+    if t.accelerator in ("gpu", "cuda") and gpus == 0:
+        raise LioError(f"{t.accelerator!r} needs a CUDA GPU and this machine has none", field="trainer.accelerator")
+    on_cpu = t.accelerator == "cpu" or (t.accelerator == "auto" and gpus == 0)
+    if on_cpu and n is not None and n > cores:
+        raise LioError(f"{n} CPU processes on a machine with {cores} cores", field="trainer.devices")
+    if t.accelerator in ("gpu", "cuda", "auto") and not on_cpu and n is not None and n > gpus:
+        raise LioError(f"{n} GPUs asked, this machine has {gpus}", field="trainer.devices")
+    if t.threads is not None and t.threads > cores:
+        raise LioError(f"{t.threads} threads per process on a machine with {cores} cores", field="trainer.threads")
 
 
 class VelocityModule(L.LightningModule):

@@ -916,7 +916,7 @@ def test_config_from_dict_and_validation():
     )
     assert cfg.meas_cov_scale == 1.0 and cfg.init.b_g_rad_s == (0.0, 0.001, 0.0)
     assert cfg.noise == IMU_NOISE_PRESETS["consumer"]
-    with pytest.raises(LioError, match="imu.noise"):
+    with pytest.raises(LioError, match="noise: unknown preset"):
         EkfConfig(imu=ImuConfig(noise="nope"))
     with pytest.raises(LioError, match="loop"):
         from_dict(EkfConfig, {"loop": "sideways"})

@@ -118,7 +118,7 @@ def test_explicit_preset_or_densities_win(sim):
     assert prepare_imu(seq, ImuConfig(noise=mine)).noise == mine
     cfg = from_dict(EkfConfig, {"imu": {"noise": {k: NOISE[k] * 2 for k in IMU_NOISE_KEYS}}})
     assert prepare_imu(seq, cfg.imu).noise == _densities({k: NOISE[k] * 2 for k in IMU_NOISE_KEYS})
-    with pytest.raises(LioError, match="imu.noise"):
+    with pytest.raises(LioError, match="noise: unknown preset"):
         ImuConfig(noise="sequence")
 
 
