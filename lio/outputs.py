@@ -96,6 +96,20 @@ def _lock(folder: Path) -> tuple[int | None, bool]:
     return fd, False
 
 
+@contextmanager
+def exclusive_folder(folder: Path, what: str) -> Iterator[None]:
+    """Hold an exclusive ``flock`` on the existing ``folder`` for the block: a second process that asks
+    for it while it is held gets :class:`LioError` ("another <what> is writing this folder")."""
+    fd, held = _lock(folder)
+    if held:
+        raise LioError(f"another {what} is writing this folder now; wait for it or choose another --out", path=folder)
+    try:
+        yield
+    finally:
+        if fd is not None:
+            os.close(fd)
+
+
 def _in_use(folder: Path, pid: int) -> bool:
     """Whether the run that made the partial ``folder`` is writing it: it holds the folder's lock (where
     the file system has no locks: its pid lives)."""

@@ -51,7 +51,7 @@ from lio.config import (
 from lio.errors import LioError
 from lio.geometry import rot_z
 from lio.metrics import MetricOptions, ate_m
-from lio.outputs import atomic_path, atomic_write_text
+from lio.outputs import atomic_path, atomic_write_text, exclusive_folder
 from network.data import DataConfig, WindowDataModule
 from network.heads import covariance
 from network.losses import loss_for_epoch, mse_loss, nll_loss, stance_loss, stance_targets
@@ -445,14 +445,29 @@ def train(
 
     out = Path(out)
     leader = rank_zero_only.rank == 0  # type: ignore[attr-defined]  # DDP children re-run the command: only rank 0 checks and writes
-    if leader:
-        ckpt_path = prepare_run_dir(out, resume, to_dict(cfg)["model"])
-    else:
-        ckpt_path = out / "checkpoints" / "last.ckpt" if resume else None
-    datamodule = WindowDataModule(cfg.data, cfg.optim.batch_size, seed=cfg.optim.seed)
-    datamodule.setup("fit")  # reads and checks every train/val sequence before the run folder appears
     existed = out.exists()  # new or empty (prepare_run_dir) unless resuming
-    out.mkdir(parents=True, exist_ok=True)
+    kw: dict[str, Any] = {"progress": progress, "callbacks": callbacks, "log_every_n_steps": log_every_n_steps}
+    if not leader:
+        return _train_in(cfg, out, resume, existed, leader, out / "checkpoints" / "last.ckpt" if resume else None, **kw)
+    if out.exists() and not out.is_dir():
+        raise LioError("is not a folder; choose another --out", path=out)
+    out.mkdir(parents=True, exist_ok=True)  # the run holds the folder's lock from its first check to its end
+    try:
+        with exclusive_folder(out, "lio train"):
+            ckpt_path = prepare_run_dir(out, resume, to_dict(cfg)["model"])
+            return _train_in(cfg, out, resume, existed, leader, ckpt_path, **kw)
+    except LioError:
+        if not existed and out.is_dir() and not any(out.iterdir()):
+            out.rmdir()  # refused before anything was written: leave nothing
+        raise
+
+
+def _train_in(
+    cfg: TrainConfig, out: Path, resume: bool, existed: bool, leader: bool, ckpt_path: Path | None, **kw: Any
+) -> dict[str, Any]:
+    """:func:`train` once the run folder is checked (and, for the leader, locked)."""
+    datamodule = WindowDataModule(cfg.data, cfg.optim.batch_size, seed=cfg.optim.seed)
+    datamodule.setup("fit")  # reads and checks every train/val sequence before anything is written
     try:
         return _fit(
             cfg,
@@ -461,9 +476,7 @@ def train(
             resume=resume,
             ckpt_path=ckpt_path,
             leader=leader,
-            progress=progress,
-            callbacks=callbacks,
-            log_every_n_steps=log_every_n_steps,
+            **kw,
         )
     except LioError:
         if leader and not resume and not (out / "checkpoints" / "last.ckpt").exists():

@@ -155,3 +155,33 @@ def test_ddp_with_two_cpu_processes(tmp_path, sim_data):
     assert r.returncode == 0, r.stderr[-3000:]
     summary = json.loads(r.stdout[r.stdout.index("{") :])
     assert summary["global_step"] == 2 * 6 and (tmp_path / "run" / "checkpoints" / "last.ckpt").is_file()
+
+
+def test_a_run_folder_another_lio_train_holds_is_refused_and_left_alone(sim_data, tmp_path):
+    """Two runs into one --out: the second is refused while the first holds the folder's lock (from its first
+    check to its end), whatever their timing; the first's folder is untouched, and the lock ends with the run."""
+    import fcntl
+    import os
+
+    cfg = _config(tmp_path, sim_data, max_epochs=1, limit_train_batches=2, limit_val_batches=1)
+    out = tmp_path / "run"
+    out.mkdir()
+    fd = os.open(out, os.O_RDONLY)
+    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as a first lio train holds it
+    try:
+        with pytest.raises(LioError, match="another lio train is writing this folder"):
+            train(cfg, out, progress=False)
+        with pytest.raises(LioError, match="another lio train is writing this folder"):
+            train(cfg, out, resume=True, progress=False)
+        assert out.is_dir() and not any(out.iterdir())
+    finally:
+        os.close(fd)
+    summary = train(cfg, out, progress=False)  # the folder is free again
+    assert summary["epochs"] == 1 and (out / "checkpoints" / "last.ckpt").is_file()
+    fd = os.open(out, os.O_RDONLY)
+    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # the finished run released it
+    os.close(fd)
+    new = tmp_path / "refused_new"
+    with pytest.raises(LioError):
+        train(cfg, new, resume=True, progress=False)  # nothing to resume: refused, and no folder is left
+    assert not new.exists()
