@@ -25,12 +25,12 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from lio.benchmark_config import BenchmarkConfig, config_path, data_source, load_benchmark
+from lio.benchmark_config import BenchmarkConfig, data_source, load_benchmark
 from lio.benchmark_report import benchmark_table, write_pretrained_candidate
 from lio.config import load_yaml
 from lio.errors import LioError
 from lio.outputs import atomic_write_json, atomic_write_text
-from lio.resources import configs_dir
+from lio.resources import config_file, configs_dir
 
 #: Where the git commit of a run is read (a checkout of lio; an installed wheel has none: "unknown").
 SOURCE_ROOT = Path(__file__).resolve().parents[1]
@@ -81,7 +81,7 @@ def _ablation(cfg: BenchmarkConfig, budget: str, data_dir: Path, runs_dir: Path,
     models = tuple(
         ModelSpec(
             name=m.name,
-            train=config_path(b.train),
+            train=config_file(b.train),
             model=m.model,
             options={**b.options, **m.options, **m.budget_options.get(budget, {})},
             max_epochs=b.max_epochs,
@@ -262,7 +262,7 @@ def _run_model(
     callbacks = None if spec.init_from is None else [_init_weights(_init_checkpoint(spec.init_from))]
     ckpt = train_job(job, job.run_dir, job.run_state, progress, callbacks=callbacks)
     _stage(timings, f"train {name}", t0)
-    config = None if cfg.filter.config is None else config_path(cfg.filter.config)
+    config = None if cfg.filter.config is None else config_file(cfg.filter.config)
     tuned: dict[str, Any] | None = None
     if cfg.filter.tune_trials is not None:
         t0 = time.perf_counter()
@@ -341,7 +341,7 @@ def _tune_model(
             split="val",
             trials=trials,
             config=config,
-            space=None if space is None else config_path(space),
+            space=None if space is None else config_file(space),
             select=cfg.filter.select,
             workers=cfg.workers,
             init=cfg.init,

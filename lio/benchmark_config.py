@@ -173,7 +173,7 @@ def load_benchmark(name_or_file: str | Path) -> tuple[BenchmarkConfig, Path]:
         for b in m.budget_options:
             if b not in cfg.budgets:
                 fail(f"unknown budget {b!r}; budgets: {', '.join(cfg.budgets)}", f"models[{i}].budget_options.{b}")
-        if m.space is not None and not config_path(m.space).is_file():
+        if m.space is not None and not config_file(m.space).is_file():
             fail(f"no such search space file {str(m.space)!r}", f"models[{i}].space")
     for i, sw in enumerate(cfg.filter.switches):
         if cfg.filter.tune_trials is None or sw.split(".")[0] not in cfg.filter.tune_methods:
@@ -190,11 +190,6 @@ def load_benchmark(name_or_file: str | Path) -> tuple[BenchmarkConfig, Path]:
         if not all(lists) or lists[0] & lists[1] or lists[0] & lists[2] or lists[1] & lists[2]:
             fail("train, val and test must be non-empty and disjoint", "split")
     return cfg, path
-
-
-def config_path(p: Path) -> Path:
-    """A configuration named in a benchmark file: a path, or a shipped configuration's name (``small``)."""
-    return config_file(p)
 
 
 def data_source(cfg: BenchmarkConfig, data_root: Path | None) -> Path | None:
