@@ -57,9 +57,21 @@ def _quiet_lio_warnings():
         yield
 
 
+_TMP_ROOT: list[Path] = []  # this module's temporary root while its tests run (_tmp_root)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _tmp_root():
+    with tempfile.TemporaryDirectory(prefix="lio-prop-") as root:
+        _TMP_ROOT.append(Path(root))
+        yield
+        _TMP_ROOT.pop()
+
+
 def _tmp() -> Path:
-    """A fresh folder per example (hypothesis reuses function-scoped fixtures across examples)."""
-    return Path(tempfile.mkdtemp(prefix="lio-prop-"))
+    """A fresh folder per example (hypothesis reuses function-scoped fixtures across examples), removed
+    with the module's temporary root."""
+    return Path(tempfile.mkdtemp(dir=_TMP_ROOT[-1]))
 
 
 # ----------------------------------------------------------------------------- valid sequences
