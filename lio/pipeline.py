@@ -165,21 +165,28 @@ def run_methods(
     return runs
 
 
-def score_runs(seq: Sequence, runs: dict[str, EstimatorResult]) -> dict[str, Any]:
-    """``metrics.json``: ATE / RTE / ALE [m], status and wall time per method, the path length and duration;
-    for a zero-velocity-aided run on a recording with stance labels its detector's per-sample precision and
-    recall against them (``stance_precision``, ``stance_recall``)."""
-    from lio.metrics import score_trajectory
+def sequence_extent(seq: Sequence) -> tuple[float, float]:
+    """The sequence's ground-truth path length [m] (on the metrics' length grid) and duration [s]: the one
+    normaliser of every method's errors, from the ground truth alone (independent of the methods scored)."""
+    from lio.metrics import path_length_m
 
     if seq.gt is None:
         raise LioError("metrics need ground truth; this sequence has none", path=seq.name, field="gt")
-    out: dict[str, Any] = {"sequence": seq.name}
+    t, p = seq.gt.t_s, seq.gt.p_w_m
+    return path_length_m(t, p), float(t[-1] - t[0])
+
+
+def score_runs(seq: Sequence, runs: dict[str, EstimatorResult]) -> dict[str, Any]:
+    """``metrics.json``: ATE / RTE / ALE [m], status and wall time per method, the sequence's path length and
+    duration (:func:`sequence_extent`); for a zero-velocity-aided run on a recording with stance labels its
+    detector's per-sample precision and recall against them (``stance_precision``, ``stance_recall``)."""
+    from lio.metrics import score_trajectory
+
+    length_m, duration_s = sequence_extent(seq)
+    assert seq.gt is not None  # sequence_extent
     methods = {}
-    length = duration = None
     for name, run in runs.items():
         m = score_trajectory(run.trajectory.t_s, run.trajectory.p_w_m, seq.gt.t_s, seq.gt.p_w_m)
-        length = m["length_m"] if length is None else max(length, m["length_m"])
-        duration = m["duration_s"] if duration is None else max(duration, m["duration_s"])
         methods[name] = {
             "ate_m": m["ate_m"],
             "rte_m": m["rte_m"],
@@ -192,10 +199,7 @@ def score_runs(seq: Sequence, runs: dict[str, EstimatorResult]) -> dict[str, Any
             hits = c["stance_label_hits"]
             methods[name]["stance_precision"] = round(hits / max(c["stance_samples"], 1), 4)
             methods[name]["stance_recall"] = round(hits / max(c["stance_label_samples"], 1), 4)
-    out["length_m"] = length
-    out["duration_s"] = duration
-    out["methods"] = methods
-    return out
+    return {"sequence": seq.name, "length_m": length_m, "duration_s": duration_s, "methods": methods}
 
 
 # ------------------------------------------------------------------------------------------------

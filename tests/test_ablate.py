@@ -18,7 +18,7 @@ from lio.cli import main
 from lio.data.sequence import read_sequence
 from lio.data.simulator import simulate_dataset
 from lio.errors import LioError
-from lio.metrics import length_normalised, score_trajectory
+from lio.metrics import length_normalised, path_length_m, score_trajectory
 from lio.trajectory import read_tum
 from network.train import load_train_config, train
 
@@ -102,7 +102,7 @@ def test_numbers_are_the_evaluation_of_each_model(ablated, exp_dir):
                 )
                 for m in METHODS
             }
-            length = max(s["length_m"] for s in scores.values())
+            length = path_length_m(gt.t_s, gt.p_w_m)  # the normaliser: the ground truth alone
             for m in METHODS:
                 rows[m].append({"length_m": length, **{k: scores[m][k] for k in ("ate_m", "rte_m", "ale_m")}})
         for m in METHODS:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from lio.data.simulator import simulate_sequence
 from lio.results import EstimatorResult
 from lio.status import OK, RunStatus, Status
 from lio.trajectory import Trajectory
@@ -99,3 +100,21 @@ def test_run_methods_dispatches_through_the_registry(tmp_path, monkeypatch):
     f = write_sequence(seq, tmp_path / "s.h5")
     runs = run_methods(f, seq, ["truth"], oracle_sigma_m_s=0.1, log=lambda m: None)
     assert score_runs(seq, runs)["methods"]["truth"]["ate_m"] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_the_length_normaliser_is_the_ground_truths_alone():
+    """A method's scores and the sequence's length do not depend on which other methods are scored beside it:
+    the length is the ground truth's whole path (a half-span estimate beside does not shorten it)."""
+    from lio.metrics import path_length_m
+    from lio.pipeline import score_runs
+
+    seq = simulate_sequence("s", 20.0, seed=4)
+    gt = seq.gt
+    full = EstimatorResult("full", Trajectory(gt.t_s, gt.p_w_m + 0.1, gt.q_wb_xyzw), OK, 0.0)
+    k = len(gt.t_s) * 3 // 4
+    part = EstimatorResult("part", Trajectory(gt.t_s[:k], gt.p_w_m[:k], gt.q_wb_xyzw[:k]), OK, 0.0)
+    alone = score_runs(seq, {"part": part})
+    both = score_runs(seq, {"full": full, "part": part})
+    assert alone["methods"]["part"] == both["methods"]["part"]
+    assert alone["length_m"] == both["length_m"] == pytest.approx(path_length_m(gt.t_s, gt.p_w_m), rel=1e-12)
+    assert alone["duration_s"] == pytest.approx(gt.t_s[-1] - gt.t_s[0])
