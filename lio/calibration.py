@@ -138,9 +138,10 @@ class CalibrationFit:
     calibration: NetworkCalibration
     before: CalibrationDiagnostics
     after: CalibrationDiagnostics
+    correlation: ErrorCorrelation | None = None  # the errors' time correlation (fit_error_correlation)
 
     def to_json(self) -> dict:
-        return {
+        out = {
             "network_calibration": {
                 "cov_scale": list(self.calibration.cov_scale),
                 "sigma_floor_m_s": self.calibration.sigma_floor_m_s,
@@ -148,6 +149,9 @@ class CalibrationFit:
             "before": self.before.to_json(),
             "after": self.after.to_json(),
         }
+        if self.correlation is not None:
+            out["correlation"] = self.correlation.to_json()
+        return out
 
 
 def fit_calibration(
@@ -176,6 +180,93 @@ def fit_calibration(
             best = (nll, s, float(f))
     cal = NetworkCalibration(cov_scale=tuple(float(x) for x in best[1]), sigma_floor_m_s=best[2])  # type: ignore[arg-type]
     return CalibrationFit(cal, diagnose(err, cov), diagnose(err, cal.apply(cov)))
+
+
+# ------------------------------------------------------------------------------------------------
+# Time correlation of the network's errors
+
+#: Correlation times tried by :func:`fit_error_correlation` [s].
+TAU_GRID_S = tuple(np.geomspace(0.25, 300.0, 81).tolist())
+#: Bias fractions below this count as none (the axis' Gauss-Markov sigma is set to 0).
+MIN_BIAS_FRACTION = 0.01
+
+
+@dataclass(frozen=True)
+class ErrorCorrelation:
+    """:func:`fit_error_correlation`'s result: per network-frame axis the stationary sigma [m/s] of the
+    Gauss-Markov part of the velocity error, its fraction of the error variance, and the shared correlation
+    time [s]; the pooled autocorrelation it was fitted to (``lags_s``, ``acf`` (L, 3))."""
+
+    sigma_m_s: tuple[float, float, float]
+    bias_fraction: tuple[float, float, float]
+    tau_s: float
+    lags_s: np.ndarray
+    acf: np.ndarray
+
+    def to_json(self) -> dict:
+        return {
+            "network_bias_sigma_m_s": list(self.sigma_m_s),
+            "network_bias_tau_s": self.tau_s,
+            "bias_fraction": list(self.bias_fraction),
+        }
+
+
+def error_autocorrelation(err_seqs: list[np.ndarray], max_lag: int) -> np.ndarray:
+    """``rho_k(l) = sum e_k(t) e_k(t + l) / sum e_k(t)^2`` per axis, pooled over the sequences (not demeaned:
+    a bias that lasts a whole recording is part of what is measured); lags ``0 .. max_lag`` samples, (L, 3)."""
+    num = np.zeros((max_lag + 1, 3))
+    cnt = np.zeros(max_lag + 1)
+    for e in err_seqs:
+        e = np.asarray(e, dtype=np.float64)
+        for lag in range(min(max_lag, len(e) - 1) + 1):
+            num[lag] += np.einsum("ij,ij->j", e[: len(e) - lag], e[lag:])
+            cnt[lag] += len(e) - lag
+    if cnt[0] == 0 or np.any(num[0] <= 0):
+        raise LioError("no errors to correlate (or an axis without any)", field="windows")
+    cov = num / np.maximum(cnt, 1)[:, None]
+    return cov / cov[0]
+
+
+def fit_error_correlation(
+    err_seqs: list[np.ndarray], dt_s: float, window_s: float, max_lag_s: float = 60.0
+) -> ErrorCorrelation:
+    """The network's window-velocity errors ``e`` (per sequence (N_i, 3), network frame, one window every
+    ``dt_s``) as white noise plus a first-order Gauss-Markov process. Past the windows' overlap
+    (lags >= ``window_s + dt_s``) the white part's autocorrelation is 0, so there
+    ``rho_k(l) = phi_k exp(-l / tau)``: ``tau`` on :data:`TAU_GRID_S` minimising the squared misfit of the
+    horizontal axes, ``phi_k`` its least-squares fraction (clipped to [0, 1]), and
+    ``sigma_k = sqrt(phi_k mean(e_k^2))`` (0 where ``phi_k`` < :data:`MIN_BIAS_FRACTION`)."""
+    if not (dt_s > 0 and window_s > 0):
+        raise LioError(f"need dt_s > 0 and window_s > 0, got {dt_s:g}, {window_s:g}", field="dt_s")
+    longest = max((len(e) for e in err_seqs), default=0)
+    max_lag = min(int(round(max_lag_s / dt_s)), longest // 2)
+    first = int(math.ceil((window_s + dt_s) / dt_s - 1e-9))
+    if max_lag < first + 2:
+        raise LioError(
+            f"the recordings are too short to fit the errors' correlation (need > {2 * (first + 2) * dt_s:.1f} s)",
+            field="windows",
+        )
+    rho = error_autocorrelation(err_seqs, max_lag)
+    lags = np.arange(max_lag + 1) * dt_s
+    lag_fit, rho_fit = lags[first:], rho[first:]
+    best: tuple[float, float, np.ndarray] = (math.inf, TAU_GRID_S[0], np.zeros(3))
+    for tau in TAU_GRID_S:
+        g = np.exp(-lag_fit / tau)
+        phi = np.clip(g @ rho_fit / (g @ g), 0.0, 1.0)
+        sse = float(np.sum((rho_fit[:, :2] - g[:, None] * phi[None, :2]) ** 2))
+        if sse < best[0]:
+            best = (sse, float(tau), phi)
+    _, tau, phi = best
+    phi = np.where(phi < MIN_BIAS_FRACTION, 0.0, phi)
+    mean_sq = np.mean(np.concatenate([np.asarray(e, dtype=np.float64) for e in err_seqs]) ** 2, axis=0)
+    sigma = np.sqrt(phi * mean_sq)
+    return ErrorCorrelation(
+        tuple(float(x) for x in sigma),  # type: ignore[arg-type]
+        tuple(float(x) for x in phi),  # type: ignore[arg-type]
+        tau,
+        lags,
+        rho,
+    )
 
 
 # ------------------------------------------------------------------------------------------------

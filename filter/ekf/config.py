@@ -55,12 +55,25 @@ class EkfConfig(ImuInitSections):
     Scale-factor states)."""
     sigma_gyro_scale: PositiveFloat = 0.01
     sigma_acc_scale: PositiveFloat = 0.01
+    # --- the network's time-correlated error
+    network_bias_sigma_m_s: tuple[NonNegativeFloat, NonNegativeFloat, NonNegativeFloat] = (0.0, 0.0, 0.0)
+    """Stationary sigma [m/s] per network-frame axis of a first-order Gauss-Markov error in the source's
+    velocities, ``z = h(x) + b + w`` (docs/filters_ekf.md, section Correlated measurement error): 3 more
+    error states when any is > 0; fitted with ``lio calibrate`` on the network's windows. All 0: white
+    measurement errors (the oracle's)."""
+    network_bias_tau_s: PositiveFloat = 10.0
+    """Its correlation time [s]: ``b_k+1 = exp(-T / tau) b_k + w_b``."""
     zupt: ZuptConfig = field(default_factory=ZuptConfig)
     """Zero-velocity updates at stance clones (:mod:`filter.zupt`; chi-square gated like the velocity
     updates, with their own gate)."""
     health: HealthConfig = field(default_factory=HealthConfig)
     """Plausibility checks of the finished run (:mod:`filter.health`): a failed one makes the status
     ``diverged at t=...: ...``."""
+
+    @property
+    def network_bias(self) -> bool:
+        """Whether the source's velocity error is modelled as white noise plus a Gauss-Markov bias."""
+        return any(s > 0 for s in self.network_bias_sigma_m_s)
 
     @property
     def scale_sigma(self) -> np.ndarray | None:

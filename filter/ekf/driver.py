@@ -87,7 +87,16 @@ class _Driver:
         self.window_gap[g.nw :] = imu.gap_samples(k_j - g.W, k_j) > 0
         self.window_s = g.W * imu.dt_s
         T_int = self.steps * imu.dt_s
-        self.ekf = ErrorStateEkf(self.x0, g.n_slots, T_int, gravity_w(cfg.imu.gravity_m_s2), cfg.scale_sigma)
+        bias_sigma = np.asarray(cfg.network_bias_sigma_m_s, float) if cfg.network_bias and source is not None else None
+        self.ekf = ErrorStateEkf(
+            self.x0,
+            g.n_slots,
+            T_int,
+            gravity_w(cfg.imu.gravity_m_s2),
+            cfg.scale_sigma,
+            bias_sigma,
+            cfg.network_bias_tau_s,
+        )
         self.gap_F, self.gap_Q = _gap_model(T_int, imu.noise, self.ekf.ne)
         self.prop = _Propagator(imu, self.x0.k0, self.steps, self.n_int, cfg)
         self.use_updates = source is not None and self.n_int >= g.nw
@@ -105,7 +114,10 @@ class _Driver:
         self.monitor = DivergenceMonitor(cfg)
         cols = self.ekf.slot_cols
         NS = g.n_slots
-        self.pair_cols = np.concatenate([np.repeat(cols[:, None], NS, 1), np.repeat(cols[None], NS, 0)], axis=2)
+        bias_cols = np.broadcast_to(self.ekf.bias_cols, (NS, NS, self.ekf.nb))
+        self.pair_cols = np.concatenate(
+            [np.repeat(cols[:, None], NS, 1), np.repeat(cols[None], NS, 0), bias_cols], axis=2
+        )
         self.cnt = dict.fromkeys(("updates", *_COUNTER_OF.values(), "gap_intervals", "velocity_resets"), 0)
         self.gap_run_s = 0.0
         self.zupt = _ZuptUpdates(seq, imu, g, cfg, source, self.x0) if zupt_enabled(seq, cfg.zupt) else None
@@ -200,6 +212,8 @@ class _Driver:
         if self.window_gap[j]:
             return Outcome.GAP, None
         h, H, cos_pitch = _measurement_model(ekf.clone_R[si], ekf.clone_p[si], ekf.clone_p[sj], self.window_s, True)
+        if ekf.nb:  # z = h(x) + b_n + w: the Gauss-Markov error's columns are the identity
+            h, H = h + ekf.b_n, np.hstack([H, np.eye(3)])
         log.u_h[u] = h
         if cos_pitch < MIN_COS_PITCH:
             return Outcome.PITCH, None

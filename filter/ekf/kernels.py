@@ -94,11 +94,11 @@ def _joseph_update(P, K, U, S):
 
 
 @njit(cache=True)
-def _inject(dx, R, v, p, cal, clone_R, clone_p):
-    """Kernel of :meth:`~filter.ekf.state.ErrorStateEkf.inject`: new ``(R, v, p, c)``; the clones in
-    place (``Exp(dtheta_c)`` of every slot in one call of the batched exponential)."""
+def _inject(dx, R, v, p, cal, clone_R, clone_p, ne):
+    """Kernel of :meth:`~filter.ekf.state.ErrorStateEkf.inject`: new ``(R, v, p, c)``; the clones (from
+    column ``ne``) in place (``Exp(dtheta_c)`` of every slot in one call of the batched exponential)."""
     n_slots = clone_R.shape[0]
-    ne = 9 + cal.shape[0]
+    nc = 9 + cal.shape[0]
     theta = np.empty((n_slots + 1, 3))
     theta[0] = dx[0:3]
     for c in range(n_slots):
@@ -111,7 +111,7 @@ def _inject(dx, R, v, p, cal, clone_R, clone_p):
             for j in range(3):
                 clone_R[c, i, j] = E[c + 1, i, 0] * Rc[0, j] + E[c + 1, i, 1] * Rc[1, j] + E[c + 1, i, 2] * Rc[2, j]
             clone_p[c, i] = E[c + 1, i, 0] * pc[0] + E[c + 1, i, 1] * pc[1] + E[c + 1, i, 2] * pc[2] + dx[b + i]
-    return _mm3(E[0], R), _mv3(E[0], v) + dx[3:6], _mv3(E[0], p) + dx[6:9], cal + dx[9:ne]
+    return _mm3(E[0], R), _mv3(E[0], v) + dx[3:6], _mv3(E[0], p) + dx[6:9], cal + dx[9:nc]
 
 
 @njit(cache=True)
