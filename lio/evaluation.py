@@ -548,11 +548,14 @@ def calibrate(
     progress: bool = True,
 ) -> Any:
     """``lio calibrate``: fit the network's covariance calibration (:func:`lio.calibration.fit_calibration`)
-    on the windows of ``split`` (the paper's protocol: ground-truth orientation, stride 10) and write it
-    to ``out`` as a ``network_calibration:`` section of a ``--config`` YAML; returns the fit."""
+    and its errors' time correlation (:func:`lio.calibration.fit_error_correlation`) on the windows of
+    ``split`` (the paper's protocol: ground-truth orientation, stride 10) and write them to ``out`` as the
+    ``network_calibration:`` section and the ``ekf:`` Gauss-Markov error of a ``--config`` YAML; returns the fit."""
+    from dataclasses import replace
+
     from tqdm import tqdm
 
-    from lio.calibration import fit_calibration
+    from lio.calibration import fit_calibration, fit_error_correlation
     from lio.data.sequence import read_sequence
     from lio.data.splits import split_files
     from lio.inference import load_velocity_net
@@ -560,13 +563,17 @@ def calibrate(
 
     files = split_files(data_dir, split)
     net = load_velocity_net(checkpoint)
-    errs, covs = [], []
+    errs, covs, steps = [], [], []
     for f in tqdm(files, desc=f"calibrate {split}", unit="seq", disable=not progress):
         seq = read_sequence(f)
-        e, c = network_only(f, seq, net, orientation_source="gt").errors_n()
+        r = network_only(f, seq, net, orientation_source="gt")
+        e, c = r.errors_n()
         errs.append(e)
         covs.append(c)
+        steps.append(np.diff(r.t_center_s))
     fit = fit_calibration(np.concatenate(errs), np.concatenate(covs))
+    dt_s = float(np.median(np.concatenate(steps)))
+    fit = replace(fit, correlation=fit_error_correlation(errs, dt_s, net.window_samples / net.imu_rate_hz))
     if out is not None:
         write_calibration_yaml(out, fit, f"{checkpoint} on split {split!r} of {data_dir}")
     return fit
@@ -576,9 +583,15 @@ def write_calibration_yaml(path: str | Path, fit: Any, what: str) -> Path:
     """``path``: the ``network_calibration:`` section (mergeable into a ``--config`` file), NLL in a comment."""
     import yaml
 
-    body = yaml.safe_dump({"network_calibration": fit.to_json()["network_calibration"]}, sort_keys=False)
+    doc = fit.to_json()
+    sections: dict[str, Any] = {"network_calibration": doc["network_calibration"]}
     head = (
         f"# lio calibrate: {what}\n"
         f"# NLL per dimension {fit.before.nll:.4f} -> {fit.after.nll:.4f} over {fit.before.windows} windows\n"
     )
+    if fit.correlation is not None:
+        c = doc["correlation"]
+        sections["ekf"] = {k: c[k] for k in ("network_bias_sigma_m_s", "network_bias_tau_s")}
+        head += f"# Gauss-Markov fraction of the error variance per axis {[round(x, 3) for x in c['bias_fraction']]}\n"
+    body = yaml.safe_dump(sections, sort_keys=False)
     return atomic_write_text(path, head + body)

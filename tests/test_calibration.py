@@ -212,6 +212,10 @@ def test_calibrate_cli_writes_a_config_that_filter_settings_take(tmp_path, data,
 
     fit = calibrate(data, tiny_ckpt, split="val", progress=False)
     np.testing.assert_allclose(cal.cov_scale, fit.calibration.cov_scale, rtol=1e-6)
+    ekf = load_filter_settings(out, oracle=False).ekf  # the errors' time correlation goes to the EKF's section
+    assert fit.correlation is not None and ekf.network_bias_tau_s == pytest.approx(fit.correlation.tau_s)
+    np.testing.assert_allclose(ekf.network_bias_sigma_m_s, fit.correlation.sigma_m_s, rtol=1e-9)
+    assert "time-correlated error" in printed
     assert fit.after.nll <= fit.before.nll
     with pytest.raises(SystemExit) as e:
         main(["calibrate", str(data), "--checkpoint", str(tmp_path / "missing.ckpt")])

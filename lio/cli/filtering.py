@@ -166,9 +166,11 @@ def calibrate(
     Predicts the split's 1 s windows (ground-truth orientation, the paper's protocol), fits the per-axis
     scale s_k = mean(e_k^2 / sigma_k^2) (the Gaussian maximum likelihood) and, where it lowers the NLL, a
     sigma floor, and prints the NLL and the % of errors inside 1/2/3 sigma before and after (a Gaussian:
-    68.3 / 95.4 / 99.7; 3d: the Mahalanobis distance against the chi-square(3) quantiles). --out writes a
-    YAML with the network_calibration: section, to merge into (or pass as) the --config of lio filter /
-    evaluate; every network estimator then uses the calibrated covariance.
+    68.3 / 95.4 / 99.7; 3d: the Mahalanobis distance against the chi-square(3) quantiles). It also fits the
+    errors' time correlation: past the windows' overlap their autocorrelation is phi exp(-lag / tau), the
+    part of the error the EKF models as a Gauss-Markov state (ekf.network_bias_sigma_m_s, network_bias_tau_s).
+    --out writes a YAML with the network_calibration: and ekf: sections, to merge into (or pass as) the
+    --config of lio filter / evaluate; every network estimator then uses the calibrated covariance.
     """
     from lio.evaluation import calibrate as run_calibration
     from lio.evaluation import calibration_table
@@ -178,6 +180,12 @@ def calibrate(
     fit = run_calibration(data_dir, checkpoint, split=split, out=out)
     cal = fit.calibration
     typer.echo(f"cov_scale {[round(s, 4) for s in cal.cov_scale]}, sigma_floor_m_s {cal.sigma_floor_m_s:.4g}")
+    if fit.correlation is not None:
+        c = fit.correlation
+        typer.echo(
+            f"time-correlated error: sigma_m_s {[round(x, 4) for x in c.sigma_m_s]} (fraction of the variance "
+            f"{[round(x, 3) for x in c.bias_fraction]}), tau {c.tau_s:.3g} s"
+        )
     for what, diag in (("before", fit.before), ("after", fit.after)):
         typer.echo(f"\n{what}: " + "\n".join(calibration_table(diag.to_json())))
     if out is not None:
