@@ -149,34 +149,37 @@ def matmul_gflops(n: int = 1024, repeats: int = 10) -> float:
 
 
 def _metres(summary: dict[str, Any], method: str) -> dict[str, float]:
-    """Mean ATE / RTE / ALE in metres over the sequences where ``method`` ran to a usable end."""
+    """Mean ATE / RTE / ALE (and the 5 s RTE, where every sequence has it) in metres over the sequences where
+    ``method`` ran to a usable end."""
     import numpy as np
 
     from lio.status import RunStatus
 
-    rows = [
-        s["methods"][method]
-        for s in summary["per_sequence"]
-        if RunStatus.from_text(str(s["methods"][method]["status"])).usable
-    ]
-    return {k: float(np.mean([r[k] for r in rows])) if rows else float("nan") for k in ("ate_m", "rte_m", "ale_m")}
+    per = [s["methods"][method] for s in summary["per_sequence"]]
+    rows = [r for r in per if RunStatus.from_text(str(r["status"])).usable]
+    keys = ("ate_m", "rte_m", "ale_m") + (("rte_5s_m",) if all("rte_5s_m" in r for r in per) else ())
+    return {k: float(np.mean([r[k] for r in rows])) if rows else float("nan") for k in keys}
 
 
-def _real_time_factor(summary: dict[str, Any], method: str) -> float:
-    """Sequence time over wall time of ``method`` (its own run in an evaluation worker) over the split."""
+def _real_time_factor(summary: dict[str, Any], method: str) -> float | None:
+    """Sequence time over wall time of ``method`` (its own run in an evaluation worker) over the split; ``None``
+    where its wall time rounds to 0 (``motionless``: no computation to speak of)."""
     wall = sum(float(s["methods"][method]["wall_s"]) for s in summary["per_sequence"])
-    return sum(float(s["duration_s"]) for s in summary["per_sequence"]) / wall if wall > 0 else float("nan")
+    return sum(float(s["duration_s"]) for s in summary["per_sequence"]) / wall if wall > 0 else None
 
 
 def _model_result(summary: dict[str, Any], methods: tuple[str, ...]) -> dict[str, Any]:
-    """Per method: x100 normalised errors, mean metres, orientation source, real-time factor and failed runs."""
+    """Per method: x100 normalised errors (``rte_5s_x100`` where the summary has ``rte_5s_norm``), mean metres,
+    orientation source, real-time factor and failed runs."""
     out = {}
+    short = summary.get("rte_5s_norm", {})
     for m in methods:
         e = summary["methods"][m]
         out[m] = {
             "real_time_factor": _real_time_factor(summary, m),
             "ate_x100": 100 * e["ate_norm"],
             "rte_x100": 100 * e["rte_norm"],
+            **({"rte_5s_x100": 100 * short[m]} if m in short else {}),
             "ale_x100": 100 * e["ale_norm"],
             **_metres(summary, m),
             "orientation": summary["orientation"][m],

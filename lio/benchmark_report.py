@@ -38,9 +38,8 @@ def benchmark_table(result: dict[str, Any]) -> str:
         f"{', '.join(d['split']['test'])})",
         "- wall time [s]: " + ", ".join(_wall_entry(result, k, v) for k, v in result["wall_s"].items()),
         "",
-        "| model | parameters | epochs | method | orientation | ATE x100 | RTE x100 | ALE x100 | ATE m | RTE m "
-        "| ALE m |",
-        "|---|---:|---:|---|---|---:|---:|---:|---:|---:|---:|",
+        f"| model | parameters | epochs | method | orientation | {ERROR_HEADER} |",
+        "|---|---:|---:|---|---|" + "---:|" * ERROR_COLUMNS,
     ]
     for name, r in result["models"].items():
         for meth, e in r["methods"].items():
@@ -50,8 +49,11 @@ def benchmark_table(result: dict[str, Any]) -> str:
     lines += [
         "",
         "x100: length-normalised (m per 100 m of ground-truth path, sum of errors over sum of lengths); "
-        "m: mean over the test sequences. Orientation: where the network's windows take their orientation "
-        "(gt: ground truth, the IONext paper's protocol; filter: the estimator's own).",
+        "m: mean over the test sequences. RTE over the paper's 60 s, RTE 5 s over 5 s (- in results made before "
+        "it was reported). Orientation: where the network's windows take their orientation "
+        "(gt: ground truth, the IONext paper's protocol; filter: the estimator's own); the sanity baselines "
+        "motionless (the first ground-truth pose held: gt) and imu_only (the IMU alone from the ground-truth "
+        "start: imu) cut no windows.",
     ]
     lines += ["", *speed_rows(result)]
     failed = [
@@ -65,11 +67,20 @@ def benchmark_table(result: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+#: The error columns of a results table (:func:`_error_cells`).
+ERROR_HEADER = "ATE x100 | RTE x100 | RTE 5 s x100 | ALE x100 | ATE m | RTE m | RTE 5 s m | ALE m"
+ERROR_COLUMNS = ERROR_HEADER.count("|") + 1
+
+
 def _error_cells(e: dict[str, Any]) -> str:
-    """One method's six error cells of a results table: ATE / RTE / ALE x100 (two decimals), then in metres
-    (three)."""
-    x100 = f"{e['ate_x100']:.2f} | {e['rte_x100']:.2f} | {e['ale_x100']:.2f}"
-    return f"{x100} | {e['ate_m']:.3f} | {e['rte_m']:.3f} | {e['ale_m']:.3f}"
+    """One method's eight error cells of a results table: ATE / RTE / RTE 5 s / ALE x100 (two decimals), then
+    in metres (three); ``-`` for a 5 s RTE a result made before it was reported lacks."""
+
+    def cell(key: str, digits: int) -> str:
+        return f"{e[key]:.{digits}f}" if e.get(key) is not None else "-"
+
+    x100 = " | ".join(cell(k, 2) for k in ("ate_x100", "rte_x100", "rte_5s_x100", "ale_x100"))
+    return x100 + " | " + " | ".join(cell(k, 3) for k in ("ate_m", "rte_m", "rte_5s_m", "ale_m"))
 
 
 def _wall_entry(result: dict[str, Any], stage: str, wall_s: float) -> str:
@@ -282,11 +293,10 @@ def results_index(results_dir: Path) -> str:
         "Written by `python tools/publish_benchmark.py OUT` after `lio benchmark NAME --out OUT` (the shipped "
         "benchmark configurations: `lio configs benchmarks`); each row's command "
         "reproduces it. x100: length-normalised errors (m per 100 m of ground-truth path); m: mean over "
-        "the test sequences.",
+        "the test sequences. RTE over 60 s, RTE 5 s over 5 s (-: not in that result).",
         "",
-        "| benchmark | budget | model | method | orientation | ATE x100 | RTE x100 | ALE x100 | ATE m | RTE m "
-        "| ALE m | command |",
-        "|---|---|---|---|---|---:|---:|---:|---:|---:|---:|---|",
+        f"| benchmark | budget | model | method | orientation | {ERROR_HEADER} | command |",
+        "|---|---|---|---|---|" + "---:|" * ERROR_COLUMNS + "---|",
     ]
     published = _benchmark_results(results_dir)
     for f, res in published:

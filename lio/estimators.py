@@ -8,10 +8,19 @@
 ``network_ekf_att``         ``network`` with the windows cut on the EKF's own attitude (no ground-truth orientation)
 ``smoother``                the gtsam smoother, batch
 ``smoother_fixed_lag``      the gtsam smoother, fixed-lag
+``motionless``              sanity baseline: the first ground-truth pose held (no IMU, no network)
+``imu_only``                sanity baseline: the IMU alone, strapdown from the ground-truth start (no updates)
 ==========================  ===============================================================================
 
 ``network`` and ``network_rts`` share one set of window predictions per context (made once);
 the wall time of each includes the predictions'. ``ekf`` and ``network_ekf_att`` share one EKF run.
+
+Every estimator says what it needs: ``needs_network`` (a checkpoint; the oracle will not do),
+``needs_gt`` (ground truth to start from, beyond what ``--init`` asks), ``settings_section`` (the
+section whose ``window_s`` must be the network's window length) and ``uses_filter_orientation``
+(its network windows are cut on its own attitude). The two sanity baselines use no measurement
+source (they run beside the oracle or a network alike) and cut no windows: they name the orientation
+they report in ``orientation`` (:func:`orientation_of`).
 """
 
 from __future__ import annotations
@@ -21,8 +30,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
+
 from lio.errors import LioError
 from lio.results import EstimatorResult
+from lio.status import OK
 from lio.trajectory import Trajectory
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -95,6 +107,7 @@ class NetworkEstimator:
 
     name: str = "network"
     needs_network = True  # window predictions of a network, integrated from the ground-truth start
+    needs_gt = True  # its start position
     settings_section = None  # no measurement interval to match the network's windows
     uses_filter_orientation = False  # its windows are cut with network_orientation_source (gt or device)
 
@@ -109,6 +122,7 @@ class NetworkRtsEstimator:
 
     name: str = "network_rts"
     needs_network = True
+    needs_gt = True
     settings_section = None
     uses_filter_orientation = False
 
@@ -131,6 +145,7 @@ class EkfEstimator:
 
     name: str = "ekf"
     needs_network = False
+    needs_gt = False  # starts as --init says
     settings_section = "ekf"  # its window_s must be the network's window length
     uses_filter_orientation = True  # closed loop: windows from its own attitude
 
@@ -149,6 +164,7 @@ class NetworkOnEkfAttitudeEstimator:
 
     name: str = "network_ekf_att"
     needs_network = True
+    needs_gt = True  # integrated from the ground-truth start
     settings_section = "ekf"  # the EKF's window_s must be the network's window length
     uses_filter_orientation = True
 
@@ -170,6 +186,7 @@ class SmootherEstimator:
     name: str = "smoother"
     mode: str = "batch"
     needs_network = False
+    needs_gt = False
     settings_section = "smoother"
     uses_filter_orientation = True
 
@@ -181,7 +198,52 @@ class SmootherEstimator:
         return EstimatorResult(self.name, r.trajectory(), r.status, time.perf_counter() - t0, r, dict(r.counters))
 
 
-#: The registry, in the order tables and plots list the methods.
+@dataclass(frozen=True)
+class MotionlessEstimator:
+    """``motionless``: the sanity floor of every table. The first ground-truth pose held on the ground truth's
+    timestamps: its ATE is the RMSE of ``||p_gt(t) - p_gt(t_0)||``, its ALE the whole path length. Uses no
+    IMU and no measurement source."""
+
+    name: str = "motionless"
+    needs_network = False
+    needs_gt = True  # the ground truth's first pose and timestamps
+    settings_section = None
+    uses_filter_orientation = False
+    orientation = "gt"  # the ground truth's first orientation, held (no network windows)
+
+    def run(self, ctx: RunContext) -> EstimatorResult:
+        gt = ctx.seq.gt
+        assert gt is not None  # needs_gt: lio.pipeline.check_sequence
+        t0 = time.perf_counter()
+        n = len(gt.t_s)
+        traj = Trajectory(gt.t_s, np.tile(gt.p_w_m[0], (n, 1)), np.tile(gt.q_wb_xyzw[0], (n, 1)))
+        return EstimatorResult(self.name, traj, OK, time.perf_counter() - t0)
+
+
+@dataclass(frozen=True)
+class ImuOnlyEstimator:
+    """``imu_only``: the IMU alone, :func:`filter.imu_only.run_imu_only` (strapdown from the EKF's ``gt``
+    start with its ``ekf.imu`` / ``ekf.init`` sections, no updates, biases held at the start's; poses at the
+    EKF's clone rate ``ekf.update_rate_hz``). Always starts from the ground truth, whatever ``--init`` says;
+    uses no measurement source."""
+
+    name: str = "imu_only"
+    needs_network = False
+    needs_gt = True  # the ground-truth pose and velocity at the first IMU sample
+    settings_section = None
+    uses_filter_orientation = False
+    orientation = "imu"  # the gyro integrated from the ground-truth start (no network windows)
+
+    def run(self, ctx: RunContext) -> EstimatorResult:
+        from filter.imu_only import run_imu_only
+
+        cfg = ctx.settings.ekf
+        t0 = time.perf_counter()
+        r = run_imu_only(ctx.seq, cfg.imu, cfg.init, cfg.update_rate_hz)
+        return EstimatorResult(self.name, r.trajectory(), r.status, time.perf_counter() - t0, r, dict(r.counters))
+
+
+#: The registry, in the order tables and plots list the methods (the sanity baselines last).
 ESTIMATORS: dict[str, Any] = {
     e.name: e
     for e in (
@@ -191,13 +253,21 @@ ESTIMATORS: dict[str, Any] = {
         NetworkOnEkfAttitudeEstimator(),
         SmootherEstimator(),
         SmootherEstimator("smoother_fixed_lag", "fixed_lag"),
+        MotionlessEstimator(),
+        ImuOnlyEstimator(),
     )
 }
 
 
 def orientation_of(method: str, settings: FilterSettings) -> str:
     """Where ``method``'s network windows take their orientation: ``gt`` or ``device`` (the network-only
-    estimators, ``settings.network_orientation_source``) or ``filter`` (its own estimate)."""
-    if ESTIMATORS[method].uses_filter_orientation:
+    estimators, ``settings.network_orientation_source``) or ``filter`` (its own estimate); an estimator
+    without network windows names the orientation it reports itself (its ``orientation``: ``gt`` for
+    ``motionless``, ``imu`` for ``imu_only``)."""
+    est = ESTIMATORS[method]
+    own = getattr(est, "orientation", None)
+    if own is not None:
+        return str(own)
+    if est.uses_filter_orientation:
         return "filter"
     return str(settings.network_orientation_source)

@@ -3,13 +3,15 @@
 Per sequence (in parallel worker processes): run the methods (:func:`lio.pipeline.run_methods`),
 write ``<out>/<sequence>/<method>.tum`` and score ATE / RTE / ALE unaligned (the paper's protocol)
 and the ATE after a yaw + translation alignment (``ate_posyaw_m``, :mod:`lio.metrics`, as ov_eval's
-``posyaw``). Over the split: ``summary.json`` (``m_bar = sum_i m_i / sum_j L_j`` per method, plain
-ratios; the posyaw ATE's in ``ate_posyaw_norm``, beside ``methods``), ``summary.md`` (the paper's
-table layout, x100, with an ``ATE posyaw`` column, plus per-sequence rows in metres) and the CDFs
+``posyaw``), and the short-horizon RTE over 5 s (``rte_5s_m``). Over the split: ``summary.json``
+(``m_bar = sum_i m_i / sum_j L_j`` per method, plain ratios; the posyaw ATE's in ``ate_posyaw_norm``
+and the 5 s RTE's in ``rte_5s_norm``, beside ``methods``), ``summary.md`` (the paper's table layout,
+x100, with ``RTE 5 s`` and ``ATE posyaw`` columns, plus per-sequence rows in metres) and the CDFs
 of the per-point ATE and per-window RTE errors per method (the paper's Fig. 4 a-b) as
 ``cdf_ate.png`` / ``cdf_rte.png``.
 Every row names the orientation source of its network windows (``orientation``: ``gt`` / ``device``
-for the network-only estimators, ``filter`` for the EKF and the smoother). With a network,
+for the network-only estimators, ``filter`` for the EKF and the smoother; the sanity baselines, which
+cut no windows, their own: ``gt`` for ``motionless``, ``imu`` for ``imu_only``). With a network,
 ``summary.json`` holds the calibration diagnostics of its window predictions over the split
 (``network_calibration``: NLL, 1/2/3-sigma fractions; :mod:`lio.calibration`) and, per EKF run and
 pooled, its NIS and NEES (``consistency``).
@@ -276,16 +278,20 @@ def pooled_consistency(per_sequence: list[dict[str, Any]]) -> dict[str, Any]:
 
 def method_table(methods: dict[str, dict[str, Any]], orientation: dict[str, str], label_suffix: str = "") -> list[str]:
     """Markdown rows ``| method | orientation | ATE | RTE | ALE |`` of length-normalised errors x100
-    (``summary.json``'s ``methods``), in the order given, and ``ATE posyaw`` when every method has
-    ``ate_posyaw_norm``; ``orientation`` names each method's orientation source
-    (:func:`lio.estimators.orientation_of`)."""
+    (``summary.json``'s ``methods``), in the order given, with ``RTE 5 s`` after ``RTE`` when every method has
+    ``rte_5s_norm`` and ``ATE posyaw`` last when every method has ``ate_posyaw_norm``; ``orientation`` names
+    each method's orientation source (:func:`lio.estimators.orientation_of`)."""
+    short = bool(methods) and all("rte_5s_norm" in v for v in methods.values())
     posyaw = bool(methods) and all("ate_posyaw_norm" in v for v in methods.values())
-    head = f"| method | orientation | ATE{label_suffix} | RTE{label_suffix} | ALE{label_suffix} |"
-    lines = [head + (f" ATE posyaw{label_suffix} |" if posyaw else ""), "|---|---|---|---|---|" + "---|" * posyaw]
+    sfx = label_suffix
+    head = f"| method | orientation | ATE{sfx} | RTE{sfx} |" + (f" RTE 5 s{sfx} |" if short else "") + f" ALE{sfx} |"
+    lines = [head + (f" ATE posyaw{sfx} |" if posyaw else ""), "|---|---|---|---|---|" + "---|" * (short + posyaw)]
     for m, v in methods.items():
         lines.append(
             f"| {m} | {orientation[m]} | {100 * v['ate_norm']:.2f} | {100 * v['rte_norm']:.2f} | "
-            f"{100 * v['ale_norm']:.2f} |" + (f" {100 * v['ate_posyaw_norm']:.2f} |" if posyaw else "")
+            + (f"{100 * v['rte_5s_norm']:.2f} | " if short else "")
+            + f"{100 * v['ale_norm']:.2f} |"
+            + (f" {100 * v['ate_posyaw_norm']:.2f} |" if posyaw else "")
         )
     failed: dict[str, list[str]] = {m: list(v["failed"]) for m, v in methods.items() if v.get("failed")}
     if failed:
@@ -324,8 +330,8 @@ def _consistency_lines(consistency: dict[str, Any]) -> list[str]:
 
 
 def _table(summary: dict[str, Any], per_sequence: list[dict[str, Any]], methods: list[str]) -> str:
-    posyaw = summary.get("ate_posyaw_norm", {})
-    rows = {m: {**summary["methods"][m], **({"ate_posyaw_norm": posyaw[m]} if m in posyaw else {})} for m in methods}
+    extra = {k: summary.get(k, {}) for k in ("rte_5s_norm", "ate_posyaw_norm")}
+    rows = {m: {**summary["methods"][m], **{k: v[m] for k, v in extra.items() if m in v}} for m in methods}
     lines = [
         f"Length-normalised errors over {summary['sequences']} sequences, {summary['total_length_m']:.1f} m "
         "(m per 100 m: x100)",
@@ -342,8 +348,9 @@ def _table(summary: dict[str, Any], per_sequence: list[dict[str, Any]], methods:
     if summary.get("consistency"):
         lines += ["", "Filter consistency (accepted updates; NEES against the ground truth):", ""]
         lines += _consistency_lines(summary["consistency"])
-    keys = ["ate_m", "rte_m", "ale_m"]
-    what = "ATE / RTE / ALE"
+    short = all("rte_5s_m" in s["methods"][m] for s in per_sequence for m in methods)
+    keys = ["ate_m", "rte_m"] + ["rte_5s_m"] * short + ["ale_m"]
+    what = "ATE / RTE / RTE 5 s / ALE" if short else "ATE / RTE / ALE"
     if all("ate_posyaw_m" in s["methods"][m] for s in per_sequence for m in methods):
         keys.append("ate_posyaw_m")
         what += " / ATE posyaw"
@@ -372,6 +379,7 @@ class EvaluationReport:
     network_calibration: dict[str, Any] | None = None  # applied calibration + its diagnostics on the split
     consistency: dict[str, Any] = field(default_factory=dict)  # EKF method -> pooled NIS / NEES
     ate_posyaw_norm: dict[str, float] = field(default_factory=dict)  # method -> length-normalised posyaw ATE
+    rte_5s_norm: dict[str, float] = field(default_factory=dict)  # method -> length-normalised 5 s RTE
 
     @property
     def sequences(self) -> int:
@@ -388,6 +396,7 @@ class EvaluationReport:
             "network_calibration": self.network_calibration,
             "consistency": self.consistency,
             "ate_posyaw_norm": self.ate_posyaw_norm,
+            "rte_5s_norm": self.rte_5s_norm,
             "per_sequence": self.per_sequence,
         }
 
@@ -396,25 +405,35 @@ def summarise(
     split: str, per_sequence: list[dict[str, Any]], methods: list[str], orientation: dict[str, str] | None = None
 ) -> EvaluationReport:
     """Length-normalise the per-sequence errors of every method (:func:`lio.metrics.length_normalised`),
-    ``ate_posyaw_m`` too where every row has it, and pool the EKF consistency (:func:`pooled_consistency`)."""
+    ``ate_posyaw_m`` and ``rte_5s_m`` too where every row has them (into ``ate_posyaw_norm`` and
+    ``rte_5s_norm``, beside ``methods``), and pool the EKF consistency (:func:`pooled_consistency`)."""
     from lio.metrics import length_normalised
     from lio.status import RunStatus
 
-    scores, posyaw = {}, {}
+    scores: dict[str, NormalisedErrors] = {}
+    beside: dict[str, dict[str, float]] = {"ate_posyaw_norm": {}, "rte_5s_norm": {}}
     for m in methods:
         usable = [s for s in per_sequence if RunStatus.from_text(str(s["methods"][m]["status"])).usable]
         failed = tuple(str(s["sequence"]) for s in per_sequence if s not in usable)
         keys: tuple[str, ...] = ("ate_m", "rte_m", "ale_m")
-        if all("ate_posyaw_m" in s["methods"][m] for s in per_sequence):
-            keys += ("ate_posyaw_m",)
+        keys += tuple(k for k in ("ate_posyaw_m", "rte_5s_m") if all(k in s["methods"][m] for s in per_sequence))
         rows = [{"length_m": s["length_m"], **{k: s["methods"][m][k] for k in keys}} for s in usable]
         norm = length_normalised(rows, keys) if rows else dict.fromkeys((k[:-2] + "_norm" for k in keys), math.nan)
         scores[m] = NormalisedErrors.from_dict({**norm, "failed": failed})
-        if "ate_posyaw_norm" in norm:
-            posyaw[m] = norm["ate_posyaw_norm"]
+        for k, v in beside.items():
+            if k in norm:
+                v[m] = float(norm[k])
     total = float(sum(s["length_m"] for s in per_sequence))
     return EvaluationReport(
-        split, total, scores, per_sequence, dict(orientation or {}), None, pooled_consistency(per_sequence), posyaw
+        split,
+        total,
+        scores,
+        per_sequence,
+        dict(orientation or {}),
+        None,
+        pooled_consistency(per_sequence),
+        beside["ate_posyaw_norm"],
+        beside["rte_5s_norm"],
     )
 
 

@@ -8,7 +8,9 @@ components ``x, y`` enter (positions, displacements and path lengths alike).
 - RTE  = sqrt(mean_k ||(p_est(t_k + D) - p_est(t_k)) - (p_gt(t_k + D) - p_gt(t_k))||^2)
   over every ground-truth sample t_k with t_k + D inside the span (positions at t_k + D by
   linear interpolation); a sequence shorter than D scores its end-to-end drift x D / duration
-  (RoNIN's rule).
+  (RoNIN's rule). The paper's D is 60 s (``MetricOptions.rte_window_s``); ``metrics.json`` and
+  ``lio evaluate`` report beside it the short-horizon RTE over ``D = SHORT_RTE_WINDOW_S`` = 5 s
+  (``rte_5s_m``), the drift within a few strides.
 - ALE  = |L_est - L_gt|, both path lengths on the same time grid (default 1 s).
 - Over a set: m_bar = sum_i m_i / sum_j L_j (plain ratios; tables print x 100).
 
@@ -61,6 +63,7 @@ __all__ = [
     "TIME_TOL_S",
     "MIN_OVERLAP_FRACTION",
     "MIN_MATCHED_POSES",
+    "SHORT_RTE_WINDOW_S",
 ]
 
 #: Timestamps this close count as equal (TUM files carry %.9f seconds; GT may carry more digits).
@@ -73,6 +76,8 @@ Alignment = Literal["none", "posyaw", "se3", "sim3"]
 ALIGNMENTS: tuple[str, ...] = get_args(Alignment)
 #: ... with at least this many estimated poses inside the ground-truth span.
 MIN_MATCHED_POSES = 2
+#: D [s] of the short-horizon RTE reported beside the paper's 60 s (``rte_5s_m`` in ``metrics.json``).
+SHORT_RTE_WINDOW_S = 5.0
 #: Time units a foreign file may carry instead of seconds (for the hint when nothing overlaps).
 _TIME_UNITS = (("ns", 1e9), ("us", 1e6), ("ms", 1e3))
 

@@ -3,7 +3,8 @@
 * :class:`SourceSpec`: the measurement source asked for, a network checkpoint or the oracle (checked once);
 * :func:`check_run_args`, :func:`check_sequence`, :func:`check_net_fits`: the estimator choice, the sequence
   and the network checked before any work;
-* :data:`METHODS`, :data:`NETWORK_METHODS`: the estimators' names, those that need a network;
+* :data:`METHODS`, :data:`NETWORK_METHODS`, :data:`GT_METHODS`: the estimators' names, those that need a
+  network, those that need ground truth whatever ``--init`` says;
 * :func:`run_methods`, :func:`score_runs`: the estimators on one sequence, ``metrics.json``;
 * :func:`write_sequence_outputs`, :func:`filter_sequence`, :class:`FilterReport`: ``lio filter``'s folder.
 """
@@ -26,6 +27,8 @@ from lio.zoo import resolve_model
 METHODS = tuple(ESTIMATORS)
 #: Methods built on the network-only window predictions: they need a network and ground truth (start position).
 NETWORK_METHODS = tuple(m for m, e in ESTIMATORS.items() if e.needs_network)
+#: Methods that start from (or hold) the ground truth whatever ``--init`` says: a sequence without it is refused.
+GT_METHODS = tuple(m for m, e in ESTIMATORS.items() if e.needs_gt)
 
 
 def check_net_fits(
@@ -115,10 +118,10 @@ def check_sequence(
             path=seq_file,
             field="gt",
         )
-    for m in NETWORK_METHODS:
+    for m in GT_METHODS:
         if m in methods and seq.gt is None:
             raise LioError(
-                f"has no ground truth: {m} starts from the ground-truth position; drop {m} from --methods",
+                f"has no ground truth: {m} starts from the ground-truth state; drop {m} from --methods",
                 path=seq_file,
                 field="gt",
             )
@@ -177,19 +180,23 @@ def sequence_extent(seq: Sequence) -> tuple[float, float]:
 
 
 def score_runs(seq: Sequence, runs: dict[str, EstimatorResult]) -> dict[str, Any]:
-    """``metrics.json``: ATE / RTE / ALE [m], status and wall time per method, the sequence's path length and
-    duration (:func:`sequence_extent`); for a zero-velocity-aided run on a recording with stance labels its
+    """``metrics.json``: ATE / RTE / ALE [m], the short-horizon RTE over ``lio.metrics.SHORT_RTE_WINDOW_S``
+    (``rte_5s_m``), status and wall time per method, the sequence's path length and duration
+    (:func:`sequence_extent`); for a zero-velocity-aided run on a recording with stance labels its
     detector's per-sample precision and recall against them (``stance_precision``, ``stance_recall``)."""
-    from lio.metrics import score_trajectory
+    from lio.metrics import SHORT_RTE_WINDOW_S, MetricOptions, associate, rte_m, score_trajectory
 
     length_m, duration_s = sequence_extent(seq)
     assert seq.gt is not None  # sequence_extent
+    short = MetricOptions(rte_window_s=SHORT_RTE_WINDOW_S)
     methods = {}
     for name, run in runs.items():
         m = score_trajectory(run.trajectory.t_s, run.trajectory.p_w_m, seq.gt.t_s, seq.gt.p_w_m)
+        t, est, gt = associate(run.trajectory.t_s, run.trajectory.p_w_m, seq.gt.t_s, seq.gt.p_w_m, short)
         methods[name] = {
             "ate_m": m["ate_m"],
             "rte_m": m["rte_m"],
+            "rte_5s_m": rte_m(t, est, gt, short),
             "ale_m": m["ale_m"],
             "status": str(run.status),
             "wall_s": round(run.wall_s, 3),

@@ -133,7 +133,36 @@ def test_evaluate_reports_posyaw_ate_beside_the_unaligned_columns(tmp_path, data
     assert report.ate_posyaw_norm == s["ate_posyaw_norm"]
     md = (out / "summary.md").read_text()
     assert "| ATE posyaw |" in md and f"| {100 * s['ate_posyaw_norm']['ekf']:.2f} |" in md
-    assert "ekf ATE / RTE / ALE / ATE posyaw" in md
+    assert "ekf ATE / RTE / RTE 5 s / ALE / ATE posyaw" in md
+
+
+def test_evaluate_carries_the_sanity_baselines_and_the_5s_rte(tmp_path, data):
+    """``lio evaluate --methods motionless,imu_only,ekf --oracle 0.1``: three rows with their orientation labels
+    and the 5 s RTE beside the 60 s one; motionless's ATE is the ground truth's RMS distance from its start,
+    and the phone-grade IMU alone drifts far beyond the oracle-aided EKF."""
+    import numpy as np
+
+    from lio.data.sequence import read_sequence
+    from lio.data.splits import split_files
+
+    out = tmp_path / "ev"
+    args = ["evaluate", str(data), "--oracle", "0.1", "--methods", "motionless,imu_only,ekf", "--split", "val"]
+    with pytest.raises(SystemExit) as e:
+        main([*args, "--out", str(out)])
+    assert e.value.code == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert list(s["methods"]) == ["motionless", "imu_only", "ekf"]
+    assert s["orientation"] == {"motionless": "gt", "imu_only": "imu", "ekf": "filter"}
+    assert set(s["rte_5s_norm"]) == set(s["methods"]) and all(v > 0 for v in s["rte_5s_norm"].values())
+    files = {read_sequence(f).name: f for f in split_files(data, "val")}
+    for p in s["per_sequence"]:
+        gt = read_sequence(files[p["sequence"]]).gt
+        d = gt.p_w_m - gt.p_w_m[0]
+        assert p["methods"]["motionless"]["ate_m"] == pytest.approx(np.sqrt(np.mean(np.sum(d**2, axis=1))), rel=1e-9)
+        assert p["methods"]["imu_only"]["ate_m"] > p["methods"]["ekf"]["ate_m"]
+        assert all((out / "sequences" / p["sequence"] / f"{m}.tum").is_file() for m in s["methods"])
+    md = (out / "summary.md").read_text()
+    assert "| motionless | gt |" in md and "| imu_only | imu |" in md and "| RTE 5 s |" in md
 
 
 def test_summary_posyaw_leaves_failed_runs_out_and_tables_without_it_are_unchanged():

@@ -68,7 +68,16 @@ def test_methods_are_the_registry():
 
     assert (
         METHODS
-        == ("network", "network_rts", "ekf", "network_ekf_att", "smoother", "smoother_fixed_lag")
+        == (
+            "network",
+            "network_rts",
+            "ekf",
+            "network_ekf_att",
+            "smoother",
+            "smoother_fixed_lag",
+            "motionless",
+            "imu_only",
+        )
         == tuple(ESTIMATORS)
     )
     assert NETWORK_METHODS == ("network", "network_rts", "network_ekf_att")

@@ -17,6 +17,6 @@ budgets:
   full: {train: ionext}
 filter: {tune_trials: 20, tune_methods: [ekf, smoother], tune_each: true, config: null,   # lio tune on val per model and
          switches: [ekf.scale_states]}   # method, then the EKF's scale-factor states tried on at the tuned settings
-methods: [network, network_ekf_att, ekf, smoother]
+methods: [network, network_ekf_att, ekf, smoother, motionless, imu_only]   # the last two: sanity baselines
 workers: 2
 pretrained: ionext

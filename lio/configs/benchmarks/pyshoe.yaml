@@ -31,6 +31,6 @@ budgets:
   full: {train: ionext}
 filter: {tune_trials: 20, tune_methods: [ekf, smoother], tune_each: true, config: null,   # lio tune on val per model and
          select: one_se}   # method; 4 val trials: a trial replaces the base config only beyond one standard error
-methods: [network, network_ekf_att, ekf, smoother]
+methods: [network, network_ekf_att, ekf, smoother, motionless, imu_only]   # the last two: sanity baselines
 workers: 2
 pretrained: ionext

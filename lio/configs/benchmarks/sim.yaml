@@ -29,6 +29,6 @@ budgets:
   small: {train: small, max_epochs: 8}    # small IONext (0.33 M parameters), 2 CPU cores
   full: {train: ionext}                  # full IONext (10.6 M parameters)
 filter: {tune_trials: 20, tune_methods: [ekf, smoother], tune_each: true, config: null}   # lio tune on val per model and method
-methods: [network, network_ekf_att, ekf, smoother]
+methods: [network, network_ekf_att, ekf, smoother, motionless, imu_only]   # the last two: sanity baselines
 workers: 2
 pretrained: ionext             # --publish writes it to models/sim/
