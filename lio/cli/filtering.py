@@ -38,7 +38,9 @@ def filter_cmd(
     protocol); ekf propagates the IMU and uses the network's velocity + covariance as updates; smoother puts
     the same measurements in a gtsam graph; network_rts smooths the network's window velocities with a
     velocity Kalman filter + RTS smoother (no IMU). Without ground truth (use --init static) the trajectories
-    are written but there are no metrics. metrics.json (also printed) holds ate_m, rte_m, ale_m per method.
+    are written but there are no metrics. motionless (the first ground-truth position held) and imu_only
+    (strapdown from the ground-truth start) are the sanity baselines. metrics.json (also printed) holds
+    ate_m, rte_m (60 s), rte_5s_m (5 s), ale_m per method.
     """
     from lio.pipeline import SourceSpec, filter_sequence
 
