@@ -121,7 +121,7 @@ def check_sequence(
     for m in GT_METHODS:
         if m in methods and seq.gt is None:
             raise LioError(
-                f"has no ground truth: {m} starts from the ground-truth state; drop {m} from --methods",
+                f"has no ground truth: {m} starts from the ground-truth position; drop {m} from --methods",
                 path=seq_file,
                 field="gt",
             )
