@@ -51,18 +51,17 @@ from typing import Any, Literal, NoReturn
 
 import numpy as np
 
-from lio.config import PositiveInt, from_dict, lio_config, load_yaml, to_dict
+from lio.config import PositiveInt, from_dict, lio_config, load_yaml
 from lio.errors import LioError
 from lio.outputs import atomic_output_dir, atomic_write_json, atomic_write_text, check_new_output_dir
 from lio.plots import radar_chart
 from lio.resources import config_file
 from lio.results import NormalisedErrors
+from lio.run_folders import TRAIN_SUMMARY, find_run_dir
 
 METRICS = ("ate_norm", "rte_norm", "ale_norm")
 _LABEL = {"ate_norm": "ATE", "rte_norm": "RTE", "ale_norm": "ALE"}
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
-#: Marks a finished run in a run folder (written by ablate after training returned).
-TRAIN_SUMMARY = "train_summary.json"
 
 
 @lio_config
@@ -161,35 +160,6 @@ def load_ablation_config(path: str | Path) -> AblationConfig:
         filter_config=res_optional(cfg.filter_config),
         runs_dir=res_optional(cfg.runs_dir),
     )
-
-
-def _yaml_roundtrip(obj: Any) -> Any:
-    import yaml
-
-    return yaml.safe_load(yaml.safe_dump(obj, sort_keys=False))
-
-
-def find_run_dir(runs_dir: Path, name: str, cfg: Any) -> tuple[Path, str]:
-    """The run folder for training ``cfg`` under ``runs_dir``: one whose ``config.yaml`` equals it
-    (``"done"`` if finished, ``"resume"`` if it has ``checkpoints/last.ckpt``, else ``"new"``) or the
-    first free ``<name>``, ``<name>-2``, ... (``"new"``)."""
-    import yaml
-
-    want = _yaml_roundtrip(to_dict(cfg))
-    k = 1
-    while True:
-        d = runs_dir / (name if k == 1 else f"{name}-{k}")
-        if not d.exists() or (d.is_dir() and not any(d.iterdir())):
-            return d, "new"
-        try:
-            have = yaml.safe_load((d / "config.yaml").read_text())
-        except (OSError, yaml.YAMLError):
-            have = None
-        if have == want:
-            if (d / TRAIN_SUMMARY).is_file() and (d / "checkpoints" / "best.ckpt").is_file():
-                return d, "done"
-            return d, "resume" if (d / "checkpoints" / "last.ckpt").is_file() else "new"
-        k += 1
 
 
 def _message(exc: LioError) -> str:

@@ -254,8 +254,9 @@ def _run_model(
     cfg: BenchmarkConfig, job: Any, out: Path, budget: str, timings: dict[str, float], progress: bool, log: Any
 ) -> dict[str, Any]:
     """Train (or reuse), tune on val and evaluate on test one model; its part of ``benchmark.json``."""
-    from lio.ablation import TRAIN_SUMMARY, train_job
+    from lio.ablation import train_job
     from lio.evaluation import evaluate
+    from lio.run_folders import TRAIN_SUMMARY
 
     name = job.model.name
     t0 = time.perf_counter()

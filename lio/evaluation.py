@@ -560,31 +560,37 @@ def _calibration_summary(results: list[dict[str, Any]], settings: Any) -> dict[s
 
 def calibrate(
     data_dir: str | Path,
-    checkpoint: str | Path,
+    checkpoint: str | Path | None,
     *,
     split: str = "val",
     out: str | Path | None = None,
     progress: bool = True,
+    folds: str | Path | None = None,
 ) -> Any:
     """``lio calibrate``: fit the network's covariance calibration (:func:`lio.calibration.fit_calibration`)
     and its errors' time correlation (:func:`lio.calibration.fit_error_correlation`) on the windows of
     ``split`` (the paper's protocol: ground-truth orientation, stride 10) and write them to ``out`` as the
-    ``network_calibration:`` section and the ``ekf:`` Gauss-Markov error of a ``--config`` YAML; returns the fit."""
+    ``network_calibration:`` section and the ``ekf:`` Gauss-Markov error of a ``--config`` YAML; returns the fit.
+    With ``folds`` (``lio crossval``'s): on every non-test sequence, each with its fold's network."""
     from dataclasses import replace
 
     from tqdm import tqdm
 
     from lio.calibration import fit_calibration, fit_error_correlation
+    from lio.crossval import scored_files
     from lio.data.sequence import read_sequence
-    from lio.data.splits import split_files
     from lio.inference import load_velocity_net
     from lio.network_only import network_only
 
-    files = split_files(data_dir, split)
-    net = load_velocity_net(checkpoint)
+    if (checkpoint is None) == (folds is None):
+        raise LioError("give exactly one of --checkpoint CKPT or --folds CROSSVAL", field="--checkpoint")
+    pairs = scored_files(data_dir, split, checkpoint, folds)
+    nets = {c: load_velocity_net(c) for c in dict.fromkeys(c for _, c in pairs) if c is not None}
+    what = split if folds is None else "out-of-fold"
     errs, covs, steps = [], [], []
-    for f in tqdm(files, desc=f"calibrate {split}", unit="seq", disable=not progress):
+    for f, c in tqdm(pairs, desc=f"calibrate {what}", unit="seq", disable=not progress):
         seq = read_sequence(f)
+        net = nets[c]
         r = network_only(f, seq, net, orientation_source="gt")
         e, c = r.errors_n()
         errs.append(e)
@@ -594,7 +600,8 @@ def calibrate(
     dt_s = float(np.median(np.concatenate(steps)))
     fit = replace(fit, correlation=fit_error_correlation(errs, dt_s, net.window_samples / net.imu_rate_hz))
     if out is not None:
-        write_calibration_yaml(out, fit, f"{checkpoint} on split {split!r} of {data_dir}")
+        source = f"{checkpoint} on split {split!r}" if folds is None else f"the folds of {folds}"
+        write_calibration_yaml(out, fit, f"{source} of {data_dir}")
     return fit
 
 

@@ -547,6 +547,10 @@ def _check_select(select: str) -> None:
         raise LioError(f"must be one of {', '.join(SELECTIONS)}, got {select!r}", field="--select")
 
 
+#: The split name of a study scored on cross-validation folds (``--folds``).
+OUT_OF_FOLD = "out-of-fold"
+
+
 @dataclass(frozen=True)
 class TuneRequest:
     """One ``lio tune`` study, asked for: the split of ``data_dir`` it is scored on, the ``methods`` tuned
@@ -569,6 +573,7 @@ class TuneRequest:
     study_name: str = DEFAULT_STUDY_NAME
     allow_test: bool = False
     select: str = "best"
+    folds: Path | None = None  # lio crossval's crossval.json: every non-test sequence with its fold's network
 
     def __post_init__(self) -> None:
         from lio.pipeline import check_run_args
@@ -576,6 +581,10 @@ class TuneRequest:
         object.__setattr__(self, "data_dir", Path(self.data_dir))
         object.__setattr__(self, "methods", tuple(self.methods))
         _check_select(self.select)
+        if self.folds is not None:
+            if self.source.is_oracle:
+                raise LioError("the folds bring their own networks; give --folds without --oracle", field="--folds")
+            object.__setattr__(self, "split", OUT_OF_FOLD)
         if self.split == "test" and not self.allow_test:
             raise LioError(
                 "tuning on the test split makes its score meaningless (the settings are fitted to it); tune on val "
@@ -623,15 +632,23 @@ class _Problem:
     base_settings: Any = None  # the base config loaded (check_space)
 
 
+def _scored_files(req: TuneRequest) -> tuple[list[Path], list[Path | None]]:
+    """The sequences a trial is scored on and each one's checkpoint (:func:`lio.crossval.scored_files`)."""
+    from lio.crossval import scored_files
+
+    checkpoint = None if req.source.is_oracle else req.source.checkpoint
+    pairs = scored_files(req.data_dir, req.split, checkpoint, req.folds)
+    return [f for f, _ in pairs], [c for _, c in pairs]
+
+
 def _problem(req: TuneRequest, out: Path) -> _Problem:
     """Everything :func:`run_study` checks before any trial runs, except the space's paths (:func:`check_space`)."""
     import json
 
-    from lio.data.splits import split_files
     from lio.settings import load_filter_settings
 
     source, config, seed, methods = req.source, req.config, req.seed, list(req.methods)
-    files = split_files(req.data_dir, req.split)
+    files, checkpoints = _scored_files(req)
     base = load_yaml(config) if config is not None else {}
     load_filter_settings(None if config is None else Path(config), oracle=source.is_oracle)
     net = source.load_net()
@@ -641,7 +658,7 @@ def _problem(req: TuneRequest, out: Path) -> _Problem:
         "data": _fingerprint(files),
         "sequences": [f.stem for f in files],
         **problem,
-        "checkpoint": None if source.is_oracle else _fingerprint([Path(str(source.checkpoint))]),
+        "checkpoint": None if source.is_oracle else _fingerprint(sorted({c for c in checkpoints if c is not None})),
         "oracle_sigma_m_s": source.oracle_sigma_m_s,
         "base_config": base,
         "space": [to_dict(p) for p in params],
@@ -650,6 +667,7 @@ def _problem(req: TuneRequest, out: Path) -> _Problem:
         "data_dir": str(req.data_dir),
         **problem,
         "checkpoint": None if source.is_oracle else str(source.checkpoint),
+        "folds": None if req.folds is None else str(req.folds),
         "oracle_sigma_m_s": source.oracle_sigma_m_s,
         "config": None if config is None else str(config),
         "study_name": req.study_name,
@@ -659,7 +677,10 @@ def _problem(req: TuneRequest, out: Path) -> _Problem:
     }
     job = {"checkpoint": meta["checkpoint"], "oracle": source.oracle_sigma_m_s, "methods": methods, "init": req.init}
     threads = 1 if req.workers > 1 else None
-    jobs = [{**job, "seq_file": str(f), "seed": seed + i, "threads": threads} for i, f in enumerate(files)]
+    jobs = [
+        {**job, "seq_file": str(f), "seed": seed + i, "threads": threads, "checkpoint": None if c is None else str(c)}
+        for i, (f, c) in enumerate(zip(files, checkpoints, strict=True))
+    ]
     identity = json.loads(json.dumps(identity))  # as the study stores it (lists for tuples)
     return _Problem(out, methods, req.objective, base, params, jobs, identity, meta, min(req.workers, len(jobs)))
 

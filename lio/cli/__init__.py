@@ -30,6 +30,7 @@ COMMANDS: dict[str, Callable[..., None]] = {
     "simulate": data.simulate,
     "metrics": data.metrics,
     "train": training.train,
+    "crossval": training.crossval,
     "export": training.export,
     "models": training.models,
     "configs": data.configs,

@@ -74,6 +74,7 @@ def tune(
         help="Which trial tuned.yaml takes: best, or one_se (the base config unless the best trial beats it by "
         "more than one standard error over the split's sequences).",
     ),
+    folds: Path | None = options.FOLDS,
 ) -> None:
     """Search the estimators' settings (optuna, TPE) that minimise the normalised ATE on one split.
 
@@ -90,7 +91,7 @@ def tune(
     from lio.tuning import DEFAULT_STUDY_NAME, TuneRequest, run_study
     from lio.zoo import resolve_model
 
-    checkpoint, config = resolve_model(checkpoint, config)
+    checkpoint, config = resolve_model(options.folds_checkpoint(folds, checkpoint), config)
     request = TuneRequest(
         data_dir,
         tuple(options.comma_list(methods)),
@@ -107,6 +108,7 @@ def tune(
         study_name=study_name or DEFAULT_STUDY_NAME,
         allow_test=allow_test,
         select=select.value,
+        folds=folds,
     )
     report = run_study(request, out, log=lambda m: typer.echo(m, err=True))
     _echo_tune_report(report, objective.value)

@@ -157,11 +157,12 @@ def calibrate(
     data_dir: Path = typer.Argument(
         ..., metavar="DATA_DIR", help="Canonical data set folder with splits.json; the split needs ground truth."
     ),
-    checkpoint: Path = typer.Option(..., "--checkpoint", metavar="CKPT", help=options.CHECKPOINT_HELP),
+    checkpoint: Path | None = typer.Option(None, "--checkpoint", metavar="CKPT", help=options.CHECKPOINT_HELP),
     split: str = typer.Option("val", "--split", help="Which list of splits.json to fit on (train, val or test)."),
     out: Path | None = typer.Option(
         None, "--out", metavar="FILE.yaml", help="Write the network_calibration: section here (replaced if it exists)."
     ),
+    folds: Path | None = options.FOLDS,
 ) -> None:
     """Fit the network's covariance calibration on a split: a per-axis variance scale and a sigma floor.
 
@@ -178,8 +179,8 @@ def calibrate(
     from lio.evaluation import calibration_table
     from lio.zoo import resolve_checkpoint
 
-    checkpoint = resolve_checkpoint(checkpoint)
-    fit = run_calibration(data_dir, checkpoint, split=split, out=out)
+    checkpoint = None if checkpoint is None else resolve_checkpoint(checkpoint)
+    fit = run_calibration(data_dir, checkpoint, split=split, out=out, folds=folds)
     cal = fit.calibration
     typer.echo(f"cov_scale {[round(s, 4) for s in cal.cov_scale]}, sigma_floor_m_s {cal.sigma_floor_m_s:.4g}")
     if fit.correlation is not None:

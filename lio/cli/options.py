@@ -7,6 +7,8 @@ has a plain string default: typer turns it into the Enum's member.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import typer
 
 FILTER_CONFIG_HELP = (
@@ -24,6 +26,13 @@ ORACLE = typer.Option(
     None, "--oracle", metavar="SIGMA", help="No network: ground-truth mean velocity + white noise of SIGMA m/s."
 )
 FILTER_CONFIG = typer.Option(None, "--config", help=FILTER_CONFIG_HELP)
+FOLDS = typer.Option(
+    None,
+    "--folds",
+    metavar="CROSSVAL",
+    help="lio crossval's folder: every non-test sequence, each with the network of the fold that held it out "
+    "(instead of --checkpoint on --split).",
+)
 RUNTIME = typer.Option(
     "torch", "--runtime", help="Network inference: torch, or onnx (ONNX Runtime; an .onnx model always runs on it)."
 )
@@ -35,3 +44,16 @@ INIT = typer.Option("gt", "--init", help="Filter start (see lio filter --help)."
 def comma_list(text: str) -> list[str]:
     """A comma list option's names (``--methods ekf,smoother``), blanks dropped."""
     return [name.strip() for name in text.split(",") if name.strip()]
+
+
+def folds_checkpoint(folds: Path | None, checkpoint: Path | None) -> Path | None:
+    """The checkpoint a command checks its source with: ``checkpoint``, or with ``--folds`` the first fold's
+    (each sequence is then scored with its own fold's network); both given is an error."""
+    if folds is None:
+        return checkpoint
+    from lio.crossval import load_crossval
+    from lio.errors import LioError
+
+    if checkpoint is not None:
+        raise LioError("give --folds or --checkpoint, not both", field="--folds")
+    return load_crossval(folds).folds[0].checkpoint

@@ -47,6 +47,48 @@ def train(
         typer.echo(json.dumps(summary, indent=2))
 
 
+def crossval(
+    config: Path = typer.Argument(
+        ...,
+        metavar="CONFIG",
+        help="Training configuration: a YAML file or a shipped name (small, ionext; lio configs).",
+    ),
+    data: Path = typer.Option(
+        ..., "--data", help="Canonical data set folder with splits.json: its train and val sequences are folded."
+    ),
+    folds: int = typer.Option(5, "--folds", min=2, help="Number of folds k."),
+    out: Path = typer.Option(
+        Path("lio_crossval"), "--out", help="Output folder: new, or an earlier lio crossval to continue."
+    ),
+    seed: int = typer.Option(0, "--seed", help="Seed of the fold assignment."),
+    settings: list[str] = typer.Option(
+        [], "--set", metavar="KEY.PATH=VALUE", help="Override one training config value (repeatable)."
+    ),
+    max_epochs: int | None = typer.Option(None, "--max-epochs", help="Overrides optim.max_epochs."),
+) -> None:
+    """Train one network per cross-validation fold, for selection on sequences no network saw.
+
+    The train and val sequences (never test) are dealt into k seeded folds; fold f's network trains on the
+    others, stops early on fold f+1 and predicts fold f. Writes OUT/crossval.json and OUT/folds/<f>/ (data links,
+    splits.json, the run folder). A killed run continues where it stopped (finished folds are reused). Then
+    select on all non-test sequences: lio tune DATA --folds OUT, lio calibrate DATA --folds OUT.
+    """
+    from lio.crossval import CROSSVAL_FILE, train_folds
+
+    cv = train_folds(
+        data,
+        config,
+        out,
+        k=folds,
+        seed=seed,
+        overrides=settings,
+        max_epochs=max_epochs,
+        log=lambda m: typer.echo(m, err=True),
+    )
+    typer.echo(json.dumps(cv.to_json(), indent=2))
+    typer.echo(f"wrote {out / CROSSVAL_FILE}", err=True)
+
+
 class Quantize(str, Enum):
     """``lio export --quantize``: network.export quantizes to int8 only (no registry to take the names from)."""
 

@@ -35,6 +35,16 @@ def random_split(names: list[str], seed: int = 0, ratios: tuple[int, int, int] =
     }
 
 
+def cv_folds(names: list[str], k: int, seed: int = 0) -> list[list[str]]:
+    """``names`` in ``k`` seeded folds of near-equal size (a permutation dealt round-robin; each fold sorted).
+    Needs ``2 <= k <= len(names)``."""
+    names = sorted(names)
+    if not 2 <= k <= len(names):
+        raise LioError(f"need 2 <= folds <= {len(names)} (the sequences to fold), got {k}", field="folds")
+    perm = np.random.default_rng(seed).permutation(len(names))
+    return [sorted(names[i] for i in perm[f::k]) for f in range(k)]
+
+
 def write_splits(out_dir: Path, splits: dict[str, list[str]], method: str) -> Path:
     """Write ``splits.json`` recording how the lists were made (``method``)."""
     doc: dict[str, list[str] | str] = {k: list(splits.get(k, [])) for k in SPLIT_NAMES}
