@@ -489,14 +489,18 @@ def evaluate(
     seed: int = 0,
     progress: bool = True,
     runtime: str = "torch",
+    folds: str | Path | None = None,
 ) -> EvaluationReport:
     """Evaluate every sequence of ``split`` with the network ``checkpoint`` (on ``runtime``: torch or onnx) or
     the oracle (:class:`lio.pipeline.SourceSpec`); writes ``out`` atomically (``summary.json`` is the report's
-    ``to_json()``)."""
-    from lio.data.splits import split_files
+    ``to_json()``). With ``folds`` (``lio crossval``'s; ``checkpoint`` then its first fold's, for the checks)
+    every non-test sequence with the network of the fold that held it out."""
+    from lio.crossval import scored_files
 
     data_dir, out = Path(data_dir), Path(out)
-    files = split_files(data_dir, split)
+    pairs = scored_files(data_dir, split, checkpoint, folds)
+    files = [f for f, _ in pairs]
+    split = split if folds is None else "out-of-fold"
     check_new_output_dir(out)
     # fail on bad arguments, a bad checkpoint or a sequence that cannot be scored before spawning workers
     from lio.estimators import orientation_of
@@ -513,7 +517,7 @@ def evaluate(
         jobs = [
             {
                 "seq_file": str(f),
-                "checkpoint": None if source.is_oracle else str(source.checkpoint),
+                "checkpoint": None if c is None else str(c),
                 "oracle": source.oracle_sigma_m_s,
                 "methods": list(methods),
                 "init": init,
@@ -523,7 +527,7 @@ def evaluate(
                 "threads": 1 if workers > 1 else 0,
                 "runtime": source.runtime,
             }
-            for i, f in enumerate(files)
+            for i, (f, c) in enumerate(pairs)
         ]
         results = _run_jobs(jobs, workers, f"evaluate {split}", progress)
         results.sort(key=lambda r: r["metrics"]["sequence"])

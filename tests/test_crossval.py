@@ -118,6 +118,16 @@ def test_tune_and_calibrate_on_the_folds(crossval, data, tmp_path):
     assert set(doc) == {"network_calibration", "ekf"} and "the folds of" in cal.read_text().splitlines()[0]
 
 
+def test_evaluate_on_the_folds_scores_each_sequence_with_its_folds_network(crossval, data, tmp_path):
+    out = tmp_path / "ev"
+    args = ["evaluate", str(data), "--folds", str(crossval), "--methods", "network,motionless", "--out", str(out)]
+    assert _main([*args, "--workers", "1"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    pairs = load_crossval(crossval).out_of_fold()
+    assert summary["split"] == "out-of-fold" and summary["sequences"] == len(pairs)
+    assert sorted(s["sequence"] for s in summary["per_sequence"]) == sorted(p.stem for p, _ in pairs)
+
+
 def test_folds_refused_with_a_checkpoint_or_another_data_set(crossval, data, tmp_path, capsys):
     ckpt = str(load_crossval(crossval).folds[0].checkpoint)
     assert _main(["tune", str(data), "--folds", str(crossval), "--checkpoint", ckpt, "--out", str(tmp_path / "t")]) == 2

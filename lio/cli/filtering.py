@@ -125,16 +125,19 @@ def evaluate(
     config: Path | None = options.FILTER_CONFIG,
     seed: int = typer.Option(0, help="Seed of the oracle's noise (sequence i uses seed + i)."),
     runtime: choices.Runtime = options.RUNTIME,
+    folds: Path | None = options.FOLDS,
 ) -> None:
     """Evaluate every sequence of a split with the chosen estimators.
 
     Writes summary.json (length-normalised ATE/RTE/ALE as plain ratios, plus per-sequence metres),
     summary.md (the paper's table, x100, also printed), cdf_ate.png, cdf_rte.png and
-    sequences/<name>/<method>.tum. Give --checkpoint or --oracle.
+    sequences/<name>/<method>.tum. Give --checkpoint or --oracle, or --folds (lio crossval's: every non-test
+    sequence with the network of the fold that held it out, the score settings are selected on).
     """
     from lio.evaluation import evaluate as run_eval
     from lio.pipeline import SourceSpec, default_methods
 
+    checkpoint = options.folds_checkpoint(folds, checkpoint)
     source, config = SourceSpec(checkpoint, oracle, runtime.value).resolved(config)
     run_eval(
         data_dir,
@@ -148,6 +151,7 @@ def evaluate(
         config=config,
         seed=seed,
         runtime=source.runtime,
+        folds=folds,
     )
     typer.echo((out / "summary.md").read_text())
     typer.echo(f"outputs in {out}/: summary.json, summary.md, cdf_ate.png, cdf_rte.png, sequences/", err=True)
