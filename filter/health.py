@@ -16,6 +16,11 @@ visible without ground truth:
   estimate has left what the network says for a sustained stretch, far beyond its stated noise.
 
 Each returns ``None`` or the detail of a ``diverged at t=... s: ...`` status.
+
+* **False stance.** A zero-velocity update on a foot that slides or shuffles forces a velocity the
+  network's measurements contradict: with the updates the velocity updates' mean NIS rises.
+  :func:`false_stance` compares a run with automatic zero-velocity updates against the same run without
+  them and names the drop when the NIS is :data:`STANCE_NIS_RATIO` times higher with them.
 """
 
 from __future__ import annotations
@@ -26,7 +31,7 @@ from lio import GRAVITY_M_S2
 from lio.config import lio_config
 from lio.geometry import interpolate_rotations
 
-__all__ = ["HealthConfig", "tilt_divergence", "residual_divergence"]
+__all__ = ["HealthConfig", "tilt_divergence", "residual_divergence", "false_stance"]
 
 
 #: Block length [s] of the tilt check: long enough to hold a few rest-like samples of a walk.
@@ -44,6 +49,14 @@ STILL_ACC_M_S2 = 0.5
 STILL_GYRO_RAD_S = 0.5
 #: A block is judged only when at least this fraction of its samples is low-dynamics.
 STILL_FRACTION = 0.1
+#: The velocity updates' mean NIS with zero-velocity updates over that without them above which the stance
+#: detections are taken for false (:func:`false_stance`). PyShoe, the 38 non-test trials with out-of-fold
+#: networks: 2.0-4.1 on three slow shuffles of 2018 (EKF ATE 1.91 -> 0.63 m, 0.42 -> 0.23 m, 0.55 -> 0.56 m
+#: without the updates), at most 1.42 on every other trial; the oracle at 0.1 m/s on all 42: 1.72 on the
+#: slowest shuffle (2.74 -> 0.33 m), about 1.1 on walks.
+STANCE_NIS_RATIO = 1.5
+#: Each update's NIS is capped here in that mean: one outlier does not decide it.
+STANCE_NIS_CAP = 100.0
 #: Window [s] of the rolling median of the whitened residuals: a sustained stretch, not an outlier burst.
 RESIDUAL_WINDOW_S = 20.0
 #: Bound on that rolling median of ``r^T R^-1 r`` (3 dof: 3 expected for a consistent ``R``).
@@ -144,3 +157,20 @@ def residual_divergence(t_s: np.ndarray, chi2: np.ndarray, cfg: HealthConfig) ->
                     f"{med:.3g} over {w:g} s (bound {MAX_RESIDUAL_CHI2:g}, 3 expected)"
                 )
     return None
+
+
+def false_stance(nis_with: np.ndarray, nis_without: np.ndarray, cfg: HealthConfig) -> str | None:
+    """Why the zero-velocity updates are dropped, or ``None`` (module docstring): the mean NIS of the
+    velocity updates tried in the run with them (``nis_with``, each capped at :data:`STANCE_NIS_CAP`) above
+    :data:`STANCE_NIS_RATIO` times that of the run without (``nis_without``); at least 5 updates in each."""
+    a, b = np.asarray(nis_with, dtype=float), np.asarray(nis_without, dtype=float)
+    a, b = np.minimum(a[np.isfinite(a)], STANCE_NIS_CAP), np.minimum(b[np.isfinite(b)], STANCE_NIS_CAP)
+    if not cfg.enabled or a.size < 5 or b.size < 5:
+        return None
+    m_with, m_without = float(a.mean()), float(b.mean())
+    if not m_with > STANCE_NIS_RATIO * m_without:
+        return None
+    return (
+        f"zero-velocity updates dropped: the velocity updates' mean NIS is {m_with:.3g} with them and "
+        f"{m_without:.3g} without ({m_with / m_without:.1f}x, bound {STANCE_NIS_RATIO:g}x): false stance detections"
+    )

@@ -79,7 +79,8 @@ class ZuptConfig:
     """Zero-velocity detection and its measurement (YAML section ``zupt`` of ``ekf`` and ``smoother``)."""
 
     mode: Literal["auto", "on", "off"] = "auto"
-    """``auto``: on for foot-mounted IMUs (:func:`zupt_enabled`)."""
+    """``auto``: on for foot-mounted IMUs (:func:`zupt_enabled`); the EKF drops them from a run whose velocity
+    measurements contradict them (:func:`filter.health.false_stance`)."""
     detector: Literal["shoe", "ared", "learned"] = "shoe"
     """``learned``: the stance head of the network the filter fuses (module docstring)."""
     threshold: PositiveFloat = 5.0e4

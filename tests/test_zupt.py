@@ -159,3 +159,70 @@ def test_armse_interpolates_the_estimate_onto_the_ground_truth_times():
     t_est = t_gt[::10]
     est = gt[::10].copy()
     assert armse_2d_yaw_aligned(t_est, est, t_gt, gt) == pytest.approx(0.0, abs=1e-12)
+
+
+def _glide(duration_s: float = 60.0, speed_m_s: float = 0.5):
+    """A foot-mounted IMU that glides at constant speed along x after a 5 s rest (a 2 s smooth start): no
+    rotation, specific force = gravity except while speeding up, a phone's white noise. The detector takes
+    the glide for stance: every zero-velocity update there is false."""
+    from lio.data.sequence import GroundTruth
+
+    rate = 200.0
+    t = np.arange(int(duration_s * rate)) / rate
+    s = np.clip((t - 5.0) / 2.0, 0.0, 1.0)
+    v = speed_m_s * s * s * (3 - 2 * s)  # smoothstep
+    a = np.gradient(v, t)
+    p = np.cumsum(v) / rate
+    rng = np.random.default_rng(0)
+    acc = np.stack([a, np.zeros_like(t), np.full_like(t, 9.81)], axis=1) + rng.normal(0, 0.02, (len(t), 3))
+    gyro = rng.normal(0, 0.002, (len(t), 3))
+    zeros = np.zeros_like(t)
+    gt = GroundTruth(
+        t,
+        np.stack([p, zeros, zeros], axis=1),
+        np.tile([0.0, 0.0, 0.0, 1.0], (len(t), 1)),
+        np.stack([v, zeros, zeros], axis=1),
+    )
+    return Sequence("glide", ImuData(t, gyro, acc), rate, gt=gt, attrs={"imu_mounting": "foot"})
+
+
+def test_automatic_zero_velocity_updates_are_dropped_when_the_measurements_contradict_them():
+    """The glide: with automatic updates the oracle's velocity updates' NIS rises far above that without
+    them, so the run without them is returned, its status saying why; with ``mode: on`` they are kept. A
+    walk with true stops keeps them."""
+    from dataclasses import replace
+
+    from filter.ekf import EkfConfig, run_ekf
+    from filter.frontend import ImuConfig
+    from filter.sources import OracleSource
+    from lio.metrics import score_trajectory
+
+    seq = _glide()
+    gt = seq.gt
+
+    def oracle():
+        return OracleSource(gt.t_s, gt.p_w_m, gt.q_wb_xyzw, 0.05, seed=1)
+
+    cfg = EkfConfig(imu=ImuConfig(noise="phone"), meas_cov_scale=1.0, loop="open", zupt=ZuptConfig(threshold=1e3))
+    auto = run_ekf(seq, oracle(), cfg)
+    forced = run_ekf(seq, oracle(), replace(cfg, zupt=replace(cfg.zupt, mode="on")))
+    assert auto.ok and "zero-velocity updates dropped" in str(auto.status) and auto.counters["zupt_dropped"] == 1
+    assert auto.zupt is None and forced.zupt is not None and "dropped" not in str(forced.status)
+    ate = {k: score_trajectory(r.t_s, r.p_w_m, gt.t_s, gt.p_w_m)["ate_m"] for k, r in (("auto", auto), ("on", forced))}
+    assert ate["auto"] < 0.5 * ate["on"], ate
+    walk, _ = _walk()
+    walk = walk.replace(attrs={**walk.attrs, "imu_mounting": "foot"})
+    g = walk.gt
+    kept = run_ekf(walk, OracleSource(g.t_s, g.p_w_m, g.q_wb_xyzw, 0.1, seed=0), cfg)
+    assert kept.ok and kept.zupt is not None and kept.counters["zupt_dropped"] == 0, kept.status
+
+
+def test_false_stance_compares_the_mean_nis_with_and_without_the_updates():
+    from filter.health import STANCE_NIS_RATIO, HealthConfig, false_stance
+
+    base = np.full(50, 0.1)
+    assert "false stance" in false_stance(base * (STANCE_NIS_RATIO + 0.1), base, HealthConfig())
+    assert false_stance(base * (STANCE_NIS_RATIO - 0.1), base, HealthConfig()) is None
+    assert false_stance(base[:4] * 10, base[:4], HealthConfig()) is None  # too few updates to judge
+    assert false_stance(base * 10, base, HealthConfig(enabled=False)) is None
+    assert false_stance(np.r_[base * 10, np.nan], base, HealthConfig()) is not None  # non-finite NIS ignored

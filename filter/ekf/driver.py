@@ -20,7 +20,7 @@ from filter.ekf.schedule import _clone_grid, _ClosedLoopMeasurements, _OpenLoopM
 from filter.ekf.state import ErrorStateEkf
 from filter.ekf.zupt_updates import _ZuptUpdates
 from filter.frontend import InitialState, initial_state, prepare_imu
-from filter.health import residual_divergence, tilt_divergence
+from filter.health import false_stance, residual_divergence, tilt_divergence
 from filter.sources import MeasurementSource
 from filter.zupt import zupt_enabled
 from lio.calibration import mahalanobis_sq
@@ -59,7 +59,37 @@ def run_ekf(
     from threadpoolctl import threadpool_limits
 
     with threadpool_limits(limits=1, user_api="blas"):
-        return _Driver(seq, source, config, init, progress, log_full_cov).run()
+        res = _Driver(seq, source, config, init, progress, log_full_cov).run()
+        if config.zupt.mode == "auto" and res.zupt is not None and source is not None:
+            res = _cross_check_stance(res, seq, source, config, init, log_full_cov)
+        return res
+
+
+def _tried_nis(res: EkfResult) -> np.ndarray:
+    """The NIS of every velocity update tried (accepted or gated: a gate hides the disagreement it rejects)."""
+    o = res.updates.outcome
+    return res.updates.nis[(o == Outcome.ACCEPTED) | (o == Outcome.GATED)]
+
+
+def _cross_check_stance(
+    res: EkfResult, seq: Sequence, source: MeasurementSource, config: EkfConfig, init: Any, log_full_cov: bool
+) -> EkfResult:
+    """Automatic zero-velocity updates kept only when the velocity measurements agree with them: the run
+    again without them, returned instead (its status noting why) when it is usable and the run with them
+    is not, or :func:`filter.health.false_stance` says so; ``counters["zupt_dropped"]`` 1 or 0."""
+    from dataclasses import replace
+
+    off = _Driver(seq, source, replace(config, zupt=replace(config.zupt, mode="off")), init, False, log_full_cov).run()
+    why: str | None = None
+    if off.ok and not res.ok:
+        why = f"zero-velocity updates dropped: with them the run {res.status}"
+    elif off.ok:
+        why = false_stance(_tried_nis(res), _tried_nis(off), config.health)
+    chosen = off if why else res
+    chosen.counters["zupt_dropped"] = int(bool(why))
+    if why:
+        chosen.status = chosen.status.with_note(str(why))
+    return chosen
 
 
 class _Driver:
