@@ -268,9 +268,14 @@ def _run_model(
     _stage(timings, f"train {name}", t0)
     config = None if cfg.filter.config is None else config_file(cfg.filter.config)
     tuned: dict[str, Any] | None = None
+    folds = None
+    if name in _fold_models(cfg):
+        t0 = time.perf_counter()
+        folds, config = _crossval(cfg, job, out, budget, name, config, progress, log)
+        _stage(timings, f"crossval {name}", t0)
     if cfg.filter.tune_trials is not None:
         t0 = time.perf_counter()
-        config, tuned = _tune_model(cfg, out, budget, name, ckpt, config, progress, log, spec.space)
+        config, tuned = _tune_model(cfg, out, budget, name, ckpt, config, progress, log, spec.space, folds)
         _stage(timings, f"tune {name}", t0)
     t0 = time.perf_counter()
     ev_dir = out / "evaluate" / budget / name
@@ -305,10 +310,41 @@ def _run_model(
         "global_step": train.get("global_step"),
         "val": train.get("metrics", {}),
         "tuning": tuned,
+        "selection": None if folds is None else _fold_record(folds, out),
         "test_sequences": summary["sequences"],
         "test_length_m": summary["total_length_m"],
         "methods": _model_result(summary, cfg.methods),
     }
+
+
+def _fold_models(cfg: BenchmarkConfig) -> tuple[str, ...]:
+    """The models whose filter is selected on cross-validation folds (``filter.folds``)."""
+    if cfg.filter.folds is None:
+        return ()
+    return cfg.filter.folds_models or (() if cfg.pretrained is None else (cfg.pretrained,))
+
+
+def _crossval(
+    cfg: BenchmarkConfig, job: Any, out: Path, budget: str, name: str, config: Path | None, progress: bool, log: Any
+) -> tuple[Path, Path]:
+    """The model's fold networks (:func:`lio.crossval.train_folds`, its training config on each fold) and the
+    base config of its tuning: ``config`` with the network's calibration fitted out-of-fold
+    (:func:`lio.evaluation.calibrate`: ``network_calibration`` and the EKF's Gauss-Markov error) merged in."""
+    from lio.crossval import train_folds
+    from lio.evaluation import calibrate
+    from lio.tuning import write_config
+
+    assert cfg.filter.folds is not None  # _fold_models
+    root = out / "crossval" / budget / name
+    log(f"{name}: {cfg.filter.folds} cross-validation folds in {root}")
+    train_folds(out / "data", job.train_cfg, root, k=cfg.filter.folds, progress=progress, log=log)
+    fit = calibrate(out / "data", None, folds=root, out=root / "calibration.yaml", progress=progress)
+    doc = load_yaml(config) if config is not None else {}
+    cal = fit.to_json()
+    doc["network_calibration"] = cal["network_calibration"]
+    ekf = {k: cal["correlation"][k] for k in ("network_bias_sigma_m_s", "network_bias_tau_s")}
+    doc["ekf"] = {**doc.get("ekf", {}), **ekf}
+    return root, write_config(root / "base.yaml", doc, "# the filter config calibrated out-of-fold (lio benchmark)\n")
 
 
 def _tune_model(
@@ -321,10 +357,11 @@ def _tune_model(
     progress: bool,
     log: Any,
     model_space: Path | None = None,
+    folds: Path | None = None,
 ) -> tuple[Path, dict[str, Any]]:
-    """``lio tune`` on val for one model: one study of ``tune_methods``, or (``tune_each``) one per method in
-    order, each from the config the one before tuned, over ``model_space`` or else ``filter.space``. Returns
-    the tuned config and its record."""
+    """``lio tune`` on val (or, with ``folds``, out-of-fold) for one model: one study of ``tune_methods``, or
+    (``tune_each``) one per method in order, each from the config the one before tuned, over ``model_space``
+    or else ``filter.space``. Returns the tuned config and its record."""
     from lio.pipeline import SourceSpec
     from lio.tuning import TuneRequest, run_study
 
@@ -337,11 +374,11 @@ def _tune_model(
     per_method: dict[str, Any] = {}
     for group in studies:
         folder = out / "tune" / budget / name / ("_".join(group) if cfg.filter.tune_each else "")
-        log(f"{name}: tuning {', '.join(group)} on val ({trials} trials)")
+        log(f"{name}: tuning {', '.join(group)} {'on val' if folds is None else 'out-of-fold'} ({trials} trials)")
         request = TuneRequest(
             out / "data",
             tuple(group),
-            SourceSpec(ckpt),
+            SourceSpec(_fold_source(ckpt, folds)),
             split="val",
             trials=trials,
             config=config,
@@ -349,6 +386,7 @@ def _tune_model(
             select=cfg.filter.select,
             workers=cfg.workers,
             init=cfg.init,
+            folds=folds,
         )
         rep = run_study(request, folder, progress=progress, log=log)
         config = folder / "tuned.yaml"
@@ -363,18 +401,53 @@ def _tune_model(
     assert config is not None
     for path in cfg.filter.switches:
         config, per_method[path] = _try_switch(
-            cfg, out, out / "tune" / budget / name, ckpt, config, path, progress, log
+            cfg, out, out / "tune" / budget / name, ckpt, config, path, progress, log, folds
         )
     if not cfg.filter.tune_each and not cfg.filter.switches:
         return config, next(iter(per_method.values()))
     return config, {"per_method": per_method}
 
 
+def _fold_record(folds: Path, out: Path) -> dict[str, Any]:
+    """``benchmark.json``'s record of a model's cross-validation: folds, sequences, the folds' training."""
+    from lio.crossval import load_crossval
+
+    cv = load_crossval(folds)
+    return {
+        "folds": cv.k,
+        "sequences": sum(len(f.held_out) for f in cv.folds),
+        "crossval": _shown(folds, out),
+        "fold_epochs": [f.epochs for f in cv.folds],
+        "fold_train_wall_s": [f.train_wall_s for f in cv.folds],
+    }
+
+
+def _fold_source(ckpt: Path, folds: Path | None) -> Path:
+    """The checkpoint a study checks its source with: the model's, or its first fold's (each sequence is then
+    scored with its own fold's network)."""
+    if folds is None:
+        return ckpt
+    from lio.crossval import load_crossval
+
+    first = load_crossval(folds).folds[0].checkpoint
+    assert first is not None  # load_crossval: every fold trained
+    return first
+
+
 def _try_switch(
-    cfg: BenchmarkConfig, out: Path, folder: Path, ckpt: Path, config: Path, path: str, progress: bool, log: Any
+    cfg: BenchmarkConfig,
+    out: Path,
+    folder: Path,
+    ckpt: Path,
+    config: Path,
+    path: str,
+    progress: bool,
+    log: Any,
+    folds: Path | None = None,
 ) -> tuple[Path, dict[str, Any]]:
-    """The boolean option ``path`` flipped in ``config``: both settings scored on val (each the baseline trial
-    of a one-trial ``lio tune``), the flip kept when its objective is lower. Returns the config and its record."""
+    """The boolean option ``path`` flipped in ``config``: both settings scored on val or out-of-fold (each the
+    baseline trial of a one-trial ``lio tune``), the flip kept when its objective is lower. Returns the config
+    and its record."""
     from lio.pipeline import SourceSpec
     from lio.settings import load_filter_settings
     from lio.tuning import TuneRequest, run_study, set_path, settings_value, write_config
@@ -394,13 +467,14 @@ def _try_switch(
         request = TuneRequest(
             out / "data",
             (method,),
-            SourceSpec(ckpt),
+            SourceSpec(_fold_source(ckpt, folds)),
             split="val",
             trials=1,
             config=base,
             space=space,
             workers=cfg.workers,
             init=cfg.init,
+            folds=folds,
         )
         rep = run_study(request, folder / f"{path}_{str(value).lower()}", progress=progress, log=log)
         values[value] = rep.selected["value"]

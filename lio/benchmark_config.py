@@ -25,7 +25,9 @@ error naming the key and the file)::
                                          #   space: FILE: lio tune --space (default tune/default);
                                          #   select: one_se: lio tune --select (keep the base within 1 SE);
                                          #   switches: [ekf.scale_states]: boolean options tried flipped
-                                         #   at the tuned settings, each kept when it lowers the val ATE
+                                         #   at the tuned settings, each kept when it lowers the val ATE;
+                                         #   folds: K: calibrate and tune out-of-fold (lio crossval) for
+                                         #   folds_models (default the pretrained one) instead of on val
     methods: [network, network_ekf_att, ekf, smoother]
     pretrained: ionext                   # the model written to OUT/pretrained/<name>/ (small budget)
 """
@@ -119,6 +121,12 @@ class FilterSpec:
     switches: tuple[str, ...] = ()
     """Boolean config paths (e.g. ``ekf.scale_states``) tried flipped at the tuned settings after the
     studies, in order; each flip is kept when it lowers its method's val objective."""
+    folds: PositiveInt | None = None
+    """Cross-validation (``lio crossval``): the filter of each model of ``folds_models`` is calibrated
+    (``lio calibrate``) and tuned on every non-test sequence, each predicted by the network of one of
+    ``folds`` folds that never trained on it, instead of on val."""
+    folds_models: tuple[str, ...] = ()
+    """The models selected on the folds (default: the pretrained one); the others are tuned on val."""
 
 
 @lio_config
@@ -183,6 +191,12 @@ def load_benchmark(name_or_file: str | Path) -> tuple[BenchmarkConfig, Path]:
             )
     if len(set(names)) != len(names):
         fail("a model name is listed twice", "models")
+    if cfg.filter.folds is not None:
+        if cfg.filter.folds < 2 or cfg.filter.tune_trials is None:
+            fail("cross-validation needs folds >= 2 and tune_trials", "filter.folds")
+        for i, fm in enumerate(cfg.filter.folds_models):
+            if fm not in names:
+                fail(f"no model named {fm!r}; models: {', '.join(names)}", f"filter.folds_models[{i}]")
     if cfg.pretrained is not None and cfg.pretrained not in names:
         fail(f"no model named {cfg.pretrained!r}; models: {', '.join(names)}", "pretrained")
     if cfg.split is not None:

@@ -236,13 +236,21 @@ def card_facts(
     src = f"lio simulate ({d.get('sequences')} x {d.get('duration_s')} s, seed {d.get('seed')}, imu {d.get('imu')})"
     if d["kind"] == "convert":
         src = f"lio convert {d['format']} {d['source']}"
-    tuning = r["tuning"]
+    tuning, sel = r["tuning"], r.get("selection")
     filt = "the benchmark's fixed filter configuration"
     if tuning is not None:
         studies = tuning.get("per_method") or {", ".join(cfg.filter.tune_methods): tuning}
-        filt = "lio tune on val" + (", one study per method in order" if "per_method" in tuning else "") + ": "
-        filt += "; ".join(
-            f"{t['trials']} trials of {m}, val ATE {t['val_objective']:.4g} (base config {t['val_objective_base']})"
+        on = "val" if sel is None else "out-of-fold"
+        filt = f"lio tune {'on val' if sel is None else 'out-of-fold'}" + (
+            ", one study per method in order" if "per_method" in tuning else ""
+        )
+        if sel is not None:
+            filt += (
+                f" (every one of the {sel['sequences']} non-test sequences predicted by the network of the one of "
+                f"{sel['folds']} cross-validation folds that never trained on it; calibration fitted there too)"
+            )
+        filt += ": " + "; ".join(
+            f"{t['trials']} trials of {m}, {on} ATE {t['val_objective']:.4g} (base config {t['val_objective_base']})"
             for m, t in studies.items()
         )
     b = cfg.budgets[budget]

@@ -115,15 +115,22 @@ def _fold_data(data_dir: Path, fold: Fold, folder: Path) -> Path:
     return folder
 
 
-def _train_fold(cfg_path: str | Path, fold_dir: Path, overrides: list[str], max_epochs: int | None, progress: bool):
+def _train_fold(config: Any, fold_dir: Path, overrides: list[str], max_epochs: int | None, progress: bool):
     """Train (or resume, or reuse) the fold's network in ``fold_dir/run`` (``run-2``, ... when an earlier run
-    there trained another configuration: :func:`lio.run_folders.find_run_dir`); its checkpoint and summary."""
+    there trained another configuration: :func:`lio.run_folders.find_run_dir`); its checkpoint and summary.
+    ``config``: a training YAML (or shipped name), or a ``network.train.TrainConfig`` whose data folder is
+    replaced by the fold's."""
     import shutil
+    from dataclasses import replace
 
     from lio.run_folders import TRAIN_SUMMARY, find_run_dir
     from network.train import load_train_config, train
 
-    cfg = load_train_config(cfg_path, data=(fold_dir / "data").resolve(), max_epochs=max_epochs, overrides=overrides)
+    data = (fold_dir / "data").resolve()
+    if isinstance(config, str | Path):
+        cfg = load_train_config(config, data=data, max_epochs=max_epochs, overrides=overrides)
+    else:
+        cfg = replace(config, data=replace(config.data, dir=data))
     run, state = find_run_dir(fold_dir, "run", cfg)
     if state == "new" and run.exists():
         shutil.rmtree(run)  # killed before its first checkpoint: nothing to keep
@@ -139,7 +146,7 @@ def _train_fold(cfg_path: str | Path, fold_dir: Path, overrides: list[str], max_
 
 def train_folds(
     data_dir: str | Path,
-    config: str | Path,
+    config: Any,
     out: str | Path,
     *,
     k: int = 5,
@@ -149,12 +156,14 @@ def train_folds(
     progress: bool = True,
     log: Any = print,
 ) -> CrossVal:
-    """``lio crossval``: the folds of ``data_dir`` and one network per fold trained with ``config`` into ``out``
-    (module docstring); ``crossval.json`` rewritten after every fold, so that a killed run loses one fold at most."""
+    """``lio crossval``: the folds of ``data_dir`` and one network per fold trained with ``config`` (a training
+    YAML or shipped name, or a ``TrainConfig``) into ``out`` (module docstring); ``crossval.json`` rewritten
+    after every fold, so that a killed run loses one fold at most."""
     from lio.resources import config_file
 
     data_dir, out = Path(data_dir).resolve(), Path(out)
-    cfg_path = config_file(config)
+    cfg_path = config_file(config) if isinstance(config, str | Path) else config
+    config_name = str(config) if isinstance(config, str | Path) else f"{config.model.name} (lio benchmark)"
     folds = plan_folds(data_dir, k, seed)
     out.mkdir(parents=True, exist_ok=True)
     done: list[Fold] = []
@@ -177,7 +186,7 @@ def train_folds(
                 summary.get("wall_s"),
             )
         )
-        cv = CrossVal(data_dir, k, seed, str(config), tuple(done + folds[len(done) :]), out.resolve())
+        cv = CrossVal(data_dir, k, seed, config_name, tuple(done + folds[len(done) :]), out.resolve())
         atomic_write_json(out / CROSSVAL_FILE, cv.to_json())
     return cv
 

@@ -312,3 +312,34 @@ def _checkout_state():
     """Every file of the checkout's published results and pretrained models, with its modification time."""
     files = [*(REPO / "docs" / "results").rglob("*"), *pretrained_dir().rglob("*")]
     return sorted((str(f), f.stat().st_mtime_ns) for f in files)
+
+
+def test_filter_selected_on_cross_validation_folds(tmp_path):
+    """``filter.folds``: the pretrained model's fold networks (lio crossval), its calibration and its tuning on
+    every non-test sequence out-of-fold; benchmark.json and the model card say so."""
+    path = _tiny(
+        tmp_path,
+        models=[{"name": "ionext", "model": "ionext"}],
+        filter={"tune_trials": 1, "tune_methods": ["ekf"], "folds": 2},
+    )
+    res = run_benchmark(path, tmp_path / "out", progress=False, log=lambda m: None)
+    r = res["models"]["ionext"]
+    splits = json.loads((tmp_path / "out" / "data" / "splits.json").read_text())
+    non_test = sorted(splits["train"] + splits["val"])
+    assert r["selection"]["folds"] == 2 and r["selection"]["sequences"] == len(non_test)
+    study = json.loads((tmp_path / "out" / "tune" / "small" / "ionext" / "tuning.json").read_text())
+    assert study["split"] == "out-of-fold" and sorted(study["sequences"]) == non_test
+    base = yaml.safe_load((tmp_path / "out" / "crossval" / "small" / "ionext" / "base.yaml").read_text())
+    assert "network_calibration" in base and "network_bias_tau_s" in base["ekf"]
+    cfg, _ = load_benchmark(path)
+    facts = benchmark_report.card_facts(cfg, res, r, "small", tmp_path / "out" / r["checkpoint"])
+    assert "out-of-fold" in str(facts) and "2 cross-validation folds" in str(facts)
+
+
+def test_folds_need_two_and_known_models(tmp_path):
+    for filt, words in (
+        ({"tune_trials": 1, "folds": 1}, "folds >= 2"),
+        ({"tune_trials": 1, "folds": 2, "folds_models": ["nope"]}, "no model named 'nope'"),
+    ):
+        with pytest.raises(LioError, match=words):
+            load_benchmark(_tiny(tmp_path, filter=filt))
