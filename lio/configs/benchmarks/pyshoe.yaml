@@ -29,8 +29,10 @@ models:                        # trained at the same budget: same data, recipe, 
 budgets:
   small: {train: small, max_epochs: 8}
   full: {train: ionext}
-filter: {tune_trials: 20, tune_methods: [ekf, smoother], tune_each: true, config: null,   # lio tune on val per model and
-         select: one_se}   # method; 4 val trials: a trial replaces the base config only beyond one standard error
+filter: {tune_trials: 20, tune_methods: [ekf, smoother], tune_each: true, config: null,   # lio tune per model and
+         select: one_se,   # method: a trial replaces the base config only beyond one standard error;
+         space: tune/physical,   # a small physical space;
+         folds: 5}   # the pretrained model's filter selected on all 38 non-test trials out-of-fold (5 folds)
 methods: [network, network_ekf_att, ekf, smoother, motionless, imu_only]   # the last two: sanity baselines
 workers: 2
 pretrained: ionext
