@@ -27,7 +27,7 @@ from typing import Any
 
 from lio.benchmark_config import BenchmarkConfig, data_source, load_benchmark
 from lio.benchmark_report import benchmark_table, write_pretrained_candidate
-from lio.config import load_yaml
+from lio.config import load_yaml, to_dict
 from lio.errors import LioError
 from lio.outputs import atomic_write_json, atomic_write_text
 from lio.resources import config_file, configs_dir
@@ -236,6 +236,7 @@ def run_benchmark(
         "data": _data_info(cfg, out / "data", data_root),
         "methods": list(cfg.methods),
         "models": models,
+        "published": None if cfg.published is None else to_dict(cfg.published),
         "wall_s": {**timings, "total": round(sum(timings.values()), 1)},
     }
     atomic_write_json(out / "benchmark.json", result)
@@ -314,6 +315,9 @@ def _run_model(
         "test_sequences": summary["sequences"],
         "test_length_m": summary["total_length_m"],
         "methods": _model_result(summary, cfg.methods),
+        "ate_m_per_sequence": {
+            s["sequence"]: {m: s["methods"][m]["ate_m"] for m in cfg.methods} for s in summary["per_sequence"]
+        },
     }
 
 

@@ -30,6 +30,8 @@ error naming the key and the file)::
                                          #   folds_models (default the pretrained one) instead of on val
     methods: [network, network_ekf_att, ekf, smoother]
     pretrained: ionext                   # the model written to OUT/pretrained/<name>/ (small budget)
+    published: {source: ..., ate_m: {LABEL: {SEQUENCE: METRES}}, note: ...}   # another work's figures,
+                                         #   printed beside lio's ATE per test sequence on the page
 """
 
 from __future__ import annotations
@@ -130,6 +132,16 @@ class FilterSpec:
 
 
 @lio_config
+class PublishedSpec:
+    """Figures another work published on this benchmark's test sequences, printed beside lio's on the page:
+    ``ate_m`` maps a row label (e.g. ``AirIO network``) to ``{sequence: ATE [m]}``."""
+
+    source: str
+    ate_m: dict[str, dict[str, float]]
+    note: str = ""
+
+
+@lio_config
 class BenchmarkConfig:
     """One benchmark: data, split, models x budgets, filter configuration and estimators."""
 
@@ -144,6 +156,7 @@ class BenchmarkConfig:
     workers: PositiveInt = 2
     init: Literal["gt", "static", "device"] = "gt"
     pretrained: str | None = None
+    published: PublishedSpec | None = None
 
 
 def benchmark_file(name_or_file: str | Path) -> Path:

@@ -55,6 +55,7 @@ def benchmark_table(result: dict[str, Any]) -> str:
         "motionless (the first ground-truth pose held: gt) and imu_only (the IMU alone from the ground-truth "
         "start: imu) cut no windows.",
     ]
+    lines += published_rows(result)
     lines += ["", *speed_rows(result)]
     failed = [
         f"{n} {meth}: {', '.join(e['failed'])}"
@@ -65,6 +66,32 @@ def benchmark_table(result: dict[str, Any]) -> str:
     if failed:
         lines += ["", "Failed runs, not in the averages: " + "; ".join(failed)]
     return "\n".join(lines) + "\n"
+
+
+def published_rows(result: dict[str, Any]) -> list[str]:
+    """The published figures of ``result["published"]`` beside each model's ATE [m] per test sequence (``[]``
+    without published figures, or for results made before per-sequence errors were kept)."""
+    pub = result.get("published")
+    if not pub:
+        return []
+    seqs = list(result["data"]["split"]["test"])
+    lines = ["", f"ATE [m] per test sequence beside the published figures of {pub['source']}:", ""]
+    lines += ["| estimate | " + " | ".join(seqs) + " | mean |", "|---|" + "---:|" * (len(seqs) + 1)]
+
+    def row(label: str, per: dict[str, float]) -> str:
+        vals = [per.get(q) for q in seqs]
+        cells = ["-" if v is None else f"{v:.3f}" for v in vals]
+        mean = f"{sum(vals) / len(vals):.3f}" if all(v is not None for v in vals) else "-"  # type: ignore[arg-type]
+        return f"| {label} | " + " | ".join(cells) + f" | {mean} |"
+
+    lines += [row(f"{label} (published)", per) for label, per in pub["ate_m"].items()]
+    for name, r in result["models"].items():
+        per_seq = r.get("ate_m_per_sequence") or {}
+        for meth in r["methods"]:
+            lines.append(row(f"lio {name} {meth}", {q: v[meth] for q, v in per_seq.items() if meth in v}))
+    if pub.get("note"):
+        lines += ["", pub["note"]]
+    return lines
 
 
 #: The error columns of a results table (:func:`_error_cells`).

@@ -96,7 +96,9 @@ def test_budget_options_must_name_a_defined_budget(tmp_path):
 def test_euroc_and_tumvi_state_their_split():
     eu, _ = load_benchmark("euroc")
     assert eu.split is not None
-    assert len(eu.split.train) + len(eu.split.val) + len(eu.split.test) == 6
+    airio_train = {"MH_03_medium", "MH_05_difficult", "V1_02_medium", "V2_01_easy", "V2_03_difficult"}
+    assert set(eu.split.train) | set(eu.split.val) == airio_train  # AirIO's training flights that exist here
+    assert set(eu.split.test) == {"V1_01_easy", "V1_03_difficult"} and eu.filter.folds == 5
     tv, _ = load_benchmark("tumvi")
     assert tv.split is not None and (len(tv.split.train), len(tv.split.val), len(tv.split.test)) == (1, 1, 1)
 
@@ -343,3 +345,19 @@ def test_folds_need_two_and_known_models(tmp_path):
     ):
         with pytest.raises(LioError, match=words):
             load_benchmark(_tiny(tmp_path, filter=filt))
+
+
+def test_published_figures_are_printed_beside_lio_per_sequence(tmp_path):
+    path = _tiny(tmp_path, models=[{"name": "ionext", "model": "ionext"}], filter={"tune_trials": None})
+    cfg, _ = load_benchmark(path)
+    out = tmp_path / "out"
+    res = run_benchmark(path, out, progress=False, log=lambda m: None)
+    test = res["data"]["split"]["test"]
+    pub = {"source": "a paper", "ate_m": {"their network": {test[0]: 1.5}}, "note": "their protocol"}
+    path2 = _tiny(tmp_path, models=[{"name": "ionext", "model": "ionext"}], filter={"tune_trials": None}, published=pub)
+    res2 = run_benchmark(path2, out, progress=False, log=lambda m: None)  # reuses the run
+    page = benchmark_report.benchmark_table(res2)
+    assert "published figures of a paper" in page and "| their network (published) | 1.500 |" in page
+    ate = res2["models"]["ionext"]["ate_m_per_sequence"][test[0]]["ekf"]
+    assert f"| lio ionext ekf | {ate:.3f} |" in page and "their protocol" in page
+    assert benchmark_report.published_rows(res) == [] and cfg.published is None
