@@ -28,7 +28,9 @@ models:                        # trained at the same budget: same data, recipe, 
 budgets:
   small: {train: small, max_epochs: 8}    # small IONext (0.33 M parameters), 2 CPU cores
   full: {train: ionext}                  # full IONext (10.6 M parameters)
-filter: {tune_trials: 20, tune_methods: [ekf, smoother], tune_each: true, config: null}   # lio tune on val per model and method
+filter: {tune_trials: 20, tune_methods: [ekf, smoother], tune_each: true, config: null,   # lio tune per model and method
+         space: tune/physical,   # a small physical space;
+         folds: 5}   # the pretrained model's filter selected out-of-fold on the 54 non-test walks (5 folds)
 methods: [network, network_ekf_att, ekf, smoother, motionless, imu_only]   # the last two: sanity baselines
 workers: 2
-pretrained: ionext             # --publish writes it to models/sim/
+pretrained: ionext             # written to OUT/pretrained/sim/ (tools/publish_benchmark.py ships it)

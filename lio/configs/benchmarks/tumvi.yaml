@@ -19,7 +19,8 @@ budgets:                       # one 2-min room to train on: 8 epochs are 168 st
   full: {train: ionext}
 filter: {tune_trials: 20, tune_methods: [ekf, smoother], tune_each: true, config: null,   # lio tune on val per model and
          space: tune/no_rest,   # method; the rooms start in motion: the gyro-bias prior is tuned too;
-         switches: [ekf.scale_states]}       # then the EKF's scale-factor states tried on at the tuned settings
+         switches: [ekf.scale_states],       # then the EKF's scale-factor states tried on at the tuned settings;
+         folds: 2}   # the pretrained model's filter selected out-of-fold: each non-test room held out once
 methods: [network, network_ekf_att, ekf, smoother, motionless, imu_only]   # the last two: sanity baselines
 workers: 2
 pretrained: ionext
