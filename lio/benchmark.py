@@ -172,12 +172,13 @@ def _model_result(summary: dict[str, Any], methods: tuple[str, ...]) -> dict[str
     """Per method: x100 normalised errors (``rte_5s_x100`` where the summary has ``rte_5s_norm``), mean metres,
     orientation source, real-time factor and failed runs."""
     out = {}
-    short = summary.get("rte_5s_norm", {})
+    short, ci = summary.get("rte_5s_norm", {}), summary.get("ate_norm_ci95", {})
     for m in methods:
         e = summary["methods"][m]
         out[m] = {
             "real_time_factor": _real_time_factor(summary, m),
             "ate_x100": 100 * e["ate_norm"],
+            **({"ate_x100_ci95": [100 * x for x in ci[m]]} if m in ci else {}),
             "rte_x100": 100 * e["rte_norm"],
             **({"rte_5s_x100": 100 * short[m]} if m in short else {}),
             "ale_x100": 100 * e["ale_norm"],

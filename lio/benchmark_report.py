@@ -55,6 +55,7 @@ def benchmark_table(result: dict[str, Any]) -> str:
         "motionless (the first ground-truth pose held: gt) and imu_only (the IMU alone from the ground-truth "
         "start: imu) cut no windows.",
     ]
+    lines += interval_rows(result)
     lines += published_rows(result)
     lines += ["", *speed_rows(result)]
     failed = [
@@ -66,6 +67,26 @@ def benchmark_table(result: dict[str, Any]) -> str:
     if failed:
         lines += ["", "Failed runs, not in the averages: " + "; ".join(failed)]
     return "\n".join(lines) + "\n"
+
+
+def interval_rows(result: dict[str, Any]) -> list[str]:
+    """Per model the ATE x100 95 % bootstrap interval over the test sequences of each method and every test
+    sequence's ATE of each fused estimate over the network's (``[]`` for results made before they were kept)."""
+    lines: list[str] = []
+    fused = ("ekf", "smoother", "smoother_fixed_lag", "network_rts")
+    for name, r in result["models"].items():
+        ci = {m: e["ate_x100_ci95"] for m, e in r["methods"].items() if "ate_x100_ci95" in e}
+        if ci:
+            cells = ", ".join(f"{m} [{lo:.2f}, {hi:.2f}]" for m, (lo, hi) in ci.items())
+            lines += ["", f"{name}: ATE x100, 95 % bootstrap interval over the test sequences: {cells}"]
+        per = r.get("ate_m_per_sequence") or {}
+        ratios = {
+            q: {m: v[m] / v["network"] for m in fused if m in v and v.get("network", 0) > 0} for q, v in per.items()
+        }
+        if any(ratios.values()):
+            parts = [f"{q}: " + ", ".join(f"{m} {x:.2f}" for m, x in rs.items()) for q, rs in ratios.items() if rs]
+            lines += ["", f"{name}: ATE over the network's per test sequence: " + "; ".join(parts)]
+    return lines
 
 
 def published_rows(result: dict[str, Any]) -> list[str]:

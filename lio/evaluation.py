@@ -329,6 +329,26 @@ def _consistency_lines(consistency: dict[str, Any]) -> list[str]:
     return lines
 
 
+def _interval_lines(summary: dict[str, Any], per_sequence: list[dict[str, Any]], methods: list[str]) -> list[str]:
+    """The ATE x100 95 % bootstrap intervals over the sequences and, with ``network`` evaluated, every
+    sequence's ATE of each other estimate over the network's (the fused / network ratio)."""
+    ci = summary.get("ate_norm_ci95") or {}
+    lines = []
+    if ci:
+        cells = ", ".join(f"{m} [{100 * ci[m][0]:.2f}, {100 * ci[m][1]:.2f}]" for m in methods if m in ci)
+        lines += ["", f"ATE x100, 95 % bootstrap interval over the {summary['sequences']} sequences: {cells}"]
+    others = [m for m in methods if m != "network" and m not in ("motionless", "imu_only")]
+    if "network" in methods and others and per_sequence:
+        lines += ["", "ATE over the network's, per sequence:", ""]
+        head = "| sequence | " + " | ".join(f"{m} / network" for m in others) + " |"
+        lines += [head, "|---|" + "---:|" * len(others)]
+        for s in per_sequence:
+            net = s["methods"]["network"]["ate_m"]
+            ratios = [s["methods"][m]["ate_m"] / net if net > 0 else float("nan") for m in others]
+            lines.append(f"| {s['sequence']} | " + " | ".join(f"{r:.2f}" for r in ratios) + " |")
+    return lines
+
+
 def _table(summary: dict[str, Any], per_sequence: list[dict[str, Any]], methods: list[str]) -> str:
     extra = {k: summary.get(k, {}) for k in ("rte_5s_norm", "ate_posyaw_norm")}
     rows = {m: {**summary["methods"][m], **{k: v[m] for k, v in extra.items() if m in v}} for m in methods}
@@ -338,6 +358,7 @@ def _table(summary: dict[str, Any], per_sequence: list[dict[str, Any]], methods:
         "",
         *method_table(rows, summary["orientation"]),
     ]
+    lines += _interval_lines(summary, per_sequence, methods)
     if summary.get("network_calibration"):
         cal = summary["network_calibration"]
         scale = ", ".join(f"{x:.3g}" for x in cal["applied"]["cov_scale"])
@@ -380,6 +401,7 @@ class EvaluationReport:
     consistency: dict[str, Any] = field(default_factory=dict)  # EKF method -> pooled NIS / NEES
     ate_posyaw_norm: dict[str, float] = field(default_factory=dict)  # method -> length-normalised posyaw ATE
     rte_5s_norm: dict[str, float] = field(default_factory=dict)  # method -> length-normalised 5 s RTE
+    ate_norm_ci95: dict[str, list[float]] = field(default_factory=dict)  # method -> 95 % bootstrap interval
 
     @property
     def sequences(self) -> int:
@@ -397,6 +419,7 @@ class EvaluationReport:
             "consistency": self.consistency,
             "ate_posyaw_norm": self.ate_posyaw_norm,
             "rte_5s_norm": self.rte_5s_norm,
+            "ate_norm_ci95": self.ate_norm_ci95,
             "per_sequence": self.per_sequence,
         }
 
@@ -407,11 +430,12 @@ def summarise(
     """Length-normalise the per-sequence errors of every method (:func:`lio.metrics.length_normalised`),
     ``ate_posyaw_m`` and ``rte_5s_m`` too where every row has them (into ``ate_posyaw_norm`` and
     ``rte_5s_norm``, beside ``methods``), and pool the EKF consistency (:func:`pooled_consistency`)."""
-    from lio.metrics import length_normalised
+    from lio.metrics import bootstrap_interval, length_normalised
     from lio.status import RunStatus
 
     scores: dict[str, NormalisedErrors] = {}
     beside: dict[str, dict[str, float]] = {"ate_posyaw_norm": {}, "rte_5s_norm": {}}
+    ci95: dict[str, list[float]] = {}
     for m in methods:
         usable = [s for s in per_sequence if RunStatus.from_text(str(s["methods"][m]["status"])).usable]
         failed = tuple(str(s["sequence"]) for s in per_sequence if s not in usable)
@@ -423,6 +447,8 @@ def summarise(
         for k, v in beside.items():
             if k in norm:
                 v[m] = float(norm[k])
+        if rows:
+            ci95[m] = list(bootstrap_interval(rows, "ate_m"))
     total = float(sum(s["length_m"] for s in per_sequence))
     return EvaluationReport(
         split,
@@ -434,6 +460,7 @@ def summarise(
         pooled_consistency(per_sequence),
         beside["ate_posyaw_norm"],
         beside["rte_5s_norm"],
+        ci95,
     )
 
 

@@ -12,7 +12,8 @@ components ``x, y`` enter (positions, displacements and path lengths alike).
   ``lio evaluate`` report beside it the short-horizon RTE over ``D = SHORT_RTE_WINDOW_S`` = 5 s
   (``rte_5s_m``), the drift within a few strides.
 - ALE  = |L_est - L_gt|, both path lengths on the same time grid (default 1 s).
-- Over a set: m_bar = sum_i m_i / sum_j L_j (plain ratios; tables print x 100).
+- Over a set: m_bar = sum_i m_i / sum_j L_j (plain ratios; tables print x 100), with a percentile
+  bootstrap interval over the sequences (:func:`bootstrap_interval`).
 
 - ARMSE (PyShoe's foot-mounted INS metric, :func:`armse_2d_yaw_aligned`): both trajectories start at
   the origin, the estimate is rotated about z so that its horizontal direction at its first point
@@ -60,6 +61,7 @@ __all__ = [
     "score_trajectory",
     "armse_2d_yaw_aligned",
     "length_normalised",
+    "bootstrap_interval",
     "TIME_TOL_S",
     "MIN_OVERLAP_FRACTION",
     "MIN_MATCHED_POSES",
@@ -363,6 +365,32 @@ def length_normalised(
     out["total_length_m"] = total
     out["sequences"] = len(per_sequence)
     return out
+
+
+#: Resamples of :func:`bootstrap_interval`.
+BOOTSTRAP_RESAMPLES = 2000
+
+
+def bootstrap_interval(
+    per_sequence: list[dict],
+    key: str = "ate_m",
+    level: float = 0.95,
+    n_resamples: int = BOOTSTRAP_RESAMPLES,
+    seed: int = 0,
+) -> tuple[float, float]:
+    """Percentile bootstrap interval of the length-normalised ``key`` over a set of sequences: the sequences
+    resampled with replacement ``n_resamples`` times (seeded), each resample's ``sum m_i / sum L_i``, and
+    the ``(1 - level) / 2`` and ``(1 + level) / 2`` quantiles. Each entry needs ``length_m`` and ``key``."""
+    if not per_sequence:
+        raise LioError("no sequences to resample", field="per_sequence")
+    if not 0 < level < 1:
+        raise LioError(f"must be in (0, 1), got {level}", field="level")
+    m = np.array([float(s[key]) for s in per_sequence])
+    L = np.array([float(s["length_m"]) for s in per_sequence])
+    pick = np.random.default_rng(seed).integers(0, len(m), size=(int(n_resamples), len(m)))
+    ratios = m[pick].sum(axis=1) / L[pick].sum(axis=1)
+    lo, hi = np.quantile(ratios, [(1 - level) / 2, (1 + level) / 2])
+    return float(lo), float(hi)
 
 
 def armse_2d_yaw_aligned(

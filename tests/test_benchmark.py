@@ -361,3 +361,6 @@ def test_published_figures_are_printed_beside_lio_per_sequence(tmp_path):
     ate = res2["models"]["ionext"]["ate_m_per_sequence"][test[0]]["ekf"]
     assert f"| lio ionext ekf | {ate:.3f} |" in page and "their protocol" in page
     assert benchmark_report.published_rows(res) == [] and cfg.published is None
+    assert "ionext: ATE x100, 95 % bootstrap interval over the test sequences: network [" in page
+    ratio = ate / res2["models"]["ionext"]["ate_m_per_sequence"][test[0]]["network"]
+    assert f"ionext: ATE over the network's per test sequence: {test[0]}: ekf {ratio:.2f}" in page

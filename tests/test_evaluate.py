@@ -181,3 +181,25 @@ def test_summary_posyaw_leaves_failed_runs_out_and_tables_without_it_are_unchang
     assert old.ate_posyaw_norm == {} and old.to_json()["ate_posyaw_norm"] == {}
     md = method_table(old.to_json()["methods"], {"ekf": "filter"})
     assert md[0] == "| method | orientation | ATE | RTE | ALE |" and md[2] == "| ekf | filter | 2.00 | 2.00 | 2.00 |"
+
+
+def test_summary_gives_the_bootstrap_interval_and_each_sequences_fused_over_network_ratio():
+    from lio.evaluation import _interval_lines, summarise
+
+    per = [
+        {
+            "sequence": f"s{i}",
+            "length_m": 10.0 * (i + 1),
+            "methods": {
+                "network": {"ate_m": 0.2 * (i + 1), "rte_m": 0.1, "ale_m": 0.1, "status": "ok"},
+                "ekf": {"ate_m": 0.1 * (i + 1), "rte_m": 0.1, "ale_m": 0.1, "status": "ok"},
+            },
+        }
+        for i in range(3)
+    ]
+    report = summarise("test", per, ["network", "ekf"], {"network": "gt", "ekf": "filter"})
+    summary = report.to_json()
+    assert summary["ate_norm_ci95"]["ekf"] == pytest.approx([0.01, 0.01])  # the same ratio on every sequence
+    lines = "\n".join(_interval_lines(summary, per, ["network", "ekf"]))
+    assert "ekf [1.00, 1.00]" in lines and "network [2.00, 2.00]" in lines
+    assert "| s0 | 0.50 |" in lines and "| s2 | 0.50 |" in lines

@@ -535,3 +535,36 @@ def test_lio_metrics_align_option(tmp_path, capsys):
     assert ates["none"] > ates["posyaw"] > ates["sim3"] and ates["se3"] <= ates["posyaw"] + 1e-12
     code, _, err = _run_cli(["metrics", str(est), str(ref), "--align", "umeyama"], capsys)
     assert code == 2 and "--align" in err
+
+
+def test_bootstrap_interval_of_the_length_normalised_error():
+    """Equal ratios on every sequence: the interval collapses onto them; otherwise it holds the point estimate
+    and agrees with scipy's percentile bootstrap of the same ratio of sums (another random stream)."""
+    from scipy.stats import bootstrap
+
+    from lio.metrics import bootstrap_interval, length_normalised
+
+    same = [{"length_m": L, "ate_m": 0.02 * L} for L in (10.0, 30.0, 55.0)]
+    lo, hi = bootstrap_interval(same)
+    assert lo == pytest.approx(0.02) and hi == pytest.approx(0.02)
+    rng = np.random.default_rng(3)
+    rows = [
+        {"length_m": L, "ate_m": a} for L, a in zip(rng.uniform(10, 60, 30), rng.uniform(0.1, 3.0, 30), strict=True)
+    ]
+    lo, hi = bootstrap_interval(rows)
+    point = length_normalised(rows, ("ate_m",))["ate_norm"]
+    assert lo < point < hi
+    m, L = np.array([r["ate_m"] for r in rows]), np.array([r["length_m"] for r in rows])
+    ref = bootstrap(
+        (m, L),
+        lambda a, b, axis=-1: a.sum(axis) / b.sum(axis),
+        paired=True,
+        vectorized=True,
+        method="percentile",
+        n_resamples=4000,
+        random_state=1,
+    ).confidence_interval
+    assert lo == pytest.approx(ref.low, rel=0.05) and hi == pytest.approx(ref.high, rel=0.05)
+    assert bootstrap_interval(rows, level=0.5)[1] - bootstrap_interval(rows, level=0.5)[0] < hi - lo
+    with pytest.raises(LioError):
+        bootstrap_interval([])
