@@ -165,6 +165,7 @@ def train_folds(
     cfg_path = config_file(config) if isinstance(config, str | Path) else config
     config_name = str(config) if isinstance(config, str | Path) else f"{config.model.name} (lio benchmark)"
     folds = plan_folds(data_dir, k, seed)
+    _check_same_folds(out, data_dir, folds)
     out.mkdir(parents=True, exist_ok=True)
     done: list[Fold] = []
     for fold in folds:
@@ -189,6 +190,23 @@ def train_folds(
         cv = CrossVal(data_dir, k, seed, config_name, tuple(done + folds[len(done) :]), out.resolve())
         atomic_write_json(out / CROSSVAL_FILE, cv.to_json())
     return cv
+
+
+def _check_same_folds(out: Path, data_dir: Path, folds: list[Fold]) -> None:
+    """:class:`LioError` when ``out`` holds an earlier cross-validation of other folds: its fold networks
+    trained on other sequences, so continuing there would score sequences with networks that saw them."""
+    f = out / CROSSVAL_FILE
+    if not f.is_file():
+        return
+    try:
+        doc = json.loads(f.read_text())
+        same = Path(doc["data_dir"]) == data_dir and [list(x["held_out"]) for x in doc["folds"]] == [
+            list(x.held_out) for x in folds
+        ]
+    except (OSError, ValueError, KeyError, TypeError):
+        same = False
+    if not same:
+        raise LioError("holds a cross-validation of other folds or data; choose another --out", path=out)
 
 
 def load_crossval(path: str | Path) -> CrossVal:

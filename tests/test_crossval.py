@@ -104,6 +104,14 @@ def test_crossval_again_reuses_the_finished_folds(crossval, data):
     assert all(f.checkpoint.parent.parent.name == "run-2" for f in cv2.folds) and all(c.is_file() for c in ckpts)
 
 
+def test_crossval_refuses_a_folder_of_other_folds(crossval, data, tmp_path):
+    tiny = crossval.parent / "tiny.yaml"
+    with pytest.raises(LioError, match="other folds"):
+        train_folds(data, tiny, crossval, k=2, log=lambda m: None, progress=False)
+    with pytest.raises(LioError, match="other folds"):
+        train_folds(data, tiny, crossval, k=3, seed=7, log=lambda m: None, progress=False)
+
+
 def test_tune_and_calibrate_on_the_folds(crossval, data, tmp_path):
     out = tmp_path / "tune"
     args = ["tune", str(data), "--folds", str(crossval), "--methods", "ekf", "--trials", "2", "--out", str(out)]
