@@ -29,9 +29,26 @@ def _pyplot() -> Any:
     return plt
 
 
+#: matplotlib's warning for a character its font lacks (a sequence named in CJK or with emoji): the figure is
+#: still written, with a box for the glyph; one warning per character would bury the command's output.
+_MISSING_GLYPH = r"Glyph \d+ .* missing from font"
+
+
+def _tight(fig: Any) -> None:
+    """``fig.tight_layout()`` (it draws the text too) without the missing-glyph warnings."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=_MISSING_GLYPH, category=UserWarning)
+        fig.tight_layout()
+
+
 def _save(fig: Any, path: Path, **kwargs: Any) -> Path:
+    import warnings
+
     path = Path(path)
-    with atomic_path(path) as tmp:
+    with warnings.catch_warnings(), atomic_path(path) as tmp:
+        warnings.filterwarnings("ignore", message=_MISSING_GLYPH, category=UserWarning)
         fig.savefig(tmp, dpi=110, **kwargs)
     _pyplot().close(fig)
     return path
@@ -54,7 +71,7 @@ def plot_trajectories(path: Path, seq: Sequence, trajectories: dict[str, Traject
     for a in (ax, az):
         a.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="best")
-    fig.tight_layout()
+    _tight(fig)
     return _save(fig, path)
 
 
@@ -70,7 +87,7 @@ def cdf_plot(path: Path, errors: dict[str, list[np.ndarray]], what: str) -> Path
     ax.set_xlim(left=0)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
+    _tight(fig)
     return _save(fig, path)
 
 
@@ -105,7 +122,7 @@ def radar_chart(path: Path, axes: list[str], series: dict[tuple[str, str], list[
     ax.set_yticklabels([])
     ax.set_title(title, fontsize=10, pad=18)
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
-    fig.tight_layout()
+    _tight(fig)
     return _save(fig, path, bbox_inches="tight")
 
 
@@ -131,7 +148,7 @@ def allan_plot(path: Path, result: AllanResult) -> Path:
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=8, title="-- N/sqrt(tau)  .. K sqrt(tau/3)", title_fontsize=7)
     fig.suptitle(f"{result.name}: {result.duration_s / 60:.1f} min at {result.imu_rate_hz:g} Hz")
-    fig.tight_layout()
+    _tight(fig)
     return _save(fig, path)
 
 
@@ -178,5 +195,5 @@ def tuning_plot(
         a.grid(alpha=0.3)
     if title:
         fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
+    _tight(fig)
     return _save(fig, path)

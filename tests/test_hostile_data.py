@@ -183,3 +183,20 @@ def test_metrics_unit_mixup_with_an_offset_clock_is_still_a_unit(reference, tmp_
     path = write_tum(tmp_path / "abs_ns.tum", Trajectory(t, gt.p_w_m, gt.q_wb_xyzw))
     line = lio_error_line(["metrics", str(path), str(reference)], capsys)
     assert "look like ns" in line and "the lengths match" in line
+
+
+def test_a_sequence_named_in_characters_the_font_lacks_plots_without_warnings(tmp_path):
+    """Issue 27, item 17: a CJK / emoji sequence name draws boxes for the missing glyphs, silently (matplotlib
+    warned once per character), and the figures are written."""
+    from lio.data.simulator import simulate_sequence
+    from lio.plots import cdf_plot, plot_trajectories
+    from lio.trajectory import Trajectory
+
+    seq = simulate_sequence("走路_🚶", 5.0, seed=1)
+    gt = seq.gt
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        plot_trajectories(tmp_path / "t.png", seq, {"ekf 走": Trajectory(gt.t_s, gt.p_w_m, gt.q_wb_xyzw)})
+        cdf_plot(tmp_path / "c.png", {"走路 🚶": [np.linspace(0.0, 1.0, 20)]}, "ATE")
+    assert not [w for w in caught if "Glyph" in str(w.message)]
+    assert (tmp_path / "t.png").stat().st_size > 0 and (tmp_path / "c.png").stat().st_size > 0
