@@ -40,6 +40,7 @@ RPE translation part with ``all_pairs`` and a delta of D in frames on uniform da
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Literal, get_args
 
 import numpy as np
@@ -297,8 +298,11 @@ def score_trajectory(
     t_gt: np.ndarray,
     p_gt: np.ndarray,
     opts: MetricOptions = MetricOptions(),
+    *,
+    short_rte: bool = False,
 ) -> dict[str, float]:
-    """Score an estimate against ground truth: ``{"ate_m", "rte_m", "ale_m", "length_m", "duration_s"}``.
+    """Score an estimate against ground truth: ``{"ate_m", "rte_m", "ale_m", "length_m", "duration_s"}``,
+    with ``short_rte`` also ``"rte_5s_m"`` (the RTE over :data:`SHORT_RTE_WINDOW_S`, same association).
 
     Association and the shared start as :func:`associate`, then ``opts.align`` (:func:`align_estimate`).
     ``length_m`` is the ground truth's path length over the shared span on the length grid
@@ -306,13 +310,16 @@ def score_trajectory(
     """
     t, est, gt = associate(t_est, p_est, t_gt, p_gt, opts)
     est = align_estimate(est, gt, opts.align)
-    return {
+    out = {
         "ate_m": ate_m(est, gt, opts),
         "rte_m": rte_m(t, est, gt, opts),
         "ale_m": ale_m(t, est, gt, opts),
         "length_m": path_length_m(t, gt, opts.length_grid_s, dims=opts.dims),
         "duration_s": float(t[-1] - t[0]),
     }
+    if short_rte:
+        out["rte_5s_m"] = rte_m(t, est, gt, replace(opts, rte_window_s=SHORT_RTE_WINDOW_S))
+    return out
 
 
 def error_samples(

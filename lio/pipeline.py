@@ -184,19 +184,17 @@ def score_runs(seq: Sequence, runs: dict[str, EstimatorResult]) -> dict[str, Any
     (``rte_5s_m``), status and wall time per method, the sequence's path length and duration
     (:func:`sequence_extent`); for a zero-velocity-aided run on a recording with stance labels its
     detector's per-sample precision and recall against them (``stance_precision``, ``stance_recall``)."""
-    from lio.metrics import SHORT_RTE_WINDOW_S, MetricOptions, associate, rte_m, score_trajectory
+    from lio.metrics import score_trajectory
 
     length_m, duration_s = sequence_extent(seq)
     assert seq.gt is not None  # sequence_extent
-    short = MetricOptions(rte_window_s=SHORT_RTE_WINDOW_S)
     methods = {}
     for name, run in runs.items():
-        m = score_trajectory(run.trajectory.t_s, run.trajectory.p_w_m, seq.gt.t_s, seq.gt.p_w_m)
-        t, est, gt = associate(run.trajectory.t_s, run.trajectory.p_w_m, seq.gt.t_s, seq.gt.p_w_m, short)
+        m = score_trajectory(run.trajectory.t_s, run.trajectory.p_w_m, seq.gt.t_s, seq.gt.p_w_m, short_rte=True)
         methods[name] = {
             "ate_m": m["ate_m"],
             "rte_m": m["rte_m"],
-            "rte_5s_m": rte_m(t, est, gt, short),
+            "rte_5s_m": m["rte_5s_m"],
             "ale_m": m["ale_m"],
             "status": str(run.status),
             "wall_s": round(run.wall_s, 3),
