@@ -345,10 +345,9 @@ def _crossval(
     train_folds(out / "data", job.train_cfg, root, k=cfg.filter.folds, progress=progress, log=log)
     fit = calibrate(out / "data", None, folds=root, out=root / "calibration.yaml", progress=progress)
     doc = load_yaml(config) if config is not None else {}
-    cal = fit.to_json()
-    doc["network_calibration"] = cal["network_calibration"]
-    ekf = {k: cal["correlation"][k] for k in ("network_bias_sigma_m_s", "network_bias_tau_s")}
-    doc["ekf"] = {**doc.get("ekf", {}), **ekf}
+    sections = fit.config_sections()
+    doc["network_calibration"] = sections["network_calibration"]
+    doc["ekf"] = {**doc.get("ekf", {}), **sections.get("ekf", {})}
     return root, write_config(root / "base.yaml", doc, "# the filter config calibrated out-of-fold (lio benchmark)\n")
 
 
@@ -432,11 +431,9 @@ def _fold_source(ckpt: Path, folds: Path | None) -> Path:
     scored with its own fold's network)."""
     if folds is None:
         return ckpt
-    from lio.crossval import load_crossval
+    from lio.crossval import first_checkpoint
 
-    first = load_crossval(folds).folds[0].checkpoint
-    assert first is not None  # load_crossval: every fold trained
-    return first
+    return first_checkpoint(folds)
 
 
 def _try_switch(

@@ -153,6 +153,15 @@ class CalibrationFit:
             out["correlation"] = self.correlation.to_json()
         return out
 
+    def config_sections(self) -> dict:
+        """The ``--config`` sections it sets: ``network_calibration`` and, with the errors' correlation, the
+        EKF's ``network_bias_sigma_m_s`` / ``network_bias_tau_s`` (``ekf``)."""
+        doc = self.to_json()
+        sections = {"network_calibration": doc["network_calibration"]}
+        if self.correlation is not None:
+            sections["ekf"] = {k: doc["correlation"][k] for k in ("network_bias_sigma_m_s", "network_bias_tau_s")}
+        return sections
+
 
 def fit_calibration(
     err: np.ndarray, cov: np.ndarray, floors_m_s: tuple[float, ...] | None = FLOOR_GRID_M_S

@@ -241,6 +241,14 @@ def load_crossval(path: str | Path) -> CrossVal:
     return cv
 
 
+def first_checkpoint(folds: str | Path) -> Path:
+    """The first fold's checkpoint: what a command checks its measurement source with (rate, windows) before
+    it scores each sequence with its own fold's network."""
+    first = load_crossval(folds).folds[0].checkpoint
+    assert first is not None  # load_crossval: every fold trained
+    return first
+
+
 def scored_files(
     data_dir: str | Path, split: str, checkpoint: str | Path | None, folds: str | Path | None = None
 ) -> list[tuple[Path, Path | None]]:

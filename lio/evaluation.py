@@ -640,15 +640,12 @@ def write_calibration_yaml(path: str | Path, fit: Any, what: str) -> Path:
     """``path``: the ``network_calibration:`` section (mergeable into a ``--config`` file), NLL in a comment."""
     import yaml
 
-    doc = fit.to_json()
-    sections: dict[str, Any] = {"network_calibration": doc["network_calibration"]}
     head = (
         f"# lio calibrate: {what}\n"
         f"# NLL per dimension {fit.before.nll:.4f} -> {fit.after.nll:.4f} over {fit.before.windows} windows\n"
     )
     if fit.correlation is not None:
-        c = doc["correlation"]
-        sections["ekf"] = {k: c[k] for k in ("network_bias_sigma_m_s", "network_bias_tau_s")}
-        head += f"# Gauss-Markov fraction of the error variance per axis {[round(x, 3) for x in c['bias_fraction']]}\n"
-    body = yaml.safe_dump(sections, sort_keys=False)
+        fraction = [round(x, 3) for x in fit.correlation.bias_fraction]
+        head += f"# Gauss-Markov fraction of the error variance per axis {fraction}\n"
+    body = yaml.safe_dump(fit.config_sections(), sort_keys=False)
     return atomic_write_text(path, head + body)

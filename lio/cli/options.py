@@ -51,9 +51,9 @@ def folds_checkpoint(folds: Path | None, checkpoint: Path | None) -> Path | None
     (each sequence is then scored with its own fold's network); both given is an error."""
     if folds is None:
         return checkpoint
-    from lio.crossval import load_crossval
+    from lio.crossval import first_checkpoint
     from lio.errors import LioError
 
     if checkpoint is not None:
         raise LioError("give --folds or --checkpoint, not both", field="--folds")
-    return load_crossval(folds).folds[0].checkpoint
+    return first_checkpoint(folds)
