@@ -71,10 +71,13 @@ def benchmark_table(result: dict[str, Any]) -> str:
 
 def interval_rows(result: dict[str, Any]) -> list[str]:
     """Per model the ATE x100 95 % bootstrap interval over the test sequences of each method and every test
-    sequence's ATE of each fused estimate over the network's (``[]`` for results made before they were kept)."""
+    sequence's ATE of each estimate but the network and the sanity baselines over the network's
+    (:func:`lio.estimators.compared_with_network`; ``[]`` for results made before they were kept)."""
+    from lio.estimators import compared_with_network
+
     lines: list[str] = []
-    fused = ("ekf", "smoother", "smoother_fixed_lag", "network_rts")
     for name, r in result["models"].items():
+        fused = compared_with_network(list(r["methods"]))
         ci = {m: e["ate_x100_ci95"] for m, e in r["methods"].items() if "ate_x100_ci95" in e}
         if ci:
             cells = ", ".join(f"{m} [{lo:.2f}, {hi:.2f}]" for m, (lo, hi) in ci.items())

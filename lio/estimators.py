@@ -18,7 +18,8 @@ the wall time of each includes the predictions'. ``ekf`` and ``network_ekf_att``
 Every estimator says what it needs: ``needs_network`` (a checkpoint; the oracle will not do),
 ``needs_gt`` (ground truth to start from, beyond what ``--init`` asks), ``settings_section`` (the
 section whose ``window_s`` must be the network's window length) and ``uses_filter_orientation``
-(its network windows are cut on its own attitude). The two sanity baselines use no measurement
+(its network windows are cut on its own attitude); ``sanity_baseline`` marks the two sanity baselines
+(no fused / network ratio is shown for them: :func:`compared_with_network`). They use no measurement
 source (they run beside the oracle or a network alike) and cut no windows: they name the orientation
 they report in ``orientation`` (:func:`orientation_of`).
 """
@@ -207,6 +208,7 @@ class MotionlessEstimator:
     name: str = "motionless"
     needs_network = False
     needs_gt = True  # the ground truth's first pose and timestamps
+    sanity_baseline = True  # a floor every estimate must beat, not an estimate to compare with the network
     settings_section = None
     uses_filter_orientation = False
     orientation = "gt"  # the ground truth's first orientation, held (no network windows)
@@ -230,6 +232,7 @@ class ImuOnlyEstimator:
     name: str = "imu_only"
     needs_network = False
     needs_gt = True  # the ground-truth pose and velocity at the first IMU sample
+    sanity_baseline = True  # a floor every estimate must beat, not an estimate to compare with the network
     settings_section = None
     uses_filter_orientation = False
     orientation = "imu"  # the gyro integrated from the ground-truth start (no network windows)
@@ -257,6 +260,12 @@ ESTIMATORS: dict[str, Any] = {
         ImuOnlyEstimator(),
     )
 }
+
+
+def compared_with_network(methods: list[str] | tuple[str, ...]) -> list[str]:
+    """The ``methods`` whose ATE a table shows over the network's, per sequence: all but ``network`` itself and
+    the sanity baselines (``sanity_baseline``)."""
+    return [m for m in methods if m != "network" and not getattr(ESTIMATORS.get(m), "sanity_baseline", False)]
 
 
 def orientation_of(method: str, settings: FilterSettings) -> str:

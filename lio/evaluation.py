@@ -337,7 +337,9 @@ def _interval_lines(summary: dict[str, Any], per_sequence: list[dict[str, Any]],
     if ci:
         cells = ", ".join(f"{m} [{100 * ci[m][0]:.2f}, {100 * ci[m][1]:.2f}]" for m in methods if m in ci)
         lines += ["", f"ATE x100, 95 % bootstrap interval over the {summary['sequences']} sequences: {cells}"]
-    others = [m for m in methods if m != "network" and m not in ("motionless", "imu_only")]
+    from lio.estimators import compared_with_network
+
+    others = compared_with_network(methods)
     if "network" in methods and others and per_sequence:
         lines += ["", "ATE over the network's, per sequence:", ""]
         head = "| sequence | " + " | ".join(f"{m} / network" for m in others) + " |"
