@@ -18,8 +18,7 @@ from filter.ekf import run_ekf
 from filter.sources import OracleSource
 from lio.calibration import error_autocorrelation, fit_error_correlation
 from lio.errors import LioError
-from lio.geometry import yaw_rad
-from tests.test_ekf import ORACLE_CFG, _bounds, _perturbed_init, _sim_uncached, _truth_at
+from tests.test_ekf import ORACLE_CFG, _bounds, _nees_runs, _sim_uncached
 
 DT_S = 0.05  # one window every 10 samples at 200 Hz
 
@@ -78,20 +77,15 @@ class _BiasedOracle(OracleSource):
 
 
 def _nees(cfg, n_runs: int, sigma_b: np.ndarray, tau_s: float) -> dict[str, float]:
-    """Average NEES over ``n_runs`` 60 s phone-grade runs and t in [10, 60] s."""
-    out: dict[str, list] = {"p": [], "yaw": []}
-    for seed in range(200, 200 + n_runs):
-        seq, _ = _sim_uncached(seed, 60.0, "phone_no_scale")
-        source = _BiasedOracle(seq, 0.05, sigma_b, tau_s, seed)
-        res = run_ekf(seq, source, cfg, init=_perturbed_init(seq, cfg, np.random.default_rng(1000 + seed)))
-        assert res.ok, res.status
-        Rt, _, pt, _ = _truth_at(seq, res.t_s)
-        ep = res.p_w_m - pt
-        out["p"].append(np.einsum("ki,kij,kj->k", ep, np.linalg.inv(res.cov_p_m2), ep))
-        dpsi = np.angle(np.exp(1j * (yaw_rad(res.R_wb) - yaw_rad(Rt))))
-        out["yaw"].append(dpsi**2 / res.sigma_yaw_rad**2)
-    keep = res.t_s >= 10.0
-    return {key: float(np.mean(out[key], axis=0)[keep].mean()) for key in out}
+    """Average NEES over ``n_runs`` 60 s phone-grade runs and t in [10, 60] s, the oracle's velocities carrying
+    the Gauss-Markov error (:func:`tests.test_ekf._nees_runs`)."""
+    anees, _ = _nees_runs(
+        range(200, 200 + n_runs),
+        "phone_no_scale",
+        cfg,
+        make_source=lambda seq, seed: _BiasedOracle(seq, 0.05, sigma_b, tau_s, seed),
+    )
+    return anees
 
 
 def test_gauss_markov_states_make_the_filter_consistent():

@@ -466,12 +466,15 @@ def test_update_gates_and_injects():
 # Consistency with the oracle
 
 
-def _nees_runs(seeds, grade, cfg, duration=60.0, sigma=0.1):
+def _nees_runs(seeds, grade, cfg, duration=60.0, sigma=0.1, make_source=None):
+    """Average NEES (position, yaw, tilt) over the runs and t >= 10 s, and the biases' convergence; each run's
+    source ``make_source(seq, seed)``, by default the oracle of ``sigma``."""
     out = {"p": [], "yaw": [], "tilt": [], "bg0": [], "bg1": [], "ba0": [], "ba1": []}
     for seed in seeds:
         seq, truth = _sim_uncached(seed, duration, grade)
         rng = np.random.default_rng(1000 + seed)
-        res = run_ekf(seq, _oracle(seq, sigma, seed), cfg, init=_perturbed_init(seq, cfg, rng))
+        source = _oracle(seq, sigma, seed) if make_source is None else make_source(seq, seed)
+        res = run_ekf(seq, source, cfg, init=_perturbed_init(seq, cfg, rng))
         assert res.ok, res.status
         Rt, _, pt, k = _truth_at(seq, res.t_s)
         ep = res.p_w_m - pt
