@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -33,6 +34,7 @@ from lio.errors import LioError
 #: Probabilities of the 1/2/3-sigma intervals of a 1-D Gaussian.
 SIGMA_PROBS = tuple(math.erf(k / math.sqrt(2.0)) for k in (1, 2, 3))  # 2 Phi(k) - 1
 #: Floors tried by :func:`fit_calibration` [m/s] (0 = none).
+CONFIG_DIGITS = 6  # significant digits of a fitted value written into a config
 FLOOR_GRID_M_S = (0.0, *np.geomspace(1e-3, 1.0, 31).tolist())
 
 
@@ -155,12 +157,24 @@ class CalibrationFit:
 
     def config_sections(self) -> dict:
         """The ``--config`` sections it sets: ``network_calibration`` and, with the errors' correlation, the
-        EKF's ``network_bias_sigma_m_s`` / ``network_bias_tau_s`` (``ekf``)."""
-        doc = self.to_json()
+        EKF's ``network_bias_sigma_m_s`` / ``network_bias_tau_s`` (``ekf``), to ``CONFIG_DIGITS`` significant
+        digits so that a refit whose sums differ in the last bits writes the same config."""
+        doc = _significant(self.to_json(), CONFIG_DIGITS)
         sections = {"network_calibration": doc["network_calibration"]}
         if self.correlation is not None:
             sections["ekf"] = {k: doc["correlation"][k] for k in ("network_bias_sigma_m_s", "network_bias_tau_s")}
         return sections
+
+
+def _significant(value: Any, digits: int) -> Any:
+    """``value`` (JSON: dicts, lists, numbers) with every float rounded to ``digits`` significant digits."""
+    if isinstance(value, dict):
+        return {k: _significant(v, digits) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_significant(v, digits) for v in value]
+    if isinstance(value, float) and np.isfinite(value):
+        return float(f"{value:.{digits}g}")
+    return value
 
 
 def fit_calibration(

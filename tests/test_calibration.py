@@ -3,6 +3,7 @@ lio calibrate, and the calibration / consistency / orientation keys of lio evalu
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -211,10 +212,15 @@ def test_calibrate_cli_writes_a_config_that_filter_settings_take(tmp_path, data,
     from lio.evaluation import calibrate
 
     fit = calibrate(data, tiny_ckpt, split="val", progress=False)
-    np.testing.assert_allclose(cal.cov_scale, fit.calibration.cov_scale, rtol=1e-6)
+    np.testing.assert_allclose(cal.cov_scale, fit.calibration.cov_scale, rtol=5e-6)  # CONFIG_DIGITS = 6
     ekf = load_filter_settings(out, oracle=False).ekf  # the errors' time correlation goes to the EKF's section
-    assert fit.correlation is not None and ekf.network_bias_tau_s == pytest.approx(fit.correlation.tau_s)
-    np.testing.assert_allclose(ekf.network_bias_sigma_m_s, fit.correlation.sigma_m_s, rtol=1e-9)
+    assert fit.correlation is not None and ekf.network_bias_tau_s == pytest.approx(fit.correlation.tau_s, rel=5e-6)
+    last_bits = tuple(s * (1 + 1e-13) for s in fit.calibration.cov_scale)
+    nudged = dataclasses.replace(  # a refit whose sums differ in the last bits writes the same config
+        fit, calibration=dataclasses.replace(fit.calibration, cov_scale=last_bits)
+    )
+    assert nudged.config_sections() == fit.config_sections()
+    np.testing.assert_allclose(ekf.network_bias_sigma_m_s, fit.correlation.sigma_m_s, rtol=5e-6)
     assert "time-correlated error" in printed
     assert fit.after.nll <= fit.before.nll
     with pytest.raises(SystemExit) as e:
