@@ -185,7 +185,7 @@ def test_every_dataset_has_a_checksum_and_damaged_bytes_are_refused(tmp_path, ca
     assert code == 2 and out == "" and "checksum" in _one_error_line(err)
 
 
-def test_files_without_checksums_still_read(tmp_path):
+def test_files_without_checksums_are_refused(tmp_path):
     seq = simulate_sequence("old", 10.0, seed=5)
     path = write_sequence(seq, tmp_path / "old.h5")
     old = tmp_path / "plain.h5"
@@ -200,8 +200,8 @@ def test_files_without_checksums_still_read(tmp_path):
                 g.create_dataset(name, data=ds[()])  # contiguous, no checksum: as older lio wrote
     with h5py.File(old, "r") as f:
         assert not f["imu/acc"].fletcher32
-    back = read_sequence(old)
-    np.testing.assert_array_equal(back.imu.acc_m_s2, read_sequence(path).imu.acc_m_s2)
+    with pytest.raises(LioError, match="without its Fletcher-32 checksum"):  # the digest alone would not say where
+        read_sequence(old)
 
 
 # ----------------------------------------------------------------------------- 9: messages in the user's words

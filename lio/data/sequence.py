@@ -9,8 +9,10 @@ Layout (all float64, SI units, body-frame IMU, world frame z up)::
     attrs: name, source, format_version, imu_rate_hz, notes, plus free extras; optional
            imu_noise = {the four IMU_NOISE_KEYS densities, "source"} (JSON), checked here
 
-Every dataset is written chunked with HDF5's Fletcher-32 checksum, so a file whose array bytes were
-damaged is refused on read; files written without checksums still read.
+Every dataset is written chunked with HDF5's Fletcher-32 checksum, and the root attribute
+``content_sha256`` is a SHA-256 digest of every dataset and attribute (:func:`content_digest`). A read
+refuses a file whose digest does not match, a dataset stored without its checksum, a format-2 file without
+a digest and a format-1 file (older lio: reconvert it).
 
 Every converter writes this and everything else reads only this. Validation runs on
 both read and write and raises :class:`~lio.errors.LioError` naming file and field.
@@ -18,6 +20,7 @@ both read and write and raises :class:`~lio.errors.LioError` naming file and fie
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import unicodedata
@@ -30,8 +33,10 @@ import numpy as np
 from lio.errors import LioError
 from lio.outputs import atomic_path
 
-FORMAT_VERSION = 1
-"""Version of the on-disk layout; bump on any incompatible change."""
+FORMAT_VERSION = 2
+"""Version of the on-disk layout; bump on any incompatible change. 2: the ``content_sha256`` digest."""
+#: Root attribute holding the hex SHA-256 of the file's content (:func:`content_digest`).
+DIGEST_ATTR = "content_sha256"
 
 #: Above this (rad/s) a gyroscope almost certainly reports deg/s (2000 deg/s = 34.9 rad/s).
 MAX_PLAUSIBLE_GYRO_RAD_S = 35.0
@@ -299,6 +304,82 @@ def _dataset(group, name: str, data: np.ndarray) -> None:
     group.create_dataset(name, data=data, chunks=chunks, fletcher32=True)
 
 
+def _field(h: Any, data: bytes | np.ndarray) -> None:
+    """One field of the canonical serialisation: its length (8 bytes, little-endian), then its bytes."""
+    h.update((data.nbytes if isinstance(data, np.ndarray) else len(data)).to_bytes(8, "little"))
+    h.update(data)
+
+
+def _value_fields(h: Any, value: Any) -> None:
+    """An attribute value or a dataset's data as fields: a tag, then for text its UTF-8, for bytes the
+    bytes, for numbers and arrays the little-endian dtype, the shape and the raw C-order bytes."""
+    if isinstance(value, str):
+        _field(h, b"str")
+        _field(h, value.encode("utf-8", "surrogatepass"))
+    elif isinstance(value, bytes):
+        _field(h, b"bytes")
+        _field(h, value)
+    elif isinstance(value, (np.ndarray, np.generic, int, float, complex)) and np.asarray(value).dtype.kind != "O":
+        arr = np.asarray(value)
+        arr = np.ascontiguousarray(arr, dtype=arr.dtype.newbyteorder("<"))
+        _field(h, b"array")
+        _field(h, (arr.dtype.str if arr.dtype.fields is None else repr(arr.dtype.descr)).encode())
+        _field(h, repr(arr.shape).encode())
+        _field(h, arr.reshape(-1).view(np.uint8))
+    elif isinstance(value, np.ndarray) and value.ndim > 0:  # variable-length items (text): each in turn
+        _field(h, b"items")
+        _field(h, repr(value.shape).encode())
+        for item in value.reshape(-1):
+            _value_fields(h, item)
+    else:  # anything else h5py hands back (an empty attribute, a reference): its type and repr
+        _field(h, b"other")
+        _field(h, f"{type(value).__name__}:{value!r}".encode("utf-8", "backslashreplace"))
+
+
+def _dataset_names(f: Any) -> list[str]:
+    """The paths of every dataset in the open HDF5 file ``f``, sorted."""
+    import h5py
+
+    names: list[str] = []
+
+    def visit(name: str, obj: Any) -> None:
+        if isinstance(obj, h5py.Dataset):
+            names.append(name)
+
+    f.visititems(visit)
+    return sorted(names)
+
+
+def content_digest(f: Any, datasets: dict[str, np.ndarray] | None = None) -> str:
+    """Hex SHA-256 of an open sequence file's content, in sorted path order over the root, every group and
+    every dataset: its kind and path, a dataset's data (dtype, shape, raw bytes: ``datasets[path]`` when
+    given, else read) and each attribute (sorted by name: name, then value as :func:`_value_fields`).
+    Every attribute counts except the digest itself (``content_sha256`` on the root)."""
+    import h5py
+
+    if datasets is None:
+        datasets = {k: np.asarray(f[k][()]) for k in _dataset_names(f)}
+    paths: list[str] = []
+    f.visit(paths.append)
+    h = hashlib.sha256(b"lio-sequence-content-v2")
+    for name in ["/", *sorted(paths)]:
+        obj = f[name]
+        if isinstance(obj, h5py.Dataset):
+            _field(h, b"dataset")
+            _field(h, name.encode())
+            _value_fields(h, datasets[name] if name in datasets else np.asarray(obj[()]))
+        else:
+            _field(h, b"group")
+            _field(h, name.encode())
+        for key in sorted(obj.attrs):
+            if name == "/" and key == DIGEST_ATTR:
+                continue
+            _field(h, b"attr")
+            _field(h, key.encode("utf-8", "surrogatepass"))
+            _value_fields(h, obj.attrs[key])
+    return h.hexdigest()
+
+
 def write_sequence(seq: Sequence, path: str | Path) -> Path:
     """Validate and write ``seq`` to ``path`` atomically (temp file + rename). HDF5 writes into memory and
     the file is one plain write: a full disk is an ``OSError``, not a crash inside the HDF5 library."""
@@ -333,6 +414,7 @@ def write_sequence(seq: Sequence, path: str | Path) -> Path:
                 _dataset(g, "v", seq.gt.v_w_m_s)
         if seq.device_q_wb_xyzw is not None:
             _dataset(f.create_group("device"), "q_xyzw", seq.device_q_wb_xyzw)
+        f.attrs[DIGEST_ATTR] = content_digest(f)  # of the bytes as stored, read back
     with atomic_path(path) as tmp:
         tmp.write_bytes(buf.getbuffer())
     return path
@@ -352,7 +434,7 @@ def _read_attr(v: Any) -> Any:
     return v
 
 
-_RESERVED_ATTRS = {"name", "source", "format_version", "imu_rate_hz", "notes"}
+_RESERVED_ATTRS = {"name", "source", "format_version", "imu_rate_hz", "notes", DIGEST_ATTR}
 
 
 def _open_h5(path: Path):
@@ -374,7 +456,8 @@ def _text_attr(f, key: str) -> str:
     return v.decode() if isinstance(v, bytes) else str(v)
 
 
-def _check_version(f, path: Path) -> None:
+def _check_version(f, path: Path) -> int:
+    """The file's ``format_version``; :class:`LioError` when missing, not an integer or newer than this lio."""
     version = f.attrs.get("format_version")
     if version is None:
         raise LioError("missing attribute; not a lio sequence", path=path, field="format_version")
@@ -385,6 +468,49 @@ def _check_version(f, path: Path) -> None:
     if v > FORMAT_VERSION:
         raise LioError(
             f"version {v} is newer than this lio reads ({FORMAT_VERSION})", path=path, field="format_version"
+        )
+    return v
+
+
+def _check_current(f, path: Path, version: int) -> None:
+    """Refuse a file of an older format (no content digest: reconvert it) or one without its digest."""
+    if version < FORMAT_VERSION:
+        raise LioError(
+            f"version {version} was written by an older lio (this lio reads {FORMAT_VERSION}, with a content "
+            "digest); reconvert it with `lio convert`",
+            path=path,
+            field="format_version",
+        )
+    if DIGEST_ATTR not in f.attrs:
+        raise LioError(
+            "missing: the file was changed after writing or not written by lio; reconvert it",
+            path=path,
+            field=DIGEST_ATTR,
+        )
+
+
+def _check_integrity(f, path: Path, version: int, datasets: dict[str, np.ndarray]) -> None:
+    """Refuse an older format, a missing digest, a dataset stored without its Fletcher-32 checksum and a
+    content digest (:func:`content_digest`) that differs from the stored one."""
+    _check_current(f, path, version)
+    for key in datasets:
+        if not f[key].fletcher32:
+            raise LioError(
+                "stored without its Fletcher-32 checksum: the file was changed after writing; reconvert it",
+                path=path,
+                field=key,
+            )
+    stored = f.attrs[DIGEST_ATTR]
+    stored = stored.decode("utf-8", "replace") if isinstance(stored, bytes) else stored
+    try:
+        actual = content_digest(f, datasets)
+    except (TypeError, ValueError) as exc:
+        raise LioError(f"unreadable attribute ({exc})", path=path) from None
+    if not isinstance(stored, str) or stored != actual:
+        raise LioError(
+            "content digest does not match: the file is damaged or was changed after writing; reconvert it",
+            path=path,
+            field=DIGEST_ATTR,
         )
 
 
@@ -408,9 +534,10 @@ def read_header(path: str | Path) -> dict[str, Any]:
     f = _open_h5(path)
     try:
         with f:
-            _check_version(f, path)
+            version = _check_version(f, path)
             if "imu" not in f:
                 raise LioError("missing group; not a lio sequence", path=path, field="imu")
+            _check_current(f, path, version)
             return {
                 "name": check_name(_text_attr(f, "name") or path.stem, path),
                 "imu_rate_hz": _rate_attr(f, path),
@@ -422,50 +549,63 @@ def read_header(path: str | Path) -> dict[str, Any]:
         raise LioError(f"corrupt HDF5 file ({exc})", path=path) from None
 
 
+def _read_datasets(f, path: Path) -> dict[str, np.ndarray]:
+    """Every dataset of the open file ``f`` by path, read in full (each chunk's Fletcher-32 checked);
+    :class:`LioError` naming the dataset whose stored bytes fail their checksum or cannot be read."""
+    out: dict[str, np.ndarray] = {}
+    for key in _dataset_names(f):
+        try:
+            out[key] = np.asarray(f[key][()])
+        except OSError as exc:
+            damaged = any(w in str(exc).lower() for w in ("checksum", "filter"))
+            hint = ": the stored data fail their checksum, the file is damaged" if damaged else ""
+            raise LioError(f"unreadable{hint} ({exc})", path=path, field=key) from None
+        except (KeyError, TypeError, ValueError) as exc:
+            raise LioError(f"unreadable ({exc})", path=path, field=key) from None
+    return out
+
+
+def _sequence_of(f, data: dict[str, np.ndarray], path: Path) -> Sequence:
+    """The (unvalidated) sequence held by the open file ``f`` whose datasets are ``data``."""
+
+    def get(key: str) -> np.ndarray:
+        if key not in data:
+            raise LioError("missing dataset", path=path, field=key)
+        return data[key]
+
+    def get_opt(key: str) -> np.ndarray | None:
+        return get(key) if key in f else None
+
+    gt = None
+    if "gt" in f:
+        gt = GroundTruth(get("gt/t"), get("gt/p"), get("gt/q_xyzw"), get_opt("gt/v"))
+    return Sequence(
+        name=_text_attr(f, "name") or path.stem,
+        imu=ImuData(get("imu/t"), get("imu/gyro"), get("imu/acc")),
+        imu_rate_hz=_rate_attr(f, path),
+        gt=gt,
+        device_q_wb_xyzw=get_opt("device/q_xyzw"),
+        stance_labels=get_opt("imu/stance"),
+        source=_text_attr(f, "source"),
+        notes=_text_attr(f, "notes"),
+        attrs={k: _read_attr(v) for k, v in f.attrs.items() if k not in _RESERVED_ATTRS},
+    )
+
+
 def read_sequence(path: str | Path) -> Sequence:
-    """Read and validate a canonical sequence file; :class:`LioError` on any problem."""
+    """Read and validate a canonical sequence file, then check that it is of the current format and that its
+    content digest (:func:`content_digest`) and Fletcher-32 checksums hold; :class:`LioError` on any problem.
+
+    The content checks run first, so a bad value is named as such; a change they cannot see fails the digest.
+    """
     path = Path(path)
     f = _open_h5(path)
     try:
         with f:
-            _check_version(f, path)
-
-            def get(key: str) -> np.ndarray:
-                if key not in f:
-                    raise LioError("missing dataset", path=path, field=key)
-                try:
-                    return np.asarray(f[key][()])
-                except OSError as exc:
-                    damaged = any(w in str(exc).lower() for w in ("checksum", "filter"))
-                    hint = ": the stored data fail their checksum, the file is damaged" if damaged else ""
-                    raise LioError(f"unreadable{hint} ({exc})", path=path, field=key) from None
-                except (KeyError, TypeError) as exc:
-                    raise LioError(f"unreadable ({exc})", path=path, field=key) from None
-
-            def get_opt(key: str) -> np.ndarray | None:
-                return get(key) if key in f else None
-
-            imu = ImuData(get("imu/t"), get("imu/gyro"), get("imu/acc"))
-            gt = None
-            if "gt" in f:
-                gt = GroundTruth(get("gt/t"), get("gt/p"), get("gt/q_xyzw"), get_opt("gt/v"))
-            rate = _rate_attr(f, path)
-            attrs = {}
-            for k, v in f.attrs.items():
-                if k in _RESERVED_ATTRS:
-                    continue
-                attrs[k] = _read_attr(v)
-            seq = Sequence(
-                name=_text_attr(f, "name") or path.stem,
-                imu=imu,
-                imu_rate_hz=rate,
-                gt=gt,
-                device_q_wb_xyzw=get_opt("device/q_xyzw"),
-                stance_labels=get_opt("imu/stance"),
-                source=_text_attr(f, "source"),
-                notes=_text_attr(f, "notes"),
-                attrs=attrs,
-            )
+            version = _check_version(f, path)
+            data = _read_datasets(f, path)
+            seq = validate(_sequence_of(f, data, path), path)
+            _check_integrity(f, path, version, data)
     except OSError as exc:
         raise LioError(f"corrupt HDF5 file ({exc})", path=path) from None
-    return validate(seq, path)
+    return seq
