@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from lio.calibration import NetworkCalibration
+from lio.envelope import MotionEnvelope
 from lio.errors import LioError
 from lio.zoo import resolve_checkpoint
 
@@ -56,6 +57,11 @@ class LoadedNet:
     @property
     def imu_rate_hz(self) -> float:
         return float(self.meta.get("imu_rate_hz", 200.0))
+
+    @property
+    def envelope(self) -> MotionEnvelope | None:
+        """The training data's motion envelope the checkpoint recorded (None: an older checkpoint)."""
+        return MotionEnvelope.from_json(self.meta.get("envelope"))
 
 
 #: Inference runtimes of :func:`load_velocity_net`.

@@ -5,7 +5,8 @@
   and the network checked before any work;
 * :data:`METHODS`, :data:`NETWORK_METHODS`, :data:`GT_METHODS`: the estimators' names, those that need a
   network, those that need ground truth whatever ``--init`` says;
-* :func:`run_methods`, :func:`score_runs`: the estimators on one sequence, ``metrics.json``;
+* :func:`run_methods`, :func:`score_runs`: the estimators on one sequence (each network-driven estimate judged
+  against the network's motion envelope, :mod:`lio.envelope`), ``metrics.json``;
 * :func:`write_sequence_outputs`, :func:`filter_sequence`, :class:`FilterReport`: ``lio filter``'s folder.
 """
 
@@ -22,6 +23,7 @@ from lio.estimators import ESTIMATORS, RunContext
 from lio.inference import LoadedNet, check_imu_rate, load_velocity_net
 from lio.results import EstimatorResult
 from lio.settings import FilterSettings, load_filter_settings
+from lio.status import RunStatus, Status
 from lio.zoo import resolve_model
 
 METHODS = tuple(ESTIMATORS)
@@ -165,6 +167,26 @@ def run_methods(
         except LioError as exc:  # name the method that could not run
             text = str(exc).removeprefix(f"{exc.path}: ") if exc.path else str(exc)
             raise LioError(f"{m}: {text}", path=exc.path or seq_file) from None
+    return _judged_against_envelope(runs, seq, net)
+
+
+def _judged_against_envelope(
+    runs: dict[str, EstimatorResult], seq: Sequence, net: LoadedNet | None
+) -> dict[str, EstimatorResult]:
+    """Every usable estimate that used the network, marked ``implausible`` where the recording or the estimate
+    leaves the network's motion envelope (:mod:`lio.envelope`; nothing to judge without a recorded one)."""
+    env = None if net is None else net.envelope
+    if env is None:
+        return runs
+    from lio.envelope import estimate_outside, recording_outside
+
+    outside = recording_outside(env, seq.imu.gyro_rad_s, seq.imu.acc_m_s2)
+    for m, run in runs.items():
+        if getattr(ESTIMATORS[m], "sanity_baseline", False) or not run.status.usable:
+            continue
+        reasons = outside + estimate_outside(env, run.trajectory.t_s, run.trajectory.p_w_m)
+        if reasons:
+            runs[m] = replace(run, status=RunStatus(Status.IMPLAUSIBLE, "; ".join(reasons)))
     return runs
 
 

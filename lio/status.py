@@ -3,7 +3,8 @@
 The estimators build a :class:`RunStatus` where the outcome is decided (the EKF's divergence checks,
 the smoother's optimiser, a source that raised). Text exists only at the JSON boundary: ``str()`` gives
 the ``status`` field of ``metrics.json`` / ``summary.json`` (``"ok"``, ``"max_iterations"``,
-``"diverged at t=12.30 s: reason"``, ``"optimizer_failed: ..."``, ``"source_error: ..."``), and
+``"diverged at t=12.30 s: reason"``, ``"optimizer_failed: ..."``, ``"source_error: ..."``,
+``"implausible: ..."``), and
 :meth:`RunStatus.from_text` reads such a record back.
 """
 
@@ -21,6 +22,7 @@ class Status(enum.Enum):
     DIVERGED = "diverged"  # the filter stopped, or a plausibility check failed; what was estimated is returned
     OPTIMIZER_FAILED = "optimizer_failed"
     SOURCE_ERROR = "source_error"  # the measurement source raised; no measurements were used
+    IMPLAUSIBLE = "implausible"  # input or estimate outside the network's motion envelope (lio.envelope)
     FAILED = "failed"  # any other failure (the whole text is the detail)
 
     @property
@@ -36,6 +38,7 @@ _SEP = {
     Status.DIVERGED: " ",
     Status.OPTIMIZER_FAILED: ": ",
     Status.SOURCE_ERROR: ": ",
+    Status.IMPLAUSIBLE: ": ",
 }
 
 

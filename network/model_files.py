@@ -239,6 +239,7 @@ def metadata(cfg: dict[str, Any], model: nn.Module) -> dict[str, Any]:
         "output": "v_mean (B, 3) m/s in the same frame: (p(t0+T) - p(t0)) / T; cov (B, 3, 3) (m/s)^2",
         "normalisation": "none",
         "orientation_source": data.get("orientation_source", "gt"),
+        "envelope": trained_on.get("envelope"),  # lio.envelope.MotionEnvelope as JSON; None: not recorded
     }
 
 

@@ -290,7 +290,8 @@ class VelocityModule(L.LightningModule):
         """Lightning's scheduler step: done in :meth:`on_train_epoch_end` instead."""
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        """Record what the windows were cut from (the export metadata and ``lio filter`` check it) and
+        """Record what the windows were cut from and the training data's motion envelope (the export metadata
+        and ``lio filter`` check them) and
         torch's random state (for models that draw, e.g. dropout), and flush the loggers so that
         ``metrics.csv`` holds every row up to a resume point."""
         checkpoint["lio_rng"] = {"torch": torch.get_rng_state()}
@@ -302,7 +303,11 @@ class VelocityModule(L.LightningModule):
         except RuntimeError:  # not attached to a Trainer
             ds, loggers = None, []
         if ds is not None:
-            checkpoint["lio_data"] = {"imu_rate_hz": float(ds.imu_rate_hz), "window_samples": int(ds.window_samples)}
+            checkpoint["lio_data"] = {
+                "imu_rate_hz": float(ds.imu_rate_hz),
+                "window_samples": int(ds.window_samples),
+                "envelope": ds.motion_envelope().to_json(),  # lio.envelope: what a run may be held against
+            }
         for logger in loggers:
             logger.save()
 

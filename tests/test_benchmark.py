@@ -347,7 +347,10 @@ def test_folds_need_two_and_known_models(tmp_path):
             load_benchmark(_tiny(tmp_path, filter=filt))
 
 
-def test_published_figures_are_printed_beside_lio_per_sequence(tmp_path):
+def test_published_figures_are_printed_beside_lio_per_sequence(tmp_path, monkeypatch):
+    # one epoch on a minute of walks: its estimates climb metres in seconds, which lio.envelope rightly calls
+    # implausible; this test is about the page's rows for usable runs, so the estimate check is off here
+    monkeypatch.setattr("lio.envelope.estimate_outside", lambda *args: [])
     path = _tiny(tmp_path, models=[{"name": "ionext", "model": "ionext"}], filter={"tune_trials": None})
     cfg, _ = load_benchmark(path)
     out = tmp_path / "out"

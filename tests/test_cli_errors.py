@@ -353,9 +353,22 @@ def test_train_resume_from_a_corrupt_checkpoint(env, capsys):
     _one_error_line(capsys, ["train", env["cfg"], "--data", env["sim"], "--out", run, "--resume"], ["last.ckpt"])
 
 
-def test_checkpoint_records_its_data_rate(env):
+def test_checkpoint_records_its_data_rate_and_motion_envelope(env):
+    from lio.data.sequence import read_sequence
+    from lio.data.splits import split_files
+    from lio.envelope import MotionEnvelope, motion_envelope
+
     state = torch.load(env["ckpt"], map_location="cpu", weights_only=False)
-    assert state["lio_data"] == {"imu_rate_hz": 200.0, "window_samples": 200}
+    assert {k: state["lio_data"][k] for k in ("imu_rate_hz", "window_samples")} == {
+        "imu_rate_hz": 200.0,
+        "window_samples": 200,
+    }
+    seqs = [read_sequence(f) for f in split_files(env["sim"], "train")]  # the envelope of the train split
+    direct = motion_envelope([(s.imu.gyro_rad_s, s.imu.acc_m_s2, s.gt.t_s, s.gt.p_w_m) for s in seqs])
+    recorded = MotionEnvelope.from_json(state["lio_data"]["envelope"])
+    assert recorded is not None
+    for k, v in direct.to_json().items():  # float32 world-frame samples, positions slerped onto the IMU grid
+        assert getattr(recorded, k) == pytest.approx(v, rel=0.02, abs=0.02), k
 
 
 # ------------------------------------------------------------------------------------------------ a real process

@@ -23,6 +23,7 @@ CORE = (
     "lio.outputs",
     "lio.resources",
     "lio.calibration",
+    "lio.envelope",
     "lio.status",
 )
 #: Third-party packages the core must not import.

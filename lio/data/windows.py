@@ -32,6 +32,7 @@ import numpy as np
 from lio.config import NonNegativeFloat, PositiveFloat, PositiveInt, lio_config
 from lio.data.sequence import FORMAT_VERSION, Sequence, read_sequence
 from lio.data.splits import split_files
+from lio.envelope import MotionEnvelope, motion_envelope
 from lio.errors import LioError
 from lio.geometry import Rotation, interpolate_positions, interpolate_rotations, rot_z, yaw_rad
 from lio.outputs import atomic_write, atomic_write_text
@@ -235,6 +236,7 @@ class WindowDataset:
         if self.starts.size == 0:
             raise LioError(f"no complete {config.window_s:g} s windows in {len(files)} sequence(s)")
         self._maps: list[dict[str, np.ndarray]] | None = None
+        self._envelope: MotionEnvelope | None = None
 
     @classmethod
     def from_split(
@@ -282,6 +284,17 @@ class WindowDataset:
             k = np.arange(0, n - W)
             mask[k] = bad[k + W + 1] - bad[k] == 0
         return mask
+
+    def motion_envelope(self) -> MotionEnvelope:
+        """The :class:`~lio.envelope.MotionEnvelope` of these sequences (norms of the world-frame samples are
+        the raw IMU's; positions on the IMU grid), computed once."""
+        if self._envelope is None:
+            recs = []
+            for m in self._open():
+                t = np.arange(m["p_w"].shape[0]) / self.imu_rate_hz
+                recs.append((m["imu_w"][:, :3], m["imu_w"][:, 3:], t, m["p_w"]))
+            self._envelope = motion_envelope(recs)
+        return self._envelope
 
     def _open(self) -> list[dict[str, np.ndarray]]:
         if self._maps is None:
