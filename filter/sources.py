@@ -33,11 +33,17 @@ from lio.geometry import Rotation, interpolate_positions, rot_z, yaw_rad
 
 
 class MeasurementSource(Protocol):
-    needs_imu: bool
+    needs_imu: bool  # and, optionally, input_frame: the frame of the windows it takes (window_frame)
 
     def __call__(
         self, t_i_s: np.ndarray, t_j_s: np.ndarray, imu_n: np.ndarray | None
     ) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+def window_frame(source: object) -> str:
+    """The frame of the windows ``source`` takes (``lio.data.windows.INPUT_FRAMES``): its ``input_frame``,
+    ``"network"`` for a source that names none."""
+    return str(getattr(source, "input_frame", "network"))
 
 
 def check_source_output(out, n: int) -> tuple[np.ndarray, np.ndarray]:

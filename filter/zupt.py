@@ -42,13 +42,13 @@ import numpy as np
 from pydantic import Field
 
 from filter.frontend import ImuStream
+from filter.sources import window_frame
 from filter.strapdown import gyro_attitudes
 from lio import GRAVITY_M_S2
 from lio.config import NonNegativeInt, PositiveFloat, lio_config
 from lio.data.sequence import Sequence
-from lio.data.windows import network_frame_windows, world_frame_imu
+from lio.data.windows import WindowSamples
 from lio.errors import LioError
-from lio.geometry import yaw_rad
 
 __all__ = [
     "ZuptConfig",
@@ -161,7 +161,13 @@ def _clean_runs(stance: np.ndarray, cfg: ZuptConfig) -> np.ndarray:
 
 
 def learned_stance_probability(
-    imu: ImuStream, k0: int, R0_wb: np.ndarray, b_g_rad_s: np.ndarray, stance_fn: StanceFn, W: int
+    imu: ImuStream,
+    k0: int,
+    R0_wb: np.ndarray,
+    b_g_rad_s: np.ndarray,
+    stance_fn: StanceFn,
+    W: int,
+    input_frame: str = "network",
 ) -> np.ndarray:
     """(N,) stance probability from ``stance_fn`` (module docstring); 0 before ``k0`` and where no window fits."""
     n = len(imu)
@@ -169,10 +175,10 @@ def learned_stance_probability(
     if n - k0 < W:
         return prob
     R = gyro_attitudes(imu.omega_int[k0 : n - 1], imu.gyro_rad_s[k0:], imu.dt_s, R0_wb, b_g_rad_s)
-    imu_w = world_frame_imu(R, imu.gyro_rad_s[k0:], imu.acc_m_s2[k0:])
+    samples = WindowSamples.of(R, imu.gyro_rad_s[k0:], imu.acc_m_s2[k0:], input_frame)
     half = max(1, W // 2)
     starts = np.unique(np.append(np.arange(0, n - k0 - W + 1, half), n - k0 - W))
-    p = np.asarray(stance_fn(network_frame_windows(imu_w, yaw_rad(R), starts, W)), dtype=float)
+    p = np.asarray(stance_fn(samples.windows(starts, W)), dtype=float)
     if p.shape != (starts.shape[0], W):
         raise LioError(f"stance probabilities of shape {p.shape}, expected {(starts.shape[0], W)}", field="stance")
     k = np.arange(n - k0)
@@ -200,7 +206,7 @@ def stance_mask(imu: ImuStream, cfg: ZuptConfig, gravity_m_s2: float, source: An
             "stance_head: true; .onnx / .pt2 exports carry the velocity only); this measurement source has none",
             field="zupt.detector",
         )
-    prob = learned_stance_probability(imu, x0.k0, x0.R_wb, x0.b_g_rad_s, fn, W)
+    prob = learned_stance_probability(imu, x0.k0, x0.R_wb, x0.b_g_rad_s, fn, W, window_frame(source))
     return detect_stance(imu, cfg, gravity_m_s2, prob)
 
 

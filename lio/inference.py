@@ -59,6 +59,11 @@ class LoadedNet:
         return float(self.meta.get("imu_rate_hz", 200.0))
 
     @property
+    def input_frame(self) -> str:
+        """The frame of its input windows (``lio.data.windows.INPUT_FRAMES``): ``network`` or ``body``."""
+        return str(self.meta.get("input_frame", "network"))
+
+    @property
     def envelope(self) -> MotionEnvelope | None:
         """The training data's motion envelope the checkpoint recorded (None: an older checkpoint)."""
         return MotionEnvelope.from_json(self.meta.get("envelope"))
@@ -91,12 +96,13 @@ def load_velocity_net(
     if path.suffix == ".ckpt":
         model, cfg = load_checkpoint_model(path)
         net, meta = VelocityNet(model).eval(), metadata(cfg, model)
-        stance = _stance_probability(model, batch_size)
+        stance = _stance_probability(model, batch_size, _channels(meta))
     else:
         net, meta = load_exported(path)
+    channels = _channels(meta)
 
     def predict(imu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        imu = _network_input(imu)
+        imu = _network_input(imu, channels)
         vs, covs = [], []
         # a few windows are latency-bound: one thread avoids intra-op overhead and does not collapse
         # when another process holds the other core
@@ -117,7 +123,17 @@ def load_velocity_net(
     return LoadedNet(predict, meta, path, stance=stance)
 
 
-def _stance_probability(model: Any, batch_size: int) -> Callable[[np.ndarray], np.ndarray] | None:
+def _channels(meta: dict[str, Any]) -> int:
+    """The input channels of a network with ``meta`` (its input frame's, ``lio.data.windows.INPUT_CHANNELS``)."""
+    from lio.data.windows import INPUT_CHANNELS
+
+    frame = meta.get("input_frame", "network")
+    if frame not in INPUT_CHANNELS:
+        raise LioError(f"unknown input frame {frame!r} in the model's metadata", field="input_frame")
+    return INPUT_CHANNELS[frame]
+
+
+def _stance_probability(model: Any, batch_size: int, channels: int = 6) -> Callable[[np.ndarray], np.ndarray] | None:
     """Windows (B, 6, W) -> the stance head's probability per sample (B, W): ``sigmoid`` of each logit,
     repeated over its block of ``W // T'`` samples (a remainder takes the last block's); None for a model
     without a stance head."""
@@ -127,7 +143,7 @@ def _stance_probability(model: Any, batch_size: int) -> Callable[[np.ndarray], n
         return None
 
     def stance(imu: np.ndarray) -> np.ndarray:
-        x = _network_input(imu)
+        x = _network_input(imu, channels)
         parts = []
         with torch.inference_mode():
             for i in range(0, x.shape[0], batch_size):
@@ -140,10 +156,10 @@ def _stance_probability(model: Any, batch_size: int) -> Callable[[np.ndarray], n
     return stance
 
 
-def _network_input(imu: np.ndarray) -> np.ndarray:
+def _network_input(imu: np.ndarray, channels: int = 6) -> np.ndarray:
     imu = np.ascontiguousarray(imu, dtype=np.float32)
-    if imu.ndim != 3 or imu.shape[1] != 6:
-        raise LioError(f"network input must be (B, 6, W), got {imu.shape}", field="imu")
+    if imu.ndim != 3 or imu.shape[1] != channels:
+        raise LioError(f"network input must be (B, {channels}, W), got {imu.shape}", field="imu")
     return imu
 
 
@@ -165,7 +181,7 @@ def _load_onnx_net(path: Path, *, batch_size: int, threads: int | None) -> Loade
     if path.suffix == ".ckpt":
         model, cfg = load_checkpoint_model(path)
         meta = metadata(cfg, model)
-        stance = _stance_probability(model, batch_size)  # on torch: exports carry the velocity only
+        stance = _stance_probability(model, batch_size, _channels(meta))  # on torch: exports carry the velocity only
         source: Path | bytes = onnx_bytes(onnx_form(model), meta)
     elif path.suffix == ".onnx":
         source = path
@@ -173,9 +189,10 @@ def _load_onnx_net(path: Path, *, batch_size: int, threads: int | None) -> Loade
         raise LioError("--runtime onnx runs a training checkpoint (.ckpt) or an ONNX export (.onnx)", path=path)
     small, meta = onnx_session(source, threads=1, where=path)
     large, _ = onnx_session(source, threads=threads or torch.get_num_threads(), where=path)
+    channels = _channels(meta)
 
     def predict(imu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        imu = _network_input(imu)
+        imu = _network_input(imu, channels)
         session = small if imu.shape[0] <= SMALL_BATCH else large
         vs, covs = [], []
         for i in range(0, imu.shape[0], batch_size):
@@ -211,6 +228,7 @@ class NetworkSource:
 
     def __init__(self, net: LoadedNet) -> None:
         self.net = net
+        self.input_frame = net.input_frame  # the frame of the windows it takes (lio.data.windows.WindowSamples)
         self.calls = 0
         self.stance = net.stance  # the learned stance detector's windows -> probabilities (filter.zupt)
 

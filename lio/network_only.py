@@ -79,7 +79,12 @@ def network_only(
     with tempfile.TemporaryDirectory() as tmp:
         ds = WindowDataset(
             [seq_file],
-            WindowConfig(window_s=window_s, stride_samples=stride_samples, orientation_source=orientation_source),
+            WindowConfig(
+                window_s=window_s,
+                stride_samples=stride_samples,
+                orientation_source=orientation_source,
+                input_frame=net.input_frame,  # type: ignore[arg-type]
+            ),
             cache_dir=cache_dir or Path(tmp) / "cache",
         )
         b = ds.__getitems__(np.arange(len(ds)))
@@ -94,7 +99,7 @@ def network_only_on_attitude(
     (an estimator's own, e.g. the EKF's at its clones), slerped to the IMU samples; windows outside
     ``t_att_s`` are not used. No ground-truth orientation enters; the start position is the
     ground truth's, as for ``network``. ``v_true_*`` are left out (they need the ground-truth frame)."""
-    from lio.data.windows import network_frame_windows, world_frame_imu
+    from lio.data.windows import WindowSamples
 
     check_imu_rate(net, seq.imu_rate_hz, Path(seq.name))
     t = np.asarray(seq.imu.t_s, dtype=float)
@@ -104,10 +109,10 @@ def network_only_on_attitude(
         raise LioError("the attitude covers less than one network window", path=seq.name, field="attitude")
     k0, k1 = int(inside[0]), int(inside[-1])
     rot = interpolate_rotations(t[k0 : k1 + 1], t_att_s, q_wb_xyzw)
-    imu_w = world_frame_imu(rot, seq.imu.gyro_rad_s[k0 : k1 + 1], seq.imu.acc_m_s2[k0 : k1 + 1])
-    yaw = yaw_rad(rot.as_matrix())
+    samples = WindowSamples.of(rot, seq.imu.gyro_rad_s[k0 : k1 + 1], seq.imu.acc_m_s2[k0 : k1 + 1], net.input_frame)
+    yaw = samples.yaw
     starts = np.arange(0, k1 - k0 + 2 - W, int(stride_samples))
-    x = network_frame_windows(imu_w, yaw, starts, W)
+    x = samples.windows(starts, W)
     t_c = t[k0 + starts] + 0.5 * W / net.imu_rate_hz
     return _integrate_predictions(seq, net, x, yaw[starts], t_c, None)
 

@@ -20,7 +20,7 @@ from pydantic import Field
 from torch.utils.data import DataLoader, Sampler
 
 from lio.config import PositiveInt, lio_config
-from lio.data.windows import Augmentation, OrientationSource, WindowConfig, WindowDataset
+from lio.data.windows import Augmentation, InputFrame, OrientationSource, WindowConfig, WindowDataset
 from lio.errors import LioError
 
 
@@ -30,6 +30,7 @@ class DataConfig:
 
     dir: Path | None = None  # canonical data set folder with splits.json
     orientation_source: OrientationSource = "gt"
+    input_frame: InputFrame = "network"  # "body": raw samples + attitude (lio.data.windows, network.body_frame)
     window_s: Annotated[float, Field(gt=0, le=3600)] = 1.0
     stride_samples: PositiveInt = 10
     val_stride_samples: PositiveInt = 10
@@ -143,7 +144,7 @@ class WindowDataModule(L.LightningDataModule):
             self.train_ds = WindowDataset.from_split(
                 self.data_dir,
                 "train",
-                WindowConfig(c.window_s, c.stride_samples, c.orientation_source, c.random_shift),
+                WindowConfig(c.window_s, c.stride_samples, c.orientation_source, c.random_shift, c.input_frame),
                 c.augment,
                 cache_dir=c.cache_dir,
                 seed=self.seed,
@@ -151,7 +152,7 @@ class WindowDataModule(L.LightningDataModule):
             self.val_ds = WindowDataset.from_split(
                 self.data_dir,
                 "val",
-                WindowConfig(c.window_s, c.val_stride_samples, c.orientation_source, False),
+                WindowConfig(c.window_s, c.val_stride_samples, c.orientation_source, False, c.input_frame),
                 None,
                 cache_dir=c.cache_dir,
                 seed=self.seed,

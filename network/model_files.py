@@ -163,7 +163,7 @@ def load_checkpoint_model(ckpt: str | Path) -> tuple[nn.Module, dict[str, Any]]:
     Where the checkpoint recorded the data it was trained on (IMU rate, window samples), the config
     carries it as ``cfg["trained_on"]``.
     """
-    from network.registry import build_model
+    from network.body_frame import build_velocity_model
 
     ckpt = Path(ckpt)
     if ckpt.is_dir():
@@ -203,7 +203,9 @@ def load_checkpoint_model(ckpt: str | Path) -> tuple[nn.Module, dict[str, Any]]:
     ):
         raise LioError("not a lio training checkpoint (no model config inside)", path=ckpt)
     try:
-        model = build_model(mcfg["name"], **mcfg.get("options", {}))
+        data = cfg.get("data")
+        frame = data.get("input_frame", "network") if isinstance(data, dict) else "network"
+        model = build_velocity_model(mcfg["name"], mcfg.get("options", {}), frame)
     except LioError as exc:
         raise LioError(str(exc), path=ckpt) from None
     weights = {k[len("model.") :]: v for k, v in state["state_dict"].items() if k.startswith("model.")}
@@ -220,6 +222,14 @@ def load_checkpoint_model(ckpt: str | Path) -> tuple[nn.Module, dict[str, Any]]:
     return model.eval(), cfg
 
 
+_INPUT_TEXT = {
+    "network": "imu (B, 6, W) float32: [gyro xyz rad/s, acc xyz m/s^2 (specific force, gravity kept)], "
+    "each sample rotated to the world by its R_wb, then yaw of the first sample removed",
+    "body": "imu (B, 15, W) float32: [gyro xyz rad/s, acc xyz m/s^2] in the body frame, then R_nb = "
+    "Rz(psi_0)^T R_wb of each sample row-major (psi_0: the yaw of the first sample)",
+}
+
+
 def metadata(cfg: dict[str, Any], model: nn.Module) -> dict[str, Any]:
     data = cfg.get("data", {})
     window_s = float(data.get("window_s", 1.0))
@@ -228,14 +238,15 @@ def metadata(cfg: dict[str, Any], model: nn.Module) -> dict[str, Any]:
     nominal_window: int = getattr(getattr(model, "config", None), "window", 200)
     window = int(trained_on.get("window_samples") or nominal_window)
     rate = float(trained_on.get("imu_rate_hz") or window / window_s)
+    frame = str(data.get("input_frame", "network"))
     return {
         "export_format": EXPORT_FORMAT,
         "model": cfg["model"],
         "window_samples": window,
         "window_s": window_s,
         "imu_rate_hz": rate,
-        "input": "imu (B, 6, W) float32: [gyro xyz rad/s, acc xyz m/s^2 (specific force, gravity kept)], "
-        "each sample rotated to the world by its R_wb, then yaw of the first sample removed",
+        "input_frame": frame,
+        "input": _INPUT_TEXT[frame],
         "output": "v_mean (B, 3) m/s in the same frame: (p(t0+T) - p(t0)) / T; cov (B, 3, 3) (m/s)^2",
         "normalisation": "none",
         "orientation_source": data.get("orientation_source", "gt"),

@@ -55,7 +55,8 @@ from lio.outputs import atomic_path, atomic_write_text, exclusive_folder
 from network.data import DataConfig, WindowDataModule
 from network.heads import covariance
 from network.losses import loss_for_epoch, mse_loss, nll_loss, stance_loss, stance_targets
-from network.registry import build_model, check_model_size
+from network.body_frame import build_velocity_model
+from network.registry import check_model_size
 
 
 @lio_config
@@ -197,7 +198,7 @@ class VelocityModule(L.LightningModule):
         super().__init__()
         self.save_hyperparameters({"config": config})
         self.cfg: TrainConfig = from_dict(TrainConfig, config)
-        self.model = build_model(self.cfg.model.name, **self.cfg.model.options)
+        self.model = build_velocity_model(self.cfg.model.name, self.cfg.model.options, self.cfg.data.input_frame)
         self._val_rows: list[dict[str, np.ndarray]] = []
 
     def forward(self, imu: torch.Tensor) -> dict[str, torch.Tensor]:

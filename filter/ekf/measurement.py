@@ -162,8 +162,11 @@ def build_closed_loop_windows(
     b_a: np.ndarray,
     subtract_bias: bool = True,
     scale: np.ndarray | None = None,
+    input_frame: str = "network",
 ) -> np.ndarray:
-    """:func:`build_closed_loop_window` for B windows at once, (B, 6, W) float32.
+    """:func:`build_closed_loop_window` for B windows at once, (B, 6, W) float32 (``input_frame="body"``:
+    (B, 15, W), the corrected body-frame samples and ``R_nb(k) = Rz(psi_i)^T R_i C_a^T C_k`` row-major, as
+    ``lio.data.windows.body_windows`` cuts them).
 
     Window ``b`` covers samples ``k_starts[b] .. k_starts[b] + W - 1`` of the whole-sequence arrays
     ``gyro``, ``acc`` (N, 3), ``omega_int`` (N-1, 3), and starts from its clone's ``R_i[b]``. The
@@ -187,6 +190,11 @@ def build_closed_loop_windows(
     R_i = np.asarray(R_i, dtype=float).reshape(-1, 3, 3)
     R0 = rot_z(-yaw_rad(R_i)) @ R_i  # (B, 3, 3)
     M = R0 @ np.swapaxes(C[off], 1, 2)  # (B, 3, 3)
+    if input_frame == "body":
+        Xw = np.lib.stride_tricks.sliding_window_view(X, W, axis=0)[off]  # (B, 3, 2, W)
+        Cw = np.lib.stride_tricks.sliding_window_view(C, W, axis=0)[off]  # (B, 3, 3, W)
+        R_nb = np.einsum("bij,bjkw->bikw", M, Cw).reshape(-1, 9, W)
+        return np.concatenate([Xw.transpose(0, 2, 1, 3).reshape(-1, 6, W), R_nb], axis=1).astype(np.float32)
     Yw = np.lib.stride_tricks.sliding_window_view(Y, W, axis=0)[off]  # (B, 3, 2, W)
     out = np.einsum("bij,bjcw->bciw", M, Yw).reshape(-1, 6, W)  # c: gyro then acc
     return out.astype(np.float32)

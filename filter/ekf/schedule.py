@@ -14,11 +14,10 @@ from filter.ekf.config import EkfConfig
 from filter.ekf.measurement import build_closed_loop_windows
 from filter.ekf.state import ErrorStateEkf
 from filter.frontend import ImuStream
-from filter.sources import MeasurementSource, check_source_output, finite_measurements
+from filter.sources import MeasurementSource, check_source_output, finite_measurements, window_frame
 from lio.data.sequence import Sequence
-from lio.data.windows import network_frame_windows, orientations_at, world_frame_imu
+from lio.data.windows import WindowSamples, orientations_at
 from lio.errors import LioError
-from lio.geometry import yaw_rad
 
 #: Open loop: windows per source call (one network batch; bounds the memory of the windows in flight).
 SOURCE_BATCH = 1024
@@ -75,12 +74,11 @@ class _OpenLoopMeasurements:
         needs_imu = source.needs_imu
         if needs_imu and jv.size:
             rot = orientations_at(seq, imu.t_s, cfg.open_loop_orientation)
-            imu_w = world_frame_imu(rot, imu.gyro_rad_s, imu.acc_m_s2)
-            yaw = yaw_rad(rot.as_matrix())
+            samples = WindowSamples.of(rot, imu.gyro_rad_s, imu.acc_m_s2, window_frame(source))
         for b0 in range(0, jv.shape[0], SOURCE_BATCH):
             jb = jv[b0 : b0 + SOURCE_BATCH]
             kb = grid.k_int[jb - grid.nw]
-            wins = network_frame_windows(imu_w, yaw, kb, grid.W) if needs_imu else None
+            wins = samples.windows(kb, grid.W) if needs_imu else None
             z, cov = check_source_output(source(imu.t_s[kb], imu.t_s[kb + grid.W], wins), jb.shape[0])
             self.calls += 1
             self.z[jb], self.cov[jb] = z, cov
@@ -129,6 +127,7 @@ class _ClosedLoopMeasurements:
                 ekf.b_a,
                 self.subtract_bias,
                 ekf.scale,
+                window_frame(self.source),
             )
             wins[imu.gap_samples(ka, ka + g.W) > 0] = 0.0  # windows touching a gap are never used
         self.z, self.cov = check_source_output(self.source(imu.t_s[ka], imu.t_s[ka + g.W], wins), jj.shape[0])

@@ -9,10 +9,9 @@ import numpy as np
 
 from filter.smoother.config import SmootherConfig
 from filter.smoother.prepare import _Prepared, _sample_orientations
-from filter.sources import MeasurementSource, check_source_output, usable_measurements
+from filter.sources import MeasurementSource, check_source_output, usable_measurements, window_frame
 from lio.data.sequence import Sequence
-from lio.data.windows import network_frame_windows, orientations_at, world_frame_imu
-from lio.geometry import yaw_rad
+from lio.data.windows import WindowSamples, orientations_at
 from lio.status import RunStatus, Status
 
 #: The orientation the windows of a source that needs the IMU are cut on: ``gyro`` (integrated from the
@@ -68,10 +67,9 @@ def _query_source(
     answered badly."""
     t_i, t_j = prep.imu.t_s[prep.kf[i]], prep.imu.t_s[prep.kf[j]]
     W = int(round(cfg.window_s * prep.imu.imu_rate_hz))
-    imu_w = yaw = None
+    samples = None
     if source is not None and source.needs_imu and R_samples is not None:
-        imu_w = world_frame_imu(R_samples, prep.imu.gyro_rad_s, prep.imu.acc_m_s2)
-        yaw = yaw_rad(R_samples)
+        samples = WindowSamples.of(R_samples, prep.imu.gyro_rad_s, prep.imu.acc_m_s2, window_frame(source))
     zs, covs = [], []
     empty = _Measurements(np.zeros(0, int), np.zeros(0, int), np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3, 3)))
     if source is None:
@@ -80,7 +78,7 @@ def _query_source(
     try:
         for s in range(0, i.shape[0], SOURCE_BATCH):
             sl = slice(s, s + SOURCE_BATCH)
-            imu_n = None if imu_w is None or yaw is None else network_frame_windows(imu_w, yaw, prep.kf[i[sl]], W)
+            imu_n = None if samples is None else samples.windows(prep.kf[i[sl]], W)
             z, cov = check_source_output(source(t_i[sl], t_j[sl], imu_n), t_i[sl].shape[0])
             zs.append(z)
             covs.append(cov)

@@ -6,6 +6,12 @@ For a window of ``W`` samples starting at IMU sample ``k`` (docs/architecture.md
     x_n(t)   = Rz(psi_k)^T x_w(t)              yaw of the window's first sample removed
     v_target = Rz(psi_k)^T (p(t_{k+W}) - p(t_k)) / (W / rate)     mean velocity, 3-D
 
+Two input frames (``input_frame``), one target: ``"network"`` gives the 6 channels ``x_n``; ``"body"``
+(AirIO's lesson for drones) gives 15: the raw body-frame samples ``x_b`` and the attitude
+``R_nb(t) = Rz(psi_k)^T R_wb(t)`` row-major, so that what the IMU observes in its own axes (thrust along
+body z, rotor drag) is not mixed by the rotation; such a network rotates its output into the network
+frame itself (``network.body_frame``).
+
 ``R_wb`` comes from ground truth (slerped onto the IMU grid) or the device's own
 orientation estimate. Channels are ``[gyro xyz, acc xyz]`` (rad/s, m/s^2, gravity kept:
 ``acc_z ~ +9.81`` at rest). Preprocessed world-frame arrays are cached as ``.npy`` files
@@ -24,6 +30,7 @@ import collections.abc
 import hashlib
 import json
 import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, get_args
 
@@ -39,6 +46,10 @@ from lio.outputs import atomic_write, atomic_write_text
 
 OrientationSource = Literal["gt", "device"]
 ORIENTATION_SOURCES = get_args(OrientationSource)
+InputFrame = Literal["network", "body"]
+INPUT_FRAMES = get_args(InputFrame)
+#: Channels of a window per input frame: [gyro xyz, acc xyz] (+ R_nb row-major for "body").
+INPUT_CHANNELS = {"network": 6, "body": 15}
 
 
 @lio_config
@@ -49,6 +60,7 @@ class WindowConfig:
     stride_samples: PositiveInt = 10
     orientation_source: OrientationSource = "gt"
     random_shift: bool = False  # train: shift each start by U{0..stride-1} samples (TLIO's jitter)
+    input_frame: InputFrame = "network"
 
 
 @lio_config
@@ -110,11 +122,59 @@ def network_frame_windows(imu_w: np.ndarray, yaw_rad_w: np.ndarray, k_starts: np
     return rotate_windows(x_w, rot_z(-np.asarray(yaw_rad_w)[k_starts]))
 
 
+def body_frame_windows(
+    imu_w: np.ndarray, R_wb: np.ndarray, k_starts: np.ndarray, W: int, R_nw: np.ndarray
+) -> np.ndarray:
+    """Body-frame windows (B, 15, W) float32 over samples ``k .. k + W - 1`` of ``imu_w`` (N, 6) and ``R_wb``
+    (N, 3, 3); ``R_nw`` (B, 3, 3) per window (``Rz(psi_k)^T``, times an augmentation): see
+    :func:`body_windows`."""
+    idx = np.asarray(k_starts, dtype=np.int64)[:, None] + np.arange(W)
+    return body_windows(np.asarray(imu_w)[idx], np.asarray(R_wb)[idx], R_nw)
+
+
+def body_windows(x_w: np.ndarray, R_wb: np.ndarray, R_nw: np.ndarray) -> np.ndarray:
+    """(B, 15, W) float32 from window samples ``x_w`` (B, W, 6) and their ``R_wb`` (B, W, 3, 3): the raw
+    samples ``x_b = R_wb^T x_w`` (6 channels) and the attitude ``R_nb = R_nw R_wb`` row-major (9)."""
+    R = np.asarray(R_wb, dtype=np.float32)
+    x_w = np.asarray(x_w, dtype=np.float32)
+    x_b = np.concatenate([np.einsum("bwji,bwj->bwi", R, x_w[..., :3]), np.einsum("bwji,bwj->bwi", R, x_w[..., 3:])], 2)
+    R_nb = np.einsum("bij,bwjk->bwik", np.asarray(R_nw, dtype=np.float32), R).reshape(R.shape[0], R.shape[1], 9)
+    return np.ascontiguousarray(np.concatenate([x_b, R_nb], axis=2).transpose(0, 2, 1), dtype=np.float32)
+
+
+@dataclass(frozen=True)
+class WindowSamples:
+    """Per-IMU-sample inputs of the window builder: ``imu_w`` (N, 6) (:func:`world_frame_imu`), the yaw
+    ``yaw`` (N,) of ``R_wb`` and, for a ``"body"`` input frame, ``R_wb`` (N, 3, 3)."""
+
+    imu_w: np.ndarray
+    yaw: np.ndarray
+    input_frame: InputFrame = "network"
+    R_wb: np.ndarray | None = None
+
+    @classmethod
+    def of(cls, rot: Rotation | np.ndarray, gyro_b: np.ndarray, acc_b: np.ndarray, input_frame: str) -> WindowSamples:
+        """The samples of body-frame ``gyro_b``, ``acc_b`` (N, 3) on the attitudes ``rot`` (N)."""
+        if input_frame not in INPUT_FRAMES:
+            raise LioError(f"must be one of {INPUT_FRAMES}, got {input_frame!r}", field="input_frame")
+        R = rot.as_matrix() if isinstance(rot, Rotation) else np.asarray(rot, dtype=float)
+        body = input_frame == "body"
+        return cls(world_frame_imu(R, gyro_b, acc_b), yaw_rad(R), input_frame, R.astype(np.float32) if body else None)  # type: ignore[arg-type]
+
+    def windows(self, k_starts: np.ndarray, W: int) -> np.ndarray:
+        """THE window builder of every estimator: (B, C, W) float32 starting at samples ``k_starts``, the yaw of
+        each window's first sample removed (:func:`network_frame_windows` or :func:`body_frame_windows`)."""
+        k_starts = np.asarray(k_starts, dtype=np.int64)
+        if self.R_wb is None:
+            return network_frame_windows(self.imu_w, self.yaw, k_starts, W)
+        return body_frame_windows(self.imu_w, self.R_wb, k_starts, W, rot_z(-self.yaw[k_starts]))
+
+
 def world_frame_arrays(seq: Sequence, orientation_source: str = "gt") -> dict[str, np.ndarray]:
     """Per-IMU-sample arrays a window needs: ``imu_w`` (N, 6) float32 = [R_wb gyro, R_wb acc],
     ``yaw`` (N,) of R_wb, ``p_w`` (N, 3) ground-truth position (NaN outside the ground truth),
     ``valid`` (N,) bool where orientation (and position) are known, ``stance`` (N,) float32 zero-velocity labels
-    (1 at rest, 0 moving, -1 where the recording has none)."""
+    (1 at rest, 0 moving, -1 where the recording has none), ``R_wb`` (N, 3, 3) float32."""
     t = seq.imu.t_s
     rot = orientations_at(seq, t, orientation_source)
     if orientation_source == "gt":
@@ -132,7 +192,8 @@ def world_frame_arrays(seq: Sequence, orientation_source: str = "gt") -> dict[st
     stance = np.full(t.shape[0], -1.0, np.float32)
     if seq.stance_labels is not None:
         stance = seq.stance_labels.astype(np.float32)
-    return {"imu_w": imu_w, "yaw": yaw_rad(rot.as_matrix()), "p_w": p, "valid": valid, "stance": stance}
+    R = rot.as_matrix()
+    return {"imu_w": imu_w, "yaw": yaw_rad(R), "p_w": p, "valid": valid, "stance": stance, "R_wb": R.astype(np.float32)}
 
 
 def _uniforms(seed: int, epoch: int, index: np.ndarray, n: int) -> np.ndarray:
@@ -179,7 +240,8 @@ class WindowDataset:
     ``ds[i]`` gives one window as a dict; ``ds.__getitems__(indices)`` a whole batch as a dict
     of stacked arrays (vectorised; torch's DataLoader calls it when present):
 
-    * ``imu``: (6, W) / (B, 6, W) float32, network frame, channels [gyro xyz, acc xyz]
+    * ``imu``: (C, W) / (B, C, W) float32, network frame, channels [gyro xyz, acc xyz] (C = 6), or for
+      ``input_frame="body"`` the body-frame samples and ``R_nb`` (C = 15, :func:`body_windows`)
     * ``v_mean``: (3,) / (B, 3) float32, mean velocity target in the network frame [m/s]
     * ``stance``: (W,) / (B, W) float32 zero-velocity label per sample (1 at rest, 0 moving, -1 unknown)
     * ``seq``: sequence index, ``start``: first IMU sample index, ``yaw0``: psi_k [rad]
@@ -253,7 +315,8 @@ class WindowDataset:
     # -- preprocessing and cache -------------------------------------------------------------
     def _prepare(self, f: Path, cache: Path) -> tuple[dict[str, Path], dict]:
         key = _cache_key(f, self.config.orientation_source)
-        paths = {k: cache / f"{key}.{k}.npy" for k in ("imu_w", "yaw", "p_w", "ok", "stance")}
+        names = ("imu_w", "yaw", "p_w", "ok", "stance") + (("R_wb",) if self.config.input_frame == "body" else ())
+        paths = {k: cache / f"{key}.{k}.npy" for k in names}
         meta_path = cache / f"{key}.json"
         if meta_path.is_file() and all(p.is_file() for p in paths.values()):
             return paths, json.loads(meta_path.read_text())
@@ -336,7 +399,9 @@ class WindowDataset:
                 mask = self._start_ok[s]
                 cand = np.minimum(shifted[sel], mask.shape[0] - 1)
                 starts[sel] = np.where(mask[cand], cand, starts[sel])
+        body = self.config.input_frame == "body"
         imu_w = np.empty((B, W, 6), dtype=np.float32)
+        R_wb = np.empty((B, W, 3, 3), dtype=np.float32) if body else None
         yaw0 = np.empty(B)
         dp = np.empty((B, 3))
         stance = np.empty((B, W), dtype=np.float32)
@@ -345,6 +410,8 @@ class WindowDataset:
             sel = np.nonzero(seqs == s)[0]
             st = starts[sel]
             imu_w[sel] = m["imu_w"][st[:, None] + np.arange(W)]
+            if R_wb is not None:
+                R_wb[sel] = m["R_wb"][st[:, None] + np.arange(W)]
             stance[sel] = m["stance"][st[:, None] + np.arange(W)]
             yaw0[sel] = m["yaw"][st]
             dp[sel] = m["p_w"][st + W] - m["p_w"][st]
@@ -354,10 +421,12 @@ class WindowDataset:
         if self.augment is not None:
             # x_aug = R_yaw R_tilt (Rz^T x_w + b): one rotation per window, applied once
             M, b_gyro, b_acc, R_yaw = self._augmentation(self.augment, u[:, 1:])
+            if body:  # the biases are the sensor's, in its own axes: the draws before M
+                b_gyro, b_acc = (np.einsum("bji,bj->bi", M, b).astype(np.float32) for b in (b_gyro, b_acc))
             Rt = M @ Rt
             v = np.einsum("bij,bj->bi", R_yaw, v)
             biases = (b_gyro, b_acc)
-        imu = rotate_windows(imu_w, Rt)
+        imu = rotate_windows(imu_w, Rt) if R_wb is None else body_windows(imu_w, R_wb, Rt)
         if biases is not None:
             b_gyro, b_acc = biases
             imu[:, 0:3] += b_gyro[:, :, None]
