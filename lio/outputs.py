@@ -1,20 +1,25 @@
 """Output files and folders that appear whole or not at all.
 
-A file is written to a hidden temporary sibling ``.<name>.<pid>.<random>.tmp<suffix>`` and
-``os.replace``-d onto its name when complete (:func:`atomic_path`, :func:`atomic_write`); on any
-error the temporary file is removed and an earlier file of that name is left as it was.
+A file is written to a hidden temporary sibling ``.lio-<random>.tmp<suffix>`` and ``os.replace``-d onto its
+name when complete (:func:`atomic_path`, :func:`atomic_write`); on any error the temporary file is removed and
+an earlier file of that name is left as it was. The temporary name is short and not derived from the user's
+(any name the file system takes can be written), and an error while writing it is one :class:`WriteError`
+that names the user's file, never the temporary one.
 
 Every command that writes a folder (``convert``, ``simulate``, ``filter``, ``evaluate``, ``demo``)
-fills a hidden sibling ``.<name>.partial-<pid>-<random>`` and renames it to the target only when all
-succeeded; on any error or interrupt (the CLI turns SIGTERM into one) the partial folder is removed.
+fills a hidden sibling ``.lio-<key>.partial-<pid>-<random>`` (``<key>``: a digest of the folder's name) and
+renames it to the target only when all succeeded; on any error or interrupt (the CLI turns SIGTERM into one)
+the partial folder is removed, and errors name the files by the paths they would have had in the target.
 The writer holds an exclusive ``flock`` on the partial folder while it works: a partial folder whose
 lock is free and whose pid is dead was left by a killed run and is removed by the next run writing
 into that parent; one whose lock is held means another run is writing that output now (refused).
+An output folder that is a symbolic link is refused before any work (the rename would replace the link).
 """
 
 from __future__ import annotations
 
 import errno
+import hashlib
 import json
 import os
 import re
@@ -27,19 +32,93 @@ from typing import IO, Any
 
 from lio.errors import LioError
 
+#: The longest file name, in bytes, of the usual file systems (ext4, xfs, btrfs, tmpfs, APFS: NAME_MAX).
+NAME_MAX_BYTES = 255
+#: A temporary file keeps its target's suffix (writers pick the format by it) when it is at most this long.
+_MAX_TMP_SUFFIX = 16
+
+
+def fits_file_name(name: str) -> bool:
+    """Whether ``name`` is short enough for one file or folder name (at most :data:`NAME_MAX_BYTES` bytes)."""
+    return len(os.fsencode(name)) <= NAME_MAX_BYTES
+
+
+def _check_name_length(path: Path) -> None:
+    if not fits_file_name(path.name):
+        raise LioError(
+            f"the name is {len(os.fsencode(path.name))} bytes long; file systems take at most {NAME_MAX_BYTES}",
+            path=path,
+        )
+
+
+class WriteError(LioError):
+    """An output could not be written (no space left, a file-size limit, a read-only or failing disk):
+    ``path`` is the user's file, ``reason`` the system's words."""
+
+    def __init__(self, path: str | Path, reason: str, errno_: int | None = None) -> None:
+        self.reason, self.errno = reason, errno_
+        super().__init__(f"cannot write: {reason}", path=path)
+
+    def __reduce__(self) -> tuple[Any, ...]:  # a worker process's error reaches the parent whole
+        return WriteError, (self.path, self.reason, self.errno)
+
+
+def write_error(exc: OSError, path: str | Path) -> WriteError:
+    """The operating system's refusal ``exc`` to write ``path`` (its temporary) as a :class:`WriteError`."""
+    reason = exc.strerror or (os.strerror(exc.errno) if exc.errno else str(exc) or exc.__class__.__name__)
+    return WriteError(path, reason, exc.errno)
+
+
+#: The errors of a write that name no file (``write(2)``, ``close(2)``) and still mean the output failed.
+_WRITE_ERRNOS = {errno.ENOSPC, errno.EFBIG, errno.EDQUOT, errno.EROFS, errno.EIO}
+
+
+def _renamed(exc: LioError, old: Path, new: Path) -> None:
+    """Make every mention of ``old`` (a temporary file or partial folder) in ``exc`` one of ``new``."""
+    for o in {str(old), str(old.absolute())}:
+        exc.args = tuple(a.replace(o, str(new)) if isinstance(a, str) else a for a in exc.args)
+        if exc.path is not None:
+            exc.path = exc.path.replace(o, str(new))
+
+
+def _discard(tmp: Path) -> None:
+    try:
+        tmp.unlink(missing_ok=True)
+    except OSError:
+        pass
+
+
+def temporary_sibling(path: Path) -> Path:
+    """A new hidden name next to ``path`` for writing it: ``.lio-<8 hex>.tmp<suffix>`` (bounded length)."""
+    suffix = path.suffix if len(path.suffix) <= _MAX_TMP_SUFFIX else ""
+    return path.with_name(f".lio-{secrets.token_hex(4)}.tmp{suffix}")
+
 
 @contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path next to ``path`` (same suffix, for writers that pick the format by it);
-    rename it onto ``path`` when the block ends normally, remove it otherwise. The parent is created."""
+    rename it onto ``path`` when the block ends normally, remove it otherwise. The parent is created.
+    An :class:`OSError` about the temporary file (or naming none, as a failed ``write`` does) becomes a
+    :class:`WriteError` naming ``path``; a :class:`LioError` naming the temporary file names ``path``."""
     path = Path(path)
+    _check_name_length(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp{path.suffix}")
+    tmp = temporary_sibling(path)
     try:
         yield tmp
         os.replace(tmp, path)
+    except LioError as exc:
+        _discard(tmp)
+        _renamed(exc, tmp, path)
+        raise
+    except OSError as exc:
+        _discard(tmp)
+        named = {str(f) for f in (exc.filename, exc.filename2) if f is not None}
+        if not named or named & {str(tmp), str(tmp.absolute()), str(path)}:
+            raise write_error(exc, path) from None
+        raise
     except BaseException:
-        tmp.unlink(missing_ok=True)
+        _discard(tmp)
         raise
 
 
@@ -57,13 +136,27 @@ def atomic_write_text(path: str | Path, text: str) -> Path:
     return Path(path)
 
 
+def atomic_write_bytes(path: str | Path, data: bytes | memoryview) -> Path:
+    """Write ``data`` to ``path`` atomically."""
+    with atomic_write(path, "wb") as fh:
+        fh.write(data)
+    return Path(path)
+
+
 def atomic_write_json(path: str | Path, obj: Any) -> Path:
     """Write ``obj`` as indented JSON (with a final newline) to ``path`` atomically."""
     return atomic_write_text(path, json.dumps(obj, indent=2) + "\n")
 
 
-#: ``.<name>.partial-<pid>-<random>``: the partial folder of a run writing ``<name>``.
-_PARTIAL = re.compile(r"^\.(?P<name>.+)\.partial-(?P<pid>\d+)-[0-9a-f]+$")
+#: ``.lio-<key>.partial-<pid>-<random>``: the partial folder of a run writing a folder whose name has the
+#: digest ``<key>`` (:func:`_partial_key`); earlier versions named it ``.<name>.partial-<pid>-<random>``.
+_PARTIAL = re.compile(r"^\.lio-(?P<key>[0-9a-f]{8})\.partial-(?P<pid>\d+)-[0-9a-f]+$")
+_OLD_PARTIAL = re.compile(r"^\.(?P<name>.+)\.partial-(?P<pid>\d+)-[0-9a-f]+$")
+
+
+def _partial_key(name: str) -> str:
+    """The partial folder's stand-in for the target's name: 8 hex digits of its SHA-256 (bounded length)."""
+    return hashlib.sha256(os.fsencode(name)).hexdigest()[:8]
 
 
 def _pid_alive(pid: int) -> bool:
@@ -121,15 +214,18 @@ def _in_use(folder: Path, pid: int) -> bool:
 
 
 def _partials(parent: Path) -> Iterator[tuple[Path, str, int]]:
-    """``(folder, target name, pid)`` of the partial folders in ``parent``."""
+    """``(folder, key of the target's name, pid)`` of the partial folders in ``parent``."""
     try:
         entries = list(parent.iterdir())
     except OSError:
         return
     for p in entries:
         m = _PARTIAL.match(p.name)
-        if m is not None and p.is_dir() and not p.is_symlink():
-            yield p, m["name"], int(m["pid"])
+        key = None if m is None else m["key"]
+        if m is None and (m := _OLD_PARTIAL.match(p.name)) is not None:
+            key = _partial_key(m["name"])
+        if m is not None and key is not None and p.is_dir() and not p.is_symlink():
+            yield p, key, int(m["pid"])
 
 
 def remove_stale_partials(parent: str | Path) -> list[Path]:
@@ -144,8 +240,9 @@ def remove_stale_partials(parent: str | Path) -> list[Path]:
 
 def _check_not_busy(out_dir: Path) -> None:
     """:class:`LioError` if another run is writing ``out_dir`` now (it holds its partial folder's lock)."""
-    for p, name, pid in _partials(out_dir.parent):
-        if name == out_dir.name and _in_use(p, pid):
+    key = _partial_key(out_dir.name)
+    for p, k, pid in _partials(out_dir.parent):
+        if k == key and _in_use(p, pid):
             raise LioError(
                 f"another lio process (pid {pid}) is writing this folder now; choose another one", path=out_dir
             )
@@ -162,10 +259,22 @@ def _check_parent(out_dir: Path) -> None:
             return
 
 
+def _check_not_a_link(out_dir: Path) -> None:
+    """An output folder that is a symbolic link (to a folder, or dangling) is refused: the finished output is
+    renamed onto the name, which would replace the link instead of filling the folder it points to."""
+    if out_dir.is_symlink():
+        raise LioError(
+            f"is a symbolic link (to {os.readlink(out_dir)}); give the folder's own path or a new name",
+            path=out_dir,
+        )
+
+
 def check_new_output_dir(out_dir: str | Path) -> None:
-    """An output folder must not exist yet (an empty one is accepted), must be creatable, and no other
-    run may be writing it."""
+    """An output folder must not exist yet (an empty one is accepted), must not be a symbolic link, must have a
+    name the file system takes, must be creatable, and no other run may be writing it."""
     out_dir = Path(out_dir)
+    _check_name_length(out_dir)
+    _check_not_a_link(out_dir)
     if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):
         raise LioError("output folder already exists and is not empty; choose a new one", path=out_dir)
     _check_parent(out_dir)
@@ -177,11 +286,24 @@ def _make_partial(out_dir: Path) -> tuple[Path, int | None]:
     try:
         out_dir.parent.mkdir(parents=True, exist_ok=True)
         remove_stale_partials(out_dir.parent)
-        work = out_dir.with_name(f".{out_dir.name}.partial-{os.getpid()}-{secrets.token_hex(4)}")
+        work = out_dir.with_name(f".lio-{_partial_key(out_dir.name)}.partial-{os.getpid()}-{secrets.token_hex(4)}")
         work.mkdir()  # follows the umask, so the renamed result does too
-    except OSError as exc:
-        raise LioError(f"cannot create the output folder ({os_error_text(exc)})", path=out_dir) from None
+    except OSError as exc:  # the reason alone: the error names the hidden partial folder
+        raise LioError(f"cannot create the output folder ({write_error(exc, out_dir).reason})", path=out_dir) from None
     return work, _lock(work)[0]
+
+
+def _in_partial(exc: OSError, work: Path, out_dir: Path) -> Path | None:
+    """The path in ``out_dir`` of the file under the partial folder ``work`` that ``exc`` is about; ``out_dir``
+    for a write error naming no file; ``None`` for an error about another file (an input)."""
+    named = [str(f) for f in (exc.filename, exc.filename2) if f is not None]
+    if not named:
+        return out_dir if exc.errno in _WRITE_ERRNOS else None
+    for f in named:
+        for base in (str(work), str(work.absolute())):
+            if f == base or f.startswith(base + os.sep):
+                return Path(str(out_dir) + f[len(base) :])
+    return None
 
 
 def _move_into_place(work: Path, out_dir: Path, replace_existing: bool) -> None:
@@ -213,14 +335,19 @@ def atomic_output_dir(out_dir: str | Path, *, replace_existing: bool = False) ->
     if not replace_existing:
         check_new_output_dir(out_dir)
     else:
+        _check_not_a_link(out_dir)
         _check_parent(out_dir)
         _check_not_busy(out_dir)
     work, fd = _make_partial(out_dir)
     try:
         yield work
         _move_into_place(work, out_dir, replace_existing)
-    except BaseException:
+    except BaseException as exc:
         shutil.rmtree(work, ignore_errors=True)
+        if isinstance(exc, LioError):
+            _renamed(exc, work, out_dir)
+        if isinstance(exc, OSError) and (where := _in_partial(exc, work, out_dir)) is not None:
+            raise write_error(exc, where) from None
         raise
     finally:
         if fd is not None:

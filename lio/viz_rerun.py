@@ -27,8 +27,12 @@ Entity paths (``<m>`` is the method's name in ``runs``, e.g. ``ekf``, ``smoother
 ``summary``                         static ``TextDocument``: each method's status and run time
 ==================================  =====================================================================
 
-The file is written atomically (:func:`lio.outputs.atomic_path`): to a temporary file in the
-destination folder, flushed and disconnected, then renamed over ``path``.
+The file is written atomically (:func:`lio.outputs.atomic_write`): to a temporary file in the destination
+folder, renamed over ``path`` when complete. The SDK encodes into memory (its binary stream, read once at the
+end: each read is a stream of its own) and lio writes the bytes with an ordinary file write: the SDK's own file
+writer (``RecordingStream.save``) is not used, since on a full disk its thread dies and the next flush raises
+``RuntimeError`` or blocks in native code, where no signal reaches Python. A write error names ``path``
+(:class:`lio.outputs.WriteError`); the read waits at most :data:`ENCODE_TIMEOUT_S` for the encoder.
 """
 
 from __future__ import annotations
@@ -38,12 +42,15 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from lio.outputs import atomic_path
+from lio.errors import LioError
+from lio.outputs import atomic_write
 
 if TYPE_CHECKING:  # pragma: no cover
     from lio.data.sequence import Sequence
     from lio.results import EstimatorResult
 
+#: The longest wait for the SDK to encode what was logged [s] (it encodes in memory: seconds at most).
+ENCODE_TIMEOUT_S = 60.0
 #: chi-square 95 % quantile, 3 degrees of freedom (``scipy.stats.chi2.ppf(0.95, 3)``).
 CHI2_3DOF_95 = 7.814727903251178
 
@@ -268,13 +275,17 @@ def write_recording(path: str | Path, seq: Sequence, runs: dict[str, EstimatorRe
 
     path = Path(path)
     rec = rr.RecordingStream(app_id)
-    with atomic_path(path) as tmp:
+    stream = rr.binary_stream(recording=rec)  # encoded in memory; lio writes the bytes
+    try:
+        _log_recording(rr, rec, seq, runs)
         try:
-            rec.save(tmp)
-            _log_recording(rr, rec, seq, runs)
-            rec.flush()
-        finally:
-            rec.disconnect()  # flushes and closes the file sink
+            data = stream.read(flush=True, flush_timeout_sec=ENCODE_TIMEOUT_S)
+        except Exception as exc:  # the SDK's timeout, a failed encoder
+            raise LioError(f"the Rerun SDK did not encode the recording ({exc})", path=path) from None
+    finally:
+        rec.disconnect()
+    with atomic_write(path, "wb") as fh:
+        fh.write(data or b"")
     return path
 
 

@@ -230,6 +230,13 @@ _INPUT_TEXT = {
 }
 
 
+def input_channels(meta: dict[str, Any]) -> int:
+    """The input channels of a model with :func:`metadata` ``meta`` (6; 15 for ``input_frame: body``)."""
+    from lio.data.windows import INPUT_CHANNELS
+
+    return INPUT_CHANNELS.get(str(meta.get("input_frame", "network")), 6)
+
+
 def metadata(cfg: dict[str, Any], model: nn.Module) -> dict[str, Any]:
     data = cfg.get("data", {})
     window_s = float(data.get("window_s", 1.0))

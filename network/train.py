@@ -25,7 +25,9 @@ Scaling out is Lightning's: ``trainer.devices``, ``trainer.num_nodes``, ``traine
 from __future__ import annotations
 
 import contextlib
+import io
 import math
+import os
 import shutil
 import sys
 from collections.abc import Sequence
@@ -51,11 +53,11 @@ from lio.config import (
 from lio.errors import LioError
 from lio.geometry import rot_z
 from lio.metrics import MetricOptions, ate_m
-from lio.outputs import atomic_path, atomic_write_text, exclusive_folder
+from lio.outputs import WriteError, atomic_write_bytes, atomic_write_text, exclusive_folder, write_error
+from network.body_frame import build_velocity_model
 from network.data import DataConfig, WindowDataModule
 from network.heads import covariance
 from network.losses import loss_for_epoch, mse_loss, nll_loss, stance_loss, stance_targets
-from network.body_frame import build_velocity_model
 from network.registry import check_model_size
 
 
@@ -373,13 +375,16 @@ class StepCheckpoint(ModelCheckpoint):
 class AtomicCheckpointIO(TorchCheckpointIO):
     """Checkpoints written to a sibling temporary file and renamed when complete: a kill while
     ``last.ckpt`` is written leaves the previous one (Lightning's own writer stages the file in the
-    system temporary folder and copies it over when that is another file system)."""
+    system temporary folder and copies it over when that is another file system). ``torch.save`` builds the
+    file in memory and one plain write stores it: torch's own file writer reports a full disk as
+    ``RuntimeError: basic_ios::clear``, this way it is a :class:`lio.outputs.WriteError` naming the checkpoint."""
 
     def save_checkpoint(self, checkpoint: dict[str, Any], path: Any, storage_options: Any | None = None) -> None:
         if storage_options is not None:
             raise TypeError("storage_options are not supported")
-        with atomic_path(path) as tmp:
-            torch.save(checkpoint, tmp)
+        buf = io.BytesIO()
+        torch.save(checkpoint, buf)
+        atomic_write_bytes(path, buf.getbuffer())
 
 
 def _make_trainer(L: Any, **kwargs: Any) -> Any:
@@ -457,6 +462,8 @@ def train(
         return _train_in(cfg, out, resume, existed, leader, out / "checkpoints" / "last.ckpt" if resume else None, **kw)
     if out.exists() and not out.is_dir():
         raise LioError("is not a folder; choose another --out", path=out)
+    if out.is_symlink() and not out.exists():  # a link to a folder is followed: the run writes in place
+        raise LioError(f"is a symbolic link to {os.readlink(out)}, which does not exist", path=out)
     out.mkdir(parents=True, exist_ok=True)  # the run holds the folder's lock from its first check to its end
     try:
         with exclusive_folder(out, "lio train"):
@@ -484,14 +491,31 @@ def _train_in(
             leader=leader,
             **kw,
         )
-    except LioError:
-        if leader and not resume and not (out / "checkpoints" / "last.ckpt").exists():
-            import shutil
-
-            shutil.rmtree(out, ignore_errors=True)  # bad input before the first checkpoint: leave nothing
+    except (LioError, OSError) as exc:
+        err = _failure(exc, out)
+        last = out / "checkpoints" / "last.ckpt"
+        if leader and not resume and not last.exists():
+            shutil.rmtree(out, ignore_errors=True)  # failed before the first checkpoint: leave nothing
             if existed:
-                out.mkdir()
-        raise
+                with contextlib.suppress(OSError):
+                    out.mkdir()
+        elif leader and isinstance(err, WriteError) and last.exists():  # a full disk: the resume point stays
+            err = WriteError(err.path or out, f"{err.reason}; {last} holds the run so far: free space, then --resume")
+        if err is exc:
+            raise
+        raise err from None
+
+
+def _failure(exc: LioError | OSError, out: Path) -> LioError | OSError:
+    """What a failed fit reports: a write error in the run folder (or one naming no file: a logger's
+    ``write``) as a :class:`WriteError` naming the file (or the run folder); anything else as it is."""
+    if isinstance(exc, LioError):
+        return exc
+    named = [Path(f) for f in (exc.filename, exc.filename2) if f is not None]
+    inside = [f for f in named if f.absolute().is_relative_to(out.absolute())]
+    if inside or not named:
+        return write_error(exc, inside[0] if inside else out)
+    return exc
 
 
 def _fit(

@@ -129,3 +129,10 @@ def test_a_body_frame_model_trains_and_fuses(tmp_path):
     runs = run_methods(f, seq, ["network", "ekf", "smoother"], net=net, log=lambda *_: None)
     for m, r in runs.items():
         assert np.all(np.isfinite(r.trajectory.p_w_m)), m
+    assert lio("export", tmp_path / "run" / "checkpoints" / "best.ckpt", tmp_path / "m.onnx") == 0
+    onnx = load_velocity_net(tmp_path / "m.onnx")  # the export takes the same 15-channel windows
+    rot = orientations_at(seq, seq.imu.t_s, "gt")
+    x = WindowSamples.of(rot, seq.imu.gyro_rad_s, seq.imu.acc_m_s2, "body").windows(np.arange(0, 1000, 100), W)
+    (v, cov), (v_onnx, cov_onnx) = net.predict(x), onnx.predict(x)
+    np.testing.assert_allclose(v_onnx, v, rtol=1e-3, atol=1e-5)
+    np.testing.assert_allclose(cov_onnx, cov, rtol=1e-3, atol=1e-8)

@@ -58,7 +58,8 @@ def _one_error_line(capsys, args: list, names: list[str], *, gone: Path | None =
         assert name in lines[0], lines[0]
     if gone is not None:
         assert not gone.exists(), f"{gone} was left behind"
-        assert not list(gone.parent.glob(f".{gone.name}*")), "a partial output was left behind"
+        left = [*gone.parent.glob(f".{gone.name}*"), *gone.parent.glob(".lio-*")]  # partial folders, temporaries
+        assert not left, f"a partial output was left behind: {left}"
     return lines[0]
 
 
@@ -587,7 +588,7 @@ def test_full_disk_during_convert(small, capsys, tmp_path, monkeypatch):
         m.setattr(Path, "write_bytes", disk_fills_up)  # the one write of each .h5 (lio.data.sequence)
         args = ["convert", "euroc", small / "euroc", out]
         _one_error_line(capsys, args, [str(out), "B.h5", "No space left on device"], gone=out)
-    assert len(written) == 1 and written[0].name.startswith(".A.h5.") and not written[0].exists()
+    assert len(written) == 1 and written[0].name.startswith(".lio-") and not written[0].exists()
 
     usage = shutil.disk_usage(tmp_path)
     monkeypatch.setattr(shutil, "disk_usage", lambda p: usage._replace(free=50_000))

@@ -201,7 +201,7 @@ def test_partial_folders_are_locked_named_and_cleaned(tmp_path):
     mine_unlocked = tmp_path / f".other.partial-{os.getpid()}-89abcdef"  # a live pid: not touched
     mine_unlocked.mkdir()
     with atomic_output_dir(tmp_path / "out") as work:
-        assert work.name.startswith(f".out.partial-{os.getpid()}-")
+        assert work.name.startswith(".lio-") and f".partial-{os.getpid()}-" in work.name
         assert not stale.exists() and mine_unlocked.exists()
         with pytest.raises(LioError, match="another lio process"):
             with atomic_output_dir(tmp_path / "out"):

@@ -23,7 +23,7 @@ def test_write_replaces_the_file_only_when_complete(tmp_path):
 
 def test_atomic_path_keeps_the_suffix_and_json_is_indented(tmp_path):
     with atomic_path(tmp_path / "fig.png") as tmp:
-        assert tmp.suffix == ".png" and tmp.name.startswith(".fig.png.") and tmp.parent == tmp_path
+        assert tmp.suffix == ".png" and tmp.name.startswith(".lio-") and tmp.parent == tmp_path
         tmp.write_bytes(b"png")
     assert (tmp_path / "fig.png").read_bytes() == b"png"
     atomic_write_json(tmp_path / "m.json", {"a": 1})

@@ -211,7 +211,7 @@ def test_a_torn_checkpoint_write_leaves_the_previous_checkpoint(tmp_path, monkey
     AtomicCheckpointIO().save_checkpoint({"state_dict": {}, "loops": {}, "global_step": 1}, path)
 
     def torn(obj, f) -> None:
-        Path(f).write_bytes(b"PK\x03\x04 cut here")
+        f.write(b"PK\x03\x04 cut here")  # the checkpoint is built in memory, then written in one piece
         raise KeyboardInterrupt
 
     monkeypatch.setattr(torch, "save", torn)

@@ -201,5 +201,21 @@ def main(argv: list[str] | None = None) -> None:
     if signals.received is not None or rc == 130:  # typer returns 130 for a KeyboardInterrupt
         code = signals.exit_code()
         print("lio: terminated" if code == 143 else "lio: interrupted", file=sys.stderr)
+        if argv is None:  # the lio process itself (not a caller's): end now
+            _exit_now(code)
         sys.exit(code)
     sys.exit(rc if isinstance(rc, int) else 0)
+
+
+def _exit_now(code: int) -> None:
+    """End the process with ``code`` at once, once an interrupt's cleanup has run (every ``with`` block's:
+    partial folders and temporary files removed, workers stopped): Python's own shutdown after torch (0.6 s)
+    or Lightning (1.7 s) were imported takes seconds on a loaded machine, and a signal must end lio within 3 s."""
+    import os
+
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(code)

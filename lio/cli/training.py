@@ -107,7 +107,9 @@ def _calibration_windows(checkpoint: Path, meta: dict[str, Any], data: Path, spl
 
     rate_hz = float(meta["imu_rate_hz"])
     config = WindowConfig(
-        window_s=int(meta["window_samples"]) / rate_hz, orientation_source=meta.get("orientation_source", "gt")
+        window_s=int(meta["window_samples"]) / rate_hz,
+        orientation_source=meta.get("orientation_source", "gt"),
+        input_frame=meta.get("input_frame", "network"),
     )
     with tempfile.TemporaryDirectory() as tmp:
         ds = WindowDataset.from_split(data, split, config, cache_dir=tmp, require_targets=False)

@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from lio.errors import LioError
-from lio.outputs import atomic_path
+from lio.outputs import NAME_MAX_BYTES, atomic_path
 
 FORMAT_VERSION = 2
 """Version of the on-disk layout; bump on any incompatible change. 2: the ``content_sha256`` digest."""
@@ -178,14 +178,27 @@ def imu_noise_of(seq: Sequence) -> dict[str, Any] | None:
     return None if value is None else check_imu_noise(value, seq.name)
 
 
+#: The longest sequence name [bytes]: the longest file lio names after a sequence, the window cache's
+#: ``<name>-<12 hex>.stance.npy`` (:mod:`lio.data.windows`), is 24 bytes longer and must fit a file name.
+MAX_NAME_BYTES = NAME_MAX_BYTES - len("-0123456789ab.stance.npy")
+
+
 def check_name(name: str, path: str | Path | None = None) -> str:
     """A sequence name is a plain file name (outputs are written under it): not empty, not ``.`` or
-    ``..``, no path separator, NUL or other control character, at most 200 characters."""
+    ``..``, no path separator, NUL or other control character, at most :data:`MAX_NAME_BYTES` bytes of UTF-8 (every
+    file named after it then fits a file system's 255-byte names, :data:`lio.outputs.NAME_MAX_BYTES`)."""
     p = None if path is None else str(path)
     if not name:
         raise LioError("sequence name is empty", path=p, field="name")
-    if name in (".", "..") or any(c in name for c in "/\\\0") or len(name) > 200 or name != name.strip():
+    if name in (".", "..") or any(c in name for c in "/\\\0") or name != name.strip():
         raise LioError(f"sequence name {name[:60]!r} is not a plain file name", path=p, field="name")
+    if len(name.encode("utf-8", "surrogateescape")) > MAX_NAME_BYTES:
+        raise LioError(
+            f"sequence name {name[:60]!r}... is too long: at most {MAX_NAME_BYTES} bytes, so that the files "
+            f"named after it fit the {NAME_MAX_BYTES} bytes of a file name",
+            path=p,
+            field="name",
+        )
     if _storable_text(name) != name:
         raise LioError(f"sequence name {name[:60]!r} is not valid UTF-8 text", path=p, field="name")
     bad = next((c for c in name if unicodedata.category(c) in _CONTROL_CATEGORIES), None)

@@ -30,7 +30,7 @@ from lio.data.resample import MAX_GAP_S, check_rate_hz
 from lio.data.sequence import Sequence, check_name, write_sequence
 from lio.data.splits import random_split, write_splits
 from lio.errors import LioError
-from lio.outputs import atomic_output_dir, check_free_space, check_new_output_dir, os_error_text
+from lio.outputs import WriteError, atomic_output_dir, check_free_space, check_new_output_dir, os_error_text
 
 #: format name -> module (imported lazily).
 FORMATS: dict[str, str] = {
@@ -83,6 +83,8 @@ def write_dataset(
             check_free_space(tmp, 1.1 * _nbytes(seq) + 1e6, f"{seq.name}.h5", path=out_dir)
             try:
                 write_sequence(seq, tmp / f"{seq.name}.h5")
+            except WriteError as exc:  # a full disk, a write error
+                raise LioError(f"cannot write {seq.name}.h5: {exc.reason}", path=out_dir) from None
             except LioError as exc:  # name the sequence, not the hidden temporary file
                 msg = str(exc).split(": ", 1)[-1] if exc.path else str(exc)
                 where = f"{seq.name} ({seq.source})" if seq.source else seq.name
