@@ -25,6 +25,9 @@ def _check_outputs(out):
     assert set(summary["methods"]) == set(METHODS)
     assert demo["test"] == summary["methods"]  # the demo reports exactly what lio evaluate measured
     for m, v in summary["methods"].items():
+        if v.get("failed") and len(v["failed"]) == summary["sequences"]:  # every run refused: no average to take
+            assert np.isnan(v["ate_norm"]) and m not in ("network", "motionless"), (m, v)
+            continue
         assert all(np.isfinite(v[k]) and v[k] > 0 for k in ("ate_norm", "rte_norm", "ale_norm")), m
     # every test sequence scored, with its TUM file per method
     for s in summary["per_sequence"]:
@@ -92,6 +95,7 @@ def test_default_demo_fused_beats_network(tmp_path):
     r = _run("demo", "--out", str(out), timeout=1500)
     assert r.returncode == 0, r.stderr[-3000:]
     demo, summary = _check_outputs(out)
+    assert not any(v.get("failed") for v in summary["methods"].values()), summary["methods"]  # none implausible
     assert demo["fused_beats_network_ate"]
     best = min(summary["methods"][m]["ate_norm"] for m in FUSED)
     assert best < summary["methods"]["network"]["ate_norm"]
