@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -144,6 +145,35 @@ def _train_fold(config: Any, fold_dir: Path, overrides: list[str], max_epochs: i
     )
 
 
+def _train_fold_job(job: tuple) -> tuple[int, Path, dict]:
+    """One fold's training as a job (locally or on a Dask worker): ``(index, checkpoint, summary)``."""
+    index, config, fold_dir, overrides, max_epochs, progress = job
+    ckpt, summary = _train_fold(config, fold_dir, overrides, max_epochs, progress)
+    return index, ckpt, summary
+
+
+def _trained_folds(jobs: list[tuple], folds: list[Fold], log: Any) -> Iterator[tuple[int, Path, dict]]:
+    """The folds' trainings one after the other here, or all at once on the Dask scheduler of
+    ``lio.cluster.scheduler`` (results in completion order)."""
+    from lio.cluster import DaskPool, current_scheduler
+
+    def said(f: Fold) -> str:
+        return f"training on {len(f.train)}, early stopping on {len(f.val)}, holding out {len(f.held_out)} sequences"
+
+    address = current_scheduler()
+    if address is None:
+        for job, fold in zip(jobs, folds, strict=True):
+            log(f"fold {fold.index + 1}/{len(folds)}: {said(fold)}")
+            yield _train_fold_job(job)
+        return
+    log(
+        f"{len(jobs)} folds to the Dask scheduler at {address}: "
+        + "; ".join(f"{f.index + 1}: {said(f)}" for f in folds)
+    )
+    with DaskPool(address) as pool:
+        yield from pool.map(_train_fold_job, [(*job[:5], False) for job in jobs])  # no progress bars on workers
+
+
 def train_folds(
     data_dir: str | Path,
     config: Any,
@@ -167,27 +197,18 @@ def train_folds(
     folds = plan_folds(data_dir, k, seed)
     _check_same_folds(out, data_dir, folds)
     out.mkdir(parents=True, exist_ok=True)
-    done: list[Fold] = []
+    jobs = []
     for fold in folds:
         fold_dir = out / "folds" / str(fold.index)
         _fold_data(data_dir, fold, fold_dir / "data")
-        log(
-            f"fold {fold.index + 1}/{k}: training on {len(fold.train)}, early stopping on {len(fold.val)}, "
-            f"holding out {len(fold.held_out)} sequences"
+        jobs.append((fold.index, cfg_path, fold_dir, list(overrides or []), max_epochs, progress))
+    trained: dict[int, Fold] = {}
+    for index, ckpt, summary in _trained_folds(jobs, folds, log):
+        f = folds[index]
+        trained[index] = Fold(
+            index, f.held_out, f.val, f.train, ckpt.resolve(), summary.get("epochs"), summary.get("wall_s")
         )
-        ckpt, summary = _train_fold(cfg_path, fold_dir, list(overrides or []), max_epochs, progress)
-        done.append(
-            Fold(
-                fold.index,
-                fold.held_out,
-                fold.val,
-                fold.train,
-                ckpt.resolve(),
-                summary.get("epochs"),
-                summary.get("wall_s"),
-            )
-        )
-        cv = CrossVal(data_dir, k, seed, config_name, tuple(done + folds[len(done) :]), out.resolve())
+        cv = CrossVal(data_dir, k, seed, config_name, tuple(trained.get(g.index, g) for g in folds), out.resolve())
         atomic_write_json(out / CROSSVAL_FILE, cv.to_json())
     return cv
 

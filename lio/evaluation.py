@@ -116,17 +116,26 @@ class WorkerPool:
 
     An error or an interrupt (Ctrl-C, or SIGTERM turned into one) in :meth:`map` or in the context kills
     the workers at once (SIGKILL: they hold nothing to clean up) and drops the queued jobs; workers
-    ignore Ctrl-C and exit by themselves when the parent process dies.
+    ignore Ctrl-C and exit by themselves when the parent process dies. Inside ``lio.cluster.scheduler(ADDRESS)``
+    the jobs go to that Dask scheduler instead (:class:`lio.cluster.DaskPool`).
     """
 
     def __init__(self, workers: int) -> None:
+        from lio.cluster import DaskPool, current_scheduler
+
         self.workers = max(1, int(workers))
         self._pool: ProcessPoolExecutor | None = None
+        address = current_scheduler()
+        self._dask = None if address is None else DaskPool(address)
 
     def __enter__(self) -> WorkerPool:
+        if self._dask is not None:
+            self._dask.__enter__()
         return self
 
     def __exit__(self, exc_type: object, *exc: object) -> None:
+        if self._dask is not None:
+            self._dask.__exit__(exc_type, *exc)
         self._close(kill=exc_type is not None)
 
     def _executor(self) -> ProcessPoolExecutor:
@@ -157,6 +166,9 @@ class WorkerPool:
 
     def map(self, fn: Callable[[dict[str, Any]], Any], jobs: list[dict[str, Any]]) -> Iterator[Any]:
         """The results in completion order; the first error is raised (the other jobs are dropped)."""
+        if self._dask is not None:
+            yield from self._dask.map(fn, jobs)
+            return
         if self.workers == 1:
             for job in jobs:
                 yield fn(job)

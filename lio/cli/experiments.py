@@ -75,6 +75,7 @@ def tune(
         "more than one standard error over the split's sequences).",
     ),
     folds: Path | None = options.FOLDS,
+    scheduler: str | None = options.SCHEDULER,
 ) -> None:
     """Search the estimators' settings (optuna, TPE) that minimise the normalised ATE on one split.
 
@@ -87,6 +88,7 @@ def tune(
     best, the baseline, the selection) and tuning.png. Rerunning the same command continues the study in OUT
     up to --trials. Tune on val, then report lio evaluate on test.
     """
+    from lio.cluster import scheduler as dask_scheduler
     from lio.pipeline import SourceSpec
     from lio.tuning import DEFAULT_STUDY_NAME, TuneRequest, run_study
     from lio.zoo import resolve_model
@@ -110,7 +112,8 @@ def tune(
         select=select.value,
         folds=folds,
     )
-    report = run_study(request, out, log=lambda m: typer.echo(m, err=True))
+    with dask_scheduler(scheduler):
+        report = run_study(request, out, log=lambda m: typer.echo(m, err=True))
     _echo_tune_report(report, objective.value)
 
 
@@ -145,6 +148,7 @@ def benchmark(
     data_root: Path | None = typer.Option(
         None, "--data-root", help="Folder holding the raw data sets [default: the benchmark's source path]."
     ),
+    scheduler: str | None = options.SCHEDULER,
 ) -> None:
     """Run a benchmark: prepare its data, train what is missing, tune the filter on val, evaluate on test.
 
@@ -157,8 +161,12 @@ def benchmark(
     """
     from lio.benchmark import run_benchmark
     from lio.benchmark_report import benchmark_table
+    from lio.cluster import scheduler as dask_scheduler
 
-    result = run_benchmark(name, out, budget=budget.value, data_root=data_root, log=lambda m: typer.echo(m, err=True))
+    with dask_scheduler(scheduler):  # the folds' trainings, the tuning trials and the evaluations as its jobs
+        result = run_benchmark(
+            name, out, budget=budget.value, data_root=data_root, log=lambda m: typer.echo(m, err=True)
+        )
     typer.echo(benchmark_table(result))
 
 

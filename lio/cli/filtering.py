@@ -126,6 +126,7 @@ def evaluate(
     seed: int = typer.Option(0, help="Seed of the oracle's noise (sequence i uses seed + i)."),
     runtime: choices.Runtime = options.RUNTIME,
     folds: Path | None = options.FOLDS,
+    scheduler: str | None = options.SCHEDULER,
 ) -> None:
     """Evaluate every sequence of a split with the chosen estimators.
 
@@ -134,25 +135,27 @@ def evaluate(
     sequences/<name>/<method>.tum. Give --checkpoint or --oracle, or --folds (lio crossval's: every non-test
     sequence with the network of the fold that held it out, the score settings are selected on).
     """
+    from lio.cluster import scheduler as dask_scheduler
     from lio.evaluation import evaluate as run_eval
     from lio.pipeline import SourceSpec, default_methods
 
     checkpoint = options.folds_checkpoint(folds, checkpoint)
     source, config = SourceSpec(checkpoint, oracle, runtime.value).resolved(config)
-    run_eval(
-        data_dir,
-        out,
-        split=split,
-        methods=options.comma_list(methods) if methods else default_methods(oracle=source.is_oracle, has_gt=True),
-        checkpoint=source.checkpoint,
-        oracle_sigma_m_s=source.oracle_sigma_m_s,
-        workers=workers,
-        init=init.value,
-        config=config,
-        seed=seed,
-        runtime=source.runtime,
-        folds=folds,
-    )
+    with dask_scheduler(scheduler):
+        run_eval(
+            data_dir,
+            out,
+            split=split,
+            methods=options.comma_list(methods) if methods else default_methods(oracle=source.is_oracle, has_gt=True),
+            checkpoint=source.checkpoint,
+            oracle_sigma_m_s=source.oracle_sigma_m_s,
+            workers=workers,
+            init=init.value,
+            config=config,
+            seed=seed,
+            runtime=source.runtime,
+            folds=folds,
+        )
     typer.echo((out / "summary.md").read_text())
     typer.echo(f"outputs in {out}/: summary.json, summary.md, cdf_ate.png, cdf_rte.png, sequences/", err=True)
 

@@ -37,6 +37,13 @@ RUNTIME = typer.Option(
     "torch", "--runtime", help="Network inference: torch, or onnx (ONNX Runtime; an .onnx model always runs on it)."
 )
 WORKERS = typer.Option(2, "--workers", min=1, help="Parallel worker processes (one sequence each).")
+SCHEDULER = typer.Option(
+    None,
+    "--scheduler",
+    metavar="ADDRESS",
+    help="A Dask scheduler (tcp://host:8786): its workers run the jobs instead of --workers local processes "
+    "(lio installed there, the same paths: a shared file system).",
+)
 #: ``--init`` of the commands over a split: its choices show in the help, lio filter's help says what each is.
 INIT = typer.Option("gt", "--init", help="Filter start (see lio filter --help).")
 

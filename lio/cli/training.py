@@ -9,6 +9,7 @@ from typing import Any
 
 import typer
 
+from lio.cli import options
 from lio.errors import LioError
 
 
@@ -65,6 +66,7 @@ def crossval(
         [], "--set", metavar="KEY.PATH=VALUE", help="Override one training config value (repeatable)."
     ),
     max_epochs: int | None = typer.Option(None, "--max-epochs", help="Overrides optim.max_epochs."),
+    scheduler: str | None = options.SCHEDULER,
 ) -> None:
     """Train one network per cross-validation fold, for selection on sequences no network saw.
 
@@ -73,18 +75,20 @@ def crossval(
     splits.json, the run folder). A killed run continues where it stopped (finished folds are reused). Then
     select on all non-test sequences: lio tune DATA --folds OUT, lio calibrate DATA --folds OUT.
     """
+    from lio.cluster import scheduler as dask_scheduler
     from lio.crossval import CROSSVAL_FILE, train_folds
 
-    cv = train_folds(
-        data,
-        config,
-        out,
-        k=folds,
-        seed=seed,
-        overrides=settings,
-        max_epochs=max_epochs,
-        log=lambda m: typer.echo(m, err=True),
-    )
+    with dask_scheduler(scheduler):  # every fold's training at once on its workers
+        cv = train_folds(
+            data,
+            config,
+            out,
+            k=folds,
+            seed=seed,
+            overrides=settings,
+            max_epochs=max_epochs,
+            log=lambda m: typer.echo(m, err=True),
+        )
     typer.echo(json.dumps(cv.to_json(), indent=2))
     typer.echo(f"wrote {out / CROSSVAL_FILE}", err=True)
 
