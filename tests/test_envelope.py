@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -109,3 +110,79 @@ def test_a_network_without_a_recorded_envelope_is_not_judged(sim_net_and_walk, t
     bad = _gyro_scaled(walk, "gyro5b")
     assert bare.envelope is None
     assert _statuses(bare, bad, tmp_path)["network"].status is not Status.IMPLAUSIBLE
+
+
+def _lio(args) -> int:
+    from lio.cli import main
+
+    try:
+        main([str(a) for a in args])
+    except SystemExit as exc:
+        return int(exc.code or 0)
+    return 0
+
+
+def _csv(seq, path):
+    """``seq`` as a CSV without ground truth and its column mapping (as a logger would write it)."""
+    import yaml
+
+    from lio.data.exporters import CSV_MAPPING, export_csv
+
+    export_csv(seq.replace(gt=None), path)
+    mapping = {k: list(v) if isinstance(v, tuple) else v for k, v in CSV_MAPPING.items() if not k.startswith("gt_")}
+    path.with_suffix(".yaml").write_text(yaml.safe_dump(mapping))
+    return path, path.with_suffix(".yaml")
+
+
+def test_lio_run_calls_a_gyro_x10_recording_implausible(tmp_path, capsys):
+    """The shipped ``sim`` model (its envelope recorded) on a gentle walk whose gyro reads x10 (a driver's
+    range setting): no estimate is "ok", each names why."""
+    from lio.data.simulator import simulate_sequence
+
+    walk = simulate_sequence("gentle", 30.0, seed=7)
+    bad = walk.replace(imu=dataclasses.replace(walk.imu, gyro_rad_s=10 * walk.imu.gyro_rad_s))
+    csv, mapping = _csv(bad, tmp_path / "gyro10.csv")
+    assert _lio(["run", csv, "--model", "sim", "--mapping", mapping, "--out", tmp_path / "out"]) == 0
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    for method, m in summary["methods"].items():
+        assert not m["usable"] and not m["status"].startswith("ok"), (method, m["status"])
+    printed = capsys.readouterr().out
+    assert "implausible" in printed or "diverged" in printed
+
+
+def test_lio_run_calls_pure_noise_implausible(tmp_path):
+    """A recording of noise (no gravity in it): both estimates end "implausible", naming the accelerometer."""
+    from lio.data.simulator import simulate_sequence
+
+    walk = simulate_sequence("noise", 20.0, seed=8)
+    rng = np.random.default_rng(0)
+    gyro = rng.normal(0, 0.5, walk.imu.gyro_rad_s.shape)
+    imu = dataclasses.replace(walk.imu, gyro_rad_s=gyro, acc_m_s2=rng.normal(0, 2, walk.imu.acc_m_s2.shape))
+    csv, mapping = _csv(walk.replace(imu=imu), tmp_path / "noise.csv")
+    assert _lio(["run", csv, "--model", "sim", "--mapping", mapping, "--out", tmp_path / "out"]) == 0
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    for method, m in summary["methods"].items():
+        assert m["status"].startswith("implausible: ") and "accelerometer" in m["status"], (method, m["status"])
+        assert any(w.startswith(f"{method}: implausible") for w in summary["warnings"])
+
+
+@pytest.mark.slow
+def test_the_pedestrian_model_on_a_drone_flight_is_implausible(tmp_path):
+    """The shipped ``sim`` model (simulated pedestrians) on EuRoC V1_01: its EKF sinks metres below the room's
+    floor (23 m ATE), which must not be "ok" (measured: "implausible: its height changes 8.32 m within 10 s")."""
+    from conftest import EUROC_DIR, convert_linked
+
+    from lio.data.sequence import read_sequence
+    from lio.inference import load_velocity_net
+    from lio.pipeline import run_methods
+    from lio.settings import load_filter_settings
+    from lio.zoo import resolve_model
+
+    out = convert_linked("euroc", [EUROC_DIR / "V1_01_easy"], tmp_path)
+    f = next(out.glob("*.h5"))
+    seq = read_sequence(f)
+    ckpt, config = resolve_model("sim", None)  # the shipped model and its filter.yaml
+    net = load_velocity_net(ckpt, threads=1)
+    settings = load_filter_settings(config, oracle=False)
+    runs = run_methods(f, seq, ["network", "ekf"], net=net, settings=settings, log=lambda *_: None)
+    assert runs["ekf"].status.status is Status.IMPLAUSIBLE and "height" in runs["ekf"].status.detail, runs["ekf"].status
