@@ -334,7 +334,8 @@ def _crossval(
 ) -> tuple[Path, Path]:
     """The model's fold networks (:func:`lio.crossval.train_folds`, its training config on each fold) and the
     base config of its tuning: ``config`` with the network's calibration fitted out-of-fold
-    (:func:`lio.evaluation.calibrate`: ``network_calibration`` and the EKF's Gauss-Markov error) merged in."""
+    (:func:`lio.evaluation.calibrate`: ``network_calibration`` and the EKF's and the smoother's Gauss-Markov
+    error) merged in."""
     from lio.crossval import train_folds
     from lio.evaluation import calibrate
     from lio.tuning import write_config
@@ -347,7 +348,8 @@ def _crossval(
     doc = load_yaml(config) if config is not None else {}
     sections = fit.config_sections()
     doc["network_calibration"] = sections["network_calibration"]
-    doc["ekf"] = {**doc.get("ekf", {}), **sections.get("ekf", {})}
+    for estimator in ("ekf", "smoother"):
+        doc[estimator] = {**doc.get(estimator, {}), **sections.get(estimator, {})}
     return root, write_config(root / "base.yaml", doc, "# the filter config calibrated out-of-fold (lio benchmark)\n")
 
 

@@ -157,12 +157,18 @@ class CalibrationFit:
 
     def config_sections(self) -> dict:
         """The ``--config`` sections it sets: ``network_calibration`` and, with the errors' correlation, the
-        EKF's ``network_bias_sigma_m_s`` / ``network_bias_tau_s`` (``ekf``), to ``CONFIG_DIGITS`` significant
-        digits so that a refit whose sums differ in the last bits writes the same config."""
+        EKF's and the smoother's ``network_bias_sigma_m_s`` / ``network_bias_tau_s`` (``ekf``,
+        ``smoother``), to ``CONFIG_DIGITS`` significant digits so that a refit whose sums differ in the last
+        bits writes the same config."""
         doc = _significant(self.to_json(), CONFIG_DIGITS)
         sections = {"network_calibration": doc["network_calibration"]}
         if self.correlation is not None:
-            sections["ekf"] = {k: doc["correlation"][k] for k in ("network_bias_sigma_m_s", "network_bias_tau_s")}
+            corr = doc["correlation"]
+            for estimator in ("ekf", "smoother"):  # own lists: no YAML aliases between the sections
+                sections[estimator] = {
+                    "network_bias_sigma_m_s": list(corr["network_bias_sigma_m_s"]),
+                    "network_bias_tau_s": corr["network_bias_tau_s"],
+                }
         return sections
 
 

@@ -221,6 +221,9 @@ def test_calibrate_cli_writes_a_config_that_filter_settings_take(tmp_path, data,
     )
     assert nudged.config_sections() == fit.config_sections()
     np.testing.assert_allclose(ekf.network_bias_sigma_m_s, fit.correlation.sigma_m_s, rtol=5e-6)
+    smoother = load_filter_settings(out, oracle=False).smoother  # ... and to the smoother's, the same keys
+    assert smoother.network_bias_sigma_m_s == ekf.network_bias_sigma_m_s
+    assert smoother.network_bias_tau_s == ekf.network_bias_tau_s
     assert "time-correlated error" in printed
     assert fit.after.nll <= fit.before.nll
     with pytest.raises(SystemExit) as e:

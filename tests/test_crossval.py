@@ -123,7 +123,7 @@ def test_tune_and_calibrate_on_the_folds(crossval, data, tmp_path):
     cal = tmp_path / "cal.yaml"
     assert _main(["calibrate", str(data), "--folds", str(crossval), "--out", str(cal)]) == 0
     doc = yaml.safe_load(cal.read_text())
-    assert set(doc) == {"network_calibration", "ekf"} and "the folds of" in cal.read_text().splitlines()[0]
+    assert set(doc) == {"network_calibration", "ekf", "smoother"} and "the folds of" in cal.read_text().splitlines()[0]
 
 
 def test_evaluate_on_the_folds_scores_each_sequence_with_its_folds_network(crossval, data, tmp_path):

@@ -25,7 +25,8 @@ def _run_batch(run: _Solve, R_samples: np.ndarray) -> SmootherResult:
     K = prep.kf.shape[0]
     warnings: list[str] = []
     timings, counters = dict(run.timings), dict(run.counters)
-    R_kf, v_kf, p_kf, bg_kf, ba_kf = _initial_values(gb, prep, cfg, meas, R_samples, counters, warnings)
+    # without the N keys: they start at zero
+    R_kf, v_kf, p_kf, bg_kf, ba_kf = _initial_values(gb.without_bias(), prep, cfg, meas, R_samples, counters, warnings)
     timings["init_s"] = time.perf_counter() - t0
     s0 = {"R": R_kf, "v": v_kf, "p": p_kf, "bg": bg_kf, "ba": ba_kf}
     graph = _segment_graph(gb, meas, s0, 0, K - 1, None, run.progress)

@@ -58,7 +58,7 @@ def _run_chunked(run: _Solve) -> SmootherResult:
             first = int(np.argmax(~np.all(np.isfinite(s["p"]), axis=1)))
             _guess_segment(prep, meas, s, max(first - 1, 0), K - 1)
     timings["optimize_s"] = time.perf_counter() - t0
-    counters.update(run.factor_counts(n_factors, 3 * K))
+    counters.update(run.factor_counts(n_factors, gb.variables_per_keyframe * K))
     counters.update(batch_chunks=len(ch.bounds), init_chunked=int(n_init_chunked > 0))
     fit = {"status": ch.status, "counters": counters, "final_error": float(np.sum(ch.final_errors))}
     fit.update(initial_error=ch.initial_error, iterations=ch.iterations, timings=timings)
@@ -80,11 +80,11 @@ class _Chunks:
     A network factor belongs to the chunk of its later keyframe ``j``; one that straddles a boundary
     ``a`` brings the pose of its ``i < a`` into the chunk (``sep[c]``). Chunk c's prior from the past
     (``prior[c]``) and the one of chunk c - 1 from the future (``future[c - 1]``) are Gaussians on
-    the separator: those poses and ``X, V, B(a)``. The chunks' own factors do not change under a
-    translation of all positions, so the translation is left out of the priors from the past (a weak
-    absolute position under stiff IMU chains makes Cholesky fail) and the position of ``X(a)`` is
-    pinned instead (:meth:`pin`); :meth:`stitch` joins the chunks' positions. With the only absolute
-    position at keyframe 0, this is the same optimum."""
+    the separator: those poses and ``X, V, B(a)`` (and ``N(a)`` with ``network_bias``). The chunks' own
+    factors do not change under a translation of all positions, so the translation is left out of the
+    priors from the past (a weak absolute position under stiff IMU chains makes Cholesky fail) and the
+    position of ``X(a)`` is pinned instead (:meth:`pin`); :meth:`stitch` joins the chunks' positions.
+    With the only absolute position at keyframe 0, this is the same optimum."""
 
     FORWARD_RELATIVE_TOL = 1e-3
 
@@ -99,6 +99,8 @@ class _Chunks:
         self.future: list[_Gaussian | None] = [None] * n
         self.p_start = np.full((n, 3), np.nan)  # each chunk's own solution at its first keyframe
         self.s = _start_state(gb.prep)
+        if gb.bias_sigma is not None:
+            self.s["n"] = np.zeros((K, 3))  # the network's Gauss-Markov error N(k), from zero
         self.status: RunStatus = OK
         self.iterations, self.current, self.look_end = 0, 0, 0
         self.initial_error, self.final_errors = 0.0, np.zeros(n)
@@ -107,9 +109,10 @@ class _Chunks:
         self.yaw_sig = np.full(K, np.nan) if marg else None
 
     def separator(self, c: int) -> list[int]:
-        """The keys of chunk c's separator from the chunk before."""
+        """The keys of chunk c's separator from the chunk before (with ``N(a)`` where there are ``N`` keys)."""
         gb, a = self.gb, self.bounds[c][0]
-        return [gb.X(int(i)) for i in self.sep[c]] + [gb.X(a), gb.V(a), gb.B(a)]
+        own = [gb.X(a), gb.V(a), gb.B(a)] + ([] if gb.bias_sigma is None else [gb.N(a)])
+        return [gb.X(int(i)) for i in self.sep[c]] + own
 
     def own(self, c: int):
         """Chunk c's own factors (each factor of the whole graph is in one chunk)."""
@@ -127,7 +130,8 @@ class _Chunks:
         return gtsam.LinearContainerFactor(jf, lin)
 
     def anchor(self, c: int) -> list | None:
-        """The prior on ``X, V, B(a)`` alone and the pin (for the chunked initial values)."""
+        """The prior on ``X, V, B(a)`` alone and the pin (for the chunked initial values, solved without
+        ``N`` keys)."""
         prior = self.prior[c]
         if prior is None:
             return None
@@ -163,7 +167,7 @@ class _Chunks:
         ``max_iterations`` stop is not the run's status."""
         gb, s, a = self.gb, self.s, self.bounds[c][0]
         ks, sep = range(a, e + 1), [int(i) for i in self.sep[c]]
-        values = gb.values(ks, s["R"], s["p"], s["v"], s["bg"], s["ba"])
+        values = gb.values(ks, s["R"], s["p"], s["v"], s["bg"], s["ba"], s.get("n"))
         for i in sep:
             values.insert(gb.X(i), gb.gtsam.Pose3(gb.gtsam.Rot3(s["R"][i]), s["p"][i]))
         if initial:
@@ -309,12 +313,12 @@ def _chunk_initial_values(
     """Initial values of keyframes ``a + 1 .. b`` from the solved state at ``a`` in ``s``: the single-pass
     guess (:func:`_guess_segment`) if trusted (``sigma_bg`` over the chunk: the priors' gyro-bias sigma,
     or the tilting part of the past's, since a yaw drift of the guess also turns the measured velocities
-    it integrates), else chunked (:func:`_chunked_initial_values`, anchored by ``anchor``); ``True`` when
-    chunked."""
+    it integrates), else chunked (:func:`_chunked_initial_values` without ``N`` keys, anchored by
+    ``anchor``); ``True`` when chunked."""
     if _init_needs_chunks(cfg, sigma_bg, float(prep.t_kf[b] - prep.t_kf[a])):
         start = {name: x[a].copy() for name, x in s.items()}
         try:
-            _chunked_initial_values(gb, prep, cfg, meas, s, a, b, anchor)
+            _chunked_initial_values(gb.without_bias(), prep, cfg, meas, s, a, b, anchor)
             if all(np.all(np.isfinite(x[a : b + 1])) for x in s.values()):
                 return True
             raise RuntimeError("non-finite chunk solution")

@@ -45,6 +45,13 @@ class SmootherConfig(ImuInitSections):
     """Network measurement rate; at most ``1 / keyframe_dt_s`` (one per keyframe)."""
     meas_cov_scale: PositiveFloat = 1.0
     """Factor covariance = scale x source covariance (> 1 discounts the correlation of overlapping windows)."""
+    network_bias_sigma_m_s: tuple[NonNegativeFloat, NonNegativeFloat, NonNegativeFloat] = (0.0, 0.0, 0.0)
+    """Stationary sigma [m/s] per network-frame axis of a first-order Gauss-Markov error in the source's
+    velocities, ``z = h + b + w`` (docs/filters_smoother.md, section Correlated network error): one more
+    Vector3 variable ``N(k)`` per keyframe when any is > 0 (the EKF's ``network_bias_sigma_m_s``, fitted
+    by ``lio calibrate``). All 0: white measurement errors, no such variables."""
+    network_bias_tau_s: PositiveFloat = 10.0
+    """Its correlation time [s]: ``N(k+1) = exp(-dt / tau) N(k) + w_b`` over a keyframe interval ``dt``."""
     imu: ImuConfig = field(default_factory=ImuConfig)
     """The sensor (noise preset, gravity, interpolation of bad samples); shared with the EKF."""
     init: SmootherInitConfig = field(default_factory=SmootherInitConfig)
@@ -110,6 +117,11 @@ class SmootherConfig(ImuInitSections):
                     f"got {getattr(self, name)}",
                     field=name,
                 )
+
+    @property
+    def network_bias(self) -> bool:
+        """Whether the source's velocity error is modelled as white noise plus a Gauss-Markov error."""
+        return any(s > 0 for s in self.network_bias_sigma_m_s)
 
     @property
     def window_keyframes(self) -> int:

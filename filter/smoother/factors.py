@@ -1,5 +1,6 @@
 """The network's mean-velocity factor between two poses, with analytic Jacobians in gtsam's Pose3
-convention (docs/filters_smoother.md, section Network factor)."""
+convention (docs/filters_smoother.md, section Network factor), and the Gauss-Markov factor of the
+network's correlated error (section Correlated network error)."""
 
 from __future__ import annotations
 
@@ -42,13 +43,16 @@ def network_error_and_jacobians(
     return err, J_i, J_j
 
 
-def network_factor(key_i: int, key_j: int, z: np.ndarray, T: float, noise_model):
+def network_factor(key_i: int, key_j: int, z: np.ndarray, T: float, noise_model, key_b: int | None = None):
     """A :class:`gtsam.CustomFactor` for one mean-velocity measurement ``z`` (m/s) over ``T`` s between
-    poses ``key_i``, ``key_j``, with the analytic Jacobians of :func:`network_error_and_jacobians`."""
+    poses ``key_i``, ``key_j``, with the analytic Jacobians of :func:`network_error_and_jacobians`; with
+    ``key_b`` (a Vector3: the network's Gauss-Markov error ``b``) the error ``... + b - z`` and the
+    identity as its Jacobian w.r.t. ``b``."""
     import gtsam
 
     z = np.array(z, dtype=float).reshape(3)
     T = float(T)
+    eye = np.eye(3)
 
     def error_func(this, values, H):
         Pi = values.atPose3(key_i)
@@ -65,6 +69,28 @@ def network_factor(key_i: int, key_j: int, z: np.ndarray, T: float, noise_model)
         if H is not None:
             H[0] = J_i
             H[1] = J_j
+        if key_b is not None:
+            err = err + values.atVector(key_b)
+            if H is not None:
+                H[2] = eye
         return err
 
-    return gtsam.CustomFactor(noise_model, [key_i, key_j], error_func)
+    keys = [key_i, key_j] if key_b is None else [key_i, key_j, key_b]
+    return gtsam.CustomFactor(noise_model, keys, error_func)
+
+
+def gauss_markov_factor(key_k: int, key_k1: int, phi: np.ndarray, sigma: np.ndarray):
+    """The first-order Gauss-Markov factor between the Vector3 variables ``key_k``, ``key_k1``: the error
+    ``b(k+1) - phi b(k)`` (``phi`` per axis, (3,)) with the covariance ``diag(sigma^2)``, a linear
+    ``JacobianFactor`` (whitened: ``[-phi / sigma, 1 / sigma]``, unit noise) held as a
+    ``LinearContainerFactor`` about zero (exact: the error is linear, the tangent of a vector its value)."""
+    import gtsam
+
+    W = np.diag(1.0 / np.asarray(sigma, dtype=float))
+    jf = gtsam.JacobianFactor(
+        key_k, -W * np.asarray(phi, dtype=float)[None, :], key_k1, W, np.zeros(3), gtsam.noiseModel.Unit.Create(3)
+    )
+    lin = gtsam.Values()
+    lin.insert(key_k, np.zeros(3))
+    lin.insert(key_k1, np.zeros(3))
+    return gtsam.LinearContainerFactor(jf, lin)

@@ -3,6 +3,7 @@ time (docs/filters_smoother.md, section Fixed lag)."""
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -49,12 +50,14 @@ class _FixedLag:
         self.pose = gtsam.Pose3(gtsam.Rot3(st.R_wb), st.p_w_m)
         self.vel = np.array(st.v_w_m_s, dtype=float)
         self.bias = gb.bias_hat
+        self.net_bias = np.zeros(3)  # the network's Gauss-Markov error N(k), with network_bias
         self.n_factors = 0
         self.next_lagged = 0
 
     def add(self, k: int) -> None:
-        """Keyframe k: its IMU factor (about the current bias), its measurements, the pim prediction as
-        its initial value; one update; the estimate of k into the outputs."""
+        """Keyframe k: its IMU factor (about the current bias; with the Gauss-Markov factor), its
+        measurements, the pim prediction as its initial value (``N(k)``: ``phi N(k-1)``); one update; the
+        estimate of k into the outputs."""
         gb, gtsam = self.gb, self.gb.gtsam
         factors = gtsam.NonlinearFactorGraph()
         if k == 0:
@@ -76,8 +79,14 @@ class _FixedLag:
         values.insert(gb.V(k), self.vel)
         values.insert(gb.B(k), self.bias)
         t = float(self.t_kf[k])
+        stamps = {gb.X(k): t, gb.V(k): t, gb.B(k): t}
+        if gb.bias_sigma is not None:
+            if k > 0:
+                self.net_bias = self.net_bias * math.exp(-(t - float(self.t_kf[k - 1])) / self.cfg.network_bias_tau_s)
+            values.insert(gb.N(k), self.net_bias)
+            stamps[gb.N(k)] = t
         self.n_factors += int(factors.size())
-        self.smoother.update(factors, values, {gb.X(k): t, gb.V(k): t, gb.B(k): t})
+        self.smoother.update(factors, values, stamps)
         for _ in range(FIXED_LAG_EXTRA_ITERATIONS):
             self.smoother.update()
         self._store(k)
@@ -88,6 +97,8 @@ class _FixedLag:
         self.pose = sm.calculateEstimatePose3(gb.X(k))
         self.vel = np.asarray(sm.calculateEstimateVector(gb.V(k)))
         self.bias = sm.calculateEstimateConstantBias(gb.B(k))
+        if gb.bias_sigma is not None:
+            self.net_bias = np.asarray(sm.calculateEstimateVector(gb.N(k)))
         R = self.pose.rotation().matrix()
         self.out["p"][k] = self.pose.translation()
         self.out["q"][k] = Rotation.from_matrix(R).as_quat()
@@ -139,7 +150,7 @@ def _run_fixed_lag(run: _Solve) -> SmootherResult:
         status = RunStatus(Status.OPTIMIZER_FAILED, why)
         total_error = float("nan")
     counters = dict(run.counters)
-    counters.update(run.factor_counts(fl.n_factors, 3 * K))
+    counters.update(run.factor_counts(fl.n_factors, fl.gb.variables_per_keyframe * K))
     timings = dict(run.timings)
     timings["optimize_s"] = time.perf_counter() - t0
     fit = {"status": status, "counters": counters, "final_error": total_error, "initial_error": float("nan")}

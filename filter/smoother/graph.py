@@ -3,13 +3,14 @@ and the graph of a range of keyframes (docs/filters_smoother.md, section The gra
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
 
 from filter.frontend import InitialState
 from filter.smoother.config import SmootherConfig
-from filter.smoother.factors import network_factor
+from filter.smoother.factors import gauss_markov_factor, network_factor
 from filter.smoother.measurements import _Measurements
 from filter.smoother.prepare import _Prepared
 from filter.strapdown import step_rotvecs
@@ -27,6 +28,10 @@ ROBUST_K = 1.345
 #: Threshold of the zero-velocity kernel (``zupt_robust_kernel``) in whitened units (sigma
 #: ``zupt.meas_sigma_m_s``): a true stance stays inside, a false detection's many sigmas pull linearly.
 ZUPT_ROBUST_K = 2.0
+#: Sigma [m/s] of an axis of the network's Gauss-Markov error whose ``network_bias_sigma_m_s`` is 0: that
+#: axis is white at each keyframe (``phi = 0``) with this sigma, holding its error at about zero (the
+#: information form takes no zero sigma).
+NETWORK_BIAS_ZERO_SIGMA_M_S = 1e-4
 
 
 def _prior_covariance(st: InitialState) -> np.ndarray:
@@ -44,22 +49,49 @@ def _prior_covariance(st: InitialState) -> np.ndarray:
 
 class _GraphBuilder:
     """The factors of one prepared sequence: keys ``X(k)`` (Pose3 ``R_wb``, ``p_w``), ``V(k)`` (world
-    velocity) and ``B(k)`` (``ConstantBias([b_a, b_g])``) per keyframe k; IMU parameters for gravity
+    velocity) and ``B(k)`` (``ConstantBias([b_a, b_g])``) per keyframe k, and with ``network_bias`` ``N(k)``
+    (Vector3: the network's Gauss-Markov error in the network frame); IMU parameters for gravity
     ``[0, 0, -g]`` (z up)."""
 
     def __init__(self, prep: _Prepared, cfg: SmootherConfig):
         import gtsam
-        from gtsam.symbol_shorthand import B, V, X
+        from gtsam.symbol_shorthand import B, N, V, X
 
         self.gtsam = gtsam
         self.prep = prep
         self.cfg = cfg
-        self.X, self.V, self.B = X, V, B
+        self.X, self.V, self.B, self.N = X, V, B, N
+        sig = np.asarray(cfg.network_bias_sigma_m_s, dtype=float)
+        #: Per-axis stationary sigmas of ``N(k)`` (the zero ones at NETWORK_BIAS_ZERO_SIGMA_M_S), or None: no N keys.
+        self.bias_sigma = np.where(sig > 0, sig, NETWORK_BIAS_ZERO_SIGMA_M_S) if cfg.network_bias else None
         self.params = self._params(1.0)
         self.params_gap = self._params(GAP_NOISE_INFLATION)
         self.bias_hat = gtsam.imuBias.ConstantBias(prep.st.b_a_m_s2, prep.st.b_g_rad_s)
         imu = prep.imu
         self.acc_mid = 0.5 * (imu.acc_m_s2[1:] + imu.acc_m_s2[:-1])
+
+    def without_bias(self) -> _GraphBuilder:
+        """This builder without the ``N`` keys (the initial values are solved without them)."""
+        out = copy.copy(self)
+        out.bias_sigma = None
+        return out
+
+    @property
+    def variables_per_keyframe(self) -> int:
+        return 3 if self.bias_sigma is None else 4
+
+    def gauss_markov_factor(self, k: int):
+        """The Gauss-Markov factor ``N(k+1) - phi N(k)`` over keyframe interval k (duration ``dt``):
+        ``phi = exp(-dt / tau)``, covariance ``diag(sigma^2 (1 - phi^2))``; an axis of sigma 0 gets
+        ``phi = 0`` and :data:`NETWORK_BIAS_ZERO_SIGMA_M_S`. ``None`` without ``N`` keys."""
+        if self.bias_sigma is None:
+            return None
+        dt = float(self.prep.t_kf[k + 1] - self.prep.t_kf[k])
+        on = np.asarray(self.cfg.network_bias_sigma_m_s, dtype=float) > 0
+        tau = self.cfg.network_bias_tau_s
+        phi = np.where(on, math.exp(-dt / tau), 0.0)
+        q = np.where(on, -math.expm1(-2.0 * dt / tau), 1.0)  # 1 - phi^2
+        return gauss_markov_factor(self.N(k), self.N(k + 1), phi, self.bias_sigma * np.sqrt(q))
 
     def _params(self, inflation: float, gyro_extra_rad2_s: float = 0.0):
         """IMU parameters; ``gyro_extra_rad2_s`` is added to the gyro's density squared (saturation)."""
@@ -98,7 +130,12 @@ class _GraphBuilder:
         return pim
 
     def imu_factors(self, k: int, pim) -> list:
-        """Factors between keyframes k and k+1; a broken chain gets weak links so the graph stays well posed."""
+        """Factors between keyframes k and k+1 (and the Gauss-Markov factor, :meth:`gauss_markov_factor`);
+        a broken chain gets weak links so the graph stays well posed."""
+        gm = self.gauss_markov_factor(k)
+        return self._imu_factors(k, pim) + ([] if gm is None else [gm])
+
+    def _imu_factors(self, k: int, pim) -> list:
         gtsam = self.gtsam
         X, V, B = self.X, self.V, self.B
         if pim is not None:
@@ -123,7 +160,15 @@ class _GraphBuilder:
     def prior_factors(self) -> list:
         """Priors on X(0), V(0), B(0) from the initial state with covariance ``M P M^T``
         (:func:`_prior_covariance`): three factors when it is block diagonal, else one joint Gaussian
-        (docs/filters_smoother.md, section Priors)."""
+        (docs/filters_smoother.md, section Priors); with ``N`` keys also the stationary ``N(0) ~ N(0,
+        diag(sigma^2))``."""
+        out = self._state_priors()
+        if self.bias_sigma is not None:
+            noise = self.gtsam.noiseModel.Diagonal.Sigmas(self.bias_sigma)
+            out.append(self.gtsam.PriorFactorVector(self.N(0), np.zeros(3), noise))
+        return out
+
+    def _state_priors(self) -> list:
         gtsam = self.gtsam
         st = self.prep.st
         X, V, B = self.X(0), self.V(0), self.B(0)
@@ -164,27 +209,35 @@ class _GraphBuilder:
         return [self.gtsam.PriorFactorVector(self.V(int(k)), np.zeros(3), noise) for k in ks if stance[k]]
 
     def net_factor(self, meas: _Measurements, m: int):
-        """The network factor of measurement ``m`` (kernel ``robust_kernel``)."""
+        """The network factor of measurement ``m`` (kernel ``robust_kernel``), with ``N(j)`` (the EKF's
+        Gauss-Markov error at the update, clone ``j``) where there are ``N`` keys."""
         base = self.gtsam.noiseModel.Gaussian.Covariance(meas.cov[m])
         base = self._robust(self.cfg.robust_kernel, ROBUST_K, base)
-        return network_factor(self.X(int(meas.i[m])), self.X(int(meas.j[m])), meas.z[m], float(meas.T[m]), base)
+        i, j = int(meas.i[m]), int(meas.j[m])
+        key_b = None if self.bias_sigma is None else self.N(j)
+        return network_factor(self.X(i), self.X(j), meas.z[m], float(meas.T[m]), base, key_b)
 
-    def values(self, ks, R, p, v, bg, ba):
-        """gtsam Values of keyframes ``ks`` from per-keyframe arrays."""
+    def values(self, ks, R, p, v, bg, ba, n=None):
+        """gtsam Values of keyframes ``ks`` from per-keyframe arrays (``N(k)``: ``n[k]``, zero without ``n``)."""
         gtsam = self.gtsam
         out = gtsam.Values()
         for k in ks:
             out.insert(self.X(k), gtsam.Pose3(gtsam.Rot3(R[k]), p[k]))
             out.insert(self.V(k), v[k])
             out.insert(self.B(k), gtsam.imuBias.ConstantBias(ba[k], bg[k]))
+            if self.bias_sigma is not None:
+                out.insert(self.N(k), np.zeros(3) if n is None else np.asarray(n[k], dtype=float))
         return out
 
     def key_dims(self, ks) -> list[tuple[int, int]]:
         """``(key, tangent dimension)`` of the variables of keyframes ``ks``."""
-        return [(self.X(k), 6) for k in ks] + [(self.V(k), 3) for k in ks] + [(self.B(k), 6) for k in ks]
+        out = [(self.X(k), 6) for k in ks] + [(self.V(k), 3) for k in ks] + [(self.B(k), 6) for k in ks]
+        return out if self.bias_sigma is None else out + [(self.N(k), 3) for k in ks]
 
     def read(self, values, ks, out: dict[str, np.ndarray]) -> None:
-        """Keyframes ``ks`` from ``values`` into the arrays ``out`` (keys R or q, p, v, bg, ba)."""
+        """Keyframes ``ks`` from ``values`` into the arrays ``out`` (keys R or q, p, v, bg, ba; n where
+        ``out`` has it and there are ``N`` keys)."""
+        read_n = self.bias_sigma is not None and "n" in out
         for k in ks:
             P = values.atPose3(self.X(k))
             R = P.rotation().matrix()
@@ -197,6 +250,8 @@ class _GraphBuilder:
             b = values.atConstantBias(self.B(k))
             out["bg"][k] = b.gyroscope()
             out["ba"][k] = b.accelerometer()
+            if read_n:
+                out["n"][k] = values.atVector(self.N(k))
 
 
 def _segment_graph(

@@ -26,20 +26,34 @@ def _sigmas_from_cov(R: np.ndarray, cov6: np.ndarray) -> tuple[np.ndarray, float
 
 
 def _batch_marginals(gb: _GraphBuilder, graph, result, ks, p_sig: np.ndarray, yaw_sig: np.ndarray) -> str | None:
-    """Position and yaw sigmas of keyframes ``ks`` into ``p_sig`` / ``yaw_sig``; on failure a note for
-    the status detail (``marginals_failed: <exception class>``), else ``None``."""
+    """Position and yaw sigmas of keyframes ``ks`` into ``p_sig`` / ``yaw_sig`` (:func:`_pose_covariances`);
+    on failure a note for the status detail (``marginals_failed: <exception class>``), else ``None``."""
     try:
-        marg = gb.gtsam.Marginals(graph, result)
+        cov = _pose_covariances(gb, graph, result)
         for k in ks:
             R = result.atPose3(gb.X(k)).rotation().matrix()
-            p_sig[k], yaw_sig[k] = _sigmas_from_cov(R, marg.marginalCovariance(gb.X(k)))
+            p_sig[k], yaw_sig[k] = _sigmas_from_cov(R, cov(gb.X(k)))
     except Exception as exc:  # noqa: BLE001
         return f"marginals_failed: {exc.__class__.__name__}"
     return None
 
 
+def _pose_covariances(gb: _GraphBuilder, graph, result):
+    """``key -> marginal covariance`` of ``graph`` linearised at ``result``: ``gtsam.Marginals`` (Cholesky),
+    or where Cholesky finds the system indeterminate (with the network's Gauss-Markov error a position
+    that grows meters uncertain next to the stiff IMU chains) the marginals of a QR-eliminated Bayes
+    tree, the inverse of each key's marginal information."""
+    gtsam = gb.gtsam
+    try:
+        return gtsam.Marginals(graph, result).marginalCovariance
+    except RuntimeError:
+        lin = graph.linearize(result)
+        tree = lin.eliminateMultifrontal(gtsam.Ordering.ColamdGaussianFactorGraph(lin), gtsam.EliminateQR)
+        return lambda key: np.linalg.inv(tree.marginalFactor(key, gtsam.EliminateQR).information())
+
+
 def _key_kind(key: int) -> str:
-    """``"x"``, ``"v"`` or ``"b"``: the symbol of a key."""
+    """``"x"``, ``"v"``, ``"b"`` or ``"n"``: the symbol of a key."""
     import gtsam
 
     return chr(gtsam.Symbol(key).chr())
@@ -50,7 +64,7 @@ def _tangent(lin, values, key: int) -> np.ndarray:
     kind = _key_kind(key)
     if kind == "x":
         return lin.atPose3(key).localCoordinates(values.atPose3(key))
-    if kind == "v":
+    if kind in "vn":
         return values.atVector(key) - lin.atVector(key)
     return values.atConstantBias(key).vector() - lin.atConstantBias(key).vector()
 
@@ -58,7 +72,8 @@ def _tangent(lin, values, key: int) -> np.ndarray:
 @dataclass
 class _Gaussian:
     """A Gaussian factor ``|A d - r|^2`` on the tangents ``d`` of ``keys`` (Pose3 ``[rot, pos]``,
-    velocities, biases ``[b_a, b_g]``) about the linearisation point ``lin`` (gtsam Values)."""
+    velocities, biases ``[b_a, b_g]``, the network's Gauss-Markov errors) about the linearisation point
+    ``lin`` (gtsam Values)."""
 
     keys: list[int]
     A: np.ndarray
@@ -67,7 +82,7 @@ class _Gaussian:
 
     @property
     def offsets(self) -> np.ndarray:
-        return np.cumsum([0] + [6 if _key_kind(k) != "v" else 3 for k in self.keys])
+        return np.cumsum([0] + [3 if _key_kind(k) in "vn" else 6 for k in self.keys])
 
     def factor(self, gb: _GraphBuilder):
         """As a factor: ``A d - r`` with Jacobian ``A`` at ``d = lin.localCoordinates(values)``, as gtsam's
@@ -154,7 +169,7 @@ def _marginal_on(gb: _GraphBuilder, graph, result, keys: list[int]) -> _Gaussian
         kind = _key_kind(key)
         if kind == "x":
             lin.insert(key, result.atPose3(key))
-        elif kind == "v":
+        elif kind in "vn":
             lin.insert(key, result.atVector(key))
         else:
             lin.insert(key, result.atConstantBias(key))

@@ -178,9 +178,10 @@ def calibrate(
     sigma floor, and prints the NLL and the % of errors inside 1/2/3 sigma before and after (a Gaussian:
     68.3 / 95.4 / 99.7; 3d: the Mahalanobis distance against the chi-square(3) quantiles). It also fits the
     errors' time correlation: past the windows' overlap their autocorrelation is phi exp(-lag / tau), the
-    part of the error the EKF models as a Gauss-Markov state (ekf.network_bias_sigma_m_s, network_bias_tau_s).
-    --out writes a YAML with the network_calibration: and ekf: sections, to merge into (or pass as) the
-    --config of lio filter / evaluate; every network estimator then uses the calibrated covariance.
+    part of the error the EKF and the smoother model as a Gauss-Markov state (network_bias_sigma_m_s,
+    network_bias_tau_s). --out writes a YAML with the network_calibration:, ekf: and smoother: sections, to
+    merge into (or pass as) the --config of lio filter / evaluate; every network estimator then uses the
+    calibrated covariance.
     """
     from lio.evaluation import calibrate as run_calibration
     from lio.evaluation import calibration_table
