@@ -151,7 +151,10 @@ def test_data_root_replaces_the_source_folder(tmp_path, monkeypatch):
 
 
 @pytest.mark.slow
-def test_tiny_benchmark_end_to_end(tmp_path):
+def test_tiny_benchmark_end_to_end(tmp_path, monkeypatch):
+    # one epoch on a minute of walks: lio.envelope rightly calls its estimates implausible (metres of climb in
+    # seconds); this test is about the benchmark's files, so the estimate check is off here
+    monkeypatch.setattr("lio.envelope.estimate_outside", lambda *args: [])
     before = _checkout_state()
     path = _tiny(tmp_path)
     (tmp_path / "results").mkdir()
