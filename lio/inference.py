@@ -82,7 +82,7 @@ def load_velocity_net(
     (:func:`resolve_checkpoint`)."""
     import torch
 
-    from network.model_files import VelocityNet, load_checkpoint_model, load_exported, metadata
+    from network.model_files import VelocityNet, input_channels, load_checkpoint_model, load_exported, metadata
 
     if runtime not in RUNTIMES:
         raise LioError(f"must be torch or onnx, got {runtime!r}", field="--runtime")
@@ -96,10 +96,10 @@ def load_velocity_net(
     if path.suffix == ".ckpt":
         model, cfg = load_checkpoint_model(path)
         net, meta = VelocityNet(model).eval(), metadata(cfg, model)
-        stance = _stance_probability(model, batch_size, _channels(meta))
+        stance = _stance_probability(model, batch_size, input_channels(meta))
     else:
         net, meta = load_exported(path)
-    channels = _channels(meta)
+    channels = input_channels(meta)
 
     def predict(imu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         imu = _network_input(imu, channels)
@@ -121,16 +121,6 @@ def load_velocity_net(
         return _joined(vs, covs)
 
     return LoadedNet(predict, meta, path, stance=stance)
-
-
-def _channels(meta: dict[str, Any]) -> int:
-    """The input channels of a network with ``meta`` (its input frame's, ``lio.data.windows.INPUT_CHANNELS``)."""
-    from lio.data.windows import INPUT_CHANNELS
-
-    frame = meta.get("input_frame", "network")
-    if frame not in INPUT_CHANNELS:
-        raise LioError(f"unknown input frame {frame!r} in the model's metadata", field="input_frame")
-    return INPUT_CHANNELS[frame]
 
 
 def _stance_probability(model: Any, batch_size: int, channels: int = 6) -> Callable[[np.ndarray], np.ndarray] | None:
@@ -175,13 +165,15 @@ def _load_onnx_net(path: Path, *, batch_size: int, threads: int | None) -> Loade
     import torch
 
     from network.export import onnx_bytes, onnx_form
-    from network.model_files import load_checkpoint_model, metadata, onnx_session
+    from network.model_files import input_channels, load_checkpoint_model, metadata, onnx_session
 
     stance = None
     if path.suffix == ".ckpt":
         model, cfg = load_checkpoint_model(path)
         meta = metadata(cfg, model)
-        stance = _stance_probability(model, batch_size, _channels(meta))  # on torch: exports carry the velocity only
+        stance = _stance_probability(
+            model, batch_size, input_channels(meta)
+        )  # on torch: exports carry the velocity only
         source: Path | bytes = onnx_bytes(onnx_form(model), meta)
     elif path.suffix == ".onnx":
         source = path
@@ -189,7 +181,7 @@ def _load_onnx_net(path: Path, *, batch_size: int, threads: int | None) -> Loade
         raise LioError("--runtime onnx runs a training checkpoint (.ckpt) or an ONNX export (.onnx)", path=path)
     small, meta = onnx_session(source, threads=1, where=path)
     large, _ = onnx_session(source, threads=threads or torch.get_num_threads(), where=path)
-    channels = _channels(meta)
+    channels = input_channels(meta)
 
     def predict(imu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         imu = _network_input(imu, channels)

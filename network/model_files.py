@@ -231,10 +231,14 @@ _INPUT_TEXT = {
 
 
 def input_channels(meta: dict[str, Any]) -> int:
-    """The input channels of a model with :func:`metadata` ``meta`` (6; 15 for ``input_frame: body``)."""
+    """The input channels of a model with :func:`metadata` ``meta`` (6; 15 for ``input_frame: body``);
+    :class:`LioError` for a frame lio does not know."""
     from lio.data.windows import INPUT_CHANNELS
 
-    return INPUT_CHANNELS.get(str(meta.get("input_frame", "network")), 6)
+    frame = meta.get("input_frame", "network")
+    if frame not in INPUT_CHANNELS:
+        raise LioError(f"unknown input frame {frame!r} in the model's metadata", field="input_frame")
+    return INPUT_CHANNELS[frame]
 
 
 def metadata(cfg: dict[str, Any], model: nn.Module) -> dict[str, Any]:
