@@ -48,6 +48,19 @@ def convert_linked(fmt: str, sources: list[Path], base: Path) -> Path:
     return convert(fmt, link_sources(base / "src", sources), base / "out", progress=False)
 
 
+def csv_recording(seq, path: Path) -> tuple[Path, Path]:
+    """``seq`` exported as a CSV without its ground truth (as a logger writes one) and its column mapping
+    ``path.with_suffix(".yaml")`` for ``lio run --mapping``."""
+    import yaml
+
+    from lio.data.exporters import CSV_MAPPING, export_csv
+
+    export_csv(seq.replace(gt=None), path)
+    mapping = {k: list(v) if isinstance(v, tuple) else v for k, v in CSV_MAPPING.items() if not k.startswith("gt_")}
+    path.with_suffix(".yaml").write_text(yaml.safe_dump(mapping))
+    return path, path.with_suffix(".yaml")
+
+
 def lio_exit_code(argv: list[str]) -> int:
     """The exit status of the command line ``lio ARGV`` run in this process."""
     from lio.cli import main

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import lio_exit_code
 
 from filter.ekf import build_closed_loop_windows
 from filter.strapdown import gyro_step_integrals
@@ -103,14 +104,11 @@ def test_body_frame_net_rotates_mean_and_covariance_by_the_middle_attitude():
 def test_a_body_frame_model_trains_and_fuses(tmp_path):
     """``lio train`` with ``data.input_frame: body``: its checkpoint says so, takes 15-channel windows, and the
     network, the closed-loop EKF and the smoother run on it."""
-    from lio.cli import main
     from lio.inference import load_velocity_net
     from lio.pipeline import run_methods
 
     def lio(*args) -> int:
-        with pytest.raises(SystemExit) as e:
-            main([str(a) for a in args])
-        return e.value.code
+        return lio_exit_code([str(a) for a in args])
 
     assert lio("simulate", tmp_path / "sim", "--sequences", "3", "--duration", "20") == 0
     cfg = tmp_path / "body.yaml"

@@ -7,6 +7,7 @@ import json
 
 import numpy as np
 import pytest
+from conftest import csv_recording, lio_exit_code
 
 from lio import GRAVITY_M_S2
 from lio.envelope import CLIMB_WINDOW_S, MotionEnvelope, estimate_outside, motion_envelope, recording_outside
@@ -112,28 +113,6 @@ def test_a_network_without_a_recorded_envelope_is_not_judged(sim_net_and_walk, t
     assert _statuses(bare, bad, tmp_path)["network"].status is not Status.IMPLAUSIBLE
 
 
-def _lio(args) -> int:
-    from lio.cli import main
-
-    try:
-        main([str(a) for a in args])
-    except SystemExit as exc:
-        return int(exc.code or 0)
-    return 0
-
-
-def _csv(seq, path):
-    """``seq`` as a CSV without ground truth and its column mapping (as a logger would write it)."""
-    import yaml
-
-    from lio.data.exporters import CSV_MAPPING, export_csv
-
-    export_csv(seq.replace(gt=None), path)
-    mapping = {k: list(v) if isinstance(v, tuple) else v for k, v in CSV_MAPPING.items() if not k.startswith("gt_")}
-    path.with_suffix(".yaml").write_text(yaml.safe_dump(mapping))
-    return path, path.with_suffix(".yaml")
-
-
 def test_lio_run_calls_a_gyro_x10_recording_implausible(tmp_path, capsys):
     """The shipped ``sim`` model (its envelope recorded) on a gentle walk whose gyro reads x10 (a driver's
     range setting): no estimate is "ok", each names why."""
@@ -141,8 +120,9 @@ def test_lio_run_calls_a_gyro_x10_recording_implausible(tmp_path, capsys):
 
     walk = simulate_sequence("gentle", 30.0, seed=7)
     bad = walk.replace(imu=dataclasses.replace(walk.imu, gyro_rad_s=10 * walk.imu.gyro_rad_s))
-    csv, mapping = _csv(bad, tmp_path / "gyro10.csv")
-    assert _lio(["run", csv, "--model", "sim", "--mapping", mapping, "--out", tmp_path / "out"]) == 0
+    csv, mapping = csv_recording(bad, tmp_path / "gyro10.csv")
+    args = ("run", csv, "--model", "sim", "--mapping", mapping, "--out", tmp_path / "out")
+    assert lio_exit_code([str(a) for a in args]) == 0
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     for method, m in summary["methods"].items():
         assert not m["usable"] and not m["status"].startswith("ok"), (method, m["status"])
@@ -158,8 +138,9 @@ def test_lio_run_calls_pure_noise_implausible(tmp_path):
     rng = np.random.default_rng(0)
     gyro = rng.normal(0, 0.5, walk.imu.gyro_rad_s.shape)
     imu = dataclasses.replace(walk.imu, gyro_rad_s=gyro, acc_m_s2=rng.normal(0, 2, walk.imu.acc_m_s2.shape))
-    csv, mapping = _csv(walk.replace(imu=imu), tmp_path / "noise.csv")
-    assert _lio(["run", csv, "--model", "sim", "--mapping", mapping, "--out", tmp_path / "out"]) == 0
+    csv, mapping = csv_recording(walk.replace(imu=imu), tmp_path / "noise.csv")
+    args = ("run", csv, "--model", "sim", "--mapping", mapping, "--out", tmp_path / "out")
+    assert lio_exit_code([str(a) for a in args]) == 0
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     for method, m in summary["methods"].items():
         assert m["status"].startswith("implausible: ") and "accelerometer" in m["status"], (method, m["status"])

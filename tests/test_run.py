@@ -6,11 +6,9 @@ import json
 
 import numpy as np
 import pytest
-import yaml
-from conftest import save_tiny_checkpoint
+from conftest import csv_recording, save_tiny_checkpoint
 
 from lio.cli import main
-from lio.data.exporters import CSV_MAPPING, export_csv
 from lio.data.simulator import simulate_sequence
 from lio.metrics import path_length_m
 from lio.run import NO_REST
@@ -32,11 +30,9 @@ def rec(tmp_path_factory):
     """A simulated walk exported to CSV without its ground truth, its column mapping and a tiny checkpoint."""
     d = tmp_path_factory.mktemp("run")
     seq = simulate_sequence("walk", DURATION_S, seed=1)
-    export_csv(seq.replace(gt=None), d / "walk.csv")
-    mapping = {k: list(v) if isinstance(v, tuple) else v for k, v in CSV_MAPPING.items() if not k.startswith("gt_")}
-    (d / "map.yaml").write_text(yaml.safe_dump(mapping))
+    csv, mapping = csv_recording(seq, d / "walk.csv")
     ckpt = save_tiny_checkpoint(d / "m.ckpt")
-    return {"d": d, "seq": seq, "csv": d / "walk.csv", "map": d / "map.yaml", "ckpt": ckpt}
+    return {"d": d, "seq": seq, "csv": csv, "map": mapping, "ckpt": ckpt}
 
 
 def test_run_csv_without_ground_truth(rec, capsys):
